@@ -1,0 +1,199 @@
+"""`uvilar datasets prepare {nuscenes,kitti,custom}` and `uvilar datasets info SET`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from uvilar.errors import UsageError
+
+
+def _stores(items: Sequence[str]) -> dict[str, str]:
+    """``--store PATH`` (the default store) / ``--store KEY=PATH`` (per location) → dict."""
+    from uvilar.datasets.prepare import DEFAULT_STORE
+
+    out: dict[str, str] = {}
+    for item in items:
+        key, sep, path = item.partition("=")
+        if not sep or Path(item).exists():
+            key, path = DEFAULT_STORE, item
+        if key in out:
+            raise UsageError(f"--store {key!r} given twice")
+        out[key] = path
+    if not out:
+        raise UsageError("pass at least one --store PATH (or --store LOCATION=PATH)")
+    return out
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, type=Path, help="sample set folder to write")
+    p.add_argument("--store", action="append", default=[], metavar="[KEY=]PATH",
+                   help="tile store; KEY=PATH per location (nuScenes location, KITTI date), repeatable")
+    p.add_argument("--noise", default="fine", help="noise model: fine, reloc, gaussian, drift (default fine)")
+    p.add_argument("--noise-param", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a noise-model parameter, repeatable")
+    p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    p.add_argument("--crop-size-m", type=float, default=None,
+                   help="map crop side (default 120 for fine, 128 otherwise)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing set")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("datasets", help="prepare and inspect localization sample sets")
+    dsub = p.add_subparsers(dest="datasets_command", metavar="SUBCOMMAND")
+    prep = dsub.add_parser("prepare", help="write a sample set from a dataset and tile store(s)")
+    psub = prep.add_subparsers(dest="source", metavar="SOURCE")
+
+    n = psub.add_parser("nuscenes", help="nuScenes keyframes (real devkit tables)")
+    n.add_argument("--dataroot", required=True, type=Path)
+    n.add_argument("--version", default="v1.0-mini")
+    n.add_argument("--cameras", default="CAM_FRONT", help="comma-separated channels or 'all'")
+    n.add_argument("--split", action="append", default=None, help="official split(s) to keep, repeatable")
+    n.add_argument("--scene", action="append", default=None, help="scene name(s) to keep, repeatable")
+    _common(n)
+    n.set_defaults(func=run_nuscenes)
+
+    k = psub.add_parser("kitti", help="KITTI raw drives (OXTS + camera 2)")
+    k.add_argument("--root", required=True, type=Path, help="folder holding the <date>/ folders")
+    k.add_argument("--drive", action="append", default=None, help="drive folder name(s), repeatable")
+    k.add_argument("--split-file", type=Path, default=None,
+                   help="OrienterNet / Shi et al. split file; its shifts become the priors")
+    k.add_argument("--split-name", default=None, help="split name recorded (default: split file stem or 'all')")
+    k.add_argument("--max-shift-m", type=float, default=20.0, help="split-file shift scale (default 20)")
+    k.add_argument("--max-yaw-deg", type=float, default=10.0, help="split-file theta scale (default 10)")
+    k.add_argument("--step", type=int, default=1, help="keep every n-th frame (default 1)")
+    _common(k)
+    k.set_defaults(func=run_kitti)
+
+    c = psub.add_parser("custom", help="your own data: a CSV/JSON table (see uvilar.datasets.custom)")
+    c.add_argument("--table", required=True, type=Path)
+    c.add_argument("--split-name", default="all")
+    _common(c)
+    c.set_defaults(func=run_custom)
+
+    i = dsub.add_parser("info", help="counts, splits, noise model and a trajectory plot of a set")
+    i.add_argument("set", type=Path)
+    i.add_argument("--plot", type=Path, default=None, help="write the trajectory plot here (PNG)")
+    i.add_argument("--json", action="store_true", help="print the manifest summary as JSON")
+    i.set_defaults(func=run_info)
+    p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
+    prep.set_defaults(func=lambda a: (prep.print_help(), 2)[1])
+
+
+def _prepare_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    from uvilar.datasets.noise import parse_params
+
+    return {"noise": args.noise, "noise_params": parse_params(args.noise_param), "seed": args.seed,
+            "crop_size_m": args.crop_size_m, "overwrite": args.overwrite, "quiet": args.quiet}
+
+
+def _report(path: Path, skipped: Sequence[Any]) -> int:
+    from uvilar.datasets.samples import read_manifest, skipped_summary
+
+    m = read_manifest(path)
+    s = skipped_summary(skipped)
+    print(f"wrote {path}: {m['num_samples']} samples from {m['num_samples'] + s['total']} frames; "
+          f"splits {m['splits']}; noise {m['noise']['name']}")
+    if s["total"]:
+        print(f"skipped {s['total']} frames: " + ", ".join(f"{k} {v}" for k, v in s["by_reason"].items())
+              + f" (details in {path / 'skipped.jsonl'})")
+    return 0
+
+
+def run_nuscenes(args: argparse.Namespace) -> int:
+    from uvilar.datasets.nuscenes import nuscenes_frames
+    from uvilar.datasets.prepare import nuscenes_to_store, prepare_sample_set
+
+    stores = _stores(args.store)
+    frames, skipped, split_of = nuscenes_frames(args.dataroot, args.version, cameras=args.cameras,
+                                                splits=args.split, scenes=args.scene)
+    options = {"dataroot": str(args.dataroot), "version": args.version, "cameras": args.cameras,
+               "splits": args.split, "scenes": args.scene, "reference_sensor": "LIDAR_TOP"}
+    path, all_skipped = prepare_sample_set(
+        args.out, frames, skipped, stores, split_of=split_of, to_store=nuscenes_to_store,
+        source={"kind": "nuscenes", "version": args.version}, options=options,
+        data_root=args.dataroot, **_prepare_kwargs(args))
+    return _report(path, all_skipped)
+
+
+def run_kitti(args: argparse.Namespace) -> int:
+    from uvilar.datasets.kitti import kitti_frames
+    from uvilar.datasets.prepare import FixedPriors, open_stores, prepare_sample_set
+
+    stores = _stores(args.store)
+    crs = {s.crs for s in open_stores(stores).values()}
+    if len(crs) != 1:
+        raise UsageError(f"KITTI stores must share one CRS, got {sorted(crs)}")
+    frames, skipped, priors = kitti_frames(args.root, crs.pop(), drives=args.drive, split_file=args.split_file,
+                                           max_shift_m=args.max_shift_m, max_yaw_deg=args.max_yaw_deg,
+                                           step=args.step)
+    split_name = args.split_name or (args.split_file.stem if args.split_file else "all")
+    fixed = None
+    if args.split_file is not None:
+        fixed = FixedPriors(priors, search_radius_m=args.max_shift_m * 2**0.5, search_yaw_deg=args.max_yaw_deg,
+                            params={"split_file": str(args.split_file), "max_shift_m": args.max_shift_m,
+                                    "max_yaw_deg": args.max_yaw_deg})
+    options = {"root": str(args.root), "drives": args.drive, "split_file": None if args.split_file is None
+               else str(args.split_file), "step": args.step, "camera": "image_02"}
+    kwargs = _prepare_kwargs(args)
+    if fixed is not None and kwargs["crop_size_m"] is None:
+        kwargs["crop_size_m"] = 2 * fixed.search_radius_m + 8.0  # the search region plus a margin
+    path, all_skipped = prepare_sample_set(
+        args.out, frames, skipped, stores, split_of=lambda f: split_name, fixed_priors=fixed,
+        source={"kind": "kitti"}, options=options, data_root=args.root, **kwargs)
+    return _report(path, all_skipped)
+
+
+def run_custom(args: argparse.Namespace) -> int:
+    from uvilar.datasets.custom import custom_frames
+    from uvilar.datasets.prepare import open_stores, prepare_sample_set
+
+    stores = _stores(args.store)
+    opened = open_stores(stores)
+    crs = {s.crs for s in opened.values()}
+    if len(crs) != 1:
+        raise UsageError(f"custom-data stores must share one CRS, got {sorted(crs)}")
+    frames, skipped = custom_frames(args.table, crs.pop())
+    path, all_skipped = prepare_sample_set(
+        args.out, frames, skipped, stores, split_of=lambda f: args.split_name,
+        source={"kind": "custom", "table": str(args.table)}, options={"table": str(args.table)},
+        data_root=args.table.parent, **_prepare_kwargs(args))
+    return _report(path, all_skipped)
+
+
+def run_info(args: argparse.Namespace) -> int:
+    from uvilar.datasets.plot import plot_sample_set
+    from uvilar.datasets.samples import read_sample_set
+
+    ss = read_sample_set(args.set)
+    m = ss.manifest
+    summary = {
+        "path": str(ss.path), "source": m["source"], "num_samples": m["num_samples"], "splits": m["splits"],
+        "noise": m["noise"], "crop_size_m": m["crop_size_m"], "search_radius_m": m["search_radius_m"],
+        "search_yaw_deg": m["search_yaw_deg"], "stores": {k: v["path"] for k, v in m["stores"].items()},
+        "cameras_per_frame": sorted({len(s.frame.cameras) for s in ss.samples}),
+        "sequences": len({s.frame.sequence for s in ss.samples}), "skipped": m["skipped"], "created": m["created"],
+    }
+    if args.json:
+        print(json.dumps(summary, indent=1))
+    else:
+        print(f"sample set {ss.path} (format v{m['format_version']}, created {m['created']})")
+        print(f"  source      {m['source']}")
+        print(f"  samples     {m['num_samples']} in {summary['sequences']} sequences; splits {m['splits']}")
+        print(f"  cameras     {summary['cameras_per_frame']} per frame")
+        print(f"  noise       {m['noise']['name']} seed {m['noise']['seed']} {m['noise']['params']}")
+        print(f"  crop        {m['crop_size_m']} m; search ±{m['search_radius_m']:.3g} m, "
+              f"±{m['search_yaw_deg']:.3g}°")
+        for k, v in m["stores"].items():
+            print(f"  store {k!r:10} {v['path']} ({v['resolution_m']} m/px, {len(v['class_names'])} classes)")
+        sk = m["skipped"]
+        print(f"  skipped     {sk['total']}" + (": " + ", ".join(f"{r} {c}" for r, c in sk["by_reason"].items())
+                                               if sk["total"] else ""))
+    if args.plot is not None:
+        out = plot_sample_set(ss, args.plot)
+        print(f"plot written to {out}")
+    return 0

@@ -1,0 +1,165 @@
+"""Users' own data ("my own car"): a CSV or JSON table of images and poses → frames.
+
+One row per camera image; rows with the same ``frame_id`` form one multi-camera frame.
+Columns / keys (units in the names; * = required):
+
+=================  ============================================================
+image_path*        image file, absolute or relative to the table's folder
+frame_id           stable id (default: the row number); rows sharing it are one frame
+sequence           drive name for the correlated noise model (default ``custom``)
+timestamp_s        seconds (default: the row number × 0.1)
+camera             camera name (default ``cam0``)
+location           store key (default ``default``)
+fx, fy, cx, cy*    pinhole intrinsics in pixels of the image as stored
+                   (or JSON ``intrinsics``: 3×3)
+width_px,          image size; read from the image when absent
+height_px
+cam_x_m, cam_y_m,  camera mount in the vehicle frame (x forward, y left, z up);
+cam_z_m            default 0
+cam_roll_deg,      mount rotation of the camera relative to a level camera looking
+cam_pitch_deg,     along +x (R = Rz(yaw)·Ry(pitch)·Rx(roll)); default 0; pitch > 0
+cam_yaw_deg        looks down (or JSON ``cam_to_vehicle``: 4×4, OpenCV camera axes)
+lat_deg, lon_deg   WGS84 position (projected to the store CRS), or
+x_m, y_m           a position already in the store CRS
+alt_m / z_m        height (default 0)
+yaw_deg            heading, counter-clockwise from east (the project convention), or
+heading_deg        compass heading, clockwise from north
+=================  ============================================================
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections import OrderedDict
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from uvilar.datasets.crs import lonlat_heading_to_crs
+from uvilar.datasets.frames import CV_CAMERA_TO_VEHICLE, Camera, Frame, Skipped, rotation_rpy
+from uvilar.errors import UvilarError
+
+KNOWN_KEYS = {
+    "image_path", "frame_id", "sequence", "timestamp_s", "camera", "location", "fx", "fy", "cx", "cy",
+    "intrinsics", "width_px", "height_px", "cam_x_m", "cam_y_m", "cam_z_m", "cam_roll_deg",
+    "cam_pitch_deg", "cam_yaw_deg", "cam_to_vehicle", "lat_deg", "lon_deg", "x_m", "y_m", "alt_m",
+    "z_m", "yaw_deg", "heading_deg",
+}
+
+
+def read_table(path: Path) -> list[dict[str, Any]]:
+    if not path.is_file():
+        raise UvilarError(f"custom frame table {path} does not exist")
+    if path.suffix.lower() == ".csv":
+        with open(path, newline="") as f:
+            rows: list[dict[str, Any]] = [{k.strip(): v.strip() for k, v in r.items() if k and v is not None and v.strip() != ""}
+                                          for r in csv.DictReader(f)]
+    elif path.suffix.lower() in (".json", ".jsonl"):
+        text = path.read_text()
+        data = [json.loads(line) for line in text.splitlines() if line.strip()] if path.suffix == ".jsonl" else json.loads(text)
+        if isinstance(data, dict):
+            data = data.get("frames", data.get("rows"))
+        if not isinstance(data, list):
+            raise UvilarError(f"{path}: expected a JSON list of rows (or {{'frames': [...]}})")
+        rows = [dict(r) for r in data]
+    else:
+        raise UvilarError(f"custom frame table {path} must be .csv, .json or .jsonl")
+    for i, r in enumerate(rows):
+        unknown = sorted(set(r) - KNOWN_KEYS)
+        if unknown:
+            raise UvilarError(f"{path} row {i + 1}: unknown column(s) {unknown}; valid: {sorted(KNOWN_KEYS)}")
+    return rows
+
+
+def _num(row: dict[str, Any], key: str, default: float | None = None) -> float:
+    if key not in row:
+        if default is None:
+            raise KeyError(key)
+        return default
+    return float(row[key])
+
+
+def _camera(row: dict[str, Any], table_dir: Path, index: int) -> Camera:
+    image = Path(str(row["image_path"]))
+    image = image if image.is_absolute() else table_dir / image
+    if "intrinsics" in row:
+        k = np.asarray(row["intrinsics"], dtype=np.float64)
+    else:
+        k = np.array([[_num(row, "fx"), 0, _num(row, "cx")], [0, _num(row, "fy"), _num(row, "cy")], [0, 0, 1]])
+    if "cam_to_vehicle" in row:
+        t = np.asarray(row["cam_to_vehicle"], dtype=np.float64)
+    else:
+        t = np.eye(4)
+        mount = rotation_rpy(*(np.deg2rad(_num(row, f"cam_{a}_deg", 0.0)) for a in ("roll", "pitch", "yaw")))
+        t[:3, :3] = mount @ CV_CAMERA_TO_VEHICLE
+        t[:3, 3] = [_num(row, f"cam_{a}_m", 0.0) for a in "xyz"]
+    if "width_px" in row and "height_px" in row:
+        w, h = int(float(row["width_px"])), int(float(row["height_px"]))
+    elif image.is_file():
+        img = cv2.imread(str(image), cv2.IMREAD_UNCHANGED)
+        h, w = (0, 0) if img is None else img.shape[:2]
+    else:
+        w = h = 0
+    ts = float(row["timestamp_s"]) if "timestamp_s" in row else index * 0.1
+    return Camera(str(row.get("camera", "cam0")), str(image), k, t, w, h, ts)
+
+
+def _position(row: dict[str, Any], crs: str) -> tuple[float, float, float]:
+    if "heading_deg" in row and "yaw_deg" in row:
+        raise ValueError("give yaw_deg or heading_deg, not both")
+    if "yaw_deg" in row:
+        yaw = np.deg2rad(float(row["yaw_deg"]))
+    elif "heading_deg" in row:
+        yaw = np.deg2rad(90.0 - float(row["heading_deg"]))
+    else:
+        raise KeyError("yaw_deg or heading_deg")
+    if "lat_deg" in row and "lon_deg" in row:
+        x, y, yaw_crs = lonlat_heading_to_crs(np.array([float(row["lon_deg"])]), np.array([float(row["lat_deg"])]),
+                                              np.array([yaw]), crs)
+        return float(x[0]), float(y[0]), float(yaw_crs[0])
+    if "x_m" in row and "y_m" in row:
+        return float(row["x_m"]), float(row["y_m"]), float(yaw)
+    raise KeyError("lat_deg/lon_deg or x_m/y_m")
+
+
+def custom_frames(table: str | Path, crs: str) -> tuple[list[Frame], list[Skipped]]:
+    """Rows of a CSV/JSON table → (frames, skipped). See the module docstring for columns.
+
+    Rows with missing required values, bad numbers or missing image files are skipped
+    with a reason that names the row; a table that is not readable at all is an error.
+    """
+    path = Path(table)
+    rows = read_table(path)
+    groups: OrderedDict[str, list[tuple[int, dict[str, Any]]]] = OrderedDict()
+    for i, r in enumerate(rows):
+        groups.setdefault(str(r.get("frame_id", f"row{i + 1:06d}")), []).append((i, r))
+    frames: list[Frame] = []
+    skipped: list[Skipped] = []
+    for fid_raw, items in groups.items():
+        fid = f"custom/{fid_raw}"
+        try:
+            cams = tuple(_camera(r, path.parent, i) for i, r in items)
+            x, y, yaw = _position(items[0][1], crs)
+            z = _num(items[0][1], "alt_m", _num(items[0][1], "z_m", 0.0))
+        except KeyError as e:
+            skipped.append(Skipped(fid, "missing_value", f"row {items[0][0] + 1}: no {e.args[0]}"))
+            continue
+        except ValueError as e:
+            skipped.append(Skipped(fid, "invalid_pose", f"row {items[0][0] + 1}: {e}"))
+            continue
+        missing = [c.image_path for c in cams if not Path(c.image_path).is_file()]
+        if missing:
+            skipped.append(Skipped(fid, "missing_image", f"{missing[0]} does not exist"))
+            continue
+        pose: NDArray[np.float64] = np.eye(4)
+        pose[:3, :3] = rotation_rpy(0.0, 0.0, yaw)
+        pose[:3, 3] = (x, y, z)
+        first = items[0][1]
+        ts = float(first["timestamp_s"]) if "timestamp_s" in first else items[0][0] * 0.1
+        frames.append(Frame(fid, "custom", cams, pose, ts, str(first.get("sequence", "custom")),
+                            str(first.get("location", "default")), {"table": str(path), "row": items[0][0] + 1}))
+    return frames, skipped

@@ -1,0 +1,248 @@
+"""The PyTorch loader over a sample set and its tile stores, following :mod:`uvilar.batch`.
+
+Per item (the batch contract without the B dimension): images resized to
+``image_size`` and normalized, intrinsics adjusted to the resized images, camera →
+vehicle transforms, the map crop around the *prior* pose (from the store's ``crop``),
+its validity mask, the ground-truth pose relative to the crop, world poses and the
+search region. :func:`collate` pads to the largest camera count with
+``camera_valid = False``.
+
+Augmentation (``train_augment=True``) is photometric only — brightness, contrast and
+saturation jitter, drawn per camera — so geometry (intrinsics, extrinsics, map, poses)
+is untouched by construction. Geometric augmentations are deliberately left out: a
+flip must mirror the map, the extrinsics and the camera order together, and the
+prior noise already randomizes the pose. Every random draw comes from a generator
+seeded by ``(seed, epoch, frame id)``: items are identical for any ``num_workers`` and
+any sampling order; call :meth:`LocalizationDataset.set_epoch` to vary them per epoch.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch.utils.data import Dataset
+
+from uvilar.batch import IMAGENET_MEAN, IMAGENET_STD, Batch
+from uvilar.datasets.noise import stable_hash
+from uvilar.datasets.samples import Sample, SampleSet, read_sample_set
+from uvilar.errors import UvilarError
+from uvilar.geometry import relative
+from uvilar.maps.store import TileStore
+
+_REDUCED_FLAGS = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
+
+
+def resize_intrinsics(k: NDArray[np.float64], scale_x: float, scale_y: float) -> NDArray[np.float64]:
+    """Intrinsics after resizing an image by (scale_x, scale_y), pixel centres at +0.5."""
+    out = np.array(k, dtype=np.float64)
+    out[0, 0] *= scale_x
+    out[0, 1] *= scale_x
+    out[1, 1] *= scale_y
+    out[0, 2] = (k[0, 2] + 0.5) * scale_x - 0.5
+    out[1, 2] = (k[1, 2] + 0.5) * scale_y - 0.5
+    return out
+
+
+def load_image(path: Path, size_hw: tuple[int, int], hint_wh: tuple[int, int]) -> NDArray[np.uint8]:
+    """Read an RGB image resized to ``size_hw`` → uint8[H, W, 3].
+
+    JPEGs are decoded at 1/2, 1/4 or 1/8 scale when that still exceeds the target size
+    (``hint_wh``: the recorded image size), which is several times faster.
+    """
+    h, w = size_hw
+    flag = cv2.IMREAD_COLOR
+    for r in (8, 4, 2):
+        if hint_wh[0] // r >= w and hint_wh[1] // r >= h:
+            flag = _REDUCED_FLAGS[r]
+            break
+    img = cv2.imread(str(path), flag)
+    if img is None:
+        raise UvilarError(f"cannot read image {path}; check that the dataset is in place "
+                          "(or pass data_root= / --data-root to where it is now)")
+    if img.shape[:2] != (h, w):
+        shrink = img.shape[0] > h or img.shape[1] > w
+        img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    return np.ascontiguousarray(img[:, :, ::-1])
+
+
+def photometric_jitter(img: NDArray[np.float32], rng: np.random.Generator, strength: float) -> NDArray[np.float32]:
+    """Brightness, contrast and saturation jitter of a float RGB image in [0, 1]."""
+    b, c, s = rng.uniform(1 - strength, 1 + strength, size=3)
+    img = img * b
+    mean = img.mean()
+    img = (img - mean) * c + mean
+    grey = img @ np.array([0.299, 0.587, 0.114], dtype=np.float32)
+    img = (img - grey[..., None]) * s + grey[..., None]
+    return np.clip(img, 0.0, 1.0).astype(np.float32)
+
+
+class LocalizationDataset(Dataset[dict[str, Any]]):
+    """A torch ``Dataset`` over a prepared sample set; items follow :mod:`uvilar.batch`.
+
+    Args:
+        set_dir: a sample set written by ``uvilar datasets prepare`` / ``write_sample_set``.
+        split: a split name (``"mini_train"``, ``"test"`` …), a list of them, or None (all).
+        image_size: (H, W) of the images handed to the model; images are resized to it
+            (aspect ratio not kept; ``intrinsics`` are adjusted for each axis).
+        map_resolution_m: metres per crop pixel (default: the store's resolution); the
+            crop side is the set's ``crop_size_m`` (120 m ``fine``, 128 m ``reloc``).
+        train_augment: photometric jitter of the images (geometry untouched).
+        augment_strength: relative range of brightness / contrast / saturation jitter.
+        seed: seeds the augmentation (together with the epoch and frame id).
+        store_cache_mb: decoded-chunk cache of each opened tile store (per worker).
+        stores, data_root: override the store paths / image root recorded in the set.
+        max_cameras: keep at most this many cameras per frame (in recorded order).
+
+    Items: ``images`` float32[N, 3, H, W], ``intrinsics`` float32[N, 3, 3],
+    ``cam_to_vehicle`` float32[N, 4, 4], ``camera_valid`` bool[N], ``map``
+    float32[C, S, S] in [0, 1], ``map_valid`` bool[S, S], ``map_resolution_m``,
+    ``search_radius_m``, ``search_yaw_rad`` float32 scalars, ``gt_pose_in_crop``
+    float32[3], ``prior_pose`` / ``gt_pose`` float64[3], ``frame_id`` str.
+    """
+
+    def __init__(
+        self,
+        set_dir: str | Path,
+        split: str | Sequence[str] | None = None,
+        *,
+        image_size: tuple[int, int] = (256, 448),
+        map_resolution_m: float | None = None,
+        train_augment: bool = False,
+        augment_strength: float = 0.3,
+        seed: int = 0,
+        store_cache_mb: float = 64.0,
+        stores: Mapping[str, str | Path] | None = None,
+        data_root: str | Path | None = None,
+        max_cameras: int | None = None,
+    ) -> None:
+        if len(image_size) != 2 or min(image_size) <= 0:
+            raise UvilarError(f"image_size must be (H, W) with positive sides, got {image_size}")
+        if map_resolution_m is not None and not map_resolution_m > 0:
+            raise UvilarError(f"map_resolution_m must be > 0, got {map_resolution_m}")
+        if not 0 <= augment_strength < 1:
+            raise UvilarError(f"augment_strength must be in [0, 1), got {augment_strength}")
+        self.sample_set: SampleSet = read_sample_set(set_dir, stores=stores, data_root=data_root)
+        self.samples: list[Sample] = self.sample_set.select(split)
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.map_resolution_m = map_resolution_m
+        self.train_augment = train_augment
+        self.augment_strength = float(augment_strength)
+        self.seed = int(seed)
+        self.epoch = 0
+        self.store_cache_mb = store_cache_mb
+        self.max_cameras = max_cameras
+        for key, path in self.sample_set.stores.items():
+            if not (path / "zarr.json").is_file():
+                raise UvilarError(f"store {key!r} of sample set {set_dir} is missing at {path}; "
+                                  "pass stores={key: path} (or --store KEY=PATH) with its new location")
+        self._stores: dict[str, TileStore] = {}
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Change the augmentation draws (deterministically) for a new epoch."""
+        self.epoch = int(epoch)
+
+    def store(self, key: str) -> TileStore:
+        """The opened store ``key`` (opened lazily, once per process)."""
+        if key not in self._stores:
+            self._stores[key] = TileStore(self.sample_set.stores[key], cache_mb=self.store_cache_mb)
+        return self._stores[key]
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state["_stores"] = {}  # each worker opens its own handles
+        return state
+
+    def map_crop(self, sample: Sample) -> tuple[NDArray[np.float32], NDArray[np.bool_], float]:
+        """(map float32[C, S, S] in [0, 1], map_valid bool[S, S], resolution_m) around the prior."""
+        store = self.store(sample.store)
+        res = store.resolution_m if self.map_resolution_m is None else float(self.map_resolution_m)
+        x, y, yaw = (float(v) for v in sample.prior_pose)
+        size = self.sample_set.crop_size_m
+        crop = store.crop(x, y, yaw, size, resolution_m=res)
+        valid = store.crop_valid(x, y, yaw, size, resolution_m=res)
+        return crop.astype(np.float32) * np.float32(1.0 / 255.0), valid, res
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        sample = self.samples[index]
+        frame = sample.frame
+        cams = frame.cameras if self.max_cameras is None else frame.cameras[: self.max_cameras]
+        h, w = self.image_size
+        rng = (np.random.default_rng(np.random.SeedSequence([self.seed, self.epoch, stable_hash(frame.frame_id)]))
+               if self.train_augment else None)
+        mean = np.asarray(IMAGENET_MEAN, dtype=np.float32)
+        std = np.asarray(IMAGENET_STD, dtype=np.float32)
+        images, intrinsics = [], []
+        for cam in cams:
+            rec_w, rec_h = cam.width_px, cam.height_px
+            path = self.sample_set.image_path(cam)
+            img = load_image(path, (h, w), (rec_w, rec_h))
+            if rec_w <= 0 or rec_h <= 0:  # size not recorded: the file's own size
+                probe = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+                rec_h, rec_w = probe.shape[:2]
+            x = img.astype(np.float32) * np.float32(1.0 / 255.0)
+            if rng is not None:
+                x = photometric_jitter(x, rng, self.augment_strength)
+            images.append(((x - mean) / std).transpose(2, 0, 1))
+            intrinsics.append(resize_intrinsics(cam.intrinsics, w / rec_w, h / rec_h))
+        map_crop, map_valid, res = self.map_crop(sample)
+        gt = frame.pose
+        return {
+            "images": torch.from_numpy(np.stack(images).astype(np.float32)),
+            "intrinsics": torch.from_numpy(np.stack(intrinsics).astype(np.float32)),
+            "cam_to_vehicle": torch.from_numpy(np.stack([c.cam_to_vehicle for c in cams]).astype(np.float32)),
+            "camera_valid": torch.ones(len(cams), dtype=torch.bool),
+            "map": torch.from_numpy(map_crop),
+            "map_valid": torch.from_numpy(map_valid),
+            "map_resolution_m": torch.tensor(res, dtype=torch.float32),
+            "gt_pose_in_crop": torch.from_numpy(relative(sample.prior_pose, gt).astype(np.float32)),
+            "prior_pose": torch.from_numpy(sample.prior_pose.astype(np.float64)),
+            "gt_pose": torch.from_numpy(gt.astype(np.float64)),
+            "search_radius_m": torch.tensor(self.sample_set.search_radius_m, dtype=torch.float32),
+            "search_yaw_rad": torch.tensor(np.deg2rad(self.sample_set.search_yaw_deg), dtype=torch.float32),
+            "frame_id": frame.frame_id,
+        }
+
+
+_PADDED = {"images": 0.0, "intrinsics": 0.0, "cam_to_vehicle": 0.0, "camera_valid": False}
+
+
+def collate(items: Sequence[Mapping[str, Any]]) -> Batch:
+    """Items → a :mod:`uvilar.batch` batch; camera views padded to the largest N.
+
+    Padded views have zero images and matrices and ``camera_valid = False`` (their
+    ``intrinsics`` / ``cam_to_vehicle`` are set to identity so that inverses stay finite).
+    """
+    if not items:
+        raise ValueError("collate needs at least one item")
+    n_max = max(int(it["images"].shape[0]) for it in items)
+    batch: Batch = {}
+    for key, pad_value in _PADDED.items():
+        rows = []
+        for it in items:
+            t = it[key]
+            n = t.shape[0]
+            if n < n_max:
+                pad = torch.full((n_max - n, *t.shape[1:]), pad_value, dtype=t.dtype)
+                if key in ("intrinsics", "cam_to_vehicle"):
+                    pad[:] = torch.eye(t.shape[-1], dtype=t.dtype)
+                t = torch.cat([t, pad])
+            rows.append(t)
+        batch[key] = torch.stack(rows)
+    for key in ("map", "map_valid", "map_resolution_m", "gt_pose_in_crop", "prior_pose", "gt_pose",
+                "search_radius_m", "search_yaw_rad"):
+        shapes = {tuple(it[key].shape) for it in items}
+        if len(shapes) > 1:
+            raise UvilarError(f"cannot batch {key!r} of shapes {sorted(shapes)}: items come from sets with "
+                              "different crop sizes or map resolutions; pass map_resolution_m= to the dataset")
+        batch[key] = torch.stack([it[key] for it in items])
+    batch["frame_id"] = [str(it["frame_id"]) for it in items]
+    return batch

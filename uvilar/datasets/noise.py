@@ -1,0 +1,281 @@
+"""Named, seeded GNSS noise models: ground-truth poses → prior poses.
+
+Every model is deterministic given its parameters and a global seed:
+
+- independent models (``fine``, ``reloc``, ``gaussian``) draw each frame from a generator
+  seeded by ``(seed, hash(frame_id))``, so a frame's prior does not depend on which other
+  frames are in the set or on their order;
+- the correlated ``drift`` model walks along each drive (frames grouped by
+  ``Frame.sequence``, ordered by timestamp) from a generator seeded by
+  ``(seed, hash(sequence))``.
+
+Translation offsets of the independent models are drawn in the ground-truth vehicle
+frame (longitudinal, lateral), matching how the paper perturbs poses and how lateral /
+longitudinal errors are reported; the drift model's bias lives in the world frame
+(east, north), as a GNSS receiver's does. ``search_radius_m`` / ``search_yaw_deg`` bound
+the prior error and become the model's search region.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections import defaultdict
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Protocol, TypeVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+from uvilar.datasets.frames import Frame
+from uvilar.errors import UvilarError
+from uvilar.geometry import compose, wrap_angle
+
+C = TypeVar("C")
+
+
+def config_from_dict(cls: type[C], params: dict[str, Any], what: str) -> C:
+    """Build a frozen config dataclass, rejecting unknown keys with the list of valid ones."""
+    valid = [f.name for f in fields(cls)]  # type: ignore[arg-type]
+    unknown = sorted(set(params) - set(valid))
+    if unknown:
+        raise UvilarError(f"unknown {what} parameter(s) {unknown}; valid: {valid}")
+    try:
+        return cls(**{k: float(v) for k, v in params.items()})
+    except (TypeError, ValueError) as e:
+        raise UvilarError(f"bad {what} parameter value in {params}: {e}") from e
+
+
+def stable_hash(text: str) -> int:
+    """A 64-bit hash of a string that is the same in every process (unlike ``hash``)."""
+    return int.from_bytes(hashlib.sha256(text.encode("utf-8")).digest()[:8], "little")
+
+
+def frame_rng(seed: int, key: str) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([int(seed), stable_hash(key)]))
+
+
+class NoiseModel(Protocol):
+    name: str
+
+    @property
+    def search_radius_m(self) -> float: ...
+
+    @property
+    def search_yaw_deg(self) -> float: ...
+
+    def params(self) -> dict[str, float]: ...
+
+    def draw(self, frames: Sequence[Frame], seed: int) -> NDArray[np.float64]:
+        """Prior poses [N, 3] (x_m, y_m, yaw_rad) in the store CRS, one per frame."""
+        ...
+
+
+def _positive(cfg: Any, what: str) -> None:
+    for k, v in asdict(cfg).items():
+        if not (np.isfinite(v) and v >= 0):
+            raise UvilarError(f"{what} parameter {k} must be a finite number ≥ 0, got {v}")
+
+
+@dataclass(frozen=True)
+class UniformConfig:
+    max_translation_m: float = 2.0  # offsets ~ U(−max, max) along and across the heading
+    max_yaw_deg: float = 2.0  # yaw offset ~ U(−max, max)
+
+
+class UniformNoise:
+    """Uniform offsets in the vehicle frame: the paper's ``fine`` and ``reloc`` presets."""
+
+    def __init__(self, name: str, config: UniformConfig) -> None:
+        _positive(config, name)
+        self.name, self.config = name, config
+
+    @property
+    def search_radius_m(self) -> float:
+        return self.config.max_translation_m
+
+    @property
+    def search_yaw_deg(self) -> float:
+        return self.config.max_yaw_deg
+
+    def params(self) -> dict[str, float]:
+        return asdict(self.config)
+
+    def offset(self, rng: np.random.Generator) -> NDArray[np.float64]:
+        t, y = self.config.max_translation_m, np.deg2rad(self.config.max_yaw_deg)
+        return np.array([rng.uniform(-t, t), rng.uniform(-t, t), rng.uniform(-y, y)])
+
+    def draw(self, frames: Sequence[Frame], seed: int) -> NDArray[np.float64]:
+        return _independent(self, frames, seed)
+
+
+@dataclass(frozen=True)
+class GaussianConfig:
+    sigma_m: float = 3.0  # per-axis standard deviation along and across the heading
+    sigma_yaw_deg: float = 3.0
+    truncate_sigma: float = 3.0  # draws beyond this many sigmas are redrawn (bounded search)
+
+
+class GaussianNoise:
+    """Independent, truncated Gaussian offsets in the vehicle frame."""
+
+    name = "gaussian"
+
+    def __init__(self, config: GaussianConfig) -> None:
+        _positive(config, self.name)
+        if config.truncate_sigma <= 0:
+            raise UvilarError("gaussian parameter truncate_sigma must be > 0")
+        self.config = config
+
+    @property
+    def search_radius_m(self) -> float:
+        return self.config.sigma_m * self.config.truncate_sigma
+
+    @property
+    def search_yaw_deg(self) -> float:
+        return self.config.sigma_yaw_deg * self.config.truncate_sigma
+
+    def params(self) -> dict[str, float]:
+        return asdict(self.config)
+
+    def offset(self, rng: np.random.Generator) -> NDArray[np.float64]:
+        sigma = np.array([self.config.sigma_m, self.config.sigma_m, np.deg2rad(self.config.sigma_yaw_deg)])
+        k = self.config.truncate_sigma
+        out = np.empty(3)
+        for i in range(3):
+            v = rng.normal()
+            while abs(v) > k:  # rejection keeps the truncated normal exact
+                v = rng.normal()
+            out[i] = v * sigma[i]
+        return out
+
+    def draw(self, frames: Sequence[Frame], seed: int) -> NDArray[np.float64]:
+        return _independent(self, frames, seed)
+
+
+def _independent(model: UniformNoise | GaussianNoise, frames: Sequence[Frame], seed: int) -> NDArray[np.float64]:
+    priors = np.empty((len(frames), 3))
+    for i, f in enumerate(frames):
+        priors[i] = compose(f.pose, model.offset(frame_rng(seed, f.frame_id)))
+    return priors
+
+
+@dataclass(frozen=True)
+class DriftConfig:
+    bias_sigma_m: float = 2.0  # stationary std of the Gauss–Markov position bias (per axis)
+    bias_tau_s: float = 60.0  # its correlation time
+    white_sigma_m: float = 0.3  # per-fix white noise (per axis)
+    yaw_bias_sigma_deg: float = 1.5  # stationary std of the heading bias
+    yaw_tau_s: float = 30.0
+    yaw_white_sigma_deg: float = 0.3
+    jump_rate_hz: float = 0.02  # multipath events per second of driving
+    jump_min_m: float = 5.0  # a jump displaces the fix by U(min, max) in a random direction
+    jump_max_m: float = 15.0
+    jump_duration_s: float = 5.0  # mean (exponential) duration of a jump
+    max_translation_m: float = 30.0  # bound on the total error (the search region)
+    max_yaw_deg: float = 10.0
+
+
+class DriftNoise:
+    """Correlated error along a drive: Gauss–Markov bias + white noise + multipath jumps."""
+
+    name = "drift"
+
+    def __init__(self, config: DriftConfig) -> None:
+        _positive(config, self.name)
+        if config.bias_tau_s <= 0 or config.yaw_tau_s <= 0:
+            raise UvilarError("drift parameters bias_tau_s and yaw_tau_s must be > 0")
+        if config.jump_min_m > config.jump_max_m:
+            raise UvilarError("drift parameter jump_min_m must be ≤ jump_max_m")
+        self.config = config
+
+    @property
+    def search_radius_m(self) -> float:
+        return self.config.max_translation_m
+
+    @property
+    def search_yaw_deg(self) -> float:
+        return self.config.max_yaw_deg
+
+    def params(self) -> dict[str, float]:
+        return asdict(self.config)
+
+    def errors(self, timestamps_s: NDArray[np.float64], rng: np.random.Generator) -> NDArray[np.float64]:
+        """World-frame errors [T, 3] (east m, north m, yaw rad) at sorted timestamps."""
+        c = self.config
+        n = len(timestamps_s)
+        out = np.zeros((n, 3))
+        bias = rng.normal(0.0, c.bias_sigma_m, size=2)
+        yaw_sigma, yaw_white = np.deg2rad(c.yaw_bias_sigma_deg), np.deg2rad(c.yaw_white_sigma_deg)
+        yaw_bias = rng.normal(0.0, yaw_sigma)
+        jump, jump_left_s = np.zeros(2), 0.0
+        for k in range(n):
+            dt = 0.0 if k == 0 else max(0.0, float(timestamps_s[k] - timestamps_s[k - 1]))
+            if k > 0:
+                a, b = np.exp(-dt / c.bias_tau_s), np.exp(-dt / c.yaw_tau_s)
+                bias = a * bias + np.sqrt(1 - a * a) * rng.normal(0.0, c.bias_sigma_m, size=2)
+                yaw_bias = b * yaw_bias + np.sqrt(1 - b * b) * rng.normal(0.0, yaw_sigma)
+                jump_left_s -= dt
+                if jump_left_s <= 0:
+                    jump = np.zeros(2)
+            if jump_left_s <= 0 and rng.uniform() < 1.0 - np.exp(-c.jump_rate_hz * max(dt, 1e-3)):
+                angle = rng.uniform(-np.pi, np.pi)
+                jump = rng.uniform(c.jump_min_m, c.jump_max_m) * np.array([np.cos(angle), np.sin(angle)])
+                jump_left_s = rng.exponential(c.jump_duration_s)
+            xy = bias + jump + rng.normal(0.0, c.white_sigma_m, size=2)
+            norm = float(np.hypot(*xy))
+            if norm > c.max_translation_m:
+                xy *= c.max_translation_m / norm
+            yaw = np.clip(yaw_bias + rng.normal(0.0, yaw_white), -np.deg2rad(c.max_yaw_deg), np.deg2rad(c.max_yaw_deg))
+            out[k] = (xy[0], xy[1], yaw)
+        return out
+
+    def draw(self, frames: Sequence[Frame], seed: int) -> NDArray[np.float64]:
+        by_sequence: dict[str, list[int]] = defaultdict(list)
+        for i, f in enumerate(frames):
+            by_sequence[f.sequence].append(i)
+        priors = np.empty((len(frames), 3))
+        for seq, idx in by_sequence.items():
+            # order by time (ties by id) so the walk is the same whatever order frames come in
+            idx = sorted(idx, key=lambda i: (frames[i].timestamp_s, frames[i].frame_id))
+            times = np.array([frames[i].timestamp_s for i in idx], dtype=np.float64)
+            err = self.errors(times, frame_rng(seed, f"sequence:{seq}"))
+            for k, i in enumerate(idx):
+                gt = frames[i].pose
+                priors[i] = (gt[0] + err[k, 0], gt[1] + err[k, 1], float(wrap_angle(gt[2] + err[k, 2])))
+        return priors
+
+
+NOISE_MODELS: dict[str, Callable[[dict[str, Any]], NoiseModel]] = {
+    "fine": lambda p: UniformNoise("fine", config_from_dict(UniformConfig, {"max_translation_m": 2.0, "max_yaw_deg": 2.0, **p}, "fine")),
+    "reloc": lambda p: UniformNoise("reloc", config_from_dict(UniformConfig, {"max_translation_m": 30.0, "max_yaw_deg": 30.0, **p}, "reloc")),
+    "gaussian": lambda p: GaussianNoise(config_from_dict(GaussianConfig, p, "gaussian")),
+    "drift": lambda p: DriftNoise(config_from_dict(DriftConfig, p, "drift")),
+}
+
+# the paper's crop (search region) side per preset; other models default to the larger one
+CROP_SIZE_M = {"fine": 120.0, "reloc": 128.0}
+DEFAULT_CROP_SIZE_M = 128.0
+
+
+def get_noise_model(name: str, params: dict[str, Any] | None = None) -> NoiseModel:
+    """The registered noise model ``name`` with ``params`` overriding its defaults."""
+    try:
+        factory = NOISE_MODELS[name]
+    except KeyError:
+        raise UvilarError(f"unknown noise model {name!r}; choose one of {sorted(NOISE_MODELS)}") from None
+    return factory(dict(params or {}))
+
+
+def parse_params(items: Sequence[str]) -> dict[str, float]:
+    """``["sigma_m=2", "truncate_sigma=3"]`` (CLI ``--noise-param``) → dict."""
+    out: dict[str, float] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise UvilarError(f"noise parameter {item!r} must look like KEY=VALUE")
+        try:
+            out[key.strip()] = float(value)
+        except ValueError:
+            raise UvilarError(f"noise parameter {key!r} must be a number, got {value!r}") from None
+    return out

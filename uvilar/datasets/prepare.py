@@ -1,0 +1,162 @@
+"""Frames + tile stores + a noise model → a sample set on disk (``uvilar datasets prepare``).
+
+The common tail of every adapter: drop frames with invalid poses, without a store for
+their location, or whose ground truth lies outside their store's grid — each counted
+with its reason — then draw priors (or take fixed ones, e.g. a KITTI split file's) and
+write the set atomically with everything needed to reproduce it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from tqdm import tqdm
+
+from uvilar.datasets.crs import reproject_se3
+from uvilar.datasets.frames import Frame, Skipped, pose_problem
+from uvilar.datasets.noise import CROP_SIZE_M, DEFAULT_CROP_SIZE_M, get_noise_model
+from uvilar.datasets.samples import Sample, write_sample_set
+from uvilar.errors import UvilarError
+from uvilar.maps.store import TileStore, open_store
+
+DEFAULT_STORE = "default"
+
+
+@dataclass(frozen=True)
+class FixedPriors:
+    """Priors given per frame (not drawn): frame id → (x_m, y_m, yaw_rad), and their bounds."""
+
+    priors: Mapping[str, NDArray[np.float64]]
+    search_radius_m: float
+    search_yaw_deg: float
+    params: Mapping[str, Any] = field(default_factory=dict)  # recorded as the noise params
+
+
+def open_stores(stores: Mapping[str, str | Path]) -> dict[str, TileStore]:
+    if not stores:
+        raise UvilarError("no tile store given; pass --store PATH (or --store LOCATION=PATH)")
+    return {k: open_store(p) for k, p in stores.items()}
+
+
+def store_key_for(frame: Frame, stores: Mapping[str, Any]) -> str | None:
+    """The store of a frame: the one keyed by its location, else the single ``default``."""
+    if frame.location in stores:
+        return frame.location
+    if DEFAULT_STORE in stores:
+        return DEFAULT_STORE
+    return None
+
+
+def inside(store: TileStore, x_m: float, y_m: float) -> bool:
+    x0, y0, x1, y1 = store.grid.bounds_m
+    return bool(x0 <= x_m < x1 and y0 <= y_m < y1)
+
+
+def prepare_sample_set(
+    out_dir: str | Path,
+    frames: Sequence[Frame],
+    skipped: Sequence[Skipped],
+    stores: Mapping[str, str | Path],
+    *,
+    noise: str = "fine",
+    noise_params: Mapping[str, Any] | None = None,
+    seed: int = 0,
+    crop_size_m: float | None = None,
+    split_of: Mapping[str, str] | Callable[[Frame], str] | None = None,
+    fixed_priors: FixedPriors | None = None,
+    to_store: Callable[[Frame, TileStore], Frame] | None = None,
+    source: Mapping[str, Any] | None = None,
+    options: Mapping[str, Any] | None = None,
+    data_root: str | Path | None = None,
+    overwrite: bool = False,
+    quiet: bool = False,
+) -> tuple[Path, list[Skipped]]:
+    """Filter frames, draw priors and write the set; returns (path, all skipped frames).
+
+    ``to_store`` converts a frame into its store's CRS (nuScenes map frame → store);
+    ``fixed_priors`` (frame id → prior) replace the noise model's draws, recorded as
+    noise ``fixed``; ``split_of`` maps frame ids (or frames) to split names (default
+    ``all``).
+    """
+    opened = open_stores(stores)
+    model = get_noise_model(noise, dict(noise_params or {}))
+    all_skipped = list(skipped)
+    kept: list[tuple[Frame, str]] = []
+    for f in tqdm(frames, desc="frames", unit="frame", disable=quiet):
+        problem = pose_problem(f.vehicle_to_world)
+        if problem is not None:
+            all_skipped.append(Skipped(f.frame_id, "invalid_pose", problem))
+            continue
+        key = store_key_for(f, opened)
+        if key is None:
+            all_skipped.append(Skipped(f.frame_id, "no_store", f"no store for location {f.location!r}; "
+                                       f"stores: {sorted(opened)}"))
+            continue
+        if to_store is not None:
+            f = to_store(f, opened[key])
+        x, y, _ = f.pose
+        if not inside(opened[key], x, y):
+            all_skipped.append(Skipped(f.frame_id, "outside_map",
+                                       f"pose ({x:.1f}, {y:.1f}) is outside store {key!r} bounds "
+                                       f"{tuple(round(b, 1) for b in opened[key].grid.bounds_m)}"))
+            continue
+        kept.append((f, key))
+    kept_frames = [f for f, _ in kept]
+    if fixed_priors is not None:
+        missing = [f.frame_id for f in kept_frames if f.frame_id not in fixed_priors.priors]
+        if missing:
+            raise UvilarError(f"{len(missing)} frames have no fixed prior, e.g. {missing[0]}")
+        priors = np.array([fixed_priors.priors[f.frame_id] for f in kept_frames]).reshape(-1, 3)
+    else:
+        priors = model.draw(kept_frames, seed)
+
+    def split(f: Frame) -> str:
+        if split_of is None:
+            return "all"
+        return split_of(f) if callable(split_of) else split_of.get(f.frame_id, "all")
+
+    samples = [Sample(f, priors[i], split(f), key) for i, (f, key) in enumerate(kept)]
+    noise_record: dict[str, Any]
+    if fixed_priors is not None:
+        noise_record = {"name": "fixed", "seed": None, "params": dict(fixed_priors.params)}
+        radius, yaw_deg = fixed_priors.search_radius_m, fixed_priors.search_yaw_deg
+    else:
+        noise_record = {"name": model.name, "seed": int(seed), "params": model.params()}
+        radius, yaw_deg = model.search_radius_m, model.search_yaw_deg
+    crop = float(crop_size_m) if crop_size_m is not None else CROP_SIZE_M.get(noise, DEFAULT_CROP_SIZE_M)
+    if crop / 2.0 < radius:
+        raise UvilarError(f"crop size {crop} m is smaller than the search region (±{radius} m): the ground "
+                          f"truth could fall outside the crop; pass --crop-size-m ≥ {2 * radius}")
+    path = write_sample_set(
+        out_dir, samples, stores={k: opened[k].path for k in sorted({key for _, key in kept})},
+        noise=noise_record, crop_size_m=crop, search_radius_m=radius, search_yaw_deg=yaw_deg,
+        source=source, options=options, skipped=all_skipped, data_root=data_root, overwrite=overwrite,
+    )
+    return path, all_skipped
+
+
+def nuscenes_to_store(frame: Frame, store: TileStore) -> Frame:
+    """Move a nuScenes frame from its location's map frame into ``store``'s CRS.
+
+    Stores built from the nuScenes map expansion share the map frame (identity); other
+    stores (e.g. OSM) are reached through the map frame's PROJ CRS when
+    :mod:`uvilar.maps.nuscenes.frame` is available.
+    """
+    src = store.metadata.source
+    if src.get("kind") == "nuscenes" and src.get("map_name", src.get("location", frame.location)) == frame.location:
+        return frame
+    try:
+        from uvilar.maps.nuscenes.frame import map_crs
+    except ImportError:
+        raise UvilarError(
+            f"store {store.path} is not a nuScenes map store of {frame.location!r} and this uvilar cannot "
+            "convert nuScenes map frames to other CRSs; build the store from the nuScenes map expansion"
+        ) from None
+    pose = reproject_se3(frame.vehicle_to_world, map_crs(frame.location), store.crs)
+    return Frame(frame.frame_id, frame.source, frame.cameras, pose, frame.timestamp_s, frame.sequence,
+                 frame.location, {**frame.meta, "reprojected_from": "nuscenes_map_frame"})

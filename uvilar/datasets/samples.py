@@ -1,0 +1,288 @@
+"""Sample sets on disk: frames + prior draws + the stores they refer to, versioned and atomic.
+
+Layout (format ``uvilar-sample-set`` version 1; plain JSON, no pickle)::
+
+    SET/
+      manifest.json    format, format_version, created, uvilar_version, source, options,
+                       noise {name, seed, params}, crop_size_m, search_radius_m,
+                       search_yaw_deg, data_root, stores {key: {path, crs, resolution_m,
+                       class_names}}, splits {name: count}, num_samples,
+                       skipped {total, by_reason}
+      samples.jsonl    one sample per line: {"frame": Frame.to_dict(), "prior_pose":
+                       [x_m, y_m, yaw_rad], "split": str, "store": key}
+      skipped.jsonl    one skipped frame per line: {"frame_id", "reason", "detail"}
+
+Paths: a store ``path`` is absolute as written; relative image paths are relative to
+``data_root`` (absolute, written by the preparer); relative store paths (hand-edited or
+written by other tools) are relative to ``SET/``. Both can be overridden when reading, so
+a set moves between machines with its data. Floats are written with ``repr``
+precision, so a set reads back bit-identical. Writing goes to a hidden sibling folder
+that is renamed into place at the end: a reader never sees a half-written set.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections import Counter
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from uvilar import __version__
+from uvilar.datasets.frames import Camera, Frame, Skipped
+from uvilar.errors import UvilarError
+
+FORMAT = "uvilar-sample-set"
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+SAMPLES = "samples.jsonl"
+SKIPPED = "skipped.jsonl"
+
+
+@dataclass(frozen=True, eq=False)
+class Sample:
+    """A frame, its prior pose (x_m, y_m, yaw_rad) in the store CRS, its split and store key."""
+
+    frame: Frame
+    prior_pose: NDArray[np.float64]
+    split: str
+    store: str
+
+    def __post_init__(self) -> None:
+        p = np.asarray(self.prior_pose, dtype=np.float64)
+        if p.shape != (3,):
+            raise ValueError(f"prior_pose must be (x_m, y_m, yaw_rad), got shape {p.shape}")
+        object.__setattr__(self, "prior_pose", p)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"frame": self.frame.to_dict(), "prior_pose": self.prior_pose.tolist(),
+                "split": self.split, "store": self.store}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Sample:
+        return cls(Frame.from_dict(d["frame"]), np.asarray(d["prior_pose"], dtype=np.float64),
+                   str(d["split"]), str(d["store"]))
+
+
+@dataclass(frozen=True)
+class SampleSet:
+    """A sample set read from disk. ``stores`` and ``data_root`` are resolved paths."""
+
+    path: Path
+    manifest: dict[str, Any]
+    samples: list[Sample]
+    skipped: list[Skipped]
+    stores: dict[str, Path]
+    data_root: Path | None
+    splits: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def crop_size_m(self) -> float:
+        return float(self.manifest["crop_size_m"])
+
+    @property
+    def search_radius_m(self) -> float:
+        return float(self.manifest["search_radius_m"])
+
+    @property
+    def search_yaw_deg(self) -> float:
+        return float(self.manifest["search_yaw_deg"])
+
+    @property
+    def noise(self) -> dict[str, Any]:
+        return dict(self.manifest["noise"])
+
+    def image_path(self, camera: Camera) -> Path:
+        p = Path(camera.image_path)
+        if p.is_absolute() or self.data_root is None:
+            return p
+        return self.data_root / p
+
+    def select(self, split: str | Sequence[str] | None) -> list[Sample]:
+        """Samples of one split (or several); all when ``split`` is None."""
+        if split is None:
+            return list(self.samples)
+        wanted = {split} if isinstance(split, str) else set(split)
+        unknown = sorted(wanted - set(self.splits))
+        if unknown:
+            raise UvilarError(f"split(s) {unknown} not in sample set {self.path}; it has {sorted(self.splits)}")
+        return [s for s in self.samples if s.split in wanted]
+
+
+def skipped_summary(skipped: Iterable[Skipped]) -> dict[str, Any]:
+    counts = Counter(s.reason for s in skipped)
+    return {"total": sum(counts.values()), "by_reason": dict(sorted(counts.items()))}
+
+
+def _relative_image_path(path: str, data_root: Path | None) -> str:
+    if data_root is None:
+        return path
+    p = Path(path)
+    if p.is_absolute():
+        try:
+            return p.resolve().relative_to(data_root).as_posix()
+        except ValueError:
+            return path
+    return path
+
+
+def _with_relative_images(frame: Frame, data_root: Path | None) -> Frame:
+    if data_root is None:
+        return frame
+    cams = tuple(
+        Camera(c.name, _relative_image_path(c.image_path, data_root), c.intrinsics, c.cam_to_vehicle,
+               c.width_px, c.height_px, c.timestamp_s)
+        for c in frame.cameras
+    )
+    return Frame(frame.frame_id, frame.source, cams, frame.vehicle_to_world, frame.timestamp_s,
+                 frame.sequence, frame.location, frame.meta)
+
+
+def _store_record(path: str | Path) -> dict[str, Any]:
+    from uvilar.maps.store import read_metadata
+
+    p = Path(path).resolve()
+    meta = read_metadata(p)
+    return {"path": str(p), "crs": meta.crs, "resolution_m": meta.grid.resolution_m,
+            "class_names": meta.class_names}
+
+
+def write_sample_set(
+    set_dir: str | Path,
+    samples: Sequence[Sample],
+    *,
+    stores: Mapping[str, str | Path],
+    noise: Mapping[str, Any],
+    crop_size_m: float,
+    search_radius_m: float,
+    search_yaw_deg: float,
+    source: Mapping[str, Any] | None = None,
+    options: Mapping[str, Any] | None = None,
+    skipped: Sequence[Skipped] = (),
+    data_root: str | Path | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Write a sample set atomically; returns its path.
+
+    ``samples``: any frames + priors (datasets, the simulator); ``stores``: store key →
+    tile-store path (every ``Sample.store`` must be a key); ``noise``: ``{"name", "seed",
+    "params"}`` describing how the priors were drawn; ``data_root``: absolute image paths
+    under it are written relative to it. Existing sets are replaced only with ``overwrite``.
+    """
+    out = Path(set_dir)
+    if out.exists() and not overwrite:
+        raise UvilarError(f"sample set {out} already exists; pass --overwrite to replace it")
+    if not samples:
+        raise UvilarError(f"no samples to write to {out} (every frame was skipped or none matched)")
+    missing = sorted({s.store for s in samples} - set(stores))
+    if missing:
+        raise UvilarError(f"samples refer to store key(s) {missing} that are not in stores {sorted(stores)}")
+    ids = Counter(s.frame.frame_id for s in samples)
+    dupes = [k for k, n in ids.items() if n > 1]
+    if dupes:
+        raise UvilarError(f"duplicate frame ids in the sample set, e.g. {dupes[:3]}; frame ids must be unique")
+    for key in ("name", "seed", "params"):
+        if key not in noise:
+            raise ValueError(f"noise record needs {key!r}, got {dict(noise)}")
+    root = None if data_root is None else Path(data_root).resolve()
+    splits = dict(sorted(Counter(s.split for s in samples).items()))
+    manifest = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "created": datetime.now(UTC).isoformat(timespec="seconds"),
+        "uvilar_version": __version__,
+        "source": dict(source or {}),
+        "options": dict(options or {}),
+        "noise": {"name": str(noise["name"]), "seed": noise["seed"], "params": dict(noise["params"])},
+        "crop_size_m": float(crop_size_m),
+        "search_radius_m": float(search_radius_m),
+        "search_yaw_deg": float(search_yaw_deg),
+        "data_root": None if root is None else str(root),
+        "stores": {k: _store_record(p) for k, p in sorted(stores.items())},
+        "splits": splits,
+        "num_samples": len(samples),
+        "skipped": skipped_summary(skipped),
+    }
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    try:
+        with open(tmp / SAMPLES, "w") as f:
+            for s in samples:
+                rec = Sample(_with_relative_images(s.frame, root), s.prior_pose, s.split, s.store)
+                f.write(json.dumps(rec.to_dict(), allow_nan=False) + "\n")
+        with open(tmp / SKIPPED, "w") as f:
+            for k in skipped:
+                f.write(json.dumps(k.to_dict()) + "\n")
+        # the manifest last: a folder without one is never taken for a set
+        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1, allow_nan=False) + "\n")
+        old = out.parent / f".{out.name}.old-{os.getpid()}"
+        if out.exists():
+            out.rename(old)
+        tmp.rename(out)
+        if old.exists():
+            shutil.rmtree(old)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def _read_jsonl(path: Path) -> list[dict[str, Any]]:
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def read_manifest(set_dir: str | Path) -> dict[str, Any]:
+    p = Path(set_dir)
+    mf = p / MANIFEST
+    if not mf.is_file():
+        raise UvilarError(f"{p} is not a sample set (no {MANIFEST}); make one with `uvilar datasets prepare`")
+    try:
+        manifest: dict[str, Any] = json.loads(mf.read_text())
+    except json.JSONDecodeError as e:
+        raise UvilarError(f"{mf} is not valid JSON ({e}); prepare the set again") from e
+    if manifest.get("format") != FORMAT:
+        raise UvilarError(f"{p} is not a uvilar sample set (format {manifest.get('format')!r})")
+    if manifest.get("format_version") != FORMAT_VERSION:
+        raise UvilarError(
+            f"{p} has sample-set format version {manifest.get('format_version')}, this uvilar reads "
+            f"version {FORMAT_VERSION}; prepare it again with `uvilar datasets prepare`"
+        )
+    return manifest
+
+
+def read_sample_set(
+    set_dir: str | Path,
+    stores: Mapping[str, str | Path] | None = None,
+    data_root: str | Path | None = None,
+) -> SampleSet:
+    """Read a sample set. ``stores`` / ``data_root`` override the recorded paths."""
+    p = Path(set_dir)
+    manifest = read_manifest(p)
+    samples = [Sample.from_dict(d) for d in _read_jsonl(p / SAMPLES)]
+    skipped = [Skipped.from_dict(d) for d in _read_jsonl(p / SKIPPED)] if (p / SKIPPED).exists() else []
+    if len(samples) != manifest["num_samples"]:
+        raise UvilarError(f"{p} lists {manifest['num_samples']} samples but {SAMPLES} holds {len(samples)}; prepare it again")
+    resolved: dict[str, Path] = {}
+    for key, rec in manifest["stores"].items():
+        sp = Path(stores[key]) if stores and key in stores else Path(rec["path"])
+        resolved[key] = sp if sp.is_absolute() else (p / sp).resolve()
+    root = data_root if data_root is not None else manifest.get("data_root")
+    return SampleSet(p, manifest, samples, skipped, resolved, None if root is None else Path(root),
+                     dict(manifest.get("splits", {})))
+
+
+def poses_array(samples: Sequence[Sample], which: str) -> NDArray[np.float64]:
+    """[N, 3] ground-truth (``which="gt"``) or prior (``"prior"``) poses of samples."""
+    rows: list[ArrayLike] = [s.frame.pose if which == "gt" else s.prior_pose for s in samples]
+    return np.asarray(rows, dtype=np.float64).reshape(-1, 3)
