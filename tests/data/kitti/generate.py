@@ -6,7 +6,8 @@ continue the drive at 10 m/s with a constant yaw rate (positions stepped geodesi
 on WGS84 along the mid-step heading, so the heading is the direction of travel), with
 small seeded roll/pitch. Images are smooth seeded 1242×375 PNGs (rectified size).
 ``missing_images`` / ``corrupt_packets`` leave out images / write NaN packets for the
-failure-case tests; a split file in the OrienterNet/Shi et al. format is written too.
+failure-case tests, ``image_step`` writes every n-th image only (long drives, fewer
+files); a split file in the OrienterNet/Shi et al. format is written too.
 
 Usage: ``python tests/data/kitti/generate.py OUT_DIR [SHARED_DATA_DIR]``
 """
@@ -29,7 +30,8 @@ YAW_RATE_RADPS = 0.1
 
 
 def generate(out_dir: str | Path, shared_data: str | Path, num_frames: int = 12,
-             missing_images: Sequence[int] = (), corrupt_packets: Sequence[int] = ()) -> Path:
+             missing_images: Sequence[int] = (), corrupt_packets: Sequence[int] = (),
+             image_step: int = 1) -> Path:
     """Write ``OUT/<date>/...`` and ``OUT/split.txt``; returns OUT (the KITTI root)."""
     rng = np.random.default_rng(2011)
     src = Path(shared_data) / "kitti" / DATE
@@ -64,7 +66,7 @@ def generate(out_dir: str | Path, shared_data: str | Path, num_frames: int = 12,
         (drive / "oxts" / "data" / f"{k:010d}.txt").write_text(line + "\n")
     yy, xx = np.mgrid[0:375, 0:1242]
     for k in range(num_frames):
-        if k in missing_images:
+        if k in missing_images or k % image_step:
             continue
         phase = rng.uniform(0, 2 * np.pi, size=3)
         img = np.stack([127 + 100 * np.sin(xx / (40.0 + 10 * c) + yy / 60.0 + phase[c]) for c in range(3)], -1)

@@ -1,0 +1,115 @@
+"""nuScenes frames through the real devkit, checked against the real demo keyframe and map."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from uvilar.datasets.nuscenes import nuscenes_frames, parse_cameras
+from uvilar.datasets.prepare import nuscenes_to_store, prepare_sample_set
+from uvilar.datasets.samples import read_sample_set
+from uvilar.errors import UvilarError
+from uvilar.maps.store import TileStore
+
+from .conftest import DEMO
+
+DEMO_TOKEN = "ca9a282c9e77460f8360f564131a8af5"
+
+
+@pytest.fixture(scope="module")
+def demo() -> dict:
+    return json.loads(DEMO.read_text())
+
+
+@pytest.fixture(scope="module")
+def all_cams(nus_root: Path) -> tuple:
+    return nuscenes_frames(nus_root, "v1.0-mini", cameras="all")
+
+
+def test_real_devkit_loads_the_generated_tables(nus_root: Path) -> None:
+    from nuscenes.nuscenes import NuScenes
+
+    nusc = NuScenes("v1.0-mini", str(nus_root), verbose=False)
+    sample = nusc.get("sample", DEMO_TOKEN)
+    assert set(sample["data"]) == {*parse_cameras("all"), "LIDAR_TOP"}
+    assert nusc.get("log", nusc.scene[0]["log_token"])["location"] == "singapore-onenorth"
+
+
+def test_demo_frame_matches_real_calibration(all_cams: tuple, demo: dict) -> None:
+    frames, _, _ = all_cams
+    f = next(f for f in frames if f.frame_id == f"nuscenes/{DEMO_TOKEN}")
+    np.testing.assert_allclose(f.vehicle_to_world, demo["ego2global"], atol=1e-6)
+    assert [c.name for c in f.cameras] == list(parse_cameras("all"))
+    for cam in f.cameras:
+        real = demo["cameras"][cam.name]
+        np.testing.assert_allclose(cam.intrinsics, real["intrinsics"], rtol=1e-12)
+        assert Path(cam.image_path).name == Path(real["file"]).name and Path(cam.image_path).is_file()
+        # the camera fired dt before/after the lidar keyframe; the generated car drives on at
+        # 8 m/s along its horizontal heading, so the mount, seen from the keyframe, moves by that
+        dt = real["timestamp_s"] - demo["timestamp_s"]
+        r0 = np.array(demo["ego2global"])[:3, :3]
+        heading = r0[:2, 0] / np.linalg.norm(r0[:2, 0])
+        expected = np.array(real["cam2ego"])
+        expected[:3, 3] += r0.T @ np.r_[heading * 8.0 * dt, 0.0]
+        np.testing.assert_allclose(cam.cam_to_vehicle, expected, atol=2e-4)
+    assert f.sequence == "scene-0061" and f.location == "singapore-onenorth"
+
+
+def test_single_camera_reference_gives_exact_cam2ego(nus_root: Path, demo: dict) -> None:
+    frames, _, _ = nuscenes_frames(nus_root, cameras=["CAM_FRONT"], reference_sensor="CAM_FRONT",
+                                   scenes=["scene-0061"])
+    np.testing.assert_allclose(frames[0].cameras[0].cam_to_vehicle, demo["cameras"]["CAM_FRONT"]["cam2ego"], atol=1e-6)
+
+
+def test_demo_pose_lies_on_real_drivable_area(semantic_prior: np.ndarray, all_cams: tuple,
+                                              onenorth_store: TileStore) -> None:
+    frames, _, _ = all_cams
+    x, y, yaw = frames[0].pose
+    h = semantic_prior.shape[0]
+    assert semantic_prior.shape == (20250, 15856)
+    # README: pixel row = H − 10·y, column = 10·x
+    assert semantic_prior[int(h - 10 * y), int(10 * x)] == 255
+    # and the store cut from it agrees, through the crop conventions
+    crop = onenorth_store.crop(x, y, yaw, 20.0)[0]
+    assert crop[38:42, 38:42].min() == 255
+    # the car faces along the road: more drivable area 15 m ahead/behind than 15 m to the sides
+    ahead = crop[0:4, 38:42].mean() + crop[-4:, 38:42].mean()
+    sides = crop[38:42, 0:4].mean() + crop[38:42, -4:].mean()
+    assert ahead > sides
+
+
+def test_splits_and_skips_are_reported(all_cams: tuple, nus_root: Path) -> None:
+    frames, skipped, split_of = all_cams
+    assert {split_of[f.frame_id] for f in frames if f.sequence == "scene-0061"} == {"mini_train"}
+    assert {split_of[f.frame_id] for f in frames if f.sequence == "scene-0916"} == {"mini_val"}
+    reasons = {s.reason: s.detail for s in skipped}
+    assert set(reasons) == {"missing_image", "invalid_pose"}
+    assert "CAM_FRONT image" in reasons["missing_image"] and "does not exist" in reasons["missing_image"]
+    kept_val = nuscenes_frames(nus_root, splits=["mini_val"])[0]
+    assert {f.sequence for f in kept_val} == {"scene-0916"}
+
+
+def test_bad_arguments_name_the_fix(nus_root: Path, tmp_path: Path) -> None:
+    with pytest.raises(UvilarError, match="no nuScenes tables for version 'v1.0-trainval'"):
+        nuscenes_frames(nus_root, "v1.0-trainval")
+    with pytest.raises(UvilarError, match="split\\(s\\) \\['train'\\] do not exist for v1.0-mini"):
+        nuscenes_frames(nus_root, splits=["train"])
+    with pytest.raises(UvilarError, match="unknown nuScenes camera"):
+        parse_cameras("CAM_TOP")
+
+
+def test_prepare_counts_frames_outside_the_map(all_cams: tuple, onenorth_store: TileStore, tmp_path: Path) -> None:
+    frames, skipped, split_of = all_cams
+    path, all_skipped = prepare_sample_set(
+        tmp_path / "set", frames, skipped, {"singapore-onenorth": onenorth_store.path}, noise="fine", seed=3,
+        split_of=split_of, to_store=nuscenes_to_store, quiet=True)
+    ss = read_sample_set(path)
+    assert ss.manifest["skipped"] == {"total": 3, "by_reason": {"invalid_pose": 1, "missing_image": 1,
+                                                                 "outside_map": 1}}
+    assert ss.splits == {"mini_train": 4, "mini_val": 1}
+    outside = next(s for s in all_skipped if s.reason == "outside_map")
+    assert "outside store 'singapore-onenorth' bounds" in outside.detail
+    assert ss.crop_size_m == 120.0 and ss.noise["name"] == "fine"
