@@ -1,0 +1,71 @@
+"""Open a nuScenes map expansion with the real devkit, turning its failures into clear errors.
+
+``nuscenes.map_expansion.map_api.NuScenesMap`` asserts on unknown map names, raises a
+bare ``Exception`` for old versions and ``KeyError`` for missing layers; users get a
+:class:`UvilarError` that names the file, the problem and the fix instead.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+from nuscenes.map_expansion.map_api import NuScenesMap
+
+from uvilar.errors import UvilarError
+from uvilar.maps.nuscenes.frame import MAP_NAMES, check_map_name
+
+# The devkit (1.2.0) reads expansion versions >= 1.3 of format 1; the published one is 1.3.
+MIN_VERSION = (1, 3)
+SUPPORTED_MAJOR = 1
+_VERSION = re.compile(r"^\s*(\d+)\.(\d+)")
+DOWNLOAD_HINT = ("download the nuScenes map expansion pack v1.3 from https://www.nuscenes.org/download and "
+                 "unpack it into DATAROOT/maps/")
+
+
+def expansion_path(dataroot: str | Path, map_name: str) -> Path:
+    """``DATAROOT/maps/expansion/<map_name>.json`` (the devkit's layout)."""
+    return Path(dataroot) / "maps" / "expansion" / f"{check_map_name(map_name)}.json"
+
+
+def resolve_map_names(map_name: str) -> list[str]:
+    """``'all'`` → the four nuScenes maps; a map name → itself (validated)."""
+    if map_name == "all":
+        return list(MAP_NAMES)
+    return [check_map_name(map_name)]
+
+
+def parse_version(version: object) -> tuple[int, int]:
+    """'1.3' → (1, 3); raises UvilarError for anything else."""
+    m = _VERSION.match(str(version))
+    if not m:
+        raise UvilarError(f"map expansion version {version!r} is not of the form MAJOR.MINOR")
+    return int(m.group(1)), int(m.group(2))
+
+
+def load_map(dataroot: str | Path, map_name: str) -> NuScenesMap:
+    """Load one map through the devkit after checking the name, the file and its version."""
+    path = expansion_path(dataroot, map_name)
+    if not path.is_file():
+        where = "" if Path(dataroot).is_dir() else f" (the dataroot {dataroot} does not exist)"
+        raise UvilarError(f"no map expansion file {path}{where}; {DOWNLOAD_HINT}")
+    try:
+        nmap = NuScenesMap(dataroot=str(dataroot), map_name=map_name)
+    except json.JSONDecodeError as e:
+        raise UvilarError(f"{path} is not valid JSON ({e}); re-download the map expansion pack") from None
+    except KeyError as e:
+        raise UvilarError(f"{path} lacks the layer {e.args[0]!r}, so it is not a nuScenes map expansion "
+                          f"v1.3 file; {DOWNLOAD_HINT}") from None
+    except Exception as e:
+        # the devkit signals an old version with a bare Exception
+        if "outdated map version" in str(e):
+            raise UvilarError(f"{path} is a map expansion older than version "
+                              f"{MIN_VERSION[0]}.{MIN_VERSION[1]}, which nuscenes-devkit no longer reads; "
+                              f"{DOWNLOAD_HINT}") from None
+        raise
+    version = parse_version(nmap.version)
+    if version[0] != SUPPORTED_MAJOR or version < MIN_VERSION:
+        raise UvilarError(f"{path} has map expansion version {nmap.version!r}; this uvilar reads versions "
+                          f"{MIN_VERSION[0]}.{MIN_VERSION[1]} to {SUPPORTED_MAJOR}.x; {DOWNLOAD_HINT}")
+    return nmap

@@ -1,0 +1,143 @@
+"""HD-map taxonomies: which nuScenes map-expansion layers feed which raster channel.
+
+A taxonomy is a JSON file (default: ``uvilar/maps/taxonomies/nuscenes-hd.json``, whose
+``description`` documents the extractors); users pass their own with ``--taxonomy FILE``,
+e.g. to merge layers into one channel or change line widths. Its classes and rules are
+written into the store through :class:`uvilar.maps.store.ClassInfo`.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from uvilar.errors import UvilarError
+from uvilar.maps.store import ClassInfo
+
+POLYGON_LAYERS = ("drivable_area", "road_segment", "road_block", "lane", "ped_crossing", "walkway",
+                  "stop_line", "carpark_area", "lane_connector")
+LINE_LAYERS = ("road_divider", "lane_divider", "traffic_light")
+CENTRELINE_LAYERS = ("lane", "lane_connector")
+# extractor → (layers it accepts, store kind, whether it needs width_m)
+EXTRACTORS: dict[str, tuple[tuple[str, ...], str, bool]] = {
+    "polygons": (POLYGON_LAYERS, "area", False),
+    "lines": (LINE_LAYERS, "line", True),
+    "centrelines": (CENTRELINE_LAYERS, "line", True),
+    "outline": (POLYGON_LAYERS, "line", True),
+}
+_CLASS_KEYS = {"name", "kind", "color", "rules"}
+_RULE_KEYS = {"extract", "layers", "width_m", "discretization_m"}
+DEFAULT_DISCRETIZATION_M = 0.25
+
+
+@dataclass(frozen=True)
+class HDClass:
+    """One channel: the extractor, the devkit layers it reads and the drawn line width."""
+
+    name: str
+    extract: str
+    layers: tuple[str, ...]
+    width_m: float = 0.0
+    discretization_m: float = DEFAULT_DISCRETIZATION_M
+    color: str = "#888888"
+
+    @property
+    def kind(self) -> str:
+        return EXTRACTORS[self.extract][1]
+
+    def info(self) -> ClassInfo:
+        rules: dict[str, Any] = {"extract": self.extract, "layers": list(self.layers)}
+        if self.kind == "line":
+            rules["width_m"] = self.width_m
+        if self.extract == "centrelines":
+            rules["discretization_m"] = self.discretization_m
+        return ClassInfo(self.name, self.kind, rules, self.color)
+
+
+@dataclass(frozen=True)
+class HDTaxonomy:
+    """Ordered HD-map classes; ``classes[i]`` feeds store channel ``i``."""
+
+    name: str
+    version: int | None
+    classes: tuple[HDClass, ...]
+
+    @property
+    def class_infos(self) -> tuple[ClassInfo, ...]:
+        return tuple(c.info() for c in self.classes)
+
+    @property
+    def class_names(self) -> list[str]:
+        return [c.name for c in self.classes]
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], origin: str = "<dict>") -> HDTaxonomy:
+        def bad(msg: str) -> UvilarError:
+            return UvilarError(f"invalid HD-map taxonomy {origin}: {msg}")
+
+        if not isinstance(d.get("classes"), list) or not d["classes"]:
+            raise bad("it needs a non-empty 'classes' list")
+        classes: list[HDClass] = []
+        for ci, c in enumerate(d["classes"]):
+            if not isinstance(c, Mapping):
+                raise bad(f"class #{ci} must be an object")
+            unknown = set(c) - _CLASS_KEYS
+            if unknown:
+                raise bad(f"class #{ci} has unknown keys {sorted(unknown)}; allowed: {sorted(_CLASS_KEYS)}")
+            name = c.get("name")
+            if not isinstance(name, str) or not name:
+                raise bad(f"class #{ci} needs a 'name'")
+            if name in (x.name for x in classes):
+                raise bad(f"class name {name!r} appears twice")
+            r = c.get("rules")
+            if not isinstance(r, Mapping):
+                raise bad(f"class {name!r} needs a 'rules' object")
+            unknown = set(r) - _RULE_KEYS
+            if unknown:
+                raise bad(f"class {name!r} rules have unknown keys {sorted(unknown)}; allowed: {sorted(_RULE_KEYS)}")
+            extract = r.get("extract")
+            if extract not in EXTRACTORS:
+                raise bad(f"class {name!r} has extract {extract!r}; allowed: {sorted(EXTRACTORS)}")
+            allowed, kind, needs_width = EXTRACTORS[extract]
+            layers = r.get("layers")
+            if isinstance(layers, str):
+                layers = [layers]
+            if not isinstance(layers, list) or not layers:
+                raise bad(f"class {name!r} needs a non-empty 'layers' list")
+            wrong = [x for x in layers if x not in allowed]
+            if wrong:
+                raise bad(f"class {name!r}: extract {extract!r} cannot read layers {wrong}; allowed: {list(allowed)}")
+            if c.get("kind", kind) != kind:
+                raise bad(f"class {name!r} has kind {c['kind']!r} but extract {extract!r} makes {kind!r}")
+            width = float(r.get("width_m", 0.0))
+            if needs_width and not width > 0:
+                raise bad(f"class {name!r}: extract {extract!r} needs 'width_m' > 0 (metres)")
+            step = float(r.get("discretization_m", DEFAULT_DISCRETIZATION_M))
+            if not step > 0:
+                raise bad(f"class {name!r}: 'discretization_m' must be > 0, got {step}")
+            classes.append(HDClass(name, str(extract), tuple(layers), width, step, str(c.get("color", "#888888"))))
+        version = d.get("version")
+        return cls(str(d.get("name", origin)), int(version) if version is not None else None, tuple(classes))
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> HDTaxonomy:
+        p = Path(path)
+        try:
+            data = json.loads(p.read_text())
+        except FileNotFoundError:
+            raise UvilarError(f"taxonomy file {p} does not exist; pass an existing JSON file to --taxonomy") from None
+        except json.JSONDecodeError as e:
+            raise UvilarError(f"taxonomy file {p} is not valid JSON ({e})") from None
+        if not isinstance(data, Mapping):
+            raise UvilarError(f"taxonomy file {p} must hold a JSON object with a 'classes' list")
+        return cls.from_dict(data, origin=str(p))
+
+
+def default_hd_taxonomy() -> HDTaxonomy:
+    """The documented default HD-map taxonomy (``nuscenes-hd.json``)."""
+    text = resources.files("uvilar.maps").joinpath("taxonomies/nuscenes-hd.json").read_text()
+    return HDTaxonomy.from_dict(json.loads(text), origin="nuscenes-hd")
