@@ -30,6 +30,15 @@ def transformer(src: str, dst: str) -> Transformer:
         raise UvilarError(f"cannot build a transform from {src!r} to {dst!r}: {e}") from e
 
 
+def _xy(t: Transformer, a: NDArray[np.float64], b: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    # pyproj 3.7 takes size-1 arrays down its scalar path, which numpy ≥ 1.25 deprecates
+    if a.size == 1:
+        x, y = t.transform(float(a.reshape(-1)[0]), float(b.reshape(-1)[0]))
+        return np.array([x]), np.array([y])
+    x, y = t.transform(a, b)
+    return np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+
+
 def lonlat_heading_to_crs(
     lon_deg: NDArray[np.float64], lat_deg: NDArray[np.float64], yaw_enu_rad: NDArray[np.float64], crs: str
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
@@ -42,12 +51,11 @@ def lonlat_heading_to_crs(
     lat = np.atleast_1d(np.asarray(lat_deg, dtype=np.float64))
     yaw = np.atleast_1d(np.asarray(yaw_enu_rad, dtype=np.float64))
     t = transformer("EPSG:4326", crs)
-    x, y = t.transform(lon, lat)
+    x, y = _xy(t, lon, lat)
     azimuth_deg = 90.0 - np.rad2deg(yaw)  # geodesic azimuth: clockwise from north
-    lon2, lat2, _ = _GEOD.fwd(lon, lat, azimuth_deg, np.full_like(lon, _PROBE_M))
-    x2, y2 = t.transform(np.asarray(lon2), np.asarray(lat2))
-    yaw_crs = np.arctan2(np.asarray(y2) - y, np.asarray(x2) - x)
-    return np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64), yaw_crs
+    lon2, lat2, _ = _GEOD.fwd(list(lon), list(lat), list(azimuth_deg), [_PROBE_M] * len(lon))
+    x2, y2 = _xy(t, np.asarray(lon2, dtype=np.float64), np.asarray(lat2, dtype=np.float64))
+    return x, y, np.arctan2(y2 - y, x2 - x)
 
 
 def reproject_se3(vehicle_to_world: NDArray[np.float64], src: str, dst: str) -> NDArray[np.float64]:

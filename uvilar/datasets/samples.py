@@ -127,7 +127,8 @@ def _relative_image_path(path: str, data_root: Path | None) -> str:
     p = Path(path)
     if p.is_absolute():
         try:
-            return p.resolve().relative_to(data_root).as_posix()
+            # abspath, not resolve: images are often symlinks into another tree
+            return Path(os.path.abspath(p)).relative_to(data_root).as_posix()
         except ValueError:
             return path
     return path
@@ -191,7 +192,7 @@ def write_sample_set(
     for key in ("name", "seed", "params"):
         if key not in noise:
             raise ValueError(f"noise record needs {key!r}, got {dict(noise)}")
-    root = None if data_root is None else Path(data_root).resolve()
+    root = None if data_root is None else Path(os.path.abspath(data_root))
     splits = dict(sorted(Counter(s.split for s in samples).items()))
     manifest = {
         "format": FORMAT,
