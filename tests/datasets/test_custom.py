@@ -78,5 +78,5 @@ def test_unknown_columns_and_formats_are_errors(table_dir: Path) -> None:
     with pytest.raises(UvilarError, match=r"unknown column\(s\) \['heading'\]; valid:"):
         custom_frames(table_dir / "t.csv", UTM32)
     (table_dir / "t.txt").write_text("")
-    with pytest.raises(UvilarError, match="must be .csv, .json or .jsonl"):
+    with pytest.raises(UvilarError, match=r"must be \.csv, \.json or \.jsonl"):
         custom_frames(table_dir / "t.txt", UTM32)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -102,7 +103,7 @@ def test_positions_and_headings_in_utm(kitti_root: Path, packets: dict[int, np.n
     assert conv < -5e-3
     assert abs(f0.pose[2] - (packets[0][5] - abs(conv))) < 1e-5
     # the generated car drives along its heading: displacement direction = mean heading
-    for a, b in zip(frames, frames[1:], strict=False):
+    for a, b in itertools.pairwise(frames):
         if b.meta["index"] != a.meta["index"] + 1:
             continue
         d = b.pose[:2] - a.pose[:2]
@@ -156,7 +157,7 @@ def test_bad_inputs_name_the_fix(kitti_root: Path, tmp_path: Path) -> None:
         kitti_frames(kitti_root, UTM32, drives=["nope"])
     bad = tmp_path / "split.txt"
     bad.write_text("2011_09_26/x.png 1 2\n")
-    with pytest.raises(UvilarError, match="split.txt:1: expected"):
+    with pytest.raises(UvilarError, match=r"split\.txt:1: expected"):
         kitti_frames(kitti_root, UTM32, split_file=bad)
-    with pytest.raises(UvilarError, match="KITTI root .* does not exist"):
+    with pytest.raises(UvilarError, match=r"KITTI root .* does not exist"):
         kitti_frames(tmp_path / "missing", UTM32)

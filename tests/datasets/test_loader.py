@@ -143,9 +143,9 @@ def test_missing_files_at_load_time_say_what_to_do(kitti_set: Path, tmp_path: Pa
     moved = tmp_path / "set"
     shutil.copytree(kitti_set, moved)
     ds = LocalizationDataset(moved, data_root=tmp_path / "nowhere", image_size=(32, 32))
-    with pytest.raises(UvilarError, match="cannot read image .* pass data_root="):
+    with pytest.raises(UvilarError, match=r"cannot read image .* pass data_root="):
         ds[0]
-    with pytest.raises(UvilarError, match="store 'default' of sample set .* is missing at .* pass stores="):
+    with pytest.raises(UvilarError, match=r"store 'default' of sample set .* is missing at .* pass stores="):
         LocalizationDataset(moved, stores={"default": tmp_path / "gone.zarr"})
     with pytest.raises(UvilarError, match="image_size must be"):
         LocalizationDataset(moved, image_size=(0, 10))

@@ -93,9 +93,9 @@ def test_splits_and_skips_are_reported(all_cams: tuple, nus_root: Path) -> None:
 
 
 def test_bad_arguments_name_the_fix(nus_root: Path, tmp_path: Path) -> None:
-    with pytest.raises(UvilarError, match="no nuScenes tables for version 'v1.0-trainval'"):
+    with pytest.raises(UvilarError, match=r"no nuScenes tables for version 'v1\.0-trainval'"):
         nuscenes_frames(nus_root, "v1.0-trainval")
-    with pytest.raises(UvilarError, match="split\\(s\\) \\['train'\\] do not exist for v1.0-mini"):
+    with pytest.raises(UvilarError, match=r"split\(s\) \['train'\] do not exist for v1\.0-mini"):
         nuscenes_frames(nus_root, splits=["train"])
     with pytest.raises(UvilarError, match="unknown nuScenes camera"):
         parse_cameras("CAM_TOP")

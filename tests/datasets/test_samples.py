@@ -63,7 +63,7 @@ def test_replacement_is_atomic_and_explicit(tmp_path: Path, kitti_store: TileSto
 
 
 def test_bad_sets_and_inputs_are_refused(tmp_path: Path, kitti_store: TileStore) -> None:
-    with pytest.raises(UvilarError, match="is not a sample set \\(no manifest.json\\)"):
+    with pytest.raises(UvilarError, match=r"is not a sample set \(no manifest\.json\)"):
         read_sample_set(tmp_path)
     out = write(tmp_path / "set", kitti_store, [sample(0, tmp_path)])
     m = json.loads((out / "manifest.json").read_text())
