@@ -15,7 +15,7 @@ from uvilar import __version__
 from uvilar.errors import UsageError, UvilarError
 
 # command groups, in the order `uvilar --help` lists them
-GROUPS = ("cli.maps", "cli.datasets")
+GROUPS = ("cli.maps", "cli.datasets", "cli.model")
 
 
 def build_parser() -> argparse.ArgumentParser:

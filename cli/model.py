@@ -1,0 +1,188 @@
+"""`uvilar models list | train | infer | evaluate`: argument parsing only; the work is in uvilar.engine."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from uvilar.errors import UsageError, UvilarError
+
+
+def _device(name: str) -> str:
+    import torch
+
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise UsageError(f"--device {name} but no CUDA device is available; use --device cpu")
+    return name
+
+
+def cmd_models_list(args: argparse.Namespace) -> int:
+    from uvilar.model.registry import available_models
+
+    models = available_models()
+    if not models:
+        print("no models installed (reinstall uvilar: pip install -e .)")
+        return 1
+    width = max(len(n) for n in models)
+    for name, target in models.items():
+        print(f"{name.ljust(width)}  {target}")
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from uvilar.engine.config import load_run_config
+    from uvilar.engine.data import open_dataset
+    from uvilar.engine.train import train
+
+    run = load_run_config(args.config)
+    overrides: dict[str, Any] = {}
+    if args.epochs is not None:
+        overrides["epochs"] = args.epochs
+    if args.max_steps is not None:
+        overrides["max_steps"] = args.max_steps
+    if args.batch_size is not None:
+        overrides["batch_size"] = args.batch_size
+    if overrides:
+        run = dataclasses.replace(run, train=dataclasses.replace(run.train, **overrides))
+    train_set, collate = open_dataset(args.data, run.train.train_split, run.data, training=True)
+    val_set = None
+    if not args.no_val:
+        try:
+            val_set, _ = open_dataset(args.val_data or args.data, run.train.val_split, run.data)
+        except UvilarError as e:
+            print(f"uvilar: no validation split ({e}); training without validation", file=sys.stderr)
+    last = train(run, train_set, args.out, collate, val_set=val_set, device=_device(args.device),
+                 resume=not args.restart, quiet=args.quiet)
+    print(f"checkpoint: {last}")
+    return 0
+
+
+def _figure_writer(model: Any, count: int) -> tuple[Any, Any]:
+    """on_batch collector for the first ``count`` frames and the writer that draws them."""
+    frames: list[dict[str, Any]] = []
+
+    def on_batch(batch: dict[str, Any], pred: Any) -> None:
+        for i in range(len(batch["frame_id"])):
+            if len(frames) >= count:
+                return
+            ex = {k: v[i].detach().float().cpu().numpy() for k, v in pred.extras.items()}
+            frames.append({"id": batch["frame_id"][i], "map": batch["map"][i].float().cpu().numpy(),
+                           "res": float(batch["map_resolution_m"][i]),
+                           "gt": batch["gt_pose_in_crop"][i].double().cpu().numpy(),
+                           "pred": pred.pose_in_crop[i].double().cpu().numpy(), "ex": ex})
+
+    def write(root: Path) -> None:
+        import torch
+
+        from uvilar.engine.viz import plot_frame
+        from uvilar.model.warp import se2_apply
+
+        for f in frames:
+            ex = f["ex"]
+            assoc = None
+            if "assoc_maps" in ex:
+                true_xy = se2_apply(torch.from_numpy(f["gt"]).float().view(1, 3),
+                                    torch.from_numpy(ex["assoc_points"]).float()).numpy()
+                assoc = list(zip(ex["assoc_maps"], true_xy.astype(np.float64), strict=True))
+            unc = ex["uncertainty_field"][0] if "uncertainty_field" in ex else None
+            hists = {k: ex[k] for k in ("hist_x", "hist_y", "hist_yaw") if k in ex}
+            plot_frame(root / "figures" / f"{f['id']}.png", f["map"], f["res"], f["gt"], f["pred"], title=str(f["id"]),
+                       uncertainty_field=unc, assoc=assoc, hists=hists)
+
+    return on_batch, write
+
+
+def run_infer(checkpoint: str, data: str, split: str, out: str, device: str, batch_size: int, force: bool,
+              quiet: bool, figures: int) -> Path:
+    from uvilar.engine.checkpoint import model_from_checkpoint
+    from uvilar.engine.config import DataConfig
+    from uvilar.engine.data import open_dataset
+    from uvilar.engine.infer import predict_dataset, write_predictions
+
+    if Path(out).exists() and not force:
+        raise UvilarError(f"{out} already exists; choose another --out or pass --force to replace it")
+    model, ckpt = model_from_checkpoint(checkpoint, _device(device))
+    # read the data the way the model was trained on it (image size, crop resolution, cameras)
+    dataset, collate = open_dataset(data, split, DataConfig.from_dict(ckpt.get("data_config")))
+    on_batch, writer = _figure_writer(model, figures) if figures > 0 else (None, None)
+    rows = predict_dataset(model, dataset, collate, batch_size=batch_size, device=device, quiet=quiet,
+                           on_batch=on_batch)
+    meta = {"model_name": ckpt["model_name"], "model_config": ckpt["model_config"], "checkpoint": str(checkpoint),
+            "step": ckpt["step"], "data": data, "split": split, "device": device}
+    return write_predictions(rows, out, meta, force=force, extra_writer=writer)
+
+
+def cmd_infer(args: argparse.Namespace) -> int:
+    out = run_infer(args.checkpoint, args.data, args.split, args.out, args.device, args.batch_size, args.force,
+                    args.quiet, args.figures)
+    print(f"predictions: {out}")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from uvilar.engine.evaluate import evaluate_predictions, print_summary
+
+    if args.pred is None:
+        if not (args.checkpoint and args.data):
+            raise UsageError("give PRED (a directory from `uvilar infer`) or both --checkpoint and --data")
+        out = args.out or str(Path(args.checkpoint).with_suffix("")) + f"-{args.split}-pred"
+        pred = run_infer(args.checkpoint, args.data, args.split, out, args.device, args.batch_size, args.force,
+                         args.quiet, 0)
+    else:
+        if args.checkpoint or args.data:
+            raise UsageError("give either PRED or --checkpoint with --data, not both")
+        pred = Path(args.pred)
+    summary = evaluate_predictions(pred)
+    print_summary(summary)
+    print(f"written: {pred / 'evaluation.json'}, {pred / 'evaluation.md'}, {pred / 'per_frame.csv'}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    models = sub.add_parser("models", help="installed model plugins")
+    msub = models.add_subparsers(dest="models_command", metavar="COMMAND")
+    ml = msub.add_parser("list", help="list the plugins of the uvilar.models entry-point group")
+    ml.set_defaults(func=cmd_models_list)
+
+    tr = sub.add_parser("train", help="train a model plugin on a sample set")
+    tr.add_argument("--data", required=True, help="sample set directory, or synthetic:N[:CAMERAS]")
+    tr.add_argument("--val-data", help="validation set (default: --data, split train.val_split)")
+    tr.add_argument("--no-val", action="store_true", help="skip per-epoch validation")
+    tr.add_argument("--config", help="run YAML (model: {name, config}, train: {...}); see configs/")
+    tr.add_argument("--out", required=True, help="run directory (rerun the same command to resume)")
+    tr.add_argument("--device", default="cpu", help="cpu | cuda (default cpu)")
+    tr.add_argument("--epochs", type=int, help="override train.epochs")
+    tr.add_argument("--max-steps", type=int, help="override train.max_steps")
+    tr.add_argument("--batch-size", type=int, help="override train.batch_size")
+    tr.add_argument("--restart", action="store_true", help="ignore RUN/checkpoints/last.pt and start afresh")
+    tr.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    tr.set_defaults(func=cmd_train)
+
+    inf = sub.add_parser("infer", help="predict poses and uncertainties for every frame of a split")
+    inf.add_argument("--checkpoint", required=True)
+    inf.add_argument("--data", required=True, help="sample set directory, or synthetic:N[:CAMERAS]")
+    inf.add_argument("--split", default="val")
+    inf.add_argument("--out", required=True, help="prediction directory PRED (meta.json + predictions.jsonl)")
+    inf.add_argument("--device", default="cpu", help="cpu | cuda")
+    inf.add_argument("--batch-size", type=int, default=4)
+    inf.add_argument("--figures", type=int, default=0, help="draw the first N frames into PRED/figures/")
+    inf.add_argument("--force", action="store_true", help="replace an existing PRED")
+    inf.add_argument("-q", "--quiet", action="store_true")
+    inf.set_defaults(func=cmd_infer)
+
+    ev = sub.add_parser("evaluate", help="the paper's metrics for predictions (or a checkpoint on a split)")
+    ev.add_argument("pred", nargs="?", help="prediction directory from `uvilar infer`")
+    ev.add_argument("--checkpoint")
+    ev.add_argument("--data")
+    ev.add_argument("--split", default="val")
+    ev.add_argument("--out", help="where to write predictions with --checkpoint (default CKPT-SPLIT-pred)")
+    ev.add_argument("--device", default="cpu")
+    ev.add_argument("--batch-size", type=int, default=4)
+    ev.add_argument("--force", action="store_true")
+    ev.add_argument("-q", "--quiet", action="store_true")
+    ev.set_defaults(func=cmd_evaluate)

@@ -1,0 +1,1 @@
+"""Training, inference, evaluation and pictures over any model plugin (they know only the contract)."""

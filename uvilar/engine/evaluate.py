@@ -1,0 +1,58 @@
+"""Evaluate predictions: the paper's tables, printed and written as JSON and Markdown.
+
+``evaluate_predictions(PRED)`` writes next to the predictions::
+
+    PRED/evaluation.json    {"summary": {...metrics...}, "meta": {...}}
+    PRED/evaluation.md      the two tables in Markdown
+    PRED/per_frame.csv      frame_id, lateral_m, longitudinal_m, orientation_deg, position_m,
+                            sigma_x_m, sigma_y_m, sigma_yaw_rad, u_x, u_y, u_yaw
+    PRED/drive.png          errors and uncertainties along the sequence
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from uvilar.engine.infer import read_predictions
+from uvilar.errors import UvilarError
+from uvilar.metrics import format_tables, pose_errors, summarize
+
+
+def evaluate_predictions(pred_dir: str | Path, plot: bool = True) -> dict[str, Any]:
+    """Compute and write the metrics of a PRED directory; returns the summary dict."""
+    pred = Path(pred_dir)
+    meta, rows = read_predictions(pred)
+    if not rows:
+        raise UvilarError(f"{pred} holds no predictions; run `uvilar infer` on a non-empty split")
+    if any("gt_pose_world" not in r for r in rows):
+        raise UvilarError(f"{pred} has frames without ground truth; evaluate needs a split with gt poses")
+    errs = pose_errors([r["pose_world"] for r in rows], [r["gt_pose_world"] for r in rows])
+    summary = summarize(errs)
+    summary["ms_per_frame_median"] = meta.get("ms_per_frame_median")
+    tmp = pred / "evaluation.json.tmp"
+    tmp.write_text(json.dumps({"summary": summary, "meta": meta}, indent=2))
+    os.replace(tmp, pred / "evaluation.json")
+    (pred / "evaluation.md").write_text(format_tables(summary, markdown=True))
+    with (pred / "per_frame.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["frame_id", "lateral_m", "longitudinal_m", "orientation_deg", "position_m",
+                    "sigma_x_m", "sigma_y_m", "sigma_yaw_rad", "u_x", "u_y", "u_yaw"])
+        for k, r in enumerate(rows):
+            w.writerow([r["frame_id"], *(f"{errs[n][k]:.6f}" for n in
+                                         ("lateral_m", "longitudinal_m", "orientation_deg", "position_m")),
+                        *(f"{v:.6f}" for v in r["sigma"]), *(f"{v:.6f}" for v in r["uncertainty"])])
+    if plot:
+        from uvilar.engine.viz import plot_drive
+
+        plot_drive(errs, np.array([r["uncertainty"] for r in rows]), pred / "drive.png")
+    return summary
+
+
+def print_summary(summary: dict[str, Any]) -> None:
+    print(format_tables(summary))

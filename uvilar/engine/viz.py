@@ -1,0 +1,118 @@
+"""Pictures for a failing frame and for a drive (the paper's Figs. 5/6 in spirit), matplotlib Agg.
+
+* :func:`plot_frame` — the map crop with ground truth, prior and prediction; the perceptual
+  uncertainty field U_P; the association P for a few visual cells over the map (with each
+  cell's true position); the per-DoF histograms.
+* :func:`plot_drive` — lateral / longitudinal / orientation error and the per-DoF
+  uncertainties along a sequence of frames.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+from numpy.typing import NDArray
+
+from uvilar.maps.grid import vehicle_to_crop_pixel
+
+
+def _save(fig: Any, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def _arrow(ax: Any, pose: NDArray[np.float64], size_px: int, res_m: float, colour: str, label: str) -> None:
+    i, j = vehicle_to_crop_pixel(pose[0], pose[1], size_px, res_m)
+    length = 0.06 * size_px
+    # heading: +x_vehicle points to −row, +y_vehicle to −column
+    dj, di = -np.sin(pose[2]) * length, -np.cos(pose[2]) * length
+    ax.arrow(float(j), float(i), float(dj), float(di), color=colour, width=0.004 * size_px, label=label,
+             length_includes_head=True)
+
+
+def map_rgb(crop: NDArray[np.float32]) -> NDArray[np.float64]:
+    """Multi-channel coverage [C, S, S] in [0, 1] → an RGB image [S, S, 3] (one colour per class)."""
+    cmap = plt.get_cmap("tab10")
+    rgb = np.ones((*crop.shape[1:], 3))
+    for c in range(crop.shape[0]):
+        colour = np.array(cmap(c % 10)[:3])
+        a = np.clip(crop[c], 0, 1)[..., None] * 0.8
+        rgb = rgb * (1 - a) + colour * a
+    return rgb
+
+
+def plot_frame(
+    path: str | Path, map_crop: NDArray[np.float32], map_resolution_m: float, gt_in_crop: NDArray[np.float64],
+    pred_in_crop: NDArray[np.float64], title: str = "", uncertainty_field: NDArray[np.float32] | None = None,
+    assoc: list[tuple[NDArray[np.float32], NDArray[np.float64]]] | None = None,
+    hists: dict[str, NDArray[np.float32]] | None = None,
+) -> None:
+    """One frame's figure. assoc: (P over the map BEV [Hm, Wm], true position (x, y) m) per cell."""
+    s = map_crop.shape[-1]
+    panels = 1 + (uncertainty_field is not None) + (1 if assoc else 0) + (1 if hists else 0)
+    fig, axes = plt.subplots(1, panels, figsize=(4.2 * panels, 4.2), squeeze=False)
+    ax = axes[0, 0]
+    ax.imshow(map_rgb(map_crop))
+    _arrow(ax, np.zeros(3), s, map_resolution_m, "black", "prior")
+    _arrow(ax, np.asarray(gt_in_crop), s, map_resolution_m, "tab:green", "ground truth")
+    _arrow(ax, np.asarray(pred_in_crop), s, map_resolution_m, "tab:red", "prediction")
+    ax.legend(loc="lower right", fontsize=7)
+    ax.set_title(title or "map crop (prior frame, heading up)", fontsize=9)
+    k = 1
+    if uncertainty_field is not None:
+        im = axes[0, k].imshow(uncertainty_field, cmap="magma")
+        fig.colorbar(im, ax=axes[0, k], fraction=0.046)
+        axes[0, k].set_title("perceptual uncertainty U_P (visual BEV)", fontsize=9)
+        k += 1
+    if assoc:
+        ax = axes[0, k]
+        total = np.sum([a for a, _ in assoc], axis=0)
+        ax.imshow(total, cmap="viridis")
+        hm = total.shape[-1]
+        res = s * map_resolution_m / hm
+        for n, (_, xy) in enumerate(assoc):
+            i, j = vehicle_to_crop_pixel(xy[0], xy[1], hm, res)
+            ax.plot(float(j) - 0.5, float(i) - 0.5, "x", color="w", ms=8, mew=2)
+            ax.annotate(str(n), (float(j), float(i)), color="w", fontsize=8)
+        ax.set_title("association P of visual cells (× = true position)", fontsize=9)
+        k += 1
+    if hists:
+        ax = axes[0, k]
+        for name, p in hists.items():
+            ax.plot(np.linspace(-1, 1, len(p)), p, label=name)
+        ax.set(xlabel="bin (normalized range)", title="per-DoF pose histograms")
+        ax.legend(fontsize=7)
+    for a in axes[0, : 1 + (uncertainty_field is not None) + (1 if assoc else 0)]:
+        a.set_xticks([])
+        a.set_yticks([])
+    fig.tight_layout()
+    _save(fig, Path(path))
+
+
+def plot_drive(errors: dict[str, NDArray[np.float64]], uncertainty: NDArray[np.float64], path: str | Path) -> None:
+    """Errors (E_lat, E_lon, E_yaw) and uncertainties (U_x, U_y, U_yaw) per frame → PNG."""
+    n = len(errors["lateral_m"])
+    t = np.arange(n)
+    fig, axes = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
+    axes[0].plot(t, np.abs(errors["lateral_m"]), label="|E_lat| (m)")
+    axes[0].plot(t, np.abs(errors["longitudinal_m"]), label="|E_lon| (m)")
+    axes[0].plot(t, errors["orientation_deg"], label="E_yaw (°)")
+    axes[0].set(ylabel="error", title="errors and uncertainties along the sequence")
+    axes[0].legend(fontsize=8)
+    if uncertainty.size:
+        for d, name in enumerate(("U_x", "U_y", "U_yaw")):
+            axes[1].plot(t, uncertainty[:, d], label=name)
+    axes[1].set(xlabel="frame", ylabel="uncertainty")
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    _save(fig, Path(path))

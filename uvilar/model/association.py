@@ -1,0 +1,144 @@
+"""Perceptual-uncertainty-guided association (paper §3.2, eqs. 3–9).
+
+* :class:`PerceptualUncertainty` — road-structure prediction F and uncertainty field U_P on
+  the fused visual BEV, heteroscedastic loss ``exp(-U_P)·|F − F̂|₁ + 2·U_P`` (eq. 3) against
+  F̂ = the map crop resampled at the ground-truth pose onto the visual BEV grid.
+* :class:`GlobalAssociation` — similarity matrix S [B, Nv, Nm] (eq. 4), concatenated with the
+  tiled U_P, 1×1 conv + ReLU → S_uncert; softmax over map cells (eq. 5); cross-entropy against
+  truncated-Gaussian soft targets (eqs. 6–7, :func:`soft_targets`). Memory: B·Nv·Nm floats
+  per copy (a 32×32 visual × 64×64 map grid is 4.2 M per sample).
+* :class:`LocalAssociation` — M anchor windows, K ground-truth point pairs each, train-only
+  encoders, cosine similarity K×K and symmetric cross-entropy (eqs. 8–9).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from uvilar.model.warp import sample_crop
+
+NEG = -1e4  # masked logit; finite so that fp16 autocast stays finite
+U_MAX = 6.0  # bound of the perceptual-uncertainty log-scale
+
+
+def soft_targets(points_m: Tensor, cells_m: Tensor, sigma_m: Tensor, valid_cells: Tensor | None = None) -> Tensor:
+    """Normalized truncated-Gaussian association targets G̃ (eq. 6).
+
+    points_m [B, Nv, 2]: where each visual cell truly lies in the map frame; cells_m [Nm, 2]:
+    map cell centres; sigma_m [Nv]: adaptive σ_i; valid_cells [B, Nm] bool. Returns
+    [B, Nv, Nm]; G = exp(−d²/2σ²) for d ≤ 3σ else 0, each row normalized to sum 1 (rows whose
+    truncated support holds no valid cell stay all-zero).
+    """
+    d2 = torch.cdist(points_m, cells_m.unsqueeze(0).expand(points_m.shape[0], -1, -1)).pow(2)
+    s2 = sigma_m.pow(2).view(1, -1, 1)
+    g = torch.exp(-d2 / (2 * s2)) * (d2 <= 9 * s2)
+    if valid_cells is not None:
+        g = g * valid_cells.unsqueeze(1)
+    return g / g.sum(-1, keepdim=True).clamp(min=1e-12)
+
+
+def adaptive_sigma(points_vehicle_m: Tensor, sigma_m: float, sigma_per_m: float) -> Tensor:
+    """σ_i = sigma_m + sigma_per_m · range_i: far cells are less precisely placed by the view transform."""
+    return sigma_m + sigma_per_m * points_vehicle_m.norm(dim=-1)
+
+
+class PerceptualUncertainty(nn.Module):
+    def __init__(self, dim: int, map_channels: int) -> None:
+        super().__init__()
+        self.seg = nn.Sequential(nn.Conv2d(dim, dim, 3, 1, 1), nn.ReLU(inplace=True), nn.Conv2d(dim, map_channels, 1))
+        self.unc = nn.Sequential(nn.Conv2d(dim, dim // 2, 3, 1, 1), nn.ReLU(inplace=True), nn.Conv2d(dim // 2, 1, 1))
+
+    def forward(self, fv: Tensor) -> tuple[Tensor, Tensor]:
+        """fv [B, D, Hv, Wv] → (road structure in [0, 1] [B, C, Hv, Wv], U_P [B, 1, Hv, Wv]).
+
+        U_P is a log-scale, softly bounded to (−U_MAX, U_MAX): eq. 3 drives it to log(|F − F̂|/2),
+        which diverges (and overflows exp(−U)) where the prediction becomes exact."""
+        return torch.sigmoid(self.seg(fv)), U_MAX * torch.tanh(self.unc(fv) / U_MAX)
+
+    @staticmethod
+    def loss(pred: Tensor, target: Tensor, u: Tensor, mask: Tensor) -> Tensor:
+        """Eq. 3, averaged over cells where ``mask`` [B, Hv, Wv]; L1 averaged over channels."""
+        l1 = (pred - target).abs().mean(1)
+        per_cell = torch.exp(-u[:, 0]) * l1 + 2 * u[:, 0]
+        m = mask.to(per_cell.dtype)
+        return (per_cell * m).sum() / m.sum().clamp(min=1)
+
+
+class GlobalAssociation(nn.Module):
+    def __init__(self, use_uncertainty: bool) -> None:
+        super().__init__()
+        self.use_uncertainty = use_uncertainty
+        # the "lightweight CNN" on the 2-channel [S, U_tile] matrix: a 1×1 conv + ReLU
+        self.mix = nn.Conv2d(2, 1, 1) if use_uncertainty else None
+        if self.mix is not None and self.mix.bias is not None:
+            with torch.no_grad():
+                self.mix.weight.copy_(torch.tensor([1.0, -0.1]).view(1, 2, 1, 1))
+                self.mix.bias.fill_(2.0)  # keeps most similarities on the positive side of the ReLU
+
+    def forward(self, fv: Tensor, fm: Tensor, u: Tensor | None, map_valid: Tensor) -> tuple[Tensor, Tensor]:
+        """fv [B, D, Hv, Wv], fm [B, D, Hm, Wm], u [B, 1, Hv, Wv], map_valid [B, Nm] →
+        (S_uncert [B, Nv, Nm], log P [B, Nv, Nm])."""
+        d = fv.shape[1]
+        s = torch.einsum("bdi,bdj->bij", fv.flatten(2), fm.flatten(2)) / math.sqrt(d)
+        if self.mix is not None and u is not None:
+            tiled = u.flatten(1).unsqueeze(-1).expand_as(s)
+            s = F.relu(self.mix(torch.stack([s, tiled], dim=1))[:, 0])
+        logits = s.masked_fill(~map_valid.unsqueeze(1), NEG)
+        return s, torch.log_softmax(logits.float(), dim=-1)
+
+    @staticmethod
+    def loss(log_p: Tensor, target: Tensor, row_valid: Tensor) -> Tensor:
+        """Eq. 7, averaged over visual cells with a target (row_valid [B, Nv])."""
+        ce = -(target * log_p).sum(-1)
+        m = row_valid.to(ce.dtype)
+        return (ce * m).sum() / m.sum().clamp(min=1)
+
+
+class LocalAssociation(nn.Module):
+    """Train-only encoders and the contrastive loss over anchor windows (eqs. 8–9)."""
+
+    def __init__(self, dim: int, out_dim: int, anchors_per_side: int, window_px: int, points: int,
+                 temperature: float) -> None:
+        super().__init__()
+        self.enc_v = nn.Sequential(nn.Conv2d(dim, dim, 1), nn.ReLU(inplace=True), nn.Conv2d(dim, out_dim, 1))
+        self.enc_m = nn.Sequential(nn.Conv2d(dim, dim, 1), nn.ReLU(inplace=True), nn.Conv2d(dim, out_dim, 1))
+        self.anchors_per_side, self.window_px, self.points = anchors_per_side, window_px, points
+        self.temperature = temperature
+
+    def sample_indices(self, height: int, width: int, device: torch.device) -> Tensor:
+        """K cell indices in each of M = anchors² windows centred on a uniform anchor grid → [M, K]."""
+        a, w = self.anchors_per_side, min(self.window_px, height, width)
+        ci = ((torch.arange(a, device=device) + 0.5) * height / a).long()
+        cj = ((torch.arange(a, device=device) + 0.5) * width / a).long()
+        i0 = (ci - w // 2).clamp(0, height - w)
+        j0 = (cj - w // 2).clamp(0, width - w)
+        di = torch.randint(0, w, (a, a, self.points), device=device)
+        dj = torch.randint(0, w, (a, a, self.points), device=device)
+        rows = i0.view(a, 1, 1) + di
+        cols = j0.view(1, a, 1) + dj
+        return (rows * width + cols).view(a * a, self.points)
+
+    def loss(self, fv: Tensor, fm: Tensor, gt_points_m: Tensor, valid: Tensor, map_resolution_m: Tensor) -> Tensor:
+        """fv [B, D, Hv, Wv] / fm [B, D, Hm, Wm]: pre-fusion BEV features; gt_points_m [B, Nv, 2]:
+        each visual cell's true position in the map crop frame; valid [B, Nv]: visible and inside
+        the map. Returns the mean symmetric cross-entropy over valid points."""
+        b, _, h, w = fv.shape
+        idx = self.sample_indices(h, w, fv.device)  # [M, K]
+        m, k = idx.shape
+        ev = self.enc_v(fv).flatten(2)  # [B, E, Nv]
+        vis = ev[:, :, idx.flatten()].view(b, -1, m, k)
+        pts = gt_points_m[:, idx.flatten()].view(b, m, k, 2)
+        em = sample_crop(self.enc_m(fm), pts, map_resolution_m)  # [B, E, M, K]
+        sim = torch.einsum("bemi,bemj->bmij", F.normalize(vis, dim=1), F.normalize(em, dim=1)) / self.temperature
+        ok = valid[:, idx.flatten()].view(b, m, k)
+        pair = ok.unsqueeze(-1) & ok.unsqueeze(-2)
+        sim = sim.masked_fill(~pair, NEG)
+        diag = torch.arange(k, device=fv.device)
+        ce_rows = -torch.log_softmax(sim, -1)[..., diag, diag]
+        ce_cols = -torch.log_softmax(sim, -2)[..., diag, diag]
+        mask = ok.to(sim.dtype)
+        return 0.5 * ((ce_rows + ce_cols) * mask).sum() / mask.sum().clamp(min=1)

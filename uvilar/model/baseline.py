@@ -1,0 +1,170 @@
+"""The comparison baseline: OrienterNet-style exhaustive template matching.
+
+Visual BEV features (same encoder and view transform as U-ViLAR, so that the comparison
+isolates the matching) and a per-cell confidence form a template that is rotated to each of
+``num_rotations`` yaws over ±``yaw_range_deg`` and correlated (FFT) with the map features at
+every translation of the crop → a score volume [B, R, Hm, Wm], log-softmax over all of it,
+trained by the negative log-likelihood of the ground-truth cell (OrienterNet, Sarlin et al.
+2023). Cost: B·R·D FFTs of (Hm + T)² with T the template side.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from uvilar.batch import Batch
+from uvilar.errors import UvilarError
+from uvilar.model.backbone import ResNetFPN, load_resnet_weights
+from uvilar.model.contract import LocalizationModel, ModelConfig, Prediction
+from uvilar.model.map_encoder import MapEncoder
+from uvilar.model.registration import entropy
+from uvilar.model.view_transform import ViewTransform
+from uvilar.model.warp import grid_cell_centers, warp_to_grid
+
+
+@dataclass(frozen=True)
+class TemplateMatchingConfig(ModelConfig):
+    map_resolution_m: float | None = None  # filled from the data
+    backbone_blocks: tuple[int, int, int, int] = (2, 2, 2, 2)
+    backbone_width: int = 64
+    backbone_stride: int = 8
+    pretrained_backbone: str | None = None
+    dim: int = 32  # matching feature channels
+    bev_resolution_m: float = 1.0
+    bev_x_range_m: tuple[float, float] = (0.0, 32.0)
+    bev_y_range_m: tuple[float, float] = (-16.0, 16.0)
+    pillar_heights_m: tuple[float, ...] = (0.0, 0.5, 1.5)
+    points_per_pillar: int = 2
+    map_width: int = 32
+    map_levels: int = 4
+    num_rotations: int = 17  # score-volume memory and FFT cost ∝ num_rotations
+    yaw_range_deg: float = 8.0
+
+
+class TemplateMatching(LocalizationModel):
+    config_class = TemplateMatchingConfig
+    template_points: Tensor  # [T, T, 2] offsets from the vehicle (m, map axes)
+    yaws: Tensor  # [R] template rotations (rad)
+
+    def __init__(self, config: ModelConfig) -> None:
+        if not isinstance(config, TemplateMatchingConfig):
+            raise UvilarError(f"TemplateMatching needs a TemplateMatchingConfig, got {type(config).__name__}")
+        if config.in_channels is None or config.map_resolution_m is None:
+            raise UvilarError("in_channels and map_resolution_m are unset; they come from the data")
+        super().__init__(config)
+        c = self.cfg = config
+        in_channels, map_res = int(config.in_channels), float(config.map_resolution_m)
+        (x0, x1), (y0, y1), r = c.bev_x_range_m, c.bev_y_range_m, c.bev_resolution_m
+        self.hv, self.wv = round((x1 - x0) / r), round((y1 - y0) / r)
+        self.x_max, self.y_max = x1, y1
+        self.backbone = ResNetFPN(c.backbone_blocks, c.backbone_width, c.dim, c.backbone_stride)
+        if c.pretrained_backbone:
+            load_resnet_weights(self.backbone.resnet, c.pretrained_backbone)
+        self.view = ViewTransform(c.dim, self.hv, self.wv, x1, y1, r, c.pillar_heights_m, c.points_per_pillar,
+                                  1, 0.05)
+        self.confidence = nn.Conv2d(c.dim, 1, 1)
+        self.map_encoder = MapEncoder(in_channels, c.dim, c.map_width, c.map_levels, MapEncoder.level_for(map_res, r))
+        reach = max(math.hypot(a, b) for a in (x0, x1) for b in (y0, y1))
+        self.half_px = math.ceil(reach / r)
+        t = 2 * self.half_px + 1
+        # template cell (a, b) is the offset (a − half_px, b − half_px) px from the vehicle's cell, in the
+        # map's heading-up axes: row ↓ = −x, column → = −y
+        offsets = grid_cell_centers(t, t, (self.half_px + 0.5) * r, (self.half_px + 0.5) * r, r)
+        self.register_buffer("template_points", offsets, persistent=False)
+        self.register_buffer("yaws", torch.linspace(-math.radians(c.yaw_range_deg), math.radians(c.yaw_range_deg),
+                                                    c.num_rotations), persistent=False)
+        self.temperature = nn.Parameter(torch.tensor(2.0))
+
+    def templates(self, fv: Tensor) -> Tensor:
+        """fv [B, D, Hv, Wv] → rotated templates [B, R, D, T, T] (visual frame rotated by each yaw)."""
+        b, r = fv.shape[0], self.yaws.numel()
+        pts = self.template_points.unsqueeze(0).expand(b * r, -1, -1, -1)
+        pose = torch.stack([torch.zeros_like(self.yaws), torch.zeros_like(self.yaws), self.yaws], -1)
+        pose = pose.unsqueeze(0).expand(b, -1, -1).reshape(b * r, 1, 1, 3)
+        src = fv.unsqueeze(1).expand(-1, r, -1, -1, -1).flatten(0, 1)
+        warped = warp_to_grid(src, self.x_max, self.y_max, self.cfg.bev_resolution_m, pts, pose)
+        return warped.view(b, r, *warped.shape[1:])
+
+    def forward(self, batch: Batch) -> dict[str, Tensor]:
+        """→ log_scores [B, R, Hm, Wm] (log-probabilities over rotations × map cells), visible."""
+        images = batch["images"]
+        b, n = images.shape[:2]
+        res = float(batch["map_resolution_m"][0])
+        if abs(res - float(self.cfg.map_resolution_m or 0)) > 1e-6:
+            raise UvilarError(f"batch map_resolution_m {res} differs from the model's {self.cfg.map_resolution_m}")
+        feats = self.backbone(images.flatten(0, 1))
+        fv, visible = self.view(feats.view(b, n, *feats.shape[1:]), batch["intrinsics"], batch["cam_to_vehicle"],
+                                batch["camera_valid"], tuple(images.shape[-2:]))
+        conf = torch.sigmoid(self.confidence(fv)) * visible.unsqueeze(1)
+        fv = F.normalize(fv, dim=1) * conf
+        hm = round(batch["map"].shape[-1] * res / self.cfg.bev_resolution_m)
+        fm = F.normalize(self.map_encoder(batch["map"], hm), dim=1)
+        tmpl = self.templates(fv)  # [B, R, D, T, T]
+        t = tmpl.shape[-1]
+        p = hm + t
+        fm_f = torch.fft.rfft2(fm.float(), s=(p, p))  # [B, D, P, P/2+1]
+        tm_f = torch.fft.rfft2(tmpl.float(), s=(p, p))
+        corr = torch.fft.irfft2((tm_f.conj() * fm_f.unsqueeze(1)).sum(2), s=(p, p))  # [B, R, P, P]
+        # score(t) = Σ_a T[a] M[t + a − half] = corr[t − half_px] (circular index)
+        scores = torch.roll(corr, shifts=(self.half_px, self.half_px), dims=(-2, -1))[..., :hm, :hm]
+        norm = conf.flatten(1).sum(-1).clamp(min=1).view(b, 1, 1, 1)
+        scores = self.temperature * 10.0 * scores / norm
+        map_valid = F.adaptive_avg_pool2d(batch["map_valid"].float().unsqueeze(1), hm) > 0.5
+        scores = scores.masked_fill(~map_valid, -1e4)
+        log_scores = torch.log_softmax(scores.flatten(1), -1).view_as(scores)
+        return {"log_scores": log_scores, "visible": visible}
+
+    def _cell_poses(self, hm: int, device: torch.device) -> Tensor:
+        half = hm * self.cfg.bev_resolution_m / 2
+        return grid_cell_centers(hm, hm, half, half, self.cfg.bev_resolution_m).to(device)
+
+    def loss(self, batch: Batch, output: dict[str, Tensor]) -> dict[str, Tensor]:
+        ls = output["log_scores"]
+        b, r, hm, _ = ls.shape
+        gt = batch["gt_pose_in_crop"].float()
+        res = self.cfg.bev_resolution_m
+        i = torch.floor(hm / 2 - gt[:, 0] / res).long()
+        j = torch.floor(hm / 2 - gt[:, 1] / res).long()
+        step = (self.yaws[-1] - self.yaws[0]) / max(r - 1, 1)
+        k = torch.round((gt[:, 2] - self.yaws[0]) / step).long()
+        ok = (i >= 0) & (i < hm) & (j >= 0) & (j < hm) & (k >= 0) & (k < r)
+        idx = torch.arange(b, device=ls.device)
+        nll = -ls[idx, k.clamp(0, r - 1), i.clamp(0, hm - 1), j.clamp(0, hm - 1)]
+        total = (nll * ok).sum() / ok.sum().clamp(min=1)
+        return {"nll": total, "total": total}
+
+    def predict(self, output: dict[str, Tensor]) -> Prediction:
+        ls = output["log_scores"]
+        b, r, hm, _ = ls.shape
+        prob = ls.exp()
+        flat = ls.flatten(1).argmax(-1)
+        k, rest = flat // (hm * hm), flat % (hm * hm)
+        i, j = rest // hm, rest % hm
+        cells = self._cell_poses(hm, ls.device)
+        # sub-cell estimate: expectation over a 5×5 window (and all rotations) around the argmax
+        w = 2
+        ii = (i.view(b, 1) + torch.arange(-w, w + 1, device=ls.device)).clamp(0, hm - 1)
+        jj = (j.view(b, 1) + torch.arange(-w, w + 1, device=ls.device)).clamp(0, hm - 1)
+        idx = torch.arange(b, device=ls.device).view(b, 1, 1, 1)
+        win = prob[idx, torch.arange(r, device=ls.device).view(1, r, 1, 1), ii.view(b, 1, -1, 1), jj.view(b, 1, 1, -1)]
+        win = win / win.sum(dim=(1, 2, 3), keepdim=True).clamp(min=1e-12)
+        xy = cells[ii.view(b, -1, 1), jj.view(b, 1, -1)]  # [B, 5, 5, 2]
+        mean_xy = (win.sum(1).unsqueeze(-1) * xy).sum(dim=(1, 2))
+        mean_yaw = (win.sum(dim=(2, 3)) * self.yaws).sum(-1)
+        pose = torch.cat([mean_xy, mean_yaw.unsqueeze(-1)], -1)
+        px = prob.sum(dim=(1, 3))
+        py = prob.sum(dim=(1, 2))
+        pyaw = prob.sum(dim=(2, 3))
+        centers_x, centers_y = cells[:, 0, 0], cells[0, :, 1]
+        sig = []
+        for pd, cen, mu in ((px, centers_x, pose[:, 0]), (py, centers_y, pose[:, 1]), (pyaw, self.yaws, pose[:, 2])):
+            sig.append(((pd * (cen - mu.unsqueeze(-1)) ** 2).sum(-1)).sqrt())
+        unc = torch.stack([entropy(px), entropy(py), entropy(pyaw)], -1)
+        del k
+        return Prediction(pose_in_crop=pose, sigma=torch.stack(sig, -1), uncertainty=unc,
+                          extras={"hist_x": px, "hist_y": py, "hist_yaw": pyaw, "visible": output["visible"]})

@@ -1,0 +1,69 @@
+"""Cross-modal fusion by alternating self- and cross-attention (paper eqs. 1–2).
+
+    F'_v = CA(SA(F_v), SA(F_m))        F'_m = CA(SA(F_m), SA(F_v))
+
+Attention over all BEV cells is quadratic: a 64×64 map grid alone is 16.8 M scores per
+head. Keys and values are therefore average-pooled by ``kv_stride`` (spatial-reduction
+attention): memory scales as (H·W)² / kv_stride² per head; queries stay at full resolution.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+def sine_embedding(xy: Tensor, dim: int) -> Tensor:
+    """Metric positions [..., 2] (normalized to ~[-1, 1]) → sinusoidal embedding [..., dim]."""
+    n = dim // 4
+    freq = torch.exp(torch.arange(n, dtype=xy.dtype, device=xy.device) * (math.log(100.0) / max(n, 1)))
+    ang = xy.unsqueeze(-1) * freq * math.pi  # [..., 2, n]
+    emb = torch.cat([ang.sin(), ang.cos()], dim=-1).flatten(-2)
+    return F.pad(emb, (0, dim - emb.shape[-1]))
+
+
+class Attention(nn.Module):
+    """Pre-norm multi-head attention + FFN with pooled keys/values."""
+
+    def __init__(self, dim: int, heads: int, kv_stride: int) -> None:
+        super().__init__()
+        self.kv_stride = kv_stride
+        self.norm_q, self.norm_kv, self.norm_ff = nn.LayerNorm(dim), nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.ffn = nn.Sequential(nn.Linear(dim, 2 * dim), nn.ReLU(inplace=True), nn.Linear(2 * dim, dim))
+
+    def forward(self, x: Tensor, x_pos: Tensor, ctx: Tensor, ctx_pos: Tensor) -> Tensor:
+        """x [B, D, H, W] (queries), ctx [B, D, h, w] (keys/values), pos like them → [B, D, H, W]."""
+        b, d, h, w = x.shape
+        if self.kv_stride > 1:
+            ctx = F.avg_pool2d(ctx, self.kv_stride, ceil_mode=True)
+            ctx_pos = F.avg_pool2d(ctx_pos, self.kv_stride, ceil_mode=True)
+        q = x.flatten(2).transpose(1, 2)
+        kv = ctx.flatten(2).transpose(1, 2)
+        qn = self.norm_q(q) + x_pos.flatten(2).transpose(1, 2)
+        kvn = self.norm_kv(kv) + ctx_pos.flatten(2).transpose(1, 2)
+        q = q + self.attn(qn, kvn, self.norm_kv(kv), need_weights=False)[0]
+        q = q + self.ffn(self.norm_ff(q))
+        return q.transpose(1, 2).reshape(b, d, h, w)
+
+
+class CrossModalFusion(nn.Module):
+    def __init__(self, dim: int, heads: int, layers: int, kv_stride: int) -> None:
+        super().__init__()
+        self.dim = dim
+        # per layer: SA over visual, SA over map, CA visual→map, CA map→visual
+        self.blocks = nn.ModuleList([Attention(dim, heads, kv_stride) for _ in range(4 * layers)])
+
+    def forward(self, fv: Tensor, pos_v: Tensor, fm: Tensor, pos_m: Tensor) -> tuple[Tensor, Tensor]:
+        """fv [B, D, Hv, Wv], fm [B, D, Hm, Wm]; pos_* metric positions [H, W, 2] (normalized)."""
+        ev = sine_embedding(pos_v, self.dim).permute(2, 0, 1).unsqueeze(0).expand(fv.shape[0], -1, -1, -1)
+        em = sine_embedding(pos_m, self.dim).permute(2, 0, 1).unsqueeze(0).expand(fm.shape[0], -1, -1, -1)
+        for k in range(0, len(self.blocks), 4):
+            sa_v, sa_m, ca_v, ca_m = self.blocks[k: k + 4]
+            sv = sa_v(fv, ev, fv, ev)
+            sm = sa_m(fm, em, fm, em)
+            fv, fm = ca_v(sv, ev, sm, em), ca_m(sm, em, sv, ev)
+        return fv, fm

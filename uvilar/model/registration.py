@@ -1,0 +1,177 @@
+"""Localization-uncertainty-guided registration (paper §3.3, eqs. 10–14).
+
+1. Pose decoder: the association P = softmax(S_uncert) votes for vehicle poses — for a
+   pose bin (x, y, φ) each visible visual cell i reads log P at its implied map position
+   (x, y) + R(φ)·p_i — and convolutions turn the vote volume into joint logits whose
+   marginals are the per-DoF histograms p_x, p_y, p_φ (Gaussian-smoothed targets).
+   Memory: B·Nv·N_φ·N_x·N_y samples, computed one yaw bin at a time.
+2. Entropies U_d (eq. 10); MLP on the concatenated histograms → coarse pose; the joint prior
+   p_x ⊗ p_y ⊗ p_φ (eq. 11), evaluated at every candidate by linear interpolation per axis
+   (exactly the trilinear interpolation of the rank-1 joint).
+3. Candidates (H_s × W_s × D_s) around the coarse pose; per candidate the map features are
+   warped into the candidate's vehicle frame (the SE(2) warp T_θ of eq. 12, taken on the
+   visual cells so only Nv samples are needed) and compared with the visual features (L2);
+   D_fused = D_cost + λ·prior (eq. 13), 3D convolutions → C; softmax(C + γ·prior) and the
+   expectation over candidates → fine pose (eq. 14). Memory: B·D·Nv·(H_s·W_s·D_s) floats.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from uvilar.model.warp import sample_crop, se2_apply
+
+
+def gaussian_histogram_target(value: Tensor, centers: Tensor, sigma: float) -> Tensor:
+    """Normalized Gaussian targets: value [B], bin centres [N] → [B, N] (sums to 1)."""
+    v = value.clamp(centers[0], centers[-1]).unsqueeze(-1)
+    g = torch.exp(-0.5 * ((centers - v) / sigma) ** 2)
+    return g / g.sum(-1, keepdim=True)
+
+
+def entropy(p: Tensor) -> Tensor:
+    """Shannon entropy (nats) along the last axis (eq. 10): [..., N] → [...]."""
+    return -(p * torch.log(p.clamp(min=1e-12))).sum(-1)
+
+
+def interp_hist(p: Tensor, centers: Tensor, values: Tensor) -> Tensor:
+    """Linearly interpolate histograms p [B, N] (uniform bins) at values [B, M] → [B, M]; 0 outside."""
+    n = centers.numel()
+    step = (centers[-1] - centers[0]) / max(n - 1, 1)
+    pos = (values - centers[0]) / step
+    lo = pos.floor().long()
+    frac = pos - lo.to(pos.dtype)
+    pad = F.pad(p, (1, 1))  # index 0 and n+1 are zero
+    lo_i = (lo + 1).clamp(0, n + 1)
+    hi_i = (lo + 2).clamp(0, n + 1)
+    return torch.gather(pad, 1, lo_i) * (1 - frac) + torch.gather(pad, 1, hi_i) * frac
+
+
+class PoseDecoder(nn.Module):
+    def __init__(self, bins_yaw: int, hidden: int = 32) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv2d(bins_yaw, hidden, 3, 1, 1), nn.ReLU(inplace=True),
+            nn.Conv2d(hidden, hidden, 3, 1, 1), nn.ReLU(inplace=True), nn.Conv2d(hidden, bins_yaw, 3, 1, 1),
+        )
+        self.scale = nn.Parameter(torch.tensor(1.0))
+
+    def votes(self, log_p: Tensor, map_hw: int, map_resolution_m: Tensor, vis_points_m: Tensor,
+              weights: Tensor, cx: Tensor, cy: Tensor, cyaw: Tensor) -> Tensor:
+        """log_p [B, Nv, Nm]; vis_points_m [Nv, 2]; weights [B, Nv] → mean log-likelihood [B, Nφ, Nx, Ny]."""
+        b, nv, _ = log_p.shape
+        lp = (log_p + torch.log(torch.tensor(float(map_hw * map_hw)))).clamp(min=-10.0)
+        lp = lp.view(b * nv, 1, map_hw, map_hw)
+        grid_xy = torch.stack(torch.meshgrid(cx, cy, indexing="ij"), -1)  # [Nx, Ny, 2]
+        wn = weights / weights.sum(-1, keepdim=True).clamp(min=1)
+        res = map_resolution_m.repeat_interleave(nv)
+        out = []
+        for yaw in cyaw:  # one yaw bin at a time bounds the memory to B·Nv·Nx·Ny
+            c, s = torch.cos(yaw), torch.sin(yaw)
+            rot = torch.stack([c * vis_points_m[:, 0] - s * vis_points_m[:, 1],
+                               s * vis_points_m[:, 0] + c * vis_points_m[:, 1]], -1)  # [Nv, 2]
+            pts = grid_xy.unsqueeze(0) + rot.view(nv, 1, 1, 2)  # [Nv, Nx, Ny, 2]
+            pts = pts.unsqueeze(0).expand(b, -1, -1, -1, -1).reshape(b * nv, *grid_xy.shape)
+            v = sample_crop(lp, pts, res)[:, 0].view(b, nv, *grid_xy.shape[:2])
+            out.append(torch.einsum("bvxy,bv->bxy", v, wn))
+        return torch.stack(out, dim=1)
+
+    def forward(self, votes: Tensor) -> Tensor:
+        """votes [B, Nφ, Nx, Ny] → joint logits [B, Nφ, Nx, Ny]."""
+        return self.scale * votes + self.net(votes)
+
+
+class Registration(nn.Module):
+    cx: Tensor
+    cy: Tensor
+    cyaw: Tensor
+    off_xy: Tensor
+    off_yaw: Tensor
+
+    def __init__(self, dim: int, bins_xy: int, bins_yaw: int, range_m: float, range_rad: float,
+                 hist_sigma_bins: float, cand_xy: int, cand_yaw: int, refine_m: float, refine_rad: float,
+                 use_refinement: bool, use_prior: bool) -> None:
+        super().__init__()
+        self.register_buffer("cx", torch.linspace(-range_m, range_m, bins_xy), persistent=False)
+        self.register_buffer("cy", torch.linspace(-range_m, range_m, bins_xy), persistent=False)
+        self.register_buffer("cyaw", torch.linspace(-range_rad, range_rad, bins_yaw), persistent=False)
+        self.sigma_xy = hist_sigma_bins * 2 * range_m / max(bins_xy - 1, 1)
+        self.sigma_yaw = hist_sigma_bins * 2 * range_rad / max(bins_yaw - 1, 1)
+        self.decoder = PoseDecoder(bins_yaw)
+        nin = 2 * bins_xy + bins_yaw
+        self.coarse_mlp = nn.Sequential(nn.Linear(nin, 128), nn.ReLU(inplace=True), nn.Linear(128, 3))
+        # small (not zero) init: starts at the histogram means yet passes gradients to layer 0
+        last = self.coarse_mlp[2]
+        assert isinstance(last, nn.Linear)
+        nn.init.normal_(last.weight, std=1e-3)
+        nn.init.zeros_(last.bias)
+        self.use_refinement, self.use_prior = use_refinement, use_prior
+        self.register_buffer("off_xy", torch.linspace(-refine_m, refine_m, cand_xy), persistent=False)
+        self.register_buffer("off_yaw", torch.linspace(-refine_rad, refine_rad, cand_yaw), persistent=False)
+        self.lam = nn.Parameter(torch.tensor(-0.1))  # λ of eq. 13 (prior lowers the cost)
+        self.gamma = nn.Parameter(torch.tensor(1.0))  # γ of eq. 14
+        self.cost_scale = nn.Parameter(torch.tensor(10.0))
+        self.cost_net = nn.Sequential(
+            nn.Conv3d(1, 8, 3, 1, 1), nn.ReLU(inplace=True), nn.Conv3d(8, 1, 3, 1, 1)
+        )
+
+    def histograms(self, joint_logits: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Joint logits [B, Nφ, Nx, Ny] → marginal distributions p_x [B, Nx], p_y, p_φ."""
+        px = torch.softmax(joint_logits.logsumexp(dim=(1, 3)), -1)
+        py = torch.softmax(joint_logits.logsumexp(dim=(1, 2)), -1)
+        pyaw = torch.softmax(joint_logits.logsumexp(dim=(2, 3)), -1)
+        return px, py, pyaw
+
+    def coarse_pose(self, px: Tensor, py: Tensor, pyaw: Tensor) -> Tensor:
+        """MLP on [p_x, p_y, p_φ] → (x_c, y_c, φ_c) [B, 3]; the MLP regresses a residual on the
+        histogram means so that training starts from a sensible pose."""
+        mean = torch.stack([(px * self.cx).sum(-1), (py * self.cy).sum(-1), (pyaw * self.cyaw).sum(-1)], -1)
+        return mean + self.coarse_mlp(torch.cat([px, py, pyaw], -1))
+
+    def candidates(self, coarse: Tensor) -> Tensor:
+        """Candidate poses [B, Ds, Hs, Ws, 3] around the coarse pose."""
+        yaw, x, y = torch.meshgrid(self.off_yaw, self.off_xy, self.off_xy, indexing="ij")
+        off = torch.stack([x, y, yaw], -1)
+        return coarse.view(-1, 1, 1, 1, 3) + off.unsqueeze(0)
+
+    def joint_prior(self, px: Tensor, py: Tensor, pyaw: Tensor, cand: Tensor) -> Tensor:
+        """p_x ⊗ p_y ⊗ p_φ at the candidates, renormalized over them and scaled so that a
+        uniform prior is 1 everywhere → [B, Ds, Hs, Ws]."""
+        b = cand.shape[0]
+        flat = cand.reshape(b, -1, 3)
+        pr = interp_hist(px, self.cx, flat[..., 0]) * interp_hist(py, self.cy, flat[..., 1]) * interp_hist(
+            pyaw, self.cyaw, flat[..., 2])
+        pr = pr / pr.sum(-1, keepdim=True).clamp(min=1e-20) * pr.shape[-1]
+        return pr.view(cand.shape[:-1])
+
+    def cost(self, fv: Tensor, fm: Tensor, vis_points_m: Tensor, weights: Tensor, map_valid: Tensor,
+             map_resolution_m: Tensor, cand: Tensor) -> Tensor:
+        """Mean L2 feature distance per candidate → [B, Ds, Hs, Ws].
+
+        fv [B, D, Nv] and fm [B, D, Hm, Wm] unit-normalized; weights [B, Nv]; map_valid [B, 1, Hm, Wm].
+        """
+        b, ds, hs, ws, _ = cand.shape
+        out = []
+        for k in range(ds):  # chunk over yaw candidates
+            c = cand[:, k].reshape(b, hs * ws, 1, 3)
+            pts = se2_apply(c, vis_points_m.view(1, 1, -1, 2))  # [B, Hs·Ws, Nv, 2]
+            warped = sample_crop(fm, pts, map_resolution_m)  # [B, D, Hs·Ws, Nv]
+            inside = sample_crop(map_valid, pts, map_resolution_m, mode="nearest")[:, 0]
+            dist = (warped - fv.unsqueeze(2)).pow(2).sum(1).add(1e-8).sqrt()
+            w = weights.unsqueeze(1) * inside
+            out.append((dist * w).sum(-1) / w.sum(-1).clamp(min=1e-6))
+        return torch.stack(out, 1).view(b, ds, hs, ws)
+
+    def refine(self, d_cost: Tensor, prior: Tensor, cand: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Eqs. 13–14 → (fine pose [B, 3], posterior [B, Ds, Hs, Ws], posterior std [B, 3])."""
+        d_fused = d_cost + self.lam * prior if self.use_prior else d_cost
+        c = -self.cost_scale * d_fused + self.cost_net(d_fused.unsqueeze(1))[:, 0]
+        logits = c + self.gamma * prior if self.use_prior else c
+        b = logits.shape[0]
+        post = torch.softmax(logits.reshape(b, -1), -1)
+        flat = cand.reshape(b, -1, 3)
+        mean = (post.unsqueeze(-1) * flat).sum(1)
+        std = ((post.unsqueeze(-1) * (flat - mean.unsqueeze(1)) ** 2).sum(1)).add(1e-12).sqrt()
+        return mean, post.view_as(logits), std

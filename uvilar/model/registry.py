@@ -1,0 +1,50 @@
+"""Model plugins, discovered lazily through the ``uvilar.models`` entry-point group.
+
+A package registers a model in its ``pyproject.toml``::
+
+    [project.entry-points."uvilar.models"]
+    mymodel = "mypackage.model:MyModel"   # a LocalizationModel subclass
+
+Nothing is imported until a model is asked for by name.
+"""
+
+from __future__ import annotations
+
+from importlib.metadata import EntryPoint, entry_points
+from typing import Any
+
+from uvilar.errors import UvilarError
+from uvilar.model.contract import LocalizationModel, ModelConfig
+
+GROUP = "uvilar.models"
+
+
+def _entry_points() -> dict[str, EntryPoint]:
+    return {ep.name: ep for ep in entry_points(group=GROUP)}
+
+
+def available_models() -> dict[str, str]:
+    """Installed plugin names → their ``module:Class`` targets (nothing is imported)."""
+    return {name: ep.value for name, ep in sorted(_entry_points().items())}
+
+
+def get_model_class(name: str) -> type[LocalizationModel]:
+    """Load the plugin class registered as ``name``; a ValueError lists the valid names."""
+    eps = _entry_points()
+    if name not in eps:
+        valid = ", ".join(sorted(eps)) or "(none installed: reinstall uvilar with `pip install -e .`)"
+        raise ValueError(f"unknown model {name!r}; installed models: {valid}")
+    cls = eps[name].load()
+    if not (isinstance(cls, type) and issubclass(cls, LocalizationModel)):
+        raise UvilarError(
+            f"entry point {name!r} = {eps[name].value} is not a LocalizationModel subclass; "
+            "fix the plugin's [project.entry-points.\"uvilar.models\"] table"
+        )
+    return cls
+
+
+def build_model(name: str, config: dict[str, Any] | ModelConfig | None = None) -> LocalizationModel:
+    """Instantiate plugin ``name`` from a config dict (strictly validated) or config object."""
+    cls = get_model_class(name)
+    cfg = config if isinstance(config, ModelConfig) else cls.config_class.from_dict(config)
+    return cls(cfg)

@@ -1,0 +1,279 @@
+"""U-ViLAR assembled from its parts; every component can be switched off for the ablations.
+
+Paper Table a1: ``association`` (PU-guided association: PU + GA + LA) × ``registration``
+(LU-guided registration). Table a2: ``local_association``, ``global_association``,
+``perceptual_uncertainty``. Table a3: ``pose_prior`` (PDP). With association off the pose
+decoder reads the plain similarity matrix without supervision; with registration off the
+coarse pose is the output.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from uvilar.batch import Batch
+from uvilar.errors import UvilarError
+from uvilar.model.association import (
+    GlobalAssociation,
+    LocalAssociation,
+    PerceptualUncertainty,
+    adaptive_sigma,
+    soft_targets,
+)
+from uvilar.model.backbone import ResNetFPN, load_resnet_weights
+from uvilar.model.contract import LocalizationModel, ModelConfig, Prediction
+from uvilar.model.fusion import CrossModalFusion
+from uvilar.model.map_encoder import MapEncoder
+from uvilar.model.registration import Registration, entropy, gaussian_histogram_target
+from uvilar.model.view_transform import ViewTransform
+from uvilar.model.warp import grid_cell_centers, sample_crop, se2_apply
+
+
+@dataclass(frozen=True)
+class UViLARConfig(ModelConfig):
+    # --- image encoder; (2,2,2,2)/64 is torchvision resnet18 (cost ∝ H·W·width²·blocks)
+    backbone_blocks: tuple[int, int, int, int] = (2, 2, 2, 2)
+    backbone_width: int = 64
+    backbone_stride: int = 8  # FPN output stride; 8 → 16×32 features for 128×256 images
+    pretrained_backbone: str | None = None  # local torchvision ResNet .pth; nothing is downloaded
+    dim: int = 64  # BEV feature channels D (memory of similarity/cost ∝ D)
+    # --- visual BEV grid (vehicle frame); Nv = cells, similarity memory ∝ Nv·Nm
+    bev_resolution_m: float = 1.0  # also the map-feature resolution
+    bev_x_range_m: tuple[float, float] = (0.0, 32.0)  # forward extent (use (-16, 16) for 6 cameras)
+    bev_y_range_m: tuple[float, float] = (-16.0, 16.0)
+    pillar_heights_m: tuple[float, ...] = (0.0, 0.5, 1.5)  # reference-point heights, vehicle z up
+    points_per_pillar: int = 2  # learned offsets per reference point (cost ∝ N·Nv·Z·P)
+    view_layers: int = 1
+    view_offset_scale: float = 0.05  # max learned offset, in normalized image units
+    view_offsets: bool = True
+    # --- map encoder; map_resolution_m (m/px of the tile store crops) is filled from the data
+    map_resolution_m: float | None = None
+    map_width: int = 32
+    map_levels: int = 4  # must reach map_res → bev_res (2^(levels−1) ≥ bev_res / map_res)
+    # --- fusion (eqs. 1–2); attention memory ∝ (cells)² / kv_stride²
+    fusion: bool = True
+    fusion_layers: int = 1
+    fusion_heads: int = 4
+    fusion_kv_stride: int = 2
+    # --- PU-guided association (Tables a1/a2)
+    association: bool = True
+    perceptual_uncertainty: bool = True
+    global_association: bool = True
+    local_association: bool = True
+    assoc_sigma_m: float = 1.0  # σ_i = assoc_sigma_m + assoc_sigma_per_m · range_i (eq. 6)
+    assoc_sigma_per_m: float = 0.03
+    la_anchors_per_side: int = 2  # M = anchors² windows
+    la_window_px: int = 8  # H_p = W_p
+    la_points: int = 16  # K pairs per window
+    la_dim: int = 32
+    la_temperature: float = 0.1  # cosine logits / τ; τ = 1 is the paper's literal eq. 8
+    # --- LU-guided registration (Tables a1/a3)
+    registration: bool = True
+    pose_prior: bool = True
+    pose_range_m: float = 8.0  # histogram half-range of x and y; cover the data's search_radius_m
+    pose_range_deg: float = 8.0
+    pose_bins_xy: int = 17  # vote memory ∝ Nv·bins_xy²·bins_yaw
+    pose_bins_yaw: int = 9
+    hist_sigma_bins: float = 1.0  # σ of the Gaussian histogram targets, in bins
+    cand_xy: int = 7  # H_s = W_s; cost memory ∝ D·Nv·cand_xy²·cand_yaw
+    cand_yaw: int = 5  # D_s
+    refine_range_m: float = 1.5  # Δx = Δy
+    refine_range_deg: float = 3.0  # Δφ
+    # --- loss weights
+    w_pu: float = 0.5
+    w_ga: float = 1.0
+    w_la: float = 0.5
+    w_hist: float = 1.0
+    w_coarse: float = 1.0
+    w_fine: float = 1.0
+    yaw_weight_m_per_rad: float = 10.0  # 1° of yaw error costs like 0.17 m
+
+
+def pose_l1(pred: Tensor, gt: Tensor, yaw_weight: float) -> Tensor:
+    """Mean |Δx| + |Δy| + w·|Δyaw| over the batch (yaw difference wrapped)."""
+    dyaw = torch.atan2(torch.sin(pred[:, 2] - gt[:, 2]), torch.cos(pred[:, 2] - gt[:, 2]))
+    return (F.smooth_l1_loss(pred[:, :2], gt[:, :2], reduction="none", beta=0.1).sum(-1)
+            + yaw_weight * dyaw.abs()).mean()
+
+
+class UViLAR(LocalizationModel):
+    config_class = UViLARConfig
+    vis_points: Tensor  # [Nv, 2] visual cell centres (vehicle frame, m)
+    vis_pos: Tensor
+
+    def __init__(self, config: ModelConfig) -> None:
+        if not isinstance(config, UViLARConfig):
+            raise UvilarError(f"UViLAR needs a UViLARConfig, got {type(config).__name__}")
+        if config.in_channels is None:
+            raise UvilarError("UViLARConfig.in_channels is unset; it comes from the tile store's class count")
+        if config.map_resolution_m is None:
+            raise UvilarError("UViLARConfig.map_resolution_m is unset; it comes from the data's map_resolution_m")
+        super().__init__(config)
+        c = config
+        in_channels, map_res = int(config.in_channels), float(config.map_resolution_m)
+        self.cfg = c
+        (x0, x1), (y0, y1), r = c.bev_x_range_m, c.bev_y_range_m, c.bev_resolution_m
+        self.hv, self.wv = round((x1 - x0) / r), round((y1 - y0) / r)
+        self.backbone = ResNetFPN(c.backbone_blocks, c.backbone_width, c.dim, c.backbone_stride)
+        if c.pretrained_backbone:
+            load_resnet_weights(self.backbone.resnet, c.pretrained_backbone)
+        self.view = ViewTransform(c.dim, self.hv, self.wv, x1, y1, r, c.pillar_heights_m,
+                                  c.points_per_pillar, c.view_layers, c.view_offset_scale, c.view_offsets)
+        self.map_encoder = MapEncoder(in_channels, c.dim, c.map_width, c.map_levels,
+                                      MapEncoder.level_for(map_res, c.bev_resolution_m))
+        self.fusion = CrossModalFusion(c.dim, c.fusion_heads, c.fusion_layers, c.fusion_kv_stride) if c.fusion else None
+        use_pu = c.association and c.perceptual_uncertainty
+        self.pu = PerceptualUncertainty(c.dim, in_channels) if use_pu else None
+        self.ga = GlobalAssociation(use_uncertainty=use_pu)
+        self.la = (LocalAssociation(c.dim, c.la_dim, c.la_anchors_per_side, c.la_window_px, c.la_points,
+                                    c.la_temperature) if c.association and c.local_association else None)
+        self.reg = Registration(c.dim, c.pose_bins_xy, c.pose_bins_yaw, c.pose_range_m,
+                                math.radians(c.pose_range_deg), c.hist_sigma_bins, c.cand_xy, c.cand_yaw,
+                                c.refine_range_m, math.radians(c.refine_range_deg), c.registration, c.pose_prior)
+        centers = grid_cell_centers(self.hv, self.wv, x1, y1, r)
+        self.register_buffer("vis_points", centers.reshape(-1, 2), persistent=False)
+        span = max(abs(x0), abs(x1), abs(y0), abs(y1))
+        self.register_buffer("vis_pos", centers / span, persistent=False)
+        self.span = span
+
+    def map_grid(self, batch: Batch) -> tuple[int, Tensor]:
+        """Map-feature grid size and resolution (uniform over the batch)."""
+        res = batch["map_resolution_m"].float()
+        if not torch.allclose(res, res[0].expand_as(res)):
+            raise UvilarError(f"map_resolution_m differs within a batch ({res.tolist()}); use one tile store per run")
+        if abs(float(res[0]) - float(self.cfg.map_resolution_m or 0)) > 1e-6:
+            raise UvilarError(
+                f"batch map_resolution_m {float(res[0])} differs from the model's {self.cfg.map_resolution_m}; "
+                "evaluate on data from a store with the training resolution"
+            )
+        s = batch["map"].shape[-1]
+        hm_f = s * float(res[0]) / self.cfg.bev_resolution_m
+        hm = round(hm_f)
+        if abs(hm - hm_f) > 1e-3:
+            raise UvilarError(
+                f"map crop of {s} px at {float(res[0])} m is not a whole number of {self.cfg.bev_resolution_m} m "
+                "BEV cells; choose a crop size that is a multiple of bev_resolution_m"
+            )
+        return hm, torch.full_like(res, self.cfg.bev_resolution_m)
+
+    def forward(self, batch: Batch) -> dict[str, Tensor]:
+        """Returns pose_coarse/pose_fine [B, 3], hist_x/y [B, Nx], hist_yaw [B, Nφ], log_assoc
+        [B, Nv, Nm], visible [B, Hv, Wv], (road_structure, uncertainty_field) [B, *, Hv, Wv],
+        posterior [B, Ds, Hs, Ws], candidates [B, Ds, Hs, Ws, 3], and the BEV features."""
+        images = batch["images"]
+        b, n = images.shape[:2]
+        feats = self.backbone(images.flatten(0, 1))
+        feats = feats.view(b, n, *feats.shape[1:])
+        fv0, visible = self.view(feats, batch["intrinsics"], batch["cam_to_vehicle"], batch["camera_valid"],
+                                 tuple(images.shape[-2:]))
+        hm, bev_res = self.map_grid(batch)
+        fm0 = self.map_encoder(batch["map"], hm)
+        fv, fm = fv0, fm0
+        if self.fusion is not None:
+            pos_m = grid_cell_centers(hm, hm, hm * self.cfg.bev_resolution_m / 2, hm * self.cfg.bev_resolution_m / 2,
+                                      self.cfg.bev_resolution_m).to(fv.device) / self.span
+            fv, fm = self.fusion(fv0, self.vis_pos, fm0, pos_m)
+        map_valid = F.adaptive_avg_pool2d(batch["map_valid"].float().unsqueeze(1), hm) > 0.5
+        out: dict[str, Tensor] = {"visible": visible, "fv0": fv0, "fm0": fm0, "fv": fv, "fm": fm,
+                                  "map_valid_bev": map_valid[:, 0]}
+        u = None
+        if self.pu is not None:
+            out["road_structure"], u = self.pu(fv)
+            out["uncertainty_field"] = u
+        _, log_p = self.ga(fv, fm, u, map_valid.flatten(1))
+        out["log_assoc"] = log_p
+        weights = visible.flatten(1).float()
+        votes = self.reg.decoder.votes(log_p, hm, bev_res, self.vis_points, weights,
+                                       self.reg.cx, self.reg.cy, self.reg.cyaw)
+        px, py, pyaw = self.reg.histograms(self.reg.decoder(votes))
+        out.update(hist_x=px, hist_y=py, hist_yaw=pyaw)
+        coarse = self.reg.coarse_pose(px, py, pyaw)
+        out["pose_coarse"] = coarse
+        if self.reg.use_refinement:
+            cand = self.reg.candidates(coarse)
+            prior = self.reg.joint_prior(px, py, pyaw, cand)
+            d_cost = self.reg.cost(F.normalize(fv.flatten(2), dim=1), F.normalize(fm, dim=1), self.vis_points,
+                                   weights, map_valid.float(), bev_res, cand)
+            fine, post, std = self.reg.refine(d_cost, prior, cand)
+            out.update(pose_fine=fine, posterior=post, candidates=cand, posterior_std=std, cost=d_cost)
+        return out
+
+    def loss(self, batch: Batch, output: dict[str, Tensor]) -> dict[str, Tensor]:
+        c = self.cfg
+        gt = batch["gt_pose_in_crop"].float()
+        res = batch["map_resolution_m"].float()
+        b = gt.shape[0]
+        gt_pts = se2_apply(gt.view(b, 1, 3), self.vis_points.unsqueeze(0))  # [B, Nv, 2] in the crop frame
+        inside = sample_crop(batch["map_valid"].float().unsqueeze(1), gt_pts.unsqueeze(2), res, mode="nearest")
+        valid = output["visible"].flatten(1) & (inside[:, 0, :, 0] > 0.5)
+        losses: dict[str, Tensor] = {}
+        if self.pu is not None:
+            target = sample_crop(batch["map"].float(), gt_pts.view(b, self.hv, self.wv, 2), res)
+            losses["pu"] = c.w_pu * PerceptualUncertainty.loss(
+                output["road_structure"], target, output["uncertainty_field"], valid.view(b, self.hv, self.wv))
+        if c.association and c.global_association:
+            hm = output["fm"].shape[-1]
+            half = hm * c.bev_resolution_m / 2
+            cells = grid_cell_centers(hm, hm, half, half, c.bev_resolution_m).to(gt.device).view(-1, 2)
+            sigma = adaptive_sigma(self.vis_points, c.assoc_sigma_m, c.assoc_sigma_per_m)
+            g = soft_targets(gt_pts, cells, sigma, output["map_valid_bev"].flatten(1))
+            losses["ga"] = c.w_ga * GlobalAssociation.loss(output["log_assoc"], g, valid & (g.sum(-1) > 0))
+        if self.la is not None:
+            losses["la"] = c.w_la * self.la.loss(output["fv0"], output["fm0"], gt_pts, valid, res)
+        reg = self.reg
+        tx = gaussian_histogram_target(gt[:, 0], reg.cx, reg.sigma_xy)
+        ty = gaussian_histogram_target(gt[:, 1], reg.cy, reg.sigma_xy)
+        tyaw = gaussian_histogram_target(gt[:, 2], reg.cyaw, reg.sigma_yaw)
+        ce = torch.stack([-(t * torch.log(p.clamp(min=1e-12))).sum(-1).mean()
+                          for t, p in ((tx, output["hist_x"]), (ty, output["hist_y"]), (tyaw, output["hist_yaw"]))]).sum()
+        losses["hist"] = c.w_hist * ce
+        losses["coarse"] = c.w_coarse * pose_l1(output["pose_coarse"], gt, c.yaw_weight_m_per_rad)
+        if "pose_fine" in output:
+            losses["fine"] = c.w_fine * pose_l1(output["pose_fine"], gt, c.yaw_weight_m_per_rad)
+        losses["total"] = torch.stack(list(losses.values())).sum()
+        return losses
+
+    def predict(self, output: dict[str, Tensor]) -> Prediction:
+        px, py, pyaw = output["hist_x"], output["hist_y"], output["hist_yaw"]
+        unc = torch.stack([entropy(px), entropy(py), entropy(pyaw)], -1)
+        if "pose_fine" in output:
+            pose, sigma = output["pose_fine"], output["posterior_std"]
+        else:
+            pose = output["pose_coarse"]
+            sig = []
+            for p, centers in ((px, self.reg.cx), (py, self.reg.cy), (pyaw, self.reg.cyaw)):
+                mean = (p * centers).sum(-1, keepdim=True)
+                sig.append(((p * (centers - mean) ** 2).sum(-1)).sqrt())
+            sigma = torch.stack(sig, -1)
+        extras: dict[str, Tensor] = {k: output[k] for k in ("hist_x", "hist_y", "hist_yaw", "visible", "pose_coarse",
+                                          "uncertainty_field", "road_structure", "posterior")
+                  if k in output}
+        extras.update(self.association_samples(output))
+        return Prediction(pose_in_crop=pose, sigma=sigma, uncertainty=unc, extras=extras)
+
+    def association_samples(self, output: dict[str, Tensor], cells: int = 3) -> dict[str, Tensor]:
+        """P of ``cells`` visible visual cells (near → far) over the map BEV, for pictures:
+        assoc_maps [B, cells, Hm, Wm] and assoc_points [B, cells, 2] (visual frame, m)."""
+        log_p, vis = output["log_assoc"], output["visible"].flatten(1)
+        hm = output["fm"].shape[-1]
+        order = torch.argsort(self.vis_points.norm(dim=-1))  # near → far
+        picks = []
+        for b in range(log_p.shape[0]):
+            seen = order[vis[b, order]]
+            if seen.numel() == 0:
+                seen = order
+            q = torch.linspace(0.15, 0.85, cells, device=seen.device)
+            picks.append(seen[(q * (seen.numel() - 1)).round().long()])
+        idx = torch.stack(picks)
+        maps = torch.gather(log_p, 1, idx.unsqueeze(-1).expand(-1, -1, log_p.shape[-1])).exp()
+        return {"assoc_maps": maps.view(-1, cells, hm, hm), "assoc_points": self.vis_points[idx]}
+
+    def describe(self) -> dict[str, Any]:
+        """Grid sizes for logs and the benchmark."""
+        return {"visual_bev": (self.hv, self.wv), "pose_bins": (self.cfg.pose_bins_xy, self.cfg.pose_bins_yaw)}
