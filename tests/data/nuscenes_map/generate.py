@@ -384,6 +384,24 @@ def _blocks(w: _Writer, blocks: list[tuple[float, float, float, float]],
         w.add("drivable_area", polygon_tokens=park_polygons)
 
 
+def write_expansion(dataroot: str | Path, map_name: str, drivable: list[Any] = (),  # type: ignore[assignment]
+                    version: str = "1.3", seed: int = 0) -> Path:
+    """Write an expansion whose only records are drivable-area polygons (shapely, with holes).
+
+    Every layer of the schema is present (the devkit needs them all); the others are empty.
+    """
+    w = _Writer(seed, map_name)
+    w.obj["version"] = version
+    tokens = [w.polygon([tuple(c) for c in p.exterior.coords[:-1]],
+                        [[tuple(c) for c in r.coords[:-1]] for r in p.interiors]) for p in drivable]
+    if tokens:
+        w.add("drivable_area", polygon_tokens=tokens)
+    path = Path(dataroot) / "maps" / "expansion" / f"{map_name}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(w.obj))
+    return path
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("dataroot", type=Path)

@@ -14,6 +14,7 @@ import shapely
 from nuscenes.map_expansion.map_api import NuScenesMap
 from shapely.geometry import LineString, Polygon
 
+from uvilar.errors import UvilarError
 from uvilar.maps.features import Feature
 from uvilar.maps.nuscenes import (
     NuScenesMapSource,
@@ -115,10 +116,12 @@ def test_centrelines_follow_discretize_lanes_inside_the_lanes(
     for f in got:
         token = f.source_id.split("/", 1)[1]
         expected = LineString(np.asarray(ref[token])[:, :2])
-        assert f.geometry.hausdorff_distance(expected) < 1e-9
+        assert f.geometry.hausdorff_distance(expected) <= hd_source.config.centreline_simplify_m + 1e-9
         # the arcline paths run along their lanes (curved connectors included)
         assert surfaces.buffer(0.05).contains(f.geometry)
-    assert any(not np.allclose(np.diff(np.asarray(f.geometry.coords), axis=0)[:, 1], 0) for f in got)
+    # straight lanes are two points, arcs keep their curvature
+    assert min(len(f.geometry.coords) for f in got) == 2
+    assert max(len(f.geometry.coords) for f in got) > 5
 
 
 def test_road_boundary_is_the_outline_of_the_drivable_union_in_pieces(
@@ -175,9 +178,9 @@ def test_invalid_and_degenerate_records_are_repaired_or_skipped_with_a_warning(
 
 
 def test_config_rejects_unknown_keys_and_bad_values() -> None:
-    with pytest.raises(Exception, match="valid: \\['bounds_margin_m', 'outline_piece_m'\\]"):
+    with pytest.raises(UvilarError, match="valid: \\['bounds_margin_m', 'centreline_simplify_m', 'outline_piece_m'\\]"):
         NuScenesSourceConfig.from_dict({"outline_piece": 5})
-    with pytest.raises(Exception, match="outline_piece_m must be > 0"):
+    with pytest.raises(UvilarError, match="outline_piece_m must be > 0"):
         NuScenesSourceConfig(outline_piece_m=0.0)
 
 

@@ -43,16 +43,22 @@ class NuScenesSourceConfig:
     outline_piece_m: road-boundary rings are cut into pieces of at most this length, so
         that the block-wise build buckets a ring into the blocks it touches only.
     bounds_margin_m: margin around the map's nodes in :meth:`NuScenesMapSource.bounds`.
+    centreline_simplify_m: discretized centrelines are simplified (Douglas–Peucker) within
+        this distance: straight lanes keep 2 points instead of one every 0.25 m, and the
+        anti-aliased strokes of many tiny segments do not pile up into a fatter line.
     """
 
     outline_piece_m: float = 100.0
     bounds_margin_m: float = 2.0
+    centreline_simplify_m: float = 0.01
 
     def __post_init__(self) -> None:
         if not self.outline_piece_m > 0:
             raise UvilarError(f"outline_piece_m must be > 0 metres, got {self.outline_piece_m}")
         if not self.bounds_margin_m >= 0:
             raise UvilarError(f"bounds_margin_m must be >= 0 metres, got {self.bounds_margin_m}")
+        if not self.centreline_simplify_m >= 0:
+            raise UvilarError(f"centreline_simplify_m must be >= 0 metres, got {self.centreline_simplify_m}")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> NuScenesSourceConfig:
@@ -135,7 +141,8 @@ class NuScenesMapSource:
             "reader": f"nuscenes-devkit {_devkit_version()}",
             "frame": self.frame.to_dict(),
             "taxonomy": {"name": self.taxonomy.name, "version": self.taxonomy.version},
-            "options": {"outline_piece_m": self.config.outline_piece_m},
+            "options": {"outline_piece_m": self.config.outline_piece_m,
+                        "centreline_simplify_m": self.config.centreline_simplify_m},
         }
 
     @property
@@ -212,6 +219,8 @@ class NuScenesMapSource:
                 if line is None:
                     stats["lanes_without_path"] += 1
                     continue
+                if self.config.centreline_simplify_m > 0:
+                    line = line.simplify(self.config.centreline_simplify_m, preserve_topology=False)
                 yield Feature(ci, line, cls.width_m, f"centreline/{token}")
 
     def _outline(self, ci: int, cls: HDClass, stats: dict[str, int]) -> Iterator[Feature]:
