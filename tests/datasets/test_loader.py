@@ -149,3 +149,19 @@ def test_missing_files_at_load_time_say_what_to_do(kitti_set: Path, tmp_path: Pa
         LocalizationDataset(moved, stores={"default": tmp_path / "gone.zarr"})
     with pytest.raises(UvilarError, match="image_size must be"):
         LocalizationDataset(moved, image_size=(0, 10))
+
+
+def test_fast_validity_mask_equals_the_store_mask(kitti_store: TileStore) -> None:
+    from uvilar.datasets.loader import crop_valid
+
+    x0, y0, x1, y1 = kitti_store.grid.bounds_m
+    rng = np.random.default_rng(0)
+    inside_seen = edge_seen = False
+    for _ in range(40):
+        x, y = rng.uniform(x0 - 40, x1 + 40), rng.uniform(y0 - 40, y1 + 40)
+        yaw = rng.uniform(-np.pi, np.pi)
+        fast = crop_valid(kitti_store, x, y, yaw, 64.0, 1.0)
+        np.testing.assert_array_equal(fast, kitti_store.crop_valid(x, y, yaw, 64.0, resolution_m=1.0))
+        inside_seen |= bool(fast.all())
+        edge_seen |= bool(fast.any() and not fast.all())
+    assert inside_seen and edge_seen

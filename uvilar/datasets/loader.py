@@ -33,6 +33,7 @@ from uvilar.datasets.noise import stable_hash
 from uvilar.datasets.samples import Sample, SampleSet, read_sample_set
 from uvilar.errors import UvilarError
 from uvilar.geometry import relative
+from uvilar.maps.grid import crop_affine, crop_size_px
 from uvilar.maps.store import TileStore
 
 _REDUCED_FLAGS = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
@@ -82,6 +83,24 @@ def photometric_jitter(img: NDArray[np.float32], rng: np.random.Generator, stren
     return np.clip(img, 0.0, 1.0).astype(np.float32)
 
 
+def crop_valid(store: TileStore, x_m: float, y_m: float, yaw_rad: float, size_m: float,
+               resolution_m: float) -> NDArray[np.bool_]:
+    """``store.crop_valid``, short-cut when all four corner pixels lie inside the store.
+
+    The common case (a crop well inside the map) then costs four points instead of S²;
+    validity is convex in the crop, so inside corners mean an all-True mask.
+    """
+    size_px = crop_size_px(size_m, resolution_m)
+    m = crop_affine(store.grid, x_m, y_m, yaw_rad, size_px, resolution_m)
+    last = size_px - 1
+    corners = np.array([[0, 0, 1], [last, 0, 1], [0, last, 1], [last, last, 1]], dtype=np.float64) @ m.T
+    g = store.grid
+    if np.all((corners[:, 0] >= -0.5) & (corners[:, 0] <= g.width_px - 0.5)
+              & (corners[:, 1] >= -0.5) & (corners[:, 1] <= g.height_px - 0.5)):
+        return np.ones((size_px, size_px), dtype=bool)
+    return store.crop_valid(x_m, y_m, yaw_rad, size_m, resolution_m=resolution_m)
+
+
 class LocalizationDataset(Dataset[dict[str, Any]]):
     """A torch ``Dataset`` over a prepared sample set; items follow :mod:`uvilar.batch`.
 
@@ -116,7 +135,7 @@ class LocalizationDataset(Dataset[dict[str, Any]]):
         train_augment: bool = False,
         augment_strength: float = 0.3,
         seed: int = 0,
-        store_cache_mb: float = 64.0,
+        store_cache_mb: float = 256.0,
         stores: Mapping[str, str | Path] | None = None,
         data_root: str | Path | None = None,
         max_cameras: int | None = None,
@@ -168,8 +187,7 @@ class LocalizationDataset(Dataset[dict[str, Any]]):
         x, y, yaw = (float(v) for v in sample.prior_pose)
         size = self.sample_set.crop_size_m
         crop = store.crop(x, y, yaw, size, resolution_m=res)
-        valid = store.crop_valid(x, y, yaw, size, resolution_m=res)
-        return crop.astype(np.float32) * np.float32(1.0 / 255.0), valid, res
+        return crop.astype(np.float32) * np.float32(1.0 / 255.0), crop_valid(store, x, y, yaw, size, res), res
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         sample = self.samples[index]
