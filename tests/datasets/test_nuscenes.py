@@ -113,3 +113,23 @@ def test_prepare_counts_frames_outside_the_map(all_cams: tuple, onenorth_store: 
     outside = next(s for s in all_skipped if s.reason == "outside_map")
     assert "outside store 'singapore-onenorth' bounds" in outside.detail
     assert ss.crop_size_m == 120.0 and ss.noise["name"] == "fine"
+
+
+def test_frames_reproject_into_an_osm_style_store(all_cams: tuple, store_factory) -> None:  # type: ignore[no-untyped-def]
+    from pyproj import Transformer
+
+    from uvilar.maps.nuscenes.frame import map_crs
+
+    frame = all_cams[0][0]
+    x, y, yaw = frame.pose
+    to_utm = Transformer.from_crs(map_crs("singapore-onenorth"), "EPSG:32648", always_xy=True)
+    ux, uy = to_utm.transform(x, y)
+    store = store_factory("EPSG:32648", (ux - 100, uy - 100, ux + 100, uy + 100), 1.0, 1)
+    moved = nuscenes_to_store(frame, store)
+    np.testing.assert_allclose(moved.pose[:2], (ux, uy), atol=1e-6)
+    ax, ay = to_utm.transform(x + 50 * np.cos(yaw), y + 50 * np.sin(yaw))
+    assert moved.pose[2] == pytest.approx(np.arctan2(ay - uy, ax - ux), abs=1e-5)
+    assert abs(moved.pose[2] - yaw) > 1e-4  # the map frame's north is not UTM grid north
+    # a store built from the nuScenes map itself shares the frame: no change at all
+    assert nuscenes_to_store(frame, store_factory("EPSG:32648", (0, 0, 10, 10), 1.0, 1,
+                                                  source={"kind": "nuscenes", "map_name": "singapore-onenorth"})) is frame
