@@ -44,12 +44,18 @@ def parse_version(version: object) -> tuple[int, int]:
     return int(m.group(1)), int(m.group(2))
 
 
+def check_files(dataroot: str | Path, map_names: list[str]) -> None:
+    """Raise one UvilarError naming every missing ``maps/expansion/<name>.json``."""
+    missing = [str(expansion_path(dataroot, n)) for n in map_names if not expansion_path(dataroot, n).is_file()]
+    if missing:
+        where = "" if Path(dataroot).is_dir() else f" (the dataroot {dataroot} does not exist)"
+        raise UvilarError(f"no map expansion file {', '.join(missing)}{where}; {DOWNLOAD_HINT}")
+
+
 def load_map(dataroot: str | Path, map_name: str) -> NuScenesMap:
     """Load one map through the devkit after checking the name, the file and its version."""
     path = expansion_path(dataroot, map_name)
-    if not path.is_file():
-        where = "" if Path(dataroot).is_dir() else f" (the dataroot {dataroot} does not exist)"
-        raise UvilarError(f"no map expansion file {path}{where}; {DOWNLOAD_HINT}")
+    check_files(dataroot, [map_name])
     try:
         nmap = NuScenesMap(dataroot=str(dataroot), map_name=map_name)
     except json.JSONDecodeError as e:

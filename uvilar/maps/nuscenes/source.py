@@ -28,7 +28,7 @@ from shapely.ops import substring
 from uvilar.errors import UvilarError
 from uvilar.maps.features import Feature
 from uvilar.maps.nuscenes.frame import MapFrame
-from uvilar.maps.nuscenes.loader import DOWNLOAD_HINT, expansion_path, load_map, resolve_map_names
+from uvilar.maps.nuscenes.loader import check_files, expansion_path, load_map, resolve_map_names
 from uvilar.maps.nuscenes.taxonomy import HDClass, HDTaxonomy, default_hd_taxonomy
 from uvilar.maps.store import ClassInfo
 
@@ -284,7 +284,5 @@ def nuscenes_sources(dataroot: str | Path, map_name: str, taxonomy: HDTaxonomy |
                      config: NuScenesSourceConfig | None = None) -> list[NuScenesMapSource]:
     """Sources for one map or, with ``map_name='all'``, the four maps (checked before any load)."""
     names = resolve_map_names(map_name)
-    missing = [str(expansion_path(dataroot, n)) for n in names if not expansion_path(dataroot, n).is_file()]
-    if missing:
-        raise UvilarError(f"missing map expansion file(s) {', '.join(missing)}; {DOWNLOAD_HINT}")
+    check_files(dataroot, names)
     return [NuScenesMapSource(dataroot, n, taxonomy, config) for n in names]
