@@ -8,7 +8,7 @@ A run file records everything needed to reproduce a run::
     train: {epochs: 10, batch_size: 4, lr: 3.0e-4, ...}   # TrainConfig
     data: {image_size: [128, 256], map_resolution_m: 0.5}  # DataConfig (how sets are read)
 
-``uvilar train`` writes the resolved file (data-derived fields filled in) to ``RUN/config.yaml``.
+A ``base: ../uvilar.yaml`` key merges this file over another. ``uvilar train`` writes the resolved file (data-derived fields filled in) to ``RUN/config.yaml``.
 """
 
 from __future__ import annotations
@@ -117,17 +117,37 @@ class RunConfig:
                 "data": self.data.to_dict()}
 
 
+def deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """``over`` on top of ``base``; nested mappings merge, everything else replaces."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def read_run_dict(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """The YAML mapping of a run file, with its ``base:`` file (relative path) merged underneath."""
+    if not path.is_file():
+        raise UvilarError(f"config file {path} not found; see configs/ for examples")
+    if path.resolve() in seen:
+        raise UvilarError(f"config {path} includes itself through `base:`")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise UvilarError(f"{path} is not valid YAML: {e}") from e
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise UvilarError(f"{path} must hold a mapping with `model:`, `train:` and `data:`")
+    base = data.pop("base", None)
+    if base is None:
+        return data
+    return deep_merge(read_run_dict(path.parent / str(base), (*seen, path.resolve())), data)
+
+
 def load_run_config(path: str | Path | None) -> RunConfig:
-    """Read a run YAML (None → all defaults)."""
+    """Read a run YAML (None → all defaults). A ``base: other.yaml`` key (relative to the
+    file) is read first and this file's keys override it (ablation configs use this)."""
     if path is None:
         return RunConfig()
-    p = Path(path)
-    if not p.is_file():
-        raise UvilarError(f"config file {p} not found; see configs/ for examples")
-    try:
-        data = yaml.safe_load(p.read_text())
-    except yaml.YAMLError as e:
-        raise UvilarError(f"{p} is not valid YAML: {e}") from e
-    if data is not None and not isinstance(data, dict):
-        raise UvilarError(f"{p} must hold a mapping with `model:` and `train:`")
-    return RunConfig.from_dict(data)
+    return RunConfig.from_dict(read_run_dict(Path(path)))

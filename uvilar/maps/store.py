@@ -6,6 +6,8 @@ Layout (format version 1)::
       zarr.json            group attributes under "uvilar" (see :class:`StoreMetadata`)
       coverage/            uint8 [C, H, W], inner chunks [1, 512, 512] in shards
                            [C, 2048, 2048]; zstd; chunks equal to 0 are never written
+      overview/            uint8 [C, H/8, W/8]: the same coverage area-averaged 8×
+                           (one [C, 256, 256] chunk per shard), for fast previews
 
 Coverage is multi-hot: channel ``c`` holds 0..255 coverage of class ``c`` (a pixel can be
 road and crossing at once). Opening a store, reading its metadata and cropping need no
@@ -32,6 +34,8 @@ from uvilar.maps.grid import Grid, crop_affine, crop_size_px
 
 FORMAT_VERSION = 1
 ARRAY_NAME = "coverage"
+OVERVIEW_NAME = "overview"
+OVERVIEW_FACTOR = 8
 CHUNK_PX = 512
 SHARD_PX = 2048
 
@@ -121,6 +125,28 @@ def create_coverage_array(group: zarr.Group, num_classes: int, grid: Grid) -> za
     )
 
 
+def create_overview_array(group: zarr.Group, num_classes: int, grid: Grid) -> zarr.Array:
+    """Create the 8×-reduced overview array; each shard of coverage owns one chunk of it."""
+    f = OVERVIEW_FACTOR
+    return group.create_array(
+        OVERVIEW_NAME,
+        shape=(num_classes, -(-grid.height_px // f), -(-grid.width_px // f)),
+        dtype="uint8",
+        chunks=(num_classes, SHARD_PX // f, SHARD_PX // f),
+        fill_value=0,
+        compressors=zarr.codecs.ZstdCodec(level=1),
+        config={"write_empty_chunks": False},
+        dimension_names=("class", "row", "col"),
+    )
+
+
+def reduce_block(block: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """Area-average a coverage block uint8[C, H, W] by OVERVIEW_FACTOR (H, W multiples of it)."""
+    c, h, w = block.shape
+    f = OVERVIEW_FACTOR
+    return (block.reshape(c, h // f, f, w // f, f).mean(axis=(2, 4)) + 0.5).astype(np.uint8)
+
+
 def read_metadata(path: str | Path) -> StoreMetadata:
     """Read and validate a store's metadata without opening its array."""
     p = Path(path)
@@ -204,6 +230,12 @@ class TileStore:
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__init__(state["path"], state["cache_mb"])  # type: ignore[misc]
+
+    def overview(self) -> zarr.Array:
+        """The 8×-reduced coverage array (``OVERVIEW_FACTOR``), uint8[C, H/8, W/8]."""
+        node = zarr.open_group(str(self.path), mode="r")[OVERVIEW_NAME]
+        assert isinstance(node, zarr.Array)
+        return node
 
     @property
     def array(self) -> zarr.Array:
@@ -335,6 +367,10 @@ def write_store(path: str | Path, coverage: NDArray[np.uint8], metadata: StoreMe
     group = zarr.open_group(str(path), mode="w")
     arr = create_coverage_array(group, c, g)
     arr[...] = coverage
+    f = OVERVIEW_FACTOR
+    padded = np.zeros((c, -(-h // f) * f, -(-w // f) * f), np.uint8)
+    padded[:, :h, :w] = coverage
+    create_overview_array(group, c, g)[...] = reduce_block(padded)
     from dataclasses import replace
 
     write_metadata(group, replace(metadata, complete=True))

@@ -90,6 +90,21 @@ class TemplateMatching(LocalizationModel):
         warped = warp_to_grid(src, self.x_max, self.y_max, self.cfg.bev_resolution_m, pts, pose)
         return warped.view(b, r, *warped.shape[1:])
 
+    def score_volume(self, fv: Tensor, fm: Tensor) -> Tensor:
+        """Correlation of the rotated visual template with the map at every cell (FFT).
+
+        fv [B, D, Hv, Wv] (visual BEV), fm [B, D, Hm, Wm] (map BEV) → [B, R, Hm, Wm]: entry
+        (k, i, j) scores the vehicle at map cell (i, j)'s centre with yaw ``yaws[k]``.
+        """
+        hm = fm.shape[-1]
+        tmpl = self.templates(fv)  # [B, R, D, T, T]
+        p = hm + tmpl.shape[-1]  # zero padding ≥ Hm + T − 1: no circular wrap-around
+        fm_f = torch.fft.rfft2(fm.float(), s=(p, p))  # [B, D, P, P/2+1]
+        tm_f = torch.fft.rfft2(tmpl.float(), s=(p, p))
+        corr = torch.fft.irfft2((tm_f.conj() * fm_f.unsqueeze(1)).sum(2), s=(p, p))  # [B, R, P, P]
+        # score(t) = Σ_a T[a] M[t + a − half_px] = corr[t − half_px] (circular index)
+        return torch.roll(corr, shifts=(self.half_px, self.half_px), dims=(-2, -1))[..., :hm, :hm]
+
     def forward(self, batch: Batch) -> dict[str, Tensor]:
         """→ log_scores [B, R, Hm, Wm] (log-probabilities over rotations × map cells), visible."""
         images = batch["images"]
@@ -104,14 +119,7 @@ class TemplateMatching(LocalizationModel):
         fv = F.normalize(fv, dim=1) * conf
         hm = round(batch["map"].shape[-1] * res / self.cfg.bev_resolution_m)
         fm = F.normalize(self.map_encoder(batch["map"], hm), dim=1)
-        tmpl = self.templates(fv)  # [B, R, D, T, T]
-        t = tmpl.shape[-1]
-        p = hm + t
-        fm_f = torch.fft.rfft2(fm.float(), s=(p, p))  # [B, D, P, P/2+1]
-        tm_f = torch.fft.rfft2(tmpl.float(), s=(p, p))
-        corr = torch.fft.irfft2((tm_f.conj() * fm_f.unsqueeze(1)).sum(2), s=(p, p))  # [B, R, P, P]
-        # score(t) = Σ_a T[a] M[t + a − half] = corr[t − half_px] (circular index)
-        scores = torch.roll(corr, shifts=(self.half_px, self.half_px), dims=(-2, -1))[..., :hm, :hm]
+        scores = self.score_volume(fv, fm)
         norm = conf.flatten(1).sum(-1).clamp(min=1).view(b, 1, 1, 1)
         scores = self.temperature * 10.0 * scores / norm
         map_valid = F.adaptive_avg_pool2d(batch["map_valid"].float().unsqueeze(1), hm) > 0.5

@@ -1,0 +1,113 @@
+"""Soft targets, histograms, entropies and the association losses against hand-computed values."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from uvilar.model.association import (
+    GlobalAssociation,
+    LocalAssociation,
+    PerceptualUncertainty,
+    adaptive_sigma,
+    soft_targets,
+)
+from uvilar.model.registration import Registration, entropy, gaussian_histogram_target, interp_hist
+
+
+def test_truncated_gaussian_soft_targets_by_hand() -> None:
+    cells = torch.tensor([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [4.0, 0.0]])
+    point = torch.tensor([[[0.0, 0.0]]])
+    g = soft_targets(point, cells, torch.tensor([1.0]))[0, 0]
+    # d = 0, 1, 2 are within 3σ; d = 4 > 3σ is cut
+    w = torch.tensor([1.0, math.exp(-0.5), math.exp(-2.0), 0.0])
+    torch.testing.assert_close(g, w / w.sum())
+    valid = torch.tensor([[True, False, True, True]])
+    g = soft_targets(point, cells, torch.tensor([1.0]), valid)[0, 0]
+    w2 = torch.tensor([1.0, 0.0, math.exp(-2.0), 0.0])
+    torch.testing.assert_close(g, w2 / w2.sum())
+
+
+def test_adaptive_sigma_grows_with_range() -> None:
+    s = adaptive_sigma(torch.tensor([[0.0, 0.0], [3.0, 4.0]]), 0.5, 0.1)
+    torch.testing.assert_close(s, torch.tensor([0.5, 1.0]))
+
+
+def test_entropy_by_hand() -> None:
+    torch.testing.assert_close(entropy(torch.full((4,), 0.25)), torch.tensor(math.log(4)))
+    p = torch.tensor([0.5, 0.25, 0.25])
+    torch.testing.assert_close(entropy(p), torch.tensor(1.5 * math.log(2)))
+    torch.testing.assert_close(entropy(torch.tensor([1.0, 0.0])), torch.tensor(0.0))
+
+
+def test_gaussian_histogram_target_by_hand() -> None:
+    centres = torch.tensor([-1.0, 0.0, 1.0, 2.0])
+    t = gaussian_histogram_target(torch.tensor([0.0]), centres, 1.0)[0]
+    w = torch.tensor([math.exp(-0.5), 1.0, math.exp(-0.5), math.exp(-2.0)])
+    torch.testing.assert_close(t, w / w.sum())
+
+
+def test_joint_prior_interpolation_is_exact_on_bins_and_linear_between() -> None:
+    p = torch.tensor([[0.1, 0.2, 0.3, 0.4]])
+    centres = torch.tensor([0.0, 1.0, 2.0, 3.0])
+    out = interp_hist(p, centres, torch.tensor([[0.0, 2.0, 2.5, -0.5, 3.5]]))
+    torch.testing.assert_close(out, torch.tensor([[0.1, 0.3, 0.35, 0.05, 0.2]]))
+    reg = Registration(4, 3, 3, 1.0, 0.1, 1.0, 3, 3, 0.5, 0.05, True, True)
+    px = torch.tensor([[0.2, 0.5, 0.3]])
+    cand = reg.candidates(torch.zeros(1, 3))
+    prior = reg.joint_prior(px, px, px, cand)
+    # product of the three 1-D interpolations, renormalized so that the mean over candidates is 1
+    assert abs(float(prior.mean()) - 1.0) < 1e-5
+    assert prior[0, 1, 1, 1] == prior.max()  # the centre bin (0.5³) is the most likely
+
+
+def test_heteroscedastic_loss_by_hand() -> None:
+    pred = torch.tensor([0.2, 0.6]).view(1, 2, 1, 1)
+    target = torch.tensor([0.0, 1.0]).view(1, 2, 1, 1)
+    u = torch.tensor([0.5]).view(1, 1, 1, 1)
+    loss = PerceptualUncertainty.loss(pred, target, u, torch.ones(1, 1, 1, dtype=torch.bool))
+    l1 = (0.2 + 0.4) / 2
+    torch.testing.assert_close(loss, torch.tensor(math.exp(-0.5) * l1 + 2 * 0.5))
+    # the loss is smallest where U = log(|F − F̂| / 2)
+    us = torch.linspace(-4, 1, 501)
+    vals = torch.stack([PerceptualUncertainty.loss(pred, target, v.view(1, 1, 1, 1),
+                                                   torch.ones(1, 1, 1, dtype=torch.bool)) for v in us])
+    assert abs(float(us[vals.argmin()]) - math.log(l1 / 2)) < 0.02
+
+
+def test_global_association_cross_entropy_by_hand() -> None:
+    log_p = torch.log(torch.tensor([[[0.5, 0.25, 0.25]]]))
+    target = torch.tensor([[[0.0, 1.0, 0.0]]])
+    loss = GlobalAssociation.loss(log_p, target, torch.ones(1, 1, dtype=torch.bool))
+    torch.testing.assert_close(loss, torch.tensor(math.log(4)))
+
+
+def test_uncertainty_aware_similarity_uses_the_tiled_field() -> None:
+    ga = GlobalAssociation(use_uncertainty=True)
+    fv, fm = torch.randn(1, 4, 2, 2), torch.randn(1, 4, 3, 3)
+    valid = torch.ones(1, 9, dtype=torch.bool)
+    s0, _ = ga(fv, fm, torch.zeros(1, 1, 2, 2), valid)
+    s1, _ = ga(fv, fm, torch.full((1, 1, 2, 2), 5.0), valid)
+    assert s0.shape == (1, 4, 9) and torch.all(s0 >= 0)  # ReLU output
+    assert not torch.allclose(s0, s1)  # U_P changes S_uncert row-wise
+
+
+def test_local_association_prefers_matching_features() -> None:
+    la = LocalAssociation(dim=8, out_dim=8, anchors_per_side=1, window_px=4, points=6, temperature=0.1)
+    with torch.no_grad():  # make both train-only encoders the identity
+        for enc in (la.enc_v, la.enc_m):
+            enc[0].weight.copy_(torch.eye(8).view(8, 8, 1, 1))
+            enc[0].bias.zero_()
+            enc[2].weight.copy_(torch.eye(8).view(8, 8, 1, 1))
+            enc[2].bias.zero_()
+    fm = torch.rand(1, 8, 4, 4)  # ≥ 0 so the ReLU in the encoders keeps it
+    from uvilar.model.warp import grid_cell_centers, sample_crop
+
+    pts = grid_cell_centers(4, 4, 2.0, 2.0, 1.0).view(1, 16, 2)
+    fv_match = sample_crop(fm, pts.view(1, 4, 4, 2), 1.0)
+    valid = torch.ones(1, 16, dtype=torch.bool)
+    good = la.loss(fv_match, fm, pts, valid, torch.tensor([1.0]))
+    bad = la.loss(torch.rand(1, 8, 4, 4), fm, pts, valid, torch.tensor([1.0]))
+    assert float(good.detach()) < float(bad.detach())
+    assert float(good.detach()) < math.log(6)  # better than chance over K = 6 pairs

@@ -1,0 +1,132 @@
+"""The assembled U-ViLAR: shapes, gradients, overfitting, ablation switches, config errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from uvilar.batch import Batch
+from uvilar.engine.config import load_run_config
+from uvilar.errors import UvilarError
+from uvilar.model.uvilar_model import UViLAR, UViLARConfig
+
+from .conftest import TINY, synthetic_batch
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+
+
+def tiny(**changes: object) -> UViLAR:
+    return UViLAR(UViLARConfig.from_dict({**TINY, "in_channels": 4, "map_resolution_m": 0.5, **changes}))
+
+
+@pytest.mark.parametrize("fixture", ["batch1", "batch6"])
+def test_output_shapes_for_one_and_six_cameras(fixture: str, request: pytest.FixtureRequest) -> None:
+    batch: Batch = request.getfixturevalue(fixture)
+    model = tiny(bev_x_range_m=(-6.0, 6.0)) if fixture == "batch6" else tiny()
+    out = model(batch)
+    b, nv, nm = 2, 12 * 12, 32 * 32  # 32 m crop at 1 m BEV cells
+    assert out["visible"].shape == (b, 12, 12)
+    assert out["log_assoc"].shape == (b, nv, nm)
+    assert out["hist_x"].shape == (b, 9) and out["hist_yaw"].shape == (b, 5)
+    assert out["posterior"].shape == (b, 3, 5, 5) and out["candidates"].shape == (b, 3, 5, 5, 3)
+    assert out["uncertainty_field"].shape == (b, 1, 12, 12)
+    torch.testing.assert_close(out["log_assoc"].exp().sum(-1), torch.ones(b, nv))
+    pred = model.predict(out)
+    assert pred.pose_in_crop.shape == pred.sigma.shape == pred.uncertainty.shape == (b, 3)
+    assert torch.all(pred.sigma >= 0) and torch.all(pred.uncertainty >= 0)
+    assert pred.extras["assoc_maps"].shape == (b, 3, 32, 32)
+    if fixture == "batch6":  # a surround rig sees cells behind the vehicle too
+        assert out["visible"][:, -1, :].any()
+    else:  # a 90° front camera sees a wedge of the forward grid, not all of it
+        assert 0.2 < float(out["visible"].float().mean()) < 1.0
+
+
+def test_padded_cameras_are_ignored(batch6: Batch) -> None:
+    model = tiny(bev_x_range_m=(-6.0, 6.0)).eval()
+    masked = dict(batch6)
+    masked["camera_valid"] = batch6["camera_valid"].clone()
+    masked["camera_valid"][:, 1:] = False
+    noisy = dict(masked)
+    noisy["images"] = batch6["images"].clone()
+    noisy["images"][:, 1:] = torch.randn_like(noisy["images"][:, 1:])
+    with torch.no_grad():
+        a, b = model(masked), model(noisy)
+    torch.testing.assert_close(a["fv0"], b["fv0"])
+    assert a["visible"].float().mean() < model(batch6)["visible"].float().mean()
+
+
+def test_every_trainable_parameter_gets_a_gradient(batch1: Batch) -> None:
+    model = tiny()
+    out = model(batch1)
+    losses = model.loss(batch1, out)
+    assert set(losses) == {"pu", "ga", "la", "hist", "coarse", "fine", "total"}
+    losses["total"].backward()
+    missing = [n for n, p in model.named_parameters() if p.requires_grad and (p.grad is None or not p.grad.any())]
+    assert missing == []
+
+
+def test_a_tiny_model_overfits_a_tiny_batch() -> None:
+    torch.set_num_threads(2)
+    batch = synthetic_batch(n=2, seed=3)
+    model = tiny()
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    for _ in range(70):
+        loss = model.loss(batch, model(batch))["total"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    model.eval()
+    with torch.no_grad():
+        pred = model.predict(model(batch)).pose_in_crop
+    err = (pred - batch["gt_pose_in_crop"]).abs()
+    start = batch["gt_pose_in_crop"].abs()
+    assert float(err[:, :2].max()) < 0.5, err  # priors are up to 3 m off
+    assert float(err[:, :2].max()) < 0.3 * float(start[:, :2].max())
+    assert float(err[:, 2].max()) < 0.03  # rad
+
+
+ABLATIONS = sorted((CONFIGS / "ablations").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("path", ABLATIONS, ids=[p.stem for p in ABLATIONS])
+def test_each_ablation_config_builds_trains_a_step_and_predicts(path: Path, batch1: Batch) -> None:
+    run = load_run_config(path)
+    switches = {k: v for k, v in run.model_config.items() if isinstance(v, bool)}
+    assert switches, f"{path} switches nothing"
+    model = tiny(**switches)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    out = model(batch1)
+    losses = model.loss(batch1, out)
+    losses["total"].backward()
+    opt.step()
+    pred = model.predict(model(batch1))
+    assert torch.isfinite(pred.pose_in_crop).all() and pred.pose_in_crop.shape == (2, 3)
+    if switches.get("association") is False:
+        assert not {"pu", "ga", "la"} & set(losses)
+    if switches.get("registration") is False:
+        assert "fine" not in losses and "pose_fine" not in out
+    if switches.get("perceptual_uncertainty") is False:
+        assert "pu" not in losses and model.ga.mix is None
+    if switches.get("local_association") is False:
+        assert "la" not in losses and model.la is None
+    if switches.get("pose_prior") is False:
+        model.reg.lam.data.fill_(100.0)  # the prior weights must no longer matter
+        model.reg.gamma.data.fill_(100.0)
+        torch.testing.assert_close(model.predict(model(batch1)).pose_in_crop, pred.pose_in_crop)
+
+
+def test_config_rejects_unknown_keys_and_lists_valid_ones() -> None:
+    with pytest.raises(UvilarError, match="unknown UViLARConfig key.*'dimm'.*valid keys:.*dim"):
+        UViLARConfig.from_dict({"dimm": 3})
+    with pytest.raises(UvilarError, match="in_channels is unset"):
+        UViLAR(UViLARConfig())
+    cfg = UViLARConfig.from_dict({"bev_x_range_m": [0, 8]})
+    assert cfg.bev_x_range_m == (0, 8) and UViLARConfig.from_dict(cfg.to_dict()) == cfg
+
+
+def test_map_resolution_mismatch_is_a_clear_error(batch1: Batch) -> None:
+    model = tiny(map_resolution_m=0.25)
+    with pytest.raises(UvilarError, match="map_resolution_m 0.5 differs"):
+        model(batch1)

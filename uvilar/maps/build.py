@@ -1,0 +1,318 @@
+"""Build a tile store from any feature source: spill → rasterize block by block → zarr.
+
+1. Stream the source's features into per-block spill files (bounded memory).
+2. Rasterize each block (= one zarr shard, ``SHARD_PX`` square, all classes) and write
+   it; blocks are independent, so they run in worker processes (``workers``) or as
+   tasks on a Dask distributed cluster (``scheduler``), each writing disjoint shards.
+3. Mark the store complete and move it into place.
+
+The build lives in ``OUT.partial/`` until it finishes, so readers never see half a
+store. ``OUT.partial/build.json`` records the build key; a rerun with the same key
+resumes (finished blocks have a marker in ``_done/``), a different key starts afresh.
+A finished store with the same key is reused; ``force`` rebuilds it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from collections.abc import Iterable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, replace
+from datetime import UTC, datetime
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+from tqdm import tqdm
+
+from uvilar import __version__
+from uvilar.errors import UvilarError
+from uvilar.maps.features import FeatureSource
+from uvilar.maps.grid import Grid
+from uvilar.maps.raster import render_block
+from uvilar.maps.spill import Spiller, block_name, read_block
+from uvilar.maps.store import (
+    ARRAY_NAME,
+    FORMAT_VERSION,
+    OVERVIEW_FACTOR,
+    OVERVIEW_NAME,
+    SHARD_PX,
+    StoreMetadata,
+    create_coverage_array,
+    create_overview_array,
+    read_metadata,
+    reduce_block,
+    write_metadata,
+)
+
+
+@dataclass(frozen=True)
+class BuildResult:
+    path: Path
+    reused: bool
+    seconds: float
+    metadata: StoreMetadata
+
+
+@dataclass(frozen=True)
+class BlockTask:
+    store_path: str
+    spill_file: str
+    done_file: str
+    row: int  # block row in the store (shard index)
+    col: int
+    num_classes: int
+    block_px: int
+
+
+def build_key(source: FeatureSource, resolution_m: float, clip_box: Any) -> tuple[str, dict[str, Any]]:
+    desc = {
+        "source": {k: v for k, v in source.describe().items() if k not in ("path",)},
+        "crs": source.crs,
+        "classes": [c.to_dict() for c in source.classes],
+        "resolution_m": resolution_m,
+        "clip_box_m": clip_box,
+        "format_version": FORMAT_VERSION,
+        "builder": __version__,
+    }
+    text = json.dumps(desc, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest(), desc
+
+
+def _check_writable(out: Path) -> None:
+    parent = out.parent
+    if not parent.exists():
+        try:
+            parent.mkdir(parents=True)
+        except OSError as e:
+            raise UvilarError(f"cannot create output folder {parent}: {e.strerror}; choose another --out") from None
+    if not os.access(parent, os.W_OK):
+        raise UvilarError(f"output folder {parent} is not writable; choose another --out")
+
+
+# --- block workers (module level: they run in other processes) -------------------------
+_ARRAYS: dict[tuple[str, str], zarr.Array] = {}
+
+
+def _open_array(path: str, name: str) -> zarr.Array:
+    arr = _ARRAYS.get((path, name))
+    if arr is None:
+        node = zarr.open_group(path, mode="r+")[name]
+        assert isinstance(node, zarr.Array)
+        arr = _ARRAYS[(path, name)] = node
+    return arr
+
+
+def rasterize_block(task: BlockTask) -> dict[str, Any]:
+    """Render one block from its spill file and write it as one shard. Returns its stats."""
+    block = render_block(read_block(Path(task.spill_file)), task.num_classes, task.block_px)
+    nonzero = block.reshape(task.num_classes, -1) > 0
+    pixels = nonzero.sum(axis=1)
+    written = bool(pixels.any())
+    if written:
+        r0, c0 = task.row * task.block_px, task.col * task.block_px
+        _open_array(task.store_path, ARRAY_NAME)[:, r0 : r0 + task.block_px, c0 : c0 + task.block_px] = block
+        n = task.block_px // OVERVIEW_FACTOR
+        _open_array(task.store_path, OVERVIEW_NAME)[
+            :, task.row * n : (task.row + 1) * n, task.col * n : (task.col + 1) * n] = reduce_block(block)
+    stats = {
+        "row": task.row,
+        "col": task.col,
+        "written": written,
+        "pixels": pixels.tolist(),
+        "coverage": (block.reshape(task.num_classes, -1).sum(axis=1, dtype=np.int64) / 255.0).tolist(),
+    }
+    tmp = task.done_file + ".tmp"
+    Path(tmp).write_text(json.dumps(stats))
+    os.replace(tmp, task.done_file)
+    return stats
+
+
+def _run_tasks(tasks: list[BlockTask], workers: int, scheduler: str | None,
+               bar: tqdm) -> Iterator[dict[str, Any]]:
+    if scheduler:
+        try:
+            from distributed import Client, as_completed
+        except ImportError as e:  # pragma: no cover - dask[distributed] is a dependency
+            raise UvilarError("--scheduler needs dask.distributed: pip install 'dask[distributed]'") from e
+        try:
+            client = Client(scheduler, timeout="10s", set_as_default=False)
+        except OSError as e:
+            raise UvilarError(f"cannot connect to Dask scheduler {scheduler}: {e}; "
+                              "start one with `dask scheduler` or check the address") from None
+        try:
+            futures = client.map(rasterize_block, tasks, pure=False)
+            for fut in as_completed(futures):
+                bar.update(1)
+                yield fut.result()
+        finally:
+            client.close()
+    elif workers > 1:
+        # spawn: the parent holds zarr's I/O thread, which must not be forked
+        with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+            for stats in pool.map(rasterize_block, tasks, chunksize=4):
+                bar.update(1)
+                yield stats
+    else:
+        for t in tasks:
+            stats = rasterize_block(t)
+            bar.update(1)
+            yield stats
+
+
+def _spill(source: FeatureSource, spill_dir: Path, resolution_m: float, block_px: int,
+           clip_box: tuple[float, float, float, float] | None, quiet: bool) -> dict[str, Any]:
+    if spill_dir.exists():
+        shutil.rmtree(spill_dir)
+    spiller = Spiller(spill_dir, resolution_m, block_px)
+    with tqdm(desc="read features", unit=" feat", disable=quiet, dynamic_ncols=True) as bar:
+        for feat in source.features():
+            spiller.add(feat, clip_box)
+            bar.update(1)
+    spiller.flush()
+    if not spiller.blocks:
+        names = ", ".join(c.name for c in source.classes)
+        raise UvilarError(f"no map features of any class ({names}) in {source.describe().get('path')}"
+                          f"{' inside the --bbox' if clip_box else ''}; check the input or the taxonomy")
+    rows = [r for r, _ in spiller.blocks]
+    cols = [c for _, c in spiller.blocks]
+    summary = {
+        "blocks": sorted(spiller.blocks),
+        "row0": min(rows), "col0": min(cols),
+        "rows": max(rows) - min(rows) + 1, "cols": max(cols) - min(cols) + 1,
+        "features": spiller.num_features,
+        "features_per_class": {str(k): v for k, v in sorted(spiller.per_class.items())},
+    }
+    (spill_dir / "summary.json").write_text(json.dumps(summary))
+    return summary
+
+
+def build_store(
+    source: FeatureSource,
+    out: str | Path,
+    *,
+    resolution_m: float = 0.25,
+    workers: int = 1,
+    scheduler: str | None = None,
+    force: bool = False,
+    quiet: bool = False,
+    clip_box_m: tuple[float, float, float, float] | None = None,
+) -> BuildResult:
+    """Build (or reuse) the tile store of ``source`` at ``out``. See the module docstring."""
+    t_start = time.perf_counter()
+    out = Path(out)
+    if not resolution_m > 0:
+        raise UvilarError(f"--resolution must be > 0 metres per pixel, got {resolution_m}")
+    if workers < 1:
+        raise UvilarError(f"--workers must be ≥ 1, got {workers}")
+    _check_writable(out)
+    key, key_desc = build_key(source, resolution_m, clip_box_m)
+    if out.exists():
+        try:
+            existing = read_metadata(out)
+        except UvilarError:
+            existing = None
+        if existing is not None and existing.options.get("build_key") == key and not force:
+            return BuildResult(out, True, time.perf_counter() - t_start, existing)
+        if not force:
+            why = "was built from other input or options" if existing else "is not a complete uvilar store"
+            raise UvilarError(f"{out} already exists and {why}; pass --force to rebuild it or "
+                              "choose another --out")
+    partial = out.with_name(out.name + ".partial")
+    state_file = partial / "build.json"
+    if partial.exists():
+        try:
+            state = json.loads(state_file.read_text())
+        except (OSError, json.JSONDecodeError):
+            state = {}
+        if state.get("build_key") != key or force:
+            shutil.rmtree(partial)
+    partial.mkdir(parents=True, exist_ok=True)
+    state_file.write_text(json.dumps({"build_key": key}))
+    spill_dir, done_dir = partial / "_spill", partial / "_done"
+    summary_file = spill_dir / "summary.json"
+    block_px = SHARD_PX
+    if summary_file.exists():
+        summary = json.loads(summary_file.read_text())
+    else:
+        if done_dir.exists():
+            shutil.rmtree(done_dir)
+        summary = _spill(source, spill_dir, resolution_m, block_px, clip_box_m, quiet)
+    done_dir.mkdir(exist_ok=True)
+
+    block_m = block_px * resolution_m
+    grid = Grid(summary["col0"] * block_m, -summary["row0"] * block_m, resolution_m,
+                summary["cols"] * block_px, summary["rows"] * block_px)
+    num_classes = len(source.classes)
+    store_path = str(partial)
+    meta = StoreMetadata(
+        crs=source.crs, grid=grid, classes=source.classes, source=source.describe(),
+        builder_version=__version__, build_time="", options={
+            "build_key": key, "resolution_m": resolution_m, "block_px": block_px,
+            "clip_box_m": clip_box_m, "key": key_desc})
+    if not (partial / ARRAY_NAME).exists():
+        group = zarr.open_group(store_path, mode="a")
+        create_coverage_array(group, num_classes, grid)
+        create_overview_array(group, num_classes, grid)
+        write_metadata(group, meta)
+
+    tasks = []
+    done_stats: list[dict[str, Any]] = []
+    for row, col in summary["blocks"]:
+        r, c = row - summary["row0"], col - summary["col0"]
+        done_file = done_dir / f"{r}_{c}.json"
+        if done_file.exists():
+            done_stats.append(json.loads(done_file.read_text()))
+            continue
+        tasks.append(BlockTask(store_path, str(spill_dir / block_name(row, col)), str(done_file),
+                               r, c, num_classes, block_px))
+    with tqdm(total=len(summary["blocks"]), initial=len(done_stats), desc="rasterize",
+              unit=" block", disable=quiet, dynamic_ncols=True) as bar:
+        done_stats.extend(_run_tasks(tasks, workers, scheduler, bar))
+
+    stats = _aggregate(done_stats, source, resolution_m, summary)
+    final = replace(meta, complete=True, stats=stats,
+                    build_time=datetime.now(UTC).isoformat(timespec="seconds"))
+    shutil.rmtree(spill_dir)
+    shutil.rmtree(done_dir)
+    state_file.unlink()
+    write_metadata(zarr.open_group(store_path, mode="r+"), final)
+    _move_into_place(partial, out)
+    return BuildResult(out, False, time.perf_counter() - t_start, final)
+
+
+def _aggregate(done: Iterable[dict[str, Any]], source: FeatureSource, resolution_m: float,
+               summary: dict[str, Any]) -> dict[str, Any]:
+    names = [c.name for c in source.classes]
+    pixels = np.zeros(len(names), np.int64)
+    coverage = np.zeros(len(names), np.float64)
+    shards = 0
+    for s in done:
+        pixels += np.asarray(s["pixels"], np.int64)
+        coverage += np.asarray(s["coverage"], np.float64)
+        shards += int(s["written"])
+    px_area = resolution_m**2
+    return {
+        "features": summary["features"],
+        "features_per_class": {names[int(k)]: v for k, v in summary["features_per_class"].items()},
+        "shards_written": shards,
+        "blocks_total": summary["rows"] * summary["cols"],
+        "area_m2_per_class": {n: round(float(a) * px_area, 2) for n, a in zip(names, coverage, strict=True)},
+        "pixels_per_class": {n: int(p) for n, p in zip(names, pixels, strict=True)},
+    }
+
+
+def _move_into_place(partial: Path, out: Path) -> None:
+    if out.exists():
+        old = out.with_name(out.name + f".old-{os.getpid()}")
+        os.replace(out, old)
+        os.replace(partial, out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(partial, out)

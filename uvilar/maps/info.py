@@ -1,0 +1,75 @@
+"""Summaries of tile stores for `uvilar maps info`."""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+from uvilar.maps.store import TileStore
+
+
+def disk_bytes(path: os.PathLike[str] | str) -> tuple[int, int]:
+    """(bytes, files) under a folder."""
+    total = files = 0
+    for root, _, names in os.walk(path):
+        for n in names:
+            total += os.path.getsize(os.path.join(root, n))
+            files += 1
+    return total, files
+
+
+def store_info(store: TileStore) -> dict[str, Any]:
+    m = store.metadata
+    g = m.grid
+    min_x, min_y, max_x, max_y = g.bounds_m
+    size, files = disk_bytes(store.path)
+    area = m.stats.get("area_m2_per_class", {})
+    grid_area = (max_x - min_x) * (max_y - min_y)
+    return {
+        "path": str(store.path),
+        "format_version": m.format_version,
+        "crs": m.crs,
+        "resolution_m": g.resolution_m,
+        "size_px": [g.width_px, g.height_px],
+        "extent_m": {"min_x": min_x, "min_y": min_y, "max_x": max_x, "max_y": max_y},
+        "area_km2": grid_area / 1e6,
+        "rows": m.rows,
+        "classes": [
+            {"name": c.name, "kind": c.kind,
+             "area_m2": area.get(c.name), "share": (area.get(c.name, 0.0) / grid_area) if grid_area else 0.0}
+            for c in m.classes
+        ],
+        "source": m.source,
+        "builder_version": m.builder_version,
+        "build_time": m.build_time,
+        "shards_written": m.stats.get("shards_written"),
+        "blocks_total": m.stats.get("blocks_total"),
+        "features": m.stats.get("features"),
+        "disk_bytes": size,
+        "files": files,
+    }
+
+
+def format_info(info: dict[str, Any]) -> str:
+    e = info["extent_m"]
+    src = info["source"]
+    lines = [
+        f"store        {info['path']}  (format v{info['format_version']}, built {info['build_time']} "
+        f"by uvilar {info['builder_version']})",
+        f"source       {src.get('kind', '?')}: {src.get('path', '?')}  sha256 {str(src.get('sha256', ''))[:12]}",
+        f"crs          {info['crs']}",
+        f"grid         {info['size_px'][0]} × {info['size_px'][1]} px at {info['resolution_m']} m/px, "
+        f"rows {info['rows'].replace('_', ' ')}",
+        f"extent (m)   x {e['min_x']:.2f} … {e['max_x']:.2f}, y {e['min_y']:.2f} … {e['max_y']:.2f} "
+        f"({info['area_km2']:.2f} km²)",
+        f"on disk      {info['disk_bytes'] / 2**20:.1f} MiB in {info['files']} files; "
+        f"{info['shards_written']} of {info['blocks_total']} shards written; {info['features']} features",
+        "classes      name                 kind    area (m²)      share",
+    ]
+    for c in info["classes"]:
+        a = c["area_m2"]
+        lines.append(f"             {c['name']:<20} {c['kind']:<7} {a if a is not None else float('nan'):>12.1f}"
+                     f"   {100 * c['share']:6.3f} %")
+    if src.get("attribution"):
+        lines.append(f"attribution  {src['attribution']}")
+    return "\n".join(lines)

@@ -1,0 +1,210 @@
+"""Stream an OSM extract with pyosmium and classify its elements with a taxonomy.
+
+``osmium.FileProcessor(path).with_locations().with_areas()`` streams nodes, ways and
+assembled multipolygon areas; only the elements whose tags some rule looks at reach
+Python (a C++ key filter). Each matching element becomes a :class:`Feature` projected
+to the metric CRS. Nothing is held beyond the element at hand.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import osmium
+import shapely
+from shapely.geometry.base import BaseGeometry
+
+from uvilar.errors import UvilarError
+from uvilar.maps.features import Feature
+from uvilar.maps.projection import Projector
+from uvilar.maps.store import ClassInfo
+from uvilar.maps.taxonomy import Rule, Taxonomy, default_osm_taxonomy
+
+SUFFIXES = (".osm.pbf", ".pbf", ".osm", ".osm.gz", ".osm.bz2", ".osm.xz", ".opl")
+
+
+def file_sha256(path: Path, chunk_bytes: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk_bytes):
+            h.update(block)
+    return h.hexdigest()
+
+
+def check_osm_file(path: Path) -> None:
+    """Raise a clear error unless ``path`` is an existing OSM file of a supported type."""
+    if not path.exists():
+        raise UvilarError(f"OSM file {path} does not exist; pass an .osm.pbf / .osm(.gz|.bz2) extract")
+    if not path.is_file():
+        raise UvilarError(f"{path} is not a file; pass an .osm.pbf / .osm(.gz|.bz2) extract")
+    if not any(path.name.endswith(s) for s in SUFFIXES):
+        raise UvilarError(f"{path.name} is not an OSM file type uvilar reads; "
+                          f"supported endings: {', '.join(SUFFIXES)}")
+    if path.stat().st_size == 0:
+        raise UvilarError(f"OSM file {path} is empty; download the extract again")
+
+
+def data_bounds_lonlat(path: Path) -> tuple[float, float, float, float]:
+    """(west, south, east, north) of the extract: its header box, else a pass over nodes."""
+    try:
+        box = osmium.io.Reader(str(path), osmium.osm.osm_entity_bits.NOTHING).header().box()
+    except RuntimeError as e:
+        raise UvilarError(f"cannot read OSM file {path}: {e}; the file is corrupt or truncated") from None
+    if box.valid():
+        return (box.bottom_left.lon, box.bottom_left.lat, box.top_right.lon, box.top_right.lat)
+    west = south = np.inf
+    east = north = -np.inf
+    try:
+        for n in osmium.FileProcessor(str(path), osmium.osm.NODE):
+            loc = n.location
+            if loc.valid():
+                west, east = min(west, loc.lon), max(east, loc.lon)
+                south, north = min(south, loc.lat), max(north, loc.lat)
+    except RuntimeError as e:
+        raise UvilarError(f"cannot read OSM file {path}: {e}; the file is corrupt or truncated") from None
+    if not np.isfinite(west):
+        raise UvilarError(f"OSM file {path} contains no nodes; is it the right extract?")
+    return (float(west), float(south), float(east), float(north))
+
+
+class OsmSource:
+    """A :class:`~uvilar.maps.features.FeatureSource` over an OSM extract.
+
+    crs: a projected metric CRS, or None for a local transverse Mercator centred on the
+    data. bbox_lonlat: optional (west, south, east, north) to restrict the map.
+    """
+
+    def __init__(self, path: str | Path, taxonomy: Taxonomy | None = None, crs: str | None = None,
+                 bbox_lonlat: tuple[float, float, float, float] | None = None) -> None:
+        self.path = Path(path)
+        check_osm_file(self.path)
+        self.taxonomy = taxonomy or default_osm_taxonomy()
+        data_box = data_bounds_lonlat(self.path)
+        if bbox_lonlat is not None:
+            w, s, e, n = bbox_lonlat
+            if not (w < e and s < n and -180 <= w and e <= 180 and -90 <= s and n <= 90):
+                raise UvilarError(f"--bbox {bbox_lonlat} is not west,south,east,north in degrees "
+                                  "with west < east and south < north")
+            dw, ds, de, dn = data_box
+            if e <= dw or w >= de or n <= ds or s >= dn:
+                raise UvilarError(f"--bbox {bbox_lonlat} does not overlap the extract's extent "
+                                  f"({dw:.5f},{ds:.5f},{de:.5f},{dn:.5f})")
+        self.bbox_lonlat = bbox_lonlat
+        box = bbox_lonlat or data_box
+        self.projector = Projector(crs) if crs else Projector.for_bounds(*box)
+        self.projector.check_fits(*box)
+        self._data_box = data_box
+        self._sha256: str | None = None
+
+    @property
+    def crs(self) -> str:
+        return self.projector.crs
+
+    @property
+    def classes(self) -> tuple[ClassInfo, ...]:
+        return self.taxonomy.classes
+
+    def clip_box_m(self) -> tuple[float, float, float, float] | None:
+        """The --bbox in the CRS (its projected bounding rectangle), or None."""
+        if self.bbox_lonlat is None:
+            return None
+        w, s, e, n = self.bbox_lonlat
+        lon = np.array([w, e, e, w, (w + e) / 2, (w + e) / 2])
+        lat = np.array([s, s, n, n, s, n])
+        x, y = self.projector.forward(lon, lat)
+        return (float(x.min()), float(y.min()), float(x.max()), float(y.max()))
+
+    def bounds(self) -> tuple[float, float, float, float]:
+        box = self.bbox_lonlat or self._data_box
+        w, s, e, n = box
+        x, y = self.projector.forward(np.array([w, e, e, w]), np.array([s, s, n, n]))
+        return (float(x.min()), float(y.min()), float(x.max()), float(y.max()))
+
+    def describe(self) -> dict[str, Any]:
+        if self._sha256 is None:
+            self._sha256 = file_sha256(self.path)
+        return {
+            "kind": "osm",
+            "path": str(self.path.resolve()),
+            "sha256": self._sha256,
+            "bytes": self.path.stat().st_size,
+            "bbox_lonlat": list(self.bbox_lonlat) if self.bbox_lonlat else None,
+            "data_bounds_lonlat": list(self._data_box),
+            "taxonomy": self.taxonomy.source,
+            "attribution": "© OpenStreetMap contributors (ODbL 1.0)",
+        }
+
+    # --- streaming ------------------------------------------------------------------
+    def _project(self, lonlat: list[tuple[float, float]]) -> np.ndarray:
+        arr = np.asarray(lonlat, dtype=np.float64)
+        x, y = self.projector.forward(arr[:, 0], arr[:, 1])
+        return np.stack([x, y], axis=1)
+
+    def _emit(self, rules: list[Rule], geom: BaseGeometry, tags: dict[str, str], kind: str,
+              source_id: str) -> Iterator[Feature]:
+        for r in rules:
+            if kind == "line" or kind == "point":
+                width = r.line_width_m(tags)
+            else:
+                width = r.outline_m
+            yield Feature(r.class_index, geom, width, source_id)
+
+    def features(self) -> Iterator[Feature]:
+        tax = self.taxonomy
+        keys = sorted(tax.keys_for("line") | tax.keys_for("area") | tax.keys_for("point"))
+        processor = (osmium.FileProcessor(str(self.path)).with_locations().with_areas()
+                     .with_filter(osmium.filter.KeyFilter(*keys)))
+        try:
+            for obj in processor:
+                if obj.is_node():
+                    tags = dict(obj.tags)
+                    rules = tax.match("point", tags)
+                    if rules and obj.location.valid():
+                        xy = self._project([(obj.location.lon, obj.location.lat)])
+                        yield from self._emit(rules, shapely.Point(xy[0]), tags, "point", f"n{obj.id}")
+                elif obj.is_way():
+                    tags = dict(obj.tags)
+                    if tags.get("area") == "yes":
+                        continue  # an area, drawn from its assembled polygon
+                    rules = tax.match("line", tags)
+                    if not rules:
+                        continue
+                    try:
+                        coords = [(n.lon, n.lat) for n in obj.nodes]
+                    except osmium.InvalidLocationError:
+                        continue  # nodes cut off by the extract's boundary
+                    if len(coords) < 2:
+                        continue
+                    line = shapely.LineString(self._project(coords))
+                    yield from self._emit(rules, line, tags, "line", f"w{obj.id}")
+                elif obj.is_area():
+                    tags = dict(obj.tags)
+                    rules = tax.match("area", tags)
+                    if not rules:
+                        continue
+                    geom = self._area_geometry(obj)
+                    if geom is None:
+                        continue
+                    sid = f"w{obj.orig_id()}" if obj.from_way() else f"r{obj.orig_id()}"
+                    yield from self._emit(rules, geom, tags, "area", sid)
+        except RuntimeError as e:
+            raise UvilarError(f"cannot read OSM file {self.path}: {e}; the file is corrupt or "
+                              "truncated, download it again") from None
+
+    def _area_geometry(self, area: Any) -> BaseGeometry | None:
+        polygons = []
+        try:
+            for outer in area.outer_rings():
+                shell = self._project([(n.lon, n.lat) for n in outer])
+                holes = [self._project([(n.lon, n.lat) for n in inner]) for inner in area.inner_rings(outer)]
+                if len(shell) >= 4:
+                    polygons.append(shapely.Polygon(shell, [h for h in holes if len(h) >= 4]))
+        except osmium.InvalidLocationError:
+            return None
+        if not polygons:
+            return None
+        return polygons[0] if len(polygons) == 1 else shapely.MultiPolygon(polygons)

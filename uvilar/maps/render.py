@@ -1,0 +1,145 @@
+"""Colour previews of tile stores: classes composited north-up, with a legend and scale."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from uvilar.errors import UvilarError
+from uvilar.maps.store import OVERVIEW_FACTOR, SHARD_PX, TileStore
+
+BACKGROUND = (246, 244, 240)
+_KIND_ORDER = {"area": 0, "line": 1, "point": 2}
+
+
+def _rgb(color: str) -> tuple[int, int, int]:
+    c = color.lstrip("#")
+    return (int(c[0:2], 16), int(c[2:4], 16), int(c[4:6], 16))
+
+
+def composite(coverage_hwc: NDArray[np.uint8], store: TileStore) -> NDArray[np.uint8]:
+    """Coverage uint8[H, W, C] → RGB uint8[H, W, 3]: areas under lines under points."""
+    h, w, _ = coverage_hwc.shape
+    img = np.empty((h, w, 3), np.float32)
+    img[:] = BACKGROUND
+    order = sorted(range(store.num_classes),
+                   key=lambda i: (_KIND_ORDER.get(store.metadata.classes[i].kind, 1), i))
+    for i in order:
+        alpha = coverage_hwc[..., i].astype(np.float32) / 255.0
+        if not alpha.any():
+            continue
+        color = np.asarray(_rgb(store.metadata.classes[i].color), np.float32)
+        img += alpha[..., None] * (color - img)
+    return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+
+
+@dataclass(frozen=True)
+class Window:
+    """A north-up window of a store, in store pixels: rows [row0, row0+height), cols likewise."""
+
+    row0: int
+    col0: int
+    height: int
+    width: int
+
+
+def window_around(store: TileStore, x_m: float, y_m: float, size_m: float) -> Window:
+    u, v = store.grid.world_to_pixel(x_m, y_m)
+    half = int(round(size_m / store.resolution_m / 2))
+    if half <= 0:
+        raise UvilarError(f"--size {size_m} m is smaller than a pixel")
+    return Window(int(round(float(v))) - half, int(round(float(u))) - half, 2 * half, 2 * half)
+
+
+def read_downsampled(store: TileStore, window: Window | None, max_px: int) -> tuple[NDArray[np.uint8], float]:
+    """Coverage of a window (or the whole store) area-averaged to ≤ max_px per side.
+
+    Returns (uint8[H, W, C], metres per output pixel). Reads the store shard by shard,
+    so the whole map never sits in memory at full resolution.
+    """
+    g = store.grid
+    win = window or Window(0, 0, g.height_px, g.width_px)
+    scale = max(1.0, max(win.height, win.width) / max_px)
+    out_h, out_w = max(1, int(round(win.height / scale))), max(1, int(round(win.width / scale)))
+    if scale >= OVERVIEW_FACTOR:
+        # the overview already holds 8× area averages: read it instead of the full map
+        f = OVERVIEW_FACTOR
+        ov = store.overview()
+        r0, c0 = max(0, win.row0 // f), max(0, win.col0 // f)
+        r1 = min(ov.shape[1], -(-(win.row0 + win.height) // f))
+        c1 = min(ov.shape[2], -(-(win.col0 + win.width) // f))
+        tile = np.ascontiguousarray(np.asarray(ov[:, r0:r1, c0:c1]).transpose(1, 2, 0))
+        return _area_resize(tile, out_w, out_h), store.resolution_m * scale
+    out = np.zeros((out_h, out_w, store.num_classes), np.uint8)
+    step = SHARD_PX
+    for r in range(win.row0, win.row0 + win.height, step):
+        for c in range(win.col0, win.col0 + win.width, step):
+            h = min(step, win.row0 + win.height - r)
+            w = min(step, win.col0 + win.width - c)
+            o_r0, o_r1 = int(round((r - win.row0) / scale)), int(round((r - win.row0 + h) / scale))
+            o_c0, o_c1 = int(round((c - win.col0) / scale)), int(round((c - win.col0 + w) / scale))
+            if o_r1 <= o_r0 or o_c1 <= o_c0:
+                continue
+            tile = store.read_window(r, c, h, w)
+            if not tile.any():
+                continue
+            out[o_r0:o_r1, o_c0:o_c1] = _area_resize(tile, o_c1 - o_c0, o_r1 - o_r0)
+    return out, store.resolution_m * scale
+
+
+def _area_resize(tile: NDArray[np.uint8], width: int, height: int) -> NDArray[np.uint8]:
+    channels = tile.shape[2]
+    parts = [cv2.resize(np.ascontiguousarray(tile[..., i : i + 4]), (width, height),
+                        interpolation=cv2.INTER_AREA).reshape(height, width, -1)
+             for i in range(0, channels, 4)]
+    return np.concatenate(parts, axis=2)
+
+
+def render_png(store: TileStore, out: str | Path, *, center_m: tuple[float, float] | None = None,
+               size_m: float | None = None, max_px: int = 2000, legend: bool = True) -> Path:
+    """Render the store (or a ``size_m`` window around ``center_m``) to a PNG with a legend."""
+    out = Path(out)
+    if out.suffix.lower() != ".png":
+        raise UvilarError(f"--out {out} must end in .png")
+    window = None
+    if center_m is not None:
+        window = window_around(store, center_m[0], center_m[1], size_m or 200.0)
+    elif size_m is not None:
+        raise UvilarError("--size needs --center (or --center-lonlat); leave both out to render the whole store")
+    coverage, m_per_px = read_downsampled(store, window, max_px)
+    rgb = composite(coverage, store)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if not legend:
+        cv2.imwrite(str(out), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        return out
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
+
+    g = store.grid
+    win = window or Window(0, 0, g.height_px, g.width_px)
+    x0, y1 = g.pixel_to_world(win.col0, win.row0)
+    x1, y0 = g.pixel_to_world(win.col0 + win.width, win.row0 + win.height)
+    h, w = rgb.shape[:2]
+    fig_w = 10.0
+    fig, ax = plt.subplots(figsize=(fig_w, fig_w * h / w * 0.85 + 0.8), dpi=max(100, int(w / fig_w)))
+    ax.imshow(rgb, extent=(float(x0), float(x1), float(y0), float(y1)), interpolation="nearest")
+    ax.set_xlabel("x east (m)")
+    ax.set_ylabel("y north (m)")
+    src = store.metadata.source
+    ax.set_title(f"{Path(str(src.get('path', store.path))).name} — {store.resolution_m} m/px store, "
+                 f"shown at {m_per_px:.2f} m/px", fontsize=9)
+    handles = [Patch(color=c.color, label=c.name) for c in store.metadata.classes]
+    ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
+    if src.get("attribution"):
+        fig.text(0.01, 0.01, str(src["attribution"]), fontsize=7, color="#555555")
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+    return out

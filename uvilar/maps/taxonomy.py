@@ -1,0 +1,180 @@
+"""Class taxonomies: data that says which source elements feed which raster channel.
+
+A taxonomy is a JSON file (the default: ``taxonomies/osm-navigation.json``); users pass
+their own with ``--taxonomy FILE``. Its classes and rules are written into the store.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from uvilar.errors import UvilarError
+from uvilar.maps.store import ClassInfo
+
+GEOMETRIES = ("line", "area", "point")
+_RULE_KEYS = {"geometry", "tags", "width_m", "outline_m", "width"}
+_WIDTH_KEYS = {"tag", "lanes_tag", "lane_width_m", "by", "defaults_m", "default_m"}
+_CLASS_KEYS = {"name", "kind", "color", "rules"}
+_NUMBER = re.compile(r"^\s*([0-9]+(?:[.,][0-9]+)?)\s*(m|meters?|metres?)?\s*$")
+MAX_TAG_WIDTH_M = 100.0
+
+
+@dataclass(frozen=True)
+class Rule:
+    """One tag rule of one class. ``tags``: key → allowed values (``None`` = any but 'no')."""
+
+    class_index: int
+    geometry: str
+    tags: tuple[tuple[str, frozenset[str] | None], ...]
+    width_m: float = 0.0
+    outline_m: float = 0.0
+    width: Mapping[str, Any] | None = None
+
+    def matches(self, tags: Mapping[str, str]) -> bool:
+        for key, values in self.tags:
+            v = tags.get(key)
+            if v is None or (values is None and v == "no") or (values is not None and v not in values):
+                return False
+        return True
+
+    def line_width_m(self, tags: Mapping[str, str]) -> float:
+        """Drawn width of a line: the ``width`` tag, else lanes × lane width, else a default."""
+        w = self.width
+        if w is None:
+            return self.width_m
+        tagged = parse_width_m(tags.get(str(w.get("tag", "width")), ""))
+        if tagged is not None:
+            return tagged
+        lanes_tag = w.get("lanes_tag")
+        if lanes_tag:
+            lanes = parse_width_m(tags.get(str(lanes_tag), ""))
+            if lanes is not None and lanes >= 1:
+                return float(round(lanes)) * float(w.get("lane_width_m", 3.25))
+        by = w.get("by")
+        defaults = w.get("defaults_m", {})
+        if by and tags.get(str(by)) in defaults:
+            return float(defaults[tags[str(by)]])
+        return float(w.get("default_m", self.width_m or 1.0))
+
+
+def parse_width_m(value: str) -> float | None:
+    """Parse an OSM width/lanes value ('7', '7.5 m', '3,5') → metres; None if unusable."""
+    m = _NUMBER.match(value) if value else None
+    if not m:
+        return None
+    v = float(m.group(1).replace(",", "."))
+    return v if 0 < v <= MAX_TAG_WIDTH_M else None
+
+
+@dataclass(frozen=True)
+class Taxonomy:
+    """Ordered classes and their rules, indexed for fast matching per geometry kind."""
+
+    name: str
+    classes: tuple[ClassInfo, ...]
+    rules: tuple[Rule, ...]
+    source: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        by_geom: dict[str, list[Rule]] = {g: [] for g in GEOMETRIES}
+        keys: dict[str, set[str]] = {g: set() for g in GEOMETRIES}
+        for r in self.rules:
+            by_geom[r.geometry].append(r)
+            keys[r.geometry].update(k for k, _ in r.tags)
+        object.__setattr__(self, "_by_geom", {g: tuple(v) for g, v in by_geom.items()})
+        object.__setattr__(self, "_keys", {g: frozenset(v) for g, v in keys.items()})
+
+    @property
+    def class_names(self) -> list[str]:
+        return [c.name for c in self.classes]
+
+    def keys_for(self, geometry: str) -> frozenset[str]:
+        """Tag keys that any rule of this geometry kind looks at (to skip other objects fast)."""
+        return self._keys[geometry]  # type: ignore[attr-defined,no-any-return]
+
+    def match(self, geometry: str, tags: Mapping[str, str]) -> list[Rule]:
+        """All rules (at most one per class) that match an element of this geometry kind."""
+        rules: tuple[Rule, ...] = self._by_geom[geometry]  # type: ignore[attr-defined]
+        out: list[Rule] = []
+        seen: set[int] = set()
+        for r in rules:
+            if r.class_index not in seen and r.matches(tags):
+                out.append(r)
+                seen.add(r.class_index)
+        return out
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], origin: str = "<dict>") -> Taxonomy:
+        def bad(msg: str) -> UvilarError:
+            return UvilarError(f"invalid taxonomy {origin}: {msg}")
+
+        if not isinstance(d.get("classes"), list) or not d["classes"]:
+            raise bad("it needs a non-empty 'classes' list")
+        classes: list[ClassInfo] = []
+        rules: list[Rule] = []
+        for ci, c in enumerate(d["classes"]):
+            unknown = set(c) - _CLASS_KEYS
+            if unknown:
+                raise bad(f"class #{ci} has unknown keys {sorted(unknown)}; allowed: {sorted(_CLASS_KEYS)}")
+            name = c.get("name")
+            if not isinstance(name, str) or not name:
+                raise bad(f"class #{ci} needs a 'name'")
+            if name in (x.name for x in classes):
+                raise bad(f"class name {name!r} appears twice")
+            kind = c.get("kind", "area")
+            if kind not in GEOMETRIES:
+                raise bad(f"class {name!r} has kind {kind!r}; allowed: {list(GEOMETRIES)}")
+            for ri, r in enumerate(c.get("rules", [])):
+                unknown = set(r) - _RULE_KEYS
+                if unknown:
+                    raise bad(f"class {name!r} rule #{ri} has unknown keys {sorted(unknown)}; "
+                              f"allowed: {sorted(_RULE_KEYS)}")
+                geom = r.get("geometry")
+                if geom not in GEOMETRIES:
+                    raise bad(f"class {name!r} rule #{ri} has geometry {geom!r}; allowed: {list(GEOMETRIES)}")
+                tags = r.get("tags")
+                if not isinstance(tags, dict) or not tags:
+                    raise bad(f"class {name!r} rule #{ri} needs a non-empty 'tags' mapping")
+                width = r.get("width")
+                if width is not None and set(width) - _WIDTH_KEYS:
+                    raise bad(f"class {name!r} rule #{ri} width has unknown keys "
+                              f"{sorted(set(width) - _WIDTH_KEYS)}; allowed: {sorted(_WIDTH_KEYS)}")
+                if geom in ("line", "point") and not (r.get("width_m") or width):
+                    raise bad(f"class {name!r} rule #{ri}: {geom} rules need 'width_m' > 0")
+                rules.append(Rule(
+                    class_index=ci,
+                    geometry=geom,
+                    tags=tuple(
+                        (str(k), None if v == "*" else frozenset([v] if isinstance(v, str) else v))
+                        for k, v in tags.items()
+                    ),
+                    width_m=float(r.get("width_m", 0.0)),
+                    outline_m=float(r.get("outline_m", 0.0)),
+                    width=width,
+                ))
+            classes.append(ClassInfo(name, kind, {"rules": c.get("rules", [])}, str(c.get("color", "#888888"))))
+        return cls(str(d.get("name", origin)), tuple(classes), tuple(rules),
+                   {"name": d.get("name", origin), "version": d.get("version")})
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> Taxonomy:
+        p = Path(path)
+        try:
+            data = json.loads(p.read_text())
+        except FileNotFoundError:
+            raise UvilarError(f"taxonomy file {p} does not exist; pass an existing JSON file to --taxonomy") from None
+        except json.JSONDecodeError as e:
+            raise UvilarError(f"taxonomy file {p} is not valid JSON ({e})") from None
+        return cls.from_dict(data, origin=str(p))
+
+
+def default_osm_taxonomy() -> Taxonomy:
+    """The documented default navigation-map taxonomy (``osm-navigation.json``)."""
+    text = resources.files("uvilar.maps").joinpath("taxonomies/osm-navigation.json").read_text()
+    return Taxonomy.from_dict(json.loads(text), origin="osm-navigation")
