@@ -1,0 +1,139 @@
+"""HD-map build benchmark: a generated nuScenes map expansion (≥ 1 km²) → tile store.
+
+Generates a map with ``tests/data/nuscenes_map/generate.py`` (seeded, the real schema),
+then, each in a fresh process so that peak RSS is per step:
+
+* ``load``: ``NuScenesMapSource`` (the devkit parses the JSON) and streaming every feature;
+* ``build wN``: ``build_store`` at ``--resolution`` with N worker processes (time, store size
+  on disk, peak RSS of the process and the largest peak RSS of any of its child processes);
+* ``devkit``: for scale, the devkit's own ``get_map_mask`` of the seven polygon layers over
+  the same extent at the same resolution (one in-memory array, no store).
+
+    .venv/bin/python benchmarks/bench_hdmap.py [--size-m 1100] [--workers 1,2] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+MAP = "singapore-onenorth"
+POLYGON_LAYERS = ["drivable_area", "road_segment", "lane", "ped_crossing", "walkway", "stop_line", "carpark_area"]
+
+
+def _generator() -> Any:
+    path = REPO / "tests" / "data" / "nuscenes_map" / "generate.py"
+    spec = importlib.util.spec_from_file_location("bench_generate_nuscenes_map", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _peak_mib() -> dict[str, float]:
+    return {"peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "peak_rss_children_mib": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}
+
+
+def _du_mib(path: Path) -> float:
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) / 2**20
+
+
+def step(kind: str, root: Path, out: Path, resolution_m: float, workers: int) -> dict[str, Any]:
+    """One measured step (runs in its own process)."""
+    sys.path.insert(0, str(REPO))
+    from uvilar.maps.nuscenes import NuScenesMapSource
+
+    t0 = time.perf_counter()
+    source = NuScenesMapSource(root, MAP)
+    t_load = time.perf_counter() - t0
+    if kind == "load":
+        t1 = time.perf_counter()
+        n = sum(1 for _ in source.features())
+        return {"load_s": t_load, "features": n, "features_s": time.perf_counter() - t1, **_peak_mib()}
+    if kind == "build":
+        from uvilar.maps.build import build_store
+
+        t1 = time.perf_counter()
+        result = build_store(source, out, resolution_m=resolution_m, workers=workers, force=True, quiet=True)
+        g = result.metadata.grid
+        return {"load_s": t_load, "build_s": time.perf_counter() - t1, "store_mib": _du_mib(out),
+                "grid_px": [g.width_px, g.height_px], "shards": result.metadata.stats.get("shards_written"),
+                **_peak_mib()}
+    x0, y0, x1, y1 = source.bounds()
+    w, h = x1 - x0, y1 - y0
+    canvas = (round(h / resolution_m), round(w / resolution_m))
+    t1 = time.perf_counter()
+    masks = source.map.get_map_mask(((x0 + x1) / 2, (y0 + y1) / 2, h, w), 0.0, POLYGON_LAYERS, canvas)
+    return {"load_s": t_load, "devkit_mask_s": time.perf_counter() - t1, "canvas_px": list(canvas),
+            "mask_mib": masks.nbytes / 2**20, **_peak_mib()}
+
+
+def _run(kind: str, root: Path, out: Path, resolution_m: float, workers: int) -> dict[str, Any]:
+    cmd = [sys.executable, __file__, "--step", kind, "--root", str(root), "--out", str(out),
+           "--resolution", str(resolution_m), "--workers", str(workers)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        raise SystemExit(f"step {kind} failed:\n{proc.stderr}")
+    return dict(json.loads(proc.stdout.strip().splitlines()[-1]))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--size-m", type=float, default=1100.0, help="side of the generated street grid (m)")
+    p.add_argument("--resolution", type=float, default=0.25)
+    p.add_argument("--workers", default="1,2", help="worker counts to time, comma-separated")
+    p.add_argument("--no-devkit", action="store_true", help="skip the devkit get_map_mask comparison")
+    p.add_argument("--json", type=Path, help="also write the results here")
+    p.add_argument("--step", help=argparse.SUPPRESS)
+    p.add_argument("--root", type=Path, help=argparse.SUPPRESS)
+    p.add_argument("--out", type=Path, help=argparse.SUPPRESS)
+    a = p.parse_args()
+    if a.step:
+        print(json.dumps(step(a.step, a.root, a.out, a.resolution, int(a.workers))))
+        return
+
+    with tempfile.TemporaryDirectory(prefix="bench_hdmap_") as tmp:
+        root = Path(tmp) / "nuscenes"
+        t0 = time.perf_counter()
+        path = _generator().generate(root, MAP, size_m=a.size_m, seed=0, origin_m=(150.0, 150.0),
+                                     rotation_deg=17.0)
+        t_gen = time.perf_counter() - t0
+        sys.path.insert(0, str(REPO))
+        import shapely
+        from nuscenes.map_expansion.map_api import NuScenesMap
+
+        nmap = NuScenesMap(str(root), MAP)
+        drivable = shapely.unary_union([nmap.extract_polygon(t) for r in nmap.drivable_area
+                                        for t in r["polygon_tokens"]])
+        x0, y0, x1, y1 = drivable.bounds
+        results: dict[str, Any] = {
+            "map": {"size_m": a.size_m, "extent_km2": round((x1 - x0) * (y1 - y0) / 1e6, 3),
+                    "drivable_km2": round(drivable.area / 1e6, 3), "json_mib": round(path.stat().st_size / 2**20, 1),
+                    "nodes": len(nmap.node), "lanes": len(nmap.lane) + len(nmap.lane_connector),
+                    "generate_s": round(t_gen, 2)},
+            "resolution_m": a.resolution,
+        }
+        del nmap
+        results["load"] = _run("load", root, Path(tmp) / "unused", a.resolution, 1)
+        for w in (int(x) for x in a.workers.split(",")):
+            results[f"build_w{w}"] = _run("build", root, Path(tmp) / f"store_w{w}.zarr", a.resolution, w)
+        if not a.no_devkit:
+            results["devkit_get_map_mask"] = _run("devkit", root, Path(tmp) / "unused", a.resolution, 1)
+    text = json.dumps(results, indent=2, default=lambda v: round(v, 3))
+    print(text)
+    if a.json:
+        a.json.write_text(text)
+
+
+if __name__ == "__main__":
+    main()
