@@ -165,3 +165,16 @@ def test_fast_validity_mask_equals_the_store_mask(kitti_store: TileStore) -> Non
         inside_seen |= bool(fast.all())
         edge_seen |= bool(fast.any() and not fast.all())
     assert inside_seen and edge_seen
+
+
+def test_images_are_rgb_and_imagenet_normalized(kitti_set: Path) -> None:
+    import cv2
+
+    from uvilar.batch import IMAGENET_MEAN, IMAGENET_STD
+
+    ds = LocalizationDataset(kitti_set, image_size=(375, 1242))  # native size: no resampling
+    path = ds.sample_set.image_path(ds.samples[0].frame.cameras[0])
+    rgb = cv2.imread(str(path))[:, :, ::-1].astype(np.float32) / 255.0
+    expected = ((rgb - np.array(IMAGENET_MEAN)) / np.array(IMAGENET_STD)).transpose(2, 0, 1)
+    np.testing.assert_allclose(ds[0]["images"][0].numpy(), expected, atol=1e-5)
+    np.testing.assert_allclose(ds[0]["intrinsics"][0].numpy(), ds.samples[0].frame.cameras[0].intrinsics, rtol=1e-6)

@@ -69,7 +69,7 @@ def load_image(path: Path, size_hw: tuple[int, int], hint_wh: tuple[int, int]) -
     if img.shape[:2] != (h, w):
         shrink = img.shape[0] > h or img.shape[1] > w
         img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
-    return np.ascontiguousarray(img[:, :, ::-1])
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 def photometric_jitter(img: NDArray[np.float32], rng: np.random.Generator, strength: float) -> NDArray[np.float32]:
@@ -198,23 +198,28 @@ class LocalizationDataset(Dataset[dict[str, Any]]):
                if self.train_augment else None)
         mean = np.asarray(IMAGENET_MEAN, dtype=np.float32)
         std = np.asarray(IMAGENET_STD, dtype=np.float32)
-        images, intrinsics = [], []
-        for cam in cams:
+        scale, offset = np.float32(1.0 / 255.0) / std, -mean / std
+        images = np.empty((len(cams), 3, h, w), dtype=np.float32)
+        intrinsics = []
+        for i, cam in enumerate(cams):
             rec_w, rec_h = cam.width_px, cam.height_px
             path = self.sample_set.image_path(cam)
             img = load_image(path, (h, w), (rec_w, rec_h))
             if rec_w <= 0 or rec_h <= 0:  # size not recorded: the file's own size
                 probe = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
                 rec_h, rec_w = probe.shape[:2]
-            x = img.astype(np.float32) * np.float32(1.0 / 255.0)
             if rng is not None:
-                x = photometric_jitter(x, rng, self.augment_strength)
-            images.append(((x - mean) / std).transpose(2, 0, 1))
+                x = photometric_jitter(img.astype(np.float32) * np.float32(1.0 / 255.0), rng, self.augment_strength)
+                np.subtract(x.transpose(2, 0, 1), mean[:, None, None], out=images[i])
+                images[i] /= std[:, None, None]
+            else:  # (img/255 − mean)/std in two passes, written straight into the output
+                np.multiply(img.transpose(2, 0, 1), scale[:, None, None], out=images[i], casting="unsafe")
+                images[i] += offset[:, None, None]
             intrinsics.append(resize_intrinsics(cam.intrinsics, w / rec_w, h / rec_h))
         map_crop, map_valid, res = self.map_crop(sample)
         gt = frame.pose
         return {
-            "images": torch.from_numpy(np.stack(images).astype(np.float32)),
+            "images": torch.from_numpy(images),
             "intrinsics": torch.from_numpy(np.stack(intrinsics).astype(np.float32)),
             "cam_to_vehicle": torch.from_numpy(np.stack([c.cam_to_vehicle for c in cams]).astype(np.float32)),
             "camera_valid": torch.ones(len(cams), dtype=torch.bool),
