@@ -69,7 +69,8 @@ def load_image(path: Path, size_hw: tuple[int, int], hint_wh: tuple[int, int]) -
     if img.shape[:2] != (h, w):
         shrink = img.shape[0] > h or img.shape[1] > w
         img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    rgb: NDArray[np.uint8] = np.asarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), dtype=np.uint8)
+    return rgb
 
 
 def photometric_jitter(img: NDArray[np.float32], rng: np.random.Generator, strength: float) -> NDArray[np.float32]:
