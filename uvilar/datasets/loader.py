@@ -65,7 +65,7 @@ def load_image(path: Path, size_hw: tuple[int, int], hint_wh: tuple[int, int]) -
     img = cv2.imread(str(path), flag)
     if img is None:
         raise UvilarError(f"cannot read image {path}; check that the dataset is in place "
-                          "(or pass data_root= / --data-root to where it is now)")
+                          "(or pass data_root= with where it is now to LocalizationDataset)")
     if img.shape[:2] != (h, w):
         shrink = img.shape[0] > h or img.shape[1] > w
         img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
