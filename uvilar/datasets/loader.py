@@ -242,8 +242,8 @@ _PADDED = {"images": 0.0, "intrinsics": 0.0, "cam_to_vehicle": 0.0, "camera_vali
 def collate(items: Sequence[Mapping[str, Any]]) -> Batch:
     """Items → a :mod:`uvilar.batch` batch; camera views padded to the largest N.
 
-    Padded views have zero images and matrices and ``camera_valid = False`` (their
-    ``intrinsics`` / ``cam_to_vehicle`` are set to identity so that inverses stay finite).
+    Padded views have zero images, identity ``intrinsics`` / ``cam_to_vehicle`` (so that
+    inverses stay finite) and ``camera_valid = False``.
     """
     if not items:
         raise ValueError("collate needs at least one item")
