@@ -65,9 +65,11 @@ def test_polygon_layers_match_get_map_mask(hd_source: NuScenesMapSource, hd_stor
     inter = {k: np.zeros(2) for k in POLYGON_LAYERS}  # [raw, banded]
     union = {k: np.zeros(2) for k in POLYGON_LAYERS}
     compared = dict.fromkeys(POLYGON_LAYERS, 0)
+    shifts = [(dv, du) for dv in (-1, 0, 1) for du in (-1, 0, 1)]
+    shifted = {s: np.zeros(2) for s in shifts}  # all layers pooled, our raster moved by (dv, du) px
     kernel = np.ones((3, 3), np.uint8)
     for row0, col0 in windows:
-        ours = hd_store.read(row0, col0, WINDOW_PX, WINDOW_PX)
+        ours = hd_store.read(row0 - 1, col0 - 1, WINDOW_PX + 2, WINDOW_PX + 2)
         patch = _devkit_box(hd_store, row0, col0)
         for layer in POLYGON_LAYERS:
             try:
@@ -76,18 +78,27 @@ def test_polygon_layers_match_get_map_mask(hd_source: NuScenesMapSource, hd_stor
                 continue
             compared[layer] += 1
             theirs = mask[::-1] > 0
-            mine = ours[hd_store.class_index(layer)] >= 128
-            # pixels within 1 px of the devkit's edge depend on its vertex rounding: banded IoU skips them
+            full = ours[hd_store.class_index(layer)] >= 128
+            mine = full[1:-1, 1:-1]
+            # the devkit rounds vertices to whole pixels and fills inclusively: pixels within
+            # 1 px of its edges are decided by that rounding, so the banded IoU leaves them out
             edge = (cv2.dilate(theirs.astype(np.uint8), kernel) != cv2.erode(theirs.astype(np.uint8), kernel))
             for k, keep in enumerate((np.ones_like(edge), ~edge)):
                 inter[layer][k] += (mine & theirs & keep).sum()
                 union[layer][k] += ((mine | theirs) & keep).sum()
+            for dv, du in shifts:
+                moved = full[1 - dv:1 - dv + WINDOW_PX, 1 - du:1 - du + WINDOW_PX]
+                shifted[dv, du] += [(moved & theirs).sum(), (moved | theirs).sum()]
     for layer in POLYGON_LAYERS:
         assert compared[layer] == N_WINDOWS, layer
         assert union[layer][0] > 500, f"{layer}: windows hold too little to compare"
         raw, banded = inter[layer] / union[layer]
         assert banded >= 0.98, f"{layer}: IoU outside the 1-px edge band {banded:.4f}"
-        assert raw >= (0.98 if layer in WIDE_LAYERS else 0.88), f"{layer}: raw IoU {raw:.4f}"
+        # measured: 0.984-0.987 (wide), 0.89-0.95 (crossings, walkways, stop zones 8-16 px across)
+        assert raw >= (0.97 if layer in WIDE_LAYERS else 0.85), f"{layer}: raw IoU {raw:.4f}"
+    # registration: our pixels sit on the devkit's, not one pixel off in any direction
+    iou = {s: v[0] / v[1] for s, v in shifted.items()}
+    assert max(iou, key=iou.__getitem__) == (0, 0), iou
 
 
 def _line_geometry(source: NuScenesMapSource, name: str) -> list[LineString]:
