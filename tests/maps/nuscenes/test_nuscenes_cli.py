@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from types import ModuleType
 
@@ -63,3 +64,19 @@ def test_bad_input_exits_with_a_message_and_writes_nothing(
     assert main(["maps", "build", "some.osm.pbf", "--nuscenes", str(root), "--map", MAP]) == 2
     assert main(["maps", "build", "--nuscenes", str(root), "--map", MAP, "--bbox", "0,0,1,1"]) == 2
     assert sorted(p.name for p in tmp_path.iterdir()) == ["root"]  # no store, no .partial
+
+
+def test_a_custom_taxonomy_merges_layers_into_one_channel(tmp_path: Path, generator: ModuleType) -> None:
+    generator.generate(tmp_path / "root", MAP, size_m=100.0)
+    taxonomy = tmp_path / "hd.json"
+    taxonomy.write_text(json.dumps({"name": "pedestrian", "version": 1, "classes": [
+        {"name": "pedestrian", "kind": "area", "rules": {"extract": "polygons", "layers": ["walkway", "ped_crossing"]}},
+        {"name": "curb", "kind": "line", "rules": {"extract": "outline", "layers": ["drivable_area"], "width_m": 0.5}},
+    ]}))
+    out = tmp_path / "ped.zarr"
+    assert main(["maps", "build", "--nuscenes", str(tmp_path / "root"), "--map", MAP, "--taxonomy", str(taxonomy),
+                 "--out", str(out), "-q"]) == 0
+    store = open_store(out)
+    assert store.class_names == ["pedestrian", "curb"]
+    assert store.metadata.classes[0].rules["layers"] == ["walkway", "ped_crossing"]
+    assert store.metadata.source["taxonomy"] == {"name": "pedestrian", "version": 1}
