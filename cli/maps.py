@@ -20,7 +20,7 @@ def _floats(text: str, n: int, flag: str) -> tuple[float, ...]:
     return values
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:
     maps = sub.add_parser("maps", help="build, inspect and render map tile stores")
     msub = maps.add_subparsers(dest="maps_command", metavar="COMMAND")
 

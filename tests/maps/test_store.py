@@ -16,7 +16,14 @@ from uvilar.maps.grid import Grid
 from uvilar.maps.osm import OsmSource
 from uvilar.maps.raster import render_block
 from uvilar.maps.spill import Spiller, read_block
-from uvilar.maps.store import ClassInfo, StoreMetadata, TileStore, open_store, read_metadata, write_store
+from uvilar.maps.store import (
+    ClassInfo,
+    StoreMetadata,
+    TileStore,
+    open_store,
+    read_metadata,
+    write_store,
+)
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +56,7 @@ def dense_reference(berlin_source: OsmSource, tmp_path_factory: pytest.TempPathF
 
 def test_window_across_shard_seams_matches_dense_raster(berlin: TileStore, dense_reference: np.ndarray) -> None:
     u, v = berlin.grid.world_to_pixel(-256.0, 256.0)
-    window = berlin.read(int(round(float(v))), int(round(float(u))), 2048, 2048)
+    window = berlin.read(round(float(v)), round(float(u)), 2048, 2048)
     diff = np.abs(window.astype(int) - dense_reference.astype(int))
     # identical but for anti-aliased edges where clipping added a vertex (cv2 blends the
     # two segments' AA edges at a joint): a few hundred edge pixels in 54 million
@@ -136,7 +143,7 @@ def test_other_format_version_is_refused(tmp_path: Path) -> None:
     meta = StoreMetadata("EPSG:32632", g, (ClassInfo("a", "area"),), {}, "t", "", {})
     write_store(tmp_path / "s.zarr", np.zeros((1, 10, 10), np.uint8), meta)
     _edit_attrs(tmp_path / "s.zarr", format_version=99)
-    with pytest.raises(UvilarError, match="format version 99.*rebuild"):
+    with pytest.raises(UvilarError, match=r"format version 99.*rebuild"):
         open_store(tmp_path / "s.zarr")
 
 

@@ -148,7 +148,7 @@ def _run_tasks(tasks: list[BlockTask], workers: int, scheduler: str | None,
                               "start one with `dask scheduler` or check the address") from None
         try:
             futures = client.map(rasterize_block, tasks, pure=False)
-            for fut in as_completed(futures):
+            for fut in as_completed(futures, loop=client.loop):
                 bar.update(1)
                 yield fut.result()
         finally:

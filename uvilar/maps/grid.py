@@ -97,7 +97,7 @@ class Grid:
 
 def crop_size_px(size_m: float, resolution_m: float) -> int:
     """Number of pixels along a crop side: ``round(size_m / resolution_m)``."""
-    n = int(round(size_m / resolution_m))
+    n = round(size_m / resolution_m)
     if n <= 0:
         raise ValueError(f"crop size {size_m} m is smaller than one pixel of {resolution_m} m")
     return n

@@ -4,10 +4,12 @@ No I/O here. A :class:`DrawRecord` holds pixel coordinates relative to the block
 cv2 convention (pixel centres at integers, i.e. store ``(u, v) - 0.5``). Drawing is
 anti-aliased with 1/16-pixel vertex precision; several records of one class union.
 
-cv2's anti-aliasing widens what it draws: an AA line of thickness ``t`` covers about
-``t + 1.5`` px, an AA disc is ~0.5 px wider in radius, and an AA fill adds a half-pixel
-outline. We correct for it (thinner lines, smaller discs, fills eroded by half a pixel
-in :mod:`uvilar.maps.spill`) so that drawn areas match the geometry (tests check it).
+cv2's anti-aliasing widens what it draws, and we correct for it so that drawn areas match
+the geometry (tests check it): an AA line covers 1.4 px at thickness 1 and
+``2·ceil(t/2) + 1.4`` px at thickness ``t ≥ 2`` (measured), so a line gets the thickness
+whose covered width is nearest its width (±1 px; ±0.25 m at 25 cm/px); an AA disc is
+~0.5 px wider in radius; an AA fill adds a half-pixel outline, so fills are eroded by
+half a pixel in :mod:`uvilar.maps.spill`.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 SHIFT_BITS = 4
-AA_LINE_EXTRA_PX = 1.5  # measured: cv2 LINE_AA of thickness t covers ≈ t + 1.5 px
+AA_LINE_EXTRA_PX = 1.4  # measured: cv2 LINE_AA of thickness t ≥ 2 covers 2·ceil(t/2) + 1.4 px
 AA_DISC_EXTRA_PX = 0.5
 AA_FILL_EXTRA_PX = 0.5  # the AA outline cv2 draws around a fill reaches half a pixel out
 _SCALE = 1 << SHIFT_BITS
@@ -47,24 +49,31 @@ def _fixed(ring: NDArray[np.float32]) -> NDArray[np.int32]:
     return np.round(ring.astype(np.float64) * _SCALE).astype(np.int32).reshape(-1, 1, 2)
 
 
+def line_thickness(width_px: float) -> int:
+    """The cv2 LINE_AA thickness whose drawn width is nearest ``width_px``."""
+    if width_px < 2.0 + AA_LINE_EXTRA_PX:
+        return 1
+    return 2 * max(1, round((width_px - AA_LINE_EXTRA_PX) / 2.0))
+
+
 def draw(canvas: NDArray[np.uint8], record: DrawRecord) -> None:
     """Draw one record into a single-class canvas (uint8 [H, W]) in place."""
     if record.mode == DrawMode.FILL:
         pts = [_fixed(r) for r in record.rings if len(r) >= 3]
         if pts:
-            cv2.fillPoly(canvas, pts, 255, lineType=cv2.LINE_AA, shift=SHIFT_BITS)
+            cv2.fillPoly(canvas, pts, (255,), lineType=cv2.LINE_AA, shift=SHIFT_BITS)
     elif record.mode == DrawMode.LINES:
-        thickness = max(1, int(round(record.width_px - AA_LINE_EXTRA_PX)))
+        thickness = line_thickness(record.width_px)
         pts = [_fixed(r) for r in record.rings if len(r) >= 2]
         if pts:
-            cv2.polylines(canvas, pts, False, 255, thickness=thickness, lineType=cv2.LINE_AA,
+            cv2.polylines(canvas, pts, False, (255,), thickness=thickness, lineType=cv2.LINE_AA,
                           shift=SHIFT_BITS)
     else:
         radius = max(0.5, record.width_px / 2.0 - AA_DISC_EXTRA_PX)
-        r_fixed = int(round(radius * _SCALE))
+        r_fixed = round(radius * _SCALE)
         for ring in record.rings:
             for cx, cy in _fixed(ring).reshape(-1, 2):
-                cv2.circle(canvas, (int(cx), int(cy)), r_fixed, 255, thickness=-1,
+                cv2.circle(canvas, (int(cx), int(cy)), r_fixed, (255,), thickness=-1,
                            lineType=cv2.LINE_AA, shift=SHIFT_BITS)
 
 

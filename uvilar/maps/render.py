@@ -49,10 +49,10 @@ class Window:
 
 def window_around(store: TileStore, x_m: float, y_m: float, size_m: float) -> Window:
     u, v = store.grid.world_to_pixel(x_m, y_m)
-    half = int(round(size_m / store.resolution_m / 2))
+    half = round(size_m / store.resolution_m / 2)
     if half <= 0:
         raise UvilarError(f"--size {size_m} m is smaller than a pixel")
-    return Window(int(round(float(v))) - half, int(round(float(u))) - half, 2 * half, 2 * half)
+    return Window(round(float(v)) - half, round(float(u)) - half, 2 * half, 2 * half)
 
 
 def read_downsampled(store: TileStore, window: Window | None, max_px: int) -> tuple[NDArray[np.uint8], float]:
@@ -64,7 +64,7 @@ def read_downsampled(store: TileStore, window: Window | None, max_px: int) -> tu
     g = store.grid
     win = window or Window(0, 0, g.height_px, g.width_px)
     scale = max(1.0, max(win.height, win.width) / max_px)
-    out_h, out_w = max(1, int(round(win.height / scale))), max(1, int(round(win.width / scale)))
+    out_h, out_w = max(1, round(win.height / scale)), max(1, round(win.width / scale))
     if scale >= OVERVIEW_FACTOR:
         # the overview already holds 8× area averages: read it instead of the full map
         f = OVERVIEW_FACTOR
@@ -80,8 +80,8 @@ def read_downsampled(store: TileStore, window: Window | None, max_px: int) -> tu
         for c in range(win.col0, win.col0 + win.width, step):
             h = min(step, win.row0 + win.height - r)
             w = min(step, win.col0 + win.width - c)
-            o_r0, o_r1 = int(round((r - win.row0) / scale)), int(round((r - win.row0 + h) / scale))
-            o_c0, o_c1 = int(round((c - win.col0) / scale)), int(round((c - win.col0 + w) / scale))
+            o_r0, o_r1 = round((r - win.row0) / scale), round((r - win.row0 + h) / scale)
+            o_c0, o_c1 = round((c - win.col0) / scale), round((c - win.col0 + w) / scale)
             if o_r1 <= o_r0 or o_c1 <= o_c0:
                 continue
             tile = store.read_window(r, c, h, w)

@@ -25,6 +25,7 @@ from uvilar.maps.raster import AA_FILL_EXTRA_PX, DrawMode, DrawRecord
 _HEADER = np.dtype([("class_index", "<i4"), ("mode", "<i4"), ("n_rings", "<i4"), ("width_px", "<f4")])
 FLUSH_BYTES = 64 * 2**20
 MARGIN_PX = 8
+THIN_LINE_PX = 4.0  # lines thinner than this are drawn as buffered polygons
 
 
 def block_name(row: int, col: int) -> str:
@@ -93,11 +94,18 @@ class Spiller:
         if shapely.is_empty(geom):
             return
         mode = draw_mode(feature)
-        if mode == DrawMode.FILL:
+        width_px = feature.width_m / self.resolution_m
+        if mode == DrawMode.LINES and width_px < THIN_LINE_PX:
+            # cv2's thin AA lines are too coarse (1.4 px or 3.4 px): draw a thin polygon
+            if shapely.get_type_id(geom) in (3, 6):
+                geom = shapely.boundary(geom)
+            radius_m = max(0.05, feature.width_m / 2 - AA_FILL_EXTRA_PX * self.resolution_m)
+            geom = shapely.buffer(geom, radius_m, quad_segs=2)
+            mode, width_px = DrawMode.FILL, 0.0
+        elif mode == DrawMode.FILL:
             eroded = shapely.buffer(geom, -AA_FILL_EXTRA_PX * self.resolution_m, join_style="mitre")
             if not shapely.is_empty(eroded):
                 geom = eroded
-        width_px = feature.width_m / self.resolution_m
         pad_m = (width_px / 2.0 + MARGIN_PX) * self.resolution_m
         minx, miny, maxx, maxy = shapely.bounds(geom).tolist()
         b = self.block_m

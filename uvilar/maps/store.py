@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 import zarr
 from numpy.typing import NDArray
+from zarr.codecs import ZstdCodec
 
 from uvilar.errors import UvilarError
 from uvilar.maps.grid import Grid, crop_affine, crop_size_px
@@ -119,7 +120,7 @@ def create_coverage_array(group: zarr.Group, num_classes: int, grid: Grid) -> za
         chunks=(1, CHUNK_PX, CHUNK_PX),
         shards=(num_classes, SHARD_PX, SHARD_PX),
         fill_value=0,
-        compressors=zarr.codecs.ZstdCodec(level=1),
+        compressors=ZstdCodec(level=1),
         config={"write_empty_chunks": False},
         dimension_names=("class", "row", "col"),
     )
@@ -134,7 +135,7 @@ def create_overview_array(group: zarr.Group, num_classes: int, grid: Grid) -> za
         dtype="uint8",
         chunks=(num_classes, SHARD_PX // f, SHARD_PX // f),
         fill_value=0,
-        compressors=zarr.codecs.ZstdCodec(level=1),
+        compressors=ZstdCodec(level=1),
         config={"write_empty_chunks": False},
         dimension_names=("class", "row", "col"),
     )
@@ -336,8 +337,8 @@ def _warp(window_hwc: NDArray[np.uint8], m_inverse: NDArray[np.float64], size_px
     """Bilinear inverse-mapped warp of an HWC uint8 image of any channel count (cv2 CV_8UC(n))."""
     out = cv2.warpAffine(window_hwc, m_inverse, (size_px, size_px),
                          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    return out.reshape(size_px, size_px, window_hwc.shape[2])
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=(0.0, 0.0, 0.0, 0.0))
+    return np.asarray(out, dtype=np.uint8).reshape(size_px, size_px, window_hwc.shape[2])
 
 
 def open_store(path: str | Path, cache_mb: float = 256.0) -> TileStore:

@@ -96,7 +96,7 @@ class Taxonomy:
 
     def keys_for(self, geometry: str) -> frozenset[str]:
         """Tag keys that any rule of this geometry kind looks at (to skip other objects fast)."""
-        return self._keys[geometry]  # type: ignore[attr-defined,no-any-return]
+        return self._keys[geometry]  # type: ignore[attr-defined]
 
     def match(self, geometry: str, tags: Mapping[str, str]) -> list[Rule]:
         """All rules (at most one per class) that match an element of this geometry kind."""

@@ -60,6 +60,7 @@ def data_bounds_lonlat(path: Path) -> tuple[float, float, float, float]:
     east = north = -np.inf
     try:
         for n in osmium.FileProcessor(str(path), osmium.osm.NODE):
+            assert isinstance(n, osmium.osm.Node)
             loc = n.location
             if loc.valid():
                 west, east = min(west, loc.lon), max(east, loc.lon)
@@ -160,13 +161,13 @@ class OsmSource:
                      .with_filter(osmium.filter.KeyFilter(*keys)))
         try:
             for obj in processor:
-                if obj.is_node():
+                if isinstance(obj, osmium.osm.Node):
                     tags = dict(obj.tags)
                     rules = tax.match("point", tags)
                     if rules and obj.location.valid():
                         xy = self._project([(obj.location.lon, obj.location.lat)])
                         yield from self._emit(rules, shapely.Point(xy[0]), tags, "point", f"n{obj.id}")
-                elif obj.is_way():
+                elif isinstance(obj, osmium.osm.Way):
                     tags = dict(obj.tags)
                     if tags.get("area") == "yes":
                         continue  # an area, drawn from its assembled polygon
@@ -181,7 +182,7 @@ class OsmSource:
                         continue
                     line = shapely.LineString(self._project(coords))
                     yield from self._emit(rules, line, tags, "line", f"w{obj.id}")
-                elif obj.is_area():
+                elif isinstance(obj, osmium.osm.Area):
                     tags = dict(obj.tags)
                     rules = tax.match("area", tags)
                     if not rules:
