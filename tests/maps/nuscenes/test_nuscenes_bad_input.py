@@ -55,6 +55,12 @@ def test_broken_files_are_refused(tmp_path: Path, generator: ModuleType) -> None
     path.write_text(json.dumps(obj))
     with pytest.raises(UvilarError, match="lacks the layer 'lane_connector'"):
         NuScenesMapSource(tmp_path, MAP)
+    obj["lane_connector"] = []
+    obj["drivable_area"][0]["polygon_tokens"] = []
+    obj["walkway"] = [{"token": "w1", "polygon_token": "no-such-polygon"}]
+    path.write_text(json.dumps(obj))
+    with pytest.raises(UvilarError, match="inconsistent: a record lacks or refers to a missing 'no-such-polygon'"):
+        NuScenesMapSource(tmp_path, MAP)
     path.write_text('{"version": "1.3", "polygon": [')
     with pytest.raises(UvilarError, match="is not valid JSON"):
         NuScenesMapSource(tmp_path, MAP)

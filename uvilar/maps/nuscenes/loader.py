@@ -20,6 +20,11 @@ from uvilar.maps.nuscenes.frame import MAP_NAMES, check_map_name
 MIN_VERSION = (1, 3)
 SUPPORTED_MAJOR = 1
 _VERSION = re.compile(r"^\s*(\d+)\.(\d+)")
+# the layers NuScenesMap reads (a missing one raises KeyError with its name)
+EXPANSION_LAYERS = frozenset({
+    "canvas_edge", "polygon", "line", "node", "drivable_area", "road_segment", "road_block", "lane",
+    "ped_crossing", "walkway", "stop_line", "carpark_area", "road_divider", "lane_divider", "traffic_light",
+    "arcline_path_3", "connectivity", "lane_connector"})
 DOWNLOAD_HINT = ("download the nuScenes map expansion pack v1.3 from https://www.nuscenes.org/download and "
                  "unpack it into DATAROOT/maps/")
 
@@ -61,8 +66,12 @@ def load_map(dataroot: str | Path, map_name: str) -> NuScenesMap:
     except json.JSONDecodeError as e:
         raise UvilarError(f"{path} is not valid JSON ({e}); re-download the map expansion pack") from None
     except KeyError as e:
-        raise UvilarError(f"{path} lacks the layer {e.args[0]!r}, so it is not a nuScenes map expansion "
-                          f"v1.3 file; {DOWNLOAD_HINT}") from None
+        key = e.args[0] if e.args else ""
+        if key in EXPANSION_LAYERS:
+            raise UvilarError(f"{path} lacks the layer {key!r}, so it is not a nuScenes map expansion "
+                              f"v1.3 file; {DOWNLOAD_HINT}") from None
+        raise UvilarError(f"{path} is inconsistent: a record lacks or refers to a missing {key!r} "
+                          f"(a field or a token); re-download it or regenerate it") from None
     except Exception as e:
         # the devkit signals an old version with a bare Exception
         if "outdated map version" in str(e):

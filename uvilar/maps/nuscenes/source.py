@@ -186,19 +186,20 @@ class NuScenesMapSource:
             return None
         return None if line.is_empty or line.length == 0 else line
 
-    def polygon_tokens(self, layer: str) -> Iterator[tuple[str, str]]:
+    def polygon_tokens(self, layer: str, stats: dict[str, int] | None = None) -> Iterator[tuple[str, str]]:
         """(record token, polygon token) of every polygon of a layer (drivable areas have several)."""
         for record in getattr(self.map, layer):
-            if layer == "drivable_area":
-                for token in record["polygon_tokens"]:
+            tokens = record.get("polygon_tokens", []) if layer == "drivable_area" else [record.get("polygon_token")]
+            for token in tokens:
+                if token:
                     yield record["token"], token
-            else:
-                yield record["token"], record["polygon_token"]
+                elif stats is not None:
+                    stats["skipped_records"] += 1
 
     # --- extractors ---------------------------------------------------------------------------
     def _polygons(self, ci: int, cls: HDClass, stats: dict[str, int]) -> Iterator[Feature]:
         for layer in cls.layers:
-            for record_token, polygon_token in self.polygon_tokens(layer):
+            for record_token, polygon_token in self.polygon_tokens(layer, stats):
                 poly = self.polygon(polygon_token, stats)
                 if poly is not None:
                     yield Feature(ci, poly, 0.0, f"{layer}/{record_token}")
@@ -206,7 +207,11 @@ class NuScenesMapSource:
     def _lines(self, ci: int, cls: HDClass, stats: dict[str, int]) -> Iterator[Feature]:
         for layer in cls.layers:
             for record in getattr(self.map, layer):
-                line = self.line(record["line_token"], stats)
+                token = record.get("line_token")
+                if not token:
+                    stats["skipped_records"] += 1
+                    continue
+                line = self.line(token, stats)
                 if line is not None:
                     yield Feature(ci, line, cls.width_m, f"{layer}/{record['token']}")
 
@@ -224,7 +229,7 @@ class NuScenesMapSource:
                 yield Feature(ci, line, cls.width_m, f"centreline/{token}")
 
     def _outline(self, ci: int, cls: HDClass, stats: dict[str, int]) -> Iterator[Feature]:
-        polys = [p for layer in cls.layers for _, t in self.polygon_tokens(layer)
+        polys = [p for layer in cls.layers for _, t in self.polygon_tokens(layer, stats)
                  if (p := self.polygon(t, stats)) is not None]
         if not polys:
             return
