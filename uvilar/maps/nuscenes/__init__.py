@@ -2,12 +2,38 @@
 
 ``NuScenesMapSource(dataroot, map_name)`` streams features for the shared build
 (:func:`uvilar.maps.build.build_store`); :mod:`.frame` relates each map's frame to WGS84;
-:mod:`.taxonomy` maps devkit layers to channels (default ``taxonomies/nuscenes-hd.json``).
+:mod:`.taxonomy` maps devkit layers to channels (default ``taxonomies/nuscenes-hd.json``);
+:func:`build_nuscenes` builds one map's store or all four.
+
+The devkit (with matplotlib) is imported only when a source is first used, so that
+``uvilar --help`` and the frame conversions stay fast.
 """
 
+from __future__ import annotations
+
+from importlib import import_module
+from typing import TYPE_CHECKING, Any
+
 from uvilar.maps.nuscenes.frame import MAP_NAMES, MapFrame, map_crs
-from uvilar.maps.nuscenes.source import NuScenesMapSource, NuScenesSourceConfig, nuscenes_sources
 from uvilar.maps.nuscenes.taxonomy import HDTaxonomy, default_hd_taxonomy
 
+if TYPE_CHECKING:
+    from uvilar.maps.nuscenes.source import (
+        NuScenesMapSource,
+        NuScenesSourceConfig,
+        nuscenes_sources,
+    )
+    from uvilar.maps.nuscenes.stores import build_nuscenes
+
+_LAZY = {"NuScenesMapSource": "source", "NuScenesSourceConfig": "source", "nuscenes_sources": "source",
+         "build_nuscenes": "stores"}
+
 __all__ = ["MAP_NAMES", "HDTaxonomy", "MapFrame", "NuScenesMapSource", "NuScenesSourceConfig",
-           "default_hd_taxonomy", "map_crs", "nuscenes_sources"]
+           "build_nuscenes", "default_hd_taxonomy", "map_crs", "nuscenes_sources"]
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(import_module(f"uvilar.maps.nuscenes.{module}"), name)

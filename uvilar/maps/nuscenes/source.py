@@ -75,6 +75,8 @@ class NuScenesMapSource:
     ``crs`` is the map frame (:func:`uvilar.maps.nuscenes.frame.map_crs`); ``classes``
     come from the taxonomy (default ``nuscenes-hd``). Empty layers are logged as
     warnings (their channel stays zero); a map without any feature raises UvilarError.
+    Features stream record by record, except ``outline`` classes, which need the union of
+    their layers' polygons (that layer's geometry, while the devkit holds the whole file).
     """
 
     def __init__(self, dataroot: str | Path, map_name: str, taxonomy: HDTaxonomy | None = None,
