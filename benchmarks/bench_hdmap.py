@@ -5,7 +5,9 @@ then, each in a fresh process so that peak RSS is per step:
 
 * ``load``: ``NuScenesMapSource`` (the devkit parses the JSON) and streaming every feature;
 * ``build wN``: ``build_store`` at ``--resolution`` with N worker processes (time, store size
-  on disk, peak RSS of the process and the largest peak RSS of any of its child processes);
+  on disk, peak RSS of the process and the largest peak RSS of any of its child processes:
+  the workers with N > 1; with N = 1 it is a ~110 MiB helper process that importing
+  nuscenes-devkit starts, not a worker);
 * ``devkit``: for scale, the devkit's own ``get_map_mask`` of the seven polygon layers over
   the same extent at the same resolution (one in-memory array, no store).
 
