@@ -94,8 +94,9 @@ def test_polygon_layers_match_get_map_mask(hd_source: NuScenesMapSource, hd_stor
         assert union[layer][0] > 500, f"{layer}: windows hold too little to compare"
         raw, banded = inter[layer] / union[layer]
         assert banded >= 0.98, f"{layer}: IoU outside the 1-px edge band {banded:.4f}"
-        # measured: 0.984-0.987 (wide), 0.89-0.95 (crossings, walkways, stop zones 8-16 px across)
-        assert raw >= (0.97 if layer in WIDE_LAYERS else 0.85), f"{layer}: raw IoU {raw:.4f}"
+        # measured 0.984-0.987 (wide) and 0.89-0.95 (crossings, walkways, stop zones 8-16 px
+        # across); an exact pixel-centre rasterizer scores 0.980-0.984 and 0.85-0.93 here
+        assert raw >= (0.97 if layer in WIDE_LAYERS else 0.8), f"{layer}: raw IoU {raw:.4f}"
     # registration: our pixels sit on the devkit's, not one pixel off in any direction
     iou = {s: v[0] / v[1] for s, v in shifted.items()}
     assert max(iou, key=iou.__getitem__) == (0, 0), iou
