@@ -83,8 +83,8 @@ def test_store_reproduces_the_real_prior_around_the_real_ego_pose(prior: np.ndar
     inner = (slice(4, -4), slice(4, -4))  # vectorization closes shapes at the window edge
     a, b = ours[inner] >= 128, theirs[inner] >= 128
     iou = (a & b).sum() / (a | b).sum()
-    # measured 0.971 (cv2's anti-aliased fill spreads edges by ~half a pixel: 0.988 at ≥ 192)
-    assert b.mean() > 0.1 and iou >= 0.96, f"IoU {iou:.4f} with the real prior"
+    # measured 0.995; any one-pixel shift of the store drops it below 0.976
+    assert b.mean() > 0.1 and iou >= 0.985, f"IoU {iou:.4f} with the real prior"
     # a flipped row convention would not match
     flipped = ours[::-1][inner] >= 128
     assert (flipped & b).sum() / (flipped | b).sum() < 0.9 * iou
