@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -91,7 +92,8 @@ def _figure_writer(model: Any, count: int) -> tuple[Any, Any]:
                 assoc = list(zip(ex["assoc_maps"], true_xy.astype(np.float64), strict=True))
             unc = ex["uncertainty_field"][0] if "uncertainty_field" in ex else None
             hists = {k: ex[k] for k in ("hist_x", "hist_y", "hist_yaw") if k in ex}
-            plot_frame(root / "figures" / f"{f['id']}.png", f["map"], f["res"], f["gt"], f["pred"], title=str(f["id"]),
+            name = re.sub(r"[^A-Za-z0-9._-]+", "_", str(f["id"]))  # frame ids hold '/'
+            plot_frame(root / "figures" / f"{name}.png", f["map"], f["res"], f["gt"], f["pred"], title=str(f["id"]),
                        uncertainty_field=unc, assoc=assoc, hists=hists)
 
     return on_batch, write

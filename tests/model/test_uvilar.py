@@ -68,7 +68,6 @@ def test_every_trainable_parameter_gets_a_gradient(batch1: Batch) -> None:
 
 
 def test_a_tiny_model_overfits_a_tiny_batch() -> None:
-    torch.set_num_threads(2)
     batch = synthetic_batch(n=2, seed=3)
     model = tiny()
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
@@ -118,7 +117,7 @@ def test_each_ablation_config_builds_trains_a_step_and_predicts(path: Path, batc
 
 
 def test_config_rejects_unknown_keys_and_lists_valid_ones() -> None:
-    with pytest.raises(UvilarError, match="unknown UViLARConfig key.*'dimm'.*valid keys:.*dim"):
+    with pytest.raises(UvilarError, match=r"unknown UViLARConfig key.*'dimm'.*valid keys:.*dim"):
         UViLARConfig.from_dict({"dimm": 3})
     with pytest.raises(UvilarError, match="in_channels is unset"):
         UViLAR(UViLARConfig())
@@ -128,5 +127,5 @@ def test_config_rejects_unknown_keys_and_lists_valid_ones() -> None:
 
 def test_map_resolution_mismatch_is_a_clear_error(batch1: Batch) -> None:
     model = tiny(map_resolution_m=0.25)
-    with pytest.raises(UvilarError, match="map_resolution_m 0.5 differs"):
+    with pytest.raises(UvilarError, match=r"map_resolution_m 0\.5 differs"):
         model(batch1)

@@ -9,7 +9,13 @@ import torch
 
 from uvilar.geometry import compose
 from uvilar.maps.grid import crop_pixel_to_vehicle, vehicle_to_crop_pixel
-from uvilar.model.warp import grid_cell_centers, pose_to_crop_pixel, sample_crop, se2_apply, warp_to_grid
+from uvilar.model.warp import (
+    grid_cell_centers,
+    pose_to_crop_pixel,
+    sample_crop,
+    se2_apply,
+    warp_to_grid,
+)
 
 
 def test_cell_centres_follow_the_crop_convention() -> None:

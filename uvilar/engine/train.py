@@ -217,8 +217,14 @@ def train(
     try:
         while epoch < cfg.epochs and (cfg.max_steps is None or step < cfg.max_steps):
             sampler.epoch, sampler.start = epoch, batch_in_epoch * cfg.batch_size
+            set_epoch = getattr(train_set, "set_epoch", None)
+            if callable(set_epoch):  # LocalizationDataset: per-epoch augmentation draws
+                set_epoch(epoch)
+            # its own generator: creating the iterator must not draw from the global RNG, or a
+            # resumed run would see a different random sequence than an uninterrupted one
             loader = DataLoader(train_set, batch_size=cfg.batch_size, sampler=sampler, collate_fn=collate_fn,
-                                num_workers=cfg.num_workers, drop_last=False)
+                                num_workers=cfg.num_workers, drop_last=False,
+                                generator=torch.Generator().manual_seed(cfg.seed + epoch))
             model.train()
             sums: dict[str, float] = {}
             count = 0

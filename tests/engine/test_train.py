@@ -1,0 +1,104 @@
+"""Training: weights-only checkpoints, exact resume after an interruption, logs and plots."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+import yaml
+
+from uvilar.engine.checkpoint import load_checkpoint, model_from_checkpoint
+from uvilar.engine.config import RunConfig, load_run_config
+from uvilar.engine.synthetic import SyntheticLocalizationDataset, collate
+from uvilar.engine.train import train
+from uvilar.errors import UvilarError
+
+from .conftest import TINY_RUN
+
+
+def dataset(n: int = 6, seed: int = 0) -> SyntheticLocalizationDataset:
+    return SyntheticLocalizationDataset(num_samples=n, image_hw=(32, 64), crop_size_m=32.0, seed=seed)
+
+
+class InterruptAt(torch.utils.data.Dataset[dict[str, Any]]):
+    """Raises KeyboardInterrupt (Ctrl-C) when item number ``at`` is requested."""
+
+    def __init__(self, base: SyntheticLocalizationDataset, at: int) -> None:
+        self.base, self.at, self.calls = base, at, 0
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        self.calls += 1
+        if self.calls == self.at:
+            raise KeyboardInterrupt
+        return self.base[i]
+
+
+def run_config(**train: Any) -> RunConfig:
+    d = json.loads(json.dumps(TINY_RUN))
+    d["train"].update(train)
+    return RunConfig.from_dict(d)
+
+
+def test_checkpoints_load_weights_only_and_reproduce_outputs(tmp_path: Path) -> None:
+    data = dataset(4)
+    last = train(run_config(max_steps=2), data, tmp_path / "run", collate, quiet=True)
+    raw = torch.load(last, map_location="cpu", weights_only=True)  # no pickled classes inside
+    assert raw["model_name"] == "uvilar" and raw["step"] == 2
+    assert raw["model_config"]["in_channels"] == 4 and raw["model_config"]["map_resolution_m"] == 0.5
+    model, _ = model_from_checkpoint(last)
+    again, _ = model_from_checkpoint(last)
+    batch = collate([data[0], data[1]])
+    with torch.no_grad():
+        a, b = model.predict(model(batch)), again.predict(again(batch))
+    torch.testing.assert_close(a.pose_in_crop, b.pose_in_crop, rtol=0, atol=0)
+    resolved = yaml.safe_load((tmp_path / "run" / "config.yaml").read_text())
+    assert resolved["model"]["config"]["in_channels"] == 4
+    assert load_run_config(tmp_path / "run" / "config.yaml").model_config == raw["model_config"]
+
+
+def test_resume_after_an_interruption_matches_an_uninterrupted_run(tmp_path: Path) -> None:
+    cfg = run_config(epochs=2)  # 6 samples, batch 2 → 3 steps per epoch, 6 in all
+    straight = train(cfg, dataset(), tmp_path / "a", collate, quiet=True)
+    with pytest.raises(KeyboardInterrupt):  # Ctrl-C while loading the 2nd batch of epoch 2 (call 1 is the probe of fill_from_data)
+        train(cfg, InterruptAt(dataset(), at=10), tmp_path / "b", collate, quiet=True)
+    stopped = load_checkpoint(tmp_path / "b" / "checkpoints" / "last.pt")
+    assert (stopped["epoch"], stopped["batch_in_epoch"], stopped["step"]) == (1, 1, 4)
+    resumed = train(cfg, dataset(), tmp_path / "b", collate, quiet=True)
+    sa, sb = load_checkpoint(straight), load_checkpoint(resumed)
+    assert sb["step"] == sa["step"] == 6
+    for k, v in sa["state_dict"].items():
+        torch.testing.assert_close(sb["state_dict"][k], v, rtol=1e-6, atol=1e-7, msg=k)
+    log = [json.loads(x) for x in (tmp_path / "b" / "log.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in log] == [1, 2]
+
+
+def test_epochs_are_validated_logged_and_plotted(tmp_path: Path) -> None:
+    train(run_config(epochs=2), dataset(4), tmp_path / "run", collate, val_set=dataset(2, seed=1), quiet=True)
+    rows = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert len(rows) == 2
+    for r in rows:
+        assert r["val"]["num_frames"] == 2 and r["val"]["lateral_m_mae"] >= 0
+        assert {"total", "pu", "ga", "la", "hist", "coarse", "fine"} <= set(r["train"])
+    assert (tmp_path / "run" / "metrics.png").stat().st_size > 1000
+    assert {p.name for p in (tmp_path / "run" / "checkpoints").iterdir()} == {
+        "last.pt", "best.pt", "epoch_001.pt", "epoch_002.pt"}
+
+
+def test_resuming_another_model_is_refused(tmp_path: Path) -> None:
+    train(run_config(max_steps=1), dataset(2), tmp_path / "run", collate, quiet=True)
+    other = RunConfig.from_dict({**TINY_RUN, "model": {"name": "template-matching", "config": {}}})
+    with pytest.raises(UvilarError, match="is a 'uvilar' run"):
+        train(other, dataset(2), tmp_path / "run", collate, quiet=True)
+
+
+def test_bad_train_options_name_the_choices() -> None:
+    with pytest.raises(UvilarError, match="choose one of adamw, adam, sgd"):
+        run_config(optimizer="lion")
+    with pytest.raises(UvilarError, match=r"unknown train key.*valid keys"):
+        run_config(learning_rate=1.0)
