@@ -11,7 +11,8 @@ then, each in a fresh process so that peak RSS is per step:
 * ``devkit``: for scale, the devkit's own ``get_map_mask`` of the seven polygon layers over
   the same extent at the same resolution (one in-memory array, no store).
 
-    .venv/bin/python benchmarks/bench_hdmap.py [--size-m 1100] [--workers 1,2] [--json out.json]
+    .venv/bin/python benchmarks/bench_hdmap.py [--size-m 1100] [--map singapore-onenorth] [--workers 1,2]
+                                               [--no-devkit] [--json out.json]
 """
 
 from __future__ import annotations
@@ -28,7 +29,6 @@ from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
-MAP = "singapore-onenorth"
 POLYGON_LAYERS = ["drivable_area", "road_segment", "lane", "ped_crossing", "walkway", "stop_line", "carpark_area"]
 
 
@@ -50,13 +50,13 @@ def _du_mib(path: Path) -> float:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) / 2**20
 
 
-def step(kind: str, root: Path, out: Path, resolution_m: float, workers: int) -> dict[str, Any]:
+def step(kind: str, map_name: str, root: Path, out: Path, resolution_m: float, workers: int) -> dict[str, Any]:
     """One measured step (runs in its own process)."""
     sys.path.insert(0, str(REPO))
     from uvilar.maps.nuscenes import NuScenesMapSource
 
     t0 = time.perf_counter()
-    source = NuScenesMapSource(root, MAP)
+    source = NuScenesMapSource(root, map_name)
     t_load = time.perf_counter() - t0
     if kind == "load":
         t1 = time.perf_counter()
@@ -80,8 +80,8 @@ def step(kind: str, root: Path, out: Path, resolution_m: float, workers: int) ->
             "mask_mib": masks.nbytes / 2**20, **_peak_mib()}
 
 
-def _run(kind: str, root: Path, out: Path, resolution_m: float, workers: int) -> dict[str, Any]:
-    cmd = [sys.executable, __file__, "--step", kind, "--root", str(root), "--out", str(out),
+def _run(kind: str, map_name: str, root: Path, out: Path, resolution_m: float, workers: int) -> dict[str, Any]:
+    cmd = [sys.executable, __file__, "--step", kind, "--map", map_name, "--root", str(root), "--out", str(out),
            "--resolution", str(resolution_m), "--workers", str(workers)]
     proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if proc.returncode != 0:
@@ -92,6 +92,7 @@ def _run(kind: str, root: Path, out: Path, resolution_m: float, workers: int) ->
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--size-m", type=float, default=1100.0, help="side of the generated street grid (m)")
+    p.add_argument("--map", default="singapore-onenorth", help="map name the expansion is written under")
     p.add_argument("--resolution", type=float, default=0.25)
     p.add_argument("--workers", default="1,2", help="worker counts to time, comma-separated")
     p.add_argument("--no-devkit", action="store_true", help="skip the devkit get_map_mask comparison")
@@ -101,36 +102,36 @@ def main() -> None:
     p.add_argument("--out", type=Path, help=argparse.SUPPRESS)
     a = p.parse_args()
     if a.step:
-        print(json.dumps(step(a.step, a.root, a.out, a.resolution, int(a.workers))))
+        print(json.dumps(step(a.step, a.map, a.root, a.out, a.resolution, int(a.workers))))
         return
 
     with tempfile.TemporaryDirectory(prefix="bench_hdmap_") as tmp:
         root = Path(tmp) / "nuscenes"
         t0 = time.perf_counter()
-        path = _generator().generate(root, MAP, size_m=a.size_m, seed=0, origin_m=(150.0, 150.0),
+        path = _generator().generate(root, a.map, size_m=a.size_m, seed=0, origin_m=(150.0, 150.0),
                                      rotation_deg=17.0)
         t_gen = time.perf_counter() - t0
         sys.path.insert(0, str(REPO))
         import shapely
         from nuscenes.map_expansion.map_api import NuScenesMap
 
-        nmap = NuScenesMap(str(root), MAP)
+        nmap = NuScenesMap(str(root), a.map)
         drivable = shapely.unary_union([nmap.extract_polygon(t) for r in nmap.drivable_area
                                         for t in r["polygon_tokens"]])
         x0, y0, x1, y1 = drivable.bounds
         results: dict[str, Any] = {
-            "map": {"size_m": a.size_m, "extent_km2": round((x1 - x0) * (y1 - y0) / 1e6, 3),
+            "map": {"name": a.map, "size_m": a.size_m, "extent_km2": round((x1 - x0) * (y1 - y0) / 1e6, 3),
                     "drivable_km2": round(drivable.area / 1e6, 3), "json_mib": round(path.stat().st_size / 2**20, 1),
                     "nodes": len(nmap.node), "lanes": len(nmap.lane) + len(nmap.lane_connector),
                     "generate_s": round(t_gen, 2)},
             "resolution_m": a.resolution,
         }
         del nmap
-        results["load"] = _run("load", root, Path(tmp) / "unused", a.resolution, 1)
+        results["load"] = _run("load", a.map, root, Path(tmp) / "unused", a.resolution, 1)
         for w in (int(x) for x in a.workers.split(",")):
-            results[f"build_w{w}"] = _run("build", root, Path(tmp) / f"store_w{w}.zarr", a.resolution, w)
+            results[f"build_w{w}"] = _run("build", a.map, root, Path(tmp) / f"store_w{w}.zarr", a.resolution, w)
         if not a.no_devkit:
-            results["devkit_get_map_mask"] = _run("devkit", root, Path(tmp) / "unused", a.resolution, 1)
+            results["devkit_get_map_mask"] = _run("devkit", a.map, root, Path(tmp) / "unused", a.resolution, 1)
     text = json.dumps(results, indent=2, default=lambda v: round(v, 3))
     print(text)
     if a.json:

@@ -145,8 +145,9 @@ def generate(dataroot: str | Path, map_name: str = "singapore-onenorth", size_m:
 
     ``size_m``: side of the square street grid (metres; use ≥ 1000 for a ≥ 1 km² map).
     ``block_m``: street spacing. ``origin_m``: map-frame position of the south-west street.
-    ``rotation_deg``: the whole layout turned counter-clockwise about ``origin_m`` (real
-    streets are not aligned with the pixel grid).
+    ``rotation_deg``: the whole layout turned counter-clockwise about its centre (real
+    streets are not aligned with the pixel grid). Raises ValueError unless every node lies
+    inside the map's canvas.
     """
     if map_name not in MAP_DIMS_M:
         raise ValueError(f"map_name must be one of {sorted(MAP_DIMS_M)}, got {map_name!r}")
@@ -260,7 +261,12 @@ def generate(dataroot: str | Path, map_name: str = "singapore-onenorth", size_m:
     _blocks(w, blocks, incoming_blocks)
 
     if rotation_deg:
-        _rotate(w.obj, origin_m, math.radians(rotation_deg))
+        centre = (ox + n * block_m / 2, oy + n * block_m / 2)
+        _rotate(w.obj, centre, math.radians(rotation_deg))
+    width, height = MAP_DIMS_M[map_name]
+    if not all(0 <= nd["x"] <= width and 0 <= nd["y"] <= height for nd in w.obj["node"]):
+        raise ValueError(f"a {n * block_m:.0f} m grid at {origin_m} turned {rotation_deg}° leaves {map_name}'s "
+                         f"canvas {MAP_DIMS_M[map_name]}; move origin_m or make size_m smaller")
     path = Path(dataroot) / "maps" / "expansion" / f"{map_name}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(w.obj))
