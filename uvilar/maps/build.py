@@ -48,6 +48,7 @@ from uvilar.maps.store import (
     create_overview_array,
     read_metadata,
     reduce_block,
+    write_shard,
     write_metadata,
 )
 
@@ -112,12 +113,9 @@ def _open_array(path: str, name: str) -> zarr.Array:
 def rasterize_block(task: BlockTask) -> dict[str, Any]:
     """Render one block from its spill file and write it as one shard. Returns its stats."""
     block = render_block(read_block(Path(task.spill_file)), task.num_classes, task.block_px)
-    nonzero = block.reshape(task.num_classes, -1) > 0
-    pixels = nonzero.sum(axis=1)
-    written = bool(pixels.any())
+    pixels = np.array([np.count_nonzero(plane) for plane in block], np.int64)
+    written = write_shard(task.store_path, task.row, task.col, block)
     if written:
-        r0, c0 = task.row * task.block_px, task.col * task.block_px
-        _open_array(task.store_path, ARRAY_NAME)[:, r0 : r0 + task.block_px, c0 : c0 + task.block_px] = block
         n = task.block_px // OVERVIEW_FACTOR
         _open_array(task.store_path, OVERVIEW_NAME)[
             :, task.row * n : (task.row + 1) * n, task.col * n : (task.col + 1) * n] = reduce_block(block)
@@ -126,7 +124,7 @@ def rasterize_block(task: BlockTask) -> dict[str, Any]:
         "col": task.col,
         "written": written,
         "pixels": pixels.tolist(),
-        "coverage": (block.reshape(task.num_classes, -1).sum(axis=1, dtype=np.int64) / 255.0).tolist(),
+        "coverage": (block.reshape(task.num_classes, -1).sum(axis=1, dtype=np.uint64) / 255.0).tolist(),
     }
     tmp = task.done_file + ".tmp"
     Path(tmp).write_text(json.dumps(stats))

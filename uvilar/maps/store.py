@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import cv2
+import google_crc32c
 import numpy as np
 import zarr
 from numpy.typing import NDArray
@@ -145,7 +146,70 @@ def reduce_block(block: NDArray[np.uint8]) -> NDArray[np.uint8]:
     """Area-average a coverage block uint8[C, H, W] by OVERVIEW_FACTOR (H, W multiples of it)."""
     c, h, w = block.shape
     f = OVERVIEW_FACTOR
-    return (block.reshape(c, h // f, f, w // f, f).mean(axis=(2, 4)) + 0.5).astype(np.uint8)
+    out = np.zeros((c, h // f, w // f), np.uint8)
+    for k in range(c):
+        if block[k].any():  # cv2's INTER_AREA at an integer factor is the exact box average
+            out[k] = cv2.resize(block[k], (w // f, h // f), interpolation=cv2.INTER_AREA)
+    return out
+
+
+_EMPTY = np.iinfo(np.uint64).max
+
+
+def encode_shard(block: NDArray[np.uint8]) -> bytes | None:
+    """Encode one full coverage shard uint8[C, SHARD_PX, SHARD_PX] as zarr v3 sharding bytes.
+
+    Byte layout per the zarr v3 ``sharding_indexed`` spec with this store's codecs (inner
+    chunks ``bytes`` + ``zstd(level=1)``; index ``bytes(little)`` + ``crc32c`` at the end;
+    all-zero inner chunks absent). Equivalent to ``array[:, rows, cols] = block`` but ~5×
+    faster, because zarr-python's generic write path dominates the build time; tests check
+    that zarr reads these shards back exactly. Returns None for an all-zero block.
+    """
+    c, h, w = block.shape
+    if (h, w) != (SHARD_PX, SHARD_PX):
+        raise ValueError(f"a shard is {SHARD_PX}×{SHARD_PX} px, got {h}×{w}")
+    n = SHARD_PX // CHUNK_PX
+    index = np.full((c, n, n, 2), _EMPTY, dtype="<u8")
+    parts: list[bytes] = []
+    offset = 0
+    zstd = _zstd()
+    for k in range(c):
+        plane = block[k]
+        if not plane.any():
+            continue
+        for i in range(n):
+            for j in range(n):
+                tile = plane[i * CHUNK_PX : (i + 1) * CHUNK_PX, j * CHUNK_PX : (j + 1) * CHUNK_PX]
+                if not tile.any():
+                    continue
+                data = zstd.encode(np.ascontiguousarray(tile))
+                index[k, i, j] = (offset, len(data))
+                parts.append(data)
+                offset += len(data)
+    if not parts:
+        return None
+    index_bytes = index.tobytes()
+    crc = np.uint32(google_crc32c.value(index_bytes)).astype("<u4").tobytes()
+    return b"".join(parts) + index_bytes + crc
+
+
+def _zstd() -> Any:
+    from numcodecs import Zstd
+
+    return Zstd(level=1, checksum=False)
+
+
+def write_shard(store_path: str | Path, row: int, col: int, block: NDArray[np.uint8]) -> bool:
+    """Write shard (row, col) of a local store's coverage array atomically; False if empty."""
+    data = encode_shard(block)
+    if data is None:
+        return False
+    path = Path(store_path) / ARRAY_NAME / "c" / "0" / str(row) / str(col)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{col}.tmp")
+    tmp.write_bytes(data)
+    tmp.replace(path)
+    return True
 
 
 def read_metadata(path: str | Path) -> StoreMetadata:

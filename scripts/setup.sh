@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# Create .venv and install uvilar into it (editable). Usage: scripts/setup.sh [--test]
+# Safe to rerun: an existing .venv is reused and only what is missing is installed.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PYTHON=${PYTHON:-python3}
+if [ ! -x .venv/bin/python ]; then
+  "$PYTHON" -m venv .venv
+fi
+# torch first, pinned: 2.13.0 is the CPU wheel on these machines; an unpinned torch would
+# pull a multi-GB CUDA build. The project's range admits it, so pip keeps it afterwards.
+if ! .venv/bin/python -c "import torch" 2>/dev/null; then
+  .venv/bin/pip install --quiet --disable-pip-version-check "torch==2.13.0"
+fi
+extras=""
+if [ "${1:-}" = "--test" ]; then extras="[test]"; fi
+.venv/bin/pip install --quiet --disable-pip-version-check -e ".${extras}"
