@@ -166,3 +166,26 @@ def test_store_pickles_for_dataloader_workers(berlin: TileStore) -> None:
 
     clone = pickle.loads(pickle.dumps(berlin))
     np.testing.assert_array_equal(clone.crop(5.0, 5.0, 1.0, 40.0), berlin.crop(5.0, 5.0, 1.0, 40.0))
+
+
+def test_spec_shard_writer_reads_back_through_zarr(tmp_path: Path) -> None:
+    import zarr
+
+    from uvilar.maps.store import SHARD_PX, create_coverage_array, write_shard
+
+    rng = np.random.default_rng(3)
+    block = np.zeros((3, SHARD_PX, SHARD_PX), np.uint8)
+    block[0, 100:900, 1500:1600] = rng.integers(1, 256, (800, 100))  # spans inner chunks
+    block[2, -5:, :7] = 255  # last chunk row of the last class; class 1 stays empty
+    grid = Grid(0.0, 0.0, 0.25, 2 * SHARD_PX, SHARD_PX)
+    group = zarr.open_group(str(tmp_path / "s.zarr"), mode="w")
+    arr = create_coverage_array(group, 3, grid)
+    arr[:, :, SHARD_PX:] = block  # zarr-python's own writer, shard (0, 1)
+    assert write_shard(tmp_path / "s.zarr", 0, 0, block)  # ours, shard (0, 0)
+    assert not write_shard(tmp_path / "s.zarr", 0, 5, np.zeros_like(block))
+    back = zarr.open_group(str(tmp_path / "s.zarr"), mode="r")["coverage"]
+    np.testing.assert_array_equal(np.asarray(back[:, :, :SHARD_PX]), block)
+    np.testing.assert_array_equal(np.asarray(back[:, :, SHARD_PX:]), block)
+    ours = (tmp_path / "s.zarr" / "coverage" / "c" / "0" / "0" / "0").stat().st_size
+    theirs = (tmp_path / "s.zarr" / "coverage" / "c" / "0" / "0" / "1").stat().st_size
+    assert ours == theirs  # same chunks, same codecs, same index: only the chunk order may differ
