@@ -5,9 +5,8 @@ then, each in a fresh process so that peak RSS is per step:
 
 * ``load``: ``NuScenesMapSource`` (the devkit parses the JSON) and streaming every feature;
 * ``build wN``: ``build_store`` at ``--resolution`` with N worker processes (time, store size
-  on disk, peak RSS of the process and the largest peak RSS of any of its child processes:
-  the workers with N > 1; with N = 1 it is a ~110 MiB helper process that importing
-  nuscenes-devkit starts, not a worker);
+  on disk, peak RSS of the main process and peak of the summed RSS of its whole process
+  tree, workers included);
 * ``devkit``: for scale, the devkit's own ``get_map_mask`` of the seven polygon layers over
   the same extent at the same resolution (one in-memory array, no store).
 
@@ -24,6 +23,7 @@ import resource
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -41,43 +41,79 @@ def _generator() -> Any:
     return module
 
 
-def _peak_mib() -> dict[str, float]:
-    return {"peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-            "peak_rss_children_mib": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}
+class _TreeRss:
+    """Peak of the summed RSS of this process and all its children, sampled every 20 ms.
+
+    (``getrusage(RUSAGE_CHILDREN)`` cannot serve: on Linux a child inherits its parent's
+    peak across fork/exec, and importing the devkit starts a helper process.)
+    """
+
+    def __init__(self) -> None:
+        import psutil  # a dependency of dask.distributed
+
+        self._proc = psutil.Process()
+        self.peak_mib = 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _sample(self) -> None:
+        import psutil
+
+        total = 0
+        for proc in [self._proc, *self._proc.children(recursive=True)]:
+            try:
+                total += proc.memory_info().rss
+            except psutil.Error:  # a worker that just exited
+                pass
+        self.peak_mib = max(self.peak_mib, total / 2**20)
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.02):
+            self._sample()
+
+    def __enter__(self) -> _TreeRss:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        self._sample()
 
 
 def _du_mib(path: Path) -> float:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) / 2**20
 
 
-def step(kind: str, map_name: str, root: Path, out: Path, resolution_m: float, workers: int) -> dict[str, Any]:
+def step(kind: str, map_name: str, root: Path, store: Path, resolution_m: float, workers: int) -> dict[str, Any]:
     """One measured step (runs in its own process)."""
     sys.path.insert(0, str(REPO))
     from uvilar.maps.nuscenes import NuScenesMapSource
 
-    t0 = time.perf_counter()
-    source = NuScenesMapSource(root, map_name)
-    t_load = time.perf_counter() - t0
-    if kind == "load":
+    with _TreeRss() as tree:
+        t0 = time.perf_counter()
+        source = NuScenesMapSource(root, map_name)
+        t_load = time.perf_counter() - t0
         t1 = time.perf_counter()
-        n = sum(1 for _ in source.features())
-        return {"load_s": t_load, "features": n, "features_s": time.perf_counter() - t1, **_peak_mib()}
-    if kind == "build":
-        from uvilar.maps.build import build_store
+        if kind == "load":
+            n = sum(1 for _ in source.features())
+            out: dict[str, Any] = {"features": n, "features_s": time.perf_counter() - t1}
+        elif kind == "build":
+            from uvilar.maps.build import build_store
 
-        t1 = time.perf_counter()
-        result = build_store(source, out, resolution_m=resolution_m, workers=workers, force=True, quiet=True)
-        g = result.metadata.grid
-        return {"load_s": t_load, "build_s": time.perf_counter() - t1, "store_mib": _du_mib(out),
-                "grid_px": [g.width_px, g.height_px], "shards": result.metadata.stats.get("shards_written"),
-                **_peak_mib()}
-    x0, y0, x1, y1 = source.bounds()
-    w, h = x1 - x0, y1 - y0
-    canvas = (round(h / resolution_m), round(w / resolution_m))
-    t1 = time.perf_counter()
-    masks = source.map.get_map_mask(((x0 + x1) / 2, (y0 + y1) / 2, h, w), 0.0, POLYGON_LAYERS, canvas)
-    return {"load_s": t_load, "devkit_mask_s": time.perf_counter() - t1, "canvas_px": list(canvas),
-            "mask_mib": masks.nbytes / 2**20, **_peak_mib()}
+            result = build_store(source, store, resolution_m=resolution_m, workers=workers, force=True, quiet=True)
+            g = result.metadata.grid
+            out = {"build_s": time.perf_counter() - t1, "store_mib": _du_mib(store),
+                   "grid_px": [g.width_px, g.height_px], "shards": result.metadata.stats.get("shards_written")}
+        else:
+            x0, y0, x1, y1 = source.bounds()
+            w, h = x1 - x0, y1 - y0
+            canvas = (round(h / resolution_m), round(w / resolution_m))
+            masks = source.map.get_map_mask(((x0 + x1) / 2, (y0 + y1) / 2, h, w), 0.0, POLYGON_LAYERS, canvas)
+            out = {"devkit_mask_s": time.perf_counter() - t1, "canvas_px": list(canvas),
+                   "mask_mib": masks.nbytes / 2**20}
+    return {"load_s": t_load, **out, "peak_rss_main_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "peak_rss_tree_mib": tree.peak_mib}
 
 
 def _run(kind: str, map_name: str, root: Path, out: Path, resolution_m: float, workers: int) -> dict[str, Any]:
@@ -108,8 +144,11 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench_hdmap_") as tmp:
         root = Path(tmp) / "nuscenes"
         t0 = time.perf_counter()
-        path = _generator().generate(root, a.map, size_m=a.size_m, seed=0, origin_m=(150.0, 150.0),
-                                     rotation_deg=17.0)
+        gen = _generator()
+        width, height = gen.MAP_DIMS_M[a.map]
+        # the grid centred on the map's canvas, turned 17° (streets off the pixel grid)
+        origin = ((width - a.size_m) / 2, (height - a.size_m) / 2)
+        path = gen.generate(root, a.map, size_m=a.size_m, seed=0, origin_m=origin, rotation_deg=17.0)
         t_gen = time.perf_counter() - t0
         sys.path.insert(0, str(REPO))
         import shapely
