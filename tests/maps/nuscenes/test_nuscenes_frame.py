@@ -72,3 +72,13 @@ def test_crs_is_pyproj_readable_and_unknown_maps_are_refused() -> None:
         MapFrame("singapore-central")
     with pytest.raises(UvilarError, match="not one pyproj understands"):
         MapFrame(MAP).to_crs(0.0, 0.0, "EPSG:999999")
+
+
+def test_lonlat_bounds_cover_the_map_for_an_osm_bbox() -> None:
+    frame = MapFrame("boston-seaport")
+    west, south, east, north = frame.lonlat_bounds(margin_m=50.0)
+    lat0, lon0 = MAP_ORIGINS_LATLON_DEG["boston-seaport"]
+    assert west < lon0 < east and south < lat0 < north
+    w, h = MAP_DIMS_M["boston-seaport"]
+    x, y = frame.from_wgs84([west, east, west, east], [south, south, north, north])
+    assert x.min() <= -50 + 1e-6 and x.max() >= w + 50 - 1e-6 and y.min() <= -50 + 1e-6 and y.max() >= h + 50 - 1e-6

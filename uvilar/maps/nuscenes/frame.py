@@ -100,6 +100,17 @@ class MapFrame:
         x, y = t.transform(np.asarray(x_m, np.float64), np.asarray(y_m, np.float64))
         return np.asarray(x), np.asarray(y)
 
+    def lonlat_bounds(self, margin_m: float = 0.0) -> tuple[float, float, float, float]:
+        """(west, south, east, north) degrees of the map's canvas plus ``margin_m``, e.g. for
+        ``uvilar maps build CITY.osm.pbf --bbox W,S,E,N`` of an OSM store over the same area."""
+        w, h = MAP_DIMS_M[self.map_name]
+        edge_x = np.linspace(-margin_m, w + margin_m, 9)
+        edge_y = np.linspace(-margin_m, h + margin_m, 9)
+        xs = np.concatenate([edge_x, edge_x, np.full(9, -margin_m), np.full(9, w + margin_m)])
+        ys = np.concatenate([np.full(9, -margin_m), np.full(9, h + margin_m), edge_y, edge_y])
+        lon, lat = self.to_wgs84(xs, ys)
+        return float(lon.min()), float(lat.min()), float(lon.max()), float(lat.max())
+
     def to_dict(self) -> dict[str, object]:
         lat, lon = self.origin_lat_lon_deg
         return {"map_name": self.map_name, "origin_lat_deg": lat, "origin_lon_deg": lon,
