@@ -30,6 +30,7 @@ import argparse
 import json
 import math
 import random
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -75,7 +76,7 @@ class _Writer:
         return t
 
     def polygon(self, exterior: list[tuple[float, float]],
-                holes: list[list[tuple[float, float]]] = ()) -> str:  # type: ignore[assignment]
+                holes: Sequence[Sequence[tuple[float, float]]] = ()) -> str:
         t = self.token()
         self.obj["polygon"].append({
             "token": t,
@@ -390,7 +391,7 @@ def _blocks(w: _Writer, blocks: list[tuple[float, float, float, float]],
         w.add("drivable_area", polygon_tokens=park_polygons)
 
 
-def write_expansion(dataroot: str | Path, map_name: str, drivable: list[Any] = (),  # type: ignore[assignment]
+def write_expansion(dataroot: str | Path, map_name: str, drivable: Sequence[Any] = (),
                     version: str = "1.3", seed: int = 0) -> Path:
     """Write an expansion whose only records are drivable-area polygons (shapely, with holes).
 
