@@ -10,7 +10,7 @@ import pytest
 from shapely.geometry import box
 
 from cli.main import main
-from uvilar.maps.nuscenes.frame import MAP_NAMES, map_crs
+from uvilar.maps.nuscenes.frame import MAP_NAMES, MapFrame, map_crs
 from uvilar.maps.store import open_store
 
 from .conftest import MAP
@@ -29,6 +29,11 @@ def test_build_info_and_reuse(tmp_path: Path, generator: ModuleType, capsys: pyt
     assert main(["maps", "info", str(out)]) == 0
     info = capsys.readouterr().out
     assert "nuscenes" in info and "road_boundary" in info
+    # the map frame is a real CRS: a window centred by lon/lat renders
+    lon, lat = MapFrame(MAP).to_wgs84(200.0, 200.0)
+    png = tmp_path / "view.png"
+    assert main(["maps", "render", str(out), "-o", str(png), "--center-lonlat", f"{lon},{lat}", "--size", "80"]) == 0
+    assert png.stat().st_size > 1000
 
 
 def test_all_builds_one_store_per_map(tmp_path: Path, generator: ModuleType) -> None:
