@@ -62,10 +62,12 @@ def bench_build(name: str, out_dir: Path, workers: int, repeat: int) -> dict:
 
 
 def bench_crops(store_path: Path, rounds: int = 5, n: int = 200) -> dict:
+    import cv2
     import numpy as np
 
     from uvilar.maps.store import open_store
 
+    cv2.setNumThreads(1)  # one thread, as in a DataLoader worker
     store = open_store(store_path)
     rng = np.random.default_rng(0)
     # poses on mapped land: centres of written overview cells with road coverage

@@ -48,8 +48,8 @@ from uvilar.maps.store import (
     create_overview_array,
     read_metadata,
     reduce_block,
-    write_shard,
     write_metadata,
+    write_shard,
 )
 
 

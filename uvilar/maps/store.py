@@ -267,6 +267,11 @@ class TileStore:
         return self.metadata.class_names
 
     @property
+    def num_groups(self) -> int:
+        """Classes are cached four to a group (see ``_chunk``)."""
+        return -(-self.num_classes // 4)
+
+    @property
     def crs(self) -> str:
         return self.metadata.crs
 
@@ -312,42 +317,83 @@ class TileStore:
         return self._array
 
     # --- reading --------------------------------------------------------------------
-    def _chunk(self, cr: int, cc: int) -> NDArray[np.uint8]:
+    def _chunk(self, cr: int, cc: int) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
+        """Chunk square (cr, cc), all classes, as (uint8[G, 512, 512, 4], non-empty[C]).
+
+        Classes are packed four to a group (class k → group k // 4, lane k % 4) so that a
+        crop assembles and warps 4-channel images, cv2's fast path, with plain slices.
+        """
         key = (cr, cc)
         with self._lock:
             hit = self._cache.get(key)
             if hit is not None:
                 self._cache.move_to_end(key)
                 return hit
-        r0, c0 = cr * CHUNK_PX, cc * CHUNK_PX
-        data = np.asarray(self.array[:, r0 : r0 + CHUNK_PX, c0 : c0 + CHUNK_PX])
-        # HWC, so that crops can be warped channel-interleaved
-        tile = np.ascontiguousarray(data.transpose(1, 2, 0))
+        entry = self._decode_chunk(cr, cc)
         with self._lock:
-            self._cache[key] = tile
+            self._cache[key] = entry
             while len(self._cache) > self._cache_capacity:
                 self._cache.popitem(last=False)
-        return tile
+        return entry
 
-    def read_window(self, row0: int, col0: int, height: int, width: int) -> NDArray[np.uint8]:
-        """Axis-aligned window → uint8[H, W, C] (channel last); zeros outside the store."""
+    def _decode_chunk(self, cr: int, cc: int) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
+        # read the shard's index and the C inner chunks directly (zarr v3 sharding spec, as in
+        # encode_shard): ~10× faster than a zarr selection for this small, hot read
+        c = self.num_classes
+        tile = np.zeros((self.num_groups, CHUNK_PX, CHUNK_PX, 4), np.uint8)
+        nonempty = np.zeros(c, bool)
+        n = SHARD_PX // CHUNK_PX
+        path = self.path / ARRAY_NAME / "c" / "0" / str(cr // n) / str(cc // n)
+        try:
+            f = open(path, "rb")
+        except FileNotFoundError:
+            return tile, nonempty
+        with f:
+            index_nbytes = c * n * n * 16
+            f.seek(-(index_nbytes + 4), 2)
+            index = np.frombuffer(f.read(index_nbytes), "<u8").reshape(c, n, n, 2)
+            zstd = _zstd()
+            for k in range(c):
+                offset, nbytes = index[k, cr % n, cc % n]
+                if offset == _EMPTY:
+                    continue
+                f.seek(int(offset))
+                plane = np.frombuffer(zstd.decode(f.read(int(nbytes))), np.uint8)
+                tile[k // 4, :, :, k % 4] = plane.reshape(CHUNK_PX, CHUNK_PX)
+                nonempty[k] = True
+        return tile, nonempty
+
+    def _chunk_range(self, row0: int, col0: int, height: int, width: int) -> list[tuple[int, int, int, int, int, int]]:
+        """Chunks under a window, clipped to the store: (cr, cc, a0, a1, b0, b1) in store pixels."""
         g = self.grid
-        out = np.zeros((height, width, self.num_classes), dtype=np.uint8)
         r_lo, r_hi = max(row0, 0), min(row0 + height, g.height_px)
         c_lo, c_hi = max(col0, 0), min(col0 + width, g.width_px)
+        out = []
         if r_lo >= r_hi or c_lo >= c_hi:
             return out
         for cr in range(r_lo // CHUNK_PX, (r_hi - 1) // CHUNK_PX + 1):
             for cc in range(c_lo // CHUNK_PX, (c_hi - 1) // CHUNK_PX + 1):
-                tile = self._chunk(cr, cc)
-                tr0, tc0 = cr * CHUNK_PX, cc * CHUNK_PX
-                a0, a1 = max(r_lo, tr0), min(r_hi, tr0 + tile.shape[0])
-                b0, b1 = max(c_lo, tc0), min(c_hi, tc0 + tile.shape[1])
-                if a0 < a1 and b0 < b1:
-                    out[a0 - row0 : a1 - row0, b0 - col0 : b1 - col0] = tile[
-                        a0 - tr0 : a1 - tr0, b0 - tc0 : b1 - tc0
-                    ]
+                a0, a1 = max(r_lo, cr * CHUNK_PX), min(r_hi, (cr + 1) * CHUNK_PX)
+                b0, b1 = max(c_lo, cc * CHUNK_PX), min(c_hi, (cc + 1) * CHUNK_PX)
+                out.append((cr, cc, a0, a1, b0, b1))
         return out
+
+    def _read_group(self, group: int, row0: int, col0: int, height: int, width: int) -> NDArray[np.uint8]:
+        """Axis-aligned window of one class group → uint8[H, W, 4]; zeros outside the store."""
+        out = np.zeros((height, width, 4), dtype=np.uint8)
+        lanes = slice(4 * group, 4 * group + 4)
+        for cr, cc, a0, a1, b0, b1 in self._chunk_range(row0, col0, height, width):
+            tile, nonempty = self._chunk(cr, cc)
+            if not nonempty[lanes].any():
+                continue
+            tr0, tc0 = cr * CHUNK_PX, cc * CHUNK_PX
+            out[a0 - row0 : a1 - row0, b0 - col0 : b1 - col0] = tile[group, a0 - tr0 : a1 - tr0, b0 - tc0 : b1 - tc0]
+        return out
+
+    def read_window(self, row0: int, col0: int, height: int, width: int) -> NDArray[np.uint8]:
+        """Axis-aligned window → uint8[H, W, C] (channel last); zeros outside the store."""
+        groups = [self._read_group(g, row0, col0, height, width) for g in range(self.num_groups)]
+        return np.concatenate(groups, axis=2)[..., : self.num_classes]
 
     def read(self, row0: int, col0: int, height: int, width: int) -> NDArray[np.uint8]:
         """Axis-aligned window → uint8[C, H, W]; zeros outside the store."""
@@ -366,7 +412,8 @@ class TileStore:
 
         The crop is in the frame of the pose (heading-up, pose at the centre; see
         :mod:`uvilar.maps.grid`), bilinear, zero outside the map. ``resolution_m``
-        defaults to the store's. Reads only the chunks under the rotated window.
+        defaults to the store's. Reads only the chunks under the rotated window and warps
+        only the classes present there, four at a time (cv2's fast path).
         """
         res = self.resolution_m if resolution_m is None else float(resolution_m)
         size_px = crop_size_px(size_m, res)
@@ -375,14 +422,24 @@ class TileStore:
         corners = np.array([[-0.5, -0.5, 1], [size_px - 0.5, -0.5, 1], [-0.5, size_px - 0.5, 1],
                             [size_px - 0.5, size_px - 0.5, 1]])
         src = corners @ m.T
-        c0, r0 = np.floor(src.min(axis=0)).astype(int) - 1
-        c1, r1 = np.ceil(src.max(axis=0)).astype(int) + 2
-        window = self.read_window(int(r0), int(c0), int(r1 - r0), int(c1 - c0))
+        c0, r0 = (int(v) for v in np.floor(src.min(axis=0)) - 1)
+        c1, r1 = (int(v) for v in np.ceil(src.max(axis=0)) + 2)
         m_local = m.copy()
         m_local[0, 2] -= c0
         m_local[1, 2] -= r0
-        out = _warp(window, m_local, size_px)
-        return out if channels_last else np.ascontiguousarray(out.transpose(2, 0, 1))
+        present = np.zeros(4 * self.num_groups, bool)
+        for cr, cc, *_ in self._chunk_range(r0, c0, r1 - r0, c1 - c0):
+            present[: self.num_classes] |= self._chunk(cr, cc)[1]
+        c = self.num_classes
+        out = np.zeros((size_px, size_px, c) if channels_last else (c, size_px, size_px), np.uint8)
+        for g in np.flatnonzero(present.reshape(-1, 4).any(axis=1)):
+            k0, k1 = 4 * g, min(4 * g + 4, c)
+            warped = _warp(self._read_group(int(g), r0, c0, r1 - r0, c1 - c0), m_local, size_px)
+            if channels_last:
+                out[..., k0:k1] = warped[..., : k1 - k0]
+            else:
+                out[k0:k1] = warped[..., : k1 - k0].transpose(2, 0, 1)
+        return out
 
     def crop_valid(self, x_m: float, y_m: float, yaw_rad: float, size_m: float,
                    resolution_m: float | None = None) -> NDArray[np.bool_]:
