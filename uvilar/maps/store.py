@@ -252,9 +252,9 @@ class TileStore:
         self.grid = self.metadata.grid
         self._cache_mb = cache_mb
         self._array: zarr.Array | None = None
-        self._cache: OrderedDict[tuple[int, int], NDArray[np.uint8]] = OrderedDict()
+        self._cache: OrderedDict[tuple[int, int], tuple[NDArray[np.uint8], NDArray[np.bool_]]] = OrderedDict()
         self._lock = threading.Lock()
-        nbytes = self.num_classes * CHUNK_PX * CHUNK_PX
+        nbytes = 4 * self.num_groups * CHUNK_PX * CHUNK_PX
         self._cache_capacity = max(4, int(cache_mb * 2**20 // nbytes))
 
     # --- metadata -------------------------------------------------------------------
@@ -368,7 +368,7 @@ class TileStore:
         g = self.grid
         r_lo, r_hi = max(row0, 0), min(row0 + height, g.height_px)
         c_lo, c_hi = max(col0, 0), min(col0 + width, g.width_px)
-        out = []
+        out: list[tuple[int, int, int, int, int, int]] = []
         if r_lo >= r_hi or c_lo >= c_hi:
             return out
         for cr in range(r_lo // CHUNK_PX, (r_hi - 1) // CHUNK_PX + 1):
