@@ -12,6 +12,7 @@ from uvilar.model.association import (
     PerceptualUncertainty,
     adaptive_sigma,
     soft_targets,
+    support_window,
 )
 from uvilar.model.registration import Registration, entropy, gaussian_histogram_target, interp_hist
 
@@ -27,6 +28,22 @@ def test_truncated_gaussian_soft_targets_by_hand() -> None:
     g = soft_targets(point, cells, torch.tensor([1.0]), valid)[0, 0]
     w2 = torch.tensor([1.0, 0.0, math.exp(-2.0), 0.0])
     torch.testing.assert_close(g, w2 / w2.sum())
+
+
+def test_windowed_targets_equal_the_dense_ones() -> None:
+    from uvilar.model.warp import grid_cell_centers
+
+    hm, res = 12, 1.0
+    cells = grid_cell_centers(hm, hm, 6.0, 6.0, res).view(-1, 2)
+    pts = torch.tensor([[[0.3, -0.7], [5.6, 5.9], [-2.2, 3.1]]])  # one near a corner of the grid
+    sigma = torch.tensor([0.6, 1.0, 1.3])
+    valid = torch.rand(1, hm * hm) > 0.2
+    dense = soft_targets(pts, cells, sigma, valid)
+    idx, inside = support_window(pts, hm, res, math.ceil(3 * 1.3 / res) + 1)
+    ok = inside & torch.gather(valid, 1, idx.flatten(1)).view_as(idx)
+    win = soft_targets(pts, cells[idx], sigma, ok)
+    scattered = torch.zeros_like(dense).scatter_add_(2, idx, win * ok)
+    torch.testing.assert_close(scattered, dense)
 
 
 def test_adaptive_sigma_grows_with_range() -> None:

@@ -28,17 +28,38 @@ U_MAX = 6.0  # bound of the perceptual-uncertainty log-scale
 def soft_targets(points_m: Tensor, cells_m: Tensor, sigma_m: Tensor, valid_cells: Tensor | None = None) -> Tensor:
     """Normalized truncated-Gaussian association targets G̃ (eq. 6).
 
-    points_m [B, Nv, 2]: where each visual cell truly lies in the map frame; cells_m [Nm, 2]:
-    map cell centres; sigma_m [Nv]: adaptive σ_i; valid_cells [B, Nm] bool. Returns
-    [B, Nv, Nm]; G = exp(−d²/2σ²) for d ≤ 3σ else 0, each row normalized to sum 1 (rows whose
-    truncated support holds no valid cell stay all-zero).
+    points_m [B, Nv, 2]: where each visual cell truly lies in the map frame; cells_m: the map
+    cell centres, all of them [Nm, 2] or a window per visual cell [B, Nv, K, 2]; sigma_m [Nv]:
+    adaptive σ_i; valid_cells [B, Nm] or [B, Nv, K] bool. Returns [B, Nv, Nm or K]:
+    G = exp(−d²/2σ²) for d ≤ 3σ else 0, each row normalized to sum 1 (rows whose truncated
+    support holds no valid cell stay all-zero).
     """
-    d2 = torch.cdist(points_m, cells_m.unsqueeze(0).expand(points_m.shape[0], -1, -1)).pow(2)
+    cells = cells_m.view(1, 1, -1, 2) if cells_m.dim() == 2 else cells_m
+    d2 = (points_m.unsqueeze(-2) - cells).pow(2).sum(-1)
     s2 = sigma_m.pow(2).view(1, -1, 1)
     g = torch.exp(-d2 / (2 * s2)) * (d2 <= 9 * s2)
     if valid_cells is not None:
-        g = g * valid_cells.unsqueeze(1)
+        g = g * (valid_cells.unsqueeze(1) if valid_cells.dim() == 2 else valid_cells)
     return g / g.sum(-1, keepdim=True).clamp(min=1e-12)
+
+
+def support_window(points_m: Tensor, size_px: int, resolution_m: float, radius_px: int) -> tuple[Tensor, Tensor]:
+    """Map cells around each point: the (2r+1)² cells centred on the cell that holds it.
+
+    points_m [B, Nv, 2] in a square crop grid of ``size_px`` cells → (flat cell indices
+    [B, Nv, K] (clamped into the grid), inside [B, Nv, K] bool). With r ≥ 3σ/res + 1 the window
+    holds the whole truncated-Gaussian support, so windowed targets equal the dense ones at a
+    fraction of the B·Nv·Nm memory.
+    """
+    i = torch.floor(size_px / 2 - points_m[..., 0] / resolution_m).long()
+    j = torch.floor(size_px / 2 - points_m[..., 1] / resolution_m).long()
+    off = torch.arange(-radius_px, radius_px + 1, device=points_m.device)
+    n = off.numel()
+    ii = (i[..., None, None] + off.view(-1, 1)).expand(*i.shape, n, n)
+    jj = (j[..., None, None] + off.view(1, -1)).expand(*j.shape, n, n)
+    inside = (ii >= 0) & (ii < size_px) & (jj >= 0) & (jj < size_px)
+    idx = ii.clamp(0, size_px - 1) * size_px + jj.clamp(0, size_px - 1)
+    return idx.flatten(-2), inside.flatten(-2)
 
 
 def adaptive_sigma(points_vehicle_m: Tensor, sigma_m: float, sigma_per_m: float) -> Tensor:
@@ -85,8 +106,11 @@ class GlobalAssociation(nn.Module):
         d = fv.shape[1]
         s = torch.einsum("bdi,bdj->bij", fv.flatten(2), fm.flatten(2)) / math.sqrt(d)
         if self.mix is not None and u is not None:
-            tiled = u.flatten(1).unsqueeze(-1).expand_as(s)
-            s = F.relu(self.mix(torch.stack([s, tiled], dim=1))[:, 0])
+            # the 1×1 conv over the channel stack [S, tile(U_P)], evaluated by broadcasting so
+            # that neither the tiled field nor the 2-channel stack (2·B·Nv·Nm floats) is built
+            w = self.mix.weight.view(2)
+            bias = self.mix.bias if self.mix.bias is not None else torch.zeros(1, device=s.device)
+            s = F.relu(s * w[0] + (u.flatten(1) * w[1] + bias).unsqueeze(-1))
         logits = s.masked_fill(~map_valid.unsqueeze(1), NEG)
         return s, torch.log_softmax(logits.float(), dim=-1)
 

@@ -40,7 +40,7 @@ class TemplateMatchingConfig(ModelConfig):
     bev_y_range_m: tuple[float, float] = (-16.0, 16.0)
     pillar_heights_m: tuple[float, ...] = (0.0, 0.5, 1.5)
     points_per_pillar: int = 2
-    map_width: int = 32
+    map_width: int = 16  # full-resolution channels (cost ∝ crop_px²·map_width²)
     map_levels: int = 4
     num_rotations: int = 17  # score-volume memory and FFT cost ∝ num_rotations
     yaw_range_deg: float = 8.0

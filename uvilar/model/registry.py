@@ -10,7 +10,7 @@ Nothing is imported until a model is asked for by name.
 
 from __future__ import annotations
 
-from importlib.metadata import EntryPoint, entry_points
+from importlib.metadata import EntryPoint, distributions
 from typing import Any
 
 from uvilar.errors import UvilarError
@@ -20,7 +20,18 @@ GROUP = "uvilar.models"
 
 
 def _entry_points() -> dict[str, EntryPoint]:
-    return {ep.name: ep for ep in entry_points(group=GROUP)}
+    """Entry points of the group over *every* distribution on sys.path.
+
+    ``importlib.metadata.entry_points`` keeps only the first distribution of each name, so a
+    stale ``uvilar.egg-info`` in the working directory would hide the installed plugins;
+    here the first definition of each plugin name wins instead.
+    """
+    found: dict[str, EntryPoint] = {}
+    for dist in distributions():
+        for ep in dist.entry_points:
+            if ep.group == GROUP and ep.name not in found:
+                found[ep.name] = ep
+    return found
 
 
 def available_models() -> dict[str, str]:

@@ -25,6 +25,7 @@ from uvilar.model.association import (
     PerceptualUncertainty,
     adaptive_sigma,
     soft_targets,
+    support_window,
 )
 from uvilar.model.backbone import ResNetFPN, load_resnet_weights
 from uvilar.model.contract import LocalizationModel, ModelConfig, Prediction
@@ -54,7 +55,7 @@ class UViLARConfig(ModelConfig):
     view_offsets: bool = True
     # --- map encoder; map_resolution_m (m/px of the tile store crops) is filled from the data
     map_resolution_m: float | None = None
-    map_width: int = 32
+    map_width: int = 16  # full-resolution channels (cost ∝ crop_px²·map_width²)
     map_levels: int = 4  # must reach map_res → bev_res (2^(levels−1) ≥ bev_res / map_res)
     # --- fusion (eqs. 1–2); attention memory ∝ (cells)² / kv_stride²
     fusion: bool = True
@@ -222,8 +223,13 @@ class UViLAR(LocalizationModel):
             half = hm * c.bev_resolution_m / 2
             cells = grid_cell_centers(hm, hm, half, half, c.bev_resolution_m).to(gt.device).view(-1, 2)
             sigma = adaptive_sigma(self.vis_points, c.assoc_sigma_m, c.assoc_sigma_per_m)
-            g = soft_targets(gt_pts, cells, sigma, output["map_valid_bev"].flatten(1))
-            losses["ga"] = c.w_ga * GlobalAssociation.loss(output["log_assoc"], g, valid & (g.sum(-1) > 0))
+            # the targets are zero beyond 3σ: evaluate eq. 7 on each cell's support window only
+            radius = math.ceil(3 * float(sigma.max()) / c.bev_resolution_m) + 1
+            idx, inside = support_window(gt_pts, hm, c.bev_resolution_m, radius)
+            ok = inside & torch.gather(output["map_valid_bev"].flatten(1), 1, idx.flatten(1)).view_as(idx)
+            g = soft_targets(gt_pts, cells[idx], sigma, ok)
+            log_p = torch.gather(output["log_assoc"], 2, idx)
+            losses["ga"] = c.w_ga * GlobalAssociation.loss(log_p, g, valid & (g.sum(-1) > 0))
         if self.la is not None:
             losses["la"] = c.w_la * self.la.loss(output["fv0"], output["fm0"], gt_pts, valid, res)
         reg = self.reg
