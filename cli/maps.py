@@ -70,8 +70,7 @@ def cmd_build(args: argparse.Namespace) -> int:
     source = OsmSource(src_path, taxonomy=taxonomy, crs=args.crs, bbox_lonlat=bbox)  # type: ignore[arg-type]
     out = Path(args.out) if args.out else Path(src_path.name.split(".")[0] + ".zarr")
     result = build_store(source, out, resolution_m=args.resolution, workers=args.workers,
-                         scheduler=args.scheduler, force=args.force, quiet=args.quiet,
-                         clip_box_m=source.clip_box_m())
+                         scheduler=args.scheduler, force=args.force, quiet=args.quiet)
     _report_build(result, args.quiet)
     return 0
 

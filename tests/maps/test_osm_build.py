@@ -188,7 +188,7 @@ def test_every_shared_extract_builds(name: str, data_dir: Path, tmp_path: Path) 
     if name.startswith("berlin"):
         box = (13.3485, 52.5135, 13.3520, 52.5155)
     src = OsmSource(path, bbox_lonlat=box)
-    result = build_store(src, tmp_path / "s.zarr", quiet=True, clip_box_m=src.clip_box_m())
+    result = build_store(src, tmp_path / "s.zarr", quiet=True)
     stats = result.metadata.stats
     assert stats["features"] > 0 and stats["shards_written"] >= 1
 

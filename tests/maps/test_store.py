@@ -46,7 +46,10 @@ def dense_reference(berlin_source: OsmSource, tmp_path_factory: pytest.TempPathF
     Returns uint8[C, 2048, 2048] covering x ∈ [-256, 256), y ∈ (-256, 256].
     """
     spill = tmp_path_factory.mktemp("ref")
-    spiller = Spiller(spill, 0.25, 2048)
+    box = berlin_source.clip_box_m()
+    assert box is not None
+    shifted_box = (box[0] + 256.0, box[1] - 256.0, box[2] + 256.0, box[3] - 256.0)
+    spiller = Spiller(spill, 0.25, 2048, shifted_box)  # the store's map box, shifted alike
     for f in berlin_source.features():
         shifted = shapely.transform(f.geometry, lambda xy: xy + np.array([256.0, -256.0]))
         spiller.add(type(f)(f.class_index, shifted, f.width_m, f.source_id))

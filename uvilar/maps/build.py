@@ -168,16 +168,17 @@ def _spill(source: FeatureSource, spill_dir: Path, resolution_m: float, block_px
            clip_box: tuple[float, float, float, float] | None, quiet: bool) -> dict[str, Any]:
     if spill_dir.exists():
         shutil.rmtree(spill_dir)
-    spiller = Spiller(spill_dir, resolution_m, block_px)
+    spiller = Spiller(spill_dir, resolution_m, block_px, clip_box)
     with tqdm(desc="read features", unit=" feat", disable=quiet, dynamic_ncols=True) as bar:
         for feat in source.features():
-            spiller.add(feat, clip_box)
+            spiller.add(feat)
             bar.update(1)
     spiller.flush()
     if not spiller.blocks:
         names = ", ".join(c.name for c in source.classes)
         raise UvilarError(f"no map features of any class ({names}) in {source.describe().get('path')}"
-                          f"{' inside the --bbox' if clip_box else ''}; check the input or the taxonomy")
+                          f"{' inside the map box' if clip_box else ''}; check the input, --bbox or "
+                          "the taxonomy")
     rows = [r for r, _ in spiller.blocks]
     cols = [c for _, c in spiller.blocks]
     summary = {
@@ -202,8 +203,14 @@ def build_store(
     quiet: bool = False,
     clip_box_m: tuple[float, float, float, float] | None = None,
 ) -> BuildResult:
-    """Build (or reuse) the tile store of ``source`` at ``out``. See the module docstring."""
+    """Build (or reuse) the tile store of ``source`` at ``out``. See the module docstring.
+
+    ``clip_box_m`` (min_x, min_y, max_x, max_y in the CRS) limits the map; by default the
+    source's own ``clip_box_m()`` if it has one (an OSM extract's box, or its --bbox).
+    """
     t_start = time.perf_counter()
+    if clip_box_m is None and hasattr(source, "clip_box_m"):
+        clip_box_m = source.clip_box_m()
     out = Path(out)
     if not resolution_m > 0:
         raise UvilarError(f"--resolution must be > 0 metres per pixel, got {resolution_m}")

@@ -8,22 +8,20 @@ appended to that block's file as :class:`~uvilar.maps.raster.DrawRecord` binarie
 
 from __future__ import annotations
 
-import math
 from collections import defaultdict
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import shapely
 from numpy.typing import NDArray
-from shapely.geometry.base import BaseGeometry
 
 from uvilar.maps.features import Feature
 from uvilar.maps.raster import AA_FILL_EXTRA_PX, DrawMode, DrawRecord
 
 _HEADER = np.dtype([("class_index", "<i4"), ("mode", "<i4"), ("n_rings", "<i4"), ("width_px", "<f4")])
 FLUSH_BYTES = 64 * 2**20
+BATCH = 4096  # features per vectorized batch
 MARGIN_PX = 8
 THIN_LINE_PX = 4.0  # lines thinner than this are drawn as buffered polygons
 
@@ -32,125 +30,155 @@ def block_name(row: int, col: int) -> str:
     return f"{row}_{col}.bin"
 
 
-def _split(linear: Any) -> list[NDArray[np.float64]]:
-    coords, index = shapely.get_coordinates(linear, return_index=True)
-    if len(coords) == 0:
-        return []
-    return np.split(coords, np.flatnonzero(np.diff(index)) + 1)
-
-
-def _rings_of(geom: BaseGeometry) -> list[NDArray[np.float64]]:
-    """Coordinate arrays of a geometry: every ring of every polygon, every line, every point.
-
-    Fills draw all rings of a polygon together (holes stay empty); outlines draw each ring.
-    This runs once per feature and block, so the common types take one shapely call.
-    """
-    type_id = shapely.get_type_id(geom)
-    if type_id in (1, 2):  # LineString, LinearRing
-        return [shapely.get_coordinates(geom)]
-    if type_id in (0, 4):  # Point, MultiPoint: one array of disc centres
-        return [shapely.get_coordinates(geom)]
-    if type_id == 3 and shapely.get_num_interior_rings(geom) == 0:  # the common building
-        return [shapely.get_coordinates(geom)]
-    if type_id in (3, 6):  # Polygon, MultiPolygon
-        return _split(shapely.get_rings(shapely.get_parts(geom)))
-    if type_id == 5:  # MultiLineString
-        return _split(shapely.get_parts(geom))
-    out: list[NDArray[np.float64]] = []
-    for part in shapely.get_parts(geom):  # GeometryCollection (e.g. from clipping)
-        out.extend(_rings_of(part))
-    return out
-
-
-def draw_mode(feature: Feature) -> DrawMode:
-    gt = feature.geometry.geom_type
-    if gt in ("Polygon", "MultiPolygon"):
-        return DrawMode.LINES if feature.width_m > 0 else DrawMode.FILL
-    if gt in ("Point", "MultiPoint"):
-        return DrawMode.DISCS
-    return DrawMode.LINES
-
-
 class Spiller:
-    """Accumulates clipped features per block and appends them to ``spill_dir/ROW_COL.bin``."""
+    """Clips features per block and appends them to ``spill_dir/ROW_COL.bin``.
 
-    def __init__(self, spill_dir: Path, resolution_m: float, block_px: int) -> None:
+    Features are processed in batches with shapely's vectorized functions (buffering,
+    bounds, ring extraction, coordinate transforms); only features that span several
+    blocks are clipped one by one. ``clip_box`` (CRS metres) limits the whole map.
+    """
+
+    def __init__(self, spill_dir: Path, resolution_m: float, block_px: int,
+                 clip_box: tuple[float, float, float, float] | None = None) -> None:
         self.dir = spill_dir
         self.dir.mkdir(parents=True, exist_ok=True)
         self.resolution_m = resolution_m
         self.block_px = block_px
         self.block_m = block_px * resolution_m
+        self.clip_box = clip_box
+        self._pending: list[Feature] = []
         self._buffers: dict[tuple[int, int], list[bytes]] = defaultdict(list)
         self._buffered = 0
         self.blocks: set[tuple[int, int]] = set()
         self.num_features = 0
         self.per_class: dict[int, int] = defaultdict(int)
-        self.bounds = [math.inf, math.inf, -math.inf, -math.inf]
 
-    def add(self, feature: Feature, clip_box: tuple[float, float, float, float] | None = None) -> None:
-        geom = feature.geometry
-        if clip_box is not None:
-            geom = shapely.clip_by_rect(geom, *clip_box)
-        if shapely.is_empty(geom):
+    def add(self, feature: Feature) -> None:
+        self._pending.append(feature)
+        if len(self._pending) >= BATCH:
+            self._process()
+
+    def _process(self) -> None:
+        feats, self._pending = self._pending, []
+        if not feats:
             return
-        mode = draw_mode(feature)
-        width_px = feature.width_m / self.resolution_m
-        if mode == DrawMode.LINES and width_px < THIN_LINE_PX:
-            # cv2's thin AA lines are too coarse (1.4 px or 3.4 px): draw a thin polygon
-            if shapely.get_type_id(geom) in (3, 6):
-                geom = shapely.boundary(geom)
-            radius_m = max(0.05, feature.width_m / 2 - AA_FILL_EXTRA_PX * self.resolution_m)
-            geom = shapely.buffer(geom, radius_m, quad_segs=2)
-            mode, width_px = DrawMode.FILL, 0.0
-        elif mode == DrawMode.FILL:
-            eroded = shapely.buffer(geom, -AA_FILL_EXTRA_PX * self.resolution_m, join_style="mitre")
-            if not shapely.is_empty(eroded):
-                geom = eroded
-        pad_m = (width_px / 2.0 + MARGIN_PX) * self.resolution_m
-        minx, miny, maxx, maxy = shapely.bounds(geom).tolist()
+        res = self.resolution_m
+        geoms = np.array([f.geometry for f in feats], dtype=object)
+        classes = np.array([f.class_index for f in feats], np.int32)
+        width_m = np.array([f.width_m for f in feats], np.float64)
+        if self.clip_box is not None:
+            geoms = shapely.clip_by_rect(geoms, *self.clip_box)
+        keep = ~shapely.is_empty(geoms)
+        geoms, classes, width_m = geoms[keep], classes[keep], width_m[keep]
+        if not len(geoms):
+            return
+        types = shapely.get_type_id(geoms)
+        polygonal = np.isin(types, (3, 6))
+        mode = np.where(polygonal & (width_m == 0), DrawMode.FILL,
+                        np.where(np.isin(types, (0, 4)), DrawMode.DISCS, DrawMode.LINES)).astype(np.int32)
+        width_px = width_m / res
+        thin = (mode == DrawMode.LINES) & (width_px < THIN_LINE_PX)
+        if thin.any():
+            # cv2's thin AA lines are too coarse (1.4 px or 3.4 px): draw thin polygons
+            sub = geoms[thin]
+            outline = polygonal[thin]
+            sub[outline] = shapely.boundary(sub[outline])
+            radius = np.maximum(0.05, width_m[thin] / 2 - AA_FILL_EXTRA_PX * res)
+            geoms[thin] = shapely.buffer(sub, radius, quad_segs=2)
+            mode[thin], width_px[thin] = DrawMode.FILL, 0.0
+        fill = (mode == DrawMode.FILL) & ~thin
+        if fill.any():
+            eroded = shapely.buffer(geoms[fill], -AA_FILL_EXTRA_PX * res, join_style="mitre")
+            sub = geoms[fill]
+            ok = ~shapely.is_empty(eroded)
+            sub[ok] = eroded[ok]
+            geoms[fill] = sub
         b = self.block_m
-        c0, c1 = math.floor((minx - pad_m) / b), math.floor((maxx + pad_m) / b)
-        r0, r1 = math.floor(-(maxy + pad_m) / b), math.floor(-(miny - pad_m) / b)
-        single = r0 == r1 and c0 == c1
-        for row in range(r0, r1 + 1):
-            for col in range(c0, c1 + 1):
-                x0, y1 = col * b, -row * b
-                part = geom if single else shapely.clip_by_rect(
-                    geom, x0 - pad_m, y1 - b - pad_m, x0 + b + pad_m, y1 + pad_m)
-                if not single and shapely.is_empty(part):
-                    continue
-                rings = _rings_of(part)
-                if not rings:
-                    continue
-                self._append((row, col), feature.class_index, mode, width_px, rings, x0, y1)
-        self.num_features += 1
-        self.per_class[feature.class_index] += 1
-        self.bounds = [min(self.bounds[0], minx), min(self.bounds[1], miny),
-                       max(self.bounds[2], maxx), max(self.bounds[3], maxy)]
+        pad = (width_px / 2.0 + MARGIN_PX) * res
+        bounds = shapely.bounds(geoms)
+        c0 = np.floor((bounds[:, 0] - pad) / b).astype(np.int64)
+        c1 = np.floor((bounds[:, 2] + pad) / b).astype(np.int64)
+        r0 = np.floor(-(bounds[:, 3] + pad) / b).astype(np.int64)
+        r1 = np.floor(-(bounds[:, 1] - pad) / b).astype(np.int64)
+        single = (r0 == r1) & (c0 == c1)
+        pieces = list(geoms[single])
+        meta = [(int(r), int(c), int(k), int(m), float(w)) for r, c, k, m, w in zip(
+            r0[single], c0[single], classes[single], mode[single], width_px[single], strict=True)]
+        for i in np.flatnonzero(~single):
+            for row in range(int(r0[i]), int(r1[i]) + 1):
+                for col in range(int(c0[i]), int(c1[i]) + 1):
+                    x0, y1 = col * b, -row * b
+                    part = shapely.clip_by_rect(geoms[i], x0 - pad[i], y1 - b - pad[i], x0 + b + pad[i], y1 + pad[i])
+                    if not shapely.is_empty(part):
+                        pieces.append(part)
+                        meta.append((row, col, int(classes[i]), int(mode[i]), float(width_px[i])))
+        self._write_pieces(np.array(pieces, dtype=object), meta)
+        self.num_features += len(geoms)
+        for k, n in zip(*np.unique(classes, return_counts=True), strict=True):
+            self.per_class[int(k)] += int(n)
         if self._buffered > FLUSH_BYTES:
-            self.flush()
+            self._flush_buffers()
 
-    def _append(self, key: tuple[int, int], class_index: int, mode: DrawMode, width_px: float,
-                rings: list[NDArray[np.float64]], x0: float, y1: float) -> None:
-        header = np.zeros(1, _HEADER)
-        header[0] = (class_index, int(mode), len(rings), width_px)
-        lengths = np.array([len(r) for r in rings], dtype="<i4")
-        xy = np.concatenate([r[:, :2] for r in rings], axis=0)
+    def _write_pieces(self, pieces: NDArray[np.object_], meta: list[tuple[int, int, int, int, float]]) -> None:
+        if not len(pieces):
+            return
+        parts, owner = shapely.get_parts(pieces, return_index=True)
+        while True:  # collections from clipping may nest multi-geometries
+            multi = shapely.get_type_id(parts) >= 4
+            if not multi.any():
+                break
+            sub, sub_owner = shapely.get_parts(parts[multi], return_index=True)
+            parts = np.concatenate([parts[~multi], sub])
+            owner = np.concatenate([owner[~multi], owner[multi][sub_owner]])
+        is_poly = shapely.get_type_id(parts) == 3
+        rings, ring_part = shapely.get_rings(parts[is_poly], return_index=True)
+        linear = np.concatenate([rings, parts[~is_poly]])
+        linear_owner = np.concatenate([owner[is_poly][ring_part], owner[~is_poly]])
+        coords, coord_ring = shapely.get_coordinates(linear, return_index=True)
+        ring_len = np.bincount(coord_ring, minlength=len(linear))
+        # order rings by piece, then gather their coordinates contiguously
+        order = np.argsort(linear_owner, kind="stable")
+        lens = ring_len[order]
+        starts = (np.cumsum(ring_len) - ring_len)[order]
+        gather = np.arange(int(lens.sum())) + np.repeat(starts - (np.cumsum(lens) - lens), lens)
+        coords = coords[gather]
+        ring_owner = linear_owner[order]
+        rings_per_piece = np.bincount(ring_owner, minlength=len(pieces))
+        coords_per_piece = np.bincount(ring_owner, weights=lens, minlength=len(pieces)).astype(np.int64)
+        b, res = self.block_m, self.resolution_m
+        rows = np.array([m[0] for m in meta], np.float64)
+        cols = np.array([m[1] for m in meta], np.float64)
+        coord_owner = np.repeat(np.arange(len(pieces)), coords_per_piece)
         # world → block-relative cv2 pixel coordinates (pixel centres at integers)
-        px = np.empty_like(xy, dtype="<f4")
-        px[:, 0] = (xy[:, 0] - x0) / self.resolution_m - 0.5
-        px[:, 1] = (y1 - xy[:, 1]) / self.resolution_m - 0.5
-        chunk = header.tobytes() + lengths.tobytes() + px.tobytes()
-        self._buffers[key].append(chunk)
-        self._buffered += len(chunk)
-        self.blocks.add(key)
+        px = np.empty(coords.shape, "<f4")
+        px[:, 0] = (coords[:, 0] - cols[coord_owner] * b) / res - 0.5
+        px[:, 1] = (-rows[coord_owner] * b - coords[:, 1]) / res - 0.5
+        lens32 = lens.astype("<i4")
+        ring_at = np.concatenate([[0], np.cumsum(rings_per_piece)])
+        coord_at = np.concatenate([[0], np.cumsum(coords_per_piece)])
+        header = np.zeros(1, _HEADER)
+        for p, (row, col, cls, mode, width) in enumerate(meta):
+            n_rings = int(rings_per_piece[p])
+            if n_rings == 0:
+                continue
+            header[0] = (cls, mode, n_rings, width)
+            chunk = (header.tobytes() + lens32[ring_at[p] : ring_at[p + 1]].tobytes()
+                     + px[coord_at[p] : coord_at[p + 1]].tobytes())
+            self._buffers[(row, col)].append(chunk)
+            self._buffered += len(chunk)
+            self.blocks.add((row, col))
 
-    def flush(self) -> None:
+    def _flush_buffers(self) -> None:
         for (row, col), chunks in self._buffers.items():
             with open(self.dir / block_name(row, col), "ab") as f:
                 f.write(b"".join(chunks))
         self._buffers.clear()
         self._buffered = 0
+
+    def flush(self) -> None:
+        """Process pending features and append all buffered records to their block files."""
+        self._process()
+        self._flush_buffers()
 
 
 def read_block(path: Path) -> Iterator[DrawRecord]:

@@ -24,6 +24,7 @@ from uvilar.maps.projection import Projector
 from uvilar.maps.store import ClassInfo
 from uvilar.maps.taxonomy import Rule, Taxonomy, default_osm_taxonomy
 
+EXTRACT_MARGIN_M = 250.0
 SUFFIXES = (".osm.pbf", ".pbf", ".osm", ".osm.gz", ".osm.bz2", ".osm.xz", ".opl")
 
 
@@ -48,14 +49,15 @@ def check_osm_file(path: Path) -> None:
         raise UvilarError(f"OSM file {path} is empty; download the extract again")
 
 
-def data_bounds_lonlat(path: Path) -> tuple[float, float, float, float]:
-    """(west, south, east, north) of the extract: its header box, else a pass over nodes."""
+def data_bounds_lonlat(path: Path) -> tuple[tuple[float, float, float, float], bool]:
+    """((west, south, east, north), from_header) of the extract: its header box, else a
+    pass over its nodes."""
     try:
         box = osmium.io.Reader(str(path), osmium.osm.osm_entity_bits.NOTHING).header().box()
     except RuntimeError as e:
         raise UvilarError(f"cannot read OSM file {path}: {e}; the file is corrupt or truncated") from None
     if box.valid():
-        return (box.bottom_left.lon, box.bottom_left.lat, box.top_right.lon, box.top_right.lat)
+        return (box.bottom_left.lon, box.bottom_left.lat, box.top_right.lon, box.top_right.lat), True
     west = south = np.inf
     east = north = -np.inf
     try:
@@ -69,7 +71,7 @@ def data_bounds_lonlat(path: Path) -> tuple[float, float, float, float]:
         raise UvilarError(f"cannot read OSM file {path}: {e}; the file is corrupt or truncated") from None
     if not np.isfinite(west):
         raise UvilarError(f"OSM file {path} contains no nodes; is it the right extract?")
-    return (float(west), float(south), float(east), float(north))
+    return (float(west), float(south), float(east), float(north)), False
 
 
 class OsmSource:
@@ -84,7 +86,7 @@ class OsmSource:
         self.path = Path(path)
         check_osm_file(self.path)
         self.taxonomy = taxonomy or default_osm_taxonomy()
-        data_box = data_bounds_lonlat(self.path)
+        data_box, self._has_header_box = data_bounds_lonlat(self.path)
         if bbox_lonlat is not None:
             w, s, e, n = bbox_lonlat
             if not (w < e and s < n and -180 <= w and e <= 180 and -90 <= s and n <= 90):
@@ -110,14 +112,24 @@ class OsmSource:
         return self.taxonomy.classes
 
     def clip_box_m(self) -> tuple[float, float, float, float] | None:
-        """The --bbox in the CRS (its projected bounding rectangle), or None."""
-        if self.bbox_lonlat is None:
+        """The map's limits in the CRS: the --bbox, else the extract's own box + a margin.
+
+        Extracts carry whole ways and relations that reach far outside their region (a
+        forest multipolygon, a long river); beyond the extract's box they are incomplete,
+        so the map stops ``EXTRACT_MARGIN_M`` past it. None for an extract without a box.
+        """
+        if self.bbox_lonlat is not None:
+            w, s, e, n = self.bbox_lonlat
+            margin = 0.0
+        elif self._has_header_box:
+            w, s, e, n = self._data_box
+            margin = EXTRACT_MARGIN_M
+        else:
             return None
-        w, s, e, n = self.bbox_lonlat
         lon = np.array([w, e, e, w, (w + e) / 2, (w + e) / 2])
         lat = np.array([s, s, n, n, s, n])
         x, y = self.projector.forward(lon, lat)
-        return (float(x.min()), float(y.min()), float(x.max()), float(y.max()))
+        return (float(x.min()) - margin, float(y.min()) - margin, float(x.max()) + margin, float(y.max()) + margin)
 
     def bounds(self) -> tuple[float, float, float, float]:
         box = self.bbox_lonlat or self._data_box
