@@ -164,14 +164,21 @@ class Taxonomy:
 
     @classmethod
     def from_file(cls, path: str | Path) -> Taxonomy:
-        p = Path(path)
-        try:
-            data = json.loads(p.read_text())
-        except FileNotFoundError:
-            raise UvilarError(f"taxonomy file {p} does not exist; pass an existing JSON file to --taxonomy") from None
-        except json.JSONDecodeError as e:
-            raise UvilarError(f"taxonomy file {p} is not valid JSON ({e})") from None
-        return cls.from_dict(data, origin=str(p))
+        return cls.from_dict(read_taxonomy_file(path), origin=str(path))
+
+
+def read_taxonomy_file(path: str | Path) -> Mapping[str, Any]:
+    """The JSON object of a ``--taxonomy`` file, with errors that say what to fix."""
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise UvilarError(f"taxonomy file {p} does not exist; pass an existing JSON file to --taxonomy") from None
+    except json.JSONDecodeError as e:
+        raise UvilarError(f"taxonomy file {p} is not valid JSON ({e})") from None
+    if not isinstance(data, Mapping):
+        raise UvilarError(f"taxonomy file {p} must hold a JSON object with a 'classes' list")
+    return data
 
 
 def default_osm_taxonomy() -> Taxonomy:

@@ -17,6 +17,7 @@ from typing import Any
 
 from uvilar.errors import UvilarError
 from uvilar.maps.store import ClassInfo
+from uvilar.maps.taxonomy import read_taxonomy_file
 
 POLYGON_LAYERS = ("drivable_area", "road_segment", "road_block", "lane", "ped_crossing", "walkway",
                   "stop_line", "carpark_area", "lane_connector")
@@ -125,16 +126,7 @@ class HDTaxonomy:
 
     @classmethod
     def from_file(cls, path: str | Path) -> HDTaxonomy:
-        p = Path(path)
-        try:
-            data = json.loads(p.read_text())
-        except FileNotFoundError:
-            raise UvilarError(f"taxonomy file {p} does not exist; pass an existing JSON file to --taxonomy") from None
-        except json.JSONDecodeError as e:
-            raise UvilarError(f"taxonomy file {p} is not valid JSON ({e})") from None
-        if not isinstance(data, Mapping):
-            raise UvilarError(f"taxonomy file {p} must hold a JSON object with a 'classes' list")
-        return cls.from_dict(data, origin=str(p))
+        return cls.from_dict(read_taxonomy_file(path), origin=str(path))
 
 
 def default_hd_taxonomy() -> HDTaxonomy:
