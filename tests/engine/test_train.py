@@ -102,3 +102,22 @@ def test_bad_train_options_name_the_choices() -> None:
         run_config(optimizer="lion")
     with pytest.raises(UvilarError, match=r"unknown train key.*valid keys"):
         run_config(learning_rate=1.0)
+
+
+def test_ddp_under_torchrun_shards_the_data(tmp_path: Path, tiny_yaml: Path) -> None:
+    """Two CPU ranks (gloo) via torchrun: each trains on half of the samples; rank 0 writes."""
+    import os
+    import subprocess
+    import sys
+
+    torchrun = Path(sys.executable).with_name("torchrun")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    out = subprocess.run(
+        [str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "cli.main", "train", "--data", "synthetic:4",
+         "--config", str(tiny_yaml), "--out", str(tmp_path / "run"), "--epochs", "1", "--batch-size", "1",
+         "--no-val", "-q"],
+        cwd=Path(__file__).resolve().parents[2], env=env, capture_output=True, text=True, timeout=300, check=False)
+    assert out.returncode == 0, out.stderr[-2000:]
+    log = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert len(log) == 1 and log[0]["step"] == 2  # 4 samples / 2 ranks / batch 1
+    assert load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")["step"] == 2

@@ -17,6 +17,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -62,7 +64,7 @@ class PoseDecoder(nn.Module):
               weights: Tensor, cx: Tensor, cy: Tensor, cyaw: Tensor) -> Tensor:
         """log_p [B, Nv, Nm]; vis_points_m [Nv, 2]; weights [B, Nv] → mean log-likelihood [B, Nφ, Nx, Ny]."""
         b, nv, _ = log_p.shape
-        lp = (log_p + torch.log(torch.tensor(float(map_hw * map_hw)))).clamp(min=-10.0)
+        lp = (log_p.float() + math.log(map_hw * map_hw)).clamp(min=-10.0)  # log(P·Nm): 0 = uniform
         lp = lp.view(b * nv, 1, map_hw, map_hw)
         grid_xy = torch.stack(torch.meshgrid(cx, cy, indexing="ij"), -1)  # [Nx, Ny, 2]
         wn = weights / weights.sum(-1, keepdim=True).clamp(min=1)
@@ -159,7 +161,8 @@ class Registration(nn.Module):
             pts = se2_apply(c, vis_points_m.view(1, 1, -1, 2))  # [B, Hs·Ws, Nv, 2]
             warped = sample_crop(fm, pts, map_resolution_m)  # [B, D, Hs·Ws, Nv]
             inside = sample_crop(map_valid, pts, map_resolution_m, mode="nearest")[:, 0]
-            dist = (warped - fv.unsqueeze(2)).pow(2).sum(1).add(1e-8).sqrt()
+            # in float32: the 1e-8 that keeps sqrt differentiable at 0 underflows in fp16
+            dist = (warped.float() - fv.float().unsqueeze(2)).pow(2).sum(1).add(1e-8).sqrt()
             w = weights.unsqueeze(1) * inside
             out.append((dist * w).sum(-1) / w.sum(-1).clamp(min=1e-6))
         return torch.stack(out, 1).view(b, ds, hs, ws)
@@ -168,7 +171,7 @@ class Registration(nn.Module):
         """Eqs. 13–14 → (fine pose [B, 3], posterior [B, Ds, Hs, Ws], posterior std [B, 3])."""
         d_fused = d_cost + self.lam * prior if self.use_prior else d_cost
         c = -self.cost_scale * d_fused + self.cost_net(d_fused.unsqueeze(1))[:, 0]
-        logits = c + self.gamma * prior if self.use_prior else c
+        logits = (c + self.gamma * prior if self.use_prior else c).float()
         b = logits.shape[0]
         post = torch.softmax(logits.reshape(b, -1), -1)
         flat = cand.reshape(b, -1, 3)
