@@ -13,7 +13,7 @@ model:
     yaw_range_deg: 8.0              # cover the set's search_yaw_deg
 train:
   epochs: 20
-  batch_size: 4
+  batch_size: 2
   lr: 3.0e-4
   warmup_steps: 200
 data:
