@@ -48,6 +48,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         overrides["max_steps"] = args.max_steps
     if args.batch_size is not None:
         overrides["batch_size"] = args.batch_size
+    if args.train_split is not None:
+        overrides["train_split"] = args.train_split
+    if args.val_split is not None:
+        overrides["val_split"] = args.val_split
     if overrides:
         run = dataclasses.replace(run, train=dataclasses.replace(run.train, **overrides))
     train_set, collate = open_dataset(args.data, run.train.train_split, run.data, training=True)
@@ -161,6 +165,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--epochs", type=int, help="override train.epochs")
     tr.add_argument("--max-steps", type=int, help="override train.max_steps")
     tr.add_argument("--batch-size", type=int, help="override train.batch_size")
+    tr.add_argument("--train-split", help="override train.train_split (e.g. mini_train)")
+    tr.add_argument("--val-split", help="override train.val_split (e.g. mini_val)")
     tr.add_argument("--restart", action="store_true", help="ignore RUN/checkpoints/last.pt and start afresh")
     tr.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=cmd_train)

@@ -23,7 +23,7 @@ model:
     cand_yaw: 5
 train:
   epochs: 20
-  batch_size: 2                     # B; similarity, vote and cost memory ∝ B (≈ 5 GB peak at B = 2 on CPU)
+  batch_size: 2                     # B; similarity, vote and cost memory ∝ B (≈ 2.5 GB peak at B = 2 on CPU)
   optimizer: adamw
   lr: 3.0e-4
   weight_decay: 0.01
