@@ -80,6 +80,9 @@ def register(sub: Any) -> None:
     i.add_argument("--plot", type=Path, default=None, help="write the trajectory plot here (PNG)")
     i.add_argument("--json", action="store_true", help="print the manifest summary as JSON")
     i.set_defaults(func=run_info)
+    from cli.simulate import register as register_simulate
+
+    register_simulate(dsub)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
     prep.set_defaults(func=lambda a: (prep.print_help(), 2)[1])
 

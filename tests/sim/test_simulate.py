@@ -1,0 +1,114 @@
+"""`uvilar datasets simulate` over a real OSM store: format, determinism, loader, CLI, end to end."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from cli.main import main
+from uvilar.datasets.loader import LocalizationDataset
+from uvilar.datasets.samples import read_sample_set
+from uvilar.errors import UvilarError
+from uvilar.maps.store import open_store
+from uvilar.sim.simulate import SimulateConfig, parse_split_fractions, simulate, split_of_drives
+from uvilar.sim.world import WorldConfig
+
+SMALL = SimulateConfig(drives=3, frames_per_drive=3, image_scale=0.12, crop_size_m=40.0,
+                       split_fractions={"train": 1, "val": 1, "test": 1}, world=WorldConfig(margin_m=40.0))
+
+
+def _digest(set_dir: Path) -> tuple[str, list[str]]:
+    lines = (set_dir / "samples.jsonl").read_text()
+    images = sorted((set_dir / "images").rglob("*.jpg"))
+    return lines, [hashlib.sha256(p.read_bytes()).hexdigest() for p in images]
+
+
+@pytest.fixture(scope="module")
+def sim_set(berlin_store: Path, data_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return simulate(berlin_store, tmp_path_factory.mktemp("sim") / "set", SMALL, calib_root=data_dir, quiet=True)
+
+
+def test_the_set_has_the_sample_set_format_and_round_trips_through_the_loader(sim_set: Path) -> None:
+    ss = read_sample_set(sim_set)
+    assert ss.manifest["source"]["kind"] == "sim" and ss.splits == {"test": 3, "train": 3, "val": 3}
+    assert ss.manifest["noise"]["name"] == "fine" and ss.search_radius_m == 2.0
+    assert not any(sim_set.parent.glob(".set*")), "no staging folders are left behind"
+    for s in ss.samples:
+        offset = s.prior_pose - s.frame.pose
+        assert np.abs(offset[:2]).max() <= 2.0 * np.sqrt(2) and abs(offset[2]) <= np.deg2rad(2.0) + 1e-9
+        assert ss.image_path(s.frame.cameras[0]).is_file()
+    ds = LocalizationDataset(sim_set, split="train", image_size=(32, 64), map_resolution_m=0.5)
+    item = ds[0]
+    assert item["images"].shape == (1, 3, 32, 64)
+    assert float(item["images"].std()) > 0.1          # a real picture, not a blank
+    # every ground-truth pose is on the map's road (the car keeps its lane)
+    store = open_store(ss.stores["default"])
+    road = store.class_index("road")
+    for s in ss.samples:
+        x, y, yaw = s.frame.pose
+        assert store.crop(x, y, yaw, 1.0)[road].max() > 0
+
+
+def test_the_same_seed_gives_the_same_set_and_another_seed_another(sim_set: Path, berlin_store: Path,
+                                                                   data_dir: Path, tmp_path: Path) -> None:
+    again = simulate(berlin_store, tmp_path / "again", SMALL, calib_root=data_dir, quiet=True, workers=2)
+    assert _digest(again) == _digest(sim_set)        # bit-identical, with or without worker processes
+    other = simulate(berlin_store, tmp_path / "other", replace(SMALL, seed=1), calib_root=data_dir, quiet=True)
+    assert _digest(other)[1] != _digest(sim_set)[1]
+
+
+def test_drives_are_split_by_fraction_and_every_split_gets_one() -> None:
+    assert split_of_drives(10, {"train": 0.8, "val": 0.1, "test": 0.1}) == ["train"] * 8 + ["val", "test"]
+    assert split_of_drives(3, {"train": 0.9, "test": 0.1}) == ["train", "train", "test"]
+    assert parse_split_fractions("train=0.7,test=0.3") == {"train": 0.7, "test": 0.3}
+    with pytest.raises(UvilarError, match="split-fractions"):
+        parse_split_fractions("train:0.7")
+
+
+def test_cli_writes_a_six_camera_set_and_reports_bad_input(berlin_store: Path, data_dir: Path, tmp_path: Path,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "ns"
+    args = ["datasets", "simulate", "--store", str(berlin_store), "--out", str(out), "--drives", "1",
+            "--frames-per-drive", "2", "--rig", "nuscenes", "--image-scale", "0.05", "--noise", "reloc",
+            "--split-fractions", "test=1", "--calib-root", str(data_dir), "--quiet"]
+    assert main(args) == 0
+    assert "2 samples in 1 drives" in capsys.readouterr().out
+    ss = read_sample_set(out)
+    cams = ss.samples[0].frame.cameras
+    assert len(cams) == 6 and cams[0].name == "CAM_FRONT"
+    assert ss.search_radius_m == 30.0
+    assert main(args) == 1 and "already exists" in capsys.readouterr().err
+    assert main([*args[:-1], "--rig", "fisheye", "--overwrite"]) == 1
+    assert "unknown rig 'fisheye'" in capsys.readouterr().err
+    assert main([*args, "--overwrite", "--calib-root", str(tmp_path)]) == 1
+    assert "calibration" in capsys.readouterr().err
+
+
+TINY = {
+    "model": {"name": "uvilar", "config": {
+        "backbone_blocks": [1, 1, 1, 1], "backbone_width": 8, "dim": 16, "bev_x_range_m": [0.0, 12.0],
+        "bev_y_range_m": [-6.0, 6.0], "pillar_heights_m": [0.0, 1.0], "map_width": 8, "fusion_heads": 2,
+        "la_window_px": 4, "la_points": 8, "la_dim": 8, "pose_range_m": 4.0, "pose_range_deg": 4.0,
+        "pose_bins_xy": 9, "pose_bins_yaw": 5, "cand_xy": 5, "cand_yaw": 3}},
+    "train": {"epochs": 1, "batch_size": 2, "lr": 1.0e-3, "warmup_steps": 1, "checkpoint_every_steps": 1},
+    "data": {"image_size": [32, 64], "map_resolution_m": 0.5},
+}
+
+
+def test_simulate_train_evaluate_end_to_end(sim_set: Path, tmp_path: Path) -> None:
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(yaml.safe_dump(TINY))
+    run, pred = tmp_path / "run", tmp_path / "pred"
+    assert main(["train", "--data", str(sim_set), "--config", str(cfg), "--out", str(run), "--max-steps", "2",
+                 "--no-val", "-q"]) == 0
+    assert main(["evaluate", "--checkpoint", str(run / "checkpoints" / "last.pt"), "--data", str(sim_set),
+                 "--split", "test", "--out", str(pred), "-q"]) == 0
+    summary = json.loads((pred / "evaluation.json").read_text())["summary"]
+    assert summary["num_frames"] == 3 and np.isfinite(summary["lateral_m_mae"])
+    assert len((pred / "per_frame.csv").read_text().splitlines()) == 4
