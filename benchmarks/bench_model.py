@@ -9,7 +9,7 @@ cameras, the same image sizes), on synthetic batches that follow the batch contr
 ``--crop-m`` map crop at 0.5 m/px (120 m = the ``fine`` preset: a 120×120-cell map BEV).
 Each case runs in a fresh process so that its peak RSS (ru_maxrss; on CUDA, peak allocated
 GPU memory) is its own. Reported: forward ms/frame (median of --repeat, batch 1, eval,
-no_grad), FPS, peak memory, and one training step (forward + loss + backward + AdamW) at the
+no_grad; and the minimum, robust to a shared machine's load), FPS, peak memory, and one training step (forward + loss + backward + AdamW) at the
 config's batch size, median of 3.
 """
 
@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -80,7 +81,8 @@ if dev.type == "cuda":
 ms = 1000 * statistics.median(times)
 print(json.dumps({"model": run.model_name, "cameras": cams, "image_hw": list(hw),
                   "params_m": sum(p.numel() for p in model.parameters()) / 1e6,
-                  "forward_ms_per_frame": ms, "fps": 1000 / ms, "forward_peak_mb": fwd_peak_mb,
+                  "forward_ms_per_frame": ms, "forward_ms_min": 1000 * min(times), "fps": 1000 / ms,
+                  "forward_peak_mb": fwd_peak_mb, "train_step_s_min": min(steps),
                   "train_batch": bs, "train_step_s": statistics.median(steps), "train_peak_mb": train_peak_mb}))
 """
 
@@ -97,6 +99,8 @@ def main() -> int:
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     rows = []
+    # a shared machine's load distorts timings: record it next to them
+    print(f"load average before: {os.getloadavg()[0]:.2f} (cores: {os.cpu_count()})", flush=True)
     for config, cams in CASES:
         out = subprocess.run([sys.executable, "-c", CHILD, str(REPO / config), str(cams), str(args.threads),
                               str(args.repeat), str(args.crop_m), args.device],
@@ -108,11 +112,12 @@ def main() -> int:
         r = rows[-1]
         print(f"{r['model']:<18} {r['cameras']} cam {r['image_hw'][0]}×{r['image_hw'][1]}  "
               f"params {r['params_m']:.2f} M  forward {r['forward_ms_per_frame']:.0f} ms/frame "
-              f"({r['fps']:.2f} FPS), peak {r['forward_peak_mb']:.0f} MB  |  train step (B={r['train_batch']}) "
-              f"{r['train_step_s']:.2f} s, peak {r['train_peak_mb']:.0f} MB", flush=True)
+              f"(min {r['forward_ms_min']:.0f}; {r['fps']:.2f} FPS), peak {r['forward_peak_mb']:.0f} MB  |  "
+              f"train step (B={r['train_batch']}) {r['train_step_s']:.2f} s (min {r['train_step_s_min']:.2f}), "
+              f"peak {r['train_peak_mb']:.0f} MB", flush=True)
     if args.json:
         args.json.write_text(json.dumps({"device": args.device, "threads": args.threads, "crop_m": args.crop_m,
-                                         "results": rows}, indent=2))
+                                         "load_average_after": os.getloadavg()[0], "results": rows}, indent=2))
     return 0
 
 
