@@ -4,7 +4,8 @@
 
 For each extract of ../shared/data/osm: wall time (median of --repeat builds, each in a
 fresh process with --force), km² of grid per second, peak RSS (the builder process and
-its largest worker), store size on disk and shards written. Then crop throughput on the
+its largest worker), CPU seconds of the process tree (steadier than wall time on a busy
+machine), store size on disk and shards written. Then crop throughput on the
 Monaco store, one thread: 120 m × 120 m crops at 0.25 m/px, rotated, (a) along a drive
 (consecutive poses 1 m apart: the chunk cache is warm, as in training) and (b) at random
 poses anywhere on mapped land (cold cache); median of 5 rounds. Targets (2 cores): Monaco
@@ -38,7 +39,9 @@ if __name__ == "__main__":
     wall = time.perf_counter() - t
     size, files = disk_bytes(out)
     g = r.metadata.grid
-    print(json.dumps({"wall_s": wall, "area_km2": g.width_px * g.height_px * g.resolution_m ** 2 / 1e6,
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+    print(json.dumps({"wall_s": wall, "cpu_s": cpu, "area_km2": g.width_px * g.height_px * g.resolution_m ** 2 / 1e6,
         "rss_self_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "rss_worker_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
         "disk_mb": size / 2**20, "files": files, "shards": r.metadata.stats["shards_written"],
@@ -57,6 +60,7 @@ def bench_build(name: str, out_dir: Path, workers: int, repeat: int) -> dict:
         runs.append(json.loads(res.stdout.strip().splitlines()[-1]))
     best = dict(runs[0])
     best["wall_s"] = statistics.median(r["wall_s"] for r in runs)
+    best["cpu_s"] = statistics.median(r["cpu_s"] for r in runs)
     best["rss_peak_mb"] = max(max(r["rss_self_mb"], r["rss_worker_mb"]) for r in runs)
     return best
 
@@ -105,12 +109,12 @@ def main() -> int:
     results: dict = {"machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]}, "builds": {}}
     with tempfile.TemporaryDirectory() as tmp:
         out_dir = Path(tmp)
-        print(f"{'map':<20} {'wall s':>8} {'km²':>8} {'km²/s':>8} {'peak RSS MB':>12} {'disk MB':>8} "
+        print(f"{'map':<20} {'wall s':>8} {'CPU s':>7} {'km²':>8} {'km²/s':>8} {'peak RSS MB':>12} {'disk MB':>8} "
               f"{'shards':>7} {'features':>9}")
         for name in args.maps:
             r = bench_build(name, out_dir, args.workers, args.repeat)
             results["builds"][name] = r
-            print(f"{name:<20} {r['wall_s']:8.1f} {r['area_km2']:8.1f} {r['area_km2'] / r['wall_s']:8.2f} "
+            print(f"{name:<20} {r['wall_s']:8.1f} {r['cpu_s']:7.1f} {r['area_km2']:8.1f} {r['area_km2'] / r['wall_s']:8.2f} "
                   f"{r['rss_peak_mb']:12.0f} {r['disk_mb']:8.1f} {r['shards']:>7} {r['features']:>9}")
         if "monaco-2016" in args.maps:
             c = bench_crops(out_dir / "monaco-2016.zarr")

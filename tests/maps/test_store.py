@@ -192,3 +192,26 @@ def test_spec_shard_writer_reads_back_through_zarr(tmp_path: Path) -> None:
     ours = (tmp_path / "s.zarr" / "coverage" / "c" / "0" / "0" / "0").stat().st_size
     theirs = (tmp_path / "s.zarr" / "coverage" / "c" / "0" / "0" / "1").stat().st_size
     assert ours == theirs  # same chunks, same codecs, same index: only the chunk order may differ
+
+
+def test_overview_chunk_writer_reads_back_through_zarr(tmp_path: Path) -> None:
+    import zarr
+
+    from uvilar.maps.store import (
+        SHARD_PX,
+        create_overview_array,
+        reduce_block,
+        write_overview_chunk,
+    )
+
+    block = np.zeros((2, SHARD_PX, SHARD_PX), np.uint8)
+    block[1, 64:200, 1000:1700] = 255
+    block[0, 8:16, 8:12] = 100
+    grid = Grid(0.0, 0.0, 0.25, 2 * SHARD_PX, 2 * SHARD_PX)
+    create_overview_array(zarr.open_group(str(tmp_path / "s.zarr"), mode="w"), 2, grid)
+    overview = reduce_block(block)
+    assert overview[0, 1, 1] == 50 and overview[1, 10, 130] == 255  # 8×8 box averages
+    write_overview_chunk(tmp_path / "s.zarr", 1, 0, overview)
+    back = np.asarray(zarr.open_group(str(tmp_path / "s.zarr"), mode="r")["overview"])
+    np.testing.assert_array_equal(back[:, 256:, :256], overview)
+    assert not back[:, :256].any() and not back[:, :, 256:].any()

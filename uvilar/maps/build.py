@@ -41,7 +41,6 @@ from uvilar.maps.store import (
     ARRAY_NAME,
     FORMAT_VERSION,
     OVERVIEW_FACTOR,
-    OVERVIEW_NAME,
     SHARD_PX,
     StoreMetadata,
     create_coverage_array,
@@ -49,6 +48,7 @@ from uvilar.maps.store import (
     read_metadata,
     reduce_block,
     write_metadata,
+    write_overview_chunk,
     write_shard,
 )
 
@@ -98,33 +98,27 @@ def _check_writable(out: Path) -> None:
 
 
 # --- block workers (module level: they run in other processes) -------------------------
-_ARRAYS: dict[tuple[str, str], zarr.Array] = {}
-
-
-def _open_array(path: str, name: str) -> zarr.Array:
-    arr = _ARRAYS.get((path, name))
-    if arr is None:
-        node = zarr.open_group(path, mode="r+")[name]
-        assert isinstance(node, zarr.Array)
-        arr = _ARRAYS[(path, name)] = node
-    return arr
-
-
 def rasterize_block(task: BlockTask) -> dict[str, Any]:
     """Render one block from its spill file and write it as one shard. Returns its stats."""
-    block = render_block(read_block(Path(task.spill_file)), task.num_classes, task.block_px)
-    pixels = np.array([np.count_nonzero(plane) for plane in block], np.int64)
-    written = write_shard(task.store_path, task.row, task.col, block)
+    records = list(read_block(Path(task.spill_file)))
+    drawn = sorted({r.class_index for r in records})
+    block = render_block(records, task.num_classes, task.block_px)
+    pixels = np.zeros(task.num_classes, np.int64)
+    coverage = np.zeros(task.num_classes, np.float64)
+    written = write_shard(task.store_path, task.row, task.col, block, drawn)
     if written:
-        n = task.block_px // OVERVIEW_FACTOR
-        _open_array(task.store_path, OVERVIEW_NAME)[
-            :, task.row * n : (task.row + 1) * n, task.col * n : (task.col + 1) * n] = reduce_block(block)
+        overview = reduce_block(block, drawn)
+        write_overview_chunk(task.store_path, task.row, task.col, overview)
+        for k in drawn:
+            pixels[k] = np.count_nonzero(block[k])
+            # area from the 8× box averages: exact up to their rounding, 64× less to add
+            coverage[k] = float(overview[k].sum(dtype=np.uint64)) * OVERVIEW_FACTOR**2 / 255.0
     stats = {
         "row": task.row,
         "col": task.col,
         "written": written,
         "pixels": pixels.tolist(),
-        "coverage": (block.reshape(task.num_classes, -1).sum(axis=1, dtype=np.uint64) / 255.0).tolist(),
+        "coverage": coverage.tolist(),
     }
     tmp = task.done_file + ".tmp"
     Path(tmp).write_text(json.dumps(stats))

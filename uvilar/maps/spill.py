@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import shapely
 from numpy.typing import NDArray
+from shapely.geometry.base import BaseGeometry
 
 from uvilar.maps.features import Feature
 from uvilar.maps.raster import AA_FILL_EXTRA_PX, DrawMode, DrawRecord
@@ -105,19 +106,39 @@ class Spiller:
         meta = [(int(r), int(c), int(k), int(m), float(w)) for r, c, k, m, w in zip(
             r0[single], c0[single], classes[single], mode[single], width_px[single], strict=True)]
         for i in np.flatnonzero(~single):
-            for row in range(int(r0[i]), int(r1[i]) + 1):
-                for col in range(int(c0[i]), int(c1[i]) + 1):
-                    x0, y1 = col * b, -row * b
-                    part = shapely.clip_by_rect(geoms[i], x0 - pad[i], y1 - b - pad[i], x0 + b + pad[i], y1 + pad[i])
-                    if not shapely.is_empty(part):
-                        pieces.append(part)
-                        meta.append((row, col, int(classes[i]), int(mode[i]), float(width_px[i])))
+            info = (int(classes[i]), int(mode[i]), float(width_px[i]))
+            for row, col, part in self._split_blocks(geoms[i], int(r0[i]), int(r1[i]), int(c0[i]),
+                                                     int(c1[i]), float(pad[i])):
+                pieces.append(part)
+                meta.append((row, col, *info))
         self._write_pieces(np.array(pieces, dtype=object), meta)
         self.num_features += len(geoms)
         for k, n in zip(*np.unique(classes, return_counts=True), strict=True):
             self.per_class[int(k)] += int(n)
         if self._buffered > FLUSH_BYTES:
             self._flush_buffers()
+
+    def _split_blocks(self, geom: BaseGeometry, r0: int, r1: int, c0: int, c1: int,
+                      pad: float) -> Iterator[tuple[int, int, BaseGeometry]]:
+        """Clip a geometry to every block of rows r0..r1 × cols c0..c1 (each padded).
+
+        Halves the range recursively, so a forest polygon spanning a thousand blocks is
+        clipped O(log) times per vertex instead of once per block.
+        """
+        b = self.block_m
+        part = shapely.clip_by_rect(geom, c0 * b - pad, -(r1 + 1) * b - pad, (c1 + 1) * b + pad, -r0 * b + pad)
+        if shapely.is_empty(part):
+            return
+        if r0 == r1 and c0 == c1:
+            yield r0, c0, part
+        elif r1 - r0 >= c1 - c0:
+            mid = (r0 + r1) // 2
+            yield from self._split_blocks(part, r0, mid, c0, c1, pad)
+            yield from self._split_blocks(part, mid + 1, r1, c0, c1, pad)
+        else:
+            mid = (c0 + c1) // 2
+            yield from self._split_blocks(part, r0, r1, c0, mid, pad)
+            yield from self._split_blocks(part, r0, r1, mid + 1, c1, pad)
 
     def _write_pieces(self, pieces: NDArray[np.object_], meta: list[tuple[int, int, int, int, float]]) -> None:
         if not len(pieces):

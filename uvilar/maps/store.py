@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import threading
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -142,12 +143,14 @@ def create_overview_array(group: zarr.Group, num_classes: int, grid: Grid) -> za
     )
 
 
-def reduce_block(block: NDArray[np.uint8]) -> NDArray[np.uint8]:
-    """Area-average a coverage block uint8[C, H, W] by OVERVIEW_FACTOR (H, W multiples of it)."""
+def reduce_block(block: NDArray[np.uint8], classes: Sequence[int] | None = None) -> NDArray[np.uint8]:
+    """Area-average a coverage block uint8[C, H, W] by OVERVIEW_FACTOR (H, W multiples of it).
+
+    ``classes``: the only channels that may be non-zero (the others are skipped)."""
     c, h, w = block.shape
     f = OVERVIEW_FACTOR
     out = np.zeros((c, h // f, w // f), np.uint8)
-    for k in range(c):
+    for k in range(c) if classes is None else classes:
         if block[k].any():  # cv2's INTER_AREA at an integer factor is the exact box average
             out[k] = cv2.resize(block[k], (w // f, h // f), interpolation=cv2.INTER_AREA)
     return out
@@ -156,7 +159,7 @@ def reduce_block(block: NDArray[np.uint8]) -> NDArray[np.uint8]:
 _EMPTY = np.iinfo(np.uint64).max
 
 
-def encode_shard(block: NDArray[np.uint8]) -> bytes | None:
+def encode_shard(block: NDArray[np.uint8], classes: Sequence[int] | None = None) -> bytes | None:
     """Encode one full coverage shard uint8[C, SHARD_PX, SHARD_PX] as zarr v3 sharding bytes.
 
     Byte layout per the zarr v3 ``sharding_indexed`` spec with this store's codecs (inner
@@ -164,6 +167,7 @@ def encode_shard(block: NDArray[np.uint8]) -> bytes | None:
     all-zero inner chunks absent). Equivalent to ``array[:, rows, cols] = block`` but ~5×
     faster, because zarr-python's generic write path dominates the build time; tests check
     that zarr reads these shards back exactly. Returns None for an all-zero block.
+    ``classes``: the only channels that may be non-zero (the others are skipped).
     """
     c, h, w = block.shape
     if (h, w) != (SHARD_PX, SHARD_PX):
@@ -173,7 +177,7 @@ def encode_shard(block: NDArray[np.uint8]) -> bytes | None:
     parts: list[bytes] = []
     offset = 0
     zstd = _zstd()
-    for k in range(c):
+    for k in range(c) if classes is None else classes:
         plane = block[k]
         if not plane.any():
             continue
@@ -199,9 +203,10 @@ def _zstd() -> Any:
     return Zstd(level=1, checksum=False)
 
 
-def write_shard(store_path: str | Path, row: int, col: int, block: NDArray[np.uint8]) -> bool:
+def write_shard(store_path: str | Path, row: int, col: int, block: NDArray[np.uint8],
+                classes: Sequence[int] | None = None) -> bool:
     """Write shard (row, col) of a local store's coverage array atomically; False if empty."""
-    data = encode_shard(block)
+    data = encode_shard(block, classes)
     if data is None:
         return False
     path = Path(store_path) / ARRAY_NAME / "c" / "0" / str(row) / str(col)
@@ -210,6 +215,22 @@ def write_shard(store_path: str | Path, row: int, col: int, block: NDArray[np.ui
     tmp.write_bytes(data)
     tmp.replace(path)
     return True
+
+
+def write_overview_chunk(store_path: str | Path, row: int, col: int, overview: NDArray[np.uint8]) -> None:
+    """Write chunk (row, col) of a local store's overview (uint8[C, 256, 256]) atomically.
+
+    A plain zarr v3 chunk of this array's codecs (``bytes`` + ``zstd(level=1)``), written
+    directly for the same reason as :func:`encode_shard`.
+    """
+    n = SHARD_PX // OVERVIEW_FACTOR
+    if overview.shape[1:] != (n, n):
+        raise ValueError(f"an overview chunk is {n}×{n} px, got {overview.shape[1:]}")
+    path = Path(store_path) / OVERVIEW_NAME / "c" / "0" / str(row) / str(col)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{col}.tmp")
+    tmp.write_bytes(_zstd().encode(np.ascontiguousarray(overview)))
+    tmp.replace(path)
 
 
 def read_metadata(path: str | Path) -> StoreMetadata:
