@@ -80,7 +80,7 @@ def bench_crops(store_path: Path, rounds: int = 5, n: int = 200) -> dict:
     f = store.grid.resolution_m * 8
     xs = store.grid.origin_x_m + (cols + 0.5) * f
     ys = store.grid.origin_y_m - (rows + 0.5) * f
-    drive, cold = [], []
+    drive, drive_half, cold = [], [], []
     for _ in range(rounds):
         i = rng.integers(len(xs))
         yaw = rng.uniform(-np.pi, np.pi)
@@ -89,13 +89,19 @@ def bench_crops(store_path: Path, rounds: int = 5, n: int = 200) -> dict:
         for s in range(n):  # a straight drive, 1 m per frame, slowly turning
             store.crop(x0 + s * np.cos(yaw), y0 + s * np.sin(yaw), yaw + 0.002 * s, 120.0)
         drive.append(n / (time.perf_counter() - t))
+        t = time.perf_counter()
+        for s in range(n):  # the same drive, cropped at 0.5 m/px (a CPU model's input)
+            store.crop(x0 + s * np.cos(yaw), y0 + s * np.sin(yaw), yaw + 0.002 * s, 120.0, resolution_m=0.5)
+        drive_half.append(n / (time.perf_counter() - t))
         fresh = open_store(store_path)  # empty cache
         idx = rng.integers(len(xs), size=n // 4)
         t = time.perf_counter()
         for i in idx:
             fresh.crop(xs[i], ys[i], rng.uniform(-np.pi, np.pi), 120.0)
         cold.append(len(idx) / (time.perf_counter() - t))
-    return {"drive_crops_per_s": statistics.median(drive), "random_cold_crops_per_s": statistics.median(cold)}
+    return {"drive_crops_per_s": statistics.median(drive),
+            "drive_crops_per_s_at_0.5m": statistics.median(drive_half),
+            "random_cold_crops_per_s": statistics.median(cold)}
 
 
 def main() -> int:
@@ -120,7 +126,8 @@ def main() -> int:
             c = bench_crops(out_dir / "monaco-2016.zarr")
             results["crops"] = c
             print(f"crops 120 m @ 0.25 m/px, one thread: along a drive {c['drive_crops_per_s']:.0f}/s, "
-                  f"random cold {c['random_cold_crops_per_s']:.0f}/s")
+                  f"random cold {c['random_cold_crops_per_s']:.0f}/s; "
+                  f"@ 0.5 m/px along a drive {c['drive_crops_per_s_at_0.5m']:.0f}/s")
     print(f"(self peak RSS, this process: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB)")
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
