@@ -21,6 +21,7 @@ import shutil
 import time
 from collections.abc import Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import ExitStack
 from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from multiprocessing import get_context
@@ -126,7 +127,11 @@ def rasterize_block(task: BlockTask) -> dict[str, Any]:
     return stats
 
 
-def _run_tasks(tasks: list[BlockTask], workers: int, scheduler: str | None,
+def _warm_up() -> None:
+    """A no-op task: starting it makes a worker import this module while the parent spills."""
+
+
+def _run_tasks(tasks: list[BlockTask], pool: ProcessPoolExecutor | None, scheduler: str | None,
                bar: tqdm) -> Iterator[dict[str, Any]]:
     if scheduler:
         try:
@@ -145,12 +150,10 @@ def _run_tasks(tasks: list[BlockTask], workers: int, scheduler: str | None,
                 yield fut.result()
         finally:
             client.close()
-    elif workers > 1:
-        # spawn: the parent holds zarr's I/O thread, which must not be forked
-        with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
-            for stats in pool.map(rasterize_block, tasks, chunksize=4):
-                bar.update(1)
-                yield stats
+    elif pool is not None:
+        for stats in pool.map(rasterize_block, tasks, chunksize=4):
+            bar.update(1)
+            yield stats
     else:
         for t in tasks:
             stats = rasterize_block(t)
@@ -234,6 +237,22 @@ def build_store(
             shutil.rmtree(partial)
     partial.mkdir(parents=True, exist_ok=True)
     state_file.write_text(json.dumps({"build_key": key}))
+    with ExitStack() as stack:
+        pool = None
+        if workers > 1 and not scheduler:
+            # spawn: the parent holds zarr's I/O thread, which must not be forked. Workers
+            # start now and import while the parent reads the source.
+            pool = stack.enter_context(ProcessPoolExecutor(workers, mp_context=get_context("spawn")))
+            for _ in range(workers):
+                pool.submit(_warm_up)
+        return _build_in(source, out, partial, state_file, key, key_desc, resolution_m, clip_box_m,
+                         pool, scheduler, quiet, t_start)
+
+
+def _build_in(source: FeatureSource, out: Path, partial: Path, state_file: Path, key: str,
+              key_desc: dict[str, Any], resolution_m: float,
+              clip_box_m: tuple[float, float, float, float] | None, pool: ProcessPoolExecutor | None,
+              scheduler: str | None, quiet: bool, t_start: float) -> BuildResult:
     spill_dir, done_dir = partial / "_spill", partial / "_done"
     summary_file = spill_dir / "summary.json"
     block_px = SHARD_PX
@@ -273,7 +292,7 @@ def build_store(
                                r, c, num_classes, block_px))
     with tqdm(total=len(summary["blocks"]), initial=len(done_stats), desc="rasterize",
               unit=" block", disable=quiet, dynamic_ncols=True) as bar:
-        done_stats.extend(_run_tasks(tasks, workers, scheduler, bar))
+        done_stats.extend(_run_tasks(tasks, pool, scheduler, bar))
 
     stats = _aggregate(done_stats, source, resolution_m, summary)
     final = replace(meta, complete=True, stats=stats,
