@@ -37,6 +37,7 @@ from uvilar.errors import UvilarError
 from uvilar.maps.features import FeatureSource
 from uvilar.maps.grid import Grid
 from uvilar.maps.raster import render_block
+from uvilar.maps.shards import reduce_block, write_overview_chunk, write_shard
 from uvilar.maps.spill import Spiller, block_name, read_block
 from uvilar.maps.store import (
     ARRAY_NAME,
@@ -47,10 +48,7 @@ from uvilar.maps.store import (
     create_coverage_array,
     create_overview_array,
     read_metadata,
-    reduce_block,
     write_metadata,
-    write_overview_chunk,
-    write_shard,
 )
 
 

@@ -20,13 +20,11 @@ from __future__ import annotations
 import json
 import threading
 from collections import OrderedDict
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import cv2
-import google_crc32c
 import numpy as np
 import zarr
 from numpy.typing import NDArray
@@ -34,13 +32,17 @@ from zarr.codecs import ZstdCodec
 
 from uvilar.errors import UvilarError
 from uvilar.maps.grid import Grid, crop_affine, crop_size_px
+from uvilar.maps.shards import (
+    ARRAY_NAME,
+    CHUNK_PX,
+    OVERVIEW_FACTOR,
+    OVERVIEW_NAME,
+    SHARD_PX,
+    read_chunk_planes,
+    reduce_block,
+)
 
 FORMAT_VERSION = 1
-ARRAY_NAME = "coverage"
-OVERVIEW_NAME = "overview"
-OVERVIEW_FACTOR = 8
-CHUNK_PX = 512
-SHARD_PX = 2048
 
 
 @dataclass(frozen=True)
@@ -141,96 +143,6 @@ def create_overview_array(group: zarr.Group, num_classes: int, grid: Grid) -> za
         config={"write_empty_chunks": False},
         dimension_names=("class", "row", "col"),
     )
-
-
-def reduce_block(block: NDArray[np.uint8], classes: Sequence[int] | None = None) -> NDArray[np.uint8]:
-    """Area-average a coverage block uint8[C, H, W] by OVERVIEW_FACTOR (H, W multiples of it).
-
-    ``classes``: the only channels that may be non-zero (the others are skipped)."""
-    c, h, w = block.shape
-    f = OVERVIEW_FACTOR
-    out = np.zeros((c, h // f, w // f), np.uint8)
-    for k in range(c) if classes is None else classes:
-        if block[k].any():  # cv2's INTER_AREA at an integer factor is the exact box average
-            out[k] = cv2.resize(block[k], (w // f, h // f), interpolation=cv2.INTER_AREA)
-    return out
-
-
-_EMPTY = np.iinfo(np.uint64).max
-
-
-def encode_shard(block: NDArray[np.uint8], classes: Sequence[int] | None = None) -> bytes | None:
-    """Encode one full coverage shard uint8[C, SHARD_PX, SHARD_PX] as zarr v3 sharding bytes.
-
-    Byte layout per the zarr v3 ``sharding_indexed`` spec with this store's codecs (inner
-    chunks ``bytes`` + ``zstd(level=1)``; index ``bytes(little)`` + ``crc32c`` at the end;
-    all-zero inner chunks absent). Equivalent to ``array[:, rows, cols] = block`` but ~5×
-    faster, because zarr-python's generic write path dominates the build time; tests check
-    that zarr reads these shards back exactly. Returns None for an all-zero block.
-    ``classes``: the only channels that may be non-zero (the others are skipped).
-    """
-    c, h, w = block.shape
-    if (h, w) != (SHARD_PX, SHARD_PX):
-        raise ValueError(f"a shard is {SHARD_PX}×{SHARD_PX} px, got {h}×{w}")
-    n = SHARD_PX // CHUNK_PX
-    index = np.full((c, n, n, 2), _EMPTY, dtype="<u8")
-    parts: list[bytes] = []
-    offset = 0
-    zstd = _zstd()
-    for k in range(c) if classes is None else classes:
-        plane = block[k]
-        if not plane.any():
-            continue
-        for i in range(n):
-            for j in range(n):
-                tile = plane[i * CHUNK_PX : (i + 1) * CHUNK_PX, j * CHUNK_PX : (j + 1) * CHUNK_PX]
-                if not tile.any():
-                    continue
-                data = zstd.encode(np.ascontiguousarray(tile))
-                index[k, i, j] = (offset, len(data))
-                parts.append(data)
-                offset += len(data)
-    if not parts:
-        return None
-    index_bytes = index.tobytes()
-    crc = np.uint32(google_crc32c.value(index_bytes)).astype("<u4").tobytes()
-    return b"".join(parts) + index_bytes + crc
-
-
-def _zstd() -> Any:
-    from numcodecs import Zstd
-
-    return Zstd(level=1, checksum=False)
-
-
-def write_shard(store_path: str | Path, row: int, col: int, block: NDArray[np.uint8],
-                classes: Sequence[int] | None = None) -> bool:
-    """Write shard (row, col) of a local store's coverage array atomically; False if empty."""
-    data = encode_shard(block, classes)
-    if data is None:
-        return False
-    path = Path(store_path) / ARRAY_NAME / "c" / "0" / str(row) / str(col)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{col}.tmp")
-    tmp.write_bytes(data)
-    tmp.replace(path)
-    return True
-
-
-def write_overview_chunk(store_path: str | Path, row: int, col: int, overview: NDArray[np.uint8]) -> None:
-    """Write chunk (row, col) of a local store's overview (uint8[C, 256, 256]) atomically.
-
-    A plain zarr v3 chunk of this array's codecs (``bytes`` + ``zstd(level=1)``), written
-    directly for the same reason as :func:`encode_shard`.
-    """
-    n = SHARD_PX // OVERVIEW_FACTOR
-    if overview.shape[1:] != (n, n):
-        raise ValueError(f"an overview chunk is {n}×{n} px, got {overview.shape[1:]}")
-    path = Path(store_path) / OVERVIEW_NAME / "c" / "0" / str(row) / str(col)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{col}.tmp")
-    tmp.write_bytes(_zstd().encode(np.ascontiguousarray(overview)))
-    tmp.replace(path)
 
 
 def read_metadata(path: str | Path) -> StoreMetadata:
@@ -358,30 +270,12 @@ class TileStore:
         return entry
 
     def _decode_chunk(self, cr: int, cc: int) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
-        # read the shard's index and the C inner chunks directly (zarr v3 sharding spec, as in
-        # encode_shard): ~10× faster than a zarr selection for this small, hot read
-        c = self.num_classes
+        planes = read_chunk_planes(self.path / ARRAY_NAME, self.num_classes, cr, cc)
         tile = np.zeros((self.num_groups, CHUNK_PX, CHUNK_PX, 4), np.uint8)
-        nonempty = np.zeros(c, bool)
-        n = SHARD_PX // CHUNK_PX
-        path = self.path / ARRAY_NAME / "c" / "0" / str(cr // n) / str(cc // n)
-        try:
-            f = open(path, "rb")
-        except FileNotFoundError:
-            return tile, nonempty
-        with f:
-            index_nbytes = c * n * n * 16
-            f.seek(-(index_nbytes + 4), 2)
-            index = np.frombuffer(f.read(index_nbytes), "<u8").reshape(c, n, n, 2)
-            zstd = _zstd()
-            for k in range(c):
-                offset, nbytes = index[k, cr % n, cc % n]
-                if offset == _EMPTY:
-                    continue
-                f.seek(int(offset))
-                plane = np.frombuffer(zstd.decode(f.read(int(nbytes))), np.uint8)
-                tile[k // 4, :, :, k % 4] = plane.reshape(CHUNK_PX, CHUNK_PX)
-                nonempty[k] = True
+        nonempty = np.zeros(self.num_classes, bool)
+        for k, plane in planes.items():
+            tile[k // 4, :, :, k % 4] = plane
+            nonempty[k] = True
         return tile, nonempty
 
     def _chunk_range(self, row0: int, col0: int, height: int, width: int) -> list[tuple[int, int, int, int, int, int]]:
