@@ -169,3 +169,15 @@ def test_store_pickles_for_dataloader_workers(berlin: TileStore) -> None:
 
     clone = pickle.loads(pickle.dumps(berlin))
     np.testing.assert_array_equal(clone.crop(5.0, 5.0, 1.0, 40.0), berlin.crop(5.0, 5.0, 1.0, 40.0))
+
+
+def test_fsspec_url_store_reads_like_the_local_one(berlin: TileStore) -> None:
+    from uvilar.maps.info import format_info, store_info
+
+    remote = open_store(f"file://{berlin.path}")
+    assert not remote.local and remote.grid == berlin.grid and remote.class_names == berlin.class_names
+    for pose in ((0.0, 0.0, 0.4), (-130.0, 60.0, 2.5)):
+        np.testing.assert_array_equal(remote.crop(*pose, 80.0), berlin.crop(*pose, 80.0))
+    assert "remote store" in format_info(store_info(remote))
+    with pytest.raises(UvilarError, match="not a uvilar tile store"):
+        open_store(f"file://{berlin.path.parent}/missing.zarr")

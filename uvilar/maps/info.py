@@ -22,11 +22,11 @@ def store_info(store: TileStore) -> dict[str, Any]:
     m = store.metadata
     g = m.grid
     min_x, min_y, max_x, max_y = g.bounds_m
-    size, files = disk_bytes(store.path)
+    size, files = disk_bytes(store.path) if store.local else (None, None)
     area = m.stats.get("area_m2_per_class", {})
     grid_area = (max_x - min_x) * (max_y - min_y)
     return {
-        "path": str(store.path),
+        "path": str(store.path) if store.local else store.uri,
         "format_version": m.format_version,
         "crs": m.crs,
         "resolution_m": g.resolution_m,
@@ -50,6 +50,10 @@ def store_info(store: TileStore) -> dict[str, Any]:
     }
 
 
+def _size(nbytes: int | None, files: int | None) -> str:
+    return "remote store" if nbytes is None else f"{nbytes / 2**20:.1f} MiB in {files} files"
+
+
 def format_info(info: dict[str, Any]) -> str:
     e = info["extent_m"]
     src = info["source"]
@@ -62,7 +66,7 @@ def format_info(info: dict[str, Any]) -> str:
         f"rows {info['rows'].replace('_', ' ')}",
         f"extent (m)   x {e['min_x']:.2f} … {e['max_x']:.2f}, y {e['min_y']:.2f} … {e['max_y']:.2f} "
         f"({info['area_km2']:.2f} km²)",
-        f"on disk      {info['disk_bytes'] / 2**20:.1f} MiB in {info['files']} files; "
+        f"on disk      {_size(info['disk_bytes'], info['files'])}; "
         f"{info['shards_written']} of {info['blocks_total']} shards written; {info['features']} features",
         "classes      name                 kind    area (m²)      share",
     ]

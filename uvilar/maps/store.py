@@ -145,18 +145,32 @@ def create_overview_array(group: zarr.Group, num_classes: int, grid: Grid) -> za
     )
 
 
+def is_url(path: str | Path) -> bool:
+    """True for fsspec URLs (``s3://…``, ``file://…``); local stores are plain paths."""
+    return isinstance(path, str) and "://" in path
+
+
 def read_metadata(path: str | Path) -> StoreMetadata:
-    """Read and validate a store's metadata without opening its array."""
-    p = Path(path)
-    meta_file = p / "zarr.json"
-    if not meta_file.is_file():
-        raise UvilarError(
-            f"{p} is not a uvilar tile store (no zarr.json); build one with `uvilar maps build`"
-        )
-    try:
-        attrs = json.loads(meta_file.read_text())["attributes"]["uvilar"]
-    except (KeyError, json.JSONDecodeError) as e:
-        raise UvilarError(f"{p} is a zarr group but not a uvilar tile store ({e}); rebuild it") from e
+    """Read and validate a store's metadata without opening its array (a path or an fsspec URL)."""
+    p = path if is_url(path) else Path(path)
+    if is_url(path):
+        try:
+            attrs = zarr.open_group(str(path), mode="r").attrs.asdict().get("uvilar")
+        except (FileNotFoundError, KeyError, ValueError) as e:
+            raise UvilarError(f"{path} is not a uvilar tile store ({e}); check the URL") from None
+        if not isinstance(attrs, dict):
+            raise UvilarError(f"{path} is a zarr group but not a uvilar tile store; rebuild it")
+    else:
+        assert isinstance(p, Path)
+        meta_file = p / "zarr.json"
+        if not meta_file.is_file():
+            raise UvilarError(
+                f"{p} is not a uvilar tile store (no zarr.json); build one with `uvilar maps build`"
+            )
+        try:
+            attrs = json.loads(meta_file.read_text())["attributes"]["uvilar"]
+        except (KeyError, json.JSONDecodeError) as e:
+            raise UvilarError(f"{p} is a zarr group but not a uvilar tile store ({e}); rebuild it") from e
     version = attrs.get("format_version")
     if version != FORMAT_VERSION:
         raise UvilarError(
@@ -180,8 +194,11 @@ class TileStore:
     """
 
     def __init__(self, path: str | Path, cache_mb: float = 256.0) -> None:
-        self.path = Path(path)
-        self.metadata = read_metadata(self.path)
+        # a local folder (the default) or an fsspec URL read through zarr
+        self.uri = str(path)
+        self.local = not is_url(path)
+        self.path = Path(path) if self.local else Path(self.uri.split("://", 1)[1])
+        self.metadata = read_metadata(path if not self.local else self.path)
         self.grid = self.metadata.grid
         self._cache_mb = cache_mb
         self._array: zarr.Array | None = None
@@ -223,27 +240,27 @@ class TileStore:
     def __repr__(self) -> str:
         g = self.grid
         return (
-            f"TileStore({str(self.path)!r}, {self.num_classes} classes, {g.width_px}×{g.height_px} px "
+            f"TileStore({self.uri!r}, {self.num_classes} classes, {g.width_px}×{g.height_px} px "
             f"at {g.resolution_m} m/px)"
         )
 
     def __getstate__(self) -> dict[str, Any]:
         # picklable for DataLoader workers: drop the open array and the cache
-        return {"path": self.path, "cache_mb": self._cache_mb}
+        return {"path": self.path if self.local else self.uri, "cache_mb": self._cache_mb}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__init__(state["path"], state["cache_mb"])  # type: ignore[misc]
 
     def overview(self) -> zarr.Array:
         """The 8×-reduced coverage array (``OVERVIEW_FACTOR``), uint8[C, H/8, W/8]."""
-        node = zarr.open_group(str(self.path), mode="r")[OVERVIEW_NAME]
+        node = zarr.open_group(self.uri, mode="r")[OVERVIEW_NAME]
         assert isinstance(node, zarr.Array)
         return node
 
     @property
     def array(self) -> zarr.Array:
         if self._array is None:
-            group = zarr.open_group(str(self.path), mode="r")
+            group = zarr.open_group(self.uri, mode="r")
             arr = group[ARRAY_NAME]
             assert isinstance(arr, zarr.Array)
             self._array = arr
@@ -270,7 +287,16 @@ class TileStore:
         return entry
 
     def _decode_chunk(self, cr: int, cc: int) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
-        planes = read_chunk_planes(self.path / ARRAY_NAME, self.num_classes, cr, cc)
+        if self.local:
+            planes = read_chunk_planes(self.path / ARRAY_NAME, self.num_classes, cr, cc)
+        else:  # any other zarr store: zarr's own reader
+            r0, c0 = cr * CHUNK_PX, cc * CHUNK_PX
+            data = np.asarray(self.array[:, r0 : r0 + CHUNK_PX, c0 : c0 + CHUNK_PX])
+            planes = {}
+            for k in np.flatnonzero(data.reshape(self.num_classes, -1).any(axis=1)):
+                plane = np.zeros((CHUNK_PX, CHUNK_PX), np.uint8)
+                plane[: data.shape[1], : data.shape[2]] = data[k]
+                planes[int(k)] = plane
         tile = np.zeros((self.num_groups, CHUNK_PX, CHUNK_PX, 4), np.uint8)
         nonempty = np.zeros(self.num_classes, bool)
         for k, plane in planes.items():
