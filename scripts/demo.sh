@@ -1,15 +1,54 @@
 #!/usr/bin/env bash
-# The main job on the bundled default data: build the Monaco tile cache and render previews.
-# Outputs go to ./out (override with OUT=...).
+# The main job on the bundled default data (Monaco, OSM 2016), start to finish on a CPU:
+#   1. build the Monaco tile cache and render previews
+#   2. simulate drives through Monaco with a KITTI-like front camera (training + held-out drives)
+#   3. train U-ViLAR and the template-matching baseline with the same small budget
+#   4. evaluate both on the held-out drives and write a Markdown report with figures
+# Outputs go to ./out (override with OUT=...). Rerunning reuses what is there (the store, the
+# sample set, finished runs); RETRAIN=1 trains both models again from scratch.
+# Budget knobs: STEPS (training steps per model, default 50), DRIVES, FRAMES (per drive).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 OUT=${OUT:-out}
 DATA=${DATA:-../shared/data}
+STEPS=${STEPS:-50}
+DRIVES=${DRIVES:-16}
+FRAMES=${FRAMES:-16}
+SEED=${SEED:-0}
 mkdir -p "$OUT"
+start=$(date +%s)
 uv() { .venv/bin/uvilar "$@"; }
+stamp() { echo "[demo $(( $(date +%s) - start )) s] $*"; }
+
+stamp "1/4 tile store"
 uv maps build "$DATA/osm/monaco-2016.osm.pbf" --out "$OUT/monaco.zarr" --workers 2
 uv maps info "$OUT/monaco.zarr"
 uv maps render "$OUT/monaco.zarr" --out "$OUT/monaco.png"
 uv maps render "$OUT/monaco.zarr" --center-lonlat 7.4246,43.7384 --size 400 --out "$OUT/monaco-centre.png"
-echo "demo outputs: $OUT/monaco.zarr, $OUT/monaco.png, $OUT/monaco-centre.png"
+
+SET="$OUT/sim-monaco"
+stamp "2/4 simulate $DRIVES drives x $FRAMES frames"
+if [ ! -f "$SET/manifest.json" ]; then
+  uv datasets simulate --store "$OUT/monaco.zarr" --out "$SET" --drives "$DRIVES" --frames-per-drive "$FRAMES" \
+    --rig kitti --noise fine --crop-size-m 64 --split-fractions train=0.75,test=0.25 --seed "$SEED" \
+    --calib-root "$DATA" --workers 2
+fi
+uv datasets info "$SET" --plot "$OUT/sim-monaco.png"
+
+for model in uvilar baseline; do
+  run="$OUT/runs/$model"
+  if [ "${RETRAIN:-0}" = "1" ]; then rm -rf "$run"; fi
+  stamp "3/4 train $model ($STEPS steps, configs/demo/$model.yaml)"
+  # rerunning resumes from RUN/checkpoints/last.pt, so a finished run is reused as it is
+  uv train --data "$SET" --config "configs/demo/$model.yaml" --out "$run" --max-steps "$STEPS" --no-val
+  stamp "4/4 evaluate $model"
+  uv evaluate --checkpoint "$run/checkpoints/last.pt" --data "$SET" --split test --out "$OUT/eval/$model" --force -q
+done
+
+.venv/bin/python -m uvilar.demo --set "$SET" --pred "U-ViLAR=$OUT/eval/uvilar" --pred "baseline=$OUT/eval/baseline" \
+  --out "$OUT/report" --title "U-ViLAR demo: simulated drives through Monaco" \
+  --note "Both models: configs/demo/*.yaml, $STEPS training steps each, trained by scripts/demo.sh on a CPU." \
+  --note "Total demo time: $(( $(date +%s) - start )) s." > /dev/null
+stamp "done"
+echo "demo report: $OUT/report/report.md (figures beside it); previews: $OUT/monaco.png, $OUT/monaco-centre.png"

@@ -14,6 +14,7 @@ import yaml
 from cli.main import main
 from uvilar.datasets.loader import LocalizationDataset
 from uvilar.datasets.samples import read_sample_set
+from uvilar.demo import write_report
 from uvilar.errors import UvilarError
 from uvilar.maps.store import open_store
 from uvilar.sim.simulate import SimulateConfig, parse_split_fractions, simulate, split_of_drives
@@ -112,3 +113,8 @@ def test_simulate_train_evaluate_end_to_end(sim_set: Path, tmp_path: Path) -> No
     summary = json.loads((pred / "evaluation.json").read_text())["summary"]
     assert summary["num_frames"] == 3 and np.isfinite(summary["lateral_m_mae"])
     assert len((pred / "per_frame.csv").read_text().splitlines()) == 4
+    # the demo's report over the same predictions: side-by-side tables and the three figures
+    report = write_report(tmp_path / "report", sim_set, {"U-ViLAR": pred, "again": pred})
+    text = report.read_text()
+    assert "| metric | U-ViLAR | again |" in text and "| lateral R@1 m (%) |" in text
+    assert "Spearman" in text and all((report.parent / f).stat().st_size > 1000 for f in ("map.png", "frames.png", "drive.png"))

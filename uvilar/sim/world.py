@@ -215,9 +215,15 @@ def _occluders(cov: NDArray[np.uint8], class_names: list[str], rng: np.random.Ge
     def channel(name: str) -> NDArray[np.uint8] | None:
         return cov[..., class_names.index(name)] if name in class_names else None
 
+    road = np.zeros((h, w), bool)
+    for name in KEEP:
+        if name in class_names:
+            road |= cov[..., class_names.index(name)] > 127
     b = channel("building")
     if b is not None and b.any():
-        n, labels = cv2.connectedComponents((b > 127).astype(np.uint8), connectivity=4)
+        # nothing stands on the roadway: where a road passes under a building (tunnels, arcades,
+        # a footprint displaced onto the kerb) the road stays open, or the car would drive into a wall
+        n, labels = cv2.connectedComponents(((b > 127) & ~road).astype(np.uint8), connectivity=4)
         heights = rng.uniform(*cfg.building_height_m, n).astype(np.float32)
         facade = rng.uniform(110, 230, (n, 3)).astype(np.uint8)
         put(labels > 0, 0.0, heights[labels], facade[labels])

@@ -1,0 +1,262 @@
+"""The demo's report: metric tables side by side and pictures, as Markdown (``scripts/demo.sh``).
+
+``python -m uvilar.demo --set SET --pred U-ViLAR=PRED_A --pred baseline=PRED_B --out REPORT``
+reads the sample set and the ``uvilar evaluate`` outputs (``PRED/evaluation.json``,
+``PRED/predictions.jsonl``) and writes::
+
+    REPORT/report.md          tables (one column per model), uncertainty–error correlation, figures
+    REPORT/map.png            the map with the training and held-out trajectories
+    REPORT/frames.png         a few held-out frames: image; map with GT / prior / predictions ± 1σ
+    REPORT/drive.png          error and predicted σ along the longest held-out drive
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import cv2
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.patches import Ellipse
+from numpy.typing import NDArray
+
+from uvilar.datasets.samples import SampleSet, poses_array, read_sample_set
+from uvilar.engine.infer import read_predictions
+from uvilar.errors import UvilarError
+from uvilar.maps.store import TileStore, open_store
+from uvilar.metrics import THRESHOLDS, pose_errors
+
+COLOURS = ("tab:blue", "tab:red", "tab:purple", "tab:brown")
+TABLE_ROWS = [("lateral MAE (m)", "lateral_m_mae"), ("longitudinal MAE (m)", "longitudinal_m_mae"),
+              ("orientation MAE (°)", "orientation_deg_mae")]
+TABLE_ROWS += [(f"lateral R@{t:g} m (%)", f"lateral_recall@{t:g}m") for t in THRESHOLDS]
+TABLE_ROWS += [(f"longitudinal R@{t:g} m (%)", f"longitudinal_recall@{t:g}m") for t in THRESHOLDS]
+TABLE_ROWS += [(f"orientation R@{t:g}° (%)", f"orientation_recall@{t:g}deg") for t in THRESHOLDS]
+TABLE_ROWS += [(f"position R@{t:g} m (%)", f"position_recall@{t:g}m") for t in THRESHOLDS]
+
+
+def compare_table(summaries: Mapping[str, Mapping[str, Any]]) -> str:
+    """Markdown table: one row per metric of the paper, one column per model."""
+    names = list(summaries)
+    lines = ["| metric | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for label, key in [*TABLE_ROWS, ("frames", "num_frames"), ("ms / frame (median)", "ms_per_frame_median")]:
+        cells = []
+        for n in names:
+            v = summaries[n].get(key)
+            cells.append("–" if v is None else f"{v:.3g}" if isinstance(v, float) else str(v))
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def uncertainty_correlation(rows: Sequence[Mapping[str, Any]]) -> dict[str, float]:
+    """Spearman rank correlation of predicted σ with the error: position (σ_xy = √(σx² + σy²))
+    and orientation (σ_yaw); NaN when the σ are all equal (a model without uncertainty)."""
+    from scipy.stats import spearmanr
+
+    errs = pose_errors([r["pose_world"] for r in rows], [r["gt_pose_world"] for r in rows])
+    sigma = np.array([r["sigma"] for r in rows], np.float64)
+    out = {}
+    for name, e, s in (("position", errs["position_m"], np.hypot(sigma[:, 0], sigma[:, 1])),
+                       ("orientation", np.abs(errs["orientation_deg"]), sigma[:, 2])):
+        out[name] = float("nan") if np.ptp(s) == 0 or np.ptp(e) == 0 else float(spearmanr(s, e).statistic)
+    return out
+
+
+def _save(fig: Any, path: Path) -> None:
+    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
+    fig.savefig(tmp, dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def _class_rgb(store: TileStore, coverage: NDArray[np.uint8]) -> NDArray[np.float64]:
+    """Coverage [C, H, W] → RGB [H, W, 3] in the store's legend colours (white background)."""
+    rgb = np.ones((*coverage.shape[1:], 3))
+    for c, info in enumerate(store.metadata.classes):
+        colour = np.array([int(info.color[k:k + 2], 16) for k in (1, 3, 5)]) / 255.0
+        a = coverage[c].astype(np.float64)[..., None] / 255.0 * 0.85
+        rgb = rgb * (1 - a) + colour * a
+    return rgb
+
+
+def _north_up(store: TileStore, x: float, y: float, size_m: float, res_m: float) -> NDArray[np.float64]:
+    return _class_rgb(store, store.crop(x, y, np.pi / 2, size_m, res_m))  # yaw π/2: north-up crop
+
+
+def plot_map(ss: SampleSet, store: TileStore, path: Path) -> None:
+    """The map around all drives with each drive's trajectory (held-out drives in colour)."""
+    gt = poses_array(ss.samples, "gt")
+    lo, hi = gt[:, :2].min(axis=0) - 60, gt[:, :2].max(axis=0) + 60
+    size = float(max(hi - lo))
+    centre = (lo + hi) / 2
+    res = max(store.resolution_m, size / 1400)
+    fig, ax = plt.subplots(figsize=(9, 9))
+    ax.imshow(_north_up(store, centre[0], centre[1], size, res),
+              extent=(-size / 2, size / 2, -size / 2, size / 2))
+    by_seq: dict[str, list[int]] = {}
+    for k, s in enumerate(ss.samples):
+        by_seq.setdefault(s.frame.sequence, []).append(k)
+    labelled: set[str] = set()
+    for idx in by_seq.values():
+        split = ss.samples[idx[0]].split
+        p = gt[idx, :2] - centre
+        held_out = split not in ("train",)
+        label = split if split not in labelled else None
+        labelled.add(split)
+        ax.plot(p[:, 0], p[:, 1], "-", lw=2.5 if held_out else 1.5, color="tab:red" if held_out else "0.25",
+                label=label, alpha=0.9)
+        ax.plot(*p[0], "o", color="tab:red" if held_out else "0.25", ms=4)
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.legend(loc="upper right")
+    ax.set_title(f"{len(by_seq)} simulated drives ({', '.join(f'{k} {v}' for k, v in ss.splits.items())} frames)")
+    _save(fig, path)
+
+
+def _ellipse(ax: Any, centre: NDArray[np.float64], sigma: Sequence[float], yaw: float, colour: str) -> None:
+    sx, sy = float(sigma[0]), float(sigma[1])
+    # σ are along the crop (prior) frame's axes; 2σ wide = ±1σ
+    ax.add_patch(Ellipse((float(centre[0]), float(centre[1])), 2 * sx, 2 * sy, angle=float(np.degrees(yaw)),
+                         fill=False, color=colour, lw=1.5))
+
+
+def _arrow(ax: Any, p: NDArray[np.float64], colour: str, label: str, length: float = 4.0) -> None:
+    ax.arrow(p[0], p[1], length * np.cos(p[2]), length * np.sin(p[2]), color=colour, width=0.35,
+             length_includes_head=True, label=label)
+
+
+def _centred(pose: NDArray[np.float64], origin: NDArray[np.float64]) -> NDArray[np.float64]:
+    return np.array([pose[0] - origin[0], pose[1] - origin[1], pose[2]])
+
+
+def plot_frames(ss: SampleSet, preds: Mapping[str, Mapping[str, Mapping[str, Any]]], store: TileStore, path: Path,
+                count: int = 3, window_m: float = 24.0) -> list[str]:
+    """Held-out frames: the camera image and the map with GT, prior and each model's prediction ± 1σ."""
+    common = [fid for fid in next(iter(preds.values())) if all(fid in p for p in preds.values())]
+    if not common:
+        raise UvilarError("the prediction directories share no frame; evaluate the models on the same split")
+    picks = [common[int(k)] for k in np.linspace(0, len(common) - 1, min(count, len(common)))]
+    by_id = {s.frame.frame_id: s for s in ss.samples}
+    fig, axes = plt.subplots(len(picks), 2, figsize=(13, 4.6 * len(picks)), squeeze=False,
+                             gridspec_kw={"width_ratios": [2.2, 1]})
+    for row, fid in enumerate(picks):
+        s = by_id[fid]
+        cam = s.frame.cameras[0]
+        img = cv2.imread(str(ss.image_path(cam)), cv2.IMREAD_COLOR)
+        axes[row, 0].imshow(cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if img is not None else np.zeros((8, 8, 3)))
+        axes[row, 0].set_title(f"{fid} — {cam.name}")
+        axes[row, 0].axis("off")
+        gt = s.frame.pose
+        ax = axes[row, 1]
+        half = window_m / 2
+        ax.imshow(_north_up(store, gt[0], gt[1], window_m, store.resolution_m), extent=(-half, half, -half, half))
+        _arrow(ax, _centred(gt, gt), "tab:green", "ground truth")
+        _arrow(ax, _centred(s.prior_pose, gt), "tab:orange", "prior")
+        for k, (name, rows) in enumerate(preds.items()):
+            r = rows[fid]
+            p = _centred(np.asarray(r["pose_world"], np.float64), gt)
+            _arrow(ax, p, COLOURS[k % len(COLOURS)], name)
+            _ellipse(ax, p, r["sigma"], float(s.prior_pose[2]), COLOURS[k % len(COLOURS)])
+        ax.set_xlim(-half, half)
+        ax.set_ylim(-half, half)
+        ax.set_title("map (north up, m); ellipses: predicted ±1σ")
+        if row == 0:
+            ax.legend(loc="lower left", fontsize=7)
+    _save(fig, path)
+    return picks
+
+
+def plot_drive(preds: Mapping[str, Sequence[Mapping[str, Any]]], path: Path) -> str:
+    """Position error and predicted σ_xy along the longest held-out drive, one line pair per model."""
+    first = next(iter(preds.values()))
+    seqs: dict[str, int] = {}
+    for r in first:
+        seq = r["frame_id"].rsplit("/", 1)[0]
+        seqs[seq] = seqs.get(seq, 0) + 1
+    seq = max(seqs, key=lambda k: seqs[k])
+    fig, ax = plt.subplots(figsize=(10, 4))
+    for k, (name, rows) in enumerate(preds.items()):
+        mine = [r for r in rows if r["frame_id"].rsplit("/", 1)[0] == seq]
+        errs = pose_errors([r["pose_world"] for r in mine], [r["gt_pose_world"] for r in mine])
+        sig = np.array([np.hypot(r["sigma"][0], r["sigma"][1]) for r in mine])
+        c = COLOURS[k % len(COLOURS)]
+        ax.plot(errs["position_m"], "-o", color=c, ms=3, label=f"{name}: position error")
+        ax.plot(sig, "--", color=c, label=f"{name}: predicted σ_xy")
+    ax.set_xlabel(f"frame of {seq}")
+    ax.set_ylabel("metres")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    _save(fig, path)
+    return seq
+
+
+def write_report(out_dir: str | Path, set_dir: str | Path, preds: Mapping[str, str | Path], *,
+                 title: str = "U-ViLAR demo", notes: Sequence[str] = ()) -> Path:
+    """Write ``report.md`` and its figures to ``out_dir``; returns the report's path."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ss = read_sample_set(set_dir)
+    store = open_store(next(iter(ss.stores.values())))
+    summaries, rows = {}, {}
+    for name, pred in preds.items():
+        ev = Path(pred) / "evaluation.json"
+        if not ev.is_file():
+            raise UvilarError(f"{ev} is missing; run `uvilar evaluate` on {pred} first")
+        summaries[name] = json.loads(ev.read_text())["summary"]
+        rows[name] = read_predictions(pred)[1]
+    corr = {name: uncertainty_correlation(r) for name, r in rows.items()}
+    plot_map(ss, store, out / "map.png")
+    picks = plot_frames(ss, {n: {r["frame_id"]: r for r in rs} for n, rs in rows.items()}, store, out / "frames.png")
+    seq = plot_drive(rows, out / "drive.png")
+    m = ss.manifest
+    lines = [f"# {title}", "", *notes, "",
+             f"Sample set `{ss.path}`: {m['num_samples']} frames, splits {m['splits']}, rig "
+             f"{m['source'].get('rig')}, noise `{m['noise']['name']}` (±{ss.search_radius_m:g} m, "
+             f"±{ss.search_yaw_deg:g}°), map crop {ss.crop_size_m:g} m.", "",
+             "## Metrics on the held-out drives", "", compare_table(summaries),
+             "## Does the predicted uncertainty follow the error?", "",
+             "Spearman rank correlation between the predicted σ and the actual error, per frame "
+             "(1 = perfectly ordered, 0 = unrelated):", "",
+             "| model | position (σ_xy vs error) | orientation (σ_yaw vs error) |", "|---|---|---|"]
+    lines += [f"| {n} | {c['position']:.2f} | {c['orientation']:.2f} |" for n, c in corr.items()]
+    lines += ["", "## The map and the drives", "", "![map](map.png)", "",
+              "## Held-out frames", "", f"Frames {', '.join(f'`{p}`' for p in picks)}:", "", "![frames](frames.png)", "",
+              "## Error and uncertainty along a drive", "", f"`{seq}`:", "", "![drive](drive.png)", ""]
+    path = out / "report.md"
+    path.write_text("\n".join(lines))
+    (out / "summary.json").write_text(json.dumps({"metrics": summaries, "uncertainty_correlation": corr}, indent=1))
+    return path
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m uvilar.demo", description="write the demo report")
+    p.add_argument("--set", required=True, type=Path)
+    p.add_argument("--pred", action="append", required=True, metavar="NAME=PRED", help="model name = PRED dir")
+    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--title", default="U-ViLAR demo")
+    p.add_argument("--note", action="append", default=[], help="a line of text under the title, repeatable")
+    args = p.parse_args(argv)
+    preds = {}
+    for item in args.pred:
+        name, sep, path = item.partition("=")
+        if not sep:
+            p.error(f"--pred {item!r} must be NAME=PRED_DIR")
+        preds[name] = path
+    try:
+        print(write_report(args.out, args.set, preds, title=args.title, notes=args.note))
+    except UvilarError as e:
+        print(f"uvilar: {e}")
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
