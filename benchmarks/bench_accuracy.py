@@ -1,0 +1,199 @@
+"""Accuracy benchmark on a CPU: train on simulated drives of some cities, test on a city never seen.
+
+For each setting — ``fine`` (±2 m / ±2°, 64 m crops) and ``reloc`` (OSM, ±30 m / ±30°,
+128 m crops) — it simulates drives through the training cities (one merged training set)
+and through the held-out city, trains U-ViLAR, the template-matching baseline and the
+ablations of Tables a1–a3 (``configs/ablations/``) with the same budget (the demo-sized
+configs ``configs/demo/*.yaml`` and ``--steps`` steps each), evaluates all on the held-out
+city and prints the paper's metrics plus the Spearman correlation of the predicted σ with
+the error. Everything is cached under ``--out`` (stores, sets, runs), so a rerun with a
+larger ``--steps`` continues the runs.
+
+    .venv/bin/python benchmarks/bench_accuracy.py --steps 40                 # ~ the measured budget
+    .venv/bin/python benchmarks/bench_accuracy.py --settings fine --no-ablations --steps 10   # smoke
+
+Results: ``OUT/results.md`` and ``OUT/results.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / ".." / "shared" / "data"
+OSM = {"monaco": "monaco-2016.osm.pbf", "andorra": "andorra-2019.osm.pbf", "liechtenstein": "liechtenstein-2022.osm.pbf",
+       "berlin": "berlin-siegessaeule.osm.gz", "bayreuth": "north-bayreuth.osm.gz"}
+SETTINGS = {
+    "fine": {"noise": "fine", "crop_size_m": 64.0, "uvilar": {"pose_range_m": 4.0, "pose_range_deg": 4.0},
+             "baseline": {"yaw_range_deg": 4.0, "num_rotations": 9}},
+    "reloc": {"noise": "reloc", "crop_size_m": 128.0, "uvilar": {"pose_range_m": 32.0, "pose_range_deg": 32.0},
+              "baseline": {"yaw_range_deg": 32.0, "num_rotations": 33}},
+}
+ABLATIONS = {  # table → config files (the full model is the last row of each table)
+    "a1": ["a1_s2_no_association", "a1_s3_no_registration", "a1_s4_neither"],
+    "a2": ["a2_s2_no_perceptual_uncertainty", "a2_s3_no_local_association"],
+    "a3": ["a3_no_pose_prior"],
+}
+COLUMNS = [("lat R@1m", "lateral_recall@1m"), ("lon R@1m", "longitudinal_recall@1m"), ("ori R@1°", "orientation_recall@1deg"),
+           ("pos R@1m", "position_recall@1m"), ("pos R@3m", "position_recall@3m"), ("pos R@5m", "position_recall@5m"),
+           ("lat MAE", "lateral_m_mae"), ("lon MAE", "longitudinal_m_mae"), ("ori MAE", "orientation_deg_mae")]
+
+
+def run(cmd: list[str]) -> None:
+    print("  $", " ".join(cmd), flush=True)
+    subprocess.run(cmd, check=True, cwd=ROOT)
+
+
+def uvilar(*args: str) -> None:
+    run([str(ROOT / ".venv" / "bin" / "uvilar"), *args])
+
+
+_BUILT: set[Path] = set()
+
+
+def store_for(city: str, out: Path) -> Path:
+    path = out / "stores" / f"{city}.zarr"
+    if path not in _BUILT:  # a finished store is reused by the builder itself
+        _BUILT.add(path)
+        uvilar("maps", "build", str(DATA / "osm" / OSM[city]), "--out", str(path), "--workers", "2", "--quiet")
+    return path
+
+
+def simulate(city: str, setting: str, split: str, drives: int, frames: int, seed: int, out: Path) -> Path:
+    s = SETTINGS[setting]
+    path = out / "sets" / f"{city}-{setting}-{split}"
+    if not (path / "manifest.json").exists():
+        uvilar("datasets", "simulate", "--store", str(store_for(city, out)), "--out", str(path), "--drives", str(drives),
+               "--frames-per-drive", str(frames), "--noise", s["noise"], "--crop-size-m", str(s["crop_size_m"]),
+               "--split-fractions", f"{split}=1", "--seed", str(seed), "--calib-root", str(DATA), "--workers", "2",
+               "--quiet", "--overwrite")
+    return path
+
+
+def merge_sets(sets: list[Path], out: Path) -> Path:
+    """One training set over several cities: each city keeps its own store key; image paths absolute."""
+    from uvilar.datasets.frames import Camera, Frame
+    from uvilar.datasets.samples import Sample, read_sample_set, write_sample_set
+
+    if (out / "manifest.json").exists():
+        return out
+    samples, stores = [], {}
+    first = None
+    for path in sets:
+        ss = read_sample_set(path)
+        first = first or ss
+        key = path.name
+        stores[key] = ss.stores["default"]
+        for s in ss.samples:
+            f = s.frame
+            cams = tuple(Camera(c.name, str(ss.image_path(c).resolve()), c.intrinsics, c.cam_to_vehicle, c.width_px,
+                                c.height_px, c.timestamp_s) for c in f.cameras)
+            frame = Frame(f"{key}/{f.frame_id}", f.source, cams, f.vehicle_to_world, f.timestamp_s,
+                          f"{key}/{f.sequence}", key, f.meta)
+            samples.append(Sample(frame, s.prior_pose, s.split, key))
+    assert first is not None
+    return write_sample_set(out, samples, stores=stores, noise=first.noise, crop_size_m=first.crop_size_m,
+                            search_radius_m=first.search_radius_m, search_yaw_deg=first.search_yaw_deg,
+                            source={"kind": "sim-merged", "sets": [str(p) for p in sets]}, overwrite=True)
+
+
+def config_for(model: str, setting: str, out: Path) -> Path:
+    """A run config at the benchmark's size: the demo config plus the setting's pose range (and an ablation's switches)."""
+    base = "baseline" if model == "baseline" else "uvilar"
+    model_cfg = dict(SETTINGS[setting][base])
+    if model not in ("uvilar", "baseline"):
+        ablation = yaml.safe_load((ROOT / "configs" / "ablations" / f"{model}.yaml").read_text())
+        model_cfg.update(ablation["model"]["config"])
+    name = "template-matching" if base == "baseline" else "uvilar"
+    cfg = {"base": str(ROOT / "configs" / "demo" / f"{base}.yaml"), "model": {"name": name, "config": model_cfg}}
+    path = out / "configs" / f"{model}-{setting}.yaml"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def train_and_evaluate(model: str, setting: str, train_set: Path, test_set: Path, steps: int, out: Path) -> dict[str, Any]:
+    from uvilar.demo import uncertainty_correlation
+    from uvilar.engine.infer import read_predictions
+
+    run_dir, pred = out / "runs" / f"{model}-{setting}", out / "eval" / f"{model}-{setting}"
+    t0 = time.time()
+    uvilar("train", "--data", str(train_set), "--config", str(config_for(model, setting, out)), "--out", str(run_dir),
+           "--max-steps", str(steps), "--no-val", "-q")
+    t1 = time.time()
+    uvilar("evaluate", "--checkpoint", str(run_dir / "checkpoints" / "last.pt"), "--data", str(test_set), "--split",
+           "test", "--out", str(pred), "--force", "-q")
+    summary = json.loads((pred / "evaluation.json").read_text())["summary"]
+    summary["uncertainty_correlation"] = uncertainty_correlation(read_predictions(pred)[1])
+    summary["train_s"], summary["eval_s"] = t1 - t0, time.time() - t1
+    return summary
+
+
+def table(rows: dict[str, dict[str, Any]]) -> str:
+    head = ["model", *(c for c, _ in COLUMNS), "ρ(σ,err) pos", "ρ(σ,err) ori"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, s in rows.items():
+        corr = s["uncertainty_correlation"]
+        vals = [f"{s[k]:.1f}" if "recall" in k else f"{s[k]:.2f}" for _, k in COLUMNS]
+        lines.append("| " + " | ".join([name, *vals, f"{corr['position']:.2f}", f"{corr['orientation']:.2f}"]) + " |")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--train-cities", default="monaco,berlin")
+    p.add_argument("--test-city", default="bayreuth")
+    p.add_argument("--settings", default="fine,reloc")
+    p.add_argument("--drives", type=int, default=8, help="training drives per city")
+    p.add_argument("--test-drives", type=int, default=3)
+    p.add_argument("--frames", type=int, default=16, help="frames per drive")
+    p.add_argument("--steps", type=int, default=40, help="training steps per model (batch 4)")
+    p.add_argument("--no-ablations", action="store_true")
+    p.add_argument("--ablation-settings", default="fine", help="settings in which the ablations run")
+    p.add_argument("--out", type=Path, default=ROOT / "out" / "bench_accuracy")
+    args = p.parse_args()
+    cities = args.train_cities.split(",")
+    if args.test_city in cities:
+        p.error(f"the test city {args.test_city} must not be a training city")
+    args.out.mkdir(parents=True, exist_ok=True)
+    results: dict[str, dict[str, Any]] = {}
+    t_start = time.time()
+    for setting in args.settings.split(","):
+        print(f"== setting {setting}", flush=True)
+        train_sets = [simulate(c, setting, "train", args.drives, args.frames, 100 + k, args.out) for k, c in enumerate(cities)]
+        train_set = merge_sets(train_sets, args.out / "sets" / f"train-{setting}")
+        test_set = simulate(args.test_city, setting, "test", args.test_drives, args.frames, 999, args.out)
+        models = ["uvilar", "baseline"]
+        if not args.no_ablations and setting in args.ablation_settings.split(","):
+            models += [a for group in ABLATIONS.values() for a in group]
+        results[setting] = {}
+        for m in models:
+            results[setting][m] = train_and_evaluate(m, setting, train_set, test_set, args.steps, args.out)
+            print(f"   {m}: {json.dumps({k: round(v, 3) for k, v in results[setting][m].items() if isinstance(v, float)})}",
+                  flush=True)
+    lines = [f"# Accuracy benchmark (CPU): train {', '.join(cities)} → test {args.test_city}", "",
+             f"Budget: {args.steps} steps × batch 4 per model (configs/demo/*.yaml sizes); {args.drives} drives × "
+             f"{args.frames} frames per training city, {args.test_drives} × {args.frames} held-out frames; "
+             f"total {time.time() - t_start:.0f} s on this machine.", ""]
+    for setting, rows in results.items():
+        lines += [f"## {setting}", "", table({k: v for k, v in rows.items() if k in ("uvilar", "baseline")}), ""]
+        for tab, names in ABLATIONS.items():
+            if all(n in rows for n in names):
+                lines += [f"### Table {tab} ({setting})", "", table({**{n: rows[n] for n in names}, "uvilar (full)": rows["uvilar"]}), ""]
+    text = "\n".join(lines)
+    (args.out / "results.md").write_text(text)
+    (args.out / "results.json").write_text(json.dumps(results, indent=1))
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
