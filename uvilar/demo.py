@@ -93,14 +93,25 @@ def _north_up(store: TileStore, x: float, y: float, size_m: float, res_m: float)
 
 def plot_map(ss: SampleSet, store: TileStore, path: Path) -> None:
     """The map around all drives with each drive's trajectory (held-out drives in colour)."""
+    from uvilar.maps.store import OVERVIEW_FACTOR
+
     gt = poses_array(ss.samples, "gt")
     lo, hi = gt[:, :2].min(axis=0) - 60, gt[:, :2].max(axis=0) + 60
     size = float(max(hi - lo))
     centre = (lo + hi) / 2
-    res = max(store.resolution_m, size / 1400)
+    # the 8×-reduced overview (2 m/px for a 0.25 m store): drives can span kilometres
+    g, res = store.grid, store.resolution_m * OVERVIEW_FACTOR
+    c0, r0 = int((centre[0] - size / 2 - g.origin_x_m) / res), int((g.origin_y_m - centre[1] - size / 2) / res)
+    n = int(size / res)
+    ov = store.overview()
+    window = np.zeros((store.num_classes, n, n), np.uint8)
+    rs, cs = max(r0, 0), max(c0, 0)
+    re, ce = min(r0 + n, ov.shape[1]), min(c0 + n, ov.shape[2])
+    if re > rs and ce > cs:
+        window[:, rs - r0:re - r0, cs - c0:ce - c0] = ov[:, rs:re, cs:ce]
+    x0, y1 = g.origin_x_m + c0 * res - centre[0], g.origin_y_m - r0 * res - centre[1]
     fig, ax = plt.subplots(figsize=(9, 9))
-    ax.imshow(_north_up(store, centre[0], centre[1], size, res),
-              extent=(-size / 2, size / 2, -size / 2, size / 2))
+    ax.imshow(_class_rgb(store, window), extent=(x0, x0 + n * res, y1 - n * res, y1))
     by_seq: dict[str, list[int]] = {}
     for k, s in enumerate(ss.samples):
         by_seq.setdefault(s.frame.sequence, []).append(k)
