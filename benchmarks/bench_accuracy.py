@@ -137,6 +137,17 @@ def train_and_evaluate(model: str, setting: str, train_set: Path, test_set: Path
     return summary
 
 
+def prior_summary(pred: Path) -> dict[str, Any]:
+    """The metrics of the input prior itself: what a model that learnt nothing would score."""
+    from uvilar.engine.infer import read_predictions
+    from uvilar.metrics import pose_errors, summarize
+
+    rows = read_predictions(pred)[1]
+    summary = summarize(pose_errors([r["prior_pose"] for r in rows], [r["gt_pose_world"] for r in rows]))
+    summary["uncertainty_correlation"] = {"position": float("nan"), "orientation": float("nan")}
+    return summary
+
+
 def table(rows: dict[str, dict[str, Any]]) -> str:
     head = ["model", *(c for c, _ in COLUMNS), "ρ(σ,err) pos", "ρ(σ,err) ori"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -177,6 +188,8 @@ def main() -> int:
         results[setting] = {}
         for m in models:
             results[setting][m] = train_and_evaluate(m, setting, train_set, test_set, args.steps, args.out)
+            if "prior" not in results[setting]:
+                results[setting]["prior"] = prior_summary(args.out / "eval" / f"{m}-{setting}")
             print(f"   {m}: {json.dumps({k: round(v, 3) for k, v in results[setting][m].items() if isinstance(v, float)})}",
                   flush=True)
     lines = [f"# Accuracy benchmark (CPU): train {', '.join(cities)} → test {args.test_city}", "",
@@ -184,7 +197,7 @@ def main() -> int:
              f"{args.frames} frames per training city, {args.test_drives} × {args.frames} held-out frames; "
              f"total {time.time() - t_start:.0f} s on this machine.", ""]
     for setting, rows in results.items():
-        lines += [f"## {setting}", "", table({k: v for k, v in rows.items() if k in ("uvilar", "baseline")}), ""]
+        lines += [f"## {setting}", "", table({k: v for k, v in rows.items() if k in ("uvilar", "baseline", "prior")}), ""]
         for tab, names in ABLATIONS.items():
             if all(n in rows for n in names):
                 lines += [f"### Table {tab} ({setting})", "", table({**{n: rows[n] for n in names}, "uvilar (full)": rows["uvilar"]}), ""]

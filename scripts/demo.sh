@@ -6,13 +6,14 @@
 #   4. evaluate both on the held-out drives and write a Markdown report with figures
 # Outputs go to ./out (override with OUT=...). Rerunning reuses what is there (the store, the
 # sample set, finished runs); RETRAIN=1 trains both models again from scratch.
-# Budget knobs: STEPS (training steps per model, default 40), DRIVES (default 12), FRAMES (per drive, default 16).
+# Measured: 7 min 11 s on the 2-core CPU machine, idle (STEPS=120); far longer when shared.
+# Budget knobs: STEPS (training steps per model, default 120), DRIVES (default 12), FRAMES (per drive, default 16).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 OUT=${OUT:-out}
 DATA=${DATA:-../shared/data}
-STEPS=${STEPS:-40}
+STEPS=${STEPS:-120}
 DRIVES=${DRIVES:-12}
 FRAMES=${FRAMES:-16}
 SEED=${SEED:-0}

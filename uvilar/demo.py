@@ -32,7 +32,7 @@ from uvilar.datasets.samples import SampleSet, poses_array, read_sample_set
 from uvilar.engine.infer import read_predictions
 from uvilar.errors import UvilarError
 from uvilar.maps.store import TileStore, open_store
-from uvilar.metrics import THRESHOLDS, pose_errors
+from uvilar.metrics import THRESHOLDS, pose_errors, summarize
 
 COLOURS = ("tab:blue", "tab:red", "tab:purple", "tab:brown")
 TABLE_ROWS = [("lateral MAE (m)", "lateral_m_mae"), ("longitudinal MAE (m)", "longitudinal_m_mae"),
@@ -224,6 +224,10 @@ def write_report(out_dir: str | Path, set_dir: str | Path, preds: Mapping[str, s
         summaries[name] = json.loads(ev.read_text())["summary"]
         rows[name] = read_predictions(pred)[1]
     corr = {name: uncertainty_correlation(r) for name, r in rows.items()}
+    # the prior itself, as a reference column: a model that learnt nothing scores about this
+    first = next(iter(rows.values()))
+    summaries["prior (input)"] = summarize(pose_errors([r["prior_pose"] for r in first],
+                                                       [r["gt_pose_world"] for r in first]))
     plot_map(ss, store, out / "map.png")
     picks = plot_frames(ss, {n: {r["frame_id"]: r for r in rs} for n, rs in rows.items()}, store, out / "frames.png")
     seq = plot_drive(rows, out / "drive.png")
