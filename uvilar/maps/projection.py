@@ -51,12 +51,10 @@ class Projector:
         return cls(local_tmerc((west + east) / 2.0, (south + north) / 2.0))
 
     def forward(self, lon: ArrayLike, lat: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        x, y = self._fwd.transform(np.asarray(lon, np.float64), np.asarray(lat, np.float64))
-        return np.asarray(x), np.asarray(y)
+        return _transform(self._fwd, lon, lat)
 
     def inverse(self, x: ArrayLike, y: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        lon, lat = self._inv.transform(np.asarray(x, np.float64), np.asarray(y, np.float64))
-        return np.asarray(lon), np.asarray(lat)
+        return _transform(self._inv, x, y)
 
     def _local_frame(self, west: float, south: float, east: float, north: float) -> tuple[float, float]:
         """(scale, rotation in degrees of the CRS's east axis) at the worst corner of the box."""
@@ -98,3 +96,13 @@ class Projector:
                 f"{convergence_deg:.1f}°; use the local UTM zone or leave --crs out for an "
                 "automatic local transverse Mercator")
         return err
+
+
+def _transform(t: pyproj.Transformer, a: ArrayLike, b: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    a_arr, b_arr = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a_arr.size == 1:
+        # pyproj's point fast path takes floats; one-element arrays warn (numpy ≥ 1.25)
+        x, y = t.transform(float(a_arr.reshape(-1)[0]), float(b_arr.reshape(-1)[0]))
+        return np.full(a_arr.shape, x), np.full(b_arr.shape, y)
+    x, y = t.transform(a_arr, b_arr)
+    return np.asarray(x), np.asarray(y)
