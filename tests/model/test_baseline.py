@@ -39,3 +39,15 @@ def test_forward_loss_predict(batch1: Batch) -> None:
     pred = model.predict(out)
     assert pred.pose_in_crop.shape == pred.sigma.shape == (2, 3)
     assert torch.all(pred.pose_in_crop[:, :2].abs() <= 16.0)
+
+
+def test_scores_stay_inside_the_prior_search_region(batch1: Batch) -> None:
+    model = tiny_baseline(bev_x_range_m=(0.0, 12.0), bev_y_range_m=(-6.0, 6.0))
+    small = dict(batch1)
+    small["search_radius_m"] = torch.full_like(torch.as_tensor(batch1["search_radius_m"], dtype=torch.float32), 3.0)
+    prob = model(small)["log_scores"].exp()  # [B, R, 32, 32] cells of 1 m around the prior
+    cells = grid_cell_centers(32, 32, 16.0, 16.0, 1.0)
+    outside = (cells[..., 0].abs() > 3.0 * 1.05 + 1.0) | (cells[..., 1].abs() > 3.0 * 1.05 + 1.0)
+    assert prob[:, :, outside].sum() < 1e-6
+    pred = model.predict(model(small))
+    assert torch.all(pred.pose_in_crop[:, :2].abs() <= 3.0 * 1.05 + 1.0)

@@ -123,7 +123,12 @@ class TemplateMatching(LocalizationModel):
         norm = conf.flatten(1).sum(-1).clamp(min=1).view(b, 1, 1, 1)
         scores = self.temperature * 10.0 * scores / norm
         map_valid = F.adaptive_avg_pool2d(batch["map_valid"].float().unsqueeze(1), hm) > 0.5
-        scores = scores.masked_fill(~map_valid, -1e4)
+        # search only the prior's region (as OrienterNet does with its prior), not the whole crop;
+        # a small margin covers offsets drawn along the true heading but expressed in the prior's
+        cells = self._cell_poses(hm, scores.device)
+        reach = batch["search_radius_m"].to(scores.device).float().view(b, 1, 1) * 1.05 + self.cfg.bev_resolution_m
+        in_region = (cells[..., 0].abs() <= reach) & (cells[..., 1].abs() <= reach)
+        scores = scores.masked_fill(~(map_valid & in_region.unsqueeze(1)), -1e4)
         log_scores = torch.log_softmax(scores.flatten(1), -1).view_as(scores)
         return {"log_scores": log_scores, "visible": visible}
 
