@@ -14,7 +14,14 @@ from uvilar.model.association import (
     soft_targets,
     support_window,
 )
-from uvilar.model.registration import Registration, entropy, gaussian_histogram_target, interp_hist
+from uvilar.model.registration import (
+    PoseDecoder,
+    Registration,
+    entropy,
+    gaussian_histogram_target,
+    interp_hist,
+)
+from uvilar.model.warp import grid_cell_centers
 
 
 def test_truncated_gaussian_soft_targets_by_hand() -> None:
@@ -128,3 +135,25 @@ def test_local_association_prefers_matching_features() -> None:
     bad = la.loss(torch.rand(1, 8, 4, 4), fm, pts, valid, torch.tensor([1.0]))
     assert float(good.detach()) < float(bad.detach())
     assert float(good.detach()) < math.log(6)  # better than chance over K = 6 pairs
+
+
+def test_windowed_votes_equal_votes_over_the_whole_map() -> None:
+    """The pose decoder's vote window must hold every position a cell can vote from: values and
+    gradients equal sampling the whole map, for ranges whose window is smaller than the map."""
+    torch.manual_seed(0)
+    pts = grid_cell_centers(32, 32, 32.0, 16.0, 1.0).view(-1, 2)
+    dec = PoseDecoder(9)
+    for hm, range_m, range_deg in ((64, 4.0, 4.0), (64, 2.0, 10.0), (48, 4.0, 4.0)):
+        b = 2
+        log_p = torch.log_softmax(torch.randn(b, pts.shape[0], hm * hm) * 3, -1).requires_grad_()
+        res = torch.full((b,), 1.0)
+        cxy = torch.linspace(-range_m, range_m, 17)
+        cyaw = torch.linspace(-math.radians(range_deg), math.radians(range_deg), 9)
+        w = torch.rand(b, pts.shape[0])
+        win = dec.votes(log_p, hm, res, pts, w, cxy, cxy, cyaw, window=True)
+        (g_win,) = torch.autograd.grad(win.sum(), log_p)
+        dense = dec.votes(log_p, hm, res, pts, w, cxy, cxy, cyaw, window=False)
+        (g_dense,) = torch.autograd.grad(dense.sum(), log_p)
+        assert float(dense.abs().mean()) > 0.1  # the votes are not trivially zero
+        assert torch.allclose(win, dense, atol=1e-5)
+        assert torch.allclose(g_win, g_dense, atol=1e-6)

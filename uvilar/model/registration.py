@@ -23,7 +23,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from uvilar.model.warp import sample_crop, se2_apply
+from uvilar.model.association import support_window
+from uvilar.model.warp import sample_crop, sample_grid, se2_apply
 
 
 def gaussian_histogram_target(value: Tensor, centers: Tensor, sigma: float) -> Tensor:
@@ -51,6 +52,17 @@ def interp_hist(p: Tensor, centers: Tensor, values: Tensor) -> Tensor:
     return torch.gather(pad, 1, lo_i) * (1 - frac) + torch.gather(pad, 1, hi_i) * frac
 
 
+def vote_window_radius(points_m: Tensor, reach_m: float, reach_rad: float, resolution_m: float) -> int:
+    """Half-size r (cells) of the map window that holds every position a visual cell can vote from.
+
+    A cell at p (vehicle frame) lands at t + R(φ)·p with |t_x|, |t_y| ≤ ``reach_m`` and
+    |φ| ≤ ``reach_rad``: at most √2·reach + 2·|p|·sin(reach_rad/2) from p. Two more cells cover
+    the cell that holds p itself and the bilinear neighbours.
+    """
+    disp = math.sqrt(2) * reach_m + 2 * float(points_m.norm(dim=-1).max()) * math.sin(min(reach_rad, math.pi) / 2)
+    return math.ceil(disp / resolution_m) + 2
+
+
 class PoseDecoder(nn.Module):
     def __init__(self, bins_yaw: int, hidden: int = 32) -> None:
         super().__init__()
@@ -61,14 +73,36 @@ class PoseDecoder(nn.Module):
         self.scale = nn.Parameter(torch.tensor(1.0))
 
     def votes(self, log_p: Tensor, map_hw: int, map_resolution_m: Tensor, vis_points_m: Tensor,
-              weights: Tensor, cx: Tensor, cy: Tensor, cyaw: Tensor) -> Tensor:
-        """log_p [B, Nv, Nm]; vis_points_m [Nv, 2]; weights [B, Nv] → mean log-likelihood [B, Nφ, Nx, Ny]."""
+              weights: Tensor, cx: Tensor, cy: Tensor, cyaw: Tensor, window: bool = True) -> Tensor:
+        """log_p [B, Nv, Nm]; vis_points_m [Nv, 2]; weights [B, Nv] → mean log-likelihood [B, Nφ, Nx, Ny].
+
+        A visual cell i can only vote from map cells within reach of where it lies at pose 0
+        (|t| ≤ the x/y range, |φ| ≤ the yaw range), so each cell's log P is first cut to that
+        window (:func:`vote_window_radius`); the result equals sampling the whole map, but the
+        sampling and its backward pass touch (2r+1)² cells per visual cell instead of Nm (≈ 8×
+        fewer for the ``fine`` ranges). ``window=False`` (or a window as large as the map) samples
+        the whole map.
+        """
         b, nv, _ = log_p.shape
         lp = (log_p.float() + math.log(map_hw * map_hw)).clamp(min=-10.0)  # log(P·Nm): 0 = uniform
-        lp = lp.view(b * nv, 1, map_hw, map_hw)
+        reach = float(max(cx.abs().max(), cy.abs().max()))
+        radius = vote_window_radius(vis_points_m, reach, float(cyaw.abs().max()), float(map_resolution_m.min()))
+        res = map_resolution_m.repeat_interleave(nv)
+        if window and 2 * radius + 1 < map_hw:
+            pts0 = vis_points_m.unsqueeze(0).expand(b, -1, -1)
+            idx, inside = support_window(pts0, map_hw, map_resolution_m.view(b, 1), radius)
+            lp = (torch.gather(lp, 2, idx) * inside).view(b * nv, 1, 2 * radius + 1, -1)
+            # the window's top-left corner in the crop frame: cell (i0 − r, j0 − r)'s NW corner
+            res_b = map_resolution_m.view(b, 1)
+            i0 = torch.floor(map_hw / 2 - pts0[..., 0] / res_b)
+            j0 = torch.floor(map_hw / 2 - pts0[..., 1] / res_b)
+            x_max = ((map_hw / 2 - i0 + radius) * res_b).flatten()
+            y_max = ((map_hw / 2 - j0 + radius) * res_b).flatten()
+        else:
+            lp = lp.view(b * nv, 1, map_hw, map_hw)
+            x_max = y_max = res * map_hw / 2
         grid_xy = torch.stack(torch.meshgrid(cx, cy, indexing="ij"), -1)  # [Nx, Ny, 2]
         wn = weights / weights.sum(-1, keepdim=True).clamp(min=1)
-        res = map_resolution_m.repeat_interleave(nv)
         out = []
         for yaw in cyaw:  # one yaw bin at a time bounds the memory to B·Nv·Nx·Ny
             c, s = torch.cos(yaw), torch.sin(yaw)
@@ -76,7 +110,7 @@ class PoseDecoder(nn.Module):
                                s * vis_points_m[:, 0] + c * vis_points_m[:, 1]], -1)  # [Nv, 2]
             pts = grid_xy.unsqueeze(0) + rot.view(nv, 1, 1, 2)  # [Nv, Nx, Ny, 2]
             pts = pts.unsqueeze(0).expand(b, -1, -1, -1, -1).reshape(b * nv, *grid_xy.shape)
-            v = sample_crop(lp, pts, res)[:, 0].view(b, nv, *grid_xy.shape[:2])
+            v = sample_grid(lp, pts, x_max, y_max, res)[:, 0].view(b, nv, *grid_xy.shape[:2])
             out.append(torch.einsum("bvxy,bv->bxy", v, wn))
         return torch.stack(out, dim=1)
 
