@@ -43,11 +43,12 @@ def soft_targets(points_m: Tensor, cells_m: Tensor, sigma_m: Tensor, valid_cells
     return g / g.sum(-1, keepdim=True).clamp(min=1e-12)
 
 
-def support_window(points_m: Tensor, size_px: int, resolution_m: float, radius_px: int) -> tuple[Tensor, Tensor]:
+def support_window(points_m: Tensor, size_px: int, resolution_m: float | Tensor, radius_px: int) -> tuple[Tensor, Tensor]:
     """Map cells around each point: the (2r+1)² cells centred on the cell that holds it.
 
     points_m [B, Nv, 2] in a square crop grid of ``size_px`` cells → (flat cell indices
-    [B, Nv, K] (clamped into the grid), inside [B, Nv, K] bool). With r ≥ 3σ/res + 1 the window
+    [B, Nv, K] (clamped into the grid), inside [B, Nv, K] bool); ``resolution_m`` a float or
+    broadcastable against points_m[..., 0] (e.g. [B, 1]). With r ≥ 3σ/res + 1 the window
     holds the whole truncated-Gaussian support, so windowed targets equal the dense ones at a
     fraction of the B·Nv·Nm memory.
     """
