@@ -61,10 +61,30 @@ def test_every_trainable_parameter_gets_a_gradient(batch1: Batch) -> None:
     model = tiny()
     out = model(batch1)
     losses = model.loss(batch1, out)
-    assert set(losses) == {"pu", "ga", "la", "hist", "coarse", "fine", "total"}
+    assert set(losses) == {"pu", "ga", "la", "hist", "coarse", "fine", "posterior", "total"}
     losses["total"].backward()
     missing = [n for n, p in model.named_parameters() if p.requires_grad and (p.grad is None or not p.grad.any())]
     assert missing == []
+
+
+def test_posterior_loss_rewards_mass_at_the_true_pose_and_skips_truths_outside_the_window() -> None:
+    model = tiny()
+    coarse = torch.zeros(2, 3)
+    cand = model.reg.candidates(coarse)  # [B, Ds, Hs, Ws, 3] around (0, 0, 0)
+    ds, hs, ws = cand.shape[1:4]
+    gt = cand[0, 1, 2, 4].unsqueeze(0).repeat(2, 1)  # a candidate off the centre in every DoF
+
+    def peaked(k: int, i: int, j: int) -> torch.Tensor:  # a Gaussian posterior of one step around (k, i, j)
+        kk, ii, jj = torch.meshgrid(torch.arange(ds), torch.arange(hs), torch.arange(ws), indexing="ij")
+        logit = -0.5 * ((kk - k) ** 2 + (ii - i) ** 2 + (jj - j) ** 2).float()
+        return torch.softmax(logit.flatten(), 0).view(1, ds, hs, ws).repeat(2, 1, 1, 1)
+
+    at_truth = model.posterior_loss(peaked(1, 2, 4), cand, gt)
+    at_centre = model.posterior_loss(peaked(ds // 2, hs // 2, ws // 2), cand, gt)
+    assert float(at_truth) < float(at_centre) - 1.0
+    far = gt.clone()
+    far[:, 0] += 10.0  # 10 m beyond the window: no target, no loss
+    assert float(model.posterior_loss(peaked(1, 2, 4), cand, far)) == 0.0
 
 
 def test_a_tiny_model_overfits_a_tiny_batch() -> None:

@@ -93,6 +93,7 @@ class UViLARConfig(ModelConfig):
     w_hist: float = 1.0
     w_coarse: float = 1.0
     w_fine: float = 1.0
+    w_posterior: float = 1.0  # cross-entropy of the registration posterior vs a Gaussian at the truth (0 = off)
     yaw_weight_m_per_rad: float = 10.0  # 1° of yaw error costs like 0.17 m
 
 
@@ -242,8 +243,33 @@ class UViLAR(LocalizationModel):
         losses["coarse"] = c.w_coarse * pose_l1(output["pose_coarse"], gt, c.yaw_weight_m_per_rad)
         if "pose_fine" in output:
             losses["fine"] = c.w_fine * pose_l1(output["pose_fine"], gt, c.yaw_weight_m_per_rad)
+            if c.w_posterior > 0:
+                losses["posterior"] = c.w_posterior * self.posterior_loss(output["posterior"], output["candidates"], gt)
         losses["total"] = torch.stack(list(losses.values())).sum()
         return losses
+
+    def posterior_loss(self, post: Tensor, cand: Tensor, gt: Tensor) -> Tensor:
+        """Cross-entropy of the candidate posterior [B, Ds, Hs, Ws] (eq. 14's softmax) against a
+        Gaussian at the true pose, σ = one candidate step per DoF, normalized over the candidates.
+
+        The expectation loss alone (``fine``) passes a weak gradient while the posterior is flat —
+        the softmax-weighted mean then sits at the coarse pose whatever the costs — and let the yaw
+        collapse to the coarse estimate; this term trains the cost volume to peak at the truth,
+        as the histogram targets train the pose decoder. Samples whose truth lies more than a step
+        outside the candidate window carry no target (the coarse stage must bring it closer).
+        """
+        reg = self.reg
+        step = torch.stack([(reg.off_xy[-1] - reg.off_xy[0]) / max(reg.off_xy.numel() - 1, 1)] * 2
+                           + [(reg.off_yaw[-1] - reg.off_yaw[0]) / max(reg.off_yaw.numel() - 1, 1)])
+        d = cand.detach() - gt.view(-1, 1, 1, 1, 3)
+        d = torch.cat([d[..., :2], torch.atan2(torch.sin(d[..., 2:]), torch.cos(d[..., 2:]))], -1) / step
+        b = post.shape[0]
+        logit = -0.5 * d.pow(2).sum(-1).reshape(b, -1)
+        target = torch.softmax(logit, -1)
+        inside = (d.abs().amin(dim=(1, 2, 3)) <= 1.0).all(-1)  # nearest candidate within a step per DoF
+        ce = -(target * torch.log(post.reshape(b, -1).clamp(min=1e-12))).sum(-1)
+        m = inside.to(ce.dtype)
+        return (ce * m).sum() / m.sum().clamp(min=1)
 
     def predict(self, output: dict[str, Tensor]) -> Prediction:
         px, py, pyaw = output["hist_x"], output["hist_y"], output["hist_yaw"]
