@@ -9,7 +9,7 @@ city and prints the paper's metrics plus the Spearman correlation of the predict
 the error. Everything is cached under ``--out`` (stores, sets, runs), so a rerun with a
 larger ``--steps`` continues the runs.
 
-    .venv/bin/python benchmarks/bench_accuracy.py --steps 40                 # ~ the measured budget
+    .venv/bin/python benchmarks/bench_accuracy.py                            # the measured budget (see README)
     .venv/bin/python benchmarks/bench_accuracy.py --settings fine --no-ablations --steps 10   # smoke
 
 Results: ``OUT/results.md`` and ``OUT/results.json``.
@@ -31,10 +31,12 @@ ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / ".." / "shared" / "data"
 OSM = {"monaco": "monaco-2016.osm.pbf", "andorra": "andorra-2019.osm.pbf", "liechtenstein": "liechtenstein-2022.osm.pbf",
        "berlin": "berlin-siegessaeule.osm.gz", "bayreuth": "north-bayreuth.osm.gz"}
-SETTINGS = {
+SETTINGS: dict[str, dict[str, Any]] = {
     "fine": {"noise": "fine", "crop_size_m": 64.0, "uvilar": {"pose_range_m": 4.0, "pose_range_deg": 4.0},
              "baseline": {"yaw_range_deg": 4.0, "num_rotations": 9}},
-    "reloc": {"noise": "reloc", "crop_size_m": 128.0, "uvilar": {"pose_range_m": 32.0, "pose_range_deg": 32.0},
+    # reloc: 2 m / 4° histogram bins (17 bins over ±32 m would be 4 m wide, coarser than the refinement window)
+    "reloc": {"noise": "reloc", "crop_size_m": 128.0,
+              "uvilar": {"pose_range_m": 32.0, "pose_range_deg": 32.0, "pose_bins_xy": 33, "pose_bins_yaw": 17},
               "baseline": {"yaw_range_deg": 32.0, "num_rotations": 33}},
 }
 ABLATIONS = {  # table → config files (the full model is the last row of each table)
@@ -67,12 +69,12 @@ def store_for(city: str, out: Path) -> Path:
     return path
 
 
-def simulate(city: str, setting: str, split: str, drives: int, frames: int, seed: int, out: Path) -> Path:
+def simulate(city: str, setting: str, split: str, drives: int, frames: int, fps: float, seed: int, out: Path) -> Path:
     s = SETTINGS[setting]
     path = out / "sets" / f"{city}-{setting}-{split}"
     if not (path / "manifest.json").exists():
         uvilar("datasets", "simulate", "--store", str(store_for(city, out)), "--out", str(path), "--drives", str(drives),
-               "--frames-per-drive", str(frames), "--noise", s["noise"], "--crop-size-m", str(s["crop_size_m"]),
+               "--frames-per-drive", str(frames), "--fps", str(fps), "--noise", s["noise"], "--crop-size-m", str(s["crop_size_m"]),
                "--split-fractions", f"{split}=1", "--seed", str(seed), "--calib-root", str(DATA), "--workers", "2",
                "--quiet", "--overwrite")
     return path
@@ -158,15 +160,39 @@ def table(rows: dict[str, dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def report(results: dict[str, dict[str, Any]], args: argparse.Namespace, cities: list[str], elapsed_s: float) -> str:
+    """Write OUT/results.md and OUT/results.json (atomically) and return the Markdown."""
+    lines = [f"# Accuracy benchmark (CPU): train {', '.join(cities)} → test {args.test_city}", "",
+             f"Data: {args.drives} drives × {args.frames} frames ({args.fps:g} fps) per training city, "
+             f"{args.test_drives} × {args.frames} held-out frames; models at the configs/demo/*.yaml sizes, batch 4; "
+             f"total {elapsed_s:.0f} s on this machine.", ""]
+    for setting, rows in results.items():
+        budget = {m: f"{r['steps']} steps, {r['train_s']:.0f} s" for m, r in rows.items() if "steps" in r}
+        lines += [f"## {setting}", "", "Training: " + "; ".join(f"{m} {b}" for m, b in budget.items()), "",
+                  table({k: v for k, v in rows.items() if k in ("uvilar", "baseline", "prior")}), ""]
+        for tab, names in ABLATIONS.items():
+            if all(n in rows for n in names):
+                lines += [f"### Table {tab} ({setting})", "",
+                          table({**{n: rows[n] for n in names}, "uvilar (full)": rows["uvilar"]}), ""]
+    text = "\n".join(lines)
+    for name, body in (("results.md", text), ("results.json", json.dumps(results, indent=1))):
+        tmp = args.out / f".{name}.tmp"
+        tmp.write_text(body)
+        tmp.replace(args.out / name)
+    return text
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--train-cities", default="monaco,berlin")
+    p.add_argument("--train-cities", default="monaco,berlin,liechtenstein")
     p.add_argument("--test-city", default="bayreuth")
     p.add_argument("--settings", default="fine,reloc")
-    p.add_argument("--drives", type=int, default=8, help="training drives per city")
-    p.add_argument("--test-drives", type=int, default=3)
-    p.add_argument("--frames", type=int, default=16, help="frames per drive")
-    p.add_argument("--steps", type=int, default=40, help="training steps per model (batch 4)")
+    p.add_argument("--drives", type=int, default=48, help="training drives per city")
+    p.add_argument("--test-drives", type=int, default=12)
+    p.add_argument("--frames", type=int, default=8, help="frames per drive")
+    p.add_argument("--fps", type=float, default=1.0, help="frames per second along a drive")
+    p.add_argument("--steps", type=int, default=400, help="training steps per model (batch 4), fine setting")
+    p.add_argument("--reloc-steps", type=int, default=None, help="training steps in the reloc setting (default --steps)")
     p.add_argument("--no-ablations", action="store_true")
     p.add_argument("--ablation-settings", default="fine", help="settings in which the ablations run")
     p.add_argument("--out", type=Path, default=ROOT / "out" / "bench_accuracy")
@@ -177,34 +203,29 @@ def main() -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     results: dict[str, dict[str, Any]] = {}
     t_start = time.time()
-    for setting in args.settings.split(","):
-        print(f"== setting {setting}", flush=True)
-        train_sets = [simulate(c, setting, "train", args.drives, args.frames, 100 + k, args.out) for k, c in enumerate(cities)]
-        train_set = merge_sets(train_sets, args.out / "sets" / f"train-{setting}")
-        test_set = simulate(args.test_city, setting, "test", args.test_drives, args.frames, 999, args.out)
-        models = ["uvilar", "baseline"]
-        if not args.no_ablations and setting in args.ablation_settings.split(","):
-            models += [a for group in ABLATIONS.values() for a in group]
-        results[setting] = {}
-        for m in models:
-            results[setting][m] = train_and_evaluate(m, setting, train_set, test_set, args.steps, args.out)
-            if "prior" not in results[setting]:
-                results[setting]["prior"] = prior_summary(args.out / "eval" / f"{m}-{setting}")
-            print(f"   {m}: {json.dumps({k: round(v, 3) for k, v in results[setting][m].items() if isinstance(v, float)})}",
-                  flush=True)
-    lines = [f"# Accuracy benchmark (CPU): train {', '.join(cities)} → test {args.test_city}", "",
-             f"Budget: {args.steps} steps × batch 4 per model (configs/demo/*.yaml sizes); {args.drives} drives × "
-             f"{args.frames} frames per training city, {args.test_drives} × {args.frames} held-out frames; "
-             f"total {time.time() - t_start:.0f} s on this machine.", ""]
-    for setting, rows in results.items():
-        lines += [f"## {setting}", "", table({k: v for k, v in rows.items() if k in ("uvilar", "baseline", "prior")}), ""]
-        for tab, names in ABLATIONS.items():
-            if all(n in rows for n in names):
-                lines += [f"### Table {tab} ({setting})", "", table({**{n: rows[n] for n in names}, "uvilar (full)": rows["uvilar"]}), ""]
-    text = "\n".join(lines)
-    (args.out / "results.md").write_text(text)
-    (args.out / "results.json").write_text(json.dumps(results, indent=1))
-    print(text)
+    # the main comparison in every setting first, then the ablations (an interrupted run keeps the former)
+    jobs: list[tuple[str, str]] = [(s, m) for s in args.settings.split(",") for m in ("uvilar", "baseline")]
+    if not args.no_ablations:
+        jobs += [(s, a) for s in args.ablation_settings.split(",") if s in args.settings.split(",")
+                 for group in ABLATIONS.values() for a in group]
+    data: dict[str, tuple[Path, Path]] = {}
+    for setting, m in jobs:
+        if setting not in data:
+            print(f"== setting {setting}", flush=True)
+            train_sets = [simulate(c, setting, "train", args.drives, args.frames, args.fps, 100 + k, args.out)
+                          for k, c in enumerate(cities)]
+            data[setting] = (merge_sets(train_sets, args.out / "sets" / f"train-{setting}"),
+                             simulate(args.test_city, setting, "test", args.test_drives, args.frames, args.fps, 999,
+                                      args.out))
+        steps = args.steps if setting == "fine" or args.reloc_steps is None else args.reloc_steps
+        rows = results.setdefault(setting, {})
+        rows[m] = train_and_evaluate(m, setting, *data[setting], steps, args.out)
+        rows[m]["steps"] = steps
+        if "prior" not in rows:
+            rows["prior"] = prior_summary(args.out / "eval" / f"{m}-{setting}")
+        report(results, args, cities, time.time() - t_start)  # partial tables survive an interruption
+        print(f"   {m}: {json.dumps({k: round(v, 3) for k, v in rows[m].items() if isinstance(v, float)})}", flush=True)
+    print(report(results, args, cities, time.time() - t_start))
     return 0
 
 

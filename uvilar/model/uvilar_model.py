@@ -252,10 +252,10 @@ class UViLAR(LocalizationModel):
         """Cross-entropy of the candidate posterior [B, Ds, Hs, Ws] (eq. 14's softmax) against a
         Gaussian at the true pose, σ = one candidate step per DoF, normalized over the candidates.
 
-        The expectation loss alone (``fine``) passes a weak gradient while the posterior is flat —
-        the softmax-weighted mean then sits at the coarse pose whatever the costs — and let the yaw
-        collapse to the coarse estimate; this term trains the cost volume to peak at the truth,
-        as the histogram targets train the pose decoder. Samples whose truth lies more than a step
+        The expectation loss alone (``fine``) passes a weak gradient while the posterior is flat
+        (the softmax-weighted mean then sits near the coarse pose whatever the costs); this term
+        trains the cost volume to peak at the truth, as the histogram targets train the pose
+        decoder. Samples whose truth lies more than a step
         outside the candidate window carry no target (the coarse stage must bring it closer).
         """
         reg = self.reg
