@@ -16,6 +16,7 @@ from uvilar.model.association import (
 )
 from uvilar.model.registration import (
     PoseDecoder,
+    PositiveScale,
     Registration,
     entropy,
     gaussian_histogram_target,
@@ -157,3 +158,21 @@ def test_windowed_votes_equal_votes_over_the_whole_map() -> None:
         assert float(dense.abs().mean()) > 0.1  # the votes are not trivially zero
         assert torch.allclose(win, dense, atol=1e-5)
         assert torch.allclose(g_win, g_dense, atol=1e-6)
+
+
+def test_positive_scale_moves_by_orders_of_magnitude_under_adam() -> None:
+    """A plain scalar moves by ≈ lr per Adam step; the log-space scale must be able to grow 10×
+    in a few hundred steps at lr 1e-3 (softmax temperatures had stayed at their initial values)."""
+    scale = PositiveScale(10.0)
+    assert abs(float(scale()) - 10.0) < 1e-4
+    plain = torch.nn.Parameter(torch.tensor(10.0))
+    opt = torch.optim.Adam([*scale.parameters(), plain], lr=1e-3)
+    for _ in range(300):
+        loss = (scale() - 1000.0) ** 2 + (plain - 1000.0) ** 2
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(plain) < 11.0
+    assert float(scale()) > 100.0
+    scale.fill_(3.0)
+    assert abs(float(scale()) - 3.0) < 1e-4

@@ -132,7 +132,7 @@ def test_each_ablation_config_builds_trains_a_step_and_predicts(path: Path, batc
         assert "la" not in losses and model.la is None
     if switches.get("pose_prior") is False:
         model.reg.lam.data.fill_(100.0)  # the prior weights must no longer matter
-        model.reg.gamma.data.fill_(100.0)
+        model.reg.gamma.fill_(100.0)
         torch.testing.assert_close(model.predict(model(batch1)).pose_in_crop, pred.pose_in_crop)
 
 

@@ -22,7 +22,7 @@ from uvilar.errors import UvilarError
 from uvilar.model.backbone import ResNetFPN, load_resnet_weights
 from uvilar.model.contract import LocalizationModel, ModelConfig, Prediction
 from uvilar.model.map_encoder import MapEncoder
-from uvilar.model.registration import entropy
+from uvilar.model.registration import PositiveScale, entropy
 from uvilar.model.view_transform import ViewTransform
 from uvilar.model.warp import grid_cell_centers, warp_to_grid
 
@@ -78,7 +78,7 @@ class TemplateMatching(LocalizationModel):
         self.register_buffer("template_points", offsets, persistent=False)
         self.register_buffer("yaws", torch.linspace(-math.radians(c.yaw_range_deg), math.radians(c.yaw_range_deg),
                                                     c.num_rotations), persistent=False)
-        self.temperature = nn.Parameter(torch.tensor(2.0))
+        self.temperature = PositiveScale(20.0)  # learnable in log space, as U-ViLAR's temperatures
 
     def templates(self, fv: Tensor) -> Tensor:
         """fv [B, D, Hv, Wv] → rotated templates [B, R, D, T, T] (visual frame rotated by each yaw)."""
@@ -121,7 +121,7 @@ class TemplateMatching(LocalizationModel):
         fm = F.normalize(self.map_encoder(batch["map"], hm), dim=1)
         scores = self.score_volume(fv, fm)
         norm = conf.flatten(1).sum(-1).clamp(min=1).view(b, 1, 1, 1)
-        scores = self.temperature * 10.0 * scores / norm
+        scores = self.temperature() * scores / norm
         map_valid = F.adaptive_avg_pool2d(batch["map_valid"].float().unsqueeze(1), hm) > 0.5
         # search only the prior's region (as OrienterNet does with its prior), not the whole crop;
         # a small margin covers offsets drawn along the true heading but expressed in the prior's

@@ -63,6 +63,32 @@ def vote_window_radius(points_m: Tensor, reach_m: float, reach_rad: float, resol
     return math.ceil(disp / resolution_m) + 2
 
 
+class PositiveScale(nn.Module):
+    """A learnable positive scalar ``s = exp(rate · p)`` (a temperature or a prior strength).
+
+    Adam moves every parameter by about ``lr`` per step whatever its size, so a plain scalar
+    initialized at 10 can only reach ≈ 10.4 in 400 steps at lr 1e-3: the softmax temperatures
+    stayed frozen at their initial values and the pose histograms and posteriors stayed flat.
+    In log space with ``rate`` 10, each step moves ``log s`` by up to ``rate · lr``, so ``s`` can
+    change by an order of magnitude in a few hundred steps, and it stays positive.
+    """
+
+    def __init__(self, init: float, rate: float = 10.0) -> None:
+        super().__init__()
+        if init <= 0:
+            raise ValueError(f"PositiveScale needs init > 0, got {init}")
+        self.rate = rate
+        self.log = nn.Parameter(torch.tensor(math.log(init) / rate))
+
+    def forward(self) -> Tensor:
+        return torch.exp(self.rate * self.log)
+
+    def fill_(self, value: float) -> None:
+        """Set the value (tests, analysis)."""
+        with torch.no_grad():
+            self.log.fill_(math.log(value) / self.rate)
+
+
 class PoseDecoder(nn.Module):
     def __init__(self, bins_yaw: int, hidden: int = 32) -> None:
         super().__init__()
@@ -70,7 +96,7 @@ class PoseDecoder(nn.Module):
             nn.Conv2d(bins_yaw, hidden, 3, 1, 1), nn.ReLU(inplace=True),
             nn.Conv2d(hidden, hidden, 3, 1, 1), nn.ReLU(inplace=True), nn.Conv2d(hidden, bins_yaw, 3, 1, 1),
         )
-        self.scale = nn.Parameter(torch.tensor(1.0))
+        self.scale = PositiveScale(1.0)
 
     def votes(self, log_p: Tensor, map_hw: int, map_resolution_m: Tensor, vis_points_m: Tensor,
               weights: Tensor, cx: Tensor, cy: Tensor, cyaw: Tensor, window: bool = True) -> Tensor:
@@ -116,7 +142,7 @@ class PoseDecoder(nn.Module):
 
     def forward(self, votes: Tensor) -> Tensor:
         """votes [B, Nφ, Nx, Ny] → joint logits [B, Nφ, Nx, Ny]."""
-        return self.scale * votes + self.net(votes)
+        return self.scale() * votes + self.net(votes)
 
 
 class Registration(nn.Module):
@@ -147,8 +173,8 @@ class Registration(nn.Module):
         self.register_buffer("off_xy", torch.linspace(-refine_m, refine_m, cand_xy), persistent=False)
         self.register_buffer("off_yaw", torch.linspace(-refine_rad, refine_rad, cand_yaw), persistent=False)
         self.lam = nn.Parameter(torch.tensor(-0.1))  # λ of eq. 13 (prior lowers the cost)
-        self.gamma = nn.Parameter(torch.tensor(1.0))  # γ of eq. 14
-        self.cost_scale = nn.Parameter(torch.tensor(10.0))
+        self.gamma = PositiveScale(1.0)  # γ of eq. 14
+        self.cost_scale = PositiveScale(10.0)
         self.cost_net = nn.Sequential(
             nn.Conv3d(1, 8, 3, 1, 1), nn.ReLU(inplace=True), nn.Conv3d(8, 1, 3, 1, 1)
         )
@@ -204,8 +230,8 @@ class Registration(nn.Module):
     def refine(self, d_cost: Tensor, prior: Tensor, cand: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Eqs. 13–14 → (fine pose [B, 3], posterior [B, Ds, Hs, Ws], posterior std [B, 3])."""
         d_fused = d_cost + self.lam * prior if self.use_prior else d_cost
-        c = -self.cost_scale * d_fused + self.cost_net(d_fused.unsqueeze(1))[:, 0]
-        logits = (c + self.gamma * prior if self.use_prior else c).float()
+        c = -self.cost_scale() * d_fused + self.cost_net(d_fused.unsqueeze(1))[:, 0]
+        logits = (c + self.gamma() * prior if self.use_prior else c).float()
         b = logits.shape[0]
         post = torch.softmax(logits.reshape(b, -1), -1)
         flat = cand.reshape(b, -1, 3)
