@@ -155,7 +155,7 @@ def test_windowed_votes_equal_votes_over_the_whole_map() -> None:
         (g_win,) = torch.autograd.grad(win.sum(), log_p)
         dense = dec.votes(log_p, hm, res, pts, w, cxy, cxy, cyaw, window=False)
         (g_dense,) = torch.autograd.grad(dense.sum(), log_p)
-        assert float(dense.abs().mean()) > 0.1  # the votes are not trivially zero
+        assert float(dense.detach().abs().mean()) > 0.1  # the votes are not trivially zero
         assert torch.allclose(win, dense, atol=1e-5)
         assert torch.allclose(g_win, g_dense, atol=1e-6)
 
