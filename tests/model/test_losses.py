@@ -164,7 +164,7 @@ def test_positive_scale_moves_by_orders_of_magnitude_under_adam() -> None:
     """A plain scalar moves by ≈ lr per Adam step; the log-space scale must be able to grow 10×
     in a few hundred steps at lr 1e-3 (softmax temperatures had stayed at their initial values)."""
     scale = PositiveScale(10.0)
-    assert abs(float(scale()) - 10.0) < 1e-4
+    assert abs(scale().item() - 10.0) < 1e-4
     plain = torch.nn.Parameter(torch.tensor(10.0))
     opt = torch.optim.Adam([*scale.parameters(), plain], lr=1e-3)
     for _ in range(300):
@@ -172,7 +172,7 @@ def test_positive_scale_moves_by_orders_of_magnitude_under_adam() -> None:
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert float(plain) < 11.0
-    assert float(scale()) > 100.0
+    assert plain.item() < 11.0
+    assert scale().item() > 100.0
     scale.fill_(3.0)
-    assert abs(float(scale()) - 3.0) < 1e-4
+    assert abs(scale().item() - 3.0) < 1e-4
