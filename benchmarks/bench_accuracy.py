@@ -48,6 +48,8 @@ COLUMNS = [("lat R@1m", "lateral_recall@1m"), ("lon R@1m", "longitudinal_recall@
            ("pos R@1m", "position_recall@1m"), ("pos R@3m", "position_recall@3m"), ("pos R@5m", "position_recall@5m"),
            ("lat MAE", "lateral_m_mae"), ("lon MAE", "longitudinal_m_mae"), ("ori MAE", "orientation_deg_mae")]
 
+CORR_AXES = ("position", "lateral", "longitudinal", "orientation")  # Spearman ρ(σ, |error|) per axis
+
 
 def run(cmd: list[str]) -> None:
     print("  $", " ".join(cmd), flush=True)
@@ -146,17 +148,17 @@ def prior_summary(pred: Path) -> dict[str, Any]:
 
     rows = read_predictions(pred)[1]
     summary = summarize(pose_errors([r["prior_pose"] for r in rows], [r["gt_pose_world"] for r in rows]))
-    summary["uncertainty_correlation"] = {"position": float("nan"), "orientation": float("nan")}
+    summary["uncertainty_correlation"] = {a: float("nan") for a in CORR_AXES}
     return summary
 
 
 def table(rows: dict[str, dict[str, Any]]) -> str:
-    head = ["model", *(c for c, _ in COLUMNS), "ρ(σ,err) pos", "ρ(σ,err) ori"]
+    head = ["model", *(c for c, _ in COLUMNS), *(f"ρ(σ,err) {a[:3]}" for a in CORR_AXES)]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, s in rows.items():
         corr = s["uncertainty_correlation"]
         vals = [f"{s[k]:.1f}" if "recall" in k else f"{s[k]:.2f}" for _, k in COLUMNS]
-        lines.append("| " + " | ".join([name, *vals, f"{corr['position']:.2f}", f"{corr['orientation']:.2f}"]) + " |")
+        lines.append("| " + " | ".join([name, *vals, *(f"{corr.get(a, float('nan')):.2f}" for a in CORR_AXES)]) + " |")
     return "\n".join(lines)
 
 
@@ -175,7 +177,10 @@ def report(results: dict[str, dict[str, Any]], args: argparse.Namespace, cities:
                 lines += [f"### Table {tab} ({setting})", "",
                           table({**{n: rows[n] for n in names}, "uvilar (full)": rows["uvilar"]}), ""]
     text = "\n".join(lines)
-    for name, body in (("results.md", text), ("results.json", json.dumps(results, indent=1))):
+    files = [("results.md", text), ("results.json", json.dumps(results, indent=1))]
+    if not args.report_only:
+        files.append(("timing.json", json.dumps({"total_s": elapsed_s})))
+    for name, body in files:
         tmp = args.out / f".{name}.tmp"
         tmp.write_text(body)
         tmp.replace(args.out / name)
@@ -196,6 +201,9 @@ def main() -> int:
     p.add_argument("--no-ablations", action="store_true")
     p.add_argument("--ablation-settings", default="fine", help="settings in which the ablations run")
     p.add_argument("--out", type=Path, default=ROOT / "out" / "bench_accuracy")
+    p.add_argument("--report-only", action="store_true",
+                   help="rewrite the tables from OUT/results.json, recomputing the σ–error correlations "
+                        "from the stored predictions (no training)")
     args = p.parse_args()
     cities = args.train_cities.split(",")
     if args.test_city in cities:
@@ -203,6 +211,22 @@ def main() -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     results: dict[str, dict[str, Any]] = {}
     t_start = time.time()
+    if args.report_only:
+        from uvilar.demo import uncertainty_correlation
+        from uvilar.engine.infer import read_predictions
+
+        results = json.loads((args.out / "results.json").read_text())
+        for setting, rows in results.items():
+            for m, r in rows.items():
+                if m != "prior":
+                    pred_rows = read_predictions(args.out / "eval" / f"{m}-{setting}")[1]
+                    r["uncertainty_correlation"] = uncertainty_correlation(pred_rows)
+                else:
+                    r["uncertainty_correlation"] = {a: float("nan") for a in CORR_AXES}
+        elapsed = json.loads((args.out / "timing.json").read_text())["total_s"] if (args.out / "timing.json").exists() \
+            else float("nan")
+        print(report(results, args, cities, elapsed))
+        return 0
     # the main comparison in every setting first, then the ablations (an interrupted run keeps the former)
     jobs: list[tuple[str, str]] = [(s, m) for s in args.settings.split(",") for m in ("uvilar", "baseline")]
     if not args.no_ablations:

@@ -57,15 +57,24 @@ def compare_table(summaries: Mapping[str, Mapping[str, Any]]) -> str:
 
 
 def uncertainty_correlation(rows: Sequence[Mapping[str, Any]]) -> dict[str, float]:
-    """Spearman rank correlation of predicted σ with the error: position (σ_xy = √(σx² + σy²))
-    and orientation (σ_yaw); NaN when the σ are all equal (a model without uncertainty)."""
+    """Spearman rank correlation of predicted σ with the absolute error: position (σ_xy =
+    √(σx² + σy²)), lateral and longitudinal (σx, σy of the crop frame projected onto the true
+    heading) and orientation (σ_yaw); NaN when the σ or the errors are all equal (a model
+    without uncertainty)."""
     from scipy.stats import spearmanr
 
     errs = pose_errors([r["pose_world"] for r in rows], [r["gt_pose_world"] for r in rows])
-    sigma = np.array([r["sigma"] for r in rows], np.float64)
+    sigma = np.array([r["sigma"] for r in rows], np.float64).reshape(-1, 3)
+    # σ is along the crop (prior) axes; the errors along the true heading, Δ away from them
+    delta = np.array([r["gt_pose_in_crop"][2] for r in rows], np.float64)
+    c2, s2 = np.cos(delta) ** 2, np.sin(delta) ** 2
+    var_x, var_y = sigma[:, 0] ** 2, sigma[:, 1] ** 2
     out = {}
     for name, e, s in (("position", errs["position_m"], np.hypot(sigma[:, 0], sigma[:, 1])),
-                       ("orientation", np.abs(errs["orientation_deg"]), sigma[:, 2])):
+                       ("lateral", errs["lateral_m"], np.sqrt(s2 * var_x + c2 * var_y)),
+                       ("longitudinal", errs["longitudinal_m"], np.sqrt(c2 * var_x + s2 * var_y)),
+                       ("orientation", errs["orientation_deg"], sigma[:, 2])):
+        e = np.abs(e)
         out[name] = float("nan") if np.ptp(s) == 0 or np.ptp(e) == 0 else float(spearmanr(s, e).statistic)
     return out
 
