@@ -167,7 +167,7 @@ def report(results: dict[str, dict[str, Any]], args: argparse.Namespace, cities:
     lines = [f"# Accuracy benchmark (CPU): train {', '.join(cities)} → test {args.test_city}", "",
              f"Data: {args.drives} drives × {args.frames} frames ({args.fps:g} fps) per training city, "
              f"{args.test_drives} × {args.frames} held-out frames; models at the configs/demo/*.yaml sizes, batch 4; "
-             f"total {elapsed_s:.0f} s on this machine.", ""]
+             f"the last invocation took {elapsed_s:.0f} s on this machine (training times per model below).", ""]
     for setting, rows in results.items():
         budget = {m: f"{r['steps']} steps, {r['train_s']:.0f} s" for m, r in rows.items() if "steps" in r}
         lines += [f"## {setting}", "", "Training: " + "; ".join(f"{m} {b}" for m, b in budget.items()), "",
@@ -209,7 +209,9 @@ def main() -> int:
     if args.test_city in cities:
         p.error(f"the test city {args.test_city} must not be a training city")
     args.out.mkdir(parents=True, exist_ok=True)
-    results: dict[str, dict[str, Any]] = {}
+    # results accumulate across invocations: a rerun replaces the (setting, model) rows it runs
+    results: dict[str, dict[str, Any]] = (json.loads((args.out / "results.json").read_text())
+                                          if (args.out / "results.json").exists() else {})
     t_start = time.time()
     if args.report_only:
         from uvilar.demo import uncertainty_correlation
