@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import re
 import sys
 from pathlib import Path
@@ -104,10 +105,10 @@ def _figure_writer(model: Any, count: int) -> tuple[Any, Any]:
 
 
 def run_infer(checkpoint: str, data: str, split: str, out: str, device: str, batch_size: int, force: bool,
-              quiet: bool, figures: int) -> Path:
+              quiet: bool, figures: int, images: str = "real", images_seed: int = 0) -> Path:
     from uvilar.engine.checkpoint import model_from_checkpoint
     from uvilar.engine.config import DataConfig
-    from uvilar.engine.data import open_dataset
+    from uvilar.engine.data import image_control, open_dataset
     from uvilar.engine.infer import predict_dataset, write_predictions
 
     if Path(out).exists() and not force:
@@ -115,17 +116,19 @@ def run_infer(checkpoint: str, data: str, split: str, out: str, device: str, bat
     model, ckpt = model_from_checkpoint(checkpoint, _device(device))
     # read the data the way the model was trained on it (image size, crop resolution, cameras)
     dataset, collate = open_dataset(data, split, DataConfig.from_dict(ckpt.get("data_config")))
+    dataset, collate = image_control(dataset, collate, images, images_seed)  # the image-blind controls
     on_batch, writer = _figure_writer(model, figures) if figures > 0 else (None, None)
     rows = predict_dataset(model, dataset, collate, batch_size=batch_size, device=device, quiet=quiet,
                            on_batch=on_batch)
     meta = {"model_name": ckpt["model_name"], "model_config": ckpt["model_config"], "checkpoint": str(checkpoint),
-            "step": ckpt["step"], "data": data, "split": split, "device": device}
+            "step": ckpt["step"], "data": data, "split": split, "device": device, "images": images,
+            "images_seed": images_seed if images == "shuffle" else None}
     return write_predictions(rows, out, meta, force=force, extra_writer=writer)
 
 
 def cmd_infer(args: argparse.Namespace) -> int:
     out = run_infer(args.checkpoint, args.data, args.split, args.out, args.device, args.batch_size, args.force,
-                    args.quiet, args.figures)
+                    args.quiet, args.figures, args.images, args.images_seed)
     print(f"predictions: {out}")
     return 0
 
@@ -138,15 +141,29 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             raise UsageError("give PRED (a directory from `uvilar infer`) or both --checkpoint and --data")
         out = args.out or str(Path(args.checkpoint).with_suffix("")) + f"-{args.split}-pred"
         pred = run_infer(args.checkpoint, args.data, args.split, out, args.device, args.batch_size, args.force,
-                         args.quiet, 0)
+                         args.quiet, 0, args.images, args.images_seed)
     else:
         if args.checkpoint or args.data:
             raise UsageError("give either PRED or --checkpoint with --data, not both")
+        if args.images != "real":
+            raise UsageError("--images applies when predicting (--checkpoint with --data); "
+                             "PRED records the mode it was predicted with")
         pred = Path(args.pred)
     summary = evaluate_predictions(pred)
+    mode = json.loads((pred / "evaluation.json").read_text()).get("images", "real")
+    if mode != "real":
+        print(f"images: {mode} (image-blind control)")
     print_summary(summary)
     print(f"written: {pred / 'evaluation.json'}, {pred / 'evaluation.md'}, {pred / 'per_frame.csv'}")
     return 0
+
+
+def _image_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--images", choices=("real", "zero", "shuffle"), default="real",
+                   help="image-blind controls: zero = every camera image the mean grey (0 after normalization), "
+                        "shuffle = each frame gets another frame's images (a seeded derangement over the split; "
+                        "its own intrinsics / extrinsics); default real")
+    p.add_argument("--images-seed", type=int, default=0, help="seed of the --images shuffle permutation")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -179,6 +196,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     inf.add_argument("--device", default="cpu", help="cpu | cuda")
     inf.add_argument("--batch-size", type=int, default=4)
     inf.add_argument("--figures", type=int, default=0, help="draw the first N frames into PRED/figures/")
+    _image_args(inf)
     inf.add_argument("--force", action="store_true", help="replace an existing PRED")
     inf.add_argument("-q", "--quiet", action="store_true")
     inf.set_defaults(func=cmd_infer)
@@ -191,6 +209,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--out", help="where to write predictions with --checkpoint (default CKPT-SPLIT-pred)")
     ev.add_argument("--device", default="cpu")
     ev.add_argument("--batch-size", type=int, default=4)
+    _image_args(ev)
     ev.add_argument("--force", action="store_true")
     ev.add_argument("-q", "--quiet", action="store_true")
     ev.set_defaults(func=cmd_evaluate)

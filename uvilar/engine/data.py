@@ -5,6 +5,8 @@
 * ``synthetic:N[:CAMERAS]`` — :class:`~uvilar.engine.synthetic.SyntheticLocalizationDataset`
   with N samples (and 1 or 6 cameras): a smoke test that needs no data on disk. Each split
   (``train``, ``val``, ``test``) uses its own seed.
+
+:func:`image_control` wraps either for the image-blind evaluation controls (``--images zero|shuffle``).
 """
 
 from __future__ import annotations
@@ -14,6 +16,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import torch
 from torch.utils.data import Dataset
 
 from uvilar.batch import Batch
@@ -53,3 +57,79 @@ def open_dataset(
     if len(dataset) == 0:
         raise UvilarError(f"split {split!r} of {path} is empty; choose a split the set has (see its manifest.json)")
     return dataset, loader.collate
+
+
+IMAGE_MODES = ("real", "zero", "shuffle")
+
+
+def derangement(n: int, seed: int) -> list[int]:
+    """A seeded uniformly random permutation of ``range(n)`` without fixed points (``p[i] != i``)."""
+    if n < 2:
+        raise UsageError(f"--images shuffle needs at least 2 frames, the split has {n}")
+    rng = np.random.default_rng(seed)
+    while True:  # rejection: a random permutation is a derangement with probability ≈ 1/e
+        p = rng.permutation(n)
+        if not np.any(p == np.arange(n)):
+            return [int(v) for v in p]
+
+
+class ImageControlDataset(Dataset[dict[str, Any]]):
+    """Image-blind controls: the items of ``base`` with their camera images replaced.
+
+    * ``zero`` — every image is 0 in the normalized input, i.e. the ImageNet mean colour (a uniform
+      grey) after the loaders' ``(x − mean) / std``;
+    * ``shuffle`` — item ``i`` gets the images of item ``source[i]``, a seeded derangement over the
+      whole dataset (no item keeps its own images; works with any batch size). Intrinsics,
+      extrinsics, map, prior and ground truth stay the item's own; ``image_source_id`` names the
+      frame the images came from. Views beyond the other frame's camera count are 0 (grey).
+    * ``real`` — unchanged.
+    """
+
+    def __init__(self, base: Dataset[Any], mode: str = "real", seed: int = 0) -> None:
+        if mode not in IMAGE_MODES:
+            raise UsageError(f"--images {mode!r}; choose one of {', '.join(IMAGE_MODES)}")
+        self.base, self.mode, self.seed = base, mode, int(seed)
+        n = len(base)  # type: ignore[arg-type]
+        self.source = derangement(n, self.seed) if mode == "shuffle" else list(range(n))
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        item = dict(self.base[index])
+        if self.mode == "zero":
+            item["images"] = torch.zeros_like(item["images"])
+        elif self.mode == "shuffle":
+            other = self.base[self.source[index]]
+            own, theirs = item["images"], other["images"]
+            if theirs.shape == own.shape:
+                item["images"] = theirs.clone()
+            else:
+                if theirs.shape[1:] != own.shape[1:]:
+                    raise UvilarError(f"cannot shuffle images of shapes {tuple(theirs.shape)} and {tuple(own.shape)}")
+                images = torch.zeros_like(own)
+                k = min(own.shape[0], theirs.shape[0])
+                images[:k] = theirs[:k]
+                item["images"] = images
+            item["image_source_id"] = str(other["frame_id"])
+        return item
+
+
+def image_control(
+    dataset: Dataset[Any], collate_fn: Callable[[list[Any]], Batch], mode: str = "real", seed: int = 0
+) -> tuple[Dataset[Any], Callable[[list[Any]], Batch]]:
+    """(dataset, collate) with the ``--images`` control applied; ``real`` returns them unchanged.
+
+    The collate keeps ``image_source_id`` (a list of frame ids) next to the batch the base collate makes."""
+    if mode == "real":
+        return dataset, collate_fn
+    wrapped = ImageControlDataset(dataset, mode, seed)
+
+    def collate_with_source(items: list[Any]) -> Batch:
+        sources = [it.pop("image_source_id", None) for it in items]
+        batch = collate_fn(items)
+        if any(s is not None for s in sources):
+            batch["image_source_id"] = [str(s) for s in sources]
+        return batch
+
+    return wrapped, collate_with_source

@@ -2,8 +2,9 @@
 
 ``evaluate_predictions(PRED)`` writes next to the predictions::
 
-    PRED/evaluation.json    {"summary": {...metrics...}, "meta": {...}}
-    PRED/evaluation.md      the two tables in Markdown
+    PRED/evaluation.json    {"summary": {...metrics...}, "images": "real" | "zero" | "shuffle",
+                             "images_seed": int | null, "meta": {...}}
+    PRED/evaluation.md      the two tables in Markdown (headed by the image mode unless real)
     PRED/per_frame.csv      frame_id, lateral_m, longitudinal_m, orientation_deg, position_m,
                             sigma_x_m, sigma_y_m, sigma_yaw_rad, u_x, u_y, u_yaw
     PRED/drive.png          errors and uncertainties along the sequence
@@ -24,6 +25,11 @@ from uvilar.errors import UvilarError
 from uvilar.metrics import format_tables, pose_errors, summarize
 
 
+def image_mode(meta: dict[str, Any]) -> str:
+    """The ``--images`` mode the predictions were made with (``real`` for those written before the option)."""
+    return str(meta.get("images", "real"))
+
+
 def evaluate_predictions(pred_dir: str | Path, plot: bool = True) -> dict[str, Any]:
     """Compute and write the metrics of a PRED directory; returns the summary dict."""
     pred = Path(pred_dir)
@@ -35,10 +41,13 @@ def evaluate_predictions(pred_dir: str | Path, plot: bool = True) -> dict[str, A
     errs = pose_errors([r["pose_world"] for r in rows], [r["gt_pose_world"] for r in rows])
     summary = summarize(errs)
     summary["ms_per_frame_median"] = meta.get("ms_per_frame_median")
+    images = image_mode(meta)
     tmp = pred / "evaluation.json.tmp"
-    tmp.write_text(json.dumps({"summary": summary, "meta": meta}, indent=2))
+    tmp.write_text(json.dumps({"summary": summary, "images": images, "images_seed": meta.get("images_seed"),
+                               "meta": meta}, indent=2))
     os.replace(tmp, pred / "evaluation.json")
-    (pred / "evaluation.md").write_text(format_tables(summary, markdown=True))
+    head = "" if images == "real" else f"_Image-blind control: `--images {images}`._\n\n"
+    (pred / "evaluation.md").write_text(head + format_tables(summary, markdown=True))
     with (pred / "per_frame.csv").open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["frame_id", "lateral_m", "longitudinal_m", "orientation_deg", "position_m",

@@ -13,6 +13,10 @@
         sigma           [m, m, rad]          one standard deviation per DoF (x, y, yaw, crop frame)
         uncertainty     [3]                  the model's per-DoF uncertainty (U-ViLAR: entropy, nats)
         time_ms         model time of the frame (batch time / batch size)
+        image_source    (``--images shuffle`` only) the frame whose camera images this frame was given
+
+``meta.json`` records the image mode as ``images`` (``real`` | ``zero`` | ``shuffle``, with
+``images_seed`` for ``shuffle``; see :func:`uvilar.engine.data.image_control`).
 """
 
 from __future__ import annotations
@@ -76,6 +80,8 @@ def predict_dataset(
             row = {"frame_id": str(fid), "pose_world": world[i].tolist(), "pose_in_crop": pose_crop[i].tolist(),
                    "prior_pose": prior[i].tolist(), "sigma": pred.sigma[i].double().cpu().tolist(),
                    "uncertainty": pred.uncertainty[i].double().cpu().tolist(), "time_ms": ms}
+            if "image_source_id" in batch:
+                row["image_source"] = str(batch["image_source_id"][i])
             if has_gt:
                 row["gt_pose_world"] = batch["gt_pose"][i].double().cpu().tolist()
                 row["gt_pose_in_crop"] = batch["gt_pose_in_crop"][i].double().cpu().tolist()
