@@ -63,7 +63,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         except UvilarError as e:
             print(f"uvilar: no validation split ({e}); training without validation", file=sys.stderr)
     last = train(run, train_set, args.out, collate, val_set=val_set, device=_device(args.device),
-                 resume=not args.restart, quiet=args.quiet)
+                 resume=not args.restart, quiet=args.quiet, stop_at_step=args.stop_at_step)
     print(f"checkpoint: {last}")
     return 0
 
@@ -181,6 +181,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--device", default="cpu", help="cpu | cuda (default cpu)")
     tr.add_argument("--epochs", type=int, help="override train.epochs")
     tr.add_argument("--max-steps", type=int, help="override train.max_steps")
+    tr.add_argument("--stop-at-step", type=int,
+                    help="pause after N steps in total (last.pt); the LR schedule still runs to max_steps / epochs, "
+                         "so rerunning with a larger N continues the same run (learning curves in chunks)")
     tr.add_argument("--batch-size", type=int, help="override train.batch_size")
     tr.add_argument("--train-split", help="override train.train_split (e.g. mini_train)")
     tr.add_argument("--val-split", help="override train.val_split (e.g. mini_val)")

@@ -78,6 +78,18 @@ def test_resume_after_an_interruption_matches_an_uninterrupted_run(tmp_path: Pat
     assert [r["epoch"] for r in log] == [1, 2]
 
 
+def test_training_in_chunks_with_stop_at_step_matches_one_run(tmp_path: Path) -> None:
+    cfg = run_config(max_steps=5, lr_schedule="cosine")  # 6 samples, batch 2: the pause at 2 is mid-epoch
+    straight = train(cfg, dataset(), tmp_path / "a", collate, quiet=True)
+    for stop in (2, 4, 5):  # a growing pause point, as the accuracy benchmark's learning curves train
+        last = train(cfg, dataset(), tmp_path / "b", collate, quiet=True, stop_at_step=stop)
+        assert load_checkpoint(last)["step"] == stop
+    sa, sb = load_checkpoint(straight), load_checkpoint(last)
+    for k, v in sa["state_dict"].items():
+        torch.testing.assert_close(sb["state_dict"][k], v, rtol=1e-6, atol=1e-7, msg=k)
+    assert sb["scheduler"]["last_epoch"] == sa["scheduler"]["last_epoch"] == 5
+
+
 def test_epochs_are_validated_logged_and_plotted(tmp_path: Path) -> None:
     train(run_config(epochs=2), dataset(4), tmp_path / "run", collate, val_set=dataset(2, seed=1), quiet=True)
     rows = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]

@@ -149,11 +149,16 @@ def validate(model: LocalizationModel, dataset: Dataset[Any], collate_fn: Callab
 def train(
     run: RunConfig, train_set: Dataset[Any], out_dir: str | Path, collate_fn: Callable[[list[Any]], Batch],
     val_set: Dataset[Any] | None = None, device: str = "cpu", resume: bool = True, quiet: bool = False,
+    stop_at_step: int | None = None,
 ) -> Path:
     """Train ``run.model_name`` on ``train_set``; returns the path of ``last.pt``.
 
     Rerunning with the same ``out_dir`` resumes from ``checkpoints/last.pt`` (same
     weights, optimizer, schedule, RNG and position in the epoch as when it stopped).
+    ``stop_at_step`` pauses after that many steps in total (checkpointed in ``last.pt``) while the
+    LR schedule keeps its horizon (``max_steps`` / ``epochs``): training in chunks with a growing
+    ``stop_at_step`` ends with the weights of one uninterrupted run. (Raising ``max_steps`` between
+    runs instead stretches the schedule: a cosine decay that reached 0 would restart.)
     """
     out = Path(out_dir)
     ckpt_dir = out / "checkpoints"
@@ -213,9 +218,12 @@ def train(
         if info.main:
             save_checkpoint(path, payload())
 
+    def more() -> bool:  # below max_steps and the pause point (reads the loop's `step`)
+        return (cfg.max_steps is None or step < cfg.max_steps) and (stop_at_step is None or step < stop_at_step)
+
     log_path = out / "log.jsonl"
     try:
-        while epoch < cfg.epochs and (cfg.max_steps is None or step < cfg.max_steps):
+        while epoch < cfg.epochs and more():
             sampler.epoch, sampler.start = epoch, batch_in_epoch * cfg.batch_size
             set_epoch = getattr(train_set, "set_epoch", None)
             if callable(set_epoch):  # LocalizationDataset: per-epoch augmentation draws
@@ -257,7 +265,7 @@ def train(
                 bar.set_postfix(loss=f"{float(losses['total'].detach()):.3f}", lr=f"{sched.get_last_lr()[0]:.2e}")
                 if step % cfg.checkpoint_every_steps == 0:
                     save(last)
-                if cfg.max_steps is not None and step >= cfg.max_steps:
+                if not more():
                     break
             bar.close()
             if batch_in_epoch >= steps_per_epoch:  # epoch complete: validate, log, move on
