@@ -9,16 +9,34 @@ city and prints the paper's metrics plus the Spearman correlation of the predict
 the error. Everything is cached under ``--out`` (stores, sets, runs), so a rerun with a
 larger ``--steps`` continues the runs.
 
+Image-blind controls: every trained model is also evaluated with ``--images zero`` (every camera
+image the mean grey) and ``--images shuffle`` (each frame gets another test frame's images, a
+seeded derangement); the *gain* of the real images is ``1 − MAE_real / MAE_blind`` for lateral
+and orientation MAE, against the better (lower-MAE) of the two controls — the conservative one.
+A model whose gain is ≈ 0 localizes from the map and the prior alone. The tables also give the
+least-squares slope and Pearson correlation of the predicted correction (prediction − prior)
+against the true one (truth − prior), for the yaw and for the lateral offset (on the true
+heading's left axis): slope 1 / corr 1 = the full correction, slope 0 = the prior returned.
+
+Learning curves: each model trains in chunks of ``--eval-every`` steps (``uvilar train
+--stop-at-step``, which keeps the LR schedule of the full ``--steps`` run, so the final weights are
+those of one uninterrupted run) and is evaluated on the held-out city after each chunk (real
+images; zero images too for U-ViLAR and the baseline): ``OUT/curves-<setting>.png``.
+
     .venv/bin/python benchmarks/bench_accuracy.py                            # the measured budget (see README)
     .venv/bin/python benchmarks/bench_accuracy.py --settings fine --no-ablations --steps 10   # smoke
+    .venv/bin/python benchmarks/bench_accuracy.py --models baseline --no-ablations            # one model
 
-Results: ``OUT/results.md`` and ``OUT/results.json``.
+Results: ``OUT/results.md``, ``OUT/results.json`` and ``OUT/curves-<setting>.png``.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
+import math
+import os
 import subprocess
 import sys
 import time
@@ -49,6 +67,14 @@ COLUMNS = [("lat R@1m", "lateral_recall@1m"), ("lon R@1m", "longitudinal_recall@
            ("lat MAE", "lateral_m_mae"), ("lon MAE", "longitudinal_m_mae"), ("ori MAE", "orientation_deg_mae")]
 
 CORR_AXES = ("position", "lateral", "longitudinal", "orientation")  # Spearman ρ(σ, |error|) per axis
+MAIN_MODELS = ("uvilar", "baseline")
+BLIND = ("zero", "shuffle")  # the image-blind controls (`uvilar evaluate --images ...`)
+GAINS = [("lat", "lateral_m_mae"), ("ori", "orientation_deg_mae")]
+FIT_COLUMNS = [("lat slope", "lat_slope"), ("lat corr", "lat_corr"), ("yaw slope", "yaw_slope"), ("yaw corr", "yaw_corr")]
+CURVE_METRICS = [("lat MAE (m)", "lateral_m_mae"), ("lon MAE (m)", "longitudinal_m_mae"), ("ori MAE (°)", "orientation_deg_mae"),
+                 ("lat R@1m (%)", "lateral_recall@1m"), ("lon R@1m (%)", "longitudinal_recall@1m"),
+                 ("ori R@1° (%)", "orientation_recall@1deg"), ("pos R@1m (%)", "position_recall@1m")]
+NAN = float("nan")
 
 
 def run(cmd: list[str]) -> None:
@@ -124,20 +150,145 @@ def config_for(model: str, setting: str, out: Path) -> Path:
     return path
 
 
-def train_and_evaluate(model: str, setting: str, train_set: Path, test_set: Path, steps: int, out: Path) -> dict[str, Any]:
+def correction_fit(rows: list[dict[str, Any]]) -> dict[str, float]:
+    """How much of the prior's error a model corrects: least-squares slope and Pearson correlation of
+    the predicted correction against the true one, for the yaw (pred − prior vs gt − prior, wrapped)
+    and for the lateral offset (both projected on the left axis of the true heading). NaN where the
+    true or the predicted corrections do not vary (the prior itself: slope 0, corr NaN)."""
+    import numpy as np
+
+    from uvilar.geometry import wrap_angle
+
+    pred = np.array([r["pose_world"] for r in rows], np.float64).reshape(-1, 3)
+    prior = np.array([r["prior_pose"] for r in rows], np.float64).reshape(-1, 3)
+    gt = np.array([r["gt_pose_world"] for r in rows], np.float64).reshape(-1, 3)
+    left = np.stack([-np.sin(gt[:, 2]), np.cos(gt[:, 2])], axis=1)
+    out: dict[str, float] = {}
+    for name, true, est in (
+            ("yaw", wrap_angle(gt[:, 2] - prior[:, 2]), wrap_angle(pred[:, 2] - prior[:, 2])),
+            ("lat", np.sum((gt[:, :2] - prior[:, :2]) * left, axis=1), np.sum((pred[:, :2] - prior[:, :2]) * left, axis=1))):
+        t, e = true - true.mean(), est - est.mean()
+        var_t, var_e = float(t @ t), float(e @ e)
+        out[f"{name}_slope"] = float(t @ e) / var_t if var_t > 0 else NAN
+        out[f"{name}_corr"] = float(t @ e) / math.sqrt(var_t * var_e) if var_t > 0 and var_e > 0 else NAN
+    return out
+
+
+def stage_slopes_hook(model: str, rows: list[dict[str, Any]]) -> dict[str, float] | None:
+    """HOOK — the yaw diagnostic: ``uvilar.model.diagnostics.stage_slopes(rows)`` (prediction rows of
+    ``read_predictions(pred_dir)[1]``) → {stage: slope}, for uvilar-family models, when that module
+    exists and has it; None otherwise (and, with a warning, when it fails: a run is never lost to it)."""
+    if model == "baseline":
+        return None
+    try:
+        diagnostics = importlib.import_module("uvilar.model.diagnostics")
+    except ModuleNotFoundError:
+        return None
+    except Exception as e:  # the module is there but does not import (mid-edit)
+        print(f"   stage_slopes: uvilar.model.diagnostics does not import ({type(e).__name__}: {e}); skipped", flush=True)
+        return None
+    fn = getattr(diagnostics, "stage_slopes", None)
+    if not callable(fn):
+        return None
+    try:
+        slopes = {str(k): float(v) for k, v in fn(rows).items()}
+    except Exception as e:
+        print(f"   stage_slopes({model}) failed ({type(e).__name__}: {e}); skipped", flush=True)
+        return None
+    print(f"   stage_slopes {model}: {json.dumps({k: round(v, 4) for k, v in slopes.items()})}", flush=True)
+    return slopes
+
+
+def diagnose(model: str, pred: Path, summary: dict[str, Any]) -> dict[str, Any]:
+    """Add to an evaluation summary what is computed from its prediction rows (σ–error correlation,
+    correction slopes, the stage-slope hook)."""
     from uvilar.demo import uncertainty_correlation
     from uvilar.engine.infer import read_predictions
 
+    rows = read_predictions(pred)[1]
+    summary["uncertainty_correlation"] = uncertainty_correlation(rows)
+    summary["correction_fit"] = correction_fit(rows)
+    slopes = stage_slopes_hook(model, rows)
+    if slopes is not None:
+        summary["stage_slopes"] = slopes
+    else:
+        summary.pop("stage_slopes", None)
+    return summary
+
+
+def evaluate(model: str, ckpt: Path, test_set: Path, pred: Path, images: str = "real") -> dict[str, Any]:
+    """`uvilar evaluate` of a checkpoint on the held-out split with the ``--images`` mode → summary."""
+    uvilar("evaluate", "--checkpoint", str(ckpt), "--data", str(test_set), "--split", "test", "--out", str(pred),
+           "--images", images, "--images-seed", "0", "--force", "-q")
+    ev = json.loads((pred / "evaluation.json").read_text())
+    if ev.get("images", "real") != images:
+        raise RuntimeError(f"{pred} was evaluated with images={ev.get('images')!r}, not {images!r}")
+    summary = ev["summary"]
+    summary["step"] = ev["meta"].get("step")
+    return diagnose(model, pred, summary)
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
+def _point(step: int, summary: dict[str, Any]) -> dict[str, Any]:
+    """One learning-curve point: the step, the scalar metrics and the correction fit."""
+    return {"step": step, **{k: v for k, v in summary.items() if isinstance(v, float)}, **summary.get("correction_fit", {})}
+
+
+def train_and_evaluate(model: str, setting: str, train_set: Path, test_set: Path, steps: int, eval_every: int,
+                       out: Path, previous: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Train in chunks of ``eval_every`` steps up to ``steps`` (evaluating after each chunk: the learning
+    curve), then evaluate with real images and the two blind controls. The curve and the cumulative
+    training time live in RUN/curve.json with the run, so a rerun with a larger ``steps`` extends both."""
+    from uvilar.engine.checkpoint import load_checkpoint
+
     run_dir, pred = out / "runs" / f"{model}-{setting}", out / "eval" / f"{model}-{setting}"
-    t0 = time.time()
-    uvilar("train", "--data", str(train_set), "--config", str(config_for(model, setting, out)), "--out", str(run_dir),
-           "--max-steps", str(steps), "--no-val", "-q")
+    last = run_dir / "checkpoints" / "last.pt"
+    config = config_for(model, setting, out)
+    curve_path = run_dir / "curve.json"
+    state: dict[str, Any] = (json.loads(curve_path.read_text()) if curve_path.exists() else
+                             {"real": [], "zero": [], "train_s": (previous or {}).get("train_s", 0.0) if last.exists() else 0.0})
+    step = int(load_checkpoint(last)["step"]) if last.exists() else 0
+    stops = [k for k in range(eval_every, steps, eval_every)] if eval_every > 0 else []
+    stops = [k for k in (*stops, steps) if k > step] or [steps]
+    with_zero = model in MAIN_MODELS  # the dashed zero-image curves (cheap) of the main models
+    t_train = t_curve = 0.0
+
+    def add(kind: str, at: int, summary: dict[str, Any]) -> None:
+        state[kind] = sorted([p for p in state[kind] if p["step"] != at] + [_point(at, summary)], key=lambda p: p["step"])
+
+    for stop in stops:
+        t0 = time.time()
+        uvilar("train", "--data", str(train_set), "--config", str(config), "--out", str(run_dir),
+               "--max-steps", str(steps), "--stop-at-step", str(stop), "--no-val", "-q")
+        t_train += time.time() - t0
+        state["train_s"] += time.time() - t0
+        if stop < steps:  # an intermediate point; the last one is the final evaluation below
+            t0 = time.time()
+            at = out / "eval" / "curve" / f"{model}-{setting}" / f"step{stop:06d}"
+            add("real", stop, evaluate(model, last, test_set, at))
+            if with_zero:
+                add("zero", stop, evaluate(model, last, test_set, at.with_name(at.name + "-zero"), "zero"))
+            t_curve += time.time() - t0
+        _write_json(curve_path, state)
     t1 = time.time()
-    uvilar("evaluate", "--checkpoint", str(run_dir / "checkpoints" / "last.pt"), "--data", str(test_set), "--split",
-           "test", "--out", str(pred), "--force", "-q")
-    summary = json.loads((pred / "evaluation.json").read_text())["summary"]
-    summary["uncertainty_correlation"] = uncertainty_correlation(read_predictions(pred)[1])
-    summary["train_s"], summary["eval_s"] = t1 - t0, time.time() - t1
+    summary = evaluate(model, last, test_set, pred)
+    t2 = time.time()
+    summary["blind"] = {mode: evaluate(model, last, test_set, pred.with_name(f"{pred.name}-{mode}"), mode)
+                        for mode in BLIND}
+    final = int(summary["step"] or steps)
+    add("real", final, summary)
+    add("zero", final, summary["blind"]["zero"])
+    _write_json(curve_path, state)
+    summary["curve"] = state["real"]
+    summary["curve_zero"] = state["zero"] if with_zero else []
+    summary["steps"] = final
+    summary["train_s"], summary["train_s_this_run"] = state["train_s"], t_train
+    summary["eval_s"], summary["blind_eval_s"], summary["curve_eval_s"] = t2 - t1, time.time() - t2, t_curve
     return summary
 
 
@@ -148,18 +299,91 @@ def prior_summary(pred: Path) -> dict[str, Any]:
 
     rows = read_predictions(pred)[1]
     summary = summarize(pose_errors([r["prior_pose"] for r in rows], [r["gt_pose_world"] for r in rows]))
-    summary["uncertainty_correlation"] = {a: float("nan") for a in CORR_AXES}
+    summary["uncertainty_correlation"] = {a: NAN for a in CORR_AXES}
+    summary["correction_fit"] = correction_fit([{**r, "pose_world": r["prior_pose"]} for r in rows])
     return summary
 
 
+def gain(s: dict[str, Any], key: str, mode: str | None = None) -> float:
+    """1 − MAE_real / MAE_blind for a metric; ``mode`` None = against the lower-MAE blind control."""
+    blind = s.get("blind") or {}
+    modes = [mode] if mode is not None else list(BLIND)
+    values = [blind[m][key] for m in modes if m in blind and math.isfinite(blind[m].get(key, NAN))]
+    ref = min(values) if values else NAN
+    return 1.0 - s[key] / ref if math.isfinite(ref) and ref > 0 else NAN
+
+
+def _pct(v: float) -> str:
+    return f"{100 * v:+.1f} %" if math.isfinite(v) else "—"
+
+
+def _num(v: float, digits: int = 2) -> str:
+    return f"{v:.{digits}f}" if isinstance(v, (int, float)) and math.isfinite(v) else "—"
+
+
 def table(rows: dict[str, dict[str, Any]]) -> str:
-    head = ["model", *(c for c, _ in COLUMNS), *(f"ρ(σ,err) {a[:3]}" for a in CORR_AXES)]
+    head = ["model", *(c for c, _ in COLUMNS), *(f"ρ(σ,err) {a[:3]}" for a in CORR_AXES), *(c for c, _ in FIT_COLUMNS),
+            *(f"{g} gain" for g, _ in GAINS)]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, s in rows.items():
-        corr = s["uncertainty_correlation"]
+        corr, fit = s["uncertainty_correlation"], s.get("correction_fit", {})
         vals = [f"{s[k]:.1f}" if "recall" in k else f"{s[k]:.2f}" for _, k in COLUMNS]
-        lines.append("| " + " | ".join([name, *vals, *(f"{corr.get(a, float('nan')):.2f}" for a in CORR_AXES)]) + " |")
+        lines.append("| " + " | ".join([name, *vals, *(_num(corr.get(a, NAN)) for a in CORR_AXES),
+                                        *(_num(fit.get(k, NAN)) for _, k in FIT_COLUMNS),
+                                        *(_pct(gain(s, k)) if "blind" in s else "—" for _, k in GAINS)]) + " |")
     return "\n".join(lines)
+
+
+def camera_table(rows: dict[str, dict[str, Any]]) -> str:
+    """What the camera adds: real vs blind MAE, the gain against each control and the conservative one."""
+    head = ["model", "lat MAE real / zero / shuffle (m)", "ori MAE real / zero / shuffle (°)",
+            "lat gain vs zero / shuffle", "ori gain vs zero / shuffle", "lat gain", "ori gain"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, s in rows.items():
+        blind = s.get("blind") or {}
+        mae = [" / ".join([_num(s[k]), *(_num(blind[m][k]) if m in blind else "—" for m in BLIND)]) for _, k in GAINS]
+        vs = [" / ".join(_pct(gain(s, k, m)) for m in BLIND) if blind else "—" for _, k in GAINS]
+        lines.append("| " + " | ".join([name, *mae, *vs, *(_pct(gain(s, k)) if blind else "—" for _, k in GAINS)]) + " |")
+    return "\n".join(lines)
+
+
+def plot_curves(rows: dict[str, dict[str, Any]], setting: str, path: Path) -> bool:
+    """Learning curves of one setting → PNG: a subplot per metric, a line per model, dashed the
+    zero-image control (U-ViLAR, baseline), dotted grey the prior. False when no model has a curve."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
+
+    models = [m for m, r in rows.items() if m != "prior" and r.get("curve")]
+    if not models:
+        return False
+    fig, axes = plt.subplots(2, 4, figsize=(17, 7.5))
+    colours = plt.get_cmap("tab10")
+    for ax, (label, key) in zip(axes.flat, CURVE_METRICS, strict=False):
+        for k, m in enumerate(models):
+            c = colours(k % 10)
+            for kind, style, suffix in (("curve", "o-", ""), ("curve_zero", "s--", " (zero images)")):
+                pts = [p for p in rows[m].get(kind) or [] if key in p]
+                if pts:
+                    ax.plot([p["step"] for p in pts], [p[key] for p in pts], style, color=c, ms=3,
+                            lw=1.5 if kind == "curve" else 1.0, label=m + suffix)
+        if "prior" in rows and key in rows["prior"]:
+            ax.axhline(rows["prior"][key], color="grey", ls=":", lw=1.5, label="prior")
+        ax.set(title=label, xlabel="training step")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.grid(alpha=0.3)
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    axes.flat[-1].axis("off")
+    axes.flat[-1].legend(handles, labels, loc="center", fontsize=9)
+    fig.suptitle(f"Learning curves on the held-out city ({setting})")
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.stem}.tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return True
 
 
 def report(results: dict[str, dict[str, Any]], args: argparse.Namespace, cities: list[str], elapsed_s: float) -> str:
@@ -168,14 +392,35 @@ def report(results: dict[str, dict[str, Any]], args: argparse.Namespace, cities:
              f"Data: {args.drives} drives × {args.frames} frames ({args.fps:g} fps) per training city, "
              f"{args.test_drives} × {args.frames} held-out frames; models at the configs/demo/*.yaml sizes, batch 4; "
              f"the last invocation took {elapsed_s:.0f} s on this machine (training times per model below).", ""]
+    lines += ["Columns: the paper's recalls (%) and MAE (m, °); ρ(σ,err) = Spearman correlation of each σ with its "
+              "|error|; lat / yaw slope and corr = least-squares slope and Pearson correlation of the predicted "
+              "correction (prediction − prior) against the true one (truth − prior; lateral on the true heading's "
+              "left axis): 1 = the whole correction, 0 = the prior returned; lat / ori gain = 1 − MAE_real / "
+              "MAE_blind, against the better (lower-MAE) of the two image-blind controls (`--images zero`: every "
+              "image the mean grey; `--images shuffle`: each frame another test frame's images): ≈ 0 = the model "
+              "localizes from the map and the prior alone.", ""]
     for setting, rows in results.items():
         budget = {m: f"{r['steps']} steps, {r['train_s']:.0f} s" for m, r in rows.items() if "steps" in r}
+        main_rows = {k: rows[k] for k in (*MAIN_MODELS, "prior") if k in rows}
         lines += [f"## {setting}", "", "Training: " + "; ".join(f"{m} {b}" for m, b in budget.items()), "",
-                  table({k: v for k, v in rows.items() if k in ("uvilar", "baseline", "prior")}), ""]
+                  table(main_rows), ""]
         for tab, names in ABLATIONS.items():
-            if all(n in rows for n in names):
+            if all(n in rows for n in names) and "uvilar" in rows:
                 lines += [f"### Table {tab} ({setting})", "",
                           table({**{n: rows[n] for n in names}, "uvilar (full)": rows["uvilar"]}), ""]
+        trained = {m: r for m, r in rows.items() if m != "prior"}
+        lines += [f"### What the camera adds ({setting})", "",
+                  camera_table({**{m: trained[m] for m in MAIN_MODELS if m in trained},
+                                **{m: r for m, r in trained.items() if m not in MAIN_MODELS},
+                                **({"prior": rows["prior"]} if "prior" in rows else {})}), ""]
+        slopes = {m: r["stage_slopes"] for m, r in trained.items() if r.get("stage_slopes")}
+        if slopes:
+            lines += [f"### Stage slopes ({setting}; `uvilar.model.diagnostics.stage_slopes`)", "",
+                      *(f"- {m}: " + ", ".join(f"{k} {v:.3f}" for k, v in sl.items()) for m, sl in slopes.items()), ""]
+        if plot_curves(rows, setting, args.out / f"curves-{setting}.png"):
+            lines += [f"### Learning curves ({setting})", "",
+                      "Held-out metrics after every chunk of training (dashed: zero images; dotted: the prior).", "",
+                      f"![learning curves, {setting}](curves-{setting}.png)", ""]
     text = "\n".join(lines)
     files = [("results.md", text), ("results.json", json.dumps(results, indent=1))]
     if not args.report_only:
@@ -198,39 +443,48 @@ def main() -> int:
     p.add_argument("--fps", type=float, default=1.0, help="frames per second along a drive")
     p.add_argument("--steps", type=int, default=400, help="training steps per model (batch 4), fine setting")
     p.add_argument("--reloc-steps", type=int, default=None, help="training steps in the reloc setting (default --steps)")
+    p.add_argument("--eval-every", type=int, default=100,
+                   help="learning curves: evaluate on the held-out city every N training steps (0: only at the end)")
+    p.add_argument("--models", default=",".join(MAIN_MODELS),
+                   help="main models to train and evaluate (comma-separated: uvilar, baseline); "
+                        "the ablations follow --no-ablations")
     p.add_argument("--no-ablations", action="store_true")
     p.add_argument("--ablation-settings", default="fine", help="settings in which the ablations run")
     p.add_argument("--out", type=Path, default=ROOT / "out" / "bench_accuracy")
     p.add_argument("--report-only", action="store_true",
-                   help="rewrite the tables from OUT/results.json, recomputing the σ–error correlations "
-                        "from the stored predictions (no training)")
+                   help="rewrite the tables and curves from OUT/results.json, recomputing the σ–error correlations, "
+                        "correction slopes and stage slopes from the stored predictions (no training)")
     args = p.parse_args()
     cities = args.train_cities.split(",")
     if args.test_city in cities:
         p.error(f"the test city {args.test_city} must not be a training city")
+    models = [m for m in args.models.split(",") if m]
+    if not set(models) <= set(MAIN_MODELS):
+        p.error(f"--models {args.models}: choose from {', '.join(MAIN_MODELS)}")
+    if args.eval_every < 0:
+        p.error("--eval-every must be ≥ 0")
     args.out.mkdir(parents=True, exist_ok=True)
     # results accumulate across invocations: a rerun replaces the (setting, model) rows it runs
     results: dict[str, dict[str, Any]] = (json.loads((args.out / "results.json").read_text())
                                           if (args.out / "results.json").exists() else {})
     t_start = time.time()
     if args.report_only:
-        from uvilar.demo import uncertainty_correlation
-        from uvilar.engine.infer import read_predictions
-
         results = json.loads((args.out / "results.json").read_text())
         for setting, rows in results.items():
             for m, r in rows.items():
-                if m != "prior":
-                    pred_rows = read_predictions(args.out / "eval" / f"{m}-{setting}")[1]
-                    r["uncertainty_correlation"] = uncertainty_correlation(pred_rows)
-                else:
-                    r["uncertainty_correlation"] = {a: float("nan") for a in CORR_AXES}
+                pred = args.out / "eval" / f"{m}-{setting}"
+                if m == "prior":
+                    r.update(prior_summary(next(args.out / "eval" / f"{x}-{setting}" for x in rows if x != "prior")))
+                    continue
+                diagnose(m, pred, r)
+                for mode, b in (r.get("blind") or {}).items():
+                    diagnose(m, pred.with_name(f"{pred.name}-{mode}"), b)
         elapsed = json.loads((args.out / "timing.json").read_text())["total_s"] if (args.out / "timing.json").exists() \
             else float("nan")
         print(report(results, args, cities, elapsed))
         return 0
     # the main comparison in every setting first, then the ablations (an interrupted run keeps the former)
-    jobs: list[tuple[str, str]] = [(s, m) for s in args.settings.split(",") for m in ("uvilar", "baseline")]
+    jobs: list[tuple[str, str]] = [(s, m) for s in args.settings.split(",") for m in models]
     if not args.no_ablations:
         jobs += [(s, a) for s in args.ablation_settings.split(",") if s in args.settings.split(",")
                  for group in ABLATIONS.values() for a in group]
@@ -245,12 +499,13 @@ def main() -> int:
                                       args.out))
         steps = args.steps if setting == "fine" or args.reloc_steps is None else args.reloc_steps
         rows = results.setdefault(setting, {})
-        rows[m] = train_and_evaluate(m, setting, *data[setting], steps, args.out)
-        rows[m]["steps"] = steps
+        rows[m] = train_and_evaluate(m, setting, *data[setting], steps, args.eval_every, args.out, rows.get(m))
         if "prior" not in rows:
             rows["prior"] = prior_summary(args.out / "eval" / f"{m}-{setting}")
         report(results, args, cities, time.time() - t_start)  # partial tables survive an interruption
         print(f"   {m}: {json.dumps({k: round(v, 3) for k, v in rows[m].items() if isinstance(v, float)})}", flush=True)
+        print(f"   {m} correction fit: {json.dumps({k: round(v, 3) for k, v in rows[m]['correction_fit'].items()})}; "
+              + ", ".join(f"{g} gain {_pct(gain(rows[m], k))}" for g, k in GAINS), flush=True)
     print(report(results, args, cities, time.time() - t_start))
     return 0
 
