@@ -61,7 +61,7 @@ def test_every_trainable_parameter_gets_a_gradient(batch1: Batch) -> None:
     model = tiny()
     out = model(batch1)
     losses = model.loss(batch1, out)
-    assert set(losses) == {"pu", "ga", "la", "hist", "coarse", "fine", "posterior", "total"}
+    assert set(losses) == {"pu", "ga", "la", "hist", "joint", "coarse", "fine", "posterior", "total"}
     losses["total"].backward()
     missing = [n for n, p in model.named_parameters() if p.requires_grad and (p.grad is None or not p.grad.any())]
     assert missing == []
@@ -120,6 +120,7 @@ def test_each_ablation_config_builds_trains_a_step_and_predicts(path: Path, batc
     losses = model.loss(batch1, out)
     losses["total"].backward()
     opt.step()
+    model.eval()  # in training the refinement window is centred near the truth (random)
     pred = model.predict(model(batch1))
     assert torch.isfinite(pred.pose_in_crop).all() and pred.pose_in_crop.shape == (2, 3)
     if switches.get("association") is False:

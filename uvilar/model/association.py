@@ -141,16 +141,20 @@ class LocalAssociation(nn.Module):
         cj = ((torch.arange(a, device=device) + 0.5) * width / a).long()
         i0 = (ci - w // 2).clamp(0, height - w)
         j0 = (cj - w // 2).clamp(0, width - w)
-        di = torch.randint(0, w, (a, a, self.points), device=device)
-        dj = torch.randint(0, w, (a, a, self.points), device=device)
+        # K distinct cells per window (drawn without replacement: a repeated cell would be its own
+        # negative in the K×K contrastive matrix)
+        k = min(self.points, w * w)
+        flat = torch.rand(a, a, w * w, device=device).argsort(-1)[..., :k]
+        di, dj = flat // w, flat % w
         rows = i0.view(a, 1, 1) + di
         cols = j0.view(1, a, 1) + dj
-        return (rows * width + cols).view(a * a, self.points)
+        return (rows * width + cols).view(a * a, k)
 
     def loss(self, fv: Tensor, fm: Tensor, gt_points_m: Tensor, valid: Tensor, map_resolution_m: Tensor) -> Tensor:
         """fv [B, D, Hv, Wv] / fm [B, D, Hm, Wm]: pre-fusion BEV features; gt_points_m [B, Nv, 2]:
         each visual cell's true position in the map crop frame; valid [B, Nv]: visible and inside
-        the map. Returns the mean symmetric cross-entropy over valid points."""
+        the map; ``map_resolution_m``: the resolution of ``fm`` (the BEV's, not the crop's).
+        Returns the mean symmetric cross-entropy over valid points."""
         b, _, h, w = fv.shape
         idx = self.sample_indices(h, w, fv.device)  # [M, K]
         m, k = idx.shape

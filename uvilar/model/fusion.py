@@ -51,9 +51,21 @@ class Attention(nn.Module):
 
 
 class CrossModalFusion(nn.Module):
-    def __init__(self, dim: int, heads: int, layers: int, kv_stride: int) -> None:
+    """Alternating self- and cross-attention between the visual and the map BEV.
+
+    Positions enter the self-attention only. Visual cells (vehicle frame) and map cells (crop
+    frame) share metric coordinates that coincide at the prior pose, so with positions in the
+    cross-attention a visual cell can find "the map cell where I would be if the prior were
+    right" and copy it: the association then rewards the prior, and the camera barely matters
+    (measured: lateral MAE 0.51 m with images vs 0.58 m with grey images). Without them the
+    cross-attention exchanges content (what kind of place this is), not the prior's alignment.
+    ``cross_positions=True`` restores positions in the cross-attention (for comparison).
+    """
+
+    def __init__(self, dim: int, heads: int, layers: int, kv_stride: int, cross_positions: bool = False) -> None:
         super().__init__()
         self.dim = dim
+        self.cross_positions = cross_positions
         # per layer: SA over visual, SA over map, CA visual→map, CA map→visual
         self.blocks = nn.ModuleList([Attention(dim, heads, kv_stride) for _ in range(4 * layers)])
 
@@ -65,5 +77,9 @@ class CrossModalFusion(nn.Module):
             sa_v, sa_m, ca_v, ca_m = self.blocks[k: k + 4]
             sv = sa_v(fv, ev, fv, ev)
             sm = sa_m(fm, em, fm, em)
-            fv, fm = ca_v(sv, ev, sm, em), ca_m(sm, em, sv, ev)
+            if self.cross_positions:
+                fv, fm = ca_v(sv, ev, sm, em), ca_m(sm, em, sv, ev)
+            else:
+                zv, zm = torch.zeros_like(ev), torch.zeros_like(em)
+                fv, fm = ca_v(sv, zv, sm, zm), ca_m(sm, zm, sv, zv)
         return fv, fm

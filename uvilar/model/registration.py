@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from uvilar.model.association import support_window
-from uvilar.model.warp import sample_crop, sample_grid, se2_apply
+from uvilar.model.warp import sample_crop, sample_grid_quadratic, se2_apply
 
 
 def gaussian_histogram_target(value: Tensor, centers: Tensor, sigma: float) -> Tensor:
@@ -56,11 +56,12 @@ def vote_window_radius(points_m: Tensor, reach_m: float, reach_rad: float, resol
     """Half-size r (cells) of the map window that holds every position a visual cell can vote from.
 
     A cell at p (vehicle frame) lands at t + R(φ)·p with |t_x|, |t_y| ≤ ``reach_m`` and
-    |φ| ≤ ``reach_rad``: at most √2·reach + 2·|p|·sin(reach_rad/2) from p. Two more cells cover
-    the cell that holds p itself and the bilinear neighbours.
+    |φ| ≤ ``reach_rad``: at most √2·reach + 2·|p|·sin(reach_rad/2) from p. Three more cells cover
+    the cell that holds p itself, the bilinear neighbours and the neighbours of those (the second
+    differences of :func:`~uvilar.model.warp.sample_grid_quadratic`).
     """
     disp = math.sqrt(2) * reach_m + 2 * float(points_m.norm(dim=-1).max()) * math.sin(min(reach_rad, math.pi) / 2)
-    return math.ceil(disp / resolution_m) + 2
+    return math.ceil(disp / resolution_m) + 3
 
 
 class PositiveScale(nn.Module):
@@ -90,24 +91,39 @@ class PositiveScale(nn.Module):
 
 
 class PoseDecoder(nn.Module):
-    def __init__(self, bins_yaw: int, hidden: int = 32) -> None:
+    """Votes of the visual cells for vehicle poses → joint pose logits (the decoder of eq. 10's histograms).
+
+    The joint logits are ``s · votes`` plus a residual from a small 3-D convolution over
+    (yaw, x, y) with replicate padding and a near-zero initial last layer. A 3-D convolution is
+    translation-equivariant in pose, so the residual can sharpen or smooth the evidence but not
+    learn where poses usually are (a 2-D convolution with yaw bins as channels learned the
+    population's yaw distribution and threw the per-frame yaw evidence away). ``s`` starts at
+    ``scale_init``: the votes are a *mean* log-likelihood over the visible cells, in which a 1°
+    yaw error at 22 m range costs ≈ 0.03 nats, so a unit scale left the yaw logits flat.
+    """
+
+    def __init__(self, bins_yaw: int, hidden: int = 8, scale_init: float = 50.0) -> None:
         super().__init__()
+        last = nn.Conv3d(hidden, 1, 3, 1, 1, padding_mode="replicate", bias=False)
+        nn.init.normal_(last.weight, std=1e-3)  # ≈ 0: starts as the scaled votes, yet trains
         self.net = nn.Sequential(
-            nn.Conv2d(bins_yaw, hidden, 3, 1, 1), nn.ReLU(inplace=True),
-            nn.Conv2d(hidden, hidden, 3, 1, 1), nn.ReLU(inplace=True), nn.Conv2d(hidden, bins_yaw, 3, 1, 1),
+            nn.Conv3d(1, hidden, 3, 1, 1, padding_mode="replicate"), nn.ReLU(inplace=True),
+            nn.Conv3d(hidden, hidden, 3, 1, 1, padding_mode="replicate"), nn.ReLU(inplace=True), last,
         )
-        self.scale = PositiveScale(1.0)
+        self.scale = PositiveScale(scale_init)
 
     def votes(self, log_p: Tensor, map_hw: int, map_resolution_m: Tensor, vis_points_m: Tensor,
               weights: Tensor, cx: Tensor, cy: Tensor, cyaw: Tensor, window: bool = True) -> Tensor:
-        """log_p [B, Nv, Nm]; vis_points_m [Nv, 2]; weights [B, Nv] → mean log-likelihood [B, Nφ, Nx, Ny].
+        """log_p [B, Nv, Nm]; vis_points_m [Nv, 2]; weights [B, Nv] (≥ 0) → weighted mean
+        log-likelihood [B, Nφ, Nx, Ny].
 
         A visual cell i can only vote from map cells within reach of where it lies at pose 0
         (|t| ≤ the x/y range, |φ| ≤ the yaw range), so each cell's log P is first cut to that
         window (:func:`vote_window_radius`); the result equals sampling the whole map, but the
         sampling and its backward pass touch (2r+1)² cells per visual cell instead of Nm (≈ 8×
         fewer for the ``fine`` ranges). ``window=False`` (or a window as large as the map) samples
-        the whole map.
+        the whole map. log P is sampled with :func:`sample_grid_quadratic`: plain bilinear
+        sampling pulls the votes to the lattice of the prior (its yaw, whole-cell shifts).
         """
         b, nv, _ = log_p.shape
         lp = (log_p.float() + math.log(map_hw * map_hw)).clamp(min=-10.0)  # log(P·Nm): 0 = uniform
@@ -128,7 +144,7 @@ class PoseDecoder(nn.Module):
             lp = lp.view(b * nv, 1, map_hw, map_hw)
             x_max = y_max = res * map_hw / 2
         grid_xy = torch.stack(torch.meshgrid(cx, cy, indexing="ij"), -1)  # [Nx, Ny, 2]
-        wn = weights / weights.sum(-1, keepdim=True).clamp(min=1)
+        wn = weights / weights.sum(-1, keepdim=True).clamp(min=1e-6)
         out = []
         for yaw in cyaw:  # one yaw bin at a time bounds the memory to B·Nv·Nx·Ny
             c, s = torch.cos(yaw), torch.sin(yaw)
@@ -136,13 +152,21 @@ class PoseDecoder(nn.Module):
                                s * vis_points_m[:, 0] + c * vis_points_m[:, 1]], -1)  # [Nv, 2]
             pts = grid_xy.unsqueeze(0) + rot.view(nv, 1, 1, 2)  # [Nv, Nx, Ny, 2]
             pts = pts.unsqueeze(0).expand(b, -1, -1, -1, -1).reshape(b * nv, *grid_xy.shape)
-            v = sample_grid(lp, pts, x_max, y_max, res)[:, 0].view(b, nv, *grid_xy.shape[:2])
+            v = sample_grid_quadratic(lp, pts, x_max, y_max, res)[:, 0].view(b, nv, *grid_xy.shape[:2])
             out.append(torch.einsum("bvxy,bv->bxy", v, wn))
         return torch.stack(out, dim=1)
 
     def forward(self, votes: Tensor) -> Tensor:
         """votes [B, Nφ, Nx, Ny] → joint logits [B, Nφ, Nx, Ny]."""
-        return self.scale() * votes + self.net(votes)
+        z = self.scale() * votes
+        z = z - z.flatten(1).amax(-1).view(-1, 1, 1, 1).detach()
+        return z + self.net(z.clamp(min=-30.0).unsqueeze(1) / 10.0)[:, 0]
+
+
+def _extend(centers: Tensor) -> Tensor:
+    """Uniform bin centres [N] with one more centre on each side → [N + 2]."""
+    step = centers[1] - centers[0] if centers.numel() > 1 else centers.new_tensor(1.0)
+    return torch.cat([centers[:1] - step, centers, centers[-1:] + step])
 
 
 class Registration(nn.Module):
@@ -154,29 +178,37 @@ class Registration(nn.Module):
 
     def __init__(self, dim: int, bins_xy: int, bins_yaw: int, range_m: float, range_rad: float,
                  hist_sigma_bins: float, cand_xy: int, cand_yaw: int, refine_m: float, refine_rad: float,
-                 use_refinement: bool, use_prior: bool) -> None:
+                 use_refinement: bool, use_prior: bool, vote_scale_init: float = 50.0,
+                 cost_scale_init: float = 50.0) -> None:
         super().__init__()
         self.register_buffer("cx", torch.linspace(-range_m, range_m, bins_xy), persistent=False)
         self.register_buffer("cy", torch.linspace(-range_m, range_m, bins_xy), persistent=False)
         self.register_buffer("cyaw", torch.linspace(-range_rad, range_rad, bins_yaw), persistent=False)
-        self.sigma_xy = hist_sigma_bins * 2 * range_m / max(bins_xy - 1, 1)
-        self.sigma_yaw = hist_sigma_bins * 2 * range_rad / max(bins_yaw - 1, 1)
-        self.decoder = PoseDecoder(bins_yaw)
+        self.step_xy = 2 * range_m / max(bins_xy - 1, 1)
+        self.step_yaw = 2 * range_rad / max(bins_yaw - 1, 1)
+        self.sigma_xy = hist_sigma_bins * self.step_xy
+        self.sigma_yaw = hist_sigma_bins * self.step_yaw
+        self.decoder = PoseDecoder(bins_yaw, scale_init=vote_scale_init)
         nin = 2 * bins_xy + bins_yaw
         self.coarse_mlp = nn.Sequential(nn.Linear(nin, 128), nn.ReLU(inplace=True), nn.Linear(128, 3))
-        # small (not zero) init: starts at the histogram means yet passes gradients to layer 0
+        # small (not zero) init: starts at the joint mode yet passes gradients to layer 0
         last = self.coarse_mlp[2]
         assert isinstance(last, nn.Linear)
         nn.init.normal_(last.weight, std=1e-3)
         nn.init.zeros_(last.bias)
         self.use_refinement, self.use_prior = use_refinement, use_prior
+        self.refine_m, self.refine_rad = refine_m, refine_rad
         self.register_buffer("off_xy", torch.linspace(-refine_m, refine_m, cand_xy), persistent=False)
         self.register_buffer("off_yaw", torch.linspace(-refine_rad, refine_rad, cand_yaw), persistent=False)
         self.lam = nn.Parameter(torch.tensor(-0.1))  # λ of eq. 13 (prior lowers the cost)
         self.gamma = PositiveScale(1.0)  # γ of eq. 14
-        self.cost_scale = PositiveScale(10.0)
+        # the cost is a mean distance of unit vectors: candidates one step apart differ by ~0.01
+        self.cost_scale = PositiveScale(cost_scale_init)
+        # replicate padding: zero padding would let the convolution prefer the window's centre
+        # (the coarse pose) whatever the costs say
         self.cost_net = nn.Sequential(
-            nn.Conv3d(1, 8, 3, 1, 1), nn.ReLU(inplace=True), nn.Conv3d(8, 1, 3, 1, 1)
+            nn.Conv3d(1, 8, 3, 1, 1, padding_mode="replicate"), nn.ReLU(inplace=True),
+            nn.Conv3d(8, 1, 3, 1, 1, padding_mode="replicate"),
         )
 
     def histograms(self, joint_logits: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -186,17 +218,54 @@ class Registration(nn.Module):
         pyaw = torch.softmax(joint_logits.logsumexp(dim=(2, 3)), -1)
         return px, py, pyaw
 
-    def coarse_pose(self, px: Tensor, py: Tensor, pyaw: Tensor) -> Tensor:
-        """MLP on [p_x, p_y, p_φ] → (x_c, y_c, φ_c) [B, 3]; the MLP regresses a residual on the
-        histogram means so that training starts from a sensible pose."""
-        mean = torch.stack([(px * self.cx).sum(-1), (py * self.cy).sum(-1), (pyaw * self.cyaw).sum(-1)], -1)
-        return mean + self.coarse_mlp(torch.cat([px, py, pyaw], -1))
+    def joint_mode(self, joint_logits: Tensor) -> Tensor:
+        """The mode of the joint pose distribution, refined by the expectation over its 3×3×3
+        neighbourhood → (x, y, φ) [B, 3].
 
-    def candidates(self, coarse: Tensor) -> Tensor:
-        """Candidate poses [B, Ds, Hs, Ws, 3] around the coarse pose."""
+        Yaw and lateral offset trade off (1.5° at 22 m moves a cell ≈ 0.5 m sideways), so the
+        joint posterior is a slanted ridge; the marginal means and the expectation over a whole
+        box both fall back to the box centre (the prior). The joint mode does not.
+        """
+        b, _, nx, ny = joint_logits.shape
+        flat = joint_logits.flatten(1).argmax(-1)
+        k, i, j = flat // (nx * ny), (flat // ny) % nx, flat % ny
+        pad = F.pad(joint_logits, (1, 1, 1, 1, 1, 1), value=-1e4)
+        d = torch.arange(-1, 2, device=joint_logits.device)
+        kk = (k + 1).view(b, 1, 1, 1) + d.view(1, 3, 1, 1)
+        ii = (i + 1).view(b, 1, 1, 1) + d.view(1, 1, 3, 1)
+        jj = (j + 1).view(b, 1, 1, 1) + d.view(1, 1, 1, 3)
+        win = pad[torch.arange(b, device=pad.device).view(b, 1, 1, 1), kk, ii, jj]  # [B, 3, 3, 3]
+        w = torch.softmax(win.flatten(1), -1).view(b, 3, 3, 3)
+        yaw = (w.sum((2, 3)) * _extend(self.cyaw)[kk[:, :, 0, 0]]).sum(-1)
+        x = (w.sum((1, 3)) * _extend(self.cx)[ii[:, 0, :, 0]]).sum(-1)
+        y = (w.sum((1, 2)) * _extend(self.cy)[jj[:, 0, 0, :]]).sum(-1)
+        return torch.stack([x, y, yaw], -1)
+
+    def coarse_pose(self, joint_logits: Tensor, px: Tensor, py: Tensor, pyaw: Tensor) -> Tensor:
+        """Joint mode + the MLP on [p_x, p_y, p_φ] → (x_c, y_c, φ_c) [B, 3].
+
+        The MLP (the paper's regressor on the histograms) adds a residual of at most one bin per
+        DoF: unbounded, it learnt the population's pose distribution instead of the evidence."""
+        step = torch.tensor([self.step_xy, self.step_xy, self.step_yaw], device=px.device, dtype=px.dtype)
+        return self.joint_mode(joint_logits) + step * torch.tanh(self.coarse_mlp(torch.cat([px, py, pyaw], -1)))
+
+    def candidates(self, centre: Tensor) -> Tensor:
+        """Candidate poses [B, Ds, Hs, Ws, 3] around ``centre`` [B, 3] (the coarse pose)."""
         yaw, x, y = torch.meshgrid(self.off_yaw, self.off_xy, self.off_xy, indexing="ij")
         off = torch.stack([x, y, yaw], -1)
-        return coarse.view(-1, 1, 1, 1, 3) + off.unsqueeze(0)
+        return centre.view(-1, 1, 1, 1, 3) + off.unsqueeze(0)
+
+    def training_centre(self, coarse: Tensor, gt: Tensor) -> Tensor:
+        """Where the candidates go during training: the coarse pose where it lies well inside the
+        refinement window of the truth; elsewhere the truth plus a uniform offset of up to half the
+        window. Early in training (and always in ``reloc``) the coarse pose is far from the truth,
+        so a window around it would hold no target and the refinement would never be trained."""
+        lim = torch.tensor([self.refine_m, self.refine_m, self.refine_rad], device=coarse.device, dtype=coarse.dtype)
+        off = coarse.detach() - gt
+        off = torch.cat([off[:, :2], torch.atan2(torch.sin(off[:, 2:]), torch.cos(off[:, 2:]))], -1)
+        far = (off.abs() > 0.75 * lim).any(-1, keepdim=True)
+        jitter = (torch.rand_like(gt) * 2 - 1) * 0.5 * lim
+        return torch.where(far, gt + jitter, coarse)
 
     def joint_prior(self, px: Tensor, py: Tensor, pyaw: Tensor, cand: Tensor) -> Tensor:
         """p_x ⊗ p_y ⊗ p_φ at the candidates, renormalized over them and scaled so that a
@@ -213,16 +282,18 @@ class Registration(nn.Module):
         """Mean L2 feature distance per candidate → [B, Ds, Hs, Ws].
 
         fv [B, D, Nv] and fm [B, D, Hm, Wm] unit-normalized; weights [B, Nv]; map_valid [B, 1, Hm, Wm].
+        The warped map features are normalized again: bilinear mixing shortens unit vectors
+        between cell centres, which made candidates on the map lattice (the prior's yaw) look closer.
         """
         b, ds, hs, ws, _ = cand.shape
         out = []
         for k in range(ds):  # chunk over yaw candidates
             c = cand[:, k].reshape(b, hs * ws, 1, 3)
             pts = se2_apply(c, vis_points_m.view(1, 1, -1, 2))  # [B, Hs·Ws, Nv, 2]
-            warped = sample_crop(fm, pts, map_resolution_m)  # [B, D, Hs·Ws, Nv]
+            warped = F.normalize(sample_crop(fm, pts, map_resolution_m).float(), dim=1)  # [B, D, Hs·Ws, Nv]
             inside = sample_crop(map_valid, pts, map_resolution_m, mode="nearest")[:, 0]
             # in float32: the 1e-8 that keeps sqrt differentiable at 0 underflows in fp16
-            dist = (warped.float() - fv.float().unsqueeze(2)).pow(2).sum(1).add(1e-8).sqrt()
+            dist = (warped - fv.float().unsqueeze(2)).pow(2).sum(1).add(1e-8).sqrt()
             w = weights.unsqueeze(1) * inside
             out.append((dist * w).sum(-1) / w.sum(-1).clamp(min=1e-6))
         return torch.stack(out, 1).view(b, ds, hs, ws)
@@ -238,3 +309,31 @@ class Registration(nn.Module):
         mean = (post.unsqueeze(-1) * flat).sum(1)
         std = ((post.unsqueeze(-1) * (flat - mean.unsqueeze(1)) ** 2).sum(1)).add(1e-12).sqrt()
         return mean, post.view_as(logits), std
+
+    def hist_moments(self, px: Tensor, py: Tensor, pyaw: Tensor) -> tuple[Tensor, Tensor]:
+        """Mean and standard deviation of the marginal histograms → ([B, 3], [B, 3])."""
+        mus, sds = [], []
+        for p, centers in ((px, self.cx), (py, self.cy), (pyaw, self.cyaw)):
+            mu = (p * centers).sum(-1)
+            mus.append(mu)
+            sds.append((p * (centers - mu.unsqueeze(-1)) ** 2).sum(-1).add(1e-12).sqrt())
+        return torch.stack(mus, -1), torch.stack(sds, -1)
+
+    def mixture_sigma(self, fine: Tensor, post_std: Tensor, centre: Tensor, px: Tensor, py: Tensor,
+                      pyaw: Tensor) -> Tensor:
+        """Per-DoF σ [B, 3] of the two-stage estimate, as the standard deviation of a mixture.
+
+        With probability ``q`` (the histogram mass inside the refinement window around
+        ``centre``) the truth is in the window and the fine posterior describes it; otherwise it
+        is somewhere the coarse histogram puts it. σ² = q·σ_post² + (1 − q)·σ_hist² +
+        q(1 − q)·(μ_fine − μ_hist)². The posterior alone is capped by its window (±refine range),
+        so it could not say "I am lost" when the coarse stage is.
+        """
+        mu_h, sd_h = self.hist_moments(px, py, pyaw)
+        qs = []
+        for d, (p, centers) in enumerate(((px, self.cx), (py, self.cy), (pyaw, self.cyaw))):
+            half = (self.refine_rad if d == 2 else self.refine_m) + 0.5 * (self.step_yaw if d == 2 else self.step_xy)
+            qs.append((p * ((centers - centre[:, d:d + 1]).abs() <= half)).sum(-1))
+        q = torch.stack(qs, -1).clamp(0, 1)
+        var = q * post_std ** 2 + (1 - q) * sd_h ** 2 + q * (1 - q) * (fine - mu_h) ** 2
+        return var.add(1e-12).sqrt()

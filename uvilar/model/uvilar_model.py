@@ -62,6 +62,7 @@ class UViLARConfig(ModelConfig):
     fusion_layers: int = 1
     fusion_heads: int = 4
     fusion_kv_stride: int = 2
+    fusion_cross_positions: bool = False  # positions in the cross-attention: lets cells copy the map at the prior
     # --- PU-guided association (Tables a1/a2)
     association: bool = True
     perceptual_uncertainty: bool = True
@@ -84,8 +85,10 @@ class UViLARConfig(ModelConfig):
     hist_sigma_bins: float = 1.0  # σ of the Gaussian histogram targets, in bins
     cand_xy: int = 7  # H_s = W_s; cost memory ∝ D·Nv·cand_xy²·cand_yaw
     cand_yaw: int = 5  # D_s
-    refine_range_m: float = 1.5  # Δx = Δy
-    refine_range_deg: float = 3.0  # Δφ
+    refine_range_m: float | None = None  # Δx = Δy; None: max(1.5 m, two histogram bins)
+    refine_range_deg: float | None = None  # Δφ; None: max(3°, two histogram bins)
+    vote_scale_init: float = 50.0  # pose-decoder scale on the mean vote log-likelihood (learned)
+    cost_scale_init: float = 50.0  # registration scale on the mean feature distance (learned)
     # --- loss weights
     w_pu: float = 0.5
     w_ga: float = 1.0
@@ -94,7 +97,18 @@ class UViLARConfig(ModelConfig):
     w_coarse: float = 1.0
     w_fine: float = 1.0
     w_posterior: float = 1.0  # cross-entropy of the registration posterior vs a Gaussian at the truth (0 = off)
-    yaw_weight_m_per_rad: float = 10.0  # 1° of yaw error costs like 0.17 m
+    w_joint: float = 1.0  # cross-entropy of the joint pose volume vs p_x ⊗ p_y ⊗ p_φ targets (0 = off)
+    yaw_weight_m_per_rad: float = 20.0  # ≈ the mean lever arm of the visual cells: 1° costs like 0.35 m
+
+    def refine_window(self) -> tuple[float, float]:
+        """(Δ metres, Δ radians) of the refinement window: the configured ranges, or by default
+        at least two coarse-histogram bins, so that the refinement can correct a coarse error of
+        a bin or two (in ``reloc`` a bin is 2 m / 4°; a fixed ±1.5 m / ±3° could not)."""
+        step_xy = 2 * self.pose_range_m / max(self.pose_bins_xy - 1, 1)
+        step_deg = 2 * self.pose_range_deg / max(self.pose_bins_yaw - 1, 1)
+        rm = self.refine_range_m if self.refine_range_m is not None else max(1.5, 2 * step_xy)
+        rd = self.refine_range_deg if self.refine_range_deg is not None else max(3.0, 2 * step_deg)
+        return rm, math.radians(rd)
 
 
 def pose_l1(pred: Tensor, gt: Tensor, yaw_weight: float) -> Tensor:
@@ -129,15 +143,18 @@ class UViLAR(LocalizationModel):
                                   c.points_per_pillar, c.view_layers, c.view_offset_scale, c.view_offsets)
         self.map_encoder = MapEncoder(in_channels, c.dim, c.map_width, c.map_levels,
                                       MapEncoder.level_for(map_res, c.bev_resolution_m))
-        self.fusion = CrossModalFusion(c.dim, c.fusion_heads, c.fusion_layers, c.fusion_kv_stride) if c.fusion else None
+        self.fusion = (CrossModalFusion(c.dim, c.fusion_heads, c.fusion_layers, c.fusion_kv_stride,
+                                        c.fusion_cross_positions) if c.fusion else None)
         use_pu = c.association and c.perceptual_uncertainty
         self.pu = PerceptualUncertainty(c.dim, in_channels) if use_pu else None
         self.ga = GlobalAssociation(use_uncertainty=use_pu)
         self.la = (LocalAssociation(c.dim, c.la_dim, c.la_anchors_per_side, c.la_window_px, c.la_points,
                                     c.la_temperature) if c.association and c.local_association else None)
+        refine_m, refine_rad = c.refine_window()
         self.reg = Registration(c.dim, c.pose_bins_xy, c.pose_bins_yaw, c.pose_range_m,
                                 math.radians(c.pose_range_deg), c.hist_sigma_bins, c.cand_xy, c.cand_yaw,
-                                c.refine_range_m, math.radians(c.refine_range_deg), c.registration, c.pose_prior)
+                                refine_m, refine_rad, c.registration, c.pose_prior, c.vote_scale_init,
+                                c.cost_scale_init)
         centers = grid_cell_centers(self.hv, self.wv, x1, y1, r)
         self.register_buffer("vis_points", centers.reshape(-1, 2), persistent=False)
         span = max(abs(x0), abs(x1), abs(y0), abs(y1))
@@ -191,18 +208,29 @@ class UViLAR(LocalizationModel):
         _, log_p = self.ga(fv, fm, u, map_valid.flatten(1))
         out["log_assoc"] = log_p
         weights = visible.flatten(1).float()
-        votes = self.reg.decoder.votes(log_p, hm, bev_res, self.vis_points, weights,
-                                       self.reg.cx, self.reg.cy, self.reg.cyaw)
-        px, py, pyaw = self.reg.histograms(self.reg.decoder(votes))
-        out.update(hist_x=px, hist_y=py, hist_yaw=pyaw)
-        coarse = self.reg.coarse_pose(px, py, pyaw)
+        # perceptual uncertainty weighs each cell's vote (exp(−U_P): confident cells count more);
+        # in S_uncert the tiled U_P is constant along each row and cancels in the softmax
+        vote_w = weights * torch.exp(-u.flatten(1).float()) if u is not None else weights
+        reg = self.reg
+        votes = reg.decoder.votes(log_p, hm, bev_res, self.vis_points, vote_w, reg.cx, reg.cy, reg.cyaw)
+        joint = reg.decoder(votes)
+        px, py, pyaw = reg.histograms(joint)
+        out.update(hist_x=px, hist_y=py, hist_yaw=pyaw, joint_logits=joint)
+        coarse = reg.coarse_pose(joint, px, py, pyaw)
         out["pose_coarse"] = coarse
-        if self.reg.use_refinement:
-            cand = self.reg.candidates(coarse)
+        with torch.no_grad():  # the pose after each stage, for the diagnostics (raw votes → joint → histograms)
+            mu_h, _ = reg.hist_moments(px, py, pyaw)
+            out["stage_pose"] = torch.stack([reg.joint_mode(votes * 1e3), reg.joint_mode(joint), mu_h,
+                                             coarse.detach()], 1)
+        if reg.use_refinement:
+            centre = (reg.training_centre(coarse, batch["gt_pose_in_crop"].float())
+                      if self.training and "gt_pose_in_crop" in batch else coarse)
+            out["refine_centre"] = centre
+            cand = reg.candidates(centre)
             prior = self.reg.joint_prior(px, py, pyaw, cand)
             d_cost = self.reg.cost(F.normalize(fv.flatten(2), dim=1), F.normalize(fm, dim=1), self.vis_points,
                                    weights, map_valid.float(), bev_res, cand)
-            fine, post, std = self.reg.refine(d_cost, prior, cand)
+            fine, post, std = reg.refine(d_cost, prior, cand)
             out.update(pose_fine=fine, posterior=post, candidates=cand, posterior_std=std, cost=d_cost)
         return out
 
@@ -232,7 +260,9 @@ class UViLAR(LocalizationModel):
             log_p = torch.gather(output["log_assoc"], 2, idx)
             losses["ga"] = c.w_ga * GlobalAssociation.loss(log_p, g, valid & (g.sum(-1) > 0))
         if self.la is not None:
-            losses["la"] = c.w_la * self.la.loss(output["fv0"], output["fm0"], gt_pts, valid, res)
+            # fm0 is on the BEV grid: sample it at the BEV's resolution, not the crop's
+            losses["la"] = c.w_la * self.la.loss(output["fv0"], output["fm0"], gt_pts, valid, torch.full_like(
+                res, c.bev_resolution_m))
         reg = self.reg
         tx = gaussian_histogram_target(gt[:, 0], reg.cx, reg.sigma_xy)
         ty = gaussian_histogram_target(gt[:, 1], reg.cy, reg.sigma_xy)
@@ -240,6 +270,10 @@ class UViLAR(LocalizationModel):
         ce = torch.stack([-(t * torch.log(p.clamp(min=1e-12))).sum(-1).mean()
                           for t, p in ((tx, output["hist_x"]), (ty, output["hist_y"]), (tyaw, output["hist_yaw"]))]).sum()
         losses["hist"] = c.w_hist * ce
+        if c.w_joint > 0:  # the joint volume itself, so the yaw–lateral ridge is supervised, not only its marginals
+            target = tyaw.view(b, -1, 1, 1) * tx.view(b, 1, -1, 1) * ty.view(b, 1, 1, -1)
+            log_joint = torch.log_softmax(output["joint_logits"].flatten(1).float(), -1)
+            losses["joint"] = c.w_joint * -(target.flatten(1) * log_joint).sum(-1).mean()
         losses["coarse"] = c.w_coarse * pose_l1(output["pose_coarse"], gt, c.yaw_weight_m_per_rad)
         if "pose_fine" in output:
             losses["fine"] = c.w_fine * pose_l1(output["pose_fine"], gt, c.yaw_weight_m_per_rad)
@@ -275,17 +309,16 @@ class UViLAR(LocalizationModel):
         px, py, pyaw = output["hist_x"], output["hist_y"], output["hist_yaw"]
         unc = torch.stack([entropy(px), entropy(py), entropy(pyaw)], -1)
         if "pose_fine" in output:
-            pose, sigma = output["pose_fine"], output["posterior_std"]
+            pose = output["pose_fine"]
+            sigma = self.reg.mixture_sigma(pose, output["posterior_std"], output["refine_centre"], px, py, pyaw)
         else:
             pose = output["pose_coarse"]
-            sig = []
-            for p, centers in ((px, self.reg.cx), (py, self.reg.cy), (pyaw, self.reg.cyaw)):
-                mean = (p * centers).sum(-1, keepdim=True)
-                sig.append(((p * (centers - mean) ** 2).sum(-1)).sqrt())
-            sigma = torch.stack(sig, -1)
+            sigma = self.reg.hist_moments(px, py, pyaw)[1]
         extras: dict[str, Tensor] = {k: output[k] for k in ("hist_x", "hist_y", "hist_yaw", "visible", "pose_coarse",
                                           "uncertainty_field", "road_structure", "posterior")
                   if k in output}
+        stages = [output["stage_pose"]] + ([pose.detach().unsqueeze(1)] if "pose_fine" in output else [])
+        extras["stage_pose"] = torch.cat(stages, 1)  # [B, S, 3]: votes, joint, histograms, coarse(, fine)
         extras.update(self.association_samples(output))
         return Prediction(pose_in_crop=pose, sigma=sigma, uncertainty=unc, extras=extras)
 

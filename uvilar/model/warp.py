@@ -99,3 +99,40 @@ def pose_to_crop_pixel(pose: Tensor, size_px: int, resolution_m: Tensor) -> Tens
     i = size_px / 2.0 - pose[..., 0] / resolution_m
     j = size_px / 2.0 - pose[..., 1] / resolution_m
     return torch.stack([i, j], dim=-1)
+
+
+def sample_grid_quadratic(
+    features: Tensor, points: Tensor, x_max_m: Tensor | float, y_max_m: Tensor | float,
+    resolution_m: Tensor | float,
+) -> Tensor:
+    """Bilinear sampling with its curvature bias removed; zeros outside.
+
+    Linear interpolation of a peaked field underestimates it between cell centres by
+    ``t(1 − t)/2 · f''`` per axis (``t`` the fractional position): sampled at a pose whose cells
+    fall between centres, a log-likelihood looks worse than at a pose whose cells coincide with
+    them, so every score built from it is pulled to the lattice (for BEV grids: to the prior's
+    yaw and whole-cell shifts). Here the discrete second differences along rows and columns are
+    interpolated too and the bias is subtracted: exact for fields quadratic within a cell, so a
+    Gaussian log-likelihood is sampled without the lattice preference. Same arguments and
+    result as :func:`sample_grid` (features [B, C, H, W], points [B, P, Q, 2] → [B, C, P, Q]).
+    """
+    # the field is zero outside the grid; two cells of that zero margin are made explicit so that
+    # samples just outside see the second differences of the zero-extended field
+    features = F.pad(features, (2, 2, 2, 2))
+    x_max_m, y_max_m = x_max_m + 2 * resolution_m, y_max_m + 2 * resolution_m
+    h, w = features.shape[-2:]
+    pad = F.pad(features, (1, 1, 1, 1))
+    fxx = pad[..., 2:, 1:-1] - 2 * features + pad[..., :-2, 1:-1]  # along rows (x)
+    fyy = pad[..., 1:-1, 2:] - 2 * features + pad[..., 1:-1, :-2]  # along columns (y)
+    stack = torch.cat([features, fxx, fyy], dim=1)
+    coords = points_to_grid_coords(points, h, w, x_max_m, y_max_m, resolution_m)
+    s = F.grid_sample(stack, coords.to(stack.dtype), mode="bilinear", padding_mode="zeros", align_corners=False)
+    c = features.shape[1]
+    f, sxx, syy = s[:, :c], s[:, c:2 * c], s[:, 2 * c:]
+    # fractional position between the two cell centres that bilinear sampling mixes
+    row = (coords[..., 1] + 1) * h / 2 - 0.5
+    col = (coords[..., 0] + 1) * w / 2 - 0.5
+    tr, tc = row - row.floor(), col - col.floor()
+    bias_r = (0.5 * tr * (1 - tr)).unsqueeze(1).to(f.dtype)
+    bias_c = (0.5 * tc * (1 - tc)).unsqueeze(1).to(f.dtype)
+    return f - bias_r * sxx - bias_c * syy
