@@ -32,12 +32,14 @@ from uvilar.maps.store import TileStore, open_store
 from uvilar.sim.render import Box, Photometric, render
 from uvilar.sim.rigs import CameraSpec, get_rig
 from uvilar.sim.roads import (
+    Drive,
     DriveConfig,
     RoadGraph,
     centrelines_from_store,
     drive_along,
     plan_route,
     road_graph,
+    road_half_width_probe,
 )
 from uvilar.sim.world import World, WorldConfig, build_world
 
@@ -209,15 +211,22 @@ def built_up_weights(store: TileStore, graph: RoadGraph, radius_m: float = 60.0)
     return 0.02 + density[row, col]
 
 
+def plan_drive(store: TileStore, graph: RoadGraph, weights: NDArray[np.float64] | None, cfg: SimulateConfig,
+               rng: np.random.Generator) -> Drive:
+    """A drive's route and poses (the first draws of the drive's ``rng``): lateral offsets
+    across the carriageway as wide as the store's ``road`` raster shows it."""
+    need_m = cfg.frames_per_drive / cfg.drive.fps * cfg.drive.cruise_speed_mps[1] * 1.2 + 40.0
+    route = plan_route(graph, rng, need_m, _inner_bounds(store, cfg.world.margin_m + 10.0), weights)
+    return drive_along(route, rng, cfg.drive, cfg.frames_per_drive, road_half_width_probe(store))
+
+
 def _simulate_drive(job: tuple[Any, ...]) -> list[Frame]:
     """Route, world, clutter and images of drive ``d`` → its frames (images under ``staging``)."""
     d, store_path, graph, weights, cfg, calib_root, staging, final = job
     store = open_store(store_path)
     rig = get_rig(cfg.rig, calib_root, cfg.image_scale)
     rng = np.random.default_rng([cfg.seed, d])
-    need_m = cfg.frames_per_drive / cfg.drive.fps * cfg.drive.cruise_speed_mps[1] * 1.2 + 40.0
-    route = plan_route(graph, rng, need_m, _inner_bounds(store, cfg.world.margin_m + 10.0), weights)
-    drive = drive_along(route, rng, cfg.drive, cfg.frames_per_drive)
+    drive = plan_drive(store, graph, weights, cfg, rng)
     world = build_world(store, drive.poses, rng, cfg.world)
     parked = _parked(drive.path, rng, cfg)
     base_gain = float(rng.uniform(0.75, 1.25))
