@@ -249,3 +249,26 @@ def test_yaw_is_read_from_the_joint_mode_not_the_marginal_mean() -> None:
     truth = float(reg.cyaw[nphi // 2 + 2])
     assert abs(float(mode[2]) - truth) < 0.5 * reg.step_yaw
     assert abs(marginal_mean) < 0.5 * abs(truth)
+
+
+def test_stage_slopes_name_the_stage_that_loses_the_evidence() -> None:
+    from uvilar.model.diagnostics import stage_slopes
+
+    gt = true_poses(40, seed=9).double()
+    rows = []
+    for g in gt.tolist():  # votes and joint follow the truth; the histograms return the prior
+        rows.append({"gt_pose_in_crop": g, "stage_pose": [g, [0.9 * v for v in g], [0.0, 0.0, 0.0], g, g]})
+    s = stage_slopes(rows)
+    assert abs(s["yaw_slope/votes"] - 1) < 1e-9 and abs(s["yaw_slope/joint"] - 0.9) < 1e-9
+    assert s["yaw_slope/histograms"] == 0 and math.isnan(s["yaw_corr/histograms"])
+    assert abs(s["x_slope/fine"] - 1) < 1e-9
+
+
+def test_predictions_carry_each_stage_pose() -> None:
+    model = tiny()
+    model.eval()
+    with torch.no_grad():
+        pred = model.predict(model(synthetic_batch(2, seed=8)))
+    stages = pred.extras["stage_pose"]
+    assert stages.shape == (2, 5, 3)
+    torch.testing.assert_close(stages[:, -1], pred.pose_in_crop)

@@ -13,6 +13,8 @@
         sigma           [m, m, rad]          one standard deviation per DoF (x, y, yaw, crop frame)
         uncertainty     [3]                  the model's per-DoF uncertainty (U-ViLAR: entropy, nats)
         time_ms         model time of the frame (batch time / batch size)
+        stage_pose      [[x_m, y_m, yaw_rad], …]  U-ViLAR only: the pose (crop frame) after each stage —
+                        raw votes, joint volume, marginal histograms, coarse, fine (uvilar.model.diagnostics)
         image_source    (``--images shuffle`` only) the frame whose camera images this frame was given
 
 ``meta.json`` records the image mode as ``images`` (``real`` | ``zero`` | ``shuffle``, with
@@ -82,6 +84,8 @@ def predict_dataset(
                    "uncertainty": pred.uncertainty[i].double().cpu().tolist(), "time_ms": ms}
             if "image_source_id" in batch:
                 row["image_source"] = str(batch["image_source_id"][i])
+            if "stage_pose" in pred.extras:  # U-ViLAR: the pose after each stage (crop frame), for diagnostics
+                row["stage_pose"] = pred.extras["stage_pose"][i].double().cpu().tolist()
             if has_gt:
                 row["gt_pose_world"] = batch["gt_pose"][i].double().cpu().tolist()
                 row["gt_pose_in_crop"] = batch["gt_pose_in_crop"][i].double().cpu().tolist()
