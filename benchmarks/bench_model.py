@@ -1,7 +1,7 @@
 """Model benchmark: forward latency, peak memory and training-step time, U-ViLAR vs baseline.
 
     .venv/bin/python benchmarks/bench_model.py [--threads 2] [--repeat 5] [--crop-m 120]
-        [--device cpu|cuda] [--json out.json]
+        [--device cpu|cuda] [--json out.json] [--cases default|reloc|all] [--compare-code OTHER_CHECKOUT]
 
 Configurations are the shipped defaults: ``configs/uvilar.yaml`` (1 camera, 128×256),
 ``configs/uvilar_6cam.yaml`` (6 cameras, 96×160) and ``configs/baseline.yaml`` (1 and 6
@@ -33,9 +33,11 @@ from uvilar.engine.train import fill_from_data
 from uvilar.model.registry import build_model
 
 config, cams, threads, repeat, crop_m, device = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), float(sys.argv[5]), sys.argv[6]
+overrides = json.loads(sys.argv[7]) if len(sys.argv) > 7 else {}
 torch.set_num_threads(threads)
 run = load_run_config(config)
-model_cfg = dict(run.model_config)
+model_cfg = {**run.model_config, **overrides.get("model", {})}
+crop_m = float(overrides.get("crop_m", crop_m))
 if cams == 6 and run.model_name == "template-matching":
     model_cfg.update(bev_x_range_m=[-16.0, 16.0])
 hw = tuple(run.data.image_size) if cams == 1 else (96, 160)
@@ -79,15 +81,25 @@ train_peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 if dev.type == "cuda":
     train_peak_mb = torch.cuda.max_memory_allocated() / 2**20
 ms = 1000 * statistics.median(times)
-print(json.dumps({"model": run.model_name, "cameras": cams, "image_hw": list(hw),
+print(json.dumps({"model": run.model_name + overrides.get("suffix", ""), "cameras": cams, "image_hw": list(hw),
                   "params_m": sum(p.numel() for p in model.parameters()) / 1e6,
                   "forward_ms_per_frame": ms, "forward_ms_min": 1000 * min(times), "fps": 1000 / ms,
                   "forward_peak_mb": fwd_peak_mb, "train_step_s_min": min(steps),
                   "train_batch": bs, "train_step_s": statistics.median(steps), "train_peak_mb": train_peak_mb}))
 """
 
-CASES = (("configs/uvilar.yaml", 1), ("configs/baseline.yaml", 1), ("configs/uvilar_6cam.yaml", 6),
-         ("configs/baseline.yaml", 6))
+CASES: tuple[tuple[str, int, dict[str, object]], ...] = (
+    ("configs/uvilar.yaml", 1, {}), ("configs/baseline.yaml", 1, {}), ("configs/uvilar_6cam.yaml", 6, {}),
+    ("configs/baseline.yaml", 6, {}),
+)
+# the accuracy benchmark's reloc setting (benchmarks/bench_accuracy.py): demo-sized models, 128 m crops at
+# 1 m/px, ±32 m / ±32° histograms, batch 4
+RELOC_CASES: tuple[tuple[str, int, dict[str, object]], ...] = (
+    ("configs/demo/uvilar.yaml", 1, {"suffix": "-reloc", "crop_m": 128.0, "model": {
+        "pose_range_m": 32.0, "pose_range_deg": 32.0, "pose_bins_xy": 33, "pose_bins_yaw": 17}}),
+    ("configs/demo/baseline.yaml", 1, {"suffix": "-reloc", "crop_m": 128.0, "model": {
+        "yaw_range_deg": 32.0, "num_rotations": 33}}),
+)
 
 
 def main() -> int:
@@ -97,24 +109,38 @@ def main() -> int:
     ap.add_argument("--crop-m", type=float, default=120.0)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--cases", default="default", choices=["default", "reloc", "all"],
+                    help="shipped configs, the accuracy benchmark's reloc setting, or both")
+    ap.add_argument("--compare-code", type=Path, default=None,
+                    help="another checkout of uvilar (e.g. `git worktree add /tmp/old <commit>`): every case also runs "
+                         "with that code, alternating with this one, for a before/after in the same run")
     args = ap.parse_args()
+    cases = {"default": CASES, "reloc": RELOC_CASES, "all": CASES + RELOC_CASES}[args.cases]
     rows = []
     # a shared machine's load distorts timings: record it next to them
     print(f"load average before: {os.getloadavg()[0]:.2f} (cores: {os.cpu_count()})", flush=True)
-    for config, cams in CASES:
-        out = subprocess.run([sys.executable, "-c", CHILD, str(REPO / config), str(cams), str(args.threads),
-                              str(args.repeat), str(args.crop_m), args.device],
-                             capture_output=True, text=True, cwd=REPO, check=False)
-        if out.returncode != 0:
-            print(out.stderr, file=sys.stderr)
-            return 1
-        rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
-        r = rows[-1]
-        print(f"{r['model']:<18} {r['cameras']} cam {r['image_hw'][0]}×{r['image_hw'][1]}  "
-              f"params {r['params_m']:.2f} M  forward {r['forward_ms_per_frame']:.0f} ms/frame "
-              f"(min {r['forward_ms_min']:.0f}; {r['fps']:.2f} FPS), peak {r['forward_peak_mb']:.0f} MB  |  "
-              f"train step (B={r['train_batch']}) {r['train_step_s']:.2f} s (min {r['train_step_s_min']:.2f}), "
-              f"peak {r['train_peak_mb']:.0f} MB", flush=True)
+    codes: list[tuple[str, Path | None]] = [("this", None)]
+    if args.compare_code is not None:
+        codes.append(("compare", args.compare_code.resolve()))
+    for config, cams, overrides in cases:
+        for label, code in codes:
+            env = dict(os.environ)
+            if code is not None:  # the other checkout's package shadows the installed one
+                env["PYTHONPATH"] = str(code) + os.pathsep + env.get("PYTHONPATH", "")
+            out = subprocess.run([sys.executable, "-c", CHILD, str(REPO / config), str(cams), str(args.threads),
+                                  str(args.repeat), str(args.crop_m), args.device, json.dumps(overrides)],
+                                 capture_output=True, text=True, cwd=REPO, check=False, env=env)
+            if out.returncode != 0:
+                print(out.stderr, file=sys.stderr)
+                return 1
+            rows.append({**json.loads(out.stdout.strip().splitlines()[-1]), "code": label})
+            r = rows[-1]
+            tag = f"[{label}] " if len(codes) > 1 else ""
+            print(f"{tag}{r['model']:<18} {r['cameras']} cam {r['image_hw'][0]}×{r['image_hw'][1]}  "
+                  f"params {r['params_m']:.2f} M  forward {r['forward_ms_per_frame']:.0f} ms/frame "
+                  f"(min {r['forward_ms_min']:.0f}; {r['fps']:.2f} FPS), peak {r['forward_peak_mb']:.0f} MB  |  "
+                  f"train step (B={r['train_batch']}) {r['train_step_s']:.2f} s (min {r['train_step_s_min']:.2f}), "
+                  f"peak {r['train_peak_mb']:.0f} MB", flush=True)
     if args.json:
         args.json.write_text(json.dumps({"device": args.device, "threads": args.threads, "crop_m": args.crop_m,
                                          "load_average_after": os.getloadavg()[0], "results": rows}, indent=2))

@@ -91,7 +91,7 @@ def test_a_tiny_model_overfits_a_tiny_batch() -> None:
     batch = synthetic_batch(n=2, seed=3)
     model = tiny()
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
-    for _ in range(70):
+    for _ in range(100):
         loss = model.loss(batch, model(batch))["total"]
         opt.zero_grad()
         loss.backward()

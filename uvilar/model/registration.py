@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from uvilar.model.association import support_window
-from uvilar.model.warp import sample_crop, sample_grid_quadratic, se2_apply
+from uvilar.model.warp import curvature_stack, sample_crop, sample_curvature_stack, se2_apply
 
 
 def gaussian_histogram_target(value: Tensor, centers: Tensor, sigma: float) -> Tensor:
@@ -114,15 +114,15 @@ class PoseDecoder(nn.Module):
 
     def votes(self, log_p: Tensor, map_hw: int, map_resolution_m: Tensor, vis_points_m: Tensor,
               weights: Tensor, cx: Tensor, cy: Tensor, cyaw: Tensor, window: bool = True) -> Tensor:
-        """log_p [B, Nv, Nm]; vis_points_m [Nv, 2]; weights [B, Nv] (≥ 0) → weighted mean
-        log-likelihood [B, Nφ, Nx, Ny].
+        """log_p [B, Nv, Nm]; vis_points_m [Nv, 2] or per sample [B, Nv, 2]; weights [B, Nv] (≥ 0)
+        → weighted mean log-likelihood [B, Nφ, Nx, Ny].
 
         A visual cell i can only vote from map cells within reach of where it lies at pose 0
         (|t| ≤ the x/y range, |φ| ≤ the yaw range), so each cell's log P is first cut to that
         window (:func:`vote_window_radius`); the result equals sampling the whole map, but the
         sampling and its backward pass touch (2r+1)² cells per visual cell instead of Nm (≈ 8×
         fewer for the ``fine`` ranges). ``window=False`` (or a window as large as the map) samples
-        the whole map. log P is sampled with :func:`sample_grid_quadratic`: plain bilinear
+        the whole map. log P is sampled with :func:`~uvilar.model.warp.sample_grid_quadratic`: plain bilinear
         sampling pulls the votes to the lattice of the prior (its yaw, whole-cell shifts).
         """
         b, nv, _ = log_p.shape
@@ -131,7 +131,7 @@ class PoseDecoder(nn.Module):
         radius = vote_window_radius(vis_points_m, reach, float(cyaw.abs().max()), float(map_resolution_m.min()))
         res = map_resolution_m.repeat_interleave(nv)
         if window and 2 * radius + 1 < map_hw:
-            pts0 = vis_points_m.unsqueeze(0).expand(b, -1, -1)
+            pts0 = vis_points_m.expand(b, -1, -1)
             idx, inside = support_window(pts0, map_hw, map_resolution_m.view(b, 1), radius)
             lp = (torch.gather(lp, 2, idx) * inside).view(b * nv, 1, 2 * radius + 1, -1)
             # the window's top-left corner in the crop frame: cell (i0 − r, j0 − r)'s NW corner
@@ -143,16 +143,16 @@ class PoseDecoder(nn.Module):
         else:
             lp = lp.view(b * nv, 1, map_hw, map_hw)
             x_max = y_max = res * map_hw / 2
+        stack = curvature_stack(lp)  # once for all yaw bins
         grid_xy = torch.stack(torch.meshgrid(cx, cy, indexing="ij"), -1)  # [Nx, Ny, 2]
         wn = weights / weights.sum(-1, keepdim=True).clamp(min=1e-6)
         out = []
         for yaw in cyaw:  # one yaw bin at a time bounds the memory to B·Nv·Nx·Ny
             c, s = torch.cos(yaw), torch.sin(yaw)
-            rot = torch.stack([c * vis_points_m[:, 0] - s * vis_points_m[:, 1],
-                               s * vis_points_m[:, 0] + c * vis_points_m[:, 1]], -1)  # [Nv, 2]
-            pts = grid_xy.unsqueeze(0) + rot.view(nv, 1, 1, 2)  # [Nv, Nx, Ny, 2]
-            pts = pts.unsqueeze(0).expand(b, -1, -1, -1, -1).reshape(b * nv, *grid_xy.shape)
-            v = sample_grid_quadratic(lp, pts, x_max, y_max, res)[:, 0].view(b, nv, *grid_xy.shape[:2])
+            p = vis_points_m.expand(b, -1, -1)
+            rot = torch.stack([c * p[..., 0] - s * p[..., 1], s * p[..., 0] + c * p[..., 1]], -1)  # [B, Nv, 2]
+            pts = (grid_xy.view(1, 1, *grid_xy.shape) + rot.view(b, nv, 1, 1, 2)).reshape(b * nv, *grid_xy.shape)
+            v = sample_curvature_stack(stack, pts, x_max, y_max, res)[:, 0].view(b, nv, *grid_xy.shape[:2])
             out.append(torch.einsum("bvxy,bv->bxy", v, wn))
         return torch.stack(out, dim=1)
 
@@ -281,7 +281,8 @@ class Registration(nn.Module):
              map_resolution_m: Tensor, cand: Tensor) -> Tensor:
         """Mean L2 feature distance per candidate → [B, Ds, Hs, Ws].
 
-        fv [B, D, Nv] and fm [B, D, Hm, Wm] unit-normalized; weights [B, Nv]; map_valid [B, 1, Hm, Wm].
+        fv [B, D, Nv] and fm [B, D, Hm, Wm] unit-normalized; vis_points_m [Nv, 2] or [B, Nv, 2];
+        weights [B, Nv]; map_valid [B, 1, Hm, Wm].
         The warped map features are normalized again: bilinear mixing shortens unit vectors
         between cell centres, which made candidates on the map lattice (the prior's yaw) look closer.
         """
@@ -289,7 +290,7 @@ class Registration(nn.Module):
         out = []
         for k in range(ds):  # chunk over yaw candidates
             c = cand[:, k].reshape(b, hs * ws, 1, 3)
-            pts = se2_apply(c, vis_points_m.view(1, 1, -1, 2))  # [B, Hs·Ws, Nv, 2]
+            pts = se2_apply(c, vis_points_m.view(-1, 1, vis_points_m.shape[-2], 2))  # [B, Hs·Ws, Nv, 2]
             warped = F.normalize(sample_crop(fm, pts, map_resolution_m).float(), dim=1)  # [B, D, Hs·Ws, Nv]
             inside = sample_crop(map_valid, pts, map_resolution_m, mode="nearest")[:, 0]
             # in float32: the 1e-8 that keeps sqrt differentiable at 0 underflows in fp16

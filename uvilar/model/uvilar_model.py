@@ -75,6 +75,10 @@ class UViLARConfig(ModelConfig):
     la_points: int = 16  # K pairs per window
     la_dim: int = 32
     la_temperature: float = 0.1  # cosine logits / τ; τ = 1 is the paper's literal eq. 8
+    # cells of the global association and the pose votes, a multiple of bev_resolution_m (both BEVs
+    # average-pooled); None: the coarse histogram's bin, so reloc (2 m bins) associates 2 m cells —
+    # 16× less similarity memory and vote sampling than at 1 m — and fine (0.5 m bins) keeps 1 m
+    assoc_cell_m: float | None = None
     # --- LU-guided registration (Tables a1/a3)
     registration: bool = True
     pose_prior: bool = True
@@ -110,6 +114,27 @@ class UViLARConfig(ModelConfig):
         rd = self.refine_range_deg if self.refine_range_deg is not None else max(3.0, 2 * step_deg)
         return rm, math.radians(rd)
 
+    def assoc_stride(self) -> int:
+        """BEV cells per association cell (side): ``assoc_cell_m`` / bev_resolution_m, or by default
+        the largest whole number of BEV cells in a coarse-histogram bin (at least 1)."""
+        if self.assoc_cell_m is not None:
+            k = self.assoc_cell_m / self.bev_resolution_m
+            if k < 1 or abs(k - round(k)) > 1e-6:
+                raise UvilarError(f"assoc_cell_m {self.assoc_cell_m} must be a whole multiple of bev_resolution_m "
+                                  f"{self.bev_resolution_m}")
+            return round(k)
+        step_xy = 2 * self.pose_range_m / max(self.pose_bins_xy - 1, 1)
+        return max(1, math.floor(step_xy / self.bev_resolution_m + 1e-6))
+
+
+def visible_first(visible: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
+    """Indices [B, n] of each sample's visible cells first (n = the largest visible count, at
+    least 1; the tail of a sample with fewer is filled with invisible cells, whose weight stays 0)
+    and their points [B, n, 2] from ``points`` [N, 2]."""
+    n = max(int(visible.sum(-1).max()), 1)
+    order = torch.argsort((~visible).to(torch.int8), dim=-1, stable=True)[:, :n]
+    return order, points[order]
+
 
 def pose_l1(pred: Tensor, gt: Tensor, yaw_weight: float) -> Tensor:
     """Mean |Δx| + |Δy| + w·|Δyaw| over the batch (yaw difference wrapped)."""
@@ -121,7 +146,7 @@ def pose_l1(pred: Tensor, gt: Tensor, yaw_weight: float) -> Tensor:
 class UViLAR(LocalizationModel):
     config_class = UViLARConfig
     vis_points: Tensor  # [Nv, 2] visual cell centres (vehicle frame, m)
-    vis_pos: Tensor
+    assoc_points: Tensor  # [Nv / stride², 2] association cell centres (vehicle frame, m)
 
     def __init__(self, config: ModelConfig) -> None:
         if not isinstance(config, UViLARConfig):
@@ -157,9 +182,13 @@ class UViLAR(LocalizationModel):
                                 c.cost_scale_init)
         centers = grid_cell_centers(self.hv, self.wv, x1, y1, r)
         self.register_buffer("vis_points", centers.reshape(-1, 2), persistent=False)
-        span = max(abs(x0), abs(x1), abs(y0), abs(y1))
-        self.register_buffer("vis_pos", centers / span, persistent=False)
-        self.span = span
+        self.stride = c.assoc_stride()
+        if self.hv % self.stride or self.wv % self.stride:
+            raise UvilarError(f"the visual BEV ({self.hv}×{self.wv} cells) is not a whole number of {self.stride}-cell "
+                              "association cells; change bev_*_range_m or assoc_cell_m")
+        assoc = grid_cell_centers(self.hv // self.stride, self.wv // self.stride, x1, y1, r * self.stride)
+        self.register_buffer("assoc_points", assoc.reshape(-1, 2), persistent=False)
+        self.span = max(abs(x0), abs(x1), abs(y0), abs(y1))
 
     def map_grid(self, batch: Batch) -> tuple[int, Tensor]:
         """Map-feature grid size and resolution (uniform over the batch)."""
@@ -194,10 +223,24 @@ class UViLAR(LocalizationModel):
         hm, bev_res = self.map_grid(batch)
         fm0 = self.map_encoder(batch["map"], hm)
         fv, fm = fv0, fm0
+        k = self.stride
+        if hm % k:
+            raise UvilarError(f"the map BEV ({hm} cells) is not a whole number of {k}-cell association cells; "
+                              "choose a crop size that is a multiple of assoc_cell_m")
         if self.fusion is not None:
-            pos_m = grid_cell_centers(hm, hm, hm * self.cfg.bev_resolution_m / 2, hm * self.cfg.bev_resolution_m / 2,
-                                      self.cfg.bev_resolution_m).to(fv.device) / self.span
-            fv, fm = self.fusion(fv0, self.vis_pos, fm0, pos_m)
+            # attention on the association cells: with k > 1 the pooled BEVs are fused and the
+            # update is added back at full resolution (attention cost ∝ cells², k⁴ less)
+            res_k = self.cfg.bev_resolution_m * k
+            pos_m = grid_cell_centers(hm // k, hm // k, hm * self.cfg.bev_resolution_m / 2,
+                                      hm * self.cfg.bev_resolution_m / 2, res_k).to(fv.device) / self.span
+            pos_v = self.assoc_points.view(self.hv // k, self.wv // k, 2) / self.span
+            if k == 1:
+                fv, fm = self.fusion(fv0, pos_v, fm0, pos_m)
+            else:
+                fv0_k, fm0_k = F.avg_pool2d(fv0, k), F.avg_pool2d(fm0, k)
+                fv_k, fm_k = self.fusion(fv0_k, pos_v, fm0_k, pos_m)
+                fv = fv0 + F.interpolate(fv_k - fv0_k, scale_factor=k, mode="nearest")
+                fm = fm0 + F.interpolate(fm_k - fm0_k, scale_factor=k, mode="nearest")
         map_valid = F.adaptive_avg_pool2d(batch["map_valid"].float().unsqueeze(1), hm) > 0.5
         out: dict[str, Tensor] = {"visible": visible, "fv0": fv0, "fm0": fm0, "fv": fv, "fm": fm,
                                   "map_valid_bev": map_valid[:, 0]}
@@ -205,14 +248,26 @@ class UViLAR(LocalizationModel):
         if self.pu is not None:
             out["road_structure"], u = self.pu(fv)
             out["uncertainty_field"] = u
-        _, log_p = self.ga(fv, fm, u, map_valid.flatten(1))
+        # the association and the votes on cells of `stride` BEV cells (1 = the BEV itself)
+        pool = (lambda t: F.avg_pool2d(t, k)) if k > 1 else (lambda t: t)
+        fv_a, fm_a, mv_a = pool(fv), pool(fm), pool(map_valid.float()) > 0.5
+        vis_a = pool(visible.float().unsqueeze(1))[:, 0] > 0.5
+        u_a = pool(u) if u is not None else None
+        hm_a, res_a = hm // k, bev_res * k
+        out.update(visible_assoc=vis_a, map_valid_assoc=mv_a[:, 0])
+        _, log_p = self.ga(fv_a, fm_a, u_a, mv_a.flatten(1))
         out["log_assoc"] = log_p
         weights = visible.flatten(1).float()
         # perceptual uncertainty weighs each cell's vote (exp(−U_P): confident cells count more);
         # in S_uncert the tiled U_P is constant along each row and cancels in the softmax
-        vote_w = weights * torch.exp(-u.flatten(1).float()) if u is not None else weights
+        w_a = vis_a.flatten(1).float()
+        vote_w = w_a * torch.exp(-u_a.flatten(1).float()) if u_a is not None else w_a
         reg = self.reg
-        votes = reg.decoder.votes(log_p, hm, bev_res, self.vis_points, vote_w, reg.cx, reg.cy, reg.cyaw)
+        # only the cells some camera sees vote (a front camera sees about half the BEV): the
+        # others' log P is not sampled at all
+        keep, pts_a = visible_first(w_a > 0, self.assoc_points)
+        votes = reg.decoder.votes(torch.gather(log_p, 1, keep.unsqueeze(-1).expand(-1, -1, log_p.shape[-1])),
+                                  hm_a, res_a, pts_a, torch.gather(vote_w, 1, keep), reg.cx, reg.cy, reg.cyaw)
         joint = reg.decoder(votes)
         px, py, pyaw = reg.histograms(joint)
         out.update(hist_x=px, hist_y=py, hist_yaw=pyaw, joint_logits=joint)
@@ -228,8 +283,10 @@ class UViLAR(LocalizationModel):
             out["refine_centre"] = centre
             cand = reg.candidates(centre)
             prior = self.reg.joint_prior(px, py, pyaw, cand)
-            d_cost = self.reg.cost(F.normalize(fv.flatten(2), dim=1), F.normalize(fm, dim=1), self.vis_points,
-                                   weights, map_valid.float(), bev_res, cand)
+            keep, pts = visible_first(weights > 0, self.vis_points)
+            fv_keep = torch.gather(F.normalize(fv.flatten(2), dim=1), 2, keep.unsqueeze(1).expand(-1, fv.shape[1], -1))
+            d_cost = reg.cost(fv_keep, F.normalize(fm, dim=1), pts, torch.gather(weights, 1, keep), map_valid.float(),
+                              bev_res, cand)
             fine, post, std = reg.refine(d_cost, prior, cand)
             out.update(pose_fine=fine, posterior=post, candidates=cand, posterior_std=std, cost=d_cost)
         return out
@@ -248,17 +305,22 @@ class UViLAR(LocalizationModel):
             losses["pu"] = c.w_pu * PerceptualUncertainty.loss(
                 output["road_structure"], target, output["uncertainty_field"], valid.view(b, self.hv, self.wv))
         if c.association and c.global_association:
-            hm = output["fm"].shape[-1]
-            half = hm * c.bev_resolution_m / 2
-            cells = grid_cell_centers(hm, hm, half, half, c.bev_resolution_m).to(gt.device).view(-1, 2)
-            sigma = adaptive_sigma(self.vis_points, c.assoc_sigma_m, c.assoc_sigma_per_m)
+            # on the association cells (self.stride BEV cells a side)
+            res_a = c.bev_resolution_m * self.stride
+            hm = output["fm"].shape[-1] // self.stride
+            half = hm * res_a / 2
+            cells = grid_cell_centers(hm, hm, half, half, res_a).to(gt.device).view(-1, 2)
+            gt_a = se2_apply(gt.view(b, 1, 3), self.assoc_points.unsqueeze(0))
+            inside_a = sample_crop(batch["map_valid"].float().unsqueeze(1), gt_a.unsqueeze(2), res, mode="nearest")
+            valid_a = output["visible_assoc"].flatten(1) & (inside_a[:, 0, :, 0] > 0.5)
+            sigma = adaptive_sigma(self.assoc_points, c.assoc_sigma_m, c.assoc_sigma_per_m).clamp(min=0.5 * res_a)
             # the targets are zero beyond 3σ: evaluate eq. 7 on each cell's support window only
-            radius = math.ceil(3 * float(sigma.max()) / c.bev_resolution_m) + 1
-            idx, inside = support_window(gt_pts, hm, c.bev_resolution_m, radius)
-            ok = inside & torch.gather(output["map_valid_bev"].flatten(1), 1, idx.flatten(1)).view_as(idx)
-            g = soft_targets(gt_pts, cells[idx], sigma, ok)
+            radius = math.ceil(3 * float(sigma.max()) / res_a) + 1
+            idx, inside = support_window(gt_a, hm, res_a, radius)
+            ok = inside & torch.gather(output["map_valid_assoc"].flatten(1), 1, idx.flatten(1)).view_as(idx)
+            g = soft_targets(gt_a, cells[idx], sigma, ok)
             log_p = torch.gather(output["log_assoc"], 2, idx)
-            losses["ga"] = c.w_ga * GlobalAssociation.loss(log_p, g, valid & (g.sum(-1) > 0))
+            losses["ga"] = c.w_ga * GlobalAssociation.loss(log_p, g, valid_a & (g.sum(-1) > 0))
         if self.la is not None:
             # fm0 is on the BEV grid: sample it at the BEV's resolution, not the crop's
             losses["la"] = c.w_la * self.la.loss(output["fv0"], output["fm0"], gt_pts, valid, torch.full_like(
@@ -325,9 +387,9 @@ class UViLAR(LocalizationModel):
     def association_samples(self, output: dict[str, Tensor], cells: int = 3) -> dict[str, Tensor]:
         """P of ``cells`` visible visual cells (near → far) over the map BEV, for pictures:
         assoc_maps [B, cells, Hm, Wm] and assoc_points [B, cells, 2] (visual frame, m)."""
-        log_p, vis = output["log_assoc"], output["visible"].flatten(1)
-        hm = output["fm"].shape[-1]
-        order = torch.argsort(self.vis_points.norm(dim=-1))  # near → far
+        log_p, vis = output["log_assoc"], output["visible_assoc"].flatten(1)
+        hm = output["fm"].shape[-1] // self.stride
+        order = torch.argsort(self.assoc_points.norm(dim=-1))  # near → far
         picks = []
         for b in range(log_p.shape[0]):
             seen = order[vis[b, order]]
@@ -337,7 +399,7 @@ class UViLAR(LocalizationModel):
             picks.append(seen[(q * (seen.numel() - 1)).round().long()])
         idx = torch.stack(picks)
         maps = torch.gather(log_p, 1, idx.unsqueeze(-1).expand(-1, -1, log_p.shape[-1])).exp()
-        return {"assoc_maps": maps.view(-1, cells, hm, hm), "assoc_points": self.vis_points[idx]}
+        return {"assoc_maps": maps.view(-1, cells, hm, hm), "assoc_points": self.assoc_points[idx]}
 
     def describe(self) -> dict[str, Any]:
         """Grid sizes for logs and the benchmark."""

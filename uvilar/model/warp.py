@@ -115,19 +115,34 @@ def sample_grid_quadratic(
     interpolated too and the bias is subtracted: exact for fields quadratic within a cell, so a
     Gaussian log-likelihood is sampled without the lattice preference. Same arguments and
     result as :func:`sample_grid` (features [B, C, H, W], points [B, P, Q, 2] → [B, C, P, Q]).
+    To sample one grid at many point sets, build :func:`curvature_stack` once and call
+    :func:`sample_curvature_stack` per set.
     """
-    # the field is zero outside the grid; two cells of that zero margin are made explicit so that
-    # samples just outside see the second differences of the zero-extended field
+    return sample_curvature_stack(curvature_stack(features), points, x_max_m, y_max_m, resolution_m)
+
+
+def curvature_stack(features: Tensor) -> Tensor:
+    """[B, C, H, W] → [B, 3C, H + 4, W + 4]: the field and its second differences along rows and
+    columns, on the grid extended by two cells of zeros (the field is zero outside, so samples just
+    outside see the second differences of the zero-extended field)."""
     features = F.pad(features, (2, 2, 2, 2))
-    x_max_m, y_max_m = x_max_m + 2 * resolution_m, y_max_m + 2 * resolution_m
-    h, w = features.shape[-2:]
     pad = F.pad(features, (1, 1, 1, 1))
     fxx = pad[..., 2:, 1:-1] - 2 * features + pad[..., :-2, 1:-1]  # along rows (x)
     fyy = pad[..., 1:-1, 2:] - 2 * features + pad[..., 1:-1, :-2]  # along columns (y)
-    stack = torch.cat([features, fxx, fyy], dim=1)
+    return torch.cat([features, fxx, fyy], dim=1)
+
+
+def sample_curvature_stack(
+    stack: Tensor, points: Tensor, x_max_m: Tensor | float, y_max_m: Tensor | float,
+    resolution_m: Tensor | float,
+) -> Tensor:
+    """Sample a :func:`curvature_stack` of a grid whose extent is ``x_max_m``, ``y_max_m`` (the
+    original grid's, without the margin) → [B, C, P, Q], as :func:`sample_grid_quadratic`."""
+    x_max_m, y_max_m = x_max_m + 2 * resolution_m, y_max_m + 2 * resolution_m
+    h, w = stack.shape[-2:]
     coords = points_to_grid_coords(points, h, w, x_max_m, y_max_m, resolution_m)
     s = F.grid_sample(stack, coords.to(stack.dtype), mode="bilinear", padding_mode="zeros", align_corners=False)
-    c = features.shape[1]
+    c = stack.shape[1] // 3
     f, sxx, syy = s[:, :c], s[:, c:2 * c], s[:, 2 * c:]
     # fractional position between the two cell centres that bilinear sampling mixes
     row = (coords[..., 1] + 1) * h / 2 - 0.5
