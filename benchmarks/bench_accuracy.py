@@ -1,6 +1,6 @@
 """Accuracy benchmark on a CPU: train on simulated drives of some cities, test on a city never seen.
 
-For each setting — ``fine`` (±2 m / ±2°, 64 m crops) and ``reloc`` (OSM, ±30 m / ±30°,
+For each setting — ``fine`` (±2 m / ±2°, 80 m crops) and ``reloc`` (OSM, ±30 m / ±30°,
 128 m crops) — it simulates drives through the training cities (one merged training set)
 and through the held-out city, trains U-ViLAR, the template-matching baseline and the
 ablations of Tables a1–a3 (``configs/ablations/``) with the same budget (the demo-sized
@@ -50,7 +50,8 @@ DATA = ROOT / ".." / "shared" / "data"
 OSM = {"monaco": "monaco-2016.osm.pbf", "andorra": "andorra-2019.osm.pbf", "liechtenstein": "liechtenstein-2022.osm.pbf",
        "berlin": "berlin-siegessaeule.osm.gz", "bayreuth": "north-bayreuth.osm.gz"}
 SETTINGS: dict[str, dict[str, Any]] = {
-    "fine": {"noise": "fine", "crop_size_m": 64.0, "uvilar": {"pose_range_m": 4.0, "pose_range_deg": 4.0},
+    # fine: 80 m crops — the visual BEV reaches 32 m ahead (36 m at its corners) plus the search radius
+    "fine": {"noise": "fine", "crop_size_m": 80.0, "uvilar": {"pose_range_m": 4.0, "pose_range_deg": 4.0},
              "baseline": {"yaw_range_deg": 4.0, "num_rotations": 9}},
     # reloc: 2 m / 4° histogram bins (17 bins over ±32 m would be 4 m wide, coarser than the refinement window)
     "reloc": {"noise": "reloc", "crop_size_m": 128.0,

@@ -32,7 +32,7 @@ SET="$OUT/sim-monaco"
 stamp "2/4 simulate $DRIVES drives x $FRAMES frames"
 if [ ! -f "$SET/manifest.json" ]; then
   uv datasets simulate --store "$OUT/monaco.zarr" --out "$SET" --drives "$DRIVES" --frames-per-drive "$FRAMES" \
-    --rig kitti --noise fine --crop-size-m 64 --split-fractions train=0.75,test=0.25 --seed "$SEED" \
+    --rig kitti --noise fine --crop-size-m 80 --split-fractions train=0.75,test=0.25 --seed "$SEED" \
     --calib-root "$DATA" --workers 2
 fi
 uv datasets info "$SET" --plot "$OUT/sim-monaco.png"
