@@ -203,11 +203,12 @@ def stage_slopes_hook(model: str, rows: list[dict[str, Any]]) -> dict[str, float
 def diagnose(model: str, pred: Path, summary: dict[str, Any]) -> dict[str, Any]:
     """Add to an evaluation summary what is computed from its prediction rows (σ–error correlation,
     correction slopes, the stage-slope hook)."""
-    from uvilar.demo import uncertainty_correlation
+    from uvilar.demo import uncertainty_calibration, uncertainty_correlation
     from uvilar.engine.infer import read_predictions
 
     rows = read_predictions(pred)[1]
     summary["uncertainty_correlation"] = uncertainty_correlation(rows)
+    summary["calibration"] = uncertainty_calibration(rows)
     summary["correction_fit"] = correction_fit(rows)
     slopes = stage_slopes_hook(model, rows)
     if slopes is not None:
@@ -414,10 +415,24 @@ def report(results: dict[str, dict[str, Any]], args: argparse.Namespace, cities:
                   camera_table({**{m: trained[m] for m in MAIN_MODELS if m in trained},
                                 **{m: r for m, r in trained.items() if m not in MAIN_MODELS},
                                 **({"prior": rows["prior"]} if "prior" in rows else {})}), ""]
+        cal = {m: r["calibration"] for m, r in trained.items() if r.get("calibration")}
+        if cal:
+            dofs = ("lateral", "longitudinal", "orientation")
+            lines += [f"### σ calibration ({setting})", "",
+                      "Fraction of held-out frames whose |error| is within 1σ / 2σ of the predicted σ "
+                      "(a calibrated Gaussian: 68 % / 95 %).", "",
+                      "| model | " + " | ".join(f"{d[:3]} 1σ / 2σ" for d in dofs) + " |", "|---|---|---|---|",
+                      *(f"| {m} | " + " | ".join(f"{100 * c[f'{d}@1σ']:.0f} / {100 * c[f'{d}@2σ']:.0f} %" for d in dofs)
+                        + " |" for m, c in cal.items()), ""]
         slopes = {m: r["stage_slopes"] for m, r in trained.items() if r.get("stage_slopes")}
         if slopes:
+            from uvilar.model.diagnostics import format_stage_slopes
+
             lines += [f"### Stage slopes ({setting}; `uvilar.model.diagnostics.stage_slopes`)", "",
-                      *(f"- {m}: " + ", ".join(f"{k} {v:.3f}" for k, v in sl.items()) for m, sl in slopes.items()), ""]
+                      "Correction slope (Pearson correlation) of the pose after each stage against the truth, in the "
+                      "prior's crop frame: 1 = the stage follows the truth, 0 = it returns the prior.", ""]
+            for m, sl in slopes.items():
+                lines += [f"**{m}**", "", format_stage_slopes(sl), ""]
         if plot_curves(rows, setting, args.out / f"curves-{setting}.png"):
             lines += [f"### Learning curves ({setting})", "",
                       "Held-out metrics after every chunk of training (dashed: zero images; dotted: the prior).", "",

@@ -35,3 +35,19 @@ def test_each_axis_is_ranked_against_its_own_sigma() -> None:
     random_sigma = np.stack([rng.uniform(0.1, 1, n)] * 3, 1)
     assert abs(uncertainty_correlation(rows(lat, lon, random_sigma, 0.7, 0.0))["lateral"]) < 0.4
     assert math.isnan(uncertainty_correlation(rows(lat, lon, np.ones((n, 3)), 0.7, 0.0))["position"])
+
+
+def test_calibration_of_gaussian_errors_with_their_true_sigma() -> None:
+    from uvilar.demo import uncertainty_calibration
+
+    rng = np.random.default_rng(1)
+    n = 4000
+    sd = rng.uniform(0.2, 2.0, n)
+    lat, lon = rng.normal(0, sd), rng.normal(0, 2 * sd)
+    sigma = np.stack([2 * sd, sd, np.full(n, 0.01)], 1)  # σx along the heading (longitudinal), σy lateral
+    cal = uncertainty_calibration(rows(lat, lon, sigma, heading=0.3, delta=0.0))
+    for dof in ("lateral", "longitudinal"):
+        assert abs(cal[f"{dof}@1σ"] - 0.683) < 0.03 and abs(cal[f"{dof}@2σ"] - 0.954) < 0.02
+    # an overconfident σ (half the truth) covers far less
+    over = uncertainty_calibration(rows(lat, lon, sigma / 2, heading=0.3, delta=0.0))
+    assert over["lateral@1σ"] < 0.45

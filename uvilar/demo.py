@@ -79,6 +79,26 @@ def uncertainty_correlation(rows: Sequence[Mapping[str, Any]]) -> dict[str, floa
     return out
 
 
+def uncertainty_calibration(rows: Sequence[Mapping[str, Any]]) -> dict[str, float]:
+    """Fraction of frames whose absolute error lies within 1σ and within 2σ, per DoF (lateral,
+    longitudinal — σx, σy of the crop frame projected onto the true heading — and orientation).
+    A calibrated Gaussian σ gives 0.683 and 0.954; lower = overconfident, higher = underconfident.
+    Keys ``<dof>@1σ`` and ``<dof>@2σ``."""
+    errs = pose_errors([r["pose_world"] for r in rows], [r["gt_pose_world"] for r in rows])
+    sigma = np.array([r["sigma"] for r in rows], np.float64).reshape(-1, 3)
+    delta = np.array([r["gt_pose_in_crop"][2] for r in rows], np.float64)
+    c2, s2 = np.cos(delta) ** 2, np.sin(delta) ** 2
+    var_x, var_y = sigma[:, 0] ** 2, sigma[:, 1] ** 2
+    out: dict[str, float] = {}
+    for name, e, sd in (("lateral", errs["lateral_m"], np.sqrt(s2 * var_x + c2 * var_y)),
+                        ("longitudinal", errs["longitudinal_m"], np.sqrt(c2 * var_x + s2 * var_y)),
+                        ("orientation", errs["orientation_deg"], np.degrees(sigma[:, 2]))):
+        e = np.abs(np.asarray(e, np.float64))
+        for k in (1, 2):
+            out[f"{name}@{k}σ"] = float(np.mean(e < k * sd)) if e.size else float("nan")
+    return out
+
+
 def _save(fig: Any, path: Path) -> None:
     tmp = path.with_name(path.stem + ".tmp" + path.suffix)
     fig.savefig(tmp, dpi=100, bbox_inches="tight")
