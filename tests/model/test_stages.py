@@ -56,7 +56,7 @@ def decode(reg: Registration, gt: torch.Tensor, weights: torch.Tensor | None = N
     b = gt.shape[0]
     w = torch.ones(b, VIS.shape[0]) if weights is None else weights
     votes = reg.decoder.votes(perfect_log_assoc(gt), HM, torch.ones(b), VIS, w, reg.cx, reg.cy, reg.cyaw)
-    return votes, reg.decoder(votes)
+    return votes, reg.decoder(votes, reg.cx, reg.cy, reg.cyaw)
 
 
 def test_pose_decoder_fed_a_perfect_association_recovers_x_y_and_yaw() -> None:
@@ -272,3 +272,19 @@ def test_predictions_carry_each_stage_pose() -> None:
     stages = pred.extras["stage_pose"]
     assert stages.shape == (2, 5, 3)
     torch.testing.assert_close(stages[:, -1], pred.pose_in_crop)
+
+
+def test_without_evidence_the_search_prior_keeps_the_pose_at_the_prior() -> None:
+    """Noise-only votes: without the search prior the joint mode jumps to the noisiest bin
+    anywhere in the box (worse than the prior); with a learned prior width the read-out stays near it."""
+    torch.manual_seed(0)
+    reg = fine_registration()
+    votes = torch.randn(32, reg.cyaw.numel(), reg.cx.numel(), reg.cy.numel()) * 0.01
+    assert reg.decoder.prior_sd is not None
+    with torch.no_grad():
+        for m, v in zip(reg.decoder.prior_sd, (1.0, 1.0, math.radians(1.0)), strict=True):
+            m.fill_(v)  # widths a training run learns on fine noise (≈ 1 m, 1°)
+        with_prior = reg.joint_mode(reg.decoder(votes, reg.cx, reg.cy, reg.cyaw))
+        without = reg.joint_mode(reg.decoder(votes))
+    assert float(with_prior[:, :2].abs().mean()) < 0.5 * float(without[:, :2].abs().mean())
+    assert float(with_prior[:, 2].abs().mean()) < 0.5 * float(without[:, 2].abs().mean())

@@ -102,8 +102,11 @@ class PoseDecoder(nn.Module):
     yaw error at 22 m range costs ≈ 0.03 nats, so a unit scale left the yaw logits flat.
     """
 
-    def __init__(self, bins_yaw: int, hidden: int = 8, scale_init: float = 50.0) -> None:
+    def __init__(self, bins_yaw: int, hidden: int = 8, scale_init: float = 50.0,
+                 prior_init: tuple[float, float, float] | None = None) -> None:
         super().__init__()
+        # the search prior: a centred Gaussian over (x, y, φ) with learned widths (None: off)
+        self.prior_sd = nn.ModuleList([PositiveScale(v) for v in prior_init]) if prior_init is not None else None
         last = nn.Conv3d(hidden, 1, 3, 1, 1, padding_mode="replicate", bias=False)
         nn.init.normal_(last.weight, std=1e-3)  # ≈ 0: starts as the scaled votes, yet trains
         self.net = nn.Sequential(
@@ -156,11 +159,22 @@ class PoseDecoder(nn.Module):
             out.append(torch.einsum("bvxy,bv->bxy", v, wn))
         return torch.stack(out, dim=1)
 
-    def forward(self, votes: Tensor) -> Tensor:
-        """votes [B, Nφ, Nx, Ny] → joint logits [B, Nφ, Nx, Ny]."""
+    def forward(self, votes: Tensor, cx: Tensor | None = None, cy: Tensor | None = None,
+                cyaw: Tensor | None = None) -> Tensor:
+        """votes [B, Nφ, Nx, Ny] (bin centres cx [Nx], cy [Ny], cyaw [Nφ]) → joint logits [B, Nφ, Nx, Ny].
+
+        With the search prior on, its log-density −½ Σ_d (c_d / s_d)² is added: the truth lies
+        near the prior (GNSS), and where the images say little the joint falls back to it instead
+        of jumping to the noisiest vote. Its widths s_d are learned, so they match the data's
+        noise; the residual convolution, being equivariant, cannot learn that."""
         z = self.scale() * votes
         z = z - z.flatten(1).amax(-1).view(-1, 1, 1, 1).detach()
-        return z + self.net(z.clamp(min=-30.0).unsqueeze(1) / 10.0)[:, 0]
+        out = z + self.net(z.clamp(min=-30.0).unsqueeze(1) / 10.0)[:, 0]
+        if self.prior_sd is not None and cx is not None and cy is not None and cyaw is not None:
+            sx, sy, syaw = (m() for m in self.prior_sd)
+            out = out - 0.5 * ((cyaw / syaw).pow(2).view(1, -1, 1, 1) + (cx / sx).pow(2).view(1, 1, -1, 1)
+                               + (cy / sy).pow(2).view(1, 1, 1, -1))
+        return out
 
 
 def _extend(centers: Tensor) -> Tensor:
@@ -179,7 +193,7 @@ class Registration(nn.Module):
     def __init__(self, dim: int, bins_xy: int, bins_yaw: int, range_m: float, range_rad: float,
                  hist_sigma_bins: float, cand_xy: int, cand_yaw: int, refine_m: float, refine_rad: float,
                  use_refinement: bool, use_prior: bool, vote_scale_init: float = 50.0,
-                 cost_scale_init: float = 50.0) -> None:
+                 cost_scale_init: float = 50.0, search_prior: bool = True) -> None:
         super().__init__()
         self.register_buffer("cx", torch.linspace(-range_m, range_m, bins_xy), persistent=False)
         self.register_buffer("cy", torch.linspace(-range_m, range_m, bins_xy), persistent=False)
@@ -188,7 +202,9 @@ class Registration(nn.Module):
         self.step_yaw = 2 * range_rad / max(bins_yaw - 1, 1)
         self.sigma_xy = hist_sigma_bins * self.step_xy
         self.sigma_yaw = hist_sigma_bins * self.step_yaw
-        self.decoder = PoseDecoder(bins_yaw, scale_init=vote_scale_init)
+        # the search prior's widths start at the histogram half-range (nearly flat over the box)
+        self.decoder = PoseDecoder(bins_yaw, scale_init=vote_scale_init,
+                                   prior_init=(range_m, range_m, range_rad) if search_prior else None)
         nin = 2 * bins_xy + bins_yaw
         self.coarse_mlp = nn.Sequential(nn.Linear(nin, 128), nn.ReLU(inplace=True), nn.Linear(128, 3))
         # small (not zero) init: starts at the joint mode yet passes gradients to layer 0

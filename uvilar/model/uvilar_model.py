@@ -82,6 +82,7 @@ class UViLARConfig(ModelConfig):
     # --- LU-guided registration (Tables a1/a3)
     registration: bool = True
     pose_prior: bool = True
+    search_prior: bool = True  # a centred Gaussian of learned widths on the joint pose logits (the GNSS prior)
     pose_range_m: float = 8.0  # histogram half-range of x and y; cover the data's search_radius_m
     pose_range_deg: float = 8.0
     pose_bins_xy: int = 17  # vote memory ∝ Nv·bins_xy²·bins_yaw
@@ -179,7 +180,7 @@ class UViLAR(LocalizationModel):
         self.reg = Registration(c.dim, c.pose_bins_xy, c.pose_bins_yaw, c.pose_range_m,
                                 math.radians(c.pose_range_deg), c.hist_sigma_bins, c.cand_xy, c.cand_yaw,
                                 refine_m, refine_rad, c.registration, c.pose_prior, c.vote_scale_init,
-                                c.cost_scale_init)
+                                c.cost_scale_init, c.search_prior)
         centers = grid_cell_centers(self.hv, self.wv, x1, y1, r)
         self.register_buffer("vis_points", centers.reshape(-1, 2), persistent=False)
         self.stride = c.assoc_stride()
@@ -268,7 +269,7 @@ class UViLAR(LocalizationModel):
         keep, pts_a = visible_first(w_a > 0, self.assoc_points)
         votes = reg.decoder.votes(torch.gather(log_p, 1, keep.unsqueeze(-1).expand(-1, -1, log_p.shape[-1])),
                                   hm_a, res_a, pts_a, torch.gather(vote_w, 1, keep), reg.cx, reg.cy, reg.cyaw)
-        joint = reg.decoder(votes)
+        joint = reg.decoder(votes, reg.cx, reg.cy, reg.cyaw)
         px, py, pyaw = reg.histograms(joint)
         out.update(hist_x=px, hist_y=py, hist_yaw=pyaw, joint_logits=joint)
         coarse = reg.coarse_pose(joint, px, py, pyaw)
