@@ -242,10 +242,12 @@ def _point(step: int, summary: dict[str, Any]) -> dict[str, Any]:
 
 
 def train_and_evaluate(model: str, setting: str, train_set: Path, test_set: Path, steps: int, eval_every: int,
-                       out: Path, previous: dict[str, Any] | None = None) -> dict[str, Any]:
+                       out: Path, previous: dict[str, Any] | None = None, stop_at: int | None = None) -> dict[str, Any]:
     """Train in chunks of ``eval_every`` steps up to ``steps`` (evaluating after each chunk: the learning
     curve), then evaluate with real images and the two blind controls. The curve and the cumulative
-    training time live in RUN/curve.json with the run, so a rerun with a larger ``steps`` extends both."""
+    training time live in RUN/curve.json with the run, so a rerun with a larger ``steps`` extends both.
+    ``stop_at``: train only that far, on the LR schedule of a ``steps`` run (the ablations at
+    ``--ablation-steps``, compared with the full model's curve point at the same step)."""
     from uvilar.engine.checkpoint import load_checkpoint
 
     run_dir, pred = out / "runs" / f"{model}-{setting}", out / "eval" / f"{model}-{setting}"
@@ -255,8 +257,9 @@ def train_and_evaluate(model: str, setting: str, train_set: Path, test_set: Path
     state: dict[str, Any] = (json.loads(curve_path.read_text()) if curve_path.exists() else
                              {"real": [], "zero": [], "train_s": (previous or {}).get("train_s", 0.0) if last.exists() else 0.0})
     step = int(load_checkpoint(last)["step"]) if last.exists() else 0
-    stops = [k for k in range(eval_every, steps, eval_every)] if eval_every > 0 else []
-    stops = [k for k in (*stops, steps) if k > step] or [steps]
+    end = steps if stop_at is None else min(stop_at, steps)
+    stops = [k for k in range(eval_every, end, eval_every)] if eval_every > 0 else []
+    stops = [k for k in (*stops, end) if k > step] or [end]
     with_zero = model in MAIN_MODELS  # the dashed zero-image curves (cheap) of the main models
     t_train = t_curve = 0.0
 
@@ -269,7 +272,7 @@ def train_and_evaluate(model: str, setting: str, train_set: Path, test_set: Path
                "--max-steps", str(steps), "--stop-at-step", str(stop), "--no-val", "-q")
         t_train += time.time() - t0
         state["train_s"] += time.time() - t0
-        if stop < steps:  # an intermediate point; the last one is the final evaluation below
+        if stop < end:  # an intermediate point; the last one is the final evaluation below
             t0 = time.time()
             at = out / "eval" / "curve" / f"{model}-{setting}" / f"step{stop:06d}"
             add("real", stop, evaluate(model, last, test_set, at))
@@ -282,7 +285,7 @@ def train_and_evaluate(model: str, setting: str, train_set: Path, test_set: Path
     t2 = time.time()
     summary["blind"] = {mode: evaluate(model, last, test_set, pred.with_name(f"{pred.name}-{mode}"), mode)
                         for mode in BLIND}
-    final = int(summary["step"] or steps)
+    final = int(summary["step"] or end)
     add("real", final, summary)
     add("zero", final, summary["blind"]["zero"])
     _write_json(curve_path, state)
@@ -388,6 +391,20 @@ def plot_curves(rows: dict[str, dict[str, Any]], setting: str, path: Path) -> bo
     return True
 
 
+def full_at_step(out: Path, setting: str, step: int) -> dict[str, Any] | None:
+    """The full U-ViLAR at an intermediate step of its run: its learning-curve evaluation (real and
+    zero images) — the row the ablations trained to ``--ablation-steps`` on the same schedule compare with."""
+    at = out / "eval" / "curve" / f"uvilar-{setting}" / f"step{step:06d}"
+    if not (at / "evaluation.json").exists():
+        return None
+    summary = diagnose("uvilar", at, json.loads((at / "evaluation.json").read_text())["summary"])
+    zero = at.with_name(at.name + "-zero")
+    if (zero / "evaluation.json").exists():
+        summary["blind"] = {"zero": diagnose("uvilar", zero, json.loads((zero / "evaluation.json").read_text())["summary"])}
+    summary["steps"] = step
+    return summary
+
+
 def report(results: dict[str, dict[str, Any]], args: argparse.Namespace, cities: list[str], elapsed_s: float) -> str:
     """Write OUT/results.md and OUT/results.json (atomically) and return the Markdown."""
     lines = [f"# Accuracy benchmark (CPU): train {', '.join(cities)} → test {args.test_city}", "",
@@ -408,8 +425,13 @@ def report(results: dict[str, dict[str, Any]], args: argparse.Namespace, cities:
                   table(main_rows), ""]
         for tab, names in ABLATIONS.items():
             if all(n in rows for n in names) and "uvilar" in rows:
-                lines += [f"### Table {tab} ({setting})", "",
-                          table({**{n: rows[n] for n in names}, "uvilar (full)": rows["uvilar"]}), ""]
+                at = {int(rows[n]["steps"]) for n in names}
+                full = (rows["uvilar"] if at == {int(rows["uvilar"]["steps"])} else
+                        full_at_step(args.out, setting, at.pop()) if len(at) == 1 else None)
+                if full is None:
+                    continue
+                lines += [f"### Table {tab} ({setting}, {full['steps']} steps each)", "",
+                          table({**{n: rows[n] for n in names}, "uvilar (full)": full}), ""]
         trained = {m: r for m, r in rows.items() if m != "prior"}
         lines += [f"### What the camera adds ({setting})", "",
                   camera_table({**{m: trained[m] for m in MAIN_MODELS if m in trained},
@@ -466,6 +488,10 @@ def main() -> int:
                         "the ablations follow --no-ablations")
     p.add_argument("--no-ablations", action="store_true")
     p.add_argument("--ablation-settings", default="fine", help="settings in which the ablations run")
+    p.add_argument("--ablation-steps", type=int, default=None,
+                   help="train the ablations only this far, on the LR schedule of a --steps run, and compare them "
+                        "with the full model's learning-curve point at that step (a multiple of --eval-every)")
+    p.add_argument("--ablation-eval-every", type=int, default=0, help="learning-curve chunk of the ablations (0: none)")
     p.add_argument("--out", type=Path, default=ROOT / "out" / "bench_accuracy")
     p.add_argument("--report-only", action="store_true",
                    help="rewrite the tables and curves from OUT/results.json, recomputing the σ–error correlations, "
@@ -515,7 +541,10 @@ def main() -> int:
                                       args.out))
         steps = args.steps if setting == "fine" or args.reloc_steps is None else args.reloc_steps
         rows = results.setdefault(setting, {})
-        rows[m] = train_and_evaluate(m, setting, *data[setting], steps, args.eval_every, args.out, rows.get(m))
+        ablation = m not in MAIN_MODELS
+        rows[m] = train_and_evaluate(m, setting, *data[setting], steps,
+                                     args.ablation_eval_every if ablation else args.eval_every, args.out, rows.get(m),
+                                     args.ablation_steps if ablation else None)
         if "prior" not in rows:
             rows["prior"] = prior_summary(args.out / "eval" / f"{m}-{setting}")
         report(results, args, cities, time.time() - t_start)  # partial tables survive an interruption
