@@ -288,3 +288,40 @@ def test_without_evidence_the_search_prior_keeps_the_pose_at_the_prior() -> None
         without = reg.joint_mode(reg.decoder(votes))
     assert float(with_prior[:, :2].abs().mean()) < 0.5 * float(without[:, :2].abs().mean())
     assert float(with_prior[:, 2].abs().mean()) < 0.5 * float(without[:, 2].abs().mean())
+
+
+def test_flat_evidence_reads_out_at_the_prior_not_a_box_corner() -> None:
+    reg = fine_registration(search_prior=False)
+    mode = reg.joint_mode(torch.zeros(2, reg.cyaw.numel(), reg.cx.numel(), reg.cy.numel()))
+    assert float(mode.abs().max()) < 1e-6
+
+
+def test_samples_with_different_visible_counts_train_and_predict() -> None:
+    model = tiny()
+    batch = synthetic_batch(2, seed=11)
+    out = model(batch)
+    vis = out["visible"].clone()
+    vis[1] = False  # the second sample sees nothing
+    with torch.no_grad():
+        torch.testing.assert_close(model(batch)["visible"], out["visible"])
+    model.view.forward = (lambda f: (lambda *a, **k: (f(*a, **k)[0], vis)))(model.view.forward)  # type: ignore[method-assign]
+    out = model(batch)
+    losses = model.loss(batch, out)
+    losses["total"].backward()
+    assert torch.isfinite(losses["total"])
+    model.eval()
+    with torch.no_grad():
+        pred = model.predict(model(batch))
+    assert torch.isfinite(pred.pose_in_crop).all() and torch.isfinite(pred.sigma).all()
+
+
+def test_config_values_that_would_fail_later_are_refused_by_name() -> None:
+    import pytest
+
+    from uvilar.errors import UvilarError
+    from uvilar.model.uvilar_model import UViLARConfig
+
+    for key, value in (("refine_range_m", 0.0), ("assoc_cell_m", -1.0), ("vote_scale_init", 0.0), ("cand_xy", 1),
+                       ("w_joint", -1.0)):
+        with pytest.raises(UvilarError, match=key):
+            UViLARConfig.from_dict({key: value})

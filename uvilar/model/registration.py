@@ -5,7 +5,8 @@
    (x, y) + R(φ)·p_i — and convolutions turn the vote volume into joint logits whose
    marginals are the per-DoF histograms p_x, p_y, p_φ (Gaussian-smoothed targets).
    Memory: B·Nv·N_φ·N_x·N_y samples, computed one yaw bin at a time.
-2. Entropies U_d (eq. 10); MLP on the concatenated histograms → coarse pose; the joint prior
+2. Entropies U_d (eq. 10); coarse pose = the joint mode + the MLP on the concatenated histograms
+   (a residual bounded to one bin); the joint prior
    p_x ⊗ p_y ⊗ p_φ (eq. 11), evaluated at every candidate by linear interpolation per axis
    (exactly the trilinear interpolation of the rank-1 joint).
 3. Candidates (H_s × W_s × D_s) around the coarse pose; per candidate the map features are
@@ -243,9 +244,13 @@ class Registration(nn.Module):
         box both fall back to the box centre (the prior). The joint mode does not.
         """
         b, _, nx, ny = joint_logits.shape
-        flat = joint_logits.flatten(1).argmax(-1)
+        # exact ties (flat evidence) go to the bin nearest the prior, not to index 0 (a box corner)
+        d2 = ((self.cyaw / self.step_yaw).pow(2).view(-1, 1, 1) + (self.cx / self.step_xy).pow(2).view(1, -1, 1)
+              + (self.cy / self.step_xy).pow(2).view(1, 1, -1))
+        flat = (joint_logits.detach() - 1e-6 * d2).flatten(1).argmax(-1)
         k, i, j = flat // (nx * ny), (flat // ny) % nx, flat % ny
-        pad = F.pad(joint_logits, (1, 1, 1, 1, 1, 1), value=-1e4)
+        rel = joint_logits - joint_logits.flatten(1).amax(-1).view(-1, 1, 1, 1).detach()  # the padding stays below
+        pad = F.pad(rel, (1, 1, 1, 1, 1, 1), value=-1e4)
         d = torch.arange(-1, 2, device=joint_logits.device)
         kk = (k + 1).view(b, 1, 1, 1) + d.view(1, 3, 1, 1)
         ii = (i + 1).view(b, 1, 1, 1) + d.view(1, 1, 3, 1)

@@ -105,6 +105,27 @@ class UViLARConfig(ModelConfig):
     w_joint: float = 1.0  # cross-entropy of the joint pose volume vs p_x ⊗ p_y ⊗ p_φ targets (0 = off)
     yaw_weight_m_per_rad: float = 20.0  # ≈ the mean lever arm of the visual cells: 1° costs like 0.35 m
 
+    def __post_init__(self) -> None:
+        """Values that would only fail deep inside a forward pass (or give NaN losses) fail here, by name."""
+        def bad(name: str, why: str) -> UvilarError:
+            return UvilarError(f"UViLARConfig.{name} = {getattr(self, name)!r}: {why}")
+
+        for name in ("refine_range_m", "refine_range_deg", "assoc_cell_m"):
+            v = getattr(self, name)
+            if v is not None and not v > 0:
+                raise bad(name, "must be > 0, or null for the default")
+        for name in ("vote_scale_init", "cost_scale_init", "pose_range_m", "pose_range_deg", "bev_resolution_m",
+                     "assoc_sigma_m"):
+            if not getattr(self, name) > 0:
+                raise bad(name, "must be > 0")
+        for name in ("cand_xy", "cand_yaw", "pose_bins_xy", "pose_bins_yaw"):
+            if getattr(self, name) < 2:
+                raise bad(name, "needs at least 2 (bins and candidates span a range)")
+        for name in ("w_pu", "w_ga", "w_la", "w_hist", "w_joint", "w_coarse", "w_fine", "w_posterior",
+                     "yaw_weight_m_per_rad"):
+            if getattr(self, name) < 0:
+                raise bad(name, "loss weights must be ≥ 0")
+
     def refine_window(self) -> tuple[float, float]:
         """(Δ metres, Δ radians) of the refinement window: the configured ranges, or by default
         at least two coarse-histogram bins, so that the refinement can correct a coarse error of
@@ -212,9 +233,12 @@ class UViLAR(LocalizationModel):
         return hm, torch.full_like(res, self.cfg.bev_resolution_m)
 
     def forward(self, batch: Batch) -> dict[str, Tensor]:
-        """Returns pose_coarse/pose_fine [B, 3], hist_x/y [B, Nx], hist_yaw [B, Nφ], log_assoc
-        [B, Nv, Nm], visible [B, Hv, Wv], (road_structure, uncertainty_field) [B, *, Hv, Wv],
-        posterior [B, Ds, Hs, Ws], candidates [B, Ds, Hs, Ws, 3], and the BEV features."""
+        """Returns pose_coarse/pose_fine [B, 3], hist_x/y [B, Nx], hist_yaw [B, Nφ], joint_logits
+        [B, Nφ, Nx, Ny], log_assoc [B, Nv/k², Nm/k²] (on association cells of k = stride BEV cells),
+        visible [B, Hv, Wv], visible_assoc / map_valid_assoc (association cells), (road_structure,
+        uncertainty_field) [B, *, Hv, Wv], posterior [B, Ds, Hs, Ws], candidates [B, Ds, Hs, Ws, 3],
+        refine_centre [B, 3] (in training placed with the truth: predict from an eval-mode output),
+        stage_pose [B, 4, 3], and the BEV features."""
         images = batch["images"]
         b, n = images.shape[:2]
         feats = self.backbone(images.flatten(0, 1))
@@ -260,7 +284,8 @@ class UViLAR(LocalizationModel):
         out["log_assoc"] = log_p
         weights = visible.flatten(1).float()
         # perceptual uncertainty weighs each cell's vote (exp(−U_P): confident cells count more);
-        # in S_uncert the tiled U_P is constant along each row and cancels in the softmax
+        # in S_uncert the tiled U_P is constant along each row and cancels in the softmax (except
+        # where the ReLU clips)
         w_a = vis_a.flatten(1).float()
         vote_w = w_a * torch.exp(-u_a.flatten(1).float()) if u_a is not None else w_a
         reg = self.reg
@@ -386,8 +411,8 @@ class UViLAR(LocalizationModel):
         return Prediction(pose_in_crop=pose, sigma=sigma, uncertainty=unc, extras=extras)
 
     def association_samples(self, output: dict[str, Tensor], cells: int = 3) -> dict[str, Tensor]:
-        """P of ``cells`` visible visual cells (near → far) over the map BEV, for pictures:
-        assoc_maps [B, cells, Hm, Wm] and assoc_points [B, cells, 2] (visual frame, m)."""
+        """P of ``cells`` visible association cells (near → far) over the map's association grid,
+        for pictures: assoc_maps [B, cells, Hm/k, Wm/k] and assoc_points [B, cells, 2] (visual frame, m)."""
         log_p, vis = output["log_assoc"], output["visible_assoc"].flatten(1)
         hm = output["fm"].shape[-1] // self.stride
         order = torch.argsort(self.assoc_points.norm(dim=-1))  # near → far

@@ -114,8 +114,8 @@ def sample_grid_quadratic(
     yaw and whole-cell shifts). Here the discrete second differences along rows and columns are
     interpolated too and the bias is subtracted: exact for fields quadratic within a cell, so a
     Gaussian log-likelihood is sampled without the lattice preference. Same arguments and
-    result as :func:`sample_grid` (features [B, C, H, W], points [B, P, Q, 2] → [B, C, P, Q]).
-    To sample one grid at many point sets, build :func:`curvature_stack` once and call
+    result as :func:`sample_grid` (features [B, C, H, W], points [B, P, Q, 2] → [B, C, P, Q]),
+    except that within two cells outside the grid the zero extension's curvature shows. To sample one grid at many point sets, build :func:`curvature_stack` once and call
     :func:`sample_curvature_stack` per set.
     """
     return sample_curvature_stack(curvature_stack(features), points, x_max_m, y_max_m, resolution_m)
