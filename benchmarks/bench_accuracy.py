@@ -242,7 +242,8 @@ def _point(step: int, summary: dict[str, Any]) -> dict[str, Any]:
 
 
 def train_and_evaluate(model: str, setting: str, train_set: Path, test_set: Path, steps: int, eval_every: int,
-                       out: Path, previous: dict[str, Any] | None = None, stop_at: int | None = None) -> dict[str, Any]:
+                       out: Path, previous: dict[str, Any] | None = None, stop_at: int | None = None,
+                       blind: tuple[str, ...] = BLIND) -> dict[str, Any]:
     """Train in chunks of ``eval_every`` steps up to ``steps`` (evaluating after each chunk: the learning
     curve), then evaluate with real images and the two blind controls. The curve and the cumulative
     training time live in RUN/curve.json with the run, so a rerun with a larger ``steps`` extends both.
@@ -284,10 +285,11 @@ def train_and_evaluate(model: str, setting: str, train_set: Path, test_set: Path
     summary = evaluate(model, last, test_set, pred)
     t2 = time.time()
     summary["blind"] = {mode: evaluate(model, last, test_set, pred.with_name(f"{pred.name}-{mode}"), mode)
-                        for mode in BLIND}
+                        for mode in blind}
     final = int(summary["step"] or end)
     add("real", final, summary)
-    add("zero", final, summary["blind"]["zero"])
+    if "zero" in summary["blind"]:
+        add("zero", final, summary["blind"]["zero"])
     _write_json(curve_path, state)
     summary["curve"] = state["real"]
     summary["curve_zero"] = state["zero"] if with_zero else []
@@ -492,6 +494,8 @@ def main() -> int:
                    help="train the ablations only this far, on the LR schedule of a --steps run, and compare them "
                         "with the full model's learning-curve point at that step (a multiple of --eval-every)")
     p.add_argument("--ablation-eval-every", type=int, default=0, help="learning-curve chunk of the ablations (0: none)")
+    p.add_argument("--ablation-blind", default="zero,shuffle",
+                   help="image-blind controls evaluated for the ablations (comma list of zero, shuffle; '' for none)")
     p.add_argument("--out", type=Path, default=ROOT / "out" / "bench_accuracy")
     p.add_argument("--report-only", action="store_true",
                    help="rewrite the tables and curves from OUT/results.json, recomputing the σ–error correlations, "
@@ -544,7 +548,8 @@ def main() -> int:
         ablation = m not in MAIN_MODELS
         rows[m] = train_and_evaluate(m, setting, *data[setting], steps,
                                      args.ablation_eval_every if ablation else args.eval_every, args.out, rows.get(m),
-                                     args.ablation_steps if ablation else None)
+                                     args.ablation_steps if ablation else None,
+                                     tuple(b for b in args.ablation_blind.split(",") if b) if ablation else BLIND)
         if "prior" not in rows:
             rows["prior"] = prior_summary(args.out / "eval" / f"{m}-{setting}")
         report(results, args, cities, time.time() - t_start)  # partial tables survive an interruption
