@@ -40,7 +40,7 @@ def test_round_trip_is_exact(tmp_path: Path, kitti_store: TileStore) -> None:
     assert m["noise"] == {"name": "fine", "seed": 5, "params": {"max_translation_m": 2.0}}
     assert m["skipped"] == {"total": 1, "by_reason": {"outside_map": 1}}
     assert m["stores"]["default"]["crs"] == "EPSG:32632" and ss.stores["default"] == kitti_store.path.resolve()
-    assert m["options"] == {"a": 1} and m["format_version"] == 1
+    assert m["options"] == {"a": 1} and m["format_version"] == 2 and m["odometry"] is None
     assert ss.skipped == [Skipped("sim/99", "outside_map", "far away")]
     with pytest.raises(UvilarError, match=r"split\(s\) \['test'\] not in sample set"):
         ss.select("test")
@@ -69,7 +69,7 @@ def test_bad_sets_and_inputs_are_refused(tmp_path: Path, kitti_store: TileStore)
     m = json.loads((out / "manifest.json").read_text())
     m["format_version"] = 99
     (out / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(UvilarError, match="format version 99, this uvilar reads version 1"):
+    with pytest.raises(UvilarError, match=r"format version 99, this uvilar reads versions \[1, 2\]"):
         read_sample_set(out)
     with pytest.raises(UvilarError, match="store key\\(s\\) \\['other'\\]"):
         write_sample_set(tmp_path / "b", [Sample(sample(0, tmp_path).frame, np.zeros(3), "t", "other")],
@@ -90,3 +90,27 @@ def test_images_relative_to_data_root_can_move(tmp_path: Path, kitti_store: Tile
     moved = read_sample_set(out, data_root="/elsewhere", stores={"default": "/stores/k.zarr"})
     assert moved.image_path(moved.samples[0].frame.cameras[0]) == Path("/elsewhere/img/0.png")
     assert moved.stores["default"] == Path("/stores/k.zarr")
+
+
+def test_odometry_round_trips_and_version_1_sets_read_without_it(tmp_path: Path, kitti_store: TileStore) -> None:
+    base = [sample(i, tmp_path) for i in range(3)]
+    odo = [None, np.array([8.1, 0.05, 0.01, 1.0 / 3]), np.array([7.9, -0.02, -0.003, 1.0 / 3])]
+    samples = [Sample(s.frame, s.prior_pose, s.split, s.store, o) for s, o in zip(base, odo, strict=True)]
+    record = {"name": "wheel_gyro", "seed": 5, "params": {"speed_sd_mps": 0.05}, "sources": {"poses": 1}}
+    out = write(tmp_path / "set", kitti_store, samples, odometry=record)
+    ss = read_sample_set(out)
+    assert ss.has_odometry and ss.manifest["odometry"] == record
+    assert ss.samples[0].odometry is None and ss.samples[1].odometry.tolist() == odo[1].tolist()
+    # the same set as version 1 wrote it: no odometry anywhere → read, with none
+    m = json.loads((out / "manifest.json").read_text())
+    m["format_version"] = 1
+    del m["odometry"]
+    (out / "manifest.json").write_text(json.dumps(m))
+    lines = [json.loads(x) for x in (out / "samples.jsonl").read_text().splitlines()]
+    (out / "samples.jsonl").write_text("".join(json.dumps({k: v for k, v in d.items() if k != "odometry"}) + "\n"
+                                               for d in lines))
+    old = read_sample_set(out)
+    assert not old.has_odometry and all(s.odometry is None for s in old.samples)
+    assert [s.prior_pose.tolist() for s in old.samples] == [s.prior_pose.tolist() for s in samples]
+    with pytest.raises(ValueError, match="dt_s > 0"):
+        Sample(base[0].frame, base[0].prior_pose, "train", "default", np.array([1.0, 0.0, 0.0, 0.0]))

@@ -24,6 +24,9 @@ x_m, y_m           a position already in the store CRS
 alt_m / z_m        height (default 0)
 yaw_deg            heading, counter-clockwise from east (the project convention), or
 heading_deg        compass heading, clockwise from north
+speed_mps,         optional odometry: forward speed (wheel) and yaw rate (gyro,
+yaw_rate_rps       counter-clockwise); when every frame of a sequence has both, the
+                   set's odometry integrates them (:mod:`uvilar.datasets.odometry`)
 =================  ============================================================
 """
 
@@ -41,13 +44,14 @@ from numpy.typing import NDArray
 
 from uvilar.datasets.crs import lonlat_heading_to_crs
 from uvilar.datasets.frames import CV_CAMERA_TO_VEHICLE, Camera, Frame, Skipped, rotation_rpy
+from uvilar.datasets.odometry import SPEED_KEY, YAW_RATE_KEY
 from uvilar.errors import UvilarError
 
 KNOWN_KEYS = {
     "image_path", "frame_id", "sequence", "timestamp_s", "camera", "location", "fx", "fy", "cx", "cy",
     "intrinsics", "width_px", "height_px", "cam_x_m", "cam_y_m", "cam_z_m", "cam_roll_deg",
     "cam_pitch_deg", "cam_yaw_deg", "cam_to_vehicle", "lat_deg", "lon_deg", "x_m", "y_m", "alt_m",
-    "z_m", "yaw_deg", "heading_deg",
+    "z_m", "yaw_deg", "heading_deg", "speed_mps", "yaw_rate_rps",
 }
 
 
@@ -160,6 +164,13 @@ def custom_frames(table: str | Path, crs: str) -> tuple[list[Frame], list[Skippe
         pose[:3, 3] = (x, y, z)
         first = items[0][1]
         ts = float(first["timestamp_s"]) if "timestamp_s" in first else items[0][0] * 0.1
+        meta: dict[str, Any] = {"table": str(path), "row": items[0][0] + 1}
+        try:
+            if first.get("speed_mps") not in (None, "") and first.get("yaw_rate_rps") not in (None, ""):
+                meta.update({SPEED_KEY: _num(first, "speed_mps"), YAW_RATE_KEY: _num(first, "yaw_rate_rps")})
+        except ValueError as e:
+            skipped.append(Skipped(fid, "invalid_odometry", f"row {items[0][0] + 1}: {e}"))
+            continue
         frames.append(Frame(fid, "custom", cams, pose, ts, str(first.get("sequence", "custom")),
-                            str(first.get("location", "default")), {"table": str(path), "row": items[0][0] + 1}))
+                            str(first.get("location", "default")), meta))
     return frames, skipped

@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 
 from uvilar.datasets.crs import lonlat_heading_to_crs
 from uvilar.datasets.frames import Camera, Frame, Skipped, rotation_rpy
+from uvilar.datasets.odometry import SPEED_KEY, YAW_RATE_KEY
 from uvilar.errors import UvilarError
 from uvilar.geometry import wrap_angle
 
@@ -203,7 +204,9 @@ def kitti_frames(
                          calib.width_px, calib.height_px, times[index] if index < len(times) else None)
             t = times[index] if index < len(times) else float(index) * 0.1
             frame = Frame(fid, "kitti", (cam,), world_from_imu, t, drive, date,
-                          {"date": date, "drive": drive, "index": index, "lat_deg": pkt[0], "lon_deg": pkt[1]})
+                          {"date": date, "drive": drive, "index": index, "lat_deg": pkt[0], "lon_deg": pkt[1],
+                           # OXTS forward velocity vf (m/s) and yaw rate wu (rad/s, about the vehicle's up axis)
+                           SPEED_KEY: float(pkt[8]), YAW_RATE_KEY: float(pkt[22])})
             frames.append(frame)
             if shift is not None:
                 priors[fid] = split_prior(frame, shift, max_shift_m, max_yaw_deg)

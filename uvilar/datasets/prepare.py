@@ -20,6 +20,7 @@ from tqdm import tqdm
 from uvilar.datasets.crs import reproject_se3
 from uvilar.datasets.frames import Frame, Skipped, pose_problem
 from uvilar.datasets.noise import CROP_SIZE_M, DEFAULT_CROP_SIZE_M, get_noise_model
+from uvilar.datasets.odometry import OdometryNoise, odometry_record, sequence_odometry
 from uvilar.datasets.samples import Sample, write_sample_set
 from uvilar.errors import UvilarError
 from uvilar.maps.store import TileStore, open_store
@@ -75,13 +76,16 @@ def prepare_sample_set(
     data_root: str | Path | None = None,
     overwrite: bool = False,
     quiet: bool = False,
+    odometry_noise: OdometryNoise | None = None,
 ) -> tuple[Path, list[Skipped]]:
     """Filter frames, draw priors and write the set; returns (path, all skipped frames).
 
     ``to_store`` converts a frame into its store's CRS (nuScenes map frame → store);
     ``fixed_priors`` (frame id → prior) replace the noise model's draws, recorded as
     noise ``fixed``; ``split_of`` maps frame ids (or frames) to split names (default
-    ``all``).
+    ``all``). Every frame after the first of its sequence gets odometry
+    (:mod:`uvilar.datasets.odometry`: measured rates in ``meta`` where the adapter has them,
+    else ground-truth motion with ``odometry_noise``, seeded by ``seed``).
     """
     opened = open_stores(stores)
     model = get_noise_model(noise, dict(noise_params or {}))
@@ -120,7 +124,9 @@ def prepare_sample_set(
             return "all"
         return split_of(f) if callable(split_of) else split_of.get(f.frame_id, "all")
 
-    samples = [Sample(f, priors[i], split(f), key) for i, (f, key) in enumerate(kept)]
+    odo_noise = odometry_noise or OdometryNoise()
+    odometry, odo_sources = sequence_odometry(kept_frames, odo_noise, seed, strict=False)
+    samples = [Sample(f, priors[i], split(f), key, odometry[i]) for i, (f, key) in enumerate(kept)]
     noise_record: dict[str, Any]
     if fixed_priors is not None:
         noise_record = {"name": "fixed", "seed": None, "params": dict(fixed_priors.params)}
@@ -136,6 +142,7 @@ def prepare_sample_set(
         out_dir, samples, stores={k: opened[k].path for k in sorted({key for _, key in kept})},
         noise=noise_record, crop_size_m=crop, search_radius_m=radius, search_yaw_deg=yaw_deg,
         source=source, options=options, skipped=all_skipped, data_root=data_root, overwrite=overwrite,
+        odometry=odometry_record(odo_noise, seed, odo_sources),
     )
     return path, all_skipped
 

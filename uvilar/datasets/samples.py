@@ -1,15 +1,19 @@
 """Sample sets on disk: frames + prior draws + the stores they refer to, versioned and atomic.
 
-Layout (format ``uvilar-sample-set`` version 1; plain JSON, no pickle)::
+Layout (format ``uvilar-sample-set`` version 2; plain JSON, no pickle)::
 
     SET/
       manifest.json    format, format_version, created, uvilar_version, source, options,
                        noise {name, seed, params}, crop_size_m, search_radius_m,
                        search_yaw_deg, data_root, stores {key: {path, crs, resolution_m,
                        class_names}}, splits {name: count}, num_samples,
-                       skipped {total, by_reason}
+                       skipped {total, by_reason}, odometry {name, seed, params,
+                       sources} or null (version 2)
       samples.jsonl    one sample per line: {"frame": Frame.to_dict(), "prior_pose":
-                       [x_m, y_m, yaw_rad], "split": str, "store": key}
+                       [x_m, y_m, yaw_rad], "split": str, "store": key, "odometry":
+                       [dx_m, dy_m, dyaw_rad, dt_s] | null} — the motion since the
+                       previous frame of the sequence in that frame's vehicle frame
+                       (:mod:`uvilar.datasets.odometry`; null for a sequence's first frame)
       skipped.jsonl    one skipped frame per line: {"frame_id", "reason", "detail"}
 
 Paths: a store ``path`` is absolute as written; relative image paths are relative to
@@ -18,6 +22,7 @@ written by other tools) are relative to ``SET/``. Both can be overridden when re
 a set moves between machines with its data. Floats are written with ``repr``
 precision, so a set reads back bit-identical. Writing goes to a hidden sibling folder
 that is renamed into place at the end: a reader never sees a half-written set.
+Version 1 sets (no odometry) are read as sets whose samples have none.
 """
 
 from __future__ import annotations
@@ -40,7 +45,8 @@ from uvilar.datasets.frames import Camera, Frame, Skipped
 from uvilar.errors import UvilarError
 
 FORMAT = "uvilar-sample-set"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 MANIFEST = "manifest.json"
 SAMPLES = "samples.jsonl"
 SKIPPED = "skipped.jsonl"
@@ -48,27 +54,37 @@ SKIPPED = "skipped.jsonl"
 
 @dataclass(frozen=True, eq=False)
 class Sample:
-    """A frame, its prior pose (x_m, y_m, yaw_rad) in the store CRS, its split and store key."""
+    """A frame, its prior pose (x_m, y_m, yaw_rad) in the store CRS, its split and store key, and
+    its odometry (dx_m, dy_m, dyaw_rad, dt_s) since the previous frame of its sequence (None: the
+    first frame, or a set without odometry)."""
 
     frame: Frame
     prior_pose: NDArray[np.float64]
     split: str
     store: str
+    odometry: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         p = np.asarray(self.prior_pose, dtype=np.float64)
         if p.shape != (3,):
             raise ValueError(f"prior_pose must be (x_m, y_m, yaw_rad), got shape {p.shape}")
         object.__setattr__(self, "prior_pose", p)
+        if self.odometry is not None:
+            o = np.asarray(self.odometry, dtype=np.float64)
+            if o.shape != (4,) or not np.all(np.isfinite(o)) or not o[3] > 0:
+                raise ValueError(f"odometry must be finite (dx_m, dy_m, dyaw_rad, dt_s) with dt_s > 0, got {o.tolist()}")
+            object.__setattr__(self, "odometry", o)
 
     def to_dict(self) -> dict[str, Any]:
         return {"frame": self.frame.to_dict(), "prior_pose": self.prior_pose.tolist(),
-                "split": self.split, "store": self.store}
+                "split": self.split, "store": self.store,
+                "odometry": None if self.odometry is None else self.odometry.tolist()}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Sample:
+        odo = d.get("odometry")
         return cls(Frame.from_dict(d["frame"]), np.asarray(d["prior_pose"], dtype=np.float64),
-                   str(d["split"]), str(d["store"]))
+                   str(d["split"]), str(d["store"]), None if odo is None else np.asarray(odo, dtype=np.float64))
 
 
 @dataclass(frozen=True)
@@ -98,6 +114,11 @@ class SampleSet:
     @property
     def noise(self) -> dict[str, Any]:
         return dict(self.manifest["noise"])
+
+    @property
+    def has_odometry(self) -> bool:
+        """True when the set records odometry (format version 2 written with it)."""
+        return self.manifest.get("odometry") is not None
 
     def image_path(self, camera: Camera) -> Path:
         p = Path(camera.image_path)
@@ -169,13 +190,16 @@ def write_sample_set(
     skipped: Sequence[Skipped] = (),
     data_root: str | Path | None = None,
     overwrite: bool = False,
+    odometry: Mapping[str, Any] | None = None,
 ) -> Path:
     """Write a sample set atomically; returns its path.
 
     ``samples``: any frames + priors (datasets, the simulator); ``stores``: store key →
     tile-store path (every ``Sample.store`` must be a key); ``noise``: ``{"name", "seed",
     "params"}`` describing how the priors were drawn; ``data_root``: absolute image paths
-    under it are written relative to it. Existing sets are replaced only with ``overwrite``.
+    under it are written relative to it; ``odometry``: how the samples' odometry was made
+    (:func:`uvilar.datasets.odometry.odometry_record`), None when they carry none. Existing sets
+    are replaced only with ``overwrite``.
     """
     out = Path(set_dir)
     if out.exists() and not overwrite:
@@ -210,6 +234,7 @@ def write_sample_set(
         "splits": splits,
         "num_samples": len(samples),
         "skipped": skipped_summary(skipped),
+        "odometry": None if odometry is None else dict(odometry),
     }
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
@@ -219,7 +244,7 @@ def write_sample_set(
     try:
         with open(tmp / SAMPLES, "w") as f:
             for s in samples:
-                rec = Sample(_with_relative_images(s.frame, root), s.prior_pose, s.split, s.store)
+                rec = Sample(_with_relative_images(s.frame, root), s.prior_pose, s.split, s.store, s.odometry)
                 f.write(json.dumps(rec.to_dict(), allow_nan=False) + "\n")
         with open(tmp / SKIPPED, "w") as f:
             for k in skipped:
@@ -254,11 +279,12 @@ def read_manifest(set_dir: str | Path) -> dict[str, Any]:
         raise UvilarError(f"{mf} is not valid JSON ({e}); prepare the set again") from e
     if manifest.get("format") != FORMAT:
         raise UvilarError(f"{p} is not a uvilar sample set (format {manifest.get('format')!r})")
-    if manifest.get("format_version") != FORMAT_VERSION:
+    if manifest.get("format_version") not in READABLE_VERSIONS:
         raise UvilarError(
             f"{p} has sample-set format version {manifest.get('format_version')}, this uvilar reads "
-            f"version {FORMAT_VERSION}; prepare it again with `uvilar datasets prepare`"
+            f"versions {list(READABLE_VERSIONS)}; prepare it again with `uvilar datasets prepare`"
         )
+    manifest.setdefault("odometry", None)  # version 1: no odometry
     return manifest
 
 

@@ -26,6 +26,7 @@ from tqdm import tqdm
 
 from uvilar.datasets.frames import Camera, Frame, rotation_rpy
 from uvilar.datasets.noise import CROP_SIZE_M, DEFAULT_CROP_SIZE_M, get_noise_model
+from uvilar.datasets.odometry import OdometryNoise, odometry_record, sequence_odometry
 from uvilar.datasets.samples import Sample, write_sample_set
 from uvilar.errors import UvilarError
 from uvilar.maps.store import TileStore, open_store
@@ -56,6 +57,7 @@ class SimulateConfig:
     seed: int = 0
     noise: str = "fine"
     noise_params: dict[str, float] = field(default_factory=dict)
+    odometry_noise: dict[str, float] = field(default_factory=dict)  # OdometryNoise fields (wheel speed, gyro)
     crop_size_m: float | None = None
     split_fractions: dict[str, float] = field(default_factory=lambda: {"train": 0.8, "val": 0.1, "test": 0.1})
     image_scale: float | None = None
@@ -72,6 +74,7 @@ class SimulateConfig:
         total = sum(self.split_fractions.values())
         if not self.split_fractions or any(v < 0 for v in self.split_fractions.values()) or total <= 0:
             raise UvilarError(f"--split-fractions must be non-negative with a positive sum, got {self.split_fractions}")
+        OdometryNoise.from_dict(self.odometry_noise)  # bad sensor-noise parameters fail before any rendering
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> SimulateConfig:
@@ -286,7 +289,11 @@ def simulate(store_path: str | Path, out: str | Path, cfg: SimulateConfig, *, ca
                 bar.update(len(drive_frames))
         bar.close()
         priors = noise.draw(frames, cfg.seed)
-        samples = [Sample(f, p, split_of[f.frame_id], STORE_KEY) for f, p in zip(frames, priors, strict=True)]
+        # wheel speed and yaw rate of the true motion, with the seeded sensor errors, integrated per interval
+        odo_noise = OdometryNoise.from_dict(cfg.odometry_noise)
+        odometry, odo_sources = sequence_odometry(frames, odo_noise, cfg.seed)
+        samples = [Sample(f, p, split_of[f.frame_id], STORE_KEY, o)
+                   for f, p, o in zip(frames, priors, odometry, strict=True)]
         crop = cfg.crop_size_m or CROP_SIZE_M.get(cfg.noise, DEFAULT_CROP_SIZE_M)
         options = asdict(cfg)
         options.update(store=str(Path(store_path).resolve()), calib_root=str(Path(calib_root).resolve()),
@@ -296,7 +303,8 @@ def simulate(store_path: str | Path, out: str | Path, cfg: SimulateConfig, *, ca
                          noise={"name": noise.name, "seed": cfg.seed, "params": noise.params()},
                          crop_size_m=crop, search_radius_m=noise.search_radius_m, search_yaw_deg=noise.search_yaw_deg,
                          source={"kind": "sim", "rig": cfg.rig, "store": str(Path(store_path).resolve())},
-                         options=options, data_root=out.absolute(), overwrite=True)
+                         options=options, data_root=out.absolute(), overwrite=True,
+                         odometry=odometry_record(odo_noise, cfg.seed, odo_sources))
         (staging / "images").rename(tmp_set / "images")
         if out.exists():
             shutil.rmtree(out)
