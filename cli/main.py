@@ -15,7 +15,7 @@ from uvilar import __version__
 from uvilar.errors import UsageError, UvilarError
 
 # command groups, in the order `uvilar --help` lists them
-GROUPS = ("cli.maps", "cli.datasets", "cli.model")
+GROUPS = ("cli.maps", "cli.datasets", "cli.model", "cli.track")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -118,3 +118,71 @@ def test_simulate_train_evaluate_end_to_end(sim_set: Path, tmp_path: Path) -> No
     text = report.read_text()
     assert "| metric | U-ViLAR | again |" in text and "| lateral R@1 m (%) |" in text
     assert "Spearman" in text and all((report.parent / f).stat().st_size > 1000 for f in ("map.png", "frames.png", "drive.png"))
+
+
+def test_simulated_sets_carry_odometry_close_to_the_true_motion(sim_set: Path) -> None:
+    from uvilar.geometry import relative
+
+    ss = read_sample_set(sim_set)
+    assert ss.has_odometry and ss.manifest["odometry"]["sources"]["poses"] == 3
+    for s in ss.samples:
+        k = int(s.frame.frame_id.rsplit("/", 1)[1])
+        if k == 0:
+            assert s.odometry is None
+            continue
+        prev = next(p for p in ss.samples if p.frame.frame_id == s.frame.frame_id[:-5] + f"{k - 1:05d}")
+        true = relative(prev.frame.pose, s.frame.pose)
+        assert np.abs(s.odometry[:2] - true[:2]).max() < 0.5 and abs(s.odometry[2] - true[2]) < 0.02
+        assert s.odometry[3] == pytest.approx(s.frame.timestamp_s - prev.frame.timestamp_s)
+
+
+def test_track_runs_a_drive_in_closed_loop_and_evaluate_scores_it(sim_set: Path, tmp_path: Path) -> None:
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(yaml.safe_dump(TINY))
+    run, track = tmp_path / "run", tmp_path / "track"
+    assert main(["train", "--data", str(sim_set), "--config", str(cfg), "--out", str(run), "--max-steps", "1",
+                 "--no-val", "-q"]) == 0
+    ckpt = str(run / "checkpoints" / "last.pt")
+    assert main(["track", "--checkpoint", ckpt, "--data", str(sim_set), "--split", "test", "--out", str(track),
+                 "--figures", "1", "-q"]) == 0
+    rows = [json.loads(x) for x in (track / "predictions.jsonl").read_text().splitlines()]
+    ss = read_sample_set(sim_set)
+    test = sorted((s for s in ss.samples if s.split == "test"), key=lambda s: s.frame.timestamp_s)
+    assert [r["frame_id"] for r in rows] == [s.frame.frame_id for s in test]
+    # closed loop: the first crop is centred on the recorded GNSS prior, the next ones on the filter's
+    # prediction (the previous estimate moved by the odometry), not on the recorded priors
+    assert rows[0]["prior_pose"] == test[0].prior_pose.tolist()
+    from uvilar.geometry import compose
+
+    for k in (1, 2):
+        assert np.allclose(rows[k]["prior_pose"], compose(rows[k - 1]["pose_world"], test[k].odometry[:3]))
+        assert not np.allclose(rows[k]["prior_pose"], test[k].prior_pose)
+    assert (track / "tracking.md").is_file() and any((track / "figures").glob("drive_*.png"))
+    assert main(["evaluate", str(track)]) == 0
+    summary = json.loads((track / "evaluation.json").read_text())["summary"]
+    assert summary["num_frames"] == 3 and 0 <= summary["tracking"]["lost_fraction"] <= 1
+    assert summary["tracking"]["nees_mean"] > 0
+    # open loop keeps the recorded priors; --force is needed to replace a run
+    assert main(["track", "--checkpoint", ckpt, "--data", str(sim_set), "--split", "test", "--out", str(track),
+                 "--loop", "open", "--mode", "fixed", "-q"]) == 1
+    assert main(["track", "--checkpoint", ckpt, "--data", str(sim_set), "--split", "test", "--out", str(track),
+                 "--loop", "open", "--mode", "fixed", "--force", "-q"]) == 0
+    rows = [json.loads(x) for x in (track / "predictions.jsonl").read_text().splitlines()]
+    assert [r["prior_pose"] for r in rows] == [s.prior_pose.tolist() for s in test]
+
+
+def test_track_refuses_a_set_without_odometry(sim_set: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import shutil
+
+    old = tmp_path / "v1"
+    shutil.copytree(sim_set, old)
+    lines = [json.loads(x) for x in (old / "samples.jsonl").read_text().splitlines()]
+    (old / "samples.jsonl").write_text("".join(json.dumps({**d, "odometry": None}) + "\n" for d in lines))
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(yaml.safe_dump(TINY))
+    assert main(["train", "--data", str(old), "--config", str(cfg), "--out", str(tmp_path / "run"), "--max-steps",
+                 "1", "--no-val", "-q"]) == 0
+    capsys.readouterr()
+    assert main(["track", "--checkpoint", str(tmp_path / "run" / "checkpoints" / "last.pt"), "--data", str(old),
+                 "--split", "test", "--out", str(tmp_path / "t"), "-q"]) == 1
+    assert "have no odometry" in capsys.readouterr().err and not (tmp_path / "t").exists()

@@ -191,7 +191,18 @@ class LocalizationDataset(Dataset[dict[str, Any]]):
         return crop.astype(np.float32) * np.float32(1.0 / 255.0), crop_valid(store, x, y, yaw, size, res), res
 
     def __getitem__(self, index: int) -> dict[str, Any]:
+        return self.item(index)
+
+    def item(self, index: int, prior_pose: Any = None) -> dict[str, Any]:
+        """Item ``index``; ``prior_pose`` (x_m, y_m, yaw_rad) replaces the recorded prior — the crop is
+        cut around it and ``gt_pose_in_crop`` is relative to it (closed-loop tracking: the prior of a
+        frame is the filter's prediction)."""
         sample = self.samples[index]
+        if prior_pose is not None:
+            pose = np.asarray(prior_pose, dtype=np.float64).reshape(-1)
+            if pose.shape != (3,) or not np.all(np.isfinite(pose)):
+                raise UvilarError(f"prior_pose must be a finite (x_m, y_m, yaw_rad), got {pose.tolist()}")
+            sample = Sample(sample.frame, pose, sample.split, sample.store, sample.odometry)
         frame = sample.frame
         cams = frame.cameras if self.max_cameras is None else frame.cameras[: self.max_cameras]
         h, w = self.image_size

@@ -8,6 +8,8 @@
     PRED/per_frame.csv      frame_id, lateral_m, longitudinal_m, orientation_deg, position_m,
                             sigma_x_m, sigma_y_m, sigma_yaw_rad, u_x, u_y, u_yaw
     PRED/drive.png          errors and uncertainties along the sequence
+    PRED/tracking.json|md   tracking runs (``uvilar track``, ``meta["tracking"]``) only: errors per
+                            drive, lost frames and recovery, NEES (:mod:`uvilar.tracking.metrics`)
 """
 
 from __future__ import annotations
@@ -41,6 +43,17 @@ def evaluate_predictions(pred_dir: str | Path, plot: bool = True) -> dict[str, A
     errs = pose_errors([r["pose_world"] for r in rows], [r["gt_pose_world"] for r in rows])
     summary = summarize(errs)
     summary["ms_per_frame_median"] = meta.get("ms_per_frame_median")
+    if "tracking" in meta:  # a tracking run: the filtered poses, scored per drive as well
+        from uvilar.tracking.metrics import format_tracking, tracking_summary
+
+        track = tracking_summary(rows)
+        keys = ("num_drives", "lost_m", "lost_fraction", "losses", "recovered", "nees_mean", "nees_median",
+                "nees_in_95", "nees_bounds_95", "gated_fraction")
+        summary["tracking"] = {k: track["overall"][k] for k in keys if k in track["overall"]}
+        tmp_t = pred / "tracking.json.tmp"
+        tmp_t.write_text(json.dumps(track, indent=1))
+        os.replace(tmp_t, pred / "tracking.json")
+        (pred / "tracking.md").write_text(format_tracking(track))
     images = image_mode(meta)
     tmp = pred / "evaluation.json.tmp"
     tmp.write_text(json.dumps({"summary": summary, "images": images, "images_seed": meta.get("images_seed"),
@@ -65,3 +78,8 @@ def evaluate_predictions(pred_dir: str | Path, plot: bool = True) -> dict[str, A
 
 def print_summary(summary: dict[str, Any]) -> None:
     print(format_tables(summary))
+    t = summary.get("tracking")
+    if t:
+        nees_txt = f", NEES mean {t['nees_mean']:.2f} (consistent: 3)" if "nees_mean" in t else ""
+        print(f"tracking: {t['num_drives']} drives, lost {100 * t['lost_fraction']:.1f} % of frames "
+              f"({t['losses']} losses, {t['recovered']} recovered){nees_txt}")

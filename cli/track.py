@@ -1,0 +1,53 @@
+"""`uvilar track`: closed-loop sequential localization (argument parsing only; the work is in uvilar.tracking)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+from uvilar.errors import UsageError
+
+
+def _fixed_sigma(text: str) -> tuple[float, float, float]:
+    try:
+        x, y, yaw_deg = (float(v) for v in text.split(","))
+    except ValueError:
+        raise UsageError(f"--fixed-sigma {text!r}; write X_M,Y_M,YAW_DEG, e.g. 0.5,0.5,1.0") from None
+    return x, y, math.radians(yaw_deg)
+
+
+def cmd_track(args: argparse.Namespace) -> int:
+    from uvilar.tracking.metrics import format_tracking, tracking_summary
+    from uvilar.tracking.run import TrackConfig, run_tracking
+
+    gate = None if args.gate.lower() in ("none", "off", "0") else float(args.gate)
+    cfg = TrackConfig(mode=args.mode, loop=args.loop, fixed_sigma=_fixed_sigma(args.fixed_sigma), gate_p=gate)
+    out = run_tracking(args.checkpoint, args.data, args.split, args.out, cfg, device=args.device, force=args.force,
+                       quiet=args.quiet, figures=args.figures)
+    from uvilar.engine.infer import read_predictions
+
+    print(format_tracking(tracking_summary(read_predictions(out)[1])))
+    print(f"tracking run: {out} (score it with `uvilar evaluate {out}`)")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    tr = sub.add_parser("track", help="sequential localization along drives: the model + odometry in an EKF",
+                        description="Track each drive of a split frame by frame: the filter predicts with the "
+                                    "frame's odometry, the map crop is cut around that prediction (closed loop), "
+                                    "the model's pose and σ update the filter.")
+    tr.add_argument("--checkpoint", required=True)
+    tr.add_argument("--data", required=True, help="sample set with odometry (uvilar datasets simulate|prepare)")
+    tr.add_argument("--split", default="test")
+    tr.add_argument("--out", required=True, help="tracking run directory (the prediction format + tracking.json)")
+    tr.add_argument("--mode", choices=("sigma", "fixed", "none"), default="sigma",
+                    help="measurement covariance: the model's σ, a fixed one (--fixed-sigma), or no filter")
+    tr.add_argument("--loop", choices=("closed", "open"), default="closed",
+                    help="closed: crop around the filter's prediction; open: around the set's recorded prior")
+    tr.add_argument("--fixed-sigma", default="0.5,0.5,1.0", help="X_M,Y_M,YAW_DEG of --mode fixed (crop frame)")
+    tr.add_argument("--gate", default="0.999", help="χ²(3) gate probability, or none")
+    tr.add_argument("--figures", type=int, default=6, help="plot the first N drives into OUT/figures/")
+    tr.add_argument("--device", default="cpu")
+    tr.add_argument("--force", action="store_true", help="replace an existing OUT")
+    tr.add_argument("-q", "--quiet", action="store_true")
+    tr.set_defaults(func=cmd_track)

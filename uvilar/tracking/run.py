@@ -1,0 +1,209 @@
+"""Sequential localization along drives: a model's per-frame poses fused with odometry.
+
+``track_dataset`` runs every drive (frames of one ``sequence``, in time order) of a sample set
+frame by frame:
+
+1. At a drive's first frame the filter starts at the recorded GNSS prior (drawn by the set's
+   noise model) with the covariance of the set's search region (a uniform draw over ±r has
+   σ = r/√3).
+2. At frame t > 0 the filter predicts with the frame's odometry.
+3. **Closed loop** (``loop="closed"``, what a vehicle can do): the map crop is cut around the
+   filter's prediction — not around ground truth plus noise. **Open loop** (``"open"``): around
+   the recorded prior, as ``uvilar infer`` does; for comparison.
+4. The model predicts a pose and σ in the crop; the filter fuses it (``mode``): ``sigma`` — R
+   from the model's σ; ``fixed`` — a constant R (the usual practice); ``none`` — no filter: the
+   estimate is the measurement itself (and the next crop is centred on it moved by odometry).
+
+Rows follow the prediction format of :mod:`uvilar.engine.infer` (``pose_world`` is the
+*filtered* pose, ``sigma`` its σ in the crop frame), so ``uvilar evaluate`` scores them, plus
+``drive``, ``gnss_prior`` (the recorded prior), ``measurement_world`` / ``measurement_sigma``
+(the model's own output), ``filter_cov`` (3×3, world), ``accepted`` and ``mahalanobis2``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import defaultdict
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from tqdm import tqdm
+
+from uvilar.batch import Batch, to_world
+from uvilar.errors import UvilarError
+from uvilar.geometry import relative
+from uvilar.model.contract import LocalizationModel
+from uvilar.tracking.filter import MotionNoise, SE2Filter, measurement_covariance
+
+MODES = ("sigma", "fixed", "none")
+LOOPS = ("closed", "open")
+
+
+@dataclass(frozen=True)
+class TrackConfig:
+    """How a drive is tracked (recorded in the run's meta)."""
+
+    mode: str = "sigma"
+    loop: str = "closed"
+    fixed_sigma: tuple[float, float, float] = (0.5, 0.5, math.radians(1.0))  # m, m, rad (crop frame)
+    sigma_floor: tuple[float, float, float] = (0.05, 0.05, math.radians(0.1))
+    gate_p: float | None = 0.999  # χ²(3) gate probability; None: every measurement is fused
+    motion: MotionNoise = field(default_factory=MotionNoise)
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise UvilarError(f"tracking mode {self.mode!r}; choose one of {', '.join(MODES)}")
+        if self.loop not in LOOPS:
+            raise UvilarError(f"tracking loop {self.loop!r}; choose one of {', '.join(LOOPS)}")
+        if len(self.fixed_sigma) != 3 or not all(math.isfinite(v) and v > 0 for v in self.fixed_sigma):
+            raise UvilarError(f"fixed σ must be three positive numbers (m, m, rad), got {self.fixed_sigma}")
+        if self.gate_p is not None and not 0 < self.gate_p < 1:
+            raise UvilarError(f"gate probability must be in (0, 1) (or none), got {self.gate_p}")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["fixed_sigma"], d["sigma_floor"] = list(self.fixed_sigma), list(self.sigma_floor)
+        return d
+
+
+def drives_of(samples: Sequence[Any]) -> dict[str, list[int]]:
+    """Indices of the samples of each drive (``frame.sequence``), each in time order; raises for a
+    drive whose timestamps do not increase."""
+    out: dict[str, list[int]] = defaultdict(list)
+    for i, s in enumerate(samples):
+        out[s.frame.sequence].append(i)
+    for seq, idx in out.items():
+        idx.sort(key=lambda i: (samples[i].frame.timestamp_s, samples[i].frame.frame_id))
+        t = [samples[i].frame.timestamp_s for i in idx]
+        for k in range(1, len(t)):
+            if not t[k] > t[k - 1]:
+                raise UvilarError(f"drive {seq!r}: frame {samples[idx[k]].frame.frame_id} (t = {t[k]}) is not after "
+                                  f"the previous frame (t = {t[k - 1]}); tracking needs increasing timestamps")
+    return dict(sorted(out.items()))
+
+
+def _initial_covariance(radius_m: float, yaw_deg: float) -> NDArray[np.float64]:
+    s = max(radius_m, 0.1) / math.sqrt(3.0)
+    sy = math.radians(max(yaw_deg, 0.1)) / math.sqrt(3.0)
+    return np.diag([s * s, s * s, sy * sy])
+
+
+def _crop_sigma(cov: NDArray[np.float64], frame_yaw: float) -> list[float]:
+    """σ (x, y, yaw) of a world covariance in the frame at heading ``frame_yaw``."""
+    c, s = math.cos(frame_yaw), math.sin(frame_yaw)
+    rot = np.array([[c, s], [-s, c]])  # world → frame
+    xy = rot @ cov[:2, :2] @ rot.T
+    return [math.sqrt(max(xy[0, 0], 0.0)), math.sqrt(max(xy[1, 1], 0.0)), math.sqrt(max(cov[2, 2], 0.0))]
+
+
+@torch.no_grad()
+def track_dataset(model: LocalizationModel, dataset: Any, collate_fn: Callable[[list[Any]], Batch],
+                  config: TrackConfig, device: str | torch.device = "cpu", quiet: bool = False,
+                  drives: Sequence[str] | None = None) -> list[dict[str, Any]]:
+    """Track every drive of ``dataset`` (a :class:`~uvilar.datasets.loader.LocalizationDataset`);
+    one row per frame (see the module docstring). ``drives``: only these sequences."""
+    if not hasattr(dataset, "item") or not hasattr(dataset, "samples"):
+        raise UvilarError("tracking needs a sample set (a directory from `uvilar datasets prepare|simulate`), "
+                          "not synthetic data")
+    samples = dataset.samples
+    groups = drives_of(samples)
+    if drives is not None:
+        unknown = sorted(set(drives) - set(groups))
+        if unknown:
+            raise UvilarError(f"drive(s) {unknown} not in the split; it has {sorted(groups)[:5]}…")
+        groups = {k: v for k, v in groups.items() if k in set(drives)}
+    missing = [samples[idx[k]].frame.frame_id for idx in groups.values() for k in range(1, len(idx))
+               if samples[idx[k]].odometry is None]
+    if missing:
+        raise UvilarError(f"{len(missing)} frames have no odometry (e.g. {missing[0]}); tracking needs a sample set "
+                          "with odometry — prepare or simulate it again with this uvilar (format version 2)")
+    sset = dataset.sample_set
+    dev = torch.device(device)
+    was_training = model.training
+    model.eval()
+    rows: list[dict[str, Any]] = []
+    bar = tqdm(total=sum(len(v) for v in groups.values()), desc="track", unit="frame", disable=quiet)
+    for seq, idx in groups.items():
+        first = samples[idx[0]]
+        filt = SE2Filter(first.prior_pose, _initial_covariance(sset.search_radius_m, sset.search_yaw_deg),
+                         config.motion, config.gate_p if config.mode != "none" else None)
+        for k, i in enumerate(idx):
+            sample = samples[i]
+            if k > 0:
+                filt.predict(sample.odometry)
+            centre = filt.x.copy() if config.loop == "closed" else sample.prior_pose
+            item = dataset.item(i, prior_pose=centre)
+            batch = collate_fn([item])
+            batch = {key: v.to(dev) if isinstance(v, torch.Tensor) else v for key, v in batch.items()}
+            t0 = time.perf_counter()
+            pred = model.predict(model(batch))
+            ms = 1000.0 * (time.perf_counter() - t0)
+            pose_crop = pred.pose_in_crop[0].double().cpu().numpy()
+            sigma = pred.sigma[0].double().cpu().numpy()
+            z = to_world(centre, pose_crop)
+            sigma_used = np.asarray(config.fixed_sigma) if config.mode == "fixed" else sigma
+            r = measurement_covariance(sigma_used, float(centre[2]), config.sigma_floor)
+            if config.mode == "none":
+                filt.x, filt.p = z.copy(), r.copy()
+                res_ok, d2 = True, float("nan")
+            else:
+                res = filt.update(z, r)
+                res_ok, d2 = res.accepted, res.mahalanobis2
+            gt = sample.frame.pose
+            row = {"frame_id": sample.frame.frame_id, "drive": seq, "step": k,
+                   "timestamp_s": float(sample.frame.timestamp_s),
+                   "pose_world": filt.x.tolist(), "pose_in_crop": relative(centre, filt.x).tolist(),
+                   "prior_pose": np.asarray(centre, dtype=np.float64).tolist(),
+                   "sigma": _crop_sigma(filt.p, float(centre[2])),
+                   "uncertainty": pred.uncertainty[0].double().cpu().tolist(), "time_ms": ms,
+                   "gnss_prior": sample.prior_pose.tolist(), "measurement_world": z.tolist(),
+                   "measurement_sigma": sigma.tolist(), "filter_cov": filt.p.tolist(), "accepted": bool(res_ok),
+                   "mahalanobis2": d2,
+                   "gt_pose_world": gt.tolist(), "gt_pose_in_crop": relative(centre, gt).tolist()}
+            rows.append(row)
+            bar.update(1)
+    bar.close()
+    model.train(was_training)
+    return rows
+
+
+def run_tracking(checkpoint: str | Path, data: str | Path, split: str, out: str | Path, config: TrackConfig,
+                 device: str = "cpu", force: bool = False, quiet: bool = False, figures: int = 6) -> Path:
+    """``uvilar track``: load a checkpoint, track the split's drives, write TRACK/ (the prediction
+    format of :mod:`uvilar.engine.infer` with ``meta["tracking"]``, plus ``tracking.json`` /
+    ``tracking.md`` and ``figures/drive_*.png``); returns its path."""
+    import json
+
+    from uvilar.engine.checkpoint import model_from_checkpoint
+    from uvilar.engine.config import DataConfig
+    from uvilar.engine.data import open_dataset
+    from uvilar.engine.infer import write_predictions
+    from uvilar.tracking.metrics import format_tracking, tracking_summary
+    from uvilar.tracking.plot import plot_tracking_run
+
+    if Path(out).exists() and not force:
+        raise UvilarError(f"{out} already exists; choose another --out or pass --force to replace it")
+    if str(data).startswith("synthetic:"):
+        raise UvilarError("tracking needs a sample set with drives and odometry, not synthetic data; "
+                          "make one with `uvilar datasets simulate`")
+    model, ckpt = model_from_checkpoint(str(checkpoint), device)
+    dataset, collate = open_dataset(str(data), split, DataConfig.from_dict(ckpt.get("data_config")))
+    rows = track_dataset(model, dataset, collate, config, device=device, quiet=quiet)
+    summary = tracking_summary(rows)
+
+    def extra(root: Path) -> None:
+        (root / "tracking.json").write_text(json.dumps(summary, indent=1))
+        (root / "tracking.md").write_text(format_tracking(summary))
+        if figures > 0:
+            plot_tracking_run(rows, root / "figures", figures)
+
+    meta = {"model_name": ckpt["model_name"], "model_config": ckpt["model_config"], "checkpoint": str(checkpoint),
+            "step": ckpt["step"], "data": str(data), "split": split, "device": device, "images": "real",
+            "tracking": config.to_dict()}
+    return write_predictions(rows, out, meta, force=force, extra_writer=extra)
