@@ -80,3 +80,20 @@ def test_unknown_columns_and_formats_are_errors(table_dir: Path) -> None:
     (table_dir / "t.txt").write_text("")
     with pytest.raises(UvilarError, match=r"must be \.csv, \.json or \.jsonl"):
         custom_frames(table_dir / "t.txt", UTM32)
+
+
+def test_optional_speed_and_yaw_rate_columns_become_odometry_rates(table_dir: Path) -> None:
+    from uvilar.datasets.odometry import SPEED_KEY, YAW_RATE_KEY, OdometryNoise, sequence_odometry
+
+    rows = "".join(f"f{k},cam0,a.jpg,100,100,80,60,1.5,1.6,0,49.01,{8.43 + 1e-4 * k},90,{k * 0.5},"
+                   f"{4.0 + k},0.01\n" for k in range(3))
+    (table_dir / "frames.csv").write_text(HEADER.rstrip("\n") + ",speed_mps,yaw_rate_rps\n" + rows)
+    frames, skipped = custom_frames(table_dir / "frames.csv", UTM32)
+    assert not skipped and [f.meta[SPEED_KEY] for f in frames] == [4.0, 5.0, 6.0]
+    assert all(f.meta[YAW_RATE_KEY] == 0.01 for f in frames)
+    odo, sources = sequence_odometry(frames, OdometryNoise(), seed=0)
+    assert sources["rates"] == 1 and odo[1][0] == pytest.approx(4.5 * 0.5, rel=1e-4)
+    (table_dir / "bad.csv").write_text(HEADER.rstrip("\n") + ",speed_mps,yaw_rate_rps\n"
+                                       + rows.replace(",4.0,", ",fast,", 1))
+    frames, skipped = custom_frames(table_dir / "bad.csv", UTM32)
+    assert [s.reason for s in skipped] == ["invalid_odometry"] and len(frames) == 2

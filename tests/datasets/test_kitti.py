@@ -161,3 +161,21 @@ def test_bad_inputs_name_the_fix(kitti_root: Path, tmp_path: Path) -> None:
         kitti_frames(kitti_root, UTM32, split_file=bad)
     with pytest.raises(UvilarError, match=r"KITTI root .* does not exist"):
         kitti_frames(tmp_path / "missing", UTM32)
+
+
+def test_frames_carry_the_oxts_forward_speed_and_yaw_rate_for_odometry(kitti_root: Path,
+                                                                       packets: dict[int, np.ndarray]) -> None:
+    from uvilar.datasets.odometry import SPEED_KEY, YAW_RATE_KEY, OdometryNoise, sequence_odometry
+
+    frames, _, _ = kitti_frames(kitti_root, crs=UTM32)
+    assert frames
+    for f in frames:
+        pkt = packets[f.meta["index"]]
+        assert f.meta[SPEED_KEY] == pkt[8] and f.meta[YAW_RATE_KEY] == pkt[22]  # vf, wu
+    odo, sources = sequence_odometry(frames, OdometryNoise(), seed=0, strict=False)
+    assert sources["rates"] >= 1 and sources["poses"] == 0
+    by_time = sorted(range(len(frames)), key=lambda i: frames[i].timestamp_s)
+    a, b = by_time[0], by_time[1]
+    dt = frames[b].timestamp_s - frames[a].timestamp_s
+    expected = 0.5 * (frames[a].meta[SPEED_KEY] + frames[b].meta[SPEED_KEY]) * dt
+    assert odo[a] is None and odo[b][0] == pytest.approx(expected, rel=1e-3, abs=1e-6)
