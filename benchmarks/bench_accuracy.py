@@ -129,11 +129,12 @@ def merge_sets(sets: list[Path], out: Path) -> Path:
                                 c.height_px, c.timestamp_s) for c in f.cameras)
             frame = Frame(f"{key}/{f.frame_id}", f.source, cams, f.vehicle_to_world, f.timestamp_s,
                           f"{key}/{f.sequence}", key, f.meta)
-            samples.append(Sample(frame, s.prior_pose, s.split, key))
+            samples.append(Sample(frame, s.prior_pose, s.split, key, s.odometry))
     assert first is not None
     return write_sample_set(out, samples, stores=stores, noise=first.noise, crop_size_m=first.crop_size_m,
                             search_radius_m=first.search_radius_m, search_yaw_deg=first.search_yaw_deg,
-                            source={"kind": "sim-merged", "sets": [str(p) for p in sets]}, overwrite=True)
+                            source={"kind": "sim-merged", "sets": [str(p) for p in sets]}, overwrite=True,
+                            odometry=first.manifest.get("odometry"))
 
 
 def config_for(model: str, setting: str, out: Path) -> Path:

@@ -40,8 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--data", required=True, help="sample set with odometry (uvilar datasets simulate|prepare)")
     tr.add_argument("--split", default="test")
     tr.add_argument("--out", required=True, help="tracking run directory (the prediction format + tracking.json)")
-    tr.add_argument("--mode", choices=("sigma", "fixed", "none"), default="sigma",
-                    help="measurement covariance: the model's σ, a fixed one (--fixed-sigma), or no filter")
+    tr.add_argument("--mode", choices=("sigma", "fixed", "none", "odometry"), default="sigma",
+                    help="measurement covariance: the model's σ, a fixed one (--fixed-sigma); none: no filter "
+                         "(per-frame poses); odometry: dead reckoning from the first prior (the model unused)")
     tr.add_argument("--loop", choices=("closed", "open"), default="closed",
                     help="closed: crop around the filter's prediction; open: around the set's recorded prior")
     tr.add_argument("--fixed-sigma", default="0.5,0.5,1.0", help="X_M,Y_M,YAW_DEG of --mode fixed (crop frame)")

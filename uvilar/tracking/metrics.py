@@ -53,8 +53,9 @@ def _block(rows: Sequence[Mapping[str, Any]], lost_m: float) -> dict[str, Any]:
         out["nees_median"] = float(np.median(v))
         lo, hi = chi2_quantile(0.025, 3), chi2_quantile(0.975, 3)
         out["nees_in_95"] = float(np.mean((v >= lo) & (v <= hi)))  # a consistent filter: 0.95
-    if all("accepted" in r for r in rows):
-        out["gated_fraction"] = float(np.mean([not r["accepted"] for r in rows]))
+    fused = [r["accepted"] for r in rows if r.get("accepted") is not None]
+    if fused:
+        out["gated_fraction"] = float(np.mean([not a for a in fused]))
     return out
 
 

@@ -48,7 +48,7 @@ def plot_tracked_drive(rows: Sequence[Mapping[str, Any]], path: str | Path, titl
     ax.plot(gnss[:, 0] - o[0], gnss[:, 1] - o[1], "x", color="tab:orange", ms=5, label="GNSS prior")
     ax.plot(meas[:, 0] - o[0], meas[:, 1] - o[1], ".", color="tab:blue", ms=6, label="per-frame model")
     ax.plot(est[:, 0] - o[0], est[:, 1] - o[1], "-", color="tab:green", lw=1.5, label="filtered")
-    rejected = np.array([not r.get("accepted", True) for r in rs])
+    rejected = np.array([r.get("accepted") is False for r in rs])
     if rejected.any():
         ax.plot(meas[rejected, 0] - o[0], meas[rejected, 1] - o[1], "o", mfc="none", color="tab:red", ms=8,
                 label="gated out")

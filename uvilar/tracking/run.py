@@ -12,12 +12,15 @@ frame by frame:
    the recorded prior, as ``uvilar infer`` does; for comparison.
 4. The model predicts a pose and σ in the crop; the filter fuses it (``mode``): ``sigma`` — R
    from the model's σ; ``fixed`` — a constant R (the usual practice); ``none`` — no filter: the
-   estimate is the measurement itself (and the next crop is centred on it moved by odometry).
+   estimate is the measurement itself (and the next crop is centred on it moved by odometry);
+   ``odometry`` — dead reckoning from the first GNSS prior, the model's output unused (the
+   reference for what the camera adds).
 
 Rows follow the prediction format of :mod:`uvilar.engine.infer` (``pose_world`` is the
 *filtered* pose, ``sigma`` its σ in the crop frame), so ``uvilar evaluate`` scores them, plus
 ``drive``, ``gnss_prior`` (the recorded prior), ``measurement_world`` / ``measurement_sigma``
-(the model's own output), ``filter_cov`` (3×3, world), ``accepted`` and ``mahalanobis2``.
+(the model's own output), ``filter_cov`` (3×3, world), ``accepted`` (None where nothing is
+fused: modes ``none`` / ``odometry``) and ``mahalanobis2``.
 """
 
 from __future__ import annotations
@@ -41,7 +44,7 @@ from uvilar.geometry import relative
 from uvilar.model.contract import LocalizationModel
 from uvilar.tracking.filter import MotionNoise, SE2Filter, measurement_covariance
 
-MODES = ("sigma", "fixed", "none")
+MODES = ("sigma", "fixed", "none", "odometry")
 LOOPS = ("closed", "open")
 
 
@@ -132,7 +135,7 @@ def track_dataset(model: LocalizationModel, dataset: Any, collate_fn: Callable[[
     for seq, idx in groups.items():
         first = samples[idx[0]]
         filt = SE2Filter(first.prior_pose, _initial_covariance(sset.search_radius_m, sset.search_yaw_deg),
-                         config.motion, config.gate_p if config.mode != "none" else None)
+                         config.motion, config.gate_p if config.mode in ("sigma", "fixed") else None)
         for k, i in enumerate(idx):
             sample = samples[i]
             if k > 0:
@@ -149,12 +152,15 @@ def track_dataset(model: LocalizationModel, dataset: Any, collate_fn: Callable[[
             z = to_world(centre, pose_crop)
             sigma_used = np.asarray(config.fixed_sigma) if config.mode == "fixed" else sigma
             r = measurement_covariance(sigma_used, float(centre[2]), config.sigma_floor)
+            res_ok: bool | None
             if config.mode == "none":
                 filt.x, filt.p = z.copy(), r.copy()
-                res_ok, d2 = True, float("nan")
+                res_ok, d2 = None, float("nan")  # nothing is fused, nothing gated
+            elif config.mode == "odometry":
+                res_ok, d2 = None, float(filt.innovation(z) @ np.linalg.solve(filt.p + r, filt.innovation(z)))
             else:
                 res = filt.update(z, r)
-                res_ok, d2 = res.accepted, res.mahalanobis2
+                res_ok, d2 = bool(res.accepted), res.mahalanobis2
             gt = sample.frame.pose
             row = {"frame_id": sample.frame.frame_id, "drive": seq, "step": k,
                    "timestamp_s": float(sample.frame.timestamp_s),
@@ -163,7 +169,7 @@ def track_dataset(model: LocalizationModel, dataset: Any, collate_fn: Callable[[
                    "sigma": _crop_sigma(filt.p, float(centre[2])),
                    "uncertainty": pred.uncertainty[0].double().cpu().tolist(), "time_ms": ms,
                    "gnss_prior": sample.prior_pose.tolist(), "measurement_world": z.tolist(),
-                   "measurement_sigma": sigma.tolist(), "filter_cov": filt.p.tolist(), "accepted": bool(res_ok),
+                   "measurement_sigma": sigma.tolist(), "filter_cov": filt.p.tolist(), "accepted": res_ok,
                    "mahalanobis2": d2,
                    "gt_pose_world": gt.tolist(), "gt_pose_in_crop": relative(centre, gt).tolist()}
             rows.append(row)
