@@ -125,7 +125,7 @@ def test_crop_is_zero_outside_and_valid_mask(berlin: TileStore) -> None:
 def test_metadata_round_trip(berlin: TileStore) -> None:
     m = read_metadata(berlin.path)
     assert StoreMetadata.from_dict(m.to_dict()) == m
-    assert m.complete and m.format_version == 1
+    assert m.complete and m.format_version == 2 and m.levels == (1, 2, 4, 8)
     assert m.rows == "north_to_south"
     assert m.class_names[:2] == ["road", "road_centreline"]
     assert m.source["kind"] == "osm" and len(m.source["sha256"]) == 64
@@ -146,7 +146,7 @@ def test_other_format_version_is_refused(tmp_path: Path) -> None:
     meta = StoreMetadata("EPSG:32632", g, (ClassInfo("a", "area"),), {}, "t", "", {})
     write_store(tmp_path / "s.zarr", np.zeros((1, 10, 10), np.uint8), meta)
     _edit_attrs(tmp_path / "s.zarr", format_version=99)
-    with pytest.raises(UvilarError, match=r"format version 99.*rebuild"):
+    with pytest.raises(UvilarError, match=r"format version 99, this uvilar reads versions 1 and 2.*rebuild"):
         open_store(tmp_path / "s.zarr")
 
 

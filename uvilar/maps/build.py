@@ -37,7 +37,7 @@ from uvilar.errors import UvilarError
 from uvilar.maps.features import FeatureSource
 from uvilar.maps.grid import Grid
 from uvilar.maps.raster import render_block
-from uvilar.maps.shards import reduce_block, write_overview_chunk, write_shard
+from uvilar.maps.shards import block_pyramid, write_block_levels
 from uvilar.maps.spill import Spiller, block_name, read_block
 from uvilar.maps.store import (
     ARRAY_NAME,
@@ -45,8 +45,7 @@ from uvilar.maps.store import (
     OVERVIEW_FACTOR,
     SHARD_PX,
     StoreMetadata,
-    create_coverage_array,
-    create_overview_array,
+    create_level_arrays,
     read_metadata,
     write_metadata,
 )
@@ -98,16 +97,17 @@ def _check_writable(out: Path) -> None:
 
 # --- block workers (module level: they run in other processes) -------------------------
 def rasterize_block(task: BlockTask) -> dict[str, Any]:
-    """Render one block from its spill file and write it as one shard. Returns its stats."""
+    """Render one block from its spill file and write it as one shard of every pyramid level
+    (area-averaged 2×, 4×, 8× from the block in memory: no second pass). Returns its stats."""
     records = list(read_block(Path(task.spill_file)))
     drawn = sorted({r.class_index for r in records})
     block = render_block(records, task.num_classes, task.block_px)
     pixels = np.zeros(task.num_classes, np.int64)
     coverage = np.zeros(task.num_classes, np.float64)
-    written = write_shard(task.store_path, task.row, task.col, block, drawn)
+    levels = block_pyramid(block, drawn) if block.any() else {1: block}
+    written = write_block_levels(task.store_path, task.row, task.col, levels, drawn)
     if written:
-        overview = reduce_block(block, drawn)
-        write_overview_chunk(task.store_path, task.row, task.col, overview)
+        overview = levels[OVERVIEW_FACTOR]
         for k in drawn:
             pixels[k] = np.count_nonzero(block[k])
             # area from the 8× box averages: exact up to their rounding, 64× less to add
@@ -274,8 +274,7 @@ def _build_in(source: FeatureSource, out: Path, partial: Path, state_file: Path,
             "clip_box_m": clip_box_m, "key": key_desc})
     if not (partial / ARRAY_NAME).exists():
         group = zarr.open_group(store_path, mode="a")
-        create_coverage_array(group, num_classes, grid)
-        create_overview_array(group, num_classes, grid)
+        create_level_arrays(group, num_classes, grid)
         write_metadata(group, meta)
 
     tasks = []

@@ -34,6 +34,11 @@ def store_info(store: TileStore) -> dict[str, Any]:
         "extent_m": {"min_x": min_x, "min_y": min_y, "max_x": max_x, "max_y": max_y},
         "area_km2": grid_area / 1e6,
         "rows": m.rows,
+        "levels": [
+            {"factor": lv.factor, "array": lv.array, "resolution_m": lv.grid.resolution_m,
+             "size_px": [lv.grid.width_px, lv.grid.height_px], "reader": store.reader(lv.factor)}
+            for lv in (store.levels[f] for f in store.level_factors)
+        ],
         "classes": [
             {"name": c.name, "kind": c.kind,
              "area_m2": area.get(c.name), "share": (area.get(c.name, 0.0) / grid_area) if grid_area else 0.0}
@@ -64,6 +69,9 @@ def format_info(info: dict[str, Any]) -> str:
         f"crs          {info['crs']}",
         f"grid         {info['size_px'][0]} × {info['size_px'][1]} px at {info['resolution_m']} m/px, "
         f"rows {info['rows'].replace('_', ' ')}",
+        "levels       " + "; ".join(
+            f"{lv['resolution_m']:g} m/px ({lv['factor']}×, {lv['array']}, {lv['reader']} reader)"
+            for lv in info["levels"]),
         f"extent (m)   x {e['min_x']:.2f} … {e['max_x']:.2f}, y {e['min_y']:.2f} … {e['max_y']:.2f} "
         f"({info['area_km2']:.2f} km²)",
         f"on disk      {_size(info['disk_bytes'], info['files'])}; "

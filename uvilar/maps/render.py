@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -10,7 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from uvilar.errors import UvilarError
-from uvilar.maps.store import OVERVIEW_FACTOR, SHARD_PX, TileStore
+from uvilar.maps.store import SHARD_PX, TileStore
 
 BACKGROUND = (246, 244, 240)
 _KIND_ORDER = {"area": 0, "line": 1, "point": 2}
@@ -58,33 +59,30 @@ def window_around(store: TileStore, x_m: float, y_m: float, size_m: float) -> Wi
 def read_downsampled(store: TileStore, window: Window | None, max_px: int) -> tuple[NDArray[np.uint8], float]:
     """Coverage of a window (or the whole store) area-averaged to ≤ max_px per side.
 
-    Returns (uint8[H, W, C], metres per output pixel). Reads the store shard by shard,
-    so the whole map never sits in memory at full resolution.
+    Returns (uint8[H, W, C], metres per output pixel). Reads the coarsest pyramid level
+    that is not coarser than the output (its area averages are the map's), shard by
+    shard, so the whole map never sits in memory at full resolution.
     """
     g = store.grid
     win = window or Window(0, 0, g.height_px, g.width_px)
     scale = max(1.0, max(win.height, win.width) / max_px)
     out_h, out_w = max(1, round(win.height / scale)), max(1, round(win.width / scale))
-    if scale >= OVERVIEW_FACTOR:
-        # the overview already holds 8× area averages: read it instead of the full map
-        f = OVERVIEW_FACTOR
-        ov = store.overview()
-        r0, c0 = max(0, win.row0 // f), max(0, win.col0 // f)
-        r1 = min(ov.shape[1], -(-(win.row0 + win.height) // f))
-        c1 = min(ov.shape[2], -(-(win.col0 + win.width) // f))
-        tile = np.ascontiguousarray(np.asarray(ov[:, r0:r1, c0:c1]).transpose(1, 2, 0))
-        return _area_resize(tile, out_w, out_h), store.resolution_m * scale
+    f = max(lv for lv in store.level_factors if lv <= scale)
+    # the window in level pixels and its output scale there
+    lr0, lc0 = win.row0 / f, win.col0 / f
+    lscale = scale / f
     out = np.zeros((out_h, out_w, store.num_classes), np.uint8)
     step = SHARD_PX
-    for r in range(win.row0, win.row0 + win.height, step):
-        for c in range(win.col0, win.col0 + win.width, step):
-            h = min(step, win.row0 + win.height - r)
-            w = min(step, win.col0 + win.width - c)
-            o_r0, o_r1 = round((r - win.row0) / scale), round((r - win.row0 + h) / scale)
-            o_c0, o_c1 = round((c - win.col0) / scale), round((c - win.col0 + w) / scale)
+    r_start, r_end = math.floor(lr0), math.ceil((win.row0 + win.height) / f)
+    c_start, c_end = math.floor(lc0), math.ceil((win.col0 + win.width) / f)
+    for r in range(r_start, r_end, step):
+        for c in range(c_start, c_end, step):
+            h, w = min(step, r_end - r), min(step, c_end - c)
+            o_r0, o_r1 = max(0, round((r - lr0) / lscale)), min(out_h, round((r + h - lr0) / lscale))
+            o_c0, o_c1 = max(0, round((c - lc0) / lscale)), min(out_w, round((c + w - lc0) / lscale))
             if o_r1 <= o_r0 or o_c1 <= o_c0:
                 continue
-            tile = store.read_window(r, c, h, w)
+            tile = store.read_window(r, c, h, w, factor=f)
             if not tile.any():
                 continue
             out[o_r0:o_r1, o_c0:o_c1] = _area_resize(tile, o_c1 - o_c0, o_r1 - o_r0)

@@ -1,16 +1,23 @@
-"""Shard and chunk bytes of the tile store, per the zarr v3 spec.
+"""Shard and chunk bytes of the tile store's arrays, per the zarr v3 spec, checked as read.
 
 zarr-python's generic read/write path dominates build and crop time for this store's
 fixed layout (~150–230 ms to write a shard, ~5 ms to read one 512² square of all
-classes), so the hot paths encode and decode the bytes directly, with the same codecs
-zarr records in ``zarr.json`` (inner chunks ``bytes`` + ``zstd(level=1)``; shard index
-``bytes(little)`` + ``crc32c`` at the end; absent chunks = all zero). Everything else
-— creating arrays, metadata, any other reader — is zarr itself, and the tests check that
-zarr reads these bytes back exactly.
+classes), so the hot paths encode and decode the bytes directly, with the codecs zarr
+records in ``zarr.json``: inner chunks ``bytes`` + ``zstd`` (with its frame checksum); shard index ``bytes(little)``
++ ``crc32c`` at the end; absent chunks are all zero. Everything else — creating arrays,
+metadata, any other reader — is zarr itself, and the tests check that zarr reads these
+bytes back exactly.
+
+The reader trusts nothing it has not checked: :func:`fast_layout_problem` compares an
+array's ``zarr.json`` with the one layout this module decodes (a store re-encoded by
+another zarr tool is read through zarr instead), and every shard index is verified
+against its crc32c before an offset in it is used; a mismatch is a :class:`UvilarError`
+naming the file, never a silently empty or wrong map.
 """
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -20,39 +27,70 @@ import google_crc32c
 import numpy as np
 from numpy.typing import NDArray
 
+from uvilar.errors import UvilarError
+
 CHUNK_PX = 512
 SHARD_PX = 2048
 OVERVIEW_FACTOR = 8
 ARRAY_NAME = "coverage"
 OVERVIEW_NAME = "overview"
-
-
-def reduce_block(block: NDArray[np.uint8], classes: Sequence[int] | None = None) -> NDArray[np.uint8]:
-    """Area-average a coverage block uint8[C, H, W] by OVERVIEW_FACTOR (H, W multiples of it).
-
-    ``classes``: the only channels that may be non-zero (the others are skipped)."""
-    c, h, w = block.shape
-    f = OVERVIEW_FACTOR
-    out = np.zeros((c, h // f, w // f), np.uint8)
-    for k in range(c) if classes is None else classes:
-        if block[k].any():  # cv2's INTER_AREA at an integer factor is the exact box average
-            out[k] = cv2.resize(block[k], (w // f, h // f), interpolation=cv2.INTER_AREA)
-    return out
-
-
+# sharded pyramid levels (factor → array); the 8× overview is a plain chunked array
+LEVEL_FACTORS = (1, 2, 4)
 _EMPTY = np.iinfo(np.uint64).max
 
 
-def encode_shard(block: NDArray[np.uint8], classes: Sequence[int] | None = None) -> bytes | None:
-    """Encode one full coverage shard uint8[C, SHARD_PX, SHARD_PX] as zarr v3 sharding bytes.
+def level_array_name(factor: int) -> str:
+    """Array of the level area-averaged ``factor``×: coverage, coverage_2x, coverage_4x, overview."""
+    if factor == 1:
+        return ARRAY_NAME
+    if factor == OVERVIEW_FACTOR:
+        return OVERVIEW_NAME
+    return f"{ARRAY_NAME}_{factor}x"
 
-    Equivalent to ``array[:, rows, cols] = block`` (see the module docstring), ~5× faster. Returns None for an all-zero block.
-    ``classes``: the only channels that may be non-zero (the others are skipped).
+
+def level_shard_px(factor: int) -> int:
+    """Side of a level's shard: one build block (``SHARD_PX`` at full resolution) reduced."""
+    return SHARD_PX // factor
+
+
+def reduce_block(block: NDArray[np.uint8], classes: Sequence[int] | None = None,
+                 factor: int = OVERVIEW_FACTOR) -> NDArray[np.uint8]:
+    """Area-average a coverage block uint8[C, H, W] by ``factor`` (H, W multiples of it).
+
+    ``classes``: the only channels that may be non-zero (the others are skipped)."""
+    c, h, w = block.shape
+    out = np.zeros((c, h // factor, w // factor), np.uint8)
+    for k in range(c) if classes is None else classes:
+        if block[k].any():  # cv2's INTER_AREA at an integer factor is the exact box average
+            out[k] = cv2.resize(block[k], (w // factor, h // factor), interpolation=cv2.INTER_AREA)
+    return out
+
+
+def block_pyramid(block: NDArray[np.uint8], classes: Sequence[int] | None = None) -> dict[int, NDArray[np.uint8]]:
+    """One build block and its 2×, 4× and 8× area averages, {factor: uint8[C, H/f, W/f]}.
+
+    Each level is reduced 2× from the one before (the work shrinks 4× per level); a 2×2
+    mean of 2×2 means is the 4×4 mean, up to uint8 rounding at each step (≤ 1/2 level).
+    """
+    levels = {1: block}
+    current = block
+    for factor in (2, 4, OVERVIEW_FACTOR):
+        current = reduce_block(current, classes, 2)
+        levels[factor] = current
+    return levels
+
+
+def encode_shard(block: NDArray[np.uint8], classes: Sequence[int] | None = None,
+                 shard_px: int = SHARD_PX) -> bytes | None:
+    """Encode one full shard uint8[C, shard_px, shard_px] as zarr v3 sharding bytes.
+
+    Equivalent to ``array[:, rows, cols] = block`` (see the module docstring), ~5× faster.
+    Returns None for an all-zero block. ``classes``: the only channels that may be non-zero.
     """
     c, h, w = block.shape
-    if (h, w) != (SHARD_PX, SHARD_PX):
-        raise ValueError(f"a shard is {SHARD_PX}×{SHARD_PX} px, got {h}×{w}")
-    n = SHARD_PX // CHUNK_PX
+    if (h, w) != (shard_px, shard_px) or shard_px % CHUNK_PX:
+        raise ValueError(f"a shard is {shard_px}×{shard_px} px (a multiple of {CHUNK_PX}), got {h}×{w}")
+    n = shard_px // CHUNK_PX
     index = np.full((c, n, n, 2), _EMPTY, dtype="<u8")
     parts: list[bytes] = []
     offset = 0
@@ -73,65 +111,174 @@ def encode_shard(block: NDArray[np.uint8], classes: Sequence[int] | None = None)
     if not parts:
         return None
     index_bytes = index.tobytes()
-    crc = np.uint32(google_crc32c.value(index_bytes)).astype("<u4").tobytes()
-    return b"".join(parts) + index_bytes + crc
+    return b"".join(parts) + index_bytes + _crc32c(index_bytes)
+
+
+def _crc32c(data: bytes) -> bytes:
+    return np.uint32(google_crc32c.value(data)).astype("<u4").tobytes()
 
 
 def _zstd() -> Any:
     from numcodecs import Zstd
 
-    return Zstd(level=1, checksum=False)
+    # the frame checksum (xxhash64, ~free) lets any reader detect a corrupt chunk (format 2);
+    # decoding reads frames with or without one (format 1 wrote none)
+    return Zstd(level=1, checksum=True)
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_bytes(data)
+    tmp.replace(path)
+
+
+def chunk_path(store_path: str | Path, array: str, row: int, col: int) -> Path:
+    """File of chunk (or shard) (·, row, col) of an array, zarr v3 default key encoding."""
+    return Path(store_path) / array / "c" / "0" / str(row) / str(col)
 
 
 def write_shard(store_path: str | Path, row: int, col: int, block: NDArray[np.uint8],
-                classes: Sequence[int] | None = None) -> bool:
-    """Write shard (row, col) of a local store's coverage array atomically; False if empty."""
-    data = encode_shard(block, classes)
+                classes: Sequence[int] | None = None, factor: int = 1) -> bool:
+    """Write shard (row, col) of a local store's level ``factor`` atomically; False if empty."""
+    data = encode_shard(block, classes, level_shard_px(factor))
     if data is None:
         return False
-    path = Path(store_path) / ARRAY_NAME / "c" / "0" / str(row) / str(col)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{col}.tmp")
-    tmp.write_bytes(data)
-    tmp.replace(path)
+    _write_atomic(chunk_path(store_path, level_array_name(factor), row, col), data)
     return True
 
 
 def write_overview_chunk(store_path: str | Path, row: int, col: int, overview: NDArray[np.uint8]) -> None:
     """Write chunk (row, col) of a local store's overview (uint8[C, 256, 256]) atomically.
 
-    A plain zarr v3 chunk of this array's codecs (``bytes`` + ``zstd(level=1)``).
+    A plain zarr v3 chunk of this array's codecs (``bytes`` + ``zstd(level=1, checksum)``).
     """
     n = SHARD_PX // OVERVIEW_FACTOR
     if overview.shape[1:] != (n, n):
         raise ValueError(f"an overview chunk is {n}×{n} px, got {overview.shape[1:]}")
-    path = Path(store_path) / OVERVIEW_NAME / "c" / "0" / str(row) / str(col)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{col}.tmp")
-    tmp.write_bytes(_zstd().encode(np.ascontiguousarray(overview)))
-    tmp.replace(path)
+    _write_atomic(chunk_path(store_path, OVERVIEW_NAME, row, col), _zstd().encode(np.ascontiguousarray(overview)))
 
 
-def read_chunk_planes(array_dir: Path, num_classes: int, cr: int, cc: int) -> dict[int, NDArray[np.uint8]]:
-    """The non-empty class planes (uint8[512, 512]) of chunk square (cr, cc) of a coverage
-    array: reads the shard's index and just those inner chunks."""
-    n = SHARD_PX // CHUNK_PX
-    path = array_dir / "c" / "0" / str(cr // n) / str(cc // n)
+def write_block_levels(store_path: str | Path, row: int, col: int, levels: dict[int, NDArray[np.uint8]],
+                       classes: Sequence[int] | None = None) -> bool:
+    """Write one block's pyramid (:func:`block_pyramid`): its shard of every sharded level and
+    its overview chunk. False (nothing written) for an empty block."""
+    if not write_shard(store_path, row, col, levels[1], classes):
+        return False
+    for factor in LEVEL_FACTORS[1:]:
+        write_shard(store_path, row, col, levels[factor], classes, factor)
+    write_overview_chunk(store_path, row, col, levels[OVERVIEW_FACTOR])
+    return True
+
+
+# --- reading --------------------------------------------------------------------------
+def fast_layout_problem(array_dir: Path, num_classes: int, shard_px: int) -> str | None:
+    """Why the fast reader cannot decode this array (a reason), or None if it can.
+
+    The fast path decodes exactly: uint8, fill 0, shards ``[C, shard_px, shard_px]`` with
+    the default ``c/…`` key encoding, ``sharding_indexed`` of inner chunks
+    ``[1, CHUNK_PX, CHUNK_PX]`` coded ``bytes`` + ``zstd``, index ``bytes(little)`` +
+    ``crc32c`` at the end, no storage transformers.
+    """
+    try:
+        meta = json.loads((array_dir / "zarr.json").read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        return f"cannot read {array_dir / 'zarr.json'}: {e}"
+
+    def config(codec: Any) -> dict[str, Any]:
+        return codec.get("configuration") or {} if isinstance(codec, dict) else {}
+
+    def name(codec: Any) -> Any:
+        return codec.get("name") if isinstance(codec, dict) else codec
+
+    expected = {
+        "zarr_format": 3,
+        "data_type": "uint8",
+        "fill_value": 0,
+        "chunk_grid": {"name": "regular", "configuration": {"chunk_shape": [num_classes, shard_px, shard_px]}},
+    }
+    for key, value in expected.items():
+        if meta.get(key) != value:
+            return f"{key} is {meta.get(key)!r}, not {value!r}"
+    keys = meta.get("chunk_key_encoding", {})
+    if keys.get("name") != "default" or config(keys).get("separator", "/") != "/":
+        return f"chunk_key_encoding {keys!r} is not the default with '/'"
+    if meta.get("storage_transformers"):
+        return f"storage transformers {meta['storage_transformers']!r}"
+    codecs = meta.get("codecs", [])
+    if len(codecs) != 1 or name(codecs[0]) != "sharding_indexed":
+        return f"codecs {[name(c) for c in codecs]} are not one sharding_indexed codec"
+    sharding = config(codecs[0])
+    if sharding.get("chunk_shape") != [1, CHUNK_PX, CHUNK_PX]:
+        return f"inner chunks {sharding.get('chunk_shape')} are not [1, {CHUNK_PX}, {CHUNK_PX}]"
+    inner = sharding.get("codecs", [])
+    if [name(c) for c in inner] != ["bytes", "zstd"]:
+        return f"inner codecs {[name(c) for c in inner]} are not ['bytes', 'zstd']"
+    index = sharding.get("index_codecs", [])
+    if ([name(c) for c in index] != ["bytes", "crc32c"]
+            or config(index[0]).get("endian", "little") != "little"):
+        return f"index codecs {index!r} are not bytes(little) + crc32c"
+    if sharding.get("index_location", "end") != "end":
+        return f"shard index at the {sharding.get('index_location')!r}, not the end"
+    return None
+
+
+class CorruptShardError(UvilarError):
+    """A shard file whose bytes do not match what its index or codecs say."""
+
+
+def _corrupt(path: Path, what: str) -> CorruptShardError:
+    return CorruptShardError(
+        f"tile-store shard {path} is corrupt ({what}); rebuild the store with "
+        "`uvilar maps build --force` (or restore this file from a good copy)")
+
+
+def read_shard_index(path: Path, num_classes: int, shard_px: int) -> NDArray[np.uint64] | None:
+    """The verified index of a shard file: uint64[C, n, n, 2] (offset, nbytes); None if absent.
+
+    Raises :class:`CorruptShardError` if the file is too short, the crc32c of its index
+    does not match, or an index entry points outside the file.
+    """
+    n = shard_px // CHUNK_PX
+    index_nbytes = num_classes * n * n * 16
     try:
         f = open(path, "rb")
     except FileNotFoundError:
+        return None
+    with f:
+        size = f.seek(0, 2)
+        if size < index_nbytes + 4:
+            raise _corrupt(path, f"{size} bytes, shorter than its {index_nbytes + 4}-byte index")
+        f.seek(size - index_nbytes - 4)
+        raw = f.read(index_nbytes + 4)
+    index_bytes, crc = raw[:index_nbytes], raw[index_nbytes:]
+    if _crc32c(index_bytes) != crc:
+        raise _corrupt(path, "the crc32c checksum of its index does not match")
+    index = np.frombuffer(index_bytes, "<u8").reshape(num_classes, n, n, 2)
+    used = index[..., 0] != _EMPTY
+    if used.any() and int((index[..., 0][used] + index[..., 1][used]).max()) > size - index_nbytes - 4:
+        raise _corrupt(path, "its index points past the chunk data")
+    return index
+
+
+def read_planes(path: Path, index: NDArray[np.uint64], i: int, j: int) -> dict[int, NDArray[np.uint8]]:
+    """The non-empty class planes uint8[CHUNK_PX, CHUNK_PX] of inner chunk square (i, j) of a
+    shard, given its verified index."""
+    entries = index[:, i, j]
+    wanted = np.flatnonzero(entries[:, 0] != _EMPTY)
+    if not len(wanted):
         return {}
     planes = {}
-    with f:
-        index_nbytes = num_classes * n * n * 16
-        f.seek(-(index_nbytes + 4), 2)
-        index = np.frombuffer(f.read(index_nbytes), "<u8").reshape(num_classes, n, n, 2)
-        zstd = _zstd()
-        for k in range(num_classes):
-            offset, nbytes = index[k, cr % n, cc % n]
-            if offset == _EMPTY:
-                continue
+    zstd = _zstd()
+    with open(path, "rb") as f:
+        for k in wanted:
+            offset, nbytes = entries[k]
             f.seek(int(offset))
-            data = zstd.decode(f.read(int(nbytes)))
-            planes[k] = np.frombuffer(data, np.uint8).reshape(CHUNK_PX, CHUNK_PX)
+            try:
+                data = zstd.decode(f.read(int(nbytes)))
+            except Exception as e:  # numcodecs raises RuntimeError/ValueError by version
+                raise _corrupt(path, f"chunk of class {k} does not decode as zstd: {e}") from None
+            if len(data) != CHUNK_PX * CHUNK_PX:
+                raise _corrupt(path, f"chunk of class {k} decodes to {len(data)} bytes, not {CHUNK_PX}²")
+            planes[int(k)] = np.frombuffer(data, np.uint8).reshape(CHUNK_PX, CHUNK_PX)
     return planes
