@@ -3,7 +3,8 @@
 #   1. build the Monaco tile cache and render previews
 #   2. simulate drives through Monaco with a KITTI-like front camera (training + held-out drives)
 #   3. train U-ViLAR and the template-matching baseline with the same small budget
-#   4. evaluate both on the held-out drives and write a Markdown report with figures
+#   4. evaluate both on the held-out drives, track them in closed loop (EKF + odometry) and write a
+#      Markdown report with figures
 # Outputs go to ./out (override with OUT=...). Rerunning reuses what is there (the store, the
 # sample set, finished runs); RETRAIN=1 trains both models again from scratch.
 # Measured: 9 min 5 s on the 2-core CPU machine, idle (STEPS=120, 80 m crops); far longer when shared.
@@ -45,9 +46,13 @@ for model in uvilar baseline; do
   uv train --data "$SET" --config "configs/demo/$model.yaml" --out "$run" --max-steps "$STEPS" --no-val
   stamp "4/4 evaluate $model"
   uv evaluate --checkpoint "$run/checkpoints/last.pt" --data "$SET" --split test --out "$OUT/eval/$model" --force -q
+  # the held-out drives in closed loop: odometry + the model's pose and σ in an EKF
+  uv track --checkpoint "$run/checkpoints/last.pt" --data "$SET" --split test --out "$OUT/track/$model" \
+    --mode sigma --figures 1 --force -q > /dev/null
 done
 
 .venv/bin/python -m uvilar.demo --set "$SET" --pred "U-ViLAR=$OUT/eval/uvilar" --pred "baseline=$OUT/eval/baseline" \
+  --track "U-ViLAR + EKF=$OUT/track/uvilar" --track "baseline + EKF=$OUT/track/baseline" \
   --out "$OUT/report" --title "U-ViLAR demo: simulated drives through Monaco" \
   --note "Both models: configs/demo/*.yaml, $STEPS training steps each, trained by scripts/demo.sh on a CPU." \
   --note "Total demo time: $(( $(date +%s) - start )) s." > /dev/null

@@ -238,9 +238,46 @@ def plot_drive(preds: Mapping[str, Sequence[Mapping[str, Any]]], path: Path) -> 
     return seq
 
 
+def tracking_section(tracks: Mapping[str, str | Path], out: Path) -> list[str]:
+    """Report lines for tracking runs (``uvilar track`` directories): one table row each and the first
+    drive's figure of each, copied next to the report."""
+    import shutil
+
+    from uvilar.tracking.metrics import tracking_summary
+
+    lines = ["## Sequential localization (`uvilar track`)", "",
+             "Each held-out drive tracked frame by frame: an EKF predicts with odometry, the map crop is cut "
+             "around that prediction (closed loop) and the model's pose and σ update the filter. NEES is the "
+             "consistency of the filter's covariance (a consistent filter: 3).", "",
+             "| run | mode | lat MAE (m) | lon MAE (m) | ori MAE (°) | pos R@1m (%) | lost (%) | NEES mean |",
+             "|---|---|---|---|---|---|---|---|"]
+    figures = []
+    for name, track in tracks.items():
+        meta, rows = read_predictions(track)
+        if "tracking" not in meta:
+            raise UvilarError(f"{track} is not a tracking run; make one with `uvilar track`")
+        o = tracking_summary(rows)["overall"]
+        t = meta["tracking"]
+        nees_txt = f"{o['nees_mean']:.2f}" if "nees_mean" in o else "—"
+        lines.append(f"| {name} | {t['mode']}, {t['loop']} loop | {o['lateral_m_mae']:.2f} | "
+                     f"{o['longitudinal_m_mae']:.2f} | {o['orientation_deg_mae']:.2f} | {o['position_recall@1m']:.1f} | "
+                     f"{100 * o['lost_fraction']:.1f} | {nees_txt} |")
+        first = sorted((Path(track) / "figures").glob("drive_*.png"))
+        if first:
+            dest = out / f"track-{''.join(ch if ch.isalnum() else '_' for ch in name)}.png"
+            shutil.copyfile(first[0], dest)
+            figures.append((name, dest.name))
+    lines.append("")
+    for name, fig in figures:
+        lines += [f"{name}: trajectories and the filtered errors with ±2σ:", "", f"![{name}]({fig})", ""]
+    return lines
+
+
 def write_report(out_dir: str | Path, set_dir: str | Path, preds: Mapping[str, str | Path], *,
-                 title: str = "U-ViLAR demo", notes: Sequence[str] = ()) -> Path:
-    """Write ``report.md`` and its figures to ``out_dir``; returns the report's path."""
+                 title: str = "U-ViLAR demo", notes: Sequence[str] = (),
+                 tracks: Mapping[str, str | Path] | None = None) -> Path:
+    """Write ``report.md`` and its figures to ``out_dir``; returns the report's path. ``tracks``:
+    tracking runs (name → ``uvilar track`` directory) for a sequential-localization section."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ss = read_sample_set(set_dir)
@@ -274,6 +311,8 @@ def write_report(out_dir: str | Path, set_dir: str | Path, preds: Mapping[str, s
     lines += ["", "## The map and the drives", "", "![map](map.png)", "",
               "## Held-out frames", "", f"Frames {', '.join(f'`{p}`' for p in picks)}:", "", "![frames](frames.png)", "",
               "## Error and uncertainty along a drive", "", f"`{seq}`:", "", "![drive](drive.png)", ""]
+    if tracks:
+        lines += tracking_section(tracks, out)
     path = out / "report.md"
     path.write_text("\n".join(lines))
     (out / "summary.json").write_text(json.dumps({"metrics": summaries, "uncertainty_correlation": corr}, indent=1))
@@ -287,15 +326,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--out", required=True, type=Path)
     p.add_argument("--title", default="U-ViLAR demo")
     p.add_argument("--note", action="append", default=[], help="a line of text under the title, repeatable")
+    p.add_argument("--track", action="append", default=[], metavar="NAME=TRACK",
+                   help="a tracking run (`uvilar track --out TRACK`) for the tracking section, repeatable")
     args = p.parse_args(argv)
-    preds = {}
-    for item in args.pred:
-        name, sep, path = item.partition("=")
-        if not sep:
-            p.error(f"--pred {item!r} must be NAME=PRED_DIR")
-        preds[name] = path
+    preds, tracks = {}, {}
+    for flag, items, into in (("--pred", args.pred, preds), ("--track", args.track, tracks)):
+        for item in items:
+            name, sep, path = item.partition("=")
+            if not sep:
+                p.error(f"{flag} {item!r} must be NAME=DIR")
+            into[name] = path
     try:
-        print(write_report(args.out, args.set, preds, title=args.title, notes=args.note))
+        print(write_report(args.out, args.set, preds, title=args.title, notes=args.note, tracks=tracks))
     except UvilarError as e:
         print(f"uvilar: {e}")
         return 1

@@ -162,6 +162,14 @@ def test_track_runs_a_drive_in_closed_loop_and_evaluate_scores_it(sim_set: Path,
     summary = json.loads((track / "evaluation.json").read_text())["summary"]
     assert summary["num_frames"] == 3 and 0 <= summary["tracking"]["lost_fraction"] <= 1
     assert summary["tracking"]["nees_mean"] > 0
+    # the demo report's tracking section: a row per run and the first drive's figure beside the report
+    from uvilar.demo import tracking_section
+
+    report_dir = tmp_path / "report"
+    report_dir.mkdir()
+    lines = tracking_section({"U-ViLAR + EKF": track}, report_dir)
+    assert any(line.startswith("| U-ViLAR + EKF | sigma, closed loop |") for line in lines)
+    assert (report_dir / "track-U_ViLAR___EKF.png").stat().st_size > 1000
     # open loop keeps the recorded priors; --force is needed to replace a run
     assert main(["track", "--checkpoint", ckpt, "--data", str(sim_set), "--split", "test", "--out", str(track),
                  "--loop", "open", "--mode", "fixed", "-q"]) == 1
