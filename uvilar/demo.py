@@ -329,7 +329,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--track", action="append", default=[], metavar="NAME=TRACK",
                    help="a tracking run (`uvilar track --out TRACK`) for the tracking section, repeatable")
     args = p.parse_args(argv)
-    preds, tracks = {}, {}
+    preds: dict[str, str | Path] = {}
+    tracks: dict[str, str | Path] = {}
     for flag, items, into in (("--pred", args.pred, preds), ("--track", args.track, tracks)):
         for item in items:
             name, sep, path = item.partition("=")
