@@ -36,6 +36,9 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--noise-param", action="append", default=[], metavar="KEY=VALUE",
                    help="override a noise-model parameter, repeatable")
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    p.add_argument("--odometry-param", action="append", default=[], metavar="KEY=VALUE",
+                   help="odometry noise where it is derived from ground-truth poses (speed_scale_sd, "
+                        "speed_sd_mps, yaw_rate_bias_sd_rps, yaw_rate_sd_rps), repeatable")
     p.add_argument("--crop-size-m", type=float, default=None,
                    help="map crop side (default 120 for fine, 128 otherwise)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing set")
@@ -89,9 +92,11 @@ def register(sub: Any) -> None:
 
 def _prepare_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     from uvilar.datasets.noise import parse_params
+    from uvilar.datasets.odometry import OdometryNoise
 
     return {"noise": args.noise, "noise_params": parse_params(args.noise_param), "seed": args.seed,
-            "crop_size_m": args.crop_size_m, "overwrite": args.overwrite, "quiet": args.quiet}
+            "crop_size_m": args.crop_size_m, "overwrite": args.overwrite, "quiet": args.quiet,
+            "odometry_noise": OdometryNoise.from_dict(parse_params(args.odometry_param))}
 
 
 def _report(path: Path, skipped: Sequence[Any]) -> int:

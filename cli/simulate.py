@@ -23,6 +23,8 @@ def register(dsub: Any) -> None:
     s.add_argument("--noise", default="fine", help="prior noise model: fine, reloc, gaussian, drift (default fine)")
     s.add_argument("--noise-param", action="append", default=[], metavar="KEY=VALUE",
                    help="override a noise-model parameter, repeatable")
+    s.add_argument("--odometry-param", action="append", default=[], metavar="KEY=VALUE",
+                   help="odometry noise (speed_scale_sd, speed_sd_mps, yaw_rate_bias_sd_rps, yaw_rate_sd_rps), repeatable")
     s.add_argument("--seed", type=int, default=0, help="seed of routes, worlds, images and priors (default 0)")
     s.add_argument("--split-fractions", default="train=0.8,val=0.1,test=0.1",
                    help="fractions of drives per split, in order (default train=0.8,val=0.1,test=0.1)")
@@ -48,7 +50,8 @@ def run_simulate(args: argparse.Namespace) -> int:
         raise UsageError(f"--fps must be > 0, got {args.fps}")
     base = SimulateConfig()
     cfg = SimulateConfig(drives=args.drives, frames_per_drive=args.frames_per_drive, rig=args.rig, seed=args.seed,
-                         noise=args.noise, noise_params=parse_params(args.noise_param), crop_size_m=args.crop_size_m,
+                         noise=args.noise, noise_params=parse_params(args.noise_param),
+                         odometry_noise=parse_params(args.odometry_param), crop_size_m=args.crop_size_m,
                          split_fractions=parse_split_fractions(args.split_fractions), image_scale=args.image_scale,
                          drive=replace(base.drive, fps=args.fps))
     path = simulate(args.store, args.out, cfg, calib_root=args.calib_root, osm_path=args.osm,
