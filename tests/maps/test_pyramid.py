@@ -67,30 +67,37 @@ def test_coarse_crops_are_area_averages_for_every_class(berlin_store: TileStore,
     assert len(exact) >= 9  # roads, lines, buildings, points … are all in this map
     assert max(exact.values()) < 0.02, exact
     # before: bilinear point samples of the 0.25 m raster at the crop's pitch (format 1's
-    # only way; ``supersample=1`` on a store without levels still does it)
+    # only way; ``sampling="level"`` on a store without levels still does it)
     v1 = open_store(as_version_1(berlin_store.path, tmp_path / "v1.zarr"))
-    before = _relative_differences(v1, resolution_m, supersample=1)
+    before = _relative_differences(v1, resolution_m, sampling="level")
     thin = ("road_centreline", "building_outline", "barrier")
     assert min(before[k] for k in thin) > (0.08 if resolution_m == 0.5 else 0.2), before
     assert all(exact[k] < before[k] / 5 for k in thin)
 
 
-def test_faster_supersampling_reads_coarser_levels(berlin_store: TileStore) -> None:
-    assert berlin_store.sampling(1.0) == (1, 4)  # exact: 4 × 4 samples of full resolution
-    assert berlin_store.sampling(1.0, supersample=2) == (2, 2)  # 2 × 2 of the 0.5 m level
-    assert berlin_store.sampling(1.0, supersample=1) == (4, 1)
-    assert berlin_store.sampling(0.6, supersample=1) == (2, 1)  # the coarsest level not coarser
-    assert berlin_store.sampling(0.1) == (1, 1)  # finer than the store: bilinear
-    # blurrier than exact, still area averages (mass kept), far from point sampling's noise
-    two = _relative_differences(berlin_store, 1.0, supersample=2)
-    assert max(two.values()) < 0.3 and two["road"] < 0.03
+def test_faster_samplings(berlin_store: TileStore) -> None:
+    assert berlin_store.sampling(1.0) == (1, 4, False)  # exact: 4 × 4 samples of full resolution
+    assert berlin_store.sampling(1.0, "box") == (1, 4, True)  # a 4 × 4 box filter, one sample
+    assert berlin_store.sampling(1.0, "level") == (4, 1, False)  # one sample of the 1 m level
+    assert berlin_store.sampling(0.6, "level") == (2, 1, False)  # the coarsest level not coarser
+    assert berlin_store.sampling(0.1) == (1, 1, False)  # finer than the store: bilinear
+    # box: the unrotated footprint, a few % off on thin classes; level: blurrier still
+    box = _relative_differences(berlin_store, 1.0, sampling="box")
+    level = _relative_differences(berlin_store, 1.0, sampling="level")
+    assert max(box.values()) < 0.05 and box["road"] < 0.01
+    assert max(level.values()) < 0.6 and all(box[k] < level[k] for k in box)
+    # north-up on pixel corners, the box is the rotated footprint: box equals exact
+    x, y = berlin_store.grid.pixel_to_world(2000, 2000)
+    exact = berlin_store.crop(float(x), float(y), np.pi / 2, 80.0, resolution_m=1.0).astype(int)
+    boxed = berlin_store.crop(float(x), float(y), np.pi / 2, 80.0, resolution_m=1.0, sampling="box").astype(int)
+    assert exact.sum() > 0 and np.abs(exact - boxed).max() <= 1
     x, y, yaw = _poses(berlin_store)[0]
-    for ss in (1, 2, None):
-        crop = berlin_store.crop(x, y, yaw, SIZE_M, resolution_m=1.0, supersample=ss).astype(float)
-        ref = berlin_store.crop(x, y, yaw, SIZE_M, resolution_m=1.0).astype(float)
-        assert crop.sum() == pytest.approx(ref.sum(), rel=0.01)
-    with pytest.raises(UvilarError, match=r"supersample must be None .* or an integer 1\.\.16, got 0"):
-        berlin_store.crop(x, y, yaw, SIZE_M, resolution_m=1.0, supersample=0)
+    for sampling in ("exact", "box", "level"):  # all are area averages: the mass is kept
+        crop = berlin_store.crop(x, y, yaw, SIZE_M, resolution_m=1.0, sampling=sampling).astype(float)
+        ref = berlin_store.crop(x, y, yaw, SIZE_M, resolution_m=0.25).astype(float)
+        assert crop.sum() * 16 == pytest.approx(ref.sum(), rel=0.01)
+    with pytest.raises(UvilarError, match=r"sampling 'fast' is not one of \['exact', 'box', 'level'\]"):
+        berlin_store.crop(x, y, yaw, SIZE_M, resolution_m=1.0, sampling="fast")
 
 
 def test_coarse_crops_are_zero_outside_the_map(tmp_path: Path) -> None:
@@ -102,9 +109,9 @@ def test_coarse_crops_are_zero_outside_the_map(tmp_path: Path) -> None:
     assert 0.2 < valid.mean() < 0.3
     inside = cv2.erode(valid.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
     outside = ~cv2.dilate(valid.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
-    for ss in (None, 1, 2):
-        crop = store.crop(0.0, 0.0, 0.3, 60.0, resolution_m=1.0, supersample=ss)[0]
-        assert (crop[inside] == 255).all() and not crop[outside].any(), ss
+    for sampling in ("exact", "box", "level"):
+        crop = store.crop(0.0, 0.0, 0.3, 60.0, resolution_m=1.0, sampling=sampling)[0]
+        assert (crop[inside] == 255).all() and not crop[outside].any(), sampling
 
 
 def test_version_1_stores_open_and_crop_as_before(berlin_store: TileStore, tmp_path: Path) -> None:
@@ -134,3 +141,19 @@ def test_render_reads_the_coarse_levels(berlin_store: TileStore, tmp_path: Path)
                                       read_downsampled(berlin_store, None, max_px)[0])
     out = render_png(bare_store, tmp_path / "map.png", max_px=1024, legend=False)
     assert cv2.imread(str(out)).shape == (1024, 1024, 3)
+
+
+def test_crops_along_a_drive_equal_crops_from_a_fresh_store(berlin_store: TileStore) -> None:
+    # crops reuse the windows and tiles of the crops before them; the result must not depend on it
+    drive = open_store(berlin_store.path)
+    cx, cy = 20.0, -30.0
+    for step in range(0, 120, 7):
+        x, y, yaw = cx + 0.8 * step, cy + 0.6 * step, 0.6 + 0.01 * step
+        for res, how in ((0.25, "exact"), (1.0, "exact"), (0.5, "level"), (1.0, "box"), (0.5, "box"),
+                         (2.0, "level")):
+            fresh = open_store(berlin_store.path, cache_mb=16)
+            np.testing.assert_array_equal(drive.crop(x, y, yaw, 90.0, resolution_m=res, sampling=how),
+                                          fresh.crop(x, y, yaw, 90.0, resolution_m=res, sampling=how))
+            np.testing.assert_array_equal(
+                drive.crop(x, y, yaw, 90.0, resolution_m=res, sampling=how, channels_last=True),
+                fresh.crop(x, y, yaw, 90.0, resolution_m=res, sampling=how).transpose(1, 2, 0))

@@ -36,8 +36,8 @@ def _centre(store: TileStore) -> tuple[float, float]:
 def _crops(store: TileStore, cx: float, cy: float) -> list[np.ndarray]:
     out = []
     for dx, dy, yaw in POSES:
-        for res, ss in ((0.25, None), (1.0, None), (1.0, 2), (1.0, 1), (2.0, 1)):
-            out.append(store.crop(cx + dx / 3, cy + dy / 3, yaw, 60.0, resolution_m=res, supersample=ss))
+        for res, how in ((0.25, "exact"), (1.0, "exact"), (1.0, "box"), (1.0, "level"), (2.0, "level")):
+            out.append(store.crop(cx + dx / 3, cy + dy / 3, yaw, 60.0, resolution_m=res, sampling=how))
     return out
 
 

@@ -1,19 +1,24 @@
-"""Area-correct rotated sampling of coverage: which pyramid level, how many samples, cv2 warps.
+"""Area-correct rotated sampling of coverage: which level, which footprint, cv2 kernels.
 
-A crop pixel at ``resolution_m`` is the area average of the store's raster over the
-rotated pixel. It is computed as the mean of ``s × s`` bilinear samples (``s``: the
-supersampling factor) taken from one pyramid level on a grid ``s`` times finer than the
-crop, then box-reduced — not by bilinear point samples at the crop's pitch, which alias
-thin classes (a 0.5 m centreline seen at 1 m/px appears or vanishes with the sub-pixel
-phase). :func:`sampling_plan` picks (level, s); the rest are the array kernels a crop
-runs per group of four classes (cv2's fast 4-channel path).
+A crop pixel coarser than the store is an area average of the store's raster, never a
+bilinear point sample at the crop's pitch, which aliases thin classes (a 0.5 m centreline
+seen at 1 m/px appears or vanishes with the sub-pixel phase). :func:`sampling_plan`
+picks one of three ways (``TileStore.crop(..., sampling=…)``):
 
-Measured on a 13-class OSM store (``tests/maps/test_pyramid.py``, ``benchmarks/bench_maps.py``):
-sampling the full-resolution level ``s = resolution / store resolution`` times per side
-matches the reference (supersampled crop at the store's resolution, box-reduced) to
-< 0.2 % for every class; sampling a coarser level is up to ~8× cheaper but blurs by the
-level's pixel: 10–17 % relative difference for 0.5 m lines and 1 m points at 1 m/px from
-the 2× level (``supersample=2``), 15–45 % from the 4× level (``supersample=1``).
+- ``exact``: the mean of ``s × s`` bilinear samples of full resolution on a grid ``s``
+  times finer than the crop, box-reduced: the rotated pixel's area average.
+- ``box``: full resolution box-filtered ``s × s`` (axis-aligned), then one bilinear sample
+  per crop pixel: the same footprint, not rotated with the crop. The filtered window is
+  kept, so along a drive it costs one warp at the crop's size.
+- ``level``: one bilinear sample of the pyramid level at the crop's resolution: reads the
+  least, and its footprint is one level pixel wider (the level's box plus bilinear).
+
+Measured on the 13-class Bayreuth OSM store (20 rotated 64 m crops; relative difference =
+mean |crop − reference| / mean reference, reference = the 0.25 m crop box-averaged; the
+worst class): exact 0.5 % at 0.5 m/px and 0.8 % at 1 m/px; box 2.7 % and 3.3 %; level
+34 % and 43 %; point sampling (format 1) 15 % and 50 %. Speeds: ``benchmarks/bench_maps.py``.
+The rest of this module are the array kernels a crop runs per group of up to four classes
+(cv2's fast 4-channel path).
 """
 
 from __future__ import annotations
@@ -31,9 +36,9 @@ from uvilar.errors import UvilarError
 
 @dataclass(frozen=True)
 class LevelTile:
-    """One decoded chunk square of a level, all classes: per group of four classes
-    ``uint8[512, 512, lanes]`` (``uint8[512, 512]`` for a one-class group), or None where
-    the group is all zero there."""
+    """One decoded chunk square of a level, all classes: per group of classes (see
+    :func:`class_groups`) ``uint8[512, 512, lanes]`` (``uint8[512, 512]`` for a one-class
+    group), or None where the group is all zero there."""
 
     groups: tuple[NDArray[np.uint8] | None, ...]
 
@@ -42,40 +47,62 @@ class LevelTile:
         return 256 + sum(g.nbytes for g in self.groups if g is not None)
 
 
-def decode_tile(planes: dict[int, NDArray[np.uint8]], num_classes: int) -> LevelTile:
-    """Pack non-empty class planes {class: uint8[P, P]} into groups (class k → group k // 4,
-    lane k % 4; the last group has the leftover lanes only)."""
-    groups: list[NDArray[np.uint8] | None] = []
-    for k0 in range(0, num_classes, 4):
-        k1 = min(k0 + 4, num_classes)
-        if not any(k in planes for k in range(k0, k1)):
-            groups.append(None)
+def class_groups(num_classes: int, pixels_per_class: Sequence[float] | None = None) -> tuple[tuple[int, ...], ...]:
+    """Classes packed four to a group for cv2's 4-channel warps, most common first.
+
+    A crop warps only the groups present under it, so grouping the classes that are
+    usually present together (the most pixels in the store: roads, buildings, their
+    lines) and the rare ones apart saves warps: ~2 instead of ~2.6 per crop in Monaco.
+    """
+    order = list(range(num_classes))
+    if pixels_per_class is not None and len(pixels_per_class) == num_classes:
+        order.sort(key=lambda k: -float(pixels_per_class[k]))
+    return tuple(tuple(order[i : i + 4]) for i in range(0, num_classes, 4))
+
+
+def decode_tile(planes: dict[int, NDArray[np.uint8]], groups: Sequence[Sequence[int]]) -> LevelTile:
+    """Pack non-empty class planes {class: uint8[P, P]} into the lanes of their groups (the
+    last group may have fewer than four)."""
+    packed: list[NDArray[np.uint8] | None] = []
+    for classes in groups:
+        if not any(k in planes for k in classes):
+            packed.append(None)
             continue
         shape = next(iter(planes.values())).shape
-        lanes = [planes.get(k, np.zeros(shape, np.uint8)) for k in range(k0, k1)]
-        groups.append(np.ascontiguousarray(lanes[0]) if len(lanes) == 1
+        lanes = [planes.get(k, np.zeros(shape, np.uint8)) for k in classes]
+        packed.append(np.ascontiguousarray(lanes[0]) if len(lanes) == 1
                       else np.asarray(cv2.merge(lanes), np.uint8))
-    return LevelTile(tuple(groups))
+    return LevelTile(tuple(packed))
+
+
+SAMPLINGS = ("exact", "box", "level")
 
 
 def sampling_plan(store_resolution_m: float, level_factors: Sequence[int], resolution_m: float,
-                  supersample: int | None = None) -> tuple[int, int]:
-    """(level factor, samples per crop pixel side) for a crop at ``resolution_m``.
+                  sampling: str = "exact") -> tuple[int, int, bool]:
+    """(level factor, s, box) for a crop at ``resolution_m``: read level ``factor``; ``box``
+    False: take s × s bilinear samples per crop pixel and average them; True: box-filter
+    the level s × s (axis-aligned) and take one bilinear sample per crop pixel.
 
-    ``supersample=None``: the exact area average, ``s = ceil(resolution_m / store resolution)``
-    samples per side from the full-resolution level. ``supersample=k``: ``k`` samples per
-    side from the coarsest level whose pixel is not coarser than ``resolution_m / k``.
+    ``exact``: s = ceil(resolution_m / store resolution) samples of full resolution.
+    ``box``: the same footprint, axis-aligned instead of rotated with the crop.
+    ``level``: one sample of the coarsest pyramid level not coarser than ``resolution_m``.
     """
     if not resolution_m > 0:
         raise UvilarError(f"crop resolution_m must be > 0 metres per pixel, got {resolution_m}")
-    if supersample is None:
-        return 1, max(1, math.ceil(resolution_m / store_resolution_m - 1e-6))
-    if isinstance(supersample, bool) or not isinstance(supersample, int) or not 1 <= supersample <= 16:
-        raise UvilarError(f"supersample must be None (exact area average) or an integer 1..16, "
-                          f"got {supersample!r}")
-    pitch_m = resolution_m / supersample
-    fitting = [f for f in level_factors if store_resolution_m * f <= pitch_m * (1 + 1e-6)]
-    return (max(fitting) if fitting else 1), supersample
+    if sampling not in SAMPLINGS:
+        raise UvilarError(f"sampling {sampling!r} is not one of {list(SAMPLINGS)}")
+    s = max(1, math.ceil(resolution_m / store_resolution_m - 1e-6))
+    if sampling == "level":
+        fitting = [f for f in level_factors if store_resolution_m * f <= resolution_m * (1 + 1e-6)]
+        return (max(fitting) if fitting else 1), 1, False
+    return 1, s, sampling == "box" and s > 1
+
+
+def box_filter(image: NDArray[np.uint8], s: int) -> NDArray[np.uint8]:
+    """s × s box mean of an HW(C) uint8 image, same size. For even s, output pixel i is the
+    mean centred at i − ½ (cv2's anchor); callers sample it half a pixel further on."""
+    return np.asarray(cv2.blur(image, (s, s)), np.uint8)
 
 
 def warp_group(src: NDArray[np.uint8], m_inverse: NDArray[np.float64], size_px: int) -> NDArray[np.uint8]:
@@ -100,12 +127,15 @@ def reduce_supersampled(image: NDArray[np.uint8], s: int) -> NDArray[np.uint8]:
     return image
 
 
-def write_group(out: NDArray[np.uint8], group_hwc: NDArray[np.uint8], k0: int, channels_last: bool) -> None:
-    """Put a warped group (HW or HWC, lanes = classes k0…) into a crop uint8[C, S, S] or [S, S, C]."""
-    lanes = 1 if group_hwc.ndim == 2 else group_hwc.shape[2]
+def write_group(out: NDArray[np.uint8], group_hwc: NDArray[np.uint8], classes: Sequence[int],
+                channels_last: bool) -> None:
+    """Put a warped group (HW or HWC, one lane per class in ``classes``) into a crop
+    uint8[C, S, S] (or [S, S, C] if ``channels_last``)."""
     if channels_last:
-        out[..., k0 : k0 + lanes] = group_hwc.reshape(group_hwc.shape[0], group_hwc.shape[1], lanes)
-    elif lanes == 1:
-        out[k0] = group_hwc
+        lanes = group_hwc.reshape(group_hwc.shape[0], group_hwc.shape[1], len(classes))
+        for lane, k in enumerate(classes):
+            out[..., k] = lanes[..., lane]
+    elif len(classes) == 1:
+        out[classes[0]] = group_hwc
     else:  # cv2.split writes into the channel planes in place: ~6× faster than a transpose
-        cv2.split(group_hwc, [out[k] for k in range(k0, k0 + lanes)])
+        cv2.split(group_hwc, [out[k] for k in classes])

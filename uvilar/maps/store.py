@@ -23,23 +23,35 @@ and move the finished store into place (see :mod:`uvilar.maps.build`).
 
 from __future__ import annotations
 
-import json
 import math
 import threading
 from collections import OrderedDict
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import zarr
 from numpy.typing import NDArray
-from zarr.codecs import ZstdCodec
 
 from uvilar.errors import UvilarError
-from uvilar.maps.grid import Grid, crop_affine, crop_size_px
+from uvilar.maps.grid import crop_affine, crop_size_px
+from uvilar.maps.metadata import (
+    FORMAT_VERSION,
+    V2_LEVELS,
+    ClassInfo,
+    Level,
+    StoreMetadata,
+    create_level_arrays,
+    is_url,
+    level_grid,
+    read_metadata,
+    write_metadata,
+)
 from uvilar.maps.sampling import (
     LevelTile,
+    box_filter,
+    class_groups,
     decode_tile,
     reduce_supersampled,
     sampling_plan,
@@ -49,7 +61,6 @@ from uvilar.maps.sampling import (
 from uvilar.maps.shards import (
     ARRAY_NAME,
     CHUNK_PX,
-    LEVEL_FACTORS,
     OVERVIEW_FACTOR,
     OVERVIEW_NAME,
     SHARD_PX,
@@ -62,168 +73,14 @@ from uvilar.maps.shards import (
     read_shard_index,
 )
 
-__all__ = [
+__all__ = [  # metadata names are re-exported: callers import them from here
     "ARRAY_NAME", "CHUNK_PX", "FORMAT_VERSION", "OVERVIEW_FACTOR", "OVERVIEW_NAME", "SHARD_PX",
-    "ClassInfo", "Level", "StoreMetadata", "TileStore", "open_store", "read_metadata", "write_store",
+    "ClassInfo", "Level", "StoreMetadata", "TileStore", "create_level_arrays", "is_url", "open_store",
+    "read_metadata", "write_metadata", "write_store",
 ]
 
-FORMAT_VERSION = 2
-READABLE_VERSIONS = (1, 2)
-V1_LEVELS = (1, OVERVIEW_FACTOR)
-V2_LEVELS = (*LEVEL_FACTORS, OVERVIEW_FACTOR)
-
-
-@dataclass(frozen=True)
-class ClassInfo:
-    """One channel of the store: its name, geometry kind and the source rules that feed it."""
-
-    name: str
-    kind: str  # "area", "line" or "point"
-    rules: dict[str, Any] = field(default_factory=dict)
-    color: str = "#888888"
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"name": self.name, "kind": self.kind, "rules": self.rules, "color": self.color}
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> ClassInfo:
-        return cls(str(d["name"]), str(d["kind"]), dict(d.get("rules", {})), str(d.get("color", "#888888")))
-
-
-@dataclass(frozen=True)
-class StoreMetadata:
-    """Everything needed to use a store; written to the group attributes under ``uvilar``."""
-
-    crs: str  # pyproj-readable (PROJ string or WKT)
-    grid: Grid
-    classes: tuple[ClassInfo, ...]
-    source: dict[str, Any]  # {"kind": "osm"|"nuscenes", "path": ..., "sha256": ..., ...}
-    builder_version: str
-    build_time: str
-    options: dict[str, Any]
-    rows: str = "north_to_south"
-    format_version: int = FORMAT_VERSION
-    complete: bool = False
-    stats: dict[str, Any] = field(default_factory=dict)
-    levels: tuple[int, ...] = V2_LEVELS  # area-average factors of the arrays, 1 = full resolution
-
-    @property
-    def class_names(self) -> list[str]:
-        return [c.name for c in self.classes]
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "format_version": self.format_version,
-            "complete": self.complete,
-            "crs": self.crs,
-            "grid": self.grid.to_dict(),
-            "rows": self.rows,
-            "pixel_centre_offset": 0.5,
-            "classes": [c.to_dict() for c in self.classes],
-            "levels": [{"factor": f, "array": level_array_name(f), "resolution_m": self.grid.resolution_m * f}
-                       for f in self.levels],
-            "source": self.source,
-            "builder_version": self.builder_version,
-            "build_time": self.build_time,
-            "options": self.options,
-            "stats": self.stats,
-        }
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> StoreMetadata:
-        levels = tuple(int(lv["factor"]) for lv in d["levels"]) if "levels" in d else V1_LEVELS
-        return cls(
-            crs=str(d["crs"]),
-            grid=Grid.from_dict(d["grid"]),
-            classes=tuple(ClassInfo.from_dict(c) for c in d["classes"]),
-            source=dict(d.get("source", {})),
-            builder_version=str(d.get("builder_version", "")),
-            build_time=str(d.get("build_time", "")),
-            options=dict(d.get("options", {})),
-            rows=str(d.get("rows", "north_to_south")),
-            format_version=int(d["format_version"]),
-            complete=bool(d.get("complete", False)),
-            stats=dict(d.get("stats", {})),
-            levels=levels,
-        )
-
-
-@dataclass(frozen=True)
-class Level:
-    """One array of the pyramid: coverage area-averaged ``factor``× on its own pixel grid."""
-
-    factor: int
-    array: str
-    grid: Grid  # same origin as the store; resolution × factor; size rounded up
-    shard_px: int | None  # None: plain chunks (the overview)
-
-
-def level_grid(grid: Grid, factor: int) -> Grid:
-    return Grid(grid.origin_x_m, grid.origin_y_m, grid.resolution_m * factor,
-                -(-grid.width_px // factor), -(-grid.height_px // factor))
-
-
-def create_level_arrays(group: zarr.Group, num_classes: int, grid: Grid,
-                        factors: tuple[int, ...] = V2_LEVELS) -> None:
-    """Create the (empty) arrays of a new store: sharded levels and the plain 8× overview.
-
-    Shards of every level cover the same world square (one build block), so a block
-    writes exactly one shard (or chunk) of each and blocks never share a file.
-    """
-    for f in factors:
-        g = level_grid(grid, f)
-        sharded = f != OVERVIEW_FACTOR
-        group.create_array(
-            level_array_name(f),
-            shape=(num_classes, g.height_px, g.width_px),
-            dtype="uint8",
-            chunks=(1, CHUNK_PX, CHUNK_PX) if sharded else (num_classes, SHARD_PX // f, SHARD_PX // f),
-            shards=(num_classes, SHARD_PX // f, SHARD_PX // f) if sharded else None,
-            fill_value=0,
-            compressors=ZstdCodec(level=1, checksum=True),
-            config={"write_empty_chunks": False},
-            dimension_names=("class", "row", "col"),
-        )
-
-
-def is_url(path: str | Path) -> bool:
-    """True for fsspec URLs (``s3://…``, ``file://…``); local stores are plain paths."""
-    return isinstance(path, str) and "://" in path
-
-
-def read_metadata(path: str | Path) -> StoreMetadata:
-    """Read and validate a store's metadata without opening its array (a path or an fsspec URL)."""
-    p = path if is_url(path) else Path(path)
-    if is_url(path):
-        try:
-            attrs = zarr.open_group(str(path), mode="r").attrs.asdict().get("uvilar")
-        except (FileNotFoundError, KeyError, ValueError) as e:
-            raise UvilarError(f"{path} is not a uvilar tile store ({e}); check the URL") from None
-        if not isinstance(attrs, dict):
-            raise UvilarError(f"{path} is a zarr group but not a uvilar tile store; rebuild it")
-    else:
-        assert isinstance(p, Path)
-        meta_file = p / "zarr.json"
-        if not meta_file.is_file():
-            raise UvilarError(
-                f"{p} is not a uvilar tile store (no zarr.json); build one with `uvilar maps build`"
-            )
-        try:
-            attrs = json.loads(meta_file.read_text())["attributes"]["uvilar"]
-        except (KeyError, json.JSONDecodeError) as e:
-            raise UvilarError(f"{p} is a zarr group but not a uvilar tile store ({e}); rebuild it") from e
-    version = attrs.get("format_version")
-    if version not in READABLE_VERSIONS:
-        raise UvilarError(
-            f"{p} has tile-store format version {version}, this uvilar reads versions "
-            f"{' and '.join(map(str, READABLE_VERSIONS))}; rebuild it with `uvilar maps build --force`"
-        )
-    meta = StoreMetadata.from_dict(attrs)
-    if not meta.complete:
-        raise UvilarError(
-            f"{p} is an incomplete tile store (its build did not finish); rerun `uvilar maps build`"
-        )
-    return meta
+# kept crop windows extend this far (level pixels, within decoded tiles) beyond the crop's
+_WINDOW_MARGIN_PX = 48
 
 
 class TileStore:
@@ -248,6 +105,9 @@ class TileStore:
             f: Level(f, level_array_name(f), level_grid(self.grid, f),
                      None if f == OVERVIEW_FACTOR else level_shard_px(f))
             for f in self.metadata.levels}
+        pixels = self.metadata.stats.get("pixels_per_class", {})
+        self.groups = class_groups(self.num_classes, [pixels.get(n, 0) for n in self.class_names]
+                                   if isinstance(pixels, dict) else None)
         self._cache_mb = cache_mb
         self._cache_bytes = 0
         self._cache_capacity = max(16 * 2**20, int(cache_mb * 2**20))
@@ -255,6 +115,10 @@ class TileStore:
         self._indexes: OrderedDict[tuple[int, int, int], NDArray[np.uint64] | None] = OrderedDict()
         self._arrays: dict[int, zarr.Array] = {}
         self._readers: dict[int, str | None] = {}
+        # the last assembled crop window per (level, group, box size): (its valid region
+        # r0, c0, r1, c1; the image; the level pixel of its (0, 0); how often it was reused)
+        self._windows: dict[tuple[int, int, int],
+                            tuple[tuple[int, int, int, int], NDArray[np.uint8], int, int, int]] = {}
         self._lock = threading.Lock()
 
     # --- metadata -------------------------------------------------------------------
@@ -268,8 +132,8 @@ class TileStore:
 
     @property
     def num_groups(self) -> int:
-        """Classes are cached four to a group (see :mod:`uvilar.maps.sampling`)."""
-        return -(-self.num_classes // 4)
+        """Classes are cached four to a group (``groups``; see :mod:`uvilar.maps.sampling`)."""
+        return len(self.groups)
 
     @property
     def crs(self) -> str:
@@ -350,7 +214,7 @@ class TileStore:
             if hit is not None:
                 self._cache.move_to_end(key)
                 return hit
-        tile = decode_tile(self._read_planes(factor, cr, cc), self.num_classes)
+        tile = decode_tile(self._read_planes(factor, cr, cc), self.groups)
         with self._lock:
             if key not in self._cache:
                 self._cache[key] = tile
@@ -398,38 +262,75 @@ class TileStore:
         return index
 
     def _tiles_under(self, factor: int, row0: int, col0: int, height: int,
-                     width: int) -> list[tuple[LevelTile, int, int, int, int, int, int]]:
-        """Tiles under a level window, clipped to the level: (tile, r, c, a0, a1, b0, b1) with
-        (r, c) the tile's first pixel and [a0, a1) × [b0, b1) the overlap, in level pixels."""
+                     width: int) -> list[tuple[LevelTile, int, int]]:
+        """Tiles under a level window (clipped to the level), with their first pixel (r, c)."""
         g = self.levels[factor].grid
         r_lo, r_hi = max(row0, 0), min(row0 + height, g.height_px)
         c_lo, c_hi = max(col0, 0), min(col0 + width, g.width_px)
-        out: list[tuple[LevelTile, int, int, int, int, int, int]] = []
         if r_lo >= r_hi or c_lo >= c_hi:
-            return out
-        for cr in range(r_lo // CHUNK_PX, (r_hi - 1) // CHUNK_PX + 1):
-            for cc in range(c_lo // CHUNK_PX, (c_hi - 1) // CHUNK_PX + 1):
-                r, c = cr * CHUNK_PX, cc * CHUNK_PX
-                out.append((self._tile(factor, cr, cc), r, c, max(r_lo, r), min(r_hi, r + CHUNK_PX),
-                            max(c_lo, c), min(c_hi, c + CHUNK_PX)))
-        return out
+            return []
+        return [(self._tile(factor, cr, cc), cr * CHUNK_PX, cc * CHUNK_PX)
+                for cr in range(r_lo // CHUNK_PX, (r_hi - 1) // CHUNK_PX + 1)
+                for cc in range(c_lo // CHUNK_PX, (c_hi - 1) // CHUNK_PX + 1)]
 
-    def _group_window(self, tiles: list[tuple[LevelTile, int, int, int, int, int, int]], group: int,
+    def _group_window(self, factor: int, tiles: list[tuple[LevelTile, int, int]], group: int,
                       row0: int, col0: int, height: int, width: int) -> NDArray[np.uint8]:
-        """Axis-aligned window of one class group → uint8[H, W(, lanes)]; zeros outside the store."""
-        lanes = min(4, self.num_classes - 4 * group)
+        """Axis-aligned window of one class group → uint8[H, W(, lanes)]; zeros outside the store.
+        ``tiles``: the tiles under the window (or more)."""
+        g = self.levels[factor].grid
+        lanes = len(self.groups[group])
         shape = (height, width) if lanes == 1 else (height, width, lanes)
-        covered = sum((a1 - a0) * (b1 - b0) for _, _, _, a0, a1, b0, b1 in tiles) == height * width
-        out = np.empty(shape, np.uint8) if covered else np.zeros(shape, np.uint8)
-        for tile, r, c, a0, a1, b0, b1 in tiles:
+        r_lo, r_hi = max(row0, 0), min(row0 + height, g.height_px)
+        c_lo, c_hi = max(col0, 0), min(col0 + width, g.width_px)
+        inside = (r_lo, r_hi, c_lo, c_hi) == (row0, row0 + height, col0, col0 + width)
+        out = np.empty(shape, np.uint8) if inside else np.zeros(shape, np.uint8)
+        for tile, r, c in tiles:
+            a0, a1 = max(r_lo, r), min(r_hi, r + CHUNK_PX)
+            b0, b1 = max(c_lo, c), min(c_hi, c + CHUNK_PX)
+            if a0 >= a1 or b0 >= b1:
+                continue
             src = tile.groups[group]
             dst = out[a0 - row0 : a1 - row0, b0 - col0 : b1 - col0]
-            if src is None:
-                if covered:
-                    dst[...] = 0
-            else:
+            if src is not None:
                 dst[...] = src[a0 - r : a1 - r, b0 - c : b1 - c]
+            elif inside:
+                dst[...] = 0
         return out
+
+    def _warp_source(self, factor: int, group: int, tiles: list[tuple[LevelTile, int, int]],
+                     r0: int, c0: int, r1: int, c1: int, box_px: int = 0) -> tuple[NDArray[np.uint8], int, int]:
+        """An image holding level window [r0, r1) × [c0, c1) of a group (box-filtered
+        ``box_px`` × ``box_px`` if > 0), and the level pixel of its (0, 0).
+
+        One tile when the window lies in it (no copy); else the window assembled from the
+        tiles, with a margin inside those tiles, and kept: consecutive crops along a drive
+        (a few pixels apart) warp from it again without copying or filtering.
+        """
+        if len(tiles) == 1 and not box_px:
+            tile, r, c = tiles[0]
+            src = tile.groups[group]
+            assert src is not None
+            return src, r, c
+        key = (factor, group, box_px)
+        kept = self._windows.get(key)
+        reused = 0
+        if kept is not None:
+            (vr0, vc0, vr1, vc1), image, ir0, ic0, reused = kept
+            if vr0 <= r0 and vc0 <= c0 and r1 <= vr1 and c1 <= vc1:
+                self._windows[key] = ((vr0, vc0, vr1, vc1), image, ir0, ic0, reused + 1)
+                return image, ir0, ic0
+        halo = box_px // 2 + 1 if box_px else 0  # filtered pixels this close to an edge are wrong
+        # a wider margin once windows get reused (a drive): filtering costs more than copying
+        m = _WINDOW_MARGIN_PX * (3 if box_px and reused >= 2 else 1)
+        t_r0, t_c0 = min(t[1] for t in tiles), min(t[2] for t in tiles)
+        t_r1, t_c1 = max(t[1] for t in tiles) + CHUNK_PX, max(t[2] for t in tiles) + CHUNK_PX
+        wr0, wc0 = min(r0 - halo, max(r0 - halo - m, t_r0)), min(c0 - halo, max(c0 - halo - m, t_c0))
+        wr1, wc1 = max(r1 + halo, min(r1 + halo + m, t_r1)), max(c1 + halo, min(c1 + halo + m, t_c1))
+        image = self._group_window(factor, tiles, group, wr0, wc0, wr1 - wr0, wc1 - wc0)
+        if box_px:
+            image = box_filter(image, box_px)
+        self._windows[key] = ((wr0 + halo, wc0 + halo, wr1 - halo, wc1 - halo), image, wr0, wc0, 0)
+        return image, wr0, wc0
 
     def read_window(self, row0: int, col0: int, height: int, width: int, factor: int = 1) -> NDArray[np.uint8]:
         """Axis-aligned window of level ``factor`` → uint8[H, W, C] (channel last); zeros outside."""
@@ -439,18 +340,18 @@ class TileStore:
         out = np.zeros((height, width, self.num_classes), np.uint8)
         for g in range(self.num_groups):
             if any(t[0].groups[g] is not None for t in tiles):
-                window = self._group_window(tiles, g, row0, col0, height, width)
-                out[..., 4 * g : 4 * g + 4] = window.reshape(height, width, -1)
+                window = self._group_window(factor, tiles, g, row0, col0, height, width)
+                out[..., list(self.groups[g])] = window.reshape(height, width, -1)
         return out
 
     def read(self, row0: int, col0: int, height: int, width: int, factor: int = 1) -> NDArray[np.uint8]:
         """Axis-aligned window of level ``factor`` → uint8[C, H, W]; zeros outside the store."""
         return np.ascontiguousarray(self.read_window(row0, col0, height, width, factor).transpose(2, 0, 1))
 
-    def sampling(self, resolution_m: float, supersample: int | None = None) -> tuple[int, int]:
-        """(level factor, samples per crop pixel side) a crop at ``resolution_m`` uses; see
+    def sampling(self, resolution_m: float, sampling: str = "exact") -> tuple[int, int, bool]:
+        """(level factor, footprint s, box) a crop at ``resolution_m`` uses; see
         :func:`uvilar.maps.sampling.sampling_plan`."""
-        return sampling_plan(self.resolution_m, self.level_factors, resolution_m, supersample)
+        return sampling_plan(self.resolution_m, self.level_factors, resolution_m, sampling)
 
     def crop(
         self,
@@ -460,54 +361,57 @@ class TileStore:
         size_m: float,
         resolution_m: float | None = None,
         channels_last: bool = False,
-        supersample: int | None = None,
+        sampling: str = "exact",
     ) -> NDArray[np.uint8]:
         """Rotated crop around a pose → uint8[C, S, S] (``S = round(size_m / resolution_m)``).
 
         The crop is in the frame of the pose (heading-up, pose at the centre; see
         :mod:`uvilar.maps.grid`), zero outside the map. ``resolution_m`` defaults to the
-        store's. Coarser crops are area averages: by default (``supersample=None``) each
-        crop pixel is the mean of ``s × s`` bilinear samples of the full-resolution level
-        (``s = ceil(resolution_m / store resolution)``), the area average of the store's
-        raster over the rotated pixel; ``supersample=k`` instead samples ``k × k`` per pixel
-        from the coarsest pyramid level not coarser than ``resolution_m / k`` — faster,
-        and blurrier by about one level pixel (``supersample=1``: bilinear in the level
-        at the crop's resolution, fastest). Reads only the chunks under the rotated window
-        and warps only the class groups present there.
+        store's; finer crops are bilinear. A coarser crop pixel is an area average of the
+        store's raster (never a point sample), by ``sampling``:
+
+        - ``"exact"`` (default): the mean of s × s bilinear samples of full resolution
+          (``s = ceil(resolution_m / store resolution)``) over the rotated pixel;
+        - ``"box"``: full resolution box-filtered s × s, axis-aligned, then one bilinear
+          sample: the same footprint unrotated; a few % from exact on thin classes, and
+          along a drive several times faster (the filtered window is reused);
+        - ``"level"``: one bilinear sample of the pyramid level at the crop's resolution:
+          fastest, reads the least, and blurrier by about one crop pixel.
+
+        Reads only the chunks under the rotated window and warps only the class groups
+        present there.
         """
         res = self.resolution_m if resolution_m is None else float(resolution_m)
         size_px = crop_size_px(size_m, res)
-        factor, s = self.sampling(res, supersample)
-        n = size_px * s
-        m = crop_affine(self.levels[factor].grid, x_m, y_m, yaw_rad, n, res / s)
+        factor, s, box = self.sampling(res, sampling)
+        per_px = 1 if box else s  # samples per crop pixel side
+        n = size_px * per_px
+        m = crop_affine(self.levels[factor].grid, x_m, y_m, yaw_rad, n, res / per_px)
         (a, b, tx), (c, d, ty) = m.tolist()
+        if box and s % 2 == 0:  # the filtered pixel i is centred at i − ½
+            tx, ty = tx + 0.5, ty + 0.5
         # bounding box of the crop in level pixels (+1 px margin for bilinear)
         lo, hi = -0.5, n - 0.5
         us = (a * lo + b * lo, a * hi + b * lo, a * lo + b * hi, a * hi + b * hi)
         vs = (c * lo + d * lo, c * hi + d * lo, c * lo + d * hi, c * hi + d * hi)
         c0, c1 = math.floor(min(us) + tx) - 1, math.ceil(max(us) + tx) + 2
         r0, r1 = math.floor(min(vs) + ty) - 1, math.ceil(max(vs) + ty) + 2
-        tiles = self._tiles_under(factor, r0, c0, r1 - r0, c1 - c0)
+        halo = s // 2 + 1 if box else 0  # the box filter reads this far beyond
+        tiles = self._tiles_under(factor, r0 - halo, c0 - halo, r1 - r0 + 2 * halo, c1 - c0 + 2 * halo)
         k = self.num_classes
         out = np.empty((size_px, size_px, k) if channels_last else (k, size_px, size_px), np.uint8)
         for g in range(self.num_groups):
+            classes = self.groups[g]
             if not any(t[0].groups[g] is not None for t in tiles):
                 if channels_last:
-                    out[..., 4 * g : 4 * g + 4] = 0
+                    out[..., list(classes)] = 0
                 else:
-                    out[4 * g : 4 * g + 4] = 0
+                    out[list(classes)] = 0
                 continue
-            if len(tiles) == 1:  # the window lies in one tile: warp from it, no copy
-                tile, r, col = tiles[0][:3]
-                src = tile.groups[g]
-                assert src is not None
-                origin_r, origin_c = r, col
-            else:
-                src = self._group_window(tiles, g, r0, c0, r1 - r0, c1 - c0)
-                origin_r, origin_c = r0, c0
+            src, origin_r, origin_c = self._warp_source(factor, g, tiles, r0, c0, r1, c1, s if box else 0)
             m_local = np.array([[a, b, tx - origin_c], [c, d, ty - origin_r]])
-            warped = reduce_supersampled(warp_group(src, m_local, n), s)
-            write_group(out, warped, 4 * g, channels_last)
+            warped = warp_group(src, m_local, n)
+            write_group(out, warped if box else reduce_supersampled(warped, s), classes, channels_last)
         return out
 
     def crop_valid(self, x_m: float, y_m: float, yaw_rad: float, size_m: float,
@@ -526,11 +430,6 @@ class TileStore:
 def open_store(path: str | Path, cache_mb: float = 256.0) -> TileStore:
     """Open a complete tile store for reading (a local folder or an fsspec URL)."""
     return TileStore(path, cache_mb=cache_mb)
-
-
-def write_metadata(group: zarr.Group, metadata: StoreMetadata) -> None:
-    """Write (or replace) the ``uvilar`` attributes of a store group."""
-    group.attrs.update({"uvilar": metadata.to_dict()})
 
 
 def write_store(path: str | Path, coverage: NDArray[np.uint8], metadata: StoreMetadata) -> TileStore:

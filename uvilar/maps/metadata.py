@@ -1,0 +1,182 @@
+"""Tile-store metadata and layout: classes, grid, pyramid levels, versions (format 1 and 2).
+
+The ``uvilar`` attributes of the store group (:class:`StoreMetadata`) and the arrays a new
+store is created with (:func:`create_level_arrays`); reading them needs nothing else.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import zarr
+from zarr.codecs import ZstdCodec
+
+from uvilar.errors import UvilarError
+from uvilar.maps.grid import Grid
+from uvilar.maps.shards import CHUNK_PX, LEVEL_FACTORS, OVERVIEW_FACTOR, SHARD_PX, level_array_name
+
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
+V1_LEVELS = (1, OVERVIEW_FACTOR)
+V2_LEVELS = (*LEVEL_FACTORS, OVERVIEW_FACTOR)
+
+
+@dataclass(frozen=True)
+class ClassInfo:
+    """One channel of the store: its name, geometry kind and the source rules that feed it."""
+
+    name: str
+    kind: str  # "area", "line" or "point"
+    rules: dict[str, Any] = field(default_factory=dict)
+    color: str = "#888888"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "kind": self.kind, "rules": self.rules, "color": self.color}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ClassInfo:
+        return cls(str(d["name"]), str(d["kind"]), dict(d.get("rules", {})), str(d.get("color", "#888888")))
+
+
+@dataclass(frozen=True)
+class StoreMetadata:
+    """Everything needed to use a store; written to the group attributes under ``uvilar``."""
+
+    crs: str  # pyproj-readable (PROJ string or WKT)
+    grid: Grid
+    classes: tuple[ClassInfo, ...]
+    source: dict[str, Any]  # {"kind": "osm"|"nuscenes", "path": ..., "sha256": ..., ...}
+    builder_version: str
+    build_time: str
+    options: dict[str, Any]
+    rows: str = "north_to_south"
+    format_version: int = FORMAT_VERSION
+    complete: bool = False
+    stats: dict[str, Any] = field(default_factory=dict)
+    levels: tuple[int, ...] = V2_LEVELS  # area-average factors of the arrays, 1 = full resolution
+
+    @property
+    def class_names(self) -> list[str]:
+        return [c.name for c in self.classes]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "format_version": self.format_version,
+            "complete": self.complete,
+            "crs": self.crs,
+            "grid": self.grid.to_dict(),
+            "rows": self.rows,
+            "pixel_centre_offset": 0.5,
+            "classes": [c.to_dict() for c in self.classes],
+            "levels": [{"factor": f, "array": level_array_name(f), "resolution_m": self.grid.resolution_m * f}
+                       for f in self.levels],
+            "source": self.source,
+            "builder_version": self.builder_version,
+            "build_time": self.build_time,
+            "options": self.options,
+            "stats": self.stats,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> StoreMetadata:
+        levels = tuple(int(lv["factor"]) for lv in d["levels"]) if "levels" in d else V1_LEVELS
+        return cls(
+            crs=str(d["crs"]),
+            grid=Grid.from_dict(d["grid"]),
+            classes=tuple(ClassInfo.from_dict(c) for c in d["classes"]),
+            source=dict(d.get("source", {})),
+            builder_version=str(d.get("builder_version", "")),
+            build_time=str(d.get("build_time", "")),
+            options=dict(d.get("options", {})),
+            rows=str(d.get("rows", "north_to_south")),
+            format_version=int(d["format_version"]),
+            complete=bool(d.get("complete", False)),
+            stats=dict(d.get("stats", {})),
+            levels=levels,
+        )
+
+
+@dataclass(frozen=True)
+class Level:
+    """One array of the pyramid: coverage area-averaged ``factor``× on its own pixel grid."""
+
+    factor: int
+    array: str
+    grid: Grid  # same origin as the store; resolution × factor; size rounded up
+    shard_px: int | None  # None: plain chunks (the overview)
+
+
+def level_grid(grid: Grid, factor: int) -> Grid:
+    return Grid(grid.origin_x_m, grid.origin_y_m, grid.resolution_m * factor,
+                -(-grid.width_px // factor), -(-grid.height_px // factor))
+
+
+def create_level_arrays(group: zarr.Group, num_classes: int, grid: Grid,
+                        factors: tuple[int, ...] = V2_LEVELS) -> None:
+    """Create the (empty) arrays of a new store: sharded levels and the plain 8× overview.
+
+    Shards of every level cover the same world square (one build block), so a block
+    writes exactly one shard (or chunk) of each and blocks never share a file.
+    """
+    for f in factors:
+        g = level_grid(grid, f)
+        sharded = f != OVERVIEW_FACTOR
+        group.create_array(
+            level_array_name(f),
+            shape=(num_classes, g.height_px, g.width_px),
+            dtype="uint8",
+            chunks=(1, CHUNK_PX, CHUNK_PX) if sharded else (num_classes, SHARD_PX // f, SHARD_PX // f),
+            shards=(num_classes, SHARD_PX // f, SHARD_PX // f) if sharded else None,
+            fill_value=0,
+            compressors=ZstdCodec(level=1, checksum=True),
+            config={"write_empty_chunks": False},
+            dimension_names=("class", "row", "col"),
+        )
+
+
+def is_url(path: str | Path) -> bool:
+    """True for fsspec URLs (``s3://…``, ``file://…``); local stores are plain paths."""
+    return isinstance(path, str) and "://" in path
+
+
+def read_metadata(path: str | Path) -> StoreMetadata:
+    """Read and validate a store's metadata without opening its array (a path or an fsspec URL)."""
+    p = path if is_url(path) else Path(path)
+    if is_url(path):
+        try:
+            attrs = zarr.open_group(str(path), mode="r").attrs.asdict().get("uvilar")
+        except (FileNotFoundError, KeyError, ValueError) as e:
+            raise UvilarError(f"{path} is not a uvilar tile store ({e}); check the URL") from None
+        if not isinstance(attrs, dict):
+            raise UvilarError(f"{path} is a zarr group but not a uvilar tile store; rebuild it")
+    else:
+        assert isinstance(p, Path)
+        meta_file = p / "zarr.json"
+        if not meta_file.is_file():
+            raise UvilarError(
+                f"{p} is not a uvilar tile store (no zarr.json); build one with `uvilar maps build`"
+            )
+        try:
+            attrs = json.loads(meta_file.read_text())["attributes"]["uvilar"]
+        except (KeyError, json.JSONDecodeError) as e:
+            raise UvilarError(f"{p} is a zarr group but not a uvilar tile store ({e}); rebuild it") from e
+    version = attrs.get("format_version")
+    if version not in READABLE_VERSIONS:
+        raise UvilarError(
+            f"{p} has tile-store format version {version}, this uvilar reads versions "
+            f"{' and '.join(map(str, READABLE_VERSIONS))}; rebuild it with `uvilar maps build --force`"
+        )
+    meta = StoreMetadata.from_dict(attrs)
+    if not meta.complete:
+        raise UvilarError(
+            f"{p} is an incomplete tile store (its build did not finish); rerun `uvilar maps build`"
+        )
+    return meta
+
+
+def write_metadata(group: zarr.Group, metadata: StoreMetadata) -> None:
+    """Write (or replace) the ``uvilar`` attributes of a store group."""
+    group.attrs.update({"uvilar": metadata.to_dict()})
