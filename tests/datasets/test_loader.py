@@ -178,3 +178,28 @@ def test_images_are_rgb_and_imagenet_normalized(kitti_set: Path) -> None:
     expected = ((rgb - np.array(IMAGENET_MEAN)) / np.array(IMAGENET_STD)).transpose(2, 0, 1)
     np.testing.assert_allclose(ds[0]["images"][0].numpy(), expected, atol=1e-5)
     np.testing.assert_allclose(ds[0]["intrinsics"][0].numpy(), ds.samples[0].frame.cameras[0].intrinsics, rtol=1e-6)
+
+
+def test_a_store_given_as_a_file_url_works_in_sets_the_loader_and_its_workers(
+        tmp_path: Path, kitti_root: Path, kitti_store: TileStore) -> None:
+    from uvilar.datasets.samples import read_sample_set
+
+    frames, skipped, _ = kitti_frames(kitti_root, UTM32)
+    url = f"file://{kitti_store.path.resolve()}"
+    path, _ = prepare_sample_set(tmp_path / "url", frames, skipped, {"default": url}, noise="reloc", seed=1,
+                                 quiet=True, data_root=kitti_root)
+    ss = read_sample_set(path)
+    assert ss.manifest["stores"]["default"]["path"] == url and ss.stores["default"] == url
+    local, _ = prepare_sample_set(tmp_path / "local", frames, skipped, {"default": kitti_store.path}, noise="reloc",
+                                  seed=1, quiet=True, data_root=kitti_root)
+    a = LocalizationDataset(path, image_size=(32, 64), map_resolution_m=0.5)
+    b = LocalizationDataset(local, image_size=(32, 64), map_resolution_m=0.5)
+    assert a.store("default").local is False
+    for i in (0, len(a) - 1):
+        assert torch.equal(a[i]["map"], b[i]["map"]) and torch.equal(a[i]["map_valid"], b[i]["map_valid"])
+    # DataLoader workers reopen the URL store in their own process
+    batch = next(iter(DataLoader(a, batch_size=2, num_workers=1, collate_fn=collate)))
+    assert torch.equal(batch["map"][0], b[0]["map"])
+    # the set's URL can be overridden like a path, and a bad one fails with the fix
+    with pytest.raises(UvilarError, match="cannot be opened"):
+        LocalizationDataset(path, stores={"default": f"file://{tmp_path}/nothing.zarr"})

@@ -157,8 +157,16 @@ class LocalizationDataset(Dataset[dict[str, Any]]):
         self.epoch = 0
         self.store_cache_mb = store_cache_mb
         self.max_cameras = max_cameras
+        from uvilar.maps.store import is_url, read_metadata
+
         for key, path in self.sample_set.stores.items():
-            if not (path / "zarr.json").is_file():
+            if is_url(path):
+                try:
+                    read_metadata(path)
+                except UvilarError as e:
+                    raise UvilarError(f"store {key!r} of sample set {set_dir} cannot be opened at {path} ({e}); "
+                                      "pass stores={key: url_or_path} (or --store KEY=PATH) with its location") from None
+            elif not (Path(path) / "zarr.json").is_file():
                 raise UvilarError(f"store {key!r} of sample set {set_dir} is missing at {path}; "
                                   "pass stores={key: path} (or --store KEY=PATH) with its new location")
         self._stores: dict[str, TileStore] = {}

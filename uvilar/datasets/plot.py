@@ -32,7 +32,8 @@ def plot_sample_set(ss: SampleSet, out_path: str | Path, max_background_m: float
         hi = np.maximum(gt[:, :2].max(0), prior[:, :2].max(0)) + ss.crop_size_m / 2
         side = float(max(hi - lo))
         centre = (lo + hi) / 2
-        if side <= max_background_m and (ss.stores[key] / "zarr.json").is_file():
+        where = ss.stores[key]
+        if side <= max_background_m and (isinstance(where, str) or (where / "zarr.json").is_file()):
             store = open_store(ss.stores[key], cache_mb=32)
             res = max(store.resolution_m, side / MAX_BACKGROUND_PX)
             # yaw = pi/2: a north-up crop (see uvilar.maps.grid)

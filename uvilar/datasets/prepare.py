@@ -139,7 +139,8 @@ def prepare_sample_set(
         raise UvilarError(f"crop size {crop} m is smaller than the search region (±{radius} m): the ground "
                           f"truth could fall outside the crop; pass --crop-size-m ≥ {2 * radius}")
     path = write_sample_set(
-        out_dir, samples, stores={k: opened[k].path for k in sorted({key for _, key in kept})},
+        out_dir, samples, stores={k: opened[k].path if opened[k].local else opened[k].uri
+                                  for k in sorted({key for _, key in kept})},
         noise=noise_record, crop_size_m=crop, search_radius_m=radius, search_yaw_deg=yaw_deg,
         source=source, options=options, skipped=all_skipped, data_root=data_root, overwrite=overwrite,
         odometry=odometry_record(odo_noise, seed, odo_sources),

@@ -89,13 +89,13 @@ class Sample:
 
 @dataclass(frozen=True)
 class SampleSet:
-    """A sample set read from disk. ``stores`` and ``data_root`` are resolved paths."""
+    """A sample set read from disk. ``stores`` are resolved paths (or fsspec URL strings), ``data_root`` a path."""
 
     path: Path
     manifest: dict[str, Any]
     samples: list[Sample]
     skipped: list[Skipped]
-    stores: dict[str, Path]
+    stores: dict[str, Path | str]
     data_root: Path | None
     splits: dict[str, int] = field(default_factory=dict)
 
@@ -168,11 +168,12 @@ def _with_relative_images(frame: Frame, data_root: Path | None) -> Frame:
 
 
 def _store_record(path: str | Path) -> dict[str, Any]:
-    from uvilar.maps.store import read_metadata
+    """A store's manifest record; an fsspec URL (``s3://…``, ``file://…``) is kept as written."""
+    from uvilar.maps.store import is_url, read_metadata
 
-    p = Path(path).resolve()
-    meta = read_metadata(p)
-    return {"path": str(p), "crs": meta.crs, "resolution_m": meta.grid.resolution_m,
+    where: str | Path = path if is_url(path) else Path(path).resolve()
+    meta = read_metadata(where)
+    return {"path": str(where), "crs": meta.crs, "resolution_m": meta.grid.resolution_m,
             "class_names": meta.class_names}
 
 
@@ -300,9 +301,15 @@ def read_sample_set(
     skipped = [Skipped.from_dict(d) for d in _read_jsonl(p / SKIPPED)] if (p / SKIPPED).exists() else []
     if len(samples) != manifest["num_samples"]:
         raise UvilarError(f"{p} lists {manifest['num_samples']} samples but {SAMPLES} holds {len(samples)}; prepare it again")
-    resolved: dict[str, Path] = {}
+    from uvilar.maps.store import is_url
+
+    resolved: dict[str, Path | str] = {}
     for key, rec in manifest["stores"].items():
-        sp = Path(stores[key]) if stores and key in stores else Path(rec["path"])
+        given = stores[key] if stores and key in stores else rec["path"]
+        if is_url(given):  # an fsspec URL: opened by zarr as it is
+            resolved[key] = str(given)
+            continue
+        sp = Path(given)
         resolved[key] = sp if sp.is_absolute() else (p / sp).resolve()
     root = data_root if data_root is not None else manifest.get("data_root")
     return SampleSet(p, manifest, samples, skipped, resolved, None if root is None else Path(root),
