@@ -177,6 +177,20 @@ def test_track_runs_a_drive_in_closed_loop_and_evaluate_scores_it(sim_set: Path,
                  "--loop", "open", "--mode", "fixed", "--force", "-q"]) == 0
     rows = [json.loads(x) for x in (track / "predictions.jsonl").read_text().splitlines()]
     assert [r["prior_pose"] for r in rows] == [s.prior_pose.tolist() for s in test]
+    # drives stepped together in one batch track exactly as one at a time
+    from uvilar.datasets.loader import collate
+    from uvilar.engine.checkpoint import model_from_checkpoint
+    from uvilar.engine.config import DataConfig
+    from uvilar.tracking.run import TrackConfig, track_dataset
+
+    model, ck = model_from_checkpoint(ckpt, "cpu")
+    dc = DataConfig.from_dict(ck["data_config"])
+    ds = LocalizationDataset(sim_set, image_size=dc.image_size, map_resolution_m=dc.map_resolution_m,
+                             max_cameras=dc.max_cameras)
+    one = track_dataset(model, ds, collate, TrackConfig(), quiet=True, batch_drives=1)
+    together = track_dataset(model, ds, collate, TrackConfig(), quiet=True, batch_drives=3)
+    assert len({r["drive"] for r in one}) == 3 and [r["frame_id"] for r in one] == [r["frame_id"] for r in together]
+    assert np.allclose([r["pose_world"] for r in one], [r["pose_world"] for r in together], atol=1e-4)
 
 
 def test_track_refuses_a_set_without_odometry(sim_set: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -105,12 +105,41 @@ def _crop_sigma(cov: NDArray[np.float64], frame_yaw: float) -> list[float]:
     return [math.sqrt(max(xy[0, 0], 0.0)), math.sqrt(max(xy[1, 1], 0.0)), math.sqrt(max(cov[2, 2], 0.0))]
 
 
+def _step(filt: SE2Filter, config: TrackConfig, sample: Any, seq: str, k: int, centre: NDArray[np.float64],
+          pose_crop: NDArray[np.float64], sigma: NDArray[np.float64], unc: NDArray[np.float64],
+          ms: float) -> dict[str, Any]:
+    """Fuse one frame's prediction into its drive's filter (per ``config.mode``) → the frame's row."""
+    z = to_world(centre, pose_crop)
+    sigma_used = np.asarray(config.fixed_sigma) if config.mode == "fixed" else sigma
+    r = measurement_covariance(sigma_used, float(centre[2]), config.sigma_floor)
+    res_ok: bool | None
+    if config.mode == "none":
+        filt.x, filt.p = z.copy(), r.copy()
+        res_ok, d2 = None, float("nan")  # nothing is fused, nothing gated
+    elif config.mode == "odometry":
+        nu = filt.innovation(z)
+        res_ok, d2 = None, float(nu @ np.linalg.solve(filt.p + r, nu))
+    else:
+        res = filt.update(z, r)
+        res_ok, d2 = bool(res.accepted), res.mahalanobis2
+    gt = sample.frame.pose
+    return {"frame_id": sample.frame.frame_id, "drive": seq, "step": k,
+            "timestamp_s": float(sample.frame.timestamp_s),
+            "pose_world": filt.x.tolist(), "pose_in_crop": relative(centre, filt.x).tolist(),
+            "prior_pose": np.asarray(centre, dtype=np.float64).tolist(),
+            "sigma": _crop_sigma(filt.p, float(centre[2])), "uncertainty": unc.tolist(), "time_ms": ms,
+            "gnss_prior": sample.prior_pose.tolist(), "measurement_world": z.tolist(),
+            "measurement_sigma": sigma.tolist(), "filter_cov": filt.p.tolist(), "accepted": res_ok,
+            "mahalanobis2": d2, "gt_pose_world": gt.tolist(), "gt_pose_in_crop": relative(centre, gt).tolist()}
+
+
 @torch.no_grad()
 def track_dataset(model: LocalizationModel, dataset: Any, collate_fn: Callable[[list[Any]], Batch],
                   config: TrackConfig, device: str | torch.device = "cpu", quiet: bool = False,
-                  drives: Sequence[str] | None = None) -> list[dict[str, Any]]:
+                  drives: Sequence[str] | None = None, batch_drives: int = 8) -> list[dict[str, Any]]:
     """Track every drive of ``dataset`` (a :class:`~uvilar.datasets.loader.LocalizationDataset`);
-    one row per frame (see the module docstring). ``drives``: only these sequences."""
+    one row per frame, drive by drive in time order (see the module docstring). ``drives``: only
+    these sequences; ``batch_drives``: drives stepped together, one batch per step."""
     if not hasattr(dataset, "item") or not hasattr(dataset, "samples"):
         raise UvilarError("tracking needs a sample set (a directory from `uvilar datasets prepare|simulate`), "
                           "not synthetic data")
@@ -132,48 +161,39 @@ def track_dataset(model: LocalizationModel, dataset: Any, collate_fn: Callable[[
     model.eval()
     rows: list[dict[str, Any]] = []
     bar = tqdm(total=sum(len(v) for v in groups.values()), desc="track", unit="frame", disable=quiet)
-    for seq, idx in groups.items():
-        first = samples[idx[0]]
-        filt = SE2Filter(first.prior_pose, _initial_covariance(sset.search_radius_m, sset.search_yaw_deg),
-                         config.motion, config.gate_p if config.mode in ("sigma", "fixed") else None)
-        for k, i in enumerate(idx):
-            sample = samples[i]
-            if k > 0:
-                filt.predict(sample.odometry)
-            centre = filt.x.copy() if config.loop == "closed" else sample.prior_pose
-            item = dataset.item(i, prior_pose=centre)
-            batch = collate_fn([item])
+    names = list(groups)
+    # drives advance in lockstep, ``batch_drives`` at a time: frame k of each in one batch (eval mode:
+    # a frame's output does not depend on its batch-mates)
+    for c0 in range(0, len(names), max(1, batch_drives)):
+        chunk = names[c0:c0 + max(1, batch_drives)]
+        filters = {}
+        for seq in chunk:
+            first = samples[groups[seq][0]]
+            filters[seq] = SE2Filter(first.prior_pose, _initial_covariance(sset.search_radius_m, sset.search_yaw_deg),
+                                     config.motion, config.gate_p if config.mode in ("sigma", "fixed") else None)
+        for k in range(max(len(groups[seq]) for seq in chunk)):
+            active = [seq for seq in chunk if k < len(groups[seq])]
+            centres, items = {}, []
+            for seq in active:
+                sample = samples[groups[seq][k]]
+                if k > 0:
+                    filters[seq].predict(sample.odometry)
+                centres[seq] = filters[seq].x.copy() if config.loop == "closed" else sample.prior_pose
+                items.append(dataset.item(groups[seq][k], prior_pose=centres[seq]))
+            batch = collate_fn(items)
             batch = {key: v.to(dev) if isinstance(v, torch.Tensor) else v for key, v in batch.items()}
             t0 = time.perf_counter()
             pred = model.predict(model(batch))
-            ms = 1000.0 * (time.perf_counter() - t0)
-            pose_crop = pred.pose_in_crop[0].double().cpu().numpy()
-            sigma = pred.sigma[0].double().cpu().numpy()
-            z = to_world(centre, pose_crop)
-            sigma_used = np.asarray(config.fixed_sigma) if config.mode == "fixed" else sigma
-            r = measurement_covariance(sigma_used, float(centre[2]), config.sigma_floor)
-            res_ok: bool | None
-            if config.mode == "none":
-                filt.x, filt.p = z.copy(), r.copy()
-                res_ok, d2 = None, float("nan")  # nothing is fused, nothing gated
-            elif config.mode == "odometry":
-                res_ok, d2 = None, float(filt.innovation(z) @ np.linalg.solve(filt.p + r, filt.innovation(z)))
-            else:
-                res = filt.update(z, r)
-                res_ok, d2 = bool(res.accepted), res.mahalanobis2
-            gt = sample.frame.pose
-            row = {"frame_id": sample.frame.frame_id, "drive": seq, "step": k,
-                   "timestamp_s": float(sample.frame.timestamp_s),
-                   "pose_world": filt.x.tolist(), "pose_in_crop": relative(centre, filt.x).tolist(),
-                   "prior_pose": np.asarray(centre, dtype=np.float64).tolist(),
-                   "sigma": _crop_sigma(filt.p, float(centre[2])),
-                   "uncertainty": pred.uncertainty[0].double().cpu().tolist(), "time_ms": ms,
-                   "gnss_prior": sample.prior_pose.tolist(), "measurement_world": z.tolist(),
-                   "measurement_sigma": sigma.tolist(), "filter_cov": filt.p.tolist(), "accepted": res_ok,
-                   "mahalanobis2": d2,
-                   "gt_pose_world": gt.tolist(), "gt_pose_in_crop": relative(centre, gt).tolist()}
-            rows.append(row)
-            bar.update(1)
+            ms = 1000.0 * (time.perf_counter() - t0) / len(active)
+            poses_crop = pred.pose_in_crop.double().cpu().numpy()
+            sigmas = pred.sigma.double().cpu().numpy()
+            uncs = pred.uncertainty.double().cpu().numpy()
+            for b, seq in enumerate(active):
+                rows.append(_step(filters[seq], config, samples[groups[seq][k]], seq, k, centres[seq], poses_crop[b],
+                                  sigmas[b], uncs[b], ms))
+                bar.update(1)
+    order = {seq: n for n, seq in enumerate(names)}
+    rows.sort(key=lambda r: (order[r["drive"]], r["step"]))
     bar.close()
     model.train(was_training)
     return rows
