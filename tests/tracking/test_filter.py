@@ -124,3 +124,17 @@ def test_bad_odometry_is_a_clear_error(odo: list[float]) -> None:
         f.predict(odo)
     with pytest.raises(UvilarError, match="positive definite"):
         SE2Filter([0.0, 0.0, 0.0], np.zeros((3, 3)))
+
+
+def test_drives_must_have_increasing_timestamps() -> None:
+    from types import SimpleNamespace
+
+    from uvilar.tracking.run import drives_of
+
+    def s(seq: str, t: float, fid: str) -> SimpleNamespace:
+        return SimpleNamespace(frame=SimpleNamespace(sequence=seq, timestamp_s=t, frame_id=fid))
+
+    ok = [s("b", 2.0, "b2"), s("a", 1.0, "a1"), s("b", 1.0, "b1"), s("a", 0.5, "a0")]
+    assert drives_of(ok) == {"a": [3, 1], "b": [2, 0]}
+    with pytest.raises(UvilarError, match="tracking needs increasing timestamps"):
+        drives_of([s("a", 1.0, "a1"), s("a", 1.0, "a2")])
