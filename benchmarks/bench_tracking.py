@@ -11,6 +11,8 @@ jumps), same drives. For each model and noise model, the same drives are tracked
 * ``per-frame (open)`` — today's evaluation: the crop around the recorded GNSS prior, no filter;
 * ``per-frame (closed)`` — no filter, the crop around the last estimate moved by odometry;
 * ``EKF σ`` — closed loop, the measurement covariance from the model's σ;
+* ``EKF σ calibrated`` — the same with σ scaled per DoF by RMS(error / σ) of the open-loop
+  predictions on the validation drives (the scale fixed, the per-frame variation the model's);
 * ``EKF fixed`` — closed loop, a fixed covariance: the per-DoF RMS error of the model's own
   open-loop predictions on separate validation drives (a tuned constant, the usual practice);
 * ``odometry only`` — dead reckoning from the first GNSS prior (the camera unused).
@@ -40,6 +42,7 @@ VARIANTS = {  # name → (mode, loop)
     "per-frame (open)": ("none", "open"),
     "per-frame (closed)": ("none", "closed"),
     "EKF σ": ("sigma", "closed"),
+    "EKF σ calibrated": ("sigma-cal", "closed"),
     "EKF fixed": ("fixed", "closed"),
     "odometry only": ("odometry", "closed"),
 }
@@ -58,8 +61,9 @@ def simulate(store: Path, out: Path, noise: str, drives: int, frames: int, fps: 
     return out
 
 
-def fixed_sigma(ckpt: Path, val_set: Path, out: Path) -> tuple[float, float, float]:
-    """Per-DoF RMS error (crop frame: x, y in m; yaw in rad) of the model's open-loop predictions on val drives."""
+def calibration(ckpt: Path, val_set: Path, out: Path) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """From the model's open-loop predictions on validation drives (crop frame; x, y m, yaw rad):
+    the per-DoF RMS error (the fixed covariance) and RMS(error / σ) (the σ calibration)."""
     import numpy as np
 
     from uvilar.engine.infer import read_predictions
@@ -71,15 +75,19 @@ def fixed_sigma(ckpt: Path, val_set: Path, out: Path) -> tuple[float, float, flo
     rows = read_predictions(out)[1]
     e = np.array([np.asarray(r["pose_in_crop"]) - np.asarray(r["gt_pose_in_crop"]) for r in rows])
     e[:, 2] = wrap_angle(e[:, 2])
+    sig = np.maximum(np.array([r["sigma"] for r in rows]), 1e-6)
     rms = np.sqrt((e**2).mean(0))
-    return float(rms[0]), float(rms[1]), float(rms[2])
+    scale = np.sqrt(((e / sig) ** 2).mean(0))
+    return (float(rms[0]), float(rms[1]), float(rms[2])), (float(scale[0]), float(scale[1]), float(scale[2]))
 
 
-def track(ckpt: Path, data: Path, out: Path, mode: str, loop: str, fixed: tuple[float, float, float]) -> dict[str, Any]:
+def track(ckpt: Path, data: Path, out: Path, mode: str, loop: str, fixed: tuple[float, float, float],
+          scale: tuple[float, float, float]) -> dict[str, Any]:
     if not (out / "evaluation.json").exists():
+        extra = ["--sigma-scale", ",".join(f"{v:.4f}" for v in scale)] if mode == "sigma-cal" else []
         uvilar("track", "--checkpoint", str(ckpt), "--data", str(data), "--split", "test", "--out", str(out),
-               "--mode", mode, "--loop", loop, "--fixed-sigma",
-               f"{fixed[0]:.4f},{fixed[1]:.4f},{math.degrees(fixed[2]):.4f}", "--figures", "2", "--force", "-q")
+               "--mode", "sigma" if mode == "sigma-cal" else mode, "--loop", loop, "--fixed-sigma",
+               f"{fixed[0]:.4f},{fixed[1]:.4f},{math.degrees(fixed[2]):.4f}", *extra, "--figures", "2", "--force", "-q")
         uvilar("evaluate", str(out))
     return dict(json.loads((out / "evaluation.json").read_text())["summary"])
 
@@ -132,13 +140,14 @@ def main() -> int:
         ckpt = args.runs / f"{model}-fine" / "checkpoints" / "last.pt"
         if not ckpt.is_file():
             raise SystemExit(f"no checkpoint {ckpt}; run benchmarks/bench_accuracy.py first")
-        fixed = fixed_sigma(ckpt, val, out / "runs" / f"{model}-val-openloop")
+        fixed, scale = calibration(ckpt, val, out / "runs" / f"{model}-val-openloop")
         results.setdefault("fixed_sigma", {})[model] = [fixed[0], fixed[1], math.degrees(fixed[2])]
+        results.setdefault("sigma_scale", {})[model] = list(scale)
         for noise in NOISES:
             for name, (mode, loop) in VARIANTS.items():
                 slug = f"{model}-{noise}-{mode}-{loop}"
                 print(f"[{time.time() - t0:6.0f} s] {slug}", flush=True)
-                s = track(ckpt, sets[noise], out / "runs" / slug, mode, loop, fixed)
+                s = track(ckpt, sets[noise], out / "runs" / slug, mode, loop, fixed, scale)
                 results.setdefault(noise, {}).setdefault(model, {})[name] = s
                 tmp = res_path.with_suffix(".tmp")
                 tmp.write_text(json.dumps(results, indent=1))
@@ -146,7 +155,10 @@ def main() -> int:
                 head = (f"# Tracking benchmark (CPU): {args.city}, {args.drives} drives × {args.frames} frames at "
                         f"{args.fps:g} fps\n\nFixed covariance (RMS open-loop error on validation drives, x m / y m / yaw °): "
                         + ", ".join(f"{m}: {v[0]:.2f} / {v[1]:.2f} / {v[2]:.2f}"
-                                    for m, v in results["fixed_sigma"].items()) + "\n")
+                                    for m, v in results["fixed_sigma"].items())
+                        + "; σ calibration (RMS error/σ, x / y / yaw): "
+                        + ", ".join(f"{m}: {v[0]:.2f} / {v[1]:.2f} / {v[2]:.2f}"
+                                    for m, v in results.get("sigma_scale", {}).items()) + "\n")
                 (out / "results.md").write_text(head + table(results))
     print((out / "results.md").read_text())
     print(f"total {time.time() - t0:.0f} s")

@@ -16,12 +16,21 @@ def _fixed_sigma(text: str) -> tuple[float, float, float]:
     return x, y, math.radians(yaw_deg)
 
 
+def _sigma_scale(text: str) -> tuple[float, float, float]:
+    try:
+        x, y, yaw = (float(v) for v in text.split(","))
+    except ValueError:
+        raise UsageError(f"--sigma-scale {text!r}; write X,Y,YAW factors, e.g. 0.3,0.3,1.2") from None
+    return x, y, yaw
+
+
 def cmd_track(args: argparse.Namespace) -> int:
     from uvilar.tracking.metrics import format_tracking, tracking_summary
     from uvilar.tracking.run import TrackConfig, run_tracking
 
     gate = None if args.gate.lower() in ("none", "off", "0") else float(args.gate)
-    cfg = TrackConfig(mode=args.mode, loop=args.loop, fixed_sigma=_fixed_sigma(args.fixed_sigma), gate_p=gate)
+    cfg = TrackConfig(mode=args.mode, loop=args.loop, fixed_sigma=_fixed_sigma(args.fixed_sigma), gate_p=gate,
+                      sigma_scale=_sigma_scale(args.sigma_scale))
     out = run_tracking(args.checkpoint, args.data, args.split, args.out, cfg, device=args.device, force=args.force,
                        quiet=args.quiet, figures=args.figures)
     from uvilar.engine.infer import read_predictions
@@ -46,6 +55,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--loop", choices=("closed", "open"), default="closed",
                     help="closed: crop around the filter's prediction; open: around the set's recorded prior")
     tr.add_argument("--fixed-sigma", default="0.5,0.5,1.0", help="X_M,Y_M,YAW_DEG of --mode fixed (crop frame)")
+    tr.add_argument("--sigma-scale", default="1,1,1",
+                    help="X,Y,YAW factors on the model's σ in --mode sigma (a calibration, e.g. from validation drives)")
     tr.add_argument("--gate", default="0.999", help="χ²(3) gate probability, or none")
     tr.add_argument("--figures", type=int, default=6, help="plot the first N drives into OUT/figures/")
     tr.add_argument("--device", default="cpu")

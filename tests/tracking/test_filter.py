@@ -138,3 +138,13 @@ def test_drives_must_have_increasing_timestamps() -> None:
     assert drives_of(ok) == {"a": [3, 1], "b": [2, 0]}
     with pytest.raises(UvilarError, match="tracking needs increasing timestamps"):
         drives_of([s("a", 1.0, "a1"), s("a", 1.0, "a2")])
+
+
+def test_track_config_refuses_bad_settings() -> None:
+    from uvilar.tracking.run import TrackConfig
+
+    assert TrackConfig(sigma_scale=(0.3, 0.3, 1.2)).to_dict()["sigma_scale"] == [0.3, 0.3, 1.2]
+    for bad in ({"mode": "kalman"}, {"loop": "half"}, {"fixed_sigma": (1.0, 0.0, 0.01)},
+                {"sigma_scale": (1.0, -1.0, 1.0)}, {"gate_p": 1.5}):
+        with pytest.raises(UvilarError):
+            TrackConfig(**bad)  # type: ignore[arg-type]

@@ -11,7 +11,7 @@ frame by frame:
    filter's prediction — not around ground truth plus noise. **Open loop** (``"open"``): around
    the recorded prior, as ``uvilar infer`` does; for comparison.
 4. The model predicts a pose and σ in the crop; the filter fuses it (``mode``): ``sigma`` — R
-   from the model's σ; ``fixed`` — a constant R (the usual practice); ``none`` — no filter: the
+   from the model's σ (times ``sigma_scale`` per DoF: a calibration); ``fixed`` — a constant R (the usual practice); ``none`` — no filter: the
    estimate is the measurement itself (and the next crop is centred on it moved by odometry);
    ``odometry`` — dead reckoning from the first GNSS prior, the model's output unused (the
    reference for what the camera adds).
@@ -56,6 +56,7 @@ class TrackConfig:
     loop: str = "closed"
     fixed_sigma: tuple[float, float, float] = (0.5, 0.5, math.radians(1.0))  # m, m, rad (crop frame)
     sigma_floor: tuple[float, float, float] = (0.05, 0.05, math.radians(0.1))
+    sigma_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)  # mode sigma: σ_used = scale · σ (a per-DoF calibration)
     gate_p: float | None = 0.999  # χ²(3) gate probability; None: every measurement is fused
     motion: MotionNoise = field(default_factory=MotionNoise)
 
@@ -66,12 +67,15 @@ class TrackConfig:
             raise UvilarError(f"tracking loop {self.loop!r}; choose one of {', '.join(LOOPS)}")
         if len(self.fixed_sigma) != 3 or not all(math.isfinite(v) and v > 0 for v in self.fixed_sigma):
             raise UvilarError(f"fixed σ must be three positive numbers (m, m, rad), got {self.fixed_sigma}")
+        if len(self.sigma_scale) != 3 or not all(math.isfinite(v) and v > 0 for v in self.sigma_scale):
+            raise UvilarError(f"σ scale must be three positive numbers (x, y, yaw), got {self.sigma_scale}")
         if self.gate_p is not None and not 0 < self.gate_p < 1:
             raise UvilarError(f"gate probability must be in (0, 1) (or none), got {self.gate_p}")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["fixed_sigma"], d["sigma_floor"] = list(self.fixed_sigma), list(self.sigma_floor)
+        d["sigma_scale"] = list(self.sigma_scale)
         return d
 
 
@@ -110,7 +114,7 @@ def _step(filt: SE2Filter, config: TrackConfig, sample: Any, seq: str, k: int, c
           ms: float) -> dict[str, Any]:
     """Fuse one frame's prediction into its drive's filter (per ``config.mode``) → the frame's row."""
     z = to_world(centre, pose_crop)
-    sigma_used = np.asarray(config.fixed_sigma) if config.mode == "fixed" else sigma
+    sigma_used = np.asarray(config.fixed_sigma) if config.mode == "fixed" else sigma * np.asarray(config.sigma_scale)
     r = measurement_covariance(sigma_used, float(centre[2]), config.sigma_floor)
     res_ok: bool | None
     if config.mode == "none":
