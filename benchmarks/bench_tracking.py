@@ -145,7 +145,8 @@ def main() -> int:
         results.setdefault("sigma_scale", {})[model] = list(scale)
         for noise in NOISES:
             for name, (mode, loop) in VARIANTS.items():
-                slug = f"{model}-{noise}-{mode}-{loop}"
+                owner = args.models.split(",")[0] if mode == "odometry" else model  # dead reckoning: model-free
+                slug = f"{owner}-{noise}-{mode}-{loop}"
                 print(f"[{time.time() - t0:6.0f} s] {slug}", flush=True)
                 s = track(ckpt, sets[noise], out / "runs" / slug, mode, loop, fixed, scale)
                 results.setdefault(noise, {}).setdefault(model, {})[name] = s
