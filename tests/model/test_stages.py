@@ -164,7 +164,7 @@ def test_local_association_samples_the_map_bev_at_its_own_resolution() -> None:
     torch.manual_seed(0)
     loss = model.loss(batch, {**out, "fv0": fv0, "fm0": fm0})["la"] / model.cfg.w_la
     chance = math.log(model.cfg.la_points)
-    assert float(loss) < 0.5 * chance, (float(loss), chance)
+    assert float(loss.detach()) < 0.5 * chance, (float(loss.detach()), chance)
 
 
 def test_local_association_draws_distinct_cells_per_window() -> None:
