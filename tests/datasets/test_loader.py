@@ -203,3 +203,10 @@ def test_a_store_given_as_a_file_url_works_in_sets_the_loader_and_its_workers(
     # the set's URL can be overridden like a path, and a bad one fails with the fix
     with pytest.raises(UvilarError, match="cannot be opened"):
         LocalizationDataset(path, stores={"default": f"file://{tmp_path}/nothing.zarr"})
+
+
+
+def test_class_names_are_the_stores_channel_order(kitti_set: Path, kitti_store: TileStore) -> None:
+    ds = LocalizationDataset(kitti_set, image_size=(96, 320))
+    assert ds.class_names == list(kitti_store.class_names)
+    assert len(ds.class_names) == ds[0]["map"].shape[0]

@@ -170,6 +170,24 @@ class LocalizationDataset(Dataset[dict[str, Any]]):
                 raise UvilarError(f"store {key!r} of sample set {set_dir} is missing at {path}; "
                                   "pass stores={key: path} (or --store KEY=PATH) with its new location")
         self._stores: dict[str, TileStore] = {}
+        self._class_names: list[str] | None = None
+
+    @property
+    def class_names(self) -> list[str]:
+        """The map channels' class names, in channel order, read from the stores the set uses
+        (after any ``stores=`` override). Stores whose classes differ cannot feed one model."""
+        if self._class_names is None:
+            from uvilar.maps.store import read_metadata
+
+            used = sorted({s.store for s in self.samples}) or sorted(self.sample_set.stores)
+            names: dict[str, list[str]] = {k: list(read_metadata(self.sample_set.stores[k]).class_names) for k in used}
+            distinct = {tuple(v) for v in names.values()}
+            if len(distinct) > 1:
+                detail = "; ".join(f"{k}: {', '.join(v)}" for k, v in names.items())
+                raise UvilarError(f"the stores of {self.sample_set.path} have different classes ({detail}); "
+                                  "build them with one taxonomy (--taxonomy) so that one model can read them")
+            self._class_names = next(iter(names.values()), [])
+        return list(self._class_names)
 
     def __len__(self) -> int:
         return len(self.samples)
