@@ -69,7 +69,7 @@ def test_bad_sets_and_inputs_are_refused(tmp_path: Path, kitti_store: TileStore)
     m = json.loads((out / "manifest.json").read_text())
     m["format_version"] = 99
     (out / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(UvilarError, match=r"format version 99, this uvilar reads versions \[1, 2\]"):
+    with pytest.raises(UvilarError, match=r"format version 99, this uvilar reads versions \[1, 2, 3\]"):
         read_sample_set(out)
     with pytest.raises(UvilarError, match="store key\\(s\\) \\['other'\\]"):
         write_sample_set(tmp_path / "b", [Sample(sample(0, tmp_path).frame, np.zeros(3), "t", "other")],

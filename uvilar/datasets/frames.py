@@ -1,4 +1,4 @@
-"""Frames: camera views and the ground-truth vehicle pose of one moment of a drive.
+"""Frames: camera views and (when known) the ground-truth vehicle pose of one moment of a drive.
 
 A :class:`Frame` is source-agnostic: nuScenes, KITTI, users' own data and (later) the
 simulator all produce the same record. Conventions (DESIGN.md, :mod:`uvilar.batch`):
@@ -11,6 +11,11 @@ simulator all produce the same record. Conventions (DESIGN.md, :mod:`uvilar.batc
 - world frame: the tile store's CRS (x east, y north, metres); ``vehicle_to_world`` is
   the full SE(3) ground-truth pose, ``pose`` its 3-DoF (x_m, y_m, yaw_rad) with yaw
   counter-clockwise from +x (east).
+
+A frame of a user's own drive may have no ground truth (``has_gt`` False: only a recorded GNSS
+prior is known, see :mod:`uvilar.datasets.custom`). Its ``vehicle_to_world`` is then all NaN in
+memory and ``null`` on disk (``Frame.to_dict``), and reading ``pose`` raises a UvilarError, so
+code that needs ground truth fails loudly instead of computing with NaN.
 """
 
 from __future__ import annotations
@@ -21,11 +26,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from uvilar.errors import UvilarError
 from uvilar.geometry import wrap_angle, yaw_from_rotation
 
 # the rotation taking OpenCV camera axes to vehicle axes for a level, forward-looking camera:
 # camera z (forward) → vehicle x, camera x (right) → vehicle −y, camera y (down) → vehicle −z
 CV_CAMERA_TO_VEHICLE = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+# the vehicle_to_world of a frame without ground truth (has_gt False)
+NO_POSE = np.full((4, 4), np.nan)
 
 
 def _matrix(value: ArrayLike, shape: tuple[int, ...], name: str) -> NDArray[np.float64]:
@@ -126,6 +134,8 @@ class Frame:
     ``kitti/<drive>/<index>``); ``sequence`` groups frames of one drive (nuScenes scene
     name, KITTI drive) for the correlated noise model; ``location`` selects the store
     (nuScenes location, KITTI date, custom ``location`` column); ``meta`` keeps source ids.
+    ``has_gt`` False: no ground truth is known; ``vehicle_to_world`` is ignored and held as
+    :data:`NO_POSE` (all NaN).
     """
 
     frame_id: str
@@ -136,14 +146,19 @@ class Frame:
     sequence: str
     location: str
     meta: dict[str, Any] = field(default_factory=dict)
+    has_gt: bool = True
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "vehicle_to_world", _matrix(self.vehicle_to_world, (4, 4), "vehicle_to_world"))
+        pose = _matrix(self.vehicle_to_world, (4, 4), "vehicle_to_world") if self.has_gt else NO_POSE.copy()
+        object.__setattr__(self, "vehicle_to_world", pose)
         object.__setattr__(self, "cameras", tuple(self.cameras))
 
     @property
     def pose(self) -> NDArray[np.float64]:
-        """3-DoF ground truth (x_m, y_m, yaw_rad) in the store CRS."""
+        """3-DoF ground truth (x_m, y_m, yaw_rad) in the store CRS; a UvilarError when ``has_gt`` is False."""
+        if not self.has_gt:
+            raise UvilarError(f"frame {self.frame_id} has no ground-truth pose (a GT-free sample set: only its "
+                              "recorded prior is known); use a set prepared with ground-truth poses for this")
         p = se3_to_pose(self.vehicle_to_world)
         p[2] = float(wrap_angle(p[2]))
         return p
@@ -153,8 +168,8 @@ class Frame:
             "frame_id": self.frame_id,
             "source": self.source,
             "cameras": [c.to_dict() for c in self.cameras],
-            "vehicle_to_world": self.vehicle_to_world.tolist(),
-            "pose": self.pose.tolist(),
+            "vehicle_to_world": self.vehicle_to_world.tolist() if self.has_gt else None,
+            "pose": self.pose.tolist() if self.has_gt else None,
             "timestamp_s": self.timestamp_s,
             "sequence": self.sequence,
             "location": self.location,
@@ -163,15 +178,18 @@ class Frame:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Frame:
+        """The inverse of :meth:`to_dict`; ``vehicle_to_world: null`` is a frame without ground truth."""
+        pose = d["vehicle_to_world"]
         return cls(
             frame_id=str(d["frame_id"]),
             source=str(d["source"]),
             cameras=tuple(Camera.from_dict(c) for c in d["cameras"]),
-            vehicle_to_world=np.asarray(d["vehicle_to_world"], dtype=np.float64),
+            vehicle_to_world=NO_POSE if pose is None else np.asarray(pose, dtype=np.float64),
             timestamp_s=float(d["timestamp_s"]),
             sequence=str(d["sequence"]),
             location=str(d["location"]),
             meta=dict(d.get("meta", {})),
+            has_gt=pose is not None,
         )
 
 

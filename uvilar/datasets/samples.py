@@ -1,20 +1,32 @@
 """Sample sets on disk: frames + prior draws + the stores they refer to, versioned and atomic.
 
-Layout (format ``uvilar-sample-set`` version 2; plain JSON, no pickle)::
+Layout (format ``uvilar-sample-set`` version 3, written as version 2 when no sample lacks ground
+truth or has a recorded prior σ, so that older readers still read it; plain JSON, no pickle)::
 
     SET/
       manifest.json    format, format_version, created, uvilar_version, source, options,
                        noise {name, seed, params}, crop_size_m, search_radius_m,
                        search_yaw_deg, data_root, stores {key: {path, crs, resolution_m,
-                       class_names}}, splits {name: count}, num_samples,
+                       class_names}}, splits {name: count}, num_samples, num_with_gt,
                        skipped {total, by_reason}, odometry {name, seed, params,
                        sources} or null (version 2)
       samples.jsonl    one sample per line: {"frame": Frame.to_dict(), "prior_pose":
-                       [x_m, y_m, yaw_rad], "split": str, "store": key, "odometry":
+                       [x_m, y_m, yaw_rad], "prior_sigma": [sigma_m, sigma_yaw_rad] | null,
+                       "split": str, "store": key, "odometry":
                        [dx_m, dy_m, dyaw_rad, dt_s] | null} — the motion since the
                        previous frame of the sequence in that frame's vehicle frame
                        (:mod:`uvilar.datasets.odometry`; null for a sequence's first frame)
       skipped.jsonl    one skipped frame per line: {"frame_id", "reason", "detail"}
+
+Ground truth (version 3): a frame without it (a user's drive with only a GNSS log, see
+:mod:`uvilar.datasets.custom`) is written with ``"vehicle_to_world": null`` and ``"pose":
+null``; ``num_with_gt`` counts the samples that have it (``num_samples`` in a fully
+annotated set, 0 in a GT-free one). Such samples' priors are the recorded ones (noise
+``recorded``); ``prior_sigma`` is the recorded one-sigma error of the prior (per horizontal
+axis in metres, heading in radians; an entry is null where the log gave none). A sample's
+search region is :func:`search_region`: 3σ of its recorded σ, at least 1 m / 1° and at most
+the set's ``search_radius_m`` / ``search_yaw_deg`` (the noise preset's bounds), which also
+fix the crop; without a recorded σ it is the set's.
 
 Paths: a store ``path`` is absolute as written; relative image paths are relative to
 ``data_root`` (absolute, written by the preparer); relative store paths (hand-edited or
@@ -22,7 +34,8 @@ written by other tools) are relative to ``SET/``. Both can be overridden when re
 a set moves between machines with its data. Floats are written with ``repr``
 precision, so a set reads back bit-identical. Writing goes to a hidden sibling folder
 that is renamed into place at the end: a reader never sees a half-written set.
-Version 1 sets (no odometry) are read as sets whose samples have none.
+Version 1 sets (no odometry) are read as sets whose samples have none; version 1 and 2
+sets as sets whose every sample has ground truth and no recorded σ.
 """
 
 from __future__ import annotations
@@ -32,7 +45,7 @@ import os
 import shutil
 from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -45,24 +58,30 @@ from uvilar.datasets.frames import Camera, Frame, Skipped
 from uvilar.errors import UvilarError
 
 FORMAT = "uvilar-sample-set"
-FORMAT_VERSION = 2
-READABLE_VERSIONS = (1, 2)
+FORMAT_VERSION = 3  # written only where needed: see write_sample_set
+READABLE_VERSIONS = (1, 2, 3)
 MANIFEST = "manifest.json"
 SAMPLES = "samples.jsonl"
 SKIPPED = "skipped.jsonl"
+# a recorded prior σ → the sample's search region (see the module docstring)
+SIGMA_SEARCH_FACTOR = 3.0
+MIN_SEARCH_RADIUS_M = 1.0
+MIN_SEARCH_YAW_DEG = 1.0
 
 
 @dataclass(frozen=True, eq=False)
 class Sample:
-    """A frame, its prior pose (x_m, y_m, yaw_rad) in the store CRS, its split and store key, and
-    its odometry (dx_m, dy_m, dyaw_rad, dt_s) since the previous frame of its sequence (None: the
-    first frame, or a set without odometry)."""
+    """A frame, its prior pose (x_m, y_m, yaw_rad) in the store CRS, its split and store key, its
+    odometry (dx_m, dy_m, dyaw_rad, dt_s) since the previous frame of its sequence (None: the
+    first frame, or a set without odometry), and the recorded σ of its prior (sigma_m per
+    horizontal axis, sigma_yaw_rad; NaN where not recorded; None: a drawn prior)."""
 
     frame: Frame
     prior_pose: NDArray[np.float64]
     split: str
     store: str
     odometry: NDArray[np.float64] | None = None
+    prior_sigma: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         p = np.asarray(self.prior_pose, dtype=np.float64)
@@ -74,17 +93,39 @@ class Sample:
             if o.shape != (4,) or not np.all(np.isfinite(o)) or not o[3] > 0:
                 raise ValueError(f"odometry must be finite (dx_m, dy_m, dyaw_rad, dt_s) with dt_s > 0, got {o.tolist()}")
             object.__setattr__(self, "odometry", o)
+        if self.prior_sigma is not None:
+            sg = np.asarray(self.prior_sigma, dtype=np.float64)
+            if sg.shape != (2,) or np.any(sg < 0) or np.any(np.isinf(sg)):
+                raise ValueError(f"prior_sigma must be (sigma_m, sigma_yaw_rad), each ≥ 0 or NaN, got {sg.tolist()}")
+            object.__setattr__(self, "prior_sigma", sg)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"frame": self.frame.to_dict(), "prior_pose": self.prior_pose.tolist(),
+        sigma = None if self.prior_sigma is None else [None if np.isnan(v) else float(v) for v in self.prior_sigma]
+        return {"frame": self.frame.to_dict(), "prior_pose": self.prior_pose.tolist(), "prior_sigma": sigma,
                 "split": self.split, "store": self.store,
                 "odometry": None if self.odometry is None else self.odometry.tolist()}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Sample:
-        odo = d.get("odometry")
+        odo, sigma = d.get("odometry"), d.get("prior_sigma")
         return cls(Frame.from_dict(d["frame"]), np.asarray(d["prior_pose"], dtype=np.float64),
-                   str(d["split"]), str(d["store"]), None if odo is None else np.asarray(odo, dtype=np.float64))
+                   str(d["split"]), str(d["store"]), None if odo is None else np.asarray(odo, dtype=np.float64),
+                   None if sigma is None else np.array([np.nan if v is None else v for v in sigma], dtype=np.float64))
+
+
+def search_region(prior_sigma: ArrayLike | None, radius_m: float, yaw_deg: float) -> tuple[float, float]:
+    """A sample's search region (radius_m, yaw_deg) from its recorded prior σ (sigma_m, sigma_yaw_rad).
+
+    3σ per DoF, at least 1 m / 1° (a log's σ of 0 would otherwise leave nothing to search) and at
+    most the set's ``radius_m`` / ``yaw_deg``; the set's bound where σ is absent (None or NaN).
+    """
+    if prior_sigma is None:
+        return float(radius_m), float(yaw_deg)
+    sigma_m, sigma_rad = (float(v) for v in np.asarray(prior_sigma, dtype=np.float64))
+    r = radius_m if np.isnan(sigma_m) else min(max(SIGMA_SEARCH_FACTOR * sigma_m, MIN_SEARCH_RADIUS_M), radius_m)
+    y = yaw_deg if np.isnan(sigma_rad) else min(max(SIGMA_SEARCH_FACTOR * float(np.rad2deg(sigma_rad)),
+                                                    MIN_SEARCH_YAW_DEG), yaw_deg)
+    return float(r), float(y)
 
 
 @dataclass(frozen=True)
@@ -114,6 +155,16 @@ class SampleSet:
     @property
     def noise(self) -> dict[str, Any]:
         return dict(self.manifest["noise"])
+
+    @property
+    def num_with_gt(self) -> int:
+        """How many samples have a ground-truth pose (all of a version 1 or 2 set)."""
+        return int(self.manifest["num_with_gt"])
+
+    @property
+    def has_ground_truth(self) -> bool:
+        """True when every sample has a ground-truth pose (what training and evaluation need)."""
+        return self.num_with_gt == len(self.samples)
 
     @property
     def has_odometry(self) -> bool:
@@ -163,8 +214,7 @@ def _with_relative_images(frame: Frame, data_root: Path | None) -> Frame:
                c.width_px, c.height_px, c.timestamp_s)
         for c in frame.cameras
     )
-    return Frame(frame.frame_id, frame.source, cams, frame.vehicle_to_world, frame.timestamp_s,
-                 frame.sequence, frame.location, frame.meta)
+    return replace(frame, cameras=cams)
 
 
 def _store_record(path: str | Path) -> dict[str, Any]:
@@ -219,9 +269,12 @@ def write_sample_set(
             raise ValueError(f"noise record needs {key!r}, got {dict(noise)}")
     root = None if data_root is None else Path(os.path.abspath(data_root))
     splits = dict(sorted(Counter(s.split for s in samples).items()))
+    # the lowest version that describes the set: uvilar versions that read only 1 and 2 still read
+    # fully annotated sets, and refuse (rather than misread) ones with GT-free samples or recorded σ
+    needs_3 = any(not s.frame.has_gt or s.prior_sigma is not None for s in samples)
     manifest = {
         "format": FORMAT,
-        "format_version": FORMAT_VERSION,
+        "format_version": FORMAT_VERSION if needs_3 else 2,
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
         "uvilar_version": __version__,
         "source": dict(source or {}),
@@ -234,6 +287,7 @@ def write_sample_set(
         "stores": {k: _store_record(p) for k, p in sorted(stores.items())},
         "splits": splits,
         "num_samples": len(samples),
+        "num_with_gt": sum(s.frame.has_gt for s in samples),
         "skipped": skipped_summary(skipped),
         "odometry": None if odometry is None else dict(odometry),
     }
@@ -245,7 +299,7 @@ def write_sample_set(
     try:
         with open(tmp / SAMPLES, "w") as f:
             for s in samples:
-                rec = Sample(_with_relative_images(s.frame, root), s.prior_pose, s.split, s.store, s.odometry)
+                rec = replace(s, frame=_with_relative_images(s.frame, root))
                 f.write(json.dumps(rec.to_dict(), allow_nan=False) + "\n")
         with open(tmp / SKIPPED, "w") as f:
             for k in skipped:
@@ -286,6 +340,7 @@ def read_manifest(set_dir: str | Path) -> dict[str, Any]:
             f"versions {list(READABLE_VERSIONS)}; prepare it again with `uvilar datasets prepare`"
         )
     manifest.setdefault("odometry", None)  # version 1: no odometry
+    manifest.setdefault("num_with_gt", manifest.get("num_samples"))  # versions 1, 2: every sample has ground truth
     return manifest
 
 
@@ -317,6 +372,7 @@ def read_sample_set(
 
 
 def poses_array(samples: Sequence[Sample], which: str) -> NDArray[np.float64]:
-    """[N, 3] ground-truth (``which="gt"``) or prior (``"prior"``) poses of samples."""
+    """[N, 3] ground-truth (``which="gt"``) or prior (``"prior"``) poses of samples; ``"gt"`` raises a
+    UvilarError for samples without ground truth."""
     rows: list[ArrayLike] = [s.frame.pose if which == "gt" else s.prior_pose for s in samples]
     return np.asarray(rows, dtype=np.float64).reshape(-1, 3)
