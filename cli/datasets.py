@@ -157,20 +157,54 @@ def run_kitti(args: argparse.Namespace) -> int:
 
 
 def run_custom(args: argparse.Namespace) -> int:
-    from uvilar.datasets.custom import custom_frames
-    from uvilar.datasets.prepare import open_stores, prepare_sample_set
+    from uvilar.datasets.custom import read_custom
+    from uvilar.datasets.noise import get_noise_model, parse_params
+    from uvilar.datasets.prepare import FixedPriors, open_stores, prepare_sample_set
+    from uvilar.datasets.samples import MIN_SEARCH_RADIUS_M, MIN_SEARCH_YAW_DEG, SIGMA_SEARCH_FACTOR
 
     stores = _stores(args.store)
     opened = open_stores(stores)
     crs = {s.crs for s in opened.values()}
     if len(crs) != 1:
         raise UsageError(f"custom-data stores must share one CRS, got {sorted(crs)}")
-    frames, skipped = custom_frames(args.table, crs.pop())
+    table = read_custom(args.table, crs.pop())
+    fixed = None
+    if table.priors is not None:  # a GNSS log: its priors, bounded by the --noise preset's search region
+        bounds = get_noise_model(args.noise, parse_params(args.noise_param))
+        fixed = FixedPriors(table.priors, bounds.search_radius_m, bounds.search_yaw_deg, name="recorded",
+                            sigmas=table.prior_sigmas,
+                            params={"table": str(args.table), "bounds_from": args.noise, **bounds.params(),
+                                    "sigma_search_factor": SIGMA_SEARCH_FACTOR,
+                                    "min_search_radius_m": MIN_SEARCH_RADIUS_M,
+                                    "min_search_yaw_deg": MIN_SEARCH_YAW_DEG})
     path, all_skipped = prepare_sample_set(
-        args.out, frames, skipped, stores, split_of=lambda f: args.split_name,
+        args.out, table.frames, table.skipped, stores, split_of=lambda f: args.split_name, fixed_priors=fixed,
         source={"kind": "custom", "table": str(args.table)}, options={"table": str(args.table)},
         data_root=args.table.parent, **_prepare_kwargs(args))
-    return _report(path, all_skipped)
+    rc = _report(path, all_skipped)
+    if fixed is not None:
+        _report_recorded(path)
+    return rc
+
+
+def _report_recorded(path: Path) -> None:
+    """How the recorded priors' σ set the search regions, and how many frames have ground truth."""
+    import numpy as np
+
+    from uvilar.datasets.samples import SIGMA_SEARCH_FACTOR, read_sample_set
+
+    ss = read_sample_set(path)
+    r, y = ss.search_radius_m, ss.search_yaw_deg
+    sig = np.array([s.prior_sigma if s.prior_sigma is not None else [np.nan, np.nan] for s in ss.samples])
+    with_sigma = int(np.sum(~np.all(np.isnan(sig), axis=1)))
+    wide = int(np.sum((SIGMA_SEARCH_FACTOR * sig[:, 0] > r) | (SIGMA_SEARCH_FACTOR * np.rad2deg(sig[:, 1]) > y)))
+    print(f"priors: recorded (GNSS log) for all {len(ss.samples)} samples, {with_sigma} with a σ; search region "
+          f"{SIGMA_SEARCH_FACTOR:g}σ within ±{r:g} m / ±{y:g}° (the {ss.noise['params'].get('bounds_from')!r} "
+          "preset)" + (f"; {wide} frames' 3σ is wider and was cut to it (a wider preset: --noise reloc)"
+                       if wide else ""))
+    if not ss.has_ground_truth:
+        print(f"ground truth: {ss.num_with_gt} of {len(ss.samples)} samples (`uvilar infer` predicts all; "
+              "`uvilar evaluate` scores only those with ground truth; training needs it for every sample)")
 
 
 def run_info(args: argparse.Namespace) -> int:
@@ -180,7 +214,8 @@ def run_info(args: argparse.Namespace) -> int:
     ss = read_sample_set(args.set)
     m = ss.manifest
     summary = {
-        "path": str(ss.path), "source": m["source"], "num_samples": m["num_samples"], "splits": m["splits"],
+        "path": str(ss.path), "source": m["source"], "num_samples": m["num_samples"],
+        "num_with_gt": ss.num_with_gt, "splits": m["splits"],
         "noise": m["noise"], "crop_size_m": m["crop_size_m"], "search_radius_m": m["search_radius_m"],
         "search_yaw_deg": m["search_yaw_deg"], "stores": {k: v["path"] for k, v in m["stores"].items()},
         "cameras_per_frame": sorted({len(s.frame.cameras) for s in ss.samples}),
@@ -193,6 +228,8 @@ def run_info(args: argparse.Namespace) -> int:
         print(f"  source      {m['source']}")
         print(f"  samples     {m['num_samples']} in {summary['sequences']} sequences; splits {m['splits']}")
         print(f"  cameras     {summary['cameras_per_frame']} per frame")
+        if not ss.has_ground_truth:
+            print(f"  ground truth {ss.num_with_gt} of {m['num_samples']} samples (the others: inference only)")
         print(f"  noise       {m['noise']['name']} seed {m['noise']['seed']} {m['noise']['params']}")
         print(f"  crop        {m['crop_size_m']} m; search ±{m['search_radius_m']:.3g} m, "
               f"±{m['search_yaw_deg']:.3g}°")

@@ -2,8 +2,12 @@
 
 The common tail of every adapter: drop frames with invalid poses, without a store for
 their location, or whose ground truth lies outside their store's grid — each counted
-with its reason — then draw priors (or take fixed ones, e.g. a KITTI split file's) and
-write the set atomically with everything needed to reproduce it.
+with its reason — then draw priors (or take fixed ones, e.g. a KITTI split file's, or the
+ones a GNSS log recorded) and write the set atomically with everything needed to reproduce it.
+
+Frames without ground truth (``Frame.has_gt`` False: a user's drive with only a GNSS log)
+need a fixed prior; it must lie inside the store. Their sequences get odometry only where
+the adapter measured the rates (there is no motion to derive it from).
 """
 
 from __future__ import annotations
@@ -20,7 +24,13 @@ from tqdm import tqdm
 from uvilar.datasets.crs import reproject_se3
 from uvilar.datasets.frames import Frame, Skipped, pose_problem
 from uvilar.datasets.noise import CROP_SIZE_M, DEFAULT_CROP_SIZE_M, get_noise_model
-from uvilar.datasets.odometry import OdometryNoise, odometry_record, sequence_odometry
+from uvilar.datasets.odometry import (
+    SPEED_KEY,
+    YAW_RATE_KEY,
+    OdometryNoise,
+    odometry_record,
+    sequence_odometry,
+)
 from uvilar.datasets.samples import Sample, write_sample_set
 from uvilar.errors import UvilarError
 from uvilar.maps.store import TileStore, open_store
@@ -30,12 +40,19 @@ DEFAULT_STORE = "default"
 
 @dataclass(frozen=True)
 class FixedPriors:
-    """Priors given per frame (not drawn): frame id → (x_m, y_m, yaw_rad), and their bounds."""
+    """Priors given per frame (not drawn): frame id → (x_m, y_m, yaw_rad), and their bounds.
+
+    ``sigmas``: frame id → the recorded σ of its prior (sigma_m, sigma_yaw_rad; NaN where not
+    recorded), kept per sample (:func:`uvilar.datasets.samples.search_region`); ``name`` is
+    recorded as the noise model's (``fixed``: a split file's, ``recorded``: a GNSS log's).
+    """
 
     priors: Mapping[str, NDArray[np.float64]]
     search_radius_m: float
     search_yaw_deg: float
     params: Mapping[str, Any] = field(default_factory=dict)  # recorded as the noise params
+    sigmas: Mapping[str, NDArray[np.float64]] = field(default_factory=dict)
+    name: str = "fixed"
 
 
 def open_stores(stores: Mapping[str, str | Path]) -> dict[str, TileStore]:
@@ -82,7 +99,7 @@ def prepare_sample_set(
 
     ``to_store`` converts a frame into its store's CRS (nuScenes map frame → store);
     ``fixed_priors`` (frame id → prior) replace the noise model's draws, recorded as
-    noise ``fixed``; ``split_of`` maps frame ids (or frames) to split names (default
+    noise ``fixed_priors.name``; they are required for frames without ground truth; ``split_of`` maps frame ids (or frames) to split names (default
     ``all``). Every frame after the first of its sequence gets odometry
     (:mod:`uvilar.datasets.odometry`: measured rates in ``meta`` where the adapter has them,
     else ground-truth motion with ``odometry_noise``, seeded by ``seed``).
@@ -92,30 +109,41 @@ def prepare_sample_set(
     all_skipped = list(skipped)
     kept: list[tuple[Frame, str]] = []
     for f in tqdm(frames, desc="frames", unit="frame", disable=quiet):
-        problem = pose_problem(f.vehicle_to_world)
-        if problem is not None:
-            all_skipped.append(Skipped(f.frame_id, "invalid_pose", problem))
-            continue
+        if f.has_gt:
+            problem = pose_problem(f.vehicle_to_world)
+            if problem is not None:
+                all_skipped.append(Skipped(f.frame_id, "invalid_pose", problem))
+                continue
+        elif fixed_priors is None:
+            raise UvilarError(f"frame {f.frame_id} has no ground truth and no recorded prior: a prior cannot be "
+                              "drawn without ground truth; give the table's prior_* columns (uvilar.datasets.custom)")
         key = store_key_for(f, opened)
         if key is None:
             all_skipped.append(Skipped(f.frame_id, "no_store", f"no store for location {f.location!r}; "
                                        f"stores: {sorted(opened)}"))
             continue
-        if to_store is not None:
+        if to_store is not None and f.has_gt:
             f = to_store(f, opened[key])
-        x, y, _ = f.pose
+        # the ground truth must lie on the map; without one, the prior the model will search around
+        where = f.pose if f.has_gt else (fixed_priors.priors.get(f.frame_id) if fixed_priors is not None else None)
+        if where is None:  # neither: reported below with the other frames that lack a prior
+            kept.append((f, key))
+            continue
+        x, y, what = float(where[0]), float(where[1]), "pose" if f.has_gt else "prior"
         if not inside(opened[key], x, y):
             all_skipped.append(Skipped(f.frame_id, "outside_map",
-                                       f"pose ({x:.1f}, {y:.1f}) is outside store {key!r} bounds "
+                                       f"{what} ({x:.1f}, {y:.1f}) is outside store {key!r} bounds "
                                        f"{tuple(round(b, 1) for b in opened[key].grid.bounds_m)}"))
             continue
         kept.append((f, key))
     kept_frames = [f for f, _ in kept]
+    sigmas: list[NDArray[np.float64] | None] = [None] * len(kept_frames)
     if fixed_priors is not None:
         missing = [f.frame_id for f in kept_frames if f.frame_id not in fixed_priors.priors]
         if missing:
             raise UvilarError(f"{len(missing)} frames have no fixed prior, e.g. {missing[0]}")
         priors = np.array([fixed_priors.priors[f.frame_id] for f in kept_frames]).reshape(-1, 3)
+        sigmas = [fixed_priors.sigmas.get(f.frame_id) for f in kept_frames]
     else:
         priors = model.draw(kept_frames, seed)
 
@@ -125,11 +153,11 @@ def prepare_sample_set(
         return split_of(f) if callable(split_of) else split_of.get(f.frame_id, "all")
 
     odo_noise = odometry_noise or OdometryNoise()
-    odometry, odo_sources = sequence_odometry(kept_frames, odo_noise, seed, strict=False)
-    samples = [Sample(f, priors[i], split(f), key, odometry[i]) for i, (f, key) in enumerate(kept)]
+    odometry, odo_sources = _odometry(kept_frames, odo_noise, seed)
+    samples = [Sample(f, priors[i], split(f), key, odometry[i], sigmas[i]) for i, (f, key) in enumerate(kept)]
     noise_record: dict[str, Any]
     if fixed_priors is not None:
-        noise_record = {"name": "fixed", "seed": None, "params": dict(fixed_priors.params)}
+        noise_record = {"name": fixed_priors.name, "seed": None, "params": dict(fixed_priors.params)}
         radius, yaw_deg = fixed_priors.search_radius_m, fixed_priors.search_yaw_deg
     else:
         noise_record = {"name": model.name, "seed": int(seed), "params": model.params()}
@@ -146,6 +174,33 @@ def prepare_sample_set(
         odometry=odometry_record(odo_noise, seed, odo_sources),
     )
     return path, all_skipped
+
+
+def _odometry(frames: Sequence[Frame], noise: OdometryNoise, seed: int
+              ) -> tuple[list[NDArray[np.float64] | None], dict[str, int]]:
+    """:func:`sequence_odometry` (not strict), except that a sequence with a frame without ground truth
+    gets odometry only when every frame has finite measured rates (counted as source ``no_gt`` if not)."""
+    by_seq: dict[str, list[int]] = {}
+    for i, f in enumerate(frames):
+        by_seq.setdefault(f.sequence, []).append(i)
+
+    def measured(f: Frame) -> bool:
+        try:
+            return bool(np.isfinite(float(f.meta[SPEED_KEY])) and np.isfinite(float(f.meta[YAW_RATE_KEY])))
+        except (KeyError, TypeError, ValueError):
+            return False
+
+    usable = {seq for seq, idx in by_seq.items()
+              if all(frames[i].has_gt for i in idx) or all(measured(frames[i]) for i in idx)}
+    keep = [i for i, f in enumerate(frames) if f.sequence in usable]
+    odo, sources = sequence_odometry([frames[i] for i in keep], noise, seed, strict=False)
+    out: list[NDArray[np.float64] | None] = [None] * len(frames)
+    for i, o in zip(keep, odo, strict=True):
+        out[i] = o
+    without = sum(len(idx) > 1 for seq, idx in by_seq.items() if seq not in usable)
+    if without:
+        sources["no_gt"] = without
+    return out, sources
 
 
 def nuscenes_to_store(frame: Frame, store: TileStore) -> Frame:
