@@ -23,18 +23,30 @@ loader that follows this contract). Keys, shapes ([B = batch, N = camera views])
 ``search_yaw_rad``    float32 [B]               half-range of the yaw search region
 ``frame_id``          list[str]                 stable id of each frame
 
+Optional keys (:data:`OPTIONAL_KEYS`):
+
+``has_gt``            bool    [B]               False where the frame has no ground truth (a
+                                                GNSS log without it): its ``gt_pose`` and
+                                                ``gt_pose_in_crop`` are NaN. Absent: every frame
+                                                has it (:func:`gt_mask`). Models may read the
+                                                ground truth in training only (``loss``, and
+                                                ``forward`` in train mode), which refuses such data.
+
 Models return poses in the same crop frame as ``gt_pose_in_crop``; :func:`to_world`
 maps them back to the store CRS.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from uvilar.geometry import compose
+
+if TYPE_CHECKING:
+    import torch
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -56,6 +68,17 @@ REQUIRED_KEYS = (
     "search_yaw_rad",
     "frame_id",
 )
+
+OPTIONAL_KEYS = ("has_gt",)
+
+
+def gt_mask(batch: Batch) -> torch.Tensor:
+    """bool [B]: which frames of the batch have ground truth (all, when ``has_gt`` is absent)."""
+    import torch
+
+    if "has_gt" in batch:
+        return torch.as_tensor(batch["has_gt"], dtype=torch.bool)
+    return torch.ones(len(batch["frame_id"]), dtype=torch.bool)
 
 
 def to_world(prior_pose: ArrayLike, pose_in_crop: ArrayLike) -> NDArray[np.float64]:

@@ -7,6 +7,12 @@ its validity mask, the ground-truth pose relative to the crop, world poses and t
 search region. :func:`collate` pads to the largest camera count with
 ``camera_valid = False``.
 
+Frames without ground truth (GT-free sets from a GNSS log, :mod:`uvilar.datasets.custom`)
+give ``has_gt`` False with ``gt_pose`` / ``gt_pose_in_crop`` NaN: fine for inference, which
+never reads them; training must refuse such sets (:func:`require_ground_truth`). A sample's
+``search_radius_m`` / ``search_yaw_rad`` come from its recorded prior σ where it has one
+(:func:`uvilar.datasets.samples.search_region`), else from the set.
+
 Augmentation (``train_augment=True``) is photometric only — brightness, contrast and
 saturation jitter, drawn per camera — so geometry (intrinsics, extrinsics, map, poses)
 is untouched by construction. Geometric augmentations are deliberately left out: a
@@ -19,6 +25,7 @@ any sampling order; call :meth:`LocalizationDataset.set_epoch` to vary them per 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +37,7 @@ from torch.utils.data import Dataset
 
 from uvilar.batch import IMAGENET_MEAN, IMAGENET_STD, Batch
 from uvilar.datasets.noise import stable_hash
-from uvilar.datasets.samples import Sample, SampleSet, read_sample_set
+from uvilar.datasets.samples import Sample, SampleSet, read_sample_set, search_region
 from uvilar.errors import UvilarError
 from uvilar.geometry import relative
 from uvilar.maps.grid import crop_affine, crop_size_px
@@ -123,7 +130,8 @@ class LocalizationDataset(Dataset[dict[str, Any]]):
     ``cam_to_vehicle`` float32[N, 4, 4], ``camera_valid`` bool[N], ``map``
     float32[C, S, S] in [0, 1], ``map_valid`` bool[S, S], ``map_resolution_m``,
     ``search_radius_m``, ``search_yaw_rad`` float32 scalars, ``gt_pose_in_crop``
-    float32[3], ``prior_pose`` / ``gt_pose`` float64[3], ``frame_id`` str.
+    float32[3], ``prior_pose`` / ``gt_pose`` float64[3] (the gt ones NaN without ground
+    truth), ``has_gt`` bool scalar, ``frame_id`` str.
     """
 
     def __init__(
@@ -189,6 +197,16 @@ class LocalizationDataset(Dataset[dict[str, Any]]):
             self._class_names = next(iter(names.values()), [])
         return list(self._class_names)
 
+    @property
+    def num_without_gt(self) -> int:
+        """How many of the selected samples have no ground-truth pose."""
+        return sum(not s.frame.has_gt for s in self.samples)
+
+    @property
+    def has_ground_truth(self) -> bool:
+        """True when every selected sample has a ground-truth pose (training and validation need it)."""
+        return self.num_without_gt == 0
+
     def __len__(self) -> int:
         return len(self.samples)
 
@@ -228,7 +246,7 @@ class LocalizationDataset(Dataset[dict[str, Any]]):
             pose = np.asarray(prior_pose, dtype=np.float64).reshape(-1)
             if pose.shape != (3,) or not np.all(np.isfinite(pose)):
                 raise UvilarError(f"prior_pose must be a finite (x_m, y_m, yaw_rad), got {pose.tolist()}")
-            sample = Sample(sample.frame, pose, sample.split, sample.store, sample.odometry)
+            sample = replace(sample, prior_pose=pose)
         frame = sample.frame
         cams = frame.cameras if self.max_cameras is None else frame.cameras[: self.max_cameras]
         h, w = self.image_size
@@ -255,7 +273,11 @@ class LocalizationDataset(Dataset[dict[str, Any]]):
                 images[i] += offset[:, None, None]
             intrinsics.append(resize_intrinsics(cam.intrinsics, w / rec_w, h / rec_h))
         map_crop, map_valid, res = self.map_crop(sample)
-        gt = frame.pose
+        has_gt = frame.has_gt
+        gt = frame.pose if has_gt else np.full(3, np.nan)
+        gt_in_crop = relative(sample.prior_pose, gt) if has_gt else np.full(3, np.nan)
+        radius_m, yaw_deg = search_region(sample.prior_sigma, self.sample_set.search_radius_m,
+                                          self.sample_set.search_yaw_deg)
         return {
             "images": torch.from_numpy(images),
             "intrinsics": torch.from_numpy(np.stack(intrinsics).astype(np.float32)),
@@ -264,13 +286,25 @@ class LocalizationDataset(Dataset[dict[str, Any]]):
             "map": torch.from_numpy(map_crop),
             "map_valid": torch.from_numpy(map_valid),
             "map_resolution_m": torch.tensor(res, dtype=torch.float32),
-            "gt_pose_in_crop": torch.from_numpy(relative(sample.prior_pose, gt).astype(np.float32)),
+            "gt_pose_in_crop": torch.from_numpy(gt_in_crop.astype(np.float32)),
             "prior_pose": torch.from_numpy(sample.prior_pose.astype(np.float64)),
             "gt_pose": torch.from_numpy(gt.astype(np.float64)),
-            "search_radius_m": torch.tensor(self.sample_set.search_radius_m, dtype=torch.float32),
-            "search_yaw_rad": torch.tensor(np.deg2rad(self.sample_set.search_yaw_deg), dtype=torch.float32),
+            "has_gt": torch.tensor(has_gt, dtype=torch.bool),
+            "search_radius_m": torch.tensor(radius_m, dtype=torch.float32),
+            "search_yaw_rad": torch.tensor(np.deg2rad(yaw_deg), dtype=torch.float32),
             "frame_id": frame.frame_id,
         }
+
+
+def require_ground_truth(dataset: Any, what: str = "training") -> None:
+    """Raise a UvilarError when ``dataset`` (a :class:`LocalizationDataset`; other datasets pass)
+    has samples without ground truth, which ``what`` (training, validation) cannot use."""
+    missing = int(getattr(dataset, "num_without_gt", 0))
+    if missing:
+        where = getattr(getattr(dataset, "sample_set", None), "path", "the data")
+        raise UvilarError(f"{what} needs ground truth, but {missing} of {len(dataset)} samples of {where} have "
+                          "none (a GNSS log without ground truth); train on a set prepared with ground-truth "
+                          "poses, and use `uvilar infer` on this one")
 
 
 _PADDED = {"images": 0.0, "intrinsics": 0.0, "cam_to_vehicle": 0.0, "camera_valid": False}
@@ -280,7 +314,8 @@ def collate(items: Sequence[Mapping[str, Any]]) -> Batch:
     """Items → a :mod:`uvilar.batch` batch; camera views padded to the largest N.
 
     Padded views have zero images, identity ``intrinsics`` / ``cam_to_vehicle`` (so that
-    inverses stay finite) and ``camera_valid = False``.
+    inverses stay finite) and ``camera_valid = False``. ``has_gt`` [B] is True for items
+    without the key (datasets that always have ground truth).
     """
     if not items:
         raise ValueError("collate needs at least one item")
@@ -305,5 +340,6 @@ def collate(items: Sequence[Mapping[str, Any]]) -> Batch:
             raise UvilarError(f"cannot batch {key!r} of shapes {sorted(shapes)}: items come from sets with "
                               "different crop sizes or map resolutions; pass map_resolution_m= to the dataset")
         batch[key] = torch.stack([it[key] for it in items])
+    batch["has_gt"] = torch.stack([torch.as_tensor(it.get("has_gt", True), dtype=torch.bool) for it in items])
     batch["frame_id"] = [str(it["frame_id"]) for it in items]
     return batch
