@@ -10,6 +10,13 @@
     PRED/drive.png          errors and uncertainties along the sequence
     PRED/tracking.json|md   tracking runs (``uvilar track``, ``meta["tracking"]``) only: errors per
                             drive, lost frames and recovery, NEES (:mod:`uvilar.tracking.metrics`)
+
+Only frames with ground truth are scored (``has_gt``; rows without ``gt_pose_world`` or with it
+null). In a mixed set the others are left out of every file and counted as
+``num_without_gt`` in the summary. Predictions with no ground truth at all (a GT-free set from
+a GNSS log) have nothing to score: :func:`evaluate_predictions` raises a UvilarError, so
+``uvilar evaluate`` prints that one line and exits with status 1; the result of such a run is
+``PRED/predictions.jsonl`` from ``uvilar infer`` (poses and σ per frame).
 """
 
 from __future__ import annotations
@@ -32,16 +39,24 @@ def image_mode(meta: dict[str, Any]) -> str:
     return str(meta.get("images", "real"))
 
 
+def has_ground_truth(row: dict[str, Any]) -> bool:
+    """Whether a prediction row can be scored (it has a ground-truth pose)."""
+    return bool(row.get("has_gt", True)) and row.get("gt_pose_world") is not None
+
+
 def evaluate_predictions(pred_dir: str | Path, plot: bool = True) -> dict[str, Any]:
-    """Compute and write the metrics of a PRED directory; returns the summary dict."""
+    """Compute and write the metrics of a PRED directory's frames with ground truth; returns the summary dict."""
     pred = Path(pred_dir)
-    meta, rows = read_predictions(pred)
-    if not rows:
+    meta, all_rows = read_predictions(pred)
+    if not all_rows:
         raise UvilarError(f"{pred} holds no predictions; run `uvilar infer` on a non-empty split")
-    if any("gt_pose_world" not in r for r in rows):
-        raise UvilarError(f"{pred} has frames without ground truth; evaluate needs a split with gt poses")
+    rows = [r for r in all_rows if has_ground_truth(r)]
+    if not rows:
+        raise UvilarError(f"nothing to score: none of the {len(all_rows)} frames in {pred} has ground truth; the "
+                          f"poses and σ in {pred / 'predictions.jsonl'} (from `uvilar infer`) are the result")
     errs = pose_errors([r["pose_world"] for r in rows], [r["gt_pose_world"] for r in rows])
     summary = summarize(errs)
+    summary["num_without_gt"] = len(all_rows) - len(rows)
     summary["ms_per_frame_median"] = meta.get("ms_per_frame_median")
     if "tracking" in meta:  # a tracking run: the filtered poses, scored per drive as well
         from uvilar.tracking.metrics import format_tracking, tracking_summary
@@ -78,6 +93,9 @@ def evaluate_predictions(pred_dir: str | Path, plot: bool = True) -> dict[str, A
 
 def print_summary(summary: dict[str, Any]) -> None:
     print(format_tables(summary))
+    skipped = summary.get("num_without_gt", 0)
+    if skipped:
+        print(f"not scored: {skipped} frames without ground truth (their poses and σ are in predictions.jsonl)")
     t = summary.get("tracking")
     if t:
         nees_txt = f", NEES mean {t['nees_mean']:.2f} (consistent: 3)" if "nees_mean" in t else ""

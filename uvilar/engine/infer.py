@@ -9,7 +9,12 @@
         pose_world      [x_m, y_m, yaw_rad]  predicted vehicle pose in the store CRS
         pose_in_crop    [x_m, y_m, yaw_rad]  the same in the prior's crop frame (x fwd, y left)
         prior_pose      [x_m, y_m, yaw_rad]  the prior (store CRS)
-        gt_pose_world, gt_pose_in_crop       ground truth (when the data has it)
+        has_gt          whether the frame has ground truth
+        gt_pose_world, gt_pose_in_crop       ground truth; null for a frame without it (a GT-free set
+                        from a GNSS log: the pose and σ are the result, there is no error to report)
+        lat_deg, lon_deg, heading_deg        ``pose_world`` in WGS84 (heading: compass, clockwise from
+                        north, as the custom table's ``heading_deg``), for frames of a sample set whose
+                        store CRS pyproj can convert; absent otherwise (synthetic data, local frames)
         sigma           [m, m, rad]          one standard deviation per DoF (x, y, yaw, crop frame)
         uncertainty     [3]                  the model's per-DoF uncertainty (U-ViLAR: entropy, nats)
         time_ms         model time of the frame (batch time / batch size)
@@ -37,7 +42,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
-from uvilar.batch import Batch, to_world
+from uvilar.batch import Batch, gt_mask, to_world
 from uvilar.errors import UvilarError
 from uvilar.model.contract import LocalizationModel
 
@@ -77,21 +82,63 @@ def predict_dataset(
         pose_crop = pred.pose_in_crop.double().cpu().numpy()
         prior = batch["prior_pose"].double().cpu().numpy()
         world = to_world(prior, pose_crop)
-        has_gt = "gt_pose" in batch
+        has_gt = gt_mask(batch).cpu().tolist() if "gt_pose" in batch else [False] * len(batch["frame_id"])
         for i, fid in enumerate(batch["frame_id"]):
             row = {"frame_id": str(fid), "pose_world": world[i].tolist(), "pose_in_crop": pose_crop[i].tolist(),
-                   "prior_pose": prior[i].tolist(), "sigma": pred.sigma[i].double().cpu().tolist(),
+                   "prior_pose": prior[i].tolist(), "has_gt": bool(has_gt[i]),
+                   "sigma": pred.sigma[i].double().cpu().tolist(),
                    "uncertainty": pred.uncertainty[i].double().cpu().tolist(), "time_ms": ms}
             if "image_source_id" in batch:
                 row["image_source"] = str(batch["image_source_id"][i])
             if "stage_pose" in pred.extras:  # U-ViLAR: the pose after each stage (crop frame), for diagnostics
                 row["stage_pose"] = pred.extras["stage_pose"][i].double().cpu().tolist()
-            if has_gt:
-                row["gt_pose_world"] = batch["gt_pose"][i].double().cpu().tolist()
-                row["gt_pose_in_crop"] = batch["gt_pose_in_crop"][i].double().cpu().tolist()
+            row["gt_pose_world"] = batch["gt_pose"][i].double().cpu().tolist() if has_gt[i] else None
+            row["gt_pose_in_crop"] = batch["gt_pose_in_crop"][i].double().cpu().tolist() if has_gt[i] else None
             rows.append(row)
     model.train(was_training)
+    add_lonlat(rows, frame_crs(dataset))
     return rows
+
+
+def frame_crs(dataset: Any) -> dict[str, str]:
+    """frame id → its store's CRS, for a dataset over a sample set (a ``LocalizationDataset``, or a
+    wrapper of one that keeps it as ``.base``); empty for others (synthetic data)."""
+    ds = dataset
+    while ds is not None and not hasattr(ds, "sample_set"):
+        ds = getattr(ds, "base", None)
+    if ds is None:
+        return {}
+    crs = {key: str(rec.get("crs")) for key, rec in ds.sample_set.manifest["stores"].items()}
+    return {s.frame.frame_id: crs[s.store] for s in ds.samples}
+
+
+def add_lonlat(rows: list[dict[str, Any]], crs_of: dict[str, str]) -> None:
+    """Add ``lat_deg``, ``lon_deg``, ``heading_deg`` (compass) of ``pose_world`` to the rows whose frame's
+    CRS pyproj converts to WGS84; the heading is carried by a point 10 m ahead (as
+    :mod:`uvilar.datasets.crs` does the other way)."""
+    from pyproj import Geod
+    from pyproj.exceptions import ProjError
+
+    # _xy: pyproj's transform of size-1 arrays without numpy's deprecation warning
+    from uvilar.datasets.crs import _xy, transformer
+
+    by_crs: dict[str, list[dict[str, Any]]] = {}
+    for r in rows:
+        if r["frame_id"] in crs_of:
+            by_crs.setdefault(crs_of[r["frame_id"]], []).append(r)
+    for crs, group in by_crs.items():
+        pose = np.array([r["pose_world"] for r in group], dtype=np.float64).reshape(-1, 3)
+        ahead = pose[:, :2] + 10.0 * np.stack([np.cos(pose[:, 2]), np.sin(pose[:, 2])], 1)
+        try:
+            t = transformer(crs, "EPSG:4326")
+            lon, lat = _xy(t, pose[:, 0], pose[:, 1])
+            lon2, lat2 = _xy(t, ahead[:, 0], ahead[:, 1])
+            azimuth, _, _ = Geod(ellps="WGS84").inv(list(lon), list(lat), list(lon2), list(lat2))
+        except (UvilarError, ProjError):  # a local or unknown CRS: no geographic position to give
+            continue
+        for r, a, b, h in zip(group, lat, lon, np.atleast_1d(azimuth), strict=True):
+            if np.isfinite(a) and np.isfinite(b) and np.isfinite(h):
+                r.update(lat_deg=float(a), lon_deg=float(b), heading_deg=float(h) % 360.0)
 
 
 def write_predictions(
