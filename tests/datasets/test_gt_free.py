@@ -159,12 +159,16 @@ def test_the_recorded_prior_is_the_prior_and_the_crop_is_centred_on_it(
 
 def test_search_region_is_three_sigma_within_the_preset(drive_set: Path, kitti_store: TileStore, drive: Path,
                                                         capsys: pytest.CaptureFixture[str]) -> None:
-    batch = collate([item for item in LocalizationDataset(drive_set, image_size=(32, 64))])
+    ds = LocalizationDataset(drive_set, image_size=(32, 64))
+    batch = collate([item for item in ds])
     # σ 0.2 m / 0.1° → the 1 m / 1° floor; 5 m / 3° → the fine preset's ±2 m / ±2°; 1.5 m, no σ_yaw → 2 m / 2°;
     # no σ at all → the preset's
     np.testing.assert_allclose(batch["search_radius_m"].numpy(), [1.0, 2.0, 2.0, 2.0])
     np.testing.assert_allclose(np.rad2deg(batch["search_yaw_rad"].numpy()), [1.0, 2.0, 2.0, 2.0], rtol=1e-6)
     assert batch["has_gt"].tolist() == [False] * 4
+    # another prior (a tracking filter's prediction) is not described by the log's σ: the set's region
+    other = ds.item(0, prior_pose=[EAST[0] + 1.0, NORTH, 0.0])
+    assert float(other["search_radius_m"]) == 2.0 and float(other["prior_pose"][0]) == EAST[0] + 1.0
     # a wider preset keeps the 3σ of a poor fix
     assert main(["datasets", "prepare", "custom", "--table", str(gnss_table(drive)), "--store", str(kitti_store.path),
                  "--noise", "reloc", "--crop-size-m", "64", "--out", str(drive / "reloc"), "--quiet"]) == 0

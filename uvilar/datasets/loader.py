@@ -239,14 +239,15 @@ class LocalizationDataset(Dataset[dict[str, Any]]):
 
     def item(self, index: int, prior_pose: Any = None) -> dict[str, Any]:
         """Item ``index``; ``prior_pose`` (x_m, y_m, yaw_rad) replaces the recorded prior — the crop is
-        cut around it and ``gt_pose_in_crop`` is relative to it (closed-loop tracking: the prior of a
-        frame is the filter's prediction)."""
+        cut around it, ``gt_pose_in_crop`` is relative to it and the search region is the set's
+        (closed-loop tracking: the prior of a frame is the filter's prediction)."""
         sample = self.samples[index]
         if prior_pose is not None:
             pose = np.asarray(prior_pose, dtype=np.float64).reshape(-1)
             if pose.shape != (3,) or not np.all(np.isfinite(pose)):
                 raise UvilarError(f"prior_pose must be a finite (x_m, y_m, yaw_rad), got {pose.tolist()}")
-            sample = replace(sample, prior_pose=pose)
+            # a recorded σ describes the recorded prior, not this one: the set's search region
+            sample = replace(sample, prior_pose=pose, prior_sigma=None)
         frame = sample.frame
         cams = frame.cameras if self.max_cameras is None else frame.cameras[: self.max_cameras]
         h, w = self.image_size
