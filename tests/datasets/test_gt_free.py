@@ -232,3 +232,18 @@ def test_gnss_rows_without_a_prior_are_skipped_and_ground_truth_stays_optional(d
     assert "custom/b" not in t.prior_sigmas
     with pytest.raises(UvilarError, match="frame custom/a has no ground-truth pose"):
         _ = t.frames[0].pose
+
+
+def test_a_gnss_log_with_wheel_and_gyro_rates_gets_odometry(drive: Path, drive_set: Path,
+                                                              kitti_store: TileStore) -> None:
+    # without rates there is no motion to derive odometry from (no ground truth)
+    ss = read_sample_set(drive_set)
+    assert ss.manifest["odometry"]["sources"] == {"rates": 0, "poses": 0, "unordered": 0, "no_gt": 1}
+    assert all(s.odometry is None for s in ss.samples)
+    lines = gnss_table(drive).read_text().splitlines()
+    table = drive / "rates.csv"
+    table.write_text("\n".join([lines[0] + ",speed_mps,yaw_rate_rps"] + [f"{r},10.0,0.0" for r in lines[1:]]) + "\n")
+    assert main(["datasets", "prepare", "custom", "--table", str(table), "--store", str(kitti_store.path),
+                 "--crop-size-m", "32", "--out", str(drive / "rates"), "--quiet"]) == 0
+    odo = [s.odometry for s in read_sample_set(drive / "rates").samples]
+    assert odo[0] is None and all(o is not None and o[0] == pytest.approx(5.0) and o[3] == 0.5 for o in odo[1:])
