@@ -9,18 +9,43 @@ A run file records everything needed to reproduce a run::
     data: {image_size: [128, 256], map_resolution_m: 0.5}  # DataConfig (how sets are read)
 
 A ``base: ../uvilar.yaml`` key merges this file over another. ``uvilar train`` writes the resolved file (data-derived fields filled in) to ``RUN/config.yaml``.
+
+Command-line overrides (``--set KEY.PATH=VALUE``, :func:`apply_overrides`) address the same keys
+by dotted path (``model.config.dim``, ``train.lr``, ``data.image_size``); a value is YAML
+(``[128, 256]``, ``null``, ``true``) typed by the config dataclass's field.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
+import types
+import typing
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import yaml
 
-from uvilar.errors import UvilarError
+from uvilar.errors import UsageError, UvilarError
+
+
+def default_num_workers(cap: int = 8) -> int:
+    """The CPUs this process may use (its affinity mask where the OS has one), shared with the
+    other ranks on this machine under torchrun (``LOCAL_WORLD_SIZE``), at most ``cap``."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # macOS, Windows
+        n = os.cpu_count() or 1
+    try:
+        local_ranks = max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
+    except ValueError:
+        local_ranks = 1
+    return max(1, min(cap, n // local_ranks))
+
+
+LOGGERS = ("jsonl", "tensorboard")
 
 
 @dataclass(frozen=True)
@@ -36,21 +61,33 @@ class TrainConfig:
     step_epochs: tuple[int, ...] = ()
     grad_clip_norm: float = 5.0  # 0 disables clipping
     amp: bool = True  # mixed precision; only on CUDA
-    num_workers: int = 0
+    # loader processes: the CPUs this process may use (affinity; divided among torchrun's local ranks),
+    # at most 8; 0 loads in the training process
+    num_workers: int = field(default_factory=default_num_workers)
     seed: int = 0
     max_steps: int | None = None  # stop after this many optimizer steps in total
-    checkpoint_every_steps: int = 200
+    checkpoint_every_steps: int = 200  # last.pt (and step_NNNNNN.pt with keep_last_k) every N steps
+    keep_last_k: int = 0  # keep the K latest periodic step_NNNNNN.pt besides last.pt / best.pt; 0: none
+    val_every_steps: int = 0  # also validate every N optimizer steps (0: only at the end of each epoch)
+    val_per_epoch: bool = True  # validate after each epoch; false with val_every_steps > 0: every N steps only
     val_max_batches: int | None = None  # cap validation (None = the whole split)
     train_split: str = "train"
     val_split: str = "val"
+    logger: str = "jsonl"  # jsonl: RUN/log.jsonl; tensorboard: also RUN/tensorboard/ (pip install 'uvilar[tensorboard]')
 
     def __post_init__(self) -> None:
-        choices = {"optimizer": ("adamw", "adam", "sgd"), "lr_schedule": ("cosine", "step", "constant")}
+        choices = {"optimizer": ("adamw", "adam", "sgd"), "lr_schedule": ("cosine", "step", "constant"),
+                   "logger": LOGGERS}
         for key, allowed in choices.items():
             if getattr(self, key) not in allowed:
                 raise UvilarError(f"train.{key} = {getattr(self, key)!r}; choose one of {', '.join(allowed)}")
         if self.batch_size < 1 or self.epochs < 1:
             raise UvilarError(f"train.batch_size and train.epochs must be ≥ 1, got {self.batch_size}, {self.epochs}")
+        if self.checkpoint_every_steps < 1:
+            raise UvilarError(f"train.checkpoint_every_steps must be ≥ 1, got {self.checkpoint_every_steps}")
+        for key in ("num_workers", "keep_last_k", "val_every_steps"):
+            if getattr(self, key) < 0:
+                raise UvilarError(f"train.{key} must be ≥ 0, got {getattr(self, key)}")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any] | None) -> TrainConfig:
@@ -151,3 +188,186 @@ def load_run_config(path: str | Path | None) -> RunConfig:
     if path is None:
         return RunConfig()
     return RunConfig.from_dict(read_run_dict(Path(path)))
+
+
+# --- command-line overrides: --set KEY.PATH=VALUE -------------------------------------------
+
+
+class _Mismatch(Exception):
+    """A value that does not have a field's type (turned into a UsageError by the caller)."""
+
+
+def _type_name(hint: Any) -> str:
+    return hint.__name__ if isinstance(hint, type) else str(hint).replace("typing.", "")
+
+
+def _coerce(value: Any, hint: Any) -> Any:
+    """``value`` (parsed YAML) as the type ``hint`` of a dataclass field; raises _Mismatch."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint is Any:
+        return value
+    if origin in (typing.Union, types.UnionType):
+        if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
+            if type(None) in args:
+                return None
+            raise _Mismatch
+        for arg in args:
+            if arg is not type(None):
+                try:
+                    return _coerce(value, arg)
+                except _Mismatch:
+                    pass
+        raise _Mismatch
+    if origin in (tuple, list):
+        if not isinstance(value, (list, tuple)):
+            raise _Mismatch
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(value) != len(args):
+                raise _Mismatch
+            return tuple(_coerce(v, a) for v, a in zip(value, args, strict=True))
+        items = [_coerce(v, args[0] if args else Any) for v in value]
+        return tuple(items) if origin is tuple else items
+    if origin is dict or hint is dict:
+        if not isinstance(value, dict):
+            raise _Mismatch
+        return value
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+        raise _Mismatch
+    if hint is int or hint is float:
+        if isinstance(value, str):  # YAML reads 1e-4 (no dot) as a string
+            try:
+                value = hint(value)
+            except ValueError:
+                raise _Mismatch from None
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or (hint is int and not isinstance(value, int)):
+            raise _Mismatch
+        return hint(value)
+    if hint is str:
+        if isinstance(value, str):
+            return value
+        raise _Mismatch
+    return value
+
+
+def _is_str_field(hint: Any) -> bool:
+    return hint is str or (typing.get_origin(hint) in (typing.Union, types.UnionType) and str in typing.get_args(hint))
+
+
+def parse_value(key: str, text: str, hint: Any) -> Any:
+    """The text of ``--set KEY=TEXT`` as the field type ``hint``: YAML syntax (``[1, 2]``, ``null``,
+    ``true``, ``1.0e-4``); a str field takes the text as it is unless it is quoted or null."""
+    try:
+        value = yaml.safe_load(text) if text.strip() else None
+    except yaml.YAMLError:
+        value = text
+    if _is_str_field(hint) and value is not None and not isinstance(value, str):
+        value = text  # e.g. a split named 2019
+    try:
+        out = _coerce(value, hint)
+    except _Mismatch:
+        raise UsageError(f"--set {key}={text!r}: {key} takes {_type_name(hint)}; write a YAML value of that type, "
+                         "e.g. 3, 1.0e-4, true, null, [128, 256]") from None
+    return list(out) if isinstance(out, tuple) else out
+
+
+def split_assignment(item: str) -> tuple[str, str]:
+    """``"train.lr=1e-4"`` → ``("train.lr", "1e-4")``."""
+    key, sep, text = item.partition("=")
+    if not sep or not key.strip():
+        raise UsageError(f"--set {item!r}; write KEY.PATH=VALUE, e.g. train.lr=1.0e-4 or model.config.dim=64")
+    return key.strip(), text
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    names = {f.name for f in dataclasses.fields(cls)}
+    return {k: v for k, v in typing.get_type_hints(cls).items() if k in names}
+
+
+def _model_hints(model_name: str) -> dict[str, Any]:
+    from uvilar.model.registry import get_model_class
+
+    try:
+        return _hints(get_model_class(model_name).config_class)
+    except ValueError as e:  # an unknown plugin name
+        raise UvilarError(str(e)) from e
+
+
+def _assign(target: dict[str, Any], section: str, name: str, key: str, text: str, hints: Mapping[str, Any]) -> None:
+    if name not in hints:
+        raise UsageError(f"--set {key}: unknown {section} key {name!r}; valid: {', '.join(sorted(hints))}")
+    target[name] = parse_value(key, text, hints[name])
+
+
+def apply_overrides(run: RunConfig, items: Sequence[str]) -> RunConfig:
+    """``run`` with ``--set`` assignments: ``model.name``, ``model.config.KEY``, ``train.KEY``,
+    ``data.KEY`` (typed by the config dataclasses; unknown keys are refused with the valid ones)."""
+    if not items:
+        return run
+    d = run.to_dict()
+    pairs = [split_assignment(item) for item in items]
+    for key, text in pairs:
+        if key == "model.name":
+            d["model"]["name"] = text.strip()
+    hints = {"model.config": _model_hints(d["model"]["name"]), "train": _hints(TrainConfig),
+             "data": _hints(DataConfig)}
+    targets = {"model.config": d["model"]["config"], "train": d["train"], "data": d["data"]}
+    for key, text in pairs:
+        if key == "model.name":
+            continue
+        section, _, name = key.rpartition(".")
+        if section not in targets or not name:
+            raise UsageError(f"--set {key}: a key is model.name, model.config.KEY, train.KEY or data.KEY "
+                             "(e.g. train.lr=1.0e-4)")
+        _assign(targets[section], section, name, key, text, hints[section])
+    from uvilar.model.registry import get_model_class
+
+    get_model_class(d["model"]["name"]).config_class.from_dict(d["model"]["config"])  # refuse bad values now
+    return RunConfig.from_dict(d)
+
+
+def model_config_overrides(model_name: str, config: Mapping[str, Any], items: Sequence[str]) -> dict[str, Any]:
+    """``config`` (a plugin config dict) with ``--set model.config.KEY=VALUE`` assignments (infer,
+    evaluate, track: the checkpoint's training and data settings stay as they were)."""
+    out = dict(config)
+    hints = _model_hints(model_name)
+    for item in items:
+        key, text = split_assignment(item)
+        section, _, name = key.rpartition(".")
+        if section != "model.config" or not name:
+            raise UsageError(f"--set {key}: here only model.config.KEY can be set (the training and data settings "
+                             "are the checkpoint's), e.g. model.config.cand_yaw=5")
+        _assign(out, section, name, key, text, hints)
+    return out
+
+
+# --- comparing configs (a resumed run must not silently change its config) ------------------
+
+
+def flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested mappings → ``{"train.lr": 1e-4, ...}`` (tuples as lists)."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        path = f"{prefix}{k}"
+        if isinstance(v, Mapping) and v:
+            out.update(flatten(v, path + "."))
+        else:
+            out[path] = list(v) if isinstance(v, tuple) else v
+    return out
+
+
+def config_changes(old: Mapping[str, Any], new: Mapping[str, Any], ignore: Sequence[str] = ()) -> list[str]:
+    """``["train.lr: 0.001 → 0.0003", ...]``: the dotted keys where two nested configs differ."""
+    a, b = flatten(old), flatten(new)
+    unset = object()
+
+    def show(v: Any) -> str:
+        return "(unset)" if v is unset else repr(v)
+
+    lines = []
+    for key in sorted(a.keys() | b.keys()):
+        va, vb = a.get(key, unset), b.get(key, unset)
+        if key not in ignore and va != vb:
+            lines.append(f"{key}: {show(va)} → {show(vb)}")
+    return lines
