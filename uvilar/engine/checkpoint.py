@@ -1,13 +1,22 @@
 """Checkpoints that load with ``torch.load(weights_only=True)``: tensors and plain Python only.
 
 Contents: ``format``, ``model_name``, ``model_config`` (plain dict), ``train_config``,
-``state_dict``, ``optimizer``, ``scheduler``, ``scaler``, ``epoch``, ``step``,
-``batch_in_epoch``, ``torch_rng``, ``best``, ``class_names``.
+``data_config``, ``state_dict``, ``optimizer``, ``scheduler``, ``scaler``, ``epoch``, ``step``,
+``batch_in_epoch``, ``torch_rng``, ``cuda_rng`` (a list of CUDA generator states: one per device
+of a single-process run, or one per rank when ``cuda_rng_ranks`` > 0; empty on CPU),
+``best``, ``class_names`` (the map channels, in order), ``init_from`` (``--init-from`` path or
+None). ``best.pt`` adds ``best_source``: ``"validation"`` (lowest validation lateral +
+longitudinal MAE) or ``"last"`` (no validation has run: the latest state).
+
+A checkpoint is portable: rebuilding a model from it never reads the files its config names
+for initialisation (``pretrained_backbone``), since the checkpoint's weights replace them.
 """
 
 from __future__ import annotations
 
+import logging
 import os
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -15,9 +24,15 @@ import torch
 
 from uvilar.errors import UvilarError
 from uvilar.model.contract import LocalizationModel
-from uvilar.model.registry import build_model
+from uvilar.model.registry import get_model_class
 
 FORMAT = "uvilar-checkpoint/1"
+# config fields that load weights from a file when the model is built; skipped when the
+# weights come from a checkpoint (the file may not exist on this machine)
+FILE_INIT_KEYS = ("pretrained_backbone",)
+
+_log = logging.getLogger("uvilar.engine")
+_warned: set[str] = set()
 
 
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
@@ -32,6 +47,10 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
+        last = path.with_name("last.pt")
+        if path.name == "best.pt" and last.is_file():
+            raise UvilarError(f"checkpoint {path} not found (its run predates best.pt without validation); "
+                              f"use {last}")
         raise UvilarError(f"checkpoint {path} not found; give a .pt written by `uvilar train`")
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
@@ -42,9 +61,82 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     return ckpt
 
 
-def model_from_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[LocalizationModel, dict[str, Any]]:
-    """Rebuild the model (plugin + config from the file) with its weights, in eval mode."""
+def build_for_weights(name: str, config: Mapping[str, Any]) -> LocalizationModel:
+    """Plugin ``name`` built for weights that are loaded right after (a checkpoint): the
+    :data:`FILE_INIT_KEYS` files are not read, but ``model.config`` keeps them (provenance)."""
+    cls = get_model_class(name)
+    full = cls.config_class.from_dict(dict(config))
+    skip = {k: None for k in FILE_INIT_KEYS if getattr(full, k, None) is not None}
+    model = cls(full.replace(**skip) if skip else full)
+    model.config = full
+    return model
+
+
+def load_weights(model: LocalizationModel, state: Mapping[str, torch.Tensor], source: str, fix: str,
+                 allow_missing: bool = False, allow_unexpected: bool = False) -> tuple[list[str], list[str]]:
+    """Load ``state`` into ``model``; returns (missing, unexpected) keys.
+
+    Weights whose shapes differ are always refused (UvilarError naming them and ``fix``); missing or
+    unexpected keys are refused unless allowed."""
+    own = model.state_dict()
+    shapes = sorted(k for k in own.keys() & state.keys() if own[k].shape != state[k].shape)
+    missing, unexpected = sorted(own.keys() - state.keys()), sorted(state.keys() - own.keys())
+    if shapes:
+        detail = ", ".join(f"{k} {tuple(state[k].shape)} vs {tuple(own[k].shape)}" for k in shapes[:3])
+        raise UvilarError(f"the weights of {source} do not fit this model config ({len(shapes)} of other shapes: "
+                          f"{detail}{', …' if len(shapes) > 3 else ''}); {fix}")
+    bad = (missing if not allow_missing else []) + (unexpected if not allow_unexpected else [])
+    if bad:
+        raise UvilarError(f"the weights of {source} do not fit this model config (missing {missing[:4]}, "
+                          f"unexpected {unexpected[:4]}); {fix}")
+    model.load_state_dict(dict(state), strict=False)
+    return missing, unexpected
+
+
+def check_class_names(trained: Sequence[str] | None, data_classes: Sequence[str] | None, checkpoint: str,
+                      data: str) -> None:
+    """Refuse data whose map channels are not the ones the checkpoint was trained on, in order.
+
+    ``trained`` empty (a checkpoint written before uvilar recorded them): a warning, once per
+    checkpoint. ``data_classes`` None (a dataset that does not say): nothing to check."""
+    if data_classes is None:
+        return
+    if not trained:
+        if checkpoint not in _warned:
+            _warned.add(checkpoint)
+            _log.warning("%s records no map class names (an older checkpoint), so the channel order "
+                         "of %s cannot be checked; make sure its stores use the training taxonomy", checkpoint, data)
+        return
+    if list(trained) == list(data_classes):
+        return
+    raise UvilarError(f"the map classes of {data} are {list(data_classes)} but {checkpoint} was trained on "
+                      f"{list(trained)} (channel order matters); use a store built with the training taxonomy "
+                      "(--store KEY=PATH), or train a model on this one")
+
+
+def class_names_of(dataset: Any) -> list[str] | None:
+    """The map channels' class names a dataset declares (None when it declares none)."""
+    names = getattr(dataset, "class_names", None)
+    return None if names is None else [str(n) for n in names]
+
+
+def model_from_checkpoint(path: str | Path, device: str | torch.device = "cpu",
+                          overrides: Sequence[str] = ()) -> tuple[LocalizationModel, dict[str, Any]]:
+    """Rebuild the model (plugin + config from the file) with its weights, in eval mode.
+
+    ``overrides``: ``model.config.KEY=VALUE`` strings (``--set``) applied to the recorded config;
+    keys that change parameter shapes are refused when the weights do not fit."""
+    from uvilar.engine.config import model_config_overrides
+
     ckpt = load_checkpoint(path)
-    model = build_model(ckpt["model_name"], ckpt["model_config"])
-    model.load_state_dict(ckpt["state_dict"])
+    config = dict(ckpt["model_config"])
+    fix = f"use a model config that fits {path}"
+    if overrides:
+        config = model_config_overrides(ckpt["model_name"], config, overrides)
+        fix = "override only model.config keys that keep the parameter shapes (e.g. not dim or backbone_width)"
+    model = build_for_weights(ckpt["model_name"], config)
+    _, unexpected = load_weights(model, ckpt["state_dict"], str(path), fix, allow_unexpected=bool(overrides))
+    if unexpected:
+        _log.warning("--set leaves %d weights of %s unused (e.g. %s)", len(unexpected), path,
+                     ", ".join(unexpected[:3]))
     return model.to(device).eval(), ckpt

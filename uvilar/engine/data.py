@@ -1,7 +1,9 @@
 """Resolve a ``--data`` argument to a dataset and its collate function.
 
 * ``PATH`` — a sample set written by the dataset tools, read with
-  ``uvilar.datasets.loader.LocalizationDataset(PATH, split=...)`` and its ``collate``.
+  ``uvilar.datasets.loader.LocalizationDataset(PATH, split=...)`` and its ``collate``;
+  ``stores`` (``--store KEY=PATH``) and ``data_root`` (``--data-root DIR``) replace the store
+  paths and the image root the set recorded (a set moved to another machine).
 * ``synthetic:N[:CAMERAS]`` — :class:`~uvilar.engine.synthetic.SyntheticLocalizationDataset`
   with N samples (and 1 or 6 cameras): a smoke test that needs no data on disk. Each split
   (``train``, ``val``, ``test``) uses its own seed.
@@ -12,7 +14,7 @@
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -28,12 +30,38 @@ from uvilar.errors import UsageError, UvilarError
 SPLIT_SEEDS = {"train": 0, "val": 1, "test": 2}
 
 
+def set_stores(path: Path, stores: Mapping[str, str | Path]) -> dict[str, str | Path]:
+    """``--store`` overrides checked against the stores the set at ``path`` records: a bare PATH
+    (key ``default``) replaces the set's only store; a key the set does not have is refused."""
+    manifest = importlib.import_module("uvilar.datasets.samples").read_manifest(path)
+    bare = importlib.import_module("uvilar.datasets.prepare").DEFAULT_STORE  # the key cli.datasets gives a bare PATH
+    recorded = sorted(manifest.get("stores", {}))
+    out: dict[str, str | Path] = {}
+    for key, value in stores.items():
+        if key not in recorded and key == bare:
+            if len(recorded) != 1:
+                raise UsageError(f"--store {value}: {path} uses {len(recorded)} stores ({', '.join(recorded)}); "
+                                 "say which with --store KEY=PATH")
+            key = recorded[0]
+        elif key not in recorded:
+            raise UsageError(f"--store {key}={value}: {path} has no store {key!r}; its stores are "
+                             f"{', '.join(recorded) or '(none)'}")
+        out[key] = value
+    return out
+
+
 def open_dataset(
-    spec: str, split: str, data: DataConfig | None = None, training: bool = False
+    spec: str, split: str, data: DataConfig | None = None, training: bool = False,
+    stores: Mapping[str, str | Path] | None = None, data_root: str | Path | None = None,
 ) -> tuple[Dataset[Any], Callable[[list[Any]], Batch]]:
-    """(dataset, collate) for ``--data`` and a split; ``training`` turns on the configured augmentation."""
+    """(dataset, collate) for ``--data`` and a split; ``training`` turns on the configured augmentation.
+
+    ``stores`` (store key → path or URL) and ``data_root`` override where a sample set's tile stores
+    and images are (see :func:`set_stores`)."""
     data = data or DataConfig()
     if spec.startswith("synthetic:"):
+        if stores or data_root is not None:
+            raise UsageError("--store and --data-root apply to a sample set directory, not to synthetic:N data")
         parts = spec.split(":")[1:]
         try:
             n = int(parts[0])
@@ -46,6 +74,9 @@ def open_dataset(
     path = Path(spec)
     if not path.exists():
         raise UvilarError(f"--data {path} does not exist; give a sample set directory or synthetic:N")
+    if data_root is not None and not Path(data_root).is_dir():
+        raise UvilarError(f"--data-root {data_root} is not a directory; give the folder the set's image paths are "
+                          "relative to")
     try:
         loader = importlib.import_module("uvilar.datasets.loader")
     except ImportError as e:
@@ -53,7 +84,8 @@ def open_dataset(
     dataset = loader.LocalizationDataset(
         path, split=split, image_size=data.image_size, map_resolution_m=data.map_resolution_m,
         max_cameras=data.max_cameras, train_augment=training and data.train_augment,
-        augment_strength=data.augment_strength)
+        augment_strength=data.augment_strength, stores=set_stores(path, stores) if stores else None,
+        data_root=data_root)
     if len(dataset) == 0:
         raise UvilarError(f"split {split!r} of {path} is empty; choose a split the set has (see its manifest.json)")
     return dataset, loader.collate
