@@ -75,7 +75,7 @@ def test_resume_after_an_interruption_matches_an_uninterrupted_run(tmp_path: Pat
     for k, v in sa["state_dict"].items():
         torch.testing.assert_close(sb["state_dict"][k], v, rtol=1e-6, atol=1e-7, msg=k)
     log = [json.loads(x) for x in (tmp_path / "b" / "log.jsonl").read_text().splitlines()]
-    assert [r["epoch"] for r in log] == [1, 2]
+    assert [r["epoch"] for r in log if r["kind"] == "epoch"] == [1, 2]
 
 
 def test_training_in_chunks_with_stop_at_step_matches_one_run(tmp_path: Path) -> None:
@@ -93,6 +93,7 @@ def test_training_in_chunks_with_stop_at_step_matches_one_run(tmp_path: Path) ->
 def test_epochs_are_validated_logged_and_plotted(tmp_path: Path) -> None:
     train(run_config(epochs=2), dataset(4), tmp_path / "run", collate, val_set=dataset(2, seed=1), quiet=True)
     rows = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    rows = [r for r in rows if r["kind"] == "epoch"]
     assert len(rows) == 2
     for r in rows:
         assert r["val"]["num_frames"] == 2 and r["val"]["lateral_m_mae"] >= 0
@@ -131,5 +132,6 @@ def test_ddp_under_torchrun_shards_the_data(tmp_path: Path, tiny_yaml: Path) -> 
         cwd=Path(__file__).resolve().parents[2], env=env, capture_output=True, text=True, timeout=300, check=False)
     assert out.returncode == 0, out.stderr[-2000:]
     log = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    log = [r for r in log if r["kind"] == "epoch"]
     assert len(log) == 1 and log[0]["step"] == 2  # 4 samples / 2 ranks / batch 1
     assert load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")["step"] == 2

@@ -1,40 +1,74 @@
 """Training loop over any model plugin: AdamW, warmup + schedule, clipping, AMP on CUDA,
-atomic weights-only checkpoints, exact resume, per-epoch validation, DDP under torchrun.
+atomic weights-only checkpoints, exact resume, validation, fine-tuning, DDP under torchrun.
 
 Run directory layout::
 
-    RUN/config.yaml            resolved run config (data-derived model fields filled in)
-    RUN/checkpoints/last.pt    latest state (resume point); best.pt: lowest val lateral + longitudinal MAE;
-                           epoch_NNN.pt after each epoch
-    RUN/log.jsonl              one JSON line per epoch: losses, LR, validation metrics, timing
-    RUN/metrics.png            training loss and validation errors per epoch
+    RUN/config.yaml                 resolved run config (data-derived model fields filled in)
+    RUN/checkpoints/last.pt         latest state (the resume point)
+    RUN/checkpoints/best.pt         lowest validation lateral + longitudinal MAE (best_source "validation");
+                                    until a validation has run, or without one, the latest state ("last")
+    RUN/checkpoints/epoch_NNN.pt    after each epoch
+    RUN/checkpoints/step_NNNNNN.pt  the train.keep_last_k latest periodic checkpoints (every checkpoint_every_steps)
+    RUN/log.jsonl                   a row per step, validation and epoch (see uvilar.engine.runlog)
+    RUN/tensorboard/                the same as TensorBoard events (train.logger: tensorboard)
+    RUN/metrics.png                 training loss and validation errors per epoch
+
+A run starts in one of three ways:
+
+* **new** (no ``last.pt`` in RUN, or ``resume=False``: ``--restart``);
+* **resume** (rerun the same command): ``last.pt`` continues exactly — weights, optimizer, schedule,
+  CPU and CUDA RNG, position in the epoch. The resolved config must equal the saved one, or the
+  run is refused naming the changed keys, unless ``allow_config_change``
+  (``--allow-config-change``); the keys of :data:`RESUME_FREE_KEYS` do not change what is learnt
+  and may differ between chunks;
+* **init_from** a checkpoint (``--init-from``, fine-tuning): its weights only (shapes must match;
+  missing and unexpected keys are reported), a new optimizer and schedule, step 0.
+
+Under DDP (torchrun) each rank trains on its shard and validates its shard of the val split; the
+per-frame errors are gathered, so every rank gets the metrics of a single-process validation.
+BatchNorm is synchronised across ranks on CUDA (SyncBatchNorm).
 """
 
 from __future__ import annotations
 
-import json
+import logging
 import math
 import os
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
+import numpy as np
 import torch
 import torch.distributed as dist
 import yaml
-from torch.utils.data import DataLoader, Dataset, Sampler
+from numpy.typing import NDArray
+from torch.utils.data import DataLoader, Dataset, Sampler, Subset
 from tqdm import tqdm
 
 from uvilar.batch import Batch
-from uvilar.engine.checkpoint import load_checkpoint, save_checkpoint
-from uvilar.engine.config import RunConfig, TrainConfig
+from uvilar.engine.checkpoint import (
+    build_for_weights,
+    check_class_names,
+    class_names_of,
+    load_checkpoint,
+    load_weights,
+    save_checkpoint,
+)
+from uvilar.engine.config import DataConfig, RunConfig, TrainConfig, config_changes
 from uvilar.engine.infer import predict_dataset
+from uvilar.engine.runlog import RunLog, check_logger
 from uvilar.errors import UvilarError
 from uvilar.metrics import pose_errors, summarize
 from uvilar.model.contract import LocalizationModel
 from uvilar.model.registry import build_model, get_model_class
+
+# train keys that do not change what a run learns: a resumed run may change them
+RESUME_FREE_KEYS = ("train.num_workers", "train.checkpoint_every_steps", "train.keep_last_k", "train.logger")
+
+_log = logging.getLogger("uvilar.engine")
 
 
 class EpochSampler(Sampler[int]):
@@ -111,50 +145,138 @@ def init_distributed(device: str) -> DistInfo:
     return DistInfo(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", 0)))
 
 
-def plot_log(log_path: Path, png_path: Path) -> None:
-    """Loss and validation errors per epoch → PNG (matplotlib Agg)."""
-    import matplotlib
+def gather(obj: Any, info: DistInfo) -> list[Any]:
+    """``obj`` of every rank, in rank order (a collective under DDP)."""
+    if info.world == 1:
+        return [obj]
+    out: list[Any] = [None] * info.world
+    dist.all_gather_object(out, obj)
+    return out
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    rows = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()]
-    if not rows:
+def rng_state(dev: torch.device, info: DistInfo, collective: bool = True) -> dict[str, Any]:
+    """The random generators' states for an exact resume: CPU, and CUDA when it is used — every
+    device's state in a single process, each rank's own device under DDP (gathered: every rank
+    must call; ``collective=False``, for a save only rank 0 reaches, records no CUDA state)."""
+    state: dict[str, Any] = {"torch_rng": torch.get_rng_state(), "cuda_rng": [], "cuda_rng_ranks": 0}
+    if dev.type == "cuda" and torch.cuda.is_available():
+        if info.world == 1:
+            state["cuda_rng"] = list(torch.cuda.get_rng_state_all())
+        elif collective:
+            state["cuda_rng"] = gather(torch.cuda.get_rng_state(dev), info)
+            state["cuda_rng_ranks"] = info.world
+    return state
+
+
+def restore_rng(state: dict[str, Any], dev: torch.device, info: DistInfo) -> None:
+    """Set the generators from :func:`rng_state`'s record; a CUDA record on a CPU run is ignored."""
+    torch.set_rng_state(state["torch_rng"])
+    cuda = list(state.get("cuda_rng") or [])
+    if not cuda or dev.type != "cuda" or not torch.cuda.is_available():
         return
-    ep = [r["epoch"] for r in rows]
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
-    axes[0].plot(ep, [r["train"]["total"] for r in rows], "o-")
-    axes[0].set(xlabel="epoch", ylabel="train loss", title="training loss")
-    for key, label in (("lateral_m_mae", "lateral MAE (m)"), ("longitudinal_m_mae", "longitudinal MAE (m)"),
-                       ("orientation_deg_mae", "orientation MAE (°)")):
-        vals = [r["val"].get(key, float("nan")) if r.get("val") else float("nan") for r in rows]
-        axes[1].plot(ep, vals, "o-", label=label)
-    axes[1].set(xlabel="epoch", title="validation")
-    axes[1].legend()
-    fig.tight_layout()
-    tmp = png_path.with_name(png_path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    os.replace(tmp, png_path)
+    ranks = int(state.get("cuda_rng_ranks") or 0)
+    if ranks == 0 and info.world == 1:
+        for index, s in enumerate(cuda[:torch.cuda.device_count()]):
+            torch.cuda.set_rng_state(s, index)
+    elif ranks == info.world:
+        torch.cuda.set_rng_state(cuda[info.rank], dev)
+    elif info.main:
+        _log.warning("the checkpoint's CUDA random state is from %d process(es), this run has %d: "
+                     "CUDA random streams start afresh", max(ranks, 1), info.world)
+
+
+def val_shard(n: int, batch_size: int, max_batches: int | None = None, rank: int = 0, world: int = 1) -> list[int]:
+    """The validation frames of ``rank`` of ``world``: every ``world``-th of the first
+    ``max_batches × batch_size`` (all with None); the shards partition one process's frames."""
+    total = n if max_batches is None else min(n, max_batches * batch_size)
+    return list(range(rank, total, world))
+
+
+def shard_errors(model: LocalizationModel, dataset: Dataset[Any], collate_fn: Callable[[list[Any]], Batch],
+                 indices: Sequence[int], batch_size: int, device: torch.device) -> dict[str, list[float]]:
+    """Per-frame pose errors (:func:`uvilar.metrics.pose_errors`) of ``dataset[indices]``, with ``index``."""
+    rows = predict_dataset(model, Subset(dataset, list(indices)), collate_fn, batch_size=batch_size, device=device,
+                           quiet=True)
+    if any(r.get("gt_pose_world") is None for r in rows):
+        raise UvilarError("the validation split has frames without ground truth; pass --no-val, or --val-data "
+                          "with a split that has it")
+    errs = pose_errors([r["pose_world"] for r in rows], [r["gt_pose_world"] for r in rows])
+    return {"index": [float(i) for i in indices], **{k: v.tolist() for k, v in errs.items()}}
+
+
+def merge_errors(parts: Sequence[dict[str, list[float]]]) -> dict[str, NDArray[np.float64]]:
+    """The shards' errors as one set, in frame order (as one process would have them)."""
+    order = np.argsort(np.concatenate([np.asarray(p["index"]) for p in parts]), kind="stable")
+    return {k: np.concatenate([np.asarray(p[k], dtype=np.float64) for p in parts])[order]
+            for k in parts[0] if k != "index"}
 
 
 def validate(model: LocalizationModel, dataset: Dataset[Any], collate_fn: Callable[[list[Any]], Batch],
-             cfg: TrainConfig, device: torch.device) -> dict[str, Any]:
-    rows = predict_dataset(model, dataset, collate_fn, batch_size=cfg.batch_size, device=device, quiet=True,
-                           max_batches=cfg.val_max_batches)
-    errs = pose_errors([r["pose_world"] for r in rows], [r["gt_pose_world"] for r in rows])
-    return summarize(errs)
+             cfg: TrainConfig, device: torch.device, info: DistInfo | None = None) -> dict[str, Any]:
+    """The paper's metrics on ``dataset`` (at most ``cfg.val_max_batches`` batches). Under DDP every
+    rank predicts its :func:`val_shard` and gets the metrics of all frames."""
+    info = info or DistInfo()
+    indices = val_shard(len(dataset), cfg.batch_size, cfg.val_max_batches, info.rank, info.world)  # type: ignore[arg-type]
+    parts = gather(shard_errors(model, dataset, collate_fn, indices, cfg.batch_size, device), info)
+    return summarize(merge_errors(parts))
+
+
+def _run_dict(model_name: str, model_config: dict[str, Any], train: dict[str, Any] | None,
+              data: dict[str, Any] | None) -> dict[str, Any]:
+    """A run config as plain nested dicts with every default filled in (for comparing runs)."""
+    def full(parse: Callable[[Any], Any], d: dict[str, Any] | None) -> dict[str, Any]:
+        try:
+            return cast(dict[str, Any], parse(d).to_dict())
+        except (UvilarError, TypeError):  # a config this version cannot read: compare it as it is
+            return dict(d or {})
+
+    return {"model": {"name": model_name, "config": full(get_model_class(model_name).config_class.from_dict,
+                                                         model_config)},
+            "train": full(TrainConfig.from_dict, train), "data": full(DataConfig.from_dict, data)}
+
+
+def resume_changes(state: dict[str, Any], run: RunConfig, model_config: dict[str, Any],
+                   init_from: str | None) -> list[str]:
+    """``["train.lr: 0.001 → 0.0003", ...]``: where ``run`` differs from the checkpoint's run."""
+    old = _run_dict(state["model_name"], state["model_config"], state.get("train_config"), state.get("data_config"))
+    new = _run_dict(run.model_name, model_config, run.train.to_dict(), run.data.to_dict())
+    if init_from is not None:
+        old["init_from"], new["init_from"] = state.get("init_from"), init_from
+    return config_changes(old, new, RESUME_FREE_KEYS)
+
+
+def prune_step_checkpoints(ckpt_dir: Path, keep: int, step: int) -> None:
+    """Keep the ``keep`` latest ``step_NNNNNN.pt`` up to ``step``; later ones (an abandoned run) go too."""
+    numbered = []
+    for p in ckpt_dir.glob("step_*.pt"):
+        try:
+            numbered.append((int(p.stem.removeprefix("step_")), p))
+        except ValueError:
+            continue
+    numbered.sort()
+    upto = [p for n, p in numbered if n <= step]
+    for p in [p for n, p in numbered if n > step] + upto[:max(0, len(upto) - keep)]:
+        p.unlink(missing_ok=True)
+
+
+def _optimizer(cfg: TrainConfig, params: list[torch.nn.Parameter]) -> torch.optim.Optimizer:
+    if cfg.optimizer == "adamw":
+        return torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    if cfg.optimizer == "adam":
+        return torch.optim.Adam(params, lr=cfg.lr)
+    return torch.optim.SGD(params, lr=cfg.lr, momentum=0.9, weight_decay=cfg.weight_decay)
 
 
 def train(
     run: RunConfig, train_set: Dataset[Any], out_dir: str | Path, collate_fn: Callable[[list[Any]], Batch],
     val_set: Dataset[Any] | None = None, device: str = "cpu", resume: bool = True, quiet: bool = False,
-    stop_at_step: int | None = None,
+    stop_at_step: int | None = None, init_from: str | Path | None = None, allow_config_change: bool = False,
 ) -> Path:
     """Train ``run.model_name`` on ``train_set``; returns the path of ``last.pt``.
 
     Rerunning with the same ``out_dir`` resumes from ``checkpoints/last.pt`` (same
-    weights, optimizer, schedule, RNG and position in the epoch as when it stopped).
+    weights, optimizer, schedule, RNG and position in the epoch as when it stopped; see the
+    module docstring for a changed config and for ``init_from``).
     ``stop_at_step`` pauses after that many steps in total (checkpointed in ``last.pt``) while the
     LR schedule keeps its horizon (``max_steps`` / ``epochs``): training in chunks with a growing
     ``stop_at_step`` ends with the weights of one uninterrupted run. (Raising ``max_steps`` between
@@ -162,66 +284,133 @@ def train(
     """
     out = Path(out_dir)
     ckpt_dir = out / "checkpoints"
-    last = ckpt_dir / "last.pt"
+    last, best_path = ckpt_dir / "last.pt", ckpt_dir / "best.pt"
     info = init_distributed(device)
     dev = torch.device(f"cuda:{info.local_rank}" if device.startswith("cuda") and info.world > 1 else device)
+    if dev.type == "cuda" and info.world > 1:
+        torch.cuda.set_device(dev)  # NCCL collectives (all_gather_object) run on the current device
     cfg = run.train
+    check_logger(cfg.logger)  # before anything is written (every rank: none waits for one that failed)
+    if len(train_set) == 0:  # type: ignore[arg-type]
+        raise UvilarError("the training split is empty; check --data and train.train_split")
+    from uvilar.datasets.loader import require_ground_truth
+
+    require_ground_truth(train_set, "training")  # a GT-free set (a GNSS log) cannot train
+    if val_set is not None:
+        require_ground_truth(val_set, "validation")
+    declared = class_names_of(train_set)  # None: a dataset that does not say (nothing to check)
+    classes = declared or []
+    val_classes = None if val_set is None else class_names_of(val_set)
+    if classes and val_classes is not None and val_classes != classes:
+        raise UvilarError(f"the validation data has map classes {val_classes} but the training data {classes}; "
+                          "validate on a set whose stores use the training taxonomy (--val-data)")
+    model_config = fill_from_data(run.model_name, run.model_config, train_set[0])
     state = load_checkpoint(last) if (resume and last.is_file()) else None
+    init: dict[str, Any] | None = None
+    init_path = None if init_from is None else str(Path(init_from).resolve())
     if state is not None:
-        model_config = state["model_config"]
         if state["model_name"] != run.model_name:
             raise UvilarError(f"{last} is a {state['model_name']!r} run, not {run.model_name!r}; use a new --out")
-    else:
-        if len(train_set) == 0:  # type: ignore[arg-type]
-            raise UvilarError("the training split is empty; check --data and train.train_split")
-        model_config = fill_from_data(run.model_name, run.model_config, train_set[0])
+        check_class_names(state.get("class_names"), declared, str(last), "the training data")
+        changes = resume_changes(state, run, model_config, init_path)
+        if changes and not allow_config_change:
+            raise UvilarError(f"{out} was trained with another config (changed: {'; '.join(changes)}); rerun with "
+                              f"its config ({out / 'config.yaml'}), pass --allow-config-change to continue with "
+                              "the new one, --restart to start afresh, or choose another --out")
+        if changes and info.main:
+            _log.warning("resuming %s with a changed config: %s", out, "; ".join(changes))
+        init_path = state.get("init_from")
+    elif init_path is not None:
+        init = load_checkpoint(init_path)
+        if init["model_name"] != run.model_name:
+            raise UvilarError(f"--init-from {init_from} holds a {init['model_name']!r} model but the config trains "
+                              f"{run.model_name!r}; give a {run.model_name} checkpoint or set model.name: "
+                              f"{init['model_name']}")
+        check_class_names(init.get("class_names"), declared, str(init_from), "the training data")
     torch.manual_seed(cfg.seed)
-    model = build_model(run.model_name, model_config).to(dev)
+    # weights from a checkpoint replace the initial ones: files named by the config are not read
+    model = (build_for_weights if state is not None or init is not None else build_model)(
+        run.model_name, model_config).to(dev)
+    if info.world > 1 and dev.type == "cuda":
+        model = cast(LocalizationModel, torch.nn.SyncBatchNorm.convert_sync_batchnorm(model))
     resolved = RunConfig(run.model_name, model.config.to_dict(), cfg, run.data)
     if info.main:
         out.mkdir(parents=True, exist_ok=True)
         (out / "config.yaml").write_text(yaml.safe_dump(resolved.to_dict(), sort_keys=False))
     params = [p for p in model.parameters() if p.requires_grad]
-    if cfg.optimizer == "adamw":
-        opt: torch.optim.Optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    elif cfg.optimizer == "adam":
-        opt = torch.optim.Adam(params, lr=cfg.lr)
-    else:
-        opt = torch.optim.SGD(params, lr=cfg.lr, momentum=0.9, weight_decay=cfg.weight_decay)
+    opt = _optimizer(cfg, params)
     sampler = EpochSampler(len(train_set), cfg.seed, info.rank, info.world)  # type: ignore[arg-type]
     steps_per_epoch = math.ceil(len(sampler.indices()) / cfg.batch_size)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, make_lr_lambda(cfg, steps_per_epoch))
     use_amp = cfg.amp and dev.type == "cuda"
     scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
     epoch, step, batch_in_epoch, best = 0, 0, 0, float("inf")
+    init_report: dict[str, list[str]] = {}
     if state is not None:
-        model.load_state_dict(state["state_dict"])
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        scaler.load_state_dict(state["scaler"])
+        load_weights(model, state["state_dict"], str(last), "train this architecture from these weights with "
+                     f"--init-from {last} and a new --out")
+        try:
+            opt.load_state_dict(state["optimizer"])
+            sched.load_state_dict(state["scheduler"])
+            scaler.load_state_dict(state["scaler"])
+        except (ValueError, KeyError, RuntimeError) as e:
+            raise UvilarError(f"the optimizer state of {last} does not fit this config ({e}); fine-tune with "
+                              f"--init-from {last} and a new --out, or --restart") from e
         epoch, step, batch_in_epoch, best = state["epoch"], state["step"], state["batch_in_epoch"], state["best"]
-        torch.set_rng_state(state["torch_rng"])
+        init_report = dict(state.get("init_report") or {})
+        restore_rng(state, dev, info)
+    elif init is not None:
+        missing, unexpected = load_weights(
+            model, init["state_dict"], str(init_from), "fine-tune a model of the same shapes (dim, widths, bins, "
+            "in_channels as in the checkpoint's config)", allow_missing=True, allow_unexpected=True)
+        init_report = {"missing": missing, "unexpected": unexpected}
+        if info.main and (missing or unexpected):
+            _log.warning("--init-from %s: %d weights are not in the checkpoint (left as initialised%s), %d of its "
+                         "weights are unused%s", init_from, len(missing), f": {', '.join(missing[:4])}" if missing
+                         else "", len(unexpected), f": {', '.join(unexpected[:4])}" if unexpected else "")
     net: torch.nn.Module = model
     if info.world > 1:
         net = torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[dev.index] if dev.type == "cuda" else None)
+    runlog = RunLog(out, step, epoch, cfg.logger, enabled=info.main)
 
     def payload() -> dict[str, Any]:
         return {"model_name": run.model_name, "model_config": model.config.to_dict(), "train_config": cfg.to_dict(),
                 "data_config": run.data.to_dict(),
                 "state_dict": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                 "scaler": scaler.state_dict(), "epoch": epoch, "step": step, "batch_in_epoch": batch_in_epoch,
-                "torch_rng": torch.get_rng_state(), "best": best,
-                "class_names": list(getattr(train_set, "class_names", []) or [])}
+                "best": best, "class_names": classes, "init_from": init_path, "init_report": init_report}
 
-    def save(path: Path) -> None:
+    def save(*targets: tuple[Path, dict[str, Any]], collective: bool = True) -> None:
+        rng = rng_state(dev, info, collective)  # every rank calls: a collective under DDP on CUDA
         if info.main:
-            save_checkpoint(path, payload())
+            base = payload()
+            for path, extra in targets:
+                save_checkpoint(path, {**base, **rng, **extra})
+
+    def save_last(collective: bool = True) -> None:
+        targets: list[tuple[Path, dict[str, Any]]] = [(last, {})]
+        if not math.isfinite(best):  # no validation has chosen best.pt (yet): it is the latest state
+            targets.append((best_path, {"best_source": "last"}))
+        save(*targets, collective=collective)
+
+    def run_validation() -> dict[str, Any]:
+        nonlocal best
+        assert val_set is not None
+        if info.world > 1:  # each rank's BatchNorm statistics saw its own last batch: validate rank 0's (saved) model
+            for buffer in model.buffers():
+                dist.broadcast(buffer, 0)
+        val = validate(model, val_set, collate_fn, cfg, dev, info)
+        score = val["lateral_m_mae"] + val["longitudinal_m_mae"]
+        if score < best:
+            best = score
+            save((best_path, {"best_source": "validation"}))
+        return val
 
     def more() -> bool:  # below max_steps and the pause point (reads the loop's `step`)
         return (cfg.max_steps is None or step < cfg.max_steps) and (stop_at_step is None or step < stop_at_step)
 
-    log_path = out / "log.jsonl"
+    val_at: tuple[int, dict[str, Any]] | None = None  # the latest validation (step, metrics)
     try:
         while epoch < cfg.epochs and more():
             sampler.epoch, sampler.start = epoch, batch_in_epoch * cfg.batch_size
@@ -236,10 +425,11 @@ def train(
             model.train()
             sums: dict[str, float] = {}
             count = 0
-            t0 = time.perf_counter()
+            t0 = t_prev = time.perf_counter()
             bar = tqdm(loader, total=steps_per_epoch, initial=batch_in_epoch, desc=f"epoch {epoch + 1}/{cfg.epochs}",
                        unit="batch", disable=quiet or not info.main, dynamic_ncols=True)
             for batch in bar:
+                frames = len(batch["frame_id"]) if "frame_id" in batch else cfg.batch_size
                 batch = to_device(batch, dev)
                 with torch.autocast(device_type=dev.type, dtype=torch.float16, enabled=use_amp):
                     output = net(batch)
@@ -254,43 +444,46 @@ def train(
                 if cfg.grad_clip_norm > 0:
                     scaler.unscale_(opt)
                     torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip_norm)
+                lr = float(opt.param_groups[0]["lr"])
                 scaler.step(opt)
                 scaler.update()
                 sched.step()
                 step += 1
                 batch_in_epoch += 1
                 count += 1
-                for k, v in losses.items():
-                    sums[k] = sums.get(k, 0.0) + float(v.detach())
-                bar.set_postfix(loss=f"{float(losses['total'].detach()):.3f}", lr=f"{sched.get_last_lr()[0]:.2e}")
+                terms = {k: float(v.detach()) for k, v in losses.items()}
+                for k, v in terms.items():
+                    sums[k] = sums.get(k, 0.0) + v
+                now = time.perf_counter()
+                runlog.step(step, epoch + 1, terms, lr, frames * info.world / max(now - t_prev, 1e-9), now - t_prev)
+                bar.set_postfix(loss=f"{terms['total']:.3f}", lr=f"{sched.get_last_lr()[0]:.2e}")
+                if val_set is not None and cfg.val_every_steps > 0 and step % cfg.val_every_steps == 0:
+                    val_at = (step, run_validation())
+                    runlog.val(step, epoch + 1, val_at[1])
                 if step % cfg.checkpoint_every_steps == 0:
-                    save(last)
+                    step_file = ckpt_dir / f"step_{step:06d}.pt"
+                    save((last, {}), *([(step_file, {})] if cfg.keep_last_k > 0 else []))
+                    if info.main and cfg.keep_last_k > 0:
+                        prune_step_checkpoints(ckpt_dir, cfg.keep_last_k, step)
+                t_prev = time.perf_counter()  # validation and saving are not the next step's time
                 if not more():
                     break
             bar.close()
             if batch_in_epoch >= steps_per_epoch:  # epoch complete: validate, log, move on
                 train_means = {k: v / max(count, 1) for k, v in sums.items()}
-                val = validate(model, val_set, collate_fn, cfg, dev) if (val_set is not None and info.main) else None
-                if info.world > 1:
-                    dist.barrier()  # the other ranks wait for rank 0's validation
+                val = None
+                if val_set is not None and cfg.val_per_epoch:
+                    val = val_at[1] if val_at is not None and val_at[0] == step else run_validation()
                 epoch, batch_in_epoch = epoch + 1, 0
-                if val is not None and info.main:
-                    score = val["lateral_m_mae"] + val["longitudinal_m_mae"]
-                    if score < best:
-                        best = score
-                        save(ckpt_dir / "best.pt")
-                if info.main:
-                    with log_path.open("a") as f:
-                        f.write(json.dumps({"epoch": epoch, "step": step, "lr": sched.get_last_lr()[0],
-                                            "time_s": time.perf_counter() - t0, "train": train_means,
-                                            "val": val}) + "\n")
-                    plot_log(log_path, out / "metrics.png")
-                    save(ckpt_dir / f"epoch_{epoch:03d}.pt")
-            save(last)
+                runlog.epoch(epoch, step, float(sched.get_last_lr()[0]), time.perf_counter() - t0, train_means, val,
+                             png=out / "metrics.png")
+                save((ckpt_dir / f"epoch_{epoch:03d}.pt", {}))
+            save_last()
     except KeyboardInterrupt:
-        save(last)  # the position reached so far; rerun the same command to resume
+        save_last(collective=False)  # the position reached so far; rerun the same command to resume
         raise
     finally:
+        runlog.close()
         if info.world > 1 and dist.is_initialized():
             dist.barrier()
     return last
