@@ -36,13 +36,22 @@ def cmd_models_list(args: argparse.Namespace) -> int:
     return 0
 
 
+def parse_store_args(items: list[str] | None) -> dict[str, str] | None:
+    """``--store [KEY=]PATH`` items → {key: path} (a bare PATH: the set's only store), or None."""
+    if not items:
+        return None
+    from cli.datasets import _stores as parse_stores  # one parser for every --store
+
+    return parse_stores(items)
+
+
 def cmd_train(args: argparse.Namespace) -> int:
-    from uvilar.engine.config import load_run_config
+    from uvilar.engine.config import apply_overrides, load_run_config
     from uvilar.engine.data import open_dataset
     from uvilar.engine.train import train
 
-    run = load_run_config(args.config)
-    overrides: dict[str, Any] = {}
+    run = apply_overrides(load_run_config(args.config), args.set)
+    overrides: dict[str, Any] = {}  # the shortcuts, after --set
     if args.epochs is not None:
         overrides["epochs"] = args.epochs
     if args.max_steps is not None:
@@ -53,17 +62,28 @@ def cmd_train(args: argparse.Namespace) -> int:
         overrides["train_split"] = args.train_split
     if args.val_split is not None:
         overrides["val_split"] = args.val_split
+    if args.logger is not None:
+        overrides["logger"] = args.logger
     if overrides:
         run = dataclasses.replace(run, train=dataclasses.replace(run.train, **overrides))
-    train_set, collate = open_dataset(args.data, run.train.train_split, run.data, training=True)
+    stores = parse_store_args(args.store)
+    train_set, collate = open_dataset(args.data, run.train.train_split, run.data, training=True, stores=stores,
+                                      data_root=args.data_root)
     val_set = None
     if not args.no_val:
+        same = args.val_data is None  # --store / --data-root describe --data's set
         try:
-            val_set, _ = open_dataset(args.val_data or args.data, run.train.val_split, run.data)
+            val_set, _ = open_dataset(args.val_data or args.data, run.train.val_split, run.data,
+                                      stores=stores if same else None, data_root=args.data_root if same else None)
+            from uvilar.datasets.loader import require_ground_truth
+
+            require_ground_truth(val_set, "validation")
         except UvilarError as e:
-            print(f"uvilar: no validation split ({e}); training without validation", file=sys.stderr)
+            print(f"uvilar: no validation split ({e}); training without validation "
+                  "(best.pt is the latest state)", file=sys.stderr)
     last = train(run, train_set, args.out, collate, val_set=val_set, device=_device(args.device),
-                 resume=not args.restart, quiet=args.quiet, stop_at_step=args.stop_at_step)
+                 resume=not args.restart, quiet=args.quiet, stop_at_step=args.stop_at_step,
+                 init_from=args.init_from, allow_config_change=args.allow_config_change)
     print(f"checkpoint: {last}")
     return 0
 
@@ -105,22 +125,28 @@ def _figure_writer(model: Any, count: int) -> tuple[Any, Any]:
 
 
 def run_infer(checkpoint: str, data: str, split: str, out: str, device: str, batch_size: int, force: bool,
-              quiet: bool, figures: int, images: str = "real", images_seed: int = 0) -> Path:
-    from uvilar.engine.checkpoint import model_from_checkpoint
+              quiet: bool, figures: int, images: str = "real", images_seed: int = 0,
+              stores: dict[str, str] | None = None, data_root: str | None = None,
+              overrides: list[str] | None = None) -> Path:
+    from uvilar.engine.checkpoint import check_class_names, class_names_of, model_from_checkpoint
     from uvilar.engine.config import DataConfig
     from uvilar.engine.data import image_control, open_dataset
     from uvilar.engine.infer import predict_dataset, write_predictions
 
     if Path(out).exists() and not force:
         raise UvilarError(f"{out} already exists; choose another --out or pass --force to replace it")
-    model, ckpt = model_from_checkpoint(checkpoint, _device(device))
+    model, ckpt = model_from_checkpoint(checkpoint, _device(device), overrides or ())
     # read the data the way the model was trained on it (image size, crop resolution, cameras)
-    dataset, collate = open_dataset(data, split, DataConfig.from_dict(ckpt.get("data_config")))
+    dataset, collate = open_dataset(data, split, DataConfig.from_dict(ckpt.get("data_config")), stores=stores,
+                                    data_root=data_root)
+    check_class_names(ckpt.get("class_names"), class_names_of(dataset), str(checkpoint), f"--data {data}")
     dataset, collate = image_control(dataset, collate, images, images_seed)  # the image-blind controls
     on_batch, writer = _figure_writer(model, figures) if figures > 0 else (None, None)
     rows = predict_dataset(model, dataset, collate, batch_size=batch_size, device=device, quiet=quiet,
                            on_batch=on_batch)
-    meta = {"model_name": ckpt["model_name"], "model_config": ckpt["model_config"], "checkpoint": str(checkpoint),
+    meta = {"model_name": ckpt["model_name"],
+            "model_config": model.config.to_dict() if overrides else ckpt["model_config"],
+            "model_overrides": list(overrides or []), "checkpoint": str(checkpoint),
             "step": ckpt["step"], "data": data, "split": split, "device": device, "images": images,
             "images_seed": images_seed if images == "shuffle" else None}
     return write_predictions(rows, out, meta, force=force, extra_writer=writer)
@@ -128,7 +154,8 @@ def run_infer(checkpoint: str, data: str, split: str, out: str, device: str, bat
 
 def cmd_infer(args: argparse.Namespace) -> int:
     out = run_infer(args.checkpoint, args.data, args.split, args.out, args.device, args.batch_size, args.force,
-                    args.quiet, args.figures, args.images, args.images_seed)
+                    args.quiet, args.figures, args.images, args.images_seed, parse_store_args(args.store),
+                    args.data_root, args.set)
     print(f"predictions: {out}")
     return 0
 
@@ -141,10 +168,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             raise UsageError("give PRED (a directory from `uvilar infer`) or both --checkpoint and --data")
         out = args.out or str(Path(args.checkpoint).with_suffix("")) + f"-{args.split}-pred"
         pred = run_infer(args.checkpoint, args.data, args.split, out, args.device, args.batch_size, args.force,
-                         args.quiet, 0, args.images, args.images_seed)
+                         args.quiet, 0, args.images, args.images_seed, parse_store_args(args.store), args.data_root,
+                         args.set)
     else:
         if args.checkpoint or args.data:
             raise UsageError("give either PRED or --checkpoint with --data, not both")
+        if args.store or args.data_root or args.set:
+            raise UsageError("--store, --data-root and --set apply when predicting (--checkpoint with --data), "
+                             "not to an existing PRED")
         if args.images != "real":
             raise UsageError("--images applies when predicting (--checkpoint with --data); "
                              "PRED records the mode it was predicted with")
@@ -164,6 +195,21 @@ def _image_args(p: argparse.ArgumentParser) -> None:
                         "shuffle = each frame gets another frame's images (a seeded derangement over the split; "
                         "its own intrinsics / extrinsics); default real")
     p.add_argument("--images-seed", type=int, default=0, help="seed of the --images shuffle permutation")
+
+
+def data_location_args(p: argparse.ArgumentParser) -> None:
+    """``--store`` and ``--data-root``: where a sample set's tile stores and images are now."""
+    p.add_argument("--store", action="append", default=[], metavar="[KEY=]PATH",
+                   help="use this tile store for the set's store KEY (a bare PATH: the set's only store); "
+                        "repeatable. `uvilar datasets info SET` lists the keys")
+    p.add_argument("--data-root", metavar="DIR",
+                   help="the folder the set's image paths are relative to (a set moved to another machine)")
+
+
+def model_set_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--set", action="append", default=[], metavar="model.config.KEY=VALUE",
+                   help="override a model config key of the checkpoint (YAML value), repeatable; keys that change "
+                        "parameter shapes are refused")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -187,7 +233,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--batch-size", type=int, help="override train.batch_size")
     tr.add_argument("--train-split", help="override train.train_split (e.g. mini_train)")
     tr.add_argument("--val-split", help="override train.val_split (e.g. mini_val)")
+    tr.add_argument("--set", action="append", default=[], metavar="KEY.PATH=VALUE",
+                    help="override a config key: model.config.KEY, train.KEY or data.KEY (a YAML value typed by "
+                         "the config, e.g. train.lr=1.0e-4, data.image_size=[128,256]), repeatable; the shortcuts "
+                         "above apply after it")
+    tr.add_argument("--logger", choices=("jsonl", "tensorboard"),
+                    help="override train.logger: tensorboard also writes RUN/tensorboard/ "
+                         "(pip install 'uvilar[tensorboard]')")
+    tr.add_argument("--init-from", metavar="CKPT",
+                    help="fine-tune: start a new run from CKPT's weights (matching shapes; missing/unexpected keys "
+                         "are reported) with a new optimizer and schedule from step 0")
     tr.add_argument("--restart", action="store_true", help="ignore RUN/checkpoints/last.pt and start afresh")
+    tr.add_argument("--allow-config-change", action="store_true",
+                    help="resume RUN although the resolved config differs from its saved one (the changed keys are "
+                         "listed); without it such a rerun is refused")
+    data_location_args(tr)
     tr.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=cmd_train)
 
@@ -200,6 +260,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     inf.add_argument("--batch-size", type=int, default=4)
     inf.add_argument("--figures", type=int, default=0, help="draw the first N frames into PRED/figures/")
     _image_args(inf)
+    data_location_args(inf)
+    model_set_arg(inf)
     inf.add_argument("--force", action="store_true", help="replace an existing PRED")
     inf.add_argument("-q", "--quiet", action="store_true")
     inf.set_defaults(func=cmd_infer)
@@ -213,6 +275,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--device", default="cpu")
     ev.add_argument("--batch-size", type=int, default=4)
     _image_args(ev)
+    data_location_args(ev)
+    model_set_arg(ev)
     ev.add_argument("--force", action="store_true")
     ev.add_argument("-q", "--quiet", action="store_true")
     ev.set_defaults(func=cmd_evaluate)

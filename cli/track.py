@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 
+from cli.model import data_location_args, model_set_arg
 from uvilar.errors import UsageError
 
 
@@ -31,8 +32,11 @@ def cmd_track(args: argparse.Namespace) -> int:
     gate = None if args.gate.lower() in ("none", "off", "0") else float(args.gate)
     cfg = TrackConfig(mode=args.mode, loop=args.loop, fixed_sigma=_fixed_sigma(args.fixed_sigma), gate_p=gate,
                       sigma_scale=_sigma_scale(args.sigma_scale))
+    from cli.model import parse_store_args
+
     out = run_tracking(args.checkpoint, args.data, args.split, args.out, cfg, device=args.device, force=args.force,
-                       quiet=args.quiet, figures=args.figures)
+                       quiet=args.quiet, figures=args.figures, stores=parse_store_args(args.store),
+                       data_root=args.data_root, model_overrides=args.set)
     from uvilar.engine.infer import read_predictions
 
     print(format_tracking(tracking_summary(read_predictions(out)[1])))
@@ -60,6 +64,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--gate", default="0.999", help="χ²(3) gate probability, or none")
     tr.add_argument("--figures", type=int, default=6, help="plot the first N drives into OUT/figures/")
     tr.add_argument("--device", default="cpu")
+    data_location_args(tr)
+    model_set_arg(tr)
     tr.add_argument("--force", action="store_true", help="replace an existing OUT")
     tr.add_argument("-q", "--quiet", action="store_true")
     tr.set_defaults(func=cmd_track)

@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 import time
 from collections import defaultdict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -204,13 +204,18 @@ def track_dataset(model: LocalizationModel, dataset: Any, collate_fn: Callable[[
 
 
 def run_tracking(checkpoint: str | Path, data: str | Path, split: str, out: str | Path, config: TrackConfig,
-                 device: str = "cpu", force: bool = False, quiet: bool = False, figures: int = 6) -> Path:
+                 device: str = "cpu", force: bool = False, quiet: bool = False, figures: int = 6,
+                 stores: Mapping[str, str | Path] | None = None, data_root: str | Path | None = None,
+                 model_overrides: Sequence[str] = ()) -> Path:
     """``uvilar track``: load a checkpoint, track the split's drives, write TRACK/ (the prediction
     format of :mod:`uvilar.engine.infer` with ``meta["tracking"]``, plus ``tracking.json`` /
-    ``tracking.md`` and ``figures/drive_*.png``); returns its path."""
+    ``tracking.md`` and ``figures/drive_*.png``); returns its path.
+
+    ``stores`` / ``data_root``: where the set's tile stores and images are now (``--store``,
+    ``--data-root``); ``model_overrides``: ``model.config.KEY=VALUE`` (``--set``)."""
     import json
 
-    from uvilar.engine.checkpoint import model_from_checkpoint
+    from uvilar.engine.checkpoint import check_class_names, class_names_of, model_from_checkpoint
     from uvilar.engine.config import DataConfig
     from uvilar.engine.data import open_dataset
     from uvilar.engine.infer import write_predictions
@@ -222,8 +227,10 @@ def run_tracking(checkpoint: str | Path, data: str | Path, split: str, out: str 
     if str(data).startswith("synthetic:"):
         raise UvilarError("tracking needs a sample set with drives and odometry, not synthetic data; "
                           "make one with `uvilar datasets simulate`")
-    model, ckpt = model_from_checkpoint(str(checkpoint), device)
-    dataset, collate = open_dataset(str(data), split, DataConfig.from_dict(ckpt.get("data_config")))
+    model, ckpt = model_from_checkpoint(str(checkpoint), device, model_overrides)
+    dataset, collate = open_dataset(str(data), split, DataConfig.from_dict(ckpt.get("data_config")), stores=stores,
+                                    data_root=data_root)
+    check_class_names(ckpt.get("class_names"), class_names_of(dataset), str(checkpoint), f"--data {data}")
     rows = track_dataset(model, dataset, collate, config, device=device, quiet=quiet)
     summary = tracking_summary(rows)
 
@@ -233,7 +240,9 @@ def run_tracking(checkpoint: str | Path, data: str | Path, split: str, out: str 
         if figures > 0:
             plot_tracking_run(rows, root / "figures", figures)
 
-    meta = {"model_name": ckpt["model_name"], "model_config": ckpt["model_config"], "checkpoint": str(checkpoint),
+    meta = {"model_name": ckpt["model_name"],
+            "model_config": model.config.to_dict() if model_overrides else ckpt["model_config"],
+            "model_overrides": list(model_overrides), "checkpoint": str(checkpoint),
             "step": ckpt["step"], "data": str(data), "split": split, "device": device, "images": "real",
             "tracking": config.to_dict()}
     return write_predictions(rows, out, meta, force=force, extra_writer=extra)
