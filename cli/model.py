@@ -221,7 +221,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     tr = sub.add_parser("train", help="train a model plugin on a sample set")
     tr.add_argument("--data", required=True, help="sample set directory, or synthetic:N[:CAMERAS]")
     tr.add_argument("--val-data", help="validation set (default: --data, split train.val_split)")
-    tr.add_argument("--no-val", action="store_true", help="skip per-epoch validation")
+    tr.add_argument("--no-val", action="store_true", help="skip validation (best.pt is then the latest state)")
     tr.add_argument("--config", help="run YAML (model: {name, config}, train: {...}); see configs/")
     tr.add_argument("--out", required=True, help="run directory (rerun the same command to resume)")
     tr.add_argument("--device", default="cpu", help="cpu | cuda (default cpu)")
