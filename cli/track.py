@@ -39,8 +39,13 @@ def cmd_track(args: argparse.Namespace) -> int:
                        data_root=args.data_root, model_overrides=args.set)
     from uvilar.engine.infer import read_predictions
 
-    print(format_tracking(tracking_summary(read_predictions(out)[1])))
-    print(f"tracking run: {out} (score it with `uvilar evaluate {out}`)")
+    rows = [r for r in read_predictions(out)[1] if r.get("has_gt", True) and r.get("gt_pose_world") is not None]
+    if rows:
+        print(format_tracking(tracking_summary(rows)))
+        print(f"tracking run: {out} (score it with `uvilar evaluate {out}`)")
+    else:
+        print(f"tracking run: {out}; no frame has ground truth, so there is nothing to score "
+              "(the filtered poses and σ are in predictions.jsonl)")
     return 0
 
 

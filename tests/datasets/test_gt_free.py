@@ -205,7 +205,6 @@ def test_training_on_a_set_without_ground_truth_is_refused(drive_set: Path) -> N
         require_ground_truth(ds)
 
 
-@pytest.mark.xfail(strict=True, reason="uvilar/engine (train / open_dataset) does not call require_ground_truth yet")
 def test_uvilar_train_refuses_a_set_without_ground_truth(drive_set: Path, tmp_path: Path,
                                                          capsys: pytest.CaptureFixture[str]) -> None:
     (tmp_path / "tiny.yaml").write_text(yaml.safe_dump(TINY_RUN))
@@ -247,3 +246,22 @@ def test_a_gnss_log_with_wheel_and_gyro_rates_gets_odometry(drive: Path, drive_s
                  "--crop-size-m", "32", "--out", str(drive / "rates"), "--quiet"]) == 0
     odo = [s.odometry for s in read_sample_set(drive / "rates").samples]
     assert odo[0] is None and all(o is not None and o[0] == pytest.approx(5.0) and o[3] == 0.5 for o in odo[1:])
+
+
+def test_uvilar_track_follows_a_gnss_log_without_ground_truth(drive: Path, checkpoint: Path, kitti_store: TileStore,
+                                                              tmp_path: Path) -> None:
+    lines = gnss_table(drive).read_text().splitlines()
+    table = drive / "rates_track.csv"
+    table.write_text("\n".join([lines[0] + ",speed_mps,yaw_rate_rps"] + [f"{r},10.0,0.0" for r in lines[1:]]) + "\n")
+    assert main(["datasets", "prepare", "custom", "--table", str(table), "--store", str(kitti_store.path),
+                 "--crop-size-m", "32", "--out", str(tmp_path / "set"), "--quiet"]) == 0
+    out = tmp_path / "track"
+    assert main(["track", "--checkpoint", str(checkpoint), "--data", str(tmp_path / "set"), "--split", "all",
+                 "--out", str(out), "-q"]) == 0
+    rows = read_rows(out)
+    assert len(rows) == len(EAST)
+    assert all(r["has_gt"] is False and r["gt_pose_world"] is None for r in rows)
+    assert all(np.all(np.isfinite(r["pose_world"])) and np.all(np.isfinite(r["sigma"])) for r in rows)
+    summary = json.loads((out / "tracking.json").read_text())
+    assert summary == {"num_frames": len(EAST), "num_without_gt": len(EAST), "scored": False}
+    assert "nothing to score" in (out / "tracking.md").read_text()

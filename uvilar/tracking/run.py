@@ -126,7 +126,8 @@ def _step(filt: SE2Filter, config: TrackConfig, sample: Any, seq: str, k: int, c
     else:
         res = filt.update(z, r)
         res_ok, d2 = bool(res.accepted), res.mahalanobis2
-    gt = sample.frame.pose
+    has_gt = bool(sample.frame.has_gt)
+    gt = sample.frame.pose if has_gt else None
     return {"frame_id": sample.frame.frame_id, "drive": seq, "step": k,
             "timestamp_s": float(sample.frame.timestamp_s),
             "pose_world": filt.x.tolist(), "pose_in_crop": relative(centre, filt.x).tolist(),
@@ -134,7 +135,8 @@ def _step(filt: SE2Filter, config: TrackConfig, sample: Any, seq: str, k: int, c
             "sigma": _crop_sigma(filt.p, float(centre[2])), "uncertainty": unc.tolist(), "time_ms": ms,
             "gnss_prior": sample.prior_pose.tolist(), "measurement_world": z.tolist(),
             "measurement_sigma": sigma.tolist(), "filter_cov": filt.p.tolist(), "accepted": res_ok,
-            "mahalanobis2": d2, "gt_pose_world": gt.tolist(), "gt_pose_in_crop": relative(centre, gt).tolist()}
+            "mahalanobis2": d2, "has_gt": has_gt, "gt_pose_world": gt.tolist() if gt is not None else None,
+            "gt_pose_in_crop": relative(centre, gt).tolist() if gt is not None else None}
 
 
 @torch.no_grad()
@@ -232,13 +234,28 @@ def run_tracking(checkpoint: str | Path, data: str | Path, split: str, out: str 
                                     data_root=data_root)
     check_class_names(ckpt.get("class_names"), class_names_of(dataset), str(checkpoint), f"--data {data}")
     rows = track_dataset(model, dataset, collate, config, device=device, quiet=quiet)
-    summary = tracking_summary(rows)
+    # only frames with ground truth are scored (a drive recorded with a GNSS log alone has none):
+    # its filtered poses and σ are the result
+    scored = [r for r in rows if r["has_gt"]]
+    if scored:
+        summary = tracking_summary(scored)
+        summary["num_without_gt"] = len(rows) - len(scored)
+        text = format_tracking(summary)
+        if len(scored) < len(rows):
+            text += f"\nNot scored: {len(rows) - len(scored)} frames without ground truth.\n"
+    else:
+        summary = {"num_frames": len(rows), "num_without_gt": len(rows), "scored": False}
+        text = (f"# Tracking\n\n{len(rows)} frames tracked, none with ground truth: nothing to score. "
+                "The filtered poses and σ are in predictions.jsonl.\n")
+    if not quiet and len(scored) < len(rows):
+        print(f"not scored: {len(rows) - len(scored)} of {len(rows)} frames have no ground truth")
 
     def extra(root: Path) -> None:
         (root / "tracking.json").write_text(json.dumps(summary, indent=1))
-        (root / "tracking.md").write_text(format_tracking(summary))
-        if figures > 0:
-            plot_tracking_run(rows, root / "figures", figures)
+        (root / "tracking.md").write_text(text)
+        if figures > 0 and scored:
+            drives_with_gt = {r["drive"] for r in scored}
+            plot_tracking_run([r for r in scored if r["drive"] in drives_with_gt], root / "figures", figures)
 
     meta = {"model_name": ckpt["model_name"],
             "model_config": model.config.to_dict() if model_overrides else ckpt["model_config"],
