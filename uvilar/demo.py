@@ -14,23 +14,20 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
+import math
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")
 import cv2
-import matplotlib.pyplot as plt
 import numpy as np
-from matplotlib.patches import Ellipse
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from uvilar.datasets.samples import SampleSet, poses_array, read_sample_set
 from uvilar.engine.infer import read_predictions
 from uvilar.errors import UvilarError
+from uvilar.figures import new_figure, save_figure
 from uvilar.maps.store import TileStore, open_store
 from uvilar.metrics import THRESHOLDS, pose_errors, summarize
 
@@ -56,13 +53,35 @@ def compare_table(summaries: Mapping[str, Mapping[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def rank_average(values: ArrayLike) -> NDArray[np.float64]:
+    """Ranks 1…n of ``values`` (float[n]), tied values sharing the mean of their ranks:
+    ``[10, 20, 20, 30] → [1, 2.5, 2.5, 4]``."""
+    x = np.asarray(values, np.float64).ravel()
+    order = np.argsort(x, kind="stable")
+    xs = x[order]
+    starts = np.flatnonzero(np.r_[True, xs[1:] != xs[:-1]])
+    ends = np.r_[starts[1:], x.size]
+    ranks = np.empty(x.size)
+    ranks[order] = np.repeat((starts + ends + 1) / 2.0, ends - starts)  # mean of ranks start+1 … end
+    return ranks
+
+
+def spearman(a: ArrayLike, b: ArrayLike) -> float:
+    """Spearman's rank correlation of two equally long samples: the Pearson correlation of their
+    tie-averaged ranks (as ``scipy.stats.spearmanr``); NaN when either is constant."""
+    ra, rb = rank_average(a), rank_average(b)
+    if ra.size != rb.size:
+        raise ValueError(f"spearman needs samples of one length, got {ra.size} and {rb.size}")
+    da, db = ra - ra.mean(), rb - rb.mean()
+    denom = math.sqrt(float(da @ da) * float(db @ db))
+    return float(da @ db) / denom if denom > 0 else float("nan")
+
+
 def uncertainty_correlation(rows: Sequence[Mapping[str, Any]]) -> dict[str, float]:
     """Spearman rank correlation of predicted σ with the absolute error: position (σ_xy =
     √(σx² + σy²)), lateral and longitudinal (σx, σy of the crop frame projected onto the true
     heading) and orientation (σ_yaw); NaN when the σ or the errors are all equal (a model
     without uncertainty)."""
-    from scipy.stats import spearmanr
-
     errs = pose_errors([r["pose_world"] for r in rows], [r["gt_pose_world"] for r in rows])
     sigma = np.array([r["sigma"] for r in rows], np.float64).reshape(-1, 3)
     # σ is along the crop (prior) axes; the errors along the true heading, Δ away from them
@@ -75,7 +94,7 @@ def uncertainty_correlation(rows: Sequence[Mapping[str, Any]]) -> dict[str, floa
                        ("longitudinal", errs["longitudinal_m"], np.sqrt(c2 * var_x + s2 * var_y)),
                        ("orientation", errs["orientation_deg"], sigma[:, 2])):
         e = np.abs(e)
-        out[name] = float("nan") if np.ptp(s) == 0 or np.ptp(e) == 0 else float(spearmanr(s, e).statistic)
+        out[name] = float("nan") if np.ptp(s) == 0 or np.ptp(e) == 0 else spearman(s, e)
     return out
 
 
@@ -100,10 +119,7 @@ def uncertainty_calibration(rows: Sequence[Mapping[str, Any]]) -> dict[str, floa
 
 
 def _save(fig: Any, path: Path) -> None:
-    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
-    fig.savefig(tmp, dpi=100, bbox_inches="tight")
-    plt.close(fig)
-    os.replace(tmp, path)
+    save_figure(fig, path, dpi=100, bbox_inches="tight")
 
 
 def _class_rgb(store: TileStore, coverage: NDArray[np.uint8]) -> NDArray[np.float64]:
@@ -120,48 +136,118 @@ def _north_up(store: TileStore, x: float, y: float, size_m: float, res_m: float)
     return _class_rgb(store, store.crop(x, y, np.pi / 2, size_m, res_m))  # yaw π/2: north-up crop
 
 
-def plot_map(ss: SampleSet, store: TileStore, path: Path) -> None:
-    """The map around all drives with each drive's trajectory (held-out drives in colour)."""
-    from uvilar.maps.store import OVERVIEW_FACTOR
+MAP_MARGIN_M = 40.0  # map around the drives in each panel
+MAX_PANEL_M = 400.0  # nearby drives share a panel while it stays at most this wide
+MAX_MAP_PANELS = 12  # beyond this, panels grow past MAX_PANEL_M rather than multiply
 
+
+@dataclass(frozen=True)
+class MapPanel:
+    """A square, north-up map window (``x0, y0, x1, y1`` metres) and the drives it shows."""
+
+    box_m: tuple[float, float, float, float]
+    drives: tuple[str, ...]
+
+    @property
+    def size_m(self) -> float:
+        return self.box_m[2] - self.box_m[0]
+
+    @property
+    def centre_m(self) -> tuple[float, float]:
+        return (self.box_m[0] + self.box_m[2]) / 2, (self.box_m[1] + self.box_m[3]) / 2
+
+
+def square_box(points: NDArray[np.float64], margin_m: float) -> tuple[float, float, float, float]:
+    """The smallest square box (``x0, y0, x1, y1``) holding ``points`` (float[N, 2], metres) with at
+    least ``margin_m`` on every side, centred on the points' bounding box."""
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    half = float(max(hi - lo)) / 2 + margin_m
+    cx, cy = (lo + hi) / 2
+    return float(cx - half), float(cy - half), float(cx + half), float(cy + half)
+
+
+def map_panels(drives: Mapping[str, NDArray[np.float64]], margin_m: float = MAP_MARGIN_M,
+               max_panel_m: float = MAX_PANEL_M, max_panels: int = MAX_MAP_PANELS) -> list[MapPanel]:
+    """Zoomed map windows for a set of drives (name → positions float[N, 2], metres), so that a
+    100 m drive is never a dot on a city-wide map.
+
+    Each panel is the :func:`square_box` of its drives' points plus ``margin_m``. Drives are
+    grouped bottom-up, always joining the two groups whose joint panel is smallest, while that
+    panel is at most ``max_panel_m`` wide — or while there are more than ``max_panels`` groups.
+    Panels are ordered by their first drive's name.
+    """
+    names = sorted(drives)
+    if not names:
+        raise UvilarError("no drives to draw on the map; the sample set is empty")
+    groups = [[n] for n in names]
+    # per group: the bounding box (x0, y0, x1, y1) of its points
+    boxes = np.array([[*drives[n].min(axis=0), *drives[n].max(axis=0)] for n in names], np.float64)
+    while len(groups) > 1:
+        lo = np.minimum(boxes[:, None, :2], boxes[None, :, :2])
+        hi = np.maximum(boxes[:, None, 2:], boxes[None, :, 2:])
+        side = (hi - lo).max(axis=-1) + 2 * margin_m
+        np.fill_diagonal(side, np.inf)
+        i, j = (int(k) for k in np.unravel_index(int(np.argmin(side)), side.shape))
+        if side[i, j] > max_panel_m and len(groups) <= max_panels:
+            break
+        i, j = min(i, j), max(i, j)
+        groups[i] += groups.pop(j)
+        boxes[i] = [*np.minimum(boxes[i, :2], boxes[j, :2]), *np.maximum(boxes[i, 2:], boxes[j, 2:])]
+        boxes = np.delete(boxes, j, axis=0)
+    panels = [MapPanel(square_box(np.concatenate([drives[n] for n in g]), margin_m), tuple(sorted(g)))
+              for g in groups]
+    return sorted(panels, key=lambda p: p.drives[0])
+
+
+def plot_map(ss: SampleSet, store: TileStore, path: Path, max_panel_px: int = 900) -> list[MapPanel]:
+    """The map around the drives with each drive's trajectory (held-out drives in colour): one
+    panel zoomed to each group of nearby drives (:func:`map_panels`), read north-up from the
+    store at about ``max_panel_px`` per side. Returns the panels."""
     gt = poses_array(ss.samples, "gt")
-    lo, hi = gt[:, :2].min(axis=0) - 60, gt[:, :2].max(axis=0) + 60
-    size = float(max(hi - lo))
-    centre = (lo + hi) / 2
-    # the 8×-reduced overview (2 m/px for a 0.25 m store): drives can span kilometres
-    g, res = store.grid, store.resolution_m * OVERVIEW_FACTOR
-    c0, r0 = int((centre[0] - size / 2 - g.origin_x_m) / res), int((g.origin_y_m - centre[1] - size / 2) / res)
-    n = int(size / res)
-    ov = store.overview()
-    window = np.zeros((store.num_classes, n, n), np.uint8)
-    rs, cs = max(r0, 0), max(c0, 0)
-    re, ce = min(r0 + n, ov.shape[1]), min(c0 + n, ov.shape[2])
-    if re > rs and ce > cs:
-        window[:, rs - r0:re - r0, cs - c0:ce - c0] = ov[:, rs:re, cs:ce]
-    x0, y1 = g.origin_x_m + c0 * res - centre[0], g.origin_y_m - r0 * res - centre[1]
-    fig, ax = plt.subplots(figsize=(9, 9))
-    ax.imshow(_class_rgb(store, window), extent=(x0, x0 + n * res, y1 - n * res, y1))
     by_seq: dict[str, list[int]] = {}
     for k, s in enumerate(ss.samples):
         by_seq.setdefault(s.frame.sequence, []).append(k)
+    panels = map_panels({seq: gt[idx, :2] for seq, idx in by_seq.items()})
+    cols = min(len(panels), math.ceil(math.sqrt(len(panels))), 4)
+    rows = math.ceil(len(panels) / cols)
+    side_in = 9.0 if len(panels) == 1 else 4.5
+    fig = new_figure(figsize=(side_in * cols, side_in * rows + 0.4), layout="constrained")
+    axes = fig.subplots(rows, cols, squeeze=False)
     labelled: set[str] = set()
-    for idx in by_seq.values():
-        split = ss.samples[idx[0]].split
-        p = gt[idx, :2] - centre
-        held_out = split not in ("train",)
-        label = split if split not in labelled else None
-        labelled.add(split)
-        ax.plot(p[:, 0], p[:, 1], "-", lw=2.5 if held_out else 1.5, color="tab:red" if held_out else "0.25",
-                label=label, alpha=0.9)
-        ax.plot(*p[0], "o", color="tab:red" if held_out else "0.25", ms=4)
-    ax.set_xlabel("east (m)")
-    ax.set_ylabel("north (m)")
-    ax.legend(loc="upper right")
-    ax.set_title(f"{len(by_seq)} simulated drives ({', '.join(f'{k} {v}' for k, v in ss.splits.items())} frames)")
+    for ax, panel in zip(axes.flat, panels, strict=False):
+        cx, cy = panel.centre_m
+        size = panel.size_m
+        res = max(store.resolution_m, size / max_panel_px)
+        x0, y0, x1, y1 = (v - c for v, c in zip(panel.box_m, (cx, cy, cx, cy), strict=True))
+        ax.imshow(_north_up(store, cx, cy, size, res), extent=(x0, x1, y0, y1))
+        for seq in panel.drives:
+            idx = by_seq[seq]
+            split = ss.samples[idx[0]].split
+            p = gt[idx, :2] - np.array([cx, cy])
+            held_out = split not in ("train",)
+            colour = "tab:red" if held_out else "tab:blue"
+            ax.plot(p[:, 0], p[:, 1], "-", lw=2.5 if held_out else 1.5, color=colour,
+                    label=split if split not in labelled else None, alpha=0.9)
+            labelled.add(split)
+            ax.plot(*p[0], "o", color=colour, ms=4)
+        ax.set_xlim(x0, x1)
+        ax.set_ylim(y0, y1)
+        ax.set_xlabel(f"east (m) from {cx:.0f}")
+        ax.set_ylabel(f"north (m) from {cy:.0f}")
+        names = ", ".join(d.rsplit("/", 1)[-1] for d in panel.drives)
+        ax.set_title(names if len(names) <= 60 else f"{len(panel.drives)} drives", fontsize=9)
+    for ax in axes.flat[len(panels):]:
+        ax.set_axis_off()
+    fig.legend(loc="outside upper right", fontsize=9)
+    fig.suptitle(f"{len(by_seq)} simulated drives ({', '.join(f'{k} {v}' for k, v in ss.splits.items())} frames)"
+                 + (f" in {len(panels)} map windows" if len(panels) > 1 else ""))
     _save(fig, path)
+    return panels
 
 
 def _ellipse(ax: Any, centre: NDArray[np.float64], sigma: Sequence[float], yaw: float, colour: str) -> None:
+    from matplotlib.patches import Ellipse
+
     sx, sy = float(sigma[0]), float(sigma[1])
     # σ are along the crop (prior) frame's axes; 2σ wide = ±1σ
     ax.add_patch(Ellipse((float(centre[0]), float(centre[1])), 2 * sx, 2 * sy, angle=float(np.degrees(yaw)),
@@ -185,8 +271,8 @@ def plot_frames(ss: SampleSet, preds: Mapping[str, Mapping[str, Mapping[str, Any
         raise UvilarError("the prediction directories share no frame; evaluate the models on the same split")
     picks = [common[int(k)] for k in np.linspace(0, len(common) - 1, min(count, len(common)))]
     by_id = {s.frame.frame_id: s for s in ss.samples}
-    fig, axes = plt.subplots(len(picks), 2, figsize=(13, 4.6 * len(picks)), squeeze=False,
-                             gridspec_kw={"width_ratios": [2.2, 1]})
+    fig = new_figure(figsize=(13, 4.6 * len(picks)))
+    axes = fig.subplots(len(picks), 2, squeeze=False, gridspec_kw={"width_ratios": [2.2, 1]})
     for row, fid in enumerate(picks):
         s = by_id[fid]
         cam = s.frame.cameras[0]
@@ -222,7 +308,8 @@ def plot_drive(preds: Mapping[str, Sequence[Mapping[str, Any]]], path: Path) -> 
         seq = r["frame_id"].rsplit("/", 1)[0]
         seqs[seq] = seqs.get(seq, 0) + 1
     seq = max(seqs, key=lambda k: seqs[k])
-    fig, ax = plt.subplots(figsize=(10, 4))
+    fig = new_figure(figsize=(10, 4))
+    ax = fig.add_subplot()
     for k, (name, rows) in enumerate(preds.items()):
         mine = [r for r in rows if r["frame_id"].rsplit("/", 1)[0] == seq]
         errs = pose_errors([r["pose_world"] for r in mine], [r["gt_pose_world"] for r in mine])

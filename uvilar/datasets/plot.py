@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from uvilar.datasets.samples import SampleSet, poses_array
+from uvilar.figures import new_figure, save_figure
 from uvilar.maps.store import open_store
 
 MAX_BACKGROUND_PX = 2048  # largest map background rendered (per side), to bound memory
@@ -18,13 +19,9 @@ def plot_sample_set(ss: SampleSet, out_path: str | Path, max_background_m: float
     The background is the store cropped north-up around the tracks; areas wider than
     ``max_background_m`` are drawn without background (the tracks alone).
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     keys = sorted({s.store for s in ss.samples})
-    fig, axes = plt.subplots(1, len(keys), figsize=(6 * len(keys), 6), squeeze=False)
+    fig = new_figure(figsize=(6 * len(keys), 6), layout="constrained")
+    axes = fig.subplots(1, len(keys), squeeze=False)
     for ax, key in zip(axes[0], keys, strict=True):
         samples = [s for s in ss.samples if s.store == key]
         gt, prior = poses_array(samples, "gt"), poses_array(samples, "prior")
@@ -51,9 +48,4 @@ def plot_sample_set(ss: SampleSet, out_path: str | Path, max_background_m: float
         ax.set_xlabel("x (m, east)")
         ax.set_ylabel("y (m, north)")
         ax.legend(fontsize=7, loc="best")
-    out = Path(out_path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out_path, dpi=110)

@@ -1,4 +1,6 @@
-"""Pictures for a failing frame and for a drive (the paper's Figs. 5/6 in spirit), matplotlib Agg.
+"""Pictures for a failing frame and for a drive (the paper's Figs. 5/6 in spirit).
+
+Drawn on :func:`uvilar.figures.new_figure` (no pyplot, no global backend change).
 
 * :func:`plot_frame` — the map crop with ground truth, prior and prediction; the perceptual
   uncertainty field U_P; the association P for a few visual cells over the map (with each
@@ -9,26 +11,14 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 from numpy.typing import NDArray
 
+from uvilar.figures import new_figure, save_figure
 from uvilar.maps.grid import vehicle_to_crop_pixel
-
-
-def _save(fig: Any, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
 
 
 def _arrow(ax: Any, pose: NDArray[np.float64], size_px: int, res_m: float, colour: str, label: str) -> None:
@@ -42,7 +32,9 @@ def _arrow(ax: Any, pose: NDArray[np.float64], size_px: int, res_m: float, colou
 
 def map_rgb(crop: NDArray[np.float32]) -> NDArray[np.float64]:
     """Multi-channel coverage [C, S, S] in [0, 1] → an RGB image [S, S, 3] (one colour per class)."""
-    cmap = plt.get_cmap("tab10")
+    from matplotlib import colormaps
+
+    cmap = colormaps["tab10"]
     rgb = np.ones((*crop.shape[1:], 3))
     for c in range(crop.shape[0]):
         colour = np.array(cmap(c % 10)[:3])
@@ -60,7 +52,8 @@ def plot_frame(
     """One frame's figure. assoc: (P over the map BEV [Hm, Wm], true position (x, y) m) per cell."""
     s = map_crop.shape[-1]
     panels = 1 + (uncertainty_field is not None) + (1 if assoc else 0) + (1 if hists else 0)
-    fig, axes = plt.subplots(1, panels, figsize=(4.2 * panels, 4.2), squeeze=False)
+    fig = new_figure(figsize=(4.2 * panels, 4.2))
+    axes = fig.subplots(1, panels, squeeze=False)
     ax = axes[0, 0]
     ax.imshow(map_rgb(map_crop))
     _arrow(ax, np.zeros(3), s, map_resolution_m, "black", "prior")
@@ -96,14 +89,15 @@ def plot_frame(
         a.set_xticks([])
         a.set_yticks([])
     fig.tight_layout()
-    _save(fig, Path(path))
+    save_figure(fig, path, dpi=110)
 
 
 def plot_drive(errors: dict[str, NDArray[np.float64]], uncertainty: NDArray[np.float64], path: str | Path) -> None:
     """Errors (E_lat, E_lon, E_yaw) and uncertainties (U_x, U_y, U_yaw) per frame → PNG."""
     n = len(errors["lateral_m"])
     t = np.arange(n)
-    fig, axes = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
+    fig = new_figure(figsize=(9, 5))
+    axes = fig.subplots(2, 1, sharex=True)
     axes[0].plot(t, np.abs(errors["lateral_m"]), label="|E_lat| (m)")
     axes[0].plot(t, np.abs(errors["longitudinal_m"]), label="|E_lon| (m)")
     axes[0].plot(t, errors["orientation_deg"], label="E_yaw (°)")
@@ -115,4 +109,4 @@ def plot_drive(errors: dict[str, NDArray[np.float64]], uncertainty: NDArray[np.f
     axes[1].set(xlabel="frame", ylabel="uncertainty")
     axes[1].legend(fontsize=8)
     fig.tight_layout()
-    _save(fig, Path(path))
+    save_figure(fig, path, dpi=110)

@@ -5,13 +5,18 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from uvilar.errors import UvilarError
+from uvilar.figures import new_figure, save_figure
 from uvilar.maps.store import SHARD_PX, TileStore
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 BACKGROUND = (246, 244, 240)
 _KIND_ORDER = {"area": 0, "line": 1, "point": 2}
@@ -114,10 +119,17 @@ def render_png(store: TileStore, out: str | Path, *, center_m: tuple[float, floa
     if not legend:
         cv2.imwrite(str(out), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
         return out
-    import matplotlib
+    return save_figure(preview_figure(store, rgb, window, m_per_px), out)
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+
+def preview_figure(store: TileStore, rgb: NDArray[np.uint8], window: Window | None, m_per_px: float) -> Figure:
+    """The picture ``rgb`` (uint8[H, W, 3], north up) of ``window`` (None: the whole store) on
+    metric axes, with a title, a legend of every class and the source's attribution.
+
+    Constrained layout gives the legend (outside the axes, on the right) and the axis labels
+    the room they need, so no class name is cut however long; the map keeps about one figure
+    pixel per picture pixel.
+    """
     from matplotlib.patches import Patch
 
     g = store.grid
@@ -125,19 +137,27 @@ def render_png(store: TileStore, out: str | Path, *, center_m: tuple[float, floa
     x0, y1 = g.pixel_to_world(win.col0, win.row0)
     x1, y0 = g.pixel_to_world(win.col0 + win.width, win.row0 + win.height)
     h, w = rgb.shape[:2]
-    fig_w = 10.0
-    fig, ax = plt.subplots(figsize=(fig_w, fig_w * h / w * 0.85 + 0.8), dpi=max(100, int(w / fig_w)))
+    map_w_in = 10.0
+    dpi = max(100, int(w / map_w_in))
+    longest = max((len(c.name) for c in store.metadata.classes), default=0)
+    legend_w_in = 0.6 + 0.075 * longest  # 8 pt text: about 0.075 in per character, plus the swatch
+    fig = new_figure(figsize=(map_w_in + legend_w_in + 1.0, map_w_in * h / w + 1.2), dpi=dpi, layout="constrained")
+    ax = fig.add_subplot()
     ax.imshow(rgb, extent=(float(x0), float(x1), float(y0), float(y1)), interpolation="nearest")
     ax.set_xlabel("x east (m)")
     ax.set_ylabel("y north (m)")
     src = store.metadata.source
     ax.set_title(f"{Path(str(src.get('path', store.path))).name} — {store.resolution_m} m/px store, "
                  f"shown at {m_per_px:.2f} m/px", fontsize=9)
-    handles = [Patch(color=c.color, label=c.name) for c in store.metadata.classes]
-    ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
+    # an edge on every swatch: white or pale classes stay visible against the white figure
+    handles = [Patch(facecolor=c.color, edgecolor="0.45", linewidth=0.5, label=c.name)
+               for c in store.metadata.classes]
+    fig.legend(handles=handles, loc="outside right upper", fontsize=8, frameon=False)
     if src.get("attribution"):
-        fig.text(0.01, 0.01, str(src["attribution"]), fontsize=7, color="#555555")
-    fig.tight_layout()
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+        # inside the map's lower-right corner, as web maps place it: always on the picture
+        ax.annotate(str(src["attribution"]), xy=(1.0, 0.0), xycoords="axes fraction", xytext=(-3, 3),
+                    textcoords="offset points", ha="right", va="bottom", fontsize=7, color="#333333",
+                    bbox={"boxstyle": "square,pad=0.2", "facecolor": "white", "alpha": 0.7, "linewidth": 0})
+    # constrained layout places a fixed-aspect (equal-scale) axes exactly only from its second pass
+    fig.draw_without_rendering()
+    return fig

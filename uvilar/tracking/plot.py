@@ -1,19 +1,19 @@
 """Pictures of a tracked drive: the trajectories, and the errors with their ±2σ bands against time.
 
-Drawn with matplotlib's object API on an Agg canvas (no pyplot, no global backend change),
-written atomically.
+Drawn on :func:`uvilar.figures.new_figure` (no pyplot, no global backend change), written
+atomically.
 """
 
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from uvilar.figures import new_figure, save_figure
 from uvilar.geometry import wrap_angle
 
 
@@ -29,9 +29,6 @@ def plot_tracked_drive(rows: Sequence[Mapping[str, Any]], path: str | Path, titl
     """One drive's rows (from :func:`uvilar.tracking.run.track_dataset`) → PNG: left the trajectories
     (ground truth, GNSS prior, per-frame measurements, filtered) in metres from the start; right the
     filtered lateral / longitudinal / heading errors with ±2σ of the filter against time."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     rs = sorted(rows, key=lambda r: r.get("step", 0))
     gt = np.array([r["gt_pose_world"] for r in rs])
     est = np.array([r["pose_world"] for r in rs])
@@ -40,8 +37,7 @@ def plot_tracked_drive(rows: Sequence[Mapping[str, Any]], path: str | Path, titl
     t = np.array([r.get("timestamp_s", k) for k, r in enumerate(rs)], dtype=np.float64)
     t = t - t[0]
     o = gt[0, :2]
-    fig = Figure(figsize=(12, 5.5))
-    FigureCanvasAgg(fig)
+    fig = new_figure(figsize=(12, 5.5))
     grid = fig.add_gridspec(3, 2, width_ratios=(1.1, 1.0))
     ax = fig.add_subplot(grid[:, 0])
     ax.plot(gt[:, 0] - o[0], gt[:, 1] - o[1], "k-", lw=2, label="ground truth")
@@ -74,12 +70,7 @@ def plot_tracked_drive(rows: Sequence[Mapping[str, Any]], path: str | Path, titl
         if k == 2:
             a.set_xlabel("time (s)")
     fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.stem}.tmp{out.suffix}")
-    fig.savefig(tmp, dpi=100)
-    os.replace(tmp, out)
-    return out
+    return save_figure(fig, path, dpi=100)
 
 
 def plot_tracking_run(rows: Sequence[Mapping[str, Any]], out_dir: str | Path, max_drives: int = 6) -> list[Path]:
