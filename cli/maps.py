@@ -8,6 +8,7 @@ from pathlib import Path
 
 from cli import maps_nuscenes
 from uvilar.errors import UsageError
+from uvilar.system import usable_cpus
 
 
 def _floats(text: str, n: int, flag: str) -> tuple[float, ...]:
@@ -32,7 +33,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--crs", help="projected metric CRS (default: local transverse Mercator)")
     b.add_argument("--bbox", metavar="W,S,E,N", help="restrict to a lon/lat box (degrees)")
     b.add_argument("--taxonomy", metavar="FILE", help="class taxonomy JSON (default: osm-navigation)")
-    b.add_argument("--workers", type=int, default=1, metavar="N", help="worker processes (1)")
+    b.add_argument("--workers", type=int, default=None, metavar="N",
+                   help=f"worker processes (default: the {usable_cpus()} CPUs this process may use)")
     b.add_argument("--scheduler", metavar="ADDRESS", help="Dask distributed scheduler, e.g. tcp://host:8786")
     b.add_argument("--force", action="store_true", help="rebuild even if a matching store exists")
     b.add_argument("--quiet", "-q", action="store_true", help="no progress bars")

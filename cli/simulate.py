@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-DEFAULT_CALIB_ROOT = Path("../shared/data")
+from uvilar.system import usable_cpus
 
 
 def register(dsub: Any) -> None:
@@ -30,9 +30,12 @@ def register(dsub: Any) -> None:
                    help="fractions of drives per split, in order (default train=0.8,val=0.1,test=0.1)")
     s.add_argument("--crop-size-m", type=float, default=None, help="map crop side (default 120 fine, 128 otherwise)")
     s.add_argument("--osm", type=Path, default=None, help="OSM extract for road centrelines (default: the store's source)")
-    s.add_argument("--calib-root", type=Path, default=DEFAULT_CALIB_ROOT,
-                   help="folder with kitti/2011_09_26/ and nuscenes/demo_sample.json (default ../shared/data)")
-    s.add_argument("--workers", type=int, default=1, help="drives rendered in parallel processes (default 1)")
+    s.add_argument("--calib-root", type=Path, default=None, metavar="DIR",
+                   help="read the rig from the original files DIR/kitti/2011_09_26/calib_*.txt or "
+                        "DIR/nuscenes/demo_sample.json (default: the calibration packaged with uvilar)")
+    s.add_argument("--workers", type=int, default=None, metavar="N",
+                   help=f"drives rendered in parallel processes (default: the {usable_cpus()} CPUs this "
+                        "process may use)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing set")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=run_simulate)

@@ -9,11 +9,29 @@
 # sample set, finished runs); RETRAIN=1 trains both models again from scratch.
 # Measured: 9 min 29 s on the 2-core CPU machine, idle (STEPS=120, 80 m crops, format-2 store, with tracking); far longer when shared.
 # Budget knobs: STEPS (training steps per model, default 120), DRIVES (default 12), FRAMES (per drive, default 16).
+# Input: the Monaco OSM extract DATA/osm/monaco-2016.osm.pbf, with DATA from --data-root DIR, else the DATA
+# environment variable, else ../shared/data beside the repository. The camera rig's calibration ships with uvilar.
 set -euo pipefail
+DATA=${DATA:-}
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --data-root) DATA=${2:?--data-root needs a folder}; shift 2 ;;
+    --data-root=*) DATA=${1#--data-root=}; shift ;;
+    *) echo "demo.sh: unknown argument '$1'; usage: bash scripts/demo.sh [--data-root DIR]" >&2; exit 2 ;;
+  esac
+done
+# a folder given by the caller is relative to the caller's directory; the default to the repository
+if [ -n "$DATA" ] && [ -d "$DATA" ]; then DATA=$(cd "$DATA" && pwd); fi
 cd "$(dirname "$0")/.."
+DATA=${DATA:-../shared/data}
+MONACO="$DATA/osm/monaco-2016.osm.pbf"
+if [ ! -f "$MONACO" ]; then
+  echo "demo.sh: the Monaco extract $MONACO is missing; pass --data-root DIR (or DATA=DIR) for a folder" \
+    "holding osm/monaco-2016.osm.pbf (the repository's ../shared/data)" >&2
+  exit 1
+fi
 bash scripts/setup.sh
 OUT=${OUT:-out}
-DATA=${DATA:-../shared/data}
 STEPS=${STEPS:-120}
 DRIVES=${DRIVES:-12}
 FRAMES=${FRAMES:-16}
@@ -24,7 +42,7 @@ uv() { .venv/bin/uvilar "$@"; }
 stamp() { echo "[demo $(( $(date +%s) - start )) s] $*"; }
 
 stamp "1/4 tile store"
-uv maps build "$DATA/osm/monaco-2016.osm.pbf" --out "$OUT/monaco.zarr" --workers 2
+uv maps build "$MONACO" --out "$OUT/monaco.zarr" --workers 2
 uv maps info "$OUT/monaco.zarr"
 uv maps render "$OUT/monaco.zarr" --out "$OUT/monaco.png"
 uv maps render "$OUT/monaco.zarr" --center-lonlat 7.4246,43.7384 --size 400 --out "$OUT/monaco-centre.png"
@@ -34,7 +52,7 @@ stamp "2/4 simulate $DRIVES drives x $FRAMES frames"
 if [ ! -f "$SET/manifest.json" ]; then
   uv datasets simulate --store "$OUT/monaco.zarr" --out "$SET" --drives "$DRIVES" --frames-per-drive "$FRAMES" \
     --rig kitti --noise fine --crop-size-m 80 --split-fractions train=0.75,test=0.25 --seed "$SEED" \
-    --calib-root "$DATA" --workers 2
+    --workers 2
 fi
 uv datasets info "$SET" --plot "$OUT/sim-monaco.png"
 

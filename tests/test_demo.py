@@ -1,14 +1,19 @@
-"""The demo report's statistics and map windows."""
+"""The demo report's statistics and map windows, and scripts/demo.sh's data location."""
 
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from uvilar.demo import map_panels, rank_average, spearman, square_box
 from uvilar.errors import UvilarError
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def test_ranks_average_ties() -> None:
@@ -74,3 +79,13 @@ def test_panel_count_is_bounded() -> None:
     with pytest.raises(UvilarError, match="no drives"):
         map_panels({})
 
+
+def test_demo_script_says_where_its_data_is_missing(tmp_path: Path) -> None:
+    env = {k: v for k, v in os.environ.items() if k != "DATA"}
+    r = subprocess.run(["bash", str(REPO / "scripts" / "demo.sh"), "--data-root", str(tmp_path)], cwd=tmp_path,
+                       env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1
+    assert f"{tmp_path}/osm/monaco-2016.osm.pbf is missing; pass --data-root DIR" in r.stderr
+    r = subprocess.run(["bash", str(REPO / "scripts" / "demo.sh"), "--bogus"], env=env, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2 and "usage: bash scripts/demo.sh [--data-root DIR]" in r.stderr

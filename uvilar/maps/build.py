@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import shutil
 import time
@@ -26,6 +27,7 @@ from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from multiprocessing import get_context
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -33,7 +35,7 @@ import zarr
 from tqdm import tqdm
 
 from uvilar import __version__
-from uvilar.errors import UvilarError
+from uvilar.errors import UvilarError, require
 from uvilar.maps.features import FeatureSource
 from uvilar.maps.grid import Grid
 from uvilar.maps.raster import render_block
@@ -49,6 +51,7 @@ from uvilar.maps.store import (
     read_metadata,
     write_metadata,
 )
+from uvilar.system import usable_cpus
 
 
 @dataclass(frozen=True)
@@ -129,13 +132,15 @@ def _warm_up() -> None:
     """A no-op task: starting it makes a worker import this module while the parent spills."""
 
 
+def _distributed() -> ModuleType:
+    return require("distributed", "dask", "--scheduler (map builds on a Dask cluster)")
+
+
 def _run_tasks(tasks: list[BlockTask], pool: ProcessPoolExecutor | None, scheduler: str | None,
                bar: tqdm) -> Iterator[dict[str, Any]]:
     if scheduler:
-        try:
-            from distributed import Client, as_completed
-        except ImportError as e:  # pragma: no cover - dask[distributed] is a dependency
-            raise UvilarError("--scheduler needs dask.distributed: pip install 'dask[distributed]'") from e
+        distributed = _distributed()
+        Client, as_completed = distributed.Client, distributed.as_completed
         try:
             client = Client(scheduler, timeout="10s", set_as_default=False)
         except OSError as e:
@@ -192,7 +197,7 @@ def build_store(
     out: str | Path,
     *,
     resolution_m: float = 0.25,
-    workers: int = 1,
+    workers: int | None = 1,
     scheduler: str | None = None,
     force: bool = False,
     quiet: bool = False,
@@ -200,6 +205,9 @@ def build_store(
 ) -> BuildResult:
     """Build (or reuse) the tile store of ``source`` at ``out``. See the module docstring.
 
+    ``workers``: rasterizing processes (never more than there are blocks); 1 (the default)
+    builds in this process, None uses every CPU this process may use
+    (:func:`uvilar.system.usable_cpus`, the CLI's default). The store is the same for any count.
     ``clip_box_m`` (min_x, min_y, max_x, max_y in the CRS) limits the map; by default the
     source's own ``clip_box_m()`` if it has one (an OSM extract's box, or its --bbox).
     """
@@ -209,8 +217,12 @@ def build_store(
     out = Path(out)
     if not resolution_m > 0:
         raise UvilarError(f"--resolution must be > 0 metres per pixel, got {resolution_m}")
+    if workers is None:
+        workers = usable_cpus()
     if workers < 1:
         raise UvilarError(f"--workers must be ≥ 1, got {workers}")
+    if scheduler:
+        _distributed()  # a missing extra is said before the source is read
     _check_writable(out)
     key, key_desc = build_key(source, resolution_m, clip_box_m)
     if out.exists():
@@ -236,20 +248,48 @@ def build_store(
     partial.mkdir(parents=True, exist_ok=True)
     state_file.write_text(json.dumps({"build_key": key}))
     with ExitStack() as stack:
-        pool = None
-        if workers > 1 and not scheduler:
-            # spawn: the parent holds zarr's I/O thread, which must not be forked. Workers
-            # start now and import while the parent reads the source.
-            pool = stack.enter_context(ProcessPoolExecutor(workers, mp_context=get_context("spawn")))
-            for _ in range(workers):
-                pool.submit(_warm_up)
+        pool = _Workers(stack, 1 if scheduler else workers, _blocks_in(clip_box_m, resolution_m))
         return _build_in(source, out, partial, state_file, key, key_desc, resolution_m, clip_box_m,
                          pool, scheduler, quiet, t_start)
 
 
+def _blocks_in(clip_box_m: tuple[float, float, float, float] | None, resolution_m: float) -> int | None:
+    """How many blocks the map box can touch (an upper bound); None without a box."""
+    if clip_box_m is None:
+        return None
+    block_m = SHARD_PX * resolution_m
+    x0, y0, x1, y1 = clip_box_m
+    return ((math.floor(x1 / block_m) - math.floor(x0 / block_m) + 1)
+            * (math.floor(y1 / block_m) - math.floor(y0 / block_m) + 1))
+
+
+class _Workers:
+    """The rasterizing processes, no more than the blocks need. With a map box that bounds the
+    block count they start at once and import while the parent reads the source; otherwise
+    once the blocks are known. Spawned, not forked: the parent holds zarr's I/O thread."""
+
+    def __init__(self, stack: ExitStack, workers: int, max_blocks: int | None) -> None:
+        self._stack, self._workers = stack, workers
+        self._pool: ProcessPoolExecutor | None = None
+        if max_blocks is not None and min(workers, max_blocks) > 1:
+            pool = self._start(min(workers, max_blocks))
+            for _ in range(min(workers, max_blocks)):
+                pool.submit(_warm_up)
+
+    def _start(self, n: int) -> ProcessPoolExecutor:
+        self._pool = self._stack.enter_context(ProcessPoolExecutor(n, mp_context=get_context("spawn")))
+        return self._pool
+
+    def pool(self, num_tasks: int) -> ProcessPoolExecutor | None:
+        """The pool for ``num_tasks`` blocks (None: rasterize in this process)."""
+        if self._pool is None and min(self._workers, num_tasks) > 1:
+            self._start(min(self._workers, num_tasks))
+        return self._pool
+
+
 def _build_in(source: FeatureSource, out: Path, partial: Path, state_file: Path, key: str,
               key_desc: dict[str, Any], resolution_m: float,
-              clip_box_m: tuple[float, float, float, float] | None, pool: ProcessPoolExecutor | None,
+              clip_box_m: tuple[float, float, float, float] | None, workers: _Workers,
               scheduler: str | None, quiet: bool, t_start: float) -> BuildResult:
     spill_dir, done_dir = partial / "_spill", partial / "_done"
     summary_file = spill_dir / "summary.json"
@@ -289,7 +329,7 @@ def _build_in(source: FeatureSource, out: Path, partial: Path, state_file: Path,
                                r, c, num_classes, block_px))
     with tqdm(total=len(summary["blocks"]), initial=len(done_stats), desc="rasterize",
               unit=" block", disable=quiet, dynamic_ncols=True) as bar:
-        done_stats.extend(_run_tasks(tasks, pool, scheduler, bar))
+        done_stats.extend(_run_tasks(tasks, None if scheduler else workers.pool(len(tasks)), scheduler, bar))
 
     stats = _aggregate(done_stats, source, resolution_m, summary)
     final = replace(meta, complete=True, stats=stats,

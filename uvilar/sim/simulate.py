@@ -43,6 +43,7 @@ from uvilar.sim.roads import (
     road_half_width_probe,
 )
 from uvilar.sim.world import World, WorldConfig, build_world
+from uvilar.system import usable_cpus
 
 STORE_KEY = "default"
 
@@ -251,10 +252,20 @@ def _simulate_drive(job: tuple[Any, ...]) -> list[Frame]:
     return frames
 
 
-def simulate(store_path: str | Path, out: str | Path, cfg: SimulateConfig, *, calib_root: str | Path,
+def simulate(store_path: str | Path, out: str | Path, cfg: SimulateConfig, *, calib_root: str | Path | None = None,
              osm_path: str | Path | None = None, overwrite: bool = False, quiet: bool = False,
-             graph: RoadGraph | None = None, workers: int = 1) -> Path:
-    """Simulate ``cfg.drives`` drives over the store and write the sample set ``out``; returns its path."""
+             graph: RoadGraph | None = None, workers: int | None = 1) -> Path:
+    """Simulate ``cfg.drives`` drives over the store and write the sample set ``out``; returns its path.
+
+    ``calib_root``: read the rig from the original calibration files in this folder instead of
+    the packaged numbers (:mod:`uvilar.sim.rigs`). ``workers``: drives rendered in parallel
+    processes (never more than there are drives); 1 (the default) renders in this process, None
+    uses every CPU this process may use (:func:`uvilar.system.usable_cpus`, the CLI's default).
+    The set is the same for any count.
+    """
+    workers = usable_cpus() if workers is None else workers
+    if workers < 1:
+        raise UvilarError(f"--workers must be ≥ 1, got {workers}")
     out = Path(out)
     if out.exists() and not overwrite:
         raise UvilarError(f"sample set {out} already exists; pass --overwrite to replace it")
@@ -296,7 +307,8 @@ def simulate(store_path: str | Path, out: str | Path, cfg: SimulateConfig, *, ca
                    for f, p, o in zip(frames, priors, odometry, strict=True)]
         crop = cfg.crop_size_m or CROP_SIZE_M.get(cfg.noise, DEFAULT_CROP_SIZE_M)
         options = asdict(cfg)
-        options.update(store=str(Path(store_path).resolve()), calib_root=str(Path(calib_root).resolve()),
+        options.update(store=str(Path(store_path).resolve()),
+                       calib_root=None if calib_root is None else str(Path(calib_root).resolve()),
                        cameras=[c.name for c in rig])
         tmp_set = out.parent / f".{out.name}.set-{os.getpid()}"
         write_sample_set(tmp_set, samples, stores={STORE_KEY: store_path},

@@ -1,0 +1,100 @@
+"""The simulator's rigs: packaged calibration equal to the original files, usable from anywhere;
+the simulator's worker default."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import pytest
+
+from cli.main import main
+from uvilar.datasets.samples import read_sample_set
+from uvilar.errors import UvilarError
+from uvilar.sim.rigs import RIGS, get_rig, packaged_cameras, read_cameras
+
+SHARED = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
+
+
+@pytest.mark.parametrize("rig", RIGS)
+def test_packaged_calibration_equals_the_original_files(rig: str) -> None:
+    if not SHARED.is_dir():
+        pytest.skip(f"no original calibration files at {SHARED}")
+    packaged, original = packaged_cameras(rig), read_cameras(rig, SHARED)
+    assert [c.name for c in packaged] == [c.name for c in original]
+    for p, o in zip(packaged, original, strict=True):
+        assert (p.width_px, p.height_px) == (o.width_px, o.height_px)
+        np.testing.assert_allclose(p.intrinsics, o.intrinsics, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(p.cam_to_vehicle, o.cam_to_vehicle, rtol=0, atol=1e-12)
+
+
+def test_packaged_rigs_at_their_default_scale() -> None:
+    (kitti,) = get_rig("kitti")
+    assert (kitti.name, kitti.width_px, kitti.height_px) == ("image_02", 373, 112)
+    assert kitti.cam_to_vehicle[2, 3] == pytest.approx(1.65, abs=0.02)  # camera 1.65 m above the road
+    six = get_rig("nuscenes")
+    assert [c.name for c in six][:2] == ["CAM_FRONT", "CAM_FRONT_LEFT"] and len(six) == 6
+    assert all((c.width_px, c.height_px) == (256, 144) for c in six)
+    with pytest.raises(UvilarError, match="unknown rig 'fisheye'; choose one of kitti, nuscenes"):
+        get_rig("fisheye")
+    with pytest.raises(UvilarError, match=r"KITTI calibration .* not found; pass --calib-root"):
+        get_rig("kitti", "/nonexistent")
+
+
+def test_simulate_runs_from_a_folder_outside_the_repository(berlin_store: Path, tmp_path: Path,
+                                                            monkeypatch: pytest.MonkeyPatch,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)  # ../shared/data does not exist from here
+    assert not (elsewhere / ".." / "shared" / "data").exists()
+    assert main(["datasets", "simulate", "--store", str(berlin_store), "--out", "set", "--drives", "1",
+                 "--frames-per-drive", "1", "--image-scale", "0.05", "--split-fractions", "test=1",
+                 "--workers", "1", "--quiet"]) == 0, capsys.readouterr().err
+    ss = read_sample_set(elsewhere / "set")
+    cam = ss.samples[0].frame.cameras[0]
+    (packaged,) = get_rig("kitti", image_scale=0.05)
+    assert (cam.name, cam.width_px, cam.height_px) == ("image_02", packaged.width_px, packaged.height_px)
+    np.testing.assert_allclose(cam.intrinsics, packaged.intrinsics)
+    assert ss.manifest["options"]["calib_root"] is None
+
+
+class _FakeContext:
+    """``multiprocessing.get_context('spawn')`` stand-in whose Pool records its size and maps in-process."""
+
+    sizes: ClassVar[list[int]] = []
+
+    def Pool(self, n: int) -> _FakeContext:
+        _FakeContext.sizes.append(n)
+        return self
+
+    def __enter__(self) -> _FakeContext:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+    def imap(self, func: Callable[[Any], Any], jobs: Iterable[Any]) -> Iterator[Any]:
+        return map(func, jobs)
+
+
+def test_simulate_uses_every_usable_cpu(berlin_store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import multiprocessing
+
+    monkeypatch.setattr(multiprocessing, "get_context", lambda method=None: _FakeContext())
+    _FakeContext.sizes = []
+    _affinity(monkeypatch, range(3))
+    args = ["datasets", "simulate", "--store", str(berlin_store), "--frames-per-drive", "1", "--image-scale", "0.05",
+            "--split-fractions", "train=1", "--quiet"]
+    assert main([*args, "--out", str(tmp_path / "four"), "--drives", "4"]) == 0
+    assert _FakeContext.sizes == [3]  # the CLI's default: the 3 CPUs of the affinity mask
+    assert main([*args, "--out", str(tmp_path / "two"), "--drives", "2"]) == 0
+    assert _FakeContext.sizes == [3, 2]  # never more processes than drives
+
+
+def _affinity(monkeypatch: pytest.MonkeyPatch, cpus: Iterable[int]) -> None:
+    mask = set(cpus)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: mask, raising=False)
