@@ -16,6 +16,9 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 from types import ModuleType
 
@@ -101,8 +104,10 @@ def test_walkthrough_nuscenes_hd_map_to_fine(tmp_path: Path, capsys: pytest.Capt
     assert "lateral (m)" in capsys.readouterr().out
 
 
-@pytest.mark.slow
-def test_walkthrough_kitti_osm_to_reloc_with_the_published_split(tmp_path: Path) -> None:
+@pytest.fixture(scope="module")
+def kitti_walkthrough(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Walkthrough 2, run once: the paths it writes."""
+    tmp_path = tmp_path_factory.mktemp("kitti_walkthrough")
     root = generator("kitti").generate(tmp_path / "kitti", SHARED, num_frames=12)
     # an OSM extract of the streets around the drive: the drive's own road plus a street grid
     drive = root / "2011_09_26" / "2011_09_26_drive_0001_sync" / "oxts" / "data"
@@ -121,12 +126,6 @@ def test_walkthrough_kitti_osm_to_reloc_with_the_published_split(tmp_path: Path)
     assert main(["datasets", "prepare", "kitti", "--root", str(root), "--store", str(store),
                  "--split-file", str(root / "split.txt"), "--crop-size-m", "128", "--out", str(test_set),
                  "--quiet"]) == 0
-    test = read_sample_set(test_set)
-    assert test.noise["name"] == "fixed" and test.splits == {"split": 12}
-    # the split file's shifts are the priors: the prior is off the truth by at most max_shift_m
-    off = [np.hypot(*(s.prior_pose[:2] - s.frame.pose[:2])) for s in test.samples]
-    assert max(off) <= 20.0 * np.sqrt(2) + 1e-6 and max(off) > 1.0
-
     # the shipped reloc config covers the reloc preset's ±30 m / ±30° and the split's ±20 m / ±10°
     reloc = load_run_config(REPO / "configs" / "uvilar_reloc.yaml")
     assert reloc.model_config["pose_range_m"] >= 30 and reloc.model_config["pose_range_deg"] >= 30
@@ -139,8 +138,35 @@ def test_walkthrough_kitti_osm_to_reloc_with_the_published_split(tmp_path: Path)
     pred = tmp_path / "preds" / "kitti_test"
     assert main(["evaluate", "--checkpoint", str(run / "checkpoints" / "best.pt"), "--data", str(test_set),
                  "--split", "split", "--out", str(pred), "-q"]) == 0
-    assert evaluation(pred)["summary"]["num_frames"] == 12
+    return {"root": root, "store": store, "train_set": train_set, "test_set": test_set, "run": run, "pred": pred}
+
+
+@pytest.mark.slow
+def test_walkthrough_kitti_osm_to_reloc_with_the_published_split(kitti_walkthrough: dict[str, Path]) -> None:
+    w = kitti_walkthrough
+    test = read_sample_set(w["test_set"])
+    assert test.noise["name"] == "fixed" and test.splits == {"split": 12}
+    # the split file's shifts are the priors: the prior is off the truth by at most max_shift_m
+    off = [np.hypot(*(s.prior_pose[:2] - s.frame.pose[:2])) for s in test.samples]
+    assert max(off) <= 20.0 * np.sqrt(2) + 1e-6 and max(off) > 1.0
+    assert evaluation(w["pred"])["summary"]["num_frames"] == 12
     # predictions are in the store's CRS (UTM 32N), near the drive in Karlsruhe
-    rows = [json.loads(line) for line in (pred / "predictions.jsonl").read_text().splitlines()]
+    fixes = [float(v) for v in next(iter(sorted(
+        (w["root"] / "2011_09_26" / "2011_09_26_drive_0001_sync" / "oxts" / "data").glob("*.txt")))).read_text().split()[:2]]
+    rows = [json.loads(line) for line in (w["pred"] / "predictions.jsonl").read_text().splitlines()]
     lon, lat = Transformer.from_crs("EPSG:32632", "EPSG:4326", always_xy=True).transform(*rows[0]["pose_world"][:2])
-    assert abs(lon - route[0][0]) < 0.01 and abs(lat - route[0][1]) < 0.01
+    assert abs(lon - fixes[1]) < 0.01 and abs(lat - fixes[0]) < 0.01
+
+
+@pytest.mark.slow
+def test_the_notebook_example_runs_on_the_walkthrough_outputs(kitti_walkthrough: dict[str, Path],
+                                                              tmp_path: Path) -> None:
+    w = kitti_walkthrough
+    env = {**os.environ, "MPLBACKEND": "Agg", "UVILAR_STORE": str(w["store"]), "UVILAR_SET": str(w["test_set"]),
+           "UVILAR_CHECKPOINT": str(w["run"] / "checkpoints" / "best.pt"), "UVILAR_SPLIT": "split"}
+    done = subprocess.run([sys.executable, str(REPO / "examples" / "quickstart.py")], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "predicted" in done.stdout
+    for name in ("crop", "image", "prediction"):
+        assert (tmp_path / f"quickstart-{name}.png").stat().st_size > 5_000
