@@ -1,5 +1,8 @@
 #!/usr/bin/env bash
 # Create .venv and install uvilar into it (editable). Usage: scripts/setup.sh [--test]
+#   (no flag)  the core: what `bash scripts/demo.sh` needs (OSM maps, the simulator, train / evaluate / track)
+#   --test     also every optional feature the test suite exercises (extras `all`: nuscenes, dask, remote,
+#              tensorboard) and the test tools (extra `test`: pytest, ruff, mypy)
 # Safe to rerun: an existing .venv is reused and only what is missing is installed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -13,5 +16,5 @@ if ! .venv/bin/python -c "import torch" 2>/dev/null; then
   .venv/bin/pip install --quiet --disable-pip-version-check "torch==2.13.0"
 fi
 extras=""
-if [ "${1:-}" = "--test" ]; then extras="[test]"; fi
+if [ "${1:-}" = "--test" ]; then extras="[all,test]"; fi
 .venv/bin/pip install --quiet --disable-pip-version-check -e ".${extras}"

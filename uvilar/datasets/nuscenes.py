@@ -23,6 +23,7 @@ from uvilar.datasets.frames import Camera, Frame, Skipped, pose_problem
 from uvilar.errors import UvilarError
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_FRONT_LEFT")
+FEATURE = "nuScenes datasets (datasets prepare nuscenes)"
 VERSION_SPLITS = {"mini": ("mini_train", "mini_val"), "trainval": ("train", "val"), "test": ("test",)}
 
 
@@ -56,8 +57,9 @@ def transform(translation: Sequence[float], rotation_wxyz: Sequence[float]) -> N
 
 def load_nuscenes(dataroot: str | Path, version: str) -> Any:
     """The real devkit's ``NuScenes`` (quiet), with a clear error if the tables are missing."""
-    from nuscenes.nuscenes import NuScenes
+    from uvilar.maps.nuscenes.loader import devkit
 
+    NuScenes = devkit("nuscenes.nuscenes", FEATURE).NuScenes
     root = Path(dataroot)
     if not (root / version).is_dir():
         found = sorted(p.name for p in root.glob("v1.0-*")) if root.is_dir() else []
@@ -73,8 +75,9 @@ def load_nuscenes(dataroot: str | Path, version: str) -> Any:
 
 def scene_splits(version: str) -> dict[str, str]:
     """Scene name → official split name for this dataset version."""
-    from nuscenes.utils.splits import create_splits_scenes
+    from uvilar.maps.nuscenes.loader import devkit
 
+    create_splits_scenes = devkit("nuscenes.utils.splits", FEATURE).create_splits_scenes
     kind = version.rsplit("-", 1)[-1]
     names = VERSION_SPLITS.get(kind)
     if names is None:

@@ -14,7 +14,7 @@ from typing import Any
 import zarr
 from zarr.codecs import ZstdCodec
 
-from uvilar.errors import UvilarError
+from uvilar.errors import UvilarError, require
 from uvilar.maps.grid import Grid
 from uvilar.maps.shards import CHUNK_PX, LEVEL_FACTORS, OVERVIEW_FACTOR, SHARD_PX, level_array_name
 
@@ -142,10 +142,34 @@ def is_url(path: str | Path) -> bool:
     return isinstance(path, str) and "://" in path
 
 
+# URL protocols whose fsspec filesystem the ``uvilar[remote]`` extra installs
+REMOTE_FILESYSTEMS = {"s3": "s3fs", "s3a": "s3fs"}
+
+
+def require_url_support(url: str) -> None:
+    """Check that fsspec, and the filesystem behind ``url``'s protocol, are installed: a
+    missing one is a UvilarError naming the extra (``uvilar[remote]``) or package to install."""
+    protocol = url.split("://", 1)[0].lower()
+    fsspec = require("fsspec", "remote", f"opening the tile store {url} by URL")
+    package = REMOTE_FILESYSTEMS.get(protocol)
+    if package is not None:
+        require(package, "remote", f"{protocol}:// tile stores")
+        return
+    try:
+        fsspec.get_filesystem_class(protocol)
+    except ImportError as e:  # fsspec knows the protocol and names its package, e.g. gcsfs for gs://
+        raise UvilarError(f"{protocol}:// tile stores need a filesystem package that is not installed "
+                          f"(fsspec: {e}); install that package") from None
+    except ValueError:
+        raise UvilarError(f"{url}: fsspec knows no protocol {protocol!r}; give a local path or a URL "
+                          "such as s3://bucket/store.zarr or file:///abs/path/store.zarr") from None
+
+
 def read_metadata(path: str | Path) -> StoreMetadata:
     """Read and validate a store's metadata without opening its array (a path or an fsspec URL)."""
     p = path if is_url(path) else Path(path)
     if is_url(path):
+        require_url_support(str(path))
         try:
             attrs = zarr.open_group(str(path), mode="r").attrs.asdict().get("uvilar")
         except (FileNotFoundError, KeyError, ValueError) as e:

@@ -10,11 +10,14 @@ from __future__ import annotations
 import json
 import re
 from pathlib import Path
+from types import ModuleType
+from typing import TYPE_CHECKING
 
-from nuscenes.map_expansion.map_api import NuScenesMap
-
-from uvilar.errors import UvilarError
+from uvilar.errors import UvilarError, require
 from uvilar.maps.nuscenes.frame import MAP_NAMES, check_map_name
+
+if TYPE_CHECKING:
+    from nuscenes.map_expansion.map_api import NuScenesMap
 
 # The devkit (1.2.0) reads expansion versions >= 1.3 of format 1; the published one is 1.3.
 MIN_VERSION = (1, 3)
@@ -27,6 +30,11 @@ EXPANSION_LAYERS = frozenset({
     "arcline_path_3", "connectivity", "lane_connector"})
 DOWNLOAD_HINT = ("download the nuScenes map expansion pack v1.3 from https://www.nuscenes.org/download and "
                  "unpack it into DATAROOT/maps/")
+
+
+def devkit(module: str, feature: str = "nuScenes HD maps (maps build --nuscenes)") -> ModuleType:
+    """A nuscenes-devkit module (the optional ``uvilar[nuscenes]`` extra), imported on first use."""
+    return require(module, "nuscenes", feature, package="nuscenes-devkit")
 
 
 def expansion_path(dataroot: str | Path, map_name: str) -> Path:
@@ -61,8 +69,9 @@ def load_map(dataroot: str | Path, map_name: str) -> NuScenesMap:
     """Load one map through the devkit after checking the name, the file and its version."""
     path = expansion_path(dataroot, map_name)
     check_files(dataroot, [map_name])
+    map_api = devkit("nuscenes.map_expansion.map_api")
     try:
-        nmap = NuScenesMap(dataroot=str(dataroot), map_name=map_name)
+        nmap = map_api.NuScenesMap(dataroot=str(dataroot), map_name=map_name)
     except json.JSONDecodeError as e:
         raise UvilarError(f"{path} is not valid JSON ({e}); re-download the map expansion pack") from None
     except KeyError as e:

@@ -16,11 +16,10 @@ from collections.abc import Iterator
 from dataclasses import dataclass, fields
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import shapely
-from nuscenes.map_expansion.map_api import NuScenesMap
 from shapely.geometry import LineString, MultiPolygon, Polygon
 from shapely.geometry.base import BaseGeometry
 from shapely.ops import substring
@@ -31,6 +30,9 @@ from uvilar.maps.nuscenes.frame import MapFrame
 from uvilar.maps.nuscenes.loader import check_files, expansion_path, load_map, resolve_map_names
 from uvilar.maps.nuscenes.taxonomy import HDClass, HDTaxonomy, default_hd_taxonomy
 from uvilar.maps.store import ClassInfo
+
+if TYPE_CHECKING:
+    from nuscenes.map_expansion.map_api import NuScenesMap
 
 _log = logging.getLogger("uvilar.maps.nuscenes")
 _CENTRELINE_BATCH = 256  # lanes per discretize_lanes call: bounded memory on 100k-lane maps

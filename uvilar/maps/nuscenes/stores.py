@@ -10,7 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from uvilar.maps.build import BuildResult, build_store
-from uvilar.maps.nuscenes.loader import check_files, resolve_map_names
+from uvilar.maps.nuscenes.loader import check_files, devkit, resolve_map_names
 from uvilar.maps.nuscenes.source import NuScenesMapSource, NuScenesSourceConfig
 from uvilar.maps.nuscenes.taxonomy import HDTaxonomy
 
@@ -27,10 +27,11 @@ def store_paths(map_name: str, out: str | Path | None) -> dict[str, Path]:
 
 def build_nuscenes(dataroot: str | Path, map_name: str, out: str | Path | None = None, *,
                    taxonomy: HDTaxonomy | None = None, config: NuScenesSourceConfig | None = None,
-                   resolution_m: float = 0.25, workers: int = 1, scheduler: str | None = None,
+                   resolution_m: float = 0.25, workers: int | None = 1, scheduler: str | None = None,
                    force: bool = False, quiet: bool = False) -> list[BuildResult]:
     """Build (or reuse) the store of ``map_name`` (or of every map with ``'all'``)."""
     paths = store_paths(map_name, out)
+    devkit("nuscenes.map_expansion.map_api")  # a missing extra is said before any file is looked at
     check_files(dataroot, list(paths))
     results = []
     for name, path in paths.items():
