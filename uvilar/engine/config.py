@@ -34,10 +34,9 @@ from uvilar.errors import UsageError, UvilarError
 def default_num_workers(cap: int = 8) -> int:
     """The CPUs this process may use (its affinity mask where the OS has one), shared with the
     other ranks on this machine under torchrun (``LOCAL_WORLD_SIZE``), at most ``cap``."""
-    try:
-        n = len(os.sched_getaffinity(0))
-    except AttributeError:  # macOS, Windows
-        n = os.cpu_count() or 1
+    from uvilar.system import usable_cpus
+
+    n = usable_cpus()
     try:
         local_ranks = max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
     except ValueError:
