@@ -265,3 +265,10 @@ def test_uvilar_track_follows_a_gnss_log_without_ground_truth(drive: Path, check
     summary = json.loads((out / "tracking.json").read_text())
     assert summary == {"num_frames": len(EAST), "num_without_gt": len(EAST), "scored": False}
     assert "nothing to score" in (out / "tracking.md").read_text()
+
+
+def test_info_plots_a_set_without_ground_truth_by_its_priors(drive_set: Path, tmp_path: Path,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    plot = tmp_path / "plot.png"
+    assert main(["datasets", "info", str(drive_set), "--plot", str(plot)]) == 0
+    assert plot.stat().st_size > 10_000
