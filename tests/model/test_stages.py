@@ -194,7 +194,7 @@ def test_reloc_refinement_window_spans_coarse_bins_and_its_loss_is_active_at_ini
     d = (out["candidates"] - far.view(-1, 1, 1, 1, 3)).abs()
     step = torch.tensor([2 * rm / (model.cfg.cand_xy - 1)] * 2 + [2 * rrad / (model.cfg.cand_yaw - 1)])
     assert bool(((d / step).amin(dim=(1, 2, 3)) <= 1.0).all())
-    assert float(model.loss(batch, out)["posterior"]) > 0
+    assert float(model.loss(batch, out)["posterior"].detach()) > 0
     model.eval()  # at inference the window is centred on the coarse pose, whatever the truth
     out = model(batch)
     torch.testing.assert_close(out["refine_centre"], out["pose_coarse"])
