@@ -1,0 +1,89 @@
+"""The bad-input matrix: each case runs through the real CLI and must end in one line that names
+the problem and the fix, a non-zero exit, no output that looks complete, and no input touched.
+
+Helpers for the case files (``test_*_cases.py``):
+
+* :func:`cli` runs ``uvilar ARGS`` in this process (``cli.main.main``), capturing stdout/stderr and
+  argparse's ``SystemExit``; an exception that escapes ``main`` fails the case (a traceback);
+* :func:`cli_subprocess` runs it as ``python -m cli.main`` (pipes, signals, interpreter exit);
+* :func:`digest` / :func:`assert_untouched`: checksums of every file under a folder, before/after;
+* :func:`assert_one_line_error`: exit status, one ``uvilar: error:`` line, the words that name the fix.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import io
+import os
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+SHARED = REPO / ".." / "shared" / "data"
+
+
+@dataclass
+class Result:
+    rc: int
+    out: str
+    err: str
+
+
+def cli(*args: str | Path) -> Result:
+    """``uvilar ARGS`` in-process (argparse's exit becomes the status)."""
+    from cli.main import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            rc = main([str(a) for a in args])
+        except SystemExit as e:  # argparse: bad usage
+            rc = int(e.code) if isinstance(e.code, int) else 2
+    return Result(rc, out.getvalue(), err.getvalue())
+
+
+def cli_subprocess(*args: str | Path, cwd: Path | None = None, stdin: str | None = None,
+                   env: dict[str, str] | None = None, timeout: float = 120.0) -> Result:
+    """``python -m cli.main ARGS`` in a child process, from ``cwd``."""
+    full_env = {**os.environ, "PYTHONPATH": str(REPO), **(env or {})}
+    done = subprocess.run([sys.executable, "-m", "cli.main", *map(str, args)], cwd=cwd, env=full_env,
+                          input=stdin, capture_output=True, text=True, timeout=timeout)
+    return Result(done.returncode, done.stdout, done.stderr)
+
+
+def digest(root: Path) -> dict[str, str]:
+    """sha256 of every file under ``root`` (relative path → hex); a missing root is {}."""
+    root = Path(root)
+    if root.is_file():
+        return {root.name: hashlib.sha256(root.read_bytes()).hexdigest()}
+    if not root.exists():
+        return {}
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def assert_untouched(before: dict[str, str], root: Path) -> None:
+    after = digest(root)
+    assert after == before, f"input under {root} changed: {sorted(set(before) ^ set(after))[:5]} …"
+
+
+def assert_one_line_error(r: Result, *needles: str, rc: int | None = None) -> None:
+    """A non-zero exit (``rc`` if given), no traceback, exactly one error line on stderr
+    (``uvilar: error: …``, or argparse's ``uvilar CMD: error: …`` after its usage), containing every
+    needle (case-insensitive)."""
+    assert r.rc != 0, f"exit status 0 for a bad input; stderr: {r.err!r}"
+    if rc is not None:
+        assert r.rc == rc, (r.rc, r.err)
+    assert "Traceback" not in r.err, r.err
+    lines = [ln for ln in r.err.replace("\r", "\n").splitlines()
+             if ln.strip() and not ln.lstrip().startswith(("read features", "rasterize", "prepare", "simulate",
+                                                              "train", "infer", "track", "warning"))]
+    # ours: "uvilar: error: …"; argparse's: "uvilar maps build: error: …" after its usage lines
+    errors = [ln for ln in lines if ln.startswith("uvilar") and ": error:" in ln]
+    assert len(errors) == 1, f"expected one 'uvilar…: error:' line in {r.err!r}"
+    text = errors[-1].lower()
+    for n in needles:
+        assert n.lower() in text, f"{n!r} not in {errors[-1]!r}"
