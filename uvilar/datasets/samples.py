@@ -55,12 +55,18 @@ from numpy.typing import ArrayLike, NDArray
 
 from uvilar import __version__
 from uvilar.datasets.frames import Camera, Frame, Skipped
+from uvilar.datasets.output import (
+    FORMAT,
+    MANIFEST,
+    check_parent,
+    check_set_output,
+    output_lock,
+    replace_folder,
+)
 from uvilar.errors import UvilarError
 
-FORMAT = "uvilar-sample-set"
 FORMAT_VERSION = 3  # written only where needed: see write_sample_set
 READABLE_VERSIONS = (1, 2, 3)
-MANIFEST = "manifest.json"
 SAMPLES = "samples.jsonl"
 SKIPPED = "skipped.jsonl"
 # a recorded prior σ → the sample's search region (see the module docstring)
@@ -217,6 +223,29 @@ def _with_relative_images(frame: Frame, data_root: Path | None) -> Frame:
     return replace(frame, cameras=cams)
 
 
+def _is_url(path: str | Path) -> bool:
+    from uvilar.maps.store import is_url
+
+    return bool(is_url(path))
+
+
+def _image_on_disk(path: str, data_root: str | Path | None) -> Path:
+    p = Path(path)
+    return p if p.is_absolute() or data_root is None else Path(data_root) / p
+
+
+def _no_samples(out: Path, skipped: Sequence[Skipped]) -> str:
+    """The one-line error of a set without samples: why the frames were skipped, and the fix."""
+    if not skipped:
+        return (f"no samples to write to {out}: no frame matched; check the input and its filters "
+                "(--scene, --split, --drive, --split-file)")
+    s = skipped_summary(skipped)
+    reasons = ", ".join(f"{k} {v}" for k, v in s["by_reason"].items())
+    first = skipped[0]
+    return (f"no samples to write to {out}: all {s['total']} frames were skipped ({reasons}; e.g. {first.frame_id}: "
+            f"{first.detail or first.reason}); fix those frames' input and run again")
+
+
 def _store_record(path: str | Path) -> dict[str, Any]:
     """A store's manifest record; an fsspec URL (``s3://…``, ``file://…``) is kept as written."""
     from uvilar.maps.store import is_url, read_metadata
@@ -242,6 +271,7 @@ def write_sample_set(
     data_root: str | Path | None = None,
     overwrite: bool = False,
     odometry: Mapping[str, Any] | None = None,
+    inputs: Sequence[str | Path] = (),
 ) -> Path:
     """Write a sample set atomically; returns its path.
 
@@ -250,13 +280,42 @@ def write_sample_set(
     "params"}`` describing how the priors were drawn; ``data_root``: absolute image paths
     under it are written relative to it; ``odometry``: how the samples' odometry was made
     (:func:`uvilar.datasets.odometry.odometry_record`), None when they carry none. Existing sets
-    are replaced only with ``overwrite``.
+    are replaced only with ``overwrite``, and only when ``set_dir`` is a sample set that holds none
+    of the stores, ``data_root``, the images or ``inputs`` (:func:`uvilar.datasets.output.check_set_output`).
+    Relative image paths are taken as relative to ``data_root`` (absolute ones under it are written
+    relative to it).
     """
-    out = Path(set_dir)
-    if out.exists() and not overwrite:
-        raise UvilarError(f"sample set {out} already exists; pass --overwrite to replace it")
+    out = check_parent(set_dir, "--out")
+    with output_lock(out):
+        return _write_locked(out, samples, stores=stores, noise=noise, crop_size_m=crop_size_m,
+                             search_radius_m=search_radius_m, search_yaw_deg=search_yaw_deg, source=source,
+                             options=options, skipped=skipped, data_root=data_root, overwrite=overwrite,
+                             odometry=odometry, inputs=inputs)
+
+
+def _write_locked(
+    out: Path,
+    samples: Sequence[Sample],
+    *,
+    stores: Mapping[str, str | Path],
+    noise: Mapping[str, Any],
+    crop_size_m: float,
+    search_radius_m: float,
+    search_yaw_deg: float,
+    source: Mapping[str, Any] | None,
+    options: Mapping[str, Any] | None,
+    skipped: Sequence[Skipped],
+    data_root: str | Path | None,
+    overwrite: bool,
+    odometry: Mapping[str, Any] | None,
+    inputs: Sequence[str | Path],
+) -> Path:
+    """:func:`write_sample_set` under its output lock."""
+    out = check_set_output(out, overwrite=overwrite, inputs=[
+        *(p for p in stores.values() if not _is_url(p)), *([] if data_root is None else [data_root]), *inputs,
+        *(_image_on_disk(c.image_path, data_root) for s in samples for c in s.frame.cameras)])
     if not samples:
-        raise UvilarError(f"no samples to write to {out} (every frame was skipped or none matched)")
+        raise UvilarError(_no_samples(out, skipped))
     missing = sorted({s.store for s in samples} - set(stores))
     if missing:
         raise UvilarError(f"samples refer to store key(s) {missing} that are not in stores {sorted(stores)}")
@@ -291,7 +350,6 @@ def write_sample_set(
         "skipped": skipped_summary(skipped),
         "odometry": None if odometry is None else dict(odometry),
     }
-    out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -306,12 +364,7 @@ def write_sample_set(
                 f.write(json.dumps(k.to_dict()) + "\n")
         # the manifest last: a folder without one is never taken for a set
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1, allow_nan=False) + "\n")
-        old = out.parent / f".{out.name}.old-{os.getpid()}"
-        if out.exists():
-            out.rename(old)
-        tmp.rename(out)
-        if old.exists():
-            shutil.rmtree(old)
+        replace_folder(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
