@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from uvilar.errors import UsageError
+from uvilar.errors import UsageError, UvilarError
 
 
 def _stores(items: Sequence[str]) -> dict[str, str]:
@@ -112,11 +113,25 @@ def _report(path: Path, skipped: Sequence[Any]) -> int:
     return 0
 
 
+def _check_out(args: argparse.Namespace, stores: dict[str, str], *inputs: Path | None) -> None:
+    """Refuse a bad --out before reading anything (prepare_sample_set checks it again with the images)."""
+    from uvilar.datasets.output import check_set_output
+
+    check_set_output(args.out, overwrite=args.overwrite, inputs=[*stores.values(), *(p for p in inputs if p)])
+
+
+def _absolute(path: Path | None) -> Path | None:
+    """A path given on the command line, resolved once against the current directory."""
+    return None if path is None else Path(os.path.abspath(path))
+
+
 def run_nuscenes(args: argparse.Namespace) -> int:
     from uvilar.datasets.nuscenes import nuscenes_frames
     from uvilar.datasets.prepare import nuscenes_to_store, prepare_sample_set
 
     stores = _stores(args.store)
+    args.dataroot = _absolute(args.dataroot)
+    _check_out(args, stores, args.dataroot)
     frames, skipped, split_of = nuscenes_frames(args.dataroot, args.version, cameras=args.cameras,
                                                 splits=args.split, scenes=args.scene)
     options = {"dataroot": str(args.dataroot), "version": args.version, "cameras": args.cameras,
@@ -133,6 +148,8 @@ def run_kitti(args: argparse.Namespace) -> int:
     from uvilar.datasets.prepare import FixedPriors, open_stores, prepare_sample_set
 
     stores = _stores(args.store)
+    args.root, args.split_file = _absolute(args.root), _absolute(args.split_file)
+    _check_out(args, stores, args.root, args.split_file)
     crs = {s.crs for s in open_stores(stores).values()}
     if len(crs) != 1:
         raise UsageError(f"KITTI stores must share one CRS, got {sorted(crs)}")
@@ -152,7 +169,8 @@ def run_kitti(args: argparse.Namespace) -> int:
         kwargs["crop_size_m"] = 2 * fixed.search_radius_m + 8.0  # the search region plus a margin
     path, all_skipped = prepare_sample_set(
         args.out, frames, skipped, stores, split_of=lambda f: split_name, fixed_priors=fixed,
-        source={"kind": "kitti"}, options=options, data_root=args.root, **kwargs)
+        source={"kind": "kitti"}, options=options, data_root=args.root,
+        extra_inputs=[args.split_file] if args.split_file else [], **kwargs)
     return _report(path, all_skipped)
 
 
@@ -163,6 +181,8 @@ def run_custom(args: argparse.Namespace) -> int:
     from uvilar.datasets.samples import MIN_SEARCH_RADIUS_M, MIN_SEARCH_YAW_DEG, SIGMA_SEARCH_FACTOR
 
     stores = _stores(args.store)
+    args.table = _absolute(args.table)
+    _check_out(args, stores, args.table.parent)
     opened = open_stores(stores)
     crs = {s.crs for s in opened.values()}
     if len(crs) != 1:
@@ -180,7 +200,7 @@ def run_custom(args: argparse.Namespace) -> int:
     path, all_skipped = prepare_sample_set(
         args.out, table.frames, table.skipped, stores, split_of=lambda f: args.split_name, fixed_priors=fixed,
         source={"kind": "custom", "table": str(args.table)}, options={"table": str(args.table)},
-        data_root=args.table.parent, **_prepare_kwargs(args))
+        data_root=args.table.parent, extra_inputs=[args.table], **_prepare_kwargs(args))
     rc = _report(path, all_skipped)
     if fixed is not None:
         _report_recorded(path)
@@ -211,6 +231,11 @@ def run_info(args: argparse.Namespace) -> int:
     from uvilar.datasets.plot import plot_sample_set
     from uvilar.datasets.samples import read_sample_set
 
+    if args.plot is not None:  # before the work: a plot path that cannot be written
+        from uvilar.datasets.output import check_parent
+
+        if check_parent(args.plot, "--plot").is_dir():
+            raise UvilarError(f"--plot {args.plot} is a folder; pass the path of a PNG file to write")
     ss = read_sample_set(args.set)
     m = ss.manifest
     summary = {

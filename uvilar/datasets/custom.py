@@ -37,6 +37,16 @@ yaw_rate_rps       counter-clockwise); when every frame of a sequence has both, 
                    set's odometry integrates them (:mod:`uvilar.datasets.odometry`)
 =================  ============================================================
 
+Paths: ``--table`` may be relative (to the current directory); relative ``image_path`` values
+are relative to the table's folder, which becomes the set's data root (the set records them
+relative to it). Checks: a table that is not valid CSV / JSON / UTF-8, has no rows, or lacks a
+required column in every row is refused with the column(s) to add; a row with a bad value is
+skipped with its reason (``missing_value``, ``invalid_camera``, ``invalid_pose``, ...), and at
+prepare time a frame whose camera is invalid (fx, fy ≤ 0, non-finite intrinsics or mount) or
+whose image does not decode (``unreadable_image``: empty, text, truncated header) is skipped and
+counted too (:mod:`uvilar.datasets.checks`); when every frame is skipped the error names the
+reasons.
+
 Ground truth and priors. A table without ``prior_*`` columns needs the ground-truth pose
 in every row, and priors are drawn from the noise model (``--noise``). A table with them
 (your own drive with a GNSS log) is a *recorded-prior* table: every frame's prior is its
@@ -56,7 +66,9 @@ preset's bounds (:func:`uvilar.datasets.samples.search_region`).
 from __future__ import annotations
 
 import csv
+import io
 import json
+import os
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -101,28 +113,87 @@ class CustomTable:
     prior_sigmas: dict[str, NDArray[np.float64]] = field(default_factory=dict)
 
 
+# the columns every table needs (alternatives separated by " or "); the ground-truth ones only
+# without prior_* columns, the prior's only with them (module docstring)
+REQUIRED_CAMERA = (("image_path",), ("fx", "fy", "cx", "cy"), ("intrinsics",))
+REQUIRED_POSITION = (("lat_deg", "lon_deg"), ("x_m", "y_m"))
+REQUIRED_HEADING = (("yaw_deg",), ("heading_deg",))
+REQUIRED_TEXT = ("image_path; fx, fy, cx, cy (or intrinsics); lat_deg, lon_deg (or x_m, y_m); yaw_deg (or heading_deg), "
+                 "or with a GNSS log the same prior_* columns")
+
+
+def _decode_json(path: Path, text: str) -> Any:
+    if path.suffix.lower() != ".jsonl":
+        return json.loads(text)
+    return [json.loads(line) for line in text.splitlines() if line.strip()]
+
+
 def read_table(path: Path) -> list[dict[str, Any]]:
+    """The rows of a CSV / JSON / JSONL table as dicts (empty CSV cells and JSON nulls dropped); a
+    UvilarError naming the file and the fix when it is not a readable table of known columns."""
     if not path.is_file():
-        raise UvilarError(f"custom frame table {path} does not exist")
-    if path.suffix.lower() == ".csv":
-        with open(path, newline="") as f:
-            rows: list[dict[str, Any]] = [{k.strip(): v.strip() for k, v in r.items() if k and v is not None and v.strip() != ""}
-                                          for r in csv.DictReader(f)]
-    elif path.suffix.lower() in (".json", ".jsonl"):
-        text = path.read_text()
-        data = [json.loads(line) for line in text.splitlines() if line.strip()] if path.suffix == ".jsonl" else json.loads(text)
-        if isinstance(data, dict):
-            data = data.get("frames", data.get("rows"))
-        if not isinstance(data, list):
-            raise UvilarError(f"{path}: expected a JSON list of rows (or {{'frames': [...]}})")
-        rows = [dict(r) for r in data]
-    else:
+        raise UvilarError(f"custom frame table {path} does not exist; pass --table with the path of your CSV/JSON table")
+    suffix = path.suffix.lower()
+    if suffix not in (".csv", ".json", ".jsonl"):
         raise UvilarError(f"custom frame table {path} must be .csv, .json or .jsonl")
+    try:
+        if suffix == ".csv":
+            text = path.read_text(encoding="utf-8-sig")
+            if "\x00" in text:  # the csv module reads NUL bytes as data: a binary file, or a damaged one
+                raise UvilarError(f"custom frame table {path} contains NUL bytes, so it is not a text CSV file; "
+                                  "export the table again as UTF-8 CSV")
+            rows: list[dict[str, Any]] = [
+                {k.strip(): v.strip() for k, v in r.items() if k and isinstance(v, str) and v.strip() != ""}
+                for r in csv.DictReader(io.StringIO(text, newline=""))]
+        else:
+            data = _decode_json(path, path.read_text(encoding="utf-8"))
+            if isinstance(data, dict):
+                data = data.get("frames", data.get("rows"))
+            if not isinstance(data, list) or not all(isinstance(r, dict) for r in data):
+                raise UvilarError(f"{path}: expected a JSON list of row objects (or {{\"frames\": [...]}}); "
+                                  "write one object per camera image (see uvilar.datasets.custom)")
+            rows = [{k: v for k, v in r.items() if v is not None} for r in data]
+    except UnicodeDecodeError as e:
+        raise UvilarError(f"custom frame table {path} is not UTF-8 text ({e.reason} at byte {e.start}); "
+                          "save it as UTF-8 CSV or JSON") from None
+    except json.JSONDecodeError as e:
+        raise UvilarError(f"custom frame table {path} is not valid JSON ({e.msg} at line {e.lineno} column "
+                          f"{e.colno}); fix the file (or save the table as CSV)") from None
+    except csv.Error as e:
+        raise UvilarError(f"custom frame table {path} is not a readable CSV file ({e}); fix the file") from None
+    if not rows:
+        raise UvilarError(f"custom frame table {path} has no rows; add one row per camera image ({REQUIRED_TEXT})")
     for i, r in enumerate(rows):
         unknown = sorted(set(r) - KNOWN_KEYS)
         if unknown:
             raise UvilarError(f"{path} row {i + 1}: unknown column(s) {unknown}; valid: {sorted(KNOWN_KEYS)}")
+    _check_required(path, rows)
     return rows
+
+
+def _check_required(path: Path, rows: list[dict[str, Any]]) -> None:
+    """A UvilarError naming the required columns that no row gives a value for (and all the required ones)."""
+    present = {k for r in rows for k in r}
+    recorded = bool(present & set(PRIOR_KEYS))
+
+    def lacking(alternatives: tuple[tuple[str, ...], ...], prefix: str = "") -> list[str]:
+        """[] when one alternative is complete; the missing columns of the only one begun; else all of them."""
+        options = [tuple(prefix + k for k in alt) for alt in alternatives]
+        if any(all(k in present for k in alt) for alt in options):
+            return []
+        begun = [alt for alt in options if any(k in present for k in alt)]
+        if len(begun) == 1:
+            return [", ".join(k for k in begun[0] if k not in present)]
+        return [" or ".join(", ".join(alt) for alt in options)]
+
+    missing = lacking(REQUIRED_CAMERA[:1]) + lacking(REQUIRED_CAMERA[1:])
+    if recorded:
+        missing += lacking(REQUIRED_POSITION, "prior_") + lacking(REQUIRED_HEADING, "prior_")
+    else:
+        missing += lacking(REQUIRED_POSITION) + lacking(REQUIRED_HEADING)
+    if missing:
+        raise UvilarError(f"custom frame table {path} lacks required column(s) {'; '.join(missing)} (no row has a "
+                          f"value); add them; required: {REQUIRED_TEXT}")
 
 
 def _num(row: dict[str, Any], key: str, default: float | None = None) -> float:
@@ -130,31 +201,47 @@ def _num(row: dict[str, Any], key: str, default: float | None = None) -> float:
         if default is None:
             raise KeyError(key)
         return default
-    return float(row[key])
+    try:
+        return float(row[key])
+    except (TypeError, ValueError):
+        raise ValueError(f"{key} must be a number, got {row[key]!r}") from None
+
+
+def _matrix(row: dict[str, Any], key: str) -> NDArray[np.float64]:
+    try:
+        return np.asarray(row[key], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{key} must be a matrix of numbers, got {row[key]!r}") from None
+
+
+def _size(row: dict[str, Any], key: str) -> int:
+    """An image side in pixels (-1 when not finite: refused later as an invalid camera)."""
+    v = _num(row, key)
+    return int(v) if np.isfinite(v) else -1
 
 
 def _camera(row: dict[str, Any], table_dir: Path, index: int) -> Camera:
     image = Path(str(row["image_path"]))
     image = image if image.is_absolute() else table_dir / image
     if "intrinsics" in row:
-        k = np.asarray(row["intrinsics"], dtype=np.float64)
+        k = _matrix(row, "intrinsics")
     else:
         k = np.array([[_num(row, "fx"), 0, _num(row, "cx")], [0, _num(row, "fy"), _num(row, "cy")], [0, 0, 1]])
     if "cam_to_vehicle" in row:
-        t = np.asarray(row["cam_to_vehicle"], dtype=np.float64)
+        t = _matrix(row, "cam_to_vehicle")
     else:
         t = np.eye(4)
         mount = rotation_rpy(*(np.deg2rad(_num(row, f"cam_{a}_deg", 0.0)) for a in ("roll", "pitch", "yaw")))
         t[:3, :3] = mount @ CV_CAMERA_TO_VEHICLE
         t[:3, 3] = [_num(row, f"cam_{a}_m", 0.0) for a in "xyz"]
     if "width_px" in row and "height_px" in row:
-        w, h = int(float(row["width_px"])), int(float(row["height_px"]))
+        w, h = _size(row, "width_px"), _size(row, "height_px")
     elif image.is_file():
         img = cv2.imread(str(image), cv2.IMREAD_UNCHANGED)
         h, w = (0, 0) if img is None else img.shape[:2]
     else:
         w = h = 0
-    ts = float(row["timestamp_s"]) if "timestamp_s" in row else index * 0.1
+    ts = _num(row, "timestamp_s", index * 0.1)
     return Camera(str(row.get("camera", "cam0")), str(image), k, t, w, h, ts)
 
 
@@ -164,18 +251,18 @@ def _position(row: dict[str, Any], crs: str, prefix: str = "") -> tuple[float, f
     if heading_key in row and yaw_key in row:
         raise ValueError(f"give {yaw_key} or {heading_key}, not both")
     if yaw_key in row:
-        yaw = np.deg2rad(float(row[yaw_key]))
+        yaw = np.deg2rad(_num(row, yaw_key))
     elif heading_key in row:
-        yaw = np.deg2rad(90.0 - float(row[heading_key]))
+        yaw = np.deg2rad(90.0 - _num(row, heading_key))
     else:
         raise KeyError(f"{yaw_key} or {heading_key}")
     lat, lon, x, y = (f"{prefix}{k}" for k in ("lat_deg", "lon_deg", "x_m", "y_m"))
     if lat in row and lon in row:
-        xs, ys, yaw_crs = lonlat_heading_to_crs(np.array([float(row[lon])]), np.array([float(row[lat])]),
+        xs, ys, yaw_crs = lonlat_heading_to_crs(np.array([_num(row, lon)]), np.array([_num(row, lat)]),
                                                 np.array([yaw]), crs)
         out = float(xs[0]), float(ys[0]), float(yaw_crs[0])
     elif x in row and y in row:
-        out = float(row[x]), float(row[y]), float(yaw)
+        out = _num(row, x), _num(row, y), float(yaw)
     else:
         raise KeyError(f"{lat}/{lon} or {x}/{y}")
     if not np.all(np.isfinite(out)):
@@ -206,7 +293,7 @@ def read_custom(table: str | Path, crs: str) -> CustomTable:
     Rows with missing required values, bad numbers or missing image files are skipped
     with a reason that names the row; a table that is not readable at all is an error.
     """
-    path = Path(table)
+    path = Path(os.path.abspath(table))  # relative image paths are relative to the table's folder, resolved once
     rows = read_table(path)
     recorded = any(k in r for r in rows for k in PRIOR_KEYS)
     groups: OrderedDict[str, list[tuple[int, dict[str, Any]]]] = OrderedDict()
@@ -221,9 +308,10 @@ def read_custom(table: str | Path, crs: str) -> CustomTable:
         first = items[0][1]
         # in a recorded-prior table a row without any ground-truth column is a frame without ground truth
         has_gt = not recorded or any(k in first for k in GT_KEYS)
-        reason = "invalid_pose"
+        reason = "invalid_camera"
         try:
             cams = tuple(_camera(r, path.parent, i) for i, r in items)
+            reason = "invalid_pose"
             x, y, yaw = _position(first, crs) if has_gt else (np.nan, np.nan, np.nan)
             z = _num(first, "alt_m", _num(first, "z_m", 0.0))
             reason = "invalid_prior"
@@ -243,7 +331,7 @@ def read_custom(table: str | Path, crs: str) -> CustomTable:
         if has_gt:
             pose[:3, :3] = rotation_rpy(0.0, 0.0, yaw)
             pose[:3, 3] = (x, y, z)
-        ts = float(first["timestamp_s"]) if "timestamp_s" in first else items[0][0] * 0.1
+        ts = cams[0].timestamp_s if cams[0].timestamp_s is not None else items[0][0] * 0.1
         meta: dict[str, Any] = {"table": str(path), "row": items[0][0] + 1}
         try:
             if first.get("speed_mps") not in (None, "") and first.get("yaw_rate_rps") not in (None, ""):

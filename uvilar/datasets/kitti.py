@@ -22,6 +22,7 @@ translation is rotated by camera 2's heading exactly as OrienterNet's loader doe
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +30,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from uvilar.datasets.checks import check_number
 from uvilar.datasets.crs import lonlat_heading_to_crs
 from uvilar.datasets.frames import Camera, Frame, Skipped, rotation_rpy
 from uvilar.datasets.odometry import SPEED_KEY, YAW_RATE_KEY
@@ -120,10 +122,17 @@ def parse_split_file(path: Path) -> list[tuple[str, str, int, NDArray[np.float64
         if not parts:
             continue
         name = parts[0].split("/")
-        if len(name) < 3 or len(parts) not in (1, 4):
-            raise UvilarError(f"{path}:{n}: expected '<date>/<drive>/<frame>.png [sx sy theta]', got {line!r}")
-        shift = np.array([float(v) for v in parts[1:]], dtype=np.float64) if len(parts) == 4 else None
-        entries.append((name[0], name[1], int(Path(name[-1]).stem), shift))
+        try:
+            if len(name) < 3 or len(parts) not in (1, 4):
+                raise ValueError
+            shift = np.array([float(v) for v in parts[1:]], dtype=np.float64) if len(parts) == 4 else None
+            index = int(Path(name[-1]).stem)
+        except ValueError:
+            raise UvilarError(f"{path}:{n}: expected '<date>/<drive>/<frame>.png [sx sy theta]' (numbers), got "
+                              f"{line!r}; fix that line of the split file") from None
+        if shift is not None and not np.all(np.isfinite(shift)):
+            raise UvilarError(f"{path}:{n}: shifts must be finite numbers in [-1, 1], got {line!r}; fix that line")
+        entries.append((name[0], name[1], index, shift))
     return entries
 
 
@@ -144,7 +153,10 @@ def kitti_frames(
     become fixed priors (``max_shift_m`` = OrienterNet's ``max_init_error`` 20 m,
     ``max_yaw_deg`` = Shi et al.'s 10° rotation range). ``step``: keep every n-th frame.
     """
-    base = Path(root)
+    check_number("--step", step, minimum=1, inclusive=True)
+    check_number("--max-shift-m", max_shift_m)
+    check_number("--max-yaw-deg", max_yaw_deg, inclusive=True)
+    base = Path(os.path.abspath(root))  # image paths are absolute, then written relative to the set's data root
     if not base.is_dir():
         raise UvilarError(f"KITTI root {base} does not exist; pass the folder holding the <date>/ folders")
     wanted: dict[tuple[str, str], list[tuple[int, NDArray[np.float64] | None]]] = {}

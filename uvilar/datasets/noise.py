@@ -258,6 +258,19 @@ CROP_SIZE_M = {"fine": 120.0, "reloc": 128.0}
 DEFAULT_CROP_SIZE_M = 128.0
 
 
+def crop_size_for(noise: str, crop_size_m: float | None, search_radius_m: float) -> float:
+    """The map crop side (m) of a set: ``crop_size_m``, or the preset's (:data:`CROP_SIZE_M`) when
+    None; a UvilarError unless it is finite and holds the search region (side ≥ 2 × radius)."""
+    crop = CROP_SIZE_M.get(noise, DEFAULT_CROP_SIZE_M) if crop_size_m is None else float(crop_size_m)
+    if not np.isfinite(crop) or crop <= 0:
+        raise UvilarError(f"--crop-size-m must be a finite number > 0, got {crop_size_m}; pass a side in metres "
+                          f"≥ {2 * search_radius_m:g} (the search region)")
+    if crop / 2.0 < search_radius_m:
+        raise UvilarError(f"crop size {crop:g} m is smaller than the search region (±{search_radius_m:g} m): the "
+                          f"ground truth could fall outside the crop; pass --crop-size-m ≥ {2 * search_radius_m:g}")
+    return crop
+
+
 def get_noise_model(name: str, params: dict[str, Any] | None = None) -> NoiseModel:
     """The registered noise model ``name`` with ``params`` overriding its defaults."""
     try:

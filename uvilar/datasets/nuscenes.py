@@ -12,6 +12,7 @@ multi-camera frames stay consistent on a moving car. Scenes get their official s
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -60,7 +61,7 @@ def load_nuscenes(dataroot: str | Path, version: str) -> Any:
     from uvilar.maps.nuscenes.loader import devkit
 
     NuScenes = devkit("nuscenes.nuscenes", FEATURE).NuScenes
-    root = Path(dataroot)
+    root = Path(os.path.abspath(dataroot))  # image paths absolute, written relative to the set's data root
     if not (root / version).is_dir():
         found = sorted(p.name for p in root.glob("v1.0-*")) if root.is_dir() else []
         raise UvilarError(
@@ -110,7 +111,7 @@ def nuscenes_frames(
         bad = sorted(set(splits) - valid)
         if bad:
             raise UvilarError(f"split(s) {bad} do not exist for {version}; choose from {sorted(valid)}")
-    root = Path(nusc.dataroot)
+    root = Path(os.path.abspath(nusc.dataroot))
     frames: list[Frame] = []
     skipped: list[Skipped] = []
     split_by_frame: dict[str, str] = {}

@@ -21,9 +21,10 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
+from uvilar.datasets.checks import camera_problem, check_number, image_problems
 from uvilar.datasets.crs import reproject_se3
 from uvilar.datasets.frames import Frame, Skipped, pose_problem
-from uvilar.datasets.noise import CROP_SIZE_M, DEFAULT_CROP_SIZE_M, get_noise_model
+from uvilar.datasets.noise import crop_size_for, get_noise_model
 from uvilar.datasets.odometry import (
     SPEED_KEY,
     YAW_RATE_KEY,
@@ -31,9 +32,11 @@ from uvilar.datasets.odometry import (
     odometry_record,
     sequence_odometry,
 )
+from uvilar.datasets.output import check_set_output, output_lock
 from uvilar.datasets.samples import Sample, write_sample_set
 from uvilar.errors import UvilarError
-from uvilar.maps.store import TileStore, open_store
+from uvilar.maps.store import TileStore, is_url, open_store
+from uvilar.system import usable_cpus
 
 DEFAULT_STORE = "default"
 
@@ -94,6 +97,7 @@ def prepare_sample_set(
     overwrite: bool = False,
     quiet: bool = False,
     odometry_noise: OdometryNoise | None = None,
+    extra_inputs: Sequence[str | Path] = (),
 ) -> tuple[Path, list[Skipped]]:
     """Filter frames, draw priors and write the set; returns (path, all skipped frames).
 
@@ -103,77 +107,110 @@ def prepare_sample_set(
     ``all``). Every frame after the first of its sequence gets odometry
     (:mod:`uvilar.datasets.odometry`: measured rates in ``meta`` where the adapter has them,
     else ground-truth motion with ``odometry_noise``, seeded by ``seed``).
+
+    Before any work: ``out_dir`` is checked (:func:`uvilar.datasets.output.check_set_output`:
+    ``overwrite`` replaces only a sample set, never one holding the stores, ``data_root``, an
+    image or one of ``extra_inputs``, e.g. the table read), and so are the seed and crop size.
+    Frames whose cameras are invalid or whose images do not decode are skipped
+    (:mod:`uvilar.datasets.checks`).
     """
-    opened = open_stores(stores)
-    model = get_noise_model(noise, dict(noise_params or {}))
-    all_skipped = list(skipped)
-    kept: list[tuple[Frame, str]] = []
-    for f in tqdm(frames, desc="frames", unit="frame", disable=quiet):
-        if f.has_gt:
-            problem = pose_problem(f.vehicle_to_world)
-            if problem is not None:
-                all_skipped.append(Skipped(f.frame_id, "invalid_pose", problem))
+    inputs = [*stores.values(), *([] if data_root is None else [data_root]), *extra_inputs,
+              *(c.image_path for f in frames for c in f.cameras)]
+    out = check_set_output(out_dir, overwrite=overwrite, inputs=[p for p in inputs if not is_url(p)])
+    check_number("--seed", seed, minimum=0, inclusive=True)
+    with output_lock(out):  # a second writer of the same --out fails now, not after the work
+        opened = open_stores(stores)
+        model = get_noise_model(noise, dict(noise_params or {}))
+        if fixed_priors is not None:
+            radius, yaw_deg = fixed_priors.search_radius_m, fixed_priors.search_yaw_deg
+        else:
+            radius, yaw_deg = model.search_radius_m, model.search_yaw_deg
+        crop = crop_size_for(noise, crop_size_m, radius)
+        all_skipped = list(skipped)
+        kept: list[tuple[Frame, str]] = []
+        for f in tqdm(frames, desc="frames", unit="frame", disable=quiet):
+            if not np.isfinite(f.timestamp_s):
+                all_skipped.append(Skipped(f.frame_id, "invalid_timestamp", f"timestamp_s is not finite ({f.timestamp_s})"))
                 continue
-        elif fixed_priors is None:
-            raise UvilarError(f"frame {f.frame_id} has no ground truth and no recorded prior: a prior cannot be "
-                              "drawn without ground truth; give the table's prior_* columns (uvilar.datasets.custom)")
-        key = store_key_for(f, opened)
-        if key is None:
-            all_skipped.append(Skipped(f.frame_id, "no_store", f"no store for location {f.location!r}; "
-                                       f"stores: {sorted(opened)}"))
-            continue
-        if to_store is not None and f.has_gt:
-            f = to_store(f, opened[key])
-        # the ground truth must lie on the map; without one, the prior the model will search around
-        where = f.pose if f.has_gt else (fixed_priors.priors.get(f.frame_id) if fixed_priors is not None else None)
-        if where is None:  # neither: reported below with the other frames that lack a prior
+            if f.has_gt:
+                problem = pose_problem(f.vehicle_to_world)
+                if problem is not None:
+                    all_skipped.append(Skipped(f.frame_id, "invalid_pose", problem))
+                    continue
+            elif fixed_priors is None:
+                raise UvilarError(f"frame {f.frame_id} has no ground truth and no recorded prior: a prior cannot be "
+                                  "drawn without ground truth; give the table's prior_* columns (uvilar.datasets.custom)")
+            key = store_key_for(f, opened)
+            if key is None:
+                all_skipped.append(Skipped(f.frame_id, "no_store", f"no store for location {f.location!r}; "
+                                           f"stores: {sorted(opened)}"))
+                continue
+            if to_store is not None and f.has_gt:
+                f = to_store(f, opened[key])
+            # the ground truth must lie on the map; without one, the prior the model will search around
+            where = f.pose if f.has_gt else (fixed_priors.priors.get(f.frame_id) if fixed_priors is not None else None)
+            if where is None:  # neither: reported below with the other frames that lack a prior
+                kept.append((f, key))
+                continue
+            x, y, what = float(where[0]), float(where[1]), "pose" if f.has_gt else "prior"
+            if not inside(opened[key], x, y):
+                all_skipped.append(Skipped(f.frame_id, "outside_map",
+                                           f"{what} ({x:.1f}, {y:.1f}) is outside store {key!r} bounds "
+                                           f"{tuple(round(b, 1) for b in opened[key].grid.bounds_m)}"))
+                continue
             kept.append((f, key))
-            continue
-        x, y, what = float(where[0]), float(where[1]), "pose" if f.has_gt else "prior"
-        if not inside(opened[key], x, y):
-            all_skipped.append(Skipped(f.frame_id, "outside_map",
-                                       f"{what} ({x:.1f}, {y:.1f}) is outside store {key!r} bounds "
-                                       f"{tuple(round(b, 1) for b in opened[key].grid.bounds_m)}"))
-            continue
-        kept.append((f, key))
-    kept_frames = [f for f, _ in kept]
-    sigmas: list[NDArray[np.float64] | None] = [None] * len(kept_frames)
-    if fixed_priors is not None:
-        missing = [f.frame_id for f in kept_frames if f.frame_id not in fixed_priors.priors]
-        if missing:
-            raise UvilarError(f"{len(missing)} frames have no fixed prior, e.g. {missing[0]}")
-        priors = np.array([fixed_priors.priors[f.frame_id] for f in kept_frames]).reshape(-1, 3)
-        sigmas = [fixed_priors.sigmas.get(f.frame_id) for f in kept_frames]
-    else:
-        priors = model.draw(kept_frames, seed)
+        kept = _decodable(kept, all_skipped)
+        kept_frames = [f for f, _ in kept]
+        sigmas: list[NDArray[np.float64] | None] = [None] * len(kept_frames)
+        if fixed_priors is not None:
+            missing = [f.frame_id for f in kept_frames if f.frame_id not in fixed_priors.priors]
+            if missing:
+                raise UvilarError(f"{len(missing)} frames have no fixed prior, e.g. {missing[0]}")
+            priors = np.array([fixed_priors.priors[f.frame_id] for f in kept_frames]).reshape(-1, 3)
+            sigmas = [fixed_priors.sigmas.get(f.frame_id) for f in kept_frames]
+        else:
+            priors = model.draw(kept_frames, seed)
 
-    def split(f: Frame) -> str:
-        if split_of is None:
-            return "all"
-        return split_of(f) if callable(split_of) else split_of.get(f.frame_id, "all")
+        def split(f: Frame) -> str:
+            if split_of is None:
+                return "all"
+            return split_of(f) if callable(split_of) else split_of.get(f.frame_id, "all")
 
-    odo_noise = odometry_noise or OdometryNoise()
-    odometry, odo_sources = _odometry(kept_frames, odo_noise, seed)
-    samples = [Sample(f, priors[i], split(f), key, odometry[i], sigmas[i]) for i, (f, key) in enumerate(kept)]
-    noise_record: dict[str, Any]
-    if fixed_priors is not None:
-        noise_record = {"name": fixed_priors.name, "seed": None, "params": dict(fixed_priors.params)}
-        radius, yaw_deg = fixed_priors.search_radius_m, fixed_priors.search_yaw_deg
-    else:
-        noise_record = {"name": model.name, "seed": int(seed), "params": model.params()}
-        radius, yaw_deg = model.search_radius_m, model.search_yaw_deg
-    crop = float(crop_size_m) if crop_size_m is not None else CROP_SIZE_M.get(noise, DEFAULT_CROP_SIZE_M)
-    if crop / 2.0 < radius:
-        raise UvilarError(f"crop size {crop} m is smaller than the search region (±{radius} m): the ground "
-                          f"truth could fall outside the crop; pass --crop-size-m ≥ {2 * radius}")
-    path = write_sample_set(
-        out_dir, samples, stores={k: opened[k].path if opened[k].local else opened[k].uri
-                                  for k in sorted({key for _, key in kept})},
-        noise=noise_record, crop_size_m=crop, search_radius_m=radius, search_yaw_deg=yaw_deg,
-        source=source, options=options, skipped=all_skipped, data_root=data_root, overwrite=overwrite,
-        odometry=odometry_record(odo_noise, seed, odo_sources),
-    )
-    return path, all_skipped
+        odo_noise = odometry_noise or OdometryNoise()
+        odometry, odo_sources = _odometry(kept_frames, odo_noise, seed)
+        samples = [Sample(f, priors[i], split(f), key, odometry[i], sigmas[i]) for i, (f, key) in enumerate(kept)]
+        noise_record: dict[str, Any]
+        if fixed_priors is not None:
+            noise_record = {"name": fixed_priors.name, "seed": None, "params": dict(fixed_priors.params)}
+        else:
+            noise_record = {"name": model.name, "seed": int(seed), "params": model.params()}
+        path = write_sample_set(
+            out, samples, stores={k: opened[k].path if opened[k].local else opened[k].uri
+                                      for k in sorted({key for _, key in kept})},
+            noise=noise_record, crop_size_m=crop, search_radius_m=radius, search_yaw_deg=yaw_deg,
+            source=source, options=options, skipped=all_skipped, data_root=data_root, overwrite=overwrite,
+            odometry=odometry_record(odo_noise, seed, odo_sources), inputs=extra_inputs,
+        )
+        return path, all_skipped
+
+
+def _decodable(kept: list[tuple[Frame, str]], skipped: list[Skipped]) -> list[tuple[Frame, str]]:
+    """The frames whose cameras are valid and whose images decode; the others are added to
+    ``skipped`` (``invalid_camera``, ``unreadable_image``), see :mod:`uvilar.datasets.checks`."""
+    paths = sorted({c.image_path for f, _ in kept for c in f.cameras})
+    problems = dict(zip(paths, image_problems(paths, workers=min(8, usable_cpus())), strict=True))
+    out = []
+    for f, key in kept:
+        bad = next((p for c in f.cameras if (p := problems.get(c.image_path)) is not None), None)
+        if bad is not None:
+            skipped.append(Skipped(f.frame_id, "unreadable_image", bad))
+            continue
+        bad = next((p for c in f.cameras if (p := camera_problem(c)) is not None), None)
+        if bad is not None:
+            skipped.append(Skipped(f.frame_id, "invalid_camera", bad))
+            continue
+        out.append((f, key))
+    return out
 
 
 def _odometry(frames: Sequence[Frame], noise: OdometryNoise, seed: int
