@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 from typing import Any
 
@@ -49,8 +50,8 @@ def run_simulate(args: argparse.Namespace) -> int:
     from uvilar.errors import UsageError
     from uvilar.sim.simulate import SimulateConfig, parse_split_fractions, simulate
 
-    if args.fps <= 0:
-        raise UsageError(f"--fps must be > 0, got {args.fps}")
+    if not (math.isfinite(args.fps) and args.fps > 0):
+        raise UsageError(f"--fps must be a finite number > 0, got {args.fps}; pass e.g. --fps 2")
     base = SimulateConfig()
     cfg = SimulateConfig(drives=args.drives, frames_per_drive=args.frames_per_drive, rig=args.rig, seed=args.seed,
                          noise=args.noise, noise_params=parse_params(args.noise_param),

@@ -67,6 +67,8 @@ class DriveConfig:
             raise UvilarError(f"unknown lane_mode {self.lane_mode!r}; valid: {', '.join(LANE_MODES)}")
         if self.lane_width_m <= 0 or self.centre_margin_m < 0 or self.kerb_margin_m < 0:
             raise UvilarError("lane_width_m must be > 0 and the margins ≥ 0")
+        if not (np.isfinite(self.fps) and self.fps > 0):
+            raise UvilarError(f"--fps must be a finite number > 0, got {self.fps}; pass e.g. --fps 2")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> DriveConfig:

@@ -24,12 +24,14 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
+from uvilar.datasets.checks import check_number
 from uvilar.datasets.frames import Camera, Frame, rotation_rpy
-from uvilar.datasets.noise import CROP_SIZE_M, DEFAULT_CROP_SIZE_M, get_noise_model
+from uvilar.datasets.noise import crop_size_for, get_noise_model
 from uvilar.datasets.odometry import OdometryNoise, odometry_record, sequence_odometry
+from uvilar.datasets.output import check_set_output, output_lock, replace_folder
 from uvilar.datasets.samples import Sample, write_sample_set
 from uvilar.errors import UvilarError
-from uvilar.maps.store import TileStore, open_store
+from uvilar.maps.store import TileStore, is_url, open_store
 from uvilar.sim.render import Box, Photometric, render
 from uvilar.sim.rigs import CameraSpec, get_rig
 from uvilar.sim.roads import (
@@ -76,6 +78,17 @@ class SimulateConfig:
         if not self.split_fractions or any(v < 0 for v in self.split_fractions.values()) or total <= 0:
             raise UvilarError(f"--split-fractions must be non-negative with a positive sum, got {self.split_fractions}")
         OdometryNoise.from_dict(self.odometry_noise)  # bad sensor-noise parameters fail before any rendering
+        check_number("--seed", self.seed, minimum=0, inclusive=True)
+        if self.image_scale is not None:
+            check_number("--image-scale", self.image_scale)
+        noise = get_noise_model(self.noise, dict(self.noise_params))
+        crop_size_for(self.noise, self.crop_size_m, noise.search_radius_m)  # 0, NaN, too small: refused now
+
+    @property
+    def crop_m(self) -> float:
+        """The map crop side of the set: ``crop_size_m``, or the noise preset's."""
+        return crop_size_for(self.noise, self.crop_size_m, get_noise_model(self.noise, dict(self.noise_params))
+                             .search_radius_m)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> SimulateConfig:
@@ -205,7 +218,13 @@ def built_up_weights(store: TileStore, graph: RoadGraph, radius_m: float = 60.0)
 
     if "building" not in store.class_names:
         return np.ones(len(graph.edges))
-    ov = np.asarray(store.overview()[store.class_index("building")], np.float32) / 255.0
+    try:
+        ov = np.asarray(store.overview()[store.class_index("building")], np.float32) / 255.0
+    except UvilarError:
+        raise
+    except Exception as e:  # zarr's codecs raise their own types (a crc32c mismatch, a truncated shard)
+        raise UvilarError(f"cannot read the overview of store {store.uri} ({type(e).__name__}: {' '.join(str(e).split())}); the store is "
+                          "damaged: rebuild it with `uvilar maps build --force`") from None
     res = store.resolution_m * OVERVIEW_FACTOR
     k = max(1, int(2 * radius_m / res))
     density = cv2.blur(ov, (k, k))
@@ -266,62 +285,68 @@ def simulate(store_path: str | Path, out: str | Path, cfg: SimulateConfig, *, ca
     workers = usable_cpus() if workers is None else workers
     if workers < 1:
         raise UvilarError(f"--workers must be ≥ 1, got {workers}")
-    out = Path(out)
-    if out.exists() and not overwrite:
-        raise UvilarError(f"sample set {out} already exists; pass --overwrite to replace it")
-    store = open_store(store_path)
-    rig = get_rig(cfg.rig, calib_root, cfg.image_scale)
-    noise = get_noise_model(cfg.noise, dict(cfg.noise_params))
-    if graph is None:
-        graph = road_graph(centrelines_from_store(store_path, osm_path), _inner_bounds(store, 20.0))
-    weights = built_up_weights(store, graph)
-    splits = split_of_drives(cfg.drives, cfg.split_fractions)
-    staging = out.parent / f".{out.name}.images-{os.getpid()}"
-    if staging.exists():
-        shutil.rmtree(staging)
-    (staging / "images").mkdir(parents=True)
-    split_of = {f"sim/drive_{d:04d}/{k:05d}": splits[d] for d in range(cfg.drives) for k in range(cfg.frames_per_drive)}
-    jobs = [(d, store_path, graph, weights, cfg, calib_root, staging, out.absolute()) for d in range(cfg.drives)]
-    frames: list[Frame] = []
-    bar = tqdm(total=cfg.drives * cfg.frames_per_drive, unit="frame", disable=quiet, desc="simulate")
-    try:
-        if workers > 1 and cfg.drives > 1:
-            import multiprocessing as mp
+    store_path = Path(os.path.abspath(store_path)) if not is_url(store_path) else store_path
+    osm_path = None if osm_path is None else Path(os.path.abspath(osm_path))
+    calib_root = None if calib_root is None else Path(os.path.abspath(calib_root))
+    out = check_set_output(out, overwrite=overwrite,
+                           inputs=[p for p in (store_path, osm_path, calib_root) if p is not None and not is_url(p)])
+    with output_lock(out):  # a second writer of the same --out fails now
+        store = open_store(store_path)
+        rig = get_rig(cfg.rig, calib_root, cfg.image_scale)
+        noise = get_noise_model(cfg.noise, dict(cfg.noise_params))
+        if graph is None:
+            graph = road_graph(centrelines_from_store(store_path, osm_path), _inner_bounds(store, 20.0))
+        weights = built_up_weights(store, graph)
+        splits = split_of_drives(cfg.drives, cfg.split_fractions)
+        staging = out.parent / f".{out.name}.images-{os.getpid()}"
+        tmp_set = out.parent / f".{out.name}.set-{os.getpid()}"
+        if staging.exists():
+            shutil.rmtree(staging)
+        try:
+            (staging / "images").mkdir(parents=True)
+        except OSError as e:
+            raise UvilarError(f"cannot write beside --out {out} ({e.strerror}: {staging}); choose another --out") from e
+        split_of = {f"sim/drive_{d:04d}/{k:05d}": splits[d] for d in range(cfg.drives) for k in range(cfg.frames_per_drive)}
+        jobs = [(d, store_path, graph, weights, cfg, calib_root, staging, out.absolute()) for d in range(cfg.drives)]
+        frames: list[Frame] = []
+        bar = tqdm(total=cfg.drives * cfg.frames_per_drive, unit="frame", disable=quiet, desc="simulate")
+        try:
+            if workers > 1 and cfg.drives > 1:
+                import multiprocessing as mp
 
-            # drives are independent and seeded by index: the pool changes speed, never content
-            with mp.get_context("spawn").Pool(min(workers, cfg.drives)) as pool:
-                for drive_frames in pool.imap(_simulate_drive, jobs):
+                # drives are independent and seeded by index: the pool changes speed, never content
+                with mp.get_context("spawn").Pool(min(workers, cfg.drives)) as pool:
+                    for drive_frames in pool.imap(_simulate_drive, jobs):
+                        frames.extend(drive_frames)
+                        bar.update(len(drive_frames))
+            else:
+                for job in jobs:
+                    drive_frames = _simulate_drive(job)
                     frames.extend(drive_frames)
                     bar.update(len(drive_frames))
-        else:
-            for job in jobs:
-                drive_frames = _simulate_drive(job)
-                frames.extend(drive_frames)
-                bar.update(len(drive_frames))
-        bar.close()
-        priors = noise.draw(frames, cfg.seed)
-        # wheel speed and yaw rate of the true motion, with the seeded sensor errors, integrated per interval
-        odo_noise = OdometryNoise.from_dict(cfg.odometry_noise)
-        odometry, odo_sources = sequence_odometry(frames, odo_noise, cfg.seed)
-        samples = [Sample(f, p, split_of[f.frame_id], STORE_KEY, o)
-                   for f, p, o in zip(frames, priors, odometry, strict=True)]
-        crop = cfg.crop_size_m or CROP_SIZE_M.get(cfg.noise, DEFAULT_CROP_SIZE_M)
-        options = asdict(cfg)
-        options.update(store=str(Path(store_path).resolve()),
-                       calib_root=None if calib_root is None else str(Path(calib_root).resolve()),
-                       cameras=[c.name for c in rig])
-        tmp_set = out.parent / f".{out.name}.set-{os.getpid()}"
-        write_sample_set(tmp_set, samples, stores={STORE_KEY: store_path},
-                         noise={"name": noise.name, "seed": cfg.seed, "params": noise.params()},
-                         crop_size_m=crop, search_radius_m=noise.search_radius_m, search_yaw_deg=noise.search_yaw_deg,
-                         source={"kind": "sim", "rig": cfg.rig, "store": str(Path(store_path).resolve())},
-                         options=options, data_root=out.absolute(), overwrite=True,
-                         odometry=odometry_record(odo_noise, cfg.seed, odo_sources))
-        (staging / "images").rename(tmp_set / "images")
-        if out.exists():
-            shutil.rmtree(out)
-        tmp_set.rename(out)
-    finally:
-        bar.close()
-        shutil.rmtree(staging, ignore_errors=True)
-    return out
+            bar.close()
+            priors = noise.draw(frames, cfg.seed)
+            # wheel speed and yaw rate of the true motion, with the seeded sensor errors, integrated per interval
+            odo_noise = OdometryNoise.from_dict(cfg.odometry_noise)
+            odometry, odo_sources = sequence_odometry(frames, odo_noise, cfg.seed)
+            samples = [Sample(f, p, split_of[f.frame_id], STORE_KEY, o)
+                       for f, p, o in zip(frames, priors, odometry, strict=True)]
+            crop = cfg.crop_m
+            options = asdict(cfg)
+            options.update(store=str(Path(store_path).resolve()),
+                           calib_root=None if calib_root is None else str(Path(calib_root).resolve()),
+                           cameras=[c.name for c in rig])
+            write_sample_set(tmp_set, samples, stores={STORE_KEY: store_path},
+                             noise={"name": noise.name, "seed": cfg.seed, "params": noise.params()},
+                             crop_size_m=crop, search_radius_m=noise.search_radius_m, search_yaw_deg=noise.search_yaw_deg,
+                             source={"kind": "sim", "rig": cfg.rig, "store": str(Path(store_path).resolve())},
+                             options=options, data_root=out.absolute(), overwrite=True,
+                             odometry=odometry_record(odo_noise, cfg.seed, odo_sources))
+            (staging / "images").rename(tmp_set / "images")
+            replace_folder(tmp_set, out)
+        finally:
+            bar.close()
+            shutil.rmtree(staging, ignore_errors=True)
+            if tmp_set.exists():
+                shutil.rmtree(tmp_set, ignore_errors=True)
+        return out
