@@ -1,0 +1,330 @@
+"""The bad-input matrix, datasets and simulator side: `uvilar datasets prepare|simulate|info`.
+
+Each bad case asserts: the exit status, one error line that names the fix, no sample set that
+looks complete (no ``manifest.json`` under ``--out``) and every input untouched (checksums of the
+input folder before and after). The few good cases (relative paths, a real overwrite) check that
+the set works: it opens with ``LocalizationDataset`` and an item loads.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from collections.abc import Callable
+from pathlib import Path
+from types import ModuleType
+
+import cv2
+import numpy as np
+import pytest
+
+from .conftest import (
+    REPO,
+    SHARED,
+    assert_one_line_error,
+    assert_untouched,
+    cli,
+    cli_subprocess,
+    digest,
+)
+
+UTM32 = "EPSG:32632"
+# a store around the real first KITTI packet (Karlsruhe), as tests/datasets uses
+BOUNDS = (458400.0, 5429050.0, 458850.0, 5429500.0)
+HEADER = "image_path,fx,fy,cx,cy,cam_z_m,x_m,y_m,yaw_deg\n"
+GOOD_ROW = "img/a.png,50,50,30,20,1.5,458600,5429200,10\n"
+
+
+def _load(path: Path, name: str) -> ModuleType:
+    spec = importlib.util.spec_from_file_location(name, path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small real tile store (the datasets tests' ``make_store``)."""
+    make_store = _load(REPO / "tests" / "datasets" / "conftest.py", "uvilar_reliability_datasets_conftest").make_store
+    return Path(make_store(tmp_path_factory.mktemp("store") / "k.zarr", UTM32, BOUNDS, 0.5, 3).path)
+
+
+@pytest.fixture(scope="module")
+def kitti_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    gen = _load(REPO / "tests" / "data" / "kitti" / "generate.py", "uvilar_reliability_kitti_generate")
+    return Path(gen.generate(tmp_path_factory.mktemp("kitti-data") / "kitti", SHARED, num_frames=3))
+
+
+def write_table(folder: Path, rows: str = GOOD_ROW, header: str = HEADER, name: str = "good.csv") -> Path:
+    """``folder/name`` (a custom table) and ``folder/img/a.png`` (a real 60×40 image)."""
+    (folder / "img").mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(folder / "img" / "a.png"), np.full((40, 60, 3), 90, np.uint8))
+    table = folder / name
+    table.write_text(header + rows)
+    return table
+
+
+def prepare_custom(table: Path, store: Path, out: Path, *extra: str) -> list[str | Path]:
+    return ["datasets", "prepare", "custom", "--table", table, "--store", store, "--out", out, "--quiet", *extra]
+
+
+def assert_no_new_set(out: Path) -> None:
+    """No sample set at ``out`` (none existed before) and no staging folder beside it."""
+    assert not (out / "manifest.json").exists(), f"{out} looks complete after a failed command"
+    assert not list(out.parent.glob(f".{out.name}.*")), "staging folders left behind"
+
+
+def check_refused(args: list[str | Path], inputs: Path, out: Path, *words: str, rc: int = 1,
+                  run: Callable[..., object] = cli) -> None:
+    """The case contract: exit ``rc``, one line naming the fix, no new set, ``inputs`` untouched."""
+    before = digest(inputs)
+    had_set = (out / "manifest.json").exists()
+    r = run(*args)
+    assert_one_line_error(r, *words, rc=rc)  # type: ignore[arg-type]
+    assert_untouched(before, inputs)
+    if not had_set:
+        assert_no_new_set(out)
+
+
+# --- 1. data loss: --overwrite replaces only a sample set, never an input or a foreign folder ------------
+
+
+def test_overwrite_out_is_the_table_folder(tmp_path: Path, store: Path) -> None:
+    """The reported data loss: the table, its images and the folder survive."""
+    table = write_table(tmp_path / "cust")
+    check_refused(prepare_custom(table, store, tmp_path / "cust", "--overwrite"), tmp_path, tmp_path / "cust",
+                  "holds an input", "choose an --out")
+
+
+def test_overwrite_out_is_a_foreign_folder(tmp_path: Path, store: Path) -> None:
+    table = write_table(tmp_path / "cust")
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "thesis.tex").write_text("years of work")
+    check_refused(prepare_custom(table, store, tmp_path / "mine", "--overwrite"), tmp_path, tmp_path / "mine",
+                  "not a sample set", "choose another --out")
+
+
+def test_overwrite_out_is_a_set_that_holds_the_images(tmp_path: Path, store: Path) -> None:
+    """A real sample set, but the table's images live inside it: replacing it would delete them."""
+    table = write_table(tmp_path / "cust")
+    out = tmp_path / "set"
+    assert cli(*prepare_custom(table, store, out)).rc == 0
+    (out / "img").mkdir()
+    (out / "img" / "b.png").write_bytes((tmp_path / "cust" / "img" / "a.png").read_bytes())
+    table2 = tmp_path / "cust" / "inside.csv"
+    table2.write_text(HEADER + f"{out / 'img' / 'b.png'},50,50,30,20,1.5,458600,5429200,10\n")
+    check_refused(prepare_custom(table2, store, out, "--overwrite"), tmp_path, out, "holds an input")
+
+
+def test_overwrite_out_is_the_store(tmp_path: Path, store: Path) -> None:
+    table = write_table(tmp_path / "cust")
+    before = digest(store)
+    check_refused(prepare_custom(table, store, store, "--overwrite"), tmp_path, store, "holds an input")
+    assert_untouched(before, store)
+
+
+def test_overwrite_out_is_the_kitti_root(tmp_path: Path, kitti_root: Path, store: Path) -> None:
+    check_refused(["datasets", "prepare", "kitti", "--root", kitti_root, "--store", store, "--out", kitti_root,
+                   "--overwrite", "--quiet"], kitti_root, kitti_root, "holds an input")
+
+
+def test_out_is_a_regular_file(tmp_path: Path, store: Path) -> None:
+    table = write_table(tmp_path / "cust")
+    (tmp_path / "notes.txt").write_text("keep me")
+    check_refused(prepare_custom(table, store, tmp_path / "notes.txt", "--overwrite"), tmp_path,
+                  tmp_path / "notes.txt", "regular file", "choose another --out")
+
+
+@pytest.mark.parametrize("command", ["prepare", "simulate"])
+def test_out_under_a_regular_file(tmp_path: Path, store: Path, command: str) -> None:
+    table = write_table(tmp_path / "cust")
+    (tmp_path / "notes.txt").write_text("keep me")
+    out = tmp_path / "notes.txt" / "set"
+    args = (prepare_custom(table, store, out) if command == "prepare" else
+            ["datasets", "simulate", "--store", store, "--out", out, "--quiet"])
+    before = digest(tmp_path)
+    r = cli(*args)
+    assert_one_line_error(r, "regular file", "choose a --out", rc=1)
+    assert_untouched(before, tmp_path)
+
+
+@pytest.mark.parametrize("what", ["store", "foreign"])
+def test_simulate_overwrite_refuses_what_it_did_not_write(tmp_path: Path, store: Path, what: str) -> None:
+    out = store if what == "store" else tmp_path / "mine"
+    if what == "foreign":
+        out.mkdir()
+        (out / "data.bin").write_bytes(b"\x00" * 64)
+    check_refused(["datasets", "simulate", "--store", store, "--out", out, "--overwrite", "--quiet"],
+                  out, out, "holds an input" if what == "store" else "not a sample set")
+
+
+def test_overwrite_replaces_a_set_it_wrote(tmp_path: Path, store: Path) -> None:
+    """The control case: a set is replaced whole, with nothing left beside it."""
+    table = write_table(tmp_path / "cust")
+    out = tmp_path / "set"
+    assert cli(*prepare_custom(table, store, out)).rc == 0
+    first = (out / "manifest.json").read_text()
+    assert cli(*prepare_custom(table, store, out, "--overwrite", "--seed", "3")).rc == 0
+    assert (out / "manifest.json").read_text() != first
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cust", "set"]
+
+
+# --- 2. relative paths: resolved once against the current directory ------------------------------------
+
+
+def _loads(set_dir: Path) -> None:
+    from uvilar.datasets.loader import LocalizationDataset
+
+    item = LocalizationDataset(set_dir, image_size=(16, 32), map_resolution_m=1.0)[0]
+    assert item["images"].shape == (1, 3, 16, 32)
+
+
+def test_relative_table_path_from_another_directory(tmp_path: Path, store: Path) -> None:
+    write_table(tmp_path / "cust")
+    r = cli_subprocess("datasets", "prepare", "custom", "--table", "cust/good.csv", "--store", store,
+                       "--out", "sets/rel", "--quiet", cwd=tmp_path)
+    assert r.rc == 0, r.err
+    sample = json.loads((tmp_path / "sets" / "rel" / "samples.jsonl").read_text().splitlines()[0])
+    assert sample["frame"]["cameras"][0]["image_path"] == "img/a.png"  # relative to its data root, not doubled
+    manifest = json.loads((tmp_path / "sets" / "rel" / "manifest.json").read_text())
+    assert manifest["data_root"] == str((tmp_path / "cust").resolve())
+    _loads(tmp_path / "sets" / "rel")
+
+
+def test_relative_kitti_root_from_another_directory(tmp_path: Path, kitti_root: Path, store: Path) -> None:
+    r = cli_subprocess("datasets", "prepare", "kitti", "--root", kitti_root.name, "--store", store,
+                       "--out", tmp_path / "k", "--quiet", cwd=kitti_root.parent)
+    assert r.rc == 0, r.err
+    sample = json.loads((tmp_path / "k" / "samples.jsonl").read_text().splitlines()[0])
+    assert sample["frame"]["cameras"][0]["image_path"].startswith("2011_09_26/")
+    _loads(tmp_path / "k")
+
+
+# --- 3. bad values ---------------------------------------------------------------------------------------
+
+BAD_CAMERAS = {
+    "fx_zero": ("fx", "0", "fx and fy must be > 0"),
+    "fx_negative": ("fx", "-50", "fx and fy must be > 0"),
+    "cx_nan": ("cx", "nan", "intrinsics are not finite"),
+    "fy_inf": ("fy", "inf", "intrinsics are not finite"),
+    "mount_inf": ("cam_z_m", "inf", "mount (cam_to_vehicle) is not a rigid transform"),
+    "mount_pitch_nan": ("cam_pitch_deg", "nan", "mount (cam_to_vehicle) is not a rigid transform"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_CAMERAS))
+def test_bad_camera_values(tmp_path: Path, store: Path, case: str) -> None:
+    column, value, words = BAD_CAMERAS[case]
+    header = HEADER.rstrip("\n") + ("" if column in HEADER else f",{column}") + "\n"
+    cols = header.strip().split(",")
+    vals = GOOD_ROW.strip().split(",") + ([] if column in HEADER else ["0"])
+    vals[cols.index(column)] = value
+    table = write_table(tmp_path / "cust", ",".join(vals) + "\n", header)
+    check_refused(prepare_custom(table, store, tmp_path / "set"), tmp_path, tmp_path / "set",
+                  "invalid_camera", words, "fix those frames")
+
+
+@pytest.mark.parametrize("content", [b"", b"this is not a picture\n"], ids=["zero_bytes", "text"])
+def test_undecodable_images_are_found_at_prepare_time(tmp_path: Path, store: Path, content: bytes) -> None:
+    table = write_table(tmp_path / "cust")
+    (tmp_path / "cust" / "img" / "a.png").write_bytes(content)
+    check_refused(prepare_custom(table, store, tmp_path / "set"), tmp_path, tmp_path / "set",
+                  "unreadable_image", "fix those frames")
+
+
+def test_an_undecodable_image_among_good_ones_is_skipped_and_counted(tmp_path: Path, store: Path) -> None:
+    table = write_table(tmp_path / "cust", GOOD_ROW + GOOD_ROW.replace("a.png", "b.png"))
+    (tmp_path / "cust" / "img" / "b.png").write_bytes(b"")
+    r = cli(*prepare_custom(table, store, tmp_path / "set"))
+    assert r.rc == 0, r.err
+    assert "skipped 1 frames: unreadable_image 1" in r.out
+    _loads(tmp_path / "set")
+
+
+@pytest.mark.parametrize("value", ["1", "-64", "0", "nan", "inf"])
+@pytest.mark.parametrize("command", ["prepare", "simulate"])
+def test_bad_crop_size(tmp_path: Path, store: Path, command: str, value: str) -> None:
+    table = write_table(tmp_path / "cust")
+    out = tmp_path / "set"
+    args = (prepare_custom(table, store, out) if command == "prepare" else
+            ["datasets", "simulate", "--store", store, "--out", out, "--quiet"])
+    check_refused([*args, f"--crop-size-m={value}"], tmp_path, out, "--crop-size-m")
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "0", "-2"])
+def test_simulate_bad_fps(tmp_path: Path, store: Path, value: str) -> None:
+    check_refused(["datasets", "simulate", "--store", store, "--out", tmp_path / "set", f"--fps={value}", "--quiet"],
+                  store, tmp_path / "set", "--fps", "finite number > 0", rc=2)
+
+
+@pytest.mark.parametrize("command", ["prepare", "simulate"])
+def test_negative_seed(tmp_path: Path, store: Path, command: str) -> None:
+    table = write_table(tmp_path / "cust")
+    args = (prepare_custom(table, store, tmp_path / "set") if command == "prepare" else
+            ["datasets", "simulate", "--store", store, "--out", tmp_path / "set", "--quiet"])
+    check_refused([*args, "--seed=-1"], tmp_path, tmp_path / "set", "--seed", "≥ 0")
+
+
+MALFORMED_TABLES = {
+    "json_syntax": ("t.json", b'[{"image_path": "img/a.png", "fx": 50,', ("not valid JSON (expecting", "fix the file")),
+    "json_not_rows": ("t.json", b"[1, 2, 3]", ("list of row objects", "one object per camera image")),
+    "jsonl_syntax": ("t.jsonl", b'{"image_path": "img/a.png"}\n{oops}\n', ("not valid JSON", "fix the file")),
+    "csv_not_utf8": ("t.csv", HEADER.encode() + b"img/\xff\xfe.png,50,50,30,20,1.5,458600,5429200,10\n",
+                     ("is not UTF-8 text", "save it as UTF-8")),
+    "csv_nul_bytes": ("t.csv", HEADER.encode() + GOOD_ROW.replace("50,", "5\x000,", 1).encode(),
+                      ("NUL bytes", "export the table again")),
+    "header_only": ("t.csv", HEADER.encode(), ("has no rows", "add one row per camera image")),
+}
+
+
+@pytest.mark.parametrize("case", sorted(MALFORMED_TABLES))
+def test_malformed_tables(tmp_path: Path, store: Path, case: str) -> None:
+    name, content, words = MALFORMED_TABLES[case]
+    write_table(tmp_path / "cust")
+    (tmp_path / "cust" / name).write_bytes(content)
+    check_refused(prepare_custom(tmp_path / "cust" / name, store, tmp_path / "set"), tmp_path, tmp_path / "set",
+                  *words)
+
+
+@pytest.mark.parametrize(("drop", "named"), [("fx", "fx"), ("yaw_deg", "yaw_deg or heading_deg"),
+                                              ("x_m,y_m", "lat_deg, lon_deg or x_m, y_m"),
+                                              ("image_path", "image_path")])
+def test_a_missing_required_column_is_named(tmp_path: Path, store: Path, drop: str, named: str) -> None:
+    cols = HEADER.strip().split(",")
+    vals = GOOD_ROW.strip().split(",")
+    keep = [i for i, c in enumerate(cols) if c not in drop.split(",")]
+    table = write_table(tmp_path / "cust", ",".join(vals[i] for i in keep) + "\n",
+                        ",".join(cols[i] for i in keep) + "\n")
+    check_refused(prepare_custom(table, store, tmp_path / "set"), tmp_path, tmp_path / "set",
+                  f"lacks required column(s) {named}", "add them", "required:")
+
+
+# --- 4. the rest of the issue's lists on this side ---------------------------------------------------------
+
+
+@pytest.mark.parametrize(("flag", "value"), [("--step", "0"), ("--max-shift-m", "nan"), ("--max-shift-m", "-5"),
+                                             ("--max-yaw-deg", "inf")])
+def test_kitti_bad_numbers(tmp_path: Path, kitti_root: Path, store: Path, flag: str, value: str) -> None:
+    check_refused(["datasets", "prepare", "kitti", "--root", kitti_root, "--store", store, "--out", tmp_path / "k",
+                   f"{flag}={value}", "--quiet"], kitti_root, tmp_path / "k", flag)
+
+
+@pytest.mark.parametrize("line", ["2011_09_26/2011_09_26_drive_0001_sync/abc.png 0 0 0",
+                                  "2011_09_26/2011_09_26_drive_0001_sync/0000000000.png nan 0 0",
+                                  "2011_09_26/2011_09_26_drive_0001_sync/0000000000.png 0.1 x 0"])
+def test_kitti_bad_split_file_lines(tmp_path: Path, kitti_root: Path, store: Path, line: str) -> None:
+    split = tmp_path / "split.txt"
+    split.write_text(line + "\n")
+    check_refused(["datasets", "prepare", "kitti", "--root", kitti_root, "--store", store, "--split-file", split,
+                   "--out", tmp_path / "k", "--quiet"], kitti_root, tmp_path / "k", "split.txt:1", "fix that line")
+
+
+def test_info_plot_under_a_regular_file(tmp_path: Path, store: Path) -> None:
+    table = write_table(tmp_path / "cust")
+    assert cli(*prepare_custom(table, store, tmp_path / "set")).rc == 0
+    (tmp_path / "notes.txt").write_text("keep me")
+    before = digest(tmp_path)
+    r = cli("datasets", "info", tmp_path / "set", "--plot", tmp_path / "notes.txt" / "plot.png")
+    assert_one_line_error(r, "--plot", "regular file", rc=1)
+    assert_untouched(before, tmp_path)
