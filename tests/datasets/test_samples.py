@@ -92,6 +92,20 @@ def test_images_relative_to_data_root_can_move(tmp_path: Path, kitti_store: Tile
     assert moved.stores["default"] == Path("/stores/k.zarr")
 
 
+def test_relative_overrides_are_relative_to_the_current_directory(tmp_path: Path, kitti_store: TileStore,
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--store KEY=PATH`` / ``--data-root`` given now: against the cwd; recorded ones against the set."""
+    out = write(tmp_path / "sets" / "a", kitti_store, [sample(0, tmp_path)], data_root=tmp_path)
+    monkeypatch.chdir(tmp_path)
+    moved = read_sample_set(out, data_root="moved", stores={"default": "stores/k.zarr"})
+    assert moved.data_root == tmp_path / "moved" and moved.stores["default"] == tmp_path / "stores" / "k.zarr"
+    m = json.loads((out / "manifest.json").read_text())
+    m["data_root"], m["stores"]["default"]["path"] = "../..", "../../k.zarr"  # hand-edited: relative to the set
+    (out / "manifest.json").write_text(json.dumps(m))
+    ss = read_sample_set(out)
+    assert ss.data_root == tmp_path.resolve() and ss.stores["default"] == (tmp_path / "k.zarr").resolve()
+
+
 def test_odometry_round_trips_and_version_1_sets_read_without_it(tmp_path: Path, kitti_store: TileStore) -> None:
     base = [sample(i, tmp_path) for i in range(3)]
     odo = [None, np.array([8.1, 0.05, 0.01, 1.0 / 3]), np.array([7.9, -0.02, -0.003, 1.0 / 3])]

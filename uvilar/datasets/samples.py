@@ -29,9 +29,10 @@ the set's ``search_radius_m`` / ``search_yaw_deg`` (the noise preset's bounds), 
 fix the crop; without a recorded σ it is the set's.
 
 Paths: a store ``path`` is absolute as written; relative image paths are relative to
-``data_root`` (absolute, written by the preparer); relative store paths (hand-edited or
-written by other tools) are relative to ``SET/``. Both can be overridden when reading, so
-a set moves between machines with its data. Floats are written with ``repr``
+``data_root`` (absolute, written by the preparer); relative store paths and data roots
+(hand-edited or written by other tools) are relative to ``SET/``. Both can be overridden when
+reading (a relative override is relative to the current directory), so a set moves between
+machines with its data. Floats are written with ``repr``
 precision, so a set reads back bit-identical. Writing goes to a hidden sibling folder
 that is renamed into place at the end: a reader never sees a half-written set.
 Version 1 sets (no odometry) are read as sets whose samples have none; version 1 and 2
@@ -413,15 +414,24 @@ def read_sample_set(
 
     resolved: dict[str, Path | str] = {}
     for key, rec in manifest["stores"].items():
+        override = bool(stores and key in stores)
         given = stores[key] if stores and key in stores else rec["path"]
         if is_url(given):  # an fsspec URL: opened by zarr as it is
             resolved[key] = str(given)
             continue
-        sp = Path(given)
-        resolved[key] = sp if sp.is_absolute() else (p / sp).resolve()
-    root = data_root if data_root is not None else manifest.get("data_root")
-    return SampleSet(p, manifest, samples, skipped, resolved, None if root is None else Path(root),
-                     dict(manifest.get("splits", {})))
+        # a path given now is relative to the current directory; one recorded in the set to the set
+        resolved[key] = Path(os.path.abspath(given)) if override else _recorded(p, given)
+    if data_root is not None:
+        root: Path | None = Path(os.path.abspath(data_root))
+    else:
+        root = None if manifest.get("data_root") is None else _recorded(p, manifest["data_root"])
+    return SampleSet(p, manifest, samples, skipped, resolved, root, dict(manifest.get("splits", {})))
+
+
+def _recorded(set_dir: Path, path: str | Path) -> Path:
+    """A path recorded in a set's manifest: absolute as written, or (hand-edited) relative to the set."""
+    sp = Path(path)
+    return sp if sp.is_absolute() else (set_dir / sp).resolve()
 
 
 def poses_array(samples: Sequence[Sample], which: str) -> NDArray[np.float64]:
