@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
+import socket
 from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
@@ -328,3 +330,96 @@ def test_info_plot_under_a_regular_file(tmp_path: Path, store: Path) -> None:
     r = cli("datasets", "info", tmp_path / "set", "--plot", tmp_path / "notes.txt" / "plot.png")
     assert_one_line_error(r, "--plot", "regular file", rc=1)
     assert_untouched(before, tmp_path)
+
+
+def test_overwrite_out_is_the_nuscenes_dataroot(tmp_path: Path, store: Path) -> None:
+    """Refused before the devkit reads anything."""
+    root = tmp_path / "nuscenes"
+    (root / "v1.0-mini").mkdir(parents=True)
+    (root / "v1.0-mini" / "scene.json").write_text("[]")
+    check_refused(["datasets", "prepare", "nuscenes", "--dataroot", root, "--store", store, "--out", root,
+                   "--overwrite", "--quiet"], root, root, "holds an input")
+
+
+def test_out_is_a_symlink(tmp_path: Path, store: Path) -> None:
+    table = write_table(tmp_path / "cust")
+    (tmp_path / "link").symlink_to(tmp_path / "cust")
+    check_refused(prepare_custom(table, store, tmp_path / "link", "--overwrite"), tmp_path, tmp_path / "link",
+                  "symbolic link", "pass the folder it points to")
+
+
+def test_a_second_writer_of_the_same_out_stops_at_once(tmp_path: Path, store: Path) -> None:
+    """Another live uvilar holds the lock: a one-line refusal naming it; its lock stays."""
+    table = write_table(tmp_path / "cust")
+    lock = tmp_path / ".set.lock"
+    lock.write_text(json.dumps({"pid": os.getppid(), "host": socket.gethostname(), "started": "earlier"}))
+    before = digest(tmp_path / "cust")
+    r = cli(*prepare_custom(table, store, tmp_path / "set"))
+    assert_one_line_error(r, "being written by another uvilar", f"pid {os.getppid()}", "wait for it", rc=1)
+    assert_untouched(before, tmp_path / "cust")
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".set.lock", "cust"]  # the owner's lock stays
+
+
+@pytest.mark.parametrize(("columns", "values", "words"), [
+    ("width_px,height_px", "0,40", "image size must be > 0"),
+    ("timestamp_s", "nan", "timestamp_s is not finite"),
+])
+def test_bad_sizes_and_timestamps(tmp_path: Path, store: Path, columns: str, values: str, words: str) -> None:
+    table = write_table(tmp_path / "cust", GOOD_ROW.rstrip("\n") + f",{values}\n", HEADER.rstrip("\n") + f",{columns}\n")
+    check_refused(prepare_custom(table, store, tmp_path / "set"), tmp_path, tmp_path / "set", words, "fix those frames")
+
+
+def test_a_json_row_with_a_bad_matrix(tmp_path: Path, store: Path) -> None:
+    write_table(tmp_path / "cust")
+    rows = [{"image_path": "img/a.png", "intrinsics": "fifty", "x_m": 458600, "y_m": 5429200, "yaw_deg": 0}]
+    (tmp_path / "cust" / "t.json").write_text(json.dumps(rows))
+    check_refused(prepare_custom(tmp_path / "cust" / "t.json", store, tmp_path / "set"), tmp_path, tmp_path / "set",
+                  "invalid_camera", "intrinsics must be a matrix of numbers", "fix those frames")
+
+
+def test_a_gnss_log_without_a_prior_heading(tmp_path: Path, store: Path) -> None:
+    table = write_table(tmp_path / "cust", "img/a.png,50,50,30,20,458600,5429200\n",
+                        "image_path,fx,fy,cx,cy,prior_x_m,prior_y_m\n")
+    check_refused(prepare_custom(table, store, tmp_path / "set"), tmp_path, tmp_path / "set",
+                  "lacks required column(s) prior_yaw_deg or prior_heading_deg", "add them")
+
+
+def test_simulate_image_scale_nan(tmp_path: Path, store: Path) -> None:
+    check_refused(["datasets", "simulate", "--store", store, "--out", tmp_path / "set", "--image-scale=nan",
+                   "--quiet"], store, tmp_path / "set", "--image-scale", "finite number")
+
+
+def test_info_plot_is_a_folder(tmp_path: Path, store: Path) -> None:
+    table = write_table(tmp_path / "cust")
+    assert cli(*prepare_custom(table, store, tmp_path / "set")).rc == 0
+    before = digest(tmp_path)
+    r = cli("datasets", "info", tmp_path / "set", "--plot", tmp_path / "cust")
+    assert_one_line_error(r, "--plot", "is a folder", "pass the path of a png file", rc=1)
+    assert_untouched(before, tmp_path)
+
+
+@pytest.fixture(scope="module")
+def osm_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A real OSM-built store (Berlin, Siegessäule), as the simulator needs."""
+    from uvilar.maps.build import build_store
+    from uvilar.maps.osm import OsmSource
+
+    out = tmp_path_factory.mktemp("osm-store") / "berlin.zarr"
+    build_store(OsmSource(SHARED / "osm" / "berlin-siegessaeule.osm.gz"), out, quiet=True)
+    return out
+
+
+def test_simulate_over_a_damaged_overview(tmp_path: Path, osm_store: Path) -> None:
+    """64 flipped bytes in the overview shard: one line naming the store and the rebuild."""
+    import shutil
+
+    store = tmp_path / "berlin.zarr"
+    shutil.copytree(osm_store, store)
+    shard = next(p for p in sorted((store / "overview").rglob("*")) if p.is_file() and p.name != "zarr.json")
+    data = bytearray(shard.read_bytes())
+    for i in range(len(data) // 3, len(data) // 3 + 64):
+        data[i] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    check_refused(["datasets", "simulate", "--store", store, "--out", tmp_path / "set", "--drives", "1",
+                   "--frames-per-drive", "1", "--image-scale", "0.05", "--workers", "1", "--quiet"],
+                  store, tmp_path / "set", "overview", "rebuild it with `uvilar maps build --force`")
