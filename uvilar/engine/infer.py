@@ -1,6 +1,7 @@
 """Inference over a dataset and the prediction format.
 
-``uvilar infer`` writes a directory (atomically: a temp dir renamed at the end)::
+``uvilar infer`` writes a directory (atomically: a temp dir renamed at the end; ``--force`` replaces
+only a prediction folder uvilar wrote, see :mod:`uvilar.engine.outputs`)::
 
     PRED/meta.json          {"format": "uvilar-predictions/1", model_name, model_config,
                              checkpoint, device, num_frames, ms_per_frame_mean/median, ...}
@@ -29,9 +30,6 @@
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -43,10 +41,11 @@ from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
 from uvilar.batch import Batch, gt_mask, to_world
+from uvilar.engine.outputs import PREDICTIONS_FORMAT
 from uvilar.errors import UvilarError
 from uvilar.model.contract import LocalizationModel
 
-FORMAT = "uvilar-predictions/1"
+FORMAT = PREDICTIONS_FORMAT
 
 
 def _batch_to(batch: Batch, device: torch.device) -> Batch:
@@ -63,7 +62,10 @@ def predict_dataset(
     dev = torch.device(device)
     was_training = model.training
     model.eval()
-    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate_fn)
+    # its own generator: an inference (a validation during training) must not draw from the global
+    # RNG, or a run resumed after a validation would not continue the same random sequence
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate_fn,
+                        generator=torch.Generator())
     rows: list[dict[str, Any]] = []
     total = len(loader) if max_batches is None else min(len(loader), max_batches)
     for k, batch in enumerate(tqdm(loader, total=total, desc="infer", unit="batch", disable=quiet)):
@@ -145,28 +147,28 @@ def write_predictions(
     rows: list[dict[str, Any]], out_dir: str | Path, meta: dict[str, Any], force: bool = False,
     extra_writer: Callable[[Path], None] | None = None,
 ) -> Path:
-    """Write PRED/ (see the module docstring); refuses an existing PRED unless ``force``.
+    """Write PRED/ (see the module docstring) atomically; refuses an existing PRED unless ``force``,
+    and then replaces only a prediction folder uvilar wrote
+    (:func:`uvilar.engine.outputs.check_replaceable_predictions`).
 
     ``extra_writer(tmp_dir)`` may add files (figures) before the directory appears under its name."""
-    out = Path(out_dir)
-    if out.exists() and not force:
-        raise UvilarError(f"{out} already exists; choose another --out or pass --force to replace it")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    from uvilar.engine.outputs import check_replaceable_predictions, replace_dir
+
+    check_replaceable_predictions(out_dir, force)
     times = np.array([r["time_ms"] for r in rows]) if rows else np.zeros(0)
     meta = {"format": FORMAT, **meta, "num_frames": len(rows),
             "ms_per_frame_mean": float(times.mean()) if times.size else None,
             "ms_per_frame_median": float(np.median(times)) if times.size else None}
-    with (tmp / "predictions.jsonl").open("w") as f:
-        for r in rows:
-            f.write(json.dumps(r) + "\n")
-    if extra_writer is not None:
-        extra_writer(tmp)
-    (tmp / "meta.json").write_text(json.dumps(meta, indent=2))
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(tmp, out)
-    return out
+
+    def fill(tmp: Path) -> None:
+        with (tmp / "predictions.jsonl").open("w") as f:
+            for r in rows:
+                f.write(json.dumps(r) + "\n")
+        if extra_writer is not None:
+            extra_writer(tmp)
+        (tmp / "meta.json").write_text(json.dumps(meta, indent=2))
+
+    return replace_dir(out_dir, fill, force=force)
 
 
 def read_predictions(pred_dir: str | Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:

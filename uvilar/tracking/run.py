@@ -221,11 +221,11 @@ def run_tracking(checkpoint: str | Path, data: str | Path, split: str, out: str 
     from uvilar.engine.config import DataConfig
     from uvilar.engine.data import open_dataset
     from uvilar.engine.infer import write_predictions
+    from uvilar.engine.outputs import check_replaceable_predictions
     from uvilar.tracking.metrics import format_tracking, tracking_summary
     from uvilar.tracking.plot import plot_tracking_run
 
-    if Path(out).exists() and not force:
-        raise UvilarError(f"{out} already exists; choose another --out or pass --force to replace it")
+    check_replaceable_predictions(out, force)  # before the work: only a prediction folder is replaced
     if str(data).startswith("synthetic:"):
         raise UvilarError("tracking needs a sample set with drives and odometry, not synthetic data; "
                           "make one with `uvilar datasets simulate`")
