@@ -78,6 +78,79 @@ def test_resume_after_an_interruption_matches_an_uninterrupted_run(tmp_path: Pat
     assert [r["epoch"] for r in log if r["kind"] == "epoch"] == [1, 2]
 
 
+def assert_same_state(a: dict[str, Any], b: dict[str, Any]) -> None:
+    """Bit for bit: weights, buffers (BatchNorm statistics) and the optimizer's moments."""
+    for k, v in a["state_dict"].items():
+        assert torch.equal(b["state_dict"][k], v), k
+    for i, s in a["optimizer"]["state"].items():
+        for k, v in s.items():
+            assert torch.equal(b["optimizer"]["state"][i][k], v), (i, k)
+
+
+def test_ctrl_c_in_the_middle_of_a_step_resumes_exactly(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Ctrl-C after a step's forward pass (BatchNorm statistics updated, random numbers drawn) and
+    before its update: last.pt holds the last finished step, and the resumed run ends bit for bit
+    where the uninterrupted one does."""
+    from uvilar.model.registry import get_model_class
+
+    cfg = run_config(epochs=2)  # 6 samples, batch 2 → 3 steps per epoch, 6 in all
+    straight = train(cfg, dataset(), tmp_path / "a", collate, quiet=True)
+    cls = get_model_class("uvilar")
+    loss = cls.loss
+    calls = {"n": 0}
+
+    def interrupted(self: Any, batch: Any, output: Any) -> Any:
+        calls["n"] += 1
+        if calls["n"] == 5:  # step 5: its forward has run
+            torch.rand(3)
+            raise KeyboardInterrupt
+        return loss(self, batch, output)
+
+    monkeypatch.setattr(cls, "loss", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, dataset(), tmp_path / "b", collate, quiet=True)
+    stopped = load_checkpoint(tmp_path / "b" / "checkpoints" / "last.pt")
+    assert (stopped["epoch"], stopped["batch_in_epoch"], stopped["step"]) == (1, 1, 4)
+    monkeypatch.setattr(cls, "loss", loss)
+    resumed = train(cfg, dataset(), tmp_path / "b", collate, quiet=True)
+    sa, sb = load_checkpoint(straight), load_checkpoint(resumed)
+    assert sb["step"] == sa["step"] == 6
+    assert_same_state(sa, sb)
+
+
+def test_ctrl_c_during_the_optimizer_update_lets_it_finish(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """SIGINT while the optimizer updates the weights: the update finishes, last.pt holds that step,
+    and the resumed run is the uninterrupted one."""
+    import os
+    import signal
+
+    import uvilar.engine.train as train_module
+
+    cfg = run_config(epochs=2)
+    straight = train(cfg, dataset(), tmp_path / "a", collate, quiet=True)
+    make = train_module._optimizer
+
+    def signalling(cfg: Any, params: Any) -> torch.optim.Optimizer:
+        opt = make(cfg, params)
+        count = {"n": 0}
+
+        def hook(optimizer: Any, args: Any, kwargs: Any) -> None:
+            count["n"] += 1
+            if count["n"] == 4:
+                os.kill(os.getpid(), signal.SIGINT)
+
+        opt.register_step_pre_hook(hook)
+        return opt
+
+    monkeypatch.setattr(train_module, "_optimizer", signalling)
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, dataset(), tmp_path / "b", collate, quiet=True)
+    assert load_checkpoint(tmp_path / "b" / "checkpoints" / "last.pt")["step"] == 4
+    monkeypatch.setattr(train_module, "_optimizer", make)
+    assert_same_state(load_checkpoint(straight), load_checkpoint(train(cfg, dataset(), tmp_path / "b", collate,
+                                                                       quiet=True)))
+
+
 def test_training_in_chunks_with_stop_at_step_matches_one_run(tmp_path: Path) -> None:
     cfg = run_config(max_steps=5, lr_schedule="cosine")  # 6 samples, batch 2: the pause at 2 is mid-epoch
     straight = train(cfg, dataset(), tmp_path / "a", collate, quiet=True)

@@ -5,8 +5,9 @@ Contents: ``format``, ``model_name``, ``model_config`` (plain dict), ``train_con
 ``batch_in_epoch``, ``torch_rng``, ``cuda_rng`` (a list of CUDA generator states: one per device
 of a single-process run, or one per rank when ``cuda_rng_ranks`` > 0; empty on CPU),
 ``best``, ``class_names`` (the map channels, in order), ``init_from`` (``--init-from`` path or
-None). ``best.pt`` adds ``best_source``: ``"validation"`` (lowest validation lateral +
-longitudinal MAE) or ``"last"`` (no validation has run: the latest state).
+None), ``checksum`` (:func:`payload_checksum`: a damaged file is refused on load). ``best.pt``
+adds ``best_source``: ``"validation"`` (lowest validation lateral + longitudinal MAE) or
+``"last"`` (no validation has run: the latest state).
 
 A checkpoint is portable: rebuilding a model from it never reads the files its config names
 for initialisation (``pretrained_backbone``), since the checkpoint's weights replace them.
@@ -14,6 +15,7 @@ for initialisation (``pretrained_backbone``), since the checkpoint's weights rep
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 from collections.abc import Mapping, Sequence
@@ -35,16 +37,65 @@ _log = logging.getLogger("uvilar.engine")
 _warned: set[str] = set()
 
 
+def payload_checksum(payload: Mapping[str, Any]) -> str:
+    """sha256 over every value of a checkpoint payload but ``checksum``: each tensor's key path,
+    dtype, shape and bytes, and the ``repr`` of everything else (the order of keys included)."""
+    h = hashlib.sha256()
+
+    def feed(key: str, value: Any) -> None:
+        if isinstance(value, torch.Tensor):
+            t = value.detach().cpu().contiguous()
+            h.update(f"{key}|tensor|{t.dtype}|{tuple(t.shape)}|".encode())
+            h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        elif isinstance(value, Mapping):
+            h.update(f"{key}|dict|{len(value)}|".encode())
+            for k, v in value.items():
+                feed(f"{key}/{k!r}", v)
+        elif isinstance(value, (list, tuple)):
+            h.update(f"{key}|{type(value).__name__}|{len(value)}|".encode())
+            for i, v in enumerate(value):
+                feed(f"{key}/{i}", v)
+        else:
+            h.update(f"{key}|{value!r}|".encode())
+
+    for k, v in payload.items():
+        if k != "checksum":
+            feed(str(k), v)
+    return h.hexdigest()
+
+
+def non_finite_tensors(state: Mapping[str, Any]) -> list[str]:
+    """The keys of ``state``'s floating-point tensors that hold NaN or ±inf."""
+    return [k for k, v in state.items() if isinstance(v, torch.Tensor) and v.is_floating_point()
+            and not bool(torch.isfinite(v).all())]
+
+
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
-    """Write atomically (temp file + rename): an interrupted save never leaves a broken file."""
+    """Write atomically (temp file + rename): an interrupted save never leaves a broken file.
+    The file records :func:`payload_checksum` (``checksum``), checked when it is loaded."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    torch.save({"format": FORMAT, **payload}, tmp)
-    os.replace(tmp, path)
+    full = {"format": FORMAT, **payload}
+    full["checksum"] = payload_checksum(full)
+    try:
+        torch.save(full, tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def damaged_fix(path: Path) -> str:
+    """What to do about a damaged checkpoint: ``--restart`` for a run's ``last.pt``."""
+    if path.name == "last.pt" and path.parent.name == "checkpoints":
+        return (f"rerun `uvilar train` with --restart to train {path.parent.parent} afresh, or copy a good "
+                f"step_NNNNNN.pt / epoch_NNN.pt of {path.parent} over it to resume from there")
+    return "use another checkpoint (e.g. another step_/epoch_ file of the run) or retrain the model"
 
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Read a checkpoint with ``weights_only=True`` and verify its checksum (files written before
+    checkpoints had one load unverified)."""
     path = Path(path)
     if not path.is_file():
         last = path.with_name("last.pt")
@@ -55,9 +106,18 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:
-        raise UvilarError(f"{path} is not a uvilar checkpoint ({e}); give a .pt written by `uvilar train`") from e
+        reason = " ".join(str(e).split()).split(". ")[0][:160]  # torch's first sentence says what failed
+        with path.open("rb") as f:
+            head = f.read(2)
+        if head in (b"", b"PK"):  # a zip (torch.save's format) that does not read: cut or corrupted
+            raise UvilarError(f"checkpoint {path} is damaged (it does not read: {reason}); {damaged_fix(path)}") from e
+        raise UvilarError(f"{path} is not a uvilar checkpoint ({reason}); give a .pt written by `uvilar train`") from e
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise UvilarError(f"{path} is not a {FORMAT} checkpoint; give a .pt written by `uvilar train`")
+    recorded = ckpt.get("checksum")
+    if recorded is not None and recorded != payload_checksum(ckpt):
+        raise UvilarError(f"checkpoint {path} is damaged (its contents do not match the checksum written with it); "
+                          f"{damaged_fix(path)}")
     return ckpt
 
 
@@ -134,6 +194,11 @@ def model_from_checkpoint(path: str | Path, device: str | torch.device = "cpu",
     if overrides:
         config = model_config_overrides(ckpt["model_name"], config, overrides)
         fix = "override only model.config keys that keep the parameter shapes (e.g. not dim or backbone_width)"
+    bad = non_finite_tensors(ckpt["state_dict"])
+    if bad:
+        raise UvilarError(f"checkpoint {path} holds non-finite weights (NaN or inf in {len(bad)} tensors, e.g. "
+                          f"{', '.join(bad[:3])}); it would predict NaN: use an earlier checkpoint of the run or "
+                          "retrain with a lower train.lr")
     model = build_for_weights(ckpt["model_name"], config)
     _, unexpected = load_weights(model, ckpt["state_dict"], str(path), fix, allow_unexpected=bool(overrides))
     if unexpected:

@@ -24,6 +24,14 @@ A run starts in one of three ways:
 * **init_from** a checkpoint (``--init-from``, fine-tuning): its weights only (shapes must match;
   missing and unexpected keys are reported), a new optimizer and schedule, step 0.
 
+Ctrl-C saves ``last.pt`` at the last finished step: the optimizer update of a step is never cut
+in half (SIGINT waits for it), and the buffers (BatchNorm statistics) and random state that an
+unfinished step had already changed are put back first, so the resumed run is bit for bit the
+uninterrupted one. A non-finite loss or gradient stops training before the update, naming the
+step; no checkpoint of a non-finite state is ever written. RUN is locked while a run trains
+(``RUN/.lock``): a second ``uvilar train`` into it fails at once. RUN must be new, empty or a run:
+training never writes into a sample set, a store, predictions or a foreign folder.
+
 Under DDP (torchrun) each rank trains on its shard and validates its shard of the val split; the
 per-frame errors are gathered, so every rank gets the metrics of a single-process validation.
 BatchNorm is synchronised across ranks on CUDA (SyncBatchNorm).
@@ -31,9 +39,13 @@ BatchNorm is synchronised across ranks on CUDA (SyncBatchNorm).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
+import shutil
+import signal
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -55,10 +67,12 @@ from uvilar.engine.checkpoint import (
     class_names_of,
     load_checkpoint,
     load_weights,
+    non_finite_tensors,
     save_checkpoint,
 )
 from uvilar.engine.config import DataConfig, RunConfig, TrainConfig, config_changes
 from uvilar.engine.infer import predict_dataset
+from uvilar.engine.outputs import OutputLock, check_run_dir
 from uvilar.engine.runlog import RunLog, check_logger
 from uvilar.errors import UvilarError
 from uvilar.metrics import pose_errors, summarize
@@ -259,6 +273,47 @@ def prune_step_checkpoints(ckpt_dir: Path, keep: int, step: int) -> None:
         p.unlink(missing_ok=True)
 
 
+@contextlib.contextmanager
+def sigint_deferred() -> Iterator[None]:
+    """Ctrl-C (SIGINT) during the block is raised when the block ends, so an optimizer update is
+    never cut in half. Only in the main thread and where Python's own handler is installed."""
+    if threading.current_thread() is not threading.main_thread() or \
+            signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        yield
+        return
+    caught: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if caught:
+        raise KeyboardInterrupt
+
+
+class StepState:
+    """What a step changes before its optimizer update: the module buffers (BatchNorm statistics)
+    and the random generators. :meth:`take` records them after each finished step (a copy of the
+    buffers only, cheap next to the weights); :meth:`restore` puts them back, so that Ctrl-C in
+    the middle of a step saves the state of the last finished one (the weights and the optimizer
+    change only in the uninterruptible update, :func:`sigint_deferred`)."""
+
+    def __init__(self, model: torch.nn.Module, dev: torch.device, info: DistInfo) -> None:
+        self.model, self.dev, self.info = model, dev, info
+        self.buffers: list[torch.Tensor] = []
+        self.rng: dict[str, Any] = {}
+
+    def take(self) -> None:
+        self.buffers = [b.detach().clone() for b in self.model.buffers()]
+        self.rng = rng_state(self.dev, self.info, collective=False)
+
+    def restore(self) -> None:
+        with torch.no_grad():
+            for b, saved in zip(self.model.buffers(), self.buffers, strict=True):
+                b.copy_(saved)
+        restore_rng(self.rng, self.dev, self.info)
+
+
 def _optimizer(cfg: TrainConfig, params: list[torch.nn.Parameter]) -> torch.optim.Optimizer:
     if cfg.optimizer == "adamw":
         return torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -282,10 +337,30 @@ def train(
     ``stop_at_step`` ends with the weights of one uninterrupted run. (Raising ``max_steps`` between
     runs instead stretches the schedule: a cosine decay that reached 0 would restart.)
     """
+    if stop_at_step is not None and stop_at_step < 1:
+        raise UvilarError(f"--stop-at-step {stop_at_step}; give a whole number of steps ≥ 1")
     out = Path(out_dir)
+    info = init_distributed(device)
+    if not info.main:
+        return _train(run, train_set, out, collate_fn, val_set, device, resume, quiet, stop_at_step, init_from,
+                      allow_config_change, info)
+    check_run_dir(out)  # never into an input (a set, a store, predictions) or a foreign folder
+    existed = out.exists()
+    try:
+        with OutputLock(out, "training run", "wait for it to finish, or train into another --out"):
+            return _train(run, train_set, out, collate_fn, val_set, device, resume, quiet, stop_at_step, init_from,
+                          allow_config_change, info)
+    except BaseException:
+        if not existed and out.is_dir() and {p.name for p in out.iterdir()} <= {".lock"}:
+            shutil.rmtree(out, ignore_errors=True)  # refused before anything was written: leave no folder
+        raise
+
+
+def _train(run: RunConfig, train_set: Dataset[Any], out: Path, collate_fn: Callable[[list[Any]], Batch],
+           val_set: Dataset[Any] | None, device: str, resume: bool, quiet: bool, stop_at_step: int | None,
+           init_from: str | Path | None, allow_config_change: bool, info: DistInfo) -> Path:
     ckpt_dir = out / "checkpoints"
     last, best_path = ckpt_dir / "last.pt", ckpt_dir / "best.pt"
-    info = init_distributed(device)
     dev = torch.device(f"cuda:{info.local_rank}" if device.startswith("cuda") and info.world > 1 else device)
     if dev.type == "cuda" and info.world > 1:
         torch.cuda.set_device(dev)  # NCCL collectives (all_gather_object) run on the current device
@@ -327,6 +402,10 @@ def train(
                               f"{run.model_name!r}; give a {run.model_name} checkpoint or set model.name: "
                               f"{init['model_name']}")
         check_class_names(init.get("class_names"), declared, str(init_from), "the training data")
+        bad = non_finite_tensors(init["state_dict"])
+        if bad:
+            raise UvilarError(f"--init-from {init_from} holds non-finite weights (NaN or inf in {len(bad)} tensors, "
+                              f"e.g. {', '.join(bad[:3])}); fine-tune from an earlier checkpoint of that run")
     torch.manual_seed(cfg.seed)
     # weights from a checkpoint replace the initial ones: files named by the config are not read
     model = (build_for_weights if state is not None or init is not None else build_model)(
@@ -381,9 +460,19 @@ def train(
                 "scaler": scaler.state_dict(), "epoch": epoch, "step": step, "batch_in_epoch": batch_in_epoch,
                 "best": best, "class_names": classes, "init_from": init_path, "init_report": init_report}
 
+    saved_step = step if state is not None else None  # the step last.pt holds
+
     def save(*targets: tuple[Path, dict[str, Any]], collective: bool = True) -> None:
+        nonlocal saved_step
         rng = rng_state(dev, info, collective)  # every rank calls: a collective under DDP on CUDA
         if info.main:
+            bad = non_finite_tensors(model.state_dict())
+            if bad:  # never a checkpoint of a NaN state (a resume or an inference from it would be NaN)
+                raise UvilarError(f"the model state became non-finite at step {step} (NaN or inf in {len(bad)} "
+                                  f"tensors, e.g. {', '.join(bad[:3])}); nothing was saved ({held()}): lower "
+                                  "train.lr or keep train.grad_clip_norm > 0, and rerun with --restart")
+            if any(path == last for path, _ in targets):
+                saved_step = step
             base = payload()
             for path, extra in targets:
                 save_checkpoint(path, {**base, **rng, **extra})
@@ -394,13 +483,18 @@ def train(
             targets.append((best_path, {"best_source": "last"}))
         save(*targets, collective=collective)
 
+    def held() -> str:
+        return f"{last} holds step {saved_step}" if saved_step is not None else "no checkpoint was written yet"
+
     def run_validation() -> dict[str, Any]:
         nonlocal best
         assert val_set is not None
         if info.world > 1:  # each rank's BatchNorm statistics saw its own last batch: validate rank 0's (saved) model
             for buffer in model.buffers():
                 dist.broadcast(buffer, 0)
-        val = validate(model, val_set, collate_fn, cfg, dev, info)
+        # a validation never draws from the training's random streams (a run resumed after it continues them)
+        with torch.random.fork_rng(devices=[dev] if dev.type == "cuda" else []):
+            val = validate(model, val_set, collate_fn, cfg, dev, info)
         score = val["lateral_m_mae"] + val["longitudinal_m_mae"]
         if score < best:
             best = score
@@ -411,6 +505,8 @@ def train(
         return (cfg.max_steps is None or step < cfg.max_steps) and (stop_at_step is None or step < stop_at_step)
 
     val_at: tuple[int, dict[str, Any]] | None = None  # the latest validation (step, metrics)
+    finished = StepState(model, dev, info)  # buffers and RNG of the last finished step (Ctrl-C mid-step)
+    finished.take()
     try:
         while epoch < cfg.epochs and more():
             sampler.epoch, sampler.start = epoch, batch_in_epoch * cfg.batch_size
@@ -435,21 +531,30 @@ def train(
                     output = net(batch)
                     losses = model.loss(batch, output)
                 if not torch.isfinite(losses["total"]):
-                    raise UvilarError(
-                        f"non-finite loss at step {step} ({ {k: float(v) for k, v in losses.items()} }); "
-                        "lower train.lr or enable grad clipping"
-                    )
+                    shown = ", ".join(f"{k} {float(v.detach()):.4g}" for k, v in losses.items())
+                    raise UvilarError(f"non-finite loss in step {step + 1} ({shown}); training stopped and the step "
+                                      f"was not saved ({held()}): lower train.lr or keep train.grad_clip_norm > 0, "
+                                      "and rerun with --restart")
                 opt.zero_grad(set_to_none=True)
                 scaler.scale(losses["total"]).backward()
-                if cfg.grad_clip_norm > 0:
-                    scaler.unscale_(opt)
-                    torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip_norm)
+                if cfg.grad_clip_norm > 0 or not use_amp:
+                    if cfg.grad_clip_norm > 0:
+                        scaler.unscale_(opt)
+                    norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip_norm if cfg.grad_clip_norm > 0
+                                                          else math.inf)
+                    # under AMP the scaler skips a step with inf/NaN gradients (and lowers its scale)
+                    if not use_amp and not bool(torch.isfinite(norm)):
+                        raise UvilarError(f"non-finite gradients in step {step + 1} (norm {float(norm)}); training "
+                                          f"stopped before the update ({held()}): lower train.lr or keep "
+                                          "train.grad_clip_norm > 0, and rerun with --restart")
                 lr = float(opt.param_groups[0]["lr"])
-                scaler.step(opt)
-                scaler.update()
-                sched.step()
-                step += 1
-                batch_in_epoch += 1
+                with sigint_deferred():  # the update and its counters happen whole, or not at all
+                    scaler.step(opt)
+                    scaler.update()
+                    sched.step()
+                    step += 1
+                    batch_in_epoch += 1
+                    finished.take()
                 count += 1
                 terms = {k: float(v.detach()) for k, v in losses.items()}
                 for k, v in terms.items():
@@ -480,7 +585,10 @@ def train(
                 save((ckpt_dir / f"epoch_{epoch:03d}.pt", {}))
             save_last()
     except KeyboardInterrupt:
-        save_last(collective=False)  # the position reached so far; rerun the same command to resume
+        # the state of the last finished step (not the buffers / RNG the unfinished one had changed);
+        # rerun the same command to resume exactly
+        finished.restore()
+        save_last(collective=False)
         raise
     finally:
         runlog.close()
