@@ -2,8 +2,9 @@
 
 Every error a user can cause by bad input (a missing file, a bad option, an incompatible
 store) is a :class:`UvilarError` whose message says what was wrong, with the value, and
-what to do. The CLI prints the message on one line and exits with status 1; programming
-errors keep their tracebacks.
+what to do. The CLI prints the message on one line and exits with status 1. Any other
+exception is a programming error: the CLI reports it on one line as an internal error and
+shows its traceback with ``uvilar --debug`` (or ``UVILAR_DEBUG=1``).
 
 Optional features import their dependencies through :func:`require`, so that a missing
 extra is reported as the ``pip install 'uvilar[EXTRA]'`` that fixes it.
@@ -21,6 +22,10 @@ class UvilarError(Exception):
 
 class UsageError(UvilarError):
     """A bad combination of command-line options (exit status 2)."""
+
+
+class UnknownModelError(UvilarError, ValueError):
+    """A model name that no installed plugin registers (a ValueError as well, as it was before)."""
 
 
 class MissingDependencyError(UvilarError):

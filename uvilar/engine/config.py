@@ -18,6 +18,7 @@ by dotted path (``model.config.dim``, ``train.lr``, ``data.image_size``); a valu
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import types
 import typing
@@ -45,6 +46,58 @@ def default_num_workers(cap: int = 8) -> int:
 
 
 LOGGERS = ("jsonl", "tensorboard")
+
+
+# the `uvilar train` options that set a train key (named in its errors)
+_FLAGS = {"train.epochs": "--epochs", "train.max_steps": "--max-steps", "train.batch_size": "--batch-size"}
+
+
+def _where(section: str, key: str) -> str:
+    flag = _FLAGS.get(f"{section}.{key}")
+    return f"{section}.{key}" + (f" ({flag})" if flag else "")
+
+
+def _check_count(cfg: Any, section: str, key: str, minimum: int, optional: bool = False) -> None:
+    """A whole-number field ``≥ minimum`` (or None when ``optional``)."""
+    v = getattr(cfg, key)
+    if optional and v is None:
+        return
+    if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
+        unset = ", or null for none" if optional else ""
+        raise UvilarError(f"{_where(section, key)} must be ≥ {minimum} (a whole number{unset}), got {v!r}; fix it in "
+                          f"the run config or with --set {section}.{key}=N")
+
+
+def _check_number(cfg: Any, section: str, key: str, positive: bool, optional: bool = False) -> None:
+    """A finite number field, > 0 (``positive``) or ≥ 0 (or None when ``optional``)."""
+    v = getattr(cfg, key)
+    if optional and v is None:
+        return
+    bound = "> 0" if positive else "≥ 0"
+    ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) and (v > 0 if positive
+                                                                                            else v >= 0)
+    if not ok:
+        unset = " (or null)" if optional else ""
+        raise UvilarError(f"{_where(section, key)} must be a finite number {bound}{unset}, got {v!r}; fix it in the "
+                          f"run config or with --set {section}.{key}=VALUE")
+
+
+def _typed_fields(cls: type, section: str, d: Mapping[str, Any] | None) -> dict[str, Any]:
+    """``d``'s keys checked against ``cls``'s fields and its values typed by them (YAML lists →
+    tuples, ``"1e-4"`` → 1e-4); a value of the wrong type is a UvilarError naming the key."""
+    d = dict(d or {})
+    hints = _hints(cls)
+    unknown = sorted(set(d) - set(hints))
+    if unknown:
+        raise UvilarError(f"unknown {section} key(s) {unknown}; valid keys: {', '.join(sorted(hints))}")
+    out = {}
+    for key, value in d.items():
+        try:
+            out[key] = _coerce(value, hints[key])
+        except _Mismatch:
+            raise UvilarError(f"{_where(section, key)} = {value!r}: it takes {_type_name(hints[key])}; fix it in the "
+                              f"run config or with --set {section}.{key}=VALUE") from None
+    return out
 
 
 @dataclass(frozen=True)
@@ -80,24 +133,23 @@ class TrainConfig:
         for key, allowed in choices.items():
             if getattr(self, key) not in allowed:
                 raise UvilarError(f"train.{key} = {getattr(self, key)!r}; choose one of {', '.join(allowed)}")
-        if self.batch_size < 1 or self.epochs < 1:
-            raise UvilarError(f"train.batch_size and train.epochs must be ≥ 1, got {self.batch_size}, {self.epochs}")
-        if self.checkpoint_every_steps < 1:
-            raise UvilarError(f"train.checkpoint_every_steps must be ≥ 1, got {self.checkpoint_every_steps}")
-        for key in ("num_workers", "keep_last_k", "val_every_steps"):
-            if getattr(self, key) < 0:
-                raise UvilarError(f"train.{key} must be ≥ 0, got {getattr(self, key)}")
+        for key in ("epochs", "batch_size", "checkpoint_every_steps"):
+            _check_count(self, "train", key, minimum=1)
+        for key in ("num_workers", "keep_last_k", "val_every_steps", "warmup_steps"):
+            _check_count(self, "train", key, minimum=0)
+        for key in ("max_steps", "val_max_batches"):
+            _check_count(self, "train", key, minimum=1, optional=True)
+        _check_number(self, "train", "lr", positive=False)  # 0: frozen weights (a BatchNorm-only pass)
+        _check_number(self, "train", "step_gamma", positive=True)
+        for key in ("weight_decay", "grad_clip_norm"):
+            _check_number(self, "train", key, positive=False)
+        if any(isinstance(e, bool) or not isinstance(e, int) or e < 0 for e in self.step_epochs):
+            raise UvilarError(f"train.step_epochs = {list(self.step_epochs)}; give whole epoch numbers ≥ 0, "
+                              "e.g. [8, 11]")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any] | None) -> TrainConfig:
-        d = dict(d or {})
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise UvilarError(f"unknown train key(s) {unknown}; valid keys: {', '.join(sorted(names))}")
-        if isinstance(d.get("step_epochs"), list):
-            d["step_epochs"] = tuple(d["step_epochs"])
-        return cls(**d)
+        return cls(**_typed_fields(cls, "train", d))
 
     def to_dict(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
@@ -113,16 +165,18 @@ class DataConfig:
     train_augment: bool = True  # photometric jitter on the training split
     augment_strength: float = 0.3
 
+    def __post_init__(self) -> None:
+        size = self.image_size
+        if (len(size) != 2 or any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in size)):
+            raise UvilarError(f"data.image_size = {list(size)}; give [HEIGHT, WIDTH] in pixels, whole numbers ≥ 1, "
+                              "e.g. [128, 256]")
+        _check_number(self, "data", "map_resolution_m", positive=True, optional=True)
+        _check_count(self, "data", "max_cameras", minimum=1, optional=True)
+        _check_number(self, "data", "augment_strength", positive=False)
+
     @classmethod
     def from_dict(cls, d: dict[str, Any] | None) -> DataConfig:
-        d = dict(d or {})
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise UvilarError(f"unknown data key(s) {unknown}; valid keys: {', '.join(sorted(names))}")
-        if isinstance(d.get("image_size"), list):
-            d["image_size"] = tuple(d["image_size"])
-        return cls(**d)
+        return cls(**_typed_fields(cls, "data", d))
 
     def to_dict(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}

@@ -71,6 +71,9 @@ def open_dataset(
         cfg = SyntheticConfig(num_samples=n, num_cameras=cams, image_hw=data.image_size, seed=SPLIT_SEEDS.get(split, 3),
                               map_resolution_m=data.map_resolution_m or 0.5)
         return SyntheticLocalizationDataset(cfg), collate
+    if "://" in spec:  # a URL: stores may be remote (--store s3://…), a set's table and images are local
+        raise UvilarError(f"--data {spec}: a sample set is read from a local folder, not a URL; copy it to this "
+                          "machine (e.g. aws s3 sync) and give its path (its stores may stay remote: --store KEY=URL)")
     path = Path(spec)
     if not path.exists():
         raise UvilarError(f"--data {path} does not exist; give a sample set directory or synthetic:N")

@@ -13,7 +13,7 @@ from __future__ import annotations
 from importlib.metadata import EntryPoint, distributions
 from typing import Any
 
-from uvilar.errors import UvilarError
+from uvilar.errors import UnknownModelError, UvilarError
 from uvilar.model.contract import LocalizationModel, ModelConfig
 
 GROUP = "uvilar.models"
@@ -40,11 +40,15 @@ def available_models() -> dict[str, str]:
 
 
 def get_model_class(name: str) -> type[LocalizationModel]:
-    """Load the plugin class registered as ``name``; a ValueError lists the valid names."""
+    """Load the plugin class registered as ``name``; an :class:`UnknownModelError` (a ValueError)
+    lists the valid names."""
     eps = _entry_points()
     if name not in eps:
-        valid = ", ".join(sorted(eps)) or "(none installed: reinstall uvilar with `pip install -e .`)"
-        raise ValueError(f"unknown model {name!r}; installed models: {valid}")
+        if not eps:
+            raise UnknownModelError(f"unknown model {name!r}: no model plugins are installed; reinstall uvilar "
+                                    "(pip install -e .)")
+        raise UnknownModelError(f"unknown model {name!r}; installed models: {', '.join(sorted(eps))}; set "
+                                "model.name to one of them (`uvilar models list`)")
     cls = eps[name].load()
     if not (isinstance(cls, type) and issubclass(cls, LocalizationModel)):
         raise UvilarError(
