@@ -1,14 +1,24 @@
 """`uvilar` entry point: builds the parser from the command groups and dispatches.
 
 Each group module exposes ``register(subparsers)`` and sets ``func(args) -> int`` on
-its parsers. Exit codes: 0 success, 1 failure (a :class:`UvilarError`), 2 bad usage.
+its parsers. Exit codes: 0 success, 1 failure (a :class:`UvilarError`), 2 bad usage,
+130 interrupted (Ctrl-C), 141 the reader of stdout went away (``uvilar … | head``).
+
+Every error ends in one line, ``uvilar: error: …``: a :class:`UvilarError` says what was wrong and
+what to do; an operating-system error (a path under a regular file, no permission, a full disk)
+names the path; any other exception is a programming error, reported as
+``uvilar: error: internal error: TYPE: MESSAGE (rerun with --debug for the traceback)``.
+``uvilar --debug …`` (or ``UVILAR_DEBUG=1``) shows the traceback of every error.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
+import os
 import sys
+import traceback
 from collections.abc import Sequence
 
 from uvilar import __version__
@@ -16,6 +26,21 @@ from uvilar.errors import UsageError, UvilarError
 
 # command groups, in the order `uvilar --help` lists them
 GROUPS = ("cli.maps", "cli.datasets", "cli.model", "cli.track")
+DEBUG_ENV = "UVILAR_DEBUG"
+EXIT_BROKEN_PIPE = 128 + 13  # as a shell reports a process ended by SIGPIPE
+
+DEBUG_HELP = f"show the traceback of an error (also: {DEBUG_ENV}=1)"
+
+
+def _leaf_parsers(parser: argparse.ArgumentParser) -> list[argparse.ArgumentParser]:
+    """Every (sub)command parser below ``parser``."""
+    found = []
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in dict.fromkeys(action.choices.values()):  # aliases share a parser
+                found.append(sub)
+                found.extend(_leaf_parsers(sub))
+    return found
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -24,30 +49,101 @@ def build_parser() -> argparse.ArgumentParser:
         description="Map-based visual localization: map tile stores, datasets and the U-ViLAR model.",
     )
     parser.add_argument("--version", action="version", version=f"uvilar {__version__}")
+    parser.add_argument("--debug", action="store_true", help=DEBUG_HELP)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in GROUPS:
         importlib.import_module(name).register(sub)
+    for p in _leaf_parsers(parser):  # `uvilar train … --debug` works as well
+        if "--debug" not in p._option_string_actions:
+            p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=DEBUG_HELP)
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    func = getattr(args, "func", None)
-    if func is None:
-        parser.print_help()
-        return 2
+def debug_wanted(args: argparse.Namespace | None = None) -> bool:
+    return bool(getattr(args, "debug", False)) or os.environ.get(DEBUG_ENV, "").strip().lower() in (
+        "1", "true", "yes", "on")
+
+
+def os_error_line(e: OSError) -> str:
+    """One line for an operating-system error: what failed on which path, and the fix."""
+    path = e.filename if e.filename is not None else ""
+    what = e.strerror or str(e)
+    fixes = {
+        errno.ENOTDIR: "a folder above it is a regular file; choose a path whose parent folders are folders",
+        errno.EEXIST: "it exists as a file where a folder is needed; choose another path",
+        errno.EISDIR: "it is a folder where a file is needed; choose another path",
+        errno.EACCES: "you may not write or read there; choose another path or fix its permissions",
+        errno.EPERM: "you may not write or read there; choose another path or fix its permissions",
+        errno.ENOSPC: "the disk is full; free space or choose another --out",
+        errno.EROFS: "the file system is read-only; choose another path",
+        errno.ENOENT: "it does not exist; check the path",
+        errno.ENAMETOOLONG: "the name is too long; choose a shorter path",
+    }
+    fix = fixes.get(e.errno or -1, "check the path and the disk")
+    return f"{what}: {path}; {fix}" if path else f"{what}; {fix}"
+
+
+def _quiet_stdout() -> None:
+    """After a broken pipe: send what is left of stdout to /dev/null (no error at exit)."""
     try:
-        return int(func(args))
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError):  # not a real file (tests capture stdout)
+        pass
+
+
+def _fail(message: str, code: int, debug: bool) -> int:
+    if debug:
+        traceback.print_exc()
+    print(f"uvilar: error: {message}", file=sys.stderr)
+    return code
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args: argparse.Namespace | None = None
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        func = getattr(args, "func", None)
+        if func is None:
+            parser.print_help()
+            return 2
+        try:
+            rc = int(func(args))
+        finally:
+            sys.stdout.flush()  # a closed pipe is reported here, not at interpreter exit
+        return rc
+    except BrokenPipeError:
+        _quiet_stdout()
+        return EXIT_BROKEN_PIPE
+    except SystemExit:  # argparse's --help / --version / usage error: its output may meet a closed pipe too
+        try:
+            sys.stdout.flush()
+        except BrokenPipeError:
+            _quiet_stdout()
+            return EXIT_BROKEN_PIPE
+        raise
     except UsageError as e:
-        print(f"uvilar: error: {e}", file=sys.stderr)
-        return 2
+        return _fail(str(e), 2, debug_wanted(args))
     except UvilarError as e:
-        print(f"uvilar: error: {e}", file=sys.stderr)
-        return 1
+        return _fail(str(e), 1, debug_wanted(args))
     except KeyboardInterrupt:
         print("uvilar: interrupted; rerun the same command to resume", file=sys.stderr)
         return 130
+    except OSError as e:
+        return _fail(os_error_line(e), 1, debug_wanted(args))
+    except MemoryError:
+        return _fail("out of memory; choose smaller inputs (a smaller --batch-size, a smaller area) or a machine "
+                     "with more memory", 1, debug_wanted(args))
+    except Exception as e:
+        if debug_wanted(args):
+            raise
+        message = " ".join(str(e).split())
+        if len(message) > 300:
+            message = message[:300] + "…"
+        print(f"uvilar: error: internal error: {type(e).__name__}: {message} (rerun with --debug for the traceback)",
+              file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

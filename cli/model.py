@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -16,11 +15,41 @@ from uvilar.errors import UsageError, UvilarError
 
 
 def _device(name: str) -> str:
+    """``--device`` checked: cpu, cuda / cuda:N (a GPU this machine has) or mps."""
     import torch
 
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise UsageError(f"--device {name} but no CUDA device is available; use --device cpu")
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, ValueError):
+        raise UsageError(f"--device {name!r} is not a device; use cpu or cuda (cuda:N for the N-th GPU)") from None
+    if dev.type not in ("cpu", "cuda", "mps"):
+        raise UsageError(f"--device {name}: uvilar runs on cpu, cuda (cuda:N) or mps, not {dev.type}; "
+                         "use --device cpu or cuda")
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise UsageError(f"--device {name} but no CUDA device is available; use --device cpu")
+        count = torch.cuda.device_count()
+        if dev.index is not None and dev.index >= count:
+            raise UsageError(f"--device {name} but this machine has {count} CUDA device(s); use cuda:0 … "
+                             f"cuda:{count - 1}")
+    if dev.type == "mps" and not torch.backends.mps.is_available():
+        raise UsageError(f"--device {name} but MPS is not available here; use --device cpu")
     return name
+
+
+def whole_number(minimum: int) -> Any:
+    """An argparse ``type``: a whole number ≥ ``minimum`` (else argparse's one-line usage error)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a whole number; give one ≥ {minimum}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"{value} is too small; give a whole number ≥ {minimum}")
+        return value
+
+    parse.__name__ = f"whole number ≥ {minimum}"
+    return parse
 
 
 def cmd_models_list(args: argparse.Namespace) -> int:
@@ -48,8 +77,11 @@ def parse_store_args(items: list[str] | None) -> dict[str, str] | None:
 def cmd_train(args: argparse.Namespace) -> int:
     from uvilar.engine.config import apply_overrides, load_run_config
     from uvilar.engine.data import open_dataset
+    from uvilar.engine.outputs import check_run_dir
     from uvilar.engine.train import train
 
+    device = _device(args.device)
+    check_run_dir(args.out)  # before the data is read: never train into an input or a foreign folder
     run = apply_overrides(load_run_config(args.config), args.set)
     overrides: dict[str, Any] = {}  # the shortcuts, after --set
     if args.epochs is not None:
@@ -81,9 +113,11 @@ def cmd_train(args: argparse.Namespace) -> int:
         except UvilarError as e:
             print(f"uvilar: no validation split ({e}); training without validation "
                   "(best.pt is the latest state)", file=sys.stderr)
-    last = train(run, train_set, args.out, collate, val_set=val_set, device=_device(args.device),
+    last = train(run, train_set, args.out, collate, val_set=val_set, device=device,
                  resume=not args.restart, quiet=args.quiet, stop_at_step=args.stop_at_step,
                  init_from=args.init_from, allow_config_change=args.allow_config_change)
+    if not Path(last).is_file():  # never print a checkpoint that is not there
+        raise UvilarError(f"training of {args.out} wrote no checkpoint; check --max-steps / --stop-at-step")
     print(f"checkpoint: {last}")
     return 0
 
@@ -105,9 +139,10 @@ def _figure_writer(model: Any, count: int) -> tuple[Any, Any]:
     def write(root: Path) -> None:
         import torch
 
-        from uvilar.engine.viz import plot_frame
+        from uvilar.engine.viz import figure_file_name, plot_frame
         from uvilar.model.warp import se2_apply
 
+        used: set[str] = set()
         for f in frames:
             ex = f["ex"]
             assoc = None
@@ -117,7 +152,7 @@ def _figure_writer(model: Any, count: int) -> tuple[Any, Any]:
                 assoc = list(zip(ex["assoc_maps"], true_xy.astype(np.float64), strict=True))
             unc = ex["uncertainty_field"][0] if "uncertainty_field" in ex else None
             hists = {k: ex[k] for k in ("hist_x", "hist_y", "hist_yaw") if k in ex}
-            name = re.sub(r"[^A-Za-z0-9._-]+", "_", str(f["id"]))  # frame ids hold '/'
+            name = figure_file_name(str(f["id"]), used)  # frame ids hold '/': one file per frame all the same
             plot_frame(root / "figures" / f"{name}.png", f["map"], f["res"], f["gt"], f["pred"], title=str(f["id"]),
                        uncertainty_field=unc, assoc=assoc, hists=hists)
 
@@ -132,10 +167,11 @@ def run_infer(checkpoint: str, data: str, split: str, out: str, device: str, bat
     from uvilar.engine.config import DataConfig
     from uvilar.engine.data import image_control, open_dataset
     from uvilar.engine.infer import predict_dataset, write_predictions
+    from uvilar.engine.outputs import check_replaceable_predictions
 
-    if Path(out).exists() and not force:
-        raise UvilarError(f"{out} already exists; choose another --out or pass --force to replace it")
-    model, ckpt = model_from_checkpoint(checkpoint, _device(device), overrides or ())
+    device = _device(device)
+    check_replaceable_predictions(out, force)  # before the work: only a prediction folder is replaced
+    model, ckpt = model_from_checkpoint(checkpoint, device, overrides or ())
     # read the data the way the model was trained on it (image size, crop resolution, cameras)
     dataset, collate = open_dataset(data, split, DataConfig.from_dict(ckpt.get("data_config")), stores=stores,
                                     data_root=data_root)
@@ -225,12 +261,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--config", help="run YAML (model: {name, config}, train: {...}); see configs/")
     tr.add_argument("--out", required=True, help="run directory (rerun the same command to resume)")
     tr.add_argument("--device", default="cpu", help="cpu | cuda (default cpu)")
-    tr.add_argument("--epochs", type=int, help="override train.epochs")
-    tr.add_argument("--max-steps", type=int, help="override train.max_steps")
-    tr.add_argument("--stop-at-step", type=int,
+    tr.add_argument("--epochs", type=whole_number(1), help="override train.epochs")
+    tr.add_argument("--max-steps", type=whole_number(1), help="override train.max_steps")
+    tr.add_argument("--stop-at-step", type=whole_number(1),
                     help="pause after N steps in total (last.pt); the LR schedule still runs to max_steps / epochs, "
                          "so rerunning with a larger N continues the same run (learning curves in chunks)")
-    tr.add_argument("--batch-size", type=int, help="override train.batch_size")
+    tr.add_argument("--batch-size", type=whole_number(1), help="override train.batch_size")
     tr.add_argument("--train-split", help="override train.train_split (e.g. mini_train)")
     tr.add_argument("--val-split", help="override train.val_split (e.g. mini_val)")
     tr.add_argument("--set", action="append", default=[], metavar="KEY.PATH=VALUE",
@@ -257,8 +293,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     inf.add_argument("--split", default="val")
     inf.add_argument("--out", required=True, help="prediction directory PRED (meta.json + predictions.jsonl)")
     inf.add_argument("--device", default="cpu", help="cpu | cuda")
-    inf.add_argument("--batch-size", type=int, default=4)
-    inf.add_argument("--figures", type=int, default=0, help="draw the first N frames into PRED/figures/")
+    inf.add_argument("--batch-size", type=whole_number(1), default=4)
+    inf.add_argument("--figures", type=whole_number(0), default=0, help="draw the first N frames into PRED/figures/")
     _image_args(inf)
     data_location_args(inf)
     model_set_arg(inf)
@@ -273,7 +309,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--split", default="val")
     ev.add_argument("--out", help="where to write predictions with --checkpoint (default CKPT-SPLIT-pred)")
     ev.add_argument("--device", default="cpu")
-    ev.add_argument("--batch-size", type=int, default=4)
+    ev.add_argument("--batch-size", type=whole_number(1), default=4)
     _image_args(ev)
     data_location_args(ev)
     model_set_arg(ev)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 
-from cli.model import data_location_args, model_set_arg
+from cli.model import data_location_args, model_set_arg, whole_number
 from uvilar.errors import UsageError
 
 
@@ -25,16 +25,28 @@ def _sigma_scale(text: str) -> tuple[float, float, float]:
     return x, y, yaw
 
 
+def _gate(text: str) -> float:
+    try:
+        p = float(text)
+    except ValueError:
+        raise UsageError(f"--gate {text!r}; give a probability between 0 and 1, e.g. 0.999, or none") from None
+    if not 0 < p < 1:  # NaN too
+        raise UsageError(f"--gate {text}; give a probability between 0 and 1, e.g. 0.999, or none")
+    return p
+
+
 def cmd_track(args: argparse.Namespace) -> int:
+    from cli.model import _device
     from uvilar.tracking.metrics import format_tracking, tracking_summary
     from uvilar.tracking.run import TrackConfig, run_tracking
 
-    gate = None if args.gate.lower() in ("none", "off", "0") else float(args.gate)
+    device = _device(args.device)
+    gate = None if args.gate.lower() in ("none", "off", "0") else _gate(args.gate)
     cfg = TrackConfig(mode=args.mode, loop=args.loop, fixed_sigma=_fixed_sigma(args.fixed_sigma), gate_p=gate,
                       sigma_scale=_sigma_scale(args.sigma_scale))
     from cli.model import parse_store_args
 
-    out = run_tracking(args.checkpoint, args.data, args.split, args.out, cfg, device=args.device, force=args.force,
+    out = run_tracking(args.checkpoint, args.data, args.split, args.out, cfg, device=device, force=args.force,
                        quiet=args.quiet, figures=args.figures, stores=parse_store_args(args.store),
                        data_root=args.data_root, model_overrides=args.set)
     from uvilar.engine.infer import read_predictions
@@ -67,7 +79,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--sigma-scale", default="1,1,1",
                     help="X,Y,YAW factors on the model's σ in --mode sigma (a calibration, e.g. from validation drives)")
     tr.add_argument("--gate", default="0.999", help="χ²(3) gate probability, or none")
-    tr.add_argument("--figures", type=int, default=6, help="plot the first N drives into OUT/figures/")
+    tr.add_argument("--figures", type=whole_number(0), default=6, help="plot the first N drives into OUT/figures/")
     tr.add_argument("--device", default="cpu")
     data_location_args(tr)
     model_set_arg(tr)

@@ -7,10 +7,13 @@ Drawn on :func:`uvilar.figures.new_figure` (no pyplot, no global backend change)
   cell's true position); the per-DoF histograms.
 * :func:`plot_drive` — lateral / longitudinal / orientation error and the per-DoF
   uncertainties along a sequence of frames.
+* :func:`figure_file_name` — a file name per frame id (``a/b``, ``a_b``, ``a b``, ``a:b`` get four).
 """
 
 from __future__ import annotations
 
+import hashlib
+import re
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +22,24 @@ from numpy.typing import NDArray
 
 from uvilar.figures import new_figure, save_figure
 from uvilar.maps.grid import vehicle_to_crop_pixel
+
+
+def figure_file_name(name: str, used: set[str], max_chars: int = 80) -> str:
+    """A file name (without suffix) for ``name`` (a frame id or drive name), unique among ``used``
+    (compared case-insensitively, for case-insensitive file systems) and added to it.
+
+    A name that is already a safe file name is kept; any other becomes its safe form plus a short
+    hash of the name itself (``a/b`` → ``a_b-<8 hex>``), so ids that differ only in the characters
+    a file name cannot hold still get their own files, and the same id always the same file."""
+    safe = re.sub(r"[^A-Za-z0-9._-]+", "_", name).lstrip(".")[:max_chars] or "_"
+    if safe != name:
+        safe = f"{safe}-{hashlib.sha1(name.encode()).hexdigest()[:8]}"
+    out, n = safe, 1
+    while out.lower() in used:
+        n += 1
+        out = f"{safe}-{n}"
+    used.add(out.lower())
+    return out
 
 
 def _arrow(ax: Any, pose: NDArray[np.float64], size_px: int, res_m: float, colour: str, label: str) -> None:

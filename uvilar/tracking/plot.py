@@ -79,7 +79,10 @@ def plot_tracking_run(rows: Sequence[Mapping[str, Any]], out_dir: str | Path, ma
     for r in rows:
         by.setdefault(str(r.get("drive", "")), []).append(r)
     paths = []
+    from uvilar.engine.viz import figure_file_name
+
+    used: set[str] = set()
     for name in sorted(by)[:max_drives]:
-        safe = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in name)
+        safe = figure_file_name(str(name), used)  # one file per drive, whatever its name holds
         paths.append(plot_tracked_drive(by[name], Path(out_dir) / f"drive_{safe}.png", name))
     return paths
