@@ -87,3 +87,16 @@ def assert_one_line_error(r: Result, *needles: str, rc: int | None = None) -> No
     text = errors[-1].lower()
     for n in needles:
         assert n.lower() in text, f"{n!r} not in {errors[-1]!r}"
+
+
+def cli_closed_stdout(*args: str | Path, env: dict[str, str] | None = None, timeout: float = 120.0) -> Result:
+    """``python -m cli.main ARGS`` writing into a pipe whose reader has gone (``uvilar … | head``
+    after head exits): the read end is closed before the child starts writing. ``out`` is empty."""
+    full_env = {**os.environ, "PYTHONPATH": str(REPO), **(env or {})}
+    with subprocess.Popen([sys.executable, "-m", "cli.main", *map(str, args)], env=full_env,
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as child:
+        assert child.stdout is not None and child.stderr is not None
+        child.stdout.close()
+        err = child.stderr.read()
+        rc = child.wait(timeout=timeout)
+    return Result(rc, "", err)

@@ -1,0 +1,492 @@
+"""The bad-input matrix, engine and CLI-global side: `uvilar train | infer | evaluate | track` and `uvilar`.
+
+Each bad case asserts: the exit status, one error line that names the fix, no output that looks
+complete (no prediction ``meta.json``, no new checkpoint) and every input untouched (checksums
+before and after). The good cases next to them check the behaviour that replaces the bad one
+(a replacement of the tool's own predictions, a resume that is exact).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import shutil
+import zipfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+import yaml
+
+from uvilar.engine.checkpoint import load_checkpoint, save_checkpoint
+from uvilar.engine.outputs import OutputLock
+from uvilar.engine.synthetic import SyntheticLocalizationDataset, export_sample_set
+from uvilar.engine.viz import figure_file_name
+
+from .conftest import (
+    REPO,
+    Result,
+    assert_one_line_error,
+    assert_untouched,
+    cli,
+    cli_closed_stdout,
+    digest,
+)
+
+
+def _tiny_run() -> dict[str, Any]:
+    spec = importlib.util.spec_from_file_location("uvilar_reliability_engine_conftest",
+                                                  REPO / "tests" / "engine" / "conftest.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return json.loads(json.dumps(module.TINY_RUN))
+
+
+TINY_RUN = _tiny_run()
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> Iterator[None]:
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("cfg") / "tiny.yaml"
+    path.write_text(yaml.safe_dump(TINY_RUN))
+    return path
+
+
+@pytest.fixture(scope="module")
+def run(tiny: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A run of one step on synthetic:2 (read-only: copy it to change it)."""
+    out = tmp_path_factory.mktemp("run") / "run"
+    r = cli("train", "--data", "synthetic:2", "--config", tiny, "--out", out, "--max-steps", "1", "--no-val", "-q")
+    assert r.rc == 0, r.err
+    return out
+
+
+@pytest.fixture(scope="module")
+def ckpt(run: Path) -> Path:
+    return run / "checkpoints" / "last.pt"
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A real sample set (``world/set``) with its store and images (read-only)."""
+    ds = SyntheticLocalizationDataset(num_samples=4, image_hw=(32, 64), crop_size_m=32.0, seed=5)
+    root = tmp_path_factory.mktemp("world")
+    export_sample_set(ds, root, {"train": range(2), "val": range(2, 4)})
+    return root
+
+
+@pytest.fixture(scope="module")
+def pred(ckpt: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A prediction folder written by `uvilar infer` (read-only: copy it to change it)."""
+    out = tmp_path_factory.mktemp("pred") / "pred"
+    r = cli("infer", "--checkpoint", ckpt, "--data", "synthetic:2", "--out", out, "-q")
+    assert r.rc == 0, r.err
+    return out
+
+
+def infer_into(ckpt: Path, out: Path, *extra: str) -> Result:
+    return cli("infer", "--checkpoint", ckpt, "--data", "synthetic:2", "--out", out, "-q", *extra)
+
+
+def foreign_folder(tmp_path: Path) -> Path:
+    folder = tmp_path / "mine"
+    folder.mkdir()
+    (folder / "notes.txt").write_text("a user's file\n")
+    return folder
+
+
+# --- 1. --force replaces only a prediction folder uvilar wrote ------------------------------
+
+
+@pytest.mark.parametrize("command", ["infer", "evaluate", "track"])
+def test_force_refuses_a_foreign_folder(command: str, ckpt: Path, tmp_path: Path) -> None:
+    folder = foreign_folder(tmp_path)
+    before = digest(folder)
+    r = cli(command, "--checkpoint", ckpt, "--data", "synthetic:2", "--out", folder, "--force", "-q")
+    assert_one_line_error(r, "not a prediction folder", "another --out", rc=1)
+    assert_untouched(before, folder)
+
+
+def test_infer_force_refuses_a_sample_set(ckpt: Path, world: Path) -> None:
+    before = digest(world)
+    assert_one_line_error(infer_into(ckpt, world / "set", "--force"), "a sample set", "another --out", rc=1)
+    assert_untouched(before, world)
+
+
+def test_infer_force_refuses_a_tile_store(ckpt: Path, world: Path) -> None:
+    before = digest(world)
+    assert_one_line_error(infer_into(ckpt, world / "world.zarr", "--force"), "a tile store", "another --out", rc=1)
+    assert_untouched(before, world)
+
+
+def test_infer_force_refuses_a_training_run(ckpt: Path, run: Path) -> None:
+    before = digest(run)
+    assert_one_line_error(infer_into(ckpt, run, "--force"), "a training run", "another --out", rc=1)
+    assert_untouched(before, run)
+
+
+def test_infer_force_refuses_a_file(ckpt: Path, tmp_path: Path) -> None:
+    target = tmp_path / "results.csv"
+    target.write_text("frame,error\n")
+    before = digest(target)
+    assert_one_line_error(infer_into(ckpt, target, "--force"), "is a file", "another --out", rc=1)
+    assert_untouched(before, target)
+
+
+def test_infer_force_refuses_predictions_holding_a_users_file(ckpt: Path, pred: Path, tmp_path: Path) -> None:
+    mine = tmp_path / "pred"
+    shutil.copytree(pred, mine)
+    (mine / "notes.txt").write_text("my analysis\n")
+    before = digest(mine)
+    assert_one_line_error(infer_into(ckpt, mine, "--force"), "notes.txt", "move them", rc=1)
+    assert_untouched(before, mine)
+
+
+def test_infer_without_force_refuses_an_existing_folder(ckpt: Path, pred: Path, tmp_path: Path) -> None:
+    mine = tmp_path / "pred"
+    shutil.copytree(pred, mine)
+    before = digest(mine)
+    assert_one_line_error(infer_into(ckpt, mine), "already exists", "--force", rc=1)
+    assert_untouched(before, mine)
+
+
+def test_infer_force_replaces_its_own_predictions_atomically(ckpt: Path, pred: Path, tmp_path: Path) -> None:
+    """The good case: the tool's own folder (with its evaluation files) is replaced; nothing is left beside it."""
+    mine = tmp_path / "pred"
+    shutil.copytree(pred, mine)
+    assert cli("evaluate", mine).rc == 0
+    r = infer_into(ckpt, mine, "--force", "--split", "test")
+    assert r.rc == 0, r.err
+    assert json.loads((mine / "meta.json").read_text())["split"] == "test"
+    assert not (mine / "evaluation.json").exists()  # the old folder went as a whole
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pred"]  # no .partial / .old folder
+
+
+def test_train_refuses_an_input_as_its_run_folder(tiny: Path, world: Path) -> None:
+    before = digest(world)
+    r = cli("train", "--data", world / "set", "--config", tiny, "--out", world / "set", "--max-steps", "1", "-q")
+    assert_one_line_error(r, "a sample set", "new folder", rc=1)
+    assert_untouched(before, world)
+
+
+def test_train_refuses_a_foreign_folder(tiny: Path, tmp_path: Path) -> None:
+    folder = foreign_folder(tmp_path)
+    before = digest(folder)
+    r = cli("train", "--data", "synthetic:2", "--config", tiny, "--out", folder, "--max-steps", "1", "--no-val", "-q")
+    assert_one_line_error(r, "not a uvilar run", "new or empty folder", rc=1)
+    assert_untouched(before, folder)
+
+
+def test_a_second_training_into_a_busy_run_fails_at_once(tiny: Path, run: Path, tmp_path: Path) -> None:
+    busy = tmp_path / "run"
+    shutil.copytree(run, busy)
+    before = {k: v for k, v in digest(busy).items() if k != ".lock"}
+    with OutputLock(busy):  # another `uvilar train` holds it
+        r = cli("train", "--data", "synthetic:2", "--config", tiny, "--out", busy, "--max-steps", "2", "--no-val",
+                "-q")
+    assert_one_line_error(r, "in use", "another --out", rc=1)
+    assert {k: v for k, v in digest(busy).items() if k != ".lock"} == before
+
+
+# --- 2. Ctrl-C mid-step: the resumed run is the uninterrupted one -------------------------
+
+
+def test_ctrl_c_mid_step_then_rerun_gives_the_uninterrupted_weights(tiny: Path, tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    from uvilar.model.registry import get_model_class
+
+    args = ("--data", "synthetic:4", "--config", tiny, "--max-steps", "3", "--batch-size", "2", "--no-val", "-q")
+    assert cli("train", "--out", tmp_path / "a", *args).rc == 0
+    cls = get_model_class("uvilar")
+    loss = cls.loss
+    calls = {"n": 0}
+
+    def interrupted(self: Any, batch: Any, output: Any) -> Any:  # Ctrl-C after step 3's forward (BatchNorm updated)
+        calls["n"] += 1
+        if calls["n"] == 3:
+            torch.rand(7)  # the unfinished step has drawn from the RNG as well
+            raise KeyboardInterrupt
+        return loss(self, batch, output)
+
+    monkeypatch.setattr(cls, "loss", interrupted)
+    r = cli("train", "--out", tmp_path / "b", *args)
+    assert r.rc == 130 and "rerun the same command to resume" in r.err
+    assert load_checkpoint(tmp_path / "b" / "checkpoints" / "last.pt")["step"] == 2
+    monkeypatch.setattr(cls, "loss", loss)
+    assert cli("train", "--out", tmp_path / "b", *args).rc == 0
+    a = load_checkpoint(tmp_path / "a" / "checkpoints" / "last.pt")
+    b = load_checkpoint(tmp_path / "b" / "checkpoints" / "last.pt")
+    assert a["step"] == b["step"] == 3
+    for key, value in a["state_dict"].items():
+        assert torch.equal(b["state_dict"][key], value), key
+
+
+# --- 3. verified checkpoints --------------------------------------------------------------
+
+
+def flip_tensor_bytes(path: Path, count: int = 64) -> None:
+    """Invert ``count`` bytes in the middle of the largest tensor stored in a torch.save file."""
+    with zipfile.ZipFile(path) as z:
+        info = max((i for i in z.infolist() if "/data/" in i.filename), key=lambda i: i.file_size)
+    raw = bytearray(path.read_bytes())
+    off = info.header_offset
+    name_len, extra_len = int.from_bytes(raw[off + 26:off + 28], "little"), int.from_bytes(raw[off + 28:off + 30],
+                                                                                          "little")
+    start = off + 30 + name_len + extra_len + info.file_size // 2 - count // 2
+    for k in range(start, start + count):
+        raw[k] ^= 0xFF
+    path.write_bytes(bytes(raw))
+
+
+def test_a_checkpoint_with_flipped_bytes_is_refused(ckpt: Path, tmp_path: Path) -> None:
+    bad = tmp_path / "model.pt"
+    shutil.copy(ckpt, bad)
+    flip_tensor_bytes(bad)
+    before = digest(bad)
+    r = infer_into(bad, tmp_path / "pred")
+    assert_one_line_error(r, "model.pt", "damaged", "another checkpoint", "retrain", rc=1)
+    assert not (tmp_path / "pred").exists()
+    assert_untouched(before, bad)
+
+
+def test_a_truncated_last_pt_suggests_restart(tiny: Path, run: Path, tmp_path: Path) -> None:
+    mine = tmp_path / "run"
+    shutil.copytree(run, mine)
+    last = mine / "checkpoints" / "last.pt"
+    last.write_bytes(last.read_bytes()[: last.stat().st_size // 2])
+    before = digest(mine)
+    r = cli("train", "--data", "synthetic:2", "--config", tiny, "--out", mine, "--max-steps", "2", "--no-val", "-q")
+    assert_one_line_error(r, "last.pt", "damaged", "--restart", rc=1)
+    assert {k: v for k, v in digest(mine).items() if k != ".lock"} == {k: v for k, v in before.items() if k != ".lock"}
+
+
+def test_a_checkpoint_with_nan_weights_is_refused(ckpt: Path, tmp_path: Path) -> None:
+    state = load_checkpoint(ckpt)
+    name = next(k for k, v in state["state_dict"].items() if v.is_floating_point())
+    state["state_dict"][name] = torch.full_like(state["state_dict"][name], float("nan"))
+    bad = tmp_path / "nan.pt"
+    save_checkpoint(bad, state)  # a valid checksum: the NaN is what was saved
+    r = infer_into(bad, tmp_path / "pred")
+    assert_one_line_error(r, "non-finite weights", "earlier checkpoint", rc=1)
+    assert not (tmp_path / "pred").exists()
+
+
+# --- 4. bad values ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("flag", "value"), [("--max-steps", "0"), ("--max-steps", "-5"), ("--epochs", "0"),
+                                             ("--batch-size", "0"), ("--stop-at-step", "0"),
+                                             ("--batch-size", "abc")])
+def test_train_refuses_counts_below_one(flag: str, value: str, tiny: Path, tmp_path: Path) -> None:
+    r = cli("train", "--data", "synthetic:2", "--config", tiny, "--out", tmp_path / "r", flag, value, "-q")
+    assert_one_line_error(r, flag, "whole number", rc=2)
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize(("item", "words", "rc"), [
+    ("train.max_steps=0", ("train.max_steps", "≥ 1"), 1),
+    ("train.lr=-1", ("train.lr", "finite number ≥ 0"), 1),
+    ("train.lr=.nan", ("train.lr", "finite number ≥ 0"), 1),
+    ("train.lr=nan", ("train.lr", "finite number ≥ 0"), 1),
+    ("train.weight_decay=-0.1", ("train.weight_decay", "≥ 0"), 1),
+    ("train.grad_clip_norm=.inf", ("train.grad_clip_norm", "finite"), 1),
+    ("train.warmup_steps=-1", ("train.warmup_steps", "≥ 0"), 1),
+    ("train.batch_size=abc", ("train.batch_size", "takes int"), 2),
+    ("data.map_resolution_m=0", ("data.map_resolution_m", "> 0"), 1),
+    ("data.image_size=[0,64]", ("data.image_size", "[HEIGHT, WIDTH]"), 1),
+    ("data.augment_strength=-1", ("data.augment_strength", "≥ 0"), 1),
+    ("model.name=nosuch", ("unknown model 'nosuch'", "set model.name"), 1),
+])
+def test_train_refuses_bad_config_values(item: str, words: tuple[str, ...], rc: int, tiny: Path,
+                                         tmp_path: Path) -> None:
+    r = cli("train", "--data", "synthetic:2", "--config", tiny, "--out", tmp_path / "r", "--set", item, "-q")
+    assert_one_line_error(r, *words, rc=rc)
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize(("section", "key", "value", "word"), [
+    ("train", "batch_size", "abc", "takes int"), ("train", "lr", -1, "finite number ≥ 0"),
+    ("train", "lr", "1e-3x", "takes float"), ("model", "name", "nosuch", "set model.name"),
+])
+def test_train_refuses_bad_values_in_the_config_file(section: str, key: str, value: Any, word: str,
+                                                     tmp_path: Path) -> None:
+    d = json.loads(json.dumps(TINY_RUN))
+    d[section][key] = value
+    config = tmp_path / "bad.yaml"
+    config.write_text(yaml.safe_dump(d))
+    before = digest(config)
+    r = cli("train", "--data", "synthetic:2", "--config", config, "--out", tmp_path / "r", "-q")
+    assert_one_line_error(r, word, rc=1)
+    assert not (tmp_path / "r").exists()
+    assert_untouched(before, config)
+
+
+@pytest.mark.parametrize("command", ["train", "infer", "evaluate", "track"])
+def test_an_unknown_device_is_one_line(command: str, ckpt: Path, tiny: Path, tmp_path: Path) -> None:
+    args: list[str | Path] = ["--config", tiny] if command == "train" else ["--checkpoint", ckpt]
+    r = cli(command, "--data", "synthetic:2", "--out", tmp_path / "o", "--device", "tpu", *args, "-q")
+    assert_one_line_error(r, "--device 'tpu'", "use cpu or cuda", rc=2)
+    assert not (tmp_path / "o").exists()
+
+
+def test_nan_loss_stops_training_naming_the_step(tiny: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from uvilar.model.registry import get_model_class
+
+    cls = get_model_class("uvilar")
+    loss = cls.loss
+    calls = {"n": 0}
+
+    def nan_at_step_2(self: Any, batch: Any, output: Any) -> Any:
+        calls["n"] += 1
+        out = loss(self, batch, output)
+        if calls["n"] == 2:
+            out["total"] = out["total"] * float("nan")
+        return out
+
+    monkeypatch.setattr(cls, "loss", nan_at_step_2)
+    r = cli("train", "--data", "synthetic:2", "--config", tiny, "--out", tmp_path / "r", "--max-steps", "3",
+            "--batch-size", "1", "--no-val", "-q")
+    assert_one_line_error(r, "non-finite loss in step 2", "train.lr", "--restart", rc=1)
+    last = load_checkpoint(tmp_path / "r" / "checkpoints" / "last.pt")
+    assert last["step"] == 1  # the last finished step, finite
+    best = tmp_path / "r" / "checkpoints" / "best.pt"
+    for state in [last] + ([load_checkpoint(best)] if best.exists() else []):
+        assert all(torch.isfinite(v).all() for v in state["state_dict"].values() if v.is_floating_point())
+
+
+def test_nan_gradients_stop_training_before_the_update(tiny: Path, tmp_path: Path,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    from uvilar.model.registry import get_model_class
+
+    cls = get_model_class("uvilar")
+    loss = cls.loss
+
+    def nan_gradient(self: Any, batch: Any, output: Any) -> Any:
+        out = loss(self, batch, output)
+        p = next(self.parameters())
+        out["total"] = out["total"] + torch.sqrt(p.sum() - p.sum().detach())  # 0, its gradient inf
+        return out
+
+    monkeypatch.setattr(cls, "loss", nan_gradient)
+    r = cli("train", "--data", "synthetic:2", "--config", tiny, "--out", tmp_path / "r", "--max-steps", "2",
+            "--set", "train.grad_clip_norm=0", "--no-val", "-q")
+    assert_one_line_error(r, "non-finite gradients in step 1", "train.lr", rc=1)
+    assert not (tmp_path / "r" / "checkpoints").exists()
+
+
+def test_frame_ids_that_sanitize_alike_get_their_own_figures(ckpt: Path, tmp_path: Path,
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    ids = ["a/b", "a_b", "a b", "a:b"]
+    used: set[str] = set()
+    names = [figure_file_name(i, used) for i in ids]
+    assert len(set(names)) == 4 and names[1] == "a_b"
+    assert figure_file_name("a/b", set()) == names[0]  # stable: the same id, the same file
+    getitem = SyntheticLocalizationDataset.__getitem__
+
+    def renamed(self: SyntheticLocalizationDataset, index: int) -> dict[str, Any]:
+        return {**getitem(self, index), "frame_id": ids[index]}
+
+    monkeypatch.setattr(SyntheticLocalizationDataset, "__getitem__", renamed)
+    r = cli("infer", "--checkpoint", ckpt, "--data", "synthetic:4", "--out", tmp_path / "p", "--figures", "4", "-q")
+    assert r.rc == 0, r.err
+    assert len(list((tmp_path / "p" / "figures").glob("*.png"))) == 4
+
+
+# --- 5. CLI-global: internal errors, --debug, broken pipe, paths under a file, s3:// -----------
+
+
+def test_an_unexpected_exception_is_one_line_and_debug_shows_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    import cli.model as commands
+
+    def boom(args: Any) -> int:
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(commands, "cmd_models_list", boom)
+    r = cli("models", "list")
+    assert_one_line_error(r, "internal error: RuntimeError: boom", "--debug", rc=1)
+    with pytest.raises(RuntimeError, match="boom"):
+        cli("--debug", "models", "list")
+    with pytest.raises(RuntimeError, match="boom"):
+        cli("models", "list", "--debug")
+    monkeypatch.setenv("UVILAR_DEBUG", "1")
+    with pytest.raises(RuntimeError, match="boom"):
+        cli("models", "list")
+
+
+def test_debug_shows_the_traceback_of_a_user_error(tmp_path: Path) -> None:
+    r = cli("--debug", "infer", "--checkpoint", tmp_path / "none.pt", "--data", "synthetic:1", "--out", tmp_path / "p")
+    assert r.rc == 1 and "Traceback" in r.err and "uvilar: error: checkpoint" in r.err
+
+
+@pytest.mark.parametrize("args", [("models", "list"), ("--help",)])
+def test_a_closed_pipe_ends_quietly(args: tuple[str, ...]) -> None:
+    """``uvilar … | head``: no traceback; status 141 as for SIGPIPE (argparse's --help ignores the error: 0)."""
+    r = cli_closed_stdout(*args)
+    assert r.rc == (0 if args == ("--help",) else 141), r.err
+    assert "Traceback" not in r.err and "BrokenPipe" not in r.err and "Exception ignored" not in r.err
+
+
+@pytest.mark.parametrize("command", ["train", "infer", "evaluate", "track"])
+def test_out_under_a_regular_file_is_one_line(command: str, ckpt: Path, tiny: Path, tmp_path: Path) -> None:
+    blocker = tmp_path / "file.txt"
+    blocker.write_text("not a folder\n")
+    before = digest(blocker)
+    args: list[str | Path] = ["--config", tiny] if command == "train" else ["--checkpoint", ckpt]
+    r = cli(command, "--data", "synthetic:2", "--out", blocker / "out", *args, "-q")
+    assert_one_line_error(r, "file.txt", "which is a file", "parent folders are folders", rc=1)
+    assert_untouched(before, blocker)
+
+
+def test_plot_under_a_regular_file_is_one_line(world: Path, tmp_path: Path) -> None:
+    blocker = tmp_path / "file.txt"
+    blocker.write_text("not a folder\n")
+    r = cli("datasets", "info", world / "set", "--plot", blocker / "plot.png")
+    assert_one_line_error(r, "file.txt", rc=1)
+    assert blocker.read_text() == "not a folder\n"
+
+
+def test_an_os_error_anywhere_is_one_line_naming_the_path(monkeypatch: pytest.MonkeyPatch) -> None:
+    import cli.model as commands
+
+    def denied(args: Any) -> int:
+        raise PermissionError(13, "Permission denied", "/data/runs")
+
+    monkeypatch.setattr(commands, "cmd_models_list", denied)
+    assert_one_line_error(cli("models", "list"), "/data/runs", "permissions", rc=1)
+
+
+def test_a_url_as_data_is_one_line(ckpt: Path, tmp_path: Path) -> None:
+    r = infer_into(ckpt, tmp_path / "p")  # sanity: the same command works with local data
+    assert r.rc == 0, r.err
+    r = cli("infer", "--checkpoint", ckpt, "--data", "s3://bucket/set", "--out", tmp_path / "q", "-q")
+    assert_one_line_error(r, "s3://bucket/set", "local folder", "copy it", rc=1)
+
+
+def test_an_s3_store_without_s3fs_names_the_extra(ckpt: Path, world: Path, tmp_path: Path,
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+
+    monkeypatch.setitem(sys.modules, "s3fs", None)  # as if the remote extra were not installed
+    before = digest(world)
+    r = cli("infer", "--checkpoint", ckpt, "--data", world / "set", "--store", "s3://bucket/world.zarr",
+            "--out", tmp_path / "p", "-q")
+    assert_one_line_error(r, "s3fs", "pip install 'uvilar[remote]'", rc=1)
+    assert not (tmp_path / "p").exists()
+    assert_untouched(before, world)
+
+
+def test_track_refuses_a_bad_gate(ckpt: Path, tmp_path: Path) -> None:
+    r = cli("track", "--checkpoint", ckpt, "--data", "synthetic:2", "--out", tmp_path / "t", "--gate", "abc")
+    assert_one_line_error(r, "--gate 'abc'", "between 0 and 1", rc=2)
+    assert not (tmp_path / "t").exists()
