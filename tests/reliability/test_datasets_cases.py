@@ -423,3 +423,30 @@ def test_simulate_over_a_damaged_overview(tmp_path: Path, osm_store: Path) -> No
     check_refused(["datasets", "simulate", "--store", store, "--out", tmp_path / "set", "--drives", "1",
                    "--frames-per-drive", "1", "--image-scale", "0.05", "--workers", "1", "--quiet"],
                   store, tmp_path / "set", "overview", "rebuild it with `uvilar maps build --force`")
+
+
+DAMAGED_SETS = {
+    "samples_line_garbled": ("samples.jsonl", lambda t: t[: len(t) // 2] + "\n", "line 1 is not a valid record"),
+    "samples_record_wrong": ("samples.jsonl", lambda t: '{"frame": 3}\n', "line 1 is not a valid record"),
+    "samples_missing": ("samples.jsonl", None, "cannot read"),
+    "manifest_a_list": ("manifest.json", lambda t: "[1, 2]", "not a sample-set manifest"),
+    "manifest_without_stores": ("manifest.json",
+                                lambda t: json.dumps({k: v for k, v in json.loads(t).items() if k != "stores"}),
+                                "lacks stores"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(DAMAGED_SETS))
+def test_info_on_a_damaged_set(tmp_path: Path, store: Path, case: str) -> None:
+    name, damage, words = DAMAGED_SETS[case]
+    table = write_table(tmp_path / "cust")
+    assert cli(*prepare_custom(table, store, tmp_path / "set")).rc == 0
+    target = tmp_path / "set" / name
+    if damage is None:
+        target.unlink()
+    else:
+        target.write_text(damage(target.read_text()))
+    before = digest(tmp_path)
+    r = cli("datasets", "info", tmp_path / "set")
+    assert_one_line_error(r, words, "prepare", rc=1)
+    assert_untouched(before, tmp_path)

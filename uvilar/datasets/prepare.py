@@ -159,7 +159,7 @@ def prepare_sample_set(
                                            f"{tuple(round(b, 1) for b in opened[key].grid.bounds_m)}"))
                 continue
             kept.append((f, key))
-        kept = _decodable(kept, all_skipped)
+        kept = _decodable(kept, all_skipped, quiet)
         kept_frames = [f for f, _ in kept]
         sigmas: list[NDArray[np.float64] | None] = [None] * len(kept_frames)
         if fixed_priors is not None:
@@ -194,11 +194,11 @@ def prepare_sample_set(
         return path, all_skipped
 
 
-def _decodable(kept: list[tuple[Frame, str]], skipped: list[Skipped]) -> list[tuple[Frame, str]]:
+def _decodable(kept: list[tuple[Frame, str]], skipped: list[Skipped], quiet: bool) -> list[tuple[Frame, str]]:
     """The frames whose cameras are valid and whose images decode; the others are added to
     ``skipped`` (``invalid_camera``, ``unreadable_image``), see :mod:`uvilar.datasets.checks`."""
     paths = sorted({c.image_path for f, _ in kept for c in f.cameras})
-    problems = dict(zip(paths, image_problems(paths, workers=min(8, usable_cpus())), strict=True))
+    problems = dict(zip(paths, image_problems(paths, workers=min(8, usable_cpus()), quiet=quiet), strict=True))
     out = []
     for f, key in kept:
         bad = next((p for c in f.cameras if (p := problems.get(c.image_path)) is not None), None)

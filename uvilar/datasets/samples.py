@@ -45,11 +45,11 @@ import json
 import os
 import shutil
 from collections import Counter
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -68,7 +68,10 @@ from uvilar.errors import UvilarError
 
 FORMAT_VERSION = 3  # written only where needed: see write_sample_set
 READABLE_VERSIONS = (1, 2, 3)
+# what every readable version's manifest holds (read_manifest refuses one without them)
+REQUIRED_MANIFEST_KEYS = ("num_samples", "stores", "noise", "crop_size_m", "search_radius_m", "search_yaw_deg")
 SAMPLES = "samples.jsonl"
+T = TypeVar("T")
 SKIPPED = "skipped.jsonl"
 # a recorded prior σ → the sample's search region (see the module docstring)
 SIGMA_SEARCH_FACTOR = 3.0
@@ -372,9 +375,23 @@ def _write_locked(
     return out
 
 
-def _read_jsonl(path: Path) -> list[dict[str, Any]]:
-    with open(path) as f:
-        return [json.loads(line) for line in f if line.strip()]
+def _read_records(path: Path, parse: Callable[[dict[str, Any]], T]) -> list[T]:
+    """``parse`` of each line of a set's JSONL file; a UvilarError naming the file, the line and the
+    fix when the file is missing or a line is damaged (a set is never read half-right)."""
+    out = []
+    try:
+        with open(path, encoding="utf-8") as f:
+            for n, line in enumerate(f, 1):
+                if line.strip():
+                    try:
+                        out.append(parse(json.loads(line)))
+                    except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError) as e:
+                        why = " ".join(f"{type(e).__name__}: {e}".split())[:200]
+                        raise UvilarError(f"{path} line {n} is not a valid record ({why}); the set is damaged: "
+                                          "prepare it again (`uvilar datasets prepare … --overwrite`)") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise UvilarError(f"cannot read {path} ({e}); the set is incomplete or damaged: prepare it again") from None
+    return out
 
 
 def read_manifest(set_dir: str | Path) -> dict[str, Any]:
@@ -383,9 +400,11 @@ def read_manifest(set_dir: str | Path) -> dict[str, Any]:
     if not mf.is_file():
         raise UvilarError(f"{p} is not a sample set (no {MANIFEST}); make one with `uvilar datasets prepare`")
     try:
-        manifest: dict[str, Any] = json.loads(mf.read_text())
-    except json.JSONDecodeError as e:
+        manifest: dict[str, Any] = json.loads(mf.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise UvilarError(f"{mf} is not valid JSON ({e}); prepare the set again") from e
+    if not isinstance(manifest, dict):
+        raise UvilarError(f"{mf} is not a sample-set manifest (a JSON {type(manifest).__name__}); prepare the set again")
     if manifest.get("format") != FORMAT:
         raise UvilarError(f"{p} is not a uvilar sample set (format {manifest.get('format')!r})")
     if manifest.get("format_version") not in READABLE_VERSIONS:
@@ -393,6 +412,10 @@ def read_manifest(set_dir: str | Path) -> dict[str, Any]:
             f"{p} has sample-set format version {manifest.get('format_version')}, this uvilar reads "
             f"versions {list(READABLE_VERSIONS)}; prepare it again with `uvilar datasets prepare`"
         )
+    lacking = [k for k in REQUIRED_MANIFEST_KEYS if k not in manifest]
+    if lacking or not isinstance(manifest["stores"], dict) or \
+            not all(isinstance(v, dict) and "path" in v for v in manifest["stores"].values()):
+        raise UvilarError(f"{mf} lacks {', '.join(lacking) or 'store paths'}; the set is damaged: prepare it again")
     manifest.setdefault("odometry", None)  # version 1: no odometry
     manifest.setdefault("num_with_gt", manifest.get("num_samples"))  # versions 1, 2: every sample has ground truth
     return manifest
@@ -406,8 +429,8 @@ def read_sample_set(
     """Read a sample set. ``stores`` / ``data_root`` override the recorded paths."""
     p = Path(set_dir)
     manifest = read_manifest(p)
-    samples = [Sample.from_dict(d) for d in _read_jsonl(p / SAMPLES)]
-    skipped = [Skipped.from_dict(d) for d in _read_jsonl(p / SKIPPED)] if (p / SKIPPED).exists() else []
+    samples = _read_records(p / SAMPLES, Sample.from_dict)
+    skipped = _read_records(p / SKIPPED, Skipped.from_dict) if (p / SKIPPED).exists() else []
     if len(samples) != manifest["num_samples"]:
         raise UvilarError(f"{p} lists {manifest['num_samples']} samples but {SAMPLES} holds {len(samples)}; prepare it again")
     from uvilar.maps.store import is_url
