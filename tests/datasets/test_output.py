@@ -72,3 +72,15 @@ def test_a_second_writer_fails_at_once_and_a_stale_lock_is_taken_over(tmp_path: 
     with output_lock(out):
         assert json.loads(lock.read_text())["pid"] == os.getpid()
     assert not lock.exists()
+
+
+def test_what_a_killed_writer_left_is_cleared_or_put_back(tmp_path: Path) -> None:
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    staged = fake_set(tmp_path / f".set.tmp-{dead.pid}", "half")
+    old = fake_set(tmp_path / f".set.old-{dead.pid}", "previous")  # killed between the two renames
+    (tmp_path / ".other.tmp-1").mkdir()  # another set's: not ours to touch
+    with output_lock(tmp_path / "set"):
+        assert not staged.exists() and not old.exists()
+        assert (tmp_path / "set" / "marker").read_text() == "previous"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".other.tmp-1", "set"]

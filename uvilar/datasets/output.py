@@ -12,13 +12,16 @@ old one deleted last.
 One writer at a time: :func:`output_lock` holds ``.OUT.lock`` beside the set (its owner's pid,
 host and start time) while a command prepares or simulates it; a second writer of the same
 ``--out`` fails at once. A lock whose owner is gone (same host, pid not running) is stale and
-taken over; one from another host is reported with the file to remove.
+taken over; one from another host is reported with the file to remove. The writer that takes
+the lock clears what a killed one left (its staging folders; the set it had renamed away, put
+back if the kill came before the new one was in place).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import socket
 import time
@@ -125,6 +128,16 @@ def _lock_owner(lock: Path) -> dict[str, object] | None:
     return owner if isinstance(owner, dict) else None
 
 
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def _stale(lock: Path, owner: dict[str, object] | None) -> bool:
     if owner is None:
         try:
@@ -134,12 +147,24 @@ def _stale(lock: Path, owner: dict[str, object] | None) -> bool:
     if owner.get("host") != socket.gethostname():
         return False
     try:
-        os.kill(int(str(owner.get("pid"))), 0)
-    except ProcessLookupError:
-        return True
-    except (PermissionError, ValueError):
+        return not _pid_alive(int(str(owner.get("pid"))))
+    except ValueError:
         return False
-    return False
+
+
+def _recover_leftovers(out: Path) -> None:
+    """Under the lock: what a killed writer of ``out`` left beside it (its pid is gone). Staging
+    folders are deleted; a set it had renamed away to replace it is put back when ``out`` is
+    missing (the kill fell between the two renames), else deleted."""
+    pattern = re.compile(rf"^\.{re.escape(out.name)}\.(tmp|images|set|old)-(\d+)$")
+    for p in sorted(out.parent.iterdir()) if out.parent.is_dir() else []:
+        m = pattern.match(p.name)
+        if m is None or int(m.group(2)) == os.getpid() or _pid_alive(int(m.group(2))) or not p.is_dir():
+            continue
+        if m.group(1) == "old" and not out.exists() and is_sample_set(p):
+            p.rename(out)
+        else:
+            shutil.rmtree(p, ignore_errors=True)
 
 
 @contextmanager
@@ -178,6 +203,7 @@ def output_lock(out: Path) -> Iterator[None]:
         raise UvilarError(f"could not take the lock {lock} of sample set {out}; remove it and run again")
     _HELD.add(out)
     try:
+        _recover_leftovers(out)
         yield
     finally:
         _HELD.discard(out)
