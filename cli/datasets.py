@@ -116,8 +116,10 @@ def _report(path: Path, skipped: Sequence[Any]) -> int:
 def _check_out(args: argparse.Namespace, stores: dict[str, str], *inputs: Path | None) -> None:
     """Refuse a bad --out before reading anything (prepare_sample_set checks it again with the images)."""
     from uvilar.datasets.output import check_set_output
+    from uvilar.maps.store import is_url
 
-    check_set_output(args.out, overwrite=args.overwrite, inputs=[*stores.values(), *(p for p in inputs if p)])
+    local = [p for p in stores.values() if not is_url(p)]
+    check_set_output(args.out, overwrite=args.overwrite, inputs=[*local, *(p for p in inputs if p)], stores=local)
 
 
 def _absolute(path: Path | None) -> Path | None:

@@ -65,14 +65,20 @@ def _within(inner: Path, outer: Path) -> bool:
     return inner == outer or outer in inner.parents
 
 
-def check_set_output(out: str | Path, *, overwrite: bool, inputs: Iterable[str | Path] = ()) -> Path:
+def check_set_output(out: str | Path, *, overwrite: bool, inputs: Iterable[str | Path] = (),
+                     stores: Iterable[str | Path] = ()) -> Path:
     """Refuse an ``--out`` that cannot take a new sample set (module docstring); returns it absolute.
 
     ``inputs``: every path the command reads (files or folders); with ``overwrite``, an existing
     ``out`` that equals or contains one of them is refused, as replacing it would delete it.
+    ``stores``: tile stores read; a set is never written inside one (it would change the store).
     """
     given = out
     out = check_parent(out, "--out")
+    for store in stores:
+        where = Path(os.path.abspath(store))
+        if out != where and _within(out, where):
+            raise UvilarError(f"--out {given} is inside the tile store {store}; choose an --out outside the store")
     if not out.exists() and not out.is_symlink():
         return out
     if out.is_symlink():

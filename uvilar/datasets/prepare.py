@@ -116,7 +116,8 @@ def prepare_sample_set(
     """
     inputs = [*stores.values(), *([] if data_root is None else [data_root]), *extra_inputs,
               *(c.image_path for f in frames for c in f.cameras)]
-    out = check_set_output(out_dir, overwrite=overwrite, inputs=[p for p in inputs if not is_url(p)])
+    out = check_set_output(out_dir, overwrite=overwrite, inputs=[p for p in inputs if not is_url(p)],
+                           stores=[p for p in stores.values() if not is_url(p)])
     check_number("--seed", seed, minimum=0, inclusive=True)
     with output_lock(out):  # a second writer of the same --out fails now, not after the work
         opened = open_stores(stores)

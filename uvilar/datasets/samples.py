@@ -317,7 +317,8 @@ def _write_locked(
     """:func:`write_sample_set` under its output lock."""
     out = check_set_output(out, overwrite=overwrite, inputs=[
         *(p for p in stores.values() if not _is_url(p)), *([] if data_root is None else [data_root]), *inputs,
-        *(_image_on_disk(c.image_path, data_root) for s in samples for c in s.frame.cameras)])
+        *(_image_on_disk(c.image_path, data_root) for s in samples for c in s.frame.cameras)],
+        stores=[p for p in stores.values() if not _is_url(p)])
     if not samples:
         raise UvilarError(_no_samples(out, skipped))
     missing = sorted({s.store for s in samples} - set(stores))

@@ -289,7 +289,8 @@ def simulate(store_path: str | Path, out: str | Path, cfg: SimulateConfig, *, ca
     osm_path = None if osm_path is None else Path(os.path.abspath(osm_path))
     calib_root = None if calib_root is None else Path(os.path.abspath(calib_root))
     out = check_set_output(out, overwrite=overwrite,
-                           inputs=[p for p in (store_path, osm_path, calib_root) if p is not None and not is_url(p)])
+                           inputs=[p for p in (store_path, osm_path, calib_root) if p is not None and not is_url(p)],
+                           stores=[] if is_url(store_path) else [store_path])
     with output_lock(out):  # a second writer of the same --out fails now
         store = open_store(store_path)
         rig = get_rig(cfg.rig, calib_root, cfg.image_scale)
