@@ -314,12 +314,20 @@ def simulate(store_path: str | Path, out: str | Path, cfg: SimulateConfig, *, ca
         try:
             if workers > 1 and cfg.drives > 1:
                 import multiprocessing as mp
+                from concurrent.futures import ProcessPoolExecutor
+                from concurrent.futures.process import BrokenProcessPool
 
-                # drives are independent and seeded by index: the pool changes speed, never content
-                with mp.get_context("spawn").Pool(min(workers, cfg.drives)) as pool:
-                    for drive_frames in pool.imap(_simulate_drive, jobs):
-                        frames.extend(drive_frames)
-                        bar.update(len(drive_frames))
+                # drives are independent and seeded by index: the pool changes speed, never content;
+                # a worker that dies (killed, out of memory) breaks the pool instead of hanging it
+                try:
+                    with ProcessPoolExecutor(min(workers, cfg.drives), mp_context=mp.get_context("spawn")) as pool:
+                        for drive_frames in pool.map(_simulate_drive, jobs):
+                            frames.extend(drive_frames)
+                            bar.update(len(drive_frames))
+                except BrokenProcessPool:
+                    raise UvilarError(f"a simulate worker process died (killed, or out of memory) while rendering "
+                                      f"{out}; nothing was written: rerun, with fewer --workers if memory is "
+                                      "short") from None
             else:
                 for job in jobs:
                     drive_frames = _simulate_drive(job)
