@@ -460,3 +460,11 @@ def test_out_inside_the_store(tmp_path: Path, store: Path, command: str) -> None
             ["datasets", "simulate", "--store", store, "--out", out, "--quiet"])
     check_refused(args, store, out, "inside the tile store", "choose an --out outside the store")
     assert not (store / "sets").exists()
+
+
+@pytest.mark.parametrize("which", ["missing", "folder"])
+def test_table_missing_or_a_folder(tmp_path: Path, store: Path, which: str) -> None:
+    write_table(tmp_path / "cust")
+    table = tmp_path / "cust" / ("nosuch.csv" if which == "missing" else "img")
+    check_refused(prepare_custom(table, store, tmp_path / "set"), tmp_path, tmp_path / "set",
+                  "does not exist" if which == "missing" else "is a folder", "pass --table")

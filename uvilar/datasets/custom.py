@@ -132,7 +132,8 @@ def read_table(path: Path) -> list[dict[str, Any]]:
     """The rows of a CSV / JSON / JSONL table as dicts (empty CSV cells and JSON nulls dropped); a
     UvilarError naming the file and the fix when it is not a readable table of known columns."""
     if not path.is_file():
-        raise UvilarError(f"custom frame table {path} does not exist; pass --table with the path of your CSV/JSON table")
+        what = "is a folder, not a table" if path.is_dir() else "does not exist"
+        raise UvilarError(f"custom frame table {path} {what}; pass --table with the path of your CSV/JSON table")
     suffix = path.suffix.lower()
     if suffix not in (".csv", ".json", ".jsonl"):
         raise UvilarError(f"custom frame table {path} must be .csv, .json or .jsonl")
