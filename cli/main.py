@@ -9,6 +9,9 @@ what to do; an operating-system error (a path under a regular file, no permissio
 names the path; any other exception is a programming error, reported as
 ``uvilar: error: internal error: TYPE: MESSAGE (rerun with --debug for the traceback)``.
 ``uvilar --debug …`` (or ``UVILAR_DEBUG=1``) shows the traceback of every error.
+
+A value that starts with '-' is taken as the option's value (``--bbox -3.71,40.4,…``, as if
+written ``--bbox=-3.71,…``), where argparse alone would say "expected one argument".
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import argparse
 import errno
 import importlib
 import os
+import re
 import sys
 import traceback
 from collections.abc import Sequence
@@ -57,6 +61,24 @@ def build_parser() -> argparse.ArgumentParser:
         if "--debug" not in p._option_string_actions:
             p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=DEBUG_HELP)
     return parser
+
+
+_NEGATIVE = re.compile(r"^-[\d.]")  # "-3.71,40.4,…", "-1,1,1": a value, never an option name
+
+
+def join_negative_values(parser: argparse.ArgumentParser, argv: Sequence[str]) -> list[str]:
+    """``--bbox -3.71,40.4,-3.70,40.5`` → ``--bbox=-3.71,…``: argparse takes a value that starts with
+    '-' and is not a plain number for an option, and says "expected one argument"; a value that
+    follows an option which takes one is joined to it."""
+    takes_value = {opt for p in [parser, *_leaf_parsers(parser)] for a in p._actions if a.nargs is None
+                   for opt in a.option_strings if opt.startswith("--")}
+    out: list[str] = []
+    for token in argv:
+        if out and _NEGATIVE.match(token) and out[-1] in takes_value:
+            out[-1] = f"{out[-1]}={token}"
+        else:
+            out.append(token)
+    return out
 
 
 def debug_wanted(args: argparse.Namespace | None = None) -> bool:
@@ -103,7 +125,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args: argparse.Namespace | None = None
     try:
         parser = build_parser()
-        args = parser.parse_args(argv)
+        args = parser.parse_args(join_negative_values(parser, sys.argv[1:] if argv is None else argv))
         func = getattr(args, "func", None)
         if func is None:
             parser.print_help()

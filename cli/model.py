@@ -159,6 +159,15 @@ def _figure_writer(model: Any, count: int) -> tuple[Any, Any]:
     return on_batch, write
 
 
+def warn_non_finite(rows: list[dict[str, Any]]) -> None:
+    """One warning line when some frames' pose or σ is NaN / inf (never silently)."""
+    bad = [r["frame_id"] for r in rows
+           if not (np.all(np.isfinite(r["pose_world"])) and np.all(np.isfinite(r["sigma"])))]
+    if bad:
+        print(f"warning: {len(bad)} of {len(rows)} frames have a non-finite pose or σ (e.g. {bad[0]}); check their "
+              "priors, images and map crops", file=sys.stderr)
+
+
 def run_infer(checkpoint: str, data: str, split: str, out: str, device: str, batch_size: int, force: bool,
               quiet: bool, figures: int, images: str = "real", images_seed: int = 0,
               stores: dict[str, str] | None = None, data_root: str | None = None,
@@ -180,6 +189,7 @@ def run_infer(checkpoint: str, data: str, split: str, out: str, device: str, bat
     on_batch, writer = _figure_writer(model, figures) if figures > 0 else (None, None)
     rows = predict_dataset(model, dataset, collate, batch_size=batch_size, device=device, quiet=quiet,
                            on_batch=on_batch)
+    warn_non_finite(rows)
     meta = {"model_name": ckpt["model_name"],
             "model_config": model.config.to_dict() if overrides else ckpt["model_config"],
             "model_overrides": list(overrides or []), "checkpoint": str(checkpoint),

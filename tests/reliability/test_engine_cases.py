@@ -486,7 +486,43 @@ def test_an_s3_store_without_s3fs_names_the_extra(ckpt: Path, world: Path, tmp_p
     assert_untouched(before, world)
 
 
-def test_track_refuses_a_bad_gate(ckpt: Path, tmp_path: Path) -> None:
-    r = cli("track", "--checkpoint", ckpt, "--data", "synthetic:2", "--out", tmp_path / "t", "--gate", "abc")
-    assert_one_line_error(r, "--gate 'abc'", "between 0 and 1", rc=2)
+@pytest.mark.parametrize(("flag", "value", "words", "rc"), [
+    ("--gate", "abc", ("--gate 'abc'", "between 0 and 1"), 2),
+    ("--gate", "nan", ("--gate nan", "between 0 and 1"), 2),
+    ("--gate", "2", ("--gate 2", "between 0 and 1"), 2),
+    ("--fixed-sigma", "nan,0.5,1", ("fixed σ", "three positive numbers"), 1),
+    ("--fixed-sigma", "0.5,0.5", ("--fixed-sigma", "X_M,Y_M,YAW_DEG"), 2),
+    ("--sigma-scale", "-1,1,1", ("σ scale", "three positive numbers"), 1),
+    ("--figures", "-1", ("--figures", "whole number ≥ 0"), 2),
+])
+def test_track_refuses_bad_values(flag: str, value: str, words: tuple[str, ...], rc: int, ckpt: Path,
+                                  tmp_path: Path) -> None:
+    r = cli("track", "--checkpoint", ckpt, "--data", "synthetic:2", "--out", tmp_path / "t", flag, value)
+    assert_one_line_error(r, *words, rc=rc)
     assert not (tmp_path / "t").exists()
+
+
+def test_a_value_starting_with_a_minus_is_the_options_value() -> None:
+    from cli.main import build_parser, join_negative_values
+
+    argv = ["track", "--sigma-scale", "-1,1,1", "--gate", "0.9", "-q"]
+    assert join_negative_values(build_parser(), argv) == ["track", "--sigma-scale=-1,1,1", "--gate", "0.9", "-q"]
+
+
+@pytest.mark.parametrize(("flag", "value"), [("--batch-size", "0"), ("--figures", "-2"), ("--batch-size", "x")])
+def test_infer_refuses_bad_counts(flag: str, value: str, ckpt: Path, tmp_path: Path) -> None:
+    assert_one_line_error(infer_into(ckpt, tmp_path / "p", flag, value), flag, "whole number", rc=2)
+    assert not (tmp_path / "p").exists()
+
+
+def test_nan_predictions_are_reported(ckpt: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    getitem = SyntheticLocalizationDataset.__getitem__
+
+    def nan_prior(self: SyntheticLocalizationDataset, index: int) -> dict[str, Any]:
+        item = getitem(self, index)
+        return {**item, "images": item["images"] * float("nan")} if index == 0 else item
+
+    monkeypatch.setattr(SyntheticLocalizationDataset, "__getitem__", nan_prior)
+    r = infer_into(ckpt, tmp_path / "p")
+    assert r.rc == 0, r.err
+    assert "warning: 1 of 2 frames have a non-finite pose" in r.err or "warning: 2 of 2" in r.err
