@@ -468,3 +468,9 @@ def test_table_missing_or_a_folder(tmp_path: Path, store: Path, which: str) -> N
     table = tmp_path / "cust" / ("nosuch.csv" if which == "missing" else "img")
     check_refused(prepare_custom(table, store, tmp_path / "set"), tmp_path, tmp_path / "set",
                   "does not exist" if which == "missing" else "is a folder", "pass --table")
+
+
+@pytest.mark.parametrize("value", ["train=nan", "train=inf,test=1", "train=-1,test=2", "train=0", "train:1"])
+def test_simulate_bad_split_fractions(tmp_path: Path, store: Path, value: str) -> None:
+    check_refused(["datasets", "simulate", "--store", store, "--out", tmp_path / "set", f"--split-fractions={value}",
+                   "--quiet"], store, tmp_path / "set", "--split-fractions", "train=0.8,val=0.1,test=0.1")

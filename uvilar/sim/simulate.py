@@ -75,8 +75,10 @@ class SimulateConfig:
         if self.drives < 1 or self.frames_per_drive < 1:
             raise UvilarError(f"--drives and --frames-per-drive must be ≥ 1, got {self.drives}, {self.frames_per_drive}")
         total = sum(self.split_fractions.values())
-        if not self.split_fractions or any(v < 0 for v in self.split_fractions.values()) or total <= 0:
-            raise UvilarError(f"--split-fractions must be non-negative with a positive sum, got {self.split_fractions}")
+        if not self.split_fractions or not all(np.isfinite(v) and v >= 0 for v in self.split_fractions.values()) \
+                or not total > 0:
+            raise UvilarError(f"--split-fractions must be finite, non-negative numbers with a positive sum, got "
+                              f"{self.split_fractions}; write e.g. train=0.8,val=0.1,test=0.1")
         OdometryNoise.from_dict(self.odometry_noise)  # bad sensor-noise parameters fail before any rendering
         check_number("--seed", self.seed, minimum=0, inclusive=True)
         if self.image_scale is not None:
