@@ -271,6 +271,16 @@ def test_a_truncated_last_pt_suggests_restart(tiny: Path, run: Path, tmp_path: P
     assert {k: v for k, v in digest(mine).items() if k != ".lock"} == {k: v for k, v in before.items() if k != ".lock"}
 
 
+def test_a_checkpoint_from_before_checksums_still_loads(ckpt: Path, tmp_path: Path) -> None:
+    """The good case: a file without ``checksum`` (written by an earlier uvilar) loads, unverified."""
+    state = torch.load(ckpt, map_location="cpu", weights_only=True)
+    assert len(state.pop("checksum")) == 64
+    old = tmp_path / "old.pt"
+    torch.save(state, old)
+    r = infer_into(old, tmp_path / "pred")
+    assert r.rc == 0, r.err
+
+
 def test_a_checkpoint_with_nan_weights_is_refused(ckpt: Path, tmp_path: Path) -> None:
     state = load_checkpoint(ckpt)
     name = next(k for k, v in state["state_dict"].items() if v.is_floating_point())
