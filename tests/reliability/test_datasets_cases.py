@@ -456,7 +456,7 @@ def test_info_on_a_damaged_set(tmp_path: Path, store: Path, case: str) -> None:
 def test_out_inside_the_store(tmp_path: Path, store: Path, command: str) -> None:
     table = write_table(tmp_path / "cust")
     out = store / "sets" / "a"
-    args = (prepare_custom(table, store, out) if command == "prepare" else
+    args: list[str | Path] = (prepare_custom(table, store, out) if command == "prepare" else
             ["datasets", "simulate", "--store", store, "--out", out, "--quiet"])
     check_refused(args, store, out, "inside the tile store", "choose an --out outside the store")
     assert not (store / "sets").exists()

@@ -62,37 +62,36 @@ def test_simulate_runs_from_a_folder_outside_the_repository(berlin_store: Path, 
     assert ss.manifest["options"]["calib_root"] is None
 
 
-class _FakeContext:
-    """``multiprocessing.get_context('spawn')`` stand-in whose Pool records its size and maps in-process."""
+class _FakePool:
+    """``concurrent.futures.ProcessPoolExecutor`` stand-in that records its size and maps in-process."""
 
     sizes: ClassVar[list[int]] = []
 
-    def Pool(self, n: int) -> _FakeContext:
-        _FakeContext.sizes.append(n)
-        return self
+    def __init__(self, n: int, mp_context: Any = None) -> None:
+        _FakePool.sizes.append(n)
 
-    def __enter__(self) -> _FakeContext:
+    def __enter__(self) -> _FakePool:
         return self
 
     def __exit__(self, *exc: object) -> None:
         return None
 
-    def imap(self, func: Callable[[Any], Any], jobs: Iterable[Any]) -> Iterator[Any]:
+    def map(self, func: Callable[[Any], Any], jobs: Iterable[Any]) -> Iterator[Any]:
         return map(func, jobs)
 
 
 def test_simulate_uses_every_usable_cpu(berlin_store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import multiprocessing
+    import concurrent.futures
 
-    monkeypatch.setattr(multiprocessing, "get_context", lambda method=None: _FakeContext())
-    _FakeContext.sizes = []
+    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", _FakePool)
+    _FakePool.sizes = []
     _affinity(monkeypatch, range(3))
     args = ["datasets", "simulate", "--store", str(berlin_store), "--frames-per-drive", "1", "--image-scale", "0.05",
             "--split-fractions", "train=1", "--quiet"]
     assert main([*args, "--out", str(tmp_path / "four"), "--drives", "4"]) == 0
-    assert _FakeContext.sizes == [3]  # the CLI's default: the 3 CPUs of the affinity mask
+    assert _FakePool.sizes == [3]  # the CLI's default: the 3 CPUs of the affinity mask
     assert main([*args, "--out", str(tmp_path / "two"), "--drives", "2"]) == 0
-    assert _FakeContext.sizes == [3, 2]  # never more processes than drives
+    assert _FakePool.sizes == [3, 2]  # never more processes than drives
 
 
 def _affinity(monkeypatch: pytest.MonkeyPatch, cpus: Iterable[int]) -> None:

@@ -1,7 +1,7 @@
 """Where a sample set is written: ``--out`` checked before any work starts, and the atomic swap.
 
 ``--overwrite`` replaces only what this tool wrote: a folder whose ``manifest.json`` has the
-sample-set format (:data:`uvilar.datasets.samples.FORMAT`). It never deletes a foreign folder,
+sample-set format (:data:`FORMAT`). It never deletes a foreign folder,
 a regular file, or a folder that holds an input of the same command (the table and its
 images, a store, the data root): such an ``--out`` is refused with one line that says so.
 
