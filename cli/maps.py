@@ -4,11 +4,34 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import re
+from collections.abc import Callable
 from pathlib import Path
+from typing import NoReturn
 
 from cli import maps_nuscenes
 from uvilar.errors import UsageError
 from uvilar.system import usable_cpus
+
+# flags whose values are comma-separated numbers, e.g. a western bbox -3.71,40.4,-3.69,40.42
+_NUMBER_LIST_FLAGS = ("--bbox", "--center", "--center-lonlat")
+
+
+class _MapsParser(argparse.ArgumentParser):
+    """The parser of `maps build | info | render`: a value such as ``-3.71,40.4,-3.69,40.42``
+    (a western or southern coordinate first) is a value, not an unknown option."""
+
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        super().__init__(*args, **kwargs)  # type: ignore[arg-type]
+        # argparse takes '-digits' for a value only if it is one number; ours may be a list
+        self._negative_number_matcher = re.compile(r"^-\.?\d[\d.,eE+-]*$")
+
+    def error(self, message: str) -> NoReturn:
+        if "expected one argument" in message and any(f in message for f in _NUMBER_LIST_FLAGS):
+            message += ("; a value that starts with '-' can also be attached with '=', e.g. "
+                        "--bbox=-3.71,40.4,-3.69,40.42")
+        super().error(message)
 
 
 def _floats(text: str, n: int, flag: str) -> tuple[float, ...]:
@@ -18,25 +41,62 @@ def _floats(text: str, n: int, flag: str) -> tuple[float, ...]:
         raise UsageError(f"{flag} {text!r}: expected {n} comma-separated numbers") from None
     if len(values) != n:
         raise UsageError(f"{flag} {text!r}: expected {n} comma-separated numbers, got {len(values)}")
+    if not all(math.isfinite(v) for v in values):
+        raise UsageError(f"{flag} {text!r}: every value must be a finite number (no nan or inf)")
     return values
+
+
+def _positive(flag: str, unit: str) -> Callable[[str], float]:
+    """An argparse type: a finite number > 0 (NaN and inf are refused, naming the flag)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{flag} {text!r} is not a number; give {unit} > 0") from None
+        if not (math.isfinite(value) and value > 0):
+            raise argparse.ArgumentTypeError(f"{flag} {text!r} must be a finite number of {unit} > 0")
+        return value
+
+    return parse
+
+
+def _count(flag: str) -> Callable[[str], int]:
+    """An argparse type: a whole number ≥ 1, also written as 1e12."""
+
+    def parse(text: str) -> int:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{flag} {text!r} is not a number; give a whole number ≥ 1") from None
+        if not (math.isfinite(value) and value >= 1 and value == int(value)):
+            raise argparse.ArgumentTypeError(f"{flag} {text!r} must be a whole number ≥ 1")
+        return int(value)
+
+    return parse
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     maps = sub.add_parser("maps", help="build, inspect and render map tile stores")
-    msub = maps.add_subparsers(dest="maps_command", metavar="COMMAND")
+    msub = maps.add_subparsers(dest="maps_command", metavar="COMMAND", parser_class=_MapsParser)
 
     b = msub.add_parser("build", help="rasterize an OSM extract into a zarr tile store",
                         description="Rasterize map vectors into a multi-channel zarr tile store.")
     b.add_argument("source", nargs="?", help="OSM extract (.osm.pbf, .osm, .osm.gz, .osm.bz2)")
     b.add_argument("--out", "-o", help="store path (default: ./<source name>.zarr)")
-    b.add_argument("--resolution", type=float, default=0.25, metavar="M", help="metres per pixel (0.25)")
+    b.add_argument("--resolution", type=_positive("--resolution", "metres per pixel"), default=0.25, metavar="M",
+                   help="metres per pixel (0.25)")
     b.add_argument("--crs", help="projected metric CRS (default: local transverse Mercator)")
     b.add_argument("--bbox", metavar="W,S,E,N", help="restrict to a lon/lat box (degrees)")
     b.add_argument("--taxonomy", metavar="FILE", help="class taxonomy JSON (default: osm-navigation)")
     b.add_argument("--workers", type=int, default=None, metavar="N",
                    help=f"worker processes (default: the {usable_cpus()} CPUs this process may use)")
     b.add_argument("--scheduler", metavar="ADDRESS", help="Dask distributed scheduler, e.g. tcp://host:8786")
-    b.add_argument("--force", action="store_true", help="rebuild even if a matching store exists")
+    b.add_argument("--max-pixels", type=_count("--max-pixels"), default=None, metavar="N",
+                   help="refuse a grid (width × height) larger than this, before any work "
+                        "(default 1e11: 79 km × 79 km at 0.25 m/px)")
+    b.add_argument("--force", action="store_true",
+                   help="rebuild even if a matching store exists (replaces only a store uvilar built)")
     b.add_argument("--quiet", "-q", action="store_true", help="no progress bars")
     maps_nuscenes.add_arguments(b)  # --nuscenes DATAROOT --map NAME|all
     b.set_defaults(func=cmd_build)
@@ -51,8 +111,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--out", "-o", required=True, help="output .png")
     r.add_argument("--center", metavar="X,Y", help="window centre in the store CRS (metres)")
     r.add_argument("--center-lonlat", metavar="LON,LAT", help="window centre in WGS84 degrees")
-    r.add_argument("--size", type=float, metavar="M", help="window side in metres (default 200 with a centre)")
-    r.add_argument("--max-px", type=int, default=2000, help="largest side of the picture in pixels")
+    r.add_argument("--size", type=_positive("--size", "metres"), metavar="M",
+                   help="window side in metres (default 200 with a centre)")
+    r.add_argument("--max-px", type=int, default=2000,
+                   help="largest side of the picture in pixels (2000; at most 8192)")
     r.set_defaults(func=cmd_render)
     maps.set_defaults(func=lambda _args: (maps.print_help(), 2)[1])
 
@@ -66,13 +128,16 @@ def cmd_build(args: argparse.Namespace) -> int:
         return maps_nuscenes.cmd_build_nuscenes(args)
     if not args.source:
         raise UsageError("maps build needs a SOURCE (an OSM extract) or --nuscenes DATAROOT --map NAME")
+    from uvilar.maps.build import MAX_GRID_PIXELS
+
     src_path = Path(args.source)
     bbox = _floats(args.bbox, 4, "--bbox") if args.bbox else None
     taxonomy = Taxonomy.from_file(args.taxonomy) if args.taxonomy else None
     source = OsmSource(src_path, taxonomy=taxonomy, crs=args.crs, bbox_lonlat=bbox)  # type: ignore[arg-type]
     out = Path(args.out) if args.out else Path(src_path.name.split(".")[0] + ".zarr")
     result = build_store(source, out, resolution_m=args.resolution, workers=args.workers,
-                         scheduler=args.scheduler, force=args.force, quiet=args.quiet)
+                         scheduler=args.scheduler, force=args.force, quiet=args.quiet,
+                         max_pixels=args.max_pixels or MAX_GRID_PIXELS)
     _report_build(result, args.quiet)
     return 0
 
@@ -83,8 +148,9 @@ def _report_build(result: object, quiet: bool) -> None:
     assert isinstance(result, BuildResult)
     g = result.metadata.grid
     verb = "reused existing" if result.reused else f"built in {result.seconds:.1f} s:"
+    features = result.metadata.stats.get("features")
     print(f"{verb} {result.path} ({g.width_px}×{g.height_px} px at {g.resolution_m} m/px, "
-          f"{len(result.metadata.classes)} classes)")
+          f"{len(result.metadata.classes)} classes, {features} features)")
 
 
 def cmd_info(args: argparse.Namespace) -> int:
@@ -110,8 +176,14 @@ def cmd_render(args: argparse.Namespace) -> int:
         import pyproj
 
         lon, lat = _floats(args.center_lonlat, 2, "--center-lonlat")
+        if not (-180 <= lon <= 180 and -90 <= lat <= 90):
+            raise UsageError(f"--center-lonlat {args.center_lonlat!r} is not LON,LAT in degrees "
+                             "(-180 … 180, -90 … 90); give longitude first")
         t = pyproj.Transformer.from_crs("EPSG:4326", store.crs, always_xy=True)
         center = t.transform(lon, lat)
+        if not all(math.isfinite(v) for v in center):
+            raise UsageError(f"--center-lonlat {args.center_lonlat!r} cannot be placed in the store's CRS; "
+                             "give a point on the map, or --center X,Y in metres")
     out = render_png(store, args.out, center_m=(center[0], center[1]) if center else None,
                      size_m=args.size, max_px=args.max_px)
     print(f"wrote {out}")

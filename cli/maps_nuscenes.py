@@ -25,6 +25,7 @@ def add_arguments(build: argparse.ArgumentParser) -> None:
 
 def cmd_build_nuscenes(args: argparse.Namespace) -> int:
     from cli.maps import _report_build
+    from uvilar.maps.build import MAX_GRID_PIXELS
     from uvilar.maps.nuscenes.stores import build_nuscenes
     from uvilar.maps.nuscenes.taxonomy import HDTaxonomy
 
@@ -40,7 +41,8 @@ def cmd_build_nuscenes(args: argparse.Namespace) -> int:
     taxonomy = HDTaxonomy.from_file(args.taxonomy) if args.taxonomy else None
     results = build_nuscenes(args.nuscenes, args.nuscenes_map, args.out, taxonomy=taxonomy,
                              resolution_m=args.resolution, workers=args.workers, scheduler=args.scheduler,
-                             force=args.force, quiet=args.quiet)
+                             force=args.force, quiet=args.quiet,
+                             max_pixels=args.max_pixels or MAX_GRID_PIXELS)
     for result in results:
         _report_build(result, args.quiet)
     return 0

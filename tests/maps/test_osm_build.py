@@ -258,7 +258,7 @@ def test_unwritable_output(scene: Path, tmp_path: Path) -> None:
 def test_output_under_a_file(scene: Path, tmp_path: Path) -> None:
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    with pytest.raises(UvilarError, match="cannot create output folder"):
+    with pytest.raises(UvilarError, match=r"lies under .*/file, which is a file, not a folder; choose another --out"):
         build_store(OsmSource(scene), blocker / "sub" / "s.zarr", quiet=True)
 
 
@@ -275,3 +275,72 @@ def test_taxonomy_from_file_changes_the_channels(scene: Path, tmp_path: Path) ->
     assert store.class_names == ["drivable"]
     assert store.metadata.classes[0].rules["rules"][0]["tags"] == {"highway": "*"}
     shutil.rmtree(out)
+
+
+def _varint(data: bytes, i: int) -> tuple[int, int]:
+    value = shift = 0
+    while True:
+        byte = data[i]
+        i += 1
+        value |= (byte & 0x7F) << shift
+        shift += 7
+        if byte < 0x80:
+            return value, i
+
+
+def _pbf_block_starts(data: bytes) -> list[int]:
+    """Offsets of the blocks of a PBF: a 4-byte length, a BlobHeader (field 3: the blob's size), the blob."""
+    starts, pos = [], 0
+    while pos < len(data):
+        starts.append(pos)
+        n = int.from_bytes(data[pos : pos + 4], "big")
+        header, i, size = data[pos + 4 : pos + 4 + n], 0, 0
+        while i < len(header):
+            key, i = _varint(header, i)
+            value, i = _varint(header, i)
+            if key & 7 == 2:  # a string field: value is its length
+                i += value
+            elif key >> 3 == 3:
+                size = value
+        pos += 4 + n + size
+    return starts
+
+
+@pytest.mark.parametrize(("blocks_kept", "outcome"), [(1, "refused"), (2, "warned")])
+def test_pbf_cut_at_a_block_boundary_does_not_pass_silently(data_dir: Path, tmp_path: Path, blocks_kept: int,
+                                                            outcome: str, capsys: pytest.CaptureFixture[str]) -> None:
+    """Monaco is a header and three data blocks: nodes, ways, relations. Cut after the nodes it
+    is refused; cut after the ways it builds, with a warning and its feature count recorded."""
+    data = (data_dir / "osm" / "monaco-2016.osm.pbf").read_bytes()
+    starts = _pbf_block_starts(data)
+    assert len(starts) == 4
+    cut = tmp_path / "cut.osm.pbf"
+    cut.write_bytes(data[: starts[1 + blocks_kept]])
+    out = tmp_path / "s.zarr"
+    source = OsmSource(cut, bbox_lonlat=(7.42, 43.73, 7.425, 43.735))
+    if outcome == "refused":
+        with pytest.raises(UvilarError, match="holds nodes but no ways or relations: it looks cut short"):
+            build_store(source, out, quiet=True)
+        assert not out.exists()
+        return
+    result = build_store(source, out, quiet=True)
+    assert "ends after its 27377 ways, with no relations: it may be cut short" in capsys.readouterr().err
+    assert result.metadata.stats["features"] > 0
+
+
+def test_spill_bounds(tmp_path: Path) -> None:
+    import shapely
+
+    from uvilar.maps.features import Feature
+    from uvilar.maps.spill import Spiller
+
+    road = Feature(0, shapely.LineString([(0, 0), (5000, 0)]), 6.0)
+    small_grid = Spiller(tmp_path / "a", 0.25, 2048, max_blocks=3)
+    small_grid.add(road)
+    with pytest.raises(UvilarError, match=r"span .* blocks .* more than --max-pixels"):
+        small_grid.flush()
+    spiller = Spiller(tmp_path / "b", 0.25, 2048, max_bytes=100)
+    spiller.add(road)
+    with pytest.raises(UvilarError, match="free disk space there allows a build"):
+        spiller.flush()
+    assert list((tmp_path / "b").iterdir()) == []

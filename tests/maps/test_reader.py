@@ -145,3 +145,55 @@ def test_file_url_store_reads_like_the_local_one_at_every_level(berlin_store: Ti
     clone = pickle.loads(pickle.dumps(remote))  # as DataLoader workers receive it
     np.testing.assert_array_equal(clone.crop(cx, cy, 1.0, 40.0, resolution_m=0.5),
                                   berlin_store.crop(cx, cy, 1.0, 40.0, resolution_m=0.5))
+
+
+def test_swapped_index_entries_are_an_error_not_swapped_classes(berlin_store: TileStore, tmp_path: Path) -> None:
+    """Two classes' entries of one chunk swapped in a shard index (the crc32c left as it was): zarr
+    rejects the shard, and so does the fast reader, naming the file and the fix."""
+    out, shard = _copy(berlin_store, tmp_path / "s.zarr")
+    c = berlin_store.num_classes
+    data = bytearray(shard.read_bytes())
+    nbytes = c * 4 * 4 * 16
+    index = np.frombuffer(bytes(data[-(nbytes + 4):-4]), "<u8").reshape(c, 4, 4, 2).copy()
+    used = index[..., 0] != np.iinfo(np.uint64).max
+    i, j = max(((i, j) for i in (1, 2) for j in (1, 2)), key=lambda ij: used[:, ij[0], ij[1]].sum())
+    k1, k2 = np.flatnonzero(used[:, i, j])[:2]
+    index[[k1, k2], i, j] = index[[k2, k1], i, j]
+    data[-(nbytes + 4):-4] = index.tobytes()
+    shard.write_bytes(bytes(data))
+    store = open_store(out)
+    with pytest.raises(UvilarError, match=rf"{shard}.*crc32c checksum of its index.*--force"):
+        _crop_over(store, shard)
+    row, col = int(shard.parent.name), int(shard.name)
+    with pytest.raises(Exception, match=r"(?i)checksum|crc"):
+        np.asarray(store.array[:, row * 2048 : row * 2048 + 512, col * 2048 : col * 2048 + 512])
+
+
+@pytest.mark.parametrize("factor", [1, 2, 4, 8])
+def test_a_deleted_shard_is_an_error_not_empty_map(berlin_store: TileStore, tmp_path: Path, factor: int) -> None:
+    out, shard = _copy(berlin_store, tmp_path / "s.zarr")
+    row, col = int(shard.parent.name), int(shard.name)
+    deleted = out / berlin_store.levels[factor].array / "c" / "0" / str(row) / str(col)
+    deleted.unlink()
+    store = open_store(out)
+    x, y = store.grid.pixel_to_world((col + 0.5) * 2048, (row + 0.5) * 2048)
+    with pytest.raises(UvilarError, match=rf"{deleted} is missing, though the store's metadata lists it.*--force"):
+        store.crop(float(x), float(y), 0.7, 100.0, resolution_m=0.25 * factor, sampling="level")
+    assert store.missing_files() == [deleted]
+
+
+def test_info_reports_a_deleted_shard(berlin_store: TileStore, tmp_path: Path) -> None:
+    from uvilar.maps.info import store_info
+
+    out, shard = _copy(berlin_store, tmp_path / "s.zarr")
+    shard.unlink()
+    with pytest.raises(UvilarError, match=r"missing 1 shard file\(s\) that its metadata lists.*--force"):
+        store_info(open_store(out))
+
+
+def test_unlisted_shards_are_empty_map(berlin_store: TileStore) -> None:
+    """Blocks that the build left empty are absent and read as zeros, as zarr reads them."""
+    written = {tuple(rc) for rc in berlin_store.metadata.stats["shards"]}
+    rows, cols = -(-berlin_store.grid.height_px // 2048), -(-berlin_store.grid.width_px // 2048)
+    assert len(written) == berlin_store.metadata.stats["shards_written"] <= rows * cols
+    assert berlin_store.missing_files() == []

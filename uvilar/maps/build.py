@@ -7,9 +7,13 @@
 3. Mark the store complete and move it into place.
 
 The build lives in ``OUT.partial/`` until it finishes, so readers never see half a
-store. ``OUT.partial/build.json`` records the build key; a rerun with the same key
-resumes (finished blocks have a marker in ``_done/``), a different key starts afresh.
-A finished store with the same key is reused; ``force`` rebuilds it.
+store. ``OUT.partial/lock.json`` names the build that holds the folder (:mod:`uvilar.maps.lock`):
+a second build of the same ``OUT`` fails at once. ``OUT.partial/build.json`` records the build
+key; a rerun with the same key resumes (finished blocks have a marker in ``_done/``), a
+different key starts afresh. A finished store with the same key is reused; ``force``
+rebuilds it, and replaces only a store uvilar wrote (:mod:`uvilar.maps.outputs`), swapped in
+whole once the new one is complete. Limits are checked before any work: the grid's size
+(``max_pixels``), then, while spilling, the disk space the spill may take.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import shutil
 import time
 from collections.abc import Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from contextlib import ExitStack
 from dataclasses import dataclass, replace
 from datetime import UTC, datetime
@@ -36,8 +41,17 @@ from tqdm import tqdm
 
 from uvilar import __version__
 from uvilar.errors import UvilarError, require
+from uvilar.maps import lock
 from uvilar.maps.features import FeatureSource
 from uvilar.maps.grid import Grid
+from uvilar.maps.outputs import (
+    check_build_folder,
+    check_not_input,
+    check_out_parent,
+    clear_build_folder,
+    move_into_place,
+    reusable_store,
+)
 from uvilar.maps.raster import render_block
 from uvilar.maps.shards import block_pyramid, write_block_levels
 from uvilar.maps.spill import Spiller, block_name, read_block
@@ -48,10 +62,14 @@ from uvilar.maps.store import (
     SHARD_PX,
     StoreMetadata,
     create_level_arrays,
-    read_metadata,
     write_metadata,
 )
 from uvilar.system import usable_cpus
+
+# the largest grid a build makes unless told otherwise (--max-pixels): 100 gigapixels, e.g.
+# 79 km × 79 km at 0.25 m/px; empty blocks cost nothing, but every block may get a spill file
+MAX_GRID_PIXELS = 100 * 10**9
+SPILL_DISK_SHARE = 0.9  # of the free space where the build folder is
 
 
 @dataclass(frozen=True)
@@ -85,17 +103,6 @@ def build_key(source: FeatureSource, resolution_m: float, clip_box: Any) -> tupl
     }
     text = json.dumps(desc, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest(), desc
-
-
-def _check_writable(out: Path) -> None:
-    parent = out.parent
-    if not parent.exists():
-        try:
-            parent.mkdir(parents=True)
-        except OSError as e:
-            raise UvilarError(f"cannot create output folder {parent}: {e.strerror}; choose another --out") from None
-    if not os.access(parent, os.W_OK):
-        raise UvilarError(f"output folder {parent} is not writable; choose another --out")
 
 
 # --- block workers (module level: they run in other processes) -------------------------
@@ -154,9 +161,14 @@ def _run_tasks(tasks: list[BlockTask], pool: ProcessPoolExecutor | None, schedul
         finally:
             client.close()
     elif pool is not None:
-        for stats in pool.map(rasterize_block, tasks, chunksize=4):
-            bar.update(1)
-            yield stats
+        try:
+            for stats in pool.map(rasterize_block, tasks, chunksize=4):
+                bar.update(1)
+                yield stats
+        except BrokenProcessPool:
+            raise UvilarError("a map-build worker process died (killed, or out of memory); rerun the same "
+                              "command to resume from the finished blocks (with fewer --workers if memory "
+                              "is short)") from None
     else:
         for t in tasks:
             stats = rasterize_block(t)
@@ -165,10 +177,14 @@ def _run_tasks(tasks: list[BlockTask], pool: ProcessPoolExecutor | None, schedul
 
 
 def _spill(source: FeatureSource, spill_dir: Path, resolution_m: float, block_px: int,
-           clip_box: tuple[float, float, float, float] | None, quiet: bool) -> dict[str, Any]:
+           clip_box: tuple[float, float, float, float] | None, quiet: bool, max_pixels: int) -> dict[str, Any]:
     if spill_dir.exists():
         shutil.rmtree(spill_dir)
-    spiller = Spiller(spill_dir, resolution_m, block_px, clip_box)
+    spill_dir.mkdir(parents=True)
+    # the spill may fill the disk up to a margin: a build never leaves the disk full
+    max_bytes = int(shutil.disk_usage(spill_dir).free * SPILL_DISK_SHARE)
+    spiller = Spiller(spill_dir, resolution_m, block_px, clip_box,
+                      max_blocks=max(1, max_pixels // block_px**2), max_bytes=max_bytes)
     with tqdm(desc="read features", unit=" feat", disable=quiet, dynamic_ncols=True) as bar:
         for feat in source.features():
             spiller.add(feat)
@@ -202,6 +218,7 @@ def build_store(
     force: bool = False,
     quiet: bool = False,
     clip_box_m: tuple[float, float, float, float] | None = None,
+    max_pixels: int = MAX_GRID_PIXELS,
 ) -> BuildResult:
     """Build (or reuse) the tile store of ``source`` at ``out``. See the module docstring.
 
@@ -210,57 +227,83 @@ def build_store(
     (:func:`uvilar.system.usable_cpus`, the CLI's default). The store is the same for any count.
     ``clip_box_m`` (min_x, min_y, max_x, max_y in the CRS) limits the map; by default the
     source's own ``clip_box_m()`` if it has one (an OSM extract's box, or its --bbox).
+    ``max_pixels``: the largest grid (width × height) built; a bigger one is refused before
+    any work. ``force`` replaces an existing store only if uvilar wrote it
+    (:func:`uvilar.maps.outputs.check_replaceable`).
     """
     t_start = time.perf_counter()
     if clip_box_m is None and hasattr(source, "clip_box_m"):
         clip_box_m = source.clip_box_m()
     out = Path(out)
-    if not resolution_m > 0:
-        raise UvilarError(f"--resolution must be > 0 metres per pixel, got {resolution_m}")
+    if not (math.isfinite(resolution_m) and resolution_m > 0):
+        raise UvilarError(f"--resolution must be a finite number > 0 metres per pixel, got {resolution_m}")
     if workers is None:
         workers = usable_cpus()
     if workers < 1:
         raise UvilarError(f"--workers must be ≥ 1, got {workers}")
+    if not max_pixels >= 1:
+        raise UvilarError(f"--max-pixels must be ≥ 1, got {max_pixels}")
+    check_grid_size(clip_box_m or source.bounds(), resolution_m, max_pixels)
     if scheduler:
         _distributed()  # a missing extra is said before the source is read
-    _check_writable(out)
+    check_out_parent(out)
     key, key_desc = build_key(source, resolution_m, clip_box_m)
-    if out.exists():
-        try:
-            existing = read_metadata(out)
-        except UvilarError:
-            existing = None
-        if existing is not None and existing.options.get("build_key") == key and not force:
-            return BuildResult(out, True, time.perf_counter() - t_start, existing)
-        if not force:
-            why = "was built from other input or options" if existing else "is not a complete uvilar store"
-            raise UvilarError(f"{out} already exists and {why}; pass --force to rebuild it or "
-                              "choose another --out")
+    inputs = [Path(str(source.describe()["path"]))] if source.describe().get("path") else []
+    check_not_input(out, inputs)
+    reused = reusable_store(out, key, force, inputs)
+    if reused is not None:
+        return BuildResult(out, True, time.perf_counter() - t_start, reused)
     partial = out.with_name(out.name + ".partial")
-    state_file = partial / "build.json"
-    if partial.exists():
+    check_not_input(partial, inputs, "--out (its build folder)")
+    check_build_folder(partial)
+    owner = lock.acquire(partial, f"--out {out}")
+    try:
+        reused = reusable_store(out, key, force, inputs)  # a build that held the lock until now made it
+        if reused is not None:
+            return BuildResult(out, True, time.perf_counter() - t_start, reused)
+        state_file = partial / "build.json"
         try:
             state = json.loads(state_file.read_text())
-        except (OSError, json.JSONDecodeError):
+        except (OSError, ValueError):
             state = {}
-        if state.get("build_key") != key or force:
-            shutil.rmtree(partial)
-    partial.mkdir(parents=True, exist_ok=True)
-    state_file.write_text(json.dumps({"build_key": key}))
-    with ExitStack() as stack:
-        pool = _Workers(stack, 1 if scheduler else workers, _blocks_in(clip_box_m, resolution_m))
-        return _build_in(source, out, partial, state_file, key, key_desc, resolution_m, clip_box_m,
-                         pool, scheduler, quiet, t_start)
+        if not isinstance(state, dict) or state.get("build_key") != key or force:
+            clear_build_folder(partial)
+        state_file.write_text(json.dumps({"build_key": key}))
+        with ExitStack() as stack:
+            pool = _Workers(stack, 1 if scheduler else workers, _blocks_in(clip_box_m, resolution_m))
+            return _build_in(source, out, partial, state_file, key, key_desc, resolution_m, clip_box_m,
+                             pool, scheduler, quiet, t_start, max_pixels, owner)
+    finally:
+        lock.release(partial, owner)
+
+
+def check_grid_size(box_m: tuple[float, float, float, float], resolution_m: float, max_pixels: int) -> None:
+    """Refuse, before any work, a grid over ``box_m`` (CRS metres) of more than ``max_pixels``."""
+    rows_cols = _block_span(box_m, resolution_m)
+    height, width = rows_cols[0] * SHARD_PX, rows_cols[1] * SHARD_PX
+    if height * width > max_pixels:
+        x0, y0, x1, y1 = box_m
+        raise UvilarError(
+            f"the map grid would be {width:,} × {height:,} px ({height * width / 1e9:.3g} gigapixels) for "
+            f"{(x1 - x0) / 1e3:.3g} km × {(y1 - y0) / 1e3:.3g} km at --resolution {resolution_m:g} m/px, more "
+            f"than --max-pixels {max_pixels:,}; choose a coarser --resolution or a smaller --bbox, or raise "
+            "--max-pixels")
+
+
+def _block_span(box_m: tuple[float, float, float, float], resolution_m: float) -> tuple[int, int]:
+    """(rows, cols) of blocks a box touches."""
+    block_m = SHARD_PX * resolution_m
+    x0, y0, x1, y1 = box_m
+    return (math.floor(y1 / block_m) - math.floor(y0 / block_m) + 1,
+            math.floor(x1 / block_m) - math.floor(x0 / block_m) + 1)
 
 
 def _blocks_in(clip_box_m: tuple[float, float, float, float] | None, resolution_m: float) -> int | None:
     """How many blocks the map box can touch (an upper bound); None without a box."""
     if clip_box_m is None:
         return None
-    block_m = SHARD_PX * resolution_m
-    x0, y0, x1, y1 = clip_box_m
-    return ((math.floor(x1 / block_m) - math.floor(x0 / block_m) + 1)
-            * (math.floor(y1 / block_m) - math.floor(y0 / block_m) + 1))
+    rows, cols = _block_span(clip_box_m, resolution_m)
+    return rows * cols
 
 
 class _Workers:
@@ -290,7 +333,8 @@ class _Workers:
 def _build_in(source: FeatureSource, out: Path, partial: Path, state_file: Path, key: str,
               key_desc: dict[str, Any], resolution_m: float,
               clip_box_m: tuple[float, float, float, float] | None, workers: _Workers,
-              scheduler: str | None, quiet: bool, t_start: float) -> BuildResult:
+              scheduler: str | None, quiet: bool, t_start: float, max_pixels: int,
+              owner: lock.Owner) -> BuildResult:
     spill_dir, done_dir = partial / "_spill", partial / "_done"
     summary_file = spill_dir / "summary.json"
     block_px = SHARD_PX
@@ -299,7 +343,7 @@ def _build_in(source: FeatureSource, out: Path, partial: Path, state_file: Path,
     else:
         if done_dir.exists():
             shutil.rmtree(done_dir)
-        summary = _spill(source, spill_dir, resolution_m, block_px, clip_box_m, quiet)
+        summary = _spill(source, spill_dir, resolution_m, block_px, clip_box_m, quiet, max_pixels)
     done_dir.mkdir(exist_ok=True)
 
     block_m = block_px * resolution_m
@@ -338,7 +382,11 @@ def _build_in(source: FeatureSource, out: Path, partial: Path, state_file: Path,
     shutil.rmtree(done_dir)
     state_file.unlink()
     write_metadata(zarr.open_group(store_path, mode="r+"), final)
-    _move_into_place(partial, out)
+    # out of the locked folder in one rename (no other build can start in it), unlocked, swapped in
+    staged = out.with_name(f"{out.name}.ready-{os.getpid()}")
+    os.replace(partial, staged)
+    lock.release(staged, owner)
+    move_into_place(staged, out)
     return BuildResult(out, False, time.perf_counter() - t_start, final)
 
 
@@ -348,26 +396,20 @@ def _aggregate(done: Iterable[dict[str, Any]], source: FeatureSource, resolution
     pixels = np.zeros(len(names), np.int64)
     coverage = np.zeros(len(names), np.float64)
     shards = 0
+    written: list[list[int]] = []
     for s in done:
         pixels += np.asarray(s["pixels"], np.int64)
         coverage += np.asarray(s["coverage"], np.float64)
         shards += int(s["written"])
+        if s["written"]:
+            written.append([int(s["row"]), int(s["col"])])
     px_area = resolution_m**2
     return {
         "features": summary["features"],
         "features_per_class": {names[int(k)]: v for k, v in summary["features_per_class"].items()},
         "shards_written": shards,
+        "shards": sorted(written),  # (row, col) of every block written: any other is empty
         "blocks_total": summary["rows"] * summary["cols"],
         "area_m2_per_class": {n: round(float(a) * px_area, 2) for n, a in zip(names, coverage, strict=True)},
         "pixels_per_class": {n: int(p) for n, p in zip(names, pixels, strict=True)},
     }
-
-
-def _move_into_place(partial: Path, out: Path) -> None:
-    if out.exists():
-        old = out.with_name(out.name + f".old-{os.getpid()}")
-        os.replace(out, old)
-        os.replace(partial, out)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(partial, out)

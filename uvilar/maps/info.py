@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from typing import Any
 
+from uvilar.errors import UvilarError
 from uvilar.maps.store import TileStore
 
 
@@ -19,6 +20,13 @@ def disk_bytes(path: os.PathLike[str] | str) -> tuple[int, int]:
 
 
 def store_info(store: TileStore) -> dict[str, Any]:
+    """The summary of a store; a store missing shard files its metadata lists is an error."""
+    missing = store.missing_files()
+    if missing:
+        raise UvilarError(
+            f"tile store {store.path} is missing {len(missing)} shard file(s) that its metadata lists as "
+            f"written (e.g. {missing[0]}); rebuild it with `uvilar maps build --force` (or restore the "
+            "files from a good copy)")
     m = store.metadata
     g = m.grid
     min_x, min_y, max_x, max_y = g.bounds_m

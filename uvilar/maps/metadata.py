@@ -7,6 +7,8 @@ store is created with (:func:`create_level_arrays`); reading them needs nothing 
 from __future__ import annotations
 
 import json
+import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,6 +24,34 @@ FORMAT_VERSION = 2
 READABLE_VERSIONS = (1, 2)
 V1_LEVELS = (1, OVERVIEW_FACTOR)
 V2_LEVELS = (*LEVEL_FACTORS, OVERVIEW_FACTOR)
+
+
+_COLOR = re.compile(r"^#[0-9a-fA-F]{6}$")
+# the widest line, outline or point disc a taxonomy may draw: wider than any road, and small
+# enough that a feature touches a bounded number of blocks
+MAX_RULE_WIDTH_M = 200.0
+
+
+def check_color(color: Any, where: str) -> str:
+    """``color`` if it is ``#RRGGBB`` (what stores record and ``maps render`` draws), else an
+    error naming ``where`` it came from."""
+    if not isinstance(color, str) or not _COLOR.match(color):
+        raise UvilarError(f"{where}: colour {color!r} is not #RRGGBB (six hex digits, e.g. '#1f77b4'); fix it "
+                          "in the taxonomy")
+    return color
+
+
+def check_width_m(value: Any, where: str, *, zero_ok: bool) -> float:
+    """A taxonomy width in metres: a finite number, > 0 (≥ 0 if ``zero_ok``), at most
+    ``MAX_RULE_WIDTH_M``; else an error naming ``where`` it came from."""
+    low = "≥ 0" if zero_ok else "> 0"
+    try:
+        w = float(value)
+    except (TypeError, ValueError):
+        raise UvilarError(f"{where} is {value!r}, not a number; give metres {low}") from None
+    if not (math.isfinite(w) and (w >= 0 if zero_ok else w > 0) and w <= MAX_RULE_WIDTH_M):
+        raise UvilarError(f"{where} is {value!r} m; give metres {low} and at most {MAX_RULE_WIDTH_M:g}")
+    return w
 
 
 @dataclass(frozen=True)
@@ -185,15 +215,26 @@ def read_metadata(path: str | Path) -> StoreMetadata:
             )
         try:
             attrs = json.loads(meta_file.read_text())["attributes"]["uvilar"]
-        except (KeyError, json.JSONDecodeError) as e:
-            raise UvilarError(f"{p} is a zarr group but not a uvilar tile store ({e}); rebuild it") from e
+        except (KeyError, TypeError, ValueError) as e:  # ValueError: bad JSON or not UTF-8
+            raise UvilarError(f"{p} is not a uvilar tile store: its zarr.json has no readable uvilar "
+                              f"metadata ({type(e).__name__}: {e}); rebuild it with `uvilar maps build "
+                              "--force`") from None
+        except OSError as e:
+            raise UvilarError(f"cannot read {meta_file}: {e.strerror}; check the store's permissions") from None
+        if not isinstance(attrs, dict):
+            raise UvilarError(f"{p} is a zarr group but not a uvilar tile store; rebuild it with "
+                              "`uvilar maps build --force`")
     version = attrs.get("format_version")
     if version not in READABLE_VERSIONS:
         raise UvilarError(
             f"{p} has tile-store format version {version}, this uvilar reads versions "
             f"{' and '.join(map(str, READABLE_VERSIONS))}; rebuild it with `uvilar maps build --force`"
         )
-    meta = StoreMetadata.from_dict(attrs)
+    try:
+        meta = StoreMetadata.from_dict(attrs)
+    except (KeyError, TypeError, ValueError) as e:
+        raise UvilarError(f"{p} has damaged tile-store metadata ({type(e).__name__}: {e}); rebuild it with "
+                          "`uvilar maps build --force`") from None
     if not meta.complete:
         raise UvilarError(
             f"{p} is an incomplete tile store (its build did not finish); rerun `uvilar maps build`"

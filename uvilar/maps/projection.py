@@ -37,9 +37,16 @@ class Projector:
         except pyproj.exceptions.CRSError as e:
             raise UvilarError(f"--crs {self.crs!r} is not a CRS pyproj understands ({e}); "
                               "use e.g. EPSG:32632 or a PROJ string") from None
+        if crs.is_geocentric:
+            raise UvilarError(f"--crs {self.crs!r} is geocentric (Earth-centred X, Y, Z in metres), not a map "
+                              "projection; choose a projected metric CRS such as the local UTM zone, or leave "
+                              "--crs out")
+        if crs.is_geographic:
+            raise UvilarError(f"--crs {self.crs!r} is geographic (in degrees), not a projected CRS; "
+                              "choose a metric one such as the local UTM zone, or leave --crs out")
         if not crs.is_projected:
-            raise UvilarError(f"--crs {self.crs!r} is not a projected CRS (it is in degrees); "
-                              "choose a metric one such as the local UTM zone")
+            raise UvilarError(f"--crs {self.crs!r} is not a projected CRS (it is {crs.type_name}); "
+                              "choose a metric one such as the local UTM zone, or leave --crs out")
         units = {a.unit_name for a in crs.axis_info}
         if not units <= {"metre", "meter"}:
             raise UvilarError(f"--crs {self.crs!r} has axis units {sorted(units)}; it must be in metres")

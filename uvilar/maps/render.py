@@ -13,6 +13,8 @@ from numpy.typing import NDArray
 
 from uvilar.errors import UvilarError
 from uvilar.figures import new_figure, save_figure
+from uvilar.maps.metadata import check_color
+from uvilar.maps.outputs import check_out_parent
 from uvilar.maps.store import SHARD_PX, TileStore
 
 if TYPE_CHECKING:
@@ -20,11 +22,23 @@ if TYPE_CHECKING:
 
 BACKGROUND = (246, 244, 240)
 _KIND_ORDER = {"area": 0, "line": 1, "point": 2}
+# the largest picture side: the picture, its composite and matplotlib's canvas take about
+# 40 bytes per pixel (8192² ≈ 2.7 GB); a detail of a big map is a --center/--size window
+MAX_RENDER_PX = 8192
 
 
-def _rgb(color: str) -> tuple[int, int, int]:
-    c = color.lstrip("#")
+def _rgb(color: str, where: str = "a class") -> tuple[int, int, int]:
+    c = check_color(color, where).lstrip("#")
     return (int(c[0:2], 16), int(c[2:4], 16), int(c[4:6], 16))
+
+
+def check_colors(store: TileStore) -> None:
+    """Every class colour of a store is drawable (a store from an older build may hold any)."""
+    for c in store.metadata.classes:
+        try:
+            check_color(c.color, f"store {store.path}: class {c.name!r}")
+        except UvilarError as e:
+            raise UvilarError(f"{e} and rebuild the store with `uvilar maps build --force`") from None
 
 
 def composite(coverage_hwc: NDArray[np.uint8], store: TileStore) -> NDArray[np.uint8]:
@@ -38,7 +52,8 @@ def composite(coverage_hwc: NDArray[np.uint8], store: TileStore) -> NDArray[np.u
         alpha = coverage_hwc[..., i].astype(np.float32) / 255.0
         if not alpha.any():
             continue
-        color = np.asarray(_rgb(store.metadata.classes[i].color), np.float32)
+        color = np.asarray(_rgb(store.metadata.classes[i].color, f"class {store.metadata.classes[i].name!r}"),
+                           np.float32)
         img += alpha[..., None] * (color - img)
     return np.clip(img + 0.5, 0, 255).astype(np.uint8)
 
@@ -54,10 +69,15 @@ class Window:
 
 
 def window_around(store: TileStore, x_m: float, y_m: float, size_m: float) -> Window:
+    if not (math.isfinite(x_m) and math.isfinite(y_m)):
+        raise UvilarError(f"the window centre ({x_m}, {y_m}) is not a finite point; give --center X,Y in "
+                          "metres or --center-lonlat LON,LAT inside the map")
+    if not (math.isfinite(size_m) and size_m > 0):
+        raise UvilarError(f"--size must be a finite number of metres > 0, got {size_m}")
     u, v = store.grid.world_to_pixel(x_m, y_m)
     half = round(size_m / store.resolution_m / 2)
     if half <= 0:
-        raise UvilarError(f"--size {size_m} m is smaller than a pixel")
+        raise UvilarError(f"--size {size_m} m is smaller than a pixel ({store.resolution_m} m); give a larger --size")
     return Window(round(float(v)) - half, round(float(u)) - half, 2 * half, 2 * half)
 
 
@@ -78,8 +98,10 @@ def read_downsampled(store: TileStore, window: Window | None, max_px: int) -> tu
     lscale = scale / f
     out = np.zeros((out_h, out_w, store.num_classes), np.uint8)
     step = SHARD_PX
-    r_start, r_end = math.floor(lr0), math.ceil((win.row0 + win.height) / f)
-    c_start, c_end = math.floor(lc0), math.ceil((win.col0 + win.width) / f)
+    # only the part of the window on the map is read (the rest stays empty)
+    lg = store.levels[f].grid
+    r_start, r_end = max(math.floor(lr0), 0), min(math.ceil((win.row0 + win.height) / f), lg.height_px)
+    c_start, c_end = max(math.floor(lc0), 0), min(math.ceil((win.col0 + win.width) / f), lg.width_px)
     for r in range(r_start, r_end, step):
         for c in range(c_start, c_end, step):
             h, w = min(step, r_end - r), min(step, c_end - c)
@@ -108,6 +130,14 @@ def render_png(store: TileStore, out: str | Path, *, center_m: tuple[float, floa
     out = Path(out)
     if out.suffix.lower() != ".png":
         raise UvilarError(f"--out {out} must end in .png")
+    if not 16 <= max_px <= MAX_RENDER_PX:
+        raise UvilarError(f"--max-px {max_px} is outside 16 … {MAX_RENDER_PX} pixels a side (a bigger picture "
+                          f"needs more than ~{MAX_RENDER_PX**2 * 40 / 1e9:.1f} GB of memory); give --max-px ≤ "
+                          f"{MAX_RENDER_PX}, and a --center/--size window for detail")
+    if out.is_dir():
+        raise UvilarError(f"--out {out} is a folder; give a .png file path")
+    check_out_parent(out)
+    check_colors(store)
     window = None
     if center_m is not None:
         window = window_around(store, center_m[0], center_m[1], size_m or 200.0)
@@ -115,7 +145,6 @@ def render_png(store: TileStore, out: str | Path, *, center_m: tuple[float, floa
         raise UvilarError("--size needs --center (or --center-lonlat); leave both out to render the whole store")
     coverage, m_per_px = read_downsampled(store, window, max_px)
     rgb = composite(coverage, store)
-    out.parent.mkdir(parents=True, exist_ok=True)
     if not legend:
         cv2.imwrite(str(out), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
         return out

@@ -233,6 +233,13 @@ def _corrupt(path: Path, what: str) -> CorruptShardError:
         "`uvilar maps build --force` (or restore this file from a good copy)")
 
 
+def missing_shard(path: Path) -> CorruptShardError:
+    """The error for a shard (or chunk) file the store's metadata lists but the disk lacks."""
+    return CorruptShardError(
+        f"tile-store shard {path} is missing, though the store's metadata lists it as written; rebuild "
+        "the store with `uvilar maps build --force` (or restore this file from a good copy)")
+
+
 def read_shard_index(path: Path, num_classes: int, shard_px: int) -> NDArray[np.uint64] | None:
     """The verified index of a shard file: uint64[C, n, n, 2] (offset, nbytes); None if absent.
 

@@ -17,6 +17,7 @@ import shapely
 from numpy.typing import NDArray
 from shapely.geometry.base import BaseGeometry
 
+from uvilar.errors import UvilarError
 from uvilar.maps.features import Feature
 from uvilar.maps.raster import AA_FILL_EXTRA_PX, DrawMode, DrawRecord
 
@@ -40,7 +41,8 @@ class Spiller:
     """
 
     def __init__(self, spill_dir: Path, resolution_m: float, block_px: int,
-                 clip_box: tuple[float, float, float, float] | None = None) -> None:
+                 clip_box: tuple[float, float, float, float] | None = None, *,
+                 max_blocks: int | None = None, max_bytes: int | None = None) -> None:
         self.dir = spill_dir
         self.dir.mkdir(parents=True, exist_ok=True)
         self.resolution_m = resolution_m
@@ -53,6 +55,10 @@ class Spiller:
         self.blocks: set[tuple[int, int]] = set()
         self.num_features = 0
         self.per_class: dict[int, int] = defaultdict(int)
+        # bounds: the grid the blocks span (rows × cols) and the bytes written to disk
+        self.max_blocks, self.max_bytes = max_blocks, max_bytes
+        self.bytes_written = 0
+        self._span: tuple[int, int, int, int] | None = None  # r0, r1, c0, c1 of all features
 
     def add(self, feature: Feature) -> None:
         self._pending.append(feature)
@@ -101,6 +107,7 @@ class Spiller:
         c1 = np.floor((bounds[:, 2] + pad) / b).astype(np.int64)
         r0 = np.floor(-(bounds[:, 3] + pad) / b).astype(np.int64)
         r1 = np.floor(-(bounds[:, 1] - pad) / b).astype(np.int64)
+        self._check_span(int(r0.min()), int(r1.max()), int(c0.min()), int(c1.max()))
         single = (r0 == r1) & (c0 == c1)
         pieces = list(geoms[single])
         meta = [(int(r), int(c), int(k), int(m), float(w)) for r, c, k, m, w in zip(
@@ -189,10 +196,32 @@ class Spiller:
             self._buffered += len(chunk)
             self.blocks.add((row, col))
 
+    def _check_span(self, r0: int, r1: int, c0: int, c1: int) -> None:
+        """Refuse features that would make the grid more than ``max_blocks`` blocks (before
+        any is clipped or written)."""
+        if self._span is not None:
+            r0, r1 = min(r0, self._span[0]), max(r1, self._span[1])
+            c0, c1 = min(c0, self._span[2]), max(c1, self._span[3])
+        self._span = (r0, r1, c0, c1)
+        blocks = (r1 - r0 + 1) * (c1 - c0 + 1)
+        if self.max_blocks is not None and blocks > self.max_blocks:
+            px = blocks * self.block_px**2
+            raise UvilarError(
+                f"the map's features span {c1 - c0 + 1} × {r1 - r0 + 1} blocks ({px / 1e9:.3g} gigapixels) at "
+                f"{self.resolution_m:g} m/px, more than --max-pixels {self.max_blocks * self.block_px**2:,}; "
+                "choose a coarser --resolution or a smaller --bbox, or raise --max-pixels")
+
     def _flush_buffers(self) -> None:
+        size = sum(len(c) for chunks in self._buffers.values() for c in chunks)
+        if self.max_bytes is not None and self.bytes_written + size > self.max_bytes:
+            raise UvilarError(
+                f"the features spilled to {self.dir} would pass {self.max_bytes / 2**30:.3g} GiB, what the free "
+                "disk space there allows a build; free some space, put --out on a larger disk, or build a smaller "
+                "--bbox or a coarser --resolution")
         for (row, col), chunks in self._buffers.items():
             with open(self.dir / block_name(row, col), "ab") as f:
                 f.write(b"".join(chunks))
+        self.bytes_written += size
         self._buffers.clear()
         self._buffered = 0
 

@@ -69,6 +69,7 @@ from uvilar.maps.shards import (
     fast_layout_problem,
     level_array_name,
     level_shard_px,
+    missing_shard,
     read_planes,
     read_shard_index,
 )
@@ -108,6 +109,11 @@ class TileStore:
         pixels = self.metadata.stats.get("pixels_per_class", {})
         self.groups = class_groups(self.num_classes, [pixels.get(n, 0) for n in self.class_names]
                                    if isinstance(pixels, dict) else None)
+        # (row, col) of every build block written (format 2 since this list): a listed shard
+        # that is missing is an error, an unlisted one is empty map; None: not recorded
+        shards = self.metadata.stats.get("shards")
+        self._written: frozenset[tuple[int, int]] | None = (
+            frozenset((int(r), int(c)) for r, c in shards) if isinstance(shards, list) else None)
         self._cache_mb = cache_mb
         self._cache_bytes = 0
         self._cache_capacity = max(16 * 2**20, int(cache_mb * 2**20))
@@ -230,8 +236,13 @@ class TileStore:
             n = level.shard_px // CHUNK_PX
             path = chunk_path(self.path, level.array, cr // n, cc // n)
             index = self._shard_index(factor, cr // n, cc // n, path)
-            return {} if index is None else read_planes(path, index, cr % n, cc % n)
+            if index is None:
+                if self._written is not None and (cr // n, cc // n) in self._written:
+                    raise missing_shard(path)
+                return {}
+            return read_planes(path, index, cr % n, cc % n)
         r0, c0 = cr * CHUNK_PX, cc * CHUNK_PX
+        self._check_present(factor, r0, c0)
         try:
             data = np.asarray(self.level_array(factor)[:, r0 : r0 + CHUNK_PX, c0 : c0 + CHUNK_PX])
         except UvilarError:
@@ -246,6 +257,36 @@ class TileStore:
             plane[: data.shape[1], : data.shape[2]] = data[k]
             planes[int(k)] = plane
         return planes
+
+    def _check_present(self, factor: int, r0: int, c0: int) -> None:
+        """Before zarr reads level pixels [r0, r0 + CHUNK_PX) × [c0, …) of a local store (where a
+        missing file reads as zeros): raise if a listed block's file there is missing."""
+        if self._written is None or not self.local:
+            return
+        side = SHARD_PX // factor  # level pixels of one build block: one shard or chunk per level
+        for br in range(r0 // side, (r0 + CHUNK_PX - 1) // side + 1):
+            for bc in range(c0 // side, (c0 + CHUNK_PX - 1) // side + 1):
+                path = chunk_path(self.path, self.levels[factor].array, br, bc)
+                if (br, bc) in self._written and not path.exists():
+                    raise missing_shard(path)
+
+    def missing_files(self) -> list[Path]:
+        """Shard and chunk files of every level that the metadata lists and the disk lacks
+        (local stores; for stores without the list, a count against ``shards_written``)."""
+        if not self.local:
+            return []
+        missing = []
+        for f in self.level_factors:
+            folder = self.path / self.levels[f].array
+            if self._written is not None:
+                missing += [p for p in (chunk_path(self.path, self.levels[f].array, r, c)
+                                        for r, c in sorted(self._written)) if not p.exists()]
+            else:
+                written = self.metadata.stats.get("shards_written")
+                found = sum(1 for p in (folder / "c").glob("*/*/*") if p.is_file())
+                if isinstance(written, int) and found < written:
+                    missing.append(folder / "c")
+        return missing
 
     def _shard_index(self, factor: int, sr: int, sc: int, path: Path) -> NDArray[np.uint64] | None:
         key = (factor, sr, sc)

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from uvilar.errors import UvilarError
+from uvilar.maps.metadata import check_color, check_width_m
 from uvilar.maps.store import ClassInfo
 
 GEOMETRIES = ("line", "area", "point")
@@ -61,6 +62,19 @@ class Rule:
         if by and tags.get(str(by)) in defaults:
             return float(defaults[tags[str(by)]])
         return float(w.get("default_m", self.width_m or 1.0))
+
+
+def _check_width_spec(width: Mapping[str, Any], at: str) -> None:
+    """The numbers of a rule's ``width`` mapping: lane width, per-value defaults, default."""
+    if "lane_width_m" in width:
+        check_width_m(width["lane_width_m"], f"{at} 'lane_width_m'", zero_ok=False)
+    if "default_m" in width:
+        check_width_m(width["default_m"], f"{at} 'default_m'", zero_ok=False)
+    defaults = width.get("defaults_m", {})
+    if not isinstance(defaults, Mapping):
+        raise UvilarError(f"{at} 'defaults_m' must map tag values to metres, got {defaults!r}")
+    for value, w in defaults.items():
+        check_width_m(w, f"{at} 'defaults_m' {value!r}", zero_ok=False)
 
 
 def parse_width_m(value: str) -> float | None:
@@ -119,6 +133,8 @@ class Taxonomy:
         classes: list[ClassInfo] = []
         rules: list[Rule] = []
         for ci, c in enumerate(d["classes"]):
+            if not isinstance(c, Mapping):
+                raise bad(f"class #{ci} must be an object, got {c!r}")
             unknown = set(c) - _CLASS_KEYS
             if unknown:
                 raise bad(f"class #{ci} has unknown keys {sorted(unknown)}; allowed: {sorted(_CLASS_KEYS)}")
@@ -130,7 +146,11 @@ class Taxonomy:
             kind = c.get("kind", "area")
             if kind not in GEOMETRIES:
                 raise bad(f"class {name!r} has kind {kind!r}; allowed: {list(GEOMETRIES)}")
+            if not isinstance(c.get("rules", []), list):
+                raise bad(f"class {name!r} 'rules' must be a list")
             for ri, r in enumerate(c.get("rules", [])):
+                if not isinstance(r, Mapping):
+                    raise bad(f"class {name!r} rule #{ri} must be an object, got {r!r}")
                 unknown = set(r) - _RULE_KEYS
                 if unknown:
                     raise bad(f"class {name!r} rule #{ri} has unknown keys {sorted(unknown)}; "
@@ -142,11 +162,19 @@ class Taxonomy:
                 if not isinstance(tags, dict) or not tags:
                     raise bad(f"class {name!r} rule #{ri} needs a non-empty 'tags' mapping")
                 width = r.get("width")
+                if width is not None and not isinstance(width, Mapping):
+                    raise bad(f"class {name!r} rule #{ri} 'width' must be an object, got {width!r}")
                 if width is not None and set(width) - _WIDTH_KEYS:
                     raise bad(f"class {name!r} rule #{ri} width has unknown keys "
                               f"{sorted(set(width) - _WIDTH_KEYS)}; allowed: {sorted(_WIDTH_KEYS)}")
                 if geom in ("line", "point") and not (r.get("width_m") or width):
                     raise bad(f"class {name!r} rule #{ri}: {geom} rules need 'width_m' > 0")
+                at = f"invalid taxonomy {origin}: class {name!r} rule #{ri}"
+                width_m = check_width_m(r.get("width_m", 0.0), f"{at} 'width_m'",
+                                        zero_ok=geom == "area" or width is not None)
+                outline_m = check_width_m(r.get("outline_m", 0.0), f"{at} 'outline_m'", zero_ok=True)
+                if width is not None:
+                    _check_width_spec(width, f"{at} 'width'")
                 rules.append(Rule(
                     class_index=ci,
                     geometry=geom,
@@ -154,11 +182,12 @@ class Taxonomy:
                         (str(k), None if v == "*" else frozenset([v] if isinstance(v, str) else v))
                         for k, v in tags.items()
                     ),
-                    width_m=float(r.get("width_m", 0.0)),
-                    outline_m=float(r.get("outline_m", 0.0)),
+                    width_m=width_m,
+                    outline_m=outline_m,
                     width=width,
                 ))
-            classes.append(ClassInfo(name, kind, {"rules": c.get("rules", [])}, str(c.get("color", "#888888"))))
+            color = check_color(c.get("color", "#888888"), f"invalid taxonomy {origin}: class {name!r}")
+            classes.append(ClassInfo(name, kind, {"rules": c.get("rules", [])}, color))
         return cls(str(d.get("name", origin)), tuple(classes), tuple(rules),
                    {"name": d.get("name", origin), "version": d.get("version")})
 

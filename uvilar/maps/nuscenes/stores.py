@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from uvilar.maps.build import BuildResult, build_store
+from uvilar.maps.build import MAX_GRID_PIXELS, BuildResult, build_store
 from uvilar.maps.nuscenes.loader import check_files, devkit, resolve_map_names
 from uvilar.maps.nuscenes.source import NuScenesMapSource, NuScenesSourceConfig
 from uvilar.maps.nuscenes.taxonomy import HDTaxonomy
@@ -28,7 +28,8 @@ def store_paths(map_name: str, out: str | Path | None) -> dict[str, Path]:
 def build_nuscenes(dataroot: str | Path, map_name: str, out: str | Path | None = None, *,
                    taxonomy: HDTaxonomy | None = None, config: NuScenesSourceConfig | None = None,
                    resolution_m: float = 0.25, workers: int | None = 1, scheduler: str | None = None,
-                   force: bool = False, quiet: bool = False) -> list[BuildResult]:
+                   force: bool = False, quiet: bool = False,
+                   max_pixels: int = MAX_GRID_PIXELS) -> list[BuildResult]:
     """Build (or reuse) the store of ``map_name`` (or of every map with ``'all'``)."""
     paths = store_paths(map_name, out)
     devkit("nuscenes.map_expansion.map_api")  # a missing extra is said before any file is looked at
@@ -37,5 +38,6 @@ def build_nuscenes(dataroot: str | Path, map_name: str, out: str | Path | None =
     for name, path in paths.items():
         source = NuScenesMapSource(dataroot, name, taxonomy, config)
         results.append(build_store(source, path, resolution_m=resolution_m, workers=workers,
-                                   scheduler=scheduler, force=force, quiet=quiet))
+                                   scheduler=scheduler, force=force, quiet=quiet,
+                                   max_pixels=max_pixels))
     return results

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from uvilar.errors import UvilarError
+from uvilar.maps.metadata import check_color, check_width_m
 from uvilar.maps.store import ClassInfo
 from uvilar.maps.taxonomy import read_taxonomy_file
 
@@ -114,13 +115,14 @@ class HDTaxonomy:
                 raise bad(f"class {name!r}: extract {extract!r} cannot read layers {wrong}; allowed: {list(allowed)}")
             if c.get("kind", kind) != kind:
                 raise bad(f"class {name!r} has kind {c['kind']!r} but extract {extract!r} makes {kind!r}")
-            width = float(r.get("width_m", 0.0))
-            if needs_width and not width > 0:
+            at = f"invalid HD-map taxonomy {origin}: class {name!r}"
+            if needs_width and not r.get("width_m"):
                 raise bad(f"class {name!r}: extract {extract!r} needs 'width_m' > 0 (metres)")
-            step = float(r.get("discretization_m", DEFAULT_DISCRETIZATION_M))
-            if not step > 0:
-                raise bad(f"class {name!r}: 'discretization_m' must be > 0, got {step}")
-            classes.append(HDClass(name, str(extract), tuple(layers), width, step, str(c.get("color", "#888888"))))
+            width = check_width_m(r.get("width_m", 0.0), f"{at} 'width_m'", zero_ok=not needs_width)
+            step = check_width_m(r.get("discretization_m", DEFAULT_DISCRETIZATION_M), f"{at} 'discretization_m'",
+                                 zero_ok=False)
+            color = check_color(c.get("color", "#888888"), at)
+            classes.append(HDClass(name, str(extract), tuple(layers), width, step, color))
         version = d.get("version")
         return cls(str(d.get("name", origin)), int(version) if version is not None else None, tuple(classes))
 

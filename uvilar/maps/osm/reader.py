@@ -9,6 +9,7 @@ to the metric CRS. Nothing is held beyond the element at hand.
 from __future__ import annotations
 
 import hashlib
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,9 @@ from uvilar.maps.store import ClassInfo
 from uvilar.maps.taxonomy import Rule, Taxonomy, default_osm_taxonomy
 
 EXTRACT_MARGIN_M = 250.0
+# what libosmium raises for a bad file: a parse or decode error; a coordinate that is not a
+# number (lat="abc" in XML) is an InvalidLocationError from the parser itself
+_READ_ERRORS = (RuntimeError, ValueError, osmium.InvalidLocationError)
 SUFFIXES = (".osm.pbf", ".pbf", ".osm", ".osm.gz", ".osm.bz2", ".osm.xz", ".opl")
 
 
@@ -54,8 +58,9 @@ def data_bounds_lonlat(path: Path) -> tuple[tuple[float, float, float, float], b
     pass over its nodes."""
     try:
         box = osmium.io.Reader(str(path), osmium.osm.osm_entity_bits.NOTHING).header().box()
-    except RuntimeError as e:
-        raise UvilarError(f"cannot read OSM file {path}: {e}; the file is corrupt or truncated") from None
+    except _READ_ERRORS as e:
+        raise UvilarError(f"cannot read OSM file {path}: {e}; the file is corrupt or truncated, "
+                          "download it again (or fix it)") from None
     if box.valid():
         return (box.bottom_left.lon, box.bottom_left.lat, box.top_right.lon, box.top_right.lat), True
     west = south = np.inf
@@ -67,11 +72,26 @@ def data_bounds_lonlat(path: Path) -> tuple[tuple[float, float, float, float], b
             if loc.valid():
                 west, east = min(west, loc.lon), max(east, loc.lon)
                 south, north = min(south, loc.lat), max(north, loc.lat)
-    except RuntimeError as e:
-        raise UvilarError(f"cannot read OSM file {path}: {e}; the file is corrupt or truncated") from None
+    except _READ_ERRORS as e:
+        raise UvilarError(f"cannot read OSM file {path}: {e}; the file is corrupt or truncated, "
+                          "download it again (or fix it)") from None
     if not np.isfinite(west):
         raise UvilarError(f"OSM file {path} contains no nodes; is it the right extract?")
     return (float(west), float(south), float(east), float(north)), False
+
+
+class _TypeCounter:
+    """Counts the ways and relations that the key filter drops (the loop counts the others)."""
+
+    def __init__(self) -> None:
+        self.ways = 0
+        self.relations = 0
+
+    def way(self, _: Any) -> None:
+        self.ways += 1
+
+    def relation(self, _: Any) -> None:
+        self.relations += 1
 
 
 class OsmSource:
@@ -95,7 +115,7 @@ class OsmSource:
             dw, ds, de, dn = data_box
             if e <= dw or w >= de or n <= ds or s >= dn:
                 raise UvilarError(f"--bbox {bbox_lonlat} does not overlap the extract's extent "
-                                  f"({dw:.5f},{ds:.5f},{de:.5f},{dn:.5f})")
+                                  f"({dw:.5f},{ds:.5f},{de:.5f},{dn:.5f}); give a --bbox inside it")
         self.bbox_lonlat = bbox_lonlat
         box = bbox_lonlat or data_box
         self.projector = Projector(crs) if crs else Projector.for_bounds(*box)
@@ -167,10 +187,31 @@ class OsmSource:
             yield Feature(r.class_index, geom, width, source_id)
 
     def features(self) -> Iterator[Feature]:
+        """Stream the features; a PBF that ends early (:meth:`_check_complete`) is an error."""
+        counts = _TypeCounter()
+        yield from self._features(counts)
+        self._check_complete(counts)
+
+    def _check_complete(self, counts: _TypeCounter) -> None:
+        """A PBF is nodes, then ways, then relations, in blocks: one cut at a block boundary
+        (an interrupted download) reads cleanly and only lacks its tail. With no ways and no
+        relations it is no map: refused; with ways but no relations (a regional extract
+        always has some) it is reported, with the counts."""
+        if not self.path.name.endswith(".pbf"):
+            return  # XML and OPL files end with a closing line; a cut one does not parse
+        if counts.ways == 0 and counts.relations == 0:
+            raise UvilarError(f"OSM file {self.path} holds nodes but no ways or relations: it looks cut short "
+                              "(e.g. an interrupted download); download the extract again")
+        if counts.relations == 0 and self._has_header_box:
+            print(f"warning: OSM file {self.path} ends after its {counts.ways} ways, with no relations: it may be "
+                  "cut short (e.g. an interrupted download); if areas are missing, download it again",
+                  file=sys.stderr)
+
+    def _features(self, counts: _TypeCounter) -> Iterator[Feature]:
         tax = self.taxonomy
         keys = sorted(tax.keys_for("line") | tax.keys_for("area") | tax.keys_for("point"))
         processor = (osmium.FileProcessor(str(self.path)).with_locations().with_areas()
-                     .with_filter(osmium.filter.KeyFilter(*keys)))
+                     .with_filter(osmium.filter.KeyFilter(*keys)).handler_for_filtered(counts))
         try:
             for obj in processor:
                 if isinstance(obj, osmium.osm.Node):
@@ -180,6 +221,7 @@ class OsmSource:
                         xy = self._project([(obj.location.lon, obj.location.lat)])
                         yield from self._emit(rules, shapely.Point(xy[0]), tags, "point", f"n{obj.id}")
                 elif isinstance(obj, osmium.osm.Way):
+                    counts.ways += 1
                     tags = dict(obj.tags)
                     if tags.get("area") == "yes":
                         continue  # an area, drawn from its assembled polygon
@@ -204,9 +246,11 @@ class OsmSource:
                         continue
                     sid = f"w{obj.orig_id()}" if obj.from_way() else f"r{obj.orig_id()}"
                     yield from self._emit(rules, geom, tags, "area", sid)
-        except RuntimeError as e:
+                elif isinstance(obj, osmium.osm.Relation):
+                    counts.relations += 1
+        except _READ_ERRORS as e:
             raise UvilarError(f"cannot read OSM file {self.path}: {e}; the file is corrupt or "
-                              "truncated, download it again") from None
+                              "truncated, download it again (or fix it)") from None
 
     def _area_geometry(self, area: Any) -> BaseGeometry | None:
         polygons = []
