@@ -80,7 +80,8 @@ def check_replaceable(out: Path, inputs: Iterable[Path], flag: str = "--out") ->
     if not out.exists() and not out.is_symlink():
         return
     if out.is_symlink() or not out.is_dir():
-        raise UvilarError(f"{flag} {out} is a file, not a tile store; --force replaces only stores uvilar "
+        what = "a symbolic link" if out.is_symlink() else "a file"
+        raise UvilarError(f"{flag} {out} is {what}, not a tile store; --force replaces only stores uvilar "
                           f"built: choose another {flag}")
     if not any(out.iterdir()):
         return
