@@ -3,7 +3,7 @@
 Each bad case asserts: the exit status, one error line that names the fix, no output that looks
 complete (no store whose metadata says complete, no picture) and every input untouched (checksums
 before and after). Inputs are small and real: the Siegessäule extract (Berlin), the Monaco PBF cut
-at a block boundary, and OSM XML written here.
+at a block boundary, OSM XML written here and a generated nuScenes map expansion.
 """
 
 from __future__ import annotations
@@ -544,3 +544,47 @@ def test_crs_that_is_not_a_map_projection(tmp_path: Path, crs: str, words: tuple
     r = cli("maps", "build", BERLIN, "--out", tmp_path / "s.zarr", "--crs", crs, *W1)
     refused(r, crs, *words)
     assert list(tmp_path.iterdir()) == []
+
+
+# --- the same rules for nuScenes HD-map builds ----------------------------------------------
+
+@pytest.fixture(scope="module")
+def hd_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A dataroot with a small generated singapore-onenorth map expansion (real schema)."""
+    pytest.importorskip("nuscenes")
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("uvilar_maps_cases_nuscenes_map",
+                                                  REPO / "tests" / "data" / "nuscenes_map" / "generate.py")
+    assert spec is not None and spec.loader is not None
+    generator = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(generator)
+    root = tmp_path_factory.mktemp("nuscenes")
+    generator.generate(root, "singapore-onenorth", size_m=150.0, seed=0)
+    return root
+
+
+def test_nuscenes_force_out_the_dataroot(hd_root: Path) -> None:
+    before = digest(hd_root)
+    r = cli("maps", "build", "--nuscenes", hd_root, "--map", "singapore-onenorth", "--out", hd_root, "--force", *W1)
+    refused(r, "holds singapore-onenorth.json, which is an input", "choose another --out")
+    assert_untouched(before, hd_root)
+
+
+@pytest.mark.parametrize(("change", "words"), [
+    ({"color": "blue"}, ("colour 'blue'", "#RRGGBB")),
+    ({"rules": {"extract": "lines", "layers": ["lane_divider"], "width_m": -0.2}}, ("'width_m' is -0.2 m",)),
+    ({"rules": {"extract": "lines", "layers": ["lane_divider"], "width_m": 1e6}}, ("at most 200",)),
+])
+def test_nuscenes_taxonomy_with_a_bad_value(hd_root: Path, tmp_path: Path, change: dict[str, object],
+                                            words: tuple[str, ...]) -> None:
+    tax = tmp_path / "hd.json"
+    tax.write_text(json.dumps({"name": "hd", "classes": [
+        {"name": "divider", "kind": "line", "color": "#202020",
+         "rules": {"extract": "lines", "layers": ["lane_divider"], "width_m": 0.2}, **change}]}))
+    before = digest(hd_root)
+    r = cli("maps", "build", "--nuscenes", hd_root, "--map", "singapore-onenorth", "--out", tmp_path / "s.zarr",
+            "--taxonomy", tax, *W1)
+    refused(r, "invalid HD-map taxonomy", *words)
+    assert_untouched(before, hd_root)
+    assert not (tmp_path / "s.zarr").exists()
