@@ -319,7 +319,7 @@ def test_pbf_cut_at_a_block_boundary_does_not_pass_silently(data_dir: Path, tmp_
     out = tmp_path / "s.zarr"
     source = OsmSource(cut, bbox_lonlat=(7.42, 43.73, 7.425, 43.735))
     if outcome == "refused":
-        with pytest.raises(UvilarError, match="holds nodes but no ways or relations: it looks cut short"):
+        with pytest.raises(UvilarError, match="has no ways or relations: it looks cut short"):
             build_store(source, out, quiet=True)
         assert not out.exists()
         return

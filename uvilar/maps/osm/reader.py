@@ -200,7 +200,7 @@ class OsmSource:
         if not self.path.name.endswith(".pbf"):
             return  # XML and OPL files end with a closing line; a cut one does not parse
         if counts.ways == 0 and counts.relations == 0:
-            raise UvilarError(f"OSM file {self.path} holds nodes but no ways or relations: it looks cut short "
+            raise UvilarError(f"OSM file {self.path} has no ways or relations: it looks cut short "
                               "(e.g. an interrupted download); download the extract again")
         if counts.relations == 0 and self._has_header_box:
             print(f"warning: OSM file {self.path} ends after its {counts.ways} ways, with no relations: it may be "
