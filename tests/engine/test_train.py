@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -118,6 +119,18 @@ def test_ctrl_c_in_the_middle_of_a_step_resumes_exactly(tmp_path: Path, monkeypa
     assert_same_state(sa, sb)
 
 
+@pytest.fixture
+def python_sigint_handler() -> Iterator[None]:
+    """Python's own SIGINT handler, as in a fresh `uvilar train` process: an earlier test of the
+    session (a library it used) may leave another one installed, and the deferral then stands aside."""
+    import signal
+
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
+@pytest.mark.usefixtures("python_sigint_handler")
 def test_ctrl_c_during_the_optimizer_update_lets_it_finish(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """SIGINT while the optimizer updates the weights: the update finishes, last.pt holds that step,
     and the resumed run is the uninterrupted one."""
