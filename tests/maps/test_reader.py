@@ -197,3 +197,21 @@ def test_unlisted_shards_are_empty_map(berlin_store: TileStore) -> None:
     rows, cols = -(-berlin_store.grid.height_px // 2048), -(-berlin_store.grid.width_px // 2048)
     assert len(written) == berlin_store.metadata.stats["shards_written"] <= rows * cols
     assert berlin_store.missing_files() == []
+
+
+def test_a_store_rechunked_by_zarr_is_not_checked_file_by_file(small: TileStore, tmp_path: Path) -> None:
+    """Chunk files of another shape are not the build's blocks: no shard is reported missing."""
+    src = zarr.open_group(str(small.path), mode="r")
+    group = zarr.open_group(str(tmp_path / "re.zarr"), mode="w")
+    for f in small.level_factors:
+        data = np.asarray(small.level_array(f)[...])
+        arr = group.create_array(small.levels[f].array, shape=data.shape, dtype="uint8",
+                                 chunks=(data.shape[0], 128, 128), fill_value=0)
+        arr[...] = data
+    attrs = src.attrs.asdict()
+    attrs["uvilar"]["stats"]["shards"] = [[0, 0], [5, 5]]  # listed, and no file of that name
+    group.attrs.update(attrs)
+    other = open_store(tmp_path / "re.zarr")
+    assert other.missing_files() == []
+    cx, cy = _centre(small)
+    np.testing.assert_array_equal(other.crop(cx, cy, 0.3, 60.0), small.crop(cx, cy, 0.3, 60.0))

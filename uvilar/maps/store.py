@@ -23,6 +23,7 @@ and move the finished store into place (see :mod:`uvilar.maps.build`).
 
 from __future__ import annotations
 
+import json
 import math
 import threading
 from collections import OrderedDict
@@ -121,6 +122,7 @@ class TileStore:
         self._indexes: OrderedDict[tuple[int, int, int], NDArray[np.uint64] | None] = OrderedDict()
         self._arrays: dict[int, zarr.Array] = {}
         self._readers: dict[int, str | None] = {}
+        self._block_keyed: dict[int, bool] = {}
         # the last assembled crop window per (level, group, box size): (its valid region
         # r0, c0, r1, c1; the image; the level pixel of its (0, 0); how often it was reused)
         self._windows: dict[tuple[int, int, int],
@@ -258,16 +260,37 @@ class TileStore:
             planes[int(k)] = plane
         return planes
 
+    def _block_files(self, factor: int, listed: bool = True) -> bool:
+        """True if level ``factor`` of this local store keeps one file per build block, as
+        builds write it (``c/0/ROW/COL``, one block's square per chunk or shard), so that the
+        metadata's list of written blocks names its files (and, if ``listed``, there is one).
+        A store re-chunked by another zarr tool is not checked file by file."""
+        if not self.local or (listed and self._written is None):
+            return False
+        if factor not in self._block_keyed:
+            try:
+                meta = json.loads((self.path / self.levels[factor].array / "zarr.json").read_text())
+                shape = meta["chunk_grid"]["configuration"]["chunk_shape"]
+                keys = meta.get("chunk_key_encoding", {})
+                side = SHARD_PX // factor
+                self._block_keyed[factor] = (list(shape) == [self.num_classes, side, side]
+                                             and keys.get("name") == "default"
+                                             and (keys.get("configuration") or {}).get("separator", "/") == "/")
+            except (OSError, ValueError, KeyError, TypeError):
+                self._block_keyed[factor] = False
+        return self._block_keyed[factor]
+
     def _check_present(self, factor: int, r0: int, c0: int) -> None:
         """Before zarr reads level pixels [r0, r0 + CHUNK_PX) × [c0, …) of a local store (where a
         missing file reads as zeros): raise if a listed block's file there is missing."""
-        if self._written is None or not self.local:
+        written = self._written
+        if written is None or not self._block_files(factor):
             return
         side = SHARD_PX // factor  # level pixels of one build block: one shard or chunk per level
         for br in range(r0 // side, (r0 + CHUNK_PX - 1) // side + 1):
             for bc in range(c0 // side, (c0 + CHUNK_PX - 1) // side + 1):
                 path = chunk_path(self.path, self.levels[factor].array, br, bc)
-                if (br, bc) in self._written and not path.exists():
+                if (br, bc) in written and not path.exists():
                     raise missing_shard(path)
 
     def missing_files(self) -> list[Path]:
@@ -278,6 +301,8 @@ class TileStore:
         missing = []
         for f in self.level_factors:
             folder = self.path / self.levels[f].array
+            if not self._block_files(f, listed=False):
+                continue
             if self._written is not None:
                 missing += [p for p in (chunk_path(self.path, self.levels[f].array, r, c)
                                         for r, c in sorted(self._written)) if not p.exists()]
