@@ -172,14 +172,23 @@ def run_infer(checkpoint: str, data: str, split: str, out: str, device: str, bat
               quiet: bool, figures: int, images: str = "real", images_seed: int = 0,
               stores: dict[str, str] | None = None, data_root: str | None = None,
               overrides: list[str] | None = None) -> Path:
+    from uvilar.engine.outputs import check_replaceable_predictions, prediction_lock
+
+    device = _device(device)
+    check_replaceable_predictions(out, force)  # before the work: only a prediction folder is replaced
+    with prediction_lock(out):  # one writer per PRED, from before the work to the swap
+        return _infer_locked(checkpoint, data, split, out, device, batch_size, force, quiet, figures, images,
+                             images_seed, stores, data_root, overrides)
+
+
+def _infer_locked(checkpoint: str, data: str, split: str, out: str, device: str, batch_size: int, force: bool,
+                  quiet: bool, figures: int, images: str, images_seed: int, stores: dict[str, str] | None,
+                  data_root: str | None, overrides: list[str] | None) -> Path:
     from uvilar.engine.checkpoint import check_class_names, class_names_of, model_from_checkpoint
     from uvilar.engine.config import DataConfig
     from uvilar.engine.data import image_control, open_dataset
     from uvilar.engine.infer import predict_dataset, write_predictions
-    from uvilar.engine.outputs import check_replaceable_predictions
 
-    device = _device(device)
-    check_replaceable_predictions(out, force)  # before the work: only a prediction folder is replaced
     model, ckpt = model_from_checkpoint(checkpoint, device, overrides or ())
     # read the data the way the model was trained on it (image size, crop resolution, cameras)
     dataset, collate = open_dataset(data, split, DataConfig.from_dict(ckpt.get("data_config")), stores=stores,

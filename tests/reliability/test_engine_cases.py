@@ -173,6 +173,17 @@ def test_infer_force_replaces_its_own_predictions_atomically(ckpt: Path, pred: P
     assert sorted(p.name for p in tmp_path.iterdir()) == ["pred"]  # no .partial / .old folder
 
 
+def test_a_second_command_writing_the_same_predictions_fails_at_once(ckpt: Path, tmp_path: Path) -> None:
+    from uvilar.engine.outputs import prediction_lock
+
+    out = tmp_path / "pred"
+    with prediction_lock(out):  # another `uvilar infer --out pred` is running
+        r = infer_into(ckpt, out)
+    assert_one_line_error(r, "in use", "another --out", rc=1)
+    assert not out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # its lock file went with it
+
+
 def test_train_refuses_an_input_as_its_run_folder(tiny: Path, world: Path) -> None:
     before = digest(world)
     r = cli("train", "--data", world / "set", "--config", tiny, "--out", world / "set", "--max-steps", "1", "-q")

@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -157,8 +158,12 @@ class OutputLock:
     (Windows) it does nothing."""
 
     def __init__(self, folder: str | Path, what: str = "run", fix: str = "wait for it to finish, or choose "
-                 "another --out") -> None:
+                 "another --out", lock_file: str | Path | None = None, remove: bool = False) -> None:
         self.folder, self.what, self.fix = Path(folder), what, fix
+        # a folder that is swapped whole (a prediction folder) is locked from beside it, and that
+        # lock file is removed again on release (``remove``), so nothing is left next to the output
+        self.lock_file = Path(lock_file) if lock_file is not None else self.folder / ".lock"
+        self.remove = remove
         self._fd: int | None = None
 
     def __enter__(self) -> OutputLock:
@@ -166,15 +171,23 @@ class OutputLock:
             import fcntl
         except ImportError:  # pragma: no cover - not POSIX
             return self
-        self.folder.mkdir(parents=True, exist_ok=True)
-        path = self.folder / ".lock"
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            owner = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
+        self.lock_file.parent.mkdir(parents=True, exist_ok=True)
+        path = self.lock_file
+        while True:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                owner = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
+                os.close(fd)
+                raise UvilarError(f"{self.folder} is in use by another {self.what} ({owner}); {self.fix}") from None
+            try:  # a holder that removes its lock file may have done so between our open and flock
+                same = os.stat(path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
             os.close(fd)
-            raise UvilarError(f"{self.folder} is in use by another {self.what} ({owner}); {self.fix}") from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"uvilar pid {os.getpid()} on {os.uname().nodename}\n".encode(), 0)
         self._fd = fd
@@ -183,5 +196,17 @@ class OutputLock:
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
         if self._fd is not None:
+            if self.remove:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(self.lock_file)  # while still held: a waiter re-checks the inode
             os.close(self._fd)  # closing releases the flock
             self._fd = None
+
+
+def prediction_lock(out: str | Path) -> OutputLock:
+    """One writer per prediction folder (``uvilar infer | evaluate | track --out PRED``): the lock
+    is ``.PRED.lock`` beside PRED (PRED itself is swapped in whole at the end), taken before any
+    work, so a second command writing the same PRED fails at once instead of after its inference."""
+    dest = Path(out)
+    return OutputLock(dest, "command writing predictions", "wait for it to finish, or choose another --out",
+                      lock_file=dest.parent / f".{dest.name}.lock", remove=True)

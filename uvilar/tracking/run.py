@@ -221,7 +221,7 @@ def run_tracking(checkpoint: str | Path, data: str | Path, split: str, out: str 
     from uvilar.engine.config import DataConfig
     from uvilar.engine.data import open_dataset
     from uvilar.engine.infer import write_predictions
-    from uvilar.engine.outputs import check_replaceable_predictions
+    from uvilar.engine.outputs import check_replaceable_predictions, prediction_lock
     from uvilar.tracking.metrics import format_tracking, tracking_summary
     from uvilar.tracking.plot import plot_tracking_run
 
@@ -229,37 +229,38 @@ def run_tracking(checkpoint: str | Path, data: str | Path, split: str, out: str 
     if str(data).startswith("synthetic:"):
         raise UvilarError("tracking needs a sample set with drives and odometry, not synthetic data; "
                           "make one with `uvilar datasets simulate`")
-    model, ckpt = model_from_checkpoint(str(checkpoint), device, model_overrides)
-    dataset, collate = open_dataset(str(data), split, DataConfig.from_dict(ckpt.get("data_config")), stores=stores,
-                                    data_root=data_root)
-    check_class_names(ckpt.get("class_names"), class_names_of(dataset), str(checkpoint), f"--data {data}")
-    rows = track_dataset(model, dataset, collate, config, device=device, quiet=quiet)
-    # only frames with ground truth are scored (a drive recorded with a GNSS log alone has none):
-    # its filtered poses and σ are the result
-    scored = [r for r in rows if r["has_gt"]]
-    if scored:
-        summary = tracking_summary(scored)
-        summary["num_without_gt"] = len(rows) - len(scored)
-        text = format_tracking(summary)
-        if len(scored) < len(rows):
-            text += f"\nNot scored: {len(rows) - len(scored)} frames without ground truth.\n"
-    else:
-        summary = {"num_frames": len(rows), "num_without_gt": len(rows), "scored": False}
-        text = (f"# Tracking\n\n{len(rows)} frames tracked, none with ground truth: nothing to score. "
-                "The filtered poses and σ are in predictions.jsonl.\n")
-    if not quiet and len(scored) < len(rows):
-        print(f"not scored: {len(rows) - len(scored)} of {len(rows)} frames have no ground truth")
+    with prediction_lock(out):  # one writer per TRACK, from before the work to the swap
+        model, ckpt = model_from_checkpoint(str(checkpoint), device, model_overrides)
+        dataset, collate = open_dataset(str(data), split, DataConfig.from_dict(ckpt.get("data_config")), stores=stores,
+                                        data_root=data_root)
+        check_class_names(ckpt.get("class_names"), class_names_of(dataset), str(checkpoint), f"--data {data}")
+        rows = track_dataset(model, dataset, collate, config, device=device, quiet=quiet)
+        # only frames with ground truth are scored (a drive recorded with a GNSS log alone has none):
+        # its filtered poses and σ are the result
+        scored = [r for r in rows if r["has_gt"]]
+        if scored:
+            summary = tracking_summary(scored)
+            summary["num_without_gt"] = len(rows) - len(scored)
+            text = format_tracking(summary)
+            if len(scored) < len(rows):
+                text += f"\nNot scored: {len(rows) - len(scored)} frames without ground truth.\n"
+        else:
+            summary = {"num_frames": len(rows), "num_without_gt": len(rows), "scored": False}
+            text = (f"# Tracking\n\n{len(rows)} frames tracked, none with ground truth: nothing to score. "
+                    "The filtered poses and σ are in predictions.jsonl.\n")
+        if not quiet and len(scored) < len(rows):
+            print(f"not scored: {len(rows) - len(scored)} of {len(rows)} frames have no ground truth")
 
-    def extra(root: Path) -> None:
-        (root / "tracking.json").write_text(json.dumps(summary, indent=1))
-        (root / "tracking.md").write_text(text)
-        if figures > 0 and scored:
-            drives_with_gt = {r["drive"] for r in scored}
-            plot_tracking_run([r for r in scored if r["drive"] in drives_with_gt], root / "figures", figures)
+        def extra(root: Path) -> None:
+            (root / "tracking.json").write_text(json.dumps(summary, indent=1))
+            (root / "tracking.md").write_text(text)
+            if figures > 0 and scored:
+                drives_with_gt = {r["drive"] for r in scored}
+                plot_tracking_run([r for r in scored if r["drive"] in drives_with_gt], root / "figures", figures)
 
-    meta = {"model_name": ckpt["model_name"],
-            "model_config": model.config.to_dict() if model_overrides else ckpt["model_config"],
-            "model_overrides": list(model_overrides), "checkpoint": str(checkpoint),
-            "step": ckpt["step"], "data": str(data), "split": split, "device": device, "images": "real",
-            "tracking": config.to_dict()}
-    return write_predictions(rows, out, meta, force=force, extra_writer=extra)
+        meta = {"model_name": ckpt["model_name"],
+                "model_config": model.config.to_dict() if model_overrides else ckpt["model_config"],
+                "model_overrides": list(model_overrides), "checkpoint": str(checkpoint),
+                "step": ckpt["step"], "data": str(data), "split": split, "device": device, "images": "real",
+                "tracking": config.to_dict()}
+        return write_predictions(rows, out, meta, force=force, extra_writer=extra)
