@@ -7,7 +7,7 @@
 #      Markdown report with figures
 # Outputs go to ./out (override with OUT=...). Rerunning reuses what is there (the store, the
 # sample set, finished runs); RETRAIN=1 trains both models again from scratch.
-# Measured: 8 min 29 s from a fresh clone on the 2-core CPU machine, idle, setup included (demo clock 474 s; STEPS=120, 80 m crops, 2 loader workers, with tracking); far longer when shared.
+# Measured: 8 min 34 s from a fresh clone on the 2-core CPU machine, idle, setup included (demo clock 479 s; STEPS=120, 80 m crops, 2 loader workers, with tracking); far longer when shared.
 # Budget knobs: STEPS (training steps per model, default 120), DRIVES (default 12), FRAMES (per drive, default 16).
 # Input: the Monaco OSM extract DATA/osm/monaco-2016.osm.pbf, with DATA from --data-root DIR, else the DATA
 # environment variable, else ../shared/data beside the repository. The camera rig's calibration ships with uvilar.

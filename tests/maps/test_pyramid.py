@@ -8,12 +8,13 @@ import cv2
 import numpy as np
 import pytest
 
-from tests.maps.conftest import as_version_1
 from uvilar.errors import UvilarError
 from uvilar.maps.grid import Grid
 from uvilar.maps.info import format_info, store_info
 from uvilar.maps.render import read_downsampled, render_png
 from uvilar.maps.store import ClassInfo, StoreMetadata, TileStore, open_store, write_store
+
+from .conftest import as_version_1
 
 SIZE_M = 64.0
 
