@@ -224,7 +224,7 @@ def _occluders(cov: NDArray[np.uint8], class_names: list[str], rng: np.random.Ge
         # nothing stands on the roadway: where a road passes under a building (tunnels, arcades,
         # a footprint displaced onto the kerb) the road stays open, or the car would drive into a wall
         n, labels = cv2.connectedComponents(((b > 127) & ~road).astype(np.uint8), connectivity=4)
-        heights = rng.uniform(*cfg.building_height_m, n).astype(np.float32)
+        heights = np.asarray(rng.uniform(*cfg.building_height_m, n), dtype=np.float32)
         facade = rng.uniform(110, 230, (n, 3)).astype(np.uint8)
         put(labels > 0, 0.0, heights[labels], facade[labels])
     for name, z in (("barrier", cfg.wall_height_m), ("road_divider", (0.3, 0.9))):
