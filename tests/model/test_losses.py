@@ -73,6 +73,13 @@ def test_gaussian_histogram_target_by_hand() -> None:
     torch.testing.assert_close(t, w / w.sum())
 
 
+def test_exact_cell_histogram_target_is_linear_interpolation() -> None:
+    centres = torch.tensor([-1.0, 0.0, 1.0, 2.0])
+    t = gaussian_histogram_target(torch.tensor([0.25, 2.0, 5.0]), centres, 0.0)
+    torch.testing.assert_close(t, torch.tensor([[0.0, 0.75, 0.25, 0.0], [0.0, 0.0, 0.0, 1.0], [0.0, 0.0, 0.0, 1.0]]))
+    torch.testing.assert_close((t * centres).sum(-1), torch.tensor([0.25, 2.0, 2.0]))  # clamped into the range
+
+
 def test_joint_prior_interpolation_is_exact_on_bins_and_linear_between() -> None:
     p = torch.tensor([[0.1, 0.2, 0.3, 0.4]])
     centres = torch.tensor([0.0, 1.0, 2.0, 3.0])

@@ -87,6 +87,48 @@ def test_posterior_loss_rewards_mass_at_the_true_pose_and_skips_truths_outside_t
     assert float(model.posterior_loss(peaked(1, 2, 4), cand, far)) == 0.0
 
 
+def test_exact_cell_posterior_target_is_the_truths_trilinear_weights() -> None:
+    """posterior_sigma_steps 0: the target sits on the truth's 8 neighbouring candidates with its
+    trilinear weights (their mean is the truth), and a posterior equal to it scores lower than the
+    one-step Gaussian (``posterior_sigma_steps`` 1)."""
+    model = tiny(posterior_sigma_steps=0.0)
+    cand = model.reg.candidates(torch.zeros(1, 3))
+    step = cand[0, 1, 1, 1] - cand[0, 0, 0, 0]
+    gt = (cand[0, 1, 2, 3] + torch.tensor([0.25, 0.5, 0.75]) * step).unsqueeze(0)
+    d = (cand - gt.view(1, 1, 1, 1, 3)) / step
+    w = (1 - d.abs()).clamp(min=0).prod(-1)
+    assert int((w > 0).sum()) == 8
+    target = w / w.sum()
+    mean = (target.unsqueeze(-1) * cand).flatten(1, 3).sum(1)
+    torch.testing.assert_close(mean, gt)
+    exact = model.posterior_loss(target, cand, gt)
+    wide = tiny(posterior_sigma_steps=1.0).posterior_loss(target, cand, gt)  # the same posterior scored against the one-step Gaussian
+    blurred = torch.softmax(-0.5 * d.pow(2).sum(-1).flatten(1), -1).view_as(target)
+    assert float(exact) < float(model.posterior_loss(blurred, cand, gt)) - 0.5
+    assert float(wide) > float(tiny(posterior_sigma_steps=1.0).posterior_loss(blurred, cand, gt))
+
+
+def test_exact_cell_joint_loss_is_the_nll_of_the_true_cell() -> None:
+    """joint_sigma_bins 0 (the default): logits peaked on the truth's cell cost ≈ 0 and logits one yaw
+    bin off (towards the prior) cost the full peak height; with a one-bin Gaussian target (the old
+    default) being a bin off costs only ~1/σ² as much, which let the decoder keep the prior's yaw."""
+    exact, blurred = tiny(), tiny(joint_sigma_bins=None, hist_sigma_bins=1.0)
+    reg = exact.reg
+    ny, nx = reg.cyaw.numel(), reg.cx.numel()
+    k, i, j = ny // 2 + 1, nx // 2 + 1, nx // 2 - 2
+    gt = torch.stack([reg.cx[i], reg.cy[j], reg.cyaw[k]]).view(1, 3)
+
+    def peaked(kk: int) -> torch.Tensor:
+        logits = torch.full((1, ny, nx, nx), -20.0)
+        logits[0, kk, i, j] = 20.0
+        return logits
+
+    assert float(exact.joint_loss(peaked(k), gt)) < 1e-3
+    assert float(exact.joint_loss(peaked(k - 1), gt)) > 39.0  # one yaw bin off (towards the prior)
+    off_blurred = float(blurred.joint_loss(peaked(k - 1), gt)) - float(blurred.joint_loss(peaked(k), gt))
+    assert 0 < off_blurred < 0.5 * float(exact.joint_loss(peaked(k - 1), gt))
+
+
 def test_a_tiny_model_overfits_a_tiny_batch() -> None:
     batch = synthetic_batch(n=2, seed=3)
     model = tiny()

@@ -29,8 +29,17 @@ from uvilar.model.warp import curvature_stack, sample_crop, sample_curvature_sta
 
 
 def gaussian_histogram_target(value: Tensor, centers: Tensor, sigma: float) -> Tensor:
-    """Normalized Gaussian targets: value [B], bin centres [N] → [B, N] (sums to 1)."""
+    """Normalized targets: value [B], uniform bin centres [N] → [B, N] (sums to 1).
+
+    ``sigma`` > 0: a Gaussian of that width. ``sigma`` = 0: the exact-cell target — the value's
+    linear-interpolation weights on its two neighbouring bins, so that the cross-entropy is the
+    negative log-likelihood of the truth itself (the template-matching baseline's loss), not of a
+    blurred version: a Gaussian one bin wide is as wide as the fine prior's yaw error and rewards a
+    histogram centred at the prior almost as much as one centred at the truth."""
     v = value.clamp(centers[0], centers[-1]).unsqueeze(-1)
+    if sigma == 0:
+        step = (centers[-1] - centers[0]) / max(centers.numel() - 1, 1)
+        return (1 - ((centers - v) / step).abs()).clamp(min=0)
     g = torch.exp(-0.5 * ((centers - v) / sigma) ** 2)
     return g / g.sum(-1, keepdim=True)
 

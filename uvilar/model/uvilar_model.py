@@ -88,6 +88,12 @@ class UViLARConfig(ModelConfig):
     pose_bins_xy: int = 17  # vote memory ∝ Nv·bins_xy²·bins_yaw
     pose_bins_yaw: int = 9
     hist_sigma_bins: float = 1.0  # σ of the Gaussian histogram targets, in bins
+    # σ of the joint-volume target in bins (None: hist_sigma_bins) and of the registration-posterior
+    # target in candidate steps; 0 = the exact cell (the NLL of the truth, as the baseline is trained).
+    # A one-bin Gaussian is as wide as the fine prior's yaw error: the decoder then learnt to return
+    # the prior's yaw (joint yaw slope 0.01–0.03 against 0.14 with exact targets, same data and budget)
+    joint_sigma_bins: float | None = 0.0
+    posterior_sigma_steps: float = 0.0
     cand_xy: int = 7  # H_s = W_s; cost memory ∝ D·Nv·cand_xy²·cand_yaw
     cand_yaw: int = 5  # D_s
     refine_range_m: float | None = None  # Δx = Δy; None: max(1.5 m, two histogram bins)
@@ -110,6 +116,10 @@ class UViLARConfig(ModelConfig):
         def bad(name: str, why: str) -> UvilarError:
             return UvilarError(f"UViLARConfig.{name} = {getattr(self, name)!r}: {why}")
 
+        for name in ("hist_sigma_bins", "joint_sigma_bins", "posterior_sigma_steps"):
+            v = getattr(self, name)
+            if v is not None and not v >= 0:
+                raise bad(name, "must be ≥ 0 (0: the exact-cell target)")
         for name in ("refine_range_m", "refine_range_deg", "assoc_cell_m"):
             v = getattr(self, name)
             if v is not None and not v > 0:
@@ -359,9 +369,7 @@ class UViLAR(LocalizationModel):
                           for t, p in ((tx, output["hist_x"]), (ty, output["hist_y"]), (tyaw, output["hist_yaw"]))]).sum()
         losses["hist"] = c.w_hist * ce
         if c.w_joint > 0:  # the joint volume itself, so the yaw–lateral ridge is supervised, not only its marginals
-            target = tyaw.view(b, -1, 1, 1) * tx.view(b, 1, -1, 1) * ty.view(b, 1, 1, -1)
-            log_joint = torch.log_softmax(output["joint_logits"].flatten(1).float(), -1)
-            losses["joint"] = c.w_joint * -(target.flatten(1) * log_joint).sum(-1).mean()
+            losses["joint"] = c.w_joint * self.joint_loss(output["joint_logits"], gt)
         losses["coarse"] = c.w_coarse * pose_l1(output["pose_coarse"], gt, c.yaw_weight_m_per_rad)
         if "pose_fine" in output:
             losses["fine"] = c.w_fine * pose_l1(output["pose_fine"], gt, c.yaw_weight_m_per_rad)
@@ -370,9 +378,22 @@ class UViLAR(LocalizationModel):
         losses["total"] = torch.stack(list(losses.values())).sum()
         return losses
 
+    def joint_loss(self, joint_logits: Tensor, gt: Tensor) -> Tensor:
+        """Cross-entropy of the joint pose volume [B, Nφ, Nx, Ny] against p_x ⊗ p_y ⊗ p_φ targets at the
+        truth ``gt`` [B, 3]: ``joint_sigma_bins`` wide (0: the exact cell's trilinear weights, the
+        negative log-likelihood of the true pose; None: the histograms' ``hist_sigma_bins``)."""
+        reg, b = self.reg, gt.shape[0]
+        sig = self.cfg.hist_sigma_bins if self.cfg.joint_sigma_bins is None else self.cfg.joint_sigma_bins
+        tx, ty, tyaw = (gaussian_histogram_target(gt[:, d], centers, sig * step) for d, centers, step
+                        in ((0, reg.cx, reg.step_xy), (1, reg.cy, reg.step_xy), (2, reg.cyaw, reg.step_yaw)))
+        target = tyaw.view(b, -1, 1, 1) * tx.view(b, 1, -1, 1) * ty.view(b, 1, 1, -1)
+        log_joint = torch.log_softmax(joint_logits.flatten(1).float(), -1)
+        return -(target.flatten(1) * log_joint).sum(-1).mean()
+
     def posterior_loss(self, post: Tensor, cand: Tensor, gt: Tensor) -> Tensor:
         """Cross-entropy of the candidate posterior [B, Ds, Hs, Ws] (eq. 14's softmax) against a
-        Gaussian at the true pose, σ = one candidate step per DoF, normalized over the candidates.
+        Gaussian at the true pose, σ = ``posterior_sigma_steps`` candidate steps per DoF (0: the
+        trilinear weights of the exact cell), normalized over the candidates.
 
         The expectation loss alone (``fine``) passes a weak gradient while the posterior is flat
         (the softmax-weighted mean then sits near the coarse pose whatever the costs); this term
@@ -386,8 +407,12 @@ class UViLAR(LocalizationModel):
         d = cand.detach() - gt.view(-1, 1, 1, 1, 3)
         d = torch.cat([d[..., :2], torch.atan2(torch.sin(d[..., 2:]), torch.cos(d[..., 2:]))], -1) / step
         b = post.shape[0]
-        logit = -0.5 * d.pow(2).sum(-1).reshape(b, -1)
-        target = torch.softmax(logit, -1)
+        sig = self.cfg.posterior_sigma_steps
+        if sig == 0:  # the exact cell: trilinear weights of the truth on its 8 neighbouring candidates
+            target = (1 - d.abs()).clamp(min=0).prod(-1).reshape(b, -1)
+            target = target / target.sum(-1, keepdim=True).clamp(min=1e-12)
+        else:
+            target = torch.softmax(-0.5 * (d / sig).pow(2).sum(-1).reshape(b, -1), -1)
         inside = (d.abs().amin(dim=(1, 2, 3)) <= 1.0).all(-1)  # nearest candidate within a step per DoF
         ce = -(target * torch.log(post.reshape(b, -1).clamp(min=1e-12))).sum(-1)
         m = inside.to(ce.dtype)
