@@ -1,5 +1,5 @@
-# U-ViLAR at the demo's budget (scripts/demo.sh): a quarter-width ResNet, smaller BEV features
-# and images, so that training from scratch takes minutes on a 2-core CPU. Same model otherwise.
+# U-ViLAR at the demo's budget (scripts/demo.sh, benchmarks/bench_accuracy.py): a quarter-width ResNet,
+# smaller BEV features and images, so that training from scratch takes minutes on a 2-core CPU.
 base: ../uvilar.yaml
 model:
   name: uvilar
@@ -10,6 +10,17 @@ model:
     la_dim: 16
     pose_range_m: 4.0               # covers the fine preset's ±2 m
     pose_range_deg: 4.0
+    # At a few hundred CPU steps (benchmarks/results/accuracy/heading-experiments.md, same data):
+    # the pose terms dominate the loss (v3) — the association terms shape the features but, weighted
+    # as in the paper, slowed the pose; and the fusion (without positions in the cross-attention)
+    # still costs lateral and heading at this budget (200 steps: 0.41 m / 0.98° with, 0.33 m / 0.92°
+    # without), so it is off here. configs/uvilar.yaml keeps the paper's full model.
+    fusion: false
+    w_joint: 5.0
+    w_posterior: 3.0
+    w_ga: 0.2
+    w_la: 0.1
+    w_pu: 0.1
 train:
   batch_size: 4
   lr: 1.0e-3
