@@ -232,6 +232,34 @@ def test_fusion_cross_attention_carries_no_shared_positions() -> None:
     assert seen == [0.0, 0.0]
 
 
+def test_fusion_map_side_cannot_know_where_the_prior_put_the_map() -> None:
+    """The crop is centred at the prior: any map-cell position inside the fusion leaks it. Moving
+    the map's cells around (here: a random permutation) must move the fused map features with
+    them and leave the fused visual features unchanged; with positions on the map side (the
+    earlier fusion) neither holds."""
+    torch.manual_seed(0)
+    pos_v = grid_cell_centers(4, 4, 4.0, 2.0, 1.0) / 4
+    pos_m = grid_cell_centers(6, 6, 3.0, 3.0, 1.0) / 4
+    fv, fm = torch.randn(1, 16, 4, 4), torch.randn(1, 16, 6, 6)
+    perm = torch.randperm(36)
+    fm_perm = fm.flatten(2)[..., perm].view_as(fm)
+
+    def fused(f: CrossModalFusion, m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        with torch.no_grad():
+            return f(fv, pos_v, m, pos_m)
+
+    fusion = CrossModalFusion(16, 2, 1, 1).eval()
+    v0, m0 = fused(fusion, fm)
+    v1, m1 = fused(fusion, fm_perm)
+    torch.testing.assert_close(v1, v0, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(m1.flatten(2), m0.flatten(2)[..., perm], atol=1e-5, rtol=1e-5)
+    leaky = CrossModalFusion(16, 2, 1, 1, map_positions=True).eval()
+    leaky.load_state_dict(fusion.state_dict())
+    v0, _ = fused(leaky, fm)
+    v1, _ = fused(leaky, fm_perm)
+    assert float((v1 - v0).abs().max()) > 1e-3
+
+
 def test_yaw_is_read_from_the_joint_mode_not_the_marginal_mean() -> None:
     """Yaw and lateral offset trade off along a ridge of the joint posterior; its marginal yaw
     histogram is nearly flat, so the marginal mean returns the box centre (the prior). The read-out

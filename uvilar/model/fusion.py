@@ -60,12 +60,23 @@ class CrossModalFusion(nn.Module):
     (measured: lateral MAE 0.51 m with images vs 0.58 m with grey images). Without them the
     cross-attention exchanges content (what kind of place this is), not the prior's alignment.
     ``cross_positions=True`` restores positions in the cross-attention (for comparison).
+
+    The map side has no positions at all by default (``map_positions=False``): positions in the
+    map's self-attention put "where in the crop am I" into the map features, the crop is centred
+    at the prior, and the content-only cross-attention could still match a visual cell's
+    vehicle-frame position with the map cell at that position under the prior — the same shortcut
+    one step removed. Without them the map side is permutation-equivariant: the fused features
+    depend on what the map shows, not on where the prior put it (the map encoder's convolutions
+    give each cell its local context). The visual side keeps its positions: a cell's range and
+    bearing in the vehicle frame are what the camera knows.
     """
 
-    def __init__(self, dim: int, heads: int, layers: int, kv_stride: int, cross_positions: bool = False) -> None:
+    def __init__(self, dim: int, heads: int, layers: int, kv_stride: int, cross_positions: bool = False,
+                 map_positions: bool = False) -> None:
         super().__init__()
         self.dim = dim
         self.cross_positions = cross_positions
+        self.map_positions = map_positions
         # per layer: SA over visual, SA over map, CA visual→map, CA map→visual
         self.blocks = nn.ModuleList([Attention(dim, heads, kv_stride) for _ in range(4 * layers)])
 
@@ -73,6 +84,8 @@ class CrossModalFusion(nn.Module):
         """fv [B, D, Hv, Wv], fm [B, D, Hm, Wm]; pos_* metric positions [H, W, 2] (normalized)."""
         ev = sine_embedding(pos_v, self.dim).permute(2, 0, 1).unsqueeze(0).expand(fv.shape[0], -1, -1, -1)
         em = sine_embedding(pos_m, self.dim).permute(2, 0, 1).unsqueeze(0).expand(fm.shape[0], -1, -1, -1)
+        if not self.map_positions:
+            em = torch.zeros_like(em)
         for k in range(0, len(self.blocks), 4):
             sa_v, sa_m, ca_v, ca_m = self.blocks[k: k + 4]
             sv = sa_v(fv, ev, fv, ev)

@@ -63,6 +63,9 @@ class UViLARConfig(ModelConfig):
     fusion_heads: int = 4
     fusion_kv_stride: int = 2
     fusion_cross_positions: bool = False  # positions in the cross-attention: lets cells copy the map at the prior
+    # positions in the map's self-attention: the crop is centred at the prior, so they leak it into the
+    # map features (False: the map side of the fusion is permutation-equivariant)
+    fusion_map_positions: bool = False
     # --- PU-guided association (Tables a1/a2)
     association: bool = True
     perceptual_uncertainty: bool = True
@@ -201,7 +204,7 @@ class UViLAR(LocalizationModel):
         self.map_encoder = MapEncoder(in_channels, c.dim, c.map_width, c.map_levels,
                                       MapEncoder.level_for(map_res, c.bev_resolution_m))
         self.fusion = (CrossModalFusion(c.dim, c.fusion_heads, c.fusion_layers, c.fusion_kv_stride,
-                                        c.fusion_cross_positions) if c.fusion else None)
+                                        c.fusion_cross_positions, c.fusion_map_positions) if c.fusion else None)
         use_pu = c.association and c.perceptual_uncertainty
         self.pu = PerceptualUncertainty(c.dim, in_channels) if use_pu else None
         self.ga = GlobalAssociation(use_uncertainty=use_pu)
