@@ -63,3 +63,25 @@ def test_buildings_are_extruded_to_one_height_each_within_the_configured_range()
     for sl in ((slice(10, 30), slice(10, 30)), (slice(50, 70), slice(50, 90))):
         assert np.all(bottom[sl] == 0) and len(np.unique(top[sl])) == 1 and 8.0 <= top[sl][0, 0] <= 20.0
     assert np.all(np.isneginf(top[0:5, 0:5]))   # open ground: no occluder
+
+
+def test_the_road_is_drawn_over_land_use_areas_and_its_markings_over_the_road() -> None:
+    """OSM land-use areas (meadow, farmland) often cover the roads that cross them; the ground the
+    camera sees must still show the road the car drives on — and its centreline — as the map does."""
+    from uvilar.maps.grid import Grid
+    from uvilar.sim.world import GROUND_LOOK, _ground
+
+    names = ["road", "road_centreline", "vegetation"]
+    cov = np.zeros((80, 80, 3), np.uint8)
+    cov[30:50, :, 0] = 255  # a road across
+    cov[39:41, :, 1] = 255  # its centreline
+    cov[:, :, 2] = 255  # all of it inside a meadow
+    img = _ground(cov, names, Grid(0.0, 40.0, 0.5, 80, 80), np.random.default_rng(0)).astype(np.float32)
+
+    def near(region: np.ndarray, name: str) -> bool:
+        return bool(np.abs(np.median(region.reshape(-1, 3), 0) - np.array(GROUND_LOOK[name][0])).max() < 40)
+
+    assert near(img[32:38], "road") and not near(img[32:38], "vegetation")
+    assert near(img[0:20], "vegetation")
+    dashes = img[39:41].reshape(-1, 3).mean(-1)  # dashed: the bright paint on part of the line
+    assert dashes.max() > 180

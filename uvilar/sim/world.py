@@ -42,6 +42,7 @@ GROUND_LOOK: dict[str, tuple[tuple[int, int, int], float]] = {
 STRIPED = ("crossing", "ped_crossing")      # zebra stripes
 DASHED = ("road_centreline", "lane_divider")
 KEEP = ("road", "drivable_area", "road_segment", "lane")   # never perturbed: the car drives on them
+MARKINGS = ("road_centreline", "lane_divider", "road_divider", "stop_line", "crossing", "ped_crossing")  # on the road
 NOT_ON_ROAD = ("building", "tree", "street_furniture", "vegetation", "water", "barrier")
 
 
@@ -182,11 +183,18 @@ def _ground(cov: NDArray[np.uint8], class_names: list[str], grid: Grid, rng: np.
     img[:] = base
     ii, jj = np.mgrid[0:h, 0:w].astype(np.float32)
     xw, yw = grid.origin_x_m + (jj + 0.5) * grid.resolution_m, grid.origin_y_m - (ii + 0.5) * grid.resolution_m
+    colours = {}  # drawn in class order, so the random stream does not depend on the paint order
     for c, name in enumerate(class_names):
         look = GROUND_LOOK.get(name)
-        if look is None or not cov[..., c].any():
-            continue
-        colour = np.array(look[0], np.float32) * rng.uniform(0.9, 1.1, 3).astype(np.float32)
+        if look is not None and cov[..., c].any():
+            colours[c] = np.array(look[0], np.float32) * rng.uniform(0.9, 1.1, 3).astype(np.float32)
+    # paint order: the other areas, then the drivable road over them, then the markings on the road.
+    # OSM land-use areas (meadow, farmland, park) and bridges over water often cover the roads that
+    # cross them; painted in class order they turned the road the car drives on into grass (12 % of
+    # the Bayreuth and 16 % of the Liechtenstein frames), while the map the model reads shows a road
+    for c in sorted(colours, key=lambda c: (class_names[c] in KEEP) + 2 * (class_names[c] in MARKINGS)):
+        name, look = class_names[c], GROUND_LOOK[class_names[c]]
+        colour = colours[c]
         alpha = cov[..., c].astype(np.float32) / 255.0 * look[1]
         if name in STRIPED:  # zebra: half the paint, 0.5 m stripes
             alpha *= (np.sin((xw + yw) * np.pi / 0.5) > 0).astype(np.float32)
