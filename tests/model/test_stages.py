@@ -139,6 +139,26 @@ def test_perceptual_uncertainty_changes_the_decoder_output() -> None:
     assert float((a - b).abs().max()) > 1e-4  # it cancelled to 5e-7 when U_P only entered S_uncert
 
 
+def test_pu_vote_weights_off_leaves_the_votes_equal() -> None:
+    """``pu_vote_weights: false`` (the experiment of heading-experiments.md v16): with the similarity
+    made independent of U_P, changing U_P moves the joint logits only through the vote weights."""
+    batch = synthetic_batch(2, seed=5)
+    moved = {}
+    for on in (True, False):
+        model = tiny(pu_vote_weights=on).eval()
+        assert model.pu is not None and model.ga.mix is not None
+        head = model.pu.unc[-1]
+        assert isinstance(head, torch.nn.Conv2d)
+        with torch.no_grad():
+            model.ga.mix.weight[0, 1].zero_()  # S_uncert = ReLU(S + bias): no U_P in it
+            head.weight.zero_()
+            a = model(batch)["joint_logits"]
+            head.weight.normal_(std=5.0, generator=torch.Generator().manual_seed(0))
+            b = model(batch)["joint_logits"]
+        moved[on] = float((a - b).abs().max())
+    assert moved[True] > 1e-4 and moved[False] < 1e-5
+
+
 def test_local_association_samples_the_map_bev_at_its_own_resolution() -> None:
     """fm0 is on the BEV grid (1 m) while the crop may be 0.5 m/px: sampled at the crop's resolution
     the pairs were twice as far apart. With visual features that are the map's at the true

@@ -78,6 +78,9 @@ class UViLARConfig(ModelConfig):
     la_points: int = 16  # K pairs per window
     la_dim: int = 32
     la_temperature: float = 0.1  # cosine logits / τ; τ = 1 is the paper's literal eq. 8
+    # each visible cell's pose vote weighted by exp(−U_P) (False: equal weights; U_P then acts through
+    # S_uncert and the loss only)
+    pu_vote_weights: bool = True
     # cells of the global association and the pose votes, a multiple of bev_resolution_m (both BEVs
     # average-pooled); None: the coarse histogram's bin, so reloc (2 m bins) associates 2 m cells —
     # 16× less similarity memory and vote sampling than at 1 m — and fine (0.5 m bins) keeps 1 m
@@ -300,7 +303,7 @@ class UViLAR(LocalizationModel):
         # in S_uncert the tiled U_P is constant along each row and cancels in the softmax (except
         # where the ReLU clips)
         w_a = vis_a.flatten(1).float()
-        vote_w = w_a * torch.exp(-u_a.flatten(1).float()) if u_a is not None else w_a
+        vote_w = w_a * torch.exp(-u_a.flatten(1).float()) if u_a is not None and self.cfg.pu_vote_weights else w_a
         reg = self.reg
         # only the cells some camera sees vote (a front camera sees about half the BEV): the
         # others' log P is not sampled at all
