@@ -159,6 +159,31 @@ def test_pu_vote_weights_off_leaves_the_votes_equal() -> None:
     assert moved[True] > 1e-4 and moved[False] < 1e-5
 
 
+def test_vote_confidence_weighs_the_votes_and_is_trained_by_the_pose_loss() -> None:
+    """``vote_confidence``: a learned per-cell confidence multiplies each cell's vote and cost
+    weight. Muting half of the cells must move the joint logits, and the joint and posterior
+    losses (the pose losses, not the segmentation or association terms) must reach its weights."""
+    batch = synthetic_batch(2, seed=7)
+    model = tiny(vote_confidence=True, pu_vote_weights=False)
+    assert model.confidence is not None
+    with torch.no_grad():
+        model.eval()
+        a = model(batch)
+        model.confidence.bias.fill_(-20.0)  # every cell muted except the ones the weight lifts
+        model.confidence.weight.zero_()
+        model.confidence.weight[0, 0] = 40.0  # cells with a positive first channel keep their vote
+        b = model(batch)
+    assert float((a["joint_logits"] - b["joint_logits"]).abs().max()) > 1e-3
+    assert float((a["cost"] - b["cost"]).abs().max()) > 1e-4
+    model = tiny(vote_confidence=True, pu_vote_weights=False).train()
+    assert model.confidence is not None
+    out = model(batch)
+    losses = model.loss(batch, out)
+    (losses["joint"] + losses["posterior"]).backward()
+    g = model.confidence.weight.grad
+    assert g is not None and float(g.abs().sum()) > 0
+
+
 def test_local_association_samples_the_map_bev_at_its_own_resolution() -> None:
     """fm0 is on the BEV grid (1 m) while the crop may be 0.5 m/px: sampled at the crop's resolution
     the pairs were twice as far apart. With visual features that are the map's at the true

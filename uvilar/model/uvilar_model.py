@@ -15,7 +15,7 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
-from torch import Tensor
+from torch import Tensor, nn
 
 from uvilar.batch import Batch
 from uvilar.errors import UvilarError
@@ -81,6 +81,9 @@ class UViLARConfig(ModelConfig):
     # each visible cell's pose vote weighted by exp(−U_P) (False: equal weights; U_P then acts through
     # S_uncert and the loss only)
     pu_vote_weights: bool = True
+    # a per-cell confidence sigmoid(1×1 conv of the visual BEV), trained by the pose losses alone
+    # (the template-matching baseline's), multiplies each cell's vote and registration-cost weight
+    vote_confidence: bool = False
     # cells of the global association and the pose votes, a multiple of bev_resolution_m (both BEVs
     # average-pooled); None: the coarse histogram's bin, so reloc (2 m bins) associates 2 m cells —
     # 16× less similarity memory and vote sampling than at 1 m — and fine (0.5 m bins) keeps 1 m
@@ -211,6 +214,7 @@ class UViLAR(LocalizationModel):
         use_pu = c.association and c.perceptual_uncertainty
         self.pu = PerceptualUncertainty(c.dim, in_channels) if use_pu else None
         self.ga = GlobalAssociation(use_uncertainty=use_pu)
+        self.confidence = nn.Conv2d(c.dim, 1, 1) if c.vote_confidence else None
         self.la = (LocalAssociation(c.dim, c.la_dim, c.la_anchors_per_side, c.la_window_px, c.la_points,
                                     c.la_temperature) if c.association and c.local_association else None)
         refine_m, refine_rad = c.refine_window()
@@ -299,11 +303,16 @@ class UViLAR(LocalizationModel):
         _, log_p = self.ga(fv_a, fm_a, u_a, mv_a.flatten(1))
         out["log_assoc"] = log_p
         weights = visible.flatten(1).float()
+        conf = torch.sigmoid(self.confidence(fv)) if self.confidence is not None else None  # [B, 1, Hv, Wv]
+        if conf is not None:
+            out["vote_confidence"] = conf[:, 0]
         # perceptual uncertainty weighs each cell's vote (exp(−U_P): confident cells count more);
         # in S_uncert the tiled U_P is constant along each row and cancels in the softmax (except
         # where the ReLU clips)
         w_a = vis_a.flatten(1).float()
         vote_w = w_a * torch.exp(-u_a.flatten(1).float()) if u_a is not None and self.cfg.pu_vote_weights else w_a
+        if conf is not None:
+            vote_w = vote_w * pool(conf).flatten(1).float()
         reg = self.reg
         # only the cells some camera sees vote (a front camera sees about half the BEV): the
         # others' log P is not sampled at all
@@ -327,7 +336,8 @@ class UViLAR(LocalizationModel):
             prior = self.reg.joint_prior(px, py, pyaw, cand)
             keep, pts = visible_first(weights > 0, self.vis_points)
             fv_keep = torch.gather(F.normalize(fv.flatten(2), dim=1), 2, keep.unsqueeze(1).expand(-1, fv.shape[1], -1))
-            d_cost = reg.cost(fv_keep, F.normalize(fm, dim=1), pts, torch.gather(weights, 1, keep), map_valid.float(),
+            cost_w = weights * conf.flatten(1).float() if conf is not None else weights
+            d_cost = reg.cost(fv_keep, F.normalize(fm, dim=1), pts, torch.gather(cost_w, 1, keep), map_valid.float(),
                               bev_res, cand)
             fine, post, std = reg.refine(d_cost, prior, cand)
             out.update(pose_fine=fine, posterior=post, candidates=cand, posterior_std=std, cost=d_cost)
