@@ -56,7 +56,9 @@ SETTINGS: dict[str, dict[str, Any]] = {
     # reloc: 2 m / 4° histogram bins (17 bins over ±32 m would be 4 m wide, coarser than the refinement window)
     "reloc": {"noise": "reloc", "crop_size_m": 128.0,
               "uvilar": {"pose_range_m": 32.0, "pose_range_deg": 32.0, "pose_bins_xy": 33, "pose_bins_yaw": 17},
-              "baseline": {"yaw_range_deg": 32.0, "num_rotations": 33}},
+              # the baseline on U-ViLAR's coarse reloc grid: 2 m cells (U-ViLAR associates and votes on 2 m
+              # cells in reloc); at 1 m its training step took 12.4 s against U-ViLAR's 2.4 s, at 2 m 0.56× U-ViLAR's
+              "baseline": {"yaw_range_deg": 32.0, "num_rotations": 33, "bev_resolution_m": 2.0}},
 }
 ABLATIONS = {  # table → config files (the full model is the last row of each table)
     "a1": ["a1_s2_no_association", "a1_s3_no_registration", "a1_s4_neither"],

@@ -99,6 +99,9 @@ RELOC_CASES: tuple[tuple[str, int, dict[str, object]], ...] = (
         "pose_range_m": 32.0, "pose_range_deg": 32.0, "pose_bins_xy": 33, "pose_bins_yaw": 17}}),
     ("configs/demo/baseline.yaml", 1, {"suffix": "-reloc", "crop_m": 128.0, "model": {
         "yaw_range_deg": 32.0, "num_rotations": 33}}),
+    # the baseline on U-ViLAR's coarse reloc grid (2 m cells, as its association; 2° rotations)
+    ("configs/demo/baseline.yaml", 1, {"suffix": "-reloc-2m", "crop_m": 128.0, "model": {
+        "yaw_range_deg": 32.0, "num_rotations": 33, "bev_resolution_m": 2.0}}),
 )
 
 
