@@ -1,0 +1,49 @@
+"""benchmarks/oracle_bev.py: the perfect-BEV search must recover a known pose offset, or its
+information-ceiling figures would say nothing about the models."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+PATH = Path(__file__).resolve().parents[2] / "benchmarks" / "oracle_bev.py"
+
+
+@pytest.fixture(scope="module")
+def oracle():
+    spec = importlib.util.spec_from_file_location("oracle_bev", PATH)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["oracle_bev"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_the_search_recovers_a_known_offset_in_x_y_and_yaw(oracle) -> None:
+    rng = np.random.default_rng(0)
+    blobs = (rng.random((2, 200, 200)) > 0.97).astype(np.float32)
+    raster = F.avg_pool2d(torch.from_numpy(blobs).unsqueeze(0), 5, 1, 2)  # smooth 2-class map, 0.5 m px
+    grid = SimpleNamespace(origin_x_m=0.0, origin_y_m=100.0, resolution_m=0.5, width_px=200, height_px=200)
+    pts = torch.from_numpy(oracle.bev_points(1.0, (0.0, 32.0), 16.0, 80.0, 5.0))
+    gt = torch.tensor([40.0, 55.0, 0.6], dtype=torch.float64)
+    template = F.grid_sample(raster, oracle.to_pixels(oracle.place(gt.view(1, 3), pts), grid).float().unsqueeze(0),
+                             align_corners=False)[0, :, 0].T
+    prior = gt + torch.tensor([1.2, -0.7, math.radians(1.3)], dtype=torch.float64)
+    best, _ = oracle.search(raster, grid, template, pts, prior, 2.2, math.radians(2.2), 23)
+    best, _ = oracle.search(raster, grid, template, pts, best, 0.15, math.radians(0.15), 13)
+    err = (best - gt).abs()
+    assert float(err[:2].max()) < 0.05 and math.degrees(float(err[2])) < 0.05
+
+
+def test_bev_points_stay_inside_the_field_of_view_and_ground_reach(oracle) -> None:
+    pts = oracle.bev_points(1.0, (0.0, 32.0), 16.0, 80.0, 7.0)
+    assert pts[:, 0].min() >= 7.0 and pts[:, 0].max() < 32.0
+    assert np.abs(np.degrees(np.arctan2(pts[:, 1], pts[:, 0]))).max() <= 40.0
