@@ -10,6 +10,7 @@ road, or the heading where the view holds only a few metres of road edge.
 
     .venv/bin/python benchmarks/oracle_bev.py --set out/bench_v3/sets/bayreuth-fine-test \\
         --store out/bench_v3/stores/bayreuth.zarr [--bev-res 1.0] [--no-perturb] [--classes road,building]
+        [--feature-stride 8 --image-size 96,192]   # the BEV as blurred as a feature map of that stride sees it
 
 Occlusion is ignored (the oracle sees behind buildings), so the figures are an upper bound.
 """
@@ -38,6 +39,24 @@ def bev_points(res: float, x_range: tuple[float, float], y_half: float, fov_deg:
     pts = np.stack([gx.ravel(), gy.ravel()], -1)
     keep = (np.abs(np.degrees(np.arctan2(pts[:, 1], pts[:, 0]))) <= fov_deg / 2) & (pts[:, 0] >= min_x)
     return pts[keep]
+
+
+def smear_points(pts: np.ndarray, cam_x: float, cam_h: float, fx: float, fy: float, samples: int = 7) -> np.ndarray:
+    """Where a camera's feature map cannot tell a BEV cell from its neighbours: for each cell [N, 2] the
+    ground points [N, S², 2] that fall in the same feature pixel (±½ a pixel in row and column around
+    the cell's projection; ``fx``, ``fy``: focal lengths in feature pixels, the camera at ``cam_x``
+    forward, ``cam_h`` up, looking ahead). Far cells share a feature row over tens of metres of
+    range: a BEV lifted from that feature map has the same value over all of them."""
+    r = pts[:, 0] - cam_x
+    v = fy * cam_h / r  # feature rows below the horizon
+    u = fx * pts[:, 1] / r  # feature columns left of the centre
+    d = np.linspace(-0.5, 0.5, samples)
+    vv = np.clip(v[:, None, None] + d[None, :, None], 1e-3, None)
+    uu = u[:, None, None] + d[None, None, :]
+    rr = fy * cam_h / vv  # range of each sub-row
+    xs = cam_x + np.broadcast_to(rr, (len(pts), samples, samples))
+    ys = uu * rr / fx
+    return np.stack([xs, ys], -1).reshape(len(pts), samples * samples, 2)
 
 
 def to_pixels(world_xy: torch.Tensor, grid) -> torch.Tensor:
@@ -78,6 +97,9 @@ def main() -> int:
     ap.add_argument("--fov-deg", type=float, default=None, help="default: from the first camera's intrinsics")
     ap.add_argument("--no-perturb", action="store_true", help="the world = the map (sanity check: errors ≈ 0)")
     ap.add_argument("--classes", default="", help="comma list of class names to match on (default: all)")
+    ap.add_argument("--feature-stride", type=int, default=0,
+                    help="smear the perfect BEV as a feature map of this stride would (0: no smearing)")
+    ap.add_argument("--image-size", default="96,192", help="H,W the images are resized to (with --feature-stride)")
     ap.add_argument("--max-frames", type=int, default=0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None)
@@ -100,6 +122,12 @@ def main() -> int:
     below = (cam["height_px"] - k[1, 2]) / k[1, 1]  # the lowest pixel ray's slope below the optical axis
     min_x = c2v[0, 3] + c2v[2, 3] / max(below, 1e-3)
     pts = torch.from_numpy(bev_points(args.bev_res, (0.0, args.reach_m), args.reach_m / 2, fov, min_x))
+    smear = None
+    if args.feature_stride:
+        h_img, w_img = (int(v) for v in args.image_size.split(","))
+        fx = k[0, 0] * w_img / cam["width_px"] / args.feature_stride
+        fy = k[1, 1] * h_img / cam["height_px"] / args.feature_stride
+        smear = torch.from_numpy(smear_points(pts.numpy(), c2v[0, 3], c2v[2, 3], fx, fy))
     names = store.class_names
     chans = [names.index(c) for c in args.classes.split(",") if c] if args.classes else list(range(len(names)))
     cfg = WorldConfig(missing_fraction=0.0, displaced_fraction=0.0, extra_fraction=0.0) if args.no_perturb \
@@ -116,8 +144,13 @@ def main() -> int:
         for f in frames:
             gt = torch.tensor(f["frame"]["pose"], dtype=torch.float64)
             prior = torch.tensor(f["prior_pose"], dtype=torch.float64)
-            g = to_pixels(place(gt.view(1, 3), pts), world.grid).float().unsqueeze(0)
-            template = F.grid_sample(wraster, g, align_corners=False)[0, :, 0].T  # [N, C]
+            if smear is None:
+                g = to_pixels(place(gt.view(1, 3), pts), world.grid).float().unsqueeze(0)
+                template = F.grid_sample(wraster, g, align_corners=False)[0, :, 0].T  # [N, C]
+            else:  # each cell: the mean over the ground its feature pixel covers
+                n, ss = smear.shape[:2]
+                g = to_pixels(place(gt.view(1, 3), smear.reshape(-1, 2)), world.grid).float().unsqueeze(0)
+                template = F.grid_sample(wraster, g, align_corners=False)[0, :, 0].view(-1, n, ss).mean(-1).T
             best, _ = search(raster, world.grid, template, pts, prior, box_m * 1.1, box_rad * 1.1, 23)
             best, _ = search(raster, world.grid, template, pts, best, 0.15, math.radians(0.15), 13)
             d = (best - gt).numpy()
@@ -133,7 +166,8 @@ def main() -> int:
               flush=True)
     e = np.array(errs)
     a = np.abs(e)
-    out = {"frames": len(errs), "bev_res_m": args.bev_res, "fov_deg": fov, "min_ground_x_m": min_x,
+    out = {"frames": len(errs), "bev_res_m": args.bev_res, "feature_stride": args.feature_stride,
+           "image_size": args.image_size if args.feature_stride else None, "fov_deg": fov, "min_ground_x_m": min_x,
            "perturbed": not args.no_perturb, "classes": [names[c] for c in chans],
            "mae": {"lateral_m": a[:, 0].mean(), "longitudinal_m": a[:, 1].mean(), "orientation_deg": a[:, 2].mean()},
            "median": {"lateral_m": np.median(a[:, 0]), "longitudinal_m": np.median(a[:, 1]),

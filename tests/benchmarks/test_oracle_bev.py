@@ -47,3 +47,16 @@ def test_bev_points_stay_inside_the_field_of_view_and_ground_reach(oracle) -> No
     pts = oracle.bev_points(1.0, (0.0, 32.0), 16.0, 80.0, 7.0)
     assert pts[:, 0].min() >= 7.0 and pts[:, 0].max() < 32.0
     assert np.abs(np.degrees(np.arctan2(pts[:, 1], pts[:, 0]))).max() <= 40.0
+
+
+def test_smear_points_cover_one_feature_pixel_and_far_cells_smear_over_more_range(oracle) -> None:
+    pts = np.array([[10.0, 0.0], [30.0, 2.0]])
+    cam_x, cam_h, fx, fy = 1.0, 1.65, 14.0, 23.0
+    sm = oracle.smear_points(pts, cam_x, cam_h, fx, fy)
+    r = sm[..., 0] - cam_x
+    rows, cols = fy * cam_h / r, fx * sm[..., 1] / r
+    r0 = pts[:, 0] - cam_x
+    assert np.all(np.abs(rows - (fy * cam_h / r0)[:, None]) <= 0.5 + 1e-9)
+    assert np.all(np.abs(cols - (fx * pts[:, 1] / r0)[:, None]) <= 0.5 + 1e-9)
+    spread = r.max(1) - r.min(1)
+    assert spread[1] > 5 * spread[0]  # one feature row spans far more ground at 30 m than at 10 m
