@@ -50,21 +50,3 @@ def test_a_mismatched_file_is_a_clear_error(tmp_path: Path) -> None:
 def test_fpn_output_stride_and_channels() -> None:
     fpn = ResNetFPN((1, 1, 1, 1), 8, 16, out_stride=8)
     assert fpn(torch.randn(2, 3, 64, 96)).shape == (2, 16, 8, 12)
-
-
-def test_stride_4_fpn_starts_as_the_upsampled_stride_8_map_and_trains_its_finest_level() -> None:
-    """At stride 4 the layer-1 lateral starts at zero: before training the map is the stride-8 FPN's
-    sum upsampled (no low-level grain in it), and the gradient still reaches the new level."""
-    torch.manual_seed(0)
-    fpn = ResNetFPN((1, 1, 1, 1), 8, 16, out_stride=4).eval()
-    x = torch.randn(1, 3, 64, 96)
-    feats = fpn.resnet(x)
-    coarse = fpn.lateral[-1](feats[-1])
-    for lat, f in zip(reversed(fpn.lateral[1:-1]), reversed(feats[1:-1]), strict=True):
-        coarse = torch.nn.functional.interpolate(coarse, size=f.shape[-2:], mode="bilinear", align_corners=False) + lat(f)
-    up = torch.nn.functional.interpolate(coarse, size=feats[0].shape[-2:], mode="bilinear", align_corners=False)
-    torch.testing.assert_close(fpn(x), fpn.smooth(up))
-    fpn.train()
-    fpn(x).square().mean().backward()
-    g = fpn.lateral[0].weight.grad
-    assert g is not None and float(g.abs().sum()) > 0

@@ -83,12 +83,6 @@ class ResNetFPN(nn.Module):
         self.first_level = {4: 0, 8: 1, 16: 2}[out_stride]
         chans = self.resnet.channels[self.first_level:]
         self.lateral = nn.ModuleList([nn.Conv2d(c, out_dim, 1) for c in chans])
-        if out_stride == 4:
-            # the stride-4 level (layer 1: edges, grain) starts silent, so the map starts as the
-            # upsampled stride-8 one and learns the detail; randomly initialised it dominated the sum
-            # and, on 200 CPU steps, the model stayed at the prior (heading-experiments.md v5, v19)
-            nn.init.zeros_(self.lateral[0].weight)
-            nn.init.zeros_(self.lateral[0].bias)
         self.smooth = nn.Sequential(
             nn.Conv2d(out_dim, out_dim, 3, 1, 1, bias=False), nn.BatchNorm2d(out_dim), nn.ReLU(inplace=True)
         )
