@@ -14,9 +14,9 @@ from uvilar.model.association import (
     soft_targets,
     support_window,
 )
+from uvilar.model.layers import PositiveScale
 from uvilar.model.registration import (
     PoseDecoder,
-    PositiveScale,
     Registration,
     entropy,
     gaussian_histogram_target,

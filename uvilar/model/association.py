@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from uvilar.model.layers import PositiveScale
 from uvilar.model.warp import sample_crop
 
 NEG = -1e4  # masked logit; finite so that fp16 autocast stays finite
@@ -91,9 +92,16 @@ class PerceptualUncertainty(nn.Module):
 
 
 class GlobalAssociation(nn.Module):
-    def __init__(self, use_uncertainty: bool) -> None:
+    """``cosine_scale`` None: S = ⟨fv, fm⟩ / √D (eq. 4 as written). A value: S = cos(fv, fm) · s with a
+    learned temperature s initialised at it. With the dot product the logits of a 1 m association
+    row spread by ≈ 0.12 (|fv| ≈ √D after the view transform's LayerNorm, |fm| ≈ 1.7): after 200
+    steps P peaked at 2× the uniform and eq. 7 stayed at log Nm (8.65 vs 8.76 nats), so the
+    association supervised nothing."""
+
+    def __init__(self, use_uncertainty: bool, cosine_scale: float | None = None) -> None:
         super().__init__()
         self.use_uncertainty = use_uncertainty
+        self.scale = PositiveScale(cosine_scale) if cosine_scale is not None else None
         # the "lightweight CNN" on the 2-channel [S, U_tile] matrix: a 1×1 conv + ReLU
         self.mix = nn.Conv2d(2, 1, 1) if use_uncertainty else None
         if self.mix is not None and self.mix.bias is not None:
@@ -105,7 +113,11 @@ class GlobalAssociation(nn.Module):
         """fv [B, D, Hv, Wv], fm [B, D, Hm, Wm], u [B, 1, Hv, Wv], map_valid [B, Nm] →
         (S_uncert [B, Nv, Nm], log P [B, Nv, Nm])."""
         d = fv.shape[1]
-        s = torch.einsum("bdi,bdj->bij", fv.flatten(2), fm.flatten(2)) / math.sqrt(d)
+        if self.scale is not None:
+            s = torch.einsum("bdi,bdj->bij", F.normalize(fv.flatten(2), dim=1), F.normalize(fm.flatten(2), dim=1))
+            s = s * self.scale()
+        else:
+            s = torch.einsum("bdi,bdj->bij", fv.flatten(2), fm.flatten(2)) / math.sqrt(d)
         if self.mix is not None and u is not None:
             # the 1×1 conv over the channel stack [S, tile(U_P)], evaluated by broadcasting so
             # that neither the tiled field nor the 2-channel stack (2·B·Nv·Nm floats) is built

@@ -21,8 +21,9 @@ from uvilar.batch import Batch
 from uvilar.errors import UvilarError
 from uvilar.model.backbone import ResNetFPN, load_resnet_weights
 from uvilar.model.contract import LocalizationModel, ModelConfig, Prediction
+from uvilar.model.layers import PositiveScale
 from uvilar.model.map_encoder import MapEncoder
-from uvilar.model.registration import PositiveScale, entropy
+from uvilar.model.registration import entropy
 from uvilar.model.view_transform import ViewTransform
 from uvilar.model.warp import grid_cell_centers, warp_to_grid
 

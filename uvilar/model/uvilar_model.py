@@ -71,6 +71,9 @@ class UViLARConfig(ModelConfig):
     perceptual_uncertainty: bool = True
     global_association: bool = True
     local_association: bool = True
+    # None: S = ⟨fv, fm⟩ / √D (eq. 4 as written); a value: cosine similarity × a learned temperature
+    # initialised at it (the dot product left P within 2× of uniform after 200 steps)
+    ga_cosine_scale: float | None = None
     assoc_sigma_m: float = 1.0  # σ_i = assoc_sigma_m + assoc_sigma_per_m · range_i (eq. 6)
     assoc_sigma_per_m: float = 0.03
     la_anchors_per_side: int = 2  # M = anchors² windows
@@ -129,7 +132,7 @@ class UViLARConfig(ModelConfig):
             v = getattr(self, name)
             if v is not None and not v >= 0:
                 raise bad(name, "must be ≥ 0 (0: the exact-cell target)")
-        for name in ("refine_range_m", "refine_range_deg", "assoc_cell_m"):
+        for name in ("refine_range_m", "refine_range_deg", "assoc_cell_m", "ga_cosine_scale"):
             v = getattr(self, name)
             if v is not None and not v > 0:
                 raise bad(name, "must be > 0, or null for the default")
@@ -213,7 +216,7 @@ class UViLAR(LocalizationModel):
                                         c.fusion_cross_positions, c.fusion_map_positions) if c.fusion else None)
         use_pu = c.association and c.perceptual_uncertainty
         self.pu = PerceptualUncertainty(c.dim, in_channels) if use_pu else None
-        self.ga = GlobalAssociation(use_uncertainty=use_pu)
+        self.ga = GlobalAssociation(use_uncertainty=use_pu, cosine_scale=c.ga_cosine_scale)
         self.confidence = nn.Conv2d(c.dim, 1, 1) if c.vote_confidence else None
         self.la = (LocalAssociation(c.dim, c.la_dim, c.la_anchors_per_side, c.la_window_px, c.la_points,
                                     c.la_temperature) if c.association and c.local_association else None)
