@@ -184,3 +184,24 @@ def test_positive_scale_moves_by_orders_of_magnitude_under_adam() -> None:
     assert scale().item() > 100.0
     scale.fill_(3.0)
     assert abs(scale().item() - 3.0) < 1e-4
+
+
+def test_cosine_association_peaks_on_perfect_features_where_the_dot_product_stays_flat() -> None:
+    # perfect features: each visual cell equals its map cell; norms as measured after 200 training
+    # steps (|fv| ≈ √D from the view transform's LayerNorm, |fm| ≈ 1.7)
+    torch.manual_seed(0)
+    d, nm = 32, 64 * 64
+    fm = torch.nn.functional.normalize(torch.randn(1, d, 64, 64), dim=1)
+    truth = torch.randint(0, nm, (50,))
+    fv = fm.flatten(2)[:, :, truth].view(1, d, 5, 10)
+    valid = torch.ones(1, nm, dtype=torch.bool)
+    rows = torch.arange(50)
+    _, log_dot = GlobalAssociation(use_uncertainty=False)(fv * math.sqrt(d), fm * 1.7, None, valid)
+    ga = GlobalAssociation(use_uncertainty=False, cosine_scale=10.0)
+    _, log_cos = ga(fv, fm, None, valid)
+    p_dot, p_cos = log_dot[0, rows, truth].exp(), log_cos[0, rows, truth].detach().exp()
+    assert float(p_dot.median()) < 20 / nm  # within a few times the uniform: eq. 7 cannot fall
+    assert float(p_cos.median()) > 0.3
+    # the temperature is learned: eq. 7 on the true cells pulls it up
+    (-log_cos[0, rows, truth].mean()).backward()
+    assert ga.scale is not None and float(ga.scale.log.grad) < 0
