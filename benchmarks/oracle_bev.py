@@ -88,6 +88,33 @@ def search(raster: torch.Tensor, grid, template: torch.Tensor, pts: torch.Tensor
     return cand[int(s.argmax())], s
 
 
+def locate(raster: torch.Tensor, grid, template: torch.Tensor, pts: torch.Tensor, prior: torch.Tensor,
+           box_m: float, box_rad: float, hypotheses: int = 8) -> torch.Tensor:
+    """Coarse-to-fine search of the prior's box: a 23³ grid, then 13³ grids around the best.
+
+    A box whose coarse step exceeds 0.25 m (``reloc``: 2.9 m / 2.9° over ±30 m / ±30°) is refined
+    level by level (each 13³ grid spans ± one step of the last) from each of the ``hypotheses``
+    best coarse poses, so that a basin narrower than a coarse step is not lost to a wider one."""
+    half_m, half_rad = box_m * 1.1, box_rad * 1.1
+    best, s = search(raster, grid, template, pts, prior, half_m, half_rad, 23)
+    step_m, step_rad = 2 * half_m / 22, 2 * half_rad / 22
+    if step_m <= 0.25:  # the fine box: one more level
+        return search(raster, grid, template, pts, best, 0.15, math.radians(0.15), 13)[0]
+    ox = torch.linspace(-half_m, half_m, 23, dtype=torch.float64)
+    oyaw = torch.linspace(-half_rad, half_rad, 23, dtype=torch.float64)
+    yy, xx, aa = torch.meshgrid(ox, ox, oyaw, indexing="ij")
+    cand = prior + torch.stack([xx.ravel(), yy.ravel(), aa.ravel()], -1)
+    finals = []
+    for start in cand[s.topk(hypotheses).indices]:
+        c, hm, hr = start, step_m, step_rad
+        while hm > 0.15:
+            c, sc = search(raster, grid, template, pts, c, hm, hr, 13)
+            hm, hr = 2 * hm / 12, 2 * hr / 12
+        c, sc = search(raster, grid, template, pts, c, 0.15, math.radians(0.15), 13)
+        finals.append((float(sc.max()), c))
+    return max(finals, key=lambda t: t[0])[1]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--set", type=Path, required=True)
@@ -151,8 +178,7 @@ def main() -> int:
                 n, ss = smear.shape[:2]
                 g = to_pixels(place(gt.view(1, 3), smear.reshape(-1, 2)), world.grid).float().unsqueeze(0)
                 template = F.grid_sample(wraster, g, align_corners=False)[0, :, 0].view(-1, n, ss).mean(-1).T
-            best, _ = search(raster, world.grid, template, pts, prior, box_m * 1.1, box_rad * 1.1, 23)
-            best, _ = search(raster, world.grid, template, pts, best, 0.15, math.radians(0.15), 13)
+            best = locate(raster, world.grid, template, pts, prior, box_m, box_rad)
             d = (best - gt).numpy()
             yaw_err = math.atan2(math.sin(d[2]), math.cos(d[2]))
             fwd = np.array([math.cos(gt[2]), math.sin(gt[2])])

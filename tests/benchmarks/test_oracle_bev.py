@@ -43,6 +43,21 @@ def test_the_search_recovers_a_known_offset_in_x_y_and_yaw(oracle) -> None:
     assert float(err[:2].max()) < 0.05 and math.degrees(float(err[2])) < 0.05
 
 
+def test_locate_recovers_a_reloc_sized_offset(oracle) -> None:
+    rng = np.random.default_rng(1)
+    blobs = (rng.random((2, 400, 400)) > 0.985).astype(np.float32)
+    raster = F.avg_pool2d(torch.from_numpy(blobs).unsqueeze(0), 5, 1, 2)  # 200 m of map at 0.5 m px
+    grid = SimpleNamespace(origin_x_m=0.0, origin_y_m=200.0, resolution_m=0.5, width_px=400, height_px=400)
+    pts = torch.from_numpy(oracle.bev_points(1.0, (0.0, 32.0), 16.0, 80.0, 5.0))
+    gt = torch.tensor([90.0, 110.0, -0.4], dtype=torch.float64)
+    template = F.grid_sample(raster, oracle.to_pixels(oracle.place(gt.view(1, 3), pts), grid).float().unsqueeze(0),
+                             align_corners=False)[0, :, 0].T
+    # 2.9 m / 2.9° coarse steps (a ±30 m / ±30° box): the blobs' basins are narrower than a step
+    prior = gt + torch.tensor([-12.3, 17.1, math.radians(-21.0)], dtype=torch.float64)
+    err = (oracle.locate(raster, grid, template, pts, prior, 30.0, math.radians(30.0)) - gt).abs()
+    assert float(err[:2].max()) < 0.05 and math.degrees(float(err[2])) < 0.05
+
+
 def test_bev_points_stay_inside_the_field_of_view_and_ground_reach(oracle) -> None:
     pts = oracle.bev_points(1.0, (0.0, 32.0), 16.0, 80.0, 7.0)
     assert pts[:, 0].min() >= 7.0 and pts[:, 0].max() < 32.0
