@@ -11,6 +11,8 @@ road, or the heading where the view holds only a few metres of road edge.
     .venv/bin/python benchmarks/oracle_bev.py --set out/bench_v3/sets/bayreuth-fine-test \\
         --store out/bench_v3/stores/bayreuth.zarr [--bev-res 1.0] [--no-perturb] [--classes road,building]
         [--feature-stride 8 --image-size 96,192]   # the BEV as blurred as a feature map of that stride sees it
+    .venv/bin/python benchmarks/oracle_bev.py --set out/bench_v3/sets/bayreuth-reloc-test \
+        --store out/bench_v3/stores/bayreuth.zarr   # reloc: ±30 m / ±30°, refined from the 8 best coarse poses
 
 Occlusion is ignored (the oracle sees behind buildings), so the figures are an upper bound.
 """
