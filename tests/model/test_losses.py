@@ -85,7 +85,8 @@ def test_joint_prior_interpolation_is_exact_on_bins_and_linear_between() -> None
     centres = torch.tensor([0.0, 1.0, 2.0, 3.0])
     out = interp_hist(p, centres, torch.tensor([[0.0, 2.0, 2.5, -0.5, 3.5]]))
     torch.testing.assert_close(out, torch.tensor([[0.1, 0.3, 0.35, 0.05, 0.2]]))
-    reg = Registration(4, 3, 3, 1.0, 0.1, 1.0, 3, 3, 0.5, 0.05, True, True)
+    reg = Registration(4, bins_xy=3, bins_yaw=3, range_m=1.0, range_rad=0.1, hist_sigma_bins=1.0, cand_xy=3,
+                       cand_yaw=3, refine_m=0.5, refine_rad=0.05, use_refinement=True, use_prior=True)
     px = torch.tensor([[0.2, 0.5, 0.3]])
     cand = reg.candidates(torch.zeros(1, 3))
     prior = reg.joint_prior(px, px, px, cand)

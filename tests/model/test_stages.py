@@ -207,8 +207,8 @@ def test_local_association_samples_the_map_bev_at_its_own_resolution() -> None:
             enc[2].weight[:, : enc[2].weight.shape[0], 0, 0] = torch.eye(enc[2].weight.shape[0])
             enc[2].bias.zero_()
     torch.manual_seed(0)
-    loss = model.loss(batch, {**out, "fv0": fv0, "fm0": fm0})["la"] / model.cfg.w_la
-    chance = math.log(model.cfg.la_points)
+    loss = model.loss(batch, {**out, "fv0": fv0, "fm0": fm0})["la"] / model.config.w_la
+    chance = math.log(model.config.la_points)
     assert float(loss.detach()) < 0.5 * chance, (float(loss.detach()), chance)
 
 
@@ -227,7 +227,7 @@ def test_reloc_refinement_window_spans_coarse_bins_and_its_loss_is_active_at_ini
     target for most samples (it had none for 99.9 %)."""
     model = tiny(pose_range_m=16.0, pose_bins_xy=17, pose_range_deg=16.0, pose_bins_yaw=9,
                  refine_range_m=None, refine_range_deg=None)
-    rm, rrad = model.cfg.refine_window()
+    rm, rrad = model.config.refine_window()
     assert rm >= 4.0 - 1e-6 and math.degrees(rrad) >= 8.0 - 1e-6
     batch: Batch = synthetic_batch(2, seed=7)
     far = batch["gt_pose_in_crop"].clone()
@@ -237,7 +237,7 @@ def test_reloc_refinement_window_spans_coarse_bins_and_its_loss_is_active_at_ini
     model.train()
     out = model(batch)
     d = (out["candidates"] - far.view(-1, 1, 1, 1, 3)).abs()
-    step = torch.tensor([2 * rm / (model.cfg.cand_xy - 1)] * 2 + [2 * rrad / (model.cfg.cand_yaw - 1)])
+    step = torch.tensor([2 * rm / (model.config.cand_xy - 1)] * 2 + [2 * rrad / (model.config.cand_yaw - 1)])
     assert bool(((d / step).amin(dim=(1, 2, 3)) <= 1.0).all())
     assert float(model.loss(batch, out)["posterior"].detach()) > 0
     model.eval()  # at inference the window is centred on the coarse pose, whatever the truth

@@ -79,12 +79,12 @@ def test_posterior_loss_rewards_mass_at_the_true_pose_and_skips_truths_outside_t
         logit = -0.5 * ((kk - k) ** 2 + (ii - i) ** 2 + (jj - j) ** 2).float()
         return torch.softmax(logit.flatten(), 0).view(1, ds, hs, ws).repeat(2, 1, 1, 1)
 
-    at_truth = model.posterior_loss(peaked(1, 2, 4), cand, gt)
-    at_centre = model.posterior_loss(peaked(ds // 2, hs // 2, ws // 2), cand, gt)
+    at_truth = model.reg.posterior_loss(peaked(1, 2, 4), cand, gt)
+    at_centre = model.reg.posterior_loss(peaked(ds // 2, hs // 2, ws // 2), cand, gt)
     assert float(at_truth) < float(at_centre) - 1.0
     far = gt.clone()
     far[:, 0] += 10.0  # 10 m beyond the window: no target, no loss
-    assert float(model.posterior_loss(peaked(1, 2, 4), cand, far)) == 0.0
+    assert float(model.reg.posterior_loss(peaked(1, 2, 4), cand, far)) == 0.0
 
 
 def test_exact_cell_posterior_target_is_the_truths_trilinear_weights() -> None:
@@ -101,11 +101,11 @@ def test_exact_cell_posterior_target_is_the_truths_trilinear_weights() -> None:
     target = w / w.sum()
     mean = (target.unsqueeze(-1) * cand).flatten(1, 3).sum(1)
     torch.testing.assert_close(mean, gt)
-    exact = model.posterior_loss(target, cand, gt)
-    wide = tiny(posterior_sigma_steps=1.0).posterior_loss(target, cand, gt)  # the same posterior scored against the one-step Gaussian
+    exact = model.reg.posterior_loss(target, cand, gt)
+    wide = tiny(posterior_sigma_steps=1.0).reg.posterior_loss(target, cand, gt)  # the same posterior scored against the one-step Gaussian
     blurred = torch.softmax(-0.5 * d.pow(2).sum(-1).flatten(1), -1).view_as(target)
-    assert float(exact) < float(model.posterior_loss(blurred, cand, gt)) - 0.5
-    assert float(wide) > float(tiny(posterior_sigma_steps=1.0).posterior_loss(blurred, cand, gt))
+    assert float(exact) < float(model.reg.posterior_loss(blurred, cand, gt)) - 0.5
+    assert float(wide) > float(tiny(posterior_sigma_steps=1.0).reg.posterior_loss(blurred, cand, gt))
 
 
 def test_exact_cell_joint_loss_is_the_nll_of_the_true_cell() -> None:
@@ -123,10 +123,10 @@ def test_exact_cell_joint_loss_is_the_nll_of_the_true_cell() -> None:
         logits[0, kk, i, j] = 20.0
         return logits
 
-    assert float(exact.joint_loss(peaked(k), gt)) < 1e-3
-    assert float(exact.joint_loss(peaked(k - 1), gt)) > 39.0  # one yaw bin off (towards the prior)
-    off_blurred = float(blurred.joint_loss(peaked(k - 1), gt)) - float(blurred.joint_loss(peaked(k), gt))
-    assert 0 < off_blurred < 0.5 * float(exact.joint_loss(peaked(k - 1), gt))
+    assert float(exact.reg.joint_loss(peaked(k), gt)) < 1e-3
+    assert float(exact.reg.joint_loss(peaked(k - 1), gt)) > 39.0  # one yaw bin off (towards the prior)
+    off_blurred = float(blurred.reg.joint_loss(peaked(k - 1), gt)) - float(blurred.reg.joint_loss(peaked(k), gt))
+    assert 0 < off_blurred < 0.5 * float(exact.reg.joint_loss(peaked(k - 1), gt))
 
 
 def test_a_tiny_model_overfits_a_tiny_batch() -> None:

@@ -20,7 +20,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from uvilar.model.layers import PositiveScale
-from uvilar.model.warp import sample_crop
+from uvilar.model.warp import grid_cell_centers, sample_crop
 
 NEG = -1e4  # masked logit; finite so that fp16 autocast stays finite
 U_MAX = 6.0  # bound of the perceptual-uncertainty log-scale
@@ -133,6 +133,24 @@ class GlobalAssociation(nn.Module):
         ce = -(target * log_p).sum(-1)
         m = row_valid.to(ce.dtype)
         return (ce * m).sum() / m.sum().clamp(min=1)
+
+    @staticmethod
+    def loss_at_truth(log_p: Tensor, gt_points_m: Tensor, map_hw: int, cell_m: float, sigma_m: Tensor,
+                      row_valid: Tensor, map_valid: Tensor) -> Tensor:
+        """Eq. 7 against eq. 6's targets at the truth, on each visual cell's support window.
+
+        log_p [B, Nv, Nm] on a map grid of ``map_hw`` × ``map_hw`` cells of ``cell_m``;
+        gt_points_m [B, Nv, 2]: where each visual cell truly lies in the crop frame; sigma_m [Nv]
+        (eq. 6's adaptive σ); row_valid [B, Nv] and map_valid [B, Nm] bool. The targets are zero
+        beyond 3σ, so only the (2r + 1)² cells of :func:`support_window` are evaluated (the same
+        loss as over all Nm cells, at a fraction of the memory)."""
+        half = map_hw * cell_m / 2
+        cells = grid_cell_centers(map_hw, map_hw, half, half, cell_m).to(log_p.device).view(-1, 2)
+        radius = math.ceil(3 * float(sigma_m.max()) / cell_m) + 1
+        idx, inside = support_window(gt_points_m, map_hw, cell_m, radius)
+        ok = inside & torch.gather(map_valid, 1, idx.flatten(1)).view_as(idx)
+        g = soft_targets(gt_points_m, cells[idx], sigma_m, ok)
+        return GlobalAssociation.loss(torch.gather(log_p, 2, idx), g, row_valid & (g.sum(-1) > 0))
 
 
 class LocalAssociation(nn.Module):

@@ -1,7 +1,7 @@
 """The comparison baseline: OrienterNet-style exhaustive template matching.
 
-Visual BEV features (same encoder and view transform as U-ViLAR, so that the comparison
-isolates the matching) and a per-cell confidence form a template that is rotated to each of
+Visual BEV features (the same front end as U-ViLAR, :mod:`uvilar.model.frontend`, so that the
+comparison isolates the matching) and a per-cell confidence form a template that is rotated to each of
 ``num_rotations`` yaws over ±``yaw_range_deg`` and correlated (FFT) with the map features at
 every translation of the crop → a score volume [B, R, Hm, Wm], log-softmax over all of it,
 trained by the negative log-likelihood of the ground-truth cell (OrienterNet, Sarlin et al.
@@ -19,57 +19,44 @@ from torch import Tensor, nn
 
 from uvilar.batch import Batch
 from uvilar.errors import UvilarError
-from uvilar.model.backbone import ResNetFPN, load_resnet_weights
-from uvilar.model.contract import LocalizationModel, ModelConfig, Prediction
+from uvilar.model.contract import ModelConfig, Prediction
+from uvilar.model.frontend import BEVConfig, BEVModel
 from uvilar.model.layers import PositiveScale
-from uvilar.model.map_encoder import MapEncoder
 from uvilar.model.registration import entropy
-from uvilar.model.view_transform import ViewTransform
 from uvilar.model.warp import grid_cell_centers, warp_to_grid
 
 
 @dataclass(frozen=True)
-class TemplateMatchingConfig(ModelConfig):
-    map_resolution_m: float | None = None  # filled from the data
-    backbone_blocks: tuple[int, int, int, int] = (2, 2, 2, 2)
-    backbone_width: int = 64
-    backbone_stride: int = 8
-    pretrained_backbone: str | None = None
+class TemplateMatchingConfig(BEVConfig):
+    """The baseline's settings: the front end's (:class:`~uvilar.model.frontend.BEVConfig`, with
+    fewer feature channels) and the rotations of the template."""
+
     dim: int = 32  # matching feature channels
-    bev_resolution_m: float = 1.0
-    bev_x_range_m: tuple[float, float] = (0.0, 32.0)
-    bev_y_range_m: tuple[float, float] = (-16.0, 16.0)
-    pillar_heights_m: tuple[float, ...] = (0.0, 0.5, 1.5)
-    points_per_pillar: int = 2
-    map_width: int = 16  # full-resolution channels (cost ∝ crop_px²·map_width²)
-    map_levels: int = 4
     num_rotations: int = 17  # score-volume memory and FFT cost ∝ num_rotations
     yaw_range_deg: float = 8.0
 
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.num_rotations < 1:
+            raise UvilarError(f"TemplateMatchingConfig.num_rotations = {self.num_rotations}: must be ≥ 1")
+        if not self.yaw_range_deg >= 0:
+            raise UvilarError(f"TemplateMatchingConfig.yaw_range_deg = {self.yaw_range_deg}: must be ≥ 0")
 
-class TemplateMatching(LocalizationModel):
+
+class TemplateMatching(BEVModel):
     config_class = TemplateMatchingConfig
+    config: TemplateMatchingConfig
+    confidence: nn.Conv2d  # the template's per-cell weight (the front end's confidence head)
     template_points: Tensor  # [T, T, 2] offsets from the vehicle (m, map axes)
     yaws: Tensor  # [R] template rotations (rad)
 
     def __init__(self, config: ModelConfig) -> None:
         if not isinstance(config, TemplateMatchingConfig):
             raise UvilarError(f"TemplateMatching needs a TemplateMatchingConfig, got {type(config).__name__}")
-        if config.in_channels is None or config.map_resolution_m is None:
-            raise UvilarError("in_channels and map_resolution_m are unset; they come from the data")
-        super().__init__(config)
-        c = self.cfg = config
-        in_channels, map_res = int(config.in_channels), float(config.map_resolution_m)
+        super().__init__(config, confidence=True)
+        c = config
         (x0, x1), (y0, y1), r = c.bev_x_range_m, c.bev_y_range_m, c.bev_resolution_m
-        self.hv, self.wv = round((x1 - x0) / r), round((y1 - y0) / r)
         self.x_max, self.y_max = x1, y1
-        self.backbone = ResNetFPN(c.backbone_blocks, c.backbone_width, c.dim, c.backbone_stride)
-        if c.pretrained_backbone:
-            load_resnet_weights(self.backbone.resnet, c.pretrained_backbone)
-        self.view = ViewTransform(c.dim, self.hv, self.wv, x1, y1, r, c.pillar_heights_m, c.points_per_pillar,
-                                  1, 0.05)
-        self.confidence = nn.Conv2d(c.dim, 1, 1)
-        self.map_encoder = MapEncoder(in_channels, c.dim, c.map_width, c.map_levels, MapEncoder.level_for(map_res, r))
         reach = max(math.hypot(a, b) for a in (x0, x1) for b in (y0, y1))
         self.half_px = math.ceil(reach / r)
         t = 2 * self.half_px + 1
@@ -88,7 +75,7 @@ class TemplateMatching(LocalizationModel):
         pose = torch.stack([torch.zeros_like(self.yaws), torch.zeros_like(self.yaws), self.yaws], -1)
         pose = pose.unsqueeze(0).expand(b, -1, -1).reshape(b * r, 1, 1, 3)
         src = fv.unsqueeze(1).expand(-1, r, -1, -1, -1).flatten(0, 1)
-        warped = warp_to_grid(src, self.x_max, self.y_max, self.cfg.bev_resolution_m, pts, pose)
+        warped = warp_to_grid(src, self.x_max, self.y_max, self.config.bev_resolution_m, pts, pose)
         return warped.view(b, r, *warped.shape[1:])
 
     def score_volume(self, fv: Tensor, fm: Tensor) -> Tensor:
@@ -108,40 +95,34 @@ class TemplateMatching(LocalizationModel):
 
     def forward(self, batch: Batch) -> dict[str, Tensor]:
         """→ log_scores [B, R, Hm, Wm] (log-probabilities over rotations × map cells), visible."""
-        images = batch["images"]
-        b, n = images.shape[:2]
-        res = float(batch["map_resolution_m"][0])
-        if abs(res - float(self.cfg.map_resolution_m or 0)) > 1e-6:
-            raise UvilarError(f"batch map_resolution_m {res} differs from the model's {self.cfg.map_resolution_m}")
-        feats = self.backbone(images.flatten(0, 1))
-        fv, visible = self.view(feats.view(b, n, *feats.shape[1:]), batch["intrinsics"], batch["cam_to_vehicle"],
-                                batch["camera_valid"], tuple(images.shape[-2:]))
+        fv, visible = self.visual_bev(batch)
+        b = fv.shape[0]
+        hm, _ = self.map_grid(batch)
         conf = torch.sigmoid(self.confidence(fv)) * visible.unsqueeze(1)
         fv = F.normalize(fv, dim=1) * conf
-        hm = round(batch["map"].shape[-1] * res / self.cfg.bev_resolution_m)
-        fm = F.normalize(self.map_encoder(batch["map"], hm), dim=1)
+        fm = F.normalize(self.map_bev(batch, hm), dim=1)
         scores = self.score_volume(fv, fm)
         norm = conf.flatten(1).sum(-1).clamp(min=1).view(b, 1, 1, 1)
         scores = self.temperature() * scores / norm
-        map_valid = F.adaptive_avg_pool2d(batch["map_valid"].float().unsqueeze(1), hm) > 0.5
+        map_valid = self.map_valid_bev(batch, hm)
         # search only the prior's region (as OrienterNet does with its prior), not the whole crop;
         # a small margin covers offsets drawn along the true heading but expressed in the prior's
         cells = self._cell_poses(hm, scores.device)
-        reach = batch["search_radius_m"].to(scores.device).float().view(b, 1, 1) * 1.05 + self.cfg.bev_resolution_m
+        reach = batch["search_radius_m"].to(scores.device).float().view(b, 1, 1) * 1.05 + self.config.bev_resolution_m
         in_region = (cells[..., 0].abs() <= reach) & (cells[..., 1].abs() <= reach)
         scores = scores.masked_fill(~(map_valid & in_region.unsqueeze(1)), -1e4)
         log_scores = torch.log_softmax(scores.flatten(1), -1).view_as(scores)
         return {"log_scores": log_scores, "visible": visible}
 
     def _cell_poses(self, hm: int, device: torch.device) -> Tensor:
-        half = hm * self.cfg.bev_resolution_m / 2
-        return grid_cell_centers(hm, hm, half, half, self.cfg.bev_resolution_m).to(device)
+        half = hm * self.config.bev_resolution_m / 2
+        return grid_cell_centers(hm, hm, half, half, self.config.bev_resolution_m).to(device)
 
     def loss(self, batch: Batch, output: dict[str, Tensor]) -> dict[str, Tensor]:
         ls = output["log_scores"]
         b, r, hm, _ = ls.shape
         gt = batch["gt_pose_in_crop"].float()
-        res = self.cfg.bev_resolution_m
+        res = self.config.bev_resolution_m
         i = torch.floor(hm / 2 - gt[:, 0] / res).long()
         j = torch.floor(hm / 2 - gt[:, 1] / res).long()
         step = (self.yaws[-1] - self.yaws[0]) / max(r - 1, 1)

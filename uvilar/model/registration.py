@@ -19,6 +19,7 @@
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -168,17 +169,65 @@ def _extend(centers: Tensor) -> Tensor:
     return torch.cat([centers[:1] - step, centers, centers[-1:] + step])
 
 
+def visible_first(visible: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
+    """Indices [B, n] of each sample's visible cells first (n = the largest visible count, at
+    least 1; the tail of a sample with fewer is filled with invisible cells, whose weight stays 0)
+    and their points [B, n, 2] from ``points`` [N, 2]."""
+    n = max(int(visible.sum(-1).max()), 1)
+    order = torch.argsort((~visible).to(torch.int8), dim=-1, stable=True)[:, :n]
+    return order, points[order]
+
+
+def pose_l1(pred: Tensor, gt: Tensor, yaw_weight: float) -> Tensor:
+    """Mean |Δx| + |Δy| + w·|Δyaw| over the batch (yaw difference wrapped; smooth L1 on x, y)."""
+    dyaw = torch.atan2(torch.sin(pred[:, 2] - gt[:, 2]), torch.cos(pred[:, 2] - gt[:, 2]))
+    return (F.smooth_l1_loss(pred[:, :2], gt[:, :2], reduction="none", beta=0.1).sum(-1)
+            + yaw_weight * dyaw.abs()).mean()
+
+
+class VoteEvidence(NamedTuple):
+    """What the pose decoder reads: the association on its cells (§3.2's output)."""
+
+    log_assoc: Tensor  # [B, Na, Nm] log P of each visual association cell over the map's cells
+    points_m: Tensor  # [Na, 2] the visual association cells' centres (vehicle frame)
+    weights: Tensor  # [B, Na] ≥ 0: each cell's vote weight (0: not seen)
+    map_hw: int  # the map association grid is map_hw × map_hw cells
+    resolution_m: Tensor  # [B] the map association cells' size
+
+
+class FeatureEvidence(NamedTuple):
+    """What the refinement compares: the fused BEVs on their own cells."""
+
+    fv: Tensor  # [B, D, Hv, Wv] visual BEV features
+    fm: Tensor  # [B, D, Hm, Wm] map BEV features
+    points_m: Tensor  # [Nv, 2] the visual cells' centres (vehicle frame)
+    weights: Tensor  # [B, Nv] ≥ 0: each cell's cost weight (0: not seen)
+    map_valid: Tensor  # [B, 1, Hm, Wm] float: map cells inside the store
+    resolution_m: Tensor  # [B] the map cells' size
+
+
 class Registration(nn.Module):
+    """§3.3 (eqs. 10–14): votes → joint pose logits → histograms → coarse pose → candidates →
+    cost volume → fine pose; :meth:`forward` runs it, :meth:`loss` supervises it and
+    :meth:`sigma` reads the two-stage estimate's per-DoF standard deviation."""
+
     cx: Tensor
     cy: Tensor
     cyaw: Tensor
     off_xy: Tensor
     off_yaw: Tensor
 
-    def __init__(self, dim: int, bins_xy: int, bins_yaw: int, range_m: float, range_rad: float,
+    def __init__(self, dim: int, *, bins_xy: int, bins_yaw: int, range_m: float, range_rad: float,
                  hist_sigma_bins: float, cand_xy: int, cand_yaw: int, refine_m: float, refine_rad: float,
                  use_refinement: bool, use_prior: bool, vote_scale_init: float = 50.0,
-                 cost_scale_init: float = 50.0, search_prior: bool = True) -> None:
+                 cost_scale_init: float = 50.0, search_prior: bool = True, joint_sigma_bins: float | None = 0.0,
+                 posterior_sigma_steps: float = 0.0, yaw_weight_m_per_rad: float = 20.0) -> None:
+        """Histograms of ``bins_xy`` × ``bins_xy`` × ``bins_yaw`` bins over ±``range_m`` / ±``range_rad``
+        (targets ``hist_sigma_bins`` wide); ``cand_xy`` × ``cand_xy`` × ``cand_yaw`` candidates over
+        ±``refine_m`` / ±``refine_rad`` around the coarse pose (``use_refinement``), the joint prior
+        in eqs. 13–14 (``use_prior``) and the GNSS search prior in the decoder (``search_prior``).
+        ``joint_sigma_bins`` / ``posterior_sigma_steps`` / ``yaw_weight_m_per_rad`` shape the
+        losses (:meth:`loss`)."""
         super().__init__()
         self.register_buffer("cx", torch.linspace(-range_m, range_m, bins_xy), persistent=False)
         self.register_buffer("cy", torch.linspace(-range_m, range_m, bins_xy), persistent=False)
@@ -198,6 +247,9 @@ class Registration(nn.Module):
         nn.init.normal_(last.weight, std=1e-3)
         nn.init.zeros_(last.bias)
         self.use_refinement, self.use_prior = use_refinement, use_prior
+        self.hist_sigma_bins = hist_sigma_bins
+        self.joint_sigma_bins = hist_sigma_bins if joint_sigma_bins is None else joint_sigma_bins
+        self.posterior_sigma_steps, self.yaw_weight = posterior_sigma_steps, yaw_weight_m_per_rad
         self.refine_m, self.refine_rad = refine_m, refine_rad
         self.register_buffer("off_xy", torch.linspace(-refine_m, refine_m, cand_xy), persistent=False)
         self.register_buffer("off_yaw", torch.linspace(-refine_rad, refine_rad, cand_yaw), persistent=False)
@@ -343,3 +395,109 @@ class Registration(nn.Module):
         q = torch.stack(qs, -1).clamp(0, 1)
         var = q * post_std ** 2 + (1 - q) * sd_h ** 2 + q * (1 - q) * (fine - mu_h) ** 2
         return var.add(1e-12).sqrt()
+
+    def forward(self, votes: VoteEvidence, features: FeatureEvidence | None = None,
+                gt: Tensor | None = None) -> dict[str, Tensor]:
+        """The pose from the association → hist_x/y [B, Nx], hist_yaw [B, Nφ], joint_logits
+        [B, Nφ, Nx, Ny], pose_coarse [B, 3], stage_pose [B, 4, 3] (votes, joint, histograms, coarse;
+        no gradient), and with the refinement on (``features`` given) refine_centre [B, 3],
+        candidates [B, Ds, Hs, Ws, 3], cost, posterior [B, Ds, Hs, Ws], posterior_std [B, 3],
+        pose_fine [B, 3]. ``gt`` [B, 3] (training only) places the candidate window
+        (:meth:`training_centre`)."""
+        # only the cells some camera sees vote (a front camera sees about half the BEV): the
+        # others' log P is not sampled at all
+        log_p = votes.log_assoc
+        keep, pts = visible_first(votes.weights > 0, votes.points_m)
+        v = self.decoder.votes(torch.gather(log_p, 1, keep.unsqueeze(-1).expand(-1, -1, log_p.shape[-1])),
+                               votes.map_hw, votes.resolution_m, pts, torch.gather(votes.weights, 1, keep),
+                               self.cx, self.cy, self.cyaw)
+        joint = self.decoder(v, self.cx, self.cy, self.cyaw)
+        px, py, pyaw = self.histograms(joint)
+        coarse = self.coarse_pose(joint, px, py, pyaw)
+        out = {"hist_x": px, "hist_y": py, "hist_yaw": pyaw, "joint_logits": joint, "pose_coarse": coarse}
+        with torch.no_grad():  # the pose after each stage, for the diagnostics (raw votes → joint → histograms)
+            mu_h, _ = self.hist_moments(px, py, pyaw)
+            out["stage_pose"] = torch.stack([self.joint_mode(v * 1e3), self.joint_mode(joint), mu_h,
+                                             coarse.detach()], 1)
+        if not self.use_refinement or features is None:
+            return out
+        centre = self.training_centre(coarse, gt) if gt is not None else coarse
+        cand = self.candidates(centre)
+        prior = self.joint_prior(px, py, pyaw, cand)
+        f = features
+        keep, pts = visible_first(f.weights > 0, f.points_m)
+        fv_keep = torch.gather(F.normalize(f.fv.flatten(2), dim=1), 2, keep.unsqueeze(1).expand(-1, f.fv.shape[1], -1))
+        d_cost = self.cost(fv_keep, F.normalize(f.fm, dim=1), pts, torch.gather(f.weights, 1, keep), f.map_valid,
+                           f.resolution_m, cand)
+        fine, post, std = self.refine(d_cost, prior, cand)
+        out.update(refine_centre=centre, candidates=cand, cost=d_cost, pose_fine=fine, posterior=post,
+                   posterior_std=std)
+        return out
+
+    def loss(self, output: dict[str, Tensor], gt: Tensor, weights: dict[str, float]) -> dict[str, Tensor]:
+        """The registration's weighted loss terms against the true pose ``gt`` [B, 3]: ``hist``
+        (the three histograms' cross-entropies, eq. 10's targets), ``joint`` (:meth:`joint_loss`),
+        ``coarse`` and ``fine`` (:func:`pose_l1`), ``posterior`` (:meth:`posterior_loss`).
+        ``weights`` holds one weight per term; ``joint`` and ``posterior`` are skipped at weight 0."""
+        tx = gaussian_histogram_target(gt[:, 0], self.cx, self.sigma_xy)
+        ty = gaussian_histogram_target(gt[:, 1], self.cy, self.sigma_xy)
+        tyaw = gaussian_histogram_target(gt[:, 2], self.cyaw, self.sigma_yaw)
+        ce = torch.stack([-(t * torch.log(p.clamp(min=1e-12))).sum(-1).mean()
+                          for t, p in ((tx, output["hist_x"]), (ty, output["hist_y"]), (tyaw, output["hist_yaw"]))]).sum()
+        losses = {"hist": weights["hist"] * ce}
+        if weights["joint"] > 0:  # the joint volume itself, so the yaw–lateral ridge is supervised, not only its marginals
+            losses["joint"] = weights["joint"] * self.joint_loss(output["joint_logits"], gt)
+        losses["coarse"] = weights["coarse"] * pose_l1(output["pose_coarse"], gt, self.yaw_weight)
+        if "pose_fine" in output:
+            losses["fine"] = weights["fine"] * pose_l1(output["pose_fine"], gt, self.yaw_weight)
+            if weights["posterior"] > 0:
+                losses["posterior"] = weights["posterior"] * self.posterior_loss(output["posterior"],
+                                                                                 output["candidates"], gt)
+        return losses
+
+    def joint_loss(self, joint_logits: Tensor, gt: Tensor) -> Tensor:
+        """Cross-entropy of the joint pose volume [B, Nφ, Nx, Ny] against p_x ⊗ p_y ⊗ p_φ targets at the
+        truth ``gt`` [B, 3]: ``joint_sigma_bins`` wide (0: the exact cell's trilinear weights, the
+        negative log-likelihood of the true pose)."""
+        b, sig = gt.shape[0], self.joint_sigma_bins
+        tx, ty, tyaw = (gaussian_histogram_target(gt[:, d], centers, sig * step) for d, centers, step
+                        in ((0, self.cx, self.step_xy), (1, self.cy, self.step_xy), (2, self.cyaw, self.step_yaw)))
+        target = tyaw.view(b, -1, 1, 1) * tx.view(b, 1, -1, 1) * ty.view(b, 1, 1, -1)
+        log_joint = torch.log_softmax(joint_logits.flatten(1).float(), -1)
+        return -(target.flatten(1) * log_joint).sum(-1).mean()
+
+    def posterior_loss(self, post: Tensor, cand: Tensor, gt: Tensor) -> Tensor:
+        """Cross-entropy of the candidate posterior [B, Ds, Hs, Ws] (eq. 14's softmax) against a
+        Gaussian at the true pose, σ = ``posterior_sigma_steps`` candidate steps per DoF (0: the
+        trilinear weights of the exact cell), normalized over the candidates.
+
+        The expectation loss alone (``fine``) passes a weak gradient while the posterior is flat
+        (the softmax-weighted mean then sits near the coarse pose whatever the costs); this term
+        trains the cost volume to peak at the truth, as the histogram targets train the pose
+        decoder. Samples whose truth lies more than a step
+        outside the candidate window carry no target (the coarse stage must bring it closer).
+        """
+        step = torch.stack([(self.off_xy[-1] - self.off_xy[0]) / max(self.off_xy.numel() - 1, 1)] * 2
+                           + [(self.off_yaw[-1] - self.off_yaw[0]) / max(self.off_yaw.numel() - 1, 1)])
+        d = cand.detach() - gt.view(-1, 1, 1, 1, 3)
+        d = torch.cat([d[..., :2], torch.atan2(torch.sin(d[..., 2:]), torch.cos(d[..., 2:]))], -1) / step
+        b = post.shape[0]
+        sig = self.posterior_sigma_steps
+        if sig == 0:  # the exact cell: trilinear weights of the truth on its 8 neighbouring candidates
+            target = (1 - d.abs()).clamp(min=0).prod(-1).reshape(b, -1)
+            target = target / target.sum(-1, keepdim=True).clamp(min=1e-12)
+        else:
+            target = torch.softmax(-0.5 * (d / sig).pow(2).sum(-1).reshape(b, -1), -1)
+        inside = (d.abs().amin(dim=(1, 2, 3)) <= 1.0).all(-1)  # nearest candidate within a step per DoF
+        ce = -(target * torch.log(post.reshape(b, -1).clamp(min=1e-12))).sum(-1)
+        m = inside.to(ce.dtype)
+        return (ce * m).sum() / m.sum().clamp(min=1)
+
+    def estimate(self, output: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """The output's pose [B, 3] and per-DoF σ [B, 3]: the fine pose with the two-stage
+        :meth:`mixture_sigma` where the refinement ran, else the coarse pose with the histograms' σ."""
+        px, py, pyaw = output["hist_x"], output["hist_y"], output["hist_yaw"]
+        if "pose_fine" in output:
+            pose = output["pose_fine"]
+            return pose, self.mixture_sigma(pose, output["posterior_std"], output["refine_centre"], px, py, pyaw)
+        return output["pose_coarse"], self.hist_moments(px, py, pyaw)[1]
