@@ -206,8 +206,8 @@ def stage_slopes_hook(model: str, rows: list[dict[str, Any]]) -> dict[str, float
 def diagnose(model: str, pred: Path, summary: dict[str, Any]) -> dict[str, Any]:
     """Add to an evaluation summary what is computed from its prediction rows (σ–error correlation,
     correction slopes, the stage-slope hook)."""
-    from uvilar.demo import uncertainty_calibration, uncertainty_correlation
     from uvilar.engine.infer import read_predictions
+    from uvilar.metrics import uncertainty_calibration, uncertainty_correlation
 
     rows = read_predictions(pred)[1]
     summary["uncertainty_correlation"] = uncertainty_correlation(rows)

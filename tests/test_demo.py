@@ -10,8 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from uvilar.demo import map_panels, rank_average, spearman, square_box
+from uvilar.demo import map_panels, square_box
 from uvilar.errors import UvilarError
+from uvilar.metrics import rank_average, spearman
 
 REPO = Path(__file__).resolve().parents[1]
 

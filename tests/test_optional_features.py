@@ -128,7 +128,7 @@ opl.write_text({ROAD.strip()!r} + "\\n")
 out = Path(sys.argv[1]) / "road.zarr"
 assert main(["maps", "build", str(opl), "--out", str(out), "--workers", "1", "-q"]) == 0
 assert main(["maps", "render", str(out), "--out", str(out.with_suffix(".png"))]) == 0
-from uvilar.demo import spearman
+from uvilar.metrics import spearman
 assert abs(spearman([1, 2, 3, 4, 5], [5, 6, 7, 8, 7]) - 0.8207826816681233) < 1e-12
 print("core ok")
 """

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from uvilar.demo import uncertainty_correlation
+from uvilar.metrics import uncertainty_correlation
 
 
 def rows(lat: np.ndarray, lon: np.ndarray, sigma: np.ndarray, heading: float, delta: float) -> list[dict]:
@@ -38,7 +38,7 @@ def test_each_axis_is_ranked_against_its_own_sigma() -> None:
 
 
 def test_calibration_of_gaussian_errors_with_their_true_sigma() -> None:
-    from uvilar.demo import uncertainty_calibration
+    from uvilar.metrics import uncertainty_calibration
 
     rng = np.random.default_rng(1)
     n = 4000

@@ -22,14 +22,14 @@ from typing import Any
 
 import cv2
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
 from uvilar.datasets.samples import SampleSet, poses_array, read_sample_set
 from uvilar.engine.infer import read_predictions
 from uvilar.errors import UvilarError
 from uvilar.figures import new_figure, save_figure
 from uvilar.maps.store import TileStore, open_store
-from uvilar.metrics import THRESHOLDS, pose_errors, summarize
+from uvilar.metrics import THRESHOLDS, pose_errors, summarize, uncertainty_correlation
 
 COLOURS = ("tab:blue", "tab:red", "tab:purple", "tab:brown")
 TABLE_ROWS = [("lateral MAE (m)", "lateral_m_mae"), ("longitudinal MAE (m)", "longitudinal_m_mae"),
@@ -51,71 +51,6 @@ def compare_table(summaries: Mapping[str, Mapping[str, Any]]) -> str:
             cells.append("–" if v is None else f"{v:.3g}" if isinstance(v, float) else str(v))
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
-
-
-def rank_average(values: ArrayLike) -> NDArray[np.float64]:
-    """Ranks 1…n of ``values`` (float[n]), tied values sharing the mean of their ranks:
-    ``[10, 20, 20, 30] → [1, 2.5, 2.5, 4]``."""
-    x = np.asarray(values, np.float64).ravel()
-    order = np.argsort(x, kind="stable")
-    xs = x[order]
-    starts = np.flatnonzero(np.r_[True, xs[1:] != xs[:-1]])
-    ends = np.r_[starts[1:], x.size]
-    ranks = np.empty(x.size)
-    ranks[order] = np.repeat((starts + ends + 1) / 2.0, ends - starts)  # mean of ranks start+1 … end
-    return ranks
-
-
-def spearman(a: ArrayLike, b: ArrayLike) -> float:
-    """Spearman's rank correlation of two equally long samples: the Pearson correlation of their
-    tie-averaged ranks (as ``scipy.stats.spearmanr``); NaN when either is constant."""
-    ra, rb = rank_average(a), rank_average(b)
-    if ra.size != rb.size:
-        raise ValueError(f"spearman needs samples of one length, got {ra.size} and {rb.size}")
-    da, db = ra - ra.mean(), rb - rb.mean()
-    denom = math.sqrt(float(da @ da) * float(db @ db))
-    return float(da @ db) / denom if denom > 0 else float("nan")
-
-
-def uncertainty_correlation(rows: Sequence[Mapping[str, Any]]) -> dict[str, float]:
-    """Spearman rank correlation of predicted σ with the absolute error: position (σ_xy =
-    √(σx² + σy²)), lateral and longitudinal (σx, σy of the crop frame projected onto the true
-    heading) and orientation (σ_yaw); NaN when the σ or the errors are all equal (a model
-    without uncertainty)."""
-    errs = pose_errors([r["pose_world"] for r in rows], [r["gt_pose_world"] for r in rows])
-    sigma = np.array([r["sigma"] for r in rows], np.float64).reshape(-1, 3)
-    # σ is along the crop (prior) axes; the errors along the true heading, Δ away from them
-    delta = np.array([r["gt_pose_in_crop"][2] for r in rows], np.float64)
-    c2, s2 = np.cos(delta) ** 2, np.sin(delta) ** 2
-    var_x, var_y = sigma[:, 0] ** 2, sigma[:, 1] ** 2
-    out = {}
-    for name, e, s in (("position", errs["position_m"], np.hypot(sigma[:, 0], sigma[:, 1])),
-                       ("lateral", errs["lateral_m"], np.sqrt(s2 * var_x + c2 * var_y)),
-                       ("longitudinal", errs["longitudinal_m"], np.sqrt(c2 * var_x + s2 * var_y)),
-                       ("orientation", errs["orientation_deg"], sigma[:, 2])):
-        e = np.abs(e)
-        out[name] = float("nan") if np.ptp(s) == 0 or np.ptp(e) == 0 else spearman(s, e)
-    return out
-
-
-def uncertainty_calibration(rows: Sequence[Mapping[str, Any]]) -> dict[str, float]:
-    """Fraction of frames whose absolute error lies within 1σ and within 2σ, per DoF (lateral,
-    longitudinal — σx, σy of the crop frame projected onto the true heading — and orientation).
-    A calibrated Gaussian σ gives 0.683 and 0.954; lower = overconfident, higher = underconfident.
-    Keys ``<dof>@1σ`` and ``<dof>@2σ``."""
-    errs = pose_errors([r["pose_world"] for r in rows], [r["gt_pose_world"] for r in rows])
-    sigma = np.array([r["sigma"] for r in rows], np.float64).reshape(-1, 3)
-    delta = np.array([r["gt_pose_in_crop"][2] for r in rows], np.float64)
-    c2, s2 = np.cos(delta) ** 2, np.sin(delta) ** 2
-    var_x, var_y = sigma[:, 0] ** 2, sigma[:, 1] ** 2
-    out: dict[str, float] = {}
-    for name, e, sd in (("lateral", errs["lateral_m"], np.sqrt(s2 * var_x + c2 * var_y)),
-                        ("longitudinal", errs["longitudinal_m"], np.sqrt(c2 * var_x + s2 * var_y)),
-                        ("orientation", errs["orientation_deg"], np.degrees(sigma[:, 2]))):
-        e = np.abs(np.asarray(e, np.float64))
-        for k in (1, 2):
-            out[f"{name}@{k}σ"] = float(np.mean(e < k * sd)) if e.size else float("nan")
-    return out
 
 
 def _save(fig: Any, path: Path) -> None:

@@ -5,11 +5,15 @@ perpendicular to it (left positive), orientation error = smallest absolute angle
 position error = Euclidean. Over a set: MAE and RMSE of |lateral|, |longitudinal| (m) and
 orientation (°); Recall@1/3/5 m lateral and longitudinal, Recall@1/3/5° orientation, position
 Recall@1/3/5 m — the percentage of frames strictly below the threshold.
+
+Of the predicted σ: :func:`uncertainty_correlation` (does σ rank the frames by their error,
+Spearman's ρ) and :func:`uncertainty_calibration` (the fraction of errors within 1σ and 2σ).
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import math
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -93,3 +97,68 @@ def format_tables(summary: dict[str, Any], markdown: bool = False) -> str:
         blocks.append("\n".join(lines))
     title = f"{summary['num_frames']} frames"
     return (f"**{title}**\n\n" if markdown else f"{title}\n") + "\n\n".join(blocks) + "\n"
+
+
+def rank_average(values: ArrayLike) -> NDArray[np.float64]:
+    """Ranks 1…n of ``values`` (float[n]), tied values sharing the mean of their ranks:
+    ``[10, 20, 20, 30] → [1, 2.5, 2.5, 4]``."""
+    x = np.asarray(values, np.float64).ravel()
+    order = np.argsort(x, kind="stable")
+    xs = x[order]
+    starts = np.flatnonzero(np.r_[True, xs[1:] != xs[:-1]])
+    ends = np.r_[starts[1:], x.size]
+    ranks = np.empty(x.size)
+    ranks[order] = np.repeat((starts + ends + 1) / 2.0, ends - starts)  # mean of ranks start+1 … end
+    return ranks
+
+
+def spearman(a: ArrayLike, b: ArrayLike) -> float:
+    """Spearman's rank correlation of two equally long samples: the Pearson correlation of their
+    tie-averaged ranks (as ``scipy.stats.spearmanr``); NaN when either is constant."""
+    ra, rb = rank_average(a), rank_average(b)
+    if ra.size != rb.size:
+        raise ValueError(f"spearman needs samples of one length, got {ra.size} and {rb.size}")
+    da, db = ra - ra.mean(), rb - rb.mean()
+    denom = math.sqrt(float(da @ da) * float(db @ db))
+    return float(da @ db) / denom if denom > 0 else float("nan")
+
+
+def _errors_and_sigmas(rows: Sequence[Mapping[str, Any]]) -> dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]]:
+    """Per DoF: (absolute error [N], predicted σ [N]) of prediction rows — position (σ_xy =
+    √(σx² + σy²)), lateral and longitudinal (σx, σy of the crop frame projected onto the true
+    heading), orientation (°, σ_yaw in rad)."""
+    errs = pose_errors([r["pose_world"] for r in rows], [r["gt_pose_world"] for r in rows])
+    sigma = np.array([r["sigma"] for r in rows], np.float64).reshape(-1, 3)
+    # σ is along the crop (prior) axes; the errors along the true heading, Δ away from them
+    delta = np.array([r["gt_pose_in_crop"][2] for r in rows], np.float64)
+    c2, s2 = np.cos(delta) ** 2, np.sin(delta) ** 2
+    var_x, var_y = sigma[:, 0] ** 2, sigma[:, 1] ** 2
+    return {"position": (np.abs(errs["position_m"]), np.hypot(sigma[:, 0], sigma[:, 1])),
+            "lateral": (np.abs(errs["lateral_m"]), np.sqrt(s2 * var_x + c2 * var_y)),
+            "longitudinal": (np.abs(errs["longitudinal_m"]), np.sqrt(c2 * var_x + s2 * var_y)),
+            "orientation": (np.abs(errs["orientation_deg"]), sigma[:, 2])}
+
+
+def uncertainty_correlation(rows: Sequence[Mapping[str, Any]]) -> dict[str, float]:
+    """Spearman rank correlation of predicted σ with the absolute error: position (σ_xy =
+    √(σx² + σy²)), lateral and longitudinal (σx, σy of the crop frame projected onto the true
+    heading) and orientation (σ_yaw); NaN when the σ or the errors are all equal (a model
+    without uncertainty)."""
+    return {name: float("nan") if np.ptp(s) == 0 or np.ptp(e) == 0 else spearman(s, e)
+            for name, (e, s) in _errors_and_sigmas(rows).items()}
+
+
+def uncertainty_calibration(rows: Sequence[Mapping[str, Any]]) -> dict[str, float]:
+    """Fraction of frames whose absolute error lies within 1σ and within 2σ, per DoF (lateral,
+    longitudinal — σx, σy of the crop frame projected onto the true heading — and orientation).
+    A calibrated Gaussian σ gives 0.683 and 0.954; lower = overconfident, higher = underconfident.
+    Keys ``<dof>@1σ`` and ``<dof>@2σ``."""
+    pairs = _errors_and_sigmas(rows)
+    out: dict[str, float] = {}
+    for name in ("lateral", "longitudinal", "orientation"):
+        e, sd = pairs[name]
+        if name == "orientation":
+            sd = np.degrees(sd)
+        for k in (1, 2):
+            out[f"{name}@{k}σ"] = float(np.mean(e < k * sd)) if e.size else float("nan")
+    return out
