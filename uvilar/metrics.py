@@ -123,7 +123,9 @@ def spearman(a: ArrayLike, b: ArrayLike) -> float:
     return float(da @ db) / denom if denom > 0 else float("nan")
 
 
-def _errors_and_sigmas(rows: Sequence[Mapping[str, Any]]) -> dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]]:
+def _errors_and_sigmas(
+    rows: Sequence[Mapping[str, Any]],
+) -> dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]]:
     """Per DoF: (absolute error [N], predicted σ [N]) of prediction rows — position (σ_xy =
     √(σx² + σy²)), lateral and longitudinal (σx, σy of the crop frame projected onto the true
     heading), orientation (°, σ_yaw in rad)."""
