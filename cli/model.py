@@ -9,12 +9,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from uvilar.errors import UsageError, UvilarError
 
 
-def _device(name: str) -> str:
+def device_arg(name: str) -> str:
     """``--device`` checked: cpu, cuda / cuda:N (a GPU this machine has) or mps."""
     import torch
 
@@ -80,7 +78,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from uvilar.engine.outputs import check_run_dir
     from uvilar.engine.train import train
 
-    device = _device(args.device)
+    device = device_arg(args.device)
     check_run_dir(args.out)  # before the data is read: never train into an input or a foreign folder
     run = apply_overrides(load_run_config(args.config), args.set)
     overrides: dict[str, Any] = {}  # the shortcuts, after --set
@@ -122,95 +120,18 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _figure_writer(model: Any, count: int) -> tuple[Any, Any]:
-    """on_batch collector for the first ``count`` frames and the writer that draws them."""
-    frames: list[dict[str, Any]] = []
+def _infer(args: argparse.Namespace, out: str, figures: int) -> Path:
+    """``uvilar infer``'s options → :func:`uvilar.engine.infer.run_infer`."""
+    from uvilar.engine.infer import run_infer
 
-    def on_batch(batch: dict[str, Any], pred: Any) -> None:
-        for i in range(len(batch["frame_id"])):
-            if len(frames) >= count:
-                return
-            ex = {k: v[i].detach().float().cpu().numpy() for k, v in pred.extras.items()}
-            frames.append({"id": batch["frame_id"][i], "map": batch["map"][i].float().cpu().numpy(),
-                           "res": float(batch["map_resolution_m"][i]),
-                           "gt": batch["gt_pose_in_crop"][i].double().cpu().numpy(),
-                           "pred": pred.pose_in_crop[i].double().cpu().numpy(), "ex": ex})
-
-    def write(root: Path) -> None:
-        import torch
-
-        from uvilar.engine.viz import figure_file_name, plot_frame
-        from uvilar.model.warp import se2_apply
-
-        used: set[str] = set()
-        for f in frames:
-            ex = f["ex"]
-            assoc = None
-            if "assoc_maps" in ex:
-                true_xy = se2_apply(torch.from_numpy(f["gt"]).float().view(1, 3),
-                                    torch.from_numpy(ex["assoc_points"]).float()).numpy()
-                assoc = list(zip(ex["assoc_maps"], true_xy.astype(np.float64), strict=True))
-            unc = ex["uncertainty_field"][0] if "uncertainty_field" in ex else None
-            hists = {k: ex[k] for k in ("hist_x", "hist_y", "hist_yaw") if k in ex}
-            name = figure_file_name(str(f["id"]), used)  # frame ids hold '/': one file per frame all the same
-            plot_frame(root / "figures" / f"{name}.png", f["map"], f["res"], f["gt"], f["pred"], title=str(f["id"]),
-                       uncertainty_field=unc, assoc=assoc, hists=hists)
-
-    return on_batch, write
-
-
-def warn_non_finite(rows: list[dict[str, Any]]) -> None:
-    """One warning line when some frames' pose or σ is NaN / inf (never silently)."""
-    bad = [r["frame_id"] for r in rows
-           if not (np.all(np.isfinite(r["pose_world"])) and np.all(np.isfinite(r["sigma"])))]
-    if bad:
-        print(f"warning: {len(bad)} of {len(rows)} frames have a non-finite pose or σ (e.g. {bad[0]}); check their "
-              "priors, images and map crops", file=sys.stderr)
-
-
-def run_infer(checkpoint: str, data: str, split: str, out: str, device: str, batch_size: int, force: bool,
-              quiet: bool, figures: int, images: str = "real", images_seed: int = 0,
-              stores: dict[str, str] | None = None, data_root: str | None = None,
-              overrides: list[str] | None = None) -> Path:
-    from uvilar.engine.outputs import check_replaceable_predictions, prediction_lock
-
-    device = _device(device)
-    check_replaceable_predictions(out, force)  # before the work: only a prediction folder is replaced
-    with prediction_lock(out):  # one writer per PRED, from before the work to the swap
-        return _infer_locked(checkpoint, data, split, out, device, batch_size, force, quiet, figures, images,
-                             images_seed, stores, data_root, overrides)
-
-
-def _infer_locked(checkpoint: str, data: str, split: str, out: str, device: str, batch_size: int, force: bool,
-                  quiet: bool, figures: int, images: str, images_seed: int, stores: dict[str, str] | None,
-                  data_root: str | None, overrides: list[str] | None) -> Path:
-    from uvilar.engine.checkpoint import check_class_names, class_names_of, model_from_checkpoint
-    from uvilar.engine.config import DataConfig
-    from uvilar.engine.data import image_control, open_dataset
-    from uvilar.engine.infer import predict_dataset, write_predictions
-
-    model, ckpt = model_from_checkpoint(checkpoint, device, overrides or ())
-    # read the data the way the model was trained on it (image size, crop resolution, cameras)
-    dataset, collate = open_dataset(data, split, DataConfig.from_dict(ckpt.get("data_config")), stores=stores,
-                                    data_root=data_root)
-    check_class_names(ckpt.get("class_names"), class_names_of(dataset), str(checkpoint), f"--data {data}")
-    dataset, collate = image_control(dataset, collate, images, images_seed)  # the image-blind controls
-    on_batch, writer = _figure_writer(model, figures) if figures > 0 else (None, None)
-    rows = predict_dataset(model, dataset, collate, batch_size=batch_size, device=device, quiet=quiet,
-                           on_batch=on_batch)
-    warn_non_finite(rows)
-    meta = {"model_name": ckpt["model_name"],
-            "model_config": model.config.to_dict() if overrides else ckpt["model_config"],
-            "model_overrides": list(overrides or []), "checkpoint": str(checkpoint),
-            "step": ckpt["step"], "data": data, "split": split, "device": device, "images": images,
-            "images_seed": images_seed if images == "shuffle" else None}
-    return write_predictions(rows, out, meta, force=force, extra_writer=writer)
+    return run_infer(args.checkpoint, args.data, args.split, out, device=device_arg(args.device),
+                     batch_size=args.batch_size, force=args.force, quiet=args.quiet, figures=figures,
+                     images=args.images, images_seed=args.images_seed, stores=parse_store_args(args.store),
+                     data_root=args.data_root, overrides=args.set)
 
 
 def cmd_infer(args: argparse.Namespace) -> int:
-    out = run_infer(args.checkpoint, args.data, args.split, args.out, args.device, args.batch_size, args.force,
-                    args.quiet, args.figures, args.images, args.images_seed, parse_store_args(args.store),
-                    args.data_root, args.set)
+    out = _infer(args, args.out, args.figures)
     print(f"predictions: {out}")
     return 0
 
@@ -222,9 +143,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         if not (args.checkpoint and args.data):
             raise UsageError("give PRED (a directory from `uvilar infer`) or both --checkpoint and --data")
         out = args.out or str(Path(args.checkpoint).with_suffix("")) + f"-{args.split}-pred"
-        pred = run_infer(args.checkpoint, args.data, args.split, out, args.device, args.batch_size, args.force,
-                         args.quiet, 0, args.images, args.images_seed, parse_store_args(args.store), args.data_root,
-                         args.set)
+        pred = _infer(args, out, figures=0)
     else:
         if args.checkpoint or args.data:
             raise UsageError("give either PRED or --checkpoint with --data, not both")

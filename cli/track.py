@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 
-from cli.model import data_location_args, model_set_arg, whole_number
+from cli.model import data_location_args, device_arg, model_set_arg, parse_store_args, whole_number
 from uvilar.errors import UsageError
 
 
@@ -36,16 +36,13 @@ def _gate(text: str) -> float:
 
 
 def cmd_track(args: argparse.Namespace) -> int:
-    from cli.model import _device
     from uvilar.tracking.metrics import format_tracking, tracking_summary
     from uvilar.tracking.run import TrackConfig, run_tracking
 
-    device = _device(args.device)
+    device = device_arg(args.device)
     gate = None if args.gate.lower() in ("none", "off", "0") else _gate(args.gate)
     cfg = TrackConfig(mode=args.mode, loop=args.loop, fixed_sigma=_fixed_sigma(args.fixed_sigma), gate_p=gate,
                       sigma_scale=_sigma_scale(args.sigma_scale))
-    from cli.model import parse_store_args
-
     out = run_tracking(args.checkpoint, args.data, args.split, args.out, cfg, device=device, force=args.force,
                        quiet=args.quiet, figures=args.figures, stores=parse_store_args(args.store),
                        data_root=args.data_root, model_overrides=args.set)

@@ -1,5 +1,9 @@
 """Inference over a dataset and the prediction format.
 
+:func:`run_infer` is ``uvilar infer``: a checkpoint's model over a split of a sample set (or
+synthetic data) into a prediction directory; :func:`predict_dataset` runs a model over any
+dataset, :func:`write_predictions` / :func:`read_predictions` write and read the format.
+
 ``uvilar infer`` writes a directory (atomically: a temp dir renamed at the end; ``--force`` replaces
 only a prediction folder uvilar wrote, see :mod:`uvilar.engine.outputs`)::
 
@@ -30,8 +34,9 @@ only a prediction folder uvilar wrote, see :mod:`uvilar.engine.outputs`)::
 from __future__ import annotations
 
 import json
+import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +55,56 @@ FORMAT = PREDICTIONS_FORMAT
 
 def _batch_to(batch: Batch, device: torch.device) -> Batch:
     return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+
+
+def run_infer(
+    checkpoint: str | Path, data: str, split: str, out: str | Path, *, device: str = "cpu", batch_size: int = 4,
+    force: bool = False, quiet: bool = False, figures: int = 0, images: str = "real", images_seed: int = 0,
+    stores: dict[str, str] | None = None, data_root: str | None = None, overrides: Sequence[str] = (),
+) -> Path:
+    """Predict every frame of ``split`` of ``data`` (a sample set directory or ``synthetic:N``) with
+    the model of ``checkpoint`` into the prediction directory ``out`` (see the module docstring);
+    returns its path.
+
+    The data is read the way the model was trained on it (the checkpoint's data config: image size,
+    crop resolution, cameras); ``stores`` / ``data_root`` say where the set's tile stores and images
+    are now; ``images`` is an image-blind control (:func:`uvilar.engine.data.image_control`);
+    ``overrides`` are ``model.config.KEY=VALUE`` items; ``figures`` draws the first N frames into
+    ``out/figures/`` (:class:`uvilar.engine.viz.FrameFigures`). ``force`` replaces only a prediction
+    folder uvilar wrote; one writer per ``out`` at a time (:func:`uvilar.engine.outputs.prediction_lock`).
+    """
+    from uvilar.engine.checkpoint import check_class_names, class_names_of, model_from_checkpoint
+    from uvilar.engine.config import DataConfig
+    from uvilar.engine.data import image_control, open_dataset
+    from uvilar.engine.outputs import check_replaceable_predictions, prediction_lock
+    from uvilar.engine.viz import FrameFigures
+
+    check_replaceable_predictions(out, force)  # before the work: only a prediction folder is replaced
+    with prediction_lock(out):  # one writer per PRED, from before the work to the swap
+        model, ckpt = model_from_checkpoint(str(checkpoint), device, overrides)
+        dataset, collate = open_dataset(data, split, DataConfig.from_dict(ckpt.get("data_config")), stores=stores,
+                                        data_root=data_root)
+        check_class_names(ckpt.get("class_names"), class_names_of(dataset), str(checkpoint), f"--data {data}")
+        dataset, collate = image_control(dataset, collate, images, images_seed)  # the image-blind controls
+        drawn = FrameFigures(figures) if figures > 0 else None
+        rows = predict_dataset(model, dataset, collate, batch_size=batch_size, device=device, quiet=quiet,
+                               on_batch=drawn.on_batch if drawn else None)
+        warn_non_finite(rows)
+        meta = {"model_name": ckpt["model_name"],
+                "model_config": model.config.to_dict() if overrides else ckpt["model_config"],
+                "model_overrides": list(overrides), "checkpoint": str(checkpoint),
+                "step": ckpt["step"], "data": data, "split": split, "device": device, "images": images,
+                "images_seed": images_seed if images == "shuffle" else None}
+        return write_predictions(rows, out, meta, force=force, extra_writer=drawn.write if drawn else None)
+
+
+def warn_non_finite(rows: list[dict[str, Any]]) -> None:
+    """One warning line on stderr when some frames' pose or σ is NaN / inf (never silently)."""
+    bad = [r["frame_id"] for r in rows
+           if not (np.all(np.isfinite(r["pose_world"])) and np.all(np.isfinite(r["sigma"])))]
+    if bad:
+        print(f"warning: {len(bad)} of {len(rows)} frames have a non-finite pose or σ (e.g. {bad[0]}); check their "
+              "priors, images and map crops", file=sys.stderr)
 
 
 @torch.no_grad()

@@ -8,6 +8,8 @@ Drawn on :func:`uvilar.figures.new_figure` (no pyplot, no global backend change)
 * :func:`plot_drive` — lateral / longitudinal / orientation error and the per-DoF
   uncertainties along a sequence of frames.
 * :func:`figure_file_name` — a file name per frame id (``a/b``, ``a_b``, ``a b``, ``a:b`` get four).
+* :class:`FrameFigures` — collects the first frames of an inference and draws them with
+  :func:`plot_frame` (``uvilar infer --figures N``).
 """
 
 from __future__ import annotations
@@ -15,13 +17,17 @@ from __future__ import annotations
 import hashlib
 import re
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from uvilar.figures import new_figure, save_figure
 from uvilar.maps.grid import vehicle_to_crop_pixel
+
+if TYPE_CHECKING:
+    from uvilar.batch import Batch
+    from uvilar.model.contract import Prediction
 
 
 def figure_file_name(name: str, used: set[str], max_chars: int = 80) -> str:
@@ -131,3 +137,44 @@ def plot_drive(errors: dict[str, NDArray[np.float64]], uncertainty: NDArray[np.f
     axes[1].legend(fontsize=8)
     fig.tight_layout()
     save_figure(fig, path, dpi=110)
+
+
+class FrameFigures:
+    """The figures of ``uvilar infer --figures N``: :meth:`on_batch` (the ``on_batch`` hook of
+    :func:`uvilar.engine.infer.predict_dataset`) keeps the first ``count`` frames' map crop,
+    ground truth, prediction and the model's extras (U_P, the association, the histograms);
+    :meth:`write` draws one :func:`plot_frame` per frame into ``ROOT/figures/`` (the
+    ``extra_writer`` of :func:`uvilar.engine.infer.write_predictions`)."""
+
+    def __init__(self, count: int) -> None:
+        self.count = count
+        self.frames: list[dict[str, Any]] = []
+
+    def on_batch(self, batch: Batch, pred: Prediction) -> None:
+        for i in range(len(batch["frame_id"])):
+            if len(self.frames) >= self.count:
+                return
+            ex = {k: v[i].detach().float().cpu().numpy() for k, v in pred.extras.items()}
+            self.frames.append({"id": batch["frame_id"][i], "map": batch["map"][i].float().cpu().numpy(),
+                                "res": float(batch["map_resolution_m"][i]),
+                                "gt": batch["gt_pose_in_crop"][i].double().cpu().numpy(),
+                                "pred": pred.pose_in_crop[i].double().cpu().numpy(), "ex": ex})
+
+    def write(self, root: Path) -> None:
+        import torch
+
+        from uvilar.model.warp import se2_apply
+
+        used: set[str] = set()
+        for f in self.frames:
+            ex = f["ex"]
+            assoc = None
+            if "assoc_maps" in ex:  # each visual cell's true position: its crop point moved by the GT pose
+                true_xy = se2_apply(torch.from_numpy(f["gt"]).float().view(1, 3),
+                                    torch.from_numpy(ex["assoc_points"]).float()).numpy()
+                assoc = list(zip(ex["assoc_maps"], true_xy.astype(np.float64), strict=True))
+            unc = ex["uncertainty_field"][0] if "uncertainty_field" in ex else None
+            hists = {k: ex[k] for k in ("hist_x", "hist_y", "hist_yaw") if k in ex}
+            name = figure_file_name(str(f["id"]), used)  # frame ids hold '/': one file per frame all the same
+            plot_frame(root / "figures" / f"{name}.png", f["map"], f["res"], f["gt"], f["pred"],
+                       title=str(f["id"]), uncertainty_field=unc, assoc=assoc, hists=hists)
