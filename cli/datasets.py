@@ -146,8 +146,8 @@ def run_nuscenes(args: argparse.Namespace) -> int:
 
 
 def run_kitti(args: argparse.Namespace) -> int:
-    from uvilar.datasets.kitti import kitti_frames
-    from uvilar.datasets.prepare import FixedPriors, open_stores, prepare_sample_set
+    from uvilar.datasets.kitti import kitti_frames, split_file_crop_size_m, split_file_priors
+    from uvilar.datasets.prepare import open_stores, prepare_sample_set
 
     stores = _stores(args.store)
     args.root, args.split_file = _absolute(args.root), _absolute(args.split_file)
@@ -161,14 +161,12 @@ def run_kitti(args: argparse.Namespace) -> int:
     split_name = args.split_name or (args.split_file.stem if args.split_file else "all")
     fixed = None
     if args.split_file is not None:
-        fixed = FixedPriors(priors, search_radius_m=args.max_shift_m * 2**0.5, search_yaw_deg=args.max_yaw_deg,
-                            params={"split_file": str(args.split_file), "max_shift_m": args.max_shift_m,
-                                    "max_yaw_deg": args.max_yaw_deg})
+        fixed = split_file_priors(priors, args.split_file, args.max_shift_m, args.max_yaw_deg)
     options = {"root": str(args.root), "drives": args.drive, "split_file": None if args.split_file is None
                else str(args.split_file), "step": args.step, "camera": "image_02"}
     kwargs = _prepare_kwargs(args)
     if fixed is not None and kwargs["crop_size_m"] is None:
-        kwargs["crop_size_m"] = 2 * fixed.search_radius_m + 8.0  # the search region plus a margin
+        kwargs["crop_size_m"] = split_file_crop_size_m(fixed)
     path, all_skipped = prepare_sample_set(
         args.out, frames, skipped, stores, split_of=lambda f: split_name, fixed_priors=fixed,
         source={"kind": "kitti"}, options=options, data_root=args.root,

@@ -18,6 +18,8 @@ Split files as used by OrienterNet and Shi et al. (``<date>/<drive>/<frame>.png 
 theta``, values in [−1, 1]) select frames and fix their priors:
 ``prior = gt ⊕ (R(yaw_cam2)·(sx, sy)·max_shift_m, theta·max_yaw_deg)`` — the
 translation is rotated by camera 2's heading exactly as OrienterNet's loader does.
+:func:`split_file_priors` gives these priors the search region they span, and
+:func:`split_file_crop_size_m` the map crop that holds it.
 """
 
 from __future__ import annotations
@@ -34,10 +36,12 @@ from uvilar.datasets.checks import check_number
 from uvilar.datasets.crs import lonlat_heading_to_crs
 from uvilar.datasets.frames import Camera, Frame, Skipped, rotation_rpy
 from uvilar.datasets.odometry import SPEED_KEY, YAW_RATE_KEY
+from uvilar.datasets.prepare import FixedPriors
 from uvilar.errors import UvilarError
 from uvilar.geometry import wrap_angle
 
 CAMERA_INDEX = 2
+SPLIT_CROP_MARGIN_M = 8.0  # map around a split file's search region in each crop
 
 
 def read_calibration_file(path: Path) -> dict[str, NDArray[np.float64]]:
@@ -236,3 +240,17 @@ def split_prior(frame: Frame, shift: NDArray[np.float64], max_shift_m: float, ma
     dx, dy = max_shift_m * (c * shift[0] - s * shift[1]), max_shift_m * (s * shift[0] + c * shift[1])
     return np.array([gt[0] + dx, gt[1] + dy, float(wrap_angle(gt[2] + np.deg2rad(max_yaw_deg) * shift[2]))])
 
+
+def split_file_priors(priors: dict[str, NDArray[np.float64]], split_file: str | Path, max_shift_m: float,
+                      max_yaw_deg: float) -> FixedPriors:
+    """The priors of a split file (from :func:`kitti_frames`) with the search region they span: a
+    shift of up to ``max_shift_m`` along each axis (a radius of √2·``max_shift_m``) and
+    ±``max_yaw_deg``; the split file and the scales are recorded as the noise parameters."""
+    return FixedPriors(priors, search_radius_m=max_shift_m * 2**0.5, search_yaw_deg=max_yaw_deg,
+                       params={"split_file": str(split_file), "max_shift_m": max_shift_m,
+                               "max_yaw_deg": max_yaw_deg})
+
+
+def split_file_crop_size_m(fixed: FixedPriors) -> float:
+    """The map crop side (m) of a split-file set: the search region plus a margin each side."""
+    return 2 * fixed.search_radius_m + SPLIT_CROP_MARGIN_M
