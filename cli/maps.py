@@ -8,11 +8,14 @@ import math
 import re
 from collections.abc import Callable
 from pathlib import Path
-from typing import NoReturn
+from typing import TYPE_CHECKING, NoReturn
 
 from cli import maps_nuscenes
 from uvilar.errors import UsageError
 from uvilar.system import usable_cpus
+
+if TYPE_CHECKING:
+    from uvilar.maps.build import BuildResult
 
 # flags whose values are comma-separated numbers, e.g. a western bbox -3.71,40.4,-3.69,40.42
 _NUMBER_LIST_FLAGS = ("--bbox", "--center", "--center-lonlat")
@@ -125,7 +128,9 @@ def cmd_build(args: argparse.Namespace) -> int:
     from uvilar.maps.taxonomy import Taxonomy
 
     if args.nuscenes:
-        return maps_nuscenes.cmd_build_nuscenes(args)
+        for result in maps_nuscenes.build_from_args(args):
+            _report_build(result, args.quiet)
+        return 0
     if not args.source:
         raise UsageError("maps build needs a SOURCE (an OSM extract) or --nuscenes DATAROOT --map NAME")
     from uvilar.maps.build import MAX_GRID_PIXELS
@@ -142,10 +147,7 @@ def cmd_build(args: argparse.Namespace) -> int:
     return 0
 
 
-def _report_build(result: object, quiet: bool) -> None:
-    from uvilar.maps.build import BuildResult
-
-    assert isinstance(result, BuildResult)
+def _report_build(result: BuildResult, quiet: bool) -> None:
     g = result.metadata.grid
     verb = "reused existing" if result.reused else f"built in {result.seconds:.1f} s:"
     features = result.metadata.stats.get("features")
@@ -173,14 +175,13 @@ def cmd_render(args: argparse.Namespace) -> int:
     if args.center:
         center = _floats(args.center, 2, "--center")
     elif args.center_lonlat:
-        import pyproj
+        from uvilar.maps.projection import lonlat_to_crs
 
         lon, lat = _floats(args.center_lonlat, 2, "--center-lonlat")
         if not (-180 <= lon <= 180 and -90 <= lat <= 90):
             raise UsageError(f"--center-lonlat {args.center_lonlat!r} is not LON,LAT in degrees "
                              "(-180 … 180, -90 … 90); give longitude first")
-        t = pyproj.Transformer.from_crs("EPSG:4326", store.crs, always_xy=True)
-        center = t.transform(lon, lat)
+        center = lonlat_to_crs(lon, lat, store.crs)
         if not all(math.isfinite(v) for v in center):
             raise UsageError(f"--center-lonlat {args.center_lonlat!r} cannot be placed in the store's CRS; "
                              "give a point on the map, or --center X,Y in metres")

@@ -1,15 +1,20 @@
 """The nuScenes part of `uvilar maps build`: ``--nuscenes DATAROOT --map NAME|all``.
 
 ``cli/maps.py`` adds these options to its build parser (:func:`add_arguments`) and hands
-the command over (:func:`cmd_build_nuscenes`) when ``--nuscenes`` is given.
+the command over (:func:`build_from_args`) when ``--nuscenes`` is given; it reports the
+results. This module imports nothing from ``cli.maps``.
 """
 
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
 
 from uvilar.errors import UsageError
 from uvilar.maps.nuscenes.frame import MAP_NAMES
+
+if TYPE_CHECKING:
+    from uvilar.maps.build import BuildResult
 
 MAP_CHOICES = (*MAP_NAMES, "all")
 
@@ -23,8 +28,8 @@ def add_arguments(build: argparse.ArgumentParser) -> None:
                         "--out is then a folder)")
 
 
-def cmd_build_nuscenes(args: argparse.Namespace) -> int:
-    from cli.maps import _report_build
+def build_from_args(args: argparse.Namespace) -> list[BuildResult]:
+    """``maps build --nuscenes DATAROOT --map NAME|all`` checked and run: one result per store."""
     from uvilar.maps.build import MAX_GRID_PIXELS
     from uvilar.maps.nuscenes.stores import build_nuscenes
     from uvilar.maps.nuscenes.taxonomy import HDTaxonomy
@@ -39,10 +44,6 @@ def cmd_build_nuscenes(args: argparse.Namespace) -> int:
         if value:
             raise UsageError(f"{flag} applies to OSM sources; nuScenes stores use the map's own frame")
     taxonomy = HDTaxonomy.from_file(args.taxonomy) if args.taxonomy else None
-    results = build_nuscenes(args.nuscenes, args.nuscenes_map, args.out, taxonomy=taxonomy,
-                             resolution_m=args.resolution, workers=args.workers, scheduler=args.scheduler,
-                             force=args.force, quiet=args.quiet,
-                             max_pixels=args.max_pixels or MAX_GRID_PIXELS)
-    for result in results:
-        _report_build(result, args.quiet)
-    return 0
+    return build_nuscenes(args.nuscenes, args.nuscenes_map, args.out, taxonomy=taxonomy,
+                          resolution_m=args.resolution, workers=args.workers, scheduler=args.scheduler,
+                          force=args.force, quiet=args.quiet, max_pixels=args.max_pixels or MAX_GRID_PIXELS)

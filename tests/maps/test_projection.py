@@ -49,3 +49,12 @@ def test_matching_utm_zone_fits() -> None:
 def test_unknown_crs_message() -> None:
     with pytest.raises(UvilarError, match="not a CRS pyproj understands"):
         Projector("EPSG:999999")
+
+
+def test_lonlat_to_crs_places_a_point_or_names_the_crs() -> None:
+    from uvilar.maps.projection import lonlat_to_crs
+
+    x, y = lonlat_to_crs(9.0, 0.0, "EPSG:32632")  # UTM 32N's central meridian on the equator
+    assert x == pytest.approx(500_000.0) and y == pytest.approx(0.0, abs=1e-6)
+    with pytest.raises(UvilarError, match="'nope' is not one pyproj understands"):
+        lonlat_to_crs(9.0, 0.0, "nope")

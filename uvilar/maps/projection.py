@@ -2,6 +2,7 @@
 
 By default a local transverse Mercator centred on the data (scale error < 1e-5 within
 ~30 km of the centre); or any projected, metre-based CRS the user names with ``--crs``.
+:func:`lonlat_to_crs` places one WGS84 point in any CRS pyproj knows (a store's).
 """
 
 from __future__ import annotations
@@ -103,6 +104,18 @@ class Projector:
                 f"{convergence_deg:.1f}°; use the local UTM zone or leave --crs out for an "
                 "automatic local transverse Mercator")
         return err
+
+
+def lonlat_to_crs(lon_deg: float, lat_deg: float, crs: str) -> tuple[float, float]:
+    """A WGS84 point (degrees) → (x, y) in ``crs``; NaN or inf where ``crs`` cannot place it
+    (outside a projection's domain)."""
+    try:
+        t = pyproj.Transformer.from_crs("EPSG:4326", crs, always_xy=True)
+    except pyproj.exceptions.CRSError as e:
+        raise UvilarError(f"CRS {crs!r} is not one pyproj understands ({e}); give the position in the "
+                          "CRS's own metres instead (--center X,Y)") from None
+    x, y = _transform(t, lon_deg, lat_deg)
+    return float(x), float(y)
 
 
 def _transform(t: pyproj.Transformer, a: ArrayLike, b: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
