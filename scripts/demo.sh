@@ -69,7 +69,7 @@ for model in uvilar baseline; do
     --mode sigma --figures 1 --force -q > /dev/null
 done
 
-.venv/bin/python -m uvilar.demo --set "$SET" --pred "U-ViLAR=$OUT/eval/uvilar" --pred "baseline=$OUT/eval/baseline" \
+uv demo --set "$SET" --pred "U-ViLAR=$OUT/eval/uvilar" --pred "baseline=$OUT/eval/baseline" \
   --track "U-ViLAR + EKF=$OUT/track/uvilar" --track "baseline + EKF=$OUT/track/baseline" \
   --out "$OUT/report" --title "U-ViLAR demo: simulated drives through Monaco" \
   --note "Both models: configs/demo/*.yaml, $STEPS training steps each, trained by scripts/demo.sh on a CPU." \

@@ -90,3 +90,35 @@ def test_demo_script_says_where_its_data_is_missing(tmp_path: Path) -> None:
     r = subprocess.run(["bash", str(REPO / "scripts" / "demo.sh"), "--bogus"], env=env, capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 2 and "usage: bash scripts/demo.sh [--data-root DIR]" in r.stderr
+
+
+def test_uvilar_demo_passes_its_options_to_write_report(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    import uvilar.demo
+    from cli.main import main
+
+    seen: dict[str, object] = {}
+
+    def fake_report(out: Path, set_dir: Path, preds: dict[str, str], **kwargs: object) -> Path:
+        seen.update(out=out, set_dir=set_dir, preds=preds, **kwargs)
+        return out / "report.md"
+
+    monkeypatch.setattr(uvilar.demo, "write_report", fake_report)
+    rc = main(["demo", "--set", str(tmp_path / "set"), "--pred", "U-ViLAR=a/pred", "--pred", "base=b=c",
+               "--track", "U-ViLAR + EKF=t", "--out", str(tmp_path / "r"), "--title", "T", "--note", "n1",
+               "--note", "n2"])
+    assert rc == 0 and capsys.readouterr().out.strip() == str(tmp_path / "r" / "report.md")
+    assert seen == {"out": tmp_path / "r", "set_dir": tmp_path / "set", "preds": {"U-ViLAR": "a/pred", "base": "b=c"},
+                    "title": "T", "notes": ["n1", "n2"], "tracks": {"U-ViLAR + EKF": "t"}}
+
+
+def test_uvilar_demo_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from cli.main import main
+
+    assert main(["demo", "--set", str(tmp_path), "--pred", "no-equals", "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert err == "uvilar: error: --pred 'no-equals' must be NAME=DIR\n"
+    assert main(["demo", "--set", str(tmp_path / "none"), "--pred", "m=p", "--out", str(tmp_path / "r")]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("uvilar: error: ") and err.count("\n") == 1 and "Traceback" not in err
+    assert not (tmp_path / "r").exists()

@@ -1,8 +1,8 @@
 """The demo's report: metric tables side by side and pictures, as Markdown (``scripts/demo.sh``).
 
-``python -m uvilar.demo --set SET --pred U-ViLAR=PRED_A --pred baseline=PRED_B --out REPORT``
-reads the sample set and the ``uvilar evaluate`` outputs (``PRED/evaluation.json``,
-``PRED/predictions.jsonl``) and writes::
+:func:`write_report` (``uvilar demo --set SET --pred U-ViLAR=PRED_A --pred baseline=PRED_B
+--out REPORT``) reads the sample set and the ``uvilar evaluate`` outputs
+(``PRED/evaluation.json``, ``PRED/predictions.jsonl``) and writes::
 
     REPORT/report.md          tables (one column per model), uncertainty–error correlation, figures
     REPORT/map.png            the map with the training and held-out trajectories
@@ -12,7 +12,6 @@ reads the sample set and the ``uvilar evaluate`` outputs (``PRED/evaluation.json
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 from collections.abc import Mapping, Sequence
@@ -300,9 +299,9 @@ def write_report(out_dir: str | Path, set_dir: str | Path, preds: Mapping[str, s
                  tracks: Mapping[str, str | Path] | None = None) -> Path:
     """Write ``report.md`` and its figures to ``out_dir``; returns the report's path. ``tracks``:
     tracking runs (name → ``uvilar track`` directory) for a sequential-localization section."""
+    ss = read_sample_set(set_dir)  # before the report folder is made: a wrong --set leaves nothing behind
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    ss = read_sample_set(set_dir)
     store = open_store(next(iter(ss.stores.values())))
     summaries, rows = {}, {}
     for name, pred in preds.items():
@@ -339,33 +338,3 @@ def write_report(out_dir: str | Path, set_dir: str | Path, preds: Mapping[str, s
     path.write_text("\n".join(lines))
     (out / "summary.json").write_text(json.dumps({"metrics": summaries, "uncertainty_correlation": corr}, indent=1))
     return path
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m uvilar.demo", description="write the demo report")
-    p.add_argument("--set", required=True, type=Path)
-    p.add_argument("--pred", action="append", required=True, metavar="NAME=PRED", help="model name = PRED dir")
-    p.add_argument("--out", required=True, type=Path)
-    p.add_argument("--title", default="U-ViLAR demo")
-    p.add_argument("--note", action="append", default=[], help="a line of text under the title, repeatable")
-    p.add_argument("--track", action="append", default=[], metavar="NAME=TRACK",
-                   help="a tracking run (`uvilar track --out TRACK`) for the tracking section, repeatable")
-    args = p.parse_args(argv)
-    preds: dict[str, str | Path] = {}
-    tracks: dict[str, str | Path] = {}
-    for flag, items, into in (("--pred", args.pred, preds), ("--track", args.track, tracks)):
-        for item in items:
-            name, sep, path = item.partition("=")
-            if not sep:
-                p.error(f"{flag} {item!r} must be NAME=DIR")
-            into[name] = path
-    try:
-        print(write_report(args.out, args.set, preds, title=args.title, notes=args.note, tracks=tracks))
-    except UvilarError as e:
-        print(f"uvilar: {e}")
-        return 1
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
