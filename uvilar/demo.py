@@ -27,6 +27,7 @@ from uvilar.datasets.samples import SampleSet, poses_array, read_sample_set
 from uvilar.engine.infer import read_predictions
 from uvilar.errors import UvilarError
 from uvilar.figures import new_figure, save_figure
+from uvilar.maps.colours import blend_classes, class_colours
 from uvilar.maps.store import TileStore, open_store
 from uvilar.metrics import THRESHOLDS, pose_errors, summarize, uncertainty_correlation
 
@@ -57,13 +58,9 @@ def _save(fig: Any, path: Path) -> None:
 
 
 def _class_rgb(store: TileStore, coverage: NDArray[np.uint8]) -> NDArray[np.float64]:
-    """Coverage [C, H, W] → RGB [H, W, 3] in the store's legend colours (white background)."""
-    rgb = np.ones((*coverage.shape[1:], 3))
-    for c, info in enumerate(store.metadata.classes):
-        colour = np.array([int(info.color[k:k + 2], 16) for k in (1, 3, 5)]) / 255.0
-        a = coverage[c].astype(np.float64)[..., None] / 255.0 * 0.85
-        rgb = rgb * (1 - a) + colour * a
-    return rgb
+    """Coverage [C, H, W] → RGB [H, W, 3] in 0 … 1, the store's legend colours over white."""
+    return blend_classes(coverage, class_colours(store.metadata.classes) / 255.0, (1.0, 1.0, 1.0), opacity=0.85,
+                         dtype=np.float64)
 
 
 def _north_up(store: TileStore, x: float, y: float, size_m: float, res_m: float) -> NDArray[np.float64]:

@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from uvilar.figures import new_figure, save_figure
+from uvilar.maps.colours import blend_classes
 from uvilar.maps.grid import vehicle_to_crop_pixel
 
 if TYPE_CHECKING:
@@ -58,16 +59,13 @@ def _arrow(ax: Any, pose: NDArray[np.float64], size_px: int, res_m: float, colou
 
 
 def map_rgb(crop: NDArray[np.float32]) -> NDArray[np.float64]:
-    """Multi-channel coverage [C, S, S] in [0, 1] → an RGB image [S, S, 3] (one colour per class)."""
+    """Multi-channel coverage [C, S, S] in [0, 1] → an RGB image [S, S, 3] in [0, 1] (one tab10
+    colour per class over white: a batch's crop comes without its store's legend)."""
     from matplotlib import colormaps
 
     cmap = colormaps["tab10"]
-    rgb = np.ones((*crop.shape[1:], 3))
-    for c in range(crop.shape[0]):
-        colour = np.array(cmap(c % 10)[:3])
-        a = np.clip(crop[c], 0, 1)[..., None] * 0.8
-        rgb = rgb * (1 - a) + colour * a
-    return rgb
+    colours = [cmap(c % 10)[:3] for c in range(crop.shape[0])]
+    return blend_classes(crop, colours, (1.0, 1.0, 1.0), full=1.0, opacity=0.8, dtype=np.float64)
 
 
 def plot_frame(

@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 
 from uvilar.errors import UvilarError
 from uvilar.figures import new_figure, save_figure
-from uvilar.maps.metadata import check_color
+from uvilar.maps.colours import blend_classes, class_colours, layer_order
 from uvilar.maps.outputs import check_out_parent
 from uvilar.maps.store import SHARD_PX, TileStore
 
@@ -21,40 +21,25 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
 BACKGROUND = (246, 244, 240)
-_KIND_ORDER = {"area": 0, "line": 1, "point": 2}
 # the largest picture side: the picture, its composite and matplotlib's canvas take about
 # 40 bytes per pixel (8192² ≈ 2.7 GB); a detail of a big map is a --center/--size window
 MAX_RENDER_PX = 8192
 
 
-def _rgb(color: str, where: str = "a class") -> tuple[int, int, int]:
-    c = check_color(color, where).lstrip("#")
-    return (int(c[0:2], 16), int(c[2:4], 16), int(c[4:6], 16))
-
-
 def check_colors(store: TileStore) -> None:
     """Every class colour of a store is drawable (a store from an older build may hold any)."""
-    for c in store.metadata.classes:
-        try:
-            check_color(c.color, f"store {store.path}: class {c.name!r}")
-        except UvilarError as e:
-            raise UvilarError(f"{e} and rebuild the store with `uvilar maps build --force`") from None
+    try:
+        class_colours(store.metadata.classes, f"store {store.path}")
+    except UvilarError as e:
+        raise UvilarError(f"{e} and rebuild the store with `uvilar maps build --force`") from None
 
 
 def composite(coverage_hwc: NDArray[np.uint8], store: TileStore) -> NDArray[np.uint8]:
-    """Coverage uint8[H, W, C] → RGB uint8[H, W, 3]: areas under lines under points."""
-    h, w, _ = coverage_hwc.shape
-    img = np.empty((h, w, 3), np.float32)
-    img[:] = BACKGROUND
-    order = sorted(range(store.num_classes),
-                   key=lambda i: (_KIND_ORDER.get(store.metadata.classes[i].kind, 1), i))
-    for i in order:
-        alpha = coverage_hwc[..., i].astype(np.float32) / 255.0
-        if not alpha.any():
-            continue
-        color = np.asarray(_rgb(store.metadata.classes[i].color, f"class {store.metadata.classes[i].name!r}"),
-                           np.float32)
-        img += alpha[..., None] * (color - img)
+    """Coverage uint8[H, W, C] → RGB uint8[H, W, 3]: areas under lines under points, in the
+    store's legend colours over :data:`BACKGROUND` (:func:`uvilar.maps.colours.blend_classes`)."""
+    classes = store.metadata.classes
+    img = blend_classes(coverage_hwc, class_colours(classes), BACKGROUND, order=layer_order(classes),
+                        channel_axis=-1)
     return np.clip(img + 0.5, 0, 255).astype(np.uint8)
 
 
