@@ -360,17 +360,17 @@ def camera_table(rows: dict[str, dict[str, Any]]) -> str:
 def plot_curves(rows: dict[str, dict[str, Any]], setting: str, path: Path) -> bool:
     """Learning curves of one setting → PNG: a subplot per metric, a line per model, dashed the
     zero-image control (U-ViLAR, baseline), dotted grey the prior. False when no model has a curve."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib import colormaps
     from matplotlib.ticker import MaxNLocator
+
+    from uvilar.figures import new_figure, save_figure
 
     models = [m for m, r in rows.items() if m != "prior" and r.get("curve")]
     if not models:
         return False
-    fig, axes = plt.subplots(2, 4, figsize=(17, 7.5))
-    colours = plt.get_cmap("tab10")
+    fig = new_figure(figsize=(17, 7.5))
+    axes = fig.subplots(2, 4)
+    colours = colormaps["tab10"]
     for ax, (label, key) in zip(axes.flat, CURVE_METRICS, strict=False):
         for k, m in enumerate(models):
             c = colours(k % 10)
@@ -389,10 +389,7 @@ def plot_curves(rows: dict[str, dict[str, Any]], setting: str, path: Path) -> bo
     axes.flat[-1].legend(handles, labels, loc="center", fontsize=9)
     fig.suptitle(f"Learning curves on the held-out city ({setting})")
     fig.tight_layout()
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    os.replace(tmp, path)
+    save_figure(fig, path, dpi=90)
     return True
 
 

@@ -15,7 +15,7 @@ import matplotlib
 matplotlib.use("svg")  # the user's choice, e.g. a notebook's inline backend
 import numpy as np
 import uvilar.datasets.plot, uvilar.demo, uvilar.engine.train, uvilar.engine.viz, uvilar.maps.render
-import uvilar.tracking.plot
+import uvilar.tracking.plot, uvilar.engine.runlog, uvilar.maps.colours
 assert matplotlib.get_backend() == "svg", ("an import changed the backend", matplotlib.get_backend())
 out = Path(sys.argv[1])
 from uvilar.engine.viz import plot_drive, plot_frame
@@ -39,6 +39,12 @@ meta = StoreMetadata(crs="EPSG:32632", grid=Grid(0.0, 64.0, 0.5, 128, 128), clas
                      source={"kind": "osm"}, builder_version="t", build_time="", options={})
 store = write_store(out / "s.zarr", np.full((1, 128, 128), 255, np.uint8), meta)
 render_png(store, out / "map.png")
+import json
+from uvilar.engine.runlog import plot_log
+log = out / "log.jsonl"
+rows = [{"kind": "epoch", "epoch": k, "train": {"total": 1.0 / k}, "val": {"lateral_m_mae": 0.5}} for k in (1, 2)]
+log.write_text("".join(json.dumps(r) + chr(10) for r in rows))
+plot_log(log, out / "loss.png")
 assert matplotlib.get_backend() == "svg", ("plotting changed the backend", matplotlib.get_backend())
 import matplotlib.pyplot as plt
 assert plt.get_fignums() == [], "figures were left open in pyplot's registry"
@@ -51,5 +57,5 @@ def test_plotting_keeps_the_users_backend_and_writes_pngs(tmp_path: Path) -> Non
                        timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "backend kept" in r.stdout
-    for name in ("drive", "frame", "report-drive", "track", "map"):
+    for name in ("drive", "frame", "report-drive", "track", "map", "loss"):
         assert (tmp_path / f"{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name

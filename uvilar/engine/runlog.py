@@ -113,13 +113,13 @@ class RunLog:
 
 def plot_log(log_path: Path, png_path: Path) -> None:
     """Loss and validation errors per epoch → PNG (a bare Figure: pyplot's backend is left alone)."""
-    from matplotlib.figure import Figure
+    from uvilar.figures import new_figure, save_figure
 
     rows = [r for r in read_log(log_path) if row_kind(r) == "epoch"]
     if not rows:
         return
     ep = [r["epoch"] for r in rows]
-    fig = Figure(figsize=(10, 3.5))
+    fig = new_figure(figsize=(10, 3.5))
     axes = fig.subplots(1, 2)
     axes[0].plot(ep, [r["train"].get("total", float("nan")) for r in rows], "o-")
     axes[0].set(xlabel="epoch", ylabel="train loss", title="training loss")
@@ -130,6 +130,4 @@ def plot_log(log_path: Path, png_path: Path) -> None:
     axes[1].set(xlabel="epoch", title="validation")
     axes[1].legend()
     fig.tight_layout()
-    tmp = png_path.with_name(png_path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=100)
-    os.replace(tmp, png_path)
+    save_figure(fig, png_path, dpi=100)
