@@ -63,3 +63,18 @@ def test_usage_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
                  "--out", str(tmp_path / "p")]) == 1
     assert "not found" in capsys.readouterr().err
     assert main(["train", "--data", "synthetic:x", "--out", str(tmp_path / "r")]) == 2
+
+
+def test_a_misspelt_model_name_is_one_line_naming_the_installed_models(
+        tiny_yaml: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import yaml
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump({**yaml.safe_load(tiny_yaml.read_text()), "model": {"name": "uvilr"}}))
+    for args in (["--config", str(bad)], ["--config", str(tiny_yaml), "--set", "model.name=uvilr"]):
+        rc = main(["train", "--data", "synthetic:2", *args, "--out", str(tmp_path / "r"), "--max-steps", "1", "-q"])
+        err = capsys.readouterr().err
+        assert rc != 0 and "Traceback" not in err and err.count("\n") == 1, err
+        assert err.startswith("uvilar: error: unknown model 'uvilr'; installed models: ") and "uvilar" in err
+        assert "template-matching" in err and "`uvilar models list`" in err
+        assert not (tmp_path / "r" / "checkpoints").exists()
