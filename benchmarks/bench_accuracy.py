@@ -206,8 +206,8 @@ def stage_slopes_hook(model: str, rows: list[dict[str, Any]]) -> dict[str, float
 def diagnose(model: str, pred: Path, summary: dict[str, Any]) -> dict[str, Any]:
     """Add to an evaluation summary what is computed from its prediction rows (σ–error correlation,
     correction slopes, the stage-slope hook)."""
-    from uvilar.demo import uncertainty_calibration, uncertainty_correlation
     from uvilar.engine.infer import read_predictions
+    from uvilar.metrics import uncertainty_calibration, uncertainty_correlation
 
     rows = read_predictions(pred)[1]
     summary["uncertainty_correlation"] = uncertainty_correlation(rows)
@@ -360,17 +360,17 @@ def camera_table(rows: dict[str, dict[str, Any]]) -> str:
 def plot_curves(rows: dict[str, dict[str, Any]], setting: str, path: Path) -> bool:
     """Learning curves of one setting → PNG: a subplot per metric, a line per model, dashed the
     zero-image control (U-ViLAR, baseline), dotted grey the prior. False when no model has a curve."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib import colormaps
     from matplotlib.ticker import MaxNLocator
+
+    from uvilar.figures import new_figure, save_figure
 
     models = [m for m, r in rows.items() if m != "prior" and r.get("curve")]
     if not models:
         return False
-    fig, axes = plt.subplots(2, 4, figsize=(17, 7.5))
-    colours = plt.get_cmap("tab10")
+    fig = new_figure(figsize=(17, 7.5))
+    axes = fig.subplots(2, 4)
+    colours = colormaps["tab10"]
     for ax, (label, key) in zip(axes.flat, CURVE_METRICS, strict=False):
         for k, m in enumerate(models):
             c = colours(k % 10)
@@ -389,10 +389,7 @@ def plot_curves(rows: dict[str, dict[str, Any]], setting: str, path: Path) -> bo
     axes.flat[-1].legend(handles, labels, loc="center", fontsize=9)
     fig.suptitle(f"Learning curves on the held-out city ({setting})")
     fig.tight_layout()
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    os.replace(tmp, path)
+    save_figure(fig, path, dpi=90)
     return True
 
 

@@ -1,8 +1,8 @@
 """The demo's report: metric tables side by side and pictures, as Markdown (``scripts/demo.sh``).
 
-``python -m uvilar.demo --set SET --pred U-ViLAR=PRED_A --pred baseline=PRED_B --out REPORT``
-reads the sample set and the ``uvilar evaluate`` outputs (``PRED/evaluation.json``,
-``PRED/predictions.jsonl``) and writes::
+:func:`write_report` (``uvilar demo --set SET --pred U-ViLAR=PRED_A --pred baseline=PRED_B
+--out REPORT``) reads the sample set and the ``uvilar evaluate`` outputs
+(``PRED/evaluation.json``, ``PRED/predictions.jsonl``) and writes::
 
     REPORT/report.md          tables (one column per model), uncertainty–error correlation, figures
     REPORT/map.png            the map with the training and held-out trajectories
@@ -12,7 +12,6 @@ reads the sample set and the ``uvilar evaluate`` outputs (``PRED/evaluation.json
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 from collections.abc import Mapping, Sequence
@@ -22,14 +21,15 @@ from typing import Any
 
 import cv2
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
 from uvilar.datasets.samples import SampleSet, poses_array, read_sample_set
 from uvilar.engine.infer import read_predictions
 from uvilar.errors import UvilarError
 from uvilar.figures import new_figure, save_figure
+from uvilar.maps.colours import blend_classes, class_colours
 from uvilar.maps.store import TileStore, open_store
-from uvilar.metrics import THRESHOLDS, pose_errors, summarize
+from uvilar.metrics import THRESHOLDS, pose_errors, summarize, uncertainty_correlation
 
 COLOURS = ("tab:blue", "tab:red", "tab:purple", "tab:brown")
 TABLE_ROWS = [("lateral MAE (m)", "lateral_m_mae"), ("longitudinal MAE (m)", "longitudinal_m_mae"),
@@ -53,83 +53,14 @@ def compare_table(summaries: Mapping[str, Mapping[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def rank_average(values: ArrayLike) -> NDArray[np.float64]:
-    """Ranks 1…n of ``values`` (float[n]), tied values sharing the mean of their ranks:
-    ``[10, 20, 20, 30] → [1, 2.5, 2.5, 4]``."""
-    x = np.asarray(values, np.float64).ravel()
-    order = np.argsort(x, kind="stable")
-    xs = x[order]
-    starts = np.flatnonzero(np.r_[True, xs[1:] != xs[:-1]])
-    ends = np.r_[starts[1:], x.size]
-    ranks = np.empty(x.size)
-    ranks[order] = np.repeat((starts + ends + 1) / 2.0, ends - starts)  # mean of ranks start+1 … end
-    return ranks
-
-
-def spearman(a: ArrayLike, b: ArrayLike) -> float:
-    """Spearman's rank correlation of two equally long samples: the Pearson correlation of their
-    tie-averaged ranks (as ``scipy.stats.spearmanr``); NaN when either is constant."""
-    ra, rb = rank_average(a), rank_average(b)
-    if ra.size != rb.size:
-        raise ValueError(f"spearman needs samples of one length, got {ra.size} and {rb.size}")
-    da, db = ra - ra.mean(), rb - rb.mean()
-    denom = math.sqrt(float(da @ da) * float(db @ db))
-    return float(da @ db) / denom if denom > 0 else float("nan")
-
-
-def uncertainty_correlation(rows: Sequence[Mapping[str, Any]]) -> dict[str, float]:
-    """Spearman rank correlation of predicted σ with the absolute error: position (σ_xy =
-    √(σx² + σy²)), lateral and longitudinal (σx, σy of the crop frame projected onto the true
-    heading) and orientation (σ_yaw); NaN when the σ or the errors are all equal (a model
-    without uncertainty)."""
-    errs = pose_errors([r["pose_world"] for r in rows], [r["gt_pose_world"] for r in rows])
-    sigma = np.array([r["sigma"] for r in rows], np.float64).reshape(-1, 3)
-    # σ is along the crop (prior) axes; the errors along the true heading, Δ away from them
-    delta = np.array([r["gt_pose_in_crop"][2] for r in rows], np.float64)
-    c2, s2 = np.cos(delta) ** 2, np.sin(delta) ** 2
-    var_x, var_y = sigma[:, 0] ** 2, sigma[:, 1] ** 2
-    out = {}
-    for name, e, s in (("position", errs["position_m"], np.hypot(sigma[:, 0], sigma[:, 1])),
-                       ("lateral", errs["lateral_m"], np.sqrt(s2 * var_x + c2 * var_y)),
-                       ("longitudinal", errs["longitudinal_m"], np.sqrt(c2 * var_x + s2 * var_y)),
-                       ("orientation", errs["orientation_deg"], sigma[:, 2])):
-        e = np.abs(e)
-        out[name] = float("nan") if np.ptp(s) == 0 or np.ptp(e) == 0 else spearman(s, e)
-    return out
-
-
-def uncertainty_calibration(rows: Sequence[Mapping[str, Any]]) -> dict[str, float]:
-    """Fraction of frames whose absolute error lies within 1σ and within 2σ, per DoF (lateral,
-    longitudinal — σx, σy of the crop frame projected onto the true heading — and orientation).
-    A calibrated Gaussian σ gives 0.683 and 0.954; lower = overconfident, higher = underconfident.
-    Keys ``<dof>@1σ`` and ``<dof>@2σ``."""
-    errs = pose_errors([r["pose_world"] for r in rows], [r["gt_pose_world"] for r in rows])
-    sigma = np.array([r["sigma"] for r in rows], np.float64).reshape(-1, 3)
-    delta = np.array([r["gt_pose_in_crop"][2] for r in rows], np.float64)
-    c2, s2 = np.cos(delta) ** 2, np.sin(delta) ** 2
-    var_x, var_y = sigma[:, 0] ** 2, sigma[:, 1] ** 2
-    out: dict[str, float] = {}
-    for name, e, sd in (("lateral", errs["lateral_m"], np.sqrt(s2 * var_x + c2 * var_y)),
-                        ("longitudinal", errs["longitudinal_m"], np.sqrt(c2 * var_x + s2 * var_y)),
-                        ("orientation", errs["orientation_deg"], np.degrees(sigma[:, 2]))):
-        e = np.abs(np.asarray(e, np.float64))
-        for k in (1, 2):
-            out[f"{name}@{k}σ"] = float(np.mean(e < k * sd)) if e.size else float("nan")
-    return out
-
-
 def _save(fig: Any, path: Path) -> None:
     save_figure(fig, path, dpi=100, bbox_inches="tight")
 
 
 def _class_rgb(store: TileStore, coverage: NDArray[np.uint8]) -> NDArray[np.float64]:
-    """Coverage [C, H, W] → RGB [H, W, 3] in the store's legend colours (white background)."""
-    rgb = np.ones((*coverage.shape[1:], 3))
-    for c, info in enumerate(store.metadata.classes):
-        colour = np.array([int(info.color[k:k + 2], 16) for k in (1, 3, 5)]) / 255.0
-        a = coverage[c].astype(np.float64)[..., None] / 255.0 * 0.85
-        rgb = rgb * (1 - a) + colour * a
-    return rgb
+    """Coverage [C, H, W] → RGB [H, W, 3] in 0 … 1, the store's legend colours over white."""
+    return blend_classes(coverage, class_colours(store.metadata.classes) / 255.0, (1.0, 1.0, 1.0), opacity=0.85,
+                         dtype=np.float64)
 
 
 def _north_up(store: TileStore, x: float, y: float, size_m: float, res_m: float) -> NDArray[np.float64]:
@@ -365,9 +296,9 @@ def write_report(out_dir: str | Path, set_dir: str | Path, preds: Mapping[str, s
                  tracks: Mapping[str, str | Path] | None = None) -> Path:
     """Write ``report.md`` and its figures to ``out_dir``; returns the report's path. ``tracks``:
     tracking runs (name → ``uvilar track`` directory) for a sequential-localization section."""
+    ss = read_sample_set(set_dir)  # before the report folder is made: a wrong --set leaves nothing behind
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    ss = read_sample_set(set_dir)
     store = open_store(next(iter(ss.stores.values())))
     summaries, rows = {}, {}
     for name, pred in preds.items():
@@ -404,33 +335,3 @@ def write_report(out_dir: str | Path, set_dir: str | Path, preds: Mapping[str, s
     path.write_text("\n".join(lines))
     (out / "summary.json").write_text(json.dumps({"metrics": summaries, "uncertainty_correlation": corr}, indent=1))
     return path
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m uvilar.demo", description="write the demo report")
-    p.add_argument("--set", required=True, type=Path)
-    p.add_argument("--pred", action="append", required=True, metavar="NAME=PRED", help="model name = PRED dir")
-    p.add_argument("--out", required=True, type=Path)
-    p.add_argument("--title", default="U-ViLAR demo")
-    p.add_argument("--note", action="append", default=[], help="a line of text under the title, repeatable")
-    p.add_argument("--track", action="append", default=[], metavar="NAME=TRACK",
-                   help="a tracking run (`uvilar track --out TRACK`) for the tracking section, repeatable")
-    args = p.parse_args(argv)
-    preds: dict[str, str | Path] = {}
-    tracks: dict[str, str | Path] = {}
-    for flag, items, into in (("--pred", args.pred, preds), ("--track", args.track, tracks)):
-        for item in items:
-            name, sep, path = item.partition("=")
-            if not sep:
-                p.error(f"{flag} {item!r} must be NAME=DIR")
-            into[name] = path
-    try:
-        print(write_report(args.out, args.set, preds, title=args.title, notes=args.note, tracks=tracks))
-    except UvilarError as e:
-        print(f"uvilar: {e}")
-        return 1
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
