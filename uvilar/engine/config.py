@@ -17,7 +17,6 @@ by dotted path (``model.config.dim``, ``train.lr``, ``data.image_size``); a valu
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 import types
@@ -25,11 +24,22 @@ import typing
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import yaml
 
+from uvilar.config import (
+    ConfigError,
+    TypeMismatch,
+    coerce,
+    config_to_dict,
+    field_types,
+    parse_config,
+    type_name,
+)
 from uvilar.errors import UsageError, UvilarError
+
+S = TypeVar("S")
 
 
 def default_num_workers(cap: int = 8) -> int:
@@ -82,22 +92,16 @@ def _check_number(cfg: Any, section: str, key: str, positive: bool, optional: bo
                           f"run config or with --set {section}.{key}=VALUE")
 
 
-def _typed_fields(cls: type, section: str, d: Mapping[str, Any] | None) -> dict[str, Any]:
-    """``d``'s keys checked against ``cls``'s fields and its values typed by them (YAML lists →
-    tuples, ``"1e-4"`` → 1e-4); a value of the wrong type is a UvilarError naming the key."""
-    d = dict(d or {})
-    hints = _hints(cls)
-    unknown = sorted(set(d) - set(hints))
-    if unknown:
-        raise UvilarError(f"unknown {section} key(s) {unknown}; valid keys: {', '.join(sorted(hints))}")
-    out = {}
-    for key, value in d.items():
-        try:
-            out[key] = _coerce(value, hints[key])
-        except _Mismatch:
-            raise UvilarError(f"{_where(section, key)} = {value!r}: it takes {_type_name(hints[key])}; fix it in the "
-                              f"run config or with --set {section}.{key}=VALUE") from None
-    return out
+def _parse_section(cls: type[S], section: str, d: Mapping[str, Any] | None) -> S:
+    """``d`` as the ``section`` config ``cls`` (:func:`uvilar.config.parse_config`); a value of the
+    wrong type names the key, its ``uvilar train`` flag and the ``--set`` that fixes it."""
+    try:
+        return parse_config(cls, d, section)
+    except ConfigError as e:
+        if e.key is None:
+            raise
+        raise UvilarError(f"{_where(section, e.key)} = {e.value!r}: it takes {e.expected}; fix it in the "
+                          f"run config or with --set {section}.{e.key}=VALUE") from None
 
 
 @dataclass(frozen=True)
@@ -148,11 +152,11 @@ class TrainConfig:
                               "e.g. [8, 11]")
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any] | None) -> TrainConfig:
-        return cls(**_typed_fields(cls, "train", d))
+    def from_dict(cls, d: Mapping[str, Any] | None) -> TrainConfig:
+        return _parse_section(cls, "train", d)
 
     def to_dict(self) -> dict[str, Any]:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        return config_to_dict(self)
 
 
 @dataclass(frozen=True)
@@ -175,11 +179,28 @@ class DataConfig:
         _check_number(self, "data", "augment_strength", positive=False)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any] | None) -> DataConfig:
-        return cls(**_typed_fields(cls, "data", d))
+    def from_dict(cls, d: Mapping[str, Any] | None) -> DataConfig:
+        return _parse_section(cls, "data", d)
 
     def to_dict(self) -> dict[str, Any]:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        return config_to_dict(self)
+
+
+@dataclass(frozen=True)
+class _RunSections:
+    """The top level of a run file (each section None or a mapping; ``base:`` is merged before)."""
+
+    model: dict[str, Any] | None = None
+    train: dict[str, Any] | None = None
+    data: dict[str, Any] | None = None
+
+
+@dataclass(frozen=True)
+class _ModelSection:
+    """The ``model:`` section of a run file."""
+
+    name: str = "uvilar"
+    config: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -190,17 +211,14 @@ class RunConfig:
     data: DataConfig = field(default_factory=DataConfig)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any] | None) -> RunConfig:
-        d = dict(d or {})
-        unknown = sorted(set(d) - {"model", "train", "data"})
-        if unknown:
-            raise UvilarError(f"unknown top-level key(s) {unknown} in the run config; valid: model, train, data")
-        model = dict(d.get("model") or {})
-        bad = sorted(set(model) - {"name", "config"})
-        if bad:
-            raise UvilarError(f"unknown model key(s) {bad}; valid: name, config")
-        return cls(str(model.get("name", "uvilar")), dict(model.get("config") or {}),
-                   TrainConfig.from_dict(d.get("train")), DataConfig.from_dict(d.get("data")))
+    def from_dict(cls, d: Mapping[str, Any] | None) -> RunConfig:
+        """A run file's mapping (``model: {name, config}``, ``train:``, ``data:``), strictly: an
+        unknown key at any level is refused with the valid ones. The plugin's config stays a dict
+        here (the plugin parses it when the model is built)."""
+        sections = parse_config(_RunSections, d, "run config")
+        model = parse_config(_ModelSection, sections.model, "model")
+        return cls(model.name, dict(model.config or {}), TrainConfig.from_dict(sections.train),
+                   DataConfig.from_dict(sections.data))
 
     def to_dict(self) -> dict[str, Any]:
         return {"model": {"name": self.model_name, "config": dict(self.model_config)}, "train": self.train.to_dict(),
@@ -246,64 +264,6 @@ def load_run_config(path: str | Path | None) -> RunConfig:
 # --- command-line overrides: --set KEY.PATH=VALUE -------------------------------------------
 
 
-class _Mismatch(Exception):
-    """A value that does not have a field's type (turned into a UsageError by the caller)."""
-
-
-def _type_name(hint: Any) -> str:
-    return hint.__name__ if isinstance(hint, type) else str(hint).replace("typing.", "")
-
-
-def _coerce(value: Any, hint: Any) -> Any:
-    """``value`` (parsed YAML) as the type ``hint`` of a dataclass field; raises _Mismatch."""
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if hint is Any:
-        return value
-    if origin in (typing.Union, types.UnionType):
-        if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
-            if type(None) in args:
-                return None
-            raise _Mismatch
-        for arg in args:
-            if arg is not type(None):
-                try:
-                    return _coerce(value, arg)
-                except _Mismatch:
-                    pass
-        raise _Mismatch
-    if origin in (tuple, list):
-        if not isinstance(value, (list, tuple)):
-            raise _Mismatch
-        if origin is tuple and args and args[-1] is not Ellipsis:
-            if len(value) != len(args):
-                raise _Mismatch
-            return tuple(_coerce(v, a) for v, a in zip(value, args, strict=True))
-        items = [_coerce(v, args[0] if args else Any) for v in value]
-        return tuple(items) if origin is tuple else items
-    if origin is dict or hint is dict:
-        if not isinstance(value, dict):
-            raise _Mismatch
-        return value
-    if hint is bool:
-        if isinstance(value, bool):
-            return value
-        raise _Mismatch
-    if hint is int or hint is float:
-        if isinstance(value, str):  # YAML reads 1e-4 (no dot) as a string
-            try:
-                value = hint(value)
-            except ValueError:
-                raise _Mismatch from None
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or (hint is int and not isinstance(value, int)):
-            raise _Mismatch
-        return hint(value)
-    if hint is str:
-        if isinstance(value, str):
-            return value
-        raise _Mismatch
-    return value
-
-
 def _is_str_field(hint: Any) -> bool:
     return hint is str or (typing.get_origin(hint) in (typing.Union, types.UnionType) and str in typing.get_args(hint))
 
@@ -318,9 +278,9 @@ def parse_value(key: str, text: str, hint: Any) -> Any:
     if _is_str_field(hint) and value is not None and not isinstance(value, str):
         value = text  # e.g. a split named 2019
     try:
-        out = _coerce(value, hint)
-    except _Mismatch:
-        raise UsageError(f"--set {key}={text!r}: {key} takes {_type_name(hint)}; write a YAML value of that type, "
+        out = coerce(value, hint, key)
+    except TypeMismatch:
+        raise UsageError(f"--set {key}={text!r}: {key} takes {type_name(hint)}; write a YAML value of that type, "
                          "e.g. 3, 1.0e-4, true, null, [128, 256]") from None
     return list(out) if isinstance(out, tuple) else out
 
@@ -333,16 +293,11 @@ def split_assignment(item: str) -> tuple[str, str]:
     return key.strip(), text
 
 
-def _hints(cls: type) -> dict[str, Any]:
-    names = {f.name for f in dataclasses.fields(cls)}
-    return {k: v for k, v in typing.get_type_hints(cls).items() if k in names}
-
-
 def _model_hints(model_name: str) -> dict[str, Any]:
     from uvilar.model.registry import get_model_class
 
     try:
-        return _hints(get_model_class(model_name).config_class)
+        return field_types(get_model_class(model_name).config_class)
     except ValueError as e:  # an unknown plugin name
         raise UvilarError(str(e)) from e
 
@@ -363,8 +318,8 @@ def apply_overrides(run: RunConfig, items: Sequence[str]) -> RunConfig:
     for key, text in pairs:
         if key == "model.name":
             d["model"]["name"] = text.strip()
-    hints = {"model.config": _model_hints(d["model"]["name"]), "train": _hints(TrainConfig),
-             "data": _hints(DataConfig)}
+    hints = {"model.config": _model_hints(d["model"]["name"]), "train": field_types(TrainConfig),
+             "data": field_types(DataConfig)}
     targets = {"model.config": d["model"]["config"], "train": d["train"], "data": d["data"]}
     for key, text in pairs:
         if key == "model.name":
