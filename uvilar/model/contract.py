@@ -2,7 +2,8 @@
 
 A plugin is a :class:`LocalizationModel` subclass with a :class:`ModelConfig` subclass:
 
-* ``Model.config_class`` — a frozen dataclass with defaults; ``from_dict`` rejects unknown keys.
+* ``Model.config_class`` — a frozen dataclass with defaults; ``from_dict`` types the values by the
+  fields and rejects unknown keys (:mod:`uvilar.config`), then calls its ``validate()`` value checks.
 * ``forward(batch) -> dict[str, Tensor]`` over a batch of :mod:`uvilar.batch`.
 * ``loss(batch, output) -> dict[str, Tensor]`` with a scalar ``"total"`` (other entries are logged).
 * ``predict(output) -> Prediction``: ``pose_in_crop`` [B, 3] (x fwd m, y left m, yaw rad, in the
@@ -14,14 +15,14 @@ A plugin is a :class:`LocalizationModel` subclass with a :class:`ModelConfig` su
 from __future__ import annotations
 
 import dataclasses
-import typing
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, TypeVar
 
 from torch import Tensor, nn
 
 from uvilar.batch import Batch
-from uvilar.errors import UvilarError
+from uvilar.config import config_to_dict, parse_config
 
 C = TypeVar("C", bound="ModelConfig")
 
@@ -34,31 +35,18 @@ class ModelConfig:
     in_channels: int | None = None
 
     @classmethod
-    def from_dict(cls: type[C], d: dict[str, Any] | None) -> C:
-        """Build from a plain dict; unknown keys raise a UvilarError listing the valid ones."""
-        d = dict(d or {})
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise UvilarError(
-                f"unknown {cls.__name__} key(s) {unknown}; valid keys: {', '.join(sorted(names))}"
-            )
-        hints = typing.get_type_hints(cls)
-        for k, v in list(d.items()):
-            if isinstance(v, list) and "tuple" in str(hints.get(k, "")):
-                d[k] = tuple(v)
-        try:
-            return cls(**d)
-        except (TypeError, ValueError) as e:
-            raise UvilarError(f"bad {cls.__name__}: {e}") from e
+    def from_dict(cls: type[C], d: Mapping[str, Any] | None) -> C:
+        """Build from a plain dict (:func:`uvilar.config.parse_config`: values typed by the fields,
+        unknown keys refused with the valid ones), then :meth:`validate` it."""
+        return parse_config(cls, d, cls.__name__)  # parse_config calls validate()
+
+    def validate(self) -> None:
+        """Value checks of the whole config, run by :meth:`from_dict`; subclasses override this
+        (raise a UvilarError naming the key, its value and what it must be)."""
 
     def to_dict(self) -> dict[str, Any]:
         """Plain (YAML/JSON/weights_only-safe) dict; tuples become lists."""
-        out: dict[str, Any] = {}
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            out[f.name] = list(v) if isinstance(v, tuple) else v
-        return out
+        return config_to_dict(self)
 
     def replace(self: C, **changes: Any) -> C:
         return dataclasses.replace(self, **changes)
