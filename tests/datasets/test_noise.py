@@ -99,7 +99,7 @@ def test_drift_is_correlated_bounded_jumpy_and_reproducible() -> None:
 def test_bad_names_and_parameters_list_the_valid_ones() -> None:
     with pytest.raises(UvilarError, match="unknown noise model 'uniform'; choose one of"):
         get_noise_model("uniform")
-    with pytest.raises(UvilarError, match=r"unknown gaussian parameter\(s\) \['sigma'\]; valid: \['sigma_m'"):
+    with pytest.raises(UvilarError, match=r"unknown gaussian parameter\(s\) \['sigma'\]; valid parameters: sigma_m, "):
         get_noise_model("gaussian", {"sigma": 1.0})
     with pytest.raises(UvilarError, match="must be a finite number ≥ 0"):
         get_noise_model("fine", {"max_translation_m": -1})

@@ -21,29 +21,16 @@ from __future__ import annotations
 import hashlib
 from collections import defaultdict
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, fields
-from typing import Any, Protocol, TypeVar
+from dataclasses import asdict, dataclass
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
+from uvilar.config import parse_config
 from uvilar.datasets.frames import Frame
 from uvilar.errors import UvilarError
 from uvilar.geometry import compose, wrap_angle
-
-C = TypeVar("C")
-
-
-def config_from_dict(cls: type[C], params: dict[str, Any], what: str) -> C:
-    """Build a frozen config dataclass, rejecting unknown keys with the list of valid ones."""
-    valid = [f.name for f in fields(cls)]  # type: ignore[arg-type]
-    unknown = sorted(set(params) - set(valid))
-    if unknown:
-        raise UvilarError(f"unknown {what} parameter(s) {unknown}; valid: {valid}")
-    try:
-        return cls(**{k: float(v) for k, v in params.items()})
-    except (TypeError, ValueError) as e:
-        raise UvilarError(f"bad {what} parameter value in {params}: {e}") from e
 
 
 def stable_hash(text: str) -> int:
@@ -247,10 +234,10 @@ class DriftNoise:
 
 
 NOISE_MODELS: dict[str, Callable[[dict[str, Any]], NoiseModel]] = {
-    "fine": lambda p: UniformNoise("fine", config_from_dict(UniformConfig, {"max_translation_m": 2.0, "max_yaw_deg": 2.0, **p}, "fine")),
-    "reloc": lambda p: UniformNoise("reloc", config_from_dict(UniformConfig, {"max_translation_m": 30.0, "max_yaw_deg": 30.0, **p}, "reloc")),
-    "gaussian": lambda p: GaussianNoise(config_from_dict(GaussianConfig, p, "gaussian")),
-    "drift": lambda p: DriftNoise(config_from_dict(DriftConfig, p, "drift")),
+    "fine": lambda p: UniformNoise("fine", parse_config(UniformConfig, {"max_translation_m": 2.0, "max_yaw_deg": 2.0, **p}, "fine", "parameter")),
+    "reloc": lambda p: UniformNoise("reloc", parse_config(UniformConfig, {"max_translation_m": 30.0, "max_yaw_deg": 30.0, **p}, "reloc", "parameter")),
+    "gaussian": lambda p: GaussianNoise(parse_config(GaussianConfig, p, "gaussian", "parameter")),
+    "drift": lambda p: DriftNoise(parse_config(DriftConfig, p, "drift", "parameter")),
 }
 
 # the paper's crop (search region) side per preset; other models default to the larger one

@@ -24,13 +24,14 @@ not depend on the other sequences or on frame order.
 from __future__ import annotations
 
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from uvilar.config import parse_config
 from uvilar.datasets.frames import Frame
 from uvilar.errors import UvilarError
 from uvilar.geometry import relative, wrap_angle
@@ -58,13 +59,9 @@ class OdometryNoise:
                 raise UvilarError(f"odometry noise {k} = {v!r} must be a finite number ≥ 0")
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any] | None) -> OdometryNoise:
-        d = dict(d or {})
-        valid = set(asdict(cls()))
-        unknown = sorted(set(d) - valid)
-        if unknown:
-            raise UvilarError(f"unknown odometry noise parameter(s) {unknown}; valid: {sorted(valid)}")
-        return cls(**{k: float(v) for k, v in d.items()})
+    def from_dict(cls, d: Mapping[str, Any] | None) -> OdometryNoise:
+        """From ``--odometry-param`` pairs or a manifest's record; unknown keys are refused."""
+        return parse_config(cls, d, "odometry noise", "parameter")
 
     def params(self) -> dict[str, float]:
         return asdict(self)

@@ -10,8 +10,8 @@ limited by curvature and acceleration, poses sampled at the frame rate).
 from __future__ import annotations
 
 from collections import defaultdict
-from collections.abc import Callable, Iterable
-from dataclasses import dataclass, fields
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 from shapely.geometry import LineString, MultiLineString
 from shapely.geometry.base import BaseGeometry
 
+from uvilar.config import parse_config
 from uvilar.errors import UvilarError
 from uvilar.geometry import wrap_angle
 
@@ -71,12 +72,8 @@ class DriveConfig:
             raise UvilarError(f"--fps must be a finite number > 0, got {self.fps}; pass e.g. --fps 2")
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> DriveConfig:
-        valid = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - valid)
-        if unknown:
-            raise UvilarError(f"unknown drive option(s) {unknown}; valid: {sorted(valid)}")
-        return cls(**d)
+    def from_dict(cls, d: Mapping[str, Any] | None) -> DriveConfig:
+        return parse_config(cls, d, "drive", "option")
 
 
 @dataclass(frozen=True)

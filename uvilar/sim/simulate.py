@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import os
 import shutil
-from dataclasses import asdict, dataclass, field, fields
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
+from uvilar.config import parse_config
 from uvilar.datasets.checks import check_number
 from uvilar.datasets.frames import Camera, Frame, rotation_rpy
 from uvilar.datasets.noise import crop_size_for, get_noise_model
@@ -93,17 +95,9 @@ class SimulateConfig:
                              .search_radius_m)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> SimulateConfig:
-        valid = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - valid)
-        if unknown:
-            raise UvilarError(f"unknown simulate option(s) {unknown}; valid: {sorted(valid)}")
-        d = dict(d)
-        if isinstance(d.get("drive"), dict):
-            d["drive"] = DriveConfig.from_dict(d["drive"])
-        if isinstance(d.get("world"), dict):
-            d["world"] = WorldConfig.from_dict(d["world"])
-        return cls(**d)
+    def from_dict(cls, d: Mapping[str, Any] | None) -> SimulateConfig:
+        """From a plain dict (e.g. a manifest's record); ``drive`` / ``world`` may be mappings."""
+        return parse_config(cls, d, "simulate", "option")
 
 
 def parse_split_fractions(text: str) -> dict[str, float]:

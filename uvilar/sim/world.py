@@ -17,13 +17,15 @@ From the changed coverage it makes what the renderer needs, on a north-up grid:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from uvilar.config import parse_config
 from uvilar.errors import UvilarError
 from uvilar.maps.grid import Grid
 from uvilar.maps.store import TileStore
@@ -62,12 +64,8 @@ class WorldConfig:
     margin_m: float = 80.0                             # world around the drive: the camera's reach
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> WorldConfig:
-        valid = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - valid)
-        if unknown:
-            raise UvilarError(f"unknown world option(s) {unknown}; valid: {sorted(valid)}")
-        return cls(**d)
+    def from_dict(cls, d: Mapping[str, Any] | None) -> WorldConfig:
+        return parse_config(cls, d, "world", "option")
 
 
 @dataclass(frozen=True, eq=False)

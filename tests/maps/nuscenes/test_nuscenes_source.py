@@ -178,7 +178,7 @@ def test_invalid_and_degenerate_records_are_repaired_or_skipped_with_a_warning(
 
 
 def test_config_rejects_unknown_keys_and_bad_values() -> None:
-    with pytest.raises(UvilarError, match="valid: \\['bounds_margin_m', 'centreline_simplify_m', 'outline_piece_m'\\]"):
+    with pytest.raises(UvilarError, match="valid options: bounds_margin_m, centreline_simplify_m, outline_piece_m"):
         NuScenesSourceConfig.from_dict({"outline_piece": 5})
     with pytest.raises(UvilarError, match="outline_piece_m must be > 0"):
         NuScenesSourceConfig(outline_piece_m=0.0)

@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import hashlib
 import logging
-from collections.abc import Iterator
-from dataclasses import dataclass, fields
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -24,6 +24,7 @@ from shapely.geometry import LineString, MultiPolygon, Polygon
 from shapely.geometry.base import BaseGeometry
 from shapely.ops import substring
 
+from uvilar.config import parse_config
 from uvilar.errors import UvilarError
 from uvilar.maps.features import Feature
 from uvilar.maps.nuscenes.frame import MapFrame
@@ -63,12 +64,8 @@ class NuScenesSourceConfig:
             raise UvilarError(f"centreline_simplify_m must be >= 0 metres, got {self.centreline_simplify_m}")
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> NuScenesSourceConfig:
-        valid = {f.name for f in fields(cls)}
-        unknown = set(d) - valid
-        if unknown:
-            raise UvilarError(f"unknown nuScenes source option(s) {sorted(unknown)}; valid: {sorted(valid)}")
-        return cls(**{k: float(v) for k, v in d.items()})
+    def from_dict(cls, d: Mapping[str, Any] | None) -> NuScenesSourceConfig:
+        return parse_config(cls, d, "nuScenes source", "option")
 
 
 class NuScenesMapSource:
