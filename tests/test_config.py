@@ -82,19 +82,23 @@ def test_a_fixed_length_tuple_takes_exactly_that_many_items() -> None:
         parse_config(Outer, {"inner": {"size_px": [1, 2, 3]}}, "outer")
 
 
-def test_validate_runs_after_building() -> None:
-    @dataclass(frozen=True)
-    class Checked:
-        low: float = 0.0
-        high: float = 1.0
+@pytest.mark.parametrize(("model", "key", "value", "why"), [
+    ("uvilar", "cand_xy", 1, "needs at least 2"),
+    ("uvilar", "w_ga", -1.0, "loss weights must be ≥ 0"),
+    ("uvilar", "fusion_heads", 3, r"must divide dim \(64\)"),
+    ("uvilar", "backbone_stride", 5, "must be one of 4, 8, 16, 32"),
+    ("uvilar", "bev_x_range_m", [10.0, 0.0], "high > low"),
+    ("template-matching", "num_rotations", 0, "must be ≥ 1"),
+    ("template-matching", "dim", 0, "must be ≥ 1"),
+])
+def test_model_configs_refuse_bad_values_by_name(model: str, key: str, value: object, why: str) -> None:
+    from uvilar.model.registry import get_model_class
 
-        def validate(self) -> None:
-            if not self.low < self.high:
-                raise UvilarError(f"low ({self.low}) must be < high ({self.high})")
-
-    assert parse_config(Checked, {"high": 2}).high == 2.0
-    with pytest.raises(UvilarError, match=r"low \(3.0\) must be < high \(1.0\)"):
-        parse_config(Checked, {"low": 3})
+    cls = get_model_class(model).config_class
+    with pytest.raises(UvilarError, match=rf"{cls.__name__}\.{key} = .*{why}"):
+        cls.from_dict({key: value})
+    with pytest.raises(UvilarError, match=rf"{cls.__name__}\.{key}"):  # replace() checks too
+        cls().replace(**{key: tuple(value) if isinstance(value, list) else value})
 
 
 # --- the configs built on it still refuse what they refused ----------------------------------

@@ -10,8 +10,9 @@ stored in a checkpoint or manifest, ``KEY=VALUE`` pairs from the command line:
   does nothing;
 * each value is coerced by its field's resolved type (:func:`typing.get_type_hints`) or refused
   with the field, the value and the type it takes (``UViLARConfig key dim = 'x': it takes int``);
-* the dataclass's own ``__post_init__`` checks run as usual, then its ``validate()`` method, where
-  it has one (value checks that need the whole config).
+* value checks live in the dataclass's own ``__post_init__`` (they run on every construction,
+  ``dataclasses.replace`` included, not only here) and raise a :class:`~uvilar.errors.UvilarError`
+  naming the key, its value and what it must be.
 
 Coercion by field type:
 
@@ -179,8 +180,7 @@ def parse_config(cls: type[T], data: Mapping[str, Any] | None, what: str | None 
     ``what`` names the config in errors (default: the class name) and ``noun`` its entries
     (``"key"``, ``"parameter"``, ``"option"``, as the command line calls them). Unknown keys and
     values of the wrong type raise a :class:`ConfigError`; the class's ``__post_init__`` errors
-    propagate as they are (a ``TypeError`` / ``ValueError`` becomes a ConfigError); then
-    ``validate()`` is called where ``cls`` defines one.
+    propagate as they are (a ``TypeError`` / ``ValueError`` becomes a ConfigError).
     """
     what = what or cls.__name__
     if data is None:
@@ -208,9 +208,6 @@ def parse_config(cls: type[T], data: Mapping[str, Any] | None, what: str | None 
         raise
     except (TypeError, ValueError) as e:
         raise ConfigError(f"bad {what} config: {e}", what=what) from e
-    validate = getattr(config, "validate", None)
-    if callable(validate):
-        validate()
     return config
 
 

@@ -3,7 +3,7 @@
 A plugin is a :class:`LocalizationModel` subclass with a :class:`ModelConfig` subclass:
 
 * ``Model.config_class`` — a frozen dataclass with defaults; ``from_dict`` types the values by the
-  fields and rejects unknown keys (:mod:`uvilar.config`), then calls its ``validate()`` value checks.
+  fields and rejects unknown keys (:mod:`uvilar.config`); value checks go in its ``__post_init__``.
 * ``forward(batch) -> dict[str, Tensor]`` over a batch of :mod:`uvilar.batch`.
 * ``loss(batch, output) -> dict[str, Tensor]`` with a scalar ``"total"`` (other entries are logged).
 * ``predict(output) -> Prediction``: ``pose_in_crop`` [B, 3] (x fwd m, y left m, yaw rad, in the
@@ -37,12 +37,8 @@ class ModelConfig:
     @classmethod
     def from_dict(cls: type[C], d: Mapping[str, Any] | None) -> C:
         """Build from a plain dict (:func:`uvilar.config.parse_config`: values typed by the fields,
-        unknown keys refused with the valid ones), then :meth:`validate` it."""
-        return parse_config(cls, d, cls.__name__)  # parse_config calls validate()
-
-    def validate(self) -> None:
-        """Value checks of the whole config, run by :meth:`from_dict`; subclasses override this
-        (raise a UvilarError naming the key, its value and what it must be)."""
+        unknown keys refused with the valid ones; the subclass's ``__post_init__`` checks the values)."""
+        return parse_config(cls, d, cls.__name__)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain (YAML/JSON/weights_only-safe) dict; tuples become lists."""
