@@ -29,7 +29,7 @@ import math
 import time
 from collections import defaultdict
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +39,7 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from uvilar.batch import Batch, to_world
+from uvilar.config import config_to_dict
 from uvilar.errors import UvilarError
 from uvilar.geometry import relative
 from uvilar.model.contract import LocalizationModel
@@ -73,10 +74,7 @@ class TrackConfig:
             raise UvilarError(f"gate probability must be in (0, 1) (or none), got {self.gate_p}")
 
     def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["fixed_sigma"], d["sigma_floor"] = list(self.fixed_sigma), list(self.sigma_floor)
-        d["sigma_scale"] = list(self.sigma_scale)
-        return d
+        return config_to_dict(self)
 
 
 def drives_of(samples: Sequence[Any]) -> dict[str, list[int]]:
