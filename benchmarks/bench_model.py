@@ -28,7 +28,8 @@ CHILD = r"""
 import json, resource, statistics, sys, time
 import torch
 from uvilar.engine.config import load_run_config
-from uvilar.engine.synthetic import SyntheticLocalizationDataset, collate
+from uvilar.datasets.loader import collate
+from uvilar.sim.synthetic import SyntheticLocalizationDataset
 from uvilar.engine.train import fill_from_data
 from uvilar.model.registry import build_model
 

@@ -44,6 +44,17 @@ def relative(reference: ArrayLike, pose: ArrayLike) -> NDArray[np.float64]:
     return compose(inverse(reference), pose)
 
 
+def pose_to_se3(pose: ArrayLike, z_m: float = 0.0) -> NDArray[np.float64]:
+    """A planar pose (x_m, y_m, yaw_rad) → float64[4, 4] vehicle→world, level, at height ``z_m``
+    (0: on the ground). The inverse of :func:`uvilar.datasets.frames.se3_to_pose`."""
+    x, y, yaw = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3))
+    c, s = np.cos(yaw), np.sin(yaw)
+    t = np.eye(4)
+    t[:2, :2] = [[c, -s], [s, c]]
+    t[:3, 3] = (x, y, z_m)
+    return t
+
+
 def yaw_from_rotation(rotation: ArrayLike) -> NDArray[np.float64]:
     """Yaw (rad, CCW from +x) of the forward (+x) axis of 3×3 rotation matrices [..., 3, 3]."""
     r = np.asarray(rotation, dtype=np.float64)

@@ -17,8 +17,7 @@ from uvilar.datasets.odometry import (
     sequence_odometry,
 )
 from uvilar.errors import UvilarError
-from uvilar.geometry import compose, relative
-from uvilar.sim.simulate import pose_to_se3
+from uvilar.geometry import compose, pose_to_se3, relative
 
 ZERO = OdometryNoise(0.0, 0.0, 0.0, 0.0)
 

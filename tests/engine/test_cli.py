@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 
 from cli.main import main
-from uvilar.engine.synthetic import SyntheticLocalizationDataset, export_sample_set
 from uvilar.metrics import THRESHOLDS
+from uvilar.sim.synthetic import SyntheticLocalizationDataset, export_sample_set
 
 
 @pytest.fixture(scope="module")

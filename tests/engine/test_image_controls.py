@@ -11,11 +11,12 @@ import torch
 
 from cli.main import main
 from uvilar.batch import IMAGENET_MEAN, IMAGENET_STD
+from uvilar.datasets.loader import collate
 from uvilar.engine.data import ImageControlDataset, derangement, image_control
 from uvilar.engine.infer import predict_dataset
-from uvilar.engine.synthetic import SyntheticLocalizationDataset, collate
 from uvilar.errors import UsageError
 from uvilar.model.contract import Prediction
+from uvilar.sim.synthetic import SyntheticLocalizationDataset
 
 
 def dataset(n: int = 5) -> SyntheticLocalizationDataset:

@@ -14,10 +14,10 @@ import pytest
 import torch
 
 from cli.main import main
+from uvilar.datasets.loader import collate
 from uvilar.engine.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
 from uvilar.engine.config import DataConfig, RunConfig, TrainConfig
 from uvilar.engine.data import open_dataset
-from uvilar.engine.synthetic import SyntheticLocalizationDataset, collate
 from uvilar.engine.train import (
     DistInfo,
     fill_from_data,
@@ -31,6 +31,7 @@ from uvilar.engine.train import (
 )
 from uvilar.metrics import summarize
 from uvilar.model.registry import build_model
+from uvilar.sim.synthetic import SyntheticLocalizationDataset
 
 from .conftest import TINY_RUN
 

@@ -11,11 +11,12 @@ import pytest
 import torch
 import yaml
 
+from uvilar.datasets.loader import collate
 from uvilar.engine.checkpoint import load_checkpoint, model_from_checkpoint
 from uvilar.engine.config import RunConfig, load_run_config
-from uvilar.engine.synthetic import SyntheticLocalizationDataset, collate
 from uvilar.engine.train import train
 from uvilar.errors import UvilarError
+from uvilar.sim.synthetic import SyntheticLocalizationDataset
 
 from .conftest import TINY_RUN
 

@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from uvilar.batch import Batch
-from uvilar.engine.synthetic import SyntheticLocalizationDataset, collate
+from uvilar.datasets.loader import collate
+from uvilar.sim.synthetic import SyntheticLocalizationDataset
 
 # a U-ViLAR small enough for CPU tests; every component stays switched on
 TINY: dict[str, Any] = {

@@ -9,13 +9,14 @@ from pathlib import Path
 import pytest
 
 from cli.main import main
+from uvilar.datasets.loader import collate
 from uvilar.engine.config import RunConfig, TrainConfig
-from uvilar.engine.synthetic import SyntheticLocalizationDataset, collate
 from uvilar.engine.train import train
 from uvilar.errors import UvilarError
 from uvilar.model.baseline import TemplateMatching
 from uvilar.model.registry import available_models, build_model, get_model_class
 from uvilar.model.uvilar_model import UViLAR
+from uvilar.sim.synthetic import SyntheticLocalizationDataset
 
 PLUGINS = Path(__file__).resolve().parents[1] / "plugins"
 

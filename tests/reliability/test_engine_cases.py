@@ -22,8 +22,8 @@ import yaml
 
 from uvilar.engine.checkpoint import load_checkpoint, save_checkpoint
 from uvilar.engine.outputs import OutputLock
-from uvilar.engine.synthetic import SyntheticLocalizationDataset, export_sample_set
 from uvilar.engine.viz import figure_file_name
+from uvilar.sim.synthetic import SyntheticLocalizationDataset, export_sample_set
 
 from .conftest import (
     REPO,

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from uvilar.geometry import pose_to_se3
 from uvilar.sim.render import Box, Photometric, project, render
 from uvilar.sim.rigs import CameraSpec, get_rig
-from uvilar.sim.simulate import pose_to_se3
 from uvilar.sim.world import World
 
 from .conftest import GROUND_RGB, cells, flat_world

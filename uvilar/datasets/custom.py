@@ -79,16 +79,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from uvilar.datasets.crs import lonlat_heading_to_crs
-from uvilar.datasets.frames import (
-    CV_CAMERA_TO_VEHICLE,
-    NO_POSE,
-    Camera,
-    Frame,
-    Skipped,
-    rotation_rpy,
-)
+from uvilar.datasets.frames import NO_POSE, Camera, Frame, Skipped, camera_mount
 from uvilar.datasets.odometry import SPEED_KEY, YAW_RATE_KEY
 from uvilar.errors import UvilarError
+from uvilar.geometry import pose_to_se3
 
 KNOWN_KEYS = {
     "image_path", "frame_id", "sequence", "timestamp_s", "camera", "location", "fx", "fy", "cx", "cy",
@@ -231,10 +225,8 @@ def _camera(row: dict[str, Any], table_dir: Path, index: int) -> Camera:
     if "cam_to_vehicle" in row:
         t = _matrix(row, "cam_to_vehicle")
     else:
-        t = np.eye(4)
-        mount = rotation_rpy(*(np.deg2rad(_num(row, f"cam_{a}_deg", 0.0)) for a in ("roll", "pitch", "yaw")))
-        t[:3, :3] = mount @ CV_CAMERA_TO_VEHICLE
-        t[:3, 3] = [_num(row, f"cam_{a}_m", 0.0) for a in "xyz"]
+        roll, pitch, yaw = (np.deg2rad(_num(row, f"cam_{a}_deg", 0.0)) for a in ("roll", "pitch", "yaw"))
+        t = camera_mount(roll, pitch, yaw, [_num(row, f"cam_{a}_m", 0.0) for a in "xyz"])
     if "width_px" in row and "height_px" in row:
         w, h = _size(row, "width_px"), _size(row, "height_px")
     elif image.is_file():
@@ -328,10 +320,7 @@ def read_custom(table: str | Path, crs: str) -> CustomTable:
         if missing:
             skipped.append(Skipped(fid, "missing_image", f"{missing[0]} does not exist"))
             continue
-        pose: NDArray[np.float64] = np.eye(4) if has_gt else NO_POSE
-        if has_gt:
-            pose[:3, :3] = rotation_rpy(0.0, 0.0, yaw)
-            pose[:3, 3] = (x, y, z)
+        pose: NDArray[np.float64] = pose_to_se3((x, y, yaw), z) if has_gt else NO_POSE
         ts = cams[0].timestamp_s if cams[0].timestamp_s is not None else items[0][0] * 0.1
         meta: dict[str, Any] = {"table": str(path), "row": items[0][0] + 1}
         try:

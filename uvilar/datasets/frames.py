@@ -81,6 +81,17 @@ def rotation_rpy(roll_rad: float, pitch_rad: float, yaw_rad: float) -> NDArray[n
     return rz @ ry @ rx
 
 
+def camera_mount(roll_rad: float, pitch_rad: float, yaw_rad: float,
+                 position_m: ArrayLike = (0.0, 0.0, 0.0)) -> NDArray[np.float64]:
+    """float64[4, 4] camera→vehicle of an OpenCV camera (x right, y down, z forward) turned by
+    roll, pitch and yaw (:func:`rotation_rpy`, all 0: level and looking forward) and placed at
+    ``position_m`` (x forward, y left, z up; metres) in the vehicle frame."""
+    t = np.eye(4)
+    t[:3, :3] = rotation_rpy(roll_rad, pitch_rad, yaw_rad) @ CV_CAMERA_TO_VEHICLE
+    t[:3, 3] = np.asarray(position_m, dtype=np.float64)
+    return t
+
+
 @dataclass(frozen=True, eq=False)
 class Camera:
     """One camera view of a frame.

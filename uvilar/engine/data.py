@@ -4,7 +4,7 @@
   ``uvilar.datasets.loader.LocalizationDataset(PATH, split=...)`` and its ``collate``;
   ``stores`` (``--store KEY=PATH``) and ``data_root`` (``--data-root DIR``) replace the store
   paths and the image root the set recorded (a set moved to another machine).
-* ``synthetic:N[:CAMERAS]`` — :class:`~uvilar.engine.synthetic.SyntheticLocalizationDataset`
+* ``synthetic:N[:CAMERAS]`` — :class:`~uvilar.sim.synthetic.SyntheticLocalizationDataset`
   with N samples (and 1 or 6 cameras): a smoke test that needs no data on disk. Each split
   (``train``, ``val``, ``test``) uses its own seed.
 
@@ -23,9 +23,10 @@ import torch
 from torch.utils.data import Dataset
 
 from uvilar.batch import Batch
+from uvilar.datasets.loader import collate
 from uvilar.engine.config import DataConfig
-from uvilar.engine.synthetic import SyntheticConfig, SyntheticLocalizationDataset, collate
 from uvilar.errors import UsageError, UvilarError
+from uvilar.sim.synthetic import SyntheticConfig, SyntheticLocalizationDataset
 
 SPLIT_SEEDS = {"train": 0, "val": 1, "test": 2}
 

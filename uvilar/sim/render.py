@@ -62,6 +62,23 @@ def pixel_rays(intrinsics: NDArray[np.float64], width_px: int, height_px: int) -
     return pix @ np.linalg.inv(intrinsics).T
 
 
+def ground_rays(cam_to_frame: NDArray[np.float64], intrinsics: NDArray[np.float64], width_px: int,
+                height_px: int) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Every pixel's ray and where it meets the ground plane ``z = 0`` (inverse perspective).
+
+    ``cam_to_frame`` float64[4, 4]: the OpenCV camera in the frame the rays are wanted in (the
+    world, or the vehicle). Returns (directions float64[N, 3], origin float64[3], ray parameter
+    of the ground hit float64[N]: ``origin + t · direction`` lies on the ground; inf for a ray that
+    does not point down), N = H·W pixels in row-major order.
+    """
+    rays = pixel_rays(intrinsics, width_px, height_px).reshape(-1, 3)
+    dirs = rays @ cam_to_frame[:3, :3].T
+    origin = cam_to_frame[:3, 3].astype(np.float64)
+    down = dirs[:, 2] < -1e-9
+    t_ground = np.where(down, -origin[2] / np.where(down, dirs[:, 2], -1.0), np.inf)
+    return dirs, origin, t_ground
+
+
 def project(intrinsics: NDArray[np.float64], cam_to_world: NDArray[np.float64],
             points_world: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """World points float64[N, 3] → (pixel (u=column, v=row) float64[N, 2], depth float64[N])."""
@@ -146,11 +163,7 @@ def render(world: World, cam_to_world: NDArray[np.float64], intrinsics: NDArray[
            height_px: int, boxes: list[Box] | None = None, photometric: Photometric | None = None,
            rng: np.random.Generator | None = None) -> NDArray[np.uint8]:
     """One camera image → uint8[H, W, 3] RGB. ``cam_to_world`` float64[4, 4] (OpenCV camera)."""
-    rays = pixel_rays(intrinsics, width_px, height_px).reshape(-1, 3)
-    dirs = rays @ cam_to_world[:3, :3].T
-    origin = cam_to_world[:3, 3].astype(np.float64)
-    down = dirs[:, 2] < -1e-9
-    t_ground = np.where(down, -origin[2] / np.where(down, dirs[:, 2], -1.0), np.inf)
+    dirs, origin, t_ground = ground_rays(cam_to_world, intrinsics, width_px, height_px)
     t_occ, cell, face_x = _march(world, origin, dirs, t_ground)
     t_box, box_rgb = _boxes(boxes or [], origin, dirs)
     horiz = np.linalg.norm(dirs[:, :2], axis=1)

@@ -25,12 +25,13 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from uvilar.datasets.checks import check_number
-from uvilar.datasets.frames import Camera, Frame, rotation_rpy
+from uvilar.datasets.frames import Camera, Frame
 from uvilar.datasets.noise import crop_size_for, get_noise_model
 from uvilar.datasets.odometry import OdometryNoise, odometry_record, sequence_odometry
 from uvilar.datasets.output import check_set_output, output_lock, replace_folder
 from uvilar.datasets.samples import Sample, write_sample_set
 from uvilar.errors import UvilarError
+from uvilar.geometry import pose_to_se3
 from uvilar.maps.store import TileStore, is_url, open_store
 from uvilar.sim.render import Box, Photometric, render
 from uvilar.sim.rigs import CameraSpec, get_rig
@@ -134,14 +135,6 @@ def split_of_drives(n: int, fractions: dict[str, float]) -> list[str]:
             counts[int(counts.argmax())] -= 1
             counts[k] = 1
     return [name for name, c in zip(names, counts, strict=True) for _ in range(c)]
-
-
-def pose_to_se3(pose: NDArray[np.float64]) -> NDArray[np.float64]:
-    """(x_m, y_m, yaw_rad) on the ground → float64[4, 4] vehicle→world (z = 0 on the ground)."""
-    t = np.eye(4)
-    t[:3, :3] = rotation_rpy(0.0, 0.0, float(pose[2]))
-    t[0, 3], t[1, 3] = pose[0], pose[1]
-    return t
 
 
 def _colour(rng: np.random.Generator, lo: float, hi: float) -> tuple[int, int, int]:

@@ -7,6 +7,13 @@ store's own crop transform (:func:`uvilar.maps.grid.crop_affine`) and renders pi
 camera images of the painted ground plane as seen from the ground-truth pose. Image and
 map are therefore geometrically consistent, so a model can really learn (and overfit) it.
 Used by the tests, the benchmark, and ``uvilar train --data synthetic:N``.
+
+It shares the simulator's camera model: rays and their ground-plane hits come from
+:func:`uvilar.sim.render.ground_rays`, the camera mount from
+:func:`uvilar.datasets.frames.camera_mount`; items are batched by the loader's
+:func:`uvilar.datasets.loader.collate`, like a real sample set's. What it keeps of its own
+is the flat look (one colour per class, nearest cell, no occluders), which is all a smoke
+test and a learning test need and costs a fraction of :func:`uvilar.sim.render.render`.
 """
 
 from __future__ import annotations
@@ -22,9 +29,11 @@ import torch
 from numpy.typing import NDArray
 from torch.utils.data import Dataset
 
-from uvilar.batch import IMAGENET_MEAN, IMAGENET_STD, Batch
-from uvilar.geometry import compose, relative
+from uvilar.batch import IMAGENET_MEAN, IMAGENET_STD
+from uvilar.datasets.frames import camera_mount
+from uvilar.geometry import compose, pose_to_se3, relative
 from uvilar.maps.grid import Grid, crop_affine, crop_size_px
+from uvilar.sim.render import ground_rays
 
 CLASS_NAMES = ("road", "lane_line", "crossing", "building")
 CLASS_COLOURS = np.array([[0.25, 0.25, 0.27], [0.95, 0.95, 0.9], [0.9, 0.85, 0.2], [0.7, 0.3, 0.25]])
@@ -46,17 +55,6 @@ class SyntheticConfig:
     search_radius_m: float = 4.0
     search_yaw_deg: float = 4.0
     world_size_m: float = 400.0
-
-
-def camera_to_vehicle(yaw_rad: float, height_m: float) -> NDArray[np.float64]:
-    """4×4 OpenCV camera (x right, y down, z fwd) → vehicle (x fwd, y left, z up), camera yawed."""
-    base = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    t = np.eye(4)
-    t[:3, :3] = rz @ base
-    t[:3, 3] = (0.0, 0.0, height_m)
-    return t
 
 
 def paint_world(size_m: float, resolution_m: float, rng: np.random.Generator) -> tuple[Grid, NDArray[np.uint8]]:
@@ -87,7 +85,7 @@ def paint_world(size_m: float, resolution_m: float, rng: np.random.Generator) ->
 
 
 class SyntheticLocalizationDataset(Dataset[dict[str, Any]]):
-    """Samples of the batch contract (unbatched; stack with :func:`collate`)."""
+    """Samples of the batch contract (unbatched; batch them with :func:`uvilar.datasets.loader.collate`)."""
 
     class_names = CLASS_NAMES
 
@@ -123,15 +121,10 @@ class SyntheticLocalizationDataset(Dataset[dict[str, Any]]):
         """Pinhole view of the painted ground plane from world ``pose`` → float32 [3, H, W] in [0, 1]."""
         grid, layers = self.world()
         hgt, wid = self.cfg.image_hw
-        v, u = np.mgrid[0:hgt, 0:wid].astype(np.float64)
-        rays = np.linalg.inv(k) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
-        d = cam_to_vehicle[:3, :3] @ rays
-        o = cam_to_vehicle[:3, 3:4]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = -o[2] / d[2]
-        ground = (d[2] < -1e-6) & (t < 200)
-        pts = o[:2] + d[:2] * t
-        world = compose(pose, np.stack([pts[0], pts[1], np.zeros_like(pts[0])], -1))
+        d, o, t = ground_rays(cam_to_vehicle, k, wid, hgt)
+        ground = (d[:, 2] < -1e-6) & (t < 200)
+        pts = o[:2] + d[:, :2] * np.where(ground, t, 0.0)[:, None]
+        world = compose(pose, np.stack([pts[:, 0], pts[:, 1], np.zeros(len(pts))], -1))
         col, row = grid.world_to_pixel(world[:, 0], world[:, 1])
         inside = ground & (col >= 0) & (col < grid.width_px) & (row >= 0) & (row < grid.height_px)
         ci = np.clip(col.astype(int), 0, grid.width_px - 1)
@@ -160,7 +153,7 @@ class SyntheticLocalizationDataset(Dataset[dict[str, Any]]):
         f = wid / 2 / math.tan(math.radians(cfg.fov_deg) / 2)
         k = np.array([[f, 0, wid / 2 - 0.5], [0, f, hgt / 2 - 0.5], [0, 0, 1.0]])
         yaws = SIX_CAMERA_YAWS_DEG[: cfg.num_cameras] if cfg.num_cameras <= 6 else (0.0,) * cfg.num_cameras
-        extr = [camera_to_vehicle(math.radians(a), cfg.camera_height_m) for a in yaws]
+        extr = [camera_mount(0.0, 0.0, math.radians(a), (0.0, 0.0, cfg.camera_height_m)) for a in yaws]
         mean = np.array(IMAGENET_MEAN, np.float32).reshape(3, 1, 1)
         std = np.array(IMAGENET_STD, np.float32).reshape(3, 1, 1)
         imgs = np.stack([(self.render(gt, e, k, rng) - mean) / std for e in extr])
@@ -179,15 +172,6 @@ class SyntheticLocalizationDataset(Dataset[dict[str, Any]]):
             "search_yaw_rad": torch.tensor(yaw_r, dtype=torch.float32),
             "frame_id": f"synthetic-{cfg.seed}-{index:06d}",
         }
-
-
-def collate(samples: list[dict[str, Any]]) -> Batch:
-    """Stack samples into a batch: tensors along a new axis 0, strings into lists."""
-    out: Batch = {}
-    for key in samples[0]:
-        vals = [s[key] for s in samples]
-        out[key] = torch.stack(vals) if isinstance(vals[0], torch.Tensor) else list(vals)
-    return out
 
 
 def export_sample_set(dataset: SyntheticLocalizationDataset, out_dir: str | Path, splits: dict[str, range]) -> Path:
@@ -224,10 +208,7 @@ def export_sample_set(dataset: SyntheticLocalizationDataset, out_dir: str | Path
                 h, w = rgb.shape[1:]
                 cams.append(Camera(f"cam{c}", str(path), item["intrinsics"][c].double().numpy(),
                                    item["cam_to_vehicle"][c].double().numpy(), w, h))
-            gt = item["gt_pose"].numpy()
-            v2w = np.eye(4)
-            v2w[:2, :2] = [[math.cos(gt[2]), -math.sin(gt[2])], [math.sin(gt[2]), math.cos(gt[2])]]
-            v2w[:2, 3] = gt[:2]
+            v2w = pose_to_se3(item["gt_pose"].numpy())
             frame = Frame(f"synthetic/{idx:06d}", "synthetic", tuple(cams), v2w, float(idx), "synthetic", "world")
             samples.append(Sample(frame, item["prior_pose"].numpy(), split, "world"))
     return write_sample_set(
