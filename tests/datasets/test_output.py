@@ -11,8 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from uvilar.datasets.output import check_set_output, is_sample_set, output_lock, replace_folder
+from uvilar.datasets.output import check_set_output, is_sample_set, output_lock
 from uvilar.errors import UvilarError
+from uvilar.io import move_into_place
 
 
 def fake_set(path: Path, marker: str = "old") -> Path:
@@ -44,7 +45,7 @@ def test_only_a_sample_set_is_replaced(tmp_path: Path) -> None:
 def test_replacement_swaps_and_leaves_nothing_beside(tmp_path: Path) -> None:
     out = fake_set(tmp_path / "set", "old")
     staged = fake_set(tmp_path / ".set.tmp", "new")
-    replace_folder(staged, out)
+    move_into_place(staged, out)
     assert (out / "marker").read_text() == "new"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["set"]
 

@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 
 from uvilar.errors import UvilarError
+from uvilar.io import move_into_place
 from uvilar.maps.build import build_store
 from uvilar.maps.osm import OsmSource
 from uvilar.maps.outputs import (
     check_out_parent,
     check_replaceable,
     is_uvilar_store,
-    move_into_place,
 )
 from uvilar.maps.store import open_store
 

@@ -5,9 +5,10 @@ sample-set format (:data:`FORMAT`). It never deletes a foreign folder,
 a regular file, or a folder that holds an input of the same command (the table and its
 images, a store, the data root): such an ``--out`` is refused with one line that says so.
 
-Replacement is atomic for readers: the new set is written to a hidden sibling, the old one is
-renamed away, the new one renamed into place (the old one is put back if that fails), and the
-old one deleted last.
+Replacement is atomic for readers: the new set is written to a hidden sibling and swapped in by
+:func:`uvilar.io.move_into_place` (in one step where the kernel can; else the old one is renamed
+away, the new one renamed into place — the old one put back if that fails), the old one deleted
+last.
 
 One writer at a time: :func:`output_lock` holds ``.OUT.lock`` beside the set (its owner's pid,
 host and start time) while a command prepares or simulates it; a second writer of the same
@@ -100,26 +101,6 @@ def check_set_output(out: str | Path, *, overwrite: bool, inputs: Iterable[str |
     if not overwrite:
         raise UvilarError(f"sample set {given} already exists; pass --overwrite to replace it")
     return out
-
-
-def replace_folder(staged: Path, out: Path) -> None:
-    """Move the complete folder ``staged`` to ``out``, replacing an existing ``out`` (which the
-    caller checked with :func:`check_set_output`): rename the old one away, rename the new one
-    in, delete the old one last."""
-    old = out.parent / f".{out.name}.old-{os.getpid()}"
-    if old.exists():
-        shutil.rmtree(old)
-    had_old = out.exists()
-    if had_old:
-        out.rename(old)
-    try:
-        staged.rename(out)
-    except BaseException:
-        if had_old:
-            old.rename(out)
-        raise
-    if had_old:
-        shutil.rmtree(old, ignore_errors=True)
 
 
 _HELD: set[Path] = set()  # the outputs this process holds the lock of (the lock is re-entrant)

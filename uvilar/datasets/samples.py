@@ -62,9 +62,9 @@ from uvilar.datasets.output import (
     check_parent,
     check_set_output,
     output_lock,
-    replace_folder,
 )
 from uvilar.errors import UvilarError
+from uvilar.io import move_into_place
 
 FORMAT_VERSION = 3  # written only where needed: see write_sample_set
 READABLE_VERSIONS = (1, 2, 3)
@@ -369,7 +369,7 @@ def _write_locked(
                 f.write(json.dumps(k.to_dict()) + "\n")
         # the manifest last: a folder without one is never taken for a set
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1, allow_nan=False) + "\n")
-        replace_folder(tmp, out)
+        move_into_place(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -25,6 +24,7 @@ from typing import Any
 import torch
 
 from uvilar.errors import UvilarError
+from uvilar.io import atomic_file
 from uvilar.model.contract import LocalizationModel
 from uvilar.model.registry import get_model_class
 
@@ -73,16 +73,10 @@ def non_finite_tensors(state: Mapping[str, Any]) -> list[str]:
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
     """Write atomically (temp file + rename): an interrupted save never leaves a broken file.
     The file records :func:`payload_checksum` (``checksum``), checked when it is loaded."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
     full = {"format": FORMAT, **payload}
     full["checksum"] = payload_checksum(full)
-    try:
+    with atomic_file(path) as tmp:
         torch.save(full, tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def damaged_fix(path: Path) -> str:

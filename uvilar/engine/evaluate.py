@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +30,7 @@ import numpy as np
 
 from uvilar.engine.infer import read_predictions
 from uvilar.errors import UvilarError
+from uvilar.io import write_text_atomic
 from uvilar.metrics import format_tables, pose_errors, summarize
 
 
@@ -65,15 +65,11 @@ def evaluate_predictions(pred_dir: str | Path, plot: bool = True) -> dict[str, A
         keys = ("num_drives", "lost_m", "lost_fraction", "losses", "recovered", "nees_mean", "nees_median",
                 "nees_in_95", "nees_bounds_95", "gated_fraction")
         summary["tracking"] = {k: track["overall"][k] for k in keys if k in track["overall"]}
-        tmp_t = pred / "tracking.json.tmp"
-        tmp_t.write_text(json.dumps(track, indent=1))
-        os.replace(tmp_t, pred / "tracking.json")
+        write_text_atomic(pred / "tracking.json", json.dumps(track, indent=1))
         (pred / "tracking.md").write_text(format_tracking(track))
     images = image_mode(meta)
-    tmp = pred / "evaluation.json.tmp"
-    tmp.write_text(json.dumps({"summary": summary, "images": images, "images_seed": meta.get("images_seed"),
-                               "meta": meta}, indent=2))
-    os.replace(tmp, pred / "evaluation.json")
+    write_text_atomic(pred / "evaluation.json", json.dumps(
+        {"summary": summary, "images": images, "images_seed": meta.get("images_seed"), "meta": meta}, indent=2))
     head = "" if images == "real" else f"_Image-blind control: `--images {images}`._\n\n"
     (pred / "evaluation.md").write_text(head + format_tables(summary, markdown=True))
     with (pred / "per_frame.csv").open("w", newline="") as f:

@@ -24,6 +24,7 @@ from pathlib import Path
 from types import TracebackType
 
 from uvilar.errors import UvilarError
+from uvilar.io import move_into_place
 
 PREDICTIONS_FORMAT = "uvilar-predictions/1"
 # what uvilar writes into a prediction folder (infer, evaluate, track)
@@ -105,21 +106,10 @@ def replace_dir(out: str | Path, fill: Callable[[Path], None], force: bool = Fal
     try:
         fill(tmp)
         check_replaceable_predictions(dest, force)  # again: something may have appeared meanwhile
-        old: Path | None = None
-        if dest.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".old", dir=dest.parent))
-            os.replace(dest, old)  # onto the empty folder just made: atomic on POSIX
-        try:
-            os.replace(tmp, dest)
-        except OSError:
-            if old is not None:
-                os.replace(old, dest)
-            raise
+        move_into_place(tmp, dest)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
     return dest
 
 

@@ -17,11 +17,11 @@ reads as one uninterrupted run (no step twice); TensorBoard purges them the same
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Any
 
 from uvilar.errors import require
+from uvilar.io import atomic_file, write_text_atomic
 
 
 def read_log(path: Path) -> list[dict[str, Any]]:
@@ -49,9 +49,7 @@ def truncate_log(path: Path, step: int, epochs_done: int) -> None:
             and (row_kind(r) != "epoch" or int(r.get("epoch", 0)) <= epochs_done)]
     if len(keep) == len(lines):
         return
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(json.dumps(r) + "\n" for r in keep))
-    os.replace(tmp, path)
+    write_text_atomic(path, "".join(json.dumps(r) + "\n" for r in keep))
 
 
 def _scalars(prefix: str, values: dict[str, Any] | None) -> dict[str, float]:
@@ -130,6 +128,5 @@ def plot_log(log_path: Path, png_path: Path) -> None:
     axes[1].set(xlabel="epoch", title="validation")
     axes[1].legend()
     fig.tight_layout()
-    tmp = png_path.with_name(png_path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=100)
-    os.replace(tmp, png_path)
+    with atomic_file(png_path) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")

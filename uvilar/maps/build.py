@@ -41,6 +41,7 @@ from tqdm import tqdm
 
 from uvilar import __version__
 from uvilar.errors import UvilarError, require
+from uvilar.io import move_into_place, write_text_atomic
 from uvilar.maps import lock
 from uvilar.maps.features import FeatureSource
 from uvilar.maps.grid import Grid
@@ -49,7 +50,6 @@ from uvilar.maps.outputs import (
     check_not_input,
     check_out_parent,
     clear_build_folder,
-    move_into_place,
     reusable_store,
 )
 from uvilar.maps.raster import render_block
@@ -129,9 +129,7 @@ def rasterize_block(task: BlockTask) -> dict[str, Any]:
         "pixels": pixels.tolist(),
         "coverage": coverage.tolist(),
     }
-    tmp = task.done_file + ".tmp"
-    Path(tmp).write_text(json.dumps(stats))
-    os.replace(tmp, task.done_file)
+    write_text_atomic(task.done_file, json.dumps(stats))
     return stats
 
 

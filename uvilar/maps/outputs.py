@@ -9,7 +9,6 @@ store is built beside the old one and swapped in with one ``renameat2(RENAME_EXC
 
 from __future__ import annotations
 
-import ctypes
 import json
 import os
 import shutil
@@ -143,40 +142,3 @@ def clear_build_folder(partial: Path) -> None:
             p.unlink()
 
 
-_RENAME_EXCHANGE = 2
-_AT_FDCWD = -100
-
-
-def _exchange(a: Path, b: Path) -> bool:
-    """Swap two paths atomically (Linux renameat2); False where the call is unavailable."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        renameat2 = libc.renameat2
-    except (OSError, AttributeError):
-        return False
-    renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
-    if renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
-        return True
-    err = ctypes.get_errno()
-    if err in (38, 22, 95):  # ENOSYS, EINVAL, EOPNOTSUPP: not on this kernel / file system
-        return False
-    raise OSError(err, os.strerror(err), str(a))
-
-
-def move_into_place(staged: Path, out: Path) -> None:
-    """Move the finished folder ``staged`` to ``out``; an existing ``out`` (checked by
-    :func:`check_replaceable`) is swapped out in one step and then deleted."""
-    if not out.exists():
-        os.replace(staged, out)
-        return
-    if out.is_dir() and not any(out.iterdir()):
-        out.rmdir()
-        os.replace(staged, out)
-        return
-    if _exchange(staged, out):
-        shutil.rmtree(staged, ignore_errors=True)  # now the old store
-        return
-    old = out.with_name(f"{out.name}.old-{os.getpid()}")
-    os.replace(out, old)
-    os.replace(staged, out)
-    shutil.rmtree(old, ignore_errors=True)

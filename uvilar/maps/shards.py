@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from uvilar.errors import UvilarError
+from uvilar.io import write_bytes_atomic
 
 CHUNK_PX = 512
 SHARD_PX = 2048
@@ -126,13 +127,6 @@ def _zstd() -> Any:
     return Zstd(level=1, checksum=True)
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(data)
-    tmp.replace(path)
-
-
 def chunk_path(store_path: str | Path, array: str, row: int, col: int) -> Path:
     """File of chunk (or shard) (·, row, col) of an array, zarr v3 default key encoding."""
     return Path(store_path) / array / "c" / "0" / str(row) / str(col)
@@ -144,7 +138,7 @@ def write_shard(store_path: str | Path, row: int, col: int, block: NDArray[np.ui
     data = encode_shard(block, classes, level_shard_px(factor))
     if data is None:
         return False
-    _write_atomic(chunk_path(store_path, level_array_name(factor), row, col), data)
+    write_bytes_atomic(chunk_path(store_path, level_array_name(factor), row, col), data)
     return True
 
 
@@ -156,7 +150,7 @@ def write_overview_chunk(store_path: str | Path, row: int, col: int, overview: N
     n = SHARD_PX // OVERVIEW_FACTOR
     if overview.shape[1:] != (n, n):
         raise ValueError(f"an overview chunk is {n}×{n} px, got {overview.shape[1:]}")
-    _write_atomic(chunk_path(store_path, OVERVIEW_NAME, row, col), _zstd().encode(np.ascontiguousarray(overview)))
+    write_bytes_atomic(chunk_path(store_path, OVERVIEW_NAME, row, col), _zstd().encode(np.ascontiguousarray(overview)))
 
 
 def write_block_levels(store_path: str | Path, row: int, col: int, levels: dict[int, NDArray[np.uint8]],

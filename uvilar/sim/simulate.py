@@ -28,10 +28,11 @@ from uvilar.datasets.checks import check_number
 from uvilar.datasets.frames import Camera, Frame
 from uvilar.datasets.noise import crop_size_for, get_noise_model
 from uvilar.datasets.odometry import OdometryNoise, odometry_record, sequence_odometry
-from uvilar.datasets.output import check_set_output, output_lock, replace_folder
+from uvilar.datasets.output import check_set_output, output_lock
 from uvilar.datasets.samples import Sample, write_sample_set
 from uvilar.errors import UvilarError
 from uvilar.geometry import pose_to_se3
+from uvilar.io import move_into_place
 from uvilar.maps.store import TileStore, is_url, open_store
 from uvilar.sim.render import Box, Photometric, render
 from uvilar.sim.rigs import CameraSpec, get_rig
@@ -347,7 +348,7 @@ def simulate(store_path: str | Path, out: str | Path, cfg: SimulateConfig, *, ca
                              options=options, data_root=out.absolute(), overwrite=True,
                              odometry=odometry_record(odo_noise, cfg.seed, odo_sources))
             (staging / "images").rename(tmp_set / "images")
-            replace_folder(tmp_set, out)
+            move_into_place(tmp_set, out)
         finally:
             bar.close()
             shutil.rmtree(staging, ignore_errors=True)

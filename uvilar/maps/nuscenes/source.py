@@ -10,7 +10,6 @@ a patch without a vertex inside it. Every record is yielded whole, in the map fr
 
 from __future__ import annotations
 
-import hashlib
 import logging
 from collections.abc import Iterator
 from dataclasses import dataclass, fields
@@ -25,6 +24,7 @@ from shapely.geometry.base import BaseGeometry
 from shapely.ops import substring
 
 from uvilar.errors import UvilarError
+from uvilar.io import file_sha256
 from uvilar.maps.features import Feature
 from uvilar.maps.nuscenes.frame import MapFrame
 from uvilar.maps.nuscenes.loader import check_files, expansion_path, load_map, resolve_map_names
@@ -152,11 +152,7 @@ class NuScenesMapSource:
     @property
     def sha256(self) -> str:
         if self._sha256 is None:
-            h = hashlib.sha256()
-            with open(self.path, "rb") as fh:
-                for block in iter(lambda: fh.read(1 << 20), b""):
-                    h.update(block)
-            self._sha256 = h.hexdigest()
+            self._sha256 = file_sha256(self.path)
         return self._sha256
 
     # --- geometry through the devkit ---------------------------------------------------------

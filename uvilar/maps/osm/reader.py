@@ -8,7 +8,6 @@ to the metric CRS. Nothing is held beyond the element at hand.
 
 from __future__ import annotations
 
-import hashlib
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -20,6 +19,7 @@ import shapely
 from shapely.geometry.base import BaseGeometry
 
 from uvilar.errors import UvilarError
+from uvilar.io import file_sha256
 from uvilar.maps.features import Feature
 from uvilar.maps.projection import Projector
 from uvilar.maps.store import ClassInfo
@@ -30,14 +30,6 @@ EXTRACT_MARGIN_M = 250.0
 # number (lat="abc" in XML) is an InvalidLocationError from the parser itself
 _READ_ERRORS = (RuntimeError, ValueError, osmium.InvalidLocationError)
 SUFFIXES = (".osm.pbf", ".pbf", ".osm", ".osm.gz", ".osm.bz2", ".osm.xz", ".opl")
-
-
-def file_sha256(path: Path, chunk_bytes: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk_bytes):
-            h.update(block)
-    return h.hexdigest()
 
 
 def check_osm_file(path: Path) -> None:
