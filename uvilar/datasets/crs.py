@@ -8,35 +8,15 @@ the direction of the projected segment. That works for any CRS pyproj knows.
 
 from __future__ import annotations
 
-from functools import lru_cache
-
 import numpy as np
 from numpy.typing import NDArray
-from pyproj import CRS, Geod, Transformer
-from pyproj.exceptions import CRSError
+from pyproj import CRS, Geod
 
-from uvilar.errors import UvilarError
+from uvilar.proj import transform_xy, transformer
 
 _GEOD = Geod(ellps="WGS84")
 _PROBE_M = 10.0  # length of the segment that carries a heading across; small vs. curvature
-
-
-@lru_cache(maxsize=16)
-def transformer(src: str, dst: str) -> Transformer:
-    """A cached ``always_xy`` transformer (lon/lat order for geographic CRSs)."""
-    try:
-        return Transformer.from_crs(CRS.from_user_input(src), CRS.from_user_input(dst), always_xy=True)
-    except CRSError as e:
-        raise UvilarError(f"cannot build a transform from {src!r} to {dst!r}: {e}") from e
-
-
-def _xy(t: Transformer, a: NDArray[np.float64], b: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    # pyproj 3.7 takes size-1 arrays down its scalar path, which numpy ≥ 1.25 deprecates
-    if a.size == 1:
-        x, y = t.transform(float(a.reshape(-1)[0]), float(b.reshape(-1)[0]))
-        return np.array([x]), np.array([y])
-    x, y = t.transform(a, b)
-    return np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+_xy = transform_xy  # uvilar.engine.infer imports `_xy, transformer` from here (its owner may switch to uvilar.proj)
 
 
 def lonlat_heading_to_crs(
@@ -51,10 +31,10 @@ def lonlat_heading_to_crs(
     lat = np.atleast_1d(np.asarray(lat_deg, dtype=np.float64))
     yaw = np.atleast_1d(np.asarray(yaw_enu_rad, dtype=np.float64))
     t = transformer("EPSG:4326", crs)
-    x, y = _xy(t, lon, lat)
+    x, y = transform_xy(t, lon, lat)
     azimuth_deg = 90.0 - np.rad2deg(yaw)  # geodesic azimuth: clockwise from north
     lon2, lat2, _ = _GEOD.fwd(list(lon), list(lat), list(azimuth_deg), [_PROBE_M] * len(lon))
-    x2, y2 = _xy(t, np.asarray(lon2, dtype=np.float64), np.asarray(lat2, dtype=np.float64))
+    x2, y2 = transform_xy(t, np.asarray(lon2, dtype=np.float64), np.asarray(lat2, dtype=np.float64))
     return x, y, np.arctan2(y2 - y, x2 - x)
 
 

@@ -25,13 +25,12 @@ Boston's latitude Web Mercator metres are 1.35 true metres, while ego poses are 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import lru_cache
 
 import numpy as np
-import pyproj
 from numpy.typing import ArrayLike, NDArray
 
 from uvilar.errors import UvilarError
+from uvilar.proj import transform_xy, transformer
 
 # (lat, lon) of each map's origin, as in nuscenes-devkit 1.2.0 export_poses.REFERENCE_COORDINATES
 MAP_ORIGINS_LATLON_DEG: dict[str, tuple[float, float]] = {
@@ -81,24 +80,19 @@ class MapFrame:
 
     def to_wgs84(self, x_m: ArrayLike, y_m: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Map-frame metres → (lon_deg, lat_deg)."""
-        lon, lat = _transformer(self.crs, "EPSG:4326").transform(np.asarray(x_m, np.float64),
-                                                                  np.asarray(y_m, np.float64))
-        return np.asarray(lon), np.asarray(lat)
+        return transform_xy(transformer(self.crs, "EPSG:4326"), x_m, y_m)
 
     def from_wgs84(self, lon_deg: ArrayLike, lat_deg: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """(lon_deg, lat_deg) → map-frame metres."""
-        x, y = _transformer("EPSG:4326", self.crs).transform(np.asarray(lon_deg, np.float64),
-                                                              np.asarray(lat_deg, np.float64))
-        return np.asarray(x), np.asarray(y)
+        return transform_xy(transformer("EPSG:4326", self.crs), lon_deg, lat_deg)
 
     def to_crs(self, x_m: ArrayLike, y_m: ArrayLike, crs: str) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Map-frame metres → coordinates in another CRS (e.g. an OSM store's ``store.crs``)."""
         try:
-            t = _transformer(self.crs, crs)
-        except pyproj.exceptions.CRSError as e:
-            raise UvilarError(f"CRS {crs!r} is not one pyproj understands ({e})") from None
-        x, y = t.transform(np.asarray(x_m, np.float64), np.asarray(y_m, np.float64))
-        return np.asarray(x), np.asarray(y)
+            t = transformer(self.crs, crs)
+        except UvilarError as e:
+            raise UvilarError(f"CRS {crs!r} is not one pyproj understands ({e.__cause__})") from None
+        return transform_xy(t, x_m, y_m)
 
     def lonlat_bounds(self, margin_m: float = 0.0) -> tuple[float, float, float, float]:
         """(west, south, east, north) degrees of the map's canvas plus ``margin_m``, e.g. for
@@ -117,6 +111,3 @@ class MapFrame:
                 "crs": self.crs, "axes": "x east, y north, metres from the map's south-west origin"}
 
 
-@lru_cache(maxsize=32)
-def _transformer(src: str, dst: str) -> pyproj.Transformer:
-    return pyproj.Transformer.from_crs(src, dst, always_xy=True)
