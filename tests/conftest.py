@@ -1,15 +1,82 @@
-"""Shared test fixtures: the real data in ../shared/data and small OSM files from OPL text."""
+"""Shared test fixtures: the real data in ../shared/data, small OSM files from OPL text, the
+committed test-data generators (:func:`load_generator`) and the tiny U-ViLAR run configuration
+of every test that trains (:func:`tiny_run_config`)."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import copy
+import importlib.util
+from collections.abc import Callable, Iterator
+from functools import cache
 from pathlib import Path
+from types import ModuleType
+from typing import Any
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = (REPO / ".." / "shared" / "data").resolve()
 OSM = DATA / "osm"
+
+# a U-ViLAR small enough for CPU tests (every component switched on), trained on 32×64 images
+TINY_RUN: dict[str, Any] = {
+    "model": {"name": "uvilar", "config": {
+        "backbone_blocks": [1, 1, 1, 1], "backbone_width": 8, "dim": 16, "bev_x_range_m": [0.0, 12.0],
+        "bev_y_range_m": [-6.0, 6.0], "pillar_heights_m": [0.0, 1.0], "map_width": 8, "fusion_heads": 2,
+        "la_window_px": 4, "la_points": 8, "la_dim": 8, "pose_range_m": 4.0, "pose_range_deg": 4.0,
+        "pose_bins_xy": 9, "pose_bins_yaw": 5, "cand_xy": 5, "cand_yaw": 3}},
+    "train": {"epochs": 1, "batch_size": 2, "lr": 1.0e-3, "warmup_steps": 1, "checkpoint_every_steps": 1,
+              "num_workers": 0},
+    "data": {"image_size": [32, 64], "map_resolution_m": 0.5},
+}
+
+
+def tiny_run_config(*, train: dict[str, Any] | None = None, data: dict[str, Any] | None = None,
+                    **model: Any) -> dict[str, Any]:
+    """A fresh copy of :data:`TINY_RUN` (the ``--config`` of the tests that train): ``train`` and
+    ``data`` keys update those sections, other keywords the model's config (``None`` drops a key)."""
+    run = copy.deepcopy(TINY_RUN)
+    run["train"].update(train or {})
+    run["data"].update(data or {})
+    run["model"]["config"].update(model)
+    run["model"]["config"] = {k: v for k, v in run["model"]["config"].items() if v is not None}
+    return run
+
+
+@cache
+def load_generator(name: str) -> ModuleType:
+    """The committed generator ``tests/data/<name>/generate.py``, imported by path (its folder
+    name would otherwise shadow the real package, e.g. ``nuscenes``); imported once per name."""
+    path = REPO / "tests" / "data" / name / "generate.py"
+    spec = importlib.util.spec_from_file_location(f"uvilar_test_generate_{name}", path)
+    assert spec is not None and spec.loader is not None, path
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture
+def one_torch_thread() -> Iterator[None]:
+    """torch on one thread during the test (restored after): the tests' tiny models lose more to
+    thread hand-offs than they gain (several times slower on a loaded 2-core machine)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(name="load_generator", scope="session")
+def _load_generator() -> Callable[[str], ModuleType]:
+    """:func:`load_generator`: ``load_generator("kitti").generate(out, shared, ...)``."""
+    return load_generator
+
+
+@pytest.fixture(name="tiny_run_config", scope="session")
+def _tiny_run_config() -> Callable[..., dict[str, Any]]:
+    """:func:`tiny_run_config`: ``tiny_run_config(train={"epochs": 2})`` → a run configuration dict."""
+    return tiny_run_config
 
 
 @pytest.fixture(scope="session")

@@ -14,17 +14,17 @@ run with a tiny model (`--config` of the tests) so that each walkthrough takes s
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import numpy as np
 import pytest
-import torch
 import yaml
 from pyproj import Transformer
 
@@ -34,40 +34,21 @@ from uvilar.engine.config import load_run_config
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO / ".." / "shared" / "data"
-TINY = {
-    "model": {"name": "uvilar", "config": {
-        "backbone_blocks": [1, 1, 1, 1], "backbone_width": 8, "dim": 16, "bev_x_range_m": [0.0, 12.0],
-        "bev_y_range_m": [-6.0, 6.0], "pillar_heights_m": [0.0, 1.0], "map_width": 8, "fusion_heads": 2,
-        "la_window_px": 4, "la_points": 8, "la_dim": 8, "pose_bins_xy": 9, "pose_bins_yaw": 5, "cand_xy": 5,
-        "cand_yaw": 3}},
-    "train": {"epochs": 1, "batch_size": 2, "lr": 1.0e-3, "warmup_steps": 1, "checkpoint_every_steps": 1,
-              "num_workers": 0},
-    "data": {"image_size": [32, 64], "map_resolution_m": 1.0},
-}
 
 
-def generator(name: str) -> ModuleType:
-    path = REPO / "tests" / "data" / name / "generate.py"
-    spec = importlib.util.spec_from_file_location(f"uvilar_walkthrough_generate_{name}", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-@pytest.fixture(autouse=True)
-def _one_thread() -> object:
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
-def tiny_config(path: Path, pose_range_m: float, pose_range_deg: float, **model: object) -> Path:
-    run = json.loads(json.dumps(TINY))
-    run["model"]["config"].update(pose_range_m=pose_range_m, pose_range_deg=pose_range_deg, **model)
-    path.write_text(yaml.safe_dump(run))
-    return path
+@pytest.fixture(scope="module")
+def tiny_config(tiny_run_config: Callable[..., dict[str, Any]]) -> Callable[..., Path]:
+    """``tiny_config(path, pose_range_m, pose_range_deg, **model)``: the tests' tiny U-ViLAR on 1 m/px
+    crops with that pose range, as YAML at ``path``."""
+    def write(path: Path, pose_range_m: float, pose_range_deg: float, **model: object) -> Path:
+        run = tiny_run_config(data={"map_resolution_m": 1.0}, pose_range_m=pose_range_m,
+                              pose_range_deg=pose_range_deg, **model)
+        path.write_text(yaml.safe_dump(run))
+        return path
+    return write
 
 
 def evaluation(pred: Path) -> dict:
@@ -75,10 +56,11 @@ def evaluation(pred: Path) -> dict:
 
 
 @pytest.mark.slow
-def test_walkthrough_nuscenes_hd_map_to_fine(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    root = generator("nuscenes").generate(tmp_path / "nuscenes", SHARED)
+def test_walkthrough_nuscenes_hd_map_to_fine(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                             load_generator: Callable[[str], ModuleType], tiny_config: Callable[..., Path]) -> None:
+    root = load_generator("nuscenes").generate(tmp_path / "nuscenes", SHARED)
     # the map expansion v1.3 of singapore-onenorth: a 300 m street grid around the drive (ego ≈ 411, 1181)
-    generator("nuscenes_map").generate(root, "singapore-onenorth", size_m=300.0, origin_m=(280.0, 1040.0),
+    load_generator("nuscenes_map").generate(root, "singapore-onenorth", size_m=300.0, origin_m=(280.0, 1040.0),
                                        rotation_deg=17.0)
     store = tmp_path / "stores" / "onenorth.zarr"
     assert main(["maps", "build", "--nuscenes", str(root), "--map", "singapore-onenorth", "--out", str(store)]) == 0
@@ -105,15 +87,16 @@ def test_walkthrough_nuscenes_hd_map_to_fine(tmp_path: Path, capsys: pytest.Capt
 
 
 @pytest.fixture(scope="module")
-def kitti_walkthrough(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+def kitti_walkthrough(tmp_path_factory: pytest.TempPathFactory, load_generator: Callable[[str],
+                      ModuleType], tiny_config: Callable[..., Path]) -> dict[str, Path]:
     """Walkthrough 2, run once: the paths it writes."""
     tmp_path = tmp_path_factory.mktemp("kitti_walkthrough")
-    root = generator("kitti").generate(tmp_path / "kitti", SHARED, num_frames=12)
+    root = load_generator("kitti").generate(tmp_path / "kitti", SHARED, num_frames=12)
     # an OSM extract of the streets around the drive: the drive's own road plus a street grid
     drive = root / "2011_09_26" / "2011_09_26_drive_0001_sync" / "oxts" / "data"
     fixes = [tuple(float(v) for v in p.read_text().split()[:2]) for p in sorted(drive.glob("*.txt"))]
     route = [(lon, lat) for lat, lon in fixes]
-    extract = generator("osm_city").generate(tmp_path / "osm" / "karlsruhe.osm", route[0], half_size_m=300.0,
+    extract = load_generator("osm_city").generate(tmp_path / "osm" / "karlsruhe.osm", route[0], half_size_m=300.0,
                                              route_lonlat=route)
     store = tmp_path / "stores" / "karlsruhe.zarr"
     assert main(["maps", "build", str(extract), "--crs", "EPSG:32632", "--resolution", "0.5", "--out",

@@ -3,7 +3,6 @@ exist) and small tile stores written with the real store writer."""
 
 from __future__ import annotations
 
-import importlib.util
 from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
@@ -22,18 +21,6 @@ DEMO = SHARED / "nuscenes" / "demo_sample.json"
 UTM32 = "EPSG:32632"
 # the onenorth map frame as a PROJ CRS (spherical azimuthal equidistant at the devkit's origin)
 ONENORTH_CRS = "+proj=aeqd +lat_0=1.2882100868743724 +lon_0=103.78475189208984 +R=6378137 +units=m +no_defs"
-
-
-
-def load_generator(name: str) -> ModuleType:
-    """The committed generator ``tests/data/<name>/generate.py``, imported by path (its folder
-    name would otherwise shadow the real ``nuscenes`` package)."""
-    path = REPO / "tests" / "data" / name / "generate.py"
-    spec = importlib.util.spec_from_file_location(f"uvilar_test_generate_{name}", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def make_store(path: Path, crs: str, bounds_m: tuple[float, float, float, float], resolution_m: float,
@@ -63,7 +50,7 @@ def store_factory(tmp_path_factory: pytest.TempPathFactory) -> Callable[..., Til
 
 
 @pytest.fixture(scope="session")
-def nus_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def nus_root(tmp_path_factory: pytest.TempPathFactory, load_generator: Callable[[str], ModuleType]) -> Path:
     return load_generator("nuscenes").generate(tmp_path_factory.mktemp("nuscenes"), SHARED)
 
 
@@ -92,13 +79,14 @@ def onenorth_store(tmp_path_factory: pytest.TempPathFactory, semantic_prior: np.
 
 
 @pytest.fixture(scope="session")
-def kitti_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def kitti_root(tmp_path_factory: pytest.TempPathFactory, load_generator: Callable[[str], ModuleType]) -> Path:
     return load_generator("kitti").generate(tmp_path_factory.mktemp("kitti"), SHARED, num_frames=12, missing_images=(7,),
                     corrupt_packets=(9,))
 
 
 @pytest.fixture(scope="session")
-def kitti_long_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def kitti_long_root(tmp_path_factory: pytest.TempPathFactory, load_generator: Callable[[str],
+                    ModuleType]) -> Path:
     """All 108 real timestamps (≈107 m of driving), an image every 10th frame."""
     return load_generator("kitti").generate(tmp_path_factory.mktemp("kitti_long"), SHARED, num_frames=108,
                                             image_step=10)

@@ -5,7 +5,9 @@ nothing to score. Real store and set formats; a tiny checkpoint trained for one 
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -30,16 +32,6 @@ EAST = [458600.0 + 5.0 * k for k in range(4)]
 NORTH = 5429250.0
 CAMERA = "fx,fy,cx,cy,cam_x_m,cam_z_m"
 INTRINSICS = "60,60,47.5,23.5,1.5,1.6"
-# the tiny U-ViLAR of tests/engine, on 32 m crops at 0.5 m/px
-TINY_RUN = {
-    "model": {"name": "uvilar", "config": {
-        "backbone_blocks": [1, 1, 1, 1], "backbone_width": 8, "dim": 16, "bev_x_range_m": [0.0, 12.0],
-        "bev_y_range_m": [-6.0, 6.0], "pillar_heights_m": [0.0, 1.0], "map_width": 8, "fusion_heads": 2,
-        "la_window_px": 4, "la_points": 8, "la_dim": 8, "pose_range_m": 4.0, "pose_range_deg": 4.0,
-        "pose_bins_xy": 9, "pose_bins_yaw": 5, "cand_xy": 5, "cand_yaw": 3}},
-    "train": {"epochs": 1, "batch_size": 2, "lr": 1.0e-3, "warmup_steps": 1, "checkpoint_every_steps": 1},
-    "data": {"image_size": [32, 64], "map_resolution_m": 0.5},
-}
 
 
 def write_images(folder: Path, n: int) -> None:
@@ -80,7 +72,8 @@ def drive_set(drive: Path, kitti_store: TileStore) -> Path:
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory: pytest.TempPathFactory, kitti_store: TileStore) -> Path:
+def checkpoint(tmp_path_factory: pytest.TempPathFactory, kitti_store: TileStore,
+               tiny_run_config: Callable[..., dict[str, Any]]) -> Path:
     """One training step on a table with ground truth (the classic custom table), same store."""
     folder = tmp_path_factory.mktemp("annotated")
     write_images(folder, len(EAST))
@@ -88,7 +81,7 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory, kitti_store: TileStore)
         f"g{k},img{k}.png,{INTRINSICS},{east},{NORTH},2.0\n" for k, east in enumerate(EAST)))
     assert main(["datasets", "prepare", "custom", "--table", str(folder / "gt.csv"), "--store", str(kitti_store.path),
                  "--crop-size-m", "32", "--split-name", "train", "--out", str(folder / "set"), "--quiet"]) == 0
-    (folder / "tiny.yaml").write_text(yaml.safe_dump(TINY_RUN))
+    (folder / "tiny.yaml").write_text(yaml.safe_dump(tiny_run_config()))
     torch.set_num_threads(1)
     assert main(["train", "--data", str(folder / "set"), "--config", str(folder / "tiny.yaml"), "--out",
                  str(folder / "run"), "--max-steps", "1", "--no-val", "-q"]) == 0
@@ -206,8 +199,8 @@ def test_training_on_a_set_without_ground_truth_is_refused(drive_set: Path) -> N
 
 
 def test_uvilar_train_refuses_a_set_without_ground_truth(drive_set: Path, tmp_path: Path,
-                                                         capsys: pytest.CaptureFixture[str]) -> None:
-    (tmp_path / "tiny.yaml").write_text(yaml.safe_dump(TINY_RUN))
+                                                         capsys: pytest.CaptureFixture[str], tiny_run_config: Callable[..., dict[str, Any]]) -> None:
+    (tmp_path / "tiny.yaml").write_text(yaml.safe_dump(tiny_run_config()))
     assert main(["train", "--data", str(drive_set), "--config", str(tmp_path / "tiny.yaml"), "--train-split", "all",
                  "--out", str(tmp_path / "run"), "--max-steps", "1", "--no-val", "-q"]) == 1
     assert "training needs ground truth" in capsys.readouterr().err

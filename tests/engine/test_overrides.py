@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-import json
 import os
+from collections.abc import Callable
 
 import pytest
 
@@ -17,15 +17,9 @@ from uvilar.engine.config import (
 )
 from uvilar.errors import UsageError, UvilarError
 
-from .conftest import TINY_RUN
 
-
-def tiny() -> RunConfig:
-    return RunConfig.from_dict(json.loads(json.dumps(TINY_RUN)))
-
-
-def test_set_types_values_by_the_config_fields() -> None:
-    run = apply_overrides(tiny(), [
+def test_set_types_values_by_the_config_fields(run_config: Callable[..., RunConfig]) -> None:
+    run = apply_overrides(run_config(), [
         "train.lr=1e-4",  # YAML reads 1e-4 as a string: the float field takes it
         "train.epochs=3", "train.amp=false", "train.max_steps=null", "train.step_epochs=[2, 4]",
         "train.train_split=2019",  # a str field keeps the text
@@ -41,21 +35,22 @@ def test_set_types_values_by_the_config_fields() -> None:
     assert run.model_config["backbone_width"] == 8  # untouched keys stay
 
 
-def test_set_refuses_unknown_keys_listing_the_valid_ones_and_bad_values() -> None:
+def test_set_refuses_unknown_keys_listing_the_valid_ones_and_bad_values(
+        run_config: Callable[..., RunConfig]) -> None:
     with pytest.raises(UsageError, match=r"unknown train key 'lrr'; valid: amp, batch_size, .*lr, "):
-        apply_overrides(tiny(), ["train.lrr=1"])
+        apply_overrides(run_config(), ["train.lrr=1"])
     with pytest.raises(UsageError, match=r"unknown model.config key 'dimm'; valid: .*\bdim\b"):
-        apply_overrides(tiny(), ["model.config.dimm=1"])
+        apply_overrides(run_config(), ["model.config.dimm=1"])
     with pytest.raises(UsageError, match=r"model\.name, model\.config\.KEY, train\.KEY or data\.KEY"):
-        apply_overrides(tiny(), ["optim.lr=1"])
+        apply_overrides(run_config(), ["optim.lr=1"])
     with pytest.raises(UsageError, match=r"train.epochs takes int"):
-        apply_overrides(tiny(), ["train.epochs=2.5"])
+        apply_overrides(run_config(), ["train.epochs=2.5"])
     with pytest.raises(UsageError, match=r"data.image_size takes tuple\[int, int\]"):
-        apply_overrides(tiny(), ["data.image_size=[1, 2, 3]"])
+        apply_overrides(run_config(), ["data.image_size=[1, 2, 3]"])
     with pytest.raises(UsageError, match=r"write KEY\.PATH=VALUE"):
-        apply_overrides(tiny(), ["train.lr"])
+        apply_overrides(run_config(), ["train.lr"])
     with pytest.raises(UvilarError, match="choose one of adamw, adam, sgd"):  # the dataclass's own check
-        apply_overrides(tiny(), ["train.optimizer=lion"])
+        apply_overrides(run_config(), ["train.optimizer=lion"])
 
 
 def test_inference_overrides_take_model_config_keys_only() -> None:

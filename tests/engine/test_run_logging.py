@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -33,8 +34,6 @@ from uvilar.metrics import summarize
 from uvilar.model.registry import build_model
 from uvilar.sim.synthetic import SyntheticLocalizationDataset
 
-from .conftest import TINY_RUN
-
 LOSS_TERMS = {"total", "pu", "ga", "la", "hist", "coarse", "fine"}
 
 
@@ -42,18 +41,13 @@ def dataset(n: int = 6, seed: int = 0) -> SyntheticLocalizationDataset:
     return SyntheticLocalizationDataset(num_samples=n, image_hw=(32, 64), crop_size_m=32.0, seed=seed)
 
 
-def run_config(**train_keys: Any) -> RunConfig:
-    d = json.loads(json.dumps(TINY_RUN))
-    d["train"].update(train_keys)
-    return RunConfig.from_dict(d)
-
-
 def rows(run: Path, kind: str) -> list[dict[str, Any]]:
     lines = (run / "log.jsonl").read_text().splitlines()
     return [r for r in map(json.loads, lines) if r["kind"] == kind]
 
 
-def test_every_step_is_logged_once_across_a_resume(tmp_path: Path) -> None:
+def test_every_step_is_logged_once_across_a_resume(tmp_path: Path, run_config: Callable[...,
+                                                   RunConfig]) -> None:
     cfg = run_config(max_steps=5)  # 6 samples, batch 2: 3 steps per epoch
     run = tmp_path / "run"
     train(cfg, dataset(), run, collate, quiet=True, stop_at_step=2)
@@ -71,7 +65,8 @@ def test_every_step_is_logged_once_across_a_resume(tmp_path: Path) -> None:
     assert [r["step"] for r in rows(run, "step")] == [1, 2, 3, 4, 5]
 
 
-def test_validation_every_n_steps_and_the_last_k_step_checkpoints(tmp_path: Path) -> None:
+def test_validation_every_n_steps_and_the_last_k_step_checkpoints(tmp_path: Path,
+                                                                  run_config: Callable[..., RunConfig]) -> None:
     cfg = run_config(epochs=1, val_every_steps=2, val_per_epoch=False, keep_last_k=2, checkpoint_every_steps=1)
     run = tmp_path / "run"
     train(cfg, dataset(), run, collate, val_set=dataset(2, seed=1), quiet=True)  # 3 steps
@@ -97,18 +92,18 @@ def test_tensorboard_without_the_package_is_one_line_naming_the_extra(monkeypatc
     assert not (tmp_path / "run").exists()  # refused before anything was written
 
 
-def test_tensorboard_logger_writes_events(tmp_path: Path) -> None:
+def test_tensorboard_logger_writes_events(tmp_path: Path, run_config: Callable[..., RunConfig]) -> None:
     pytest.importorskip("tensorboard")
     train(run_config(max_steps=2, logger="tensorboard"), dataset(4), tmp_path / "run", collate, quiet=True)
     assert list((tmp_path / "run" / "tensorboard").glob("events.out.tfevents.*"))
     assert [r["step"] for r in rows(tmp_path / "run", "step")] == [1, 2]
 
 
-def test_sharded_validation_equals_one_process() -> None:
+def test_sharded_validation_equals_one_process(tiny_run: dict[str, Any]) -> None:
     val = dataset(5, seed=1)
     cfg = TrainConfig(batch_size=2, num_workers=0)
     torch.manual_seed(0)
-    model = build_model("uvilar", fill_from_data("uvilar", TINY_RUN["model"]["config"], val[0])).eval()
+    model = build_model("uvilar", fill_from_data("uvilar", tiny_run["model"]["config"], val[0])).eval()
     one = validate(model, val, collate, cfg, torch.device("cpu"))
     shards = [val_shard(len(val), cfg.batch_size, None, rank, 2) for rank in range(2)]
     assert sorted(shards[0] + shards[1]) == list(range(5)) and not set(shards[0]) & set(shards[1])
@@ -159,7 +154,8 @@ def test_the_cuda_random_state_is_saved_and_restored(monkeypatch: pytest.MonkeyP
     assert len(calls) == 1 and torch.equal(calls[0][0], fake[1]) and calls[0][1] == torch.device("cuda:1")
 
 
-def test_a_checkpoint_with_a_cuda_random_state_resumes_on_cpu(tmp_path: Path) -> None:
+def test_a_checkpoint_with_a_cuda_random_state_resumes_on_cpu(tmp_path: Path,
+                                                              run_config: Callable[..., RunConfig]) -> None:
     cfg = run_config(max_steps=2)
     last = train(cfg, dataset(4), tmp_path / "run", collate, quiet=True, stop_at_step=1)
     ckpt = load_checkpoint(last)
@@ -169,7 +165,8 @@ def test_a_checkpoint_with_a_cuda_random_state_resumes_on_cpu(tmp_path: Path) ->
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
-def test_resume_on_cuda_matches_an_uninterrupted_run(tmp_path: Path) -> None:
+def test_resume_on_cuda_matches_an_uninterrupted_run(tmp_path: Path, run_config: Callable[...,
+                                                     RunConfig]) -> None:
     cfg = run_config(max_steps=4, amp=False)
     straight = load_checkpoint(train(cfg, dataset(), tmp_path / "a", collate, device="cuda", quiet=True))
     train(cfg, dataset(), tmp_path / "b", collate, device="cuda", quiet=True, stop_at_step=2)

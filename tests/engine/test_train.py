@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -17,8 +17,6 @@ from uvilar.engine.config import RunConfig, load_run_config
 from uvilar.engine.train import train
 from uvilar.errors import UvilarError
 from uvilar.sim.synthetic import SyntheticLocalizationDataset
-
-from .conftest import TINY_RUN
 
 
 def dataset(n: int = 6, seed: int = 0) -> SyntheticLocalizationDataset:
@@ -41,13 +39,8 @@ class InterruptAt(torch.utils.data.Dataset[dict[str, Any]]):
         return self.base[i]
 
 
-def run_config(**train: Any) -> RunConfig:
-    d = json.loads(json.dumps(TINY_RUN))
-    d["train"].update(train)
-    return RunConfig.from_dict(d)
-
-
-def test_checkpoints_load_weights_only_and_reproduce_outputs(tmp_path: Path) -> None:
+def test_checkpoints_load_weights_only_and_reproduce_outputs(tmp_path: Path,
+                                                             run_config: Callable[..., RunConfig]) -> None:
     data = dataset(4)
     last = train(run_config(max_steps=2), data, tmp_path / "run", collate, quiet=True)
     raw = torch.load(last, map_location="cpu", weights_only=True)  # no pickled classes inside
@@ -64,7 +57,8 @@ def test_checkpoints_load_weights_only_and_reproduce_outputs(tmp_path: Path) -> 
     assert load_run_config(tmp_path / "run" / "config.yaml").model_config == raw["model_config"]
 
 
-def test_resume_after_an_interruption_matches_an_uninterrupted_run(tmp_path: Path) -> None:
+def test_resume_after_an_interruption_matches_an_uninterrupted_run(tmp_path: Path,
+                                                                   run_config: Callable[..., RunConfig]) -> None:
     cfg = run_config(epochs=2)  # 6 samples, batch 2 → 3 steps per epoch, 6 in all
     straight = train(cfg, dataset(), tmp_path / "a", collate, quiet=True)
     with pytest.raises(KeyboardInterrupt):  # Ctrl-C while loading the 2nd batch of epoch 2 (call 1 is the probe of fill_from_data)
@@ -89,7 +83,8 @@ def assert_same_state(a: dict[str, Any], b: dict[str, Any]) -> None:
             assert torch.equal(b["optimizer"]["state"][i][k], v), (i, k)
 
 
-def test_ctrl_c_in_the_middle_of_a_step_resumes_exactly(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_ctrl_c_in_the_middle_of_a_step_resumes_exactly(tmp_path: Path,
+                                                        monkeypatch: pytest.MonkeyPatch, run_config: Callable[..., RunConfig]) -> None:
     """Ctrl-C after a step's forward pass (BatchNorm statistics updated, random numbers drawn) and
     before its update: last.pt holds the last finished step, and the resumed run ends bit for bit
     where the uninterrupted one does."""
@@ -132,7 +127,8 @@ def python_sigint_handler() -> Iterator[None]:
 
 
 @pytest.mark.usefixtures("python_sigint_handler")
-def test_ctrl_c_during_the_optimizer_update_lets_it_finish(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_ctrl_c_during_the_optimizer_update_lets_it_finish(tmp_path: Path,
+                                                           monkeypatch: pytest.MonkeyPatch, run_config: Callable[..., RunConfig]) -> None:
     """SIGINT while the optimizer updates the weights: the update finishes, last.pt holds that step,
     and the resumed run is the uninterrupted one."""
     import os
@@ -165,7 +161,8 @@ def test_ctrl_c_during_the_optimizer_update_lets_it_finish(tmp_path: Path, monke
                                                                        quiet=True)))
 
 
-def test_training_in_chunks_with_stop_at_step_matches_one_run(tmp_path: Path) -> None:
+def test_training_in_chunks_with_stop_at_step_matches_one_run(tmp_path: Path,
+                                                              run_config: Callable[..., RunConfig]) -> None:
     cfg = run_config(max_steps=5, lr_schedule="cosine")  # 6 samples, batch 2: the pause at 2 is mid-epoch
     straight = train(cfg, dataset(), tmp_path / "a", collate, quiet=True)
     for stop in (2, 4, 5):  # a growing pause point, as the accuracy benchmark's learning curves train
@@ -177,7 +174,8 @@ def test_training_in_chunks_with_stop_at_step_matches_one_run(tmp_path: Path) ->
     assert sb["scheduler"]["last_epoch"] == sa["scheduler"]["last_epoch"] == 5
 
 
-def test_epochs_are_validated_logged_and_plotted(tmp_path: Path) -> None:
+def test_epochs_are_validated_logged_and_plotted(tmp_path: Path, run_config: Callable[...,
+                                                 RunConfig]) -> None:
     train(run_config(epochs=2), dataset(4), tmp_path / "run", collate, val_set=dataset(2, seed=1), quiet=True)
     rows = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     rows = [r for r in rows if r["kind"] == "epoch"]
@@ -190,14 +188,15 @@ def test_epochs_are_validated_logged_and_plotted(tmp_path: Path) -> None:
         "last.pt", "best.pt", "epoch_001.pt", "epoch_002.pt"}
 
 
-def test_resuming_another_model_is_refused(tmp_path: Path) -> None:
+def test_resuming_another_model_is_refused(tmp_path: Path, run_config: Callable[..., RunConfig],
+                                           tiny_run: dict[str, Any]) -> None:
     train(run_config(max_steps=1), dataset(2), tmp_path / "run", collate, quiet=True)
-    other = RunConfig.from_dict({**TINY_RUN, "model": {"name": "template-matching", "config": {}}})
+    other = RunConfig.from_dict({**tiny_run, "model": {"name": "template-matching", "config": {}}})
     with pytest.raises(UvilarError, match="is a 'uvilar' run"):
         train(other, dataset(2), tmp_path / "run", collate, quiet=True)
 
 
-def test_bad_train_options_name_the_choices() -> None:
+def test_bad_train_options_name_the_choices(run_config: Callable[..., RunConfig]) -> None:
     with pytest.raises(UvilarError, match="choose one of adamw, adam, sgd"):
         run_config(optimizer="lion")
     with pytest.raises(UvilarError, match=r"unknown train key.*valid keys"):

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import logging
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -20,13 +21,12 @@ from uvilar.engine.checkpoint import load_checkpoint, model_from_checkpoint, sav
 from uvilar.maps.store import ClassInfo, StoreMetadata, write_store
 from uvilar.sim.synthetic import CLASS_NAMES, SyntheticLocalizationDataset, export_sample_set
 
-from .conftest import TINY_RUN
-
 Cap = pytest.CaptureFixture[str]
 
 
-def write_yaml(path: Path, **model_config: Any) -> Path:
-    d = json.loads(json.dumps(TINY_RUN))
+def write_yaml(path: Path, run: dict[str, Any], **model_config: Any) -> Path:
+    """The run configuration ``run`` with ``model_config`` keys changed, as YAML at ``path``."""
+    d = json.loads(json.dumps(run))
     d["model"]["config"].update(model_config)
     path.write_text(yaml.safe_dump(d))
     return path
@@ -43,8 +43,8 @@ def sample_set(world: SyntheticLocalizationDataset, tmp_path_factory: pytest.Tem
 
 
 @pytest.fixture(scope="module")
-def config(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_yaml(tmp_path_factory.mktemp("cfg") / "tiny.yaml")
+def config(tmp_path_factory: pytest.TempPathFactory, tiny_run_config: Callable[..., dict[str, Any]]) -> Path:
+    return write_yaml(tmp_path_factory.mktemp("cfg") / "tiny.yaml", tiny_run_config(train={"epochs": 2}))
 
 
 @pytest.fixture(scope="module")
@@ -79,9 +79,10 @@ def fake_resnet(path: Path, blocks: tuple[int, int, int, int], width: int) -> Pa
 # --- 1. portable checkpoints ----------------------------------------------------------------
 
 
-def test_a_checkpoint_does_not_need_the_pretrained_backbone_file(sample_set: Path, tmp_path: Path) -> None:
+def test_a_checkpoint_does_not_need_the_pretrained_backbone_file(sample_set: Path, tmp_path: Path,
+                                                                 tiny_run: dict[str, Any]) -> None:
     pth = fake_resnet(tmp_path / "resnet.pth", (1, 1, 1, 1), 8)
-    cfg = write_yaml(tmp_path / "pre.yaml", pretrained_backbone=str(pth))
+    cfg = write_yaml(tmp_path / "pre.yaml", tiny_run, pretrained_backbone=str(pth))
     run = tmp_path / "run"
     base = ["train", "--data", str(sample_set), "--config", str(cfg), "--out", str(run), "--max-steps", "3",
             "--no-val", "-q"]
@@ -246,7 +247,7 @@ def test_init_from_takes_the_weights_only_and_starts_at_step_zero(trained: Path,
 
 def test_init_from_reports_missing_and_unexpected_and_refuses_other_shapes_or_models(
         trained: Path, sample_set: Path, config: Path, tmp_path: Path, capsys: Cap,
-        caplog: pytest.LogCaptureFixture) -> None:
+        caplog: pytest.LogCaptureFixture, tiny_run: dict[str, Any]) -> None:
     src = str(trained / "checkpoints" / "last.pt")
     cmd = ["train", "--data", str(sample_set), "--config", str(config), "--init-from", src, "--max-steps", "1",
            "--no-val", "-q"]
@@ -262,7 +263,7 @@ def test_init_from_reports_missing_and_unexpected_and_refuses_other_shapes_or_mo
     assert main([*cmd, "--out", str(tmp_path / "b"), "--set", "model.config.dim=24"]) == 1
     assert "do not fit this model config" in capsys.readouterr().err
     tm = tmp_path / "tm.yaml"
-    tm.write_text(yaml.safe_dump({**TINY_RUN, "model": {"name": "template-matching", "config": {}}}))
+    tm.write_text(yaml.safe_dump({**tiny_run, "model": {"name": "template-matching", "config": {}}}))
     assert main(["train", "--data", str(sample_set), "--config", str(tm), "--init-from", src, "--out",
                  str(tmp_path / "c"), "--max-steps", "1", "--no-val", "-q"]) == 1
     assert "holds a 'uvilar' model but the config trains 'template-matching'" in capsys.readouterr().err

@@ -1,8 +1,9 @@
-"""Tiny model configurations and synthetic batches (seeded, geometrically consistent)."""
+"""The tiny U-ViLAR (the shared one of tests/conftest.py) and synthetic batches (seeded,
+geometrically consistent)."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable
 from typing import Any
 
 import pytest
@@ -10,16 +11,22 @@ import torch
 
 from uvilar.batch import Batch
 from uvilar.datasets.loader import collate
+from uvilar.model.uvilar_model import UViLAR, UViLARConfig
 from uvilar.sim.synthetic import SyntheticLocalizationDataset
 
-# a U-ViLAR small enough for CPU tests; every component stays switched on
-TINY: dict[str, Any] = {
-    "backbone_blocks": (1, 1, 1, 1), "backbone_width": 8, "dim": 16, "bev_resolution_m": 1.0,
-    "bev_x_range_m": (0.0, 12.0), "bev_y_range_m": (-6.0, 6.0), "pillar_heights_m": (0.0, 1.0),
-    "map_width": 8, "fusion_heads": 2, "la_window_px": 4, "la_points": 8, "la_dim": 8,
-    "pose_range_m": 4.0, "pose_range_deg": 4.0, "pose_bins_xy": 9, "pose_bins_yaw": 5,
-    "cand_xy": 5, "cand_yaw": 3, "refine_range_m": 1.0, "refine_range_deg": 2.0,
-}
+
+@pytest.fixture(scope="session")
+def tiny_config(tiny_run_config: Callable[..., dict[str, Any]]) -> dict[str, Any]:
+    """The tiny U-ViLAR's config for the 4-class synthetic maps at 0.5 m/px, with fixed
+    refinement ranges (the defaults follow the histogram bins)."""
+    return {**tiny_run_config()["model"]["config"], "bev_resolution_m": 1.0, "refine_range_m": 1.0,
+            "refine_range_deg": 2.0, "in_channels": 4, "map_resolution_m": 0.5}
+
+
+@pytest.fixture
+def tiny(tiny_config: dict[str, Any]) -> Callable[..., UViLAR]:
+    """``tiny(**changes)``: a tiny U-ViLAR, ``changes`` replacing config keys."""
+    return lambda **changes: UViLAR(UViLARConfig.from_dict({**tiny_config, **changes}))
 
 
 def synthetic_batch(n: int = 2, cameras: int = 1, seed: int = 0, hw: tuple[int, int] = (32, 64),
@@ -41,11 +48,6 @@ def batch6() -> Batch:
 
 
 @pytest.fixture(autouse=True)
-def _seed_and_one_thread() -> Iterator[None]:
-    """Seeded, and single-threaded: these tiny tensors lose more to thread hand-offs than they
-    gain (several times slower on a loaded 2-core machine)."""
+def _seed_and_one_thread(one_torch_thread: None) -> None:
+    """Seeded, and single-threaded (:func:`one_torch_thread`)."""
     torch.manual_seed(0)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -11,9 +12,7 @@ import torch
 
 from uvilar.batch import IMAGENET_MEAN, IMAGENET_STD, Batch
 from uvilar.datasets.loader import load_image, resize_intrinsics
-from uvilar.model.uvilar_model import UViLAR, UViLARConfig
-
-from .conftest import TINY
+from uvilar.model.uvilar_model import UViLAR
 
 NUSCENES = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "nuscenes"
 
@@ -41,9 +40,9 @@ def real_batch() -> Batch:
     }
 
 
-def test_six_real_cameras_see_all_around_and_the_front_one_only_ahead(real_batch: Batch) -> None:
-    model = UViLAR(UViLARConfig.from_dict({**TINY, "in_channels": 4, "map_resolution_m": 0.5,
-                                           "bev_x_range_m": (-6.0, 6.0)})).eval()
+def test_six_real_cameras_see_all_around_and_the_front_one_only_ahead(real_batch: Batch,
+                                                                      tiny: Callable[..., UViLAR]) -> None:
+    model = tiny(bev_x_range_m=(-6.0, 6.0)).eval()
     with torch.no_grad():
         out = model(real_batch)
         vis_all = out["visible"][0]

@@ -8,6 +8,7 @@ visual BEV ahead of the vehicle at 1 m cells, an 80 m map crop, fine-setting his
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
@@ -16,10 +17,10 @@ from uvilar.batch import Batch
 from uvilar.model.association import LocalAssociation, adaptive_sigma, soft_targets
 from uvilar.model.fusion import CrossModalFusion
 from uvilar.model.registration import Registration
+from uvilar.model.uvilar_model import UViLAR
 from uvilar.model.warp import grid_cell_centers, sample_crop, se2_apply
 
 from .conftest import synthetic_batch
-from .test_uvilar import tiny
 
 HM = 80  # map BEV cells (80 m at 1 m)
 VIS = grid_cell_centers(32, 32, 32.0, 16.0, 1.0).view(-1, 2)
@@ -113,7 +114,7 @@ def test_registration_fed_perfect_features_recovers_an_offset() -> None:
     assert (fine[:, :2] - gt[:, :2]).abs().mean() < 0.15
 
 
-def test_perceptual_uncertainty_changes_the_decoder_output() -> None:
+def test_perceptual_uncertainty_changes_the_decoder_output(tiny: Callable[..., UViLAR]) -> None:
     """U_P tiled into S_uncert is constant along each row and cancels in the softmax; it must act
     on the votes: cells the model is unsure of count less."""
     reg = fine_registration()
@@ -139,7 +140,7 @@ def test_perceptual_uncertainty_changes_the_decoder_output() -> None:
     assert float((a - b).abs().max()) > 1e-4  # it cancelled to 5e-7 when U_P only entered S_uncert
 
 
-def test_pu_vote_weights_off_leaves_the_votes_equal() -> None:
+def test_pu_vote_weights_off_leaves_the_votes_equal(tiny: Callable[..., UViLAR]) -> None:
     """``pu_vote_weights: false`` (the experiment of heading-experiments.md v16): with the similarity
     made independent of U_P, changing U_P moves the joint logits only through the vote weights."""
     batch = synthetic_batch(2, seed=5)
@@ -159,7 +160,8 @@ def test_pu_vote_weights_off_leaves_the_votes_equal() -> None:
     assert moved[True] > 1e-4 and moved[False] < 1e-5
 
 
-def test_vote_confidence_weighs_the_votes_and_is_trained_by_the_pose_loss() -> None:
+def test_vote_confidence_weighs_the_votes_and_is_trained_by_the_pose_loss(tiny: Callable[...,
+                                                                          UViLAR]) -> None:
     """``vote_confidence``: a learned per-cell confidence multiplies each cell's vote and cost
     weight. Muting half of the cells must move the joint logits, and the joint and posterior
     losses (the pose losses, not the segmentation or association terms) must reach its weights."""
@@ -184,7 +186,7 @@ def test_vote_confidence_weighs_the_votes_and_is_trained_by_the_pose_loss() -> N
     assert g is not None and float(g.abs().sum()) > 0
 
 
-def test_local_association_samples_the_map_bev_at_its_own_resolution() -> None:
+def test_local_association_samples_the_map_bev_at_its_own_resolution(tiny: Callable[..., UViLAR]) -> None:
     """fm0 is on the BEV grid (1 m) while the crop may be 0.5 m/px: sampled at the crop's resolution
     the pairs were twice as far apart. With visual features that are the map's at the true
     points, the contrastive loss must be near its minimum."""
@@ -221,7 +223,8 @@ def test_local_association_draws_distinct_cells_per_window() -> None:
         assert row.unique().numel() == row.numel()
 
 
-def test_reloc_refinement_window_spans_coarse_bins_and_its_loss_is_active_at_initialisation() -> None:
+def test_reloc_refinement_window_spans_coarse_bins_and_its_loss_is_active_at_initialisation(
+        tiny: Callable[..., UViLAR]) -> None:
     """In reloc a histogram bin is 2 m / 4°; the window must cover two of them, and at
     initialisation (coarse pose at the prior, truth far away) the posterior loss must still have a
     target for most samples (it had none for 99.9 %)."""
@@ -337,7 +340,7 @@ def test_stage_slopes_name_the_stage_that_loses_the_evidence() -> None:
     assert abs(s["x_slope/fine"] - 1) < 1e-9
 
 
-def test_predictions_carry_each_stage_pose() -> None:
+def test_predictions_carry_each_stage_pose(tiny: Callable[..., UViLAR]) -> None:
     model = tiny()
     model.eval()
     with torch.no_grad():
@@ -369,7 +372,7 @@ def test_flat_evidence_reads_out_at_the_prior_not_a_box_corner() -> None:
     assert float(mode.abs().max()) < 1e-6
 
 
-def test_samples_with_different_visible_counts_train_and_predict() -> None:
+def test_samples_with_different_visible_counts_train_and_predict(tiny: Callable[..., UViLAR]) -> None:
     model = tiny()
     batch = synthetic_batch(2, seed=11)
     out = model(batch)

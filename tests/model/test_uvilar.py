@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -12,17 +13,14 @@ from uvilar.engine.config import load_run_config
 from uvilar.errors import UvilarError
 from uvilar.model.uvilar_model import UViLAR, UViLARConfig
 
-from .conftest import TINY, synthetic_batch
+from .conftest import synthetic_batch
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 
 
-def tiny(**changes: object) -> UViLAR:
-    return UViLAR(UViLARConfig.from_dict({**TINY, "in_channels": 4, "map_resolution_m": 0.5, **changes}))
-
-
 @pytest.mark.parametrize("fixture", ["batch1", "batch6"])
-def test_output_shapes_for_one_and_six_cameras(fixture: str, request: pytest.FixtureRequest) -> None:
+def test_output_shapes_for_one_and_six_cameras(fixture: str, request: pytest.FixtureRequest,
+                                               tiny: Callable[..., UViLAR]) -> None:
     batch: Batch = request.getfixturevalue(fixture)
     model = tiny(bev_x_range_m=(-6.0, 6.0)) if fixture == "batch6" else tiny()
     out = model(batch)
@@ -43,7 +41,7 @@ def test_output_shapes_for_one_and_six_cameras(fixture: str, request: pytest.Fix
         assert 0.2 < float(out["visible"].float().mean()) < 1.0
 
 
-def test_padded_cameras_are_ignored(batch6: Batch) -> None:
+def test_padded_cameras_are_ignored(batch6: Batch, tiny: Callable[..., UViLAR]) -> None:
     model = tiny(bev_x_range_m=(-6.0, 6.0)).eval()
     masked = dict(batch6)
     masked["camera_valid"] = batch6["camera_valid"].clone()
@@ -57,7 +55,7 @@ def test_padded_cameras_are_ignored(batch6: Batch) -> None:
     assert a["visible"].float().mean() < model(batch6)["visible"].float().mean()
 
 
-def test_every_trainable_parameter_gets_a_gradient(batch1: Batch) -> None:
+def test_every_trainable_parameter_gets_a_gradient(batch1: Batch, tiny: Callable[..., UViLAR]) -> None:
     model = tiny()
     out = model(batch1)
     losses = model.loss(batch1, out)
@@ -67,7 +65,8 @@ def test_every_trainable_parameter_gets_a_gradient(batch1: Batch) -> None:
     assert missing == []
 
 
-def test_posterior_loss_rewards_mass_at_the_true_pose_and_skips_truths_outside_the_window() -> None:
+def test_posterior_loss_rewards_mass_at_the_true_pose_and_skips_truths_outside_the_window(
+        tiny: Callable[..., UViLAR]) -> None:
     model = tiny()
     coarse = torch.zeros(2, 3)
     cand = model.reg.candidates(coarse)  # [B, Ds, Hs, Ws, 3] around (0, 0, 0)
@@ -87,7 +86,7 @@ def test_posterior_loss_rewards_mass_at_the_true_pose_and_skips_truths_outside_t
     assert float(model.posterior_loss(peaked(1, 2, 4), cand, far)) == 0.0
 
 
-def test_exact_cell_posterior_target_is_the_truths_trilinear_weights() -> None:
+def test_exact_cell_posterior_target_is_the_truths_trilinear_weights(tiny: Callable[..., UViLAR]) -> None:
     """posterior_sigma_steps 0: the target sits on the truth's 8 neighbouring candidates with its
     trilinear weights (their mean is the truth), and a posterior equal to it scores lower than the
     one-step Gaussian (``posterior_sigma_steps`` 1)."""
@@ -108,7 +107,7 @@ def test_exact_cell_posterior_target_is_the_truths_trilinear_weights() -> None:
     assert float(wide) > float(tiny(posterior_sigma_steps=1.0).posterior_loss(blurred, cand, gt))
 
 
-def test_exact_cell_joint_loss_is_the_nll_of_the_true_cell() -> None:
+def test_exact_cell_joint_loss_is_the_nll_of_the_true_cell(tiny: Callable[..., UViLAR]) -> None:
     """joint_sigma_bins 0 (the default): logits peaked on the truth's cell cost ≈ 0 and logits one yaw
     bin off (towards the prior) cost the full peak height; with a one-bin Gaussian target (the old
     default) being a bin off costs only ~1/σ² as much, which let the decoder keep the prior's yaw."""
@@ -129,7 +128,7 @@ def test_exact_cell_joint_loss_is_the_nll_of_the_true_cell() -> None:
     assert 0 < off_blurred < 0.5 * float(exact.joint_loss(peaked(k - 1), gt))
 
 
-def test_a_tiny_model_overfits_a_tiny_batch() -> None:
+def test_a_tiny_model_overfits_a_tiny_batch(tiny: Callable[..., UViLAR]) -> None:
     batch = synthetic_batch(n=2, seed=3)
     model = tiny()
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
@@ -152,7 +151,8 @@ ABLATIONS = sorted((CONFIGS / "ablations").glob("*.yaml"))
 
 
 @pytest.mark.parametrize("path", ABLATIONS, ids=[p.stem for p in ABLATIONS])
-def test_each_ablation_config_builds_trains_a_step_and_predicts(path: Path, batch1: Batch) -> None:
+def test_each_ablation_config_builds_trains_a_step_and_predicts(path: Path, batch1: Batch,
+                                                                tiny: Callable[..., UViLAR]) -> None:
     run = load_run_config(path)
     switches = {k: v for k, v in run.model_config.items() if isinstance(v, bool)}
     assert switches, f"{path} switches nothing"
@@ -188,7 +188,7 @@ def test_config_rejects_unknown_keys_and_lists_valid_ones() -> None:
     assert cfg.bev_x_range_m == (0, 8) and UViLARConfig.from_dict(cfg.to_dict()) == cfg
 
 
-def test_map_resolution_mismatch_is_a_clear_error(batch1: Batch) -> None:
+def test_map_resolution_mismatch_is_a_clear_error(batch1: Batch, tiny: Callable[..., UViLAR]) -> None:
     model = tiny(map_resolution_m=0.25)
     with pytest.raises(UvilarError, match=r"map_resolution_m 0\.5 differs"):
         model(batch1)

@@ -13,13 +13,14 @@ Helpers for the case files (``test_*_cases.py``):
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import io
 import os
 import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+
+from uvilar.io import file_sha256
 
 REPO = Path(__file__).resolve().parents[2]
 SHARED = REPO / ".." / "shared" / "data"
@@ -58,11 +59,10 @@ def digest(root: Path) -> dict[str, str]:
     """sha256 of every file under ``root`` (relative path → hex); a missing root is {}."""
     root = Path(root)
     if root.is_file():
-        return {root.name: hashlib.sha256(root.read_bytes()).hexdigest()}
+        return {root.name: file_sha256(root)}
     if not root.exists():
         return {}
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
+    return {str(p.relative_to(root)): file_sha256(p) for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 def assert_untouched(before: dict[str, str], root: Path) -> None:

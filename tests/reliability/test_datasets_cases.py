@@ -53,8 +53,8 @@ def store(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def kitti_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    gen = _load(REPO / "tests" / "data" / "kitti" / "generate.py", "uvilar_reliability_kitti_generate")
+def kitti_root(tmp_path_factory: pytest.TempPathFactory, load_generator: Callable[[str], ModuleType]) -> Path:
+    gen = load_generator("kitti")
     return Path(gen.generate(tmp_path_factory.mktemp("kitti-data") / "kitti", SHARED, num_frames=3))
 
 

@@ -8,11 +8,10 @@ before and after). The good cases next to them check the behaviour that replaces
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import shutil
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +25,6 @@ from uvilar.engine.viz import figure_file_name
 from uvilar.sim.synthetic import SyntheticLocalizationDataset, export_sample_set
 
 from .conftest import (
-    REPO,
     Result,
     assert_one_line_error,
     assert_untouched,
@@ -35,31 +33,13 @@ from .conftest import (
     digest,
 )
 
-
-def _tiny_run() -> dict[str, Any]:
-    spec = importlib.util.spec_from_file_location("uvilar_reliability_engine_conftest",
-                                                  REPO / "tests" / "engine" / "conftest.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return json.loads(json.dumps(module.TINY_RUN))
-
-
-TINY_RUN = _tiny_run()
-
-
-@pytest.fixture(autouse=True)
-def _one_thread() -> Iterator[None]:
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def tiny(tmp_path_factory: pytest.TempPathFactory, tiny_run_config: Callable[..., dict[str, Any]]) -> Path:
     path = tmp_path_factory.mktemp("cfg") / "tiny.yaml"
-    path.write_text(yaml.safe_dump(TINY_RUN))
+    path.write_text(yaml.safe_dump(tiny_run_config(train={"epochs": 2})))
     return path
 
 
@@ -341,8 +321,8 @@ def test_train_refuses_bad_config_values(item: str, words: tuple[str, ...], rc: 
     ("train", "lr", "1e-3x", "takes float"), ("model", "name", "nosuch", "set model.name"),
 ])
 def test_train_refuses_bad_values_in_the_config_file(section: str, key: str, value: Any, word: str,
-                                                     tmp_path: Path) -> None:
-    d = json.loads(json.dumps(TINY_RUN))
+                                                     tmp_path: Path, tiny_run_config: Callable[..., dict[str, Any]]) -> None:
+    d = tiny_run_config(train={"epochs": 2})
     d[section][key] = value
     config = tmp_path / "bad.yaml"
     config.write_text(yaml.safe_dump(d))

@@ -16,7 +16,9 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 import pytest
@@ -549,18 +551,11 @@ def test_crs_that_is_not_a_map_projection(tmp_path: Path, crs: str, words: tuple
 # --- the same rules for nuScenes HD-map builds ----------------------------------------------
 
 @pytest.fixture(scope="module")
-def hd_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def hd_root(tmp_path_factory: pytest.TempPathFactory, load_generator: Callable[[str], ModuleType]) -> Path:
     """A dataroot with a small generated singapore-onenorth map expansion (real schema)."""
     pytest.importorskip("nuscenes")
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("uvilar_maps_cases_nuscenes_map",
-                                                  REPO / "tests" / "data" / "nuscenes_map" / "generate.py")
-    assert spec is not None and spec.loader is not None
-    generator = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(generator)
     root = tmp_path_factory.mktemp("nuscenes")
-    generator.generate(root, "singapore-onenorth", size_m=150.0, seed=0)
+    load_generator("nuscenes_map").generate(root, "singapore-onenorth", size_m=150.0, seed=0)
     return root
 
 

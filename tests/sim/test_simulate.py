@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -91,21 +93,10 @@ def test_cli_writes_a_six_camera_set_and_reports_bad_input(berlin_store: Path, d
     assert "calibration" in capsys.readouterr().err
 
 
-TINY = {
-    "model": {"name": "uvilar", "config": {
-        "backbone_blocks": [1, 1, 1, 1], "backbone_width": 8, "dim": 16, "bev_x_range_m": [0.0, 12.0],
-        "bev_y_range_m": [-6.0, 6.0], "pillar_heights_m": [0.0, 1.0], "map_width": 8, "fusion_heads": 2,
-        "la_window_px": 4, "la_points": 8, "la_dim": 8, "pose_range_m": 4.0, "pose_range_deg": 4.0,
-        "pose_bins_xy": 9, "pose_bins_yaw": 5, "cand_xy": 5, "cand_yaw": 3}},
-    "train": {"epochs": 1, "batch_size": 2, "lr": 1.0e-3, "warmup_steps": 1, "checkpoint_every_steps": 1,
-              "num_workers": 0},
-    "data": {"image_size": [32, 64], "map_resolution_m": 0.5},
-}
-
-
-def test_simulate_train_evaluate_end_to_end(sim_set: Path, tmp_path: Path) -> None:
+def test_simulate_train_evaluate_end_to_end(sim_set: Path, tmp_path: Path,
+                                            tiny_run_config: Callable[..., dict[str, Any]]) -> None:
     cfg = tmp_path / "tiny.yaml"
-    cfg.write_text(yaml.safe_dump(TINY))
+    cfg.write_text(yaml.safe_dump(tiny_run_config()))
     run, pred = tmp_path / "run", tmp_path / "pred"
     assert main(["train", "--data", str(sim_set), "--config", str(cfg), "--out", str(run), "--max-steps", "2",
                  "--no-val", "-q"]) == 0
@@ -137,9 +128,10 @@ def test_simulated_sets_carry_odometry_close_to_the_true_motion(sim_set: Path) -
         assert s.odometry[3] == pytest.approx(s.frame.timestamp_s - prev.frame.timestamp_s)
 
 
-def test_track_runs_a_drive_in_closed_loop_and_evaluate_scores_it(sim_set: Path, tmp_path: Path) -> None:
+def test_track_runs_a_drive_in_closed_loop_and_evaluate_scores_it(sim_set: Path, tmp_path: Path,
+                                                                  tiny_run_config: Callable[..., dict[str, Any]]) -> None:
     cfg = tmp_path / "tiny.yaml"
-    cfg.write_text(yaml.safe_dump(TINY))
+    cfg.write_text(yaml.safe_dump(tiny_run_config()))
     run, track = tmp_path / "run", tmp_path / "track"
     assert main(["train", "--data", str(sim_set), "--config", str(cfg), "--out", str(run), "--max-steps", "1",
                  "--no-val", "-q"]) == 0
@@ -194,7 +186,8 @@ def test_track_runs_a_drive_in_closed_loop_and_evaluate_scores_it(sim_set: Path,
     assert np.allclose([r["pose_world"] for r in one], [r["pose_world"] for r in together], atol=1e-4)
 
 
-def test_track_refuses_a_set_without_odometry(sim_set: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_track_refuses_a_set_without_odometry(sim_set: Path, tmp_path: Path,
+                                              capsys: pytest.CaptureFixture[str], tiny_run_config: Callable[..., dict[str, Any]]) -> None:
     import shutil
 
     old = tmp_path / "v1"
@@ -202,7 +195,7 @@ def test_track_refuses_a_set_without_odometry(sim_set: Path, tmp_path: Path, cap
     lines = [json.loads(x) for x in (old / "samples.jsonl").read_text().splitlines()]
     (old / "samples.jsonl").write_text("".join(json.dumps({**d, "odometry": None}) + "\n" for d in lines))
     cfg = tmp_path / "tiny.yaml"
-    cfg.write_text(yaml.safe_dump(TINY))
+    cfg.write_text(yaml.safe_dump(tiny_run_config()))
     assert main(["train", "--data", str(old), "--config", str(cfg), "--out", str(tmp_path / "run"), "--max-steps",
                  "1", "--no-val", "-q"]) == 0
     capsys.readouterr()

@@ -3,7 +3,7 @@ and the tile store the shared build makes from it."""
 
 from __future__ import annotations
 
-import importlib.util
+from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
 
@@ -17,19 +17,10 @@ MAP = "singapore-onenorth"
 ROTATION_DEG = 17.0  # the generated streets are not aligned with the pixel grid
 
 
-def load_generator() -> ModuleType:
-    """``tests/data/nuscenes_map/generate.py`` imported by path (no package, no shadowing)."""
-    path = REPO / "tests" / "data" / "nuscenes_map" / "generate.py"
-    spec = importlib.util.spec_from_file_location("uvilar_test_generate_nuscenes_map", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 @pytest.fixture(scope="session")
-def generator() -> ModuleType:
-    return load_generator()
+def generator(load_generator: Callable[[str], ModuleType]) -> ModuleType:
+    """``tests/data/nuscenes_map/generate.py`` (the shared loader of tests/conftest.py)."""
+    return load_generator("nuscenes_map")
 
 
 @pytest.fixture(scope="session")
