@@ -69,6 +69,12 @@ class Grid:
         v = (self.origin_y_m - np.asarray(y_m, dtype=np.float64)) / self.resolution_m
         return u, v
 
+    def cell_index(self, x_m: ArrayLike, y_m: ArrayLike) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """World (x, y) metres → (column, row) of the cell each point lies in: the floor of
+        :meth:`world_to_pixel`, int64; not clipped (a point off the grid gets an index off it)."""
+        u, v = self.world_to_pixel(x_m, y_m)
+        return np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
+
     def pixel_to_world(self, u: ArrayLike, v: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Continuous pixel (u = column, v = row) → world (x, y) metres. Inverse of world_to_pixel."""
         x = self.origin_x_m + np.asarray(u, dtype=np.float64) * self.resolution_m

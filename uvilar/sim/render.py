@@ -112,8 +112,7 @@ def _march(world: World, origin: NDArray[np.float64], dirs: NDArray[np.float64],
         ks = np.arange(k0, k0 + chunk, dtype=np.float64) + 0.5
         t = dt[active, None] * ks[None, :]
         p = origin[None, None, :] + t[..., None] * dirs[active, None, :]
-        col = np.floor((p[..., 0] - g.origin_x_m) / g.resolution_m).astype(np.int64)
-        row = np.floor((g.origin_y_m - p[..., 1]) / g.resolution_m).astype(np.int64)
+        col, row = g.cell_index(p[..., 0], p[..., 1])
         inside = (col >= 0) & (col < w) & (row >= 0) & (row < h) & (t < t_end[active, None])
         idx = np.where(inside, row * w + col, 0)
         z = p[..., 2]

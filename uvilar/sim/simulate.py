@@ -33,6 +33,7 @@ from uvilar.datasets.samples import Sample, write_sample_set
 from uvilar.errors import UvilarError
 from uvilar.geometry import pose_to_se3
 from uvilar.io import move_into_place
+from uvilar.maps.grid import Grid
 from uvilar.maps.store import TileStore, is_url, open_store
 from uvilar.sim.render import Box, Photometric, render
 from uvilar.sim.rigs import CameraSpec, get_rig
@@ -225,9 +226,9 @@ def built_up_weights(store: TileStore, graph: RoadGraph, radius_m: float = 60.0)
     k = max(1, int(2 * radius_m / res))
     density = cv2.blur(ov, (k, k))
     mid = np.array([e[len(e) // 2] for e in graph.edges])
-    col = np.clip(((mid[:, 0] - store.grid.origin_x_m) / res).astype(int), 0, ov.shape[1] - 1)
-    row = np.clip(((store.grid.origin_y_m - mid[:, 1]) / res).astype(int), 0, ov.shape[0] - 1)
-    return 0.02 + density[row, col]
+    overview = Grid(store.grid.origin_x_m, store.grid.origin_y_m, res, ov.shape[1], ov.shape[0])
+    col, row = overview.cell_index(mid[:, 0], mid[:, 1])
+    return 0.02 + density[np.clip(row, 0, ov.shape[0] - 1), np.clip(col, 0, ov.shape[1] - 1)]
 
 
 def plan_drive(store: TileStore, graph: RoadGraph, weights: NDArray[np.float64] | None, cfg: SimulateConfig,

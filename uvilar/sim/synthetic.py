@@ -125,10 +125,10 @@ class SyntheticLocalizationDataset(Dataset[dict[str, Any]]):
         ground = (d[:, 2] < -1e-6) & (t < 200)
         pts = o[:2] + d[:, :2] * np.where(ground, t, 0.0)[:, None]
         world = compose(pose, np.stack([pts[:, 0], pts[:, 1], np.zeros(len(pts))], -1))
-        col, row = grid.world_to_pixel(world[:, 0], world[:, 1])
+        col, row = grid.cell_index(world[:, 0], world[:, 1])
         inside = ground & (col >= 0) & (col < grid.width_px) & (row >= 0) & (row < grid.height_px)
-        ci = np.clip(col.astype(int), 0, grid.width_px - 1)
-        ri = np.clip(row.astype(int), 0, grid.height_px - 1)
+        ci = np.clip(col, 0, grid.width_px - 1)
+        ri = np.clip(row, 0, grid.height_px - 1)
         img = np.where(ground[:, None], GROUND, SKY)
         for cls in range(len(CLASS_NAMES)):
             hit = inside & (layers[cls, ri, ci] > 0)
