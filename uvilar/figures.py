@@ -7,9 +7,10 @@ notebook's inline backend, a GUI); nothing here runs at import time.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+from uvilar.io import atomic_file
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -30,11 +31,7 @@ def save_figure(fig: Figure, path: str | Path, **kwargs: Any) -> Path:
     """Write ``fig`` to ``path`` atomically (a temporary file beside it, then a rename); the
     format follows the suffix; ``kwargs`` go to ``savefig`` (``dpi``, ``bbox_inches``…)."""
     out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.stem}.tmp-{os.getpid()}{out.suffix}")
-    try:
+    kwargs.setdefault("format", out.suffix.lstrip(".").lower() or "png")
+    with atomic_file(out) as tmp:
         fig.savefig(tmp, **kwargs)
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
     return out

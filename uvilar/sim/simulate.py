@@ -27,12 +27,15 @@ from tqdm import tqdm
 
 from uvilar.config import parse_config
 from uvilar.datasets.checks import check_number
-from uvilar.datasets.frames import Camera, Frame, rotation_rpy
+from uvilar.datasets.frames import Camera, Frame
 from uvilar.datasets.noise import crop_size_for, get_noise_model
 from uvilar.datasets.odometry import OdometryNoise, odometry_record, sequence_odometry
-from uvilar.datasets.output import check_set_output, output_lock, replace_folder
+from uvilar.datasets.output import check_set_output, output_lock
 from uvilar.datasets.samples import Sample, write_sample_set
 from uvilar.errors import UvilarError
+from uvilar.geometry import pose_to_se3
+from uvilar.io import move_into_place
+from uvilar.maps.grid import Grid
 from uvilar.maps.store import TileStore, is_url, open_store
 from uvilar.sim.render import Box, Photometric, render
 from uvilar.sim.rigs import CameraSpec, get_rig
@@ -130,14 +133,6 @@ def split_of_drives(n: int, fractions: dict[str, float]) -> list[str]:
     return [name for name, c in zip(names, counts, strict=True) for _ in range(c)]
 
 
-def pose_to_se3(pose: NDArray[np.float64]) -> NDArray[np.float64]:
-    """(x_m, y_m, yaw_rad) on the ground → float64[4, 4] vehicle→world (z = 0 on the ground)."""
-    t = np.eye(4)
-    t[:3, :3] = rotation_rpy(0.0, 0.0, float(pose[2]))
-    t[0, 3], t[1, 3] = pose[0], pose[1]
-    return t
-
-
 def _colour(rng: np.random.Generator, lo: float, hi: float) -> tuple[int, int, int]:
     r, g, b = (int(v) for v in rng.uniform(lo, hi, 3))
     return r, g, b
@@ -225,9 +220,9 @@ def built_up_weights(store: TileStore, graph: RoadGraph, radius_m: float = 60.0)
     k = max(1, int(2 * radius_m / res))
     density = cv2.blur(ov, (k, k))
     mid = np.array([e[len(e) // 2] for e in graph.edges])
-    col = np.clip(((mid[:, 0] - store.grid.origin_x_m) / res).astype(int), 0, ov.shape[1] - 1)
-    row = np.clip(((store.grid.origin_y_m - mid[:, 1]) / res).astype(int), 0, ov.shape[0] - 1)
-    return 0.02 + density[row, col]
+    overview = Grid(store.grid.origin_x_m, store.grid.origin_y_m, res, ov.shape[1], ov.shape[0])
+    col, row = overview.cell_index(mid[:, 0], mid[:, 1])
+    return 0.02 + density[np.clip(row, 0, ov.shape[0] - 1), np.clip(col, 0, ov.shape[1] - 1)]
 
 
 def plan_drive(store: TileStore, graph: RoadGraph, weights: NDArray[np.float64] | None, cfg: SimulateConfig,
@@ -348,7 +343,7 @@ def simulate(store_path: str | Path, out: str | Path, cfg: SimulateConfig, *, ca
                              options=options, data_root=out.absolute(), overwrite=True,
                              odometry=odometry_record(odo_noise, cfg.seed, odo_sources))
             (staging / "images").rename(tmp_set / "images")
-            replace_folder(tmp_set, out)
+            move_into_place(tmp_set, out)
         finally:
             bar.close()
             shutil.rmtree(staging, ignore_errors=True)
