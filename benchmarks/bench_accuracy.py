@@ -36,7 +36,6 @@ import argparse
 import importlib
 import json
 import math
-import os
 import subprocess
 import sys
 import time
@@ -44,6 +43,8 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+
+from uvilar.io import write_text_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / ".." / "shared" / "data"
@@ -234,9 +235,7 @@ def evaluate(model: str, ckpt: Path, test_set: Path, pred: Path, images: str = "
 
 
 def _write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(obj, indent=1))
 
 
 def _point(step: int, summary: dict[str, Any]) -> dict[str, Any]:
@@ -466,9 +465,7 @@ def report(results: dict[str, dict[str, Any]], args: argparse.Namespace, cities:
     if not args.report_only:
         files.append(("timing.json", json.dumps({"total_s": elapsed_s})))
     for name, body in files:
-        tmp = args.out / f".{name}.tmp"
-        tmp.write_text(body)
-        tmp.replace(args.out / name)
+        write_text_atomic(args.out / name, body)
     return text
 
 

@@ -33,6 +33,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from uvilar.io import write_text_atomic
+
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -150,9 +152,7 @@ def main() -> int:
                 print(f"[{time.time() - t0:6.0f} s] {slug}", flush=True)
                 s = track(ckpt, sets[noise], out / "runs" / slug, mode, loop, fixed, scale)
                 results.setdefault(noise, {}).setdefault(model, {})[name] = s
-                tmp = res_path.with_suffix(".tmp")
-                tmp.write_text(json.dumps(results, indent=1))
-                os.replace(tmp, res_path)
+                write_text_atomic(res_path, json.dumps(results, indent=1))
                 head = (f"# Tracking benchmark (CPU): {args.city}, {args.drives} drives × {args.frames} frames at "
                         f"{args.fps:g} fps\n\nFixed covariance (RMS open-loop error on validation drives, x m / y m / yaw °): "
                         + ", ".join(f"{m}: {v[0]:.2f} / {v[1]:.2f} / {v[2]:.2f}"

@@ -16,7 +16,6 @@ from uvilar.proj import transform_xy, transformer
 
 _GEOD = Geod(ellps="WGS84")
 _PROBE_M = 10.0  # length of the segment that carries a heading across; small vs. curvature
-_xy = transform_xy  # uvilar.engine.infer imports `_xy, transformer` from here (its owner may switch to uvilar.proj)
 
 
 def lonlat_heading_to_crs(

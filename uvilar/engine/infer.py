@@ -176,8 +176,7 @@ def add_lonlat(rows: list[dict[str, Any]], crs_of: dict[str, str]) -> None:
     from pyproj import Geod
     from pyproj.exceptions import ProjError
 
-    # _xy: pyproj's transform of size-1 arrays without numpy's deprecation warning
-    from uvilar.datasets.crs import _xy, transformer
+    from uvilar.proj import transform_xy, transformer
 
     by_crs: dict[str, list[dict[str, Any]]] = {}
     for r in rows:
@@ -188,8 +187,8 @@ def add_lonlat(rows: list[dict[str, Any]], crs_of: dict[str, str]) -> None:
         ahead = pose[:, :2] + 10.0 * np.stack([np.cos(pose[:, 2]), np.sin(pose[:, 2])], 1)
         try:
             t = transformer(crs, "EPSG:4326")
-            lon, lat = _xy(t, pose[:, 0], pose[:, 1])
-            lon2, lat2 = _xy(t, ahead[:, 0], ahead[:, 1])
+            lon, lat = transform_xy(t, pose[:, 0], pose[:, 1])
+            lon2, lat2 = transform_xy(t, ahead[:, 0], ahead[:, 1])
             azimuth, _, _ = Geod(ellps="WGS84").inv(list(lon), list(lat), list(lon2), list(lat2))
         except (UvilarError, ProjError):  # a local or unknown CRS: no geographic position to give
             continue

@@ -14,6 +14,7 @@ import pyproj
 from numpy.typing import ArrayLike, NDArray
 
 from uvilar.errors import UvilarError
+from uvilar.proj import transform_xy, transformer
 
 ROUND_TRIP_TOLERANCE_M = 0.01
 
@@ -51,18 +52,18 @@ class Projector:
         units = {a.unit_name for a in crs.axis_info}
         if not units <= {"metre", "meter"}:
             raise UvilarError(f"--crs {self.crs!r} has axis units {sorted(units)}; it must be in metres")
-        object.__setattr__(self, "_fwd", pyproj.Transformer.from_crs("EPSG:4326", crs, always_xy=True))
-        object.__setattr__(self, "_inv", pyproj.Transformer.from_crs(crs, "EPSG:4326", always_xy=True))
+        object.__setattr__(self, "_fwd", transformer("EPSG:4326", self.crs))
+        object.__setattr__(self, "_inv", transformer(self.crs, "EPSG:4326"))
 
     @classmethod
     def for_bounds(cls, west: float, south: float, east: float, north: float) -> Projector:
         return cls(local_tmerc((west + east) / 2.0, (south + north) / 2.0))
 
     def forward(self, lon: ArrayLike, lat: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        return _transform(self._fwd, lon, lat)
+        return transform_xy(self._fwd, lon, lat)
 
     def inverse(self, x: ArrayLike, y: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        return _transform(self._inv, x, y)
+        return transform_xy(self._inv, x, y)
 
     def _local_frame(self, west: float, south: float, east: float, north: float) -> tuple[float, float]:
         """(scale, rotation in degrees of the CRS's east axis) at the worst corner of the box."""
@@ -110,19 +111,9 @@ def lonlat_to_crs(lon_deg: float, lat_deg: float, crs: str) -> tuple[float, floa
     """A WGS84 point (degrees) → (x, y) in ``crs``; NaN or inf where ``crs`` cannot place it
     (outside a projection's domain)."""
     try:
-        t = pyproj.Transformer.from_crs("EPSG:4326", crs, always_xy=True)
-    except pyproj.exceptions.CRSError as e:
-        raise UvilarError(f"CRS {crs!r} is not one pyproj understands ({e}); give the position in the "
+        t = transformer("EPSG:4326", crs)
+    except UvilarError as e:
+        raise UvilarError(f"CRS {crs!r} is not one pyproj understands ({e.__cause__}); give the position in the "
                           "CRS's own metres instead (--center X,Y)") from None
-    x, y = _transform(t, lon_deg, lat_deg)
+    x, y = transform_xy(t, lon_deg, lat_deg)
     return float(x), float(y)
-
-
-def _transform(t: pyproj.Transformer, a: ArrayLike, b: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    a_arr, b_arr = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    if a_arr.size == 1:
-        # pyproj's point fast path takes floats; one-element arrays warn (numpy ≥ 1.25)
-        x, y = t.transform(float(a_arr.reshape(-1)[0]), float(b_arr.reshape(-1)[0]))
-        return np.full(a_arr.shape, x), np.full(b_arr.shape, y)
-    x, y = t.transform(a_arr, b_arr)
-    return np.asarray(x), np.asarray(y)

@@ -20,7 +20,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from uvilar.model.layers import PositiveScale
-from uvilar.model.warp import grid_cell_centers, sample_crop
+from uvilar.model.warp import crop_cell_index, grid_cell_centers, sample_crop
 
 NEG = -1e4  # masked logit; finite so that fp16 autocast stays finite
 U_MAX = 6.0  # bound of the perceptual-uncertainty log-scale
@@ -53,8 +53,7 @@ def support_window(points_m: Tensor, size_px: int, resolution_m: float | Tensor,
     holds the whole truncated-Gaussian support, so windowed targets equal the dense ones at a
     fraction of the B·Nv·Nm memory.
     """
-    i = torch.floor(size_px / 2 - points_m[..., 0] / resolution_m).long()
-    j = torch.floor(size_px / 2 - points_m[..., 1] / resolution_m).long()
+    i, j = crop_cell_index(points_m[..., 0], points_m[..., 1], size_px, resolution_m)
     off = torch.arange(-radius_px, radius_px + 1, device=points_m.device)
     n = off.numel()
     ii = (i[..., None, None] + off.view(-1, 1)).expand(*i.shape, n, n)

@@ -23,7 +23,7 @@ from uvilar.model.contract import ModelConfig, Prediction
 from uvilar.model.frontend import BEVConfig, BEVModel
 from uvilar.model.layers import PositiveScale
 from uvilar.model.registration import entropy
-from uvilar.model.warp import grid_cell_centers, warp_to_grid
+from uvilar.model.warp import crop_cell_index, grid_cell_centers, warp_to_grid
 
 
 @dataclass(frozen=True)
@@ -123,8 +123,7 @@ class TemplateMatching(BEVModel):
         b, r, hm, _ = ls.shape
         gt = batch["gt_pose_in_crop"].float()
         res = self.config.bev_resolution_m
-        i = torch.floor(hm / 2 - gt[:, 0] / res).long()
-        j = torch.floor(hm / 2 - gt[:, 1] / res).long()
+        i, j = crop_cell_index(gt[:, 0], gt[:, 1], hm, res)
         step = (self.yaws[-1] - self.yaws[0]) / max(r - 1, 1)
         k = torch.round((gt[:, 2] - self.yaws[0]) / step).long()
         ok = (i >= 0) & (i < hm) & (j >= 0) & (j < hm) & (k >= 0) & (k < r)

@@ -27,7 +27,13 @@ from torch import Tensor, nn
 
 from uvilar.model.association import support_window
 from uvilar.model.layers import PositiveScale
-from uvilar.model.warp import curvature_stack, sample_crop, sample_curvature_stack, se2_apply
+from uvilar.model.warp import (
+    crop_cell_index,
+    curvature_stack,
+    sample_crop,
+    sample_curvature_stack,
+    se2_apply,
+)
 
 
 def gaussian_histogram_target(value: Tensor, centers: Tensor, sigma: float) -> Tensor:
@@ -125,8 +131,7 @@ class PoseDecoder(nn.Module):
             lp = (torch.gather(lp, 2, idx) * inside).view(b * nv, 1, 2 * radius + 1, -1)
             # the window's top-left corner in the crop frame: cell (i0 − r, j0 − r)'s NW corner
             res_b = map_resolution_m.view(b, 1)
-            i0 = torch.floor(map_hw / 2 - pts0[..., 0] / res_b)
-            j0 = torch.floor(map_hw / 2 - pts0[..., 1] / res_b)
+            i0, j0 = crop_cell_index(pts0[..., 0], pts0[..., 1], map_hw, res_b)
             x_max = ((map_hw / 2 - i0 + radius) * res_b).flatten()
             y_max = ((map_hw / 2 - j0 + radius) * res_b).flatten()
         else:

@@ -17,6 +17,15 @@ import torch.nn.functional as F
 from torch import Tensor
 
 
+def crop_cell_index(x_m: Tensor, y_m: Tensor, size_px: int, resolution_m: float | Tensor) -> tuple[Tensor, Tensor]:
+    """The crop cell (row i, column j, int64) holding each point of the crop frame (x forward,
+    y left, metres): the torch counterpart of :func:`uvilar.maps.grid.vehicle_to_crop_pixel`,
+    floored. Not clamped: a point outside the ``size_px`` grid gets an index outside
+    [0, size_px). ``resolution_m`` a float or a tensor broadcastable against ``x_m``."""
+    return (torch.floor(size_px / 2 - x_m / resolution_m).long(),
+            torch.floor(size_px / 2 - y_m / resolution_m).long())
+
+
 def grid_cell_centers(
     height_px: int, width_px: int, x_max_m: float, y_max_m: float, resolution_m: float
 ) -> Tensor:
