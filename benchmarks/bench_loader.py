@@ -27,7 +27,8 @@ from uvilar.datasets.loader import LocalizationDataset, collate, crop_valid
 from uvilar.datasets.noise import CROP_SIZE_M, get_noise_model
 from uvilar.datasets.samples import Sample, write_sample_set
 from uvilar.maps.grid import Grid
-from uvilar.maps.store import ClassInfo, StoreMetadata, open_store, write_store
+from uvilar.maps.store import StoreMetadata, open_store, write_store
+from uvilar.maps.taxonomy import ClassInfo
 
 SHARED = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 SIDE_M, RES_M, NUM_CLASSES = 1024.0, 0.25, 6

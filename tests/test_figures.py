@@ -34,7 +34,8 @@ track = [{"step": k, "timestamp_s": float(k), "gt_pose_world": [k, 0, 0], "pose_
 plot_tracked_drive(track, out / "track.png")
 from uvilar.maps.grid import Grid
 from uvilar.maps.render import render_png
-from uvilar.maps.store import ClassInfo, StoreMetadata, write_store
+from uvilar.maps.store import StoreMetadata, write_store
+from uvilar.maps.taxonomy import ClassInfo
 meta = StoreMetadata(crs="EPSG:32632", grid=Grid(0.0, 64.0, 0.5, 128, 128), classes=(ClassInfo("road", "area"),),
                      source={"kind": "osm"}, builder_version="t", build_time="", options={})
 store = write_store(out / "s.zarr", np.full((1, 128, 128), 255, np.uint8), meta)

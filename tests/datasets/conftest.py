@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from uvilar.maps.grid import Grid
-from uvilar.maps.store import ClassInfo, StoreMetadata, TileStore, write_store
+from uvilar.maps.store import StoreMetadata, TileStore, write_store
+from uvilar.maps.taxonomy import ClassInfo
 
 REPO = Path(__file__).resolve().parents[2]
 SHARED = REPO / ".." / "shared" / "data"

@@ -18,7 +18,8 @@ from cli.main import main
 from uvilar.datasets.samples import read_sample_set, write_sample_set
 from uvilar.engine.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
 from uvilar.engine.synthetic import CLASS_NAMES, SyntheticLocalizationDataset, export_sample_set
-from uvilar.maps.store import ClassInfo, StoreMetadata, write_store
+from uvilar.maps.store import StoreMetadata, write_store
+from uvilar.maps.taxonomy import ClassInfo
 
 from .conftest import TINY_RUN
 

@@ -12,7 +12,8 @@ from uvilar.errors import UvilarError
 from uvilar.maps.grid import Grid
 from uvilar.maps.info import format_info, store_info
 from uvilar.maps.render import read_downsampled, render_png
-from uvilar.maps.store import ClassInfo, StoreMetadata, TileStore, open_store, write_store
+from uvilar.maps.store import StoreMetadata, TileStore, open_store, write_store
+from uvilar.maps.taxonomy import ClassInfo
 
 from .conftest import as_version_1
 

@@ -17,7 +17,8 @@ from uvilar.maps.render import (
     render_png,
     window_around,
 )
-from uvilar.maps.store import ClassInfo, StoreMetadata, TileStore, write_store
+from uvilar.maps.store import StoreMetadata, TileStore, write_store
+from uvilar.maps.taxonomy import ClassInfo
 
 NAMES = ["road", "road_centreline_of_a_rather_long_taxonomy_name", "building", "street_furniture_and_signs"]
 

@@ -17,13 +17,13 @@ from uvilar.maps.osm import OsmSource
 from uvilar.maps.raster import render_block
 from uvilar.maps.spill import Spiller, read_block
 from uvilar.maps.store import (
-    ClassInfo,
     StoreMetadata,
     TileStore,
     open_store,
     read_metadata,
     write_store,
 )
+from uvilar.maps.taxonomy import ClassInfo
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,8 @@ import shapely
 
 from uvilar.errors import UvilarError
 from uvilar.maps.grid import Grid
-from uvilar.maps.store import ClassInfo, StoreMetadata, TileStore, write_store
+from uvilar.maps.store import StoreMetadata, TileStore, write_store
+from uvilar.maps.taxonomy import ClassInfo
 from uvilar.sim.roads import (
     DriveConfig,
     HalfWidthProbe,

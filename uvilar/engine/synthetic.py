@@ -199,7 +199,8 @@ def export_sample_set(dataset: SyntheticLocalizationDataset, out_dir: str | Path
     """
     from uvilar.datasets.frames import Camera, Frame
     from uvilar.datasets.samples import Sample, write_sample_set
-    from uvilar.maps.store import ClassInfo, StoreMetadata, write_store
+    from uvilar.maps.store import StoreMetadata, write_store
+    from uvilar.maps.taxonomy import ClassInfo
 
     root = Path(out_dir)
     grid, layers = dataset.world()

@@ -226,13 +226,14 @@ def build_store(
     builds in this process, None uses every CPU this process may use
     (:func:`uvilar.system.usable_cpus`, the CLI's default). The store is the same for any count.
     ``clip_box_m`` (min_x, min_y, max_x, max_y in the CRS) limits the map; by default the
-    source's own ``clip_box_m()`` if it has one (an OSM extract's box, or its --bbox).
+    source's own :meth:`~uvilar.maps.features.FeatureSource.clip_box_m` (an OSM extract's box, or
+    its --bbox; None for a nuScenes map).
     ``max_pixels``: the largest grid (width × height) built; a bigger one is refused before
     any work. ``force`` replaces an existing store only if uvilar wrote it
     (:func:`uvilar.maps.outputs.check_replaceable`).
     """
     t_start = time.perf_counter()
-    if clip_box_m is None and hasattr(source, "clip_box_m"):
+    if clip_box_m is None:
         clip_box_m = source.clip_box_m()
     out = Path(out)
     if not (math.isfinite(resolution_m) and resolution_m > 0):

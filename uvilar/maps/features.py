@@ -12,7 +12,7 @@ from typing import Any, Protocol
 
 from shapely.geometry.base import BaseGeometry
 
-from uvilar.maps.store import ClassInfo
+from uvilar.maps.taxonomy import ClassInfo
 
 
 @dataclass(frozen=True)
@@ -46,6 +46,11 @@ class FeatureSource(Protocol):
 
     def bounds(self) -> tuple[float, float, float, float]:
         """(min_x, min_y, max_x, max_y) of the data in the CRS, metres."""
+        ...
+
+    def clip_box_m(self) -> tuple[float, float, float, float] | None:
+        """(min_x, min_y, max_x, max_y) in the CRS, metres, where the map stops (features are cut
+        there), e.g. an OSM extract's box; None: no limit, the map covers every feature."""
         ...
 
     def features(self) -> Iterator[Feature]:

@@ -7,8 +7,6 @@ store is created with (:func:`create_level_arrays`); reading them needs nothing 
 from __future__ import annotations
 
 import json
-import math
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,56 +17,12 @@ from zarr.codecs import ZstdCodec
 from uvilar.errors import UvilarError, require
 from uvilar.maps.grid import Grid
 from uvilar.maps.shards import CHUNK_PX, LEVEL_FACTORS, OVERVIEW_FACTOR, SHARD_PX, level_array_name
+from uvilar.maps.taxonomy import ClassInfo
 
 FORMAT_VERSION = 2
 READABLE_VERSIONS = (1, 2)
 V1_LEVELS = (1, OVERVIEW_FACTOR)
 V2_LEVELS = (*LEVEL_FACTORS, OVERVIEW_FACTOR)
-
-
-_COLOR = re.compile(r"^#[0-9a-fA-F]{6}$")
-# the widest line, outline or point disc a taxonomy may draw: wider than any road, and small
-# enough that a feature touches a bounded number of blocks
-MAX_RULE_WIDTH_M = 200.0
-
-
-def check_color(color: Any, where: str) -> str:
-    """``color`` if it is ``#RRGGBB`` (what stores record and ``maps render`` draws), else an
-    error naming ``where`` it came from."""
-    if not isinstance(color, str) or not _COLOR.match(color):
-        raise UvilarError(f"{where}: colour {color!r} is not #RRGGBB (six hex digits, e.g. '#1f77b4'); fix it "
-                          "in the taxonomy")
-    return color
-
-
-def check_width_m(value: Any, where: str, *, zero_ok: bool) -> float:
-    """A taxonomy width in metres: a finite number, > 0 (≥ 0 if ``zero_ok``), at most
-    ``MAX_RULE_WIDTH_M``; else an error naming ``where`` it came from."""
-    low = "≥ 0" if zero_ok else "> 0"
-    try:
-        w = float(value)
-    except (TypeError, ValueError):
-        raise UvilarError(f"{where} is {value!r}, not a number; give metres {low}") from None
-    if not (math.isfinite(w) and (w >= 0 if zero_ok else w > 0) and w <= MAX_RULE_WIDTH_M):
-        raise UvilarError(f"{where} is {value!r} m; give metres {low} and at most {MAX_RULE_WIDTH_M:g}")
-    return w
-
-
-@dataclass(frozen=True)
-class ClassInfo:
-    """One channel of the store: its name, geometry kind and the source rules that feed it."""
-
-    name: str
-    kind: str  # "area", "line" or "point"
-    rules: dict[str, Any] = field(default_factory=dict)
-    color: str = "#888888"
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"name": self.name, "kind": self.kind, "rules": self.rules, "color": self.color}
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> ClassInfo:
-        return cls(str(d["name"]), str(d["kind"]), dict(d.get("rules", {})), str(d.get("color", "#888888")))
 
 
 @dataclass(frozen=True)

@@ -13,9 +13,9 @@ from numpy.typing import NDArray
 
 from uvilar.errors import UvilarError
 from uvilar.figures import new_figure, save_figure
-from uvilar.maps.metadata import check_color
 from uvilar.maps.outputs import check_out_parent
 from uvilar.maps.store import SHARD_PX, TileStore
+from uvilar.maps.taxonomy import check_color
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure

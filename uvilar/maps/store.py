@@ -40,7 +40,6 @@ from uvilar.maps.grid import crop_affine, crop_size_px
 from uvilar.maps.metadata import (
     FORMAT_VERSION,
     V2_LEVELS,
-    ClassInfo,
     Level,
     StoreMetadata,
     create_level_arrays,
@@ -77,7 +76,7 @@ from uvilar.maps.shards import (
 
 __all__ = [  # metadata names are re-exported: callers import them from here
     "ARRAY_NAME", "CHUNK_PX", "FORMAT_VERSION", "OVERVIEW_FACTOR", "OVERVIEW_NAME", "SHARD_PX",
-    "ClassInfo", "Level", "StoreMetadata", "TileStore", "create_level_arrays", "is_url", "open_store",
+    "Level", "StoreMetadata", "TileStore", "create_level_arrays", "is_url", "open_store",
     "read_metadata", "write_metadata", "write_store",
 ]
 

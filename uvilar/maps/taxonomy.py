@@ -1,12 +1,14 @@
 """Class taxonomies: data that says which source elements feed which raster channel.
 
 A taxonomy is a JSON file (the default: ``taxonomies/osm-navigation.json``); users pass
-their own with ``--taxonomy FILE``. Its classes and rules are written into the store.
+their own with ``--taxonomy FILE``. Its classes and rules are written into the store as
+:class:`ClassInfo` records, the channel type every map stage shares (sources, builder, store).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -15,8 +17,6 @@ from pathlib import Path
 from typing import Any
 
 from uvilar.errors import UvilarError
-from uvilar.maps.metadata import check_color, check_width_m
-from uvilar.maps.store import ClassInfo
 
 GEOMETRIES = ("line", "area", "point")
 _RULE_KEYS = {"geometry", "tags", "width_m", "outline_m", "width"}
@@ -24,6 +24,49 @@ _WIDTH_KEYS = {"tag", "lanes_tag", "lane_width_m", "by", "defaults_m", "default_
 _CLASS_KEYS = {"name", "kind", "color", "rules"}
 _NUMBER = re.compile(r"^\s*([0-9]+(?:[.,][0-9]+)?)\s*(m|meters?|metres?)?\s*$")
 MAX_TAG_WIDTH_M = 100.0
+_COLOR = re.compile(r"^#[0-9a-fA-F]{6}$")
+# the widest line, outline or point disc a taxonomy may draw: wider than any road, and small
+# enough that a feature touches a bounded number of blocks
+MAX_RULE_WIDTH_M = 200.0
+
+
+def check_color(color: Any, where: str) -> str:
+    """``color`` if it is ``#RRGGBB`` (what stores record and ``maps render`` draws), else an
+    error naming ``where`` it came from."""
+    if not isinstance(color, str) or not _COLOR.match(color):
+        raise UvilarError(f"{where}: colour {color!r} is not #RRGGBB (six hex digits, e.g. '#1f77b4'); fix it "
+                          "in the taxonomy")
+    return color
+
+
+def check_width_m(value: Any, where: str, *, zero_ok: bool) -> float:
+    """A taxonomy width in metres: a finite number, > 0 (≥ 0 if ``zero_ok``), at most
+    ``MAX_RULE_WIDTH_M``; else an error naming ``where`` it came from."""
+    low = "≥ 0" if zero_ok else "> 0"
+    try:
+        w = float(value)
+    except (TypeError, ValueError):
+        raise UvilarError(f"{where} is {value!r}, not a number; give metres {low}") from None
+    if not (math.isfinite(w) and (w >= 0 if zero_ok else w > 0) and w <= MAX_RULE_WIDTH_M):
+        raise UvilarError(f"{where} is {value!r} m; give metres {low} and at most {MAX_RULE_WIDTH_M:g}")
+    return w
+
+
+@dataclass(frozen=True)
+class ClassInfo:
+    """One channel of the store: its name, geometry kind and the source rules that feed it."""
+
+    name: str
+    kind: str  # "area", "line" or "point"
+    rules: dict[str, Any] = field(default_factory=dict)
+    color: str = "#888888"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "kind": self.kind, "rules": self.rules, "color": self.color}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ClassInfo:
+        return cls(str(d["name"]), str(d["kind"]), dict(d.get("rules", {})), str(d.get("color", "#888888")))
 
 
 @dataclass(frozen=True)

@@ -122,7 +122,7 @@ def test_line_layers_lie_on_the_devkit_geometry(hd_source: NuScenesMapSource, hd
     # nearest-segment queries: a tree of 2-point segments answers fast
     coords = [np.asarray(p.coords) for p in parts]
     tree = shapely.STRtree(shapely.linestrings(np.concatenate([np.stack([c[:-1], c[1:]], axis=1) for c in coords])))
-    width_m = next(c for c in hd_source.taxonomy.classes if c.name == name).width_m
+    width_m = next(c for c in hd_source.taxonomy.hd_classes if c.name == name).width_m
     res = hd_store.resolution_m
     # cv2's anti-aliased strokes run about a pixel wider than their thickness, plus a
     # fringe of faint pixels: half the width (at least a pixel) + 1.5 px for pixels at

@@ -98,7 +98,7 @@ def test_line_classes_are_the_devkits_lines_with_width(
     records = getattr(hd_source.map, name)
     got = features[name]
     assert len(got) == len(records)
-    width = next(c for c in hd_source.taxonomy.classes if c.name == name).width_m
+    width = next(c for c in hd_source.taxonomy.hd_classes if c.name == name).width_m
     for f, r in zip(got, records, strict=True):
         assert f.width_m == width
         assert f.geometry.equals_exact(hd_source.map.extract_line(r["line_token"]), 1e-9)

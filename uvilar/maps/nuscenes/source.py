@@ -29,7 +29,7 @@ from uvilar.maps.features import Feature
 from uvilar.maps.nuscenes.frame import MapFrame
 from uvilar.maps.nuscenes.loader import check_files, expansion_path, load_map, resolve_map_names
 from uvilar.maps.nuscenes.taxonomy import HDClass, HDTaxonomy, default_hd_taxonomy
-from uvilar.maps.store import ClassInfo
+from uvilar.maps.taxonomy import ClassInfo
 
 if TYPE_CHECKING:
     from nuscenes.map_expansion.map_api import NuScenesMap
@@ -95,7 +95,7 @@ class NuScenesMapSource:
         self._check_layers()
 
     def __repr__(self) -> str:
-        return f"NuScenesMapSource({str(self.dataroot)!r}, {self.map_name!r}, {len(self.taxonomy.classes)} classes)"
+        return f"NuScenesMapSource({str(self.dataroot)!r}, {self.map_name!r}, {len(self.taxonomy.hd_classes)} classes)"
 
     # --- FeatureSource --------------------------------------------------------------------
     @property
@@ -104,20 +104,24 @@ class NuScenesMapSource:
 
     @property
     def classes(self) -> tuple[ClassInfo, ...]:
-        return self.taxonomy.class_infos
+        return self.taxonomy.classes
 
     def bounds(self) -> tuple[float, float, float, float]:
         """(min_x, min_y, max_x, max_y) of all nodes, plus the widest line and a margin, metres."""
         nodes = self.map.node
         xy = np.array([(n["x"], n["y"]) for n in nodes], dtype=np.float64).reshape(-1, 2)
-        pad = self.config.bounds_margin_m + max((c.width_m for c in self.taxonomy.classes), default=0.0)
+        pad = self.config.bounds_margin_m + max((c.width_m for c in self.taxonomy.hd_classes), default=0.0)
         lo, hi = xy.min(axis=0) - pad, xy.max(axis=0) + pad
         return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+
+    def clip_box_m(self) -> None:
+        """None: a nuScenes map is whole (no feature reaches past it), so its store is not cut."""
+        return None
 
     def features(self) -> Iterator[Feature]:
         """Stream every class's features; counts land in :attr:`stats` when done."""
         stats = {"features": 0, "repaired_polygons": 0, "skipped_records": 0, "lanes_without_path": 0}
-        for ci, cls in enumerate(self.taxonomy.classes):
+        for ci, cls in enumerate(self.taxonomy.hd_classes):
             if cls.extract == "polygons":
                 it = self._polygons(ci, cls, stats)
             elif cls.extract == "lines":
@@ -250,14 +254,14 @@ class NuScenesMapSource:
 
     def _check_layers(self) -> None:
         empty = []
-        for cls in self.taxonomy.classes:
+        for cls in self.taxonomy.hd_classes:
             if not any(len(getattr(self.map, layer)) for layer in cls.layers):
                 empty.append(cls.name)
                 _log.warning("nuScenes map %s: layer(s) %s are empty; channel %r will be all zero",
                              self.map_name, "/".join(cls.layers), cls.name)
-        if len(empty) == len(self.taxonomy.classes):
+        if len(empty) == len(self.taxonomy.hd_classes):
             raise UvilarError(f"{self.path} has no records in any layer the taxonomy reads "
-                              f"({sorted({x for c in self.taxonomy.classes for x in c.layers})}); "
+                              f"({sorted({x for c in self.taxonomy.hd_classes for x in c.layers})}); "
                               "there is nothing to build")
         if not self.map.node:
             raise UvilarError(f"{self.path} has no nodes; there is nothing to build")

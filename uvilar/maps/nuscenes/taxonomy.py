@@ -3,7 +3,7 @@
 A taxonomy is a JSON file (default: ``uvilar/maps/taxonomies/nuscenes-hd.json``, whose
 ``description`` documents the extractors); users pass their own with ``--taxonomy FILE``,
 e.g. to merge layers into one channel or change line widths. Its classes and rules are
-written into the store through :class:`uvilar.maps.store.ClassInfo`.
+written into the store through :class:`uvilar.maps.taxonomy.ClassInfo`.
 """
 
 from __future__ import annotations
@@ -16,9 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from uvilar.errors import UvilarError
-from uvilar.maps.metadata import check_color, check_width_m
-from uvilar.maps.store import ClassInfo
-from uvilar.maps.taxonomy import read_taxonomy_file
+from uvilar.maps.taxonomy import ClassInfo, check_color, check_width_m, read_taxonomy_file
 
 POLYGON_LAYERS = ("drivable_area", "road_segment", "road_block", "lane", "ped_crossing", "walkway",
                   "stop_line", "carpark_area", "lane_connector")
@@ -62,19 +60,22 @@ class HDClass:
 
 @dataclass(frozen=True)
 class HDTaxonomy:
-    """Ordered HD-map classes; ``classes[i]`` feeds store channel ``i``."""
+    """Ordered HD-map classes; ``hd_classes[i]`` (how it is extracted) feeds store channel ``i``,
+    recorded as ``classes[i]`` (its :class:`ClassInfo`, as :attr:`Taxonomy.classes
+    <uvilar.maps.taxonomy.Taxonomy.classes>` holds for OSM)."""
 
     name: str
     version: int | None
-    classes: tuple[HDClass, ...]
+    hd_classes: tuple[HDClass, ...]
 
     @property
-    def class_infos(self) -> tuple[ClassInfo, ...]:
-        return tuple(c.info() for c in self.classes)
+    def classes(self) -> tuple[ClassInfo, ...]:
+        """The store's channels, in order (what every taxonomy's ``classes`` holds)."""
+        return tuple(c.info() for c in self.hd_classes)
 
     @property
     def class_names(self) -> list[str]:
-        return [c.name for c in self.classes]
+        return [c.name for c in self.hd_classes]
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any], origin: str = "<dict>") -> HDTaxonomy:

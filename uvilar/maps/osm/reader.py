@@ -22,8 +22,7 @@ from shapely.geometry.base import BaseGeometry
 from uvilar.errors import UvilarError
 from uvilar.maps.features import Feature
 from uvilar.maps.projection import Projector
-from uvilar.maps.store import ClassInfo
-from uvilar.maps.taxonomy import Rule, Taxonomy, default_osm_taxonomy
+from uvilar.maps.taxonomy import ClassInfo, Rule, Taxonomy, default_osm_taxonomy
 
 EXTRACT_MARGIN_M = 250.0
 # what libosmium raises for a bad file: a parse or decode error; a coordinate that is not a
