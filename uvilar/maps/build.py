@@ -262,18 +262,18 @@ def build_store(
         reused = reusable_store(out, key, force, inputs)  # a build that held the lock until now made it
         if reused is not None:
             return BuildResult(out, True, time.perf_counter() - t_start, reused)
-        state_file = partial / "build.json"
+        job = _BuildJob(source, out, partial, owner, key, key_desc, resolution_m, clip_box_m, max_pixels,
+                        scheduler, quiet, t_start)
         try:
-            state = json.loads(state_file.read_text())
+            state = json.loads(job.state_file.read_text())
         except (OSError, ValueError):
             state = {}
         if not isinstance(state, dict) or state.get("build_key") != key or force:
             clear_build_folder(partial)
-        state_file.write_text(json.dumps({"build_key": key}))
+        job.state_file.write_text(json.dumps({"build_key": key}))
         with ExitStack() as stack:
             pool = _Workers(stack, 1 if scheduler else workers, _blocks_in(clip_box_m, resolution_m))
-            return _build_in(source, out, partial, state_file, key, key_desc, resolution_m, clip_box_m,
-                             pool, scheduler, quiet, t_start, max_pixels, owner)
+            return _build_in(job, pool)
     finally:
         lock.release(partial, owner)
 
@@ -331,64 +331,108 @@ class _Workers:
         return self._pool
 
 
-def _build_in(source: FeatureSource, out: Path, partial: Path, state_file: Path, key: str,
-              key_desc: dict[str, Any], resolution_m: float,
-              clip_box_m: tuple[float, float, float, float] | None, workers: _Workers,
-              scheduler: str | None, quiet: bool, t_start: float, max_pixels: int,
-              owner: lock.Owner) -> BuildResult:
-    spill_dir, done_dir = partial / "_spill", partial / "_done"
-    summary_file = spill_dir / "summary.json"
-    block_px = SHARD_PX
+@dataclass(frozen=True)
+class _BuildJob:
+    """One locked build of ``source`` into ``out``: what :func:`_build_in` and its steps read."""
+
+    source: FeatureSource
+    out: Path
+    partial: Path  # the locked build folder, OUT.partial/
+    owner: lock.Owner  # the lock on ``partial``, handed over to the finished store
+    key: str  # the build key (:func:`build_key`) and what it hashes
+    key_desc: dict[str, Any]
+    resolution_m: float
+    clip_box_m: tuple[float, float, float, float] | None
+    max_pixels: int
+    scheduler: str | None
+    quiet: bool
+    t_start: float  # time.perf_counter() when the build was asked for
+
+    @property
+    def state_file(self) -> Path:
+        return self.partial / "build.json"
+
+    @property
+    def spill_dir(self) -> Path:
+        return self.partial / "_spill"
+
+    @property
+    def done_dir(self) -> Path:
+        return self.partial / "_done"
+
+
+def _build_in(job: _BuildJob, workers: _Workers) -> BuildResult:
+    """Spill (unless a resumed build already did), rasterize the unfinished blocks, finish."""
+    summary = _spilled(job)
+    meta = _open_partial_store(job, summary)
+    done_stats = _rasterize(job, summary, workers)
+    return _finish(job, meta, _aggregate(done_stats, job.source, job.resolution_m, summary))
+
+
+def _spilled(job: _BuildJob) -> dict[str, Any]:
+    """The spill's summary: the one a resumed build wrote, else a new spill (its blocks to redo)."""
+    summary_file = job.spill_dir / "summary.json"
     if summary_file.exists():
-        summary = json.loads(summary_file.read_text())
+        summary: dict[str, Any] = json.loads(summary_file.read_text())
     else:
-        if done_dir.exists():
-            shutil.rmtree(done_dir)
-        summary = _spill(source, spill_dir, resolution_m, block_px, clip_box_m, quiet, max_pixels)
-    done_dir.mkdir(exist_ok=True)
+        if job.done_dir.exists():
+            shutil.rmtree(job.done_dir)
+        summary = _spill(job.source, job.spill_dir, job.resolution_m, SHARD_PX, job.clip_box_m, job.quiet,
+                         job.max_pixels)
+    job.done_dir.mkdir(exist_ok=True)
+    return summary
 
-    block_m = block_px * resolution_m
-    grid = Grid(summary["col0"] * block_m, -summary["row0"] * block_m, resolution_m,
-                summary["cols"] * block_px, summary["rows"] * block_px)
-    num_classes = len(source.classes)
-    store_path = str(partial)
+
+def _open_partial_store(job: _BuildJob, summary: dict[str, Any]) -> StoreMetadata:
+    """The store's (incomplete) metadata; the arrays and metadata are created on the first run."""
+    block_m = SHARD_PX * job.resolution_m
+    grid = Grid(summary["col0"] * block_m, -summary["row0"] * block_m, job.resolution_m,
+                summary["cols"] * SHARD_PX, summary["rows"] * SHARD_PX)
     meta = StoreMetadata(
-        crs=source.crs, grid=grid, classes=source.classes, source=source.describe(),
+        crs=job.source.crs, grid=grid, classes=job.source.classes, source=job.source.describe(),
         builder_version=__version__, build_time="", options={
-            "build_key": key, "resolution_m": resolution_m, "block_px": block_px,
-            "clip_box_m": clip_box_m, "key": key_desc})
-    if not (partial / ARRAY_NAME).exists():
-        group = zarr.open_group(store_path, mode="a")
-        create_level_arrays(group, num_classes, grid)
+            "build_key": job.key, "resolution_m": job.resolution_m, "block_px": SHARD_PX,
+            "clip_box_m": job.clip_box_m, "key": job.key_desc})
+    if not (job.partial / ARRAY_NAME).exists():
+        group = zarr.open_group(str(job.partial), mode="a")
+        create_level_arrays(group, len(job.source.classes), grid)
         write_metadata(group, meta)
+    return meta
 
+
+def _rasterize(job: _BuildJob, summary: dict[str, Any], workers: _Workers) -> list[dict[str, Any]]:
+    """The stats of every block: the finished ones' from their markers, the others rasterized now."""
     tasks = []
     done_stats: list[dict[str, Any]] = []
     for row, col in summary["blocks"]:
         r, c = row - summary["row0"], col - summary["col0"]
-        done_file = done_dir / f"{r}_{c}.json"
+        done_file = job.done_dir / f"{r}_{c}.json"
         if done_file.exists():
             done_stats.append(json.loads(done_file.read_text()))
             continue
-        tasks.append(BlockTask(store_path, str(spill_dir / block_name(row, col)), str(done_file),
-                               r, c, num_classes, block_px))
+        tasks.append(BlockTask(str(job.partial), str(job.spill_dir / block_name(row, col)), str(done_file),
+                               r, c, len(job.source.classes), SHARD_PX))
     with tqdm(total=len(summary["blocks"]), initial=len(done_stats), desc="rasterize",
-              unit=" block", disable=quiet, dynamic_ncols=True) as bar:
-        done_stats.extend(_run_tasks(tasks, None if scheduler else workers.pool(len(tasks)), scheduler, bar))
+              unit=" block", disable=job.quiet, dynamic_ncols=True) as bar:
+        pool = None if job.scheduler else workers.pool(len(tasks))
+        done_stats.extend(_run_tasks(tasks, pool, job.scheduler, bar))
+    return done_stats
 
-    stats = _aggregate(done_stats, source, resolution_m, summary)
+
+def _finish(job: _BuildJob, meta: StoreMetadata, stats: dict[str, Any]) -> BuildResult:
+    """Mark the store complete, drop the build's scratch and swap the store into place."""
     final = replace(meta, complete=True, stats=stats,
                     build_time=datetime.now(UTC).isoformat(timespec="seconds"))
-    shutil.rmtree(spill_dir)
-    shutil.rmtree(done_dir)
-    state_file.unlink()
-    write_metadata(zarr.open_group(store_path, mode="r+"), final)
+    shutil.rmtree(job.spill_dir)
+    shutil.rmtree(job.done_dir)
+    job.state_file.unlink()
+    write_metadata(zarr.open_group(str(job.partial), mode="r+"), final)
     # out of the locked folder in one rename (no other build can start in it), unlocked, swapped in
-    staged = out.with_name(f"{out.name}.ready-{os.getpid()}")
-    os.replace(partial, staged)
-    lock.release(staged, owner)
-    move_into_place(staged, out)
-    return BuildResult(out, False, time.perf_counter() - t_start, final)
+    staged = job.out.with_name(f"{job.out.name}.ready-{os.getpid()}")
+    os.replace(job.partial, staged)
+    lock.release(staged, job.owner)
+    move_into_place(staged, job.out)
+    return BuildResult(job.out, False, time.perf_counter() - job.t_start, final)
 
 
 def _aggregate(done: Iterable[dict[str, Any]], source: FeatureSource, resolution_m: float,
