@@ -129,25 +129,23 @@ def _absolute(path: Path | None) -> Path | None:
 
 def run_nuscenes(args: argparse.Namespace) -> int:
     from uvilar.datasets.nuscenes import nuscenes_frames
-    from uvilar.datasets.prepare import nuscenes_to_store, prepare_sample_set
+    from uvilar.datasets.prepare import PrepareOptions, nuscenes_to_store, prepare_sample_set
 
     stores = _stores(args.store)
     args.dataroot = _absolute(args.dataroot)
     _check_out(args, stores, args.dataroot)
-    frames, skipped, split_of = nuscenes_frames(args.dataroot, args.version, cameras=args.cameras,
-                                                splits=args.split, scenes=args.scene)
+    read = nuscenes_frames(args.dataroot, args.version, cameras=args.cameras, splits=args.split, scenes=args.scene)
     options = {"dataroot": str(args.dataroot), "version": args.version, "cameras": args.cameras,
                "splits": args.split, "scenes": args.scene, "reference_sensor": "LIDAR_TOP"}
-    path, all_skipped = prepare_sample_set(
-        args.out, frames, skipped, stores, split_of=split_of, to_store=nuscenes_to_store,
-        source={"kind": "nuscenes", "version": args.version}, options=options,
-        data_root=args.dataroot, **_prepare_kwargs(args))
+    path, all_skipped = prepare_sample_set(args.out, read, stores, PrepareOptions(
+        to_store=nuscenes_to_store, source={"kind": "nuscenes", "version": args.version}, source_options=options,
+        data_root=args.dataroot, **_prepare_kwargs(args)))
     return _report(path, all_skipped)
 
 
 def run_kitti(args: argparse.Namespace) -> int:
     from uvilar.datasets.kitti import kitti_frames
-    from uvilar.datasets.prepare import FixedPriors, open_stores, prepare_sample_set
+    from uvilar.datasets.prepare import FixedPriors, PrepareOptions, open_stores, prepare_sample_set
 
     stores = _stores(args.store)
     args.root, args.split_file = _absolute(args.root), _absolute(args.split_file)
@@ -155,13 +153,12 @@ def run_kitti(args: argparse.Namespace) -> int:
     crs = {s.crs for s in open_stores(stores).values()}
     if len(crs) != 1:
         raise UsageError(f"KITTI stores must share one CRS, got {sorted(crs)}")
-    frames, skipped, priors = kitti_frames(args.root, crs.pop(), drives=args.drive, split_file=args.split_file,
-                                           max_shift_m=args.max_shift_m, max_yaw_deg=args.max_yaw_deg,
-                                           step=args.step)
+    read = kitti_frames(args.root, crs.pop(), drives=args.drive, split_file=args.split_file,
+                        max_shift_m=args.max_shift_m, max_yaw_deg=args.max_yaw_deg, step=args.step)
     split_name = args.split_name or (args.split_file.stem if args.split_file else "all")
     fixed = None
-    if args.split_file is not None:
-        fixed = FixedPriors(priors, search_radius_m=args.max_shift_m * 2**0.5, search_yaw_deg=args.max_yaw_deg,
+    if read.priors is not None:
+        fixed = FixedPriors(read.priors, search_radius_m=args.max_shift_m * 2**0.5, search_yaw_deg=args.max_yaw_deg,
                             params={"split_file": str(args.split_file), "max_shift_m": args.max_shift_m,
                                     "max_yaw_deg": args.max_yaw_deg})
     options = {"root": str(args.root), "drives": args.drive, "split_file": None if args.split_file is None
@@ -169,17 +166,16 @@ def run_kitti(args: argparse.Namespace) -> int:
     kwargs = _prepare_kwargs(args)
     if fixed is not None and kwargs["crop_size_m"] is None:
         kwargs["crop_size_m"] = 2 * fixed.search_radius_m + 8.0  # the search region plus a margin
-    path, all_skipped = prepare_sample_set(
-        args.out, frames, skipped, stores, split_of=lambda f: split_name, fixed_priors=fixed,
-        source={"kind": "kitti"}, options=options, data_root=args.root,
-        extra_inputs=[args.split_file] if args.split_file else [], **kwargs)
+    path, all_skipped = prepare_sample_set(args.out, read, stores, PrepareOptions(
+        split=split_name, fixed_priors=fixed, source={"kind": "kitti"}, source_options=options, data_root=args.root,
+        extra_inputs=[args.split_file] if args.split_file else [], **kwargs))
     return _report(path, all_skipped)
 
 
 def run_custom(args: argparse.Namespace) -> int:
-    from uvilar.datasets.custom import read_custom
+    from uvilar.datasets.custom import custom_frames
     from uvilar.datasets.noise import get_noise_model, parse_params
-    from uvilar.datasets.prepare import FixedPriors, open_stores, prepare_sample_set
+    from uvilar.datasets.prepare import FixedPriors, PrepareOptions, open_stores, prepare_sample_set
     from uvilar.datasets.samples import MIN_SEARCH_RADIUS_M, MIN_SEARCH_YAW_DEG, SIGMA_SEARCH_FACTOR
 
     stores = _stores(args.store)
@@ -189,7 +185,7 @@ def run_custom(args: argparse.Namespace) -> int:
     crs = {s.crs for s in opened.values()}
     if len(crs) != 1:
         raise UsageError(f"custom-data stores must share one CRS, got {sorted(crs)}")
-    table = read_custom(args.table, crs.pop())
+    table = custom_frames(args.table, crs.pop())
     fixed = None
     if table.priors is not None:  # a GNSS log: its priors, bounded by the --noise preset's search region
         bounds = get_noise_model(args.noise, parse_params(args.noise_param))
@@ -199,10 +195,10 @@ def run_custom(args: argparse.Namespace) -> int:
                                     "sigma_search_factor": SIGMA_SEARCH_FACTOR,
                                     "min_search_radius_m": MIN_SEARCH_RADIUS_M,
                                     "min_search_yaw_deg": MIN_SEARCH_YAW_DEG})
-    path, all_skipped = prepare_sample_set(
-        args.out, table.frames, table.skipped, stores, split_of=lambda f: args.split_name, fixed_priors=fixed,
-        source={"kind": "custom", "table": str(args.table)}, options={"table": str(args.table)},
-        data_root=args.table.parent, extra_inputs=[args.table], **_prepare_kwargs(args))
+    path, all_skipped = prepare_sample_set(args.out, table, stores, PrepareOptions(
+        split=args.split_name, fixed_priors=fixed, source={"kind": "custom", "table": str(args.table)},
+        source_options={"table": str(args.table)}, data_root=args.table.parent, extra_inputs=[args.table],
+        **_prepare_kwargs(args)))
     rc = _report(path, all_skipped)
     if fixed is not None:
         _report_recorded(path)

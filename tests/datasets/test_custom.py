@@ -31,7 +31,8 @@ def test_csv_rows_become_multi_camera_frames(table_dir: Path) -> None:
         + "f1,front,a.jpg,200,200,79.5,59.5,1.5,1.4,0,49.015,8.4343,0,10.0\n"
         + "f1,rear,b.jpg,200,200,79.5,59.5,-0.5,1.4,0,49.015,8.4343,0,10.0\n"
         + "f2,front,c.jpg,200,200,79.5,59.5,1.5,1.4,10,49.0151,8.4343,90,10.1\n")
-    frames, skipped = custom_frames(table_dir / "frames.csv", UTM32)
+    read = custom_frames(table_dir / "frames.csv", UTM32)
+    frames, skipped = read.frames, read.skipped
     assert skipped == [] and [len(f.cameras) for f in frames] == [2, 1]
     f1, f2 = frames
     x, y = Transformer.from_crs("EPSG:4326", UTM32, always_xy=True).transform(8.4343, 49.015)
@@ -55,7 +56,7 @@ def test_json_with_matrices_and_store_coordinates(table_dir: Path) -> None:
              "cam_to_vehicle": np.eye(4).tolist(), "x_m": 458600.0, "y_m": 5429200.0, "yaw_deg": 30.0,
              "width_px": 160, "height_px": 120, "location": "karlsruhe", "sequence": "drive7"}]
     (table_dir / "frames.json").write_text(json.dumps(rows))
-    frames, _ = custom_frames(table_dir / "frames.json", UTM32)
+    frames = custom_frames(table_dir / "frames.json", UTM32).frames
     np.testing.assert_allclose(frames[0].pose, [458600.0, 5429200.0, np.deg2rad(30.0)])
     assert frames[0].location == "karlsruhe" and frames[0].sequence == "drive7"
 
@@ -66,7 +67,8 @@ def test_bad_rows_are_skipped_with_reasons(table_dir: Path) -> None:
         + "m,front,missing.jpg,200,200,79.5,59.5,0,0,0,49.0,8.4,0,1\n"
         + "n,front,a.jpg,200,200,79.5,59.5,0,0,0,,,0,1\n"
         + "o,front,a.jpg,200,,79.5,59.5,0,0,0,49.0,8.4,0,1\n")
-    frames, skipped = custom_frames(table_dir / "frames.csv", UTM32)
+    read = custom_frames(table_dir / "frames.csv", UTM32)
+    frames, skipped = read.frames, read.skipped
     assert frames == []
     assert [(s.frame_id, s.reason) for s in skipped] == [
         ("custom/m", "missing_image"), ("custom/n", "missing_value"), ("custom/o", "missing_value")]
@@ -88,12 +90,14 @@ def test_optional_speed_and_yaw_rate_columns_become_odometry_rates(table_dir: Pa
     rows = "".join(f"f{k},cam0,a.jpg,100,100,80,60,1.5,1.6,0,49.01,{8.43 + 1e-4 * k},90,{k * 0.5},"
                    f"{4.0 + k},0.01\n" for k in range(3))
     (table_dir / "frames.csv").write_text(HEADER.rstrip("\n") + ",speed_mps,yaw_rate_rps\n" + rows)
-    frames, skipped = custom_frames(table_dir / "frames.csv", UTM32)
+    read = custom_frames(table_dir / "frames.csv", UTM32)
+    frames, skipped = read.frames, read.skipped
     assert not skipped and [f.meta[SPEED_KEY] for f in frames] == [4.0, 5.0, 6.0]
     assert all(f.meta[YAW_RATE_KEY] == 0.01 for f in frames)
     odo, sources = sequence_odometry(frames, OdometryNoise(), seed=0)
     assert sources["rates"] == 1 and odo[1][0] == pytest.approx(4.5 * 0.5, rel=1e-4)
     (table_dir / "bad.csv").write_text(HEADER.rstrip("\n") + ",speed_mps,yaw_rate_rps\n"
                                        + rows.replace(",4.0,", ",fast,", 1))
-    frames, skipped = custom_frames(table_dir / "bad.csv", UTM32)
+    read = custom_frames(table_dir / "bad.csv", UTM32)
+    frames, skipped = read.frames, read.skipped
     assert [s.reason for s in skipped] == ["invalid_odometry"] and len(frames) == 2

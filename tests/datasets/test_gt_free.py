@@ -15,7 +15,7 @@ import yaml
 from pyproj import Transformer
 
 from cli.main import main
-from uvilar.datasets.custom import read_custom
+from uvilar.datasets.custom import custom_frames
 from uvilar.datasets.loader import LocalizationDataset, collate, require_ground_truth
 from uvilar.datasets.samples import read_sample_set
 from uvilar.errors import UvilarError
@@ -220,7 +220,7 @@ def test_gnss_rows_without_a_prior_are_skipped_and_ground_truth_stays_optional(d
         f"b,img1.png,{INTRINSICS},458605,5429250,90,,458605.5,5429250.2,1.0\n"  # prior and ground truth
         f"c,img2.png,{INTRINSICS},,,,,458610,5429250,0\n"  # ground truth only: no prior in a GNSS log
         f"d,img3.png,{INTRINSICS},458615,5429250,90,-1,,,\n")  # a negative σ
-    t = read_custom(drive / "partial.csv", UTM32)
+    t = custom_frames(drive / "partial.csv", UTM32)
     assert [(f.frame_id, f.has_gt) for f in t.frames] == [("custom/a", False), ("custom/b", True)]
     assert [(s.frame_id, s.reason) for s in t.skipped] == [("custom/c", "missing_value"), ("custom/d", "invalid_prior")]
     assert "row 3: no prior_yaw_deg or prior_heading_deg" in t.skipped[0].detail

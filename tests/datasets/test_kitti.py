@@ -72,7 +72,8 @@ def packets(kitti_root: Path) -> dict[int, np.ndarray]:
 
 
 def test_poses_match_the_devkit_formulas(kitti_long_root: Path) -> None:
-    frames, skipped, _ = kitti_frames(kitti_long_root, LOCAL_TM)
+    read = kitti_frames(kitti_long_root, LOCAL_TM)
+    frames, skipped = read.frames, read.skipped
     assert len(frames) == 11 and {s.reason for s in skipped} == {"missing_image"}
     packets = {int(p.stem): np.array(p.read_text().split(), dtype=float)
                for p in (kitti_long_root / "2011_09_26" / DRIVE / "oxts" / "data").glob("*.txt")}
@@ -90,7 +91,7 @@ def test_poses_match_the_devkit_formulas(kitti_long_root: Path) -> None:
 
 
 def test_positions_and_headings_in_utm(kitti_root: Path, packets: dict[int, np.ndarray]) -> None:
-    frames, _, _ = kitti_frames(kitti_root, UTM32)
+    frames = kitti_frames(kitti_root, UTM32).frames
     to_utm = Transformer.from_crs("EPSG:4326", UTM32, always_xy=True)
     factors = Proj(UTM32)
     for f in frames:
@@ -112,7 +113,7 @@ def test_positions_and_headings_in_utm(kitti_root: Path, packets: dict[int, np.n
 
 
 def test_camera2_follows_the_calibration_chain(kitti_root: Path) -> None:
-    frames, _, _ = kitti_frames(kitti_root, UTM32)
+    frames = kitti_frames(kitti_root, UTM32).frames
     cam = frames[0].cameras[0]
     ref = pykitti_cam2_from_imu(kitti_root / "2011_09_26")
     ours = np.linalg.inv(cam.cam_to_vehicle)
@@ -127,7 +128,8 @@ def test_camera2_follows_the_calibration_chain(kitti_root: Path) -> None:
 
 
 def test_missing_images_and_corrupt_packets_are_skipped(kitti_root: Path) -> None:
-    frames, skipped, _ = kitti_frames(kitti_root, UTM32)
+    read = kitti_frames(kitti_root, UTM32)
+    frames, skipped = read.frames, read.skipped
     assert len(frames) == 10
     reasons = {s.frame_id: (s.reason, s.detail) for s in skipped}
     assert reasons[f"kitti/{DRIVE}/0000000007"][0] == "missing_image"
@@ -137,7 +139,9 @@ def test_missing_images_and_corrupt_packets_are_skipped(kitti_root: Path) -> Non
 
 
 def test_split_file_gives_orienternet_priors(kitti_root: Path) -> None:
-    frames, _, priors = kitti_frames(kitti_root, UTM32, split_file=kitti_root / "split.txt")
+    read = kitti_frames(kitti_root, UTM32, split_file=kitti_root / "split.txt")
+    frames, priors = read.frames, read.priors
+    assert priors is not None
     entries = {i: s for _, _, i, s in parse_split_file(kitti_root / "split.txt")}
     cam2_from_imu = pykitti_cam2_from_imu(kitti_root / "2011_09_26")
     for f in frames:
@@ -167,7 +171,7 @@ def test_frames_carry_the_oxts_forward_speed_and_yaw_rate_for_odometry(kitti_roo
                                                                        packets: dict[int, np.ndarray]) -> None:
     from uvilar.datasets.odometry import SPEED_KEY, YAW_RATE_KEY, OdometryNoise, sequence_odometry
 
-    frames, _, _ = kitti_frames(kitti_root, crs=UTM32)
+    frames = kitti_frames(kitti_root, crs=UTM32).frames
     assert frames
     for f in frames:
         pkt = packets[f.meta["index"]]

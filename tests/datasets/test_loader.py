@@ -14,7 +14,7 @@ from uvilar.batch import REQUIRED_KEYS
 from uvilar.datasets.kitti import kitti_frames
 from uvilar.datasets.loader import LocalizationDataset, collate, resize_intrinsics
 from uvilar.datasets.nuscenes import nuscenes_frames
-from uvilar.datasets.prepare import nuscenes_to_store, prepare_sample_set
+from uvilar.datasets.prepare import PrepareOptions, nuscenes_to_store, prepare_sample_set
 from uvilar.errors import UvilarError
 from uvilar.geometry import relative
 from uvilar.maps.grid import vehicle_to_crop_pixel
@@ -25,10 +25,9 @@ from .conftest import UTM32
 
 @pytest.fixture(scope="module")
 def kitti_set(tmp_path_factory: pytest.TempPathFactory, kitti_root: Path, kitti_store: TileStore) -> Path:
-    frames, skipped, _ = kitti_frames(kitti_root, UTM32)
-    path, _ = prepare_sample_set(tmp_path_factory.mktemp("sets") / "kitti", frames, skipped,
-                                 {"default": kitti_store.path}, noise="reloc", seed=1, quiet=True,
-                                 data_root=kitti_root)
+    path, _ = prepare_sample_set(tmp_path_factory.mktemp("sets") / "kitti", kitti_frames(kitti_root, UTM32),
+                                 {"default": kitti_store.path},
+                                 PrepareOptions(noise="reloc", seed=1, quiet=True, data_root=kitti_root))
     return path
 
 
@@ -36,10 +35,10 @@ def kitti_set(tmp_path_factory: pytest.TempPathFactory, kitti_root: Path, kitti_
 def nus_sets(tmp_path_factory: pytest.TempPathFactory, nus_root: Path, onenorth_store: TileStore) -> dict[str, Path]:
     out = {}
     for cams in ("all", "CAM_FRONT"):
-        frames, skipped, split_of = nuscenes_frames(nus_root, cameras=cams)
         out[cams], _ = prepare_sample_set(
-            tmp_path_factory.mktemp("sets") / f"nus_{cams}", frames, skipped, {"singapore-onenorth": onenorth_store.path},
-            noise="fine", seed=2, split_of=split_of, to_store=nuscenes_to_store, quiet=True, data_root=nus_root)
+            tmp_path_factory.mktemp("sets") / f"nus_{cams}", nuscenes_frames(nus_root, cameras=cams),
+            {"singapore-onenorth": onenorth_store.path},
+            PrepareOptions(noise="fine", seed=2, to_store=nuscenes_to_store, quiet=True, data_root=nus_root))
     return out
 
 
@@ -184,14 +183,13 @@ def test_a_store_given_as_a_file_url_works_in_sets_the_loader_and_its_workers(
         tmp_path: Path, kitti_root: Path, kitti_store: TileStore) -> None:
     from uvilar.datasets.samples import read_sample_set
 
-    frames, skipped, _ = kitti_frames(kitti_root, UTM32)
+    read = kitti_frames(kitti_root, UTM32)
     url = f"file://{kitti_store.path.resolve()}"
-    path, _ = prepare_sample_set(tmp_path / "url", frames, skipped, {"default": url}, noise="reloc", seed=1,
-                                 quiet=True, data_root=kitti_root)
+    options = PrepareOptions(noise="reloc", seed=1, quiet=True, data_root=kitti_root)
+    path, _ = prepare_sample_set(tmp_path / "url", read, {"default": url}, options)
     ss = read_sample_set(path)
     assert ss.manifest["stores"]["default"]["path"] == url and ss.stores["default"] == url
-    local, _ = prepare_sample_set(tmp_path / "local", frames, skipped, {"default": kitti_store.path}, noise="reloc",
-                                  seed=1, quiet=True, data_root=kitti_root)
+    local, _ = prepare_sample_set(tmp_path / "local", read, {"default": kitti_store.path}, options)
     a = LocalizationDataset(path, image_size=(32, 64), map_resolution_m=0.5)
     b = LocalizationDataset(local, image_size=(32, 64), map_resolution_m=0.5)
     assert a.store("default").local is False

@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from uvilar.datasets.frames import AdapterFrames
 from uvilar.datasets.nuscenes import nuscenes_frames, parse_cameras
-from uvilar.datasets.prepare import nuscenes_to_store, prepare_sample_set
+from uvilar.datasets.prepare import PrepareOptions, nuscenes_to_store, prepare_sample_set
 from uvilar.datasets.samples import read_sample_set
 from uvilar.errors import UvilarError
 from uvilar.maps.store import TileStore
@@ -25,7 +26,7 @@ def demo() -> dict:
 
 
 @pytest.fixture(scope="module")
-def all_cams(nus_root: Path) -> tuple:
+def all_cams(nus_root: Path) -> AdapterFrames:
     return nuscenes_frames(nus_root, "v1.0-mini", cameras="all")
 
 
@@ -38,8 +39,8 @@ def test_real_devkit_loads_the_generated_tables(nus_root: Path) -> None:
     assert nusc.get("log", nusc.scene[0]["log_token"])["location"] == "singapore-onenorth"
 
 
-def test_demo_frame_matches_real_calibration(all_cams: tuple, demo: dict) -> None:
-    frames, _, _ = all_cams
+def test_demo_frame_matches_real_calibration(all_cams: AdapterFrames, demo: dict) -> None:
+    frames = all_cams.frames
     f = next(f for f in frames if f.frame_id == f"nuscenes/{DEMO_TOKEN}")
     np.testing.assert_allclose(f.vehicle_to_world, demo["ego2global"], atol=1e-6)
     assert [c.name for c in f.cameras] == list(parse_cameras("all"))
@@ -59,14 +60,14 @@ def test_demo_frame_matches_real_calibration(all_cams: tuple, demo: dict) -> Non
 
 
 def test_single_camera_reference_gives_exact_cam2ego(nus_root: Path, demo: dict) -> None:
-    frames, _, _ = nuscenes_frames(nus_root, cameras=["CAM_FRONT"], reference_sensor="CAM_FRONT",
-                                   scenes=["scene-0061"])
+    frames = nuscenes_frames(nus_root, cameras=["CAM_FRONT"], reference_sensor="CAM_FRONT",
+                             scenes=["scene-0061"]).frames
     np.testing.assert_allclose(frames[0].cameras[0].cam_to_vehicle, demo["cameras"]["CAM_FRONT"]["cam2ego"], atol=1e-6)
 
 
-def test_demo_pose_lies_on_real_drivable_area(semantic_prior: np.ndarray, all_cams: tuple,
+def test_demo_pose_lies_on_real_drivable_area(semantic_prior: np.ndarray, all_cams: AdapterFrames,
                                               onenorth_store: TileStore) -> None:
-    frames, _, _ = all_cams
+    frames = all_cams.frames
     x, y, yaw = frames[0].pose
     h = semantic_prior.shape[0]
     assert semantic_prior.shape == (20250, 15856)
@@ -81,14 +82,14 @@ def test_demo_pose_lies_on_real_drivable_area(semantic_prior: np.ndarray, all_ca
     assert ahead > sides
 
 
-def test_splits_and_skips_are_reported(all_cams: tuple, nus_root: Path) -> None:
-    frames, skipped, split_of = all_cams
+def test_splits_and_skips_are_reported(all_cams: AdapterFrames, nus_root: Path) -> None:
+    frames, skipped, split_of = all_cams.frames, all_cams.skipped, all_cams.split_of
     assert {split_of[f.frame_id] for f in frames if f.sequence == "scene-0061"} == {"mini_train"}
     assert {split_of[f.frame_id] for f in frames if f.sequence == "scene-0916"} == {"mini_val"}
     reasons = {s.reason: s.detail for s in skipped}
     assert set(reasons) == {"missing_image", "invalid_pose"}
     assert "CAM_FRONT image" in reasons["missing_image"] and "does not exist" in reasons["missing_image"]
-    kept_val = nuscenes_frames(nus_root, splits=["mini_val"])[0]
+    kept_val = nuscenes_frames(nus_root, splits=["mini_val"]).frames
     assert {f.sequence for f in kept_val} == {"scene-0916"}
 
 
@@ -101,11 +102,11 @@ def test_bad_arguments_name_the_fix(nus_root: Path, tmp_path: Path) -> None:
         parse_cameras("CAM_TOP")
 
 
-def test_prepare_counts_frames_outside_the_map(all_cams: tuple, onenorth_store: TileStore, tmp_path: Path) -> None:
-    frames, skipped, split_of = all_cams
+def test_prepare_counts_frames_outside_the_map(all_cams: AdapterFrames, onenorth_store: TileStore,
+                                               tmp_path: Path) -> None:
     path, all_skipped = prepare_sample_set(
-        tmp_path / "set", frames, skipped, {"singapore-onenorth": onenorth_store.path}, noise="fine", seed=3,
-        split_of=split_of, to_store=nuscenes_to_store, quiet=True)
+        tmp_path / "set", all_cams, {"singapore-onenorth": onenorth_store.path},
+        PrepareOptions(noise="fine", seed=3, to_store=nuscenes_to_store, quiet=True))
     ss = read_sample_set(path)
     assert ss.manifest["skipped"] == {"total": 3, "by_reason": {"invalid_pose": 1, "missing_image": 1,
                                                                  "outside_map": 1}}
@@ -115,12 +116,12 @@ def test_prepare_counts_frames_outside_the_map(all_cams: tuple, onenorth_store: 
     assert ss.crop_size_m == 120.0 and ss.noise["name"] == "fine"
 
 
-def test_frames_reproject_into_an_osm_style_store(all_cams: tuple, store_factory) -> None:  # type: ignore[no-untyped-def]
+def test_frames_reproject_into_an_osm_style_store(all_cams: AdapterFrames, store_factory) -> None:  # type: ignore[no-untyped-def]
     from pyproj import Transformer
 
     from uvilar.maps.nuscenes.frame import map_crs
 
-    frame = all_cams[0][0]
+    frame = all_cams.frames[0]
     x, y, yaw = frame.pose
     to_utm = Transformer.from_crs(map_crs("singapore-onenorth"), "EPSG:32648", always_xy=True)
     ux, uy = to_utm.transform(x, y)

@@ -70,7 +70,6 @@ import io
 import json
 import os
 from collections import OrderedDict
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -82,6 +81,7 @@ from uvilar.datasets.crs import lonlat_heading_to_crs
 from uvilar.datasets.frames import (
     CV_CAMERA_TO_VEHICLE,
     NO_POSE,
+    AdapterFrames,
     Camera,
     Frame,
     Skipped,
@@ -99,18 +99,6 @@ KNOWN_KEYS = {
 }
 GT_KEYS = ("lat_deg", "lon_deg", "x_m", "y_m", "yaw_deg", "heading_deg")
 PRIOR_KEYS = tuple(k for k in sorted(KNOWN_KEYS) if k.startswith("prior_"))
-
-
-@dataclass(frozen=True)
-class CustomTable:
-    """A table read into frames. ``priors`` (frame id → (x_m, y_m, yaw_rad) in the store CRS) is
-    None unless the table records priors; ``prior_sigmas``: frame id → (sigma_m, sigma_yaw_rad),
-    NaN where not recorded, for the frames whose row gives a σ."""
-
-    frames: list[Frame]
-    skipped: list[Skipped]
-    priors: dict[str, NDArray[np.float64]] | None = None
-    prior_sigmas: dict[str, NDArray[np.float64]] = field(default_factory=dict)
 
 
 # the columns every table needs (alternatives separated by " or "); the ground-truth ones only
@@ -282,17 +270,13 @@ def _prior_sigma(row: dict[str, Any]) -> NDArray[np.float64] | None:
     return sigma
 
 
-def custom_frames(table: str | Path, crs: str) -> tuple[list[Frame], list[Skipped]]:
-    """Rows of a CSV/JSON table → (frames, skipped); :func:`read_custom` with the priors too."""
-    t = read_custom(table, crs)
-    return t.frames, t.skipped
-
-
-def read_custom(table: str | Path, crs: str) -> CustomTable:
+def custom_frames(table: str | Path, crs: str) -> AdapterFrames:
     """Rows of a CSV/JSON table → frames, skipped frames and recorded priors (module docstring).
 
-    Rows with missing required values, bad numbers or missing image files are skipped
-    with a reason that names the row; a table that is not readable at all is an error.
+    ``priors`` (frame id → (x_m, y_m, yaw_rad) in the store CRS) is None unless the table records
+    priors; ``prior_sigmas`` holds the frames whose row gives a σ. Rows with missing required
+    values, bad numbers or missing image files are skipped with a reason that names the row; a
+    table that is not readable at all is an error.
     """
     path = Path(os.path.abspath(table))  # relative image paths are relative to the table's folder, resolved once
     rows = read_table(path)
@@ -346,4 +330,4 @@ def read_custom(table: str | Path, crs: str) -> CustomTable:
             priors[fid] = np.array(prior, dtype=np.float64)
         if sigma is not None:
             sigmas[fid] = sigma
-    return CustomTable(frames, skipped, priors if recorded else None, sigmas)
+    return AdapterFrames(frames, skipped, priors=priors if recorded else None, prior_sigmas=sigmas)

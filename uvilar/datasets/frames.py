@@ -207,3 +207,24 @@ class Skipped:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Skipped:
         return cls(str(d["frame_id"]), str(d["reason"]), str(d.get("detail", "")))
+
+
+@dataclass(frozen=True)
+class AdapterFrames:
+    """What a dataset adapter read: the input of :func:`uvilar.datasets.prepare.prepare_sample_set`.
+
+    Every adapter (:func:`uvilar.datasets.nuscenes.nuscenes_frames`,
+    :func:`uvilar.datasets.kitti.kitti_frames`, :func:`uvilar.datasets.custom.custom_frames`)
+    returns one. ``frames``: the usable frames; ``skipped``: the others, each with its reason;
+    ``split_of``: frame id → split name where the source assigns splits (nuScenes' official ones;
+    empty otherwise); ``priors``: frame id → (x_m, y_m, yaw_rad) in the store CRS where the source
+    fixes the priors (a KITTI split file's shifts, a GNSS log's fixes), None where they are to be
+    drawn; ``prior_sigmas``: frame id → (sigma_m, sigma_yaw_rad) of a recorded prior (NaN where
+    not recorded), for the frames whose source gives a σ.
+    """
+
+    frames: list[Frame]
+    skipped: list[Skipped]
+    split_of: dict[str, str] = field(default_factory=dict)
+    priors: dict[str, NDArray[np.float64]] | None = None
+    prior_sigmas: dict[str, NDArray[np.float64]] = field(default_factory=dict)

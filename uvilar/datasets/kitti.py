@@ -32,7 +32,7 @@ from numpy.typing import NDArray
 
 from uvilar.datasets.checks import check_number
 from uvilar.datasets.crs import lonlat_heading_to_crs
-from uvilar.datasets.frames import Camera, Frame, Skipped, rotation_rpy
+from uvilar.datasets.frames import AdapterFrames, Camera, Frame, Skipped, rotation_rpy
 from uvilar.datasets.odometry import SPEED_KEY, YAW_RATE_KEY
 from uvilar.errors import UvilarError
 from uvilar.geometry import wrap_angle
@@ -145,12 +145,12 @@ def kitti_frames(
     max_shift_m: float = 20.0,
     max_yaw_deg: float = 10.0,
     step: int = 1,
-) -> tuple[list[Frame], list[Skipped], dict[str, NDArray[np.float64]]]:
-    """Frames of KITTI raw drives → (frames, skipped, fixed priors by frame id).
+) -> AdapterFrames:
+    """Frames of KITTI raw drives → frames, skipped frames and (with a split file) fixed priors.
 
     ``drives``: drive folder names (``2011_09_26_drive_0001_sync``; default all found);
     ``split_file``: an OrienterNet/Shi et al. split (overrides ``drives``); its shifts
-    become fixed priors (``max_shift_m`` = OrienterNet's ``max_init_error`` 20 m,
+    become the fixed priors, ``AdapterFrames.priors`` (``max_shift_m`` = OrienterNet's ``max_init_error`` 20 m,
     ``max_yaw_deg`` = Shi et al.'s 10° rotation range). ``step``: keep every n-th frame.
     """
     check_number("--step", step, minimum=1, inclusive=True)
@@ -222,7 +222,7 @@ def kitti_frames(
             frames.append(frame)
             if shift is not None:
                 priors[fid] = split_prior(frame, shift, max_shift_m, max_yaw_deg)
-    return frames, skipped, priors
+    return AdapterFrames(frames, skipped, priors=priors if split_file is not None else None)
 
 
 def split_prior(frame: Frame, shift: NDArray[np.float64], max_shift_m: float, max_yaw_deg: float) -> NDArray[np.float64]:

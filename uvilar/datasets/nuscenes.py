@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from uvilar.datasets.frames import Camera, Frame, Skipped, pose_problem
+from uvilar.datasets.frames import AdapterFrames, Camera, Frame, Skipped, pose_problem
 from uvilar.errors import UvilarError
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_FRONT_LEFT")
@@ -96,8 +96,9 @@ def nuscenes_frames(
     scenes: Sequence[str] | None = None,
     reference_sensor: str = "LIDAR_TOP",
     nusc: Any = None,
-) -> tuple[list[Frame], list[Skipped], dict[str, str]]:
-    """All keyframes of the selected scenes → (frames, skipped, frame_id → split).
+) -> AdapterFrames:
+    """All keyframes of the selected scenes → frames, skipped frames and each frame's official
+    split (``AdapterFrames.split_of``; ``unofficial`` for a scene in none).
 
     ``splits``: official split names to keep (default: all scenes of the version);
     ``scenes``: scene names to keep. Frames with a missing camera or image file, or an
@@ -133,7 +134,7 @@ def nuscenes_frames(
                 assert frame is not None
                 frames.append(frame)
                 split_by_frame[frame.frame_id] = split
-    return frames, skipped, split_by_frame
+    return AdapterFrames(frames, skipped, split_of=split_by_frame)
 
 
 def _frame(nusc: Any, root: Path, sample: dict[str, Any], scene: dict[str, Any], location: str,

@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from uvilar.datasets.checks import camera_problem, check_number, image_problems
 from uvilar.datasets.crs import reproject_se3
-from uvilar.datasets.frames import Frame, Skipped, pose_problem
+from uvilar.datasets.frames import AdapterFrames, Frame, Skipped, pose_problem
 from uvilar.datasets.noise import crop_size_for, get_noise_model
 from uvilar.datasets.odometry import (
     SPEED_KEY,
@@ -78,121 +78,137 @@ def inside(store: TileStore, x_m: float, y_m: float) -> bool:
     return bool(x0 <= x_m < x1 and y0 <= y_m < y1)
 
 
-def prepare_sample_set(
-    out_dir: str | Path,
-    frames: Sequence[Frame],
-    skipped: Sequence[Skipped],
-    stores: Mapping[str, str | Path],
-    *,
-    noise: str = "fine",
-    noise_params: Mapping[str, Any] | None = None,
-    seed: int = 0,
-    crop_size_m: float | None = None,
-    split_of: Mapping[str, str] | Callable[[Frame], str] | None = None,
-    fixed_priors: FixedPriors | None = None,
-    to_store: Callable[[Frame, TileStore], Frame] | None = None,
-    source: Mapping[str, Any] | None = None,
-    options: Mapping[str, Any] | None = None,
-    data_root: str | Path | None = None,
-    overwrite: bool = False,
-    quiet: bool = False,
-    odometry_noise: OdometryNoise | None = None,
-    extra_inputs: Sequence[str | Path] = (),
-) -> tuple[Path, list[Skipped]]:
-    """Filter frames, draw priors and write the set; returns (path, all skipped frames).
+@dataclass(frozen=True, kw_only=True)
+class PrepareOptions:
+    """How :func:`prepare_sample_set` makes a set; the defaults are the CLI's.
 
-    ``to_store`` converts a frame into its store's CRS (nuScenes map frame → store);
-    ``fixed_priors`` (frame id → prior) replace the noise model's draws, recorded as
-    noise ``fixed_priors.name``; they are required for frames without ground truth; ``split_of`` maps frame ids (or frames) to split names (default
-    ``all``). Every frame after the first of its sequence gets odometry
-    (:mod:`uvilar.datasets.odometry`: measured rates in ``meta`` where the adapter has them,
-    else ground-truth motion with ``odometry_noise``, seeded by ``seed``).
+    The priors and crops: ``noise`` / ``noise_params`` name the noise model that draws the priors
+    (:mod:`uvilar.datasets.noise`), seeded by ``seed`` (which seeds ``odometry_noise`` too);
+    ``fixed_priors`` replace its draws (required for frames without ground truth);
+    ``crop_size_m`` None takes the noise model's default. The frames: ``split`` is the split of
+    every frame whose adapter names none (:attr:`AdapterFrames.split_of`); ``to_store`` converts a
+    frame into its store's CRS (:func:`nuscenes_to_store`). The record: ``source`` and
+    ``source_options`` (the adapter's arguments) are written into the manifest as ``source`` and
+    ``options``; ``data_root`` is where the image paths are written relative to. ``overwrite``,
+    ``extra_inputs``: see :func:`prepare_sample_set`; ``quiet``: no progress bars.
+    """
+
+    noise: str = "fine"
+    noise_params: Mapping[str, Any] = field(default_factory=dict)
+    seed: int = 0
+    crop_size_m: float | None = None
+    fixed_priors: FixedPriors | None = None
+    odometry_noise: OdometryNoise = field(default_factory=OdometryNoise)
+    split: str = "all"
+    to_store: Callable[[Frame, TileStore], Frame] | None = None
+    source: Mapping[str, Any] | None = None
+    source_options: Mapping[str, Any] | None = None
+    data_root: str | Path | None = None
+    extra_inputs: Sequence[str | Path] = ()
+    overwrite: bool = False
+    quiet: bool = False
+
+
+def prepare_sample_set(out_dir: str | Path, read: AdapterFrames, stores: Mapping[str, str | Path],
+                       options: PrepareOptions | None = None) -> tuple[Path, list[Skipped]]:
+    """Filter the frames an adapter ``read``, draw priors and write the set into ``out_dir``; returns
+    (path, all skipped frames: the adapter's and these).
+
+    ``stores``: store key (a location, or ``default``) → path or URL. Every frame after the first
+    of its sequence gets odometry (:mod:`uvilar.datasets.odometry`: measured rates in ``meta``
+    where the adapter has them, else ground-truth motion with ``options.odometry_noise``).
 
     Before any work: ``out_dir`` is checked (:func:`uvilar.datasets.output.check_set_output`:
-    ``overwrite`` replaces only a sample set, never one holding the stores, ``data_root``, an
-    image or one of ``extra_inputs``, e.g. the table read), and so are the seed and crop size.
-    Frames whose cameras are invalid or whose images do not decode are skipped
-    (:mod:`uvilar.datasets.checks`).
+    ``options.overwrite`` replaces only a sample set, never one holding the stores,
+    ``options.data_root``, an image or one of ``options.extra_inputs``, e.g. the table read), and
+    so are the seed and crop size. Frames whose cameras are invalid or whose images do not decode
+    are skipped (:mod:`uvilar.datasets.checks`).
     """
-    inputs = [*stores.values(), *([] if data_root is None else [data_root]), *extra_inputs,
-              *(c.image_path for f in frames for c in f.cameras)]
-    out = check_set_output(out_dir, overwrite=overwrite, inputs=[p for p in inputs if not is_url(p)],
+    opts = options or PrepareOptions()
+    fixed = opts.fixed_priors
+    inputs = [*stores.values(), *([] if opts.data_root is None else [opts.data_root]), *opts.extra_inputs,
+              *(c.image_path for f in read.frames for c in f.cameras)]
+    out = check_set_output(out_dir, overwrite=opts.overwrite, inputs=[p for p in inputs if not is_url(p)],
                            stores=[p for p in stores.values() if not is_url(p)])
-    check_number("--seed", seed, minimum=0, inclusive=True)
+    check_number("--seed", opts.seed, minimum=0, inclusive=True)
     with output_lock(out):  # a second writer of the same --out fails now, not after the work
         opened = open_stores(stores)
-        model = get_noise_model(noise, dict(noise_params or {}))
-        if fixed_priors is not None:
-            radius, yaw_deg = fixed_priors.search_radius_m, fixed_priors.search_yaw_deg
+        model = get_noise_model(opts.noise, dict(opts.noise_params))
+        if fixed is not None:
+            radius, yaw_deg = fixed.search_radius_m, fixed.search_yaw_deg
         else:
             radius, yaw_deg = model.search_radius_m, model.search_yaw_deg
-        crop = crop_size_for(noise, crop_size_m, radius)
-        all_skipped = list(skipped)
-        kept: list[tuple[Frame, str]] = []
-        for f in tqdm(frames, desc="frames", unit="frame", disable=quiet):
-            if not np.isfinite(f.timestamp_s):
-                all_skipped.append(Skipped(f.frame_id, "invalid_timestamp", f"timestamp_s is not finite ({f.timestamp_s})"))
-                continue
-            if f.has_gt:
-                problem = pose_problem(f.vehicle_to_world)
-                if problem is not None:
-                    all_skipped.append(Skipped(f.frame_id, "invalid_pose", problem))
-                    continue
-            elif fixed_priors is None:
-                raise UvilarError(f"frame {f.frame_id} has no ground truth and no recorded prior: a prior cannot be "
-                                  "drawn without ground truth; give the table's prior_* columns (uvilar.datasets.custom)")
-            key = store_key_for(f, opened)
-            if key is None:
-                all_skipped.append(Skipped(f.frame_id, "no_store", f"no store for location {f.location!r}; "
-                                           f"stores: {sorted(opened)}"))
-                continue
-            if to_store is not None and f.has_gt:
-                f = to_store(f, opened[key])
-            # the ground truth must lie on the map; without one, the prior the model will search around
-            where = f.pose if f.has_gt else (fixed_priors.priors.get(f.frame_id) if fixed_priors is not None else None)
-            if where is None:  # neither: reported below with the other frames that lack a prior
-                kept.append((f, key))
-                continue
-            x, y, what = float(where[0]), float(where[1]), "pose" if f.has_gt else "prior"
-            if not inside(opened[key], x, y):
-                all_skipped.append(Skipped(f.frame_id, "outside_map",
-                                           f"{what} ({x:.1f}, {y:.1f}) is outside store {key!r} bounds "
-                                           f"{tuple(round(b, 1) for b in opened[key].grid.bounds_m)}"))
-                continue
-            kept.append((f, key))
-        kept = _decodable(kept, all_skipped, quiet)
+        crop = crop_size_for(opts.noise, opts.crop_size_m, radius)
+        all_skipped = list(read.skipped)
+        kept = _decodable(_on_the_map(read.frames, opened, opts, all_skipped), all_skipped, opts.quiet)
         kept_frames = [f for f, _ in kept]
         sigmas: list[NDArray[np.float64] | None] = [None] * len(kept_frames)
-        if fixed_priors is not None:
-            missing = [f.frame_id for f in kept_frames if f.frame_id not in fixed_priors.priors]
+        if fixed is not None:
+            missing = [f.frame_id for f in kept_frames if f.frame_id not in fixed.priors]
             if missing:
                 raise UvilarError(f"{len(missing)} frames have no fixed prior, e.g. {missing[0]}")
-            priors = np.array([fixed_priors.priors[f.frame_id] for f in kept_frames]).reshape(-1, 3)
-            sigmas = [fixed_priors.sigmas.get(f.frame_id) for f in kept_frames]
+            priors = np.array([fixed.priors[f.frame_id] for f in kept_frames]).reshape(-1, 3)
+            sigmas = [fixed.sigmas.get(f.frame_id) for f in kept_frames]
         else:
-            priors = model.draw(kept_frames, seed)
-
-        def split(f: Frame) -> str:
-            if split_of is None:
-                return "all"
-            return split_of(f) if callable(split_of) else split_of.get(f.frame_id, "all")
-
-        odo_noise = odometry_noise or OdometryNoise()
-        odometry, odo_sources = _odometry(kept_frames, odo_noise, seed)
-        samples = [Sample(f, priors[i], split(f), key, odometry[i], sigmas[i]) for i, (f, key) in enumerate(kept)]
+            priors = model.draw(kept_frames, opts.seed)
+        odometry, odo_sources = _odometry(kept_frames, opts.odometry_noise, opts.seed)
+        samples = [Sample(f, priors[i], read.split_of.get(f.frame_id, opts.split), key, odometry[i], sigmas[i])
+                   for i, (f, key) in enumerate(kept)]
         noise_record: dict[str, Any]
-        if fixed_priors is not None:
-            noise_record = {"name": fixed_priors.name, "seed": None, "params": dict(fixed_priors.params)}
+        if fixed is not None:
+            noise_record = {"name": fixed.name, "seed": None, "params": dict(fixed.params)}
         else:
-            noise_record = {"name": model.name, "seed": int(seed), "params": model.params()}
+            noise_record = {"name": model.name, "seed": int(opts.seed), "params": model.params()}
         path = write_sample_set(
             out, samples, stores={k: opened[k].path if opened[k].local else opened[k].uri
                                       for k in sorted({key for _, key in kept})},
             noise=noise_record, crop_size_m=crop, search_radius_m=radius, search_yaw_deg=yaw_deg,
-            source=source, options=options, skipped=all_skipped, data_root=data_root, overwrite=overwrite,
-            odometry=odometry_record(odo_noise, seed, odo_sources), inputs=extra_inputs,
+            source=opts.source, options=opts.source_options, skipped=all_skipped, data_root=opts.data_root,
+            overwrite=opts.overwrite, odometry=odometry_record(opts.odometry_noise, opts.seed, odo_sources),
+            inputs=opts.extra_inputs,
         )
         return path, all_skipped
+
+
+def _on_the_map(frames: Sequence[Frame], opened: Mapping[str, TileStore], opts: PrepareOptions,
+                skipped: list[Skipped]) -> list[tuple[Frame, str]]:
+    """(frame in its store's CRS, store key) of the frames with a valid timestamp and pose whose
+    ground truth (or, without one, fixed prior) lies on their store; the others are added to
+    ``skipped`` (``invalid_timestamp``, ``invalid_pose``, ``no_store``, ``outside_map``)."""
+    fixed = opts.fixed_priors
+    kept: list[tuple[Frame, str]] = []
+    for f in tqdm(frames, desc="frames", unit="frame", disable=opts.quiet):
+        if not np.isfinite(f.timestamp_s):
+            skipped.append(Skipped(f.frame_id, "invalid_timestamp", f"timestamp_s is not finite ({f.timestamp_s})"))
+            continue
+        if f.has_gt:
+            problem = pose_problem(f.vehicle_to_world)
+            if problem is not None:
+                skipped.append(Skipped(f.frame_id, "invalid_pose", problem))
+                continue
+        elif fixed is None:
+            raise UvilarError(f"frame {f.frame_id} has no ground truth and no recorded prior: a prior cannot be "
+                              "drawn without ground truth; give the table's prior_* columns (uvilar.datasets.custom)")
+        key = store_key_for(f, opened)
+        if key is None:
+            skipped.append(Skipped(f.frame_id, "no_store", f"no store for location {f.location!r}; "
+                                   f"stores: {sorted(opened)}"))
+            continue
+        if opts.to_store is not None and f.has_gt:
+            f = opts.to_store(f, opened[key])
+        # the ground truth must lie on the map; without one, the prior the model will search around
+        where = f.pose if f.has_gt else (fixed.priors.get(f.frame_id) if fixed is not None else None)
+        if where is None:  # neither: reported by the caller with the other frames that lack a prior
+            kept.append((f, key))
+            continue
+        x, y, what = float(where[0]), float(where[1]), "pose" if f.has_gt else "prior"
+        if not inside(opened[key], x, y):
+            skipped.append(Skipped(f.frame_id, "outside_map",
+                                   f"{what} ({x:.1f}, {y:.1f}) is outside store {key!r} bounds "
+                                   f"{tuple(round(b, 1) for b in opened[key].grid.bounds_m)}"))
+            continue
+        kept.append((f, key))
+    return kept
 
 
 def _decodable(kept: list[tuple[Frame, str]], skipped: list[Skipped], quiet: bool) -> list[tuple[Frame, str]]:
