@@ -359,13 +359,27 @@ def train(
 def _train(run: RunConfig, train_set: Dataset[Any], out: Path, collate_fn: Callable[[list[Any]], Batch],
            val_set: Dataset[Any] | None, device: str, resume: bool, quiet: bool, stop_at_step: int | None,
            init_from: str | Path | None, allow_config_change: bool, info: DistInfo) -> Path:
-    ckpt_dir = out / "checkpoints"
-    last, best_path = ckpt_dir / "last.pt", ckpt_dir / "best.pt"
+    dev = _device(device, info)
+    check_logger(run.train.logger)  # before anything is written (every rank: none waits for one that failed)
+    declared = _check_data(train_set, val_set)
+    model_config = fill_from_data(run.model_name, run.model_config, train_set[0])
+    start = _starting_point(run, out, model_config, declared, resume, init_from, allow_config_change, info)
+    trainer = _Trainer(run, model_config, start, train_set, val_set, collate_fn, out, dev, info, declared or [],
+                       quiet, stop_at_step)
+    return trainer.fit()
+
+
+def _device(device: str, info: DistInfo) -> torch.device:
+    """``device``, or under DDP on CUDA this rank's own GPU (made the current one)."""
     dev = torch.device(f"cuda:{info.local_rank}" if device.startswith("cuda") and info.world > 1 else device)
     if dev.type == "cuda" and info.world > 1:
         torch.cuda.set_device(dev)  # NCCL collectives (all_gather_object) run on the current device
-    cfg = run.train
-    check_logger(cfg.logger)  # before anything is written (every rank: none waits for one that failed)
+    return dev
+
+
+def _check_data(train_set: Dataset[Any], val_set: Dataset[Any] | None) -> list[str] | None:
+    """Refuse data that cannot train: an empty or GT-free split, validation classes other than the
+    training's. Returns the training data's map classes (None: a dataset that does not say)."""
     if len(train_set) == 0:  # type: ignore[arg-type]
         raise UvilarError("the training split is empty; check --data and train.train_split")
     from uvilar.datasets.loader import require_ground_truth
@@ -379,7 +393,28 @@ def _train(run: RunConfig, train_set: Dataset[Any], out: Path, collate_fn: Calla
     if classes and val_classes is not None and val_classes != classes:
         raise UvilarError(f"the validation data has map classes {val_classes} but the training data {classes}; "
                           "validate on a set whose stores use the training taxonomy (--val-data)")
-    model_config = fill_from_data(run.model_name, run.model_config, train_set[0])
+    return declared
+
+
+@dataclass(frozen=True)
+class _Start:
+    """How a run starts (module docstring): resumed from ``state`` (its ``last.pt``), fine-tuned from
+    ``init`` (the checkpoint ``init_from`` names), or new (both None). ``init_path``: the --init-from
+    checkpoint the run records (a resumed run keeps the one it started from)."""
+
+    state: dict[str, Any] | None
+    init: dict[str, Any] | None
+    init_from: str | Path | None
+    init_path: str | None
+
+
+def _starting_point(run: RunConfig, out: Path, model_config: dict[str, Any], declared: list[str] | None,
+                    resume: bool, init_from: str | Path | None, allow_config_change: bool,
+                    info: DistInfo) -> _Start:
+    """Read ``last.pt`` (to resume) or the --init-from checkpoint, refusing one that does not fit the
+    run: another model, other map classes, a changed config (unless ``allow_config_change``),
+    non-finite weights."""
+    last = out / "checkpoints" / "last.pt"
     state = load_checkpoint(last) if (resume and last.is_file()) else None
     init: dict[str, Any] | None = None
     init_path = None if init_from is None else str(Path(init_from).resolve())
@@ -406,192 +441,257 @@ def _train(run: RunConfig, train_set: Dataset[Any], out: Path, collate_fn: Calla
         if bad:
             raise UvilarError(f"--init-from {init_from} holds non-finite weights (NaN or inf in {len(bad)} tensors, "
                               f"e.g. {', '.join(bad[:3])}); fine-tune from an earlier checkpoint of that run")
-    torch.manual_seed(cfg.seed)
-    # weights from a checkpoint replace the initial ones: files named by the config are not read
-    model = (build_for_weights if state is not None or init is not None else build_model)(
-        run.model_name, model_config).to(dev)
-    if info.world > 1 and dev.type == "cuda":
-        model = cast(LocalizationModel, torch.nn.SyncBatchNorm.convert_sync_batchnorm(model))
-    resolved = RunConfig(run.model_name, model.config.to_dict(), cfg, run.data)
-    if info.main:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "config.yaml").write_text(yaml.safe_dump(resolved.to_dict(), sort_keys=False))
-    params = [p for p in model.parameters() if p.requires_grad]
-    opt = _optimizer(cfg, params)
-    sampler = EpochSampler(len(train_set), cfg.seed, info.rank, info.world)  # type: ignore[arg-type]
-    steps_per_epoch = math.ceil(len(sampler.indices()) / cfg.batch_size)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, make_lr_lambda(cfg, steps_per_epoch))
-    use_amp = cfg.amp and dev.type == "cuda"
-    scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
-    epoch, step, batch_in_epoch, best = 0, 0, 0, float("inf")
-    init_report: dict[str, list[str]] = {}
-    if state is not None:
-        load_weights(model, state["state_dict"], str(last), "train this architecture from these weights with "
-                     f"--init-from {last} and a new --out")
+    return _Start(state, init, init_from, init_path)
+
+
+class _Trainer:
+    """One training process: the model, optimizer, schedule and counters of a run, and its steps.
+
+    :meth:`fit` runs the epochs; an epoch (:meth:`_epoch`) runs steps (:meth:`_step`: forward, loss,
+    backward, the uninterruptible update), then logs, validates and checkpoints on their schedule
+    (:meth:`_after_step`, :meth:`_end_epoch`). Checkpoints are written by :meth:`_save`.
+    """
+
+    def __init__(self, run: RunConfig, model_config: dict[str, Any], start: _Start, train_set: Dataset[Any],
+                 val_set: Dataset[Any] | None, collate_fn: Callable[[list[Any]], Batch], out: Path,
+                 dev: torch.device, info: DistInfo, classes: list[str], quiet: bool,
+                 stop_at_step: int | None) -> None:
+        self.run, self.cfg, self.out, self.dev, self.info, self.classes = run, run.train, out, dev, info, classes
+        self.quiet, self.stop_at_step = quiet, stop_at_step
+        self.train_set, self.val_set, self.collate_fn = train_set, val_set, collate_fn
+        self.ckpt_dir = out / "checkpoints"
+        self.last, self.best_path = self.ckpt_dir / "last.pt", self.ckpt_dir / "best.pt"
+        self.init_path = start.init_path
+        cfg = self.cfg
+        torch.manual_seed(cfg.seed)
+        # weights from a checkpoint replace the initial ones: files named by the config are not read
+        model = (build_for_weights if start.state is not None or start.init is not None else build_model)(
+            run.model_name, model_config).to(dev)
+        if info.world > 1 and dev.type == "cuda":
+            model = cast(LocalizationModel, torch.nn.SyncBatchNorm.convert_sync_batchnorm(model))
+        self.model = model
+        resolved = RunConfig(run.model_name, model.config.to_dict(), cfg, run.data)
+        if info.main:
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "config.yaml").write_text(yaml.safe_dump(resolved.to_dict(), sort_keys=False))
+        self.params = [p for p in model.parameters() if p.requires_grad]
+        self.opt = _optimizer(cfg, self.params)
+        self.sampler = EpochSampler(len(train_set), cfg.seed, info.rank, info.world)  # type: ignore[arg-type]
+        self.steps_per_epoch = math.ceil(len(self.sampler.indices()) / cfg.batch_size)
+        self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, make_lr_lambda(cfg, self.steps_per_epoch))
+        self.use_amp = cfg.amp and dev.type == "cuda"
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp)
+        self.epoch, self.step, self.batch_in_epoch, self.best = 0, 0, 0, float("inf")
+        self.init_report: dict[str, list[str]] = {}
+        if start.state is not None:
+            self._resume(start.state)
+        elif start.init is not None:
+            self._init_weights(start.init, start.init_from)
+        self.net: torch.nn.Module = model
+        if info.world > 1:
+            self.net = torch.nn.parallel.DistributedDataParallel(
+                model, device_ids=[dev.index] if dev.type == "cuda" else None)
+        self.runlog = RunLog(out, self.step, self.epoch, cfg.logger, enabled=info.main)
+        self.saved_step = self.step if start.state is not None else None  # the step last.pt holds
+        self.val_at: tuple[int, dict[str, Any]] | None = None  # the latest validation (step, metrics)
+        self.finished = StepState(model, dev, info)  # buffers and RNG of the last finished step (Ctrl-C mid-step)
+
+    # --- setup -----------------------------------------------------------------------------------
+    def _resume(self, state: dict[str, Any]) -> None:
+        """Continue ``last.pt`` exactly: weights, optimizer, schedule, scaler, counters, RNG."""
+        last = self.last
+        load_weights(self.model, state["state_dict"], str(last), "train this architecture from these weights "
+                     f"with --init-from {last} and a new --out")
         try:
-            opt.load_state_dict(state["optimizer"])
-            sched.load_state_dict(state["scheduler"])
-            scaler.load_state_dict(state["scaler"])
+            self.opt.load_state_dict(state["optimizer"])
+            self.sched.load_state_dict(state["scheduler"])
+            self.scaler.load_state_dict(state["scaler"])
         except (ValueError, KeyError, RuntimeError) as e:
             raise UvilarError(f"the optimizer state of {last} does not fit this config ({e}); fine-tune with "
                               f"--init-from {last} and a new --out, or --restart") from e
-        epoch, step, batch_in_epoch, best = state["epoch"], state["step"], state["batch_in_epoch"], state["best"]
-        init_report = dict(state.get("init_report") or {})
-        restore_rng(state, dev, info)
-    elif init is not None:
+        self.epoch, self.step = state["epoch"], state["step"]
+        self.batch_in_epoch, self.best = state["batch_in_epoch"], state["best"]
+        self.init_report = dict(state.get("init_report") or {})
+        restore_rng(state, self.dev, self.info)
+
+    def _init_weights(self, init: dict[str, Any], init_from: str | Path | None) -> None:
+        """Fine-tuning: the checkpoint's weights where the shapes match, reporting the others."""
         missing, unexpected = load_weights(
-            model, init["state_dict"], str(init_from), "fine-tune a model of the same shapes (dim, widths, bins, "
-            "in_channels as in the checkpoint's config)", allow_missing=True, allow_unexpected=True)
-        init_report = {"missing": missing, "unexpected": unexpected}
-        if info.main and (missing or unexpected):
+            self.model, init["state_dict"], str(init_from), "fine-tune a model of the same shapes (dim, widths, "
+            "bins, in_channels as in the checkpoint's config)", allow_missing=True, allow_unexpected=True)
+        self.init_report = {"missing": missing, "unexpected": unexpected}
+        if self.info.main and (missing or unexpected):
             _log.warning("--init-from %s: %d weights are not in the checkpoint (left as initialised%s), %d of its "
                          "weights are unused%s", init_from, len(missing), f": {', '.join(missing[:4])}" if missing
                          else "", len(unexpected), f": {', '.join(unexpected[:4])}" if unexpected else "")
-    net: torch.nn.Module = model
-    if info.world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(
-            model, device_ids=[dev.index] if dev.type == "cuda" else None)
-    runlog = RunLog(out, step, epoch, cfg.logger, enabled=info.main)
 
-    def payload() -> dict[str, Any]:
-        return {"model_name": run.model_name, "model_config": model.config.to_dict(), "train_config": cfg.to_dict(),
-                "data_config": run.data.to_dict(),
-                "state_dict": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-                "scaler": scaler.state_dict(), "epoch": epoch, "step": step, "batch_in_epoch": batch_in_epoch,
-                "best": best, "class_names": classes, "init_from": init_path, "init_report": init_report}
+    # --- the loop --------------------------------------------------------------------------------
+    def fit(self) -> Path:
+        """Train until ``epochs`` / ``max_steps`` / ``stop_at_step``; returns ``last.pt``. Ctrl-C saves
+        the last finished step (module docstring)."""
+        self.finished.take()
+        try:
+            while self.epoch < self.cfg.epochs and self._more():
+                self._epoch()
+                self._save_last()
+        except KeyboardInterrupt:
+            # the state of the last finished step (not the buffers / RNG the unfinished one had changed);
+            # rerun the same command to resume exactly
+            self.finished.restore()
+            self._save_last(collective=False)
+            raise
+        finally:
+            self.runlog.close()
+            if self.info.world > 1 and dist.is_initialized():
+                dist.barrier()
+        return self.last
 
-    saved_step = step if state is not None else None  # the step last.pt holds
+    def _more(self) -> bool:
+        """Below max_steps and the pause point."""
+        step, cfg = self.step, self.cfg
+        return (cfg.max_steps is None or step < cfg.max_steps) and (self.stop_at_step is None
+                                                                    or step < self.stop_at_step)
 
-    def save(*targets: tuple[Path, dict[str, Any]], collective: bool = True) -> None:
-        nonlocal saved_step
-        rng = rng_state(dev, info, collective)  # every rank calls: a collective under DDP on CUDA
-        if info.main:
-            bad = non_finite_tensors(model.state_dict())
+    def _epoch(self) -> None:
+        """The rest of the current epoch (all of it, unless resumed mid-epoch), up to the pause point."""
+        cfg, epoch = self.cfg, self.epoch
+        self.sampler.epoch, self.sampler.start = epoch, self.batch_in_epoch * cfg.batch_size
+        set_epoch = getattr(self.train_set, "set_epoch", None)
+        if callable(set_epoch):  # LocalizationDataset: per-epoch augmentation draws
+            set_epoch(epoch)
+        # its own generator: creating the iterator must not draw from the global RNG, or a
+        # resumed run would see a different random sequence than an uninterrupted one
+        loader = DataLoader(self.train_set, batch_size=cfg.batch_size, sampler=self.sampler,
+                            collate_fn=self.collate_fn, num_workers=cfg.num_workers, drop_last=False,
+                            generator=torch.Generator().manual_seed(cfg.seed + epoch))
+        self.model.train()
+        sums: dict[str, float] = {}
+        count = 0
+        t0 = t_prev = time.perf_counter()
+        bar = tqdm(loader, total=self.steps_per_epoch, initial=self.batch_in_epoch,
+                   desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch", disable=self.quiet or not self.info.main,
+                   dynamic_ncols=True)
+        for batch in bar:
+            frames = len(batch["frame_id"]) if "frame_id" in batch else cfg.batch_size
+            terms, lr = self._step(to_device(batch, self.dev))
+            count += 1
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + v
+            now = time.perf_counter()
+            self.runlog.step(self.step, epoch + 1, terms, lr, frames * self.info.world / max(now - t_prev, 1e-9),
+                             now - t_prev)
+            bar.set_postfix(loss=f"{terms['total']:.3f}", lr=f"{self.sched.get_last_lr()[0]:.2e}")
+            self._after_step()
+            t_prev = time.perf_counter()  # validation and saving are not the next step's time
+            if not self._more():
+                break
+        bar.close()
+        if self.batch_in_epoch >= self.steps_per_epoch:  # epoch complete: validate, log, move on
+            self._end_epoch({k: v / max(count, 1) for k, v in sums.items()}, time.perf_counter() - t0)
+
+    def _step(self, batch: Batch) -> tuple[dict[str, float], float]:
+        """One optimizer step on ``batch``; returns its loss terms and the learning rate it used.
+        A non-finite loss or gradient stops training before the update."""
+        cfg, opt, scaler, use_amp = self.cfg, self.opt, self.scaler, self.use_amp
+        with torch.autocast(device_type=self.dev.type, dtype=torch.float16, enabled=use_amp):
+            output = self.net(batch)
+            losses = self.model.loss(batch, output)
+        if not torch.isfinite(losses["total"]):
+            shown = ", ".join(f"{k} {float(v.detach()):.4g}" for k, v in losses.items())
+            raise UvilarError(f"non-finite loss in step {self.step + 1} ({shown}); training stopped and the step "
+                              f"was not saved ({self._held()}): lower train.lr or keep train.grad_clip_norm > 0, "
+                              "and rerun with --restart")
+        opt.zero_grad(set_to_none=True)
+        scaler.scale(losses["total"]).backward()
+        if cfg.grad_clip_norm > 0 or not use_amp:
+            if cfg.grad_clip_norm > 0:
+                scaler.unscale_(opt)
+            norm = torch.nn.utils.clip_grad_norm_(self.params, cfg.grad_clip_norm if cfg.grad_clip_norm > 0
+                                                  else math.inf)
+            # under AMP the scaler skips a step with inf/NaN gradients (and lowers its scale)
+            if not use_amp and not bool(torch.isfinite(norm)):
+                raise UvilarError(f"non-finite gradients in step {self.step + 1} (norm {float(norm)}); training "
+                                  f"stopped before the update ({self._held()}): lower train.lr or keep "
+                                  "train.grad_clip_norm > 0, and rerun with --restart")
+        lr = float(opt.param_groups[0]["lr"])
+        with sigint_deferred():  # the update and its counters happen whole, or not at all
+            scaler.step(opt)
+            scaler.update()
+            self.sched.step()
+            self.step += 1
+            self.batch_in_epoch += 1
+            self.finished.take()
+        return {k: float(v.detach()) for k, v in losses.items()}, lr
+
+    def _after_step(self) -> None:
+        """The periodic validation (every ``val_every_steps``) and checkpoint (``checkpoint_every_steps``)."""
+        cfg, step = self.cfg, self.step
+        if self.val_set is not None and cfg.val_every_steps > 0 and step % cfg.val_every_steps == 0:
+            self.val_at = (step, self._validate())
+            self.runlog.val(step, self.epoch + 1, self.val_at[1])
+        if step % cfg.checkpoint_every_steps == 0:
+            step_file = self.ckpt_dir / f"step_{step:06d}.pt"
+            self._save((self.last, {}), *([(step_file, {})] if cfg.keep_last_k > 0 else []))
+            if self.info.main and cfg.keep_last_k > 0:
+                prune_step_checkpoints(self.ckpt_dir, cfg.keep_last_k, step)
+
+    def _end_epoch(self, train_means: dict[str, float], seconds: float) -> None:
+        """A finished epoch: validate (unless a validation just ran at this step), log, checkpoint."""
+        val = None
+        if self.val_set is not None and self.cfg.val_per_epoch:
+            val = self.val_at[1] if self.val_at is not None and self.val_at[0] == self.step else self._validate()
+        self.epoch, self.batch_in_epoch = self.epoch + 1, 0
+        self.runlog.epoch(self.epoch, self.step, float(self.sched.get_last_lr()[0]), seconds, train_means, val,
+                          png=self.out / "metrics.png")
+        self._save((self.ckpt_dir / f"epoch_{self.epoch:03d}.pt", {}))
+
+    # --- validation and checkpoints --------------------------------------------------------------
+    def _validate(self) -> dict[str, Any]:
+        """:func:`validate` on the val split; a new lowest lateral + longitudinal MAE writes ``best.pt``."""
+        assert self.val_set is not None
+        if self.info.world > 1:  # each rank's BatchNorm statistics saw its own last batch: validate rank 0's
+            for buffer in self.model.buffers():  # (saved) model's
+                dist.broadcast(buffer, 0)
+        # a validation never draws from the training's random streams (a run resumed after it continues them)
+        with torch.random.fork_rng(devices=[self.dev] if self.dev.type == "cuda" else []):
+            val = validate(self.model, self.val_set, self.collate_fn, self.cfg, self.dev, self.info)
+        score = val["lateral_m_mae"] + val["longitudinal_m_mae"]
+        if score < self.best:
+            self.best = score
+            self._save((self.best_path, {"best_source": "validation"}))
+        return val
+
+    def _payload(self) -> dict[str, Any]:
+        """A checkpoint's content, but for the random state (see :meth:`_save`)."""
+        return {"model_name": self.run.model_name, "model_config": self.model.config.to_dict(),
+                "train_config": self.cfg.to_dict(), "data_config": self.run.data.to_dict(),
+                "state_dict": self.model.state_dict(), "optimizer": self.opt.state_dict(),
+                "scheduler": self.sched.state_dict(), "scaler": self.scaler.state_dict(), "epoch": self.epoch,
+                "step": self.step, "batch_in_epoch": self.batch_in_epoch, "best": self.best,
+                "class_names": self.classes, "init_from": self.init_path, "init_report": self.init_report}
+
+    def _save(self, *targets: tuple[Path, dict[str, Any]], collective: bool = True) -> None:
+        """Write the state to each (path, extra keys) of ``targets`` (rank 0; never a non-finite state)."""
+        rng = rng_state(self.dev, self.info, collective)  # every rank calls: a collective under DDP on CUDA
+        if self.info.main:
+            bad = non_finite_tensors(self.model.state_dict())
             if bad:  # never a checkpoint of a NaN state (a resume or an inference from it would be NaN)
-                raise UvilarError(f"the model state became non-finite at step {step} (NaN or inf in {len(bad)} "
-                                  f"tensors, e.g. {', '.join(bad[:3])}); nothing was saved ({held()}): lower "
+                raise UvilarError(f"the model state became non-finite at step {self.step} (NaN or inf in {len(bad)} "
+                                  f"tensors, e.g. {', '.join(bad[:3])}); nothing was saved ({self._held()}): lower "
                                   "train.lr or keep train.grad_clip_norm > 0, and rerun with --restart")
-            if any(path == last for path, _ in targets):
-                saved_step = step
-            base = payload()
+            if any(path == self.last for path, _ in targets):
+                self.saved_step = self.step
+            base = self._payload()
             for path, extra in targets:
                 save_checkpoint(path, {**base, **rng, **extra})
 
-    def save_last(collective: bool = True) -> None:
-        targets: list[tuple[Path, dict[str, Any]]] = [(last, {})]
-        if not math.isfinite(best):  # no validation has chosen best.pt (yet): it is the latest state
-            targets.append((best_path, {"best_source": "last"}))
-        save(*targets, collective=collective)
+    def _save_last(self, collective: bool = True) -> None:
+        """``last.pt``, and ``best.pt`` too while no validation has chosen it (it is the latest state)."""
+        targets: list[tuple[Path, dict[str, Any]]] = [(self.last, {})]
+        if not math.isfinite(self.best):
+            targets.append((self.best_path, {"best_source": "last"}))
+        self._save(*targets, collective=collective)
 
-    def held() -> str:
-        return f"{last} holds step {saved_step}" if saved_step is not None else "no checkpoint was written yet"
-
-    def run_validation() -> dict[str, Any]:
-        nonlocal best
-        assert val_set is not None
-        if info.world > 1:  # each rank's BatchNorm statistics saw its own last batch: validate rank 0's (saved) model
-            for buffer in model.buffers():
-                dist.broadcast(buffer, 0)
-        # a validation never draws from the training's random streams (a run resumed after it continues them)
-        with torch.random.fork_rng(devices=[dev] if dev.type == "cuda" else []):
-            val = validate(model, val_set, collate_fn, cfg, dev, info)
-        score = val["lateral_m_mae"] + val["longitudinal_m_mae"]
-        if score < best:
-            best = score
-            save((best_path, {"best_source": "validation"}))
-        return val
-
-    def more() -> bool:  # below max_steps and the pause point (reads the loop's `step`)
-        return (cfg.max_steps is None or step < cfg.max_steps) and (stop_at_step is None or step < stop_at_step)
-
-    val_at: tuple[int, dict[str, Any]] | None = None  # the latest validation (step, metrics)
-    finished = StepState(model, dev, info)  # buffers and RNG of the last finished step (Ctrl-C mid-step)
-    finished.take()
-    try:
-        while epoch < cfg.epochs and more():
-            sampler.epoch, sampler.start = epoch, batch_in_epoch * cfg.batch_size
-            set_epoch = getattr(train_set, "set_epoch", None)
-            if callable(set_epoch):  # LocalizationDataset: per-epoch augmentation draws
-                set_epoch(epoch)
-            # its own generator: creating the iterator must not draw from the global RNG, or a
-            # resumed run would see a different random sequence than an uninterrupted one
-            loader = DataLoader(train_set, batch_size=cfg.batch_size, sampler=sampler, collate_fn=collate_fn,
-                                num_workers=cfg.num_workers, drop_last=False,
-                                generator=torch.Generator().manual_seed(cfg.seed + epoch))
-            model.train()
-            sums: dict[str, float] = {}
-            count = 0
-            t0 = t_prev = time.perf_counter()
-            bar = tqdm(loader, total=steps_per_epoch, initial=batch_in_epoch, desc=f"epoch {epoch + 1}/{cfg.epochs}",
-                       unit="batch", disable=quiet or not info.main, dynamic_ncols=True)
-            for batch in bar:
-                frames = len(batch["frame_id"]) if "frame_id" in batch else cfg.batch_size
-                batch = to_device(batch, dev)
-                with torch.autocast(device_type=dev.type, dtype=torch.float16, enabled=use_amp):
-                    output = net(batch)
-                    losses = model.loss(batch, output)
-                if not torch.isfinite(losses["total"]):
-                    shown = ", ".join(f"{k} {float(v.detach()):.4g}" for k, v in losses.items())
-                    raise UvilarError(f"non-finite loss in step {step + 1} ({shown}); training stopped and the step "
-                                      f"was not saved ({held()}): lower train.lr or keep train.grad_clip_norm > 0, "
-                                      "and rerun with --restart")
-                opt.zero_grad(set_to_none=True)
-                scaler.scale(losses["total"]).backward()
-                if cfg.grad_clip_norm > 0 or not use_amp:
-                    if cfg.grad_clip_norm > 0:
-                        scaler.unscale_(opt)
-                    norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip_norm if cfg.grad_clip_norm > 0
-                                                          else math.inf)
-                    # under AMP the scaler skips a step with inf/NaN gradients (and lowers its scale)
-                    if not use_amp and not bool(torch.isfinite(norm)):
-                        raise UvilarError(f"non-finite gradients in step {step + 1} (norm {float(norm)}); training "
-                                          f"stopped before the update ({held()}): lower train.lr or keep "
-                                          "train.grad_clip_norm > 0, and rerun with --restart")
-                lr = float(opt.param_groups[0]["lr"])
-                with sigint_deferred():  # the update and its counters happen whole, or not at all
-                    scaler.step(opt)
-                    scaler.update()
-                    sched.step()
-                    step += 1
-                    batch_in_epoch += 1
-                    finished.take()
-                count += 1
-                terms = {k: float(v.detach()) for k, v in losses.items()}
-                for k, v in terms.items():
-                    sums[k] = sums.get(k, 0.0) + v
-                now = time.perf_counter()
-                runlog.step(step, epoch + 1, terms, lr, frames * info.world / max(now - t_prev, 1e-9), now - t_prev)
-                bar.set_postfix(loss=f"{terms['total']:.3f}", lr=f"{sched.get_last_lr()[0]:.2e}")
-                if val_set is not None and cfg.val_every_steps > 0 and step % cfg.val_every_steps == 0:
-                    val_at = (step, run_validation())
-                    runlog.val(step, epoch + 1, val_at[1])
-                if step % cfg.checkpoint_every_steps == 0:
-                    step_file = ckpt_dir / f"step_{step:06d}.pt"
-                    save((last, {}), *([(step_file, {})] if cfg.keep_last_k > 0 else []))
-                    if info.main and cfg.keep_last_k > 0:
-                        prune_step_checkpoints(ckpt_dir, cfg.keep_last_k, step)
-                t_prev = time.perf_counter()  # validation and saving are not the next step's time
-                if not more():
-                    break
-            bar.close()
-            if batch_in_epoch >= steps_per_epoch:  # epoch complete: validate, log, move on
-                train_means = {k: v / max(count, 1) for k, v in sums.items()}
-                val = None
-                if val_set is not None and cfg.val_per_epoch:
-                    val = val_at[1] if val_at is not None and val_at[0] == step else run_validation()
-                epoch, batch_in_epoch = epoch + 1, 0
-                runlog.epoch(epoch, step, float(sched.get_last_lr()[0]), time.perf_counter() - t0, train_means, val,
-                             png=out / "metrics.png")
-                save((ckpt_dir / f"epoch_{epoch:03d}.pt", {}))
-            save_last()
-    except KeyboardInterrupt:
-        # the state of the last finished step (not the buffers / RNG the unfinished one had changed);
-        # rerun the same command to resume exactly
-        finished.restore()
-        save_last(collective=False)
-        raise
-    finally:
-        runlog.close()
-        if info.world > 1 and dist.is_initialized():
-            dist.barrier()
-    return last
+    def _held(self) -> str:
+        return f"{self.last} holds step {self.saved_step}" if self.saved_step is not None else \
+            "no checkpoint was written yet"
