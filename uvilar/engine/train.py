@@ -463,17 +463,8 @@ class _Trainer:
         self.last, self.best_path = self.ckpt_dir / "last.pt", self.ckpt_dir / "best.pt"
         self.init_path = start.init_path
         cfg = self.cfg
-        torch.manual_seed(cfg.seed)
-        # weights from a checkpoint replace the initial ones: files named by the config are not read
-        model = (build_for_weights if start.state is not None or start.init is not None else build_model)(
-            run.model_name, model_config).to(dev)
-        if info.world > 1 and dev.type == "cuda":
-            model = cast(LocalizationModel, torch.nn.SyncBatchNorm.convert_sync_batchnorm(model))
-        self.model = model
-        resolved = RunConfig(run.model_name, model.config.to_dict(), cfg, run.data)
-        if info.main:
-            out.mkdir(parents=True, exist_ok=True)
-            (out / "config.yaml").write_text(yaml.safe_dump(resolved.to_dict(), sort_keys=False))
+        self.model = model = self._build_model(model_config, from_weights=start.state is not None
+                                               or start.init is not None)
         self.params = [p for p in model.parameters() if p.requires_grad]
         self.opt = _optimizer(cfg, self.params)
         self.sampler = EpochSampler(len(train_set), cfg.seed, info.rank, info.world)  # type: ignore[arg-type]
@@ -497,6 +488,20 @@ class _Trainer:
         self.finished = StepState(model, dev, info)  # buffers and RNG of the last finished step (Ctrl-C mid-step)
 
     # --- setup -----------------------------------------------------------------------------------
+    def _build_model(self, model_config: dict[str, Any], from_weights: bool) -> LocalizationModel:
+        """The seeded model on the device, and ``RUN/config.yaml`` with its resolved config."""
+        run, dev, info = self.run, self.dev, self.info
+        torch.manual_seed(self.cfg.seed)
+        # weights from a checkpoint replace the initial ones: files named by the config are not read
+        model = (build_for_weights if from_weights else build_model)(run.model_name, model_config).to(dev)
+        if info.world > 1 and dev.type == "cuda":
+            model = cast(LocalizationModel, torch.nn.SyncBatchNorm.convert_sync_batchnorm(model))
+        resolved = RunConfig(run.model_name, model.config.to_dict(), self.cfg, run.data)
+        if info.main:
+            self.out.mkdir(parents=True, exist_ok=True)
+            (self.out / "config.yaml").write_text(yaml.safe_dump(resolved.to_dict(), sort_keys=False))
+        return model
+
     def _resume(self, state: dict[str, Any]) -> None:
         """Continue ``last.pt`` exactly: weights, optimizer, schedule, scaler, counters, RNG."""
         last = self.last
