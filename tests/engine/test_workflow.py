@@ -18,7 +18,8 @@ import yaml
 from cli.main import main
 from uvilar.datasets.samples import read_sample_set, write_sample_set
 from uvilar.engine.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
-from uvilar.maps.store import ClassInfo, StoreMetadata, write_store
+from uvilar.maps.store import StoreMetadata, write_store
+from uvilar.maps.taxonomy import ClassInfo
 from uvilar.sim.synthetic import CLASS_NAMES, SyntheticLocalizationDataset, export_sample_set
 
 Cap = pytest.CaptureFixture[str]

@@ -7,7 +7,7 @@ import pytest
 
 from uvilar.errors import UvilarError
 from uvilar.maps.colours import blend_classes, class_colours, layer_order
-from uvilar.maps.store import ClassInfo
+from uvilar.maps.taxonomy import ClassInfo
 
 
 def test_full_coverage_takes_the_class_colour_and_later_layers_cover_earlier() -> None:

@@ -16,7 +16,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import ArrayLike, DTypeLike, NDArray
 
-from uvilar.maps.metadata import check_color
+from uvilar.maps.taxonomy import check_color
 
 
 class ClassStyle(Protocol):
