@@ -1,4 +1,4 @@
-"""`uvilar demo`: the demo report (argument parsing only; the work is in uvilar.demo)."""
+"""`uvilar demo`: the demo report (argument parsing only; the work is in uvilar.report)."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ def named_dirs(flag: str, items: list[str]) -> dict[str, str | Path]:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from uvilar.demo import write_report
+    from uvilar.report import write_report
 
     preds = named_dirs("--pred", args.pred)
     tracks = named_dirs("--track", args.track)

@@ -165,7 +165,7 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 
 def cmd_render(args: argparse.Namespace) -> int:
-    from uvilar.maps.render import render_png
+    from uvilar.maps.preview import render_png
     from uvilar.maps.store import open_store
 
     store = open_store(args.store)

@@ -11,7 +11,7 @@ import argparse
 from typing import TYPE_CHECKING
 
 from uvilar.errors import UsageError
-from uvilar.maps.nuscenes.frame import MAP_NAMES
+from uvilar.maps.nuscenes.crs import MAP_NAMES
 
 if TYPE_CHECKING:
     from uvilar.maps.build import BuildResult
@@ -31,7 +31,7 @@ def add_arguments(build: argparse.ArgumentParser) -> None:
 def build_from_args(args: argparse.Namespace) -> list[BuildResult]:
     """``maps build --nuscenes DATAROOT --map NAME|all`` checked and run: one result per store."""
     from uvilar.maps.build import MAX_GRID_PIXELS
-    from uvilar.maps.nuscenes.stores import build_nuscenes
+    from uvilar.maps.nuscenes.build import build_nuscenes
     from uvilar.maps.nuscenes.taxonomy import HDTaxonomy
 
     if args.source:

@@ -21,7 +21,7 @@ from uvilar.engine.checkpoint import model_from_checkpoint
 from uvilar.engine.config import DataConfig
 from uvilar.engine.viz import map_rgb
 from uvilar.maps.grid import vehicle_to_crop_pixel
-from uvilar.maps.render import composite
+from uvilar.maps.preview import composite
 from uvilar.maps.store import open_store
 
 STORE = os.environ.get("UVILAR_STORE", "out/monaco.zarr")

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from uvilar.demo import map_panels, square_box
 from uvilar.errors import UvilarError
 from uvilar.metrics import rank_average, spearman
+from uvilar.report import map_panels, square_box
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -94,7 +94,7 @@ def test_demo_script_says_where_its_data_is_missing(tmp_path: Path) -> None:
 
 def test_uvilar_demo_passes_its_options_to_write_report(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                         capsys: pytest.CaptureFixture[str]) -> None:
-    import uvilar.demo
+    import uvilar.report
     from cli.main import main
 
     seen: dict[str, object] = {}
@@ -103,7 +103,7 @@ def test_uvilar_demo_passes_its_options_to_write_report(tmp_path: Path, monkeypa
         seen.update(out=out, set_dir=set_dir, preds=preds, **kwargs)
         return out / "report.md"
 
-    monkeypatch.setattr(uvilar.demo, "write_report", fake_report)
+    monkeypatch.setattr(uvilar.report, "write_report", fake_report)
     rc = main(["demo", "--set", str(tmp_path / "set"), "--pred", "U-ViLAR=a/pred", "--pred", "base=b=c",
                "--track", "U-ViLAR + EKF=t", "--out", str(tmp_path / "r"), "--title", "T", "--note", "n1",
                "--note", "n2"])

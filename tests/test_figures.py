@@ -14,7 +14,7 @@ from pathlib import Path
 import matplotlib
 matplotlib.use("svg")  # the user's choice, e.g. a notebook's inline backend
 import numpy as np
-import uvilar.datasets.plot, uvilar.demo, uvilar.engine.train, uvilar.engine.viz, uvilar.maps.render
+import uvilar.datasets.plot, uvilar.report, uvilar.engine.train, uvilar.engine.viz, uvilar.maps.preview
 import uvilar.tracking.plot, uvilar.engine.runlog, uvilar.maps.colours
 assert matplotlib.get_backend() == "svg", ("an import changed the backend", matplotlib.get_backend())
 out = Path(sys.argv[1])
@@ -23,7 +23,7 @@ errors = {"lateral_m": np.ones(5), "longitudinal_m": np.ones(5), "orientation_de
 plot_drive(errors, np.ones((5, 3)), out / "drive.png")
 plot_frame(out / "frame.png", np.zeros((3, 16, 16), np.float32), 0.5, np.zeros(3), np.ones(3),
            uncertainty_field=np.zeros((8, 8), np.float32), hists={"x": np.ones(9, np.float32)})
-from uvilar.demo import plot_drive as report_drive
+from uvilar.report import drive_figure as report_drive
 rows = [{"frame_id": f"d/{k}", "pose_world": [k, 0, 0], "gt_pose_world": [0, 0, 0], "sigma": [1, 1, 0.1]}
         for k in range(4)]
 report_drive({"model": rows}, out / "report-drive.png")
@@ -33,7 +33,7 @@ track = [{"step": k, "timestamp_s": float(k), "gt_pose_world": [k, 0, 0], "pose_
          for k in range(4)]
 plot_tracked_drive(track, out / "track.png")
 from uvilar.maps.grid import Grid
-from uvilar.maps.render import render_png
+from uvilar.maps.preview import render_png
 from uvilar.maps.store import StoreMetadata, write_store
 from uvilar.maps.taxonomy import ClassInfo
 meta = StoreMetadata(crs="EPSG:32632", grid=Grid(0.0, 64.0, 0.5, 128, 128), classes=(ClassInfo("road", "area"),),

@@ -57,7 +57,7 @@ def test_require_reports_an_installed_module_that_does_not_import(tmp_path: Path
 def test_nuscenes_map_build_without_the_devkit(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                capsys: pytest.CaptureFixture[str]) -> None:
     from uvilar.maps.nuscenes import build_nuscenes
-    from uvilar.maps.nuscenes.loader import load_map
+    from uvilar.maps.nuscenes.devkit import load_map
 
     _absent(monkeypatch, "nuscenes")
     fix = "pip install 'uvilar[nuscenes]'"
@@ -116,7 +116,7 @@ import sys
 for name in {OPTIONAL!r}:
     sys.modules[name] = None
 import matplotlib
-import uvilar, uvilar.maps.nuscenes, uvilar.datasets.nuscenes, uvilar.maps.build, uvilar.demo
+import uvilar, uvilar.maps.nuscenes, uvilar.datasets.nuscenes, uvilar.maps.build, uvilar.report
 from cli.main import main
 try:
     main(["--help"])

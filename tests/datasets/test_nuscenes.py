@@ -119,7 +119,7 @@ def test_prepare_counts_frames_outside_the_map(all_cams: AdapterFrames, onenorth
 def test_frames_reproject_into_an_osm_style_store(all_cams: AdapterFrames, store_factory) -> None:  # type: ignore[no-untyped-def]
     from pyproj import Transformer
 
-    from uvilar.maps.nuscenes.frame import map_crs
+    from uvilar.maps.nuscenes.crs import map_crs
 
     frame = all_cams.frames[0]
     x, y, yaw = frame.pose

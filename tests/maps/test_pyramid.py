@@ -11,7 +11,7 @@ import pytest
 from uvilar.errors import UvilarError
 from uvilar.maps.grid import Grid
 from uvilar.maps.info import format_info, store_info
-from uvilar.maps.render import read_downsampled, render_png
+from uvilar.maps.preview import read_downsampled, render_png
 from uvilar.maps.store import StoreMetadata, TileStore, open_store, write_store
 from uvilar.maps.taxonomy import ClassInfo
 

@@ -16,9 +16,9 @@ import yaml
 from cli.main import main
 from uvilar.datasets.loader import LocalizationDataset
 from uvilar.datasets.samples import read_sample_set
-from uvilar.demo import write_report
 from uvilar.errors import UvilarError
 from uvilar.maps.store import open_store
+from uvilar.report import write_report
 from uvilar.sim.simulate import SimulateConfig, parse_split_fractions, simulate, split_of_drives
 from uvilar.sim.world import WorldConfig
 
@@ -156,7 +156,7 @@ def test_track_runs_a_drive_in_closed_loop_and_evaluate_scores_it(sim_set: Path,
     assert summary["num_frames"] == 3 and 0 <= summary["tracking"]["lost_fraction"] <= 1
     assert summary["tracking"]["nees_mean"] > 0
     # the demo report's tracking section: a row per run and the first drive's figure beside the report
-    from uvilar.demo import tracking_section
+    from uvilar.report import tracking_section
 
     report_dir = tmp_path / "report"
     report_dir.mkdir()

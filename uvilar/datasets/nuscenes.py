@@ -58,7 +58,7 @@ def transform(translation: Sequence[float], rotation_wxyz: Sequence[float]) -> N
 
 def load_nuscenes(dataroot: str | Path, version: str) -> Any:
     """The real devkit's ``NuScenes`` (quiet), with a clear error if the tables are missing."""
-    from uvilar.maps.nuscenes.loader import devkit
+    from uvilar.maps.nuscenes.devkit import devkit
 
     NuScenes = devkit("nuscenes.nuscenes", FEATURE).NuScenes
     root = Path(os.path.abspath(dataroot))  # image paths absolute, written relative to the set's data root
@@ -76,7 +76,7 @@ def load_nuscenes(dataroot: str | Path, version: str) -> Any:
 
 def scene_splits(version: str) -> dict[str, str]:
     """Scene name → official split name for this dataset version."""
-    from uvilar.maps.nuscenes.loader import devkit
+    from uvilar.maps.nuscenes.devkit import devkit
 
     create_splits_scenes = devkit("nuscenes.utils.splits", FEATURE).create_splits_scenes
     kind = version.rsplit("-", 1)[-1]

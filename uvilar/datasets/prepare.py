@@ -262,13 +262,13 @@ def nuscenes_to_store(frame: Frame, store: TileStore) -> Frame:
 
     Stores built from the nuScenes map expansion share the map frame (identity); other
     stores (e.g. OSM) are reached through the map frame's PROJ CRS when
-    :mod:`uvilar.maps.nuscenes.frame` is available.
+    :mod:`uvilar.maps.nuscenes.crs` is available.
     """
     src = store.metadata.source
     if src.get("kind") == "nuscenes" and src.get("map_name", src.get("location", frame.location)) == frame.location:
         return frame
     try:
-        from uvilar.maps.nuscenes.frame import map_crs
+        from uvilar.maps.nuscenes.crs import map_crs
     except ImportError:
         raise UvilarError(
             f"store {store.path} is not a nuScenes map store of {frame.location!r} and this uvilar cannot "

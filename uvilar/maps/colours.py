@@ -1,7 +1,7 @@
 """Class colours: the one compositor of per-class coverage into an RGB picture.
 
 Every picture of map classes goes through :func:`blend_classes`: the store previews
-(:func:`uvilar.maps.render.composite`), the demo report's maps (:mod:`uvilar.demo`) and the
+(:func:`uvilar.maps.preview.composite`), the demo report's maps (:mod:`uvilar.report`) and the
 inference figures' crops (:func:`uvilar.engine.viz.map_rgb`). They differ only in their
 arguments: the palette (a store's legend colours, :func:`class_colours`, or a fixed one for a
 crop without its store), the background, the opacity and the order of the layers

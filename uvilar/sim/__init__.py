@@ -2,7 +2,7 @@
 
 Stages, one module each: :mod:`~uvilar.sim.rigs` (camera rigs from real calibration),
 :mod:`~uvilar.sim.roads` (road graph, routes, the drive), :mod:`~uvilar.sim.world` (the
-map as the world has it: changed, textured, extruded), :mod:`~uvilar.sim.render` (the
+map as the world has it: changed, textured, extruded), :mod:`~uvilar.sim.camera` (the
 camera model and renderer) and :mod:`~uvilar.sim.simulate` (drives → a sample set).
 
 :mod:`~uvilar.sim.synthetic` is the small flat-shaded variant on the same camera model: a random

@@ -4,7 +4,7 @@ Per drive ``d`` (every random draw comes from ``default_rng([seed, d])``, so a d
 the same whatever the number of drives): plan a route on the store's road graph
 (:mod:`uvilar.sim.roads`), build the drive's world — the map with elements missing,
 displaced and extra (:mod:`uvilar.sim.world`) — place parked and moving vehicles and
-pedestrians, and render every camera of the rig (:mod:`uvilar.sim.render`). Priors are
+pedestrians, and render every camera of the rig (:mod:`uvilar.sim.camera`). Priors are
 drawn by the same noise models as real datasets and the set is written by the same
 writer (:func:`~uvilar.datasets.samples.write_sample_set`), so ``train``, ``infer`` and
 ``evaluate`` run on it unchanged. Images go to ``SET/images/<drive>/``; the set folder
@@ -37,7 +37,7 @@ from uvilar.geometry import pose_to_se3
 from uvilar.io import move_into_place
 from uvilar.maps.grid import Grid
 from uvilar.maps.store import TileStore, is_url, open_store
-from uvilar.sim.render import Box, Photometric, render
+from uvilar.sim.camera import Box, Photometric, render
 from uvilar.sim.rigs import CameraSpec, get_rig
 from uvilar.sim.roads import (
     Drive,

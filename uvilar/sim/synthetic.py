@@ -9,11 +9,11 @@ map are therefore geometrically consistent, so a model can really learn (and ove
 Used by the tests, the benchmark, and ``uvilar train --data synthetic:N``.
 
 It shares the simulator's camera model: rays and their ground-plane hits come from
-:func:`uvilar.sim.render.ground_rays`, the camera mount from
+:func:`uvilar.sim.camera.ground_rays`, the camera mount from
 :func:`uvilar.datasets.frames.camera_mount`; items are batched by the loader's
 :func:`uvilar.datasets.loader.collate`, like a real sample set's. What it keeps of its own
 is the flat look (one colour per class, nearest cell, no occluders), which is all a smoke
-test and a learning test need and costs a fraction of :func:`uvilar.sim.render.render`.
+test and a learning test need and costs a fraction of :func:`uvilar.sim.camera.render`.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from uvilar.batch import IMAGENET_MEAN, IMAGENET_STD
 from uvilar.datasets.frames import camera_mount
 from uvilar.geometry import compose, pose_to_se3, relative
 from uvilar.maps.grid import Grid, crop_affine, crop_size_px
-from uvilar.sim.render import ground_rays
+from uvilar.sim.camera import ground_rays
 
 CLASS_NAMES = ("road", "lane_line", "crossing", "building")
 CLASS_COLOURS = np.array([[0.25, 0.25, 0.27], [0.95, 0.95, 0.9], [0.9, 0.85, 0.2], [0.7, 0.3, 0.25]])

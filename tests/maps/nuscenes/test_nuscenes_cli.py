@@ -10,7 +10,7 @@ import pytest
 from shapely.geometry import box
 
 from cli.main import main
-from uvilar.maps.nuscenes.frame import MAP_NAMES, MapFrame, map_crs
+from uvilar.maps.nuscenes.crs import MAP_NAMES, MapFrame, map_crs
 from uvilar.maps.store import open_store
 
 from .conftest import MAP

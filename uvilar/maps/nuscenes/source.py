@@ -27,8 +27,8 @@ from uvilar.config import parse_config
 from uvilar.errors import UvilarError
 from uvilar.io import file_sha256
 from uvilar.maps.features import Feature
-from uvilar.maps.nuscenes.frame import MapFrame
-from uvilar.maps.nuscenes.loader import check_files, expansion_path, load_map, resolve_map_names
+from uvilar.maps.nuscenes.crs import MapFrame
+from uvilar.maps.nuscenes.devkit import check_files, expansion_path, load_map, resolve_map_names
 from uvilar.maps.nuscenes.taxonomy import HDClass, HDTaxonomy, default_hd_taxonomy
 from uvilar.maps.taxonomy import ClassInfo
 
@@ -71,7 +71,7 @@ class NuScenesSourceConfig:
 class NuScenesMapSource:
     """One nuScenes map (``DATAROOT/maps/expansion/<map_name>.json``) as store features.
 
-    ``crs`` is the map frame (:func:`uvilar.maps.nuscenes.frame.map_crs`); ``classes``
+    ``crs`` is the map frame (:func:`uvilar.maps.nuscenes.crs.map_crs`); ``classes``
     come from the taxonomy (default ``nuscenes-hd``). Empty layers are logged as
     warnings (their channel stays zero); a map without any feature raises UvilarError.
     Features stream record by record, except ``outline`` classes, which need the union of

@@ -9,7 +9,7 @@ import pytest
 from nuscenes.scripts import export_poses
 
 from uvilar.errors import UvilarError
-from uvilar.maps.nuscenes.frame import (
+from uvilar.maps.nuscenes.crs import (
     MAP_DIMS_M,
     MAP_NAMES,
     MAP_ORIGINS_LATLON_DEG,

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from uvilar.geometry import pose_to_se3
-from uvilar.sim.render import Box, Photometric, project, render
+from uvilar.sim.camera import Box, Photometric, project, render
 from uvilar.sim.rigs import CameraSpec, get_rig
 from uvilar.sim.world import World
 

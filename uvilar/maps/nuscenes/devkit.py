@@ -14,7 +14,7 @@ from types import ModuleType
 from typing import TYPE_CHECKING
 
 from uvilar.errors import UvilarError, require
-from uvilar.maps.nuscenes.frame import MAP_NAMES, check_map_name
+from uvilar.maps.nuscenes.crs import MAP_NAMES, check_map_name
 
 if TYPE_CHECKING:
     from nuscenes.map_expansion.map_api import NuScenesMap

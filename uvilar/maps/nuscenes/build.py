@@ -10,7 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from uvilar.maps.build import MAX_GRID_PIXELS, BuildResult, build_store
-from uvilar.maps.nuscenes.loader import check_files, devkit, resolve_map_names
+from uvilar.maps.nuscenes.devkit import check_files, devkit, resolve_map_names
 from uvilar.maps.nuscenes.source import NuScenesMapSource, NuScenesSourceConfig
 from uvilar.maps.nuscenes.taxonomy import HDTaxonomy
 

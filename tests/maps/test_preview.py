@@ -10,7 +10,7 @@ import pytest
 from matplotlib.transforms import Bbox
 
 from uvilar.maps.grid import Grid
-from uvilar.maps.render import (
+from uvilar.maps.preview import (
     composite,
     preview_figure,
     read_downsampled,

@@ -130,7 +130,7 @@ def map_panels(drives: Mapping[str, NDArray[np.float64]], margin_m: float = MAP_
     return sorted(panels, key=lambda p: p.drives[0])
 
 
-def plot_map(ss: SampleSet, store: TileStore, path: Path, max_panel_px: int = 900) -> list[MapPanel]:
+def map_figure(ss: SampleSet, store: TileStore, path: Path, max_panel_px: int = 900) -> list[MapPanel]:
     """The map around the drives with each drive's trajectory (held-out drives in colour): one
     panel zoomed to each group of nearby drives (:func:`map_panels`), read north-up from the
     store at about ``max_panel_px`` per side. Returns the panels."""
@@ -194,7 +194,7 @@ def _centred(pose: NDArray[np.float64], origin: NDArray[np.float64]) -> NDArray[
     return np.array([pose[0] - origin[0], pose[1] - origin[1], pose[2]])
 
 
-def plot_frames(ss: SampleSet, preds: Mapping[str, Mapping[str, Mapping[str, Any]]], store: TileStore, path: Path,
+def frames_figure(ss: SampleSet, preds: Mapping[str, Mapping[str, Mapping[str, Any]]], store: TileStore, path: Path,
                 count: int = 3, window_m: float = 24.0) -> list[str]:
     """Held-out frames: the camera image and the map with GT, prior and each model's prediction ± 1σ."""
     common = [fid for fid in next(iter(preds.values())) if all(fid in p for p in preds.values())]
@@ -231,7 +231,7 @@ def plot_frames(ss: SampleSet, preds: Mapping[str, Mapping[str, Mapping[str, Any
     return picks
 
 
-def plot_drive(preds: Mapping[str, Sequence[Mapping[str, Any]]], path: Path) -> str:
+def drive_figure(preds: Mapping[str, Sequence[Mapping[str, Any]]], path: Path) -> str:
     """Position error and predicted σ_xy along the longest held-out drive, one line pair per model."""
     first = next(iter(preds.values()))
     seqs: dict[str, int] = {}
@@ -312,9 +312,9 @@ def write_report(out_dir: str | Path, set_dir: str | Path, preds: Mapping[str, s
     first = next(iter(rows.values()))
     summaries["prior (input)"] = summarize(pose_errors([r["prior_pose"] for r in first],
                                                        [r["gt_pose_world"] for r in first]))
-    plot_map(ss, store, out / "map.png")
-    picks = plot_frames(ss, {n: {r["frame_id"]: r for r in rs} for n, rs in rows.items()}, store, out / "frames.png")
-    seq = plot_drive(rows, out / "drive.png")
+    map_figure(ss, store, out / "map.png")
+    picks = frames_figure(ss, {n: {r["frame_id"]: r for r in rs} for n, rs in rows.items()}, store, out / "frames.png")
+    seq = drive_figure(rows, out / "drive.png")
     m = ss.manifest
     lines = [f"# {title}", "", *notes, "",
              f"Sample set `{ss.path}`: {m['num_samples']} frames, splits {m['splits']}, rig "
