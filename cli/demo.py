@@ -28,7 +28,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     d = sub.add_parser("demo", help="write the demo report: evaluated models side by side, with figures",
                        description="Write REPORT/report.md (metric tables, one column per model; the σ–error "
                                    "correlation; the map, frames and a drive as figures) from a sample set and "

@@ -79,7 +79,13 @@ def _count(flag: str) -> Callable[[str], int]:
     return parse
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def _help(parser: argparse.ArgumentParser) -> int:
+    """``uvilar maps`` alone: the group's help, exit status 2."""
+    parser.print_help()
+    return 2
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     maps = sub.add_parser("maps", help="build, inspect and render map tile stores")
     msub = maps.add_subparsers(dest="maps_command", metavar="COMMAND", parser_class=_MapsParser)
 
@@ -119,7 +125,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--max-px", type=int, default=2000,
                    help="largest side of the picture in pixels (2000; at most 8192)")
     r.set_defaults(func=cmd_render)
-    maps.set_defaults(func=lambda _args: (maps.print_help(), 2)[1])
+    maps.set_defaults(func=lambda _args: _help(maps))
 
 
 def cmd_build(args: argparse.Namespace) -> int:

@@ -186,7 +186,7 @@ def model_set_arg(p: argparse.ArgumentParser) -> None:
                         "parameter shapes are refused")
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     models = sub.add_parser("models", help="installed model plugins")
     msub = models.add_subparsers(dest="models_command", metavar="COMMAND")
     ml = msub.add_parser("list", help="list the plugins of the uvilar.models entry-point group")

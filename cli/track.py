@@ -58,7 +58,7 @@ def cmd_track(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     tr = sub.add_parser("track", help="sequential localization along drives: the model + odometry in an EKF",
                         description="Track each drive of a split frame by frame: the filter predicts with the "
                                     "frame's odometry, the map crop is cut around that prediction (closed loop), "

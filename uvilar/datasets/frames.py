@@ -78,7 +78,8 @@ def rotation_rpy(roll_rad: float, pitch_rad: float, yaw_rad: float) -> NDArray[n
     rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
     ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
     rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    return rz @ ry @ rx
+    result: NDArray[np.float64] = rz @ ry @ rx
+    return result
 
 
 def camera_mount(roll_rad: float, pitch_rad: float, yaw_rad: float,

@@ -88,7 +88,8 @@ def photometric_jitter(img: NDArray[np.float32], rng: np.random.Generator, stren
     img = (img - mean) * c + mean
     grey = img @ np.array([0.299, 0.587, 0.114], dtype=np.float32)
     img = (img - grey[..., None]) * s + grey[..., None]
-    return np.clip(img, 0.0, 1.0).astype(np.float32)
+    result: NDArray[np.float32] = np.clip(img, 0.0, 1.0).astype(np.float32)
+    return result
 
 
 def crop_valid(store: TileStore, x_m: float, y_m: float, yaw_rad: float, size_m: float,

@@ -495,7 +495,7 @@ class _Trainer:
         # weights from a checkpoint replace the initial ones: files named by the config are not read
         model = (build_for_weights if from_weights else build_model)(run.model_name, model_config).to(dev)
         if info.world > 1 and dev.type == "cuda":
-            model = cast(LocalizationModel, torch.nn.SyncBatchNorm.convert_sync_batchnorm(model))
+            model = cast(LocalizationModel, torch.nn.SyncBatchNorm.convert_sync_batchnorm(model))  # type: ignore[no-untyped-call]
         resolved = RunConfig(run.model_name, model.config.to_dict(), self.cfg, run.data)
         if info.main:
             self.out.mkdir(parents=True, exist_ok=True)
@@ -607,7 +607,7 @@ class _Trainer:
                               f"was not saved ({self._held()}): lower train.lr or keep train.grad_clip_norm > 0, "
                               "and rerun with --restart")
         opt.zero_grad(set_to_none=True)
-        scaler.scale(losses["total"]).backward()
+        scaler.scale(losses["total"]).backward()  # type: ignore[no-untyped-call]
         if cfg.grad_clip_norm > 0 or not use_amp:
             if cfg.grad_clip_norm > 0:
                 scaler.unscale_(opt)

@@ -142,7 +142,7 @@ def _distributed() -> ModuleType:
 
 
 def _run_tasks(tasks: list[BlockTask], pool: ProcessPoolExecutor | None, scheduler: str | None,
-               bar: tqdm) -> Iterator[dict[str, Any]]:
+               bar: tqdm[Any]) -> Iterator[dict[str, Any]]:
     if scheduler:
         distributed = _distributed()
         Client, as_completed = distributed.Client, distributed.as_completed

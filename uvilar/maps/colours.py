@@ -11,7 +11,7 @@ crop without its store), the background, the opacity and the order of the layers
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, DTypeLike, NDArray
@@ -51,7 +51,7 @@ def layer_order(classes: Sequence[ClassStyle]) -> list[int]:
 
 def blend_classes(coverage: ArrayLike, colours: ArrayLike, background: ArrayLike, *, full: float = 255.0,
                   opacity: float = 1.0, order: Iterable[int] | None = None, channel_axis: int = 0,
-                  dtype: DTypeLike = np.float32) -> NDArray[np.floating]:
+                  dtype: DTypeLike = np.float32) -> NDArray[np.floating[Any]]:
     """Per-class coverage → an RGB picture: each class, in ``order`` (default: class order), laid
     over the picture so far with its coverage ÷ ``full`` × ``opacity`` as the alpha.
 

@@ -46,7 +46,8 @@ class DrawRecord:
 
 
 def _fixed(ring: NDArray[np.float32]) -> NDArray[np.int32]:
-    return np.round(ring.astype(np.float64) * _SCALE).astype(np.int32).reshape(-1, 1, 2)
+    result: NDArray[np.int32] = np.round(ring.astype(np.float64) * _SCALE).astype(np.int32).reshape(-1, 1, 2)
+    return result
 
 
 def line_thickness(width_px: float) -> int:

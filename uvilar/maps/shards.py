@@ -116,7 +116,8 @@ def encode_shard(block: NDArray[np.uint8], classes: Sequence[int] | None = None,
 
 
 def _crc32c(data: bytes) -> bytes:
-    return np.uint32(google_crc32c.value(data)).astype("<u4").tobytes()
+    result: bytes = np.uint32(google_crc32c.value(data)).astype("<u4").tobytes()
+    return result
 
 
 def _zstd() -> Any:

@@ -119,7 +119,7 @@ class TileStore:
         self._cache_capacity = max(16 * 2**20, int(cache_mb * 2**20))
         self._cache: OrderedDict[tuple[int, int, int], LevelTile] = OrderedDict()
         self._indexes: OrderedDict[tuple[int, int, int], NDArray[np.uint64] | None] = OrderedDict()
-        self._arrays: dict[int, zarr.Array] = {}
+        self._arrays: dict[int, zarr.Array[Any]] = {}
         self._readers: dict[int, str | None] = {}
         self._block_keyed: dict[int, bool] = {}
         # the last assembled crop window per (level, group, box size): (its valid region
@@ -176,7 +176,7 @@ class TileStore:
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__init__(state["path"], state["cache_mb"])  # type: ignore[misc]
 
-    def level_array(self, factor: int) -> zarr.Array:
+    def level_array(self, factor: int) -> zarr.Array[Any]:
         """The zarr array of level ``factor`` (1 = full resolution), uint8[C, H/f, W/f]."""
         if factor not in self.levels:
             raise UvilarError(f"store {self.uri} has no level {factor}×; its levels are {self.level_factors}")
@@ -186,12 +186,12 @@ class TileStore:
             self._arrays[factor] = node
         return self._arrays[factor]
 
-    def overview(self) -> zarr.Array:
+    def overview(self) -> zarr.Array[Any]:
         """The 8×-reduced coverage array (``OVERVIEW_FACTOR``), uint8[C, H/8, W/8]."""
         return self.level_array(OVERVIEW_FACTOR)
 
     @property
-    def array(self) -> zarr.Array:
+    def array(self) -> zarr.Array[Any]:
         return self.level_array(1)
 
     def reader(self, factor: int) -> str:
@@ -489,7 +489,8 @@ class TileStore:
         col = m[0, 0] * jj + m[0, 1] * ii + m[0, 2]
         row = m[1, 0] * jj + m[1, 1] * ii + m[1, 2]
         g = self.grid
-        return (col >= -0.5) & (col <= g.width_px - 0.5) & (row >= -0.5) & (row <= g.height_px - 0.5)
+        result: NDArray[np.bool_] = (col >= -0.5) & (col <= g.width_px - 0.5) & (row >= -0.5) & (row <= g.height_px - 0.5)
+        return result
 
 
 def open_store(path: str | Path, cache_mb: float = 256.0) -> TileStore:

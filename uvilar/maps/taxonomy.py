@@ -137,6 +137,9 @@ class Taxonomy:
     classes: tuple[ClassInfo, ...]
     rules: tuple[Rule, ...]
     source: dict[str, Any] = field(default_factory=dict)
+    # the rules and the tag keys of each geometry kind, indexed once (not part of the value)
+    _by_geom: dict[str, tuple[Rule, ...]] = field(init=False, repr=False, compare=False)
+    _keys: dict[str, frozenset[str]] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         by_geom: dict[str, list[Rule]] = {g: [] for g in GEOMETRIES}
@@ -153,11 +156,11 @@ class Taxonomy:
 
     def keys_for(self, geometry: str) -> frozenset[str]:
         """Tag keys that any rule of this geometry kind looks at (to skip other objects fast)."""
-        return self._keys[geometry]  # type: ignore[attr-defined]
+        return self._keys[geometry]
 
     def match(self, geometry: str, tags: Mapping[str, str]) -> list[Rule]:
         """All rules (at most one per class) that match an element of this geometry kind."""
-        rules: tuple[Rule, ...] = self._by_geom[geometry]  # type: ignore[attr-defined]
+        rules = self._by_geom[geometry]
         out: list[Rule] = []
         seen: set[int] = set()
         for r in rules:

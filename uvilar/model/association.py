@@ -65,7 +65,8 @@ def support_window(points_m: Tensor, size_px: int, resolution_m: float | Tensor,
 
 def adaptive_sigma(points_vehicle_m: Tensor, sigma_m: float, sigma_per_m: float) -> Tensor:
     """σ_i = sigma_m + sigma_per_m · range_i: far cells are less precisely placed by the view transform."""
-    return sigma_m + sigma_per_m * points_vehicle_m.norm(dim=-1)
+    result: Tensor = sigma_m + sigma_per_m * points_vehicle_m.norm(dim=-1)
+    return result
 
 
 class PerceptualUncertainty(nn.Module):

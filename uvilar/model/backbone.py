@@ -37,7 +37,8 @@ class BasicBlock(nn.Module):
         identity = x if self.downsample is None else self.downsample(x)
         out = self.relu(self.bn1(self.conv1(x)))
         out = self.bn2(self.conv2(out))
-        return self.relu(out + identity)
+        result: Tensor = self.relu(out + identity)
+        return result
 
 
 class ResNet(nn.Module):
@@ -94,7 +95,8 @@ class ResNetFPN(nn.Module):
         out = self.lateral[-1](feats[-1])
         for lat, f in zip(reversed(self.lateral[:-1]), reversed(feats[:-1]), strict=True):
             out = F.interpolate(out, size=f.shape[-2:], mode="bilinear", align_corners=False) + lat(f)
-        return self.smooth(out)
+        result: Tensor = self.smooth(out)
+        return result
 
 
 def load_resnet_weights(resnet: ResNet, path: str | Path) -> None:

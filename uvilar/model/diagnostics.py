@@ -17,12 +17,13 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 STAGES = ("votes", "joint", "histograms", "coarse", "fine")
 DOFS = (("x", 0), ("y", 1), ("yaw", 2))
 
 
-def _fit(pred: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+def _fit(pred: NDArray[np.float64], truth: NDArray[np.float64]) -> tuple[float, float]:
     t, p = truth - truth.mean(), pred - pred.mean()
     var_t, var_p = float(t @ t), float(p @ p)
     slope = float(t @ p) / var_t if var_t > 0 else math.nan

@@ -126,8 +126,9 @@ class BEVModel(LocalizationModel):
         b, n = images.shape[:2]
         feats = self.backbone(images.flatten(0, 1))
         feats = feats.view(b, n, *feats.shape[1:])
-        return self.view(feats, batch["intrinsics"], batch["cam_to_vehicle"], batch["camera_valid"],
-                         tuple(images.shape[-2:]))
+        result: tuple[Tensor, Tensor] = self.view(feats, batch["intrinsics"], batch["cam_to_vehicle"],
+                                                  batch["camera_valid"], tuple(images.shape[-2:]))
+        return result
 
     def map_grid(self, batch: Batch) -> tuple[int, Tensor]:
         """Map-feature grid size Hm and resolution [B] (uniform over the batch)."""
@@ -151,7 +152,8 @@ class BEVModel(LocalizationModel):
 
     def map_bev(self, batch: Batch, hm: int) -> Tensor:
         """The rasterized crop [B, C, S, S] → map features [B, D, Hm, Hm]."""
-        return self.map_encoder(batch["map"], hm)
+        result: Tensor = self.map_encoder(batch["map"], hm)
+        return result
 
     @staticmethod
     def map_valid_bev(batch: Batch, hm: int) -> Tensor:

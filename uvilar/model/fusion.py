@@ -47,7 +47,8 @@ class Attention(nn.Module):
         kvn = self.norm_kv(kv) + ctx_pos.flatten(2).transpose(1, 2)
         q = q + self.attn(qn, kvn, self.norm_kv(kv), need_weights=False)[0]
         q = q + self.ffn(self.norm_ff(q))
-        return q.transpose(1, 2).reshape(b, d, h, w)
+        result: Tensor = q.transpose(1, 2).reshape(b, d, h, w)
+        return result
 
 
 class CrossModalFusion(nn.Module):

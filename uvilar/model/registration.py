@@ -165,7 +165,8 @@ class PoseDecoder(nn.Module):
             sx, sy, syaw = (m() for m in self.prior_sd)
             out = out - 0.5 * ((cyaw / syaw).pow(2).view(1, -1, 1, 1) + (cx / sx).pow(2).view(1, 1, -1, 1)
                                + (cy / sy).pow(2).view(1, 1, 1, -1))
-        return out
+        result: Tensor = out
+        return result
 
 
 def _extend(centers: Tensor) -> Tensor:

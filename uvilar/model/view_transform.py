@@ -50,7 +50,8 @@ class SpatialCrossAttention(nn.Module):
         per_cam = torch.einsum("bndqk,bnqk->bnqd", sampled, attn.to(sampled.dtype))
         hits = mask.any(-1)  # [B, N, Q]
         count = hits.sum(1).clamp(min=1).unsqueeze(-1).to(per_cam.dtype)
-        return self.out(per_cam.sum(1) / count)
+        result: Tensor = self.out(per_cam.sum(1) / count)
+        return result
 
 
 class ViewTransform(nn.Module):

@@ -59,7 +59,8 @@ def pixel_rays(intrinsics: NDArray[np.float64], width_px: int, height_px: int) -
     """Camera-frame ray directions (z = 1) of every pixel → float64[H, W, 3]."""
     jj, ii = np.meshgrid(np.arange(width_px, dtype=np.float64), np.arange(height_px, dtype=np.float64))
     pix = np.stack([jj, ii, np.ones_like(jj)], axis=-1)
-    return pix @ np.linalg.inv(intrinsics).T
+    result: NDArray[np.float64] = pix @ np.linalg.inv(intrinsics).T
+    return result
 
 
 def ground_rays(cam_to_frame: NDArray[np.float64], intrinsics: NDArray[np.float64], width_px: int,
@@ -226,4 +227,5 @@ def apply_photometric(img: NDArray[np.float32], p: Photometric, rng: np.random.G
         r2 = ((xx - w / 2) / (w / 2)) ** 2 + ((yy - h / 2) / (h / 2)) ** 2
         x = x * (1 - p.vignette * r2 / 2)[..., None]
     x = x * 255.0 + rng.normal(0, p.noise_sigma, x.shape).astype(np.float32)
-    return x.astype(np.float32)
+    result: NDArray[np.float32] = x.astype(np.float32)
+    return result

@@ -260,7 +260,8 @@ def _running_mean(v: NDArray[np.float64], half: NDArray[np.float64] | float, ext
     out = np.stack([np.interp(i + h, knots, cum[:, d]) - np.interp(i - h, knots, cum[:, d])
                     for d in range(x.shape[1])], axis=1) / (2 * h)[:, None]
     out += x[0]
-    return out[:, 0] if one_d else out
+    result: NDArray[np.float64] = out[:, 0] if one_d else out
+    return result
 
 
 def _hann_smooth(v: NDArray[np.float64], length: float) -> NDArray[np.float64]:
@@ -313,7 +314,8 @@ def road_half_width_probe(store: TileStore, class_name: str = "road", max_m: flo
             width = np.maximum(d[first] - step_m / 2, 0.0)
             width[off[:, 0]] = np.nan
             sides.append(width)
-        return np.minimum(sides[0], sides[1])
+        result: NDArray[np.float64] = np.minimum(sides[0], sides[1])
+        return result
 
     return probe
 

@@ -134,7 +134,8 @@ class SyntheticLocalizationDataset(Dataset[dict[str, Any]]):
             hit = inside & (layers[cls, ri, ci] > 0)
             img[hit] = CLASS_COLOURS[cls]
         img = img + rng.normal(0, 0.02, img.shape)
-        return np.clip(img.T.reshape(3, hgt, wid), 0, 1).astype(np.float32)
+        result: NDArray[np.float32] = np.clip(img.T.reshape(3, hgt, wid), 0, 1).astype(np.float32)
+        return result
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         cfg = self.cfg

@@ -200,7 +200,8 @@ class SE2Filter:
         zz = np.asarray(z, dtype=np.float64).reshape(3)
         nu = zz - self.x
         nu[2] = float(wrap_angle(nu[2]))
-        return nu
+        result: NDArray[np.float64] = nu
+        return result
 
     def update(self, z: ArrayLike, r: ArrayLike) -> UpdateResult:
         """Fuse a measured pose z (world) with covariance r (3×3); gated by χ²(3)."""

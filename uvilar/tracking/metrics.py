@@ -14,6 +14,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from uvilar.geometry import wrap_angle
 from uvilar.metrics import pose_errors, summarize
@@ -22,7 +23,7 @@ from uvilar.tracking.filter import chi2_quantile, nees, nees_bounds
 LOST_M = 5.0
 
 
-def _losses(lost: np.ndarray) -> tuple[int, int]:
+def _losses(lost: NDArray[np.bool_]) -> tuple[int, int]:
     """(runs of lost frames, runs followed by a found frame)."""
     runs = recovered = 0
     k, n = 0, len(lost)

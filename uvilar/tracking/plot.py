@@ -12,12 +12,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from uvilar.figures import new_figure, save_figure
 from uvilar.geometry import wrap_angle
 
 
-def _frame_sigma(cov: np.ndarray, yaw: float) -> tuple[float, float, float]:
+def _frame_sigma(cov: NDArray[np.float64], yaw: float) -> tuple[float, float, float]:
     """σ (longitudinal, lateral, yaw) of a world covariance in the frame at heading ``yaw``."""
     c, s = math.cos(yaw), math.sin(yaw)
     rot = np.array([[c, s], [-s, c]])

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import osmium
 import shapely
+from numpy.typing import NDArray
 from shapely.geometry.base import BaseGeometry
 
 from uvilar.errors import UvilarError
@@ -163,7 +164,7 @@ class OsmSource:
         }
 
     # --- streaming ------------------------------------------------------------------
-    def _project(self, lonlat: list[tuple[float, float]]) -> np.ndarray:
+    def _project(self, lonlat: list[tuple[float, float]]) -> NDArray[np.float64]:
         arr = np.asarray(lonlat, dtype=np.float64)
         x, y = self.projector.forward(arr[:, 0], arr[:, 1])
         return np.stack([x, y], axis=1)
