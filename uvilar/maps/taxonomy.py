@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import math
 import re
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -129,6 +129,29 @@ def parse_width_m(value: str) -> float | None:
     return v if 0 < v <= MAX_TAG_WIDTH_M else None
 
 
+def class_entries(d: Mapping[str, Any], allowed_keys: frozenset[str] | set[str],
+                  bad: Callable[[str], UvilarError]) -> list[tuple[Mapping[str, Any], str]]:
+    """The ``classes`` list of a taxonomy file (OSM or HD map), each entry checked the same way:
+    a non-empty list of objects with only ``allowed_keys`` and unique non-empty names → (entry,
+    name) pairs in order. ``bad(message)`` makes the error (it names the file)."""
+    if not isinstance(d.get("classes"), list) or not d["classes"]:
+        raise bad("it needs a non-empty 'classes' list")
+    out: list[tuple[Mapping[str, Any], str]] = []
+    for ci, c in enumerate(d["classes"]):
+        if not isinstance(c, Mapping):
+            raise bad(f"class #{ci} must be an object, got {c!r}")
+        unknown = set(c) - allowed_keys
+        if unknown:
+            raise bad(f"class #{ci} has unknown keys {sorted(unknown)}; allowed: {sorted(allowed_keys)}")
+        name = c.get("name")
+        if not isinstance(name, str) or not name:
+            raise bad(f"class #{ci} needs a 'name'")
+        if any(name == seen for _, seen in out):
+            raise bad(f"class name {name!r} appears twice")
+        out.append((c, name))
+    return out
+
+
 @dataclass(frozen=True)
 class Taxonomy:
     """Ordered classes and their rules, indexed for fast matching per geometry kind."""
@@ -174,21 +197,9 @@ class Taxonomy:
         def bad(msg: str) -> UvilarError:
             return UvilarError(f"invalid taxonomy {origin}: {msg}")
 
-        if not isinstance(d.get("classes"), list) or not d["classes"]:
-            raise bad("it needs a non-empty 'classes' list")
         classes: list[ClassInfo] = []
         rules: list[Rule] = []
-        for ci, c in enumerate(d["classes"]):
-            if not isinstance(c, Mapping):
-                raise bad(f"class #{ci} must be an object, got {c!r}")
-            unknown = set(c) - _CLASS_KEYS
-            if unknown:
-                raise bad(f"class #{ci} has unknown keys {sorted(unknown)}; allowed: {sorted(_CLASS_KEYS)}")
-            name = c.get("name")
-            if not isinstance(name, str) or not name:
-                raise bad(f"class #{ci} needs a 'name'")
-            if name in (x.name for x in classes):
-                raise bad(f"class name {name!r} appears twice")
+        for ci, (c, name) in enumerate(class_entries(d, _CLASS_KEYS, bad)):
             kind = c.get("kind", "area")
             if kind not in GEOMETRIES:
                 raise bad(f"class {name!r} has kind {kind!r}; allowed: {list(GEOMETRIES)}")

@@ -16,7 +16,13 @@ from pathlib import Path
 from typing import Any
 
 from uvilar.errors import UvilarError
-from uvilar.maps.taxonomy import ClassInfo, check_color, check_width_m, read_taxonomy_file
+from uvilar.maps.taxonomy import (
+    ClassInfo,
+    check_color,
+    check_width_m,
+    class_entries,
+    read_taxonomy_file,
+)
 
 POLYGON_LAYERS = ("drivable_area", "road_segment", "road_block", "lane", "ped_crossing", "walkway",
                   "stop_line", "carpark_area", "lane_connector")
@@ -82,20 +88,8 @@ class HDTaxonomy:
         def bad(msg: str) -> UvilarError:
             return UvilarError(f"invalid HD-map taxonomy {origin}: {msg}")
 
-        if not isinstance(d.get("classes"), list) or not d["classes"]:
-            raise bad("it needs a non-empty 'classes' list")
         classes: list[HDClass] = []
-        for ci, c in enumerate(d["classes"]):
-            if not isinstance(c, Mapping):
-                raise bad(f"class #{ci} must be an object")
-            unknown = set(c) - _CLASS_KEYS
-            if unknown:
-                raise bad(f"class #{ci} has unknown keys {sorted(unknown)}; allowed: {sorted(_CLASS_KEYS)}")
-            name = c.get("name")
-            if not isinstance(name, str) or not name:
-                raise bad(f"class #{ci} needs a 'name'")
-            if name in (x.name for x in classes):
-                raise bad(f"class name {name!r} appears twice")
+        for c, name in class_entries(d, _CLASS_KEYS, bad):
             r = c.get("rules")
             if not isinstance(r, Mapping):
                 raise bad(f"class {name!r} needs a 'rules' object")
