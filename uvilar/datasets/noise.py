@@ -64,29 +64,38 @@ def _positive(cfg: Any, what: str) -> None:
             raise UvilarError(f"{what} parameter {k} must be a finite number ≥ 0, got {v}")
 
 
+class _ConfiguredNoise:
+    """What the noise models share: their parameters are their config, and by default the search
+    region is the config's bound on the error (``max_translation_m``, ``max_yaw_deg``)."""
+
+    config: Any
+
+    @property
+    def search_radius_m(self) -> float:
+        return float(self.config.max_translation_m)
+
+    @property
+    def search_yaw_deg(self) -> float:
+        return float(self.config.max_yaw_deg)
+
+    def params(self) -> dict[str, float]:
+        return asdict(self.config)
+
+
 @dataclass(frozen=True)
 class UniformConfig:
     max_translation_m: float = 2.0  # offsets ~ U(−max, max) along and across the heading
     max_yaw_deg: float = 2.0  # yaw offset ~ U(−max, max)
 
 
-class UniformNoise:
+class UniformNoise(_ConfiguredNoise):
     """Uniform offsets in the vehicle frame: the paper's ``fine`` and ``reloc`` presets."""
+
+    config: UniformConfig
 
     def __init__(self, name: str, config: UniformConfig) -> None:
         _positive(config, name)
         self.name, self.config = name, config
-
-    @property
-    def search_radius_m(self) -> float:
-        return self.config.max_translation_m
-
-    @property
-    def search_yaw_deg(self) -> float:
-        return self.config.max_yaw_deg
-
-    def params(self) -> dict[str, float]:
-        return asdict(self.config)
 
     def offset(self, rng: np.random.Generator) -> NDArray[np.float64]:
         t, y = self.config.max_translation_m, np.deg2rad(self.config.max_yaw_deg)
@@ -103,10 +112,11 @@ class GaussianConfig:
     truncate_sigma: float = 3.0  # draws beyond this many sigmas are redrawn (bounded search)
 
 
-class GaussianNoise:
+class GaussianNoise(_ConfiguredNoise):
     """Independent, truncated Gaussian offsets in the vehicle frame."""
 
     name = "gaussian"
+    config: GaussianConfig
 
     def __init__(self, config: GaussianConfig) -> None:
         _positive(config, self.name)
@@ -121,9 +131,6 @@ class GaussianNoise:
     @property
     def search_yaw_deg(self) -> float:
         return self.config.sigma_yaw_deg * self.config.truncate_sigma
-
-    def params(self) -> dict[str, float]:
-        return asdict(self.config)
 
     def offset(self, rng: np.random.Generator) -> NDArray[np.float64]:
         sigma = np.array([self.config.sigma_m, self.config.sigma_m, np.deg2rad(self.config.sigma_yaw_deg)])
@@ -163,10 +170,11 @@ class DriftConfig:
     max_yaw_deg: float = 10.0
 
 
-class DriftNoise:
+class DriftNoise(_ConfiguredNoise):
     """Correlated error along a drive: Gauss–Markov bias + white noise + multipath jumps."""
 
     name = "drift"
+    config: DriftConfig
 
     def __init__(self, config: DriftConfig) -> None:
         _positive(config, self.name)
@@ -175,17 +183,6 @@ class DriftNoise:
         if config.jump_min_m > config.jump_max_m:
             raise UvilarError("drift parameter jump_min_m must be ≤ jump_max_m")
         self.config = config
-
-    @property
-    def search_radius_m(self) -> float:
-        return self.config.max_translation_m
-
-    @property
-    def search_yaw_deg(self) -> float:
-        return self.config.max_yaw_deg
-
-    def params(self) -> dict[str, float]:
-        return asdict(self.config)
 
     def errors(self, timestamps_s: NDArray[np.float64], rng: np.random.Generator) -> NDArray[np.float64]:
         """World-frame errors [T, 3] (east m, north m, yaw rad) at sorted timestamps."""
