@@ -4,6 +4,8 @@ the simulator's worker default."""
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any, ClassVar
@@ -29,6 +31,22 @@ def test_packaged_calibration_equals_the_original_files(rig: str) -> None:
         assert (p.width_px, p.height_px) == (o.width_px, o.height_px)
         np.testing.assert_allclose(p.intrinsics, o.intrinsics, rtol=0, atol=1e-12)
         np.testing.assert_allclose(p.cam_to_vehicle, o.cam_to_vehicle, rtol=0, atol=1e-12)
+
+
+def test_the_maintainer_script_rewrites_the_packaged_files_byte_for_byte(tmp_path: Path) -> None:
+    if not SHARED.is_dir():
+        pytest.skip(f"no original calibration files at {SHARED}")
+    script = Path(__file__).resolve().parents[2] / "scripts" / "regenerate_calibration.py"
+    done = subprocess.run([sys.executable, str(script), str(SHARED), "--out", str(tmp_path)], capture_output=True,
+                          text=True, check=False)
+    assert done.returncode == 0, done.stderr
+    packaged = Path(__file__).resolve().parents[2] / "uvilar" / "sim" / "calibration"
+    for rig in RIGS:
+        assert (tmp_path / f"{rig}.json").read_bytes() == (packaged / f"{rig}.json").read_bytes()
+    bad = subprocess.run([sys.executable, str(script), str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")],
+                         capture_output=True, text=True, check=False)
+    assert bad.returncode == 1 and bad.stderr.startswith("regenerate_calibration: error: ")
+    assert not (tmp_path / "o" / "kitti.json").exists()
 
 
 def test_packaged_rigs_at_their_default_scale() -> None:

@@ -10,7 +10,7 @@
 The numbers (full-resolution intrinsics, camera→vehicle extrinsics and image size per
 camera) ship with the package in ``uvilar/sim/calibration/<rig>.json``, so the simulator
 needs no data folder; ``calib_root`` (``--calib-root DIR``) reads them from the original
-files instead. ``python -m uvilar.sim.rigs DATA`` regenerates the packaged files from
+files instead. ``scripts/regenerate_calibration.py DATA`` regenerates the packaged files from
 ``DATA/kitti/2011_09_26/`` and ``DATA/nuscenes/demo_sample.json``.
 
 Images are rendered at ``image_scale`` of the real sensor size (the intrinsics are scaled
@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import json
 import re
-import sys
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -34,6 +33,7 @@ from numpy.typing import NDArray
 from uvilar.datasets.kitti import KittiCalibration
 from uvilar.datasets.loader import resize_intrinsics
 from uvilar.errors import UvilarError
+from uvilar.io import write_text_atomic
 
 RIGS = ("kitti", "nuscenes")
 KITTI_IMU_HEIGHT_M = 0.93  # KITTI setup page: the OXTS unit is 0.93 m above the ground
@@ -118,7 +118,7 @@ def calibration_record(name: str, data_root: str | Path) -> dict[str, Any]:
         "rig": name,
         "source": source,
         "licence": licence,
-        "made_by": f"python -m uvilar.sim.rigs DATA (uvilar.sim.rigs.calibration_record({name!r}, DATA))",
+        "made_by": f"scripts/regenerate_calibration.py DATA (uvilar.sim.rigs.calibration_record({name!r}, DATA))",
         "conventions": "intrinsics: 3x3 px at full resolution, pixel centres at integer indices; "
                        f"cam_to_vehicle: 4x4 m, OpenCV camera (x right, y down, z forward) to the {frame}",
         "cameras": [{"name": c.name, "width_px": c.width_px, "height_px": c.height_px,
@@ -138,24 +138,17 @@ def get_rig(name: str, data_root: str | Path | None = None, image_scale: float |
     return tuple(_scaled(c, scale) for c in cams)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m uvilar.sim.rigs DATA``: rewrite the packaged calibration from ``DATA``'s files."""
-    args = sys.argv[1:] if argv is None else argv
-    if len(args) != 1:
-        print("usage: python -m uvilar.sim.rigs DATA  (the folder with kitti/ and nuscenes/)", file=sys.stderr)
-        return 2
-    out_dir = Path(__file__).with_name("calibration")
-    out_dir.mkdir(exist_ok=True)
+def write_packaged_calibration(data_root: str | Path, out_dir: str | Path | None = None) -> list[Path]:
+    """Rewrite the packaged calibration (``uvilar/sim/calibration/<rig>.json``, or ``out_dir``) from
+    the original files under ``data_root`` (the folder with ``kitti/`` and ``nuscenes/``); returns
+    the files written. A maintainer's step: ``scripts/regenerate_calibration.py DATA``."""
+    out = Path(__file__).with_name("calibration") if out_dir is None else Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
     for name in RIGS:
-        path = out_dir / f"{name}.json"
-        text = json.dumps(calibration_record(name, args[0]), indent=1)
+        text = json.dumps(calibration_record(name, data_root), indent=1)
         # one matrix row per line: [[a, b, c], …] rather than a number per line
         text = re.sub(r"\[\s+([-+0-9.e,\s]+?)\s+\]", lambda m: "[" + ", ".join(v.strip() for v in m.group(1).split(","))
                       + "]", text)
-        path.write_text(text + "\n")
-        print(f"wrote {path}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+        written.append(write_text_atomic(out / f"{name}.json", text + "\n"))
+    return written
