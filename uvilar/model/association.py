@@ -69,6 +69,24 @@ def adaptive_sigma(points_vehicle_m: Tensor, sigma_m: float, sigma_per_m: float)
     return result
 
 
+def association_rows(log_p: Tensor, visible: Tensor, points_m: Tensor, map_hw: int, cells: int = 3) -> dict[str, Tensor]:
+    """P of ``cells`` visible association cells (near → far) over the map's association grid, for
+    pictures. log_p [B, Nv, Nm] with Nm = map_hw², visible [B, Hv, Wv] (or [B, Nv]) bool, points_m
+    [Nv, 2] → assoc_maps [B, cells, map_hw, map_hw] and assoc_points [B, cells, 2] (vehicle frame, m)."""
+    vis = visible.flatten(1)
+    order = torch.argsort(points_m.norm(dim=-1))  # near → far
+    picks = []
+    for b in range(log_p.shape[0]):
+        seen = order[vis[b, order]]
+        if seen.numel() == 0:
+            seen = order
+        q = torch.linspace(0.15, 0.85, cells, device=seen.device)
+        picks.append(seen[(q * (seen.numel() - 1)).round().long()])
+    idx = torch.stack(picks)
+    maps = torch.gather(log_p, 1, idx.unsqueeze(-1).expand(-1, -1, log_p.shape[-1])).exp()
+    return {"assoc_maps": maps.view(-1, cells, map_hw, map_hw), "assoc_points": points_m[idx]}
+
+
 class PerceptualUncertainty(nn.Module):
     def __init__(self, dim: int, map_channels: int) -> None:
         super().__init__()

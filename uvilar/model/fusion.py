@@ -97,3 +97,15 @@ class CrossModalFusion(nn.Module):
                 zv, zm = torch.zeros_like(ev), torch.zeros_like(em)
                 fv, fm = ca_v(sv, zv, sm, zm), ca_m(sm, zm, sv, zv)
         return fv, fm
+
+    def pooled(self, fv: Tensor, pos_v: Tensor, fm: Tensor, pos_m: Tensor, k: int) -> tuple[Tensor, Tensor]:
+        """The fusion on cells of k × k BEV cells: both BEVs average-pooled by ``k``, fused, and the
+        update added back at full resolution (attention cost ∝ cells², k⁴ less than at k = 1).
+        ``pos_*`` are the pooled cells' positions; k = 1 is :meth:`forward`."""
+        if k == 1:
+            fused: tuple[Tensor, Tensor] = self(fv, pos_v, fm, pos_m)
+            return fused
+        fv_k, fm_k = F.avg_pool2d(fv, k), F.avg_pool2d(fm, k)
+        fv_f, fm_f = self(fv_k, pos_v, fm_k, pos_m)
+        return (fv + F.interpolate(fv_f - fv_k, scale_factor=k, mode="nearest"),
+                fm + F.interpolate(fm_f - fm_k, scale_factor=k, mode="nearest"))

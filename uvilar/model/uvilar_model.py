@@ -23,6 +23,7 @@ from uvilar.model.association import (
     LocalAssociation,
     PerceptualUncertainty,
     adaptive_sigma,
+    association_rows,
 )
 from uvilar.model.contract import ModelConfig, Prediction
 from uvilar.model.frontend import BEVModel
@@ -119,21 +120,14 @@ class UViLAR(BEVModel):
         return out
 
     def fuse(self, fv0: Tensor, fm0: Tensor, hm: int) -> tuple[Tensor, Tensor]:
-        """Cross-modal fusion (eqs. 1–2) on the association cells: with k > 1 the pooled BEVs are
-        fused and the update is added back at full resolution (attention cost ∝ cells², k⁴ less)."""
+        """Cross-modal fusion (eqs. 1–2) on the association cells (:meth:`CrossModalFusion.pooled`)."""
         if self.fusion is None:
             return fv0, fm0
         k, res = self.stride, self.config.bev_resolution_m
         half = hm * res / 2
         pos_m = grid_cell_centers(hm // k, hm // k, half, half, res * k).to(fv0.device) / self.span
         pos_v = self.assoc_points.view(self.hv // k, self.wv // k, 2) / self.span
-        if k == 1:
-            fused: tuple[Tensor, Tensor] = self.fusion(fv0, pos_v, fm0, pos_m)
-            return fused
-        fv0_k, fm0_k = F.avg_pool2d(fv0, k), F.avg_pool2d(fm0, k)
-        fv_k, fm_k = self.fusion(fv0_k, pos_v, fm0_k, pos_m)
-        return (fv0 + F.interpolate(fv_k - fv0_k, scale_factor=k, mode="nearest"),
-                fm0 + F.interpolate(fm_k - fm0_k, scale_factor=k, mode="nearest"))
+        return self.fusion.pooled(fv0, pos_v, fm0, pos_m, k)
 
     def loss(self, batch: Batch, output: dict[str, Tensor]) -> dict[str, Tensor]:
         """§3.2's terms (pu: eq. 3, ga: eq. 7, la: eq. 9) and §3.3's (:meth:`Registration.loss`), weighted,
@@ -180,25 +174,9 @@ class UViLAR(BEVModel):
                                      if k in output}
         stages = [output["stage_pose"]] + ([pose.detach().unsqueeze(1)] if "pose_fine" in output else [])
         extras["stage_pose"] = torch.cat(stages, 1)  # [B, S, 3]: votes, joint, histograms, coarse(, fine)
-        extras.update(self.association_samples(output))
+        extras.update(association_rows(output["log_assoc"], output["visible_assoc"], self.assoc_points,
+                                       output["fm"].shape[-1] // self.stride))
         return Prediction(pose_in_crop=pose, sigma=sigma, uncertainty=unc, extras=extras)
-
-    def association_samples(self, output: dict[str, Tensor], cells: int = 3) -> dict[str, Tensor]:
-        """P of ``cells`` visible association cells (near → far) over the map's association grid,
-        for pictures: assoc_maps [B, cells, Hm/k, Wm/k] and assoc_points [B, cells, 2] (visual frame, m)."""
-        log_p, vis = output["log_assoc"], output["visible_assoc"].flatten(1)
-        hm = output["fm"].shape[-1] // self.stride
-        order = torch.argsort(self.assoc_points.norm(dim=-1))  # near → far
-        picks = []
-        for b in range(log_p.shape[0]):
-            seen = order[vis[b, order]]
-            if seen.numel() == 0:
-                seen = order
-            q = torch.linspace(0.15, 0.85, cells, device=seen.device)
-            picks.append(seen[(q * (seen.numel() - 1)).round().long()])
-        idx = torch.stack(picks)
-        maps = torch.gather(log_p, 1, idx.unsqueeze(-1).expand(-1, -1, log_p.shape[-1])).exp()
-        return {"assoc_maps": maps.view(-1, cells, hm, hm), "assoc_points": self.assoc_points[idx]}
 
     def describe(self) -> dict[str, Any]:
         """Grid sizes for logs and the benchmark."""
