@@ -90,7 +90,7 @@ class SyntheticLocalizationDataset(Dataset[dict[str, Any]]):
     class_names = CLASS_NAMES
 
     def __init__(self, config: SyntheticConfig | None = None, **overrides: Any) -> None:
-        self.cfg = config or SyntheticConfig(**overrides)
+        self.config = config or SyntheticConfig(**overrides)
         self._world: tuple[Grid, NDArray[np.uint8]] | None = None
 
     @property
@@ -98,16 +98,16 @@ class SyntheticLocalizationDataset(Dataset[dict[str, Any]]):
         return len(CLASS_NAMES)
 
     def __len__(self) -> int:
-        return self.cfg.num_samples
+        return self.config.num_samples
 
     def world(self) -> tuple[Grid, NDArray[np.uint8]]:
         if self._world is None:  # painted on first use, not at construction
-            self._world = paint_world(self.cfg.world_size_m, 0.25, np.random.default_rng(self.cfg.seed))
+            self._world = paint_world(self.config.world_size_m, 0.25, np.random.default_rng(self.config.seed))
         return self._world
 
     def _gt_pose(self, rng: np.random.Generator) -> NDArray[np.float64]:
         grid, layers = self.world()
-        margin = int(self.cfg.crop_size_m / grid.resolution_m)
+        margin = int(self.config.crop_size_m / grid.resolution_m)
         for _ in range(1000):
             r = rng.integers(margin, grid.height_px - margin)
             c = rng.integers(margin, grid.width_px - margin)
@@ -120,7 +120,7 @@ class SyntheticLocalizationDataset(Dataset[dict[str, Any]]):
                rng: np.random.Generator) -> NDArray[np.float32]:
         """Pinhole view of the painted ground plane from world ``pose`` → float32 [3, H, W] in [0, 1]."""
         grid, layers = self.world()
-        hgt, wid = self.cfg.image_hw
+        hgt, wid = self.config.image_hw
         d, o, t = ground_rays(cam_to_vehicle, k, wid, hgt)
         ground = (d[:, 2] < -1e-6) & (t < 200)
         pts = o[:2] + d[:, :2] * np.where(ground, t, 0.0)[:, None]
@@ -138,7 +138,7 @@ class SyntheticLocalizationDataset(Dataset[dict[str, Any]]):
         return result
 
     def __getitem__(self, index: int) -> dict[str, Any]:
-        cfg = self.cfg
+        cfg = self.config
         rng = np.random.default_rng([cfg.seed, index])
         grid, layers = self.world()
         gt = self._gt_pose(rng)
@@ -191,7 +191,7 @@ def export_sample_set(dataset: SyntheticLocalizationDataset, out_dir: str | Path
     grid, layers = dataset.world()
     meta = StoreMetadata(
         crs="EPSG:32632", grid=grid, classes=tuple(ClassInfo(n, "area") for n in CLASS_NAMES),
-        source={"kind": "synthetic", "seed": dataset.cfg.seed}, builder_version="synthetic",
+        source={"kind": "synthetic", "seed": dataset.config.seed}, builder_version="synthetic",
         build_time="2026-01-01T00:00:00", options={},
     )
     store = write_store(root / "world.zarr", np.ascontiguousarray(layers), meta)
@@ -215,8 +215,8 @@ def export_sample_set(dataset: SyntheticLocalizationDataset, out_dir: str | Path
             samples.append(Sample(frame, item["prior_pose"].numpy(), split, "world"))
     return write_sample_set(
         root / "set", samples, stores={"world": store.path},
-        noise={"name": "uniform", "seed": dataset.cfg.seed,
-               "params": {"radius_m": dataset.cfg.search_radius_m, "yaw_deg": dataset.cfg.search_yaw_deg}},
-        crop_size_m=dataset.cfg.crop_size_m, search_radius_m=dataset.cfg.search_radius_m,
-        search_yaw_deg=dataset.cfg.search_yaw_deg, source={"kind": "synthetic"},
+        noise={"name": "uniform", "seed": dataset.config.seed,
+               "params": {"radius_m": dataset.config.search_radius_m, "yaw_deg": dataset.config.search_yaw_deg}},
+        crop_size_m=dataset.config.crop_size_m, search_radius_m=dataset.config.search_radius_m,
+        search_yaw_deg=dataset.config.search_yaw_deg, source={"kind": "synthetic"},
     )
