@@ -55,6 +55,41 @@ def load_generator(name: str) -> ModuleType:
     return module
 
 
+def pbf_block_starts(data: bytes) -> list[int]:
+    """Offsets where the blocks of an OSM PBF begin: each is a 4-byte length, a BlobHeader (field
+    3, a varint, is the blob's size) and the blob."""
+    def varint(buf: bytes, i: int) -> tuple[int, int]:
+        value = shift = 0
+        while True:
+            byte = buf[i]
+            i += 1
+            value |= (byte & 0x7F) << shift
+            shift += 7
+            if byte < 0x80:
+                return value, i
+
+    starts, pos = [], 0
+    while pos < len(data):
+        starts.append(pos)
+        n = int.from_bytes(data[pos : pos + 4], "big")
+        header, i, size = data[pos + 4 : pos + 4 + n], 0, 0
+        while i < len(header):
+            key, i = varint(header, i)
+            value, i = varint(header, i)
+            if key & 7 == 2:  # a string field: value is its length
+                i += value
+            elif key >> 3 == 3:
+                size = value
+        pos += 4 + n + size
+    return starts
+
+
+@pytest.fixture(name="pbf_block_starts", scope="session")
+def _pbf_block_starts() -> Callable[[bytes], list[int]]:
+    """:func:`pbf_block_starts` for tests (a fixture: test modules do not import each other)."""
+    return pbf_block_starts
+
+
 @pytest.fixture
 def one_torch_thread() -> Iterator[None]:
     """torch on one thread during the test (restored after): the tests' tiny models lose more to

@@ -277,42 +277,14 @@ def test_taxonomy_from_file_changes_the_channels(scene: Path, tmp_path: Path) ->
     shutil.rmtree(out)
 
 
-def _varint(data: bytes, i: int) -> tuple[int, int]:
-    value = shift = 0
-    while True:
-        byte = data[i]
-        i += 1
-        value |= (byte & 0x7F) << shift
-        shift += 7
-        if byte < 0x80:
-            return value, i
-
-
-def _pbf_block_starts(data: bytes) -> list[int]:
-    """Offsets of the blocks of a PBF: a 4-byte length, a BlobHeader (field 3: the blob's size), the blob."""
-    starts, pos = [], 0
-    while pos < len(data):
-        starts.append(pos)
-        n = int.from_bytes(data[pos : pos + 4], "big")
-        header, i, size = data[pos + 4 : pos + 4 + n], 0, 0
-        while i < len(header):
-            key, i = _varint(header, i)
-            value, i = _varint(header, i)
-            if key & 7 == 2:  # a string field: value is its length
-                i += value
-            elif key >> 3 == 3:
-                size = value
-        pos += 4 + n + size
-    return starts
-
-
 @pytest.mark.parametrize(("blocks_kept", "outcome"), [(1, "refused"), (2, "warned")])
 def test_pbf_cut_at_a_block_boundary_does_not_pass_silently(data_dir: Path, tmp_path: Path, blocks_kept: int,
-                                                            outcome: str, capsys: pytest.CaptureFixture[str]) -> None:
+                                                            outcome: str, capsys: pytest.CaptureFixture[str],
+                                                            pbf_block_starts: Callable[[bytes], list[int]]) -> None:
     """Monaco is a header and three data blocks: nodes, ways, relations. Cut after the nodes it
     is refused; cut after the ways it builds, with a warning and its feature count recorded."""
     data = (data_dir / "osm" / "monaco-2016.osm.pbf").read_bytes()
-    starts = _pbf_block_starts(data)
+    starts = pbf_block_starts(data)
     assert len(starts) == 4
     cut = tmp_path / "cut.osm.pbf"
     cut.write_bytes(data[: starts[1 + blocks_kept]])

@@ -292,43 +292,13 @@ def test_info_on_damaged_store_metadata(copy: Path, text: bytes) -> None:
     assert_untouched(before, copy)
 
 
-def _varint(data: bytes, i: int) -> tuple[int, int]:
-    value = shift = 0
-    while True:
-        byte = data[i]
-        i += 1
-        value |= (byte & 0x7F) << shift
-        shift += 7
-        if byte < 0x80:
-            return value, i
-
-
-def _pbf_blocks(path: Path) -> list[int]:
-    """Byte offsets where the blocks (blobs) of a PBF begin, and its length."""
-    data = path.read_bytes()
-    starts, pos = [], 0
-    while pos < len(data):
-        starts.append(pos)
-        n = int.from_bytes(data[pos : pos + 4], "big")
-        header, i, size = data[pos + 4 : pos + 4 + n], 0, 0
-        while i < len(header):  # BlobHeader fields; field 3 (a varint) is the blob's size
-            key, i = _varint(header, i)
-            value, i = _varint(header, i)
-            if key & 7 == 2:  # a string: value is its length
-                i += value
-            elif key >> 3 == 3:
-                size = value
-        pos += 4 + n + size
-    return [*starts, len(data)]
-
-
-def test_pbf_cut_at_a_block_boundary(tmp_path: Path) -> None:
+def test_pbf_cut_at_a_block_boundary(tmp_path: Path, pbf_block_starts: Callable[[bytes], list[int]]) -> None:
     """Monaco cut after its first data block (nodes only): it reads cleanly, and is refused."""
     inputs = tmp_path / "in"
     inputs.mkdir()
-    blocks = _pbf_blocks(MONACO)
+    data = MONACO.read_bytes()
     cut = inputs / "monaco-cut.osm.pbf"
-    cut.write_bytes(MONACO.read_bytes()[: blocks[2]])
+    cut.write_bytes(data[: pbf_block_starts(data)[2]])
     before, out = digest(inputs), tmp_path / "m.zarr"
     r = cli("maps", "build", cut, "--out", out, "--bbox", "7.42,43.73,7.425,43.735", *W1)
     refused(r, "no ways or relations", "cut short", "download the extract again")
