@@ -19,17 +19,8 @@ from uvilar.datasets.loader import collate
 from uvilar.engine.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
 from uvilar.engine.config import DataConfig, RunConfig, TrainConfig
 from uvilar.engine.data import open_dataset
-from uvilar.engine.train import (
-    DistInfo,
-    fill_from_data,
-    merge_errors,
-    restore_rng,
-    rng_state,
-    shard_errors,
-    train,
-    val_shard,
-    validate,
-)
+from uvilar.engine.distributed import DistInfo, merge_errors, restore_rng, rng_state, val_shard
+from uvilar.engine.train import fill_from_data, shard_errors, train, validate
 from uvilar.metrics import summarize
 from uvilar.model.registry import build_model
 from uvilar.sim.synthetic import SyntheticLocalizationDataset

@@ -34,7 +34,8 @@ training never writes into a sample set, a store, predictions or a foreign folde
 
 Under DDP (torchrun) each rank trains on its shard and validates its shard of the val split; the
 per-frame errors are gathered, so every rank gets the metrics of a single-process validation.
-BatchNorm is synchronised across ranks on CUDA (SyncBatchNorm).
+BatchNorm is synchronised across ranks on CUDA (SyncBatchNorm). The process-group and random-state
+plumbing is :mod:`uvilar.engine.distributed`.
 """
 
 from __future__ import annotations
@@ -42,7 +43,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
-import os
 import shutil
 import signal
 import threading
@@ -52,11 +52,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, cast
 
-import numpy as np
 import torch
-import torch.distributed as dist
 import yaml
-from numpy.typing import NDArray
 from torch.utils.data import DataLoader, Dataset, Sampler, Subset
 from tqdm import tqdm
 
@@ -71,6 +68,20 @@ from uvilar.engine.checkpoint import (
     save_checkpoint,
 )
 from uvilar.engine.config import DataConfig, RunConfig, TrainConfig, config_changes
+from uvilar.engine.distributed import (
+    DistInfo,
+    barrier,
+    broadcast_buffers,
+    ddp_module,
+    gather,
+    init_distributed,
+    merge_errors,
+    rank_device,
+    restore_rng,
+    rng_state,
+    sync_batchnorm,
+    val_shard,
+)
 from uvilar.engine.infer import predict_dataset
 from uvilar.engine.outputs import OutputLock, check_run_dir
 from uvilar.engine.runlog import RunLog, check_logger
@@ -139,73 +150,6 @@ def to_device(batch: Batch, device: torch.device) -> Batch:
     return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
 
-@dataclass
-class DistInfo:
-    rank: int = 0
-    world: int = 1
-    local_rank: int = 0
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-
-def init_distributed(device: str) -> DistInfo:
-    """Join the torchrun process group from its env vars; a plain run (no WORLD_SIZE) is rank 0 of 1."""
-    if "WORLD_SIZE" not in os.environ or int(os.environ["WORLD_SIZE"]) <= 1:
-        return DistInfo()
-    if not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if device.startswith("cuda") else "gloo")
-    return DistInfo(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", 0)))
-
-
-def gather(obj: Any, info: DistInfo) -> list[Any]:
-    """``obj`` of every rank, in rank order (a collective under DDP)."""
-    if info.world == 1:
-        return [obj]
-    out: list[Any] = [None] * info.world
-    dist.all_gather_object(out, obj)
-    return out
-
-
-def rng_state(dev: torch.device, info: DistInfo, collective: bool = True) -> dict[str, Any]:
-    """The random generators' states for an exact resume: CPU, and CUDA when it is used — every
-    device's state in a single process, each rank's own device under DDP (gathered: every rank
-    must call; ``collective=False``, for a save only rank 0 reaches, records no CUDA state)."""
-    state: dict[str, Any] = {"torch_rng": torch.get_rng_state(), "cuda_rng": [], "cuda_rng_ranks": 0}
-    if dev.type == "cuda" and torch.cuda.is_available():
-        if info.world == 1:
-            state["cuda_rng"] = list(torch.cuda.get_rng_state_all())
-        elif collective:
-            state["cuda_rng"] = gather(torch.cuda.get_rng_state(dev), info)
-            state["cuda_rng_ranks"] = info.world
-    return state
-
-
-def restore_rng(state: dict[str, Any], dev: torch.device, info: DistInfo) -> None:
-    """Set the generators from :func:`rng_state`'s record; a CUDA record on a CPU run is ignored."""
-    torch.set_rng_state(state["torch_rng"])
-    cuda = list(state.get("cuda_rng") or [])
-    if not cuda or dev.type != "cuda" or not torch.cuda.is_available():
-        return
-    ranks = int(state.get("cuda_rng_ranks") or 0)
-    if ranks == 0 and info.world == 1:
-        for index, s in enumerate(cuda[:torch.cuda.device_count()]):
-            torch.cuda.set_rng_state(s, index)
-    elif ranks == info.world:
-        torch.cuda.set_rng_state(cuda[info.rank], dev)
-    elif info.main:
-        _log.warning("the checkpoint's CUDA random state is from %d process(es), this run has %d: "
-                     "CUDA random streams start afresh", max(ranks, 1), info.world)
-
-
-def val_shard(n: int, batch_size: int, max_batches: int | None = None, rank: int = 0, world: int = 1) -> list[int]:
-    """The validation frames of ``rank`` of ``world``: every ``world``-th of the first
-    ``max_batches × batch_size`` (all with None); the shards partition one process's frames."""
-    total = n if max_batches is None else min(n, max_batches * batch_size)
-    return list(range(rank, total, world))
-
-
 def shard_errors(model: LocalizationModel, dataset: Dataset[Any], collate_fn: Callable[[list[Any]], Batch],
                  indices: Sequence[int], batch_size: int, device: torch.device) -> dict[str, list[float]]:
     """Per-frame pose errors (:func:`uvilar.metrics.pose_errors`) of ``dataset[indices]``, with ``index``."""
@@ -216,13 +160,6 @@ def shard_errors(model: LocalizationModel, dataset: Dataset[Any], collate_fn: Ca
                           "with a split that has it")
     errs = pose_errors([r["pose_world"] for r in rows], [r["gt_pose_world"] for r in rows])
     return {"index": [float(i) for i in indices], **{k: v.tolist() for k, v in errs.items()}}
-
-
-def merge_errors(parts: Sequence[dict[str, list[float]]]) -> dict[str, NDArray[np.float64]]:
-    """The shards' errors as one set, in frame order (as one process would have them)."""
-    order = np.argsort(np.concatenate([np.asarray(p["index"]) for p in parts]), kind="stable")
-    return {k: np.concatenate([np.asarray(p[k], dtype=np.float64) for p in parts])[order]
-            for k in parts[0] if k != "index"}
 
 
 def validate(model: LocalizationModel, dataset: Dataset[Any], collate_fn: Callable[[list[Any]], Batch],
@@ -359,7 +296,7 @@ def train(
 def _train(run: RunConfig, train_set: Dataset[Any], out: Path, collate_fn: Callable[[list[Any]], Batch],
            val_set: Dataset[Any] | None, device: str, resume: bool, quiet: bool, stop_at_step: int | None,
            init_from: str | Path | None, allow_config_change: bool, info: DistInfo) -> Path:
-    dev = _device(device, info)
+    dev = rank_device(device, info)
     check_logger(run.train.logger)  # before anything is written (every rank: none waits for one that failed)
     declared = _check_data(train_set, val_set)
     model_config = fill_from_data(run.model_name, run.model_config, train_set[0])
@@ -367,14 +304,6 @@ def _train(run: RunConfig, train_set: Dataset[Any], out: Path, collate_fn: Calla
     trainer = _Trainer(run, model_config, start, train_set, val_set, collate_fn, out, dev, info, declared or [],
                        quiet, stop_at_step)
     return trainer.fit()
-
-
-def _device(device: str, info: DistInfo) -> torch.device:
-    """``device``, or under DDP on CUDA this rank's own GPU (made the current one)."""
-    dev = torch.device(f"cuda:{info.local_rank}" if device.startswith("cuda") and info.world > 1 else device)
-    if dev.type == "cuda" and info.world > 1:
-        torch.cuda.set_device(dev)  # NCCL collectives (all_gather_object) run on the current device
-    return dev
 
 
 def _check_data(train_set: Dataset[Any], val_set: Dataset[Any] | None) -> list[str] | None:
@@ -478,10 +407,7 @@ class _Trainer:
             self._resume(start.state)
         elif start.init is not None:
             self._init_weights(start.init, start.init_from)
-        self.net: torch.nn.Module = model
-        if info.world > 1:
-            self.net = torch.nn.parallel.DistributedDataParallel(
-                model, device_ids=[dev.index] if dev.type == "cuda" else None)
+        self.net = ddp_module(model, dev, info)
         self.runlog = RunLog(out, self.step, self.epoch, cfg.logger, enabled=info.main)
         self.saved_step = self.step if start.state is not None else None  # the step last.pt holds
         self.val_at: tuple[int, dict[str, Any]] | None = None  # the latest validation (step, metrics)
@@ -494,8 +420,7 @@ class _Trainer:
         torch.manual_seed(self.cfg.seed)
         # weights from a checkpoint replace the initial ones: files named by the config are not read
         model = (build_for_weights if from_weights else build_model)(run.model_name, model_config).to(dev)
-        if info.world > 1 and dev.type == "cuda":
-            model = cast(LocalizationModel, torch.nn.SyncBatchNorm.convert_sync_batchnorm(model))  # type: ignore[no-untyped-call]
+        model = sync_batchnorm(model, dev, info)
         resolved = RunConfig(run.model_name, model.config.to_dict(), self.cfg, run.data)
         if info.main:
             self.out.mkdir(parents=True, exist_ok=True)
@@ -547,8 +472,7 @@ class _Trainer:
             raise
         finally:
             self.runlog.close()
-            if self.info.world > 1 and dist.is_initialized():
-                dist.barrier()
+            barrier(self.info)
         return self.last
 
     def _more(self) -> bool:
@@ -654,9 +578,8 @@ class _Trainer:
     def _validate(self) -> dict[str, Any]:
         """:func:`validate` on the val split; a new lowest lateral + longitudinal MAE writes ``best.pt``."""
         assert self.val_set is not None
-        if self.info.world > 1:  # each rank's BatchNorm statistics saw its own last batch: validate rank 0's
-            for buffer in self.model.buffers():  # (saved) model's
-                dist.broadcast(buffer, 0)
+        # each rank's BatchNorm statistics saw its own last batch: validate rank 0's (saved) model's
+        broadcast_buffers(self.model, self.info)
         # a validation never draws from the training's random streams (a run resumed after it continues them)
         with torch.random.fork_rng(devices=[self.dev] if self.dev.type == "cuda" else []):
             val = validate(self.model, self.val_set, self.collate_fn, self.cfg, self.dev, self.info)
