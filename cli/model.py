@@ -74,7 +74,7 @@ def parse_store_args(items: list[str] | None) -> dict[str, str] | None:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from uvilar.engine.config import apply_overrides, load_run_config
-    from uvilar.engine.data import open_dataset
+    from uvilar.engine.data import open_dataset, open_validation
     from uvilar.engine.outputs import check_run_dir
     from uvilar.engine.train import train
 
@@ -101,15 +101,10 @@ def cmd_train(args: argparse.Namespace) -> int:
                                       data_root=args.data_root)
     val_set = None
     if not args.no_val:
-        same = args.val_data is None  # --store / --data-root describe --data's set
-        try:
-            val_set, _ = open_dataset(args.val_data or args.data, run.train.val_split, run.data,
-                                      stores=stores if same else None, data_root=args.data_root if same else None)
-            from uvilar.datasets.loader import require_ground_truth
-
-            require_ground_truth(val_set, "validation")
-        except UvilarError as e:
-            print(f"uvilar: no validation split ({e}); training without validation "
+        val_set, why_not = open_validation(args.data, run.train.val_split, run.data, val_spec=args.val_data,
+                                           stores=stores, data_root=args.data_root)
+        if why_not is not None:
+            print(f"uvilar: no validation split ({why_not}); training without validation "
                   "(best.pt is the latest state)", file=sys.stderr)
     last = train(run, train_set, args.out, collate, val_set=val_set, device=device,
                  resume=not args.restart, quiet=args.quiet, stop_at_step=args.stop_at_step,

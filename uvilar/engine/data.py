@@ -8,6 +8,7 @@
   with N samples (and 1 or 6 cameras): a smoke test that needs no data on disk. Each split
   (``train``, ``val``, ``test``) uses its own seed.
 
+:func:`open_validation` opens a training run's validation split, or says why there is none.
 :func:`image_control` wraps either for the image-blind evaluation controls (``--images zero|shuffle``).
 """
 
@@ -23,7 +24,7 @@ import torch
 from torch.utils.data import Dataset
 
 from uvilar.batch import Batch
-from uvilar.datasets.loader import collate
+from uvilar.datasets.loader import collate, require_ground_truth
 from uvilar.engine.config import DataConfig
 from uvilar.errors import UsageError, UvilarError
 from uvilar.sim.synthetic import SyntheticConfig, SyntheticLocalizationDataset
@@ -93,6 +94,26 @@ def open_dataset(
     if len(dataset) == 0:
         raise UvilarError(f"split {split!r} of {path} is empty; choose a split the set has (see its manifest.json)")
     return dataset, loader.collate
+
+
+def open_validation(
+    spec: str, split: str, data: DataConfig | None = None, val_spec: str | None = None,
+    stores: Mapping[str, str | Path] | None = None, data_root: str | Path | None = None,
+) -> tuple[Dataset[Any] | None, UvilarError | None]:
+    """The validation split of a training run, or why there is none: (dataset, None) or (None, error).
+
+    ``val_spec`` (``--val-data``) is the set to validate on, default ``spec`` (``--data``); ``stores``
+    and ``data_root`` describe ``spec``'s set and apply only when validating on it. A split that cannot
+    be opened (missing, empty) or has frames without ground truth gives the error instead of raising:
+    training then runs without validation (``best.pt`` is the latest state)."""
+    same = val_spec is None  # --store / --data-root describe --data's set
+    try:
+        val_set, _ = open_dataset(val_spec or spec, split, data, stores=stores if same else None,
+                                  data_root=data_root if same else None)
+        require_ground_truth(val_set, "validation")
+    except UvilarError as e:
+        return None, e
+    return val_set, None
 
 
 IMAGE_MODES = ("real", "zero", "shuffle")
