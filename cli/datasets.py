@@ -145,15 +145,12 @@ def run_nuscenes(args: argparse.Namespace) -> int:
 
 def run_kitti(args: argparse.Namespace) -> int:
     from uvilar.datasets.kitti import kitti_frames, split_file_crop_size_m, split_file_priors
-    from uvilar.datasets.prepare import PrepareOptions, open_stores, prepare_sample_set
+    from uvilar.datasets.prepare import PrepareOptions, prepare_sample_set, shared_crs
 
     stores = _stores(args.store)
     args.root, args.split_file = _absolute(args.root), _absolute(args.split_file)
     _check_out(args, stores, args.root, args.split_file)
-    crs = {s.crs for s in open_stores(stores).values()}
-    if len(crs) != 1:
-        raise UsageError(f"KITTI stores must share one CRS, got {sorted(crs)}")
-    read = kitti_frames(args.root, crs.pop(), drives=args.drive, split_file=args.split_file,
+    read = kitti_frames(args.root, shared_crs(stores, "KITTI"), drives=args.drive, split_file=args.split_file,
                         max_shift_m=args.max_shift_m, max_yaw_deg=args.max_yaw_deg, step=args.step)
     split_name = args.split_name or (args.split_file.stem if args.split_file else "all")
     fixed = None
@@ -171,28 +168,16 @@ def run_kitti(args: argparse.Namespace) -> int:
 
 
 def run_custom(args: argparse.Namespace) -> int:
-    from uvilar.datasets.custom import custom_frames
-    from uvilar.datasets.noise import get_noise_model, parse_params
-    from uvilar.datasets.prepare import FixedPriors, PrepareOptions, open_stores, prepare_sample_set
-    from uvilar.datasets.samples import MIN_SEARCH_RADIUS_M, MIN_SEARCH_YAW_DEG, SIGMA_SEARCH_FACTOR
+    from uvilar.datasets.custom import custom_frames, recorded_priors
+    from uvilar.datasets.noise import parse_params
+    from uvilar.datasets.prepare import PrepareOptions, prepare_sample_set, shared_crs
 
     stores = _stores(args.store)
     args.table = _absolute(args.table)
     _check_out(args, stores, args.table.parent)
-    opened = open_stores(stores)
-    crs = {s.crs for s in opened.values()}
-    if len(crs) != 1:
-        raise UsageError(f"custom-data stores must share one CRS, got {sorted(crs)}")
-    table = custom_frames(args.table, crs.pop())
-    fixed = None
-    if table.priors is not None:  # a GNSS log: its priors, bounded by the --noise preset's search region
-        bounds = get_noise_model(args.noise, parse_params(args.noise_param))
-        fixed = FixedPriors(table.priors, bounds.search_radius_m, bounds.search_yaw_deg, name="recorded",
-                            sigmas=table.prior_sigmas,
-                            params={"table": str(args.table), "bounds_from": args.noise, **bounds.params(),
-                                    "sigma_search_factor": SIGMA_SEARCH_FACTOR,
-                                    "min_search_radius_m": MIN_SEARCH_RADIUS_M,
-                                    "min_search_yaw_deg": MIN_SEARCH_YAW_DEG})
+    table = custom_frames(args.table, shared_crs(stores, "custom-data"))
+    # a GNSS log: its priors, bounded by the --noise preset's search region
+    fixed = recorded_priors(table, args.table, args.noise, parse_params(args.noise_param))
     path, all_skipped = prepare_sample_set(args.out, table, stores, PrepareOptions(
         split=args.split_name, fixed_priors=fixed, source={"kind": "custom", "table": str(args.table)},
         source_options={"table": str(args.table)}, data_root=args.table.parent, extra_inputs=[args.table],
@@ -205,21 +190,16 @@ def run_custom(args: argparse.Namespace) -> int:
 
 def _report_recorded(path: Path) -> None:
     """How the recorded priors' σ set the search regions, and how many frames have ground truth."""
-    import numpy as np
+    from uvilar.datasets.custom import recorded_prior_summary
 
-    from uvilar.datasets.samples import SIGMA_SEARCH_FACTOR, read_sample_set
-
-    ss = read_sample_set(path)
-    r, y = ss.search_radius_m, ss.search_yaw_deg
-    sig = np.array([s.prior_sigma if s.prior_sigma is not None else [np.nan, np.nan] for s in ss.samples])
-    with_sigma = int(np.sum(~np.all(np.isnan(sig), axis=1)))
-    wide = int(np.sum((SIGMA_SEARCH_FACTOR * sig[:, 0] > r) | (SIGMA_SEARCH_FACTOR * np.rad2deg(sig[:, 1]) > y)))
-    print(f"priors: recorded (GNSS log) for all {len(ss.samples)} samples, {with_sigma} with a σ; search region "
-          f"{SIGMA_SEARCH_FACTOR:g}σ within ±{r:g} m / ±{y:g}° (the {ss.noise['params'].get('bounds_from')!r} "
-          "preset)" + (f"; {wide} frames' 3σ is wider and was cut to it (a wider preset: --noise reloc)"
-                       if wide else ""))
-    if not ss.has_ground_truth:
-        print(f"ground truth: {ss.num_with_gt} of {len(ss.samples)} samples (`uvilar infer` predicts all; "
+    s = recorded_prior_summary(path)
+    r, y = s.search_radius_m, s.search_yaw_deg
+    print(f"priors: recorded (GNSS log) for all {s.num_samples} samples, {s.with_sigma} with a σ; search region "
+          f"{s.sigma_search_factor:g}σ within ±{r:g} m / ±{y:g}° (the {s.bounds_from!r} "
+          "preset)" + (f"; {s.cut_to_bounds} frames' 3σ is wider and was cut to it (a wider preset: --noise reloc)"
+                       if s.cut_to_bounds else ""))
+    if s.num_with_gt != s.num_samples:
+        print(f"ground truth: {s.num_with_gt} of {s.num_samples} samples (`uvilar infer` predicts all; "
               "`uvilar evaluate` scores only those with ground truth; training needs it for every sample)")
 
 

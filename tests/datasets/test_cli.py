@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -78,3 +79,17 @@ def test_prepare_custom_and_usage_errors(tmp_path: Path, kitti_store: TileStore,
                         "--out", str(tmp_path / "set3"), "--quiet"])
     assert rc == 2 and "pass at least one --store" in capsys.readouterr().err
     assert not (tmp_path / "set2").exists() and not (tmp_path / "set3").exists()
+
+
+def test_stores_in_two_crss_are_refused(kitti_root: Path, kitti_store: TileStore, store_factory: Callable[..., TileStore],
+                                        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """KITTI and custom data are projected into their stores' one CRS: stores in two are a usage error."""
+    other = store_factory("EPSG:25832", (458400.0, 5429050.0, 458850.0, 5429500.0), 0.5, 3)
+    stores = ["--store", f"2011_09_26={kitti_store.path}", "--store", f"elsewhere={other.path}"]
+    (tmp_path / "t.csv").write_text("image_path,fx,fy,cx,cy,x_m,y_m,yaw_deg\na.png,50,50,30,20,458600,5429200,10\n")
+    for source, what, args in (("kitti", "KITTI", ["--root", str(kitti_root)]),
+                               ("custom", "custom-data", ["--table", str(tmp_path / "t.csv")])):
+        rc = cli.main.main(["datasets", "prepare", source, *args, *stores, "--out", str(tmp_path / source), "--quiet"])
+        assert rc == 2
+        assert f"{what} stores must share one CRS, got ['EPSG:25832', 'EPSG:32632']" in capsys.readouterr().err
+        assert not (tmp_path / source).exists()

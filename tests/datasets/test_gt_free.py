@@ -17,7 +17,7 @@ import yaml
 from pyproj import Transformer
 
 from cli.main import main
-from uvilar.datasets.custom import custom_frames
+from uvilar.datasets.custom import custom_frames, recorded_prior_summary
 from uvilar.datasets.loader import LocalizationDataset, collate, require_ground_truth
 from uvilar.datasets.samples import read_sample_set
 from uvilar.errors import UvilarError
@@ -169,6 +169,23 @@ def test_search_region_is_three_sigma_within_the_preset(drive_set: Path, kitti_s
     wide = collate([item for item in LocalizationDataset(drive / "reloc", image_size=(32, 64))])
     np.testing.assert_allclose(wide["search_radius_m"].numpy(), [1.0, 15.0, 4.5, 30.0], rtol=1e-6)
     np.testing.assert_allclose(np.rad2deg(wide["search_yaw_rad"].numpy()), [1.0, 9.0, 30.0, 30.0], rtol=1e-6)
+
+
+def test_the_report_says_how_the_sigmas_set_the_search_regions(drive: Path, drive_set: Path, kitti_store: TileStore,
+                                                               tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    # σ 5 m / 3° and 1.5 m: their 3σ is wider than the fine preset's ±2 m / ±2° (cut to it); frame 3 has no σ
+    s = recorded_prior_summary(drive_set)
+    assert (s.num_samples, s.with_sigma, s.cut_to_bounds, s.num_with_gt) == (4, 3, 2, 0)
+    assert (s.search_radius_m, s.search_yaw_deg, s.bounds_from) == (2.0, 2.0, "fine")
+    assert main(["datasets", "prepare", "custom", "--table", str(gnss_table(drive)), "--store", str(kitti_store.path),
+                 "--crop-size-m", "32", "--out", str(tmp_path / "set"), "--quiet"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[1:] == [
+        "priors: recorded (GNSS log) for all 4 samples, 3 with a σ; search region 3σ within ±2 m / ±2° (the 'fine' "
+        "preset); 2 frames' 3σ is wider and was cut to it (a wider preset: --noise reloc)",
+        "ground truth: 0 of 4 samples (`uvilar infer` predicts all; `uvilar evaluate` scores only those with ground "
+        "truth; training needs it for every sample)"]
 
 
 def test_a_mixed_set_scores_only_the_frames_with_ground_truth(

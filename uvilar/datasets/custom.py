@@ -60,7 +60,9 @@ are scored by ``uvilar evaluate``; the others are counted as skipped.
 Search region of a recorded prior: 3σ of its recorded σ per DoF, at least 1 m / 1° and at
 most the noise preset's bounds (``--noise fine``: ±2 m, ±2°; ``reloc``: ±30 m, ±30°; choose
 the preset the checkpoint was trained for), which also set the crop size; without σ, the
-preset's bounds (:func:`uvilar.datasets.samples.search_region`).
+preset's bounds (:func:`uvilar.datasets.samples.search_region`). :func:`recorded_priors` makes
+the priors of such a table, :func:`recorded_prior_summary` says how the σ set a written set's
+search regions.
 """
 
 from __future__ import annotations
@@ -70,6 +72,8 @@ import io
 import json
 import os
 from collections import OrderedDict
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -79,7 +83,15 @@ from numpy.typing import NDArray
 
 from uvilar.datasets.crs import lonlat_heading_to_crs
 from uvilar.datasets.frames import NO_POSE, AdapterFrames, Camera, Frame, Skipped, camera_mount
+from uvilar.datasets.noise import get_noise_model
 from uvilar.datasets.odometry import SPEED_KEY, YAW_RATE_KEY
+from uvilar.datasets.prepare import FixedPriors
+from uvilar.datasets.samples import (
+    MIN_SEARCH_RADIUS_M,
+    MIN_SEARCH_YAW_DEG,
+    SIGMA_SEARCH_FACTOR,
+    read_sample_set,
+)
 from uvilar.errors import UvilarError
 from uvilar.geometry import pose_to_se3
 
@@ -319,3 +331,45 @@ def custom_frames(table: str | Path, crs: str) -> AdapterFrames:
         if sigma is not None:
             sigmas[fid] = sigma
     return AdapterFrames(frames, skipped, priors=priors if recorded else None, prior_sigmas=sigmas)
+
+
+def recorded_priors(read: AdapterFrames, table: str | Path, noise: str = "fine",
+                    noise_params: Mapping[str, Any] | None = None) -> FixedPriors | None:
+    """The recorded (GNSS-log) priors of a table that :func:`custom_frames` ``read``, bounded by the
+    search region of the ``noise`` preset with ``noise_params`` (module docstring); None for a table
+    without ``prior_*`` columns, whose priors are drawn. The ``table``, the preset and how σ sets
+    the search region are recorded as the noise parameters."""
+    if read.priors is None:
+        return None
+    bounds = get_noise_model(noise, dict(noise_params or {}))
+    return FixedPriors(read.priors, bounds.search_radius_m, bounds.search_yaw_deg, name="recorded",
+                       sigmas=read.prior_sigmas,
+                       params={"table": str(table), "bounds_from": noise, **bounds.params(),
+                               "sigma_search_factor": SIGMA_SEARCH_FACTOR,
+                               "min_search_radius_m": MIN_SEARCH_RADIUS_M,
+                               "min_search_yaw_deg": MIN_SEARCH_YAW_DEG})
+
+
+@dataclass(frozen=True)
+class RecordedPriorSummary:
+    """How the recorded priors' σ set the search regions of a set (:func:`recorded_prior_summary`)."""
+
+    num_samples: int
+    with_sigma: int  # samples whose prior records a σ
+    cut_to_bounds: int  # samples whose sigma_search_factor·σ is wider than the bounds (cut to them)
+    sigma_search_factor: float
+    search_radius_m: float  # the bounds: the noise preset's search region
+    search_yaw_deg: float
+    bounds_from: str | None  # the noise preset that gave the bounds
+    num_with_gt: int
+
+
+def recorded_prior_summary(set_dir: str | Path) -> RecordedPriorSummary:
+    """The σ statistics of the recorded-prior sample set at ``set_dir`` (from :func:`recorded_priors`)."""
+    ss = read_sample_set(set_dir)
+    r, y = ss.search_radius_m, ss.search_yaw_deg
+    sig = np.array([s.prior_sigma if s.prior_sigma is not None else [np.nan, np.nan] for s in ss.samples])
+    with_sigma = int(np.sum(~np.all(np.isnan(sig), axis=1)))
+    wide = int(np.sum((SIGMA_SEARCH_FACTOR * sig[:, 0] > r) | (SIGMA_SEARCH_FACTOR * np.rad2deg(sig[:, 1]) > y)))
+    return RecordedPriorSummary(len(ss.samples), with_sigma, wide, SIGMA_SEARCH_FACTOR, r, y,
+                                ss.noise["params"].get("bounds_from"), ss.num_with_gt)

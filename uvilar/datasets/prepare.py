@@ -34,7 +34,7 @@ from uvilar.datasets.odometry import (
 )
 from uvilar.datasets.output import check_set_output, output_lock
 from uvilar.datasets.samples import Sample, write_sample_set
-from uvilar.errors import UvilarError
+from uvilar.errors import UsageError, UvilarError
 from uvilar.maps.store import TileStore, is_url, open_store
 from uvilar.system import usable_cpus
 
@@ -62,6 +62,16 @@ def open_stores(stores: Mapping[str, str | Path]) -> dict[str, TileStore]:
     if not stores:
         raise UvilarError("no tile store given; pass --store PATH (or --store LOCATION=PATH)")
     return {k: open_store(p) for k, p in stores.items()}
+
+
+def shared_crs(stores: Mapping[str, str | Path], what: str) -> str:
+    """The one CRS of ``stores`` (store key → path or URL), into which an adapter that reads
+    world coordinates (KITTI's OXTS, a custom table's lat/lon) projects its frames. Stores in
+    different CRSs are a UsageError naming them; ``what`` names the stores in it (``KITTI``)."""
+    crs = {s.crs for s in open_stores(stores).values()}
+    if len(crs) != 1:
+        raise UsageError(f"{what} stores must share one CRS, got {sorted(crs)}")
+    return crs.pop()
 
 
 def store_key_for(frame: Frame, stores: Mapping[str, Any]) -> str | None:
