@@ -44,15 +44,20 @@ def relative(reference: ArrayLike, pose: ArrayLike) -> NDArray[np.float64]:
     return compose(inverse(reference), pose)
 
 
+def rigid(rotation: ArrayLike, translation: ArrayLike = (0.0, 0.0, 0.0)) -> NDArray[np.float64]:
+    """A 3×3 rotation and a translation (metres) → the float64[4, 4] rigid transform."""
+    t = np.eye(4)
+    t[:3, :3] = np.asarray(rotation, dtype=np.float64).reshape(3, 3)
+    t[:3, 3] = np.asarray(translation, dtype=np.float64).reshape(3)
+    return t
+
+
 def pose_to_se3(pose: ArrayLike, z_m: float = 0.0) -> NDArray[np.float64]:
     """A planar pose (x_m, y_m, yaw_rad) → float64[4, 4] vehicle→world, level, at height ``z_m``
     (0: on the ground). The inverse of :func:`uvilar.datasets.frames.se3_to_pose`."""
     x, y, yaw = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3))
     c, s = np.cos(yaw), np.sin(yaw)
-    t = np.eye(4)
-    t[:2, :2] = [[c, -s], [s, c]]
-    t[:3, 3] = (x, y, z_m)
-    return t
+    return rigid([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], (x, y, z_m))
 
 
 def yaw_from_rotation(rotation: ArrayLike) -> NDArray[np.float64]:

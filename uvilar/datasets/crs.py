@@ -12,6 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pyproj import CRS, Geod
 
+from uvilar.geometry import rigid
 from uvilar.proj import transform_xy, transformer
 
 _GEOD = Geod(ellps="WGS84")
@@ -49,7 +50,4 @@ def reproject_se3(vehicle_to_world: NDArray[np.float64], src: str, dst: str) -> 
     x2, y2 = t.transform(x + _PROBE_M * fwd[0], y + _PROBE_M * fwd[1])
     delta = np.arctan2(y2 - y1, x2 - x1) - np.arctan2(fwd[1], fwd[0])
     c, s = np.cos(delta), np.sin(delta)
-    out = np.eye(4)
-    out[:3, :3] = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ pose[:3, :3]
-    out[:3, 3] = (x1, y1, z)
-    return out
+    return rigid(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ pose[:3, :3], (x1, y1, z))

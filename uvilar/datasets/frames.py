@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from uvilar.errors import UvilarError
-from uvilar.geometry import wrap_angle, yaw_from_rotation
+from uvilar.geometry import rigid, wrap_angle, yaw_from_rotation
 
 # the rotation taking OpenCV camera axes to vehicle axes for a level, forward-looking camera:
 # camera z (forward) → vehicle x, camera x (right) → vehicle −y, camera y (down) → vehicle −z
@@ -87,10 +87,7 @@ def camera_mount(roll_rad: float, pitch_rad: float, yaw_rad: float,
     """float64[4, 4] camera→vehicle of an OpenCV camera (x right, y down, z forward) turned by
     roll, pitch and yaw (:func:`rotation_rpy`, all 0: level and looking forward) and placed at
     ``position_m`` (x forward, y left, z up; metres) in the vehicle frame."""
-    t = np.eye(4)
-    t[:3, :3] = rotation_rpy(roll_rad, pitch_rad, yaw_rad) @ CV_CAMERA_TO_VEHICLE
-    t[:3, 3] = np.asarray(position_m, dtype=np.float64)
-    return t
+    return rigid(rotation_rpy(roll_rad, pitch_rad, yaw_rad) @ CV_CAMERA_TO_VEHICLE, position_m)
 
 
 @dataclass(frozen=True, eq=False)

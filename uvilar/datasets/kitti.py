@@ -38,7 +38,7 @@ from uvilar.datasets.frames import AdapterFrames, Camera, Frame, Skipped, rotati
 from uvilar.datasets.odometry import SPEED_KEY, YAW_RATE_KEY
 from uvilar.datasets.prepare import FixedPriors
 from uvilar.errors import UvilarError
-from uvilar.geometry import wrap_angle
+from uvilar.geometry import rigid, wrap_angle
 
 CAMERA_INDEX = 2
 SPLIT_CROP_MARGIN_M = 8.0  # map around a split file's search region in each crop
@@ -60,12 +60,6 @@ def read_calibration_file(path: Path) -> dict[str, NDArray[np.float64]]:
     return out
 
 
-def _rigid(r: NDArray[np.float64], t: NDArray[np.float64]) -> NDArray[np.float64]:
-    m = np.eye(4)
-    m[:3, :3], m[:3, 3] = r.reshape(3, 3), t.reshape(3)
-    return m
-
-
 @dataclass(frozen=True)
 class KittiCalibration:
     """Camera 2 of one recording date: intrinsics, image size and ``cam2_from_imu`` (4×4)."""
@@ -84,10 +78,10 @@ class KittiCalibration:
         k = p[:, :3]
         size = cam[f"S_rect_{CAMERA_INDEX:02}"]
         # P_rect_02 = K·[I | t]: the offset of rectified camera 2 from rectified camera 0
-        rect2_from_rect0 = _rigid(np.eye(3), np.linalg.solve(k, p[:, 3]))
-        rect0_from_cam0 = _rigid(cam["R_rect_00"], np.zeros(3))
-        cam0_from_velo = _rigid(velo_cam["R"], velo_cam["T"])
-        velo_from_imu = _rigid(imu_velo["R"], imu_velo["T"])
+        rect2_from_rect0 = rigid(np.eye(3), np.linalg.solve(k, p[:, 3]))
+        rect0_from_cam0 = rigid(cam["R_rect_00"], np.zeros(3))
+        cam0_from_velo = rigid(velo_cam["R"], velo_cam["T"])
+        velo_from_imu = rigid(imu_velo["R"], imu_velo["T"])
         chain = rect2_from_rect0 @ rect0_from_cam0 @ cam0_from_velo @ velo_from_imu
         return cls(k.copy(), int(size[0]), int(size[1]), chain)
 
@@ -213,9 +207,7 @@ def kitti_frames(
         arr = np.array([p[4] for p in packets])
         x, y, yaw = lonlat_heading_to_crs(arr[:, 1], arr[:, 0], arr[:, 5], crs)
         for k, (fid, index, shift, image, pkt) in enumerate(packets):
-            world_from_imu = np.eye(4)
-            world_from_imu[:3, :3] = rotation_rpy(pkt[3], pkt[4], yaw[k])
-            world_from_imu[:3, 3] = (x[k], y[k], pkt[2])
+            world_from_imu = rigid(rotation_rpy(pkt[3], pkt[4], yaw[k]), (x[k], y[k], pkt[2]))
             cam = Camera(f"image_{CAMERA_INDEX:02}", str(image), calib.intrinsics, np.linalg.inv(calib.cam2_from_imu),
                          calib.width_px, calib.height_px, times[index] if index < len(times) else None)
             t = times[index] if index < len(times) else float(index) * 0.1

@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 
 from uvilar.datasets.frames import AdapterFrames, Camera, Frame, Skipped, pose_problem
 from uvilar.errors import UvilarError
+from uvilar.geometry import rigid
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_FRONT_LEFT")
 FEATURE = "nuScenes datasets (datasets prepare nuscenes)"
@@ -51,9 +52,7 @@ def transform(translation: Sequence[float], rotation_wxyz: Sequence[float]) -> N
         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
         [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
     ])
-    out = np.eye(4)
-    out[:3, :3], out[:3, 3] = r, t
-    return out
+    return rigid(r, t)
 
 
 def load_nuscenes(dataroot: str | Path, version: str) -> Any:

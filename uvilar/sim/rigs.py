@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 from uvilar.datasets.kitti import KittiCalibration
 from uvilar.datasets.loader import resize_intrinsics
 from uvilar.errors import UvilarError
+from uvilar.geometry import rigid
 from uvilar.io import write_text_atomic
 
 RIGS = ("kitti", "nuscenes")
@@ -72,8 +73,7 @@ def kitti_cameras(data_root: Path) -> tuple[CameraSpec, ...]:
         raise UvilarError(f"KITTI calibration {date_dir} not found; pass --calib-root DIR holding "
                           "kitti/2011_09_26/calib_*.txt, or leave --calib-root out to use the packaged rig")
     calib = KittiCalibration.load(date_dir)
-    imu_to_vehicle = np.eye(4)
-    imu_to_vehicle[2, 3] = KITTI_IMU_HEIGHT_M
+    imu_to_vehicle = rigid(np.eye(3), (0.0, 0.0, KITTI_IMU_HEIGHT_M))
     cam_to_vehicle = imu_to_vehicle @ np.linalg.inv(calib.cam2_from_imu)
     return (CameraSpec("image_02", calib.intrinsics, cam_to_vehicle, calib.width_px, calib.height_px),)
 
