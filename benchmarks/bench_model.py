@@ -20,6 +20,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -29,7 +30,11 @@ import json, resource, statistics, sys, time
 import torch
 from uvilar.engine.config import load_run_config
 from uvilar.datasets.loader import collate
-from uvilar.sim.synthetic import SyntheticLocalizationDataset
+try:
+    from uvilar.sim.synthetic import SyntheticLocalizationDataset
+except ImportError:  # a checkout from before the simulator was folded into uvilar.sim (--compare-code)
+    from uvilar.engine.synthetic import SyntheticLocalizationDataset
+import uvilar
 from uvilar.engine.train import fill_from_data
 from uvilar.model.registry import build_model
 
@@ -82,7 +87,7 @@ train_peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 if dev.type == "cuda":
     train_peak_mb = torch.cuda.max_memory_allocated() / 2**20
 ms = 1000 * statistics.median(times)
-print(json.dumps({"model": run.model_name + overrides.get("suffix", ""), "cameras": cams, "image_hw": list(hw),
+print(json.dumps({"uvilar_file": uvilar.__file__, "model": run.model_name + overrides.get("suffix", ""), "cameras": cams, "image_hw": list(hw),
                   "params_m": sum(p.numel() for p in model.parameters()) / 1e6,
                   "forward_ms_per_frame": ms, "forward_ms_min": 1000 * min(times), "fps": 1000 / ms,
                   "forward_peak_mb": fwd_peak_mb, "train_step_s_min": min(steps),
@@ -123,22 +128,27 @@ def main() -> int:
     rows = []
     # a shared machine's load distorts timings: record it next to them
     print(f"load average before: {os.getloadavg()[0]:.2f} (cores: {os.cpu_count()})", flush=True)
-    codes: list[tuple[str, Path | None]] = [("this", None)]
+    codes: list[tuple[str, Path]] = [("this", REPO)]
     if args.compare_code is not None:
         codes.append(("compare", args.compare_code.resolve()))
+    neutral = tempfile.mkdtemp(prefix="bench_model-")  # `python -c` puts the cwd first on sys.path
     for config, cams, overrides in cases:
         for label, code in codes:
             env = dict(os.environ)
-            if code is not None:  # the other checkout's package shadows the installed one
-                env["PYTHONPATH"] = str(code) + os.pathsep + env.get("PYTHONPATH", "")
+            # each code's package first on the path (it shadows the installed one), run from a folder that
+            # holds no package: from the repository `python -c` would import this checkout whatever PYTHONPATH says
+            env["PYTHONPATH"] = str(code) + os.pathsep + env.get("PYTHONPATH", "")
             out = subprocess.run([sys.executable, "-c", CHILD, str(REPO / config), str(cams), str(args.threads),
                                   str(args.repeat), str(args.crop_m), args.device, json.dumps(overrides)],
-                                 capture_output=True, text=True, cwd=REPO, check=False, env=env)
+                                 capture_output=True, text=True, cwd=neutral, check=False, env=env)
             if out.returncode != 0:
                 print(out.stderr, file=sys.stderr)
                 return 1
             rows.append({**json.loads(out.stdout.strip().splitlines()[-1]), "code": label})
             r = rows[-1]
+            if not r["uvilar_file"].startswith(str(code)):
+                print(f"[{label}] ran {r['uvilar_file']}, not the code under {code}", file=sys.stderr)
+                return 1
             tag = f"[{label}] " if len(codes) > 1 else ""
             print(f"{tag}{r['model']:<18} {r['cameras']} cam {r['image_hw'][0]}×{r['image_hw'][1]}  "
                   f"params {r['params_m']:.2f} M  forward {r['forward_ms_per_frame']:.0f} ms/frame "
