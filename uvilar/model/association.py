@@ -110,15 +110,16 @@ class PerceptualUncertainty(nn.Module):
 
 
 class GlobalAssociation(nn.Module):
-    """``cosine_scale`` None: S = ⟨fv, fm⟩ / √D (eq. 4 as written). A value: S = cos(fv, fm) · s with a
+    """``cosine_scale`` None: the scaled dot product S = ⟨fv, fm⟩ / √D (``scaled_dot``), or eq. 4 as
+    written, S = ⟨fv, fm⟩ (``scaled_dot=False``). A value: S = cos(fv, fm) · s with a
     learned temperature s initialised at it. With the dot product the logits of a 1 m association
     row spread by ≈ 0.12 (|fv| ≈ √D after the view transform's LayerNorm, |fm| ≈ 1.7): after 200
     steps P peaked at 2× the uniform and eq. 7 stayed at log Nm (8.65 vs 8.76 nats), so the
     association supervised nothing."""
 
-    def __init__(self, use_uncertainty: bool, cosine_scale: float | None = None) -> None:
+    def __init__(self, use_uncertainty: bool, cosine_scale: float | None = None, scaled_dot: bool = True) -> None:
         super().__init__()
-        self.use_uncertainty = use_uncertainty
+        self.use_uncertainty, self.scaled_dot = use_uncertainty, scaled_dot
         self.scale = PositiveScale(cosine_scale) if cosine_scale is not None else None
         # the "lightweight CNN" on the 2-channel [S, U_tile] matrix: a 1×1 conv + ReLU
         self.mix = nn.Conv2d(2, 1, 1) if use_uncertainty else None
@@ -135,7 +136,9 @@ class GlobalAssociation(nn.Module):
             s = torch.einsum("bdi,bdj->bij", F.normalize(fv.flatten(2), dim=1), F.normalize(fm.flatten(2), dim=1))
             s = s * self.scale()
         else:
-            s = torch.einsum("bdi,bdj->bij", fv.flatten(2), fm.flatten(2)) / math.sqrt(d)
+            s = torch.einsum("bdi,bdj->bij", fv.flatten(2), fm.flatten(2))
+            if self.scaled_dot:
+                s = s / math.sqrt(d)
         if self.mix is not None and u is not None:
             # the 1×1 conv over the channel stack [S, tile(U_P)], evaluated by broadcasting so
             # that neither the tiled field nor the 2-channel stack (2·B·Nv·Nm floats) is built

@@ -11,9 +11,15 @@
    (exactly the trilinear interpolation of the rank-1 joint).
 3. Candidates (H_s × W_s × D_s) around the coarse pose; per candidate the map features are
    warped into the candidate's vehicle frame (the SE(2) warp T_θ of eq. 12, taken on the
-   visual cells so only Nv samples are needed) and compared with the visual features (L2);
-   D_fused = D_cost + λ·prior (eq. 13), 3D convolutions → C; softmax(C + γ·prior) and the
-   expectation over candidates → fine pose (eq. 14). Memory: B·D·Nv·(H_s·W_s·D_s) floats.
+   visual cells so only Nv samples are needed) and compared with the visual features (L2):
+   D_cost(cell, candidate). ``cost_mode="per_cell"`` (eq. 13 as written): D_fused = D_cost +
+   λ·repeat(unsqueeze(P_uncert)) per cell, a per-cell 1×1 network on D_fused and per-cell weights
+   from the visual features and U_P aggregate the cells (:class:`CellAggregation`), 3-D
+   convolutions over the candidates → C. ``cost_mode="mean"``: the weighted mean of D_cost over
+   the cells first, + λ·prior, then the convolutions. softmax(C + γ·prior) and the expectation
+   over candidates → fine pose (eq. 14); γ one learned scalar or predicted from the histograms'
+   entropies U_d (``gamma_mode="scene"``, :class:`SceneGamma`). Memory: B·D·Nv·(H_s·W_s) floats
+   per yaw candidate, B·Nv·H_s·W_s·D_s·hidden for the per-cell network.
 """
 
 from __future__ import annotations
@@ -108,7 +114,8 @@ class PoseDecoder(nn.Module):
         self.scale = PositiveScale(scale_init)
 
     def votes(self, log_p: Tensor, map_hw: int, map_resolution_m: Tensor, vis_points_m: Tensor,
-              weights: Tensor, cx: Tensor, cy: Tensor, cyaw: Tensor, window: bool = True) -> Tensor:
+              weights: Tensor, cx: Tensor, cy: Tensor, cyaw: Tensor, window: bool = True,
+              debias: bool = True) -> Tensor:
         """log_p [B, Nv, Nm]; vis_points_m [Nv, 2] or per sample [B, Nv, 2]; weights [B, Nv] (≥ 0)
         → weighted mean log-likelihood [B, Nφ, Nx, Ny].
 
@@ -118,7 +125,7 @@ class PoseDecoder(nn.Module):
         sampling and its backward pass touch (2r+1)² cells per visual cell instead of Nm (≈ 8×
         fewer for the ``fine`` ranges). ``window=False`` (or a window as large as the map) samples
         the whole map. log P is sampled with :func:`~uvilar.model.warp.sample_grid_quadratic`: plain bilinear
-        sampling pulls the votes to the lattice of the prior (its yaw, whole-cell shifts).
+        sampling (``debias=False``) pulls the votes to the lattice of the prior (its yaw, whole-cell shifts).
         """
         b, nv, _ = log_p.shape
         lp = (log_p.float() + math.log(map_hw * map_hw)).clamp(min=-10.0)  # log(P·Nm): 0 = uniform
@@ -146,7 +153,7 @@ class PoseDecoder(nn.Module):
             p = vis_points_m.expand(b, -1, -1)
             rot = torch.stack([c * p[..., 0] - s * p[..., 1], s * p[..., 0] + c * p[..., 1]], -1)  # [B, Nv, 2]
             pts = (grid_xy.view(1, 1, *grid_xy.shape) + rot.view(b, nv, 1, 1, 2)).reshape(b * nv, *grid_xy.shape)
-            v = sample_curvature_stack(stack, pts, x_max, y_max, res)[:, 0].view(b, nv, *grid_xy.shape[:2])
+            v = sample_curvature_stack(stack, pts, x_max, y_max, res, debias)[:, 0].view(b, nv, *grid_xy.shape[:2])
             out.append(torch.einsum("bvxy,bv->bxy", v, wn))
         return torch.stack(out, dim=1)
 
@@ -210,6 +217,73 @@ class FeatureEvidence(NamedTuple):
     weights: Tensor  # [B, Nv] ≥ 0: each cell's cost weight (0: not seen)
     map_valid: Tensor  # [B, 1, Hm, Wm] float: map cells inside the store
     resolution_m: Tensor  # [B] the map cells' size
+    uncertainty: Tensor | None = None  # [B, 1, Hv, Wv] U_P of the visual cells (per-cell cost weights)
+
+
+class CellAggregation(nn.Module):
+    """Eq. 13's "convolutional processing of D_fused" before the 3-D convolution over candidates:
+    D_fused [B, Ds, Hs·Ws, Nv] (kept per visual cell) → [B, Ds, Hs·Ws].
+
+    Each cell's fused cost passes a per-cell 1×1 network (shared over cells and candidates; it can
+    saturate the cost of a cell that matches nowhere, a robust kernel), and the cells are summed
+    with weights predicted per cell from its visual feature and U_P (``ctx`` [B, D + 1, Nv]; a 1×1
+    convolution, softmax-free: w = visible · exp(logit), normalized over the cells inside the map).
+    Both start as the identity and uniform weights, i.e. as the weighted mean of ``cost_mode="mean"``,
+    and learn which cells to count (lane markings and kerbs far ahead carry the heading)."""
+
+    def __init__(self, ctx_channels: int, hidden: int) -> None:
+        super().__init__()
+        self.hidden = hidden
+        self.cost_in = nn.Linear(2, hidden)  # [D_fused, U_P] of one cell at one candidate
+        self.cost_out = nn.Linear(hidden, 1)
+        nn.init.normal_(self.cost_out.weight, std=1e-3)
+        nn.init.zeros_(self.cost_out.bias)
+        self.weight_net = nn.Sequential(nn.Conv1d(ctx_channels, hidden, 1), nn.ReLU(inplace=True),
+                                        nn.Conv1d(hidden, 1, 1))
+        last = self.weight_net[2]
+        assert isinstance(last, nn.Conv1d)
+        nn.init.zeros_(last.weight)
+        if last.bias is not None:
+            nn.init.zeros_(last.bias)
+
+    def cell_weights(self, ctx: Tensor, visible_w: Tensor) -> Tensor:
+        """ctx [B, D + 1, Nv], visible_w [B, Nv] ≥ 0 → per-cell weights [B, Nv] (0 where not seen)."""
+        logit: Tensor = self.weight_net(ctx.float())[:, 0].clamp(-10.0, 10.0)
+        return visible_w.float() * torch.exp(logit)
+
+    def forward(self, d_fused: Tensor, inside: Tensor, weights: Tensor, u: Tensor) -> Tensor:
+        """d_fused [B, Ds, C, Nv], inside [B, Ds, C, Nv] (the warped cell lies in the map), weights
+        [B, Nv] (:meth:`cell_weights`), u [B, Nv] (U_P; zeros without PU) → [B, Ds, C]."""
+        ds = d_fused.shape[1]
+        out = []
+        w_in, b_in = self.cost_in.weight, self.cost_in.bias  # [h, 2], [h]
+        for k in range(ds):  # chunk over yaw candidates: B·C·Nv·hidden floats at a time
+            d = d_fused[:, k]
+            u_term = (u.float().unsqueeze(-1) * w_in[:, 1] + b_in).unsqueeze(1)  # [B, 1, Nv, h]
+            hid = F.relu(d.unsqueeze(-1) * w_in[:, 0] + u_term)
+            score = d + self.cost_out(hid)[..., 0]
+            w = weights.unsqueeze(1) * inside[:, k]
+            out.append((score * w).sum(-1) / w.sum(-1).clamp(min=1e-6))
+        return torch.stack(out, 1)
+
+
+class SceneGamma(nn.Module):
+    """γ of eq. 14 predicted per sample from the scene's localization uncertainty: the three
+    histograms' entropies U_d (eq. 10), each divided by log N_d (1 = uniform), → a small MLP →
+    softplus. Starts near 1 (the global scalar's initial value) and varies with the input."""
+
+    def __init__(self, hidden: int = 16) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(3, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 1))
+        last = self.net[2]
+        assert isinstance(last, nn.Linear)
+        nn.init.normal_(last.weight, std=0.1)
+        nn.init.constant_(last.bias, math.log(math.e - 1.0))  # softplus⁻¹(1)
+
+    def forward(self, entropies: Tensor, bins: Tensor) -> Tensor:
+        """entropies [B, 3] (nats), bins [3] (N_x, N_y, N_φ) → γ [B] > 0."""
+        gamma: Tensor = F.softplus(self.net(entropies.float() / torch.log(bins.float()))[:, 0])
+        return gamma
 
 
 class Registration(nn.Module):
@@ -227,14 +301,31 @@ class Registration(nn.Module):
                  hist_sigma_bins: float, cand_xy: int, cand_yaw: int, refine_m: float, refine_rad: float,
                  use_refinement: bool, use_prior: bool, vote_scale_init: float = 50.0,
                  cost_scale_init: float = 50.0, search_prior: bool = True, joint_sigma_bins: float | None = 0.0,
-                 posterior_sigma_steps: float = 0.0, yaw_weight_m_per_rad: float = 20.0) -> None:
+                 posterior_sigma_steps: float = 0.0, yaw_weight_m_per_rad: float = 20.0,
+                 cost_mode: str = "mean", gamma_mode: str = "global", cell_hidden: int = 16,
+                 coarse_regressor: str = "mode_residual", vote_debias: bool = True, train_centre: str = "mixed",
+                 sigma_mode: str = "mixture") -> None:
         """Histograms of ``bins_xy`` × ``bins_xy`` × ``bins_yaw`` bins over ±``range_m`` / ±``range_rad``
         (targets ``hist_sigma_bins`` wide); ``cand_xy`` × ``cand_xy`` × ``cand_yaw`` candidates over
         ±``refine_m`` / ±``refine_rad`` around the coarse pose (``use_refinement``), the joint prior
         in eqs. 13–14 (``use_prior``) and the GNSS search prior in the decoder (``search_prior``).
         ``joint_sigma_bins`` / ``posterior_sigma_steps`` / ``yaw_weight_m_per_rad`` shape the
-        losses (:meth:`loss`)."""
+        losses (:meth:`loss`). ``cost_mode`` "per_cell" | "mean" (eq. 13 per cell, or the mean over cells
+        first), ``gamma_mode`` "scene" | "global" (γ of eq. 14), ``coarse_regressor`` "mode_residual" |
+        "mlp" (:meth:`coarse_pose`), ``vote_debias`` (quadratic or plain bilinear vote sampling),
+        ``train_centre`` "mixed" | "coarse" (:meth:`training_centre`), ``sigma_mode`` "mixture" |
+        "posterior" (:meth:`estimate`)."""
         super().__init__()
+        for name, value, allowed in (("cost_mode", cost_mode, ("per_cell", "mean")),
+                                     ("gamma_mode", gamma_mode, ("scene", "global")),
+                                     ("coarse_regressor", coarse_regressor, ("mode_residual", "mlp")),
+                                     ("train_centre", train_centre, ("mixed", "coarse")),
+                                     ("sigma_mode", sigma_mode, ("mixture", "posterior"))):
+            if value not in allowed:
+                raise ValueError(f"Registration {name}={value!r}: choose one of {', '.join(allowed)}")
+        self.cost_mode, self.gamma_mode, self.coarse_regressor = cost_mode, gamma_mode, coarse_regressor
+        self.vote_debias, self.train_centre, self.sigma_mode = vote_debias, train_centre, sigma_mode
+        self.range_m, self.range_rad = range_m, range_rad
         self.register_buffer("cx", torch.linspace(-range_m, range_m, bins_xy), persistent=False)
         self.register_buffer("cy", torch.linspace(-range_m, range_m, bins_xy), persistent=False)
         self.register_buffer("cyaw", torch.linspace(-range_rad, range_rad, bins_yaw), persistent=False)
@@ -260,7 +351,9 @@ class Registration(nn.Module):
         self.register_buffer("off_xy", torch.linspace(-refine_m, refine_m, cand_xy), persistent=False)
         self.register_buffer("off_yaw", torch.linspace(-refine_rad, refine_rad, cand_yaw), persistent=False)
         self.lam = nn.Parameter(torch.tensor(-0.1))  # λ of eq. 13 (prior lowers the cost)
-        self.gamma = PositiveScale(1.0)  # γ of eq. 14
+        # γ of eq. 14: one scalar, or predicted from the entropies U_d
+        self.gamma: PositiveScale | SceneGamma = SceneGamma() if gamma_mode == "scene" else PositiveScale(1.0)
+        self.cells = CellAggregation(dim + 1, cell_hidden) if cost_mode == "per_cell" else None
         # the cost is a mean distance of unit vectors: candidates one step apart differ by ~0.01
         self.cost_scale = PositiveScale(cost_scale_init)
         # replicate padding: zero padding would let the convolution prefer the window's centre
@@ -308,9 +401,16 @@ class Registration(nn.Module):
         """Joint mode + the MLP on [p_x, p_y, p_φ] → (x_c, y_c, φ_c) [B, 3].
 
         The MLP (the paper's regressor on the histograms) adds a residual of at most one bin per
-        DoF: unbounded, it learnt the population's pose distribution instead of the evidence."""
+        DoF: unbounded, it learnt the population's pose distribution instead of the evidence.
+        ``coarse_regressor="mlp"`` is the paper's literal design: the MLP on the concatenated
+        histograms regresses the pose itself (its outputs in units of the histogram half-ranges)."""
+        hist = torch.cat([px, py, pyaw], -1)
+        if self.coarse_regressor == "mlp":
+            span = torch.tensor([self.range_m, self.range_m, self.range_rad], device=px.device, dtype=px.dtype)
+            coarse: Tensor = span * self.coarse_mlp(hist)
+            return coarse
         step = torch.tensor([self.step_xy, self.step_xy, self.step_yaw], device=px.device, dtype=px.dtype)
-        return self.joint_mode(joint_logits) + step * torch.tanh(self.coarse_mlp(torch.cat([px, py, pyaw], -1)))
+        return self.joint_mode(joint_logits) + step * torch.tanh(self.coarse_mlp(hist))
 
     def candidates(self, centre: Tensor) -> Tensor:
         """Candidate poses [B, Ds, Hs, Ws, 3] around ``centre`` [B, 3] (the coarse pose)."""
@@ -322,7 +422,10 @@ class Registration(nn.Module):
         """Where the candidates go during training: the coarse pose where it lies well inside the
         refinement window of the truth; elsewhere the truth plus a uniform offset of up to half the
         window. Early in training (and always in ``reloc``) the coarse pose is far from the truth,
-        so a window around it would hold no target and the refinement would never be trained."""
+        so a window around it would hold no target and the refinement would never be trained.
+        ``train_centre="coarse"``: always the coarse pose, as at inference."""
+        if self.train_centre == "coarse":
+            return coarse.detach()
         lim = torch.tensor([self.refine_m, self.refine_m, self.refine_rad], device=coarse.device, dtype=coarse.dtype)
         off = coarse.detach() - gt
         off = torch.cat([off[:, :2], torch.atan2(torch.sin(off[:, 2:]), torch.cos(off[:, 2:]))], -1)
@@ -340,33 +443,76 @@ class Registration(nn.Module):
         pr = pr / pr.sum(-1, keepdim=True).clamp(min=1e-20) * pr.shape[-1]
         return pr.view(cand.shape[:-1])
 
-    def cost(self, fv: Tensor, fm: Tensor, vis_points_m: Tensor, weights: Tensor, map_valid: Tensor,
-             map_resolution_m: Tensor, cand: Tensor) -> Tensor:
-        """Mean L2 feature distance per candidate → [B, Ds, Hs, Ws].
+    def cell_costs(self, fv: Tensor, fm: Tensor, vis_points_m: Tensor, map_valid: Tensor, map_resolution_m: Tensor,
+                   cand: Tensor) -> tuple[Tensor, Tensor]:
+        """D_cost of eq. 12 per visual cell and candidate: the L2 distance of each visual cell's
+        feature to the map feature where the candidate puts it → (dist [B, Ds, Hs·Ws, Nv], inside
+        [B, Ds, Hs·Ws, Nv] float: the warped cell lies inside the store).
 
         fv [B, D, Nv] and fm [B, D, Hm, Wm] unit-normalized; vis_points_m [Nv, 2] or [B, Nv, 2];
-        weights [B, Nv]; map_valid [B, 1, Hm, Wm].
-        The warped map features are normalized again: bilinear mixing shortens unit vectors
-        between cell centres, which made candidates on the map lattice (the prior's yaw) look closer.
-        """
+        map_valid [B, 1, Hm, Wm]. The warped map features are normalized again: bilinear mixing
+        shortens unit vectors between cell centres, which made candidates on the map lattice (the
+        prior's yaw) look closer."""
         b, ds, hs, ws, _ = cand.shape
-        out = []
+        dists, insides = [], []
         for k in range(ds):  # chunk over yaw candidates
             c = cand[:, k].reshape(b, hs * ws, 1, 3)
             pts = se2_apply(c, vis_points_m.view(-1, 1, vis_points_m.shape[-2], 2))  # [B, Hs·Ws, Nv, 2]
             warped = F.normalize(sample_crop(fm, pts, map_resolution_m).float(), dim=1)  # [B, D, Hs·Ws, Nv]
-            inside = sample_crop(map_valid, pts, map_resolution_m, mode="nearest")[:, 0]
+            insides.append(sample_crop(map_valid, pts, map_resolution_m, mode="nearest")[:, 0])
             # in float32: the 1e-8 that keeps sqrt differentiable at 0 underflows in fp16
-            dist = (warped - fv.float().unsqueeze(2)).pow(2).sum(1).add(1e-8).sqrt()
-            w = weights.unsqueeze(1) * inside
-            out.append((dist * w).sum(-1) / w.sum(-1).clamp(min=1e-6))
-        return torch.stack(out, 1).view(b, ds, hs, ws)
+            dists.append((warped - fv.float().unsqueeze(2)).pow(2).sum(1).add(1e-8).sqrt())
+        return torch.stack(dists, 1), torch.stack(insides, 1)
 
-    def refine(self, d_cost: Tensor, prior: Tensor, cand: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Eqs. 13–14 → (fine pose [B, 3], posterior [B, Ds, Hs, Ws], posterior std [B, 3])."""
-        d_fused = d_cost + self.lam * prior if self.use_prior else d_cost
+    def cost(self, fv: Tensor, fm: Tensor, vis_points_m: Tensor, weights: Tensor, map_valid: Tensor,
+             map_resolution_m: Tensor, cand: Tensor) -> Tensor:
+        """The weighted mean over cells of :meth:`cell_costs` (``cost_mode="mean"``) → [B, Ds, Hs, Ws];
+        weights [B, Nv]."""
+        b, ds, hs, ws, _ = cand.shape
+        dist, inside = self.cell_costs(fv, fm, vis_points_m, map_valid, map_resolution_m, cand)
+        w = weights.float().view(b, 1, 1, -1) * inside
+        return ((dist * w).sum(-1) / w.sum(-1).clamp(min=1e-6)).view(b, ds, hs, ws)
+
+    def fused_cost(self, fv: Tensor, fm: Tensor, vis_points_m: Tensor, weights: Tensor, map_valid: Tensor,
+                   map_resolution_m: Tensor, cand: Tensor, prior: Tensor, u: Tensor | None = None) -> Tensor:
+        """D_fused of eq. 13, aggregated over the cells → [B, Ds, Hs, Ws] (before the 3-D convolution).
+
+        ``per_cell``: λ·repeat(unsqueeze(P_uncert)) is added to every cell's D_cost and
+        :class:`CellAggregation` reduces the cells (weights from the visual features ``fv`` and
+        U_P ``u`` [B, Nv]); ``mean``: :meth:`cost` + λ·P_uncert. Without the pose prior
+        (``use_prior``) λ·P_uncert is left out."""
+        b, ds, hs, ws, _ = cand.shape
+        if self.cells is None:
+            d = self.cost(fv, fm, vis_points_m, weights, map_valid, map_resolution_m, cand)
+            return d + self.lam * prior if self.use_prior else d
+        dist, inside = self.cell_costs(fv, fm, vis_points_m, map_valid, map_resolution_m, cand)
+        if self.use_prior:  # repeat(unsqueeze(P_uncert)): the same prior value on every cell
+            dist = dist + self.lam * prior.reshape(b, ds, hs * ws, 1)
+        u_cells = u.float() if u is not None else torch.zeros_like(weights, dtype=torch.float32)
+        ctx = torch.cat([fv.float(), u_cells.unsqueeze(1)], 1)
+        w = self.cells.cell_weights(ctx, weights)
+        agg: Tensor = self.cells(dist, inside, w, u_cells)
+        return agg.view(b, ds, hs, ws)
+
+    def scene_gamma(self, px: Tensor, py: Tensor, pyaw: Tensor) -> Tensor:
+        """γ [B] of eq. 14: the learned scalar for every sample, or :class:`SceneGamma` of the entropies."""
+        if isinstance(self.gamma, SceneGamma):
+            u = torch.stack([entropy(px), entropy(py), entropy(pyaw)], -1)
+            bins = torch.tensor([px.shape[-1], py.shape[-1], pyaw.shape[-1]], device=px.device)
+            gamma: Tensor = self.gamma(u, bins)
+            return gamma
+        scalar: Tensor = self.gamma()
+        return scalar.expand(px.shape[0])
+
+    def refine(self, d_fused: Tensor, prior: Tensor, cand: Tensor,
+               gamma: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """The convolutions over the candidates and eq. 14: D_fused [B, Ds, Hs, Ws] (:meth:`fused_cost`)
+        → (fine pose [B, 3], posterior [B, Ds, Hs, Ws], posterior std [B, 3]); ``gamma`` [B] (None:
+        the learned scalar)."""
         c = -self.cost_scale() * d_fused + self.cost_net(d_fused.unsqueeze(1))[:, 0]
-        logits = (c + self.gamma() * prior if self.use_prior else c).float()
+        if gamma is None:
+            gamma = self.gamma().expand(c.shape[0]) if isinstance(self.gamma, PositiveScale) else c.new_ones(c.shape[0])
+        logits = (c + gamma.view(-1, 1, 1, 1) * prior if self.use_prior else c).float()
         b = logits.shape[0]
         post = torch.softmax(logits.reshape(b, -1), -1)
         flat = cand.reshape(b, -1, 3)
@@ -416,7 +562,7 @@ class Registration(nn.Module):
         keep, pts = visible_first(votes.weights > 0, votes.points_m)
         v = self.decoder.votes(torch.gather(log_p, 1, keep.unsqueeze(-1).expand(-1, -1, log_p.shape[-1])),
                                votes.map_hw, votes.resolution_m, pts, torch.gather(votes.weights, 1, keep),
-                               self.cx, self.cy, self.cyaw)
+                               self.cx, self.cy, self.cyaw, debias=self.vote_debias)
         joint = self.decoder(v, self.cx, self.cy, self.cyaw)
         px, py, pyaw = self.histograms(joint)
         coarse = self.coarse_pose(joint, px, py, pyaw)
@@ -433,11 +579,13 @@ class Registration(nn.Module):
         f = features
         keep, pts = visible_first(f.weights > 0, f.points_m)
         fv_keep = torch.gather(F.normalize(f.fv.flatten(2), dim=1), 2, keep.unsqueeze(1).expand(-1, f.fv.shape[1], -1))
-        d_cost = self.cost(fv_keep, F.normalize(f.fm, dim=1), pts, torch.gather(f.weights, 1, keep), f.map_valid,
-                           f.resolution_m, cand)
-        fine, post, std = self.refine(d_cost, prior, cand)
-        out.update(refine_centre=centre, candidates=cand, cost=d_cost, pose_fine=fine, posterior=post,
-                   posterior_std=std)
+        u_keep = torch.gather(f.uncertainty.flatten(1), 1, keep) if f.uncertainty is not None else None
+        d_fused = self.fused_cost(fv_keep, F.normalize(f.fm, dim=1), pts, torch.gather(f.weights, 1, keep),
+                                  f.map_valid, f.resolution_m, cand, prior, u_keep)
+        gamma = self.scene_gamma(px, py, pyaw)
+        fine, post, std = self.refine(d_fused, prior, cand, gamma)
+        out.update(refine_centre=centre, candidates=cand, cost=d_fused, pose_fine=fine, posterior=post,
+                   posterior_std=std, gamma=gamma)
         return out
 
     def loss(self, output: dict[str, Tensor], gt: Tensor, weights: dict[str, float]) -> dict[str, Tensor]:
@@ -505,5 +653,7 @@ class Registration(nn.Module):
         px, py, pyaw = output["hist_x"], output["hist_y"], output["hist_yaw"]
         if "pose_fine" in output:
             pose = output["pose_fine"]
+            if self.sigma_mode == "posterior":
+                return pose, output["posterior_std"]
             return pose, self.mixture_sigma(pose, output["posterior_std"], output["refine_centre"], px, py, pyaw)
         return output["pose_coarse"], self.hist_moments(px, py, pyaw)[1]

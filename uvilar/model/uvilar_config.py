@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 from uvilar.errors import UvilarError
 from uvilar.model.frontend import BEVConfig
@@ -32,13 +33,15 @@ class UViLARConfig(BEVConfig):
     # None: S = ⟨fv, fm⟩ / √D (eq. 4 as written); a value: cosine similarity × a learned temperature
     # initialised at it (the dot product left P within 2× of uniform after 200 steps)
     ga_cosine_scale: float | None = None
+    # with ga_cosine_scale null: True = the scaled dot product ⟨fv, fm⟩ / √D, False = eq. 4 literally ⟨fv, fm⟩
+    ga_scaled_dot: bool = True
     assoc_sigma_m: float = 1.0  # σ_i = assoc_sigma_m + assoc_sigma_per_m · range_i (eq. 6)
     assoc_sigma_per_m: float = 0.03
     la_anchors_per_side: int = 2  # M = anchors² windows
     la_window_px: int = 8  # H_p = W_p
     la_points: int = 16  # K pairs per window
     la_dim: int = 32
-    la_temperature: float = 0.1  # cosine logits / τ; τ = 1 is the paper's literal eq. 8
+    la_temperature: float = 0.1  # cosine logits / τ; τ = 1 is eq. 8 as written (the paper has no τ)
     # each visible cell's pose vote weighted by exp(−U_P) (False: equal weights; U_P then acts through
     # S_uncert and the loss only)
     pu_vote_weights: bool = True
@@ -69,6 +72,24 @@ class UViLARConfig(BEVConfig):
     refine_range_m: float | None = None  # Δx = Δy; None: max(1.5 m, two histogram bins)
     refine_range_deg: float | None = None  # Δφ; None: max(3°, two histogram bins)
     vote_scale_init: float = 50.0  # pose-decoder scale on the mean vote log-likelihood (learned)
+    # log P sampled with its bilinear curvature bias removed ("quadratic") or plainly ("bilinear")
+    vote_sampling: Literal["quadratic", "bilinear"] = "quadratic"
+    # the coarse pose: the joint mode + the histogram MLP bounded to one bin ("mode_residual"), or the
+    # paper's MLP on the concatenated histograms alone, unbounded ("mlp")
+    coarse_regressor: Literal["mode_residual", "mlp"] = "mode_residual"
+    # eqs. 12–13: "per_cell" keeps D_cost per visual cell, adds λ·P_uncert to every cell (repeat ∘ unsqueeze),
+    # and a learned aggregation (per-cell weights from the visual features and U_P, a per-cell 1×1 network
+    # on D_fused) feeds the 3-D convolution; "mean": the weighted mean over cells first (the earlier design,
+    # the default so that checkpoints written before load; configs/uvilar.yaml and configs/paper/ say per_cell)
+    registration_cost: Literal["per_cell", "mean"] = "mean"
+    cell_hidden: int = 16  # width of the per-cell networks of registration_cost: per_cell
+    # γ of eq. 14: "scene" = predicted from the histogram entropies U_d (eq. 10) by a small MLP, "global" = one scalar
+    registration_gamma: Literal["scene", "global"] = "global"
+    # where the candidates go in training: "mixed" = the coarse pose, or the truth + jitter where the coarse
+    # pose is far; "coarse" = always the coarse pose (as at inference)
+    refine_train_centre: Literal["mixed", "coarse"] = "mixed"
+    # σ per DoF: "mixture" of the fine posterior and the coarse histogram, or the fine posterior's std alone
+    sigma_estimate: Literal["mixture", "posterior"] = "mixture"
     cost_scale_init: float = 50.0  # registration scale on the mean feature distance (learned)
     # --- loss weights
     w_pu: float = 0.5
@@ -103,7 +124,7 @@ class UViLARConfig(BEVConfig):
         for name in ("cand_xy", "cand_yaw", "pose_bins_xy", "pose_bins_yaw"):
             if getattr(self, name) < 2:
                 raise bad(name, "needs at least 2 (bins and candidates span a range)")
-        for name in ("fusion_layers", "fusion_heads", "fusion_kv_stride", "la_anchors_per_side", "la_window_px",
+        for name in ("cell_hidden", "fusion_layers", "fusion_heads", "fusion_kv_stride", "la_anchors_per_side", "la_window_px",
                      "la_points", "la_dim"):
             if getattr(self, name) < 1:
                 raise bad(name, "must be ≥ 1")

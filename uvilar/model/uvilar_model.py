@@ -52,7 +52,7 @@ class UViLAR(BEVModel):
                                         c.fusion_cross_positions, c.fusion_map_positions) if c.fusion else None)
         use_pu = c.association and c.perceptual_uncertainty
         self.pu = PerceptualUncertainty(c.dim, in_channels) if use_pu else None
-        self.ga = GlobalAssociation(use_uncertainty=use_pu, cosine_scale=c.ga_cosine_scale)
+        self.ga = GlobalAssociation(use_uncertainty=use_pu, cosine_scale=c.ga_cosine_scale, scaled_dot=c.ga_scaled_dot)
         self.confidence = nn.Conv2d(c.dim, 1, 1) if c.vote_confidence else None
         self.la = (LocalAssociation(c.dim, c.la_dim, c.la_anchors_per_side, c.la_window_px, c.la_points,
                                     c.la_temperature) if c.association and c.local_association else None)
@@ -63,7 +63,10 @@ class UViLAR(BEVModel):
             cand_yaw=c.cand_yaw, refine_m=refine_m, refine_rad=refine_rad, use_refinement=c.registration,
             use_prior=c.pose_prior, vote_scale_init=c.vote_scale_init, cost_scale_init=c.cost_scale_init,
             search_prior=c.search_prior, joint_sigma_bins=c.joint_sigma_bins,
-            posterior_sigma_steps=c.posterior_sigma_steps, yaw_weight_m_per_rad=c.yaw_weight_m_per_rad)
+            posterior_sigma_steps=c.posterior_sigma_steps, yaw_weight_m_per_rad=c.yaw_weight_m_per_rad,
+            cost_mode=c.registration_cost, gamma_mode=c.registration_gamma, cell_hidden=c.cell_hidden,
+            coarse_regressor=c.coarse_regressor, vote_debias=c.vote_sampling == "quadratic",
+            train_centre=c.refine_train_centre, sigma_mode=c.sigma_estimate)
         self.register_buffer("vis_points", grid_cell_centers(self.hv, self.wv, x1, y1, r).reshape(-1, 2),
                              persistent=False)
         self.stride = c.assoc_stride()
@@ -114,7 +117,7 @@ class UViLAR(BEVModel):
             out["vote_confidence"] = conf[:, 0]
             vote_w, cost_w = vote_w * pool(conf).flatten(1).float(), cost_w * conf.flatten(1).float()
         votes = VoteEvidence(out["log_assoc"], self.assoc_points, vote_w, hm // k, bev_res * k)
-        features = FeatureEvidence(fv, fm, self.vis_points, cost_w, map_valid.float(), bev_res)
+        features = FeatureEvidence(fv, fm, self.vis_points, cost_w, map_valid.float(), bev_res, u)
         gt = batch["gt_pose_in_crop"].float() if self.training and "gt_pose_in_crop" in batch else None
         out.update(self.reg(votes, features, gt))  # §3.3, eqs. 10–14
         return out

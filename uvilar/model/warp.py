@@ -143,15 +143,19 @@ def curvature_stack(features: Tensor) -> Tensor:
 
 def sample_curvature_stack(
     stack: Tensor, points: Tensor, x_max_m: Tensor | float, y_max_m: Tensor | float,
-    resolution_m: Tensor | float,
+    resolution_m: Tensor | float, debias: bool = True,
 ) -> Tensor:
     """Sample a :func:`curvature_stack` of a grid whose extent is ``x_max_m``, ``y_max_m`` (the
-    original grid's, without the margin) → [B, C, P, Q], as :func:`sample_grid_quadratic`."""
+    original grid's, without the margin) → [B, C, P, Q], as :func:`sample_grid_quadratic`;
+    ``debias=False``: the plain bilinear samples (only the field's channels are sampled)."""
     x_max_m, y_max_m = x_max_m + 2 * resolution_m, y_max_m + 2 * resolution_m
     h, w = stack.shape[-2:]
     coords = points_to_grid_coords(points, h, w, x_max_m, y_max_m, resolution_m)
-    s = F.grid_sample(stack, coords.to(stack.dtype), mode="bilinear", padding_mode="zeros", align_corners=False)
     c = stack.shape[1] // 3
+    if not debias:
+        return F.grid_sample(stack[:, :c], coords.to(stack.dtype), mode="bilinear", padding_mode="zeros",
+                             align_corners=False)
+    s = F.grid_sample(stack, coords.to(stack.dtype), mode="bilinear", padding_mode="zeros", align_corners=False)
     f, sxx, syy = s[:, :c], s[:, c:2 * c], s[:, 2 * c:]
     # fractional position between the two cell centres that bilinear sampling mixes
     row = (coords[..., 1] + 1) * h / 2 - 0.5
