@@ -20,6 +20,11 @@ flip must mirror the map, the extrinsics and the camera order together, and the
 prior noise already randomizes the pose. Every random draw comes from a generator
 seeded by ``(seed, epoch, frame id)``: items are identical for any ``num_workers`` and
 any sampling order; call :meth:`LocalizationDataset.set_epoch` to vary them per epoch.
+
+Fresh priors (:meth:`LocalizationDataset.set_fresh_priors`, what training turns on for its
+training split): each item's prior is drawn afresh from the set's recorded noise model, seeded
+by ``(run seed, epoch, item index)`` (:class:`uvilar.datasets.noise.FreshPriors`), and the crop is
+cut around it. Without that call (validation, test, inference) items keep the stored priors.
 """
 
 from __future__ import annotations
@@ -36,7 +41,7 @@ from numpy.typing import NDArray
 from torch.utils.data import Dataset
 
 from uvilar.batch import IMAGENET_MEAN, IMAGENET_STD, Batch
-from uvilar.datasets.noise import stable_hash
+from uvilar.datasets.noise import FreshPriors, recorded_noise_model, stable_hash
 from uvilar.datasets.samples import Sample, SampleSet, read_sample_set, search_region
 from uvilar.errors import UvilarError
 from uvilar.geometry import relative
@@ -180,6 +185,7 @@ class LocalizationDataset(Dataset[dict[str, Any]]):
                                   "pass stores={key: path} (or --store KEY=PATH) with its new location")
         self._stores: dict[str, TileStore] = {}
         self._class_names: list[str] | None = None
+        self._fresh: FreshPriors | None = None
 
     @property
     def class_names(self) -> list[str]:
@@ -212,8 +218,34 @@ class LocalizationDataset(Dataset[dict[str, Any]]):
         return len(self.samples)
 
     def set_epoch(self, epoch: int) -> None:
-        """Change the augmentation draws (deterministically) for a new epoch."""
+        """Change the augmentation draws (and fresh priors) deterministically for a new epoch."""
         self.epoch = int(epoch)
+
+    @property
+    def fresh_priors(self) -> bool:
+        """True when items draw their priors afresh per epoch (:meth:`set_fresh_priors`)."""
+        return self._fresh is not None
+
+    def set_fresh_priors(self, enabled: bool, seed: int = 0) -> str:
+        """Draw every item's prior afresh per epoch (``enabled``) or keep the stored ones; returns a
+        line saying which is in effect and why (for a log, once per run).
+
+        The prior of item ``index`` in epoch ``e`` (:meth:`set_epoch`) comes from the set's recorded
+        noise model with its parameters and bounds, seeded by ``(seed, e, index)``
+        (:class:`uvilar.datasets.noise.FreshPriors`). A set without a noise model to redraw from
+        (``recorded`` GNSS fixes, ``fixed`` split-file priors, none) keeps its stored priors, and the
+        line says so."""
+        where = self.sample_set.path
+        if not enabled:
+            self._fresh = None
+            return f"training on the stored priors of {where} (data.fresh_priors: false)"
+        model, why = recorded_noise_model(self.sample_set.manifest.get("noise"), self.sample_set.search_radius_m,
+                                          self.sample_set.search_yaw_deg)
+        if model is None:
+            self._fresh = None
+            return f"training keeps the stored priors of {where}: {why}"
+        self._fresh = FreshPriors(model, [s.frame for s in self.samples], seed)
+        return f"training draws fresh priors for {where} each epoch: {why}, seed {seed}"
 
     def store(self, key: str) -> TileStore:
         """The opened store ``key`` (opened lazily, once per process)."""
@@ -236,7 +268,17 @@ class LocalizationDataset(Dataset[dict[str, Any]]):
         return crop.astype(np.float32) * np.float32(1.0 / 255.0), crop_valid(store, x, y, yaw, size, res), res
 
     def __getitem__(self, index: int) -> dict[str, Any]:
+        if self._fresh is not None:
+            return self.item(index, prior_pose=self.prior_at(index))
         return self.item(index)
+
+    def prior_at(self, index: int, epoch: int | None = None) -> NDArray[np.float64]:
+        """The prior item ``index`` is cropped around in ``epoch`` (default: the current one): a fresh
+        draw (:meth:`set_fresh_priors`) or the stored prior."""
+        i = int(index) + len(self) if int(index) < 0 else int(index)
+        if self._fresh is None:
+            return np.array(self.samples[i].prior_pose, dtype=np.float64)
+        return self._fresh.prior(self.epoch if epoch is None else int(epoch), i)
 
     def item(self, index: int, prior_pose: Any = None) -> dict[str, Any]:
         """Item ``index``; ``prior_pose`` (x_m, y_m, yaw_rad) replaces the recorded prior — the crop is

@@ -14,13 +14,21 @@ frame (longitudinal, lateral), matching how the paper perturbs poses and how lat
 longitudinal errors are reported; the drift model's bias lives in the world frame
 (east, north), as a GNSS receiver's does. ``search_radius_m`` / ``search_yaw_deg`` bound
 the prior error and become the model's search region.
+
+Training redraws (:class:`FreshPriors`): a training run draws every item's prior afresh each
+epoch from the noise model its set records (:func:`recorded_noise_model`), with the same model,
+parameters and bounds as the set's own draws, from a generator seeded by ``(run seed, epoch,
+item index)`` (``drift``: ``(run seed, epoch, hash(sequence))``, one walk per drive and epoch), so
+that a model cannot memorise one offset per frame and a resumed run draws what an uninterrupted
+one would. Sets whose priors were not drawn (``fixed``: a split file's; ``recorded``: a GNSS log's
+fixes) have no model to redraw from and keep their stored priors.
 """
 
 from __future__ import annotations
 
 import hashlib
 from collections import defaultdict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any, Protocol
 
@@ -154,6 +162,11 @@ def _independent(model: UniformNoise | GaussianNoise, frames: Sequence[Frame], s
     return priors
 
 
+def _sequence_key(sequence: str) -> int:
+    """The stable hash that seeds a drive's drift walk (with the seed, and a training epoch)."""
+    return stable_hash(f"sequence:{sequence}")
+
+
 @dataclass(frozen=True)
 class DriftConfig:
     bias_sigma_m: float = 2.0  # stationary std of the Gauss–Markov position bias (per axis)
@@ -214,20 +227,33 @@ class DriftNoise(_ConfiguredNoise):
             out[k] = (xy[0], xy[1], yaw)
         return out
 
+    def sequence_priors(self, frames: Sequence[Frame], idx: Sequence[int], rng: np.random.Generator
+                        ) -> dict[int, NDArray[np.float64]]:
+        """Priors of one drive's frames ``frames[i]`` (``i`` in ``idx``): one walk from ``rng``."""
+        # order by time (ties by id) so the walk is the same whatever order frames come in
+        order = sorted(idx, key=lambda i: (frames[i].timestamp_s, frames[i].frame_id))
+        times = np.array([frames[i].timestamp_s for i in order], dtype=np.float64)
+        err = self.errors(times, rng)
+        out: dict[int, NDArray[np.float64]] = {}
+        for k, i in enumerate(order):
+            gt = frames[i].pose
+            out[i] = np.array([gt[0] + err[k, 0], gt[1] + err[k, 1], float(wrap_angle(gt[2] + err[k, 2]))])
+        return out
+
     def draw(self, frames: Sequence[Frame], seed: int) -> NDArray[np.float64]:
-        by_sequence: dict[str, list[int]] = defaultdict(list)
-        for i, f in enumerate(frames):
-            by_sequence[f.sequence].append(i)
         priors = np.empty((len(frames), 3))
-        for seq, idx in by_sequence.items():
-            # order by time (ties by id) so the walk is the same whatever order frames come in
-            idx = sorted(idx, key=lambda i: (frames[i].timestamp_s, frames[i].frame_id))
-            times = np.array([frames[i].timestamp_s for i in idx], dtype=np.float64)
-            err = self.errors(times, frame_rng(seed, f"sequence:{seq}"))
-            for k, i in enumerate(idx):
-                gt = frames[i].pose
-                priors[i] = (gt[0] + err[k, 0], gt[1] + err[k, 1], float(wrap_angle(gt[2] + err[k, 2])))
+        for seq, idx in _by_sequence(frames).items():
+            rng = np.random.default_rng(np.random.SeedSequence([int(seed), _sequence_key(seq)]))
+            for i, prior in self.sequence_priors(frames, idx, rng).items():
+                priors[i] = prior
         return priors
+
+
+def _by_sequence(frames: Sequence[Frame]) -> dict[str, list[int]]:
+    by_sequence: dict[str, list[int]] = defaultdict(list)
+    for i, f in enumerate(frames):
+        by_sequence[f.sequence].append(i)
+    return by_sequence
 
 
 NOISE_MODELS: dict[str, Callable[[dict[str, Any]], NoiseModel]] = {
@@ -262,6 +288,80 @@ def get_noise_model(name: str, params: dict[str, Any] | None = None) -> NoiseMod
     except KeyError:
         raise UvilarError(f"unknown noise model {name!r}; choose one of {sorted(NOISE_MODELS)}") from None
     return factory(dict(params or {}))
+
+
+def recorded_noise_model(record: Mapping[str, Any] | None, search_radius_m: float, search_yaw_deg: float
+                         ) -> tuple[NoiseModel | None, str]:
+    """The noise model a sample set's manifest records (``noise {name, seed, params}``), to redraw its
+    priors from, and a line saying what training does with it: (model, why) or (None, why not).
+
+    None, keeping the stored priors, for priors that were not drawn (``recorded``: a GNSS log's
+    fixes; ``fixed``: a split file's), a model this uvilar does not have (``uniform`` of an exported
+    synthetic set) or parameters it cannot read, and a model whose bounds exceed the set's search
+    region (``search_radius_m`` / ``search_yaw_deg``; a drawn prior could then leave the ground truth
+    outside the region the crop was sized for)."""
+    if not record or not record.get("name"):
+        return None, "the set records no noise model"
+    name = str(record["name"])
+    if name == "recorded":
+        return None, "its priors are the recorded GNSS fixes (noise 'recorded')"
+    if name == "fixed":
+        return None, "its priors are fixed by the preparer (noise 'fixed', e.g. a split file's)"
+    if name not in NOISE_MODELS:
+        return None, f"its noise model {name!r} is not one of {sorted(NOISE_MODELS)}"
+    try:
+        model = get_noise_model(name, dict(record.get("params") or {}))
+    except (UvilarError, TypeError, ValueError) as e:
+        return None, f"its noise parameters cannot be read ({e})"
+    if model.search_radius_m > search_radius_m + 1e-9 or model.search_yaw_deg > search_yaw_deg + 1e-9:
+        return None, (f"its noise model {name!r} (±{model.search_radius_m:g} m / ±{model.search_yaw_deg:g}°) reaches "
+                      f"beyond the set's search region (±{search_radius_m:g} m / ±{search_yaw_deg:g}°)")
+    if not isinstance(model, (UniformNoise, GaussianNoise, DriftNoise)):
+        return None, f"its noise model {name!r} cannot be redrawn per item"
+    return model, (f"noise {name!r} (±{model.search_radius_m:g} m / ±{model.search_yaw_deg:g}°), "
+                   "redrawn per item and epoch")
+
+
+class FreshPriors:
+    """Training priors drawn afresh per (epoch, item) from a set's noise model (module docstring).
+
+    ``frames``: the items' frames, in item order; ``seed``: the run's seed (≥ 0). An independent
+    model (``fine``, ``reloc``, ``gaussian``) draws item ``index``'s offset from a generator seeded by
+    ``SeedSequence([seed, epoch, index])``; ``drift`` walks each drive once per epoch from
+    ``SeedSequence([seed, epoch, hash(sequence)])`` (cached for the current epoch). A prior depends
+    on nothing else: not on the order items are asked for, the process (loader workers, DDP ranks)
+    or what was drawn before.
+    """
+
+    def __init__(self, model: NoiseModel, frames: Sequence[Frame], seed: int) -> None:
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise UvilarError(f"train.seed = {seed!r}: fresh training priors need a whole number ≥ 0; set one, or "
+                              "keep the stored priors with --set data.fresh_priors=false")
+        if not isinstance(model, (UniformNoise, GaussianNoise, DriftNoise)):
+            raise UvilarError(f"noise model {model.name!r} cannot be redrawn per item")
+        if any(not f.has_gt for f in frames):
+            raise UvilarError("fresh priors are drawn around the ground truth; this set has frames without it")
+        self.model, self.frames, self.seed = model, list(frames), int(seed)
+        self._sequences = _by_sequence(self.frames) if isinstance(model, DriftNoise) else {}
+        self._epoch: int | None = None
+        self._walks: dict[str, dict[int, NDArray[np.float64]]] = {}
+
+    def prior(self, epoch: int, index: int) -> NDArray[np.float64]:
+        """The prior (x_m, y_m, yaw_rad) of item ``index`` in ``epoch``."""
+        if epoch < 0 or not 0 <= index < len(self.frames):
+            raise IndexError(f"epoch {epoch}, item {index} of {len(self.frames)}")
+        model, frame = self.model, self.frames[index]
+        if isinstance(model, DriftNoise):
+            if self._epoch != epoch:
+                self._epoch, self._walks = epoch, {}
+            seq = frame.sequence
+            if seq not in self._walks:
+                rng = np.random.default_rng(np.random.SeedSequence([self.seed, int(epoch), _sequence_key(seq)]))
+                self._walks[seq] = model.sequence_priors(self.frames, self._sequences[seq], rng)
+            return self._walks[seq][index].copy()
+        assert isinstance(model, (UniformNoise, GaussianNoise))
+        rng = np.random.default_rng(np.random.SeedSequence([self.seed, int(epoch), int(index)]))
+        return compose(frame.pose, model.offset(rng))
 
 
 def parse_params(items: Sequence[str]) -> dict[str, float]:
