@@ -6,7 +6,7 @@ A run file records everything needed to reproduce a run::
       name: uvilar            # a plugin of the `uvilar.models` entry-point group
       config: {dim: 64, ...}  # the plugin's config (unknown keys are errors)
     train: {epochs: 10, batch_size: 4, lr: 3.0e-4, ...}   # TrainConfig
-    data: {image_size: [128, 256], map_resolution_m: 0.5}  # DataConfig (how sets are read)
+    data: {image_size: [128, 256], map_resolution_m: 0.5, fresh_priors: true}  # DataConfig (how sets are read)
 
 A ``base: ../uvilar.yaml`` key merges this file over another. ``uvilar train`` writes the resolved file (data-derived fields filled in) to ``RUN/config.yaml``.
 
@@ -168,6 +168,9 @@ class DataConfig:
     max_cameras: int | None = None  # e.g. 1 to use only the first (front) camera
     train_augment: bool = True  # photometric jitter on the training split
     augment_strength: float = 0.3
+    # training items draw a fresh prior each epoch from the set's noise model, seeded by (train.seed,
+    # epoch, item index); false: the stored priors (validation and test always keep them)
+    fresh_priors: bool = True
 
     def __post_init__(self) -> None:
         size = self.image_size

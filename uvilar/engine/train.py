@@ -32,6 +32,12 @@ step; no checkpoint of a non-finite state is ever written. RUN is locked while a
 (``RUN/.lock``): a second ``uvilar train`` into it fails at once. RUN must be new, empty or a run:
 training never writes into a sample set, a store, predictions or a foreign folder.
 
+Training items draw a fresh prior each epoch from their set's noise model (``data.fresh_priors``,
+default true; :func:`fresh_priors_on`), seeded by (``train.seed``, epoch, item index): the loader's
+keys are ``(epoch, index)`` pairs (:class:`EpochKeys`, :class:`EpochItems`), so every worker and
+rank draws the same prior for an item, and a resumed run the prior an uninterrupted one drew.
+Validation items keep the stored priors.
+
 Under DDP (torchrun) each rank trains on its shard and validates its shard of the val split; the
 per-frame errors are gathered, so every rank gets the metrics of a single-process validation.
 BatchNorm is synchronised across ranks on CUDA (SyncBatchNorm). The process-group and random-state
@@ -116,6 +122,61 @@ class EpochSampler(Sampler[int]):
         return len(self.indices()) - self.start
 
 
+class EpochKeys(Sampler[tuple[int, int]]):
+    """An :class:`EpochSampler`'s indices as ``(epoch, index)`` keys of :class:`EpochItems`."""
+
+    def __init__(self, sampler: EpochSampler) -> None:
+        self.sampler = sampler
+
+    def __iter__(self) -> Iterator[tuple[int, int]]:
+        epoch = self.sampler.epoch
+        return ((epoch, i) for i in self.sampler)
+
+    def __len__(self) -> int:
+        return len(self.sampler)
+
+
+class EpochItems(Dataset[Any]):
+    """The training set as the loader reads it: item ``(epoch, index)`` is ``base[index]`` after
+    ``base.set_epoch(epoch)`` (where ``base`` has one). The epoch travels with every key, so each loader
+    worker — fresh each epoch or persistent — and each DDP rank draws that epoch's augmentation and
+    fresh priors, whatever state its copy of the dataset was pickled in."""
+
+    def __init__(self, base: Dataset[Any]) -> None:
+        self.base = base
+        self.epoch: int | None = None
+
+    def __len__(self) -> int:
+        return len(self.base)  # type: ignore[arg-type]
+
+    def __getitem__(self, key: tuple[int, int]) -> Any:
+        epoch, index = key
+        if epoch != self.epoch:
+            set_epoch = getattr(self.base, "set_epoch", None)
+            if callable(set_epoch):
+                set_epoch(epoch)
+            self.epoch = epoch
+        return self.base[index]
+
+
+def fresh_priors_on(dataset: Dataset[Any], enabled: bool, seed: int, info: DistInfo | None = None) -> bool:
+    """Turn per-epoch prior draws on (``enabled``: ``data.fresh_priors``) or off for a training set that
+    supports them (:meth:`uvilar.datasets.loader.LocalizationDataset.set_fresh_priors`), seeded by
+    ``seed`` (``train.seed``); rank 0 logs once what is in effect. Returns whether they are on (False
+    for datasets without the method, e.g. synthetic:N, which draws its own priors)."""
+    configure = getattr(dataset, "set_fresh_priors", None)
+    if not callable(configure):
+        return False
+    note = str(configure(enabled, seed))
+    on = bool(getattr(dataset, "fresh_priors", False))
+    if info is None or info.main:
+        if enabled and not on:
+            _log.warning("%s (data.fresh_priors)", note)
+        else:
+            _log.info("%s", note)
+    return on
+
+
 def fill_from_data(model_name: str, model_config: dict[str, Any], sample: dict[str, Any]) -> dict[str, Any]:
     """Set the data-derived fields (map channels, map resolution) that the plugin config declares."""
     cfg = dict(model_config)
@@ -189,7 +250,10 @@ def _run_dict(model_name: str, model_config: dict[str, Any], train: dict[str, An
 def resume_changes(state: dict[str, Any], run: RunConfig, model_config: dict[str, Any],
                    init_from: str | None) -> list[str]:
     """``["train.lr: 0.001 → 0.0003", ...]``: where ``run`` differs from the checkpoint's run."""
-    old = _run_dict(state["model_name"], state["model_config"], state.get("train_config"), state.get("data_config"))
+    old_data = state.get("data_config")
+    if isinstance(old_data, dict) and "fresh_priors" not in old_data:
+        old_data = {**old_data, "fresh_priors": False}  # a run from before the key trained on the stored priors
+    old = _run_dict(state["model_name"], state["model_config"], state.get("train_config"), old_data)
     new = _run_dict(run.model_name, model_config, run.train.to_dict(), run.data.to_dict())
     if init_from is not None:
         old["init_from"], new["init_from"] = state.get("init_from"), init_from
@@ -397,6 +461,8 @@ class _Trainer:
         self.params = [p for p in model.parameters() if p.requires_grad]
         self.opt = _optimizer(cfg, self.params)
         self.sampler = EpochSampler(len(train_set), cfg.seed, info.rank, info.world)  # type: ignore[arg-type]
+        # training items draw their priors per (seed, epoch, index); validation keeps the stored ones
+        fresh_priors_on(train_set, run.data.fresh_priors, cfg.seed, info)
         self.steps_per_epoch = math.ceil(len(self.sampler.indices()) / cfg.batch_size)
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, make_lr_lambda(cfg, self.steps_per_epoch))
         self.use_amp = cfg.amp and dev.type == "cuda"
@@ -486,11 +552,12 @@ class _Trainer:
         cfg, epoch = self.cfg, self.epoch
         self.sampler.epoch, self.sampler.start = epoch, self.batch_in_epoch * cfg.batch_size
         set_epoch = getattr(self.train_set, "set_epoch", None)
-        if callable(set_epoch):  # LocalizationDataset: per-epoch augmentation draws
+        if callable(set_epoch):  # LocalizationDataset: per-epoch augmentation and prior draws
             set_epoch(epoch)
         # its own generator: creating the iterator must not draw from the global RNG, or a
-        # resumed run would see a different random sequence than an uninterrupted one
-        loader = DataLoader(self.train_set, batch_size=cfg.batch_size, sampler=self.sampler,
+        # resumed run would see a different random sequence than an uninterrupted one. The keys
+        # carry the epoch into the loader workers (EpochItems)
+        loader = DataLoader(EpochItems(self.train_set), batch_size=cfg.batch_size, sampler=EpochKeys(self.sampler),
                             collate_fn=self.collate_fn, num_workers=cfg.num_workers, drop_last=False,
                             generator=torch.Generator().manual_seed(cfg.seed + epoch))
         self.model.train()
