@@ -33,6 +33,9 @@ MODELS: dict[str, tuple[str, dict[str, Any]]] = {
                           "cand_xy": 5, "cand_yaw": 3, "vote_confidence": True}),
     "template-matching": ("template-matching", {**FRONT, "num_rotations": 5}),
 }
+# eqs. 12–14 as written (registration_cost: per_cell, registration_gamma: scene): their own parameters
+MODELS["uvilar-paper-registration"] = ("uvilar", {**MODELS["uvilar"][1], "registration_cost": "per_cell",
+                                                  "registration_gamma": "scene"})
 
 
 def state_shapes(name: str) -> dict[str, list[int]]:
