@@ -595,7 +595,7 @@ def plot_curves(rows: dict[str, dict[str, Any]], setting: str, path: Path) -> bo
     for ax, (label, key) in zip(axes.flat, CURVE_METRICS, strict=False):
         for k, (m, runs) in enumerate(groups.items()):
             c = colours(k % 10)
-            for kind, style, suffix, alpha in (("curve", "o-", "", 0.2), ("curve_zero", "s--", " (zero images)", 0.08)):
+            for kind, style, suffix, alpha in (("curve", "o-", "", 0.2), ("curve_zero", "s--", ", zero images", 0.08)):
                 series = [{p["step"]: p[key] for p in r.get(kind) or [] if math.isfinite(p.get(key, NAN))} for r in runs]
                 series = [s for s in series if s]
                 if not series:
@@ -750,10 +750,9 @@ def statistics_md(stats: Mapping[str, Any], setting: str) -> list[str]:
                   "|" + "---|" * (4 + len(DOFS))]
         for m, b in stats["bootstrap"].items():
             cells = []
-            for lab, _, u in DOFS:
+            for lab, _, _ in DOFS:
                 d = b[lab]
-                digits = 2 if u == "°" else 3
-                cell = (f"{d['diff']:+.{digits}f} [{d['lo']:+.{digits}f}, {d['hi']:+.{digits}f}]"
+                cell = (f"{d['diff']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}]"
                         if math.isfinite(d["diff"]) else "—")
                 cells.append(f"**{cell}**" if d["excludes_zero"] else cell)
             better = " / ".join(f"{b[lab]['seeds_better']}/{b[lab]['seeds_paired']}" for lab, _, _ in DOFS)
