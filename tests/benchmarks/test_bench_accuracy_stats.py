@@ -103,3 +103,12 @@ def test_the_variants_are_the_demo_model_with_their_overlays(bench, tmp_path) ->
     assert seed0["model"]["config"]["pose_range_m"] == 4.0 and seed0["model"]["config"]["w_joint"] == 0.0
     s1 = bench.config_for("baseline", "fine", tmp_path, seed=1)
     assert s1.name == "baseline-fine-s1.yaml" and yaml.safe_load(s1.read_text())["train"] == {"seed": 1}
+
+
+def test_a_variant_switch_missing_from_the_model_config_is_named(bench, monkeypatch) -> None:
+    monkeypatch.setitem(bench.VARIANTS, "uvilar-next", ("uvilar", {"no_such_switch": True, "w_ga": 1.0}))
+    monkeypatch.setitem(bench.VARIANTS, "uvilar-bad", ("uvilar", {"w_ga": -1.0}))
+    problems = bench.check_variants(["uvilar", "baseline", "uvilar-next", "uvilar-bad"])
+    assert len(problems) == 2
+    assert problems[0].startswith("uvilar-next: no_such_switch not (yet) a field of UViLARConfig")
+    assert problems[1].startswith("uvilar-bad: UViLARConfig refuses")
