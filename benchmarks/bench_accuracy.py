@@ -724,7 +724,7 @@ def statistics_md(stats: Mapping[str, Any], setting: str) -> list[str]:
     """results.md's sections of :func:`seed_statistics`: the spread over seeds, the paired bootstrap."""
     lines = []
     seeds = sorted({s for m in stats["models"].values() for s in m["seeds"]})
-    head = ["model", "seeds", *(c for c, _ in COLUMNS), *(f"{g} gain" for g, _ in GAINS)]
+    head = ["model", "seeds", *(c for c, _ in COLUMNS), *(f"{g} gain (%)" for g, _ in GAINS)]
     lines += [f"### Over seeds ({setting}: seeds {', '.join(map(str, seeds))}, step {stats['step']})", "",
               "Mean ± sample std (min – max) over the seeds of each model, at the last step every run has reached; "
               "gains (%) are per seed, then averaged, against the better of the blind controls evaluated at that "
