@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
+import pytest
 import torch
 import torch.nn.functional as F
 
@@ -93,11 +94,13 @@ def test_argmax_yaw_is_not_pinned_to_the_prior_bin() -> None:
     assert (k - true_k).abs().max() <= 1
 
 
-def test_registration_fed_perfect_features_recovers_an_offset() -> None:
+@pytest.mark.parametrize("cost_mode", ["mean", "per_cell"])
+def test_registration_fed_perfect_features_recovers_an_offset(cost_mode: str) -> None:
     """Map features at the true pose are the visual features; the refinement around a coarse pose
-    that is off by up to a histogram bin must find the truth (cost scale 7.5 gave slope 0.21)."""
+    that is off by up to a histogram bin must find the truth (cost scale 7.5 gave slope 0.21), with
+    the mean over cells and with eq. 13's per-cell cost (untrained: its initial aggregation)."""
     torch.manual_seed(0)
-    reg = fine_registration()
+    reg = fine_registration(cost_mode=cost_mode)
     b, d = 16, 16
     fm = F.normalize(F.avg_pool2d(torch.randn(b, d, HM + 4, HM + 4), 5, 1), dim=1)  # a smooth random field
     gt = true_poses(b, seed=3)
@@ -106,8 +109,10 @@ def test_registration_fed_perfect_features_recovers_an_offset() -> None:
     coarse = gt + (torch.rand(b, 3) * 2 - 1) * torch.tensor([0.5, 0.5, math.radians(1.0)])
     cand = reg.candidates(coarse)
     with torch.no_grad():
-        cost = reg.cost(fv, fm, VIS, torch.ones(b, VIS.shape[0]), torch.ones(b, 1, HM, HM), torch.ones(b), cand)
-        fine, _, _ = reg.refine(cost, torch.ones_like(cost), cand)
+        prior = torch.ones(cand.shape[:-1])
+        cost = reg.fused_cost(fv, fm, VIS, torch.ones(b, VIS.shape[0]), torch.ones(b, 1, HM, HM), torch.ones(b), cand,
+                              prior)
+        fine, _, _ = reg.refine(cost, prior, cand)
     for k in range(3):
         assert slope(fine[:, k] - coarse[:, k], gt[:, k] - coarse[:, k]) > 0.8
     assert (fine[:, 2] - gt[:, 2]).abs().mean() < math.radians(0.3)

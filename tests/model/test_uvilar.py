@@ -128,9 +128,18 @@ def test_exact_cell_joint_loss_is_the_nll_of_the_true_cell(tiny: Callable[..., U
     assert 0 < off_blurred < 0.5 * float(exact.reg.joint_loss(peaked(k - 1), gt))
 
 
-def test_a_tiny_model_overfits_a_tiny_batch(tiny: Callable[..., UViLAR]) -> None:
+# the paper's equations as written (README "The paper and this code"), but eq. 4 as a scaled dot
+# product: with the literal ⟨fv, fm⟩ this tiny model (dim 16) does not fit the two samples in 100 steps
+# (1.44 m / 1.42 m off, against 0.01 m / 0.06 m with the scale)
+PAPER = {"registration_cost": "per_cell", "registration_gamma": "scene", "ga_scaled_dot": True, "la_temperature": 1.0,
+         "w_joint": 0.0, "w_posterior": 0.0, "search_prior": False, "pu_vote_weights": False,
+         "coarse_regressor": "mlp", "vote_sampling": "bilinear"}
+
+
+@pytest.mark.parametrize("switches", [{}, PAPER], ids=["default", "paper"])
+def test_a_tiny_model_overfits_a_tiny_batch(switches: dict[str, object], tiny: Callable[..., UViLAR]) -> None:
     batch = synthetic_batch(n=2, seed=3)
-    model = tiny()
+    model = tiny(**switches)
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
     for _ in range(100):
         loss = model.loss(batch, model(batch))["total"]

@@ -228,7 +228,7 @@ class CellAggregation(nn.Module):
     saturate the cost of a cell that matches nowhere, a robust kernel), and the cells are summed
     with weights predicted per cell from its visual feature and U_P (``ctx`` [B, D + 1, Nv]; a 1×1
     convolution, softmax-free: w = visible · exp(logit), normalized over the cells inside the map).
-    Both start as the identity and uniform weights, i.e. as the weighted mean of ``cost_mode="mean"``,
+    Both start exactly as the identity and uniform weights, i.e. as the weighted mean of ``cost_mode="mean"``,
     and learn which cells to count (lane markings and kerbs far ahead carry the heading)."""
 
     def __init__(self, ctx_channels: int, hidden: int) -> None:
@@ -236,7 +236,9 @@ class CellAggregation(nn.Module):
         self.hidden = hidden
         self.cost_in = nn.Linear(2, hidden)  # [D_fused, U_P] of one cell at one candidate
         self.cost_out = nn.Linear(hidden, 1)
-        nn.init.normal_(self.cost_out.weight, std=1e-3)
+        # exactly zero: neighbouring candidates' mean costs differ by ~0.01, so even a 1e-3 init
+        # perturbed the yaw read-out (slope 0.58 instead of > 0.8 on perfect features)
+        nn.init.zeros_(self.cost_out.weight)
         nn.init.zeros_(self.cost_out.bias)
         self.weight_net = nn.Sequential(nn.Conv1d(ctx_channels, hidden, 1), nn.ReLU(inplace=True),
                                         nn.Conv1d(hidden, 1, 1))
