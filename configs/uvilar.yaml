@@ -1,4 +1,5 @@
-# U-ViLAR, monocular, sized to train on a 2-core CPU (see README "Model" for GPU sizes).
+# U-ViLAR, monocular, mid-sized: a workstation GPU or a patient CPU. The paper-sized configs are
+# configs/paper/ (README "Paper-scale configs"); the CPU budget is configs/demo/.
 # How the settings scale (B = batch, Nv = visual BEV cells, Nm = map BEV cells):
 #   data.image_size         backbone time ∝ H·W·cameras
 #   bev_*_range_m / bev_resolution_m   Nv = (range / res)²; view transform ∝ Nv·pillars·points
@@ -21,6 +22,8 @@ model:
     pose_range_deg: 8.0
     cand_xy: 7
     cand_yaw: 5
+    registration_cost: per_cell     # eqs. 12–13 as written (README "The paper and this code")
+    registration_gamma: scene       # eq. 14's γ from the scene's entropies
 train:
   epochs: 20
   batch_size: 2                     # B; similarity, vote and cost memory ∝ B (≈ 2.5 GB peak at B = 2 on CPU)

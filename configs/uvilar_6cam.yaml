@@ -10,6 +10,8 @@ model:
     bev_y_range_m: [-16.0, 16.0]
     pose_range_m: 8.0
     pose_range_deg: 8.0
+    registration_cost: per_cell     # eqs. 12–13 as written (README "The paper and this code")
+    registration_gamma: scene
 train:
   epochs: 20
   batch_size: 2

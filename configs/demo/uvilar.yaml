@@ -16,6 +16,10 @@ model:
     # still costs lateral and heading at this budget (200 steps: 0.41 m / 0.98° with, 0.33 m / 0.92°
     # without), so it is off here. configs/uvilar.yaml keeps the paper's full model.
     fusion: false
+    # the weighted mean over cells and one γ (the earlier registration; per_cell / scene are
+    # configs/uvilar.yaml's): see benchmarks/results/accuracy/results.md for the comparison
+    registration_cost: mean
+    registration_gamma: global
     w_joint: 5.0
     w_posterior: 3.0
     w_ga: 0.2
