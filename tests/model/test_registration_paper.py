@@ -92,7 +92,7 @@ def test_per_cell_registration_learns_to_ignore_the_cells_of_another_place_where
         results[mode] = errors(reg, seed=99)
     (pos_cell, yaw_cell), (pos_mean, yaw_mean) = results["per_cell"], results["mean"]
     assert pos_cell < 0.3 and yaw_cell < 0.6, results  # the truth, in x, y and yaw
-    # pulled towards the decoy (measured: 0.62 m / 0.98°, halfway; per-cell 0.02 m / 0.17°)
+    # pulled towards the decoy (measured: 0.62 m / 0.98°, halfway; per-cell 0.01 m / 0.29°)
     assert pos_mean > 0.4 and yaw_mean > 0.7, results
     assert pos_mean > 5 * pos_cell and yaw_mean > 3 * yaw_cell, results
 
