@@ -1,6 +1,8 @@
 # Table a2 S2: LA + GA without perceptual uncertainty (plain similarity matrix).
-# Same model, training and data as configs/uvilar.yaml (its base) except the switches below.
-base: ../uvilar.yaml
+# The paper ran Tables a1–a3 "using multi-view images" on nuScenes with its HD map: the same model,
+# training and data as configs/paper/nuscenes_6cam_hdmap_fine.yaml (its base) except the switches below.
+# (benchmarks/bench_accuracy.py reads only the switches of model.config, at its own demo size.)
+base: ../paper/nuscenes_6cam_hdmap_fine.yaml
 model:
   name: uvilar
   config:
