@@ -884,6 +884,8 @@ def main() -> int:
     p.add_argument("--bootstrap-seed", type=int, default=0, help="seed of the bootstrap's resampling")
     p.add_argument("--force-eval", action="store_true",
                    help="evaluate again where an evaluation of the same checkpoint step is already on disk")
+    p.add_argument("--blind", default=",".join(BLIND),
+                   help="image-blind controls of the main models' final evaluation (each one more evaluation)")
     p.add_argument("--no-ablations", action="store_true")
     p.add_argument("--ablation-settings", default="fine", help="settings in which the ablations run")
     p.add_argument("--ablation-steps", type=int, default=None,
@@ -965,6 +967,7 @@ def main() -> int:
 
     # the main comparison in every setting first, round-robin by chunk so that every (model, seed) has the
     # same progress; then the ablations (an interrupted invocation keeps the former)
+    main_blind = tuple(b for b in args.blind.split(",") if b)
     for setting in settings:
         train_set, test_set = prepare(setting)
         steps = args.steps if setting == "fine" or args.reloc_steps is None else args.reloc_steps
@@ -976,7 +979,7 @@ def main() -> int:
                         continue
                     key = row_key(m, seed)
                     try:
-                        row = advance(m, setting, train_set, test_set, steps, stop, steps, args.out, seed, BLIND,
+                        row = advance(m, setting, train_set, test_set, steps, stop, steps, args.out, seed, main_blind,
                                       rows.get(key), args.force_eval)
                     except subprocess.CalledProcessError as e:
                         _failed(m, setting, seed, stop, e)
