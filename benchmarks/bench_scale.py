@@ -407,6 +407,7 @@ def markdown(summaries: list[dict[str, Any]], extras: list[dict[str, Any]], meta
     lines = [
         "# Scale benchmark: paper-sized configs",
         "",
+        *([] if meta.get("complete", True) else ["**Incomplete: the run was stopped; the cases measured so far.**", ""]),
         f"`{meta['command']}` — {meta['machine']}, torch {meta['torch']}, {args.threads} threads, "
         f"{meta['date']}, {meta['total_s']:.0f} s in all; load average {meta['load_average_before']:.1f} before, "
         f"{meta['load_average_after']:.1f} after (a shared machine: the times are indicative only). Synthetic "
@@ -533,11 +534,6 @@ def main() -> int:
         print(json.dumps(child(json.loads(args.child))))
         return 0
 
-    import torch
-
-    from uvilar.engine.config import load_run_config
-    from uvilar.io import write_text_atomic
-
     t0 = time.perf_counter()
     batches = [int(b) for b in args.batches.split(",")] if args.batches else None
     cases = [c for group in args.cases.split(",") for c in CASES[group.strip()]]
@@ -565,6 +561,19 @@ def main() -> int:
                 print(f"{r['wall_s']:.0f} s: {inf}train step {r['train_step_s']:.2f} s{clean}, "
                       f"peak {r['train_peak_mb']:.0f} MB{gf}", flush=True)
         summaries.append(summarize(name, raw[name], args))
+        write_outputs(args, cases, raw, summaries, t0, load_before, final=False)  # what is done so far
+    write_outputs(args, cases, raw, summaries, t0, load_before, final=True)
+    return 0 if all("error" not in s for s in summaries) else 1
+
+
+def write_outputs(args: argparse.Namespace, cases: list[Case], raw: dict[str, dict[int, dict[str, Any]]],
+                  summaries: list[dict[str, Any]], t0: float, load_before: float, final: bool) -> None:
+    """results.json and results.md of the cases measured so far (after each case: a killed run keeps them)."""
+    import torch
+
+    from uvilar.engine.config import load_run_config
+    from uvilar.io import write_text_atomic
+
     by_name = {s["name"]: s for s in summaries}
     extras = []
     for case in cases:
@@ -581,12 +590,12 @@ def main() -> int:
         pass
     machine = (f"{torch.cuda.get_device_name(0)}" if args.device.startswith("cuda") and torch.cuda.is_available()
                else f"{cpu_name}, {os.cpu_count()} cores visible")
-    mem_method = memory_method(args.device)
     meta = {"command": " ".join(["python benchmarks/bench_scale.py", *sys.argv[1:]]), "machine": machine,
             "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"), "total_s": time.perf_counter() - t0,
-            "memory_method": mem_method, "device": args.device, "threads": args.threads, "amp": args.amp,
-            "gpu_mem_gb": args.gpu_mem_gb, "margin": args.margin, "util": args.util, "gpus_tflops": GPUS_TFLOPS,
-            "epoch_frames": EPOCH_FRAMES, "load_average_before": load_before, "load_average_after": os.getloadavg()[0],
+            "complete": final, "memory_method": memory_method(args.device), "device": args.device,
+            "threads": args.threads, "amp": args.amp, "gpu_mem_gb": args.gpu_mem_gb, "margin": args.margin,
+            "util": args.util, "gpus_tflops": GPUS_TFLOPS, "epoch_frames": EPOCH_FRAMES,
+            "load_average_before": load_before, "load_average_after": os.getloadavg()[0],
             "cases": [asdict(c) for c in cases]}
     md = markdown(summaries, extras, meta, args)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -594,9 +603,9 @@ def main() -> int:
         {"meta": meta, "summary": summaries, "at_bev_cells_extrapolated": extras,
          "raw": {n: {str(b): r for b, r in rs.items()} for n, rs in raw.items()}}, indent=2))
     write_text_atomic(args.out / "results.md", md)
-    print(md)
-    print(f"wrote {args.out / 'results.md'} and results.json ({meta['total_s']:.0f} s)")
-    return 0 if all("error" not in s for s in summaries) else 1
+    if final:
+        print(md)
+        print(f"wrote {args.out / 'results.md'} and results.json ({meta['total_s']:.0f} s)")
 
 
 if __name__ == "__main__":
