@@ -27,7 +27,7 @@ model:
     pose_bins_yaw: 17
     # Association cells: the coarse bin, 2 m (the default for 2 m bins): 32 × 32 visual × 64 × 64 map
     # cells, 4.2 M scores a sample. Its batch-1 training step takes 8.1 GB here (fp32: 0.7 GB + 7.4 GB a
-    # sample, most of it the per-cell registration over the 128 × 128 BEV; an 80 GB GPU with 20 % kept free
+    # sample, more than the fine config's 4.5 GB: 2.3× its visual cells, 128 × 128; an 80 GB GPU with 20 % kept free
     # fits a batch of 8). Memory ∝ B·Nv·Nm: at 1 m (16×) the batch-1 step took 10.6 GB, more than the ~8 GB
     # configs/paper/ allows itself on this shared 24 GB machine (benchmarks/bench_scale.py). On an 80 GB
     # GPU, assoc_cell_m: 0.5 (the BEV's resolution, 256× the 2 m similarity, 1.1 G scores a sample) costs
