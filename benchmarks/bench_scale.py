@@ -237,19 +237,25 @@ def child(spec: dict[str, Any]) -> dict[str, Any]:
     opt.step()
     opt.zero_grad(set_to_none=True)
     scaler = torch.amp.GradScaler("cuda", enabled=amp)
+
+    def train_step() -> torch.Tensor:
+        """One step as uvilar.engine.train runs it: autocast forward + loss, scaled backward, clip, AdamW."""
+        with torch.autocast(device_type=dev.type, dtype=torch.float16, enabled=amp):
+            loss = model.loss(batch, model(batch))["total"]
+        scaler.scale(loss).backward()
+        scaler.unscale_(opt)
+        torch.nn.utils.clip_grad_norm_(params, run.train.grad_clip_norm or float("inf"))
+        scaler.step(opt)
+        scaler.update()
+        opt.zero_grad(set_to_none=True)
+        return loss.detach()
+
     out["peak_reset"] = reset()
     fc = FlopCounterMode(display=False) if count else None
     sync()
     t = time.perf_counter()
     with fc if fc is not None else _null():
-        with torch.autocast(device_type=dev.type, dtype=torch.float16, enabled=amp):
-            loss = model.loss(batch, model(batch))["total"]
-        scaler.scale(loss).backward()
-    scaler.unscale_(opt)
-    torch.nn.utils.clip_grad_norm_(params, run.train.grad_clip_norm or float("inf"))
-    scaler.step(opt)
-    scaler.update()
-    opt.zero_grad(set_to_none=True)
+        loss = train_step()
     sync()
     out["train_step_s"] = time.perf_counter() - t
     out["train_step_counted"] = fc is not None  # timed with the FLOP counter on
@@ -263,14 +269,7 @@ def child(spec: dict[str, Any]) -> dict[str, Any]:
         sync()
         t = time.perf_counter()
         for _ in range(int(spec["steps"])):
-            with torch.autocast(device_type=dev.type, dtype=torch.float16, enabled=amp):
-                loss = model.loss(batch, model(batch))["total"]
-            scaler.scale(loss).backward()
-            scaler.unscale_(opt)
-            torch.nn.utils.clip_grad_norm_(params, run.train.grad_clip_norm or float("inf"))
-            scaler.step(opt)
-            scaler.update()
-            opt.zero_grad(set_to_none=True)
+            loss = train_step()
         sync()
         out["steps_per_s"] = int(spec["steps"]) / (time.perf_counter() - t)
         out["samples_per_s"] = out["steps_per_s"] * bsz

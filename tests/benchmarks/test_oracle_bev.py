@@ -3,10 +3,7 @@ information-ceiling figures would say nothing about the models."""
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -14,17 +11,12 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-PATH = Path(__file__).resolve().parents[2] / "benchmarks" / "oracle_bev.py"
+from .conftest import load_benchmark
 
 
 @pytest.fixture(scope="module")
 def oracle():
-    spec = importlib.util.spec_from_file_location("oracle_bev", PATH)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["oracle_bev"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("oracle_bev")
 
 
 def test_the_search_recovers_a_known_offset_in_x_y_and_yaw(oracle) -> None:

@@ -34,6 +34,8 @@ from uvilar.errors import UsageError, UvilarError
 from uvilar.geometry import relative
 from uvilar.sim.synthetic import SyntheticLocalizationDataset, export_sample_set
 
+from .test_train import assert_same_state
+
 BOUND_M, BOUND_DEG = 3.0, 3.0  # the sets' noise bounds (and search region)
 TRAIN = [f"synthetic/{i:06d}" for i in range(6)]
 
@@ -240,14 +242,6 @@ class Recording:
         batch = collate(items)
         self.batches.append(dict(zip(batch["frame_id"], batch["prior_pose"].numpy(), strict=True)))
         return batch
-
-
-def assert_same_state(a: dict[str, Any], b: dict[str, Any]) -> None:
-    for k, v in a["state_dict"].items():
-        assert torch.equal(b["state_dict"][k], v), k
-    for i, s in a["optimizer"]["state"].items():
-        for k, v in s.items():
-            assert torch.equal(b["optimizer"]["state"][i][k], v), (i, k)
 
 
 def test_training_draws_fresh_priors_and_resumes_bit_exactly_across_an_epoch(
