@@ -17,7 +17,9 @@ model:
     # without), so it is off here. configs/uvilar.yaml keeps the paper's full model.
     fusion: false
     # the weighted mean over cells and one γ (the earlier registration; per_cell / scene are
-    # configs/uvilar.yaml's): see benchmarks/results/accuracy/results.md for the comparison
+    # configs/uvilar.yaml's and configs/paper/'s). At the CPU budget the per-cell cost trains worse:
+    # 100 steps, 3 seeds, held-out Bayreuth (benchmarks/results/accuracy/seeds/results.md) lateral
+    # MAE 0.90 ± 0.21 m vs 0.67 ± 0.26 m with the mean, orientation 1.05° vs 1.00°
     registration_cost: mean
     registration_gamma: global
     w_joint: 5.0
