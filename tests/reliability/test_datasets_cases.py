@@ -474,3 +474,28 @@ def test_table_missing_or_a_folder(tmp_path: Path, store: Path, which: str) -> N
 def test_simulate_bad_split_fractions(tmp_path: Path, store: Path, value: str) -> None:
     check_refused(["datasets", "simulate", "--store", store, "--out", tmp_path / "set", f"--split-fractions={value}",
                    "--quiet"], store, tmp_path / "set", "--split-fractions", "train=0.8,val=0.1,test=0.1")
+
+
+# --- a shared set's noise record, re-read by training to draw fresh priors (data.fresh_priors)
+
+HOSTILE_NOISE = {
+    "nan": {"name": "fine", "params": {"max_translation_m": float("nan")}},
+    "inf-drift": {"name": "drift", "params": {"max_translation_m": float("inf")}},
+    "negative": {"name": "fine", "params": {"max_translation_m": -1}},
+    "huge": {"name": "fine", "params": {"max_translation_m": 1e9}},
+    "string": {"name": "fine", "params": {"max_translation_m": "x"}},
+    "unknown-key": {"name": "fine", "params": {"bogus": 1}},
+    "params-a-list": {"name": "fine", "params": [1, 2]},
+    "name-a-list": {"name": ["x"]},
+}
+
+
+@pytest.mark.parametrize("record", HOSTILE_NOISE.values(), ids=HOSTILE_NOISE.keys())
+def test_a_hostile_noise_record_keeps_the_stored_priors_and_says_why(record: dict[str, object]) -> None:
+    """No exception, no model whose draws could leave the set's ±2 m / ±2° search region: training
+    keeps the stored priors and logs the reason (``recorded_noise_model``)."""
+    from uvilar.datasets.noise import recorded_noise_model
+
+    model, why = recorded_noise_model(record, 2.0, 2.0)
+    assert model is None, why
+    assert why and "\n" not in why
