@@ -887,6 +887,8 @@ def main() -> int:
     p.add_argument("--blind", default=",".join(BLIND),
                    help="image-blind controls of the main models' final evaluation (each one more evaluation)")
     p.add_argument("--no-ablations", action="store_true")
+    p.add_argument("--data-only", action="store_true",
+                   help="simulate (or reuse) the settings' training and test sets, then stop (scripts/train_release.sh)")
     p.add_argument("--ablation-settings", default="fine", help="settings in which the ablations run")
     p.add_argument("--ablation-steps", type=int, default=None,
                    help="train the ablations only this far, on the LR schedule of a --steps run, and compare them "
@@ -965,6 +967,11 @@ def main() -> int:
         print(f"   {key} correction fit: {json.dumps({k: round(v, 3) for k, v in r['correction_fit'].items()})}; "
               + ", ".join(f"{g} gain {_pct(gain(r, k))}" for g, k in GAINS), flush=True)
 
+    if args.data_only:
+        for setting in settings:
+            train_set, test_set = prepare(setting)
+            print(f"{setting}: training set {train_set}, test set {test_set}", flush=True)
+        return 0
     # the main comparison in every setting first, round-robin by chunk so that every (model, seed) has the
     # same progress; then the ablations (an interrupted invocation keeps the former)
     main_blind = tuple(b for b in args.blind.split(",") if b)
