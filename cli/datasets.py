@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from uvilar.errors import UsageError, UvilarError
+from uvilar.io import short
 
 
 def _stores(items: Sequence[str]) -> dict[str, str]:
@@ -76,6 +77,9 @@ def register(sub: Any) -> None:
     c = psub.add_parser("custom", help="your own data: a CSV/JSON table (see uvilar.datasets.custom)")
     c.add_argument("--table", required=True, type=Path)
     c.add_argument("--split-name", default="all")
+    c.add_argument("--data-root", type=Path, default=None, metavar="DIR",
+                   help="the folder every image of the table lies in (default: the table's folder); images "
+                        "outside it are refused")
     _common(c)
     c.set_defaults(func=run_custom)
 
@@ -83,6 +87,9 @@ def register(sub: Any) -> None:
     i.add_argument("set", type=Path)
     i.add_argument("--plot", type=Path, default=None, help="write the trajectory plot here (PNG)")
     i.add_argument("--json", action="store_true", help="print the manifest summary as JSON")
+    i.add_argument("--data-root", type=Path, default=None, metavar="DIR",
+                   help="the folder the set's image paths are relative to (a set moved to another machine); "
+                        "images outside it are refused")
     i.set_defaults(func=run_info)
     from cli.simulate import register as register_simulate
 
@@ -174,13 +181,16 @@ def run_custom(args: argparse.Namespace) -> int:
 
     stores = _stores(args.store)
     args.table = _absolute(args.table)
-    _check_out(args, stores, args.table.parent)
-    table = custom_frames(args.table, shared_crs(stores, "custom-data"))
+    root = _absolute(args.data_root) or args.table.parent
+    if not root.is_dir():
+        raise UvilarError(f"--data-root {args.data_root} is not a folder; pass the folder the table's images lie in")
+    _check_out(args, stores, root, args.table)
+    table = custom_frames(args.table, shared_crs(stores, "custom-data"), data_root=root)
     # a GNSS log: its priors, bounded by the --noise preset's search region
     fixed = recorded_priors(table, args.table, args.noise, parse_params(args.noise_param))
     path, all_skipped = prepare_sample_set(args.out, table, stores, PrepareOptions(
         split=args.split_name, fixed_priors=fixed, source={"kind": "custom", "table": str(args.table)},
-        source_options={"table": str(args.table)}, data_root=args.table.parent, extra_inputs=[args.table],
+        source_options={"table": str(args.table)}, data_root=root, extra_inputs=[args.table],
         **_prepare_kwargs(args)))
     rc = _report(path, all_skipped)
     if fixed is not None:
@@ -205,20 +215,29 @@ def _report_recorded(path: Path) -> None:
 
 def run_info(args: argparse.Namespace) -> int:
     from uvilar.datasets.plot import plot_sample_set
-    from uvilar.datasets.samples import read_sample_set
+    from uvilar.datasets.samples import ALLOW_REMOTE_ENV, read_sample_set, remote_stores_allowed
 
     if args.plot is not None:  # before the work: a plot path that cannot be written
         from uvilar.datasets.output import check_parent
 
         if check_parent(args.plot, "--plot").is_dir():
             raise UvilarError(f"--plot {args.plot} is a folder; pass the path of a PNG file to write")
-    ss = read_sample_set(args.set)
+    if args.data_root is not None and not Path(args.data_root).is_dir():
+        raise UvilarError(f"--data-root {args.data_root} is not a folder; pass the folder the set's images lie in")
+    ss = read_sample_set(args.set, data_root=args.data_root, allow_remote=True)  # info opens no remote store
+    if args.plot is not None:  # never onto the set, its images or its stores
+        from uvilar.datasets.output import check_file_output
+
+        check_file_output(args.plot, "--plot", [("the sample set", ss.path), ("the set's data root", ss.image_root),
+                                                *((f"store {k!r}", v) for k, v in ss.stores.items()
+                                                  if isinstance(v, Path))])
     m = ss.manifest
     summary = {
         "path": str(ss.path), "source": m["source"], "num_samples": m["num_samples"],
         "num_with_gt": ss.num_with_gt, "splits": m["splits"],
         "noise": m["noise"], "crop_size_m": m["crop_size_m"], "search_radius_m": m["search_radius_m"],
         "search_yaw_deg": m["search_yaw_deg"], "stores": {k: v["path"] for k, v in m["stores"].items()},
+        "store_locations": {k: "local" if isinstance(v, Path) else "remote" for k, v in ss.stores.items()},
         "cameras_per_frame": sorted({len(s.frame.cameras) for s in ss.samples}),
         "sequences": len({s.frame.sequence for s in ss.samples}), "skipped": m["skipped"], "created": m["created"],
     }
@@ -235,7 +254,11 @@ def run_info(args: argparse.Namespace) -> int:
         print(f"  crop        {m['crop_size_m']} m; search ±{m['search_radius_m']:.3g} m, "
               f"±{m['search_yaw_deg']:.3g}°")
         for k, v in m["stores"].items():
-            print(f"  store {k!r:10} {v['path']} ({v['resolution_m']} m/px, {len(v['class_names'])} classes)")
+            where = summary["store_locations"].get(k, "local")
+            if where == "remote" and not remote_stores_allowed():
+                where = f"remote (not opened: set {ALLOW_REMOTE_ENV}=1 to use it)"
+            print(f"  store {k!r:10} {where} {short(ss.stores.get(k, v['path']), 300)} "
+                  f"({short(v.get('resolution_m'))} m/px, {len(v.get('class_names') or ())} classes)")
         sk = m["skipped"]
         print(f"  skipped     {sk['total']}" + (": " + ", ".join(f"{r} {c}" for r, c in sk["by_reason"].items())
                                                if sk["total"] else ""))

@@ -7,6 +7,14 @@
 * :func:`move_into_place` — a finished folder takes the place of ``out``; an existing ``out``
   is swapped out in one step (Linux ``renameat2``) or renamed away first, and deleted last.
 * :func:`file_sha256` — the hex sha256 of a file's bytes, read in chunks.
+* :func:`open_input` / :func:`read_input_bytes` / :func:`read_input_text` — a file given to uvilar
+  as an input (a set's image, table, manifest, a run file, a checkpoint) is opened only when it
+  is a regular file (a FIFO, a device or a folder is refused at once, without blocking on it) no
+  larger than the bound of its kind (:data:`MAX_BYTES`).
+* :func:`read_image` / :func:`write_image` — images read and written through bytes
+  (``np.fromfile``-like + ``cv2.imdecode``, ``cv2.imencode`` + a file write): a path with any
+  bytes works, none is handed to OpenCV.
+* :func:`short` — a value as at most a few hundred characters, for error messages.
 """
 
 from __future__ import annotations
@@ -16,9 +24,16 @@ import errno
 import hashlib
 import os
 import shutil
+import stat
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import IO, TYPE_CHECKING, Any
+
+from uvilar.errors import UvilarError
+
+if TYPE_CHECKING:
+    from numpy.typing import NDArray
 
 _RENAME_EXCHANGE = 2
 _AT_FDCWD = -100
@@ -120,3 +135,147 @@ def file_sha256(path: str | Path, chunk_bytes: int = 1 << 20) -> str:
         while block := f.read(chunk_bytes):
             h.update(block)
     return h.hexdigest()
+
+
+# the largest input file of each kind uvilar reads (bytes): far above any real one, far below what
+# would exhaust memory or time (a shared file cannot make uvilar read without end)
+MAX_BYTES: dict[str, int] = {
+    "image": 256 << 20,
+    "json": 64 << 20,  # a manifest, meta.json, a JSON table
+    "jsonl": 4 << 30,  # samples.jsonl, predictions.jsonl
+    "table": 1 << 30,  # a custom CSV / JSON / JSONL table
+    "yaml": 4 << 20,  # a run file
+    "checkpoint": 16 << 30,
+}
+MESSAGE_VALUE_CHARS = 200
+
+
+def short(value: Any, limit: int = MESSAGE_VALUE_CHARS) -> str:
+    """``repr``-free text of ``value`` for an error message: at most ``limit`` characters, on one line."""
+    text = " ".join(str(value).split())
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
+def _kind_of(mode: int) -> str:
+    for test, name in ((stat.S_ISDIR, "folder"), (stat.S_ISFIFO, "FIFO (named pipe)"), (stat.S_ISCHR, "character device"),
+                       (stat.S_ISBLK, "block device"), (stat.S_ISSOCK, "socket")):
+        if test(mode):
+            return name
+    return "special file"
+
+
+def open_input(path: str | Path, kind: str, what: str = "input") -> IO[bytes]:
+    """``path`` opened for reading in binary, when it is a regular file of at most ``MAX_BYTES[kind]``
+    bytes; else a one-line :class:`UvilarError` naming ``what``, the path and the fix. A FIFO is
+    refused without waiting for a writer (the file is opened non-blocking, then checked)."""
+    limit = MAX_BYTES[kind]
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except IsADirectoryError:
+        raise UvilarError(f"{what} {short(path)} is a folder, not a file; pass a regular file") from None
+    except FileNotFoundError:
+        raise UvilarError(f"{what} {short(path)} does not exist; check the path") from None
+    except OSError as e:
+        raise UvilarError(f"cannot read {what} {short(path)} ({e.strerror}); check the path") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise UvilarError(f"{what} {short(path)} is a {_kind_of(st.st_mode)}, not a regular file; "
+                              "uvilar reads inputs only from regular files")
+        if st.st_size > limit:
+            raise UvilarError(f"{what} {short(path)} is {st.st_size / 2**20:.0f} MiB, more than the "
+                              f"{limit / 2**20:.0f} MiB a {kind} file may have; check that it is the right file")
+        os.set_blocking(fd, True)
+        return os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
+
+
+def read_input_bytes(path: str | Path, kind: str, what: str = "input") -> bytes:
+    """The bytes of an input file (:func:`open_input`); at most ``MAX_BYTES[kind]`` are read even if
+    the file grows while it is read."""
+    limit = MAX_BYTES[kind]
+    with open_input(path, kind, what) as f:
+        data = f.read(limit + 1)
+    if len(data) > limit:
+        raise UvilarError(f"{what} {short(path)} grew past the {limit / 2**20:.0f} MiB a {kind} file may have "
+                          "while it was read; check that it is the right file")
+    return data
+
+
+def read_input_text(path: str | Path, kind: str, what: str = "input") -> str:
+    """The UTF-8 text of an input file (:func:`read_input_bytes`); a :class:`UvilarError` if it is not UTF-8."""
+    data = read_input_bytes(path, kind, what)
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise UvilarError(f"{what} {short(path)} is not UTF-8 text (byte {e.start}); save it as UTF-8") from None
+
+
+def read_image(path: str | Path, flags: int | None = None, what: str = "image") -> NDArray[Any] | None:
+    """The image at ``path`` decoded by OpenCV (BGR, ``cv2.IMREAD_COLOR`` unless ``flags``), None when
+    its bytes are not an image OpenCV decodes; a :class:`UvilarError` when the path is not a regular
+    file of at most ``MAX_BYTES["image"]``. The bytes are read here, so any path works."""
+    import cv2
+    import numpy as np
+
+    data = read_input_bytes(path, "image", what)
+    if not data:
+        return None
+    try:
+        img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR if flags is None else flags)
+    except cv2.error:
+        return None
+    return None if img is None or img.size == 0 else np.asarray(img)
+
+
+def write_image(path: str | Path, image: NDArray[Any], ext: str | None = None, params: list[int] | None = None) -> Path:
+    """Encode ``image`` (BGR) by the suffix of ``path`` (or ``ext``, e.g. ``".png"``) and write it atomically
+    (:func:`write_bytes_atomic`); any path works, none is handed to OpenCV."""
+    import cv2
+
+    suffix = ext or Path(path).suffix or ".png"
+    ok, buf = cv2.imencode(suffix, image, params or [])
+    if not ok:
+        raise UvilarError(f"cannot encode an image as {suffix} for {short(path)}; use a .png or .jpg path")
+    return write_bytes_atomic(path, buf.tobytes())
+
+
+MAX_JSON_DEPTH = 64  # nesting of any JSON uvilar reads (sets, predictions, meta): real files use < 10
+
+
+def json_depth_exceeds(value: Any, limit: int = MAX_JSON_DEPTH) -> bool:
+    """Whether parsed JSON / YAML ``value`` nests lists and mappings deeper than ``limit`` (iterative)."""
+    stack: list[tuple[Any, int]] = [(value, 1)]
+    seen: set[int] = set()
+    while stack:
+        v, depth = stack.pop()
+        if isinstance(v, (dict, list, tuple)):
+            if depth > limit:
+                return True
+            if id(v) in seen:  # YAML aliases share objects: each is walked once
+                continue
+            seen.add(id(v))
+            stack.extend((c, depth + 1) for c in (v.values() if isinstance(v, dict) else v))
+    return False
+
+
+def parse_json(text: str | bytes, where: str, fix: str = "fix the file") -> Any:
+    """``json.loads(text)`` with nesting bounded (:data:`MAX_JSON_DEPTH`); a one-line :class:`UvilarError`
+    naming ``where`` and ``fix`` for bad syntax or too deep a nesting."""
+    import json
+
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise UvilarError(f"{where} is not valid JSON ({short(e.msg)} at line {e.lineno} column {e.colno}); "
+                          f"{fix}") from None
+    except RecursionError:
+        value = None
+        deep = True
+    else:
+        deep = json_depth_exceeds(value)
+    if deep:
+        raise UvilarError(f"{where} nests deeper than {MAX_JSON_DEPTH} levels; {fix}")
+    return value

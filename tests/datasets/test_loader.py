@@ -180,13 +180,18 @@ def test_images_are_rgb_and_imagenet_normalized(kitti_set: Path) -> None:
 
 
 def test_a_store_given_as_a_file_url_works_in_sets_the_loader_and_its_workers(
-        tmp_path: Path, kitti_root: Path, kitti_store: TileStore) -> None:
-    from uvilar.datasets.samples import read_sample_set
+        tmp_path: Path, kitti_root: Path, kitti_store: TileStore, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A set whose manifest records a URL store opens it only when remote stores are allowed."""
+    from uvilar.datasets.samples import ALLOW_REMOTE_ENV, read_sample_set
 
     read = kitti_frames(kitti_root, UTM32)
     url = f"file://{kitti_store.path.resolve()}"
     options = PrepareOptions(noise="reloc", seed=1, quiet=True, data_root=kitti_root)
     path, _ = prepare_sample_set(tmp_path / "url", read, {"default": url}, options)
+    monkeypatch.delenv(ALLOW_REMOTE_ENV, raising=False)
+    with pytest.raises(UvilarError, match=f"is a URL .*set {ALLOW_REMOTE_ENV}=1, or pass --store default=PATH"):
+        read_sample_set(path)
+    monkeypatch.setenv(ALLOW_REMOTE_ENV, "1")
     ss = read_sample_set(path)
     assert ss.manifest["stores"]["default"]["path"] == url and ss.stores["default"] == url
     local, _ = prepare_sample_set(tmp_path / "local", read, {"default": kitti_store.path}, options)

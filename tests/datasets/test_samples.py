@@ -33,7 +33,13 @@ def write(path: Path, store: TileStore, samples: list[Sample], **kw: object) -> 
 def test_round_trip_is_exact(tmp_path: Path, kitti_store: TileStore) -> None:
     samples = [sample(i, tmp_path, "train" if i % 3 else "val") for i in range(10)]
     ss = read_sample_set(write(tmp_path / "set", kitti_store, samples, options={"a": 1}))
-    assert [s.to_dict() for s in ss.samples] == [s.to_dict() for s in samples]
+    # all images are absolute, under one folder: that folder becomes the data root, the paths relative to it
+    assert ss.data_root == tmp_path / "img"
+    assert [str(ss.image_path(c)) for s in ss.samples for c in s.frame.cameras] == \
+        [c.image_path for s in samples for c in s.frame.cameras]
+    absolute = [{**s.to_dict(), "frame": {**s.to_dict()["frame"], "cameras": [
+        {**c.to_dict(), "image_path": str(ss.image_path(c))} for c in s.frame.cameras]}} for s in ss.samples]
+    assert absolute == [s.to_dict() for s in samples]
     assert ss.samples[3].prior_pose.tolist() == samples[3].prior_pose.tolist()  # bit-identical floats
     assert ss.splits == {"train": 6, "val": 4} and len(ss.select("val")) == 4
     m = ss.manifest

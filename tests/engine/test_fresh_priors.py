@@ -46,7 +46,8 @@ def _rewrite(exported: Path, out: Path, noise: dict[str, Any], priors: NDArray[n
     samples = s.samples if priors is None else [
         type(x)(x.frame, priors[i], x.split, x.store) for i, x in enumerate(s.samples)]
     return write_sample_set(out, samples, stores={k: str(v) for k, v in s.stores.items()}, noise=noise,
-                            crop_size_m=s.crop_size_m, search_radius_m=BOUND_M, search_yaw_deg=BOUND_DEG)
+                            crop_size_m=s.crop_size_m, search_radius_m=BOUND_M, search_yaw_deg=BOUND_DEG,
+                            data_root=s.data_root)
 
 
 @pytest.fixture(scope="module")

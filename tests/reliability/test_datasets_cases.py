@@ -12,13 +12,15 @@ import importlib.util
 import json
 import os
 import socket
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from types import ModuleType
 
 import cv2
 import numpy as np
 import pytest
+
+from uvilar.io import write_image
 
 from .conftest import (
     REPO,
@@ -61,13 +63,13 @@ def kitti_root(tmp_path_factory: pytest.TempPathFactory, load_generator: Callabl
 def write_table(folder: Path, rows: str = GOOD_ROW, header: str = HEADER, name: str = "good.csv") -> Path:
     """``folder/name`` (a custom table) and ``folder/img/a.png`` (a real 60×40 image)."""
     (folder / "img").mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(folder / "img" / "a.png"), np.full((40, 60, 3), 90, np.uint8))
+    write_image(folder / "img" / "a.png", np.full((40, 60, 3), 90, np.uint8))  # any path: OpenCV gets bytes
     table = folder / name
     table.write_text(header + rows)
     return table
 
 
-def prepare_custom(table: Path, store: Path, out: Path, *extra: str) -> list[str | Path]:
+def prepare_custom(table: Path, store: Path, out: Path, *extra: str | Path) -> list[str | Path]:
     return ["datasets", "prepare", "custom", "--table", table, "--store", store, "--out", out, "--quiet", *extra]
 
 
@@ -116,7 +118,8 @@ def test_overwrite_out_is_a_set_that_holds_the_images(tmp_path: Path, store: Pat
     (out / "img" / "b.png").write_bytes((tmp_path / "cust" / "img" / "a.png").read_bytes())
     table2 = tmp_path / "cust" / "inside.csv"
     table2.write_text(HEADER + f"{out / 'img' / 'b.png'},50,50,30,20,1.5,458600,5429200,10\n")
-    check_refused(prepare_custom(table2, store, out, "--overwrite"), tmp_path, out, "holds an input")
+    check_refused(prepare_custom(table2, store, out, "--overwrite", "--data-root", tmp_path), tmp_path, out,
+                  "holds an input")
 
 
 def test_overwrite_out_is_the_store(tmp_path: Path, store: Path) -> None:
@@ -499,3 +502,245 @@ def test_a_hostile_noise_record_keeps_the_stored_priors_and_says_why(record: dic
     model, why = recorded_noise_model(record, 2.0, 2.0)
     assert model is None, why
     assert why and "\n" not in why
+
+
+# --- files from strangers: a set, a table or a manifest names only files inside its data root ---------------
+
+
+def _set_with(tmp_path: Path, store: Path, edit: Callable[[dict[str, object]], None] | None = None,
+              manifest_edit: Callable[[dict[str, object]], None] | None = None) -> Path:
+    """A good custom set at ``tmp_path/set`` whose first sample (and manifest) ``edit`` changes."""
+    table = write_table(tmp_path / "cust")
+    out = tmp_path / "set"
+    assert cli(*prepare_custom(table, store, out)).rc == 0
+    if edit is not None:
+        lines = (out / "samples.jsonl").read_text().splitlines()
+        first = json.loads(lines[0])
+        edit(first)
+        (out / "samples.jsonl").write_text("\n".join([json.dumps(first), *lines[1:]]) + "\n")
+    if manifest_edit is not None:
+        m = json.loads((out / "manifest.json").read_text())
+        manifest_edit(m)
+        (out / "manifest.json").write_text(json.dumps(m))
+    return out
+
+
+def _image_path(value: str) -> Callable[[dict[str, object]], None]:
+    def edit(sample: dict[str, object]) -> None:
+        sample["frame"]["cameras"][0]["image_path"] = value  # type: ignore[index]
+    return edit
+
+
+OUTSIDE_PATHS = {
+    "dotdot_passwd": "../../../../../../../../etc/passwd",
+    "absolute_passwd": "/etc/passwd",
+    "dotdot_sibling": "../set/samples.jsonl",
+}
+
+
+@pytest.mark.parametrize("case", sorted(OUTSIDE_PATHS))
+def test_info_refuses_a_set_naming_a_file_outside_its_data_root(tmp_path: Path, store: Path, case: str) -> None:
+    out = _set_with(tmp_path, store, _image_path(OUTSIDE_PATHS[case]))
+    before = digest(tmp_path)
+    r = cli("datasets", "info", out)
+    assert_one_line_error(r, "lies outside the data root", "--data-root", rc=1)
+    assert_untouched(before, tmp_path)
+
+
+def test_an_image_outside_the_data_root_is_read_with_an_explicit_data_root(tmp_path: Path, store: Path) -> None:
+    """The control: the user names a root that holds the image (``--data-root``), and the set reads."""
+    other = tmp_path / "elsewhere"
+    (other / "img").mkdir(parents=True)
+    cv2.imwrite(str(other / "img" / "a.png"), np.full((40, 60, 3), 90, np.uint8))
+    out = _set_with(tmp_path, store, _image_path(str(other / "img" / "a.png")))
+    assert_one_line_error(cli("datasets", "info", out), "lies outside the data root", "--data-root")
+    r = cli("datasets", "info", out, "--data-root", tmp_path)
+    assert r.rc == 0, r.err
+
+
+@pytest.mark.parametrize("root", ["/", "/etc"])
+def test_a_manifest_recording_a_system_folder_as_data_root_is_refused(tmp_path: Path, store: Path,
+                                                                     root: str) -> None:
+    out = _set_with(tmp_path, store, _image_path("passwd"), lambda m: m.update(data_root=root))
+    assert_one_line_error(cli("datasets", "info", out), "system folder", "--data-root", rc=1)
+
+
+@pytest.fixture()
+def listener() -> Iterator[socket.socket]:
+    """A TCP port on 127.0.0.1 that records whether anything connected to it."""
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(8)
+    srv.setblocking(False)
+    yield srv
+    srv.close()
+
+
+def _connected(srv: socket.socket) -> bool:
+    try:
+        conn, _ = srv.accept()
+    except BlockingIOError:
+        return False
+    conn.close()
+    return True
+
+
+@pytest.mark.parametrize("scheme", ["http", "s3", "file"])
+def test_a_url_store_in_a_manifest_is_reported_remote_and_not_opened(tmp_path: Path, store: Path, scheme: str,
+                                                                     listener: socket.socket,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """``datasets info`` says where the stores live and opens none; reading the set for data refuses."""
+    from uvilar.datasets.loader import LocalizationDataset
+
+    monkeypatch.delenv("UVILAR_ALLOW_REMOTE_STORES", raising=False)
+    port = listener.getsockname()[1]
+    url = {"http": f"http://127.0.0.1:{port}/store.zarr", "s3": "s3://bucket/store.zarr",
+           "file": f"file://{store}"}[scheme]
+    out = _set_with(tmp_path, store, None, lambda m: m["stores"]["default"].update(path=url))  # type: ignore[index]
+    r = cli("datasets", "info", out)
+    assert r.rc == 0, r.err
+    assert "remote (not opened" in r.out and "UVILAR_ALLOW_REMOTE_STORES=1" in r.out
+    r = cli("datasets", "info", out, "--json")
+    assert json.loads(r.out)["store_locations"] == {"default": "remote"}
+    plot = tmp_path / "plot.png"
+    assert cli("datasets", "info", out, "--plot", plot).rc == 0 and plot.is_file()
+    from uvilar.errors import UvilarError
+
+    with pytest.raises(UvilarError, match=r"is a URL .*UVILAR_ALLOW_REMOTE_STORES=1, or pass --store default=PATH"):
+        LocalizationDataset(out)
+    assert not _connected(listener), "a request was sent to the URL of a shared set's store"
+
+
+@pytest.mark.parametrize("kind", ["fifo", "folder", "devnull"])
+def test_a_table_image_that_is_not_a_regular_file_is_skipped_and_counted(tmp_path: Path, store: Path,
+                                                                         kind: str) -> None:
+    table = write_table(tmp_path / "cust", GOOD_ROW + GOOD_ROW.replace("a.png", "b.png"))
+    b = tmp_path / "cust" / "img" / "b.png"
+    if kind == "fifo":
+        os.mkfifo(b)
+    elif kind == "folder":
+        b.mkdir()
+    else:
+        b.symlink_to("/dev/null")
+    r = cli_subprocess(*prepare_custom(table, store, tmp_path / "set"), timeout=120)  # a FIFO must not block
+    assert r.rc == 0, r.err
+    assert "skipped 1 frames: missing_image 1" in r.out
+    _loads(tmp_path / "set")
+
+
+def test_a_set_image_replaced_by_a_fifo_fails_at_once(tmp_path: Path, store: Path) -> None:
+    from uvilar.datasets.loader import LocalizationDataset
+    from uvilar.errors import UvilarError
+
+    out = _set_with(tmp_path, store)
+    image = tmp_path / "cust" / "img" / "a.png"
+    image.unlink()
+    os.mkfifo(image)
+    with pytest.raises(UvilarError, match=r"is a FIFO .*not a regular file"):
+        LocalizationDataset(out, image_size=(16, 32), map_resolution_m=1.0)[0]
+
+
+@pytest.mark.parametrize("image", ["../outside.png", "/etc/hostname"])
+def test_a_table_naming_an_image_outside_its_folder_is_refused(tmp_path: Path, store: Path, image: str) -> None:
+    cv2.imwrite(str(tmp_path / "outside.png"), np.full((40, 60, 3), 90, np.uint8))
+    table = write_table(tmp_path / "cust", GOOD_ROW.replace("img/a.png", image))
+    check_refused(prepare_custom(table, store, tmp_path / "set"), tmp_path, tmp_path / "set",
+                  "row 1", "lies outside the data root", "--data-root")
+
+
+def test_a_table_naming_an_image_outside_its_folder_prepares_with_data_root(tmp_path: Path, store: Path) -> None:
+    """The control: ``--data-root`` names the folder that holds the images."""
+    cv2.imwrite(str(tmp_path / "outside.png"), np.full((40, 60, 3), 90, np.uint8))
+    table = write_table(tmp_path / "cust", GOOD_ROW.replace("img/a.png", "../outside.png"))
+    r = cli(*prepare_custom(table, store, tmp_path / "set", "--data-root", tmp_path))
+    assert r.rc == 0, r.err
+    sample = json.loads((tmp_path / "set" / "samples.jsonl").read_text().splitlines()[0])
+    assert sample["frame"]["cameras"][0]["image_path"] == "outside.png"
+    _loads(tmp_path / "set")
+
+
+def test_two_rows_for_one_camera_of_a_frame_are_refused(tmp_path: Path, store: Path) -> None:
+    header = HEADER.rstrip("\n") + ",frame_id,camera\n"
+    rows = GOOD_ROW.rstrip("\n") + ",f1,front\n" + GOOD_ROW.replace("458600", "458650").rstrip("\n") + ",f1,front\n"
+    table = write_table(tmp_path / "cust", rows, header)
+    check_refused(prepare_custom(table, store, tmp_path / "set"), tmp_path, tmp_path / "set",
+                  "rows 1 and 2", "camera 'front' of frame 'f1'")
+
+
+def test_rows_of_one_frame_with_poses_80_m_apart_are_refused(tmp_path: Path, store: Path) -> None:
+    header = HEADER.rstrip("\n") + ",frame_id,camera\n"
+    rows = GOOD_ROW.rstrip("\n") + ",f1,front\n" + GOOD_ROW.replace("458600", "458680").rstrip("\n") + ",f1,rear\n"
+    table = write_table(tmp_path / "cust", rows, header)
+    check_refused(prepare_custom(table, store, tmp_path / "set"), tmp_path, tmp_path / "set",
+                  "rows 1 and 2", "80 m", "fix the poses")
+
+
+@pytest.mark.parametrize("side", [1, 4])
+def test_a_tiny_image_is_skipped_and_counted(tmp_path: Path, store: Path, side: int) -> None:
+    table = write_table(tmp_path / "cust", GOOD_ROW + GOOD_ROW.replace("a.png", "b.png"))
+    cv2.imwrite(str(tmp_path / "cust" / "img" / "b.png"), np.full((side, side, 3), 90, np.uint8))
+    r = cli(*prepare_custom(table, store, tmp_path / "set"))
+    assert r.rc == 0, r.err
+    assert "skipped 1 frames: unreadable_image 1" in r.out
+    skipped = json.loads((tmp_path / "set" / "skipped.jsonl").read_text().splitlines()[0])
+    assert f"{side}×{side} px, smaller than" in skipped["detail"]
+    _loads(tmp_path / "set")
+
+
+def test_only_tiny_images_is_one_line(tmp_path: Path, store: Path) -> None:
+    table = write_table(tmp_path / "cust")
+    cv2.imwrite(str(tmp_path / "cust" / "img" / "a.png"), np.full((1, 1, 3), 90, np.uint8))
+    check_refused(prepare_custom(table, store, tmp_path / "set"), tmp_path, tmp_path / "set",
+                  "unreadable_image", "smaller than", "fix those frames")
+
+
+NON_UTF8 = os.fsdecode(b"caf\xe9-\xff")  # a Latin-1 folder name: not UTF-8 (surrogate-escaped in Python)
+
+
+def test_a_table_and_images_under_a_non_utf8_path(tmp_path: Path, store: Path) -> None:
+    folder = Path(os.fsdecode(os.fsencode(tmp_path)) + "/" + NON_UTF8)
+    table = write_table(folder)
+    r = cli(*prepare_custom(table, store, tmp_path / NON_UTF8 / ".." / "set"))
+    assert r.rc == 0, r.err
+    _loads(tmp_path / "set")
+
+
+PLOT_TARGETS = {
+    "set_image": lambda t: t / "cust" / "img" / "a.png",
+    "set_manifest": lambda t: t / "set" / "manifest.json",
+    "inside_set": lambda t: t / "set" / "plot.png",
+    "inside_data_root": lambda t: t / "cust" / "plot.png",
+}
+
+
+@pytest.mark.parametrize("case", sorted(PLOT_TARGETS))
+def test_info_plot_never_overwrites_an_input(tmp_path: Path, store: Path, case: str) -> None:
+    out = _set_with(tmp_path, store)
+    before, store_before = digest(tmp_path), digest(store)
+    r = cli("datasets", "info", out, "--plot", PLOT_TARGETS[case](tmp_path))
+    assert_one_line_error(r, "--plot", "an input of this command", "choose a --plot path outside it", rc=1)
+    assert_untouched(before, tmp_path)
+    assert_untouched(store_before, store)
+
+
+def test_info_plot_inside_the_store_is_refused(tmp_path: Path, store: Path) -> None:
+    out = _set_with(tmp_path, store)
+    before = digest(store)
+    r = cli("datasets", "info", out, "--plot", store / "pic.png")
+    assert_one_line_error(r, "--plot", "inside store 'default'", rc=1)
+    assert_untouched(before, store)
+
+
+def test_a_deeply_nested_manifest_is_one_line(tmp_path: Path, store: Path) -> None:
+    out = _set_with(tmp_path, store)
+    (out / "manifest.json").write_text("[" * 100000 + "]" * 100000)
+    assert_one_line_error(cli("datasets", "info", out), "nests deeper than", "prepare the set again", rc=1)
+
+
+def test_a_manifest_that_is_a_fifo_or_huge_is_refused(tmp_path: Path, store: Path) -> None:
+    out = _set_with(tmp_path, store)
+    samples = out / "samples.jsonl"
+    samples.unlink()
+    os.mkfifo(samples)
+    r = cli_subprocess("datasets", "info", out, timeout=120)
+    assert_one_line_error(r, "samples.jsonl", "not a regular file", "prepare it again", rc=1)

@@ -22,6 +22,11 @@ from tqdm import tqdm
 
 from uvilar.datasets.frames import Camera, pose_problem
 from uvilar.errors import UvilarError
+from uvilar.io import read_image, short
+
+# the smallest image side (px) a camera image may have: below it no feature survives the backbone
+# (a 1×1 or 4×4 file is a placeholder or a damaged export), so the frame is skipped and counted
+MIN_IMAGE_SIDE_PX = 16
 
 
 def check_number(flag: str, value: float, *, minimum: float | None = 0.0, inclusive: bool = False) -> float:
@@ -55,16 +60,25 @@ def camera_problem(camera: Camera) -> str | None:
 
 
 def image_problem(path: str | Path) -> str | None:
-    """Why an image file cannot be decoded (``None`` when it can)."""
+    """Why an image file cannot be used (``None`` when it can): not a regular file, larger than an
+    image may be, empty, not decodable, or smaller than :data:`MIN_IMAGE_SIDE_PX` on a side. The
+    bytes are read by uvilar and decoded from memory (any path works)."""
     p = Path(path)
     try:
-        size = p.stat().st_size
+        img = read_image(p, cv2.IMREAD_REDUCED_GRAYSCALE_8)  # None for a few-pixel image, too
+        if img is None or min(img.shape[:2]) * 8 < 2 * MIN_IMAGE_SIDE_PX:  # small at 1/8: its true size decides
+            full = read_image(p, cv2.IMREAD_GRAYSCALE)
+            if full is None:
+                return f"{short(p)} is empty (0 bytes)" if p.stat().st_size == 0 else \
+                    f"{short(p)} is not an image OpenCV can decode"
+            h, w = (0, 0) if full is None else full.shape[:2]
+            if min(h, w) < MIN_IMAGE_SIDE_PX:
+                return (f"{short(p)} is {w}×{h} px, smaller than the {MIN_IMAGE_SIDE_PX} px a side an image "
+                        "needs")
+    except UvilarError as e:
+        return short(e)
     except OSError as e:
-        return f"{p} cannot be read ({e.strerror})"
-    if size == 0:
-        return f"{p} is empty (0 bytes)"
-    if cv2.imread(str(p), cv2.IMREAD_REDUCED_GRAYSCALE_8) is None:
-        return f"{p} is not an image OpenCV can decode"
+        return f"{short(p)} cannot be read ({e.strerror})"
     return None
 
 

@@ -69,7 +69,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import os
 from collections import OrderedDict
 from collections.abc import Mapping
@@ -90,10 +89,12 @@ from uvilar.datasets.samples import (
     MIN_SEARCH_RADIUS_M,
     MIN_SEARCH_YAW_DEG,
     SIGMA_SEARCH_FACTOR,
+    contained,
     read_sample_set,
 )
 from uvilar.errors import UvilarError
 from uvilar.geometry import pose_to_se3
+from uvilar.io import parse_json, read_image, read_input_bytes, short
 
 KNOWN_KEYS = {
     "image_path", "frame_id", "sequence", "timestamp_s", "camera", "location", "fx", "fy", "cx", "cy",
@@ -102,6 +103,9 @@ KNOWN_KEYS = {
     "z_m", "yaw_deg", "heading_deg", "speed_mps", "yaw_rate_rps", "prior_lat_deg", "prior_lon_deg", "prior_x_m",
     "prior_y_m", "prior_yaw_deg", "prior_heading_deg", "prior_sigma_m", "prior_sigma_deg",
 }
+# the rows of one frame give one vehicle pose: they may differ by rounding, not by more
+POSE_AGREEMENT_M = 0.05
+POSE_AGREEMENT_DEG = 0.1
 GT_KEYS = ("lat_deg", "lon_deg", "x_m", "y_m", "yaw_deg", "heading_deg")
 PRIOR_KEYS = tuple(k for k in sorted(KNOWN_KEYS) if k.startswith("prior_"))
 
@@ -116,23 +120,27 @@ REQUIRED_TEXT = ("image_path; fx, fy, cx, cy (or intrinsics); lat_deg, lon_deg (
 
 
 def _decode_json(path: Path, text: str) -> Any:
+    fix = "fix the file (or save the table as CSV)"
     if path.suffix.lower() != ".jsonl":
-        return json.loads(text)
-    return [json.loads(line) for line in text.splitlines() if line.strip()]
+        return parse_json(text, f"custom frame table {path}", fix)
+    return [parse_json(line, f"custom frame table {path} line {n}", fix)
+            for n, line in enumerate(text.splitlines(), 1) if line.strip()]
 
 
 def read_table(path: Path) -> list[dict[str, Any]]:
     """The rows of a CSV / JSON / JSONL table as dicts (empty CSV cells and JSON nulls dropped); a
     UvilarError naming the file and the fix when it is not a readable table of known columns."""
     if not path.is_file():
-        what = "is a folder, not a table" if path.is_dir() else "does not exist"
+        what = ("is a folder, not a table" if path.is_dir() else "is not a regular file" if os.path.lexists(path)
+                else "does not exist")
         raise UvilarError(f"custom frame table {path} {what}; pass --table with the path of your CSV/JSON table")
     suffix = path.suffix.lower()
     if suffix not in (".csv", ".json", ".jsonl"):
         raise UvilarError(f"custom frame table {path} must be .csv, .json or .jsonl")
+    data_bytes = read_input_bytes(path, "table", "custom frame table")
     try:
         if suffix == ".csv":
-            text = path.read_text(encoding="utf-8-sig")
+            text = data_bytes.decode("utf-8-sig")
             if "\x00" in text:  # the csv module reads NUL bytes as data: a binary file, or a damaged one
                 raise UvilarError(f"custom frame table {path} contains NUL bytes, so it is not a text CSV file; "
                                   "export the table again as UTF-8 CSV")
@@ -140,7 +148,7 @@ def read_table(path: Path) -> list[dict[str, Any]]:
                 {k.strip(): v.strip() for k, v in r.items() if k and isinstance(v, str) and v.strip() != ""}
                 for r in csv.DictReader(io.StringIO(text, newline=""))]
         else:
-            data = _decode_json(path, path.read_text(encoding="utf-8"))
+            data = _decode_json(path, data_bytes.decode("utf-8"))
             if isinstance(data, dict):
                 data = data.get("frames", data.get("rows"))
             if not isinstance(data, list) or not all(isinstance(r, dict) for r in data):
@@ -150,17 +158,14 @@ def read_table(path: Path) -> list[dict[str, Any]]:
     except UnicodeDecodeError as e:
         raise UvilarError(f"custom frame table {path} is not UTF-8 text ({e.reason} at byte {e.start}); "
                           "save it as UTF-8 CSV or JSON") from None
-    except json.JSONDecodeError as e:
-        raise UvilarError(f"custom frame table {path} is not valid JSON ({e.msg} at line {e.lineno} column "
-                          f"{e.colno}); fix the file (or save the table as CSV)") from None
     except csv.Error as e:
-        raise UvilarError(f"custom frame table {path} is not a readable CSV file ({e}); fix the file") from None
+        raise UvilarError(f"custom frame table {path} is not a readable CSV file ({short(e)}); fix the file") from None
     if not rows:
         raise UvilarError(f"custom frame table {path} has no rows; add one row per camera image ({REQUIRED_TEXT})")
     for i, r in enumerate(rows):
         unknown = sorted(set(r) - KNOWN_KEYS)
         if unknown:
-            raise UvilarError(f"{path} row {i + 1}: unknown column(s) {unknown}; valid: {sorted(KNOWN_KEYS)}")
+            raise UvilarError(f"{path} row {i + 1}: unknown column(s) {short(unknown)}; valid: {sorted(KNOWN_KEYS)}")
     _check_required(path, rows)
     return rows
 
@@ -229,7 +234,10 @@ def _camera(row: dict[str, Any], table_dir: Path, index: int) -> Camera:
     if "width_px" in row and "height_px" in row:
         w, h = _size(row, "width_px"), _size(row, "height_px")
     elif image.is_file():
-        img = cv2.imread(str(image), cv2.IMREAD_UNCHANGED)
+        try:
+            img = read_image(image, cv2.IMREAD_UNCHANGED)
+        except UvilarError:
+            img = None  # refused again, with its reason, at prepare time (unreadable_image)
         h, w = (0, 0) if img is None else img.shape[:2]
     else:
         w = h = 0
@@ -273,16 +281,53 @@ def _prior_sigma(row: dict[str, Any]) -> NDArray[np.float64] | None:
     return sigma
 
 
-def custom_frames(table: str | Path, crs: str) -> AdapterFrames:
+def _check_rows(path: Path, rows: list[dict[str, Any]], root: Path, crs: str) -> None:
+    """A :class:`UvilarError` for a table that names an image outside ``root``, lists one camera of a
+    frame twice, or gives one frame ground-truth poses that disagree; each names the rows and the fix."""
+    seen: dict[tuple[str, str], int] = {}
+    first_pose: dict[str, tuple[int, tuple[float, float, float]]] = {}
+    for i, r in enumerate(rows):
+        image = str(r.get("image_path", ""))
+        if image and contained(path.parent / image, root) is None:  # an absolute image_path stays as it is
+            raise UvilarError(f"{path} row {i + 1}: image {short(image)!r} lies outside the data root {short(root)}; "
+                              "uvilar reads no file outside it: put the images under the table's folder, or pass "
+                              "--data-root DIR with a folder that holds them")
+        fid = str(r.get("frame_id", f"row{i + 1:06d}"))
+        key = (fid, str(r.get("camera", "cam0")))
+        if key in seen:
+            raise UvilarError(f"{path} rows {seen[key] + 1} and {i + 1} both give camera {short(key[1])!r} of frame "
+                              f"{short(fid)!r}; give each camera of a frame one row (or the rows distinct frame_id "
+                              "or camera values)")
+        seen[key] = i
+        if any(k in r for k in GT_KEYS):
+            try:
+                pose = _position(r, crs)
+            except (KeyError, ValueError):
+                continue  # skipped later with its reason
+            if fid in first_pose:
+                j, (x0, y0, yaw0) = first_pose[fid]
+                apart_m = float(np.hypot(pose[0] - x0, pose[1] - y0))
+                turn_deg = abs(float(np.rad2deg((pose[2] - yaw0 + np.pi) % (2 * np.pi) - np.pi)))
+                if apart_m > POSE_AGREEMENT_M or turn_deg > POSE_AGREEMENT_DEG:
+                    raise UvilarError(f"{path} rows {j + 1} and {i + 1} give frame {short(fid)!r} ground-truth poses "
+                                      f"{apart_m:.3g} m / {turn_deg:.3g}° apart; the rows of one frame share one vehicle "
+                                      "pose: fix the poses (or give the rows distinct frame_id values)")
+            else:
+                first_pose[fid] = (i, pose)
+
+
+def custom_frames(table: str | Path, crs: str, data_root: str | Path | None = None) -> AdapterFrames:
     """Rows of a CSV/JSON table → frames, skipped frames and recorded priors (module docstring).
 
     ``priors`` (frame id → (x_m, y_m, yaw_rad) in the store CRS) is None unless the table records
     priors; ``prior_sigmas`` holds the frames whose row gives a σ. Rows with missing required
     values, bad numbers or missing image files are skipped with a reason that names the row; a
-    table that is not readable at all is an error.
+    table that is not readable at all, names an image outside ``data_root`` (default: the table's
+    folder), gives one camera of a frame twice or one frame disagreeing poses is an error.
     """
     path = Path(os.path.abspath(table))  # relative image paths are relative to the table's folder, resolved once
     rows = read_table(path)
+    _check_rows(path, rows, path.parent if data_root is None else Path(os.path.abspath(data_root)), crs)
     recorded = any(k in r for r in rows for k in PRIOR_KEYS)
     groups: OrderedDict[str, list[tuple[int, dict[str, Any]]]] = OrderedDict()
     for i, r in enumerate(rows):
@@ -313,7 +358,8 @@ def custom_frames(table: str | Path, crs: str) -> AdapterFrames:
             continue
         missing = [c.image_path for c in cams if not Path(c.image_path).is_file()]
         if missing:
-            skipped.append(Skipped(fid, "missing_image", f"{missing[0]} does not exist"))
+            what = "is not a regular file" if os.path.lexists(missing[0]) else "does not exist"
+            skipped.append(Skipped(fid, "missing_image", f"{short(missing[0])} {what}"))
             continue
         pose: NDArray[np.float64] = pose_to_se3((x, y, yaw), z) if has_gt else NO_POSE
         ts = cams[0].timestamp_s if cams[0].timestamp_s is not None else items[0][0] * 0.1

@@ -45,6 +45,7 @@ from uvilar.datasets.noise import FreshPriors, recorded_noise_model, stable_hash
 from uvilar.datasets.samples import Sample, SampleSet, read_sample_set, search_region
 from uvilar.errors import UvilarError
 from uvilar.geometry import relative
+from uvilar.io import read_image
 from uvilar.maps.grid import crop_affine, crop_size_px
 from uvilar.maps.store import TileStore
 
@@ -74,10 +75,16 @@ def load_image(path: Path, size_hw: tuple[int, int], hint_wh: tuple[int, int]) -
         if hint_wh[0] // r >= w and hint_wh[1] // r >= h:
             flag = _REDUCED_FLAGS[r]
             break
-    img = cv2.imread(str(path), flag)
-    if img is None:
+    try:
+        decoded = read_image(path, flag)  # a FIFO, a device, a folder, a huge file: refused, not read
+    except UvilarError:
+        if Path(path).exists():
+            raise
+        decoded = None
+    if decoded is None:
         raise UvilarError(f"cannot read image {path}; check that the dataset is in place "
                           "(or pass data_root= with where it is now to LocalizationDataset)")
+    img: NDArray[Any] = decoded
     if img.shape[:2] != (h, w):
         shrink = img.shape[0] > h or img.shape[1] > w
         img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
@@ -306,7 +313,9 @@ class LocalizationDataset(Dataset[dict[str, Any]]):
             path = self.sample_set.image_path(cam)
             img = load_image(path, (h, w), (rec_w, rec_h))
             if rec_w <= 0 or rec_h <= 0:  # size not recorded: the file's own size
-                probe = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+                probe = read_image(path, cv2.IMREAD_UNCHANGED)
+                if probe is None:
+                    raise UvilarError(f"cannot read image {path}; check that the dataset is in place")
                 rec_h, rec_w = probe.shape[:2]
             if rng is not None:
                 x = photometric_jitter(img.astype(np.float32) * np.float32(1.0 / 255.0), rng, self.augment_strength)

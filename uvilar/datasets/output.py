@@ -66,6 +66,23 @@ def _within(inner: Path, outer: Path) -> bool:
     return inner == outer or outer in inner.parents
 
 
+def check_file_output(path: str | Path, flag: str, inputs: Iterable[tuple[str, str | Path]]) -> Path:
+    """``path`` (a file a command writes: ``--plot``, ``--out`` of a figure) as an absolute path; a
+    UvilarError when it is, or lies inside, one of ``inputs`` ((what, path): the sample set, its data
+    root, a store, an image), so an output never overwrites what it was made from. Checked as
+    written and with symbolic links followed."""
+    out = check_parent(path, flag)
+    if out.is_dir():
+        raise UvilarError(f"{flag} {path} is a folder; pass the path of a file to write")
+    candidates = {out, Path(os.path.realpath(out))}
+    for what, given in inputs:
+        where = {Path(os.path.abspath(given)), Path(os.path.realpath(given))}
+        if any(_within(c, w) for c in candidates for w in where):
+            raise UvilarError(f"{flag} {path} lies inside {what} {given}, an input of this command; "
+                              f"choose a {flag} path outside it")
+    return out
+
+
 def check_set_output(out: str | Path, *, overwrite: bool, inputs: Iterable[str | Path] = (),
                      stores: Iterable[str | Path] = ()) -> Path:
     """Refuse an ``--out`` that cannot take a new sample set (module docstring); returns it absolute.

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from uvilar.datasets.samples import SampleSet, poses_array
+from uvilar.datasets.samples import SampleSet, poses_array, remote_stores_allowed
 from uvilar.figures import new_figure, save_figure
 from uvilar.maps.store import open_store
 
@@ -33,7 +33,9 @@ def plot_sample_set(ss: SampleSet, out_path: str | Path, max_background_m: float
         side = float(max(hi - lo))
         centre = (lo + hi) / 2
         where = ss.stores[key]
-        if side <= max_background_m and (isinstance(where, str) or (where / "zarr.json").is_file()):
+        # a URL store only where the user allows remote stores (a shared set names the host)
+        if side <= max_background_m and ((isinstance(where, str) and remote_stores_allowed())
+                                         or (isinstance(where, Path) and (where / "zarr.json").is_file())):
             store = open_store(ss.stores[key], cache_mb=32)
             res = max(store.resolution_m, side / MAX_BACKGROUND_PX)
             # yaw = pi/2: a north-up crop (see uvilar.maps.grid)

@@ -41,6 +41,7 @@ sets as sets whose every sample has ground truth and no recorded σ.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import shutil
@@ -64,7 +65,7 @@ from uvilar.datasets.output import (
     output_lock,
 )
 from uvilar.errors import UvilarError
-from uvilar.io import move_into_place
+from uvilar.io import move_into_place, open_input, parse_json, read_input_text, short
 
 FORMAT_VERSION = 3  # written only where needed: see write_sample_set
 READABLE_VERSIONS = (1, 2, 3)
@@ -77,6 +78,8 @@ SKIPPED = "skipped.jsonl"
 SIGMA_SEARCH_FACTOR = 3.0
 MIN_SEARCH_RADIUS_M = 1.0
 MIN_SEARCH_YAW_DEG = 1.0
+# the setting that lets a set's recorded URL stores be opened (see remote_stores_allowed)
+ALLOW_REMOTE_ENV = "UVILAR_ALLOW_REMOTE_STORES"
 
 
 @dataclass(frozen=True, eq=False)
@@ -181,11 +184,15 @@ class SampleSet:
         """True when the set records odometry (format version 2 written with it)."""
         return self.manifest.get("odometry") is not None
 
+    @property
+    def image_root(self) -> Path:
+        """The folder every image of the set lies in: ``data_root``, or (none recorded) the set's folder."""
+        return self.data_root if self.data_root is not None else Path(os.path.abspath(self.path))
+
     def image_path(self, camera: Camera) -> Path:
+        """Where ``camera``'s image is: an absolute path as written, a relative one under :attr:`image_root`."""
         p = Path(camera.image_path)
-        if p.is_absolute() or self.data_root is None:
-            return p
-        return self.data_root / p
+        return p if p.is_absolute() else self.image_root / p
 
     def select(self, split: str | Sequence[str] | None) -> list[Sample]:
         """Samples of one split (or several); all when ``split`` is None."""
@@ -331,7 +338,12 @@ def _write_locked(
     for key in ("name", "seed", "params"):
         if key not in noise:
             raise ValueError(f"noise record needs {key!r}, got {dict(noise)}")
-    root = None if data_root is None else Path(os.path.abspath(data_root))
+    root = effective_data_root(samples, data_root)
+    if root is not None and too_broad_root(root):
+        raise UvilarError(f"the images of {out} lie all over {root}; keep a dataset's images under one folder "
+                          "and give it as the data root (`datasets prepare custom --data-root DIR`)")
+    check_images_contained(samples, root or out, f"sample set {out}",
+                           "name the folder that holds them (`datasets prepare custom --data-root DIR`)")
     splits = dict(sorted(Counter(s.split for s in samples).items()))
     # the lowest version that describes the set: uvilar versions that read only 1 and 2 still read
     # fully annotated sets, and refuse (rather than misread) ones with GT-free samples or recorded σ
@@ -381,17 +393,21 @@ def _read_records(path: Path, parse: Callable[[dict[str, Any]], T]) -> list[T]:
     fix when the file is missing or a line is damaged (a set is never read half-right)."""
     out = []
     try:
-        with open(path, encoding="utf-8") as f:
+        raw = open_input(path, "jsonl", "sample-set file")
+    except UvilarError as e:
+        raise UvilarError(f"cannot read {path} ({e}); the set is incomplete or damaged: prepare it again") from None
+    try:
+        with io.TextIOWrapper(raw, encoding="utf-8") as f:
             for n, line in enumerate(f, 1):
                 if line.strip():
                     try:
-                        out.append(parse(json.loads(line)))
-                    except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError) as e:
-                        why = " ".join(f"{type(e).__name__}: {e}".split())[:200]
+                        out.append(parse(parse_json(line, f"{path} line {n}")))
+                    except (UvilarError, KeyError, TypeError, ValueError, AttributeError) as e:
+                        why = short(f"{type(e).__name__}: {e}")
                         raise UvilarError(f"{path} line {n} is not a valid record ({why}); the set is damaged: "
                                           "prepare it again (`uvilar datasets prepare … --overwrite`)") from None
     except (OSError, UnicodeDecodeError) as e:
-        raise UvilarError(f"cannot read {path} ({e}); the set is incomplete or damaged: prepare it again") from None
+        raise UvilarError(f"cannot read {path} ({short(e)}); the set is incomplete or damaged: prepare it again") from None
     return out
 
 
@@ -400,17 +416,15 @@ def read_manifest(set_dir: str | Path) -> dict[str, Any]:
     mf = p / MANIFEST
     if not mf.is_file():
         raise UvilarError(f"{p} is not a sample set (no {MANIFEST}); make one with `uvilar datasets prepare`")
-    try:
-        manifest: dict[str, Any] = json.loads(mf.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise UvilarError(f"{mf} is not valid JSON ({e}); prepare the set again") from e
+    manifest: dict[str, Any] = parse_json(read_input_text(mf, "json", "sample-set manifest"), str(mf),
+                                          "prepare the set again")
     if not isinstance(manifest, dict):
         raise UvilarError(f"{mf} is not a sample-set manifest (a JSON {type(manifest).__name__}); prepare the set again")
     if manifest.get("format") != FORMAT:
-        raise UvilarError(f"{p} is not a uvilar sample set (format {manifest.get('format')!r})")
+        raise UvilarError(f"{p} is not a uvilar sample set (format {short(manifest.get('format'))!r})")
     if manifest.get("format_version") not in READABLE_VERSIONS:
         raise UvilarError(
-            f"{p} has sample-set format version {manifest.get('format_version')}, this uvilar reads "
+            f"{p} has sample-set format version {short(manifest.get('format_version'))}, this uvilar reads "
             f"versions {list(READABLE_VERSIONS)}; prepare it again with `uvilar datasets prepare`"
         )
     lacking = [k for k in REQUIRED_MANIFEST_KEYS if k not in manifest]
@@ -422,12 +436,67 @@ def read_manifest(set_dir: str | Path) -> dict[str, Any]:
     return manifest
 
 
+def remote_stores_allowed() -> bool:
+    """Whether a store that a set's manifest records as a URL may be opened: only when the user says
+    so (``UVILAR_ALLOW_REMOTE_STORES=1``); a shared set must not make uvilar send requests to a host."""
+    return os.environ.get(ALLOW_REMOTE_ENV, "").strip().lower() in ("1", "true", "yes")
+
+
+def contained(path: str | Path, root: Path) -> Path | None:
+    """``path`` (absolute, or relative to ``root``) as an absolute path when it lies inside ``root``, else
+    None. Lexical (``..`` collapsed, symbolic links not followed: images are often links into another tree)."""
+    p = Path(os.path.normpath(Path(root) / path))
+    r = Path(os.path.normpath(root))
+    return p if p == r or p.is_relative_to(r) else None
+
+
+# folders too broad to be a data root: a set recording one could name any file of the system
+_SYSTEM_FOLDERS = ("/", "/bin", "/boot", "/dev", "/etc", "/lib", "/lib64", "/proc", "/root", "/run", "/sbin", "/sys",
+                   "/usr", "/var", "/home", "/tmp")
+
+
+def too_broad_root(root: Path) -> bool:
+    """Whether ``root`` is a file-system root, a system folder or the home folder itself (module docstring)."""
+    r = Path(os.path.normpath(root))
+    broad = {Path(f) for f in _SYSTEM_FOLDERS} | {Path(os.path.normpath(Path.home()))}
+    return r == Path(r.anchor) or r in broad
+
+
+def effective_data_root(samples: Sequence[Sample], data_root: str | Path | None) -> Path | None:
+    """The data root a set is written with: ``data_root``; else, when every image path is absolute, the
+    folder that holds them all (so that the set names no file outside a root); else None (relative
+    paths are then relative to the set's folder)."""
+    if data_root is not None:
+        return Path(os.path.abspath(data_root))
+    paths = [c.image_path for s in samples for c in s.frame.cameras]
+    if not paths or not all(os.path.isabs(p) for p in paths):
+        return None
+    return Path(os.path.commonpath([os.path.dirname(os.path.normpath(p)) for p in paths]))
+
+
+def check_images_contained(samples: Iterable[Sample], root: Path, where: str, fix: str) -> None:
+    """A :class:`UvilarError` naming the first camera image of ``samples`` that is not inside ``root``
+    (``../../etc/passwd``, an absolute path elsewhere) and ``fix`` (how to name another root)."""
+    for s in samples:
+        for c in s.frame.cameras:
+            if contained(c.image_path, root) is None:
+                raise UvilarError(f"{where}: image {short(c.image_path)!r} of frame {short(s.frame.frame_id)!r} lies "
+                                  f"outside the data root {short(root)}; uvilar reads no file outside it: put the "
+                                  f"images under it, or {fix}")
+
+
 def read_sample_set(
     set_dir: str | Path,
     stores: Mapping[str, str | Path] | None = None,
     data_root: str | Path | None = None,
+    allow_remote: bool | None = None,
 ) -> SampleSet:
-    """Read a sample set. ``stores`` / ``data_root`` override the recorded paths."""
+    """Read a sample set. ``stores`` / ``data_root`` override the recorded paths.
+
+    Every image path must lie inside the data root (``data_root``, else the recorded one, else the
+    set's folder); a store the manifest records as a URL is refused unless ``allow_remote`` (default:
+    :func:`remote_stores_allowed`) or ``stores`` names its location. A :class:`UvilarError` otherwise.
+    """
     p = Path(set_dir)
     manifest = read_manifest(p)
     samples = _read_records(p / SAMPLES, Sample.from_dict)
@@ -436,20 +505,54 @@ def read_sample_set(
         raise UvilarError(f"{p} lists {manifest['num_samples']} samples but {SAMPLES} holds {len(samples)}; prepare it again")
     from uvilar.maps.store import is_url
 
+    remote_ok = remote_stores_allowed() if allow_remote is None else allow_remote
     resolved: dict[str, Path | str] = {}
     for key, rec in manifest["stores"].items():
         override = bool(stores and key in stores)
         given = stores[key] if stores and key in stores else rec["path"]
-        if is_url(given):  # an fsspec URL: opened by zarr as it is
-            resolved[key] = str(given)
+        if not isinstance(given, (str, Path)):
+            raise UvilarError(f"{p / MANIFEST}: store {short(key)!r} has path {short(given)!r}, not a path; "
+                              "the set is damaged: prepare it again")
+        if is_url(given) or (not override and "://" in str(given)):
+            if not override and not remote_ok:
+                raise UvilarError(f"store {short(key)!r} of sample set {p} is a URL ({short(given)}); uvilar opens "
+                                  f"remote stores only when asked: set {ALLOW_REMOTE_ENV}=1, or pass --store "
+                                  f"{short(key)}=PATH with a local copy")
+            resolved[key] = str(given)  # an fsspec URL: opened by zarr as it is
             continue
         # a path given now is relative to the current directory; one recorded in the set to the set
         resolved[key] = Path(os.path.abspath(given)) if override else _recorded(p, given)
     if data_root is not None:
         root: Path | None = Path(os.path.abspath(data_root))
     else:
-        root = None if manifest.get("data_root") is None else _recorded(p, manifest["data_root"])
-    return SampleSet(p, manifest, samples, skipped, resolved, root, dict(manifest.get("splits", {})))
+        recorded = manifest.get("data_root")
+        if recorded is not None and not isinstance(recorded, str):
+            raise UvilarError(f"{p / MANIFEST}: data_root {short(recorded)!r} is not a path; the set is damaged: "
+                              "prepare it again")
+        root = None if recorded is None else _recorded(p, recorded)
+    ss = SampleSet(p, manifest, samples, skipped, resolved, root, dict(manifest.get("splits", {})))
+    if data_root is None and root is not None and too_broad_root(root):
+        raise UvilarError(f"sample set {p} records the data root {short(root)}, a system folder, not a dataset's; "
+                          "pass --data-root DIR with the folder that holds its images")
+    check_images_contained(samples, ss.image_root, f"sample set {p}",
+                           "pass --data-root DIR with the folder that holds them")
+    return ss
+
+
+def read_ground_truth(set_dir: str | Path, split: str | None = None) -> dict[str, NDArray[np.float64] | None]:
+    """frame id → ground-truth pose (x_m, y_m, yaw_rad), None for a frame without it, of the samples of
+    ``split`` (all when None) of the set at ``set_dir``: what evaluation scores against. Reads only the
+    manifest and ``samples.jsonl`` (no image, no store)."""
+    p = Path(set_dir)
+    manifest = read_manifest(p)
+    samples = _read_records(p / SAMPLES, Sample.from_dict)
+    if len(samples) != manifest["num_samples"]:
+        raise UvilarError(f"{p} lists {manifest['num_samples']} samples but {SAMPLES} holds {len(samples)}; prepare it again")
+    splits = sorted({s.split for s in samples})
+    if split is not None and split not in splits:
+        raise UvilarError(f"split {short(split)!r} not in sample set {p}; it has {splits}")
+    return {s.frame.frame_id: s.frame.pose if s.frame.has_gt else None
+            for s in samples if split is None or s.split == split}
 
 
 def _recorded(set_dir: Path, path: str | Path) -> Path:

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from numpy.typing import NDArray
 from torch.utils.data import Dataset
 
 from uvilar.batch import Batch
@@ -94,6 +95,22 @@ def open_dataset(
     if len(dataset) == 0:
         raise UvilarError(f"split {split!r} of {path} is empty; choose a split the set has (see its manifest.json)")
     return dataset, loader.collate
+
+
+def ground_truth_of(spec: str, split: str, where: str) -> dict[str, NDArray[np.float64] | None]:
+    """frame id → ground-truth pose (x_m, y_m, yaw_rad) or None, of every frame of ``split`` of ``spec``
+    (a sample set directory or ``synthetic:N[:CAMERAS]``, as ``--data``): what predictions are scored
+    against. ``where`` names where ``spec`` came from in errors (``--data``, ``PRED/meta.json``)."""
+    if spec.startswith("synthetic:"):
+        dataset, _ = open_dataset(spec, split)
+        assert isinstance(dataset, SyntheticLocalizationDataset)
+        return {dataset.frame_id(i): dataset.ground_truth(i) for i in range(len(dataset))}
+    path = Path(spec)
+    if "://" in spec or not path.is_dir():
+        raise UvilarError(f"{where}: the sample set {spec} the predictions were made on is not a folder here; "
+                          "evaluate on this machine with the set in place (or predict again with --checkpoint and "
+                          "--data SET)")
+    return importlib.import_module("uvilar.datasets.samples").read_ground_truth(path, split)  # type: ignore[no-any-return]
 
 
 def open_validation(

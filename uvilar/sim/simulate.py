@@ -34,7 +34,7 @@ from uvilar.datasets.output import check_set_output, output_lock
 from uvilar.datasets.samples import Sample, write_sample_set
 from uvilar.errors import UvilarError
 from uvilar.geometry import pose_to_se3
-from uvilar.io import move_into_place
+from uvilar.io import move_into_place, write_image
 from uvilar.maps.grid import Grid
 from uvilar.maps.store import TileStore, is_url, open_store
 from uvilar.sim.camera import Box, Photometric, render
@@ -252,8 +252,8 @@ def _simulate_drive(job: tuple[Any, ...]) -> list[Frame]:
         cams = []
         for cam, img in zip(rig, images, strict=True):
             rel = f"images/{name}/{k:05d}_{cam.name}.jpg"
-            cv2.imwrite(str(staging / rel), cv2.cvtColor(img, cv2.COLOR_RGB2BGR),
-                        [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
+            write_image(staging / rel, cv2.cvtColor(img, cv2.COLOR_RGB2BGR),  # any path's bytes: not via OpenCV
+                        params=[cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
             cams.append(Camera(cam.name, str(final / rel), cam.intrinsics, cam.cam_to_vehicle,
                                cam.width_px, cam.height_px, float(drive.timestamps_s[k])))
         frames.append(Frame(f"sim/{name}/{k:05d}", "sim", tuple(cams), pose_to_se3(pose), float(drive.timestamps_s[k]),

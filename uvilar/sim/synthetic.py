@@ -32,6 +32,7 @@ from torch.utils.data import Dataset
 from uvilar.batch import IMAGENET_MEAN, IMAGENET_STD
 from uvilar.datasets.frames import camera_mount
 from uvilar.geometry import compose, pose_to_se3, relative
+from uvilar.io import write_image
 from uvilar.maps.grid import Grid, crop_affine, crop_size_px
 from uvilar.sim.camera import ground_rays
 
@@ -137,6 +138,14 @@ class SyntheticLocalizationDataset(Dataset[dict[str, Any]]):
         result: NDArray[np.float32] = np.clip(img.T.reshape(3, hgt, wid), 0, 1).astype(np.float32)
         return result
 
+    def frame_id(self, index: int) -> str:
+        """The frame id of item ``index``."""
+        return f"synthetic-{self.config.seed}-{index:06d}"
+
+    def ground_truth(self, index: int) -> NDArray[np.float64]:
+        """The ground-truth pose (x_m, y_m, yaw_rad) of item ``index`` (its ``gt_pose``), without rendering it."""
+        return self._gt_pose(np.random.default_rng([self.config.seed, index]))
+
     def __getitem__(self, index: int) -> dict[str, Any]:
         cfg = self.config
         rng = np.random.default_rng([cfg.seed, index])
@@ -171,7 +180,7 @@ class SyntheticLocalizationDataset(Dataset[dict[str, Any]]):
             "gt_pose": torch.from_numpy(gt),
             "search_radius_m": torch.tensor(cfg.search_radius_m, dtype=torch.float32),
             "search_yaw_rad": torch.tensor(yaw_r, dtype=torch.float32),
-            "frame_id": f"synthetic-{cfg.seed}-{index:06d}",
+            "frame_id": self.frame_id(index),
         }
 
 
@@ -206,7 +215,7 @@ def export_sample_set(dataset: SyntheticLocalizationDataset, out_dir: str | Path
             for c in range(item["images"].shape[0]):
                 rgb = (item["images"][c].numpy() * std + mean).clip(0, 1)
                 path = root / "images" / f"{idx:06d}_{c}.png"
-                cv2.imwrite(str(path), (rgb.transpose(1, 2, 0)[:, :, ::-1] * 255).round().astype(np.uint8))
+                write_image(path, (rgb.transpose(1, 2, 0)[:, :, ::-1] * 255).round().astype(np.uint8))
                 h, w = rgb.shape[1:]
                 cams.append(Camera(f"cam{c}", str(path), item["intrinsics"][c].double().numpy(),
                                    item["cam_to_vehicle"][c].double().numpy(), w, h))
@@ -218,5 +227,5 @@ def export_sample_set(dataset: SyntheticLocalizationDataset, out_dir: str | Path
         noise={"name": "uniform", "seed": dataset.config.seed,
                "params": {"radius_m": dataset.config.search_radius_m, "yaw_deg": dataset.config.search_yaw_deg}},
         crop_size_m=dataset.config.crop_size_m, search_radius_m=dataset.config.search_radius_m,
-        search_yaw_deg=dataset.config.search_yaw_deg, source={"kind": "synthetic"},
+        search_yaw_deg=dataset.config.search_yaw_deg, source={"kind": "synthetic"}, data_root=root,
     )
