@@ -19,11 +19,50 @@ from torch import Tensor, nn
 
 from uvilar.batch import Batch
 from uvilar.errors import UvilarError
-from uvilar.model.contract import ModelConfig, Prediction
+from uvilar.model.contract import ModelConfig, Prediction, exporting
 from uvilar.model.frontend import BEVConfig, BEVModel
 from uvilar.model.layers import PositiveScale
 from uvilar.model.registration import entropy
 from uvilar.model.warp import crop_cell_index, grid_cell_centers, warp_to_grid
+
+
+def _dft_matrices(p: int, n: int, k: int, sign: float, rows: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """cos / sin of sign·2π·f·x/p: [k, n] for frequencies f < k and positions x < n (``rows`` [k]:
+    these frequencies' indices instead of 0 … k−1; used for the positions of the inverse)."""
+    f = torch.arange(k, dtype=torch.float64) if rows is None else rows.double()
+    ang = sign * 2 * math.pi * f.view(-1, 1) * torch.arange(n, dtype=torch.float64).view(1, -1) / p
+    return ang.cos().float(), ang.sin().float()
+
+
+def dft_correlation(fm: Tensor, tmpl: Tensor, p: int, half_px: int) -> Tensor:
+    """:meth:`TemplateMatching.score_volume`'s FFT correlation as products with DFT matrices (real
+    arithmetic only, for an exported graph): fm [B, D, Hm, Hm], tmpl [B, R, D, T, T] → [B, R, Hm, Hm],
+    equal to the FFT's up to float rounding. The spectra are p × (p // 2 + 1) (real input: the other
+    half is the conjugate), and the inverse is evaluated only at the Hm × Hm lags the volume keeps."""
+    hm, t = fm.shape[-1], tmpl.shape[-1]
+    k2 = p // 2 + 1
+
+    def spectrum(x: Tensor, n: int) -> tuple[Tensor, Tensor]:  # real x [..., n, n] → (re, im) [..., p, k2]
+        cr, sr = _dft_matrices(p, n, p, -1.0)
+        cc, sc = _dft_matrices(p, n, k2, -1.0)
+        cr, sr, cc, sc = (m.to(x.device) for m in (cr, sr, cc, sc))
+        yr, yi = cr @ x, sr @ x  # rows: [..., p, n]
+        return yr @ cc.T - yi @ sc.T, yr @ sc.T + yi @ cc.T
+
+    mr, mi = spectrum(fm, hm)  # [B, D, p, k2]
+    tr, ti = spectrum(tmpl, t)  # [B, R, D, p, k2]
+    gr = torch.einsum("brdij,bdij->brij", tr, mr) + torch.einsum("brdij,bdij->brij", ti, mi)  # conj(T̂)·M̂, Σ_d
+    gi = torch.einsum("brdij,bdij->brij", tr, mi) - torch.einsum("brdij,bdij->brij", ti, mr)
+    lags = (torch.arange(hm) - half_px) % p  # score(t) = corr[t − half_px] (circular index)
+    er, ei = _dft_matrices(p, p, hm, 1.0, rows=lags)  # [Hm, p]
+    er2, ei2 = er[:, :k2], ei[:, :k2]
+    w = torch.full((k2,), 2.0)  # the conjugate half counts twice, but for the frequencies 0 and p/2
+    w[0] = 1.0
+    if p % 2 == 0:
+        w[-1] = 1.0
+    er, ei, er2, ei2, w = (m.to(fm.device) for m in (er, ei, er2, ei2, w))
+    wr, wi = er @ gr - ei @ gi, er @ gi + ei @ gr  # rows back to lags: [B, R, Hm, k2]
+    return (wr @ (er2 * w).T - wi @ (ei2 * w).T) / (p * p)
 
 
 @dataclass(frozen=True)
@@ -45,6 +84,8 @@ class TemplateMatchingConfig(BEVConfig):
 
 class TemplateMatching(BEVModel):
     config_class = TemplateMatchingConfig
+    export_inputs = ("images", "intrinsics", "cam_to_vehicle", "camera_valid", "map", "map_valid",
+                     "map_resolution_m", "search_radius_m")
     config: TemplateMatchingConfig
     confidence: nn.Conv2d  # the template's per-cell weight (the front end's confidence head)
     template_points: Tensor  # [T, T, 2] offsets from the vehicle (m, map axes)
@@ -87,6 +128,8 @@ class TemplateMatching(BEVModel):
         hm = fm.shape[-1]
         tmpl = self.templates(fv)  # [B, R, D, T, T]
         p = hm + tmpl.shape[-1]  # zero padding ≥ Hm + T − 1: no circular wrap-around
+        if exporting():  # ONNX has no complex tensors: the same correlation as real DFT matrix products
+            return dft_correlation(fm.float(), tmpl.float(), p, self.half_px)
         fm_f = torch.fft.rfft2(fm.float(), s=(p, p))  # [B, D, P, P/2+1]
         tm_f = torch.fft.rfft2(tmpl.float(), s=(p, p))
         corr = torch.fft.irfft2((tm_f.conj() * fm_f.unsqueeze(1)).sum(2), s=(p, p))  # [B, R, P, P]

@@ -10,6 +10,11 @@ A plugin is a :class:`LocalizationModel` subclass with a :class:`ModelConfig` su
   prior's crop frame like ``gt_pose_in_crop``), ``sigma`` [B, 3] (m, m, rad: one standard
   deviation per DoF), ``uncertainty`` [B, 3] (the model's own per-DoF uncertainty score; for
   U-ViLAR the entropies of eq. 10, nats) and ``extras`` (probability volumes, fields, for viz).
+* ``export_inputs`` — the batch keys its exported graph (:mod:`uvilar.deploy`) takes, of
+  :data:`EXPORT_INPUTS`; the graph returns :data:`EXPORT_OUTPUTS` (``predict``'s three tensors):
+  :meth:`LocalizationModel.export_forward` is ``predict(forward(batch))`` over them, in eval mode,
+  so losses and training-only parts are never traced. Code that raises on bad data values checks
+  :func:`exporting` first (an exported graph cannot raise; the runtime checks its metadata).
 """
 
 from __future__ import annotations
@@ -19,12 +24,18 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, TypeVar
 
+import torch
 from torch import Tensor, nn
 
 from uvilar.batch import Batch
 from uvilar.config import config_to_dict, parse_config
 
 C = TypeVar("C", bound="ModelConfig")
+
+# the batch tensors an exported graph may take (uvilar.batch; batch dimension first, dynamic) and its outputs
+EXPORT_INPUTS = ("images", "intrinsics", "cam_to_vehicle", "camera_valid", "map", "map_valid", "map_resolution_m",
+                 "search_radius_m", "search_yaw_rad")
+EXPORT_OUTPUTS = ("pose_in_crop", "sigma", "uncertainty")
 
 
 @dataclass(frozen=True)
@@ -48,6 +59,13 @@ class ModelConfig:
         return dataclasses.replace(self, **changes)
 
 
+def exporting() -> bool:
+    """True while the model is being traced or exported (:mod:`uvilar.deploy`): data-dependent checks
+    that raise on bad input (a Python ``if`` on tensor values) are skipped then, as the exported graph
+    cannot raise; the runtime checks the data against the model's metadata instead."""
+    return bool(torch._C._get_tracing_state() is not None or torch.compiler.is_exporting())
+
+
 @dataclass
 class Prediction:
     """Per-frame output of :meth:`LocalizationModel.predict` (see the module docstring)."""
@@ -62,6 +80,8 @@ class LocalizationModel(nn.Module):
     """Base class of model plugins. Subclasses set ``config_class`` and implement the contract."""
 
     config_class: ClassVar[type[ModelConfig]] = ModelConfig
+    # the inputs of the exported graph (a subset of EXPORT_INPUTS, in this order)
+    export_inputs: ClassVar[tuple[str, ...]] = EXPORT_INPUTS
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
@@ -75,3 +95,10 @@ class LocalizationModel(nn.Module):
 
     def predict(self, output: dict[str, Tensor]) -> Prediction:  # pragma: no cover - abstract
         raise NotImplementedError
+
+    def export_forward(self, *inputs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The exported graph: ``inputs`` in the order of ``export_inputs`` → (pose_in_crop, sigma,
+        uncertainty), i.e. ``predict(forward(batch))``; call it in eval mode."""
+        batch: Batch = dict(zip(self.export_inputs, inputs, strict=True))
+        pred = self.predict(self.forward(batch))
+        return pred.pose_in_crop, pred.sigma, pred.uncertainty

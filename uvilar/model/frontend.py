@@ -32,7 +32,7 @@ from torch import Tensor, nn
 from uvilar.batch import Batch
 from uvilar.errors import UvilarError
 from uvilar.model.backbone import ResNetFPN, load_resnet_weights
-from uvilar.model.contract import LocalizationModel, ModelConfig
+from uvilar.model.contract import LocalizationModel, ModelConfig, exporting
 from uvilar.model.map_encoder import MapEncoder
 from uvilar.model.view_transform import ViewTransform
 
@@ -133,6 +133,10 @@ class BEVModel(LocalizationModel):
     def map_grid(self, batch: Batch) -> tuple[int, Tensor]:
         """Map-feature grid size Hm and resolution [B] (uniform over the batch)."""
         res = batch["map_resolution_m"].float()
+        s = int(batch["map"].shape[-1])  # the crop size: fixed in an exported graph
+        if exporting():  # an ONNX graph: the runtime checks the data against the metadata instead
+            return round(s * float(self.config.map_resolution_m or 0) / self.config.bev_resolution_m), \
+                torch.full_like(res, self.config.bev_resolution_m)
         if not torch.allclose(res, res[0].expand_as(res)):
             raise UvilarError(f"map_resolution_m differs within a batch ({res.tolist()}); use one tile store per run")
         if abs(float(res[0]) - float(self.config.map_resolution_m or 0)) > 1e-6:
@@ -140,7 +144,6 @@ class BEVModel(LocalizationModel):
                 f"batch map_resolution_m {float(res[0])} differs from the model's {self.config.map_resolution_m}; "
                 "evaluate on data from a store with the training resolution"
             )
-        s = batch["map"].shape[-1]
         hm_f = s * float(res[0]) / self.config.bev_resolution_m
         hm = round(hm_f)
         if abs(hm - hm_f) > 1e-3:

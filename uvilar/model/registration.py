@@ -32,6 +32,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from uvilar.model.association import support_window
+from uvilar.model.contract import exporting
 from uvilar.model.layers import PositiveScale
 from uvilar.model.warp import (
     crop_cell_index,
@@ -185,7 +186,11 @@ def _extend(centers: Tensor) -> Tensor:
 def visible_first(visible: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
     """Indices [B, n] of each sample's visible cells first (n = the largest visible count, at
     least 1; the tail of a sample with fewer is filled with invisible cells, whose weight stays 0)
-    and their points [B, n, 2] from ``points`` [N, 2]."""
+    and their points [B, n, 2] from ``points`` [N, 2]. In an exported graph (:func:`exporting`), whose
+    shapes cannot depend on the data, every cell in order (n = N; the invisible ones weigh 0 there too)."""
+    if exporting():
+        order = torch.arange(visible.shape[-1], device=visible.device).expand(visible.shape[0], -1)
+        return order, points[order]
     n = max(int(visible.sum(-1).max()), 1)
     order = torch.argsort((~visible).to(torch.int8), dim=-1, stable=True)[:, :n]
     return order, points[order]

@@ -37,6 +37,8 @@ __all__ = ["UViLAR", "UViLARConfig"]
 
 class UViLAR(BEVModel):
     config_class = UViLARConfig
+    export_inputs = ("images", "intrinsics", "cam_to_vehicle", "camera_valid", "map", "map_valid",
+                     "map_resolution_m")
     config: UViLARConfig
     vis_points: Tensor  # [Nv, 2] visual cell centres (vehicle frame, m)
     assoc_points: Tensor  # [Nv / stride², 2] association cell centres (vehicle frame, m)

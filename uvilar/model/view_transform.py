@@ -14,7 +14,19 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from uvilar.model.contract import exporting
 from uvilar.model.warp import grid_cell_centers
+
+
+def rigid_inverse(t: Tensor) -> Tensor:
+    """Inverse of rigid transforms [..., 4, 4] ([R | t] → [Rᵀ | −Rᵀt]); the exported graph's stand-in
+    for ``torch.linalg.inv`` (ONNX has no matrix inverse), equal to it up to float rounding."""
+    rot_t = t[..., :3, :3].transpose(-1, -2)
+    trans = -(rot_t @ t[..., :3, 3:])
+    top = torch.cat([rot_t, trans], -1)
+    bottom = torch.zeros_like(t[..., 3:, :])
+    bottom[..., 3] = 1.0
+    return torch.cat([top, bottom], -2)
 
 
 class SpatialCrossAttention(nn.Module):
@@ -88,7 +100,8 @@ class ViewTransform(nn.Module):
         self, intrinsics: Tensor, cam_to_vehicle: Tensor, camera_valid: Tensor, image_hw: tuple[int, int]
     ) -> tuple[Tensor, Tensor]:
         """Reference points → grid_sample coords [B, N, Q, Z, 2] and validity [B, N, Q, Z]."""
-        vehicle_to_cam = torch.linalg.inv(cam_to_vehicle.float())
+        c2v = cam_to_vehicle.float()
+        vehicle_to_cam = rigid_inverse(c2v) if exporting() else torch.linalg.inv(c2v)
         pts = self.ref_points  # [Q, Z, 3]
         cam = torch.einsum("bnij,qzj->bnqzi", vehicle_to_cam[..., :3, :3], pts) + vehicle_to_cam[
             ..., None, None, :3, 3]

@@ -1,0 +1,50 @@
+"""`uvilar export`: a checkpoint to ONNX (argument parsing only; the work is in uvilar.deploy)."""
+
+from __future__ import annotations
+
+import argparse
+
+from cli.model import data_location_args, parse_store_args, whole_number
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number; give metres > 0, e.g. 64") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"{text} is not > 0; give metres > 0, e.g. 64")
+    return value
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from uvilar.deploy.export import export_checkpoint
+
+    stores = parse_store_args(args.store)
+    path, report = export_checkpoint(args.checkpoint, args.out, data=args.data, split=args.split,
+                                     num_cameras=args.cameras, crop_m=args.crop_m, stores=stores,
+                                     data_root=args.data_root)
+    meta = report["metadata"]
+    print(f"exported: {path} ({meta['model_name']}, {meta['num_cameras']} camera(s), images "
+          f"{meta['image_size'][0]}×{meta['image_size'][1]}, crop {meta['crop_px']} px at {meta['map_resolution_m']} m)")
+    diffs = ", ".join(f"{k} {v:.2e}" for k, v in report["parity"].items())
+    print(f"onnxruntime vs PyTorch on the example frames, max |Δ|: {diffs}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    ex = sub.add_parser("export", help="export a checkpoint's model to ONNX (onnxruntime, TensorRT)",
+                        description="Trace the model's inference (forward + predict; no losses, no training-only "
+                                    "parts) into an ONNX graph: inputs the batch tensors, outputs pose_in_crop, "
+                                    "sigma and uncertainty; dynamic batch, fixed cameras and sizes, recorded in "
+                                    "the file's metadata. Needs pip install 'uvilar[onnx]'.")
+    ex.add_argument("--checkpoint", required=True, help="a .pt written by `uvilar train`")
+    ex.add_argument("--out", required=True, help="the ONNX file to write")
+    ex.add_argument("--data", help="a sample set (or synthetic:N[:CAMERAS]) whose frames fix the cameras and the "
+                                   "crop size and are the tracing example (recommended)")
+    ex.add_argument("--split", default="val", help="split of --data for the example frames (default val)")
+    ex.add_argument("--cameras", type=whole_number(1),
+                    help="without --data: the number of cameras (default the data config's max_cameras, else 1)")
+    ex.add_argument("--crop-m", type=_positive, help="without --data: the map crop side in metres (default 64)")
+    data_location_args(ex)
+    ex.set_defaults(func=cmd_export)
