@@ -115,14 +115,44 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def model_source(args: argparse.Namespace) -> tuple[str | None, str | None, str]:
+    """``--checkpoint`` / ``--model`` / ``--runtime`` → (checkpoint, model, runtime), checked: the torch
+    runtime runs a checkpoint, onnxruntime an exported model (``--model`` alone implies it)."""
+    runtime = args.runtime or ("onnxruntime" if args.model else "torch")
+    if runtime == "torch":
+        if args.model:
+            raise UsageError("--model is an exported ONNX model: run it with --runtime onnxruntime (or give "
+                             "--checkpoint CKPT for the torch runtime)")
+        if not args.checkpoint:
+            raise UsageError("give --checkpoint CKPT (or --runtime onnxruntime --model MODEL.onnx)")
+    else:
+        if args.checkpoint:
+            raise UsageError("--runtime onnxruntime runs an exported model: give --model MODEL.onnx instead of "
+                             "--checkpoint (`uvilar export --checkpoint CKPT --out MODEL.onnx` makes one)")
+        if not args.model:
+            raise UsageError("--runtime onnxruntime needs --model MODEL.onnx (from `uvilar export`)")
+    return args.checkpoint, args.model, runtime
+
+
+def model_source_args(p: argparse.ArgumentParser, required: bool = True) -> None:
+    """``--checkpoint`` / ``--model`` / ``--runtime`` (see :func:`model_source`)."""
+    p.add_argument("--checkpoint", help="a .pt written by `uvilar train` (the torch runtime)"
+                   + ("" if required else "; with --data: predict, then score"))
+    p.add_argument("--model", metavar="MODEL.onnx", help="an exported model (`uvilar export`), run by onnxruntime")
+    p.add_argument("--runtime", choices=("torch", "onnxruntime"),
+                   help="torch (a --checkpoint; the default) or onnxruntime (a --model; "
+                        "needs pip install 'uvilar[onnx]')")
+
+
 def _infer(args: argparse.Namespace, out: str, figures: int) -> Path:
     """``uvilar infer``'s options → :func:`uvilar.engine.infer.run_infer`."""
     from uvilar.engine.infer import run_infer
 
-    return run_infer(args.checkpoint, args.data, args.split, out, device=device_arg(args.device),
+    checkpoint, model, runtime = model_source(args)
+    return run_infer(checkpoint, args.data, args.split, out, device=device_arg(args.device),
                      batch_size=args.batch_size, force=args.force, quiet=args.quiet, figures=figures,
                      images=args.images, images_seed=args.images_seed, stores=parse_store_args(args.store),
-                     data_root=args.data_root, overrides=args.set)
+                     data_root=args.data_root, overrides=args.set, runtime=runtime, model_path=model)
 
 
 def cmd_infer(args: argparse.Namespace) -> int:
@@ -135,13 +165,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from uvilar.engine.evaluate import evaluate_predictions, print_summary
 
     if args.pred is None:
-        if not (args.checkpoint and args.data):
-            raise UsageError("give PRED (a directory from `uvilar infer`) or both --checkpoint and --data")
-        out = args.out or str(Path(args.checkpoint).with_suffix("")) + f"-{args.split}-pred"
+        if not ((args.checkpoint or args.model) and args.data):
+            raise UsageError("give PRED (a directory from `uvilar infer`) or --data with --checkpoint (or --model)")
+        source = args.checkpoint or args.model
+        out = args.out or str(Path(source).with_suffix("")) + f"-{args.split}-pred"
         pred = _infer(args, out, figures=0)
     else:
-        if args.checkpoint or args.data:
-            raise UsageError("give either PRED or --checkpoint with --data, not both")
+        if args.checkpoint or args.model or args.data or args.runtime:
+            raise UsageError("give either PRED or --checkpoint / --model with --data, not both")
         if args.store or args.data_root or args.set:
             raise UsageError("--store, --data-root and --set apply when predicting (--checkpoint with --data), "
                              "not to an existing PRED")
@@ -221,7 +252,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     tr.set_defaults(func=cmd_train)
 
     inf = sub.add_parser("infer", help="predict poses and uncertainties for every frame of a split")
-    inf.add_argument("--checkpoint", required=True)
+    model_source_args(inf)
     inf.add_argument("--data", required=True, help="sample set directory, or synthetic:N[:CAMERAS]")
     inf.add_argument("--split", default="val")
     inf.add_argument("--out", required=True, help="prediction directory PRED (meta.json + predictions.jsonl)")
@@ -237,10 +268,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
     ev = sub.add_parser("evaluate", help="the paper's metrics for predictions (or a checkpoint on a split)")
     ev.add_argument("pred", nargs="?", help="prediction directory from `uvilar infer`")
-    ev.add_argument("--checkpoint")
+    model_source_args(ev, required=False)
     ev.add_argument("--data")
     ev.add_argument("--split", default="val")
-    ev.add_argument("--out", help="where to write predictions with --checkpoint (default CKPT-SPLIT-pred)")
+    ev.add_argument("--out", help="where to write predictions with --checkpoint / --model (default CKPT-SPLIT-pred)")
     ev.add_argument("--device", default="cpu")
     ev.add_argument("--batch-size", type=whole_number(1), default=4)
     _image_args(ev)

@@ -5,7 +5,15 @@ from __future__ import annotations
 import argparse
 import math
 
-from cli.model import data_location_args, device_arg, model_set_arg, parse_store_args, whole_number
+from cli.model import (
+    data_location_args,
+    device_arg,
+    model_set_arg,
+    model_source,
+    model_source_args,
+    parse_store_args,
+    whole_number,
+)
 from uvilar.errors import UsageError
 
 
@@ -43,9 +51,10 @@ def cmd_track(args: argparse.Namespace) -> int:
     gate = None if args.gate.lower() in ("none", "off", "0") else _gate(args.gate)
     cfg = TrackConfig(mode=args.mode, loop=args.loop, fixed_sigma=_fixed_sigma(args.fixed_sigma), gate_p=gate,
                       sigma_scale=_sigma_scale(args.sigma_scale))
-    out = run_tracking(args.checkpoint, args.data, args.split, args.out, cfg, device=device, force=args.force,
+    checkpoint, model, runtime = model_source(args)
+    out = run_tracking(checkpoint, args.data, args.split, args.out, cfg, device=device, force=args.force,
                        quiet=args.quiet, figures=args.figures, stores=parse_store_args(args.store),
-                       data_root=args.data_root, model_overrides=args.set)
+                       data_root=args.data_root, model_overrides=args.set, runtime=runtime, model_path=model)
     from uvilar.engine.infer import read_predictions
 
     rows = [r for r in read_predictions(out)[1] if r.get("has_gt", True) and r.get("gt_pose_world") is not None]
@@ -63,7 +72,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                         description="Track each drive of a split frame by frame: the filter predicts with the "
                                     "frame's odometry, the map crop is cut around that prediction (closed loop), "
                                     "the model's pose and σ update the filter.")
-    tr.add_argument("--checkpoint", required=True)
+    model_source_args(tr)
     tr.add_argument("--data", required=True, help="sample set with odometry (uvilar datasets simulate|prepare)")
     tr.add_argument("--split", default="test")
     tr.add_argument("--out", required=True, help="tracking run directory (the prediction format + tracking.json)")

@@ -58,9 +58,10 @@ def _batch_to(batch: Batch, device: torch.device) -> Batch:
 
 
 def run_infer(
-    checkpoint: str | Path, data: str, split: str, out: str | Path, *, device: str = "cpu", batch_size: int = 4,
+    checkpoint: str | Path | None, data: str, split: str, out: str | Path, *, device: str = "cpu", batch_size: int = 4,
     force: bool = False, quiet: bool = False, figures: int = 0, images: str = "real", images_seed: int = 0,
     stores: dict[str, str] | None = None, data_root: str | None = None, overrides: Sequence[str] = (),
+    runtime: str = "torch", model_path: str | Path | None = None,
 ) -> Path:
     """Predict every frame of ``split`` of ``data`` (a sample set directory or ``synthetic:N``) with
     the model of ``checkpoint`` into the prediction directory ``out`` (see the module docstring);
@@ -72,30 +73,87 @@ def run_infer(
     ``overrides`` are ``model.config.KEY=VALUE`` items; ``figures`` draws the first N frames into
     ``out/figures/`` (:class:`uvilar.engine.viz.FrameFigures`). ``force`` replaces only a prediction
     folder uvilar wrote; one writer per ``out`` at a time (:func:`uvilar.engine.outputs.prediction_lock`).
+
+    ``runtime="onnxruntime"`` runs the exported model ``model_path`` (:mod:`uvilar.deploy`) instead
+    of ``checkpoint``: the data is read with the data config recorded in it and refused when it is
+    not what the model was exported for (classes, resolution, cameras, sizes).
     """
-    from uvilar.engine.checkpoint import check_class_names, class_names_of, model_from_checkpoint
-    from uvilar.engine.config import DataConfig
     from uvilar.engine.data import image_control, open_dataset
     from uvilar.engine.outputs import check_replaceable_predictions, prediction_lock
     from uvilar.engine.viz import FrameFigures
 
     check_replaceable_predictions(out, force)  # before the work: only a prediction folder is replaced
     with prediction_lock(out):  # one writer per PRED, from before the work to the swap
-        model, ckpt = model_from_checkpoint(str(checkpoint), device, overrides)
-        dataset, collate = open_dataset(data, split, DataConfig.from_dict(ckpt.get("data_config")), stores=stores,
-                                        data_root=data_root)
-        check_class_names(ckpt.get("class_names"), class_names_of(dataset), str(checkpoint), f"--data {data}")
+        model, info = load_inference_model(checkpoint, model_path, runtime, device, overrides)
+        dataset, collate = open_dataset(data, split, info["data_config"], stores=stores, data_root=data_root)
+        check_data(model, info, dataset, collate, f"--data {data}")
         dataset, collate = image_control(dataset, collate, images, images_seed)  # the image-blind controls
         drawn = FrameFigures(figures) if figures > 0 else None
         rows = predict_dataset(model, dataset, collate, batch_size=batch_size, device=device, quiet=quiet,
                                on_batch=drawn.on_batch if drawn else None)
         warn_non_finite(rows)
-        meta = {"model_name": ckpt["model_name"],
-                "model_config": model.config.to_dict() if overrides else ckpt["model_config"],
-                "model_overrides": list(overrides), "checkpoint": str(checkpoint),
-                "step": ckpt["step"], "data": data, "split": split, "device": device, "images": images,
+        meta = {**info["meta"], "data": data, "split": split, "device": device, "images": images,
                 "images_seed": images_seed if images == "shuffle" else None}
         return write_predictions(rows, out, meta, force=force, extra_writer=drawn.write if drawn else None)
+
+
+def load_inference_model(checkpoint: str | Path | None, model_path: str | Path | None, runtime: str, device: str,
+                         overrides: Sequence[str] = ()) -> tuple[LocalizationModel, dict[str, Any]]:
+    """The model ``uvilar infer`` / ``track`` run and what they record of it: (model, info) with
+    ``info["data_config"]`` (how to read the data), ``info["class_names"]`` and ``info["meta"]`` (the
+    prediction folder's model fields: model_name, model_config, model_overrides, checkpoint, step;
+    with onnxruntime also runtime, model and providers). ``runtime``: ``torch`` (``checkpoint``) or
+    ``onnxruntime`` (``model_path``, an export of :mod:`uvilar.deploy`)."""
+    from uvilar.engine.checkpoint import model_from_checkpoint
+    from uvilar.engine.config import DataConfig
+
+    if runtime == "torch":
+        if checkpoint is None or model_path is not None:
+            raise UvilarError("the torch runtime runs a checkpoint: give --checkpoint CKPT (an exported MODEL.onnx "
+                              "runs with --runtime onnxruntime --model MODEL.onnx)")
+        model, ckpt = model_from_checkpoint(str(checkpoint), device, overrides)
+        meta = {"model_name": ckpt["model_name"],
+                "model_config": model.config.to_dict() if overrides else ckpt["model_config"],
+                "model_overrides": list(overrides), "checkpoint": str(checkpoint), "step": ckpt["step"]}
+        return model, {"data_config": DataConfig.from_dict(ckpt.get("data_config")),
+                       "class_names": ckpt.get("class_names"), "source": str(checkpoint), "meta": meta}
+    if runtime != "onnxruntime":
+        raise UvilarError(f"runtime {runtime!r}; choose torch or onnxruntime")
+    if model_path is None or checkpoint is not None:
+        raise UvilarError("--runtime onnxruntime runs an exported model: give --model MODEL.onnx (from `uvilar "
+                          "export`) instead of --checkpoint")
+    if overrides:
+        raise UvilarError("--set changes a model config, which an exported model has compiled in; export the "
+                          "checkpoint again with the changed config, or run it with --runtime torch")
+    from uvilar.deploy.runtime import OnnxModel
+
+    dev = torch.device(device)
+    providers = ["CUDAExecutionProvider", "CPUExecutionProvider"] if dev.type == "cuda" else ["CPUExecutionProvider"]
+    if dev.type not in ("cpu", "cuda"):
+        raise UvilarError(f"--device {device}: onnxruntime runs on cpu or cuda here")
+    onnx_model = OnnxModel(model_path, providers=providers)
+    m = onnx_model.meta
+    step = m.get("step")
+    meta = {"model_name": m["model_name"], "model_config": m["model_config"], "model_overrides": [],
+            "checkpoint": m.get("checkpoint"), "step": int(step) if step and step.isdigit() else step,
+            "runtime": "onnxruntime", "model": str(model_path), "providers": onnx_model.providers,
+            "quantization": m.get("quantization", "none")}
+    return onnx_model, {"data_config": DataConfig.from_dict(m["data_config"]), "class_names": m["class_names"],
+                        "source": str(model_path), "meta": meta}
+
+
+def check_data(model: LocalizationModel, info: dict[str, Any], dataset: Dataset[Any],
+               collate: Callable[[list[Any]], Batch], data: str) -> None:
+    """Refuse ``dataset`` when the model was not trained (or exported) for it: its map classes, and for
+    an exported model (:class:`uvilar.deploy.runtime.OnnxModel`) the crop resolution, the cameras, the
+    image and the crop size of its first frame."""
+    from uvilar.engine.checkpoint import check_class_names, class_names_of
+
+    classes = class_names_of(dataset)
+    check_class_names(info["class_names"], classes, info["source"], data)
+    check = getattr(model, "check_data", None)
+    if check is not None and len(dataset) > 0:  # type: ignore[arg-type]
+        check(collate([dataset[0]]), classes, data)
 
 
 def warn_non_finite(rows: list[dict[str, Any]]) -> None:

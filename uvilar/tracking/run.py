@@ -203,22 +203,23 @@ def track_dataset(model: LocalizationModel, dataset: Any, collate_fn: Callable[[
     return rows
 
 
-def run_tracking(checkpoint: str | Path, data: str | Path, split: str, out: str | Path, config: TrackConfig,
+def run_tracking(checkpoint: str | Path | None, data: str | Path, split: str, out: str | Path, config: TrackConfig,
                  device: str = "cpu", force: bool = False, quiet: bool = False, figures: int = 6,
                  stores: Mapping[str, str | Path] | None = None, data_root: str | Path | None = None,
-                 model_overrides: Sequence[str] = ()) -> Path:
+                 model_overrides: Sequence[str] = (), runtime: str = "torch",
+                 model_path: str | Path | None = None) -> Path:
     """``uvilar track``: load a checkpoint, track the split's drives, write TRACK/ (the prediction
     format of :mod:`uvilar.engine.infer` with ``meta["tracking"]``, plus ``tracking.json`` /
     ``tracking.md`` and ``figures/drive_*.png``); returns its path.
 
     ``stores`` / ``data_root``: where the set's tile stores and images are now (``--store``,
-    ``--data-root``); ``model_overrides``: ``model.config.KEY=VALUE`` (``--set``)."""
+    ``--data-root``); ``model_overrides``: ``model.config.KEY=VALUE`` (``--set``); ``runtime="onnxruntime"``
+    tracks with the exported model ``model_path`` instead of ``checkpoint``
+    (:func:`uvilar.engine.infer.load_inference_model`)."""
     import json
 
-    from uvilar.engine.checkpoint import check_class_names, class_names_of, model_from_checkpoint
-    from uvilar.engine.config import DataConfig
     from uvilar.engine.data import open_dataset
-    from uvilar.engine.infer import write_predictions
+    from uvilar.engine.infer import check_data, load_inference_model, write_predictions
     from uvilar.engine.outputs import check_replaceable_predictions, prediction_lock
     from uvilar.tracking.metrics import format_tracking, tracking_summary
     from uvilar.tracking.plot import plot_tracking_run
@@ -228,10 +229,9 @@ def run_tracking(checkpoint: str | Path, data: str | Path, split: str, out: str 
         raise UvilarError("tracking needs a sample set with drives and odometry, not synthetic data; "
                           "make one with `uvilar datasets simulate`")
     with prediction_lock(out):  # one writer per TRACK, from before the work to the swap
-        model, ckpt = model_from_checkpoint(str(checkpoint), device, model_overrides)
-        dataset, collate = open_dataset(str(data), split, DataConfig.from_dict(ckpt.get("data_config")), stores=stores,
-                                        data_root=data_root)
-        check_class_names(ckpt.get("class_names"), class_names_of(dataset), str(checkpoint), f"--data {data}")
+        model, info = load_inference_model(checkpoint, model_path, runtime, device, model_overrides)
+        dataset, collate = open_dataset(str(data), split, info["data_config"], stores=stores, data_root=data_root)
+        check_data(model, info, dataset, collate, f"--data {data}")
         rows = track_dataset(model, dataset, collate, config, device=device, quiet=quiet)
         # only frames with ground truth are scored (a drive recorded with a GNSS log alone has none):
         # its filtered poses and σ are the result
@@ -256,9 +256,6 @@ def run_tracking(checkpoint: str | Path, data: str | Path, split: str, out: str 
                 drives_with_gt = {r["drive"] for r in scored}
                 plot_tracking_run([r for r in scored if r["drive"] in drives_with_gt], root / "figures", figures)
 
-        meta = {"model_name": ckpt["model_name"],
-                "model_config": model.config.to_dict() if model_overrides else ckpt["model_config"],
-                "model_overrides": list(model_overrides), "checkpoint": str(checkpoint),
-                "step": ckpt["step"], "data": str(data), "split": split, "device": device, "images": "real",
+        meta = {**info["meta"], "data": str(data), "split": split, "device": device, "images": "real",
                 "tracking": config.to_dict()}
         return write_predictions(rows, out, meta, force=force, extra_writer=extra)
