@@ -71,6 +71,39 @@ def test_the_readme_command_table_names_every_command_of_the_parser() -> None:
             assert any(re.search(rf"[ `|]{re.escape(words[-1])}[ `]", line) for line in group), " ".join(words)
 
 
+def _documented_commands() -> list[tuple[str, str]]:
+    """(page, command line) of every ``uvilar …`` line in the bash blocks of the docs and the README,
+    continuation lines joined, comments dropped; lines with placeholders (``[--opt X]``, ``...``) left out."""
+    found = []
+    for page in [README, *sorted((REPO / "docs").rglob("*.md"))]:
+        for block in re.findall(r"^```bash\n(.*?)^```", page.read_text(), re.S | re.M):
+            for line in re.sub(r"\\\n\s*", " ", block).splitlines():
+                line = re.split(r"\s#\s", line)[0].strip()
+                if line.startswith("uvilar ") and "[" not in line and "..." not in line:
+                    found.append((str(page.relative_to(REPO)), line))
+    return found
+
+
+def test_every_documented_command_line_parses() -> None:
+    import contextlib
+    import io
+    import shlex
+
+    from cli.main import join_negative_values
+
+    parser = build_parser()
+    lines = _documented_commands()
+    assert len(lines) > 40  # the walkthroughs and the guide
+    for page, line in lines:
+        argv = join_negative_values(parser, shlex.split(line)[1:])
+        err = io.StringIO()
+        try:
+            with contextlib.redirect_stderr(err):
+                parser.parse_args(argv)
+        except SystemExit:
+            pytest.fail(f"{page}: `{line}` does not parse: {err.getvalue().strip().splitlines()[-1]}")
+
+
 @pytest.mark.slow
 @pytest.mark.usefixtures("one_torch_thread")
 def test_the_readme_snippet_runs_as_written(data_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
