@@ -527,3 +527,162 @@ def test_nan_predictions_are_reported(ckpt: Path, tmp_path: Path, monkeypatch: p
     r = infer_into(ckpt, tmp_path / "p")
     assert r.rc == 0, r.err
     assert "warning: 1 of 2 frames have a non-finite pose" in r.err or "warning: 2 of 2" in r.err
+
+
+# --- evaluation integrity: scored only against the set's own ground truth -------------------------------
+
+
+def _edit_predictions(pred: Path, out: Path, edit: Callable[[list[dict[str, Any]]], list[dict[str, Any]]]) -> Path:
+    """A copy of ``pred`` at ``out`` whose rows ``edit`` changed."""
+    shutil.copytree(pred, out)
+    rows = [json.loads(line) for line in (out / "predictions.jsonl").read_text().splitlines() if line.strip()]
+    (out / "predictions.jsonl").write_text("".join(json.dumps(r) + "\n" for r in edit(rows)))
+    return out
+
+
+def _evaluation(pred: Path) -> dict[str, Any]:
+    r = cli("evaluate", pred)
+    assert r.rc == 0, r.err
+    summary: dict[str, Any] = json.loads((pred / "evaluation.json").read_text())["summary"]
+    return summary
+
+
+def test_a_gt_pose_copied_from_the_prediction_does_not_score_zero(pred: Path, tmp_path: Path) -> None:
+    honest = _evaluation(_edit_predictions(pred, tmp_path / "honest", lambda rows: rows))
+    forged = _edit_predictions(pred, tmp_path / "forged",
+                               lambda rows: [{**r, "gt_pose_world": r["pose_world"]} for r in rows])
+    summary = _evaluation(forged)
+    assert summary == honest and summary["lateral_m_mae"] + summary["longitudinal_m_mae"] > 0
+    assert summary["num_missing"] == 0 and summary["ground_truth"]["data"] == "synthetic:2"
+
+
+def _first(rows: list[dict[str, Any]], **change: Any) -> list[dict[str, Any]]:
+    return [{**rows[0], **change}, *rows[1:]]
+
+
+BAD_PREDICTIONS: dict[str, tuple[Callable[[list[dict[str, Any]]], list[dict[str, Any]]], tuple[str, ...]]] = {
+    "duplicate_frame": (lambda rows: [*rows, rows[0]], ("both predict frame", "predict again")),
+    "unknown_frame": (lambda rows: _first(rows, frame_id="not-in-the-set"),
+                      ("frame 'not-in-the-set' is not in split", "predict again")),
+    "nan_pose": (lambda rows: _first(rows, pose_world=[float("nan"), 0.0, 0.0]), ("pose_world", "not 3 finite")),
+    "inf_pose": (lambda rows: _first(rows, pose_world=[1e400, 0.0, 0.0]), ("pose_world", "not 3 finite")),
+    "pose_a_string": (lambda rows: _first(rows, pose_world="here"), ("pose_world", "not 3 finite")),
+    "negative_sigma": (lambda rows: _first(rows, sigma=[-1.0, 1.0, 0.1]), ("sigma", "≥ 0")),
+    "nan_sigma": (lambda rows: _first(rows, sigma=[float("nan"), 1.0, 0.1]), ("sigma", "≥ 0")),
+    "no_frame_id": (lambda rows: [{k: v for k, v in rows[0].items() if k != "frame_id"}, *rows[1:]],
+                    ("line 1", "frame_id")),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_PREDICTIONS))
+def test_evaluate_refuses_predictions_that_cannot_be_scored(pred: Path, tmp_path: Path, case: str) -> None:
+    edit, words = BAD_PREDICTIONS[case]
+    bad = _edit_predictions(pred, tmp_path / "p", edit)
+    before = digest(bad)
+    assert_one_line_error(cli("evaluate", bad), *words, rc=1)
+    assert_untouched(before, bad)  # no evaluation.json written
+
+
+def test_a_frame_of_the_split_without_a_prediction_is_reported(pred: Path, tmp_path: Path) -> None:
+    partial = _edit_predictions(pred, tmp_path / "p", lambda rows: rows[1:])
+    r = cli("evaluate", partial)
+    assert r.rc == 0, r.err
+    summary = json.loads((partial / "evaluation.json").read_text())["summary"]
+    assert summary["num_missing"] == 1 and summary["missing_frames"] == ["synthetic-1-000000"]  # split val: seed 1
+    assert "not predicted: 1 frames of split" in r.out
+
+
+@pytest.mark.parametrize("meta_edit", ["no_data", "set_elsewhere"])
+def test_evaluate_without_the_predicted_set_is_one_line(pred: Path, tmp_path: Path, meta_edit: str) -> None:
+    bad = _edit_predictions(pred, tmp_path / "p", lambda rows: rows)
+    meta = json.loads((bad / "meta.json").read_text())
+    if meta_edit == "no_data":
+        del meta["data"]
+    else:
+        meta["data"] = str(tmp_path / "gone")
+    (bad / "meta.json").write_text(json.dumps(meta))
+    before = digest(bad)
+    assert_one_line_error(cli("evaluate", bad), "sample set", "--checkpoint", rc=1)
+    assert_untouched(before, bad)
+
+
+def test_evaluate_scores_a_real_set_against_its_samples(ckpt: Path, world: Path, tmp_path: Path) -> None:
+    """A set's ground truth comes from its samples.jsonl: a forged row GT changes nothing."""
+    out = tmp_path / "p"
+    assert cli("infer", "--checkpoint", ckpt, "--data", world / "set", "--split", "val", "--out", out, "-q").rc == 0
+    honest = _evaluation(out)
+    forged = _edit_predictions(out, tmp_path / "f", lambda rows: [{**r, "gt_pose_world": r["pose_world"]} for r in rows])
+    assert _evaluation(forged) == honest
+    assert honest["lateral_m_mae"] + honest["longitudinal_m_mae"] > 0  # an untrained model: not a perfect score
+    assert honest["ground_truth"] == {"data": str(world / "set"), "split": "val"} and honest["num_frames"] == 2
+
+
+# --- a shared set read by train / infer / evaluate: no file outside its roots, no request, no hang ----------
+
+
+def _hostile_copy(world: Path, tmp_path: Path, image: str | None = None, store: str | None = None) -> Path:
+    """A copy of the world (set, store, images) whose first sample names ``image`` / whose store is ``store``."""
+    root = tmp_path / "world"
+    shutil.copytree(world, root)
+    s = root / "set"
+    if image is not None:
+        lines = (s / "samples.jsonl").read_text().splitlines()
+        first = json.loads(lines[0])
+        first["frame"]["cameras"][0]["image_path"] = image
+        (s / "samples.jsonl").write_text("\n".join([json.dumps(first), *lines[1:]]) + "\n")
+    if store is not None:
+        m = json.loads((s / "manifest.json").read_text())
+        m["stores"]["world"]["path"] = store
+        (s / "manifest.json").write_text(json.dumps(m))
+    return s
+
+
+@pytest.mark.parametrize("command", ["infer", "train", "evaluate"])
+@pytest.mark.parametrize("image", ["../../../../../../../../etc/passwd", "/etc/hostname"])
+def test_a_set_naming_a_file_outside_its_root_is_refused(command: str, image: str, ckpt: Path, tiny: Path,
+                                                         world: Path, tmp_path: Path) -> None:
+    s = _hostile_copy(world, tmp_path, image=image)
+    before = digest(tmp_path / "world")
+    out = tmp_path / "out"
+    args: list[str | Path] = {
+        "infer": ["infer", "--checkpoint", ckpt, "--data", s, "--split", "train", "--out", out, "-q"],
+        "evaluate": ["evaluate", "--checkpoint", ckpt, "--data", s, "--split", "train", "--out", out],
+        "train": ["train", "--data", s, "--config", tiny, "--out", out, "--max-steps", "1", "--no-val", "-q"],
+    }[command]
+    assert_one_line_error(cli(*args), "lies outside the data root", "--data-root", rc=1)
+    assert not (out / "meta.json").exists() and not (out / "checkpoints").exists()
+    assert_untouched(before, tmp_path / "world")
+
+
+def test_a_url_store_in_a_shared_set_sends_no_request(ckpt: Path, world: Path, tmp_path: Path,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    import socket
+
+    monkeypatch.delenv("UVILAR_ALLOW_REMOTE_STORES", raising=False)
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(8)
+        srv.setblocking(False)
+        s = _hostile_copy(world, tmp_path, store=f"http://127.0.0.1:{srv.getsockname()[1]}/store.zarr")
+        r = cli("infer", "--checkpoint", ckpt, "--data", s, "--split", "train", "--out", tmp_path / "p", "-q")
+        assert_one_line_error(r, "is a URL", "UVILAR_ALLOW_REMOTE_STORES=1", "--store world=PATH", rc=1)
+        with pytest.raises(BlockingIOError):
+            srv.accept()  # nothing connected
+    assert not (tmp_path / "p").exists()
+
+
+def test_an_image_that_is_a_fifo_fails_at_once(ckpt: Path, world: Path, tmp_path: Path) -> None:
+    import os
+
+    from .conftest import cli_subprocess
+
+    s = _hostile_copy(world, tmp_path)
+    first = json.loads((s / "samples.jsonl").read_text().splitlines()[0])["frame"]["cameras"][0]["image_path"]
+    image = tmp_path / "world" / first
+    image.unlink()
+    os.mkfifo(image)
+    r = cli_subprocess("infer", "--checkpoint", ckpt, "--data", s, "--split", "train", "--out", tmp_path / "p",
+                       "--data-root", tmp_path / "world", "-q", timeout=180)
+    assert_one_line_error(r, "FIFO", "not a regular file", rc=1)
+    assert not (tmp_path / "p" / "meta.json").exists()
+    assert not list(tmp_path.glob(".p*")), "a lock or staging folder left behind"

@@ -11,8 +11,14 @@
     PRED/tracking.json|md   tracking runs (``uvilar track``, ``meta["tracking"]``) only: errors per
                             drive, lost frames and recovery, NEES (:mod:`uvilar.tracking.metrics`)
 
-Only frames with ground truth are scored (``has_gt``; rows without ``gt_pose_world`` or with it
-null). In a mixed set the others are left out of every file and counted as
+Predictions are scored only against the ground truth of the sample set they were made on (the set
+and split ``uvilar infer`` records in ``meta.json`` as ``data`` / ``split``, or ``data=`` given
+here), never against the ``gt_pose_world`` a ``predictions.jsonl`` carries (a file can say
+anything). Refused with one line naming the frame: a frame id given twice, a frame id that is not
+in that split, a non-finite pose, a negative or non-finite σ. Frames of the split without a
+prediction are counted (``num_missing``, the first ids in ``missing_frames``) and reported.
+
+Only frames with ground truth in the set are scored. In a mixed set the others are left out of every file and counted as
 ``num_without_gt`` in the summary. Predictions with no ground truth at all (a GT-free set from
 a GNSS log) have nothing to score: :func:`evaluate_predictions` raises a UvilarError, so
 ``uvilar evaluate`` prints that one line and exits with status 1; the result of such a run is
@@ -30,7 +36,7 @@ import numpy as np
 
 from uvilar.engine.infer import read_predictions
 from uvilar.errors import UvilarError
-from uvilar.io import write_text_atomic
+from uvilar.io import open_input, short, write_text_atomic
 from uvilar.metrics import format_tables, pose_errors, summarize
 
 
@@ -44,19 +50,97 @@ def has_ground_truth(row: dict[str, Any]) -> bool:
     return bool(row.get("has_gt", True)) and row.get("gt_pose_world") is not None
 
 
-def evaluate_predictions(pred_dir: str | Path, plot: bool = True) -> dict[str, Any]:
-    """Compute and write the metrics of a PRED directory's frames with ground truth; returns the summary dict."""
+MISSING_LISTED = 20  # frame ids of a split without a prediction listed in the summary
+
+
+def _finite_vector(value: Any, size: int) -> list[float] | None:
+    """``value`` as ``size`` finite floats, or None when it is not that."""
+    try:
+        v = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        return None
+    return [float(x) for x in v] if v.shape == (size,) and np.all(np.isfinite(v)) else None
+
+
+def check_rows(rows: list[Any], rows_path: Path, truth: dict[str, Any], where: str) -> None:
+    """A :class:`UvilarError` naming the first row of ``rows`` that cannot be scored: not an object,
+    without a frame id, a frame id given twice or not in ``truth`` (the split's frames), a pose that is
+    not 3 finite numbers, a σ that is not 3 finite numbers ≥ 0."""
+    seen: dict[str, int] = {}
+    for n, r in enumerate(rows, 1):
+        if not isinstance(r, dict) or not isinstance(r.get("frame_id"), str):
+            raise UvilarError(f"{rows_path} line {n} is not a prediction with a frame_id; predict again with "
+                              "`uvilar infer`")
+        fid = r["frame_id"]
+        if fid in seen:
+            raise UvilarError(f"{rows_path} lines {seen[fid]} and {n} both predict frame {short(fid)!r}; each frame "
+                              "is scored once: predict again with `uvilar infer`")
+        seen[fid] = n
+        if fid not in truth:
+            raise UvilarError(f"{rows_path} line {n}: frame {short(fid)!r} is not in {where}; predictions are scored "
+                              "only against the frames of the set they were made on: predict again with `uvilar infer`")
+        if _finite_vector(r.get("pose_world"), 3) is None:
+            raise UvilarError(f"{rows_path} line {n}: frame {short(fid)!r} has pose_world {short(r.get('pose_world'))}, "
+                              "not 3 finite numbers; predict again with `uvilar infer` (a model that gives "
+                              "non-finite poses needs retraining)")
+        sigma = _finite_vector(r.get("sigma"), 3)
+        if sigma is None or min(sigma) < 0:
+            raise UvilarError(f"{rows_path} line {n}: frame {short(fid)!r} has sigma {short(r.get('sigma'))}, not 3 "
+                              "finite numbers ≥ 0; predict again with `uvilar infer`")
+        if _finite_vector(r.get("uncertainty"), 3) is None:
+            raise UvilarError(f"{rows_path} line {n}: frame {short(fid)!r} has uncertainty "
+                              f"{short(r.get('uncertainty'))}, not 3 finite numbers; predict again with `uvilar infer`")
+
+
+def set_of(meta: dict[str, Any], pred: Path, data: str | None) -> tuple[str, str, str]:
+    """(``--data`` spec, split, where it came from) of the set predictions ``pred`` were made on."""
+    spec: Any
+    if data is not None:
+        spec, where = str(data), "--data"
+    else:
+        spec, where = meta.get("data"), f"{pred / 'meta.json'}"
+        if not isinstance(spec, str) or not spec:
+            raise UvilarError(f"{pred / 'meta.json'} does not say which sample set the predictions were made on; "
+                              "predict and evaluate in one step: `uvilar evaluate --checkpoint CKPT --data SET`")
+    split = meta.get("split")
+    if not isinstance(split, str) or not split:
+        raise UvilarError(f"{pred / 'meta.json'} does not say which split was predicted; predict again with "
+                          "`uvilar infer`")
+    return spec, split, where
+
+
+def evaluate_predictions(pred_dir: str | Path, plot: bool = True, data: str | None = None) -> dict[str, Any]:
+    """Compute and write the metrics of a PRED directory's frames with ground truth; returns the summary dict.
+
+    The ground truth is the set's (``data``, default the ``data`` recorded in ``meta.json``), for the
+    split recorded there; the rows are checked first (:func:`check_rows`)."""
     pred = Path(pred_dir)
+    for name, kind in (("meta.json", "json"), ("predictions.jsonl", "jsonl")):  # not a FIFO, not unbounded
+        if (pred / name).exists():
+            open_input(pred / name, kind, "prediction file").close()
     meta, all_rows = read_predictions(pred)
     if not all_rows:
         raise UvilarError(f"{pred} holds no predictions; run `uvilar infer` on a non-empty split")
-    rows = [r for r in all_rows if has_ground_truth(r)]
+    spec, split, where = set_of(meta, pred, data)
+    from uvilar.engine.data import ground_truth_of
+
+    truth = ground_truth_of(spec, split, where)
+    check_rows(all_rows, pred / "predictions.jsonl", truth, f"split {split!r} of {short(spec)} (from {where})")
+    predicted = {r["frame_id"] for r in all_rows}
+    missing = [fid for fid in truth if fid not in predicted]
+    # the set's ground truth, never the rows' own
+    scored = [{**r, "gt_pose_world": [float(v) for v in gt], "has_gt": True}
+              for r in all_rows if (gt := truth[r["frame_id"]]) is not None]
+    rows = [r for r in scored if has_ground_truth(r)]
     if not rows:
         raise UvilarError(f"nothing to score: none of the {len(all_rows)} frames in {pred} has ground truth; the "
                           f"poses and σ in {pred / 'predictions.jsonl'} (from `uvilar infer`) are the result")
     errs = pose_errors([r["pose_world"] for r in rows], [r["gt_pose_world"] for r in rows])
     summary = summarize(errs)
     summary["num_without_gt"] = len(all_rows) - len(rows)
+    summary["num_missing"] = len(missing)
+    summary["missing_frames"] = missing[:MISSING_LISTED]
+    summary["ground_truth"] = {"data": spec, "split": split}
     summary["ms_per_frame_median"] = meta.get("ms_per_frame_median")
     if "tracking" in meta:  # a tracking run: the filtered poses, scored per drive as well
         from uvilar.tracking.metrics import format_tracking, tracking_summary
@@ -89,6 +173,11 @@ def evaluate_predictions(pred_dir: str | Path, plot: bool = True) -> dict[str, A
 
 def print_summary(summary: dict[str, Any]) -> None:
     print(format_tables(summary))
+    missing = summary.get("num_missing", 0)
+    if missing:
+        listed = summary.get("missing_frames", [])
+        print(f"not predicted: {missing} frames of split {summary['ground_truth']['split']!r} have no prediction "
+              f"(e.g. {', '.join(map(str, listed[:3]))}); their errors are not in the tables")
     skipped = summary.get("num_without_gt", 0)
     if skipped:
         print(f"not scored: {skipped} frames without ground truth (their poses and σ are in predictions.jsonl)")
