@@ -73,6 +73,8 @@ nav:
       - Train, infer, evaluate: guide/training.md
       - Tracking: guide/tracking.md
       - Writing a model plugin: guide/plugins.md
+      - Deploying a model (ONNX): deploying.md
+      - Files from strangers: files-from-strangers.md
   - File formats:
       - Tile store: formats/tile-store.md
       - Sample set: formats/sample-set.md
@@ -97,5 +99,6 @@ nav:
           - Models: reference/api/model.md
           - Checkpoints: reference/api/checkpoint.md
           - Released weights: reference/api/release.md
+          - Deployment: reference/api/deploy.md
   - Project layout: layout.md
   - Data and licences: licences.md
