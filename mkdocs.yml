@@ -22,6 +22,7 @@ hooks:
 
 exclude_docs: |
   hooks.py
+  __pycache__/
 
 markdown_extensions:
   - admonition
