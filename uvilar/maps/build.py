@@ -24,11 +24,12 @@ import math
 import os
 import shutil
 import time
+from collections import deque
 from collections.abc import Iterable, Iterator
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import ExitStack
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from multiprocessing import get_context
 from pathlib import Path
@@ -52,11 +53,21 @@ from uvilar.maps.outputs import (
     clear_build_folder,
     reusable_store,
 )
-from uvilar.maps.raster import render_block
-from uvilar.maps.shards import block_pyramid, write_block_levels
-from uvilar.maps.spill import Spiller, block_name, read_block
+from uvilar.maps.raster import DrawRecord, render_plane
+from uvilar.maps.shards import BlockWriter
+from uvilar.maps.spill import (
+    BATCH,
+    SPILL_FORMAT,
+    SpilledBatch,
+    Spiller,
+    SpillSettings,
+    block_name,
+    read_block,
+    spill_batch,
+)
 from uvilar.maps.store import (
     ARRAY_NAME,
+    CHUNK_PX,
     FORMAT_VERSION,
     OVERVIEW_FACTOR,
     SHARD_PX,
@@ -78,6 +89,13 @@ class BuildResult:
     reused: bool
     seconds: float
     metadata: StoreMetadata
+    # seconds spent in each stage (``STAGES``), summed over the processes; empty when reused
+    stage_seconds: dict[str, float] = field(default_factory=dict)
+
+
+STAGES = ("read", "geometry", "raster", "pyramid", "encode")
+# features per spill batch: the batches the spill cuts, whoever cuts them (spill.BATCH)
+SPILL_BATCH = BATCH
 
 
 @dataclass(frozen=True)
@@ -108,29 +126,52 @@ def build_key(source: FeatureSource, resolution_m: float, clip_box: Any) -> tupl
 # --- block workers (module level: they run in other processes) -------------------------
 def rasterize_block(task: BlockTask) -> dict[str, Any]:
     """Render one block from its spill file and write it as one shard of every pyramid level
-    (area-averaged 2×, 4×, 8× from the block in memory: no second pass). Returns its stats."""
-    records = list(read_block(Path(task.spill_file)))
-    drawn = sorted({r.class_index for r in records})
-    block = render_block(records, task.num_classes, task.block_px)
+    (area-averaged 2×, 4×, 8× from the plane in memory: no second pass). Returns its stats,
+    with the seconds of each stage (``STAGES``).
+
+    Class by class (records keep their order within a class, all a class's drawing depends on),
+    so that one class plane is held at a time. What is non-empty is known from drawing (each
+    class's drawn box and chunks), never found by scanning: the pyramid, the encoder and the
+    pixel counts touch only those."""
+    by_class: dict[int, list[DrawRecord]] = {}
+    for rec in read_block(Path(task.spill_file)):
+        by_class.setdefault(rec.class_index, []).append(rec)
     pixels = np.zeros(task.num_classes, np.int64)
     coverage = np.zeros(task.num_classes, np.float64)
-    levels = block_pyramid(block, drawn) if block.any() else {1: block}
-    written = write_block_levels(task.store_path, task.row, task.col, levels, drawn)
-    if written:
-        overview = levels[OVERVIEW_FACTOR]
-        for k in drawn:
-            pixels[k] = np.count_nonzero(block[k])
-            # area from the 8× box averages: exact up to their rounding, 64× less to add
-            coverage[k] = float(overview[k].sum(dtype=np.uint64)) * OVERVIEW_FACTOR**2 / 255.0
+    writer = BlockWriter(task.num_classes)
+    raster = 0.0
+    for k in sorted(by_class):
+        t = time.perf_counter()
+        plane, box, cells = render_plane(by_class.pop(k), task.block_px, CHUNK_PX)
+        raster += time.perf_counter() - t
+        if box[0] >= box[1]:
+            continue
+        levels = writer.add(k, plane, box, cells)
+        r0, r1, c0, c1 = box
+        pixels[k] = np.count_nonzero(plane[r0:r1, c0:c1])
+        # area from the 8× box averages: exact up to their rounding, 64× less to add
+        coverage[k] = float(levels[OVERVIEW_FACTOR].sum(dtype=np.uint64)) * OVERVIEW_FACTOR**2 / 255.0
+    written = writer.write(task.store_path, task.row, task.col)
+    seconds = {"raster": raster, **writer.seconds}
+    if not written:
+        pixels[:] = 0
+        coverage[:] = 0
     stats = {
         "row": task.row,
         "col": task.col,
         "written": written,
         "pixels": pixels.tolist(),
         "coverage": coverage.tolist(),
+        "seconds": seconds,
     }
     write_text_atomic(task.done_file, json.dumps(stats))
     return stats
+
+
+def spill_raw(raw: Any, settings: SpillSettings) -> tuple[SpilledBatch, float]:
+    """Project a batch of raw features and cut it into blocks (the geometry stage, in a worker)."""
+    t = time.perf_counter()
+    return spill_batch(raw.features(), settings), time.perf_counter() - t
 
 
 def _warm_up() -> None:
@@ -175,19 +216,33 @@ def _run_tasks(tasks: list[BlockTask], pool: ProcessPoolExecutor | None, schedul
 
 
 def _spill(source: FeatureSource, spill_dir: Path, resolution_m: float, block_px: int,
-           clip_box: tuple[float, float, float, float] | None, quiet: bool, max_pixels: int) -> dict[str, Any]:
+           clip_box: tuple[float, float, float, float] | None, quiet: bool, max_pixels: int,
+           pool: ProcessPoolExecutor | None = None, seconds: dict[str, float] | None = None) -> dict[str, Any]:
+    """Stream the source into per-block spill files; returns the spill's summary.
+
+    A source with ``raw_batches()`` (:class:`~uvilar.maps.osm.OsmSource`) hands over unprojected
+    batches: this process reads (the "read" stage), ``pool``'s workers project and cut them
+    ("geometry"), and their results are appended in the source's order, so that the spill is the
+    same for any number of workers."""
     if spill_dir.exists():
         shutil.rmtree(spill_dir)
     spill_dir.mkdir(parents=True)
+    seconds = {} if seconds is None else seconds
     # the spill may fill the disk up to a margin: a build never leaves the disk full
     max_bytes = int(shutil.disk_usage(spill_dir).free * SPILL_DISK_SHARE)
     spiller = Spiller(spill_dir, resolution_m, block_px, clip_box,
                       max_blocks=max(1, max_pixels // block_px**2), max_bytes=max_bytes)
+    raw_batches = getattr(source, "raw_batches", None)
     with tqdm(desc="read features", unit=" feat", disable=quiet, dynamic_ncols=True) as bar:
-        for feat in source.features():
-            spiller.add(feat)
-            bar.update(1)
-    spiller.flush()
+        if raw_batches is None:
+            t = time.perf_counter()
+            for feat in source.features():
+                spiller.add(feat)
+                bar.update(1)
+            spiller.flush()
+            seconds["read"] = seconds.get("read", 0.0) + time.perf_counter() - t
+        else:
+            _spill_raw(raw_batches(batch_features=SPILL_BATCH), spiller, pool, bar, seconds)
     if not spiller.blocks:
         names = ", ".join(c.name for c in source.classes)
         raise UvilarError(f"no map features of any class ({names}) in {source.describe().get('path')}"
@@ -196,6 +251,7 @@ def _spill(source: FeatureSource, spill_dir: Path, resolution_m: float, block_px
     rows = [r for r, _ in spiller.blocks]
     cols = [c for _, c in spiller.blocks]
     summary = {
+        "spill_format": SPILL_FORMAT,
         "blocks": sorted(spiller.blocks),
         "row0": min(rows), "col0": min(cols),
         "rows": max(rows) - min(rows) + 1, "cols": max(cols) - min(cols) + 1,
@@ -204,6 +260,43 @@ def _spill(source: FeatureSource, spill_dir: Path, resolution_m: float, block_px
     }
     (spill_dir / "summary.json").write_text(json.dumps(summary))
     return summary
+
+
+def _spill_raw(batches: Iterator[Any], spiller: Spiller, pool: ProcessPoolExecutor | None, bar: tqdm[Any],
+               seconds: dict[str, float]) -> None:
+    """Spill raw batches, projected and cut here or by ``pool`` (a few batches in flight)."""
+    pending: deque[Future[tuple[SpilledBatch, float]]] = deque()
+    in_flight = 2 * getattr(pool, "_max_workers", 1) + 1
+
+    def take(done: tuple[SpilledBatch, float], n: int) -> None:
+        spiller.add_spilled(done[0])
+        seconds["geometry"] = seconds.get("geometry", 0.0) + done[1]
+        bar.update(n)
+
+    t_read = 0.0
+    t = time.perf_counter()
+    sizes: deque[int] = deque()
+    try:
+        for raw in batches:
+            t_read += time.perf_counter() - t
+            if pool is None:
+                take(spill_raw(raw, spiller.settings), len(raw))
+            else:
+                pending.append(pool.submit(spill_raw, raw, spiller.settings))
+                sizes.append(len(raw))
+                while len(pending) >= in_flight:
+                    take(pending.popleft().result(), sizes.popleft())
+            t = time.perf_counter()
+        while pending:
+            take(pending.popleft().result(), sizes.popleft())
+    except BrokenProcessPool:
+        raise UvilarError("a map-build worker process died (killed, or out of memory); rerun the same command "
+                          "(with fewer --workers if memory is short)") from None
+    finally:
+        for fut in pending:
+            fut.cancel()
+    seconds["read"] = seconds.get("read", 0.0) + t_read
+    spiller.flush()
 
 
 def build_store(
@@ -311,7 +404,7 @@ class _Workers:
     once the blocks are known. Spawned, not forked: the parent holds zarr's I/O thread."""
 
     def __init__(self, stack: ExitStack, workers: int, max_blocks: int | None) -> None:
-        self._stack, self._workers = stack, workers
+        self._stack, self._workers, self.max_blocks = stack, workers, max_blocks
         self._pool: ProcessPoolExecutor | None = None
         if max_blocks is not None and min(workers, max_blocks) > 1:
             pool = self._start(min(workers, max_blocks))
@@ -322,10 +415,12 @@ class _Workers:
         self._pool = self._stack.enter_context(ProcessPoolExecutor(n, mp_context=get_context("spawn")))
         return self._pool
 
-    def pool(self, num_tasks: int) -> ProcessPoolExecutor | None:
-        """The pool for ``num_tasks`` blocks (None: rasterize in this process)."""
-        if self._pool is None and min(self._workers, num_tasks) > 1:
-            self._start(min(self._workers, num_tasks))
+    def pool(self, num_tasks: int | None) -> ProcessPoolExecutor | None:
+        """The pool for ``num_tasks`` tasks, None: as many as there are workers (None: work in
+        this process)."""
+        n = self._workers if num_tasks is None else min(self._workers, num_tasks)
+        if self._pool is None and n > 1:
+            self._start(n)
         return self._pool
 
 
@@ -345,6 +440,7 @@ class _BuildJob:
     scheduler: str | None
     quiet: bool
     t_start: float  # time.perf_counter() when the build was asked for
+    seconds: dict[str, float] = field(default_factory=dict)  # per stage, summed over processes
 
     @property
     def state_file(self) -> Path:
@@ -361,22 +457,30 @@ class _BuildJob:
 
 def _build_in(job: _BuildJob, workers: _Workers) -> BuildResult:
     """Spill (unless a resumed build already did), rasterize the unfinished blocks, finish."""
-    summary = _spilled(job)
+    summary = _spilled(job, workers)
     meta = _open_partial_store(job, summary)
     done_stats = _rasterize(job, summary, workers)
+    for s in done_stats:
+        for stage, sec in s.get("seconds", {}).items():
+            job.seconds[stage] = job.seconds.get(stage, 0.0) + float(sec)
     return _finish(job, meta, _aggregate(done_stats, job.source, job.resolution_m, summary))
 
 
-def _spilled(job: _BuildJob) -> dict[str, Any]:
-    """The spill's summary: the one a resumed build wrote, else a new spill (its blocks to redo)."""
+def _spilled(job: _BuildJob, workers: _Workers) -> dict[str, Any]:
+    """The spill's summary: the one a resumed build wrote (in this spill format), else a new
+    spill (its blocks to redo)."""
     summary_file = job.spill_dir / "summary.json"
+    summary: dict[str, Any] | None = None
     if summary_file.exists():
-        summary: dict[str, Any] = json.loads(summary_file.read_text())
-    else:
+        summary = json.loads(summary_file.read_text())
+        if not isinstance(summary, dict) or summary.get("spill_format") != SPILL_FORMAT:
+            summary = None  # written by an earlier uvilar: spill again
+    if summary is None:
         if job.done_dir.exists():
             shutil.rmtree(job.done_dir)
+        pool = None if job.scheduler else workers.pool(workers.max_blocks)
         summary = _spill(job.source, job.spill_dir, job.resolution_m, SHARD_PX, job.clip_box_m, job.quiet,
-                         job.max_pixels)
+                         job.max_pixels, pool, job.seconds)
     job.done_dir.mkdir(exist_ok=True)
     return summary
 
@@ -430,7 +534,7 @@ def _finish(job: _BuildJob, meta: StoreMetadata, stats: dict[str, Any]) -> Build
     os.replace(job.partial, staged)
     lock.release(staged, job.owner)
     move_into_place(staged, job.out)
-    return BuildResult(job.out, False, time.perf_counter() - job.t_start, final)
+    return BuildResult(job.out, False, time.perf_counter() - job.t_start, final, dict(job.seconds))
 
 
 def _aggregate(done: Iterable[dict[str, Any]], source: FeatureSource, resolution_m: float,

@@ -17,7 +17,9 @@ naming the file, never a silently empty or wrong map.
 
 from __future__ import annotations
 
+import functools
 import json
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -29,6 +31,7 @@ from numpy.typing import NDArray
 
 from uvilar.errors import UvilarError
 from uvilar.io import write_bytes_atomic
+from uvilar.maps.raster import Box
 
 CHUNK_PX = 512
 SHARD_PX = 2048
@@ -62,23 +65,108 @@ def reduce_block(block: NDArray[np.uint8], classes: Sequence[int] | None = None,
     c, h, w = block.shape
     out = np.zeros((c, h // factor, w // factor), np.uint8)
     for k in range(c) if classes is None else classes:
-        if block[k].any():  # cv2's INTER_AREA at an integer factor is the exact box average
-            out[k] = cv2.resize(block[k], (w // factor, h // factor), interpolation=cv2.INTER_AREA)
+        out[k] = _reduce(block[k], factor)
     return out
 
 
-def block_pyramid(block: NDArray[np.uint8], classes: Sequence[int] | None = None) -> dict[int, NDArray[np.uint8]]:
-    """One build block and its 2×, 4× and 8× area averages, {factor: uint8[C, H/f, W/f]}.
+def _reduce(plane: NDArray[np.uint8], factor: int) -> NDArray[np.uint8]:
+    # cv2's INTER_AREA at an integer factor is the exact box average of each output pixel's
+    # factor × factor input pixels (rounded), whatever surrounds them
+    h, w = plane.shape
+    return np.asarray(cv2.resize(plane, (w // factor, h // factor), interpolation=cv2.INTER_AREA), np.uint8)
 
-    Each level is reduced 2× from the one before (the work shrinks 4× per level); a 2×2
-    mean of 2×2 means is the 4×4 mean, up to uint8 rounding at each step (≤ 1/2 level).
+
+def aligned_box(box: Box, step: int, size_px: int) -> Box:
+    """``box`` (r0, r1, c0, c1) grown outward to multiples of ``step``, within [0, size_px)."""
+    r0, r1, c0, c1 = box
+    if r0 >= r1 or c0 >= c1:
+        return (0, 0, 0, 0)
+    return (r0 // step * step, min(size_px, -(-r1 // step) * step),
+            c0 // step * step, min(size_px, -(-c1 // step) * step))
+
+
+def plane_pyramid(plane: NDArray[np.uint8], box: Box | None = None) -> dict[int, NDArray[np.uint8]]:
+    """One class plane uint8[H, W] of a block and its 2×, 4× and 8× area averages, {factor: plane}.
+
+    Each level is reduced 2× from the one before (the work shrinks 4× per level); a 2×2 mean
+    of 2×2 means is the 4×4 mean, up to uint8 rounding at each step (≤ 1/2 level). ``box``
+    (r0, r1, c0, c1): the plane is 0 outside it (e.g. what
+    :func:`uvilar.maps.raster.render_block_boxes` drew): only the box, grown to multiples of 8,
+    is reduced, which gives exactly the levels of the whole plane.
     """
-    levels = {1: block}
-    current = block
+    h, w = plane.shape
+    r0, r1, c0, c1 = (0, h, 0, w) if box is None else aligned_box(box, OVERVIEW_FACTOR, max(h, w))
+    levels = {1: plane}
+    current: NDArray[np.uint8] = plane[r0:r1, c0:c1]
     for factor in (2, 4, OVERVIEW_FACTOR):
-        current = reduce_block(current, classes, 2)
-        levels[factor] = current
+        out = np.zeros((h // factor, w // factor), np.uint8)
+        if r0 < r1 and c0 < c1:
+            current = _reduce(current, 2)
+            out[r0 // factor : r1 // factor, c0 // factor : c1 // factor] = current
+        levels[factor] = out
     return levels
+
+
+def block_pyramid(block: NDArray[np.uint8], classes: Sequence[int] | None = None) -> dict[int, NDArray[np.uint8]]:
+    """One build block and its 2×, 4× and 8× area averages, {factor: uint8[C, H/f, W/f]}
+    (:func:`plane_pyramid` of each class). ``classes``: the only channels that may be non-zero."""
+    c, h, w = block.shape
+    levels = {1: block}
+    for factor in (2, 4, OVERVIEW_FACTOR):
+        levels[factor] = np.zeros((c, h // factor, w // factor), np.uint8)
+    for k in range(c) if classes is None else classes:
+        for factor, plane in plane_pyramid(block[k]).items():
+            if factor != 1:
+                levels[factor][k] = plane
+    return levels
+
+
+def level_cells(cells: NDArray[np.bool_], factor: int) -> NDArray[np.bool_]:
+    """A plane's touched inner chunks (bool [n, n], full resolution) on level ``factor``: each
+    of its chunks covers ``factor`` × ``factor`` full-resolution chunks."""
+    n = cells.shape[0]
+    pooled: NDArray[np.bool_] = cells.reshape(n // factor, factor, n // factor, factor).any(axis=(1, 3))
+    return pooled
+
+
+class ShardEncoder:
+    """One shard's zarr v3 sharding bytes (see the module docstring), built class by class.
+
+    ``add(k, plane, cells)`` encodes the inner chunks of class ``k``'s plane that ``cells``
+    (bool [n, n]; default all) says may be non-zero; an all-zero chunk is recognised by its
+    compressed bytes (zstd of zeros is one constant) and left out, so no chunk is scanned for
+    emptiness. ``finish()`` → the shard's bytes, or None if every chunk was empty.
+    """
+
+    def __init__(self, num_classes: int, shard_px: int) -> None:
+        if shard_px % CHUNK_PX:
+            raise ValueError(f"a shard is a multiple of {CHUNK_PX} px, got {shard_px}")
+        self.shard_px = shard_px
+        self.n = shard_px // CHUNK_PX
+        self.index = np.full((num_classes, self.n, self.n, 2), _EMPTY, dtype="<u8")
+        self.parts: list[bytes] = []
+        self.offset = 0
+        self._zstd = _zstd()
+        self._empty = _empty_chunk()
+
+    def add(self, k: int, plane: NDArray[np.uint8], cells: NDArray[np.bool_] | None = None) -> None:
+        if plane.shape != (self.shard_px, self.shard_px):
+            raise ValueError(f"a shard is {self.shard_px}×{self.shard_px} px, got {plane.shape[0]}×{plane.shape[1]}")
+        todo = np.ones((self.n, self.n), np.bool_) if cells is None else cells
+        for i, j in zip(*np.nonzero(todo), strict=True):
+            tile = plane[i * CHUNK_PX : (i + 1) * CHUNK_PX, j * CHUNK_PX : (j + 1) * CHUNK_PX]
+            data = self._zstd.encode(np.ascontiguousarray(tile))
+            if data == self._empty:
+                continue
+            self.index[k, i, j] = (self.offset, len(data))
+            self.parts.append(data)
+            self.offset += len(data)
+
+    def finish(self) -> bytes | None:
+        if not self.parts:
+            return None
+        index_bytes = self.index.tobytes()
+        return b"".join(self.parts) + index_bytes + _crc32c(index_bytes)
 
 
 def encode_shard(block: NDArray[np.uint8], classes: Sequence[int] | None = None,
@@ -89,30 +177,19 @@ def encode_shard(block: NDArray[np.uint8], classes: Sequence[int] | None = None,
     Returns None for an all-zero block. ``classes``: the only channels that may be non-zero.
     """
     c, h, w = block.shape
-    if (h, w) != (shard_px, shard_px) or shard_px % CHUNK_PX:
+    if (h, w) != (shard_px, shard_px):
         raise ValueError(f"a shard is {shard_px}×{shard_px} px (a multiple of {CHUNK_PX}), got {h}×{w}")
-    n = shard_px // CHUNK_PX
-    index = np.full((c, n, n, 2), _EMPTY, dtype="<u8")
-    parts: list[bytes] = []
-    offset = 0
-    zstd = _zstd()
+    encoder = ShardEncoder(c, shard_px)
     for k in range(c) if classes is None else classes:
-        plane = block[k]
-        if not plane.any():
-            continue
-        for i in range(n):
-            for j in range(n):
-                tile = plane[i * CHUNK_PX : (i + 1) * CHUNK_PX, j * CHUNK_PX : (j + 1) * CHUNK_PX]
-                if not tile.any():
-                    continue
-                data = zstd.encode(np.ascontiguousarray(tile))
-                index[k, i, j] = (offset, len(data))
-                parts.append(data)
-                offset += len(data)
-    if not parts:
-        return None
-    index_bytes = index.tobytes()
-    return b"".join(parts) + index_bytes + _crc32c(index_bytes)
+        encoder.add(k, block[k])
+    return encoder.finish()
+
+
+@functools.cache
+def _empty_chunk() -> bytes:
+    """The chunk codec's bytes of an all-zero inner chunk (never written: absent means 0)."""
+    data: bytes = _zstd().encode(np.zeros((CHUNK_PX, CHUNK_PX), np.uint8))
+    return data
 
 
 def _crc32c(data: bytes) -> bytes:
@@ -152,6 +229,46 @@ def write_overview_chunk(store_path: str | Path, row: int, col: int, overview: N
     if overview.shape[1:] != (n, n):
         raise ValueError(f"an overview chunk is {n}×{n} px, got {overview.shape[1:]}")
     write_bytes_atomic(chunk_path(store_path, OVERVIEW_NAME, row, col), _zstd().encode(np.ascontiguousarray(overview)))
+
+
+class BlockWriter:
+    """One build block's pyramid, encoded class by class and written as one shard of every level
+    and one overview chunk: a block never holds more than one class plane at full resolution.
+
+    ``add(k, plane, box, cells)``: class ``k``'s plane uint8[SHARD_PX, SHARD_PX], zero outside
+    ``box`` and the inner chunks ``cells`` (:class:`uvilar.maps.raster.Drawn`); returns its levels.
+    ``write(store_path, row, col)`` → False (nothing written) if the block is empty.
+    """
+
+    def __init__(self, num_classes: int) -> None:
+        self.encoders = {f: ShardEncoder(num_classes, level_shard_px(f)) for f in LEVEL_FACTORS}
+        n = SHARD_PX // OVERVIEW_FACTOR
+        self.overview = np.zeros((num_classes, n, n), np.uint8)
+        self.seconds = {"pyramid": 0.0, "encode": 0.0}
+
+    def add(self, k: int, plane: NDArray[np.uint8], box: Box | None = None,
+            cells: NDArray[np.bool_] | None = None) -> dict[int, NDArray[np.uint8]]:
+        t = time.perf_counter()
+        levels = plane_pyramid(plane, box)
+        self.overview[k] = levels[OVERVIEW_FACTOR]
+        t1 = time.perf_counter()
+        for f, encoder in self.encoders.items():
+            encoder.add(k, levels[f], None if cells is None else level_cells(cells, f))
+        self.seconds["pyramid"] += t1 - t
+        self.seconds["encode"] += time.perf_counter() - t1
+        return levels
+
+    def write(self, store_path: str | Path, row: int, col: int) -> bool:
+        t = time.perf_counter()
+        shards = {f: e.finish() for f, e in self.encoders.items()}
+        written = shards[1] is not None
+        if written:
+            for f, data in shards.items():
+                if data is not None:
+                    write_bytes_atomic(chunk_path(store_path, level_array_name(f), row, col), data)
+            write_overview_chunk(store_path, row, col, self.overview)
+        self.seconds["encode"] += time.perf_counter() - t
+        return written
 
 
 def write_block_levels(store_path: str | Path, row: int, col: int, levels: dict[int, NDArray[np.uint8]],

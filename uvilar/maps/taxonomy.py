@@ -152,6 +152,50 @@ def class_entries(d: Mapping[str, Any], allowed_keys: frozenset[str] | set[str],
     return out
 
 
+MATCH_CACHE_SIZE = 65536  # distinct relevant-tag combinations a matcher remembers
+
+
+class TagMatcher:
+    """The classes (and drawn widths) one geometry kind's rules give an element's tags, compiled.
+
+    Only the tags some rule looks at (its keys, and its width's ``tag``, ``lanes_tag`` and
+    ``by``) decide the answer, and maps repeat few combinations of them (``highway=residential``
+    thousands of times): each combination is matched once, rule by rule, then looked up.
+    ``__call__(tags)`` → ((class_index, width_m), …) in class order, at most one per class:
+    lines and points get :meth:`Rule.line_width_m`, areas their ``outline_m``.
+    """
+
+    def __init__(self, rules: tuple[Rule, ...], geometry: str) -> None:
+        self.rules, self.geometry = rules, geometry
+        keys: set[str] = set()
+        for r in rules:
+            keys.update(k for k, _ in r.tags)
+            if r.width is not None:
+                keys.update(str(r.width.get(k)) for k in ("tag", "lanes_tag", "by") if r.width.get(k))
+                keys.add(str(r.width.get("tag", "width")))
+        self.keys = frozenset(keys)
+        self._memo: dict[tuple[tuple[str, str], ...], tuple[tuple[int, float], ...]] = {}
+
+    def __call__(self, tags: Mapping[str, str]) -> tuple[tuple[int, float], ...]:
+        key = tuple(sorted((k, v) for k, v in tags.items() if k in self.keys))
+        hit = self._memo.get(key)
+        if hit is None:
+            relevant = dict(key)
+            out: list[tuple[int, float]] = []
+            seen: set[int] = set()
+            for r in self.rules:
+                if r.class_index not in seen and r.matches(relevant):
+                    width = r.outline_m if self.geometry == "area" else r.line_width_m(relevant)
+                    out.append((r.class_index, width))
+                    seen.add(r.class_index)
+            hit = tuple(out)
+            if len(self._memo) >= MATCH_CACHE_SIZE:
+                self._memo.clear()
+            self._memo[key] = hit
+        return hit
+
+
+
 @dataclass(frozen=True)
 class Taxonomy:
     """Ordered classes and their rules, indexed for fast matching per geometry kind."""
@@ -191,6 +235,10 @@ class Taxonomy:
                 out.append(r)
                 seen.add(r.class_index)
         return out
+
+    def matcher(self, geometry: str) -> TagMatcher:
+        """A compiled matcher of this geometry kind's rules (see :class:`TagMatcher`)."""
+        return TagMatcher(self._by_geom[geometry], geometry)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any], origin: str = "<dict>") -> Taxonomy:

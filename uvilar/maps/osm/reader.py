@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -17,18 +18,19 @@ import numpy as np
 import osmium
 import shapely
 from numpy.typing import NDArray
-from shapely.geometry.base import BaseGeometry
 
 from uvilar.errors import UvilarError
 from uvilar.io import file_sha256
 from uvilar.maps.features import Feature
 from uvilar.maps.projection import Projector
-from uvilar.maps.taxonomy import ClassInfo, Rule, Taxonomy, default_osm_taxonomy
+from uvilar.maps.taxonomy import ClassInfo, Taxonomy, default_osm_taxonomy
+from uvilar.proj import transform_xy, transformer
 
 EXTRACT_MARGIN_M = 250.0
 # what libosmium raises for a bad file: a parse or decode error; a coordinate that is not a
 # number (lat="abc" in XML) is an InvalidLocationError from the parser itself
 _READ_ERRORS = (RuntimeError, ValueError, osmium.InvalidLocationError)
+RAW_BATCH = 4096  # features per batch of raw (unprojected) features
 SUFFIXES = (".osm.pbf", ".pbf", ".osm", ".osm.gz", ".osm.bz2", ".osm.xz", ".opl")
 
 
@@ -163,21 +165,6 @@ class OsmSource:
             "attribution": "© OpenStreetMap contributors (ODbL 1.0)",
         }
 
-    # --- streaming ------------------------------------------------------------------
-    def _project(self, lonlat: list[tuple[float, float]]) -> NDArray[np.float64]:
-        arr = np.asarray(lonlat, dtype=np.float64)
-        x, y = self.projector.forward(arr[:, 0], arr[:, 1])
-        return np.stack([x, y], axis=1)
-
-    def _emit(self, rules: list[Rule], geom: BaseGeometry, tags: dict[str, str], kind: str,
-              source_id: str) -> Iterator[Feature]:
-        for r in rules:
-            if kind == "line" or kind == "point":
-                width = r.line_width_m(tags)
-            else:
-                width = r.outline_m
-            yield Feature(r.class_index, geom, width, source_id)
-
     def features(self) -> Iterator[Feature]:
         """Stream the features; a PBF that ends early (:meth:`_check_complete`) is an error."""
         counts = _TypeCounter()
@@ -200,60 +187,112 @@ class OsmSource:
                   file=sys.stderr)
 
     def _features(self, counts: _TypeCounter) -> Iterator[Feature]:
+        for raw in self._raw_batches(counts, RAW_BATCH):
+            yield from raw.features()
+
+    def raw_batches(self, batch_features: int = RAW_BATCH) -> Iterator[RawFeatures]:
+        """:meth:`features` as batches of ``batch_features`` features (the last one smaller), in
+        the same order, with their geometry still WKB in lon/lat as libosmium built it:
+        :meth:`RawFeatures.features` projects a batch (in any process)."""
+        counts = _TypeCounter()
+        yield from self._raw_batches(counts, batch_features)
+        self._check_complete(counts)
+
+    def _raw_batches(self, counts: _TypeCounter, batch_features: int) -> Iterator[RawFeatures]:
         tax = self.taxonomy
+        match_point, match_line, match_area = (tax.matcher(g) for g in ("point", "line", "area"))
         keys = sorted(tax.keys_for("line") | tax.keys_for("area") | tax.keys_for("point"))
         processor = (osmium.FileProcessor(str(self.path)).with_locations().with_areas()
                      .with_filter(osmium.filter.KeyFilter(*keys)).handler_for_filtered(counts))
+        factory = osmium.geom.WKBFactory()
+        all_nodes = osmium.geom.use_nodes.ALL  # keep repeated nodes, as the way lists them
+        batch = RawFeatures(self.crs)
         try:
             for obj in processor:
                 if isinstance(obj, osmium.osm.Node):
-                    tags = dict(obj.tags)
-                    rules = tax.match("point", tags)
-                    if rules and obj.location.valid():
-                        xy = self._project([(obj.location.lon, obj.location.lat)])
-                        yield from self._emit(rules, shapely.Point(xy[0]), tags, "point", f"n{obj.id}")
+                    matches = match_point(dict(obj.tags))
+                    if not matches or not obj.location.valid():
+                        continue
+                    wkb = factory.create_point(obj.location)
+                    sid = f"n{obj.id}"
                 elif isinstance(obj, osmium.osm.Way):
                     counts.ways += 1
                     tags = dict(obj.tags)
                     if tags.get("area") == "yes":
                         continue  # an area, drawn from its assembled polygon
-                    rules = tax.match("line", tags)
-                    if not rules:
+                    matches = match_line(tags)
+                    if not matches:
                         continue
                     try:
-                        coords = [(n.lon, n.lat) for n in obj.nodes]
-                    except osmium.InvalidLocationError:
-                        continue  # nodes cut off by the extract's boundary
-                    if len(coords) < 2:
-                        continue
-                    line = shapely.LineString(self._project(coords))
-                    yield from self._emit(rules, line, tags, "line", f"w{obj.id}")
+                        wkb = factory.create_linestring(obj, use_nodes=all_nodes)
+                    except (osmium.InvalidLocationError, RuntimeError):
+                        continue  # nodes cut off by the extract's boundary, or fewer than two
+                    sid = f"w{obj.id}"
                 elif isinstance(obj, osmium.osm.Area):
-                    tags = dict(obj.tags)
-                    rules = tax.match("area", tags)
-                    if not rules:
+                    matches = match_area(dict(obj.tags))
+                    if not matches:
                         continue
-                    geom = self._area_geometry(obj)
-                    if geom is None:
-                        continue
+                    try:
+                        wkb = factory.create_multipolygon(obj)
+                    except (osmium.InvalidLocationError, RuntimeError):
+                        continue  # nodes cut off by the extract's boundary, or no complete ring
                     sid = f"w{obj.orig_id()}" if obj.from_way() else f"r{obj.orig_id()}"
-                    yield from self._emit(rules, geom, tags, "area", sid)
-                elif isinstance(obj, osmium.osm.Relation):
-                    counts.relations += 1
+                else:
+                    if isinstance(obj, osmium.osm.Relation):
+                        counts.relations += 1
+                    continue
+                g = len(batch.wkb)
+                batch.wkb.append(wkb)
+                for class_index, width in matches:
+                    batch.add(g, class_index, width, sid)
+                    if len(batch.class_index) >= batch_features:
+                        yield batch
+                        batch = RawFeatures(self.crs)
+                        batch.wkb.append(wkb)  # the element's other classes, if any, come next
+                        g = 0
         except _READ_ERRORS as e:
             raise UvilarError(f"cannot read OSM file {self.path}: {e}; the file is corrupt or "
                               "truncated, download it again (or fix it)") from None
+        if batch.class_index:
+            yield batch
 
-    def _area_geometry(self, area: Any) -> BaseGeometry | None:
-        polygons = []
-        try:
-            for outer in area.outer_rings():
-                shell = self._project([(n.lon, n.lat) for n in outer])
-                holes = [self._project([(n.lon, n.lat) for n in inner]) for inner in area.inner_rings(outer)]
-                if len(shell) >= 4:
-                    polygons.append(shapely.Polygon(shell, [h for h in holes if len(h) >= 4]))
-        except osmium.InvalidLocationError:
-            return None
-        if not polygons:
-            return None
-        return polygons[0] if len(polygons) == 1 else shapely.MultiPolygon(polygons)
+
+@dataclass
+class RawFeatures:
+    """A batch of OSM features before projection: libosmium's WKB (lon/lat) of each element and,
+    per feature, its element, class and width. Picklable, so that workers project it."""
+
+    crs: str
+    wkb: list[str] = field(default_factory=list)  # hex WKB, lon/lat degrees
+    geometry: list[int] = field(default_factory=list)  # per feature: its element in ``wkb``
+    class_index: list[int] = field(default_factory=list)
+    width_m: list[float] = field(default_factory=list)
+    source_id: list[str] = field(default_factory=list)
+
+    def add(self, geometry: int, class_index: int, width_m: float, source_id: str) -> None:
+        self.geometry.append(geometry)
+        self.class_index.append(class_index)
+        self.width_m.append(width_m)
+        self.source_id.append(source_id)
+
+    def __len__(self) -> int:
+        return len(self.class_index)
+
+    def features(self) -> list[Feature]:
+        """The batch's features projected to ``crs``: one vectorized WKB parse and one projection
+        call for all vertices of the batch."""
+        if not self.class_index:
+            return []
+        geoms = shapely.from_wkb(np.array(self.wkb, dtype=object))
+        # libosmium writes every area as a multipolygon; one of a single polygon is that polygon
+        single = (shapely.get_type_id(geoms) == 6) & (shapely.get_num_geometries(geoms) == 1)
+        geoms[single] = shapely.get_geometry(geoms[single], 0)
+        fwd = transformer("EPSG:4326", self.crs)
+
+        def project(lonlat: NDArray[np.float64]) -> NDArray[np.float64]:
+            x, y = transform_xy(fwd, lonlat[:, 0], lonlat[:, 1])
+            return np.stack([x, y], axis=1)
+
+        geoms = shapely.transform(geoms, project)
+        return [Feature(k, geoms[g], w, sid) for g, k, w, sid in zip(
+            self.geometry, self.class_index, self.width_m, self.source_id, strict=True)]
