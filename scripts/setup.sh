@@ -2,7 +2,7 @@
 # Create .venv and install uvilar into it (editable). Usage: scripts/setup.sh [--test]
 #   (no flag)  the core: what `bash scripts/demo.sh` needs (OSM maps, the simulator, train / evaluate / track)
 #   --test     also every optional feature the test suite exercises (extras `all`: nuscenes, dask, remote,
-#              tensorboard) and the test tools (extra `test`: pytest, ruff, mypy)
+#              tensorboard; and `onnx`: export / onnxruntime) and the test tools (extra `test`: pytest, ruff, mypy)
 # Safe to rerun: an existing .venv is reused and only what is missing is installed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -18,3 +18,9 @@ fi
 extras=""
 if [ "${1:-}" = "--test" ]; then extras="[all,test]"; fi
 .venv/bin/pip install --quiet --disable-pip-version-check -e ".${extras}"
+if [ "${1:-}" = "--test" ]; then
+  # the deployment tests' extra (uvilar export, onnxruntime), on the numpy the extras above resolved
+  # (nuscenes-devkit pins numpy<2, which a second resolution would not know of)
+  .venv/bin/pip install --quiet --disable-pip-version-check -e ".[onnx]" \
+    --constraint <(.venv/bin/pip freeze --disable-pip-version-check | grep -i '^numpy==')
+fi
