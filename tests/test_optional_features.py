@@ -18,7 +18,7 @@ from cli.main import main
 from uvilar.errors import MissingDependencyError, UvilarError, require
 
 REPO = Path(__file__).resolve().parents[1]
-OPTIONAL = ("nuscenes", "dask", "distributed", "fsspec", "s3fs", "tensorboard", "scipy", "onnx", "onnxruntime", "onnxscript")
+OPTIONAL = ("nuscenes", "dask", "distributed", "fsspec", "s3fs", "tensorboard", "scipy", "onnx", "onnxruntime")
 ROAD = """
 n1 v1 x7.4200 y43.7300
 n2 v1 x7.4230 y43.7300

@@ -7,7 +7,7 @@ fixed) → ``pose_in_crop`` [B, 3], ``sigma`` [B, 3], ``uncertainty`` [B, 3]. Th
 and the data it expects are in the file's ``metadata_props`` (:data:`META_KEYS`), which
 ``uvilar infer --runtime onnxruntime`` checks against the data before it predicts.
 
-These modules need the ``onnx`` extra (``onnx``, ``onnxruntime``, ``onnxscript``):
+These modules need the ``onnx`` extra (``onnx``, ``onnxruntime``):
 :func:`require_onnx` names ``pip install 'uvilar[onnx]'`` when it is missing.
 """
 
