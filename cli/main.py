@@ -29,7 +29,7 @@ from uvilar import __version__
 from uvilar.errors import UsageError, UvilarError
 
 # command groups, in the order `uvilar --help` lists them
-GROUPS = ("cli.maps", "cli.datasets", "cli.model", "cli.export", "cli.track", "cli.demo")
+GROUPS = ("cli.maps", "cli.datasets", "cli.model", "cli.export", "cli.track", "cli.demo", "cli.release")
 DEBUG_ENV = "UVILAR_DEBUG"
 EXIT_BROKEN_PIPE = 128 + 13  # as a shell reports a process ended by SIGPIPE
 
