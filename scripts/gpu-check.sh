@@ -15,6 +15,9 @@
 #   4. AMP training throughput at the paper fine config (bench_scale --amp --steps: steps/s, samples/s)
 #   5. a short `uvilar train` at the paper image size on a synthetic six-camera set (data loading included)
 #   6. with the time left: the paper configs at the BEV's own 0.5 m association cells, measured (AMP)
+#   7. deployment: benchmarks/bench_deploy.py --gpu (PyTorch eager on cuda vs onnxruntime's CUDA and TensorRT
+#      execution providers, fp32 and TensorRT INT8, the demo configs at 1 and 6 cameras; a provider this
+#      onnxruntime lacks is a row saying so). Its rows go into summary.md (not a file of their own: 8 files)
 # Kept in $OUT (8 files): summary.md, log.txt, tests.xml, bench_model.json, scale.json (bench_scale's
 # results.json: `python benchmarks/bench_scale.py --render scale.json` writes its table), amp.json,
 # train_log.jsonl, bev.json. Run folders and checkpoints go to a temporary folder, removed at the end.
@@ -182,13 +185,26 @@ if [ "$ENV_OK" = 1 ]; then
       --gpu-mem-gb "$GPU_GB" --timeout 60 --out "$SCRATCH/bev"
   fi
   cp "$SCRATCH/bev/results.json" "$OUT/bev.json" 2>/dev/null
+
+  # 7. deployment: eager vs onnxruntime's CUDA / TensorRT execution providers (needs onnx + onnxruntime-gpu)
+  if "$PY" -c "import onnx, onnxruntime" 2>/dev/null; then
+    if [ "$DRY" = 1 ]; then
+      part deploy 400 "$PY" benchmarks/bench_deploy.py --gpu "$SCRATCH/deploy.json" --device cpu --models baseline \
+        --cams 1 --repeat 2
+    else
+      part deploy 90 "$PY" benchmarks/bench_deploy.py --gpu "$SCRATCH/deploy.json" --device cuda --repeat 20 --threads 8
+    fi
+  else
+    say "== deploy: onnx / onnxruntime not importable (pip install 'uvilar[onnx]', onnxruntime-gpu for the GPU rows)"
+    RC[deploy]="no onnxruntime"; WALL[deploy]=0
+  fi
 fi
 
 # --- summary.md ---------------------------------------------------------------------------------------
 {
-  for k in tests bench_model bench_scale amp train bev; do echo "$k	${RC[$k]:-not run}	${WALL[$k]:-0}"; done
+  for k in tests bench_model bench_scale amp train bev deploy; do echo "$k	${RC[$k]:-not run}	${WALL[$k]:-0}"; done
 } > "$SCRATCH/parts.tsv"
-"$PY" - "$OUT" "$SCRATCH/parts.tsv" "$DRY" "$(( $(date +%s) - START ))" <<'EOF' 2>&1 | tee -a "$LOG"
+"$PY" - "$OUT" "$SCRATCH/parts.tsv" "$DRY" "$(( $(date +%s) - START ))" "$SCRATCH/deploy.json" <<'EOF' 2>&1 | tee -a "$LOG"
 import json, sys, statistics
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -278,6 +294,19 @@ if bev:
                      f"infer {s.get('infer_s', float('nan')):.3f} s")
 else:
     L.append("no bev.json")
+L += ["", "## 7. Deployment: PyTorch eager vs onnxruntime execution providers (demo configs, batch 1)", ""]
+try:
+    dep = json.loads(Path(sys.argv[5]).read_text())
+    L += [f"onnxruntime providers here: {', '.join(dep['available_providers'])}", "",
+          "| model | cameras | runtime | median ms/frame | FPS | × eager FPS |", "|---|---|---|---|---|---|"]
+    for r in dep["rows"]:
+        if "error" in r:
+            L.append(f"| {r['model']} | {r['cameras']} | {r['runtime']} | {r['error']} | | |")
+        else:
+            L.append(f"| {r['model']} | {r['cameras']} | {r['runtime']} | {r['median_ms']:.2f} | {r['fps']:.1f} | "
+                     f"{r['speedup']:.2f} |")
+except (OSError, ValueError, KeyError):
+    L.append("no deployment rows")
 (out / "summary.md").write_text("\n".join(L) + "\n")
 print("\n".join(L))
 EOF
