@@ -27,6 +27,10 @@ only a prediction folder uvilar wrote, see :mod:`uvilar.engine.outputs`)::
                         raw votes, joint volume, marginal histograms, coarse, fine (uvilar.model.diagnostics)
         image_source    (``--images shuffle`` only) the frame whose camera images this frame was given
 
+With ``--runtime onnxruntime --model MODEL.onnx`` (an export of :mod:`uvilar.deploy`) the rows are the
+same but ``stage_pose`` (the graph returns the pose, σ and uncertainty only), and ``meta.json`` adds
+``runtime``, ``model``, ``providers`` and ``quantization`` (``checkpoint`` / ``step``: what was exported).
+
 ``meta.json`` records the image mode as ``images`` (``real`` | ``zero`` | ``shuffle``, with
 ``images_seed`` for ``shuffle``; see :func:`uvilar.engine.data.image_control`).
 """
