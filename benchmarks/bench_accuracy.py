@@ -67,6 +67,7 @@ import argparse
 import importlib
 import json
 import math
+import os
 import subprocess
 import sys
 import time
@@ -281,10 +282,12 @@ def merge_sets(sets: list[Path], out: Path) -> Path:
                           f"{key}/{f.sequence}", key, f.meta)
             samples.append(Sample(frame, s.prior_pose, s.split, key, s.odometry))
     assert first is not None
+    # the folder that holds every city's set is the merged set's data root: its images lie inside it
+    root = Path(os.path.commonpath([str(p.resolve()) for p in sets]))
     return write_sample_set(out, samples, stores=stores, noise=first.noise, crop_size_m=first.crop_size_m,
                             search_radius_m=first.search_radius_m, search_yaw_deg=first.search_yaw_deg,
                             source={"kind": "sim-merged", "sets": [str(p) for p in sets]}, overwrite=True,
-                            odometry=first.manifest.get("odometry"))
+                            odometry=first.manifest.get("odometry"), data_root=root)
 
 
 def config_for(model: str, setting: str, out: Path, seed: int = 0) -> Path:

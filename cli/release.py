@@ -47,7 +47,8 @@ def cmd_pack(args: argparse.Namespace) -> int:
     machine = args.machine or f"{platform.machine()} CPU, {usable_cpus()} cores"
     r = pack(args.run, args.name, root=args.root, release_name=args.release, summary=args.summary,
              data_text=args.data_text, config=args.config, command=args.command, machine=machine,
-             heldout_set=args.heldout_set, heldout_what=args.heldout_what, data_root=args.data_root, work=args.work)
+             heldout_set=args.heldout_set, heldout_what=args.heldout_what, data_root=args.data_root, work=args.work,
+             recipe_note=args.recipe_note)
     print(json.dumps({"name": r.name, "file": str(r.path), "sha256": r.sha256, "bytes": r.bytes,
                       "heldout": r.entry["heldout"]["figures"]}, indent=1))
     return 0
@@ -77,6 +78,7 @@ def register(sub: Any) -> None:
     k.add_argument("--config", required=True, help="the run config the model was trained with")
     k.add_argument("--command", required=True, help="the training command, for the card")
     k.add_argument("--machine", help="where it was trained (default: this machine)")
+    k.add_argument("--recipe-note", default="", help="a line for the card's recipe (e.g. how this run differed)")
     k.add_argument("--heldout-set", required=True, type=Path, help="sample set whose test split the card scores")
     k.add_argument("--heldout-what", required=True, help="the card's sentence on the held-out frames")
     k.add_argument("--data-root", required=True, type=Path, help="folder holding osm/ (the check subset's map)")

@@ -8,7 +8,8 @@
 #      seed 0, no validation (the last step is released); both at once, one core each
 #   3. pack: model-only checkpoints, their held-out figures on Bayreuth and on the fixed check subset
 #      (uvilar.release.CHECK_SUBSET), the cards and uvilar/weights/index.json
-# Budget: STEPS=600 (default) took about 70 min for the pair on the shared 2-core CPU (about half that idle).
+# Budget: STEPS=400 (default); the released pair took about 80 min on the 2-core CPU while it was shared with
+# other work (see the cards for the measured training time).
 # Resumable: rerunning continues the runs from OUT/runs/*/checkpoints/last.pt and reuses the data.
 # Knobs: DATA (folder holding osm/, default ../shared/data), BENCH (the data cache, default
 # out/bench_accuracy), OUT (runs, default out/release), STEPS, RELEASE (its name).
@@ -17,7 +18,7 @@ cd "$(dirname "$0")/.."
 DATA=${DATA:-../shared/data}
 BENCH=${BENCH:-out/bench_accuracy}
 OUT=${OUT:-out/release}
-STEPS=${STEPS:-600}
+STEPS=${STEPS:-400}
 RELEASE=${RELEASE:-demo-2026.12}
 bash scripts/setup.sh
 mkdir -p "$OUT"
@@ -26,7 +27,7 @@ uv() { .venv/bin/uvilar "$@"; }
 .venv/bin/python benchmarks/bench_accuracy.py --settings fine --data-only --test-drives 24 --out "$BENCH"
 pids=()
 for m in uvilar baseline; do
-  OMP_NUM_THREADS=1 uv train --data "$BENCH/sets/train-fine" --config "configs/demo/$m.yaml" --out "$OUT/runs/$m" \
+  OMP_NUM_THREADS=1 uv train --data "$BENCH/sets/train-fine" --data-root "$BENCH/sets" --config "configs/demo/$m.yaml" --out "$OUT/runs/$m" \
     --max-steps "$STEPS" --no-val -q > "$OUT/train-$m.log" 2>&1 &
   pids+=($!)
 done
@@ -46,6 +47,7 @@ for m in uvilar baseline; do
   uv release pack --run "$OUT/runs/$m" --name "$m-demo" --release "$RELEASE" --summary "$summary" \
     --data-text "$data_text" --config "configs/demo/$m.yaml" \
     --command "uvilar train --data $BENCH/sets/train-fine --config configs/demo/$m.yaml --max-steps $STEPS --no-val" \
-    --heldout-set "$BENCH/sets/bayreuth-fine-test" --heldout-what "$heldout" --data-root "$DATA" --work "$OUT/pack"
+    --heldout-set "$BENCH/sets/bayreuth-fine-test" --heldout-what "$heldout" --data-root "$DATA" --work "$OUT/pack" \
+    --recipe-note "${RECIPE_NOTE:-}"
 done
 uv release list

@@ -219,7 +219,7 @@ def model_card(name: str, entry: Mapping[str, Any]) -> str:
              f"- {r['steps']} training steps, batch {r['batch_size']}, seed {r['seed']}, no validation "
              f"(the weights are the last step's)",
              f"- command: `{r['command']}`", f"- training time: {r['train_s']:.0f} s on {r['machine']}",
-             f"- uvilar commit: `{r['commit']}`", "",
+             f"- uvilar commit: `{r['commit']}`", *([f"- {r['note']}"] if r.get("note") else []), "",
              "## Held-out figures", "", entry["heldout"]["what"], "",
              *_table({"this model": entry["heldout"]["figures"], "prior (input)": entry["heldout"]["prior"]}), "",
              "## Check subset", "",
@@ -247,7 +247,7 @@ def add_to_index(root: str | Path, release_name: str, name: str, entry: Mapping[
 
 def pack(run: str | Path, name: str, *, root: str | Path = WEIGHTS_DIR, release_name: str, summary: str,
          data_text: str, config: str, command: str, machine: str, heldout_set: str | Path, heldout_what: str,
-         data_root: str | Path, work: str | Path) -> Release:
+         data_root: str | Path, work: str | Path, recipe_note: str = "") -> Release:
     """Release the last checkpoint of the training run ``run`` as model ``name`` of ``root``: the
     model-only file, its held-out figures (``heldout_set``'s test split) and the check subset's
     figures (:func:`check_set`), the card and the index entry."""
@@ -266,7 +266,8 @@ def pack(run: str | Path, name: str, *, root: str | Path = WEIGHTS_DIR, release_
     tc = ckpt.get("train_config") or {}
     recipe = {"config": config, "steps": int(ckpt["step"]), "batch_size": tc.get("batch_size"),
               "seed": tc.get("seed", 0), "command": command, "train_s": train_s, "machine": machine,
-              "commit": git_commit(Path(__file__).resolve().parents[1]) or "unknown", "data": data_text}
+              "commit": git_commit(Path(__file__).resolve().parents[1]) or "unknown", "data": data_text,
+              "note": recipe_note}
     root.mkdir(parents=True, exist_ok=True)
     dst = root / f"{name}.pt"
     strip_checkpoint(src, dst, {"name": name, "release": release_name, "recipe": recipe})
