@@ -167,3 +167,46 @@ def test_noise_odometry_source_and_simulator_configs_stay_strict() -> None:
         SimulateConfig.from_dict({"world": {"building_height_m": [6.0]}})
     cfg = SimulateConfig.from_dict({"drive": {"swerve_m": [0.5, 1]}, "world": {"margin_m": 40}})
     assert cfg.drive.swerve_m == (0.5, 1.0) and cfg.world.margin_m == 40.0
+
+
+# --- bounded YAML ---------------------------------------------------------------------------------------
+
+LAUGHS = "\n".join(
+    [f"l0: &l0 [{', '.join(['lol'] * 9)}]"]
+    + [f"l{i}: &l{i} [{', '.join([f'*l{i - 1}'] * 9)}]" for i in range(1, 9)]
+    + ["model: {name: uvilar, config: {dim: *l8}}"]) + "\n"
+
+
+def test_a_billion_laughs_document_fails_fast_in_one_short_line() -> None:
+    from uvilar.config import load_yaml
+
+    assert len(LAUGHS) < 1024  # 9^9 ≈ 3.9e8 values
+    with pytest.raises(UvilarError, match="expands to more than 100000 values") as e:
+        load_yaml(LAUGHS, "run.yaml")
+    assert len(str(e.value)) < 300 and "\n" not in str(e.value)
+
+
+def test_aliases_within_the_budget_are_read_as_yaml_reads_them() -> None:
+    import yaml
+
+    from uvilar.config import load_yaml
+
+    text = "base: &b {lr: 0.1, steps: [1, 2, 3]}\ntrain: *b\nval: {<<: *b, lr: 0.2}\n"
+    assert load_yaml(text, "x") == yaml.safe_load(text)
+
+
+@pytest.mark.parametrize("text", ["[" * 200 + "]" * 200, "a:\n" + "".join(" " * i + "b:\n" for i in range(1, 100))])
+def test_deep_yaml_nesting_is_refused(text: str) -> None:
+    from uvilar.config import load_yaml
+
+    with pytest.raises(UvilarError, match="nests deeper than 64 levels"):
+        load_yaml(text, "x")
+
+
+def test_a_huge_bad_value_is_quoted_briefly() -> None:
+    shared: list[Any] = ["x" * 1000]
+    for _ in range(30):  # 2^30 items if walked whole
+        shared = [shared, shared]
+    with pytest.raises(ConfigError) as e:
+        parse_config(Inner, {"scale": shared})
+    assert len(str(e.value)) < 400

@@ -62,3 +62,62 @@ def test_file_sha256_is_the_digest_of_the_bytes(tmp_path: Path) -> None:
     data = os.urandom(3 * 1024 * 1024 + 17)  # more than one read chunk
     (tmp_path / "x.bin").write_bytes(data)
     assert file_sha256(tmp_path / "x.bin") == hashlib.sha256(data).hexdigest()
+
+
+# --- inputs: regular files of a bounded size, JSON of a bounded depth -----------------------------------
+
+
+@pytest.mark.parametrize("kind", ["fifo", "folder", "device"])
+def test_an_input_that_is_not_a_regular_file_is_refused_without_blocking(tmp_path: Path, kind: str) -> None:
+    from uvilar.errors import UvilarError
+
+    path = tmp_path / "in.json"
+    if kind == "fifo":
+        os.mkfifo(path)  # no writer: a blocking open would wait for ever
+    elif kind == "folder":
+        path.mkdir()
+    else:
+        path = Path("/dev/zero")
+    with pytest.raises(UvilarError, match=r"not a regular file|is a folder"):
+        io.read_input_bytes(path, "json", "manifest")
+
+
+def test_an_input_larger_than_its_kind_allows_is_refused(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from uvilar.errors import UvilarError
+
+    monkeypatch.setitem(io.MAX_BYTES, "json", 1000)
+    path = tmp_path / "big.json"
+    path.write_bytes(b" " * 1001)
+    with pytest.raises(UvilarError, match="is 1001 bytes, more than the 1000 bytes a json file may have"):
+        io.read_input_bytes(path, "json", "manifest")
+    path.write_bytes(b" " * 1000)
+    assert len(io.read_input_bytes(path, "json", "manifest")) == 1000
+
+
+def test_json_nesting_is_bounded() -> None:
+    from uvilar.errors import UvilarError
+
+    assert io.parse_json("[" * 64 + "]" * 64, "x") == eval("[" * 64 + "]" * 64)
+    for depth in (65, 100_000):
+        with pytest.raises(UvilarError, match="nests deeper than 64 levels"):
+            io.parse_json("[" * depth + "]" * depth, "x")
+
+
+def test_images_are_read_and_written_under_any_bytes(tmp_path: Path) -> None:
+    import numpy as np
+
+    path = Path(os.fsdecode(os.fsencode(tmp_path) + b"/caf\xe9-\xff.png"))  # not UTF-8
+    img = np.arange(5 * 7 * 3, dtype=np.uint8).reshape(5, 7, 3)
+    io.write_image(path, img)
+    back = io.read_image(path)
+    assert back is not None and np.array_equal(back, img)
+    path.write_bytes(b"not an image")
+    assert io.read_image(path) is None
+
+
+def test_short_never_walks_a_shared_value_whole() -> None:
+    shared: list[object] = ["x"]
+    for _ in range(40):
+        shared = [shared, shared]
+    assert len(io.short(shared)) <= io.MESSAGE_VALUE_CHARS
+    assert io.short("a\nb" + "c" * 1000).startswith("a b") and len(io.short("c" * 1000)) == io.MESSAGE_VALUE_CHARS

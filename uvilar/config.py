@@ -54,6 +54,7 @@ from pathlib import PurePath
 from typing import Any, Literal, TypeVar
 
 from uvilar.errors import UvilarError
+from uvilar.io import brief, short
 
 T = TypeVar("T")
 
@@ -186,12 +187,12 @@ def parse_config(cls: type[T], data: Mapping[str, Any] | None, what: str | None 
     if data is None:
         data = {}
     if not isinstance(data, Mapping):
-        raise ConfigError(f"the {what} config must be a mapping of {noun}s to values, got {data!r}",
+        raise ConfigError(f"the {what} config must be a mapping of {noun}s to values, got {brief(data)}",
                           what=what)
     fields = field_types(cls)
     unknown = sorted(str(k) for k in data if k not in fields)
     if unknown:
-        raise ConfigError(f"unknown {what} {noun}(s) {unknown}; valid {noun}s: {', '.join(sorted(fields))}",
+        raise ConfigError(f"unknown {what} {noun}(s) {short(unknown)}; valid {noun}s: {', '.join(sorted(fields))}",
                           what=what)
     kwargs: dict[str, Any] = {}
     for key, value in data.items():
@@ -200,14 +201,14 @@ def parse_config(cls: type[T], data: Mapping[str, Any] | None, what: str | None 
             kwargs[key] = coerce(value, hint, f"{what}.{key}", noun)
         except TypeMismatch:
             expected = type_name(hint)
-            raise ConfigError(f"{what} {noun} {key} = {value!r}: it takes {expected}", what=what,
+            raise ConfigError(f"{what} {noun} {key} = {brief(value)}: it takes {expected}", what=what,
                               key=key, value=value, expected=expected) from None
     try:
         config = cls(**kwargs)
     except UvilarError:
         raise
     except (TypeError, ValueError) as e:
-        raise ConfigError(f"bad {what} config: {e}", what=what) from e
+        raise ConfigError(f"bad {what} config: {short(e)}", what=what) from e
     return config
 
 
@@ -226,3 +227,75 @@ def _plain(value: Any) -> Any:
     if isinstance(value, PurePath):
         return str(value)
     return value
+
+
+# --- bounded YAML: what a run file (or a --set value) may ask the parser to build ----------------
+
+YAML_MAX_NODES = 100_000  # nodes after alias expansion: a run file has a few hundred
+YAML_MAX_DEPTH = 64  # nesting of sequences and mappings
+
+
+class YamlBoundError(Exception):
+    """A YAML document that expands past :data:`YAML_MAX_NODES` or nests deeper than :data:`YAML_MAX_DEPTH`."""
+
+
+def _bounded_loader() -> type:
+    import yaml
+
+    class BoundedLoader(yaml.SafeLoader):
+        """The safe loader, counting every node an alias stands for and the nesting depth while composing
+        (before anything is built), so a "billion laughs" document fails at once, in little memory."""
+
+        def __init__(self, stream: Any) -> None:
+            super().__init__(stream)
+            self._sizes: dict[int, int] = {}
+            self._total = 0
+            self._depth = 0
+
+        def compose_node(self, parent: Any, index: Any) -> Any:
+            if self.check_event(yaml.AliasEvent):
+                node = super().compose_node(parent, index)
+                self._count(self._sizes.get(id(node), 1))
+                return node
+            self._depth += 1
+            if self._depth > YAML_MAX_DEPTH:
+                raise YamlBoundError(f"it nests deeper than {YAML_MAX_DEPTH} levels")
+            before = self._total
+            try:
+                node = super().compose_node(parent, index)
+            finally:
+                self._depth -= 1
+            self._count(1)
+            self._sizes[id(node)] = self._total - before
+            return node
+
+        def _count(self, n: int) -> None:
+            self._total += n
+            if self._total > YAML_MAX_NODES:
+                raise YamlBoundError(f"it expands to more than {YAML_MAX_NODES} values (aliases of aliases?)")
+
+    return BoundedLoader
+
+
+@functools.cache
+def _loader() -> type:
+    return _bounded_loader()
+
+
+def load_yaml(text: str, where: str, fix: str = "fix the file") -> Any:
+    """``yaml.safe_load(text)`` within :data:`YAML_MAX_NODES` nodes after alias expansion and
+    :data:`YAML_MAX_DEPTH` levels; a one-line :class:`UvilarError` naming ``where`` and ``fix`` for bad
+    syntax or a document past the bounds (the message quotes no more than a short excerpt)."""
+    import yaml
+
+    loader = _loader()(text)
+    try:
+        return loader.get_single_data()
+    except YamlBoundError as e:
+        raise UvilarError(f"{where} is refused: {e}; {fix}") from None
+    except yaml.YAMLError as e:
+        raise UvilarError(f"{where} is not valid YAML ({short(e)}); {fix}") from None
+    except RecursionError:
+        raise UvilarError(f"{where} nests too deeply to read; {fix}") from None
+    finally:
+        loader.dispose()

@@ -23,6 +23,7 @@ import ctypes
 import errno
 import hashlib
 import os
+import reprlib
 import shutil
 import stat
 from collections.abc import Iterator
@@ -145,15 +146,38 @@ MAX_BYTES: dict[str, int] = {
     "jsonl": 4 << 30,  # samples.jsonl, predictions.jsonl
     "table": 1 << 30,  # a custom CSV / JSON / JSONL table
     "yaml": 4 << 20,  # a run file
+    "text": 64 << 20,  # a calibration, timestamps or split file, a lock
     "checkpoint": 16 << 30,
 }
 MESSAGE_VALUE_CHARS = 200
 
 
+def _bounded_repr() -> reprlib.Repr:
+    r = reprlib.Repr()
+    r.maxlevel, r.maxdict, r.maxlist, r.maxtuple, r.maxset = 3, 6, 6, 6, 6
+    r.maxstring = r.maxother = r.maxlong = MESSAGE_VALUE_CHARS
+    return r
+
+
+_REPR = _bounded_repr()
+
+
 def short(value: Any, limit: int = MESSAGE_VALUE_CHARS) -> str:
-    """``repr``-free text of ``value`` for an error message: at most ``limit`` characters, on one line."""
-    text = " ".join(str(value).split())
+    """Text of ``value`` for an error message: at most ``limit`` characters, on one line. Strings, paths
+    and exceptions as their text; other values as a bounded ``repr`` (a few items, a few levels: a
+    nested or self-sharing value is never walked whole)."""
+    raw = str(value) if isinstance(value, (str, os.PathLike, BaseException)) else _REPR.repr(value)
+    text = " ".join(raw[: 4 * limit].split())
     return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
+def brief(value: Any, limit: int = MESSAGE_VALUE_CHARS) -> str:
+    """:func:`short` of ``repr(value)`` (strings quoted) for a message that shows a bad value."""
+    return short(value if not isinstance(value, str) else _REPR.repr(value), limit)
+
+
+def _human(n: int) -> str:
+    return f"{n} bytes" if n < 1 << 20 else f"{n / 2**20:.0f} MiB"
 
 
 def _kind_of(mode: int) -> str:
@@ -183,8 +207,8 @@ def open_input(path: str | Path, kind: str, what: str = "input") -> IO[bytes]:
             raise UvilarError(f"{what} {short(path)} is a {_kind_of(st.st_mode)}, not a regular file; "
                               "uvilar reads inputs only from regular files")
         if st.st_size > limit:
-            raise UvilarError(f"{what} {short(path)} is {st.st_size / 2**20:.0f} MiB, more than the "
-                              f"{limit / 2**20:.0f} MiB a {kind} file may have; check that it is the right file")
+            raise UvilarError(f"{what} {short(path)} is {_human(st.st_size)}, more than the {_human(limit)} a {kind} "
+                              "file may have; check that it is the right file")
         os.set_blocking(fd, True)
         return os.fdopen(fd, "rb")
     except BaseException:
@@ -199,7 +223,7 @@ def read_input_bytes(path: str | Path, kind: str, what: str = "input") -> bytes:
     with open_input(path, kind, what) as f:
         data = f.read(limit + 1)
     if len(data) > limit:
-        raise UvilarError(f"{what} {short(path)} grew past the {limit / 2**20:.0f} MiB a {kind} file may have "
+        raise UvilarError(f"{what} {short(path)} grew past the {_human(limit)} a {kind} file may have "
                           "while it was read; check that it is the right file")
     return data
 

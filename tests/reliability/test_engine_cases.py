@@ -686,3 +686,155 @@ def test_an_image_that_is_a_fifo_fails_at_once(ckpt: Path, world: Path, tmp_path
     assert_one_line_error(r, "FIFO", "not a regular file", rc=1)
     assert not (tmp_path / "p" / "meta.json").exists()
     assert not list(tmp_path.glob(".p*")), "a lock or staging folder left behind"
+
+
+# --- hostile checkpoints: checked against their weights before anything is allocated; never unsafe advice ---
+
+
+class _Gadget:
+    """A class a hostile pickle references (weights_only refuses to build it)."""
+
+
+def _peak_rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+@pytest.mark.parametrize(("dim", "words"), [(200000, ("would have", "weights, more than")),
+                                            (32, ("do not fit this model config",))])
+def test_a_checkpoint_whose_config_does_not_fit_its_weights_allocates_nothing(ckpt: Path, tmp_path: Path, dim: int,
+                                                                              words: tuple[str, ...]) -> None:
+    state = load_checkpoint(ckpt)
+    state["model_config"] = {**state["model_config"], "dim": dim}
+    bad = tmp_path / "dim.pt"
+    save_checkpoint(bad, state)  # a valid checksum: the config is what was saved
+    peak = _peak_rss_mb()
+    r = infer_into(bad, tmp_path / "pred")
+    assert_one_line_error(r, *words, rc=1)
+    assert _peak_rss_mb() - peak < 300, "the hostile config's model was allocated"
+    assert not (tmp_path / "pred").exists()
+
+
+def _hostile_zip(path: Path) -> Path:
+    torch.save({"format": "uvilar-checkpoint/1", "state_dict": {}, "gadget": _Gadget()}, path)
+    return path
+
+
+def test_a_checkpoint_holding_pickled_objects_never_suggests_unsafe_loading(tmp_path: Path) -> None:
+    bad = _hostile_zip(tmp_path / "hostile.pt")
+    r = infer_into(bad, tmp_path / "pred")
+    assert_one_line_error(r, "pickled python objects", "never loads", rc=1)
+    assert "weights_only" not in r.err and "weights_only" not in r.out
+    assert not (tmp_path / "pred").exists()
+
+
+def test_a_pretrained_backbone_holding_pickled_objects_is_one_safe_line(tiny: Path, tmp_path: Path) -> None:
+    bad = _hostile_zip(tmp_path / "resnet.pth")
+    r = cli("train", "--data", "synthetic:2", "--config", tiny, "--out", tmp_path / "run", "--max-steps", "1",
+            "--no-val", "-q", "--set", f"model.config.pretrained_backbone={bad}")
+    assert_one_line_error(r, "resnet.pth", "pickled python objects", "plain state-dict", rc=1)
+    assert "weights_only" not in r.err
+    assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+@pytest.mark.parametrize("kind", ["fifo", "folder"])
+def test_a_checkpoint_that_is_not_a_regular_file_is_one_line(tmp_path: Path, kind: str) -> None:
+    import os
+
+    from .conftest import cli_subprocess
+
+    bad = tmp_path / "model.pt"
+    if kind == "fifo":
+        os.mkfifo(bad)
+    else:
+        bad.mkdir()
+    r = cli_subprocess("infer", "--checkpoint", bad, "--data", "synthetic:2", "--out", tmp_path / "p", "-q",
+                       timeout=120)
+    assert_one_line_error(r, "model.pt", "not a regular file" if kind == "fifo" else "is a folder", rc=1)
+    assert not (tmp_path / "p").exists()
+
+
+# --- run files from strangers: bounded YAML --------------------------------------------------------------
+
+LAUGHS = "\n".join(
+    [f"l0: &l0 [{', '.join(['lol'] * 9)}]"]
+    + [f"l{i}: &l{i} [{', '.join([f'*l{i - 1}'] * 9)}]" for i in range(1, 9)]
+    + ["model: {name: uvilar, config: {dim: *l8}}"]) + "\n"
+
+
+@pytest.mark.parametrize("case", ["laughs", "deep", "fifo", "huge_value"])
+def test_a_hostile_run_file_is_one_short_line(tmp_path: Path, case: str) -> None:
+    import os
+    import time
+
+    from .conftest import cli_subprocess
+
+    cfg = tmp_path / "run.yaml"
+    if case == "fifo":
+        os.mkfifo(cfg)
+    else:
+        cfg.write_text({"laughs": LAUGHS, "deep": "train: " + "[" * 500 + "]" * 500 + "\n",
+                        "huge_value": "train: {lr: '" + "x" * 100_000 + "'}\n"}[case])
+    start = time.monotonic()
+    r = cli_subprocess("train", "--data", "synthetic:2", "--config", cfg, "--out", tmp_path / "run", "-q",
+                       timeout=120)
+    assert time.monotonic() - start < 60
+    words = {"laughs": ("run.yaml", "expands to more than"), "deep": ("run.yaml", "nests deeper than"),
+             "fifo": ("run.yaml", "not a regular file"), "huge_value": ("train.lr", "it takes")}[case]
+    assert_one_line_error(r, *words, rc=1)
+    assert len(r.err) < 600, r.err
+    assert not (tmp_path / "run").exists()
+
+
+# --- processes and faults during training: SIGTERM saves as Ctrl-C does; a full disk says so -------------
+
+
+def test_sigterm_mid_step_saves_last_pt_and_the_rerun_gives_the_uninterrupted_weights(
+        tiny: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import os
+    import signal
+
+    from uvilar.model.registry import get_model_class
+
+    args = ("--data", "synthetic:4", "--config", tiny, "--max-steps", "3", "--batch-size", "2", "--no-val", "-q")
+    assert cli("train", "--out", tmp_path / "a", *args).rc == 0
+    cls = get_model_class("uvilar")
+    loss = cls.loss
+    calls = {"n": 0}
+
+    def terminated(self: Any, batch: Any, output: Any) -> Any:  # SIGTERM after step 3's forward
+        calls["n"] += 1
+        if calls["n"] == 3:
+            torch.rand(7)
+            os.kill(os.getpid(), signal.SIGTERM)  # as `kill PID` / a job scheduler sends it
+        return loss(self, batch, output)
+
+    monkeypatch.setattr(cls, "loss", terminated)
+    r = cli("train", "--out", tmp_path / "b", *args)
+    assert r.rc == 130 and "rerun the same command to resume" in r.err
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is the run's only
+    assert load_checkpoint(tmp_path / "b" / "checkpoints" / "last.pt")["step"] == 2
+    monkeypatch.setattr(cls, "loss", loss)
+    assert cli("train", "--out", tmp_path / "b", *args).rc == 0
+    a = load_checkpoint(tmp_path / "a" / "checkpoints" / "last.pt")
+    b = load_checkpoint(tmp_path / "b" / "checkpoints" / "last.pt")
+    assert a["step"] == b["step"] == 3
+    for key, value in a["state_dict"].items():
+        assert torch.equal(b["state_dict"][key], value), key
+
+
+def test_a_full_disk_while_saving_a_checkpoint_says_disk_full(tiny: Path, tmp_path: Path,
+                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    """The checkpoint's temporary file is /dev/full (every write: ENOSPC), as on a full disk."""
+    import uvilar.io
+
+    full = tmp_path / "full"
+    full.symlink_to("/dev/full")
+    real = uvilar.io.temporary_name
+    monkeypatch.setattr(uvilar.io, "temporary_name", lambda p: full if Path(p).suffix == ".pt" else real(p))
+    r = cli("train", "--data", "synthetic:2", "--config", tiny, "--out", tmp_path / "run", "--max-steps", "1",
+            "--no-val", "-q")
+    assert_one_line_error(r, "disk full", "last.pt", "free space", rc=1)
+    assert "inline_container" not in r.err
+    assert not (tmp_path / "run" / "checkpoints" / "last.pt").exists()

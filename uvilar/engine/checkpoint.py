@@ -15,8 +15,12 @@ for initialisation (``pretrained_backbone``), since the checkpoint's weights rep
 
 from __future__ import annotations
 
+import errno
 import hashlib
+import io
 import logging
+import pickle
+import shutil
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -24,9 +28,9 @@ from typing import Any
 import torch
 
 from uvilar.errors import UvilarError
-from uvilar.io import atomic_file
+from uvilar.io import atomic_file, open_input, short
 from uvilar.model.contract import LocalizationModel
-from uvilar.model.registry import get_model_class
+from uvilar.model.registry import check_size, construct, get_model_class, meta_shapes
 
 FORMAT = "uvilar-checkpoint/1"
 # config fields that load weights from a file when the model is built; skipped when the
@@ -75,8 +79,23 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
     The file records :func:`payload_checksum` (``checksum``), checked when it is loaded."""
     full = {"format": FORMAT, **payload}
     full["checksum"] = payload_checksum(full)
-    with atomic_file(path) as tmp:
-        torch.save(full, tmp)
+    # serialised in memory, written as plain bytes: a full disk is then an OSError saying so (ENOSPC),
+    # not torch's "inline_container.cc … unexpected pos"
+    buf = io.BytesIO()
+    torch.save(full, buf)
+    try:
+        with atomic_file(path) as tmp, open(tmp, "wb") as f:
+            f.write(buf.getbuffer())
+    except OSError as e:
+        if e.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        try:
+            free = f"{shutil.disk_usage(Path(path).parent).free / 2**20:.0f} MiB free"
+        except OSError:
+            free = "no space left"
+        raise UvilarError(f"disk full: cannot save checkpoint {path} ({buf.getbuffer().nbytes / 2**20:.0f} MiB; "
+                          f"{free} there); free space on that disk or train into another --out; the previous "
+                          f"{Path(path).name}, if any, is unchanged") from None
 
 
 def damaged_fix(path: Path) -> str:
@@ -91,16 +110,20 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     """Read a checkpoint with ``weights_only=True`` and verify its checksum (files written before
     checkpoints had one load unverified)."""
     path = Path(path)
-    if not path.is_file():
+    if not path.is_file() and not path.exists():
         last = path.with_name("last.pt")
         if path.name == "best.pt" and last.is_file():
             raise UvilarError(f"checkpoint {path} not found (its run predates best.pt without validation); "
                               f"use {last}")
         raise UvilarError(f"checkpoint {path} not found; give a .pt written by `uvilar train`")
+    open_input(path, "checkpoint", "checkpoint").close()  # a regular file of a bounded size (not a FIFO)
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:
-        reason = " ".join(str(e).split()).split(". ")[0][:160]  # torch's first sentence says what failed
+        if isinstance(e, pickle.UnpicklingError) or "weights_only" in str(e):  # torch's advice to load unsafely: never
+            raise UvilarError(f"{path} holds pickled Python objects besides tensors, which uvilar never loads (they "
+                              "can run code); give a .pt written by `uvilar train`") from None
+        reason = short(" ".join(str(e).split()).split(". ")[0], 160)  # torch's first sentence says what failed
         with path.open("rb") as f:
             head = f.read(2)
         if head in (b"", b"PK"):  # a zip (torch.save's format) that does not read: cut or corrupted
@@ -115,15 +138,49 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     return ckpt
 
 
-def build_for_weights(name: str, config: Mapping[str, Any]) -> LocalizationModel:
+def build_for_weights(name: str, config: Mapping[str, Any], state: Mapping[str, Any] | None = None,
+                      source: str = "the checkpoint", fix: str = "use a model config that fits the weights",
+                      allow_unexpected: bool = False) -> LocalizationModel:
     """Plugin ``name`` built for weights that are loaded right after (a checkpoint): the
-    :data:`FILE_INIT_KEYS` files are not read, but ``model.config`` keeps them (provenance)."""
+    :data:`FILE_INIT_KEYS` files are not read, but ``model.config`` keeps them (provenance).
+
+    With ``state`` (the weights), the model is first built on the ``meta`` device and its shapes
+    compared with them (:func:`check_state_shapes`); only a config that fits them and stays within
+    :data:`uvilar.model.registry.MAX_PARAMETERS` is built for real, so a checkpoint cannot make
+    uvilar allocate what its weights do not hold."""
     cls = get_model_class(name)
     full = cls.config_class.from_dict(dict(config))
     skip = {k: None for k in FILE_INIT_KEYS if getattr(full, k, None) is not None}
-    model = cls(full.replace(**skip) if skip else full)
+    built = full.replace(**skip) if skip else full
+    if state is not None:
+        shapes = meta_shapes(cls, built)
+        check_size(name, shapes, fix)
+        check_state_shapes(shapes, state, source, fix, allow_unexpected=allow_unexpected)
+    model = construct(cls, built)
     model.config = full
     return model
+
+
+def check_state_shapes(own: Mapping[str, torch.Size], state: Mapping[str, Any], source: str, fix: str,
+                       allow_missing: bool = False, allow_unexpected: bool = False) -> tuple[list[str], list[str]]:
+    """(missing, unexpected) keys of weights ``state`` against a model's state-dict shapes ``own``; a
+    UvilarError naming them and ``fix`` for a weight that is not a tensor or has another shape (always)
+    and for missing / unexpected keys (unless allowed)."""
+    not_tensors = sorted(str(k) for k, v in state.items() if not isinstance(v, torch.Tensor))
+    if not_tensors:
+        raise UvilarError(f"the weights of {source} hold non-tensor entries (e.g. {short(not_tensors[:3])}); "
+                          "give a checkpoint written by `uvilar train`")
+    shapes = sorted(k for k in own.keys() & state.keys() if tuple(own[k]) != tuple(state[k].shape))
+    missing, unexpected = sorted(own.keys() - state.keys()), sorted(state.keys() - own.keys())
+    if shapes:
+        detail = ", ".join(f"{k} {tuple(state[k].shape)} vs {tuple(own[k])}" for k in shapes[:3])
+        raise UvilarError(f"the weights of {source} do not fit this model config ({len(shapes)} of other shapes: "
+                          f"{short(detail)}{', …' if len(shapes) > 3 else ''}); {fix}")
+    bad = (missing if not allow_missing else []) + (unexpected if not allow_unexpected else [])
+    if bad:
+        raise UvilarError(f"the weights of {source} do not fit this model config (missing {short(missing[:4])}, "
+                          f"unexpected {short(unexpected[:4])}); {fix}")
+    return missing, unexpected
 
 
 def load_weights(model: LocalizationModel, state: Mapping[str, torch.Tensor], source: str, fix: str,
@@ -132,17 +189,8 @@ def load_weights(model: LocalizationModel, state: Mapping[str, torch.Tensor], so
 
     Weights whose shapes differ are always refused (UvilarError naming them and ``fix``); missing or
     unexpected keys are refused unless allowed."""
-    own = model.state_dict()
-    shapes = sorted(k for k in own.keys() & state.keys() if own[k].shape != state[k].shape)
-    missing, unexpected = sorted(own.keys() - state.keys()), sorted(state.keys() - own.keys())
-    if shapes:
-        detail = ", ".join(f"{k} {tuple(state[k].shape)} vs {tuple(own[k].shape)}" for k in shapes[:3])
-        raise UvilarError(f"the weights of {source} do not fit this model config ({len(shapes)} of other shapes: "
-                          f"{detail}{', …' if len(shapes) > 3 else ''}); {fix}")
-    bad = (missing if not allow_missing else []) + (unexpected if not allow_unexpected else [])
-    if bad:
-        raise UvilarError(f"the weights of {source} do not fit this model config (missing {missing[:4]}, "
-                          f"unexpected {unexpected[:4]}); {fix}")
+    own = {k: v.shape for k, v in model.state_dict().items()}
+    missing, unexpected = check_state_shapes(own, state, source, fix, allow_missing, allow_unexpected)
     model.load_state_dict(dict(state), strict=False)
     return missing, unexpected
 
@@ -193,7 +241,11 @@ def model_from_checkpoint(path: str | Path, device: str | torch.device = "cpu",
         raise UvilarError(f"checkpoint {path} holds non-finite weights (NaN or inf in {len(bad)} tensors, e.g. "
                           f"{', '.join(bad[:3])}); it would predict NaN: use an earlier checkpoint of the run or "
                           "retrain with a lower train.lr")
-    model = build_for_weights(ckpt["model_name"], config)
+    state = ckpt.get("state_dict")
+    if not isinstance(state, Mapping):
+        raise UvilarError(f"{path} holds no state_dict of weights; give a .pt written by `uvilar train`")
+    # the config is checked against the weights on the meta device before the model is allocated
+    model = build_for_weights(ckpt["model_name"], config, state, str(path), fix, allow_unexpected=bool(overrides))
     _, unexpected = load_weights(model, ckpt["state_dict"], str(path), fix, allow_unexpected=bool(overrides))
     if unexpected:
         _log.warning("--set leaves %d weights of %s unused (e.g. %s)", len(unexpected), path,

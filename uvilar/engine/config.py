@@ -26,18 +26,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
-import yaml
-
 from uvilar.config import (
     ConfigError,
     TypeMismatch,
     coerce,
     config_to_dict,
     field_types,
+    load_yaml,
     parse_config,
     type_name,
 )
 from uvilar.errors import UsageError, UvilarError
+from uvilar.io import brief, read_input_text
 
 S = TypeVar("S")
 
@@ -74,7 +74,7 @@ def _check_count(cfg: Any, section: str, key: str, minimum: int, optional: bool 
         return
     if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
         unset = ", or null for none" if optional else ""
-        raise UvilarError(f"{_where(section, key)} must be ≥ {minimum} (a whole number{unset}), got {v!r}; fix it in "
+        raise UvilarError(f"{_where(section, key)} must be ≥ {minimum} (a whole number{unset}), got {brief(v)}; fix it in "
                           f"the run config or with --set {section}.{key}=N")
 
 
@@ -88,7 +88,7 @@ def _check_number(cfg: Any, section: str, key: str, positive: bool, optional: bo
                                                                                             else v >= 0)
     if not ok:
         unset = " (or null)" if optional else ""
-        raise UvilarError(f"{_where(section, key)} must be a finite number {bound}{unset}, got {v!r}; fix it in the "
+        raise UvilarError(f"{_where(section, key)} must be a finite number {bound}{unset}, got {brief(v)}; fix it in the "
                           f"run config or with --set {section}.{key}=VALUE")
 
 
@@ -100,7 +100,7 @@ def _parse_section(cls: type[S], section: str, d: Mapping[str, Any] | None) -> S
     except ConfigError as e:
         if e.key is None:
             raise
-        raise UvilarError(f"{_where(section, e.key)} = {e.value!r}: it takes {e.expected}; fix it in the "
+        raise UvilarError(f"{_where(section, e.key)} = {brief(e.value)}: it takes {e.expected}; fix it in the "
                           f"run config or with --set {section}.{e.key}=VALUE") from None
 
 
@@ -136,7 +136,7 @@ class TrainConfig:
                    "logger": LOGGERS}
         for key, allowed in choices.items():
             if getattr(self, key) not in allowed:
-                raise UvilarError(f"train.{key} = {getattr(self, key)!r}; choose one of {', '.join(allowed)}")
+                raise UvilarError(f"train.{key} = {brief(getattr(self, key))}; choose one of {', '.join(allowed)}")
         for key in ("epochs", "batch_size", "checkpoint_every_steps"):
             _check_count(self, "train", key, minimum=1)
         for key in ("num_workers", "keep_last_k", "val_every_steps", "warmup_steps"):
@@ -238,14 +238,12 @@ def deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
 
 def read_run_dict(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
     """The YAML mapping of a run file, with its ``base:`` file (relative path) merged underneath."""
-    if not path.is_file():
+    if not path.exists():
         raise UvilarError(f"config file {path} not found; see configs/ for examples")
     if path.resolve() in seen:
         raise UvilarError(f"config {path} includes itself through `base:`")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        raise UvilarError(f"{path} is not valid YAML: {e}") from e
+    # a regular file of at most MAX_BYTES["yaml"], aliases and nesting bounded
+    data = load_yaml(read_input_text(path, "yaml", "config file"), str(path), "fix the run file (see configs/)")
     if data is None:
         data = {}
     if not isinstance(data, dict):
@@ -275,15 +273,15 @@ def parse_value(key: str, text: str, hint: Any) -> Any:
     """The text of ``--set KEY=TEXT`` as the field type ``hint``: YAML syntax (``[1, 2]``, ``null``,
     ``true``, ``1.0e-4``); a str field takes the text as it is unless it is quoted or null."""
     try:
-        value = yaml.safe_load(text) if text.strip() else None
-    except yaml.YAMLError:
+        value = load_yaml(text, f"--set {key}") if text.strip() else None
+    except UvilarError:
         value = text
     if _is_str_field(hint) and value is not None and not isinstance(value, str):
         value = text  # e.g. a split named 2019
     try:
         out = coerce(value, hint, key)
     except TypeMismatch:
-        raise UsageError(f"--set {key}={text!r}: {key} takes {type_name(hint)}; write a YAML value of that type, "
+        raise UsageError(f"--set {key}={brief(text)}: {key} takes {type_name(hint)}; write a YAML value of that type, "
                          "e.g. 3, 1.0e-4, true, null, [128, 256]") from None
     return list(out) if isinstance(out, tuple) else out
 
@@ -292,7 +290,7 @@ def split_assignment(item: str) -> tuple[str, str]:
     """``"train.lr=1e-4"`` → ``("train.lr", "1e-4")``."""
     key, sep, text = item.partition("=")
     if not sep or not key.strip():
-        raise UsageError(f"--set {item!r}; write KEY.PATH=VALUE, e.g. train.lr=1.0e-4 or model.config.dim=64")
+        raise UsageError(f"--set {brief(item)}; write KEY.PATH=VALUE, e.g. train.lr=1.0e-4 or model.config.dim=64")
     return key.strip(), text
 
 
@@ -307,7 +305,7 @@ def _model_hints(model_name: str) -> dict[str, Any]:
 
 def _assign(target: dict[str, Any], section: str, name: str, key: str, text: str, hints: Mapping[str, Any]) -> None:
     if name not in hints:
-        raise UsageError(f"--set {key}: unknown {section} key {name!r}; valid: {', '.join(sorted(hints))}")
+        raise UsageError(f"--set {key}: unknown {section} key {brief(name)}; valid: {', '.join(sorted(hints))}")
     target[name] = parse_value(key, text, hints[name])
 
 

@@ -24,7 +24,7 @@ from pathlib import Path
 from types import TracebackType
 
 from uvilar.errors import UvilarError
-from uvilar.io import move_into_place
+from uvilar.io import move_into_place, read_input_text
 
 PREDICTIONS_FORMAT = "uvilar-predictions/1"
 # what uvilar writes into a prediction folder (infer, evaluate, track)
@@ -57,9 +57,9 @@ def _describe(path: Path) -> str | None:
 
 def is_prediction_dir(path: str | Path) -> bool:
     p = Path(path)
-    try:
-        meta = json.loads((p / "meta.json").read_text())
-    except (OSError, ValueError):
+    try:  # not a FIFO (it would block), not unbounded
+        meta = json.loads(read_input_text(p / "meta.json", "json", "prediction meta"))
+    except (UvilarError, ValueError, RecursionError):
         return False
     return isinstance(meta, dict) and meta.get("format") == PREDICTIONS_FORMAT
 

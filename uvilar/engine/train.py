@@ -274,20 +274,52 @@ def prune_step_checkpoints(ckpt_dir: Path, keep: int, step: int) -> None:
         p.unlink(missing_ok=True)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM during training (``kill``, a scheduler ending the job): handled as Ctrl-C is, so
+    ``last.pt`` holds the last finished step and the same command resumes exactly."""
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    raise Terminated
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM during the block raises :class:`Terminated` (a KeyboardInterrupt). Only in the main
+    thread and where SIGTERM has its default action (an embedding program's handler is kept)."""
+    if threading.current_thread() is not threading.main_thread() or \
+            signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 @contextlib.contextmanager
 def sigint_deferred() -> Iterator[None]:
-    """Ctrl-C (SIGINT) during the block is raised when the block ends, so an optimizer update is
-    never cut in half. Only in the main thread and where Python's own handler is installed."""
+    """Ctrl-C (SIGINT), and SIGTERM under :func:`sigterm_as_interrupt`, during the block are raised
+    when the block ends, so an optimizer update is never cut in half. Only in the main thread and
+    where Python's own handlers are installed."""
     if threading.current_thread() is not threading.main_thread() or \
             signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
         yield
         return
     caught: list[int] = []
     previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    term = signal.getsignal(signal.SIGTERM) is _raise_terminated
+    if term:
+        signal.signal(signal.SIGTERM, lambda signum, frame: caught.append(signum))
     try:
         yield
     finally:
         signal.signal(signal.SIGINT, previous)
+        if term:
+            signal.signal(signal.SIGTERM, _raise_terminated)
+    if signal.SIGTERM in caught:
+        raise Terminated
     if caught:
         raise KeyboardInterrupt
 
@@ -527,9 +559,10 @@ class _Trainer:
         the last finished step (module docstring)."""
         self.finished.take()
         try:
-            while self.epoch < self.cfg.epochs and self._more():
-                self._epoch()
-                self._save_last()
+            with sigterm_as_interrupt():  # SIGTERM saves last.pt as Ctrl-C does
+                while self.epoch < self.cfg.epochs and self._more():
+                    self._epoch()
+                    self._save_last()
         except KeyboardInterrupt:
             # the state of the last finished step (not the buffers / RNG the unfinished one had changed);
             # rerun the same command to resume exactly

@@ -10,8 +10,12 @@ Nothing is imported until a model is asked for by name.
 
 from __future__ import annotations
 
+import math
+import pickle
 from importlib.metadata import EntryPoint, distributions
 from typing import Any
+
+import torch
 
 from uvilar.errors import UnknownModelError, UvilarError
 from uvilar.model.contract import LocalizationModel, ModelConfig
@@ -58,8 +62,41 @@ def get_model_class(name: str) -> type[LocalizationModel]:
     return cls
 
 
+def construct(cls: type[LocalizationModel], cfg: ModelConfig) -> LocalizationModel:
+    """``cls(cfg)``; a weights file the config names (``pretrained_backbone``) that holds pickled
+    Python objects is one line, not torch's advice to load it unsafely."""
+    try:
+        return cls(cfg)
+    except pickle.UnpicklingError:
+        source = getattr(cfg, "pretrained_backbone", None) or "a weights file the model config names"
+        raise UvilarError(f"{source} holds pickled Python objects besides tensors, which uvilar never loads (they "
+                          "can run code); give a plain state-dict file of tensors (e.g. torchvision's resnet18 "
+                          ".pth)") from None
+
+
 def build_model(name: str, config: dict[str, Any] | ModelConfig | None = None) -> LocalizationModel:
     """Instantiate plugin ``name`` from a config dict (strictly validated) or config object."""
     cls = get_model_class(name)
     cfg = config if isinstance(config, ModelConfig) else cls.config_class.from_dict(config)
-    return cls(cfg)
+    return construct(cls, cfg)
+
+
+# the most weights (elements) a model may have: ~50× the largest configs uvilar ships; a config
+# asking for more (a hostile or mistyped ``dim``) is refused before anything is allocated
+MAX_PARAMETERS = 1_000_000_000
+
+
+def meta_shapes(cls: type[LocalizationModel], cfg: ModelConfig) -> dict[str, torch.Size]:
+    """The state-dict shapes ``cls(cfg)`` would have, from a model built on the ``meta`` device
+    (no memory allocated, no file read: the config must not name one to load)."""
+    with torch.device("meta"):
+        model = cls(cfg)
+    return {k: v.shape for k, v in model.state_dict().items()}
+
+
+def check_size(name: str, shapes: dict[str, torch.Size], fix: str) -> None:
+    """A :class:`UvilarError` when ``shapes`` (:func:`meta_shapes`) hold more than :data:`MAX_PARAMETERS`."""
+    total = sum(math.prod(s) for s in shapes.values())
+    if total > MAX_PARAMETERS:
+        raise UvilarError(f"model {name!r} with this config would have {total:.3g} weights, more than the "
+                          f"{MAX_PARAMETERS:.0e} uvilar builds; {fix}")
