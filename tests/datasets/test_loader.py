@@ -187,8 +187,9 @@ def test_a_store_given_as_a_file_url_works_in_sets_the_loader_and_its_workers(
     read = kitti_frames(kitti_root, UTM32)
     url = f"file://{kitti_store.path.resolve()}"
     options = PrepareOptions(noise="reloc", seed=1, quiet=True, data_root=kitti_root)
+    monkeypatch.setenv(ALLOW_REMOTE_ENV, "1")
     path, _ = prepare_sample_set(tmp_path / "url", read, {"default": url}, options)
-    monkeypatch.delenv(ALLOW_REMOTE_ENV, raising=False)
+    monkeypatch.delenv(ALLOW_REMOTE_ENV)
     with pytest.raises(UvilarError, match=f"is a URL .*set {ALLOW_REMOTE_ENV}=1, or pass --store default=PATH"):
         read_sample_set(path)
     monkeypatch.setenv(ALLOW_REMOTE_ENV, "1")

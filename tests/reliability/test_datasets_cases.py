@@ -744,3 +744,83 @@ def test_a_manifest_that_is_a_fifo_or_huge_is_refused(tmp_path: Path, store: Pat
     os.mkfifo(samples)
     r = cli_subprocess("datasets", "info", out, timeout=120)
     assert_one_line_error(r, "samples.jsonl", "not a regular file", "prepare it again", rc=1)
+
+
+# --- processes: simulate's pool workers end with their parent, however it ends --------------------------
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads processes from /proc")
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT", "SIGKILL"])
+def test_simulate_workers_end_with_their_parent(tmp_path: Path, osm_store: Path, sig: str) -> None:
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    child = subprocess.Popen([sys.executable, "-m", "cli.main", "datasets", "simulate", "--store", str(osm_store),
+                              "--out", str(tmp_path / "set"), "--drives", "2", "--frames-per-drive", "400",
+                              "--image-scale", "0.05", "--workers", "2", "--quiet"], env=env,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 90
+        workers: list[int] = []
+        while time.monotonic() < deadline and len(workers) < 2 and child.poll() is None:
+            time.sleep(0.5)
+            workers = [p for p in _children(child.pid)
+                       if b"multiprocessing" in Path(f"/proc/{p}/cmdline").read_bytes()
+                       and b"resource_tracker" not in Path(f"/proc/{p}/cmdline").read_bytes()]
+        assert len(workers) >= 2, "the pool did not start"
+        time.sleep(2.0)  # the workers are rendering
+        tracked = [*workers, *_children(child.pid)]
+        child.send_signal(getattr(signal, sig))
+        child.wait(timeout=60)
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline and any(_alive(p) for p in tracked):
+            time.sleep(0.2)
+        left = [p for p in tracked if _alive(p)]
+        assert not left, f"processes left behind after {sig} of their parent: {left}"
+        assert not (tmp_path / "set" / "manifest.json").exists()
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+
+
+def test_simulate_into_a_non_utf8_path(tmp_path: Path, osm_store: Path) -> None:
+    """The images are encoded by OpenCV and written by uvilar: a path with any bytes works."""
+    out = tmp_path / NON_UTF8 / "set"
+    r = cli("datasets", "simulate", "--store", osm_store, "--out", out, "--drives", "1", "--frames-per-drive", "2",
+            "--image-scale", "0.05", "--workers", "1", "--quiet")
+    assert r.rc == 0, r.err
+    from uvilar.datasets.loader import LocalizationDataset
+
+    item = LocalizationDataset(out, image_size=(16, 32), map_resolution_m=1.0)[0]
+    assert item["images"].shape[1:] == (3, 16, 32)
+
+
+def test_a_lock_file_that_is_a_fifo_does_not_block(tmp_path: Path, store: Path) -> None:
+    table = write_table(tmp_path / "cust")
+    os.mkfifo(tmp_path / ".set.lock")
+    r = cli_subprocess(*prepare_custom(table, store, tmp_path / "set"), timeout=120)
+    assert r.rc in (0, 1) and "Traceback" not in r.err, r.err  # taken over as stale, or refused: never a hang

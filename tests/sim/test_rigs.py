@@ -85,8 +85,10 @@ class _FakePool:
 
     sizes: ClassVar[list[int]] = []
 
-    def __init__(self, n: int, mp_context: Any = None) -> None:
+    def __init__(self, n: int, mp_context: Any = None, initializer: Callable[..., None] | None = None,
+                 initargs: tuple[Any, ...] = ()) -> None:
         _FakePool.sizes.append(n)
+        assert initializer is not None  # the workers end with their parent (die_with_parent)
 
     def __enter__(self) -> _FakePool:
         return self

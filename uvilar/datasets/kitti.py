@@ -39,6 +39,7 @@ from uvilar.datasets.odometry import SPEED_KEY, YAW_RATE_KEY
 from uvilar.datasets.prepare import FixedPriors
 from uvilar.errors import UvilarError
 from uvilar.geometry import rigid, wrap_angle
+from uvilar.io import read_input_text
 
 CAMERA_INDEX = 2
 SPLIT_CROP_MARGIN_M = 8.0  # map around a split file's search region in each crop
@@ -49,7 +50,7 @@ def read_calibration_file(path: Path) -> dict[str, NDArray[np.float64]]:
     if not path.is_file():
         raise UvilarError(f"missing KITTI calibration file {path}; download the drive's calibration zip")
     out: dict[str, NDArray[np.float64]] = {}
-    for line in path.read_text().splitlines():
+    for line in read_input_text(path, "text", "KITTI calibration file").splitlines():
         key, sep, rest = line.partition(":")
         if not sep:
             continue
@@ -89,8 +90,8 @@ class KittiCalibration:
 def read_oxts(path: Path) -> NDArray[np.float64] | None:
     """One OXTS packet (30 numbers) or None when the file is malformed."""
     try:
-        values = np.array([float(v) for v in path.read_text().split()], dtype=np.float64)
-    except ValueError:
+        values = np.array([float(v) for v in read_input_text(path, "text", "OXTS packet").split()], dtype=np.float64)
+    except (ValueError, UvilarError):  # malformed, or not a regular file of a text's size
         return None
     return values if values.shape == (30,) else None
 
@@ -100,7 +101,7 @@ def read_timestamps(path: Path) -> list[float]:
     from datetime import UTC, datetime
 
     out = []
-    for line in path.read_text().splitlines():
+    for line in read_input_text(path, "text", "KITTI timestamps file").splitlines():
         line = line.strip()
         if not line:
             continue
@@ -115,7 +116,7 @@ def parse_split_file(path: Path) -> list[tuple[str, str, int, NDArray[np.float64
     if not path.is_file():
         raise UvilarError(f"KITTI split file {path} does not exist")
     entries = []
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    for n, line in enumerate(read_input_text(path, "text", "KITTI split file").splitlines(), 1):
         parts = line.split()
         if not parts:
             continue

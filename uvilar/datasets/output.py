@@ -32,6 +32,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from uvilar.errors import UvilarError
+from uvilar.io import read_input_text
 
 FORMAT = "uvilar-sample-set"
 MANIFEST = "manifest.json"
@@ -125,9 +126,9 @@ UNREADABLE_LOCK_STALE_S = 30.0  # a lock file without a readable owner this old 
 
 
 def _lock_owner(lock: Path) -> dict[str, object] | None:
-    try:
-        owner = json.loads(lock.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+    try:  # a FIFO or a huge file in the lock's place is no owner (and is not waited on)
+        owner = json.loads(read_input_text(lock, "text", "lock file"))
+    except (UvilarError, json.JSONDecodeError, RecursionError):
         return None
     return owner if isinstance(owner, dict) else None
 

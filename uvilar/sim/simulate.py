@@ -234,6 +234,35 @@ def plan_drive(store: TileStore, graph: RoadGraph, weights: NDArray[np.float64] 
     return drive_along(route, rng, cfg.drive, cfg.frames_per_drive, road_half_width_probe(store))
 
 
+PARENT_POLL_S = 0.5  # how often a pool worker checks that the process that started it is alive
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """Pool-worker initializer: end this worker when ``parent_pid`` ends, however it ends (SIGTERM,
+    SIGINT, SIGKILL, a crash), so no worker renders on for a parent that is gone. Linux also gets
+    ``PR_SET_PDEATHSIG`` (SIGKILL at once); everywhere a daemon thread polls ``os.getppid()``."""
+    import ctypes
+    import signal
+    import sys
+    import threading
+    import time
+
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG = 1
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent_pid:  # the parent ended before this worker started
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="uvilar-watch-parent", daemon=True).start()
+
+
 def _simulate_drive(job: tuple[Any, ...]) -> list[Frame]:
     """Route, world, clutter and images of drive ``d`` → its frames (images under ``staging``)."""
     d, store_path, graph, weights, cfg, calib_root, staging, final = job
@@ -311,7 +340,8 @@ def simulate(store_path: str | Path, out: str | Path, cfg: SimulateConfig, *, ca
                 # drives are independent and seeded by index: the pool changes speed, never content;
                 # a worker that dies (killed, out of memory) breaks the pool instead of hanging it
                 try:
-                    with ProcessPoolExecutor(min(workers, cfg.drives), mp_context=mp.get_context("spawn")) as pool:
+                    with ProcessPoolExecutor(min(workers, cfg.drives), mp_context=mp.get_context("spawn"),
+                                             initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
                         for drive_frames in pool.map(_simulate_drive, jobs):
                             frames.extend(drive_frames)
                             bar.update(len(drive_frames))
