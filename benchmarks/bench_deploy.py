@@ -101,8 +101,11 @@ def synthetic_batches(meta: dict[str, Any], in_channels: int, n: int, seed: int 
                              meta["map_resolution_m"], batch=1, seed=seed + i) for i in range(n)]
 
 
-def ort_profile(path: Path, batch: dict[str, Any], threads: int, runs: int, prefix: Path) -> list[tuple[str, float]]:
-    """(operator type, share of the node time) over ``runs`` profiled runs, largest first."""
+def ort_profile(path: Path, batch: dict[str, Any], threads: int, runs: int,
+                prefix: Path) -> dict[str, list[tuple[str, float]]]:
+    """Shares of the kernel time over ``runs`` profiled runs, largest first: ``ops`` by operator type,
+    ``parts`` by the model part a node was traced in (its name's first component: backbone, view,
+    map_encoder, reg, …; the INT8 scope is the first three)."""
     from uvilar.deploy.runtime import OnnxModel
 
     m = OnnxModel(path, threads=threads, profile_prefix=str(prefix))
@@ -111,12 +114,19 @@ def ort_profile(path: Path, batch: dict[str, Any], threads: int, runs: int, pref
     trace = Path(m.session.end_profiling())
     events = json.loads(trace.read_text())
     by_op: dict[str, float] = defaultdict(float)
+    by_part: dict[str, float] = defaultdict(float)
     for e in events:
         if e.get("cat") == "Node" and e.get("name", "").endswith("_kernel_time"):
             by_op[e.get("args", {}).get("op_name", "?")] += float(e.get("dur", 0))
+            node = e["name"][: -len("_kernel_time")]
+            by_part[node.split("/")[1] if node.startswith("/") else "(top level)"] += float(e.get("dur", 0))
     trace.unlink(missing_ok=True)
-    total = sum(by_op.values()) or 1.0
-    return sorted(((k, v / total) for k, v in by_op.items()), key=lambda kv: -kv[1])
+
+    def shares(d: dict[str, float]) -> list[tuple[str, float]]:
+        total = sum(d.values()) or 1.0
+        return sorted(((k, v / total) for k, v in d.items()), key=lambda kv: -kv[1])
+
+    return {"ops": shares(by_op), "parts": shares(by_part)}
 
 
 def accuracy(model: Any, dataset: Any, collate: Any) -> tuple[dict[str, float], list[dict[str, Any]]]:
@@ -268,7 +278,7 @@ def main() -> int:
                 if name == "uvilar":
                     for kind, path in (("ort-fp32", fp32), ("ort-int8", int8)):
                         prof = ort_profile(path, batch, args.threads, 5, work / f"profile-{kind}")
-                        results["profile"][kind] = prof[:10]
+                        results["profile"][kind] = {k: v[:10] for k, v in prof.items()}
     (out / "results.json").write_text(json.dumps(results, indent=1))
     (out / "results.md").write_text(markdown(results, args))
     print(f"written: {out / 'results.md'}")
@@ -396,7 +406,8 @@ def markdown(res: dict[str, Any], args: argparse.Namespace) -> str:
     if res["profile"]:
         lines += ["", "## Where onnxruntime spends the time (U-ViLAR, 1 camera; share of kernel time)", ""]
         for kind, prof in res["profile"].items():
-            lines.append(f"- {kind}: " + ", ".join(f"{op} {100 * s:.0f} %" for op, s in prof[:8]))
+            lines.append(f"- {kind}, by operator: " + ", ".join(f"{op} {100 * s:.0f} %" for op, s in prof["ops"][:8]))
+            lines.append(f"- {kind}, by model part: " + ", ".join(f"{p} {100 * s:.0f} %" for p, s in prof["parts"][:8]))
     return "\n".join(lines) + "\n"
 
 
