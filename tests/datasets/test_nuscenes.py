@@ -134,3 +134,34 @@ def test_frames_reproject_into_an_osm_style_store(all_cams: AdapterFrames, store
     # a store built from the nuScenes map itself shares the frame: no change at all
     assert nuscenes_to_store(frame, store_factory("EPSG:32648", (0, 0, 10, 10), 1.0, 1,
                                                   source={"kind": "nuscenes", "map_name": "singapore-onenorth"})) is frame
+
+
+def test_a_table_naming_a_file_outside_the_dataroot_is_refused_before_it_is_read(
+        nus_root: Path, onenorth_store: TileStore, tmp_path: Path) -> None:
+    import json
+    import shutil
+
+    root = tmp_path / "nuscenes"
+    shutil.copytree(nus_root, root)
+    table = root / "v1.0-mini" / "sample_data.json"
+    rows = json.loads(table.read_text())
+    cam = next(r for r in rows if r["filename"].startswith("samples/CAM_FRONT/"))
+    cam["filename"] = "../../../../../../../etc/hostname"
+    table.write_text(json.dumps(rows))
+    read = nuscenes_frames(root, "v1.0-mini", cameras="CAM_FRONT")
+    with pytest.raises(UvilarError, match="lies outside the data root"):
+        prepare_sample_set(tmp_path / "set", read, {"singapore-onenorth": onenorth_store.path},
+                           PrepareOptions(to_store=nuscenes_to_store, quiet=True, data_root=root))
+    assert not (tmp_path / "set").exists()
+
+
+def test_a_table_that_is_a_fifo_is_refused_without_blocking(nus_root: Path, tmp_path: Path) -> None:
+    import os
+    import shutil
+
+    root = tmp_path / "nuscenes"
+    shutil.copytree(nus_root, root)
+    (root / "v1.0-mini" / "log.json").unlink()
+    os.mkfifo(root / "v1.0-mini" / "log.json")
+    with pytest.raises(UvilarError, match=r"log\.json is a FIFO"):
+        nuscenes_frames(root, "v1.0-mini")

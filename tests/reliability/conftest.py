@@ -7,7 +7,9 @@ Helpers for the case files (``test_*_cases.py``):
   argparse's ``SystemExit``; an exception that escapes ``main`` fails the case (a traceback);
 * :func:`cli_subprocess` runs it as ``python -m cli.main`` (pipes, signals, interpreter exit);
 * :func:`digest` / :func:`assert_untouched`: checksums of every file under a folder, before/after;
-* :func:`assert_one_line_error`: exit status, one ``uvilar: error:`` line, the words that name the fix.
+* :func:`assert_one_line_error`: exit status, one ``uvilar: error:`` line, the words that name the fix;
+* :func:`files_opened`: the paths this process opens while the block runs (an audit hook), for
+  "no file read outside the roots".
 """
 
 from __future__ import annotations
@@ -17,8 +19,10 @@ import io
 import os
 import subprocess
 import sys
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from uvilar.io import file_sha256
 
@@ -100,3 +104,39 @@ def cli_closed_stdout(*args: str | Path, env: dict[str, str] | None = None, time
         err = child.stderr.read()
         rc = child.wait(timeout=timeout)
     return Result(rc, "", err)
+
+
+_OPENED: list[list[str]] = []  # the recorders of the open files() blocks now running
+
+
+def _audit(event: str, args: tuple[Any, ...]) -> None:
+    if _OPENED and event == "open" and isinstance(args[0], (str, bytes, os.PathLike)):
+        path = os.fsdecode(args[0])
+        for rec in _OPENED:
+            rec.append(os.path.abspath(path))
+
+
+_HOOKED: list[bool] = []
+
+
+@contextlib.contextmanager
+def files_opened() -> Iterator[list[str]]:
+    """The absolute paths Python code opens (``open``, ``os.open``, ``io.open``) while the block runs."""
+    if not _HOOKED:
+        sys.addaudithook(_audit)  # once per process: audit hooks cannot be removed
+        _HOOKED.append(True)
+    rec: list[str] = []
+    _OPENED.append(rec)
+    try:
+        yield rec
+    finally:
+        _OPENED.remove(rec)
+
+
+def assert_nothing_read_outside(opened: list[str], *roots: str | Path) -> None:
+    """Every path in ``opened`` lies inside one of ``roots``, the interpreter's own files (the Python
+    installation, the virtual environment, the repository's code) or the system's shared data."""
+    allowed = [os.path.abspath(r) for r in roots] + [sys.prefix, sys.base_prefix, str(REPO), "/dev/null",
+                                                    "/proc/self", "/usr/share", "/etc/localtime"]
+    outside = sorted({p for p in opened if not any(p == a or p.startswith(a.rstrip("/") + "/") for a in allowed)})
+    assert not outside, f"files read outside the roots: {outside[:5]}"

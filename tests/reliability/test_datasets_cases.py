@@ -25,11 +25,13 @@ from uvilar.io import write_image
 from .conftest import (
     REPO,
     SHARED,
+    assert_nothing_read_outside,
     assert_one_line_error,
     assert_untouched,
     cli,
     cli_subprocess,
     digest,
+    files_opened,
 )
 
 UTM32 = "EPSG:32632"
@@ -542,8 +544,11 @@ OUTSIDE_PATHS = {
 def test_info_refuses_a_set_naming_a_file_outside_its_data_root(tmp_path: Path, store: Path, case: str) -> None:
     out = _set_with(tmp_path, store, _image_path(OUTSIDE_PATHS[case]))
     before = digest(tmp_path)
-    r = cli("datasets", "info", out)
+    with files_opened() as opened:
+        r = cli("datasets", "info", out)
     assert_one_line_error(r, "lies outside the data root", "--data-root", rc=1)
+    assert any(p.endswith("samples.jsonl") for p in opened)  # the hook sees the reads
+    assert_nothing_read_outside(opened, tmp_path)
     assert_untouched(before, tmp_path)
 
 
@@ -597,7 +602,9 @@ def test_a_url_store_in_a_manifest_is_reported_remote_and_not_opened(tmp_path: P
     url = {"http": f"http://127.0.0.1:{port}/store.zarr", "s3": "s3://bucket/store.zarr",
            "file": f"file://{store}"}[scheme]
     out = _set_with(tmp_path, store, None, lambda m: m["stores"]["default"].update(path=url))  # type: ignore[index]
-    r = cli("datasets", "info", out)
+    with files_opened() as opened:
+        r = cli("datasets", "info", out)
+    assert_nothing_read_outside(opened, out)  # not even the local store a file:// URL names
     assert r.rc == 0, r.err
     assert "remote (not opened" in r.out and "UVILAR_ALLOW_REMOTE_STORES=1" in r.out
     r = cli("datasets", "info", out, "--json")
@@ -644,8 +651,17 @@ def test_a_set_image_replaced_by_a_fifo_fails_at_once(tmp_path: Path, store: Pat
 def test_a_table_naming_an_image_outside_its_folder_is_refused(tmp_path: Path, store: Path, image: str) -> None:
     cv2.imwrite(str(tmp_path / "outside.png"), np.full((40, 60, 3), 90, np.uint8))
     table = write_table(tmp_path / "cust", GOOD_ROW.replace("img/a.png", image))
+    recorded: list[str] = []
+
+    def run(*args: str | Path) -> object:
+        with files_opened() as opened:
+            r = cli(*args)
+        recorded.extend(opened)
+        return r
+
     check_refused(prepare_custom(table, store, tmp_path / "set"), tmp_path, tmp_path / "set",
-                  "row 1", "lies outside the data root", "--data-root")
+                  "row 1", "lies outside the data root", "--data-root", run=run)
+    assert_nothing_read_outside(recorded, tmp_path / "cust", tmp_path / ".set.lock", tmp_path / "set", store)
 
 
 def test_a_table_naming_an_image_outside_its_folder_prepares_with_data_root(tmp_path: Path, store: Path) -> None:

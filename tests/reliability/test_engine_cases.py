@@ -26,11 +26,13 @@ from uvilar.sim.synthetic import SyntheticLocalizationDataset, export_sample_set
 
 from .conftest import (
     Result,
+    assert_nothing_read_outside,
     assert_one_line_error,
     assert_untouched,
     cli,
     cli_closed_stdout,
     digest,
+    files_opened,
 )
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -649,7 +651,11 @@ def test_a_set_naming_a_file_outside_its_root_is_refused(command: str, image: st
         "evaluate": ["evaluate", "--checkpoint", ckpt, "--data", s, "--split", "train", "--out", out],
         "train": ["train", "--data", s, "--config", tiny, "--out", out, "--max-steps", "1", "--no-val", "-q"],
     }[command]
-    assert_one_line_error(cli(*args), "lies outside the data root", "--data-root", rc=1)
+    with files_opened() as opened:
+        r = cli(*args)
+    assert_one_line_error(r, "lies outside the data root", "--data-root", rc=1)
+    assert any(p.endswith("samples.jsonl") for p in opened)  # the hook sees the reads
+    assert_nothing_read_outside(opened, tmp_path, ckpt.parent, tiny)
     assert not (out / "meta.json").exists() and not (out / "checkpoints").exists()
     assert_untouched(before, tmp_path / "world")
 

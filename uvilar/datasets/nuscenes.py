@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 from uvilar.datasets.frames import AdapterFrames, Camera, Frame, Skipped, pose_problem
 from uvilar.errors import UvilarError
 from uvilar.geometry import rigid
+from uvilar.io import open_input
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_FRONT_LEFT")
 FEATURE = "nuScenes datasets (datasets prepare nuscenes)"
@@ -67,6 +68,8 @@ def load_nuscenes(dataroot: str | Path, version: str) -> Any:
             f"no nuScenes tables for version {version!r} under {root} (found {found or 'none'}); "
             "pass --dataroot of the nuScenes download and a --version it contains"
         )
+    for table in sorted((root / version).glob("*.json")):  # no FIFO, device or unbounded file for the devkit
+        open_input(table, "jsonl", "nuScenes table").close()
     try:
         return NuScenes(version=version, dataroot=str(root), verbose=False)
     except (AssertionError, KeyError, FileNotFoundError) as e:

@@ -12,6 +12,7 @@ the adapter measured the rates (there is no motion to derive it from).
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,7 +34,7 @@ from uvilar.datasets.odometry import (
     sequence_odometry,
 )
 from uvilar.datasets.output import check_set_output, output_lock
-from uvilar.datasets.samples import Sample, write_sample_set
+from uvilar.datasets.samples import Sample, check_frames_contained, write_sample_set
 from uvilar.errors import UsageError, UvilarError
 from uvilar.maps.store import TileStore, is_url, open_store
 from uvilar.system import usable_cpus
@@ -141,6 +142,9 @@ def prepare_sample_set(out_dir: str | Path, read: AdapterFrames, stores: Mapping
     out = check_set_output(out_dir, overwrite=opts.overwrite, inputs=[p for p in inputs if not is_url(p)],
                            stores=[p for p in stores.values() if not is_url(p)])
     check_number("--seed", opts.seed, minimum=0, inclusive=True)
+    if opts.data_root is not None:  # before any image is read: a dataset's table names only its own files
+        check_frames_contained(read.frames, Path(os.path.abspath(opts.data_root)), "the input",
+                               "name the folder that holds them (--root, --dataroot, --data-root)")
     with output_lock(out):  # a second writer of the same --out fails now, not after the work
         opened = open_stores(stores)
         model = get_noise_model(opts.noise, dict(opts.noise_params))

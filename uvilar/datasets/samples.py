@@ -477,10 +477,15 @@ def effective_data_root(samples: Sequence[Sample], data_root: str | Path | None)
 def check_images_contained(samples: Iterable[Sample], root: Path, where: str, fix: str) -> None:
     """A :class:`UvilarError` naming the first camera image of ``samples`` that is not inside ``root``
     (``../../etc/passwd``, an absolute path elsewhere) and ``fix`` (how to name another root)."""
-    for s in samples:
-        for c in s.frame.cameras:
+    check_frames_contained((s.frame for s in samples), root, where, fix)
+
+
+def check_frames_contained(frames: Iterable[Frame], root: Path, where: str, fix: str) -> None:
+    """:func:`check_images_contained` of frames (an adapter's, before any image is read)."""
+    for f in frames:
+        for c in f.cameras:
             if contained(c.image_path, root) is None:
-                raise UvilarError(f"{where}: image {short(c.image_path)!r} of frame {short(s.frame.frame_id)!r} lies "
+                raise UvilarError(f"{where}: image {short(c.image_path)!r} of frame {short(f.frame_id)!r} lies "
                                   f"outside the data root {short(root)}; uvilar reads no file outside it: put the "
                                   f"images under it, or {fix}")
 
