@@ -840,3 +840,15 @@ def test_a_lock_file_that_is_a_fifo_does_not_block(tmp_path: Path, store: Path) 
     os.mkfifo(tmp_path / ".set.lock")
     r = cli_subprocess(*prepare_custom(table, store, tmp_path / "set"), timeout=120)
     assert r.rc in (0, 1) and "Traceback" not in r.err, r.err  # taken over as stale, or refused: never a hang
+
+
+@pytest.mark.parametrize("column", ["fx", "frame_id", "camera", "image_path"])
+def test_a_huge_value_in_a_table_is_quoted_briefly(tmp_path: Path, store: Path, column: str) -> None:
+    header = HEADER.rstrip("\n") + ("" if column in HEADER else f",{column}") + "\n"
+    cols = header.strip().split(",")
+    vals = GOOD_ROW.strip().split(",") + ([] if column in HEADER else ["f"])
+    vals[cols.index(column)] = "9" * 50_000 + "x"
+    table = write_table(tmp_path / "cust", ",".join(vals) + "\n", header)
+    r = cli(*prepare_custom(table, store, tmp_path / "set"))
+    assert r.rc == 1 and "Traceback" not in r.err
+    assert len(r.err) < 1000, r.err[:300]

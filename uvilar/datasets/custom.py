@@ -94,7 +94,7 @@ from uvilar.datasets.samples import (
 )
 from uvilar.errors import UvilarError
 from uvilar.geometry import pose_to_se3
-from uvilar.io import parse_json, read_image, read_input_bytes, short
+from uvilar.io import brief, parse_json, read_image, read_input_bytes, short
 
 KNOWN_KEYS = {
     "image_path", "frame_id", "sequence", "timestamp_s", "camera", "location", "fx", "fy", "cx", "cy",
@@ -103,6 +103,7 @@ KNOWN_KEYS = {
     "z_m", "yaw_deg", "heading_deg", "speed_mps", "yaw_rate_rps", "prior_lat_deg", "prior_lon_deg", "prior_x_m",
     "prior_y_m", "prior_yaw_deg", "prior_heading_deg", "prior_sigma_m", "prior_sigma_deg",
 }
+MAX_NAME_CHARS = 200  # a frame id, camera, sequence or location name (they name files and figures)
 # the rows of one frame give one vehicle pose: they may differ by rounding, not by more
 POSE_AGREEMENT_M = 0.05
 POSE_AGREEMENT_DEG = 0.1
@@ -203,14 +204,14 @@ def _num(row: dict[str, Any], key: str, default: float | None = None) -> float:
     try:
         return float(row[key])
     except (TypeError, ValueError):
-        raise ValueError(f"{key} must be a number, got {row[key]!r}") from None
+        raise ValueError(f"{key} must be a number, got {brief(row[key])}") from None
 
 
 def _matrix(row: dict[str, Any], key: str) -> NDArray[np.float64]:
     try:
         return np.asarray(row[key], dtype=np.float64)
     except (TypeError, ValueError):
-        raise ValueError(f"{key} must be a matrix of numbers, got {row[key]!r}") from None
+        raise ValueError(f"{key} must be a matrix of numbers, got {brief(row[key])}") from None
 
 
 def _size(row: dict[str, Any], key: str) -> int:
@@ -288,12 +289,21 @@ def _check_rows(path: Path, rows: list[dict[str, Any]], root: Path, crs: str) ->
     first_pose: dict[str, tuple[int, tuple[float, float, float]]] = {}
     for i, r in enumerate(rows):
         image = str(r.get("image_path", ""))
+        raw = os.fsencode(image)
+        if len(raw) > 4096 or any(len(part) > 255 for part in raw.split(b"/")):  # PATH_MAX / NAME_MAX
+            raise UvilarError(f"{path} row {i + 1}: image_path {short(image, 60)!r} is {len(raw)} bytes, too long "
+                              "for a file's path; fix the table")
         if image and contained(path.parent / image, root) is None:  # an absolute image_path stays as it is
             raise UvilarError(f"{path} row {i + 1}: image {short(image)!r} lies outside the data root {short(root)}; "
                               "uvilar reads no file outside it: put the images under the table's folder, or pass "
                               "--data-root DIR with a folder that holds them")
         fid = str(r.get("frame_id", f"row{i + 1:06d}"))
         key = (fid, str(r.get("camera", "cam0")))
+        for name, value in (("frame_id", key[0]), ("camera", key[1]), ("sequence", str(r.get("sequence", ""))),
+                            ("location", str(r.get("location", "")))):
+            if len(value) > MAX_NAME_CHARS:
+                raise UvilarError(f"{path} row {i + 1}: {name} is {len(value)} characters long ({short(value, 40)}); "
+                                  f"names may have at most {MAX_NAME_CHARS}: shorten it")
         if key in seen:
             raise UvilarError(f"{path} rows {seen[key] + 1} and {i + 1} both give camera {short(key[1])!r} of frame "
                               f"{short(fid)!r}; give each camera of a frame one row (or the rows distinct frame_id "

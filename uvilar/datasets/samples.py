@@ -253,8 +253,8 @@ def _no_samples(out: Path, skipped: Sequence[Skipped]) -> str:
     s = skipped_summary(skipped)
     reasons = ", ".join(f"{k} {v}" for k, v in s["by_reason"].items())
     first = skipped[0]
-    return (f"no samples to write to {out}: all {s['total']} frames were skipped ({reasons}; e.g. {first.frame_id}: "
-            f"{first.detail or first.reason}); fix those frames' input and run again")
+    return (f"no samples to write to {out}: all {s['total']} frames were skipped ({reasons}; e.g. {short(first.frame_id)}: "
+            f"{short(first.detail or first.reason)}); fix those frames' input and run again")
 
 
 def _store_record(path: str | Path) -> dict[str, Any]:
