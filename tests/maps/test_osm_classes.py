@@ -113,3 +113,26 @@ def test_every_class_of_the_extract_is_drawn(berlin: TileStore) -> None:
                  "building_outline", "parking", "water", "vegetation", "barrier", "tree",
                  "street_furniture"):
         assert px[name] > 0, name
+
+
+def test_compiled_tag_matcher_gives_what_the_rules_give(data_dir: Path) -> None:
+    """Every tag set of the extract (and variations of widths and lanes) gets the same classes and
+    widths from the compiled, memoized matcher as from matching rule by rule, twice over."""
+    from uvilar.maps.taxonomy import default_osm_taxonomy
+
+    tax = default_osm_taxonomy()
+    tag_sets: list[dict[str, str]] = []
+    with gzip.open(data_dir / "osm" / BERLIN) as f:
+        for _, el in ET.iterparse(f):
+            tags = {t.get("k", ""): t.get("v", "") for t in el.findall("tag")}
+            if tags:
+                tag_sets.append(tags)
+    tag_sets += [{"highway": "residential", "width": "7.5 m"}, {"highway": "primary", "lanes": "3"},
+                 {"highway": "service", "lanes": "x", "name": "y"}, {"building": "no"}, {"area": "yes"}]
+    for geometry in ("line", "area", "point"):
+        matcher = tax.matcher(geometry)
+        for _ in range(2):  # the second pass answers from the memo
+            for tags in tag_sets:
+                expected = tuple((r.class_index, r.outline_m if geometry == "area" else r.line_width_m(tags))
+                                 for r in tax.match(geometry, tags))
+                assert matcher(tags) == expected, tags

@@ -137,12 +137,12 @@ def test_corruption_read_through_zarr_is_an_error_too(small: TileStore, tmp_path
 def test_file_url_store_reads_like_the_local_one_at_every_level(berlin_store: TileStore) -> None:
     import pickle
 
-    remote = open_store(f"file://{berlin_store.path}")
+    remote = open_store(f"file://{berlin_store.path}", allow_remote=True)
     assert remote.reader(1).startswith("zarr (an fsspec URL")
     cx, cy = _centre(berlin_store)
     for a, b in zip(_crops(remote, cx, cy), _crops(berlin_store, cx, cy), strict=True):
         np.testing.assert_array_equal(a, b)
-    clone = pickle.loads(pickle.dumps(remote))  # as DataLoader workers receive it
+    clone = pickle.loads(pickle.dumps(remote))  # as DataLoader workers receive it, still allowed
     np.testing.assert_array_equal(clone.crop(cx, cy, 1.0, 40.0, resolution_m=0.5),
                                   berlin_store.crop(cx, cy, 1.0, 40.0, resolution_m=0.5))
 

@@ -62,3 +62,31 @@ def test_block_levels_are_box_averages_and_read_back_through_zarr(tmp_path: Path
         n = SHARD_PX // f
         np.testing.assert_array_equal(back[:, n:, :n], levels[f])
         assert not back[:, :n].any() and not back[:, :, n:].any()
+
+
+def test_levels_and_shards_from_drawn_boxes_equal_those_of_the_whole_block() -> None:
+    """Reducing only a class's drawn box (grown to multiples of 8) and encoding only its touched
+    chunks give exactly what the whole block gives: the build skips work, never changes bytes."""
+    from uvilar.maps.shards import (
+        SHARD_PX,
+        ShardEncoder,
+        block_pyramid,
+        encode_shard,
+        plane_pyramid,
+    )
+
+    rng = np.random.default_rng(5)
+    block = np.zeros((2, SHARD_PX, SHARD_PX), np.uint8)
+    block[0, 601:977, 1033:1500] = rng.integers(0, 256, (376, 467))
+    box = (601, 977, 1033, 1500)
+    cells = np.zeros((4, 4), bool)
+    cells[1, 2] = cells[1, 1] = True  # 601..977 → chunk row 1; 1033..1500 → chunk col 2 (and a spare one)
+    full = block_pyramid(block)
+    for f, plane in plane_pyramid(block[0], box).items():
+        np.testing.assert_array_equal(plane, full[f][0])
+    encoder = ShardEncoder(2, SHARD_PX)
+    encoder.add(0, block[0], cells)
+    assert encoder.finish() == encode_shard(block)  # the spare all-zero chunk is left out by its bytes
+    empty = ShardEncoder(2, SHARD_PX)
+    empty.add(1, block[1])
+    assert empty.finish() is None

@@ -174,10 +174,38 @@ def test_store_pickles_for_dataloader_workers(berlin: TileStore) -> None:
 def test_fsspec_url_store_reads_like_the_local_one(berlin: TileStore) -> None:
     from uvilar.maps.info import format_info, store_info
 
-    remote = open_store(f"file://{berlin.path}")
+    remote = open_store(f"file://{berlin.path}", allow_remote=True)
     assert not remote.local and remote.grid == berlin.grid and remote.class_names == berlin.class_names
     for pose in ((0.0, 0.0, 0.4), (-130.0, 60.0, 2.5)):
         np.testing.assert_array_equal(remote.crop(*pose, 80.0), berlin.crop(*pose, 80.0))
     assert "remote store" in format_info(store_info(remote))
     with pytest.raises(UvilarError, match="not a uvilar tile store"):
-        open_store(f"file://{berlin.path.parent}/missing.zarr")
+        open_store(f"file://{berlin.path.parent}/missing.zarr", allow_remote=True)
+
+
+@pytest.mark.parametrize("url", ["s3://bucket/city.zarr", "https://example.org/city.zarr", "file:///x/city.zarr"])
+def test_a_url_store_is_refused_unless_remote_stores_are_allowed(url: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    from uvilar.maps.metadata import ALLOW_REMOTE_ENV
+
+    pytest.importorskip("fsspec")
+    monkeypatch.delenv(ALLOW_REMOTE_ENV, raising=False)
+    monkeypatch.delenv("UVILAR_REMOTE_SCHEMES", raising=False)
+    with pytest.raises(UvilarError, match=f"is a URL .*set {ALLOW_REMOTE_ENV}=1 \\(or pass allow_remote=True\\)"):
+        open_store(url)
+    with pytest.raises(UvilarError, match=f"{ALLOW_REMOTE_ENV}=1"):
+        read_metadata(url)
+
+
+def test_plain_http_stores_need_their_scheme_listed(berlin: TileStore, monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip("fsspec")
+    monkeypatch.setenv("UVILAR_ALLOW_REMOTE_STORES", "1")
+    monkeypatch.delenv("UVILAR_REMOTE_SCHEMES", raising=False)
+    long = "http://127.0.0.1:9/" + "x" * 500 + "/store.zarr"
+    with pytest.raises(UvilarError, match=r"scheme http:// is not one .* list it in UVILAR_REMOTE_SCHEMES") as e:
+        open_store(long)
+    assert len(str(e.value)) < 400  # the URL is shortened
+    monkeypatch.setenv("UVILAR_REMOTE_SCHEMES", "s3")
+    with pytest.raises(UvilarError, match="scheme file:// is not one"):
+        open_store(f"file://{berlin.path}")
+    monkeypatch.setenv("UVILAR_REMOTE_SCHEMES", "s3,file")
+    assert open_store(f"file://{berlin.path}").grid == berlin.grid

@@ -553,3 +553,174 @@ def test_nuscenes_taxonomy_with_a_bad_value(hd_root: Path, tmp_path: Path, chang
     refused(r, "invalid HD-map taxonomy", *words)
     assert_untouched(before, hd_root)
     assert not (tmp_path / "s.zarr").exists()
+
+
+# --- 7. hostile files and faults (issue 28): bounds, non-regular files, URLs, outputs, orphans ----
+
+@pytest.mark.parametrize("resolution", ["1e9", "500", "60"])
+def test_resolution_far_too_coarse_for_the_extract_is_refused_before_work(tmp_path: Path, resolution: str) -> None:
+    out = tmp_path / "s.zarr"
+    r = cli("maps", "build", BERLIN, "--out", out, "--resolution", resolution, *W1)
+    refused(r, f"--resolution {float(resolution):g} m/px is too coarse", "give at most", "px across")
+    assert list(tmp_path.iterdir()) == []  # no store, no build folder, no lock
+
+
+def _classes_taxonomy(folder: Path, n: int, name_chars: int = 8) -> Path:
+    rule = {"geometry": "area", "tags": {"building": "*"}}
+    # a million minimal classes (no rules) stay under the size bound of a JSON file: the class bound speaks
+    classes = [{"name": f"c{i}".ljust(name_chars, "x"), **({"rules": [rule]} if n < 1000 else {})} for i in range(n)]
+    path = folder / "tax.json"
+    path.write_text(json.dumps({"name": "big", "classes": classes}))
+    return path
+
+
+@pytest.mark.parametrize(("n", "name_chars", "words"), [
+    (1_000_000, 8, ("1,000,000 classes", "more than the 256")),
+    (3, 5000, ("name of 5,000 characters", "at most 64")),
+])
+def test_taxonomy_with_too_many_classes_or_too_long_names(tmp_path: Path, n: int, name_chars: int,
+                                                          words: tuple[str, ...]) -> None:
+    tax = _classes_taxonomy(tmp_path, n, name_chars)
+    before = digest(tax)
+    t0 = time.perf_counter()
+    r = cli("maps", "build", BERLIN, "--out", tmp_path / "s.zarr", "--taxonomy", tax, *W1)
+    refused(r, "invalid taxonomy", *words)
+    assert time.perf_counter() - t0 < 60  # the duplicate check is linear: no O(N²) hang
+    assert not (tmp_path / "s.zarr").exists() and not (tmp_path / "s.zarr.partial").exists()
+    assert_untouched(before, tax)
+
+
+@pytest.mark.parametrize("kind", ["fifo", "devzero", "folder"])
+def test_taxonomy_that_is_not_a_regular_file_is_refused_at_once(tmp_path: Path, kind: str) -> None:
+    if kind == "fifo":
+        tax = tmp_path / "tax.json"
+        os.mkfifo(tax)
+    elif kind == "devzero":
+        tax = Path("/dev/zero")
+    else:
+        tax = tmp_path / "taxdir"
+        tax.mkdir()
+    out = tmp_path / "s.zarr"
+    r = cli_subprocess("maps", "build", BERLIN, "--out", out, "--taxonomy", tax, *W1, timeout=60)
+    refused(r, "taxonomy file", "regular file" if kind != "folder" else "folder")
+    assert not out.exists() and not (tmp_path / "s.zarr.partial").exists()  # no lock left behind
+
+
+@pytest.mark.parametrize("array", ["coverage", "coverage_2x", "overview"])
+def test_render_over_a_shard_that_is_a_fifo(copy: Path, tmp_path: Path, array: str) -> None:
+    row, col = _written(copy)[0]
+    shard = copy / array / "c" / "0" / str(row) / str(col)
+    shard.unlink()
+    os.mkfifo(shard)
+    png = tmp_path / "p.png"
+    view = {"coverage": ("--center", _centre_of_block(copy, row, col), "--size", "300"),
+            "coverage_2x": (), "overview": ("--max-px", "64")}[array]
+    r = cli_subprocess("maps", "render", copy, "--out", png, *view, timeout=60)
+    refused(r, "is corrupt", "not a regular file", "--force")
+    assert not png.exists()
+
+
+def test_info_on_a_store_whose_metadata_is_a_fifo(copy: Path) -> None:
+    meta = copy / "coverage" / "zarr.json"
+    meta.unlink()
+    os.mkfifo(meta)
+    r = cli_subprocess("maps", "render", copy, "--out", copy.parent / "p.png", timeout=60)
+    assert r.rc != 0 or "Traceback" not in r.err  # it ends (no hang): an error or zarr's own reader
+
+
+@pytest.mark.parametrize("scheme", ["http", "s3", "file"])
+def test_a_store_given_by_url_is_refused_and_not_contacted(store: Path, scheme: str,
+                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip("fsspec")
+    monkeypatch.delenv("UVILAR_ALLOW_REMOTE_STORES", raising=False)
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(8)
+    srv.setblocking(False)
+    try:
+        port = srv.getsockname()[1]
+        url = {"http": f"http://127.0.0.1:{port}/store.zarr", "s3": "s3://bucket/store.zarr",
+               "file": f"file://{store}"}[scheme]
+        for command in (("maps", "info", url), ("maps", "render", url, "--out", store.parent / "p.png")):
+            refused(cli(*command), "is a URL", "UVILAR_ALLOW_REMOTE_STORES=1")
+        try:
+            conn, _ = srv.accept()
+            conn.close()
+            connected = True
+        except BlockingIOError:
+            connected = False
+        assert not connected, "a request was sent to the store's URL"
+    finally:
+        srv.close()
+    assert not (store.parent / "p.png").exists()
+
+
+@pytest.mark.parametrize("where", ["inside", "the store", "the extract"])
+def test_render_out_onto_an_input_is_refused(copy: Path, tmp_path: Path, where: str) -> None:
+    extract = tmp_path / "berlin.osm.png"
+    extract.write_bytes(b"not a picture")
+    out = {"inside": copy / "pic.png", "the store": copy / "coverage" / "c" / "x.png",
+           "the extract": extract}[where]
+    before = digest(copy)
+    r = cli("maps", "render", copy, "--out", out)
+    if where == "the extract":
+        assert r.rc == 0  # a file outside the store is the user's to overwrite, as any --out
+        return
+    refused(r, "is inside the input", "outside the store")
+    assert_untouched(before, copy)
+    assert cli("maps", "build", BERLIN, "--out", copy, "--force", *W1).rc == 0  # still a store uvilar wrote
+
+
+def _workers_of(pid: int) -> list[int]:
+    found = []
+    for child in _children(pid):
+        try:
+            cmdline = Path(f"/proc/{child}/cmdline").read_bytes()
+        except OSError:
+            continue
+        if b"spawn_main" in cmdline or b"resource_tracker" in cmdline:
+            found.append(child)
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="finds the workers through /proc")
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM, signal.SIGINT])
+def test_build_workers_die_with_their_parent(tmp_path: Path, sig: signal.Signals) -> None:
+    out = tmp_path / "s.zarr"
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    build = subprocess.Popen([sys.executable, "-m", "cli.main", "maps", "build", str(MONACO), "--out", str(out),
+                              "--workers", "2", "--quiet"], env=env, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL)
+    deadline, workers = time.monotonic() + 90, []
+    while build.poll() is None and time.monotonic() < deadline:
+        workers = _workers_of(build.pid)
+        if sum(1 for w in workers if b"resource_tracker" not in Path(f"/proc/{w}/cmdline").read_bytes()) >= 2:
+            break
+        time.sleep(0.05)
+    if build.poll() is not None:
+        pytest.skip("the build finished before its workers were seen")
+    assert workers, "no worker seen"
+    build.send_signal(sig)
+    build.wait(timeout=60)
+    deadline = time.monotonic() + 15
+    while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not [w for w in workers if _alive(w)], "a worker or the resource tracker outlived the build"
+    assert not looks_complete(out)
+
+
+def test_taxonomy_file_larger_than_a_json_input_may_be(tmp_path: Path) -> None:
+    tax = tmp_path / "tax.json"
+    with open(tax, "wb") as f:
+        f.truncate(65 << 20)  # sparse: 65 MiB of zeros
+    r = cli("maps", "build", BERLIN, "--out", tmp_path / "s.zarr", "--taxonomy", tax, *W1)
+    refused(r, "taxonomy file", "more than the 64 MiB")
+    assert not (tmp_path / "s.zarr.partial").exists()

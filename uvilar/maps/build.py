@@ -42,8 +42,9 @@ from tqdm import tqdm
 
 from uvilar import __version__
 from uvilar.errors import UvilarError, require
-from uvilar.io import move_into_place, write_text_atomic
+from uvilar.io import move_into_place
 from uvilar.maps import lock
+from uvilar.maps.blocks import BlockTask, die_with_parent, rasterize_block, spill_raw, warm_up
 from uvilar.maps.features import FeatureSource
 from uvilar.maps.grid import Grid
 from uvilar.maps.outputs import (
@@ -53,23 +54,16 @@ from uvilar.maps.outputs import (
     clear_build_folder,
     reusable_store,
 )
-from uvilar.maps.raster import DrawRecord, render_plane
-from uvilar.maps.shards import BlockWriter
 from uvilar.maps.spill import (
     BATCH,
     SPILL_FORMAT,
     SpilledBatch,
     Spiller,
-    SpillSettings,
     block_name,
-    read_block,
-    spill_batch,
 )
 from uvilar.maps.store import (
     ARRAY_NAME,
-    CHUNK_PX,
     FORMAT_VERSION,
-    OVERVIEW_FACTOR,
     SHARD_PX,
     StoreMetadata,
     create_level_arrays,
@@ -81,6 +75,9 @@ from uvilar.system import usable_cpus
 # 79 km × 79 km at 0.25 m/px; empty blocks cost nothing, but every block may get a spill file
 MAX_GRID_PIXELS = 100 * 10**9
 SPILL_DISK_SHARE = 0.9  # of the free space where the build folder is
+WORKER_DIED = ("a map-build worker process died (killed, or out of memory); rerun the same command to resume "
+               "from the finished blocks (with fewer --workers if memory is short)")
+MIN_MAP_PX = 16  # the coarsest --resolution still puts this many pixels across the map
 
 
 @dataclass(frozen=True)
@@ -89,24 +86,13 @@ class BuildResult:
     reused: bool
     seconds: float
     metadata: StoreMetadata
-    # seconds spent in each stage (``STAGES``), summed over the processes; empty when reused
+    # CPU seconds spent in each stage (``STAGES``), summed over the processes; empty when reused
     stage_seconds: dict[str, float] = field(default_factory=dict)
 
 
 STAGES = ("read", "geometry", "raster", "pyramid", "encode")
 # features per spill batch: the batches the spill cuts, whoever cuts them (spill.BATCH)
 SPILL_BATCH = BATCH
-
-
-@dataclass(frozen=True)
-class BlockTask:
-    store_path: str
-    spill_file: str
-    done_file: str
-    row: int  # block row in the store (shard index)
-    col: int
-    num_classes: int
-    block_px: int
 
 
 def build_key(source: FeatureSource, resolution_m: float, clip_box: Any) -> tuple[str, dict[str, Any]]:
@@ -121,61 +107,6 @@ def build_key(source: FeatureSource, resolution_m: float, clip_box: Any) -> tupl
     }
     text = json.dumps(desc, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest(), desc
-
-
-# --- block workers (module level: they run in other processes) -------------------------
-def rasterize_block(task: BlockTask) -> dict[str, Any]:
-    """Render one block from its spill file and write it as one shard of every pyramid level
-    (area-averaged 2×, 4×, 8× from the plane in memory: no second pass). Returns its stats,
-    with the seconds of each stage (``STAGES``).
-
-    Class by class (records keep their order within a class, all a class's drawing depends on),
-    so that one class plane is held at a time. What is non-empty is known from drawing (each
-    class's drawn box and chunks), never found by scanning: the pyramid, the encoder and the
-    pixel counts touch only those."""
-    by_class: dict[int, list[DrawRecord]] = {}
-    for rec in read_block(Path(task.spill_file)):
-        by_class.setdefault(rec.class_index, []).append(rec)
-    pixels = np.zeros(task.num_classes, np.int64)
-    coverage = np.zeros(task.num_classes, np.float64)
-    writer = BlockWriter(task.num_classes)
-    raster = 0.0
-    for k in sorted(by_class):
-        t = time.perf_counter()
-        plane, box, cells = render_plane(by_class.pop(k), task.block_px, CHUNK_PX)
-        raster += time.perf_counter() - t
-        if box[0] >= box[1]:
-            continue
-        levels = writer.add(k, plane, box, cells)
-        r0, r1, c0, c1 = box
-        pixels[k] = np.count_nonzero(plane[r0:r1, c0:c1])
-        # area from the 8× box averages: exact up to their rounding, 64× less to add
-        coverage[k] = float(levels[OVERVIEW_FACTOR].sum(dtype=np.uint64)) * OVERVIEW_FACTOR**2 / 255.0
-    written = writer.write(task.store_path, task.row, task.col)
-    seconds = {"raster": raster, **writer.seconds}
-    if not written:
-        pixels[:] = 0
-        coverage[:] = 0
-    stats = {
-        "row": task.row,
-        "col": task.col,
-        "written": written,
-        "pixels": pixels.tolist(),
-        "coverage": coverage.tolist(),
-        "seconds": seconds,
-    }
-    write_text_atomic(task.done_file, json.dumps(stats))
-    return stats
-
-
-def spill_raw(raw: Any, settings: SpillSettings) -> tuple[SpilledBatch, float]:
-    """Project a batch of raw features and cut it into blocks (the geometry stage, in a worker)."""
-    t = time.perf_counter()
-    return spill_batch(raw.features(), settings), time.perf_counter() - t
-
-
-def _warm_up() -> None:
-    """A no-op task: starting it makes a worker import this module while the parent spills."""
 
 
 def _distributed() -> ModuleType:
@@ -205,9 +136,7 @@ def _run_tasks(tasks: list[BlockTask], pool: ProcessPoolExecutor | None, schedul
                 bar.update(1)
                 yield stats
         except BrokenProcessPool:
-            raise UvilarError("a map-build worker process died (killed, or out of memory); rerun the same "
-                              "command to resume from the finished blocks (with fewer --workers if memory "
-                              "is short)") from None
+            raise UvilarError(WORKER_DIED) from None
     else:
         for t in tasks:
             stats = rasterize_block(t)
@@ -235,12 +164,12 @@ def _spill(source: FeatureSource, spill_dir: Path, resolution_m: float, block_px
     raw_batches = getattr(source, "raw_batches", None)
     with tqdm(desc="read features", unit=" feat", disable=quiet, dynamic_ncols=True) as bar:
         if raw_batches is None:
-            t = time.perf_counter()
+            t = time.process_time()
             for feat in source.features():
                 spiller.add(feat)
                 bar.update(1)
             spiller.flush()
-            seconds["read"] = seconds.get("read", 0.0) + time.perf_counter() - t
+            seconds["read"] = seconds.get("read", 0.0) + time.process_time() - t
         else:
             _spill_raw(raw_batches(batch_features=SPILL_BATCH), spiller, pool, bar, seconds)
     if not spiller.blocks:
@@ -274,11 +203,11 @@ def _spill_raw(batches: Iterator[Any], spiller: Spiller, pool: ProcessPoolExecut
         bar.update(n)
 
     t_read = 0.0
-    t = time.perf_counter()
+    t = time.process_time()
     sizes: deque[int] = deque()
     try:
         for raw in batches:
-            t_read += time.perf_counter() - t
+            t_read += time.process_time() - t
             if pool is None:
                 take(spill_raw(raw, spiller.settings), len(raw))
             else:
@@ -286,12 +215,11 @@ def _spill_raw(batches: Iterator[Any], spiller: Spiller, pool: ProcessPoolExecut
                 sizes.append(len(raw))
                 while len(pending) >= in_flight:
                     take(pending.popleft().result(), sizes.popleft())
-            t = time.perf_counter()
+            t = time.process_time()
         while pending:
             take(pending.popleft().result(), sizes.popleft())
     except BrokenProcessPool:
-        raise UvilarError("a map-build worker process died (killed, or out of memory); rerun the same command "
-                          "(with fewer --workers if memory is short)") from None
+        raise UvilarError(WORKER_DIED) from None
     finally:
         for fut in pending:
             fut.cancel()
@@ -335,6 +263,7 @@ def build_store(
         raise UvilarError(f"--workers must be ≥ 1, got {workers}")
     if not max_pixels >= 1:
         raise UvilarError(f"--max-pixels must be ≥ 1, got {max_pixels}")
+    check_resolution_fits(clip_box_m or source.bounds(), resolution_m)
     check_grid_size(clip_box_m or source.bounds(), resolution_m, max_pixels)
     if scheduler:
         _distributed()  # a missing extra is said before the source is read
@@ -367,6 +296,20 @@ def build_store(
             return _build_in(job, pool)
     finally:
         lock.release(partial, owner)
+
+
+def check_resolution_fits(box_m: tuple[float, float, float, float], resolution_m: float) -> None:
+    """Refuse, before any work, a resolution so coarse that the map over ``box_m`` (CRS metres) spans
+    fewer than ``MIN_MAP_PX`` pixels along its longer side (``--max-pixels`` bounds the fine side)."""
+    x0, y0, x1, y1 = box_m
+    side_m = max(x1 - x0, y1 - y0)
+    if not (math.isfinite(side_m) and side_m > 0):
+        return  # a map of one point: any resolution draws it
+    if side_m / resolution_m < MIN_MAP_PX:
+        raise UvilarError(
+            f"--resolution {resolution_m:g} m/px is too coarse for the map's {(x1 - x0) / 1e3:.3g} km × "
+            f"{(y1 - y0) / 1e3:.3g} km: it would be {side_m / resolution_m:.3g} px across; give at most "
+            f"{side_m / MIN_MAP_PX:.3g} m/px (the map must be at least {MIN_MAP_PX} px across)")
 
 
 def check_grid_size(box_m: tuple[float, float, float, float], resolution_m: float, max_pixels: int) -> None:
@@ -409,10 +352,11 @@ class _Workers:
         if max_blocks is not None and min(workers, max_blocks) > 1:
             pool = self._start(min(workers, max_blocks))
             for _ in range(min(workers, max_blocks)):
-                pool.submit(_warm_up)
+                pool.submit(warm_up)
 
     def _start(self, n: int) -> ProcessPoolExecutor:
-        self._pool = self._stack.enter_context(ProcessPoolExecutor(n, mp_context=get_context("spawn")))
+        self._pool = self._stack.enter_context(ProcessPoolExecutor(
+            n, mp_context=get_context("spawn"), initializer=die_with_parent, initargs=(os.getpid(),)))
         return self._pool
 
     def pool(self, num_tasks: int | None) -> ProcessPoolExecutor | None:
@@ -440,7 +384,7 @@ class _BuildJob:
     scheduler: str | None
     quiet: bool
     t_start: float  # time.perf_counter() when the build was asked for
-    seconds: dict[str, float] = field(default_factory=dict)  # per stage, summed over processes
+    seconds: dict[str, float] = field(default_factory=dict)  # CPU s per stage, summed over processes
 
     @property
     def state_file(self) -> Path:

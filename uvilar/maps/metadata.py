@@ -7,6 +7,7 @@ store is created with (:func:`create_level_arrays`); reading them needs nothing 
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -15,6 +16,7 @@ import zarr
 from zarr.codecs import ZstdCodec
 
 from uvilar.errors import UvilarError, require
+from uvilar.io import read_input_bytes, short
 from uvilar.maps.grid import Grid
 from uvilar.maps.shards import CHUNK_PX, LEVEL_FACTORS, OVERVIEW_FACTOR, SHARD_PX, level_array_name
 from uvilar.maps.taxonomy import ClassInfo
@@ -149,11 +151,44 @@ def require_url_support(url: str) -> None:
                           "such as s3://bucket/store.zarr or file:///abs/path/store.zarr") from None
 
 
-def read_metadata(path: str | Path) -> StoreMetadata:
-    """Read and validate a store's metadata without opening its array (a path or an fsspec URL)."""
+# URL schemes a remote store may use once remote stores are allowed (UVILAR_REMOTE_SCHEMES, a
+# comma-separated list, replaces them: plain http or memory only if listed there); file:// is this disk
+REMOTE_SCHEMES = ("s3", "s3a", "gs", "gcs", "az", "abfs", "abfss", "https", "file")
+ALLOW_REMOTE_ENV = "UVILAR_ALLOW_REMOTE_STORES"
+REMOTE_SCHEMES_ENV = "UVILAR_REMOTE_SCHEMES"
+
+
+def remote_schemes() -> tuple[str, ...]:
+    """The URL schemes remote stores may use: ``UVILAR_REMOTE_SCHEMES`` if set, else ``REMOTE_SCHEMES``."""
+    listed = os.environ.get(REMOTE_SCHEMES_ENV)
+    if listed is None:
+        return REMOTE_SCHEMES
+    return tuple(x.strip().lower() for x in listed.split(",") if x.strip())
+
+
+def check_remote_allowed(url: str, allow_remote: bool = False) -> None:
+    """Refuse a store given by URL (any ``scheme://``) unless remote stores are allowed (``allow_remote``
+    or ``UVILAR_ALLOW_REMOTE_STORES=1``) and its scheme is listed (:func:`remote_schemes`): a shared
+    file that names a store must not make uvilar open connections the user did not ask for."""
+    scheme = url.split("://", 1)[0].lower()
+    shown = short(url, 120)
+    if not (allow_remote or os.environ.get(ALLOW_REMOTE_ENV) == "1"):
+        raise UvilarError(f"tile store {shown} is a URL ({scheme}://): remote stores are opened only when "
+                          f"allowed; set {ALLOW_REMOTE_ENV}=1 (or pass allow_remote=True), or give a local path")
+    schemes = remote_schemes()
+    if scheme not in schemes:
+        raise UvilarError(f"tile store {shown}: the URL scheme {scheme}:// is not one remote stores may use "
+                          f"({', '.join(schemes) or 'none'}); list it in {REMOTE_SCHEMES_ENV} (e.g. "
+                          f"{REMOTE_SCHEMES_ENV}={','.join((*schemes, scheme))}) or give a local path")
+
+
+def read_metadata(path: str | Path, *, allow_remote: bool = False) -> StoreMetadata:
+    """Read and validate a store's metadata without opening its array (a path, or an fsspec URL
+    where remote stores are allowed: :func:`check_remote_allowed`)."""
     p = path if is_url(path) else Path(path)
     if is_url(path):
-        require_url_support(str(path))
+        require_url_support(str(path))  # what is installed: no connection yet
+        check_remote_allowed(str(path), allow_remote)
         try:
             attrs = zarr.open_group(str(path), mode="r").attrs.asdict().get("uvilar")
         except (FileNotFoundError, KeyError, ValueError) as e:
@@ -168,8 +203,10 @@ def read_metadata(path: str | Path) -> StoreMetadata:
                 f"{p} is not a uvilar tile store (no zarr.json); build one with `uvilar maps build`"
             )
         try:
-            attrs = json.loads(meta_file.read_text())["attributes"]["uvilar"]
-        except (KeyError, TypeError, ValueError) as e:  # ValueError: bad JSON or not UTF-8
+            # only a regular file of a bounded size is read (a FIFO in a shared store must not hang us)
+            text = read_input_bytes(meta_file, "json", "tile-store metadata").decode("utf-8")
+            attrs = json.loads(text)["attributes"]["uvilar"]
+        except (KeyError, TypeError, ValueError, RecursionError) as e:  # ValueError: bad JSON or not UTF-8
             raise UvilarError(f"{p} is not a uvilar tile store: its zarr.json has no readable uvilar "
                               f"metadata ({type(e).__name__}: {e}); rebuild it with `uvilar maps build "
                               "--force`") from None

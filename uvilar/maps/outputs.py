@@ -71,6 +71,18 @@ def check_not_input(out: Path, inputs: Iterable[Path], flag: str = "--out") -> N
                               "(a build never replaces its input)")
 
 
+def check_outside_inputs(out: Path, inputs: Iterable[Path], flag: str = "--out") -> None:
+    """Raise if ``out`` is an input (a store, an extract) or lies inside one: an output never lands
+    on what it was made from (a picture written into a store would make it a store uvilar did not
+    write)."""
+    real_out = out.resolve()
+    for src in inputs:
+        real_src = Path(src).resolve()
+        if _inside(real_out, real_src):
+            where = "is" if real_out == real_src else "is inside"
+            raise UvilarError(f"{flag} {out} {where} the input {src}; write it outside the store and the inputs")
+
+
 def check_replaceable(out: Path, inputs: Iterable[Path], flag: str = "--out") -> None:
     """Raise unless ``out`` may be written or replaced by a build: not an input of it (nor a
     folder holding one), and, if it exists, an empty folder or a store of ours with nothing

@@ -13,8 +13,9 @@ from numpy.typing import NDArray
 
 from uvilar.errors import UvilarError
 from uvilar.figures import new_figure, save_figure
+from uvilar.io import write_image
 from uvilar.maps.colours import blend_classes, class_colours, layer_order
-from uvilar.maps.outputs import check_out_parent
+from uvilar.maps.outputs import check_out_parent, check_outside_inputs
 from uvilar.maps.store import SHARD_PX, TileStore
 
 if TYPE_CHECKING:
@@ -122,6 +123,8 @@ def render_png(store: TileStore, out: str | Path, *, center_m: tuple[float, floa
     if out.is_dir():
         raise UvilarError(f"--out {out} is a folder; give a .png file path")
     check_out_parent(out)
+    if store.local:
+        check_outside_inputs(out, [store.path])
     check_colors(store)
     window = None
     if center_m is not None:
@@ -131,7 +134,7 @@ def render_png(store: TileStore, out: str | Path, *, center_m: tuple[float, floa
     coverage, m_per_px = read_downsampled(store, window, max_px)
     rgb = composite(coverage, store)
     if not legend:
-        cv2.imwrite(str(out), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        write_image(out, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
         return out
     return save_figure(preview_figure(store, rgb, window, m_per_px), out)
 

@@ -19,10 +19,12 @@ from __future__ import annotations
 
 import functools
 import json
+import os
+import stat
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import cv2
 import google_crc32c
@@ -30,7 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from uvilar.errors import UvilarError
-from uvilar.io import write_bytes_atomic
+from uvilar.io import read_input_text, write_bytes_atomic
 from uvilar.maps.raster import Box
 
 CHUNK_PX = 512
@@ -248,18 +250,18 @@ class BlockWriter:
 
     def add(self, k: int, plane: NDArray[np.uint8], box: Box | None = None,
             cells: NDArray[np.bool_] | None = None) -> dict[int, NDArray[np.uint8]]:
-        t = time.perf_counter()
+        t = time.process_time()
         levels = plane_pyramid(plane, box)
         self.overview[k] = levels[OVERVIEW_FACTOR]
-        t1 = time.perf_counter()
+        t1 = time.process_time()
         for f, encoder in self.encoders.items():
             encoder.add(k, levels[f], None if cells is None else level_cells(cells, f))
         self.seconds["pyramid"] += t1 - t
-        self.seconds["encode"] += time.perf_counter() - t1
+        self.seconds["encode"] += time.process_time() - t1
         return levels
 
     def write(self, store_path: str | Path, row: int, col: int) -> bool:
-        t = time.perf_counter()
+        t = time.process_time()
         shards = {f: e.finish() for f, e in self.encoders.items()}
         written = shards[1] is not None
         if written:
@@ -267,7 +269,7 @@ class BlockWriter:
                 if data is not None:
                     write_bytes_atomic(chunk_path(store_path, level_array_name(f), row, col), data)
             write_overview_chunk(store_path, row, col, self.overview)
-        self.seconds["encode"] += time.perf_counter() - t
+        self.seconds["encode"] += time.process_time() - t
         return written
 
 
@@ -293,9 +295,11 @@ def fast_layout_problem(array_dir: Path, num_classes: int, shard_px: int) -> str
     ``crc32c`` at the end, no storage transformers.
     """
     try:
-        meta = json.loads((array_dir / "zarr.json").read_text())
-    except (OSError, json.JSONDecodeError) as e:
+        meta = json.loads(read_input_text(array_dir / "zarr.json", "json", "array metadata"))
+    except (UvilarError, json.JSONDecodeError, RecursionError) as e:
         return f"cannot read {array_dir / 'zarr.json'}: {e}"
+    if not isinstance(meta, dict):
+        return f"{array_dir / 'zarr.json'} is not a JSON object"
 
     def config(codec: Any) -> dict[str, Any]:
         return codec.get("configuration") or {} if isinstance(codec, dict) else {}
@@ -352,6 +356,37 @@ def missing_shard(path: Path) -> CorruptShardError:
         "the store with `uvilar maps build --force` (or restore this file from a good copy)")
 
 
+def _open_shard(path: Path, num_classes: int, shard_px: int) -> BinaryIO | None:
+    """A shard file opened for reading (None if absent): only a regular file, opened without
+    blocking (a FIFO in a shared store must not hang a reader), of at most the bytes a shard of
+    this size can take."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except FileNotFoundError:
+        return None
+    except OSError as e:
+        raise _corrupt(path, f"it cannot be read: {e.strerror}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise not_regular_shard(path)
+        n = shard_px // CHUNK_PX
+        # every inner chunk compressed no worse than zstd's bound, plus the index and its checksum
+        limit = num_classes * n * n * (CHUNK_PX * CHUNK_PX + 64 * 1024 + 16) + 4
+        if st.st_size > limit:
+            raise _corrupt(path, f"{st.st_size:,} bytes, more than a shard of its size can hold ({limit:,})")
+        os.set_blocking(fd, True)
+        return os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
+
+
+def not_regular_shard(path: Path) -> CorruptShardError:
+    """The error for a shard (or chunk) file that is not a regular file (a FIFO, a device, a folder)."""
+    return _corrupt(path, "it is not a regular file")
+
+
 def read_shard_index(path: Path, num_classes: int, shard_px: int) -> NDArray[np.uint64] | None:
     """The verified index of a shard file: uint64[C, n, n, 2] (offset, nbytes); None if absent.
 
@@ -360,9 +395,8 @@ def read_shard_index(path: Path, num_classes: int, shard_px: int) -> NDArray[np.
     """
     n = shard_px // CHUNK_PX
     index_nbytes = num_classes * n * n * 16
-    try:
-        f = open(path, "rb")
-    except FileNotFoundError:
+    f = _open_shard(path, num_classes, shard_px)
+    if f is None:
         return None
     with f:
         size = f.seek(0, 2)
@@ -389,7 +423,10 @@ def read_planes(path: Path, index: NDArray[np.uint64], i: int, j: int) -> dict[i
         return {}
     planes = {}
     zstd = _zstd()
-    with open(path, "rb") as f:
+    f = _open_shard(path, len(index), CHUNK_PX * index.shape[1])
+    if f is None:
+        raise missing_shard(path)
+    with f:
         for k in wanted:
             offset, nbytes = entries[k]
             f.seek(int(offset))

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import threading
 from collections import OrderedDict
 from dataclasses import replace
@@ -36,12 +37,14 @@ import zarr
 from numpy.typing import NDArray
 
 from uvilar.errors import UvilarError
+from uvilar.io import read_input_text
 from uvilar.maps.grid import crop_affine, crop_size_px
 from uvilar.maps.metadata import (
     FORMAT_VERSION,
     V2_LEVELS,
     Level,
     StoreMetadata,
+    check_remote_allowed,
     create_level_arrays,
     is_url,
     level_grid,
@@ -70,13 +73,14 @@ from uvilar.maps.shards import (
     level_array_name,
     level_shard_px,
     missing_shard,
+    not_regular_shard,
     read_planes,
     read_shard_index,
 )
 
 __all__ = [  # metadata names are re-exported: callers import them from here
     "ARRAY_NAME", "CHUNK_PX", "FORMAT_VERSION", "OVERVIEW_FACTOR", "OVERVIEW_NAME", "SHARD_PX",
-    "Level", "StoreMetadata", "TileStore", "create_level_arrays", "is_url", "open_store",
+    "Level", "StoreMetadata", "TileStore", "check_remote_allowed", "create_level_arrays", "is_url", "open_store",
     "read_metadata", "write_metadata", "write_store",
 ]
 
@@ -95,12 +99,13 @@ class TileStore:
     safe to use from DataLoader workers (each process opens its own handle lazily).
     """
 
-    def __init__(self, path: str | Path, cache_mb: float = 256.0) -> None:
-        # a local folder (the default) or an fsspec URL read through zarr
+    def __init__(self, path: str | Path, cache_mb: float = 256.0, *, allow_remote: bool = False) -> None:
+        # a local folder (the default) or, where remote stores are allowed, an fsspec URL read through zarr
         self.uri = str(path)
         self.local = not is_url(path)
+        self.allow_remote = allow_remote
         self.path = Path(path) if self.local else Path(self.uri.split("://", 1)[1])
-        self.metadata = read_metadata(path if not self.local else self.path)
+        self.metadata = read_metadata(path if not self.local else self.path, allow_remote=allow_remote)
         self.grid = self.metadata.grid
         self.levels: dict[int, Level] = {
             f: Level(f, level_array_name(f), level_grid(self.grid, f),
@@ -171,10 +176,11 @@ class TileStore:
 
     def __getstate__(self) -> dict[str, Any]:
         # picklable for DataLoader workers: drop the open arrays and the cache
-        return {"path": self.path if self.local else self.uri, "cache_mb": self._cache_mb}
+        return {"path": self.path if self.local else self.uri, "cache_mb": self._cache_mb,
+                "allow_remote": self.allow_remote}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__init__(state["path"], state["cache_mb"])  # type: ignore[misc]
+        self.__init__(state["path"], state["cache_mb"], allow_remote=state.get("allow_remote", False))  # type: ignore[misc]
 
     def level_array(self, factor: int) -> zarr.Array[Any]:
         """The zarr array of level ``factor`` (1 = full resolution), uint8[C, H/f, W/f]."""
@@ -268,14 +274,15 @@ class TileStore:
             return False
         if factor not in self._block_keyed:
             try:
-                meta = json.loads((self.path / self.levels[factor].array / "zarr.json").read_text())
+                meta = json.loads(read_input_text(self.path / self.levels[factor].array / "zarr.json", "json",
+                                                  "array metadata"))
                 shape = meta["chunk_grid"]["configuration"]["chunk_shape"]
                 keys = meta.get("chunk_key_encoding", {})
                 side = SHARD_PX // factor
                 self._block_keyed[factor] = (list(shape) == [self.num_classes, side, side]
                                              and keys.get("name") == "default"
                                              and (keys.get("configuration") or {}).get("separator", "/") == "/")
-            except (OSError, ValueError, KeyError, TypeError):
+            except (UvilarError, OSError, ValueError, KeyError, TypeError, RecursionError):
                 self._block_keyed[factor] = False
         return self._block_keyed[factor]
 
@@ -291,6 +298,8 @@ class TileStore:
                 path = chunk_path(self.path, self.levels[factor].array, br, bc)
                 if (br, bc) in written and not path.exists():
                     raise missing_shard(path)
+                if os.path.lexists(path) and not path.is_file():  # zarr would block on a FIFO
+                    raise not_regular_shard(path)
 
     def missing_files(self) -> list[Path]:
         """Shard and chunk files of every level that the metadata lists and the disk lacks
@@ -493,9 +502,12 @@ class TileStore:
         return result
 
 
-def open_store(path: str | Path, cache_mb: float = 256.0) -> TileStore:
-    """Open a complete tile store for reading (a local folder or an fsspec URL)."""
-    return TileStore(path, cache_mb=cache_mb)
+def open_store(path: str | Path, cache_mb: float = 256.0, *, allow_remote: bool = False) -> TileStore:
+    """Open a complete tile store for reading: a local folder, or an fsspec URL (``s3://…``) only
+    where remote stores are allowed (``allow_remote=True`` or ``UVILAR_ALLOW_REMOTE_STORES=1``) and
+    its scheme is listed (:func:`uvilar.maps.metadata.check_remote_allowed`); any other URL is a
+    :class:`UvilarError` naming it and how to allow it, before any connection is made."""
+    return TileStore(path, cache_mb=cache_mb, allow_remote=allow_remote)
 
 
 def write_store(path: str | Path, coverage: NDArray[np.uint8], metadata: StoreMetadata) -> TileStore:

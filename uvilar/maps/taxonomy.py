@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from uvilar.errors import UvilarError
+from uvilar.io import read_input_text, short
 
 GEOMETRIES = ("line", "area", "point")
 _RULE_KEYS = {"geometry", "tags", "width_m", "outline_m", "width"}
@@ -25,6 +26,11 @@ _CLASS_KEYS = {"name", "kind", "color", "rules"}
 _NUMBER = re.compile(r"^\s*([0-9]+(?:[.,][0-9]+)?)\s*(m|meters?|metres?)?\s*$")
 MAX_TAG_WIDTH_M = 100.0
 _COLOR = re.compile(r"^#[0-9a-fA-F]{6}$")
+# a store has one channel per class: more than this is no map taxonomy (and a hostile file's
+# million classes is refused before anything is allocated for them); names show in legends
+MAX_CLASSES = 256
+MAX_NAME_CHARS = 64
+TAXONOMY_KIND = "json"  # uvilar.io.MAX_BYTES: the size bound of a taxonomy file
 # the widest line, outline or point disc a taxonomy may draw: wider than any road, and small
 # enough that a feature touches a bounded number of blocks
 MAX_RULE_WIDTH_M = 200.0
@@ -132,22 +138,32 @@ def parse_width_m(value: str) -> float | None:
 def class_entries(d: Mapping[str, Any], allowed_keys: frozenset[str] | set[str],
                   bad: Callable[[str], UvilarError]) -> list[tuple[Mapping[str, Any], str]]:
     """The ``classes`` list of a taxonomy file (OSM or HD map), each entry checked the same way:
-    a non-empty list of objects with only ``allowed_keys`` and unique non-empty names → (entry,
-    name) pairs in order. ``bad(message)`` makes the error (it names the file)."""
-    if not isinstance(d.get("classes"), list) or not d["classes"]:
+    a non-empty list of at most ``MAX_CLASSES`` objects with only ``allowed_keys`` and unique
+    non-empty names of at most ``MAX_NAME_CHARS`` → (entry, name) pairs in order (one pass: the
+    duplicate check is a set). ``bad(message)`` makes the error (it names the file)."""
+    classes = d.get("classes")
+    if not isinstance(classes, list) or not classes:
         raise bad("it needs a non-empty 'classes' list")
+    if len(classes) > MAX_CLASSES:
+        raise bad(f"it has {len(classes):,} classes, more than the {MAX_CLASSES} a store may have (one channel "
+                  "each); merge classes or split the taxonomy")
     out: list[tuple[Mapping[str, Any], str]] = []
-    for ci, c in enumerate(d["classes"]):
+    seen: set[str] = set()
+    for ci, c in enumerate(classes):
         if not isinstance(c, Mapping):
-            raise bad(f"class #{ci} must be an object, got {c!r}")
+            raise bad(f"class #{ci} must be an object, got {short(c)}")
         unknown = set(c) - allowed_keys
         if unknown:
-            raise bad(f"class #{ci} has unknown keys {sorted(unknown)}; allowed: {sorted(allowed_keys)}")
+            raise bad(f"class #{ci} has unknown keys {short(sorted(unknown))}; allowed: {sorted(allowed_keys)}")
         name = c.get("name")
         if not isinstance(name, str) or not name:
             raise bad(f"class #{ci} needs a 'name'")
-        if any(name == seen for _, seen in out):
+        if len(name) > MAX_NAME_CHARS:
+            raise bad(f"class #{ci} has a name of {len(name):,} characters ({short(name, 60)}); give at most "
+                      f"{MAX_NAME_CHARS}")
+        if name in seen:
             raise bad(f"class name {name!r} appears twice")
+        seen.add(name)
         out.append((c, name))
     return out
 
@@ -302,16 +318,19 @@ class Taxonomy:
 
 
 def read_taxonomy_file(path: str | Path) -> Mapping[str, Any]:
-    """The JSON object of a ``--taxonomy`` file, with errors that say what to fix."""
+    """The JSON object of a ``--taxonomy`` file, with errors that say what to fix. Only a regular
+    file within the size bound of a JSON input is read (a FIFO or ``/dev/zero`` is refused at
+    once: :func:`uvilar.io.read_input_text`)."""
     p = Path(path)
+    text = read_input_text(p, TAXONOMY_KIND, "taxonomy file")
     try:
-        data = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise UvilarError(f"taxonomy file {p} does not exist; pass an existing JSON file to --taxonomy") from None
+        data = json.loads(text)
     except json.JSONDecodeError as e:
-        raise UvilarError(f"taxonomy file {p} is not valid JSON ({e})") from None
+        raise UvilarError(f"taxonomy file {short(p)} is not valid JSON ({e})") from None
+    except RecursionError:
+        raise UvilarError(f"taxonomy file {short(p)} nests too deeply to be a taxonomy; fix the file") from None
     if not isinstance(data, Mapping):
-        raise UvilarError(f"taxonomy file {p} must hold a JSON object with a 'classes' list")
+        raise UvilarError(f"taxonomy file {short(p)} must hold a JSON object with a 'classes' list")
     return data
 
 

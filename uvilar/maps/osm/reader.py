@@ -10,21 +10,17 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import osmium
-import shapely
-from numpy.typing import NDArray
 
 from uvilar.errors import UvilarError
 from uvilar.io import file_sha256
-from uvilar.maps.features import Feature
+from uvilar.maps.features import Feature, RawFeatures
 from uvilar.maps.projection import Projector
 from uvilar.maps.taxonomy import ClassInfo, Taxonomy, default_osm_taxonomy
-from uvilar.proj import transform_xy, transformer
 
 EXTRACT_MARGIN_M = 250.0
 # what libosmium raises for a bad file: a parse or decode error; a coordinate that is not a
@@ -255,44 +251,3 @@ class OsmSource:
                               "truncated, download it again (or fix it)") from None
         if batch.class_index:
             yield batch
-
-
-@dataclass
-class RawFeatures:
-    """A batch of OSM features before projection: libosmium's WKB (lon/lat) of each element and,
-    per feature, its element, class and width. Picklable, so that workers project it."""
-
-    crs: str
-    wkb: list[str] = field(default_factory=list)  # hex WKB, lon/lat degrees
-    geometry: list[int] = field(default_factory=list)  # per feature: its element in ``wkb``
-    class_index: list[int] = field(default_factory=list)
-    width_m: list[float] = field(default_factory=list)
-    source_id: list[str] = field(default_factory=list)
-
-    def add(self, geometry: int, class_index: int, width_m: float, source_id: str) -> None:
-        self.geometry.append(geometry)
-        self.class_index.append(class_index)
-        self.width_m.append(width_m)
-        self.source_id.append(source_id)
-
-    def __len__(self) -> int:
-        return len(self.class_index)
-
-    def features(self) -> list[Feature]:
-        """The batch's features projected to ``crs``: one vectorized WKB parse and one projection
-        call for all vertices of the batch."""
-        if not self.class_index:
-            return []
-        geoms = shapely.from_wkb(np.array(self.wkb, dtype=object))
-        # libosmium writes every area as a multipolygon; one of a single polygon is that polygon
-        single = (shapely.get_type_id(geoms) == 6) & (shapely.get_num_geometries(geoms) == 1)
-        geoms[single] = shapely.get_geometry(geoms[single], 0)
-        fwd = transformer("EPSG:4326", self.crs)
-
-        def project(lonlat: NDArray[np.float64]) -> NDArray[np.float64]:
-            x, y = transform_xy(fwd, lonlat[:, 0], lonlat[:, 1])
-            return np.stack([x, y], axis=1)
-
-        geoms = shapely.transform(geoms, project)
-        return [Feature(k, geoms[g], w, sid) for g, k, w, sid in zip(
-            self.geometry, self.class_index, self.width_m, self.source_id, strict=True)]
