@@ -722,6 +722,17 @@ def test_a_checkpoint_whose_config_does_not_fit_its_weights_allocates_nothing(ck
     assert not (tmp_path / "pred").exists()
 
 
+@pytest.mark.parametrize("change", [{"model_config": [1, 2]}, {"model_name": None},
+                                    {"state_dict": {"backbone.weight": "not a tensor"}}, {"state_dict": None}])
+def test_a_checkpoint_with_a_malformed_record_is_one_line(ckpt: Path, tmp_path: Path, change: dict[str, Any]) -> None:
+    state = {**load_checkpoint(ckpt), **change}
+    bad = tmp_path / "bad.pt"
+    save_checkpoint(bad, state)
+    r = infer_into(bad, tmp_path / "pred")
+    assert_one_line_error(r, "bad.pt", rc=1)
+    assert not (tmp_path / "pred").exists()
+
+
 def _hostile_zip(path: Path) -> Path:
     torch.save({"format": "uvilar-checkpoint/1", "state_dict": {}, "gadget": _Gadget()}, path)
     return path

@@ -108,8 +108,11 @@ def damaged_fix(path: Path) -> str:
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     """Read a checkpoint with ``weights_only=True`` and verify its checksum (files written before
-    checkpoints had one load unverified)."""
-    path = Path(path)
+    checkpoints had one load unverified). ``release:NAME`` is a released model (:mod:`uvilar.release`),
+    whose file is first checked against its release's sha256."""
+    from uvilar.release import resolve_checkpoint
+
+    path = resolve_checkpoint(path)
     if not path.is_file() and not path.exists():
         last = path.with_name("last.pt")
         if path.name == "best.pt" and last.is_file():
@@ -231,6 +234,10 @@ def model_from_checkpoint(path: str | Path, device: str | torch.device = "cpu",
     from uvilar.engine.config import model_config_overrides
 
     ckpt = load_checkpoint(path)
+    if not isinstance(ckpt.get("model_name"), str) or not isinstance(ckpt.get("model_config"), Mapping):
+        raise UvilarError(f"{path} records no model name and config; give a .pt written by `uvilar train`")
+    if not isinstance(ckpt.get("state_dict"), Mapping):
+        raise UvilarError(f"{path} holds no state_dict of weights; give a .pt written by `uvilar train`")
     config = dict(ckpt["model_config"])
     fix = f"use a model config that fits {path}"
     if overrides:
@@ -241,9 +248,7 @@ def model_from_checkpoint(path: str | Path, device: str | torch.device = "cpu",
         raise UvilarError(f"checkpoint {path} holds non-finite weights (NaN or inf in {len(bad)} tensors, e.g. "
                           f"{', '.join(bad[:3])}); it would predict NaN: use an earlier checkpoint of the run or "
                           "retrain with a lower train.lr")
-    state = ckpt.get("state_dict")
-    if not isinstance(state, Mapping):
-        raise UvilarError(f"{path} holds no state_dict of weights; give a .pt written by `uvilar train`")
+    state = ckpt["state_dict"]
     # the config is checked against the weights on the meta device before the model is allocated
     model = build_for_weights(ckpt["model_name"], config, state, str(path), fix, allow_unexpected=bool(overrides))
     _, unexpected = load_weights(model, ckpt["state_dict"], str(path), fix, allow_unexpected=bool(overrides))
