@@ -24,7 +24,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     preds = named_dirs("--pred", args.pred)
     tracks = named_dirs("--track", args.track)
-    print(write_report(args.out, args.set, preds, title=args.title, notes=args.note, tracks=tracks))
+    print(write_report(args.out, args.set, preds, title=args.title, notes=args.note, tracks=tracks,
+                       metrics_notes=args.metrics_note))
     return 0
 
 
@@ -39,6 +40,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     d.add_argument("--out", required=True, type=Path, help="report folder REPORT")
     d.add_argument("--title", default="U-ViLAR demo")
     d.add_argument("--note", action="append", default=[], help="a line of text under the title, repeatable")
+    d.add_argument("--metrics-note", action="append", default=[],
+                   help="a line under the metric table (what the comparison means, its budget), repeatable")
     d.add_argument("--track", action="append", default=[], metavar="NAME=TRACK",
                    help="a tracking run (`uvilar track --out TRACK`) for the tracking section, repeatable")
     d.set_defaults(func=cmd_demo)

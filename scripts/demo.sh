@@ -2,22 +2,28 @@
 # The main job on the bundled default data (Monaco, OSM 2016), start to finish on a CPU:
 #   1. build the Monaco tile cache and render previews
 #   2. simulate drives through Monaco with a KITTI-like front camera (training + held-out drives)
-#   3. train U-ViLAR and the template-matching baseline with the same small budget
-#   4. evaluate both on the held-out drives, track them in closed loop (EKF + odometry) and write a
-#      Markdown report with figures
+#   3. train U-ViLAR and the template-matching baseline briefly from scratch (training works)
+#   4. evaluate the released weights (uvilar/weights/, `uvilar release list`: trained by
+#      scripts/train_release.sh on other drives) and the brief runs on the held-out drives, track the
+#      released models in closed loop (EKF + odometry) and write a Markdown report with figures
 # Outputs go to ./out (override with OUT=...). Rerunning reuses what is there (the store, the
 # sample set, finished runs); RETRAIN=1 trains both models again from scratch.
-# Measured: 8 min 34 s from a fresh clone on the 2-core CPU machine, idle, setup included (demo clock 479 s; STEPS=120, 80 m crops, 2 loader workers, with tracking); far longer when shared.
-# Budget knobs: STEPS (training steps per model, default 120), DRIVES (default 12), FRAMES (per drive, default 16).
+# Variants: --quick (fewer drives, 20 steps; about 4 min) and --full (more drives, 300 steps from scratch;
+# about 25 min); the default takes under 10 min on an idle 2-core CPU (measured figure in the README).
+# Budget knobs: STEPS (from-scratch training steps per model, default 40), DRIVES (default 16, half held
+# out), FRAMES (per drive, default 16).
 # Input: the Monaco OSM extract DATA/osm/monaco-2016.osm.pbf, with DATA from --data-root DIR, else the DATA
 # environment variable, else ../shared/data beside the repository. The camera rig's calibration ships with uvilar.
 set -euo pipefail
 DATA=${DATA:-}
+VARIANT=default
 while [ $# -gt 0 ]; do
   case "$1" in
+    --quick) VARIANT=quick; shift ;;
+    --full) VARIANT=full; shift ;;
     --data-root) DATA=${2:?--data-root needs a folder}; shift 2 ;;
     --data-root=*) DATA=${1#--data-root=}; shift ;;
-    *) echo "demo.sh: unknown argument '$1'; usage: bash scripts/demo.sh [--data-root DIR]" >&2; exit 2 ;;
+    *) echo "demo.sh: unknown argument '$1'; usage: bash scripts/demo.sh [--quick|--full] [--data-root DIR]" >&2; exit 2 ;;
   esac
 done
 # a folder given by the caller is relative to the caller's directory; the default to the repository
@@ -32,8 +38,11 @@ if [ ! -f "$MONACO" ]; then
 fi
 bash scripts/setup.sh
 OUT=${OUT:-out}
-STEPS=${STEPS:-120}
-DRIVES=${DRIVES:-12}
+case $VARIANT in
+  quick) STEPS=${STEPS:-20}; DRIVES=${DRIVES:-8} ;;
+  full) STEPS=${STEPS:-300}; DRIVES=${DRIVES:-32} ;;
+  *) STEPS=${STEPS:-40}; DRIVES=${DRIVES:-16} ;;
+esac
 FRAMES=${FRAMES:-16}
 SEED=${SEED:-0}
 mkdir -p "$OUT"
@@ -51,7 +60,7 @@ SET="$OUT/sim-monaco"
 stamp "2/4 simulate $DRIVES drives x $FRAMES frames"
 if [ ! -f "$SET/manifest.json" ]; then
   uv datasets simulate --store "$OUT/monaco.zarr" --out "$SET" --drives "$DRIVES" --frames-per-drive "$FRAMES" \
-    --rig kitti --noise fine --crop-size-m 80 --split-fractions train=0.75,test=0.25 --seed "$SEED" \
+    --rig kitti --noise fine --crop-size-m 80 --split-fractions train=0.5,test=0.5 --seed "$SEED" \
     --workers 2
 fi
 uv datasets info "$SET" --plot "$OUT/sim-monaco.png"
@@ -59,20 +68,36 @@ uv datasets info "$SET" --plot "$OUT/sim-monaco.png"
 for model in uvilar baseline; do
   run="$OUT/runs/$model"
   if [ "${RETRAIN:-0}" = "1" ]; then rm -rf "$run"; fi
-  stamp "3/4 train $model ($STEPS steps, configs/demo/$model.yaml)"
+  stamp "3/4 train $model from scratch ($STEPS steps, configs/demo/$model.yaml)"
   # rerunning resumes from RUN/checkpoints/last.pt, so a finished run is reused as it is
   uv train --data "$SET" --config "configs/demo/$model.yaml" --out "$run" --max-steps "$STEPS" --no-val
-  stamp "4/4 evaluate $model"
-  uv evaluate --checkpoint "$run/checkpoints/last.pt" --data "$SET" --split test --out "$OUT/eval/$model" --force -q
+  uv evaluate --checkpoint "$run/checkpoints/last.pt" --data "$SET" --split test --out "$OUT/eval/$model-scratch" \
+    --force -q
+done
+
+uv release verify
+for model in uvilar baseline; do
+  stamp "4/4 evaluate and track release:$model-demo"
+  uv evaluate --checkpoint "release:$model-demo" --data "$SET" --split test --out "$OUT/eval/$model" --force -q
   # the held-out drives in closed loop: odometry + the model's pose and σ in an EKF
-  uv track --checkpoint "$run/checkpoints/last.pt" --data "$SET" --split test --out "$OUT/track/$model" \
+  uv track --checkpoint "release:$model-demo" --data "$SET" --split test --out "$OUT/track/$model" \
     --mode sigma --figures 1 --force -q > /dev/null
 done
 
-uv demo --set "$SET" --pred "U-ViLAR=$OUT/eval/uvilar" --pred "baseline=$OUT/eval/baseline" \
-  --track "U-ViLAR + EKF=$OUT/track/uvilar" --track "baseline + EKF=$OUT/track/baseline" \
+rsteps=$(.venv/bin/python -c "from uvilar.release import read_index; print(read_index()['uvilar-demo'].entry['recipe']['steps'])")
+uv demo --set "$SET" --pred "U-ViLAR (released)=$OUT/eval/uvilar" --pred "baseline (released)=$OUT/eval/baseline" \
+  --pred "U-ViLAR ($STEPS steps here)=$OUT/eval/uvilar-scratch" \
+  --pred "baseline ($STEPS steps here)=$OUT/eval/baseline-scratch" \
+  --track "U-ViLAR (released) + EKF=$OUT/track/uvilar" --track "baseline (released) + EKF=$OUT/track/baseline" \
   --out "$OUT/report" --title "U-ViLAR demo: simulated drives through Monaco" \
-  --note "Both models: configs/demo/*.yaml, $STEPS training steps each, trained by scripts/demo.sh on a CPU." \
+  --note "Released weights (\`uvilar release list\`, model cards in uvilar/weights/): configs/demo/*.yaml, $rsteps \
+training steps each on 1152 frames simulated over Monaco, Berlin and Liechtenstein (scripts/train_release.sh); the \
+held-out Monaco drives below are other drives (seed $SEED) than the release's Monaco training drives (seed 100), \
+over the same city's streets. Trained here: the same configs from scratch for $STEPS \
+steps on this set's training drives, to show that training works." \
+  --metrics-note "Lower MAE and higher recall are better. The released models had the same data and budget \
+($rsteps steps, batch 4), so their columns compare the two methods; the two '$STEPS steps here' columns show \
+models early in training, not the methods; 'prior (input)' is the noisy GNSS pose every model starts from." \
   --note "Total demo time: $(( $(date +%s) - start )) s." > /dev/null
 stamp "done"
 echo "demo report: $OUT/report/report.md (figures beside it); previews: $OUT/monaco.png, $OUT/monaco-centre.png"

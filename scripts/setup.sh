@@ -19,8 +19,8 @@ extras=""
 if [ "${1:-}" = "--test" ]; then extras="[all,test]"; fi
 .venv/bin/pip install --quiet --disable-pip-version-check -e ".${extras}"
 if [ "${1:-}" = "--test" ]; then
-  # the deployment tests' extra (uvilar export, onnxruntime), on the numpy the extras above resolved
-  # (nuscenes-devkit pins numpy<2, which a second resolution would not know of)
-  .venv/bin/pip install --quiet --disable-pip-version-check -e ".[onnx]" \
+  # the deployment tests' extra (uvilar export, onnxruntime) and the documentation site's (mkdocs), on
+  # the numpy the extras above resolved (nuscenes-devkit pins numpy<2, which a second resolution would not know of)
+  .venv/bin/pip install --quiet --disable-pip-version-check -e ".[onnx,docs]" \
     --constraint <(.venv/bin/pip freeze --disable-pip-version-check | grep -i '^numpy==')
 fi

@@ -132,3 +132,11 @@ def opl_file(tmp_path: Path) -> Callable[[str], Path]:
         return p
 
     return make
+
+
+@pytest.fixture(scope="session")
+def release_check_set(data_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The released weights' fixed held-out check subset (:func:`uvilar.release.check_set`), made once."""
+    from uvilar.release import check_set
+
+    return check_set(data_dir, tmp_path_factory.mktemp("release-check"))

@@ -89,7 +89,7 @@ def test_demo_script_says_where_its_data_is_missing(tmp_path: Path) -> None:
     assert f"{tmp_path}/osm/monaco-2016.osm.pbf is missing; pass --data-root DIR" in r.stderr
     r = subprocess.run(["bash", str(REPO / "scripts" / "demo.sh"), "--bogus"], env=env, capture_output=True,
                        text=True, timeout=60)
-    assert r.returncode == 2 and "usage: bash scripts/demo.sh [--data-root DIR]" in r.stderr
+    assert r.returncode == 2 and "usage: bash scripts/demo.sh [--quick|--full] [--data-root DIR]" in r.stderr
 
 
 def test_uvilar_demo_passes_its_options_to_write_report(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
@@ -106,10 +106,10 @@ def test_uvilar_demo_passes_its_options_to_write_report(tmp_path: Path, monkeypa
     monkeypatch.setattr(uvilar.report, "write_report", fake_report)
     rc = main(["demo", "--set", str(tmp_path / "set"), "--pred", "U-ViLAR=a/pred", "--pred", "base=b=c",
                "--track", "U-ViLAR + EKF=t", "--out", str(tmp_path / "r"), "--title", "T", "--note", "n1",
-               "--note", "n2"])
+               "--note", "n2", "--metrics-note", "m1"])
     assert rc == 0 and capsys.readouterr().out.strip() == str(tmp_path / "r" / "report.md")
     assert seen == {"out": tmp_path / "r", "set_dir": tmp_path / "set", "preds": {"U-ViLAR": "a/pred", "base": "b=c"},
-                    "title": "T", "notes": ["n1", "n2"], "tracks": {"U-ViLAR + EKF": "t"}}
+                    "title": "T", "notes": ["n1", "n2"], "tracks": {"U-ViLAR + EKF": "t"}, "metrics_notes": ["m1"]}
 
 
 def test_uvilar_demo_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -122,3 +122,12 @@ def test_uvilar_demo_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureF
     err = capsys.readouterr().err
     assert err.startswith("uvilar: error: ") and err.count("\n") == 1 and "Traceback" not in err
     assert not (tmp_path / "r").exists()
+
+
+def test_the_sigma_multiple_makes_the_median_ellipse_readable_and_stays_1_when_it_already_is() -> None:
+    from uvilar.report import SIGMA_MULTIPLES, sigma_multiple
+
+    assert sigma_multiple([1.0, 2.0, 0.8], 16.0) == 1  # 1 m σ in a 16 m window is already visible
+    assert sigma_multiple([0.1, 0.12, 0.15], 16.0) == 10  # 0.12 m × 10 ≥ 4 % of 16 m
+    assert sigma_multiple([0.001], 16.0) == SIGMA_MULTIPLES[-1]
+    assert sigma_multiple([float("nan"), 0.0], 16.0) == 1

@@ -87,6 +87,7 @@ def test_the_wheel_carries_the_package_data(tmp_path: Path) -> None:
     (wheel,) = tmp_path.glob("uvilar-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
     for path in ("uvilar/sim/calibration/kitti.json", "uvilar/sim/calibration/nuscenes.json",
-                 "uvilar/maps/taxonomies/osm-navigation.json", "uvilar/py.typed"):
+                 "uvilar/maps/taxonomies/osm-navigation.json", "uvilar/py.typed", "uvilar/weights/index.json",
+                 "uvilar/weights/uvilar-demo.pt", "uvilar/weights/uvilar-demo.md"):
         assert path in names, path
     assert any(n.endswith(".dist-info/licenses/LICENSE") or n.endswith(".dist-info/LICENSE") for n in names)

@@ -27,6 +27,7 @@ from uvilar.datasets.samples import SampleSet, poses_array, read_sample_set
 from uvilar.engine.infer import read_predictions
 from uvilar.errors import UvilarError
 from uvilar.figures import new_figure, save_figure
+from uvilar.io import read_image
 from uvilar.maps.colours import blend_classes, class_colours
 from uvilar.maps.store import TileStore, open_store
 from uvilar.metrics import THRESHOLDS, pose_errors, summarize, uncertainty_correlation
@@ -176,13 +177,31 @@ def map_figure(ss: SampleSet, store: TileStore, path: Path, max_panel_px: int = 
     return panels
 
 
-def _ellipse(ax: Any, centre: NDArray[np.float64], sigma: Sequence[float], yaw: float, colour: str) -> None:
+SIGMA_MULTIPLES = (1, 2, 3, 5, 10, 20)
+
+
+def sigma_multiple(sigmas_m: Sequence[float], window_m: float, min_fraction: float = 0.04) -> int:
+    """The smallest of :data:`SIGMA_MULTIPLES` at which the median σ drawn as an ellipse of ±k·σ has a
+    radius of at least ``min_fraction`` of the window: small σ would otherwise vanish under the arrows."""
+    finite = [s for s in sigmas_m if math.isfinite(s) and s > 0]
+    if not finite:
+        return 1
+    median = float(np.median(finite))
+    for k in SIGMA_MULTIPLES:
+        if k * median >= min_fraction * window_m:
+            return k
+    return SIGMA_MULTIPLES[-1]
+
+
+def _ellipse(ax: Any, centre: NDArray[np.float64], sigma: Sequence[float], yaw: float, colour: str,
+             k: int = 1) -> None:
     from matplotlib.patches import Ellipse
 
     sx, sy = float(sigma[0]), float(sigma[1])
-    # σ are along the crop (prior) frame's axes; 2σ wide = ±1σ
-    ax.add_patch(Ellipse((float(centre[0]), float(centre[1])), 2 * sx, 2 * sy, angle=float(np.degrees(yaw)),
-                         fill=False, color=colour, lw=1.5))
+    # σ are along the crop (prior) frame's axes; 2kσ wide = ±kσ
+    for fill, alpha in ((True, 0.18), (False, 1.0)):
+        ax.add_patch(Ellipse((float(centre[0]), float(centre[1])), 2 * k * sx, 2 * k * sy,
+                             angle=float(np.degrees(yaw)), fill=fill, color=colour, lw=1.8, alpha=alpha))
 
 
 def _arrow(ax: Any, p: NDArray[np.float64], colour: str, label: str, length: float = 4.0) -> None:
@@ -195,19 +214,25 @@ def _centred(pose: NDArray[np.float64], origin: NDArray[np.float64]) -> NDArray[
 
 
 def frames_figure(ss: SampleSet, preds: Mapping[str, Mapping[str, Mapping[str, Any]]], store: TileStore, path: Path,
-                count: int = 3, window_m: float = 24.0) -> list[str]:
-    """Held-out frames: the camera image and the map with GT, prior and each model's prediction ± 1σ."""
+                  count: int = 3, window_m: float = 16.0) -> tuple[list[str], int]:
+    """Held-out frames: the camera image and the map with GT, prior and each model's prediction ± k·σ
+    (one legend for all panels); returns the frames drawn and k (:func:`sigma_multiple`)."""
+    from matplotlib.lines import Line2D
+
     common = [fid for fid in next(iter(preds.values())) if all(fid in p for p in preds.values())]
     if not common:
         raise UvilarError("the prediction directories share no frame; evaluate the models on the same split")
     picks = [common[int(k)] for k in np.linspace(0, len(common) - 1, min(count, len(common)))]
     by_id = {s.frame.frame_id: s for s in ss.samples}
-    fig = new_figure(figsize=(13, 4.6 * len(picks)))
+    k_sigma = sigma_multiple([float(v) for rows in preds.values() for fid in picks for v in rows[fid]["sigma"][:2]],
+                             window_m)
+    fig = new_figure(figsize=(13, 4.6 * len(picks) + 0.6))
     axes = fig.subplots(len(picks), 2, squeeze=False, gridspec_kw={"width_ratios": [2.2, 1]})
+    colours = {name: COLOURS[k % len(COLOURS)] for k, name in enumerate(preds)}
     for row, fid in enumerate(picks):
         s = by_id[fid]
         cam = s.frame.cameras[0]
-        img = cv2.imread(str(ss.image_path(cam)), cv2.IMREAD_COLOR)
+        img = read_image(ss.image_path(cam))
         axes[row, 0].imshow(cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if img is not None else np.zeros((8, 8, 3)))
         axes[row, 0].set_title(f"{fid} — {cam.name}")
         axes[row, 0].axis("off")
@@ -217,18 +242,22 @@ def frames_figure(ss: SampleSet, preds: Mapping[str, Mapping[str, Mapping[str, A
         ax.imshow(_north_up(store, gt[0], gt[1], window_m, store.resolution_m), extent=(-half, half, -half, half))
         _arrow(ax, _centred(gt, gt), "tab:green", "ground truth")
         _arrow(ax, _centred(s.prior_pose, gt), "tab:orange", "prior")
-        for k, (name, rows) in enumerate(preds.items()):
+        for name, rows in preds.items():
             r = rows[fid]
             p = _centred(np.asarray(r["pose_world"], np.float64), gt)
-            _arrow(ax, p, COLOURS[k % len(COLOURS)], name)
-            _ellipse(ax, p, r["sigma"], float(s.prior_pose[2]), COLOURS[k % len(COLOURS)])
+            _ellipse(ax, p, r["sigma"], float(s.prior_pose[2]), colours[name], k_sigma)
+            _arrow(ax, p, colours[name], name)
         ax.set_xlim(-half, half)
         ax.set_ylim(-half, half)
-        ax.set_title("map (north up, m); ellipses: predicted ±1σ")
-        if row == 0:
-            ax.legend(loc="lower left", fontsize=7)
+        ax.set_title(f"map, north up (m); ellipses: predicted ±{k_sigma}σ")
+    handles = [Line2D([], [], color="tab:green", lw=4, label="ground truth"),
+               Line2D([], [], color="tab:orange", lw=4, label="prior (input)")]
+    handles += [Line2D([], [], color=c, lw=4, label=f"{n} (ellipse ±{k_sigma}σ)") for n, c in colours.items()]
+    fig.legend(handles=handles, loc="upper center", ncol=min(len(handles), 4), fontsize=9, frameon=False,
+               bbox_to_anchor=(0.5, 1.0))
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.5 / (4.6 * len(picks) + 0.6)))
     _save(fig, path)
-    return picks
+    return picks, k_sigma
 
 
 def drive_figure(preds: Mapping[str, Sequence[Mapping[str, Any]]], path: Path) -> str:
@@ -293,9 +322,10 @@ def tracking_section(tracks: Mapping[str, str | Path], out: Path) -> list[str]:
 
 def write_report(out_dir: str | Path, set_dir: str | Path, preds: Mapping[str, str | Path], *,
                  title: str = "U-ViLAR demo", notes: Sequence[str] = (),
-                 tracks: Mapping[str, str | Path] | None = None) -> Path:
+                 tracks: Mapping[str, str | Path] | None = None, metrics_notes: Sequence[str] = ()) -> Path:
     """Write ``report.md`` and its figures to ``out_dir``; returns the report's path. ``tracks``:
-    tracking runs (name → ``uvilar track`` directory) for a sequential-localization section."""
+    tracking runs (name → ``uvilar track`` directory) for a sequential-localization section;
+    ``metrics_notes``: lines under the metric table (what the comparison means, its budget)."""
     ss = read_sample_set(set_dir)  # before the report folder is made: a wrong --set leaves nothing behind
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -313,21 +343,24 @@ def write_report(out_dir: str | Path, set_dir: str | Path, preds: Mapping[str, s
     summaries["prior (input)"] = summarize(pose_errors([r["prior_pose"] for r in first],
                                                        [r["gt_pose_world"] for r in first]))
     map_figure(ss, store, out / "map.png")
-    picks = frames_figure(ss, {n: {r["frame_id"]: r for r in rs} for n, rs in rows.items()}, store, out / "frames.png")
+    picks, k_sigma = frames_figure(ss, {n: {r["frame_id"]: r for r in rs} for n, rs in rows.items()}, store, out / "frames.png")
     seq = drive_figure(rows, out / "drive.png")
     m = ss.manifest
     lines = [f"# {title}", "", *notes, "",
              f"Sample set `{ss.path}`: {m['num_samples']} frames, splits {m['splits']}, rig "
              f"{m['source'].get('rig')}, noise `{m['noise']['name']}` (±{ss.search_radius_m:g} m, "
              f"±{ss.search_yaw_deg:g}°), map crop {ss.crop_size_m:g} m.", "",
-             "## Metrics on the held-out drives", "", compare_table(summaries),
+             "## Metrics on the held-out drives", "", compare_table(summaries), *metrics_notes,
+             *([""] if metrics_notes else []),
              "## Does the predicted uncertainty follow the error?", "",
              "Spearman rank correlation between the predicted σ and the actual error, per frame "
              "(1 = perfectly ordered, 0 = unrelated):", "",
              "| model | position (σ_xy vs error) | orientation (σ_yaw vs error) |", "|---|---|---|"]
     lines += [f"| {n} | {c['position']:.2f} | {c['orientation']:.2f} |" for n, c in corr.items()]
     lines += ["", "## The map and the drives", "", "![map](map.png)", "",
-              "## Held-out frames", "", f"Frames {', '.join(f'`{p}`' for p in picks)}:", "", "![frames](frames.png)", "",
+              "## Held-out frames", "", f"Frames {', '.join(f'`{p}`' for p in picks)}; each model's ellipse is its "
+              f"predicted ±{k_sigma}σ (σ × {k_sigma}, so that the smallest read at this scale):", "",
+              "![frames](frames.png)", "",
               "## Error and uncertainty along a drive", "", f"`{seq}`:", "", "![drive](drive.png)", ""]
     if tracks:
         lines += tracking_section(tracks, out)
