@@ -171,8 +171,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         out = args.out or str(Path(source).with_suffix("")) + f"-{args.split}-pred"
         pred = _infer(args, out, figures=0)
     else:
-        if args.checkpoint or args.model or args.data or args.runtime:
-            raise UsageError("give either PRED or --checkpoint / --model with --data, not both")
+        if args.checkpoint or args.model or args.runtime:
+            raise UsageError("give either PRED (with --data SET if the set has moved) or --checkpoint / --model "
+                             "with --data, not both")
         if args.store or args.data_root or args.set:
             raise UsageError("--store, --data-root and --set apply when predicting (--checkpoint with --data), "
                              "not to an existing PRED")
@@ -180,7 +181,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             raise UsageError("--images applies when predicting (--checkpoint with --data); "
                              "PRED records the mode it was predicted with")
         pred = Path(args.pred)
-    summary = evaluate_predictions(pred)
+    # the ground truth is the set's: PRED's recorded set, or --data where the set is now
+    summary = evaluate_predictions(pred, data=args.data if args.pred is not None else None)
     mode = json.loads((pred / "evaluation.json").read_text()).get("images", "real")
     if mode != "real":
         print(f"images: {mode} (image-blind control)")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -49,6 +50,17 @@ def test_train_then_evaluate_a_sample_set(sample_set: Path, tiny_yaml: Path, tmp
     assert len(list((pred / "figures").glob("*.png"))) == 1
     assert main(["evaluate", str(pred)]) == 0
     assert (pred / "drive.png").is_file()
+    assert meta["data"] == str(sample_set.resolve())  # recorded absolute: PRED evaluates from anywhere
+
+    # the set moved: PRED is scored against its ground truth where it is now (--data), and only there
+    moved = tmp_path / "moved-set"
+    shutil.copytree(sample_set, moved)
+    meta["data"] = str(tmp_path / "gone")
+    (pred / "meta.json").write_text(json.dumps(meta))
+    assert main(["evaluate", str(pred)]) == 1
+    capsys.readouterr()
+    assert main(["evaluate", str(pred), "--data", str(moved)]) == 0
+    assert json.loads((pred / "evaluation.json").read_text())["summary"]["num_frames"] == 2
 
 
 def test_train_on_synthetic_data_spec(tiny_yaml: Path, tmp_path: Path) -> None:

@@ -38,6 +38,7 @@ same but ``stage_pose`` (the graph returns the pose, σ and uncertainty only), a
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -96,9 +97,16 @@ def run_infer(
         rows = predict_dataset(model, dataset, collate, batch_size=batch_size, device=device, quiet=quiet,
                                on_batch=drawn.on_batch if drawn else None)
         warn_non_finite(rows)
-        meta = {**info["meta"], "data": data, "split": split, "device": device, "images": images,
+        meta = {**info["meta"], "data": recorded_data(data), "split": split, "device": device, "images": images,
                 "images_seed": images_seed if images == "shuffle" else None}
         return write_predictions(rows, out, meta, force=force, extra_writer=drawn.write if drawn else None)
+
+
+def recorded_data(data: str | Path) -> str:
+    """``--data`` as PRED/meta.json records it: a sample set's absolute path (``uvilar evaluate PRED`` finds
+    the set's ground truth from any directory), ``synthetic:N`` as given."""
+    text = str(data)
+    return text if text.startswith("synthetic:") else os.path.abspath(text)
 
 
 def load_inference_model(checkpoint: str | Path | None, model_path: str | Path | None, runtime: str, device: str,

@@ -219,7 +219,12 @@ def run_tracking(checkpoint: str | Path | None, data: str | Path, split: str, ou
     import json
 
     from uvilar.engine.data import open_dataset
-    from uvilar.engine.infer import check_data, load_inference_model, write_predictions
+    from uvilar.engine.infer import (
+        check_data,
+        load_inference_model,
+        recorded_data,
+        write_predictions,
+    )
     from uvilar.engine.outputs import check_replaceable_predictions, prediction_lock
     from uvilar.tracking.metrics import format_tracking, tracking_summary
     from uvilar.tracking.plot import plot_tracking_run
@@ -256,6 +261,6 @@ def run_tracking(checkpoint: str | Path | None, data: str | Path, split: str, ou
                 drives_with_gt = {r["drive"] for r in scored}
                 plot_tracking_run([r for r in scored if r["drive"] in drives_with_gt], root / "figures", figures)
 
-        meta = {**info["meta"], "data": str(data), "split": split, "device": device, "images": "real",
+        meta = {**info["meta"], "data": recorded_data(data), "split": split, "device": device, "images": "real",
                 "tracking": config.to_dict()}
         return write_predictions(rows, out, meta, force=force, extra_writer=extra)
