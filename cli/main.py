@@ -19,11 +19,13 @@ from __future__ import annotations
 import argparse
 import errno
 import importlib
+import logging
 import os
 import re
 import sys
 import traceback
 from collections.abc import Sequence
+from typing import Any
 
 from uvilar import __version__
 from uvilar.errors import UsageError, UvilarError
@@ -54,6 +56,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"uvilar {__version__}")
     parser.add_argument("--debug", action="store_true", help=DEBUG_HELP)
+    parser.add_argument("-v", "--verbose", action="count", default=0, dest="log_verbose",
+                        help="more messages: -v informational, -vv debugging")
+    parser.add_argument("-q", "--quiet", action="store_true", dest="log_quiet",
+                        help="errors only: no warnings, no progress bars (as each command's own -q)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in GROUPS:
         importlib.import_module(name).register(sub)
@@ -114,6 +120,35 @@ def _quiet_stdout() -> None:
         pass
 
 
+class _StderrHandler(logging.StreamHandler):  # type: ignore[type-arg]
+    """Log records on whatever ``sys.stderr`` is when they are emitted (tests swap it)."""
+
+    @property
+    def stream(self) -> Any:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value: Any) -> None:
+        pass
+
+
+class _Prefixed(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        return f"uvilar: {record.levelname.lower()}: {record.getMessage()}"
+
+
+def setup_logging(verbose: int = 0, quiet: bool = False) -> None:
+    """The library's loggers (``uvilar.*``, each ``logging.getLogger(__name__)``) to stderr as
+    ``uvilar: warning: …``; ``-v`` adds info, ``-vv`` debug, ``-q`` leaves errors only."""
+    log = logging.getLogger("uvilar")
+    if not any(isinstance(h, _StderrHandler) for h in log.handlers):
+        handler = _StderrHandler()
+        handler.setFormatter(_Prefixed())
+        log.addHandler(handler)
+    log.setLevel(logging.ERROR if quiet else logging.DEBUG if verbose >= 2 else
+                 logging.INFO if verbose == 1 else logging.WARNING)
+
+
 def _fail(message: str, code: int, debug: bool) -> int:
     if debug:
         traceback.print_exc()
@@ -126,6 +161,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         parser = build_parser()
         args = parser.parse_args(join_negative_values(parser, sys.argv[1:] if argv is None else argv))
+        setup_logging(args.log_verbose, args.log_quiet)
+        if args.log_quiet and hasattr(args, "quiet"):
+            args.quiet = True  # `uvilar -q COMMAND` as `uvilar COMMAND -q`: no progress bars either
         func = getattr(args, "func", None)
         if func is None:
             parser.print_help()

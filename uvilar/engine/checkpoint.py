@@ -37,7 +37,7 @@ FORMAT = "uvilar-checkpoint/1"
 # weights come from a checkpoint (the file may not exist on this machine)
 FILE_INIT_KEYS = ("pretrained_backbone",)
 
-_log = logging.getLogger("uvilar.engine")
+_log = logging.getLogger(__name__)
 _warned: set[str] = set()
 
 

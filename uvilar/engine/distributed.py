@@ -27,7 +27,7 @@ import torch
 import torch.distributed as dist
 from numpy.typing import NDArray
 
-_log = logging.getLogger("uvilar.engine")
+_log = logging.getLogger(__name__)
 
 ModuleT = TypeVar("ModuleT", bound=torch.nn.Module)
 

@@ -38,8 +38,8 @@ same but ``stage_pose`` (the graph returns the pose, σ and uncertainty only), a
 from __future__ import annotations
 
 import json
+import logging
 import os
-import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -54,6 +54,8 @@ from uvilar.batch import Batch, gt_mask, to_world
 from uvilar.engine.outputs import PREDICTIONS_FORMAT
 from uvilar.errors import UvilarError
 from uvilar.model.contract import LocalizationModel
+
+_log = logging.getLogger(__name__)
 
 FORMAT = PREDICTIONS_FORMAT
 
@@ -169,12 +171,12 @@ def check_data(model: LocalizationModel, info: dict[str, Any], dataset: Dataset[
 
 
 def warn_non_finite(rows: list[dict[str, Any]]) -> None:
-    """One warning line on stderr when some frames' pose or σ is NaN / inf (never silently)."""
+    """One warning (the ``uvilar.engine.infer`` logger) when some frames' pose or σ is NaN / inf (never silently)."""
     bad = [r["frame_id"] for r in rows
            if not (np.all(np.isfinite(r["pose_world"])) and np.all(np.isfinite(r["sigma"])))]
     if bad:
-        print(f"warning: {len(bad)} of {len(rows)} frames have a non-finite pose or σ (e.g. {bad[0]}); check their "
-              "priors, images and map crops", file=sys.stderr)
+        _log.warning("%d of %d frames have a non-finite pose or σ (e.g. %s); check their priors, images and map crops",
+                     len(bad), len(rows), bad[0])
 
 
 @torch.no_grad()

@@ -99,7 +99,7 @@ from uvilar.model.registry import build_model, get_model_class
 # train keys that do not change what a run learns: a resumed run may change them
 RESUME_FREE_KEYS = ("train.num_workers", "train.checkpoint_every_steps", "train.keep_last_k", "train.logger")
 
-_log = logging.getLogger("uvilar.engine")
+_log = logging.getLogger(__name__)
 
 
 class EpochSampler(Sampler[int]):

@@ -35,7 +35,7 @@ from uvilar.maps.taxonomy import ClassInfo
 if TYPE_CHECKING:
     from nuscenes.map_expansion.map_api import NuScenesMap
 
-_log = logging.getLogger("uvilar.maps.nuscenes")
+_log = logging.getLogger(__name__)
 _CENTRELINE_BATCH = 256  # lanes per discretize_lanes call: bounded memory on 100k-lane maps
 
 

@@ -1,0 +1,43 @@
+"""One logging convention: library loggers are named after their modules, and the CLI prints their
+records on stderr as ``uvilar: LEVEL: message``, with global -v / -q."""
+
+from __future__ import annotations
+
+import logging
+import re
+from pathlib import Path
+
+import pytest
+
+from cli.main import main
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_library_loggers_are_named_after_their_modules() -> None:
+    for path in [*(REPO / "uvilar").rglob("*.py"), *(REPO / "cli").rglob("*.py")]:
+        for name in re.findall(r"getLogger\(([^)]*)\)", path.read_text()):
+            assert name in ("__name__", '"uvilar"'), f"{path}: getLogger({name})"
+
+
+@pytest.mark.parametrize(("flags", "shown"), [([], {"warning"}), (["-v"], {"warning", "info"}),
+                                              (["-vv"], {"warning", "info", "debug"}), (["-q"], set())])
+def test_the_cli_prefixes_library_records_and_obeys_v_and_q(flags: list[str], shown: set[str],
+                                                           monkeypatch: pytest.MonkeyPatch,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    import cli.release
+
+    def noisy(args: object) -> int:
+        log = logging.getLogger("uvilar.engine.infer")
+        log.debug("a debug line")
+        log.info("an info line")
+        log.warning("a warning line")
+        return 0
+
+    monkeypatch.setattr(cli.release, "cmd_list", noisy)
+    assert main([*flags, "release", "list"]) == 0
+    err = capsys.readouterr().err
+    for level, text in (("debug", "a debug line"), ("info", "an info line"), ("warning", "a warning line")):
+        assert (f"uvilar: {level}: {text}" in err) == (level in shown), (flags, err)
+    main(["release", "list"])  # the next command starts from the default again
+    assert "uvilar: info:" not in capsys.readouterr().err
