@@ -6,7 +6,7 @@
 For each extract of ../shared/data/osm: wall time (median of --repeat builds, each in a
 fresh process with --force), km² of grid per second, peak RSS (the builder process and
 its largest worker), CPU seconds of the process tree (steadier than wall time on a busy
-machine), store size on disk and shards written, and the stage breakdown (CPU seconds of
+machine), store size on disk and shards written, and the stage breakdown (CPU seconds of the working thread in
 each stage, summed over the processes: read = the OSM file and tag matching, geometry =
 projection, clipping and buffering into the spill, raster = spill read-back and drawing,
 pyramid = the 2×/4×/8× levels, encode = zstd, shard index and file writes).

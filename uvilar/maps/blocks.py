@@ -58,9 +58,9 @@ def rasterize_block(task: BlockTask) -> dict[str, Any]:
     writer = BlockWriter(task.num_classes)
     raster = 0.0
     for k in sorted(by_class):
-        t = time.process_time()
+        t = time.thread_time()
         plane, box, cells = render_plane(by_class.pop(k), task.block_px, CHUNK_PX)
-        raster += time.process_time() - t
+        raster += time.thread_time() - t
         if box[0] >= box[1]:
             continue
         levels = writer.add(k, plane, box, cells)
@@ -87,8 +87,8 @@ def rasterize_block(task: BlockTask) -> dict[str, Any]:
 
 def spill_raw(raw: Any, settings: SpillSettings) -> tuple[SpilledBatch, float]:
     """Project a batch of raw features and cut it into blocks (the geometry stage, in a worker)."""
-    t = time.process_time()
-    return spill_batch(raw.features(), settings), time.process_time() - t
+    t = time.thread_time()
+    return spill_batch(raw.features(), settings), time.thread_time() - t
 
 
 PARENT_POLL_S = 0.5

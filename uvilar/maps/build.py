@@ -1,8 +1,12 @@
 """Build a tile store from any feature source: spill → rasterize block by block → zarr.
 
 1. Stream the source's features into per-block spill files (bounded memory).
+   An OSM source hands over unprojected batches (libosmium's WKB): this process reads, the
+   worker processes project, clip and buffer them (:mod:`uvilar.maps.blocks`), and the batches
+   are appended in the source's order, so the spill is the same for any number of workers.
 2. Rasterize each block (= one zarr shard, ``SHARD_PX`` square, all classes) and write
-   it; blocks are independent, so they run in worker processes (``workers``) or as
+   it, class by class, touching only what was drawn (each class's drawn box and chunks: no
+   emptiness scans); blocks are independent, so they run in worker processes (``workers``) or as
    tasks on a Dask distributed cluster (``scheduler``), each writing disjoint shards.
 3. Mark the store complete and move it into place.
 
@@ -86,7 +90,8 @@ class BuildResult:
     reused: bool
     seconds: float
     metadata: StoreMetadata
-    # CPU seconds spent in each stage (``STAGES``), summed over the processes; empty when reused
+    # CPU seconds spent in each stage (``STAGES``; the working thread's, so that a Dask worker's own
+    # threads are not counted), summed over the processes; empty when reused
     stage_seconds: dict[str, float] = field(default_factory=dict)
 
 
@@ -164,12 +169,12 @@ def _spill(source: FeatureSource, spill_dir: Path, resolution_m: float, block_px
     raw_batches = getattr(source, "raw_batches", None)
     with tqdm(desc="read features", unit=" feat", disable=quiet, dynamic_ncols=True) as bar:
         if raw_batches is None:
-            t = time.process_time()
+            t = time.thread_time()
             for feat in source.features():
                 spiller.add(feat)
                 bar.update(1)
             spiller.flush()
-            seconds["read"] = seconds.get("read", 0.0) + time.process_time() - t
+            seconds["read"] = seconds.get("read", 0.0) + time.thread_time() - t
         else:
             _spill_raw(raw_batches(batch_features=SPILL_BATCH), spiller, pool, bar, seconds)
     if not spiller.blocks:
@@ -203,11 +208,11 @@ def _spill_raw(batches: Iterator[Any], spiller: Spiller, pool: ProcessPoolExecut
         bar.update(n)
 
     t_read = 0.0
-    t = time.process_time()
+    t = time.thread_time()
     sizes: deque[int] = deque()
     try:
         for raw in batches:
-            t_read += time.process_time() - t
+            t_read += time.thread_time() - t
             if pool is None:
                 take(spill_raw(raw, spiller.settings), len(raw))
             else:
@@ -215,7 +220,7 @@ def _spill_raw(batches: Iterator[Any], spiller: Spiller, pool: ProcessPoolExecut
                 sizes.append(len(raw))
                 while len(pending) >= in_flight:
                     take(pending.popleft().result(), sizes.popleft())
-            t = time.process_time()
+            t = time.thread_time()
         while pending:
             take(pending.popleft().result(), sizes.popleft())
     except BrokenProcessPool:

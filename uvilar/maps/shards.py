@@ -250,18 +250,18 @@ class BlockWriter:
 
     def add(self, k: int, plane: NDArray[np.uint8], box: Box | None = None,
             cells: NDArray[np.bool_] | None = None) -> dict[int, NDArray[np.uint8]]:
-        t = time.process_time()
+        t = time.thread_time()
         levels = plane_pyramid(plane, box)
         self.overview[k] = levels[OVERVIEW_FACTOR]
-        t1 = time.process_time()
+        t1 = time.thread_time()
         for f, encoder in self.encoders.items():
             encoder.add(k, levels[f], None if cells is None else level_cells(cells, f))
         self.seconds["pyramid"] += t1 - t
-        self.seconds["encode"] += time.process_time() - t1
+        self.seconds["encode"] += time.thread_time() - t1
         return levels
 
     def write(self, store_path: str | Path, row: int, col: int) -> bool:
-        t = time.process_time()
+        t = time.thread_time()
         shards = {f: e.finish() for f, e in self.encoders.items()}
         written = shards[1] is not None
         if written:
@@ -269,7 +269,7 @@ class BlockWriter:
                 if data is not None:
                     write_bytes_atomic(chunk_path(store_path, level_array_name(f), row, col), data)
             write_overview_chunk(store_path, row, col, self.overview)
-        self.seconds["encode"] += time.process_time() - t
+        self.seconds["encode"] += time.thread_time() - t
         return written
 
 
