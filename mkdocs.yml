@@ -91,6 +91,8 @@ nav:
           - Heading experiments: results/accuracy/heading-experiments.md
           - Tracking: results/tracking/results.md
           - Paper-scale configs: results/scale/results.md
+          - Deployment (ONNX, INT8): results/deploy/results.md
+          - Map builds: results/maps/README.md
   - Reference:
       - Command line: reference/cli.md
       - Python API:

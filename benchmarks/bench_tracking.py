@@ -51,7 +51,7 @@ VARIANTS = {  # name → (mode, loop)
 
 
 def uvilar(*args: str) -> None:
-    subprocess.run([sys.executable, "-m", "cli.main", *args], check=True, cwd=ROOT)
+    subprocess.run([sys.executable, "-m", "uvilar.cli.main", *args], check=True, cwd=ROOT)
 
 
 def simulate(store: Path, out: Path, noise: str, drives: int, frames: int, fps: float, seed: int) -> Path:

@@ -91,7 +91,7 @@ def register(sub: Any) -> None:
                    help="the folder the set's image paths are relative to (a set moved to another machine); "
                         "images outside it are refused")
     i.set_defaults(func=run_info)
-    from cli.simulate import register as register_simulate
+    from .simulate import register as register_simulate
 
     register_simulate(dsub)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import argparse
 
-from cli.model import data_location_args, parse_store_args, whole_number
 from uvilar.errors import UsageError
+
+from .model import data_location_args, parse_store_args, whole_number
 
 
 def _positive(text: str) -> float:

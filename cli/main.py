@@ -31,7 +31,7 @@ from uvilar import __version__
 from uvilar.errors import UsageError, UvilarError
 
 # command groups, in the order `uvilar --help` lists them
-GROUPS = ("cli.maps", "cli.datasets", "cli.model", "cli.export", "cli.track", "cli.demo", "cli.release")
+GROUPS = ("maps", "datasets", "model", "export", "track", "demo", "release")
 DEBUG_ENV = "UVILAR_DEBUG"
 EXIT_BROKEN_PIPE = 128 + 13  # as a shell reports a process ended by SIGPIPE
 
@@ -62,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="errors only: no warnings, no progress bars (as each command's own -q)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in GROUPS:
-        importlib.import_module(name).register(sub)
+        importlib.import_module(f".{name}", __package__).register(sub)
     for p in _leaf_parsers(parser):  # `uvilar train … --debug` works as well
         if "--debug" not in p._option_string_actions:
             p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=DEBUG_HELP)

@@ -10,9 +10,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn
 
-from cli import maps_nuscenes
 from uvilar.errors import UsageError
 from uvilar.system import usable_cpus
+
+from . import maps_nuscenes
 
 if TYPE_CHECKING:
     from uvilar.maps.build import BuildResult

@@ -67,7 +67,7 @@ def parse_store_args(items: list[str] | None) -> dict[str, str] | None:
     """``--store [KEY=]PATH`` items → {key: path} (a bare PATH: the set's only store), or None."""
     if not items:
         return None
-    from cli.datasets import _stores as parse_stores  # one parser for every --store
+    from .datasets import _stores as parse_stores  # one parser for every --store
 
     return parse_stores(items)
 

@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import math
 
-from cli.model import (
+from uvilar.errors import UsageError
+
+from .model import (
     data_location_args,
     device_arg,
     model_set_arg,
@@ -14,7 +16,6 @@ from cli.model import (
     parse_store_args,
     whole_number,
 )
-from uvilar.errors import UsageError
 
 
 def _fixed_sigma(text: str) -> tuple[float, float, float]:

@@ -1,7 +1,7 @@
 """MkDocs hooks (``hooks:`` in mkdocs.yml): the pages that are generated, so that they cannot drift.
 
 * ``reference/cli.md`` — every ``uvilar`` command's ``--help``, rendered from the argparse parser
-  that the CLI itself builds (``cli.main.build_parser``), at build time.
+  that the CLI itself builds (``uvilar.cli.main.build_parser``), at build time.
 * ``results/**`` — the benchmark results under ``benchmarks/results/`` (their Markdown tables and
   PNG figures), served from where they are in the repository rather than copied into ``docs/``.
 * ``<!-- uvilar-exports -->`` in a page — replaced by the table of the names ``import uvilar``
@@ -31,10 +31,10 @@ HELP_WIDTH = 100  # argparse wraps --help to the terminal; fix it so that the pa
 
 
 def _parser() -> argparse.ArgumentParser:
-    """The CLI's own parser (``uvilar.cli.main`` once the CLI lives in the package, ``cli.main`` before)."""
+    """The CLI's own parser (``uvilar.cli.main``: the repository's ``cli/`` folder, installed inside the package)."""
     if str(REPO) not in sys.path:
         sys.path.insert(0, str(REPO))
-    for name in ("uvilar.cli.main", "cli.main"):
+    for name in ("uvilar.cli.main",):
         try:
             module = importlib.import_module(name)
         except ModuleNotFoundError as e:
@@ -43,7 +43,7 @@ def _parser() -> argparse.ArgumentParser:
             raise
         parser: argparse.ArgumentParser = module.build_parser()
         return parser
-    raise RuntimeError("neither uvilar.cli.main nor cli.main can be imported: install uvilar (pip install -e .)")
+    raise RuntimeError("uvilar.cli.main cannot be imported: install uvilar (pip install -e .)")
 
 
 def _commands(parser: argparse.ArgumentParser, path: tuple[str, ...] = ()) -> list[tuple[tuple[str, ...], str, argparse.ArgumentParser]]:

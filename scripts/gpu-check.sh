@@ -111,7 +111,7 @@ ENV_OK=0
 import sys, torch
 print("python", sys.version.split()[0], "torch", torch.__version__, "cuda", torch.cuda.is_available(),
       torch.cuda.get_device_name(0) if torch.cuda.is_available() else "")
-import uvilar.engine.train, cli.main  # noqa: F401  (zarr, numcodecs, google-crc32c, donfig: see --fetch-wheels)
+import uvilar.engine.train, uvilar.cli.main  # noqa: F401  (zarr, numcodecs, google-crc32c, donfig: see --fetch-wheels)
 from uvilar.model.registry import available_models
 print("models", available_models())
 EOF
@@ -166,10 +166,10 @@ if [ "$ENV_OK" = 1 ]; then
 
   # 5. a short training at the paper image size on a synthetic six-camera set (64 m crops, ±4 m / ±4°)
   if [ "$DRY" = 1 ]; then
-    part train 400 "$PY" -m cli.main train --data synthetic:2:6 --config "$FINE" --out "$SCRATCH/train" --device cpu \
+    part train 400 "$PY" -m uvilar train --data synthetic:2:6 --config "$FINE" --out "$SCRATCH/train" --device cpu \
       --max-steps 1 --no-val -q --set train.batch_size=1 --set train.num_workers=0 --set 'data.image_size=[64,176]'
   else
-    part train 100 "$PY" -m cli.main train --data "synthetic:$(( FINE_B * 8 )):6" --config "$FINE" --out "$SCRATCH/train" \
+    part train 100 "$PY" -m uvilar train --data "synthetic:$(( FINE_B * 8 )):6" --config "$FINE" --out "$SCRATCH/train" \
       --device cuda --max-steps 30 --no-val -q --set train.num_workers=12 --set train.checkpoint_every_steps=1000 \
       --set train.warmup_steps=5
   fi

@@ -8,8 +8,7 @@ import re
 from pathlib import Path
 
 import pytest
-
-from cli.main import main
+from uvilar.cli.main import main
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -25,7 +24,7 @@ def test_library_loggers_are_named_after_their_modules() -> None:
 def test_the_cli_prefixes_library_records_and_obeys_v_and_q(flags: list[str], shown: set[str],
                                                            monkeypatch: pytest.MonkeyPatch,
                                                            capsys: pytest.CaptureFixture[str]) -> None:
-    import cli.release
+    import uvilar.cli.release
 
     def noisy(args: object) -> int:
         log = logging.getLogger("uvilar.engine.infer")
@@ -34,7 +33,7 @@ def test_the_cli_prefixes_library_records_and_obeys_v_and_q(flags: list[str], sh
         log.warning("a warning line")
         return 0
 
-    monkeypatch.setattr(cli.release, "cmd_list", noisy)
+    monkeypatch.setattr(uvilar.cli.release, "cmd_list", noisy)
     assert main([*flags, "release", "list"]) == 0
     err = capsys.readouterr().err
     for level, text in (("debug", "a debug line"), ("info", "an info line"), ("warning", "a warning line")):

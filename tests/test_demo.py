@@ -94,8 +94,9 @@ def test_demo_script_says_where_its_data_is_missing(tmp_path: Path) -> None:
 
 def test_uvilar_demo_passes_its_options_to_write_report(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    from uvilar.cli.main import main
+
     import uvilar.report
-    from cli.main import main
 
     seen: dict[str, object] = {}
 
@@ -113,7 +114,7 @@ def test_uvilar_demo_passes_its_options_to_write_report(tmp_path: Path, monkeypa
 
 
 def test_uvilar_demo_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from cli.main import main
+    from uvilar.cli.main import main
 
     assert main(["demo", "--set", str(tmp_path), "--pred", "no-equals", "--out", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err

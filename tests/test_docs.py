@@ -13,8 +13,7 @@ import sys
 from pathlib import Path
 
 import pytest
-
-from cli.main import build_parser
+from uvilar.cli.main import build_parser
 
 REPO = Path(__file__).resolve().parents[1]
 README = REPO / "README.md"
@@ -89,7 +88,7 @@ def test_every_documented_command_line_parses() -> None:
     import io
     import shlex
 
-    from cli.main import join_negative_values
+    from uvilar.cli.main import join_negative_values
 
     parser = build_parser()
     lines = _documented_commands()

@@ -13,8 +13,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+from uvilar.cli.main import main
 
-from cli.main import main
 from uvilar.errors import MissingDependencyError, UvilarError, require
 
 REPO = Path(__file__).resolve().parents[1]
@@ -117,7 +117,7 @@ for name in {OPTIONAL!r}:
     sys.modules[name] = None
 import matplotlib
 import uvilar, uvilar.maps.nuscenes, uvilar.datasets.nuscenes, uvilar.maps.build, uvilar.report
-from cli.main import main
+from uvilar.cli.main import main
 try:
     main(["--help"])
 except SystemExit as e:

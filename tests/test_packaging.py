@@ -91,3 +91,35 @@ def test_the_wheel_carries_the_package_data(tmp_path: Path) -> None:
                  "uvilar/weights/uvilar-demo.pt", "uvilar/weights/uvilar-demo.md"):
         assert path in names, path
     assert any(n.endswith(".dist-info/licenses/LICENSE") or n.endswith(".dist-info/LICENSE") for n in names)
+    # the command line installs inside the package: no top-level `cli` to collide with another distribution's
+    assert "uvilar/cli/main.py" in names and not any(n.startswith("cli/") for n in names)
+    (entry_points,) = (n for n in names if n.endswith(".dist-info/entry_points.txt"))
+    assert "uvilar = uvilar.cli.main:main" in zipfile.ZipFile(wheel).read(entry_points).decode()
+
+    # installed into a fresh venv (its dependencies borrowed from this one), away from the checkout
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
+    site = next((venv / "lib").glob("python3.*/site-packages"))
+    r = subprocess.run([sys.executable, "-m", "pip", "--python", str(venv / "bin" / "python"), "install", "--quiet",
+                        "--no-deps", "--disable-pip-version-check", str(wheel)], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    ours = [p for p in sys.path if p.endswith("site-packages")]
+    (site / "deps.pth").write_text("\n".join(ours) + "\n")  # plain paths: the checkout's editable finder stays out
+    probe = ("import importlib.util, uvilar, uvilar.cli.main; print(importlib.util.find_spec('cli'), "
+             "uvilar.__file__)")
+    r = subprocess.run([str(venv / "bin" / "python"), "-c", probe], capture_output=True, text=True, cwd=tmp_path,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    spec, location = r.stdout.split()
+    assert spec == "None" and location.startswith(str(site)), r.stdout
+    r = subprocess.run([str(venv / "bin" / "uvilar"), "--version"], capture_output=True, text=True, cwd=tmp_path,
+                       timeout=120)
+    assert r.returncode == 0 and r.stdout.strip().startswith("uvilar "), r.stderr[-2000:]
+
+
+def test_the_listed_packages_are_every_package_folder() -> None:
+    listed = set(PYPROJECT["tool"]["setuptools"]["packages"])
+    found = {".".join(p.parent.relative_to(REPO).parts) for p in (REPO / "uvilar").rglob("__init__.py")}
+    assert listed == found | {"uvilar.cli"}, "pyproject.toml's [tool.setuptools] packages must list every package"
+    assert PYPROJECT["tool"]["setuptools"]["package-dir"]["uvilar.cli"] == "cli"

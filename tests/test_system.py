@@ -10,8 +10,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 import pytest
+from uvilar.cli.main import build_parser, main
 
-from cli.main import build_parser, main
 from uvilar.system import usable_cpus
 
 # four roads about 600 m apart: four 512 m blocks at 0.25 m/px

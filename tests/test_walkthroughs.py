@@ -27,8 +27,8 @@ import numpy as np
 import pytest
 import yaml
 from pyproj import Transformer
+from uvilar.cli.main import main
 
-from cli.main import main
 from uvilar.datasets.samples import read_sample_set
 from uvilar.engine.config import load_run_config
 

@@ -1,7 +1,7 @@
-"""``python -m uvilar …`` runs the ``uvilar`` command."""
+"""``python -m uvilar …`` runs the ``uvilar`` command (``uvilar.cli.main``: the repository's ``cli/``
+folder, installed inside the package)."""
 
+import importlib
 import sys
 
-from cli.main import main
-
-sys.exit(main())
+sys.exit(importlib.import_module("uvilar.cli.main").main())

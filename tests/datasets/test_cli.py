@@ -7,8 +7,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+import uvilar.cli.main
 
-import cli.main
 from uvilar.datasets.samples import read_sample_set
 from uvilar.maps.store import TileStore
 
@@ -16,13 +16,13 @@ from uvilar.maps.store import TileStore
 @pytest.fixture(autouse=True)
 def only_datasets_group(monkeypatch: pytest.MonkeyPatch) -> None:
     # other command groups are tested with their own packages
-    monkeypatch.setattr(cli.main, "GROUPS", ("cli.datasets",))
+    monkeypatch.setattr(uvilar.cli.main, "GROUPS", ("uvilar.cli.datasets",))
 
 
 def test_prepare_nuscenes_and_info(nus_root: Path, onenorth_store: TileStore, tmp_path: Path,
                                    capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "nus"
-    rc = cli.main.main(["datasets", "prepare", "nuscenes", "--dataroot", str(nus_root), "--cameras", "all",
+    rc = uvilar.cli.main.main(["datasets", "prepare", "nuscenes", "--dataroot", str(nus_root), "--cameras", "all",
                         "--store", f"singapore-onenorth={onenorth_store.path}", "--noise", "reloc", "--seed", "4",
                         "--out", str(out), "--quiet"])
     text = capsys.readouterr().out
@@ -34,25 +34,25 @@ def test_prepare_nuscenes_and_info(nus_root: Path, onenorth_store: TileStore, tm
     assert not Path(ss.samples[0].frame.cameras[0].image_path).is_absolute()
 
     plot = tmp_path / "plot.png"
-    assert cli.main.main(["datasets", "info", str(out), "--plot", str(plot)]) == 0
+    assert uvilar.cli.main.main(["datasets", "info", str(out), "--plot", str(plot)]) == 0
     text = capsys.readouterr().out
     assert "5 in 2 sequences; splits {'mini_train': 4, 'mini_val': 1}" in text
     assert "noise       reloc seed 4" in text and plot.stat().st_size > 10_000
-    assert cli.main.main(["datasets", "info", str(out), "--json"]) == 0
+    assert uvilar.cli.main.main(["datasets", "info", str(out), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["cameras_per_frame"] == [6]
 
 
 def test_prepare_kitti_with_split_file(kitti_root: Path, kitti_store: TileStore, tmp_path: Path,
                                        capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "kitti"
-    rc = cli.main.main(["datasets", "prepare", "kitti", "--root", str(kitti_root), "--store", str(kitti_store.path),
+    rc = uvilar.cli.main.main(["datasets", "prepare", "kitti", "--root", str(kitti_root), "--store", str(kitti_store.path),
                         "--split-file", str(kitti_root / "split.txt"), "--out", str(out), "--quiet"])
     assert rc == 0
     ss = read_sample_set(out)
     assert ss.splits == {"split": 10} and ss.noise["name"] == "fixed"
     assert ss.noise["params"]["max_shift_m"] == 20.0 and ss.crop_size_m >= 2 * 20.0 * 2**0.5
     # rerunning without --overwrite is refused with exit status 1 and a hint
-    rc = cli.main.main(["datasets", "prepare", "kitti", "--root", str(kitti_root), "--store", str(kitti_store.path),
+    rc = uvilar.cli.main.main(["datasets", "prepare", "kitti", "--root", str(kitti_root), "--store", str(kitti_store.path),
                         "--out", str(out), "--quiet"])
     assert rc == 1 and "pass --overwrite" in capsys.readouterr().err
 
@@ -66,16 +66,16 @@ def test_prepare_custom_and_usage_errors(tmp_path: Path, kitti_store: TileStore,
     (tmp_path / "t.csv").write_text("image_path,fx,fy,cx,cy,x_m,y_m,yaw_deg\n"
                                     "a.png,50,50,30,20,458600,5429200,10\n"
                                     "a.png,50,50,30,20,0,0,10\n")
-    rc = cli.main.main(["datasets", "prepare", "custom", "--table", str(tmp_path / "t.csv"), "--store",
+    rc = uvilar.cli.main.main(["datasets", "prepare", "custom", "--table", str(tmp_path / "t.csv"), "--store",
                         str(kitti_store.path), "--noise", "gaussian", "--noise-param", "sigma_m=1",
                         "--out", str(tmp_path / "set"), "--quiet"])
     assert rc == 0 and "skipped 1 frames: outside_map 1" in capsys.readouterr().out
     assert read_sample_set(tmp_path / "set").noise["params"]["sigma_m"] == 1.0
-    rc = cli.main.main(["datasets", "prepare", "custom", "--table", str(tmp_path / "t.csv"), "--store",
+    rc = uvilar.cli.main.main(["datasets", "prepare", "custom", "--table", str(tmp_path / "t.csv"), "--store",
                         str(kitti_store.path), "--noise", "gaussian", "--noise-param", "sigma=1",
                         "--out", str(tmp_path / "set2"), "--quiet"])
     assert rc == 1 and "unknown gaussian parameter(s) ['sigma']" in capsys.readouterr().err
-    rc = cli.main.main(["datasets", "prepare", "custom", "--table", str(tmp_path / "t.csv"),
+    rc = uvilar.cli.main.main(["datasets", "prepare", "custom", "--table", str(tmp_path / "t.csv"),
                         "--out", str(tmp_path / "set3"), "--quiet"])
     assert rc == 2 and "pass at least one --store" in capsys.readouterr().err
     assert not (tmp_path / "set2").exists() and not (tmp_path / "set3").exists()
@@ -89,7 +89,7 @@ def test_stores_in_two_crss_are_refused(kitti_root: Path, kitti_store: TileStore
     (tmp_path / "t.csv").write_text("image_path,fx,fy,cx,cy,x_m,y_m,yaw_deg\na.png,50,50,30,20,458600,5429200,10\n")
     for source, what, args in (("kitti", "KITTI", ["--root", str(kitti_root)]),
                                ("custom", "custom-data", ["--table", str(tmp_path / "t.csv")])):
-        rc = cli.main.main(["datasets", "prepare", source, *args, *stores, "--out", str(tmp_path / source), "--quiet"])
+        rc = uvilar.cli.main.main(["datasets", "prepare", source, *args, *stores, "--out", str(tmp_path / source), "--quiet"])
         assert rc == 2
         assert f"{what} stores must share one CRS, got ['EPSG:25832', 'EPSG:32632']" in capsys.readouterr().err
         assert not (tmp_path / source).exists()

@@ -15,8 +15,8 @@ import pytest
 import torch
 import yaml
 from pyproj import Transformer
+from uvilar.cli.main import main
 
-from cli.main import main
 from uvilar.datasets.custom import custom_frames, recorded_prior_summary
 from uvilar.datasets.loader import LocalizationDataset, collate, require_ground_truth
 from uvilar.datasets.samples import read_sample_set

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from uvilar.cli.main import main
 
-from cli.main import main
 from uvilar.datasets.loader import collate
 from uvilar.deploy.export import graph_inputs
 from uvilar.deploy.runtime import OnnxModel

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from uvilar.cli.main import main
 
-from cli.main import main
 from uvilar.deploy.runtime import OnnxModel
 
 from .test_parity import frames

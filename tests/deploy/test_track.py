@@ -10,8 +10,8 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
+from uvilar.cli.main import main
 
-from cli.main import main
 from uvilar.maps.build import build_store
 from uvilar.maps.osm import OsmSource
 from uvilar.sim.simulate import SimulateConfig, simulate

@@ -7,8 +7,8 @@ import shutil
 from pathlib import Path
 
 import pytest
+from uvilar.cli.main import main
 
-from cli.main import main
 from uvilar.metrics import THRESHOLDS
 from uvilar.sim.synthetic import SyntheticLocalizationDataset, export_sample_set
 

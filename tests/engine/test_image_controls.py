@@ -8,8 +8,8 @@ from typing import Any
 
 import pytest
 import torch
+from uvilar.cli.main import main
 
-from cli.main import main
 from uvilar.batch import IMAGENET_MEAN, IMAGENET_STD
 from uvilar.datasets.loader import collate
 from uvilar.engine.data import ImageControlDataset, derangement, image_control

@@ -13,8 +13,8 @@ from typing import Any
 
 import pytest
 import torch
+from uvilar.cli.main import main
 
-from cli.main import main
 from uvilar.datasets.loader import collate
 from uvilar.engine.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
 from uvilar.engine.config import DataConfig, RunConfig, TrainConfig
@@ -113,7 +113,7 @@ def test_ddp_validates_a_shard_per_rank_with_the_metrics_of_one_process(tmp_path
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     run = tmp_path / "run"
     out = subprocess.run(
-        [str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "cli.main", "train", "--data", "synthetic:4",
+        [str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "uvilar.cli.main", "train", "--data", "synthetic:4",
          "--config", str(tiny_yaml), "--out", str(run), "--epochs", "1", "--batch-size", "1", "-q"],
         cwd=Path(__file__).resolve().parents[2], env=env, capture_output=True, text=True, timeout=300, check=False)
     assert out.returncode == 0, out.stderr[-2000:]

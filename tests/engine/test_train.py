@@ -212,7 +212,7 @@ def test_ddp_under_torchrun_shards_the_data(tmp_path: Path, tiny_yaml: Path) -> 
     torchrun = Path(sys.executable).with_name("torchrun")
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     out = subprocess.run(
-        [str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "cli.main", "train", "--data", "synthetic:4",
+        [str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "uvilar.cli.main", "train", "--data", "synthetic:4",
          "--config", str(tiny_yaml), "--out", str(tmp_path / "run"), "--epochs", "1", "--batch-size", "1",
          "--no-val", "-q"],
         cwd=Path(__file__).resolve().parents[2], env=env, capture_output=True, text=True, timeout=300, check=False)

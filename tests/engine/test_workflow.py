@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from uvilar.cli.main import main
 
-from cli.main import main
 from uvilar.datasets.samples import read_sample_set, write_sample_set
 from uvilar.engine.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
 from uvilar.maps.store import StoreMetadata, write_store

@@ -7,8 +7,8 @@ import sys
 from pathlib import Path
 
 import pytest
+from uvilar.cli.main import main
 
-from cli.main import main
 from uvilar.datasets.loader import collate
 from uvilar.engine.config import RunConfig, TrainConfig
 from uvilar.engine.train import train

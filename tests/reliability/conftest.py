@@ -3,9 +3,9 @@ the problem and the fix, a non-zero exit, no output that looks complete, and no 
 
 Helpers for the case files (``test_*_cases.py``):
 
-* :func:`cli` runs ``uvilar ARGS`` in this process (``cli.main.main``), capturing stdout/stderr and
+* :func:`cli` runs ``uvilar ARGS`` in this process (``uvilar.cli.main.main``), capturing stdout/stderr and
   argparse's ``SystemExit``; an exception that escapes ``main`` fails the case (a traceback);
-* :func:`cli_subprocess` runs it as ``python -m cli.main`` (pipes, signals, interpreter exit);
+* :func:`cli_subprocess` runs it as ``python -m uvilar.cli.main`` (pipes, signals, interpreter exit);
 * :func:`digest` / :func:`assert_untouched`: checksums of every file under a folder, before/after;
 * :func:`assert_one_line_error`: exit status, one ``uvilar: error:`` line, the words that name the fix;
 * :func:`files_opened`: the paths this process opens while the block runs (an audit hook), for
@@ -39,7 +39,7 @@ class Result:
 
 def cli(*args: str | Path) -> Result:
     """``uvilar ARGS`` in-process (argparse's exit becomes the status)."""
-    from cli.main import main
+    from uvilar.cli.main import main
 
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
@@ -52,9 +52,9 @@ def cli(*args: str | Path) -> Result:
 
 def cli_subprocess(*args: str | Path, cwd: Path | None = None, stdin: str | None = None,
                    env: dict[str, str] | None = None, timeout: float = 120.0) -> Result:
-    """``python -m cli.main ARGS`` in a child process, from ``cwd``."""
+    """``python -m uvilar.cli.main ARGS`` in a child process, from ``cwd``."""
     full_env = {**os.environ, "PYTHONPATH": str(REPO), **(env or {})}
-    done = subprocess.run([sys.executable, "-m", "cli.main", *map(str, args)], cwd=cwd, env=full_env,
+    done = subprocess.run([sys.executable, "-m", "uvilar.cli.main", *map(str, args)], cwd=cwd, env=full_env,
                           input=stdin, capture_output=True, text=True, timeout=timeout)
     return Result(done.returncode, done.stdout, done.stderr)
 
@@ -94,10 +94,10 @@ def assert_one_line_error(r: Result, *needles: str, rc: int | None = None) -> No
 
 
 def cli_closed_stdout(*args: str | Path, env: dict[str, str] | None = None, timeout: float = 120.0) -> Result:
-    """``python -m cli.main ARGS`` writing into a pipe whose reader has gone (``uvilar … | head``
+    """``python -m uvilar.cli.main ARGS`` writing into a pipe whose reader has gone (``uvilar … | head``
     after head exits): the read end is closed before the child starts writing. ``out`` is empty."""
     full_env = {**os.environ, "PYTHONPATH": str(REPO), **(env or {})}
-    with subprocess.Popen([sys.executable, "-m", "cli.main", *map(str, args)], env=full_env,
+    with subprocess.Popen([sys.executable, "-m", "uvilar.cli.main", *map(str, args)], env=full_env,
                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as child:
         assert child.stdout is not None and child.stderr is not None
         child.stdout.close()

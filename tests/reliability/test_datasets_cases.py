@@ -794,7 +794,7 @@ def test_simulate_workers_end_with_their_parent(tmp_path: Path, osm_store: Path,
     import time
 
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    child = subprocess.Popen([sys.executable, "-m", "cli.main", "datasets", "simulate", "--store", str(osm_store),
+    child = subprocess.Popen([sys.executable, "-m", "uvilar.cli.main", "datasets", "simulate", "--store", str(osm_store),
                               "--out", str(tmp_path / "set"), "--drives", "2", "--frames-per-drive", "400",
                               "--image-scale", "0.05", "--workers", "2", "--quiet"], env=env,
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

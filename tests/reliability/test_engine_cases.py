@@ -410,7 +410,7 @@ def test_frame_ids_that_sanitize_alike_get_their_own_figures(ckpt: Path, tmp_pat
 
 
 def test_an_unexpected_exception_is_one_line_and_debug_shows_it(monkeypatch: pytest.MonkeyPatch) -> None:
-    import cli.model as commands
+    import uvilar.cli.model as commands
 
     def boom(args: Any) -> int:
         raise RuntimeError("boom")
@@ -460,7 +460,7 @@ def test_plot_under_a_regular_file_is_one_line(world: Path, tmp_path: Path) -> N
 
 
 def test_an_os_error_anywhere_is_one_line_naming_the_path(monkeypatch: pytest.MonkeyPatch) -> None:
-    import cli.model as commands
+    import uvilar.cli.model as commands
 
     def denied(args: Any) -> int:
         raise PermissionError(13, "Permission denied", "/data/runs")
@@ -506,7 +506,7 @@ def test_track_refuses_bad_values(flag: str, value: str, words: tuple[str, ...],
 
 
 def test_a_value_starting_with_a_minus_is_the_options_value() -> None:
-    from cli.main import build_parser, join_negative_values
+    from uvilar.cli.main import build_parser, join_negative_values
 
     argv = ["track", "--sigma-scale", "-1,1,1", "--gate", "0.9", "-q"]
     assert join_negative_values(build_parser(), argv) == ["track", "--sigma-scale=-1,1,1", "--gate", "0.9", "-q"]

@@ -179,7 +179,7 @@ def test_second_concurrent_build_fails_at_once_and_the_first_is_right(store: Pat
     fails at once; the first, resumed, writes exactly the store a clean build writes."""
     out = tmp_path / "s.zarr"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    first = subprocess.Popen([sys.executable, "-m", "cli.main", "maps", "build", str(BERLIN), "--out", str(out),
+    first = subprocess.Popen([sys.executable, "-m", "uvilar.cli.main", "maps", "build", str(BERLIN), "--out", str(out),
                               *W1], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     lock_file = out.with_name("s.zarr.partial") / "lock.json"
     try:
@@ -444,7 +444,7 @@ def test_info_json_into_a_closed_pipe(store: Path) -> None:
     r = cli_closed_stdout("maps", "info", store, "--json")
     assert "Traceback" not in r.err and r.err.strip() == "", r.err
     assert r.rc in (0, 141), r.rc
-    shell = subprocess.run(f"{sys.executable} -m cli.main maps info {store} --json | head -c 10", shell=True,
+    shell = subprocess.run(f"{sys.executable} -m uvilar.cli.main maps info {store} --json | head -c 10", shell=True,
                            env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=60)
     assert shell.stdout == "{\n  \"path\""[:10] and "Traceback" not in shell.stderr, shell.stderr
     assert_untouched(before, store)
@@ -466,7 +466,7 @@ def test_killed_build_worker_is_one_line_and_the_rerun_resumes(store: Path, tmp_
     out = tmp_path / "s.zarr"
     args = ["maps", "build", str(BERLIN), "--out", str(out), "--workers", "2", "--quiet"]
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    build = subprocess.Popen([sys.executable, "-m", "cli.main", *args], env=env, stdout=subprocess.PIPE,
+    build = subprocess.Popen([sys.executable, "-m", "uvilar.cli.main", *args], env=env, stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True)
     deadline, victim = time.monotonic() + 60, None
     while victim is None and build.poll() is None and time.monotonic() < deadline:
@@ -696,7 +696,7 @@ def _alive(pid: int) -> bool:
 def test_build_workers_die_with_their_parent(tmp_path: Path, sig: signal.Signals) -> None:
     out = tmp_path / "s.zarr"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    build = subprocess.Popen([sys.executable, "-m", "cli.main", "maps", "build", str(MONACO), "--out", str(out),
+    build = subprocess.Popen([sys.executable, "-m", "uvilar.cli.main", "maps", "build", str(MONACO), "--out", str(out),
                               "--workers", "2", "--quiet"], env=env, stdout=subprocess.DEVNULL,
                              stderr=subprocess.DEVNULL)
     deadline, workers = time.monotonic() + 90, []

@@ -12,8 +12,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 import pytest
+from uvilar.cli.main import main
 
-from cli.main import main
 from uvilar.datasets.samples import read_sample_set
 from uvilar.errors import UvilarError
 from uvilar.sim.rigs import RIGS, get_rig, packaged_cameras, read_cameras

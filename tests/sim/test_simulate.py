@@ -12,8 +12,8 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
+from uvilar.cli.main import main
 
-from cli.main import main
 from uvilar.datasets.loader import LocalizationDataset
 from uvilar.datasets.samples import read_sample_set
 from uvilar.errors import UvilarError

@@ -37,7 +37,7 @@ def set_stores(path: Path, stores: Mapping[str, str | Path]) -> dict[str, str | 
     """``--store`` overrides checked against the stores the set at ``path`` records: a bare PATH
     (key ``default``) replaces the set's only store; a key the set does not have is refused."""
     manifest = importlib.import_module("uvilar.datasets.samples").read_manifest(path)
-    bare = importlib.import_module("uvilar.datasets.prepare").DEFAULT_STORE  # the key cli.datasets gives a bare PATH
+    bare = importlib.import_module("uvilar.datasets.prepare").DEFAULT_STORE  # the key `--store PATH` gets
     recorded = sorted(manifest.get("stores", {}))
     out: dict[str, str | Path] = {}
     for key, value in stores.items():

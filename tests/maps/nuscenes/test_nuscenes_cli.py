@@ -1,4 +1,4 @@
-"""`uvilar maps build --nuscenes DATAROOT --map NAME|all`, then `maps info`, through cli.main."""
+"""`uvilar maps build --nuscenes DATAROOT --map NAME|all`, then `maps info`, through uvilar.cli.main."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ from types import ModuleType
 
 import pytest
 from shapely.geometry import box
+from uvilar.cli.main import main
 
-from cli.main import main
 from uvilar.maps.nuscenes.crs import MAP_NAMES, MapFrame, map_crs
 from uvilar.maps.store import open_store
 
