@@ -55,7 +55,7 @@ first averaged over its seeds frame by frame.
         --models uvilar,uvilar-paper,baseline --steps 400 --test-drives 24    # three seeds: means, spreads, bootstrap
     .venv/bin/python benchmarks/bench_accuracy.py --settings fine --models uvilar,baseline --seeds 0,1 \\
         --no-ablations --steps 4 --eval-every 2 --drives 1 --test-drives 1 --frames 2 --out /tmp/ba_smoke  # seed smoke
-    .venv/bin/python benchmarks/bench_accuracy.py --report-only               # tables and statistics again (no training)
+    .venv/bin/python benchmarks/bench_accuracy.py --report-only    # tables and statistics again (no training)
 
 Results: ``OUT/results.md``, ``OUT/results.json`` (per setting one row per (model, seed) and the
 prior), ``OUT/statistics.json`` and ``OUT/curves-<setting>.png``.
@@ -82,27 +82,51 @@ from uvilar.io import write_text_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / ".." / "shared" / "data"
-OSM = {"monaco": "monaco-2016.osm.pbf", "andorra": "andorra-2019.osm.pbf", "liechtenstein": "liechtenstein-2022.osm.pbf",
-       "berlin": "berlin-siegessaeule.osm.gz", "bayreuth": "north-bayreuth.osm.gz"}
+OSM = {
+    "monaco": "monaco-2016.osm.pbf",
+    "andorra": "andorra-2019.osm.pbf",
+    "liechtenstein": "liechtenstein-2022.osm.pbf",
+    "berlin": "berlin-siegessaeule.osm.gz",
+    "bayreuth": "north-bayreuth.osm.gz",
+}
 SETTINGS: dict[str, dict[str, Any]] = {
     # fine: 80 m crops — the visual BEV reaches 32 m ahead (36 m at its corners) plus the search radius
-    "fine": {"noise": "fine", "crop_size_m": 80.0, "uvilar": {"pose_range_m": 4.0, "pose_range_deg": 4.0},
-             "baseline": {"yaw_range_deg": 4.0, "num_rotations": 9}},
+    "fine": {
+        "noise": "fine",
+        "crop_size_m": 80.0,
+        "uvilar": {"pose_range_m": 4.0, "pose_range_deg": 4.0},
+        "baseline": {"yaw_range_deg": 4.0, "num_rotations": 9},
+    },
     # reloc: 2 m / 4° histogram bins (17 bins over ±32 m would be 4 m wide, coarser than the refinement window)
-    "reloc": {"noise": "reloc", "crop_size_m": 128.0,
-              "uvilar": {"pose_range_m": 32.0, "pose_range_deg": 32.0, "pose_bins_xy": 33, "pose_bins_yaw": 17},
-              # the baseline on U-ViLAR's coarse reloc grid: 2 m cells (U-ViLAR associates and votes on 2 m
-              # cells in reloc); at 1 m its training step took 12.4 s against U-ViLAR's 2.4 s, at 2 m 0.56× U-ViLAR's
-              "baseline": {"yaw_range_deg": 32.0, "num_rotations": 33, "bev_resolution_m": 2.0}},
+    "reloc": {
+        "noise": "reloc",
+        "crop_size_m": 128.0,
+        "uvilar": {"pose_range_m": 32.0, "pose_range_deg": 32.0, "pose_bins_xy": 33, "pose_bins_yaw": 17},
+        # the baseline on U-ViLAR's coarse reloc grid: 2 m cells (U-ViLAR associates and votes on 2 m
+        # cells in reloc); at 1 m its training step took 12.4 s against U-ViLAR's 2.4 s, at 2 m 0.56× U-ViLAR's
+        "baseline": {"yaw_range_deg": 32.0, "num_rotations": 33, "bev_resolution_m": 2.0},
+    },
 }
 # the paper-faithful switches of UViLARConfig (uvilar/model/uvilar_config.py), overlaid on the demo sizes:
 # per-cell registration cost with a scene-predicted γ (eqs. 12–14), S = ⟨fv, fm⟩ (eq. 4), τ = 1 (eq. 8), no
 # joint-volume / posterior losses, no search prior, equal pose votes, the MLP coarse regressor, plain bilinear
 # vote sampling, mixed refinement centres in training, the fusion on, and the paper's association loss weights
 PAPER_SWITCHES: dict[str, Any] = {
-    "registration_cost": "per_cell", "registration_gamma": "scene", "ga_scaled_dot": False, "la_temperature": 1.0,
-    "w_joint": 0.0, "w_posterior": 0.0, "search_prior": False, "pu_vote_weights": False, "coarse_regressor": "mlp",
-    "vote_sampling": "bilinear", "refine_train_centre": "mixed", "fusion": True, "w_ga": 1.0, "w_la": 0.5, "w_pu": 0.5,
+    "registration_cost": "per_cell",
+    "registration_gamma": "scene",
+    "ga_scaled_dot": False,
+    "la_temperature": 1.0,
+    "w_joint": 0.0,
+    "w_posterior": 0.0,
+    "search_prior": False,
+    "pu_vote_weights": False,
+    "coarse_regressor": "mlp",
+    "vote_sampling": "bilinear",
+    "refine_train_centre": "mixed",
+    "fusion": True,
+    "w_ga": 1.0,
+    "w_la": 0.5,
+    "w_pu": 0.5,
 }
 # the model variants: name → (base: configs/demo/<base>.yaml, overlay on its model config); add one in one line
 VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
@@ -117,18 +141,37 @@ ABLATIONS = {  # table → config files (the full model is the last row of each 
     "a2": ["a2_s2_no_perceptual_uncertainty", "a2_s3_no_local_association"],
     "a3": ["a3_no_pose_prior"],
 }
-COLUMNS = [("lat R@1m", "lateral_recall@1m"), ("lon R@1m", "longitudinal_recall@1m"), ("ori R@1°", "orientation_recall@1deg"),
-           ("pos R@1m", "position_recall@1m"), ("pos R@3m", "position_recall@3m"), ("pos R@5m", "position_recall@5m"),
-           ("lat MAE", "lateral_m_mae"), ("lon MAE", "longitudinal_m_mae"), ("ori MAE", "orientation_deg_mae")]
+COLUMNS = [
+    ("lat R@1m", "lateral_recall@1m"),
+    ("lon R@1m", "longitudinal_recall@1m"),
+    ("ori R@1°", "orientation_recall@1deg"),
+    ("pos R@1m", "position_recall@1m"),
+    ("pos R@3m", "position_recall@3m"),
+    ("pos R@5m", "position_recall@5m"),
+    ("lat MAE", "lateral_m_mae"),
+    ("lon MAE", "longitudinal_m_mae"),
+    ("ori MAE", "orientation_deg_mae"),
+]
 
 CORR_AXES = ("position", "lateral", "longitudinal", "orientation")  # Spearman ρ(σ, |error|) per axis
 MAIN_MODELS = ("uvilar", "baseline")  # the default --models
 BLIND = ("zero", "shuffle")  # the image-blind controls (`uvilar evaluate --images ...`)
 GAINS = [("lat", "lateral_m_mae"), ("ori", "orientation_deg_mae")]
-FIT_COLUMNS = [("lat slope", "lat_slope"), ("lat corr", "lat_corr"), ("yaw slope", "yaw_slope"), ("yaw corr", "yaw_corr")]
-CURVE_METRICS = [("lat MAE (m)", "lateral_m_mae"), ("lon MAE (m)", "longitudinal_m_mae"), ("ori MAE (°)", "orientation_deg_mae"),
-                 ("lat R@1m (%)", "lateral_recall@1m"), ("lon R@1m (%)", "longitudinal_recall@1m"),
-                 ("ori R@1° (%)", "orientation_recall@1deg"), ("pos R@1m (%)", "position_recall@1m")]
+FIT_COLUMNS = [
+    ("lat slope", "lat_slope"),
+    ("lat corr", "lat_corr"),
+    ("yaw slope", "yaw_slope"),
+    ("yaw corr", "yaw_corr"),
+]
+CURVE_METRICS = [
+    ("lat MAE (m)", "lateral_m_mae"),
+    ("lon MAE (m)", "longitudinal_m_mae"),
+    ("ori MAE (°)", "orientation_deg_mae"),
+    ("lat R@1m (%)", "lateral_recall@1m"),
+    ("lon R@1m (%)", "longitudinal_recall@1m"),
+    ("ori R@1° (%)", "orientation_recall@1deg"),
+    ("pos R@1m (%)", "position_recall@1m"),
+]
 # the per-frame |error| of the paired bootstrap: (label, pose_errors key, unit)
 DOFS = [("lat", "lateral_m", "m"), ("lon", "longitudinal_m", "m"), ("ori", "orientation_deg", "°")]
 NAN = float("nan")
@@ -137,14 +180,20 @@ FAILURES: dict[str, str] = {}  # "<model>-<setting>" → why its training or eva
 
 # --- statistics over seeds (pure: numbers in, numbers out; tests/benchmarks/test_bench_accuracy_stats.py)
 
+
 def spread(values: Sequence[float]) -> dict[str, float]:
     """Mean, sample std (ddof 1; 0 for one value), min and max of the finite ``values``, and their count n
     (NaN statistics for none)."""
     v = np.asarray([x for x in values if isinstance(x, (int, float)) and math.isfinite(x)], np.float64)
     if v.size == 0:
         return {"n": 0, "mean": NAN, "std": NAN, "min": NAN, "max": NAN}
-    return {"n": int(v.size), "mean": float(v.mean()), "std": float(v.std(ddof=1)) if v.size > 1 else 0.0,
-            "min": float(v.min()), "max": float(v.max())}
+    return {
+        "n": int(v.size),
+        "mean": float(v.mean()),
+        "std": float(v.std(ddof=1)) if v.size > 1 else 0.0,
+        "min": float(v.min()),
+        "max": float(v.max()),
+    }
 
 
 def align_frames(runs: Sequence[Mapping[str, float]]) -> tuple[list[str], np.ndarray]:
@@ -167,8 +216,15 @@ def paired_bootstrap(a: Any, b: Any, resamples: int = 10_000, seed: int = 0, lev
         raise ValueError(f"paired_bootstrap: {a2.shape[1]} frames against {b2.shape[1]}; align them first")
     d = a2.mean(axis=0) - b2.mean(axis=0)
     n = int(d.size)
-    out: dict[str, Any] = {"diff": NAN, "lo": NAN, "hi": NAN, "excludes_zero": False, "n_frames": n,
-                           "resamples": int(resamples), "level": float(level)}
+    out: dict[str, Any] = {
+        "diff": NAN,
+        "lo": NAN,
+        "hi": NAN,
+        "excludes_zero": False,
+        "n_frames": n,
+        "resamples": int(resamples),
+        "level": float(level),
+    }
     if n == 0 or resamples < 1:
         return out
     rng = np.random.default_rng(seed)
@@ -176,7 +232,7 @@ def paired_bootstrap(a: Any, b: Any, resamples: int = 10_000, seed: int = 0, lev
     chunk = max(1, 2_000_000 // n)  # resampled indices in blocks of ≈ 2 M
     for start in range(0, resamples, chunk):
         k = min(chunk, resamples - start)
-        means[start:start + k] = d[rng.integers(0, n, size=(k, n))].mean(axis=1)
+        means[start : start + k] = d[rng.integers(0, n, size=(k, n))].mean(axis=1)
     tail = (1.0 - level) / 2.0
     lo, hi = (float(x) for x in np.quantile(means, [tail, 1.0 - tail]))
     out.update(diff=float(d.mean()), lo=lo, hi=hi, excludes_zero=bool(lo > 0.0 or hi < 0.0))
@@ -196,6 +252,7 @@ def frame_abs_errors(rows: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, f
 
 
 # --- runs, paths, configs
+
 
 def run(cmd: list[str]) -> None:
     print("  $", " ".join(cmd), flush=True)
@@ -253,10 +310,34 @@ def simulate(city: str, setting: str, split: str, drives: int, frames: int, fps:
     s = SETTINGS[setting]
     path = out / "sets" / f"{city}-{setting}-{split}"
     if not (path / "manifest.json").exists():
-        uvilar("datasets", "simulate", "--store", str(store_for(city, out)), "--out", str(path), "--drives", str(drives),
-               "--frames-per-drive", str(frames), "--fps", str(fps), "--noise", s["noise"], "--crop-size-m", str(s["crop_size_m"]),
-               "--split-fractions", f"{split}=1", "--seed", str(seed), "--calib-root", str(DATA), "--workers", "2",
-               "--quiet", "--overwrite")
+        uvilar(
+            "datasets",
+            "simulate",
+            "--store",
+            str(store_for(city, out)),
+            "--out",
+            str(path),
+            "--drives",
+            str(drives),
+            "--frames-per-drive",
+            str(frames),
+            "--fps",
+            str(fps),
+            "--noise",
+            s["noise"],
+            "--crop-size-m",
+            str(s["crop_size_m"]),
+            "--split-fractions",
+            f"{split}=1",
+            "--seed",
+            str(seed),
+            "--calib-root",
+            str(DATA),
+            "--workers",
+            "2",
+            "--quiet",
+            "--overwrite",
+        )
     return path
 
 
@@ -276,18 +357,45 @@ def merge_sets(sets: list[Path], out: Path) -> Path:
         stores[key] = ss.stores["default"]
         for s in ss.samples:
             f = s.frame
-            cams = tuple(Camera(c.name, str(ss.image_path(c).resolve()), c.intrinsics, c.cam_to_vehicle, c.width_px,
-                                c.height_px, c.timestamp_s) for c in f.cameras)
-            frame = Frame(f"{key}/{f.frame_id}", f.source, cams, f.vehicle_to_world, f.timestamp_s,
-                          f"{key}/{f.sequence}", key, f.meta)
+            cams = tuple(
+                Camera(
+                    c.name,
+                    str(ss.image_path(c).resolve()),
+                    c.intrinsics,
+                    c.cam_to_vehicle,
+                    c.width_px,
+                    c.height_px,
+                    c.timestamp_s,
+                )
+                for c in f.cameras
+            )
+            frame = Frame(
+                f"{key}/{f.frame_id}",
+                f.source,
+                cams,
+                f.vehicle_to_world,
+                f.timestamp_s,
+                f"{key}/{f.sequence}",
+                key,
+                f.meta,
+            )
             samples.append(Sample(frame, s.prior_pose, s.split, key, s.odometry))
     assert first is not None
     # the folder that holds every city's set is the merged set's data root: its images lie inside it
     root = Path(os.path.commonpath([str(p.resolve()) for p in sets]))
-    return write_sample_set(out, samples, stores=stores, noise=first.noise, crop_size_m=first.crop_size_m,
-                            search_radius_m=first.search_radius_m, search_yaw_deg=first.search_yaw_deg,
-                            source={"kind": "sim-merged", "sets": [str(p) for p in sets]}, overwrite=True,
-                            odometry=first.manifest.get("odometry"), data_root=root)
+    return write_sample_set(
+        out,
+        samples,
+        stores=stores,
+        noise=first.noise,
+        crop_size_m=first.crop_size_m,
+        search_radius_m=first.search_radius_m,
+        search_yaw_deg=first.search_yaw_deg,
+        source={"kind": "sim-merged", "sets": [str(p) for p in sets]},
+        overwrite=True,
+        odometry=first.manifest.get("odometry"),
+        data_root=root,
+    )
 
 
 def config_for(model: str, setting: str, out: Path, seed: int = 0) -> Path:
@@ -301,7 +409,10 @@ def config_for(model: str, setting: str, out: Path, seed: int = 0) -> Path:
         ablation = yaml.safe_load((ROOT / "configs" / "ablations" / f"{model}.yaml").read_text())
         model_cfg.update(ablation["model"]["config"])
     name = "template-matching" if base == "baseline" else "uvilar"
-    cfg: dict[str, Any] = {"base": str(ROOT / "configs" / "demo" / f"{base}.yaml"), "model": {"name": name, "config": model_cfg}}
+    cfg: dict[str, Any] = {
+        "base": str(ROOT / "configs" / "demo" / f"{base}.yaml"),
+        "model": {"name": name, "config": model_cfg},
+    }
     if seed:
         cfg["train"] = {"seed": int(seed)}
     path = out / "configs" / f"{tag(model, setting, seed)}.yaml"
@@ -325,8 +436,10 @@ def check_variants(models: Sequence[str]) -> list[str]:
             continue
         missing = sorted(set(overlay) - known)
         if missing:
-            problems.append(f"{m}: {', '.join(missing)} not (yet) a field of UViLARConfig (uvilar/model/uvilar_config.py); "
-                            f"that switch is not implemented in this checkout — leave {m} out of --models until it is")
+            problems.append(
+                f"{m}: {', '.join(missing)} not (yet) a field of UViLARConfig (uvilar/model/uvilar_config.py); "
+                f"that switch is not implemented in this checkout — leave {m} out of --models until it is"
+            )
             continue
         try:
             UViLARConfig(**overlay)
@@ -350,8 +463,9 @@ def correction_fit(rows: list[dict[str, Any]]) -> dict[str, float]:
     left = np.stack([-np.sin(gt[:, 2]), np.cos(gt[:, 2])], axis=1)
     out: dict[str, float] = {}
     for name, true, est in (
-            ("yaw", wrap_angle(gt[:, 2] - prior[:, 2]), wrap_angle(pred[:, 2] - prior[:, 2])),
-            ("lat", np.sum((gt[:, :2] - prior[:, :2]) * left, axis=1), np.sum((pred[:, :2] - prior[:, :2]) * left, axis=1))):
+        ("yaw", wrap_angle(gt[:, 2] - prior[:, 2]), wrap_angle(pred[:, 2] - prior[:, 2])),
+        ("lat", np.sum((gt[:, :2] - prior[:, :2]) * left, axis=1), np.sum((pred[:, :2] - prior[:, :2]) * left, axis=1)),
+    ):
         t, e = true - true.mean(), est - est.mean()
         var_t, var_e = float(t @ t), float(e @ e)
         out[f"{name}_slope"] = float(t @ e) / var_t if var_t > 0 else NAN
@@ -370,7 +484,9 @@ def stage_slopes_hook(model: str, rows: list[dict[str, Any]]) -> dict[str, float
     except ModuleNotFoundError:
         return None
     except Exception as e:  # the module is there but does not import (mid-edit)
-        print(f"   stage_slopes: uvilar.model.diagnostics does not import ({type(e).__name__}: {e}); skipped", flush=True)
+        print(
+            f"   stage_slopes: uvilar.model.diagnostics does not import ({type(e).__name__}: {e}); skipped", flush=True
+        )
         return None
     fn = getattr(diagnostics, "stage_slopes", None)
     if not callable(fn):
@@ -404,8 +520,23 @@ def diagnose(model: str, pred: Path, summary: dict[str, Any]) -> dict[str, Any]:
 
 def evaluate(model: str, ckpt: Path, test_set: Path, pred: Path, images: str = "real") -> dict[str, Any]:
     """`uvilar evaluate` of a checkpoint on the held-out split with the ``--images`` mode → summary."""
-    uvilar("evaluate", "--checkpoint", str(ckpt), "--data", str(test_set), "--split", "test", "--out", str(pred),
-           "--images", images, "--images-seed", "0", "--force", "-q")
+    uvilar(
+        "evaluate",
+        "--checkpoint",
+        str(ckpt),
+        "--data",
+        str(test_set),
+        "--split",
+        "test",
+        "--out",
+        str(pred),
+        "--images",
+        images,
+        "--images-seed",
+        "0",
+        "--force",
+        "-q",
+    )
     ev = json.loads((pred / "evaluation.json").read_text())
     if ev.get("images", "real") != images:
         raise RuntimeError(f"{pred} was evaluated with images={ev.get('images')!r}, not {images!r}")
@@ -428,8 +559,9 @@ def read_evaluation(pred: Path, images: str = "real", step: int | None = None) -
     return ev
 
 
-def evaluate_once(model: str, ckpt: Path, step: int, test_set: Path, pred: Path, images: str = "real",
-                  force: bool = False) -> dict[str, Any]:
+def evaluate_once(
+    model: str, ckpt: Path, step: int, test_set: Path, pred: Path, images: str = "real", force: bool = False
+) -> dict[str, Any]:
     """:func:`evaluate`, unless PRED already holds this mode's evaluation of this checkpoint (same step,
     written after it): then that one, diagnosed again (an interrupted invocation's work is kept)."""
     ev = None if force else read_evaluation(pred, images, step)
@@ -446,7 +578,11 @@ def _write_json(path: Path, obj: Any) -> None:
 
 def _point(step: int, summary: dict[str, Any]) -> dict[str, Any]:
     """One learning-curve point: the step, the scalar metrics and the correction fit."""
-    return {"step": step, **{k: v for k, v in summary.items() if isinstance(v, float)}, **summary.get("correction_fit", {})}
+    return {
+        "step": step,
+        **{k: v for k, v in summary.items() if isinstance(v, float)},
+        **summary.get("correction_fit", {}),
+    }
 
 
 def eval_dir(out: Path, model: str, setting: str, seed: int, step: int, final: bool) -> Path:
@@ -456,9 +592,20 @@ def eval_dir(out: Path, model: str, setting: str, seed: int, step: int, final: b
     return out / "eval" / t if final else out / "eval" / "curve" / t / f"step{step:06d}"
 
 
-def advance(model: str, setting: str, train_set: Path, test_set: Path, steps: int, stop: int, end: int, out: Path,
-            seed: int = 0, blind: tuple[str, ...] = BLIND, previous: dict[str, Any] | None = None,
-            force_eval: bool = False) -> dict[str, Any] | None:
+def advance(
+    model: str,
+    setting: str,
+    train_set: Path,
+    test_set: Path,
+    steps: int,
+    stop: int,
+    end: int,
+    out: Path,
+    seed: int = 0,
+    blind: tuple[str, ...] = BLIND,
+    previous: dict[str, Any] | None = None,
+    force_eval: bool = False,
+) -> dict[str, Any] | None:
     """One chunk of one (model, seed) run: train to ``stop`` (``--stop-at-step``, on the LR schedule of a
     ``steps`` run) and evaluate there — real images, plus zero images for the variants (the dashed curves)
     at a curve point; real and every ``blind`` control at ``end`` (the final evaluation). The curve and the
@@ -470,8 +617,11 @@ def advance(model: str, setting: str, train_set: Path, test_set: Path, steps: in
     last = run_dir / "checkpoints" / "last.pt"
     config = config_for(model, setting, out, seed)
     curve_path = run_dir / "curve.json"
-    state: dict[str, Any] = (json.loads(curve_path.read_text()) if curve_path.exists() else
-                             {"real": [], "zero": [], "train_s": (previous or {}).get("train_s", 0.0) if last.exists() else 0.0})
+    state: dict[str, Any] = (
+        json.loads(curve_path.read_text())
+        if curve_path.exists()
+        else {"real": [], "zero": [], "train_s": (previous or {}).get("train_s", 0.0) if last.exists() else 0.0}
+    )
     step = int(load_checkpoint(last)["step"]) if last.exists() else 0
     final = stop >= end
     if step > stop and not final:
@@ -479,8 +629,21 @@ def advance(model: str, setting: str, train_set: Path, test_set: Path, steps: in
     t_train = 0.0
     if step < stop:
         t0 = time.time()
-        uvilar("train", "--data", str(train_set), "--config", str(config), "--out", str(run_dir),
-               "--max-steps", str(steps), "--stop-at-step", str(stop), "--no-val", "-q")
+        uvilar(
+            "train",
+            "--data",
+            str(train_set),
+            "--config",
+            str(config),
+            "--out",
+            str(run_dir),
+            "--max-steps",
+            str(steps),
+            "--stop-at-step",
+            str(stop),
+            "--no-val",
+            "-q",
+        )
         t_train = time.time() - t0
         state["train_s"] += t_train
         _write_json(curve_path, state)
@@ -490,26 +653,49 @@ def advance(model: str, setting: str, train_set: Path, test_set: Path, steps: in
     t0 = time.time()
     summary = evaluate_once(model, last, step, test_set, pred, "real", force_eval)
     modes = blind if final else (("zero",) if with_zero else ())
-    summary["blind"] = {mode: evaluate_once(model, last, step, test_set, pred.with_name(f"{pred.name}-{mode}"), mode,
-                                            force_eval) for mode in modes}
+    summary["blind"] = {
+        mode: evaluate_once(model, last, step, test_set, pred.with_name(f"{pred.name}-{mode}"), mode, force_eval)
+        for mode in modes
+    }
 
     def add(kind: str, summary: dict[str, Any]) -> None:
-        state[kind] = sorted([p for p in state[kind] if p["step"] != step] + [_point(step, summary)],
-                             key=lambda p: p["step"])
+        state[kind] = sorted(
+            [p for p in state[kind] if p["step"] != step] + [_point(step, summary)], key=lambda p: p["step"]
+        )
 
     add("real", summary)
     if "zero" in summary["blind"]:
         add("zero", summary["blind"]["zero"])
     _write_json(curve_path, state)
-    summary.update(model=model, seed=seed, steps=step, final=final, pred=str(pred.relative_to(out)),
-                   curve=state["real"], curve_zero=state["zero"] if with_zero else [], train_s=state["train_s"],
-                   train_s_this_run=t_train, eval_s=time.time() - t0)
+    summary.update(
+        model=model,
+        seed=seed,
+        steps=step,
+        final=final,
+        pred=str(pred.relative_to(out)),
+        curve=state["real"],
+        curve_zero=state["zero"] if with_zero else [],
+        train_s=state["train_s"],
+        train_s_this_run=t_train,
+        eval_s=time.time() - t0,
+    )
     return summary
 
 
-def train_and_evaluate(model: str, setting: str, train_set: Path, test_set: Path, steps: int, eval_every: int,
-                       out: Path, previous: dict[str, Any] | None = None, stop_at: int | None = None,
-                       blind: tuple[str, ...] = BLIND, seed: int = 0, force_eval: bool = False) -> dict[str, Any]:
+def train_and_evaluate(
+    model: str,
+    setting: str,
+    train_set: Path,
+    test_set: Path,
+    steps: int,
+    eval_every: int,
+    out: Path,
+    previous: dict[str, Any] | None = None,
+    stop_at: int | None = None,
+    blind: tuple[str, ...] = BLIND,
+    seed: int = 0,
+    force_eval: bool = False,
+) -> dict[str, Any]:
     """One run on its own, all its chunks (:func:`advance`) of ``eval_every`` steps up to ``steps``, then the
     final evaluation with real images and the ``blind`` controls. ``stop_at``: train only that far, on the LR
     schedule of a ``steps`` run (the ablations at ``--ablation-steps``, compared with the full model's curve
@@ -517,7 +703,10 @@ def train_and_evaluate(model: str, setting: str, train_set: Path, test_set: Path
     end = steps if stop_at is None else min(stop_at, steps)
     row = None
     for stop in chunk_stops(end, eval_every):
-        row = advance(model, setting, train_set, test_set, steps, stop, end, out, seed, blind, previous, force_eval) or row
+        row = (
+            advance(model, setting, train_set, test_set, steps, stop, end, out, seed, blind, previous, force_eval)
+            or row
+        )
     assert row is not None  # the final chunk always gives one
     return row
 
@@ -552,28 +741,52 @@ def _num(v: float, digits: int = 2) -> str:
 
 
 def table(rows: dict[str, dict[str, Any]]) -> str:
-    head = ["model", *(c for c, _ in COLUMNS), *(f"ρ(σ,err) {a[:3]}" for a in CORR_AXES), *(c for c, _ in FIT_COLUMNS),
-            *(f"{g} gain" for g, _ in GAINS)]
+    head = [
+        "model",
+        *(c for c, _ in COLUMNS),
+        *(f"ρ(σ,err) {a[:3]}" for a in CORR_AXES),
+        *(c for c, _ in FIT_COLUMNS),
+        *(f"{g} gain" for g, _ in GAINS),
+    ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, s in rows.items():
         corr, fit = s["uncertainty_correlation"], s.get("correction_fit", {})
         vals = [f"{s[k]:.1f}" if "recall" in k else f"{s[k]:.2f}" for _, k in COLUMNS]
-        lines.append("| " + " | ".join([name, *vals, *(_num(corr.get(a, NAN)) for a in CORR_AXES),
-                                        *(_num(fit.get(k, NAN)) for _, k in FIT_COLUMNS),
-                                        *(_pct(gain(s, k)) if "blind" in s else "—" for _, k in GAINS)]) + " |")
+        lines.append(
+            "| "
+            + " | ".join(
+                [
+                    name,
+                    *vals,
+                    *(_num(corr.get(a, NAN)) for a in CORR_AXES),
+                    *(_num(fit.get(k, NAN)) for _, k in FIT_COLUMNS),
+                    *(_pct(gain(s, k)) if "blind" in s else "—" for _, k in GAINS),
+                ]
+            )
+            + " |"
+        )
     return "\n".join(lines)
 
 
 def camera_table(rows: dict[str, dict[str, Any]]) -> str:
     """What the camera adds: real vs blind MAE, the gain against each control and the conservative one."""
-    head = ["model", "lat MAE real / zero / shuffle (m)", "ori MAE real / zero / shuffle (°)",
-            "lat gain vs zero / shuffle", "ori gain vs zero / shuffle", "lat gain", "ori gain"]
+    head = [
+        "model",
+        "lat MAE real / zero / shuffle (m)",
+        "ori MAE real / zero / shuffle (°)",
+        "lat gain vs zero / shuffle",
+        "ori gain vs zero / shuffle",
+        "lat gain",
+        "ori gain",
+    ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, s in rows.items():
         blind = s.get("blind") or {}
         mae = [" / ".join([_num(s[k]), *(_num(blind[m][k]) if m in blind else "—" for m in BLIND)]) for _, k in GAINS]
         vs = [" / ".join(_pct(gain(s, k, m)) for m in BLIND) if blind else "—" for _, k in GAINS]
-        lines.append("| " + " | ".join([name, *mae, *vs, *(_pct(gain(s, k)) if blind else "—" for _, k in GAINS)]) + " |")
+        lines.append(
+            "| " + " | ".join([name, *mae, *vs, *(_pct(gain(s, k)) if blind else "—" for _, k in GAINS)]) + " |"
+        )
     return "\n".join(lines)
 
 
@@ -599,15 +812,24 @@ def plot_curves(rows: dict[str, dict[str, Any]], setting: str, path: Path) -> bo
         for k, (m, runs) in enumerate(groups.items()):
             c = colours(k % 10)
             for kind, style, suffix, alpha in (("curve", "o-", "", 0.2), ("curve_zero", "s--", ", zero images", 0.08)):
-                series = [{p["step"]: p[key] for p in r.get(kind) or [] if math.isfinite(p.get(key, NAN))} for r in runs]
+                series = [
+                    {p["step"]: p[key] for p in r.get(kind) or [] if math.isfinite(p.get(key, NAN))} for r in runs
+                ]
                 series = [s for s in series if s]
                 if not series:
                     continue
                 at = sorted(set().union(*series))
                 vals = [[s[x] for s in series if x in s] for x in at]
                 n = len(series)
-                ax.plot(at, [float(np.mean(v)) for v in vals], style, color=c, ms=3, lw=1.5 if kind == "curve" else 1.0,
-                        label=m + suffix + (f" (mean of {n} seeds)" if n > 1 else ""))
+                ax.plot(
+                    at,
+                    [float(np.mean(v)) for v in vals],
+                    style,
+                    color=c,
+                    ms=3,
+                    lw=1.5 if kind == "curve" else 1.0,
+                    label=m + suffix + (f" (mean of {n} seeds)" if n > 1 else ""),
+                )
                 if n > 1:
                     ax.fill_between(at, [min(v) for v in vals], [max(v) for v in vals], color=c, alpha=alpha, lw=0)
         if "prior" in rows and key in rows["prior"]:
@@ -633,7 +855,9 @@ def full_at_step(out: Path, setting: str, step: int, seed: int = 0) -> dict[str,
     summary = diagnose("uvilar", at, json.loads((at / "evaluation.json").read_text())["summary"])
     zero = at.with_name(at.name + "-zero")
     if (zero / "evaluation.json").exists():
-        summary["blind"] = {"zero": diagnose("uvilar", zero, json.loads((zero / "evaluation.json").read_text())["summary"])}
+        summary["blind"] = {
+            "zero": diagnose("uvilar", zero, json.loads((zero / "evaluation.json").read_text())["summary"])
+        }
     summary["steps"] = step
     return summary
 
@@ -661,17 +885,25 @@ def pred_at(out: Path, model: str, setting: str, seed: int, step: int) -> Path |
     return None
 
 
-def seed_statistics(rows: Mapping[str, dict[str, Any]], out: Path, setting: str,
-                    selection: set[tuple[str, int]] | None = None, resamples: int = 10_000,
-                    bootstrap_seed: int = 0) -> dict[str, Any] | None:
+def seed_statistics(
+    rows: Mapping[str, dict[str, Any]],
+    out: Path,
+    setting: str,
+    selection: set[tuple[str, int]] | None = None,
+    resamples: int = 10_000,
+    bootstrap_seed: int = 0,
+) -> dict[str, Any] | None:
     """The statistics over seeds of a setting's variant rows (``selection``: only those (model, seed); None:
     all), at the last step all of them have reached, from their evaluations on disk: per model the spread
     of each COLUMN and of the camera gains over seeds, and per uvilar-family variant the paired bootstrap
     of the per-frame |error| against REFERENCE (:func:`paired_bootstrap`). None without variant rows."""
     from uvilar.engine.infer import read_predictions
 
-    pairs = [(model_of(k, r), seed_of(r), int(r["steps"])) for k, r in ordered(rows).items()
-             if k != "prior" and model_of(k, r) in VARIANTS and "steps" in r]
+    pairs = [
+        (model_of(k, r), seed_of(r), int(r["steps"]))
+        for k, r in ordered(rows).items()
+        if k != "prior" and model_of(k, r) in VARIANTS and "steps" in r
+    ]
     pairs = [p for p in pairs if selection is None or p[:2] in selection]
     if not pairs:
         return None
@@ -684,16 +916,21 @@ def seed_statistics(rows: Mapping[str, dict[str, Any]], out: Path, setting: str,
             missing.append(row_key(m, s))
             continue
         summary = dict(read_evaluation(pred, "real", step)["summary"])  # type: ignore[index]
-        summary["blind"] = {mode: ev["summary"] for mode in BLIND
-                            if (ev := read_evaluation(pred.with_name(f"{pred.name}-{mode}"), mode, step)) is not None}
+        summary["blind"] = {
+            mode: ev["summary"]
+            for mode in BLIND
+            if (ev := read_evaluation(pred.with_name(f"{pred.name}-{mode}"), mode, step)) is not None
+        }
         loaded.setdefault(m, {})[s] = {"summary": summary, "errors": frame_abs_errors(read_predictions(pred)[1])}
     models: dict[str, Any] = {}
     for m, per in loaded.items():
         seeds = sorted(per)
-        models[m] = {"seeds": seeds,
-                     "metrics": {k: spread([per[s]["summary"].get(k, NAN) for s in seeds]) for _, k in COLUMNS},
-                     "gains": {g: spread([gain(per[s]["summary"], k) for s in seeds]) for g, k in GAINS},
-                     "blind_controls": sorted(set.intersection(*(set(per[s]["summary"]["blind"]) for s in seeds)))}
+        models[m] = {
+            "seeds": seeds,
+            "metrics": {k: spread([per[s]["summary"].get(k, NAN) for s in seeds]) for _, k in COLUMNS},
+            "gains": {g: spread([gain(per[s]["summary"], k) for s in seeds]) for g, k in GAINS},
+            "blind_controls": sorted(set.intersection(*(set(per[s]["summary"]["blind"]) for s in seeds))),
+        }
     boot: dict[str, Any] = {}
     ref = loaded.get(REFERENCE)
     for m, per in loaded.items() if ref else ():
@@ -705,13 +942,20 @@ def seed_statistics(rows: Mapping[str, dict[str, Any]], out: Path, setting: str,
         entry: dict[str, Any] = {"reference": REFERENCE, "seeds": seeds, "reference_seeds": ref_seeds}
         for label, key, _ in DOFS:
             _, x = align_frames([per[s]["errors"][key] for s in seeds] + [ref[s]["errors"][key] for s in ref_seeds])
-            entry[label] = paired_bootstrap(x[:len(seeds)], x[len(seeds):], resamples, bootstrap_seed)
+            entry[label] = paired_bootstrap(x[: len(seeds)], x[len(seeds) :], resamples, bootstrap_seed)
             mae = f"{key}_mae"
             entry[label]["seeds_better"] = sum(per[s]["summary"][mae] < ref[s]["summary"][mae] for s in common)
             entry[label]["seeds_paired"] = len(common)
         boot[m] = entry
-    return {"step": step, "runs": [row_key(m, s) for m, s, _ in pairs], "missing": missing, "models": models,
-            "bootstrap": boot, "resamples": resamples, "bootstrap_seed": bootstrap_seed}
+    return {
+        "step": step,
+        "runs": [row_key(m, s) for m, s, _ in pairs],
+        "missing": missing,
+        "models": models,
+        "bootstrap": boot,
+        "resamples": resamples,
+        "bootstrap_seed": bootstrap_seed,
+    }
 
 
 def _spread_cell(sp: Mapping[str, float], digits: int, scale: float = 1.0, sign: str = "") -> str:
@@ -728,40 +972,57 @@ def statistics_md(stats: Mapping[str, Any], setting: str) -> list[str]:
     lines = []
     seeds = sorted({s for m in stats["models"].values() for s in m["seeds"]})
     head = ["model", "seeds", *(c for c, _ in COLUMNS), *(f"{g} gain (%)" for g, _ in GAINS)]
-    lines += [f"### Over seeds ({setting}: seeds {', '.join(map(str, seeds))}, step {stats['step']})", "",
-              "Mean ± sample std (min – max) over the seeds of each model, at the last step every run has reached; "
-              "gains (%) are per seed, then averaged, against the better of the blind controls evaluated at that "
-              "step (a learning-curve point has the zero-image one only; the final step both)."
-              + (f" Left out (no evaluation at step {stats['step']}): {', '.join(stats['missing'])}."
-                 if stats["missing"] else ""), "",
-              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += [
+        f"### Over seeds ({setting}: seeds {', '.join(map(str, seeds))}, step {stats['step']})",
+        "",
+        "Mean ± sample std (min – max) over the seeds of each model, at the last step every run has reached; "
+        "gains (%) are per seed, then averaged, against the better of the blind controls evaluated at that "
+        "step (a learning-curve point has the zero-image one only; the final step both)."
+        + (
+            f" Left out (no evaluation at step {stats['step']}): {', '.join(stats['missing'])}."
+            if stats["missing"]
+            else ""
+        ),
+        "",
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
+    ]
     for m, st in stats["models"].items():
         cells = [_spread_cell(st["metrics"][k], 1 if "recall" in k else 3) for _, k in COLUMNS]
         cells += [_spread_cell(st["gains"][g], 1, 100.0, "+") for g, _ in GAINS]
         lines.append("| " + " | ".join([m, str(len(st["seeds"])), *cells]) + " |")
     lines.append("")
     if stats["bootstrap"]:
-        lines += [f"### Paired bootstrap against the {REFERENCE} ({setting}, step {stats['step']})", "",
-                  f"Δ = mean over the held-out frames of the variant's per-frame |error| (averaged over its seeds) "
-                  f"minus the {REFERENCE}'s (the same), negative = the variant is better; [95 % interval] of "
-                  f"{stats['resamples']} bootstrap resamples of the frames (seed {stats['bootstrap_seed']}); "
-                  f"**bold**: the interval excludes 0. The interval covers the sampling of test frames; the "
-                  f"training-seed spread is in the table above, and *seeds better* counts the seeds whose MAE is "
-                  f"below the {REFERENCE}'s at the same seed.", "",
-                  "| variant | frames | seeds | " + " | ".join(f"Δ {lab} ({u})" for lab, _, u in DOFS)
-                  + " | seeds better " + " / ".join(lab for lab, _, _ in DOFS) + " |",
-                  "|" + "---|" * (4 + len(DOFS))]
+        lines += [
+            f"### Paired bootstrap against the {REFERENCE} ({setting}, step {stats['step']})",
+            "",
+            f"Δ = mean over the held-out frames of the variant's per-frame |error| (averaged over its seeds) "
+            f"minus the {REFERENCE}'s (the same), negative = the variant is better; [95 % interval] of "
+            f"{stats['resamples']} bootstrap resamples of the frames (seed {stats['bootstrap_seed']}); "
+            f"**bold**: the interval excludes 0. The interval covers the sampling of test frames; the "
+            f"training-seed spread is in the table above, and *seeds better* counts the seeds whose MAE is "
+            f"below the {REFERENCE}'s at the same seed.",
+            "",
+            "| variant | frames | seeds | "
+            + " | ".join(f"Δ {lab} ({u})" for lab, _, u in DOFS)
+            + " | seeds better "
+            + " / ".join(lab for lab, _, _ in DOFS)
+            + " |",
+            "|" + "---|" * (4 + len(DOFS)),
+        ]
         for m, b in stats["bootstrap"].items():
             cells = []
             for lab, _, _ in DOFS:
                 d = b[lab]
-                cell = (f"{d['diff']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}]"
-                        if math.isfinite(d["diff"]) else "—")
+                cell = f"{d['diff']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}]" if math.isfinite(d["diff"]) else "—"
                 cells.append(f"**{cell}**" if d["excludes_zero"] else cell)
             better = " / ".join(f"{b[lab]['seeds_better']}/{b[lab]['seeds_paired']}" for lab, _, _ in DOFS)
             frames = b[DOFS[0][0]]["n_frames"]
-            lines.append(f"| {m} | {frames} | {len(b['seeds'])} / {len(b['reference_seeds'])} | " + " | ".join(cells)
-                         + f" | {better} |")
+            lines.append(
+                f"| {m} | {frames} | {len(b['seeds'])} / {len(b['reference_seeds'])} | "
+                + " | ".join(cells)
+                + f" | {better} |"
+            )
         lines.append("")
     return lines
 
@@ -770,19 +1031,26 @@ def report(results: dict[str, dict[str, Any]], args: argparse.Namespace, cities:
     """Write OUT/results.md, OUT/results.json and OUT/statistics.json (atomically) and return the Markdown."""
     selection = getattr(args, "selection", None)
     seeds_run = sorted({seed_of(r) for rows in results.values() for k, r in rows.items() if k != "prior"})
-    lines = [f"# Accuracy benchmark (CPU): train {', '.join(cities)} → test {args.test_city}", "",
-             f"Data: {args.drives} drives × {args.frames} frames ({args.fps:g} fps) per training city, "
-             f"{args.test_drives} × {args.frames} held-out frames; models at the configs/demo/*.yaml sizes, batch 4; "
-             f"training seeds {', '.join(map(str, seeds_run)) or '—'} (the data the same for every seed); "
-             f"the last invocation took {elapsed_s:.0f} s on this machine (training times per run below).", ""]
-    lines += ["Columns: the paper's recalls (%) and MAE (m, °); ρ(σ,err) = Spearman correlation of each σ with its "
-              "|error|; lat / yaw slope and corr = least-squares slope and Pearson correlation of the predicted "
-              "correction (prediction − prior) against the true one (truth − prior; lateral on the true heading's "
-              "left axis): 1 = the whole correction, 0 = the prior returned; lat / ori gain = 1 − MAE_real / "
-              "MAE_blind, against the better (lower-MAE) of the two image-blind controls (`--images zero`: every "
-              "image the mean grey; `--images shuffle`: each frame another test frame's images): ≈ 0 = the model "
-              "localizes from the map and the prior alone. Rows `<model>-s<k>` are training seed k (no suffix: "
-              "seed 0); a row not yet at its final step has the zero-image control only.", ""]
+    lines = [
+        f"# Accuracy benchmark (CPU): train {', '.join(cities)} → test {args.test_city}",
+        "",
+        f"Data: {args.drives} drives × {args.frames} frames ({args.fps:g} fps) per training city, "
+        f"{args.test_drives} × {args.frames} held-out frames; models at the configs/demo/*.yaml sizes, batch 4; "
+        f"training seeds {', '.join(map(str, seeds_run)) or '—'} (the data the same for every seed); "
+        f"the last invocation took {elapsed_s:.0f} s on this machine (training times per run below).",
+        "",
+    ]
+    lines += [
+        "Columns: the paper's recalls (%) and MAE (m, °); ρ(σ,err) = Spearman correlation of each σ with its "
+        "|error|; lat / yaw slope and corr = least-squares slope and Pearson correlation of the predicted "
+        "correction (prediction − prior) against the true one (truth − prior; lateral on the true heading's "
+        "left axis): 1 = the whole correction, 0 = the prior returned; lat / ori gain = 1 − MAE_real / "
+        "MAE_blind, against the better (lower-MAE) of the two image-blind controls (`--images zero`: every "
+        "image the mean grey; `--images shuffle`: each frame another test frame's images): ≈ 0 = the model "
+        "localizes from the map and the prior alone. Rows `<model>-s<k>` are training seed k (no suffix: "
+        "seed 0); a row not yet at its final step has the zero-image control only.",
+        "",
+    ]
     if FAILURES:
         lines += ["**Failed in the last invocation:**", "", *(f"- {k}: {v}" for k, v in FAILURES.items()), ""]
     statistics: dict[str, Any] = {}
@@ -790,8 +1058,14 @@ def report(results: dict[str, dict[str, Any]], args: argparse.Namespace, cities:
         rows = ordered(rows)
         budget = {k: f"{r['steps']} steps, {r['train_s']:.0f} s" for k, r in rows.items() if "steps" in r}
         main_rows = {k: r for k, r in rows.items() if k == "prior" or model_of(k, r) in VARIANTS}
-        lines += [f"## {setting}", "", "Training: " + "; ".join(f"{m} {b}" for m, b in budget.items()), "",
-                  table(main_rows), ""]
+        lines += [
+            f"## {setting}",
+            "",
+            "Training: " + "; ".join(f"{m} {b}" for m, b in budget.items()),
+            "",
+            table(main_rows),
+            "",
+        ]
         stats = seed_statistics(rows, args.out, setting, selection, args.bootstrap_resamples, args.bootstrap_seed)
         if stats is not None:
             statistics[setting] = stats
@@ -809,40 +1083,72 @@ def report(results: dict[str, dict[str, Any]], args: argparse.Namespace, cities:
                 continue
             step, seed = at.pop(), seeds.pop()
             full_row = rows.get(row_key("uvilar", seed))
-            full = full_row if full_row and int(full_row["steps"]) == step else full_at_step(args.out, setting, step, seed)
+            full = (
+                full_row if full_row and int(full_row["steps"]) == step else full_at_step(args.out, setting, step, seed)
+            )
             if full is None:
                 continue
-            lines += [f"### Table {tab} ({setting}, {step} steps each, seed {seed})", "",
-                      table({**{n: abl[n] for n in names}, "uvilar (full)": full}), ""]
+            lines += [
+                f"### Table {tab} ({setting}, {step} steps each, seed {seed})",
+                "",
+                table({**{n: abl[n] for n in names}, "uvilar (full)": full}),
+                "",
+            ]
         trained = {k: r for k, r in rows.items() if k != "prior"}
-        lines += [f"### What the camera adds ({setting})", "",
-                  camera_table({**trained, **({"prior": rows["prior"]} if "prior" in rows else {})}), ""]
+        lines += [
+            f"### What the camera adds ({setting})",
+            "",
+            camera_table({**trained, **({"prior": rows["prior"]} if "prior" in rows else {})}),
+            "",
+        ]
         cal = {m: r["calibration"] for m, r in trained.items() if r.get("calibration")}
         if cal:
             dofs = ("lateral", "longitudinal", "orientation")
-            lines += [f"### σ calibration ({setting})", "",
-                      "Fraction of held-out frames whose |error| is within 1σ / 2σ of the predicted σ "
-                      "(a calibrated Gaussian: 68 % / 95 %).", "",
-                      "| model | " + " | ".join(f"{d[:3]} 1σ / 2σ" for d in dofs) + " |", "|---|---|---|---|",
-                      *(f"| {m} | " + " | ".join(f"{100 * c[f'{d}@1σ']:.0f} / {100 * c[f'{d}@2σ']:.0f} %" for d in dofs)
-                        + " |" for m, c in cal.items()), ""]
+            lines += [
+                f"### σ calibration ({setting})",
+                "",
+                "Fraction of held-out frames whose |error| is within 1σ / 2σ of the predicted σ "
+                "(a calibrated Gaussian: 68 % / 95 %).",
+                "",
+                "| model | " + " | ".join(f"{d[:3]} 1σ / 2σ" for d in dofs) + " |",
+                "|---|---|---|---|",
+                *(
+                    f"| {m} | "
+                    + " | ".join(f"{100 * c[f'{d}@1σ']:.0f} / {100 * c[f'{d}@2σ']:.0f} %" for d in dofs)
+                    + " |"
+                    for m, c in cal.items()
+                ),
+                "",
+            ]
         slopes = {m: r["stage_slopes"] for m, r in trained.items() if r.get("stage_slopes")}
         if slopes:
             from uvilar.model.diagnostics import format_stage_slopes
 
-            lines += [f"### Stage slopes ({setting}; `uvilar.model.diagnostics.stage_slopes`)", "",
-                      "Correction slope (Pearson correlation) of the pose after each stage against the truth, in the "
-                      "prior's crop frame: 1 = the stage follows the truth, 0 = it returns the prior.", ""]
+            lines += [
+                f"### Stage slopes ({setting}; `uvilar.model.diagnostics.stage_slopes`)",
+                "",
+                "Correction slope (Pearson correlation) of the pose after each stage against the truth, in the "
+                "prior's crop frame: 1 = the stage follows the truth, 0 = it returns the prior.",
+                "",
+            ]
             for m, sl in slopes.items():
                 lines += [f"**{m}**", "", format_stage_slopes(sl), ""]
         if plot_curves(rows, setting, args.out / f"curves-{setting}.png"):
-            lines += [f"### Learning curves ({setting})", "",
-                      "Held-out metrics after every chunk of training: per model the mean over its seeds, the band "
-                      "their min – max (dashed: zero images; dotted: the prior).", "",
-                      f"![learning curves, {setting}](curves-{setting}.png)", ""]
+            lines += [
+                f"### Learning curves ({setting})",
+                "",
+                "Held-out metrics after every chunk of training: per model the mean over its seeds, the band "
+                "their min – max (dashed: zero images; dotted: the prior).",
+                "",
+                f"![learning curves, {setting}](curves-{setting}.png)",
+                "",
+            ]
     text = "\n".join(lines)
-    files = [("results.md", text), ("results.json", json.dumps(results, indent=1)),
-             ("statistics.json", json.dumps(statistics, indent=1))]
+    files = [
+        ("results.md", text),
+        ("results.json", json.dumps(results, indent=1)),
+        ("statistics.json", json.dumps(statistics, indent=1)),
+    ]
     if not args.report_only:
         files.append(("timing.json", json.dumps({"total_s": elapsed_s})))
     for name, body in files:
@@ -853,11 +1159,16 @@ def report(results: dict[str, dict[str, Any]], args: argparse.Namespace, cities:
 def _failed(model: str, setting: str, seed: int, stop: int, e: subprocess.CalledProcessError) -> None:
     """Record and print a run that failed; the other models go on (round-robin), the exit status is 1."""
     what = e.cmd[1] if isinstance(e.cmd, list) and len(e.cmd) > 1 else "a command"
-    msg = f"`uvilar {what}` exited with status {e.returncode} on the way to step {stop} (seed {seed}); see its output above"
+    msg = (
+        f"`uvilar {what}` exited with status {e.returncode} on the way to step {stop} (seed {seed}); "
+        "see its output above"
+    )
     overlay = VARIANTS.get(model, ("", {}))[1]
     if overlay:
-        msg += (f". {model} = configs/demo/{base_of(model)}.yaml + {json.dumps(overlay)}: a switch the model does not "
-                f"implement (yet) fails here; the other models go on without it (leave {model} out of --models)")
+        msg += (
+            f". {model} = configs/demo/{base_of(model)}.yaml + {json.dumps(overlay)}: a switch the model does not "
+            f"implement (yet) fails here; the other models go on without it (leave {model} out of --models)"
+        )
     FAILURES[f"{model}-{setting}"] = msg
     print(f"!! {tag(model, setting, seed)} failed: {msg}", flush=True)
 
@@ -872,37 +1183,72 @@ def main() -> int:
     p.add_argument("--frames", type=int, default=8, help="frames per drive")
     p.add_argument("--fps", type=float, default=1.0, help="frames per second along a drive")
     p.add_argument("--steps", type=int, default=400, help="training steps per model (batch 4), fine setting")
-    p.add_argument("--reloc-steps", type=int, default=None, help="training steps in the reloc setting (default --steps)")
-    p.add_argument("--eval-every", type=int, default=100,
-                   help="learning curves and the round-robin chunk: evaluate on the held-out city every N training "
-                        "steps (0: only at the end)")
-    p.add_argument("--models", default=",".join(MAIN_MODELS),
-                   help=f"model variants to train and evaluate (comma-separated, of {', '.join(VARIANTS)}); "
-                        "the ablations follow --no-ablations")
-    p.add_argument("--seeds", default="0",
-                   help="training seeds (comma-separated; the run config's train.seed): every model is trained once "
-                        "per seed on the same data; seed 0 at the single-run paths, seed k at <model>-<setting>-s<k>")
-    p.add_argument("--bootstrap-resamples", type=int, default=10_000,
-                   help="resamples of the held-out frames for the paired bootstrap intervals")
+    p.add_argument(
+        "--reloc-steps", type=int, default=None, help="training steps in the reloc setting (default --steps)"
+    )
+    p.add_argument(
+        "--eval-every",
+        type=int,
+        default=100,
+        help="learning curves and the round-robin chunk: evaluate on the held-out city every N training "
+        "steps (0: only at the end)",
+    )
+    p.add_argument(
+        "--models",
+        default=",".join(MAIN_MODELS),
+        help=f"model variants to train and evaluate (comma-separated, of {', '.join(VARIANTS)}); "
+        "the ablations follow --no-ablations",
+    )
+    p.add_argument(
+        "--seeds",
+        default="0",
+        help="training seeds (comma-separated; the run config's train.seed): every model is trained once "
+        "per seed on the same data; seed 0 at the single-run paths, seed k at <model>-<setting>-s<k>",
+    )
+    p.add_argument(
+        "--bootstrap-resamples",
+        type=int,
+        default=10_000,
+        help="resamples of the held-out frames for the paired bootstrap intervals",
+    )
     p.add_argument("--bootstrap-seed", type=int, default=0, help="seed of the bootstrap's resampling")
-    p.add_argument("--force-eval", action="store_true",
-                   help="evaluate again where an evaluation of the same checkpoint step is already on disk")
-    p.add_argument("--blind", default=",".join(BLIND),
-                   help="image-blind controls of the main models' final evaluation (each one more evaluation)")
+    p.add_argument(
+        "--force-eval",
+        action="store_true",
+        help="evaluate again where an evaluation of the same checkpoint step is already on disk",
+    )
+    p.add_argument(
+        "--blind",
+        default=",".join(BLIND),
+        help="image-blind controls of the main models' final evaluation (each one more evaluation)",
+    )
     p.add_argument("--no-ablations", action="store_true")
-    p.add_argument("--data-only", action="store_true",
-                   help="simulate (or reuse) the settings' training and test sets, then stop (scripts/train_release.sh)")
+    p.add_argument(
+        "--data-only",
+        action="store_true",
+        help="simulate (or reuse) the settings' training and test sets, then stop (scripts/train_release.sh)",
+    )
     p.add_argument("--ablation-settings", default="fine", help="settings in which the ablations run")
-    p.add_argument("--ablation-steps", type=int, default=None,
-                   help="train the ablations only this far, on the LR schedule of a --steps run, and compare them "
-                        "with the full model's learning-curve point at that step (a multiple of --eval-every)")
+    p.add_argument(
+        "--ablation-steps",
+        type=int,
+        default=None,
+        help="train the ablations only this far, on the LR schedule of a --steps run, and compare them "
+        "with the full model's learning-curve point at that step (a multiple of --eval-every)",
+    )
     p.add_argument("--ablation-eval-every", type=int, default=0, help="learning-curve chunk of the ablations (0: none)")
-    p.add_argument("--ablation-blind", default="zero,shuffle",
-                   help="image-blind controls evaluated for the ablations (comma list of zero, shuffle; '' for none)")
+    p.add_argument(
+        "--ablation-blind",
+        default="zero,shuffle",
+        help="image-blind controls evaluated for the ablations (comma list of zero, shuffle; '' for none)",
+    )
     p.add_argument("--out", type=Path, default=ROOT / "out" / "bench_accuracy")
-    p.add_argument("--report-only", action="store_true",
-                   help="rewrite the tables, statistics and curves from OUT/results.json and the evaluations on disk, "
-                        "recomputing the σ–error correlations, correction slopes and stage slopes (no training)")
+    p.add_argument(
+        "--report-only",
+        action="store_true",
+        help="rewrite the tables, statistics and curves from OUT/results.json and the evaluations on disk, "
+        "recomputing the σ–error correlations, correction slopes and stage slopes (no training)",
+    )
     args = p.parse_args()
     cities = args.train_cities.split(",")
     if args.test_city in cities:
@@ -924,8 +1270,9 @@ def main() -> int:
     args.selection = {(m, s) for m in models for s in seeds} if models and not args.report_only else None
     args.out.mkdir(parents=True, exist_ok=True)
     # results accumulate across invocations: a rerun replaces the (setting, model, seed) rows it runs
-    results: dict[str, dict[str, Any]] = (json.loads((args.out / "results.json").read_text())
-                                          if (args.out / "results.json").exists() else {})
+    results: dict[str, dict[str, Any]] = (
+        json.loads((args.out / "results.json").read_text()) if (args.out / "results.json").exists() else {}
+    )
     t_start = time.time()
     if args.report_only:
         for setting, rows in results.items():
@@ -939,8 +1286,11 @@ def main() -> int:
             first = next(((k, r) for k, r in rows.items() if k != "prior"), None)
             if "prior" in rows and first is not None:
                 rows["prior"].update(prior_summary(args.out / (first[1].get("pred") or f"eval/{first[0]}-{setting}")))
-        elapsed = json.loads((args.out / "timing.json").read_text())["total_s"] if (args.out / "timing.json").exists() \
+        elapsed = (
+            json.loads((args.out / "timing.json").read_text())["total_s"]
+            if (args.out / "timing.json").exists()
             else float("nan")
+        )
         print(report(results, args, cities, elapsed))
         return 0
     problems = check_variants(models)
@@ -952,11 +1302,14 @@ def main() -> int:
     def prepare(setting: str) -> tuple[Path, Path]:
         if setting not in data:
             print(f"== setting {setting}", flush=True)
-            train_sets = [simulate(c, setting, "train", args.drives, args.frames, args.fps, 100 + k, args.out)
-                          for k, c in enumerate(cities)]
-            data[setting] = (merge_sets(train_sets, args.out / "sets" / f"train-{setting}"),
-                             simulate(args.test_city, setting, "test", args.test_drives, args.frames, args.fps, 999,
-                                      args.out))
+            train_sets = [
+                simulate(c, setting, "train", args.drives, args.frames, args.fps, 100 + k, args.out)
+                for k, c in enumerate(cities)
+            ]
+            data[setting] = (
+                merge_sets(train_sets, args.out / "sets" / f"train-{setting}"),
+                simulate(args.test_city, setting, "test", args.test_drives, args.frames, args.fps, 999, args.out),
+            )
         return data[setting]
 
     def done(setting: str, key: str) -> None:
@@ -965,10 +1318,16 @@ def main() -> int:
             rows["prior"] = prior_summary(args.out / rows[key]["pred"])
         report(results, args, cities, time.time() - t_start)  # partial tables survive an interruption
         r = rows[key]
-        print(f"   {key} ({setting}, step {r['steps']}): "
-              f"{json.dumps({k: round(v, 3) for k, v in r.items() if isinstance(v, float)})}", flush=True)
-        print(f"   {key} correction fit: {json.dumps({k: round(v, 3) for k, v in r['correction_fit'].items()})}; "
-              + ", ".join(f"{g} gain {_pct(gain(r, k))}" for g, k in GAINS), flush=True)
+        print(
+            f"   {key} ({setting}, step {r['steps']}): "
+            f"{json.dumps({k: round(v, 3) for k, v in r.items() if isinstance(v, float)})}",
+            flush=True,
+        )
+        print(
+            f"   {key} correction fit: {json.dumps({k: round(v, 3) for k, v in r['correction_fit'].items()})}; "
+            + ", ".join(f"{g} gain {_pct(gain(r, k))}" for g, k in GAINS),
+            flush=True,
+        )
 
     if args.data_only:
         for setting in settings:
@@ -989,8 +1348,20 @@ def main() -> int:
                         continue
                     key = row_key(m, seed)
                     try:
-                        row = advance(m, setting, train_set, test_set, steps, stop, steps, args.out, seed, main_blind,
-                                      rows.get(key), args.force_eval)
+                        row = advance(
+                            m,
+                            setting,
+                            train_set,
+                            test_set,
+                            steps,
+                            stop,
+                            steps,
+                            args.out,
+                            seed,
+                            main_blind,
+                            rows.get(key),
+                            args.force_eval,
+                        )
                     except subprocess.CalledProcessError as e:
                         _failed(m, setting, seed, stop, e)
                         continue
@@ -1006,9 +1377,20 @@ def main() -> int:
             for a in (a for group in ABLATIONS.values() for a in group):
                 key = row_key(a, seeds[0])
                 try:
-                    rows[key] = train_and_evaluate(a, setting, train_set, test_set, steps, args.ablation_eval_every,
-                                                   args.out, rows.get(key), args.ablation_steps, blind, seeds[0],
-                                                   args.force_eval)
+                    rows[key] = train_and_evaluate(
+                        a,
+                        setting,
+                        train_set,
+                        test_set,
+                        steps,
+                        args.ablation_eval_every,
+                        args.out,
+                        rows.get(key),
+                        args.ablation_steps,
+                        blind,
+                        seeds[0],
+                        args.force_eval,
+                    )
                 except subprocess.CalledProcessError as e:
                     _failed(a, setting, seeds[0], args.ablation_steps or steps, e)
                     continue

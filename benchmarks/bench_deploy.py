@@ -49,8 +49,10 @@ from typing import Any
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-MODELS = {"uvilar": "out/bench_s100/runs/uvilar-fine/checkpoints/best.pt",
-          "baseline": "out/bench_s100/runs/baseline-fine/checkpoints/best.pt"}
+MODELS = {
+    "uvilar": "out/bench_s100/runs/uvilar-fine/checkpoints/best.pt",
+    "baseline": "out/bench_s100/runs/baseline-fine/checkpoints/best.pt",
+}
 
 CHILD_ORT = r"""
 import sys
@@ -83,8 +85,14 @@ print([int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmH
 
 
 def peak_mb(code: str, *args: str) -> float:
-    r = subprocess.run([sys.executable, "-c", code, *args], cwd=REPO, capture_output=True, text=True, timeout=900,
-                       env={**os.environ, "PYTHONPATH": str(REPO)})
+    r = subprocess.run(
+        [sys.executable, "-c", code, *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=900,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+    )
     if r.returncode != 0:
         raise RuntimeError(r.stderr[-2000:])
     return float(r.stdout.strip().splitlines()[-1])
@@ -97,12 +105,23 @@ def weights_mb(model: Any) -> float:
 def synthetic_batches(meta: dict[str, Any], in_channels: int, n: int, seed: int = 0) -> list[dict[str, Any]]:
     from uvilar.deploy.export import synthetic_inputs
 
-    return [synthetic_inputs(tuple(meta["image_size"]), meta["num_cameras"], meta["crop_px"], in_channels,
-                             meta["map_resolution_m"], batch=1, seed=seed + i) for i in range(n)]
+    return [
+        synthetic_inputs(
+            tuple(meta["image_size"]),
+            meta["num_cameras"],
+            meta["crop_px"],
+            in_channels,
+            meta["map_resolution_m"],
+            batch=1,
+            seed=seed + i,
+        )
+        for i in range(n)
+    ]
 
 
-def ort_profile(path: Path, batch: dict[str, Any], threads: int, runs: int,
-                prefix: Path) -> dict[str, list[tuple[str, float]]]:
+def ort_profile(
+    path: Path, batch: dict[str, Any], threads: int, runs: int, prefix: Path
+) -> dict[str, list[tuple[str, float]]]:
     """Shares of the kernel time over ``runs`` profiled runs, largest first: ``ops`` by operator type,
     ``parts`` by the model part a node was traced in (its name's first component: backbone, view,
     map_encoder, reg, …; the INT8 scope is the first three)."""
@@ -145,12 +164,18 @@ def main() -> int:
     ap.add_argument("--baseline", default=MODELS["baseline"])
     ap.add_argument("--test", default="out/bench_s100/sets/bayreuth-fine-test", help="held-out sample set")
     ap.add_argument("--test-split", default="test")
-    ap.add_argument("--test-data-root", default="out/bench_accuracy/sets/bayreuth-fine-test",
-                    help="where the test set's images are (its subset's source)")
+    ap.add_argument(
+        "--test-data-root",
+        default="out/bench_accuracy/sets/bayreuth-fine-test",
+        help="where the test set's images are (its subset's source)",
+    )
     ap.add_argument("--calibration", default="out/bench_s100/sets/train-fine", help="INT8 calibration set")
     ap.add_argument("--calibration-split", default="train")
-    ap.add_argument("--calibration-data-root", default="out/bench_accuracy/sets",
-                    help="where the calibration set's images are (the merged set's sources)")
+    ap.add_argument(
+        "--calibration-data-root",
+        default="out/bench_accuracy/sets",
+        help="where the calibration set's images are (the merged set's sources)",
+    )
     ap.add_argument("--calibration-frames", type=int, default=32)
     ap.add_argument("--threads", type=int, default=2, help="torch and onnxruntime intra-op threads")
     ap.add_argument("--repeat", type=int, default=15, help="interleaved timing rounds")
@@ -159,7 +184,9 @@ def main() -> int:
     ap.add_argument("--work", default="out/deploy", help="where the exports go")
     ap.add_argument("--out", default="benchmarks/results/deploy")
     ap.add_argument("--no-accuracy", action="store_true")
-    ap.add_argument("--gpu", metavar="OUT.json", help="the execution-provider rows (scripts/gpu-check.sh) into OUT.json")
+    ap.add_argument(
+        "--gpu", metavar="OUT.json", help="the execution-provider rows (scripts/gpu-check.sh) into OUT.json"
+    )
     ap.add_argument("--device", default="cpu", help="--gpu: PyTorch eager's device (cuda on the GPU machine)")
     args = ap.parse_args()
     if args.gpu:
@@ -186,48 +213,75 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     crop_m = float(json.loads((REPO / args.test / "manifest.json").read_text())["crop_size_m"])
     ckpts = {"uvilar": args.uvilar, "baseline": args.baseline}
-    results: dict[str, Any] = {"machine": {"cpu": platform.processor() or platform.machine(),
-                                           "cores": os.cpu_count(), "threads": args.threads,
-                                           "torch": torch.__version__,
-                                           "onnxruntime": __import__("onnxruntime").__version__},
-                               "test": args.test, "calibration": args.calibration, "latency": [], "accuracy": {},
-                               "parity": {}, "profile": {}}
+    results: dict[str, Any] = {
+        "machine": {
+            "cpu": platform.processor() or platform.machine(),
+            "cores": os.cpu_count(),
+            "threads": args.threads,
+            "torch": torch.__version__,
+            "onnxruntime": __import__("onnxruntime").__version__,
+        },
+        "test": args.test,
+        "calibration": args.calibration,
+        "latency": [],
+        "accuracy": {},
+        "parity": {},
+        "profile": {},
+    }
     for name in args.models.split(","):
         ckpt = str(REPO / ckpts[name])
         model, ck = model_from_checkpoint(ckpt)
         test_root = str(REPO / args.test_data_root) if args.test_data_root else None
-        dataset, collate = open_dataset(str(REPO / args.test), args.test_split,
-                                        DataConfig.from_dict(ck.get("data_config")), data_root=test_root)
+        dataset, collate = open_dataset(
+            str(REPO / args.test), args.test_split, DataConfig.from_dict(ck.get("data_config")), data_root=test_root
+        )
         for cams in (int(c) for c in args.cams.split(",")):
             fp32 = work / f"{name}-{cams}cam.onnx"
             t0 = time.perf_counter()
             if cams == 1:
-                _, rep = export_checkpoint(ckpt, fp32, data=str(REPO / args.test), split=args.test_split,
-                                           data_root=test_root)
+                _, rep = export_checkpoint(
+                    ckpt, fp32, data=str(REPO / args.test), split=args.test_split, data_root=test_root
+                )
             else:
                 _, rep = export_checkpoint(ckpt, fp32, num_cameras=cams, crop_m=crop_m)
             t_export = time.perf_counter() - t0
-            meta = rep["metadata"] | {"num_cameras": cams, "crop_px": int(rep["metadata"]["crop_px"]),
-                                      "map_resolution_m": float(rep["metadata"]["map_resolution_m"])}
+            meta = rep["metadata"] | {
+                "num_cameras": cams,
+                "crop_px": int(rep["metadata"]["crop_px"]),
+                "map_resolution_m": float(rep["metadata"]["map_resolution_m"]),
+            }
             t0 = time.perf_counter()
             if cams == 1:
                 calib_root = str(REPO / args.calibration_data_root) if args.calibration_data_root else None
-                int8, _ = quantize_checkpoint_export(fp32, str(REPO / args.calibration), split=args.calibration_split,
-                                                     frames=args.calibration_frames, data_root=calib_root)
+                int8, _ = quantize_checkpoint_export(
+                    fp32,
+                    str(REPO / args.calibration),
+                    split=args.calibration_split,
+                    frames=args.calibration_frames,
+                    data_root=calib_root,
+                )
                 batch = collate([dataset[0]])
             else:
                 calib = synthetic_batches(meta, int(model.config.in_channels or 0), args.calibration_frames, seed=100)
-                int8, _ = quantize_model(fp32, int8_path(fp32), FrameReader(iter(calib), OnnxModel(fp32).input_names),
-                                         extra_metadata={"quantization": "int8 static, synthetic calibration"})
+                int8, _ = quantize_model(
+                    fp32,
+                    int8_path(fp32),
+                    FrameReader(iter(calib), OnnxModel(fp32).input_names),
+                    extra_metadata={"quantization": "int8 static, synthetic calibration"},
+                )
                 batch = synthetic_batches(meta, int(model.config.in_channels or 0), 1)[0]
             t_quant = time.perf_counter() - t0
             print(f"{name} {cams} cam: exported in {t_export:.0f} s, quantized in {t_quant:.0f} s", flush=True)
-            runtimes = {"eager": None, "ort-fp32": OnnxModel(fp32, threads=args.threads),
-                        "ort-int8": OnnxModel(int8, threads=args.threads)}
+            runtimes = {
+                "eager": None,
+                "ort-fp32": OnnxModel(fp32, threads=args.threads),
+                "ort-int8": OnnxModel(int8, threads=args.threads),
+            }
             args_t = graph_inputs(model, batch)
 
-            def call(kind: str, model: Any = model, args_t: Any = args_t, runtimes: Any = runtimes,
-                     batch: Any = batch) -> None:
+            def call(
+                kind: str, model: Any = model, args_t: Any = args_t, runtimes: Any = runtimes, batch: Any = batch
+            ) -> None:
                 if kind == "eager":
                     with torch.no_grad():
                         model.export_forward(*args_t)
@@ -240,7 +294,7 @@ def main() -> int:
             times: dict[str, list[float]] = {k: [] for k in runtimes}
             order = list(runtimes)
             for r in range(args.repeat):
-                for kind in order[r % 3:] + order[:r % 3]:  # rotate who goes first
+                for kind in order[r % 3 :] + order[: r % 3]:  # rotate who goes first
                     t0 = time.perf_counter()
                     call(kind)
                     times[kind].append(1000 * (time.perf_counter() - t0))
@@ -256,8 +310,17 @@ def main() -> int:
                     path = fp32 if kind == "ort-fp32" else int8
                     mem = peak_mb(CHILD_ORT, str(path), str(inputs_npz), str(args.threads))
                     size = path.stat().st_size / 2**20
-                row = {"model": name, "cameras": cams, "runtime": kind, "median_ms": med, "min_ms": min(times[kind]),
-                       "fps": 1000 / med, "speedup": eager_ms / med, "peak_rss_mb": mem, "model_mb": size}
+                row = {
+                    "model": name,
+                    "cameras": cams,
+                    "runtime": kind,
+                    "median_ms": med,
+                    "min_ms": min(times[kind]),
+                    "fps": 1000 / med,
+                    "speedup": eager_ms / med,
+                    "peak_rss_mb": mem,
+                    "model_mb": size,
+                }
                 results["latency"].append(row)
                 print(json.dumps(row), flush=True)
             if cams == 1 and not args.no_accuracy:
@@ -267,13 +330,23 @@ def main() -> int:
                 acc["ort-int8"], per["ort-int8"] = accuracy(runtimes["ort-int8"], dataset, collate)  # type: ignore[arg-type]
                 results["accuracy"][name] = acc
                 a, b = per["ort-fp32"], per["eager"]
-                dxy = max(float(np.abs(np.subtract(x["pose_in_crop"][:2], y["pose_in_crop"][:2])).max())
-                          for x, y in zip(a, b, strict=True))
-                dyaw = max(math.degrees(abs(x["pose_in_crop"][2] - y["pose_in_crop"][2])) for x, y in zip(a, b, strict=True))
-                dsig = max(float(np.max(np.abs(np.subtract(x["sigma"], y["sigma"])) / np.abs(y["sigma"])))
-                           for x, y in zip(a, b, strict=True))
-                results["parity"][name] = {"frames": len(a), "max_xy_m": dxy, "max_yaw_deg": dyaw,
-                                           "max_sigma_rel": dsig}
+                dxy = max(
+                    float(np.abs(np.subtract(x["pose_in_crop"][:2], y["pose_in_crop"][:2])).max())
+                    for x, y in zip(a, b, strict=True)
+                )
+                dyaw = max(
+                    math.degrees(abs(x["pose_in_crop"][2] - y["pose_in_crop"][2])) for x, y in zip(a, b, strict=True)
+                )
+                dsig = max(
+                    float(np.max(np.abs(np.subtract(x["sigma"], y["sigma"])) / np.abs(y["sigma"])))
+                    for x, y in zip(a, b, strict=True)
+                )
+                results["parity"][name] = {
+                    "frames": len(a),
+                    "max_xy_m": dxy,
+                    "max_yaw_deg": dyaw,
+                    "max_sigma_rel": dsig,
+                }
                 print(name, acc, results["parity"][name], flush=True)
                 if name == "uvilar":
                     for kind, path in (("ort-fp32", fp32), ("ort-int8", int8)):
@@ -312,14 +385,23 @@ def provider_rows(args: argparse.Namespace) -> int:
                 continue
             run = load_run_config(str(REPO / config))
             res = run.data.map_resolution_m or 0.5
-            ds = SyntheticLocalizationDataset(num_samples=1, image_hw=tuple(run.data.image_size), crop_size_m=crop_m,
-                                              map_resolution_m=res)
+            ds = SyntheticLocalizationDataset(
+                num_samples=1, image_hw=tuple(run.data.image_size), crop_size_m=crop_m, map_resolution_m=res
+            )
             torch.manual_seed(0)
             model = build_model(run.model_name, fill_from_data(run.model_name, run.model_config, ds[0]))
             ckpt = Path(tmp) / f"{name}.pt"
-            save_checkpoint(ckpt, {"model_name": run.model_name, "model_config": model.config.to_dict(),
-                                   "data_config": run.data.to_dict(), "state_dict": model.state_dict(), "step": 0,
-                                   "class_names": list(CLASS_NAMES)})
+            save_checkpoint(
+                ckpt,
+                {
+                    "model_name": run.model_name,
+                    "model_config": model.config.to_dict(),
+                    "data_config": run.data.to_dict(),
+                    "state_dict": model.state_dict(),
+                    "step": 0,
+                    "class_names": list(CLASS_NAMES),
+                },
+            )
             eager, _ = model_from_checkpoint(ckpt, args.device)
             for cams in (int(c) for c in args.cams.split(",")):
                 fp32 = Path(tmp) / f"{name}-{cams}.onnx"
@@ -330,12 +412,21 @@ def provider_rows(args: argparse.Namespace) -> int:
                 batch = synthetic_inputs(*shape, batch=1)  # type: ignore[arg-type]
                 args_t = tuple(t.to(dev) for t in graph_inputs(eager, batch))
                 cases: dict[str, Any] = {f"eager-{dev.type}": None}
-                wanted = [("ort-cuda-fp32", "CUDAExecutionProvider", fp32), ("ort-tensorrt-fp32",
-                          "TensorrtExecutionProvider", fp32), ("ort-tensorrt-int8", "TensorrtExecutionProvider", int8)]
+                wanted = [
+                    ("ort-cuda-fp32", "CUDAExecutionProvider", fp32),
+                    ("ort-tensorrt-fp32", "TensorrtExecutionProvider", fp32),
+                    ("ort-tensorrt-int8", "TensorrtExecutionProvider", int8),
+                ]
                 for label, provider, path in wanted:
                     if provider not in have:
-                        rows.append({"model": name, "cameras": cams, "runtime": label,
-                                     "error": f"{provider} not in this onnxruntime ({', '.join(have)})"})
+                        rows.append(
+                            {
+                                "model": name,
+                                "cameras": cams,
+                                "runtime": label,
+                                "error": f"{provider} not in this onnxruntime ({', '.join(have)})",
+                            }
+                        )
                         continue
                     try:
                         cases[label] = OnnxModel(path, providers=[provider, "CPUExecutionProvider"])
@@ -345,8 +436,9 @@ def provider_rows(args: argparse.Namespace) -> int:
                     cases["ort-cpu-fp32"] = OnnxModel(fp32, threads=args.threads)
                     cases["ort-cpu-int8"] = OnnxModel(int8, threads=args.threads)
 
-                def call(kind: str, cases: Any = cases, args_t: Any = args_t, batch: Any = batch,
-                         eager: Any = eager) -> None:
+                def call(
+                    kind: str, cases: Any = cases, args_t: Any = args_t, batch: Any = batch, eager: Any = eager
+                ) -> None:
                     if cases[kind] is None:
                         with torch.no_grad():
                             eager.export_forward(*args_t)
@@ -361,15 +453,24 @@ def provider_rows(args: argparse.Namespace) -> int:
                         call(kind)
                 order = list(cases)
                 for r in range(args.repeat):
-                    for kind in order[r % len(order):] + order[:r % len(order)]:
+                    for kind in order[r % len(order) :] + order[: r % len(order)]:
                         t0 = time.perf_counter()
                         call(kind)
                         times[kind].append(1000 * (time.perf_counter() - t0))
                 base = statistics.median(times[order[0]])
                 for kind in order:
                     med = statistics.median(times[kind])
-                    rows.append({"model": name, "cameras": cams, "runtime": kind, "median_ms": med, "fps": 1000 / med,
-                                 "speedup": base / med, "providers": cases[kind].providers if cases[kind] else []})
+                    rows.append(
+                        {
+                            "model": name,
+                            "cameras": cams,
+                            "runtime": kind,
+                            "median_ms": med,
+                            "fps": 1000 / med,
+                            "speedup": base / med,
+                            "providers": cases[kind].providers if cases[kind] else [],
+                        }
+                    )
                     print(json.dumps(rows[-1]), flush=True)
     Path(args.gpu).write_text(json.dumps({"available_providers": have, "rows": rows}, indent=1))
     return 0
@@ -377,32 +478,53 @@ def provider_rows(args: argparse.Namespace) -> int:
 
 def markdown(res: dict[str, Any], args: argparse.Namespace) -> str:
     m = res["machine"]
-    lines = ["# Deployment benchmark (benchmarks/bench_deploy.py)", "",
-             f"CPU: {m['cpu']}, {m['cores']} cores (shared with other work), {m['threads']} intra-op threads for torch "
-             f"and onnxruntime; torch {m['torch']}, onnxruntime {m['onnxruntime']}. Batch 1; the three runtimes timed "
-             f"interleaved in one process ({args.repeat} rounds): compare the ratios, not the absolute times.", "",
-             "| model | cameras | runtime | median ms/frame | min ms | FPS | × eager FPS | peak RSS MB | model MB |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "# Deployment benchmark (benchmarks/bench_deploy.py)",
+        "",
+        f"CPU: {m['cpu']}, {m['cores']} cores (shared with other work), {m['threads']} intra-op threads for torch "
+        f"and onnxruntime; torch {m['torch']}, onnxruntime {m['onnxruntime']}. Batch 1; the three runtimes timed "
+        f"interleaved in one process ({args.repeat} rounds): compare the ratios, not the absolute times.",
+        "",
+        "| model | cameras | runtime | median ms/frame | min ms | FPS | × eager FPS | peak RSS MB | model MB |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in res["latency"]:
-        lines.append(f"| {r['model']} | {r['cameras']} | {r['runtime']} | {r['median_ms']:.1f} | {r['min_ms']:.1f} | "
-                     f"{r['fps']:.2f} | {r['speedup']:.2f} | {r['peak_rss_mb']:.0f} | {r['model_mb']:.1f} |")
-    lines += ["", "Peak RSS: each runtime alone in a fresh process (the onnxruntime one without torch). "
-              "Model MB: eager = the weights, onnx = the file.", ""]
+        lines.append(
+            f"| {r['model']} | {r['cameras']} | {r['runtime']} | {r['median_ms']:.1f} | {r['min_ms']:.1f} | "
+            f"{r['fps']:.2f} | {r['speedup']:.2f} | {r['peak_rss_mb']:.0f} | {r['model_mb']:.1f} |"
+        )
+    lines += [
+        "",
+        "Peak RSS: each runtime alone in a fresh process (the onnxruntime one without torch). "
+        "Model MB: eager = the weights, onnx = the file.",
+        "",
+    ]
     if res["accuracy"]:
-        lines += [f"## Accuracy on the held-out frames ({res['test']}, 1 camera)", "",
-                  "| model | runtime | lateral MAE m | longitudinal MAE m | orientation MAE ° | Δ vs ort-fp32 |",
-                  "|---|---|---|---|---|---|"]
+        lines += [
+            f"## Accuracy on the held-out frames ({res['test']}, 1 camera)",
+            "",
+            "| model | runtime | lateral MAE m | longitudinal MAE m | orientation MAE ° | Δ vs ort-fp32 |",
+            "|---|---|---|---|---|---|",
+        ]
         for name, acc in res["accuracy"].items():
             ref = acc["ort-fp32"]
             for kind, a in acc.items():
                 rel = " / ".join(f"{100 * (a[k] / ref[k] - 1):+.1f} %" for k in a)
-                lines.append(f"| {name} | {kind} | {a['lateral_m']:.3f} | {a['longitudinal_m']:.3f} | "
-                             f"{a['orientation_deg']:.3f} | {rel} |")
-        lines += ["", "## Parity, onnxruntime fp32 vs PyTorch eager (every held-out frame)", "",
-                  "| model | frames | max Δ x,y m | max Δ yaw ° | max Δσ relative |", "|---|---|---|---|---|"]
+                lines.append(
+                    f"| {name} | {kind} | {a['lateral_m']:.3f} | {a['longitudinal_m']:.3f} | "
+                    f"{a['orientation_deg']:.3f} | {rel} |"
+                )
+        lines += [
+            "",
+            "## Parity, onnxruntime fp32 vs PyTorch eager (every held-out frame)",
+            "",
+            "| model | frames | max Δ x,y m | max Δ yaw ° | max Δσ relative |",
+            "|---|---|---|---|---|",
+        ]
         for name, p in res["parity"].items():
-            lines.append(f"| {name} | {p['frames']} | {p['max_xy_m']:.2e} | {p['max_yaw_deg']:.2e} | "
-                         f"{p['max_sigma_rel']:.2e} |")
+            lines.append(
+                f"| {name} | {p['frames']} | {p['max_xy_m']:.2e} | {p['max_yaw_deg']:.2e} | {p['max_sigma_rel']:.2e} |"
+            )
     if res["profile"]:
         lines += ["", "## Where onnxruntime spends the time (U-ViLAR, 1 camera; share of kernel time)", ""]
         for kind, prof in res["profile"].items():

@@ -103,22 +103,47 @@ def step(kind: str, map_name: str, root: Path, store: Path, resolution_m: float,
 
             result = build_store(source, store, resolution_m=resolution_m, workers=workers, force=True, quiet=True)
             g = result.metadata.grid
-            out = {"build_s": time.perf_counter() - t1, "store_mib": _du_mib(store),
-                   "grid_px": [g.width_px, g.height_px], "shards": result.metadata.stats.get("shards_written")}
+            out = {
+                "build_s": time.perf_counter() - t1,
+                "store_mib": _du_mib(store),
+                "grid_px": [g.width_px, g.height_px],
+                "shards": result.metadata.stats.get("shards_written"),
+            }
         else:
             x0, y0, x1, y1 = source.bounds()
             w, h = x1 - x0, y1 - y0
             canvas = (round(h / resolution_m), round(w / resolution_m))
             masks = source.map.get_map_mask(((x0 + x1) / 2, (y0 + y1) / 2, h, w), 0.0, POLYGON_LAYERS, canvas)
-            out = {"devkit_mask_s": time.perf_counter() - t1, "canvas_px": list(canvas),
-                   "mask_mib": masks.nbytes / 2**20}
-    return {"load_s": t_load, **out, "peak_rss_main_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-            "peak_rss_tree_mib": tree.peak_mib}
+            out = {
+                "devkit_mask_s": time.perf_counter() - t1,
+                "canvas_px": list(canvas),
+                "mask_mib": masks.nbytes / 2**20,
+            }
+    return {
+        "load_s": t_load,
+        **out,
+        "peak_rss_main_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "peak_rss_tree_mib": tree.peak_mib,
+    }
 
 
 def _run(kind: str, map_name: str, root: Path, out: Path, resolution_m: float, workers: int) -> dict[str, Any]:
-    cmd = [sys.executable, __file__, "--step", kind, "--map", map_name, "--root", str(root), "--out", str(out),
-           "--resolution", str(resolution_m), "--workers", str(workers)]
+    cmd = [
+        sys.executable,
+        __file__,
+        "--step",
+        kind,
+        "--map",
+        map_name,
+        "--root",
+        str(root),
+        "--out",
+        str(out),
+        "--resolution",
+        str(resolution_m),
+        "--workers",
+        str(workers),
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if proc.returncode != 0:
         raise SystemExit(f"step {kind} failed:\n{proc.stderr}")
@@ -155,14 +180,21 @@ def main() -> None:
         from nuscenes.map_expansion.map_api import NuScenesMap
 
         nmap = NuScenesMap(str(root), a.map)
-        drivable = shapely.unary_union([nmap.extract_polygon(t) for r in nmap.drivable_area
-                                        for t in r["polygon_tokens"]])
+        drivable = shapely.unary_union(
+            [nmap.extract_polygon(t) for r in nmap.drivable_area for t in r["polygon_tokens"]]
+        )
         x0, y0, x1, y1 = drivable.bounds
         results: dict[str, Any] = {
-            "map": {"name": a.map, "size_m": a.size_m, "extent_km2": round((x1 - x0) * (y1 - y0) / 1e6, 3),
-                    "drivable_km2": round(drivable.area / 1e6, 3), "json_mib": round(path.stat().st_size / 2**20, 1),
-                    "nodes": len(nmap.node), "lanes": len(nmap.lane) + len(nmap.lane_connector),
-                    "generate_s": round(t_gen, 2)},
+            "map": {
+                "name": a.map,
+                "size_m": a.size_m,
+                "extent_km2": round((x1 - x0) * (y1 - y0) / 1e6, 3),
+                "drivable_km2": round(drivable.area / 1e6, 3),
+                "json_mib": round(path.stat().st_size / 2**20, 1),
+                "nodes": len(nmap.node),
+                "lanes": len(nmap.lane) + len(nmap.lane_connector),
+                "generate_s": round(t_gen, 2),
+            },
             "resolution_m": a.resolution,
         }
         del nmap

@@ -49,9 +49,15 @@ def city_store(path: Path, seed: int = 0) -> Path:
                 cv2.rectangle(layer, (int(p[0]), int(p[1])), (int(p[0]) + 120, int(p[1]) + 80), 255, -1)
             else:
                 cv2.circle(layer, (int(p[0]), int(p[1])), 6, 255, -1)
-    meta = StoreMetadata(crs="EPSG:32632", grid=Grid(0.0, SIDE_M, RES_M, n, n),
-                         classes=tuple(ClassInfo(f"c{i}", "area") for i in range(NUM_CLASSES)),
-                         source={"kind": "benchmark"}, builder_version="bench", build_time="", options={})
+    meta = StoreMetadata(
+        crs="EPSG:32632",
+        grid=Grid(0.0, SIDE_M, RES_M, n, n),
+        classes=tuple(ClassInfo(f"c{i}", "area") for i in range(NUM_CLASSES)),
+        source={"kind": "benchmark"},
+        builder_version="bench",
+        build_time="",
+        options={},
+    )
     write_store(path, cov, meta)
     return path
 
@@ -59,9 +65,17 @@ def city_store(path: Path, seed: int = 0) -> Path:
 def drive_frames(num: int, cameras: int, seed: int = 1) -> list[Frame]:
     demo = json.loads((SHARED / "nuscenes" / "demo_sample.json").read_text())
     names = ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_FRONT_LEFT"][:cameras]
-    cams = tuple(Camera(n, str((SHARED / "nuscenes" / demo["cameras"][n]["file"]).resolve()),
-                        np.array(demo["cameras"][n]["intrinsics"]), np.array(demo["cameras"][n]["cam2ego"]), 1600, 900)
-                 for n in names)
+    cams = tuple(
+        Camera(
+            n,
+            str((SHARED / "nuscenes" / demo["cameras"][n]["file"]).resolve()),
+            np.array(demo["cameras"][n]["intrinsics"]),
+            np.array(demo["cameras"][n]["cam2ego"]),
+            1600,
+            900,
+        )
+        for n in names
+    )
     rng = np.random.default_rng(seed)
     x, y, yaw = 200.0, 200.0, 0.7
     frames = []
@@ -79,17 +93,25 @@ def make_set(root: Path, store: Path, frames: list[Frame], noise: str) -> Path:
     model = get_noise_model(noise)
     priors = model.draw(frames, 0)
     samples = [Sample(f, p, "all", "default") for f, p in zip(frames, priors, strict=True)]
-    return write_sample_set(root / f"set_{noise}", samples, stores={"default": store},
-                            noise={"name": noise, "seed": 0, "params": model.params()},
-                            crop_size_m=CROP_SIZE_M[noise], search_radius_m=model.search_radius_m,
-                            search_yaw_deg=model.search_yaw_deg, overwrite=True)
+    return write_sample_set(
+        root / f"set_{noise}",
+        samples,
+        stores={"default": store},
+        noise={"name": noise, "seed": 0, "params": model.params()},
+        crop_size_m=CROP_SIZE_M[noise],
+        search_radius_m=model.search_radius_m,
+        search_yaw_deg=model.search_yaw_deg,
+        overwrite=True,
+    )
 
 
-def samples_per_s(set_dir: Path, workers: int, num: int, image_size: tuple[int, int],
-                  map_resolution_m: float | None) -> float:
+def samples_per_s(
+    set_dir: Path, workers: int, num: int, image_size: tuple[int, int], map_resolution_m: float | None
+) -> float:
     ds = LocalizationDataset(set_dir, image_size=image_size, map_resolution_m=map_resolution_m)
-    loader = DataLoader(ds, batch_size=4, num_workers=workers, collate_fn=collate,
-                        persistent_workers=False, sampler=range(num))
+    loader = DataLoader(
+        ds, batch_size=4, num_workers=workers, collate_fn=collate, persistent_workers=False, sampler=range(num)
+    )
     t = time.perf_counter()
     n = sum(len(b["frame_id"]) for b in loader)  # includes worker start-up, as a real epoch does
     return n / (time.perf_counter() - t)
@@ -128,9 +150,12 @@ def main() -> None:
     ap.add_argument("--image-size", type=int, nargs=2, default=(224, 400), metavar=("H", "W"))
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
-    results: dict[str, object] = {"cameras": args.cameras, "image_size": list(args.image_size),
-                                  "map_resolution_m": args.map_resolution_m,
-                                  "store": f"{NUM_CLASSES} classes, {SIDE_M:.0f} m at {RES_M} m/px"}
+    results: dict[str, object] = {
+        "cameras": args.cameras,
+        "image_size": list(args.image_size),
+        "map_resolution_m": args.map_resolution_m,
+        "store": f"{NUM_CLASSES} classes, {SIDE_M:.0f} m at {RES_M} m/px",
+    }
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         store = city_store(root / "city.zarr")
@@ -141,14 +166,22 @@ def main() -> None:
                 runs_c = [crops_per_s(store, frames, noise, res) for _ in range(args.repeats)]
                 warm, cold = statistics.median(w for w, _ in runs_c), statistics.median(c for _, c in runs_c)
                 results[f"{noise}_crops_per_s_warm_{res}m"], results[f"{noise}_crops_per_s_cold_{res}m"] = warm, cold
-                print(f"{noise:5} crop+valid alone at {res} m/px: {warm:.0f} crops/s warm cache, "
-                      f"{cold:.0f} crops/s cold cache", flush=True)
+                print(
+                    f"{noise:5} crop+valid alone at {res} m/px: {warm:.0f} crops/s warm cache, "
+                    f"{cold:.0f} crops/s cold cache",
+                    flush=True,
+                )
             for workers in (0, 1, 2):
-                runs = [samples_per_s(set_dir, workers, args.samples, tuple(args.image_size), args.map_resolution_m)
-                        for _ in range(args.repeats)]
+                runs = [
+                    samples_per_s(set_dir, workers, args.samples, tuple(args.image_size), args.map_resolution_m)
+                    for _ in range(args.repeats)
+                ]
                 results[f"{noise}_samples_per_s_workers{workers}"] = statistics.median(runs)
-                print(f"{noise:5} workers={workers}: {statistics.median(runs):7.1f} samples/s "
-                      f"(runs {', '.join(f'{r:.1f}' for r in runs)})", flush=True)
+                print(
+                    f"{noise:5} workers={workers}: {statistics.median(runs):7.1f} samples/s "
+                    f"(runs {', '.join(f'{r:.1f}' for r in runs)})",
+                    flush=True,
+                )
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
     print(json.dumps(results, indent=1))

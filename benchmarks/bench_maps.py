@@ -83,17 +83,29 @@ if __name__ == "__main__":
 STAGES = ("read", "geometry", "raster", "pyramid", "encode")
 
 
-def _run_build(code: Path, name: str, out: Path, workers: int, resolution_m: float, dask: int,
-               neutral: Path) -> dict:
+def _run_build(code: Path, name: str, out: Path, workers: int, resolution_m: float, dask: int, neutral: Path) -> dict:
     """One build in a fresh process with ``code``'s uvilar first on the path (run from a folder that
     holds no package, so that the checkout it names is the one imported)."""
     script = neutral / "child.py"
     script.write_text(CHILD)
     env = dict(os.environ)
     env["PYTHONPATH"] = str(code) + os.pathsep + env.get("PYTHONPATH", "")
-    res = subprocess.run([sys.executable, str(script), str(OSM / f"{name}.osm.pbf"), str(out), str(workers),
-                          str(resolution_m), str(dask)], capture_output=True, text=True, cwd=neutral, env=env,
-                         check=False)
+    res = subprocess.run(
+        [
+            sys.executable,
+            str(script),
+            str(OSM / f"{name}.osm.pbf"),
+            str(out),
+            str(workers),
+            str(resolution_m),
+            str(dask),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=neutral,
+        env=env,
+        check=False,
+    )
     if res.returncode != 0:
         raise SystemExit(f"build of {name} with the code at {code} failed:\n{res.stderr[-3000:]}")
     run = json.loads(res.stdout.strip().splitlines()[-1])
@@ -109,13 +121,23 @@ def _summary(runs: list[dict]) -> dict:
     best["wall_s_all"] = [round(r["wall_s"], 2) for r in runs]
     best["cpu_s"] = statistics.median(r["cpu_s"] for r in runs)
     best["rss_peak_mb"] = max(max(r["rss_self_mb"], r["rss_worker_mb"]) for r in runs)
-    best["stages_s"] = {k: statistics.median(r["stages_s"].get(k, 0.0) for r in runs)
-                        for k in STAGES if any(k in r["stages_s"] for r in runs)}
+    best["stages_s"] = {
+        k: statistics.median(r["stages_s"].get(k, 0.0) for r in runs)
+        for k in STAGES
+        if any(k in r["stages_s"] for r in runs)
+    }
     return best
 
 
-def bench_build(name: str, out_dir: Path, workers: int, repeat: int, resolution_m: float = 0.25,
-                codes: dict[str, Path] | None = None, dask: int = 0) -> dict[str, dict]:
+def bench_build(
+    name: str,
+    out_dir: Path,
+    workers: int,
+    repeat: int,
+    resolution_m: float = 0.25,
+    codes: dict[str, Path] | None = None,
+    dask: int = 0,
+) -> dict[str, dict]:
     """{code label: summary} of ``repeat`` builds with each code, alternating (A B A B …)."""
     codes = codes or {"this": REPO}
     runs: dict[str, list[dict]] = {label: [] for label in codes}
@@ -156,26 +178,38 @@ def checkout(rev: str, where: Path) -> Path:
     if Path(rev).is_dir():
         return Path(rev).resolve()
     path = where / f"code-{rev.replace('/', '_')}"
-    subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(path), rev], check=True,
-                   capture_output=True)
+    subprocess.run(
+        ["git", "-C", str(REPO), "worktree", "add", "--detach", str(path), rev], check=True, capture_output=True
+    )
     return path
 
 
 def print_build(name: str, label: str, r: dict) -> None:
     stages = " ".join(f"{k} {v:.1f}" for k, v in r["stages_s"].items())
-    print(f"{name:<20} {label:<12} {r['wall_s']:8.1f} {r['cpu_s']:7.1f} {r['area_km2']:8.1f} "
-          f"{r['area_km2'] / r['wall_s']:8.2f} {r['rss_peak_mb']:12.0f} {r['disk_mb']:8.1f} {r['shards']:>7} "
-          f"{r['features']:>9}  {stages}", flush=True)
+    print(
+        f"{name:<20} {label:<12} {r['wall_s']:8.1f} {r['cpu_s']:7.1f} {r['area_km2']:8.1f} "
+        f"{r['area_km2'] / r['wall_s']:8.2f} {r['rss_peak_mb']:12.0f} {r['disk_mb']:8.1f} {r['shards']:>7} "
+        f"{r['features']:>9}  {stages}",
+        flush=True,
+    )
 
 
 # (resolution_m, sampling): "exact" (the default), "box", "level"; see TileStore.crop
-CROP_MODES = ((0.25, "exact"), (0.5, "exact"), (0.5, "box"), (0.5, "level"),
-              (1.0, "exact"), (1.0, "box"), (1.0, "level"))
+CROP_MODES = (
+    (0.25, "exact"),
+    (0.5, "exact"),
+    (0.5, "box"),
+    (0.5, "level"),
+    (1.0, "exact"),
+    (1.0, "box"),
+    (1.0, "level"),
+)
 TARGETS = {0.25: 300, 0.5: 1000, 1.0: 2000}  # crops/s along a drive, one thread (issue 12)
 
 
-def bench_crops(store_path: Path, rounds: int = 5, n: int = 200,
-                modes: tuple[tuple[float, str], ...] = CROP_MODES, seed: int = 0) -> dict:
+def bench_crops(
+    store_path: Path, rounds: int = 5, n: int = 200, modes: tuple[tuple[float, str], ...] = CROP_MODES, seed: int = 0
+) -> dict:
     """Crops/s for 120 m crops, one thread: along a drive (200 poses 1 m apart, slowly
     turning: warm cache, as in training on sequences) and at random poses on mapped land with
     an empty cache (cold: every crop decodes its chunks); median of ``rounds``."""
@@ -214,8 +248,7 @@ def bench_crops(store_path: Path, rounds: int = 5, n: int = 200,
             store.crop(x0, y0, yaw, 120.0, resolution_m=res, **kw)
             t, cpu = time.perf_counter(), time.process_time()
             for s in range(n):  # a straight drive, 1 m per frame, slowly turning
-                store.crop(x0 + s * np.cos(yaw), y0 + s * np.sin(yaw), yaw + 0.002 * s, 120.0,
-                           resolution_m=res, **kw)
+                store.crop(x0 + s * np.cos(yaw), y0 + s * np.sin(yaw), yaw + 0.002 * s, 120.0, resolution_m=res, **kw)
             drive.setdefault(key, []).append(n / (time.perf_counter() - t))
             drive_cpu.setdefault(key, []).append(n / (time.process_time() - cpu))
             fresh = open_store(store_path)  # empty cache
@@ -223,9 +256,11 @@ def bench_crops(store_path: Path, rounds: int = 5, n: int = 200,
             for i, a in zip(idx, yaws, strict=True):
                 fresh.crop(xs[i], ys[i], a, 120.0, resolution_m=res, **kw)
             cold.setdefault(key, []).append(len(idx) / (time.perf_counter() - t))
-    return {"drive_crops_per_s": {k: statistics.median(v) for k, v in drive.items()},
-            "drive_crops_per_cpu_s": {k: statistics.median(v) for k, v in drive_cpu.items()},
-            "random_cold_crops_per_s": {k: statistics.median(v) for k, v in cold.items()}}
+    return {
+        "drive_crops_per_s": {k: statistics.median(v) for k, v in drive.items()},
+        "drive_crops_per_cpu_s": {k: statistics.median(v) for k, v in drive_cpu.items()},
+        "random_cold_crops_per_s": {k: statistics.median(v) for k, v in cold.items()},
+    }
 
 
 CODEC_LEVELS = (-5, -3, -1, 1, 3, 5)  # zstd levels tried (the store writes level 1)
@@ -263,11 +298,22 @@ def bench_codecs(store_path: Path, every: int = 3) -> list[dict]:
             codec.decode(e)
         dec = time.process_time() - t
         size = sum(len(e) for e in encoded)
-        rows.append({"codec": name, "chunks": len(chunks), "mib": size / 2**20, "ratio": raw / size,
-                     "encode_ms_per_chunk": 1e3 * enc / len(chunks), "decode_ms_per_chunk": 1e3 * dec / len(chunks)})
-        print(f"{name:<14} {rows[-1]['mib']:8.2f} MiB {rows[-1]['ratio']:6.1f}×  encode "
-              f"{rows[-1]['encode_ms_per_chunk']:.3f} ms  decode {rows[-1]['decode_ms_per_chunk']:.3f} ms per chunk "
-              f"(CPU, {len(chunks)} chunks of 512²)", flush=True)
+        rows.append(
+            {
+                "codec": name,
+                "chunks": len(chunks),
+                "mib": size / 2**20,
+                "ratio": raw / size,
+                "encode_ms_per_chunk": 1e3 * enc / len(chunks),
+                "decode_ms_per_chunk": 1e3 * dec / len(chunks),
+            }
+        )
+        print(
+            f"{name:<14} {rows[-1]['mib']:8.2f} MiB {rows[-1]['ratio']:6.1f}×  encode "
+            f"{rows[-1]['encode_ms_per_chunk']:.3f} ms  decode {rows[-1]['decode_ms_per_chunk']:.3f} ms per chunk "
+            f"(CPU, {len(chunks)} chunks of 512²)",
+            flush=True,
+        )
     return rows
 
 
@@ -275,8 +321,10 @@ def print_crops(c: dict) -> None:
     print(f"{'crops 120 m, one thread':<24} {'drive /s':>9} {'/CPU s':>7} {'cold /s':>8} {'target':>7}")
     for key, rate in c["drive_crops_per_s"].items():
         target = TARGETS.get(float(key.split()[0]), 0)
-        print(f"{key:<24} {rate:9.0f} {c['drive_crops_per_cpu_s'][key]:7.0f} "
-              f"{c['random_cold_crops_per_s'][key]:8.0f} {target:>7}")
+        print(
+            f"{key:<24} {rate:9.0f} {c['drive_crops_per_cpu_s'][key]:7.0f} "
+            f"{c['random_cold_crops_per_s'][key]:8.0f} {target:>7}"
+        )
 
 
 def main() -> int:
@@ -285,22 +333,45 @@ def main() -> int:
     ap.add_argument("--workers", type=int, nargs="+", default=[2], help="worker counts, each in turn")
     ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--resolution", type=float, default=0.25, help="metres per pixel (0.25)")
-    ap.add_argument("--compare-code", metavar="REV",
-                    help="a commit (checked out as a temporary git worktree) or another checkout's folder: every "
-                         "build also runs with that code, alternating, for a before/after in the same run")
-    ap.add_argument("--dask", type=int, nargs="*", default=[], metavar="N",
-                    help="also build on a Dask LocalCluster of N single-threaded workers (each N in turn)")
+    ap.add_argument(
+        "--compare-code",
+        metavar="REV",
+        help="a commit (checked out as a temporary git worktree) or another checkout's folder: every "
+        "build also runs with that code, alternating, for a before/after in the same run",
+    )
+    ap.add_argument(
+        "--dask",
+        type=int,
+        nargs="*",
+        default=[],
+        metavar="N",
+        help="also build on a Dask LocalCluster of N single-threaded workers (each N in turn)",
+    )
     ap.add_argument("--no-crops", action="store_true", help="builds only")
-    ap.add_argument("--codecs", action="store_true",
-                    help="also re-encode the Monaco store's chunks with other zstd levels and blosc (size, time)")
+    ap.add_argument(
+        "--codecs",
+        action="store_true",
+        help="also re-encode the Monaco store's chunks with other zstd levels and blosc (size, time)",
+    )
     ap.add_argument("--json", type=Path, help="also write the results here")
-    ap.add_argument("--crops-store", type=Path, metavar="STORE",
-                    help="measure crops on this store (with --maps and no builds: crops only)")
+    ap.add_argument(
+        "--crops-store",
+        type=Path,
+        metavar="STORE",
+        help="measure crops on this store (with --maps and no builds: crops only)",
+    )
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    results: dict = {"machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0],
-                                 "load_average_before": os.getloadavg()[0]},
-                     "command": " ".join(sys.argv), "resolution_m": args.resolution, "builds": {}}
+    results: dict = {
+        "machine": {
+            "cpus": os.cpu_count(),
+            "python": sys.version.split()[0],
+            "load_average_before": os.getloadavg()[0],
+        },
+        "command": " ".join(sys.argv),
+        "resolution_m": args.resolution,
+        "builds": {},
+    }
     print(f"load average before: {os.getloadavg()[0]:.2f} (cores: {os.cpu_count()})", flush=True)
     with tempfile.TemporaryDirectory() as tmp:
         out_dir = Path(tmp)
@@ -321,19 +392,27 @@ def main() -> int:
         finally:
             for label, code in codes.items():
                 if label != "this" and code.is_relative_to(out_dir):
-                    subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(code)],
-                                   check=False, capture_output=True)
+                    subprocess.run(
+                        ["git", "-C", str(REPO), "worktree", "remove", "--force", str(code)],
+                        check=False,
+                        capture_output=True,
+                    )
     results["machine"]["load_average_after"] = os.getloadavg()[0]
-    print(f"(self peak RSS, this process: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB; "
-          f"load average after: {os.getloadavg()[0]:.2f})")
+    print(
+        f"(self peak RSS, this process: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB; "
+        f"load average after: {os.getloadavg()[0]:.2f})"
+    )
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
     return 0
 
 
 def _builds(args: argparse.Namespace, out_dir: Path, codes: dict[str, Path], results: dict) -> None:
-    print(f"{'map':<20} {'code':<12} {'wall s':>8} {'CPU s':>7} {'km²':>8} {'km²/s':>8} {'peak RSS MB':>12} "
-          f"{'disk MB':>8} {'shards':>7} {'features':>9}  stages (CPU s)", flush=True)
+    print(
+        f"{'map':<20} {'code':<12} {'wall s':>8} {'CPU s':>7} {'km²':>8} {'km²/s':>8} {'peak RSS MB':>12} "
+        f"{'disk MB':>8} {'shards':>7} {'features':>9}  stages (CPU s)",
+        flush=True,
+    )
     for name in args.maps:
         entry: dict = {}
         first: dict | None = None
@@ -347,12 +426,21 @@ def _builds(args: argparse.Namespace, out_dir: Path, codes: dict[str, Path], res
                 label = next(k for k in codes if k != "this")
                 other = by_code[label]
                 diff = same_rasters(out_dir / f"{name}-this.zarr", out_dir / f"{name}-{label}.zarr")
-                row.update({"compare": other, "wall_ratio_this_over_compare": this["wall_s"] / other["wall_s"],
-                            "cpu_ratio_this_over_compare": this["cpu_s"] / other["cpu_s"],
-                            "decoded_rasters_identical": diff is None, "difference": diff})
-                print(f"{'':<20} this / {label}: wall {row['wall_ratio_this_over_compare']:.2f}×, CPU "
-                      f"{row['cpu_ratio_this_over_compare']:.2f}×; decoded rasters "
-                      f"{'bit-identical' if diff is None else 'DIFFER: ' + diff}", flush=True)
+                row.update(
+                    {
+                        "compare": other,
+                        "wall_ratio_this_over_compare": this["wall_s"] / other["wall_s"],
+                        "cpu_ratio_this_over_compare": this["cpu_s"] / other["cpu_s"],
+                        "decoded_rasters_identical": diff is None,
+                        "difference": diff,
+                    }
+                )
+                print(
+                    f"{'':<20} this / {label}: wall {row['wall_ratio_this_over_compare']:.2f}×, CPU "
+                    f"{row['cpu_ratio_this_over_compare']:.2f}×; decoded rasters "
+                    f"{'bit-identical' if diff is None else 'DIFFER: ' + diff}",
+                    flush=True,
+                )
             if first is None:
                 first = this
                 shutil.copytree(out_dir / f"{name}-this.zarr", out_dir / f"{name}-reference.zarr")
@@ -360,17 +448,22 @@ def _builds(args: argparse.Namespace, out_dir: Path, codes: dict[str, Path], res
                 row["speedup_over_first"] = first["wall_s"] / this["wall_s"]
                 diff = same_rasters(out_dir / f"{name}-reference.zarr", out_dir / f"{name}-this.zarr")
                 row["same_as_first"] = diff is None
-                print(f"{'':<20} {workers} workers: {row['speedup_over_first']:.2f}× the wall time of "
-                      f"{args.workers[0]}; store {'bit-identical' if diff is None else 'DIFFERS: ' + diff}",
-                      flush=True)
+                print(
+                    f"{'':<20} {workers} workers: {row['speedup_over_first']:.2f}× the wall time of "
+                    f"{args.workers[0]}; store {'bit-identical' if diff is None else 'DIFFERS: ' + diff}",
+                    flush=True,
+                )
             entry[f"workers_{workers}"] = row
         for n in args.dask:
             r = bench_build(name, out_dir, 1, args.repeat, args.resolution, {"this": REPO}, dask=n)["this"]
             print_build(name, f"dask {n}", r)
             diff = same_rasters(out_dir / f"{name}-reference.zarr", out_dir / f"{name}-this.zarr")
             r["same_as_first"] = diff is None
-            print(f"{'':<20} dask {n}: store {'bit-identical' if diff is None else 'DIFFERS: ' + diff} "
-                  f"to the --workers {args.workers[0]} one", flush=True)
+            print(
+                f"{'':<20} dask {n}: store {'bit-identical' if diff is None else 'DIFFERS: ' + diff} "
+                f"to the --workers {args.workers[0]} one",
+                flush=True,
+            )
             entry[f"dask_{n}"] = r
         results["builds"][name] = entry
         shutil.rmtree(out_dir / f"{name}-reference.zarr", ignore_errors=True)

@@ -9,7 +9,8 @@ cameras, the same image sizes), on synthetic batches that follow the batch contr
 ``--crop-m`` map crop at 0.5 m/px (120 m = the ``fine`` preset: a 120×120-cell map BEV).
 Each case runs in a fresh process so that its peak RSS (ru_maxrss; on CUDA, peak allocated
 GPU memory) is its own. Reported: forward ms/frame (median of --repeat, batch 1, eval,
-no_grad; and the minimum, robust to a shared machine's load), FPS, peak memory, and one training step (forward + loss + backward + AdamW) at the
+no_grad; and the minimum, robust to a shared machine's load), FPS, peak memory, and one training step
+(forward + loss + backward + AdamW) at the
 config's batch size, median of 3.
 """
 
@@ -38,7 +39,8 @@ import uvilar
 from uvilar.engine.train import fill_from_data
 from uvilar.model.registry import build_model
 
-config, cams, threads, repeat, crop_m, device = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), float(sys.argv[5]), sys.argv[6]
+config, cams, threads, repeat = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+crop_m, device = float(sys.argv[5]), sys.argv[6]
 overrides = json.loads(sys.argv[7]) if len(sys.argv) > 7 else {}
 torch.set_num_threads(threads)
 run = load_run_config(config)
@@ -87,7 +89,8 @@ train_peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 if dev.type == "cuda":
     train_peak_mb = torch.cuda.max_memory_allocated() / 2**20
 ms = 1000 * statistics.median(times)
-print(json.dumps({"uvilar_file": uvilar.__file__, "model": run.model_name + overrides.get("suffix", ""), "cameras": cams, "image_hw": list(hw),
+print(json.dumps({"uvilar_file": uvilar.__file__, "model": run.model_name + overrides.get("suffix", ""),
+                  "cameras": cams, "image_hw": list(hw),
                   "params_m": sum(p.numel() for p in model.parameters()) / 1e6,
                   "forward_ms_per_frame": ms, "forward_ms_min": 1000 * min(times), "fps": 1000 / ms,
                   "forward_peak_mb": fwd_peak_mb, "train_step_s_min": min(steps),
@@ -95,19 +98,38 @@ print(json.dumps({"uvilar_file": uvilar.__file__, "model": run.model_name + over
 """
 
 CASES: tuple[tuple[str, int, dict[str, object]], ...] = (
-    ("configs/uvilar.yaml", 1, {}), ("configs/baseline.yaml", 1, {}), ("configs/uvilar_6cam.yaml", 6, {}),
+    ("configs/uvilar.yaml", 1, {}),
+    ("configs/baseline.yaml", 1, {}),
+    ("configs/uvilar_6cam.yaml", 6, {}),
     ("configs/baseline.yaml", 6, {}),
 )
 # the accuracy benchmark's reloc setting (benchmarks/bench_accuracy.py): demo-sized models, 128 m crops at
 # 1 m/px, ±32 m / ±32° histograms, batch 4
 RELOC_CASES: tuple[tuple[str, int, dict[str, object]], ...] = (
-    ("configs/demo/uvilar.yaml", 1, {"suffix": "-reloc", "crop_m": 128.0, "model": {
-        "pose_range_m": 32.0, "pose_range_deg": 32.0, "pose_bins_xy": 33, "pose_bins_yaw": 17}}),
-    ("configs/demo/baseline.yaml", 1, {"suffix": "-reloc", "crop_m": 128.0, "model": {
-        "yaw_range_deg": 32.0, "num_rotations": 33}}),
+    (
+        "configs/demo/uvilar.yaml",
+        1,
+        {
+            "suffix": "-reloc",
+            "crop_m": 128.0,
+            "model": {"pose_range_m": 32.0, "pose_range_deg": 32.0, "pose_bins_xy": 33, "pose_bins_yaw": 17},
+        },
+    ),
+    (
+        "configs/demo/baseline.yaml",
+        1,
+        {"suffix": "-reloc", "crop_m": 128.0, "model": {"yaw_range_deg": 32.0, "num_rotations": 33}},
+    ),
     # the baseline on U-ViLAR's coarse reloc grid (2 m cells, as its association; 2° rotations)
-    ("configs/demo/baseline.yaml", 1, {"suffix": "-reloc-2m", "crop_m": 128.0, "model": {
-        "yaw_range_deg": 32.0, "num_rotations": 33, "bev_resolution_m": 2.0}}),
+    (
+        "configs/demo/baseline.yaml",
+        1,
+        {
+            "suffix": "-reloc-2m",
+            "crop_m": 128.0,
+            "model": {"yaw_range_deg": 32.0, "num_rotations": 33, "bev_resolution_m": 2.0},
+        },
+    ),
 )
 
 
@@ -118,11 +140,19 @@ def main() -> int:
     ap.add_argument("--crop-m", type=float, default=120.0)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--json", type=Path)
-    ap.add_argument("--cases", default="default", choices=["default", "reloc", "all"],
-                    help="shipped configs, the accuracy benchmark's reloc setting, or both")
-    ap.add_argument("--compare-code", type=Path, default=None,
-                    help="another checkout of uvilar (e.g. `git worktree add /tmp/old <commit>`): every case also runs "
-                         "with that code, alternating with this one, for a before/after in the same run")
+    ap.add_argument(
+        "--cases",
+        default="default",
+        choices=["default", "reloc", "all"],
+        help="shipped configs, the accuracy benchmark's reloc setting, or both",
+    )
+    ap.add_argument(
+        "--compare-code",
+        type=Path,
+        default=None,
+        help="another checkout of uvilar (e.g. `git worktree add /tmp/old <commit>`): every case also runs "
+        "with that code, alternating with this one, for a before/after in the same run",
+    )
     args = ap.parse_args()
     cases = {"default": CASES, "reloc": RELOC_CASES, "all": CASES + RELOC_CASES}[args.cases]
     rows = []
@@ -138,9 +168,25 @@ def main() -> int:
             # each code's package first on the path (it shadows the installed one), run from a folder that
             # holds no package: from the repository `python -c` would import this checkout whatever PYTHONPATH says
             env["PYTHONPATH"] = str(code) + os.pathsep + env.get("PYTHONPATH", "")
-            out = subprocess.run([sys.executable, "-c", CHILD, str(REPO / config), str(cams), str(args.threads),
-                                  str(args.repeat), str(args.crop_m), args.device, json.dumps(overrides)],
-                                 capture_output=True, text=True, cwd=neutral, check=False, env=env)
+            out = subprocess.run(
+                [
+                    sys.executable,
+                    "-c",
+                    CHILD,
+                    str(REPO / config),
+                    str(cams),
+                    str(args.threads),
+                    str(args.repeat),
+                    str(args.crop_m),
+                    args.device,
+                    json.dumps(overrides),
+                ],
+                capture_output=True,
+                text=True,
+                cwd=neutral,
+                check=False,
+                env=env,
+            )
             if out.returncode != 0:
                 print(out.stderr, file=sys.stderr)
                 return 1
@@ -150,14 +196,27 @@ def main() -> int:
                 print(f"[{label}] ran {r['uvilar_file']}, not the code under {code}", file=sys.stderr)
                 return 1
             tag = f"[{label}] " if len(codes) > 1 else ""
-            print(f"{tag}{r['model']:<18} {r['cameras']} cam {r['image_hw'][0]}×{r['image_hw'][1]}  "
-                  f"params {r['params_m']:.2f} M  forward {r['forward_ms_per_frame']:.0f} ms/frame "
-                  f"(min {r['forward_ms_min']:.0f}; {r['fps']:.2f} FPS), peak {r['forward_peak_mb']:.0f} MB  |  "
-                  f"train step (B={r['train_batch']}) {r['train_step_s']:.2f} s (min {r['train_step_s_min']:.2f}), "
-                  f"peak {r['train_peak_mb']:.0f} MB", flush=True)
+            print(
+                f"{tag}{r['model']:<18} {r['cameras']} cam {r['image_hw'][0]}×{r['image_hw'][1]}  "
+                f"params {r['params_m']:.2f} M  forward {r['forward_ms_per_frame']:.0f} ms/frame "
+                f"(min {r['forward_ms_min']:.0f}; {r['fps']:.2f} FPS), peak {r['forward_peak_mb']:.0f} MB  |  "
+                f"train step (B={r['train_batch']}) {r['train_step_s']:.2f} s (min {r['train_step_s_min']:.2f}), "
+                f"peak {r['train_peak_mb']:.0f} MB",
+                flush=True,
+            )
     if args.json:
-        args.json.write_text(json.dumps({"device": args.device, "threads": args.threads, "crop_m": args.crop_m,
-                                         "load_average_after": os.getloadavg()[0], "results": rows}, indent=2))
+        args.json.write_text(
+            json.dumps(
+                {
+                    "device": args.device,
+                    "threads": args.threads,
+                    "crop_m": args.crop_m,
+                    "load_average_after": os.getloadavg()[0],
+                    "results": rows,
+                },
+                indent=2,
+            )
+        )
     return 0
 
 

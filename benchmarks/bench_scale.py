@@ -60,7 +60,9 @@ if str(REPO) not in sys.path:
 
 EPOCH_FRAMES = 28_000  # nuScenes training frames (paper §4 "Datasets")
 GPUS_TFLOPS = {  # dense peaks (vendor data sheets, SXM parts)
-    "A100 fp16": 312.0, "V100 fp16": 125.0, "V100 fp32": 15.7,
+    "A100 fp16": 312.0,
+    "V100 fp16": 125.0,
+    "V100 fp32": 15.7,
 }
 PAPER_FPS_V100 = 28.0  # paper §4 "Runtime Analysis"
 
@@ -95,12 +97,39 @@ CASES: dict[str, list[Case]] = {
     # each paper config at a second association cell (batch 1): the association's memory and FLOPs
     # (∝ 1 / cell⁴) separate from the rest, and extrapolate to 0.5 m, the BEV's own cells
     "assoc": [
-        Case("paper-nus-6cam-hdmap-fine@2m", FINE, 6, 120.0, (2.0, 2.0), {"assoc_cell_m": 2.0}, (1,), False,
-             "paper-nus-6cam-hdmap-fine"),
-        Case("paper-nus-6cam-osm-reloc@1m", NUS_RELOC, 6, 128.0, (30.0, 30.0), {"assoc_cell_m": 1.0}, (1,), False,
-             "paper-nus-6cam-osm-reloc"),
-        Case("paper-kitti-mono-osm-reloc@2m", KITTI_RELOC, 1, 128.0, (30.0, 30.0), {"assoc_cell_m": 2.0}, (1,),
-             False, "paper-kitti-mono-osm-reloc"),
+        Case(
+            "paper-nus-6cam-hdmap-fine@2m",
+            FINE,
+            6,
+            120.0,
+            (2.0, 2.0),
+            {"assoc_cell_m": 2.0},
+            (1,),
+            False,
+            "paper-nus-6cam-hdmap-fine",
+        ),
+        Case(
+            "paper-nus-6cam-osm-reloc@1m",
+            NUS_RELOC,
+            6,
+            128.0,
+            (30.0, 30.0),
+            {"assoc_cell_m": 1.0},
+            (1,),
+            False,
+            "paper-nus-6cam-osm-reloc",
+        ),
+        Case(
+            "paper-kitti-mono-osm-reloc@2m",
+            KITTI_RELOC,
+            1,
+            128.0,
+            (30.0, 30.0),
+            {"assoc_cell_m": 2.0},
+            (1,),
+            False,
+            "paper-kitti-mono-osm-reloc",
+        ),
     ],
     # each paper config at the BEV's own cells (paper-literal), measured where memory allows (a GPU)
     "bev": [
@@ -167,10 +196,15 @@ def child(spec: dict[str, Any]) -> dict[str, Any]:
     run = load_run_config(REPO / spec["config"])
     model_cfg = {**run.model_config, **spec["overrides"]}
     hw = tuple(run.data.image_size)
-    ds = SyntheticLocalizationDataset(num_samples=max(2, bsz), num_cameras=int(spec["cameras"]), image_hw=hw,
-                                      crop_size_m=float(spec["crop_m"]),
-                                      map_resolution_m=run.data.map_resolution_m or 0.25,
-                                      search_radius_m=float(spec["search"][0]), search_yaw_deg=float(spec["search"][1]))
+    ds = SyntheticLocalizationDataset(
+        num_samples=max(2, bsz),
+        num_cameras=int(spec["cameras"]),
+        image_hw=hw,
+        crop_size_m=float(spec["crop_m"]),
+        map_resolution_m=run.data.map_resolution_m or 0.25,
+        search_radius_m=float(spec["search"][0]),
+        search_yaw_deg=float(spec["search"][1]),
+    )
     cfg = fill_from_data(run.model_name, model_cfg, ds[0])
     torch.manual_seed(0)
     model = build_model(run.model_name, cfg).to(dev)
@@ -191,8 +225,13 @@ def child(spec: dict[str, Any]) -> dict[str, Any]:
     def peak() -> float:
         return torch.cuda.max_memory_allocated() / 2**20 if cuda else _peak_rss_mb()
 
-    out: dict[str, Any] = {"params_m": sum(p.numel() for p in model.parameters()) / 1e6, "batch": bsz,
-                           "image_hw": list(hw), "cameras": int(spec["cameras"]), "crop_m": float(spec["crop_m"])}
+    out: dict[str, Any] = {
+        "params_m": sum(p.numel() for p in model.parameters()) / 1e6,
+        "batch": bsz,
+        "image_hw": list(hw),
+        "cameras": int(spec["cameras"]),
+        "crop_m": float(spec["crop_m"]),
+    }
     if hasattr(model, "describe"):
         out["describe"] = {k: list(v) if isinstance(v, tuple) else v for k, v in model.describe().items()}
     if hasattr(model, "stride"):
@@ -308,20 +347,40 @@ def _top_modules(fc: Any) -> dict[str, float]:
 
 
 def run_case(case: Case, batch: int, args: argparse.Namespace) -> dict[str, Any]:
-    spec = {"config": case.config, "cameras": case.cameras, "crop_m": case.crop_m, "search": list(case.search),
-            "overrides": case.overrides, "batch": batch, "threads": args.threads, "device": args.device,
-            "repeat": args.repeat if case.timed else 0, "flops": not args.no_flops, "amp": args.amp,
-            "clean_step": args.clean_step, "steps": args.steps}
-    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""),
-               OMP_NUM_THREADS=str(args.threads))
+    spec = {
+        "config": case.config,
+        "cameras": case.cameras,
+        "crop_m": case.crop_m,
+        "search": list(case.search),
+        "overrides": case.overrides,
+        "batch": batch,
+        "threads": args.threads,
+        "device": args.device,
+        "repeat": args.repeat if case.timed else 0,
+        "flops": not args.no_flops,
+        "amp": args.amp,
+        "clean_step": args.clean_step,
+        "steps": args.steps,
+    }
+    env = dict(
+        os.environ,
+        PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+        OMP_NUM_THREADS=str(args.threads),
+    )
     if args.device == "cpu":
         # glibc: every block ≥ 1 MiB is its own mapping, returned to the OS when freed (the default threshold
         # grows up to 32 MiB and freed tensors stay in the heap), so the resident set follows the live tensors
         env.setdefault("MALLOC_MMAP_THRESHOLD_", str(1 << 20))
     t = time.perf_counter()
     try:
-        proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--child", json.dumps(spec)],
-                              capture_output=True, text=True, timeout=args.timeout, env=env, check=False)
+        proc = subprocess.run(
+            [sys.executable, str(Path(__file__).resolve()), "--child", json.dumps(spec)],
+            capture_output=True,
+            text=True,
+            timeout=args.timeout,
+            env=env,
+            check=False,
+        )
     except subprocess.TimeoutExpired:
         return {"error": f"timed out after {args.timeout} s", "wall_s": time.perf_counter() - t}
     wall = time.perf_counter() - t
@@ -341,8 +400,24 @@ def summarize(name: str, rows: dict[int, dict[str, Any]], args: argparse.Namespa
     if "error" in r1:
         s["error"] = r1["error"]
         return s
-    s.update({k: r1[k] for k in ("params_m", "image_hw", "cameras", "crop_m", "infer_s", "train_step_s",
-                                 "infer_peak_mb", "train_peak_mb", "describe", "assoc_cell_m") if k in r1})
+    s.update(
+        {
+            k: r1[k]
+            for k in (
+                "params_m",
+                "image_hw",
+                "cameras",
+                "crop_m",
+                "infer_s",
+                "train_step_s",
+                "infer_peak_mb",
+                "train_peak_mb",
+                "describe",
+                "assoc_cell_m",
+            )
+            if k in r1
+        }
+    )
     if "error" not in r2 and "train_peak_mb" in r2:
         per = r2["train_peak_mb"] - r1["train_peak_mb"]
         fixed = r1["train_peak_mb"] - per
@@ -362,8 +437,9 @@ def summarize(name: str, rows: dict[int, dict[str, Any]], args: argparse.Namespa
     return s
 
 
-def extrapolate_assoc(case: Case, other: dict[str, Any], base: dict[str, Any], args: argparse.Namespace,
-                      bev_res_m: float) -> dict[str, Any] | None:
+def extrapolate_assoc(
+    case: Case, other: dict[str, Any], base: dict[str, Any], args: argparse.Namespace, bev_res_m: float
+) -> dict[str, Any] | None:
     """A paper config at the BEV's own cells (assoc_cell_m = bev_resolution_m), from two association cells.
 
     The association (similarity matrix, soft targets, log P, votes, the pooled fusion) costs A·(2 m / c)⁴ at
@@ -375,8 +451,11 @@ def extrapolate_assoc(case: Case, other: dict[str, Any], base: dict[str, Any], a
         return None
     sc = lambda c: (2.0 / c) ** 4  # noqa: E731
     s0, s1, st = sc(c0), sc(c1), sc(bev_res_m)
-    out: dict[str, Any] = {"name": f"{base['name']}@{bev_res_m:g}m (extrapolated)", "assoc_cell_m": bev_res_m,
-                           "from_cells_m": [c0, c1]}
+    out: dict[str, Any] = {
+        "name": f"{base['name']}@{bev_res_m:g}m (extrapolated)",
+        "assoc_cell_m": bev_res_m,
+        "from_cells_m": [c0, c1],
+    }
     a_mb = (other["train_peak_mb"] - base["train_peak_mb"]) / (s1 - s0)
     out["assoc_mb_per_sample_at_2m"] = a_mb
     out["per_sample_mb"] = base["per_sample_mb"] + a_mb * (st - s0)
@@ -399,14 +478,19 @@ def fmt(v: Any, spec: str = ".1f") -> str:
     return format(v, spec)
 
 
-def markdown(summaries: list[dict[str, Any]], extras: list[dict[str, Any]], meta: dict[str, Any],
-             args: argparse.Namespace) -> str:
+def markdown(
+    summaries: list[dict[str, Any]], extras: list[dict[str, Any]], meta: dict[str, Any], args: argparse.Namespace
+) -> str:
     dev = "GPU" if args.device != "cpu" else "CPU"
     gb = f"{args.gpu_mem_gb:.0f} GB"
     lines = [
         "# Scale benchmark: paper-sized configs",
         "",
-        *([] if meta.get("complete", True) else ["**Incomplete: the run was stopped; the cases measured so far.**", ""]),
+        *(
+            []
+            if meta.get("complete", True)
+            else ["**Incomplete: the run was stopped; the cases measured so far.**", ""]
+        ),
         f"`{meta['command']}` — {meta['machine']}, torch {meta['torch']}, {args.threads} threads, "
         f"{meta['date']}, {meta['total_s']:.0f} s in all; load average {meta['load_average_before']:.1f} before, "
         f"{meta['load_average_after']:.1f} after (a shared machine: the times are indicative only). Synthetic "
@@ -443,9 +527,12 @@ def markdown(summaries: list[dict[str, Any]], extras: list[dict[str, Any]], meta
             f"{fmt(s.get('train_step_s'), '.1f')} / {fmt(b2, '.1f') if b2 is not None else s.get('b2_error', '–')} | "
             f"{fmt(s.get('infer_gflops'))} | {fmt(s.get('train_gflops'))} | {fmt(s.get('infer_peak_mb'), '.0f')} | "
             f"{fmt(s.get('train_peak_mb'), '.0f')} / {fmt(p2, '.0f')} | "
-            f"{fmt(s.get('fixed_mb'), '.0f')} + {fmt(s.get('per_sample_mb'), '.0f')} | {fmt(s.get('gpu_max_batch'), 'd')} | "
-            f"{fmt(60 * em['A100 fp16'] if em else None, '.1f')} | {fmt(60 * em['V100 fp16'] if em else None, '.1f')} | "
-            f"{fmt(fps.get('V100 fp16'), '.0f')} / {fmt(fps.get('V100 fp32'), '.0f')} |")
+            f"{fmt(s.get('fixed_mb'), '.0f')} + {fmt(s.get('per_sample_mb'), '.0f')} | "
+            f"{fmt(s.get('gpu_max_batch'), 'd')} | "
+            f"{fmt(60 * em['A100 fp16'] if em else None, '.1f')} | "
+            f"{fmt(60 * em['V100 fp16'] if em else None, '.1f')} | "
+            f"{fmt(fps.get('V100 fp16'), '.0f')} / {fmt(fps.get('V100 fp32'), '.0f')} |"
+        )
     if extras:
         lines += [
             "",
@@ -467,24 +554,30 @@ def markdown(summaries: list[dict[str, Any]], extras: list[dict[str, Any]], meta
                 f"| {e['name']} | {' → '.join(f'{c:g}' for c in e['from_cells_m'])} | "
                 f"{fmt(e.get('assoc_mb_per_sample_at_2m'), '.1f')} | {fmt(e.get('per_sample_mb'), '.0f')} | "
                 f"{fmt(e.get('train_peak_mb'), '.0f')} | {fmt(e.get('gpu_max_batch'), 'd')} | {fmt(tg)} | {fmt(ig)} | "
-                f"{fmt(ep, '.1f')} | {fmt(fps, '.0f')} |")
+                f"{fmt(ep, '.1f')} | {fmt(fps, '.0f')} |"
+            )
     lines += ["", "GFLOP by module (inference forward, batch 1; the counter cannot split the backward by module):", ""]
     for s in summaries:
         if s.get("infer_gflops_by_module"):
-            parts = ", ".join(f"{k} {v:.1f}" for k, v in sorted(s["infer_gflops_by_module"].items(),
-                                                                 key=lambda kv: -kv[1]))
+            parts = ", ".join(
+                f"{k} {v:.1f}" for k, v in sorted(s["infer_gflops_by_module"].items(), key=lambda kv: -kv[1])
+            )
             lines.append(f"- {s['name']}: {parts}")
     return "\n".join(lines) + "\n"
 
 
 def memory_method(device: str) -> str:
     if device != "cpu":
-        return ("peak torch.cuda.max_memory_allocated per phase (the CUDA context and the allocator's cached slack "
-                "not included)")
-    return ("peak resident set (VmHWM, reset per phase via /proc/self/clear_refs) of a fresh process per (config, "
-            "batch), with glibc's MALLOC_MMAP_THRESHOLD_=1 MiB so that freed tensors go back to the OS and the "
-            "resident set follows the live ones: interpreter + libtorch + model + batch + activations + gradients "
-            "+ AdamW state")
+        return (
+            "peak torch.cuda.max_memory_allocated per phase (the CUDA context and the allocator's cached slack "
+            "not included)"
+        )
+    return (
+        "peak resident set (VmHWM, reset per phase via /proc/self/clear_refs) of a fresh process per (config, "
+        "batch), with glibc's MALLOC_MMAP_THRESHOLD_=1 MiB so that freed tensors go back to the OS and the "
+        "resident set follows the live ones: interpreter + libtorch + model + batch + activations + gradients "
+        "+ AdamW state"
+    )
 
 
 def render(path: Path) -> int:
@@ -495,8 +588,13 @@ def render(path: Path) -> int:
     meta = data["meta"]
     meta["memory_method"] = memory_method(meta["device"])
     meta["command"] = meta["command"].strip()
-    args = argparse.Namespace(device=meta["device"], threads=meta["threads"], gpu_mem_gb=meta["gpu_mem_gb"],
-                              margin=meta["margin"], util=meta["util"])
+    args = argparse.Namespace(
+        device=meta["device"],
+        threads=meta["threads"],
+        gpu_mem_gb=meta["gpu_mem_gb"],
+        margin=meta["margin"],
+        util=meta["util"],
+    )
     md = markdown(data["summary"], data.get("at_bev_cells_extrapolated") or [], meta, args)
     write_text_atomic(path.with_name("results.md"), md)
     write_text_atomic(path, json.dumps(data, indent=2))
@@ -511,14 +609,22 @@ def main() -> int:
     ap.add_argument("--only", action="append", default=[], help="run only the case(s) of this name (repeatable)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeat", type=int, default=1, help="timed inferences at batch 1 after a warm-up (median)")
-    ap.add_argument("--steps", type=int, default=0,
-                    help="also time this many more training steps together: steps/s, samples/s (throughput)")
-    ap.add_argument("--clean-step", action="store_true",
-                    help="also time a second training step without the FLOP counter (its overhead)")
+    ap.add_argument(
+        "--steps",
+        type=int,
+        default=0,
+        help="also time this many more training steps together: steps/s, samples/s (throughput)",
+    )
+    ap.add_argument(
+        "--clean-step",
+        action="store_true",
+        help="also time a second training step without the FLOP counter (its overhead)",
+    )
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--amp", action="store_true", help="fp16 autocast + GradScaler (CUDA only)")
-    ap.add_argument("--batches", default=None,
-                    help="batch sizes measured, for every case (default: 1,2; the association sweeps 1)")
+    ap.add_argument(
+        "--batches", default=None, help="batch sizes measured, for every case (default: 1,2; the association sweeps 1)"
+    )
     ap.add_argument("--no-flops", action="store_true")
     ap.add_argument("--timeout", type=float, default=900.0, help="seconds per (case, batch) process")
     ap.add_argument("--gpu-mem-gb", type=float, default=80.0)
@@ -553,20 +659,30 @@ def main() -> int:
                 print(f"FAILED ({r['wall_s']:.0f} s): {r['error']}", flush=True)
             else:
                 gf = f", train {r['train_gflops']:.1f} GFLOP" if "train_gflops" in r else ""
-                inf = (f"infer {r['infer_s']:.2f} s (peak {r['infer_peak_mb']:.0f} MB), " if "infer_s" in r else "")
+                inf = f"infer {r['infer_s']:.2f} s (peak {r['infer_peak_mb']:.0f} MB), " if "infer_s" in r else ""
                 clean = f" (without the counter {r['train_step_s_clean']:.2f} s)" if "train_step_s_clean" in r else ""
                 if "steps_per_s" in r:
                     clean += f"; {r['steps_per_s']:.2f} steps/s = {r['samples_per_s']:.1f} samples/s"
-                print(f"{r['wall_s']:.0f} s: {inf}train step {r['train_step_s']:.2f} s{clean}, "
-                      f"peak {r['train_peak_mb']:.0f} MB{gf}", flush=True)
+                print(
+                    f"{r['wall_s']:.0f} s: {inf}train step {r['train_step_s']:.2f} s{clean}, "
+                    f"peak {r['train_peak_mb']:.0f} MB{gf}",
+                    flush=True,
+                )
         summaries.append(summarize(name, raw[name], args))
         write_outputs(args, cases, raw, summaries, t0, load_before, final=False)  # what is done so far
     write_outputs(args, cases, raw, summaries, t0, load_before, final=True)
     return 0 if all("error" not in s for s in summaries) else 1
 
 
-def write_outputs(args: argparse.Namespace, cases: list[Case], raw: dict[str, dict[int, dict[str, Any]]],
-                  summaries: list[dict[str, Any]], t0: float, load_before: float, final: bool) -> None:
+def write_outputs(
+    args: argparse.Namespace,
+    cases: list[Case],
+    raw: dict[str, dict[int, dict[str, Any]]],
+    summaries: list[dict[str, Any]],
+    t0: float,
+    load_before: float,
+    final: bool,
+) -> None:
     """results.json and results.md of the cases measured so far (after each case: a killed run keeps them)."""
     import torch
 
@@ -587,20 +703,45 @@ def write_outputs(args: argparse.Namespace, cases: list[Case], raw: dict[str, di
             cpu_name = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
     except (OSError, StopIteration):
         pass
-    machine = (f"{torch.cuda.get_device_name(0)}" if args.device.startswith("cuda") and torch.cuda.is_available()
-               else f"{cpu_name}, {os.cpu_count()} cores visible")
-    meta = {"command": " ".join(["python benchmarks/bench_scale.py", *sys.argv[1:]]), "machine": machine,
-            "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"), "total_s": time.perf_counter() - t0,
-            "complete": final, "memory_method": memory_method(args.device), "device": args.device,
-            "threads": args.threads, "amp": args.amp, "gpu_mem_gb": args.gpu_mem_gb, "margin": args.margin,
-            "util": args.util, "gpus_tflops": GPUS_TFLOPS, "epoch_frames": EPOCH_FRAMES,
-            "load_average_before": load_before, "load_average_after": os.getloadavg()[0],
-            "cases": [asdict(c) for c in cases]}
+    machine = (
+        f"{torch.cuda.get_device_name(0)}"
+        if args.device.startswith("cuda") and torch.cuda.is_available()
+        else f"{cpu_name}, {os.cpu_count()} cores visible"
+    )
+    meta = {
+        "command": " ".join(["python benchmarks/bench_scale.py", *sys.argv[1:]]),
+        "machine": machine,
+        "torch": torch.__version__,
+        "date": time.strftime("%Y-%m-%d"),
+        "total_s": time.perf_counter() - t0,
+        "complete": final,
+        "memory_method": memory_method(args.device),
+        "device": args.device,
+        "threads": args.threads,
+        "amp": args.amp,
+        "gpu_mem_gb": args.gpu_mem_gb,
+        "margin": args.margin,
+        "util": args.util,
+        "gpus_tflops": GPUS_TFLOPS,
+        "epoch_frames": EPOCH_FRAMES,
+        "load_average_before": load_before,
+        "load_average_after": os.getloadavg()[0],
+        "cases": [asdict(c) for c in cases],
+    }
     md = markdown(summaries, extras, meta, args)
     args.out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(args.out / "results.json", json.dumps(
-        {"meta": meta, "summary": summaries, "at_bev_cells_extrapolated": extras,
-         "raw": {n: {str(b): r for b, r in rs.items()} for n, rs in raw.items()}}, indent=2))
+    write_text_atomic(
+        args.out / "results.json",
+        json.dumps(
+            {
+                "meta": meta,
+                "summary": summaries,
+                "at_bev_cells_extrapolated": extras,
+                "raw": {n: {str(b): r for b, r in rs.items()} for n, rs in raw.items()},
+            },
+            indent=2,
+        ),
+    )
     write_text_atomic(args.out / "results.md", md)
     if final:
         print(md)

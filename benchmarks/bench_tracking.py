@@ -56,10 +56,34 @@ def uvilar(*args: str) -> None:
 
 def simulate(store: Path, out: Path, noise: str, drives: int, frames: int, fps: float, seed: int) -> Path:
     if not (out / "manifest.json").exists():
-        uvilar("datasets", "simulate", "--store", str(store), "--out", str(out), "--drives", str(drives),
-               "--frames-per-drive", str(frames), "--fps", str(fps), "--noise", noise, "--crop-size-m", "80",
-               "--split-fractions", "test=1", "--seed", str(seed), "--calib-root", str(DATA), "--workers", "2",
-               "--quiet", "--overwrite")
+        uvilar(
+            "datasets",
+            "simulate",
+            "--store",
+            str(store),
+            "--out",
+            str(out),
+            "--drives",
+            str(drives),
+            "--frames-per-drive",
+            str(frames),
+            "--fps",
+            str(fps),
+            "--noise",
+            noise,
+            "--crop-size-m",
+            "80",
+            "--split-fractions",
+            "test=1",
+            "--seed",
+            str(seed),
+            "--calib-root",
+            str(DATA),
+            "--workers",
+            "2",
+            "--quiet",
+            "--overwrite",
+        )
     return out
 
 
@@ -72,8 +96,19 @@ def calibration(ckpt: Path, val_set: Path, out: Path) -> tuple[tuple[float, floa
     from uvilar.geometry import wrap_angle
 
     if not (out / "meta.json").exists():
-        uvilar("infer", "--checkpoint", str(ckpt), "--data", str(val_set), "--split", "test", "--out", str(out),
-               "--force", "-q")
+        uvilar(
+            "infer",
+            "--checkpoint",
+            str(ckpt),
+            "--data",
+            str(val_set),
+            "--split",
+            "test",
+            "--out",
+            str(out),
+            "--force",
+            "-q",
+        )
     rows = read_predictions(out)[1]
     e = np.array([np.asarray(r["pose_in_crop"]) - np.asarray(r["gt_pose_in_crop"]) for r in rows])
     e[:, 2] = wrap_angle(e[:, 2])
@@ -83,13 +118,39 @@ def calibration(ckpt: Path, val_set: Path, out: Path) -> tuple[tuple[float, floa
     return (float(rms[0]), float(rms[1]), float(rms[2])), (float(scale[0]), float(scale[1]), float(scale[2]))
 
 
-def track(ckpt: Path, data: Path, out: Path, mode: str, loop: str, fixed: tuple[float, float, float],
-          scale: tuple[float, float, float]) -> dict[str, Any]:
+def track(
+    ckpt: Path,
+    data: Path,
+    out: Path,
+    mode: str,
+    loop: str,
+    fixed: tuple[float, float, float],
+    scale: tuple[float, float, float],
+) -> dict[str, Any]:
     if not (out / "evaluation.json").exists():
         extra = ["--sigma-scale", ",".join(f"{v:.4f}" for v in scale)] if mode == "sigma-cal" else []
-        uvilar("track", "--checkpoint", str(ckpt), "--data", str(data), "--split", "test", "--out", str(out),
-               "--mode", "sigma" if mode == "sigma-cal" else mode, "--loop", loop, "--fixed-sigma",
-               f"{fixed[0]:.4f},{fixed[1]:.4f},{math.degrees(fixed[2]):.4f}", *extra, "--figures", "2", "--force", "-q")
+        uvilar(
+            "track",
+            "--checkpoint",
+            str(ckpt),
+            "--data",
+            str(data),
+            "--split",
+            "test",
+            "--out",
+            str(out),
+            "--mode",
+            "sigma" if mode == "sigma-cal" else mode,
+            "--loop",
+            loop,
+            "--fixed-sigma",
+            f"{fixed[0]:.4f},{fixed[1]:.4f},{math.degrees(fixed[2]):.4f}",
+            *extra,
+            "--figures",
+            "2",
+            "--force",
+            "-q",
+        )
         uvilar("evaluate", str(out))
     return dict(json.loads((out / "evaluation.json").read_text())["summary"])
 
@@ -97,9 +158,12 @@ def track(ckpt: Path, data: Path, out: Path, mode: str, loop: str, fixed: tuple[
 def table(results: dict[str, Any]) -> str:
     lines = []
     for noise in NOISES:
-        lines += [f"\n## prior noise `{noise}`\n",
-                  "| model | run | lat MAE | lon MAE | ori MAE | lat R@1m | lon R@1m | ori R@1° | pos R@1m | lost | "
-                  "losses (recovered) | NEES mean | gated |", "|---" * 13 + "|"]
+        lines += [
+            f"\n## prior noise `{noise}`\n",
+            "| model | run | lat MAE | lon MAE | ori MAE | lat R@1m | lon R@1m | ori R@1° | pos R@1m | lost | "
+            "losses (recovered) | NEES mean | gated |",
+            "|---" * 13 + "|",
+        ]
         for model, runs in results.get(noise, {}).items():
             for name, s in runs.items():
                 t = s.get("tracking", {})
@@ -107,18 +171,24 @@ def table(results: dict[str, Any]) -> str:
                 gated_txt = f"{100 * t['gated_fraction']:.0f} %" if "gated_fraction" in t else "—"
                 lines.append(
                     f"| {model} | {name} | {s['lateral_m_mae']:.2f} | {s['longitudinal_m_mae']:.2f} | "
-                    f"{s['orientation_deg_mae']:.2f} | {s['lateral_recall@1m']:.1f} | {s['longitudinal_recall@1m']:.1f} | "
+                    f"{s['orientation_deg_mae']:.2f} | {s['lateral_recall@1m']:.1f} | "
+                    f"{s['longitudinal_recall@1m']:.1f} | "
                     f"{s['orientation_recall@1deg']:.1f} | {s['position_recall@1m']:.1f} | "
                     f"{100 * t.get('lost_fraction', float('nan')):.1f} % | {t.get('losses', '—')} "
-                    f"({t.get('recovered', '—')}) | {nees_txt} | {gated_txt} |")
+                    f"({t.get('recovered', '—')}) | {nees_txt} | {gated_txt} |"
+                )
     return "\n".join(lines) + "\n"
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "bench_track")
-    ap.add_argument("--runs", type=Path, default=ROOT / "out" / "bench_v2" / "runs",
-                    help="bench_accuracy's run folder (uvilar-fine, baseline-fine)")
+    ap.add_argument(
+        "--runs",
+        type=Path,
+        default=ROOT / "out" / "bench_v2" / "runs",
+        help="bench_accuracy's run folder (uvilar-fine, baseline-fine)",
+    )
     ap.add_argument("--stores", type=Path, default=ROOT / "out" / "bench_v2" / "stores")
     ap.add_argument("--city", default="bayreuth")
     ap.add_argument("--models", default="uvilar,baseline")
@@ -133,8 +203,10 @@ def main() -> int:
     store = args.stores / f"{args.city}.zarr"
     if not (store / "zarr.json").is_file():
         raise SystemExit(f"no store {store}; run benchmarks/bench_accuracy.py first (it builds the city stores)")
-    sets = {n: simulate(store, out / "sets" / f"{args.city}-{n}", n, args.drives, args.frames, args.fps, 900)
-            for n in NOISES}
+    sets = {
+        n: simulate(store, out / "sets" / f"{args.city}-{n}", n, args.drives, args.frames, args.fps, 900)
+        for n in NOISES
+    }
     val = simulate(store, out / "sets" / f"{args.city}-fine-val", "fine", args.drives, args.frames, args.fps, 901)
     res_path = out / "results.json"
     results: dict[str, Any] = json.loads(res_path.read_text()) if res_path.exists() else {}
@@ -153,13 +225,17 @@ def main() -> int:
                 s = track(ckpt, sets[noise], out / "runs" / slug, mode, loop, fixed, scale)
                 results.setdefault(noise, {}).setdefault(model, {})[name] = s
                 write_text_atomic(res_path, json.dumps(results, indent=1))
-                head = (f"# Tracking benchmark (CPU): {args.city}, {args.drives} drives × {args.frames} frames at "
-                        f"{args.fps:g} fps\n\nFixed covariance (RMS open-loop error on validation drives, x m / y m / yaw °): "
-                        + ", ".join(f"{m}: {v[0]:.2f} / {v[1]:.2f} / {v[2]:.2f}"
-                                    for m, v in results["fixed_sigma"].items())
-                        + "; σ calibration (RMS error/σ, x / y / yaw): "
-                        + ", ".join(f"{m}: {v[0]:.2f} / {v[1]:.2f} / {v[2]:.2f}"
-                                    for m, v in results.get("sigma_scale", {}).items()) + "\n")
+                head = (
+                    f"# Tracking benchmark (CPU): {args.city}, {args.drives} drives × {args.frames} frames at "
+                    f"{args.fps:g} fps\n\nFixed covariance (RMS open-loop error on validation drives, "
+                    "x m / y m / yaw °): "
+                    + ", ".join(f"{m}: {v[0]:.2f} / {v[1]:.2f} / {v[2]:.2f}" for m, v in results["fixed_sigma"].items())
+                    + "; σ calibration (RMS error/σ, x / y / yaw): "
+                    + ", ".join(
+                        f"{m}: {v[0]:.2f} / {v[1]:.2f} / {v[2]:.2f}" for m, v in results.get("sigma_scale", {}).items()
+                    )
+                    + "\n"
+                )
                 (out / "results.md").write_text(head + table(results))
     print((out / "results.md").read_text())
     print(f"total {time.time() - t0:.0f} s")

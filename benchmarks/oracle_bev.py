@@ -74,8 +74,16 @@ def place(pose: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
     return torch.stack([pose[:, :1] + c * pts[:, 0] - s * pts[:, 1], pose[:, 1:2] + s * pts[:, 0] + c * pts[:, 1]], -1)
 
 
-def search(raster: torch.Tensor, grid, template: torch.Tensor, pts: torch.Tensor, centre: torch.Tensor,
-           half_m: float, half_rad: float, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
+def search(
+    raster: torch.Tensor,
+    grid,
+    template: torch.Tensor,
+    pts: torch.Tensor,
+    centre: torch.Tensor,
+    half_m: float,
+    half_rad: float,
+    steps: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Best pose on a steps³ grid of ±half around centre [3], and the score volume."""
     ox = torch.linspace(-half_m, half_m, steps, dtype=torch.float64)
     oyaw = torch.linspace(-half_rad, half_rad, steps, dtype=torch.float64)
@@ -90,8 +98,16 @@ def search(raster: torch.Tensor, grid, template: torch.Tensor, pts: torch.Tensor
     return cand[int(s.argmax())], s
 
 
-def locate(raster: torch.Tensor, grid, template: torch.Tensor, pts: torch.Tensor, prior: torch.Tensor,
-           box_m: float, box_rad: float, hypotheses: int = 8) -> torch.Tensor:
+def locate(
+    raster: torch.Tensor,
+    grid,
+    template: torch.Tensor,
+    pts: torch.Tensor,
+    prior: torch.Tensor,
+    box_m: float,
+    box_rad: float,
+    hypotheses: int = 8,
+) -> torch.Tensor:
     """Coarse-to-fine search of the prior's box: a 23³ grid, then 13³ grids around the best.
 
     A box whose coarse step exceeds 0.25 m (``reloc``: 2.9 m / 2.9° over ±30 m / ±30°) is refined
@@ -126,8 +142,12 @@ def main() -> int:
     ap.add_argument("--fov-deg", type=float, default=None, help="default: from the first camera's intrinsics")
     ap.add_argument("--no-perturb", action="store_true", help="the world = the map (sanity check: errors ≈ 0)")
     ap.add_argument("--classes", default="", help="comma list of class names to match on (default: all)")
-    ap.add_argument("--feature-stride", type=int, default=0,
-                    help="smear the perfect BEV as a feature map of this stride would (0: no smearing)")
+    ap.add_argument(
+        "--feature-stride",
+        type=int,
+        default=0,
+        help="smear the perfect BEV as a feature map of this stride would (0: no smearing)",
+    )
     ap.add_argument("--image-size", default="96,192", help="H,W the images are resized to (with --feature-stride)")
     ap.add_argument("--max-frames", type=int, default=0)
     ap.add_argument("--seed", type=int, default=0)
@@ -159,9 +179,17 @@ def main() -> int:
         smear = torch.from_numpy(smear_points(pts.numpy(), c2v[0, 3], c2v[2, 3], fx, fy))
     names = store.class_names
     chans = [names.index(c) for c in args.classes.split(",") if c] if args.classes else list(range(len(names)))
-    cfg = WorldConfig(missing_fraction=0.0, displaced_fraction=0.0, extra_fraction=0.0) if args.no_perturb \
-        else WorldConfig(**{k2: v for k2, v in manifest["options"].get("world", {}).items()
-                            if k2 in WorldConfig.__dataclass_fields__ and not isinstance(v, list)})
+    cfg = (
+        WorldConfig(missing_fraction=0.0, displaced_fraction=0.0, extra_fraction=0.0)
+        if args.no_perturb
+        else WorldConfig(
+            **{
+                k2: v
+                for k2, v in manifest["options"].get("world", {}).items()
+                if k2 in WorldConfig.__dataclass_fields__ and not isinstance(v, list)
+            }
+        )
+    )
     errs = []
     rng = np.random.default_rng(args.seed)
     for frames in by_drive.values():
@@ -186,24 +214,47 @@ def main() -> int:
             fwd = np.array([math.cos(gt[2]), math.sin(gt[2])])
             lon, lat = float(d[:2] @ fwd), float(d[0] * -fwd[1] + d[1] * fwd[0])
             dp = (prior - gt).numpy()
-            errs.append([lat, lon, math.degrees(yaw_err), float(dp[:2] @ np.array([-fwd[1], fwd[0]])),
-                         float(dp[:2] @ fwd), math.degrees(math.atan2(math.sin(dp[2]), math.cos(dp[2])))])
+            errs.append(
+                [
+                    lat,
+                    lon,
+                    math.degrees(yaw_err),
+                    float(dp[:2] @ np.array([-fwd[1], fwd[0]])),
+                    float(dp[:2] @ fwd),
+                    math.degrees(math.atan2(math.sin(dp[2]), math.cos(dp[2]))),
+                ]
+            )
         e = np.abs(np.array(errs))
-        print(f"{len(errs)} frames: oracle MAE lat {e[:, 0].mean():.3f} m lon {e[:, 1].mean():.3f} m "
-              f"ori {e[:, 2].mean():.3f}°  (prior {e[:, 3].mean():.3f} / {e[:, 4].mean():.3f} / {e[:, 5].mean():.3f})",
-              flush=True)
+        print(
+            f"{len(errs)} frames: oracle MAE lat {e[:, 0].mean():.3f} m lon {e[:, 1].mean():.3f} m "
+            f"ori {e[:, 2].mean():.3f}°  (prior {e[:, 3].mean():.3f} / {e[:, 4].mean():.3f} / {e[:, 5].mean():.3f})",
+            flush=True,
+        )
     e = np.array(errs)
     a = np.abs(e)
-    out = {"frames": len(errs), "bev_res_m": args.bev_res, "feature_stride": args.feature_stride,
-           "image_size": args.image_size if args.feature_stride else None, "fov_deg": fov, "min_ground_x_m": min_x,
-           "perturbed": not args.no_perturb, "classes": [names[c] for c in chans],
-           "mae": {"lateral_m": a[:, 0].mean(), "longitudinal_m": a[:, 1].mean(), "orientation_deg": a[:, 2].mean()},
-           "median": {"lateral_m": np.median(a[:, 0]), "longitudinal_m": np.median(a[:, 1]),
-                      "orientation_deg": np.median(a[:, 2])},
-           "recall@1": {"lateral": (a[:, 0] < 1).mean() * 100, "longitudinal": (a[:, 1] < 1).mean() * 100,
-                        "orientation": (a[:, 2] < 1).mean() * 100},
-           "prior_mae": {"lateral_m": a[:, 3].mean(), "longitudinal_m": a[:, 4].mean(), "orientation_deg": a[:, 5].mean()},
-           "yaw_corr": float(np.corrcoef(e[:, 5] - e[:, 2], e[:, 5])[0, 1])}
+    out = {
+        "frames": len(errs),
+        "bev_res_m": args.bev_res,
+        "feature_stride": args.feature_stride,
+        "image_size": args.image_size if args.feature_stride else None,
+        "fov_deg": fov,
+        "min_ground_x_m": min_x,
+        "perturbed": not args.no_perturb,
+        "classes": [names[c] for c in chans],
+        "mae": {"lateral_m": a[:, 0].mean(), "longitudinal_m": a[:, 1].mean(), "orientation_deg": a[:, 2].mean()},
+        "median": {
+            "lateral_m": np.median(a[:, 0]),
+            "longitudinal_m": np.median(a[:, 1]),
+            "orientation_deg": np.median(a[:, 2]),
+        },
+        "recall@1": {
+            "lateral": (a[:, 0] < 1).mean() * 100,
+            "longitudinal": (a[:, 1] < 1).mean() * 100,
+            "orientation": (a[:, 2] < 1).mean() * 100,
+        },
+        "prior_mae": {"lateral_m": a[:, 3].mean(), "longitudinal_m": a[:, 4].mean(), "orientation_deg": a[:, 5].mean()},
+        "yaw_corr": float(np.corrcoef(e[:, 5] - e[:, 2], e[:, 5])[0, 1]),
+    }
     print(json.dumps(out, indent=1, default=float))
     if args.json:
         args.json.write_text(json.dumps(out, indent=1, default=float))

@@ -24,7 +24,9 @@ if TYPE_CHECKING:
     from uvilar.maps.store import TileStore
 
 
-def building_cells(store: TileStore, x: float, y: float, yaw: float, reach_m: float = 32.0, half_fov_tan: float = 0.85) -> int:
+def building_cells(
+    store: TileStore, x: float, y: float, yaw: float, reach_m: float = 32.0, half_fov_tan: float = 0.85
+) -> int:
     """Map building cells (1 m steps) in the camera's view at (x, y, yaw)."""
     g, bi = store.grid, store.class_index("building")
     half = math.ceil((reach_m + 8) / g.resolution_m)
@@ -62,8 +64,10 @@ def main() -> int:
             if sel.sum() < 3:
                 continue
             corr = float(np.corrcoef(t[sel], z[sel])[0, 1])
-            print(f"| {pred.name} ({name} buildings) | {int(sel.sum())} | {int(np.median(nb[sel]))} | {corr:.2f} | "
-                  f"{np.mean(np.abs(t[sel] - z[sel])):.3f}° | {np.mean(np.abs(t[sel])):.3f}° |")
+            print(
+                f"| {pred.name} ({name} buildings) | {int(sel.sum())} | {int(np.median(nb[sel]))} | {corr:.2f} | "
+                f"{np.mean(np.abs(t[sel] - z[sel])):.3f}° | {np.mean(np.abs(t[sel])):.3f}° |"
+            )
     return 0
 
 

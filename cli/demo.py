@@ -24,24 +24,44 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     preds = named_dirs("--pred", args.pred)
     tracks = named_dirs("--track", args.track)
-    print(write_report(args.out, args.set, preds, title=args.title, notes=args.note, tracks=tracks,
-                       metrics_notes=args.metrics_note))
+    print(
+        write_report(
+            args.out, args.set, preds, title=args.title, notes=args.note, tracks=tracks, metrics_notes=args.metrics_note
+        )
+    )
     return 0
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    d = sub.add_parser("demo", help="write the demo report: evaluated models side by side, with figures",
-                       description="Write REPORT/report.md (metric tables, one column per model; the σ–error "
-                                   "correlation; the map, frames and a drive as figures) from a sample set and "
-                                   "`uvilar evaluate` outputs. scripts/demo.sh runs it at the end.")
+    d = sub.add_parser(
+        "demo",
+        help="write the demo report: evaluated models side by side, with figures",
+        description="Write REPORT/report.md (metric tables, one column per model; the σ–error "
+        "correlation; the map, frames and a drive as figures) from a sample set and "
+        "`uvilar evaluate` outputs. scripts/demo.sh runs it at the end.",
+    )
     d.add_argument("--set", required=True, type=Path, help="the sample set the models were evaluated on")
-    d.add_argument("--pred", action="append", required=True, metavar="NAME=PRED",
-                   help="model name = PRED dir (`uvilar evaluate` output), repeatable")
+    d.add_argument(
+        "--pred",
+        action="append",
+        required=True,
+        metavar="NAME=PRED",
+        help="model name = PRED dir (`uvilar evaluate` output), repeatable",
+    )
     d.add_argument("--out", required=True, type=Path, help="report folder REPORT")
     d.add_argument("--title", default="U-ViLAR demo")
     d.add_argument("--note", action="append", default=[], help="a line of text under the title, repeatable")
-    d.add_argument("--metrics-note", action="append", default=[],
-                   help="a line under the metric table (what the comparison means, its budget), repeatable")
-    d.add_argument("--track", action="append", default=[], metavar="NAME=TRACK",
-                   help="a tracking run (`uvilar track --out TRACK`) for the tracking section, repeatable")
+    d.add_argument(
+        "--metrics-note",
+        action="append",
+        default=[],
+        help="a line under the metric table (what the comparison means, its budget), repeatable",
+    )
+    d.add_argument(
+        "--track",
+        action="append",
+        default=[],
+        metavar="NAME=TRACK",
+        help="a tracking run (`uvilar track --out TRACK`) for the tracking section, repeatable",
+    )
     d.set_defaults(func=cmd_demo)

@@ -56,10 +56,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"uvilar {__version__}")
     parser.add_argument("--debug", action="store_true", help=DEBUG_HELP)
-    parser.add_argument("-v", "--verbose", action="count", default=0, dest="log_verbose",
-                        help="more messages: -v informational, -vv debugging")
-    parser.add_argument("-q", "--quiet", action="store_true", dest="log_quiet",
-                        help="errors only: no warnings, no progress bars (as each command's own -q)")
+    parser.add_argument(
+        "-v",
+        "--verbose",
+        action="count",
+        default=0,
+        dest="log_verbose",
+        help="more messages: -v informational, -vv debugging",
+    )
+    parser.add_argument(
+        "-q",
+        "--quiet",
+        action="store_true",
+        dest="log_quiet",
+        help="errors only: no warnings, no progress bars (as each command's own -q)",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in GROUPS:
         importlib.import_module(f".{name}", __package__).register(sub)
@@ -76,8 +87,14 @@ def join_negative_values(parser: argparse.ArgumentParser, argv: Sequence[str]) -
     """``--bbox -3.71,40.4,-3.70,40.5`` → ``--bbox=-3.71,…``: argparse takes a value that starts with
     '-' and is not a plain number for an option, and says "expected one argument"; a value that
     follows an option which takes one is joined to it."""
-    takes_value = {opt for p in [parser, *_leaf_parsers(parser)] for a in p._actions if a.nargs is None
-                   for opt in a.option_strings if opt.startswith("--")}
+    takes_value = {
+        opt
+        for p in [parser, *_leaf_parsers(parser)]
+        for a in p._actions
+        if a.nargs is None
+        for opt in a.option_strings
+        if opt.startswith("--")
+    }
     out: list[str] = []
     for token in argv:
         if out and _NEGATIVE.match(token) and out[-1] in takes_value:
@@ -89,7 +106,11 @@ def join_negative_values(parser: argparse.ArgumentParser, argv: Sequence[str]) -
 
 def debug_wanted(args: argparse.Namespace | None = None) -> bool:
     return bool(getattr(args, "debug", False)) or os.environ.get(DEBUG_ENV, "").strip().lower() in (
-        "1", "true", "yes", "on")
+        "1",
+        "true",
+        "yes",
+        "on",
+    )
 
 
 def os_error_line(e: OSError) -> str:
@@ -145,8 +166,9 @@ def setup_logging(verbose: int = 0, quiet: bool = False) -> None:
         handler = _StderrHandler()
         handler.setFormatter(_Prefixed())
         log.addHandler(handler)
-    log.setLevel(logging.ERROR if quiet else logging.DEBUG if verbose >= 2 else
-                 logging.INFO if verbose == 1 else logging.WARNING)
+    log.setLevel(
+        logging.ERROR if quiet else logging.DEBUG if verbose >= 2 else logging.INFO if verbose == 1 else logging.WARNING
+    )
 
 
 def _fail(message: str, code: int, debug: bool) -> int:
@@ -193,16 +215,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as e:
         return _fail(os_error_line(e), 1, debug_wanted(args))
     except MemoryError:
-        return _fail("out of memory; choose smaller inputs (a smaller --batch-size, a smaller area) or a machine "
-                     "with more memory", 1, debug_wanted(args))
+        return _fail(
+            "out of memory; choose smaller inputs (a smaller --batch-size, a smaller area) or a machine "
+            "with more memory",
+            1,
+            debug_wanted(args),
+        )
     except Exception as e:
         if debug_wanted(args):
             raise
         message = " ".join(str(e).split())
         if len(message) > 300:
             message = message[:300] + "…"
-        print(f"uvilar: error: internal error: {type(e).__name__}: {message} (rerun with --debug for the traceback)",
-              file=sys.stderr)
+        print(
+            f"uvilar: error: internal error: {type(e).__name__}: {message} (rerun with --debug for the traceback)",
+            file=sys.stderr,
+        )
         return 1
 
 

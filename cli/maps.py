@@ -33,8 +33,9 @@ class _MapsParser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         if "expected one argument" in message and any(f in message for f in _NUMBER_LIST_FLAGS):
-            message += ("; a value that starts with '-' can also be attached with '=', e.g. "
-                        "--bbox=-3.71,40.4,-3.69,40.42")
+            message += (
+                "; a value that starts with '-' can also be attached with '=', e.g. --bbox=-3.71,40.4,-3.69,40.42"
+            )
         super().error(message)
 
 
@@ -90,23 +91,44 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     maps = sub.add_parser("maps", help="build, inspect and render map tile stores")
     msub = maps.add_subparsers(dest="maps_command", metavar="COMMAND", parser_class=_MapsParser)
 
-    b = msub.add_parser("build", help="rasterize an OSM extract into a zarr tile store",
-                        description="Rasterize map vectors into a multi-channel zarr tile store.")
+    b = msub.add_parser(
+        "build",
+        help="rasterize an OSM extract into a zarr tile store",
+        description="Rasterize map vectors into a multi-channel zarr tile store.",
+    )
     b.add_argument("source", nargs="?", help="OSM extract (.osm.pbf, .osm, .osm.gz, .osm.bz2)")
     b.add_argument("--out", "-o", help="store path (default: ./<source name>.zarr)")
-    b.add_argument("--resolution", type=_positive("--resolution", "metres per pixel"), default=0.25, metavar="M",
-                   help="metres per pixel (0.25)")
+    b.add_argument(
+        "--resolution",
+        type=_positive("--resolution", "metres per pixel"),
+        default=0.25,
+        metavar="M",
+        help="metres per pixel (0.25)",
+    )
     b.add_argument("--crs", help="projected metric CRS (default: local transverse Mercator)")
     b.add_argument("--bbox", metavar="W,S,E,N", help="restrict to a lon/lat box (degrees)")
     b.add_argument("--taxonomy", metavar="FILE", help="class taxonomy JSON (default: osm-navigation)")
-    b.add_argument("--workers", type=int, default=None, metavar="N",
-                   help=f"worker processes (default: the {usable_cpus()} CPUs this process may use)")
+    b.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help=f"worker processes (default: the {usable_cpus()} CPUs this process may use)",
+    )
     b.add_argument("--scheduler", metavar="ADDRESS", help="Dask distributed scheduler, e.g. tcp://host:8786")
-    b.add_argument("--max-pixels", type=_count("--max-pixels"), default=None, metavar="N",
-                   help="refuse a grid (width × height) larger than this, before any work "
-                        "(default 1e11: 79 km × 79 km at 0.25 m/px)")
-    b.add_argument("--force", action="store_true",
-                   help="rebuild even if a matching store exists (replaces only a store uvilar built)")
+    b.add_argument(
+        "--max-pixels",
+        type=_count("--max-pixels"),
+        default=None,
+        metavar="N",
+        help="refuse a grid (width × height) larger than this, before any work "
+        "(default 1e11: 79 km × 79 km at 0.25 m/px)",
+    )
+    b.add_argument(
+        "--force",
+        action="store_true",
+        help="rebuild even if a matching store exists (replaces only a store uvilar built)",
+    )
     b.add_argument("--quiet", "-q", action="store_true", help="no progress bars")
     maps_nuscenes.add_arguments(b)  # --nuscenes DATAROOT --map NAME|all
     b.set_defaults(func=cmd_build)
@@ -121,10 +143,15 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     r.add_argument("--out", "-o", required=True, help="output .png")
     r.add_argument("--center", metavar="X,Y", help="window centre in the store CRS (metres)")
     r.add_argument("--center-lonlat", metavar="LON,LAT", help="window centre in WGS84 degrees")
-    r.add_argument("--size", type=_positive("--size", "metres"), metavar="M",
-                   help="window side in metres (default 200 with a centre)")
-    r.add_argument("--max-px", type=int, default=2000,
-                   help="largest side of the picture in pixels (2000; at most 8192)")
+    r.add_argument(
+        "--size",
+        type=_positive("--size", "metres"),
+        metavar="M",
+        help="window side in metres (default 200 with a centre)",
+    )
+    r.add_argument(
+        "--max-px", type=int, default=2000, help="largest side of the picture in pixels (2000; at most 8192)"
+    )
     r.set_defaults(func=cmd_render)
     maps.set_defaults(func=lambda _args: _help(maps))
 
@@ -147,9 +174,16 @@ def cmd_build(args: argparse.Namespace) -> int:
     taxonomy = Taxonomy.from_file(args.taxonomy) if args.taxonomy else None
     source = OsmSource(src_path, taxonomy=taxonomy, crs=args.crs, bbox_lonlat=bbox)  # type: ignore[arg-type]
     out = Path(args.out) if args.out else Path(src_path.name.split(".")[0] + ".zarr")
-    result = build_store(source, out, resolution_m=args.resolution, workers=args.workers,
-                         scheduler=args.scheduler, force=args.force, quiet=args.quiet,
-                         max_pixels=args.max_pixels or MAX_GRID_PIXELS)
+    result = build_store(
+        source,
+        out,
+        resolution_m=args.resolution,
+        workers=args.workers,
+        scheduler=args.scheduler,
+        force=args.force,
+        quiet=args.quiet,
+        max_pixels=args.max_pixels or MAX_GRID_PIXELS,
+    )
     _report_build(result, args.quiet)
     return 0
 
@@ -158,8 +192,10 @@ def _report_build(result: BuildResult, quiet: bool) -> None:
     g = result.metadata.grid
     verb = "reused existing" if result.reused else f"built in {result.seconds:.1f} s:"
     features = result.metadata.stats.get("features")
-    print(f"{verb} {result.path} ({g.width_px}×{g.height_px} px at {g.resolution_m} m/px, "
-          f"{len(result.metadata.classes)} classes, {features} features)")
+    print(
+        f"{verb} {result.path} ({g.width_px}×{g.height_px} px at {g.resolution_m} m/px, "
+        f"{len(result.metadata.classes)} classes, {features} features)"
+    )
 
 
 def cmd_info(args: argparse.Namespace) -> int:
@@ -186,13 +222,18 @@ def cmd_render(args: argparse.Namespace) -> int:
 
         lon, lat = _floats(args.center_lonlat, 2, "--center-lonlat")
         if not (-180 <= lon <= 180 and -90 <= lat <= 90):
-            raise UsageError(f"--center-lonlat {args.center_lonlat!r} is not LON,LAT in degrees "
-                             "(-180 … 180, -90 … 90); give longitude first")
+            raise UsageError(
+                f"--center-lonlat {args.center_lonlat!r} is not LON,LAT in degrees "
+                "(-180 … 180, -90 … 90); give longitude first"
+            )
         center = lonlat_to_crs(lon, lat, store.crs)
         if not all(math.isfinite(v) for v in center):
-            raise UsageError(f"--center-lonlat {args.center_lonlat!r} cannot be placed in the store's CRS; "
-                             "give a point on the map, or --center X,Y in metres")
-    out = render_png(store, args.out, center_m=(center[0], center[1]) if center else None,
-                     size_m=args.size, max_px=args.max_px)
+            raise UsageError(
+                f"--center-lonlat {args.center_lonlat!r} cannot be placed in the store's CRS; "
+                "give a point on the map, or --center X,Y in metres"
+            )
+    out = render_png(
+        store, args.out, center_m=(center[0], center[1]) if center else None, size_m=args.size, max_px=args.max_px
+    )
     print(f"wrote {out}")
     return 0

@@ -21,11 +21,15 @@ MAP_CHOICES = (*MAP_NAMES, "all")
 
 def add_arguments(build: argparse.ArgumentParser) -> None:
     g = build.add_argument_group("nuScenes HD maps (map expansion v1.3, read with nuscenes-devkit)")
-    g.add_argument("--nuscenes", metavar="DATAROOT",
-                   help="build from DATAROOT/maps/expansion/<map>.json instead of an OSM SOURCE")
-    g.add_argument("--map", dest="nuscenes_map", metavar="NAME",
-                   help=f"nuScenes map: {', '.join(MAP_CHOICES)} (all: one store per map, "
-                        "--out is then a folder)")
+    g.add_argument(
+        "--nuscenes", metavar="DATAROOT", help="build from DATAROOT/maps/expansion/<map>.json instead of an OSM SOURCE"
+    )
+    g.add_argument(
+        "--map",
+        dest="nuscenes_map",
+        metavar="NAME",
+        help=f"nuScenes map: {', '.join(MAP_CHOICES)} (all: one store per map, --out is then a folder)",
+    )
 
 
 def build_from_args(args: argparse.Namespace) -> list[BuildResult]:
@@ -44,6 +48,15 @@ def build_from_args(args: argparse.Namespace) -> list[BuildResult]:
         if value:
             raise UsageError(f"{flag} applies to OSM sources; nuScenes stores use the map's own frame")
     taxonomy = HDTaxonomy.from_file(args.taxonomy) if args.taxonomy else None
-    return build_nuscenes(args.nuscenes, args.nuscenes_map, args.out, taxonomy=taxonomy,
-                          resolution_m=args.resolution, workers=args.workers, scheduler=args.scheduler,
-                          force=args.force, quiet=args.quiet, max_pixels=args.max_pixels or MAX_GRID_PIXELS)
+    return build_nuscenes(
+        args.nuscenes,
+        args.nuscenes_map,
+        args.out,
+        taxonomy=taxonomy,
+        resolution_m=args.resolution,
+        workers=args.workers,
+        scheduler=args.scheduler,
+        force=args.force,
+        quiet=args.quiet,
+        max_pixels=args.max_pixels or MAX_GRID_PIXELS,
+    )

@@ -20,10 +20,16 @@ def cmd_list(args: argparse.Namespace) -> int:
         return 0
     for r in releases.values():
         h = r.entry.get("heldout", {}).get("figures", {})
-        figs = (f"held-out lat {h['lateral_m_mae']:.2f} m, lon {h['longitudinal_m_mae']:.2f} m, "
-                f"ori {h['orientation_deg_mae']:.2f}°" if h else "")
-        print(f"{PREFIX}{r.name:<16} {r.model_name:<18} {r.bytes / 1e6:6.1f} MB  "
-              f"{r.entry['recipe']['steps']} steps  {figs}  card: {r.card}")
+        figs = (
+            f"held-out lat {h['lateral_m_mae']:.2f} m, lon {h['longitudinal_m_mae']:.2f} m, "
+            f"ori {h['orientation_deg_mae']:.2f}°"
+            if h
+            else ""
+        )
+        print(
+            f"{PREFIX}{r.name:<16} {r.model_name:<18} {r.bytes / 1e6:6.1f} MB  "
+            f"{r.entry['recipe']['steps']} steps  {figs}  card: {r.card}"
+        )
     return 0
 
 
@@ -45,21 +51,46 @@ def cmd_pack(args: argparse.Namespace) -> int:
     from uvilar.release import pack
 
     machine = args.machine or f"{platform.machine()} CPU, {usable_cpus()} cores"
-    r = pack(args.run, args.name, root=args.root, release_name=args.release, summary=args.summary,
-             data_text=args.data_text, config=args.config, command=args.command, machine=machine,
-             heldout_set=args.heldout_set, heldout_what=args.heldout_what, data_root=args.data_root, work=args.work,
-             recipe_note=args.recipe_note)
-    print(json.dumps({"name": r.name, "file": str(r.path), "sha256": r.sha256, "bytes": r.bytes,
-                      "heldout": r.entry["heldout"]["figures"]}, indent=1))
+    r = pack(
+        args.run,
+        args.name,
+        root=args.root,
+        release_name=args.release,
+        summary=args.summary,
+        data_text=args.data_text,
+        config=args.config,
+        command=args.command,
+        machine=machine,
+        heldout_set=args.heldout_set,
+        heldout_what=args.heldout_what,
+        data_root=args.data_root,
+        work=args.work,
+        recipe_note=args.recipe_note,
+    )
+    print(
+        json.dumps(
+            {
+                "name": r.name,
+                "file": str(r.path),
+                "sha256": r.sha256,
+                "bytes": r.bytes,
+                "heldout": r.entry["heldout"]["figures"],
+            },
+            indent=1,
+        )
+    )
     return 0
 
 
 def register(sub: Any) -> None:
     from uvilar.release import WEIGHTS_DIR
 
-    p = sub.add_parser("release", help="the released weights: list, verify, or pack a training run into one",
-                       description="Released weights ship inside uvilar (uvilar/weights/): use one with "
-                                   "--checkpoint release:NAME; its sha256 is checked before it is read.")
+    p = sub.add_parser(
+        "release",
+        help="the released weights: list, verify, or pack a training run into one",
+        description="Released weights ship inside uvilar (uvilar/weights/): use one with "
+        "--checkpoint release:NAME; its sha256 is checked before it is read.",
+    )
     rsub = p.add_subparsers(dest="release_cmd", required=True)
     ls = rsub.add_parser("list", help="the released models with their held-out figures")
     ls.add_argument("--root", type=Path, default=WEIGHTS_DIR, help=argparse.SUPPRESS)

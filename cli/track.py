@@ -50,12 +50,30 @@ def cmd_track(args: argparse.Namespace) -> int:
 
     device = device_arg(args.device)
     gate = None if args.gate.lower() in ("none", "off", "0") else _gate(args.gate)
-    cfg = TrackConfig(mode=args.mode, loop=args.loop, fixed_sigma=_fixed_sigma(args.fixed_sigma), gate_p=gate,
-                      sigma_scale=_sigma_scale(args.sigma_scale))
+    cfg = TrackConfig(
+        mode=args.mode,
+        loop=args.loop,
+        fixed_sigma=_fixed_sigma(args.fixed_sigma),
+        gate_p=gate,
+        sigma_scale=_sigma_scale(args.sigma_scale),
+    )
     checkpoint, model, runtime = model_source(args)
-    out = run_tracking(checkpoint, args.data, args.split, args.out, cfg, device=device, force=args.force,
-                       quiet=args.quiet, figures=args.figures, stores=parse_store_args(args.store),
-                       data_root=args.data_root, model_overrides=args.set, runtime=runtime, model_path=model)
+    out = run_tracking(
+        checkpoint,
+        args.data,
+        args.split,
+        args.out,
+        cfg,
+        device=device,
+        force=args.force,
+        quiet=args.quiet,
+        figures=args.figures,
+        stores=parse_store_args(args.store),
+        data_root=args.data_root,
+        model_overrides=args.set,
+        runtime=runtime,
+        model_path=model,
+    )
     from uvilar.engine.infer import read_predictions
 
     rows = [r for r in read_predictions(out)[1] if r.get("has_gt", True) and r.get("gt_pose_world") is not None]
@@ -63,28 +81,44 @@ def cmd_track(args: argparse.Namespace) -> int:
         print(format_tracking(tracking_summary(rows)))
         print(f"tracking run: {out} (score it with `uvilar evaluate {out}`)")
     else:
-        print(f"tracking run: {out}; no frame has ground truth, so there is nothing to score "
-              "(the filtered poses and σ are in predictions.jsonl)")
+        print(
+            f"tracking run: {out}; no frame has ground truth, so there is nothing to score "
+            "(the filtered poses and σ are in predictions.jsonl)"
+        )
     return 0
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    tr = sub.add_parser("track", help="sequential localization along drives: the model + odometry in an EKF",
-                        description="Track each drive of a split frame by frame: the filter predicts with the "
-                                    "frame's odometry, the map crop is cut around that prediction (closed loop), "
-                                    "the model's pose and σ update the filter.")
+    tr = sub.add_parser(
+        "track",
+        help="sequential localization along drives: the model + odometry in an EKF",
+        description="Track each drive of a split frame by frame: the filter predicts with the "
+        "frame's odometry, the map crop is cut around that prediction (closed loop), "
+        "the model's pose and σ update the filter.",
+    )
     model_source_args(tr)
     tr.add_argument("--data", required=True, help="sample set with odometry (uvilar datasets simulate|prepare)")
     tr.add_argument("--split", default="test")
     tr.add_argument("--out", required=True, help="tracking run directory (the prediction format + tracking.json)")
-    tr.add_argument("--mode", choices=("sigma", "fixed", "none", "odometry"), default="sigma",
-                    help="measurement covariance: the model's σ, a fixed one (--fixed-sigma); none: no filter "
-                         "(per-frame poses); odometry: dead reckoning from the first prior (the model unused)")
-    tr.add_argument("--loop", choices=("closed", "open"), default="closed",
-                    help="closed: crop around the filter's prediction; open: around the set's recorded prior")
+    tr.add_argument(
+        "--mode",
+        choices=("sigma", "fixed", "none", "odometry"),
+        default="sigma",
+        help="measurement covariance: the model's σ, a fixed one (--fixed-sigma); none: no filter "
+        "(per-frame poses); odometry: dead reckoning from the first prior (the model unused)",
+    )
+    tr.add_argument(
+        "--loop",
+        choices=("closed", "open"),
+        default="closed",
+        help="closed: crop around the filter's prediction; open: around the set's recorded prior",
+    )
     tr.add_argument("--fixed-sigma", default="0.5,0.5,1.0", help="X_M,Y_M,YAW_DEG of --mode fixed (crop frame)")
-    tr.add_argument("--sigma-scale", default="1,1,1",
-                    help="X,Y,YAW factors on the model's σ in --mode sigma (a calibration, e.g. from validation drives)")
+    tr.add_argument(
+        "--sigma-scale",
+        default="1,1,1",
+        help="X,Y,YAW factors on the model's σ in --mode sigma (a calibration, e.g. from validation drives)",
+    )
     tr.add_argument("--gate", default="0.999", help="χ²(3) gate probability, or none")
     tr.add_argument("--figures", type=whole_number(0), default=6, help="plot the first N drives into OUT/figures/")
     tr.add_argument("--device", default="cpu")

@@ -46,10 +46,13 @@ def _parser() -> argparse.ArgumentParser:
     raise RuntimeError("uvilar.cli.main cannot be imported: install uvilar (pip install -e .)")
 
 
-def _commands(parser: argparse.ArgumentParser, path: tuple[str, ...] = ()) -> list[tuple[tuple[str, ...], str, argparse.ArgumentParser]]:
+def _commands(
+    parser: argparse.ArgumentParser, path: tuple[str, ...] = ()
+) -> list[tuple[tuple[str, ...], str, argparse.ArgumentParser]]:
     """(command words, one-line help, parser) for ``parser`` and every subcommand below it, in order."""
     found: list[tuple[tuple[str, ...], str, argparse.ArgumentParser]] = (
-        [(path, parser.description or "", parser)] if not path else [])
+        [(path, parser.description or "", parser)] if not path else []
+    )
     for action in parser._actions:
         if isinstance(action, argparse._SubParsersAction):
             helps = {a.dest: a.help or "" for a in action._choices_actions}

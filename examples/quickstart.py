@@ -46,7 +46,9 @@ def show(fig: "plt.Figure", name: str) -> None:
 # %%
 store = open_store(STORE)
 meta = store.metadata
-print(f"{STORE}: {meta.crs}, {meta.grid.resolution_m} m/px, {store.num_classes} classes: {', '.join(store.class_names)}")
+print(
+    f"{STORE}: {meta.crs}, {meta.grid.resolution_m} m/px, {store.num_classes} classes: {', '.join(store.class_names)}"
+)
 
 # %% [markdown]
 # ## 2. A rotated crop around any pose (heading up, the pose at the centre)
@@ -67,8 +69,9 @@ show(fig, "crop")
 # %%
 model, ckpt = model_from_checkpoint(CHECKPOINT)
 data = DataConfig.from_dict(ckpt.get("data_config"))  # read the set as the model was trained on it
-ds = LocalizationDataset(SET, split=SPLIT, image_size=data.image_size, map_resolution_m=data.map_resolution_m,
-                         max_cameras=data.max_cameras)
+ds = LocalizationDataset(
+    SET, split=SPLIT, image_size=data.image_size, map_resolution_m=data.map_resolution_m, max_cameras=data.max_cameras
+)
 item = ds[0]
 image = item["images"][0].permute(1, 2, 0).numpy()
 image = (image * np.array([0.229, 0.224, 0.225]) + np.array([0.485, 0.456, 0.406])).clip(0, 1)

@@ -41,8 +41,16 @@ def _arrow(ax: Any, pose: NDArray[np.float64], size_px: int, res_m: float, colou
 
     i, j = vehicle_to_crop_pixel(pose[0], pose[1], size_px, res_m)
     length = 0.12 * size_px  # heading: +x_vehicle points to −row, +y_vehicle to −column
-    ax.arrow(float(j), float(i), float(-np.sin(pose[2]) * length), float(-np.cos(pose[2]) * length),
-             color=colour, width=0.008 * size_px, label=label, length_includes_head=True)
+    ax.arrow(
+        float(j),
+        float(i),
+        float(-np.sin(pose[2]) * length),
+        float(-np.cos(pose[2]) * length),
+        color=colour,
+        width=0.008 * size_px,
+        label=label,
+        length_includes_head=True,
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -108,23 +116,27 @@ def main(argv: list[str] | None = None) -> int:
     zoom = max(1, size // ZOOM_PX)  # the centre of the crop: the poses differ by metres
     keep = size // zoom
     lo = (size - keep) // 2
-    axes[2].imshow(map_rgb(crop[:, lo:lo + keep, lo:lo + keep]))
+    axes[2].imshow(map_rgb(crop[:, lo : lo + keep, lo : lo + keep]))
     shift = np.array([0.0, 0.0, 0.0])
-    for pose, colour, label in ((shift, "black", "GNSS prior"), (f["gt"], "tab:green", "ground truth"),
-                                (f["pred"], "tab:red", "U-ViLAR")):
+    for pose, colour, label in (
+        (shift, "black", "GNSS prior"),
+        (f["gt"], "tab:green", "ground truth"),
+        (f["pred"], "tab:red", "U-ViLAR"),
+    ):
         _arrow(axes[2], pose, keep, res, colour, label)
     axes[2].legend(loc="lower right", fontsize=7)
     prior_err, pred_err = _position_error_m(np.zeros(3), f["gt"]), _position_error_m(f["pred"], f["gt"])
-    axes[2].set_title(f"map {keep * res:.0f} m: prior {prior_err:.1f} m, U-ViLAR {pred_err:.1f} m off",
-                      fontsize=9)
+    axes[2].set_title(f"map {keep * res:.0f} m: prior {prior_err:.1f} m, U-ViLAR {pred_err:.1f} m off", fontsize=9)
     for ax in axes:
         ax.set_xticks([])
         ax.set_yticks([])
     fig.tight_layout()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     save_figure(fig, args.out, dpi=90)
-    print(f"{args.out}: frame {frame_id} ({args.set}, {args.checkpoint}), "
-          f"position error {prior_err:.2f} m (prior) → {pred_err:.2f} m, {args.out.stat().st_size // 1024} KB")
+    print(
+        f"{args.out}: frame {frame_id} ({args.set}, {args.checkpoint}), "
+        f"position error {prior_err:.2f} m (prior) → {pred_err:.2f} m, {args.out.stat().st_size // 1024} KB"
+    )
     return 0
 
 

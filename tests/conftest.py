@@ -20,19 +20,43 @@ OSM = DATA / "osm"
 
 # a U-ViLAR small enough for CPU tests (every component switched on), trained on 32×64 images
 TINY_RUN: dict[str, Any] = {
-    "model": {"name": "uvilar", "config": {
-        "backbone_blocks": [1, 1, 1, 1], "backbone_width": 8, "dim": 16, "bev_x_range_m": [0.0, 12.0],
-        "bev_y_range_m": [-6.0, 6.0], "pillar_heights_m": [0.0, 1.0], "map_width": 8, "fusion_heads": 2,
-        "la_window_px": 4, "la_points": 8, "la_dim": 8, "pose_range_m": 4.0, "pose_range_deg": 4.0,
-        "pose_bins_xy": 9, "pose_bins_yaw": 5, "cand_xy": 5, "cand_yaw": 3}},
-    "train": {"epochs": 1, "batch_size": 2, "lr": 1.0e-3, "warmup_steps": 1, "checkpoint_every_steps": 1,
-              "num_workers": 0},
+    "model": {
+        "name": "uvilar",
+        "config": {
+            "backbone_blocks": [1, 1, 1, 1],
+            "backbone_width": 8,
+            "dim": 16,
+            "bev_x_range_m": [0.0, 12.0],
+            "bev_y_range_m": [-6.0, 6.0],
+            "pillar_heights_m": [0.0, 1.0],
+            "map_width": 8,
+            "fusion_heads": 2,
+            "la_window_px": 4,
+            "la_points": 8,
+            "la_dim": 8,
+            "pose_range_m": 4.0,
+            "pose_range_deg": 4.0,
+            "pose_bins_xy": 9,
+            "pose_bins_yaw": 5,
+            "cand_xy": 5,
+            "cand_yaw": 3,
+        },
+    },
+    "train": {
+        "epochs": 1,
+        "batch_size": 2,
+        "lr": 1.0e-3,
+        "warmup_steps": 1,
+        "checkpoint_every_steps": 1,
+        "num_workers": 0,
+    },
     "data": {"image_size": [32, 64], "map_resolution_m": 0.5},
 }
 
 
-def tiny_run_config(*, train: dict[str, Any] | None = None, data: dict[str, Any] | None = None,
-                    **model: Any) -> dict[str, Any]:
+def tiny_run_config(
+    *, train: dict[str, Any] | None = None, data: dict[str, Any] | None = None, **model: Any
+) -> dict[str, Any]:
     """A fresh copy of :data:`TINY_RUN` (the ``--config`` of the tests that train): ``train`` and
     ``data`` keys update those sections, other keywords the model's config (``None`` drops a key)."""
     run = copy.deepcopy(TINY_RUN)
@@ -58,6 +82,7 @@ def load_generator(name: str) -> ModuleType:
 def pbf_block_starts(data: bytes) -> list[int]:
     """Offsets where the blocks of an OSM PBF begin: each is a 4-byte length, a BlobHeader (field
     3, a varint, is the blob's size) and the blob."""
+
     def varint(buf: bytes, i: int) -> tuple[int, int]:
         value = shift = 0
         while True:

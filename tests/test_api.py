@@ -14,8 +14,10 @@ import uvilar
 
 
 def test_import_uvilar_loads_no_heavy_library() -> None:
-    code = ("import sys, uvilar; heavy = [m for m in ('torch', 'zarr', 'cv2', 'shapely', 'osmium') if m in sys.modules];"
-            " print(heavy)")
+    code = (
+        "import sys, uvilar; heavy = [m for m in ('torch', 'zarr', 'cv2', 'shapely', 'osmium') if m in sys.modules];"
+        " print(heavy)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
 

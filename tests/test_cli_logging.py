@@ -19,11 +19,13 @@ def test_library_loggers_are_named_after_their_modules() -> None:
             assert name in ("__name__", '"uvilar"'), f"{path}: getLogger({name})"
 
 
-@pytest.mark.parametrize(("flags", "shown"), [([], {"warning"}), (["-v"], {"warning", "info"}),
-                                              (["-vv"], {"warning", "info", "debug"}), (["-q"], set())])
-def test_the_cli_prefixes_library_records_and_obeys_v_and_q(flags: list[str], shown: set[str],
-                                                           monkeypatch: pytest.MonkeyPatch,
-                                                           capsys: pytest.CaptureFixture[str]) -> None:
+@pytest.mark.parametrize(
+    ("flags", "shown"),
+    [([], {"warning"}), (["-v"], {"warning", "info"}), (["-vv"], {"warning", "info", "debug"}), (["-q"], set())],
+)
+def test_the_cli_prefixes_library_records_and_obeys_v_and_q(
+    flags: list[str], shown: set[str], monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     import uvilar.cli.release
 
     def noisy(args: object) -> int:

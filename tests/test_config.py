@@ -35,9 +35,19 @@ class Outer:
 
 
 def test_values_are_typed_by_the_fields_nested_and_round_trip() -> None:
-    cfg = parse_config(Outer, {"count": 4.0, "rate": 2, "heights_m": [0, 0.5, 2], "root": "/d/x",
-                               "limit": "null", "mode": "exact", "extras": {"k": [1]},
-                               "inner": {"size_px": [4, 5], "scale": "1e-4"}})
+    cfg = parse_config(
+        Outer,
+        {
+            "count": 4.0,
+            "rate": 2,
+            "heights_m": [0, 0.5, 2],
+            "root": "/d/x",
+            "limit": "null",
+            "mode": "exact",
+            "extras": {"k": [1]},
+            "inner": {"size_px": [4, 5], "scale": "1e-4"},
+        },
+    )
     assert cfg.count == 4 and type(cfg.count) is int
     assert cfg.rate == 2.0 and type(cfg.rate) is float
     assert cfg.heights_m == (0.0, 0.5, 2.0) and cfg.root == Path("/d/x") and cfg.limit is None
@@ -51,27 +61,31 @@ def test_values_are_typed_by_the_fields_nested_and_round_trip() -> None:
 def test_an_unknown_key_names_it_the_config_and_the_valid_keys() -> None:
     with pytest.raises(ConfigError, match=r"unknown outer key\(s\) \['cnt'\]; valid keys: count, enabled, extras, "):
         parse_config(Outer, {"cnt": 1}, "outer")
-    with pytest.raises(ConfigError, match=r"unknown outer\.inner option\(s\) \['scal'\]; valid options: scale, size_px"):
+    with pytest.raises(
+        ConfigError, match=r"unknown outer\.inner option\(s\) \['scal'\]; valid options: scale, size_px"
+    ):
         parse_config(Outer, {"inner": {"scal": 2}}, "outer", "option")
     with pytest.raises(ConfigError, match=r"the outer config must be a mapping of keys to values, got \[1\]"):
         parse_config(Outer, [1], "outer")  # type: ignore[arg-type]
 
 
-@pytest.mark.parametrize(("key", "value", "expected"), [
-    ("count", True, "int"),  # a bool is not a number
-    ("count", 2.5, "int"),
-    ("count", "two", "int"),
-    ("rate", False, "float"),
-    ("enabled", 1, "bool"),
-    ("name", 3, "str"),
-    ("mode", "slow", "one of 'fast', 'exact'"),
-    ("heights_m", 1.0, r"tuple\[float, \.\.\.\]"),
-    ("limit", 1.5, r"int \| None"),
-    ("extras", [1], r"dict\[str, Any\]"),
-    ("root", 3, "Path"),
-])
-def test_a_value_of_the_wrong_type_names_the_field_the_value_and_the_type(key: str, value: Any,
-                                                                          expected: str) -> None:
+@pytest.mark.parametrize(
+    ("key", "value", "expected"),
+    [
+        ("count", True, "int"),  # a bool is not a number
+        ("count", 2.5, "int"),
+        ("count", "two", "int"),
+        ("rate", False, "float"),
+        ("enabled", 1, "bool"),
+        ("name", 3, "str"),
+        ("mode", "slow", "one of 'fast', 'exact'"),
+        ("heights_m", 1.0, r"tuple\[float, \.\.\.\]"),
+        ("limit", 1.5, r"int \| None"),
+        ("extras", [1], r"dict\[str, Any\]"),
+        ("root", 3, "Path"),
+    ],
+)
+def test_a_value_of_the_wrong_type_names_the_field_the_value_and_the_type(key: str, value: Any, expected: str) -> None:
     with pytest.raises(ConfigError, match=rf"outer key {key} = {re.escape(repr(value))}: it takes {expected}$") as e:
         parse_config(Outer, {key: value}, "outer")
     assert e.value.key == key and e.value.value == value
@@ -82,15 +96,18 @@ def test_a_fixed_length_tuple_takes_exactly_that_many_items() -> None:
         parse_config(Outer, {"inner": {"size_px": [1, 2, 3]}}, "outer")
 
 
-@pytest.mark.parametrize(("model", "key", "value", "why"), [
-    ("uvilar", "cand_xy", 1, "needs at least 2"),
-    ("uvilar", "w_ga", -1.0, "loss weights must be ≥ 0"),
-    ("uvilar", "fusion_heads", 3, r"must divide dim \(64\)"),
-    ("uvilar", "backbone_stride", 5, "must be one of 4, 8, 16, 32"),
-    ("uvilar", "bev_x_range_m", [10.0, 0.0], "high > low"),
-    ("template-matching", "num_rotations", 0, "must be ≥ 1"),
-    ("template-matching", "dim", 0, "must be ≥ 1"),
-])
+@pytest.mark.parametrize(
+    ("model", "key", "value", "why"),
+    [
+        ("uvilar", "cand_xy", 1, "needs at least 2"),
+        ("uvilar", "w_ga", -1.0, "loss weights must be ≥ 0"),
+        ("uvilar", "fusion_heads", 3, r"must divide dim \(64\)"),
+        ("uvilar", "backbone_stride", 5, "must be one of 4, 8, 16, 32"),
+        ("uvilar", "bev_x_range_m", [10.0, 0.0], "high > low"),
+        ("template-matching", "num_rotations", 0, "must be ≥ 1"),
+        ("template-matching", "dim", 0, "must be ≥ 1"),
+    ],
+)
 def test_model_configs_refuse_bad_values_by_name(model: str, key: str, value: object, why: str) -> None:
     from uvilar.model.registry import get_model_class
 
@@ -107,8 +124,11 @@ def test_model_configs_refuse_bad_values_by_name(model: str, key: str, value: ob
 def test_train_and_run_configs_name_the_key_its_flag_and_the_fix() -> None:
     from uvilar.engine.config import DataConfig, RunConfig, TrainConfig
 
-    with pytest.raises(UvilarError, match=r"train\.epochs \(--epochs\) = 2\.5: it takes int; fix it in the run "
-                                          r"config or with --set train\.epochs=VALUE"):
+    with pytest.raises(
+        UvilarError,
+        match=r"train\.epochs \(--epochs\) = 2\.5: it takes int; fix it in the run "
+        r"config or with --set train\.epochs=VALUE",
+    ):
         TrainConfig.from_dict({"epochs": 2.5})
     with pytest.raises(UvilarError, match=r"train\.amp = 'yes': it takes bool"):
         TrainConfig.from_dict({"amp": "yes"})
@@ -120,7 +140,9 @@ def test_train_and_run_configs_name_the_key_its_flag_and_the_fix() -> None:
         RunConfig.from_dict({"optim": {}})
     with pytest.raises(UvilarError, match=r"unknown model key\(s\) \['cfg'\]; valid keys: config, name"):
         RunConfig.from_dict({"model": {"cfg": {}}})
-    run = RunConfig.from_dict({"model": {"name": "uvilar", "config": None}, "train": None, "data": {"image_size": [64, 128]}})
+    run = RunConfig.from_dict(
+        {"model": {"name": "uvilar", "config": None}, "train": None, "data": {"image_size": [64, 128]}}
+    )
     assert run.model_config == {} and run.train == TrainConfig() and run.data.image_size == (64, 128)
     assert RunConfig.from_dict(json.loads(json.dumps(run.to_dict()))) == run
 
@@ -162,8 +184,11 @@ def test_noise_odometry_source_and_simulator_configs_stay_strict() -> None:
         WorldConfig.from_dict({"height": 1})
     with pytest.raises(UvilarError, match=r"unknown simulate\.drive option\(s\) \['speed'\]"):
         SimulateConfig.from_dict({"drive": {"speed": 1}})
-    with pytest.raises(UvilarError, match=r"simulate\.world option building_height_m = \[6\.0\]: it takes "
-                                          r"tuple\[float, float\]"):
+    with pytest.raises(
+        UvilarError,
+        match=r"simulate\.world option building_height_m = \[6\.0\]: it takes "
+        r"tuple\[float, float\]",
+    ):
         SimulateConfig.from_dict({"world": {"building_height_m": [6.0]}})
     cfg = SimulateConfig.from_dict({"drive": {"swerve_m": [0.5, 1]}, "world": {"margin_m": 40}})
     assert cfg.drive.swerve_m == (0.5, 1.0) and cfg.world.margin_m == 40.0
@@ -171,10 +196,14 @@ def test_noise_odometry_source_and_simulator_configs_stay_strict() -> None:
 
 # --- bounded YAML ---------------------------------------------------------------------------------------
 
-LAUGHS = "\n".join(
-    [f"l0: &l0 [{', '.join(['lol'] * 9)}]"]
-    + [f"l{i}: &l{i} [{', '.join([f'*l{i - 1}'] * 9)}]" for i in range(1, 9)]
-    + ["model: {name: uvilar, config: {dim: *l8}}"]) + "\n"
+LAUGHS = (
+    "\n".join(
+        [f"l0: &l0 [{', '.join(['lol'] * 9)}]"]
+        + [f"l{i}: &l{i} [{', '.join([f'*l{i - 1}'] * 9)}]" for i in range(1, 9)]
+        + ["model: {name: uvilar, config: {dim: *l8}}"]
+    )
+    + "\n"
+)
 
 
 def test_a_billion_laughs_document_fails_fast_in_one_short_line() -> None:

@@ -27,7 +27,8 @@ def test_spearman_matches_known_values() -> None:
     # reference values from scipy.stats.spearmanr 1.17
     assert spearman([1, 2, 3, 4, 5], [5, 6, 7, 8, 7]) == pytest.approx(0.8207826816681233, abs=1e-12)
     assert spearman([3.1, 1.2, 1.2, 5.0, 2.2, 2.2, 2.2], [1, 2, 3, 4, 5, 6, 7]) == pytest.approx(
-        0.05613608914238399, abs=1e-12)
+        0.05613608914238399, abs=1e-12
+    )
     assert spearman([1, 2, 3], [30, 20, 10]) == pytest.approx(-1.0)
     x = np.random.default_rng(0).normal(size=50)
     assert spearman(x, np.exp(x)) == pytest.approx(1.0)  # any increasing map keeps the ranks
@@ -43,8 +44,12 @@ def _drive(x0: float, y0: float, length_m: float = 100.0, heading: float = 0.3) 
 
 def _covers(box: tuple[float, float, float, float], pts: np.ndarray, margin_m: float) -> bool:
     x0, y0, x1, y1 = box
-    return bool((pts[:, 0] >= x0 + margin_m - 1e-9).all() and (pts[:, 0] <= x1 - margin_m + 1e-9).all()
-                and (pts[:, 1] >= y0 + margin_m - 1e-9).all() and (pts[:, 1] <= y1 - margin_m + 1e-9).all())
+    return bool(
+        (pts[:, 0] >= x0 + margin_m - 1e-9).all()
+        and (pts[:, 0] <= x1 - margin_m + 1e-9).all()
+        and (pts[:, 1] >= y0 + margin_m - 1e-9).all()
+        and (pts[:, 1] <= y1 - margin_m + 1e-9).all()
+    )
 
 
 def test_square_box_covers_the_points_with_a_bounded_margin() -> None:
@@ -83,17 +88,25 @@ def test_panel_count_is_bounded() -> None:
 
 def test_demo_script_says_where_its_data_is_missing(tmp_path: Path) -> None:
     env = {k: v for k, v in os.environ.items() if k != "DATA"}
-    r = subprocess.run(["bash", str(REPO / "scripts" / "demo.sh"), "--data-root", str(tmp_path)], cwd=tmp_path,
-                       env=env, capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        ["bash", str(REPO / "scripts" / "demo.sh"), "--data-root", str(tmp_path)],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 1
     assert f"{tmp_path}/osm/monaco-2016.osm.pbf is missing; pass --data-root DIR" in r.stderr
-    r = subprocess.run(["bash", str(REPO / "scripts" / "demo.sh"), "--bogus"], env=env, capture_output=True,
-                       text=True, timeout=60)
+    r = subprocess.run(
+        ["bash", str(REPO / "scripts" / "demo.sh"), "--bogus"], env=env, capture_output=True, text=True, timeout=60
+    )
     assert r.returncode == 2 and "usage: bash scripts/demo.sh [--quick|--full] [--data-root DIR]" in r.stderr
 
 
-def test_uvilar_demo_passes_its_options_to_write_report(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                                        capsys: pytest.CaptureFixture[str]) -> None:
+def test_uvilar_demo_passes_its_options_to_write_report(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     from uvilar.cli.main import main
 
     import uvilar.report
@@ -105,12 +118,39 @@ def test_uvilar_demo_passes_its_options_to_write_report(tmp_path: Path, monkeypa
         return out / "report.md"
 
     monkeypatch.setattr(uvilar.report, "write_report", fake_report)
-    rc = main(["demo", "--set", str(tmp_path / "set"), "--pred", "U-ViLAR=a/pred", "--pred", "base=b=c",
-               "--track", "U-ViLAR + EKF=t", "--out", str(tmp_path / "r"), "--title", "T", "--note", "n1",
-               "--note", "n2", "--metrics-note", "m1"])
+    rc = main(
+        [
+            "demo",
+            "--set",
+            str(tmp_path / "set"),
+            "--pred",
+            "U-ViLAR=a/pred",
+            "--pred",
+            "base=b=c",
+            "--track",
+            "U-ViLAR + EKF=t",
+            "--out",
+            str(tmp_path / "r"),
+            "--title",
+            "T",
+            "--note",
+            "n1",
+            "--note",
+            "n2",
+            "--metrics-note",
+            "m1",
+        ]
+    )
     assert rc == 0 and capsys.readouterr().out.strip() == str(tmp_path / "r" / "report.md")
-    assert seen == {"out": tmp_path / "r", "set_dir": tmp_path / "set", "preds": {"U-ViLAR": "a/pred", "base": "b=c"},
-                    "title": "T", "notes": ["n1", "n2"], "tracks": {"U-ViLAR + EKF": "t"}, "metrics_notes": ["m1"]}
+    assert seen == {
+        "out": tmp_path / "r",
+        "set_dir": tmp_path / "set",
+        "preds": {"U-ViLAR": "a/pred", "base": "b=c"},
+        "title": "T",
+        "notes": ["n1", "n2"],
+        "tracks": {"U-ViLAR + EKF": "t"},
+        "metrics_notes": ["m1"],
+    }
 
 
 def test_uvilar_demo_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -105,8 +105,9 @@ def test_every_documented_command_line_parses() -> None:
 
 @pytest.mark.slow
 @pytest.mark.usefixtures("one_torch_thread")
-def test_the_readme_snippet_runs_as_written(data_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                            capsys: pytest.CaptureFixture[str]) -> None:
+def test_the_readme_snippet_runs_as_written(
+    data_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     if not INDEX.is_file():
         pytest.skip(f"no released weights yet ({INDEX.relative_to(REPO)} is missing): scripts/train_release.sh")
     from uvilar.maps.build import build_store
@@ -119,8 +120,15 @@ def test_the_readme_snippet_runs_as_written(data_dir: Path, tmp_path: Path, monk
     out = tmp_path / "out"
     store = out / "monaco.zarr"
     build_store(OsmSource(data_dir / "osm" / "berlin-siegessaeule.osm.gz"), store, quiet=True)
-    cfg = SimulateConfig(drives=2, frames_per_drive=2, noise="fine", crop_size_m=80.0, image_scale=0.12,
-                         split_fractions={"train": 1, "test": 1}, world=WorldConfig(margin_m=40.0))
+    cfg = SimulateConfig(
+        drives=2,
+        frames_per_drive=2,
+        noise="fine",
+        crop_size_m=80.0,
+        image_scale=0.12,
+        split_fractions={"train": 1, "test": 1},
+        world=WorldConfig(margin_m=40.0),
+    )
     simulate(store, out / "sim-monaco", cfg, quiet=True)
 
     (snippet,) = _python_blocks(README.read_text())
@@ -145,9 +153,24 @@ def test_the_docs_build_with_warnings_as_errors(tmp_path: Path) -> None:
         if importlib.util.find_spec(module) is None:
             pytest.skip(f"{module} is not installed (pip install -e '.[docs]')")
     site = tmp_path / "site"
-    r = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--config-file", str(REPO / "mkdocs.yml"),
-                        "--site-dir", str(site)], capture_output=True, text=True, timeout=600, cwd=REPO,
-                       env={**os.environ, "NO_MKDOCS_2_WARNING": "1"})
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "mkdocs",
+            "build",
+            "--strict",
+            "--config-file",
+            str(REPO / "mkdocs.yml"),
+            "--site-dir",
+            str(site),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=REPO,
+        env={**os.environ, "NO_MKDOCS_2_WARNING": "1"},
+    )
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     # the generated pages: every command's --help, the API from the docstrings, the benchmark figures
     cli = (site / "reference" / "cli" / "index.html").read_text()

@@ -54,8 +54,9 @@ print("backend kept")
 
 
 def test_plotting_keeps_the_users_backend_and_writes_pngs(tmp_path: Path) -> None:
-    r = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path)], cwd=REPO, capture_output=True, text=True,
-                       timeout=300)
+    r = subprocess.run(
+        [sys.executable, "-c", SCRIPT, str(tmp_path)], cwd=REPO, capture_output=True, text=True, timeout=300
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     assert "backend kept" in r.stdout
     for name in ("drive", "frame", "report-drive", "track", "map", "loss"):

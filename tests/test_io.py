@@ -30,8 +30,9 @@ def _folder(path: Path, text: str) -> Path:
 
 
 @pytest.mark.parametrize("exchange", [True, False], ids=["renameat2", "rename-away"])
-def test_a_finished_folder_replaces_the_old_one(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                                exchange: bool) -> None:
+def test_a_finished_folder_replaces_the_old_one(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, exchange: bool
+) -> None:
     if not exchange:  # kernels or file systems without RENAME_EXCHANGE
         monkeypatch.setattr(io, "_exchange", lambda a, b: False)
     out = _folder(tmp_path / "set", "old")

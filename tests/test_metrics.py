@@ -23,8 +23,9 @@ def test_lateral_and_longitudinal_on_a_45_degree_heading() -> None:
 
 
 def test_orientation_is_the_smallest_absolute_difference() -> None:
-    e = pose_errors([[0, 0, math.radians(179)], [0, 0, math.radians(-10)]],
-                    [[0, 0, math.radians(-179)], [0, 0, math.radians(15)]])
+    e = pose_errors(
+        [[0, 0, math.radians(179)], [0, 0, math.radians(-10)]], [[0, 0, math.radians(-179)], [0, 0, math.radians(15)]]
+    )
     np.testing.assert_allclose(e["orientation_deg"], [2.0, 25.0])
 
 
@@ -34,8 +35,14 @@ def test_recall_is_strictly_below_the_threshold() -> None:
 
 
 def test_summary_by_hand() -> None:
-    s = summarize({"lateral_m": [0.5, -1.5], "longitudinal_m": [3.0, 4.0], "orientation_deg": [1.0, 7.0],
-                   "position_m": [3.0, 5.0]})
+    s = summarize(
+        {
+            "lateral_m": [0.5, -1.5],
+            "longitudinal_m": [3.0, 4.0],
+            "orientation_deg": [1.0, 7.0],
+            "position_m": [3.0, 5.0],
+        }
+    )
     assert s["num_frames"] == 2
     assert s["lateral_m_mae"] == pytest.approx(1.0)
     assert s["lateral_m_rmse"] == pytest.approx(math.sqrt((0.25 + 2.25) / 2))

@@ -39,23 +39,29 @@ def test_require_names_the_extra_and_the_cause(monkeypatch: pytest.MonkeyPatch) 
     _absent(monkeypatch, "distributed")
     with pytest.raises(MissingDependencyError) as e:
         require("distributed", "dask", "--scheduler")
-    assert str(e.value) == ("--scheduler needs distributed, which is not installed; install it with: "
-                            "pip install 'uvilar[dask]'")
+    assert str(e.value) == (
+        "--scheduler needs distributed, which is not installed; install it with: pip install 'uvilar[dask]'"
+    )
     assert isinstance(e.value, UvilarError)  # the CLI prints it on one line, exit status 1
     assert require("json", "none", "x").dumps([]) == "[]"
 
 
-def test_require_reports_an_installed_module_that_does_not_import(tmp_path: Path,
-                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+def test_require_reports_an_installed_module_that_does_not_import(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     (tmp_path / "brokenmod.py").write_text("import not_a_module_anywhere\n")
     monkeypatch.syspath_prepend(str(tmp_path))
-    with pytest.raises(MissingDependencyError, match=r"does not import \(No module named "
-                       r"'not_a_module_anywhere'\); install it with: pip install 'uvilar\[x\]'"):
+    with pytest.raises(
+        MissingDependencyError,
+        match=r"does not import \(No module named "
+        r"'not_a_module_anywhere'\); install it with: pip install 'uvilar\[x\]'",
+    ):
         require("brokenmod", "x", "a feature")
 
 
-def test_nuscenes_map_build_without_the_devkit(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                               capsys: pytest.CaptureFixture[str]) -> None:
+def test_nuscenes_map_build_without_the_devkit(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     from uvilar.maps.nuscenes import build_nuscenes
     from uvilar.maps.nuscenes.devkit import load_map
 
@@ -68,13 +74,28 @@ def test_nuscenes_map_build_without_the_devkit(tmp_path: Path, monkeypatch: pyte
     (tmp_path / "maps" / "expansion" / "boston-seaport.json").write_text("{}")
     with pytest.raises(UvilarError, match=r"nuScenes HD maps .* needs nuscenes-devkit"):
         load_map(tmp_path, "boston-seaport")
-    assert main(["maps", "build", "--nuscenes", str(tmp_path), "--map", "boston-seaport",
-                 "--out", str(tmp_path / "s.zarr"), "-q"]) == 1
+    assert (
+        main(
+            [
+                "maps",
+                "build",
+                "--nuscenes",
+                str(tmp_path),
+                "--map",
+                "boston-seaport",
+                "--out",
+                str(tmp_path / "s.zarr"),
+                "-q",
+            ]
+        )
+        == 1
+    )
     assert fix in capsys.readouterr().err
 
 
-def test_nuscenes_dataset_without_the_devkit(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                             capsys: pytest.CaptureFixture[str]) -> None:
+def test_nuscenes_dataset_without_the_devkit(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     from uvilar.datasets.nuscenes import load_nuscenes, scene_splits
 
     _absent(monkeypatch, "nuscenes")
@@ -82,13 +103,29 @@ def test_nuscenes_dataset_without_the_devkit(tmp_path: Path, monkeypatch: pytest
     for call in (lambda: load_nuscenes(tmp_path, "v1.0-mini"), lambda: scene_splits("v1.0-mini")):
         with pytest.raises(UvilarError, match=r"nuScenes datasets .* needs nuscenes-devkit.*uvilar\[nuscenes\]"):
             call()
-    assert main(["datasets", "prepare", "nuscenes", "--dataroot", str(tmp_path), "--out", str(tmp_path / "set"),
-                 "--store", str(tmp_path / "none.zarr"), "--quiet"]) == 1
+    assert (
+        main(
+            [
+                "datasets",
+                "prepare",
+                "nuscenes",
+                "--dataroot",
+                str(tmp_path),
+                "--out",
+                str(tmp_path / "set"),
+                "--store",
+                str(tmp_path / "none.zarr"),
+                "--quiet",
+            ]
+        )
+        == 1
+    )
     assert "pip install 'uvilar[nuscenes]'" in capsys.readouterr().err
 
 
-def test_dask_scheduler_without_distributed(opl_file: Callable[[str], Path], tmp_path: Path,
-                                            monkeypatch: pytest.MonkeyPatch) -> None:
+def test_dask_scheduler_without_distributed(
+    opl_file: Callable[[str], Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     from uvilar.maps.build import build_store
     from uvilar.maps.osm import OsmSource
 
@@ -135,8 +172,9 @@ print("core ok")
 
 
 def test_the_core_works_without_any_extra(tmp_path: Path) -> None:
-    r = subprocess.run([sys.executable, "-c", CORE_ONLY, str(tmp_path)], cwd=REPO, capture_output=True,
-                       text=True, timeout=300)
+    r = subprocess.run(
+        [sys.executable, "-c", CORE_ONLY, str(tmp_path)], cwd=REPO, capture_output=True, text=True, timeout=300
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     assert "core ok" in r.stdout and "usage: uvilar" in r.stdout
     assert (tmp_path / "road.png").stat().st_size > 1000

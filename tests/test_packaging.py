@@ -40,7 +40,7 @@ def test_each_optional_feature_has_an_extra() -> None:
     (everything,) = (Requirement(r) for r in EXTRAS["all"])
     assert everything.name == "uvilar" and everything.extras == {"nuscenes", "dask", "remote", "tensorboard"}
     # the test suite exercises every feature: setup.sh --test installs them all
-    assert '[all,test]' in (REPO / "scripts" / "setup.sh").read_text()
+    assert "[all,test]" in (REPO / "scripts" / "setup.sh").read_text()
 
 
 def test_every_version_bound_says_why() -> None:
@@ -63,12 +63,13 @@ def test_every_version_bound_says_why() -> None:
 def test_the_licence_is_the_apache_license_and_the_readme_names_the_data_licences() -> None:
     text = (REPO / "LICENSE").read_text()
     assert "Apache License\n                           Version 2.0, January 2004" in text
-    assert "TERMS AND CONDITIONS FOR USE, REPRODUCTION, AND DISTRIBUTION" in text and "END OF TERMS AND CONDITIONS" in text
+    assert (
+        "TERMS AND CONDITIONS FOR USE, REPRODUCTION, AND DISTRIBUTION" in text and "END OF TERMS AND CONDITIONS" in text
+    )
     assert PROJECT["license"] == {"text": "Apache-2.0"}
     readme = (REPO / "README.md").read_text()
-    section = readme[readme.index("## Data and licences"):]
-    for phrase in ("Apache License 2.0", "© OpenStreetMap contributors", "ODbL", "CC BY-NC-SA 4.0",
-                   "CC BY-NC-SA 3.0"):
+    section = readme[readme.index("## Data and licences") :]
+    for phrase in ("Apache License 2.0", "© OpenStreetMap contributors", "ODbL", "CC BY-NC-SA 4.0", "CC BY-NC-SA 3.0"):
         assert phrase in section, phrase
 
 
@@ -80,15 +81,36 @@ def test_the_wheel_carries_the_package_data(tmp_path: Path) -> None:
         shutil.copy(REPO / name, src / name)
     for package in ("uvilar", "cli"):
         shutil.copytree(REPO / package, src / package, ignore=shutil.ignore_patterns("__pycache__"))
-    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "--no-build-isolation",
-                        "--wheel-dir", str(tmp_path), str(src)], capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--quiet",
+            "--no-deps",
+            "--no-build-isolation",
+            "--wheel-dir",
+            str(tmp_path),
+            str(src),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     if r.returncode != 0:
         pytest.fail(f"building the wheel failed: {r.stderr[-2000:]}")
     (wheel,) = tmp_path.glob("uvilar-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
-    for path in ("uvilar/sim/calibration/kitti.json", "uvilar/sim/calibration/nuscenes.json",
-                 "uvilar/maps/taxonomies/osm-navigation.json", "uvilar/py.typed", "uvilar/weights/index.json",
-                 "uvilar/weights/uvilar-demo.pt", "uvilar/weights/uvilar-demo.md"):
+    for path in (
+        "uvilar/sim/calibration/kitti.json",
+        "uvilar/sim/calibration/nuscenes.json",
+        "uvilar/maps/taxonomies/osm-navigation.json",
+        "uvilar/py.typed",
+        "uvilar/weights/index.json",
+        "uvilar/weights/uvilar-demo.pt",
+        "uvilar/weights/uvilar-demo.md",
+    ):
         assert path in names, path
     assert any(n.endswith(".dist-info/licenses/LICENSE") or n.endswith(".dist-info/LICENSE") for n in names)
     # the command line installs inside the package: no top-level `cli` to collide with another distribution's
@@ -100,21 +122,36 @@ def test_the_wheel_carries_the_package_data(tmp_path: Path) -> None:
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
     site = next((venv / "lib").glob("python3.*/site-packages"))
-    r = subprocess.run([sys.executable, "-m", "pip", "--python", str(venv / "bin" / "python"), "install", "--quiet",
-                        "--no-deps", "--disable-pip-version-check", str(wheel)], capture_output=True, text=True,
-                       timeout=300)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "--python",
+            str(venv / "bin" / "python"),
+            "install",
+            "--quiet",
+            "--no-deps",
+            "--disable-pip-version-check",
+            str(wheel),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     ours = [p for p in sys.path if p.endswith("site-packages")]
     (site / "deps.pth").write_text("\n".join(ours) + "\n")  # plain paths: the checkout's editable finder stays out
-    probe = ("import importlib.util, uvilar, uvilar.cli.main; print(importlib.util.find_spec('cli'), "
-             "uvilar.__file__)")
-    r = subprocess.run([str(venv / "bin" / "python"), "-c", probe], capture_output=True, text=True, cwd=tmp_path,
-                       timeout=120)
+    probe = "import importlib.util, uvilar, uvilar.cli.main; print(importlib.util.find_spec('cli'), uvilar.__file__)"
+    r = subprocess.run(
+        [str(venv / "bin" / "python"), "-c", probe], capture_output=True, text=True, cwd=tmp_path, timeout=120
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     spec, location = r.stdout.split()
     assert spec == "None" and location.startswith(str(site)), r.stdout
-    r = subprocess.run([str(venv / "bin" / "uvilar"), "--version"], capture_output=True, text=True, cwd=tmp_path,
-                       timeout=120)
+    r = subprocess.run(
+        [str(venv / "bin" / "uvilar"), "--version"], capture_output=True, text=True, cwd=tmp_path, timeout=120
+    )
     assert r.returncode == 0 and r.stdout.strip().startswith("uvilar "), r.stderr[-2000:]
 
 

@@ -32,9 +32,17 @@ FINE = PAPER_DIR / "nuscenes_6cam_hdmap_fine.yaml"
 
 # the switches of UViLARConfig that follow the paper as written (configs/paper/_paper_model.yaml)
 PAPER_SWITCHES: dict[str, Any] = {
-    "registration_cost": "per_cell", "registration_gamma": "scene", "ga_scaled_dot": False, "la_temperature": 1.0,
-    "w_joint": 0.0, "w_posterior": 0.0, "search_prior": False, "pu_vote_weights": False, "coarse_regressor": "mlp",
-    "vote_sampling": "bilinear", "fusion": True,
+    "registration_cost": "per_cell",
+    "registration_gamma": "scene",
+    "ga_scaled_dot": False,
+    "la_temperature": 1.0,
+    "w_joint": 0.0,
+    "w_posterior": 0.0,
+    "search_prior": False,
+    "pu_vote_weights": False,
+    "coarse_regressor": "mlp",
+    "vote_sampling": "bilinear",
+    "fusion": True,
 }
 
 # paper §4: (noise ± m, noise ± °, search region = the set's crop_size_m, cameras: None = all six)
@@ -46,10 +54,26 @@ PAPER_SETTINGS: dict[str, tuple[float, float, float, int | None]] = {
 
 # the sizes a test replaces (every other key — the switches, loss weights, temperatures — is kept)
 TINY_SIZES: dict[str, Any] = {
-    "backbone_blocks": [1, 1, 1, 1], "backbone_width": 8, "pretrained_backbone": None, "dim": 16,
-    "bev_resolution_m": 1.0, "pillar_heights_m": [0.0, 1.0], "map_width": 8, "fusion_heads": 2, "la_window_px": 4,
-    "la_points": 8, "la_dim": 8, "pose_range_m": 4.0, "pose_range_deg": 4.0, "pose_bins_xy": 9, "pose_bins_yaw": 5,
-    "cand_xy": 5, "cand_yaw": 3, "refine_range_m": None, "refine_range_deg": None, "cell_hidden": 4,
+    "backbone_blocks": [1, 1, 1, 1],
+    "backbone_width": 8,
+    "pretrained_backbone": None,
+    "dim": 16,
+    "bev_resolution_m": 1.0,
+    "pillar_heights_m": [0.0, 1.0],
+    "map_width": 8,
+    "fusion_heads": 2,
+    "la_window_px": 4,
+    "la_points": 8,
+    "la_dim": 8,
+    "pose_range_m": 4.0,
+    "pose_range_deg": 4.0,
+    "pose_bins_xy": 9,
+    "pose_bins_yaw": 5,
+    "cand_xy": 5,
+    "cand_yaw": 3,
+    "refine_range_m": None,
+    "refine_range_deg": None,
+    "cell_hidden": 4,
 }
 TINY_CROP_M = 32.0
 
@@ -70,8 +94,15 @@ def scaled_down(path: Path) -> tuple[dict[str, Any], int, float]:
 
 
 def tiny_batch(cams: int, map_res: float, n: int = 2) -> dict[str, Any]:
-    ds = SyntheticLocalizationDataset(num_samples=n, num_cameras=cams, image_hw=(32, 64), crop_size_m=TINY_CROP_M,
-                                      map_resolution_m=map_res, search_radius_m=2.0, search_yaw_deg=2.0)
+    ds = SyntheticLocalizationDataset(
+        num_samples=n,
+        num_cameras=cams,
+        image_hw=(32, 64),
+        crop_size_m=TINY_CROP_M,
+        map_resolution_m=map_res,
+        search_radius_m=2.0,
+        search_yaw_deg=2.0,
+    )
     return collate([ds[i] for i in range(n)])
 
 
@@ -79,8 +110,9 @@ def train_one_step(path: Path) -> None:
     cfg, cams, map_res = scaled_down(path)
     batch = tiny_batch(cams, map_res)
     torch.manual_seed(0)
-    model = build_model("uvilar", fill_from_data("uvilar", cfg, {k: v[0] for k, v in batch.items()
-                                                                   if isinstance(v, torch.Tensor)}))
+    model = build_model(
+        "uvilar", fill_from_data("uvilar", cfg, {k: v[0] for k, v in batch.items() if isinstance(v, torch.Tensor)})
+    )
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
     model.train()
     losses = model.loss(batch, model(batch))

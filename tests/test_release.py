@@ -67,8 +67,11 @@ def test_strip_keeps_the_weights_and_drops_the_training_state(tmp_path: Path) ->
     src = read_index()["baseline-demo"].path
     ckpt = load_checkpoint(src)
     full = {k: ckpt[k] for k in KEEP_KEYS if k in ckpt}
-    full |= {"state_dict": ckpt["state_dict"], "optimizer": {"state": {}, "param_groups": []}, "torch_rng":
-             torch.get_rng_state()}
+    full |= {
+        "state_dict": ckpt["state_dict"],
+        "optimizer": {"state": {}, "param_groups": []},
+        "torch_rng": torch.get_rng_state(),
+    }
     save_checkpoint(tmp_path / "last.pt", full)
     size = strip_checkpoint(tmp_path / "last.pt", tmp_path / "released.pt", {"name": "x"})
     out = load_checkpoint(tmp_path / "released.pt")
@@ -80,14 +83,17 @@ def test_strip_keeps_the_weights_and_drops_the_training_state(tmp_path: Path) ->
 
 def test_compare_figures_applies_the_stated_tolerance() -> None:
     card = {"lateral_m_mae": 0.30, "lateral_recall@1m": 90.0, "num_frames": 16}
-    assert compare_figures(card, {"lateral_m_mae": 0.30 + CHECK_TOLERANCE["mae"] / 2, "lateral_recall@1m": 92.0,
-                                  "num_frames": 16}) == []
+    assert (
+        compare_figures(
+            card, {"lateral_m_mae": 0.30 + CHECK_TOLERANCE["mae"] / 2, "lateral_recall@1m": 92.0, "num_frames": 16}
+        )
+        == []
+    )
     bad = compare_figures(card, {"lateral_m_mae": 0.35, "lateral_recall@1m": 80.0, "num_frames": 15})
     assert len(bad) == 3
 
 
-def test_the_released_models_reproduce_their_cards_on_the_check_subset(release_check_set: Path,
-                                                                       tmp_path: Path) -> None:
+def test_the_released_models_reproduce_their_cards_on_the_check_subset(release_check_set: Path, tmp_path: Path) -> None:
     for name in RELEASED:
         r = read_index()[name]
         figures, _ = figures_on(f"{PREFIX}{name}", release_check_set, tmp_path / f"pred-{name}")

@@ -18,7 +18,8 @@ from uvilar.system import usable_cpus
 ROADS = "\n".join(
     f"n{k}1 v1 x{7.42 + dx:.4f} y{43.73 + dy:.4f}\nn{k}2 v1 x{7.4205 + dx:.4f} y{43.73 + dy:.4f}\n"
     f"w{k} v1 Thighway=residential Nn{k}1,n{k}2"
-    for k, (dx, dy) in enumerate([(0, 0), (0.008, 0), (0, 0.006), (0.008, 0.006)]))
+    for k, (dx, dy) in enumerate([(0, 0), (0.008, 0), (0, 0.006), (0.008, 0.006)])
+)
 
 
 def _affinity(monkeypatch: pytest.MonkeyPatch, cpus: Iterable[int]) -> None:
@@ -36,8 +37,9 @@ def test_usable_cpus_is_the_affinity_mask_not_the_host(monkeypatch: pytest.Monke
     assert usable_cpus() == 1
 
 
-def test_cli_worker_defaults_follow_the_affinity(monkeypatch: pytest.MonkeyPatch,
-                                                 capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_worker_defaults_follow_the_affinity(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     _affinity(monkeypatch, range(3))
     parser = build_parser()
     assert parser.parse_args(["maps", "build", "x.osm"]).workers is None  # resolved by the library
@@ -59,7 +61,8 @@ class _RecordingPool(ThreadPoolExecutor):
 
 
 def test_maps_build_uses_every_usable_cpu_but_no_more_than_the_blocks(
-        opl_file: Callable[[str], Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    opl_file: Callable[[str], Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     from uvilar.maps import build as build_module
     from uvilar.maps.store import open_store
 
@@ -80,8 +83,9 @@ def test_maps_build_uses_every_usable_cpu_but_no_more_than_the_blocks(
     assert _RecordingPool.sizes == [3, 4]  # built in this process
     a, b = open_store(tmp_path / "three.zarr"), open_store(tmp_path / "one.zarr")
     assert a.metadata.stats["shards_written"] == 4
-    np.testing.assert_array_equal(a.read(0, 0, a.grid.height_px, a.grid.width_px),
-                                  b.read(0, 0, b.grid.height_px, b.grid.width_px))
+    np.testing.assert_array_equal(
+        a.read(0, 0, a.grid.height_px, a.grid.width_px), b.read(0, 0, b.grid.height_px, b.grid.width_px)
+    )
     # the library keeps building in-process unless asked (workers=None: every usable CPU)
     from uvilar.maps.osm import OsmSource
 

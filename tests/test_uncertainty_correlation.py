@@ -15,8 +15,14 @@ def rows(lat: np.ndarray, lon: np.ndarray, sigma: np.ndarray, heading: float, de
     out = []
     for a, b, sg in zip(lat, lon, sigma, strict=True):
         pose = [c * b - s * a, s * b + c * a, heading + 0.001]
-        out.append({"pose_world": pose, "gt_pose_world": [0.0, 0.0, heading], "sigma": list(sg),
-                    "gt_pose_in_crop": [0.0, 0.0, delta]})
+        out.append(
+            {
+                "pose_world": pose,
+                "gt_pose_world": [0.0, 0.0, heading],
+                "sigma": list(sg),
+                "gt_pose_in_crop": [0.0, 0.0, delta],
+            }
+        )
     return out
 
 

@@ -22,14 +22,21 @@ from typing import Any
 
 # public name → module that defines it
 _EXPORTS = {
-    "open_store": "uvilar.maps.store", "TileStore": "uvilar.maps.store", "build_store": "uvilar.maps.build",
+    "open_store": "uvilar.maps.store",
+    "TileStore": "uvilar.maps.store",
+    "build_store": "uvilar.maps.build",
     "OsmSource": "uvilar.maps.osm.reader",
-    "read_sample_set": "uvilar.datasets.samples", "SampleSet": "uvilar.datasets.samples",
+    "read_sample_set": "uvilar.datasets.samples",
+    "SampleSet": "uvilar.datasets.samples",
     "LocalizationDataset": "uvilar.datasets.loader",
-    "build_model": "uvilar.model.registry", "available_models": "uvilar.model.registry",
+    "build_model": "uvilar.model.registry",
+    "available_models": "uvilar.model.registry",
     "LocalizationModel": "uvilar.model.contract",
-    "load_model": "uvilar.api", "open_dataset": "uvilar.api", "predict": "uvilar.api",
-    "evaluate_predictions": "uvilar.engine.evaluate", "resolve_checkpoint": "uvilar.release",
+    "load_model": "uvilar.api",
+    "open_dataset": "uvilar.api",
+    "predict": "uvilar.api",
+    "evaluate_predictions": "uvilar.engine.evaluate",
+    "resolve_checkpoint": "uvilar.release",
     "UvilarError": "uvilar.errors",
 }
 __all__ = ["__version__", *_EXPORTS]

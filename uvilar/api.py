@@ -74,8 +74,7 @@ def open_dataset(set_dir: str | Path, split: str = "test", model: LoadedModel | 
     cfg = DataConfig.from_dict(model.checkpoint.get("data_config")) if model is not None else None
     dataset, collate = _open(str(set_dir), split, cfg)
     if model is not None:
-        check_class_names(model.checkpoint.get("class_names"), class_names_of(dataset), str(model.path),
-                          str(set_dir))
+        check_class_names(model.checkpoint.get("class_names"), class_names_of(dataset), str(model.path), str(set_dir))
     return OpenedDataset(dataset, collate)
 
 

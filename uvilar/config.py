@@ -69,8 +69,9 @@ class ConfigError(UvilarError):
     caller can word the fix in its own terms (e.g. the ``--set`` flag that sets the key).
     """
 
-    def __init__(self, message: str, *, what: str, key: str | None = None, value: Any = None,
-                 expected: str | None = None) -> None:
+    def __init__(
+        self, message: str, *, what: str, key: str | None = None, value: Any = None, expected: str | None = None
+    ) -> None:
         super().__init__(message)
         self.what, self.key, self.value, self.expected = what, key, value, expected
 
@@ -174,8 +175,7 @@ def _number(value: Any, hint: type[int] | type[float]) -> int | float:
     raise TypeMismatch
 
 
-def parse_config(cls: type[T], data: Mapping[str, Any] | None, what: str | None = None,
-                 noun: str = "key") -> T:
+def parse_config(cls: type[T], data: Mapping[str, Any] | None, what: str | None = None, noun: str = "key") -> T:
     """The dataclass ``cls`` built from ``data`` (None: all defaults), strictly.
 
     ``what`` names the config in errors (default: the class name) and ``noun`` its entries
@@ -187,13 +187,13 @@ def parse_config(cls: type[T], data: Mapping[str, Any] | None, what: str | None 
     if data is None:
         data = {}
     if not isinstance(data, Mapping):
-        raise ConfigError(f"the {what} config must be a mapping of {noun}s to values, got {brief(data)}",
-                          what=what)
+        raise ConfigError(f"the {what} config must be a mapping of {noun}s to values, got {brief(data)}", what=what)
     fields = field_types(cls)
     unknown = sorted(str(k) for k in data if k not in fields)
     if unknown:
-        raise ConfigError(f"unknown {what} {noun}(s) {short(unknown)}; valid {noun}s: {', '.join(sorted(fields))}",
-                          what=what)
+        raise ConfigError(
+            f"unknown {what} {noun}(s) {short(unknown)}; valid {noun}s: {', '.join(sorted(fields))}", what=what
+        )
     kwargs: dict[str, Any] = {}
     for key, value in data.items():
         hint = fields[key]
@@ -201,8 +201,13 @@ def parse_config(cls: type[T], data: Mapping[str, Any] | None, what: str | None 
             kwargs[key] = coerce(value, hint, f"{what}.{key}", noun)
         except TypeMismatch:
             expected = type_name(hint)
-            raise ConfigError(f"{what} {noun} {key} = {brief(value)}: it takes {expected}", what=what,
-                              key=key, value=value, expected=expected) from None
+            raise ConfigError(
+                f"{what} {noun} {key} = {brief(value)}: it takes {expected}",
+                what=what,
+                key=key,
+                value=value,
+                expected=expected,
+            ) from None
     try:
         config = cls(**kwargs)
     except UvilarError:

@@ -181,8 +181,13 @@ def _human(n: int) -> str:
 
 
 def _kind_of(mode: int) -> str:
-    for test, name in ((stat.S_ISDIR, "folder"), (stat.S_ISFIFO, "FIFO (named pipe)"), (stat.S_ISCHR, "character device"),
-                       (stat.S_ISBLK, "block device"), (stat.S_ISSOCK, "socket")):
+    for test, name in (
+        (stat.S_ISDIR, "folder"),
+        (stat.S_ISFIFO, "FIFO (named pipe)"),
+        (stat.S_ISCHR, "character device"),
+        (stat.S_ISBLK, "block device"),
+        (stat.S_ISSOCK, "socket"),
+    ):
         if test(mode):
             return name
     return "special file"
@@ -204,11 +209,15 @@ def open_input(path: str | Path, kind: str, what: str = "input") -> IO[bytes]:
     try:
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode):
-            raise UvilarError(f"{what} {short(path)} is a {_kind_of(st.st_mode)}, not a regular file; "
-                              "uvilar reads inputs only from regular files")
+            raise UvilarError(
+                f"{what} {short(path)} is a {_kind_of(st.st_mode)}, not a regular file; "
+                "uvilar reads inputs only from regular files"
+            )
         if st.st_size > limit:
-            raise UvilarError(f"{what} {short(path)} is {_human(st.st_size)}, more than the {_human(limit)} a {kind} "
-                              "file may have; check that it is the right file")
+            raise UvilarError(
+                f"{what} {short(path)} is {_human(st.st_size)}, more than the {_human(limit)} a {kind} "
+                "file may have; check that it is the right file"
+            )
         os.set_blocking(fd, True)
         return os.fdopen(fd, "rb")
     except BaseException:
@@ -223,8 +232,10 @@ def read_input_bytes(path: str | Path, kind: str, what: str = "input") -> bytes:
     with open_input(path, kind, what) as f:
         data = f.read(limit + 1)
     if len(data) > limit:
-        raise UvilarError(f"{what} {short(path)} grew past the {_human(limit)} a {kind} file may have "
-                          "while it was read; check that it is the right file")
+        raise UvilarError(
+            f"{what} {short(path)} grew past the {_human(limit)} a {kind} file may have "
+            "while it was read; check that it is the right file"
+        )
     return data
 
 
@@ -293,8 +304,9 @@ def parse_json(text: str | bytes, where: str, fix: str = "fix the file") -> Any:
     try:
         value = json.loads(text)
     except json.JSONDecodeError as e:
-        raise UvilarError(f"{where} is not valid JSON ({short(e.msg)} at line {e.lineno} column {e.colno}); "
-                          f"{fix}") from None
+        raise UvilarError(
+            f"{where} is not valid JSON ({short(e.msg)} at line {e.lineno} column {e.colno}); {fix}"
+        ) from None
     except RecursionError:
         value = None
         deep = True

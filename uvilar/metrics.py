@@ -92,8 +92,12 @@ def format_tables(summary: dict[str, Any], markdown: bool = False) -> str:
             lines += ["| " + " | ".join(r) + " |" for r in rows]
         else:
             widths = [max(len(str(x[k])) for x in [head, *rows]) for k in range(len(head))]
-            lines = ["  ".join(str(x).rjust(w) if k else str(x).ljust(w) for k, (x, w) in enumerate(zip(r, widths, strict=True)))
-                     for r in [head, *rows]]
+            lines = [
+                "  ".join(
+                    str(x).rjust(w) if k else str(x).ljust(w) for k, (x, w) in enumerate(zip(r, widths, strict=True))
+                )
+                for r in [head, *rows]
+            ]
         blocks.append("\n".join(lines))
     title = f"{summary['num_frames']} frames"
     return (f"**{title}**\n\n" if markdown else f"{title}\n") + "\n\n".join(blocks) + "\n"
@@ -135,10 +139,12 @@ def _errors_and_sigmas(
     delta = np.array([r["gt_pose_in_crop"][2] for r in rows], np.float64)
     c2, s2 = np.cos(delta) ** 2, np.sin(delta) ** 2
     var_x, var_y = sigma[:, 0] ** 2, sigma[:, 1] ** 2
-    return {"position": (np.abs(errs["position_m"]), np.hypot(sigma[:, 0], sigma[:, 1])),
-            "lateral": (np.abs(errs["lateral_m"]), np.sqrt(s2 * var_x + c2 * var_y)),
-            "longitudinal": (np.abs(errs["longitudinal_m"]), np.sqrt(c2 * var_x + s2 * var_y)),
-            "orientation": (np.abs(errs["orientation_deg"]), sigma[:, 2])}
+    return {
+        "position": (np.abs(errs["position_m"]), np.hypot(sigma[:, 0], sigma[:, 1])),
+        "lateral": (np.abs(errs["lateral_m"]), np.sqrt(s2 * var_x + c2 * var_y)),
+        "longitudinal": (np.abs(errs["longitudinal_m"]), np.sqrt(c2 * var_x + s2 * var_y)),
+        "orientation": (np.abs(errs["orientation_deg"]), sigma[:, 2]),
+    }
 
 
 def uncertainty_correlation(rows: Sequence[Mapping[str, Any]]) -> dict[str, float]:
@@ -146,8 +152,10 @@ def uncertainty_correlation(rows: Sequence[Mapping[str, Any]]) -> dict[str, floa
     √(σx² + σy²)), lateral and longitudinal (σx, σy of the crop frame projected onto the true
     heading) and orientation (σ_yaw); NaN when the σ or the errors are all equal (a model
     without uncertainty)."""
-    return {name: float("nan") if np.ptp(s) == 0 or np.ptp(e) == 0 else spearman(s, e)
-            for name, (e, s) in _errors_and_sigmas(rows).items()}
+    return {
+        name: float("nan") if np.ptp(s) == 0 or np.ptp(e) == 0 else spearman(s, e)
+        for name, (e, s) in _errors_and_sigmas(rows).items()
+    }
 
 
 def uncertainty_calibration(rows: Sequence[Mapping[str, Any]]) -> dict[str, float]:

@@ -33,8 +33,11 @@ from uvilar.maps.store import TileStore, open_store
 from uvilar.metrics import THRESHOLDS, pose_errors, summarize, uncertainty_correlation
 
 COLOURS = ("tab:blue", "tab:red", "tab:purple", "tab:brown")
-TABLE_ROWS = [("lateral MAE (m)", "lateral_m_mae"), ("longitudinal MAE (m)", "longitudinal_m_mae"),
-              ("orientation MAE (°)", "orientation_deg_mae")]
+TABLE_ROWS = [
+    ("lateral MAE (m)", "lateral_m_mae"),
+    ("longitudinal MAE (m)", "longitudinal_m_mae"),
+    ("orientation MAE (°)", "orientation_deg_mae"),
+]
 TABLE_ROWS += [(f"lateral R@{t:g} m (%)", f"lateral_recall@{t:g}m") for t in THRESHOLDS]
 TABLE_ROWS += [(f"longitudinal R@{t:g} m (%)", f"longitudinal_recall@{t:g}m") for t in THRESHOLDS]
 TABLE_ROWS += [(f"orientation R@{t:g}° (%)", f"orientation_recall@{t:g}deg") for t in THRESHOLDS]
@@ -60,8 +63,9 @@ def _save(fig: Any, path: Path) -> None:
 
 def _class_rgb(store: TileStore, coverage: NDArray[np.uint8]) -> NDArray[np.float64]:
     """Coverage [C, H, W] → RGB [H, W, 3] in 0 … 1, the store's legend colours over white."""
-    return blend_classes(coverage, class_colours(store.metadata.classes) / 255.0, (1.0, 1.0, 1.0), opacity=0.85,
-                         dtype=np.float64)
+    return blend_classes(
+        coverage, class_colours(store.metadata.classes) / 255.0, (1.0, 1.0, 1.0), opacity=0.85, dtype=np.float64
+    )
 
 
 def _north_up(store: TileStore, x: float, y: float, size_m: float, res_m: float) -> NDArray[np.float64]:
@@ -98,8 +102,12 @@ def square_box(points: NDArray[np.float64], margin_m: float) -> tuple[float, flo
     return float(cx - half), float(cy - half), float(cx + half), float(cy + half)
 
 
-def map_panels(drives: Mapping[str, NDArray[np.float64]], margin_m: float = MAP_MARGIN_M,
-               max_panel_m: float = MAX_PANEL_M, max_panels: int = MAX_MAP_PANELS) -> list[MapPanel]:
+def map_panels(
+    drives: Mapping[str, NDArray[np.float64]],
+    margin_m: float = MAP_MARGIN_M,
+    max_panel_m: float = MAX_PANEL_M,
+    max_panels: int = MAX_MAP_PANELS,
+) -> list[MapPanel]:
     """Zoomed map windows for a set of drives (name → positions float[N, 2], metres), so that a
     100 m drive is never a dot on a city-wide map.
 
@@ -126,8 +134,7 @@ def map_panels(drives: Mapping[str, NDArray[np.float64]], margin_m: float = MAP_
         groups[i] += groups.pop(j)
         boxes[i] = [*np.minimum(boxes[i, :2], boxes[j, :2]), *np.maximum(boxes[i, 2:], boxes[j, 2:])]
         boxes = np.delete(boxes, j, axis=0)
-    panels = [MapPanel(square_box(np.concatenate([drives[n] for n in g]), margin_m), tuple(sorted(g)))
-              for g in groups]
+    panels = [MapPanel(square_box(np.concatenate([drives[n] for n in g]), margin_m), tuple(sorted(g))) for g in groups]
     return sorted(panels, key=lambda p: p.drives[0])
 
 
@@ -158,8 +165,15 @@ def map_figure(ss: SampleSet, store: TileStore, path: Path, max_panel_px: int = 
             p = gt[idx, :2] - np.array([cx, cy])
             held_out = split not in ("train",)
             colour = "tab:red" if held_out else "tab:blue"
-            ax.plot(p[:, 0], p[:, 1], "-", lw=2.5 if held_out else 1.5, color=colour,
-                    label=split if split not in labelled else None, alpha=0.9)
+            ax.plot(
+                p[:, 0],
+                p[:, 1],
+                "-",
+                lw=2.5 if held_out else 1.5,
+                color=colour,
+                label=split if split not in labelled else None,
+                alpha=0.9,
+            )
             labelled.add(split)
             ax.plot(*p[0], "o", color=colour, ms=4)
         ax.set_xlim(x0, x1)
@@ -168,11 +182,13 @@ def map_figure(ss: SampleSet, store: TileStore, path: Path, max_panel_px: int = 
         ax.set_ylabel(f"north (m) from {cy:.0f}")
         names = ", ".join(d.rsplit("/", 1)[-1] for d in panel.drives)
         ax.set_title(names if len(names) <= 60 else f"{len(panel.drives)} drives", fontsize=9)
-    for ax in axes.flat[len(panels):]:
+    for ax in axes.flat[len(panels) :]:
         ax.set_axis_off()
     fig.legend(loc="outside upper right", fontsize=9)
-    fig.suptitle(f"{len(by_seq)} simulated drives ({', '.join(f'{k} {v}' for k, v in ss.splits.items())} frames)"
-                 + (f" in {len(panels)} map windows" if len(panels) > 1 else ""))
+    fig.suptitle(
+        f"{len(by_seq)} simulated drives ({', '.join(f'{k} {v}' for k, v in ss.splits.items())} frames)"
+        + (f" in {len(panels)} map windows" if len(panels) > 1 else "")
+    )
     _save(fig, path)
     return panels
 
@@ -193,28 +209,51 @@ def sigma_multiple(sigmas_m: Sequence[float], window_m: float, min_fraction: flo
     return SIGMA_MULTIPLES[-1]
 
 
-def _ellipse(ax: Any, centre: NDArray[np.float64], sigma: Sequence[float], yaw: float, colour: str,
-             k: int = 1) -> None:
+def _ellipse(ax: Any, centre: NDArray[np.float64], sigma: Sequence[float], yaw: float, colour: str, k: int = 1) -> None:
     from matplotlib.patches import Ellipse
 
     sx, sy = float(sigma[0]), float(sigma[1])
     # σ are along the crop (prior) frame's axes; 2kσ wide = ±kσ
     for fill, alpha in ((True, 0.18), (False, 1.0)):
-        ax.add_patch(Ellipse((float(centre[0]), float(centre[1])), 2 * k * sx, 2 * k * sy,
-                             angle=float(np.degrees(yaw)), fill=fill, color=colour, lw=1.8, alpha=alpha))
+        ax.add_patch(
+            Ellipse(
+                (float(centre[0]), float(centre[1])),
+                2 * k * sx,
+                2 * k * sy,
+                angle=float(np.degrees(yaw)),
+                fill=fill,
+                color=colour,
+                lw=1.8,
+                alpha=alpha,
+            )
+        )
 
 
 def _arrow(ax: Any, p: NDArray[np.float64], colour: str, label: str, length: float = 4.0) -> None:
-    ax.arrow(p[0], p[1], length * np.cos(p[2]), length * np.sin(p[2]), color=colour, width=0.35,
-             length_includes_head=True, label=label)
+    ax.arrow(
+        p[0],
+        p[1],
+        length * np.cos(p[2]),
+        length * np.sin(p[2]),
+        color=colour,
+        width=0.35,
+        length_includes_head=True,
+        label=label,
+    )
 
 
 def _centred(pose: NDArray[np.float64], origin: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.array([pose[0] - origin[0], pose[1] - origin[1], pose[2]])
 
 
-def frames_figure(ss: SampleSet, preds: Mapping[str, Mapping[str, Mapping[str, Any]]], store: TileStore, path: Path,
-                  count: int = 3, window_m: float = 16.0) -> tuple[list[str], int]:
+def frames_figure(
+    ss: SampleSet,
+    preds: Mapping[str, Mapping[str, Mapping[str, Any]]],
+    store: TileStore,
+    path: Path,
+    count: int = 3,
+    window_m: float = 16.0,
+) -> tuple[list[str], int]:
     """Held-out frames: the camera image and the map with GT, prior and each model's prediction ± k·σ
     (one legend for all panels); returns the frames drawn and k (:func:`sigma_multiple`)."""
     from matplotlib.lines import Line2D
@@ -224,8 +263,9 @@ def frames_figure(ss: SampleSet, preds: Mapping[str, Mapping[str, Mapping[str, A
         raise UvilarError("the prediction directories share no frame; evaluate the models on the same split")
     picks = [common[int(k)] for k in np.linspace(0, len(common) - 1, min(count, len(common)))]
     by_id = {s.frame.frame_id: s for s in ss.samples}
-    k_sigma = sigma_multiple([float(v) for rows in preds.values() for fid in picks for v in rows[fid]["sigma"][:2]],
-                             window_m)
+    k_sigma = sigma_multiple(
+        [float(v) for rows in preds.values() for fid in picks for v in rows[fid]["sigma"][:2]], window_m
+    )
     fig = new_figure(figsize=(13, 4.6 * len(picks) + 0.6))
     axes = fig.subplots(len(picks), 2, squeeze=False, gridspec_kw={"width_ratios": [2.2, 1]})
     colours = {name: COLOURS[k % len(COLOURS)] for k, name in enumerate(preds)}
@@ -250,11 +290,19 @@ def frames_figure(ss: SampleSet, preds: Mapping[str, Mapping[str, Mapping[str, A
         ax.set_xlim(-half, half)
         ax.set_ylim(-half, half)
         ax.set_title(f"map, north up (m); ellipses: predicted ±{k_sigma}σ")
-    handles = [Line2D([], [], color="tab:green", lw=4, label="ground truth"),
-               Line2D([], [], color="tab:orange", lw=4, label="prior (input)")]
+    handles = [
+        Line2D([], [], color="tab:green", lw=4, label="ground truth"),
+        Line2D([], [], color="tab:orange", lw=4, label="prior (input)"),
+    ]
     handles += [Line2D([], [], color=c, lw=4, label=f"{n} (ellipse ±{k_sigma}σ)") for n, c in colours.items()]
-    fig.legend(handles=handles, loc="upper center", ncol=min(len(handles), 4), fontsize=9, frameon=False,
-               bbox_to_anchor=(0.5, 1.0))
+    fig.legend(
+        handles=handles,
+        loc="upper center",
+        ncol=min(len(handles), 4),
+        fontsize=9,
+        frameon=False,
+        bbox_to_anchor=(0.5, 1.0),
+    )
     fig.tight_layout(rect=(0, 0, 1, 1 - 0.5 / (4.6 * len(picks) + 0.6)))
     _save(fig, path)
     return picks, k_sigma
@@ -292,12 +340,16 @@ def tracking_section(tracks: Mapping[str, str | Path], out: Path) -> list[str]:
 
     from uvilar.tracking.metrics import tracking_summary
 
-    lines = ["## Sequential localization (`uvilar track`)", "",
-             "Each held-out drive tracked frame by frame: an EKF predicts with odometry, the map crop is cut "
-             "around that prediction (closed loop) and the model's pose and σ update the filter. NEES is the "
-             "consistency of the filter's covariance (a consistent filter: 3).", "",
-             "| run | mode | lat MAE (m) | lon MAE (m) | ori MAE (°) | pos R@1m (%) | lost (%) | NEES mean |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "## Sequential localization (`uvilar track`)",
+        "",
+        "Each held-out drive tracked frame by frame: an EKF predicts with odometry, the map crop is cut "
+        "around that prediction (closed loop) and the model's pose and σ update the filter. NEES is the "
+        "consistency of the filter's covariance (a consistent filter: 3).",
+        "",
+        "| run | mode | lat MAE (m) | lon MAE (m) | ori MAE (°) | pos R@1m (%) | lost (%) | NEES mean |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     figures = []
     for name, track in tracks.items():
         meta, rows = read_predictions(track)
@@ -306,9 +358,11 @@ def tracking_section(tracks: Mapping[str, str | Path], out: Path) -> list[str]:
         o = tracking_summary(rows)["overall"]
         t = meta["tracking"]
         nees_txt = f"{o['nees_mean']:.2f}" if "nees_mean" in o else "—"
-        lines.append(f"| {name} | {t['mode']}, {t['loop']} loop | {o['lateral_m_mae']:.2f} | "
-                     f"{o['longitudinal_m_mae']:.2f} | {o['orientation_deg_mae']:.2f} | {o['position_recall@1m']:.1f} | "
-                     f"{100 * o['lost_fraction']:.1f} | {nees_txt} |")
+        lines.append(
+            f"| {name} | {t['mode']}, {t['loop']} loop | {o['lateral_m_mae']:.2f} | "
+            f"{o['longitudinal_m_mae']:.2f} | {o['orientation_deg_mae']:.2f} | {o['position_recall@1m']:.1f} | "
+            f"{100 * o['lost_fraction']:.1f} | {nees_txt} |"
+        )
         first = sorted((Path(track) / "figures").glob("drive_*.png"))
         if first:
             dest = out / f"track-{''.join(ch if ch.isalnum() else '_' for ch in name)}.png"
@@ -320,9 +374,16 @@ def tracking_section(tracks: Mapping[str, str | Path], out: Path) -> list[str]:
     return lines
 
 
-def write_report(out_dir: str | Path, set_dir: str | Path, preds: Mapping[str, str | Path], *,
-                 title: str = "U-ViLAR demo", notes: Sequence[str] = (),
-                 tracks: Mapping[str, str | Path] | None = None, metrics_notes: Sequence[str] = ()) -> Path:
+def write_report(
+    out_dir: str | Path,
+    set_dir: str | Path,
+    preds: Mapping[str, str | Path],
+    *,
+    title: str = "U-ViLAR demo",
+    notes: Sequence[str] = (),
+    tracks: Mapping[str, str | Path] | None = None,
+    metrics_notes: Sequence[str] = (),
+) -> Path:
     """Write ``report.md`` and its figures to ``out_dir``; returns the report's path. ``tracks``:
     tracking runs (name → ``uvilar track`` directory) for a sequential-localization section;
     ``metrics_notes``: lines under the metric table (what the comparison means, its budget)."""
@@ -340,28 +401,58 @@ def write_report(out_dir: str | Path, set_dir: str | Path, preds: Mapping[str, s
     corr = {name: uncertainty_correlation(r) for name, r in rows.items()}
     # the prior itself, as a reference column: a model that learnt nothing scores about this
     first = next(iter(rows.values()))
-    summaries["prior (input)"] = summarize(pose_errors([r["prior_pose"] for r in first],
-                                                       [r["gt_pose_world"] for r in first]))
+    summaries["prior (input)"] = summarize(
+        pose_errors([r["prior_pose"] for r in first], [r["gt_pose_world"] for r in first])
+    )
     map_figure(ss, store, out / "map.png")
-    picks, k_sigma = frames_figure(ss, {n: {r["frame_id"]: r for r in rs} for n, rs in rows.items()}, store, out / "frames.png")
+    picks, k_sigma = frames_figure(
+        ss, {n: {r["frame_id"]: r for r in rs} for n, rs in rows.items()}, store, out / "frames.png"
+    )
     seq = drive_figure(rows, out / "drive.png")
     m = ss.manifest
-    lines = [f"# {title}", "", *notes, "",
-             f"Sample set `{ss.path}`: {m['num_samples']} frames, splits {m['splits']}, rig "
-             f"{m['source'].get('rig')}, noise `{m['noise']['name']}` (±{ss.search_radius_m:g} m, "
-             f"±{ss.search_yaw_deg:g}°), map crop {ss.crop_size_m:g} m.", "",
-             "## Metrics on the held-out drives", "", compare_table(summaries), *metrics_notes,
-             *([""] if metrics_notes else []),
-             "## Does the predicted uncertainty follow the error?", "",
-             "Spearman rank correlation between the predicted σ and the actual error, per frame "
-             "(1 = perfectly ordered, 0 = unrelated):", "",
-             "| model | position (σ_xy vs error) | orientation (σ_yaw vs error) |", "|---|---|---|"]
+    lines = [
+        f"# {title}",
+        "",
+        *notes,
+        "",
+        f"Sample set `{ss.path}`: {m['num_samples']} frames, splits {m['splits']}, rig "
+        f"{m['source'].get('rig')}, noise `{m['noise']['name']}` (±{ss.search_radius_m:g} m, "
+        f"±{ss.search_yaw_deg:g}°), map crop {ss.crop_size_m:g} m.",
+        "",
+        "## Metrics on the held-out drives",
+        "",
+        compare_table(summaries),
+        *metrics_notes,
+        *([""] if metrics_notes else []),
+        "## Does the predicted uncertainty follow the error?",
+        "",
+        "Spearman rank correlation between the predicted σ and the actual error, per frame "
+        "(1 = perfectly ordered, 0 = unrelated):",
+        "",
+        "| model | position (σ_xy vs error) | orientation (σ_yaw vs error) |",
+        "|---|---|---|",
+    ]
     lines += [f"| {n} | {c['position']:.2f} | {c['orientation']:.2f} |" for n, c in corr.items()]
-    lines += ["", "## The map and the drives", "", "![map](map.png)", "",
-              "## Held-out frames", "", f"Frames {', '.join(f'`{p}`' for p in picks)}; each model's ellipse is its "
-              f"predicted ±{k_sigma}σ (σ × {k_sigma}, so that the smallest read at this scale):", "",
-              "![frames](frames.png)", "",
-              "## Error and uncertainty along a drive", "", f"`{seq}`:", "", "![drive](drive.png)", ""]
+    lines += [
+        "",
+        "## The map and the drives",
+        "",
+        "![map](map.png)",
+        "",
+        "## Held-out frames",
+        "",
+        f"Frames {', '.join(f'`{p}`' for p in picks)}; each model's ellipse is its "
+        f"predicted ±{k_sigma}σ (σ × {k_sigma}, so that the smallest read at this scale):",
+        "",
+        "![frames](frames.png)",
+        "",
+        "## Error and uncertainty along a drive",
+        "",
+        f"`{seq}`:",
+        "",
+        "![drive](drive.png)",
+        "",
+    ]
     if tracks:
         lines += tracking_section(tracks, out)
     path = out / "report.md"

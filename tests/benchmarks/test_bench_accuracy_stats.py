@@ -58,7 +58,9 @@ def test_no_frames_give_nan_not_an_error(bench) -> None:
 
 
 def test_frames_are_paired_by_id_not_by_order(bench) -> None:
-    ids, x = bench.align_frames([{"a": 1.0, "b": 2.0, "c": 3.0}, {"c": 30.0, "a": 10.0}, {"b": 0.0, "a": 5.0, "c": 6.0}])
+    ids, x = bench.align_frames(
+        [{"a": 1.0, "b": 2.0, "c": 3.0}, {"c": 30.0, "a": 10.0}, {"b": 0.0, "a": 5.0, "c": 6.0}]
+    )
     assert ids == ["a", "c"]
     assert x.tolist() == [[1.0, 3.0], [10.0, 30.0], [5.0, 6.0]]
     assert bench.align_frames([])[0] == []
@@ -73,9 +75,11 @@ def test_spread_over_seeds(bench) -> None:
 
 
 def test_per_frame_absolute_errors_are_keyed_by_frame(bench) -> None:
-    rows = [{"frame_id": "f1", "pose_world": [1.0, 0.5, 0.0], "gt_pose_world": [0.0, 0.0, 0.0]},
-            {"frame_id": "f2", "pose_world": [0.0, -2.0, math.radians(-3.0)], "gt_pose_world": [0.0, 0.0, 0.0]},
-            {"frame_id": "f3", "pose_world": [0.0, 0.0, 0.0], "gt_pose_world": None, "has_gt": False}]
+    rows = [
+        {"frame_id": "f1", "pose_world": [1.0, 0.5, 0.0], "gt_pose_world": [0.0, 0.0, 0.0]},
+        {"frame_id": "f2", "pose_world": [0.0, -2.0, math.radians(-3.0)], "gt_pose_world": [0.0, 0.0, 0.0]},
+        {"frame_id": "f3", "pose_world": [0.0, 0.0, 0.0], "gt_pose_world": None, "has_gt": False},
+    ]
     e = bench.frame_abs_errors(rows)
     assert set(e["lateral_m"]) == {"f1", "f2"}  # the frame without ground truth is not scored
     assert e["longitudinal_m"]["f1"] == pytest.approx(1.0) and e["lateral_m"]["f1"] == pytest.approx(0.5)

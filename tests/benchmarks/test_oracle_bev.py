@@ -26,8 +26,9 @@ def test_the_search_recovers_a_known_offset_in_x_y_and_yaw(oracle) -> None:
     grid = SimpleNamespace(origin_x_m=0.0, origin_y_m=100.0, resolution_m=0.5, width_px=200, height_px=200)
     pts = torch.from_numpy(oracle.bev_points(1.0, (0.0, 32.0), 16.0, 80.0, 5.0))
     gt = torch.tensor([40.0, 55.0, 0.6], dtype=torch.float64)
-    template = F.grid_sample(raster, oracle.to_pixels(oracle.place(gt.view(1, 3), pts), grid).float().unsqueeze(0),
-                             align_corners=False)[0, :, 0].T
+    template = F.grid_sample(
+        raster, oracle.to_pixels(oracle.place(gt.view(1, 3), pts), grid).float().unsqueeze(0), align_corners=False
+    )[0, :, 0].T
     prior = gt + torch.tensor([1.2, -0.7, math.radians(1.3)], dtype=torch.float64)
     best, _ = oracle.search(raster, grid, template, pts, prior, 2.2, math.radians(2.2), 23)
     best, _ = oracle.search(raster, grid, template, pts, best, 0.15, math.radians(0.15), 13)
@@ -42,8 +43,9 @@ def test_locate_recovers_a_reloc_sized_offset(oracle) -> None:
     grid = SimpleNamespace(origin_x_m=0.0, origin_y_m=200.0, resolution_m=0.5, width_px=400, height_px=400)
     pts = torch.from_numpy(oracle.bev_points(1.0, (0.0, 32.0), 16.0, 80.0, 5.0))
     gt = torch.tensor([90.0, 110.0, -0.4], dtype=torch.float64)
-    template = F.grid_sample(raster, oracle.to_pixels(oracle.place(gt.view(1, 3), pts), grid).float().unsqueeze(0),
-                             align_corners=False)[0, :, 0].T
+    template = F.grid_sample(
+        raster, oracle.to_pixels(oracle.place(gt.view(1, 3), pts), grid).float().unsqueeze(0), align_corners=False
+    )[0, :, 0].T
     # 2.9 m / 2.9° coarse steps (a ±30 m / ±30° box): the blobs' basins are narrower than a step
     prior = gt + torch.tensor([-12.3, 17.1, math.radians(-21.0)], dtype=torch.float64)
     err = (oracle.locate(raster, grid, template, pts, prior, 30.0, math.radians(30.0)) - gt).abs()

@@ -15,7 +15,9 @@ from uvilar.errors import UvilarError
 
 from .conftest import UTM32
 
-HEADER = "frame_id,camera,image_path,fx,fy,cx,cy,cam_x_m,cam_z_m,cam_pitch_deg,lat_deg,lon_deg,heading_deg,timestamp_s\n"
+HEADER = (
+    "frame_id,camera,image_path,fx,fy,cx,cy,cam_x_m,cam_z_m,cam_pitch_deg,lat_deg,lon_deg,heading_deg,timestamp_s\n"
+)
 
 
 @pytest.fixture()
@@ -30,7 +32,8 @@ def test_csv_rows_become_multi_camera_frames(table_dir: Path) -> None:
         HEADER
         + "f1,front,a.jpg,200,200,79.5,59.5,1.5,1.4,0,49.015,8.4343,0,10.0\n"
         + "f1,rear,b.jpg,200,200,79.5,59.5,-0.5,1.4,0,49.015,8.4343,0,10.0\n"
-        + "f2,front,c.jpg,200,200,79.5,59.5,1.5,1.4,10,49.0151,8.4343,90,10.1\n")
+        + "f2,front,c.jpg,200,200,79.5,59.5,1.5,1.4,10,49.0151,8.4343,90,10.1\n"
+    )
     read = custom_frames(table_dir / "frames.csv", UTM32)
     frames, skipped = read.frames, read.skipped
     assert skipped == [] and [len(f.cameras) for f in frames] == [2, 1]
@@ -52,9 +55,21 @@ def test_csv_rows_become_multi_camera_frames(table_dir: Path) -> None:
 
 
 def test_json_with_matrices_and_store_coordinates(table_dir: Path) -> None:
-    rows = [{"frame_id": "k", "image_path": str(table_dir / "a.jpg"), "intrinsics": [[100, 0, 80], [0, 100, 60], [0, 0, 1]],
-             "cam_to_vehicle": np.eye(4).tolist(), "x_m": 458600.0, "y_m": 5429200.0, "yaw_deg": 30.0,
-             "width_px": 160, "height_px": 120, "location": "karlsruhe", "sequence": "drive7"}]
+    rows = [
+        {
+            "frame_id": "k",
+            "image_path": str(table_dir / "a.jpg"),
+            "intrinsics": [[100, 0, 80], [0, 100, 60], [0, 0, 1]],
+            "cam_to_vehicle": np.eye(4).tolist(),
+            "x_m": 458600.0,
+            "y_m": 5429200.0,
+            "yaw_deg": 30.0,
+            "width_px": 160,
+            "height_px": 120,
+            "location": "karlsruhe",
+            "sequence": "drive7",
+        }
+    ]
     (table_dir / "frames.json").write_text(json.dumps(rows))
     frames = custom_frames(table_dir / "frames.json", UTM32).frames
     np.testing.assert_allclose(frames[0].pose, [458600.0, 5429200.0, np.deg2rad(30.0)])
@@ -66,12 +81,16 @@ def test_bad_rows_are_skipped_with_reasons(table_dir: Path) -> None:
         HEADER
         + "m,front,missing.jpg,200,200,79.5,59.5,0,0,0,49.0,8.4,0,1\n"
         + "n,front,a.jpg,200,200,79.5,59.5,0,0,0,,,0,1\n"
-        + "o,front,a.jpg,200,,79.5,59.5,0,0,0,49.0,8.4,0,1\n")
+        + "o,front,a.jpg,200,,79.5,59.5,0,0,0,49.0,8.4,0,1\n"
+    )
     read = custom_frames(table_dir / "frames.csv", UTM32)
     frames, skipped = read.frames, read.skipped
     assert frames == []
     assert [(s.frame_id, s.reason) for s in skipped] == [
-        ("custom/m", "missing_image"), ("custom/n", "missing_value"), ("custom/o", "missing_value")]
+        ("custom/m", "missing_image"),
+        ("custom/n", "missing_value"),
+        ("custom/o", "missing_value"),
+    ]
     assert "row 2: no lat_deg/lon_deg or x_m/y_m" in skipped[1].detail and "no fy" in skipped[2].detail
 
 
@@ -87,8 +106,10 @@ def test_unknown_columns_and_formats_are_errors(table_dir: Path) -> None:
 def test_optional_speed_and_yaw_rate_columns_become_odometry_rates(table_dir: Path) -> None:
     from uvilar.datasets.odometry import SPEED_KEY, YAW_RATE_KEY, OdometryNoise, sequence_odometry
 
-    rows = "".join(f"f{k},cam0,a.jpg,100,100,80,60,1.5,1.6,0,49.01,{8.43 + 1e-4 * k},90,{k * 0.5},"
-                   f"{4.0 + k},0.01\n" for k in range(3))
+    rows = "".join(
+        f"f{k},cam0,a.jpg,100,100,80,60,1.5,1.6,0,49.01,{8.43 + 1e-4 * k},90,{k * 0.5},{4.0 + k},0.01\n"
+        for k in range(3)
+    )
     (table_dir / "frames.csv").write_text(HEADER.rstrip("\n") + ",speed_mps,yaw_rate_rps\n" + rows)
     read = custom_frames(table_dir / "frames.csv", UTM32)
     frames, skipped = read.frames, read.skipped
@@ -96,8 +117,9 @@ def test_optional_speed_and_yaw_rate_columns_become_odometry_rates(table_dir: Pa
     assert all(f.meta[YAW_RATE_KEY] == 0.01 for f in frames)
     odo, sources = sequence_odometry(frames, OdometryNoise(), seed=0)
     assert sources["rates"] == 1 and odo[1][0] == pytest.approx(4.5 * 0.5, rel=1e-4)
-    (table_dir / "bad.csv").write_text(HEADER.rstrip("\n") + ",speed_mps,yaw_rate_rps\n"
-                                       + rows.replace(",4.0,", ",fast,", 1))
+    (table_dir / "bad.csv").write_text(
+        HEADER.rstrip("\n") + ",speed_mps,yaw_rate_rps\n" + rows.replace(",4.0,", ",fast,", 1)
+    )
     read = custom_frames(table_dir / "bad.csv", UTM32)
     frames, skipped = read.frames, read.skipped
     assert [s.reason for s in skipped] == ["invalid_odometry"] and len(frames) == 2

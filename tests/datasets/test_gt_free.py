@@ -51,8 +51,10 @@ def gnss_table(folder: Path, gt_frames: tuple[int, ...] = ()) -> Path:
         gt = f"{east},{NORTH + 0.8},1.0" if k in gt_frames else ",,"
         rows.append(f"f{k},drive1,img{k}.png,{INTRINSICS},{k * 0.5},{lat!r},{lon!r},91.5,{sigma},{sigma_deg},{gt}\n")
     path = folder / "gnss.csv"
-    path.write_text(f"frame_id,sequence,image_path,{CAMERA},timestamp_s,prior_lat_deg,prior_lon_deg,"
-                    "prior_heading_deg,prior_sigma_m,prior_sigma_deg,x_m,y_m,yaw_deg\n" + "".join(rows))
+    path.write_text(
+        f"frame_id,sequence,image_path,{CAMERA},timestamp_s,prior_lat_deg,prior_lon_deg,"
+        "prior_heading_deg,prior_sigma_m,prior_sigma_deg,x_m,y_m,yaw_deg\n" + "".join(rows)
+    )
     return path
 
 
@@ -66,25 +68,80 @@ def drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def drive_set(drive: Path, kitti_store: TileStore) -> Path:
     out = drive / "set"
-    assert main(["datasets", "prepare", "custom", "--table", str(gnss_table(drive)), "--store", str(kitti_store.path),
-                 "--crop-size-m", "32", "--out", str(out), "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "datasets",
+                "prepare",
+                "custom",
+                "--table",
+                str(gnss_table(drive)),
+                "--store",
+                str(kitti_store.path),
+                "--crop-size-m",
+                "32",
+                "--out",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     return out
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory: pytest.TempPathFactory, kitti_store: TileStore,
-               tiny_run_config: Callable[..., dict[str, Any]]) -> Path:
+def checkpoint(
+    tmp_path_factory: pytest.TempPathFactory, kitti_store: TileStore, tiny_run_config: Callable[..., dict[str, Any]]
+) -> Path:
     """One training step on a table with ground truth (the classic custom table), same store."""
     folder = tmp_path_factory.mktemp("annotated")
     write_images(folder, len(EAST))
-    (folder / "gt.csv").write_text(f"frame_id,image_path,{CAMERA},x_m,y_m,yaw_deg\n" + "".join(
-        f"g{k},img{k}.png,{INTRINSICS},{east},{NORTH},2.0\n" for k, east in enumerate(EAST)))
-    assert main(["datasets", "prepare", "custom", "--table", str(folder / "gt.csv"), "--store", str(kitti_store.path),
-                 "--crop-size-m", "32", "--split-name", "train", "--out", str(folder / "set"), "--quiet"]) == 0
+    (folder / "gt.csv").write_text(
+        f"frame_id,image_path,{CAMERA},x_m,y_m,yaw_deg\n"
+        + "".join(f"g{k},img{k}.png,{INTRINSICS},{east},{NORTH},2.0\n" for k, east in enumerate(EAST))
+    )
+    assert (
+        main(
+            [
+                "datasets",
+                "prepare",
+                "custom",
+                "--table",
+                str(folder / "gt.csv"),
+                "--store",
+                str(kitti_store.path),
+                "--crop-size-m",
+                "32",
+                "--split-name",
+                "train",
+                "--out",
+                str(folder / "set"),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     (folder / "tiny.yaml").write_text(yaml.safe_dump(tiny_run_config()))
     torch.set_num_threads(1)
-    assert main(["train", "--data", str(folder / "set"), "--config", str(folder / "tiny.yaml"), "--out",
-                 str(folder / "run"), "--max-steps", "1", "--no-val", "-q"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--data",
+                str(folder / "set"),
+                "--config",
+                str(folder / "tiny.yaml"),
+                "--out",
+                str(folder / "run"),
+                "--max-steps",
+                "1",
+                "--no-val",
+                "-q",
+            ]
+        )
+        == 0
+    )
     return folder / "run" / "checkpoints" / "last.pt"
 
 
@@ -93,10 +150,26 @@ def read_rows(pred: Path) -> list[dict]:
 
 
 def test_gnss_log_to_infer_gives_a_pose_and_sigma_for_every_frame(
-        drive_set: Path, checkpoint: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    drive_set: Path, checkpoint: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     pred = tmp_path / "pred"
-    assert main(["infer", "--checkpoint", str(checkpoint), "--data", str(drive_set), "--split", "all",
-                 "--out", str(pred), "-q"]) == 0
+    assert (
+        main(
+            [
+                "infer",
+                "--checkpoint",
+                str(checkpoint),
+                "--data",
+                str(drive_set),
+                "--split",
+                "all",
+                "--out",
+                str(pred),
+                "-q",
+            ]
+        )
+        == 0
+    )
     rows = read_rows(pred)
     assert [r["frame_id"] for r in rows] == [f"custom/f{k}" for k in range(len(EAST))]
     for r in rows:
@@ -122,7 +195,8 @@ def test_gnss_log_to_infer_gives_a_pose_and_sigma_for_every_frame(
 
 
 def test_the_recorded_prior_is_the_prior_and_the_crop_is_centred_on_it(
-        drive: Path, drive_set: Path, kitti_store: TileStore) -> None:
+    drive: Path, drive_set: Path, kitti_store: TileStore
+) -> None:
     ss = read_sample_set(drive_set)
     assert ss.noise["name"] == "recorded" and ss.num_with_gt == 0 and not ss.has_ground_truth
     assert ss.manifest["format_version"] == 3
@@ -142,16 +216,36 @@ def test_the_recorded_prior_is_the_prior_and_the_crop_is_centred_on_it(
         assert torch.isnan(item["gt_pose"]).all() and torch.isnan(item["gt_pose_in_crop"]).all()
     # a prior given in the store's CRS is taken bit for bit
     table = drive / "xy.csv"
-    table.write_text(f"frame_id,image_path,{CAMERA},prior_x_m,prior_y_m,prior_yaw_deg\n"
-                     f"a,img0.png,{INTRINSICS},458612.345678901,5429251.5,33.3\n")
-    assert main(["datasets", "prepare", "custom", "--table", str(table), "--store", str(kitti_store.path),
-                 "--crop-size-m", "32", "--out", str(drive / "xy"), "--quiet"]) == 0
+    table.write_text(
+        f"frame_id,image_path,{CAMERA},prior_x_m,prior_y_m,prior_yaw_deg\n"
+        f"a,img0.png,{INTRINSICS},458612.345678901,5429251.5,33.3\n"
+    )
+    assert (
+        main(
+            [
+                "datasets",
+                "prepare",
+                "custom",
+                "--table",
+                str(table),
+                "--store",
+                str(kitti_store.path),
+                "--crop-size-m",
+                "32",
+                "--out",
+                str(drive / "xy"),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     prior = LocalizationDataset(drive / "xy", image_size=(32, 64))[0]["prior_pose"]
     assert prior.tolist() == [458612.345678901, 5429251.5, np.deg2rad(33.3)]
 
 
-def test_search_region_is_three_sigma_within_the_preset(drive_set: Path, kitti_store: TileStore, drive: Path,
-                                                        capsys: pytest.CaptureFixture[str]) -> None:
+def test_search_region_is_three_sigma_within_the_preset(
+    drive_set: Path, kitti_store: TileStore, drive: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     ds = LocalizationDataset(drive_set, image_size=(32, 64))
     batch = collate([item for item in ds])
     # σ 0.2 m / 0.1° → the 1 m / 1° floor; 5 m / 3° → the fine preset's ±2 m / ±2°; 1.5 m, no σ_yaw → 2 m / 2°;
@@ -163,40 +257,110 @@ def test_search_region_is_three_sigma_within_the_preset(drive_set: Path, kitti_s
     other = ds.item(0, prior_pose=[EAST[0] + 1.0, NORTH, 0.0])
     assert float(other["search_radius_m"]) == 2.0 and float(other["prior_pose"][0]) == EAST[0] + 1.0
     # a wider preset keeps the 3σ of a poor fix
-    assert main(["datasets", "prepare", "custom", "--table", str(gnss_table(drive)), "--store", str(kitti_store.path),
-                 "--noise", "reloc", "--crop-size-m", "64", "--out", str(drive / "reloc"), "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "datasets",
+                "prepare",
+                "custom",
+                "--table",
+                str(gnss_table(drive)),
+                "--store",
+                str(kitti_store.path),
+                "--noise",
+                "reloc",
+                "--crop-size-m",
+                "64",
+                "--out",
+                str(drive / "reloc"),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     assert "search region 3σ within ±30 m / ±30°" in capsys.readouterr().out
     wide = collate([item for item in LocalizationDataset(drive / "reloc", image_size=(32, 64))])
     np.testing.assert_allclose(wide["search_radius_m"].numpy(), [1.0, 15.0, 4.5, 30.0], rtol=1e-6)
     np.testing.assert_allclose(np.rad2deg(wide["search_yaw_rad"].numpy()), [1.0, 9.0, 30.0, 30.0], rtol=1e-6)
 
 
-def test_the_report_says_how_the_sigmas_set_the_search_regions(drive: Path, drive_set: Path, kitti_store: TileStore,
-                                                               tmp_path: Path,
-                                                               capsys: pytest.CaptureFixture[str]) -> None:
+def test_the_report_says_how_the_sigmas_set_the_search_regions(
+    drive: Path, drive_set: Path, kitti_store: TileStore, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     # σ 5 m / 3° and 1.5 m: their 3σ is wider than the fine preset's ±2 m / ±2° (cut to it); frame 3 has no σ
     s = recorded_prior_summary(drive_set)
     assert (s.num_samples, s.with_sigma, s.cut_to_bounds, s.num_with_gt) == (4, 3, 2, 0)
     assert (s.search_radius_m, s.search_yaw_deg, s.bounds_from) == (2.0, 2.0, "fine")
-    assert main(["datasets", "prepare", "custom", "--table", str(gnss_table(drive)), "--store", str(kitti_store.path),
-                 "--crop-size-m", "32", "--out", str(tmp_path / "set"), "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "datasets",
+                "prepare",
+                "custom",
+                "--table",
+                str(gnss_table(drive)),
+                "--store",
+                str(kitti_store.path),
+                "--crop-size-m",
+                "32",
+                "--out",
+                str(tmp_path / "set"),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     lines = capsys.readouterr().out.splitlines()
     assert lines[1:] == [
         "priors: recorded (GNSS log) for all 4 samples, 3 with a σ; search region 3σ within ±2 m / ±2° (the 'fine' "
         "preset); 2 frames' 3σ is wider and was cut to it (a wider preset: --noise reloc)",
         "ground truth: 0 of 4 samples (`uvilar infer` predicts all; `uvilar evaluate` scores only those with ground "
-        "truth; training needs it for every sample)"]
+        "truth; training needs it for every sample)",
+    ]
 
 
 def test_a_mixed_set_scores_only_the_frames_with_ground_truth(
-        tmp_path: Path, kitti_store: TileStore, checkpoint: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    tmp_path: Path, kitti_store: TileStore, checkpoint: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     write_images(tmp_path, len(EAST))
-    assert main(["datasets", "prepare", "custom", "--table", str(gnss_table(tmp_path, gt_frames=(1, 2))), "--store",
-                 str(kitti_store.path), "--crop-size-m", "32", "--out", str(tmp_path / "set"), "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "datasets",
+                "prepare",
+                "custom",
+                "--table",
+                str(gnss_table(tmp_path, gt_frames=(1, 2))),
+                "--store",
+                str(kitti_store.path),
+                "--crop-size-m",
+                "32",
+                "--out",
+                str(tmp_path / "set"),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     assert "ground truth: 2 of 4 samples" in capsys.readouterr().out
     pred = tmp_path / "pred"
-    assert main(["evaluate", "--checkpoint", str(checkpoint), "--data", str(tmp_path / "set"), "--split", "all",
-                 "--out", str(pred), "-q"]) == 0
+    assert (
+        main(
+            [
+                "evaluate",
+                "--checkpoint",
+                str(checkpoint),
+                "--data",
+                str(tmp_path / "set"),
+                "--split",
+                "all",
+                "--out",
+                str(pred),
+                "-q",
+            ]
+        )
+        == 0
+    )
     assert "not scored: 2 frames without ground truth" in capsys.readouterr().out
     rows = read_rows(pred)
     assert [r["has_gt"] for r in rows] == [False, True, True, False]
@@ -210,16 +374,38 @@ def test_a_mixed_set_scores_only_the_frames_with_ground_truth(
 def test_training_on_a_set_without_ground_truth_is_refused(drive_set: Path) -> None:
     ds = LocalizationDataset(drive_set, image_size=(32, 64))
     assert ds.num_without_gt == 4 and not ds.has_ground_truth
-    with pytest.raises(UvilarError, match=r"training needs ground truth, but 4 of 4 samples of .* have none.*"
-                                          r"train on a set prepared with ground-truth poses, and use `uvilar infer`"):
+    with pytest.raises(
+        UvilarError,
+        match=r"training needs ground truth, but 4 of 4 samples of .* have none.*"
+        r"train on a set prepared with ground-truth poses, and use `uvilar infer`",
+    ):
         require_ground_truth(ds)
 
 
-def test_uvilar_train_refuses_a_set_without_ground_truth(drive_set: Path, tmp_path: Path,
-                                                         capsys: pytest.CaptureFixture[str], tiny_run_config: Callable[..., dict[str, Any]]) -> None:
+def test_uvilar_train_refuses_a_set_without_ground_truth(
+    drive_set: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], tiny_run_config: Callable[..., dict[str, Any]]
+) -> None:
     (tmp_path / "tiny.yaml").write_text(yaml.safe_dump(tiny_run_config()))
-    assert main(["train", "--data", str(drive_set), "--config", str(tmp_path / "tiny.yaml"), "--train-split", "all",
-                 "--out", str(tmp_path / "run"), "--max-steps", "1", "--no-val", "-q"]) == 1
+    assert (
+        main(
+            [
+                "train",
+                "--data",
+                str(drive_set),
+                "--config",
+                str(tmp_path / "tiny.yaml"),
+                "--train-split",
+                "all",
+                "--out",
+                str(tmp_path / "run"),
+                "--max-steps",
+                "1",
+                "--no-val",
+                "-q",
+            ]
+        )
+        == 1
+    )
     assert "training needs ground truth" in capsys.readouterr().err
 
 
@@ -229,7 +415,8 @@ def test_gnss_rows_without_a_prior_are_skipped_and_ground_truth_stays_optional(d
         f"a,img0.png,{INTRINSICS},458600,5429250,90,1.0,,,\n"  # prior only: no ground truth
         f"b,img1.png,{INTRINSICS},458605,5429250,90,,458605.5,5429250.2,1.0\n"  # prior and ground truth
         f"c,img2.png,{INTRINSICS},,,,,458610,5429250,0\n"  # ground truth only: no prior in a GNSS log
-        f"d,img3.png,{INTRINSICS},458615,5429250,90,-1,,,\n")  # a negative σ
+        f"d,img3.png,{INTRINSICS},458615,5429250,90,-1,,,\n"
+    )  # a negative σ
     t = custom_frames(drive / "partial.csv", UTM32)
     assert [(f.frame_id, f.has_gt) for f in t.frames] == [("custom/a", False), ("custom/b", True)]
     assert [(s.frame_id, s.reason) for s in t.skipped] == [("custom/c", "missing_value"), ("custom/d", "invalid_prior")]
@@ -243,8 +430,9 @@ def test_gnss_rows_without_a_prior_are_skipped_and_ground_truth_stays_optional(d
         _ = t.frames[0].pose
 
 
-def test_a_gnss_log_with_wheel_and_gyro_rates_gets_odometry(drive: Path, drive_set: Path,
-                                                              kitti_store: TileStore) -> None:
+def test_a_gnss_log_with_wheel_and_gyro_rates_gets_odometry(
+    drive: Path, drive_set: Path, kitti_store: TileStore
+) -> None:
     # without rates there is no motion to derive odometry from (no ground truth)
     ss = read_sample_set(drive_set)
     assert ss.manifest["odometry"]["sources"] == {"rates": 0, "poses": 0, "unordered": 0, "no_gt": 1}
@@ -252,22 +440,72 @@ def test_a_gnss_log_with_wheel_and_gyro_rates_gets_odometry(drive: Path, drive_s
     lines = gnss_table(drive).read_text().splitlines()
     table = drive / "rates.csv"
     table.write_text("\n".join([lines[0] + ",speed_mps,yaw_rate_rps"] + [f"{r},10.0,0.0" for r in lines[1:]]) + "\n")
-    assert main(["datasets", "prepare", "custom", "--table", str(table), "--store", str(kitti_store.path),
-                 "--crop-size-m", "32", "--out", str(drive / "rates"), "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "datasets",
+                "prepare",
+                "custom",
+                "--table",
+                str(table),
+                "--store",
+                str(kitti_store.path),
+                "--crop-size-m",
+                "32",
+                "--out",
+                str(drive / "rates"),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     odo = [s.odometry for s in read_sample_set(drive / "rates").samples]
     assert odo[0] is None and all(o is not None and o[0] == pytest.approx(5.0) and o[3] == 0.5 for o in odo[1:])
 
 
-def test_uvilar_track_follows_a_gnss_log_without_ground_truth(drive: Path, checkpoint: Path, kitti_store: TileStore,
-                                                              tmp_path: Path) -> None:
+def test_uvilar_track_follows_a_gnss_log_without_ground_truth(
+    drive: Path, checkpoint: Path, kitti_store: TileStore, tmp_path: Path
+) -> None:
     lines = gnss_table(drive).read_text().splitlines()
     table = drive / "rates_track.csv"
     table.write_text("\n".join([lines[0] + ",speed_mps,yaw_rate_rps"] + [f"{r},10.0,0.0" for r in lines[1:]]) + "\n")
-    assert main(["datasets", "prepare", "custom", "--table", str(table), "--store", str(kitti_store.path),
-                 "--crop-size-m", "32", "--out", str(tmp_path / "set"), "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "datasets",
+                "prepare",
+                "custom",
+                "--table",
+                str(table),
+                "--store",
+                str(kitti_store.path),
+                "--crop-size-m",
+                "32",
+                "--out",
+                str(tmp_path / "set"),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     out = tmp_path / "track"
-    assert main(["track", "--checkpoint", str(checkpoint), "--data", str(tmp_path / "set"), "--split", "all",
-                 "--out", str(out), "-q"]) == 0
+    assert (
+        main(
+            [
+                "track",
+                "--checkpoint",
+                str(checkpoint),
+                "--data",
+                str(tmp_path / "set"),
+                "--split",
+                "all",
+                "--out",
+                str(out),
+                "-q",
+            ]
+        )
+        == 0
+    )
     rows = read_rows(out)
     assert len(rows) == len(EAST)
     assert all(r["has_gt"] is False and r["gt_pose_world"] is None for r in rows)
@@ -277,8 +515,9 @@ def test_uvilar_track_follows_a_gnss_log_without_ground_truth(drive: Path, check
     assert "nothing to score" in (out / "tracking.md").read_text()
 
 
-def test_info_plots_a_set_without_ground_truth_by_its_priors(drive_set: Path, tmp_path: Path,
-                                                            capsys: pytest.CaptureFixture[str]) -> None:
+def test_info_plots_a_set_without_ground_truth_by_its_priors(
+    drive_set: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     plot = tmp_path / "plot.png"
     assert main(["datasets", "info", str(drive_set), "--plot", str(plot)]) == 0
     assert plot.stat().st_size > 10_000

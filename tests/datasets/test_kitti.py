@@ -38,6 +38,7 @@ def devkit_poses(packets: list[np.ndarray]) -> list[np.ndarray]:
 
 def pykitti_cam2_from_imu(date_dir: Path) -> np.ndarray:
     """pykitti's chain: T_cam2_imu = T2 · R_rect_00 · T_cam0_velo · T_velo_imu (T2: x offset only)."""
+
     def read(name: str) -> dict[str, np.ndarray]:
         out = {}
         for line in (date_dir / name).read_text().splitlines():
@@ -75,8 +76,10 @@ def test_poses_match_the_devkit_formulas(kitti_long_root: Path) -> None:
     read = kitti_frames(kitti_long_root, LOCAL_TM)
     frames, skipped = read.frames, read.skipped
     assert len(frames) == 11 and {s.reason for s in skipped} == {"missing_image"}
-    packets = {int(p.stem): np.array(p.read_text().split(), dtype=float)
-               for p in (kitti_long_root / "2011_09_26" / DRIVE / "oxts" / "data").glob("*.txt")}
+    packets = {
+        int(p.stem): np.array(p.read_text().split(), dtype=float)
+        for p in (kitti_long_root / "2011_09_26" / DRIVE / "oxts" / "data").glob("*.txt")
+    }
     by_index = {f.meta["index"]: f for f in frames}
     idx = sorted(by_index)
     ours0 = np.linalg.inv(by_index[idx[0]].vehicle_to_world)
@@ -167,8 +170,9 @@ def test_bad_inputs_name_the_fix(kitti_root: Path, tmp_path: Path) -> None:
         kitti_frames(tmp_path / "missing", UTM32)
 
 
-def test_frames_carry_the_oxts_forward_speed_and_yaw_rate_for_odometry(kitti_root: Path,
-                                                                       packets: dict[int, np.ndarray]) -> None:
+def test_frames_carry_the_oxts_forward_speed_and_yaw_rate_for_odometry(
+    kitti_root: Path, packets: dict[int, np.ndarray]
+) -> None:
     from uvilar.datasets.odometry import SPEED_KEY, YAW_RATE_KEY, OdometryNoise, sequence_odometry
 
     frames = kitti_frames(kitti_root, crs=UTM32).frames

@@ -25,9 +25,12 @@ from .conftest import UTM32
 
 @pytest.fixture(scope="module")
 def kitti_set(tmp_path_factory: pytest.TempPathFactory, kitti_root: Path, kitti_store: TileStore) -> Path:
-    path, _ = prepare_sample_set(tmp_path_factory.mktemp("sets") / "kitti", kitti_frames(kitti_root, UTM32),
-                                 {"default": kitti_store.path},
-                                 PrepareOptions(noise="reloc", seed=1, quiet=True, data_root=kitti_root))
+    path, _ = prepare_sample_set(
+        tmp_path_factory.mktemp("sets") / "kitti",
+        kitti_frames(kitti_root, UTM32),
+        {"default": kitti_store.path},
+        PrepareOptions(noise="reloc", seed=1, quiet=True, data_root=kitti_root),
+    )
     return path
 
 
@@ -36,9 +39,11 @@ def nus_sets(tmp_path_factory: pytest.TempPathFactory, nus_root: Path, onenorth_
     out = {}
     for cams in ("all", "CAM_FRONT"):
         out[cams], _ = prepare_sample_set(
-            tmp_path_factory.mktemp("sets") / f"nus_{cams}", nuscenes_frames(nus_root, cameras=cams),
+            tmp_path_factory.mktemp("sets") / f"nus_{cams}",
+            nuscenes_frames(nus_root, cameras=cams),
             {"singapore-onenorth": onenorth_store.path},
-            PrepareOptions(noise="fine", seed=2, to_store=nuscenes_to_store, quiet=True, data_root=nus_root))
+            PrepareOptions(noise="fine", seed=2, to_store=nuscenes_to_store, quiet=True, data_root=nus_root),
+        )
     return out
 
 
@@ -48,12 +53,18 @@ def test_items_follow_the_batch_contract(kitti_set: Path) -> None:
     assert set(REQUIRED_KEYS) <= set(batch)
     s = round(128.0 / 0.5)
     expect = {
-        "images": ((3, 1, 3, 96, 320), torch.float32), "intrinsics": ((3, 1, 3, 3), torch.float32),
-        "cam_to_vehicle": ((3, 1, 4, 4), torch.float32), "camera_valid": ((3, 1), torch.bool),
-        "map": ((3, 3, s, s), torch.float32), "map_valid": ((3, s, s), torch.bool),
-        "map_resolution_m": ((3,), torch.float32), "gt_pose_in_crop": ((3, 3), torch.float32),
-        "prior_pose": ((3, 3), torch.float64), "gt_pose": ((3, 3), torch.float64),
-        "search_radius_m": ((3,), torch.float32), "search_yaw_rad": ((3,), torch.float32),
+        "images": ((3, 1, 3, 96, 320), torch.float32),
+        "intrinsics": ((3, 1, 3, 3), torch.float32),
+        "cam_to_vehicle": ((3, 1, 4, 4), torch.float32),
+        "camera_valid": ((3, 1), torch.bool),
+        "map": ((3, 3, s, s), torch.float32),
+        "map_valid": ((3, s, s), torch.bool),
+        "map_resolution_m": ((3,), torch.float32),
+        "gt_pose_in_crop": ((3, 3), torch.float32),
+        "prior_pose": ((3, 3), torch.float64),
+        "gt_pose": ((3, 3), torch.float64),
+        "search_radius_m": ((3,), torch.float32),
+        "search_yaw_rad": ((3,), torch.float32),
     }
     for key, (shape, dtype) in expect.items():
         assert tuple(batch[key].shape) == shape and batch[key].dtype == dtype, key
@@ -110,7 +121,9 @@ def test_collate_pads_cameras(nus_sets: dict[str, Path]) -> None:
     assert batch["images"].shape == (2, 6, 3, 32, 56)
     assert batch["camera_valid"].tolist() == [[True] + [False] * 5, [True] * 6]
     assert torch.all(batch["images"][0, 1:] == 0)
-    assert torch.equal(batch["intrinsics"][0, 3], torch.eye(3)) and torch.equal(batch["cam_to_vehicle"][0, 5], torch.eye(4))
+    assert torch.equal(batch["intrinsics"][0, 3], torch.eye(3)) and torch.equal(
+        batch["cam_to_vehicle"][0, 5], torch.eye(4)
+    )
 
 
 def test_augmentation_is_seeded_and_photometric_only(kitti_set: Path) -> None:
@@ -119,8 +132,9 @@ def test_augmentation_is_seeded_and_photometric_only(kitti_set: Path) -> None:
     a, b = aug[2], LocalizationDataset(kitti_set, image_size=(48, 160), train_augment=True, seed=5)[2]
     assert torch.equal(a["images"], b["images"])
     assert not torch.equal(a["images"], plain[2]["images"])
-    assert not torch.equal(a["images"], LocalizationDataset(kitti_set, image_size=(48, 160), train_augment=True,
-                                                            seed=6)[2]["images"])
+    assert not torch.equal(
+        a["images"], LocalizationDataset(kitti_set, image_size=(48, 160), train_augment=True, seed=6)[2]["images"]
+    )
     for key in ("intrinsics", "cam_to_vehicle", "map", "gt_pose_in_crop", "prior_pose", "gt_pose"):
         assert torch.equal(a[key], plain[2][key]), key
     aug.set_epoch(1)
@@ -180,7 +194,8 @@ def test_images_are_rgb_and_imagenet_normalized(kitti_set: Path) -> None:
 
 
 def test_a_store_given_as_a_file_url_works_in_sets_the_loader_and_its_workers(
-        tmp_path: Path, kitti_root: Path, kitti_store: TileStore, monkeypatch: pytest.MonkeyPatch) -> None:
+    tmp_path: Path, kitti_root: Path, kitti_store: TileStore, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """A set whose manifest records a URL store opens it only when remote stores are allowed."""
     from uvilar.datasets.samples import ALLOW_REMOTE_ENV, read_sample_set
 
@@ -207,7 +222,6 @@ def test_a_store_given_as_a_file_url_works_in_sets_the_loader_and_its_workers(
     # the set's URL can be overridden like a path, and a bad one fails with the fix
     with pytest.raises(UvilarError, match="cannot be opened"):
         LocalizationDataset(path, stores={"default": f"file://{tmp_path}/nothing.zarr"})
-
 
 
 def test_class_names_are_the_stores_channel_order(kitti_set: Path, kitti_store: TileStore) -> None:

@@ -60,13 +60,15 @@ def test_demo_frame_matches_real_calibration(all_cams: AdapterFrames, demo: dict
 
 
 def test_single_camera_reference_gives_exact_cam2ego(nus_root: Path, demo: dict) -> None:
-    frames = nuscenes_frames(nus_root, cameras=["CAM_FRONT"], reference_sensor="CAM_FRONT",
-                             scenes=["scene-0061"]).frames
+    frames = nuscenes_frames(
+        nus_root, cameras=["CAM_FRONT"], reference_sensor="CAM_FRONT", scenes=["scene-0061"]
+    ).frames
     np.testing.assert_allclose(frames[0].cameras[0].cam_to_vehicle, demo["cameras"]["CAM_FRONT"]["cam2ego"], atol=1e-6)
 
 
-def test_demo_pose_lies_on_real_drivable_area(semantic_prior: np.ndarray, all_cams: AdapterFrames,
-                                              onenorth_store: TileStore) -> None:
+def test_demo_pose_lies_on_real_drivable_area(
+    semantic_prior: np.ndarray, all_cams: AdapterFrames, onenorth_store: TileStore
+) -> None:
     frames = all_cams.frames
     x, y, yaw = frames[0].pose
     h = semantic_prior.shape[0]
@@ -102,14 +104,20 @@ def test_bad_arguments_name_the_fix(nus_root: Path, tmp_path: Path) -> None:
         parse_cameras("CAM_TOP")
 
 
-def test_prepare_counts_frames_outside_the_map(all_cams: AdapterFrames, onenorth_store: TileStore,
-                                               tmp_path: Path) -> None:
+def test_prepare_counts_frames_outside_the_map(
+    all_cams: AdapterFrames, onenorth_store: TileStore, tmp_path: Path
+) -> None:
     path, all_skipped = prepare_sample_set(
-        tmp_path / "set", all_cams, {"singapore-onenorth": onenorth_store.path},
-        PrepareOptions(noise="fine", seed=3, to_store=nuscenes_to_store, quiet=True))
+        tmp_path / "set",
+        all_cams,
+        {"singapore-onenorth": onenorth_store.path},
+        PrepareOptions(noise="fine", seed=3, to_store=nuscenes_to_store, quiet=True),
+    )
     ss = read_sample_set(path)
-    assert ss.manifest["skipped"] == {"total": 3, "by_reason": {"invalid_pose": 1, "missing_image": 1,
-                                                                 "outside_map": 1}}
+    assert ss.manifest["skipped"] == {
+        "total": 3,
+        "by_reason": {"invalid_pose": 1, "missing_image": 1, "outside_map": 1},
+    }
     assert ss.splits == {"mini_train": 4, "mini_val": 1}
     outside = next(s for s in all_skipped if s.reason == "outside_map")
     assert "outside store 'singapore-onenorth' bounds" in outside.detail
@@ -132,12 +140,20 @@ def test_frames_reproject_into_an_osm_style_store(all_cams: AdapterFrames, store
     assert moved.pose[2] == pytest.approx(np.arctan2(ay - uy, ax - ux), abs=1e-5)
     assert abs(moved.pose[2] - yaw) > 1e-4  # the map frame's north is not UTM grid north
     # a store built from the nuScenes map itself shares the frame: no change at all
-    assert nuscenes_to_store(frame, store_factory("EPSG:32648", (0, 0, 10, 10), 1.0, 1,
-                                                  source={"kind": "nuscenes", "map_name": "singapore-onenorth"})) is frame
+    assert (
+        nuscenes_to_store(
+            frame,
+            store_factory(
+                "EPSG:32648", (0, 0, 10, 10), 1.0, 1, source={"kind": "nuscenes", "map_name": "singapore-onenorth"}
+            ),
+        )
+        is frame
+    )
 
 
 def test_a_table_naming_a_file_outside_the_dataroot_is_refused_before_it_is_read(
-        nus_root: Path, onenorth_store: TileStore, tmp_path: Path) -> None:
+    nus_root: Path, onenorth_store: TileStore, tmp_path: Path
+) -> None:
     import json
     import shutil
 
@@ -150,8 +166,12 @@ def test_a_table_naming_a_file_outside_the_dataroot_is_refused_before_it_is_read
     table.write_text(json.dumps(rows))
     read = nuscenes_frames(root, "v1.0-mini", cameras="CAM_FRONT")
     with pytest.raises(UvilarError, match="lies outside the data root"):
-        prepare_sample_set(tmp_path / "set", read, {"singapore-onenorth": onenorth_store.path},
-                           PrepareOptions(to_store=nuscenes_to_store, quiet=True, data_root=root))
+        prepare_sample_set(
+            tmp_path / "set",
+            read,
+            {"singapore-onenorth": onenorth_store.path},
+            PrepareOptions(to_store=nuscenes_to_store, quiet=True, data_root=root),
+        )
     assert not (tmp_path / "set").exists()
 
 

@@ -23,8 +23,10 @@ ZERO = OdometryNoise(0.0, 0.0, 0.0, 0.0)
 
 
 def _frames(poses: np.ndarray, times: np.ndarray, seq: str = "d0", meta: list[dict] | None = None) -> list[Frame]:
-    return [Frame(f"{seq}/{k}", "sim", (), pose_to_se3(p), float(t), seq, "x", (meta or [{}] * len(poses))[k])
-            for k, (p, t) in enumerate(zip(poses, times, strict=True))]
+    return [
+        Frame(f"{seq}/{k}", "sim", (), pose_to_se3(p), float(t), seq, "x", (meta or [{}] * len(poses))[k])
+        for k, (p, t) in enumerate(zip(poses, times, strict=True))
+    ]
 
 
 def _curve(n: int = 12, dt: float = 0.5) -> tuple[np.ndarray, np.ndarray]:

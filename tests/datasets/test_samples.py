@@ -15,8 +15,15 @@ from uvilar.maps.store import TileStore
 
 
 def sample(i: int, root: Path, split: str = "train") -> Sample:
-    cam = Camera("cam0", str(root / "img" / f"{i}.png"), np.array([[500.0, 0, 320.1], [0, 501.0, 240.3], [0, 0, 1]]),
-                 np.eye(4), 640, 480, 1.0 + i / 3)
+    cam = Camera(
+        "cam0",
+        str(root / "img" / f"{i}.png"),
+        np.array([[500.0, 0, 320.1], [0, 501.0, 240.3], [0, 0, 1]]),
+        np.eye(4),
+        640,
+        480,
+        1.0 + i / 3,
+    )
     pose = np.eye(4)
     pose[:3, 3] = (458600.0 + i / 7, 5429200.0 + np.pi * i, 0.1)
     frame = Frame(f"sim/{i}", "sim", (cam,), pose, 1.0 + i / 3, "seq", "karlsruhe", {"k": [1, 2]})
@@ -24,10 +31,17 @@ def sample(i: int, root: Path, split: str = "train") -> Sample:
 
 
 def write(path: Path, store: TileStore, samples: list[Sample], **kw: object) -> Path:
-    return write_sample_set(path, samples, stores={"default": store.path},
-                            noise={"name": "fine", "seed": 5, "params": {"max_translation_m": 2.0}},
-                            crop_size_m=120.0, search_radius_m=2.0, search_yaw_deg=2.0,
-                            skipped=[Skipped("sim/99", "outside_map", "far away")], **kw)  # type: ignore[arg-type]
+    return write_sample_set(
+        path,
+        samples,
+        stores={"default": store.path},
+        noise={"name": "fine", "seed": 5, "params": {"max_translation_m": 2.0}},
+        crop_size_m=120.0,
+        search_radius_m=2.0,
+        search_yaw_deg=2.0,
+        skipped=[Skipped("sim/99", "outside_map", "far away")],
+        **kw,
+    )  # type: ignore[arg-type]
 
 
 def test_round_trip_is_exact(tmp_path: Path, kitti_store: TileStore) -> None:
@@ -35,10 +49,19 @@ def test_round_trip_is_exact(tmp_path: Path, kitti_store: TileStore) -> None:
     ss = read_sample_set(write(tmp_path / "set", kitti_store, samples, options={"a": 1}))
     # all images are absolute, under one folder: that folder becomes the data root, the paths relative to it
     assert ss.data_root == tmp_path / "img"
-    assert [str(ss.image_path(c)) for s in ss.samples for c in s.frame.cameras] == \
-        [c.image_path for s in samples for c in s.frame.cameras]
-    absolute = [{**s.to_dict(), "frame": {**s.to_dict()["frame"], "cameras": [
-        {**c.to_dict(), "image_path": str(ss.image_path(c))} for c in s.frame.cameras]}} for s in ss.samples]
+    assert [str(ss.image_path(c)) for s in ss.samples for c in s.frame.cameras] == [
+        c.image_path for s in samples for c in s.frame.cameras
+    ]
+    absolute = [
+        {
+            **s.to_dict(),
+            "frame": {
+                **s.to_dict()["frame"],
+                "cameras": [{**c.to_dict(), "image_path": str(ss.image_path(c))} for c in s.frame.cameras],
+            },
+        }
+        for s in ss.samples
+    ]
     assert absolute == [s.to_dict() for s in samples]
     assert ss.samples[3].prior_pose.tolist() == samples[3].prior_pose.tolist()  # bit-identical floats
     assert ss.splits == {"train": 6, "val": 4} and len(ss.select("val")) == 4
@@ -78,9 +101,15 @@ def test_bad_sets_and_inputs_are_refused(tmp_path: Path, kitti_store: TileStore)
     with pytest.raises(UvilarError, match=r"format version 99, this uvilar reads versions \[1, 2, 3\]"):
         read_sample_set(out)
     with pytest.raises(UvilarError, match="store key\\(s\\) \\['other'\\]"):
-        write_sample_set(tmp_path / "b", [Sample(sample(0, tmp_path).frame, np.zeros(3), "t", "other")],
-                         stores={"default": kitti_store.path}, noise={"name": "x", "seed": 0, "params": {}},
-                         crop_size_m=1, search_radius_m=0, search_yaw_deg=0)
+        write_sample_set(
+            tmp_path / "b",
+            [Sample(sample(0, tmp_path).frame, np.zeros(3), "t", "other")],
+            stores={"default": kitti_store.path},
+            noise={"name": "x", "seed": 0, "params": {}},
+            crop_size_m=1,
+            search_radius_m=0,
+            search_yaw_deg=0,
+        )
     with pytest.raises(UvilarError, match="duplicate frame ids"):
         write(tmp_path / "c", kitti_store, [sample(0, tmp_path), sample(0, tmp_path)])
     with pytest.raises(UvilarError, match="no samples to write"):
@@ -98,8 +127,9 @@ def test_images_relative_to_data_root_can_move(tmp_path: Path, kitti_store: Tile
     assert moved.stores["default"] == Path("/stores/k.zarr")
 
 
-def test_relative_overrides_are_relative_to_the_current_directory(tmp_path: Path, kitti_store: TileStore,
-                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+def test_relative_overrides_are_relative_to_the_current_directory(
+    tmp_path: Path, kitti_store: TileStore, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """``--store KEY=PATH`` / ``--data-root`` given now: against the cwd; recorded ones against the set."""
     out = write(tmp_path / "sets" / "a", kitti_store, [sample(0, tmp_path)], data_root=tmp_path)
     monkeypatch.chdir(tmp_path)
@@ -127,8 +157,9 @@ def test_odometry_round_trips_and_version_1_sets_read_without_it(tmp_path: Path,
     del m["odometry"]
     (out / "manifest.json").write_text(json.dumps(m))
     lines = [json.loads(x) for x in (out / "samples.jsonl").read_text().splitlines()]
-    (out / "samples.jsonl").write_text("".join(json.dumps({k: v for k, v in d.items() if k != "odometry"}) + "\n"
-                                               for d in lines))
+    (out / "samples.jsonl").write_text(
+        "".join(json.dumps({k: v for k, v in d.items() if k != "odometry"}) + "\n" for d in lines)
+    )
     old = read_sample_set(out)
     assert not old.has_odometry and all(s.odometry is None for s in old.samples)
     assert [s.prior_pose.tolist() for s in old.samples] == [s.prior_pose.tolist() for s in samples]

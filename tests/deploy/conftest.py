@@ -15,8 +15,7 @@ from uvilar.model.contract import LocalizationModel
 from uvilar.model.uvilar_model import UViLAR, UViLARConfig
 from uvilar.sim.synthetic import CLASS_NAMES
 
-FRONT = ("backbone_blocks", "backbone_width", "dim", "bev_x_range_m", "bev_y_range_m", "pillar_heights_m",
-         "map_width")
+FRONT = ("backbone_blocks", "backbone_width", "dim", "bev_x_range_m", "bev_y_range_m", "pillar_heights_m", "map_width")
 
 
 def tiny_models(run: dict[str, Any]) -> dict[str, LocalizationModel]:
@@ -27,22 +26,33 @@ def tiny_models(run: dict[str, Any]) -> dict[str, LocalizationModel]:
     torch.manual_seed(0)
     cfg = {**run["model"]["config"], "in_channels": 4, "map_resolution_m": 0.5}
     base = {k: cfg[k] for k in FRONT} | {"in_channels": 4, "map_resolution_m": 0.5, "num_rotations": 5}
-    return {"uvilar": UViLAR(UViLARConfig.from_dict(cfg)),
-            "template-matching": TemplateMatching(TemplateMatchingConfig.from_dict(base))}
+    return {
+        "uvilar": UViLAR(UViLARConfig.from_dict(cfg)),
+        "template-matching": TemplateMatching(TemplateMatchingConfig.from_dict(base)),
+    }
 
 
 @pytest.fixture(scope="session")
-def checkpoints(tmp_path_factory: pytest.TempPathFactory,
-                tiny_run_config: Callable[..., dict[str, Any]]) -> dict[str, Path]:
+def checkpoints(
+    tmp_path_factory: pytest.TempPathFactory, tiny_run_config: Callable[..., dict[str, Any]]
+) -> dict[str, Path]:
     """model name → a checkpoint of it (untrained weights, the tiny run's data config)."""
     run = tiny_run_config()
     root = tmp_path_factory.mktemp("ckpt")
     out = {}
     for name, model in tiny_models(run).items():
         path = root / f"{name}.pt"
-        save_checkpoint(path, {"model_name": name, "model_config": model.config.to_dict(),
-                               "data_config": run["data"], "state_dict": model.state_dict(), "step": 0,
-                               "class_names": list(CLASS_NAMES)})
+        save_checkpoint(
+            path,
+            {
+                "model_name": name,
+                "model_config": model.config.to_dict(),
+                "data_config": run["data"],
+                "state_dict": model.state_dict(),
+                "step": 0,
+                "class_names": list(CLASS_NAMES),
+            },
+        )
         out[name] = path
     return out
 
@@ -53,5 +63,7 @@ def exported(checkpoints: dict[str, Path], tmp_path_factory: pytest.TempPathFact
     from uvilar.deploy.export import export_checkpoint
 
     root = tmp_path_factory.mktemp("onnx")
-    return {name: export_checkpoint(ckpt, root / f"{name}.onnx", data="synthetic:2")[0]
-            for name, ckpt in checkpoints.items()}
+    return {
+        name: export_checkpoint(ckpt, root / f"{name}.onnx", data="synthetic:2")[0]
+        for name, ckpt in checkpoints.items()
+    }

@@ -24,14 +24,16 @@ MODELS = ("uvilar", "template-matching")
 
 def frames(n: int, seed: int, cameras: int = 1) -> dict[str, torch.Tensor]:
     """n synthetic frames the exports were not traced on (another seed)."""
-    ds = SyntheticLocalizationDataset(SyntheticConfig(num_samples=n, seed=seed, num_cameras=cameras,
-                                                      image_hw=(32, 64), map_resolution_m=0.5))
+    ds = SyntheticLocalizationDataset(
+        SyntheticConfig(num_samples=n, seed=seed, num_cameras=cameras, image_hw=(32, 64), map_resolution_m=0.5)
+    )
     return collate([ds[i] for i in range(n)])
 
 
 @pytest.mark.parametrize("name", MODELS)
-def test_onnxruntime_matches_pytorch_at_any_batch_size(name: str, checkpoints: dict[str, Path],
-                                                       exported: dict[str, Path]) -> None:
+def test_onnxruntime_matches_pytorch_at_any_batch_size(
+    name: str, checkpoints: dict[str, Path], exported: dict[str, Path]
+) -> None:
     model, _ = model_from_checkpoint(checkpoints[name])
     onnx_model = OnnxModel(exported[name])
     for batch_size, seed in ((1, 11), (3, 12)):  # traced on 2 frames: the batch dimension is dynamic
@@ -48,8 +50,9 @@ def test_onnxruntime_matches_pytorch_at_any_batch_size(name: str, checkpoints: d
 
 
 @pytest.mark.parametrize("name", MODELS)
-def test_the_graph_takes_the_batch_tensors_and_records_the_model(name: str, checkpoints: dict[str, Path],
-                                                                 exported: dict[str, Path]) -> None:
+def test_the_graph_takes_the_batch_tensors_and_records_the_model(
+    name: str, checkpoints: dict[str, Path], exported: dict[str, Path]
+) -> None:
     import onnx
 
     proto = onnx.load(str(exported[name]))
@@ -75,12 +78,45 @@ def test_the_graph_takes_the_batch_tensors_and_records_the_model(name: str, chec
 
 
 def test_infer_with_onnxruntime_writes_the_prediction_folder_of_the_torch_runtime(
-        checkpoints: dict[str, Path], exported: dict[str, Path], tmp_path: Path) -> None:
+    checkpoints: dict[str, Path], exported: dict[str, Path], tmp_path: Path
+) -> None:
     torch_out, ort_out = tmp_path / "torch", tmp_path / "ort"
-    assert main(["infer", "--checkpoint", str(checkpoints["uvilar"]), "--data", "synthetic:3", "--split", "test",
-                 "--out", str(torch_out), "-q"]) == 0
-    assert main(["infer", "--runtime", "onnxruntime", "--model", str(exported["uvilar"]), "--data", "synthetic:3",
-                 "--split", "test", "--out", str(ort_out), "-q"]) == 0
+    assert (
+        main(
+            [
+                "infer",
+                "--checkpoint",
+                str(checkpoints["uvilar"]),
+                "--data",
+                "synthetic:3",
+                "--split",
+                "test",
+                "--out",
+                str(torch_out),
+                "-q",
+            ]
+        )
+        == 0
+    )
+    assert (
+        main(
+            [
+                "infer",
+                "--runtime",
+                "onnxruntime",
+                "--model",
+                str(exported["uvilar"]),
+                "--data",
+                "synthetic:3",
+                "--split",
+                "test",
+                "--out",
+                str(ort_out),
+                "-q",
+            ]
+        )
+        == 0
+    )
     rows_t = [json.loads(x) for x in (torch_out / "predictions.jsonl").read_text().splitlines()]
     rows_o = [json.loads(x) for x in (ort_out / "predictions.jsonl").read_text().splitlines()]
     assert [r["frame_id"] for r in rows_o] == [r["frame_id"] for r in rows_t]
@@ -94,13 +130,29 @@ def test_infer_with_onnxruntime_writes_the_prediction_folder_of_the_torch_runtim
     assert set(meta_t) <= set(meta_o) and meta_o["runtime"] == "onnxruntime"
     assert meta_o["model_name"] == meta_t["model_name"] and meta_o["model_config"] == meta_t["model_config"]
     assert meta_o["checkpoint"] == str(checkpoints["uvilar"]) and meta_o["model"] == str(exported["uvilar"])
-    assert main(["evaluate", "--model", str(exported["uvilar"]), "--data", "synthetic:3", "--split", "test",
-                 "--out", str(tmp_path / "ev"), "-q"]) == 0
+    assert (
+        main(
+            [
+                "evaluate",
+                "--model",
+                str(exported["uvilar"]),
+                "--data",
+                "synthetic:3",
+                "--split",
+                "test",
+                "--out",
+                str(tmp_path / "ev"),
+                "-q",
+            ]
+        )
+        == 0
+    )
     assert (tmp_path / "ev" / "evaluation.json").is_file()
 
 
 def test_data_the_model_was_not_exported_for_is_refused_naming_both(
-        exported: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    exported: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     model = str(exported["template-matching"])
     assert main(["infer", "--model", model, "--data", "synthetic:2:6", "--out", str(tmp_path / "p")]) == 1
     err = capsys.readouterr().err.strip()
@@ -108,10 +160,38 @@ def test_data_the_model_was_not_exported_for_is_refused_naming_both(
     assert "have 6 camera(s)" in err and "exported for 1" in err and model in err
     assert not (tmp_path / "p").exists()
     # a checkpoint with the onnxruntime runtime, or --set on an exported model: usage errors
-    assert main(["infer", "--runtime", "onnxruntime", "--checkpoint", "x.pt", "--data", "synthetic:2",
-                 "--out", str(tmp_path / "q")]) == 2
-    assert main(["infer", "--model", model, "--data", "synthetic:2", "--out", str(tmp_path / "q"),
-                 "--set", "model.config.dim=8"]) == 1
+    assert (
+        main(
+            [
+                "infer",
+                "--runtime",
+                "onnxruntime",
+                "--checkpoint",
+                "x.pt",
+                "--data",
+                "synthetic:2",
+                "--out",
+                str(tmp_path / "q"),
+            ]
+        )
+        == 2
+    )
+    assert (
+        main(
+            [
+                "infer",
+                "--model",
+                model,
+                "--data",
+                "synthetic:2",
+                "--out",
+                str(tmp_path / "q"),
+                "--set",
+                "model.config.dim=8",
+            ]
+        )
+        == 1
+    )
     assert "--set" in capsys.readouterr().err
 
 

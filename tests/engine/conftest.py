@@ -23,10 +23,12 @@ def tiny_run(tiny_run_config: Callable[..., dict[str, Any]]) -> dict[str, Any]:
 @pytest.fixture
 def run_config(tiny_run: dict[str, Any]) -> Callable[..., RunConfig]:
     """``run_config(**train_keys)``: the tiny run as a RunConfig, those train keys changed."""
+
     def make(**train_keys: Any) -> RunConfig:
         d = json.loads(json.dumps(tiny_run))
         d["train"].update(train_keys)
         return RunConfig.from_dict(d)
+
     return make
 
 

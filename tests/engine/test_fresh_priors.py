@@ -43,11 +43,21 @@ TRAIN = [f"synthetic/{i:06d}" for i in range(6)]
 def _rewrite(exported: Path, out: Path, noise: dict[str, Any], priors: NDArray[np.float64] | None = None) -> Path:
     """``exported`` written again with another noise record (and priors drawn by it)."""
     s = read_sample_set(exported)
-    samples = s.samples if priors is None else [
-        type(x)(x.frame, priors[i], x.split, x.store) for i, x in enumerate(s.samples)]
-    return write_sample_set(out, samples, stores={k: str(v) for k, v in s.stores.items()}, noise=noise,
-                            crop_size_m=s.crop_size_m, search_radius_m=BOUND_M, search_yaw_deg=BOUND_DEG,
-                            data_root=s.data_root)
+    samples = (
+        s.samples
+        if priors is None
+        else [type(x)(x.frame, priors[i], x.split, x.store) for i, x in enumerate(s.samples)]
+    )
+    return write_sample_set(
+        out,
+        samples,
+        stores={k: str(v) for k, v in s.stores.items()},
+        noise=noise,
+        crop_size_m=s.crop_size_m,
+        search_radius_m=BOUND_M,
+        search_yaw_deg=BOUND_DEG,
+        data_root=s.data_root,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -59,13 +69,17 @@ def sets(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     exported = export_sample_set(world, root / "exported", {"train": range(6), "val": range(6, 8)})
     frames = [x.frame for x in read_sample_set(exported).samples]
     out = {}
-    for name, params in (("fine", {"max_translation_m": BOUND_M, "max_yaw_deg": BOUND_DEG}),
-                         ("drift", {"max_translation_m": BOUND_M, "max_yaw_deg": BOUND_DEG, "bias_sigma_m": 2.0})):
+    for name, params in (
+        ("fine", {"max_translation_m": BOUND_M, "max_yaw_deg": BOUND_DEG}),
+        ("drift", {"max_translation_m": BOUND_M, "max_yaw_deg": BOUND_DEG, "bias_sigma_m": 2.0}),
+    ):
         model = get_noise_model(name, params)
-        out[name] = _rewrite(exported, root / name, {"name": name, "seed": 0, "params": model.params()},
-                             model.draw(frames, 0))
-    out["recorded"] = _rewrite(exported, root / "recorded", {"name": "recorded", "seed": None,
-                                                             "params": {"table": "frames.csv"}})
+        out[name] = _rewrite(
+            exported, root / name, {"name": name, "seed": 0, "params": model.params()}, model.draw(frames, 0)
+        )
+    out["recorded"] = _rewrite(
+        exported, root / "recorded", {"name": "recorded", "seed": None, "params": {"table": "frames.csv"}}
+    )
     return out
 
 
@@ -97,8 +111,9 @@ def test_epochs_draw_different_priors_reproducibly_inside_the_bounds(sets: dict[
         for i, it in enumerate(items):  # the crop and the ground truth in it are the fresh prior's
             again = ds.item(i, prior_pose=priors[i])
             assert torch.equal(it["map"], again["map"]) and torch.equal(it["gt_pose_in_crop"], again["gt_pose_in_crop"])
-            np.testing.assert_allclose(it["gt_pose_in_crop"].numpy(), relative(priors[i], ds.samples[i].frame.pose),
-                                       atol=1e-5)
+            np.testing.assert_allclose(
+                it["gt_pose_in_crop"].numpy(), relative(priors[i], ds.samples[i].frame.pose), atol=1e-5
+            )
         by_epoch.append(priors)
     assert np.all(np.any(by_epoch[0] != by_epoch[1], axis=1))  # every item moves between epochs
     assert np.all(np.any(by_epoch[0] != stored(ds), axis=1))  # and is not the stored prior
@@ -134,9 +149,12 @@ def test_a_noise_model_beyond_the_search_region_or_unknown_is_not_redrawn() -> N
     assert recorded_noise_model(fine, 2.0, 2.0)[0] is not None
     model, why = recorded_noise_model(fine, 1.5, 2.0)
     assert model is None and "beyond the set's search region" in why
-    for record, says in (({"name": "uniform", "seed": 0, "params": {}}, "'uniform' is not one of"),
-                         ({"name": "fixed", "seed": None, "params": {}}, "fixed"), (None, "no noise model"),
-                         ({"name": "fine", "seed": 0, "params": {"sigma_m": 1.0}}, "cannot be read")):
+    for record, says in (
+        ({"name": "uniform", "seed": 0, "params": {}}, "'uniform' is not one of"),
+        ({"name": "fixed", "seed": None, "params": {}}, "fixed"),
+        (None, "no noise model"),
+        ({"name": "fine", "seed": 0, "params": {"sigma_m": 1.0}}, "cannot be read"),
+    ):
         model, why = recorded_noise_model(record, 30.0, 30.0)
         assert model is None and says in why, why
 
@@ -144,8 +162,9 @@ def test_a_noise_model_beyond_the_search_region_or_unknown_is_not_redrawn() -> N
 # --- (b) validation / test keep the stored priors; recorded sets too ----------------------------
 
 
-def test_sets_without_a_noise_model_keep_the_stored_priors_saying_so_once(sets: dict[str, Path],
-                                                                       caplog: pytest.LogCaptureFixture) -> None:
+def test_sets_without_a_noise_model_keep_the_stored_priors_saying_so_once(
+    sets: dict[str, Path], caplog: pytest.LogCaptureFixture
+) -> None:
     ds = open_set(sets["recorded"])
     with caplog.at_level(logging.INFO, logger="uvilar.engine"):
         assert fresh_priors_on(ds, True, seed=0) is False
@@ -173,7 +192,7 @@ def test_fresh_priors_false_gives_the_stored_items(sets: dict[str, Path]) -> Non
         a, b = ds[i], plain[i]
         assert a.keys() == b.keys()
         for k, v in a.items():
-            assert (torch.equal(v, b[k]) if isinstance(v, torch.Tensor) else v == b[k]), k
+            assert torch.equal(v, b[k]) if isinstance(v, torch.Tensor) else v == b[k], k
     np.testing.assert_array_equal(np.stack([ds.prior_at(i) for i in range(len(ds))]), stored(ds))
 
 
@@ -187,8 +206,12 @@ def test_the_config_key_is_parsed_overridden_recorded_and_listed(tiny_run: dict[
     with pytest.raises(UvilarError, match=r"\['fresh_prior'\]; valid keys: .*fresh_priors"):  # a run file's too
         RunConfig.from_dict({**tiny_run, "data": {**tiny_run["data"], "fresh_prior": False}})
     # a run from before the key trained on the stored priors: resuming it with them on is a change
-    state = {"model_name": run.model_name, "model_config": run.model_config, "train_config": run.train.to_dict(),
-             "data_config": {k: v for k, v in run.data.to_dict().items() if k != "fresh_priors"}}
+    state = {
+        "model_name": run.model_name,
+        "model_config": run.model_config,
+        "train_config": run.train.to_dict(),
+        "data_config": {k: v for k, v in run.data.to_dict().items() if k != "fresh_priors"},
+    }
     assert resume_changes(state, run, run.model_config, None) == ["data.fresh_priors: False → True"]
     assert resume_changes(state, off, off.model_config, None) == []
 
@@ -201,12 +224,19 @@ def test_loader_workers_draw_the_epochs_priors(sets: dict[str, Path], persistent
     ds = open_set(sets["fine"])
     ds.set_fresh_priors(True, seed=5)
     sampler = EpochSampler(len(ds), seed=5)
-    loader = DataLoader(EpochItems(ds), batch_size=2, sampler=EpochKeys(sampler), collate_fn=collate,
-                        num_workers=1, persistent_workers=persistent)
+    loader = DataLoader(
+        EpochItems(ds),
+        batch_size=2,
+        sampler=EpochKeys(sampler),
+        collate_fn=collate,
+        num_workers=1,
+        persistent_workers=persistent,
+    )
     for epoch in (0, 1, 2):  # the main process's copy is never told the epoch: the keys carry it
         sampler.epoch = epoch
-        got = {fid: p for batch in loader for fid, p in zip(batch["frame_id"], batch["prior_pose"].numpy(),
-                                                              strict=True)}
+        got = {
+            fid: p for batch in loader for fid, p in zip(batch["frame_id"], batch["prior_pose"].numpy(), strict=True)
+        }
         expected = {s.frame.frame_id: ds.prior_at(i, epoch) for i, s in enumerate(ds.samples)}
         assert got.keys() == expected.keys()
         for fid, p in got.items():
@@ -246,7 +276,8 @@ class Recording:
 
 
 def test_training_draws_fresh_priors_and_resumes_bit_exactly_across_an_epoch(
-        sets: dict[str, Path], tmp_path: Path, run_config: Callable[..., RunConfig]) -> None:
+    sets: dict[str, Path], tmp_path: Path, run_config: Callable[..., RunConfig]
+) -> None:
     cfg = run_config(epochs=2, seed=4)  # 6 frames, batch 2 → 3 steps per epoch
     val = open_set(sets["fine"], "val")
     straight = Recording()
@@ -288,8 +319,12 @@ def test_training_draws_fresh_priors_and_resumes_bit_exactly_across_an_epoch(
 
     # data.fresh_priors: false trains on the stored priors (and so learns other weights)
     fixed = Recording()
-    off = RunConfig(cfg.model_name, cfg.model_config, cfg.train, type(cfg.data).from_dict(
-        {**cfg.data.to_dict(), "fresh_priors": False}))
+    off = RunConfig(
+        cfg.model_name,
+        cfg.model_config,
+        cfg.train,
+        type(cfg.data).from_dict({**cfg.data.to_dict(), "fresh_priors": False}),
+    )
     last_c = train(off, open_set(sets["fine"]), tmp_path / "c", fixed, quiet=True)
     for b in fixed.batches:
         for fid, p in b.items():

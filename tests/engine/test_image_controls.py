@@ -92,14 +92,46 @@ def test_real_is_the_default_and_unchanged(tiny_yaml: Path, tmp_path: Path, caps
         ImageControlDataset(base, "black")
 
     run = tmp_path / "run"
-    assert main(["train", "--data", "synthetic:2", "--config", str(tiny_yaml), "--out", str(run),
-                 "--max-steps", "1", "--no-val", "-q"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--data",
+                "synthetic:2",
+                "--config",
+                str(tiny_yaml),
+                "--out",
+                str(run),
+                "--max-steps",
+                "1",
+                "--no-val",
+                "-q",
+            ]
+        )
+        == 0
+    )
     ckpt = str(run / "checkpoints" / "last.pt")
 
     def evaluate(name: str, *extra: str) -> tuple[dict[str, Any], list[dict[str, Any]]]:
         pred = tmp_path / name
-        assert main(["evaluate", "--checkpoint", ckpt, "--data", "synthetic:3", "--split", "val", "--out", str(pred),
-                     "-q", *extra]) == 0
+        assert (
+            main(
+                [
+                    "evaluate",
+                    "--checkpoint",
+                    ckpt,
+                    "--data",
+                    "synthetic:3",
+                    "--split",
+                    "val",
+                    "--out",
+                    str(pred),
+                    "-q",
+                    *extra,
+                ]
+            )
+            == 0
+        )
         rows = [json.loads(x) for x in (pred / "predictions.jsonl").read_text().splitlines()]
         return json.loads((pred / "evaluation.json").read_text()), rows
 

@@ -19,13 +19,22 @@ from uvilar.errors import UsageError, UvilarError
 
 
 def test_set_types_values_by_the_config_fields(run_config: Callable[..., RunConfig]) -> None:
-    run = apply_overrides(run_config(), [
-        "train.lr=1e-4",  # YAML reads 1e-4 as a string: the float field takes it
-        "train.epochs=3", "train.amp=false", "train.max_steps=null", "train.step_epochs=[2, 4]",
-        "train.train_split=2019",  # a str field keeps the text
-        "data.image_size=[64, 128]", "data.map_resolution_m=None", "model.config.dim=24",
-        "model.config.bev_x_range_m=[0, 16]", "model.config.pretrained_backbone=/w/resnet18.pth",
-    ])
+    run = apply_overrides(
+        run_config(),
+        [
+            "train.lr=1e-4",  # YAML reads 1e-4 as a string: the float field takes it
+            "train.epochs=3",
+            "train.amp=false",
+            "train.max_steps=null",
+            "train.step_epochs=[2, 4]",
+            "train.train_split=2019",  # a str field keeps the text
+            "data.image_size=[64, 128]",
+            "data.map_resolution_m=None",
+            "model.config.dim=24",
+            "model.config.bev_x_range_m=[0, 16]",
+            "model.config.pretrained_backbone=/w/resnet18.pth",
+        ],
+    )
     assert run.train.lr == 1e-4 and isinstance(run.train.lr, float)
     assert run.train.epochs == 3 and run.train.amp is False and run.train.max_steps is None
     assert run.train.step_epochs == (2, 4) and run.train.train_split == "2019"
@@ -35,8 +44,7 @@ def test_set_types_values_by_the_config_fields(run_config: Callable[..., RunConf
     assert run.model_config["backbone_width"] == 8  # untouched keys stay
 
 
-def test_set_refuses_unknown_keys_listing_the_valid_ones_and_bad_values(
-        run_config: Callable[..., RunConfig]) -> None:
+def test_set_refuses_unknown_keys_listing_the_valid_ones_and_bad_values(run_config: Callable[..., RunConfig]) -> None:
     with pytest.raises(UsageError, match=r"unknown train key 'lrr'; valid: amp, batch_size, .*lr, "):
         apply_overrides(run_config(), ["train.lrr=1"])
     with pytest.raises(UsageError, match=r"unknown model.config key 'dimm'; valid: .*\bdim\b"):
@@ -62,8 +70,10 @@ def test_inference_overrides_take_model_config_keys_only() -> None:
 
 def test_config_changes_name_dotted_keys_old_and_new() -> None:
     old = {"model": {"name": "uvilar", "config": {"dim": 16, "bins": [1, 2]}}, "train": {"lr": 1e-3, "seed": 0}}
-    new = {"model": {"name": "uvilar", "config": {"dim": 32, "bins": (1, 2)}}, "train": {"lr": 1e-3, "seed": 0,
-                                                                                        "num_workers": 4}}
+    new = {
+        "model": {"name": "uvilar", "config": {"dim": 32, "bins": (1, 2)}},
+        "train": {"lr": 1e-3, "seed": 0, "num_workers": 4},
+    }
     assert config_changes(old, new) == ["model.config.dim: 16 → 32", "train.num_workers: (unset) → 4"]
     assert config_changes(old, new, ignore=("train.num_workers",)) == ["model.config.dim: 16 → 32"]
 

@@ -37,8 +37,7 @@ def rows(run: Path, kind: str) -> list[dict[str, Any]]:
     return [r for r in map(json.loads, lines) if r["kind"] == kind]
 
 
-def test_every_step_is_logged_once_across_a_resume(tmp_path: Path, run_config: Callable[...,
-                                                   RunConfig]) -> None:
+def test_every_step_is_logged_once_across_a_resume(tmp_path: Path, run_config: Callable[..., RunConfig]) -> None:
     cfg = run_config(max_steps=5)  # 6 samples, batch 2: 3 steps per epoch
     run = tmp_path / "run"
     train(cfg, dataset(), run, collate, quiet=True, stop_at_step=2)
@@ -56,15 +55,21 @@ def test_every_step_is_logged_once_across_a_resume(tmp_path: Path, run_config: C
     assert [r["step"] for r in rows(run, "step")] == [1, 2, 3, 4, 5]
 
 
-def test_validation_every_n_steps_and_the_last_k_step_checkpoints(tmp_path: Path,
-                                                                  run_config: Callable[..., RunConfig]) -> None:
+def test_validation_every_n_steps_and_the_last_k_step_checkpoints(
+    tmp_path: Path, run_config: Callable[..., RunConfig]
+) -> None:
     cfg = run_config(epochs=1, val_every_steps=2, val_per_epoch=False, keep_last_k=2, checkpoint_every_steps=1)
     run = tmp_path / "run"
     train(cfg, dataset(), run, collate, val_set=dataset(2, seed=1), quiet=True)  # 3 steps
     assert [(r["step"], r["val"]["num_frames"]) for r in rows(run, "val")] == [(2, 2)]
     assert [r["val"] for r in rows(run, "epoch")] == [None]  # val_per_epoch false
     assert {p.name for p in (run / "checkpoints").iterdir()} == {
-        "last.pt", "best.pt", "epoch_001.pt", "step_000002.pt", "step_000003.pt"}
+        "last.pt",
+        "best.pt",
+        "epoch_001.pt",
+        "step_000002.pt",
+        "step_000003.pt",
+    }
     best = load_checkpoint(run / "checkpoints" / "best.pt")
     assert best["best_source"] == "validation" and best["step"] == 2
     both = run_config(epochs=1, val_every_steps=3)  # the epoch's end and step 3 coincide: one validation
@@ -72,12 +77,30 @@ def test_validation_every_n_steps_and_the_last_k_step_checkpoints(tmp_path: Path
     assert len(rows(tmp_path / "both", "val")) == 1 and rows(tmp_path / "both", "epoch")[0]["val"]["num_frames"] == 2
 
 
-def test_tensorboard_without_the_package_is_one_line_naming_the_extra(monkeypatch: pytest.MonkeyPatch,
-                                                                      tiny_yaml: Path, tmp_path: Path,
-                                                                      capsys: pytest.CaptureFixture[str]) -> None:
+def test_tensorboard_without_the_package_is_one_line_naming_the_extra(
+    monkeypatch: pytest.MonkeyPatch, tiny_yaml: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     monkeypatch.setitem(sys.modules, "tensorboard", None)  # as if not installed
-    assert main(["train", "--data", "synthetic:2", "--config", str(tiny_yaml), "--out", str(tmp_path / "run"),
-                 "--max-steps", "1", "--no-val", "--logger", "tensorboard", "-q"]) == 1
+    assert (
+        main(
+            [
+                "train",
+                "--data",
+                "synthetic:2",
+                "--config",
+                str(tiny_yaml),
+                "--out",
+                str(tmp_path / "run"),
+                "--max-steps",
+                "1",
+                "--no-val",
+                "--logger",
+                "tensorboard",
+                "-q",
+            ]
+        )
+        == 1
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "pip install 'uvilar[tensorboard]'" in err[0]
     assert not (tmp_path / "run").exists()  # refused before anything was written
@@ -113,9 +136,33 @@ def test_ddp_validates_a_shard_per_rank_with_the_metrics_of_one_process(tmp_path
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     run = tmp_path / "run"
     out = subprocess.run(
-        [str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "uvilar.cli.main", "train", "--data", "synthetic:4",
-         "--config", str(tiny_yaml), "--out", str(run), "--epochs", "1", "--batch-size", "1", "-q"],
-        cwd=Path(__file__).resolve().parents[2], env=env, capture_output=True, text=True, timeout=300, check=False)
+        [
+            str(torchrun),
+            "--standalone",
+            "--nproc_per_node",
+            "2",
+            "-m",
+            "uvilar.cli.main",
+            "train",
+            "--data",
+            "synthetic:4",
+            "--config",
+            str(tiny_yaml),
+            "--out",
+            str(run),
+            "--epochs",
+            "1",
+            "--batch-size",
+            "1",
+            "-q",
+        ],
+        cwd=Path(__file__).resolve().parents[2],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     logged = rows(run, "epoch")[0]["val"]
     model, ckpt = model_from_checkpoint(run / "checkpoints" / "last.pt")  # the weights validated at the epoch's end
@@ -145,8 +192,9 @@ def test_the_cuda_random_state_is_saved_and_restored(monkeypatch: pytest.MonkeyP
     assert len(calls) == 1 and torch.equal(calls[0][0], fake[1]) and calls[0][1] == torch.device("cuda:1")
 
 
-def test_a_checkpoint_with_a_cuda_random_state_resumes_on_cpu(tmp_path: Path,
-                                                              run_config: Callable[..., RunConfig]) -> None:
+def test_a_checkpoint_with_a_cuda_random_state_resumes_on_cpu(
+    tmp_path: Path, run_config: Callable[..., RunConfig]
+) -> None:
     cfg = run_config(max_steps=2)
     last = train(cfg, dataset(4), tmp_path / "run", collate, quiet=True, stop_at_step=1)
     ckpt = load_checkpoint(last)
@@ -156,8 +204,7 @@ def test_a_checkpoint_with_a_cuda_random_state_resumes_on_cpu(tmp_path: Path,
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
-def test_resume_on_cuda_matches_an_uninterrupted_run(tmp_path: Path, run_config: Callable[...,
-                                                     RunConfig]) -> None:
+def test_resume_on_cuda_matches_an_uninterrupted_run(tmp_path: Path, run_config: Callable[..., RunConfig]) -> None:
     cfg = run_config(max_steps=4, amp=False)
     straight = load_checkpoint(train(cfg, dataset(), tmp_path / "a", collate, device="cuda", quiet=True))
     train(cfg, dataset(), tmp_path / "b", collate, device="cuda", quiet=True, stop_at_step=2)

@@ -39,8 +39,9 @@ class InterruptAt(torch.utils.data.Dataset[dict[str, Any]]):
         return self.base[i]
 
 
-def test_checkpoints_load_weights_only_and_reproduce_outputs(tmp_path: Path,
-                                                             run_config: Callable[..., RunConfig]) -> None:
+def test_checkpoints_load_weights_only_and_reproduce_outputs(
+    tmp_path: Path, run_config: Callable[..., RunConfig]
+) -> None:
     data = dataset(4)
     last = train(run_config(max_steps=2), data, tmp_path / "run", collate, quiet=True)
     raw = torch.load(last, map_location="cpu", weights_only=True)  # no pickled classes inside
@@ -57,11 +58,14 @@ def test_checkpoints_load_weights_only_and_reproduce_outputs(tmp_path: Path,
     assert load_run_config(tmp_path / "run" / "config.yaml").model_config == raw["model_config"]
 
 
-def test_resume_after_an_interruption_matches_an_uninterrupted_run(tmp_path: Path,
-                                                                   run_config: Callable[..., RunConfig]) -> None:
+def test_resume_after_an_interruption_matches_an_uninterrupted_run(
+    tmp_path: Path, run_config: Callable[..., RunConfig]
+) -> None:
     cfg = run_config(epochs=2)  # 6 samples, batch 2 → 3 steps per epoch, 6 in all
     straight = train(cfg, dataset(), tmp_path / "a", collate, quiet=True)
-    with pytest.raises(KeyboardInterrupt):  # Ctrl-C while loading the 2nd batch of epoch 2 (call 1 is the probe of fill_from_data)
+    with pytest.raises(
+        KeyboardInterrupt
+    ):  # Ctrl-C while loading the 2nd batch of epoch 2 (call 1 is the probe of fill_from_data)
         train(cfg, InterruptAt(dataset(), at=10), tmp_path / "b", collate, quiet=True)
     stopped = load_checkpoint(tmp_path / "b" / "checkpoints" / "last.pt")
     assert (stopped["epoch"], stopped["batch_in_epoch"], stopped["step"]) == (1, 1, 4)
@@ -83,8 +87,9 @@ def assert_same_state(a: dict[str, Any], b: dict[str, Any]) -> None:
             assert torch.equal(b["optimizer"]["state"][i][k], v), (i, k)
 
 
-def test_ctrl_c_in_the_middle_of_a_step_resumes_exactly(tmp_path: Path,
-                                                        monkeypatch: pytest.MonkeyPatch, run_config: Callable[..., RunConfig]) -> None:
+def test_ctrl_c_in_the_middle_of_a_step_resumes_exactly(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, run_config: Callable[..., RunConfig]
+) -> None:
     """Ctrl-C after a step's forward pass (BatchNorm statistics updated, random numbers drawn) and
     before its update: last.pt holds the last finished step, and the resumed run ends bit for bit
     where the uninterrupted one does."""
@@ -127,8 +132,9 @@ def python_sigint_handler() -> Iterator[None]:
 
 
 @pytest.mark.usefixtures("python_sigint_handler")
-def test_ctrl_c_during_the_optimizer_update_lets_it_finish(tmp_path: Path,
-                                                           monkeypatch: pytest.MonkeyPatch, run_config: Callable[..., RunConfig]) -> None:
+def test_ctrl_c_during_the_optimizer_update_lets_it_finish(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, run_config: Callable[..., RunConfig]
+) -> None:
     """SIGINT while the optimizer updates the weights: the update finishes, last.pt holds that step,
     and the resumed run is the uninterrupted one."""
     import os
@@ -157,12 +163,14 @@ def test_ctrl_c_during_the_optimizer_update_lets_it_finish(tmp_path: Path,
         train(cfg, dataset(), tmp_path / "b", collate, quiet=True)
     assert load_checkpoint(tmp_path / "b" / "checkpoints" / "last.pt")["step"] == 4
     monkeypatch.setattr(train_module, "_optimizer", make)
-    assert_same_state(load_checkpoint(straight), load_checkpoint(train(cfg, dataset(), tmp_path / "b", collate,
-                                                                       quiet=True)))
+    assert_same_state(
+        load_checkpoint(straight), load_checkpoint(train(cfg, dataset(), tmp_path / "b", collate, quiet=True))
+    )
 
 
-def test_training_in_chunks_with_stop_at_step_matches_one_run(tmp_path: Path,
-                                                              run_config: Callable[..., RunConfig]) -> None:
+def test_training_in_chunks_with_stop_at_step_matches_one_run(
+    tmp_path: Path, run_config: Callable[..., RunConfig]
+) -> None:
     cfg = run_config(max_steps=5, lr_schedule="cosine")  # 6 samples, batch 2: the pause at 2 is mid-epoch
     straight = train(cfg, dataset(), tmp_path / "a", collate, quiet=True)
     for stop in (2, 4, 5):  # a growing pause point, as the accuracy benchmark's learning curves train
@@ -174,8 +182,7 @@ def test_training_in_chunks_with_stop_at_step_matches_one_run(tmp_path: Path,
     assert sb["scheduler"]["last_epoch"] == sa["scheduler"]["last_epoch"] == 5
 
 
-def test_epochs_are_validated_logged_and_plotted(tmp_path: Path, run_config: Callable[...,
-                                                 RunConfig]) -> None:
+def test_epochs_are_validated_logged_and_plotted(tmp_path: Path, run_config: Callable[..., RunConfig]) -> None:
     train(run_config(epochs=2), dataset(4), tmp_path / "run", collate, val_set=dataset(2, seed=1), quiet=True)
     rows = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     rows = [r for r in rows if r["kind"] == "epoch"]
@@ -185,11 +192,16 @@ def test_epochs_are_validated_logged_and_plotted(tmp_path: Path, run_config: Cal
         assert {"total", "pu", "ga", "la", "hist", "coarse", "fine"} <= set(r["train"])
     assert (tmp_path / "run" / "metrics.png").stat().st_size > 1000
     assert {p.name for p in (tmp_path / "run" / "checkpoints").iterdir()} == {
-        "last.pt", "best.pt", "epoch_001.pt", "epoch_002.pt"}
+        "last.pt",
+        "best.pt",
+        "epoch_001.pt",
+        "epoch_002.pt",
+    }
 
 
-def test_resuming_another_model_is_refused(tmp_path: Path, run_config: Callable[..., RunConfig],
-                                           tiny_run: dict[str, Any]) -> None:
+def test_resuming_another_model_is_refused(
+    tmp_path: Path, run_config: Callable[..., RunConfig], tiny_run: dict[str, Any]
+) -> None:
     train(run_config(max_steps=1), dataset(2), tmp_path / "run", collate, quiet=True)
     other = RunConfig.from_dict({**tiny_run, "model": {"name": "template-matching", "config": {}}})
     with pytest.raises(UvilarError, match="is a 'uvilar' run"):
@@ -212,10 +224,34 @@ def test_ddp_under_torchrun_shards_the_data(tmp_path: Path, tiny_yaml: Path) -> 
     torchrun = Path(sys.executable).with_name("torchrun")
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     out = subprocess.run(
-        [str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "uvilar.cli.main", "train", "--data", "synthetic:4",
-         "--config", str(tiny_yaml), "--out", str(tmp_path / "run"), "--epochs", "1", "--batch-size", "1",
-         "--no-val", "-q"],
-        cwd=Path(__file__).resolve().parents[2], env=env, capture_output=True, text=True, timeout=300, check=False)
+        [
+            str(torchrun),
+            "--standalone",
+            "--nproc_per_node",
+            "2",
+            "-m",
+            "uvilar.cli.main",
+            "train",
+            "--data",
+            "synthetic:4",
+            "--config",
+            str(tiny_yaml),
+            "--out",
+            str(tmp_path / "run"),
+            "--epochs",
+            "1",
+            "--batch-size",
+            "1",
+            "--no-val",
+            "-q",
+        ],
+        cwd=Path(__file__).resolve().parents[2],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     log = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     log = [r for r in log if r["kind"] == "epoch"]

@@ -24,16 +24,26 @@ def test_opacity_full_scale_and_channel_axis() -> None:
     cov = np.full((1, 2, 2), 0.5, np.float32)
     img = blend_classes(cov, [(0.0, 0.0, 0.0)], (1.0, 1.0, 1.0), full=1.0, opacity=0.8, dtype=np.float64)
     np.testing.assert_allclose(img, 0.6)  # white under black at alpha 0.5 × 0.8
-    last = blend_classes(np.moveaxis(cov, 0, -1), [(0.0, 0.0, 0.0)], (1.0, 1.0, 1.0), full=1.0, opacity=0.8,
-                         channel_axis=-1, dtype=np.float64)
+    last = blend_classes(
+        np.moveaxis(cov, 0, -1),
+        [(0.0, 0.0, 0.0)],
+        (1.0, 1.0, 1.0),
+        full=1.0,
+        opacity=0.8,
+        channel_axis=-1,
+        dtype=np.float64,
+    )
     np.testing.assert_array_equal(img, last)
     over = blend_classes(np.full((1, 1, 1), 3.0), [(0.0, 0.0, 0.0)], (1.0, 1.0, 1.0), full=1.0)
     np.testing.assert_allclose(over, 0.0)  # coverage above full is clipped to full
 
 
 def test_areas_go_under_lines_under_points_and_bad_colours_name_the_class() -> None:
-    classes = [ClassInfo("poi", "point", color="#000000"), ClassInfo("road", "line", color="#808080"),
-               ClassInfo("park", "area", color="#00ff00")]
+    classes = [
+        ClassInfo("poi", "point", color="#000000"),
+        ClassInfo("road", "line", color="#808080"),
+        ClassInfo("park", "area", color="#00ff00"),
+    ]
     assert layer_order(classes) == [2, 1, 0]
     np.testing.assert_array_equal(class_colours(classes), [(0, 0, 0), (128, 128, 128), (0, 255, 0)])
     with pytest.raises(UvilarError, match=r"store s: class 'bad': colour 'red' is not #RRGGBB"):

@@ -19,9 +19,17 @@ from uvilar.maps.lock import LockedError, Owner
 def _write(folder: Path, pid: int, host: str | None = None, started_unix: float | None = None) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     now = time.time() if started_unix is None else started_unix
-    (folder / lock.LOCK_NAME).write_text(json.dumps({
-        "pid": pid, "host": host or socket.gethostname(), "started": "then", "started_unix": now,
-        "command": "uvilar maps build x"}))
+    (folder / lock.LOCK_NAME).write_text(
+        json.dumps(
+            {
+                "pid": pid,
+                "host": host or socket.gethostname(),
+                "started": "then",
+                "started_unix": now,
+                "command": "uvilar maps build x",
+            }
+        )
+    )
 
 
 def _dead_pid() -> int:

@@ -152,8 +152,9 @@ def test_interrupted_build_resumes(scene: Path, tmp_path: Path, monkeypatch: pyt
     store = open_store(out)
     assert store.grid == reference.grid
     g = store.grid
-    np.testing.assert_array_equal(store.read(0, 0, g.height_px, g.width_px),
-                                  reference.read(0, 0, g.height_px, g.width_px))
+    np.testing.assert_array_equal(
+        store.read(0, 0, g.height_px, g.width_px), reference.read(0, 0, g.height_px, g.width_px)
+    )
 
 
 def test_workers_give_the_same_store(data_dir: Path, tmp_path: Path) -> None:
@@ -169,16 +170,24 @@ def test_dask_local_cluster_gives_the_same_store(data_dir: Path, tmp_path: Path)
     distributed = pytest.importorskip("distributed")
     src = data_dir / "osm" / "berlin-siegessaeule.osm.gz"
     one = _build(src, tmp_path / "one.zarr", resolution_m=0.5)
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  dashboard_address=None) as cluster:
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
         dask_store = _build(src, tmp_path / "dask.zarr", resolution_m=0.5, scheduler=cluster.scheduler_address)
     g = one.grid
-    np.testing.assert_array_equal(one.read(0, 0, g.height_px, g.width_px),
-                                  dask_store.read(0, 0, g.height_px, g.width_px))
+    np.testing.assert_array_equal(
+        one.read(0, 0, g.height_px, g.width_px), dask_store.read(0, 0, g.height_px, g.width_px)
+    )
 
 
-@pytest.mark.parametrize("name", ["monaco-2016.osm.pbf", "andorra-2019.osm.pbf", "liechtenstein-2022.osm.pbf",
-                                  "berlin-siegessaeule.osm.gz", "north-bayreuth.osm.gz"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "monaco-2016.osm.pbf",
+        "andorra-2019.osm.pbf",
+        "liechtenstein-2022.osm.pbf",
+        "berlin-siegessaeule.osm.gz",
+        "north-bayreuth.osm.gz",
+    ],
+)
 def test_every_shared_extract_builds(name: str, data_dir: Path, tmp_path: Path) -> None:
     path = data_dir / "osm" / name
     src = OsmSource(path)
@@ -194,6 +203,7 @@ def test_every_shared_extract_builds(name: str, data_dir: Path, tmp_path: Path) 
 
 
 # --- bad input ------------------------------------------------------------------------
+
 
 def test_missing_file(tmp_path: Path) -> None:
     with pytest.raises(UvilarError, match="does not exist"):
@@ -266,9 +276,20 @@ def test_taxonomy_from_file_changes_the_channels(scene: Path, tmp_path: Path) ->
     from uvilar.maps.taxonomy import Taxonomy
 
     tax = tmp_path / "t.json"
-    tax.write_text(json.dumps({"name": "roads-only", "classes": [
-        {"name": "drivable", "kind": "line", "rules": [
-            {"geometry": "line", "width_m": 4.0, "tags": {"highway": "*"}}]}]}))
+    tax.write_text(
+        json.dumps(
+            {
+                "name": "roads-only",
+                "classes": [
+                    {
+                        "name": "drivable",
+                        "kind": "line",
+                        "rules": [{"geometry": "line", "width_m": 4.0, "tags": {"highway": "*"}}],
+                    }
+                ],
+            }
+        )
+    )
     out = tmp_path / "s.zarr"
     build_store(OsmSource(scene, taxonomy=Taxonomy.from_file(tax)), out, quiet=True)
     store = open_store(out)
@@ -278,9 +299,14 @@ def test_taxonomy_from_file_changes_the_channels(scene: Path, tmp_path: Path) ->
 
 
 @pytest.mark.parametrize(("blocks_kept", "outcome"), [(1, "refused"), (2, "warned")])
-def test_pbf_cut_at_a_block_boundary_does_not_pass_silently(data_dir: Path, tmp_path: Path, blocks_kept: int,
-                                                            outcome: str, capsys: pytest.CaptureFixture[str],
-                                                            pbf_block_starts: Callable[[bytes], list[int]]) -> None:
+def test_pbf_cut_at_a_block_boundary_does_not_pass_silently(
+    data_dir: Path,
+    tmp_path: Path,
+    blocks_kept: int,
+    outcome: str,
+    capsys: pytest.CaptureFixture[str],
+    pbf_block_starts: Callable[[bytes], list[int]],
+) -> None:
     """Monaco is a header and three data blocks: nodes, ways, relations. Cut after the nodes it
     is refused; cut after the ways it builds, with a warning and its feature count recorded."""
     data = (data_dir / "osm" / "monaco-2016.osm.pbf").read_bytes()

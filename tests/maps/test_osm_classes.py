@@ -109,9 +109,21 @@ def test_wide_road_from_lanes(berlin: TileStore, osm_xml: tuple) -> None:
 
 def test_every_class_of_the_extract_is_drawn(berlin: TileStore) -> None:
     px = berlin.metadata.stats["pixels_per_class"]
-    for name in ("road", "road_centreline", "footway", "cycleway", "crossing", "building",
-                 "building_outline", "parking", "water", "vegetation", "barrier", "tree",
-                 "street_furniture"):
+    for name in (
+        "road",
+        "road_centreline",
+        "footway",
+        "cycleway",
+        "crossing",
+        "building",
+        "building_outline",
+        "parking",
+        "water",
+        "vegetation",
+        "barrier",
+        "tree",
+        "street_furniture",
+    ):
         assert px[name] > 0, name
 
 
@@ -127,12 +139,19 @@ def test_compiled_tag_matcher_gives_what_the_rules_give(data_dir: Path) -> None:
             tags = {t.get("k", ""): t.get("v", "") for t in el.findall("tag")}
             if tags:
                 tag_sets.append(tags)
-    tag_sets += [{"highway": "residential", "width": "7.5 m"}, {"highway": "primary", "lanes": "3"},
-                 {"highway": "service", "lanes": "x", "name": "y"}, {"building": "no"}, {"area": "yes"}]
+    tag_sets += [
+        {"highway": "residential", "width": "7.5 m"},
+        {"highway": "primary", "lanes": "3"},
+        {"highway": "service", "lanes": "x", "name": "y"},
+        {"building": "no"},
+        {"area": "yes"},
+    ]
     for geometry in ("line", "area", "point"):
         matcher = tax.matcher(geometry)
         for _ in range(2):  # the second pass answers from the memo
             for tags in tag_sets:
-                expected = tuple((r.class_index, r.outline_m if geometry == "area" else r.line_width_m(tags))
-                                 for r in tax.match(geometry, tags))
+                expected = tuple(
+                    (r.class_index, r.outline_m if geometry == "area" else r.line_width_m(tags))
+                    for r in tax.match(geometry, tags)
+                )
                 assert matcher(tags) == expected, tags

@@ -27,12 +27,18 @@ NAMES = ["road", "road_centreline_of_a_rather_long_taxonomy_name", "building", "
 def store(tmp_path: Path) -> TileStore:
     rng = np.random.default_rng(0)
     coverage = (rng.random((len(NAMES), 256, 256)) > 0.7).astype(np.uint8) * 255
-    classes = tuple(ClassInfo(n, "area", {}, c) for n, c in zip(NAMES, ["#707070", "#ffffff", "#d08070", "#dd22dd"],
-                                                                  strict=True))
-    meta = StoreMetadata(crs="EPSG:32632", grid=Grid(1000.0, 2000.0, 0.5, 256, 256), classes=classes,
-                         source={"kind": "osm", "path": "/data/city.osm.pbf",
-                                 "attribution": "© OpenStreetMap contributors (ODbL 1.0)"},
-                         builder_version="test", build_time="", options={})
+    classes = tuple(
+        ClassInfo(n, "area", {}, c) for n, c in zip(NAMES, ["#707070", "#ffffff", "#d08070", "#dd22dd"], strict=True)
+    )
+    meta = StoreMetadata(
+        crs="EPSG:32632",
+        grid=Grid(1000.0, 2000.0, 0.5, 256, 256),
+        classes=classes,
+        source={"kind": "osm", "path": "/data/city.osm.pbf", "attribution": "© OpenStreetMap contributors (ODbL 1.0)"},
+        builder_version="test",
+        build_time="",
+        options={},
+    )
     return write_store(tmp_path / "s.zarr", coverage, meta)
 
 

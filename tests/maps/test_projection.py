@@ -5,11 +5,14 @@ from uvilar.errors import UvilarError
 from uvilar.maps.projection import Projector
 
 
-@pytest.mark.parametrize("box", [
-    (7.349, 43.71, 7.491, 43.77),  # Monaco
-    (9.471, 47.047, 9.636, 47.271),  # Liechtenstein
-    (1.41, 42.43, 1.79, 42.66),  # Andorra
-])
+@pytest.mark.parametrize(
+    "box",
+    [
+        (7.349, 43.71, 7.491, 43.77),  # Monaco
+        (9.471, 47.047, 9.636, 47.271),  # Liechtenstein
+        (1.41, 42.43, 1.79, 42.66),  # Andorra
+    ],
+)
 def test_local_tmerc_round_trip_under_1cm(box: tuple[float, float, float, float]) -> None:
     p = Projector.for_bounds(*box)
     rng = np.random.default_rng(0)

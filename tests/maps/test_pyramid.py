@@ -25,8 +25,7 @@ def _poses(store: TileStore, n: int = 16) -> list[tuple[float, float, float]]:
     rng = np.random.default_rng(1)
     x0, y0, x1, y1 = store.grid.bounds_m
     m = SIZE_M
-    return [(rng.uniform(x0 + m, x1 - m), rng.uniform(y0 + m, y1 - m), rng.uniform(-np.pi, np.pi))
-            for _ in range(n)]
+    return [(rng.uniform(x0 + m, x1 - m), rng.uniform(y0 + m, y1 - m), rng.uniform(-np.pi, np.pi)) for _ in range(n)]
 
 
 def _relative_differences(store: TileStore, resolution_m: float, **crop_kwargs: object) -> dict[str, float]:
@@ -39,8 +38,9 @@ def _relative_differences(store: TileStore, resolution_m: float, **crop_kwargs: 
         fine = store.crop(x, y, yaw, SIZE_M, channels_last=True).astype(np.float32)
         n = fine.shape[0] // f
         ref = cv2.resize(fine, (n, n), interpolation=cv2.INTER_AREA).reshape(n, n, -1)
-        crop = store.crop(x, y, yaw, SIZE_M, resolution_m=resolution_m, channels_last=True,
-                          **crop_kwargs).astype(np.float32)  # type: ignore[arg-type]
+        crop = store.crop(x, y, yaw, SIZE_M, resolution_m=resolution_m, channels_last=True, **crop_kwargs).astype(
+            np.float32
+        )  # type: ignore[arg-type]
         diff += np.abs(crop - ref).reshape(-1, store.num_classes).mean(axis=0)
         mass += ref.reshape(-1, store.num_classes).mean(axis=0)
     return {name: float(diff[k] / mass[k]) for k, name in enumerate(store.class_names) if mass[k] > 0.01}
@@ -51,7 +51,11 @@ def test_build_writes_levels_and_info_lists_them(berlin_store: TileStore) -> Non
     assert berlin_store.level_factors == (1, 2, 4, 8)
     info = store_info(berlin_store)
     assert [(lv["factor"], lv["resolution_m"], lv["size_px"]) for lv in info["levels"]] == [
-        (1, 0.25, [4096, 4096]), (2, 0.5, [2048, 2048]), (4, 1.0, [1024, 1024]), (8, 2.0, [512, 512])]
+        (1, 0.25, [4096, 4096]),
+        (2, 0.5, [2048, 2048]),
+        (4, 1.0, [1024, 1024]),
+        (8, 2.0, [512, 512]),
+    ]
     text = format_info(info)
     assert "0.5 m/px (2×, coverage_2x, fast reader)" in text and "1 m/px (4×, coverage_4x" in text
     # every level is the area average of full resolution (here: one 512 m block, 4 ways)
@@ -63,8 +67,9 @@ def test_build_writes_levels_and_info_lists_them(berlin_store: TileStore) -> Non
 
 
 @pytest.mark.parametrize("resolution_m", [0.5, 1.0])
-def test_coarse_crops_are_area_averages_for_every_class(berlin_store: TileStore, resolution_m: float,
-                                                        tmp_path: Path) -> None:
+def test_coarse_crops_are_area_averages_for_every_class(
+    berlin_store: TileStore, resolution_m: float, tmp_path: Path
+) -> None:
     exact = _relative_differences(berlin_store, resolution_m)
     assert len(exact) >= 9  # roads, lines, buildings, points … are all in this map
     assert max(exact.values()) < 0.02, exact
@@ -122,8 +127,9 @@ def test_version_1_stores_open_and_crop_as_before(berlin_store: TileStore, tmp_p
     assert "2 m/px (8×, overview" in format_info(store_info(v1))
     for x, y, yaw in _poses(berlin_store, 3):
         for res in (0.25, 1.0):
-            np.testing.assert_array_equal(v1.crop(x, y, yaw, 50.0, resolution_m=res),
-                                          berlin_store.crop(x, y, yaw, 50.0, resolution_m=res))
+            np.testing.assert_array_equal(
+                v1.crop(x, y, yaw, 50.0, resolution_m=res), berlin_store.crop(x, y, yaw, 50.0, resolution_m=res)
+            )
 
 
 def test_render_reads_the_coarse_levels(berlin_store: TileStore, tmp_path: Path) -> None:
@@ -139,8 +145,9 @@ def test_render_reads_the_coarse_levels(berlin_store: TileStore, tmp_path: Path)
     shutil.rmtree(bare / "coverage" / "c")
     bare_store = open_store(bare)
     for max_px in (512, 1024):
-        np.testing.assert_array_equal(read_downsampled(bare_store, None, max_px)[0],
-                                      read_downsampled(berlin_store, None, max_px)[0])
+        np.testing.assert_array_equal(
+            read_downsampled(bare_store, None, max_px)[0], read_downsampled(berlin_store, None, max_px)[0]
+        )
     out = render_png(bare_store, tmp_path / "map.png", max_px=1024, legend=False)
     assert cv2.imread(str(out)).shape == (1024, 1024, 3)
 
@@ -151,11 +158,13 @@ def test_crops_along_a_drive_equal_crops_from_a_fresh_store(berlin_store: TileSt
     cx, cy = 20.0, -30.0
     for step in range(0, 120, 7):
         x, y, yaw = cx + 0.8 * step, cy + 0.6 * step, 0.6 + 0.01 * step
-        for res, how in ((0.25, "exact"), (1.0, "exact"), (0.5, "level"), (1.0, "box"), (0.5, "box"),
-                         (2.0, "level")):
+        for res, how in ((0.25, "exact"), (1.0, "exact"), (0.5, "level"), (1.0, "box"), (0.5, "box"), (2.0, "level")):
             fresh = open_store(berlin_store.path, cache_mb=16)
-            np.testing.assert_array_equal(drive.crop(x, y, yaw, 90.0, resolution_m=res, sampling=how),
-                                          fresh.crop(x, y, yaw, 90.0, resolution_m=res, sampling=how))
+            np.testing.assert_array_equal(
+                drive.crop(x, y, yaw, 90.0, resolution_m=res, sampling=how),
+                fresh.crop(x, y, yaw, 90.0, resolution_m=res, sampling=how),
+            )
             np.testing.assert_array_equal(
                 drive.crop(x, y, yaw, 90.0, resolution_m=res, sampling=how, channels_last=True),
-                fresh.crop(x, y, yaw, 90.0, resolution_m=res, sampling=how).transpose(1, 2, 0))
+                fresh.crop(x, y, yaw, 90.0, resolution_m=res, sampling=how).transpose(1, 2, 0),
+            )

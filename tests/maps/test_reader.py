@@ -51,14 +51,28 @@ def _rewrite(store: TileStore, out: Path, layout: str) -> TileStore:
         c = data.shape[0]
         if layout == "sharded-gzip-index-first":
             shard = (c, 2048 // f, 2048 // f)  # the store's shard shape: only the codecs differ
-            arr = group.create_array(name, shape=data.shape, dtype="uint8", chunks=shard, compressors=None,
-                                     serializer=ShardingCodec(chunk_shape=(1, min(512, shard[1]),
-                                                                           min(512, shard[2])),
-                                                              codecs=[BytesCodec(), GzipCodec(level=1)],
-                                                              index_location="start"), fill_value=0)
+            arr = group.create_array(
+                name,
+                shape=data.shape,
+                dtype="uint8",
+                chunks=shard,
+                compressors=None,
+                serializer=ShardingCodec(
+                    chunk_shape=(1, min(512, shard[1]), min(512, shard[2])),
+                    codecs=[BytesCodec(), GzipCodec(level=1)],
+                    index_location="start",
+                ),
+                fill_value=0,
+            )
         else:  # plain chunks of the shards' shape, blosc
-            arr = group.create_array(name, shape=data.shape, dtype="uint8", chunks=(c, 2048 // f, 2048 // f),
-                                     compressors=BloscCodec(cname="lz4"), fill_value=0)
+            arr = group.create_array(
+                name,
+                shape=data.shape,
+                dtype="uint8",
+                chunks=(c, 2048 // f, 2048 // f),
+                compressors=BloscCodec(cname="lz4"),
+                fill_value=0,
+            )
         arr[...] = data
     group.attrs.update(src.attrs.asdict())
     return open_store(out)
@@ -75,8 +89,9 @@ def test_store_rewritten_by_zarr_reads_the_same(small: TileStore, tmp_path: Path
     other = _rewrite(small, tmp_path / "other.zarr", layout)
     reasons = [other.reader(f) for f in other.level_factors]
     assert all(r.startswith("zarr (") for r in reasons), reasons
-    assert ("inner codecs ['bytes', 'gzip']" if layout.startswith("sharded") else "not one sharding_indexed") \
-        in reasons[0]
+    assert (
+        "inner codecs ['bytes', 'gzip']" if layout.startswith("sharded") else "not one sharding_indexed"
+    ) in reasons[0]
     cx, cy = _centre(small)
     for a, b in zip(_crops(other, cx, cy), _crops(small, cx, cy), strict=True):
         np.testing.assert_array_equal(a, b)
@@ -143,8 +158,9 @@ def test_file_url_store_reads_like_the_local_one_at_every_level(berlin_store: Ti
     for a, b in zip(_crops(remote, cx, cy), _crops(berlin_store, cx, cy), strict=True):
         np.testing.assert_array_equal(a, b)
     clone = pickle.loads(pickle.dumps(remote))  # as DataLoader workers receive it, still allowed
-    np.testing.assert_array_equal(clone.crop(cx, cy, 1.0, 40.0, resolution_m=0.5),
-                                  berlin_store.crop(cx, cy, 1.0, 40.0, resolution_m=0.5))
+    np.testing.assert_array_equal(
+        clone.crop(cx, cy, 1.0, 40.0, resolution_m=0.5), berlin_store.crop(cx, cy, 1.0, 40.0, resolution_m=0.5)
+    )
 
 
 def test_swapped_index_entries_are_an_error_not_swapped_classes(berlin_store: TileStore, tmp_path: Path) -> None:
@@ -154,12 +170,12 @@ def test_swapped_index_entries_are_an_error_not_swapped_classes(berlin_store: Ti
     c = berlin_store.num_classes
     data = bytearray(shard.read_bytes())
     nbytes = c * 4 * 4 * 16
-    index = np.frombuffer(bytes(data[-(nbytes + 4):-4]), "<u8").reshape(c, 4, 4, 2).copy()
+    index = np.frombuffer(bytes(data[-(nbytes + 4) : -4]), "<u8").reshape(c, 4, 4, 2).copy()
     used = index[..., 0] != np.iinfo(np.uint64).max
     i, j = max(((i, j) for i in (1, 2) for j in (1, 2)), key=lambda ij: used[:, ij[0], ij[1]].sum())
     k1, k2 = np.flatnonzero(used[:, i, j])[:2]
     index[[k1, k2], i, j] = index[[k2, k1], i, j]
-    data[-(nbytes + 4):-4] = index.tobytes()
+    data[-(nbytes + 4) : -4] = index.tobytes()
     shard.write_bytes(bytes(data))
     store = open_store(out)
     with pytest.raises(UvilarError, match=rf"{shard}.*crc32c checksum of its index.*--force"):
@@ -205,8 +221,9 @@ def test_a_store_rechunked_by_zarr_is_not_checked_file_by_file(small: TileStore,
     group = zarr.open_group(str(tmp_path / "re.zarr"), mode="w")
     for f in small.level_factors:
         data = np.asarray(small.level_array(f)[...])
-        arr = group.create_array(small.levels[f].array, shape=data.shape, dtype="uint8",
-                                 chunks=(data.shape[0], 128, 128), fill_value=0)
+        arr = group.create_array(
+            small.levels[f].array, shape=data.shape, dtype="uint8", chunks=(data.shape[0], 128, 128), fill_value=0
+        )
         arr[...] = data
     attrs = src.attrs.asdict()
     attrs["uvilar"]["stats"]["shards"] = [[0, 0], [5, 5]]  # listed, and no file of that name

@@ -85,9 +85,15 @@ def test_crop_rotation_agrees_with_rotating_the_yaw0_crop(berlin: TileStore) -> 
         rotated = berlin.crop(x, y, theta, 100.0, channels_last=True)
         # a crop at yaw θ is the yaw-0 crop rotated by θ clockwise about the centre
         m = cv2.getRotationMatrix2D((199.5, 199.5), -np.degrees(theta), 1.0)
-        expected = np.concatenate([cv2.warpAffine(np.ascontiguousarray(base[..., i : i + 4]), m, (400, 400),
-                                                  flags=cv2.INTER_LINEAR).reshape(400, 400, -1)
-                                   for i in range(0, base.shape[2], 4)], axis=2)
+        expected = np.concatenate(
+            [
+                cv2.warpAffine(
+                    np.ascontiguousarray(base[..., i : i + 4]), m, (400, 400), flags=cv2.INTER_LINEAR
+                ).reshape(400, 400, -1)
+                for i in range(0, base.shape[2], 4)
+            ],
+            axis=2,
+        )
         yy, xx = np.mgrid[:400, :400]
         inner = (yy - 199.5) ** 2 + (xx - 199.5) ** 2 < 190**2
         err = np.abs(rotated.astype(float) - expected.astype(float))[inner]

@@ -12,10 +12,15 @@ from uvilar.model.backbone import ResNet, ResNetFPN, load_resnet_weights
 
 # parameter names and shapes of torchvision.models.resnet18().state_dict() (fc excluded)
 TORCHVISION_RESNET18 = {
-    "conv1.weight": (64, 3, 7, 7), "bn1.running_var": (64,), "layer1.0.conv1.weight": (64, 64, 3, 3),
-    "layer1.1.bn2.bias": (64,), "layer2.0.downsample.0.weight": (128, 64, 1, 1),
-    "layer2.0.downsample.1.running_mean": (128,), "layer3.1.conv2.weight": (256, 256, 3, 3),
-    "layer4.0.conv1.weight": (512, 256, 3, 3), "layer4.1.bn2.num_batches_tracked": (),
+    "conv1.weight": (64, 3, 7, 7),
+    "bn1.running_var": (64,),
+    "layer1.0.conv1.weight": (64, 64, 3, 3),
+    "layer1.1.bn2.bias": (64,),
+    "layer2.0.downsample.0.weight": (128, 64, 1, 1),
+    "layer2.0.downsample.1.running_mean": (128,),
+    "layer3.1.conv2.weight": (256, 256, 3, 3),
+    "layer4.0.conv1.weight": (512, 256, 3, 3),
+    "layer4.1.bn2.num_batches_tracked": (),
 }
 
 

@@ -10,9 +10,19 @@ from uvilar.model.warp import grid_cell_centers, sample_crop, se2_apply
 
 
 def tiny_baseline(**changes: object) -> TemplateMatching:
-    cfg = {"in_channels": 4, "map_resolution_m": 0.5, "backbone_blocks": (1, 1, 1, 1), "backbone_width": 8,
-           "dim": 8, "bev_x_range_m": (0.0, 8.0), "bev_y_range_m": (-4.0, 4.0), "map_width": 8,
-           "num_rotations": 5, "yaw_range_deg": 20.0, **changes}
+    cfg = {
+        "in_channels": 4,
+        "map_resolution_m": 0.5,
+        "backbone_blocks": (1, 1, 1, 1),
+        "backbone_width": 8,
+        "dim": 8,
+        "bev_x_range_m": (0.0, 8.0),
+        "bev_y_range_m": (-4.0, 4.0),
+        "map_width": 8,
+        "num_rotations": 5,
+        "yaw_range_deg": 20.0,
+        **changes,
+    }
     return TemplateMatching(TemplateMatchingConfig.from_dict(cfg))
 
 

@@ -24,18 +24,39 @@ KEYS = Path(__file__).parent / "data" / "state_keys.json"
 # small front ends, written out here rather than taken from the shared tiny fixture: the list
 # must not change when the tests' tiny model does
 FRONT: dict[str, Any] = {
-    "backbone_blocks": (1, 1, 1, 1), "backbone_width": 8, "dim": 16, "bev_x_range_m": (0.0, 12.0),
-    "bev_y_range_m": (-6.0, 6.0), "pillar_heights_m": (0.0, 1.0), "map_width": 8,
+    "backbone_blocks": (1, 1, 1, 1),
+    "backbone_width": 8,
+    "dim": 16,
+    "bev_x_range_m": (0.0, 12.0),
+    "bev_y_range_m": (-6.0, 6.0),
+    "pillar_heights_m": (0.0, 1.0),
+    "map_width": 8,
 }
 MODELS: dict[str, tuple[str, dict[str, Any]]] = {
-    "uvilar": ("uvilar", {**FRONT, "fusion_heads": 2, "la_window_px": 4, "la_points": 8, "la_dim": 8,
-                          "pose_range_m": 4.0, "pose_range_deg": 4.0, "pose_bins_xy": 9, "pose_bins_yaw": 5,
-                          "cand_xy": 5, "cand_yaw": 3, "vote_confidence": True}),
+    "uvilar": (
+        "uvilar",
+        {
+            **FRONT,
+            "fusion_heads": 2,
+            "la_window_px": 4,
+            "la_points": 8,
+            "la_dim": 8,
+            "pose_range_m": 4.0,
+            "pose_range_deg": 4.0,
+            "pose_bins_xy": 9,
+            "pose_bins_yaw": 5,
+            "cand_xy": 5,
+            "cand_yaw": 3,
+            "vote_confidence": True,
+        },
+    ),
     "template-matching": ("template-matching", {**FRONT, "num_rotations": 5}),
 }
 # eqs. 12–14 as written (registration_cost: per_cell, registration_gamma: scene): their own parameters
-MODELS["uvilar-paper-registration"] = ("uvilar", {**MODELS["uvilar"][1], "registration_cost": "per_cell",
-                                                  "registration_gamma": "scene"})
+MODELS["uvilar-paper-registration"] = (
+    "uvilar",
+    {**MODELS["uvilar"][1], "registration_cost": "per_cell", "registration_gamma": "scene"},
+)
 
 
 def state_shapes(name: str) -> dict[str, list[int]]:

@@ -85,8 +85,20 @@ def test_joint_prior_interpolation_is_exact_on_bins_and_linear_between() -> None
     centres = torch.tensor([0.0, 1.0, 2.0, 3.0])
     out = interp_hist(p, centres, torch.tensor([[0.0, 2.0, 2.5, -0.5, 3.5]]))
     torch.testing.assert_close(out, torch.tensor([[0.1, 0.3, 0.35, 0.05, 0.2]]))
-    reg = Registration(4, bins_xy=3, bins_yaw=3, range_m=1.0, range_rad=0.1, hist_sigma_bins=1.0, cand_xy=3,
-                       cand_yaw=3, refine_m=0.5, refine_rad=0.05, use_refinement=True, use_prior=True)
+    reg = Registration(
+        4,
+        bins_xy=3,
+        bins_yaw=3,
+        range_m=1.0,
+        range_rad=0.1,
+        hist_sigma_bins=1.0,
+        cand_xy=3,
+        cand_yaw=3,
+        refine_m=0.5,
+        refine_rad=0.05,
+        use_refinement=True,
+        use_prior=True,
+    )
     px = torch.tensor([[0.2, 0.5, 0.3]])
     cand = reg.candidates(torch.zeros(1, 3))
     prior = reg.joint_prior(px, px, px, cand)
@@ -104,8 +116,12 @@ def test_heteroscedastic_loss_by_hand() -> None:
     torch.testing.assert_close(loss, torch.tensor(math.exp(-0.5) * l1 + 2 * 0.5))
     # the loss is smallest where U = log(|F − F̂| / 2)
     us = torch.linspace(-4, 1, 501)
-    vals = torch.stack([PerceptualUncertainty.loss(pred, target, v.view(1, 1, 1, 1),
-                                                   torch.ones(1, 1, 1, dtype=torch.bool)) for v in us])
+    vals = torch.stack(
+        [
+            PerceptualUncertainty.loss(pred, target, v.view(1, 1, 1, 1), torch.ones(1, 1, 1, dtype=torch.bool))
+            for v in us
+        ]
+    )
     assert abs(float(us[vals.argmin()]) - math.log(l1 / 2)) < 0.02
 
 

@@ -33,15 +33,21 @@ def real_batch() -> Batch:
         "intrinsics": torch.tensor(np.stack(ks), dtype=torch.float32)[None],
         "cam_to_vehicle": torch.tensor(np.stack(extr), dtype=torch.float32)[None],
         "camera_valid": torch.ones(1, 6, dtype=torch.bool),
-        "map": torch.rand(1, 4, s, s), "map_valid": torch.ones(1, s, s, dtype=torch.bool),
-        "map_resolution_m": torch.tensor([0.5]), "gt_pose_in_crop": torch.zeros(1, 3),
-        "prior_pose": torch.zeros(1, 3, dtype=torch.float64), "gt_pose": torch.zeros(1, 3, dtype=torch.float64),
-        "search_radius_m": torch.tensor([2.0]), "search_yaw_rad": torch.tensor([0.035]), "frame_id": ["demo"],
+        "map": torch.rand(1, 4, s, s),
+        "map_valid": torch.ones(1, s, s, dtype=torch.bool),
+        "map_resolution_m": torch.tensor([0.5]),
+        "gt_pose_in_crop": torch.zeros(1, 3),
+        "prior_pose": torch.zeros(1, 3, dtype=torch.float64),
+        "gt_pose": torch.zeros(1, 3, dtype=torch.float64),
+        "search_radius_m": torch.tensor([2.0]),
+        "search_yaw_rad": torch.tensor([0.035]),
+        "frame_id": ["demo"],
     }
 
 
-def test_six_real_cameras_see_all_around_and_the_front_one_only_ahead(real_batch: Batch,
-                                                                      tiny: Callable[..., UViLAR]) -> None:
+def test_six_real_cameras_see_all_around_and_the_front_one_only_ahead(
+    real_batch: Batch, tiny: Callable[..., UViLAR]
+) -> None:
     model = tiny(bev_x_range_m=(-6.0, 6.0)).eval()
     with torch.no_grad():
         out = model(real_batch)

@@ -26,9 +26,22 @@ DECOY = 0.6  # fraction of the visual cells that show the decoy pose
 
 
 def registration(cost_mode: str, gamma_mode: str = "global") -> Registration:
-    return Registration(D, bins_xy=9, bins_yaw=5, range_m=2.0, range_rad=math.radians(4.0), hist_sigma_bins=1.0,
-                        cand_xy=7, cand_yaw=5, refine_m=1.5, refine_rad=math.radians(3.0), use_refinement=True,
-                        use_prior=False, cost_mode=cost_mode, gamma_mode=gamma_mode)
+    return Registration(
+        D,
+        bins_xy=9,
+        bins_yaw=5,
+        range_m=2.0,
+        range_rad=math.radians(4.0),
+        hist_sigma_bins=1.0,
+        cand_xy=7,
+        cand_yaw=5,
+        refine_m=1.5,
+        refine_rad=math.radians(3.0),
+        use_refinement=True,
+        use_prior=False,
+        cost_mode=cost_mode,
+        gamma_mode=gamma_mode,
+    )
 
 
 def toy_batch(b: int, g: torch.Generator) -> dict[str, torch.Tensor]:
@@ -54,8 +67,9 @@ def fine_pose(reg: Registration, t: dict[str, torch.Tensor]) -> tuple[torch.Tens
     b = t["gt"].shape[0]
     cand = reg.candidates(t["centre"])
     prior = torch.ones(cand.shape[:-1])
-    d_fused = reg.fused_cost(t["fv"], t["fm"], VIS, torch.ones(b, VIS.shape[0]), torch.ones(b, 1, HM, HM),
-                             torch.ones(b), cand, prior, t["u"])
+    d_fused = reg.fused_cost(
+        t["fv"], t["fm"], VIS, torch.ones(b, VIS.shape[0]), torch.ones(b, 1, HM, HM), torch.ones(b), cand, prior, t["u"]
+    )
     fine, post, _ = reg.refine(d_fused, prior, cand)
     return fine, post, cand
 
@@ -106,7 +120,16 @@ def test_per_cell_registration_starts_as_the_weighted_mean() -> None:
     with torch.no_grad():
         cand = cell.candidates(t["centre"])
         prior = torch.ones(cand.shape[:-1])
-        args = (t["fv"], t["fm"], VIS, torch.ones(3, VIS.shape[0]), torch.ones(3, 1, HM, HM), torch.ones(3), cand, prior)
+        args = (
+            t["fv"],
+            t["fm"],
+            VIS,
+            torch.ones(3, VIS.shape[0]),
+            torch.ones(3, 1, HM, HM),
+            torch.ones(3),
+            cand,
+            prior,
+        )
         a, b = cell.fused_cost(*args, t["u"]), mean.fused_cost(*args, t["u"])
     # equal up to a per-sample constant (the near-zero initial last layer), which eq. 14's softmax ignores
     ca, cb = (x - x.flatten(1).mean(-1).view(-1, 1, 1, 1) for x in (a, b))
@@ -156,8 +179,9 @@ def test_scene_gamma_is_trained_by_the_pose_loss() -> None:
     prior = torch.rand(cand.shape[:-1]) * 2
     px, py = torch.softmax(torch.randn(2, 9), -1), torch.softmax(torch.randn(2, 9), -1)
     pyaw = torch.softmax(torch.randn(2, 5), -1)
-    d_fused = reg.fused_cost(t["fv"], t["fm"], VIS, torch.ones(2, VIS.shape[0]), torch.ones(2, 1, HM, HM),
-                             torch.ones(2), cand, prior, t["u"])
+    d_fused = reg.fused_cost(
+        t["fv"], t["fm"], VIS, torch.ones(2, VIS.shape[0]), torch.ones(2, 1, HM, HM), torch.ones(2), cand, prior, t["u"]
+    )
     fine, _, _ = reg.refine(d_fused, prior, cand, reg.scene_gamma(px, py, pyaw))
     pose_l1(fine, t["gt"], 20.0).backward()
     assert all(p.grad is not None and float(p.grad.abs().sum()) > 0 for p in reg.gamma.parameters())

@@ -27,7 +27,7 @@ def outside_plugin(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     dist = tmp_path / "uvilar_tiny_plugin-0.1.0.dist-info"
     dist.mkdir()
     (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: uvilar-tiny-plugin\nVersion: 0.1.0\n")
-    (dist / "entry_points.txt").write_text('[uvilar.models]\ntiny-offset = uvilar_tiny_plugin:TinyOffset\n')
+    (dist / "entry_points.txt").write_text("[uvilar.models]\ntiny-offset = uvilar_tiny_plugin:TinyOffset\n")
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.syspath_prepend(str(PLUGINS))
     importlib.invalidate_caches()

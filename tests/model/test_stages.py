@@ -29,9 +29,20 @@ CELLS = grid_cell_centers(HM, HM, HM / 2, HM / 2, 1.0).view(-1, 2)
 
 
 def fine_registration(**kw: object) -> Registration:
-    args: dict[str, object] = {"dim": 16, "bins_xy": 17, "bins_yaw": 9, "range_m": 4.0, "range_rad": math.radians(4.0),
-                               "hist_sigma_bins": 1.0, "cand_xy": 7, "cand_yaw": 5, "refine_m": 1.5,
-                               "refine_rad": math.radians(3.0), "use_refinement": True, "use_prior": False}
+    args: dict[str, object] = {
+        "dim": 16,
+        "bins_xy": 17,
+        "bins_yaw": 9,
+        "range_m": 4.0,
+        "range_rad": math.radians(4.0),
+        "hist_sigma_bins": 1.0,
+        "cand_xy": 7,
+        "cand_yaw": 5,
+        "refine_m": 1.5,
+        "refine_rad": math.radians(3.0),
+        "use_refinement": True,
+        "use_prior": False,
+    }
     return Registration(**{**args, **kw})  # type: ignore[arg-type]
 
 
@@ -54,7 +65,9 @@ def slope(pred: torch.Tensor, truth: torch.Tensor) -> float:
     return float((t * (pred - pred.mean())).sum() / (t * t).sum())
 
 
-def decode(reg: Registration, gt: torch.Tensor, weights: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def decode(
+    reg: Registration, gt: torch.Tensor, weights: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     b = gt.shape[0]
     w = torch.ones(b, VIS.shape[0]) if weights is None else weights
     votes = reg.decoder.votes(perfect_log_assoc(gt), HM, torch.ones(b), VIS, w, reg.cx, reg.cy, reg.cyaw)
@@ -110,8 +123,9 @@ def test_registration_fed_perfect_features_recovers_an_offset(cost_mode: str) ->
     cand = reg.candidates(coarse)
     with torch.no_grad():
         prior = torch.ones(cand.shape[:-1])
-        cost = reg.fused_cost(fv, fm, VIS, torch.ones(b, VIS.shape[0]), torch.ones(b, 1, HM, HM), torch.ones(b), cand,
-                              prior)
+        cost = reg.fused_cost(
+            fv, fm, VIS, torch.ones(b, VIS.shape[0]), torch.ones(b, 1, HM, HM), torch.ones(b), cand, prior
+        )
         fine, _, _ = reg.refine(cost, prior, cand)
     for k in range(3):
         assert slope(fine[:, k] - coarse[:, k], gt[:, k] - coarse[:, k]) > 0.8
@@ -165,8 +179,7 @@ def test_pu_vote_weights_off_leaves_the_votes_equal(tiny: Callable[..., UViLAR])
     assert moved[True] > 1e-4 and moved[False] < 1e-5
 
 
-def test_vote_confidence_weighs_the_votes_and_is_trained_by_the_pose_loss(tiny: Callable[...,
-                                                                          UViLAR]) -> None:
+def test_vote_confidence_weighs_the_votes_and_is_trained_by_the_pose_loss(tiny: Callable[..., UViLAR]) -> None:
     """``vote_confidence``: a learned per-cell confidence multiplies each cell's vote and cost
     weight. Muting half of the cells must move the joint logits, and the joint and posterior
     losses (the pose losses, not the segmentation or association terms) must reach its weights."""
@@ -229,12 +242,19 @@ def test_local_association_draws_distinct_cells_per_window() -> None:
 
 
 def test_reloc_refinement_window_spans_coarse_bins_and_its_loss_is_active_at_initialisation(
-        tiny: Callable[..., UViLAR]) -> None:
+    tiny: Callable[..., UViLAR],
+) -> None:
     """In reloc a histogram bin is 2 m / 4°; the window must cover two of them, and at
     initialisation (coarse pose at the prior, truth far away) the posterior loss must still have a
     target for most samples (it had none for 99.9 %)."""
-    model = tiny(pose_range_m=16.0, pose_bins_xy=17, pose_range_deg=16.0, pose_bins_yaw=9,
-                 refine_range_m=None, refine_range_deg=None)
+    model = tiny(
+        pose_range_m=16.0,
+        pose_bins_xy=17,
+        pose_range_deg=16.0,
+        pose_bins_yaw=9,
+        refine_range_m=None,
+        refine_range_deg=None,
+    )
     rm, rrad = model.config.refine_window()
     assert rm >= 4.0 - 1e-6 and math.degrees(rrad) >= 8.0 - 1e-6
     batch: Batch = synthetic_batch(2, seed=7)
@@ -385,7 +405,7 @@ def test_samples_with_different_visible_counts_train_and_predict(tiny: Callable[
     vis[1] = False  # the second sample sees nothing
     with torch.no_grad():
         torch.testing.assert_close(model(batch)["visible"], out["visible"])
-    model.view.forward = (lambda f: (lambda *a, **k: (f(*a, **k)[0], vis)))(model.view.forward)  # type: ignore[method-assign]
+    model.view.forward = (lambda f: lambda *a, **k: (f(*a, **k)[0], vis))(model.view.forward)  # type: ignore[method-assign]
     out = model(batch)
     losses = model.loss(batch, out)
     losses["total"].backward()
@@ -402,7 +422,12 @@ def test_config_values_that_would_fail_later_are_refused_by_name() -> None:
     from uvilar.errors import UvilarError
     from uvilar.model.uvilar_model import UViLARConfig
 
-    for key, value in (("refine_range_m", 0.0), ("assoc_cell_m", -1.0), ("vote_scale_init", 0.0), ("cand_xy", 1),
-                       ("w_joint", -1.0)):
+    for key, value in (
+        ("refine_range_m", 0.0),
+        ("assoc_cell_m", -1.0),
+        ("vote_scale_init", 0.0),
+        ("cand_xy", 1),
+        ("w_joint", -1.0),
+    ):
         with pytest.raises(UvilarError, match=key):
             UViLARConfig.from_dict({key: value})

@@ -19,8 +19,9 @@ CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 
 
 @pytest.mark.parametrize("fixture", ["batch1", "batch6"])
-def test_output_shapes_for_one_and_six_cameras(fixture: str, request: pytest.FixtureRequest,
-                                               tiny: Callable[..., UViLAR]) -> None:
+def test_output_shapes_for_one_and_six_cameras(
+    fixture: str, request: pytest.FixtureRequest, tiny: Callable[..., UViLAR]
+) -> None:
     batch: Batch = request.getfixturevalue(fixture)
     model = tiny(bev_x_range_m=(-6.0, 6.0)) if fixture == "batch6" else tiny()
     out = model(batch)
@@ -66,7 +67,8 @@ def test_every_trainable_parameter_gets_a_gradient(batch1: Batch, tiny: Callable
 
 
 def test_posterior_loss_rewards_mass_at_the_true_pose_and_skips_truths_outside_the_window(
-        tiny: Callable[..., UViLAR]) -> None:
+    tiny: Callable[..., UViLAR],
+) -> None:
     model = tiny()
     coarse = torch.zeros(2, 3)
     cand = model.reg.candidates(coarse)  # [B, Ds, Hs, Ws, 3] around (0, 0, 0)
@@ -101,7 +103,9 @@ def test_exact_cell_posterior_target_is_the_truths_trilinear_weights(tiny: Calla
     mean = (target.unsqueeze(-1) * cand).flatten(1, 3).sum(1)
     torch.testing.assert_close(mean, gt)
     exact = model.reg.posterior_loss(target, cand, gt)
-    wide = tiny(posterior_sigma_steps=1.0).reg.posterior_loss(target, cand, gt)  # the same posterior scored against the one-step Gaussian
+    wide = tiny(posterior_sigma_steps=1.0).reg.posterior_loss(
+        target, cand, gt
+    )  # the same posterior scored against the one-step Gaussian
     blurred = torch.softmax(-0.5 * d.pow(2).sum(-1).flatten(1), -1).view_as(target)
     assert float(exact) < float(model.reg.posterior_loss(blurred, cand, gt)) - 0.5
     assert float(wide) > float(tiny(posterior_sigma_steps=1.0).reg.posterior_loss(blurred, cand, gt))
@@ -131,9 +135,18 @@ def test_exact_cell_joint_loss_is_the_nll_of_the_true_cell(tiny: Callable[..., U
 # the paper's equations as written (README "The paper and this code"), but eq. 4 as a scaled dot
 # product: with the literal ⟨fv, fm⟩ this tiny model (dim 16) does not fit the two samples in 100 steps
 # (1.44 m / 1.42 m off, against 0.01 m / 0.06 m with the scale)
-PAPER = {"registration_cost": "per_cell", "registration_gamma": "scene", "ga_scaled_dot": True, "la_temperature": 1.0,
-         "w_joint": 0.0, "w_posterior": 0.0, "search_prior": False, "pu_vote_weights": False,
-         "coarse_regressor": "mlp", "vote_sampling": "bilinear"}
+PAPER = {
+    "registration_cost": "per_cell",
+    "registration_gamma": "scene",
+    "ga_scaled_dot": True,
+    "la_temperature": 1.0,
+    "w_joint": 0.0,
+    "w_posterior": 0.0,
+    "search_prior": False,
+    "pu_vote_weights": False,
+    "coarse_regressor": "mlp",
+    "vote_sampling": "bilinear",
+}
 
 
 @pytest.mark.parametrize("switches", [{}, PAPER], ids=["default", "paper"])
@@ -160,8 +173,9 @@ ABLATIONS = sorted((CONFIGS / "ablations").glob("*.yaml"))
 
 
 @pytest.mark.parametrize("path", ABLATIONS, ids=[p.stem for p in ABLATIONS])
-def test_each_ablation_config_builds_trains_a_step_and_predicts(path: Path, batch1: Batch,
-                                                                tiny: Callable[..., UViLAR]) -> None:
+def test_each_ablation_config_builds_trains_a_step_and_predicts(
+    path: Path, batch1: Batch, tiny: Callable[..., UViLAR]
+) -> None:
     run = load_run_config(path)
     switches = {k: v for k, v in run.model_config.items() if isinstance(v, bool)}
     assert switches, f"{path} switches nothing"

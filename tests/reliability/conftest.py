@@ -50,12 +50,24 @@ def cli(*args: str | Path) -> Result:
     return Result(rc, out.getvalue(), err.getvalue())
 
 
-def cli_subprocess(*args: str | Path, cwd: Path | None = None, stdin: str | None = None,
-                   env: dict[str, str] | None = None, timeout: float = 120.0) -> Result:
+def cli_subprocess(
+    *args: str | Path,
+    cwd: Path | None = None,
+    stdin: str | None = None,
+    env: dict[str, str] | None = None,
+    timeout: float = 120.0,
+) -> Result:
     """``python -m uvilar.cli.main ARGS`` in a child process, from ``cwd``."""
     full_env = {**os.environ, "PYTHONPATH": str(REPO), **(env or {})}
-    done = subprocess.run([sys.executable, "-m", "uvilar.cli.main", *map(str, args)], cwd=cwd, env=full_env,
-                          input=stdin, capture_output=True, text=True, timeout=timeout)
+    done = subprocess.run(
+        [sys.executable, "-m", "uvilar.cli.main", *map(str, args)],
+        cwd=cwd,
+        env=full_env,
+        input=stdin,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
     return Result(done.returncode, done.stdout, done.stderr)
 
 
@@ -82,9 +94,14 @@ def assert_one_line_error(r: Result, *needles: str, rc: int | None = None) -> No
     if rc is not None:
         assert r.rc == rc, (r.rc, r.err)
     assert "Traceback" not in r.err, r.err
-    lines = [ln for ln in r.err.replace("\r", "\n").splitlines()
-             if ln.strip() and not ln.lstrip().startswith(("read features", "rasterize", "prepare", "simulate",
-                                                              "train", "infer", "track", "warning"))]
+    lines = [
+        ln
+        for ln in r.err.replace("\r", "\n").splitlines()
+        if ln.strip()
+        and not ln.lstrip().startswith(
+            ("read features", "rasterize", "prepare", "simulate", "train", "infer", "track", "warning")
+        )
+    ]
     # ours: "uvilar: error: …"; argparse's: "uvilar maps build: error: …" after its usage lines
     errors = [ln for ln in lines if ln.startswith("uvilar") and ": error:" in ln]
     assert len(errors) == 1, f"expected one 'uvilar…: error:' line in {r.err!r}"
@@ -97,8 +114,13 @@ def cli_closed_stdout(*args: str | Path, env: dict[str, str] | None = None, time
     """``python -m uvilar.cli.main ARGS`` writing into a pipe whose reader has gone (``uvilar … | head``
     after head exits): the read end is closed before the child starts writing. ``out`` is empty."""
     full_env = {**os.environ, "PYTHONPATH": str(REPO), **(env or {})}
-    with subprocess.Popen([sys.executable, "-m", "uvilar.cli.main", *map(str, args)], env=full_env,
-                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as child:
+    with subprocess.Popen(
+        [sys.executable, "-m", "uvilar.cli.main", *map(str, args)],
+        env=full_env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    ) as child:
         assert child.stdout is not None and child.stderr is not None
         child.stdout.close()
         err = child.stderr.read()
@@ -136,7 +158,14 @@ def files_opened() -> Iterator[list[str]]:
 def assert_nothing_read_outside(opened: list[str], *roots: str | Path) -> None:
     """Every path in ``opened`` lies inside one of ``roots``, the interpreter's own files (the Python
     installation, the virtual environment, the repository's code) or the system's shared data."""
-    allowed = [os.path.abspath(r) for r in roots] + [sys.prefix, sys.base_prefix, str(REPO), "/dev/null",
-                                                    "/proc/self", "/usr/share", "/etc/localtime"]
+    allowed = [os.path.abspath(r) for r in roots] + [
+        sys.prefix,
+        sys.base_prefix,
+        str(REPO),
+        "/dev/null",
+        "/proc/self",
+        "/usr/share",
+        "/etc/localtime",
+    ]
     outside = sorted({p for p in opened if not any(p == a or p.startswith(a.rstrip("/") + "/") for a in allowed)})
     assert not outside, f"files read outside the roots: {outside[:5]}"

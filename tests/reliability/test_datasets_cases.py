@@ -81,8 +81,9 @@ def assert_no_new_set(out: Path) -> None:
     assert not list(out.parent.glob(f".{out.name}.*")), "staging folders left behind"
 
 
-def check_refused(args: list[str | Path], inputs: Path, out: Path, *words: str, rc: int = 1,
-                  run: Callable[..., object] = cli) -> None:
+def check_refused(
+    args: list[str | Path], inputs: Path, out: Path, *words: str, rc: int = 1, run: Callable[..., object] = cli
+) -> None:
     """The case contract: exit ``rc``, one line naming the fix, no new set, ``inputs`` untouched."""
     before = digest(inputs)
     had_set = (out / "manifest.json").exists()
@@ -99,16 +100,26 @@ def check_refused(args: list[str | Path], inputs: Path, out: Path, *words: str, 
 def test_overwrite_out_is_the_table_folder(tmp_path: Path, store: Path) -> None:
     """The reported data loss: the table, its images and the folder survive."""
     table = write_table(tmp_path / "cust")
-    check_refused(prepare_custom(table, store, tmp_path / "cust", "--overwrite"), tmp_path, tmp_path / "cust",
-                  "holds an input", "choose an --out")
+    check_refused(
+        prepare_custom(table, store, tmp_path / "cust", "--overwrite"),
+        tmp_path,
+        tmp_path / "cust",
+        "holds an input",
+        "choose an --out",
+    )
 
 
 def test_overwrite_out_is_a_foreign_folder(tmp_path: Path, store: Path) -> None:
     table = write_table(tmp_path / "cust")
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "thesis.tex").write_text("years of work")
-    check_refused(prepare_custom(table, store, tmp_path / "mine", "--overwrite"), tmp_path, tmp_path / "mine",
-                  "not a sample set", "choose another --out")
+    check_refused(
+        prepare_custom(table, store, tmp_path / "mine", "--overwrite"),
+        tmp_path,
+        tmp_path / "mine",
+        "not a sample set",
+        "choose another --out",
+    )
 
 
 def test_overwrite_out_is_a_set_that_holds_the_images(tmp_path: Path, store: Path) -> None:
@@ -120,8 +131,9 @@ def test_overwrite_out_is_a_set_that_holds_the_images(tmp_path: Path, store: Pat
     (out / "img" / "b.png").write_bytes((tmp_path / "cust" / "img" / "a.png").read_bytes())
     table2 = tmp_path / "cust" / "inside.csv"
     table2.write_text(HEADER + f"{out / 'img' / 'b.png'},50,50,30,20,1.5,458600,5429200,10\n")
-    check_refused(prepare_custom(table2, store, out, "--overwrite", "--data-root", tmp_path), tmp_path, out,
-                  "holds an input")
+    check_refused(
+        prepare_custom(table2, store, out, "--overwrite", "--data-root", tmp_path), tmp_path, out, "holds an input"
+    )
 
 
 def test_overwrite_out_is_the_store(tmp_path: Path, store: Path) -> None:
@@ -132,15 +144,36 @@ def test_overwrite_out_is_the_store(tmp_path: Path, store: Path) -> None:
 
 
 def test_overwrite_out_is_the_kitti_root(tmp_path: Path, kitti_root: Path, store: Path) -> None:
-    check_refused(["datasets", "prepare", "kitti", "--root", kitti_root, "--store", store, "--out", kitti_root,
-                   "--overwrite", "--quiet"], kitti_root, kitti_root, "holds an input")
+    check_refused(
+        [
+            "datasets",
+            "prepare",
+            "kitti",
+            "--root",
+            kitti_root,
+            "--store",
+            store,
+            "--out",
+            kitti_root,
+            "--overwrite",
+            "--quiet",
+        ],
+        kitti_root,
+        kitti_root,
+        "holds an input",
+    )
 
 
 def test_out_is_a_regular_file(tmp_path: Path, store: Path) -> None:
     table = write_table(tmp_path / "cust")
     (tmp_path / "notes.txt").write_text("keep me")
-    check_refused(prepare_custom(table, store, tmp_path / "notes.txt", "--overwrite"), tmp_path,
-                  tmp_path / "notes.txt", "regular file", "choose another --out")
+    check_refused(
+        prepare_custom(table, store, tmp_path / "notes.txt", "--overwrite"),
+        tmp_path,
+        tmp_path / "notes.txt",
+        "regular file",
+        "choose another --out",
+    )
 
 
 @pytest.mark.parametrize("command", ["prepare", "simulate"])
@@ -148,8 +181,11 @@ def test_out_under_a_regular_file(tmp_path: Path, store: Path, command: str) -> 
     table = write_table(tmp_path / "cust")
     (tmp_path / "notes.txt").write_text("keep me")
     out = tmp_path / "notes.txt" / "set"
-    args = (prepare_custom(table, store, out) if command == "prepare" else
-            ["datasets", "simulate", "--store", store, "--out", out, "--quiet"])
+    args = (
+        prepare_custom(table, store, out)
+        if command == "prepare"
+        else ["datasets", "simulate", "--store", store, "--out", out, "--quiet"]
+    )
     before = digest(tmp_path)
     r = cli(*args)
     assert_one_line_error(r, "regular file", "choose a --out", rc=1)
@@ -162,8 +198,12 @@ def test_simulate_overwrite_refuses_what_it_did_not_write(tmp_path: Path, store:
     if what == "foreign":
         out.mkdir()
         (out / "data.bin").write_bytes(b"\x00" * 64)
-    check_refused(["datasets", "simulate", "--store", store, "--out", out, "--overwrite", "--quiet"],
-                  out, out, "holds an input" if what == "store" else "not a sample set")
+    check_refused(
+        ["datasets", "simulate", "--store", store, "--out", out, "--overwrite", "--quiet"],
+        out,
+        out,
+        "holds an input" if what == "store" else "not a sample set",
+    )
 
 
 def test_overwrite_replaces_a_set_it_wrote(tmp_path: Path, store: Path) -> None:
@@ -189,8 +229,19 @@ def _loads(set_dir: Path) -> None:
 
 def test_relative_table_path_from_another_directory(tmp_path: Path, store: Path) -> None:
     write_table(tmp_path / "cust")
-    r = cli_subprocess("datasets", "prepare", "custom", "--table", "cust/good.csv", "--store", store,
-                       "--out", "sets/rel", "--quiet", cwd=tmp_path)
+    r = cli_subprocess(
+        "datasets",
+        "prepare",
+        "custom",
+        "--table",
+        "cust/good.csv",
+        "--store",
+        store,
+        "--out",
+        "sets/rel",
+        "--quiet",
+        cwd=tmp_path,
+    )
     assert r.rc == 0, r.err
     sample = json.loads((tmp_path / "sets" / "rel" / "samples.jsonl").read_text().splitlines()[0])
     assert sample["frame"]["cameras"][0]["image_path"] == "img/a.png"  # relative to its data root, not doubled
@@ -200,8 +251,19 @@ def test_relative_table_path_from_another_directory(tmp_path: Path, store: Path)
 
 
 def test_relative_kitti_root_from_another_directory(tmp_path: Path, kitti_root: Path, store: Path) -> None:
-    r = cli_subprocess("datasets", "prepare", "kitti", "--root", kitti_root.name, "--store", store,
-                       "--out", tmp_path / "k", "--quiet", cwd=kitti_root.parent)
+    r = cli_subprocess(
+        "datasets",
+        "prepare",
+        "kitti",
+        "--root",
+        kitti_root.name,
+        "--store",
+        store,
+        "--out",
+        tmp_path / "k",
+        "--quiet",
+        cwd=kitti_root.parent,
+    )
     assert r.rc == 0, r.err
     sample = json.loads((tmp_path / "k" / "samples.jsonl").read_text().splitlines()[0])
     assert sample["frame"]["cameras"][0]["image_path"].startswith("2011_09_26/")
@@ -228,16 +290,27 @@ def test_bad_camera_values(tmp_path: Path, store: Path, case: str) -> None:
     vals = GOOD_ROW.strip().split(",") + ([] if column in HEADER else ["0"])
     vals[cols.index(column)] = value
     table = write_table(tmp_path / "cust", ",".join(vals) + "\n", header)
-    check_refused(prepare_custom(table, store, tmp_path / "set"), tmp_path, tmp_path / "set",
-                  "invalid_camera", words, "fix those frames")
+    check_refused(
+        prepare_custom(table, store, tmp_path / "set"),
+        tmp_path,
+        tmp_path / "set",
+        "invalid_camera",
+        words,
+        "fix those frames",
+    )
 
 
 @pytest.mark.parametrize("content", [b"", b"this is not a picture\n"], ids=["zero_bytes", "text"])
 def test_undecodable_images_are_found_at_prepare_time(tmp_path: Path, store: Path, content: bytes) -> None:
     table = write_table(tmp_path / "cust")
     (tmp_path / "cust" / "img" / "a.png").write_bytes(content)
-    check_refused(prepare_custom(table, store, tmp_path / "set"), tmp_path, tmp_path / "set",
-                  "unreadable_image", "fix those frames")
+    check_refused(
+        prepare_custom(table, store, tmp_path / "set"),
+        tmp_path,
+        tmp_path / "set",
+        "unreadable_image",
+        "fix those frames",
+    )
 
 
 def test_an_undecodable_image_among_good_ones_is_skipped_and_counted(tmp_path: Path, store: Path) -> None:
@@ -254,22 +327,34 @@ def test_an_undecodable_image_among_good_ones_is_skipped_and_counted(tmp_path: P
 def test_bad_crop_size(tmp_path: Path, store: Path, command: str, value: str) -> None:
     table = write_table(tmp_path / "cust")
     out = tmp_path / "set"
-    args = (prepare_custom(table, store, out) if command == "prepare" else
-            ["datasets", "simulate", "--store", store, "--out", out, "--quiet"])
+    args = (
+        prepare_custom(table, store, out)
+        if command == "prepare"
+        else ["datasets", "simulate", "--store", store, "--out", out, "--quiet"]
+    )
     check_refused([*args, f"--crop-size-m={value}"], tmp_path, out, "--crop-size-m")
 
 
 @pytest.mark.parametrize("value", ["nan", "inf", "0", "-2"])
 def test_simulate_bad_fps(tmp_path: Path, store: Path, value: str) -> None:
-    check_refused(["datasets", "simulate", "--store", store, "--out", tmp_path / "set", f"--fps={value}", "--quiet"],
-                  store, tmp_path / "set", "--fps", "finite number > 0", rc=2)
+    check_refused(
+        ["datasets", "simulate", "--store", store, "--out", tmp_path / "set", f"--fps={value}", "--quiet"],
+        store,
+        tmp_path / "set",
+        "--fps",
+        "finite number > 0",
+        rc=2,
+    )
 
 
 @pytest.mark.parametrize("command", ["prepare", "simulate"])
 def test_negative_seed(tmp_path: Path, store: Path, command: str) -> None:
     table = write_table(tmp_path / "cust")
-    args = (prepare_custom(table, store, tmp_path / "set") if command == "prepare" else
-            ["datasets", "simulate", "--store", store, "--out", tmp_path / "set", "--quiet"])
+    args = (
+        prepare_custom(table, store, tmp_path / "set")
+        if command == "prepare"
+        else ["datasets", "simulate", "--store", store, "--out", tmp_path / "set", "--quiet"]
+    )
     check_refused([*args, "--seed=-1"], tmp_path, tmp_path / "set", "--seed", "≥ 0")
 
 
@@ -277,10 +362,16 @@ MALFORMED_TABLES = {
     "json_syntax": ("t.json", b'[{"image_path": "img/a.png", "fx": 50,', ("not valid JSON (expecting", "fix the file")),
     "json_not_rows": ("t.json", b"[1, 2, 3]", ("list of row objects", "one object per camera image")),
     "jsonl_syntax": ("t.jsonl", b'{"image_path": "img/a.png"}\n{oops}\n', ("not valid JSON", "fix the file")),
-    "csv_not_utf8": ("t.csv", HEADER.encode() + b"img/\xff\xfe.png,50,50,30,20,1.5,458600,5429200,10\n",
-                     ("is not UTF-8 text", "save it as UTF-8")),
-    "csv_nul_bytes": ("t.csv", HEADER.encode() + GOOD_ROW.replace("50,", "5\x000,", 1).encode(),
-                      ("NUL bytes", "export the table again")),
+    "csv_not_utf8": (
+        "t.csv",
+        HEADER.encode() + b"img/\xff\xfe.png,50,50,30,20,1.5,458600,5429200,10\n",
+        ("is not UTF-8 text", "save it as UTF-8"),
+    ),
+    "csv_nul_bytes": (
+        "t.csv",
+        HEADER.encode() + GOOD_ROW.replace("50,", "5\x000,", 1).encode(),
+        ("NUL bytes", "export the table again"),
+    ),
     "header_only": ("t.csv", HEADER.encode(), ("has no rows", "add one row per camera image")),
 }
 
@@ -290,41 +381,93 @@ def test_malformed_tables(tmp_path: Path, store: Path, case: str) -> None:
     name, content, words = MALFORMED_TABLES[case]
     write_table(tmp_path / "cust")
     (tmp_path / "cust" / name).write_bytes(content)
-    check_refused(prepare_custom(tmp_path / "cust" / name, store, tmp_path / "set"), tmp_path, tmp_path / "set",
-                  *words)
+    check_refused(prepare_custom(tmp_path / "cust" / name, store, tmp_path / "set"), tmp_path, tmp_path / "set", *words)
 
 
-@pytest.mark.parametrize(("drop", "named"), [("fx", "fx"), ("yaw_deg", "yaw_deg or heading_deg"),
-                                              ("x_m,y_m", "lat_deg, lon_deg or x_m, y_m"),
-                                              ("image_path", "image_path")])
+@pytest.mark.parametrize(
+    ("drop", "named"),
+    [
+        ("fx", "fx"),
+        ("yaw_deg", "yaw_deg or heading_deg"),
+        ("x_m,y_m", "lat_deg, lon_deg or x_m, y_m"),
+        ("image_path", "image_path"),
+    ],
+)
 def test_a_missing_required_column_is_named(tmp_path: Path, store: Path, drop: str, named: str) -> None:
     cols = HEADER.strip().split(",")
     vals = GOOD_ROW.strip().split(",")
     keep = [i for i, c in enumerate(cols) if c not in drop.split(",")]
-    table = write_table(tmp_path / "cust", ",".join(vals[i] for i in keep) + "\n",
-                        ",".join(cols[i] for i in keep) + "\n")
-    check_refused(prepare_custom(table, store, tmp_path / "set"), tmp_path, tmp_path / "set",
-                  f"lacks required column(s) {named}", "add them", "required:")
+    table = write_table(
+        tmp_path / "cust", ",".join(vals[i] for i in keep) + "\n", ",".join(cols[i] for i in keep) + "\n"
+    )
+    check_refused(
+        prepare_custom(table, store, tmp_path / "set"),
+        tmp_path,
+        tmp_path / "set",
+        f"lacks required column(s) {named}",
+        "add them",
+        "required:",
+    )
 
 
 # --- 4. the rest of the issue's lists on this side ---------------------------------------------------------
 
 
-@pytest.mark.parametrize(("flag", "value"), [("--step", "0"), ("--max-shift-m", "nan"), ("--max-shift-m", "-5"),
-                                             ("--max-yaw-deg", "inf")])
+@pytest.mark.parametrize(
+    ("flag", "value"), [("--step", "0"), ("--max-shift-m", "nan"), ("--max-shift-m", "-5"), ("--max-yaw-deg", "inf")]
+)
 def test_kitti_bad_numbers(tmp_path: Path, kitti_root: Path, store: Path, flag: str, value: str) -> None:
-    check_refused(["datasets", "prepare", "kitti", "--root", kitti_root, "--store", store, "--out", tmp_path / "k",
-                   f"{flag}={value}", "--quiet"], kitti_root, tmp_path / "k", flag)
+    check_refused(
+        [
+            "datasets",
+            "prepare",
+            "kitti",
+            "--root",
+            kitti_root,
+            "--store",
+            store,
+            "--out",
+            tmp_path / "k",
+            f"{flag}={value}",
+            "--quiet",
+        ],
+        kitti_root,
+        tmp_path / "k",
+        flag,
+    )
 
 
-@pytest.mark.parametrize("line", ["2011_09_26/2011_09_26_drive_0001_sync/abc.png 0 0 0",
-                                  "2011_09_26/2011_09_26_drive_0001_sync/0000000000.png nan 0 0",
-                                  "2011_09_26/2011_09_26_drive_0001_sync/0000000000.png 0.1 x 0"])
+@pytest.mark.parametrize(
+    "line",
+    [
+        "2011_09_26/2011_09_26_drive_0001_sync/abc.png 0 0 0",
+        "2011_09_26/2011_09_26_drive_0001_sync/0000000000.png nan 0 0",
+        "2011_09_26/2011_09_26_drive_0001_sync/0000000000.png 0.1 x 0",
+    ],
+)
 def test_kitti_bad_split_file_lines(tmp_path: Path, kitti_root: Path, store: Path, line: str) -> None:
     split = tmp_path / "split.txt"
     split.write_text(line + "\n")
-    check_refused(["datasets", "prepare", "kitti", "--root", kitti_root, "--store", store, "--split-file", split,
-                   "--out", tmp_path / "k", "--quiet"], kitti_root, tmp_path / "k", "split.txt:1", "fix that line")
+    check_refused(
+        [
+            "datasets",
+            "prepare",
+            "kitti",
+            "--root",
+            kitti_root,
+            "--store",
+            store,
+            "--split-file",
+            split,
+            "--out",
+            tmp_path / "k",
+            "--quiet",
+        ],
+        kitti_root,
+        tmp_path / "k",
+        "split.txt:1",
+        "fix that line",
+    )
 
 
 def test_info_plot_under_a_regular_file(tmp_path: Path, store: Path) -> None:
@@ -342,15 +485,36 @@ def test_overwrite_out_is_the_nuscenes_dataroot(tmp_path: Path, store: Path) -> 
     root = tmp_path / "nuscenes"
     (root / "v1.0-mini").mkdir(parents=True)
     (root / "v1.0-mini" / "scene.json").write_text("[]")
-    check_refused(["datasets", "prepare", "nuscenes", "--dataroot", root, "--store", store, "--out", root,
-                   "--overwrite", "--quiet"], root, root, "holds an input")
+    check_refused(
+        [
+            "datasets",
+            "prepare",
+            "nuscenes",
+            "--dataroot",
+            root,
+            "--store",
+            store,
+            "--out",
+            root,
+            "--overwrite",
+            "--quiet",
+        ],
+        root,
+        root,
+        "holds an input",
+    )
 
 
 def test_out_is_a_symlink(tmp_path: Path, store: Path) -> None:
     table = write_table(tmp_path / "cust")
     (tmp_path / "link").symlink_to(tmp_path / "cust")
-    check_refused(prepare_custom(table, store, tmp_path / "link", "--overwrite"), tmp_path, tmp_path / "link",
-                  "symbolic link", "pass the folder it points to")
+    check_refused(
+        prepare_custom(table, store, tmp_path / "link", "--overwrite"),
+        tmp_path,
+        tmp_path / "link",
+        "symbolic link",
+        "pass the folder it points to",
+    )
 
 
 def test_a_second_writer_of_the_same_out_stops_at_once(tmp_path: Path, store: Path) -> None:
@@ -365,12 +529,17 @@ def test_a_second_writer_of_the_same_out_stops_at_once(tmp_path: Path, store: Pa
     assert sorted(p.name for p in tmp_path.iterdir()) == [".set.lock", "cust"]  # the owner's lock stays
 
 
-@pytest.mark.parametrize(("columns", "values", "words"), [
-    ("width_px,height_px", "0,40", "image size must be > 0"),
-    ("timestamp_s", "nan", "timestamp_s is not finite"),
-])
+@pytest.mark.parametrize(
+    ("columns", "values", "words"),
+    [
+        ("width_px,height_px", "0,40", "image size must be > 0"),
+        ("timestamp_s", "nan", "timestamp_s is not finite"),
+    ],
+)
 def test_bad_sizes_and_timestamps(tmp_path: Path, store: Path, columns: str, values: str, words: str) -> None:
-    table = write_table(tmp_path / "cust", GOOD_ROW.rstrip("\n") + f",{values}\n", HEADER.rstrip("\n") + f",{columns}\n")
+    table = write_table(
+        tmp_path / "cust", GOOD_ROW.rstrip("\n") + f",{values}\n", HEADER.rstrip("\n") + f",{columns}\n"
+    )
     check_refused(prepare_custom(table, store, tmp_path / "set"), tmp_path, tmp_path / "set", words, "fix those frames")
 
 
@@ -378,20 +547,37 @@ def test_a_json_row_with_a_bad_matrix(tmp_path: Path, store: Path) -> None:
     write_table(tmp_path / "cust")
     rows = [{"image_path": "img/a.png", "intrinsics": "fifty", "x_m": 458600, "y_m": 5429200, "yaw_deg": 0}]
     (tmp_path / "cust" / "t.json").write_text(json.dumps(rows))
-    check_refused(prepare_custom(tmp_path / "cust" / "t.json", store, tmp_path / "set"), tmp_path, tmp_path / "set",
-                  "invalid_camera", "intrinsics must be a matrix of numbers", "fix those frames")
+    check_refused(
+        prepare_custom(tmp_path / "cust" / "t.json", store, tmp_path / "set"),
+        tmp_path,
+        tmp_path / "set",
+        "invalid_camera",
+        "intrinsics must be a matrix of numbers",
+        "fix those frames",
+    )
 
 
 def test_a_gnss_log_without_a_prior_heading(tmp_path: Path, store: Path) -> None:
-    table = write_table(tmp_path / "cust", "img/a.png,50,50,30,20,458600,5429200\n",
-                        "image_path,fx,fy,cx,cy,prior_x_m,prior_y_m\n")
-    check_refused(prepare_custom(table, store, tmp_path / "set"), tmp_path, tmp_path / "set",
-                  "lacks required column(s) prior_yaw_deg or prior_heading_deg", "add them")
+    table = write_table(
+        tmp_path / "cust", "img/a.png,50,50,30,20,458600,5429200\n", "image_path,fx,fy,cx,cy,prior_x_m,prior_y_m\n"
+    )
+    check_refused(
+        prepare_custom(table, store, tmp_path / "set"),
+        tmp_path,
+        tmp_path / "set",
+        "lacks required column(s) prior_yaw_deg or prior_heading_deg",
+        "add them",
+    )
 
 
 def test_simulate_image_scale_nan(tmp_path: Path, store: Path) -> None:
-    check_refused(["datasets", "simulate", "--store", store, "--out", tmp_path / "set", "--image-scale=nan",
-                   "--quiet"], store, tmp_path / "set", "--image-scale", "finite number")
+    check_refused(
+        ["datasets", "simulate", "--store", store, "--out", tmp_path / "set", "--image-scale=nan", "--quiet"],
+        store,
+        tmp_path / "set",
+        "--image-scale",
+        "finite number",
+    )
 
 
 def test_info_plot_is_a_folder(tmp_path: Path, store: Path) -> None:
@@ -425,9 +611,29 @@ def test_simulate_over_a_damaged_overview(tmp_path: Path, osm_store: Path) -> No
     for i in range(len(data) // 3, len(data) // 3 + 64):
         data[i] ^= 0xFF
     shard.write_bytes(bytes(data))
-    check_refused(["datasets", "simulate", "--store", store, "--out", tmp_path / "set", "--drives", "1",
-                   "--frames-per-drive", "1", "--image-scale", "0.05", "--workers", "1", "--quiet"],
-                  store, tmp_path / "set", "overview", "rebuild it with `uvilar maps build --force`")
+    check_refused(
+        [
+            "datasets",
+            "simulate",
+            "--store",
+            store,
+            "--out",
+            tmp_path / "set",
+            "--drives",
+            "1",
+            "--frames-per-drive",
+            "1",
+            "--image-scale",
+            "0.05",
+            "--workers",
+            "1",
+            "--quiet",
+        ],
+        store,
+        tmp_path / "set",
+        "overview",
+        "rebuild it with `uvilar maps build --force`",
+    )
 
 
 DAMAGED_SETS = {
@@ -435,9 +641,11 @@ DAMAGED_SETS = {
     "samples_record_wrong": ("samples.jsonl", lambda t: '{"frame": 3}\n', "line 1 is not a valid record"),
     "samples_missing": ("samples.jsonl", None, "cannot read"),
     "manifest_a_list": ("manifest.json", lambda t: "[1, 2]", "not a sample-set manifest"),
-    "manifest_without_stores": ("manifest.json",
-                                lambda t: json.dumps({k: v for k, v in json.loads(t).items() if k != "stores"}),
-                                "lacks stores"),
+    "manifest_without_stores": (
+        "manifest.json",
+        lambda t: json.dumps({k: v for k, v in json.loads(t).items() if k != "stores"}),
+        "lacks stores",
+    ),
 }
 
 
@@ -461,8 +669,11 @@ def test_info_on_a_damaged_set(tmp_path: Path, store: Path, case: str) -> None:
 def test_out_inside_the_store(tmp_path: Path, store: Path, command: str) -> None:
     table = write_table(tmp_path / "cust")
     out = store / "sets" / "a"
-    args: list[str | Path] = (prepare_custom(table, store, out) if command == "prepare" else
-            ["datasets", "simulate", "--store", store, "--out", out, "--quiet"])
+    args: list[str | Path] = (
+        prepare_custom(table, store, out)
+        if command == "prepare"
+        else ["datasets", "simulate", "--store", store, "--out", out, "--quiet"]
+    )
     check_refused(args, store, out, "inside the tile store", "choose an --out outside the store")
     assert not (store / "sets").exists()
 
@@ -471,14 +682,24 @@ def test_out_inside_the_store(tmp_path: Path, store: Path, command: str) -> None
 def test_table_missing_or_a_folder(tmp_path: Path, store: Path, which: str) -> None:
     write_table(tmp_path / "cust")
     table = tmp_path / "cust" / ("nosuch.csv" if which == "missing" else "img")
-    check_refused(prepare_custom(table, store, tmp_path / "set"), tmp_path, tmp_path / "set",
-                  "does not exist" if which == "missing" else "is a folder", "pass --table")
+    check_refused(
+        prepare_custom(table, store, tmp_path / "set"),
+        tmp_path,
+        tmp_path / "set",
+        "does not exist" if which == "missing" else "is a folder",
+        "pass --table",
+    )
 
 
 @pytest.mark.parametrize("value", ["train=nan", "train=inf,test=1", "train=-1,test=2", "train=0", "train:1"])
 def test_simulate_bad_split_fractions(tmp_path: Path, store: Path, value: str) -> None:
-    check_refused(["datasets", "simulate", "--store", store, "--out", tmp_path / "set", f"--split-fractions={value}",
-                   "--quiet"], store, tmp_path / "set", "--split-fractions", "train=0.8,val=0.1,test=0.1")
+    check_refused(
+        ["datasets", "simulate", "--store", store, "--out", tmp_path / "set", f"--split-fractions={value}", "--quiet"],
+        store,
+        tmp_path / "set",
+        "--split-fractions",
+        "train=0.8,val=0.1,test=0.1",
+    )
 
 
 # --- a shared set's noise record, re-read by training to draw fresh priors (data.fresh_priors)
@@ -509,8 +730,12 @@ def test_a_hostile_noise_record_keeps_the_stored_priors_and_says_why(record: dic
 # --- files from strangers: a set, a table or a manifest names only files inside its data root ---------------
 
 
-def _set_with(tmp_path: Path, store: Path, edit: Callable[[dict[str, object]], None] | None = None,
-              manifest_edit: Callable[[dict[str, object]], None] | None = None) -> Path:
+def _set_with(
+    tmp_path: Path,
+    store: Path,
+    edit: Callable[[dict[str, object]], None] | None = None,
+    manifest_edit: Callable[[dict[str, object]], None] | None = None,
+) -> Path:
     """A good custom set at ``tmp_path/set`` whose first sample (and manifest) ``edit`` changes."""
     table = write_table(tmp_path / "cust")
     out = tmp_path / "set"
@@ -530,6 +755,7 @@ def _set_with(tmp_path: Path, store: Path, edit: Callable[[dict[str, object]], N
 def _image_path(value: str) -> Callable[[dict[str, object]], None]:
     def edit(sample: dict[str, object]) -> None:
         sample["frame"]["cameras"][0]["image_path"] = value  # type: ignore[index]
+
     return edit
 
 
@@ -564,8 +790,7 @@ def test_an_image_outside_the_data_root_is_read_with_an_explicit_data_root(tmp_p
 
 
 @pytest.mark.parametrize("root", ["/", "/etc"])
-def test_a_manifest_recording_a_system_folder_as_data_root_is_refused(tmp_path: Path, store: Path,
-                                                                     root: str) -> None:
+def test_a_manifest_recording_a_system_folder_as_data_root_is_refused(tmp_path: Path, store: Path, root: str) -> None:
     out = _set_with(tmp_path, store, _image_path("passwd"), lambda m: m.update(data_root=root))
     assert_one_line_error(cli("datasets", "info", out), "system folder", "--data-root", rc=1)
 
@@ -591,16 +816,17 @@ def _connected(srv: socket.socket) -> bool:
 
 
 @pytest.mark.parametrize("scheme", ["http", "s3", "file"])
-def test_a_url_store_in_a_manifest_is_reported_remote_and_not_opened(tmp_path: Path, store: Path, scheme: str,
-                                                                     listener: socket.socket,
-                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_url_store_in_a_manifest_is_reported_remote_and_not_opened(
+    tmp_path: Path, store: Path, scheme: str, listener: socket.socket, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """``datasets info`` says where the stores live and opens none; reading the set for data refuses."""
     from uvilar.datasets.loader import LocalizationDataset
 
     monkeypatch.delenv("UVILAR_ALLOW_REMOTE_STORES", raising=False)
     port = listener.getsockname()[1]
-    url = {"http": f"http://127.0.0.1:{port}/store.zarr", "s3": "s3://bucket/store.zarr",
-           "file": f"file://{store}"}[scheme]
+    url = {"http": f"http://127.0.0.1:{port}/store.zarr", "s3": "s3://bucket/store.zarr", "file": f"file://{store}"}[
+        scheme
+    ]
     out = _set_with(tmp_path, store, None, lambda m: m["stores"]["default"].update(path=url))  # type: ignore[index]
     with files_opened() as opened:
         r = cli("datasets", "info", out)
@@ -619,8 +845,9 @@ def test_a_url_store_in_a_manifest_is_reported_remote_and_not_opened(tmp_path: P
 
 
 @pytest.mark.parametrize("kind", ["fifo", "folder", "devnull"])
-def test_a_table_image_that_is_not_a_regular_file_is_skipped_and_counted(tmp_path: Path, store: Path,
-                                                                         kind: str) -> None:
+def test_a_table_image_that_is_not_a_regular_file_is_skipped_and_counted(
+    tmp_path: Path, store: Path, kind: str
+) -> None:
     table = write_table(tmp_path / "cust", GOOD_ROW + GOOD_ROW.replace("a.png", "b.png"))
     b = tmp_path / "cust" / "img" / "b.png"
     if kind == "fifo":
@@ -659,8 +886,15 @@ def test_a_table_naming_an_image_outside_its_folder_is_refused(tmp_path: Path, s
         recorded.extend(opened)
         return r
 
-    check_refused(prepare_custom(table, store, tmp_path / "set"), tmp_path, tmp_path / "set",
-                  "row 1", "lies outside the data root", "--data-root", run=run)
+    check_refused(
+        prepare_custom(table, store, tmp_path / "set"),
+        tmp_path,
+        tmp_path / "set",
+        "row 1",
+        "lies outside the data root",
+        "--data-root",
+        run=run,
+    )
     assert_nothing_read_outside(recorded, tmp_path / "cust", tmp_path / ".set.lock", tmp_path / "set", store)
 
 
@@ -679,16 +913,27 @@ def test_two_rows_for_one_camera_of_a_frame_are_refused(tmp_path: Path, store: P
     header = HEADER.rstrip("\n") + ",frame_id,camera\n"
     rows = GOOD_ROW.rstrip("\n") + ",f1,front\n" + GOOD_ROW.replace("458600", "458650").rstrip("\n") + ",f1,front\n"
     table = write_table(tmp_path / "cust", rows, header)
-    check_refused(prepare_custom(table, store, tmp_path / "set"), tmp_path, tmp_path / "set",
-                  "rows 1 and 2", "camera 'front' of frame 'f1'")
+    check_refused(
+        prepare_custom(table, store, tmp_path / "set"),
+        tmp_path,
+        tmp_path / "set",
+        "rows 1 and 2",
+        "camera 'front' of frame 'f1'",
+    )
 
 
 def test_rows_of_one_frame_with_poses_80_m_apart_are_refused(tmp_path: Path, store: Path) -> None:
     header = HEADER.rstrip("\n") + ",frame_id,camera\n"
     rows = GOOD_ROW.rstrip("\n") + ",f1,front\n" + GOOD_ROW.replace("458600", "458680").rstrip("\n") + ",f1,rear\n"
     table = write_table(tmp_path / "cust", rows, header)
-    check_refused(prepare_custom(table, store, tmp_path / "set"), tmp_path, tmp_path / "set",
-                  "rows 1 and 2", "80 m", "fix the poses")
+    check_refused(
+        prepare_custom(table, store, tmp_path / "set"),
+        tmp_path,
+        tmp_path / "set",
+        "rows 1 and 2",
+        "80 m",
+        "fix the poses",
+    )
 
 
 @pytest.mark.parametrize("side", [1, 4])
@@ -706,8 +951,14 @@ def test_a_tiny_image_is_skipped_and_counted(tmp_path: Path, store: Path, side: 
 def test_only_tiny_images_is_one_line(tmp_path: Path, store: Path) -> None:
     table = write_table(tmp_path / "cust")
     cv2.imwrite(str(tmp_path / "cust" / "img" / "a.png"), np.full((1, 1, 3), 90, np.uint8))
-    check_refused(prepare_custom(table, store, tmp_path / "set"), tmp_path, tmp_path / "set",
-                  "unreadable_image", "smaller than", "fix those frames")
+    check_refused(
+        prepare_custom(table, store, tmp_path / "set"),
+        tmp_path,
+        tmp_path / "set",
+        "unreadable_image",
+        "smaller than",
+        "fix those frames",
+    )
 
 
 NON_UTF8 = os.fsdecode(b"caf\xe9-\xff")  # a Latin-1 folder name: not UTF-8 (surrogate-escaped in Python)
@@ -794,18 +1045,42 @@ def test_simulate_workers_end_with_their_parent(tmp_path: Path, osm_store: Path,
     import time
 
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    child = subprocess.Popen([sys.executable, "-m", "uvilar.cli.main", "datasets", "simulate", "--store", str(osm_store),
-                              "--out", str(tmp_path / "set"), "--drives", "2", "--frames-per-drive", "400",
-                              "--image-scale", "0.05", "--workers", "2", "--quiet"], env=env,
-                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    child = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "uvilar.cli.main",
+            "datasets",
+            "simulate",
+            "--store",
+            str(osm_store),
+            "--out",
+            str(tmp_path / "set"),
+            "--drives",
+            "2",
+            "--frames-per-drive",
+            "400",
+            "--image-scale",
+            "0.05",
+            "--workers",
+            "2",
+            "--quiet",
+        ],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         deadline = time.monotonic() + 90
         workers: list[int] = []
         while time.monotonic() < deadline and len(workers) < 2 and child.poll() is None:
             time.sleep(0.5)
-            workers = [p for p in _children(child.pid)
-                       if b"multiprocessing" in Path(f"/proc/{p}/cmdline").read_bytes()
-                       and b"resource_tracker" not in Path(f"/proc/{p}/cmdline").read_bytes()]
+            workers = [
+                p
+                for p in _children(child.pid)
+                if b"multiprocessing" in Path(f"/proc/{p}/cmdline").read_bytes()
+                and b"resource_tracker" not in Path(f"/proc/{p}/cmdline").read_bytes()
+            ]
         assert len(workers) >= 2, "the pool did not start"
         time.sleep(2.0)  # the workers are rendering
         tracked = [*workers, *_children(child.pid)]
@@ -826,8 +1101,23 @@ def test_simulate_workers_end_with_their_parent(tmp_path: Path, osm_store: Path,
 def test_simulate_into_a_non_utf8_path(tmp_path: Path, osm_store: Path) -> None:
     """The images are encoded by OpenCV and written by uvilar: a path with any bytes works."""
     out = tmp_path / NON_UTF8 / "set"
-    r = cli("datasets", "simulate", "--store", osm_store, "--out", out, "--drives", "1", "--frames-per-drive", "2",
-            "--image-scale", "0.05", "--workers", "1", "--quiet")
+    r = cli(
+        "datasets",
+        "simulate",
+        "--store",
+        osm_store,
+        "--out",
+        out,
+        "--drives",
+        "1",
+        "--frames-per-drive",
+        "2",
+        "--image-scale",
+        "0.05",
+        "--workers",
+        "1",
+        "--quiet",
+    )
     assert r.rc == 0, r.err
     from uvilar.datasets.loader import LocalizationDataset
 

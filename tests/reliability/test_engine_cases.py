@@ -186,8 +186,7 @@ def test_a_second_training_into_a_busy_run_fails_at_once(tiny: Path, run: Path, 
     shutil.copytree(run, busy)
     before = {k: v for k, v in digest(busy).items() if k != ".lock"}
     with OutputLock(busy):  # another `uvilar train` holds it
-        r = cli("train", "--data", "synthetic:2", "--config", tiny, "--out", busy, "--max-steps", "2", "--no-val",
-                "-q")
+        r = cli("train", "--data", "synthetic:2", "--config", tiny, "--out", busy, "--max-steps", "2", "--no-val", "-q")
     assert_one_line_error(r, "in use", "another --out", rc=1)
     assert {k: v for k, v in digest(busy).items() if k != ".lock"} == before
 
@@ -195,8 +194,9 @@ def test_a_second_training_into_a_busy_run_fails_at_once(tiny: Path, run: Path, 
 # --- 2. Ctrl-C mid-step: the resumed run is the uninterrupted one -------------------------
 
 
-def test_ctrl_c_mid_step_then_rerun_gives_the_uninterrupted_weights(tiny: Path, tmp_path: Path,
-                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+def test_ctrl_c_mid_step_then_rerun_gives_the_uninterrupted_weights(
+    tiny: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     from uvilar.model.registry import get_model_class
 
     args = ("--data", "synthetic:4", "--config", tiny, "--max-steps", "3", "--batch-size", "2", "--no-val", "-q")
@@ -234,8 +234,10 @@ def flip_tensor_bytes(path: Path, count: int = 64) -> None:
         info = max((i for i in z.infolist() if "/data/" in i.filename), key=lambda i: i.file_size)
     raw = bytearray(path.read_bytes())
     off = info.header_offset
-    name_len, extra_len = int.from_bytes(raw[off + 26:off + 28], "little"), int.from_bytes(raw[off + 28:off + 30],
-                                                                                          "little")
+    name_len, extra_len = (
+        int.from_bytes(raw[off + 26 : off + 28], "little"),
+        int.from_bytes(raw[off + 28 : off + 30], "little"),
+    )
     start = off + 30 + name_len + extra_len + info.file_size // 2 - count // 2
     for k in range(start, start + count):
         raw[k] ^= 0xFF
@@ -288,42 +290,60 @@ def test_a_checkpoint_with_nan_weights_is_refused(ckpt: Path, tmp_path: Path) ->
 # --- 4. bad values ------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize(("flag", "value"), [("--max-steps", "0"), ("--max-steps", "-5"), ("--epochs", "0"),
-                                             ("--batch-size", "0"), ("--stop-at-step", "0"),
-                                             ("--batch-size", "abc")])
+@pytest.mark.parametrize(
+    ("flag", "value"),
+    [
+        ("--max-steps", "0"),
+        ("--max-steps", "-5"),
+        ("--epochs", "0"),
+        ("--batch-size", "0"),
+        ("--stop-at-step", "0"),
+        ("--batch-size", "abc"),
+    ],
+)
 def test_train_refuses_counts_below_one(flag: str, value: str, tiny: Path, tmp_path: Path) -> None:
     r = cli("train", "--data", "synthetic:2", "--config", tiny, "--out", tmp_path / "r", flag, value, "-q")
     assert_one_line_error(r, flag, "whole number", rc=2)
     assert not (tmp_path / "r").exists()
 
 
-@pytest.mark.parametrize(("item", "words", "rc"), [
-    ("train.max_steps=0", ("train.max_steps", "≥ 1"), 1),
-    ("train.lr=-1", ("train.lr", "finite number ≥ 0"), 1),
-    ("train.lr=.nan", ("train.lr", "finite number ≥ 0"), 1),
-    ("train.lr=nan", ("train.lr", "finite number ≥ 0"), 1),
-    ("train.weight_decay=-0.1", ("train.weight_decay", "≥ 0"), 1),
-    ("train.grad_clip_norm=.inf", ("train.grad_clip_norm", "finite"), 1),
-    ("train.warmup_steps=-1", ("train.warmup_steps", "≥ 0"), 1),
-    ("train.batch_size=abc", ("train.batch_size", "takes int"), 2),
-    ("data.map_resolution_m=0", ("data.map_resolution_m", "> 0"), 1),
-    ("data.image_size=[0,64]", ("data.image_size", "[HEIGHT, WIDTH]"), 1),
-    ("data.augment_strength=-1", ("data.augment_strength", "≥ 0"), 1),
-    ("model.name=nosuch", ("unknown model 'nosuch'", "set model.name"), 1),
-])
-def test_train_refuses_bad_config_values(item: str, words: tuple[str, ...], rc: int, tiny: Path,
-                                         tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    ("item", "words", "rc"),
+    [
+        ("train.max_steps=0", ("train.max_steps", "≥ 1"), 1),
+        ("train.lr=-1", ("train.lr", "finite number ≥ 0"), 1),
+        ("train.lr=.nan", ("train.lr", "finite number ≥ 0"), 1),
+        ("train.lr=nan", ("train.lr", "finite number ≥ 0"), 1),
+        ("train.weight_decay=-0.1", ("train.weight_decay", "≥ 0"), 1),
+        ("train.grad_clip_norm=.inf", ("train.grad_clip_norm", "finite"), 1),
+        ("train.warmup_steps=-1", ("train.warmup_steps", "≥ 0"), 1),
+        ("train.batch_size=abc", ("train.batch_size", "takes int"), 2),
+        ("data.map_resolution_m=0", ("data.map_resolution_m", "> 0"), 1),
+        ("data.image_size=[0,64]", ("data.image_size", "[HEIGHT, WIDTH]"), 1),
+        ("data.augment_strength=-1", ("data.augment_strength", "≥ 0"), 1),
+        ("model.name=nosuch", ("unknown model 'nosuch'", "set model.name"), 1),
+    ],
+)
+def test_train_refuses_bad_config_values(
+    item: str, words: tuple[str, ...], rc: int, tiny: Path, tmp_path: Path
+) -> None:
     r = cli("train", "--data", "synthetic:2", "--config", tiny, "--out", tmp_path / "r", "--set", item, "-q")
     assert_one_line_error(r, *words, rc=rc)
     assert not (tmp_path / "r").exists()
 
 
-@pytest.mark.parametrize(("section", "key", "value", "word"), [
-    ("train", "batch_size", "abc", "takes int"), ("train", "lr", -1, "finite number ≥ 0"),
-    ("train", "lr", "1e-3x", "takes float"), ("model", "name", "nosuch", "set model.name"),
-])
-def test_train_refuses_bad_values_in_the_config_file(section: str, key: str, value: Any, word: str,
-                                                     tmp_path: Path, tiny_run_config: Callable[..., dict[str, Any]]) -> None:
+@pytest.mark.parametrize(
+    ("section", "key", "value", "word"),
+    [
+        ("train", "batch_size", "abc", "takes int"),
+        ("train", "lr", -1, "finite number ≥ 0"),
+        ("train", "lr", "1e-3x", "takes float"),
+        ("model", "name", "nosuch", "set model.name"),
+    ],
+)
+def test_train_refuses_bad_values_in_the_config_file(
+    section: str, key: str, value: Any, word: str, tmp_path: Path, tiny_run_config: Callable[..., dict[str, Any]]
+) -> None:
     d = tiny_run_config(train={"epochs": 2})
     d[section][key] = value
     config = tmp_path / "bad.yaml"
@@ -358,8 +378,21 @@ def test_nan_loss_stops_training_naming_the_step(tiny: Path, tmp_path: Path, mon
         return out
 
     monkeypatch.setattr(cls, "loss", nan_at_step_2)
-    r = cli("train", "--data", "synthetic:2", "--config", tiny, "--out", tmp_path / "r", "--max-steps", "3",
-            "--batch-size", "1", "--no-val", "-q")
+    r = cli(
+        "train",
+        "--data",
+        "synthetic:2",
+        "--config",
+        tiny,
+        "--out",
+        tmp_path / "r",
+        "--max-steps",
+        "3",
+        "--batch-size",
+        "1",
+        "--no-val",
+        "-q",
+    )
     assert_one_line_error(r, "non-finite loss in step 2", "train.lr", "--restart", rc=1)
     last = load_checkpoint(tmp_path / "r" / "checkpoints" / "last.pt")
     assert last["step"] == 1  # the last finished step, finite
@@ -368,8 +401,9 @@ def test_nan_loss_stops_training_naming_the_step(tiny: Path, tmp_path: Path, mon
         assert all(torch.isfinite(v).all() for v in state["state_dict"].values() if v.is_floating_point())
 
 
-def test_nan_gradients_stop_training_before_the_update(tiny: Path, tmp_path: Path,
-                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+def test_nan_gradients_stop_training_before_the_update(
+    tiny: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     from uvilar.model.registry import get_model_class
 
     cls = get_model_class("uvilar")
@@ -382,14 +416,28 @@ def test_nan_gradients_stop_training_before_the_update(tiny: Path, tmp_path: Pat
         return out
 
     monkeypatch.setattr(cls, "loss", nan_gradient)
-    r = cli("train", "--data", "synthetic:2", "--config", tiny, "--out", tmp_path / "r", "--max-steps", "2",
-            "--set", "train.grad_clip_norm=0", "--no-val", "-q")
+    r = cli(
+        "train",
+        "--data",
+        "synthetic:2",
+        "--config",
+        tiny,
+        "--out",
+        tmp_path / "r",
+        "--max-steps",
+        "2",
+        "--set",
+        "train.grad_clip_norm=0",
+        "--no-val",
+        "-q",
+    )
     assert_one_line_error(r, "non-finite gradients in step 1", "train.lr", rc=1)
     assert not (tmp_path / "r" / "checkpoints").exists()
 
 
-def test_frame_ids_that_sanitize_alike_get_their_own_figures(ckpt: Path, tmp_path: Path,
-                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+def test_frame_ids_that_sanitize_alike_get_their_own_figures(
+    ckpt: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     ids = ["a/b", "a_b", "a b", "a:b"]
     used: set[str] = set()
     names = [figure_file_name(i, used) for i in ids]
@@ -476,30 +524,45 @@ def test_a_url_as_data_is_one_line(ckpt: Path, tmp_path: Path) -> None:
     assert_one_line_error(r, "s3://bucket/set", "local folder", "copy it", rc=1)
 
 
-def test_an_s3_store_without_s3fs_names_the_extra(ckpt: Path, world: Path, tmp_path: Path,
-                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+def test_an_s3_store_without_s3fs_names_the_extra(
+    ckpt: Path, world: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import sys
 
     monkeypatch.setitem(sys.modules, "s3fs", None)  # as if the remote extra were not installed
     before = digest(world)
-    r = cli("infer", "--checkpoint", ckpt, "--data", world / "set", "--store", "s3://bucket/world.zarr",
-            "--out", tmp_path / "p", "-q")
+    r = cli(
+        "infer",
+        "--checkpoint",
+        ckpt,
+        "--data",
+        world / "set",
+        "--store",
+        "s3://bucket/world.zarr",
+        "--out",
+        tmp_path / "p",
+        "-q",
+    )
     assert_one_line_error(r, "s3fs", "pip install 'uvilar[remote]'", rc=1)
     assert not (tmp_path / "p").exists()
     assert_untouched(before, world)
 
 
-@pytest.mark.parametrize(("flag", "value", "words", "rc"), [
-    ("--gate", "abc", ("--gate 'abc'", "between 0 and 1"), 2),
-    ("--gate", "nan", ("--gate nan", "between 0 and 1"), 2),
-    ("--gate", "2", ("--gate 2", "between 0 and 1"), 2),
-    ("--fixed-sigma", "nan,0.5,1", ("fixed σ", "three positive numbers"), 1),
-    ("--fixed-sigma", "0.5,0.5", ("--fixed-sigma", "X_M,Y_M,YAW_DEG"), 2),
-    ("--sigma-scale", "-1,1,1", ("σ scale", "three positive numbers"), 1),
-    ("--figures", "-1", ("--figures", "whole number ≥ 0"), 2),
-])
-def test_track_refuses_bad_values(flag: str, value: str, words: tuple[str, ...], rc: int, ckpt: Path,
-                                  tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    ("flag", "value", "words", "rc"),
+    [
+        ("--gate", "abc", ("--gate 'abc'", "between 0 and 1"), 2),
+        ("--gate", "nan", ("--gate nan", "between 0 and 1"), 2),
+        ("--gate", "2", ("--gate 2", "between 0 and 1"), 2),
+        ("--fixed-sigma", "nan,0.5,1", ("fixed σ", "three positive numbers"), 1),
+        ("--fixed-sigma", "0.5,0.5", ("--fixed-sigma", "X_M,Y_M,YAW_DEG"), 2),
+        ("--sigma-scale", "-1,1,1", ("σ scale", "three positive numbers"), 1),
+        ("--figures", "-1", ("--figures", "whole number ≥ 0"), 2),
+    ],
+)
+def test_track_refuses_bad_values(
+    flag: str, value: str, words: tuple[str, ...], rc: int, ckpt: Path, tmp_path: Path
+) -> None:
     r = cli("track", "--checkpoint", ckpt, "--data", "synthetic:2", "--out", tmp_path / "t", flag, value)
     assert_one_line_error(r, *words, rc=rc)
     assert not (tmp_path / "t").exists()
@@ -551,8 +614,9 @@ def _evaluation(pred: Path) -> dict[str, Any]:
 
 def test_a_gt_pose_copied_from_the_prediction_does_not_score_zero(pred: Path, tmp_path: Path) -> None:
     honest = _evaluation(_edit_predictions(pred, tmp_path / "honest", lambda rows: rows))
-    forged = _edit_predictions(pred, tmp_path / "forged",
-                               lambda rows: [{**r, "gt_pose_world": r["pose_world"]} for r in rows])
+    forged = _edit_predictions(
+        pred, tmp_path / "forged", lambda rows: [{**r, "gt_pose_world": r["pose_world"]} for r in rows]
+    )
     summary = _evaluation(forged)
     assert summary == honest and summary["lateral_m_mae"] + summary["longitudinal_m_mae"] > 0
     assert summary["num_missing"] == 0 and summary["ground_truth"]["data"] == "synthetic:2"
@@ -564,15 +628,19 @@ def _first(rows: list[dict[str, Any]], **change: Any) -> list[dict[str, Any]]:
 
 BAD_PREDICTIONS: dict[str, tuple[Callable[[list[dict[str, Any]]], list[dict[str, Any]]], tuple[str, ...]]] = {
     "duplicate_frame": (lambda rows: [*rows, rows[0]], ("both predict frame", "predict again")),
-    "unknown_frame": (lambda rows: _first(rows, frame_id="not-in-the-set"),
-                      ("frame 'not-in-the-set' is not in split", "predict again")),
+    "unknown_frame": (
+        lambda rows: _first(rows, frame_id="not-in-the-set"),
+        ("frame 'not-in-the-set' is not in split", "predict again"),
+    ),
     "nan_pose": (lambda rows: _first(rows, pose_world=[float("nan"), 0.0, 0.0]), ("pose_world", "not 3 finite")),
     "inf_pose": (lambda rows: _first(rows, pose_world=[1e400, 0.0, 0.0]), ("pose_world", "not 3 finite")),
     "pose_a_string": (lambda rows: _first(rows, pose_world="here"), ("pose_world", "not 3 finite")),
     "negative_sigma": (lambda rows: _first(rows, sigma=[-1.0, 1.0, 0.1]), ("sigma", "≥ 0")),
     "nan_sigma": (lambda rows: _first(rows, sigma=[float("nan"), 1.0, 0.1]), ("sigma", "≥ 0")),
-    "no_frame_id": (lambda rows: [{k: v for k, v in rows[0].items() if k != "frame_id"}, *rows[1:]],
-                    ("line 1", "frame_id")),
+    "no_frame_id": (
+        lambda rows: [{k: v for k, v in rows[0].items() if k != "frame_id"}, *rows[1:]],
+        ("line 1", "frame_id"),
+    ),
 }
 
 
@@ -613,7 +681,9 @@ def test_evaluate_scores_a_real_set_against_its_samples(ckpt: Path, world: Path,
     out = tmp_path / "p"
     assert cli("infer", "--checkpoint", ckpt, "--data", world / "set", "--split", "val", "--out", out, "-q").rc == 0
     honest = _evaluation(out)
-    forged = _edit_predictions(out, tmp_path / "f", lambda rows: [{**r, "gt_pose_world": r["pose_world"]} for r in rows])
+    forged = _edit_predictions(
+        out, tmp_path / "f", lambda rows: [{**r, "gt_pose_world": r["pose_world"]} for r in rows]
+    )
     assert _evaluation(forged) == honest
     assert honest["lateral_m_mae"] + honest["longitudinal_m_mae"] > 0  # an untrained model: not a perfect score
     assert honest["ground_truth"] == {"data": str(world / "set"), "split": "val"} and honest["num_frames"] == 2
@@ -641,8 +711,9 @@ def _hostile_copy(world: Path, tmp_path: Path, image: str | None = None, store: 
 
 @pytest.mark.parametrize("command", ["infer", "train", "evaluate"])
 @pytest.mark.parametrize("image", ["../../../../../../../../etc/passwd", "/etc/hostname"])
-def test_a_set_naming_a_file_outside_its_root_is_refused(command: str, image: str, ckpt: Path, tiny: Path,
-                                                         world: Path, tmp_path: Path) -> None:
+def test_a_set_naming_a_file_outside_its_root_is_refused(
+    command: str, image: str, ckpt: Path, tiny: Path, world: Path, tmp_path: Path
+) -> None:
     s = _hostile_copy(world, tmp_path, image=image)
     before = digest(tmp_path / "world")
     out = tmp_path / "out"
@@ -660,8 +731,9 @@ def test_a_set_naming_a_file_outside_its_root_is_refused(command: str, image: st
     assert_untouched(before, tmp_path / "world")
 
 
-def test_a_url_store_in_a_shared_set_sends_no_request(ckpt: Path, world: Path, tmp_path: Path,
-                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_url_store_in_a_shared_set_sends_no_request(
+    ckpt: Path, world: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import socket
 
     monkeypatch.delenv("UVILAR_ALLOW_REMOTE_STORES", raising=False)
@@ -687,8 +759,21 @@ def test_an_image_that_is_a_fifo_fails_at_once(ckpt: Path, world: Path, tmp_path
     image = tmp_path / "world" / first
     image.unlink()
     os.mkfifo(image)
-    r = cli_subprocess("infer", "--checkpoint", ckpt, "--data", s, "--split", "train", "--out", tmp_path / "p",
-                       "--data-root", tmp_path / "world", "-q", timeout=180)
+    r = cli_subprocess(
+        "infer",
+        "--checkpoint",
+        ckpt,
+        "--data",
+        s,
+        "--split",
+        "train",
+        "--out",
+        tmp_path / "p",
+        "--data-root",
+        tmp_path / "world",
+        "-q",
+        timeout=180,
+    )
     assert_one_line_error(r, "FIFO", "not a regular file", rc=1)
     assert not (tmp_path / "p" / "meta.json").exists()
     assert not list(tmp_path.glob(".p*")), "a lock or staging folder left behind"
@@ -707,10 +792,12 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-@pytest.mark.parametrize(("dim", "words"), [(200000, ("would have", "weights, more than")),
-                                            (32, ("do not fit this model config",))])
-def test_a_checkpoint_whose_config_does_not_fit_its_weights_allocates_nothing(ckpt: Path, tmp_path: Path, dim: int,
-                                                                              words: tuple[str, ...]) -> None:
+@pytest.mark.parametrize(
+    ("dim", "words"), [(200000, ("would have", "weights, more than")), (32, ("do not fit this model config",))]
+)
+def test_a_checkpoint_whose_config_does_not_fit_its_weights_allocates_nothing(
+    ckpt: Path, tmp_path: Path, dim: int, words: tuple[str, ...]
+) -> None:
     state = load_checkpoint(ckpt)
     state["model_config"] = {**state["model_config"], "dim": dim}
     bad = tmp_path / "dim.pt"
@@ -722,8 +809,15 @@ def test_a_checkpoint_whose_config_does_not_fit_its_weights_allocates_nothing(ck
     assert not (tmp_path / "pred").exists()
 
 
-@pytest.mark.parametrize("change", [{"model_config": [1, 2]}, {"model_name": None},
-                                    {"state_dict": {"backbone.weight": "not a tensor"}}, {"state_dict": None}])
+@pytest.mark.parametrize(
+    "change",
+    [
+        {"model_config": [1, 2]},
+        {"model_name": None},
+        {"state_dict": {"backbone.weight": "not a tensor"}},
+        {"state_dict": None},
+    ],
+)
 def test_a_checkpoint_with_a_malformed_record_is_one_line(ckpt: Path, tmp_path: Path, change: dict[str, Any]) -> None:
     state = {**load_checkpoint(ckpt), **change}
     bad = tmp_path / "bad.pt"
@@ -748,8 +842,21 @@ def test_a_checkpoint_holding_pickled_objects_never_suggests_unsafe_loading(tmp_
 
 def test_a_pretrained_backbone_holding_pickled_objects_is_one_safe_line(tiny: Path, tmp_path: Path) -> None:
     bad = _hostile_zip(tmp_path / "resnet.pth")
-    r = cli("train", "--data", "synthetic:2", "--config", tiny, "--out", tmp_path / "run", "--max-steps", "1",
-            "--no-val", "-q", "--set", f"model.config.pretrained_backbone={bad}")
+    r = cli(
+        "train",
+        "--data",
+        "synthetic:2",
+        "--config",
+        tiny,
+        "--out",
+        tmp_path / "run",
+        "--max-steps",
+        "1",
+        "--no-val",
+        "-q",
+        "--set",
+        f"model.config.pretrained_backbone={bad}",
+    )
     assert_one_line_error(r, "resnet.pth", "pickled python objects", "plain state-dict", rc=1)
     assert "weights_only" not in r.err
     assert not (tmp_path / "run" / "checkpoints").exists()
@@ -766,18 +873,23 @@ def test_a_checkpoint_that_is_not_a_regular_file_is_one_line(tmp_path: Path, kin
         os.mkfifo(bad)
     else:
         bad.mkdir()
-    r = cli_subprocess("infer", "--checkpoint", bad, "--data", "synthetic:2", "--out", tmp_path / "p", "-q",
-                       timeout=120)
+    r = cli_subprocess(
+        "infer", "--checkpoint", bad, "--data", "synthetic:2", "--out", tmp_path / "p", "-q", timeout=120
+    )
     assert_one_line_error(r, "model.pt", "not a regular file" if kind == "fifo" else "is a folder", rc=1)
     assert not (tmp_path / "p").exists()
 
 
 # --- run files from strangers: bounded YAML --------------------------------------------------------------
 
-LAUGHS = "\n".join(
-    [f"l0: &l0 [{', '.join(['lol'] * 9)}]"]
-    + [f"l{i}: &l{i} [{', '.join([f'*l{i - 1}'] * 9)}]" for i in range(1, 9)]
-    + ["model: {name: uvilar, config: {dim: *l8}}"]) + "\n"
+LAUGHS = (
+    "\n".join(
+        [f"l0: &l0 [{', '.join(['lol'] * 9)}]"]
+        + [f"l{i}: &l{i} [{', '.join([f'*l{i - 1}'] * 9)}]" for i in range(1, 9)]
+        + ["model: {name: uvilar, config: {dim: *l8}}"]
+    )
+    + "\n"
+)
 
 
 @pytest.mark.parametrize("case", ["laughs", "deep", "fifo", "huge_value"])
@@ -791,14 +903,22 @@ def test_a_hostile_run_file_is_one_short_line(tmp_path: Path, case: str) -> None
     if case == "fifo":
         os.mkfifo(cfg)
     else:
-        cfg.write_text({"laughs": LAUGHS, "deep": "train: " + "[" * 500 + "]" * 500 + "\n",
-                        "huge_value": "train: {lr: '" + "x" * 100_000 + "'}\n"}[case])
+        cfg.write_text(
+            {
+                "laughs": LAUGHS,
+                "deep": "train: " + "[" * 500 + "]" * 500 + "\n",
+                "huge_value": "train: {lr: '" + "x" * 100_000 + "'}\n",
+            }[case]
+        )
     start = time.monotonic()
-    r = cli_subprocess("train", "--data", "synthetic:2", "--config", cfg, "--out", tmp_path / "run", "-q",
-                       timeout=120)
+    r = cli_subprocess("train", "--data", "synthetic:2", "--config", cfg, "--out", tmp_path / "run", "-q", timeout=120)
     assert time.monotonic() - start < 60
-    words = {"laughs": ("run.yaml", "expands to more than"), "deep": ("run.yaml", "nests deeper than"),
-             "fifo": ("run.yaml", "not a regular file"), "huge_value": ("train.lr", "it takes")}[case]
+    words = {
+        "laughs": ("run.yaml", "expands to more than"),
+        "deep": ("run.yaml", "nests deeper than"),
+        "fifo": ("run.yaml", "not a regular file"),
+        "huge_value": ("train.lr", "it takes"),
+    }[case]
     assert_one_line_error(r, *words, rc=1)
     assert len(r.err) < 600, r.err
     assert not (tmp_path / "run").exists()
@@ -808,7 +928,8 @@ def test_a_hostile_run_file_is_one_short_line(tmp_path: Path, case: str) -> None
 
 
 def test_sigterm_mid_step_saves_last_pt_and_the_rerun_gives_the_uninterrupted_weights(
-        tiny: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    tiny: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import os
     import signal
 
@@ -841,8 +962,9 @@ def test_sigterm_mid_step_saves_last_pt_and_the_rerun_gives_the_uninterrupted_we
         assert torch.equal(b["state_dict"][key], value), key
 
 
-def test_a_full_disk_while_saving_a_checkpoint_says_disk_full(tiny: Path, tmp_path: Path,
-                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_full_disk_while_saving_a_checkpoint_says_disk_full(
+    tiny: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """The checkpoint's temporary file is /dev/full (every write: ENOSPC), as on a full disk."""
     import uvilar.io
 
@@ -850,8 +972,19 @@ def test_a_full_disk_while_saving_a_checkpoint_says_disk_full(tiny: Path, tmp_pa
     full.symlink_to("/dev/full")
     real = uvilar.io.temporary_name
     monkeypatch.setattr(uvilar.io, "temporary_name", lambda p: full if Path(p).suffix == ".pt" else real(p))
-    r = cli("train", "--data", "synthetic:2", "--config", tiny, "--out", tmp_path / "run", "--max-steps", "1",
-            "--no-val", "-q")
+    r = cli(
+        "train",
+        "--data",
+        "synthetic:2",
+        "--config",
+        tiny,
+        "--out",
+        tmp_path / "run",
+        "--max-steps",
+        "1",
+        "--no-val",
+        "-q",
+    )
     assert_one_line_error(r, "disk full", "last.pt", "free space", rc=1)
     assert "inline_container" not in r.err
     assert not (tmp_path / "run" / "checkpoints" / "last.pt").exists()

@@ -91,6 +91,7 @@ def _centre_of_block(store: Path, row: int, col: int, chunk: tuple[int, int] | N
 
 # --- 1. --force replaces only a store uvilar wrote ------------------------------------------
 
+
 def test_force_out_a_folder_holding_a_users_file(tmp_path: Path) -> None:
     mine = tmp_path / "mine"
     mine.mkdir()
@@ -152,9 +153,17 @@ def test_out_whose_build_folder_is_a_users_folder(tmp_path: Path) -> None:
 
 # --- 2. a lock on builds --------------------------------------------------------------------
 
+
 def _lock_of(pid: int, started_unix: float) -> str:
-    return json.dumps({"pid": pid, "host": socket.gethostname(), "started": "now", "started_unix": started_unix,
-                       "command": "uvilar maps build"})
+    return json.dumps(
+        {
+            "pid": pid,
+            "host": socket.gethostname(),
+            "started": "now",
+            "started_unix": started_unix,
+            "command": "uvilar maps build",
+        }
+    )
 
 
 def test_build_while_another_holds_the_lock(tmp_path: Path) -> None:
@@ -179,8 +188,13 @@ def test_second_concurrent_build_fails_at_once_and_the_first_is_right(store: Pat
     fails at once; the first, resumed, writes exactly the store a clean build writes."""
     out = tmp_path / "s.zarr"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    first = subprocess.Popen([sys.executable, "-m", "uvilar.cli.main", "maps", "build", str(BERLIN), "--out", str(out),
-                              *W1], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first = subprocess.Popen(
+        [sys.executable, "-m", "uvilar.cli.main", "maps", "build", str(BERLIN), "--out", str(out), *W1],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     lock_file = out.with_name("s.zarr.partial") / "lock.json"
     try:
         deadline = time.monotonic() + 60
@@ -210,17 +224,18 @@ def test_second_concurrent_build_fails_at_once_and_the_first_is_right(store: Pat
 
 # --- 3. verified reads ----------------------------------------------------------------------
 
+
 def _swap_index_entries(shard: Path, num_classes: int) -> tuple[int, int]:
     """Swap the index entries of two classes in the chunk square (i, j) of a shard holding the
     most classes (its crc32c left as it was); returns (i, j)."""
     data = bytearray(shard.read_bytes())
     nbytes = num_classes * 4 * 4 * 16
-    index = np.frombuffer(bytes(data[-(nbytes + 4):-4]), "<u8").reshape(num_classes, 4, 4, 2).copy()
+    index = np.frombuffer(bytes(data[-(nbytes + 4) : -4]), "<u8").reshape(num_classes, 4, 4, 2).copy()
     used = index[..., 0] != np.iinfo(np.uint64).max
     i, j = np.unravel_index(np.argmax(used.sum(axis=0)), (4, 4))
     k1, k2 = np.flatnonzero(used[:, i, j])[:2]
     index[[k1, k2], i, j] = index[[k2, k1], i, j]
-    data[-(nbytes + 4):-4] = index.tobytes()
+    data[-(nbytes + 4) : -4] = index.tobytes()
     shard.write_bytes(bytes(data))
     return int(i), int(j)
 
@@ -249,8 +264,11 @@ def test_render_over_a_deleted_shard(copy: Path, tmp_path: Path, array: str) -> 
     row, col = _written(copy)[0]
     (copy / array / "c" / "0" / str(row) / str(col)).unlink()
     before, png = digest(copy), tmp_path / "m.png"
-    view = {"coverage": ("--center", _centre_of_block(copy, row, col), "--size", "300"),
-            "coverage_2x": (), "overview": ("--max-px", "64")}[array]
+    view = {
+        "coverage": ("--center", _centre_of_block(copy, row, col), "--size", "300"),
+        "coverage_2x": (),
+        "overview": ("--max-px", "64"),
+    }[array]
     r = _render(copy, png, *view)
     refused(r, "is missing", "uvilar maps build --force")
     assert not png.exists()
@@ -282,8 +300,14 @@ def test_render_over_corrupt_bytes(copy: Path, tmp_path: Path, array: str) -> No
     assert_untouched(before, copy)
 
 
-@pytest.mark.parametrize("text", [b"\x89PNG\r\n\x1a\n\x00\xff", b'{"zarr_format": 3, "attributes": []}',
-                                  b'{"attributes": {"uvilar": {"format_version": 2, "complete": true}}}'])
+@pytest.mark.parametrize(
+    "text",
+    [
+        b"\x89PNG\r\n\x1a\n\x00\xff",
+        b'{"zarr_format": 3, "attributes": []}',
+        b'{"attributes": {"uvilar": {"format_version": 2, "complete": true}}}',
+    ],
+)
 def test_info_on_damaged_store_metadata(copy: Path, text: bytes) -> None:
     (copy / "zarr.json").write_bytes(text)
     before = digest(copy)
@@ -307,6 +331,7 @@ def test_pbf_cut_at_a_block_boundary(tmp_path: Path, pbf_block_starts: Callable[
 
 
 # --- 4. resource bounds ---------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("resolution", ["0.001", "1e-6"])
 def test_resolution_far_too_fine_is_refused_before_work(tmp_path: Path, resolution: str) -> None:
@@ -337,22 +362,37 @@ def test_render_max_px_out_of_bounds(store: Path, tmp_path: Path, max_px: str) -
 
 def _taxonomy(folder: Path, rule: dict[str, object], color: object = "#404040") -> Path:
     path = folder / "tax.json"
-    path.write_text(json.dumps({"name": "t", "classes": [{"name": "road", "kind": "line", "color": color,
-                                                        "rules": [{"geometry": "line", "tags": {"highway": "*"},
-                                                                   **rule}]}]}))
+    path.write_text(
+        json.dumps(
+            {
+                "name": "t",
+                "classes": [
+                    {
+                        "name": "road",
+                        "kind": "line",
+                        "color": color,
+                        "rules": [{"geometry": "line", "tags": {"highway": "*"}, **rule}],
+                    }
+                ],
+            }
+        )
+    )
     return path
 
 
-@pytest.mark.parametrize(("rule", "words"), [
-    ({"width_m": -3.0}, ("'width_m' is -3.0 m", "> 0")),
-    ({"width_m": 0.0}, ("need 'width_m' > 0",)),
-    ({"width_m": 1e6}, ("'width_m' is 1000000.0 m", "at most 200")),
-    ({"width_m": float("nan")}, ("'width_m' is nan m",)),
-    ({"width_m": "wide"}, ("'width_m' is 'wide', not a number",)),
-    ({"width_m": 5.0, "outline_m": -1.0}, ("'outline_m' is -1.0 m", "≥ 0")),
-    ({"width": {"lanes_tag": "lanes", "lane_width_m": 0}}, ("'lane_width_m' is 0 m", "> 0")),
-    ({"width": {"defaults_m": {"primary": 1e9}}}, ("'defaults_m' 'primary'", "at most 200")),
-])
+@pytest.mark.parametrize(
+    ("rule", "words"),
+    [
+        ({"width_m": -3.0}, ("'width_m' is -3.0 m", "> 0")),
+        ({"width_m": 0.0}, ("need 'width_m' > 0",)),
+        ({"width_m": 1e6}, ("'width_m' is 1000000.0 m", "at most 200")),
+        ({"width_m": float("nan")}, ("'width_m' is nan m",)),
+        ({"width_m": "wide"}, ("'width_m' is 'wide', not a number",)),
+        ({"width_m": 5.0, "outline_m": -1.0}, ("'outline_m' is -1.0 m", "≥ 0")),
+        ({"width": {"lanes_tag": "lanes", "lane_width_m": 0}}, ("'lane_width_m' is 0 m", "> 0")),
+        ({"width": {"defaults_m": {"primary": 1e9}}}, ("'defaults_m' 'primary'", "at most 200")),
+    ],
+)
 def test_taxonomy_with_a_bad_width(tmp_path: Path, rule: dict[str, object], words: tuple[str, ...]) -> None:
     tax = _taxonomy(tmp_path, rule)
     before = digest(tmp_path)
@@ -383,11 +423,21 @@ def test_render_of_a_store_with_a_bad_colour(copy: Path, tmp_path: Path) -> None
 
 # --- 5. one line, never a traceback ---------------------------------------------------------
 
-@pytest.mark.parametrize(("flag", "value"), [
-    ("--size", "nan"), ("--size", "inf"), ("--size", "-50"), ("--size", "0"),
-    ("--center-lonlat", "nan,52.5"), ("--center-lonlat", "inf,0"), ("--center-lonlat", "200,95"),
-    ("--center", "nan,0"), ("--center", "1e400,0"),
-])
+
+@pytest.mark.parametrize(
+    ("flag", "value"),
+    [
+        ("--size", "nan"),
+        ("--size", "inf"),
+        ("--size", "-50"),
+        ("--size", "0"),
+        ("--center-lonlat", "nan,52.5"),
+        ("--center-lonlat", "inf,0"),
+        ("--center-lonlat", "200,95"),
+        ("--center", "nan,0"),
+        ("--center", "1e400,0"),
+    ],
+)
 def test_render_with_a_non_finite_value(store: Path, tmp_path: Path, flag: str, value: str) -> None:
     before, png = digest(store), tmp_path / "m.png"
     extra = ("--center-lonlat", CENTRE_LONLAT) if flag == "--size" else ()
@@ -427,11 +477,13 @@ def test_osm_xml_with_a_coordinate_that_is_not_a_number(tmp_path: Path) -> None:
     inputs = tmp_path / "in"
     inputs.mkdir()
     xml = inputs / "bad.osm"
-    xml.write_text("<?xml version='1.0' encoding='UTF-8'?>\n<osm version=\"0.6\">\n"
-                   '<node id="1" version="1" lat="abc" lon="13.35"/>\n'
-                   '<node id="2" version="1" lat="52.51" lon="13.36"/>\n'
-                   '<way id="3" version="1"><nd ref="1"/><nd ref="2"/><tag k="highway" v="primary"/></way>\n'
-                   "</osm>\n")
+    xml.write_text(
+        "<?xml version='1.0' encoding='UTF-8'?>\n<osm version=\"0.6\">\n"
+        '<node id="1" version="1" lat="abc" lon="13.35"/>\n'
+        '<node id="2" version="1" lat="52.51" lon="13.36"/>\n'
+        '<way id="3" version="1"><nd ref="1"/><nd ref="2"/><tag k="highway" v="primary"/></way>\n'
+        "</osm>\n"
+    )
     before, out = digest(inputs), tmp_path / "s.zarr"
     r = cli("maps", "build", xml, "--out", out, *W1)
     refused(r, "cannot read OSM file", "'abc'", "download it again")
@@ -444,9 +496,15 @@ def test_info_json_into_a_closed_pipe(store: Path) -> None:
     r = cli_closed_stdout("maps", "info", store, "--json")
     assert "Traceback" not in r.err and r.err.strip() == "", r.err
     assert r.rc in (0, 141), r.rc
-    shell = subprocess.run(f"{sys.executable} -m uvilar.cli.main maps info {store} --json | head -c 10", shell=True,
-                           env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=60)
-    assert shell.stdout == "{\n  \"path\""[:10] and "Traceback" not in shell.stderr, shell.stderr
+    shell = subprocess.run(
+        f"{sys.executable} -m uvilar.cli.main maps info {store} --json | head -c 10",
+        shell=True,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert shell.stdout == '{\n  "path"'[:10] and "Traceback" not in shell.stderr, shell.stderr
     assert_untouched(before, store)
 
 
@@ -466,8 +524,13 @@ def test_killed_build_worker_is_one_line_and_the_rerun_resumes(store: Path, tmp_
     out = tmp_path / "s.zarr"
     args = ["maps", "build", str(BERLIN), "--out", str(out), "--workers", "2", "--quiet"]
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    build = subprocess.Popen([sys.executable, "-m", "uvilar.cli.main", *args], env=env, stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True)
+    build = subprocess.Popen(
+        [sys.executable, "-m", "uvilar.cli.main", *args],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline, victim = time.monotonic() + 60, None
     while victim is None and build.poll() is None and time.monotonic() < deadline:
         for child in _children(build.pid):
@@ -497,6 +560,7 @@ def test_killed_build_worker_is_one_line_and_the_rerun_resumes(store: Path, tmp_
 
 # --- 6. messages that name the fix ----------------------------------------------------------
 
+
 def test_western_hemisphere_bbox_is_read_as_a_value(tmp_path: Path) -> None:
     r = cli("maps", "build", BERLIN, "--out", tmp_path / "s.zarr", "--bbox", "-3.71,40.4,-3.69,40.42", *W1)
     refused(r, "--bbox (-3.71, 40.4, -3.69, 40.42) does not overlap the extract")
@@ -508,10 +572,13 @@ def test_bbox_without_a_value_names_the_equals_form(tmp_path: Path) -> None:
     refused(r, "--bbox", "expected one argument", "--bbox=-3.71", rc=2)
 
 
-@pytest.mark.parametrize(("crs", "words"), [
-    ("EPSG:4978", ("geocentric", "projected metric crs")),
-    ("EPSG:4326", ("geographic (in degrees)", "projected")),
-])
+@pytest.mark.parametrize(
+    ("crs", "words"),
+    [
+        ("EPSG:4978", ("geocentric", "projected metric crs")),
+        ("EPSG:4326", ("geographic (in degrees)", "projected")),
+    ],
+)
 def test_crs_that_is_not_a_map_projection(tmp_path: Path, crs: str, words: tuple[str, ...]) -> None:
     r = cli("maps", "build", BERLIN, "--out", tmp_path / "s.zarr", "--crs", crs, *W1)
     refused(r, crs, *words)
@@ -519,6 +586,7 @@ def test_crs_that_is_not_a_map_projection(tmp_path: Path, crs: str, words: tuple
 
 
 # --- the same rules for nuScenes HD-map builds ----------------------------------------------
+
 
 @pytest.fixture(scope="module")
 def hd_root(tmp_path_factory: pytest.TempPathFactory, load_generator: Callable[[str], ModuleType]) -> Path:
@@ -536,26 +604,55 @@ def test_nuscenes_force_out_the_dataroot(hd_root: Path) -> None:
     assert_untouched(before, hd_root)
 
 
-@pytest.mark.parametrize(("change", "words"), [
-    ({"color": "blue"}, ("colour 'blue'", "#RRGGBB")),
-    ({"rules": {"extract": "lines", "layers": ["lane_divider"], "width_m": -0.2}}, ("'width_m' is -0.2 m",)),
-    ({"rules": {"extract": "lines", "layers": ["lane_divider"], "width_m": 1e6}}, ("at most 200",)),
-])
-def test_nuscenes_taxonomy_with_a_bad_value(hd_root: Path, tmp_path: Path, change: dict[str, object],
-                                            words: tuple[str, ...]) -> None:
+@pytest.mark.parametrize(
+    ("change", "words"),
+    [
+        ({"color": "blue"}, ("colour 'blue'", "#RRGGBB")),
+        ({"rules": {"extract": "lines", "layers": ["lane_divider"], "width_m": -0.2}}, ("'width_m' is -0.2 m",)),
+        ({"rules": {"extract": "lines", "layers": ["lane_divider"], "width_m": 1e6}}, ("at most 200",)),
+    ],
+)
+def test_nuscenes_taxonomy_with_a_bad_value(
+    hd_root: Path, tmp_path: Path, change: dict[str, object], words: tuple[str, ...]
+) -> None:
     tax = tmp_path / "hd.json"
-    tax.write_text(json.dumps({"name": "hd", "classes": [
-        {"name": "divider", "kind": "line", "color": "#202020",
-         "rules": {"extract": "lines", "layers": ["lane_divider"], "width_m": 0.2}, **change}]}))
+    tax.write_text(
+        json.dumps(
+            {
+                "name": "hd",
+                "classes": [
+                    {
+                        "name": "divider",
+                        "kind": "line",
+                        "color": "#202020",
+                        "rules": {"extract": "lines", "layers": ["lane_divider"], "width_m": 0.2},
+                        **change,
+                    }
+                ],
+            }
+        )
+    )
     before = digest(hd_root)
-    r = cli("maps", "build", "--nuscenes", hd_root, "--map", "singapore-onenorth", "--out", tmp_path / "s.zarr",
-            "--taxonomy", tax, *W1)
+    r = cli(
+        "maps",
+        "build",
+        "--nuscenes",
+        hd_root,
+        "--map",
+        "singapore-onenorth",
+        "--out",
+        tmp_path / "s.zarr",
+        "--taxonomy",
+        tax,
+        *W1,
+    )
     refused(r, "invalid HD-map taxonomy", *words)
     assert_untouched(before, hd_root)
     assert not (tmp_path / "s.zarr").exists()
 
 
 # --- 7. hostile files and faults (issue 28): bounds, non-regular files, URLs, outputs, orphans ----
+
 
 @pytest.mark.parametrize("resolution", ["1e9", "500", "60"])
 def test_resolution_far_too_coarse_for_the_extract_is_refused_before_work(tmp_path: Path, resolution: str) -> None:
@@ -574,12 +671,16 @@ def _classes_taxonomy(folder: Path, n: int, name_chars: int = 8) -> Path:
     return path
 
 
-@pytest.mark.parametrize(("n", "name_chars", "words"), [
-    (1_000_000, 8, ("1,000,000 classes", "more than the 256")),
-    (3, 5000, ("name of 5,000 characters", "at most 64")),
-])
-def test_taxonomy_with_too_many_classes_or_too_long_names(tmp_path: Path, n: int, name_chars: int,
-                                                          words: tuple[str, ...]) -> None:
+@pytest.mark.parametrize(
+    ("n", "name_chars", "words"),
+    [
+        (1_000_000, 8, ("1,000,000 classes", "more than the 256")),
+        (3, 5000, ("name of 5,000 characters", "at most 64")),
+    ],
+)
+def test_taxonomy_with_too_many_classes_or_too_long_names(
+    tmp_path: Path, n: int, name_chars: int, words: tuple[str, ...]
+) -> None:
     tax = _classes_taxonomy(tmp_path, n, name_chars)
     before = digest(tax)
     t0 = time.perf_counter()
@@ -613,8 +714,11 @@ def test_render_over_a_shard_that_is_a_fifo(copy: Path, tmp_path: Path, array: s
     shard.unlink()
     os.mkfifo(shard)
     png = tmp_path / "p.png"
-    view = {"coverage": ("--center", _centre_of_block(copy, row, col), "--size", "300"),
-            "coverage_2x": (), "overview": ("--max-px", "64")}[array]
+    view = {
+        "coverage": ("--center", _centre_of_block(copy, row, col), "--size", "300"),
+        "coverage_2x": (),
+        "overview": ("--max-px", "64"),
+    }[array]
     r = cli_subprocess("maps", "render", copy, "--out", png, *view, timeout=60)
     refused(r, "is corrupt", "not a regular file", "--force")
     assert not png.exists()
@@ -629,8 +733,9 @@ def test_info_on_a_store_whose_metadata_is_a_fifo(copy: Path) -> None:
 
 
 @pytest.mark.parametrize("scheme", ["http", "s3", "file"])
-def test_a_store_given_by_url_is_refused_and_not_contacted(store: Path, scheme: str,
-                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_store_given_by_url_is_refused_and_not_contacted(
+    store: Path, scheme: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
     pytest.importorskip("fsspec")
     monkeypatch.delenv("UVILAR_ALLOW_REMOTE_STORES", raising=False)
     srv = socket.socket()
@@ -639,8 +744,11 @@ def test_a_store_given_by_url_is_refused_and_not_contacted(store: Path, scheme: 
     srv.setblocking(False)
     try:
         port = srv.getsockname()[1]
-        url = {"http": f"http://127.0.0.1:{port}/store.zarr", "s3": "s3://bucket/store.zarr",
-               "file": f"file://{store}"}[scheme]
+        url = {
+            "http": f"http://127.0.0.1:{port}/store.zarr",
+            "s3": "s3://bucket/store.zarr",
+            "file": f"file://{store}",
+        }[scheme]
         for command in (("maps", "info", url), ("maps", "render", url, "--out", store.parent / "p.png")):
             refused(cli(*command), "is a URL", "UVILAR_ALLOW_REMOTE_STORES=1")
         try:
@@ -659,8 +767,7 @@ def test_a_store_given_by_url_is_refused_and_not_contacted(store: Path, scheme: 
 def test_render_out_onto_an_input_is_refused(copy: Path, tmp_path: Path, where: str) -> None:
     extract = tmp_path / "berlin.osm.png"
     extract.write_bytes(b"not a picture")
-    out = {"inside": copy / "pic.png", "the store": copy / "coverage" / "c" / "x.png",
-           "the extract": extract}[where]
+    out = {"inside": copy / "pic.png", "the store": copy / "coverage" / "c" / "x.png", "the extract": extract}[where]
     before = digest(copy)
     r = cli("maps", "render", copy, "--out", out)
     if where == "the extract":
@@ -696,9 +803,24 @@ def _alive(pid: int) -> bool:
 def test_build_workers_die_with_their_parent(tmp_path: Path, sig: signal.Signals) -> None:
     out = tmp_path / "s.zarr"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    build = subprocess.Popen([sys.executable, "-m", "uvilar.cli.main", "maps", "build", str(MONACO), "--out", str(out),
-                              "--workers", "2", "--quiet"], env=env, stdout=subprocess.DEVNULL,
-                             stderr=subprocess.DEVNULL)
+    build = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "uvilar.cli.main",
+            "maps",
+            "build",
+            str(MONACO),
+            "--out",
+            str(out),
+            "--workers",
+            "2",
+            "--quiet",
+        ],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     deadline, workers = time.monotonic() + 90, []
     while build.poll() is None and time.monotonic() < deadline:
         workers = _workers_of(build.pid)

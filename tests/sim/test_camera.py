@@ -40,7 +40,7 @@ def _pole(world: World, x: float, y: float, top_m: float, rgb: tuple[int, int, i
 
 def test_a_ground_mark_appears_where_the_camera_model_projects_it(camera: CameraSpec) -> None:
     world = flat_world()
-    rows, cols = cells(world, 14.75, -2.25, 15.25, -1.75)   # one 0.5 m cell centred at (15, -2)
+    rows, cols = cells(world, 14.75, -2.25, 15.25, -1.75)  # one 0.5 m cell centred at (15, -2)
     world.ground_rgb[rows, cols] = RED
     img, c2w = _render(world, camera)
     red = (img[..., 0] > 150) & (img[..., 1] < 110)
@@ -75,14 +75,14 @@ def test_a_building_occludes_what_is_behind_it(camera: CameraSpec) -> None:
     world.ground_rgb[rows, cols] = RED
     img, c2w = _render(world, camera)
     pole_px = _pixel(camera, c2w, (30.0, 0.0, 1.0))
-    assert img[pole_px][2] > 150                                    # visible without the building
+    assert img[pole_px][2] > 150  # visible without the building
     rows, cols = cells(world, 15.0, -3.0, 19.0, 3.0)
     world.z_bottom_m[rows, cols], world.z_top_m[rows, cols], world.occluder_rgb[rows, cols] = 0.0, 10.0, YELLOW
     img2, _ = _render(world, camera)
-    assert img2[pole_px][0] > 150 and img2[pole_px][2] < 120       # now the yellow facade
+    assert img2[pole_px][0] > 150 and img2[pole_px][2] < 120  # now the yellow facade
     red_before = ((img[..., 0] > 150) & (img[..., 1] < 110)).sum()
     red_after = ((img2[..., 0] > 150) & (img2[..., 1] < 110)).sum()
-    assert red_before > 0 and red_after == 0                       # the ground behind is hidden too
+    assert red_before > 0 and red_after == 0  # the ground behind is hidden too
     # a building *behind* the pole does not hide it
     world2 = flat_world()
     _pole(world2, 30.0, 0.0, 3.0, BLUE)
@@ -107,7 +107,9 @@ def test_rendering_is_deterministic_given_the_generator(camera: CameraSpec) -> N
     _pole(world, 10.0, 1.0, 3.0, BLUE)
     c2w = pose_to_se3(np.array([0.0, 0.0, 0.1])) @ camera.cam_to_vehicle
     photo = Photometric(gain=1.1, gamma=0.9, blur_sigma_px=0.7, motion_blur_px=3, noise_sigma=4.0, vignette=0.2)
-    a, b, c = (render(world, c2w, camera.intrinsics, camera.width_px, camera.height_px, None, photo,
-                      np.random.default_rng(s)) for s in (1, 1, 2))
+    a, b, c = (
+        render(world, c2w, camera.intrinsics, camera.width_px, camera.height_px, None, photo, np.random.default_rng(s))
+        for s in (1, 1, 2)
+    )
     assert np.array_equal(a, b)
     assert not np.array_equal(a, c)

@@ -37,14 +37,19 @@ def test_the_maintainer_script_rewrites_the_packaged_files_byte_for_byte(tmp_pat
     if not SHARED.is_dir():
         pytest.skip(f"no original calibration files at {SHARED}")
     script = Path(__file__).resolve().parents[2] / "scripts" / "regenerate_calibration.py"
-    done = subprocess.run([sys.executable, str(script), str(SHARED), "--out", str(tmp_path)], capture_output=True,
-                          text=True, check=False)
+    done = subprocess.run(
+        [sys.executable, str(script), str(SHARED), "--out", str(tmp_path)], capture_output=True, text=True, check=False
+    )
     assert done.returncode == 0, done.stderr
     packaged = Path(__file__).resolve().parents[2] / "uvilar" / "sim" / "calibration"
     for rig in RIGS:
         assert (tmp_path / f"{rig}.json").read_bytes() == (packaged / f"{rig}.json").read_bytes()
-    bad = subprocess.run([sys.executable, str(script), str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")],
-                         capture_output=True, text=True, check=False)
+    bad = subprocess.run(
+        [sys.executable, str(script), str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
     assert bad.returncode == 1 and bad.stderr.startswith("regenerate_calibration: error: ")
     assert not (tmp_path / "o" / "kitti.json").exists()
 
@@ -62,16 +67,37 @@ def test_packaged_rigs_at_their_default_scale() -> None:
         get_rig("kitti", "/nonexistent")
 
 
-def test_simulate_runs_from_a_folder_outside_the_repository(berlin_store: Path, tmp_path: Path,
-                                                            monkeypatch: pytest.MonkeyPatch,
-                                                            capsys: pytest.CaptureFixture[str]) -> None:
+def test_simulate_runs_from_a_folder_outside_the_repository(
+    berlin_store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     monkeypatch.chdir(elsewhere)  # ../shared/data does not exist from here
     assert not (elsewhere / ".." / "shared" / "data").exists()
-    assert main(["datasets", "simulate", "--store", str(berlin_store), "--out", "set", "--drives", "1",
-                 "--frames-per-drive", "1", "--image-scale", "0.05", "--split-fractions", "test=1",
-                 "--workers", "1", "--quiet"]) == 0, capsys.readouterr().err
+    assert (
+        main(
+            [
+                "datasets",
+                "simulate",
+                "--store",
+                str(berlin_store),
+                "--out",
+                "set",
+                "--drives",
+                "1",
+                "--frames-per-drive",
+                "1",
+                "--image-scale",
+                "0.05",
+                "--split-fractions",
+                "test=1",
+                "--workers",
+                "1",
+                "--quiet",
+            ]
+        )
+        == 0
+    ), capsys.readouterr().err
     ss = read_sample_set(elsewhere / "set")
     cam = ss.samples[0].frame.cameras[0]
     (packaged,) = get_rig("kitti", image_scale=0.05)
@@ -85,8 +111,13 @@ class _FakePool:
 
     sizes: ClassVar[list[int]] = []
 
-    def __init__(self, n: int, mp_context: Any = None, initializer: Callable[..., None] | None = None,
-                 initargs: tuple[Any, ...] = ()) -> None:
+    def __init__(
+        self,
+        n: int,
+        mp_context: Any = None,
+        initializer: Callable[..., None] | None = None,
+        initargs: tuple[Any, ...] = (),
+    ) -> None:
         _FakePool.sizes.append(n)
         assert initializer is not None  # the workers end with their parent (die_with_parent)
 
@@ -106,8 +137,19 @@ def test_simulate_uses_every_usable_cpu(berlin_store: Path, tmp_path: Path, monk
     monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", _FakePool)
     _FakePool.sizes = []
     _affinity(monkeypatch, range(3))
-    args = ["datasets", "simulate", "--store", str(berlin_store), "--frames-per-drive", "1", "--image-scale", "0.05",
-            "--split-fractions", "train=1", "--quiet"]
+    args = [
+        "datasets",
+        "simulate",
+        "--store",
+        str(berlin_store),
+        "--frames-per-drive",
+        "1",
+        "--image-scale",
+        "0.05",
+        "--split-fractions",
+        "train=1",
+        "--quiet",
+    ]
     assert main([*args, "--out", str(tmp_path / "four"), "--drives", "4"]) == 0
     assert _FakePool.sizes == [3]  # the CLI's default: the 3 CPUs of the affinity mask
     assert main([*args, "--out", str(tmp_path / "two"), "--drives", "2"]) == 0

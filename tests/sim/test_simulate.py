@@ -22,8 +22,14 @@ from uvilar.report import write_report
 from uvilar.sim.simulate import SimulateConfig, parse_split_fractions, simulate, split_of_drives
 from uvilar.sim.world import WorldConfig
 
-SMALL = SimulateConfig(drives=3, frames_per_drive=3, image_scale=0.12, crop_size_m=40.0,
-                       split_fractions={"train": 1, "val": 1, "test": 1}, world=WorldConfig(margin_m=40.0))
+SMALL = SimulateConfig(
+    drives=3,
+    frames_per_drive=3,
+    image_scale=0.12,
+    crop_size_m=40.0,
+    split_fractions={"train": 1, "val": 1, "test": 1},
+    world=WorldConfig(margin_m=40.0),
+)
 
 
 def _digest(set_dir: Path) -> tuple[str, list[str]]:
@@ -49,7 +55,7 @@ def test_the_set_has_the_sample_set_format_and_round_trips_through_the_loader(si
     ds = LocalizationDataset(sim_set, split="train", image_size=(32, 64), map_resolution_m=0.5)
     item = ds[0]
     assert item["images"].shape == (1, 3, 32, 64)
-    assert float(item["images"].std()) > 0.1          # a real picture, not a blank
+    assert float(item["images"].std()) > 0.1  # a real picture, not a blank
     # every ground-truth pose is on the map's road (the car keeps its lane)
     store = open_store(ss.stores["default"])
     road = store.class_index("road")
@@ -58,10 +64,11 @@ def test_the_set_has_the_sample_set_format_and_round_trips_through_the_loader(si
         assert store.crop(x, y, yaw, 1.0)[road].max() > 0
 
 
-def test_the_same_seed_gives_the_same_set_and_another_seed_another(sim_set: Path, berlin_store: Path,
-                                                                   data_dir: Path, tmp_path: Path) -> None:
+def test_the_same_seed_gives_the_same_set_and_another_seed_another(
+    sim_set: Path, berlin_store: Path, data_dir: Path, tmp_path: Path
+) -> None:
     again = simulate(berlin_store, tmp_path / "again", SMALL, calib_root=data_dir, quiet=True, workers=2)
-    assert _digest(again) == _digest(sim_set)        # bit-identical, with or without worker processes
+    assert _digest(again) == _digest(sim_set)  # bit-identical, with or without worker processes
     other = simulate(berlin_store, tmp_path / "other", replace(SMALL, seed=1), calib_root=data_dir, quiet=True)
     assert _digest(other)[1] != _digest(sim_set)[1]
 
@@ -74,12 +81,33 @@ def test_drives_are_split_by_fraction_and_every_split_gets_one() -> None:
         parse_split_fractions("train:0.7")
 
 
-def test_cli_writes_a_six_camera_set_and_reports_bad_input(berlin_store: Path, data_dir: Path, tmp_path: Path,
-                                                           capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_writes_a_six_camera_set_and_reports_bad_input(
+    berlin_store: Path, data_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     out = tmp_path / "ns"
-    args = ["datasets", "simulate", "--store", str(berlin_store), "--out", str(out), "--drives", "1",
-            "--frames-per-drive", "2", "--rig", "nuscenes", "--image-scale", "0.05", "--noise", "reloc",
-            "--split-fractions", "test=1", "--calib-root", str(data_dir), "--quiet"]
+    args = [
+        "datasets",
+        "simulate",
+        "--store",
+        str(berlin_store),
+        "--out",
+        str(out),
+        "--drives",
+        "1",
+        "--frames-per-drive",
+        "2",
+        "--rig",
+        "nuscenes",
+        "--image-scale",
+        "0.05",
+        "--noise",
+        "reloc",
+        "--split-fractions",
+        "test=1",
+        "--calib-root",
+        str(data_dir),
+        "--quiet",
+    ]
     assert main(args) == 0
     assert "2 samples in 1 drives" in capsys.readouterr().out
     ss = read_sample_set(out)
@@ -93,15 +121,47 @@ def test_cli_writes_a_six_camera_set_and_reports_bad_input(berlin_store: Path, d
     assert "calibration" in capsys.readouterr().err
 
 
-def test_simulate_train_evaluate_end_to_end(sim_set: Path, tmp_path: Path,
-                                            tiny_run_config: Callable[..., dict[str, Any]]) -> None:
+def test_simulate_train_evaluate_end_to_end(
+    sim_set: Path, tmp_path: Path, tiny_run_config: Callable[..., dict[str, Any]]
+) -> None:
     cfg = tmp_path / "tiny.yaml"
     cfg.write_text(yaml.safe_dump(tiny_run_config()))
     run, pred = tmp_path / "run", tmp_path / "pred"
-    assert main(["train", "--data", str(sim_set), "--config", str(cfg), "--out", str(run), "--max-steps", "2",
-                 "--no-val", "-q"]) == 0
-    assert main(["evaluate", "--checkpoint", str(run / "checkpoints" / "last.pt"), "--data", str(sim_set),
-                 "--split", "test", "--out", str(pred), "-q"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--data",
+                str(sim_set),
+                "--config",
+                str(cfg),
+                "--out",
+                str(run),
+                "--max-steps",
+                "2",
+                "--no-val",
+                "-q",
+            ]
+        )
+        == 0
+    )
+    assert (
+        main(
+            [
+                "evaluate",
+                "--checkpoint",
+                str(run / "checkpoints" / "last.pt"),
+                "--data",
+                str(sim_set),
+                "--split",
+                "test",
+                "--out",
+                str(pred),
+                "-q",
+            ]
+        )
+        == 0
+    )
     summary = json.loads((pred / "evaluation.json").read_text())["summary"]
     assert summary["num_frames"] == 3 and np.isfinite(summary["lateral_m_mae"])
     assert len((pred / "per_frame.csv").read_text().splitlines()) == 4
@@ -109,7 +169,9 @@ def test_simulate_train_evaluate_end_to_end(sim_set: Path, tmp_path: Path,
     report = write_report(tmp_path / "report", sim_set, {"U-ViLAR": pred, "again": pred})
     text = report.read_text()
     assert "| metric | U-ViLAR | again |" in text and "| lateral R@1 m (%) |" in text
-    assert "Spearman" in text and all((report.parent / f).stat().st_size > 1000 for f in ("map.png", "frames.png", "drive.png"))
+    assert "Spearman" in text and all(
+        (report.parent / f).stat().st_size > 1000 for f in ("map.png", "frames.png", "drive.png")
+    )
 
 
 def test_simulated_sets_carry_odometry_close_to_the_true_motion(sim_set: Path) -> None:
@@ -128,16 +190,50 @@ def test_simulated_sets_carry_odometry_close_to_the_true_motion(sim_set: Path) -
         assert s.odometry[3] == pytest.approx(s.frame.timestamp_s - prev.frame.timestamp_s)
 
 
-def test_track_runs_a_drive_in_closed_loop_and_evaluate_scores_it(sim_set: Path, tmp_path: Path,
-                                                                  tiny_run_config: Callable[..., dict[str, Any]]) -> None:
+def test_track_runs_a_drive_in_closed_loop_and_evaluate_scores_it(
+    sim_set: Path, tmp_path: Path, tiny_run_config: Callable[..., dict[str, Any]]
+) -> None:
     cfg = tmp_path / "tiny.yaml"
     cfg.write_text(yaml.safe_dump(tiny_run_config()))
     run, track = tmp_path / "run", tmp_path / "track"
-    assert main(["train", "--data", str(sim_set), "--config", str(cfg), "--out", str(run), "--max-steps", "1",
-                 "--no-val", "-q"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--data",
+                str(sim_set),
+                "--config",
+                str(cfg),
+                "--out",
+                str(run),
+                "--max-steps",
+                "1",
+                "--no-val",
+                "-q",
+            ]
+        )
+        == 0
+    )
     ckpt = str(run / "checkpoints" / "last.pt")
-    assert main(["track", "--checkpoint", ckpt, "--data", str(sim_set), "--split", "test", "--out", str(track),
-                 "--figures", "1", "-q"]) == 0
+    assert (
+        main(
+            [
+                "track",
+                "--checkpoint",
+                ckpt,
+                "--data",
+                str(sim_set),
+                "--split",
+                "test",
+                "--out",
+                str(track),
+                "--figures",
+                "1",
+                "-q",
+            ]
+        )
+        == 0
+    )
     rows = [json.loads(x) for x in (track / "predictions.jsonl").read_text().splitlines()]
     ss = read_sample_set(sim_set)
     test = sorted((s for s in ss.samples if s.split == "test"), key=lambda s: s.frame.timestamp_s)
@@ -164,10 +260,49 @@ def test_track_runs_a_drive_in_closed_loop_and_evaluate_scores_it(sim_set: Path,
     assert any(line.startswith("| U-ViLAR + EKF | sigma, closed loop |") for line in lines)
     assert (report_dir / "track-U_ViLAR___EKF.png").stat().st_size > 1000
     # open loop keeps the recorded priors; --force is needed to replace a run
-    assert main(["track", "--checkpoint", ckpt, "--data", str(sim_set), "--split", "test", "--out", str(track),
-                 "--loop", "open", "--mode", "fixed", "-q"]) == 1
-    assert main(["track", "--checkpoint", ckpt, "--data", str(sim_set), "--split", "test", "--out", str(track),
-                 "--loop", "open", "--mode", "fixed", "--force", "-q"]) == 0
+    assert (
+        main(
+            [
+                "track",
+                "--checkpoint",
+                ckpt,
+                "--data",
+                str(sim_set),
+                "--split",
+                "test",
+                "--out",
+                str(track),
+                "--loop",
+                "open",
+                "--mode",
+                "fixed",
+                "-q",
+            ]
+        )
+        == 1
+    )
+    assert (
+        main(
+            [
+                "track",
+                "--checkpoint",
+                ckpt,
+                "--data",
+                str(sim_set),
+                "--split",
+                "test",
+                "--out",
+                str(track),
+                "--loop",
+                "open",
+                "--mode",
+                "fixed",
+                "--force",
+                "-q",
+            ]
+        )
+        == 0
+    )
     rows = [json.loads(x) for x in (track / "predictions.jsonl").read_text().splitlines()]
     assert [r["prior_pose"] for r in rows] == [s.prior_pose.tolist() for s in test]
     # drives stepped together in one batch track exactly as one at a time
@@ -178,16 +313,18 @@ def test_track_runs_a_drive_in_closed_loop_and_evaluate_scores_it(sim_set: Path,
 
     model, ck = model_from_checkpoint(ckpt, "cpu")
     dc = DataConfig.from_dict(ck["data_config"])
-    ds = LocalizationDataset(sim_set, image_size=dc.image_size, map_resolution_m=dc.map_resolution_m,
-                             max_cameras=dc.max_cameras)
+    ds = LocalizationDataset(
+        sim_set, image_size=dc.image_size, map_resolution_m=dc.map_resolution_m, max_cameras=dc.max_cameras
+    )
     one = track_dataset(model, ds, collate, TrackConfig(), quiet=True, batch_drives=1)
     together = track_dataset(model, ds, collate, TrackConfig(), quiet=True, batch_drives=3)
     assert len({r["drive"] for r in one}) == 3 and [r["frame_id"] for r in one] == [r["frame_id"] for r in together]
     assert np.allclose([r["pose_world"] for r in one], [r["pose_world"] for r in together], atol=1e-4)
 
 
-def test_track_refuses_a_set_without_odometry(sim_set: Path, tmp_path: Path,
-                                              capsys: pytest.CaptureFixture[str], tiny_run_config: Callable[..., dict[str, Any]]) -> None:
+def test_track_refuses_a_set_without_odometry(
+    sim_set: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], tiny_run_config: Callable[..., dict[str, Any]]
+) -> None:
     import shutil
 
     old = tmp_path / "v1"
@@ -196,9 +333,40 @@ def test_track_refuses_a_set_without_odometry(sim_set: Path, tmp_path: Path,
     (old / "samples.jsonl").write_text("".join(json.dumps({**d, "odometry": None}) + "\n" for d in lines))
     cfg = tmp_path / "tiny.yaml"
     cfg.write_text(yaml.safe_dump(tiny_run_config()))
-    assert main(["train", "--data", str(old), "--config", str(cfg), "--out", str(tmp_path / "run"), "--max-steps",
-                 "1", "--no-val", "-q"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--data",
+                str(old),
+                "--config",
+                str(cfg),
+                "--out",
+                str(tmp_path / "run"),
+                "--max-steps",
+                "1",
+                "--no-val",
+                "-q",
+            ]
+        )
+        == 0
+    )
     capsys.readouterr()
-    assert main(["track", "--checkpoint", str(tmp_path / "run" / "checkpoints" / "last.pt"), "--data", str(old),
-                 "--split", "test", "--out", str(tmp_path / "t"), "-q"]) == 1
+    assert (
+        main(
+            [
+                "track",
+                "--checkpoint",
+                str(tmp_path / "run" / "checkpoints" / "last.pt"),
+                "--data",
+                str(old),
+                "--split",
+                "test",
+                "--out",
+                str(tmp_path / "t"),
+                "-q",
+            ]
+        )
+        == 1
+    )
     assert "have no odometry" in capsys.readouterr().err and not (tmp_path / "t").exists()

@@ -18,9 +18,9 @@ def _map(n: int = 60) -> np.ndarray:
     for k in range(n):
         r = int(rng.choice([rng.integers(10, 170), rng.integers(220, 380)]))
         c = 6 * (k % 60) + 10
-        cov[r:r + 8, c:c + 4, 1] = 255
+        cov[r : r + 8, c : c + 4, 1] = 255
     for c in range(20, 400, 80):
-        cov[192:208, c:c + 6, 2] = 255
+        cov[192:208, c : c + 6, 2] = 255
     return cov
 
 
@@ -39,8 +39,12 @@ def test_elements_go_missing_move_and_appear_but_the_road_stays() -> None:
     # extra buildings never land on the road
     assert not (world[190:210, :, 1] > 0).any()
     # without extras, a moved element moved at most 1.5 m = 3 px: every world building pixel is near a map one
-    moved_only, _ = perturb(cov, NAMES, np.random.default_rng(3), WorldConfig(missing_fraction=0.0,
-                            displaced_fraction=1.0, extra_fraction=0.0, max_displacement_m=1.5))
+    moved_only, _ = perturb(
+        cov,
+        NAMES,
+        np.random.default_rng(3),
+        WorldConfig(missing_fraction=0.0, displaced_fraction=1.0, extra_fraction=0.0, max_displacement_m=1.5),
+    )
     dist = cv2.distanceTransform((cov[..., 1] == 0).astype(np.uint8), cv2.DIST_L2, 5)
     off = (moved_only[..., 1] > 0) & (dist > 0)
     assert off.any() and dist[off].max() <= 3 * np.sqrt(2) + 0.1
@@ -62,7 +66,7 @@ def test_buildings_are_extruded_to_one_height_each_within_the_configured_range()
     bottom, top, _ = _occluders(cov, ["road", "building"], np.random.default_rng(0), cfg)
     for sl in ((slice(10, 30), slice(10, 30)), (slice(50, 70), slice(50, 90))):
         assert np.all(bottom[sl] == 0) and len(np.unique(top[sl])) == 1 and 8.0 <= top[sl][0, 0] <= 20.0
-    assert np.all(np.isneginf(top[0:5, 0:5]))   # open ground: no occluder
+    assert np.all(np.isneginf(top[0:5, 0:5]))  # open ground: no occluder
 
 
 def test_the_road_is_drawn_over_land_use_areas_and_its_markings_over_the_road() -> None:

@@ -30,8 +30,9 @@ def _drive(kind: str, n: int = 60, dt: float = 1.0) -> np.ndarray:
     return np.tile([chord * math.cos(dyaw / 2), chord * math.sin(dyaw / 2), dyaw], (n, 1))
 
 
-def _run(kind: str, seed: int, start_error: tuple[float, float, float] = (3.0, -2.0, math.radians(3.0)),
-         n: int = 60) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+def _run(
+    kind: str, seed: int, start_error: tuple[float, float, float] = (3.0, -2.0, math.radians(3.0)), n: int = 60
+) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
     """Truth, filter estimates and covariances along a drive with odometry and pose noise drawn from
     exactly the covariances the filter assumes."""
     rng = np.random.default_rng(seed)
@@ -144,7 +145,12 @@ def test_track_config_refuses_bad_settings() -> None:
     from uvilar.tracking.run import TrackConfig
 
     assert TrackConfig(sigma_scale=(0.3, 0.3, 1.2)).to_dict()["sigma_scale"] == [0.3, 0.3, 1.2]
-    for bad in ({"mode": "kalman"}, {"loop": "half"}, {"fixed_sigma": (1.0, 0.0, 0.01)},
-                {"sigma_scale": (1.0, -1.0, 1.0)}, {"gate_p": 1.5}):
+    for bad in (
+        {"mode": "kalman"},
+        {"loop": "half"},
+        {"fixed_sigma": (1.0, 0.0, 0.01)},
+        {"sigma_scale": (1.0, -1.0, 1.0)},
+        {"gate_p": 1.5},
+    ):
         with pytest.raises(UvilarError):
             TrackConfig(**bad)  # type: ignore[arg-type]

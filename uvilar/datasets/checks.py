@@ -69,12 +69,14 @@ def image_problem(path: str | Path) -> str | None:
         if img is None or min(img.shape[:2]) * 8 < 2 * MIN_IMAGE_SIDE_PX:  # small at 1/8: its true size decides
             full = read_image(p, cv2.IMREAD_GRAYSCALE)
             if full is None:
-                return f"{short(p)} is empty (0 bytes)" if p.stat().st_size == 0 else \
-                    f"{short(p)} is not an image OpenCV can decode"
+                return (
+                    f"{short(p)} is empty (0 bytes)"
+                    if p.stat().st_size == 0
+                    else f"{short(p)} is not an image OpenCV can decode"
+                )
             h, w = (0, 0) if full is None else full.shape[:2]
             if min(h, w) < MIN_IMAGE_SIDE_PX:
-                return (f"{short(p)} is {w}×{h} px, smaller than the {MIN_IMAGE_SIDE_PX} px a side an image "
-                        "needs")
+                return f"{short(p)} is {w}×{h} px, smaller than the {MIN_IMAGE_SIDE_PX} px a side an image needs"
     except UvilarError as e:
         return short(e)
     except OSError as e:

@@ -97,11 +97,44 @@ from uvilar.geometry import pose_to_se3
 from uvilar.io import brief, parse_json, read_image, read_input_bytes, short
 
 KNOWN_KEYS = {
-    "image_path", "frame_id", "sequence", "timestamp_s", "camera", "location", "fx", "fy", "cx", "cy",
-    "intrinsics", "width_px", "height_px", "cam_x_m", "cam_y_m", "cam_z_m", "cam_roll_deg",
-    "cam_pitch_deg", "cam_yaw_deg", "cam_to_vehicle", "lat_deg", "lon_deg", "x_m", "y_m", "alt_m",
-    "z_m", "yaw_deg", "heading_deg", "speed_mps", "yaw_rate_rps", "prior_lat_deg", "prior_lon_deg", "prior_x_m",
-    "prior_y_m", "prior_yaw_deg", "prior_heading_deg", "prior_sigma_m", "prior_sigma_deg",
+    "image_path",
+    "frame_id",
+    "sequence",
+    "timestamp_s",
+    "camera",
+    "location",
+    "fx",
+    "fy",
+    "cx",
+    "cy",
+    "intrinsics",
+    "width_px",
+    "height_px",
+    "cam_x_m",
+    "cam_y_m",
+    "cam_z_m",
+    "cam_roll_deg",
+    "cam_pitch_deg",
+    "cam_yaw_deg",
+    "cam_to_vehicle",
+    "lat_deg",
+    "lon_deg",
+    "x_m",
+    "y_m",
+    "alt_m",
+    "z_m",
+    "yaw_deg",
+    "heading_deg",
+    "speed_mps",
+    "yaw_rate_rps",
+    "prior_lat_deg",
+    "prior_lon_deg",
+    "prior_x_m",
+    "prior_y_m",
+    "prior_yaw_deg",
+    "prior_heading_deg",
+    "prior_sigma_m",
+    "prior_sigma_deg",
 }
 MAX_NAME_CHARS = 200  # a frame id, camera, sequence or location name (they name files and figures)
 # the rows of one frame give one vehicle pose: they may differ by rounding, not by more
@@ -116,24 +149,34 @@ PRIOR_KEYS = tuple(k for k in sorted(KNOWN_KEYS) if k.startswith("prior_"))
 REQUIRED_CAMERA = (("image_path",), ("fx", "fy", "cx", "cy"), ("intrinsics",))
 REQUIRED_POSITION = (("lat_deg", "lon_deg"), ("x_m", "y_m"))
 REQUIRED_HEADING = (("yaw_deg",), ("heading_deg",))
-REQUIRED_TEXT = ("image_path; fx, fy, cx, cy (or intrinsics); lat_deg, lon_deg (or x_m, y_m); yaw_deg (or heading_deg), "
-                 "or with a GNSS log the same prior_* columns")
+REQUIRED_TEXT = (
+    "image_path; fx, fy, cx, cy (or intrinsics); lat_deg, lon_deg (or x_m, y_m); yaw_deg (or heading_deg), "
+    "or with a GNSS log the same prior_* columns"
+)
 
 
 def _decode_json(path: Path, text: str) -> Any:
     fix = "fix the file (or save the table as CSV)"
     if path.suffix.lower() != ".jsonl":
         return parse_json(text, f"custom frame table {path}", fix)
-    return [parse_json(line, f"custom frame table {path} line {n}", fix)
-            for n, line in enumerate(text.splitlines(), 1) if line.strip()]
+    return [
+        parse_json(line, f"custom frame table {path} line {n}", fix)
+        for n, line in enumerate(text.splitlines(), 1)
+        if line.strip()
+    ]
 
 
 def read_table(path: Path) -> list[dict[str, Any]]:
     """The rows of a CSV / JSON / JSONL table as dicts (empty CSV cells and JSON nulls dropped); a
     UvilarError naming the file and the fix when it is not a readable table of known columns."""
     if not path.is_file():
-        what = ("is a folder, not a table" if path.is_dir() else "is not a regular file" if os.path.lexists(path)
-                else "does not exist")
+        what = (
+            "is a folder, not a table"
+            if path.is_dir()
+            else "is not a regular file"
+            if os.path.lexists(path)
+            else "does not exist"
+        )
         raise UvilarError(f"custom frame table {path} {what}; pass --table with the path of your CSV/JSON table")
     suffix = path.suffix.lower()
     if suffix not in (".csv", ".json", ".jsonl"):
@@ -143,22 +186,28 @@ def read_table(path: Path) -> list[dict[str, Any]]:
         if suffix == ".csv":
             text = data_bytes.decode("utf-8-sig")
             if "\x00" in text:  # the csv module reads NUL bytes as data: a binary file, or a damaged one
-                raise UvilarError(f"custom frame table {path} contains NUL bytes, so it is not a text CSV file; "
-                                  "export the table again as UTF-8 CSV")
+                raise UvilarError(
+                    f"custom frame table {path} contains NUL bytes, so it is not a text CSV file; "
+                    "export the table again as UTF-8 CSV"
+                )
             rows: list[dict[str, Any]] = [
                 {k.strip(): v.strip() for k, v in r.items() if k and isinstance(v, str) and v.strip() != ""}
-                for r in csv.DictReader(io.StringIO(text, newline=""))]
+                for r in csv.DictReader(io.StringIO(text, newline=""))
+            ]
         else:
             data = _decode_json(path, data_bytes.decode("utf-8"))
             if isinstance(data, dict):
                 data = data.get("frames", data.get("rows"))
             if not isinstance(data, list) or not all(isinstance(r, dict) for r in data):
-                raise UvilarError(f"{path}: expected a JSON list of row objects (or {{\"frames\": [...]}}); "
-                                  "write one object per camera image (see uvilar.datasets.custom)")
+                raise UvilarError(
+                    f'{path}: expected a JSON list of row objects (or {{"frames": [...]}}); '
+                    "write one object per camera image (see uvilar.datasets.custom)"
+                )
             rows = [{k: v for k, v in r.items() if v is not None} for r in data]
     except UnicodeDecodeError as e:
-        raise UvilarError(f"custom frame table {path} is not UTF-8 text ({e.reason} at byte {e.start}); "
-                          "save it as UTF-8 CSV or JSON") from None
+        raise UvilarError(
+            f"custom frame table {path} is not UTF-8 text ({e.reason} at byte {e.start}); save it as UTF-8 CSV or JSON"
+        ) from None
     except csv.Error as e:
         raise UvilarError(f"custom frame table {path} is not a readable CSV file ({short(e)}); fix the file") from None
     if not rows:
@@ -192,8 +241,10 @@ def _check_required(path: Path, rows: list[dict[str, Any]]) -> None:
     else:
         missing += lacking(REQUIRED_POSITION) + lacking(REQUIRED_HEADING)
     if missing:
-        raise UvilarError(f"custom frame table {path} lacks required column(s) {'; '.join(missing)} (no row has a "
-                          f"value); add them; required: {REQUIRED_TEXT}")
+        raise UvilarError(
+            f"custom frame table {path} lacks required column(s) {'; '.join(missing)} (no row has a "
+            f"value); add them; required: {REQUIRED_TEXT}"
+        )
 
 
 def _num(row: dict[str, Any], key: str, default: float | None = None) -> float:
@@ -259,8 +310,9 @@ def _position(row: dict[str, Any], crs: str, prefix: str = "") -> tuple[float, f
         raise KeyError(f"{yaw_key} or {heading_key}")
     lat, lon, x, y = (f"{prefix}{k}" for k in ("lat_deg", "lon_deg", "x_m", "y_m"))
     if lat in row and lon in row:
-        xs, ys, yaw_crs = lonlat_heading_to_crs(np.array([_num(row, lon)]), np.array([_num(row, lat)]),
-                                                np.array([yaw]), crs)
+        xs, ys, yaw_crs = lonlat_heading_to_crs(
+            np.array([_num(row, lon)]), np.array([_num(row, lat)]), np.array([yaw]), crs
+        )
         out = float(xs[0]), float(ys[0]), float(yaw_crs[0])
     elif x in row and y in row:
         out = _num(row, x), _num(row, y), float(yaw)
@@ -277,8 +329,10 @@ def _prior_sigma(row: dict[str, Any]) -> NDArray[np.float64] | None:
         return None
     sigma = np.array([_num(row, "prior_sigma_m", np.nan), np.deg2rad(_num(row, "prior_sigma_deg", np.nan))])
     if np.any(sigma < 0) or np.any(np.isinf(sigma)):
-        raise ValueError(f"prior_sigma_m / prior_sigma_deg must be finite and ≥ 0, got "
-                         f"{row.get('prior_sigma_m')} / {row.get('prior_sigma_deg')}")
+        raise ValueError(
+            f"prior_sigma_m / prior_sigma_deg must be finite and ≥ 0, got "
+            f"{row.get('prior_sigma_m')} / {row.get('prior_sigma_deg')}"
+        )
     return sigma
 
 
@@ -291,23 +345,35 @@ def _check_rows(path: Path, rows: list[dict[str, Any]], root: Path, crs: str) ->
         image = str(r.get("image_path", ""))
         raw = os.fsencode(image)
         if len(raw) > 4096 or any(len(part) > 255 for part in raw.split(b"/")):  # PATH_MAX / NAME_MAX
-            raise UvilarError(f"{path} row {i + 1}: image_path {short(image, 60)!r} is {len(raw)} bytes, too long "
-                              "for a file's path; fix the table")
+            raise UvilarError(
+                f"{path} row {i + 1}: image_path {short(image, 60)!r} is {len(raw)} bytes, too long "
+                "for a file's path; fix the table"
+            )
         if image and contained(path.parent / image, root) is None:  # an absolute image_path stays as it is
-            raise UvilarError(f"{path} row {i + 1}: image {short(image)!r} lies outside the data root {short(root)}; "
-                              "uvilar reads no file outside it: put the images under the table's folder, or pass "
-                              "--data-root DIR with a folder that holds them")
+            raise UvilarError(
+                f"{path} row {i + 1}: image {short(image)!r} lies outside the data root {short(root)}; "
+                "uvilar reads no file outside it: put the images under the table's folder, or pass "
+                "--data-root DIR with a folder that holds them"
+            )
         fid = str(r.get("frame_id", f"row{i + 1:06d}"))
         key = (fid, str(r.get("camera", "cam0")))
-        for name, value in (("frame_id", key[0]), ("camera", key[1]), ("sequence", str(r.get("sequence", ""))),
-                            ("location", str(r.get("location", "")))):
+        for name, value in (
+            ("frame_id", key[0]),
+            ("camera", key[1]),
+            ("sequence", str(r.get("sequence", ""))),
+            ("location", str(r.get("location", ""))),
+        ):
             if len(value) > MAX_NAME_CHARS:
-                raise UvilarError(f"{path} row {i + 1}: {name} is {len(value)} characters long ({short(value, 40)}); "
-                                  f"names may have at most {MAX_NAME_CHARS}: shorten it")
+                raise UvilarError(
+                    f"{path} row {i + 1}: {name} is {len(value)} characters long ({short(value, 40)}); "
+                    f"names may have at most {MAX_NAME_CHARS}: shorten it"
+                )
         if key in seen:
-            raise UvilarError(f"{path} rows {seen[key] + 1} and {i + 1} both give camera {short(key[1])!r} of frame "
-                              f"{short(fid)!r}; give each camera of a frame one row (or the rows distinct frame_id "
-                              "or camera values)")
+            raise UvilarError(
+                f"{path} rows {seen[key] + 1} and {i + 1} both give camera {short(key[1])!r} of frame "
+                f"{short(fid)!r}; give each camera of a frame one row (or the rows distinct frame_id "
+                "or camera values)"
+            )
         seen[key] = i
         if any(k in r for k in GT_KEYS):
             try:
@@ -319,9 +385,11 @@ def _check_rows(path: Path, rows: list[dict[str, Any]], root: Path, crs: str) ->
                 apart_m = float(np.hypot(pose[0] - x0, pose[1] - y0))
                 turn_deg = abs(float(np.rad2deg((pose[2] - yaw0 + np.pi) % (2 * np.pi) - np.pi)))
                 if apart_m > POSE_AGREEMENT_M or turn_deg > POSE_AGREEMENT_DEG:
-                    raise UvilarError(f"{path} rows {j + 1} and {i + 1} give frame {short(fid)!r} ground-truth poses "
-                                      f"{apart_m:.3g} m / {turn_deg:.3g}° apart; the rows of one frame share one vehicle "
-                                      "pose: fix the poses (or give the rows distinct frame_id values)")
+                    raise UvilarError(
+                        f"{path} rows {j + 1} and {i + 1} give frame {short(fid)!r} ground-truth poses "
+                        f"{apart_m:.3g} m / {turn_deg:.3g}° apart; the rows of one frame share one vehicle "
+                        "pose: fix the poses (or give the rows distinct frame_id values)"
+                    )
             else:
                 first_pose[fid] = (i, pose)
 
@@ -380,8 +448,19 @@ def custom_frames(table: str | Path, crs: str, data_root: str | Path | None = No
         except ValueError as e:
             skipped.append(Skipped(fid, "invalid_odometry", f"row {items[0][0] + 1}: {e}"))
             continue
-        frames.append(Frame(fid, "custom", cams, pose, ts, str(first.get("sequence", "custom")),
-                            str(first.get("location", "default")), meta, has_gt=has_gt))
+        frames.append(
+            Frame(
+                fid,
+                "custom",
+                cams,
+                pose,
+                ts,
+                str(first.get("sequence", "custom")),
+                str(first.get("location", "default")),
+                meta,
+                has_gt=has_gt,
+            )
+        )
         if prior is not None:
             priors[fid] = np.array(prior, dtype=np.float64)
         if sigma is not None:
@@ -389,8 +468,9 @@ def custom_frames(table: str | Path, crs: str, data_root: str | Path | None = No
     return AdapterFrames(frames, skipped, priors=priors if recorded else None, prior_sigmas=sigmas)
 
 
-def recorded_priors(read: AdapterFrames, table: str | Path, noise: str = "fine",
-                    noise_params: Mapping[str, Any] | None = None) -> FixedPriors | None:
+def recorded_priors(
+    read: AdapterFrames, table: str | Path, noise: str = "fine", noise_params: Mapping[str, Any] | None = None
+) -> FixedPriors | None:
     """The recorded (GNSS-log) priors of a table that :func:`custom_frames` ``read``, bounded by the
     search region of the ``noise`` preset with ``noise_params`` (module docstring); None for a table
     without ``prior_*`` columns, whose priors are drawn. The ``table``, the preset and how σ sets
@@ -398,12 +478,21 @@ def recorded_priors(read: AdapterFrames, table: str | Path, noise: str = "fine",
     if read.priors is None:
         return None
     bounds = get_noise_model(noise, dict(noise_params or {}))
-    return FixedPriors(read.priors, bounds.search_radius_m, bounds.search_yaw_deg, name="recorded",
-                       sigmas=read.prior_sigmas,
-                       params={"table": str(table), "bounds_from": noise, **bounds.params(),
-                               "sigma_search_factor": SIGMA_SEARCH_FACTOR,
-                               "min_search_radius_m": MIN_SEARCH_RADIUS_M,
-                               "min_search_yaw_deg": MIN_SEARCH_YAW_DEG})
+    return FixedPriors(
+        read.priors,
+        bounds.search_radius_m,
+        bounds.search_yaw_deg,
+        name="recorded",
+        sigmas=read.prior_sigmas,
+        params={
+            "table": str(table),
+            "bounds_from": noise,
+            **bounds.params(),
+            "sigma_search_factor": SIGMA_SEARCH_FACTOR,
+            "min_search_radius_m": MIN_SEARCH_RADIUS_M,
+            "min_search_yaw_deg": MIN_SEARCH_YAW_DEG,
+        },
+    )
 
 
 @dataclass(frozen=True)
@@ -427,5 +516,13 @@ def recorded_prior_summary(set_dir: str | Path) -> RecordedPriorSummary:
     sig = np.array([s.prior_sigma if s.prior_sigma is not None else [np.nan, np.nan] for s in ss.samples])
     with_sigma = int(np.sum(~np.all(np.isnan(sig), axis=1)))
     wide = int(np.sum((SIGMA_SEARCH_FACTOR * sig[:, 0] > r) | (SIGMA_SEARCH_FACTOR * np.rad2deg(sig[:, 1]) > y)))
-    return RecordedPriorSummary(len(ss.samples), with_sigma, wide, SIGMA_SEARCH_FACTOR, r, y,
-                                ss.noise["params"].get("bounds_from"), ss.num_with_gt)
+    return RecordedPriorSummary(
+        len(ss.samples),
+        with_sigma,
+        wide,
+        SIGMA_SEARCH_FACTOR,
+        r,
+        y,
+        ss.noise["params"].get("bounds_from"),
+        ss.num_with_gt,
+    )

@@ -82,8 +82,9 @@ def rotation_rpy(roll_rad: float, pitch_rad: float, yaw_rad: float) -> NDArray[n
     return result
 
 
-def camera_mount(roll_rad: float, pitch_rad: float, yaw_rad: float,
-                 position_m: ArrayLike = (0.0, 0.0, 0.0)) -> NDArray[np.float64]:
+def camera_mount(
+    roll_rad: float, pitch_rad: float, yaw_rad: float, position_m: ArrayLike = (0.0, 0.0, 0.0)
+) -> NDArray[np.float64]:
     """float64[4, 4] camera→vehicle of an OpenCV camera (x right, y down, z forward) turned by
     roll, pitch and yaw (:func:`rotation_rpy`, all 0: level and looking forward) and placed at
     ``position_m`` (x forward, y left, z up; metres) in the vehicle frame."""
@@ -166,8 +167,10 @@ class Frame:
     def pose(self) -> NDArray[np.float64]:
         """3-DoF ground truth (x_m, y_m, yaw_rad) in the store CRS; a UvilarError when ``has_gt`` is False."""
         if not self.has_gt:
-            raise UvilarError(f"frame {self.frame_id} has no ground-truth pose (a GT-free sample set: only its "
-                              "recorded prior is known); use a set prepared with ground-truth poses for this")
+            raise UvilarError(
+                f"frame {self.frame_id} has no ground-truth pose (a GT-free sample set: only its "
+                "recorded prior is known); use a set prepared with ground-truth poses for this"
+            )
         p = se3_to_pose(self.vehicle_to_world)
         p[2] = float(wrap_angle(p[2]))
         return p

@@ -127,8 +127,10 @@ def parse_split_file(path: Path) -> list[tuple[str, str, int, NDArray[np.float64
             shift = np.array([float(v) for v in parts[1:]], dtype=np.float64) if len(parts) == 4 else None
             index = int(Path(name[-1]).stem)
         except ValueError:
-            raise UvilarError(f"{path}:{n}: expected '<date>/<drive>/<frame>.png [sx sy theta]' (numbers), got "
-                              f"{line!r}; fix that line of the split file") from None
+            raise UvilarError(
+                f"{path}:{n}: expected '<date>/<drive>/<frame>.png [sx sy theta]' (numbers), got "
+                f"{line!r}; fix that line of the split file"
+            ) from None
         if shift is not None and not np.all(np.isfinite(shift)):
             raise UvilarError(f"{path}:{n}: shifts must be finite numbers in [-1, 1], got {line!r}; fix that line")
         entries.append((name[0], name[1], index, shift))
@@ -209,20 +211,44 @@ def kitti_frames(
         x, y, yaw = lonlat_heading_to_crs(arr[:, 1], arr[:, 0], arr[:, 5], crs)
         for k, (fid, index, shift, image, pkt) in enumerate(packets):
             world_from_imu = rigid(rotation_rpy(pkt[3], pkt[4], yaw[k]), (x[k], y[k], pkt[2]))
-            cam = Camera(f"image_{CAMERA_INDEX:02}", str(image), calib.intrinsics, np.linalg.inv(calib.cam2_from_imu),
-                         calib.width_px, calib.height_px, times[index] if index < len(times) else None)
+            cam = Camera(
+                f"image_{CAMERA_INDEX:02}",
+                str(image),
+                calib.intrinsics,
+                np.linalg.inv(calib.cam2_from_imu),
+                calib.width_px,
+                calib.height_px,
+                times[index] if index < len(times) else None,
+            )
             t = times[index] if index < len(times) else float(index) * 0.1
-            frame = Frame(fid, "kitti", (cam,), world_from_imu, t, drive, date,
-                          {"date": date, "drive": drive, "index": index, "lat_deg": pkt[0], "lon_deg": pkt[1],
-                           # OXTS forward velocity vf (m/s) and yaw rate wu (rad/s, about the vehicle's up axis)
-                           SPEED_KEY: float(pkt[8]), YAW_RATE_KEY: float(pkt[22])})
+            frame = Frame(
+                fid,
+                "kitti",
+                (cam,),
+                world_from_imu,
+                t,
+                drive,
+                date,
+                {
+                    "date": date,
+                    "drive": drive,
+                    "index": index,
+                    "lat_deg": pkt[0],
+                    "lon_deg": pkt[1],
+                    # OXTS forward velocity vf (m/s) and yaw rate wu (rad/s, about the vehicle's up axis)
+                    SPEED_KEY: float(pkt[8]),
+                    YAW_RATE_KEY: float(pkt[22]),
+                },
+            )
             frames.append(frame)
             if shift is not None:
                 priors[fid] = split_prior(frame, shift, max_shift_m, max_yaw_deg)
     return AdapterFrames(frames, skipped, priors=priors if split_file is not None else None)
 
 
-def split_prior(frame: Frame, shift: NDArray[np.float64], max_shift_m: float, max_yaw_deg: float) -> NDArray[np.float64]:
+def split_prior(
+    frame: Frame, shift: NDArray[np.float64], max_shift_m: float, max_yaw_deg: float
+) -> NDArray[np.float64]:
     """The fixed prior of a split-file line (see the module docstring)."""
     world_from_cam = frame.vehicle_to_world @ frame.cameras[0].cam_to_vehicle
     # the heading of camera 2's optical axis (OpenCV z) in the world
@@ -234,14 +260,18 @@ def split_prior(frame: Frame, shift: NDArray[np.float64], max_shift_m: float, ma
     return np.array([gt[0] + dx, gt[1] + dy, float(wrap_angle(gt[2] + np.deg2rad(max_yaw_deg) * shift[2]))])
 
 
-def split_file_priors(priors: dict[str, NDArray[np.float64]], split_file: str | Path, max_shift_m: float,
-                      max_yaw_deg: float) -> FixedPriors:
+def split_file_priors(
+    priors: dict[str, NDArray[np.float64]], split_file: str | Path, max_shift_m: float, max_yaw_deg: float
+) -> FixedPriors:
     """The priors of a split file (from :func:`kitti_frames`) with the search region they span: a
     shift of up to ``max_shift_m`` along each axis (a radius of √2·``max_shift_m``) and
     ±``max_yaw_deg``; the split file and the scales are recorded as the noise parameters."""
-    return FixedPriors(priors, search_radius_m=max_shift_m * 2**0.5, search_yaw_deg=max_yaw_deg,
-                       params={"split_file": str(split_file), "max_shift_m": max_shift_m,
-                               "max_yaw_deg": max_yaw_deg})
+    return FixedPriors(
+        priors,
+        search_radius_m=max_shift_m * 2**0.5,
+        search_yaw_deg=max_yaw_deg,
+        params={"split_file": str(split_file), "max_shift_m": max_shift_m, "max_yaw_deg": max_yaw_deg},
+    )
 
 
 def split_file_crop_size_m(fixed: FixedPriors) -> float:

@@ -82,8 +82,10 @@ def load_image(path: Path, size_hw: tuple[int, int], hint_wh: tuple[int, int]) -
             raise
         decoded = None
     if decoded is None:
-        raise UvilarError(f"cannot read image {path}; check that the dataset is in place "
-                          "(or pass data_root= with where it is now to LocalizationDataset)")
+        raise UvilarError(
+            f"cannot read image {path}; check that the dataset is in place "
+            "(or pass data_root= with where it is now to LocalizationDataset)"
+        )
     img: NDArray[Any] = decoded
     if img.shape[:2] != (h, w):
         shrink = img.shape[0] > h or img.shape[1] > w
@@ -104,8 +106,9 @@ def photometric_jitter(img: NDArray[np.float32], rng: np.random.Generator, stren
     return result
 
 
-def crop_valid(store: TileStore, x_m: float, y_m: float, yaw_rad: float, size_m: float,
-               resolution_m: float) -> NDArray[np.bool_]:
+def crop_valid(
+    store: TileStore, x_m: float, y_m: float, yaw_rad: float, size_m: float, resolution_m: float
+) -> NDArray[np.bool_]:
     """``store.crop_valid``, short-cut when all four corner pixels lie inside the store.
 
     The common case (a crop well inside the map) then costs four points instead of S²;
@@ -116,8 +119,12 @@ def crop_valid(store: TileStore, x_m: float, y_m: float, yaw_rad: float, size_m:
     last = size_px - 1
     corners = np.array([[0, 0, 1], [last, 0, 1], [0, last, 1], [last, last, 1]], dtype=np.float64) @ m.T
     g = store.grid
-    if np.all((corners[:, 0] >= -0.5) & (corners[:, 0] <= g.width_px - 0.5)
-              & (corners[:, 1] >= -0.5) & (corners[:, 1] <= g.height_px - 0.5)):
+    if np.all(
+        (corners[:, 0] >= -0.5)
+        & (corners[:, 0] <= g.width_px - 0.5)
+        & (corners[:, 1] >= -0.5)
+        & (corners[:, 1] <= g.height_px - 0.5)
+    ):
         return np.ones((size_px, size_px), dtype=bool)
     return store.crop_valid(x_m, y_m, yaw_rad, size_m, resolution_m=resolution_m)
 
@@ -185,11 +192,15 @@ class LocalizationDataset(Dataset[dict[str, Any]]):
                 try:
                     read_metadata(path)
                 except UvilarError as e:
-                    raise UvilarError(f"store {key!r} of sample set {set_dir} cannot be opened at {path} ({e}); "
-                                      "pass stores={key: url_or_path} (or --store KEY=PATH) with its location") from None
+                    raise UvilarError(
+                        f"store {key!r} of sample set {set_dir} cannot be opened at {path} ({e}); "
+                        "pass stores={key: url_or_path} (or --store KEY=PATH) with its location"
+                    ) from None
             elif not (Path(path) / "zarr.json").is_file():
-                raise UvilarError(f"store {key!r} of sample set {set_dir} is missing at {path}; "
-                                  "pass stores={key: path} (or --store KEY=PATH) with its new location")
+                raise UvilarError(
+                    f"store {key!r} of sample set {set_dir} is missing at {path}; "
+                    "pass stores={key: path} (or --store KEY=PATH) with its new location"
+                )
         self._stores: dict[str, TileStore] = {}
         self._class_names: list[str] | None = None
         self._fresh: FreshPriors | None = None
@@ -206,8 +217,10 @@ class LocalizationDataset(Dataset[dict[str, Any]]):
             distinct = {tuple(v) for v in names.values()}
             if len(distinct) > 1:
                 detail = "; ".join(f"{k}: {', '.join(v)}" for k, v in names.items())
-                raise UvilarError(f"the stores of {self.sample_set.path} have different classes ({detail}); "
-                                  "build them with one taxonomy (--taxonomy) so that one model can read them")
+                raise UvilarError(
+                    f"the stores of {self.sample_set.path} have different classes ({detail}); "
+                    "build them with one taxonomy (--taxonomy) so that one model can read them"
+                )
             self._class_names = next(iter(names.values()), [])
         return list(self._class_names)
 
@@ -246,8 +259,9 @@ class LocalizationDataset(Dataset[dict[str, Any]]):
         if not enabled:
             self._fresh = None
             return f"training on the stored priors of {where} (data.fresh_priors: false)"
-        model, why = recorded_noise_model(self.sample_set.manifest.get("noise"), self.sample_set.search_radius_m,
-                                          self.sample_set.search_yaw_deg)
+        model, why = recorded_noise_model(
+            self.sample_set.manifest.get("noise"), self.sample_set.search_radius_m, self.sample_set.search_yaw_deg
+        )
         if model is None:
             self._fresh = None
             return f"training keeps the stored priors of {where}: {why}"
@@ -301,8 +315,11 @@ class LocalizationDataset(Dataset[dict[str, Any]]):
         frame = sample.frame
         cams = frame.cameras if self.max_cameras is None else frame.cameras[: self.max_cameras]
         h, w = self.image_size
-        rng = (np.random.default_rng(np.random.SeedSequence([self.seed, self.epoch, stable_hash(frame.frame_id)]))
-               if self.train_augment else None)
+        rng = (
+            np.random.default_rng(np.random.SeedSequence([self.seed, self.epoch, stable_hash(frame.frame_id)]))
+            if self.train_augment
+            else None
+        )
         mean = np.asarray(IMAGENET_MEAN, dtype=np.float32)
         std = np.asarray(IMAGENET_STD, dtype=np.float32)
         scale, offset = np.float32(1.0 / 255.0) / std, -mean / std
@@ -329,8 +346,9 @@ class LocalizationDataset(Dataset[dict[str, Any]]):
         has_gt = frame.has_gt
         gt = frame.pose if has_gt else np.full(3, np.nan)
         gt_in_crop = relative(sample.prior_pose, gt) if has_gt else np.full(3, np.nan)
-        radius_m, yaw_deg = search_region(sample.prior_sigma, self.sample_set.search_radius_m,
-                                          self.sample_set.search_yaw_deg)
+        radius_m, yaw_deg = search_region(
+            sample.prior_sigma, self.sample_set.search_radius_m, self.sample_set.search_yaw_deg
+        )
         return {
             "images": torch.from_numpy(images),
             "intrinsics": torch.from_numpy(np.stack(intrinsics).astype(np.float32)),
@@ -355,9 +373,11 @@ def require_ground_truth(dataset: Any, what: str = "training") -> None:
     missing = int(getattr(dataset, "num_without_gt", 0))
     if missing:
         where = getattr(getattr(dataset, "sample_set", None), "path", "the data")
-        raise UvilarError(f"{what} needs ground truth, but {missing} of {len(dataset)} samples of {where} have "
-                          "none (a GNSS log without ground truth); train on a set prepared with ground-truth "
-                          "poses, and use `uvilar infer` on this one")
+        raise UvilarError(
+            f"{what} needs ground truth, but {missing} of {len(dataset)} samples of {where} have "
+            "none (a GNSS log without ground truth); train on a set prepared with ground-truth "
+            "poses, and use `uvilar infer` on this one"
+        )
 
 
 _PADDED = {"images": 0.0, "intrinsics": 0.0, "cam_to_vehicle": 0.0, "camera_valid": False}
@@ -386,12 +406,22 @@ def collate(items: Sequence[Mapping[str, Any]]) -> Batch:
                 t = torch.cat([t, pad])
             rows.append(t)
         batch[key] = torch.stack(rows)
-    for key in ("map", "map_valid", "map_resolution_m", "gt_pose_in_crop", "prior_pose", "gt_pose",
-                "search_radius_m", "search_yaw_rad"):
+    for key in (
+        "map",
+        "map_valid",
+        "map_resolution_m",
+        "gt_pose_in_crop",
+        "prior_pose",
+        "gt_pose",
+        "search_radius_m",
+        "search_yaw_rad",
+    ):
         shapes = {tuple(it[key].shape) for it in items}
         if len(shapes) > 1:
-            raise UvilarError(f"cannot batch {key!r} of shapes {sorted(shapes)}: items come from sets with "
-                              "different crop sizes or map resolutions; pass map_resolution_m= to the dataset")
+            raise UvilarError(
+                f"cannot batch {key!r} of shapes {sorted(shapes)}: items come from sets with "
+                "different crop sizes or map resolutions; pass map_resolution_m= to the dataset"
+            )
         batch[key] = torch.stack([it[key] for it in items])
     batch["has_gt"] = torch.stack([torch.as_tensor(it.get("has_gt", True), dtype=torch.bool) for it in items])
     batch["frame_id"] = [str(it["frame_id"]) for it in items]

@@ -227,8 +227,9 @@ class DriftNoise(_ConfiguredNoise):
             out[k] = (xy[0], xy[1], yaw)
         return out
 
-    def sequence_priors(self, frames: Sequence[Frame], idx: Sequence[int], rng: np.random.Generator
-                        ) -> dict[int, NDArray[np.float64]]:
+    def sequence_priors(
+        self, frames: Sequence[Frame], idx: Sequence[int], rng: np.random.Generator
+    ) -> dict[int, NDArray[np.float64]]:
         """Priors of one drive's frames ``frames[i]`` (``i`` in ``idx``): one walk from ``rng``."""
         # order by time (ties by id) so the walk is the same whatever order frames come in
         order = sorted(idx, key=lambda i: (frames[i].timestamp_s, frames[i].frame_id))
@@ -257,8 +258,13 @@ def _by_sequence(frames: Sequence[Frame]) -> dict[str, list[int]]:
 
 
 NOISE_MODELS: dict[str, Callable[[dict[str, Any]], NoiseModel]] = {
-    "fine": lambda p: UniformNoise("fine", parse_config(UniformConfig, {"max_translation_m": 2.0, "max_yaw_deg": 2.0, **p}, "fine", "parameter")),
-    "reloc": lambda p: UniformNoise("reloc", parse_config(UniformConfig, {"max_translation_m": 30.0, "max_yaw_deg": 30.0, **p}, "reloc", "parameter")),
+    "fine": lambda p: UniformNoise(
+        "fine", parse_config(UniformConfig, {"max_translation_m": 2.0, "max_yaw_deg": 2.0, **p}, "fine", "parameter")
+    ),
+    "reloc": lambda p: UniformNoise(
+        "reloc",
+        parse_config(UniformConfig, {"max_translation_m": 30.0, "max_yaw_deg": 30.0, **p}, "reloc", "parameter"),
+    ),
     "gaussian": lambda p: GaussianNoise(parse_config(GaussianConfig, p, "gaussian", "parameter")),
     "drift": lambda p: DriftNoise(parse_config(DriftConfig, p, "drift", "parameter")),
 }
@@ -273,11 +279,15 @@ def crop_size_for(noise: str, crop_size_m: float | None, search_radius_m: float)
     None; a UvilarError unless it is finite and holds the search region (side ≥ 2 × radius)."""
     crop = CROP_SIZE_M.get(noise, DEFAULT_CROP_SIZE_M) if crop_size_m is None else float(crop_size_m)
     if not np.isfinite(crop) or crop <= 0:
-        raise UvilarError(f"--crop-size-m must be a finite number > 0, got {crop_size_m}; pass a side in metres "
-                          f"≥ {2 * search_radius_m:g} (the search region)")
+        raise UvilarError(
+            f"--crop-size-m must be a finite number > 0, got {crop_size_m}; pass a side in metres "
+            f"≥ {2 * search_radius_m:g} (the search region)"
+        )
     if crop / 2.0 < search_radius_m:
-        raise UvilarError(f"crop size {crop:g} m is smaller than the search region (±{search_radius_m:g} m): the "
-                          f"ground truth could fall outside the crop; pass --crop-size-m ≥ {2 * search_radius_m:g}")
+        raise UvilarError(
+            f"crop size {crop:g} m is smaller than the search region (±{search_radius_m:g} m): the "
+            f"ground truth could fall outside the crop; pass --crop-size-m ≥ {2 * search_radius_m:g}"
+        )
     return crop
 
 
@@ -290,8 +300,9 @@ def get_noise_model(name: str, params: dict[str, Any] | None = None) -> NoiseMod
     return factory(dict(params or {}))
 
 
-def recorded_noise_model(record: Mapping[str, Any] | None, search_radius_m: float, search_yaw_deg: float
-                         ) -> tuple[NoiseModel | None, str]:
+def recorded_noise_model(
+    record: Mapping[str, Any] | None, search_radius_m: float, search_yaw_deg: float
+) -> tuple[NoiseModel | None, str]:
     """The noise model a sample set's manifest records (``noise {name, seed, params}``), to redraw its
     priors from, and a line saying what training does with it: (model, why) or (None, why not).
 
@@ -314,12 +325,15 @@ def recorded_noise_model(record: Mapping[str, Any] | None, search_radius_m: floa
     except (UvilarError, TypeError, ValueError) as e:
         return None, f"its noise parameters cannot be read ({e})"
     if model.search_radius_m > search_radius_m + 1e-9 or model.search_yaw_deg > search_yaw_deg + 1e-9:
-        return None, (f"its noise model {name!r} (±{model.search_radius_m:g} m / ±{model.search_yaw_deg:g}°) reaches "
-                      f"beyond the set's search region (±{search_radius_m:g} m / ±{search_yaw_deg:g}°)")
+        return None, (
+            f"its noise model {name!r} (±{model.search_radius_m:g} m / ±{model.search_yaw_deg:g}°) reaches "
+            f"beyond the set's search region (±{search_radius_m:g} m / ±{search_yaw_deg:g}°)"
+        )
     if not isinstance(model, (UniformNoise, GaussianNoise, DriftNoise)):
         return None, f"its noise model {name!r} cannot be redrawn per item"
-    return model, (f"noise {name!r} (±{model.search_radius_m:g} m / ±{model.search_yaw_deg:g}°), "
-                   "redrawn per item and epoch")
+    return model, (
+        f"noise {name!r} (±{model.search_radius_m:g} m / ±{model.search_yaw_deg:g}°), redrawn per item and epoch"
+    )
 
 
 class FreshPriors:
@@ -335,8 +349,10 @@ class FreshPriors:
 
     def __init__(self, model: NoiseModel, frames: Sequence[Frame], seed: int) -> None:
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-            raise UvilarError(f"train.seed = {seed!r}: fresh training priors need a whole number ≥ 0; set one, or "
-                              "keep the stored priors with --set data.fresh_priors=false")
+            raise UvilarError(
+                f"train.seed = {seed!r}: fresh training priors need a whole number ≥ 0; set one, or "
+                "keep the stored priors with --set data.fresh_priors=false"
+            )
         if not isinstance(model, (UniformNoise, GaussianNoise, DriftNoise)):
             raise UvilarError(f"noise model {model.name!r} cannot be redrawn per item")
         if any(not f.has_gt for f in frames):

@@ -48,11 +48,13 @@ def transform(translation: Sequence[float], rotation_wxyz: Sequence[float]) -> N
     if abs(float(np.linalg.norm(q)) - 1.0) > 1e-3:  # nuScenes stores unit quaternions
         return None
     w, x, y, z = q / np.linalg.norm(q)
-    r = np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    r = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
     return rigid(r, t)
 
 
@@ -139,8 +141,15 @@ def nuscenes_frames(
     return AdapterFrames(frames, skipped, split_of=split_by_frame)
 
 
-def _frame(nusc: Any, root: Path, sample: dict[str, Any], scene: dict[str, Any], location: str,
-           cams: tuple[str, ...], reference_sensor: str) -> tuple[Frame | None, Skipped | None]:
+def _frame(
+    nusc: Any,
+    root: Path,
+    sample: dict[str, Any],
+    scene: dict[str, Any],
+    location: str,
+    cams: tuple[str, ...],
+    reference_sensor: str,
+) -> tuple[Frame | None, Skipped | None]:
     fid = f"nuscenes/{sample['token']}"
     data = sample["data"]
     missing = [c for c in cams if c not in data]
@@ -169,12 +178,23 @@ def _frame(nusc: Any, root: Path, sample: dict[str, Any], scene: dict[str, Any],
         k = np.asarray(cs["camera_intrinsic"], dtype=np.float64)
         if k.shape != (3, 3) or not np.all(np.isfinite(k)) or k[0, 0] <= 0 or k[1, 1] <= 0:
             return None, Skipped(fid, "invalid_calibration", f"{ch}: intrinsics {cs['camera_intrinsic']}")
-        cameras.append(Camera(
-            name=ch, image_path=str(path), intrinsics=k,
-            cam_to_vehicle=ref_from_world @ world_from_ego @ ego_from_cam,
-            width_px=int(sd["width"]), height_px=int(sd["height"]), timestamp_s=sd["timestamp"] * 1e-6,
-        ))
-    meta = {"sample_token": sample["token"], "scene_token": scene["token"], "scene": scene["name"],
-            "reference_sensor": ref_channel}
-    return Frame(fid, "nuscenes", tuple(cameras), world_from_ref, sample["timestamp"] * 1e-6,
-                 scene["name"], location, meta), None
+        cameras.append(
+            Camera(
+                name=ch,
+                image_path=str(path),
+                intrinsics=k,
+                cam_to_vehicle=ref_from_world @ world_from_ego @ ego_from_cam,
+                width_px=int(sd["width"]),
+                height_px=int(sd["height"]),
+                timestamp_s=sd["timestamp"] * 1e-6,
+            )
+        )
+    meta = {
+        "sample_token": sample["token"],
+        "scene_token": scene["token"],
+        "scene": scene["name"],
+        "reference_sensor": ref_channel,
+    }
+    return Frame(
+        fid, "nuscenes", tuple(cameras), world_from_ref, sample["timestamp"] * 1e-6, scene["name"], location, meta
+    ), None

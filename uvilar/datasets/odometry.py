@@ -67,8 +67,9 @@ class OdometryNoise:
         return asdict(self)
 
 
-def integrate_arc(speed_mps: NDArray[np.float64], yaw_rate_rps: NDArray[np.float64],
-                  dt_s: NDArray[np.float64]) -> NDArray[np.float64]:
+def integrate_arc(
+    speed_mps: NDArray[np.float64], yaw_rate_rps: NDArray[np.float64], dt_s: NDArray[np.float64]
+) -> NDArray[np.float64]:
     """Constant speed and yaw rate over each interval → [N, 3] motion (dx, dy, dyaw) in the frame
     at the interval's start: an arc of length v·dt turning by ω·dt (chord at half the turn)."""
     dyaw = yaw_rate_rps * dt_s
@@ -77,8 +78,9 @@ def integrate_arc(speed_mps: NDArray[np.float64], yaw_rate_rps: NDArray[np.float
     return np.stack([chord * np.cos(half), chord * np.sin(half), dyaw], axis=-1)
 
 
-def rates_from_poses(poses: NDArray[np.float64], dt_s: NDArray[np.float64]) -> tuple[NDArray[np.float64],
-                                                                                      NDArray[np.float64]]:
+def rates_from_poses(
+    poses: NDArray[np.float64], dt_s: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Consecutive poses [N + 1, 3] and intervals [N] → (speed, yaw rate) [N] of the arc through them
     (signed: reversing gives a negative speed)."""
     rel = relative(poses[:-1], poses[1:])
@@ -96,8 +98,9 @@ def _ordered(frames: Sequence[Frame]) -> dict[str, list[int]]:
     return {s: sorted(idx, key=lambda i: (frames[i].timestamp_s, frames[i].frame_id)) for s, idx in by_seq.items()}
 
 
-def sequence_odometry(frames: Sequence[Frame], noise: OdometryNoise, seed: int, strict: bool = True
-                      ) -> tuple[list[NDArray[np.float64] | None], dict[str, int]]:
+def sequence_odometry(
+    frames: Sequence[Frame], noise: OdometryNoise, seed: int, strict: bool = True
+) -> tuple[list[NDArray[np.float64] | None], dict[str, int]]:
     """Odometry of every frame ((dx, dy, dyaw, dt) or None for a sequence's first frame) and how
     many sequences took each source ({"rates": n, "poses": m, "unordered": k}).
 
@@ -120,17 +123,21 @@ def sequence_odometry(frames: Sequence[Frame], noise: OdometryNoise, seed: int, 
                 sources["unordered"] += 1
                 continue
             k = int(bad[0]) + 1
-            raise UvilarError(f"sequence {seq!r}: frame {frames[idx[k]].frame_id} has timestamp {t[k]!r} not after "
-                              f"the previous frame's {t[k - 1]!r}; odometry needs increasing timestamps "
-                              "(fix the timestamps or give each drive its own sequence)")
+            raise UvilarError(
+                f"sequence {seq!r}: frame {frames[idx[k]].frame_id} has timestamp {t[k]!r} not after "
+                f"the previous frame's {t[k - 1]!r}; odometry needs increasing timestamps "
+                "(fix the timestamps or give each drive its own sequence)"
+            )
         measured = all(SPEED_KEY in frames[i].meta and YAW_RATE_KEY in frames[i].meta for i in idx)
         if measured:
             v = np.array([float(frames[i].meta[SPEED_KEY]) for i in idx])
             w = np.array([float(frames[i].meta[YAW_RATE_KEY]) for i in idx])
             nonfinite = np.flatnonzero(~(np.isfinite(v) & np.isfinite(w)))
             if nonfinite.size and strict:
-                raise UvilarError(f"frame {frames[idx[int(nonfinite[0])]].frame_id} has non-finite odometry rates "
-                                  f"({SPEED_KEY}, {YAW_RATE_KEY}); fix or drop them")
+                raise UvilarError(
+                    f"frame {frames[idx[int(nonfinite[0])]].frame_id} has non-finite odometry rates "
+                    f"({SPEED_KEY}, {YAW_RATE_KEY}); fix or drop them"
+                )
             measured = not nonfinite.size  # not strict: fall back to the poses
         if measured:
             motion = integrate_arc(0.5 * (v[1:] + v[:-1]), 0.5 * (w[1:] + w[:-1]), dt)

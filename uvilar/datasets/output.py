@@ -57,8 +57,10 @@ def check_parent(path: str | Path, flag: str) -> Path:
     for above in out.parents:
         if above.exists():
             if not above.is_dir():
-                raise UvilarError(f"{flag} {path} is under {above}, which is a regular file, not a folder; "
-                                  f"choose a {flag} path in a folder")
+                raise UvilarError(
+                    f"{flag} {path} is under {above}, which is a regular file, not a folder; "
+                    f"choose a {flag} path in a folder"
+                )
             break
     return out
 
@@ -79,13 +81,15 @@ def check_file_output(path: str | Path, flag: str, inputs: Iterable[tuple[str, s
     for what, given in inputs:
         where = {Path(os.path.abspath(given)), Path(os.path.realpath(given))}
         if any(_within(c, w) for c in candidates for w in where):
-            raise UvilarError(f"{flag} {path} lies inside {what} {given}, an input of this command; "
-                              f"choose a {flag} path outside it")
+            raise UvilarError(
+                f"{flag} {path} lies inside {what} {given}, an input of this command; choose a {flag} path outside it"
+            )
     return out
 
 
-def check_set_output(out: str | Path, *, overwrite: bool, inputs: Iterable[str | Path] = (),
-                     stores: Iterable[str | Path] = ()) -> Path:
+def check_set_output(
+    out: str | Path, *, overwrite: bool, inputs: Iterable[str | Path] = (), stores: Iterable[str | Path] = ()
+) -> Path:
     """Refuse an ``--out`` that cannot take a new sample set (module docstring); returns it absolute.
 
     ``inputs``: every path the command reads (files or folders); with ``overwrite``, an existing
@@ -101,21 +105,28 @@ def check_set_output(out: str | Path, *, overwrite: bool, inputs: Iterable[str |
     if not out.exists() and not out.is_symlink():
         return out
     if out.is_symlink():
-        raise UvilarError(f"--out {given} is a symbolic link; pass the folder it points to "
-                          f"({os.path.realpath(out)}) or another --out")
+        raise UvilarError(
+            f"--out {given} is a symbolic link; pass the folder it points to ({os.path.realpath(out)}) or another --out"
+        )
     if not out.is_dir():
-        raise UvilarError(f"--out {given} is a regular file, not a sample set; choose another --out "
-                          "(--overwrite never deletes files it did not write)")
+        raise UvilarError(
+            f"--out {given} is a regular file, not a sample set; choose another --out "
+            "(--overwrite never deletes files it did not write)"
+        )
     if overwrite:
         real_out = Path(os.path.realpath(out))
         for item in inputs:
             for candidate in {Path(os.path.abspath(item)), Path(os.path.realpath(item))}:
                 if _within(candidate, out) or _within(candidate, real_out):
-                    raise UvilarError(f"--out {given} holds an input of this command ({item}); --overwrite would "
-                                      "delete it: choose an --out outside the inputs")
+                    raise UvilarError(
+                        f"--out {given} holds an input of this command ({item}); --overwrite would "
+                        "delete it: choose an --out outside the inputs"
+                    )
     if not is_sample_set(out):
-        raise UvilarError(f"--out {given} exists and is not a sample set (no {MANIFEST} of format {FORMAT!r}); "
-                          "choose another --out: --overwrite replaces only a sample set uvilar wrote")
+        raise UvilarError(
+            f"--out {given} exists and is not a sample set (no {MANIFEST} of format {FORMAT!r}); "
+            "choose another --out: --overwrite replaces only a sample set uvilar wrote"
+        )
     if not overwrite:
         raise UvilarError(f"sample set {given} already exists; pass --overwrite to replace it")
     return out
@@ -184,9 +195,12 @@ def output_lock(out: Path) -> Iterator[None]:
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise UvilarError(f"cannot create the folder {out.parent} for --out ({e.strerror}); choose another --out") from e
-    owner_record = json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
-                               "started": datetime.now(UTC).isoformat(timespec="seconds")})
+        raise UvilarError(
+            f"cannot create the folder {out.parent} for --out ({e.strerror}); choose another --out"
+        ) from e
+    owner_record = json.dumps(
+        {"pid": os.getpid(), "host": socket.gethostname(), "started": datetime.now(UTC).isoformat(timespec="seconds")}
+    )
     for _ in range(3):
         try:
             fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
@@ -195,10 +209,15 @@ def output_lock(out: Path) -> Iterator[None]:
             if _stale(lock, owner):
                 lock.unlink(missing_ok=True)
                 continue
-            who = "another process" if owner is None else \
-                f"pid {owner.get('pid')} on {owner.get('host')} since {owner.get('started')}"
-            raise UvilarError(f"sample set {out} is being written by another uvilar ({who}); wait for it to "
-                              f"finish, or remove {lock} if that process is gone") from None
+            who = (
+                "another process"
+                if owner is None
+                else f"pid {owner.get('pid')} on {owner.get('host')} since {owner.get('started')}"
+            )
+            raise UvilarError(
+                f"sample set {out} is being written by another uvilar ({who}); wait for it to "
+                f"finish, or remove {lock} if that process is gone"
+            ) from None
         except OSError as e:
             raise UvilarError(f"cannot write beside --out {out} ({e.strerror}: {lock}); choose another --out") from e
         with os.fdopen(fd, "w") as f:

@@ -34,8 +34,10 @@ def plot_sample_set(ss: SampleSet, out_path: str | Path, max_background_m: float
         centre = (lo + hi) / 2
         where = ss.stores[key]
         # a URL store only where the user allows remote stores (a shared set names the host)
-        if side <= max_background_m and ((isinstance(where, str) and remote_stores_allowed())
-                                         or (isinstance(where, Path) and (where / "zarr.json").is_file())):
+        if side <= max_background_m and (
+            (isinstance(where, str) and remote_stores_allowed())
+            or (isinstance(where, Path) and (where / "zarr.json").is_file())
+        ):
             store = open_store(ss.stores[key], cache_mb=32)
             res = max(store.resolution_m, side / MAX_BACKGROUND_PX)
             # yaw = pi/2: a north-up crop (see uvilar.maps.grid)

@@ -120,8 +120,9 @@ class PrepareOptions:
     quiet: bool = False
 
 
-def prepare_sample_set(out_dir: str | Path, read: AdapterFrames, stores: Mapping[str, str | Path],
-                       options: PrepareOptions | None = None) -> tuple[Path, list[Skipped]]:
+def prepare_sample_set(
+    out_dir: str | Path, read: AdapterFrames, stores: Mapping[str, str | Path], options: PrepareOptions | None = None
+) -> tuple[Path, list[Skipped]]:
     """Filter the frames an adapter ``read``, draw priors and write the set into ``out_dir``; returns
     (path, all skipped frames: the adapter's and these).
 
@@ -137,14 +138,26 @@ def prepare_sample_set(out_dir: str | Path, read: AdapterFrames, stores: Mapping
     """
     opts = options or PrepareOptions()
     fixed = opts.fixed_priors
-    inputs = [*stores.values(), *([] if opts.data_root is None else [opts.data_root]), *opts.extra_inputs,
-              *(c.image_path for f in read.frames for c in f.cameras)]
-    out = check_set_output(out_dir, overwrite=opts.overwrite, inputs=[p for p in inputs if not is_url(p)],
-                           stores=[p for p in stores.values() if not is_url(p)])
+    inputs = [
+        *stores.values(),
+        *([] if opts.data_root is None else [opts.data_root]),
+        *opts.extra_inputs,
+        *(c.image_path for f in read.frames for c in f.cameras),
+    ]
+    out = check_set_output(
+        out_dir,
+        overwrite=opts.overwrite,
+        inputs=[p for p in inputs if not is_url(p)],
+        stores=[p for p in stores.values() if not is_url(p)],
+    )
     check_number("--seed", opts.seed, minimum=0, inclusive=True)
     if opts.data_root is not None:  # before any image is read: a dataset's table names only its own files
-        check_frames_contained(read.frames, Path(os.path.abspath(opts.data_root)), "the input",
-                               "name the folder that holds them (--root, --dataroot, --data-root)")
+        check_frames_contained(
+            read.frames,
+            Path(os.path.abspath(opts.data_root)),
+            "the input",
+            "name the folder that holds them (--root, --dataroot, --data-root)",
+        )
     with output_lock(out):  # a second writer of the same --out fails now, not after the work
         opened = open_stores(stores)
         model = get_noise_model(opts.noise, dict(opts.noise_params))
@@ -166,26 +179,37 @@ def prepare_sample_set(out_dir: str | Path, read: AdapterFrames, stores: Mapping
         else:
             priors = model.draw(kept_frames, opts.seed)
         odometry, odo_sources = _odometry(kept_frames, opts.odometry_noise, opts.seed)
-        samples = [Sample(f, priors[i], read.split_of.get(f.frame_id, opts.split), key, odometry[i], sigmas[i])
-                   for i, (f, key) in enumerate(kept)]
+        samples = [
+            Sample(f, priors[i], read.split_of.get(f.frame_id, opts.split), key, odometry[i], sigmas[i])
+            for i, (f, key) in enumerate(kept)
+        ]
         noise_record: dict[str, Any]
         if fixed is not None:
             noise_record = {"name": fixed.name, "seed": None, "params": dict(fixed.params)}
         else:
             noise_record = {"name": model.name, "seed": int(opts.seed), "params": model.params()}
         path = write_sample_set(
-            out, samples, stores={k: opened[k].path if opened[k].local else opened[k].uri
-                                      for k in sorted({key for _, key in kept})},
-            noise=noise_record, crop_size_m=crop, search_radius_m=radius, search_yaw_deg=yaw_deg,
-            source=opts.source, options=opts.source_options, skipped=all_skipped, data_root=opts.data_root,
-            overwrite=opts.overwrite, odometry=odometry_record(opts.odometry_noise, opts.seed, odo_sources),
+            out,
+            samples,
+            stores={k: opened[k].path if opened[k].local else opened[k].uri for k in sorted({key for _, key in kept})},
+            noise=noise_record,
+            crop_size_m=crop,
+            search_radius_m=radius,
+            search_yaw_deg=yaw_deg,
+            source=opts.source,
+            options=opts.source_options,
+            skipped=all_skipped,
+            data_root=opts.data_root,
+            overwrite=opts.overwrite,
+            odometry=odometry_record(opts.odometry_noise, opts.seed, odo_sources),
             inputs=opts.extra_inputs,
         )
         return path, all_skipped
 
 
-def _on_the_map(frames: Sequence[Frame], opened: Mapping[str, TileStore], opts: PrepareOptions,
-                skipped: list[Skipped]) -> list[tuple[Frame, str]]:
+def _on_the_map(
+    frames: Sequence[Frame], opened: Mapping[str, TileStore], opts: PrepareOptions, skipped: list[Skipped]
+) -> list[tuple[Frame, str]]:
     """(frame in its store's CRS, store key) of the frames with a valid timestamp and pose whose
     ground truth (or, without one, fixed prior) lies on their store; the others are added to
     ``skipped`` (``invalid_timestamp``, ``invalid_pose``, ``no_store``, ``outside_map``)."""
@@ -201,12 +225,15 @@ def _on_the_map(frames: Sequence[Frame], opened: Mapping[str, TileStore], opts: 
                 skipped.append(Skipped(f.frame_id, "invalid_pose", problem))
                 continue
         elif fixed is None:
-            raise UvilarError(f"frame {f.frame_id} has no ground truth and no recorded prior: a prior cannot be "
-                              "drawn without ground truth; give the table's prior_* columns (uvilar.datasets.custom)")
+            raise UvilarError(
+                f"frame {f.frame_id} has no ground truth and no recorded prior: a prior cannot be "
+                "drawn without ground truth; give the table's prior_* columns (uvilar.datasets.custom)"
+            )
         key = store_key_for(f, opened)
         if key is None:
-            skipped.append(Skipped(f.frame_id, "no_store", f"no store for location {f.location!r}; "
-                                   f"stores: {sorted(opened)}"))
+            skipped.append(
+                Skipped(f.frame_id, "no_store", f"no store for location {f.location!r}; stores: {sorted(opened)}")
+            )
             continue
         if opts.to_store is not None and f.has_gt:
             f = opts.to_store(f, opened[key])
@@ -217,9 +244,14 @@ def _on_the_map(frames: Sequence[Frame], opened: Mapping[str, TileStore], opts: 
             continue
         x, y, what = float(where[0]), float(where[1]), "pose" if f.has_gt else "prior"
         if not inside(opened[key], x, y):
-            skipped.append(Skipped(f.frame_id, "outside_map",
-                                   f"{what} ({x:.1f}, {y:.1f}) is outside store {key!r} bounds "
-                                   f"{tuple(round(b, 1) for b in opened[key].grid.bounds_m)}"))
+            skipped.append(
+                Skipped(
+                    f.frame_id,
+                    "outside_map",
+                    f"{what} ({x:.1f}, {y:.1f}) is outside store {key!r} bounds "
+                    f"{tuple(round(b, 1) for b in opened[key].grid.bounds_m)}",
+                )
+            )
             continue
         kept.append((f, key))
     return kept
@@ -244,8 +276,9 @@ def _decodable(kept: list[tuple[Frame, str]], skipped: list[Skipped], quiet: boo
     return out
 
 
-def _odometry(frames: Sequence[Frame], noise: OdometryNoise, seed: int
-              ) -> tuple[list[NDArray[np.float64] | None], dict[str, int]]:
+def _odometry(
+    frames: Sequence[Frame], noise: OdometryNoise, seed: int
+) -> tuple[list[NDArray[np.float64] | None], dict[str, int]]:
     """:func:`sequence_odometry` (not strict), except that a sequence with a frame without ground truth
     gets odometry only when every frame has finite measured rates (counted as source ``no_gt`` if not)."""
     by_seq: dict[str, list[int]] = {}
@@ -258,8 +291,11 @@ def _odometry(frames: Sequence[Frame], noise: OdometryNoise, seed: int
         except (KeyError, TypeError, ValueError):
             return False
 
-    usable = {seq for seq, idx in by_seq.items()
-              if all(frames[i].has_gt for i in idx) or all(measured(frames[i]) for i in idx)}
+    usable = {
+        seq
+        for seq, idx in by_seq.items()
+        if all(frames[i].has_gt for i in idx) or all(measured(frames[i]) for i in idx)
+    }
     keep = [i for i, f in enumerate(frames) if f.sequence in usable]
     odo, sources = sequence_odometry([frames[i] for i in keep], noise, seed, strict=False)
     out: list[NDArray[np.float64] | None] = [None] * len(frames)
@@ -289,5 +325,13 @@ def nuscenes_to_store(frame: Frame, store: TileStore) -> Frame:
             "convert nuScenes map frames to other CRSs; build the store from the nuScenes map expansion"
         ) from None
     pose = reproject_se3(frame.vehicle_to_world, map_crs(frame.location), store.crs)
-    return Frame(frame.frame_id, frame.source, frame.cameras, pose, frame.timestamp_s, frame.sequence,
-                 frame.location, {**frame.meta, "reprojected_from": "nuscenes_map_frame"})
+    return Frame(
+        frame.frame_id,
+        frame.source,
+        frame.cameras,
+        pose,
+        frame.timestamp_s,
+        frame.sequence,
+        frame.location,
+        {**frame.meta, "reprojected_from": "nuscenes_map_frame"},
+    )

@@ -104,7 +104,9 @@ class Sample:
         if self.odometry is not None:
             o = np.asarray(self.odometry, dtype=np.float64)
             if o.shape != (4,) or not np.all(np.isfinite(o)) or not o[3] > 0:
-                raise ValueError(f"odometry must be finite (dx_m, dy_m, dyaw_rad, dt_s) with dt_s > 0, got {o.tolist()}")
+                raise ValueError(
+                    f"odometry must be finite (dx_m, dy_m, dyaw_rad, dt_s) with dt_s > 0, got {o.tolist()}"
+                )
             object.__setattr__(self, "odometry", o)
         if self.prior_sigma is not None:
             sg = np.asarray(self.prior_sigma, dtype=np.float64)
@@ -114,16 +116,26 @@ class Sample:
 
     def to_dict(self) -> dict[str, Any]:
         sigma = None if self.prior_sigma is None else [None if np.isnan(v) else float(v) for v in self.prior_sigma]
-        return {"frame": self.frame.to_dict(), "prior_pose": self.prior_pose.tolist(), "prior_sigma": sigma,
-                "split": self.split, "store": self.store,
-                "odometry": None if self.odometry is None else self.odometry.tolist()}
+        return {
+            "frame": self.frame.to_dict(),
+            "prior_pose": self.prior_pose.tolist(),
+            "prior_sigma": sigma,
+            "split": self.split,
+            "store": self.store,
+            "odometry": None if self.odometry is None else self.odometry.tolist(),
+        }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Sample:
         odo, sigma = d.get("odometry"), d.get("prior_sigma")
-        return cls(Frame.from_dict(d["frame"]), np.asarray(d["prior_pose"], dtype=np.float64),
-                   str(d["split"]), str(d["store"]), None if odo is None else np.asarray(odo, dtype=np.float64),
-                   None if sigma is None else np.array([np.nan if v is None else v for v in sigma], dtype=np.float64))
+        return cls(
+            Frame.from_dict(d["frame"]),
+            np.asarray(d["prior_pose"], dtype=np.float64),
+            str(d["split"]),
+            str(d["store"]),
+            None if odo is None else np.asarray(odo, dtype=np.float64),
+            None if sigma is None else np.array([np.nan if v is None else v for v in sigma], dtype=np.float64),
+        )
 
 
 def search_region(prior_sigma: ArrayLike | None, radius_m: float, yaw_deg: float) -> tuple[float, float]:
@@ -136,8 +148,11 @@ def search_region(prior_sigma: ArrayLike | None, radius_m: float, yaw_deg: float
         return float(radius_m), float(yaw_deg)
     sigma_m, sigma_rad = (float(v) for v in np.asarray(prior_sigma, dtype=np.float64))
     r = radius_m if np.isnan(sigma_m) else min(max(SIGMA_SEARCH_FACTOR * sigma_m, MIN_SEARCH_RADIUS_M), radius_m)
-    y = yaw_deg if np.isnan(sigma_rad) else min(max(SIGMA_SEARCH_FACTOR * float(np.rad2deg(sigma_rad)),
-                                                    MIN_SEARCH_YAW_DEG), yaw_deg)
+    y = (
+        yaw_deg
+        if np.isnan(sigma_rad)
+        else min(max(SIGMA_SEARCH_FACTOR * float(np.rad2deg(sigma_rad)), MIN_SEARCH_YAW_DEG), yaw_deg)
+    )
     return float(r), float(y)
 
 
@@ -227,8 +242,15 @@ def _with_relative_images(frame: Frame, data_root: Path | None) -> Frame:
     if data_root is None:
         return frame
     cams = tuple(
-        Camera(c.name, _relative_image_path(c.image_path, data_root), c.intrinsics, c.cam_to_vehicle,
-               c.width_px, c.height_px, c.timestamp_s)
+        Camera(
+            c.name,
+            _relative_image_path(c.image_path, data_root),
+            c.intrinsics,
+            c.cam_to_vehicle,
+            c.width_px,
+            c.height_px,
+            c.timestamp_s,
+        )
         for c in frame.cameras
     )
     return replace(frame, cameras=cams)
@@ -248,13 +270,17 @@ def _image_on_disk(path: str, data_root: str | Path | None) -> Path:
 def _no_samples(out: Path, skipped: Sequence[Skipped]) -> str:
     """The one-line error of a set without samples: why the frames were skipped, and the fix."""
     if not skipped:
-        return (f"no samples to write to {out}: no frame matched; check the input and its filters "
-                "(--scene, --split, --drive, --split-file)")
+        return (
+            f"no samples to write to {out}: no frame matched; check the input and its filters "
+            "(--scene, --split, --drive, --split-file)"
+        )
     s = skipped_summary(skipped)
     reasons = ", ".join(f"{k} {v}" for k, v in s["by_reason"].items())
     first = skipped[0]
-    return (f"no samples to write to {out}: all {s['total']} frames were skipped ({reasons}; e.g. {short(first.frame_id)}: "
-            f"{short(first.detail or first.reason)}); fix those frames' input and run again")
+    return (
+        f"no samples to write to {out}: all {s['total']} frames were skipped ({reasons}; e.g. {short(first.frame_id)}: "
+        f"{short(first.detail or first.reason)}); fix those frames' input and run again"
+    )
 
 
 def _store_record(path: str | Path) -> dict[str, Any]:
@@ -263,8 +289,12 @@ def _store_record(path: str | Path) -> dict[str, Any]:
 
     where: str | Path = path if is_url(path) else Path(path).resolve()
     meta = read_metadata(where)
-    return {"path": str(where), "crs": meta.crs, "resolution_m": meta.grid.resolution_m,
-            "class_names": meta.class_names}
+    return {
+        "path": str(where),
+        "crs": meta.crs,
+        "resolution_m": meta.grid.resolution_m,
+        "class_names": meta.class_names,
+    }
 
 
 def write_sample_set(
@@ -298,10 +328,22 @@ def write_sample_set(
     """
     out = check_parent(set_dir, "--out")
     with output_lock(out):
-        return _write_locked(out, samples, stores=stores, noise=noise, crop_size_m=crop_size_m,
-                             search_radius_m=search_radius_m, search_yaw_deg=search_yaw_deg, source=source,
-                             options=options, skipped=skipped, data_root=data_root, overwrite=overwrite,
-                             odometry=odometry, inputs=inputs)
+        return _write_locked(
+            out,
+            samples,
+            stores=stores,
+            noise=noise,
+            crop_size_m=crop_size_m,
+            search_radius_m=search_radius_m,
+            search_yaw_deg=search_yaw_deg,
+            source=source,
+            options=options,
+            skipped=skipped,
+            data_root=data_root,
+            overwrite=overwrite,
+            odometry=odometry,
+            inputs=inputs,
+        )
 
 
 def _write_locked(
@@ -322,10 +364,17 @@ def _write_locked(
     inputs: Sequence[str | Path],
 ) -> Path:
     """:func:`write_sample_set` under its output lock."""
-    out = check_set_output(out, overwrite=overwrite, inputs=[
-        *(p for p in stores.values() if not _is_url(p)), *([] if data_root is None else [data_root]), *inputs,
-        *(_image_on_disk(c.image_path, data_root) for s in samples for c in s.frame.cameras)],
-        stores=[p for p in stores.values() if not _is_url(p)])
+    out = check_set_output(
+        out,
+        overwrite=overwrite,
+        inputs=[
+            *(p for p in stores.values() if not _is_url(p)),
+            *([] if data_root is None else [data_root]),
+            *inputs,
+            *(_image_on_disk(c.image_path, data_root) for s in samples for c in s.frame.cameras),
+        ],
+        stores=[p for p in stores.values() if not _is_url(p)],
+    )
     if not samples:
         raise UvilarError(_no_samples(out, skipped))
     missing = sorted({s.store for s in samples} - set(stores))
@@ -340,10 +389,16 @@ def _write_locked(
             raise ValueError(f"noise record needs {key!r}, got {dict(noise)}")
     root = effective_data_root(samples, data_root)
     if root is not None and too_broad_root(root):
-        raise UvilarError(f"the images of {out} lie all over {root}; keep a dataset's images under one folder "
-                          "and give it as the data root (`datasets prepare custom --data-root DIR`)")
-    check_images_contained(samples, root or out, f"sample set {out}",
-                           "name the folder that holds them (`datasets prepare custom --data-root DIR`)")
+        raise UvilarError(
+            f"the images of {out} lie all over {root}; keep a dataset's images under one folder "
+            "and give it as the data root (`datasets prepare custom --data-root DIR`)"
+        )
+    check_images_contained(
+        samples,
+        root or out,
+        f"sample set {out}",
+        "name the folder that holds them (`datasets prepare custom --data-root DIR`)",
+    )
     splits = dict(sorted(Counter(s.split for s in samples).items()))
     # the lowest version that describes the set: uvilar versions that read only 1 and 2 still read
     # fully annotated sets, and refuse (rather than misread) ones with GT-free samples or recorded σ
@@ -404,10 +459,14 @@ def _read_records(path: Path, parse: Callable[[dict[str, Any]], T]) -> list[T]:
                         out.append(parse(parse_json(line, f"{path} line {n}")))
                     except (UvilarError, KeyError, TypeError, ValueError, AttributeError) as e:
                         why = short(f"{type(e).__name__}: {e}")
-                        raise UvilarError(f"{path} line {n} is not a valid record ({why}); the set is damaged: "
-                                          "prepare it again (`uvilar datasets prepare … --overwrite`)") from None
+                        raise UvilarError(
+                            f"{path} line {n} is not a valid record ({why}); the set is damaged: "
+                            "prepare it again (`uvilar datasets prepare … --overwrite`)"
+                        ) from None
     except (OSError, UnicodeDecodeError) as e:
-        raise UvilarError(f"cannot read {path} ({short(e)}); the set is incomplete or damaged: prepare it again") from None
+        raise UvilarError(
+            f"cannot read {path} ({short(e)}); the set is incomplete or damaged: prepare it again"
+        ) from None
     return out
 
 
@@ -416,10 +475,13 @@ def read_manifest(set_dir: str | Path) -> dict[str, Any]:
     mf = p / MANIFEST
     if not mf.is_file():
         raise UvilarError(f"{p} is not a sample set (no {MANIFEST}); make one with `uvilar datasets prepare`")
-    manifest: dict[str, Any] = parse_json(read_input_text(mf, "json", "sample-set manifest"), str(mf),
-                                          "prepare the set again")
+    manifest: dict[str, Any] = parse_json(
+        read_input_text(mf, "json", "sample-set manifest"), str(mf), "prepare the set again"
+    )
     if not isinstance(manifest, dict):
-        raise UvilarError(f"{mf} is not a sample-set manifest (a JSON {type(manifest).__name__}); prepare the set again")
+        raise UvilarError(
+            f"{mf} is not a sample-set manifest (a JSON {type(manifest).__name__}); prepare the set again"
+        )
     if manifest.get("format") != FORMAT:
         raise UvilarError(f"{p} is not a uvilar sample set (format {short(manifest.get('format'))!r})")
     if manifest.get("format_version") not in READABLE_VERSIONS:
@@ -428,8 +490,11 @@ def read_manifest(set_dir: str | Path) -> dict[str, Any]:
             f"versions {list(READABLE_VERSIONS)}; prepare it again with `uvilar datasets prepare`"
         )
     lacking = [k for k in REQUIRED_MANIFEST_KEYS if k not in manifest]
-    if lacking or not isinstance(manifest["stores"], dict) or \
-            not all(isinstance(v, dict) and "path" in v for v in manifest["stores"].values()):
+    if (
+        lacking
+        or not isinstance(manifest["stores"], dict)
+        or not all(isinstance(v, dict) and "path" in v for v in manifest["stores"].values())
+    ):
         raise UvilarError(f"{mf} lacks {', '.join(lacking) or 'store paths'}; the set is damaged: prepare it again")
     manifest.setdefault("odometry", None)  # version 1: no odometry
     manifest.setdefault("num_with_gt", manifest.get("num_samples"))  # versions 1, 2: every sample has ground truth
@@ -451,8 +516,24 @@ def contained(path: str | Path, root: Path) -> Path | None:
 
 
 # folders too broad to be a data root: a set recording one could name any file of the system
-_SYSTEM_FOLDERS = ("/", "/bin", "/boot", "/dev", "/etc", "/lib", "/lib64", "/proc", "/root", "/run", "/sbin", "/sys",
-                   "/usr", "/var", "/home", "/tmp")
+_SYSTEM_FOLDERS = (
+    "/",
+    "/bin",
+    "/boot",
+    "/dev",
+    "/etc",
+    "/lib",
+    "/lib64",
+    "/proc",
+    "/root",
+    "/run",
+    "/sbin",
+    "/sys",
+    "/usr",
+    "/var",
+    "/home",
+    "/tmp",
+)
 
 
 def too_broad_root(root: Path) -> bool:
@@ -485,9 +566,11 @@ def check_frames_contained(frames: Iterable[Frame], root: Path, where: str, fix:
     for f in frames:
         for c in f.cameras:
             if contained(c.image_path, root) is None:
-                raise UvilarError(f"{where}: image {short(c.image_path)!r} of frame {short(f.frame_id)!r} lies "
-                                  f"outside the data root {short(root)}; uvilar reads no file outside it: put the "
-                                  f"images under it, or {fix}")
+                raise UvilarError(
+                    f"{where}: image {short(c.image_path)!r} of frame {short(f.frame_id)!r} lies "
+                    f"outside the data root {short(root)}; uvilar reads no file outside it: put the "
+                    f"images under it, or {fix}"
+                )
 
 
 def read_sample_set(
@@ -507,7 +590,9 @@ def read_sample_set(
     samples = _read_records(p / SAMPLES, Sample.from_dict)
     skipped = _read_records(p / SKIPPED, Skipped.from_dict) if (p / SKIPPED).exists() else []
     if len(samples) != manifest["num_samples"]:
-        raise UvilarError(f"{p} lists {manifest['num_samples']} samples but {SAMPLES} holds {len(samples)}; prepare it again")
+        raise UvilarError(
+            f"{p} lists {manifest['num_samples']} samples but {SAMPLES} holds {len(samples)}; prepare it again"
+        )
     from uvilar.maps.store import is_url
 
     remote_ok = remote_stores_allowed() if allow_remote is None else allow_remote
@@ -516,13 +601,17 @@ def read_sample_set(
         override = bool(stores and key in stores)
         given = stores[key] if stores and key in stores else rec["path"]
         if not isinstance(given, (str, Path)):
-            raise UvilarError(f"{p / MANIFEST}: store {short(key)!r} has path {short(given)!r}, not a path; "
-                              "the set is damaged: prepare it again")
+            raise UvilarError(
+                f"{p / MANIFEST}: store {short(key)!r} has path {short(given)!r}, not a path; "
+                "the set is damaged: prepare it again"
+            )
         if is_url(given) or (not override and "://" in str(given)):
             if not override and not remote_ok:
-                raise UvilarError(f"store {short(key)!r} of sample set {p} is a URL ({short(given)}); uvilar opens "
-                                  f"remote stores only when asked: set {ALLOW_REMOTE_ENV}=1, or pass --store "
-                                  f"{short(key)}=PATH with a local copy")
+                raise UvilarError(
+                    f"store {short(key)!r} of sample set {p} is a URL ({short(given)}); uvilar opens "
+                    f"remote stores only when asked: set {ALLOW_REMOTE_ENV}=1, or pass --store "
+                    f"{short(key)}=PATH with a local copy"
+                )
             resolved[key] = str(given)  # an fsspec URL: opened by zarr as it is
             continue
         # a path given now is relative to the current directory; one recorded in the set to the set
@@ -532,15 +621,19 @@ def read_sample_set(
     else:
         recorded = manifest.get("data_root")
         if recorded is not None and not isinstance(recorded, str):
-            raise UvilarError(f"{p / MANIFEST}: data_root {short(recorded)!r} is not a path; the set is damaged: "
-                              "prepare it again")
+            raise UvilarError(
+                f"{p / MANIFEST}: data_root {short(recorded)!r} is not a path; the set is damaged: prepare it again"
+            )
         root = None if recorded is None else _recorded(p, recorded)
     ss = SampleSet(p, manifest, samples, skipped, resolved, root, dict(manifest.get("splits", {})))
     if data_root is None and root is not None and too_broad_root(root):
-        raise UvilarError(f"sample set {p} records the data root {short(root)}, a system folder, not a dataset's; "
-                          "pass --data-root DIR with the folder that holds its images")
-    check_images_contained(samples, ss.image_root, f"sample set {p}",
-                           "pass --data-root DIR with the folder that holds them")
+        raise UvilarError(
+            f"sample set {p} records the data root {short(root)}, a system folder, not a dataset's; "
+            "pass --data-root DIR with the folder that holds its images"
+        )
+    check_images_contained(
+        samples, ss.image_root, f"sample set {p}", "pass --data-root DIR with the folder that holds them"
+    )
     return ss
 
 
@@ -552,12 +645,15 @@ def read_ground_truth(set_dir: str | Path, split: str | None = None) -> dict[str
     manifest = read_manifest(p)
     samples = _read_records(p / SAMPLES, Sample.from_dict)
     if len(samples) != manifest["num_samples"]:
-        raise UvilarError(f"{p} lists {manifest['num_samples']} samples but {SAMPLES} holds {len(samples)}; prepare it again")
+        raise UvilarError(
+            f"{p} lists {manifest['num_samples']} samples but {SAMPLES} holds {len(samples)}; prepare it again"
+        )
     splits = sorted({s.split for s in samples})
     if split is not None and split not in splits:
         raise UvilarError(f"split {short(split)!r} not in sample set {p}; it has {splits}")
-    return {s.frame.frame_id: s.frame.pose if s.frame.has_gt else None
-            for s in samples if split is None or s.split == split}
+    return {
+        s.frame.frame_id: s.frame.pose if s.frame.has_gt else None for s in samples if split is None or s.split == split
+    }
 
 
 def _recorded(set_dir: Path, path: str | Path) -> Path:

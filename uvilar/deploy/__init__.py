@@ -19,10 +19,23 @@ from uvilar.errors import require
 
 ONNX_FORMAT = "uvilar-onnx/1"
 # metadata_props of an exported model (values are strings; JSON where marked)
-META_KEYS = ("uvilar_format", "uvilar_version", "model_name", "model_config",  # model_config: JSON
-             "class_names", "data_config",  # JSON
-             "map_resolution_m", "num_cameras", "image_size", "crop_px",  # image_size: JSON [H, W]
-             "inputs", "outputs", "checkpoint", "step", "quantization")
+META_KEYS = (
+    "uvilar_format",
+    "uvilar_version",
+    "model_name",
+    "model_config",  # model_config: JSON
+    "class_names",
+    "data_config",  # JSON
+    "map_resolution_m",
+    "num_cameras",
+    "image_size",
+    "crop_px",  # image_size: JSON [H, W]
+    "inputs",
+    "outputs",
+    "checkpoint",
+    "step",
+    "quantization",
+)
 
 
 def require_onnx(feature: str) -> tuple[ModuleType, ModuleType]:

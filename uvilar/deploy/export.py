@@ -46,8 +46,15 @@ class ExportGraph(nn.Module):
         return self.model.export_forward(*inputs)
 
 
-def synthetic_inputs(image_size: tuple[int, int], num_cameras: int, crop_px: int, in_channels: int,
-                     map_resolution_m: float, batch: int = 2, seed: int = 0) -> dict[str, Tensor]:
+def synthetic_inputs(
+    image_size: tuple[int, int],
+    num_cameras: int,
+    crop_px: int,
+    in_channels: int,
+    map_resolution_m: float,
+    batch: int = 2,
+    seed: int = 0,
+) -> dict[str, Tensor]:
     """A batch of the right shapes and plausible values (pinhole cameras of 90° field of view spread
     around the vehicle, 1.6 m high; a random map crop): the example an export is traced with when
     no sample set is given."""
@@ -88,8 +95,13 @@ def graph_inputs(model: LocalizationModel, batch: Mapping[str, Any]) -> tuple[Te
     return tuple(out)
 
 
-def export_model(model: LocalizationModel, example: Mapping[str, Any], out: str | Path,
-                 metadata: Mapping[str, Any], opset: int = OPSET) -> Path:
+def export_model(
+    model: LocalizationModel,
+    example: Mapping[str, Any],
+    out: str | Path,
+    metadata: Mapping[str, Any],
+    opset: int = OPSET,
+) -> Path:
     """Trace ``model`` (eval mode) on ``example`` into the ONNX file ``out`` (atomically), with
     ``metadata`` as its metadata_props (non-string values as JSON); ``onnx.checker`` must pass."""
     onnx, _ = require_onnx("uvilar export")
@@ -102,8 +114,17 @@ def export_model(model: LocalizationModel, example: Mapping[str, Any], out: str 
     out = Path(out)
     with atomic_file(out) as tmp, warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the tracer's notes on Python values it keeps as constants
-        torch.onnx.export(graph, args, str(tmp), input_names=names, output_names=list(EXPORT_OUTPUTS),
-                          dynamic_axes=axes, opset_version=opset, dynamo=False, do_constant_folding=True)
+        torch.onnx.export(
+            graph,
+            args,
+            str(tmp),
+            input_names=names,
+            output_names=list(EXPORT_OUTPUTS),
+            dynamic_axes=axes,
+            opset_version=opset,
+            dynamo=False,
+            do_constant_folding=True,
+        )
         proto = onnx.load(str(tmp))
         del proto.metadata_props[:]
         for key, value in metadata.items():
@@ -115,9 +136,16 @@ def export_model(model: LocalizationModel, example: Mapping[str, Any], out: str 
 
 
 def export_checkpoint(
-    checkpoint: str | Path, out: str | Path, *, data: str | None = None, split: str = "val",
-    num_cameras: int | None = None, crop_m: float | None = None, stores: Mapping[str, str] | None = None,
-    data_root: str | None = None, opset: int = OPSET,
+    checkpoint: str | Path,
+    out: str | Path,
+    *,
+    data: str | None = None,
+    split: str = "val",
+    num_cameras: int | None = None,
+    crop_m: float | None = None,
+    stores: Mapping[str, str] | None = None,
+    data_root: str | None = None,
+    opset: int = OPSET,
 ) -> tuple[Path, dict[str, Any]]:
     """``uvilar export``: the model of ``checkpoint`` as ONNX at ``out``; returns (path, report)
     where the report has the metadata and the parity of onnxruntime with PyTorch on the example
@@ -141,8 +169,10 @@ def export_checkpoint(
         check_class_names(ckpt.get("class_names"), class_names_of(dataset), str(checkpoint), f"--data {data}")
         example = collate([dataset[i] for i in range(min(2, len(dataset)))])  # type: ignore[arg-type]
         if num_cameras is not None and num_cameras != example["images"].shape[1]:
-            raise UvilarError(f"--cameras {num_cameras} but the frames of --data {data} have "
-                              f"{example['images'].shape[1]}; drop --cameras (the data fixes them)")
+            raise UvilarError(
+                f"--cameras {num_cameras} but the frames of --data {data} have "
+                f"{example['images'].shape[1]}; drop --cameras (the data fixes them)"
+            )
     else:
         cams = num_cameras or data_config.max_cameras or 1
         crop_px = round((crop_m or DEFAULT_CROP_M) / res)
@@ -150,12 +180,21 @@ def export_checkpoint(
     cams, crop_px = int(example["images"].shape[1]), int(example["map"].shape[-1])
     classes = list(ckpt.get("class_names") or [])
     metadata: dict[str, Any] = {
-        "uvilar_format": ONNX_FORMAT, "uvilar_version": __version__, "model_name": ckpt["model_name"],
-        "model_config": ckpt["model_config"], "class_names": classes, "data_config": data_config.to_dict(),
-        "map_resolution_m": repr(res), "num_cameras": str(cams),
-        "image_size": list(example["images"].shape[-2:]), "crop_px": str(crop_px),
-        "inputs": list(model.export_inputs), "outputs": list(EXPORT_OUTPUTS), "checkpoint": str(checkpoint),
-        "step": str(ckpt.get("step")), "quantization": "none",
+        "uvilar_format": ONNX_FORMAT,
+        "uvilar_version": __version__,
+        "model_name": ckpt["model_name"],
+        "model_config": ckpt["model_config"],
+        "class_names": classes,
+        "data_config": data_config.to_dict(),
+        "map_resolution_m": repr(res),
+        "num_cameras": str(cams),
+        "image_size": list(example["images"].shape[-2:]),
+        "crop_px": str(crop_px),
+        "inputs": list(model.export_inputs),
+        "outputs": list(EXPORT_OUTPUTS),
+        "checkpoint": str(checkpoint),
+        "step": str(ckpt.get("step")),
+        "quantization": "none",
     }
     path = export_model(model, example, out, metadata, opset)
     return path, {"metadata": metadata, "parity": parity(model, path, example)}

@@ -62,8 +62,13 @@ class FrameReader:
         return feed
 
 
-def quantize_model(fp32_path: str | Path, out: str | Path, reader: FrameReader, scope: Sequence[str] = DEFAULT_SCOPE,
-                   extra_metadata: Mapping[str, str] | None = None) -> tuple[Path, int]:
+def quantize_model(
+    fp32_path: str | Path,
+    out: str | Path,
+    reader: FrameReader,
+    scope: Sequence[str] = DEFAULT_SCOPE,
+    extra_metadata: Mapping[str, str] | None = None,
+) -> tuple[Path, int]:
     """Quantize ``fp32_path``'s nodes in ``scope`` to INT8 with activation ranges from ``reader``
     into ``out`` (atomically; the uvilar metadata carried over with ``quantization`` set);
     returns (out, number of nodes quantized)."""
@@ -74,8 +79,10 @@ def quantize_model(fp32_path: str | Path, out: str | Path, reader: FrameReader, 
 
     nodes = scope_nodes(fp32_path, scope)
     if not nodes:
-        raise UvilarError(f"no Conv / MatMul / Gemm nodes of {', '.join(scope)} in {fp32_path}; give model parts it "
-                          "has with --quantize-scope (e.g. backbone,view,map_encoder)")
+        raise UvilarError(
+            f"no Conv / MatMul / Gemm nodes of {', '.join(scope)} in {fp32_path}; give model parts it "
+            "has with --quantize-scope (e.g. backbone,view,map_encoder)"
+        )
     out = Path(out)
     with atomic_file(out) as tmp:
         prepared = tmp.with_name(tmp.name + ".pre.onnx")
@@ -92,11 +99,19 @@ def quantize_model(fp32_path: str | Path, out: str | Path, reader: FrameReader, 
         except Exception:  # the quantizer also runs on the graph as exported
             source = Path(fp32_path)
         nodes = scope_nodes(source, scope)
-        quantize_static(str(source), str(tmp), reader, quant_format=QuantFormat.QDQ, per_channel=True,
-                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                        op_types_to_quantize=list(QUANTIZED_OPS), nodes_to_quantize=nodes,
-                        calibrate_method=CalibrationMethod.MinMax,
-                        extra_options={"ActivationSymmetric": False, "WeightSymmetric": True})
+        quantize_static(
+            str(source),
+            str(tmp),
+            reader,
+            quant_format=QuantFormat.QDQ,
+            per_channel=True,
+            activation_type=QuantType.QUInt8,
+            weight_type=QuantType.QInt8,
+            op_types_to_quantize=list(QUANTIZED_OPS),
+            nodes_to_quantize=nodes,
+            calibrate_method=CalibrationMethod.MinMax,
+            extra_options={"ActivationSymmetric": False, "WeightSymmetric": True},
+        )
         proto = onnx.load(str(tmp))
         src = {p.key: p.value for p in onnx.load(str(fp32_path), load_external_data=False).metadata_props}
         src.update(extra_metadata or {})
@@ -111,9 +126,16 @@ def quantize_model(fp32_path: str | Path, out: str | Path, reader: FrameReader, 
 
 
 def quantize_checkpoint_export(
-    fp32_path: str | Path, calibration: str, *, split: str = "train", frames: int = 32,
-    out: str | Path | None = None, stores: Mapping[str, str] | None = None, data_root: str | None = None,
-    scope: str | Sequence[str] = DEFAULT_SCOPE, batch_size: int = 1,
+    fp32_path: str | Path,
+    calibration: str,
+    *,
+    split: str = "train",
+    frames: int = 32,
+    out: str | Path | None = None,
+    stores: Mapping[str, str] | None = None,
+    data_root: str | None = None,
+    scope: str | Sequence[str] = DEFAULT_SCOPE,
+    batch_size: int = 1,
 ) -> tuple[Path, dict[str, Any]]:
     """``uvilar export --quantize int8``: the INT8 model of the export ``fp32_path`` (default
     :func:`int8_path`), calibrated on ``frames`` frames spread evenly over ``split`` of the sample set
@@ -129,16 +151,20 @@ def quantize_checkpoint_export(
 
     parts = [s.strip() for s in scope.split(",")] if isinstance(scope, str) else list(scope)
     fp32 = OnnxModel(fp32_path)
-    dataset, collate = open_dataset(calibration, split, DataConfig.from_dict(fp32.meta["data_config"]), stores=stores,
-                                    data_root=data_root)
+    dataset, collate = open_dataset(
+        calibration, split, DataConfig.from_dict(fp32.meta["data_config"]), stores=stores, data_root=data_root
+    )
     fp32.check_data(collate([dataset[0]]), class_names_of(dataset), f"--calibration {calibration}")
     total = len(dataset)  # type: ignore[arg-type]
     n = min(frames, total)
     picked = sorted({int(i) for i in np.linspace(0, total - 1, n).round()})  # spread over the split's drives
-    loader = DataLoader(Subset(dataset, picked), batch_size=batch_size, shuffle=False, collate_fn=collate,
-                        generator=torch.Generator())
+    loader = DataLoader(
+        Subset(dataset, picked), batch_size=batch_size, shuffle=False, collate_fn=collate, generator=torch.Generator()
+    )
     reader = FrameReader(iter(loader), fp32.input_names)
-    label = f"int8 static (QDQ, per-channel int8 weights, uint8 activations) of {','.join(parts)}; " \
-            f"calibrated on {n} frames of {calibration} ({split})"
+    label = (
+        f"int8 static (QDQ, per-channel int8 weights, uint8 activations) of {','.join(parts)}; "
+        f"calibrated on {n} frames of {calibration} ({split})"
+    )
     path, count = quantize_model(fp32_path, out or int8_path(fp32_path), reader, parts, {"quantization": label})
     return path, {"scope": parts, "quantized_nodes": count, "frames": n, "quantization": label}

@@ -32,8 +32,10 @@ def read_metadata(session: Any, path: str | Path) -> dict[str, Any]:
     """The uvilar metadata_props of a loaded session (JSON values parsed); refuses a file without them."""
     props = dict(session.get_modelmeta().custom_metadata_map)
     if props.get("uvilar_format") != ONNX_FORMAT:
-        raise UvilarError(f"{path} is not a uvilar ONNX model (no {ONNX_FORMAT} metadata); export one with "
-                          "`uvilar export --checkpoint CKPT --out MODEL.onnx`")
+        raise UvilarError(
+            f"{path} is not a uvilar ONNX model (no {ONNX_FORMAT} metadata); export one with "
+            "`uvilar export --checkpoint CKPT --out MODEL.onnx`"
+        )
     meta: dict[str, Any] = dict(props)
     for key in _JSON_KEYS:
         meta[key] = json.loads(props[key])
@@ -48,8 +50,13 @@ class OnnxModel(LocalizationModel):
     default CPU; ``threads``: intra-op threads, default onnxruntime's; ``profile_prefix``: write
     onnxruntime's profile of every run to a JSON file with this prefix)."""
 
-    def __init__(self, path: str | Path, providers: Sequence[str] | None = None, threads: int | None = None,
-                 profile_prefix: str | None = None) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        providers: Sequence[str] | None = None,
+        threads: int | None = None,
+        profile_prefix: str | None = None,
+    ) -> None:
         super().__init__(ModelConfig())
         ort = require("onnxruntime", "onnx", "--runtime onnxruntime")
         path = Path(path)
@@ -62,11 +69,14 @@ class OnnxModel(LocalizationModel):
             options.enable_profiling = True
             options.profile_file_prefix = profile_prefix
         try:
-            self.session = ort.InferenceSession(str(path), sess_options=options,
-                                                providers=list(providers or ["CPUExecutionProvider"]))
+            self.session = ort.InferenceSession(
+                str(path), sess_options=options, providers=list(providers or ["CPUExecutionProvider"])
+            )
         except Exception as e:  # onnxruntime raises its own types (InvalidProtobuf, Fail, …)
-            raise UvilarError(f"{path} does not load in onnxruntime ({' '.join(str(e).split())[:200]}); "
-                              "export it again with `uvilar export`") from e
+            raise UvilarError(
+                f"{path} does not load in onnxruntime ({' '.join(str(e).split())[:200]}); "
+                "export it again with `uvilar export`"
+            ) from e
         self.path = path
         self.meta = read_metadata(self.session, path)
         self.input_names = [i.name for i in self.session.get_inputs()]
@@ -90,30 +100,39 @@ class OnnxModel(LocalizationModel):
         return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in self.run(batch).items()}
 
     def predict(self, output: dict[str, Tensor]) -> Prediction:
-        return Prediction(pose_in_crop=output["pose_in_crop"], sigma=output["sigma"],
-                          uncertainty=output["uncertainty"])
+        return Prediction(pose_in_crop=output["pose_in_crop"], sigma=output["sigma"], uncertainty=output["uncertainty"])
 
     def check_data(self, batch: Mapping[str, Any], class_names: Sequence[str] | None, data: str) -> None:
         """Refuse ``data`` (one of its batches, and its map classes) when it is not what the model
         was exported for: one UvilarError line naming both."""
         m, src = self.meta, str(self.path)
         if class_names is not None and m["class_names"] and list(class_names) != list(m["class_names"]):
-            raise UvilarError(f"the map classes of {data} are {list(class_names)} but {src} was exported for "
-                              f"{list(m['class_names'])} (channel order matters); use a store built with the "
-                              "training taxonomy (--store KEY=PATH), or export a model trained on this one")
+            raise UvilarError(
+                f"the map classes of {data} are {list(class_names)} but {src} was exported for "
+                f"{list(m['class_names'])} (channel order matters); use a store built with the "
+                "training taxonomy (--store KEY=PATH), or export a model trained on this one"
+            )
         res = float(torch.as_tensor(batch["map_resolution_m"]).reshape(-1)[0])
         if abs(res - m["map_resolution_m"]) > 1e-6:
-            raise UvilarError(f"the map crops of {data} are {res} m/px but {src} was exported for "
-                              f"{m['map_resolution_m']} m/px; read the data with the model's data config")
+            raise UvilarError(
+                f"the map crops of {data} are {res} m/px but {src} was exported for "
+                f"{m['map_resolution_m']} m/px; read the data with the model's data config"
+            )
         cams = int(batch["images"].shape[1])
         if cams != m["num_cameras"]:
-            raise UvilarError(f"the frames of {data} have {cams} camera(s) but {src} was exported for "
-                              f"{m['num_cameras']}; export the model with --data on such a set")
+            raise UvilarError(
+                f"the frames of {data} have {cams} camera(s) but {src} was exported for "
+                f"{m['num_cameras']}; export the model with --data on such a set"
+            )
         hw = [int(v) for v in batch["images"].shape[-2:]]
         if hw != list(m["image_size"]):
-            raise UvilarError(f"the images of {data} are {hw[0]}×{hw[1]} px but {src} was exported for "
-                              f"{m['image_size'][0]}×{m['image_size'][1]}; read the data with the model's data config")
+            raise UvilarError(
+                f"the images of {data} are {hw[0]}×{hw[1]} px but {src} was exported for "
+                f"{m['image_size'][0]}×{m['image_size'][1]}; read the data with the model's data config"
+            )
         crop = int(batch["map"].shape[-1])
         if crop != m["crop_px"]:
-            raise UvilarError(f"the map crops of {data} are {crop} px but {src} was exported for {m['crop_px']} px; "
-                              "export the model with --data on a set with this crop size")
+            raise UvilarError(
+                f"the map crops of {data} are {crop} px but {src} was exported for {m['crop_px']} px; "
+                "export the model with --data on a set with this crop size"
+            )

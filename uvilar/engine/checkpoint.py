@@ -70,8 +70,11 @@ def payload_checksum(payload: Mapping[str, Any]) -> str:
 
 def non_finite_tensors(state: Mapping[str, Any]) -> list[str]:
     """The keys of ``state``'s floating-point tensors that hold NaN or ±inf."""
-    return [k for k, v in state.items() if isinstance(v, torch.Tensor) and v.is_floating_point()
-            and not bool(torch.isfinite(v).all())]
+    return [
+        k
+        for k, v in state.items()
+        if isinstance(v, torch.Tensor) and v.is_floating_point() and not bool(torch.isfinite(v).all())
+    ]
 
 
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
@@ -93,16 +96,20 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
             free = f"{shutil.disk_usage(Path(path).parent).free / 2**20:.0f} MiB free"
         except OSError:
             free = "no space left"
-        raise UvilarError(f"disk full: cannot save checkpoint {path} ({buf.getbuffer().nbytes / 2**20:.0f} MiB; "
-                          f"{free} there); free space on that disk or train into another --out; the previous "
-                          f"{Path(path).name}, if any, is unchanged") from None
+        raise UvilarError(
+            f"disk full: cannot save checkpoint {path} ({buf.getbuffer().nbytes / 2**20:.0f} MiB; "
+            f"{free} there); free space on that disk or train into another --out; the previous "
+            f"{Path(path).name}, if any, is unchanged"
+        ) from None
 
 
 def damaged_fix(path: Path) -> str:
     """What to do about a damaged checkpoint: ``--restart`` for a run's ``last.pt``."""
     if path.name == "last.pt" and path.parent.name == "checkpoints":
-        return (f"rerun `uvilar train` with --restart to train {path.parent.parent} afresh, or copy a good "
-                f"step_NNNNNN.pt / epoch_NNN.pt of {path.parent} over it to resume from there")
+        return (
+            f"rerun `uvilar train` with --restart to train {path.parent.parent} afresh, or copy a good "
+            f"step_NNNNNN.pt / epoch_NNN.pt of {path.parent} over it to resume from there"
+        )
     return "use another checkpoint (e.g. another step_/epoch_ file of the run) or retrain the model"
 
 
@@ -116,16 +123,17 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     if not path.is_file() and not path.exists():
         last = path.with_name("last.pt")
         if path.name == "best.pt" and last.is_file():
-            raise UvilarError(f"checkpoint {path} not found (its run predates best.pt without validation); "
-                              f"use {last}")
+            raise UvilarError(f"checkpoint {path} not found (its run predates best.pt without validation); use {last}")
         raise UvilarError(f"checkpoint {path} not found; give a .pt written by `uvilar train`")
     open_input(path, "checkpoint", "checkpoint").close()  # a regular file of a bounded size (not a FIFO)
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:
         if isinstance(e, pickle.UnpicklingError) or "weights_only" in str(e):  # torch's advice to load unsafely: never
-            raise UvilarError(f"{path} holds pickled Python objects besides tensors, which uvilar never loads (they "
-                              "can run code); give a .pt written by `uvilar train`") from None
+            raise UvilarError(
+                f"{path} holds pickled Python objects besides tensors, which uvilar never loads (they "
+                "can run code); give a .pt written by `uvilar train`"
+            ) from None
         reason = short(" ".join(str(e).split()).split(". ")[0], 160)  # torch's first sentence says what failed
         with path.open("rb") as f:
             head = f.read(2)
@@ -136,14 +144,21 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         raise UvilarError(f"{path} is not a {FORMAT} checkpoint; give a .pt written by `uvilar train`")
     recorded = ckpt.get("checksum")
     if recorded is not None and recorded != payload_checksum(ckpt):
-        raise UvilarError(f"checkpoint {path} is damaged (its contents do not match the checksum written with it); "
-                          f"{damaged_fix(path)}")
+        raise UvilarError(
+            f"checkpoint {path} is damaged (its contents do not match the checksum written with it); "
+            f"{damaged_fix(path)}"
+        )
     return ckpt
 
 
-def build_for_weights(name: str, config: Mapping[str, Any], state: Mapping[str, Any] | None = None,
-                      source: str = "the checkpoint", fix: str = "use a model config that fits the weights",
-                      allow_unexpected: bool = False) -> LocalizationModel:
+def build_for_weights(
+    name: str,
+    config: Mapping[str, Any],
+    state: Mapping[str, Any] | None = None,
+    source: str = "the checkpoint",
+    fix: str = "use a model config that fits the weights",
+    allow_unexpected: bool = False,
+) -> LocalizationModel:
     """Plugin ``name`` built for weights that are loaded right after (a checkpoint): the
     :data:`FILE_INIT_KEYS` files are not read, but ``model.config`` keeps them (provenance).
 
@@ -164,30 +179,48 @@ def build_for_weights(name: str, config: Mapping[str, Any], state: Mapping[str, 
     return model
 
 
-def check_state_shapes(own: Mapping[str, torch.Size], state: Mapping[str, Any], source: str, fix: str,
-                       allow_missing: bool = False, allow_unexpected: bool = False) -> tuple[list[str], list[str]]:
+def check_state_shapes(
+    own: Mapping[str, torch.Size],
+    state: Mapping[str, Any],
+    source: str,
+    fix: str,
+    allow_missing: bool = False,
+    allow_unexpected: bool = False,
+) -> tuple[list[str], list[str]]:
     """(missing, unexpected) keys of weights ``state`` against a model's state-dict shapes ``own``; a
     UvilarError naming them and ``fix`` for a weight that is not a tensor or has another shape (always)
     and for missing / unexpected keys (unless allowed)."""
     not_tensors = sorted(str(k) for k, v in state.items() if not isinstance(v, torch.Tensor))
     if not_tensors:
-        raise UvilarError(f"the weights of {source} hold non-tensor entries (e.g. {short(not_tensors[:3])}); "
-                          "give a checkpoint written by `uvilar train`")
+        raise UvilarError(
+            f"the weights of {source} hold non-tensor entries (e.g. {short(not_tensors[:3])}); "
+            "give a checkpoint written by `uvilar train`"
+        )
     shapes = sorted(k for k in own.keys() & state.keys() if tuple(own[k]) != tuple(state[k].shape))
     missing, unexpected = sorted(own.keys() - state.keys()), sorted(state.keys() - own.keys())
     if shapes:
         detail = ", ".join(f"{k} {tuple(state[k].shape)} vs {tuple(own[k])}" for k in shapes[:3])
-        raise UvilarError(f"the weights of {source} do not fit this model config ({len(shapes)} of other shapes: "
-                          f"{short(detail)}{', …' if len(shapes) > 3 else ''}); {fix}")
+        raise UvilarError(
+            f"the weights of {source} do not fit this model config ({len(shapes)} of other shapes: "
+            f"{short(detail)}{', …' if len(shapes) > 3 else ''}); {fix}"
+        )
     bad = (missing if not allow_missing else []) + (unexpected if not allow_unexpected else [])
     if bad:
-        raise UvilarError(f"the weights of {source} do not fit this model config (missing {short(missing[:4])}, "
-                          f"unexpected {short(unexpected[:4])}); {fix}")
+        raise UvilarError(
+            f"the weights of {source} do not fit this model config (missing {short(missing[:4])}, "
+            f"unexpected {short(unexpected[:4])}); {fix}"
+        )
     return missing, unexpected
 
 
-def load_weights(model: LocalizationModel, state: Mapping[str, torch.Tensor], source: str, fix: str,
-                 allow_missing: bool = False, allow_unexpected: bool = False) -> tuple[list[str], list[str]]:
+def load_weights(
+    model: LocalizationModel,
+    state: Mapping[str, torch.Tensor],
+    source: str,
+    fix: str,
+    allow_missing: bool = False,
+    allow_unexpected: bool = False,
+) -> tuple[list[str], list[str]]:
     """Load ``state`` into ``model``; returns (missing, unexpected) keys.
 
     Weights whose shapes differ are always refused (UvilarError naming them and ``fix``); missing or
@@ -198,8 +231,9 @@ def load_weights(model: LocalizationModel, state: Mapping[str, torch.Tensor], so
     return missing, unexpected
 
 
-def check_class_names(trained: Sequence[str] | None, data_classes: Sequence[str] | None, checkpoint: str,
-                      data: str) -> None:
+def check_class_names(
+    trained: Sequence[str] | None, data_classes: Sequence[str] | None, checkpoint: str, data: str
+) -> None:
     """Refuse data whose map channels are not the ones the checkpoint was trained on, in order.
 
     ``trained`` empty (a checkpoint written before uvilar recorded them): a warning, once per
@@ -209,14 +243,20 @@ def check_class_names(trained: Sequence[str] | None, data_classes: Sequence[str]
     if not trained:
         if checkpoint not in _warned:
             _warned.add(checkpoint)
-            _log.warning("%s records no map class names (an older checkpoint), so the channel order "
-                         "of %s cannot be checked; make sure its stores use the training taxonomy", checkpoint, data)
+            _log.warning(
+                "%s records no map class names (an older checkpoint), so the channel order "
+                "of %s cannot be checked; make sure its stores use the training taxonomy",
+                checkpoint,
+                data,
+            )
         return
     if list(trained) == list(data_classes):
         return
-    raise UvilarError(f"the map classes of {data} are {list(data_classes)} but {checkpoint} was trained on "
-                      f"{list(trained)} (channel order matters); use a store built with the training taxonomy "
-                      "(--store KEY=PATH), or train a model on this one")
+    raise UvilarError(
+        f"the map classes of {data} are {list(data_classes)} but {checkpoint} was trained on "
+        f"{list(trained)} (channel order matters); use a store built with the training taxonomy "
+        "(--store KEY=PATH), or train a model on this one"
+    )
 
 
 def class_names_of(dataset: Any) -> list[str] | None:
@@ -225,8 +265,9 @@ def class_names_of(dataset: Any) -> list[str] | None:
     return None if names is None else [str(n) for n in names]
 
 
-def model_from_checkpoint(path: str | Path, device: str | torch.device = "cpu",
-                          overrides: Sequence[str] = ()) -> tuple[LocalizationModel, dict[str, Any]]:
+def model_from_checkpoint(
+    path: str | Path, device: str | torch.device = "cpu", overrides: Sequence[str] = ()
+) -> tuple[LocalizationModel, dict[str, Any]]:
     """Rebuild the model (plugin + config from the file) with its weights, in eval mode.
 
     ``overrides``: ``model.config.KEY=VALUE`` strings (``--set``) applied to the recorded config;
@@ -245,14 +286,15 @@ def model_from_checkpoint(path: str | Path, device: str | torch.device = "cpu",
         fix = "override only model.config keys that keep the parameter shapes (e.g. not dim or backbone_width)"
     bad = non_finite_tensors(ckpt["state_dict"])
     if bad:
-        raise UvilarError(f"checkpoint {path} holds non-finite weights (NaN or inf in {len(bad)} tensors, e.g. "
-                          f"{', '.join(bad[:3])}); it would predict NaN: use an earlier checkpoint of the run or "
-                          "retrain with a lower train.lr")
+        raise UvilarError(
+            f"checkpoint {path} holds non-finite weights (NaN or inf in {len(bad)} tensors, e.g. "
+            f"{', '.join(bad[:3])}); it would predict NaN: use an earlier checkpoint of the run or "
+            "retrain with a lower train.lr"
+        )
     state = ckpt["state_dict"]
     # the config is checked against the weights on the meta device before the model is allocated
     model = build_for_weights(ckpt["model_name"], config, state, str(path), fix, allow_unexpected=bool(overrides))
     _, unexpected = load_weights(model, ckpt["state_dict"], str(path), fix, allow_unexpected=bool(overrides))
     if unexpected:
-        _log.warning("--set leaves %d weights of %s unused (e.g. %s)", len(unexpected), path,
-                     ", ".join(unexpected[:3]))
+        _log.warning("--set leaves %d weights of %s unused (e.g. %s)", len(unexpected), path, ", ".join(unexpected[:3]))
     return model.to(device).eval(), ckpt

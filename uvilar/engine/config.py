@@ -8,7 +8,8 @@ A run file records everything needed to reproduce a run::
     train: {epochs: 10, batch_size: 4, lr: 3.0e-4, ...}   # TrainConfig
     data: {image_size: [128, 256], map_resolution_m: 0.5, fresh_priors: true}  # DataConfig (how sets are read)
 
-A ``base: ../uvilar.yaml`` key merges this file over another. ``uvilar train`` writes the resolved file (data-derived fields filled in) to ``RUN/config.yaml``.
+A ``base: ../uvilar.yaml`` key merges this file over another. ``uvilar train`` writes the resolved file
+(data-derived fields filled in) to ``RUN/config.yaml``.
 
 Command-line overrides (``--set KEY.PATH=VALUE``, :func:`apply_overrides`) address the same keys
 by dotted path (``model.config.dim``, ``train.lr``, ``data.image_size``); a value is YAML
@@ -74,8 +75,10 @@ def _check_count(cfg: Any, section: str, key: str, minimum: int, optional: bool 
         return
     if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
         unset = ", or null for none" if optional else ""
-        raise UvilarError(f"{_where(section, key)} must be ≥ {minimum} (a whole number{unset}), got {brief(v)}; fix it in "
-                          f"the run config or with --set {section}.{key}=N")
+        raise UvilarError(
+            f"{_where(section, key)} must be ≥ {minimum} (a whole number{unset}), got {brief(v)}; fix it in "
+            f"the run config or with --set {section}.{key}=N"
+        )
 
 
 def _check_number(cfg: Any, section: str, key: str, positive: bool, optional: bool = False) -> None:
@@ -84,12 +87,15 @@ def _check_number(cfg: Any, section: str, key: str, positive: bool, optional: bo
     if optional and v is None:
         return
     bound = "> 0" if positive else "≥ 0"
-    ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) and (v > 0 if positive
-                                                                                            else v >= 0)
+    ok = (
+        not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) and (v > 0 if positive else v >= 0)
+    )
     if not ok:
         unset = " (or null)" if optional else ""
-        raise UvilarError(f"{_where(section, key)} must be a finite number {bound}{unset}, got {brief(v)}; fix it in the "
-                          f"run config or with --set {section}.{key}=VALUE")
+        raise UvilarError(
+            f"{_where(section, key)} must be a finite number {bound}{unset}, got {brief(v)}; fix it in the "
+            f"run config or with --set {section}.{key}=VALUE"
+        )
 
 
 def _parse_section(cls: type[S], section: str, d: Mapping[str, Any] | None) -> S:
@@ -100,8 +106,10 @@ def _parse_section(cls: type[S], section: str, d: Mapping[str, Any] | None) -> S
     except ConfigError as e:
         if e.key is None:
             raise
-        raise UvilarError(f"{_where(section, e.key)} = {brief(e.value)}: it takes {e.expected}; fix it in the "
-                          f"run config or with --set {section}.{e.key}=VALUE") from None
+        raise UvilarError(
+            f"{_where(section, e.key)} = {brief(e.value)}: it takes {e.expected}; fix it in the "
+            f"run config or with --set {section}.{e.key}=VALUE"
+        ) from None
 
 
 @dataclass(frozen=True)
@@ -129,11 +137,16 @@ class TrainConfig:
     val_max_batches: int | None = None  # cap validation (None = the whole split)
     train_split: str = "train"
     val_split: str = "val"
-    logger: str = "jsonl"  # jsonl: RUN/log.jsonl; tensorboard: also RUN/tensorboard/ (pip install 'uvilar[tensorboard]')
+    logger: str = (
+        "jsonl"  # jsonl: RUN/log.jsonl; tensorboard: also RUN/tensorboard/ (pip install 'uvilar[tensorboard]')
+    )
 
     def __post_init__(self) -> None:
-        choices = {"optimizer": ("adamw", "adam", "sgd"), "lr_schedule": ("cosine", "step", "constant"),
-                   "logger": LOGGERS}
+        choices = {
+            "optimizer": ("adamw", "adam", "sgd"),
+            "lr_schedule": ("cosine", "step", "constant"),
+            "logger": LOGGERS,
+        }
         for key, allowed in choices.items():
             if getattr(self, key) not in allowed:
                 raise UvilarError(f"train.{key} = {brief(getattr(self, key))}; choose one of {', '.join(allowed)}")
@@ -148,8 +161,9 @@ class TrainConfig:
         for key in ("weight_decay", "grad_clip_norm"):
             _check_number(self, "train", key, positive=False)
         if any(isinstance(e, bool) or not isinstance(e, int) or e < 0 for e in self.step_epochs):
-            raise UvilarError(f"train.step_epochs = {list(self.step_epochs)}; give whole epoch numbers ≥ 0, "
-                              "e.g. [8, 11]")
+            raise UvilarError(
+                f"train.step_epochs = {list(self.step_epochs)}; give whole epoch numbers ≥ 0, e.g. [8, 11]"
+            )
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any] | None) -> TrainConfig:
@@ -174,9 +188,10 @@ class DataConfig:
 
     def __post_init__(self) -> None:
         size = self.image_size
-        if (len(size) != 2 or any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in size)):
-            raise UvilarError(f"data.image_size = {list(size)}; give [HEIGHT, WIDTH] in pixels, whole numbers ≥ 1, "
-                              "e.g. [128, 256]")
+        if len(size) != 2 or any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in size):
+            raise UvilarError(
+                f"data.image_size = {list(size)}; give [HEIGHT, WIDTH] in pixels, whole numbers ≥ 1, e.g. [128, 256]"
+            )
         _check_number(self, "data", "map_resolution_m", positive=True, optional=True)
         _check_count(self, "data", "max_cameras", minimum=1, optional=True)
         _check_number(self, "data", "augment_strength", positive=False)
@@ -220,12 +235,19 @@ class RunConfig:
         here (the plugin parses it when the model is built)."""
         sections = parse_config(_RunSections, d, "run config")
         model = parse_config(_ModelSection, sections.model, "model")
-        return cls(model.name, dict(model.config or {}), TrainConfig.from_dict(sections.train),
-                   DataConfig.from_dict(sections.data))
+        return cls(
+            model.name,
+            dict(model.config or {}),
+            TrainConfig.from_dict(sections.train),
+            DataConfig.from_dict(sections.data),
+        )
 
     def to_dict(self) -> dict[str, Any]:
-        return {"model": {"name": self.model_name, "config": dict(self.model_config)}, "train": self.train.to_dict(),
-                "data": self.data.to_dict()}
+        return {
+            "model": {"name": self.model_name, "config": dict(self.model_config)},
+            "train": self.train.to_dict(),
+            "data": self.data.to_dict(),
+        }
 
 
 def deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
@@ -281,8 +303,10 @@ def parse_value(key: str, text: str, hint: Any) -> Any:
     try:
         out = coerce(value, hint, key)
     except TypeMismatch:
-        raise UsageError(f"--set {key}={brief(text)}: {key} takes {type_name(hint)}; write a YAML value of that type, "
-                         "e.g. 3, 1.0e-4, true, null, [128, 256]") from None
+        raise UsageError(
+            f"--set {key}={brief(text)}: {key} takes {type_name(hint)}; write a YAML value of that type, "
+            "e.g. 3, 1.0e-4, true, null, [128, 256]"
+        ) from None
     return list(out) if isinstance(out, tuple) else out
 
 
@@ -319,16 +343,20 @@ def apply_overrides(run: RunConfig, items: Sequence[str]) -> RunConfig:
     for key, text in pairs:
         if key == "model.name":
             d["model"]["name"] = text.strip()
-    hints = {"model.config": _model_hints(d["model"]["name"]), "train": field_types(TrainConfig),
-             "data": field_types(DataConfig)}
+    hints = {
+        "model.config": _model_hints(d["model"]["name"]),
+        "train": field_types(TrainConfig),
+        "data": field_types(DataConfig),
+    }
     targets = {"model.config": d["model"]["config"], "train": d["train"], "data": d["data"]}
     for key, text in pairs:
         if key == "model.name":
             continue
         section, _, name = key.rpartition(".")
         if section not in targets or not name:
-            raise UsageError(f"--set {key}: a key is model.name, model.config.KEY, train.KEY or data.KEY "
-                             "(e.g. train.lr=1.0e-4)")
+            raise UsageError(
+                f"--set {key}: a key is model.name, model.config.KEY, train.KEY or data.KEY (e.g. train.lr=1.0e-4)"
+            )
         _assign(targets[section], section, name, key, text, hints[section])
     from uvilar.model.registry import get_model_class
 
@@ -345,8 +373,10 @@ def model_config_overrides(model_name: str, config: Mapping[str, Any], items: Se
         key, text = split_assignment(item)
         section, _, name = key.rpartition(".")
         if section != "model.config" or not name:
-            raise UsageError(f"--set {key}: here only model.config.KEY can be set (the training and data settings "
-                             "are the checkpoint's), e.g. model.config.cand_yaw=5")
+            raise UsageError(
+                f"--set {key}: here only model.config.KEY can be set (the training and data settings "
+                "are the checkpoint's), e.g. model.config.cand_yaw=5"
+            )
         _assign(out, section, name, key, text, hints)
     return out
 

@@ -43,19 +43,26 @@ def set_stores(path: Path, stores: Mapping[str, str | Path]) -> dict[str, str | 
     for key, value in stores.items():
         if key not in recorded and key == bare:
             if len(recorded) != 1:
-                raise UsageError(f"--store {value}: {path} uses {len(recorded)} stores ({', '.join(recorded)}); "
-                                 "say which with --store KEY=PATH")
+                raise UsageError(
+                    f"--store {value}: {path} uses {len(recorded)} stores ({', '.join(recorded)}); "
+                    "say which with --store KEY=PATH"
+                )
             key = recorded[0]
         elif key not in recorded:
-            raise UsageError(f"--store {key}={value}: {path} has no store {key!r}; its stores are "
-                             f"{', '.join(recorded) or '(none)'}")
+            raise UsageError(
+                f"--store {key}={value}: {path} has no store {key!r}; its stores are {', '.join(recorded) or '(none)'}"
+            )
         out[key] = value
     return out
 
 
 def open_dataset(
-    spec: str, split: str, data: DataConfig | None = None, training: bool = False,
-    stores: Mapping[str, str | Path] | None = None, data_root: str | Path | None = None,
+    spec: str,
+    split: str,
+    data: DataConfig | None = None,
+    training: bool = False,
+    stores: Mapping[str, str | Path] | None = None,
+    data_root: str | Path | None = None,
 ) -> tuple[Dataset[Any], Callable[[list[Any]], Batch]]:
     """(dataset, collate) for ``--data`` and a split; ``training`` turns on the configured augmentation.
 
@@ -70,28 +77,44 @@ def open_dataset(
             n = int(parts[0])
             cams = int(parts[1]) if len(parts) > 1 else 1
         except (ValueError, IndexError) as e:
-            raise UsageError(f"bad --data {spec!r}; write synthetic:N or synthetic:N:CAMERAS, e.g. synthetic:32:6") from e
-        cfg = SyntheticConfig(num_samples=n, num_cameras=cams, image_hw=data.image_size, seed=SPLIT_SEEDS.get(split, 3),
-                              map_resolution_m=data.map_resolution_m or 0.5)
+            raise UsageError(
+                f"bad --data {spec!r}; write synthetic:N or synthetic:N:CAMERAS, e.g. synthetic:32:6"
+            ) from e
+        cfg = SyntheticConfig(
+            num_samples=n,
+            num_cameras=cams,
+            image_hw=data.image_size,
+            seed=SPLIT_SEEDS.get(split, 3),
+            map_resolution_m=data.map_resolution_m or 0.5,
+        )
         return SyntheticLocalizationDataset(cfg), collate
     if "://" in spec:  # a URL: stores may be remote (--store s3://…), a set's table and images are local
-        raise UvilarError(f"--data {spec}: a sample set is read from a local folder, not a URL; copy it to this "
-                          "machine (e.g. aws s3 sync) and give its path (its stores may stay remote: --store KEY=URL)")
+        raise UvilarError(
+            f"--data {spec}: a sample set is read from a local folder, not a URL; copy it to this "
+            "machine (e.g. aws s3 sync) and give its path (its stores may stay remote: --store KEY=URL)"
+        )
     path = Path(spec)
     if not path.exists():
         raise UvilarError(f"--data {path} does not exist; give a sample set directory or synthetic:N")
     if data_root is not None and not Path(data_root).is_dir():
-        raise UvilarError(f"--data-root {data_root} is not a directory; give the folder the set's image paths are "
-                          "relative to")
+        raise UvilarError(
+            f"--data-root {data_root} is not a directory; give the folder the set's image paths are relative to"
+        )
     try:
         loader = importlib.import_module("uvilar.datasets.loader")
     except ImportError as e:
         raise UvilarError(f"cannot read sample sets: uvilar.datasets.loader is unavailable ({e})") from e
     dataset = loader.LocalizationDataset(
-        path, split=split, image_size=data.image_size, map_resolution_m=data.map_resolution_m,
-        max_cameras=data.max_cameras, train_augment=training and data.train_augment,
-        augment_strength=data.augment_strength, stores=set_stores(path, stores) if stores else None,
-        data_root=data_root)
+        path,
+        split=split,
+        image_size=data.image_size,
+        map_resolution_m=data.map_resolution_m,
+        max_cameras=data.max_cameras,
+        train_augment=training and data.train_augment,
+        augment_strength=data.augment_strength,
+        stores=set_stores(path, stores) if stores else None,
+        data_root=data_root,
+    )
     if len(dataset) == 0:
         raise UvilarError(f"split {split!r} of {path} is empty; choose a split the set has (see its manifest.json)")
     return dataset, loader.collate
@@ -107,15 +130,21 @@ def ground_truth_of(spec: str, split: str, where: str) -> dict[str, NDArray[np.f
         return {dataset.frame_id(i): dataset.ground_truth(i) for i in range(len(dataset))}
     path = Path(spec)
     if "://" in spec or not path.is_dir():
-        raise UvilarError(f"{where}: the sample set {spec} the predictions were made on is not a folder here; "
-                          "evaluate on this machine with the set in place (or predict again with --checkpoint and "
-                          "--data SET)")
+        raise UvilarError(
+            f"{where}: the sample set {spec} the predictions were made on is not a folder here; "
+            "evaluate on this machine with the set in place (or predict again with --checkpoint and "
+            "--data SET)"
+        )
     return importlib.import_module("uvilar.datasets.samples").read_ground_truth(path, split)  # type: ignore[no-any-return]
 
 
 def open_validation(
-    spec: str, split: str, data: DataConfig | None = None, val_spec: str | None = None,
-    stores: Mapping[str, str | Path] | None = None, data_root: str | Path | None = None,
+    spec: str,
+    split: str,
+    data: DataConfig | None = None,
+    val_spec: str | None = None,
+    stores: Mapping[str, str | Path] | None = None,
+    data_root: str | Path | None = None,
 ) -> tuple[Dataset[Any] | None, UvilarError | None]:
     """The validation split of a training run, or why there is none: (dataset, None) or (None, error).
 
@@ -125,8 +154,9 @@ def open_validation(
     training then runs without validation (``best.pt`` is the latest state)."""
     same = val_spec is None  # --store / --data-root describe --data's set
     try:
-        val_set, _ = open_dataset(val_spec or spec, split, data, stores=stores if same else None,
-                                  data_root=data_root if same else None)
+        val_set, _ = open_dataset(
+            val_spec or spec, split, data, stores=stores if same else None, data_root=data_root if same else None
+        )
         require_ground_truth(val_set, "validation")
     except UvilarError as e:
         return None, e

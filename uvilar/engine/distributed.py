@@ -73,8 +73,7 @@ def sync_batchnorm(model: ModuleT, dev: torch.device, info: DistInfo) -> ModuleT
 def ddp_module(model: torch.nn.Module, dev: torch.device, info: DistInfo) -> torch.nn.Module:
     """The module the steps call: ``model`` wrapped in DistributedDataParallel under DDP, else itself."""
     if info.world > 1:
-        return torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda"
-                                                         else None)
+        return torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
     return model
 
 
@@ -122,13 +121,17 @@ def restore_rng(state: dict[str, Any], dev: torch.device, info: DistInfo) -> Non
         return
     ranks = int(state.get("cuda_rng_ranks") or 0)
     if ranks == 0 and info.world == 1:
-        for index, s in enumerate(cuda[:torch.cuda.device_count()]):
+        for index, s in enumerate(cuda[: torch.cuda.device_count()]):
             torch.cuda.set_rng_state(s, index)
     elif ranks == info.world:
         torch.cuda.set_rng_state(cuda[info.rank], dev)
     elif info.main:
-        _log.warning("the checkpoint's CUDA random state is from %d process(es), this run has %d: "
-                     "CUDA random streams start afresh", max(ranks, 1), info.world)
+        _log.warning(
+            "the checkpoint's CUDA random state is from %d process(es), this run has %d: "
+            "CUDA random streams start afresh",
+            max(ranks, 1),
+            info.world,
+        )
 
 
 def val_shard(n: int, batch_size: int, max_batches: int | None = None, rank: int = 0, world: int = 1) -> list[int]:
@@ -142,5 +145,6 @@ def merge_errors(parts: Sequence[dict[str, list[float]]]) -> dict[str, NDArray[n
     """The shards' errors (each with its frames' ``index``) as one set, in frame order (as one
     process would have them)."""
     order = np.argsort(np.concatenate([np.asarray(p["index"]) for p in parts]), kind="stable")
-    return {k: np.concatenate([np.asarray(p[k], dtype=np.float64) for p in parts])[order]
-            for k in parts[0] if k != "index"}
+    return {
+        k: np.concatenate([np.asarray(p[k], dtype=np.float64) for p in parts])[order] for k in parts[0] if k != "index"
+    }

@@ -69,27 +69,38 @@ def check_rows(rows: list[Any], rows_path: Path, truth: dict[str, Any], where: s
     seen: dict[str, int] = {}
     for n, r in enumerate(rows, 1):
         if not isinstance(r, dict) or not isinstance(r.get("frame_id"), str):
-            raise UvilarError(f"{rows_path} line {n} is not a prediction with a frame_id; predict again with "
-                              "`uvilar infer`")
+            raise UvilarError(
+                f"{rows_path} line {n} is not a prediction with a frame_id; predict again with `uvilar infer`"
+            )
         fid = r["frame_id"]
         if fid in seen:
-            raise UvilarError(f"{rows_path} lines {seen[fid]} and {n} both predict frame {short(fid)!r}; each frame "
-                              "is scored once: predict again with `uvilar infer`")
+            raise UvilarError(
+                f"{rows_path} lines {seen[fid]} and {n} both predict frame {short(fid)!r}; each frame "
+                "is scored once: predict again with `uvilar infer`"
+            )
         seen[fid] = n
         if fid not in truth:
-            raise UvilarError(f"{rows_path} line {n}: frame {short(fid)!r} is not in {where}; predictions are scored "
-                              "only against the frames of the set they were made on: predict again with `uvilar infer`")
+            raise UvilarError(
+                f"{rows_path} line {n}: frame {short(fid)!r} is not in {where}; predictions are scored "
+                "only against the frames of the set they were made on: predict again with `uvilar infer`"
+            )
         if _finite_vector(r.get("pose_world"), 3) is None:
-            raise UvilarError(f"{rows_path} line {n}: frame {short(fid)!r} has pose_world {short(r.get('pose_world'))}, "
-                              "not 3 finite numbers; predict again with `uvilar infer` (a model that gives "
-                              "non-finite poses needs retraining)")
+            raise UvilarError(
+                f"{rows_path} line {n}: frame {short(fid)!r} has pose_world {short(r.get('pose_world'))}, "
+                "not 3 finite numbers; predict again with `uvilar infer` (a model that gives "
+                "non-finite poses needs retraining)"
+            )
         sigma = _finite_vector(r.get("sigma"), 3)
         if sigma is None or min(sigma) < 0:
-            raise UvilarError(f"{rows_path} line {n}: frame {short(fid)!r} has sigma {short(r.get('sigma'))}, not 3 "
-                              "finite numbers ≥ 0; predict again with `uvilar infer`")
+            raise UvilarError(
+                f"{rows_path} line {n}: frame {short(fid)!r} has sigma {short(r.get('sigma'))}, not 3 "
+                "finite numbers ≥ 0; predict again with `uvilar infer`"
+            )
         if _finite_vector(r.get("uncertainty"), 3) is None:
-            raise UvilarError(f"{rows_path} line {n}: frame {short(fid)!r} has uncertainty "
-                              f"{short(r.get('uncertainty'))}, not 3 finite numbers; predict again with `uvilar infer`")
+            raise UvilarError(
+                f"{rows_path} line {n}: frame {short(fid)!r} has uncertainty "
+                f"{short(r.get('uncertainty'))}, not 3 finite numbers; predict again with `uvilar infer`"
+            )
 
 
 def set_of(meta: dict[str, Any], pred: Path, data: str | None) -> tuple[str, str, str]:
@@ -100,12 +111,15 @@ def set_of(meta: dict[str, Any], pred: Path, data: str | None) -> tuple[str, str
     else:
         spec, where = meta.get("data"), f"{pred / 'meta.json'}"
         if not isinstance(spec, str) or not spec:
-            raise UvilarError(f"{pred / 'meta.json'} does not say which sample set the predictions were made on; "
-                              "predict and evaluate in one step: `uvilar evaluate --checkpoint CKPT --data SET`")
+            raise UvilarError(
+                f"{pred / 'meta.json'} does not say which sample set the predictions were made on; "
+                "predict and evaluate in one step: `uvilar evaluate --checkpoint CKPT --data SET`"
+            )
     split = meta.get("split")
     if not isinstance(split, str) or not split:
-        raise UvilarError(f"{pred / 'meta.json'} does not say which split was predicted; predict again with "
-                          "`uvilar infer`")
+        raise UvilarError(
+            f"{pred / 'meta.json'} does not say which split was predicted; predict again with `uvilar infer`"
+        )
     return spec, split, where
 
 
@@ -129,12 +143,17 @@ def evaluate_predictions(pred_dir: str | Path, plot: bool = True, data: str | No
     predicted = {r["frame_id"] for r in all_rows}
     missing = [fid for fid in truth if fid not in predicted]
     # the set's ground truth, never the rows' own
-    scored = [{**r, "gt_pose_world": [float(v) for v in gt], "has_gt": True}
-              for r in all_rows if (gt := truth[r["frame_id"]]) is not None]
+    scored = [
+        {**r, "gt_pose_world": [float(v) for v in gt], "has_gt": True}
+        for r in all_rows
+        if (gt := truth[r["frame_id"]]) is not None
+    ]
     rows = [r for r in scored if has_ground_truth(r)]
     if not rows:
-        raise UvilarError(f"nothing to score: none of the {len(all_rows)} frames in {pred} has ground truth; the "
-                          f"poses and σ in {pred / 'predictions.jsonl'} (from `uvilar infer`) are the result")
+        raise UvilarError(
+            f"nothing to score: none of the {len(all_rows)} frames in {pred} has ground truth; the "
+            f"poses and σ in {pred / 'predictions.jsonl'} (from `uvilar infer`) are the result"
+        )
     errs = pose_errors([r["pose_world"] for r in rows], [r["gt_pose_world"] for r in rows])
     summary = summarize(errs)
     summary["num_without_gt"] = len(all_rows) - len(rows)
@@ -146,24 +165,56 @@ def evaluate_predictions(pred_dir: str | Path, plot: bool = True, data: str | No
         from uvilar.tracking.metrics import format_tracking, tracking_summary
 
         track = tracking_summary(rows)
-        keys = ("num_drives", "lost_m", "lost_fraction", "losses", "recovered", "nees_mean", "nees_median",
-                "nees_in_95", "nees_bounds_95", "gated_fraction")
+        keys = (
+            "num_drives",
+            "lost_m",
+            "lost_fraction",
+            "losses",
+            "recovered",
+            "nees_mean",
+            "nees_median",
+            "nees_in_95",
+            "nees_bounds_95",
+            "gated_fraction",
+        )
         summary["tracking"] = {k: track["overall"][k] for k in keys if k in track["overall"]}
         write_text_atomic(pred / "tracking.json", json.dumps(track, indent=1))
         (pred / "tracking.md").write_text(format_tracking(track))
     images = image_mode(meta)
-    write_text_atomic(pred / "evaluation.json", json.dumps(
-        {"summary": summary, "images": images, "images_seed": meta.get("images_seed"), "meta": meta}, indent=2))
+    write_text_atomic(
+        pred / "evaluation.json",
+        json.dumps(
+            {"summary": summary, "images": images, "images_seed": meta.get("images_seed"), "meta": meta}, indent=2
+        ),
+    )
     head = "" if images == "real" else f"_Image-blind control: `--images {images}`._\n\n"
     (pred / "evaluation.md").write_text(head + format_tables(summary, markdown=True))
     with (pred / "per_frame.csv").open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["frame_id", "lateral_m", "longitudinal_m", "orientation_deg", "position_m",
-                    "sigma_x_m", "sigma_y_m", "sigma_yaw_rad", "u_x", "u_y", "u_yaw"])
+        w.writerow(
+            [
+                "frame_id",
+                "lateral_m",
+                "longitudinal_m",
+                "orientation_deg",
+                "position_m",
+                "sigma_x_m",
+                "sigma_y_m",
+                "sigma_yaw_rad",
+                "u_x",
+                "u_y",
+                "u_yaw",
+            ]
+        )
         for k, r in enumerate(rows):
-            w.writerow([r["frame_id"], *(f"{errs[n][k]:.6f}" for n in
-                                         ("lateral_m", "longitudinal_m", "orientation_deg", "position_m")),
-                        *(f"{v:.6f}" for v in r["sigma"]), *(f"{v:.6f}" for v in r["uncertainty"])])
+            w.writerow(
+                [
+                    r["frame_id"],
+                    *(f"{errs[n][k]:.6f}" for n in ("lateral_m", "longitudinal_m", "orientation_deg", "position_m")),
+                    *(f"{v:.6f}" for v in r["sigma"]),
+                    *(f"{v:.6f}" for v in r["uncertainty"]),
+                ]
+            )
     if plot:
         from uvilar.engine.viz import plot_drive
 
@@ -176,13 +227,17 @@ def print_summary(summary: dict[str, Any]) -> None:
     missing = summary.get("num_missing", 0)
     if missing:
         listed = summary.get("missing_frames", [])
-        print(f"not predicted: {missing} frames of split {summary['ground_truth']['split']!r} have no prediction "
-              f"(e.g. {', '.join(map(str, listed[:3]))}); their errors are not in the tables")
+        print(
+            f"not predicted: {missing} frames of split {summary['ground_truth']['split']!r} have no prediction "
+            f"(e.g. {', '.join(map(str, listed[:3]))}); their errors are not in the tables"
+        )
     skipped = summary.get("num_without_gt", 0)
     if skipped:
         print(f"not scored: {skipped} frames without ground truth (their poses and σ are in predictions.jsonl)")
     t = summary.get("tracking")
     if t:
         nees_txt = f", NEES mean {t['nees_mean']:.2f} (consistent: 3)" if "nees_mean" in t else ""
-        print(f"tracking: {t['num_drives']} drives, lost {100 * t['lost_fraction']:.1f} % of frames "
-              f"({t['losses']} losses, {t['recovered']} recovered){nees_txt}")
+        print(
+            f"tracking: {t['num_drives']} drives, lost {100 * t['lost_fraction']:.1f} % of frames "
+            f"({t['losses']} losses, {t['recovered']} recovered){nees_txt}"
+        )

@@ -65,10 +65,23 @@ def _batch_to(batch: Batch, device: torch.device) -> Batch:
 
 
 def run_infer(
-    checkpoint: str | Path | None, data: str, split: str, out: str | Path, *, device: str = "cpu", batch_size: int = 4,
-    force: bool = False, quiet: bool = False, figures: int = 0, images: str = "real", images_seed: int = 0,
-    stores: dict[str, str] | None = None, data_root: str | None = None, overrides: Sequence[str] = (),
-    runtime: str = "torch", model_path: str | Path | None = None,
+    checkpoint: str | Path | None,
+    data: str,
+    split: str,
+    out: str | Path,
+    *,
+    device: str = "cpu",
+    batch_size: int = 4,
+    force: bool = False,
+    quiet: bool = False,
+    figures: int = 0,
+    images: str = "real",
+    images_seed: int = 0,
+    stores: dict[str, str] | None = None,
+    data_root: str | None = None,
+    overrides: Sequence[str] = (),
+    runtime: str = "torch",
+    model_path: str | Path | None = None,
 ) -> Path:
     """Predict every frame of ``split`` of ``data`` (a sample set directory or ``synthetic:N``) with
     the model of ``checkpoint`` into the prediction directory ``out`` (see the module docstring);
@@ -96,11 +109,24 @@ def run_infer(
         check_data(model, info, dataset, collate, f"--data {data}")
         dataset, collate = image_control(dataset, collate, images, images_seed)  # the image-blind controls
         drawn = FrameFigures(figures) if figures > 0 else None
-        rows = predict_dataset(model, dataset, collate, batch_size=batch_size, device=device, quiet=quiet,
-                               on_batch=drawn.on_batch if drawn else None)
+        rows = predict_dataset(
+            model,
+            dataset,
+            collate,
+            batch_size=batch_size,
+            device=device,
+            quiet=quiet,
+            on_batch=drawn.on_batch if drawn else None,
+        )
         warn_non_finite(rows)
-        meta = {**info["meta"], "data": recorded_data(data), "split": split, "device": device, "images": images,
-                "images_seed": images_seed if images == "shuffle" else None}
+        meta = {
+            **info["meta"],
+            "data": recorded_data(data),
+            "split": split,
+            "device": device,
+            "images": images,
+            "images_seed": images_seed if images == "shuffle" else None,
+        }
         return write_predictions(rows, out, meta, force=force, extra_writer=drawn.write if drawn else None)
 
 
@@ -111,8 +137,13 @@ def recorded_data(data: str | Path) -> str:
     return text if text.startswith("synthetic:") else os.path.abspath(text)
 
 
-def load_inference_model(checkpoint: str | Path | None, model_path: str | Path | None, runtime: str, device: str,
-                         overrides: Sequence[str] = ()) -> tuple[LocalizationModel, dict[str, Any]]:
+def load_inference_model(
+    checkpoint: str | Path | None,
+    model_path: str | Path | None,
+    runtime: str,
+    device: str,
+    overrides: Sequence[str] = (),
+) -> tuple[LocalizationModel, dict[str, Any]]:
     """The model ``uvilar infer`` / ``track`` run and what they record of it: (model, info) with
     ``info["data_config"]`` (how to read the data), ``info["class_names"]`` and ``info["meta"]`` (the
     prediction folder's model fields: model_name, model_config, model_overrides, checkpoint, step;
@@ -123,22 +154,36 @@ def load_inference_model(checkpoint: str | Path | None, model_path: str | Path |
 
     if runtime == "torch":
         if checkpoint is None or model_path is not None:
-            raise UvilarError("the torch runtime runs a checkpoint: give --checkpoint CKPT (an exported MODEL.onnx "
-                              "runs with --runtime onnxruntime --model MODEL.onnx)")
+            raise UvilarError(
+                "the torch runtime runs a checkpoint: give --checkpoint CKPT (an exported MODEL.onnx "
+                "runs with --runtime onnxruntime --model MODEL.onnx)"
+            )
         model, ckpt = model_from_checkpoint(str(checkpoint), device, overrides)
-        meta = {"model_name": ckpt["model_name"],
-                "model_config": model.config.to_dict() if overrides else ckpt["model_config"],
-                "model_overrides": list(overrides), "checkpoint": str(checkpoint), "step": ckpt["step"]}
-        return model, {"data_config": DataConfig.from_dict(ckpt.get("data_config")),
-                       "class_names": ckpt.get("class_names"), "source": str(checkpoint), "meta": meta}
+        meta = {
+            "model_name": ckpt["model_name"],
+            "model_config": model.config.to_dict() if overrides else ckpt["model_config"],
+            "model_overrides": list(overrides),
+            "checkpoint": str(checkpoint),
+            "step": ckpt["step"],
+        }
+        return model, {
+            "data_config": DataConfig.from_dict(ckpt.get("data_config")),
+            "class_names": ckpt.get("class_names"),
+            "source": str(checkpoint),
+            "meta": meta,
+        }
     if runtime != "onnxruntime":
         raise UvilarError(f"runtime {runtime!r}; choose torch or onnxruntime")
     if model_path is None or checkpoint is not None:
-        raise UvilarError("--runtime onnxruntime runs an exported model: give --model MODEL.onnx (from `uvilar "
-                          "export`) instead of --checkpoint")
+        raise UvilarError(
+            "--runtime onnxruntime runs an exported model: give --model MODEL.onnx (from `uvilar "
+            "export`) instead of --checkpoint"
+        )
     if overrides:
-        raise UvilarError("--set changes a model config, which an exported model has compiled in; export the "
-                          "checkpoint again with the changed config, or run it with --runtime torch")
+        raise UvilarError(
+            "--set changes a model config, which an exported model has compiled in; export the "
+            "checkpoint again with the changed config, or run it with --runtime torch"
+        )
     from uvilar.deploy.runtime import OnnxModel
 
     dev = torch.device(device)
@@ -148,16 +193,32 @@ def load_inference_model(checkpoint: str | Path | None, model_path: str | Path |
     onnx_model = OnnxModel(model_path, providers=providers)
     m = onnx_model.meta
     step = m.get("step")
-    meta = {"model_name": m["model_name"], "model_config": m["model_config"], "model_overrides": [],
-            "checkpoint": m.get("checkpoint"), "step": int(step) if step and step.isdigit() else step,
-            "runtime": "onnxruntime", "model": str(model_path), "providers": onnx_model.providers,
-            "quantization": m.get("quantization", "none")}
-    return onnx_model, {"data_config": DataConfig.from_dict(m["data_config"]), "class_names": m["class_names"],
-                        "source": str(model_path), "meta": meta}
+    meta = {
+        "model_name": m["model_name"],
+        "model_config": m["model_config"],
+        "model_overrides": [],
+        "checkpoint": m.get("checkpoint"),
+        "step": int(step) if step and step.isdigit() else step,
+        "runtime": "onnxruntime",
+        "model": str(model_path),
+        "providers": onnx_model.providers,
+        "quantization": m.get("quantization", "none"),
+    }
+    return onnx_model, {
+        "data_config": DataConfig.from_dict(m["data_config"]),
+        "class_names": m["class_names"],
+        "source": str(model_path),
+        "meta": meta,
+    }
 
 
-def check_data(model: LocalizationModel, info: dict[str, Any], dataset: Dataset[Any],
-               collate: Callable[[list[Any]], Batch], data: str) -> None:
+def check_data(
+    model: LocalizationModel,
+    info: dict[str, Any],
+    dataset: Dataset[Any],
+    collate: Callable[[list[Any]], Batch],
+    data: str,
+) -> None:
     """Refuse ``dataset`` when the model was not trained (or exported) for it: its map classes, and for
     an exported model (:class:`uvilar.deploy.runtime.OnnxModel`) the crop resolution, the cameras, the
     image and the crop size of its first frame."""
@@ -172,17 +233,27 @@ def check_data(model: LocalizationModel, info: dict[str, Any], dataset: Dataset[
 
 def warn_non_finite(rows: list[dict[str, Any]]) -> None:
     """One warning (the ``uvilar.engine.infer`` logger) when some frames' pose or σ is NaN / inf (never silently)."""
-    bad = [r["frame_id"] for r in rows
-           if not (np.all(np.isfinite(r["pose_world"])) and np.all(np.isfinite(r["sigma"])))]
+    bad = [
+        r["frame_id"] for r in rows if not (np.all(np.isfinite(r["pose_world"])) and np.all(np.isfinite(r["sigma"])))
+    ]
     if bad:
-        _log.warning("%d of %d frames have a non-finite pose or σ (e.g. %s); check their priors, images and map crops",
-                     len(bad), len(rows), bad[0])
+        _log.warning(
+            "%d of %d frames have a non-finite pose or σ (e.g. %s); check their priors, images and map crops",
+            len(bad),
+            len(rows),
+            bad[0],
+        )
 
 
 @torch.no_grad()
 def predict_dataset(
-    model: LocalizationModel, dataset: Dataset[Any], collate_fn: Callable[[list[Any]], Batch], batch_size: int = 4,
-    device: str | torch.device = "cpu", quiet: bool = False, max_batches: int | None = None,
+    model: LocalizationModel,
+    dataset: Dataset[Any],
+    collate_fn: Callable[[list[Any]], Batch],
+    batch_size: int = 4,
+    device: str | torch.device = "cpu",
+    quiet: bool = False,
+    max_batches: int | None = None,
     on_batch: Callable[[Batch, Any], None] | None = None,
 ) -> list[dict[str, Any]]:
     """Run the model in eval mode; one row per frame (see the module docstring)."""
@@ -191,8 +262,9 @@ def predict_dataset(
     model.eval()
     # its own generator: an inference (a validation during training) must not draw from the global
     # RNG, or a run resumed after a validation would not continue the same random sequence
-    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate_fn,
-                        generator=torch.Generator())
+    loader = DataLoader(
+        dataset, batch_size=batch_size, shuffle=False, collate_fn=collate_fn, generator=torch.Generator()
+    )
     rows: list[dict[str, Any]] = []
     total = len(loader) if max_batches is None else min(len(loader), max_batches)
     for k, batch in enumerate(tqdm(loader, total=total, desc="infer", unit="batch", disable=quiet)):
@@ -213,10 +285,16 @@ def predict_dataset(
         world = to_world(prior, pose_crop)
         has_gt = gt_mask(batch).cpu().tolist() if "gt_pose" in batch else [False] * len(batch["frame_id"])
         for i, fid in enumerate(batch["frame_id"]):
-            row = {"frame_id": str(fid), "pose_world": world[i].tolist(), "pose_in_crop": pose_crop[i].tolist(),
-                   "prior_pose": prior[i].tolist(), "has_gt": bool(has_gt[i]),
-                   "sigma": pred.sigma[i].double().cpu().tolist(),
-                   "uncertainty": pred.uncertainty[i].double().cpu().tolist(), "time_ms": ms}
+            row = {
+                "frame_id": str(fid),
+                "pose_world": world[i].tolist(),
+                "pose_in_crop": pose_crop[i].tolist(),
+                "prior_pose": prior[i].tolist(),
+                "has_gt": bool(has_gt[i]),
+                "sigma": pred.sigma[i].double().cpu().tolist(),
+                "uncertainty": pred.uncertainty[i].double().cpu().tolist(),
+                "time_ms": ms,
+            }
             if "image_source_id" in batch:
                 row["image_source"] = str(batch["image_source_id"][i])
             if "stage_pose" in pred.extras:  # U-ViLAR: the pose after each stage (crop frame), for diagnostics
@@ -270,7 +348,10 @@ def add_lonlat(rows: list[dict[str, Any]], crs_of: dict[str, str]) -> None:
 
 
 def write_predictions(
-    rows: list[dict[str, Any]], out_dir: str | Path, meta: dict[str, Any], force: bool = False,
+    rows: list[dict[str, Any]],
+    out_dir: str | Path,
+    meta: dict[str, Any],
+    force: bool = False,
     extra_writer: Callable[[Path], None] | None = None,
 ) -> Path:
     """Write PRED/ (see the module docstring) atomically; refuses an existing PRED unless ``force``,
@@ -282,9 +363,13 @@ def write_predictions(
 
     check_replaceable_predictions(out_dir, force)
     times = np.array([r["time_ms"] for r in rows]) if rows else np.zeros(0)
-    meta = {"format": FORMAT, **meta, "num_frames": len(rows),
-            "ms_per_frame_mean": float(times.mean()) if times.size else None,
-            "ms_per_frame_median": float(np.median(times)) if times.size else None}
+    meta = {
+        "format": FORMAT,
+        **meta,
+        "num_frames": len(rows),
+        "ms_per_frame_mean": float(times.mean()) if times.size else None,
+        "ms_per_frame_median": float(np.median(times)) if times.size else None,
+    }
 
     def fill(tmp: Path) -> None:
         with (tmp / "predictions.jsonl").open("w") as f:

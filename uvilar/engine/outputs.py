@@ -28,8 +28,19 @@ from uvilar.io import move_into_place, read_input_text
 
 PREDICTIONS_FORMAT = "uvilar-predictions/1"
 # what uvilar writes into a prediction folder (infer, evaluate, track)
-PREDICTION_ENTRIES = frozenset({"meta.json", "predictions.jsonl", "figures", "evaluation.json", "evaluation.md",
-                                "per_frame.csv", "drive.png", "tracking.json", "tracking.md"})
+PREDICTION_ENTRIES = frozenset(
+    {
+        "meta.json",
+        "predictions.jsonl",
+        "figures",
+        "evaluation.json",
+        "evaluation.md",
+        "per_frame.csv",
+        "drive.png",
+        "tracking.json",
+        "tracking.md",
+    }
+)
 # what `uvilar train` writes into a run folder
 RUN_ENTRIES = frozenset({"config.yaml", "checkpoints", "log.jsonl", "metrics.png", "tensorboard", ".lock"})
 # the metadata files that mark the other artefacts uvilar writes (never to be replaced by a prediction)
@@ -42,8 +53,10 @@ def check_out_location(path: str | Path, flag: str = "--out") -> None:
     for parent in [p, *p.parents]:
         if parent.exists() or parent.is_symlink():
             if parent != p and not parent.is_dir():
-                raise UvilarError(f"{flag} {path} is under {parent}, which is a file, not a folder; "
-                                  f"choose a {flag} whose parent folders are folders")
+                raise UvilarError(
+                    f"{flag} {path} is under {parent}, which is a file, not a folder; "
+                    f"choose a {flag} whose parent folders are folders"
+                )
             return
 
 
@@ -75,24 +88,33 @@ def check_replaceable_predictions(out: str | Path, force: bool) -> None:
     if not force:
         raise UvilarError(f"{out} already exists; choose another --out or pass --force to replace it")
     if p.is_symlink():
-        raise UvilarError(f"--out {out} is a symbolic link; --force replaces only a prediction folder itself, "
-                          "so give the folder's own path or another --out")
+        raise UvilarError(
+            f"--out {out} is a symbolic link; --force replaces only a prediction folder itself, "
+            "so give the folder's own path or another --out"
+        )
     if not p.is_dir():
-        raise UvilarError(f"--out {out} is a file, not a prediction folder; --force replaces only a folder "
-                          "written by `uvilar infer` / `track`, so choose another --out")
+        raise UvilarError(
+            f"--out {out} is a file, not a prediction folder; --force replaces only a folder "
+            "written by `uvilar infer` / `track`, so choose another --out"
+        )
     what = _describe(p)
     if what is not None:
-        raise UvilarError(f"--out {out} is {what}, not a prediction folder; --force never replaces an input, "
-                          "so choose another --out")
+        raise UvilarError(
+            f"--out {out} is {what}, not a prediction folder; --force never replaces an input, so choose another --out"
+        )
     if not is_prediction_dir(p):
-        raise UvilarError(f"--out {out} is not a prediction folder (no meta.json with format "
-                          f"{PREDICTIONS_FORMAT}); --force replaces only a folder written by `uvilar infer` / "
-                          "`track`, so choose another --out")
+        raise UvilarError(
+            f"--out {out} is not a prediction folder (no meta.json with format "
+            f"{PREDICTIONS_FORMAT}); --force replaces only a folder written by `uvilar infer` / "
+            "`track`, so choose another --out"
+        )
     foreign = sorted(e.name for e in p.iterdir() if e.name not in PREDICTION_ENTRIES and not e.name.endswith(".tmp"))
     if foreign:
         shown = ", ".join(foreign[:3]) + (", …" if len(foreign) > 3 else "")
-        raise UvilarError(f"--out {out} holds files uvilar did not write ({shown}); move them out of it or choose "
-                          "another --out (--force replaces only what uvilar wrote)")
+        raise UvilarError(
+            f"--out {out} holds files uvilar did not write ({shown}); move them out of it or choose "
+            "another --out (--force replaces only what uvilar wrote)"
+        )
 
 
 def replace_dir(out: str | Path, fill: Callable[[Path], None], force: bool = False) -> Path:
@@ -132,14 +154,17 @@ def check_run_dir(out: str | Path) -> None:
         raise UvilarError(f"--out {out} is a prediction folder, not a training run; choose a new folder for the run")
     what = _describe(p)
     if what is not None and what != "a training run":
-        raise UvilarError(f"--out {out} is {what}, not a training run; choose a new folder for the run "
-                          "(training never writes into an input)")
+        raise UvilarError(
+            f"--out {out} is {what}, not a training run; choose a new folder for the run "
+            "(training never writes into an input)"
+        )
     if entries <= RUN_ENTRIES:  # a run stopped before its first checkpoint (config.yaml only)
         return
     foreign = sorted(entries - RUN_ENTRIES)
     shown = ", ".join(foreign[:3]) + (", …" if len(foreign) > 3 else "")
-    raise UvilarError(f"--out {out} is a folder that is not a uvilar run (it holds {shown}); choose a new or empty "
-                      "folder for the run")
+    raise UvilarError(
+        f"--out {out} is a folder that is not a uvilar run (it holds {shown}); choose a new or empty folder for the run"
+    )
 
 
 class OutputLock:
@@ -147,8 +172,14 @@ class OutputLock:
     the process ends, so a killed run leaves no stale lock). Where ``fcntl`` does not exist
     (Windows) it does nothing."""
 
-    def __init__(self, folder: str | Path, what: str = "run", fix: str = "wait for it to finish, or choose "
-                 "another --out", lock_file: str | Path | None = None, remove: bool = False) -> None:
+    def __init__(
+        self,
+        folder: str | Path,
+        what: str = "run",
+        fix: str = "wait for it to finish, or choose another --out",
+        lock_file: str | Path | None = None,
+        remove: bool = False,
+    ) -> None:
         self.folder, self.what, self.fix = Path(folder), what, fix
         # a folder that is swapped whole (a prediction folder) is locked from beside it, and that
         # lock file is removed again on release (``remove``), so nothing is left next to the output
@@ -183,8 +214,9 @@ class OutputLock:
         self._fd = fd
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
         if self._fd is not None:
             if self.remove:
                 with contextlib.suppress(FileNotFoundError):
@@ -198,5 +230,10 @@ def prediction_lock(out: str | Path) -> OutputLock:
     is ``.PRED.lock`` beside PRED (PRED itself is swapped in whole at the end), taken before any
     work, so a second command writing the same PRED fails at once instead of after its inference."""
     dest = Path(out)
-    return OutputLock(dest, "command writing predictions", "wait for it to finish, or choose another --out",
-                      lock_file=dest.parent / f".{dest.name}.lock", remove=True)
+    return OutputLock(
+        dest,
+        "command writing predictions",
+        "wait for it to finish, or choose another --out",
+        lock_file=dest.parent / f".{dest.name}.lock",
+        remove=True,
+    )

@@ -45,16 +45,22 @@ def truncate_log(path: Path, step: int, epochs_done: int) -> None:
         return
     lines = [line for line in path.read_text().splitlines() if line.strip()]
     rows = read_log(path)
-    keep = [r for r in rows if int(r.get("step", 0)) <= step
-            and (row_kind(r) != "epoch" or int(r.get("epoch", 0)) <= epochs_done)]
+    keep = [
+        r
+        for r in rows
+        if int(r.get("step", 0)) <= step and (row_kind(r) != "epoch" or int(r.get("epoch", 0)) <= epochs_done)
+    ]
     if len(keep) == len(lines):
         return
     write_text_atomic(path, "".join(json.dumps(r) + "\n" for r in keep))
 
 
 def _scalars(prefix: str, values: dict[str, Any] | None) -> dict[str, float]:
-    return {f"{prefix}/{k}": float(v) for k, v in (values or {}).items()
-            if isinstance(v, (int, float)) and not isinstance(v, bool)}
+    return {
+        f"{prefix}/{k}": float(v)
+        for k, v in (values or {}).items()
+        if isinstance(v, (int, float)) and not isinstance(v, bool)
+    }
 
 
 def check_logger(logger: str) -> None:
@@ -87,19 +93,47 @@ class RunLog:
             for name, value in scalars.items():
                 self.tb.add_scalar(name, value, int(row["step"]))
 
-    def step(self, step: int, epoch: int, losses: dict[str, float], lr: float, samples_per_s: float,
-             time_s: float) -> None:
-        self._write({"kind": "step", "step": step, "epoch": epoch, "train": losses, "lr": lr,
-                     "samples_per_s": samples_per_s, "time_s": time_s},
-                    {**_scalars("train", losses), "lr": lr, "samples_per_s": samples_per_s})
+    def step(
+        self, step: int, epoch: int, losses: dict[str, float], lr: float, samples_per_s: float, time_s: float
+    ) -> None:
+        self._write(
+            {
+                "kind": "step",
+                "step": step,
+                "epoch": epoch,
+                "train": losses,
+                "lr": lr,
+                "samples_per_s": samples_per_s,
+                "time_s": time_s,
+            },
+            {**_scalars("train", losses), "lr": lr, "samples_per_s": samples_per_s},
+        )
 
     def val(self, step: int, epoch: int, metrics: dict[str, Any]) -> None:
         self._write({"kind": "val", "step": step, "epoch": epoch, "val": metrics}, _scalars("val", metrics))
 
-    def epoch(self, epochs_done: int, step: int, lr: float, time_s: float, train: dict[str, float],
-              val: dict[str, Any] | None, png: Path | None = None) -> None:
-        self._write({"kind": "epoch", "epoch": epochs_done, "step": step, "lr": lr, "time_s": time_s,
-                     "train": train, "val": val}, {**_scalars("epoch", train), **_scalars("val", val)})
+    def epoch(
+        self,
+        epochs_done: int,
+        step: int,
+        lr: float,
+        time_s: float,
+        train: dict[str, float],
+        val: dict[str, Any] | None,
+        png: Path | None = None,
+    ) -> None:
+        self._write(
+            {
+                "kind": "epoch",
+                "epoch": epochs_done,
+                "step": step,
+                "lr": lr,
+                "time_s": time_s,
+                "train": train,
+                "val": val,
+            },
+            {**_scalars("epoch", train), **_scalars("val", val)},
+        )
         if self.enabled and png is not None:
             plot_log(self.path, png)
 
@@ -121,8 +155,11 @@ def plot_log(log_path: Path, png_path: Path) -> None:
     axes = fig.subplots(1, 2)
     axes[0].plot(ep, [r["train"].get("total", float("nan")) for r in rows], "o-")
     axes[0].set(xlabel="epoch", ylabel="train loss", title="training loss")
-    for key, label in (("lateral_m_mae", "lateral MAE (m)"), ("longitudinal_m_mae", "longitudinal MAE (m)"),
-                       ("orientation_deg_mae", "orientation MAE (°)")):
+    for key, label in (
+        ("lateral_m_mae", "lateral MAE (m)"),
+        ("longitudinal_m_mae", "longitudinal MAE (m)"),
+        ("orientation_deg_mae", "orientation MAE (°)"),
+    ):
         vals = [r["val"].get(key, float("nan")) if r.get("val") else float("nan") for r in rows]
         axes[1].plot(ep, vals, "o-", label=label)
     axes[1].set(xlabel="epoch", title="validation")

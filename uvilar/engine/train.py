@@ -113,10 +113,10 @@ class EpochSampler(Sampler[int]):
         g = torch.Generator().manual_seed(self.seed * 100003 + self.epoch)
         perm = torch.randperm(self.n, generator=g).tolist()
         per_rank = len(perm) // self.world if self.world > 1 else len(perm)
-        return perm[self.rank::self.world][:per_rank]
+        return perm[self.rank :: self.world][:per_rank]
 
     def __iter__(self) -> Iterator[int]:
-        return iter(self.indices()[self.start:])
+        return iter(self.indices()[self.start :])
 
     def __len__(self) -> int:
         return len(self.indices()) - self.start
@@ -185,7 +185,9 @@ def fill_from_data(model_name: str, model_config: dict[str, Any], sample: dict[s
     for key, value in data.items():
         if key in fields:
             if cfg.get(key) not in (None, value):
-                raise UvilarError(f"model config {key} = {cfg[key]} but the data has {value}; remove it from the config")
+                raise UvilarError(
+                    f"model config {key} = {cfg[key]} but the data has {value}; remove it from the config"
+                )
             cfg[key] = value
     return cfg
 
@@ -211,20 +213,35 @@ def to_device(batch: Batch, device: torch.device) -> Batch:
     return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
 
-def shard_errors(model: LocalizationModel, dataset: Dataset[Any], collate_fn: Callable[[list[Any]], Batch],
-                 indices: Sequence[int], batch_size: int, device: torch.device) -> dict[str, list[float]]:
+def shard_errors(
+    model: LocalizationModel,
+    dataset: Dataset[Any],
+    collate_fn: Callable[[list[Any]], Batch],
+    indices: Sequence[int],
+    batch_size: int,
+    device: torch.device,
+) -> dict[str, list[float]]:
     """Per-frame pose errors (:func:`uvilar.metrics.pose_errors`) of ``dataset[indices]``, with ``index``."""
-    rows = predict_dataset(model, Subset(dataset, list(indices)), collate_fn, batch_size=batch_size, device=device,
-                           quiet=True)
+    rows = predict_dataset(
+        model, Subset(dataset, list(indices)), collate_fn, batch_size=batch_size, device=device, quiet=True
+    )
     if any(r.get("gt_pose_world") is None for r in rows):
-        raise UvilarError("the validation split has frames without ground truth; pass --no-val, or --val-data "
-                          "with a split that has it")
+        raise UvilarError(
+            "the validation split has frames without ground truth; pass --no-val, or --val-data "
+            "with a split that has it"
+        )
     errs = pose_errors([r["pose_world"] for r in rows], [r["gt_pose_world"] for r in rows])
     return {"index": [float(i) for i in indices], **{k: v.tolist() for k, v in errs.items()}}
 
 
-def validate(model: LocalizationModel, dataset: Dataset[Any], collate_fn: Callable[[list[Any]], Batch],
-             cfg: TrainConfig, device: torch.device, info: DistInfo | None = None) -> dict[str, Any]:
+def validate(
+    model: LocalizationModel,
+    dataset: Dataset[Any],
+    collate_fn: Callable[[list[Any]], Batch],
+    cfg: TrainConfig,
+    device: torch.device,
+    info: DistInfo | None = None,
+) -> dict[str, Any]:
     """The paper's metrics on ``dataset`` (at most ``cfg.val_max_batches`` batches). Under DDP every
     rank predicts its :func:`val_shard` and gets the metrics of all frames."""
     info = info or DistInfo()
@@ -233,22 +250,27 @@ def validate(model: LocalizationModel, dataset: Dataset[Any], collate_fn: Callab
     return summarize(merge_errors(parts))
 
 
-def _run_dict(model_name: str, model_config: dict[str, Any], train: dict[str, Any] | None,
-              data: dict[str, Any] | None) -> dict[str, Any]:
+def _run_dict(
+    model_name: str, model_config: dict[str, Any], train: dict[str, Any] | None, data: dict[str, Any] | None
+) -> dict[str, Any]:
     """A run config as plain nested dicts with every default filled in (for comparing runs)."""
+
     def full(parse: Callable[[Any], Any], d: dict[str, Any] | None) -> dict[str, Any]:
         try:
             return cast(dict[str, Any], parse(d).to_dict())
         except (UvilarError, TypeError):  # a config this version cannot read: compare it as it is
             return dict(d or {})
 
-    return {"model": {"name": model_name, "config": full(get_model_class(model_name).config_class.from_dict,
-                                                         model_config)},
-            "train": full(TrainConfig.from_dict, train), "data": full(DataConfig.from_dict, data)}
+    return {
+        "model": {"name": model_name, "config": full(get_model_class(model_name).config_class.from_dict, model_config)},
+        "train": full(TrainConfig.from_dict, train),
+        "data": full(DataConfig.from_dict, data),
+    }
 
 
-def resume_changes(state: dict[str, Any], run: RunConfig, model_config: dict[str, Any],
-                   init_from: str | None) -> list[str]:
+def resume_changes(
+    state: dict[str, Any], run: RunConfig, model_config: dict[str, Any], init_from: str | None
+) -> list[str]:
     """``["train.lr: 0.001 → 0.0003", ...]``: where ``run`` differs from the checkpoint's run."""
     old_data = state.get("data_config")
     if isinstance(old_data, dict) and "fresh_priors" not in old_data:
@@ -270,7 +292,7 @@ def prune_step_checkpoints(ckpt_dir: Path, keep: int, step: int) -> None:
             continue
     numbered.sort()
     upto = [p for n, p in numbered if n <= step]
-    for p in [p for n, p in numbered if n > step] + upto[:max(0, len(upto) - keep)]:
+    for p in [p for n, p in numbered if n > step] + upto[: max(0, len(upto) - keep)]:
         p.unlink(missing_ok=True)
 
 
@@ -287,8 +309,10 @@ def _raise_terminated(signum: int, frame: Any) -> None:
 def sigterm_as_interrupt() -> Iterator[None]:
     """SIGTERM during the block raises :class:`Terminated` (a KeyboardInterrupt). Only in the main
     thread and where SIGTERM has its default action (an embedding program's handler is kept)."""
-    if threading.current_thread() is not threading.main_thread() or \
-            signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
+    if (
+        threading.current_thread() is not threading.main_thread()
+        or signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL
+    ):
         yield
         return
     previous = signal.signal(signal.SIGTERM, _raise_terminated)
@@ -303,8 +327,10 @@ def sigint_deferred() -> Iterator[None]:
     """Ctrl-C (SIGINT), and SIGTERM under :func:`sigterm_as_interrupt`, during the block are raised
     when the block ends, so an optimizer update is never cut in half. Only in the main thread and
     where Python's own handlers are installed."""
-    if threading.current_thread() is not threading.main_thread() or \
-            signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+    if (
+        threading.current_thread() is not threading.main_thread()
+        or signal.getsignal(signal.SIGINT) is not signal.default_int_handler
+    ):
         yield
         return
     caught: list[int] = []
@@ -356,9 +382,17 @@ def _optimizer(cfg: TrainConfig, params: list[torch.nn.Parameter]) -> torch.opti
 
 
 def train(
-    run: RunConfig, train_set: Dataset[Any], out_dir: str | Path, collate_fn: Callable[[list[Any]], Batch],
-    val_set: Dataset[Any] | None = None, device: str = "cpu", resume: bool = True, quiet: bool = False,
-    stop_at_step: int | None = None, init_from: str | Path | None = None, allow_config_change: bool = False,
+    run: RunConfig,
+    train_set: Dataset[Any],
+    out_dir: str | Path,
+    collate_fn: Callable[[list[Any]], Batch],
+    val_set: Dataset[Any] | None = None,
+    device: str = "cpu",
+    resume: bool = True,
+    quiet: bool = False,
+    stop_at_step: int | None = None,
+    init_from: str | Path | None = None,
+    allow_config_change: bool = False,
 ) -> Path:
     """Train ``run.model_name`` on ``train_set``; returns the path of ``last.pt``.
 
@@ -375,30 +409,66 @@ def train(
     out = Path(out_dir)
     info = init_distributed(device)
     if not info.main:
-        return _train(run, train_set, out, collate_fn, val_set, device, resume, quiet, stop_at_step, init_from,
-                      allow_config_change, info)
+        return _train(
+            run,
+            train_set,
+            out,
+            collate_fn,
+            val_set,
+            device,
+            resume,
+            quiet,
+            stop_at_step,
+            init_from,
+            allow_config_change,
+            info,
+        )
     check_run_dir(out)  # never into an input (a set, a store, predictions) or a foreign folder
     existed = out.exists()
     try:
         with OutputLock(out, "training run", "wait for it to finish, or train into another --out"):
-            return _train(run, train_set, out, collate_fn, val_set, device, resume, quiet, stop_at_step, init_from,
-                          allow_config_change, info)
+            return _train(
+                run,
+                train_set,
+                out,
+                collate_fn,
+                val_set,
+                device,
+                resume,
+                quiet,
+                stop_at_step,
+                init_from,
+                allow_config_change,
+                info,
+            )
     except BaseException:
         if not existed and out.is_dir() and {p.name for p in out.iterdir()} <= {".lock"}:
             shutil.rmtree(out, ignore_errors=True)  # refused before anything was written: leave no folder
         raise
 
 
-def _train(run: RunConfig, train_set: Dataset[Any], out: Path, collate_fn: Callable[[list[Any]], Batch],
-           val_set: Dataset[Any] | None, device: str, resume: bool, quiet: bool, stop_at_step: int | None,
-           init_from: str | Path | None, allow_config_change: bool, info: DistInfo) -> Path:
+def _train(
+    run: RunConfig,
+    train_set: Dataset[Any],
+    out: Path,
+    collate_fn: Callable[[list[Any]], Batch],
+    val_set: Dataset[Any] | None,
+    device: str,
+    resume: bool,
+    quiet: bool,
+    stop_at_step: int | None,
+    init_from: str | Path | None,
+    allow_config_change: bool,
+    info: DistInfo,
+) -> Path:
     dev = rank_device(device, info)
     check_logger(run.train.logger)  # before anything is written (every rank: none waits for one that failed)
     declared = _check_data(train_set, val_set)
     model_config = fill_from_data(run.model_name, run.model_config, train_set[0])
     start = _starting_point(run, out, model_config, declared, resume, init_from, allow_config_change, info)
-    trainer = _Trainer(run, model_config, start, train_set, val_set, collate_fn, out, dev, info, declared or [],
-                       quiet, stop_at_step)
+    trainer = _Trainer(
+        run, model_config, start, train_set, val_set, collate_fn, out, dev, info, declared or [], quiet, stop_at_step
+    )
     return trainer.fit()
 
 
@@ -416,8 +486,10 @@ def _check_data(train_set: Dataset[Any], val_set: Dataset[Any] | None) -> list[s
     classes = declared or []
     val_classes = None if val_set is None else class_names_of(val_set)
     if classes and val_classes is not None and val_classes != classes:
-        raise UvilarError(f"the validation data has map classes {val_classes} but the training data {classes}; "
-                          "validate on a set whose stores use the training taxonomy (--val-data)")
+        raise UvilarError(
+            f"the validation data has map classes {val_classes} but the training data {classes}; "
+            "validate on a set whose stores use the training taxonomy (--val-data)"
+        )
     return declared
 
 
@@ -433,9 +505,16 @@ class _Start:
     init_path: str | None
 
 
-def _starting_point(run: RunConfig, out: Path, model_config: dict[str, Any], declared: list[str] | None,
-                    resume: bool, init_from: str | Path | None, allow_config_change: bool,
-                    info: DistInfo) -> _Start:
+def _starting_point(
+    run: RunConfig,
+    out: Path,
+    model_config: dict[str, Any],
+    declared: list[str] | None,
+    resume: bool,
+    init_from: str | Path | None,
+    allow_config_change: bool,
+    info: DistInfo,
+) -> _Start:
     """Read ``last.pt`` (to resume) or the --init-from checkpoint, refusing one that does not fit the
     run: another model, other map classes, a changed config (unless ``allow_config_change``),
     non-finite weights."""
@@ -449,23 +528,29 @@ def _starting_point(run: RunConfig, out: Path, model_config: dict[str, Any], dec
         check_class_names(state.get("class_names"), declared, str(last), "the training data")
         changes = resume_changes(state, run, model_config, init_path)
         if changes and not allow_config_change:
-            raise UvilarError(f"{out} was trained with another config (changed: {'; '.join(changes)}); rerun with "
-                              f"its config ({out / 'config.yaml'}), pass --allow-config-change to continue with "
-                              "the new one, --restart to start afresh, or choose another --out")
+            raise UvilarError(
+                f"{out} was trained with another config (changed: {'; '.join(changes)}); rerun with "
+                f"its config ({out / 'config.yaml'}), pass --allow-config-change to continue with "
+                "the new one, --restart to start afresh, or choose another --out"
+            )
         if changes and info.main:
             _log.warning("resuming %s with a changed config: %s", out, "; ".join(changes))
         init_path = state.get("init_from")
     elif init_path is not None:
         init = load_checkpoint(init_path)
         if init["model_name"] != run.model_name:
-            raise UvilarError(f"--init-from {init_from} holds a {init['model_name']!r} model but the config trains "
-                              f"{run.model_name!r}; give a {run.model_name} checkpoint or set model.name: "
-                              f"{init['model_name']}")
+            raise UvilarError(
+                f"--init-from {init_from} holds a {init['model_name']!r} model but the config trains "
+                f"{run.model_name!r}; give a {run.model_name} checkpoint or set model.name: "
+                f"{init['model_name']}"
+            )
         check_class_names(init.get("class_names"), declared, str(init_from), "the training data")
         bad = non_finite_tensors(init["state_dict"])
         if bad:
-            raise UvilarError(f"--init-from {init_from} holds non-finite weights (NaN or inf in {len(bad)} tensors, "
-                              f"e.g. {', '.join(bad[:3])}); fine-tune from an earlier checkpoint of that run")
+            raise UvilarError(
+                f"--init-from {init_from} holds non-finite weights (NaN or inf in {len(bad)} tensors, "
+                f"e.g. {', '.join(bad[:3])}); fine-tune from an earlier checkpoint of that run"
+            )
     return _Start(state, init, init_from, init_path)
 
 
@@ -477,10 +562,21 @@ class _Trainer:
     (:meth:`_after_step`, :meth:`_end_epoch`). Checkpoints are written by :meth:`_save`.
     """
 
-    def __init__(self, run: RunConfig, model_config: dict[str, Any], start: _Start, train_set: Dataset[Any],
-                 val_set: Dataset[Any] | None, collate_fn: Callable[[list[Any]], Batch], out: Path,
-                 dev: torch.device, info: DistInfo, classes: list[str], quiet: bool,
-                 stop_at_step: int | None) -> None:
+    def __init__(
+        self,
+        run: RunConfig,
+        model_config: dict[str, Any],
+        start: _Start,
+        train_set: Dataset[Any],
+        val_set: Dataset[Any] | None,
+        collate_fn: Callable[[list[Any]], Batch],
+        out: Path,
+        dev: torch.device,
+        info: DistInfo,
+        classes: list[str],
+        quiet: bool,
+        stop_at_step: int | None,
+    ) -> None:
         self.run, self.cfg, self.out, self.dev, self.info, self.classes = run, run.train, out, dev, info, classes
         self.quiet, self.stop_at_step = quiet, stop_at_step
         self.train_set, self.val_set, self.collate_fn = train_set, val_set, collate_fn
@@ -488,8 +584,9 @@ class _Trainer:
         self.last, self.best_path = self.ckpt_dir / "last.pt", self.ckpt_dir / "best.pt"
         self.init_path = start.init_path
         cfg = self.cfg
-        self.model = model = self._build_model(model_config, from_weights=start.state is not None
-                                               or start.init is not None)
+        self.model = model = self._build_model(
+            model_config, from_weights=start.state is not None or start.init is not None
+        )
         self.params = [p for p in model.parameters() if p.requires_grad]
         self.opt = _optimizer(cfg, self.params)
         self.sampler = EpochSampler(len(train_set), cfg.seed, info.rank, info.world)  # type: ignore[arg-type]
@@ -528,15 +625,21 @@ class _Trainer:
     def _resume(self, state: dict[str, Any]) -> None:
         """Continue ``last.pt`` exactly: weights, optimizer, schedule, scaler, counters, RNG."""
         last = self.last
-        load_weights(self.model, state["state_dict"], str(last), "train this architecture from these weights "
-                     f"with --init-from {last} and a new --out")
+        load_weights(
+            self.model,
+            state["state_dict"],
+            str(last),
+            f"train this architecture from these weights with --init-from {last} and a new --out",
+        )
         try:
             self.opt.load_state_dict(state["optimizer"])
             self.sched.load_state_dict(state["scheduler"])
             self.scaler.load_state_dict(state["scaler"])
         except (ValueError, KeyError, RuntimeError) as e:
-            raise UvilarError(f"the optimizer state of {last} does not fit this config ({e}); fine-tune with "
-                              f"--init-from {last} and a new --out, or --restart") from e
+            raise UvilarError(
+                f"the optimizer state of {last} does not fit this config ({e}); fine-tune with "
+                f"--init-from {last} and a new --out, or --restart"
+            ) from e
         self.epoch, self.step = state["epoch"], state["step"]
         self.batch_in_epoch, self.best = state["batch_in_epoch"], state["best"]
         self.init_report = dict(state.get("init_report") or {})
@@ -545,13 +648,24 @@ class _Trainer:
     def _init_weights(self, init: dict[str, Any], init_from: str | Path | None) -> None:
         """Fine-tuning: the checkpoint's weights where the shapes match, reporting the others."""
         missing, unexpected = load_weights(
-            self.model, init["state_dict"], str(init_from), "fine-tune a model of the same shapes (dim, widths, "
-            "bins, in_channels as in the checkpoint's config)", allow_missing=True, allow_unexpected=True)
+            self.model,
+            init["state_dict"],
+            str(init_from),
+            "fine-tune a model of the same shapes (dim, widths, bins, in_channels as in the checkpoint's config)",
+            allow_missing=True,
+            allow_unexpected=True,
+        )
         self.init_report = {"missing": missing, "unexpected": unexpected}
         if self.info.main and (missing or unexpected):
-            _log.warning("--init-from %s: %d weights are not in the checkpoint (left as initialised%s), %d of its "
-                         "weights are unused%s", init_from, len(missing), f": {', '.join(missing[:4])}" if missing
-                         else "", len(unexpected), f": {', '.join(unexpected[:4])}" if unexpected else "")
+            _log.warning(
+                "--init-from %s: %d weights are not in the checkpoint (left as initialised%s), %d of its "
+                "weights are unused%s",
+                init_from,
+                len(missing),
+                f": {', '.join(missing[:4])}" if missing else "",
+                len(unexpected),
+                f": {', '.join(unexpected[:4])}" if unexpected else "",
+            )
 
     # --- the loop --------------------------------------------------------------------------------
     def fit(self) -> Path:
@@ -577,8 +691,9 @@ class _Trainer:
     def _more(self) -> bool:
         """Below max_steps and the pause point."""
         step, cfg = self.step, self.cfg
-        return (cfg.max_steps is None or step < cfg.max_steps) and (self.stop_at_step is None
-                                                                    or step < self.stop_at_step)
+        return (cfg.max_steps is None or step < cfg.max_steps) and (
+            self.stop_at_step is None or step < self.stop_at_step
+        )
 
     def _epoch(self) -> None:
         """The rest of the current epoch (all of it, unless resumed mid-epoch), up to the pause point."""
@@ -590,16 +705,28 @@ class _Trainer:
         # its own generator: creating the iterator must not draw from the global RNG, or a
         # resumed run would see a different random sequence than an uninterrupted one. The keys
         # carry the epoch into the loader workers (EpochItems)
-        loader = DataLoader(EpochItems(self.train_set), batch_size=cfg.batch_size, sampler=EpochKeys(self.sampler),
-                            collate_fn=self.collate_fn, num_workers=cfg.num_workers, drop_last=False,
-                            generator=torch.Generator().manual_seed(cfg.seed + epoch))
+        loader = DataLoader(
+            EpochItems(self.train_set),
+            batch_size=cfg.batch_size,
+            sampler=EpochKeys(self.sampler),
+            collate_fn=self.collate_fn,
+            num_workers=cfg.num_workers,
+            drop_last=False,
+            generator=torch.Generator().manual_seed(cfg.seed + epoch),
+        )
         self.model.train()
         sums: dict[str, float] = {}
         count = 0
         t0 = t_prev = time.perf_counter()
-        bar = tqdm(loader, total=self.steps_per_epoch, initial=self.batch_in_epoch,
-                   desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch", disable=self.quiet or not self.info.main,
-                   dynamic_ncols=True)
+        bar = tqdm(
+            loader,
+            total=self.steps_per_epoch,
+            initial=self.batch_in_epoch,
+            desc=f"epoch {epoch + 1}/{cfg.epochs}",
+            unit="batch",
+            disable=self.quiet or not self.info.main,
+            dynamic_ncols=True,
+        )
         for batch in bar:
             frames = len(batch["frame_id"]) if "frame_id" in batch else cfg.batch_size
             terms, lr = self._step(to_device(batch, self.dev))
@@ -607,8 +734,9 @@ class _Trainer:
             for k, v in terms.items():
                 sums[k] = sums.get(k, 0.0) + v
             now = time.perf_counter()
-            self.runlog.step(self.step, epoch + 1, terms, lr, frames * self.info.world / max(now - t_prev, 1e-9),
-                             now - t_prev)
+            self.runlog.step(
+                self.step, epoch + 1, terms, lr, frames * self.info.world / max(now - t_prev, 1e-9), now - t_prev
+            )
             bar.set_postfix(loss=f"{terms['total']:.3f}", lr=f"{self.sched.get_last_lr()[0]:.2e}")
             self._after_step()
             t_prev = time.perf_counter()  # validation and saving are not the next step's time
@@ -627,21 +755,26 @@ class _Trainer:
             losses = self.model.loss(batch, output)
         if not torch.isfinite(losses["total"]):
             shown = ", ".join(f"{k} {float(v.detach()):.4g}" for k, v in losses.items())
-            raise UvilarError(f"non-finite loss in step {self.step + 1} ({shown}); training stopped and the step "
-                              f"was not saved ({self._held()}): lower train.lr or keep train.grad_clip_norm > 0, "
-                              "and rerun with --restart")
+            raise UvilarError(
+                f"non-finite loss in step {self.step + 1} ({shown}); training stopped and the step "
+                f"was not saved ({self._held()}): lower train.lr or keep train.grad_clip_norm > 0, "
+                "and rerun with --restart"
+            )
         opt.zero_grad(set_to_none=True)
         scaler.scale(losses["total"]).backward()  # type: ignore[no-untyped-call]
         if cfg.grad_clip_norm > 0 or not use_amp:
             if cfg.grad_clip_norm > 0:
                 scaler.unscale_(opt)
-            norm = torch.nn.utils.clip_grad_norm_(self.params, cfg.grad_clip_norm if cfg.grad_clip_norm > 0
-                                                  else math.inf)
+            norm = torch.nn.utils.clip_grad_norm_(
+                self.params, cfg.grad_clip_norm if cfg.grad_clip_norm > 0 else math.inf
+            )
             # under AMP the scaler skips a step with inf/NaN gradients (and lowers its scale)
             if not use_amp and not bool(torch.isfinite(norm)):
-                raise UvilarError(f"non-finite gradients in step {self.step + 1} (norm {float(norm)}); training "
-                                  f"stopped before the update ({self._held()}): lower train.lr or keep "
-                                  "train.grad_clip_norm > 0, and rerun with --restart")
+                raise UvilarError(
+                    f"non-finite gradients in step {self.step + 1} (norm {float(norm)}); training "
+                    f"stopped before the update ({self._held()}): lower train.lr or keep "
+                    "train.grad_clip_norm > 0, and rerun with --restart"
+                )
         lr = float(opt.param_groups[0]["lr"])
         with sigint_deferred():  # the update and its counters happen whole, or not at all
             scaler.step(opt)
@@ -670,8 +803,15 @@ class _Trainer:
         if self.val_set is not None and self.cfg.val_per_epoch:
             val = self.val_at[1] if self.val_at is not None and self.val_at[0] == self.step else self._validate()
         self.epoch, self.batch_in_epoch = self.epoch + 1, 0
-        self.runlog.epoch(self.epoch, self.step, float(self.sched.get_last_lr()[0]), seconds, train_means, val,
-                          png=self.out / "metrics.png")
+        self.runlog.epoch(
+            self.epoch,
+            self.step,
+            float(self.sched.get_last_lr()[0]),
+            seconds,
+            train_means,
+            val,
+            png=self.out / "metrics.png",
+        )
         self._save((self.ckpt_dir / f"epoch_{self.epoch:03d}.pt", {}))
 
     # --- validation and checkpoints --------------------------------------------------------------
@@ -691,12 +831,23 @@ class _Trainer:
 
     def _payload(self) -> dict[str, Any]:
         """A checkpoint's content, but for the random state (see :meth:`_save`)."""
-        return {"model_name": self.run.model_name, "model_config": self.model.config.to_dict(),
-                "train_config": self.cfg.to_dict(), "data_config": self.run.data.to_dict(),
-                "state_dict": self.model.state_dict(), "optimizer": self.opt.state_dict(),
-                "scheduler": self.sched.state_dict(), "scaler": self.scaler.state_dict(), "epoch": self.epoch,
-                "step": self.step, "batch_in_epoch": self.batch_in_epoch, "best": self.best,
-                "class_names": self.classes, "init_from": self.init_path, "init_report": self.init_report}
+        return {
+            "model_name": self.run.model_name,
+            "model_config": self.model.config.to_dict(),
+            "train_config": self.cfg.to_dict(),
+            "data_config": self.run.data.to_dict(),
+            "state_dict": self.model.state_dict(),
+            "optimizer": self.opt.state_dict(),
+            "scheduler": self.sched.state_dict(),
+            "scaler": self.scaler.state_dict(),
+            "epoch": self.epoch,
+            "step": self.step,
+            "batch_in_epoch": self.batch_in_epoch,
+            "best": self.best,
+            "class_names": self.classes,
+            "init_from": self.init_path,
+            "init_report": self.init_report,
+        }
 
     def _save(self, *targets: tuple[Path, dict[str, Any]], collective: bool = True) -> None:
         """Write the state to each (path, extra keys) of ``targets`` (rank 0; never a non-finite state)."""
@@ -704,9 +855,11 @@ class _Trainer:
         if self.info.main:
             bad = non_finite_tensors(self.model.state_dict())
             if bad:  # never a checkpoint of a NaN state (a resume or an inference from it would be NaN)
-                raise UvilarError(f"the model state became non-finite at step {self.step} (NaN or inf in {len(bad)} "
-                                  f"tensors, e.g. {', '.join(bad[:3])}); nothing was saved ({self._held()}): lower "
-                                  "train.lr or keep train.grad_clip_norm > 0, and rerun with --restart")
+                raise UvilarError(
+                    f"the model state became non-finite at step {self.step} (NaN or inf in {len(bad)} "
+                    f"tensors, e.g. {', '.join(bad[:3])}); nothing was saved ({self._held()}): lower "
+                    "train.lr or keep train.grad_clip_norm > 0, and rerun with --restart"
+                )
             if any(path == self.last for path, _ in targets):
                 self.saved_step = self.step
             base = self._payload()
@@ -721,5 +874,8 @@ class _Trainer:
         self._save(*targets, collective=collective)
 
     def _held(self) -> str:
-        return f"{self.last} holds step {self.saved_step}" if self.saved_step is not None else \
-            "no checkpoint was written yet"
+        return (
+            f"{self.last} holds step {self.saved_step}"
+            if self.saved_step is not None
+            else "no checkpoint was written yet"
+        )

@@ -54,8 +54,16 @@ def _arrow(ax: Any, pose: NDArray[np.float64], size_px: int, res_m: float, colou
     length = 0.06 * size_px
     # heading: +x_vehicle points to −row, +y_vehicle to −column
     dj, di = -np.sin(pose[2]) * length, -np.cos(pose[2]) * length
-    ax.arrow(float(j), float(i), float(dj), float(di), color=colour, width=0.004 * size_px, label=label,
-             length_includes_head=True)
+    ax.arrow(
+        float(j),
+        float(i),
+        float(dj),
+        float(di),
+        color=colour,
+        width=0.004 * size_px,
+        label=label,
+        length_includes_head=True,
+    )
 
 
 def map_rgb(crop: NDArray[np.float32]) -> NDArray[np.float64]:
@@ -69,8 +77,13 @@ def map_rgb(crop: NDArray[np.float32]) -> NDArray[np.float64]:
 
 
 def plot_frame(
-    path: str | Path, map_crop: NDArray[np.float32], map_resolution_m: float, gt_in_crop: NDArray[np.float64],
-    pred_in_crop: NDArray[np.float64], title: str = "", uncertainty_field: NDArray[np.float32] | None = None,
+    path: str | Path,
+    map_crop: NDArray[np.float32],
+    map_resolution_m: float,
+    gt_in_crop: NDArray[np.float64],
+    pred_in_crop: NDArray[np.float64],
+    title: str = "",
+    uncertainty_field: NDArray[np.float32] | None = None,
     assoc: list[tuple[NDArray[np.float32], NDArray[np.float64]]] | None = None,
     hists: dict[str, NDArray[np.float32]] | None = None,
 ) -> None:
@@ -153,10 +166,16 @@ class FrameFigures:
             if len(self.frames) >= self.count:
                 return
             ex = {k: v[i].detach().float().cpu().numpy() for k, v in pred.extras.items()}
-            self.frames.append({"id": batch["frame_id"][i], "map": batch["map"][i].float().cpu().numpy(),
-                                "res": float(batch["map_resolution_m"][i]),
-                                "gt": batch["gt_pose_in_crop"][i].double().cpu().numpy(),
-                                "pred": pred.pose_in_crop[i].double().cpu().numpy(), "ex": ex})
+            self.frames.append(
+                {
+                    "id": batch["frame_id"][i],
+                    "map": batch["map"][i].float().cpu().numpy(),
+                    "res": float(batch["map_resolution_m"][i]),
+                    "gt": batch["gt_pose_in_crop"][i].double().cpu().numpy(),
+                    "pred": pred.pose_in_crop[i].double().cpu().numpy(),
+                    "ex": ex,
+                }
+            )
 
     def write(self, root: Path) -> None:
         import torch
@@ -168,11 +187,21 @@ class FrameFigures:
             ex = f["ex"]
             assoc = None
             if "assoc_maps" in ex:  # each visual cell's true position: its crop point moved by the GT pose
-                true_xy = se2_apply(torch.from_numpy(f["gt"]).float().view(1, 3),
-                                    torch.from_numpy(ex["assoc_points"]).float()).numpy()
+                true_xy = se2_apply(
+                    torch.from_numpy(f["gt"]).float().view(1, 3), torch.from_numpy(ex["assoc_points"]).float()
+                ).numpy()
                 assoc = list(zip(ex["assoc_maps"], true_xy.astype(np.float64), strict=True))
             unc = ex["uncertainty_field"][0] if "uncertainty_field" in ex else None
             hists = {k: ex[k] for k in ("hist_x", "hist_y", "hist_yaw") if k in ex}
             name = figure_file_name(str(f["id"]), used)  # frame ids hold '/': one file per frame all the same
-            plot_frame(root / "figures" / f"{name}.png", f["map"], f["res"], f["gt"], f["pred"],
-                       title=str(f["id"]), uncertainty_field=unc, assoc=assoc, hists=hists)
+            plot_frame(
+                root / "figures" / f"{name}.png",
+                f["map"],
+                f["res"],
+                f["gt"],
+                f["pred"],
+                title=str(f["id"]),
+                uncertainty_field=unc,
+                assoc=assoc,
+                hists=hists,
+            )

@@ -9,9 +9,13 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-_EXPORTS = {"Grid": "uvilar.maps.grid", "crop_pixel_to_vehicle": "uvilar.maps.grid",
-            "vehicle_to_crop_pixel": "uvilar.maps.grid", "TileStore": "uvilar.maps.store",
-            "open_store": "uvilar.maps.store"}
+_EXPORTS = {
+    "Grid": "uvilar.maps.grid",
+    "crop_pixel_to_vehicle": "uvilar.maps.grid",
+    "vehicle_to_crop_pixel": "uvilar.maps.grid",
+    "TileStore": "uvilar.maps.store",
+    "open_store": "uvilar.maps.store",
+}
 
 __all__ = ["Grid", "TileStore", "crop_pixel_to_vehicle", "open_store", "vehicle_to_crop_pixel"]
 

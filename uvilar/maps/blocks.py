@@ -40,7 +40,6 @@ class BlockTask:
     block_px: int
 
 
-
 def rasterize_block(task: BlockTask) -> dict[str, Any]:
     """Render one block from its spill file and write it as one shard of every pyramid level
     (area-averaged 2×, 4×, 8× from the plane in memory: no second pass). Returns its stats,

@@ -79,8 +79,10 @@ from uvilar.system import usable_cpus
 # 79 km × 79 km at 0.25 m/px; empty blocks cost nothing, but every block may get a spill file
 MAX_GRID_PIXELS = 100 * 10**9
 SPILL_DISK_SHARE = 0.9  # of the free space where the build folder is
-WORKER_DIED = ("a map-build worker process died (killed, or out of memory); rerun the same command to resume "
-               "from the finished blocks (with fewer --workers if memory is short)")
+WORKER_DIED = (
+    "a map-build worker process died (killed, or out of memory); rerun the same command to resume "
+    "from the finished blocks (with fewer --workers if memory is short)"
+)
 MIN_MAP_PX = 16  # the coarsest --resolution still puts this many pixels across the map
 
 
@@ -118,16 +120,19 @@ def _distributed() -> ModuleType:
     return require("distributed", "dask", "--scheduler (map builds on a Dask cluster)")
 
 
-def _run_tasks(tasks: list[BlockTask], pool: ProcessPoolExecutor | None, scheduler: str | None,
-               bar: tqdm[Any]) -> Iterator[dict[str, Any]]:
+def _run_tasks(
+    tasks: list[BlockTask], pool: ProcessPoolExecutor | None, scheduler: str | None, bar: tqdm[Any]
+) -> Iterator[dict[str, Any]]:
     if scheduler:
         distributed = _distributed()
         Client, as_completed = distributed.Client, distributed.as_completed
         try:
             client = Client(scheduler, timeout="10s", set_as_default=False)
         except OSError as e:
-            raise UvilarError(f"cannot connect to Dask scheduler {scheduler}: {e}; "
-                              "start one with `dask scheduler` or check the address") from None
+            raise UvilarError(
+                f"cannot connect to Dask scheduler {scheduler}: {e}; "
+                "start one with `dask scheduler` or check the address"
+            ) from None
         try:
             futures = client.map(rasterize_block, tasks, pure=False)
             for fut in as_completed(futures, loop=client.loop):
@@ -149,9 +154,17 @@ def _run_tasks(tasks: list[BlockTask], pool: ProcessPoolExecutor | None, schedul
             yield stats
 
 
-def _spill(source: FeatureSource, spill_dir: Path, resolution_m: float, block_px: int,
-           clip_box: tuple[float, float, float, float] | None, quiet: bool, max_pixels: int,
-           pool: ProcessPoolExecutor | None = None, seconds: dict[str, float] | None = None) -> dict[str, Any]:
+def _spill(
+    source: FeatureSource,
+    spill_dir: Path,
+    resolution_m: float,
+    block_px: int,
+    clip_box: tuple[float, float, float, float] | None,
+    quiet: bool,
+    max_pixels: int,
+    pool: ProcessPoolExecutor | None = None,
+    seconds: dict[str, float] | None = None,
+) -> dict[str, Any]:
     """Stream the source into per-block spill files; returns the spill's summary.
 
     A source with ``raw_batches()`` (:class:`~uvilar.maps.osm.OsmSource`) hands over unprojected
@@ -164,8 +177,9 @@ def _spill(source: FeatureSource, spill_dir: Path, resolution_m: float, block_px
     seconds = {} if seconds is None else seconds
     # the spill may fill the disk up to a margin: a build never leaves the disk full
     max_bytes = int(shutil.disk_usage(spill_dir).free * SPILL_DISK_SHARE)
-    spiller = Spiller(spill_dir, resolution_m, block_px, clip_box,
-                      max_blocks=max(1, max_pixels // block_px**2), max_bytes=max_bytes)
+    spiller = Spiller(
+        spill_dir, resolution_m, block_px, clip_box, max_blocks=max(1, max_pixels // block_px**2), max_bytes=max_bytes
+    )
     raw_batches = getattr(source, "raw_batches", None)
     with tqdm(desc="read features", unit=" feat", disable=quiet, dynamic_ncols=True) as bar:
         if raw_batches is None:
@@ -179,16 +193,20 @@ def _spill(source: FeatureSource, spill_dir: Path, resolution_m: float, block_px
             _spill_raw(raw_batches(batch_features=SPILL_BATCH), spiller, pool, bar, seconds)
     if not spiller.blocks:
         names = ", ".join(c.name for c in source.classes)
-        raise UvilarError(f"no map features of any class ({names}) in {source.describe().get('path')}"
-                          f"{' inside the map box' if clip_box else ''}; check the input, --bbox or "
-                          "the taxonomy")
+        raise UvilarError(
+            f"no map features of any class ({names}) in {source.describe().get('path')}"
+            f"{' inside the map box' if clip_box else ''}; check the input, --bbox or "
+            "the taxonomy"
+        )
     rows = [r for r, _ in spiller.blocks]
     cols = [c for _, c in spiller.blocks]
     summary = {
         "spill_format": SPILL_FORMAT,
         "blocks": sorted(spiller.blocks),
-        "row0": min(rows), "col0": min(cols),
-        "rows": max(rows) - min(rows) + 1, "cols": max(cols) - min(cols) + 1,
+        "row0": min(rows),
+        "col0": min(cols),
+        "rows": max(rows) - min(rows) + 1,
+        "cols": max(cols) - min(cols) + 1,
         "features": spiller.num_features,
         "features_per_class": {str(k): v for k, v in sorted(spiller.per_class.items())},
     }
@@ -196,8 +214,13 @@ def _spill(source: FeatureSource, spill_dir: Path, resolution_m: float, block_px
     return summary
 
 
-def _spill_raw(batches: Iterator[Any], spiller: Spiller, pool: ProcessPoolExecutor | None, bar: tqdm[Any],
-               seconds: dict[str, float]) -> None:
+def _spill_raw(
+    batches: Iterator[Any],
+    spiller: Spiller,
+    pool: ProcessPoolExecutor | None,
+    bar: tqdm[Any],
+    seconds: dict[str, float],
+) -> None:
     """Spill raw batches, projected and cut here or by ``pool`` (a few batches in flight)."""
     pending: deque[Future[tuple[SpilledBatch, float]]] = deque()
     in_flight = 2 * getattr(pool, "_max_workers", 1) + 1
@@ -287,8 +310,9 @@ def build_store(
         reused = reusable_store(out, key, force, inputs)  # a build that held the lock until now made it
         if reused is not None:
             return BuildResult(out, True, time.perf_counter() - t_start, reused)
-        job = _BuildJob(source, out, partial, owner, key, key_desc, resolution_m, clip_box_m, max_pixels,
-                        scheduler, quiet, t_start)
+        job = _BuildJob(
+            source, out, partial, owner, key, key_desc, resolution_m, clip_box_m, max_pixels, scheduler, quiet, t_start
+        )
         try:
             state = json.loads(job.state_file.read_text())
         except (OSError, ValueError):
@@ -314,7 +338,8 @@ def check_resolution_fits(box_m: tuple[float, float, float, float], resolution_m
         raise UvilarError(
             f"--resolution {resolution_m:g} m/px is too coarse for the map's {(x1 - x0) / 1e3:.3g} km × "
             f"{(y1 - y0) / 1e3:.3g} km: it would be {side_m / resolution_m:.3g} px across; give at most "
-            f"{side_m / MIN_MAP_PX:.3g} m/px (the map must be at least {MIN_MAP_PX} px across)")
+            f"{side_m / MIN_MAP_PX:.3g} m/px (the map must be at least {MIN_MAP_PX} px across)"
+        )
 
 
 def check_grid_size(box_m: tuple[float, float, float, float], resolution_m: float, max_pixels: int) -> None:
@@ -327,15 +352,18 @@ def check_grid_size(box_m: tuple[float, float, float, float], resolution_m: floa
             f"the map grid would be {width:,} × {height:,} px ({height * width / 1e9:.3g} gigapixels) for "
             f"{(x1 - x0) / 1e3:.3g} km × {(y1 - y0) / 1e3:.3g} km at --resolution {resolution_m:g} m/px, more "
             f"than --max-pixels {max_pixels:,}; choose a coarser --resolution or a smaller --bbox, or raise "
-            "--max-pixels")
+            "--max-pixels"
+        )
 
 
 def _block_span(box_m: tuple[float, float, float, float], resolution_m: float) -> tuple[int, int]:
     """(rows, cols) of blocks a box touches."""
     block_m = SHARD_PX * resolution_m
     x0, y0, x1, y1 = box_m
-    return (math.floor(y1 / block_m) - math.floor(y0 / block_m) + 1,
-            math.floor(x1 / block_m) - math.floor(x0 / block_m) + 1)
+    return (
+        math.floor(y1 / block_m) - math.floor(y0 / block_m) + 1,
+        math.floor(x1 / block_m) - math.floor(x0 / block_m) + 1,
+    )
 
 
 def _blocks_in(clip_box_m: tuple[float, float, float, float] | None, resolution_m: float) -> int | None:
@@ -360,8 +388,11 @@ class _Workers:
                 pool.submit(warm_up)
 
     def _start(self, n: int) -> ProcessPoolExecutor:
-        self._pool = self._stack.enter_context(ProcessPoolExecutor(
-            n, mp_context=get_context("spawn"), initializer=die_with_parent, initargs=(os.getpid(),)))
+        self._pool = self._stack.enter_context(
+            ProcessPoolExecutor(
+                n, mp_context=get_context("spawn"), initializer=die_with_parent, initargs=(os.getpid(),)
+            )
+        )
         return self._pool
 
     def pool(self, num_tasks: int | None) -> ProcessPoolExecutor | None:
@@ -428,8 +459,17 @@ def _spilled(job: _BuildJob, workers: _Workers) -> dict[str, Any]:
         if job.done_dir.exists():
             shutil.rmtree(job.done_dir)
         pool = None if job.scheduler else workers.pool(workers.max_blocks)
-        summary = _spill(job.source, job.spill_dir, job.resolution_m, SHARD_PX, job.clip_box_m, job.quiet,
-                         job.max_pixels, pool, job.seconds)
+        summary = _spill(
+            job.source,
+            job.spill_dir,
+            job.resolution_m,
+            SHARD_PX,
+            job.clip_box_m,
+            job.quiet,
+            job.max_pixels,
+            pool,
+            job.seconds,
+        )
     job.done_dir.mkdir(exist_ok=True)
     return summary
 
@@ -437,13 +477,28 @@ def _spilled(job: _BuildJob, workers: _Workers) -> dict[str, Any]:
 def _open_partial_store(job: _BuildJob, summary: dict[str, Any]) -> StoreMetadata:
     """The store's (incomplete) metadata; the arrays and metadata are created on the first run."""
     block_m = SHARD_PX * job.resolution_m
-    grid = Grid(summary["col0"] * block_m, -summary["row0"] * block_m, job.resolution_m,
-                summary["cols"] * SHARD_PX, summary["rows"] * SHARD_PX)
+    grid = Grid(
+        summary["col0"] * block_m,
+        -summary["row0"] * block_m,
+        job.resolution_m,
+        summary["cols"] * SHARD_PX,
+        summary["rows"] * SHARD_PX,
+    )
     meta = StoreMetadata(
-        crs=job.source.crs, grid=grid, classes=job.source.classes, source=job.source.describe(),
-        builder_version=__version__, build_time="", options={
-            "build_key": job.key, "resolution_m": job.resolution_m, "block_px": SHARD_PX,
-            "clip_box_m": job.clip_box_m, "key": job.key_desc})
+        crs=job.source.crs,
+        grid=grid,
+        classes=job.source.classes,
+        source=job.source.describe(),
+        builder_version=__version__,
+        build_time="",
+        options={
+            "build_key": job.key,
+            "resolution_m": job.resolution_m,
+            "block_px": SHARD_PX,
+            "clip_box_m": job.clip_box_m,
+            "key": job.key_desc,
+        },
+    )
     if not (job.partial / ARRAY_NAME).exists():
         group = zarr.open_group(str(job.partial), mode="a")
         create_level_arrays(group, len(job.source.classes), grid)
@@ -461,10 +516,25 @@ def _rasterize(job: _BuildJob, summary: dict[str, Any], workers: _Workers) -> li
         if done_file.exists():
             done_stats.append(json.loads(done_file.read_text()))
             continue
-        tasks.append(BlockTask(str(job.partial), str(job.spill_dir / block_name(row, col)), str(done_file),
-                               r, c, len(job.source.classes), SHARD_PX))
-    with tqdm(total=len(summary["blocks"]), initial=len(done_stats), desc="rasterize",
-              unit=" block", disable=job.quiet, dynamic_ncols=True) as bar:
+        tasks.append(
+            BlockTask(
+                str(job.partial),
+                str(job.spill_dir / block_name(row, col)),
+                str(done_file),
+                r,
+                c,
+                len(job.source.classes),
+                SHARD_PX,
+            )
+        )
+    with tqdm(
+        total=len(summary["blocks"]),
+        initial=len(done_stats),
+        desc="rasterize",
+        unit=" block",
+        disable=job.quiet,
+        dynamic_ncols=True,
+    ) as bar:
         pool = None if job.scheduler else workers.pool(len(tasks))
         done_stats.extend(_run_tasks(tasks, pool, job.scheduler, bar))
     return done_stats
@@ -472,8 +542,7 @@ def _rasterize(job: _BuildJob, summary: dict[str, Any], workers: _Workers) -> li
 
 def _finish(job: _BuildJob, meta: StoreMetadata, stats: dict[str, Any]) -> BuildResult:
     """Mark the store complete, drop the build's scratch and swap the store into place."""
-    final = replace(meta, complete=True, stats=stats,
-                    build_time=datetime.now(UTC).isoformat(timespec="seconds"))
+    final = replace(meta, complete=True, stats=stats, build_time=datetime.now(UTC).isoformat(timespec="seconds"))
     shutil.rmtree(job.spill_dir)
     shutil.rmtree(job.done_dir)
     job.state_file.unlink()
@@ -486,8 +555,9 @@ def _finish(job: _BuildJob, meta: StoreMetadata, stats: dict[str, Any]) -> Build
     return BuildResult(job.out, False, time.perf_counter() - job.t_start, final, dict(job.seconds))
 
 
-def _aggregate(done: Iterable[dict[str, Any]], source: FeatureSource, resolution_m: float,
-               summary: dict[str, Any]) -> dict[str, Any]:
+def _aggregate(
+    done: Iterable[dict[str, Any]], source: FeatureSource, resolution_m: float, summary: dict[str, Any]
+) -> dict[str, Any]:
     names = [c.name for c in source.classes]
     pixels = np.zeros(len(names), np.int64)
     coverage = np.zeros(len(names), np.float64)

@@ -40,7 +40,7 @@ def class_colours(classes: Sequence[ClassStyle], where: str = "") -> NDArray[np.
     out = np.zeros((len(classes), 3))
     for k, c in enumerate(classes):
         hex6 = check_color(c.color, f"{prefix}class {c.name!r}").lstrip("#")
-        out[k] = [int(hex6[i:i + 2], 16) for i in (0, 2, 4)]
+        out[k] = [int(hex6[i : i + 2], 16) for i in (0, 2, 4)]
     return out
 
 
@@ -49,9 +49,17 @@ def layer_order(classes: Sequence[ClassStyle]) -> list[int]:
     return sorted(range(len(classes)), key=lambda i: (KIND_ORDER.get(classes[i].kind, 1), i))
 
 
-def blend_classes(coverage: ArrayLike, colours: ArrayLike, background: ArrayLike, *, full: float = 255.0,
-                  opacity: float = 1.0, order: Iterable[int] | None = None, channel_axis: int = 0,
-                  dtype: DTypeLike = np.float32) -> NDArray[np.floating[Any]]:
+def blend_classes(
+    coverage: ArrayLike,
+    colours: ArrayLike,
+    background: ArrayLike,
+    *,
+    full: float = 255.0,
+    opacity: float = 1.0,
+    order: Iterable[int] | None = None,
+    channel_axis: int = 0,
+    dtype: DTypeLike = np.float32,
+) -> NDArray[np.floating[Any]]:
     """Per-class coverage → an RGB picture: each class, in ``order`` (default: class order), laid
     over the picture so far with its coverage ÷ ``full`` × ``opacity`` as the alpha.
 

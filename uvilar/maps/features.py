@@ -105,5 +105,7 @@ class RawFeatures:
             return np.stack([x, y], axis=1)
 
         geoms = shapely.transform(geoms, project)
-        return [Feature(k, geoms[g], w, sid) for g, k, w, sid in zip(
-            self.geometry, self.class_index, self.width_m, self.source_id, strict=True)]
+        return [
+            Feature(k, geoms[g], w, sid)
+            for g, k, w, sid in zip(self.geometry, self.class_index, self.width_m, self.source_id, strict=True)
+        ]

@@ -43,9 +43,7 @@ class Grid:
             raise ValueError(f"grid size must be positive, got {self.width_px}×{self.height_px}")
 
     @classmethod
-    def covering(
-        cls, min_x_m: float, min_y_m: float, max_x_m: float, max_y_m: float, resolution_m: float
-    ) -> Grid:
+    def covering(cls, min_x_m: float, min_y_m: float, max_x_m: float, max_y_m: float, resolution_m: float) -> Grid:
         """The smallest grid aligned to multiples of ``resolution_m`` that covers the box."""
         x0 = np.floor(min_x_m / resolution_m) * resolution_m
         y1 = np.ceil(max_y_m / resolution_m) * resolution_m

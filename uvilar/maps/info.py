@@ -26,7 +26,8 @@ def store_info(store: TileStore) -> dict[str, Any]:
         raise UvilarError(
             f"tile store {store.path} is missing {len(missing)} shard file(s) that its metadata lists as "
             f"written (e.g. {missing[0]}); rebuild it with `uvilar maps build --force` (or restore the "
-            "files from a good copy)")
+            "files from a good copy)"
+        )
     m = store.metadata
     g = m.grid
     min_x, min_y, max_x, max_y = g.bounds_m
@@ -43,13 +44,22 @@ def store_info(store: TileStore) -> dict[str, Any]:
         "area_km2": grid_area / 1e6,
         "rows": m.rows,
         "levels": [
-            {"factor": lv.factor, "array": lv.array, "resolution_m": lv.grid.resolution_m,
-             "size_px": [lv.grid.width_px, lv.grid.height_px], "reader": store.reader(lv.factor)}
+            {
+                "factor": lv.factor,
+                "array": lv.array,
+                "resolution_m": lv.grid.resolution_m,
+                "size_px": [lv.grid.width_px, lv.grid.height_px],
+                "reader": store.reader(lv.factor),
+            }
             for lv in (store.levels[f] for f in store.level_factors)
         ],
         "classes": [
-            {"name": c.name, "kind": c.kind,
-             "area_m2": area.get(c.name), "share": (area.get(c.name, 0.0) / grid_area) if grid_area else 0.0}
+            {
+                "name": c.name,
+                "kind": c.kind,
+                "area_m2": area.get(c.name),
+                "share": (area.get(c.name, 0.0) / grid_area) if grid_area else 0.0,
+            }
             for c in m.classes
         ],
         "source": m.source,
@@ -77,9 +87,11 @@ def format_info(info: dict[str, Any]) -> str:
         f"crs          {info['crs']}",
         f"grid         {info['size_px'][0]} × {info['size_px'][1]} px at {info['resolution_m']} m/px, "
         f"rows {info['rows'].replace('_', ' ')}",
-        "levels       " + "; ".join(
+        "levels       "
+        + "; ".join(
             f"{lv['resolution_m']:g} m/px ({lv['factor']}×, {lv['array']}, {lv['reader']} reader)"
-            for lv in info["levels"]),
+            for lv in info["levels"]
+        ),
         f"extent (m)   x {e['min_x']:.2f} … {e['max_x']:.2f}, y {e['min_y']:.2f} … {e['max_y']:.2f} "
         f"({info['area_km2']:.2f} km²)",
         f"on disk      {_size(info['disk_bytes'], info['files'])}; "
@@ -88,8 +100,10 @@ def format_info(info: dict[str, Any]) -> str:
     ]
     for c in info["classes"]:
         a = c["area_m2"]
-        lines.append(f"             {c['name']:<20} {c['kind']:<7} {a if a is not None else float('nan'):>12.1f}"
-                     f"   {100 * c['share']:6.3f} %")
+        lines.append(
+            f"             {c['name']:<20} {c['kind']:<7} {a if a is not None else float('nan'):>12.1f}"
+            f"   {100 * c['share']:6.3f} %"
+        )
     if src.get("attribution"):
         lines.append(f"attribution  {src['attribution']}")
     return "\n".join(lines)

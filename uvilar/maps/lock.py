@@ -43,13 +43,23 @@ class Owner:
     @classmethod
     def me(cls) -> Owner:
         now = time.time()
-        return cls(os.getpid(), socket.gethostname(), datetime.fromtimestamp(now, UTC).isoformat(timespec="seconds"),
-                   now, " ".join(["uvilar", *sys.argv[1:]]) if sys.argv else "uvilar")
+        return cls(
+            os.getpid(),
+            socket.gethostname(),
+            datetime.fromtimestamp(now, UTC).isoformat(timespec="seconds"),
+            now,
+            " ".join(["uvilar", *sys.argv[1:]]) if sys.argv else "uvilar",
+        )
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Owner:
-        return cls(int(d["pid"]), str(d["host"]), str(d.get("started", "")), float(d.get("started_unix", 0.0)),
-                   str(d.get("command", "")))
+        return cls(
+            int(d["pid"]),
+            str(d["host"]),
+            str(d.get("started", "")),
+            float(d.get("started_unix", 0.0)),
+            str(d.get("command", "")),
+        )
 
     def describe(self) -> str:
         return f"pid {self.pid} on {self.host}, started {self.started}"
@@ -64,8 +74,9 @@ def _process_start_unix(pid: int) -> float | None:
     try:
         fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
         ticks = int(fields[19])  # starttime: clock ticks since boot (field 22 of stat)
-        boot = next(float(line.split()[1]) for line in Path("/proc/stat").read_text().splitlines()
-                    if line.startswith("btime "))
+        boot = next(
+            float(line.split()[1]) for line in Path("/proc/stat").read_text().splitlines() if line.startswith("btime ")
+        )
         return boot + ticks / os.sysconf("SC_CLK_TCK")
     except (OSError, ValueError, IndexError, StopIteration):
         return None
@@ -151,16 +162,20 @@ def acquire(folder: Path, what: str, warn: Any = None) -> Owner:
             time.sleep(0.2)
             owner = read_owner(lock_file)
             if owner is None and lock_file.exists():
-                raise LockedError(f"{what} is locked by {lock_file}, which cannot be read; if no build of it "
-                                  f"is running, delete {lock_file} and rerun")
+                raise LockedError(
+                    f"{what} is locked by {lock_file}, which cannot be read; if no build of it "
+                    f"is running, delete {lock_file} and rerun"
+                )
             if owner is None:
                 continue
         if owner.pid == me.pid and owner.host == me.host:
             raise LockedError(f"{what} is already being built by this process; build each --out once at a time")
         reason = stale_reason(owner)
         if reason is None:
-            raise LockedError(f"another build of {what} is running ({owner.describe()}); wait for it to "
-                              f"finish, or stop it and rerun (its lock: {lock_file})")
+            raise LockedError(
+                f"another build of {what} is running ({owner.describe()}); wait for it to "
+                f"finish, or stop it and rerun (its lock: {lock_file})"
+            )
         moved = folder / f"{LOCK_NAME}.stale-{me.pid}"
         try:
             os.rename(lock_file, moved)

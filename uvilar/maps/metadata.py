@@ -57,8 +57,10 @@ class StoreMetadata:
             "rows": self.rows,
             "pixel_centre_offset": 0.5,
             "classes": [c.to_dict() for c in self.classes],
-            "levels": [{"factor": f, "array": level_array_name(f), "resolution_m": self.grid.resolution_m * f}
-                       for f in self.levels],
+            "levels": [
+                {"factor": f, "array": level_array_name(f), "resolution_m": self.grid.resolution_m * f}
+                for f in self.levels
+            ],
             "source": self.source,
             "builder_version": self.builder_version,
             "build_time": self.build_time,
@@ -96,12 +98,16 @@ class Level:
 
 
 def level_grid(grid: Grid, factor: int) -> Grid:
-    return Grid(grid.origin_x_m, grid.origin_y_m, grid.resolution_m * factor,
-                -(-grid.width_px // factor), -(-grid.height_px // factor))
+    return Grid(
+        grid.origin_x_m,
+        grid.origin_y_m,
+        grid.resolution_m * factor,
+        -(-grid.width_px // factor),
+        -(-grid.height_px // factor),
+    )
 
 
-def create_level_arrays(group: zarr.Group, num_classes: int, grid: Grid,
-                        factors: tuple[int, ...] = V2_LEVELS) -> None:
+def create_level_arrays(group: zarr.Group, num_classes: int, grid: Grid, factors: tuple[int, ...] = V2_LEVELS) -> None:
     """Create the (empty) arrays of a new store: sharded levels and the plain 8× overview.
 
     Shards of every level cover the same world square (one build block), so a block
@@ -144,11 +150,15 @@ def require_url_support(url: str) -> None:
     try:
         fsspec.get_filesystem_class(protocol)
     except ImportError as e:  # fsspec knows the protocol and names its package, e.g. gcsfs for gs://
-        raise UvilarError(f"{protocol}:// tile stores need a filesystem package that is not installed "
-                          f"(fsspec: {e}); install that package") from None
+        raise UvilarError(
+            f"{protocol}:// tile stores need a filesystem package that is not installed "
+            f"(fsspec: {e}); install that package"
+        ) from None
     except ValueError:
-        raise UvilarError(f"{url}: fsspec knows no protocol {protocol!r}; give a local path or a URL "
-                          "such as s3://bucket/store.zarr or file:///abs/path/store.zarr") from None
+        raise UvilarError(
+            f"{url}: fsspec knows no protocol {protocol!r}; give a local path or a URL "
+            "such as s3://bucket/store.zarr or file:///abs/path/store.zarr"
+        ) from None
 
 
 # URL schemes a remote store may use once remote stores are allowed (UVILAR_REMOTE_SCHEMES, a
@@ -173,13 +183,17 @@ def check_remote_allowed(url: str, allow_remote: bool = False) -> None:
     scheme = url.split("://", 1)[0].lower()
     shown = short(url, 120)
     if not (allow_remote or os.environ.get(ALLOW_REMOTE_ENV) == "1"):
-        raise UvilarError(f"tile store {shown} is a URL ({scheme}://): remote stores are opened only when "
-                          f"allowed; set {ALLOW_REMOTE_ENV}=1 (or pass allow_remote=True), or give a local path")
+        raise UvilarError(
+            f"tile store {shown} is a URL ({scheme}://): remote stores are opened only when "
+            f"allowed; set {ALLOW_REMOTE_ENV}=1 (or pass allow_remote=True), or give a local path"
+        )
     schemes = remote_schemes()
     if scheme not in schemes:
-        raise UvilarError(f"tile store {shown}: the URL scheme {scheme}:// is not one remote stores may use "
-                          f"({', '.join(schemes) or 'none'}); list it in {REMOTE_SCHEMES_ENV} (e.g. "
-                          f"{REMOTE_SCHEMES_ENV}={','.join((*schemes, scheme))}) or give a local path")
+        raise UvilarError(
+            f"tile store {shown}: the URL scheme {scheme}:// is not one remote stores may use "
+            f"({', '.join(schemes) or 'none'}); list it in {REMOTE_SCHEMES_ENV} (e.g. "
+            f"{REMOTE_SCHEMES_ENV}={','.join((*schemes, scheme))}) or give a local path"
+        )
 
 
 def read_metadata(path: str | Path, *, allow_remote: bool = False) -> StoreMetadata:
@@ -199,22 +213,23 @@ def read_metadata(path: str | Path, *, allow_remote: bool = False) -> StoreMetad
         assert isinstance(p, Path)
         meta_file = p / "zarr.json"
         if not meta_file.is_file():
-            raise UvilarError(
-                f"{p} is not a uvilar tile store (no zarr.json); build one with `uvilar maps build`"
-            )
+            raise UvilarError(f"{p} is not a uvilar tile store (no zarr.json); build one with `uvilar maps build`")
         try:
             # only a regular file of a bounded size is read (a FIFO in a shared store must not hang us)
             text = read_input_bytes(meta_file, "json", "tile-store metadata").decode("utf-8")
             attrs = json.loads(text)["attributes"]["uvilar"]
         except (KeyError, TypeError, ValueError, RecursionError) as e:  # ValueError: bad JSON or not UTF-8
-            raise UvilarError(f"{p} is not a uvilar tile store: its zarr.json has no readable uvilar "
-                              f"metadata ({type(e).__name__}: {e}); rebuild it with `uvilar maps build "
-                              "--force`") from None
+            raise UvilarError(
+                f"{p} is not a uvilar tile store: its zarr.json has no readable uvilar "
+                f"metadata ({type(e).__name__}: {e}); rebuild it with `uvilar maps build "
+                "--force`"
+            ) from None
         except OSError as e:
             raise UvilarError(f"cannot read {meta_file}: {e.strerror}; check the store's permissions") from None
         if not isinstance(attrs, dict):
-            raise UvilarError(f"{p} is a zarr group but not a uvilar tile store; rebuild it with "
-                              "`uvilar maps build --force`")
+            raise UvilarError(
+                f"{p} is a zarr group but not a uvilar tile store; rebuild it with `uvilar maps build --force`"
+            )
     version = attrs.get("format_version")
     if version not in READABLE_VERSIONS:
         raise UvilarError(
@@ -224,12 +239,12 @@ def read_metadata(path: str | Path, *, allow_remote: bool = False) -> StoreMetad
     try:
         meta = StoreMetadata.from_dict(attrs)
     except (KeyError, TypeError, ValueError) as e:
-        raise UvilarError(f"{p} has damaged tile-store metadata ({type(e).__name__}: {e}); rebuild it with "
-                          "`uvilar maps build --force`") from None
-    if not meta.complete:
         raise UvilarError(
-            f"{p} is an incomplete tile store (its build did not finish); rerun `uvilar maps build`"
-        )
+            f"{p} has damaged tile-store metadata ({type(e).__name__}: {e}); rebuild it with "
+            "`uvilar maps build --force`"
+        ) from None
+    if not meta.complete:
+        raise UvilarError(f"{p} is an incomplete tile store (its build did not finish); rerun `uvilar maps build`")
     return meta
 
 

@@ -67,8 +67,9 @@ def check_not_input(out: Path, inputs: Iterable[Path], flag: str = "--out") -> N
         real_src = Path(src).resolve()
         if _inside(real_src, real_out):
             what = "is" if real_src == real_out else f"holds {real_src.name}, which is"
-            raise UvilarError(f"{flag} {out} {what} an input of this build; choose another {flag} "
-                              "(a build never replaces its input)")
+            raise UvilarError(
+                f"{flag} {out} {what} an input of this build; choose another {flag} (a build never replaces its input)"
+            )
 
 
 def check_outside_inputs(out: Path, inputs: Iterable[Path], flag: str = "--out") -> None:
@@ -92,18 +93,24 @@ def check_replaceable(out: Path, inputs: Iterable[Path], flag: str = "--out") ->
         return
     if out.is_symlink() or not out.is_dir():
         what = "a symbolic link" if out.is_symlink() else "a file"
-        raise UvilarError(f"{flag} {out} is {what}, not a tile store; --force replaces only stores uvilar "
-                          f"built: choose another {flag}")
+        raise UvilarError(
+            f"{flag} {out} is {what}, not a tile store; --force replaces only stores uvilar "
+            f"built: choose another {flag}"
+        )
     if not any(out.iterdir()):
         return
     if not is_uvilar_store(out):
         sample = ", ".join(sorted(p.name for p in out.iterdir())[:3])
-        raise UvilarError(f"{flag} {out} is a folder that is not a uvilar tile store (it holds {sample}); "
-                          f"--force replaces only stores uvilar built: choose another {flag}")
+        raise UvilarError(
+            f"{flag} {out} is a folder that is not a uvilar tile store (it holds {sample}); "
+            f"--force replaces only stores uvilar built: choose another {flag}"
+        )
     extra = foreign_entries(out)
     if extra:
-        raise UvilarError(f"{flag} {out} is a tile store that also holds {', '.join(extra[:3])}, which no "
-                          f"build wrote; move those out of it or choose another {flag}")
+        raise UvilarError(
+            f"{flag} {out} is a tile store that also holds {', '.join(extra[:3])}, which no "
+            f"build wrote; move those out of it or choose another {flag}"
+        )
 
 
 def reusable_store(out: Path, key: str, force: bool, inputs: list[Path]) -> StoreMetadata | None:
@@ -121,8 +128,7 @@ def reusable_store(out: Path, key: str, force: bool, inputs: list[Path]) -> Stor
     check_replaceable(out, inputs)
     if not force:
         why = "was built from other input or options" if existing else "is an incomplete uvilar store"
-        raise UvilarError(f"{out} already exists and {why}; pass --force to rebuild it or "
-                          "choose another --out")
+        raise UvilarError(f"{out} already exists and {why}; pass --force to rebuild it or choose another --out")
     return None
 
 
@@ -136,11 +142,16 @@ def check_build_folder(partial: Path) -> None:
         raise UvilarError(f"build folder {partial} is a file, not a folder; move it away (or choose another --out)")
     if not partial.is_dir():
         return
-    extra = sorted(p.name for p in partial.iterdir()
-                   if p.name not in _PARTIAL_ENTRIES and not p.name.lstrip(".").startswith(LOCK_NAME + "."))
+    extra = sorted(
+        p.name
+        for p in partial.iterdir()
+        if p.name not in _PARTIAL_ENTRIES and not p.name.lstrip(".").startswith(LOCK_NAME + ".")
+    )
     if extra:
-        raise UvilarError(f"build folder {partial} holds {', '.join(extra[:3])}, which no build wrote; "
-                          "move it away (or choose another --out)")
+        raise UvilarError(
+            f"build folder {partial} holds {', '.join(extra[:3])}, which no build wrote; "
+            "move it away (or choose another --out)"
+        )
 
 
 def clear_build_folder(partial: Path) -> None:
@@ -152,5 +163,3 @@ def clear_build_folder(partial: Path) -> None:
             shutil.rmtree(p)
         else:
             p.unlink()
-
-

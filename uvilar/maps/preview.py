@@ -39,8 +39,7 @@ def composite(coverage_hwc: NDArray[np.uint8], store: TileStore) -> NDArray[np.u
     """Coverage uint8[H, W, C] → RGB uint8[H, W, 3]: areas under lines under points, in the
     store's legend colours over :data:`BACKGROUND` (:func:`uvilar.maps.colours.blend_classes`)."""
     classes = store.metadata.classes
-    img = blend_classes(coverage_hwc, class_colours(classes), BACKGROUND, order=layer_order(classes),
-                        channel_axis=-1)
+    img = blend_classes(coverage_hwc, class_colours(classes), BACKGROUND, order=layer_order(classes), channel_axis=-1)
     return np.clip(img + 0.5, 0, 255).astype(np.uint8)
 
 
@@ -56,8 +55,10 @@ class Window:
 
 def window_around(store: TileStore, x_m: float, y_m: float, size_m: float) -> Window:
     if not (math.isfinite(x_m) and math.isfinite(y_m)):
-        raise UvilarError(f"the window centre ({x_m}, {y_m}) is not a finite point; give --center X,Y in "
-                          "metres or --center-lonlat LON,LAT inside the map")
+        raise UvilarError(
+            f"the window centre ({x_m}, {y_m}) is not a finite point; give --center X,Y in "
+            "metres or --center-lonlat LON,LAT inside the map"
+        )
     if not (math.isfinite(size_m) and size_m > 0):
         raise UvilarError(f"--size must be a finite number of metres > 0, got {size_m}")
     u, v = store.grid.world_to_pixel(x_m, y_m)
@@ -104,22 +105,34 @@ def read_downsampled(store: TileStore, window: Window | None, max_px: int) -> tu
 
 def _area_resize(tile: NDArray[np.uint8], width: int, height: int) -> NDArray[np.uint8]:
     channels = tile.shape[2]
-    parts = [cv2.resize(np.ascontiguousarray(tile[..., i : i + 4]), (width, height),
-                        interpolation=cv2.INTER_AREA).reshape(height, width, -1)
-             for i in range(0, channels, 4)]
+    parts = [
+        cv2.resize(np.ascontiguousarray(tile[..., i : i + 4]), (width, height), interpolation=cv2.INTER_AREA).reshape(
+            height, width, -1
+        )
+        for i in range(0, channels, 4)
+    ]
     return np.concatenate(parts, axis=2)
 
 
-def render_png(store: TileStore, out: str | Path, *, center_m: tuple[float, float] | None = None,
-               size_m: float | None = None, max_px: int = 2000, legend: bool = True) -> Path:
+def render_png(
+    store: TileStore,
+    out: str | Path,
+    *,
+    center_m: tuple[float, float] | None = None,
+    size_m: float | None = None,
+    max_px: int = 2000,
+    legend: bool = True,
+) -> Path:
     """Render the store (or a ``size_m`` window around ``center_m``) to a PNG with a legend."""
     out = Path(out)
     if out.suffix.lower() != ".png":
         raise UvilarError(f"--out {out} must end in .png")
     if not 16 <= max_px <= MAX_RENDER_PX:
-        raise UvilarError(f"--max-px {max_px} is outside 16 … {MAX_RENDER_PX} pixels a side (a bigger picture "
-                          f"needs more than ~{MAX_RENDER_PX**2 * 40 / 1e9:.1f} GB of memory); give --max-px ≤ "
-                          f"{MAX_RENDER_PX}, and a --center/--size window for detail")
+        raise UvilarError(
+            f"--max-px {max_px} is outside 16 … {MAX_RENDER_PX} pixels a side (a bigger picture "
+            f"needs more than ~{MAX_RENDER_PX**2 * 40 / 1e9:.1f} GB of memory); give --max-px ≤ "
+            f"{MAX_RENDER_PX}, and a --center/--size window for detail"
+        )
     if out.is_dir():
         raise UvilarError(f"--out {out} is a folder; give a .png file path")
     check_out_parent(out)
@@ -164,17 +177,28 @@ def preview_figure(store: TileStore, rgb: NDArray[np.uint8], window: Window | No
     ax.set_xlabel("x east (m)")
     ax.set_ylabel("y north (m)")
     src = store.metadata.source
-    ax.set_title(f"{Path(str(src.get('path', store.path))).name} — {store.resolution_m} m/px store, "
-                 f"shown at {m_per_px:.2f} m/px", fontsize=9)
+    ax.set_title(
+        f"{Path(str(src.get('path', store.path))).name} — {store.resolution_m} m/px store, "
+        f"shown at {m_per_px:.2f} m/px",
+        fontsize=9,
+    )
     # an edge on every swatch: white or pale classes stay visible against the white figure
-    handles = [Patch(facecolor=c.color, edgecolor="0.45", linewidth=0.5, label=c.name)
-               for c in store.metadata.classes]
+    handles = [Patch(facecolor=c.color, edgecolor="0.45", linewidth=0.5, label=c.name) for c in store.metadata.classes]
     fig.legend(handles=handles, loc="outside right upper", fontsize=8, frameon=False)
     if src.get("attribution"):
         # inside the map's lower-right corner, as web maps place it: always on the picture
-        ax.annotate(str(src["attribution"]), xy=(1.0, 0.0), xycoords="axes fraction", xytext=(-3, 3),
-                    textcoords="offset points", ha="right", va="bottom", fontsize=7, color="#333333",
-                    bbox={"boxstyle": "square,pad=0.2", "facecolor": "white", "alpha": 0.7, "linewidth": 0})
+        ax.annotate(
+            str(src["attribution"]),
+            xy=(1.0, 0.0),
+            xycoords="axes fraction",
+            xytext=(-3, 3),
+            textcoords="offset points",
+            ha="right",
+            va="bottom",
+            fontsize=7,
+            color="#333333",
+            bbox={"boxstyle": "square,pad=0.2", "facecolor": "white", "alpha": 0.7, "linewidth": 0},
+        )
     # constrained layout places a fixed-aspect (equal-scale) axes exactly only from its second pass
     fig.draw_without_rendering()
     return fig

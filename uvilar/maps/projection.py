@@ -21,8 +21,7 @@ ROUND_TRIP_TOLERANCE_M = 0.01
 
 def local_tmerc(lon0_deg: float, lat0_deg: float) -> str:
     """PROJ string of a transverse Mercator centred at (lon0, lat0), WGS84, metres."""
-    return (f"+proj=tmerc +lat_0={lat0_deg:.7f} +lon_0={lon0_deg:.7f} +k=1 +x_0=0 +y_0=0 "
-            "+ellps=WGS84 +units=m +no_defs")
+    return f"+proj=tmerc +lat_0={lat0_deg:.7f} +lon_0={lon0_deg:.7f} +k=1 +x_0=0 +y_0=0 +ellps=WGS84 +units=m +no_defs"
 
 
 @dataclass(frozen=True)
@@ -37,18 +36,25 @@ class Projector:
         try:
             crs = pyproj.CRS.from_user_input(self.crs)
         except pyproj.exceptions.CRSError as e:
-            raise UvilarError(f"--crs {self.crs!r} is not a CRS pyproj understands ({e}); "
-                              "use e.g. EPSG:32632 or a PROJ string") from None
+            raise UvilarError(
+                f"--crs {self.crs!r} is not a CRS pyproj understands ({e}); use e.g. EPSG:32632 or a PROJ string"
+            ) from None
         if crs.is_geocentric:
-            raise UvilarError(f"--crs {self.crs!r} is geocentric (Earth-centred X, Y, Z in metres), not a map "
-                              "projection; choose a projected metric CRS such as the local UTM zone, or leave "
-                              "--crs out")
+            raise UvilarError(
+                f"--crs {self.crs!r} is geocentric (Earth-centred X, Y, Z in metres), not a map "
+                "projection; choose a projected metric CRS such as the local UTM zone, or leave "
+                "--crs out"
+            )
         if crs.is_geographic:
-            raise UvilarError(f"--crs {self.crs!r} is geographic (in degrees), not a projected CRS; "
-                              "choose a metric one such as the local UTM zone, or leave --crs out")
+            raise UvilarError(
+                f"--crs {self.crs!r} is geographic (in degrees), not a projected CRS; "
+                "choose a metric one such as the local UTM zone, or leave --crs out"
+            )
         if not crs.is_projected:
-            raise UvilarError(f"--crs {self.crs!r} is not a projected CRS (it is {crs.type_name}); "
-                              "choose a metric one such as the local UTM zone, or leave --crs out")
+            raise UvilarError(
+                f"--crs {self.crs!r} is not a projected CRS (it is {crs.type_name}); "
+                "choose a metric one such as the local UTM zone, or leave --crs out"
+            )
         units = {a.unit_name for a in crs.axis_info}
         if not units <= {"metre", "meter"}:
             raise UvilarError(f"--crs {self.crs!r} has axis units {sorted(units)}; it must be in metres")
@@ -90,8 +96,10 @@ class Projector:
         lon_g, lat_g = np.meshgrid(lon, lat)
         x, y = self.forward(lon_g.ravel(), lat_g.ravel())
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
-            raise UvilarError(f"CRS {self.crs!r} cannot represent the data extent "
-                              f"({west:.4f},{south:.4f},{east:.4f},{north:.4f}); choose a CRS that covers it")
+            raise UvilarError(
+                f"CRS {self.crs!r} cannot represent the data extent "
+                f"({west:.4f},{south:.4f},{east:.4f},{north:.4f}); choose a CRS that covers it"
+            )
         lon2, lat2 = self.inverse(x, y)
         x2, y2 = self.forward(lon2, lat2)
         err = float(np.max(np.hypot(x2 - x, y2 - y)))
@@ -103,7 +111,8 @@ class Projector:
                 f"CRS {self.crs!r} does not fit the data extent ({west:.4f},{south:.4f},{east:.4f},"
                 f"{north:.4f}): round-trip error {err:.3g} m, scale {scale:.3f}, grid rotation "
                 f"{convergence_deg:.1f}°; use the local UTM zone or leave --crs out for an "
-                "automatic local transverse Mercator")
+                "automatic local transverse Mercator"
+            )
         return err
 
 
@@ -113,7 +122,9 @@ def lonlat_to_crs(lon_deg: float, lat_deg: float, crs: str) -> tuple[float, floa
     try:
         t = transformer("EPSG:4326", crs)
     except UvilarError as e:
-        raise UvilarError(f"CRS {crs!r} is not one pyproj understands ({e.__cause__}); give the position in the "
-                          "CRS's own metres instead (--center X,Y)") from None
+        raise UvilarError(
+            f"CRS {crs!r} is not one pyproj understands ({e.__cause__}); give the position in the "
+            "CRS's own metres instead (--center X,Y)"
+        ) from None
     x, y = transform_xy(t, lon_deg, lat_deg)
     return float(x), float(y)

@@ -87,14 +87,20 @@ def draw(canvas: NDArray[np.uint8], record: DrawRecord) -> None:
     elif record.mode == DrawMode.LINES:
         pts = [r for r in record.rings if len(r) >= 2]
         if pts:
-            cv2.polylines(canvas, pts, False, (255,), thickness=line_thickness(record.width_px),
-                          lineType=cv2.LINE_AA, shift=SHIFT_BITS)
+            cv2.polylines(
+                canvas,
+                pts,
+                False,
+                (255,),
+                thickness=line_thickness(record.width_px),
+                lineType=cv2.LINE_AA,
+                shift=SHIFT_BITS,
+            )
     else:
         r_fixed = _disc_radius_fixed(record.width_px)
         for ring in record.rings:
             for cx, cy in ring.tolist():
-                cv2.circle(canvas, (cx, cy), r_fixed, (255,), thickness=-1, lineType=cv2.LINE_AA,
-                           shift=SHIFT_BITS)
+                cv2.circle(canvas, (cx, cy), r_fixed, (255,), thickness=-1, lineType=cv2.LINE_AA, shift=SHIFT_BITS)
 
 
 def drawn_box(record: DrawRecord, size_px: int) -> Box:
@@ -146,8 +152,9 @@ class Drawn:
         self.boxes[class_index] = union_box(self.boxes.get(class_index, (0, 0, 0, 0)), box)
 
 
-def render_block_boxes(records: Iterable[DrawRecord], num_classes: int, size_px: int,
-                       cell_px: int | None = None) -> tuple[NDArray[np.uint8], Drawn]:
+def render_block_boxes(
+    records: Iterable[DrawRecord], num_classes: int, size_px: int, cell_px: int | None = None
+) -> tuple[NDArray[np.uint8], Drawn]:
     """Render records into a multi-hot coverage block uint8 [C, size_px, size_px], and where each
     class was drawn (:class:`Drawn`; cells of ``cell_px``, default the whole block)."""
     block = np.zeros((num_classes, size_px, size_px), dtype=np.uint8)
@@ -162,8 +169,9 @@ def render_block_boxes(records: Iterable[DrawRecord], num_classes: int, size_px:
     return block, drawn
 
 
-def render_plane(records: Iterable[DrawRecord], size_px: int,
-                 cell_px: int | None = None) -> tuple[NDArray[np.uint8], Box, NDArray[np.bool_]]:
+def render_plane(
+    records: Iterable[DrawRecord], size_px: int, cell_px: int | None = None
+) -> tuple[NDArray[np.uint8], Box, NDArray[np.bool_]]:
     """Render one class's records (in their order) into a plane uint8 [size_px, size_px]; with
     the box holding all it drew ((0, 0, 0, 0) if nothing) and the ``cell_px`` cells it reached."""
     plane = np.zeros((size_px, size_px), dtype=np.uint8)

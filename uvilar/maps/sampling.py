@@ -70,16 +70,16 @@ def decode_tile(planes: dict[int, NDArray[np.uint8]], groups: Sequence[Sequence[
             continue
         shape = next(iter(planes.values())).shape
         lanes = [planes.get(k, np.zeros(shape, np.uint8)) for k in classes]
-        packed.append(np.ascontiguousarray(lanes[0]) if len(lanes) == 1
-                      else np.asarray(cv2.merge(lanes), np.uint8))
+        packed.append(np.ascontiguousarray(lanes[0]) if len(lanes) == 1 else np.asarray(cv2.merge(lanes), np.uint8))
     return LevelTile(tuple(packed))
 
 
 SAMPLINGS = ("exact", "box", "level")
 
 
-def sampling_plan(store_resolution_m: float, level_factors: Sequence[int], resolution_m: float,
-                  sampling: str = "exact") -> tuple[int, int, bool]:
+def sampling_plan(
+    store_resolution_m: float, level_factors: Sequence[int], resolution_m: float, sampling: str = "exact"
+) -> tuple[int, int, bool]:
     """(level factor, s, box) for a crop at ``resolution_m``: read level ``factor``; ``box``
     False: take s × s bilinear samples per crop pixel and average them; True: box-filter
     the level s × s (axis-aligned) and take one bilinear sample per crop pixel.
@@ -107,8 +107,14 @@ def box_filter(image: NDArray[np.uint8], s: int) -> NDArray[np.uint8]:
 
 def warp_group(src: NDArray[np.uint8], m_inverse: NDArray[np.float64], size_px: int) -> NDArray[np.uint8]:
     """Bilinear inverse-mapped warp of an HW or HWC uint8 image (≤ 4 channels) → size_px²; 0 outside."""
-    out = cv2.warpAffine(src, m_inverse, (size_px, size_px), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                         borderMode=cv2.BORDER_CONSTANT, borderValue=(0.0, 0.0, 0.0, 0.0))
+    out = cv2.warpAffine(
+        src,
+        m_inverse,
+        (size_px, size_px),
+        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=(0.0, 0.0, 0.0, 0.0),
+    )
     return np.asarray(out, dtype=np.uint8)
 
 
@@ -127,8 +133,9 @@ def reduce_supersampled(image: NDArray[np.uint8], s: int) -> NDArray[np.uint8]:
     return image
 
 
-def write_group(out: NDArray[np.uint8], group_hwc: NDArray[np.uint8], classes: Sequence[int],
-                channels_last: bool) -> None:
+def write_group(
+    out: NDArray[np.uint8], group_hwc: NDArray[np.uint8], classes: Sequence[int], channels_last: bool
+) -> None:
     """Put a warped group (HW or HWC, one lane per class in ``classes``) into a crop
     uint8[C, S, S] (or [S, S, C] if ``channels_last``)."""
     if channels_last:

@@ -59,8 +59,9 @@ def level_shard_px(factor: int) -> int:
     return SHARD_PX // factor
 
 
-def reduce_block(block: NDArray[np.uint8], classes: Sequence[int] | None = None,
-                 factor: int = OVERVIEW_FACTOR) -> NDArray[np.uint8]:
+def reduce_block(
+    block: NDArray[np.uint8], classes: Sequence[int] | None = None, factor: int = OVERVIEW_FACTOR
+) -> NDArray[np.uint8]:
     """Area-average a coverage block uint8[C, H, W] by ``factor`` (H, W multiples of it).
 
     ``classes``: the only channels that may be non-zero (the others are skipped)."""
@@ -83,8 +84,12 @@ def aligned_box(box: Box, step: int, size_px: int) -> Box:
     r0, r1, c0, c1 = box
     if r0 >= r1 or c0 >= c1:
         return (0, 0, 0, 0)
-    return (r0 // step * step, min(size_px, -(-r1 // step) * step),
-            c0 // step * step, min(size_px, -(-c1 // step) * step))
+    return (
+        r0 // step * step,
+        min(size_px, -(-r1 // step) * step),
+        c0 // step * step,
+        min(size_px, -(-c1 // step) * step),
+    )
 
 
 def plane_pyramid(plane: NDArray[np.uint8], box: Box | None = None) -> dict[int, NDArray[np.uint8]]:
@@ -171,8 +176,9 @@ class ShardEncoder:
         return b"".join(self.parts) + index_bytes + _crc32c(index_bytes)
 
 
-def encode_shard(block: NDArray[np.uint8], classes: Sequence[int] | None = None,
-                 shard_px: int = SHARD_PX) -> bytes | None:
+def encode_shard(
+    block: NDArray[np.uint8], classes: Sequence[int] | None = None, shard_px: int = SHARD_PX
+) -> bytes | None:
     """Encode one full shard uint8[C, shard_px, shard_px] as zarr v3 sharding bytes.
 
     Equivalent to ``array[:, rows, cols] = block`` (see the module docstring), ~5× faster.
@@ -212,8 +218,14 @@ def chunk_path(store_path: str | Path, array: str, row: int, col: int) -> Path:
     return Path(store_path) / array / "c" / "0" / str(row) / str(col)
 
 
-def write_shard(store_path: str | Path, row: int, col: int, block: NDArray[np.uint8],
-                classes: Sequence[int] | None = None, factor: int = 1) -> bool:
+def write_shard(
+    store_path: str | Path,
+    row: int,
+    col: int,
+    block: NDArray[np.uint8],
+    classes: Sequence[int] | None = None,
+    factor: int = 1,
+) -> bool:
     """Write shard (row, col) of a local store's level ``factor`` atomically; False if empty."""
     data = encode_shard(block, classes, level_shard_px(factor))
     if data is None:
@@ -248,8 +260,9 @@ class BlockWriter:
         self.overview = np.zeros((num_classes, n, n), np.uint8)
         self.seconds = {"pyramid": 0.0, "encode": 0.0}
 
-    def add(self, k: int, plane: NDArray[np.uint8], box: Box | None = None,
-            cells: NDArray[np.bool_] | None = None) -> dict[int, NDArray[np.uint8]]:
+    def add(
+        self, k: int, plane: NDArray[np.uint8], box: Box | None = None, cells: NDArray[np.bool_] | None = None
+    ) -> dict[int, NDArray[np.uint8]]:
         t = time.thread_time()
         levels = plane_pyramid(plane, box)
         self.overview[k] = levels[OVERVIEW_FACTOR]
@@ -273,8 +286,13 @@ class BlockWriter:
         return written
 
 
-def write_block_levels(store_path: str | Path, row: int, col: int, levels: dict[int, NDArray[np.uint8]],
-                       classes: Sequence[int] | None = None) -> bool:
+def write_block_levels(
+    store_path: str | Path,
+    row: int,
+    col: int,
+    levels: dict[int, NDArray[np.uint8]],
+    classes: Sequence[int] | None = None,
+) -> bool:
     """Write one block's pyramid (:func:`block_pyramid`): its shard of every sharded level and
     its overview chunk. False (nothing written) for an empty block."""
     if not write_shard(store_path, row, col, levels[1], classes):
@@ -331,8 +349,7 @@ def fast_layout_problem(array_dir: Path, num_classes: int, shard_px: int) -> str
     if [name(c) for c in inner] != ["bytes", "zstd"]:
         return f"inner codecs {[name(c) for c in inner]} are not ['bytes', 'zstd']"
     index = sharding.get("index_codecs", [])
-    if ([name(c) for c in index] != ["bytes", "crc32c"]
-            or config(index[0]).get("endian", "little") != "little"):
+    if [name(c) for c in index] != ["bytes", "crc32c"] or config(index[0]).get("endian", "little") != "little":
         return f"index codecs {index!r} are not bytes(little) + crc32c"
     if sharding.get("index_location", "end") != "end":
         return f"shard index at the {sharding.get('index_location')!r}, not the end"
@@ -346,14 +363,16 @@ class CorruptShardError(UvilarError):
 def _corrupt(path: Path, what: str) -> CorruptShardError:
     return CorruptShardError(
         f"tile-store shard {path} is corrupt ({what}); rebuild the store with "
-        "`uvilar maps build --force` (or restore this file from a good copy)")
+        "`uvilar maps build --force` (or restore this file from a good copy)"
+    )
 
 
 def missing_shard(path: Path) -> CorruptShardError:
     """The error for a shard (or chunk) file the store's metadata lists but the disk lacks."""
     return CorruptShardError(
         f"tile-store shard {path} is missing, though the store's metadata lists it as written; rebuild "
-        "the store with `uvilar maps build --force` (or restore this file from a good copy)")
+        "the store with `uvilar maps build --force` (or restore this file from a good copy)"
+    )
 
 
 def _open_shard(path: Path, num_classes: int, shard_px: int) -> BinaryIO | None:

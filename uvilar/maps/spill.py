@@ -84,8 +84,9 @@ def spill_batch(feats: Sequence[Feature], settings: SpillSettings) -> SpilledBat
         return out
     types = shapely.get_type_id(geoms)
     polygonal = np.isin(types, (3, 6))
-    mode = np.where(polygonal & (width_m == 0), DrawMode.FILL,
-                    np.where(np.isin(types, (0, 4)), DrawMode.DISCS, DrawMode.LINES)).astype(np.int32)
+    mode = np.where(
+        polygonal & (width_m == 0), DrawMode.FILL, np.where(np.isin(types, (0, 4)), DrawMode.DISCS, DrawMode.LINES)
+    ).astype(np.int32)
     width_px = width_m / res
     thin = (mode == DrawMode.LINES) & (width_px < THIN_LINE_PX)
     if thin.any():
@@ -114,12 +115,13 @@ def spill_batch(feats: Sequence[Feature], settings: SpillSettings) -> SpilledBat
     check_span(out.span, settings)
     single = (r0 == r1) & (c0 == c1)
     pieces = list(geoms[single])
-    meta = [(int(r), int(c), int(k), int(m), float(w)) for r, c, k, m, w in zip(
-        r0[single], c0[single], classes[single], mode[single], width_px[single], strict=True)]
+    meta = [
+        (int(r), int(c), int(k), int(m), float(w))
+        for r, c, k, m, w in zip(r0[single], c0[single], classes[single], mode[single], width_px[single], strict=True)
+    ]
     for i in np.flatnonzero(~single):
         info = (int(classes[i]), int(mode[i]), float(width_px[i]))
-        for row, col, part in _split_blocks(geoms[i], int(r0[i]), int(r1[i]), int(c0[i]), int(c1[i]),
-                                            float(pad[i]), b):
+        for row, col, part in _split_blocks(geoms[i], int(r0[i]), int(r1[i]), int(c0[i]), int(c1[i]), float(pad[i]), b):
             pieces.append(part)
             meta.append((row, col, *info))
     out.records = _encode_pieces(np.array(pieces, dtype=object), meta, settings)
@@ -128,8 +130,9 @@ def spill_batch(feats: Sequence[Feature], settings: SpillSettings) -> SpilledBat
     return out
 
 
-def _split_blocks(geom: BaseGeometry, r0: int, r1: int, c0: int, c1: int, pad: float,
-                  b: float) -> Iterator[tuple[int, int, BaseGeometry]]:
+def _split_blocks(
+    geom: BaseGeometry, r0: int, r1: int, c0: int, c1: int, pad: float, b: float
+) -> Iterator[tuple[int, int, BaseGeometry]]:
     """Clip a geometry to every block of rows r0..r1 × cols c0..c1 (each padded; blocks of
     ``b`` metres).
 
@@ -151,8 +154,9 @@ def _split_blocks(geom: BaseGeometry, r0: int, r1: int, c0: int, c1: int, pad: f
         yield from _split_blocks(part, r0, r1, mid + 1, c1, pad, b)
 
 
-def _encode_pieces(pieces: NDArray[np.object_], meta: list[tuple[int, int, int, int, float]],
-                   settings: SpillSettings) -> dict[tuple[int, int], bytes]:
+def _encode_pieces(
+    pieces: NDArray[np.object_], meta: list[tuple[int, int, int, int, float]], settings: SpillSettings
+) -> dict[tuple[int, int], bytes]:
     """Each piece (clipped to its block) as a draw record: header, ring lengths, fixed-point
     block pixel coordinates; joined per block in order."""
     if not len(pieces):
@@ -206,8 +210,9 @@ def _encode_pieces(pieces: NDArray[np.object_], meta: list[tuple[int, int, int, 
         if n_rings == 0:
             continue
         head = _HEADER.pack(cls, mode, n_rings, width, int(lo[p, 0]), int(lo[p, 1]), int(hi[p, 0]), int(hi[p, 1]))
-        chunks[(row, col)].append(head + lens32[ring_at[p] : ring_at[p + 1]].tobytes()
-                                  + fixed[coord_at[p] : coord_at[p + 1]].tobytes())
+        chunks[(row, col)].append(
+            head + lens32[ring_at[p] : ring_at[p + 1]].tobytes() + fixed[coord_at[p] : coord_at[p + 1]].tobytes()
+        )
     return {key: b"".join(v) for key, v in chunks.items()}
 
 
@@ -221,7 +226,8 @@ def check_span(span: tuple[int, int, int, int], settings: SpillSettings) -> None
         raise UvilarError(
             f"the map's features span {c1 - c0 + 1} × {r1 - r0 + 1} blocks ({px / 1e9:.3g} gigapixels) at "
             f"{settings.resolution_m:g} m/px, more than --max-pixels {settings.max_blocks * settings.block_px**2:,}; "
-            "choose a coarser --resolution or a smaller --bbox, or raise --max-pixels")
+            "choose a coarser --resolution or a smaller --bbox, or raise --max-pixels"
+        )
 
 
 class Spiller:
@@ -230,9 +236,16 @@ class Spiller:
     ``spill_dir/ROW_COL.bin``. ``clip_box`` (CRS metres) limits the whole map.
     """
 
-    def __init__(self, spill_dir: Path, resolution_m: float, block_px: int,
-                 clip_box: tuple[float, float, float, float] | None = None, *,
-                 max_blocks: int | None = None, max_bytes: int | None = None) -> None:
+    def __init__(
+        self,
+        spill_dir: Path,
+        resolution_m: float,
+        block_px: int,
+        clip_box: tuple[float, float, float, float] | None = None,
+        *,
+        max_blocks: int | None = None,
+        max_bytes: int | None = None,
+    ) -> None:
         self.dir = spill_dir
         self.dir.mkdir(parents=True, exist_ok=True)
         self.settings = SpillSettings(resolution_m, block_px, clip_box, max_blocks)
@@ -265,8 +278,12 @@ class Spiller:
             return
         span = batch.span
         if self._span is not None:
-            span = (min(span[0], self._span[0]), max(span[1], self._span[1]),
-                    min(span[2], self._span[2]), max(span[3], self._span[3]))
+            span = (
+                min(span[0], self._span[0]),
+                max(span[1], self._span[1]),
+                min(span[2], self._span[2]),
+                max(span[3], self._span[3]),
+            )
         check_span(span, self.settings)
         self._span = span
         for key, data in batch.records.items():
@@ -285,7 +302,8 @@ class Spiller:
             raise UvilarError(
                 f"the features spilled to {self.dir} would pass {self.max_bytes / 2**30:.3g} GiB, what the free "
                 "disk space there allows a build; free some space, put --out on a larger disk, or build a smaller "
-                "--bbox or a coarser --resolution")
+                "--bbox or a coarser --resolution"
+            )
         for (row, col), chunks in self._buffers.items():
             with open(self.dir / block_name(row, col), "ab") as f:
                 f.write(b"".join(chunks))

@@ -79,9 +79,22 @@ from uvilar.maps.shards import (
 )
 
 __all__ = [  # metadata names are re-exported: callers import them from here
-    "ARRAY_NAME", "CHUNK_PX", "FORMAT_VERSION", "OVERVIEW_FACTOR", "OVERVIEW_NAME", "SHARD_PX",
-    "Level", "StoreMetadata", "TileStore", "check_remote_allowed", "create_level_arrays", "is_url", "open_store",
-    "read_metadata", "write_metadata", "write_store",
+    "ARRAY_NAME",
+    "CHUNK_PX",
+    "FORMAT_VERSION",
+    "OVERVIEW_FACTOR",
+    "OVERVIEW_NAME",
+    "SHARD_PX",
+    "Level",
+    "StoreMetadata",
+    "TileStore",
+    "check_remote_allowed",
+    "create_level_arrays",
+    "is_url",
+    "open_store",
+    "read_metadata",
+    "write_metadata",
+    "write_store",
 ]
 
 # kept crop windows extend this far (level pixels, within decoded tiles) beyond the crop's
@@ -108,17 +121,21 @@ class TileStore:
         self.metadata = read_metadata(path if not self.local else self.path, allow_remote=allow_remote)
         self.grid = self.metadata.grid
         self.levels: dict[int, Level] = {
-            f: Level(f, level_array_name(f), level_grid(self.grid, f),
-                     None if f == OVERVIEW_FACTOR else level_shard_px(f))
-            for f in self.metadata.levels}
+            f: Level(
+                f, level_array_name(f), level_grid(self.grid, f), None if f == OVERVIEW_FACTOR else level_shard_px(f)
+            )
+            for f in self.metadata.levels
+        }
         pixels = self.metadata.stats.get("pixels_per_class", {})
-        self.groups = class_groups(self.num_classes, [pixels.get(n, 0) for n in self.class_names]
-                                   if isinstance(pixels, dict) else None)
+        self.groups = class_groups(
+            self.num_classes, [pixels.get(n, 0) for n in self.class_names] if isinstance(pixels, dict) else None
+        )
         # (row, col) of every build block written (format 2 since this list): a listed shard
         # that is missing is an error, an unlisted one is empty map; None: not recorded
         shards = self.metadata.stats.get("shards")
         self._written: frozenset[tuple[int, int]] | None = (
-            frozenset((int(r), int(c)) for r, c in shards) if isinstance(shards, list) else None)
+            frozenset((int(r), int(c)) for r, c in shards) if isinstance(shards, list) else None
+        )
         self._cache_mb = cache_mb
         self._cache_bytes = 0
         self._cache_capacity = max(16 * 2**20, int(cache_mb * 2**20))
@@ -129,8 +146,9 @@ class TileStore:
         self._block_keyed: dict[int, bool] = {}
         # the last assembled crop window per (level, group, box size): (its valid region
         # r0, c0, r1, c1; the image; the level pixel of its (0, 0); how often it was reused)
-        self._windows: dict[tuple[int, int, int],
-                            tuple[tuple[int, int, int, int], NDArray[np.uint8], int, int, int]] = {}
+        self._windows: dict[
+            tuple[int, int, int], tuple[tuple[int, int, int, int], NDArray[np.uint8], int, int, int]
+        ] = {}
         self._lock = threading.Lock()
 
     # --- metadata -------------------------------------------------------------------
@@ -176,8 +194,11 @@ class TileStore:
 
     def __getstate__(self) -> dict[str, Any]:
         # picklable for DataLoader workers: drop the open arrays and the cache
-        return {"path": self.path if self.local else self.uri, "cache_mb": self._cache_mb,
-                "allow_remote": self.allow_remote}
+        return {
+            "path": self.path if self.local else self.uri,
+            "cache_mb": self._cache_mb,
+            "allow_remote": self.allow_remote,
+        }
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__init__(state["path"], state["cache_mb"], allow_remote=state.get("allow_remote", False))  # type: ignore[misc]
@@ -257,7 +278,8 @@ class TileStore:
         except Exception as e:  # zarr's codecs raise their own types (e.g. a crc32c mismatch)
             raise UvilarError(
                 f"cannot read chunk ({cr}, {cc}) of {self.uri}/{level.array} through zarr: {e}; "
-                "check the store (rebuild it with `uvilar maps build --force` if it is corrupt)") from None
+                "check the store (rebuild it with `uvilar maps build --force` if it is corrupt)"
+            ) from None
         planes = {}
         for k in np.flatnonzero(data.reshape(self.num_classes, -1).any(axis=1)):
             plane = np.zeros((CHUNK_PX, CHUNK_PX), np.uint8)
@@ -274,14 +296,17 @@ class TileStore:
             return False
         if factor not in self._block_keyed:
             try:
-                meta = json.loads(read_input_text(self.path / self.levels[factor].array / "zarr.json", "json",
-                                                  "array metadata"))
+                meta = json.loads(
+                    read_input_text(self.path / self.levels[factor].array / "zarr.json", "json", "array metadata")
+                )
                 shape = meta["chunk_grid"]["configuration"]["chunk_shape"]
                 keys = meta.get("chunk_key_encoding", {})
                 side = SHARD_PX // factor
-                self._block_keyed[factor] = (list(shape) == [self.num_classes, side, side]
-                                             and keys.get("name") == "default"
-                                             and (keys.get("configuration") or {}).get("separator", "/") == "/")
+                self._block_keyed[factor] = (
+                    list(shape) == [self.num_classes, side, side]
+                    and keys.get("name") == "default"
+                    and (keys.get("configuration") or {}).get("separator", "/") == "/"
+                )
             except (UvilarError, OSError, ValueError, KeyError, TypeError, RecursionError):
                 self._block_keyed[factor] = False
         return self._block_keyed[factor]
@@ -312,8 +337,11 @@ class TileStore:
             if not self._block_files(f, listed=False):
                 continue
             if self._written is not None:
-                missing += [p for p in (chunk_path(self.path, self.levels[f].array, r, c)
-                                        for r, c in sorted(self._written)) if not p.exists()]
+                missing += [
+                    p
+                    for p in (chunk_path(self.path, self.levels[f].array, r, c) for r, c in sorted(self._written))
+                    if not p.exists()
+                ]
             else:
                 written = self.metadata.stats.get("shards_written")
                 found = sum(1 for p in (folder / "c").glob("*/*/*") if p.is_file())
@@ -335,20 +363,31 @@ class TileStore:
                 self._indexes.popitem(last=False)
         return index
 
-    def _tiles_under(self, factor: int, row0: int, col0: int, height: int,
-                     width: int) -> list[tuple[LevelTile, int, int]]:
+    def _tiles_under(
+        self, factor: int, row0: int, col0: int, height: int, width: int
+    ) -> list[tuple[LevelTile, int, int]]:
         """Tiles under a level window (clipped to the level), with their first pixel (r, c)."""
         g = self.levels[factor].grid
         r_lo, r_hi = max(row0, 0), min(row0 + height, g.height_px)
         c_lo, c_hi = max(col0, 0), min(col0 + width, g.width_px)
         if r_lo >= r_hi or c_lo >= c_hi:
             return []
-        return [(self._tile(factor, cr, cc), cr * CHUNK_PX, cc * CHUNK_PX)
-                for cr in range(r_lo // CHUNK_PX, (r_hi - 1) // CHUNK_PX + 1)
-                for cc in range(c_lo // CHUNK_PX, (c_hi - 1) // CHUNK_PX + 1)]
+        return [
+            (self._tile(factor, cr, cc), cr * CHUNK_PX, cc * CHUNK_PX)
+            for cr in range(r_lo // CHUNK_PX, (r_hi - 1) // CHUNK_PX + 1)
+            for cc in range(c_lo // CHUNK_PX, (c_hi - 1) // CHUNK_PX + 1)
+        ]
 
-    def _group_window(self, factor: int, tiles: list[tuple[LevelTile, int, int]], group: int,
-                      row0: int, col0: int, height: int, width: int) -> NDArray[np.uint8]:
+    def _group_window(
+        self,
+        factor: int,
+        tiles: list[tuple[LevelTile, int, int]],
+        group: int,
+        row0: int,
+        col0: int,
+        height: int,
+        width: int,
+    ) -> NDArray[np.uint8]:
         """Axis-aligned window of one class group → uint8[H, W(, lanes)]; zeros outside the store.
         ``tiles``: the tiles under the window (or more)."""
         g = self.levels[factor].grid
@@ -371,8 +410,17 @@ class TileStore:
                 dst[...] = 0
         return out
 
-    def _warp_source(self, factor: int, group: int, tiles: list[tuple[LevelTile, int, int]],
-                     r0: int, c0: int, r1: int, c1: int, box_px: int = 0) -> tuple[NDArray[np.uint8], int, int]:
+    def _warp_source(
+        self,
+        factor: int,
+        group: int,
+        tiles: list[tuple[LevelTile, int, int]],
+        r0: int,
+        c0: int,
+        r1: int,
+        c1: int,
+        box_px: int = 0,
+    ) -> tuple[NDArray[np.uint8], int, int]:
         """An image holding level window [r0, r1) × [c0, c1) of a group (box-filtered
         ``box_px`` × ``box_px`` if > 0), and the level pixel of its (0, 0).
 
@@ -488,8 +536,9 @@ class TileStore:
             write_group(out, warped if box else reduce_supersampled(warped, s), classes, channels_last)
         return out
 
-    def crop_valid(self, x_m: float, y_m: float, yaw_rad: float, size_m: float,
-                   resolution_m: float | None = None) -> NDArray[np.bool_]:
+    def crop_valid(
+        self, x_m: float, y_m: float, yaw_rad: float, size_m: float, resolution_m: float | None = None
+    ) -> NDArray[np.bool_]:
         """bool[S, S]: True where the crop's pixel centres lie inside the store's grid."""
         res = self.resolution_m if resolution_m is None else float(resolution_m)
         size_px = crop_size_px(size_m, res)
@@ -498,7 +547,9 @@ class TileStore:
         col = m[0, 0] * jj + m[0, 1] * ii + m[0, 2]
         row = m[1, 0] * jj + m[1, 1] * ii + m[1, 2]
         g = self.grid
-        result: NDArray[np.bool_] = (col >= -0.5) & (col <= g.width_px - 0.5) & (row >= -0.5) & (row <= g.height_px - 0.5)
+        result: NDArray[np.bool_] = (
+            (col >= -0.5) & (col <= g.width_px - 0.5) & (row >= -0.5) & (row <= g.height_px - 0.5)
+        )
         return result
 
 

@@ -40,8 +40,9 @@ def check_color(color: Any, where: str) -> str:
     """``color`` if it is ``#RRGGBB`` (what stores record and ``maps render`` draws), else an
     error naming ``where`` it came from."""
     if not isinstance(color, str) or not _COLOR.match(color):
-        raise UvilarError(f"{where}: colour {color!r} is not #RRGGBB (six hex digits, e.g. '#1f77b4'); fix it "
-                          "in the taxonomy")
+        raise UvilarError(
+            f"{where}: colour {color!r} is not #RRGGBB (six hex digits, e.g. '#1f77b4'); fix it in the taxonomy"
+        )
     return color
 
 
@@ -135,8 +136,9 @@ def parse_width_m(value: str) -> float | None:
     return v if 0 < v <= MAX_TAG_WIDTH_M else None
 
 
-def class_entries(d: Mapping[str, Any], allowed_keys: frozenset[str] | set[str],
-                  bad: Callable[[str], UvilarError]) -> list[tuple[Mapping[str, Any], str]]:
+def class_entries(
+    d: Mapping[str, Any], allowed_keys: frozenset[str] | set[str], bad: Callable[[str], UvilarError]
+) -> list[tuple[Mapping[str, Any], str]]:
     """The ``classes`` list of a taxonomy file (OSM or HD map), each entry checked the same way:
     a non-empty list of at most ``MAX_CLASSES`` objects with only ``allowed_keys`` and unique
     non-empty names of at most ``MAX_NAME_CHARS`` → (entry, name) pairs in order (one pass: the
@@ -145,8 +147,10 @@ def class_entries(d: Mapping[str, Any], allowed_keys: frozenset[str] | set[str],
     if not isinstance(classes, list) or not classes:
         raise bad("it needs a non-empty 'classes' list")
     if len(classes) > MAX_CLASSES:
-        raise bad(f"it has {len(classes):,} classes, more than the {MAX_CLASSES} a store may have (one channel "
-                  "each); merge classes or split the taxonomy")
+        raise bad(
+            f"it has {len(classes):,} classes, more than the {MAX_CLASSES} a store may have (one channel "
+            "each); merge classes or split the taxonomy"
+        )
     out: list[tuple[Mapping[str, Any], str]] = []
     seen: set[str] = set()
     for ci, c in enumerate(classes):
@@ -159,8 +163,9 @@ def class_entries(d: Mapping[str, Any], allowed_keys: frozenset[str] | set[str],
         if not isinstance(name, str) or not name:
             raise bad(f"class #{ci} needs a 'name'")
         if len(name) > MAX_NAME_CHARS:
-            raise bad(f"class #{ci} has a name of {len(name):,} characters ({short(name, 60)}); give at most "
-                      f"{MAX_NAME_CHARS}")
+            raise bad(
+                f"class #{ci} has a name of {len(name):,} characters ({short(name, 60)}); give at most {MAX_NAME_CHARS}"
+            )
         if name in seen:
             raise bad(f"class name {name!r} appears twice")
         seen.add(name)
@@ -209,7 +214,6 @@ class TagMatcher:
                 self._memo.clear()
             self._memo[key] = hit
         return hit
-
 
 
 @dataclass(frozen=True)
@@ -274,8 +278,9 @@ class Taxonomy:
                     raise bad(f"class {name!r} rule #{ri} must be an object, got {r!r}")
                 unknown = set(r) - _RULE_KEYS
                 if unknown:
-                    raise bad(f"class {name!r} rule #{ri} has unknown keys {sorted(unknown)}; "
-                              f"allowed: {sorted(_RULE_KEYS)}")
+                    raise bad(
+                        f"class {name!r} rule #{ri} has unknown keys {sorted(unknown)}; allowed: {sorted(_RULE_KEYS)}"
+                    )
                 geom = r.get("geometry")
                 if geom not in GEOMETRIES:
                     raise bad(f"class {name!r} rule #{ri} has geometry {geom!r}; allowed: {list(GEOMETRIES)}")
@@ -286,31 +291,40 @@ class Taxonomy:
                 if width is not None and not isinstance(width, Mapping):
                     raise bad(f"class {name!r} rule #{ri} 'width' must be an object, got {width!r}")
                 if width is not None and set(width) - _WIDTH_KEYS:
-                    raise bad(f"class {name!r} rule #{ri} width has unknown keys "
-                              f"{sorted(set(width) - _WIDTH_KEYS)}; allowed: {sorted(_WIDTH_KEYS)}")
+                    raise bad(
+                        f"class {name!r} rule #{ri} width has unknown keys "
+                        f"{sorted(set(width) - _WIDTH_KEYS)}; allowed: {sorted(_WIDTH_KEYS)}"
+                    )
                 if geom in ("line", "point") and not (r.get("width_m") or width):
                     raise bad(f"class {name!r} rule #{ri}: {geom} rules need 'width_m' > 0")
                 at = f"invalid taxonomy {origin}: class {name!r} rule #{ri}"
-                width_m = check_width_m(r.get("width_m", 0.0), f"{at} 'width_m'",
-                                        zero_ok=geom == "area" or width is not None)
+                width_m = check_width_m(
+                    r.get("width_m", 0.0), f"{at} 'width_m'", zero_ok=geom == "area" or width is not None
+                )
                 outline_m = check_width_m(r.get("outline_m", 0.0), f"{at} 'outline_m'", zero_ok=True)
                 if width is not None:
                     _check_width_spec(width, f"{at} 'width'")
-                rules.append(Rule(
-                    class_index=ci,
-                    geometry=geom,
-                    tags=tuple(
-                        (str(k), None if v == "*" else frozenset([v] if isinstance(v, str) else v))
-                        for k, v in tags.items()
-                    ),
-                    width_m=width_m,
-                    outline_m=outline_m,
-                    width=width,
-                ))
+                rules.append(
+                    Rule(
+                        class_index=ci,
+                        geometry=geom,
+                        tags=tuple(
+                            (str(k), None if v == "*" else frozenset([v] if isinstance(v, str) else v))
+                            for k, v in tags.items()
+                        ),
+                        width_m=width_m,
+                        outline_m=outline_m,
+                        width=width,
+                    )
+                )
             color = check_color(c.get("color", "#888888"), f"invalid taxonomy {origin}: class {name!r}")
             classes.append(ClassInfo(name, kind, {"rules": c.get("rules", [])}, color))
-        return cls(str(d.get("name", origin)), tuple(classes), tuple(rules),
-                   {"name": d.get("name", origin), "version": d.get("version")})
+        return cls(
+            str(d.get("name", origin)),
+            tuple(classes),
+            tuple(rules),
+            {"name": d.get("name", origin), "version": d.get("version")},
+        )
 
     @classmethod
     def from_file(cls, path: str | Path) -> Taxonomy:

@@ -44,7 +44,9 @@ def soft_targets(points_m: Tensor, cells_m: Tensor, sigma_m: Tensor, valid_cells
     return g / g.sum(-1, keepdim=True).clamp(min=1e-12)
 
 
-def support_window(points_m: Tensor, size_px: int, resolution_m: float | Tensor, radius_px: int) -> tuple[Tensor, Tensor]:
+def support_window(
+    points_m: Tensor, size_px: int, resolution_m: float | Tensor, radius_px: int
+) -> tuple[Tensor, Tensor]:
     """Map cells around each point: the (2r+1)² cells centred on the cell that holds it.
 
     points_m [B, Nv, 2] in a square crop grid of ``size_px`` cells → (flat cell indices
@@ -69,7 +71,9 @@ def adaptive_sigma(points_vehicle_m: Tensor, sigma_m: float, sigma_per_m: float)
     return result
 
 
-def association_rows(log_p: Tensor, visible: Tensor, points_m: Tensor, map_hw: int, cells: int = 3) -> dict[str, Tensor]:
+def association_rows(
+    log_p: Tensor, visible: Tensor, points_m: Tensor, map_hw: int, cells: int = 3
+) -> dict[str, Tensor]:
     """P of ``cells`` visible association cells (near → far) over the map's association grid, for
     pictures. log_p [B, Nv, Nm] with Nm = map_hw², visible [B, Hv, Wv] (or [B, Nv]) bool, points_m
     [Nv, 2] → assoc_maps [B, cells, map_hw, map_hw] and assoc_points [B, cells, 2] (vehicle frame, m)."""
@@ -156,8 +160,15 @@ class GlobalAssociation(nn.Module):
         return (ce * m).sum() / m.sum().clamp(min=1)
 
     @staticmethod
-    def loss_at_truth(log_p: Tensor, gt_points_m: Tensor, map_hw: int, cell_m: float, sigma_m: Tensor,
-                      row_valid: Tensor, map_valid: Tensor) -> Tensor:
+    def loss_at_truth(
+        log_p: Tensor,
+        gt_points_m: Tensor,
+        map_hw: int,
+        cell_m: float,
+        sigma_m: Tensor,
+        row_valid: Tensor,
+        map_valid: Tensor,
+    ) -> Tensor:
         """Eq. 7 against eq. 6's targets at the truth, on each visual cell's support window.
 
         log_p [B, Nv, Nm] on a map grid of ``map_hw`` × ``map_hw`` cells of ``cell_m``;
@@ -177,8 +188,9 @@ class GlobalAssociation(nn.Module):
 class LocalAssociation(nn.Module):
     """Train-only encoders and the contrastive loss over anchor windows (eqs. 8–9)."""
 
-    def __init__(self, dim: int, out_dim: int, anchors_per_side: int, window_px: int, points: int,
-                 temperature: float) -> None:
+    def __init__(
+        self, dim: int, out_dim: int, anchors_per_side: int, window_px: int, points: int, temperature: float
+    ) -> None:
         super().__init__()
         self.enc_v = nn.Sequential(nn.Conv2d(dim, dim, 1), nn.ReLU(inplace=True), nn.Conv2d(dim, out_dim, 1))
         self.enc_m = nn.Sequential(nn.Conv2d(dim, dim, 1), nn.ReLU(inplace=True), nn.Conv2d(dim, out_dim, 1))

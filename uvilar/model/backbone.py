@@ -29,9 +29,7 @@ class BasicBlock(nn.Module):
         self.bn2 = nn.BatchNorm2d(out_ch)
         self.downsample: nn.Module | None = None
         if stride != 1 or in_ch != out_ch:
-            self.downsample = nn.Sequential(
-                nn.Conv2d(in_ch, out_ch, 1, stride, bias=False), nn.BatchNorm2d(out_ch)
-            )
+            self.downsample = nn.Sequential(nn.Conv2d(in_ch, out_ch, 1, stride, bias=False), nn.BatchNorm2d(out_ch))
 
     def forward(self, x: Tensor) -> Tensor:
         identity = x if self.downsample is None else self.downsample(x)
@@ -74,15 +72,13 @@ class ResNet(nn.Module):
 class ResNetFPN(nn.Module):
     """ResNet + top-down FPN; returns one feature map at ``out_stride`` (8 or 16)."""
 
-    def __init__(
-        self, blocks: tuple[int, int, int, int], base_width: int, out_dim: int, out_stride: int = 8
-    ) -> None:
+    def __init__(self, blocks: tuple[int, int, int, int], base_width: int, out_dim: int, out_stride: int = 8) -> None:
         super().__init__()
         if out_stride not in (4, 8, 16):
             raise UvilarError(f"backbone out_stride must be 4, 8 or 16, got {out_stride}")
         self.resnet = ResNet(blocks, base_width)
         self.first_level = {4: 0, 8: 1, 16: 2}[out_stride]
-        chans = self.resnet.channels[self.first_level:]
+        chans = self.resnet.channels[self.first_level :]
         self.lateral = nn.ModuleList([nn.Conv2d(c, out_dim, 1) for c in chans])
         self.smooth = nn.Sequential(
             nn.Conv2d(out_dim, out_dim, 3, 1, 1, bias=False), nn.BatchNorm2d(out_dim), nn.ReLU(inplace=True)
@@ -91,7 +87,7 @@ class ResNetFPN(nn.Module):
 
     def forward(self, images: Tensor) -> Tensor:
         """images: [B, 3, H, W] → [B, out_dim, H / out_stride, W / out_stride]."""
-        feats = self.resnet(images)[self.first_level:]
+        feats = self.resnet(images)[self.first_level :]
         out = self.lateral[-1](feats[-1])
         for lat, f in zip(reversed(self.lateral[:-1]), reversed(feats[:-1]), strict=True):
             out = F.interpolate(out, size=f.shape[-2:], mode="bilinear", align_corners=False) + lat(f)

@@ -84,8 +84,16 @@ class TemplateMatchingConfig(BEVConfig):
 
 class TemplateMatching(BEVModel):
     config_class = TemplateMatchingConfig
-    export_inputs = ("images", "intrinsics", "cam_to_vehicle", "camera_valid", "map", "map_valid",
-                     "map_resolution_m", "search_radius_m")
+    export_inputs = (
+        "images",
+        "intrinsics",
+        "cam_to_vehicle",
+        "camera_valid",
+        "map",
+        "map_valid",
+        "map_resolution_m",
+        "search_radius_m",
+    )
     config: TemplateMatchingConfig
     confidence: nn.Conv2d  # the template's per-cell weight (the front end's confidence head)
     template_points: Tensor  # [T, T, 2] offsets from the vehicle (m, map axes)
@@ -105,8 +113,11 @@ class TemplateMatching(BEVModel):
         # map's heading-up axes: row ↓ = −x, column → = −y
         offsets = grid_cell_centers(t, t, (self.half_px + 0.5) * r, (self.half_px + 0.5) * r, r)
         self.register_buffer("template_points", offsets, persistent=False)
-        self.register_buffer("yaws", torch.linspace(-math.radians(c.yaw_range_deg), math.radians(c.yaw_range_deg),
-                                                    c.num_rotations), persistent=False)
+        self.register_buffer(
+            "yaws",
+            torch.linspace(-math.radians(c.yaw_range_deg), math.radians(c.yaw_range_deg), c.num_rotations),
+            persistent=False,
+        )
         self.temperature = PositiveScale(20.0)  # learnable in log space, as U-ViLAR's temperatures
 
     def templates(self, fv: Tensor) -> Tensor:
@@ -203,5 +214,9 @@ class TemplateMatching(BEVModel):
             sig.append(((pd * (cen - mu.unsqueeze(-1)) ** 2).sum(-1)).sqrt())
         unc = torch.stack([entropy(px), entropy(py), entropy(pyaw)], -1)
         del k
-        return Prediction(pose_in_crop=pose, sigma=torch.stack(sig, -1), uncertainty=unc,
-                          extras={"hist_x": px, "hist_y": py, "hist_yaw": pyaw, "visible": output["visible"]})
+        return Prediction(
+            pose_in_crop=pose,
+            sigma=torch.stack(sig, -1),
+            uncertainty=unc,
+            extras={"hist_x": px, "hist_y": py, "hist_yaw": pyaw, "visible": output["visible"]},
+        )

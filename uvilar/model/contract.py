@@ -33,8 +33,17 @@ from uvilar.config import config_to_dict, parse_config
 C = TypeVar("C", bound="ModelConfig")
 
 # the batch tensors an exported graph may take (uvilar.batch; batch dimension first, dynamic) and its outputs
-EXPORT_INPUTS = ("images", "intrinsics", "cam_to_vehicle", "camera_valid", "map", "map_valid", "map_resolution_m",
-                 "search_radius_m", "search_yaw_rad")
+EXPORT_INPUTS = (
+    "images",
+    "intrinsics",
+    "cam_to_vehicle",
+    "camera_valid",
+    "map",
+    "map_valid",
+    "map_resolution_m",
+    "search_radius_m",
+    "search_yaw_rad",
+)
 EXPORT_OUTPUTS = ("pose_in_crop", "sigma", "uncertainty")
 
 

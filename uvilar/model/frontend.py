@@ -102,11 +102,13 @@ class BEVModel(LocalizationModel):
         """``confidence``: also a per-cell confidence head on the visual BEV (a 1×1 conv, logits
         [B, 1, Hv, Wv]) as ``confidence``, built right after the view transform."""
         if config.in_channels is None:
-            raise UvilarError(f"{type(config).__name__}.in_channels is unset; it comes from the tile store's "
-                              "class count")
+            raise UvilarError(
+                f"{type(config).__name__}.in_channels is unset; it comes from the tile store's class count"
+            )
         if config.map_resolution_m is None:
-            raise UvilarError(f"{type(config).__name__}.map_resolution_m is unset; it comes from the data's "
-                              "map_resolution_m")
+            raise UvilarError(
+                f"{type(config).__name__}.map_resolution_m is unset; it comes from the data's map_resolution_m"
+            )
         super().__init__(config)
         c = config
         (_, x1), (_, y1), r = c.bev_x_range_m, c.bev_y_range_m, c.bev_resolution_m
@@ -114,11 +116,27 @@ class BEVModel(LocalizationModel):
         self.backbone = ResNetFPN(c.backbone_blocks, c.backbone_width, c.dim, c.backbone_stride)
         if c.pretrained_backbone:
             load_resnet_weights(self.backbone.resnet, c.pretrained_backbone)
-        self.view = ViewTransform(c.dim, self.hv, self.wv, x1, y1, r, c.pillar_heights_m, c.points_per_pillar,
-                                  c.view_layers, c.view_offset_scale, c.view_offsets)
+        self.view = ViewTransform(
+            c.dim,
+            self.hv,
+            self.wv,
+            x1,
+            y1,
+            r,
+            c.pillar_heights_m,
+            c.points_per_pillar,
+            c.view_layers,
+            c.view_offset_scale,
+            c.view_offsets,
+        )
         self.confidence = nn.Conv2d(c.dim, 1, 1) if confidence else None
-        self.map_encoder = MapEncoder(int(config.in_channels), c.dim, c.map_width, c.map_levels,
-                                      MapEncoder.level_for(float(config.map_resolution_m), r))
+        self.map_encoder = MapEncoder(
+            int(config.in_channels),
+            c.dim,
+            c.map_width,
+            c.map_levels,
+            MapEncoder.level_for(float(config.map_resolution_m), r),
+        )
 
     def visual_bev(self, batch: Batch) -> tuple[Tensor, Tensor]:
         """Images [B, N, 3, H, W] → visual BEV features [B, D, Hv, Wv] and visibility [B, Hv, Wv]."""
@@ -126,8 +144,9 @@ class BEVModel(LocalizationModel):
         b, n = images.shape[:2]
         feats = self.backbone(images.flatten(0, 1))
         feats = feats.view(b, n, *feats.shape[1:])
-        result: tuple[Tensor, Tensor] = self.view(feats, batch["intrinsics"], batch["cam_to_vehicle"],
-                                                  batch["camera_valid"], tuple(images.shape[-2:]))
+        result: tuple[Tensor, Tensor] = self.view(
+            feats, batch["intrinsics"], batch["cam_to_vehicle"], batch["camera_valid"], tuple(images.shape[-2:])
+        )
         return result
 
     def map_grid(self, batch: Batch) -> tuple[int, Tensor]:
@@ -135,8 +154,9 @@ class BEVModel(LocalizationModel):
         res = batch["map_resolution_m"].float()
         s = int(batch["map"].shape[-1])  # the crop size: fixed in an exported graph
         if exporting():  # an ONNX graph: the runtime checks the data against the metadata instead
-            return round(s * float(self.config.map_resolution_m or 0) / self.config.bev_resolution_m), \
-                torch.full_like(res, self.config.bev_resolution_m)
+            return round(s * float(self.config.map_resolution_m or 0) / self.config.bev_resolution_m), torch.full_like(
+                res, self.config.bev_resolution_m
+            )
         if not torch.allclose(res, res[0].expand_as(res)):
             raise UvilarError(f"map_resolution_m differs within a batch ({res.tolist()}); use one tile store per run")
         if abs(float(res[0]) - float(self.config.map_resolution_m or 0)) > 1e-6:

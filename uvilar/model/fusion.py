@@ -72,8 +72,15 @@ class CrossModalFusion(nn.Module):
     bearing in the vehicle frame are what the camera knows.
     """
 
-    def __init__(self, dim: int, heads: int, layers: int, kv_stride: int, cross_positions: bool = False,
-                 map_positions: bool = False) -> None:
+    def __init__(
+        self,
+        dim: int,
+        heads: int,
+        layers: int,
+        kv_stride: int,
+        cross_positions: bool = False,
+        map_positions: bool = False,
+    ) -> None:
         super().__init__()
         self.dim = dim
         self.cross_positions = cross_positions
@@ -88,7 +95,7 @@ class CrossModalFusion(nn.Module):
         if not self.map_positions:
             em = torch.zeros_like(em)
         for k in range(0, len(self.blocks), 4):
-            sa_v, sa_m, ca_v, ca_m = self.blocks[k: k + 4]
+            sa_v, sa_m, ca_v, ca_m = self.blocks[k : k + 4]
             sv = sa_v(fv, ev, fv, ev)
             sm = sa_m(fm, em, fm, em)
             if self.cross_positions:
@@ -107,5 +114,7 @@ class CrossModalFusion(nn.Module):
             return fused
         fv_k, fm_k = F.avg_pool2d(fv, k), F.avg_pool2d(fm, k)
         fv_f, fm_f = self(fv_k, pos_v, fm_k, pos_m)
-        return (fv + F.interpolate(fv_f - fv_k, scale_factor=k, mode="nearest"),
-                fm + F.interpolate(fm_f - fm_k, scale_factor=k, mode="nearest"))
+        return (
+            fv + F.interpolate(fv_f - fv_k, scale_factor=k, mode="nearest"),
+            fm + F.interpolate(fm_f - fm_k, scale_factor=k, mode="nearest"),
+        )

@@ -19,8 +19,12 @@ from uvilar.errors import UvilarError
 
 def conv_block(in_ch: int, out_ch: int, stride: int = 1) -> nn.Sequential:
     return nn.Sequential(
-        nn.Conv2d(in_ch, out_ch, 3, stride, 1, bias=False), nn.BatchNorm2d(out_ch), nn.ReLU(inplace=True),
-        nn.Conv2d(out_ch, out_ch, 3, 1, 1, bias=False), nn.BatchNorm2d(out_ch), nn.ReLU(inplace=True),
+        nn.Conv2d(in_ch, out_ch, 3, stride, 1, bias=False),
+        nn.BatchNorm2d(out_ch),
+        nn.ReLU(inplace=True),
+        nn.Conv2d(out_ch, out_ch, 3, 1, 1, bias=False),
+        nn.BatchNorm2d(out_ch),
+        nn.ReLU(inplace=True),
     )
 
 
@@ -40,9 +44,9 @@ class MapEncoder(nn.Module):
             + [conv_block(chans[k - 1], chans[k], stride=2) for k in range(1, levels)]
         )
         # up[k] fuses level k+1 into level k, for k = levels-2 … out_level
-        self.up = nn.ModuleDict({
-            str(k): conv_block(chans[k + 1] + chans[k], chans[k]) for k in range(out_level, levels - 1)
-        })
+        self.up = nn.ModuleDict(
+            {str(k): conv_block(chans[k + 1] + chans[k], chans[k]) for k in range(out_level, levels - 1)}
+        )
         self.head = nn.Conv2d(chans[out_level], dim, 1)
         self.levels, self.out_level = levels, out_level
 
@@ -63,6 +67,9 @@ class MapEncoder(nn.Module):
             x = self.up[str(k)](torch.cat([x, skips[k]], dim=1))
         x = self.head(x)
         if x.shape[-1] != out_size:  # non-power-of-two ratios: resample to the exact BEV grid
-            x = F.adaptive_avg_pool2d(x, out_size) if x.shape[-1] > out_size else F.interpolate(
-                x, size=(out_size, out_size), mode="bilinear", align_corners=False)
+            x = (
+                F.adaptive_avg_pool2d(x, out_size)
+                if x.shape[-1] > out_size
+                else F.interpolate(x, size=(out_size, out_size), mode="bilinear", align_corners=False)
+            )
         return x

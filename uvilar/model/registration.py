@@ -101,22 +101,40 @@ class PoseDecoder(nn.Module):
     yaw error at 22 m range costs ≈ 0.03 nats, so a unit scale left the yaw logits flat.
     """
 
-    def __init__(self, bins_yaw: int, hidden: int = 8, scale_init: float = 50.0,
-                 prior_init: tuple[float, float, float] | None = None) -> None:
+    def __init__(
+        self,
+        bins_yaw: int,
+        hidden: int = 8,
+        scale_init: float = 50.0,
+        prior_init: tuple[float, float, float] | None = None,
+    ) -> None:
         super().__init__()
         # the search prior: a centred Gaussian over (x, y, φ) with learned widths (None: off)
         self.prior_sd = nn.ModuleList([PositiveScale(v) for v in prior_init]) if prior_init is not None else None
         last = nn.Conv3d(hidden, 1, 3, 1, 1, padding_mode="replicate", bias=False)
         nn.init.normal_(last.weight, std=1e-3)  # ≈ 0: starts as the scaled votes, yet trains
         self.net = nn.Sequential(
-            nn.Conv3d(1, hidden, 3, 1, 1, padding_mode="replicate"), nn.ReLU(inplace=True),
-            nn.Conv3d(hidden, hidden, 3, 1, 1, padding_mode="replicate"), nn.ReLU(inplace=True), last,
+            nn.Conv3d(1, hidden, 3, 1, 1, padding_mode="replicate"),
+            nn.ReLU(inplace=True),
+            nn.Conv3d(hidden, hidden, 3, 1, 1, padding_mode="replicate"),
+            nn.ReLU(inplace=True),
+            last,
         )
         self.scale = PositiveScale(scale_init)
 
-    def votes(self, log_p: Tensor, map_hw: int, map_resolution_m: Tensor, vis_points_m: Tensor,
-              weights: Tensor, cx: Tensor, cy: Tensor, cyaw: Tensor, window: bool = True,
-              debias: bool = True) -> Tensor:
+    def votes(
+        self,
+        log_p: Tensor,
+        map_hw: int,
+        map_resolution_m: Tensor,
+        vis_points_m: Tensor,
+        weights: Tensor,
+        cx: Tensor,
+        cy: Tensor,
+        cyaw: Tensor,
+        window: bool = True,
+        debias: bool = True,
+    ) -> Tensor:
         """log_p [B, Nv, Nm]; vis_points_m [Nv, 2] or per sample [B, Nv, 2]; weights [B, Nv] (≥ 0)
         → weighted mean log-likelihood [B, Nφ, Nx, Ny].
 
@@ -158,8 +176,9 @@ class PoseDecoder(nn.Module):
             out.append(torch.einsum("bvxy,bv->bxy", v, wn))
         return torch.stack(out, dim=1)
 
-    def forward(self, votes: Tensor, cx: Tensor | None = None, cy: Tensor | None = None,
-                cyaw: Tensor | None = None) -> Tensor:
+    def forward(
+        self, votes: Tensor, cx: Tensor | None = None, cy: Tensor | None = None, cyaw: Tensor | None = None
+    ) -> Tensor:
         """votes [B, Nφ, Nx, Ny] (bin centres cx [Nx], cy [Ny], cyaw [Nφ]) → joint logits [B, Nφ, Nx, Ny].
 
         With the search prior on, its log-density −½ Σ_d (c_d / s_d)² is added: the truth lies
@@ -171,8 +190,11 @@ class PoseDecoder(nn.Module):
         out = z + self.net(z.clamp(min=-30.0).unsqueeze(1) / 10.0)[:, 0]
         if self.prior_sd is not None and cx is not None and cy is not None and cyaw is not None:
             sx, sy, syaw = (m() for m in self.prior_sd)
-            out = out - 0.5 * ((cyaw / syaw).pow(2).view(1, -1, 1, 1) + (cx / sx).pow(2).view(1, 1, -1, 1)
-                               + (cy / sy).pow(2).view(1, 1, 1, -1))
+            out = out - 0.5 * (
+                (cyaw / syaw).pow(2).view(1, -1, 1, 1)
+                + (cx / sx).pow(2).view(1, 1, -1, 1)
+                + (cy / sy).pow(2).view(1, 1, 1, -1)
+            )
         result: Tensor = out
         return result
 
@@ -199,8 +221,9 @@ def visible_first(visible: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
 def pose_l1(pred: Tensor, gt: Tensor, yaw_weight: float) -> Tensor:
     """Mean |Δx| + |Δy| + w·|Δyaw| over the batch (yaw difference wrapped; smooth L1 on x, y)."""
     dyaw = torch.atan2(torch.sin(pred[:, 2] - gt[:, 2]), torch.cos(pred[:, 2] - gt[:, 2]))
-    return (F.smooth_l1_loss(pred[:, :2], gt[:, :2], reduction="none", beta=0.1).sum(-1)
-            + yaw_weight * dyaw.abs()).mean()
+    return (
+        F.smooth_l1_loss(pred[:, :2], gt[:, :2], reduction="none", beta=0.1).sum(-1) + yaw_weight * dyaw.abs()
+    ).mean()
 
 
 class VoteEvidence(NamedTuple):
@@ -245,8 +268,9 @@ class CellAggregation(nn.Module):
         # perturbed the yaw read-out (slope 0.58 instead of > 0.8 on perfect features)
         nn.init.zeros_(self.cost_out.weight)
         nn.init.zeros_(self.cost_out.bias)
-        self.weight_net = nn.Sequential(nn.Conv1d(ctx_channels, hidden, 1), nn.ReLU(inplace=True),
-                                        nn.Conv1d(hidden, 1, 1))
+        self.weight_net = nn.Sequential(
+            nn.Conv1d(ctx_channels, hidden, 1), nn.ReLU(inplace=True), nn.Conv1d(hidden, 1, 1)
+        )
         last = self.weight_net[2]
         assert isinstance(last, nn.Conv1d)
         nn.init.zeros_(last.weight)
@@ -304,14 +328,35 @@ class Registration(nn.Module):
     off_xy: Tensor
     off_yaw: Tensor
 
-    def __init__(self, dim: int, *, bins_xy: int, bins_yaw: int, range_m: float, range_rad: float,
-                 hist_sigma_bins: float, cand_xy: int, cand_yaw: int, refine_m: float, refine_rad: float,
-                 use_refinement: bool, use_prior: bool, vote_scale_init: float = 50.0,
-                 cost_scale_init: float = 50.0, search_prior: bool = True, joint_sigma_bins: float | None = 0.0,
-                 posterior_sigma_steps: float = 0.0, yaw_weight_m_per_rad: float = 20.0,
-                 cost_mode: str = "mean", gamma_mode: str = "global", cell_hidden: int = 16,
-                 coarse_regressor: str = "mode_residual", vote_debias: bool = True, train_centre: str = "mixed",
-                 sigma_mode: str = "mixture") -> None:
+    def __init__(
+        self,
+        dim: int,
+        *,
+        bins_xy: int,
+        bins_yaw: int,
+        range_m: float,
+        range_rad: float,
+        hist_sigma_bins: float,
+        cand_xy: int,
+        cand_yaw: int,
+        refine_m: float,
+        refine_rad: float,
+        use_refinement: bool,
+        use_prior: bool,
+        vote_scale_init: float = 50.0,
+        cost_scale_init: float = 50.0,
+        search_prior: bool = True,
+        joint_sigma_bins: float | None = 0.0,
+        posterior_sigma_steps: float = 0.0,
+        yaw_weight_m_per_rad: float = 20.0,
+        cost_mode: str = "mean",
+        gamma_mode: str = "global",
+        cell_hidden: int = 16,
+        coarse_regressor: str = "mode_residual",
+        vote_debias: bool = True,
+        train_centre: str = "mixed",
+        sigma_mode: str = "mixture",
+    ) -> None:
         """Histograms of ``bins_xy`` × ``bins_xy`` × ``bins_yaw`` bins over ±``range_m`` / ±``range_rad``
         (targets ``hist_sigma_bins`` wide); ``cand_xy`` × ``cand_xy`` × ``cand_yaw`` candidates over
         ±``refine_m`` / ±``refine_rad`` around the coarse pose (``use_refinement``), the joint prior
@@ -323,11 +368,13 @@ class Registration(nn.Module):
         ``train_centre`` "mixed" | "coarse" (:meth:`training_centre`), ``sigma_mode`` "mixture" |
         "posterior" (:meth:`estimate`)."""
         super().__init__()
-        for name, value, allowed in (("cost_mode", cost_mode, ("per_cell", "mean")),
-                                     ("gamma_mode", gamma_mode, ("scene", "global")),
-                                     ("coarse_regressor", coarse_regressor, ("mode_residual", "mlp")),
-                                     ("train_centre", train_centre, ("mixed", "coarse")),
-                                     ("sigma_mode", sigma_mode, ("mixture", "posterior"))):
+        for name, value, allowed in (
+            ("cost_mode", cost_mode, ("per_cell", "mean")),
+            ("gamma_mode", gamma_mode, ("scene", "global")),
+            ("coarse_regressor", coarse_regressor, ("mode_residual", "mlp")),
+            ("train_centre", train_centre, ("mixed", "coarse")),
+            ("sigma_mode", sigma_mode, ("mixture", "posterior")),
+        ):
             if value not in allowed:
                 raise ValueError(f"Registration {name}={value!r}: choose one of {', '.join(allowed)}")
         self.cost_mode, self.gamma_mode, self.coarse_regressor = cost_mode, gamma_mode, coarse_regressor
@@ -341,8 +388,9 @@ class Registration(nn.Module):
         self.sigma_xy = hist_sigma_bins * self.step_xy
         self.sigma_yaw = hist_sigma_bins * self.step_yaw
         # the search prior's widths start at the histogram half-range (nearly flat over the box)
-        self.decoder = PoseDecoder(bins_yaw, scale_init=vote_scale_init,
-                                   prior_init=(range_m, range_m, range_rad) if search_prior else None)
+        self.decoder = PoseDecoder(
+            bins_yaw, scale_init=vote_scale_init, prior_init=(range_m, range_m, range_rad) if search_prior else None
+        )
         nin = 2 * bins_xy + bins_yaw
         self.coarse_mlp = nn.Sequential(nn.Linear(nin, 128), nn.ReLU(inplace=True), nn.Linear(128, 3))
         # small (not zero) init: starts at the joint mode yet passes gradients to layer 0
@@ -366,7 +414,8 @@ class Registration(nn.Module):
         # replicate padding: zero padding would let the convolution prefer the window's centre
         # (the coarse pose) whatever the costs say
         self.cost_net = nn.Sequential(
-            nn.Conv3d(1, 8, 3, 1, 1, padding_mode="replicate"), nn.ReLU(inplace=True),
+            nn.Conv3d(1, 8, 3, 1, 1, padding_mode="replicate"),
+            nn.ReLU(inplace=True),
             nn.Conv3d(8, 1, 3, 1, 1, padding_mode="replicate"),
         )
 
@@ -387,8 +436,11 @@ class Registration(nn.Module):
         """
         b, _, nx, ny = joint_logits.shape
         # exact ties (flat evidence) go to the bin nearest the prior, not to index 0 (a box corner)
-        d2 = ((self.cyaw / self.step_yaw).pow(2).view(-1, 1, 1) + (self.cx / self.step_xy).pow(2).view(1, -1, 1)
-              + (self.cy / self.step_xy).pow(2).view(1, 1, -1))
+        d2 = (
+            (self.cyaw / self.step_yaw).pow(2).view(-1, 1, 1)
+            + (self.cx / self.step_xy).pow(2).view(1, -1, 1)
+            + (self.cy / self.step_xy).pow(2).view(1, 1, -1)
+        )
         flat = (joint_logits.detach() - 1e-6 * d2).flatten(1).argmax(-1)
         k, i, j = flat // (nx * ny), (flat // ny) % nx, flat % ny
         rel = joint_logits - joint_logits.flatten(1).amax(-1).view(-1, 1, 1, 1).detach()  # the padding stays below
@@ -445,13 +497,17 @@ class Registration(nn.Module):
         uniform prior is 1 everywhere → [B, Ds, Hs, Ws]."""
         b = cand.shape[0]
         flat = cand.reshape(b, -1, 3)
-        pr = interp_hist(px, self.cx, flat[..., 0]) * interp_hist(py, self.cy, flat[..., 1]) * interp_hist(
-            pyaw, self.cyaw, flat[..., 2])
+        pr = (
+            interp_hist(px, self.cx, flat[..., 0])
+            * interp_hist(py, self.cy, flat[..., 1])
+            * interp_hist(pyaw, self.cyaw, flat[..., 2])
+        )
         pr = pr / pr.sum(-1, keepdim=True).clamp(min=1e-20) * pr.shape[-1]
         return pr.view(cand.shape[:-1])
 
-    def cell_costs(self, fv: Tensor, fm: Tensor, vis_points_m: Tensor, map_valid: Tensor, map_resolution_m: Tensor,
-                   cand: Tensor) -> tuple[Tensor, Tensor]:
+    def cell_costs(
+        self, fv: Tensor, fm: Tensor, vis_points_m: Tensor, map_valid: Tensor, map_resolution_m: Tensor, cand: Tensor
+    ) -> tuple[Tensor, Tensor]:
         """D_cost of eq. 12 per visual cell and candidate: the L2 distance of each visual cell's
         feature to the map feature where the candidate puts it → (dist [B, Ds, Hs·Ws, Nv], inside
         [B, Ds, Hs·Ws, Nv] float: the warped cell lies inside the store).
@@ -471,8 +527,16 @@ class Registration(nn.Module):
             dists.append((warped - fv.float().unsqueeze(2)).pow(2).sum(1).add(1e-8).sqrt())
         return torch.stack(dists, 1), torch.stack(insides, 1)
 
-    def cost(self, fv: Tensor, fm: Tensor, vis_points_m: Tensor, weights: Tensor, map_valid: Tensor,
-             map_resolution_m: Tensor, cand: Tensor) -> Tensor:
+    def cost(
+        self,
+        fv: Tensor,
+        fm: Tensor,
+        vis_points_m: Tensor,
+        weights: Tensor,
+        map_valid: Tensor,
+        map_resolution_m: Tensor,
+        cand: Tensor,
+    ) -> Tensor:
         """The weighted mean over cells of :meth:`cell_costs` (``cost_mode="mean"``) → [B, Ds, Hs, Ws];
         weights [B, Nv]."""
         b, ds, hs, ws, _ = cand.shape
@@ -480,8 +544,18 @@ class Registration(nn.Module):
         w = weights.float().view(b, 1, 1, -1) * inside
         return ((dist * w).sum(-1) / w.sum(-1).clamp(min=1e-6)).view(b, ds, hs, ws)
 
-    def fused_cost(self, fv: Tensor, fm: Tensor, vis_points_m: Tensor, weights: Tensor, map_valid: Tensor,
-                   map_resolution_m: Tensor, cand: Tensor, prior: Tensor, u: Tensor | None = None) -> Tensor:
+    def fused_cost(
+        self,
+        fv: Tensor,
+        fm: Tensor,
+        vis_points_m: Tensor,
+        weights: Tensor,
+        map_valid: Tensor,
+        map_resolution_m: Tensor,
+        cand: Tensor,
+        prior: Tensor,
+        u: Tensor | None = None,
+    ) -> Tensor:
         """D_fused of eq. 13, aggregated over the cells → [B, Ds, Hs, Ws] (before the 3-D convolution).
 
         ``per_cell``: λ·repeat(unsqueeze(P_uncert)) is added to every cell's D_cost and
@@ -511,8 +585,9 @@ class Registration(nn.Module):
         scalar: Tensor = self.gamma()
         return scalar.expand(px.shape[0])
 
-    def refine(self, d_fused: Tensor, prior: Tensor, cand: Tensor,
-               gamma: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    def refine(
+        self, d_fused: Tensor, prior: Tensor, cand: Tensor, gamma: Tensor | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
         """The convolutions over the candidates and eq. 14: D_fused [B, Ds, Hs, Ws] (:meth:`fused_cost`)
         → (fine pose [B, 3], posterior [B, Ds, Hs, Ws], posterior std [B, 3]); ``gamma`` [B] (None:
         the learned scalar)."""
@@ -536,8 +611,9 @@ class Registration(nn.Module):
             sds.append((p * (centers - mu.unsqueeze(-1)) ** 2).sum(-1).add(1e-12).sqrt())
         return torch.stack(mus, -1), torch.stack(sds, -1)
 
-    def mixture_sigma(self, fine: Tensor, post_std: Tensor, centre: Tensor, px: Tensor, py: Tensor,
-                      pyaw: Tensor) -> Tensor:
+    def mixture_sigma(
+        self, fine: Tensor, post_std: Tensor, centre: Tensor, px: Tensor, py: Tensor, pyaw: Tensor
+    ) -> Tensor:
         """Per-DoF σ [B, 3] of the two-stage estimate, as the standard deviation of a mixture.
 
         With probability ``q`` (the histogram mass inside the refinement window around
@@ -550,13 +626,14 @@ class Registration(nn.Module):
         qs = []
         for d, (p, centers) in enumerate(((px, self.cx), (py, self.cy), (pyaw, self.cyaw))):
             half = (self.refine_rad if d == 2 else self.refine_m) + 0.5 * (self.step_yaw if d == 2 else self.step_xy)
-            qs.append((p * ((centers - centre[:, d:d + 1]).abs() <= half)).sum(-1))
+            qs.append((p * ((centers - centre[:, d : d + 1]).abs() <= half)).sum(-1))
         q = torch.stack(qs, -1).clamp(0, 1)
-        var = q * post_std ** 2 + (1 - q) * sd_h ** 2 + q * (1 - q) * (fine - mu_h) ** 2
+        var = q * post_std**2 + (1 - q) * sd_h**2 + q * (1 - q) * (fine - mu_h) ** 2
         return var.add(1e-12).sqrt()
 
-    def forward(self, votes: VoteEvidence, features: FeatureEvidence | None = None,
-                gt: Tensor | None = None) -> dict[str, Tensor]:
+    def forward(
+        self, votes: VoteEvidence, features: FeatureEvidence | None = None, gt: Tensor | None = None
+    ) -> dict[str, Tensor]:
         """The pose from the association → hist_x/y [B, Nx], hist_yaw [B, Nφ], joint_logits
         [B, Nφ, Nx, Ny], pose_coarse [B, 3], stage_pose [B, 4, 3] (votes, joint, histograms, coarse;
         no gradient), and with the refinement on (``features`` given) refine_centre [B, 3],
@@ -567,17 +644,26 @@ class Registration(nn.Module):
         # others' log P is not sampled at all
         log_p = votes.log_assoc
         keep, pts = visible_first(votes.weights > 0, votes.points_m)
-        v = self.decoder.votes(torch.gather(log_p, 1, keep.unsqueeze(-1).expand(-1, -1, log_p.shape[-1])),
-                               votes.map_hw, votes.resolution_m, pts, torch.gather(votes.weights, 1, keep),
-                               self.cx, self.cy, self.cyaw, debias=self.vote_debias)
+        v = self.decoder.votes(
+            torch.gather(log_p, 1, keep.unsqueeze(-1).expand(-1, -1, log_p.shape[-1])),
+            votes.map_hw,
+            votes.resolution_m,
+            pts,
+            torch.gather(votes.weights, 1, keep),
+            self.cx,
+            self.cy,
+            self.cyaw,
+            debias=self.vote_debias,
+        )
         joint = self.decoder(v, self.cx, self.cy, self.cyaw)
         px, py, pyaw = self.histograms(joint)
         coarse = self.coarse_pose(joint, px, py, pyaw)
         out = {"hist_x": px, "hist_y": py, "hist_yaw": pyaw, "joint_logits": joint, "pose_coarse": coarse}
         with torch.no_grad():  # the pose after each stage, for the diagnostics (raw votes → joint → histograms)
             mu_h, _ = self.hist_moments(px, py, pyaw)
-            out["stage_pose"] = torch.stack([self.joint_mode(v * 1e3), self.joint_mode(joint), mu_h,
-                                             coarse.detach()], 1)
+            out["stage_pose"] = torch.stack(
+                [self.joint_mode(v * 1e3), self.joint_mode(joint), mu_h, coarse.detach()], 1
+            )
         if not self.use_refinement or features is None:
             return out
         centre = self.training_centre(coarse, gt) if gt is not None else coarse
@@ -587,12 +673,28 @@ class Registration(nn.Module):
         keep, pts = visible_first(f.weights > 0, f.points_m)
         fv_keep = torch.gather(F.normalize(f.fv.flatten(2), dim=1), 2, keep.unsqueeze(1).expand(-1, f.fv.shape[1], -1))
         u_keep = torch.gather(f.uncertainty.flatten(1), 1, keep) if f.uncertainty is not None else None
-        d_fused = self.fused_cost(fv_keep, F.normalize(f.fm, dim=1), pts, torch.gather(f.weights, 1, keep),
-                                  f.map_valid, f.resolution_m, cand, prior, u_keep)
+        d_fused = self.fused_cost(
+            fv_keep,
+            F.normalize(f.fm, dim=1),
+            pts,
+            torch.gather(f.weights, 1, keep),
+            f.map_valid,
+            f.resolution_m,
+            cand,
+            prior,
+            u_keep,
+        )
         gamma = self.scene_gamma(px, py, pyaw)
         fine, post, std = self.refine(d_fused, prior, cand, gamma)
-        out.update(refine_centre=centre, candidates=cand, cost=d_fused, pose_fine=fine, posterior=post,
-                   posterior_std=std, gamma=gamma)
+        out.update(
+            refine_centre=centre,
+            candidates=cand,
+            cost=d_fused,
+            pose_fine=fine,
+            posterior=post,
+            posterior_std=std,
+            gamma=gamma,
+        )
         return out
 
     def loss(self, output: dict[str, Tensor], gt: Tensor, weights: dict[str, float]) -> dict[str, Tensor]:
@@ -603,17 +705,24 @@ class Registration(nn.Module):
         tx = gaussian_histogram_target(gt[:, 0], self.cx, self.sigma_xy)
         ty = gaussian_histogram_target(gt[:, 1], self.cy, self.sigma_xy)
         tyaw = gaussian_histogram_target(gt[:, 2], self.cyaw, self.sigma_yaw)
-        ce = torch.stack([-(t * torch.log(p.clamp(min=1e-12))).sum(-1).mean()
-                          for t, p in ((tx, output["hist_x"]), (ty, output["hist_y"]), (tyaw, output["hist_yaw"]))]).sum()
+        ce = torch.stack(
+            [
+                -(t * torch.log(p.clamp(min=1e-12))).sum(-1).mean()
+                for t, p in ((tx, output["hist_x"]), (ty, output["hist_y"]), (tyaw, output["hist_yaw"]))
+            ]
+        ).sum()
         losses = {"hist": weights["hist"] * ce}
-        if weights["joint"] > 0:  # the joint volume itself, so the yaw–lateral ridge is supervised, not only its marginals
+        if (
+            weights["joint"] > 0
+        ):  # the joint volume itself, so the yaw–lateral ridge is supervised, not only its marginals
             losses["joint"] = weights["joint"] * self.joint_loss(output["joint_logits"], gt)
         losses["coarse"] = weights["coarse"] * pose_l1(output["pose_coarse"], gt, self.yaw_weight)
         if "pose_fine" in output:
             losses["fine"] = weights["fine"] * pose_l1(output["pose_fine"], gt, self.yaw_weight)
             if weights["posterior"] > 0:
-                losses["posterior"] = weights["posterior"] * self.posterior_loss(output["posterior"],
-                                                                                 output["candidates"], gt)
+                losses["posterior"] = weights["posterior"] * self.posterior_loss(
+                    output["posterior"], output["candidates"], gt
+                )
         return losses
 
     def joint_loss(self, joint_logits: Tensor, gt: Tensor) -> Tensor:
@@ -621,8 +730,14 @@ class Registration(nn.Module):
         truth ``gt`` [B, 3]: ``joint_sigma_bins`` wide (0: the exact cell's trilinear weights, the
         negative log-likelihood of the true pose)."""
         b, sig = gt.shape[0], self.joint_sigma_bins
-        tx, ty, tyaw = (gaussian_histogram_target(gt[:, d], centers, sig * step) for d, centers, step
-                        in ((0, self.cx, self.step_xy), (1, self.cy, self.step_xy), (2, self.cyaw, self.step_yaw)))
+        tx, ty, tyaw = (
+            gaussian_histogram_target(gt[:, d], centers, sig * step)
+            for d, centers, step in (
+                (0, self.cx, self.step_xy),
+                (1, self.cy, self.step_xy),
+                (2, self.cyaw, self.step_yaw),
+            )
+        )
         target = tyaw.view(b, -1, 1, 1) * tx.view(b, 1, -1, 1) * ty.view(b, 1, 1, -1)
         log_joint = torch.log_softmax(joint_logits.flatten(1).float(), -1)
         return -(target.flatten(1) * log_joint).sum(-1).mean()
@@ -638,8 +753,10 @@ class Registration(nn.Module):
         decoder. Samples whose truth lies more than a step
         outside the candidate window carry no target (the coarse stage must bring it closer).
         """
-        step = torch.stack([(self.off_xy[-1] - self.off_xy[0]) / max(self.off_xy.numel() - 1, 1)] * 2
-                           + [(self.off_yaw[-1] - self.off_yaw[0]) / max(self.off_yaw.numel() - 1, 1)])
+        step = torch.stack(
+            [(self.off_xy[-1] - self.off_xy[0]) / max(self.off_xy.numel() - 1, 1)] * 2
+            + [(self.off_yaw[-1] - self.off_yaw[0]) / max(self.off_yaw.numel() - 1, 1)]
+        )
         d = cand.detach() - gt.view(-1, 1, 1, 1, 3)
         d = torch.cat([d[..., :2], torch.atan2(torch.sin(d[..., 2:]), torch.cos(d[..., 2:]))], -1) / step
         b = post.shape[0]

@@ -49,15 +49,18 @@ def get_model_class(name: str) -> type[LocalizationModel]:
     eps = _entry_points()
     if name not in eps:
         if not eps:
-            raise UnknownModelError(f"unknown model {name!r}: no model plugins are installed; reinstall uvilar "
-                                    "(pip install -e .)")
-        raise UnknownModelError(f"unknown model {name!r}; installed models: {', '.join(sorted(eps))}; set "
-                                "model.name to one of them (`uvilar models list`)")
+            raise UnknownModelError(
+                f"unknown model {name!r}: no model plugins are installed; reinstall uvilar (pip install -e .)"
+            )
+        raise UnknownModelError(
+            f"unknown model {name!r}; installed models: {', '.join(sorted(eps))}; set "
+            "model.name to one of them (`uvilar models list`)"
+        )
     cls = eps[name].load()
     if not (isinstance(cls, type) and issubclass(cls, LocalizationModel)):
         raise UvilarError(
             f"entry point {name!r} = {eps[name].value} is not a LocalizationModel subclass; "
-            "fix the plugin's [project.entry-points.\"uvilar.models\"] table"
+            'fix the plugin\'s [project.entry-points."uvilar.models"] table'
         )
     return cls
 
@@ -69,9 +72,11 @@ def construct(cls: type[LocalizationModel], cfg: ModelConfig) -> LocalizationMod
         return cls(cfg)
     except pickle.UnpicklingError:
         source = getattr(cfg, "pretrained_backbone", None) or "a weights file the model config names"
-        raise UvilarError(f"{source} holds pickled Python objects besides tensors, which uvilar never loads (they "
-                          "can run code); give a plain state-dict file of tensors (e.g. torchvision's resnet18 "
-                          ".pth)") from None
+        raise UvilarError(
+            f"{source} holds pickled Python objects besides tensors, which uvilar never loads (they "
+            "can run code); give a plain state-dict file of tensors (e.g. torchvision's resnet18 "
+            ".pth)"
+        ) from None
 
 
 def build_model(name: str, config: dict[str, Any] | ModelConfig | None = None) -> LocalizationModel:
@@ -98,5 +103,7 @@ def check_size(name: str, shapes: dict[str, torch.Size], fix: str) -> None:
     """A :class:`UvilarError` when ``shapes`` (:func:`meta_shapes`) hold more than :data:`MAX_PARAMETERS`."""
     total = sum(math.prod(s) for s in shapes.values())
     if total > MAX_PARAMETERS:
-        raise UvilarError(f"model {name!r} with this config would have {total:.3g} weights, more than the "
-                          f"{MAX_PARAMETERS:.0e} uvilar builds; {fix}")
+        raise UvilarError(
+            f"model {name!r} with this config would have {total:.3g} weights, more than the "
+            f"{MAX_PARAMETERS:.0e} uvilar builds; {fix}"
+        )

@@ -117,21 +117,44 @@ class UViLARConfig(BEVConfig):
             v = getattr(self, name)
             if v is not None and not v > 0:
                 raise bad(name, "must be > 0, or null for the default")
-        for name in ("vote_scale_init", "cost_scale_init", "pose_range_m", "pose_range_deg", "assoc_sigma_m",
-                     "la_temperature"):
+        for name in (
+            "vote_scale_init",
+            "cost_scale_init",
+            "pose_range_m",
+            "pose_range_deg",
+            "assoc_sigma_m",
+            "la_temperature",
+        ):
             if not getattr(self, name) > 0:
                 raise bad(name, "must be > 0")
         for name in ("cand_xy", "cand_yaw", "pose_bins_xy", "pose_bins_yaw"):
             if getattr(self, name) < 2:
                 raise bad(name, "needs at least 2 (bins and candidates span a range)")
-        for name in ("cell_hidden", "fusion_layers", "fusion_heads", "fusion_kv_stride", "la_anchors_per_side", "la_window_px",
-                     "la_points", "la_dim"):
+        for name in (
+            "cell_hidden",
+            "fusion_layers",
+            "fusion_heads",
+            "fusion_kv_stride",
+            "la_anchors_per_side",
+            "la_window_px",
+            "la_points",
+            "la_dim",
+        ):
             if getattr(self, name) < 1:
                 raise bad(name, "must be ≥ 1")
         if self.fusion and self.dim % self.fusion_heads:
             raise bad("fusion_heads", f"must divide dim ({self.dim})")
-        for name in ("w_pu", "w_ga", "w_la", "w_hist", "w_joint", "w_coarse", "w_fine", "w_posterior",
-                     "yaw_weight_m_per_rad"):
+        for name in (
+            "w_pu",
+            "w_ga",
+            "w_la",
+            "w_hist",
+            "w_joint",
+            "w_coarse",
+            "w_fine",
+            "w_posterior",
+            "yaw_weight_m_per_rad",
+        ):
             if getattr(self, name) < 0:
                 raise bad(name, "loss weights must be ≥ 0")
 
@@ -151,8 +174,10 @@ class UViLARConfig(BEVConfig):
         if self.assoc_cell_m is not None:
             k = self.assoc_cell_m / self.bev_resolution_m
             if k < 1 or abs(k - round(k)) > 1e-6:
-                raise UvilarError(f"assoc_cell_m {self.assoc_cell_m} must be a whole multiple of bev_resolution_m "
-                                  f"{self.bev_resolution_m}")
+                raise UvilarError(
+                    f"assoc_cell_m {self.assoc_cell_m} must be a whole multiple of bev_resolution_m "
+                    f"{self.bev_resolution_m}"
+                )
             return round(k)
         step_xy = 2 * self.pose_range_m / max(self.pose_bins_xy - 1, 1)
         return max(1, math.floor(step_xy / self.bev_resolution_m + 1e-6))

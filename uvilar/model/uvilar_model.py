@@ -37,8 +37,7 @@ __all__ = ["UViLAR", "UViLARConfig"]
 
 class UViLAR(BEVModel):
     config_class = UViLARConfig
-    export_inputs = ("images", "intrinsics", "cam_to_vehicle", "camera_valid", "map", "map_valid",
-                     "map_resolution_m")
+    export_inputs = ("images", "intrinsics", "cam_to_vehicle", "camera_valid", "map", "map_valid", "map_resolution_m")
     config: UViLARConfig
     vis_points: Tensor  # [Nv, 2] visual cell centres (vehicle frame, m)
     assoc_points: Tensor  # [Nv / stride², 2] association cell centres (vehicle frame, m)
@@ -50,31 +49,64 @@ class UViLAR(BEVModel):
         c = config
         in_channels = int(c.in_channels or 0)
         (x0, x1), (y0, y1), r = c.bev_x_range_m, c.bev_y_range_m, c.bev_resolution_m
-        self.fusion = (CrossModalFusion(c.dim, c.fusion_heads, c.fusion_layers, c.fusion_kv_stride,
-                                        c.fusion_cross_positions, c.fusion_map_positions) if c.fusion else None)
+        self.fusion = (
+            CrossModalFusion(
+                c.dim,
+                c.fusion_heads,
+                c.fusion_layers,
+                c.fusion_kv_stride,
+                c.fusion_cross_positions,
+                c.fusion_map_positions,
+            )
+            if c.fusion
+            else None
+        )
         use_pu = c.association and c.perceptual_uncertainty
         self.pu = PerceptualUncertainty(c.dim, in_channels) if use_pu else None
         self.ga = GlobalAssociation(use_uncertainty=use_pu, cosine_scale=c.ga_cosine_scale, scaled_dot=c.ga_scaled_dot)
         self.confidence = nn.Conv2d(c.dim, 1, 1) if c.vote_confidence else None
-        self.la = (LocalAssociation(c.dim, c.la_dim, c.la_anchors_per_side, c.la_window_px, c.la_points,
-                                    c.la_temperature) if c.association and c.local_association else None)
+        self.la = (
+            LocalAssociation(c.dim, c.la_dim, c.la_anchors_per_side, c.la_window_px, c.la_points, c.la_temperature)
+            if c.association and c.local_association
+            else None
+        )
         refine_m, refine_rad = c.refine_window()
         self.reg = Registration(
-            c.dim, bins_xy=c.pose_bins_xy, bins_yaw=c.pose_bins_yaw, range_m=c.pose_range_m,
-            range_rad=math.radians(c.pose_range_deg), hist_sigma_bins=c.hist_sigma_bins, cand_xy=c.cand_xy,
-            cand_yaw=c.cand_yaw, refine_m=refine_m, refine_rad=refine_rad, use_refinement=c.registration,
-            use_prior=c.pose_prior, vote_scale_init=c.vote_scale_init, cost_scale_init=c.cost_scale_init,
-            search_prior=c.search_prior, joint_sigma_bins=c.joint_sigma_bins,
-            posterior_sigma_steps=c.posterior_sigma_steps, yaw_weight_m_per_rad=c.yaw_weight_m_per_rad,
-            cost_mode=c.registration_cost, gamma_mode=c.registration_gamma, cell_hidden=c.cell_hidden,
-            coarse_regressor=c.coarse_regressor, vote_debias=c.vote_sampling == "quadratic",
-            train_centre=c.refine_train_centre, sigma_mode=c.sigma_estimate)
-        self.register_buffer("vis_points", grid_cell_centers(self.hv, self.wv, x1, y1, r).reshape(-1, 2),
-                             persistent=False)
+            c.dim,
+            bins_xy=c.pose_bins_xy,
+            bins_yaw=c.pose_bins_yaw,
+            range_m=c.pose_range_m,
+            range_rad=math.radians(c.pose_range_deg),
+            hist_sigma_bins=c.hist_sigma_bins,
+            cand_xy=c.cand_xy,
+            cand_yaw=c.cand_yaw,
+            refine_m=refine_m,
+            refine_rad=refine_rad,
+            use_refinement=c.registration,
+            use_prior=c.pose_prior,
+            vote_scale_init=c.vote_scale_init,
+            cost_scale_init=c.cost_scale_init,
+            search_prior=c.search_prior,
+            joint_sigma_bins=c.joint_sigma_bins,
+            posterior_sigma_steps=c.posterior_sigma_steps,
+            yaw_weight_m_per_rad=c.yaw_weight_m_per_rad,
+            cost_mode=c.registration_cost,
+            gamma_mode=c.registration_gamma,
+            cell_hidden=c.cell_hidden,
+            coarse_regressor=c.coarse_regressor,
+            vote_debias=c.vote_sampling == "quadratic",
+            train_centre=c.refine_train_centre,
+            sigma_mode=c.sigma_estimate,
+        )
+        self.register_buffer(
+            "vis_points", grid_cell_centers(self.hv, self.wv, x1, y1, r).reshape(-1, 2), persistent=False
+        )
         self.stride = c.assoc_stride()
         if self.hv % self.stride or self.wv % self.stride:
-            raise UvilarError(f"the visual BEV ({self.hv}×{self.wv} cells) is not a whole number of {self.stride}-cell "
-                              "association cells; change bev_*_range_m or assoc_cell_m")
+            raise UvilarError(
+                f"the visual BEV ({self.hv}×{self.wv} cells) is not a whole number of {self.stride}-cell "
+                "association cells; change bev_*_range_m or assoc_cell_m"
+            )
         assoc = grid_cell_centers(self.hv // self.stride, self.wv // self.stride, x1, y1, r * self.stride)
         self.register_buffer("assoc_points", assoc.reshape(-1, 2), persistent=False)
         self.span = max(abs(x0), abs(x1), abs(y0), abs(y1))
@@ -91,12 +123,20 @@ class UViLAR(BEVModel):
         fm0 = self.map_bev(batch, hm)
         k = self.stride
         if hm % k:
-            raise UvilarError(f"the map BEV ({hm} cells) is not a whole number of {k}-cell association cells; "
-                              "choose a crop size that is a multiple of assoc_cell_m")
+            raise UvilarError(
+                f"the map BEV ({hm} cells) is not a whole number of {k}-cell association cells; "
+                "choose a crop size that is a multiple of assoc_cell_m"
+            )
         fv, fm = self.fuse(fv0, fm0, hm)  # eqs. 1–2
         map_valid = self.map_valid_bev(batch, hm)
-        out: dict[str, Tensor] = {"visible": visible, "fv0": fv0, "fm0": fm0, "fv": fv, "fm": fm,
-                                  "map_valid_bev": map_valid[:, 0]}
+        out: dict[str, Tensor] = {
+            "visible": visible,
+            "fv0": fv0,
+            "fm0": fm0,
+            "fv": fv,
+            "fm": fm,
+            "map_valid_bev": map_valid[:, 0],
+        }
         u = None
         if self.pu is not None:  # eq. 3
             out["road_structure"], u = self.pu(fv)
@@ -149,21 +189,39 @@ class UViLAR(BEVModel):
         if self.pu is not None:
             target = sample_crop(batch["map"].float(), gt_pts.view(b, self.hv, self.wv, 2), res)
             losses["pu"] = c.w_pu * PerceptualUncertainty.loss(
-                output["road_structure"], target, output["uncertainty_field"], valid.view(b, self.hv, self.wv))
+                output["road_structure"], target, output["uncertainty_field"], valid.view(b, self.hv, self.wv)
+            )
         if c.association and c.global_association:  # on the association cells (stride BEV cells a side)
             res_a = c.bev_resolution_m * self.stride
             gt_a = se2_apply(gt.view(b, 1, 3), self.assoc_points.unsqueeze(0))
             inside_a = sample_crop(crop_valid, gt_a.unsqueeze(2), res, mode="nearest")
             sigma = adaptive_sigma(self.assoc_points, c.assoc_sigma_m, c.assoc_sigma_per_m).clamp(min=0.5 * res_a)
             losses["ga"] = c.w_ga * GlobalAssociation.loss_at_truth(
-                output["log_assoc"], gt_a, output["fm"].shape[-1] // self.stride, res_a, sigma,
+                output["log_assoc"],
+                gt_a,
+                output["fm"].shape[-1] // self.stride,
+                res_a,
+                sigma,
                 output["visible_assoc"].flatten(1) & (inside_a[:, 0, :, 0] > 0.5),
-                output["map_valid_assoc"].flatten(1))
+                output["map_valid_assoc"].flatten(1),
+            )
         if self.la is not None:  # fm0 is on the BEV grid: sampled at the BEV's resolution, not the crop's
-            losses["la"] = c.w_la * self.la.loss(output["fv0"], output["fm0"], gt_pts, valid,
-                                                 torch.full_like(res, c.bev_resolution_m))
-        losses.update(self.reg.loss(output, gt, {"hist": c.w_hist, "joint": c.w_joint, "coarse": c.w_coarse,
-                                                 "fine": c.w_fine, "posterior": c.w_posterior}))
+            losses["la"] = c.w_la * self.la.loss(
+                output["fv0"], output["fm0"], gt_pts, valid, torch.full_like(res, c.bev_resolution_m)
+            )
+        losses.update(
+            self.reg.loss(
+                output,
+                gt,
+                {
+                    "hist": c.w_hist,
+                    "joint": c.w_joint,
+                    "coarse": c.w_coarse,
+                    "fine": c.w_fine,
+                    "posterior": c.w_posterior,
+                },
+            )
+        )
         losses["total"] = torch.stack(list(losses.values())).sum()
         return losses
 
@@ -174,16 +232,29 @@ class UViLAR(BEVModel):
         px, py, pyaw = output["hist_x"], output["hist_y"], output["hist_yaw"]
         pose, sigma = self.reg.estimate(output)
         unc = torch.stack([entropy(px), entropy(py), entropy(pyaw)], -1)
-        extras: dict[str, Tensor] = {k: output[k] for k in ("hist_x", "hist_y", "hist_yaw", "visible", "pose_coarse",
-                                                             "uncertainty_field", "road_structure", "posterior")
-                                     if k in output}
+        extras: dict[str, Tensor] = {
+            k: output[k]
+            for k in (
+                "hist_x",
+                "hist_y",
+                "hist_yaw",
+                "visible",
+                "pose_coarse",
+                "uncertainty_field",
+                "road_structure",
+                "posterior",
+            )
+            if k in output
+        }
         stages = [output["stage_pose"]] + ([pose.detach().unsqueeze(1)] if "pose_fine" in output else [])
         extras["stage_pose"] = torch.cat(stages, 1)  # [B, S, 3]: votes, joint, histograms, coarse(, fine)
-        extras.update(association_rows(output["log_assoc"], output["visible_assoc"], self.assoc_points,
-                                       output["fm"].shape[-1] // self.stride))
+        extras.update(
+            association_rows(
+                output["log_assoc"], output["visible_assoc"], self.assoc_points, output["fm"].shape[-1] // self.stride
+            )
+        )
         return Prediction(pose_in_crop=pose, sigma=sigma, uncertainty=unc, extras=extras)
 
     def describe(self) -> dict[str, Any]:
         """Grid sizes for logs and the benchmark."""
-        return {"visual_bev": (self.hv, self.wv),
-                "pose_bins": (self.config.pose_bins_xy, self.config.pose_bins_yaw)}
+        return {"visual_bev": (self.hv, self.wv), "pose_bins": (self.config.pose_bins_xy, self.config.pose_bins_yaw)}

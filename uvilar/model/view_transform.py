@@ -56,8 +56,11 @@ class SpatialCrossAttention(nn.Module):
         # finite mask + explicit zeroing: an all-masked row must not give NaN gradients
         attn = torch.softmax(attn.expand(b, n, q, z * p).masked_fill(~mask, -1e4), dim=-1) * mask
         sampled = F.grid_sample(
-            values.reshape(b * n, d, h, w), locs.reshape(b * n, q, z * p, 2).to(values.dtype),
-            mode="bilinear", padding_mode="zeros", align_corners=False,
+            values.reshape(b * n, d, h, w),
+            locs.reshape(b * n, q, z * p, 2).to(values.dtype),
+            mode="bilinear",
+            padding_mode="zeros",
+            align_corners=False,
         ).view(b, n, d, q, z * p)
         per_cam = torch.einsum("bndqk,bnqk->bnqd", sampled, attn.to(sampled.dtype))
         hits = mask.any(-1)  # [B, N, Q]
@@ -70,31 +73,49 @@ class ViewTransform(nn.Module):
     """Visual BEV grid of ``height × width`` cells at ``resolution_m``, row 0 at ``x_max_m``."""
 
     def __init__(
-        self, dim: int, height: int, width: int, x_max_m: float, y_max_m: float, resolution_m: float,
-        pillar_heights_m: tuple[float, ...], points_per_pillar: int, num_layers: int,
-        offset_scale: float, use_offsets: bool = True,
+        self,
+        dim: int,
+        height: int,
+        width: int,
+        x_max_m: float,
+        y_max_m: float,
+        resolution_m: float,
+        pillar_heights_m: tuple[float, ...],
+        points_per_pillar: int,
+        num_layers: int,
+        offset_scale: float,
+        use_offsets: bool = True,
     ) -> None:
         super().__init__()
         self.height, self.width = height, width
         centers = grid_cell_centers(height, width, x_max_m, y_max_m, resolution_m)
         z = torch.tensor(pillar_heights_m, dtype=torch.float32)
-        ref = torch.cat([centers.unsqueeze(2).expand(height, width, len(z), 2),
-                         z.view(1, 1, -1, 1).expand(height, width, len(z), 1)], dim=-1)
+        ref = torch.cat(
+            [
+                centers.unsqueeze(2).expand(height, width, len(z), 2),
+                z.view(1, 1, -1, 1).expand(height, width, len(z), 1),
+            ],
+            dim=-1,
+        )
         self.register_buffer("ref_points", ref.reshape(height * width, len(z), 3), persistent=False)
         span = max(abs(x_max_m), abs(y_max_m), resolution_m)
         self.register_buffer("pos_xy", centers.reshape(-1, 2) / span, persistent=False)
         self.query = nn.Parameter(torch.randn(height * width, dim) * 0.02)
         self.pos = nn.Linear(2, dim)
         self.value = nn.Conv2d(dim, dim, 1)
-        self.layers = nn.ModuleList([
-            SpatialCrossAttention(dim, len(z), points_per_pillar, offset_scale if use_offsets else 0.0)
-            for _ in range(num_layers)
-        ])
+        self.layers = nn.ModuleList(
+            [
+                SpatialCrossAttention(dim, len(z), points_per_pillar, offset_scale if use_offsets else 0.0)
+                for _ in range(num_layers)
+            ]
+        )
         self.norms = nn.ModuleList([nn.LayerNorm(dim) for _ in range(2 * num_layers)])
-        self.ffns = nn.ModuleList([
-            nn.Sequential(nn.Linear(dim, 2 * dim), nn.ReLU(inplace=True), nn.Linear(2 * dim, dim))
-            for _ in range(num_layers)
-        ])
+        self.ffns = nn.ModuleList(
+            [
+                nn.Sequential(nn.Linear(dim, 2 * dim), nn.ReLU(inplace=True), nn.Linear(2 * dim, dim))
+                for _ in range(num_layers)
+            ]
+        )
 
     def project(
         self, intrinsics: Tensor, cam_to_vehicle: Tensor, camera_valid: Tensor, image_hw: tuple[int, int]
@@ -103,8 +124,7 @@ class ViewTransform(nn.Module):
         c2v = cam_to_vehicle.float()
         vehicle_to_cam = rigid_inverse(c2v) if exporting() else torch.linalg.inv(c2v)
         pts = self.ref_points  # [Q, Z, 3]
-        cam = torch.einsum("bnij,qzj->bnqzi", vehicle_to_cam[..., :3, :3], pts) + vehicle_to_cam[
-            ..., None, None, :3, 3]
+        cam = torch.einsum("bnij,qzj->bnqzi", vehicle_to_cam[..., :3, :3], pts) + vehicle_to_cam[..., None, None, :3, 3]
         depth = cam[..., 2]
         pix = torch.einsum("bnij,bnqzj->bnqzi", intrinsics.float(), cam)
         uv = pix[..., :2] / depth.clamp(min=1e-3).unsqueeze(-1)
@@ -115,7 +135,11 @@ class ViewTransform(nn.Module):
         return norm, valid
 
     def forward(
-        self, feats: Tensor, intrinsics: Tensor, cam_to_vehicle: Tensor, camera_valid: Tensor,
+        self,
+        feats: Tensor,
+        intrinsics: Tensor,
+        cam_to_vehicle: Tensor,
+        camera_valid: Tensor,
         image_hw: tuple[int, int],
     ) -> tuple[Tensor, Tensor]:
         """feats [B, N, D, h, w] → (BEV features [B, D, H, W], visible [B, H, W] bool)."""

@@ -22,13 +22,10 @@ def crop_cell_index(x_m: Tensor, y_m: Tensor, size_px: int, resolution_m: float 
     y left, metres): the torch counterpart of :func:`uvilar.maps.grid.vehicle_to_crop_pixel`,
     floored. Not clamped: a point outside the ``size_px`` grid gets an index outside
     [0, size_px). ``resolution_m`` a float or a tensor broadcastable against ``x_m``."""
-    return (torch.floor(size_px / 2 - x_m / resolution_m).long(),
-            torch.floor(size_px / 2 - y_m / resolution_m).long())
+    return (torch.floor(size_px / 2 - x_m / resolution_m).long(), torch.floor(size_px / 2 - y_m / resolution_m).long())
 
 
-def grid_cell_centers(
-    height_px: int, width_px: int, x_max_m: float, y_max_m: float, resolution_m: float
-) -> Tensor:
+def grid_cell_centers(height_px: int, width_px: int, x_max_m: float, y_max_m: float, resolution_m: float) -> Tensor:
     """Vehicle coordinates (x fwd, y left) of the cell centres of a BEV grid → [H, W, 2] metres."""
     i = torch.arange(height_px, dtype=torch.float32) + 0.5
     j = torch.arange(width_px, dtype=torch.float32) + 0.5
@@ -49,7 +46,11 @@ def se2_apply(pose: Tensor, points: Tensor) -> Tensor:
 
 
 def points_to_grid_coords(
-    points: Tensor, height_px: int, width_px: int, x_max_m: Tensor | float, y_max_m: Tensor | float,
+    points: Tensor,
+    height_px: int,
+    width_px: int,
+    x_max_m: Tensor | float,
+    y_max_m: Tensor | float,
     resolution_m: Tensor | float,
 ) -> Tensor:
     """Metric points [B, ..., 2] → ``F.grid_sample`` coordinates [B, ..., 2] (align_corners=False).
@@ -57,8 +58,10 @@ def points_to_grid_coords(
     ``x_max_m``, ``y_max_m``, ``resolution_m``: floats or [B] tensors.
     """
     shape = (-1,) + (1,) * (points.dim() - 2)
-    as_b = [torch.as_tensor(v, dtype=points.dtype, device=points.device).reshape(shape)
-            if isinstance(v, Tensor) else v for v in (x_max_m, y_max_m, resolution_m)]
+    as_b = [
+        torch.as_tensor(v, dtype=points.dtype, device=points.device).reshape(shape) if isinstance(v, Tensor) else v
+        for v in (x_max_m, y_max_m, resolution_m)
+    ]
     x_max, y_max, res = as_b
     row = (x_max - points[..., 0]) / res  # continuous, pixel edges at integers
     col = (y_max - points[..., 1]) / res
@@ -66,8 +69,12 @@ def points_to_grid_coords(
 
 
 def sample_grid(
-    features: Tensor, points: Tensor, x_max_m: Tensor | float, y_max_m: Tensor | float,
-    resolution_m: Tensor | float, mode: str = "bilinear",
+    features: Tensor,
+    points: Tensor,
+    x_max_m: Tensor | float,
+    y_max_m: Tensor | float,
+    resolution_m: Tensor | float,
+    mode: str = "bilinear",
 ) -> Tensor:
     """Bilinearly sample a BEV grid at metric points; zeros outside.
 
@@ -75,8 +82,7 @@ def sample_grid(
     """
     h, w = features.shape[-2:]
     coords = points_to_grid_coords(points, h, w, x_max_m, y_max_m, resolution_m)
-    return F.grid_sample(features, coords.to(features.dtype), mode=mode, padding_mode="zeros",
-                         align_corners=False)
+    return F.grid_sample(features, coords.to(features.dtype), mode=mode, padding_mode="zeros", align_corners=False)
 
 
 def sample_crop(features: Tensor, points: Tensor, resolution_m: Tensor | float, mode: str = "bilinear") -> Tensor:
@@ -87,8 +93,13 @@ def sample_crop(features: Tensor, points: Tensor, resolution_m: Tensor | float, 
 
 
 def warp_to_grid(
-    src: Tensor, src_x_max_m: Tensor | float, src_y_max_m: Tensor | float, src_resolution_m: Tensor | float,
-    dst_points: Tensor, pose_src_in_dst: Tensor, mode: str = "bilinear",
+    src: Tensor,
+    src_x_max_m: Tensor | float,
+    src_y_max_m: Tensor | float,
+    src_resolution_m: Tensor | float,
+    dst_points: Tensor,
+    pose_src_in_dst: Tensor,
+    mode: str = "bilinear",
 ) -> Tensor:
     """Resample grid ``src`` (in frame A) onto destination points given in frame B.
 
@@ -111,7 +122,10 @@ def pose_to_crop_pixel(pose: Tensor, size_px: int, resolution_m: Tensor) -> Tens
 
 
 def sample_grid_quadratic(
-    features: Tensor, points: Tensor, x_max_m: Tensor | float, y_max_m: Tensor | float,
+    features: Tensor,
+    points: Tensor,
+    x_max_m: Tensor | float,
+    y_max_m: Tensor | float,
     resolution_m: Tensor | float,
 ) -> Tensor:
     """Bilinear sampling with its curvature bias removed; zeros outside.
@@ -124,7 +138,8 @@ def sample_grid_quadratic(
     interpolated too and the bias is subtracted: exact for fields quadratic within a cell, so a
     Gaussian log-likelihood is sampled without the lattice preference. Same arguments and
     result as :func:`sample_grid` (features [B, C, H, W], points [B, P, Q, 2] → [B, C, P, Q]),
-    except that within two cells outside the grid the zero extension's curvature shows. To sample one grid at many point sets, build :func:`curvature_stack` once and call
+    except that within two cells outside the grid the zero extension's curvature shows. To sample one grid at
+    many point sets, build :func:`curvature_stack` once and call
     :func:`sample_curvature_stack` per set.
     """
     return sample_curvature_stack(curvature_stack(features), points, x_max_m, y_max_m, resolution_m)
@@ -142,8 +157,12 @@ def curvature_stack(features: Tensor) -> Tensor:
 
 
 def sample_curvature_stack(
-    stack: Tensor, points: Tensor, x_max_m: Tensor | float, y_max_m: Tensor | float,
-    resolution_m: Tensor | float, debias: bool = True,
+    stack: Tensor,
+    points: Tensor,
+    x_max_m: Tensor | float,
+    y_max_m: Tensor | float,
+    resolution_m: Tensor | float,
+    debias: bool = True,
 ) -> Tensor:
     """Sample a :func:`curvature_stack` of a grid whose extent is ``x_max_m``, ``y_max_m`` (the
     original grid's, without the margin) → [B, C, P, Q], as :func:`sample_grid_quadratic`;
@@ -153,10 +172,11 @@ def sample_curvature_stack(
     coords = points_to_grid_coords(points, h, w, x_max_m, y_max_m, resolution_m)
     c = stack.shape[1] // 3
     if not debias:
-        return F.grid_sample(stack[:, :c], coords.to(stack.dtype), mode="bilinear", padding_mode="zeros",
-                             align_corners=False)
+        return F.grid_sample(
+            stack[:, :c], coords.to(stack.dtype), mode="bilinear", padding_mode="zeros", align_corners=False
+        )
     s = F.grid_sample(stack, coords.to(stack.dtype), mode="bilinear", padding_mode="zeros", align_corners=False)
-    f, sxx, syy = s[:, :c], s[:, c:2 * c], s[:, 2 * c:]
+    f, sxx, syy = s[:, :c], s[:, c : 2 * c], s[:, 2 * c :]
     # fractional position between the two cell centres that bilinear sampling mixes
     row = (coords[..., 1] + 1) * h / 2 - 0.5
     col = (coords[..., 0] + 1) * w / 2 - 0.5

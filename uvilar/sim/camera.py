@@ -22,8 +22,8 @@ from numpy.typing import NDArray
 
 from uvilar.sim.world import World
 
-STEP_M = 0.35          # march step along the ray's ground track: < the 0.5 m cell, so poles are hit
-MAX_RANGE_M = 80.0     # beyond this the scene fades into haze
+STEP_M = 0.35  # march step along the ray's ground track: < the 0.5 m cell, so poles are hit
+MAX_RANGE_M = 80.0  # beyond this the scene fades into haze
 FOG_M = 140.0
 HORIZON_RGB = np.array([205, 212, 222], np.float32)
 ZENITH_RGB = np.array([105, 145, 205], np.float32)
@@ -63,8 +63,9 @@ def pixel_rays(intrinsics: NDArray[np.float64], width_px: int, height_px: int) -
     return result
 
 
-def ground_rays(cam_to_frame: NDArray[np.float64], intrinsics: NDArray[np.float64], width_px: int,
-                height_px: int) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+def ground_rays(
+    cam_to_frame: NDArray[np.float64], intrinsics: NDArray[np.float64], width_px: int, height_px: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """Every pixel's ray and where it meets the ground plane ``z = 0`` (inverse perspective).
 
     ``cam_to_frame`` float64[4, 4]: the OpenCV camera in the frame the rays are wanted in (the
@@ -80,8 +81,9 @@ def ground_rays(cam_to_frame: NDArray[np.float64], intrinsics: NDArray[np.float6
     return dirs, origin, t_ground
 
 
-def project(intrinsics: NDArray[np.float64], cam_to_world: NDArray[np.float64],
-            points_world: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def project(
+    intrinsics: NDArray[np.float64], cam_to_world: NDArray[np.float64], points_world: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """World points float64[N, 3] → (pixel (u=column, v=row) float64[N, 2], depth float64[N])."""
     world_to_cam = np.linalg.inv(cam_to_world)
     pc = points_world @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
@@ -89,8 +91,9 @@ def project(intrinsics: NDArray[np.float64], cam_to_world: NDArray[np.float64],
     return uv[:, :2] / uv[:, 2:3], pc[:, 2]
 
 
-def _march(world: World, origin: NDArray[np.float64], dirs: NDArray[np.float64],
-           limit: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.bool_]]:
+def _march(
+    world: World, origin: NDArray[np.float64], dirs: NDArray[np.float64], limit: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.bool_]]:
     """First occluder hit of each ray within ``limit`` (ray parameter) → (t, cell index, face-x)."""
     g = world.grid
     n = len(dirs)
@@ -134,14 +137,16 @@ def _march(world: World, origin: NDArray[np.float64], dirs: NDArray[np.float64],
     return t_hit, cell_hit, face_x
 
 
-def _boxes(boxes: list[Box], origin: NDArray[np.float64], dirs: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.uint8]]:
+def _boxes(
+    boxes: list[Box], origin: NDArray[np.float64], dirs: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.uint8]]:
     """Nearest ray parameter of a box hit (inf: none) and its shaded colour → (float64[N], uint8[N, 3])."""
     n = len(dirs)
     t_best = np.full(n, np.inf)
     rgb = np.zeros((n, 3), np.uint8)
     for b in boxes:
         c, s = np.cos(b.yaw_rad), np.sin(b.yaw_rad)
-        rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])   # world → box axes
+        rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])  # world → box axes
         o = rot @ (origin - np.array([b.x_m, b.y_m, 0.0]))
         d = dirs @ rot.T
         lo = np.array([-b.length_m / 2, -b.width_m / 2, 0.0])
@@ -159,9 +164,16 @@ def _boxes(boxes: list[Box], origin: NDArray[np.float64], dirs: NDArray[np.float
     return t_best, rgb
 
 
-def render(world: World, cam_to_world: NDArray[np.float64], intrinsics: NDArray[np.float64], width_px: int,
-           height_px: int, boxes: list[Box] | None = None, photometric: Photometric | None = None,
-           rng: np.random.Generator | None = None) -> NDArray[np.uint8]:
+def render(
+    world: World,
+    cam_to_world: NDArray[np.float64],
+    intrinsics: NDArray[np.float64],
+    width_px: int,
+    height_px: int,
+    boxes: list[Box] | None = None,
+    photometric: Photometric | None = None,
+    rng: np.random.Generator | None = None,
+) -> NDArray[np.uint8]:
     """One camera image → uint8[H, W, 3] RGB. ``cam_to_world`` float64[4, 4] (OpenCV camera)."""
     dirs, origin, t_ground = ground_rays(cam_to_world, intrinsics, width_px, height_px)
     t_occ, cell, face_x = _march(world, origin, dirs, t_ground)
@@ -187,8 +199,9 @@ def render(world: World, cam_to_world: NDArray[np.float64], intrinsics: NDArray[
         side = 1024  # cv2.remap maps must be < 32767 on each side: lay the points out in rows
         pad = (-m) % side
         u, v = np.pad(u, (0, pad)).reshape(-1, side), np.pad(v, (0, pad)).reshape(-1, side)
-        tex = cv2.remap(world.ground_rgb, u, v, cv2.INTER_LINEAR,
-                        borderMode=cv2.BORDER_CONSTANT, borderValue=(128, 122, 112))
+        tex = cv2.remap(
+            world.ground_rgb, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(128, 122, 112)
+        )
         out[is_ground] = tex.reshape(-1, 3)[:m]
     if is_occ.any():
         colour = world.occluder_rgb.reshape(-1, 3)[cell[is_occ]].astype(np.float32)

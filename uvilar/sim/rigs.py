@@ -41,10 +41,14 @@ KITTI_IMU_HEIGHT_M = 0.93  # KITTI setup page: the OXTS unit is 0.93 m above the
 DEFAULT_IMAGE_SCALE = {"kitti": 0.3, "nuscenes": 0.16}
 NUSCENES_ORDER = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK_RIGHT", "CAM_BACK")
 SOURCES = {
-    "kitti": ("kitti/2011_09_26/calib_{cam_to_cam,imu_to_velo,velo_to_cam}.txt (KITTI raw)",
-              "KITTI, CC BY-NC-SA 3.0 (Geiger et al., Vision meets Robotics: The KITTI Dataset, IJRR 2013)"),
-    "nuscenes": ("nuscenes/demo_sample.json (sample ca9a282c9e77460f8360f564131a8af5 of scene-0061, v1.0-mini)",
-                 "nuScenes, CC BY-NC-SA 4.0 and the nuScenes terms of use"),
+    "kitti": (
+        "kitti/2011_09_26/calib_{cam_to_cam,imu_to_velo,velo_to_cam}.txt (KITTI raw)",
+        "KITTI, CC BY-NC-SA 3.0 (Geiger et al., Vision meets Robotics: The KITTI Dataset, IJRR 2013)",
+    ),
+    "nuscenes": (
+        "nuscenes/demo_sample.json (sample ca9a282c9e77460f8360f564131a8af5 of scene-0061, v1.0-mini)",
+        "nuScenes, CC BY-NC-SA 4.0 and the nuScenes terms of use",
+    ),
 }
 
 
@@ -62,16 +66,19 @@ class CameraSpec:
 
 def _scaled(cam: CameraSpec, scale: float) -> CameraSpec:
     w, h = max(8, round(cam.width_px * scale)), max(8, round(cam.height_px * scale))
-    return CameraSpec(cam.name, resize_intrinsics(cam.intrinsics, w / cam.width_px, h / cam.height_px),
-                      cam.cam_to_vehicle, w, h)
+    return CameraSpec(
+        cam.name, resize_intrinsics(cam.intrinsics, w / cam.width_px, h / cam.height_px), cam.cam_to_vehicle, w, h
+    )
 
 
 def kitti_cameras(data_root: Path) -> tuple[CameraSpec, ...]:
     """The KITTI front camera at full resolution from ``DATA/kitti/2011_09_26/calib_*.txt``."""
     date_dir = data_root / "kitti" / "2011_09_26"
     if not date_dir.is_dir():
-        raise UvilarError(f"KITTI calibration {date_dir} not found; pass --calib-root DIR holding "
-                          "kitti/2011_09_26/calib_*.txt, or leave --calib-root out to use the packaged rig")
+        raise UvilarError(
+            f"KITTI calibration {date_dir} not found; pass --calib-root DIR holding "
+            "kitti/2011_09_26/calib_*.txt, or leave --calib-root out to use the packaged rig"
+        )
     calib = KittiCalibration.load(date_dir)
     imu_to_vehicle = rigid(np.eye(3), (0.0, 0.0, KITTI_IMU_HEIGHT_M))
     cam_to_vehicle = imu_to_vehicle @ np.linalg.inv(calib.cam2_from_imu)
@@ -82,11 +89,21 @@ def nuscenes_cameras(data_root: Path) -> tuple[CameraSpec, ...]:
     """The six nuScenes cameras at full resolution from ``DATA/nuscenes/demo_sample.json``."""
     path = data_root / "nuscenes" / "demo_sample.json"
     if not path.is_file():
-        raise UvilarError(f"nuScenes calibration {path} not found; pass --calib-root DIR holding "
-                          "nuscenes/demo_sample.json, or leave --calib-root out to use the packaged rig")
+        raise UvilarError(
+            f"nuScenes calibration {path} not found; pass --calib-root DIR holding "
+            "nuscenes/demo_sample.json, or leave --calib-root out to use the packaged rig"
+        )
     cams = json.loads(path.read_text())["cameras"]
-    return tuple(CameraSpec(n, np.asarray(cams[n]["intrinsics"], np.float64), np.asarray(cams[n]["cam2ego"], np.float64),
-                            int(cams[n]["width"]), int(cams[n]["height"])) for n in NUSCENES_ORDER)
+    return tuple(
+        CameraSpec(
+            n,
+            np.asarray(cams[n]["intrinsics"], np.float64),
+            np.asarray(cams[n]["cam2ego"], np.float64),
+            int(cams[n]["width"]),
+            int(cams[n]["height"]),
+        )
+        for n in NUSCENES_ORDER
+    )
 
 
 def _check_name(name: str) -> None:
@@ -104,26 +121,43 @@ def packaged_cameras(name: str) -> tuple[CameraSpec, ...]:
     """Rig ``name`` at full resolution, from the package's ``calibration/<name>.json``."""
     _check_name(name)
     record = json.loads(resources.files("uvilar.sim").joinpath("calibration", f"{name}.json").read_text())
-    return tuple(CameraSpec(c["name"], np.asarray(c["intrinsics"], np.float64),
-                            np.asarray(c["cam_to_vehicle"], np.float64), int(c["width_px"]), int(c["height_px"]))
-                 for c in record["cameras"])
+    return tuple(
+        CameraSpec(
+            c["name"],
+            np.asarray(c["intrinsics"], np.float64),
+            np.asarray(c["cam_to_vehicle"], np.float64),
+            int(c["width_px"]),
+            int(c["height_px"]),
+        )
+        for c in record["cameras"]
+    )
 
 
 def calibration_record(name: str, data_root: str | Path) -> dict[str, Any]:
     """The packaged JSON of rig ``name``, made from the original files under ``data_root``."""
     source, licence = SOURCES[name]
-    frame = ("vehicle frame on the ground under the IMU (x forward, y left, z up; IMU 0.93 m above the road)"
-             if name == "kitti" else "nuScenes ego frame (x forward, y left, z up, on the ground)")
+    frame = (
+        "vehicle frame on the ground under the IMU (x forward, y left, z up; IMU 0.93 m above the road)"
+        if name == "kitti"
+        else "nuScenes ego frame (x forward, y left, z up, on the ground)"
+    )
     return {
         "rig": name,
         "source": source,
         "licence": licence,
         "made_by": f"scripts/regenerate_calibration.py DATA (uvilar.sim.rigs.calibration_record({name!r}, DATA))",
         "conventions": "intrinsics: 3x3 px at full resolution, pixel centres at integer indices; "
-                       f"cam_to_vehicle: 4x4 m, OpenCV camera (x right, y down, z forward) to the {frame}",
-        "cameras": [{"name": c.name, "width_px": c.width_px, "height_px": c.height_px,
-                     "intrinsics": c.intrinsics.tolist(), "cam_to_vehicle": c.cam_to_vehicle.tolist()}
-                    for c in read_cameras(name, data_root)],
+        f"cam_to_vehicle: 4x4 m, OpenCV camera (x right, y down, z forward) to the {frame}",
+        "cameras": [
+            {
+                "name": c.name,
+                "width_px": c.width_px,
+                "height_px": c.height_px,
+                "intrinsics": c.intrinsics.tolist(),
+                "cam_to_vehicle": c.cam_to_vehicle.tolist(),
+            }
+            for c in read_cameras(name, data_root)
+        ],
     }
 
 
@@ -148,7 +182,10 @@ def write_packaged_calibration(data_root: str | Path, out_dir: str | Path | None
     for name in RIGS:
         text = json.dumps(calibration_record(name, data_root), indent=1)
         # one matrix row per line: [[a, b, c], …] rather than a number per line
-        text = re.sub(r"\[\s+([-+0-9.e,\s]+?)\s+\]", lambda m: "[" + ", ".join(v.strip() for v in m.group(1).split(","))
-                      + "]", text)
+        text = re.sub(
+            r"\[\s+([-+0-9.e,\s]+?)\s+\]",
+            lambda m: "[" + ", ".join(v.strip() for v in m.group(1).split(",")) + "]",
+            text,
+        )
         written.append(write_text_atomic(out / f"{name}.json", text + "\n"))
     return written

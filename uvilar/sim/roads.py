@@ -39,29 +39,29 @@ HalfWidthProbe = Callable[[NDArray[np.float64], NDArray[np.float64]], NDArray[np
 class DriveConfig:
     """How the virtual car drives. Speeds m/s, accelerations m/s², offsets m, rate Hz."""
 
-    fps: float = 2.0                            # frames per second written
-    cruise_speed_mps: tuple[float, float] = (7.0, 13.0)   # per-drive cruise speed range
-    lateral_accel_mps2: float = 2.0             # slows down in curves: v ≤ sqrt(a / κ)
-    accel_mps2: float = 1.5                     # acceleration and braking limit
-    smooth_m: float = 6.0                       # corners at junctions are rounded over this length (lanes: + 4 × offset room)
-    lane_mode: str = "lanes"                    # "lanes" (whole right half, lane changes, swerves) or "keep" (old)
+    fps: float = 2.0  # frames per second written
+    cruise_speed_mps: tuple[float, float] = (7.0, 13.0)  # per-drive cruise speed range
+    lateral_accel_mps2: float = 2.0  # slows down in curves: v ≤ sqrt(a / κ)
+    accel_mps2: float = 1.5  # acceleration and braking limit
+    smooth_m: float = 6.0  # corners at junctions are rounded over this length (lanes: + 4 × offset room)
+    lane_mode: str = "lanes"  # "lanes" (whole right half, lane changes, swerves) or "keep" (old)
     # lane_mode "lanes" (offsets right of the centreline, right-hand traffic):
-    lane_width_m: float = 3.25                  # the right half holds round(half-width / lane width) lanes
-    lane_change_per_100m: float = 0.5           # rate of attempted changes to an adjacent lane
-    lane_change_m: tuple[float, float] = (40.0, 80.0)     # length of a lane change (per drive; an S-curve
-                                                          # as steep as a cosine over 0.8 × that length)
-    wander_std_m: float = 0.4                   # smooth random wander inside the lane (std)
-    wander_length_m: float = 20.0               # its correlation length
-    swerve_per_100m: float = 0.3                # swerves towards the centre (round a parked car)
+    lane_width_m: float = 3.25  # the right half holds round(half-width / lane width) lanes
+    lane_change_per_100m: float = 0.5  # rate of attempted changes to an adjacent lane
+    lane_change_m: tuple[float, float] = (40.0, 80.0)  # length of a lane change (per drive; an S-curve
+    # as steep as a cosine over 0.8 × that length)
+    wander_std_m: float = 0.4  # smooth random wander inside the lane (std)
+    wander_length_m: float = 20.0  # its correlation length
+    swerve_per_100m: float = 0.3  # swerves towards the centre (round a parked car)
     swerve_m: tuple[float, float] = (0.5, 1.5)  # their depth
-    swerve_length_m: tuple[float, float] = (25.0, 40.0)   # and length
-    centre_margin_m: float = 0.3                # the car's centre stays ≥ this right of the centreline
-    kerb_margin_m: float = 1.0                  # and ≥ this inside the road's edge
-    road_half_width_m: float = 3.0              # half-width where the map gives none
-    max_half_width_m: float = 15.0              # widths measured on the map are capped here
+    swerve_length_m: tuple[float, float] = (25.0, 40.0)  # and length
+    centre_margin_m: float = 0.3  # the car's centre stays ≥ this right of the centreline
+    kerb_margin_m: float = 1.0  # and ≥ this inside the road's edge
+    road_half_width_m: float = 3.0  # half-width where the map gives none
+    max_half_width_m: float = 15.0  # widths measured on the map are capped here
     # lane_mode "keep":
-    lane_offset_m: tuple[float, float] = (1.2, 2.0)       # right of the centreline (right-hand traffic)
-    lane_wander_m: float = 0.3                  # slow sinusoidal lateral wander inside the lane
+    lane_offset_m: tuple[float, float] = (1.2, 2.0)  # right of the centreline (right-hand traffic)
+    lane_wander_m: float = 0.3  # slow sinusoidal lateral wander inside the lane
 
     def __post_init__(self) -> None:
         if self.lane_mode not in LANE_MODES:
@@ -146,8 +146,10 @@ def centrelines_from_store(store_path: str | Path, source_path: str | Path | Non
     meta = read_metadata(store_path)
     path = Path(source_path) if source_path is not None else Path(str(meta.source.get("path", "")))
     if source_path is None and meta.source.get("kind") != "osm":
-        raise UvilarError(f"store {store_path} was built from a {meta.source.get('kind')!r} source; the simulator "
-                          "reads road centrelines from OSM: pass --osm PATH of an extract over the same area")
+        raise UvilarError(
+            f"store {store_path} was built from a {meta.source.get('kind')!r} source; the simulator "
+            "reads road centrelines from OSM: pass --osm PATH of an extract over the same area"
+        )
     if not path.is_file():
         raise UvilarError(f"the store's OSM source {path} is missing; pass --osm PATH to the extract it was built from")
     bbox = meta.source.get("bbox_lonlat")
@@ -164,9 +166,13 @@ def _heading(xy: NDArray[np.float64]) -> float:
     return float(np.arctan2(d[1], d[0]))
 
 
-def plan_route(graph: RoadGraph, rng: np.random.Generator, length_m: float,
-               inside: tuple[float, float, float, float],
-               start_weights: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+def plan_route(
+    graph: RoadGraph,
+    rng: np.random.Generator,
+    length_m: float,
+    inside: tuple[float, float, float, float],
+    start_weights: NDArray[np.float64] | None = None,
+) -> NDArray[np.float64]:
     """A route of at least ``length_m`` (float64[P, 2]) whose every vertex is ``inside`` the box.
 
     Starts on a random edge (chosen by length × ``start_weights``, e.g. how built-up the
@@ -194,8 +200,12 @@ def plan_route(graph: RoadGraph, rng: np.random.Generator, length_m: float,
             if not options:
                 options = [(last_edge, graph.ends[last_edge, 0] == at)]  # dead end: turn round
             h = _heading(pts[-1])
-            w = np.array([1.05 + np.cos(wrap_angle(_heading((graph.edges[e] if f else graph.edges[e][::-1])[:2]) - h))
-                          for e, f in options])
+            w = np.array(
+                [
+                    1.05 + np.cos(wrap_angle(_heading((graph.edges[e] if f else graph.edges[e][::-1])[:2]) - h))
+                    for e, f in options
+                ]
+            )
             e, f = options[int(rng.choice(len(options), p=w / w.sum()))]
             seg = graph.edges[e] if f else graph.edges[e][::-1]
             pts.append(seg[1:])
@@ -237,7 +247,9 @@ class Drive:
     path: NDArray[np.float64]
 
 
-def _running_mean(v: NDArray[np.float64], half: NDArray[np.float64] | float, extend: bool = False) -> NDArray[np.float64]:
+def _running_mean(
+    v: NDArray[np.float64], half: NDArray[np.float64] | float, extend: bool = False
+) -> NDArray[np.float64]:
     """Moving average of ``v`` (float64[Q] or [Q, D]) over ±``half`` samples (a float, or one
     per sample), continuous in ``half``. Padding: the end values, or with ``extend`` a straight
     continuation of the end segments (so a straight polyline stays exactly itself)."""
@@ -252,13 +264,17 @@ def _running_mean(v: NDArray[np.float64], half: NDArray[np.float64] | float, ext
         before, after = x[0] + k[::-1] * head, x[-1] + k * tail
     else:
         before, after = np.repeat(x[:1], p, 0), np.repeat(x[-1:], p, 0)
-    pad = np.concatenate([before, x, after]) - x[0]        # relative: the sums stay small
+    pad = np.concatenate([before, x, after]) - x[0]  # relative: the sums stay small
     # integral of the piecewise-constant padded signal at the sample borders −0.5, 0.5, …
     cum = np.concatenate([np.zeros((1, x.shape[1])), np.cumsum(pad, axis=0)])
     knots = np.arange(len(cum)) - 0.5
     i = np.arange(q) + p
-    out = np.stack([np.interp(i + h, knots, cum[:, d]) - np.interp(i - h, knots, cum[:, d])
-                    for d in range(x.shape[1])], axis=1) / (2 * h)[:, None]
+    out = (
+        np.stack(
+            [np.interp(i + h, knots, cum[:, d]) - np.interp(i - h, knots, cum[:, d]) for d in range(x.shape[1])], axis=1
+        )
+        / (2 * h)[:, None]
+    )
     out += x[0]
     result: NDArray[np.float64] = out[:, 0] if one_d else out
     return result
@@ -282,8 +298,9 @@ def _windows(v: NDArray[np.float64], half: int) -> NDArray[np.float64]:
     return np.lib.stride_tricks.sliding_window_view(pad, 2 * half + 1)
 
 
-def road_half_width_probe(store: TileStore, class_name: str = "road", max_m: float = 15.0,
-                          step_m: float = 0.25, threshold: int = 128) -> HalfWidthProbe | None:
+def road_half_width_probe(
+    store: TileStore, class_name: str = "road", max_m: float = 15.0, step_m: float = 0.25, threshold: int = 128
+) -> HalfWidthProbe | None:
     """A :data:`HalfWidthProbe` that measures the carriageway on the store's ``class_name`` raster.
 
     At each centre point it walks along the normal to both sides in ``step_m`` steps until
@@ -320,8 +337,13 @@ def road_half_width_probe(store: TileStore, class_name: str = "road", max_m: flo
     return probe
 
 
-def _half_widths(centre: NDArray[np.float64], left: NDArray[np.float64], ds: float, cfg: DriveConfig,
-                 half_width_m: float | HalfWidthProbe | None) -> NDArray[np.float64]:
+def _half_widths(
+    centre: NDArray[np.float64],
+    left: NDArray[np.float64],
+    ds: float,
+    cfg: DriveConfig,
+    half_width_m: float | HalfWidthProbe | None,
+) -> NDArray[np.float64]:
     """The carriageway half-width float64[Q] along ``centre``: probed, a running median over
     ±15 m (junctions and side roads are outvoted), smoothed over 20 m."""
     if half_width_m is None:
@@ -349,8 +371,9 @@ def _events(rng: np.random.Generator, per_100m: float, length_m: float) -> list[
     return out
 
 
-def _lane_offsets(hw: NDArray[np.float64], hi: NDArray[np.float64], ds: float, rng: np.random.Generator,
-                  cfg: DriveConfig) -> NDArray[np.float64]:
+def _lane_offsets(
+    hw: NDArray[np.float64], hi: NDArray[np.float64], ds: float, rng: np.random.Generator, cfg: DriveConfig
+) -> NDArray[np.float64]:
     """Offsets right of the centre float64[Q]: lane (with changes) + wander − swerves, clamped."""
     q = len(hw)
     lanes = np.maximum(1, np.floor(hw / cfg.lane_width_m + 0.5)).astype(np.int64)
@@ -360,17 +383,17 @@ def _lane_offsets(hw: NDArray[np.float64], hi: NDArray[np.float64], ds: float, r
     target = np.empty(q)
     for i in range(q):
         if i in changes:
-            fits = int(lanes[i: i + int(change_n) + 1].min())
+            fits = int(lanes[i : i + int(change_n) + 1].min())
             options = [k for k in (lane - 1, lane + 1) if 0 <= k < fits]
             if options:
                 lane = options[int(rng.integers(len(options)))]
-        lane = min(lane, int(lanes[i]) - 1)                 # a lane that ends: merge
+        lane = min(lane, int(lanes[i]) - 1)  # a lane that ends: merge
         target[i] = (lane + 0.5) * hw[i] / lanes[i]
     offset = _hann_smooth(target, change_n)
     if cfg.wander_std_m > 0:
         sigma = max(cfg.wander_length_m / ds, 1.0)
         taps = np.exp(-0.5 * (np.arange(-int(3 * sigma), int(3 * sigma) + 1) / sigma) ** 2)
-        taps /= np.sqrt((taps ** 2).sum())                  # unit variance out of unit white noise
+        taps /= np.sqrt((taps**2).sum())  # unit variance out of unit white noise
         noise = rng.standard_normal(q + len(taps) - 1)
         offset = offset + cfg.wander_std_m * np.convolve(noise, taps, mode="valid")
     s = np.arange(q) * ds
@@ -380,11 +403,16 @@ def _lane_offsets(hw: NDArray[np.float64], hi: NDArray[np.float64], ds: float, r
         inside = (x >= 0) & (x <= length)
         offset[inside] -= depth * 0.5 * (1.0 - np.cos(2 * np.pi * x[inside] / length))
     offset = np.clip(offset, cfg.centre_margin_m, hi)
-    return np.clip(_running_mean(offset, 4.0 / ds), cfg.centre_margin_m, hi)   # no kinks where it touched a bound
+    return np.clip(_running_mean(offset, 4.0 / ds), cfg.centre_margin_m, hi)  # no kinks where it touched a bound
 
 
-def _lanes_path(route: NDArray[np.float64], rng: np.random.Generator, cfg: DriveConfig, ds: float,
-                half_width_m: float | HalfWidthProbe | None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def _lanes_path(
+    route: NDArray[np.float64],
+    rng: np.random.Generator,
+    cfg: DriveConfig,
+    ds: float,
+    half_width_m: float | HalfWidthProbe | None,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """lane_mode "lanes": (centre float64[Q, 2], offset right of it float64[Q])."""
     base = resample(route, ds)
     centre = _running_mean(base, cfg.smooth_m / ds / 2, extend=True)
@@ -400,7 +428,7 @@ def _lanes_path(route: NDArray[np.float64], rng: np.random.Generator, cfg: Drive
     tangent = np.gradient(centre, axis=0)
     norm = np.maximum(np.linalg.norm(tangent, axis=1), 1e-9)
     heading = np.unwrap(np.arctan2(tangent[:, 1], tangent[:, 0]))
-    curvature = np.gradient(heading) / np.maximum(norm, 1e-3)   # signed: > 0 turning left
+    curvature = np.gradient(heading) / np.maximum(norm, 1e-3)  # signed: > 0 turning left
     # on the inside of a right turn an offset beyond the radius would fold the path over
     # (sharper than a right angle); the car moves over ahead of such a turn
     inside = np.minimum(0.7 / np.maximum(-curvature, 1e-6), hi.max())
@@ -409,8 +437,9 @@ def _lanes_path(route: NDArray[np.float64], rng: np.random.Generator, cfg: Drive
     return centre, _lane_offsets(hw, hi, ds, rng, cfg)
 
 
-def _keep_path(route: NDArray[np.float64], rng: np.random.Generator, cfg: DriveConfig,
-               ds: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def _keep_path(
+    route: NDArray[np.float64], rng: np.random.Generator, cfg: DriveConfig, ds: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """lane_mode "keep": (centre, offset) of the previous simulator (same draws, same drives)."""
     centre = _smooth(resample(route, ds), max(1, int(cfg.smooth_m / ds)))
     s = np.arange(len(centre)) * ds
@@ -419,8 +448,13 @@ def _keep_path(route: NDArray[np.float64], rng: np.random.Generator, cfg: DriveC
     return centre, base + cfg.lane_wander_m * np.sin(2 * np.pi * s / wavelength + phase)
 
 
-def drive_along(route: NDArray[np.float64], rng: np.random.Generator, cfg: DriveConfig, num_frames: int,
-                half_width_m: float | HalfWidthProbe | None = None) -> Drive:
+def drive_along(
+    route: NDArray[np.float64],
+    rng: np.random.Generator,
+    cfg: DriveConfig,
+    num_frames: int,
+    half_width_m: float | HalfWidthProbe | None = None,
+) -> Drive:
     """Drive ``num_frames`` frames along ``route``; raises when the route is too short.
 
     ``half_width_m``: the carriageway's half-width (lane_mode "lanes"): a constant, a

@@ -70,7 +70,7 @@ class SimulateConfig:
     split_fractions: dict[str, float] = field(default_factory=lambda: {"train": 0.8, "val": 0.1, "test": 0.1})
     image_scale: float | None = None
     jpeg_quality: int = 92
-    vehicles_per_frame: float = 1.5          # moving traffic around the car (mean per frame)
+    vehicles_per_frame: float = 1.5  # moving traffic around the car (mean per frame)
     parked_per_100m: float = 4.0
     pedestrians_per_frame: float = 2.0
     drive: DriveConfig = field(default_factory=DriveConfig)
@@ -78,12 +78,19 @@ class SimulateConfig:
 
     def __post_init__(self) -> None:
         if self.drives < 1 or self.frames_per_drive < 1:
-            raise UvilarError(f"--drives and --frames-per-drive must be ≥ 1, got {self.drives}, {self.frames_per_drive}")
+            raise UvilarError(
+                f"--drives and --frames-per-drive must be ≥ 1, got {self.drives}, {self.frames_per_drive}"
+            )
         total = sum(self.split_fractions.values())
-        if not self.split_fractions or not all(np.isfinite(v) and v >= 0 for v in self.split_fractions.values()) \
-                or not total > 0:
-            raise UvilarError(f"--split-fractions must be finite, non-negative numbers with a positive sum, got "
-                              f"{self.split_fractions}; write e.g. train=0.8,val=0.1,test=0.1")
+        if (
+            not self.split_fractions
+            or not all(np.isfinite(v) and v >= 0 for v in self.split_fractions.values())
+            or not total > 0
+        ):
+            raise UvilarError(
+                f"--split-fractions must be finite, non-negative numbers with a positive sum, got "
+                f"{self.split_fractions}; write e.g. train=0.8,val=0.1,test=0.1"
+            )
         OdometryNoise.from_dict(self.odometry_noise)  # bad sensor-noise parameters fail before any rendering
         check_number("--seed", self.seed, minimum=0, inclusive=True)
         if self.image_scale is not None:
@@ -94,8 +101,9 @@ class SimulateConfig:
     @property
     def crop_m(self) -> float:
         """The map crop side of the set: ``crop_size_m``, or the noise preset's."""
-        return crop_size_for(self.noise, self.crop_size_m, get_noise_model(self.noise, dict(self.noise_params))
-                             .search_radius_m)
+        return crop_size_for(
+            self.noise, self.crop_size_m, get_noise_model(self.noise, dict(self.noise_params)).search_radius_m
+        )
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any] | None) -> SimulateConfig:
@@ -149,8 +157,13 @@ def _clutter(pose: NDArray[np.float64], rng: np.random.Generator, cfg: SimulateC
     for _ in range(rng.poisson(cfg.vehicles_per_frame)):
         oncoming = rng.random() < 0.5
         colour = _colour(rng, 20, 230)
-        place(rng.uniform(8.0, 45.0), rng.uniform(2.5, 4.0) if oncoming else rng.uniform(-0.3, 0.3),
-              np.pi if oncoming else 0.0, (4.4, 1.8, 1.5), colour)
+        place(
+            rng.uniform(8.0, 45.0),
+            rng.uniform(2.5, 4.0) if oncoming else rng.uniform(-0.3, 0.3),
+            np.pi if oncoming else 0.0,
+            (4.4, 1.8, 1.5),
+            colour,
+        )
     for _ in range(rng.poisson(cfg.pedestrians_per_frame)):
         side = rng.choice([-1.0, 1.0])
         colour = _colour(rng, 20, 200)
@@ -183,18 +196,39 @@ def _wb(rng: np.random.Generator) -> tuple[float, float, float]:
 
 def _photometric(rng: np.random.Generator, base_gain: float) -> Photometric:
     return Photometric(
-        gain=base_gain * float(np.exp(rng.normal(0, 0.1))), white_balance=_wb(rng),
-        gamma=float(rng.uniform(0.85, 1.15)), blur_sigma_px=float(rng.uniform(0.0, 0.9)),
-        motion_blur_px=int(rng.choice([0, 0, 0, 3, 5])), noise_sigma=float(rng.uniform(1.5, 6.0)),
-        vignette=float(rng.uniform(0.0, 0.35)))
+        gain=base_gain * float(np.exp(rng.normal(0, 0.1))),
+        white_balance=_wb(rng),
+        gamma=float(rng.uniform(0.85, 1.15)),
+        blur_sigma_px=float(rng.uniform(0.0, 0.9)),
+        motion_blur_px=int(rng.choice([0, 0, 0, 3, 5])),
+        noise_sigma=float(rng.uniform(1.5, 6.0)),
+        vignette=float(rng.uniform(0.0, 0.35)),
+    )
 
 
-def render_frame(world: World, pose: NDArray[np.float64], rig: tuple[CameraSpec, ...], boxes: list[Box],
-                 rng: np.random.Generator, base_gain: float = 1.0) -> list[NDArray[np.uint8]]:
+def render_frame(
+    world: World,
+    pose: NDArray[np.float64],
+    rig: tuple[CameraSpec, ...],
+    boxes: list[Box],
+    rng: np.random.Generator,
+    base_gain: float = 1.0,
+) -> list[NDArray[np.uint8]]:
     """Images uint8[H, W, 3] RGB of every camera of ``rig`` at ``pose`` (x_m, y_m, yaw_rad)."""
     v2w = pose_to_se3(pose)
-    return [render(world, v2w @ cam.cam_to_vehicle, cam.intrinsics, cam.width_px, cam.height_px, boxes,
-                   _photometric(rng, base_gain), rng) for cam in rig]
+    return [
+        render(
+            world,
+            v2w @ cam.cam_to_vehicle,
+            cam.intrinsics,
+            cam.width_px,
+            cam.height_px,
+            boxes,
+            _photometric(rng, base_gain),
+            rng,
+        )
+        for cam in rig
+    ]
 
 
 def _inner_bounds(store: TileStore, margin_m: float) -> tuple[float, float, float, float]:
@@ -214,8 +248,11 @@ def built_up_weights(store: TileStore, graph: RoadGraph, radius_m: float = 60.0)
     except UvilarError:
         raise
     except Exception as e:  # zarr's codecs raise their own types (a crc32c mismatch, a truncated shard)
-        raise UvilarError(f"cannot read the overview of store {store.uri} ({type(e).__name__}: {' '.join(str(e).split())}); the store is "
-                          "damaged: rebuild it with `uvilar maps build --force`") from None
+        raise UvilarError(
+            f"cannot read the overview of store {store.uri} ({type(e).__name__}: {' '.join(str(e).split())}); "
+            "the store is "
+            "damaged: rebuild it with `uvilar maps build --force`"
+        ) from None
     res = store.resolution_m * OVERVIEW_FACTOR
     k = max(1, int(2 * radius_m / res))
     density = cv2.blur(ov, (k, k))
@@ -225,8 +262,13 @@ def built_up_weights(store: TileStore, graph: RoadGraph, radius_m: float = 60.0)
     return 0.02 + density[np.clip(row, 0, ov.shape[0] - 1), np.clip(col, 0, ov.shape[1] - 1)]
 
 
-def plan_drive(store: TileStore, graph: RoadGraph, weights: NDArray[np.float64] | None, cfg: SimulateConfig,
-               rng: np.random.Generator) -> Drive:
+def plan_drive(
+    store: TileStore,
+    graph: RoadGraph,
+    weights: NDArray[np.float64] | None,
+    cfg: SimulateConfig,
+    rng: np.random.Generator,
+) -> Drive:
     """A drive's route and poses (the first draws of the drive's ``rng``): lateral offsets
     across the carriageway as wide as the store's ``road`` raster shows it."""
     need_m = cfg.frames_per_drive / cfg.drive.fps * cfg.drive.cruise_speed_mps[1] * 1.2 + 40.0
@@ -281,19 +323,49 @@ def _simulate_drive(job: tuple[Any, ...]) -> list[Frame]:
         cams = []
         for cam, img in zip(rig, images, strict=True):
             rel = f"images/{name}/{k:05d}_{cam.name}.jpg"
-            write_image(staging / rel, cv2.cvtColor(img, cv2.COLOR_RGB2BGR),  # any path's bytes: not via OpenCV
-                        params=[cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
-            cams.append(Camera(cam.name, str(final / rel), cam.intrinsics, cam.cam_to_vehicle,
-                               cam.width_px, cam.height_px, float(drive.timestamps_s[k])))
-        frames.append(Frame(f"sim/{name}/{k:05d}", "sim", tuple(cams), pose_to_se3(pose), float(drive.timestamps_s[k]),
-                            name, STORE_KEY, {"drive": d, "speed_mps": float(drive.speeds_mps[k]),
-                                              "world_changes": world.changes}))
+            write_image(
+                staging / rel,
+                cv2.cvtColor(img, cv2.COLOR_RGB2BGR),  # any path's bytes: not via OpenCV
+                params=[cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality],
+            )
+            cams.append(
+                Camera(
+                    cam.name,
+                    str(final / rel),
+                    cam.intrinsics,
+                    cam.cam_to_vehicle,
+                    cam.width_px,
+                    cam.height_px,
+                    float(drive.timestamps_s[k]),
+                )
+            )
+        frames.append(
+            Frame(
+                f"sim/{name}/{k:05d}",
+                "sim",
+                tuple(cams),
+                pose_to_se3(pose),
+                float(drive.timestamps_s[k]),
+                name,
+                STORE_KEY,
+                {"drive": d, "speed_mps": float(drive.speeds_mps[k]), "world_changes": world.changes},
+            )
+        )
     return frames
 
 
-def simulate(store_path: str | Path, out: str | Path, cfg: SimulateConfig, *, calib_root: str | Path | None = None,
-             osm_path: str | Path | None = None, overwrite: bool = False, quiet: bool = False,
-             graph: RoadGraph | None = None, workers: int | None = 1) -> Path:
+def simulate(
+    store_path: str | Path,
+    out: str | Path,
+    cfg: SimulateConfig,
+    *,
+    calib_root: str | Path | None = None,
+    osm_path: str | Path | None = None,
+    overwrite: bool = False,
+    quiet: bool = False,
+    graph: RoadGraph | None = None,
+    workers: int | None = 1,
+) -> Path:
     """Simulate ``cfg.drives`` drives over the store and write the sample set ``out``; returns its path.
 
     ``calib_root``: read the rig from the original calibration files in this folder instead of
@@ -308,9 +380,12 @@ def simulate(store_path: str | Path, out: str | Path, cfg: SimulateConfig, *, ca
     store_path = Path(os.path.abspath(store_path)) if not is_url(store_path) else store_path
     osm_path = None if osm_path is None else Path(os.path.abspath(osm_path))
     calib_root = None if calib_root is None else Path(os.path.abspath(calib_root))
-    out = check_set_output(out, overwrite=overwrite,
-                           inputs=[p for p in (store_path, osm_path, calib_root) if p is not None and not is_url(p)],
-                           stores=[] if is_url(store_path) else [store_path])
+    out = check_set_output(
+        out,
+        overwrite=overwrite,
+        inputs=[p for p in (store_path, osm_path, calib_root) if p is not None and not is_url(p)],
+        stores=[] if is_url(store_path) else [store_path],
+    )
     with output_lock(out):  # a second writer of the same --out fails now
         store = open_store(store_path)
         rig = get_rig(cfg.rig, calib_root, cfg.image_scale)
@@ -327,7 +402,9 @@ def simulate(store_path: str | Path, out: str | Path, cfg: SimulateConfig, *, ca
             (staging / "images").mkdir(parents=True)
         except OSError as e:
             raise UvilarError(f"cannot write beside --out {out} ({e.strerror}: {staging}); choose another --out") from e
-        split_of = {f"sim/drive_{d:04d}/{k:05d}": splits[d] for d in range(cfg.drives) for k in range(cfg.frames_per_drive)}
+        split_of = {
+            f"sim/drive_{d:04d}/{k:05d}": splits[d] for d in range(cfg.drives) for k in range(cfg.frames_per_drive)
+        }
         jobs = [(d, store_path, graph, weights, cfg, calib_root, staging, out.absolute()) for d in range(cfg.drives)]
         frames: list[Frame] = []
         bar = tqdm(total=cfg.drives * cfg.frames_per_drive, unit="frame", disable=quiet, desc="simulate")
@@ -340,15 +417,21 @@ def simulate(store_path: str | Path, out: str | Path, cfg: SimulateConfig, *, ca
                 # drives are independent and seeded by index: the pool changes speed, never content;
                 # a worker that dies (killed, out of memory) breaks the pool instead of hanging it
                 try:
-                    with ProcessPoolExecutor(min(workers, cfg.drives), mp_context=mp.get_context("spawn"),
-                                             initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
+                    with ProcessPoolExecutor(
+                        min(workers, cfg.drives),
+                        mp_context=mp.get_context("spawn"),
+                        initializer=die_with_parent,
+                        initargs=(os.getpid(),),
+                    ) as pool:
                         for drive_frames in pool.map(_simulate_drive, jobs):
                             frames.extend(drive_frames)
                             bar.update(len(drive_frames))
                 except BrokenProcessPool:
-                    raise UvilarError(f"a simulate worker process died (killed, or out of memory) while rendering "
-                                      f"{out}; nothing was written: rerun, with fewer --workers if memory is "
-                                      "short") from None
+                    raise UvilarError(
+                        f"a simulate worker process died (killed, or out of memory) while rendering "
+                        f"{out}; nothing was written: rerun, with fewer --workers if memory is "
+                        "short"
+                    ) from None
             else:
                 for job in jobs:
                     drive_frames = _simulate_drive(job)
@@ -359,19 +442,31 @@ def simulate(store_path: str | Path, out: str | Path, cfg: SimulateConfig, *, ca
             # wheel speed and yaw rate of the true motion, with the seeded sensor errors, integrated per interval
             odo_noise = OdometryNoise.from_dict(cfg.odometry_noise)
             odometry, odo_sources = sequence_odometry(frames, odo_noise, cfg.seed)
-            samples = [Sample(f, p, split_of[f.frame_id], STORE_KEY, o)
-                       for f, p, o in zip(frames, priors, odometry, strict=True)]
+            samples = [
+                Sample(f, p, split_of[f.frame_id], STORE_KEY, o)
+                for f, p, o in zip(frames, priors, odometry, strict=True)
+            ]
             crop = cfg.crop_m
             options = asdict(cfg)
-            options.update(store=str(Path(store_path).resolve()),
-                           calib_root=None if calib_root is None else str(Path(calib_root).resolve()),
-                           cameras=[c.name for c in rig])
-            write_sample_set(tmp_set, samples, stores={STORE_KEY: store_path},
-                             noise={"name": noise.name, "seed": cfg.seed, "params": noise.params()},
-                             crop_size_m=crop, search_radius_m=noise.search_radius_m, search_yaw_deg=noise.search_yaw_deg,
-                             source={"kind": "sim", "rig": cfg.rig, "store": str(Path(store_path).resolve())},
-                             options=options, data_root=out.absolute(), overwrite=True,
-                             odometry=odometry_record(odo_noise, cfg.seed, odo_sources))
+            options.update(
+                store=str(Path(store_path).resolve()),
+                calib_root=None if calib_root is None else str(Path(calib_root).resolve()),
+                cameras=[c.name for c in rig],
+            )
+            write_sample_set(
+                tmp_set,
+                samples,
+                stores={STORE_KEY: store_path},
+                noise={"name": noise.name, "seed": cfg.seed, "params": noise.params()},
+                crop_size_m=crop,
+                search_radius_m=noise.search_radius_m,
+                search_yaw_deg=noise.search_yaw_deg,
+                source={"kind": "sim", "rig": cfg.rig, "store": str(Path(store_path).resolve())},
+                options=options,
+                data_root=out.absolute(),
+                overwrite=True,
+                odometry=odometry_record(odo_noise, cfg.seed, odo_sources),
+            )
             (staging / "images").rename(tmp_set / "images")
             move_into_place(tmp_set, out)
         finally:

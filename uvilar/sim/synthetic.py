@@ -117,8 +117,13 @@ class SyntheticLocalizationDataset(Dataset[dict[str, Any]]):
         x, y = grid.pixel_to_world(c + 0.5, r + 0.5)
         return np.array([float(x), float(y), rng.uniform(-math.pi, math.pi)])
 
-    def render(self, pose: NDArray[np.float64], cam_to_vehicle: NDArray[np.float64], k: NDArray[np.float64],
-               rng: np.random.Generator) -> NDArray[np.float32]:
+    def render(
+        self,
+        pose: NDArray[np.float64],
+        cam_to_vehicle: NDArray[np.float64],
+        k: NDArray[np.float64],
+        rng: np.random.Generator,
+    ) -> NDArray[np.float32]:
         """Pinhole view of the painted ground plane from world ``pose`` → float32 [3, H, W] in [0, 1]."""
         grid, layers = self.world()
         hgt, wid = self.config.image_hw
@@ -152,13 +157,22 @@ class SyntheticLocalizationDataset(Dataset[dict[str, Any]]):
         grid, layers = self.world()
         gt = self._gt_pose(rng)
         yaw_r = math.radians(cfg.search_yaw_deg)
-        noise = np.array([rng.uniform(-cfg.search_radius_m, cfg.search_radius_m),
-                          rng.uniform(-cfg.search_radius_m, cfg.search_radius_m), rng.uniform(-yaw_r, yaw_r)])
+        noise = np.array(
+            [
+                rng.uniform(-cfg.search_radius_m, cfg.search_radius_m),
+                rng.uniform(-cfg.search_radius_m, cfg.search_radius_m),
+                rng.uniform(-yaw_r, yaw_r),
+            ]
+        )
         prior = compose(gt, noise)
         s = crop_size_px(cfg.crop_size_m, cfg.map_resolution_m)
         aff = crop_affine(grid, prior[0], prior[1], prior[2], s, cfg.map_resolution_m)
-        crop = np.stack([cv2.warpAffine(layer, aff, (s, s), flags=cv2.INTER_AREA | cv2.WARP_INVERSE_MAP)
-                         for layer in layers]).astype(np.float32) / 255.0
+        crop = (
+            np.stack(
+                [cv2.warpAffine(layer, aff, (s, s), flags=cv2.INTER_AREA | cv2.WARP_INVERSE_MAP) for layer in layers]
+            ).astype(np.float32)
+            / 255.0
+        )
         hgt, wid = cfg.image_hw
         f = wid / 2 / math.tan(math.radians(cfg.fov_deg) / 2)
         k = np.array([[f, 0, wid / 2 - 0.5], [0, f, hgt / 2 - 0.5], [0, 0, 1.0]])
@@ -199,9 +213,13 @@ def export_sample_set(dataset: SyntheticLocalizationDataset, out_dir: str | Path
     root = Path(out_dir)
     grid, layers = dataset.world()
     meta = StoreMetadata(
-        crs="EPSG:32632", grid=grid, classes=tuple(ClassInfo(n, "area") for n in CLASS_NAMES),
-        source={"kind": "synthetic", "seed": dataset.config.seed}, builder_version="synthetic",
-        build_time="2026-01-01T00:00:00", options={},
+        crs="EPSG:32632",
+        grid=grid,
+        classes=tuple(ClassInfo(n, "area") for n in CLASS_NAMES),
+        source={"kind": "synthetic", "seed": dataset.config.seed},
+        builder_version="synthetic",
+        build_time="2026-01-01T00:00:00",
+        options={},
     )
     store = write_store(root / "world.zarr", np.ascontiguousarray(layers), meta)
     mean = np.array(IMAGENET_MEAN, np.float32).reshape(3, 1, 1)
@@ -217,15 +235,31 @@ def export_sample_set(dataset: SyntheticLocalizationDataset, out_dir: str | Path
                 path = root / "images" / f"{idx:06d}_{c}.png"
                 write_image(path, (rgb.transpose(1, 2, 0)[:, :, ::-1] * 255).round().astype(np.uint8))
                 h, w = rgb.shape[1:]
-                cams.append(Camera(f"cam{c}", str(path), item["intrinsics"][c].double().numpy(),
-                                   item["cam_to_vehicle"][c].double().numpy(), w, h))
+                cams.append(
+                    Camera(
+                        f"cam{c}",
+                        str(path),
+                        item["intrinsics"][c].double().numpy(),
+                        item["cam_to_vehicle"][c].double().numpy(),
+                        w,
+                        h,
+                    )
+                )
             v2w = pose_to_se3(item["gt_pose"].numpy())
             frame = Frame(f"synthetic/{idx:06d}", "synthetic", tuple(cams), v2w, float(idx), "synthetic", "world")
             samples.append(Sample(frame, item["prior_pose"].numpy(), split, "world"))
     return write_sample_set(
-        root / "set", samples, stores={"world": store.path},
-        noise={"name": "uniform", "seed": dataset.config.seed,
-               "params": {"radius_m": dataset.config.search_radius_m, "yaw_deg": dataset.config.search_yaw_deg}},
-        crop_size_m=dataset.config.crop_size_m, search_radius_m=dataset.config.search_radius_m,
-        search_yaw_deg=dataset.config.search_yaw_deg, source={"kind": "synthetic"}, data_root=root,
+        root / "set",
+        samples,
+        stores={"world": store.path},
+        noise={
+            "name": "uniform",
+            "seed": dataset.config.seed,
+            "params": {"radius_m": dataset.config.search_radius_m, "yaw_deg": dataset.config.search_yaw_deg},
+        },
+        crop_size_m=dataset.config.crop_size_m,
+        search_radius_m=dataset.config.search_radius_m,
+        search_yaw_deg=dataset.config.search_yaw_deg,
+        source={"kind": "synthetic"},
+        data_root=root,
     )

@@ -32,18 +32,29 @@ from uvilar.maps.store import TileStore
 
 # ground appearance per class: (RGB, opacity); classes not named here leave the ground as is
 GROUND_LOOK: dict[str, tuple[tuple[int, int, int], float]] = {
-    "road": ((72, 72, 76), 1.0), "drivable_area": ((72, 72, 76), 1.0), "road_segment": ((72, 72, 76), 1.0),
-    "lane": ((74, 74, 78), 1.0), "carpark_area": ((95, 95, 100), 1.0), "parking": ((95, 95, 100), 1.0),
-    "footway": ((158, 150, 140), 1.0), "walkway": ((158, 150, 140), 1.0), "cycleway": ((150, 85, 75), 1.0),
-    "water": ((40, 75, 115), 1.0), "vegetation": ((70, 118, 52), 1.0),
-    "road_centreline": ((235, 235, 225), 0.9), "lane_divider": ((235, 235, 225), 0.9),
-    "road_divider": ((230, 200, 60), 0.9), "stop_line": ((240, 240, 235), 1.0),
-    "crossing": ((240, 240, 235), 1.0), "ped_crossing": ((240, 240, 235), 1.0),
-    "building": ((120, 110, 100), 1.0), "building_outline": ((110, 100, 95), 0.6),
+    "road": ((72, 72, 76), 1.0),
+    "drivable_area": ((72, 72, 76), 1.0),
+    "road_segment": ((72, 72, 76), 1.0),
+    "lane": ((74, 74, 78), 1.0),
+    "carpark_area": ((95, 95, 100), 1.0),
+    "parking": ((95, 95, 100), 1.0),
+    "footway": ((158, 150, 140), 1.0),
+    "walkway": ((158, 150, 140), 1.0),
+    "cycleway": ((150, 85, 75), 1.0),
+    "water": ((40, 75, 115), 1.0),
+    "vegetation": ((70, 118, 52), 1.0),
+    "road_centreline": ((235, 235, 225), 0.9),
+    "lane_divider": ((235, 235, 225), 0.9),
+    "road_divider": ((230, 200, 60), 0.9),
+    "stop_line": ((240, 240, 235), 1.0),
+    "crossing": ((240, 240, 235), 1.0),
+    "ped_crossing": ((240, 240, 235), 1.0),
+    "building": ((120, 110, 100), 1.0),
+    "building_outline": ((110, 100, 95), 0.6),
 }
-STRIPED = ("crossing", "ped_crossing")      # zebra stripes
+STRIPED = ("crossing", "ped_crossing")  # zebra stripes
 DASHED = ("road_centreline", "lane_divider")
-KEEP = ("road", "drivable_area", "road_segment", "lane")   # never perturbed: the car drives on them
+KEEP = ("road", "drivable_area", "road_segment", "lane")  # never perturbed: the car drives on them
 MARKINGS = ("road_centreline", "lane_divider", "road_divider", "stop_line", "crossing", "ped_crossing")  # on the road
 NOT_ON_ROAD = ("building", "tree", "street_furniture", "vegetation", "water", "barrier")
 
@@ -59,9 +70,9 @@ class WorldConfig:
     extra_fraction: float = 0.05
     building_height_m: tuple[float, float] = (6.0, 30.0)
     wall_height_m: tuple[float, float] = (0.8, 2.5)
-    tree_crown_m: tuple[float, float] = (2.2, 7.0)     # bottom, top of a crown
+    tree_crown_m: tuple[float, float] = (2.2, 7.0)  # bottom, top of a crown
     pole_height_m: tuple[float, float] = (2.5, 6.0)
-    margin_m: float = 80.0                             # world around the drive: the camera's reach
+    margin_m: float = 80.0  # world around the drive: the camera's reach
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any] | None) -> WorldConfig:
@@ -101,14 +112,20 @@ def read_coverage(store: TileStore, grid: Grid) -> NDArray[np.uint8]:
         return hwc
     out = np.empty((grid.height_px, grid.width_px, hwc.shape[2]), np.uint8)
     for c0 in range(0, hwc.shape[2], 4):  # cv2 resizes at most 4 channels at a time
-        part = cv2.resize(np.ascontiguousarray(hwc[..., c0:c0 + 4]), (grid.width_px, grid.height_px),
-                          interpolation=cv2.INTER_AREA)
-        out[..., c0:c0 + 4] = part.reshape(grid.height_px, grid.width_px, -1)
+        part = cv2.resize(
+            np.ascontiguousarray(hwc[..., c0 : c0 + 4]), (grid.width_px, grid.height_px), interpolation=cv2.INTER_AREA
+        )
+        out[..., c0 : c0 + 4] = part.reshape(grid.height_px, grid.width_px, -1)
     return out
 
 
-def _perturb_class(ch: NDArray[np.uint8], rng: np.random.Generator, cfg: WorldConfig, forbidden: NDArray[np.bool_] | None,
-                   counts: dict[str, int]) -> NDArray[np.uint8]:
+def _perturb_class(
+    ch: NDArray[np.uint8],
+    rng: np.random.Generator,
+    cfg: WorldConfig,
+    forbidden: NDArray[np.bool_] | None,
+    counts: dict[str, int],
+) -> NDArray[np.uint8]:
     """Drop, displace and add the connected elements of one class channel (uint8[H, W])."""
     n, labels, stats, _ = cv2.connectedComponentsWithStats((ch > 0).astype(np.uint8), connectivity=8)
     if n <= 1:
@@ -120,16 +137,16 @@ def _perturb_class(ch: NDArray[np.uint8], rng: np.random.Generator, cfg: WorldCo
         x, y, bw, bh, _ = stats[k]
         r = rng.random()
         if r < cfg.missing_fraction + cfg.displaced_fraction:
-            mask = labels[y:y + bh, x:x + bw] == k
-            piece = np.where(mask, ch[y:y + bh, x:x + bw], 0)
-            out[y:y + bh, x:x + bw][mask] = 0
+            mask = labels[y : y + bh, x : x + bw] == k
+            piece = np.where(mask, ch[y : y + bh, x : x + bw], 0)
+            out[y : y + bh, x : x + bw][mask] = 0
             if r < cfg.missing_fraction:
                 counts["missing"] += 1
                 continue
             dx, dy = (int(v) for v in np.round(rng.uniform(-max_px, max_px, 2)))
             x2, y2 = x + dx, y + dy
             if 0 <= x2 and 0 <= y2 and x2 + bw <= w and y2 + bh <= h:
-                dst = out[y2:y2 + bh, x2:x2 + bw]
+                dst = out[y2 : y2 + bh, x2 : x2 + bw]
                 np.maximum(dst, piece, out=dst)
                 counts["displaced"] += 1
     extras = rng.binomial(n - 1, cfg.extra_fraction) if cfg.extra_fraction > 0 else 0
@@ -139,17 +156,18 @@ def _perturb_class(ch: NDArray[np.uint8], rng: np.random.Generator, cfg: WorldCo
         if bw >= w or bh >= h:
             continue
         x2, y2 = int(rng.integers(0, w - bw)), int(rng.integers(0, h - bh))
-        if forbidden is not None and forbidden[y2:y2 + bh, x2:x2 + bw].any():
+        if forbidden is not None and forbidden[y2 : y2 + bh, x2 : x2 + bw].any():
             continue
-        mask = labels[y:y + bh, x:x + bw] == k
-        dst = out[y2:y2 + bh, x2:x2 + bw]
-        np.maximum(dst, np.where(mask, ch[y:y + bh, x:x + bw], 0).astype(np.uint8), out=dst)
+        mask = labels[y : y + bh, x : x + bw] == k
+        dst = out[y2 : y2 + bh, x2 : x2 + bw]
+        np.maximum(dst, np.where(mask, ch[y : y + bh, x : x + bw], 0).astype(np.uint8), out=dst)
         counts["extra"] += 1
     return out
 
 
-def perturb(coverage: NDArray[np.uint8], class_names: list[str], rng: np.random.Generator,
-            cfg: WorldConfig) -> tuple[NDArray[np.uint8], dict[str, int]]:
+def perturb(
+    coverage: NDArray[np.uint8], class_names: list[str], rng: np.random.Generator, cfg: WorldConfig
+) -> tuple[NDArray[np.uint8], dict[str, int]]:
     """Per-element map/world disagreement over all classes except the drivable road."""
     counts = {"missing": 0, "displaced": 0, "extra": 0}
     road = np.zeros(coverage.shape[:2], bool)
@@ -203,15 +221,20 @@ def _ground(cov: NDArray[np.uint8], class_names: list[str], grid: Grid, rng: np.
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
-def _occluders(cov: NDArray[np.uint8], class_names: list[str], rng: np.random.Generator,
-               cfg: WorldConfig) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.uint8]]:
+def _occluders(
+    cov: NDArray[np.uint8], class_names: list[str], rng: np.random.Generator, cfg: WorldConfig
+) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.uint8]]:
     h, w = cov.shape[:2]
     bottom = np.full((h, w), np.inf, np.float32)
     top = np.full((h, w), -np.inf, np.float32)
     rgb = np.zeros((h, w, 3), np.uint8)
 
-    def put(mask: NDArray[np.bool_], z0: NDArray[np.float32] | float, z1: NDArray[np.float32] | float,
-            colour: NDArray[np.uint8]) -> None:
+    def put(
+        mask: NDArray[np.bool_],
+        z0: NDArray[np.float32] | float,
+        z1: NDArray[np.float32] | float,
+        colour: NDArray[np.uint8],
+    ) -> None:
         z0a = np.broadcast_to(np.asarray(z0, np.float32), (h, w))
         z1a = np.broadcast_to(np.asarray(z1, np.float32), (h, w))
         bottom[mask] = np.minimum(bottom[mask], z0a[mask])
@@ -239,7 +262,7 @@ def _occluders(cov: NDArray[np.uint8], class_names: list[str], rng: np.random.Ge
             put(m > 100, 0.0, float(rng.uniform(*z)), np.array(rng.uniform(60, 150, 3), np.uint8))
     t = channel("tree")
     if t is not None and t.any():
-        crown = (t > 60)
+        crown = t > 60
         green = np.array([40, 95, 35], np.uint8)
         put(crown, cfg.tree_crown_m[0], cfg.tree_crown_m[1], green)
         # the stem: the core of the crown's disc (eroded by about a metre)

@@ -91,24 +91,45 @@ def chi2_quantile(p: float, dof: int) -> float:
 
 def _normal_quantile(p: float) -> float:
     """Φ⁻¹(p) by Acklam's rational approximation (relative error < 1.2e-9)."""
-    a = (-3.969683028665376e01, 2.209460984245205e02, -2.759285104469687e02, 1.383577518672690e02,
-         -3.066479806614716e01, 2.506628277459239e00)
-    b = (-5.447609879822406e01, 1.615858368580409e02, -1.556989798598866e02, 6.680131188771972e01,
-         -1.328068155288572e01)
-    c = (-7.784894002430293e-03, -3.223964580411365e-01, -2.400758277161838e00, -2.549732539343734e00,
-         4.374664141464968e00, 2.938163982698783e00)
+    a = (
+        -3.969683028665376e01,
+        2.209460984245205e02,
+        -2.759285104469687e02,
+        1.383577518672690e02,
+        -3.066479806614716e01,
+        2.506628277459239e00,
+    )
+    b = (
+        -5.447609879822406e01,
+        1.615858368580409e02,
+        -1.556989798598866e02,
+        6.680131188771972e01,
+        -1.328068155288572e01,
+    )
+    c = (
+        -7.784894002430293e-03,
+        -3.223964580411365e-01,
+        -2.400758277161838e00,
+        -2.549732539343734e00,
+        4.374664141464968e00,
+        2.938163982698783e00,
+    )
     d = (7.784695709041462e-03, 3.224671290700398e-01, 2.445134137142996e00, 3.754408661907416e00)
     lo = 0.02425
     if p < lo:
         q = math.sqrt(-2 * math.log(p))
-        return (((((c[0] * q + c[1]) * q + c[2]) * q + c[3]) * q + c[4]) * q + c[5]) / \
-            ((((d[0] * q + d[1]) * q + d[2]) * q + d[3]) * q + 1)
+        return (((((c[0] * q + c[1]) * q + c[2]) * q + c[3]) * q + c[4]) * q + c[5]) / (
+            (((d[0] * q + d[1]) * q + d[2]) * q + d[3]) * q + 1
+        )
     if p > 1 - lo:
         return -_normal_quantile(1 - p)
     q = p - 0.5
     r = q * q
-    return (((((a[0] * r + a[1]) * r + a[2]) * r + a[3]) * r + a[4]) * r + a[5]) * q / \
-        (((((b[0] * r + b[1]) * r + b[2]) * r + b[3]) * r + b[4]) * r + 1)
+    return (
+        (((((a[0] * r + a[1]) * r + a[2]) * r + a[3]) * r + a[4]) * r + a[5])
+        * q
+        / (((((b[0] * r + b[1]) * r + b[2]) * r + b[3]) * r + b[4]) * r + 1)
+    )
 
 
 @dataclass(frozen=True)
@@ -141,14 +162,17 @@ class MotionNoise:
         return np.diag([sx * sx + 1e-12, sy * sy + 1e-12, syaw * syaw + 1e-14])
 
 
-def measurement_covariance(sigma: ArrayLike, frame_yaw_rad: float, floor: ArrayLike = (0.05, 0.05, 0.002)
-                           ) -> NDArray[np.float64]:
+def measurement_covariance(
+    sigma: ArrayLike, frame_yaw_rad: float, floor: ArrayLike = (0.05, 0.05, 0.002)
+) -> NDArray[np.float64]:
     """σ (x, y, yaw) in a frame at heading ``frame_yaw_rad`` (the crop's) → world 3×3 covariance,
     each σ at least ``floor``; non-finite or non-positive σ is an error."""
     s = np.asarray(sigma, dtype=np.float64).reshape(3)
     if not np.all(np.isfinite(s)) or np.any(s < 0):
-        raise UvilarError(f"measurement σ {s.tolist()} is not finite and ≥ 0; the model's uncertainty is broken "
-                          "(check the checkpoint) or use the fixed-covariance mode")
+        raise UvilarError(
+            f"measurement σ {s.tolist()} is not finite and ≥ 0; the model's uncertainty is broken "
+            "(check the checkpoint) or use the fixed-covariance mode"
+        )
     s = np.maximum(s, np.asarray(floor, dtype=np.float64))
     c, sn = math.cos(frame_yaw_rad), math.sin(frame_yaw_rad)
     rot = np.array([[c, -sn], [sn, c]])
@@ -167,8 +191,9 @@ class UpdateResult:
 class SE2Filter:
     """EKF on (x, y, yaw) in the world. ``gate_p``: χ²(3) probability of the gate (None: no gate)."""
 
-    def __init__(self, pose: ArrayLike, covariance: ArrayLike, motion: MotionNoise | None = None,
-                 gate_p: float | None = 0.999) -> None:
+    def __init__(
+        self, pose: ArrayLike, covariance: ArrayLike, motion: MotionNoise | None = None, gate_p: float | None = 0.999
+    ) -> None:
         x = np.asarray(pose, dtype=np.float64).reshape(3)
         p = np.asarray(covariance, dtype=np.float64).reshape(3, 3)
         if not np.all(np.isfinite(x)) or not np.all(np.isfinite(p)):
@@ -191,8 +216,9 @@ class SE2Filter:
         c, s = math.cos(yaw), math.sin(yaw)
         f = np.array([[1.0, 0.0, -s * u[0] - c * u[1]], [0.0, 1.0, c * u[0] - s * u[1]], [0.0, 0.0, 1.0]])
         g = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        self.x = np.array([self.x[0] + c * u[0] - s * u[1], self.x[1] + s * u[0] + c * u[1],
-                           float(wrap_angle(yaw + u[2]))])
+        self.x = np.array(
+            [self.x[0] + c * u[0] - s * u[1], self.x[1] + s * u[0] + c * u[1], float(wrap_angle(yaw + u[2]))]
+        )
         self.p = f @ self.p @ f.T + g @ self.motion.covariance(u, dt) @ g.T
         self.p = 0.5 * (self.p + self.p.T)
 

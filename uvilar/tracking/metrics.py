@@ -82,23 +82,29 @@ def tracking_summary(rows: Sequence[Mapping[str, Any]], lost_m: float = LOST_M) 
 
 def format_tracking(summary: Mapping[str, Any]) -> str:
     """Markdown: one line overall, then one per drive."""
-    head = ("| drive | frames | lat MAE | lon MAE | ori MAE | pos R@1m | lost | NEES mean | gated |\n"
-            "|---|---|---|---|---|---|---|---|---|\n")
+    head = (
+        "| drive | frames | lat MAE | lon MAE | ori MAE | pos R@1m | lost | NEES mean | gated |\n"
+        "|---|---|---|---|---|---|---|---|---|\n"
+    )
 
     def line(name: str, s: Mapping[str, Any]) -> str:
         nees_m = s.get("nees_mean")
         nees_txt = "—" if nees_m is None else f"{nees_m:.2f}"
         gated_txt = "—" if "gated_fraction" not in s else f"{100 * s['gated_fraction']:.1f} %"
-        return (f"| {name} | {s['num_frames']} | {s['lateral_m_mae']:.2f} | {s['longitudinal_m_mae']:.2f} | "
-                f"{s['orientation_deg_mae']:.2f} | {s['position_recall@1m']:.1f} | {100 * s['lost_fraction']:.1f} % | "
-                f"{nees_txt} | {gated_txt} |\n")
+        return (
+            f"| {name} | {s['num_frames']} | {s['lateral_m_mae']:.2f} | {s['longitudinal_m_mae']:.2f} | "
+            f"{s['orientation_deg_mae']:.2f} | {s['position_recall@1m']:.1f} | {100 * s['lost_fraction']:.1f} % | "
+            f"{nees_txt} | {gated_txt} |\n"
+        )
 
     o = summary["overall"]
     text = head + line("**all**", o) + "".join(line(d, s) for d, s in summary["drives"].items())
     if "nees_bounds_95" in o:
         lo, hi = o["nees_bounds_95"]
-        text += (f"\nNEES: mean {o['nees_mean']:.2f} (a consistent filter: 3, 95 % interval of the mean "
-                 f"[{lo:.2f}, {hi:.2f}]); {100 * o['nees_in_95']:.0f} % of frames inside the per-frame 95 % "
-                 "interval. ")
+        text += (
+            f"\nNEES: mean {o['nees_mean']:.2f} (a consistent filter: 3, 95 % interval of the mean "
+            f"[{lo:.2f}, {hi:.2f}]); {100 * o['nees_in_95']:.0f} % of frames inside the per-frame 95 % "
+            "interval. "
+        )
     text += f"Lost (position error > {o['lost_m']:g} m): {o['losses']} time(s), recovered {o['recovered']}.\n"
     return text

@@ -47,8 +47,15 @@ def plot_tracked_drive(rows: Sequence[Mapping[str, Any]], path: str | Path, titl
     ax.plot(est[:, 0] - o[0], est[:, 1] - o[1], "-", color="tab:green", lw=1.5, label="filtered")
     rejected = np.array([r.get("accepted") is False for r in rs])
     if rejected.any():
-        ax.plot(meas[rejected, 0] - o[0], meas[rejected, 1] - o[1], "o", mfc="none", color="tab:red", ms=8,
-                label="gated out")
+        ax.plot(
+            meas[rejected, 0] - o[0],
+            meas[rejected, 1] - o[1],
+            "o",
+            mfc="none",
+            color="tab:red",
+            ms=8,
+            label="gated out",
+        )
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
@@ -56,8 +63,11 @@ def plot_tracked_drive(rows: Sequence[Mapping[str, Any]], path: str | Path, titl
     ax.set_title(title or str(rs[0].get("drive", "")))
     dx, dy = est[:, 0] - gt[:, 0], est[:, 1] - gt[:, 1]
     c, s = np.cos(gt[:, 2]), np.sin(gt[:, 2])
-    errors = {"longitudinal (m)": c * dx + s * dy, "lateral (m)": -s * dx + c * dy,
-              "heading (°)": np.degrees(wrap_angle(est[:, 2] - gt[:, 2]))}
+    errors = {
+        "longitudinal (m)": c * dx + s * dy,
+        "lateral (m)": -s * dx + c * dy,
+        "heading (°)": np.degrees(wrap_angle(est[:, 2] - gt[:, 2])),
+    }
     sig = np.array([_frame_sigma(np.asarray(r["filter_cov"]), float(g[2])) for r, g in zip(rs, gt, strict=True)])
     bands = {"longitudinal (m)": sig[:, 0], "lateral (m)": sig[:, 1], "heading (°)": np.degrees(sig[:, 2])}
     for k, (name, e) in enumerate(errors.items()):

@@ -11,7 +11,8 @@ frame by frame:
    filter's prediction — not around ground truth plus noise. **Open loop** (``"open"``): around
    the recorded prior, as ``uvilar infer`` does; for comparison.
 4. The model predicts a pose and σ in the crop; the filter fuses it (``mode``): ``sigma`` — R
-   from the model's σ (times ``sigma_scale`` per DoF: a calibration); ``fixed`` — a constant R (the usual practice); ``none`` — no filter: the
+   from the model's σ (times ``sigma_scale`` per DoF: a calibration); ``fixed`` — a constant R (the usual
+   practice); ``none`` — no filter: the
    estimate is the measurement itself (and the next crop is centred on it moved by odometry);
    ``odometry`` — dead reckoning from the first GNSS prior, the model's output unused (the
    reference for what the camera adds).
@@ -88,8 +89,10 @@ def drives_of(samples: Sequence[Any]) -> dict[str, list[int]]:
         t = [samples[i].frame.timestamp_s for i in idx]
         for k in range(1, len(t)):
             if not t[k] > t[k - 1]:
-                raise UvilarError(f"drive {seq!r}: frame {samples[idx[k]].frame.frame_id} (t = {t[k]}) is not after "
-                                  f"the previous frame (t = {t[k - 1]}); tracking needs increasing timestamps")
+                raise UvilarError(
+                    f"drive {seq!r}: frame {samples[idx[k]].frame.frame_id} (t = {t[k]}) is not after "
+                    f"the previous frame (t = {t[k - 1]}); tracking needs increasing timestamps"
+                )
     return dict(sorted(out.items()))
 
 
@@ -107,9 +110,18 @@ def _crop_sigma(cov: NDArray[np.float64], frame_yaw: float) -> list[float]:
     return [math.sqrt(max(xy[0, 0], 0.0)), math.sqrt(max(xy[1, 1], 0.0)), math.sqrt(max(cov[2, 2], 0.0))]
 
 
-def _step(filt: SE2Filter, config: TrackConfig, sample: Any, seq: str, k: int, centre: NDArray[np.float64],
-          pose_crop: NDArray[np.float64], sigma: NDArray[np.float64], unc: NDArray[np.float64],
-          ms: float) -> dict[str, Any]:
+def _step(
+    filt: SE2Filter,
+    config: TrackConfig,
+    sample: Any,
+    seq: str,
+    k: int,
+    centre: NDArray[np.float64],
+    pose_crop: NDArray[np.float64],
+    sigma: NDArray[np.float64],
+    unc: NDArray[np.float64],
+    ms: float,
+) -> dict[str, Any]:
     """Fuse one frame's prediction into its drive's filter (per ``config.mode``) → the frame's row."""
     z = to_world(centre, pose_crop)
     sigma_used = np.asarray(config.fixed_sigma) if config.mode == "fixed" else sigma * np.asarray(config.sigma_scale)
@@ -126,27 +138,47 @@ def _step(filt: SE2Filter, config: TrackConfig, sample: Any, seq: str, k: int, c
         res_ok, d2 = bool(res.accepted), res.mahalanobis2
     has_gt = bool(sample.frame.has_gt)
     gt = sample.frame.pose if has_gt else None
-    return {"frame_id": sample.frame.frame_id, "drive": seq, "step": k,
-            "timestamp_s": float(sample.frame.timestamp_s),
-            "pose_world": filt.x.tolist(), "pose_in_crop": relative(centre, filt.x).tolist(),
-            "prior_pose": np.asarray(centre, dtype=np.float64).tolist(),
-            "sigma": _crop_sigma(filt.p, float(centre[2])), "uncertainty": unc.tolist(), "time_ms": ms,
-            "gnss_prior": sample.prior_pose.tolist(), "measurement_world": z.tolist(),
-            "measurement_sigma": sigma.tolist(), "filter_cov": filt.p.tolist(), "accepted": res_ok,
-            "mahalanobis2": d2, "has_gt": has_gt, "gt_pose_world": gt.tolist() if gt is not None else None,
-            "gt_pose_in_crop": relative(centre, gt).tolist() if gt is not None else None}
+    return {
+        "frame_id": sample.frame.frame_id,
+        "drive": seq,
+        "step": k,
+        "timestamp_s": float(sample.frame.timestamp_s),
+        "pose_world": filt.x.tolist(),
+        "pose_in_crop": relative(centre, filt.x).tolist(),
+        "prior_pose": np.asarray(centre, dtype=np.float64).tolist(),
+        "sigma": _crop_sigma(filt.p, float(centre[2])),
+        "uncertainty": unc.tolist(),
+        "time_ms": ms,
+        "gnss_prior": sample.prior_pose.tolist(),
+        "measurement_world": z.tolist(),
+        "measurement_sigma": sigma.tolist(),
+        "filter_cov": filt.p.tolist(),
+        "accepted": res_ok,
+        "mahalanobis2": d2,
+        "has_gt": has_gt,
+        "gt_pose_world": gt.tolist() if gt is not None else None,
+        "gt_pose_in_crop": relative(centre, gt).tolist() if gt is not None else None,
+    }
 
 
 @torch.no_grad()
-def track_dataset(model: LocalizationModel, dataset: Any, collate_fn: Callable[[list[Any]], Batch],
-                  config: TrackConfig, device: str | torch.device = "cpu", quiet: bool = False,
-                  drives: Sequence[str] | None = None, batch_drives: int = 8) -> list[dict[str, Any]]:
+def track_dataset(
+    model: LocalizationModel,
+    dataset: Any,
+    collate_fn: Callable[[list[Any]], Batch],
+    config: TrackConfig,
+    device: str | torch.device = "cpu",
+    quiet: bool = False,
+    drives: Sequence[str] | None = None,
+    batch_drives: int = 8,
+) -> list[dict[str, Any]]:
     """Track every drive of ``dataset`` (a :class:`~uvilar.datasets.loader.LocalizationDataset`);
     one row per frame, drive by drive in time order (see the module docstring). ``drives``: only
     these sequences; ``batch_drives``: drives stepped together, one batch per step."""
     if not hasattr(dataset, "item") or not hasattr(dataset, "samples"):
-        raise UvilarError("tracking needs a sample set (a directory from `uvilar datasets prepare|simulate`), "
-                          "not synthetic data")
+        raise UvilarError(
+            "tracking needs a sample set (a directory from `uvilar datasets prepare|simulate`), not synthetic data"
+        )
     samples = dataset.samples
     groups = drives_of(samples)
     if drives is not None:
@@ -154,11 +186,17 @@ def track_dataset(model: LocalizationModel, dataset: Any, collate_fn: Callable[[
         if unknown:
             raise UvilarError(f"drive(s) {unknown} not in the split; it has {sorted(groups)[:5]}…")
         groups = {k: v for k, v in groups.items() if k in set(drives)}
-    missing = [samples[idx[k]].frame.frame_id for idx in groups.values() for k in range(1, len(idx))
-               if samples[idx[k]].odometry is None]
+    missing = [
+        samples[idx[k]].frame.frame_id
+        for idx in groups.values()
+        for k in range(1, len(idx))
+        if samples[idx[k]].odometry is None
+    ]
     if missing:
-        raise UvilarError(f"{len(missing)} frames have no odometry (e.g. {missing[0]}); tracking needs a sample set "
-                          "with odometry — prepare or simulate it again with this uvilar (format version 2)")
+        raise UvilarError(
+            f"{len(missing)} frames have no odometry (e.g. {missing[0]}); tracking needs a sample set "
+            "with odometry — prepare or simulate it again with this uvilar (format version 2)"
+        )
     sset = dataset.sample_set
     dev = torch.device(device)
     was_training = model.training
@@ -169,12 +207,16 @@ def track_dataset(model: LocalizationModel, dataset: Any, collate_fn: Callable[[
     # drives advance in lockstep, ``batch_drives`` at a time: frame k of each in one batch (eval mode:
     # a frame's output does not depend on its batch-mates)
     for c0 in range(0, len(names), max(1, batch_drives)):
-        chunk = names[c0:c0 + max(1, batch_drives)]
+        chunk = names[c0 : c0 + max(1, batch_drives)]
         filters = {}
         for seq in chunk:
             first = samples[groups[seq][0]]
-            filters[seq] = SE2Filter(first.prior_pose, _initial_covariance(sset.search_radius_m, sset.search_yaw_deg),
-                                     config.motion, config.gate_p if config.mode in ("sigma", "fixed") else None)
+            filters[seq] = SE2Filter(
+                first.prior_pose,
+                _initial_covariance(sset.search_radius_m, sset.search_yaw_deg),
+                config.motion,
+                config.gate_p if config.mode in ("sigma", "fixed") else None,
+            )
         for k in range(max(len(groups[seq]) for seq in chunk)):
             active = [seq for seq in chunk if k < len(groups[seq])]
             centres, items = {}, []
@@ -193,8 +235,20 @@ def track_dataset(model: LocalizationModel, dataset: Any, collate_fn: Callable[[
             sigmas = pred.sigma.double().cpu().numpy()
             uncs = pred.uncertainty.double().cpu().numpy()
             for b, seq in enumerate(active):
-                rows.append(_step(filters[seq], config, samples[groups[seq][k]], seq, k, centres[seq], poses_crop[b],
-                                  sigmas[b], uncs[b], ms))
+                rows.append(
+                    _step(
+                        filters[seq],
+                        config,
+                        samples[groups[seq][k]],
+                        seq,
+                        k,
+                        centres[seq],
+                        poses_crop[b],
+                        sigmas[b],
+                        uncs[b],
+                        ms,
+                    )
+                )
                 bar.update(1)
     order = {seq: n for n, seq in enumerate(names)}
     rows.sort(key=lambda r: (order[r["drive"]], r["step"]))
@@ -203,11 +257,22 @@ def track_dataset(model: LocalizationModel, dataset: Any, collate_fn: Callable[[
     return rows
 
 
-def run_tracking(checkpoint: str | Path | None, data: str | Path, split: str, out: str | Path, config: TrackConfig,
-                 device: str = "cpu", force: bool = False, quiet: bool = False, figures: int = 6,
-                 stores: Mapping[str, str | Path] | None = None, data_root: str | Path | None = None,
-                 model_overrides: Sequence[str] = (), runtime: str = "torch",
-                 model_path: str | Path | None = None) -> Path:
+def run_tracking(
+    checkpoint: str | Path | None,
+    data: str | Path,
+    split: str,
+    out: str | Path,
+    config: TrackConfig,
+    device: str = "cpu",
+    force: bool = False,
+    quiet: bool = False,
+    figures: int = 6,
+    stores: Mapping[str, str | Path] | None = None,
+    data_root: str | Path | None = None,
+    model_overrides: Sequence[str] = (),
+    runtime: str = "torch",
+    model_path: str | Path | None = None,
+) -> Path:
     """``uvilar track``: load a checkpoint, track the split's drives, write TRACK/ (the prediction
     format of :mod:`uvilar.engine.infer` with ``meta["tracking"]``, plus ``tracking.json`` /
     ``tracking.md`` and ``figures/drive_*.png``); returns its path.
@@ -231,8 +296,10 @@ def run_tracking(checkpoint: str | Path | None, data: str | Path, split: str, ou
 
     check_replaceable_predictions(out, force)  # before the work: only a prediction folder is replaced
     if str(data).startswith("synthetic:"):
-        raise UvilarError("tracking needs a sample set with drives and odometry, not synthetic data; "
-                          "make one with `uvilar datasets simulate`")
+        raise UvilarError(
+            "tracking needs a sample set with drives and odometry, not synthetic data; "
+            "make one with `uvilar datasets simulate`"
+        )
     with prediction_lock(out):  # one writer per TRACK, from before the work to the swap
         model, info = load_inference_model(checkpoint, model_path, runtime, device, model_overrides)
         dataset, collate = open_dataset(str(data), split, info["data_config"], stores=stores, data_root=data_root)
@@ -249,8 +316,10 @@ def run_tracking(checkpoint: str | Path | None, data: str | Path, split: str, ou
                 text += f"\nNot scored: {len(rows) - len(scored)} frames without ground truth.\n"
         else:
             summary = {"num_frames": len(rows), "num_without_gt": len(rows), "scored": False}
-            text = (f"# Tracking\n\n{len(rows)} frames tracked, none with ground truth: nothing to score. "
-                    "The filtered poses and σ are in predictions.jsonl.\n")
+            text = (
+                f"# Tracking\n\n{len(rows)} frames tracked, none with ground truth: nothing to score. "
+                "The filtered poses and σ are in predictions.jsonl.\n"
+            )
         if not quiet and len(scored) < len(rows):
             print(f"not scored: {len(rows) - len(scored)} of {len(rows)} frames have no ground truth")
 
@@ -261,6 +330,12 @@ def run_tracking(checkpoint: str | Path | None, data: str | Path, split: str, ou
                 drives_with_gt = {r["drive"] for r in scored}
                 plot_tracking_run([r for r in scored if r["drive"] in drives_with_gt], root / "figures", figures)
 
-        meta = {**info["meta"], "data": recorded_data(data), "split": split, "device": device, "images": "real",
-                "tracking": config.to_dict()}
+        meta = {
+            **info["meta"],
+            "data": recorded_data(data),
+            "split": split,
+            "device": device,
+            "images": "real",
+            "tracking": config.to_dict(),
+        }
         return write_predictions(rows, out, meta, force=force, extra_writer=extra)

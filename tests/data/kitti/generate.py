@@ -29,9 +29,14 @@ SPEED_MPS = 10.0
 YAW_RATE_RADPS = 0.1
 
 
-def generate(out_dir: str | Path, shared_data: str | Path, num_frames: int = 12,
-             missing_images: Sequence[int] = (), corrupt_packets: Sequence[int] = (),
-             image_step: int = 1) -> Path:
+def generate(
+    out_dir: str | Path,
+    shared_data: str | Path,
+    num_frames: int = 12,
+    missing_images: Sequence[int] = (),
+    corrupt_packets: Sequence[int] = (),
+    image_step: int = 1,
+) -> Path:
     """Write ``OUT/<date>/...`` and ``OUT/split.txt``; returns OUT (the KITTI root)."""
     rng = np.random.default_rng(2011)
     src = Path(shared_data) / "kitti" / DATE
@@ -72,8 +77,9 @@ def generate(out_dir: str | Path, shared_data: str | Path, num_frames: int = 12,
         img = np.stack([127 + 100 * np.sin(xx / (40.0 + 10 * c) + yy / 60.0 + phase[c]) for c in range(3)], -1)
         cv2.imwrite(str(drive / "image_02" / "data" / f"{k:010d}.png"), img.astype(np.uint8))
     shifts = rng.uniform(-1, 1, size=(num_frames, 3))
-    (root / "split.txt").write_text("".join(
-        f"{DATE}/{DRIVE}/{k:010d}.png {s[0]:.8g} {s[1]:.8g} {s[2]:.8g}\n" for k, s in enumerate(shifts)))
+    (root / "split.txt").write_text(
+        "".join(f"{DATE}/{DRIVE}/{k:010d}.png {s[0]:.8g} {s[1]:.8g} {s[2]:.8g}\n" for k, s in enumerate(shifts))
+    )
     return root
 
 

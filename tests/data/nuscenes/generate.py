@@ -62,9 +62,24 @@ def generate(out_dir: str | Path, shared_data: str | Path) -> Path:
     root = Path(out_dir)
     shared = Path(shared_data) / "nuscenes"
     demo = json.loads((shared / "demo_sample.json").read_text())
-    tables: dict[str, list[dict[str, Any]]] = {k: [] for k in (
-        "category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose",
-        "log", "scene", "sample", "sample_data", "sample_annotation", "map")}
+    tables: dict[str, list[dict[str, Any]]] = {
+        k: []
+        for k in (
+            "category",
+            "attribute",
+            "visibility",
+            "instance",
+            "sensor",
+            "calibrated_sensor",
+            "ego_pose",
+            "log",
+            "scene",
+            "sample",
+            "sample_data",
+            "sample_annotation",
+            "map",
+        )
+    }
     tables["category"].append({"token": token("cat"), "name": "vehicle.car", "description": "car"})
     tables["visibility"].append({"token": "1", "level": "v0-40", "description": "visibility 0-40%"})
     (root / VERSION).mkdir(parents=True, exist_ok=True)
@@ -76,15 +91,18 @@ def generate(out_dir: str | Path, shared_data: str | Path) -> Path:
     calib: dict[str, str] = {}
     for ch in (*CHANNELS, "LIDAR_TOP"):
         sensor = token("sensor", ch)
-        tables["sensor"].append({"token": sensor, "channel": ch, "modality": "lidar" if ch == "LIDAR_TOP" else "camera"})
+        tables["sensor"].append(
+            {"token": sensor, "channel": ch, "modality": "lidar" if ch == "LIDAR_TOP" else "camera"}
+        )
         if ch == "LIDAR_TOP":
             tr, rot, k = [0.94, 0.0, 1.84], [0.7071, 0.0, 0.0, -0.7071], []
         else:
             c2e = np.asarray(demo["cameras"][ch]["cam2ego"])
             tr, rot, k = c2e[:3, 3].tolist(), quaternion_wxyz(c2e[:3, :3]), demo["cameras"][ch]["intrinsics"]
         calib[ch] = token("calib", ch)
-        tables["calibrated_sensor"].append({"token": calib[ch], "sensor_token": sensor, "translation": tr,
-                                            "rotation": rot, "camera_intrinsic": k})
+        tables["calibrated_sensor"].append(
+            {"token": calib[ch], "sensor_token": sensor, "translation": tr, "rotation": rot, "camera_intrinsic": k}
+        )
 
     ego0 = np.asarray(demo["ego2global"])
     heading = ego0[:2, 0] / np.linalg.norm(ego0[:2, 0])
@@ -101,14 +119,29 @@ def generate(out_dir: str | Path, shared_data: str | Path) -> Path:
         d = offset_m + SPEED_MPS * (t_us - t0_us) * 1e-6
         xyz = ego0[:3, 3] + np.r_[heading * d, 0.0] + (0 if extra is None else extra)
         tok = token("ego", t_us, offset_m, quat)
-        tables["ego_pose"].append({"token": tok, "timestamp": t_us, "translation": xyz.tolist(),
-                                   "rotation": quat if quat is not None else quaternion_wxyz(ego0[:3, :3])})
+        tables["ego_pose"].append(
+            {
+                "token": tok,
+                "timestamp": t_us,
+                "translation": xyz.tolist(),
+                "rotation": quat if quat is not None else quaternion_wxyz(ego0[:3, :3]),
+            }
+        )
         return tok
 
     log = token("log")
-    tables["log"].append({"token": log, "logfile": "n015-2018-07-24-11-22-45+0800", "vehicle": "n015",
-                          "date_captured": "2018-07-24", "location": "singapore-onenorth"})
-    tables["map"].append({"token": token("map"), "log_tokens": [log], "category": "semantic_prior", "filename": MAP_FILE})
+    tables["log"].append(
+        {
+            "token": log,
+            "logfile": "n015-2018-07-24-11-22-45+0800",
+            "vehicle": "n015",
+            "date_captured": "2018-07-24",
+            "location": "singapore-onenorth",
+        }
+    )
+    tables["map"].append(
+        {"token": token("map"), "log_tokens": [log], "category": "semantic_prior", "filename": MAP_FILE}
+    )
 
     # scene name, number of samples, distance of the first sample from the demo pose
     scenes = [("scene-0061", 4, 0.0), ("scene-0916", 4, 60.0)]
@@ -122,31 +155,57 @@ def generate(out_dir: str | Path, shared_data: str | Path) -> Path:
             extra, quat = None, None
             if scene_name == "scene-0916" and i == 3:
                 extra = np.array([2000.0, 0.0, 0.0])  # far outside the onenorth test store
-            tables["sample"].append({"token": stok, "timestamp": t_us, "scene_token": scene_tok,
-                                     "prev": sample_toks[i - 1] if i else "",
-                                     "next": sample_toks[i + 1] if i + 1 < n else ""})
+            tables["sample"].append(
+                {
+                    "token": stok,
+                    "timestamp": t_us,
+                    "scene_token": scene_tok,
+                    "prev": sample_toks[i - 1] if i else "",
+                    "next": sample_toks[i + 1] if i + 1 < n else "",
+                }
+            )
             for ch in (*CHANNELS, "LIDAR_TOP"):
                 dt = 0 if ch == "LIDAR_TOP" else cam_dt_us[ch]
                 if scene_name == "scene-0916" and i == 2 and ch == "LIDAR_TOP":
                     quat = [0.0, 0.0, 0.0, 0.0]  # a corrupted ego pose record
-                sd_tok = demo["cameras"][ch]["sample_data_token"] if (i == 0 and scene_name == "scene-0061"
-                                                                      and ch != "LIDAR_TOP") else token("sd", stok, ch)
+                sd_tok = (
+                    demo["cameras"][ch]["sample_data_token"]
+                    if (i == 0 and scene_name == "scene-0061" and ch != "LIDAR_TOP")
+                    else token("sd", stok, ch)
+                )
                 if ch == "LIDAR_TOP":
                     filename = f"samples/LIDAR_TOP/{stok}.pcd.bin"
                 elif scene_name == "scene-0916" and i == 1 and ch == "CAM_FRONT":
                     filename = f"samples/CAM_FRONT/missing_{stok}.jpg"  # never written
                 else:
                     filename = f"samples/{ch}/{image_dir[ch]}"
-                tables["sample_data"].append({
-                    "token": sd_tok, "sample_token": stok,
-                    "ego_pose_token": ego_pose(t_us + dt, offset, extra, quat if ch == "LIDAR_TOP" else None),
-                    "calibrated_sensor_token": calib[ch], "timestamp": t_us + dt,
-                    "fileformat": "pcd" if ch == "LIDAR_TOP" else "jpg", "is_key_frame": True,
-                    "height": 0 if ch == "LIDAR_TOP" else 900, "width": 0 if ch == "LIDAR_TOP" else 1600,
-                    "filename": filename, "prev": "", "next": ""})
-        tables["scene"].append({"token": scene_tok, "log_token": log, "nbr_samples": n,
-                                "first_sample_token": sample_toks[0], "last_sample_token": sample_toks[-1],
-                                "name": scene_name, "description": f"generated, seed 4, {rng.integers(1000)}"})
+                tables["sample_data"].append(
+                    {
+                        "token": sd_tok,
+                        "sample_token": stok,
+                        "ego_pose_token": ego_pose(t_us + dt, offset, extra, quat if ch == "LIDAR_TOP" else None),
+                        "calibrated_sensor_token": calib[ch],
+                        "timestamp": t_us + dt,
+                        "fileformat": "pcd" if ch == "LIDAR_TOP" else "jpg",
+                        "is_key_frame": True,
+                        "height": 0 if ch == "LIDAR_TOP" else 900,
+                        "width": 0 if ch == "LIDAR_TOP" else 1600,
+                        "filename": filename,
+                        "prev": "",
+                        "next": "",
+                    }
+                )
+        tables["scene"].append(
+            {
+                "token": scene_tok,
+                "log_token": log,
+                "nbr_samples": n,
+                "first_sample_token": sample_toks[0],
+                "last_sample_token": sample_toks[-1],
+                "name": scene_name,
+                "description": f"generated, seed 4, {rng.integers(1000)}",
+            }
+        )
     for name, rows in tables.items():
         (root / VERSION / f"{name}.json").write_text(json.dumps(rows, indent=0))
     return root

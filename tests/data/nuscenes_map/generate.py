@@ -60,11 +60,23 @@ class _Writer:
         self.obj: dict[str, Any] = {
             "version": "1.3",
             "canvas_edge": [w, h],
-            "polygon": [], "line": [], "node": [],
-            "drivable_area": [], "road_segment": [], "road_block": [], "lane": [],
-            "ped_crossing": [], "walkway": [], "stop_line": [], "carpark_area": [],
-            "road_divider": [], "lane_divider": [], "traffic_light": [],
-            "lane_connector": [], "arcline_path_3": {}, "connectivity": {},
+            "polygon": [],
+            "line": [],
+            "node": [],
+            "drivable_area": [],
+            "road_segment": [],
+            "road_block": [],
+            "lane": [],
+            "ped_crossing": [],
+            "walkway": [],
+            "stop_line": [],
+            "carpark_area": [],
+            "road_divider": [],
+            "lane_divider": [],
+            "traffic_light": [],
+            "lane_connector": [],
+            "arcline_path_3": {},
+            "connectivity": {},
         }
 
     def token(self) -> str:
@@ -75,14 +87,15 @@ class _Writer:
         self.obj["node"].append({"token": t, "x": round(x, 4), "y": round(y, 4)})
         return t
 
-    def polygon(self, exterior: list[tuple[float, float]],
-                holes: Sequence[Sequence[tuple[float, float]]] = ()) -> str:
+    def polygon(self, exterior: list[tuple[float, float]], holes: Sequence[Sequence[tuple[float, float]]] = ()) -> str:
         t = self.token()
-        self.obj["polygon"].append({
-            "token": t,
-            "exterior_node_tokens": [self.node(x, y) for x, y in exterior],
-            "holes": [{"node_tokens": [self.node(x, y) for x, y in h]} for h in holes],
-        })
+        self.obj["polygon"].append(
+            {
+                "token": t,
+                "exterior_node_tokens": [self.node(x, y) for x, y in exterior],
+                "holes": [{"node_tokens": [self.node(x, y) for x, y in h]} for h in holes],
+            }
+        )
         return t
 
     def line(self, points: list[tuple[float, float]], closed: bool = False) -> str:
@@ -105,14 +118,19 @@ def _rect(x0: float, y0: float, x1: float, y1: float) -> list[tuple[float, float
 
 
 def _straight_path(x: float, y: float, yaw: float, length: float) -> dict[str, Any]:
-    path: dict[str, Any] = {"start_pose": [x, y, yaw], "shape": "LSR", "radius": 999.999,
-                            "segment_length": [0.0, length, 0.0]}
+    path: dict[str, Any] = {
+        "start_pose": [x, y, yaw],
+        "shape": "LSR",
+        "radius": 999.999,
+        "segment_length": [0.0, length, 0.0],
+    }
     path["end_pose"] = list(pose_at_length(path, length))
     return path
 
 
-def _turn_path(x: float, y: float, yaw: float, along: float, across: float, offset: float,
-               out_off: float, left: bool) -> dict[str, Any]:
+def _turn_path(
+    x: float, y: float, yaw: float, along: float, across: float, offset: float, out_off: float, left: bool
+) -> dict[str, Any]:
     """A quarter turn inside an intersection box as one Dubins arcline path.
 
     In the entry frame (u ahead, v left, origin at the box centre) the path starts at
@@ -127,8 +145,12 @@ def _turn_path(x: float, y: float, yaw: float, along: float, across: float, offs
     radius = max(min(du, dv), 0.5)
     arc = radius * math.pi / 2
     lengths = [0.0, du - radius, arc] if du > dv else [arc, max(dv - radius, 0.0), 0.0]
-    path: dict[str, Any] = {"start_pose": [x, y, yaw], "shape": "LSL" if left else "RSR",
-                            "radius": radius, "segment_length": lengths}
+    path: dict[str, Any] = {
+        "start_pose": [x, y, yaw],
+        "shape": "LSL" if left else "RSR",
+        "radius": radius,
+        "segment_length": lengths,
+    }
     path["end_pose"] = list(pose_at_length(path, sum(lengths)))
     return path
 
@@ -139,9 +161,15 @@ def _lane_polygon_of_path(path: dict[str, Any], half_width: float) -> list[tuple
     return [(float(x), float(y)) for x, y in list(ring.coords)[:-1]]
 
 
-def generate(dataroot: str | Path, map_name: str = "singapore-onenorth", size_m: float = 300.0,
-             block_m: float = 100.0, seed: int = 0, origin_m: tuple[float, float] = (150.0, 150.0),
-             rotation_deg: float = 0.0) -> Path:
+def generate(
+    dataroot: str | Path,
+    map_name: str = "singapore-onenorth",
+    size_m: float = 300.0,
+    block_m: float = 100.0,
+    seed: int = 0,
+    origin_m: tuple[float, float] = (150.0, 150.0),
+    rotation_deg: float = 0.0,
+) -> Path:
     """Write ``dataroot/maps/expansion/<map_name>.json`` and return its path.
 
     ``size_m``: side of the square street grid (metres; use ≥ 1000 for a ≥ 1 km² map).
@@ -166,15 +194,22 @@ def generate(dataroot: str | Path, map_name: str = "singapore-onenorth", size_m:
     hw_h = [k * LANE_WIDTH_M for k in lanes_h]
 
     network = _rect(xs[0] - hw_v[0], ys[0] - hw_h[0], xs[-1] + hw_v[-1], ys[-1] + hw_h[-1])
-    blocks = [(xs[i] + hw_v[i], ys[j] + hw_h[j], xs[i + 1] - hw_v[i + 1], ys[j + 1] - hw_h[j + 1])
-              for i in range(n) for j in range(n)]
+    blocks = [
+        (xs[i] + hw_v[i], ys[j] + hw_h[j], xs[i + 1] - hw_v[i + 1], ys[j + 1] - hw_h[j + 1])
+        for i in range(n)
+        for j in range(n)
+    ]
     drivable = w.add("drivable_area", polygon_tokens=[w.polygon(network, [_rect(*b) for b in blocks])])
 
     inter_seg = {}
     for i, x in enumerate(xs):
         for j, y in enumerate(ys):
-            inter_seg[i, j] = w.add("road_segment", is_intersection=True, drivable_area_token=drivable,
-                                    polygon_token=w.polygon(_rect(x - hw_v[i], y - hw_h[j], x + hw_v[i], y + hw_h[j])))
+            inter_seg[i, j] = w.add(
+                "road_segment",
+                is_intersection=True,
+                drivable_area_token=drivable,
+                polygon_token=w.polygon(_rect(x - hw_v[i], y - hw_h[j], x + hw_v[i], y + hw_h[j])),
+            )
 
     # lanes entering / leaving each intersection: (i, j, heading) → list of (lane token, lateral offset)
     entering: dict[tuple[int, int, int], list[tuple[str, float]]] = {}
@@ -197,17 +232,22 @@ def generate(dataroot: str | Path, map_name: str = "singapore-onenorth", size_m:
 
             def pt(s: float, t: float) -> tuple[float, float]:
                 return (x - t, s)  # s along +y, t to the left of +y (west)
+
         forward = EAST if horizontal else NORTH
         backward = WEST if horizontal else SOUTH
         corners = [pt(s0, -hw), pt(s1, -hw), pt(s1, hw), pt(s0, hw)]
-        segment = w.add("road_segment", is_intersection=False, drivable_area_token=drivable,
-                        polygon_token=w.polygon(corners))
+        segment = w.add(
+            "road_segment", is_intersection=False, drivable_area_token=drivable, polygon_token=w.polygon(corners)
+        )
         length = s1 - s0
         for direction, (tlo, thi) in (("fwd", (-hw, 0.0)), ("bwd", (0.0, hw))):
-            block = w.add("road_block", road_segment_token=segment,
-                          polygon_token=w.polygon([pt(s0, tlo), pt(s1, tlo), pt(s1, thi), pt(s0, thi)]),
-                          from_edge_line_token=w.line([pt(s0, tlo), pt(s0, thi)]),
-                          to_edge_line_token=w.line([pt(s1, tlo), pt(s1, thi)]))
+            block = w.add(
+                "road_block",
+                road_segment_token=segment,
+                polygon_token=w.polygon([pt(s0, tlo), pt(s1, tlo), pt(s1, thi), pt(s0, thi)]),
+                from_edge_line_token=w.line([pt(s0, tlo), pt(s0, thi)]),
+                to_edge_line_token=w.line([pt(s1, tlo), pt(s1, thi)]),
+            )
             if direction == "fwd":
                 incoming_blocks[(*b, _dir(forward))] = block
             else:
@@ -242,10 +282,15 @@ def generate(dataroot: str | Path, map_name: str = "singapore-onenorth", size_m:
                 inner = divider_nodes.get(t_lo, []) if m > 0 else []
                 outer = divider_nodes.get(t_hi, [])
                 # left of travel is the road centre side (inner) for both directions
-                lane = w.add("lane", polygon_token=w.polygon(ring), lane_type="CAR",
-                             from_edge_line_token=w.line([pt(s0, t_lo), pt(s0, t_hi)]),
-                             to_edge_line_token=w.line([pt(s1, t_lo), pt(s1, t_hi)]),
-                             left_lane_divider_segments=inner, right_lane_divider_segments=outer)
+                lane = w.add(
+                    "lane",
+                    polygon_token=w.polygon(ring),
+                    lane_type="CAR",
+                    from_edge_line_token=w.line([pt(s0, t_lo), pt(s0, t_hi)]),
+                    to_edge_line_token=w.line([pt(s1, t_lo), pt(s1, t_hi)]),
+                    left_lane_divider_segments=inner,
+                    right_lane_divider_segments=outer,
+                )
                 w.obj["arcline_path_3"][lane] = [path]
                 w.obj["connectivity"][lane] = {"incoming": [], "outgoing": []}
                 leaving.setdefault((*start, _dir(heading)), []).append((lane, abs(t_c)))
@@ -266,19 +311,27 @@ def generate(dataroot: str | Path, map_name: str = "singapore-onenorth", size_m:
         _rotate(w.obj, centre, math.radians(rotation_deg))
     width, height = MAP_DIMS_M[map_name]
     if not all(0 <= nd["x"] <= width and 0 <= nd["y"] <= height for nd in w.obj["node"]):
-        raise ValueError(f"a {n * block_m:.0f} m grid at {origin_m} turned {rotation_deg}° leaves {map_name}'s "
-                         f"canvas {MAP_DIMS_M[map_name]}; move origin_m or make size_m smaller")
+        raise ValueError(
+            f"a {n * block_m:.0f} m grid at {origin_m} turned {rotation_deg}° leaves {map_name}'s "
+            f"canvas {MAP_DIMS_M[map_name]}; move origin_m or make size_m smaller"
+        )
     path = Path(dataroot) / "maps" / "expansion" / f"{map_name}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(w.obj))
     return path
 
 
-def _intersections(w: _Writer, xs: list[float], ys: list[float], hw_v: list[float], hw_h: list[float],
-                   entering: dict[tuple[int, int, int], list[tuple[str, float]]],
-                   leaving: dict[tuple[int, int, int], list[tuple[str, float]]],
-                   incoming_blocks: dict[tuple[int, int, int], str],
-                   inter_seg: dict[tuple[int, int], str]) -> None:
+def _intersections(
+    w: _Writer,
+    xs: list[float],
+    ys: list[float],
+    hw_v: list[float],
+    hw_h: list[float],
+    entering: dict[tuple[int, int, int], list[tuple[str, float]]],
+    leaving: dict[tuple[int, int, int], list[tuple[str, float]]],
+    incoming_blocks: dict[tuple[int, int, int], str],
+    inter_seg: dict[tuple[int, int], str],
+) -> None:
     """Lane connectors (straight, left, right), crossings, stop lines and lights per intersection."""
     rng = w.rng
     for (i, j, code), lanes in sorted(entering.items()):
@@ -301,10 +354,12 @@ def _intersections(w: _Writer, xs: list[float], ys: list[float], hw_v: list[floa
                     targets.append((out, _turn_path(ex, ey, heading, along, across, offset, out_off, turn_left)))
             for out, path in targets:
                 connector = w.token()
-                w.obj["lane_connector"].append({
-                    "token": connector,
-                    "polygon_token": w.polygon(_lane_polygon_of_path(path, LANE_WIDTH_M / 2)),
-                })
+                w.obj["lane_connector"].append(
+                    {
+                        "token": connector,
+                        "polygon_token": w.polygon(_lane_polygon_of_path(path, LANE_WIDTH_M / 2)),
+                    }
+                )
                 w.obj["arcline_path_3"][connector] = [path]
                 w.obj["connectivity"][connector] = {"incoming": [lane], "outgoing": [out]}
                 w.obj["connectivity"][lane]["outgoing"].append(connector)
@@ -313,25 +368,42 @@ def _intersections(w: _Writer, xs: list[float], ys: list[float], hw_v: list[floa
             # across the incoming road just before the box; the stop line before it spans
             # the incoming half (right of travel)
             c0 = along
-            crossing = w.add("ped_crossing", road_segment_token=inter_seg[i, j],
-                             polygon_token=w.polygon(_box(x, y, heading, c0, c0 + CROSSING_DEPTH_M,
-                                                          -across, across)))
+            crossing = w.add(
+                "ped_crossing",
+                road_segment_token=inter_seg[i, j],
+                polygon_token=w.polygon(_box(x, y, heading, c0, c0 + CROSSING_DEPTH_M, -across, across)),
+            )
             kind = rng.choice(("PED_CROSSING", "TRAFFIC_LIGHT"))
             lights: list[str] = []
             if kind == "TRAFFIC_LIGHT":
                 lx, ly = _local(x, y, heading, -(c0 + CROSSING_DEPTH_M), -(across + 1.0))
-                lights.append(w.add(
-                    "traffic_light", line_token=w.line([(lx, ly), (lx + 0.3 * math.cos(heading), ly + 0.3 * math.sin(heading))]),
-                    traffic_light_type="VERTICAL", from_road_block_token=incoming_blocks[i, j, code],
-                    items=[{"color": c, "shape": "CIRCLE", "to_road_block_tokens": [],
-                            "rel_pos": {"tx": 0.0, "ty": 0.0, "tz": 0.3 * z, "rx": 0.0, "ry": 0.0, "rz": 0.0}}
-                           for z, c in enumerate(("RED", "YELLOW", "GREEN"))],
-                    pose={"tx": lx, "ty": ly, "tz": 2.8, "rx": 0.0, "ry": 0.0, "rz": heading}))
+                lights.append(
+                    w.add(
+                        "traffic_light",
+                        line_token=w.line([(lx, ly), (lx + 0.3 * math.cos(heading), ly + 0.3 * math.sin(heading))]),
+                        traffic_light_type="VERTICAL",
+                        from_road_block_token=incoming_blocks[i, j, code],
+                        items=[
+                            {
+                                "color": c,
+                                "shape": "CIRCLE",
+                                "to_road_block_tokens": [],
+                                "rel_pos": {"tx": 0.0, "ty": 0.0, "tz": 0.3 * z, "rx": 0.0, "ry": 0.0, "rz": 0.0},
+                            }
+                            for z, c in enumerate(("RED", "YELLOW", "GREEN"))
+                        ],
+                        pose={"tx": lx, "ty": ly, "tz": 2.8, "rx": 0.0, "ry": 0.0, "rz": heading},
+                    )
+                )
             s0 = c0 + CROSSING_DEPTH_M + 0.5
-            w.add("stop_line", stop_line_type=kind, road_block_token=incoming_blocks[i, j, code],
-                  ped_crossing_tokens=[crossing] if kind == "PED_CROSSING" else [],
-                  traffic_light_tokens=lights,
-                  polygon_token=w.polygon(_box(x, y, heading, s0, s0 + STOP_LINE_DEPTH_M, -across, 0.0)))
+            w.add(
+                "stop_line",
+                stop_line_type=kind,
+                road_block_token=incoming_blocks[i, j, code],
+                ped_crossing_tokens=[crossing] if kind == "PED_CROSSING" else [],
+                traffic_light_tokens=lights,
+                polygon_token=w.polygon(_box(x, y, heading, s0, s0 + STOP_LINE_DEPTH_M, -across, 0.0)),
+            )
 
 
 def _rotate(obj: dict[str, Any], centre: tuple[float, float], angle: float) -> None:
@@ -366,14 +438,16 @@ def _local(x: float, y: float, heading: float, s: float, t: float) -> tuple[floa
     return x + c * s - sn * t, y + sn * s + c * t
 
 
-def _box(x: float, y: float, heading: float, s_lo: float, s_hi: float, t_lo: float,
-         t_hi: float) -> list[tuple[float, float]]:
+def _box(
+    x: float, y: float, heading: float, s_lo: float, s_hi: float, t_lo: float, t_hi: float
+) -> list[tuple[float, float]]:
     """Rectangle behind (x, y) for a heading: s measured backwards from the box centre."""
     return [_local(x, y, heading, -s, t) for s, t in ((s_lo, t_lo), (s_hi, t_lo), (s_hi, t_hi), (s_lo, t_hi))]
 
 
-def _blocks(w: _Writer, blocks: list[tuple[float, float, float, float]],
-            incoming_blocks: dict[tuple[int, int, int], str]) -> None:
+def _blocks(
+    w: _Writer, blocks: list[tuple[float, float, float, float]], incoming_blocks: dict[tuple[int, int, int], str]
+) -> None:
     """Walkway rings round every block; car parks (with their drivable polygons) in some."""
     rng = w.rng
     any_block = next(iter(incoming_blocks.values()))
@@ -384,23 +458,30 @@ def _blocks(w: _Writer, blocks: list[tuple[float, float, float, float]],
         if rng.random() < 0.5:
             px0, py0 = x0 + d + 2.0, y0 + d + 2.0
             park = _rect(px0, py0, px0 + rng.uniform(20, 35), py0 + rng.uniform(15, 30))
-            w.add("carpark_area", polygon_token=w.polygon(park), orientation=rng.choice((0.0, math.pi / 2)),
-                  road_block_token=any_block)
+            w.add(
+                "carpark_area",
+                polygon_token=w.polygon(park),
+                orientation=rng.choice((0.0, math.pi / 2)),
+                road_block_token=any_block,
+            )
             park_polygons.append(w.polygon(park))
     if park_polygons:
         w.add("drivable_area", polygon_tokens=park_polygons)
 
 
-def write_expansion(dataroot: str | Path, map_name: str, drivable: Sequence[Any] = (),
-                    version: str = "1.3", seed: int = 0) -> Path:
+def write_expansion(
+    dataroot: str | Path, map_name: str, drivable: Sequence[Any] = (), version: str = "1.3", seed: int = 0
+) -> Path:
     """Write an expansion whose only records are drivable-area polygons (shapely, with holes).
 
     Every layer of the schema is present (the devkit needs them all); the others are empty.
     """
     w = _Writer(seed, map_name)
     w.obj["version"] = version
-    tokens = [w.polygon([tuple(c) for c in p.exterior.coords[:-1]],
-                        [[tuple(c) for c in r.coords[:-1]] for r in p.interiors]) for p in drivable]
+    tokens = [
+        w.polygon([tuple(c) for c in p.exterior.coords[:-1]], [[tuple(c) for c in r.coords[:-1]] for r in p.interiors])
+        for p in drivable
+    ]
     if tokens:
         w.add("drivable_area", polygon_tokens=tokens)
     path = Path(dataroot) / "maps" / "expansion" / f"{map_name}.json"

@@ -28,8 +28,14 @@ def _lonlat(centre: tuple[float, float], east_m: float, north_m: float) -> tuple
     return float(lon), float(lat)
 
 
-def generate(out: str | Path, centre_lonlat: tuple[float, float], half_size_m: float = 400.0,
-             block_m: float = 80.0, route_lonlat: Sequence[tuple[float, float]] = (), seed: int = 0) -> Path:
+def generate(
+    out: str | Path,
+    centre_lonlat: tuple[float, float],
+    half_size_m: float = 400.0,
+    block_m: float = 80.0,
+    route_lonlat: Sequence[tuple[float, float]] = (),
+    seed: int = 0,
+) -> Path:
     """Write the extract to ``out`` (``.osm``) and return its path."""
     rng = np.random.default_rng(seed)
     nodes: list[str] = []
@@ -39,8 +45,11 @@ def generate(out: str | Path, centre_lonlat: tuple[float, float], half_size_m: f
     def node(lon: float, lat: float, tags: dict[str, str] | None = None) -> int:
         i = next(next_id)
         body = "".join(f'<tag k="{k}" v="{v}"/>' for k, v in (tags or {}).items())
-        nodes.append(f'<node id="{i}" version="1" lat="{lat:.9f}" lon="{lon:.9f}">{body}</node>'
-                     if body else f'<node id="{i}" version="1" lat="{lat:.9f}" lon="{lon:.9f}"/>')
+        nodes.append(
+            f'<node id="{i}" version="1" lat="{lat:.9f}" lon="{lon:.9f}">{body}</node>'
+            if body
+            else f'<node id="{i}" version="1" lat="{lat:.9f}" lon="{lon:.9f}"/>'
+        )
         return i
 
     def way(refs: Sequence[int], tags: dict[str, str]) -> None:
@@ -67,19 +76,27 @@ def generate(out: str | Path, centre_lonlat: tuple[float, float], half_size_m: f
                 continue
             w, d = rng.uniform(15, 30, size=2)
             x0, y0 = bx + 12 + rng.uniform(0, block_m - 24 - w), by + 12 + rng.uniform(0, block_m - 24 - d)
-            ring = [node(*_lonlat(centre_lonlat, x, y)) for x, y in
-                    ((x0, y0), (x0 + w, y0), (x0 + w, y0 + d), (x0, y0 + d))]
+            ring = [
+                node(*_lonlat(centre_lonlat, x, y)) for x, y in ((x0, y0), (x0 + w, y0), (x0 + w, y0 + d), (x0, y0 + d))
+            ]
             way([*ring, ring[0]], {"building": "yes"})
-    park = [node(*_lonlat(centre_lonlat, x, y)) for x, y in ((12, 12), (block_m - 12, 12),
-                                                            (block_m - 12, block_m - 12), (12, block_m - 12))]
+    park = [
+        node(*_lonlat(centre_lonlat, x, y))
+        for x, y in ((12, 12), (block_m - 12, 12), (block_m - 12, block_m - 12), (12, block_m - 12))
+    ]
     way([*park, park[0]], {"leisure": "park"})
     for _ in range(40):
         node(*_lonlat(centre_lonlat, *rng.uniform(-h, h, size=2)), {"natural": "tree"})
     lo = _lonlat(centre_lonlat, -h - 50, -h - 50)
     hi = _lonlat(centre_lonlat, h + 50, h + 50)
-    text = ("<?xml version='1.0' encoding='UTF-8'?>\n<osm version=\"0.6\" generator=\"uvilar tests\">\n"
-            f'<bounds minlat="{lo[1]:.9f}" minlon="{lo[0]:.9f}" maxlat="{hi[1]:.9f}" maxlon="{hi[0]:.9f}"/>\n'
-            + "\n".join(nodes) + "\n" + "\n".join(ways) + "\n</osm>\n")
+    text = (
+        "<?xml version='1.0' encoding='UTF-8'?>\n<osm version=\"0.6\" generator=\"uvilar tests\">\n"
+        f'<bounds minlat="{lo[1]:.9f}" minlon="{lo[0]:.9f}" maxlat="{hi[1]:.9f}" maxlon="{hi[0]:.9f}"/>\n'
+        + "\n".join(nodes)
+        + "\n"
+        + "\n".join(ways)
+        + "\n</osm>\n"
+    )
     path = Path(out)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text)

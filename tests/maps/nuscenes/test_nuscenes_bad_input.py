@@ -18,8 +18,11 @@ from .conftest import MAP
 
 
 def test_missing_expansion_file_names_the_path_and_the_download(tmp_path: Path) -> None:
-    with pytest.raises(UvilarError, match=r"no map expansion file .*maps/expansion/singapore-onenorth\.json.*"
-                                          r"map expansion pack v1\.3"):
+    with pytest.raises(
+        UvilarError,
+        match=r"no map expansion file .*maps/expansion/singapore-onenorth\.json.*"
+        r"map expansion pack v1\.3",
+    ):
         NuScenesMapSource(tmp_path, MAP)
     with pytest.raises(UvilarError, match="does not exist"):
         NuScenesMapSource(tmp_path / "nowhere", MAP)
@@ -40,8 +43,10 @@ def test_all_needs_the_four_files_and_says_which_are_missing(tmp_path: Path, gen
     assert [s.map_name for s in nuscenes_sources(tmp_path, MAP)] == [MAP]
 
 
-@pytest.mark.parametrize("version,match", [("1.0", "older than version 1.3"), ("2.0", "version '2.0'"),
-                                           ("v1", "not of the form MAJOR.MINOR")])
+@pytest.mark.parametrize(
+    "version,match",
+    [("1.0", "older than version 1.3"), ("2.0", "version '2.0'"), ("v1", "not of the form MAJOR.MINOR")],
+)
 def test_unsupported_versions_are_refused(tmp_path: Path, generator: ModuleType, version: str, match: str) -> None:
     generator.write_expansion(tmp_path, MAP, [box(0, 0, 10, 10)], version=version)
     with pytest.raises(UvilarError, match=match):
@@ -66,15 +71,15 @@ def test_broken_files_are_refused(tmp_path: Path, generator: ModuleType) -> None
         NuScenesMapSource(tmp_path, MAP)
 
 
-def test_empty_layers_warn_and_an_empty_map_is_an_error(tmp_path: Path, generator: ModuleType,
-                                                       caplog: pytest.LogCaptureFixture) -> None:
+def test_empty_layers_warn_and_an_empty_map_is_an_error(
+    tmp_path: Path, generator: ModuleType, caplog: pytest.LogCaptureFixture
+) -> None:
     generator.write_expansion(tmp_path, MAP, [box(0, 0, 10, 10)])
     with caplog.at_level(logging.WARNING, logger="uvilar.maps.nuscenes"):
         source = NuScenesMapSource(tmp_path, MAP)
     assert "layer(s) walkway are empty; channel 'walkway' will be all zero" in caplog.text
     assert "channel 'drivable_area'" not in caplog.text
-    assert {source.taxonomy.class_names[f.class_index] for f in source.features()} == {"drivable_area",
-                                                                                        "road_boundary"}
+    assert {source.taxonomy.class_names[f.class_index] for f in source.features()} == {"drivable_area", "road_boundary"}
     generator.write_expansion(tmp_path, MAP, [])
     with pytest.raises(UvilarError, match="has no records in any layer"):
         NuScenesMapSource(tmp_path, MAP)

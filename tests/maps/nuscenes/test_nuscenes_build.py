@@ -12,7 +12,8 @@ from uvilar.maps.store import TileStore, open_store
 
 
 def test_worker_processes_build_the_same_store_and_reuse_it(
-        tmp_path: Path, hd_source: NuScenesMapSource, hd_store: TileStore) -> None:
+    tmp_path: Path, hd_source: NuScenesMapSource, hd_store: TileStore
+) -> None:
     out = tmp_path / "w2.zarr"
     first = build_store(hd_source, out, resolution_m=0.25, workers=2, quiet=True)
     assert not first.reused and not (tmp_path / "w2.zarr.partial").exists()

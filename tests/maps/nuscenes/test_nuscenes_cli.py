@@ -39,14 +39,29 @@ def test_build_info_and_reuse(tmp_path: Path, generator: ModuleType, capsys: pyt
 def test_all_builds_one_store_per_map(tmp_path: Path, generator: ModuleType) -> None:
     for name in MAP_NAMES:
         generator.generate(tmp_path / "root", name, size_m=100.0, seed=len(name))
-    assert main(["maps", "build", "--nuscenes", str(tmp_path / "root"), "--map", "all",
-                 "--out", str(tmp_path / "stores"), "-q"]) == 0
+    assert (
+        main(
+            [
+                "maps",
+                "build",
+                "--nuscenes",
+                str(tmp_path / "root"),
+                "--map",
+                "all",
+                "--out",
+                str(tmp_path / "stores"),
+                "-q",
+            ]
+        )
+        == 0
+    )
     for name in MAP_NAMES:
         assert open_store(tmp_path / "stores" / f"{name}.zarr").crs == map_crs(name)
 
 
 def test_bad_input_exits_with_a_message_and_writes_nothing(
-        tmp_path: Path, generator: ModuleType, capsys: pytest.CaptureFixture[str]) -> None:
+    tmp_path: Path, generator: ModuleType, capsys: pytest.CaptureFixture[str]
+) -> None:
     root, out = tmp_path / "root", tmp_path / "out.zarr"
 
     def build(*extra: str) -> int:
@@ -74,13 +89,45 @@ def test_bad_input_exits_with_a_message_and_writes_nothing(
 def test_a_custom_taxonomy_merges_layers_into_one_channel(tmp_path: Path, generator: ModuleType) -> None:
     generator.generate(tmp_path / "root", MAP, size_m=100.0)
     taxonomy = tmp_path / "hd.json"
-    taxonomy.write_text(json.dumps({"name": "pedestrian", "version": 1, "classes": [
-        {"name": "pedestrian", "kind": "area", "rules": {"extract": "polygons", "layers": ["walkway", "ped_crossing"]}},
-        {"name": "curb", "kind": "line", "rules": {"extract": "outline", "layers": ["drivable_area"], "width_m": 0.5}},
-    ]}))
+    taxonomy.write_text(
+        json.dumps(
+            {
+                "name": "pedestrian",
+                "version": 1,
+                "classes": [
+                    {
+                        "name": "pedestrian",
+                        "kind": "area",
+                        "rules": {"extract": "polygons", "layers": ["walkway", "ped_crossing"]},
+                    },
+                    {
+                        "name": "curb",
+                        "kind": "line",
+                        "rules": {"extract": "outline", "layers": ["drivable_area"], "width_m": 0.5},
+                    },
+                ],
+            }
+        )
+    )
     out = tmp_path / "ped.zarr"
-    assert main(["maps", "build", "--nuscenes", str(tmp_path / "root"), "--map", MAP, "--taxonomy", str(taxonomy),
-                 "--out", str(out), "-q"]) == 0
+    assert (
+        main(
+            [
+                "maps",
+                "build",
+                "--nuscenes",
+                str(tmp_path / "root"),
+                "--map",
+                MAP,
+                "--taxonomy",
+                str(taxonomy),
+                "--out",
+                str(out),
+                "-q",
+            ]
+        )
+        == 0
+    )
     store = open_store(out)
     assert store.class_names == ["pedestrian", "curb"]
     assert store.metadata.classes[0].rules["layers"] == ["walkway", "ped_crossing"]

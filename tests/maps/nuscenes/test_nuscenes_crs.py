@@ -38,12 +38,15 @@ def test_frame_matches_the_devkits_latlon_export_to_a_millimetre(map_name: str) 
     x, y = frame.from_wgs84([r["longitude"] for r in ref], [r["latitude"] for r in ref])
     assert np.max(np.hypot(x - xy[:, 0], y - xy[:, 1])) < 1e-3
     lat0 = np.radians(MAP_ORIGINS_LATLON_DEG[map_name][0])
-    err_m = np.hypot((lat - [r["latitude"] for r in ref]) * 111_195,
-                     (lon - [r["longitude"] for r in ref]) * 111_195 * np.cos(lat0))
+    err_m = np.hypot(
+        (lat - [r["latitude"] for r in ref]) * 111_195, (lon - [r["longitude"] for r in ref]) * 111_195 * np.cos(lat0)
+    )
     assert np.max(err_m) < 1e-3
     # origin is the south-west corner: x grows east, y grows north
     lon0, lat0_deg = frame.to_wgs84(0.0, 0.0)
-    assert np.isclose(lat0_deg, MAP_ORIGINS_LATLON_DEG[map_name][0]) and np.isclose(lon0, MAP_ORIGINS_LATLON_DEG[map_name][1])
+    assert np.isclose(lat0_deg, MAP_ORIGINS_LATLON_DEG[map_name][0]) and np.isclose(
+        lon0, MAP_ORIGINS_LATLON_DEG[map_name][1]
+    )
     lon_e, lat_n = frame.to_wgs84(100.0, 100.0)
     assert lon_e > lon0 and lat_n > lat0_deg
 

@@ -59,8 +59,9 @@ def windows(hd_source: NuScenesMapSource, hd_store: TileStore) -> list[tuple[int
     return _windows(hd_source, hd_store)
 
 
-def test_polygon_layers_match_get_map_mask(hd_source: NuScenesMapSource, hd_store: TileStore,
-                                           windows: list[tuple[int, int]]) -> None:
+def test_polygon_layers_match_get_map_mask(
+    hd_source: NuScenesMapSource, hd_store: TileStore, windows: list[tuple[int, int]]
+) -> None:
     explorer = hd_source.map.explorer
     inter = {k: np.zeros(2) for k in POLYGON_LAYERS}  # [raw, banded]
     union = {k: np.zeros(2) for k in POLYGON_LAYERS}
@@ -82,12 +83,12 @@ def test_polygon_layers_match_get_map_mask(hd_source: NuScenesMapSource, hd_stor
             mine = full[1:-1, 1:-1]
             # the devkit rounds vertices to whole pixels and fills inclusively: pixels within
             # 1 px of its edges are decided by that rounding, so the banded IoU leaves them out
-            edge = (cv2.dilate(theirs.astype(np.uint8), kernel) != cv2.erode(theirs.astype(np.uint8), kernel))
+            edge = cv2.dilate(theirs.astype(np.uint8), kernel) != cv2.erode(theirs.astype(np.uint8), kernel)
             for k, keep in enumerate((np.ones_like(edge), ~edge)):
                 inter[layer][k] += (mine & theirs & keep).sum()
                 union[layer][k] += ((mine | theirs) & keep).sum()
             for dv, du in shifts:
-                moved = full[1 - dv:1 - dv + WINDOW_PX, 1 - du:1 - du + WINDOW_PX]
+                moved = full[1 - dv : 1 - dv + WINDOW_PX, 1 - du : 1 - du + WINDOW_PX]
                 shifted[dv, du] += [(moved & theirs).sum(), (moved | theirs).sum()]
     for layer in POLYGON_LAYERS:
         assert compared[layer] == N_WINDOWS, layer
@@ -115,8 +116,9 @@ def _line_geometry(source: NuScenesMapSource, name: str) -> list[LineString]:
 
 
 @pytest.mark.parametrize("name", ["lane_divider", "road_divider", "lane_centreline", "road_boundary"])
-def test_line_layers_lie_on_the_devkit_geometry(hd_source: NuScenesMapSource, hd_store: TileStore,
-                                                windows: list[tuple[int, int]], name: str) -> None:
+def test_line_layers_lie_on_the_devkit_geometry(
+    hd_source: NuScenesMapSource, hd_store: TileStore, windows: list[tuple[int, int]], name: str
+) -> None:
     parts = _line_geometry(hd_source, name)
     lines = shapely.multilinestrings(parts)
     # nearest-segment queries: a tree of 2-point segments answers fast
@@ -136,8 +138,9 @@ def test_line_layers_lie_on_the_devkit_geometry(hd_source: NuScenesMapSource, hd
         for level, margin_px in ((1, 2.5), (128, 1.5)):
             m = layer >= level
             d = tree.query_nearest(shapely.points(x[m], y[m]), return_distance=True, all_matches=False)[1]
-            assert d.size == 0 or d.max() <= half_m + margin_px * res, \
+            assert d.size == 0 or d.max() <= half_m + margin_px * res, (
                 f"{name}: a pixel of coverage ≥ {level} lies {d.max():.2f} m off the devkit line"
+            )
         drawn_total += int(drawn.sum())
         # every point of the devkit lines inside the window is drawn
         inner = box(x.min() + res, y.min() + res, x.max() - res, y.max() - res)
@@ -153,8 +156,9 @@ def test_line_layers_lie_on_the_devkit_geometry(hd_source: NuScenesMapSource, hd
     assert hit / sampled >= 0.99, f"{name}: only {hit / sampled:.3f} of the devkit line is drawn"
 
 
-def test_lines_the_devkit_patch_queries_miss_or_crash_on_are_drawn(hd_source: NuScenesMapSource,
-                                                                   hd_store: TileStore) -> None:
+def test_lines_the_devkit_patch_queries_miss_or_crash_on_are_drawn(
+    hd_source: NuScenesMapSource, hd_store: TileStore
+) -> None:
     nmap = hd_source.map
     two_node = next(r for r in nmap.road_divider if len(r["node_tokens"]) == 2)
     line = nmap.extract_line(two_node["line_token"])

@@ -39,8 +39,7 @@ def _polygons_of(mask: np.ndarray, col0: int, row0: int, height_px: int) -> list
     for i, c in enumerate(contours):
         if hierarchy[0][i][3] != -1 or len(c) < 3:
             continue  # holes are collected with their outer ring
-        holes = [to_map(contours[j]) for j in range(len(contours))
-                 if hierarchy[0][j][3] == i and len(contours[j]) >= 3]
+        holes = [to_map(contours[j]) for j in range(len(contours)) if hierarchy[0][j][3] == i and len(contours[j]) >= 3]
         poly = Polygon(to_map(c), holes)
         out.append(poly if poly.is_valid else poly.buffer(0))
     return [p for p in out if p.area > 1.0]
@@ -55,8 +54,9 @@ def prior() -> np.ndarray:
     return png
 
 
-def test_store_reproduces_the_real_prior_around_the_real_ego_pose(prior: np.ndarray, tmp_path: Path,
-                                                                  generator: ModuleType) -> None:
+def test_store_reproduces_the_real_prior_around_the_real_ego_pose(
+    prior: np.ndarray, tmp_path: Path, generator: ModuleType
+) -> None:
     ego = np.array(json.loads(DEMO.read_text())["ego2global"])
     x, y = float(ego[0, 3]), float(ego[1, 3])
     h = prior.shape[0]
@@ -67,7 +67,7 @@ def test_store_reproduces_the_real_prior_around_the_real_ego_pose(prior: np.ndar
     # window corners on multiples of 0.5 m (5 PNG px), so that 4 store px = 10 PNG px exactly
     col0 = int(PNG_PX_PER_M * (x - HALF_M)) // 5 * 5
     row0 = h - (int(PNG_PX_PER_M * (y + HALF_M)) // 5 * 5)
-    window = np.ascontiguousarray(prior[row0:row0 + n, col0:col0 + n])
+    window = np.ascontiguousarray(prior[row0 : row0 + n, col0 : col0 + n])
     generator.write_expansion(tmp_path, MAP, _polygons_of((window > 127).astype(np.uint8), col0, row0, h))
     store_path = tmp_path / "prior.zarr"
     build_store(NuScenesMapSource(tmp_path, MAP), store_path, resolution_m=0.25, quiet=True)

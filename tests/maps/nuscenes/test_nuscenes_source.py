@@ -58,8 +58,19 @@ def test_source_exposes_frame_classes_and_provenance(hd_source: NuScenesMapSourc
     assert hd_source.crs == map_crs(MAP)
     names = [c.name for c in hd_source.classes]
     assert names == default_hd_taxonomy().class_names
-    for required in ("drivable_area", "road_segment", "lane", "lane_centreline", "lane_divider", "road_divider",
-                     "road_boundary", "ped_crossing", "walkway", "stop_line", "carpark_area"):
+    for required in (
+        "drivable_area",
+        "road_segment",
+        "lane",
+        "lane_centreline",
+        "lane_divider",
+        "road_divider",
+        "road_boundary",
+        "ped_crossing",
+        "walkway",
+        "stop_line",
+        "carpark_area",
+    ):
         assert required in names
     kinds = {c.name: c.kind for c in hd_source.classes}
     assert kinds["lane"] == "area" and kinds["lane_divider"] == "line"
@@ -72,12 +83,21 @@ def test_source_exposes_frame_classes_and_provenance(hd_source: NuScenesMapSourc
     assert x0 < xy[:, 0].min() and x1 > xy[:, 0].max() and y0 < xy[:, 1].min() and y1 > xy[:, 1].max()
 
 
-@pytest.mark.parametrize("name,layer", [("drivable_area", "drivable_area"), ("road_segment", "road_segment"),
-                                        ("lane", "lane"), ("ped_crossing", "ped_crossing"),
-                                        ("walkway", "walkway"), ("stop_line", "stop_line"),
-                                        ("carpark_area", "carpark_area")])
+@pytest.mark.parametrize(
+    "name,layer",
+    [
+        ("drivable_area", "drivable_area"),
+        ("road_segment", "road_segment"),
+        ("lane", "lane"),
+        ("ped_crossing", "ped_crossing"),
+        ("walkway", "walkway"),
+        ("stop_line", "stop_line"),
+        ("carpark_area", "carpark_area"),
+    ],
+)
 def test_polygon_classes_are_the_devkits_polygons_with_holes(
-        hd_source: NuScenesMapSource, features: dict[str, list[Feature]], name: str, layer: str) -> None:
+    hd_source: NuScenesMapSource, features: dict[str, list[Feature]], name: str, layer: str
+) -> None:
     nmap = hd_source.map
     if layer == "drivable_area":
         tokens = [t for r in nmap.drivable_area for t in r["polygon_tokens"]]
@@ -94,7 +114,8 @@ def test_polygon_classes_are_the_devkits_polygons_with_holes(
 
 @pytest.mark.parametrize("name", ["lane_divider", "road_divider"])
 def test_line_classes_are_the_devkits_lines_with_width(
-        hd_source: NuScenesMapSource, features: dict[str, list[Feature]], name: str) -> None:
+    hd_source: NuScenesMapSource, features: dict[str, list[Feature]], name: str
+) -> None:
     records = getattr(hd_source.map, name)
     got = features[name]
     assert len(got) == len(records)
@@ -105,14 +126,14 @@ def test_line_classes_are_the_devkits_lines_with_width(
 
 
 def test_centrelines_follow_discretize_lanes_inside_the_lanes(
-        hd_source: NuScenesMapSource, features: dict[str, list[Feature]]) -> None:
+    hd_source: NuScenesMapSource, features: dict[str, list[Feature]]
+) -> None:
     nmap = hd_source.map
     tokens = [r["token"] for r in nmap.lane + nmap.lane_connector]
     got = features["lane_centreline"]
     assert len(got) == len(tokens)
     ref = nmap.discretize_lanes(tokens, 0.25)
-    surfaces = shapely.unary_union([nmap.extract_polygon(r["polygon_token"])
-                                    for r in nmap.lane + nmap.lane_connector])
+    surfaces = shapely.unary_union([nmap.extract_polygon(r["polygon_token"]) for r in nmap.lane + nmap.lane_connector])
     for f in got:
         token = f.source_id.split("/", 1)[1]
         expected = LineString(np.asarray(ref[token])[:, :2])
@@ -125,7 +146,8 @@ def test_centrelines_follow_discretize_lanes_inside_the_lanes(
 
 
 def test_road_boundary_is_the_outline_of_the_drivable_union_in_pieces(
-        hd_source: NuScenesMapSource, features: dict[str, list[Feature]]) -> None:
+    hd_source: NuScenesMapSource, features: dict[str, list[Feature]]
+) -> None:
     nmap = hd_source.map
     union = shapely.unary_union([nmap.extract_polygon(t) for r in nmap.drivable_area for t in r["polygon_tokens"]])
     pieces = features["road_boundary"]
@@ -152,7 +174,8 @@ def _edit(root: Path, edit) -> Path:  # type: ignore[no-untyped-def]
 
 
 def test_invalid_and_degenerate_records_are_repaired_or_skipped_with_a_warning(
-        tmp_path: Path, generator: ModuleType, caplog: pytest.LogCaptureFixture) -> None:
+    tmp_path: Path, generator: ModuleType, caplog: pytest.LogCaptureFixture
+) -> None:
     generator.generate(tmp_path, MAP, size_m=100.0)
 
     def add_bad_walkways(obj: dict) -> None:  # type: ignore[type-arg]
@@ -160,11 +183,14 @@ def test_invalid_and_degenerate_records_are_repaired_or_skipped_with_a_warning(
             t = f"n{len(obj['node'])}"
             obj["node"].append({"token": t, "x": x, "y": y})
             return t
+
         bowtie = [node(*p) for p in ((10, 10), (20, 20), (20, 10), (10, 20))]
         obj["polygon"].append({"token": "bowtie", "exterior_node_tokens": bowtie, "holes": []})
         obj["polygon"].append({"token": "sliver", "exterior_node_tokens": bowtie[:2], "holes": []})
-        obj["walkway"] += [{"token": "w-bowtie", "polygon_token": "bowtie"},
-                           {"token": "w-sliver", "polygon_token": "sliver"}]
+        obj["walkway"] += [
+            {"token": "w-bowtie", "polygon_token": "bowtie"},
+            {"token": "w-sliver", "polygon_token": "sliver"},
+        ]
 
     _edit(tmp_path, add_bad_walkways)
     source = NuScenesMapSource(tmp_path, MAP)
@@ -184,8 +210,9 @@ def test_config_rejects_unknown_keys_and_bad_values() -> None:
         NuScenesSourceConfig(outline_piece_m=0.0)
 
 
-def test_a_drivable_polygon_with_a_hole_keeps_it(hd_source: NuScenesMapSource,
-                                                 features: dict[str, list[Feature]]) -> None:
+def test_a_drivable_polygon_with_a_hole_keeps_it(
+    hd_source: NuScenesMapSource, features: dict[str, list[Feature]]
+) -> None:
     network = max(features["drivable_area"], key=lambda f: f.geometry.area).geometry
     assert isinstance(network, Polygon) and len(network.interiors) == 9  # the 3 × 3 city blocks
     hole_centre = Polygon(network.interiors[0]).representative_point()

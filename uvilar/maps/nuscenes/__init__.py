@@ -26,11 +26,24 @@ if TYPE_CHECKING:
         nuscenes_sources,
     )
 
-_LAZY = {"NuScenesMapSource": "source", "NuScenesSourceConfig": "source", "nuscenes_sources": "source",
-         "build_nuscenes": "build"}
+_LAZY = {
+    "NuScenesMapSource": "source",
+    "NuScenesSourceConfig": "source",
+    "nuscenes_sources": "source",
+    "build_nuscenes": "build",
+}
 
-__all__ = ["MAP_NAMES", "HDTaxonomy", "MapFrame", "NuScenesMapSource", "NuScenesSourceConfig",
-           "build_nuscenes", "default_hd_taxonomy", "map_crs", "nuscenes_sources"]
+__all__ = [
+    "MAP_NAMES",
+    "HDTaxonomy",
+    "MapFrame",
+    "NuScenesMapSource",
+    "NuScenesSourceConfig",
+    "build_nuscenes",
+    "default_hd_taxonomy",
+    "map_crs",
+    "nuscenes_sources",
+]
 
 
 def __getattr__(name: str) -> Any:

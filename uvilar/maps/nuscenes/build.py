@@ -25,11 +25,20 @@ def store_paths(map_name: str, out: str | Path | None) -> dict[str, Path]:
     return {names[0]: Path(out) if out is not None else Path(f"{names[0]}.zarr")}
 
 
-def build_nuscenes(dataroot: str | Path, map_name: str, out: str | Path | None = None, *,
-                   taxonomy: HDTaxonomy | None = None, config: NuScenesSourceConfig | None = None,
-                   resolution_m: float = 0.25, workers: int | None = 1, scheduler: str | None = None,
-                   force: bool = False, quiet: bool = False,
-                   max_pixels: int = MAX_GRID_PIXELS) -> list[BuildResult]:
+def build_nuscenes(
+    dataroot: str | Path,
+    map_name: str,
+    out: str | Path | None = None,
+    *,
+    taxonomy: HDTaxonomy | None = None,
+    config: NuScenesSourceConfig | None = None,
+    resolution_m: float = 0.25,
+    workers: int | None = 1,
+    scheduler: str | None = None,
+    force: bool = False,
+    quiet: bool = False,
+    max_pixels: int = MAX_GRID_PIXELS,
+) -> list[BuildResult]:
     """Build (or reuse) the store of ``map_name`` (or of every map with ``'all'``)."""
     paths = store_paths(map_name, out)
     devkit("nuscenes.map_expansion.map_api")  # a missing extra is said before any file is looked at
@@ -37,7 +46,16 @@ def build_nuscenes(dataroot: str | Path, map_name: str, out: str | Path | None =
     results = []
     for name, path in paths.items():
         source = NuScenesMapSource(dataroot, name, taxonomy, config)
-        results.append(build_store(source, path, resolution_m=resolution_m, workers=workers,
-                                   scheduler=scheduler, force=force, quiet=quiet,
-                                   max_pixels=max_pixels))
+        results.append(
+            build_store(
+                source,
+                path,
+                resolution_m=resolution_m,
+                workers=workers,
+                scheduler=scheduler,
+                force=force,
+                quiet=quiet,
+                max_pixels=max_pixels,
+            )
+        )
     return results

@@ -60,8 +60,7 @@ def check_map_name(map_name: str) -> str:
 def map_crs(map_name: str) -> str:
     """PROJ string of a map's frame (spherical azimuthal equidistant at its origin)."""
     lat, lon = MAP_ORIGINS_LATLON_DEG[check_map_name(map_name)]
-    return (f"+proj=aeqd +lat_0={lat!r} +lon_0={lon!r} +x_0=0 +y_0=0 +R={EARTH_RADIUS_M:.0f} "
-            "+units=m +no_defs +type=crs")
+    return f"+proj=aeqd +lat_0={lat!r} +lon_0={lon!r} +x_0=0 +y_0=0 +R={EARTH_RADIUS_M:.0f} +units=m +no_defs +type=crs"
 
 
 @dataclass(frozen=True)
@@ -107,7 +106,10 @@ class MapFrame:
 
     def to_dict(self) -> dict[str, object]:
         lat, lon = self.origin_lat_lon_deg
-        return {"map_name": self.map_name, "origin_lat_deg": lat, "origin_lon_deg": lon,
-                "crs": self.crs, "axes": "x east, y north, metres from the map's south-west origin"}
-
-
+        return {
+            "map_name": self.map_name,
+            "origin_lat_deg": lat,
+            "origin_lon_deg": lon,
+            "crs": self.crs,
+            "axes": "x east, y north, metres from the map's south-west origin",
+        }

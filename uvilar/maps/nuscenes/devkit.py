@@ -24,12 +24,32 @@ MIN_VERSION = (1, 3)
 SUPPORTED_MAJOR = 1
 _VERSION = re.compile(r"^\s*(\d+)\.(\d+)")
 # the layers NuScenesMap reads (a missing one raises KeyError with its name)
-EXPANSION_LAYERS = frozenset({
-    "canvas_edge", "polygon", "line", "node", "drivable_area", "road_segment", "road_block", "lane",
-    "ped_crossing", "walkway", "stop_line", "carpark_area", "road_divider", "lane_divider", "traffic_light",
-    "arcline_path_3", "connectivity", "lane_connector"})
-DOWNLOAD_HINT = ("download the nuScenes map expansion pack v1.3 from https://www.nuscenes.org/download and "
-                 "unpack it into DATAROOT/maps/")
+EXPANSION_LAYERS = frozenset(
+    {
+        "canvas_edge",
+        "polygon",
+        "line",
+        "node",
+        "drivable_area",
+        "road_segment",
+        "road_block",
+        "lane",
+        "ped_crossing",
+        "walkway",
+        "stop_line",
+        "carpark_area",
+        "road_divider",
+        "lane_divider",
+        "traffic_light",
+        "arcline_path_3",
+        "connectivity",
+        "lane_connector",
+    }
+)
+DOWNLOAD_HINT = (
+    "download the nuScenes map expansion pack v1.3 from https://www.nuscenes.org/download and "
+    "unpack it into DATAROOT/maps/"
+)
 
 
 def devkit(module: str, feature: str = "nuScenes HD maps (maps build --nuscenes)") -> ModuleType:
@@ -77,19 +97,26 @@ def load_map(dataroot: str | Path, map_name: str) -> NuScenesMap:
     except KeyError as e:
         key = e.args[0] if e.args else ""
         if key in EXPANSION_LAYERS:
-            raise UvilarError(f"{path} lacks the layer {key!r}, so it is not a nuScenes map expansion "
-                              f"v1.3 file; {DOWNLOAD_HINT}") from None
-        raise UvilarError(f"{path} is inconsistent: a record lacks or refers to a missing {key!r} "
-                          f"(a field or a token); re-download it or regenerate it") from None
+            raise UvilarError(
+                f"{path} lacks the layer {key!r}, so it is not a nuScenes map expansion v1.3 file; {DOWNLOAD_HINT}"
+            ) from None
+        raise UvilarError(
+            f"{path} is inconsistent: a record lacks or refers to a missing {key!r} "
+            f"(a field or a token); re-download it or regenerate it"
+        ) from None
     except Exception as e:
         # the devkit signals an old version with a bare Exception
         if "outdated map version" in str(e):
-            raise UvilarError(f"{path} is a map expansion older than version "
-                              f"{MIN_VERSION[0]}.{MIN_VERSION[1]}, which nuscenes-devkit no longer reads; "
-                              f"{DOWNLOAD_HINT}") from None
+            raise UvilarError(
+                f"{path} is a map expansion older than version "
+                f"{MIN_VERSION[0]}.{MIN_VERSION[1]}, which nuscenes-devkit no longer reads; "
+                f"{DOWNLOAD_HINT}"
+            ) from None
         raise
     version = parse_version(nmap.version)
     if version[0] != SUPPORTED_MAJOR or version < MIN_VERSION:
-        raise UvilarError(f"{path} has map expansion version {nmap.version!r}; this uvilar reads versions "
-                          f"{MIN_VERSION[0]}.{MIN_VERSION[1]} to {SUPPORTED_MAJOR}.x; {DOWNLOAD_HINT}")
+        raise UvilarError(
+            f"{path} has map expansion version {nmap.version!r}; this uvilar reads versions "
+            f"{MIN_VERSION[0]}.{MIN_VERSION[1]} to {SUPPORTED_MAJOR}.x; {DOWNLOAD_HINT}"
+        )
     return nmap

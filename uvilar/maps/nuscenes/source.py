@@ -78,8 +78,13 @@ class NuScenesMapSource:
     their layers' polygons (that layer's geometry, while the devkit holds the whole file).
     """
 
-    def __init__(self, dataroot: str | Path, map_name: str, taxonomy: HDTaxonomy | None = None,
-                 config: NuScenesSourceConfig | None = None) -> None:
+    def __init__(
+        self,
+        dataroot: str | Path,
+        map_name: str,
+        taxonomy: HDTaxonomy | None = None,
+        config: NuScenesSourceConfig | None = None,
+    ) -> None:
         self.dataroot = Path(dataroot)
         self.map_name = map_name
         self.taxonomy = taxonomy or default_hd_taxonomy()
@@ -132,9 +137,14 @@ class NuScenesMapSource:
                 yield f
         self.stats = stats
         if stats["skipped_records"] or stats["repaired_polygons"] or stats["lanes_without_path"]:
-            _log.warning("nuScenes map %s: %d records without usable geometry skipped, %d invalid polygons "
-                         "repaired, %d lanes without an arcline path", self.map_name, stats["skipped_records"],
-                         stats["repaired_polygons"], stats["lanes_without_path"])
+            _log.warning(
+                "nuScenes map %s: %d records without usable geometry skipped, %d invalid polygons "
+                "repaired, %d lanes without an arcline path",
+                self.map_name,
+                stats["skipped_records"],
+                stats["repaired_polygons"],
+                stats["lanes_without_path"],
+            )
 
     def describe(self) -> dict[str, Any]:
         return {
@@ -146,8 +156,10 @@ class NuScenesMapSource:
             "reader": f"nuscenes-devkit {_devkit_version()}",
             "frame": self.frame.to_dict(),
             "taxonomy": {"name": self.taxonomy.name, "version": self.taxonomy.version},
-            "options": {"outline_piece_m": self.config.outline_piece_m,
-                        "centreline_simplify_m": self.config.centreline_simplify_m},
+            "options": {
+                "outline_piece_m": self.config.outline_piece_m,
+                "centreline_simplify_m": self.config.centreline_simplify_m,
+            },
         }
 
     @property
@@ -219,7 +231,7 @@ class NuScenesMapSource:
     def _centrelines(self, ci: int, cls: HDClass, stats: dict[str, int]) -> Iterator[Feature]:
         tokens = [r["token"] for layer in cls.layers for r in getattr(self.map, layer)]
         for start in range(0, len(tokens), _CENTRELINE_BATCH):
-            batch = tokens[start:start + _CENTRELINE_BATCH]
+            batch = tokens[start : start + _CENTRELINE_BATCH]
             for token, poses in self.map.discretize_lanes(batch, cls.discretization_m).items():
                 line = _polyline(poses)
                 if line is None:
@@ -230,8 +242,12 @@ class NuScenesMapSource:
                 yield Feature(ci, line, cls.width_m, f"centreline/{token}")
 
     def _outline(self, ci: int, cls: HDClass, stats: dict[str, int]) -> Iterator[Feature]:
-        polys = [p for layer in cls.layers for _, t in self.polygon_tokens(layer, stats)
-                 if (p := self.polygon(t, stats)) is not None]
+        polys = [
+            p
+            for layer in cls.layers
+            for _, t in self.polygon_tokens(layer, stats)
+            if (p := self.polygon(t, stats)) is not None
+        ]
         if not polys:
             return
         union = shapely.unary_union(polys)
@@ -250,12 +266,18 @@ class NuScenesMapSource:
         for cls in self.taxonomy.hd_classes:
             if not any(len(getattr(self.map, layer)) for layer in cls.layers):
                 empty.append(cls.name)
-                _log.warning("nuScenes map %s: layer(s) %s are empty; channel %r will be all zero",
-                             self.map_name, "/".join(cls.layers), cls.name)
+                _log.warning(
+                    "nuScenes map %s: layer(s) %s are empty; channel %r will be all zero",
+                    self.map_name,
+                    "/".join(cls.layers),
+                    cls.name,
+                )
         if len(empty) == len(self.taxonomy.hd_classes):
-            raise UvilarError(f"{self.path} has no records in any layer the taxonomy reads "
-                              f"({sorted({x for c in self.taxonomy.hd_classes for x in c.layers})}); "
-                              "there is nothing to build")
+            raise UvilarError(
+                f"{self.path} has no records in any layer the taxonomy reads "
+                f"({sorted({x for c in self.taxonomy.hd_classes for x in c.layers})}); "
+                "there is nothing to build"
+            )
         if not self.map.node:
             raise UvilarError(f"{self.path} has no nodes; there is nothing to build")
 
@@ -286,8 +308,9 @@ def _devkit_version() -> str:
         return "unknown"
 
 
-def nuscenes_sources(dataroot: str | Path, map_name: str, taxonomy: HDTaxonomy | None = None,
-                     config: NuScenesSourceConfig | None = None) -> list[NuScenesMapSource]:
+def nuscenes_sources(
+    dataroot: str | Path, map_name: str, taxonomy: HDTaxonomy | None = None, config: NuScenesSourceConfig | None = None
+) -> list[NuScenesMapSource]:
     """Sources for one map or, with ``map_name='all'``, the four maps (checked before any load)."""
     names = resolve_map_names(map_name)
     check_files(dataroot, names)

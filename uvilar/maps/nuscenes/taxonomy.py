@@ -24,8 +24,17 @@ from uvilar.maps.taxonomy import (
     read_taxonomy_file,
 )
 
-POLYGON_LAYERS = ("drivable_area", "road_segment", "road_block", "lane", "ped_crossing", "walkway",
-                  "stop_line", "carpark_area", "lane_connector")
+POLYGON_LAYERS = (
+    "drivable_area",
+    "road_segment",
+    "road_block",
+    "lane",
+    "ped_crossing",
+    "walkway",
+    "stop_line",
+    "carpark_area",
+    "lane_connector",
+)
 LINE_LAYERS = ("road_divider", "lane_divider", "traffic_light")
 CENTRELINE_LAYERS = ("lane", "lane_connector")
 # extractor → (layers it accepts, store kind, whether it needs width_m)
@@ -114,8 +123,9 @@ class HDTaxonomy:
             if needs_width and not r.get("width_m"):
                 raise bad(f"class {name!r}: extract {extract!r} needs 'width_m' > 0 (metres)")
             width = check_width_m(r.get("width_m", 0.0), f"{at} 'width_m'", zero_ok=not needs_width)
-            step = check_width_m(r.get("discretization_m", DEFAULT_DISCRETIZATION_M), f"{at} 'discretization_m'",
-                                 zero_ok=False)
+            step = check_width_m(
+                r.get("discretization_m", DEFAULT_DISCRETIZATION_M), f"{at} 'discretization_m'", zero_ok=False
+            )
             color = check_color(c.get("color", "#888888"), at)
             classes.append(HDClass(name, str(extract), tuple(layers), width, step, color))
         version = d.get("version")

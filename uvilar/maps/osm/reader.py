@@ -37,8 +37,7 @@ def check_osm_file(path: Path) -> None:
     if not path.is_file():
         raise UvilarError(f"{path} is not a file; pass an .osm.pbf / .osm(.gz|.bz2) extract")
     if not any(path.name.endswith(s) for s in SUFFIXES):
-        raise UvilarError(f"{path.name} is not an OSM file type uvilar reads; "
-                          f"supported endings: {', '.join(SUFFIXES)}")
+        raise UvilarError(f"{path.name} is not an OSM file type uvilar reads; supported endings: {', '.join(SUFFIXES)}")
     if path.stat().st_size == 0:
         raise UvilarError(f"OSM file {path} is empty; download the extract again")
 
@@ -49,8 +48,9 @@ def data_bounds_lonlat(path: Path) -> tuple[tuple[float, float, float, float], b
     try:
         box = osmium.io.Reader(str(path), osmium.osm.osm_entity_bits.NOTHING).header().box()
     except _READ_ERRORS as e:
-        raise UvilarError(f"cannot read OSM file {path}: {e}; the file is corrupt or truncated, "
-                          "download it again (or fix it)") from None
+        raise UvilarError(
+            f"cannot read OSM file {path}: {e}; the file is corrupt or truncated, download it again (or fix it)"
+        ) from None
     if box.valid():
         return (box.bottom_left.lon, box.bottom_left.lat, box.top_right.lon, box.top_right.lat), True
     west = south = np.inf
@@ -63,8 +63,9 @@ def data_bounds_lonlat(path: Path) -> tuple[tuple[float, float, float, float], b
                 west, east = min(west, loc.lon), max(east, loc.lon)
                 south, north = min(south, loc.lat), max(north, loc.lat)
     except _READ_ERRORS as e:
-        raise UvilarError(f"cannot read OSM file {path}: {e}; the file is corrupt or truncated, "
-                          "download it again (or fix it)") from None
+        raise UvilarError(
+            f"cannot read OSM file {path}: {e}; the file is corrupt or truncated, download it again (or fix it)"
+        ) from None
     if not np.isfinite(west):
         raise UvilarError(f"OSM file {path} contains no nodes; is it the right extract?")
     return (float(west), float(south), float(east), float(north)), False
@@ -91,8 +92,13 @@ class OsmSource:
     data. bbox_lonlat: optional (west, south, east, north) to restrict the map.
     """
 
-    def __init__(self, path: str | Path, taxonomy: Taxonomy | None = None, crs: str | None = None,
-                 bbox_lonlat: tuple[float, float, float, float] | None = None) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        taxonomy: Taxonomy | None = None,
+        crs: str | None = None,
+        bbox_lonlat: tuple[float, float, float, float] | None = None,
+    ) -> None:
         self.path = Path(path)
         check_osm_file(self.path)
         self.taxonomy = taxonomy or default_osm_taxonomy()
@@ -100,12 +106,15 @@ class OsmSource:
         if bbox_lonlat is not None:
             w, s, e, n = bbox_lonlat
             if not (w < e and s < n and -180 <= w and e <= 180 and -90 <= s and n <= 90):
-                raise UvilarError(f"--bbox {bbox_lonlat} is not west,south,east,north in degrees "
-                                  "with west < east and south < north")
+                raise UvilarError(
+                    f"--bbox {bbox_lonlat} is not west,south,east,north in degrees with west < east and south < north"
+                )
             dw, ds, de, dn = data_box
             if e <= dw or w >= de or n <= ds or s >= dn:
-                raise UvilarError(f"--bbox {bbox_lonlat} does not overlap the extract's extent "
-                                  f"({dw:.5f},{ds:.5f},{de:.5f},{dn:.5f}); give a --bbox inside it")
+                raise UvilarError(
+                    f"--bbox {bbox_lonlat} does not overlap the extract's extent "
+                    f"({dw:.5f},{ds:.5f},{de:.5f},{dn:.5f}); give a --bbox inside it"
+                )
         self.bbox_lonlat = bbox_lonlat
         box = bbox_lonlat or data_box
         self.projector = Projector(crs) if crs else Projector.for_bounds(*box)
@@ -175,12 +184,16 @@ class OsmSource:
         if not self.path.name.endswith(".pbf"):
             return  # XML and OPL files end with a closing line; a cut one does not parse
         if counts.ways == 0 and counts.relations == 0:
-            raise UvilarError(f"OSM file {self.path} has no ways or relations: it looks cut short "
-                              "(e.g. an interrupted download); download the extract again")
+            raise UvilarError(
+                f"OSM file {self.path} has no ways or relations: it looks cut short "
+                "(e.g. an interrupted download); download the extract again"
+            )
         if counts.relations == 0 and self._has_header_box:
-            print(f"warning: OSM file {self.path} ends after its {counts.ways} ways, with no relations: it may be "
-                  "cut short (e.g. an interrupted download); if areas are missing, download it again",
-                  file=sys.stderr)
+            print(
+                f"warning: OSM file {self.path} ends after its {counts.ways} ways, with no relations: it may be "
+                "cut short (e.g. an interrupted download); if areas are missing, download it again",
+                file=sys.stderr,
+            )
 
     def _features(self, counts: _TypeCounter) -> Iterator[Feature]:
         for raw in self._raw_batches(counts, RAW_BATCH):
@@ -198,8 +211,13 @@ class OsmSource:
         tax = self.taxonomy
         match_point, match_line, match_area = (tax.matcher(g) for g in ("point", "line", "area"))
         keys = sorted(tax.keys_for("line") | tax.keys_for("area") | tax.keys_for("point"))
-        processor = (osmium.FileProcessor(str(self.path)).with_locations().with_areas()
-                     .with_filter(osmium.filter.KeyFilter(*keys)).handler_for_filtered(counts))
+        processor = (
+            osmium.FileProcessor(str(self.path))
+            .with_locations()
+            .with_areas()
+            .with_filter(osmium.filter.KeyFilter(*keys))
+            .handler_for_filtered(counts)
+        )
         factory = osmium.geom.WKBFactory()
         all_nodes = osmium.geom.use_nodes.ALL  # keep repeated nodes, as the way lists them
         batch = RawFeatures(self.crs)
@@ -247,7 +265,9 @@ class OsmSource:
                         batch.wkb.append(wkb)  # the element's other classes, if any, come next
                         g = 0
         except _READ_ERRORS as e:
-            raise UvilarError(f"cannot read OSM file {self.path}: {e}; the file is corrupt or "
-                              "truncated, download it again (or fix it)") from None
+            raise UvilarError(
+                f"cannot read OSM file {self.path}: {e}; the file is corrupt or "
+                "truncated, download it again (or fix it)"
+            ) from None
         if batch.class_index:
             yield batch
