@@ -263,9 +263,9 @@ def frames_figure(
         raise UvilarError("the prediction directories share no frame; evaluate the models on the same split")
     picks = [common[int(k)] for k in np.linspace(0, len(common) - 1, min(count, len(common)))]
     by_id = {s.frame.frame_id: s for s in ss.samples}
-    k_sigma = sigma_multiple(
-        [float(v) for rows in preds.values() for fid in picks for v in rows[fid]["sigma"][:2]], window_m
-    )
+    # one multiple for every model, chosen for the most confident one (the smallest median σ), so that each reads
+    medians = [float(np.median([v for fid in picks for v in rows[fid]["sigma"][:2]])) for rows in preds.values()]
+    k_sigma = max(sigma_multiple([m], window_m) for m in medians)
     fig = new_figure(figsize=(13, 4.6 * len(picks) + 0.6))
     axes = fig.subplots(len(picks), 2, squeeze=False, gridspec_kw={"width_ratios": [2.2, 1]})
     colours = {name: COLOURS[k % len(COLOURS)] for k, name in enumerate(preds)}
@@ -282,7 +282,7 @@ def frames_figure(
         ax.imshow(_north_up(store, gt[0], gt[1], window_m, store.resolution_m), extent=(-half, half, -half, half))
         _arrow(ax, _centred(gt, gt), "tab:green", "ground truth")
         _arrow(ax, _centred(s.prior_pose, gt), "tab:orange", "prior")
-        for name, rows in preds.items():
+        for name, rows in reversed(list(preds.items())):  # the first model drawn last, on top
             r = rows[fid]
             p = _centred(np.asarray(r["pose_world"], np.float64), gt)
             _ellipse(ax, p, r["sigma"], float(s.prior_pose[2]), colours[name], k_sigma)
