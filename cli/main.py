@@ -115,7 +115,9 @@ def debug_wanted(args: argparse.Namespace | None = None) -> bool:
 
 def os_error_line(e: OSError) -> str:
     """One line for an operating-system error: what failed on which path, and the fix."""
-    path = e.filename if e.filename is not None else ""
+    from uvilar.io import short
+
+    path = short(e.filename) if e.filename is not None else ""  # a path of any length, as a few hundred characters
     what = e.strerror or str(e)
     fixes = {
         errno.ENOTDIR: "a folder above it is a regular file; choose a path whose parent folders are folders",

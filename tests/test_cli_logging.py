@@ -42,3 +42,12 @@ def test_the_cli_prefixes_library_records_and_obeys_v_and_q(
         assert (f"uvilar: {level}: {text}" in err) == (level in shown), (flags, err)
     main(["release", "list"])  # the next command starts from the default again
     assert "uvilar: info:" not in capsys.readouterr().err
+
+
+def test_an_os_error_on_a_huge_path_is_one_short_line() -> None:
+    import errno
+
+    from uvilar.cli.main import os_error_line
+
+    line = os_error_line(OSError(errno.ENOENT, "No such file or directory", "/x" * 30_000))
+    assert "\n" not in line and len(line) < 400 and line.endswith("it does not exist; check the path")

@@ -104,6 +104,9 @@ def load_resnet_weights(resnet: ResNet, path: str | Path) -> None:
     path = Path(path)
     if not path.is_file():
         raise UvilarError(f"pretrained weights {path} not found; give a local torchvision ResNet .pth file")
+    from uvilar.io import open_input
+
+    open_input(path, "checkpoint", "pretrained weights").close()  # a regular file of a bounded size, not a FIFO
     state = torch.load(path, map_location="cpu", weights_only=True)
     if isinstance(state, dict) and "state_dict" in state:
         state = state["state_dict"]
