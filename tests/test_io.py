@@ -122,3 +122,27 @@ def test_short_never_walks_a_shared_value_whole() -> None:
         shared = [shared, shared]
     assert len(io.short(shared)) <= io.MESSAGE_VALUE_CHARS
     assert io.short("a\nb" + "c" * 1000).startswith("a b") and len(io.short("c" * 1000)) == io.MESSAGE_VALUE_CHARS
+
+
+def test_an_atomic_write_fsyncs_the_file_before_the_rename_and_the_folder_after(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import os
+
+    import uvilar.io
+
+    events: list[str] = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd: int) -> None:
+        events.append("fsync " + os.readlink(f"/proc/self/fd/{fd}"))
+        real_fsync(fd)
+
+    def replace(a: str | Path, b: str | Path) -> None:
+        events.append(f"replace {Path(b).name}")
+        real_replace(a, b)
+
+    monkeypatch.setattr(uvilar.io.os, "fsync", fsync)
+    monkeypatch.setattr(uvilar.io.os, "replace", replace)
+    uvilar.io.write_text_atomic(tmp_path / "a.json", "{}")
+    assert events == [f"fsync {tmp_path / '.a.json.tmp'}", "replace a.json", f"fsync {tmp_path}"]

@@ -2,7 +2,8 @@
 
 * :func:`atomic_file` / :func:`write_text_atomic` / :func:`write_bytes_atomic` — a file is
   written under a temporary name beside it (``.NAME.tmp``, same folder, so same file system)
-  and renamed onto its name (:func:`os.replace`, atomic on POSIX): a reader sees the old file
+  and renamed onto its name (:func:`os.replace`, atomic on POSIX) after its bytes are fsynced (and the
+  folder after the rename), so a power cut leaves the old file or the whole new one, never an empty one: a reader sees the old file
   or the new one, never half of one, and an interrupted write leaves no temporary file behind.
 * :func:`move_into_place` — a finished folder takes the place of ``out``; an existing ``out``
   is swapped out in one step (Linux ``renameat2``) or renamed away first, and deleted last.
@@ -56,9 +57,25 @@ def atomic_file(path: str | Path) -> Iterator[Path]:
     tmp = temporary_name(out)
     try:
         yield tmp
+        _fsync(tmp)  # the bytes on disk before the name points at them: a power cut never leaves an empty file
         os.replace(tmp, out)
+        _fsync(out.parent)  # and the rename itself
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def _fsync(path: Path) -> None:
+    """Flush a file's (or a folder's entries') data to the disk; a file system that cannot is left as it is."""
+    try:
+        fd = os.open(path, os.O_RDONLY | (os.O_DIRECTORY if path.is_dir() else 0))
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # e.g. a folder on a file system without directory fsync
+        pass
+    finally:
+        os.close(fd)
 
 
 def write_text_atomic(path: str | Path, text: str) -> Path:

@@ -14,7 +14,6 @@
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -25,7 +24,9 @@ from numpy.typing import NDArray
 from torch.utils.data import Dataset
 
 from uvilar.batch import Batch
-from uvilar.datasets.loader import collate, require_ground_truth
+from uvilar.datasets.loader import LocalizationDataset, collate, require_ground_truth
+from uvilar.datasets.prepare import DEFAULT_STORE
+from uvilar.datasets.samples import read_ground_truth, read_manifest
 from uvilar.engine.config import DataConfig
 from uvilar.errors import UsageError, UvilarError
 from uvilar.sim.synthetic import SyntheticConfig, SyntheticLocalizationDataset
@@ -36,8 +37,8 @@ SPLIT_SEEDS = {"train": 0, "val": 1, "test": 2}
 def set_stores(path: Path, stores: Mapping[str, str | Path]) -> dict[str, str | Path]:
     """``--store`` overrides checked against the stores the set at ``path`` records: a bare PATH
     (key ``default``) replaces the set's only store; a key the set does not have is refused."""
-    manifest = importlib.import_module("uvilar.datasets.samples").read_manifest(path)
-    bare = importlib.import_module("uvilar.datasets.prepare").DEFAULT_STORE  # the key `--store PATH` gets
+    manifest = read_manifest(path)
+    bare = DEFAULT_STORE  # the key `--store PATH` gets
     recorded = sorted(manifest.get("stores", {}))
     out: dict[str, str | Path] = {}
     for key, value in stores.items():
@@ -100,11 +101,7 @@ def open_dataset(
         raise UvilarError(
             f"--data-root {data_root} is not a directory; give the folder the set's image paths are relative to"
         )
-    try:
-        loader = importlib.import_module("uvilar.datasets.loader")
-    except ImportError as e:
-        raise UvilarError(f"cannot read sample sets: uvilar.datasets.loader is unavailable ({e})") from e
-    dataset = loader.LocalizationDataset(
+    dataset = LocalizationDataset(
         path,
         split=split,
         image_size=data.image_size,
@@ -117,7 +114,7 @@ def open_dataset(
     )
     if len(dataset) == 0:
         raise UvilarError(f"split {split!r} of {path} is empty; choose a split the set has (see its manifest.json)")
-    return dataset, loader.collate
+    return dataset, collate
 
 
 def ground_truth_of(spec: str, split: str, where: str) -> dict[str, NDArray[np.float64] | None]:
@@ -135,7 +132,7 @@ def ground_truth_of(spec: str, split: str, where: str) -> dict[str, NDArray[np.f
             "evaluate on this machine with the set in place (or predict again with --checkpoint and "
             "--data SET)"
         )
-    return importlib.import_module("uvilar.datasets.samples").read_ground_truth(path, split)  # type: ignore[no-any-return]
+    return read_ground_truth(path, split)
 
 
 def open_validation(
