@@ -22,7 +22,9 @@ import importlib
 import logging
 import os
 import re
+import signal
 import sys
+import threading
 import traceback
 from collections.abc import Sequence
 from typing import Any
@@ -180,8 +182,16 @@ def _fail(message: str, code: int, debug: bool) -> int:
     return code
 
 
+def interrupt_on_sigint() -> None:
+    """Ctrl-C / ``kill -INT`` interrupt the command (which saves what it has, e.g. ``last.pt``) even when
+    it was started as a background job of a script, which the shell starts with SIGINT ignored."""
+    if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args: argparse.Namespace | None = None
+    interrupt_on_sigint()
     try:
         parser = build_parser()
         args = parser.parse_args(join_negative_values(parser, sys.argv[1:] if argv is None else argv))

@@ -51,3 +51,24 @@ def test_an_os_error_on_a_huge_path_is_one_short_line() -> None:
 
     line = os_error_line(OSError(errno.ENOENT, "No such file or directory", "/x" * 30_000))
     assert "\n" not in line and len(line) < 400 and line.endswith("it does not exist; check the path")
+
+
+def test_sigint_interrupts_a_command_started_as_a_background_job() -> None:
+    import signal
+    import subprocess
+    import sys
+
+    # a script's background job (`uvilar train … &`) starts with SIGINT ignored: the CLI takes it back
+    code = (
+        "import signal; from uvilar.cli.main import interrupt_on_sigint; "
+        "assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN; interrupt_on_sigint(); "
+        "print(signal.getsignal(signal.SIGINT) is signal.default_int_handler)"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+    )
+    assert r.returncode == 0 and r.stdout.strip() == "True", r.stderr

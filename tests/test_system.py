@@ -55,8 +55,9 @@ class _RecordingPool(ThreadPoolExecutor):
 
     sizes: ClassVar[list[int]] = []
 
-    def __init__(self, max_workers: int, mp_context: Any = None) -> None:
+    def __init__(self, max_workers: int, mp_context: Any = None, initializer: Any = None, initargs: Any = ()) -> None:
         _RecordingPool.sizes.append(max_workers)
+        # the pool's initializer (the workers' die-with-parent watch) is a process's: threads do not run it
         super().__init__(max_workers)
 
 

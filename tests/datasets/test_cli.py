@@ -16,7 +16,7 @@ from uvilar.maps.store import TileStore
 @pytest.fixture(autouse=True)
 def only_datasets_group(monkeypatch: pytest.MonkeyPatch) -> None:
     # other command groups are tested with their own packages
-    monkeypatch.setattr(uvilar.cli.main, "GROUPS", ("uvilar.cli.datasets",))
+    monkeypatch.setattr(uvilar.cli.main, "GROUPS", ("datasets",))
 
 
 def test_prepare_nuscenes_and_info(

@@ -458,7 +458,9 @@ def _spilled(job: _BuildJob, workers: _Workers) -> dict[str, Any]:
     if summary is None:
         if job.done_dir.exists():
             shutil.rmtree(job.done_dir)
-        pool = None if job.scheduler else workers.pool(workers.max_blocks)
+        # geometry in the pool only when the map box bounds the block count; a source without a box (an OSM
+        # file without bounds) spills in this process, and the pool starts once the blocks are known
+        pool = None if job.scheduler or workers.max_blocks is None else workers.pool(workers.max_blocks)
         summary = _spill(
             job.source,
             job.spill_dir,
