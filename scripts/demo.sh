@@ -9,7 +9,7 @@
 # Outputs go to ./out (override with OUT=...). Rerunning reuses what is there (the store, the
 # sample set, finished runs); RETRAIN=1 trains both models again from scratch.
 # Variants: --quick (fewer drives, 20 steps; about 4 min) and --full (more drives, 300 steps from scratch;
-# about 25 min); the default takes under 10 min on an idle 2-core CPU (measured figure in the README).
+# about 25 min); the default: 331 s of demo clock, 5 min 37 s in all, on an idle 2-core CPU (setup done).
 # Budget knobs: STEPS (from-scratch training steps per model, default 40), DRIVES (default 16, half held
 # out), FRAMES (per drive, default 16).
 # Input: the Monaco OSM extract DATA/osm/monaco-2016.osm.pbf, with DATA from --data-root DIR, else the DATA

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gzip
 import json
+import logging
 import os
 import shutil
 from collections.abc import Callable
@@ -304,7 +305,7 @@ def test_pbf_cut_at_a_block_boundary_does_not_pass_silently(
     tmp_path: Path,
     blocks_kept: int,
     outcome: str,
-    capsys: pytest.CaptureFixture[str],
+    caplog: pytest.LogCaptureFixture,
     pbf_block_starts: Callable[[bytes], list[int]],
 ) -> None:
     """Monaco is a header and three data blocks: nodes, ways, relations. Cut after the nodes it
@@ -321,8 +322,11 @@ def test_pbf_cut_at_a_block_boundary_does_not_pass_silently(
             build_store(source, out, quiet=True)
         assert not out.exists()
         return
-    result = build_store(source, out, quiet=True)
-    assert "ends after its 27377 ways, with no relations: it may be cut short" in capsys.readouterr().err
+    with caplog.at_level(logging.WARNING, logger="uvilar.maps"):
+        result = build_store(source, out, quiet=True)
+    assert any(
+        "ends after its 27377 ways, with no relations: it may be cut short" in r.getMessage() for r in caplog.records
+    )
     assert result.metadata.stats["features"] > 0
 
 

@@ -15,6 +15,7 @@ succeeds for one taker only — and then creates its own.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import socket
 import sys
@@ -25,6 +26,8 @@ from pathlib import Path
 from typing import Any
 
 from uvilar.errors import UvilarError
+
+_log = logging.getLogger(__name__)
 
 LOCK_NAME = "lock.json"
 STALE_AFTER_HOURS = 24.0
@@ -146,10 +149,10 @@ def acquire(folder: Path, what: str, warn: Any = None) -> Owner:
     """Lock ``folder`` (created if missing) for this process; returns the owner record.
 
     ``what`` names the output for messages (``--out s.zarr``). A live owner is a
-    :class:`LockedError`; a stale one is taken over, and ``warn(line)`` (default: print to
-    stderr) says so.
+    :class:`LockedError`; a stale one is taken over, and ``warn(line)`` (default: a warning of this
+    module's logger) says so.
     """
-    warn = warn or (lambda line: print(line, file=sys.stderr))
+    warn = warn or (lambda line: _log.warning("%s", line.removeprefix("warning: ")))
     folder.mkdir(parents=True, exist_ok=True)
     lock_file = folder / LOCK_NAME
     me = Owner.me()

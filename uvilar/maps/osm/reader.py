@@ -8,7 +8,7 @@ to the metric CRS. Nothing is held beyond the element at hand.
 
 from __future__ import annotations
 
-import sys
+import logging
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -21,6 +21,8 @@ from uvilar.io import file_sha256
 from uvilar.maps.features import Feature, RawFeatures
 from uvilar.maps.projection import Projector
 from uvilar.maps.taxonomy import ClassInfo, Taxonomy, default_osm_taxonomy
+
+_log = logging.getLogger(__name__)
 
 EXTRACT_MARGIN_M = 250.0
 # what libosmium raises for a bad file: a parse or decode error; a coordinate that is not a
@@ -189,10 +191,11 @@ class OsmSource:
                 "(e.g. an interrupted download); download the extract again"
             )
         if counts.relations == 0 and self._has_header_box:
-            print(
-                f"warning: OSM file {self.path} ends after its {counts.ways} ways, with no relations: it may be "
-                "cut short (e.g. an interrupted download); if areas are missing, download it again",
-                file=sys.stderr,
+            _log.warning(
+                "OSM file %s ends after its %d ways, with no relations: it may be cut short (e.g. an "
+                "interrupted download); if areas are missing, download it again",
+                self.path,
+                counts.ways,
             )
 
     def _features(self, counts: _TypeCounter) -> Iterator[Feature]:
