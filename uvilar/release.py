@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from uvilar.errors import UvilarError
-from uvilar.io import file_sha256, write_text_atomic
+from uvilar.io import file_sha256, parse_json, read_input_text, short, write_text_atomic
 
 FORMAT = "uvilar-release/1"
 WEIGHTS_DIR = Path(__file__).with_name("weights")
@@ -68,32 +68,34 @@ class Release:
 
 
 def read_index(root: str | Path = WEIGHTS_DIR) -> dict[str, Release]:
-    """The released models of the release folder ``root`` by name (empty when it holds none)."""
+    """The released models of the release folder ``root`` by name (empty when it holds no index). The
+    index is read as any input: a regular file of a bounded size, JSON of a bounded nesting."""
     root = Path(root)
     path = root / "index.json"
-    if not path.is_file():
+    if not path.exists() and not path.is_symlink():
         return {}
+    fix = "reinstall uvilar (or `git checkout uvilar/weights` in a clone)"
     try:
-        index = json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise UvilarError(
-            f"the release index {path} does not read ({e}); reinstall uvilar "
-            "(or `git checkout uvilar/weights` in a clone)"
-        ) from e
-    if not isinstance(index, dict) or index.get("format") != FORMAT or not isinstance(index.get("models"), dict):
-        raise UvilarError(f"{path} is not a {FORMAT} index; reinstall uvilar (or `git checkout uvilar/weights`)")
-    out = {}
-    for name, entry in index["models"].items():
-        out[name] = Release(
-            name,
-            root / entry["file"],
-            entry["sha256"],
-            int(entry["bytes"]),
-            entry["model_name"],
-            root / entry["card"],
-            entry,
-        )
-    return out
+        index = parse_json(read_input_text(path, "json", "release index"), f"the release index {path}", fix)
+    except OSError as e:
+        raise UvilarError(f"the release index {path} does not read ({short(e)}); {fix}") from None
+    try:
+        if index.get("format") != FORMAT:
+            raise ValueError(index.get("format"))
+        return {
+            str(name): Release(
+                str(name),
+                root / e["file"],
+                str(e["sha256"]),
+                int(e["bytes"]),
+                str(e["model_name"]),
+                root / e["card"],
+                e,
+            )
+            for name, e in index["models"].items()
+        }
+    except (AttributeError, KeyError, TypeError, ValueError):
+        raise UvilarError(f"{path} is not a {FORMAT} index; {fix}") from None
 
 
 def verify(release: Release) -> Path:

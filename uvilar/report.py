@@ -387,8 +387,13 @@ def write_report(
     """Write ``report.md`` and its figures to ``out_dir``; returns the report's path. ``tracks``:
     tracking runs (name → ``uvilar track`` directory) for a sequential-localization section;
     ``metrics_notes``: lines under the metric table (what the comparison means, its budget)."""
+    from uvilar.maps.outputs import check_outside_inputs
+
     ss = read_sample_set(set_dir)  # before the report folder is made: a wrong --set leaves nothing behind
     out = Path(out_dir)
+    # the report never lands in what it reads: the set (its images), its stores, the prediction folders
+    inputs = [Path(set_dir), *(Path(p) for p in ss.stores.values() if "://" not in str(p))]
+    check_outside_inputs(out, [*inputs, *map(Path, preds.values()), *map(Path, (tracks or {}).values())])
     out.mkdir(parents=True, exist_ok=True)
     store = open_store(next(iter(ss.stores.values())))
     summaries, rows = {}, {}

@@ -988,3 +988,59 @@ def test_a_full_disk_while_saving_a_checkpoint_says_disk_full(
     assert_one_line_error(r, "disk full", "last.pt", "free space", rc=1)
     assert "inline_container" not in r.err
     assert not (tmp_path / "run" / "checkpoints" / "last.pt").exists()
+
+
+# the demo report and the released weights' index: outputs never land in an input, a broken index is one line
+
+
+def _set_of(world: Path) -> Path:
+    return next(p.parent for p in sorted(world.rglob("manifest.json")))
+
+
+@pytest.mark.parametrize("inside", ["set", "store", "pred"])
+def test_the_demo_report_is_refused_inside_what_it_reads(world: Path, pred: Path, tmp_path: Path, inside: str) -> None:
+    from uvilar.datasets.samples import read_sample_set
+
+    set_dir = _set_of(world)
+    store = Path(next(iter(read_sample_set(set_dir).stores.values())))
+    target = {"set": set_dir, "store": store, "pred": pred}[inside]
+    before = {p: digest(p) for p in (world, pred)}
+    r = cli("demo", "--set", set_dir, "--pred", f"m={pred}", "--out", target / "report")
+    assert_one_line_error(r, "--out", "is inside the input", "write it outside", rc=1)
+    assert not (target / "report").exists()
+    for p, d in before.items():
+        assert_untouched(d, p)
+
+
+@pytest.mark.parametrize(
+    ("content", "words"),
+    [
+        (b"{not json", ("not valid JSON", "reinstall uvilar")),
+        (b"[1, 2]", ("is not a uvilar-release/1 index", "reinstall uvilar")),
+        (b'{"format": "uvilar-release/1", "models": {"x": {"file": "x.pt"}}}', ("is not a uvilar-release/1 index",)),
+        (b"[" * 100_000 + b"]" * 100_000, ("reinstall uvilar",)),
+        (b"\xff\xfe", ("not UTF-8", "UTF-8")),
+        (None, ("release index", "regular file")),  # a FIFO: refused at once, never a hang
+    ],
+)
+def test_a_broken_release_index_is_one_line(tmp_path: Path, content: bytes | None, words: tuple[str, ...]) -> None:
+    import os
+
+    root = tmp_path / "weights"
+    root.mkdir()
+    if content is None:
+        os.mkfifo(root / "index.json")
+    else:
+        (root / "index.json").write_bytes(content)
+    assert_one_line_error(cli("release", "list", "--root", root), *words, rc=1)
+
+
+def test_a_swapped_released_file_is_refused_before_it_is_read(tmp_path: Path, ckpt: Path) -> None:
+    from uvilar.release import WEIGHTS_DIR
+
+    root = tmp_path / "weights"
+    shutil.copytree(WEIGHTS_DIR, root)
+    shutil.copyfile(ckpt, root / "uvilar-demo.pt")  # a valid checkpoint, but not the released one
+    before = digest(root)
+    assert_one_line_error(cli("release", "verify", "--root", root), "does not match the checksum", rc=1)
+    assert_untouched(before, root)
