@@ -1,10 +1,10 @@
-"""`uvilar datasets prepare {nuscenes,kitti,custom}` and `uvilar datasets info SET`."""
+"""`uvilar datasets prepare NAME` (dispatched through :mod:`uvilar.datasets.adapters`), `datasets adapters`,
+`datasets info SET`."""
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -63,49 +63,47 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+_TYPES: dict[str, Any] = {"path": Path, "str": str, "int": int, "float": float}
+
+
+def _add_adapter(psub: Any, name: str, adapter: Any) -> None:
+    """The subcommand ``prepare NAME``: the adapter's own options, then the common ones."""
+    from uvilar.datasets.adapters import LoadFailure
+
+    if isinstance(adapter, LoadFailure):  # listed, and running it says why it does not load
+        p = psub.add_parser(name, help=f"(does not load: {adapter.error})", add_help=True)
+        p.set_defaults(func=run_prepare, adapter_name=name)
+        return
+    p = psub.add_parser(name, help=adapter.summary)
+    for opt in adapter.options:
+        kw: dict[str, Any] = {"dest": opt.key, "help": opt.help, "required": opt.required}
+        if opt.type == "flag":
+            kw["action"] = "store_true"
+            kw.pop("required")
+        else:
+            kw["type"] = _TYPES[opt.type]
+            kw["action"] = "append" if opt.repeatable else "store"
+            kw["default"] = None if opt.repeatable else opt.default
+            if opt.metavar:
+                kw["metavar"] = opt.metavar
+        p.add_argument(opt.flag, **kw)
+    _common(p)
+    p.set_defaults(func=run_prepare, adapter_name=name)
+
+
 def register(sub: Any) -> None:
+    from uvilar.datasets.adapters import available
+
     p = sub.add_parser("datasets", help="prepare and inspect localization sample sets")
     dsub = p.add_subparsers(dest="datasets_command", metavar="SUBCOMMAND")
     prep = dsub.add_parser("prepare", help="write a sample set from a dataset and tile store(s)")
     psub = prep.add_subparsers(dest="source", metavar="SOURCE")
+    for name, adapter in available().items():
+        _add_adapter(psub, name, adapter)
 
-    n = psub.add_parser("nuscenes", help="nuScenes keyframes (real devkit tables)")
-    n.add_argument("--dataroot", required=True, type=Path)
-    n.add_argument("--version", default="v1.0-mini")
-    n.add_argument("--cameras", default="CAM_FRONT", help="comma-separated channels or 'all'")
-    n.add_argument("--split", action="append", default=None, help="official split(s) to keep, repeatable")
-    n.add_argument("--scene", action="append", default=None, help="scene name(s) to keep, repeatable")
-    _common(n)
-    n.set_defaults(func=run_nuscenes)
-
-    k = psub.add_parser("kitti", help="KITTI raw drives (OXTS + camera 2)")
-    k.add_argument("--root", required=True, type=Path, help="folder holding the <date>/ folders")
-    k.add_argument("--drive", action="append", default=None, help="drive folder name(s), repeatable")
-    k.add_argument(
-        "--split-file",
-        type=Path,
-        default=None,
-        help="OrienterNet / Shi et al. split file; its shifts become the priors",
-    )
-    k.add_argument("--split-name", default=None, help="split name recorded (default: split file stem or 'all')")
-    k.add_argument("--max-shift-m", type=float, default=20.0, help="split-file shift scale (default 20)")
-    k.add_argument("--max-yaw-deg", type=float, default=10.0, help="split-file theta scale (default 10)")
-    k.add_argument("--step", type=int, default=1, help="keep every n-th frame (default 1)")
-    _common(k)
-    k.set_defaults(func=run_kitti)
-
-    c = psub.add_parser("custom", help="your own data: a CSV/JSON table (see uvilar.datasets.custom)")
-    c.add_argument("--table", required=True, type=Path)
-    c.add_argument("--split-name", default="all")
-    c.add_argument(
-        "--data-root",
-        type=Path,
-        default=None,
-        metavar="DIR",
-        help="the folder every image of the table lies in (default: the table's folder); images outside it are refused",
-    )
-    _common(c)
-    c.set_defaults(func=run_custom)
+    a = dsub.add_parser("adapters", help="the installed dataset adapters (prepare NAME)")
+    a.add_argument("--json", action="store_true", help="print them as JSON")
+    a.set_defaults(func=run_adapters)
 
     i = dsub.add_parser("info", help="counts, splits, noise model and a trajectory plot of a set")
     i.add_argument("set", type=Path)
@@ -160,153 +158,47 @@ def _report(path: Path, skipped: Sequence[Any]) -> int:
     return 0
 
 
-def _check_out(args: argparse.Namespace, stores: dict[str, str], *inputs: Path | None) -> None:
-    """Refuse a bad --out before reading anything (prepare_sample_set checks it again with the images)."""
-    from uvilar.datasets.output import check_set_output
-    from uvilar.maps.store import is_url
+def run_prepare(args: argparse.Namespace) -> int:
+    """``datasets prepare NAME``: the adapter's options from ``args``, then :func:`prepare_with`."""
+    from uvilar.datasets.adapters import get, prepare_with
+    from uvilar.datasets.prepare import PrepareOptions
 
-    local = [p for p in stores.values() if not is_url(p)]
-    check_set_output(args.out, overwrite=args.overwrite, inputs=[*local, *(p for p in inputs if p)], stores=local)
-
-
-def _absolute(path: Path | None) -> Path | None:
-    """A path given on the command line, resolved once against the current directory."""
-    return None if path is None else Path(os.path.abspath(path))
-
-
-def run_nuscenes(args: argparse.Namespace) -> int:
-    from uvilar.datasets.nuscenes import nuscenes_frames
-    from uvilar.datasets.prepare import PrepareOptions, nuscenes_to_store, prepare_sample_set
-
+    adapter = get(args.adapter_name)
     stores = _stores(args.store)
-    args.dataroot = _absolute(args.dataroot)
-    _check_out(args, stores, args.dataroot)
-    read = nuscenes_frames(args.dataroot, args.version, cameras=args.cameras, splits=args.split, scenes=args.scene)
-    options = {
-        "dataroot": str(args.dataroot),
-        "version": args.version,
-        "cameras": args.cameras,
-        "splits": args.split,
-        "scenes": args.scene,
-        "reference_sensor": "LIDAR_TOP",
-    }
-    path, all_skipped = prepare_sample_set(
-        args.out,
-        read,
-        stores,
-        PrepareOptions(
-            to_store=nuscenes_to_store,
-            source={"kind": "nuscenes", "version": args.version},
-            source_options=options,
-            data_root=args.dataroot,
-            **_prepare_kwargs(args),
-        ),
-    )
-    return _report(path, all_skipped)
-
-
-def run_kitti(args: argparse.Namespace) -> int:
-    from uvilar.datasets.kitti import kitti_frames, split_file_crop_size_m, split_file_priors
-    from uvilar.datasets.prepare import PrepareOptions, prepare_sample_set, shared_crs
-
-    stores = _stores(args.store)
-    args.root, args.split_file = _absolute(args.root), _absolute(args.split_file)
-    _check_out(args, stores, args.root, args.split_file)
-    read = kitti_frames(
-        args.root,
-        shared_crs(stores, "KITTI"),
-        drives=args.drive,
-        split_file=args.split_file,
-        max_shift_m=args.max_shift_m,
-        max_yaw_deg=args.max_yaw_deg,
-        step=args.step,
-    )
-    split_name = args.split_name or (args.split_file.stem if args.split_file else "all")
-    fixed = None
-    if read.priors is not None:
-        fixed = split_file_priors(read.priors, args.split_file, args.max_shift_m, args.max_yaw_deg)
-    options = {
-        "root": str(args.root),
-        "drives": args.drive,
-        "split_file": None if args.split_file is None else str(args.split_file),
-        "step": args.step,
-        "camera": "image_02",
-    }
-    kwargs = _prepare_kwargs(args)
-    if fixed is not None and kwargs["crop_size_m"] is None:
-        kwargs["crop_size_m"] = split_file_crop_size_m(fixed)
-    path, all_skipped = prepare_sample_set(
-        args.out,
-        read,
-        stores,
-        PrepareOptions(
-            split=split_name,
-            fixed_priors=fixed,
-            source={"kind": "kitti"},
-            source_options=options,
-            data_root=args.root,
-            extra_inputs=[args.split_file] if args.split_file else [],
-            **kwargs,
-        ),
-    )
-    return _report(path, all_skipped)
-
-
-def run_custom(args: argparse.Namespace) -> int:
-    from uvilar.datasets.custom import custom_frames, recorded_priors
-    from uvilar.datasets.noise import parse_params
-    from uvilar.datasets.prepare import PrepareOptions, prepare_sample_set, shared_crs
-
-    stores = _stores(args.store)
-    args.table = _absolute(args.table)
-    root = _absolute(args.data_root) or args.table.parent
-    if not root.is_dir():
-        raise UvilarError(f"--data-root {args.data_root} is not a folder; pass the folder the table's images lie in")
-    _check_out(args, stores, root, args.table)
-    table = custom_frames(args.table, shared_crs(stores, "custom-data"), data_root=root)
-    # a GNSS log: its priors, bounded by the --noise preset's search region
-    fixed = recorded_priors(table, args.table, args.noise, parse_params(args.noise_param))
-    path, all_skipped = prepare_sample_set(
-        args.out,
-        table,
-        stores,
-        PrepareOptions(
-            split=args.split_name,
-            fixed_priors=fixed,
-            source={"kind": "custom", "table": str(args.table)},
-            source_options={"table": str(args.table)},
-            data_root=root,
-            extra_inputs=[args.table],
-            **_prepare_kwargs(args),
-        ),
-    )
+    values = {o.key: getattr(args, o.key) for o in adapter.options}
+    path, all_skipped = prepare_with(adapter, args.out, stores, values, PrepareOptions(**_prepare_kwargs(args)))
     rc = _report(path, all_skipped)
-    if fixed is not None:
-        _report_recorded(path)
+    for line in adapter.report(path):
+        print(line)
     return rc
 
 
-def _report_recorded(path: Path) -> None:
-    """How the recorded priors' σ set the search regions, and how many frames have ground truth."""
-    from uvilar.datasets.custom import recorded_prior_summary
+def run_adapters(args: argparse.Namespace) -> int:
+    """``datasets adapters``: name, summary, extra and options of each installed adapter; load failures shown."""
+    from uvilar.datasets.adapters import LoadFailure, available
 
-    s = recorded_prior_summary(path)
-    r, y = s.search_radius_m, s.search_yaw_deg
-    print(
-        f"priors: recorded (GNSS log) for all {s.num_samples} samples, {s.with_sigma} with a σ; search region "
-        f"{s.sigma_search_factor:g}σ within ±{r:g} m / ±{y:g}° (the {s.bounds_from!r} "
-        "preset)"
-        + (
-            f"; {s.cut_to_bounds} frames' 3σ is wider and was cut to it (a wider preset: --noise reloc)"
-            if s.cut_to_bounds
-            else ""
-        )
-    )
-    if s.num_with_gt != s.num_samples:
-        print(
-            f"ground truth: {s.num_with_gt} of {s.num_samples} samples (`uvilar infer` predicts all; "
-            "`uvilar evaluate` scores only those with ground truth; training needs it for every sample)"
-        )
+    rows: list[dict[str, Any]] = []
+    for name, ad in available().items():
+        if isinstance(ad, LoadFailure):
+            rows.append({"name": name, "target": ad.target, "error": ad.error})
+        else:
+            rows.append(
+                {"name": name, "summary": ad.summary, "extra": ad.extra, "options": [o.flag for o in ad.options]}
+            )
+    if args.json:
+        print(json.dumps(rows, indent=1))
+        return 0
+    if not rows:
+        print("no dataset adapters installed; reinstall uvilar (pip install -e .)")
+        return 0
+    for r in rows:
+        if "error" in r:
+            print(f"{r['name']:10} does not load ({short(r['target'])}): {short(r['error'])}")
+        else:
+            extra = f" [needs uvilar[{r['extra']}]]" if r["extra"] else ""
+            print(f"{r['name']:10} {r['summary']}{extra}")
+            print(f"{'':10} options: {' '.join(r['options']) or '-'}")
+    return 0
 
 
 def run_info(args: argparse.Namespace) -> int:
