@@ -1,0 +1,261 @@
+"""The Lanelet2 map source against an independent reading of the same map, and end to end.
+
+The peer: the committed fixture parsed with ``xml.etree`` (not pyosmium), its lanelets' polygons
+(left bound, then the right bound reversed) and multipolygons built with shapely, projected with
+pyproj's UTM minus the origin's UTM coordinates (lanelet2's ``UtmProjector``; checked against the
+``lanelet2`` package itself where it is installed), rasterized by pixel-centre tests. Areas are
+compared by IoU, lines (1–2 px wide) by IoU at one pixel's tolerance; the best alignment of all
+classes pooled must be at zero shift.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import logging
+import sys
+import xml.etree.ElementTree as ET
+from pathlib import Path
+from types import ModuleType
+
+import cv2
+import numpy as np
+import pytest
+import shapely
+from pyproj import Transformer
+from shapely.geometry import LineString, Polygon
+
+from uvilar.errors import UvilarError
+from uvilar.maps.build import build_store
+from uvilar.maps.lanelet2 import SOURCE, Lanelet2Source, utm_offset_crs
+from uvilar.maps.store import TileStore, open_store
+
+REPO = Path(__file__).resolve().parents[2]
+FIXTURE = REPO / "tests" / "data" / "lanelet2" / "map.osm"
+ORIGIN = (49.0, 8.4)
+WINDOW_PX = 200  # 50 m at 0.25 m/px
+ROAD = {"road", "highway", "play_street", "emergency_lane", "bus_lane", "exit"}
+LINE_TYPES = {
+    "stop_line": (lambda t: t.get("type") == "stop_line", 0.5),
+    "lane_divider_dashed": (
+        lambda t: t.get("type") in ("line_thin", "line_thick") and "dashed" in t.get("subtype", ""),
+        0.3,
+    ),
+    "lane_divider_solid": (
+        lambda t: t.get("type") in ("line_thin", "line_thick") and "solid" in t.get("subtype", ""),
+        0.3,
+    ),
+    "road_boundary": (
+        lambda t: t.get("type") in ("curbstone", "road_border", "guard_rail", "wall", "fence", "jersey_barrier"),
+        0.3,
+    ),
+}
+
+
+def load_generator() -> ModuleType:
+    spec = importlib.util.spec_from_file_location(
+        "uvilar_test_generate_lanelet2", REPO / "tests/data/generate_lanelet2.py"
+    )
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def source() -> Lanelet2Source:
+    return SOURCE.open(FIXTURE, taxonomy=None, crs=None, bbox_lonlat=None, options={"origin": "49.0,8.4"})
+
+
+@pytest.fixture(scope="module")
+def store(source: Lanelet2Source, tmp_path_factory: pytest.TempPathFactory) -> TileStore:
+    out = tmp_path_factory.mktemp("lanelet2") / "map.zarr"
+    build_store(source, out, resolution_m=0.25, quiet=True)
+    return open_store(out)
+
+
+def peer_geometry(path: Path) -> dict[str, list[shapely.Geometry]]:
+    """The classes of the default taxonomy read independently (ElementTree + pyproj UTM + shapely)."""
+    root = ET.parse(path).getroot()
+    to_utm = Transformer.from_crs("EPSG:4326", "EPSG:32632", always_xy=True)
+    e0, n0 = to_utm.transform(ORIGIN[1], ORIGIN[0])
+    nodes = {}
+    for n in root.iter("node"):
+        e, no = to_utm.transform(float(n.get("lon")), float(n.get("lat")))
+        nodes[n.get("id")] = (e - e0, no - n0)
+    ways, way_tags = {}, {}
+    for w in root.iter("way"):
+        ways[w.get("id")] = np.array([nodes[nd.get("ref")] for nd in w.iter("nd")])
+        way_tags[w.get("id")] = {t.get("k"): t.get("v") for t in w.iter("tag")}
+    out: dict[str, list[shapely.Geometry]] = {"drivable_area": [], "ped_crossing": [], "lane_centreline": []}
+    for name in LINE_TYPES:
+        out[name] = [LineString(ways[i]) for i, t in way_tags.items() if LINE_TYPES[name][0](t)]
+    for r in root.iter("relation"):
+        tags = {t.get("k"): t.get("v") for t in r.iter("tag")}
+        role = {m.get("role"): m.get("ref") for m in r.iter("member")}
+        if tags.get("type") == "lanelet":
+            left, right = ways[role["left"]], ways[role["right"]]
+            if np.hypot(*(left[0] - right[0])) > np.hypot(*(left[0] - right[-1])):
+                right = right[::-1]
+            poly = Polygon(np.concatenate([left, right[::-1]]))
+            subtype = tags.get("subtype", "road")
+            if subtype in ROAD:
+                out["drivable_area"].append(poly)
+                n = 60
+                mid = [
+                    (
+                        LineString(left).interpolate(f, normalized=True),
+                        LineString(right).interpolate(f, normalized=True),
+                    )
+                    for f in np.linspace(0, 1, n)
+                ]
+                out["lane_centreline"].append(LineString([((a.x + b.x) / 2, (a.y + b.y) / 2) for a, b in mid]))
+            elif subtype == "crosswalk":
+                out["ped_crossing"].append(poly)
+        elif tags.get("type") == "multipolygon" and tags.get("subtype") == "parking":
+            members = [(m.get("role"), ways[m.get("ref")]) for m in r.iter("member")]
+            outer = np.concatenate(
+                [w if k == 0 else w[1:] for k, (_, w) in enumerate(x for x in members if x[0] == "outer")]
+            )
+            holes = [w for role_, w in members if role_ == "inner"]
+            out["drivable_area"].append(Polygon(outer, holes))
+    return out
+
+
+def _windows(store: TileStore, drivable: shapely.Geometry, n: int) -> list[tuple[int, int]]:
+    rng = np.random.default_rng(3)
+    x0, y0, x1, y1 = drivable.bounds
+    out: list[tuple[int, int]] = []
+    while len(out) < n:
+        x, y = rng.uniform(x0, x1), rng.uniform(y0, y1)
+        if drivable.contains(shapely.Point(x, y)):
+            u, v = store.grid.world_to_pixel(x, y)
+            out.append((int(v) - WINDOW_PX // 2, int(u) - WINDOW_PX // 2))
+    return out
+
+
+def test_the_store_frame_is_lanelet2s_utm_projector(source: Lanelet2Source) -> None:
+    lanelet2 = pytest.importorskip("lanelet2")
+    from lanelet2.projection import UtmProjector
+
+    projector = UtmProjector(lanelet2.io.Origin(*ORIGIN))
+    lonlat = source.map.node_lonlat[::50]
+    theirs = np.array(
+        [[p.x, p.y] for p in (projector.forward(lanelet2.core.GPSPoint(la, lo, 0.0)) for lo, la in lonlat)]
+    )
+    x, y = Transformer.from_crs("EPSG:4326", source.crs, always_xy=True).transform(lonlat[:, 0], lonlat[:, 1])
+    assert np.abs(np.stack([x, y], axis=1) - theirs).max() < 1e-3
+    # and the map holds no error lanelet2's own loader reports
+    assert (
+        SOURCE.open(
+            FIXTURE, taxonomy=None, crs=None, bbox_lonlat=None, options={"origin": "49.0,8.4", "validate": "yes"}
+        ).validation_errors
+        == []
+    )
+
+
+def test_classes_match_an_independent_rasterization(source: Lanelet2Source, store: TileStore) -> None:
+    peer = peer_geometry(FIXTURE)
+    drivable = shapely.unary_union(peer["drivable_area"])
+    windows = _windows(store, drivable, 10)
+    g, res = store.grid, store.resolution_m
+    kernel = np.ones((3, 3), np.uint8)
+    shifts = [(dv, du) for dv in (-1, 0, 1) for du in (-1, 0, 1)]
+    shifted = {s: np.zeros(2) for s in shifts}
+    scores = {}
+    for name, geoms in peer.items():
+        width = LINE_TYPES.get(name, (None, 0.5 if name == "lane_centreline" else 0.0))[1]
+        geom = shapely.unary_union(geoms)
+        # lines: pixels within half the width plus half a pixel of the line (cv2's strokes are ±1 px)
+        ref_geom = geom if width == 0 else geom.buffer(max(width, res) / 2 + res / 2, cap_style="flat")
+        inter = union = tol_hit = tol_total = 0
+        for row0, col0 in windows:
+            full = store.read(row0 - 1, col0 - 1, WINDOW_PX + 2, WINDOW_PX + 2)[store.class_index(name)] >= 128
+            mine = full[1:-1, 1:-1]
+            cols, rows = np.meshgrid(np.arange(col0, col0 + WINDOW_PX) + 0.5, np.arange(row0, row0 + WINDOW_PX) + 0.5)
+            x, y = g.pixel_to_world(cols, rows)
+            window = shapely.box(x.min() - 1, y.min() - 1, x.max() + 1, y.max() + 1).intersection(ref_geom)
+            shapely.prepare(window)
+            theirs = shapely.contains_xy(window, x, y)
+            inter += int((mine & theirs).sum())
+            union += int((mine | theirs).sum())
+            near_theirs = cv2.dilate(theirs.astype(np.uint8), kernel) > 0
+            near_mine = cv2.dilate(mine.astype(np.uint8), kernel) > 0
+            tol_hit += int((mine & near_theirs).sum() + (theirs & near_mine).sum())
+            tol_total += int(mine.sum() + theirs.sum())
+            for dv, du in shifts:
+                moved = full[1 - dv : 1 - dv + WINDOW_PX, 1 - du : 1 - du + WINDOW_PX]
+                shifted[dv, du] += [(moved & theirs).sum(), (moved | theirs).sum()]
+        assert union > 300, f"{name}: the windows hold too little to compare"
+        scores[name] = inter / union if width == 0 else tol_hit / tol_total
+    for name, score in scores.items():
+        assert score >= 0.95, f"{name}: IoU {score:.4f} ({scores})"
+    iou = {s: v[0] / v[1] for s, v in shifted.items()}
+    assert max(iou, key=iou.__getitem__) == (0, 0), iou
+
+
+def test_lanelets_and_areas_are_merged_and_holes_kept(source: Lanelet2Source, store: TileStore) -> None:
+    da = store.class_index("drivable_area")
+    # the parking area's hole (x0 + 12..18, y0 + 8..12 before the 17° turn) stays empty inside
+    x0 = y0 = -80.0 + 3.5 + 6.0
+    c, s = np.cos(np.radians(17.0)), np.sin(np.radians(17.0))
+    hx, hy = x0 + 15.0, y0 + 10.0
+    wx, wy = c * hx - s * hy, s * hx + c * hy
+    u, v = store.grid.world_to_pixel(wx, wy)
+    assert store.read(int(v) - 2, int(u) - 2, 4, 4)[da].max() == 0
+    px, py = x0 + 5.0, y0 + 5.0
+    u, v = store.grid.world_to_pixel(c * px - s * py, s * px + c * py)
+    assert store.read(int(v) - 2, int(u) - 2, 4, 4)[da].min() == 255
+    # the two lanelets of a street share their centre marking: no seam along it
+    ux, uy = store.grid.world_to_pixel(c * 40.0, s * 40.0)  # on the middle east-west street's centre line
+    assert store.read(int(uy) - 3, int(ux) - 3, 6, 6)[da].min() == 255
+
+
+def test_the_committed_fixture_is_what_the_seeded_generator_writes(tmp_path: Path) -> None:
+    out = load_generator().generate(tmp_path / "map.osm")
+    assert out.read_bytes() == FIXTURE.read_bytes()
+
+
+def test_origin_from_a_georeference_element_and_from_crs(tmp_path: Path) -> None:
+    path = load_generator().generate(tmp_path / "georef.osm", georeference=True)
+    src = SOURCE.open(path, taxonomy=None, crs=None, bbox_lonlat=None, options={})
+    assert "+proj=utm" in src.crs and "+zone=32" in src.crs
+    x0, y0, _, _ = src.bounds()
+    assert 450_000 < x0 < 500_000 and 5_400_000 < y0 < 5_450_000  # plain UTM 32N metres
+    given = SOURCE.open(FIXTURE, taxonomy=None, crs="EPSG:25832", bbox_lonlat=None, options={})
+    assert given.crs == "EPSG:25832"
+    assert (
+        utm_offset_crs(*ORIGIN)
+        == SOURCE.open(FIXTURE, taxonomy=None, crs=None, bbox_lonlat=None, options={"origin": "49.0,8.4"}).crs
+    )
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        ({}, "has no projector origin: pass --source-option origin=LAT,LON"),
+        ({"origin": "49.0"}, "is not LAT,LON in degrees"),
+        ({"origin": "49.0,8.4", "orgin": "1"}, "unknown --source-option 'orgin' for lanelet2; it accepts: origin="),
+        ({"origin": "49.0,8.4", "validate": "maybe"}, "validate=maybe: give yes or no"),
+        ({"origin": "52.5,13.4"}, "km from the origin 52.5,13.4"),
+    ],
+)
+def test_bad_options_are_one_line_errors(options: dict[str, str], message: str) -> None:
+    with pytest.raises(UvilarError, match=message) as e:
+        SOURCE.open(FIXTURE, taxonomy=None, crs=None, bbox_lonlat=None, options=options)
+    assert "\n" not in str(e.value)
+
+
+def test_negative_josm_ids_read_as_the_same_map(
+    tmp_path: Path, source: Lanelet2Source, caplog: pytest.LogCaptureFixture
+) -> None:
+    path = load_generator().generate(tmp_path / "josm.osm", negative_ids=True)
+    neg = SOURCE.open(path, taxonomy=None, crs=None, bbox_lonlat=None, options={"origin": "49.0,8.4"})
+    with caplog.at_level(logging.WARNING):
+        a = [(f.class_index, f.geometry.wkt) for f in neg.features()]
+    b = [(f.class_index, f.geometry.wkt) for f in source.features()]
+    assert len(a) == len(b) > 50
+    assert shapely.unary_union([shapely.from_wkt(w) for k, w in a if k == 0]).equals_exact(
+        shapely.unary_union([shapely.from_wkt(w) for k, w in b if k == 0]), 1e-6
+    )
+    assert not caplog.records
