@@ -16,8 +16,10 @@ minus the origin's UTM coordinates) → WGS84 through pyproj's UTM, written with
 ``negative_ids`` writes JOSM-style negative ids; :func:`truth` returns the generator's own
 geometry in the local frame (what tests compare against).
 
-Usage: ``python tests/data/generate_lanelet2.py OUT.osm`` (the committed ``tests/data/lanelet2/map.osm``
-is ``generate(OUT)`` with the defaults).
+:func:`generate_drive` writes a drive over the map as a custom table (CSV + JPEGs).
+
+Usage: ``python tests/data/generate_lanelet2.py OUT_DIR`` (the committed ``tests/data/lanelet2/`` is
+``generate(OUT/map.osm)`` and ``generate_drive(OUT/drive)`` with the defaults).
 """
 
 from __future__ import annotations
@@ -241,6 +243,36 @@ def generate(
 _TRUTH: dict[str, Truth] = {}
 
 
+def generate_drive(out_dir: str | Path, *, frames: int = 8, rotation_deg: float = 17.0, seed: int = 0) -> Path:
+    """A drive over the map as a custom table (``uvilar.datasets.custom``): ``OUT/drive.csv`` and one
+    small seeded JPEG per frame (``OUT/images/``). The car drives the eastbound lane of the middle
+    east–west street at 10 m/s; poses are in the map's lanelet2 frame (``x_m``, ``y_m``, ``yaw_deg``),
+    the camera (128×64, fx 64 px) sits 1.5 m up looking ahead. Returns the table's path."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    out = Path(out_dir)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    a = math.radians(rotation_deg)
+    rows = ["image_path,frame_id,sequence,timestamp_s,camera,fx,fy,cx,cy,x_m,y_m,yaw_deg,cam_z_m"]
+    yy, xx = np.mgrid[0:64, 0:128]
+    for k in range(frames):
+        s, v = -60.0 + 1.0 * k, -LANE_M / 2
+        x, y = math.cos(a) * s - math.sin(a) * v, math.sin(a) * s + math.cos(a) * v
+        phase = rng.uniform(0, 2 * np.pi, size=3)
+        img = np.stack([127 + 90 * np.sin(xx / (9.0 + 3 * c) + yy / 14.0 + phase[c]) for c in range(3)], -1)
+        ok, buf = cv2.imencode(".jpg", img.astype(np.uint8), [cv2.IMWRITE_JPEG_QUALITY, 70])
+        assert ok
+        (out / "images" / f"{k:04d}.jpg").write_bytes(buf.tobytes())
+        rows.append(
+            f"images/{k:04d}.jpg,drive/{k:04d},drive,{0.1 * k:.1f},front,64,64,64,32,"
+            f"{x:.4f},{y:.4f},{rotation_deg:.1f},1.5"
+        )
+    table = out / "drive.csv"
+    table.write_text("\n".join(rows) + "\n")
+    return table
+
+
 def truth(path: str | Path) -> Truth:
     """The geometry :func:`generate` wrote to ``path`` in this process (local frame, rotated)."""
     return _TRUTH[str(Path(path))]
@@ -249,4 +281,4 @@ def truth(path: str | Path) -> Truth:
 if __name__ == "__main__":
     if len(sys.argv) != 2:
         raise SystemExit(__doc__)
-    print(generate(sys.argv[1]))
+    print(generate(Path(sys.argv[1]) / "map.osm"), generate_drive(Path(sys.argv[1]) / "drive"))

@@ -11,19 +11,24 @@ classes pooled must be at zero shift.
 from __future__ import annotations
 
 import importlib.util
+import json
 import logging
 import sys
 import xml.etree.ElementTree as ET
+from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import cv2
 import numpy as np
 import pytest
 import shapely
+import yaml
 from pyproj import Transformer
 from shapely.geometry import LineString, Polygon
 
+from uvilar.datasets.samples import read_sample_set
 from uvilar.errors import UvilarError
 from uvilar.maps.build import build_store
 from uvilar.maps.lanelet2 import SOURCE, Lanelet2Source, utm_offset_crs
@@ -212,8 +217,11 @@ def test_lanelets_and_areas_are_merged_and_holes_kept(source: Lanelet2Source, st
 
 
 def test_the_committed_fixture_is_what_the_seeded_generator_writes(tmp_path: Path) -> None:
-    out = load_generator().generate(tmp_path / "map.osm")
-    assert out.read_bytes() == FIXTURE.read_bytes()
+    gen = load_generator()
+    assert gen.generate(tmp_path / "map.osm").read_bytes() == FIXTURE.read_bytes()
+    table = gen.generate_drive(tmp_path / "drive")
+    assert table.read_bytes() == (FIXTURE.parent / "drive" / "drive.csv").read_bytes()
+    assert sum(p.stat().st_size for p in FIXTURE.parent.rglob("*") if p.is_file()) < 1_000_000
 
 
 def test_origin_from_a_georeference_element_and_from_crs(tmp_path: Path) -> None:
@@ -259,3 +267,39 @@ def test_negative_josm_ids_read_as_the_same_map(
         shapely.unary_union([shapely.from_wkt(w) for k, w in b if k == 0]), 1e-6
     )
     assert not caplog.records
+
+
+@pytest.mark.slow
+@pytest.mark.usefixtures("one_torch_thread")
+def test_lanelet2_store_to_fine_set_train_and_evaluate(
+    tmp_path: Path, source: Lanelet2Source, tiny_run_config: Callable[..., dict[str, Any]]
+) -> None:
+    """Your own drive over your own Lanelet2 map: the map → store, a custom table (poses in the map's
+    lanelet2 frame) → fine set → train a step → evaluate."""
+    from uvilar.cli.main import main
+
+    store = build_store(source, tmp_path / "map.zarr", resolution_m=0.5, quiet=True).path
+    sset = tmp_path / "fine"
+    table = REPO / "tests" / "data" / "lanelet2" / "drive" / "drive.csv"
+    args = ["datasets", "prepare", "custom", "--table", str(table), "--store", str(store), "--noise", "fine"]
+    assert main([*args, "--crop-size-m", "64", "--out", str(sset), "--quiet"]) == 0
+    samples = read_sample_set(sset).samples
+    assert len(samples) == 8
+    # the drive lies on the map's eastbound lane: the store's drivable area under every pose
+    st = open_store(store)
+    for s in samples:
+        u, v = st.grid.world_to_pixel(*s.frame.pose[:2])
+        assert st.read(int(v), int(u), 1, 1)[st.class_index("drivable_area"), 0, 0] == 255
+    config = tmp_path / "tiny.yaml"
+    run = tiny_run_config(data={"map_resolution_m": 1.0}, pose_range_m=4.0, pose_range_deg=4.0)
+    config.write_text(yaml.safe_dump(run))
+    out = tmp_path / "run"
+    train = ["train", "--data", str(sset), "--config", str(config), "--train-split", "all", "--no-val"]
+    assert main([*train, "--out", str(out), "--max-steps", "1", "-q"]) == 0
+    pred = tmp_path / "pred"
+    ckpt = str(out / "checkpoints" / "best.pt")
+    assert (
+        main(["evaluate", "--checkpoint", ckpt, "--data", str(sset), "--split", "all", "--out", str(pred), "-q"]) == 0
+    )
+    summary = json.loads((pred / "evaluation.json").read_text())["summary"]
+    assert summary["num_frames"] == 8 and np.isfinite(summary["orientation_deg_mae"])
