@@ -1,4 +1,4 @@
-"""`uvilar maps build | info | render`."""
+"""`uvilar maps build | sources | info | render`."""
 
 from __future__ import annotations
 
@@ -93,10 +93,41 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
     b = msub.add_parser(
         "build",
-        help="rasterize an OSM extract into a zarr tile store",
+        help="rasterize a map source (OSM, GeoJSON, a plugin's) into a zarr tile store",
         description="Rasterize map vectors into a multi-channel zarr tile store.",
     )
-    b.add_argument("source", nargs="?", help="OSM extract (.osm.pbf, .osm, .osm.gz, .osm.bz2)")
+    b.add_argument(
+        "source",
+        nargs="?",
+        metavar="INPUT",
+        help="the map input: an OSM extract (.osm.pbf, .osm, .osm.gz, .osm.bz2), a .geojson file, or what "
+        "--source NAME reads",
+    )
+    b.add_argument(
+        "--source",
+        dest="source_name",
+        metavar="NAME",
+        help="the map source that reads INPUT (default: by its file type); `uvilar maps sources` lists them",
+    )
+    b.add_argument(
+        "--source-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="an option of the source, repeatable (e.g. class-attribute=kind for geojson)",
+    )
+    b.add_argument(
+        "--around",
+        metavar="SET_OR_CSV",
+        help="build only the blocks within --radius-m of these poses: a sample set folder, or a CSV with "
+        "lon,lat (or x,y in the store CRS) columns",
+    )
+    b.add_argument(
+        "--radius-m",
+        type=_positive("--radius-m", "metres"),
+        metavar="R",
+        help="with --around: the distance from the poses that must be mapped (crop half-diagonal + prior offset)",
+    )
     b.add_argument("--out", "-o", help="store path (default: ./<source name>.zarr)")
     b.add_argument(
         "--resolution",
@@ -133,6 +164,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     maps_nuscenes.add_arguments(b)  # --nuscenes DATAROOT --map NAME|all
     b.set_defaults(func=cmd_build)
 
+    so = msub.add_parser("sources", help="the installed map sources (maps build --source NAME)")
+    so.add_argument("--json", action="store_true", help="machine-readable output")
+    so.set_defaults(func=cmd_sources)
+
     i = msub.add_parser("info", help="metadata, extent and per-class coverage of a store")
     i.add_argument("store")
     i.add_argument("--json", action="store_true", help="machine-readable output")
@@ -157,23 +192,41 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def cmd_build(args: argparse.Namespace) -> int:
-    from uvilar.maps.build import build_store
-    from uvilar.maps.osm import OsmSource
-    from uvilar.maps.taxonomy import Taxonomy
+    from uvilar.maps.build import build_store, corridor_around
+    from uvilar.maps.sources import open_source, parse_options
 
+    if (args.around is None) != (args.radius_m is None):
+        raise UsageError("--around and --radius-m go together: --around SET_OR_CSV --radius-m R")
     if args.nuscenes:
+        if args.source_name or args.source_option or args.around:
+            raise UsageError(
+                "--nuscenes DATAROOT --map NAME takes no --source, --source-option or --around; for those use "
+                "--source nuscenes DATAROOT --source-option map=NAME"
+            )
         for result in maps_nuscenes.build_from_args(args):
             _report_build(result, args.quiet)
         return 0
     if not args.source:
-        raise UsageError("maps build needs a SOURCE (an OSM extract) or --nuscenes DATAROOT --map NAME")
+        raise UsageError(
+            "maps build needs an INPUT (an OSM extract, a .geojson file, or what --source NAME reads) or "
+            "--nuscenes DATAROOT --map NAME"
+        )
     from uvilar.maps.build import MAX_GRID_PIXELS
 
     src_path = Path(args.source)
     bbox = _floats(args.bbox, 4, "--bbox") if args.bbox else None
-    taxonomy = Taxonomy.from_file(args.taxonomy) if args.taxonomy else None
-    source = OsmSource(src_path, taxonomy=taxonomy, crs=args.crs, bbox_lonlat=bbox)  # type: ignore[arg-type]
-    out = Path(args.out) if args.out else Path(src_path.name.split(".")[0] + ".zarr")
+    options = parse_options(args.source_option)
+    source = open_source(
+        src_path,
+        args.source_name,
+        taxonomy=Path(args.taxonomy) if args.taxonomy else None,
+        crs=args.crs,
+        bbox_lonlat=bbox,  # type: ignore[arg-type]
+        options=options,
+    )
+    around = corridor_around(args.around, args.radius_m, source.crs, args.resolution) if args.around else None
+    default_name = options.get("map") if args.source_name == "nuscenes" else None
+    out = Path(args.out) if args.out else Path((default_name or src_path.name.split(".")[0]) + ".zarr")
     result = build_store(
         source,
         out,
@@ -183,8 +236,38 @@ def cmd_build(args: argparse.Namespace) -> int:
         force=args.force,
         quiet=args.quiet,
         max_pixels=args.max_pixels or MAX_GRID_PIXELS,
+        around=around,
     )
     _report_build(result, args.quiet)
+    return 0
+
+
+def cmd_sources(args: argparse.Namespace) -> int:
+    """``maps sources``: name, summary, file endings and extra of every installed source; load failures shown."""
+    from uvilar.io import short
+    from uvilar.maps.sources import LoadFailure, available
+
+    rows: list[dict[str, object]] = []
+    for name, plugin in available().items():
+        if isinstance(plugin, LoadFailure):
+            rows.append({"name": name, "target": plugin.target, "error": plugin.error})
+        else:
+            rows.append(
+                {"name": name, "summary": plugin.summary, "suffixes": list(plugin.suffixes), "extra": plugin.extra}
+            )
+    if args.json:
+        print(json.dumps(rows, indent=1))
+        return 0
+    if not rows:
+        print("no map sources installed; reinstall uvilar (pip install -e .)")
+    for r in rows:
+        if "error" in r:
+            print(f"{r['name']:10} does not load ({short(r['target'])}): {short(r['error'])}")
+            continue
+        suffixes = " ".join(r["suffixes"]) or "(never by file type: --source)"  # type: ignore[arg-type]
+        extra = f"; needs pip install 'uvilar[{r['extra']}]'" if r["extra"] else ""
+        print(f"{r['name']:10} {r['summary']}")
+        print(f"{'':10} files: {suffixes}{extra}")
     return 0
 
 
@@ -192,9 +275,11 @@ def _report_build(result: BuildResult, quiet: bool) -> None:
     g = result.metadata.grid
     verb = "reused existing" if result.reused else f"built in {result.seconds:.1f} s:"
     features = result.metadata.stats.get("features")
+    covered = result.metadata.stats.get("coverage_blocks")
+    corridor = f", corridor of {len(covered)} blocks" if isinstance(covered, list) else ""
     print(
         f"{verb} {result.path} ({g.width_px}×{g.height_px} px at {g.resolution_m} m/px, "
-        f"{len(result.metadata.classes)} classes, {features} features)"
+        f"{len(result.metadata.classes)} classes, {features} features{corridor})"
     )
 
 

@@ -4,6 +4,8 @@ Module-level functions (picklable by name) that import no zarr (:mod:`uvilar.map
 store reader lazily), so that a spawned worker starts in a fraction of the builder's import time:
 :func:`spill_raw` (the geometry stage of one batch), :func:`rasterize_block` (draw, pyramid and
 encode one block, class by class), :func:`die_with_parent` (every worker's initializer).
+:class:`Corridor` is the set of blocks a corridor build (``maps build --around``) keeps: features that
+reach none of them are dropped before they are cut, and pieces of the other blocks after.
 """
 
 from __future__ import annotations
@@ -15,16 +17,103 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import shapely
+from numpy.typing import ArrayLike, NDArray
 
 from uvilar.io import write_text_atomic
+from uvilar.maps.features import Feature
 from uvilar.maps.raster import DrawRecord, render_plane
 from uvilar.maps.shards import CHUNK_PX, OVERVIEW_FACTOR, BlockWriter
-from uvilar.maps.spill import SpilledBatch, SpillSettings, read_block, spill_batch
+from uvilar.maps.spill import MARGIN_PX, SpilledBatch, SpillSettings, read_block, spill_batch
+
+
+@dataclass(frozen=True)
+class Corridor:
+    """The blocks (global ``(row, col)`` of :mod:`uvilar.maps.spill`'s grid) within ``radius_m`` of some
+    poses: what a corridor build rasterizes. ``describe`` is recorded in the store (what built it).
+
+    A block is kept when its square (``block_m`` a side) comes closer than ``radius_m`` to a pose. Every
+    kept block is built exactly as a full build builds it (the same features, cut the same way), so a
+    crop inside the kept blocks equals the full build's; the store records them as its coverage.
+    """
+
+    blocks: frozenset[tuple[int, int]]
+    block_m: float
+    radius_m: float
+    describe: dict[str, Any] = field(default_factory=dict, compare=False)
+    _table: tuple[int, int, NDArray[np.int32]] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        rows = [r for r, _ in self.blocks] or [0]
+        cols = [c for _, c in self.blocks] or [0]
+        r0, c0 = min(rows), min(cols)
+        grid = np.zeros((max(rows) - r0 + 1, max(cols) - c0 + 1), np.int32)
+        for r, c in self.blocks:
+            grid[r - r0, c - c0] = 1
+        table = np.zeros((grid.shape[0] + 1, grid.shape[1] + 1), np.int32)
+        table[1:, 1:] = grid.cumsum(0).cumsum(1)  # summed-area table: any kept block in a range, in O(1)
+        object.__setattr__(self, "_table", (r0, c0, table))
+
+    @classmethod
+    def around(
+        cls, xy_m: ArrayLike, radius_m: float, block_m: float, describe: dict[str, Any] | None = None
+    ) -> Corridor:
+        """The blocks within ``radius_m`` of the points ``xy_m`` (float[N, 2], the store CRS, metres)."""
+        xy = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2)
+        blocks: set[tuple[int, int]] = set()
+        reach = int(np.ceil(radius_m / block_m)) + 1
+        col = np.floor(xy[:, 0] / block_m).astype(np.int64)
+        row = np.floor(-xy[:, 1] / block_m).astype(np.int64)
+        for dr in range(-reach, reach + 1):
+            for dc in range(-reach, reach + 1):
+                r, c = row + dr, col + dc
+                # the distance from each point to block (r, c): x ∈ [c·B, (c+1)·B], y ∈ [−(r+1)·B, −r·B]
+                dx = np.maximum(0.0, np.maximum(c * block_m - xy[:, 0], xy[:, 0] - (c + 1) * block_m))
+                dy = np.maximum(0.0, np.maximum(-(r + 1) * block_m - xy[:, 1], xy[:, 1] + r * block_m))
+                near = np.hypot(dx, dy) < radius_m
+                blocks.update(zip(r[near].tolist(), c[near].tolist(), strict=True))
+        return cls(frozenset(blocks), block_m, radius_m, dict(describe or {}))
+
+    def any_in(self, r0: ArrayLike, r1: ArrayLike, c0: ArrayLike, c1: ArrayLike) -> NDArray[np.bool_]:
+        """Per range (rows r0..r1 × cols c0..c1, inclusive): whether it holds a kept block."""
+        br0, bc0, table = self._table
+        h, w = table.shape[0] - 1, table.shape[1] - 1
+        a0 = np.clip(np.asarray(r0) - br0, 0, h)
+        a1 = np.clip(np.asarray(r1) - br0 + 1, 0, h)
+        b0 = np.clip(np.asarray(c0) - bc0, 0, w)
+        b1 = np.clip(np.asarray(c1) - bc0 + 1, 0, w)
+        total = table[a1, b1] - table[a0, b1] - table[a1, b0] + table[a0, b0]
+        result: NDArray[np.bool_] = (a1 > a0) & (b1 > b0) & (total > 0)
+        return result
+
+    def reaching(self, feats: Sequence[Feature], resolution_m: float) -> list[Feature]:
+        """The features whose bounds, padded by more than a cut adds (line width, the spill's margin), come
+        near a kept block; the others can draw nothing there. Their order is kept."""
+        if not feats:
+            return []
+        bounds = shapely.bounds(np.array([f.geometry for f in feats], dtype=object))
+        pad = np.array([f.width_m for f in feats], np.float64) + (MARGIN_PX + 2) * resolution_m
+        b = self.block_m
+        ok = np.isfinite(bounds).all(axis=1)
+        bounds = np.where(ok[:, None], bounds, 0.0)
+        keep = ok & self.any_in(
+            np.floor(-(bounds[:, 3] + pad) / b).astype(np.int64),
+            np.floor(-(bounds[:, 1] - pad) / b).astype(np.int64),
+            np.floor((bounds[:, 0] - pad) / b).astype(np.int64),
+            np.floor((bounds[:, 2] + pad) / b).astype(np.int64),
+        )
+        return [f for f, k in zip(feats, keep.tolist(), strict=True) if k]
+
+    def only_kept(self, batch: SpilledBatch) -> SpilledBatch:
+        """``batch`` with the records of blocks outside the corridor dropped."""
+        records = {k: v for k, v in batch.records.items() if k in self.blocks}
+        return replace(batch, records=records)
 
 
 @dataclass(frozen=True)
@@ -84,10 +173,15 @@ def rasterize_block(task: BlockTask) -> dict[str, Any]:
     return stats
 
 
-def spill_raw(raw: Any, settings: SpillSettings) -> tuple[SpilledBatch, float]:
-    """Project a batch of raw features and cut it into blocks (the geometry stage, in a worker)."""
+def spill_raw(raw: Any, settings: SpillSettings, corridor: Corridor | None = None) -> tuple[SpilledBatch, float]:
+    """Project a batch of raw features and cut it into blocks (the geometry stage, in a worker); with a
+    ``corridor``, only what reaches its blocks."""
     t = time.thread_time()
-    return spill_batch(raw.features(), settings), time.thread_time() - t
+    feats = raw.features()
+    if corridor is None:
+        return spill_batch(feats, settings), time.thread_time() - t
+    spilled = corridor.only_kept(spill_batch(corridor.reaching(feats, settings.resolution_m), settings))
+    return spilled, time.thread_time() - t
 
 
 PARENT_POLL_S = 0.5

@@ -10,6 +10,12 @@
    tasks on a Dask distributed cluster (``scheduler``), each writing disjoint shards.
 3. Mark the store complete and move it into place.
 
+A corridor build (``around``: a :class:`~uvilar.maps.blocks.Corridor`, ``maps build --around``) keeps
+only the blocks within a radius of some poses: features that reach none of them are dropped before
+they are cut, the pieces of other blocks after; every kept block is the full build's, bit for bit.
+The store records the kept blocks as its coverage (``stats["coverage_blocks"]``): a crop that reaches
+outside them is refused (:meth:`uvilar.maps.store.TileStore.crop`), never silently empty.
+
 The build lives in ``OUT.partial/`` until it finishes, so readers never see half a
 store. ``OUT.partial/lock.json`` names the build that holds the folder (:mod:`uvilar.maps.lock`):
 a second build of the same ``OUT`` fails at once. ``OUT.partial/build.json`` records the build
@@ -48,7 +54,7 @@ from uvilar import __version__
 from uvilar.errors import UvilarError, require
 from uvilar.io import move_into_place
 from uvilar.maps import lock
-from uvilar.maps.blocks import BlockTask, die_with_parent, rasterize_block, spill_raw, warm_up
+from uvilar.maps.blocks import BlockTask, Corridor, die_with_parent, rasterize_block, spill_raw, warm_up
 from uvilar.maps.features import FeatureSource
 from uvilar.maps.grid import Grid
 from uvilar.maps.outputs import (
@@ -64,6 +70,7 @@ from uvilar.maps.spill import (
     SpilledBatch,
     Spiller,
     block_name,
+    spill_batch,
 )
 from uvilar.maps.store import (
     ARRAY_NAME,
@@ -102,8 +109,10 @@ STAGES = ("read", "geometry", "raster", "pyramid", "encode")
 SPILL_BATCH = BATCH
 
 
-def build_key(source: FeatureSource, resolution_m: float, clip_box: Any) -> tuple[str, dict[str, Any]]:
-    desc = {
+def build_key(
+    source: FeatureSource, resolution_m: float, clip_box: Any, corridor: Corridor | None = None
+) -> tuple[str, dict[str, Any]]:
+    desc: dict[str, Any] = {
         "source": {k: v for k, v in source.describe().items() if k not in ("path",)},
         "crs": source.crs,
         "classes": [c.to_dict() for c in source.classes],
@@ -112,6 +121,9 @@ def build_key(source: FeatureSource, resolution_m: float, clip_box: Any) -> tupl
         "format_version": FORMAT_VERSION,
         "builder": __version__,
     }
+    if corridor is not None:  # a different corridor is a different store (and never resumes this one)
+        blocks = json.dumps(sorted(corridor.blocks)).encode()
+        desc["corridor"] = {"radius_m": corridor.radius_m, "blocks_sha256": hashlib.sha256(blocks).hexdigest()}
     text = json.dumps(desc, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest(), desc
 
@@ -164,6 +176,7 @@ def _spill(
     max_pixels: int,
     pool: ProcessPoolExecutor | None = None,
     seconds: dict[str, float] | None = None,
+    corridor: Corridor | None = None,
 ) -> dict[str, Any]:
     """Stream the source into per-block spill files; returns the spill's summary.
 
@@ -177,9 +190,12 @@ def _spill(
     seconds = {} if seconds is None else seconds
     # the spill may fill the disk up to a margin: a build never leaves the disk full
     max_bytes = int(shutil.disk_usage(spill_dir).free * SPILL_DISK_SHARE)
-    spiller = Spiller(
+    kind = Spiller if corridor is None else _CorridorSpiller
+    spiller = kind(
         spill_dir, resolution_m, block_px, clip_box, max_blocks=max(1, max_pixels // block_px**2), max_bytes=max_bytes
     )
+    if isinstance(spiller, _CorridorSpiller) and corridor is not None:
+        spiller.corridor = corridor
     raw_batches = getattr(source, "raw_batches", None)
     with tqdm(desc="read features", unit=" feat", disable=quiet, dynamic_ncols=True) as bar:
         if raw_batches is None:
@@ -190,16 +206,22 @@ def _spill(
             spiller.flush()
             seconds["read"] = seconds.get("read", 0.0) + time.thread_time() - t
         else:
-            _spill_raw(raw_batches(batch_features=SPILL_BATCH), spiller, pool, bar, seconds)
+            _spill_raw(raw_batches(batch_features=SPILL_BATCH), spiller, pool, bar, seconds, corridor)
     if not spiller.blocks:
         names = ", ".join(c.name for c in source.classes)
+        where = f" within {corridor.radius_m:g} m of the --around poses" if corridor is not None else ""
         raise UvilarError(
             f"no map features of any class ({names}) in {source.describe().get('path')}"
-            f"{' inside the map box' if clip_box else ''}; check the input, --bbox or "
-            "the taxonomy"
+            f"{' inside the map box' if clip_box else ''}{where}; check the input, --bbox, "
+            f"{'--around, --radius-m, ' if corridor is not None else ''}the taxonomy"
         )
-    rows = [r for r, _ in spiller.blocks]
-    cols = [c for _, c in spiller.blocks]
+    spanned = set(spiller.blocks)
+    if corridor is not None:  # the grid spans the corridor (where the map box reaches), empty blocks too
+        spanned |= {
+            b for b in corridor.blocks if clip_box is None or _block_in_box(b, clip_box, block_px * resolution_m)
+        }
+    rows = [r for r, _ in spanned]
+    cols = [c for _, c in spanned]
     summary = {
         "spill_format": SPILL_FORMAT,
         "blocks": sorted(spiller.blocks),
@@ -210,8 +232,35 @@ def _spill(
         "features": spiller.num_features,
         "features_per_class": {str(k): v for k, v in sorted(spiller.per_class.items())},
     }
+    if corridor is not None:
+        summary["coverage"] = sorted(spanned & corridor.blocks)
     (spill_dir / "summary.json").write_text(json.dumps(summary))
     return summary
+
+
+def _block_in_box(block: tuple[int, int], box: tuple[float, float, float, float], block_m: float) -> bool:
+    """Whether block (row, col) overlaps ``box`` (min_x, min_y, max_x, max_y, CRS metres)."""
+    row, col = block
+    return (
+        col * block_m < box[2]
+        and (col + 1) * block_m > box[0]
+        and -(row + 1) * block_m < box[3]
+        and -row * block_m > box[1]
+    )
+
+
+class _CorridorSpiller(Spiller):
+    """A :class:`Spiller` that keeps only what reaches its corridor's blocks (see :class:`Corridor`)."""
+
+    corridor: Corridor
+
+    def _process(self) -> None:
+        feats, self._pending = self._pending, []
+        if feats:
+            self.add_spilled(spill_batch(self.corridor.reaching(feats, self.resolution_m), self.settings))
+
+    def add_spilled(self, batch: SpilledBatch) -> None:
+        super().add_spilled(self.corridor.only_kept(batch))
 
 
 def _spill_raw(
@@ -220,6 +269,7 @@ def _spill_raw(
     pool: ProcessPoolExecutor | None,
     bar: tqdm[Any],
     seconds: dict[str, float],
+    corridor: Corridor | None = None,
 ) -> None:
     """Spill raw batches, projected and cut here or by ``pool`` (a few batches in flight)."""
     pending: deque[Future[tuple[SpilledBatch, float]]] = deque()
@@ -237,9 +287,9 @@ def _spill_raw(
         for raw in batches:
             t_read += time.thread_time() - t
             if pool is None:
-                take(spill_raw(raw, spiller.settings), len(raw))
+                take(spill_raw(raw, spiller.settings, corridor), len(raw))
             else:
-                pending.append(pool.submit(spill_raw, raw, spiller.settings))
+                pending.append(pool.submit(spill_raw, raw, spiller.settings, corridor))
                 sizes.append(len(raw))
                 while len(pending) >= in_flight:
                     take(pending.popleft().result(), sizes.popleft())
@@ -266,6 +316,7 @@ def build_store(
     quiet: bool = False,
     clip_box_m: tuple[float, float, float, float] | None = None,
     max_pixels: int = MAX_GRID_PIXELS,
+    around: Corridor | None = None,
 ) -> BuildResult:
     """Build (or reuse) the tile store of ``source`` at ``out``. See the module docstring.
 
@@ -277,7 +328,9 @@ def build_store(
     its --bbox; None for a nuScenes map).
     ``max_pixels``: the largest grid (width × height) built; a bigger one is refused before
     any work. ``force`` replaces an existing store only if uvilar wrote it
-    (:func:`uvilar.maps.outputs.check_replaceable`).
+    (:func:`uvilar.maps.outputs.check_replaceable`). ``around``: build only the corridor's blocks
+    (:class:`~uvilar.maps.blocks.Corridor`, made with this ``resolution_m``'s block size); the grid
+    limits are then checked on the corridor.
     """
     t_start = time.perf_counter()
     if clip_box_m is None:
@@ -292,11 +345,20 @@ def build_store(
     if not max_pixels >= 1:
         raise UvilarError(f"--max-pixels must be ≥ 1, got {max_pixels}")
     check_resolution_fits(clip_box_m or source.bounds(), resolution_m)
-    check_grid_size(clip_box_m or source.bounds(), resolution_m, max_pixels)
+    if around is not None:
+        if not math.isclose(around.block_m, SHARD_PX * resolution_m):
+            raise UvilarError(
+                f"the --around corridor was made for {around.block_m / SHARD_PX:g} m/px, not {resolution_m:g}"
+            )
+        if not around.blocks:
+            raise UvilarError("the --around corridor holds no block; give poses and a --radius-m > 0")
+        check_grid_size(_corridor_box(around), resolution_m, max_pixels)
+    else:
+        check_grid_size(clip_box_m or source.bounds(), resolution_m, max_pixels)
     if scheduler:
         _distributed()  # a missing extra is said before the source is read
     check_out_parent(out)
-    key, key_desc = build_key(source, resolution_m, clip_box_m)
+    key, key_desc = build_key(source, resolution_m, clip_box_m, around)
     inputs = [Path(str(source.describe()["path"]))] if source.describe().get("path") else []
     check_not_input(out, inputs)
     reused = reusable_store(out, key, force, inputs)
@@ -311,7 +373,19 @@ def build_store(
         if reused is not None:
             return BuildResult(out, True, time.perf_counter() - t_start, reused)
         job = _BuildJob(
-            source, out, partial, owner, key, key_desc, resolution_m, clip_box_m, max_pixels, scheduler, quiet, t_start
+            source,
+            out,
+            partial,
+            owner,
+            key,
+            key_desc,
+            resolution_m,
+            clip_box_m,
+            max_pixels,
+            scheduler,
+            quiet,
+            t_start,
+            around,
         )
         try:
             state = json.loads(job.state_file.read_text())
@@ -321,10 +395,20 @@ def build_store(
             clear_build_folder(partial)
         job.state_file.write_text(json.dumps({"build_key": key}))
         with ExitStack() as stack:
-            pool = _Workers(stack, 1 if scheduler else workers, _blocks_in(clip_box_m, resolution_m))
+            bound = len(around.blocks) if around is not None else _blocks_in(clip_box_m, resolution_m)
+            pool = _Workers(stack, 1 if scheduler else workers, bound)
             return _build_in(job, pool)
     finally:
         lock.release(partial, owner)
+
+
+def _corridor_box(corridor: Corridor) -> tuple[float, float, float, float]:
+    """The box (CRS metres) of a corridor's blocks."""
+    b = corridor.block_m
+    rows = [r for r, _ in corridor.blocks]
+    cols = [c for _, c in corridor.blocks]
+    # inset by a millimetre: _block_span counts a box edge on a block boundary as the next block
+    return (min(cols) * b, -(max(rows) + 1) * b + 1e-3, (max(cols) + 1) * b - 1e-3, -min(rows) * b)
 
 
 def check_resolution_fits(box_m: tuple[float, float, float, float], resolution_m: float) -> None:
@@ -420,6 +504,7 @@ class _BuildJob:
     scheduler: str | None
     quiet: bool
     t_start: float  # time.perf_counter() when the build was asked for
+    corridor: Corridor | None = None  # a corridor build's blocks (None: the whole map)
     seconds: dict[str, float] = field(default_factory=dict)  # CPU s per stage, summed over processes
 
     @property
@@ -471,6 +556,7 @@ def _spilled(job: _BuildJob, workers: _Workers) -> dict[str, Any]:
             job.max_pixels,
             pool,
             job.seconds,
+            job.corridor,
         )
     job.done_dir.mkdir(exist_ok=True)
     return summary
@@ -499,6 +585,7 @@ def _open_partial_store(job: _BuildJob, summary: dict[str, Any]) -> StoreMetadat
             "block_px": SHARD_PX,
             "clip_box_m": job.clip_box_m,
             "key": job.key_desc,
+            **({"around": job.corridor.describe} if job.corridor is not None else {}),
         },
     )
     if not (job.partial / ARRAY_NAME).exists():
@@ -572,7 +659,11 @@ def _aggregate(
         if s["written"]:
             written.append([int(s["row"]), int(s["col"])])
     px_area = resolution_m**2
+    kept: dict[str, Any] = {}
+    if "coverage" in summary:  # a corridor build: the blocks it built (store rows, cols); crops stay inside
+        kept["coverage_blocks"] = sorted([r - summary["row0"], c - summary["col0"]] for r, c in summary["coverage"])
     return {
+        **kept,
         "features": summary["features"],
         "features_per_class": {names[int(k)]: v for k, v in summary["features_per_class"].items()},
         "shards_written": shards,
@@ -581,3 +672,116 @@ def _aggregate(
         "area_m2_per_class": {n: round(float(a) * px_area, 2) for n, a in zip(names, coverage, strict=True)},
         "pixels_per_class": {n: int(p) for n, p in zip(names, pixels, strict=True)},
     }
+
+
+# --- corridor builds: the poses a store is built around (maps build --around) ----------------------
+
+MAX_AROUND_POSES = 10_000_000
+
+
+def around_poses(path: str | Path, crs: str) -> tuple[np.ndarray[Any, np.dtype[np.float64]], dict[str, Any]]:
+    """The (x, y) positions (float[N, 2], metres in ``crs``) of ``--around PATH``, and its record.
+
+    ``PATH`` is a sample set folder (every sample's ground-truth pose and prior, moved from its store's
+    CRS into ``crs``) or a CSV file with a header row and the columns ``lon,lat`` (WGS84 degrees) or
+    ``x,y`` (metres in ``crs``, e.g. the ``--crs`` given); other columns are ignored. Anything else, or
+    no position, is a one-line :class:`UvilarError`.
+    """
+    from uvilar.io import file_sha256, short
+
+    p = Path(path)
+    if p.is_dir():
+        xy, where = _set_positions(p, crs)
+        record: dict[str, Any] = {"kind": "sample_set", "path": str(p.resolve())}
+    else:
+        xy, where = _csv_positions(p, crs)
+        record = {"kind": "csv", "path": str(p.resolve()), "sha256": file_sha256(p)}
+    if not len(xy):
+        raise UvilarError(f"--around {short(p)} holds no poses; give a sample set or a CSV with lon,lat or x,y rows")
+    if not np.all(np.isfinite(xy)):
+        raise UvilarError(f"--around {short(p)}: {where} has positions that are not finite numbers; fix them")
+    record["poses"] = len(xy)
+    return xy, record
+
+
+def _set_positions(p: Path, crs: str) -> tuple[np.ndarray[Any, np.dtype[np.float64]], str]:
+    from uvilar.datasets.samples import read_sample_set
+    from uvilar.io import short
+    from uvilar.proj import transform_xy, transformer
+
+    if not (p / "manifest.json").is_file():
+        raise UvilarError(
+            f"--around {short(p)} is a folder without a manifest.json, not a sample set; give a set folder or a CSV"
+        )
+    ss = read_sample_set(p, allow_remote=True)
+    store_crs = {k: v.get("crs") for k, v in ss.manifest["stores"].items()}
+    by_crs: dict[str, list[list[float]]] = {}
+    for s in ss.samples:
+        src = store_crs.get(s.store)
+        if not isinstance(src, str):
+            raise UvilarError(f"--around {short(p)}: store {s.store!r} records no CRS; prepare the set again")
+        pts = by_crs.setdefault(src, [])
+        pts.append([float(s.prior_pose[0]), float(s.prior_pose[1])])
+        if s.frame.has_gt:
+            pts.append([float(s.frame.pose[0]), float(s.frame.pose[1])])
+    parts = []
+    for src, pts in by_crs.items():
+        a = np.asarray(pts, dtype=np.float64)
+        if src != crs:
+            x, y = transform_xy(transformer(src, crs), a[:, 0], a[:, 1])
+            a = np.stack([x, y], axis=1)
+        parts.append(a)
+    return (np.concatenate(parts) if parts else np.zeros((0, 2))), "the set"
+
+
+def _csv_positions(p: Path, crs: str) -> tuple[np.ndarray[Any, np.dtype[np.float64]], str]:
+    import csv
+    import io
+
+    from uvilar.io import read_input_text, short
+    from uvilar.proj import transform_xy, transformer
+
+    text = read_input_text(p, "table", "--around file")
+    rows = csv.reader(io.StringIO(text))
+    header = [h.strip().lower() for h in next(rows, [])]
+    if "lon" in header and "lat" in header:
+        ia, ib, geographic = header.index("lon"), header.index("lat"), True
+    elif "x" in header and "y" in header:
+        ia, ib, geographic = header.index("x"), header.index("y"), False
+    elif "x_m" in header and "y_m" in header:
+        ia, ib, geographic = header.index("x_m"), header.index("y_m"), False
+    else:
+        raise UvilarError(
+            f"--around {short(p)} is neither a sample set nor a CSV with a header naming lon,lat or x,y columns "
+            f"(its first row: {short(','.join(header), 80)}); add the header"
+        )
+    pts: list[tuple[float, float]] = []
+    for n, row in enumerate(rows, start=2):
+        if not row or all(not v.strip() for v in row):
+            continue
+        if len(pts) >= MAX_AROUND_POSES:
+            raise UvilarError(f"--around {short(p)} has more than {MAX_AROUND_POSES:,} poses; thin it out")
+        try:
+            pts.append((float(row[ia]), float(row[ib])))
+        except (ValueError, IndexError):
+            raise UvilarError(
+                f"--around {short(p)} line {n}: {short(','.join(row), 80)} has no number in column "
+                f"{header[ia]!r} or {header[ib]!r}; fix the line"
+            ) from None
+    xy = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+    if geographic and len(xy):
+        lon, lat = xy[:, 0], xy[:, 1]
+        if not (np.all(np.abs(lon) <= 180) and np.all(np.abs(lat) <= 90)):
+            raise UvilarError(f"--around {short(p)}: lon,lat values outside ±180, ±90 degrees; give WGS84 degrees")
+        x, y = transform_xy(transformer("EPSG:4326", crs), lon, lat)
+        xy = np.stack([x, y], axis=1)
+    return xy, f"line 2 onwards of {short(p)}"
+
+
+def corridor_around(path: str | Path, radius_m: float, crs: str, resolution_m: float) -> Corridor:
+    """The :class:`Corridor` of a store in ``crs`` at ``resolution_m``: the blocks within ``radius_m`` of
+    the poses of ``--around PATH`` (:func:`around_poses`)."""
+    if not (math.isfinite(radius_m) and radius_m > 0):
+        raise UvilarError(f"--radius-m must be a finite number of metres > 0, got {radius_m}")
+    xy, record = around_poses(path, crs)
+    return Corridor.around(xy, radius_m, SHARD_PX * resolution_m, {**record, "radius_m": radius_m})

@@ -15,6 +15,11 @@ Every build block (one shard of ``coverage``) owns one shard of each level, writ
 with it, so levels cost no second pass. Version 1 stores have ``coverage`` and
 ``overview`` only; they open and crop the same way.
 
+A corridor build (``maps build --around``) records the blocks it built as ``stats["coverage_blocks"]``
+(store block rows, cols; one block = one shard of ``coverage``): :attr:`TileStore.coverage`. A crop that
+reaches outside them is refused and :meth:`TileStore.crop_valid` marks their pixels invalid, so that a
+map never reads as empty where it was not built. Stores without the list cover their whole grid.
+
 Coverage is multi-hot: channel ``c`` holds 0..255 coverage of class ``c`` (a pixel can be
 road and crossing at once). Opening a store, reading its metadata and cropping need no
 other file. A store is complete only when its metadata says so; builds write elsewhere
@@ -135,6 +140,11 @@ class TileStore:
         shards = self.metadata.stats.get("shards")
         self._written: frozenset[tuple[int, int]] | None = (
             frozenset((int(r), int(c)) for r, c in shards) if isinstance(shards, list) else None
+        )
+        # the blocks a corridor build built (store block row, col); None: the whole grid
+        cover = self.metadata.stats.get("coverage_blocks")
+        self.coverage: frozenset[tuple[int, int]] | None = (
+            frozenset((int(r), int(c)) for r, c in cover) if isinstance(cover, list) else None
         )
         self._cache_mb = cache_mb
         self._cache_bytes = 0
@@ -505,6 +515,8 @@ class TileStore:
         """
         res = self.resolution_m if resolution_m is None else float(resolution_m)
         size_px = crop_size_px(size_m, res)
+        if self.coverage is not None:
+            self._check_covered(x_m, y_m, yaw_rad, size_m)
         factor, s, box = self.sampling(res, sampling)
         per_px = 1 if box else s  # samples per crop pixel side
         n = size_px * per_px
@@ -536,10 +548,42 @@ class TileStore:
             write_group(out, warped if box else reduce_supersampled(warped, s), classes, channels_last)
         return out
 
+    def covers(self, x_m: float, y_m: float) -> bool:
+        """Whether the point lies inside the grid and, for a corridor build, inside a block it built."""
+        x0, y0, x1, y1 = self.grid.bounds_m
+        if not (x0 <= x_m < x1 and y0 < y_m <= y1):
+            return False
+        if self.coverage is None:
+            return True
+        col, row = self.grid.world_to_pixel(x_m, y_m)
+        return (int(row) // SHARD_PX, int(col) // SHARD_PX) in self.coverage
+
+    def _check_covered(self, x_m: float, y_m: float, yaw_rad: float, size_m: float) -> None:
+        """Refuse a crop of a corridor store that reaches a block of the grid it did not build."""
+        assert self.coverage is not None
+        half = size_m / math.sqrt(2.0) + 2 * self.resolution_m  # the rotated square's reach, + bilinear margin
+        corners = [(x_m + dx * half, y_m + dy * half) for dx, dy in ((-1, -1), (1, -1), (-1, 1), (1, 1))]
+        del yaw_rad  # the disc around the pose bounds every rotation: refuse what any rotation would need
+        us, vs = self.grid.world_to_pixel([c[0] for c in corners], [c[1] for c in corners])
+        rows = range(
+            max(0, math.floor(min(vs)) // SHARD_PX), min(self.grid.height_px - 1, math.floor(max(vs))) // SHARD_PX + 1
+        )
+        cols = range(
+            max(0, math.floor(min(us)) // SHARD_PX), min(self.grid.width_px - 1, math.floor(max(us))) // SHARD_PX + 1
+        )
+        missing = [(r, c) for r in rows for c in cols if (r, c) not in self.coverage]
+        if missing:
+            raise UvilarError(
+                f"the crop at ({x_m:.1f}, {y_m:.1f}) of {size_m:g} m reaches outside the corridor store {self.uri} was "
+                f"built for ({len(missing)} block(s) not built, e.g. row {missing[0][0]}, col {missing[0][1]}); "
+                "rebuild it with a larger --radius-m or without --around"
+            )
+
     def crop_valid(
         self, x_m: float, y_m: float, yaw_rad: float, size_m: float, resolution_m: float | None = None
     ) -> NDArray[np.bool_]:
-        """bool[S, S]: True where the crop's pixel centres lie inside the store's grid."""
+        """bool[S, S]: True where the crop's pixel centres lie inside the store's grid (and, for a
+        corridor build, inside the blocks it built)."""
         res = self.resolution_m if resolution_m is None else float(resolution_m)
         size_px = crop_size_px(size_m, res)
         m = crop_affine(self.grid, x_m, y_m, yaw_rad, size_px, res)
@@ -550,6 +594,12 @@ class TileStore:
         result: NDArray[np.bool_] = (
             (col >= -0.5) & (col <= g.width_px - 0.5) & (row >= -0.5) & (row <= g.height_px - 0.5)
         )
+        if self.coverage is not None:
+            br = np.floor((row + 0.5) / SHARD_PX).astype(np.int64)
+            bc = np.floor((col + 0.5) / SHARD_PX).astype(np.int64)
+            keys = np.where(result, br * (g.width_px // SHARD_PX + 1) + bc, -1)
+            covered = np.array([r * (g.width_px // SHARD_PX + 1) + c for r, c in self.coverage], np.int64)
+            result &= np.isin(keys, covered)
         return result
 
 

@@ -315,3 +315,48 @@ def nuscenes_sources(
     names = resolve_map_names(map_name)
     check_files(dataroot, names)
     return [NuScenesMapSource(dataroot, n, taxonomy, config) for n in names]
+
+
+class NuScenesPlugin:
+    """``--source nuscenes DATAROOT --source-option map=NAME``: one map of the nuScenes map expansion.
+
+    The same build as ``maps build --nuscenes DATAROOT --map NAME`` (which also takes ``all``).
+    """
+
+    name = "nuscenes"
+    summary = "nuScenes map expansion v1.3 (INPUT: the dataroot; --source-option map=NAME)"
+    suffixes: tuple[str, ...] = ()  # a folder: never detected by its name
+    extra: str | None = "nuscenes"
+    OPTIONS = ("map",)
+
+    def open(
+        self,
+        path: Path,
+        *,
+        taxonomy: Path | None,
+        crs: str | None,
+        bbox_lonlat: tuple[float, float, float, float] | None,
+        options: Mapping[str, str],
+    ) -> NuScenesMapSource:
+        """The :class:`NuScenesMapSource` of map ``options['map']`` under the dataroot ``path``."""
+        from uvilar.errors import UsageError
+        from uvilar.maps.nuscenes.crs import MAP_NAMES
+        from uvilar.maps.nuscenes.devkit import devkit
+        from uvilar.maps.sources import check_options
+
+        check_options(self.name, options, self.OPTIONS)
+        name = options.get("map")
+        if name not in MAP_NAMES:
+            raise UsageError(
+                f"--source nuscenes needs --source-option map=NAME with NAME one of {', '.join(MAP_NAMES)} "
+                f"(got {name!r}; for all four maps use --nuscenes DATAROOT --map all)"
+            )
+        for flag, value in (("--crs", crs), ("--bbox", bbox_lonlat)):
+            if value:
+                raise UsageError(f"{flag} applies to OSM sources; nuScenes stores use the map's own frame")
+        devkit("nuscenes.map_expansion.map_api")  # a missing extra is said before any file is looked at
+        check_files(path, [name])
+        return NuScenesMapSource(path, name, HDTaxonomy.from_file(taxonomy) if taxonomy else None)
+
+
+SOURCE = NuScenesPlugin()
