@@ -41,7 +41,7 @@ from shapely.geometry import LineString, Polygon
 from shapely.geometry.base import BaseGeometry
 
 from uvilar.errors import UvilarError, require
-from uvilar.io import file_sha256, open_input, short
+from uvilar.io import brief, file_sha256, open_input, short
 from uvilar.maps.features import Feature
 from uvilar.maps.taxonomy import ClassInfo, check_color, check_width_m, class_entries, read_taxonomy_file
 from uvilar.proj import transform_xy, transformer
@@ -121,7 +121,7 @@ class VectorTaxonomy:
                 raise bad(f"class {name!r} 'rules' must be a list of rule objects")
             kind = c.get("kind")
             if kind not in ("area", "line"):
-                raise bad(f"class {name!r} has kind {short(kind)}; allowed: 'area', 'line'")
+                raise bad(f"class {name!r} has kind {brief(kind)}; allowed: 'area', 'line'")
             rules: list[ExtractRule] = []
             for ri, r in enumerate(rules_in):
                 at = f"class {name!r} rule #{ri}"
@@ -132,7 +132,7 @@ class VectorTaxonomy:
                     raise bad(f"{at} has unknown keys {sorted(unknown)}; allowed: extract, tags, width_m")
                 extract = r.get("extract")
                 if extract not in extractors:
-                    raise bad(f"{at} has extract {short(extract)}; this source knows {sorted(extractors)}")
+                    raise bad(f"{at} has extract {brief(extract)}; this source knows {sorted(extractors)}")
                 if extractors[str(extract)] != kind:
                     raise bad(f"{at}: extract {extract!r} makes {extractors[str(extract)]} geometry, not {kind}")
                 tags = r.get("tags", {})
