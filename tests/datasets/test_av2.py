@@ -185,3 +185,19 @@ def test_osm_store_through_the_city_origin_to_reloc_set(
     reloc_config.write_text(yaml.safe_dump(run))
     summary = _train_and_evaluate(tmp_path, sset, reloc_config, "train", "val")
     assert summary["num_frames"] == 6
+
+
+def test_without_pyarrow_the_adapter_names_the_extra(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    import sys
+
+    for key in list(sys.modules):
+        if key.split(".", 1)[0] == "pyarrow":
+            monkeypatch.setitem(sys.modules, key, None)
+    monkeypatch.setitem(sys.modules, "pyarrow", None)
+    with pytest.raises(
+        UvilarError, match=r"needs pyarrow, which is not installed; install it with: pip install 'uvilar\[av2\]'"
+    ):
+        prepare_with(
+            ADAPTER, tmp_path / "set", {"PIT": tmp_path / "none.zarr"}, {"dataroot": ROOT}, PrepareOptions(quiet=True)
+        )
+    assert not (tmp_path / "set").exists()
