@@ -71,7 +71,8 @@ def _add_adapter(psub: Any, name: str, adapter: Any) -> None:
     from uvilar.datasets.adapters import LoadFailure
 
     if isinstance(adapter, LoadFailure):  # listed, and running it says why it does not load
-        p = psub.add_parser(name, help=f"(does not load: {adapter.error})", add_help=True)
+        p = psub.add_parser(name, help=f"(does not load: {adapter.error})")
+        _common(p)  # the common flags parse; running it says why the adapter does not load
         p.set_defaults(func=run_prepare, adapter_name=name)
         return
     p = psub.add_parser(name, help=adapter.summary)

@@ -85,8 +85,12 @@ def store_key_for(frame: Frame, stores: Mapping[str, Any]) -> str | None:
 
 
 def inside(store: TileStore, x_m: float, y_m: float) -> bool:
+    """Whether (x_m, y_m) lies on ``store``: inside its grid and, for a corridor build (``maps build
+    --around``), inside the blocks it built (:attr:`TileStore.coverage`)."""
     x0, y0, x1, y1 = store.grid.bounds_m
-    return bool(x0 <= x_m < x1 and y0 <= y_m < y1)
+    if not (x0 <= x_m < x1 and y0 <= y_m < y1):
+        return False
+    return store.coverage is None or store.covers(x_m, y_m)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -769,6 +769,8 @@ def _csv_positions(p: Path, crs: str) -> tuple[np.ndarray[Any, np.dtype[np.float
                 f"{header[ia]!r} or {header[ib]!r}; fix the line"
             ) from None
     xy = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+    if not np.all(np.isfinite(xy)):
+        raise UvilarError(f"--around {short(p)} has positions that are not finite numbers (nan, inf); fix them")
     if geographic and len(xy):
         lon, lat = xy[:, 0], xy[:, 1]
         if not (np.all(np.abs(lon) <= 180) and np.all(np.abs(lat) <= 90)):
