@@ -231,3 +231,19 @@ def test_the_committed_fixture_is_what_the_seeded_generator_writes(tmp_path: Pat
         elif ours.suffix == ".feather":
             assert feather.read_table(ours).equals(feather.read_table(theirs)), ours
     assert sum(p.stat().st_size for p in ROOT.rglob("*") if p.is_file()) < 1_000_000
+
+
+def test_a_store_in_another_crs_holds_the_same_map_moved_there(tmp_path: Path, city_store: TileStore) -> None:
+    """--crs EPSG:32617 (UTM 17N): every element lands at its city-frame position plus the origin's UTM."""
+    src = SOURCE.open(ROOT, taxonomy=None, crs="EPSG:32617", bbox_lonlat=None, options={})
+    utm = Proj(proj="utm", zone=17, ellps="WGS84", datum="WGS84", units="m")
+    e0, n0 = utm(CITY_ORIGINS["PIT"][1], CITY_ORIGINS["PIT"][0])
+    x0, y0, x1, y1 = src.bounds()
+    c0, d0, c1, d1 = SOURCE.open(ROOT, taxonomy=None, crs=None, bbox_lonlat=None, options={}).bounds()
+    assert np.allclose([x0, y0, x1, y1], [c0 + e0, d0 + n0, c1 + e0, d1 + n0], atol=0.01)
+    store = open_store(build_store(src, tmp_path / "utm.zarr", quiet=True).path)
+    da = store.class_index("drivable_area")
+    for x, y in [(2620.0, 1703.0), (2700.0, 1727.0)]:  # on the generated road, city frame
+        u, v = store.grid.world_to_pixel(x + e0, y + n0)
+        cu, cv = city_store.grid.world_to_pixel(x, y)
+        assert store.read(int(v), int(u), 1, 1)[da, 0, 0] == city_store.read(int(cv), int(cu), 1, 1)[da, 0, 0] == 255
