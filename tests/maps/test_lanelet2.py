@@ -303,3 +303,36 @@ def test_lanelet2_store_to_fine_set_train_and_evaluate(
     )
     summary = json.loads((pred / "evaluation.json").read_text())["summary"]
     assert summary["num_frames"] == 8 and np.isfinite(summary["orientation_deg_mae"])
+
+
+@pytest.mark.parametrize(
+    ("lat", "lon", "square"),
+    # GeographicLib's MGRS test points (MGRS::Forward): 38SMB4414084706, 31NAA6602100000, 44PKU7177565663
+    [(33.3, 44.4, "38SMB"), (0.0, 0.0, "31NAA"), (12.3456, 78.9012, "44PKU")],
+)
+def test_mgrs_squares_are_geographiclibs(lat: float, lon: float, square: str) -> None:
+    from pyproj import Proj
+
+    from uvilar.maps.lanelet2 import mgrs_square, utm_zone
+
+    zone = utm_zone(lat, lon)
+    e, n = Proj(proj="utm", zone=zone, ellps="WGS84")(lon, lat)
+    assert mgrs_square(zone, e, n, lat) == square
+
+
+def test_autoware_mgrs_frame_is_utm_modulo_100_km(tmp_path: Path) -> None:
+    """Autoware's MGRSProjector: x, y = fmod(UTM easting, 1e5), fmod(UTM northing, 1e5) of the grid square."""
+    from pyproj import Proj
+
+    path = load_generator().generate(tmp_path / "autoware.osm", origin=(33.3, 44.4))
+    src = SOURCE.open(path, taxonomy=None, crs=None, bbox_lonlat=None, options={"mgrs": "38SMB"})
+    lon, lat = src.map.node_lonlat[::40].T
+    e, n = Proj(proj="utm", zone=38, ellps="WGS84")(lon, lat)
+    x, y = Transformer.from_crs("EPSG:4326", src.crs, always_xy=True).transform(lon, lat)
+    assert np.abs(x - np.fmod(e, 1e5)).max() < 1e-3 and np.abs(y - np.fmod(n, 1e5)).max() < 1e-3
+    with pytest.raises(UvilarError, match="lies in MGRS square 38SMB, not in 38SMC"):
+        SOURCE.open(path, taxonomy=None, crs=None, bbox_lonlat=None, options={"mgrs": "38SMC"})
+    with pytest.raises(UvilarError, match="is not an MGRS 100 km square"):
+        SOURCE.open(path, taxonomy=None, crs=None, bbox_lonlat=None, options={"mgrs": "SMB"})
+    with pytest.raises(UvilarError, match="origin and mgrs name two projectors"):
+        SOURCE.open(path, taxonomy=None, crs=None, bbox_lonlat=None, options={"mgrs": "38SMB", "origin": "33.3,44.4"})

@@ -217,6 +217,45 @@ def utm_offset_crs(lat_deg: float, lon_deg: float, zone: int | None = None) -> s
     )
 
 
+_MGRS_GRID = re.compile(r"^(\d{1,2})([C-HJ-NP-X])([A-HJ-NP-Z])([A-HJ-NP-V])$")
+_MGRS_COLUMNS = "ABCDEFGHJKLMNPQRSTUVWXYZ"
+_MGRS_ROWS = "ABCDEFGHJKLMNPQRSTUV"
+_MGRS_BANDS = "CDEFGHJKLMNPQRSTUVWX"
+
+
+def mgrs_square(zone: int, easting_m: float, northing_m: float, lat_deg: float) -> str:
+    """The MGRS grid zone and 100 km square (``54SUE``) of a UTM position (northing with the false
+    northing of the southern hemisphere); ``lat_deg`` gives the latitude band."""
+    band = _MGRS_BANDS[min(19, max(0, math.floor((lat_deg + 80.0) / 8.0)))]
+    column = _MGRS_COLUMNS[((zone - 1) % 3) * 8 + math.floor(easting_m / 1e5) - 1]
+    row = _MGRS_ROWS[(math.floor(northing_m / 1e5) + (5 if zone % 2 == 0 else 0)) % 20]
+    return f"{zone}{band}{column}{row}"
+
+
+def mgrs_crs(grid: str, lon_deg: float, lat_deg: float, path: Path) -> str:
+    """PROJ string of Autoware's MGRS frame of ``grid`` (``54SUE``): UTM of the zone minus the 100 km
+    square's corner (Autoware's ``MGRSProjector``: x, y = UTM easting, northing mod 100 km). The map at
+    (``lon_deg``, ``lat_deg``) must lie in that square, else a one-line error names the square it is in."""
+    m = _MGRS_GRID.match(grid.strip().upper())
+    if m is None or not 1 <= int(m.group(1)) <= 60:
+        raise UvilarError(f"--source-option mgrs={short(grid)} is not an MGRS 100 km square such as 54SUE")
+    zone, south = int(m.group(1)), m.group(2) < "N"
+    utm = f"+proj=utm +zone={zone}{' +south' if south else ''} +ellps=WGS84 +units=m +no_defs +type=crs"
+    e, n = (float(v) for v in transform_xy(transformer("EPSG:4326", utm), lon_deg, lat_deg))
+    got = mgrs_square(zone, e, n, lat_deg)
+    if not (0 < e < 1e6 and got == f"{zone}{m.group(2)}{m.group(3)}{m.group(4)}"):
+        raise UvilarError(
+            f"Lanelet2 map {short(path)} lies in MGRS square {got}, not in {grid.strip().upper()}; "
+            "give the mgrs_grid of its map_projector_info.yaml"
+        )
+    x_0 = 500000.0 - math.floor(e / 1e5) * 1e5
+    y_0 = (10_000_000.0 if south else 0.0) - math.floor(n / 1e5) * 1e5
+    return (
+        f"+proj=tmerc +lat_0=0 +lon_0={6 * zone - 183} +k=0.9996 +x_0={x_0!r} +y_0={y_0!r} "
+        "+ellps=WGS84 +units=m +no_defs +type=crs"
+    )
+
+
 def bbox_clip_box(
     crs: str, bbox_lonlat: tuple[float, float, float, float] | None
 ) -> tuple[float, float, float, float] | None:
@@ -298,6 +337,7 @@ def same_direction(left: NDArray[np.float64], right: NDArray[np.float64]) -> NDA
 EXTRACTORS = {"lanelets": "area", "areas": "area", "ways": "line", "centrelines": "line"}
 OPTIONS = {
     "origin": "LAT,LON (the lanelet2.io.Origin of the map)",
+    "mgrs": "GRID, e.g. 54SUE (Autoware's MGRS projector: metres within that 100 km square)",
     "validate": "yes|no (check with the lanelet2 package)",
 }
 
@@ -400,7 +440,8 @@ class Lanelet2Source:
     """A :class:`~uvilar.maps.features.FeatureSource` over one Lanelet2 ``.osm`` file.
 
     The store's CRS: ``crs`` if given, else the lanelet2 ``UtmProjector`` frame of ``origin``
-    (lat, lon), else the file's ``<geoReference>`` PROJ string. Broken references (a lanelet
+    (lat, lon), else Autoware's MGRS frame of the 100 km square ``mgrs`` (:func:`mgrs_crs`), else
+    the file's ``<geoReference>`` PROJ string. Broken references (a lanelet
     naming a way that is not in the file, a way with a missing node) are skipped with one warning
     that counts them; a file with no lanelet relation is refused.
     """
@@ -414,23 +455,21 @@ class Lanelet2Source:
         taxonomy: VectorTaxonomy | None = None,
         bbox_lonlat: tuple[float, float, float, float] | None = None,
         validate: bool = False,
+        mgrs: str | None = None,
     ) -> None:
         self.path = Path(path)
         check_map_file(self.path, "Lanelet2 map", "jsonl", MAX_MAP_BYTES)
         self.taxonomy = taxonomy or default_lanelet2_taxonomy()
-        georef = read_georeference(self.path) if origin is None and crs is None else None
-        self.origin = origin
-        if crs is not None:
-            self._crs = crs
-        elif origin is not None:
-            self._crs = utm_offset_crs(*origin)
-        elif georef is not None:
-            self._crs = _georef_crs(georef, self.path)
-        else:
+        georef = read_georeference(self.path) if origin is None and crs is None and mgrs is None else None
+        if crs is None and origin is None and mgrs is None and georef is None:
             raise UvilarError(
                 f"Lanelet2 map {short(self.path)} has no projector origin: pass --source-option origin=LAT,LON "
-                "(the lanelet2.io.Origin the map is used with) or --crs"
+                "(the lanelet2.io.Origin the map is used with), mgrs=GRID (Autoware) or --crs"
             )
+        if origin is not None and mgrs is not None:
+            raise UvilarError("--source-option origin and mgrs name two projectors; give one of them")
+        self.origin = origin
+        self.mgrs = mgrs
         self.map = Lanelet2Map.read(self.path)
         if not self.map.lanelets:
             raise UvilarError(
@@ -441,6 +480,16 @@ class Lanelet2Source:
             raise UvilarError(
                 f"Lanelet2 map {short(self.path)} has no nodes with coordinates; there is nothing to build"
             )
+        if crs is not None:
+            self._crs = crs
+        elif origin is not None:
+            self._crs = utm_offset_crs(*origin)
+        elif mgrs is not None:
+            w, s, e, n = self.map.lonlat_bounds()
+            self._crs = mgrs_crs(mgrs, (w + e) / 2, (s + n) / 2, self.path)
+        else:
+            assert georef is not None
+            self._crs = _georef_crs(georef, self.path)
         self._fwd = transformer("EPSG:4326", self._crs)
         self.clip = bbox_clip_box(self._crs, bbox_lonlat)
         self.bbox_lonlat = bbox_lonlat
@@ -480,7 +529,8 @@ class Lanelet2Source:
             "path": str(self.path.resolve()),
             "sha256": self._sha256,
             "origin_lat_lon_deg": list(self.origin) if self.origin else None,
-            "frame": "lanelet2 UtmProjector(origin)" if self.origin else "given CRS",
+            "mgrs_grid": self.mgrs,
+            "frame": "lanelet2 UtmProjector(origin)" if self.origin else "Autoware MGRS" if self.mgrs else "given CRS",
             "bbox_lonlat": list(self.bbox_lonlat) if self.bbox_lonlat else None,
             "reader": f"pyosmium {_version('osmium')}",
             "taxonomy": {"name": self.taxonomy.name, "version": self.taxonomy.version},
@@ -745,7 +795,13 @@ class Lanelet2Plugin:
         validate = _yes_no(opts["validate"], "validate") if "validate" in opts else False
         tax = VectorTaxonomy.from_file(taxonomy, EXTRACTORS) if taxonomy is not None else None
         return Lanelet2Source(
-            Path(path), origin=origin, crs=crs, taxonomy=tax, bbox_lonlat=bbox_lonlat, validate=validate
+            Path(path),
+            origin=origin,
+            crs=crs,
+            taxonomy=tax,
+            bbox_lonlat=bbox_lonlat,
+            validate=validate,
+            mgrs=opts.get("mgrs"),
         )
 
 
