@@ -201,3 +201,17 @@ def test_without_pyarrow_the_adapter_names_the_extra(monkeypatch: pytest.MonkeyP
             ADAPTER, tmp_path / "set", {"PIT": tmp_path / "none.zarr"}, {"dataroot": ROOT}, PrepareOptions(quiet=True)
         )
     assert not (tmp_path / "set").exists()
+
+
+@pytest.mark.slow
+def test_the_cli_prepares_an_av2_set(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    store = tmp_path / "pit.zarr"
+    assert main(["maps", "build", "--source", "av2", str(ROOT), "--out", str(store), "--quiet"]) == 0
+    sset = tmp_path / "set"
+    args = ["datasets", "prepare", "av2", "--dataroot", str(ROOT), "--cameras", "ring_front_center", "--step", "2"]
+    assert main([*args, "--store", f"PIT={store}", "--noise", "fine", "--out", str(sset), "--quiet"]) == 0
+    ss = read_sample_set(sset)
+    assert ss.splits == {"train": 3, "val": 3}
+    capsys.readouterr()
+    assert main(["datasets", "adapters"]) == 0
+    assert "av2" in capsys.readouterr().out

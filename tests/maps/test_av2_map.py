@@ -248,3 +248,20 @@ def test_a_store_in_another_crs_holds_the_same_map_moved_there(tmp_path: Path, c
         u, v = store.grid.world_to_pixel(x + e0, y + n0)
         cu, cv = city_store.grid.world_to_pixel(x, y)
         assert store.read(int(v), int(u), 1, 1)[da, 0, 0] == city_store.read(int(cv), int(cu), 1, 1)[da, 0, 0] == 255
+
+
+def test_the_cli_builds_a_city_store_and_lists_the_source(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from uvilar.cli.main import main
+
+    out = tmp_path / "cli.zarr"
+    assert (
+        main(
+            ["maps", "build", "--source", "av2", str(ROOT), "--source-option", "city=PIT", "--out", str(out), "--quiet"]
+        )
+        == 0
+    )
+    st = open_store(out)
+    assert st.metadata.source["kind"] == "av2" and st.crs == city_crs("PIT")
+    capsys.readouterr()
+    assert main(["maps", "sources"]) == 0
+    assert "av2" in capsys.readouterr().out

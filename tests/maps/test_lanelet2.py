@@ -336,3 +336,21 @@ def test_autoware_mgrs_frame_is_utm_modulo_100_km(tmp_path: Path) -> None:
         SOURCE.open(path, taxonomy=None, crs=None, bbox_lonlat=None, options={"mgrs": "SMB"})
     with pytest.raises(UvilarError, match="origin and mgrs name two projectors"):
         SOURCE.open(path, taxonomy=None, crs=None, bbox_lonlat=None, options={"mgrs": "38SMB", "origin": "33.3,44.4"})
+
+
+def test_the_cli_builds_a_lanelet2_store_and_lists_the_source(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from uvilar.cli.main import main
+
+    out = tmp_path / "cli.zarr"
+    args = ["maps", "build", "--source", "lanelet2", str(FIXTURE), "--source-option", "origin=49.0,8.4"]
+    assert main([*args, "--out", str(out), "--quiet"]) == 0
+    st = open_store(out)
+    assert st.metadata.source["kind"] == "lanelet2" and st.crs == utm_offset_crs(*ORIGIN)
+    assert st.class_names[0] == "drivable_area"
+    capsys.readouterr()
+    assert main(["maps", "sources"]) == 0
+    assert "lanelet2" in capsys.readouterr().out
+    assert main([*args[:-1], "orgin=49.0,8.4", "--out", str(tmp_path / "bad.zarr"), "--quiet"]) == 1
+    assert "unknown --source-option 'orgin' for lanelet2" in capsys.readouterr().err
