@@ -47,12 +47,14 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib.metadata import EntryPoint, distributions
 from pathlib import Path
-from typing import Any, Literal, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Literal, Protocol, runtime_checkable
 
-from uvilar.datasets.frames import AdapterFrames, Frame, Skipped
-from uvilar.datasets.prepare import FixedPriors, PrepareOptions, prepare_sample_set, shared_crs
 from uvilar.errors import UsageError, UvilarError
-from uvilar.maps.store import TileStore
+
+if TYPE_CHECKING:  # the CLI builds its parser from the registry: importing this module stays cheap
+    from uvilar.datasets.frames import AdapterFrames, Frame, Skipped
+    from uvilar.datasets.prepare import FixedPriors, PrepareOptions
+    from uvilar.maps.store import TileStore
 
 GROUP = "uvilar.dataset_adapters"
 log = logging.getLogger(__name__)
@@ -115,6 +117,8 @@ class AdapterRequest:
     def store_crs(self, what: str) -> str:
         """The one CRS of the stores (an adapter that reads world coordinates projects into it);
         stores in different CRSs are a UsageError. ``what`` names the dataset in it (``KITTI``)."""
+        from uvilar.datasets.prepare import shared_crs
+
         return shared_crs(self.stores, what)
 
 
@@ -281,6 +285,7 @@ def prepare_with(
     from dataclasses import replace
 
     from uvilar.datasets.output import check_set_output
+    from uvilar.datasets.prepare import PrepareOptions, prepare_sample_set
     from uvilar.maps.store import is_url
 
     ad = get(adapter) if isinstance(adapter, str) else adapter
