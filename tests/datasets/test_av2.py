@@ -17,8 +17,6 @@ from types import ModuleType
 from typing import Any
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.feather as feather
 import pytest
 import yaml
 from pyproj import Proj
@@ -38,11 +36,20 @@ TRAIN_LOG = "0a5e3f12-9b4c-3d8e-a1f2-5c6d7e8f9a01"
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
+try:
+    import pyarrow as pa
+    import pyarrow.feather as feather
+except ImportError:  # the av2 extra is not installed: only the test of its one-line error runs
+    pa = feather = None
+# the feather tables need pyarrow (pip install 'uvilar[av2]'; scripts/setup.sh --test installs it)
+needs_pyarrow = pytest.mark.skipif(pa is None, reason="pyarrow is not installed (pip install 'uvilar[av2]')")
+
 
 def _yaw(r: np.ndarray) -> float:
     return math.atan2(r[1, 0], r[0, 0])
 
 
+@needs_pyarrow
 def test_frames_are_the_pose_tables_rows_at_the_reference_images() -> None:
     read = av2_frames(ROOT)
     assert len(read.frames) == 12 and not read.skipped
@@ -59,6 +66,7 @@ def test_frames_are_the_pose_tables_rows_at_the_reference_images() -> None:
         assert f.timestamp_s == pytest.approx(t * 1e-9)
 
 
+@needs_pyarrow
 def test_ring_cameras_by_option_with_their_calibration() -> None:
     read = av2_frames(ROOT, cameras="ring", logs=[TRAIN_LOG])
     f = read.frames[0]
@@ -79,6 +87,7 @@ def test_ring_cameras_by_option_with_their_calibration() -> None:
         av2_frames(ROOT, logs=["nope"])
 
 
+@needs_pyarrow
 def test_a_reference_image_between_pose_rows_gets_an_interpolated_pose(tmp_path: Path) -> None:
     log = tmp_path / "av2" / "train" / TRAIN_LOG
     shutil.copytree(ROOT / "train" / TRAIN_LOG, log)
@@ -125,6 +134,7 @@ def _train_and_evaluate(tmp_path: Path, sset: Path, config: Path, train_split: s
     return dict(json.loads((pred / "evaluation.json").read_text())["summary"])
 
 
+@needs_pyarrow
 @pytest.mark.slow
 def test_av2_map_store_to_fine_set_train_and_evaluate(tmp_path: Path, tiny_config: Path) -> None:
     store = build_store(
@@ -149,6 +159,7 @@ def test_av2_map_store_to_fine_set_train_and_evaluate(tmp_path: Path, tiny_confi
     assert summary["num_frames"] == 6 and np.isfinite(summary["lateral_m_mae"])
 
 
+@needs_pyarrow
 @pytest.mark.slow
 def test_osm_store_through_the_city_origin_to_reloc_set(
     tmp_path: Path, tiny_config: Path, load_generator: Callable[[str], ModuleType]
@@ -203,6 +214,7 @@ def test_without_pyarrow_the_adapter_names_the_extra(monkeypatch: pytest.MonkeyP
     assert not (tmp_path / "set").exists()
 
 
+@needs_pyarrow
 @pytest.mark.slow
 def test_the_cli_prepares_an_av2_set(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     store = tmp_path / "pit.zarr"

@@ -221,7 +221,8 @@ def test_an_archive_whose_name_does_not_say_its_city_needs_the_option(tmp_path: 
 
 
 def test_the_committed_fixture_is_what_the_seeded_generator_writes(tmp_path: Path) -> None:
-    import pyarrow.feather as feather  # the av2 extra: the generator writes the logs' feather tables
+    # the generator writes the logs' feather tables: pyarrow (pip install 'uvilar[av2]')
+    feather = pytest.importorskip("pyarrow.feather")
 
     out = load_generator().generate(tmp_path / "av2")
     for ours in sorted(ROOT.rglob("*")):

@@ -12,6 +12,7 @@ warning that counts them, and the rest of the map is built.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import logging
 import os
@@ -229,6 +230,12 @@ def test_av2_malformed_elements_are_skipped_with_one_warning(tmp_path: Path, cap
 
 
 # --- Argoverse 2 logs ----------------------------------------------------------------------------
+# the logs' feather tables need pyarrow (pip install 'uvilar[av2]'; scripts/setup.sh --test installs it)
+needs_pyarrow = pytest.mark.skipif(
+    importlib.util.find_spec("pyarrow") is None, reason="pyarrow is not installed (pip install 'uvilar[av2]')"
+)
+
+
 @pytest.fixture(scope="module")
 def av2_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("av2store") / "pit.zarr"
@@ -302,6 +309,7 @@ def _prepare(root: Path, store: Path, out: Path, **values: object) -> object:
     return prepare_with(ADAPTER, out, {"PIT": store}, {"dataroot": root, **values}, PrepareOptions(quiet=True))
 
 
+@needs_pyarrow
 @pytest.mark.parametrize("case", sorted(AV2_LOG_CASES))
 def test_av2_bad_log(case: str, tmp_path: Path, av2_store: Path) -> None:
     damage, needles = AV2_LOG_CASES[case]
@@ -310,6 +318,7 @@ def test_av2_bad_log(case: str, tmp_path: Path, av2_store: Path) -> None:
     refused(lambda: _prepare(root, av2_store, tmp_path / "set"), root, tmp_path / "set", *needles)
 
 
+@needs_pyarrow
 def test_av2_bad_root_or_option(tmp_path: Path, av2_store: Path) -> None:
     root, _ = _log_copy(tmp_path)
     refused(lambda: _prepare(tmp_path / "nope", av2_store, tmp_path / "s"), root, tmp_path / "s", "is not a folder")
@@ -326,6 +335,7 @@ def test_av2_bad_root_or_option(tmp_path: Path, av2_store: Path) -> None:
     refused(lambda: _prepare(root, av2_store, root / "train"), root, tmp_path / "s", "--out")
 
 
+@needs_pyarrow
 def test_av2_set_images_stay_inside_the_data_root(tmp_path: Path, av2_store: Path) -> None:
     """The adapter lists images only under ``--dataroot`` (links included: the check is lexical, as for
     every dataset), the set records them relative to it, and a set edited to name an image outside
@@ -351,6 +361,7 @@ def test_av2_set_images_stay_inside_the_data_root(tmp_path: Path, av2_store: Pat
     assert_untouched(before, root)
 
 
+@needs_pyarrow
 def test_av2_unreadable_image_and_missing_pose_are_skipped_with_reasons(tmp_path: Path, av2_store: Path) -> None:
     import pyarrow as pa
     import pyarrow.feather as feather
