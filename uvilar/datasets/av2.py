@@ -336,7 +336,7 @@ class Av2Adapter:
     """Argoverse 2 sensor-dataset logs (entry point ``uvilar.dataset_adapters``: ``av2``)."""
 
     name = "av2"
-    summary = "Argoverse 2 sensor dataset logs (ring cameras, city-frame poses; needs pyarrow)"
+    summary = "Argoverse 2 sensor dataset logs (ring cameras, calibration, city-frame poses)"
     extra: str | None = "av2"
     options = (
         AdapterOption(

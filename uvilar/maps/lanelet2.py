@@ -777,7 +777,7 @@ class Lanelet2Plugin:
     """The ``lanelet2`` map source (entry point ``uvilar.map_sources``)."""
 
     name = "lanelet2"
-    summary = "Lanelet2 HD map (.osm with lanelet relations); --source-option origin=LAT,LON"
+    summary = "Lanelet2 HD map (.osm with lanelet relations); --source-option origin=LAT,LON or mgrs=GRID"
     suffixes: tuple[str, ...] = ()  # a .osm file is OpenStreetMap unless --source lanelet2 says otherwise
     extra: str | None = None
 
