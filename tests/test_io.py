@@ -146,3 +146,32 @@ def test_an_atomic_write_fsyncs_the_file_before_the_rename_and_the_folder_after(
     monkeypatch.setattr(uvilar.io.os, "replace", replace)
     uvilar.io.write_text_atomic(tmp_path / "a.json", "{}")
     assert events == [f"fsync {tmp_path / '.a.json.tmp'}", "replace a.json", f"fsync {tmp_path}"]
+
+
+def test_a_staged_folder_is_fsynced_before_it_takes_its_name_and_its_folder_after(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    events: list[str] = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd: int) -> None:
+        events.append("fsync " + os.readlink(f"/proc/self/fd/{fd}"))
+        real_fsync(fd)
+
+    def replace(a: str | Path, b: str | Path) -> None:
+        events.append(f"replace {Path(b).name}")
+        real_replace(a, b)
+
+    staged = tmp_path / ".out.tmp"
+    (staged / "sub").mkdir(parents=True)
+    (staged / "sub" / "x").write_text("1")
+    (staged / "y").write_text("2")
+    monkeypatch.setattr(io.os, "fsync", fsync)
+    monkeypatch.setattr(io.os, "replace", replace)
+    io.sync_tree(staged)
+    io.move_into_place(staged, tmp_path / "out")
+    synced = set(events[:-2])
+    assert synced == {f"fsync {p}" for p in (staged / "sub" / "x", staged / "sub", staged / "y", staged)}
+    assert events[-2:] == ["replace out", f"fsync {tmp_path}"]
+    io.write_json_atomic(tmp_path / "v.json", {"a": [1, 2]})
+    assert (tmp_path / "v.json").read_text() == '{\n "a": [\n  1,\n  2\n ]\n}\n'

@@ -1,12 +1,16 @@
 """File-system helpers every stage shares: atomic writes of files and folders, file digests.
 
-* :func:`atomic_file` / :func:`write_text_atomic` / :func:`write_bytes_atomic` — a file is
-  written under a temporary name beside it (``.NAME.tmp``, same folder, so same file system)
-  and renamed onto its name (:func:`os.replace`, atomic on POSIX) after its bytes are fsynced (and the
-  folder after the rename), so a power cut leaves the old file or the whole new one, never an empty one: a reader sees the old file
-  or the new one, never half of one, and an interrupted write leaves no temporary file behind.
+* :func:`atomic_file` / :func:`write_text_atomic` / :func:`write_bytes_atomic` /
+  :func:`write_json_atomic` — a file is written under a temporary name beside it (``.NAME.tmp``,
+  same folder, so same file system) and renamed onto its name (:func:`os.replace`, atomic on POSIX)
+  after its bytes are fsynced (and the folder after the rename), so a power cut leaves the old file
+  or the whole new one, never an empty one: a reader sees the old file or the new one, never half
+  of one, and an interrupted write leaves no temporary file behind. Every file uvilar writes outside
+  a staged folder goes through them (locks and output folders: :mod:`uvilar.outputs`).
 * :func:`move_into_place` — a finished folder takes the place of ``out``; an existing ``out``
-  is swapped out in one step (Linux ``renameat2``) or renamed away first, and deleted last.
+  is swapped out in one step (Linux ``renameat2``) or renamed away first, and deleted last; the
+  folder that holds them is fsynced after the rename. :func:`sync_tree` fsyncs a staged folder's
+  files and folders before it is moved in (:func:`uvilar.outputs.staged_dir` does both).
 * :func:`file_sha256` — the hex sha256 of a file's bytes, read in chunks.
 * :func:`open_input` / :func:`read_input_bytes` / :func:`read_input_text` — a file given to uvilar
   as an input (a set's image, table, manifest, a run file, a checkpoint) is opened only when it
@@ -92,6 +96,25 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> Path:
     return Path(path)
 
 
+def write_json_atomic(path: str | Path, value: Any, indent: int | None = 1, allow_nan: bool = True) -> Path:
+    """Write ``value`` as JSON (with ``indent``, a final newline) to ``path`` atomically; returns the path."""
+    import json
+
+    return write_text_atomic(path, json.dumps(value, indent=indent, allow_nan=allow_nan) + "\n")
+
+
+def sync_tree(path: str | Path) -> None:
+    """fsync every regular file and folder under ``path`` (and ``path``), deepest first, so that a
+    staged folder is on disk before it is renamed into place; symbolic links are not followed."""
+    root = Path(path)
+    for folder, _, files in os.walk(root, topdown=False):
+        for name in files:
+            p = Path(folder, name)
+            if p.is_file() and not p.is_symlink():
+                _fsync(p)
+        _fsync(Path(folder))
+
+
 def _exchange(a: Path, b: Path) -> bool:
     """Swap two paths atomically (Linux renameat2); False where the call is unavailable."""
     try:
@@ -116,12 +139,15 @@ def move_into_place(staged: str | Path, out: str | Path) -> None:
     staged, out = Path(staged), Path(out)
     if not os.path.lexists(out):
         os.replace(staged, out)
+        _fsync(out.parent)
         return
     if out.is_dir() and not out.is_symlink() and not any(out.iterdir()):
         out.rmdir()
         os.replace(staged, out)
+        _fsync(out.parent)
         return
     if _exchange(staged, out):
+        _fsync(out.parent)
         shutil.rmtree(staged, ignore_errors=True)  # now the old folder
         return
     old = out.parent / f".{out.name}.old-{os.getpid()}"
@@ -132,6 +158,7 @@ def move_into_place(staged: str | Path, out: str | Path) -> None:
     except BaseException:
         os.replace(old, out)
         raise
+    _fsync(out.parent)
     _remove(old, ignore_errors=True)
 
 

@@ -27,7 +27,7 @@ from uvilar.datasets.samples import SampleSet, poses_array, read_sample_set
 from uvilar.engine.infer import read_predictions
 from uvilar.errors import UvilarError
 from uvilar.figures import new_figure, save_figure
-from uvilar.io import read_image
+from uvilar.io import read_image, read_input_bytes, write_bytes_atomic, write_text_atomic
 from uvilar.maps.colours import blend_classes, class_colours
 from uvilar.maps.store import TileStore, open_store
 from uvilar.metrics import THRESHOLDS, pose_errors, summarize, uncertainty_correlation
@@ -336,7 +336,6 @@ def drive_figure(preds: Mapping[str, Sequence[Mapping[str, Any]]], path: Path) -
 def tracking_section(tracks: Mapping[str, str | Path], out: Path) -> list[str]:
     """Report lines for tracking runs (``uvilar track`` directories): one table row each and the first
     drive's figure of each, copied next to the report."""
-    import shutil
 
     from uvilar.tracking.metrics import tracking_summary
 
@@ -366,7 +365,7 @@ def tracking_section(tracks: Mapping[str, str | Path], out: Path) -> list[str]:
         first = sorted((Path(track) / "figures").glob("drive_*.png"))
         if first:
             dest = out / f"track-{''.join(ch if ch.isalnum() else '_' for ch in name)}.png"
-            shutil.copyfile(first[0], dest)
+            write_bytes_atomic(dest, read_input_bytes(first[0], "image", "tracking figure"))
             figures.append((name, dest.name))
     lines.append("")
     for name, fig in figures:
@@ -461,6 +460,7 @@ def write_report(
     if tracks:
         lines += tracking_section(tracks, out)
     path = out / "report.md"
-    path.write_text("\n".join(lines))
-    (out / "summary.json").write_text(json.dumps({"metrics": summaries, "uncertainty_correlation": corr}, indent=1))
+    write_text_atomic(path, "\n".join(lines))
+    summary = {"metrics": summaries, "uncertainty_correlation": corr}
+    write_text_atomic(out / "summary.json", json.dumps(summary, indent=1))
     return path

@@ -44,7 +44,6 @@ from __future__ import annotations
 import io
 import json
 import os
-import shutil
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -65,7 +64,8 @@ from uvilar.datasets.output import (
     output_lock,
 )
 from uvilar.errors import UvilarError
-from uvilar.io import move_into_place, open_input, parse_json, read_input_text, short
+from uvilar.io import open_input, parse_json, read_input_text, short
+from uvilar.outputs import staged_dir
 
 FORMAT_VERSION = 3  # written only where needed: see write_sample_set
 READABLE_VERSIONS = (1, 2, 3)
@@ -422,11 +422,8 @@ def _write_locked(
         "skipped": skipped_summary(skipped),
         "odometry": None if odometry is None else dict(odometry),
     }
-    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
-    try:
+    # staged beside the set under a hidden name, fsynced and swapped in whole (uvilar.outputs.staged_dir)
+    with staged_dir(out, staging=out.parent / f".{out.name}.tmp-{os.getpid()}") as tmp:
         with open(tmp / SAMPLES, "w") as f:
             for s in samples:
                 rec = replace(s, frame=_with_relative_images(s.frame, root))
@@ -436,10 +433,6 @@ def _write_locked(
                 f.write(json.dumps(k.to_dict()) + "\n")
         # the manifest last: a folder without one is never taken for a set
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1, allow_nan=False) + "\n")
-        move_into_place(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out
 
 

@@ -9,22 +9,22 @@
   the old one renamed aside, the new one renamed in, and only then the old one deleted;
 * :func:`check_run_dir` — ``uvilar train --out`` writes into a new or empty folder or a run it wrote;
 * :class:`OutputLock` — one writer per output folder: a second ``uvilar train`` into the same RUN
-  fails at once (an advisory ``flock`` that the OS releases when its process dies: no stale lock).
+  fails at once (:class:`uvilar.outputs.OutputLock`: an owner record and its ``flock``, which the OS
+  releases when its process dies; the one staleness rule where the flock cannot be trusted).
+
+This module is the compatibility surface of :mod:`uvilar.outputs` for the engine: its names and
+signatures stay for their callers; the lock, the staleness rule and the staged replacement live there.
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import shutil
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
-from types import TracebackType
 
+from uvilar import outputs
 from uvilar.errors import UvilarError
-from uvilar.io import move_into_place, read_input_text
+from uvilar.io import read_input_text
 
 PREDICTIONS_FORMAT = "uvilar-predictions/1"
 # what uvilar writes into a prediction folder (infer, evaluate, track)
@@ -49,15 +49,12 @@ _ARTEFACT_MARKERS = {"manifest.json": "a sample set", "zarr.json": "a tile store
 
 def check_out_location(path: str | Path, flag: str = "--out") -> None:
     """Refuse a ``path`` below a regular file (``file.txt/pred``): nothing could be written there."""
-    p = Path(path)
-    for parent in [p, *p.parents]:
-        if parent.exists() or parent.is_symlink():
-            if parent != p and not parent.is_dir():
-                raise UvilarError(
-                    f"{flag} {path} is under {parent}, which is a file, not a folder; "
-                    f"choose a {flag} whose parent folders are folders"
-                )
-            return
+    parent = outputs.file_above(path)
+    if parent is not None:
+        raise UvilarError(
+            f"{flag} {path} is under {parent}, which is a file, not a folder; "
+            f"choose a {flag} whose parent folders are folders"
+        )
 
 
 def _describe(path: Path) -> str | None:
@@ -118,21 +115,11 @@ def check_replaceable_predictions(out: str | Path, force: bool) -> None:
 
 
 def replace_dir(out: str | Path, fill: Callable[[Path], None], force: bool = False) -> Path:
-    """Write a folder at ``out`` atomically: ``fill(tmp)`` writes it beside ``out``, which then takes
-    its name (an existing prediction folder is swapped out and deleted only after the swap;
-    see :func:`check_replaceable_predictions`). An error or Ctrl-C while filling leaves ``out``
-    as it was and no temporary folder behind."""
-    dest = Path(out)
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".partial", dir=dest.parent))
-    try:
-        fill(tmp)
-        check_replaceable_predictions(dest, force)  # again: something may have appeared meanwhile
-        move_into_place(tmp, dest)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return dest
+    """Write a folder at ``out`` atomically (:func:`uvilar.outputs.replace_dir`): ``fill(tmp)`` writes it
+    beside ``out``, which then takes its name (an existing prediction folder is swapped out and deleted
+    only after the swap; see :func:`check_replaceable_predictions`). An error or Ctrl-C while filling
+    leaves ``out`` as it was and no temporary folder behind."""
+    return outputs.replace_dir(out, fill, check=lambda dest: check_replaceable_predictions(dest, force))
 
 
 def check_run_dir(out: str | Path) -> None:
@@ -167,10 +154,10 @@ def check_run_dir(out: str | Path) -> None:
     )
 
 
-class OutputLock:
-    """An exclusive, non-blocking lock on ``folder/.lock`` (POSIX ``flock``; released by the OS when
-    the process ends, so a killed run leaves no stale lock). Where ``fcntl`` does not exist
-    (Windows) it does nothing."""
+class OutputLock(outputs.OutputLock):
+    """An exclusive, non-blocking lock of an output folder: :class:`uvilar.outputs.OutputLock` on
+    ``folder/.lock`` (or ``lock_file``), with the engine's messages (``FOLDER is in use by another WHAT
+    (HOLDER); FIX``). The lock file is removed on release (``remove`` is kept for its callers)."""
 
     def __init__(
         self,
@@ -180,49 +167,15 @@ class OutputLock:
         lock_file: str | Path | None = None,
         remove: bool = False,
     ) -> None:
-        self.folder, self.what, self.fix = Path(folder), what, fix
-        # a folder that is swapped whole (a prediction folder) is locked from beside it, and that
-        # lock file is removed again on release (``remove``), so nothing is left next to the output
-        self.lock_file = Path(lock_file) if lock_file is not None else self.folder / ".lock"
-        self.remove = remove
-        self._fd: int | None = None
-
-    def __enter__(self) -> OutputLock:
-        try:
-            import fcntl
-        except ImportError:  # pragma: no cover - not POSIX
-            return self
-        self.lock_file.parent.mkdir(parents=True, exist_ok=True)
-        path = self.lock_file
-        while True:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                owner = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
-                os.close(fd)
-                raise UvilarError(f"{self.folder} is in use by another {self.what} ({owner}); {self.fix}") from None
-            try:  # a holder that removes its lock file may have done so between our open and flock
-                same = os.stat(path).st_ino == os.fstat(fd).st_ino
-            except FileNotFoundError:
-                same = False
-            if same:
-                break
-            os.close(fd)
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"uvilar pid {os.getpid()} on {os.uname().nodename}\n".encode(), 0)
-        self._fd = fd
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        if self._fd is not None:
-            if self.remove:
-                with contextlib.suppress(FileNotFoundError):
-                    os.unlink(self.lock_file)  # while still held: a waiter re-checks the inode
-            os.close(self._fd)  # closing releases the flock
-            self._fd = None
+        self.folder, self.what, self.remove = Path(folder), what, remove
+        super().__init__(
+            Path(lock_file) if lock_file is not None else self.folder / ".lock",
+            subject=str(self.folder),
+            busy=f"{self.folder} is in use by another {what}",
+            fix=fix,
+            by=what,
+        )
+        self.lock_file = self.path
 
 
 def prediction_lock(out: str | Path) -> OutputLock:

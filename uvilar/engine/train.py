@@ -92,6 +92,7 @@ from uvilar.engine.infer import predict_dataset
 from uvilar.engine.outputs import OutputLock, check_run_dir
 from uvilar.engine.runlog import RunLog, check_logger
 from uvilar.errors import UvilarError
+from uvilar.io import write_text_atomic
 from uvilar.metrics import pose_errors, summarize
 from uvilar.model.contract import LocalizationModel
 from uvilar.model.registry import build_model, get_model_class
@@ -619,7 +620,7 @@ class _Trainer:
         resolved = RunConfig(run.model_name, model.config.to_dict(), self.cfg, run.data)
         if info.main:
             self.out.mkdir(parents=True, exist_ok=True)
-            (self.out / "config.yaml").write_text(yaml.safe_dump(resolved.to_dict(), sort_keys=False))
+            write_text_atomic(self.out / "config.yaml", yaml.safe_dump(resolved.to_dict(), sort_keys=False))
         return model
 
     def _resume(self, state: dict[str, Any]) -> None:

@@ -5,6 +5,10 @@ uvilar's metadata and which holds nothing but a store's entries — and never an
 the build, a file, or a folder with anything else in it. Replacement is atomic: the new
 store is built beside the old one and swapped in with one ``renameat2(RENAME_EXCHANGE)``
 (Linux; two renames elsewhere), then the old one is deleted.
+
+This module is the compatibility surface of :mod:`uvilar.outputs` for tile stores: it says what a
+store of ours is (what ``--force`` may replace); the lock (:mod:`uvilar.maps.lock`), the path checks
+and the swap come from :mod:`uvilar.outputs` and :mod:`uvilar.io`.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from pathlib import Path
 from uvilar.errors import UvilarError
 from uvilar.maps.lock import LOCK_NAME
 from uvilar.maps.metadata import StoreMetadata, read_metadata
+from uvilar.outputs import file_above, is_within
 
 # what a store folder holds: group metadata and the arrays of format 1 and 2
 STORE_ENTRIES = frozenset({"zarr.json", "coverage", "coverage_2x", "coverage_4x", "overview"})
@@ -27,11 +32,9 @@ def check_out_parent(out: Path, flag: str = "--out") -> None:
     """Create the folder ``out`` goes in, or raise a one-line error naming the fix: a parent
     that is a regular file, cannot be created, or is not writable."""
     parent = out.parent
-    for p in (parent, *parent.parents):
-        if p.exists() and not p.is_dir():
-            raise UvilarError(f"{flag} {out} lies under {p}, which is a file, not a folder; choose another {flag}")
-        if p.exists():
-            break
+    blocker = file_above(out)
+    if blocker is not None:
+        raise UvilarError(f"{flag} {out} lies under {blocker}, which is a file, not a folder; choose another {flag}")
     try:
         parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
@@ -56,16 +59,12 @@ def foreign_entries(path: Path) -> list[str]:
     return sorted(p.name for p in path.iterdir() if p.name not in STORE_ENTRIES)
 
 
-def _inside(child: Path, parent: Path) -> bool:
-    return child == parent or parent in child.parents
-
-
 def check_not_input(out: Path, inputs: Iterable[Path], flag: str = "--out") -> None:
     """Raise if ``out`` is an input of the build or a folder holding one."""
     real_out = out.resolve()
     for src in inputs:
         real_src = Path(src).resolve()
-        if _inside(real_src, real_out):
+        if is_within(real_src, real_out):
             what = "is" if real_src == real_out else f"holds {real_src.name}, which is"
             raise UvilarError(
                 f"{flag} {out} {what} an input of this build; choose another {flag} (a build never replaces its input)"
@@ -79,7 +78,7 @@ def check_outside_inputs(out: Path, inputs: Iterable[Path], flag: str = "--out")
     real_out = out.resolve()
     for src in inputs:
         real_src = Path(src).resolve()
-        if _inside(real_out, real_src):
+        if is_within(real_out, real_src):
             where = "is" if real_out == real_src else "is inside"
             raise UvilarError(f"{flag} {out} {where} the input {src}; write it outside the store and the inputs")
 

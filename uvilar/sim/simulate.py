@@ -34,7 +34,7 @@ from uvilar.datasets.output import check_set_output, output_lock
 from uvilar.datasets.samples import Sample, write_sample_set
 from uvilar.errors import UvilarError
 from uvilar.geometry import pose_to_se3
-from uvilar.io import move_into_place, write_image
+from uvilar.io import move_into_place, sync_tree, write_image
 from uvilar.maps.grid import Grid
 from uvilar.maps.store import TileStore, is_url, open_store
 from uvilar.sim.camera import Box, Photometric, render
@@ -468,6 +468,7 @@ def simulate(
                 odometry=odometry_record(odo_noise, cfg.seed, odo_sources),
             )
             (staging / "images").rename(tmp_set / "images")
+            sync_tree(tmp_set)  # the moved images' folder entries too, before the set takes its name
             move_into_place(tmp_set, out)
         finally:
             bar.close()
