@@ -354,3 +354,24 @@ def test_the_cli_builds_a_lanelet2_store_and_lists_the_source(
     assert "lanelet2" in capsys.readouterr().out
     assert main([*args[:-1], "orgin=49.0,8.4", "--out", str(tmp_path / "bad.zarr"), "--quiet"]) == 1
     assert "unknown --source-option 'orgin' for lanelet2" in capsys.readouterr().err
+
+
+def test_a_bbox_cuts_the_map_to_it(tmp_path: Path, source: Lanelet2Source) -> None:
+    """--bbox (west, south, east, north): the store stops at the box; inside it, the map is the whole map's."""
+    lon, lat = source.map.node_lonlat.mean(axis=0)
+    box = (lon - 0.0004, lat - 0.0003, lon + 0.0004, lat + 0.0003)  # about 60 m × 65 m
+    cut = SOURCE.open(FIXTURE, taxonomy=None, crs=None, bbox_lonlat=box, options={"origin": "49.0,8.4"})
+    x0, y0, x1, y1 = cut.clip_box_m()
+    assert 50 < x1 - x0 < 70 and 55 < y1 - y0 < 75
+    store = open_store(build_store(cut, tmp_path / "cut.zarr", quiet=True).path)
+    full = open_store(build_store(source, tmp_path / "full.zarr", quiet=True).path)
+    g = store.grid
+    ours = store.read(0, 0, g.height_px, g.width_px)
+    cols, rows = np.nonzero(ours.max(axis=0).T)
+    xs, ys = g.pixel_to_world(cols + 0.5, rows + 0.5)
+    assert xs.min() >= x0 - 1 and xs.max() <= x1 + 1 and ys.min() >= y0 - 1 and ys.max() <= y1 + 1
+    u, v = full.grid.world_to_pixel((x0 + x1) / 2, (y0 + y1) / 2)
+    cu, cv = g.world_to_pixel((x0 + x1) / 2, (y0 + y1) / 2)
+    a = full.read(int(v) - 20, int(u) - 20, 40, 40)
+    b = store.read(int(cv) - 20, int(cu) - 20, 40, 40)
+    assert np.array_equal(a, b) and a.max() == 255
