@@ -69,6 +69,7 @@ nav:
   - Guide:
       - Conventions: guide/conventions.md
       - Maps: guide/maps.md
+      - "HD maps: Lanelet2, Argoverse 2": hd-maps.md
       - Datasets: guide/datasets.md
       - Simulated drives: guide/simulate.md
       - Train, infer, evaluate: guide/training.md
