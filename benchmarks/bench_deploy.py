@@ -4,7 +4,8 @@
         [--calibration SET] [--threads 2] [--repeat 15] [--cams 1,6] [--out benchmarks/results/deploy]
 
 For each model (the demo-sized checkpoints, ``configs/demo/*.yaml``; by default those the accuracy
-benchmark trained, ``out/bench_s100/runs/{uvilar,baseline}-fine``) and each camera count:
+benchmark trained, ``out/bench_s100/runs/{uvilar,baseline}-fine``; ``release:NAME`` for released
+weights) and each camera count:
 
 1. export fp32 (``uvilar.deploy.export``; the crop of the test set, the checkpoint's image size;
    1 camera: traced on two test frames, 6 cameras: on synthetic frames — the demo checkpoints are
@@ -12,9 +13,10 @@ benchmark trained, ``out/bench_s100/runs/{uvilar,baseline}-fine``) and each came
    BEV, not a 6-camera accuracy) and INT8 (``uvilar.deploy.quantize``: static, QDQ, the image
    encoder, view transform and map encoder; 1 camera calibrated on ``--calibration-frames`` frames
    of the calibration set, 6 cameras on synthetic frames);
-2. latency at batch 1 in ONE process, the three runtimes interleaved round by round on the same
+2. latency at batch 1 in ONE process, the runtimes interleaved round by round on the same
    frame (the CPU is shared: only the ratios of the same run compare): median and minimum
-   ms/frame, FPS, the ratio to eager;
+   ms/frame, FPS, the ratio to eager; onnxruntime with its default session (intra-op threads
+   busy-wait between kernels) and with ``session.intra_op.allow_spinning`` off (``-nospin``);
 3. peak memory: each runtime alone in a fresh process (ru_maxrss after loading and 3 frames; the
    onnxruntime child does not import torch, as a deployed runtime would not);
 4. the model file size (eager: the weights' bytes; onnx: the file);
@@ -58,8 +60,9 @@ CHILD_ORT = r"""
 import sys
 import numpy as np
 import onnxruntime as ort
-path, inputs, threads = sys.argv[1], sys.argv[2], int(sys.argv[3])
+path, inputs, threads, spin = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
 o = ort.SessionOptions(); o.intra_op_num_threads = threads
+o.add_session_config_entry("session.intra_op.allow_spinning", spin)
 s = ort.InferenceSession(path, sess_options=o, providers=["CPUExecutionProvider"])
 feed = dict(np.load(inputs))
 feed = {i.name: feed[i.name] for i in s.get_inputs()}
@@ -134,18 +137,23 @@ def ort_profile(
     events = json.loads(trace.read_text())
     by_op: dict[str, float] = defaultdict(float)
     by_part: dict[str, float] = defaultdict(float)
+    by_node: dict[str, float] = defaultdict(float)
     for e in events:
         if e.get("cat") == "Node" and e.get("name", "").endswith("_kernel_time"):
             by_op[e.get("args", {}).get("op_name", "?")] += float(e.get("dur", 0))
             node = e["name"][: -len("_kernel_time")]
             by_part[node.split("/")[1] if node.startswith("/") else "(top level)"] += float(e.get("dur", 0))
+            by_node[f"{node.split('/')[-1]} ({node.split('/')[1] if node.startswith('/') else '-'})"] += float(
+                e.get("dur", 0)
+            )
     trace.unlink(missing_ok=True)
 
     def shares(d: dict[str, float]) -> list[tuple[str, float]]:
         total = sum(d.values()) or 1.0
         return sorted(((k, v / total) for k, v in d.items()), key=lambda kv: -kv[1])
 
-    return {"ops": shares(by_op), "parts": shares(by_part)}
+    per_run_ms = sum(by_op.values()) / 1000 / runs
+    return {"ops": shares(by_op), "parts": shares(by_part), "nodes": shares(by_node), "ms": [("kernel", per_run_ms)]}
 
 
 def accuracy(model: Any, dataset: Any, collate: Any) -> tuple[dict[str, float], list[dict[str, Any]]]:
@@ -177,6 +185,12 @@ def main() -> int:
         help="where the calibration set's images are (the merged set's sources)",
     )
     ap.add_argument("--calibration-frames", type=int, default=32)
+    ap.add_argument("--calibration-method", default="minmax", help="minmax, percentile or entropy")
+    ap.add_argument(
+        "--int8-scope",
+        default="uvilar=backbone,view,map_encoder;baseline=backbone,view,map_encoder",
+        help="per model, the parts quantized to INT8 (MODEL=PART,PART;…)",
+    )
     ap.add_argument("--threads", type=int, default=2, help="torch and onnxruntime intra-op threads")
     ap.add_argument("--repeat", type=int, default=15, help="interleaved timing rounds")
     ap.add_argument("--cams", default="1,6")
@@ -184,6 +198,11 @@ def main() -> int:
     ap.add_argument("--work", default="out/deploy", help="where the exports go")
     ap.add_argument("--out", default="benchmarks/results/deploy")
     ap.add_argument("--no-accuracy", action="store_true")
+    ap.add_argument(
+        "--profile-before",
+        metavar="MODEL.onnx",
+        help="also profile this U-ViLAR export (e.g. one made before a change) on the same frame",
+    )
     ap.add_argument(
         "--gpu", metavar="OUT.json", help="the execution-provider rows (scripts/gpu-check.sh) into OUT.json"
     )
@@ -208,6 +227,7 @@ def main() -> int:
     from uvilar.engine.data import open_dataset
 
     torch.set_num_threads(args.threads)
+    scopes = dict(item.split("=", 1) for item in args.int8_scope.split(";"))
     work, out = REPO / args.work, REPO / args.out
     work.mkdir(parents=True, exist_ok=True)
     out.mkdir(parents=True, exist_ok=True)
@@ -220,6 +240,7 @@ def main() -> int:
             "threads": args.threads,
             "torch": torch.__version__,
             "onnxruntime": __import__("onnxruntime").__version__,
+            "load_start": os.getloadavg(),
         },
         "test": args.test,
         "calibration": args.calibration,
@@ -227,9 +248,11 @@ def main() -> int:
         "accuracy": {},
         "parity": {},
         "profile": {},
+        "bev_cells": {},
+        "int8": {},
     }
     for name in args.models.split(","):
-        ckpt = str(REPO / ckpts[name])
+        ckpt = ckpts[name] if ckpts[name].startswith("release:") else str(REPO / ckpts[name])
         model, ck = model_from_checkpoint(ckpt)
         test_root = str(REPO / args.test_data_root) if args.test_data_root else None
         dataset, collate = open_dataset(
@@ -245,6 +268,7 @@ def main() -> int:
             else:
                 _, rep = export_checkpoint(ckpt, fp32, num_cameras=cams, crop_m=crop_m)
             t_export = time.perf_counter() - t0
+            results["bev_cells"][f"{name}-{cams}"] = rep["metadata"]["bev_cells"]
             meta = rep["metadata"] | {
                 "num_cameras": cams,
                 "crop_px": int(rep["metadata"]["crop_px"]),
@@ -259,7 +283,10 @@ def main() -> int:
                     split=args.calibration_split,
                     frames=args.calibration_frames,
                     data_root=calib_root,
+                    scope=scopes[name],
+                    method=args.calibration_method,
                 )
+                results["int8"][name] = {"scope": scopes[name], "method": args.calibration_method}
                 batch = collate([dataset[0]])
             else:
                 calib = synthetic_batches(meta, int(model.config.in_channels or 0), args.calibration_frames, seed=100)
@@ -267,7 +294,9 @@ def main() -> int:
                     fp32,
                     int8_path(fp32),
                     FrameReader(iter(calib), OnnxModel(fp32).input_names),
+                    scopes[name].split(","),
                     extra_metadata={"quantization": "int8 static, synthetic calibration"},
+                    method=args.calibration_method,
                 )
                 batch = synthetic_batches(meta, int(model.config.in_channels or 0), 1)[0]
             t_quant = time.perf_counter() - t0
@@ -276,6 +305,8 @@ def main() -> int:
                 "eager": None,
                 "ort-fp32": OnnxModel(fp32, threads=args.threads),
                 "ort-int8": OnnxModel(int8, threads=args.threads),
+                "ort-fp32-nospin": OnnxModel(fp32, threads=args.threads, spinning=False),
+                "ort-int8-nospin": OnnxModel(int8, threads=args.threads, spinning=False),
             }
             args_t = graph_inputs(model, batch)
 
@@ -294,7 +325,7 @@ def main() -> int:
             times: dict[str, list[float]] = {k: [] for k in runtimes}
             order = list(runtimes)
             for r in range(args.repeat):
-                for kind in order[r % 3 :] + order[: r % 3]:  # rotate who goes first
+                for kind in order[r % len(order) :] + order[: r % len(order)]:  # rotate who goes first
                     t0 = time.perf_counter()
                     call(kind)
                     times[kind].append(1000 * (time.perf_counter() - t0))
@@ -307,8 +338,9 @@ def main() -> int:
                     mem = peak_mb(CHILD_TORCH, ckpt, str(inputs_npz), str(args.threads))
                     size = weights_mb(model)
                 else:
-                    path = fp32 if kind == "ort-fp32" else int8
-                    mem = peak_mb(CHILD_ORT, str(path), str(inputs_npz), str(args.threads))
+                    path = fp32 if kind.startswith("ort-fp32") else int8
+                    spin = "0" if kind.endswith("-nospin") else "1"
+                    mem = peak_mb(CHILD_ORT, str(path), str(inputs_npz), str(args.threads), spin)
                     size = path.stat().st_size / 2**20
                 row = {
                     "model": name,
@@ -326,8 +358,8 @@ def main() -> int:
             if cams == 1 and not args.no_accuracy:
                 acc, per = {}, {}
                 acc["eager"], per["eager"] = accuracy(model, dataset, collate)
-                acc["ort-fp32"], per["ort-fp32"] = accuracy(runtimes["ort-fp32"], dataset, collate)  # type: ignore[arg-type]
-                acc["ort-int8"], per["ort-int8"] = accuracy(runtimes["ort-int8"], dataset, collate)  # type: ignore[arg-type]
+                acc["ort-fp32"], per["ort-fp32"] = accuracy(runtimes["ort-fp32"], dataset, collate)
+                acc["ort-int8"], per["ort-int8"] = accuracy(runtimes["ort-int8"], dataset, collate)
                 results["accuracy"][name] = acc
                 a, b = per["ort-fp32"], per["eager"]
                 dxy = max(
@@ -349,9 +381,13 @@ def main() -> int:
                 }
                 print(name, acc, results["parity"][name], flush=True)
                 if name == "uvilar":
-                    for kind, path in (("ort-fp32", fp32), ("ort-int8", int8)):
+                    profiled = [("ort-fp32", fp32), ("ort-int8", int8)]
+                    if args.profile_before:
+                        profiled.insert(0, (f"before: {args.profile_before}", Path(args.profile_before)))
+                    for kind, path in profiled:
                         prof = ort_profile(path, batch, args.threads, 5, work / f"profile-{kind}")
                         results["profile"][kind] = {k: v[:10] for k, v in prof.items()}
+    results["machine"]["load_end"] = os.getloadavg()
     (out / "results.json").write_text(json.dumps(results, indent=1))
     (out / "results.md").write_text(markdown(results, args))
     print(f"written: {out / 'results.md'}")
@@ -476,6 +512,10 @@ def provider_rows(args: argparse.Namespace) -> int:
     return 0
 
 
+def fmt_load(load: Any) -> str:
+    return " / ".join(f"{x:.1f}" for x in load) if load else "?"
+
+
 def markdown(res: dict[str, Any], args: argparse.Namespace) -> str:
     m = res["machine"]
     lines = [
@@ -483,7 +523,10 @@ def markdown(res: dict[str, Any], args: argparse.Namespace) -> str:
         "",
         f"CPU: {m['cpu']}, {m['cores']} cores (shared with other work), {m['threads']} intra-op threads for torch "
         f"and onnxruntime; torch {m['torch']}, onnxruntime {m['onnxruntime']}. Batch 1; the three runtimes timed "
-        f"interleaved in one process ({args.repeat} rounds): compare the ratios, not the absolute times.",
+        f"interleaved in one process ({args.repeat} rounds): compare the ratios, not the absolute times. "
+        f"Load average (1, 5, 15 min) {fmt_load(m.get('load_start'))} at the start, {fmt_load(m.get('load_end'))} "
+        "at the end. `-nospin`: onnxruntime's intra-op threads do not busy-wait between kernels "
+        "(`session.intra_op.allow_spinning = 0`).",
         "",
         "| model | cameras | runtime | median ms/frame | min ms | FPS | × eager FPS | peak RSS MB | model MB |",
         "|---|---|---|---|---|---|---|---|---|",
@@ -499,6 +542,15 @@ def markdown(res: dict[str, Any], args: argparse.Namespace) -> str:
         "Model MB: eager = the weights, onnx = the file.",
         "",
     ]
+    for key, cells in res.get("bev_cells", {}).items():
+        if cells.get("mode") == "cameras":
+            lines.append(
+                f"- {key} cam(s): the graph matches {cells['kept']} of {cells['of']} BEV cells (seen by the cameras of "
+                f"{cells['frames']} frame(s), +{cells['margin_cells']} cell margin)"
+            )
+    for name, q in res.get("int8", {}).items():
+        lines.append(f"- {name} INT8: {q['scope']} quantized, {q['method']} calibration")
+    lines.append("")
     if res["accuracy"]:
         lines += [
             f"## Accuracy on the held-out frames ({res['test']}, 1 camera)",
@@ -528,8 +580,12 @@ def markdown(res: dict[str, Any], args: argparse.Namespace) -> str:
     if res["profile"]:
         lines += ["", "## Where onnxruntime spends the time (U-ViLAR, 1 camera; share of kernel time)", ""]
         for kind, prof in res["profile"].items():
-            lines.append(f"- {kind}, by operator: " + ", ".join(f"{op} {100 * s:.0f} %" for op, s in prof["ops"][:8]))
-            lines.append(f"- {kind}, by model part: " + ", ".join(f"{p} {100 * s:.0f} %" for p, s in prof["parts"][:8]))
+            ms = dict(prof.get("ms", [])).get("kernel")
+            lines.append(f"- **{kind}**" + (f" ({ms:.0f} ms of kernel time per run)" if ms else ""))
+            lines.append("  - by operator: " + ", ".join(f"{op} {100 * s:.0f} %" for op, s in prof["ops"][:8]))
+            lines.append("  - by model part: " + ", ".join(f"{p} {100 * s:.0f} %" for p, s in prof["parts"][:6]))
+            if "nodes" in prof:
+                lines.append("  - top nodes: " + ", ".join(f"{n} {100 * s:.0f} %" for n, s in prof["nodes"][:6]))
     return "\n".join(lines) + "\n"
 
 

@@ -38,12 +38,19 @@ def cmd_export(args: argparse.Namespace) -> int:
         crop_m=args.crop_m,
         stores=stores,
         data_root=args.data_root,
+        bev_cells=args.bev_cells,
     )
     meta = report["metadata"]
     print(
         f"exported: {path} ({meta['model_name']}, {meta['num_cameras']} camera(s), images "
         f"{meta['image_size'][0]}×{meta['image_size'][1]}, crop {meta['crop_px']} px at {meta['map_resolution_m']} m)"
     )
+    cells = meta["bev_cells"]
+    if cells["mode"] == "cameras":
+        print(
+            f"matching: the {cells['kept']} of {cells['of']} BEV cells the cameras of {cells['frames']} frame(s) see "
+            f"(+{cells['margin_cells']} cell margin); frames whose cameras see others are refused"
+        )
     diffs = ", ".join(f"{k} {v:.2e}" for k, v in report["parity"].items())
     print(f"onnxruntime vs PyTorch on the example frames, max |Δ|: {diffs}")
     if args.quantize == "int8":
@@ -57,6 +64,7 @@ def cmd_export(args: argparse.Namespace) -> int:
             stores=stores,
             data_root=args.data_root,
             scope=args.quantize_scope,
+            method=args.calibration_method,
         )
         print(
             f"quantized: {qpath} (INT8 {', '.join(qreport['scope'])}; {qreport['quantized_nodes']} nodes, "
@@ -88,6 +96,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="without --data: the number of cameras (default the data config's max_cameras, else 1)",
     )
     ex.add_argument("--crop-m", type=_positive, help="without --data: the map crop side in metres (default 64)")
+    ex.add_argument(
+        "--bev-cells",
+        choices=("cameras", "all"),
+        default="cameras",
+        help="BEV cells the graph matches: those the cameras of --data's frames (else of the example) see "
+        "(default; faster, and a frame whose cameras see others is refused) or all (rigs that change per frame)",
+    )
     ex.add_argument("--quantize", choices=("int8",), help="also write a statically quantized INT8 model")
     ex.add_argument("--calibration", metavar="SET", help="sample set whose frames calibrate --quantize int8")
     ex.add_argument("--calibration-split", default="train", help="split of --calibration (default train)")
@@ -96,6 +111,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         type=whole_number(1),
         default=32,
         help="frames of --calibration to calibrate on (default 32)",
+    )
+    ex.add_argument(
+        "--calibration-method",
+        choices=("minmax", "percentile", "entropy"),
+        default="minmax",
+        help="how activation ranges are read from the calibration frames: their min/max (default), the "
+        "99.999th percentile, or the range of least KL divergence (entropy)",
     )
     ex.add_argument(
         "--quantize-scope",

@@ -65,7 +65,8 @@ def test_the_graph_takes_the_batch_tensors_and_records_the_model(
         dims = i.type.tensor_type.shape.dim
         assert dims[0].dim_param == "batch" and all(d.dim_value > 0 for d in dims[1:])
     assert all(o.type.tensor_type.shape.dim[0].dim_param == "batch" for o in proto.graph.output)
-    assert [o.name for o in proto.graph.output] == ["pose_in_crop", "sigma", "uncertainty"]
+    # the three predictions and the check the runtime reads (BEV cells seen outside the graph's)
+    assert [o.name for o in proto.graph.output] == ["pose_in_crop", "sigma", "uncertainty", "unseen_cells"]
     meta = {p.key: p.value for p in proto.metadata_props}
     assert meta["model_name"] == name and json.loads(meta["model_config"]) == ckpt["model_config"]
     assert json.loads(meta["class_names"]) == list(CLASS_NAMES)

@@ -35,6 +35,7 @@ META_KEYS = (
     "checkpoint",
     "step",
     "quantization",
+    "bev_cells",  # JSON: the visual BEV cells the graph matches ({"mode": "cameras", "kept", "of", ...} or "all")
 )
 
 

@@ -11,6 +11,15 @@ by ``num_cameras`` / ``crop_m`` without one. Only eval-mode inference is traced:
 what only they use (local association's encoders, the ground-truth centring of the refinement) are
 not in the graph. The file's ``metadata_props`` (:data:`uvilar.deploy.META_KEYS`) say what model
 it is and what data it takes.
+
+The eager model matches only the visual BEV cells some camera sees (a front camera sees about two
+thirds of the BEV); a traced graph cannot choose its cells per frame. With ``bev_cells="cameras"``
+(the default) the graph's matching keeps the cells the cameras of the export's frames see (the
+sample set's, up to ``cell_frames`` of them; the rig is fixed by the checkpoint's data), dilated by
+``cell_margin`` cells (:func:`camera_cells`), and it also returns ``unseen_cells`` [B], the cells a
+frame's cameras see outside that set: the runtime refuses a frame where it is not 0
+(:class:`~uvilar.deploy.runtime.OnnxModel`), so the outputs always equal PyTorch's. ``"all"``: every
+cell (for rigs that change from frame to frame; slower).
 """
 
 from __future__ import annotations
@@ -18,32 +27,60 @@ from __future__ import annotations
 import json
 import math
 import warnings
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from uvilar import __version__
 from uvilar.deploy import ONNX_FORMAT, require_onnx
 from uvilar.errors import UvilarError
-from uvilar.model.contract import EXPORT_OUTPUTS, LocalizationModel
+from uvilar.model.contract import EXPORT_CHECK, EXPORT_OUTPUTS, LocalizationModel
 
 OPSET = 18
 DEFAULT_CROP_M = 64.0  # without a sample set: the demo's 64 m crops
+BEV_CELLS = ("cameras", "all")
+CELL_FRAMES = 64  # frames of the sample set whose cameras fix the kept BEV cells
+CELL_MARGIN = 1  # cells added around them (calibrations that differ a little)
 
 
 class ExportGraph(nn.Module):
-    """The traced module: positional batch tensors → the three outputs (always in eval mode)."""
+    """The traced module: positional batch tensors → the three outputs and ``unseen_cells`` (always
+    in eval mode)."""
 
     def __init__(self, model: LocalizationModel) -> None:
         super().__init__()
         self.model = model
 
-    def forward(self, *inputs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        return self.model.export_forward(*inputs)
+    def forward(self, *inputs: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        return self.model.export_forward_checked(*inputs)
+
+
+def camera_cells(
+    model: LocalizationModel, batches: Sequence[Mapping[str, Any]], margin: int = CELL_MARGIN
+) -> Tensor | None:
+    """The visual BEV cells some camera of some frame of ``batches`` sees, dilated by ``margin``
+    cells → bool [Hv, Wv]; None for a model without a visual BEV to restrict
+    (:meth:`~uvilar.model.frontend.BEVModel.camera_cells`)."""
+    cells_of = getattr(model, "camera_cells", None)
+    if cells_of is None or not hasattr(model, "set_export_cells"):
+        return None
+    seen: Tensor | None = None
+    with torch.no_grad():
+        for batch in batches:
+            b = {k: torch.as_tensor(batch[k]) for k in ("images", "intrinsics", "cam_to_vehicle", "camera_valid")}
+            frame = cells_of(b).any(0)
+            seen = frame if seen is None else seen | frame
+    if seen is None:
+        return None
+    if margin > 0:
+        grown = F.max_pool2d(seen.float()[None, None], 2 * margin + 1, stride=1, padding=margin)
+        seen = grown[0, 0] > 0
+    return seen
 
 
 def synthetic_inputs(
@@ -110,7 +147,8 @@ def export_model(
     graph = ExportGraph(model).eval()  # the exporter restores the wrapper's mode afterwards: eval
     args = graph_inputs(model, example)
     names = list(model.export_inputs)
-    axes = {n: {0: "batch"} for n in [*names, *EXPORT_OUTPUTS]}
+    outputs = [*EXPORT_OUTPUTS, EXPORT_CHECK]
+    axes = {n: {0: "batch"} for n in [*names, *outputs]}
     out = Path(out)
     with atomic_file(out) as tmp, warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the tracer's notes on Python values it keeps as constants
@@ -119,7 +157,7 @@ def export_model(
             args,
             str(tmp),
             input_names=names,
-            output_names=list(EXPORT_OUTPUTS),
+            output_names=outputs,
             dynamic_axes=axes,
             opset_version=opset,
             dynamo=False,
@@ -146,13 +184,20 @@ def export_checkpoint(
     stores: Mapping[str, str] | None = None,
     data_root: str | None = None,
     opset: int = OPSET,
+    bev_cells: str = "cameras",
+    cell_frames: int = CELL_FRAMES,
+    cell_margin: int = CELL_MARGIN,
 ) -> tuple[Path, dict[str, Any]]:
     """``uvilar export``: the model of ``checkpoint`` as ONNX at ``out``; returns (path, report)
     where the report has the metadata and the parity of onnxruntime with PyTorch on the example
     (``max_abs_diff`` per output). ``data`` (a sample set, or ``synthetic:N[:CAMERAS]``): one
     batch of its ``split`` is the example, and fixes the cameras and the crop; without it
     ``num_cameras`` (default: the data config's max_cameras, else 1) and ``crop_m`` (default
-    :data:`DEFAULT_CROP_M`) do."""
+    :data:`DEFAULT_CROP_M`) do. ``bev_cells`` "cameras" | "all": the BEV cells the graph matches
+    (the module docstring; the cameras of up to ``cell_frames`` frames of ``data``, else of the
+    example, grown by ``cell_margin`` cells)."""
+    if bev_cells not in BEV_CELLS:
+        raise UvilarError(f"bev_cells {bev_cells!r}: choose one of {', '.join(BEV_CELLS)}")
     from uvilar.engine.checkpoint import check_class_names, class_names_of, model_from_checkpoint
     from uvilar.engine.config import DataConfig
 
@@ -168,6 +213,9 @@ def export_checkpoint(
         dataset, collate = open_dataset(data, split, data_config, stores=stores, data_root=data_root)
         check_class_names(ckpt.get("class_names"), class_names_of(dataset), str(checkpoint), f"--data {data}")
         example = collate([dataset[i] for i in range(min(2, len(dataset)))])  # type: ignore[arg-type]
+        total = len(dataset)  # type: ignore[arg-type]
+        picked = sorted({int(i) for i in np.linspace(0, total - 1, min(cell_frames, total)).round()})
+        rig_frames = [collate([dataset[i]]) for i in picked] if bev_cells == "cameras" else []
         if num_cameras is not None and num_cameras != example["images"].shape[1]:
             raise UvilarError(
                 f"--cameras {num_cameras} but the frames of --data {data} have "
@@ -177,6 +225,16 @@ def export_checkpoint(
         cams = num_cameras or data_config.max_cameras or 1
         crop_px = round((crop_m or DEFAULT_CROP_M) / res)
         example = synthetic_inputs(tuple(data_config.image_size), cams, crop_px, in_channels, res)  # type: ignore[arg-type]
+        rig_frames = [example]
+    cells = camera_cells(model, [*rig_frames, example], cell_margin) if bev_cells == "cameras" else None
+    set_cells = getattr(model, "set_export_cells", None)
+    if set_cells is not None:
+        set_cells(cells)
+    cell_record: dict[str, Any] = {"mode": bev_cells if cells is not None else "all"}
+    if cells is not None:
+        cell_record.update(
+            kept=int(cells.sum()), of=int(cells.numel()), frames=len(rig_frames), margin_cells=cell_margin
+        )
     cams, crop_px = int(example["images"].shape[1]), int(example["map"].shape[-1])
     classes = list(ckpt.get("class_names") or [])
     metadata: dict[str, Any] = {
@@ -195,6 +253,7 @@ def export_checkpoint(
         "checkpoint": str(checkpoint),
         "step": str(ckpt.get("step")),
         "quantization": "none",
+        "bev_cells": cell_record,
     }
     path = export_model(model, example, out, metadata, opset)
     return path, {"metadata": metadata, "parity": parity(model, path, example)}

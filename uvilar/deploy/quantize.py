@@ -26,6 +26,9 @@ from uvilar.errors import UvilarError
 
 DEFAULT_SCOPE = ("backbone", "view", "map_encoder")
 QUANTIZED_OPS = ("Conv", "MatMul", "Gemm")
+# activation-range calibration (onnxruntime's CalibrationMethod): the observed range, or the
+# 99.999th percentile of |activation| (robust to rare outliers), or the range of least KL divergence
+CALIBRATION_METHODS = ("minmax", "percentile", "entropy")
 
 
 def int8_path(fp32_path: str | Path) -> Path:
@@ -68,15 +71,23 @@ def quantize_model(
     reader: FrameReader,
     scope: Sequence[str] = DEFAULT_SCOPE,
     extra_metadata: Mapping[str, str] | None = None,
+    method: str = "minmax",
 ) -> tuple[Path, int]:
     """Quantize ``fp32_path``'s nodes in ``scope`` to INT8 with activation ranges from ``reader``
-    into ``out`` (atomically; the uvilar metadata carried over with ``quantization`` set);
-    returns (out, number of nodes quantized)."""
+    (calibrated by ``method``, one of :data:`CALIBRATION_METHODS`) into ``out`` (atomically; the
+    uvilar metadata carried over with ``quantization`` set); returns (out, number of nodes quantized)."""
     onnx, _ = require_onnx("uvilar export --quantize")
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
     from uvilar.io import atomic_file
 
+    if method not in CALIBRATION_METHODS:
+        raise UvilarError(f"calibration method {method!r}: choose one of {', '.join(CALIBRATION_METHODS)}")
+    calibrate = {
+        "minmax": CalibrationMethod.MinMax,
+        "percentile": CalibrationMethod.Percentile,
+        "entropy": CalibrationMethod.Entropy,
+    }[method]
     nodes = scope_nodes(fp32_path, scope)
     if not nodes:
         raise UvilarError(
@@ -109,7 +120,7 @@ def quantize_model(
             weight_type=QuantType.QInt8,
             op_types_to_quantize=list(QUANTIZED_OPS),
             nodes_to_quantize=nodes,
-            calibrate_method=CalibrationMethod.MinMax,
+            calibrate_method=calibrate,
             extra_options={"ActivationSymmetric": False, "WeightSymmetric": True},
         )
         proto = onnx.load(str(tmp))
@@ -136,6 +147,7 @@ def quantize_checkpoint_export(
     data_root: str | None = None,
     scope: str | Sequence[str] = DEFAULT_SCOPE,
     batch_size: int = 1,
+    method: str = "minmax",
 ) -> tuple[Path, dict[str, Any]]:
     """``uvilar export --quantize int8``: the INT8 model of the export ``fp32_path`` (default
     :func:`int8_path`), calibrated on ``frames`` frames spread evenly over ``split`` of the sample set
@@ -164,7 +176,9 @@ def quantize_checkpoint_export(
     reader = FrameReader(iter(loader), fp32.input_names)
     label = (
         f"int8 static (QDQ, per-channel int8 weights, uint8 activations) of {','.join(parts)}; "
-        f"calibrated on {n} frames of {calibration} ({split})"
+        f"{method} ranges calibrated on {n} frames of {calibration} ({split})"
     )
-    path, count = quantize_model(fp32_path, out or int8_path(fp32_path), reader, parts, {"quantization": label})
-    return path, {"scope": parts, "quantized_nodes": count, "frames": n, "quantization": label}
+    path, count = quantize_model(
+        fp32_path, out or int8_path(fp32_path), reader, parts, {"quantization": label}, method=method
+    )
+    return path, {"scope": parts, "quantized_nodes": count, "frames": n, "quantization": label, "method": method}

@@ -5,7 +5,9 @@ the ONNX graph (``pose_in_crop``, ``sigma``, ``uncertainty``) and whose ``predic
 :class:`~uvilar.model.contract.Prediction` (no extras: the graph returns no volumes), so that
 ``uvilar infer`` / ``evaluate`` / ``track`` run it where they run a checkpoint's model, writing
 the same prediction folders. :meth:`OnnxModel.check_data` refuses data the model was not exported
-for (map classes, crop resolution, cameras, image and crop size), naming both.
+for (map classes, crop resolution, cameras, image and crop size), naming both, and :meth:`OnnxModel.run`
+refuses a frame whose cameras see BEV cells the graph's matching leaves out (its ``unseen_cells``
+output; :mod:`uvilar.deploy.export`), where the graph's answer would not be the model's.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from torch import Tensor
 
 from uvilar.deploy import ONNX_FORMAT
 from uvilar.errors import UvilarError, require
-from uvilar.model.contract import EXPORT_OUTPUTS, LocalizationModel, ModelConfig, Prediction
+from uvilar.model.contract import EXPORT_CHECK, EXPORT_OUTPUTS, LocalizationModel, ModelConfig, Prediction
 
 RUNTIMES = ("torch", "onnxruntime")
 _JSON_KEYS = ("model_config", "class_names", "data_config", "image_size", "inputs", "outputs")
@@ -42,13 +44,15 @@ def read_metadata(session: Any, path: str | Path) -> dict[str, Any]:
     for key in ("num_cameras", "crop_px"):
         meta[key] = int(props[key])
     meta["map_resolution_m"] = float(props["map_resolution_m"])
+    meta["bev_cells"] = json.loads(props["bev_cells"]) if "bev_cells" in props else {"mode": "all"}
     return meta
 
 
 class OnnxModel(LocalizationModel):
     """An exported model (``path``) in an onnxruntime session (``providers``: its execution providers,
     default CPU; ``threads``: intra-op threads, default onnxruntime's; ``profile_prefix``: write
-    onnxruntime's profile of every run to a JSON file with this prefix)."""
+    onnxruntime's profile of every run to a JSON file with this prefix; ``spinning``: whether idle
+    intra-op threads busy-wait, default onnxruntime's)."""
 
     def __init__(
         self,
@@ -56,6 +60,7 @@ class OnnxModel(LocalizationModel):
         providers: Sequence[str] | None = None,
         threads: int | None = None,
         profile_prefix: str | None = None,
+        spinning: bool | None = None,
     ) -> None:
         super().__init__(ModelConfig())
         ort = require("onnxruntime", "onnx", "--runtime onnxruntime")
@@ -63,8 +68,11 @@ class OnnxModel(LocalizationModel):
         if not path.is_file():
             raise UvilarError(f"model {path} not found; export one with `uvilar export --checkpoint CKPT --out {path}`")
         options = ort.SessionOptions()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         if threads is not None:
             options.intra_op_num_threads = threads
+        if spinning is not None:  # busy-waiting worker threads: faster on an idle CPU, wasteful on a shared one
+            options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
         if profile_prefix is not None:
             options.enable_profiling = True
             options.profile_file_prefix = profile_prefix
@@ -80,6 +88,9 @@ class OnnxModel(LocalizationModel):
         self.path = path
         self.meta = read_metadata(self.session, path)
         self.input_names = [i.name for i in self.session.get_inputs()]
+        self.output_names = list(EXPORT_OUTPUTS)
+        if EXPORT_CHECK in {o.name for o in self.session.get_outputs()}:
+            self.output_names.append(EXPORT_CHECK)
         self.providers = list(self.session.get_providers())
 
     @property
@@ -93,8 +104,17 @@ class OnnxModel(LocalizationModel):
             value = batch[name]
             arr = value.detach().cpu().numpy() if isinstance(value, Tensor) else np.asarray(value)
             feed[name] = arr.astype(np.float32) if arr.dtype.kind == "f" else arr
-        outs = self.session.run(list(EXPORT_OUTPUTS), feed)
-        return dict(zip(EXPORT_OUTPUTS, outs, strict=True))
+        outs = dict(zip(self.output_names, self.session.run(self.output_names, feed), strict=True))
+        unseen = outs.pop(EXPORT_CHECK, None)
+        if unseen is not None and int(np.max(unseen, initial=0)) > 0:
+            cells = self.meta["bev_cells"]
+            raise UvilarError(
+                f"the cameras of a frame see {int(np.max(unseen))} BEV cell(s) that {self.path} leaves out (it "
+                f"matches the {cells.get('kept')} of {cells.get('of')} cells its export frames' cameras see): "
+                "these cameras differ from the export's; export again with --data on these frames, or with "
+                "--bev-cells all"
+            )
+        return outs
 
     def forward(self, batch: Mapping[str, Any]) -> dict[str, Tensor]:
         return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in self.run(batch).items()}

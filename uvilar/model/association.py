@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from uvilar.model.contract import exporting
 from uvilar.model.layers import PositiveScale
 from uvilar.model.warp import crop_cell_index, grid_cell_centers, sample_crop
 
@@ -63,6 +64,11 @@ def support_window(
     inside = (ii >= 0) & (ii < size_px) & (jj >= 0) & (jj < size_px)
     idx = ii.clamp(0, size_px - 1) * size_px + jj.clamp(0, size_px - 1)
     return idx.flatten(-2), inside.flatten(-2)
+
+
+def _einsum_bdi_bdj(a: Tensor, b: Tensor) -> Tensor:
+    """[B, D, I] × [B, D, J] → [B, I, J] (the similarity of eq. 4)."""
+    return torch.einsum("bdi,bdj->bij", a, b)
 
 
 def adaptive_sigma(points_vehicle_m: Tensor, sigma_m: float, sigma_per_m: float) -> Tensor:
@@ -136,11 +142,13 @@ class GlobalAssociation(nn.Module):
         """fv [B, D, Hv, Wv], fm [B, D, Hm, Wm], u [B, 1, Hv, Wv], map_valid [B, Nm] →
         (S_uncert [B, Nv, Nm], log P [B, Nv, Nm])."""
         d = fv.shape[1]
+        # an exported graph: the same product as a MatMul (onnxruntime's Einsum is several times slower)
+        product = (lambda a, b: torch.matmul(a.transpose(1, 2), b)) if exporting() else _einsum_bdi_bdj
         if self.scale is not None:
-            s = torch.einsum("bdi,bdj->bij", F.normalize(fv.flatten(2), dim=1), F.normalize(fm.flatten(2), dim=1))
+            s = product(F.normalize(fv.flatten(2), dim=1), F.normalize(fm.flatten(2), dim=1))
             s = s * self.scale()
         else:
-            s = torch.einsum("bdi,bdj->bij", fv.flatten(2), fm.flatten(2))
+            s = product(fv.flatten(2), fm.flatten(2))
             if self.scaled_dot:
                 s = s / math.sqrt(d)
         if self.mix is not None and u is not None:

@@ -45,6 +45,9 @@ EXPORT_INPUTS = (
     "search_yaw_rad",
 )
 EXPORT_OUTPUTS = ("pose_in_crop", "sigma", "uncertainty")
+# the exported graph's check output: [B] int64, the BEV cells the frame's cameras see that the graph
+# leaves out (:attr:`~uvilar.model.frontend.BEVModel.export_cells`); 0: the outputs are PyTorch's
+EXPORT_CHECK = "unseen_cells"
 
 
 @dataclass(frozen=True)
@@ -108,6 +111,16 @@ class LocalizationModel(nn.Module):
     def export_forward(self, *inputs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """The exported graph: ``inputs`` in the order of ``export_inputs`` → (pose_in_crop, sigma,
         uncertainty), i.e. ``predict(forward(batch))``; call it in eval mode."""
+        pose, sigma, unc, _ = self.export_forward_checked(*inputs)
+        return pose, sigma, unc
+
+    def export_forward_checked(self, *inputs: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """:meth:`export_forward` and :data:`EXPORT_CHECK` [B] int64 (the forward output's, zeros
+        for a model without one)."""
         batch: Batch = dict(zip(self.export_inputs, inputs, strict=True))
-        pred = self.predict(self.forward(batch))
-        return pred.pose_in_crop, pred.sigma, pred.uncertainty
+        output = self.forward(batch)
+        pred = self.predict(output)
+        unseen = output.get(EXPORT_CHECK)
+        if unseen is None:
+            unseen = torch.zeros_like(pred.pose_in_crop[:, 0], dtype=torch.int64)
+        return pred.pose_in_crop, pred.sigma, pred.uncertainty, unseen

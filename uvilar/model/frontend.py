@@ -97,6 +97,10 @@ class BEVModel(LocalizationModel):
 
     config: BEVConfig
     confidence: nn.Conv2d | None
+    # the visual BEV cells an exported graph keeps (bool [Hv·Wv], set by uvilar.deploy before tracing
+    # with :meth:`set_export_cells`; None: all); a plain attribute, not in the state dict
+    export_cells: Tensor | None = None
+    export_cell_index: Tensor | None = None
 
     def __init__(self, config: BEVConfig, confidence: bool = False) -> None:
         """``confidence``: also a per-cell confidence head on the visual BEV (a 1×1 conv, logits
@@ -148,6 +152,27 @@ class BEVModel(LocalizationModel):
             feats, batch["intrinsics"], batch["cam_to_vehicle"], batch["camera_valid"], tuple(images.shape[-2:])
         )
         return result
+
+    def camera_cells(self, batch: Batch) -> Tensor:
+        """The visual BEV cells some valid camera of each frame sees (the ``visible`` of
+        :meth:`visual_bev`, from the cameras alone: no image is read) → [B, Hv, Wv] bool."""
+        _, valid = self.view.project(
+            batch["intrinsics"], batch["cam_to_vehicle"], batch["camera_valid"], tuple(batch["images"].shape[-2:])
+        )
+        return valid.any(-1).any(1).view(-1, self.hv, self.wv)
+
+    def set_export_cells(self, cells: Tensor | None) -> None:
+        """Keep only ``cells`` (bool [Hv, Wv] or [Hv·Wv]) of the visual BEV in an exported graph's
+        matching (None: every cell). The cells a frame's cameras see must be among them for the graph
+        to equal the eager model: the graph counts the others (``unseen_cells``) for the runtime."""
+        if cells is None:
+            self.export_cells = self.export_cell_index = None
+            return
+        flat = cells.reshape(-1).bool().cpu()
+        if flat.numel() != self.hv * self.wv:
+            raise ValueError(f"export cells: {flat.numel()} given for a {self.hv}×{self.wv} visual BEV")
+        self.export_cells = flat
+        self.export_cell_index = torch.nonzero(flat)[:, 0]
 
     def map_grid(self, batch: Batch) -> tuple[int, Tensor]:
         """Map-feature grid size Hm and resolution [B] (uniform over the batch)."""

@@ -37,6 +37,7 @@ from uvilar.model.layers import PositiveScale
 from uvilar.model.warp import (
     crop_cell_index,
     curvature_stack,
+    points_to_grid_coords,
     sample_crop,
     sample_curvature_stack,
     se2_apply,
@@ -176,6 +177,67 @@ class PoseDecoder(nn.Module):
             out.append(torch.einsum("bvxy,bv->bxy", v, wn))
         return torch.stack(out, dim=1)
 
+    def votes_export(
+        self,
+        log_p: Tensor,
+        map_hw: int,
+        resolution_m: float,
+        vis_points_m: Tensor,
+        weights: Tensor,
+        cx: Tensor,
+        cy: Tensor,
+        cyaw: Tensor,
+        debias: bool = True,
+    ) -> Tensor:
+        """:meth:`votes` in an exported graph, whose cells (``vis_points_m`` [Nv, 2], the rows of log_p
+        [B, Nv, Nm]) and cell size are fixed: each cell's window is one gather at constant indices,
+        the sampling positions of a cell at a pose bin are separable (row: cell, yaw, x; column: cell,
+        yaw, y), so the grid and the curvature correction are built from small constants, all yaw bins
+        are sampled by one grid_sample, and the weighted mean over cells is a matrix product. The
+        same votes as :meth:`votes` up to float rounding → [B, Nφ, Nx, Ny]."""
+        b, nv, nm = log_p.shape
+        nyaw, nx, ny = cyaw.numel(), cx.numel(), cy.numel()
+        res = float(resolution_m)
+        reach = float(max(cx.abs().max(), cy.abs().max()))
+        radius = vote_window_radius(vis_points_m, reach, float(cyaw.abs().max()), res)
+        shift = math.log(map_hw * map_hw)
+        if 2 * radius + 1 < map_hw:
+            idx, inside = support_window(vis_points_m.unsqueeze(0), map_hw, res, radius)  # [1, Nv, K]
+            flat = idx[0] + (torch.arange(nv, device=idx.device) * nm).unsqueeze(-1)
+            lp = log_p.float().reshape(b, nv * nm)[:, flat.flatten()].view(b, nv, -1)
+            lp = (lp + shift).clamp(min=-10.0) * inside[0]
+            side = 2 * radius + 1
+            i0, j0 = crop_cell_index(vis_points_m[:, 0], vis_points_m[:, 1], map_hw, res)
+            x_max = (map_hw / 2 - i0 + radius) * res  # [Nv]: each window's extent in the crop frame
+            y_max = (map_hw / 2 - j0 + radius) * res
+        else:
+            lp = (log_p.float() + shift).clamp(min=-10.0)
+            side = map_hw
+            x_max = y_max = torch.full((nv,), res * map_hw / 2, device=log_p.device)
+        stack = curvature_stack(lp.view(b * nv, 1, side, side))  # [B·Nv, 3, side + 4, side + 4]
+        h = side + 4
+        c, s = torch.cos(cyaw), torch.sin(cyaw)
+        px, py = vis_points_m[:, :1], vis_points_m[:, 1:]
+        rot_x, rot_y = c * px - s * py, s * px + c * py  # [Nv, Nφ]
+        # continuous pixel rows / columns of the stack (edges at integers) of the pose bin's position
+        row = ((x_max + 2 * res).view(nv, 1, 1) - (rot_x.unsqueeze(-1) + cx.view(1, 1, nx))) / res  # [Nv, Nφ, Nx]
+        col = ((y_max + 2 * res).view(nv, 1, 1) - (rot_y.unsqueeze(-1) + cy.view(1, 1, ny))) / res  # [Nv, Nφ, Ny]
+        # broadcast over the batch first, so that the full grid is computed per run, not stored
+        row_b = (2.0 * row / h - 1.0).unsqueeze(0).expand(b, -1, -1, -1).unsqueeze(-1).expand(-1, -1, -1, -1, ny)
+        col_b = (2.0 * col / h - 1.0).unsqueeze(0).expand(b, -1, -1, -1).unsqueeze(-2).expand(-1, -1, -1, nx, -1)
+        grid = torch.stack([col_b, row_b], -1).reshape(b * nv, nyaw * nx, ny, 2)
+        if debias:
+            smp = F.grid_sample(stack, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+            smp = smp.view(b, nv, 3, nyaw, nx, ny)
+            tr, tc = row - 0.5 - (row - 0.5).floor(), col - 0.5 - (col - 0.5).floor()
+            bias_r = (0.5 * tr * (1 - tr)).view(1, nv, nyaw, nx, 1)
+            bias_c = (0.5 * tc * (1 - tc)).view(1, nv, nyaw, 1, ny)
+            v = smp[:, :, 0] - bias_r * smp[:, :, 1] - bias_c * smp[:, :, 2]
+        else:
+            v = F.grid_sample(stack[:, :1], grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        wn = weights / weights.sum(-1, keepdim=True).clamp(min=1e-6)
+        return torch.matmul(wn.unsqueeze(1), v.reshape(b, nv, -1)).view(b, nyaw, nx, ny)
+
     def forward(
         self, votes: Tensor, cx: Tensor | None = None, cy: Tensor | None = None, cyaw: Tensor | None = None
     ) -> Tensor:
@@ -203,6 +265,79 @@ def _extend(centers: Tensor) -> Tensor:
     """Uniform bin centres [N] with one more centre on each side → [N + 2]."""
     step = centers[1] - centers[0] if centers.numel() > 1 else centers.new_tensor(1.0)
     return torch.cat([centers[:1] - step, centers, centers[-1:] + step])
+
+
+def warped_distances(fv: Tensor, fm: Tensor, points: Tensor, resolution_m: Tensor | float) -> Tensor:
+    """|normalize(bilinear fm at points) − fv| per point, computed from inner products instead of the
+    D sampled channels (the exported graph's form of :meth:`Registration.cell_costs`; equal to it up
+    to float rounding): fv [B, D, Nv] (unit or zero), fm [B, D, H, W] (unit or zero per cell),
+    points [B, C, Nv, 2] (metres in the crop frame of fm, cell ``resolution_m``) → [B, C, Nv].
+
+    With w = Σ_t α_t m_t (the bilinear taps t of a point, α_t = 0 outside the grid),
+    ⟨w, f⟩ = Σ_t α_t ⟨m_t, f⟩ reads four entries of the similarities of f with every map cell, and
+    |w|² = Σ_{t,t'} α_t α_t' ⟨m_t, m_t'⟩ ten entries of the Gram maps of neighbouring cells; then
+    |w/|w| − f|² = |w|²/n² − 2⟨w, f⟩/n + |f|² with n = max(|w|, 1e-12) (F.normalize's eps)."""
+    b, _, h, w = fm.shape
+    _, c, nv, _ = points.shape
+    half = resolution_m * h / 2.0
+    coords = points_to_grid_coords(points, h, w, half, half, resolution_m)  # grid_sample's, align_corners=False
+    ix = ((coords[..., 0] + 1) * w - 1) / 2  # continuous column, pixel centres at integers
+    iy = ((coords[..., 1] + 1) * h - 1) / 2
+    x0, y0 = ix.floor(), iy.floor()
+    fx, fy = ix - x0, iy - y0
+
+    def tap_weights(lo: Tensor, frac: Tensor, n: int) -> tuple[Tensor, Tensor]:
+        return (1 - frac) * ((lo >= 0) & (lo <= n - 1)), frac * ((lo >= -1) & (lo <= n - 2))
+
+    wx0, wx1 = tap_weights(x0, fx, w)
+    wy0, wy1 = tap_weights(y0, fy, h)
+    a00, a01, a10, a11 = wy0 * wx0, wy0 * wx1, wy1 * wx0, wy1 * wx1  # row offset, column offset
+    # the taps' top-left cell on the grid padded by one zero cell a side (outside: weights 0, any index)
+    hp, wp = h + 2, w + 2
+    base = ((y0 + 1).clamp(0, hp - 2) * wp + (x0 + 1).clamp(0, wp - 2)).long()  # [B, C, Nv]
+    mp = F.pad(fm, (1, 1, 1, 1))
+
+    def gram(a: Tensor, bb: Tensor) -> Tensor:
+        return (a * bb).sum(1)
+
+    g0 = gram(mp, mp)  # [B, hp, wp]
+    hor = F.pad(gram(mp[..., :, :-1], mp[..., :, 1:]), (0, 1))  # ⟨m[r, c], m[r, c+1]⟩
+    ver = F.pad(gram(mp[..., :-1, :], mp[..., 1:, :]), (0, 0, 0, 1))  # ⟨m[r, c], m[r+1, c]⟩
+    dia = F.pad(gram(mp[..., :-1, :-1], mp[..., 1:, 1:]), (0, 1, 0, 1))  # ⟨m[r, c], m[r+1, c+1]⟩
+    anti = F.pad(gram(mp[..., :-1, 1:], mp[..., 1:, :-1]), (0, 1, 0, 1))  # ⟨m[r, c+1], m[r+1, c]⟩
+
+    def shifted(m: Tensor, dr: int, dc: int) -> Tensor:  # m'[r, c] = m[r + dr, c + dc] (0 past the edge)
+        return F.pad(m[..., dr:, dc:], (0, dc, 0, dr))
+
+    maps = torch.stack(
+        [
+            g0,
+            shifted(g0, 0, 1),
+            shifted(g0, 1, 0),
+            shifted(g0, 1, 1),
+            hor,
+            shifted(hor, 1, 0),
+            ver,
+            shifted(ver, 0, 1),
+            dia,
+            anti,
+        ],
+        1,
+    ).flatten(2)  # [B, 10, hp·wp]
+    squares = [a00 * a00, a01 * a01, a10 * a10, a11 * a11]
+    pairs = [a00 * a01, a10 * a11, a00 * a10, a01 * a11, a00 * a11, a01 * a10]
+    coef = torch.stack([*squares, *(2 * p for p in pairs)], 1)  # [B, 10, C, Nv], in the order of maps
+    idx = base.view(b, 1, c * nv)
+    w2 = (torch.gather(maps, 2, idx.expand(-1, 10, -1)).view(b, 10, c, nv) * coef).sum(1)  # |w|² [B, C, Nv]
+    sim = torch.matmul(fv.transpose(1, 2), mp.flatten(2))  # ⟨f_i, m_cell⟩ [B, Nv, hp·wp]
+    offs = torch.tensor([0, 1, wp, wp + 1], device=fv.device)
+    tidx = (base.transpose(1, 2).unsqueeze(-1) + offs).reshape(b, nv, c * 4)  # [B, Nv, C·4]
+    taps = torch.gather(sim, 2, tidx).view(b, nv, c, 4).permute(0, 2, 1, 3)  # [B, C, Nv, 4]
+    wf = (taps * torch.stack([a00, a01, a10, a11], -1)).sum(-1)  # ⟨w, f⟩
+    n = w2.clamp(min=0).sqrt().clamp(min=1e-12)
+    f2 = fv.pow(2).sum(1).unsqueeze(1)  # [B, 1, Nv]
+    d2 = (w2 / (n * n) - 2 * wf / n + f2).clamp(min=0)
+    return d2.add(1e-8).sqrt()
 
 
 def visible_first(visible: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
@@ -234,6 +369,7 @@ class VoteEvidence(NamedTuple):
     weights: Tensor  # [B, Na] ≥ 0: each cell's vote weight (0: not seen)
     map_hw: int  # the map association grid is map_hw × map_hw cells
     resolution_m: Tensor  # [B] the map association cells' size
+    cell_m: float | None = None  # that size where it is fixed (an exported graph: :meth:`PoseDecoder.votes_export`)
 
 
 class FeatureEvidence(NamedTuple):
@@ -246,6 +382,7 @@ class FeatureEvidence(NamedTuple):
     map_valid: Tensor  # [B, 1, Hm, Wm] float: map cells inside the store
     resolution_m: Tensor  # [B] the map cells' size
     uncertainty: Tensor | None = None  # [B, 1, Hv, Wv] U_P of the visual cells (per-cell cost weights)
+    cell_m: float | None = None  # the map cells' size where it is fixed (an exported graph)
 
 
 class CellAggregation(nn.Module):
@@ -517,6 +654,12 @@ class Registration(nn.Module):
         shortens unit vectors between cell centres, which made candidates on the map lattice (the
         prior's yaw) look closer."""
         b, ds, hs, ws, _ = cand.shape
+        if exporting():  # every candidate at once, without sampling the D channels (warped_distances)
+            nv = vis_points_m.shape[-2]
+            pts = se2_apply(cand.reshape(b, ds * hs * ws, 1, 3), vis_points_m.view(-1, 1, nv, 2))
+            inside = sample_crop(map_valid, pts, map_resolution_m, mode="nearest")[:, 0]
+            dist = warped_distances(fv.float(), fm.float(), pts, map_resolution_m)
+            return dist.view(b, ds, hs * ws, nv), inside.view(b, ds, hs * ws, nv)
         dists, insides = [], []
         for k in range(ds):  # chunk over yaw candidates
             c = cand[:, k].reshape(b, hs * ws, 1, 3)
@@ -643,18 +786,32 @@ class Registration(nn.Module):
         # only the cells some camera sees vote (a front camera sees about half the BEV): the
         # others' log P is not sampled at all
         log_p = votes.log_assoc
-        keep, pts = visible_first(votes.weights > 0, votes.points_m)
-        v = self.decoder.votes(
-            torch.gather(log_p, 1, keep.unsqueeze(-1).expand(-1, -1, log_p.shape[-1])),
-            votes.map_hw,
-            votes.resolution_m,
-            pts,
-            torch.gather(votes.weights, 1, keep),
-            self.cx,
-            self.cy,
-            self.cyaw,
-            debias=self.vote_debias,
-        )
+        if exporting():  # the cells are fixed (UViLAR.forward keeps those its cameras can see): no selection
+            cell_m = votes.cell_m if votes.cell_m is not None else float(votes.resolution_m[0])
+            v = self.decoder.votes_export(
+                log_p,
+                votes.map_hw,
+                cell_m,
+                votes.points_m,
+                votes.weights,
+                self.cx,
+                self.cy,
+                self.cyaw,
+                debias=self.vote_debias,
+            )
+        else:
+            keep, pts = visible_first(votes.weights > 0, votes.points_m)
+            v = self.decoder.votes(
+                torch.gather(log_p, 1, keep.unsqueeze(-1).expand(-1, -1, log_p.shape[-1])),
+                votes.map_hw,
+                votes.resolution_m,
+                pts,
+                torch.gather(votes.weights, 1, keep),
+                self.cx,
+                self.cy,
+                self.cyaw,
+                debias=self.vote_debias,
+            )
         joint = self.decoder(v, self.cx, self.cy, self.cyaw)
         px, py, pyaw = self.histograms(joint)
         coarse = self.coarse_pose(joint, px, py, pyaw)
@@ -670,16 +827,24 @@ class Registration(nn.Module):
         cand = self.candidates(centre)
         prior = self.joint_prior(px, py, pyaw, cand)
         f = features
-        keep, pts = visible_first(f.weights > 0, f.points_m)
-        fv_keep = torch.gather(F.normalize(f.fv.flatten(2), dim=1), 2, keep.unsqueeze(1).expand(-1, f.fv.shape[1], -1))
-        u_keep = torch.gather(f.uncertainty.flatten(1), 1, keep) if f.uncertainty is not None else None
+        if exporting():  # fixed cells, as for the votes
+            fv_keep, pts, w_keep = F.normalize(f.fv.flatten(2), dim=1), f.points_m, f.weights
+            u_keep = f.uncertainty.flatten(1) if f.uncertainty is not None else None
+            res_keep: Tensor | float = f.cell_m if f.cell_m is not None else f.resolution_m
+        else:
+            keep, pts = visible_first(f.weights > 0, f.points_m)
+            fv_keep = torch.gather(
+                F.normalize(f.fv.flatten(2), dim=1), 2, keep.unsqueeze(1).expand(-1, f.fv.shape[1], -1)
+            )
+            u_keep = torch.gather(f.uncertainty.flatten(1), 1, keep) if f.uncertainty is not None else None
+            w_keep, res_keep = torch.gather(f.weights, 1, keep), f.resolution_m
         d_fused = self.fused_cost(
             fv_keep,
             F.normalize(f.fm, dim=1),
             pts,
-            torch.gather(f.weights, 1, keep),
+            w_keep,
             f.map_valid,
-            f.resolution_m,
+            res_keep,  # type: ignore[arg-type]
             cand,
             prior,
             u_keep,

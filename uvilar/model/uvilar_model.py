@@ -25,7 +25,7 @@ from uvilar.model.association import (
     adaptive_sigma,
     association_rows,
 )
-from uvilar.model.contract import ModelConfig, Prediction
+from uvilar.model.contract import EXPORT_CHECK, ModelConfig, Prediction, exporting
 from uvilar.model.frontend import BEVModel
 from uvilar.model.fusion import CrossModalFusion
 from uvilar.model.registration import FeatureEvidence, Registration, VoteEvidence, entropy
@@ -146,7 +146,14 @@ class UViLAR(BEVModel):
         mv_a = pool(map_valid.float()) > 0.5
         vis_a = pool(visible.float().unsqueeze(1))[:, 0] > 0.5
         u_a = pool(u) if u is not None else None
-        _, out["log_assoc"] = self.ga(pool(fv), pool(fm), u_a, mv_a.flatten(1))
+        keep = self.export_keep() if exporting() else None
+        if keep is None:
+            _, out["log_assoc"] = self.ga(pool(fv), pool(fm), u_a, mv_a.flatten(1))
+        else:  # an exported graph: the association rows of the kept cells only (rows are independent)
+            ai = keep[1]
+            fv_k = pool(fv).flatten(2)[:, :, ai].unsqueeze(2)
+            u_k = u_a.flatten(2)[:, :, ai].unsqueeze(2) if u_a is not None else None
+            _, out["log_assoc"] = self.ga(fv_k, pool(fm), u_k, mv_a.flatten(1))
         out.update(visible_assoc=vis_a, map_valid_assoc=mv_a[:, 0])
         # each visible cell's vote is weighted by exp(−U_P) (confident cells count more): in S_uncert the
         # tiled U_P is constant along each row and cancels in the softmax (except where the ReLU clips)
@@ -158,11 +165,34 @@ class UViLAR(BEVModel):
             conf = torch.sigmoid(self.confidence(fv))  # [B, 1, Hv, Wv]
             out["vote_confidence"] = conf[:, 0]
             vote_w, cost_w = vote_w * pool(conf).flatten(1).float(), cost_w * conf.flatten(1).float()
-        votes = VoteEvidence(out["log_assoc"], self.assoc_points, vote_w, hm // k, bev_res * k)
-        features = FeatureEvidence(fv, fm, self.vis_points, cost_w, map_valid.float(), bev_res, u)
+        if keep is None:
+            votes = VoteEvidence(out["log_assoc"], self.assoc_points, vote_w, hm // k, bev_res * k)
+            features = FeatureEvidence(fv, fm, self.vis_points, cost_w, map_valid.float(), bev_res, u)
+        else:  # the kept cells (export_keep), their sizes fixed; the frame's other seen cells are counted
+            vi, ai = keep
+            r = self.config.bev_resolution_m
+            votes = VoteEvidence(out["log_assoc"], self.assoc_points[ai], vote_w[:, ai], hm // k, bev_res * k, r * k)
+            fv_k = fv.flatten(2)[:, :, vi].unsqueeze(2)
+            u_k = u.flatten(2)[:, :, vi].unsqueeze(2) if u is not None else None
+            features = FeatureEvidence(fv_k, fm, self.vis_points[vi], cost_w[:, vi], map_valid.float(), bev_res, u_k, r)
+            cells = self.export_cells if self.export_cells is not None else torch.ones(self.hv * self.wv).bool()
+            out[EXPORT_CHECK] = (visible.flatten(1) & ~cells.to(visible.device)).sum(-1)
         gt = batch["gt_pose_in_crop"].float() if self.training and "gt_pose_in_crop" in batch else None
         out.update(self.reg(votes, features, gt))  # §3.3, eqs. 10–14
         return out
+
+    def export_keep(self) -> tuple[Tensor, Tensor]:
+        """In an exported graph, the visual cells the matching keeps and the association cells they
+        cover (more than half of a cell's BEV cells kept, the rule of ``visible_assoc``, so that a
+        seen association cell is kept wherever its seen BEV cells are) → (indices [Nv'], [Na']); all
+        cells without :meth:`~uvilar.model.frontend.BEVModel.set_export_cells`."""
+        dev = self.vis_points.device
+        if self.export_cells is None or self.export_cell_index is None:
+            return torch.arange(self.hv * self.wv, device=dev), torch.arange(self.assoc_points.shape[0], device=dev)
+        k = self.stride
+        mask = self.export_cells.float().view(1, 1, self.hv, self.wv)
+        assoc = (F.avg_pool2d(mask, k) if k > 1 else mask).flatten() > 0.5
+        return self.export_cell_index.to(dev), torch.nonzero(assoc)[:, 0].to(dev)
 
     def fuse(self, fv0: Tensor, fm0: Tensor, hm: int) -> tuple[Tensor, Tensor]:
         """Cross-modal fusion (eqs. 1–2) on the association cells (:meth:`CrossModalFusion.pooled`)."""
@@ -248,11 +278,15 @@ class UViLAR(BEVModel):
         }
         stages = [output["stage_pose"]] + ([pose.detach().unsqueeze(1)] if "pose_fine" in output else [])
         extras["stage_pose"] = torch.cat(stages, 1)  # [B, S, 3]: votes, joint, histograms, coarse(, fine)
-        extras.update(
-            association_rows(
-                output["log_assoc"], output["visible_assoc"], self.assoc_points, output["fm"].shape[-1] // self.stride
+        if not exporting():  # pictures only; an exported graph keeps the rows of its cells (export_keep)
+            extras.update(
+                association_rows(
+                    output["log_assoc"],
+                    output["visible_assoc"],
+                    self.assoc_points,
+                    output["fm"].shape[-1] // self.stride,
+                )
             )
-        )
         return Prediction(pose_in_crop=pose, sigma=sigma, uncertainty=unc, extras=extras)
 
     def describe(self) -> dict[str, Any]:
