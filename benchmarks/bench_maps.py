@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_maps.py [--maps monaco-2016 ...] [--workers 2 [1 ...]] [--repeat 1]
         [--resolution 0.25] [--compare-code REV] [--dask 1 2 4] [--codecs] [--no-crops] [--json out.json]
+        [--around RADIUS_M [--around-drives 4] [--around-frames 20]]
 
 For each extract of ../shared/data/osm: wall time (median of --repeat builds, each in a
 fresh process with --force), km² of grid per second, peak RSS (the builder process and
@@ -26,6 +27,12 @@ drive (consecutive poses 1 m apart: the chunk cache is warm, as in training) and
 random poses anywhere on mapped land (cold cache); median of 5 rounds. Targets (2 cores):
 Monaco < 15 s, Liechtenstein < 60 s, each < 1.5 GB peak RSS; crops along a drive ≥ 300/s
 at 0.25 m/px, ≥ 1,000/s at 0.5 m/px, ≥ 2,000/s at 1 m/px.
+
+``--around R``: corridor builds instead (``maps build --around SET --radius-m R``). Per map: one full
+build, a simulated sample set driven over it (``uvilar datasets simulate``, ``--around-drives`` drives of
+``--around-frames`` frames), then full and corridor builds alternating (A B A B, ``--repeat`` each), each
+in a fresh process; prints both, the corridor / full ratios of wall time, CPU time and disk (goal: ≤ 1/4
+of both), and checks that crops at every pose of the set are identical in the two stores.
 """
 
 from __future__ import annotations
@@ -58,8 +65,13 @@ if __name__ == "__main__":
         cluster = LocalCluster(n_workers=dask, threads_per_worker=1, processes=True, dashboard_address=None)
         scheduler = cluster.scheduler_address
     t = time.perf_counter()
-    r = build_store(OsmSource(src), out, workers=workers, force=True, quiet=True, resolution_m=res,
-                    scheduler=scheduler)
+    kw = {}
+    source = OsmSource(src)
+    if len(sys.argv) > 7:  # a corridor build: --around SET --radius-m R (this code only)
+        from uvilar.maps.build import corridor_around
+        kw["around"] = corridor_around(sys.argv[6], float(sys.argv[7]), source.crs, res)
+    r = build_store(source, out, workers=workers, force=True, quiet=True, resolution_m=res,
+                    scheduler=scheduler, **kw)
     wall = time.perf_counter() - t
     if cluster is not None:
         cluster.close()
@@ -83,7 +95,16 @@ if __name__ == "__main__":
 STAGES = ("read", "geometry", "raster", "pyramid", "encode")
 
 
-def _run_build(code: Path, name: str, out: Path, workers: int, resolution_m: float, dask: int, neutral: Path) -> dict:
+def _run_build(
+    code: Path,
+    name: str,
+    out: Path,
+    workers: int,
+    resolution_m: float,
+    dask: int,
+    neutral: Path,
+    around: tuple[Path, float] | None = None,
+) -> dict:
     """One build in a fresh process with ``code``'s uvilar first on the path (run from a folder that
     holds no package, so that the checkout it names is the one imported)."""
     script = neutral / "child.py"
@@ -99,6 +120,7 @@ def _run_build(code: Path, name: str, out: Path, workers: int, resolution_m: flo
             str(workers),
             str(resolution_m),
             str(dask),
+            *([str(around[0]), str(around[1])] if around else []),
         ],
         capture_output=True,
         text=True,
@@ -355,6 +377,14 @@ def main() -> int:
     )
     ap.add_argument("--json", type=Path, help="also write the results here")
     ap.add_argument(
+        "--around",
+        type=float,
+        metavar="RADIUS_M",
+        help="corridor builds around a simulated set, with this --radius-m, against the full build",
+    )
+    ap.add_argument("--around-drives", type=int, default=4, help="drives of the simulated set (4)")
+    ap.add_argument("--around-frames", type=int, default=20, help="frames per drive of the simulated set (20)")
+    ap.add_argument(
         "--crops-store",
         type=Path,
         metavar="STORE",
@@ -380,7 +410,17 @@ def main() -> int:
             codes["compare"] = checkout(args.compare_code, out_dir)
             results["compare_code"] = args.compare_code
         try:
-            _builds(args, out_dir, codes, results)
+            if args.around is not None:
+                print(
+                    f"{'map':<20} {'build':<12} {'wall s':>8} {'CPU s':>7} {'km²':>8} {'km²/s':>8} "
+                    f"{'peak RSS MB':>12} {'disk MB':>8} {'shards':>7} {'features':>9}  stages (CPU s)",
+                    flush=True,
+                )
+                bench_around(args, out_dir, results)
+                args.no_crops = True
+                args.maps = []
+            else:
+                _builds(args, out_dir, codes, results)
             if args.codecs and "monaco-2016" in args.maps:
                 results["codecs"] = bench_codecs(out_dir / "monaco-2016-this.zarr")
             crops_store = args.crops_store
@@ -405,6 +445,69 @@ def main() -> int:
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
     return 0
+
+
+def simulate_set(store: Path, out: Path, drives: int, frames: int) -> Path:
+    """A simulated sample set driven over ``store`` (the CLI, seed 0)."""
+    cmd = [sys.executable, "-m", "uvilar.cli.main", "datasets", "simulate", "--store", str(store), "--out", str(out)]
+    cmd += ["--drives", str(drives), "--frames-per-drive", str(frames), "--quiet"]
+    res = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if res.returncode != 0:
+        raise SystemExit(f"uvilar datasets simulate failed:\n{res.stderr[-3000:]}")
+    return out
+
+
+def same_crops(full: Path, corridor: Path, set_dir: Path, size_m: float = 120.0) -> tuple[int, int]:
+    """(crops compared, crops that differ) at every pose and prior of the set, in both stores."""
+    import numpy as np
+
+    from uvilar.datasets.samples import read_sample_set
+    from uvilar.maps.store import open_store
+
+    a, b = open_store(full), open_store(corridor)
+    differ = n = 0
+    for s in read_sample_set(set_dir, stores={"default": full}).samples:
+        for x, y, yaw in (s.frame.pose, s.prior_pose):
+            n += 1
+            differ += not np.array_equal(a.crop(x, y, yaw, size_m), b.crop(x, y, yaw, size_m))
+    return n, differ
+
+
+def bench_around(args: argparse.Namespace, out_dir: Path, results: dict) -> None:
+    """Full vs corridor builds of each map around a simulated set (see the module docstring)."""
+    neutral = out_dir / "neutral"
+    neutral.mkdir(exist_ok=True)
+    workers = args.workers[0]
+    for name in args.maps:
+        full = out_dir / f"{name}-full.zarr"
+        _run_build(REPO, name, full, workers, args.resolution, 0, neutral)
+        set_dir = simulate_set(full, out_dir / f"{name}-set", args.around_drives, args.around_frames)
+        runs: dict[str, list[dict]] = {"full": [], "corridor": []}
+        for _ in range(args.repeat):
+            runs["full"].append(_run_build(REPO, name, full, workers, args.resolution, 0, neutral))
+            corridor = out_dir / f"{name}-corridor.zarr"
+            runs["corridor"].append(
+                _run_build(REPO, name, corridor, workers, args.resolution, 0, neutral, (set_dir, args.around))
+            )
+        by = {label: _summary(r) for label, r in runs.items()}
+        for label, r in by.items():
+            print_build(name, label, r)
+        n, differ = same_crops(full, out_dir / f"{name}-corridor.zarr", set_dir)
+        ratio = {k: by["corridor"][k] / by["full"][k] for k in ("wall_s", "cpu_s", "disk_mb")}
+        print(
+            f"{'':<20} corridor / full: wall {ratio['wall_s']:.3f}×, CPU {ratio['cpu_s']:.3f}×, disk "
+            f"{ratio['disk_mb']:.3f}× (goal ≤ 0.25); {by['corridor']['shards']} of {by['full']['shards']} shards; "
+            f"{n} crops at the set's poses and priors, {differ} differ",
+            flush=True,
+        )
+        results["builds"][name] = {
+            **by,
+            "radius_m": args.around,
+            "set": {"drives": args.around_drives, "frames_per_drive": args.around_frames},
+            "ratio_corridor_over_full": ratio,
+            "crops_compared": n,
+            "crops_differing": differ,
+        }
 
 
 def _builds(args: argparse.Namespace, out_dir: Path, codes: dict[str, Path], results: dict) -> None:

@@ -27,10 +27,12 @@ import shapely
 from numpy.typing import ArrayLike, NDArray
 
 from uvilar.io import write_text_atomic
-from uvilar.maps.features import Feature
+from uvilar.maps.features import Feature, RawFeatures
 from uvilar.maps.raster import DrawRecord, render_plane
 from uvilar.maps.shards import CHUNK_PX, OVERVIEW_FACTOR, BlockWriter
 from uvilar.maps.spill import MARGIN_PX, SpilledBatch, SpillSettings, read_block, spill_batch
+
+MAX_LONLAT_BOXES = 512  # kept blocks above which raw batches are projected whole (the box test would cost more)
 
 
 @dataclass(frozen=True)
@@ -47,7 +49,10 @@ class Corridor:
     block_m: float
     radius_m: float
     describe: dict[str, Any] = field(default_factory=dict, compare=False)
+    # the store CRS: with it, raw WGS84 batches are thinned before they are projected (:meth:`raw_near`)
+    crs: str | None = None
     _table: tuple[int, int, NDArray[np.int32]] = field(init=False, repr=False, compare=False)
+    _lonlat: NDArray[np.float64] | None = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         rows = [r for r, _ in self.blocks] or [0]
@@ -109,6 +114,55 @@ class Corridor:
             np.floor((bounds[:, 2] + pad) / b).astype(np.int64),
         )
         return [f for f, k in zip(feats, keep.tolist(), strict=True) if k]
+
+    def _lonlat_boxes(self) -> NDArray[np.float64] | None:
+        """(west, south, east, north) of each kept block grown by a whole block on every side (more than
+        any line width and the spill's margin add), in WGS84; None without a CRS or for huge corridors."""
+        if self.crs is None or len(self.blocks) > MAX_LONLAT_BOXES:
+            return None
+        if self._lonlat is not None:
+            return self._lonlat
+        from uvilar.proj import transform_xy, transformer
+
+        b = self.block_m
+        keys = np.array(sorted(self.blocks), np.float64)
+        x0, x1 = (keys[:, 1] - 1) * b, (keys[:, 1] + 2) * b
+        y0, y1 = -(keys[:, 0] + 2) * b, -(keys[:, 0] - 1) * b
+        t = np.linspace(0.0, 1.0, 5)  # points along each edge: the box's image in lon/lat is curved
+        xs = np.concatenate([x0[:, None] + (x1 - x0)[:, None] * t, x0[:, None] + 0 * t, x1[:, None] + 0 * t], axis=1)
+        ys = np.concatenate(
+            [y0[:, None] + 0 * t, y0[:, None] + (y1 - y0)[:, None] * t, y0[:, None] + (y1 - y0)[:, None] * t], axis=1
+        )
+        xs = np.concatenate([xs, x0[:, None] + (x1 - x0)[:, None] * t], axis=1)
+        ys = np.concatenate([ys, y1[:, None] + 0 * t], axis=1)
+        lon, lat = transform_xy(transformer(self.crs, "EPSG:4326"), xs, ys)
+        boxes: NDArray[np.float64] = np.stack([lon.min(1), lat.min(1), lon.max(1), lat.max(1)], axis=1)
+        object.__setattr__(self, "_lonlat", boxes)
+        return boxes
+
+    def raw_near(self, raw: RawFeatures) -> RawFeatures:
+        """``raw`` (WGS84 WKB, :class:`~uvilar.maps.features.RawFeatures`) without the elements whose lon/lat
+        box is far from every kept block (a block away or more): they need not be projected. The kept
+        features keep their order; :meth:`reaching` and :meth:`only_kept` still decide exactly."""
+        boxes = self._lonlat_boxes()
+        if boxes is None or not len(raw) or raw.crs != self.crs:
+            return raw
+        geoms = shapely.from_wkb(np.array(raw.wkb, dtype=object))
+        eb = shapely.bounds(geoms)  # NaN for an empty element: it draws nothing
+        near = (
+            (eb[:, None, 0] <= boxes[None, :, 2])
+            & (eb[:, None, 2] >= boxes[None, :, 0])
+            & (eb[:, None, 1] <= boxes[None, :, 3])
+            & (eb[:, None, 3] >= boxes[None, :, 1])
+        ).any(axis=1)
+        if near.all():
+            return raw
+        index = np.cumsum(near) - 1
+        out = RawFeatures(raw.crs, wkb=[w for w, k in zip(raw.wkb, near.tolist(), strict=True) if k])
+        for g, k, w, sid in zip(raw.geometry, raw.class_index, raw.width_m, raw.source_id, strict=True):
+            if near[g]:
+                out.add(int(index[g]), k, w, sid)
+        return out
 
     def only_kept(self, batch: SpilledBatch) -> SpilledBatch:
         """``batch`` with the records of blocks outside the corridor dropped."""
@@ -177,6 +231,8 @@ def spill_raw(raw: Any, settings: SpillSettings, corridor: Corridor | None = Non
     """Project a batch of raw features and cut it into blocks (the geometry stage, in a worker); with a
     ``corridor``, only what reaches its blocks."""
     t = time.thread_time()
+    if corridor is not None:
+        raw = corridor.raw_near(raw)
     feats = raw.features()
     if corridor is None:
         return spill_batch(feats, settings), time.thread_time() - t

@@ -786,4 +786,5 @@ def corridor_around(path: str | Path, radius_m: float, crs: str, resolution_m: f
     if not (math.isfinite(radius_m) and radius_m > 0):
         raise UvilarError(f"--radius-m must be a finite number of metres > 0, got {radius_m}")
     xy, record = around_poses(path, crs)
-    return Corridor.around(xy, radius_m, SHARD_PX * resolution_m, {**record, "radius_m": radius_m})
+    corridor = Corridor.around(xy, radius_m, SHARD_PX * resolution_m, {**record, "radius_m": radius_m})
+    return replace(corridor, crs=crs)
