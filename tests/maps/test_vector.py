@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -222,3 +223,49 @@ def test_geopackage_through_pyogrio_equals_the_geojson(tmp_path: Path, city: Til
         a = store.crop(0.0, 0.0, 0.0, 500.0)[store.class_index(name)]
         b = city.crop(0.0, 0.0, 0.0, 500.0)[city.class_index(name)]
         assert iou(a >= 128, b >= 128) > 0.99, name
+
+
+@pytest.mark.slow
+@pytest.mark.usefixtures("one_torch_thread")
+def test_geojson_store_to_fine_set_train_and_evaluate(tmp_path: Path, tiny_run_config: Any) -> None:
+    """Your own drive over your own GIS map: GeoJSON → store, a custom table of lon/lat fixes along
+    the middle street → fine set → train a step → evaluate."""
+    import yaml
+    from pyproj import Geod
+    from uvilar.cli.main import main
+
+    from uvilar.datasets.samples import read_sample_set
+
+    store = tmp_path / "city.zarr"
+    assert main(["maps", "build", str(CITY), "--taxonomy", str(TAXONOMY), "--out", str(store), "-q"]) == 0
+    geod, centre = Geod(ellps="WGS84"), (8.4037, 49.0069)  # the generator's centre; street 3 runs east through it
+    rows = [
+        "frame_id,camera,image_path,fx,fy,cx,cy,cam_x_m,cam_z_m,cam_pitch_deg,lat_deg,lon_deg,heading_deg,timestamp_s"
+    ]
+    for i in range(8):
+        lon, lat, _ = geod.fwd(*centre, 90.0, -70.0 + 20.0 * i)
+        cv2.imwrite(str(tmp_path / f"f{i}.png"), np.full((96, 128, 3), 40 + 20 * i, np.uint8))
+        rows.append(f"f{i},front,f{i}.png,100,100,63.5,47.5,1.5,1.6,0,{lat:.9f},{lon:.9f},90,{0.5 * i}")
+    (tmp_path / "drive.csv").write_text("\n".join(rows) + "\n")
+    sset = tmp_path / "fine"
+    args = ["datasets", "prepare", "custom", "--table", str(tmp_path / "drive.csv"), "--store", str(store)]
+    assert main([*args, "--noise", "fine", "--crop-size-m", "64", "--out", str(sset), "--quiet"]) == 0
+    samples = read_sample_set(sset).samples
+    assert len(samples) == 8
+    st = open_store(store)
+    for s in samples:  # every fix lies on the street: road under the pose
+        assert st.crop(*s.frame.pose, 4.0)[st.class_index("road")].mean() > 200
+    config = tmp_path / "tiny.yaml"
+    config.write_text(
+        yaml.safe_dump(tiny_run_config(data={"map_resolution_m": 1.0}, pose_range_m=4.0, pose_range_deg=4.0))
+    )
+    out = tmp_path / "run"
+    train = ["train", "--data", str(sset), "--config", str(config), "--train-split", "all", "--no-val"]
+    assert main([*train, "--out", str(out), "--max-steps", "1", "-q"]) == 0
+    pred = tmp_path / "pred"
+    ckpt = str(out / "checkpoints" / "best.pt")
+    assert (
+        main(["evaluate", "--checkpoint", ckpt, "--data", str(sset), "--split", "all", "--out", str(pred), "-q"]) == 0
+    )
+    summary = json.loads((pred / "evaluation.json").read_text())["summary"]
+    assert summary["num_frames"] == 8 and np.isfinite(summary["orientation_deg_mae"])
