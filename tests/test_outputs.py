@@ -244,6 +244,8 @@ def test_a_writer_killed_mid_replace_leaves_the_old_output_and_only_a_hidden_sta
     assert sorted(p.name for p in out.iterdir()) == ["meta.json"] and (out / "meta.json").read_text() == "old"
     left = [p.name for p in tmp_path.iterdir() if p.name != "pred"]
     assert left and all(n.startswith(".pred.") and n.endswith(".partial") for n in left)  # hidden, named partial
+    replace_dir(out, lambda tmp: (tmp / "meta.json").write_text("new"))  # the next writer clears it
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pred"] and (out / "meta.json").read_text() == "new"
 
 
 def test_writes_and_replacements_are_fsynced(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -42,13 +42,13 @@ it moved the file it judged, and deletes it.
 Replacement
 ===========
 :func:`staged_dir` / :func:`replace_dir` write a folder beside its destination under a hidden name
-(``.NAME.….partial``), fsync every file and folder in it, check again that the destination may be
-replaced (each kind of output says what is its own: :mod:`uvilar.maps.outputs`,
+(``.NAME.HOST.PID-….partial``), fsync every file and folder in it, check again that the destination
+may be replaced (each kind of output says what is its own: :mod:`uvilar.maps.outputs`,
 :mod:`uvilar.datasets.output`, :mod:`uvilar.engine.outputs`), and swap it in
 (:func:`uvilar.io.move_into_place`): a reader sees the old output or the whole new one, an error or
 Ctrl-C leaves the old one as it was, and a killed writer leaves only a hidden staging folder, never
-a half-written folder under the output's name. Single files go through :func:`uvilar.io.atomic_file`
-(fsynced, renamed into place).
+a half-written folder under the output's name; the next writer on its host removes it. Single files
+go through :func:`uvilar.io.atomic_file` (fsynced, renamed into place).
 """
 
 from __future__ import annotations
@@ -58,6 +58,7 @@ import errno
 import json
 import logging
 import os
+import re
 import shutil
 import socket
 import stat
@@ -488,12 +489,15 @@ def staged_dir(
     """A hidden folder beside ``out`` to write the new output into; when the block ends without an
     error its files are fsynced, ``check(out)`` runs again (something may have appeared meanwhile)
     and it takes ``out``'s place (:func:`uvilar.io.move_into_place`). On an error or Ctrl-C it is
-    removed and ``out`` stays as it was. ``staging``: its path (default ``.NAME.XXXX.partial``); it
-    must be in ``out``'s folder."""
+    removed and ``out`` stays as it was. ``staging``: its path (default ``.NAME.HOST.PID-XXXX.partial``,
+    and the ones a killed writer on this host left are removed first); it must be in ``out``'s folder."""
     dest = Path(out)
     dest.parent.mkdir(parents=True, exist_ok=True)
     if staging is None:
-        tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".partial", dir=dest.parent))
+        _clear_dead_staging(dest)
+        tmp = Path(
+            tempfile.mkdtemp(prefix=f"{_staging_prefix(dest)}{os.getpid()}-", suffix=".partial", dir=dest.parent)
+        )
     else:
         tmp = Path(staging)
         if tmp.exists():
@@ -508,6 +512,25 @@ def staged_dir(
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def _staging_prefix(dest: Path) -> str:
+    """``.NAME.HOST.``: a staging folder names its writer's host and pid (``.NAME.HOST.PID-XXXX.partial``)."""
+    host = "".join(c if c.isalnum() or c in "-_" else "_" for c in socket.gethostname()) or "host"
+    return f".{dest.name}.{host}."
+
+
+def _clear_dead_staging(dest: Path) -> None:
+    """Remove the staging folders of ``dest`` that a killed writer on this host left (its pid is gone);
+    another host's, or a live writer's, are never touched."""
+    pattern = re.compile(rf"^{re.escape(_staging_prefix(dest))}(\d+)-[^/]*\.partial$")
+    with contextlib.suppress(OSError):
+        for p in dest.parent.iterdir():
+            m = pattern.match(p.name)
+            if m is None or int(m.group(1)) == os.getpid() or pid_alive(int(m.group(1))):
+                continue
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
 
 
 def replace_dir(out: str | Path, fill: Callable[[Path], None], check: Callable[[Path], None] | None = None) -> Path:
