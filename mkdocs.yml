@@ -77,6 +77,7 @@ nav:
       - Writing a model plugin: guide/plugins.md
       - Deploying a model (ONNX): deploying.md
       - Files from strangers: files-from-strangers.md
+      - Outputs and locks: outputs.md
   - File formats:
       - Tile store: formats/tile-store.md
       - Sample set: formats/sample-set.md
