@@ -70,6 +70,7 @@ nav:
       - Conventions: guide/conventions.md
       - Maps: guide/maps.md
       - "HD maps: Lanelet2, Argoverse 2": hd-maps.md
+      - "Map sources: plugins, GeoJSON, corridors": map-sources.md
       - Datasets: guide/datasets.md
       - Simulated drives: guide/simulate.md
       - Train, infer, evaluate: guide/training.md
