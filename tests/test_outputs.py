@@ -272,3 +272,22 @@ def test_writes_and_replacements_are_fsynced(tmp_path: Path, monkeypatch: pytest
     synced.clear()
     with _lock(tmp_path / ".out.lock"):
         assert len(synced) >= 1  # the owner record before it takes the lock's name
+
+
+def test_a_writer_with_the_same_pid_on_another_host_keeps_its_temporary_record(tmp_path: Path) -> None:
+    """On a shared file system two hosts' writers may have the same pid: the record one of them is
+    writing under a temporary name beside the lock is never truncated, taken or deleted by the other."""
+    lock = tmp_path / ".x.lock"
+    theirs = json.dumps(Owner(os.getpid(), "elsewhere", "now", time.time(), "uvilar").to_dict())
+    pending = [tmp_path / f".{lock.name}.{os.getpid()}.tmp", tmp_path / f".{lock.name}.stale-{os.getpid()}"]
+    for p in pending:
+        p.write_text(theirs)
+    with _lock(lock):
+        assert json.loads(lock.read_text())["host"] == socket.gethostname()
+    old = Owner(1, "elsewhere", "then", time.time() - (outputs.STALE_OTHER_HOST_HOURS + 1) * 3600, "uvilar")
+    lock.write_text(json.dumps(old.to_dict()))
+    with _lock(lock, warn=lambda line: None):  # a takeover of the stale lock
+        assert json.loads(lock.read_text())["pid"] == os.getpid()
+    for p in pending:
+        assert p.read_text() == theirs  # the other host's files, untouched
+    assert not lock.exists()

@@ -59,6 +59,7 @@ import json
 import logging
 import os
 import re
+import secrets
 import shutil
 import socket
 import stat
@@ -265,6 +266,22 @@ def _try_flock(fd: int) -> bool | None:
     return True
 
 
+def _new_sibling(path: Path, kind: str) -> tuple[Path, int]:
+    """A new, empty file beside ``path`` (``.NAME.HOST.PID.RANDOM.KIND``) and its open descriptor.
+
+    Created with ``O_EXCL`` under a name no other writer uses: on a shared file system two hosts'
+    writers may have the same pid, and a name made of the pid alone would let one truncate, link or
+    delete the other's record."""
+    host = "".join(c if c.isalnum() or c in "-_" else "_" for c in socket.gethostname()[:64]) or "host"
+    flags = os.O_RDWR | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0)
+    while True:
+        name = path.with_name(f".{path.name}.{host}.{os.getpid()}.{secrets.token_hex(4)}.{kind}")
+        try:
+            return name, os.open(name, flags, 0o644)
+        except FileExistsError:
+            continue
+
+
 _HELD: dict[Path, int] = {}  # re-entrant locks this process holds → depth
 
 
@@ -345,10 +362,9 @@ class OutputLock:
 
     def _create(self, me: Owner) -> bool:
         """Create the lock file holding ``me``, flock-locked, unless the name exists."""
-        tmp = self.path.with_name(f".{self.path.name}.{me.pid}.tmp")
         data = json.dumps(me.to_dict()).encode()
         linked = no_links = False
-        fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_TRUNC | getattr(os, "O_CLOEXEC", 0), 0o644)
+        tmp, fd = _new_sibling(self.path, "tmp")
         try:
             os.write(fd, data)
             os.fsync(fd)
@@ -427,10 +443,12 @@ class OutputLock:
         return f"{self.busy} ({holder}); {self.fix} (its lock: {short(self.path)})"
 
     def _take_over(self, ino: int, owner: Owner | None, reason: str, me: Owner) -> LockedError | None:
-        moved = self.path.with_name(f".{self.path.name}.stale-{me.pid}")
+        moved, fd = _new_sibling(self.path, "stale")
+        os.close(fd)
         try:
-            os.rename(self.path, moved)
+            os.rename(self.path, moved)  # onto our own empty placeholder: no one else's file is replaced
         except FileNotFoundError:
+            moved.unlink(missing_ok=True)
             return None  # another process took it over first: look again
         if os.lstat(moved).st_ino != ino:  # the name changed hands meanwhile: that is someone's fresh lock
             with contextlib.suppress(OSError):
