@@ -291,3 +291,21 @@ def test_a_writer_with_the_same_pid_on_another_host_keeps_its_temporary_record(t
     for p in pending:
         assert p.read_text() == theirs  # the other host's files, untouched
     assert not lock.exists()
+
+
+def test_a_dead_writers_lock_that_names_our_pid_is_taken_over(tmp_path: Path) -> None:
+    """In a container every run may get the same pid (pid 1 of a restarted pod): a killed run's record
+    then names this pid and host, but was written before this process started; it is stale, not ours."""
+    started = outputs.process_start_unix(os.getpid())
+    if started is None:
+        pytest.skip("no process start times on this system")
+    me = Owner.me()
+    lock = tmp_path / ".x.lock"
+    earlier = Owner(os.getpid(), me.host, "then", started - 60, "uvilar", me.booted_unix)
+    lock.write_text(json.dumps(earlier.to_dict()))
+    assert not earlier.is_this_process() and stale_reason(earlier) is not None
+    lines: list[str] = []
+    with _lock(lock, warn=lines.append):
+        assert json.loads(lock.read_text())["started_unix"] > started
+    assert len(lines) == 1 and "started after the lock" in lines[0]
+    assert me.is_this_process() and stale_reason(me) is None  # our own record stays ours

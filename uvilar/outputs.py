@@ -179,8 +179,12 @@ class Owner:
         return f"pid {self.pid} on {short(self.host, 80)}, started {short(self.started, 40)}"
 
     def is_this_process(self) -> bool:
-        """Whether the record names this very process."""
-        return self.pid == os.getpid() and self.host == socket.gethostname()
+        """Whether the record names this very process: its pid and host, written after it started (an
+        earlier process with the same pid, e.g. pid 1 of a restarted container, is another owner)."""
+        if self.pid != os.getpid() or self.host != socket.gethostname():
+            return False
+        started = process_start_unix(self.pid)
+        return started is None or not self.started_unix or started <= self.started_unix + _START_SLACK_S
 
 
 def stale_reason(owner: Owner | None, now: float | None = None, record_mtime: float | None = None) -> str | None:
@@ -196,7 +200,7 @@ def stale_reason(owner: Owner | None, now: float | None = None, record_mtime: fl
         age_s = now - record_mtime
         return f"its record cannot be read and is {age_s:.0f} s old" if age_s > UNREADABLE_STALE_S else None
     if owner.host == socket.gethostname():
-        if owner.pid == os.getpid():
+        if owner.is_this_process():
             return None
         here = booted_unix()
         if owner.booted_unix and here and abs(owner.booted_unix - here) > BOOT_SLACK_S:
