@@ -269,3 +269,14 @@ def test_geojson_store_to_fine_set_train_and_evaluate(tmp_path: Path, tiny_run_c
     )
     summary = json.loads((pred / "evaluation.json").read_text())["summary"]
     assert summary["num_frames"] == 8 and np.isfinite(summary["orientation_deg_mae"])
+
+
+def test_the_committed_fixture_is_its_generators_output(tmp_path: Path) -> None:
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("generate_geojson", DATA.parent / "generate_geojson.py")
+    assert spec is not None and spec.loader is not None
+    gen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen)
+    for name, path in gen.generate(tmp_path).items():
+        assert path.read_bytes() == (DATA / path.name).read_bytes(), name
