@@ -5,7 +5,8 @@ A street grid (``streets`` × ``streets`` two-lane streets ``spacing_m`` apart, 
 Karlsruhe). Per street segment between two intersections: a curb (``curbstone``) on each side and a
 centre marking (``line_thin dashed`` on east–west streets, ``line_thin solid`` on north–south ones,
 ``line_thick dashed`` on the middle one), two ``lanelet`` relations (``subtype=road``, one per
-direction; bounds written in alternating directions, as real maps have them), a ``stop_line``
+direction, right-hand traffic: the centre marking is each one's ``left`` bound; bounds written in
+alternating directions, as real maps have them), a ``stop_line``
 before the next intersection tied to a ``regulatory_element`` (``right_of_way``, role ``ref_line``)
 and a ``crosswalk`` lanelet (``pedestrian_marking`` bounds) after the last one. Intersections hold
 straight-through lanelets with ``virtual`` bounds. North–south segments bend sideways by a seeded
@@ -160,11 +161,17 @@ def _segment(
     curb_l = w.way(left_curb[::-1] if flip else left_curb, {"type": "curbstone", "subtype": "high"})
     curb_r = w.way(right_curb, {"type": "curbstone", "subtype": "high"})
     mid = w.way(bent(0.0, a, b), centre)
-    ahead = w.lanelet(mid, curb_r, "road")  # along +s: the centre marking on its left
-    back = w.lanelet(curb_l, mid, "road")  # along −s, bounds written along +s
+    # right-hand traffic: each lane has the centre marking on its left. lanelet2 orients a lanelet
+    # by its roles (geometry::align turns the bounds so that the right one lies on the left one's
+    # right), so the role order sets the direction. ``off`` points left of +s on east–west streets
+    # (y = across + off) and right of it on north–south ones (x = across + off).
+    right_of_ahead, right_of_back = (curb_l, curb_r) if ns else (curb_r, curb_l)
+    ahead = w.lanelet(mid, right_of_ahead, "road")  # along +s
+    back = w.lanelet(mid, right_of_back, "road")  # along −s (its right bound may be written along +s)
     # a stop line across the +s lane before the next intersection, tied to a right-of-way rule
     s_stop = b - STOP_BACK_M
-    stop = w.way(np.array([pt(s_stop, 0.0), pt(s_stop, -STREET_HALF_M)]), {"type": "stop_line"})
+    ahead_side = STREET_HALF_M if ns else -STREET_HALF_M
+    stop = w.way(np.array([pt(s_stop, 0.0), pt(s_stop, ahead_side)]), {"type": "stop_line"})
     rule = w.relation(
         [("relation", back, "right_of_way"), ("relation", ahead, "yield"), ("way", stop[0], "ref_line")],
         {"type": "regulatory_element", "subtype": "right_of_way"},
@@ -186,8 +193,8 @@ def _junction(w: _Writer, cx: float, cy: float) -> None:
             return (cx + off, cy + s) if ns else (cx + s, cy + off)
 
         lines = [w.way(_line(pt(-j, off), pt(j, off)), {"type": "virtual"}) for off in (-h, 0.0, h)]
-        w.lanelet(lines[1], lines[0], "road")
-        w.lanelet(lines[2], lines[1], "road")
+        w.lanelet(lines[1], lines[0], "road")  # one way through (the centre on its left) ...
+        w.lanelet(lines[1], lines[2], "road")  # ... and the other
 
 
 def generate(

@@ -10,6 +10,7 @@ classes pooled must be at zero shift.
 
 from __future__ import annotations
 
+import csv
 import importlib.util
 import json
 import logging
@@ -375,3 +376,32 @@ def test_a_bbox_cuts_the_map_to_it(tmp_path: Path, source: Lanelet2Source) -> No
     a = full.read(int(v) - 20, int(u) - 20, 40, 40)
     b = store.read(int(cv) - 20, int(cu) - 20, 40, 40)
     assert np.array_equal(a, b) and a.max() == 255
+
+
+def test_lanelets_run_both_ways_and_the_drive_heads_along_its_lane() -> None:
+    """Read with lanelet2 itself (which orients a lanelet by its left / right roles): every street has
+    a lanelet each way, and each pose of the drive lies in a lanelet that runs where the pose heads,
+    which is also where the drive moves next."""
+    lanelet2 = pytest.importorskip("lanelet2")
+    from lanelet2.projection import UtmProjector
+
+    lmap = lanelet2.io.load(str(FIXTURE), UtmProjector(lanelet2.io.Origin(*ORIGIN)))
+    roads = [ll for ll in lmap.laneletLayer if ll.attributes["subtype"] == "road"]
+    headings = []
+    for ll in roads:
+        c = ll.centerline
+        headings.append(round(((np.degrees(np.arctan2(c[-1].y - c[0].y, c[-1].x - c[0].x)) - 17.0) % 360) / 90) % 4)
+    assert sorted(np.bincount(headings, minlength=4).tolist()) == [len(roads) // 4] * 4  # E, N, W, S alike
+    rows = list(csv.DictReader((FIXTURE.parent / "drive" / "drive.csv").open()))
+    for row, after in zip(rows, rows[1:], strict=False):
+        x, y, yaw = float(row["x_m"]), float(row["y_m"]), np.radians(float(row["yaw_deg"]))
+        moved = np.arctan2(float(after["y_m"]) - y, float(after["x_m"]) - x)
+        assert abs(np.angle(np.exp(1j * (moved - yaw)))) < np.radians(1.0)
+        here = lanelet2.core.BasicPoint2d(x, y)
+        (lane,) = [ll for ll in roads if lanelet2.geometry.inside(ll, here)]
+        c = lanelet2.geometry.to2D(lane.centerline)
+        arc = lanelet2.geometry.toArcCoordinates(c, here).length
+        ahead = lanelet2.geometry.interpolatedPointAtDistance(c, arc + 1.0)
+        behind = lanelet2.geometry.interpolatedPointAtDistance(c, max(0.0, arc - 1.0))
+        lane_dir = np.arctan2(ahead.y - behind.y, ahead.x - behind.x)
+        assert abs(np.angle(np.exp(1j * (lane_dir - yaw)))) < np.radians(3.0)
