@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import importlib.util
+import itertools
 import json
 import logging
 import sys
@@ -393,7 +394,7 @@ def test_lanelets_run_both_ways_and_the_drive_heads_along_its_lane() -> None:
         headings.append(round(((np.degrees(np.arctan2(c[-1].y - c[0].y, c[-1].x - c[0].x)) - 17.0) % 360) / 90) % 4)
     assert sorted(np.bincount(headings, minlength=4).tolist()) == [len(roads) // 4] * 4  # E, N, W, S alike
     rows = list(csv.DictReader((FIXTURE.parent / "drive" / "drive.csv").open()))
-    for row, after in zip(rows, rows[1:], strict=False):
+    for row, after in itertools.pairwise(rows):
         x, y, yaw = float(row["x_m"]), float(row["y_m"]), np.radians(float(row["yaw_deg"]))
         moved = np.arctan2(float(after["y_m"]) - y, float(after["x_m"]) - x)
         assert abs(np.angle(np.exp(1j * (moved - yaw)))) < np.radians(1.0)
