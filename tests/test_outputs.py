@@ -309,3 +309,37 @@ def test_a_dead_writers_lock_that_names_our_pid_is_taken_over(tmp_path: Path) ->
         assert json.loads(lock.read_text())["started_unix"] > started
     assert len(lines) == 1 and "started after the lock" in lines[0]
     assert me.is_this_process() and stale_reason(me) is None  # our own record stays ours
+
+
+def test_a_staging_folder_left_by_an_earlier_process_with_our_pid_is_cleared(tmp_path: Path) -> None:
+    """pid 1 of a restarted container: a killed run's staging folder carries this process's pid, but
+    predates it; the next replace removes it (one this process could still be writing is kept)."""
+    started = outputs.process_start_unix(os.getpid())
+    if started is None:
+        pytest.skip("no process start times on this system")
+    out = tmp_path / "pred"
+    prefix = outputs._staging_prefix(out)
+    earlier, current = tmp_path / f"{prefix}{os.getpid()}-a.partial", tmp_path / f"{prefix}{os.getpid()}-b.partial"
+    for p in (earlier, current):
+        p.mkdir()
+        (p / "meta.json").write_text("half")
+    os.utime(earlier, (started - 60, started - 60))
+    replace_dir(out, lambda tmp: (tmp / "meta.json").write_text("new"))
+    assert not earlier.exists() and current.exists()
+
+
+def test_a_sample_set_renamed_away_by_an_earlier_process_with_our_pid_is_put_back(tmp_path: Path) -> None:
+    """Killed between the two renames of a replace, pid 1 of a container left the old set hidden and
+    none under its name: the next writer of that set, also pid 1, puts it back."""
+    from uvilar.datasets.output import FORMAT, MANIFEST, output_lock
+
+    started = outputs.process_start_unix(os.getpid())
+    if started is None:
+        pytest.skip("no process start times on this system")
+    out = tmp_path / "set"
+    old = tmp_path / f".set.old-{os.getpid()}"
+    old.mkdir()
+    (old / MANIFEST).write_text(json.dumps({"format": FORMAT}))
+    os.utime(old, (started - 60, started - 60))
+    with output_lock(out):
+        assert (out / MANIFEST).is_file() and not old.exists()

@@ -549,10 +549,25 @@ def _clear_dead_staging(dest: Path) -> None:
     with contextlib.suppress(OSError):
         for p in dest.parent.iterdir():
             m = pattern.match(p.name)
-            if m is None or int(m.group(1)) == os.getpid() or pid_alive(int(m.group(1))):
+            if m is None or not left_by_dead_writer(int(m.group(1)), p):
                 continue
             if p.is_dir() and not p.is_symlink():
                 shutil.rmtree(p, ignore_errors=True)
+
+
+def left_by_dead_writer(pid: int, path: Path) -> bool:
+    """Whether ``path`` (a staging folder or file whose name carries its writer's ``pid``, on this host)
+    was left by a writer that is gone: ``pid`` does not run, or it is this process's own pid but
+    ``path`` was last changed before this process started (an earlier process with the same pid,
+    e.g. pid 1 of a restarted container)."""
+    if pid != os.getpid():
+        return not pid_alive(pid)
+    started = process_start_unix(pid)
+    try:
+        changed = os.lstat(path).st_mtime
+    except OSError:
+        return False
+    return started is not None and changed < started - _START_SLACK_S
 
 
 def replace_dir(out: str | Path, fill: Callable[[Path], None], check: Callable[[Path], None] | None = None) -> Path:

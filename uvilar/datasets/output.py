@@ -32,7 +32,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from uvilar.errors import UvilarError
-from uvilar.outputs import UNREADABLE_STALE_S, OutputLock, file_above, is_within, pid_alive
+from uvilar.outputs import UNREADABLE_STALE_S, OutputLock, file_above, is_within, left_by_dead_writer
 
 FORMAT = "uvilar-sample-set"
 MANIFEST = "manifest.json"
@@ -135,7 +135,7 @@ def _recover_leftovers(out: Path) -> None:
     pattern = re.compile(rf"^\.{re.escape(out.name)}\.(tmp|images|set|old)-(\d+)$")
     for p in sorted(out.parent.iterdir()) if out.parent.is_dir() else []:
         m = pattern.match(p.name)
-        if m is None or int(m.group(2)) == os.getpid() or pid_alive(int(m.group(2))) or not p.is_dir():
+        if m is None or not left_by_dead_writer(int(m.group(2)), p) or not p.is_dir():
             continue
         if m.group(1) == "old" and not out.exists() and is_sample_set(p):
             p.rename(out)
