@@ -8,6 +8,7 @@ do for nuScenes and KITTI.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import shutil
@@ -29,6 +30,7 @@ from uvilar.datasets.samples import read_sample_set
 from uvilar.errors import UvilarError
 from uvilar.maps.av2 import CITY_ORIGINS, SOURCE
 from uvilar.maps.build import build_store
+from uvilar.maps.store import open_store
 
 REPO = Path(__file__).resolve().parents[2]
 ROOT = REPO / "tests" / "data" / "av2"
@@ -227,3 +229,31 @@ def test_the_cli_prepares_an_av2_set(tmp_path: Path, capsys: pytest.CaptureFixtu
     capsys.readouterr()
     assert main(["datasets", "adapters"]) == 0
     assert "av2" in capsys.readouterr().out
+
+
+@needs_pyarrow
+def test_frames_head_where_the_car_drives_and_see_their_lane_on_the_map(tmp_path: Path) -> None:
+    """Each frame's yaw is the direction the log moves in next, and the AV2 store cropped at the frame
+    (heading up) shows the drive's lane around it: the dashed white divider 1.8 m to the left, the
+    solid white edge 1.8 m to the right and the double yellow centre 5.4 m to the left (the generated
+    right lane, 3.6 m wide). A quaternion or axis mix-up moves or turns these."""
+    frames = av2_frames(ROOT).frames
+    for a, b in itertools.pairwise(frames):
+        if a.sequence == b.sequence:
+            d = b.vehicle_to_world[:2, 3] - a.vehicle_to_world[:2, 3]
+            assert abs(math.remainder(math.atan2(d[1], d[0]) - a.pose[2], math.tau)) < math.radians(0.5)
+    store = open_store(
+        build_store(
+            SOURCE.open(ROOT, taxonomy=None, crs=None, bbox_lonlat=None, options={}), tmp_path / "pit.zarr", quiet=True
+        ).path
+    )
+    res = store.resolution_m
+    for f in frames[::3]:
+        crop = store.crop(*f.pose, 16.0)
+        row = crop.shape[1] // 2  # across the pose
+        offset_m = {  # column centres relative to the pose, + to the right of the heading
+            name: (np.nonzero(crop[store.class_index(name), row] >= 128)[0] + 0.5 - crop.shape[2] / 2) * res
+            for name in ("lane_divider_dashed", "lane_divider_solid")
+        }
+        assert np.abs(offset_m["lane_divider_dashed"] + 1.8).max() <= 0.3
+        assert sorted({round(float(v) / 1.8) for v in offset_m["lane_divider_solid"]}) == [-3, 1]
