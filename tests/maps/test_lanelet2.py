@@ -406,3 +406,37 @@ def test_lanelets_run_both_ways_and_the_drive_heads_along_its_lane() -> None:
         behind = lanelet2.geometry.interpolatedPointAtDistance(c, max(0.0, arc - 1.0))
         lane_dir = np.arctan2(ahead.y - behind.y, ahead.x - behind.x)
         assert abs(np.angle(np.exp(1j * (lane_dir - yaw)))) < np.radians(3.0)
+
+
+def test_a_lanelets_own_centerline_member_is_its_centreline(tmp_path: Path, source: Lanelet2Source) -> None:
+    """A lanelet relation may name its centreline (role ``centerline``, which lanelet2 then uses): that
+    way is drawn, not the mean of the bounds."""
+    text = FIXTURE.read_text()
+    root = ET.fromstring(text)
+    markings = {w.get("id") for w in root.iter("way") for t in w.iter("tag") if t.get("v") == "line_thin"}
+    rel, left = next(  # a street's lanelet: its left bound is the centre marking between the two lanes
+        (r, m.get("ref"))
+        for r in root.iter("relation")
+        for m in r.iter("member")
+        if m.get("role") == "left" and m.get("ref") in markings
+    )
+    member = f'<member type="way" ref="{left}" role="centerline"/>'
+    head = f'<relation id="{rel.get("id")}" visible="true" version="1">'
+    assert text.count(head) == 1
+    edited = tmp_path / "centerline.osm"
+    edited.write_text(text.replace(head, head + "\n    " + member))
+    nodes = {n.get("id"): n for n in root.iter("node")}
+    refs = [nd.get("ref") for w in root.iter("way") if w.get("id") == left for nd in w.iter("nd")]
+    mid = nodes[refs[len(refs) // 2]]
+    x, y = Transformer.from_crs("EPSG:4326", source.crs, always_xy=True).transform(
+        float(mid.get("lon")), float(mid.get("lat"))
+    )
+
+    def centreline_at(path: Path) -> int:
+        src = SOURCE.open(path, taxonomy=None, crs=None, bbox_lonlat=None, options={"origin": "49.0,8.4"})
+        st = open_store(build_store(src, tmp_path / f"{path.stem}.zarr", resolution_m=0.25, quiet=True).path)
+        u, v = st.grid.world_to_pixel(x, y)
+        return int(st.read(int(v), int(u), 1, 1)[st.class_index("lane_centreline"), 0, 0])
+
+    assert centreline_at(FIXTURE) == 0  # the marking between two lanes: no centreline there
+    assert centreline_at(edited) >= 128  # drawn along the member way (0.5 m wide)

@@ -669,7 +669,9 @@ class Lanelet2Source:
                     if bounds is None:
                         continue
                     done.add(("r", rel.id))
-                    line = LineString(centreline(*bounds))
+                    given = rel.members.get("centerline", [])
+                    drawn = self._way(rel, given[0], ways, stats) if len(given) == 1 else None
+                    line = LineString(drawn if drawn is not None else centreline(*bounds))
                     if line.length > 0:
                         yield Feature(ci, line, rule.width_m, f"centreline/r{rel.id}")
 
