@@ -343,3 +343,23 @@ def test_a_sample_set_renamed_away_by_an_earlier_process_with_our_pid_is_put_bac
     os.utime(old, (started - 60, started - 60))
     with output_lock(out):
         assert (out / MANIFEST).is_file() and not old.exists()
+
+
+def test_a_killed_containers_lock_on_this_machine_is_taken_over_at_once(tmp_path: Path) -> None:
+    """Each `docker run` has its own host name and pid namespace, but one kernel: a record from this
+    very boot (its boot id) whose flock nobody holds belongs to a process that is gone, whatever host
+    name and pid it names; from another boot id, or without one, the other-host rule still decides."""
+    me = Owner.me()
+    if not me.boot_id:
+        pytest.skip("no boot id on this system")
+    lock = tmp_path / ".x.lock"
+    killed = Owner(1, "3f2a9c1d7e4b", "now", time.time() - 60, "uvilar", me.booted_unix, me.boot_id)
+    lock.write_text(json.dumps(killed.to_dict()))
+    lines: list[str] = []
+    with _lock(lock, warn=lines.append):
+        assert json.loads(lock.read_text())["boot_id"] == me.boot_id
+    assert len(lines) == 1 and "flock" in lines[0] and "this machine" in lines[0]
+    elsewhere = Owner(1, "3f2a9c1d7e4b", "now", time.time() - 60, "uvilar", me.booted_unix, "another-boot")
+    lock.write_text(json.dumps(elsewhere.to_dict()))
+    with pytest.raises(LockedError, match="pid 1 on 3f2a9c1d7e4b"):
+        _lock(lock).acquire()

@@ -29,6 +29,8 @@ same ``flock`` without a record, its soft lock an ``O_EXCL`` file without a stal
 The one staleness rule (:func:`stale_reason`), applied only when nobody holds the flock: a record is
 stale, and the lock taken over with a warning line, when its owner cannot still be running:
 
+* on this machine (the record's boot id is this kernel's, as in a container with its own host name
+  and pids): nobody holds its flock, so its process is gone;
 * on this host (same name): its host has restarted since (another boot time), or its pid is not
   running, or that pid belongs to a process started after the lock (the pid was reused);
 * on another host: it is older than :data:`STALE_OTHER_HOST_HOURS` (its pid means nothing here);
@@ -106,6 +108,16 @@ def booted_unix() -> float:
     return float(round(time.time() - time.clock_gettime(clock)))
 
 
+def boot_id() -> str:
+    """This boot's id (Linux ``/proc/sys/kernel/random/boot_id``: one per kernel boot, shared by the
+    containers on it); "" where unknown."""
+    try:
+        with open("/proc/sys/kernel/random/boot_id", "rb") as f:
+            return f.read(64).decode("ascii", "replace").strip()
+    except OSError:
+        return ""
+
+
 def pid_alive(pid: int) -> bool:
     """Whether a process ``pid`` runs on this host (someone else's counts: it exists)."""
     if pid <= 0:
@@ -144,6 +156,7 @@ class Owner:
     started_unix: float
     command: str
     booted_unix: float = 0.0  # when its host booted: another boot means its process is gone
+    boot_id: str = ""  # its kernel's boot id: the same one means the same machine, whatever the host name
 
     @classmethod
     def me(cls) -> Owner:
@@ -156,6 +169,7 @@ class Owner:
             now,
             short(" ".join(["uvilar", *sys.argv[1:]]) if sys.argv else "uvilar"),
             booted_unix(),
+            boot_id(),
         )
 
     @classmethod
@@ -168,6 +182,7 @@ class Owner:
             float(d.get("started_unix", 0.0)),
             str(d.get("command", "")),
             float(d.get("booted_unix", 0.0)),
+            str(d.get("boot_id", ""))[:64],
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -187,11 +202,14 @@ class Owner:
         return started is None or not self.started_unix or started <= self.started_unix + _START_SLACK_S
 
 
-def stale_reason(owner: Owner | None, now: float | None = None, record_mtime: float | None = None) -> str | None:
+def stale_reason(
+    owner: Owner | None, now: float | None = None, record_mtime: float | None = None, flock_free: bool = False
+) -> str | None:
     """Why a lock whose flock nobody holds is stale (a phrase), or None if its owner may still run.
 
     ``owner``: the record, None when it cannot be read; then ``record_mtime`` (the lock file's
-    modification time) decides. The rule is the module docstring's.
+    modification time) decides. ``flock_free``: the lock file's flock was just taken (it works here
+    and nobody holds it). The rule is the module docstring's.
     """
     now = time.time() if now is None else now
     if owner is None:
@@ -199,6 +217,14 @@ def stale_reason(owner: Owner | None, now: float | None = None, record_mtime: fl
             return None
         age_s = now - record_mtime
         return f"its record cannot be read and is {age_s:.0f} s old" if age_s > UNREADABLE_STALE_S else None
+    reason = _record_reason(owner, now)
+    if reason is None and flock_free and owner.boot_id and owner.boot_id == boot_id() and not owner.is_this_process():
+        return "it was taken on this machine since its last boot and nobody holds its flock: its process is gone"
+    return reason
+
+
+def _record_reason(owner: Owner, now: float) -> str | None:
+    """The record's own staleness: its host's boot and pid where it is this host, else its age."""
     if owner.host == socket.gethostname():
         if owner.is_this_process():
             return None
@@ -432,7 +458,7 @@ class OutputLock:
             return LockedError(self.again or self._held_line(owner))
         if flock is False:
             return LockedError(self._held_line(owner))
-        reason = stale_reason(owner, record_mtime=st.st_mtime)
+        reason = stale_reason(owner, record_mtime=st.st_mtime, flock_free=flock is True)
         if reason is None:
             if owner is None:
                 return LockedError(
