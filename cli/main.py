@@ -33,7 +33,7 @@ from uvilar import __version__
 from uvilar.errors import UsageError, UvilarError
 
 # command groups, in the order `uvilar --help` lists them
-GROUPS = ("maps", "datasets", "model", "export", "track", "demo", "release")
+GROUPS = ("maps", "datasets", "model", "export", "calibrate", "track", "demo", "release")
 DEBUG_ENV = "UVILAR_DEBUG"
 EXIT_BROKEN_PIPE = 128 + 13  # as a shell reports a process ended by SIGPIPE
 

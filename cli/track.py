@@ -7,6 +7,7 @@ import math
 
 from uvilar.errors import UsageError
 
+from .calibrate import calibration_arg
 from .model import (
     data_location_args,
     device_arg,
@@ -34,6 +35,14 @@ def _sigma_scale(text: str) -> tuple[float, float, float]:
     return x, y, yaw
 
 
+def _rho(text: str) -> tuple[float, float, float]:
+    try:
+        x, y, yaw = (float(v) for v in text.split(","))
+    except ValueError:
+        raise UsageError(f"--rho {text!r}; write X,Y,YAW lag-1 autocorrelations in [0, 1), e.g. 0.5,0.3,0.4") from None
+    return x, y, yaw
+
+
 def _gate(text: str) -> float:
     try:
         p = float(text)
@@ -45,7 +54,7 @@ def _gate(text: str) -> float:
 
 
 def cmd_track(args: argparse.Namespace) -> int:
-    from uvilar.tracking.metrics import format_tracking, tracking_summary
+    from uvilar.metrics import format_tracking, tracking_summary
     from uvilar.tracking.run import TrackConfig, run_tracking
 
     device = device_arg(args.device)
@@ -56,6 +65,12 @@ def cmd_track(args: argparse.Namespace) -> int:
         fixed_sigma=_fixed_sigma(args.fixed_sigma),
         gate_p=gate,
         sigma_scale=_sigma_scale(args.sigma_scale),
+        gnss=args.gnss,
+        correlation=args.correlation,
+        rho=None if args.rho is None else _rho(args.rho),
+        lost_after=args.lost_after,
+        relocalize=not args.no_relocalize,
+        start=args.start,
     )
     checkpoint, model, runtime = model_source(args)
     out = run_tracking(
@@ -73,10 +88,17 @@ def cmd_track(args: argparse.Namespace) -> int:
         model_overrides=args.set,
         runtime=runtime,
         model_path=model,
+        calibration=args.calibration,
+        reloc_checkpoint=args.reloc_checkpoint,
+        max_drives=args.drives,
+        max_frames=args.frames,
     )
     from uvilar.engine.infer import read_predictions
 
-    rows = [r for r in read_predictions(out)[1] if r.get("has_gt", True) and r.get("gt_pose_world") is not None]
+    meta, all_rows = read_predictions(out)
+    cal = meta.get("calibration")
+    print(f"σ calibration: {cal['path']}" if cal else "σ calibration: none (the model's own σ)")
+    rows = [r for r in all_rows if r.get("has_gt", True) and r.get("gt_pose_world") is not None]
     if rows:
         print(format_tracking(tracking_summary(rows)))
         print(f"tracking run: {out} (score it with `uvilar evaluate {out}`)")
@@ -120,6 +142,48 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="X,Y,YAW factors on the model's σ in --mode sigma (a calibration, e.g. from validation drives)",
     )
     tr.add_argument("--gate", default="0.999", help="χ²(3) gate probability, or none")
+    calibration_arg(tr)
+    tr.add_argument(
+        "--gnss",
+        choices=("every-frame", "first-frame"),
+        default="every-frame",
+        help="every-frame (default): each frame's GNSS prior is a second measurement, with the noise of the "
+        "set's record (drift: a bias state); first-frame: it only starts the filter",
+    )
+    tr.add_argument(
+        "--correlation",
+        choices=("independent", "inflate", "intersect", "echo"),
+        default="independent",
+        help="how correlated errors of consecutive measurements are fused: independent (as if not), inflate "
+        "(variance × (1+ρ)/(1−ρ), ρ from the calibration or --rho), intersect (covariance intersection), "
+        "echo (the calibration's gain of the model's output on the true offset from its crop)",
+    )
+    tr.add_argument("--rho", metavar="X,Y,YAW", help="lag-1 autocorrelations for --correlation inflate")
+    tr.add_argument(
+        "--lost-after",
+        type=whole_number(1),
+        default=3,
+        help="the filter is lost after this many gated measurements in a row (or when its position σ "
+        "exceeds the set's search radius); default 3",
+    )
+    tr.add_argument(
+        "--no-relocalize", action="store_true", help="keep tracking when lost (default: restart at the GNSS fix)"
+    )
+    tr.add_argument(
+        "--reloc-checkpoint",
+        metavar="CKPT",
+        help="a model for relocalizing (trained for reloc-sized priors): its pose from a crop around the "
+        "GNSS fix restarts a lost filter",
+    )
+    tr.add_argument(
+        "--start",
+        choices=("gnss", "reloc"),
+        default="gnss",
+        help="gnss (default): start at the first GNSS prior; reloc: a seeded ±30 m / ±30° offset from the "
+        "truth (a benchmark of lost and found)",
+    )
+    tr.add_argument("--drives", type=whole_number(1), help="track only the first N drives (by name)")
+    tr.add_argument("--frames", type=whole_number(1), help="track only the first N frames of each drive")
     tr.add_argument("--figures", type=whole_number(0), default=6, help="plot the first N drives into OUT/figures/")
     tr.add_argument("--device", default="cpu")
     data_location_args(tr)

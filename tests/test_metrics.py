@@ -55,3 +55,35 @@ def test_summary_by_hand() -> None:
     md = format_tables(s, markdown=True)
     assert "| lateral (m) | 1.000 |" in md and "| position (m) | 0.00 | 0.00 | 50.00 |" in md
     assert "longitudinal (m)" in format_tables(s)
+
+
+def test_tracking_summary_counts_losses_recovery_time_and_drives_lost_for_good() -> None:
+    from uvilar.metrics import format_tracking, tracking_summary
+
+    def row(drive: str, k: int, err_m: float, status: str = "tracking") -> dict:
+        return {
+            "drive": drive,
+            "step": k,
+            "timestamp_s": 0.5 * k,
+            "pose_world": [err_m, 0.0, 0.0],
+            "gt_pose_world": [0.0, 0.0, 0.0],
+            "filter_cov": np.diag([1.0, 1.0, 1.0]).tolist(),
+            "accepted": err_m < 5,
+            "status": status,
+        }
+
+    # drive a: lost at steps 2-4, found at 5 (recovery 1.5 s); drive b: lost from step 3 to its end
+    rows = [row("a", k, 8.0 if 2 <= k <= 4 else 0.5, "relocalized" if k == 5 else "tracking") for k in range(8)]
+    rows += [row("b", k, 9.0 if k >= 3 else 0.2) for k in range(6)]
+    s = tracking_summary(rows)
+    a, b, o = s["drives"]["a"], s["drives"]["b"], s["overall"]
+    assert (a["losses"], a["recovered"], a["recovery_s"], a["lost_for_good"]) == (1, 1, [1.5], False)
+    assert (b["losses"], b["recovered"], b["recovery_s"], b["lost_for_good"]) == (1, 0, [], True)
+    assert o["drives_lost_for_good"] == 1 and o["recovery_s_max"] == 1.5 and o["relocalizations"] == 1
+    assert a["lost_fraction"] == pytest.approx(3 / 8) and o["lost_fraction"] == pytest.approx(6 / 14)
+    # NEES with P = I is the squared error; the per-frame 95 % interval is [0.216, 9.35]
+    assert a["nees_mean"] == pytest.approx((5 * 0.25 + 3 * 64.0) / 8)
+    assert a["nees_in_95"] == pytest.approx(5 / 8)
+    lo, hi = o["nees_bounds_95"]
+    assert lo < 3 < hi
+    assert "1 drive(s) lost for good" in format_tracking(s)

@@ -9,7 +9,13 @@
                             sigma_x_m, sigma_y_m, sigma_yaw_rad, u_x, u_y, u_yaw
     PRED/drive.png          errors and uncertainties along the sequence
     PRED/tracking.json|md   tracking runs (``uvilar track``, ``meta["tracking"]``) only: errors per
-                            drive, lost frames and recovery, NEES (:mod:`uvilar.tracking.metrics`)
+                            drive, lost frames and recovery, NEES (:func:`uvilar.metrics.tracking_summary`)
+
+Every file is written atomically (:mod:`uvilar.io`: a temporary file fsynced, then renamed). The
+summary holds ``sigma_coverage``: per DoF (x, y, yaw of the crop frame) the fraction of errors
+within 1σ and 2σ of the σ the rows carry (calibrated where ``uvilar infer`` applied a calibration,
+``calibration`` in the summary says which). ``calibration=FILE`` calibrates an uncalibrated PRED's
+σ for the scoring (refused when PRED is calibrated already, or the file was fitted for another model).
 
 Predictions are scored only against the ground truth of the sample set they were made on (the set
 and split ``uvilar infer`` records in ``meta.json`` as ``data`` / ``split``, or ``data=`` given
@@ -36,8 +42,9 @@ import numpy as np
 
 from uvilar.engine.infer import read_predictions
 from uvilar.errors import UvilarError
-from uvilar.io import open_input, short, write_text_atomic
-from uvilar.metrics import format_tables, pose_errors, summarize
+from uvilar.geometry import relative
+from uvilar.io import atomic_file, open_input, short, write_text_atomic
+from uvilar.metrics import format_tables, format_tracking, pose_errors, summarize, tracking_summary
 
 
 def image_mode(meta: dict[str, Any]) -> str:
@@ -123,11 +130,49 @@ def set_of(meta: dict[str, Any], pred: Path, data: str | None) -> tuple[str, str
     return spec, split, where
 
 
-def evaluate_predictions(pred_dir: str | Path, plot: bool = True, data: str | None = None) -> dict[str, Any]:
+def _calibrate_rows(meta: dict[str, Any], rows: list[dict[str, Any]], calibration: str | Path, pred: Path) -> Any:
+    """Apply the calibration file ``calibration`` to an uncalibrated PRED's rows (in place); its description."""
+    from uvilar.calibration import check_model, read_calibration
+
+    if meta.get("calibration"):
+        raise UvilarError(
+            f"{pred} was predicted with a σ calibration already ({short(meta['calibration'].get('path'))}); "
+            "evaluate it without --calibration, or predict again without one"
+        )
+    sha = meta.get("model_sha256")
+    if not isinstance(sha, str):
+        raise UvilarError(
+            f"{pred / 'meta.json'} does not record the sha256 of its model, so a calibration cannot be "
+            "checked against it; predict again with this uvilar (`uvilar infer --calibration FILE`)"
+        )
+    cal = read_calibration(calibration)
+    check_model(cal, sha, str(meta.get("model") or meta.get("checkpoint") or pred))
+    for r in rows:
+        r["sigma"] = cal.apply(r["sigma"]).tolist()
+    return cal.describe()
+
+
+def sigma_coverage(rows: list[dict[str, Any]]) -> dict[str, float]:
+    """Per DoF (crop frame x, y, yaw) the fraction of errors within 1σ and 2σ of the rows' σ
+    (:func:`uvilar.calibration.coverage`), the truth (``gt_pose_world``) taken into each row's crop frame."""
+    from uvilar.calibration import coverage
+    from uvilar.geometry import wrap_angle
+
+    pred = np.array([r["pose_in_crop"] for r in rows], dtype=np.float64).reshape(-1, 3)
+    gt = np.array([relative(r["prior_pose"], r["gt_pose_world"]) for r in rows], dtype=np.float64).reshape(-1, 3)
+    e = pred - gt
+    e[:, 2] = wrap_angle(e[:, 2])
+    return coverage(e, np.array([r["sigma"] for r in rows], dtype=np.float64))
+
+
+def evaluate_predictions(
+    pred_dir: str | Path, plot: bool = True, data: str | None = None, calibration: str | Path | None = None
+) -> dict[str, Any]:
     """Compute and write the metrics of a PRED directory's frames with ground truth; returns the summary dict.
 
     The ground truth is the set's (``data``, default the ``data`` recorded in ``meta.json``), for the
-    split recorded there; the rows are checked first (:func:`check_rows`)."""
+    split recorded there; the rows are checked first (:func:`check_rows`). ``calibration``: a σ
+    calibration file for an uncalibrated PRED (module docstring)."""
     pred = Path(pred_dir)
     for name, kind in (("meta.json", "json"), ("predictions.jsonl", "jsonl")):  # not a FIFO, not unbounded
         if (pred / name).exists():
@@ -136,6 +181,9 @@ def evaluate_predictions(pred_dir: str | Path, plot: bool = True, data: str | No
     if not all_rows:
         raise UvilarError(f"{pred} holds no predictions; run `uvilar infer` on a non-empty split")
     spec, split, where = set_of(meta, pred, data)
+    applied = meta.get("calibration")
+    if calibration is not None:
+        applied = _calibrate_rows(meta, all_rows, calibration, pred)
     from uvilar.engine.data import ground_truth_of
 
     truth = ground_truth_of(spec, split, where)
@@ -161,9 +209,10 @@ def evaluate_predictions(pred_dir: str | Path, plot: bool = True, data: str | No
     summary["missing_frames"] = missing[:MISSING_LISTED]
     summary["ground_truth"] = {"data": spec, "split": split}
     summary["ms_per_frame_median"] = meta.get("ms_per_frame_median")
+    if all(r.get("prior_pose") is not None and r.get("pose_in_crop") is not None for r in rows):
+        summary["sigma_coverage"] = sigma_coverage(rows)
+    summary["calibration"] = applied
     if "tracking" in meta:  # a tracking run: the filtered poses, scored per drive as well
-        from uvilar.tracking.metrics import format_tracking, tracking_summary
-
         track = tracking_summary(rows)
         keys = (
             "num_drives",
@@ -176,10 +225,16 @@ def evaluate_predictions(pred_dir: str | Path, plot: bool = True, data: str | No
             "nees_in_95",
             "nees_bounds_95",
             "gated_fraction",
+            "gnss_gated_fraction",
+            "drives_lost_for_good",
+            "recovery_s_mean",
+            "recovery_s_max",
+            "declared_lost_fraction",
+            "relocalizations",
         )
         summary["tracking"] = {k: track["overall"][k] for k in keys if k in track["overall"]}
         write_text_atomic(pred / "tracking.json", json.dumps(track, indent=1))
-        (pred / "tracking.md").write_text(format_tracking(track))
+        write_text_atomic(pred / "tracking.md", format_tracking(track))
     images = image_mode(meta)
     write_text_atomic(
         pred / "evaluation.json",
@@ -188,8 +243,8 @@ def evaluate_predictions(pred_dir: str | Path, plot: bool = True, data: str | No
         ),
     )
     head = "" if images == "real" else f"_Image-blind control: `--images {images}`._\n\n"
-    (pred / "evaluation.md").write_text(head + format_tables(summary, markdown=True))
-    with (pred / "per_frame.csv").open("w", newline="") as f:
+    write_text_atomic(pred / "evaluation.md", head + format_tables(summary, markdown=True))
+    with atomic_file(pred / "per_frame.csv") as part, part.open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(
             [
@@ -234,10 +289,19 @@ def print_summary(summary: dict[str, Any]) -> None:
     skipped = summary.get("num_without_gt", 0)
     if skipped:
         print(f"not scored: {skipped} frames without ground truth (their poses and σ are in predictions.jsonl)")
+    cal = summary.get("calibration")
+    print(f"σ calibration: {cal.get('path')}" if cal else "σ calibration: none (the model's own σ)")
+    cov = summary.get("sigma_coverage")
+    if cov:
+        print(
+            "σ coverage within 1σ / 2σ (68 % / 95 % if calibrated): "
+            + ", ".join(f"{d} {100 * cov[f'{d}@1σ']:.0f} / {100 * cov[f'{d}@2σ']:.0f} %" for d in ("x", "y", "yaw"))
+        )
     t = summary.get("tracking")
     if t:
         nees_txt = f", NEES mean {t['nees_mean']:.2f} (consistent: 3)" if "nees_mean" in t else ""
         print(
             f"tracking: {t['num_drives']} drives, lost {100 * t['lost_fraction']:.1f} % of frames "
-            f"({t['losses']} losses, {t['recovered']} recovered){nees_txt}"
+            f"({t['losses']} losses, {t['recovered']} recovered, {t.get('drives_lost_for_good', 0)} drive(s) "
+            f"lost for good){nees_txt}"
         )

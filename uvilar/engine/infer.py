@@ -32,7 +32,10 @@ same but ``stage_pose`` (the graph returns the pose, σ and uncertainty only), a
 ``runtime``, ``model``, ``providers`` and ``quantization`` (``checkpoint`` / ``step``: what was exported).
 
 ``meta.json`` records the image mode as ``images`` (``real`` | ``zero`` | ``shuffle``, with
-``images_seed`` for ``shuffle``; see :func:`uvilar.engine.data.image_control`).
+``images_seed`` for ``shuffle``; see :func:`uvilar.engine.data.image_control`), the sha256 of the
+model file as ``model_sha256``, and the σ calibration applied as ``calibration`` (null for none; see
+:mod:`uvilar.calibration`): with one, each row's ``sigma`` is the calibrated σ and
+``sigma_uncalibrated`` the model's own.
 """
 
 from __future__ import annotations
@@ -51,8 +54,10 @@ from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
 from uvilar.batch import Batch, gt_mask, to_world
+from uvilar.calibration import Calibration
 from uvilar.engine.outputs import PREDICTIONS_FORMAT
 from uvilar.errors import UvilarError
+from uvilar.io import atomic_file, write_text_atomic
 from uvilar.model.contract import LocalizationModel
 
 _log = logging.getLogger(__name__)
@@ -82,6 +87,7 @@ def run_infer(
     overrides: Sequence[str] = (),
     runtime: str = "torch",
     model_path: str | Path | None = None,
+    calibration: str | Path | None = "auto",
 ) -> Path:
     """Predict every frame of ``split`` of ``data`` (a sample set directory or ``synthetic:N``) with
     the model of ``checkpoint`` into the prediction directory ``out`` (see the module docstring);
@@ -97,6 +103,10 @@ def run_infer(
     ``runtime="onnxruntime"`` runs the exported model ``model_path`` (:mod:`uvilar.deploy`) instead
     of ``checkpoint``: the data is read with the data config recorded in it and refused when it is
     not what the model was exported for (classes, resolution, cameras, sizes).
+
+    ``calibration``: a σ calibration file to apply (:mod:`uvilar.calibration`; refused when fitted
+    for another model), ``"auto"`` (the default: ``CKPT.calibration.json`` beside the model when it
+    was fitted for it) or None / ``"none"``.
     """
     from uvilar.engine.data import image_control, open_dataset
     from uvilar.engine.outputs import check_replaceable_predictions, prediction_lock
@@ -105,6 +115,7 @@ def run_infer(
     check_replaceable_predictions(out, force)  # before the work: only a prediction folder is replaced
     with prediction_lock(out):  # one writer per PRED, from before the work to the swap
         model, info = load_inference_model(checkpoint, model_path, runtime, device, overrides)
+        cal = calibration_for(info, calibration)
         dataset, collate = open_dataset(data, split, info["data_config"], stores=stores, data_root=data_root)
         check_data(model, info, dataset, collate, f"--data {data}")
         dataset, collate = image_control(dataset, collate, images, images_seed)  # the image-blind controls
@@ -119,8 +130,10 @@ def run_infer(
             on_batch=drawn.on_batch if drawn else None,
         )
         warn_non_finite(rows)
+        apply_calibration(rows, cal)
         meta = {
             **info["meta"],
+            "calibration": None if cal is None else cal.describe(),
             "data": recorded_data(data),
             "split": split,
             "device": device,
@@ -137,6 +150,25 @@ def recorded_data(data: str | Path) -> str:
     return text if text.startswith("synthetic:") else os.path.abspath(text)
 
 
+def calibration_for(info: dict[str, Any], calibration: str | Path | None) -> Calibration | None:
+    """The σ calibration to apply to the outputs of the model ``info`` describes (from
+    :func:`load_inference_model`): ``calibration`` resolved by :func:`uvilar.calibration.resolve_calibration`
+    against the model file's sha256 (an export also accepts the checkpoint it was made from)."""
+    from uvilar.calibration import resolve_calibration
+
+    return resolve_calibration(calibration, info["source"], info["meta"]["model_sha256"], info.get("also_sha256", ()))
+
+
+def apply_calibration(rows: list[dict[str, Any]], cal: Calibration | None) -> None:
+    """Calibrate each row's ``sigma`` in place (the model's own kept as ``sigma_uncalibrated``)."""
+    if cal is None:
+        return
+    _log.info("σ calibration %s applied (scale %s, floor %s)", cal.path, list(cal.scale), list(cal.floor))
+    for r in rows:
+        r["sigma_uncalibrated"] = r["sigma"]
+        r["sigma"] = cal.apply(r["sigma"]).tolist()
+
+
 def load_inference_model(
     checkpoint: str | Path | None,
     model_path: str | Path | None,
@@ -147,8 +179,11 @@ def load_inference_model(
     """The model ``uvilar infer`` / ``track`` run and what they record of it: (model, info) with
     ``info["data_config"]`` (how to read the data), ``info["class_names"]`` and ``info["meta"]`` (the
     prediction folder's model fields: model_name, model_config, model_overrides, checkpoint, step;
-    with onnxruntime also runtime, model and providers). ``runtime``: ``torch`` (``checkpoint``) or
-    ``onnxruntime`` (``model_path``, an export of :mod:`uvilar.deploy`)."""
+    with onnxruntime also runtime, model and providers; ``model_sha256``: of the file run).
+    ``runtime``: ``torch`` (``checkpoint``) or ``onnxruntime`` (``model_path``, an export of
+    :mod:`uvilar.deploy`; ``info["also_sha256"]``: the sha256 of the checkpoint it was exported
+    from, where that file is still there, which its σ calibration may have been fitted for)."""
+    from uvilar.calibration import model_sha256
     from uvilar.engine.checkpoint import model_from_checkpoint
     from uvilar.engine.config import DataConfig
 
@@ -165,6 +200,7 @@ def load_inference_model(
             "model_overrides": list(overrides),
             "checkpoint": str(checkpoint),
             "step": ckpt["step"],
+            "model_sha256": model_sha256(checkpoint),
         }
         return model, {
             "data_config": DataConfig.from_dict(ckpt.get("data_config")),
@@ -203,12 +239,18 @@ def load_inference_model(
         "model": str(model_path),
         "providers": onnx_model.providers,
         "quantization": m.get("quantization", "none"),
+        "model_sha256": model_sha256(model_path),
     }
+    exported_from = m.get("checkpoint")
+    also = []
+    if isinstance(exported_from, str) and exported_from and Path(exported_from).is_file():
+        also.append(model_sha256(exported_from))
     return onnx_model, {
         "data_config": DataConfig.from_dict(m["data_config"]),
         "class_names": m["class_names"],
         "source": str(model_path),
         "meta": meta,
+        "also_sha256": also,
     }
 
 
@@ -372,12 +414,12 @@ def write_predictions(
     }
 
     def fill(tmp: Path) -> None:
-        with (tmp / "predictions.jsonl").open("w") as f:
+        with atomic_file(tmp / "predictions.jsonl") as part, part.open("w") as f:
             for r in rows:
                 f.write(json.dumps(r) + "\n")
         if extra_writer is not None:
             extra_writer(tmp)
-        (tmp / "meta.json").write_text(json.dumps(meta, indent=2))
+        write_text_atomic(tmp / "meta.json", json.dumps(meta, indent=2))
 
     return replace_dir(out_dir, fill, force=force)
 

@@ -1,19 +1,27 @@
 """An extended Kalman filter on SE(2): odometry as the motion model, per-frame poses as measurements.
 
-State: the vehicle pose (x_m, y_m, yaw_rad) in the store CRS and its 3×3 covariance P.
+State: the vehicle pose (x_m, y_m, yaw_rad) in the store CRS and, optionally (:class:`GnssBias`), a
+GNSS receiver's slowly varying bias (east m, north m, yaw rad) — 3 or 6 numbers, covariance P.
 
 * **Predict** with odometry u = (dx, dy, dyaw) in the vehicle frame at the previous pose:
   x ← x ⊕ u, P ← F P Fᵀ + G Q Gᵀ, with F = ∂(x ⊕ u)/∂x, G = ∂(x ⊕ u)/∂u and Q the
   odometry's covariance (:class:`MotionNoise`: a part proportional to the distance and turn
-  driven, a part per second).
+  driven, a part per second). The bias is a first-order Gauss–Markov process per axis
+  (b ← a b + w, a = exp(−dt/τ), var w = (1 − a²) σ_b²; a random walk for dt ≪ τ).
 * **Update** with a measured pose z (a model's prediction, world frame) and its covariance R:
-  the innovation ν = z ⊖ x (yaw wrapped), S = P + R; a measurement whose Mahalanobis distance
-  νᵀS⁻¹ν exceeds the χ²(3) gate is rejected (counted, the state unchanged); otherwise the
-  Joseph-form update keeps P symmetric positive definite.
+  the innovation ν = z ⊖ H x (yaw wrapped), S = H P Hᵀ + R; a measurement whose Mahalanobis
+  distance νᵀS⁻¹ν exceeds the χ²(3) gate is rejected (counted, the state unchanged); otherwise the
+  Joseph-form update keeps P symmetric positive definite. H picks the pose (:meth:`SE2Filter.update`)
+  or pose + bias (a GNSS fix, :meth:`SE2Filter.update_gnss`).
+* **Covariance intersection** (``update(..., intersect=True)``): a measurement whose error may be
+  correlated with the prediction's by an unknown amount (a model whose map crop was cut around the
+  prediction) is fused as P/ω and R/(1 − ω), ω ∈ (0, 1) minimising the determinant of the updated pose
+  covariance — consistent whatever the correlation, at the price of a larger P.
 
 A model's σ is per DoF in its crop frame (x forward, y left at the crop's heading),
 :func:`measurement_covariance` rotates it into the world. The filter is independent of any
 one model: it consumes (pose, σ) from any plugin's :class:`~uvilar.model.contract.Prediction`.
+χ² quantiles and NEES live in :mod:`uvilar.metrics` (re-exported here).
 """
 
 from __future__ import annotations
@@ -26,110 +34,19 @@ from numpy.typing import ArrayLike, NDArray
 
 from uvilar.errors import UvilarError
 from uvilar.geometry import wrap_angle
+from uvilar.metrics import chi2_cdf, chi2_quantile, nees, nees_bounds
 
-
-def _gamma_p(a: float, x: float) -> float:
-    """Regularized lower incomplete gamma P(a, x) (series for x < a + 1, else Lentz's continued fraction)."""
-    if x <= 0:
-        return 0.0
-    log_pre = a * math.log(x) - x - math.lgamma(a)
-    if x < a + 1:
-        term = total = 1.0 / a
-        n = a
-        for _ in range(10_000):
-            n += 1
-            term *= x / n
-            total += term
-            if abs(term) < abs(total) * 1e-15:
-                break
-        return min(1.0, total * math.exp(log_pre))
-    tiny = 1e-300
-    b = x + 1 - a
-    c, d = 1 / tiny, 1 / b
-    h = d
-    for i in range(1, 10_000):
-        an = -i * (i - a)
-        b += 2
-        d = an * d + b
-        d = tiny if abs(d) < tiny else d
-        c = b + an / c
-        c = tiny if abs(c) < tiny else c
-        d = 1 / d
-        delta = d * c
-        h *= delta
-        if abs(delta - 1) < 1e-15:
-            break
-    return max(0.0, 1.0 - math.exp(log_pre) * h)
-
-
-def chi2_cdf(x: float, dof: int) -> float:
-    """P(χ²(dof) ≤ x)."""
-    return _gamma_p(dof / 2.0, x / 2.0)
-
-
-def chi2_quantile(p: float, dof: int) -> float:
-    """The ``p`` quantile of χ²(dof): Wilson–Hilferty's start refined by bisection on the exact CDF."""
-    if not 0 < p < 1 or dof < 1:
-        raise ValueError(f"chi2_quantile needs 0 < p < 1 and dof ≥ 1, got {p}, {dof}")
-    k = float(dof)
-    guess = max(k * (1 - 2 / (9 * k) + _normal_quantile(p) * math.sqrt(2 / (9 * k))) ** 3, 1e-12)
-    lo, hi = guess / 2, guess * 2 + 10
-    while chi2_cdf(lo, dof) > p:
-        lo /= 2
-    while chi2_cdf(hi, dof) < p:
-        hi *= 2
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        if chi2_cdf(mid, dof) < p:
-            lo = mid
-        else:
-            hi = mid
-        if hi - lo < 1e-10 * max(1.0, mid):
-            break
-    return 0.5 * (lo + hi)
-
-
-def _normal_quantile(p: float) -> float:
-    """Φ⁻¹(p) by Acklam's rational approximation (relative error < 1.2e-9)."""
-    a = (
-        -3.969683028665376e01,
-        2.209460984245205e02,
-        -2.759285104469687e02,
-        1.383577518672690e02,
-        -3.066479806614716e01,
-        2.506628277459239e00,
-    )
-    b = (
-        -5.447609879822406e01,
-        1.615858368580409e02,
-        -1.556989798598866e02,
-        6.680131188771972e01,
-        -1.328068155288572e01,
-    )
-    c = (
-        -7.784894002430293e-03,
-        -3.223964580411365e-01,
-        -2.400758277161838e00,
-        -2.549732539343734e00,
-        4.374664141464968e00,
-        2.938163982698783e00,
-    )
-    d = (7.784695709041462e-03, 3.224671290700398e-01, 2.445134137142996e00, 3.754408661907416e00)
-    lo = 0.02425
-    if p < lo:
-        q = math.sqrt(-2 * math.log(p))
-        return (((((c[0] * q + c[1]) * q + c[2]) * q + c[3]) * q + c[4]) * q + c[5]) / (
-            (((d[0] * q + d[1]) * q + d[2]) * q + d[3]) * q + 1
-        )
-    if p > 1 - lo:
-        return -_normal_quantile(1 - p)
-    q = p - 0.5
-    r = q * q
-    return (
-        (((((a[0] * r + a[1]) * r + a[2]) * r + a[3]) * r + a[4]) * r + a[5])
-        * q
-        / (((((b[0] * r + b[1]) * r + b[2]) * r + b[3]) * r + b[4]) * r + 1)
-    )
+__all__ = [
+    "GnssBias",
+    "MotionNoise",
+    "SE2Filter",
+    "UpdateResult",
+    "chi2_cdf",
+    "chi2_quantile",
+    "measurement_covariance",
+    "nees",
+    "nees_bounds",
+]
 
 
 @dataclass(frozen=True)
@@ -182,6 +99,30 @@ def measurement_covariance(
     return out
 
 
+@dataclass(frozen=True)
+class GnssBias:
+    """A GNSS receiver's bias as a Gauss–Markov process per axis: stationary σ and correlation time
+    (east/north share ``sigma_m`` / ``tau_s``, heading ``sigma_yaw_rad`` / ``tau_yaw_s``)."""
+
+    sigma_m: float = 2.0
+    tau_s: float = 60.0
+    sigma_yaw_rad: float = math.radians(1.5)
+    tau_yaw_s: float = 30.0
+
+    def __post_init__(self) -> None:
+        for k, v in asdict(self).items():
+            if not (math.isfinite(v) and v > 0):
+                raise UvilarError(f"GNSS bias {k} = {v!r} must be a finite number > 0")
+
+    def stationary(self) -> NDArray[np.float64]:
+        return np.diag([self.sigma_m**2, self.sigma_m**2, self.sigma_yaw_rad**2])
+
+    def transition(self, dt: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(diagonal decay a [3], process covariance [3, 3]) over ``dt`` seconds."""
+        a = np.exp(-dt / np.array([self.tau_s, self.tau_s, self.tau_yaw_s]))
+        return a, np.diag((1.0 - a * a) * np.diag(self.stationary()))
+
+
 @dataclass
 class UpdateResult:
     accepted: bool
@@ -189,10 +130,16 @@ class UpdateResult:
 
 
 class SE2Filter:
-    """EKF on (x, y, yaw) in the world. ``gate_p``: χ²(3) probability of the gate (None: no gate)."""
+    """EKF on (x, y, yaw) in the world (module docstring). ``gate_p``: χ²(3) probability of the gate
+    (None: no gate); ``bias``: add a GNSS bias state, starting at 0 with its stationary covariance."""
 
     def __init__(
-        self, pose: ArrayLike, covariance: ArrayLike, motion: MotionNoise | None = None, gate_p: float | None = 0.999
+        self,
+        pose: ArrayLike,
+        covariance: ArrayLike,
+        motion: MotionNoise | None = None,
+        gate_p: float | None = 0.999,
+        bias: GnssBias | None = None,
     ) -> None:
         x = np.asarray(pose, dtype=np.float64).reshape(3)
         p = np.asarray(covariance, dtype=np.float64).reshape(3, 3)
@@ -200,11 +147,46 @@ class SE2Filter:
             raise UvilarError(f"the filter's initial pose {x.tolist()} or covariance is not finite")
         if np.any(np.linalg.eigvalsh(0.5 * (p + p.T)) <= 0):
             raise UvilarError("the filter's initial covariance must be symmetric positive definite")
-        self.x = np.array([x[0], x[1], float(wrap_angle(x[2]))])
-        self.p = 0.5 * (p + p.T)
+        self.bias_model = bias
+        n = 3 if bias is None else 6
+        self.state = np.zeros(n)
+        self.state[:3] = [x[0], x[1], float(wrap_angle(x[2]))]
+        self.cov = np.zeros((n, n))
+        self.cov[:3, :3] = 0.5 * (p + p.T)
+        if bias is not None:
+            self.cov[3:, 3:] = bias.stationary()
         self.motion = motion or MotionNoise()
         self.gate = None if gate_p is None else chi2_quantile(gate_p, 3)
         self.rejected = 0
+        self.rejected_in_a_row = 0
+
+    @property
+    def x(self) -> NDArray[np.float64]:
+        """The pose (x_m, y_m, yaw_rad)."""
+        out: NDArray[np.float64] = self.state[:3].copy()
+        return out
+
+    @x.setter
+    def x(self, pose: ArrayLike) -> None:
+        self.state[:3] = np.asarray(pose, dtype=np.float64).reshape(3)
+
+    @property
+    def p(self) -> NDArray[np.float64]:
+        """The pose's 3×3 covariance."""
+        out: NDArray[np.float64] = self.cov[:3, :3].copy()
+        return out
+
+    @p.setter
+    def p(self, cov: ArrayLike) -> None:
+        """Set the pose's covariance, uncorrelated with the bias."""
+        self.cov[:3, :3] = np.asarray(cov, dtype=np.float64).reshape(3, 3)
+        self.cov[:3, 3:] = 0.0
+        self.cov[3:, :3] = 0.0
+
+    @property
+    def bias(self) -> NDArray[np.float64] | None:
+        """The GNSS bias estimate (east m, north m, yaw rad), None without a bias state."""
+        return None if self.bias_model is None else self.state[3:].copy()
 
     def predict(self, odometry: ArrayLike) -> None:
         """Move by odometry (dx_m, dy_m, dyaw_rad, dt_s) in the vehicle frame."""
@@ -212,53 +194,142 @@ class SE2Filter:
         if o.shape != (4,) or not np.all(np.isfinite(o)) or not o[3] > 0:
             raise UvilarError(f"odometry {o.tolist()} must be finite (dx_m, dy_m, dyaw_rad, dt_s) with dt_s > 0")
         u, dt = o[:3], float(o[3])
-        yaw = self.x[2]
+        n = self.state.size
+        yaw = self.state[2]
         c, s = math.cos(yaw), math.sin(yaw)
-        f = np.array([[1.0, 0.0, -s * u[0] - c * u[1]], [0.0, 1.0, c * u[0] - s * u[1]], [0.0, 0.0, 1.0]])
+        f = np.eye(n)
+        f[:3, :3] = [[1.0, 0.0, -s * u[0] - c * u[1]], [0.0, 1.0, c * u[0] - s * u[1]], [0.0, 0.0, 1.0]]
         g = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        self.x = np.array(
-            [self.x[0] + c * u[0] - s * u[1], self.x[1] + s * u[0] + c * u[1], float(wrap_angle(yaw + u[2]))]
-        )
-        self.p = f @ self.p @ f.T + g @ self.motion.covariance(u, dt) @ g.T
-        self.p = 0.5 * (self.p + self.p.T)
+        q = np.zeros((n, n))
+        q[:3, :3] = g @ self.motion.covariance(u, dt) @ g.T
+        self.state[:3] = [
+            self.state[0] + c * u[0] - s * u[1],
+            self.state[1] + s * u[0] + c * u[1],
+            float(wrap_angle(yaw + u[2])),
+        ]
+        if self.bias_model is not None:
+            a, qb = self.bias_model.transition(dt)
+            f[3:, 3:] = np.diag(a)
+            q[3:, 3:] = qb
+            self.state[3:] = a * self.state[3:]
+        self.cov = f @ self.cov @ f.T + q
+        self.cov = 0.5 * (self.cov + self.cov.T)
 
-    def innovation(self, z: ArrayLike) -> NDArray[np.float64]:
+    def _h(self, with_bias: bool) -> NDArray[np.float64]:
+        h = np.zeros((3, self.state.size))
+        h[:, :3] = np.eye(3)
+        if with_bias and self.bias_model is not None:
+            h[:, 3:] = np.eye(3)
+        return h
+
+    def innovation(self, z: ArrayLike, with_bias: bool = False) -> NDArray[np.float64]:
+        """ν = z ⊖ H x (yaw wrapped): the measurement against the pose (plus the bias for a GNSS fix)."""
         zz = np.asarray(z, dtype=np.float64).reshape(3)
-        nu = zz - self.x
+        nu = zz - self._h(with_bias) @ self.state
         nu[2] = float(wrap_angle(nu[2]))
         result: NDArray[np.float64] = nu
         return result
 
-    def update(self, z: ArrayLike, r: ArrayLike) -> UpdateResult:
-        """Fuse a measured pose z (world) with covariance r (3×3); gated by χ²(3)."""
+    def mahalanobis2(self, z: ArrayLike, r: ArrayLike, with_bias: bool = False) -> float:
+        """νᵀ S⁻¹ ν of a measurement (S = H P Hᵀ + R), without fusing it."""
+        h = self._h(with_bias)
+        nu = self.innovation(z, with_bias)
+        return float(nu @ np.linalg.solve(h @ self.cov @ h.T + np.asarray(r, dtype=np.float64).reshape(3, 3), nu))
+
+    def update(self, z: ArrayLike, r: ArrayLike, intersect: bool = False) -> UpdateResult:
+        """Fuse a measured pose z (world) with covariance r (3×3); gated by χ²(3). ``intersect``:
+        by covariance intersection (module docstring) instead of as independent of the prediction.
+        Consecutive rejections are counted (``rejected_in_a_row``: the tracker's 'lost' signal)."""
+        res = self._fuse(z, r, with_bias=False, intersect=intersect)
+        self.rejected_in_a_row = 0 if res.accepted else self.rejected_in_a_row + 1
+        return res
+
+    def update_gnss(self, z: ArrayLike, r: ArrayLike) -> UpdateResult:
+        """Fuse a GNSS fix z = pose + bias + white noise of covariance r (3×3, world); gated by χ²(3)."""
+        return self._fuse(z, r, with_bias=True, intersect=False)
+
+    def _fuse(self, z: ArrayLike, r: ArrayLike, with_bias: bool, intersect: bool) -> UpdateResult:
         zz = np.asarray(z, dtype=np.float64).reshape(3)
         rr = np.asarray(r, dtype=np.float64).reshape(3, 3)
         if not np.all(np.isfinite(zz)) or not np.all(np.isfinite(rr)):
             raise UvilarError(f"measurement {zz.tolist()} or its covariance is not finite")
-        nu = self.innovation(zz)
-        s = self.p + rr
-        d2 = float(nu @ np.linalg.solve(s, nu))
+        h = self._h(with_bias)
+        nu = self.innovation(zz, with_bias)
+        d2 = float(nu @ np.linalg.solve(h @ self.cov @ h.T + rr, nu))
         if self.gate is not None and d2 > self.gate:
-            self.rejected += 1
+            if not with_bias:
+                self.rejected += 1
             return UpdateResult(False, d2)
-        k = np.linalg.solve(s.T, self.p.T).T  # P S⁻¹
-        self.x = self.x + k @ nu
-        self.x[2] = float(wrap_angle(self.x[2]))
-        ik = np.eye(3) - k
-        self.p = ik @ self.p @ ik.T + k @ rr @ k.T
-        self.p = 0.5 * (self.p + self.p.T)
+        if intersect:
+            omega = _best_omega(self.cov, rr, h)
+            p, rr = self.cov / omega, rr / (1.0 - omega)
+        else:
+            p = self.cov
+        self.state, self.cov = _kalman(self.state, p, h, nu, rr)
         return UpdateResult(True, d2)
 
+    def reset_at(self, z: ArrayLike, r: ArrayLike) -> None:
+        """Relocalize: the pose becomes the GNSS fix z minus the bias estimate, with the fix's
+        covariance r plus the bias's (x = z − b − v, so the pose is anti-correlated with the bias);
+        the rejection streak ends."""
+        zz = np.asarray(z, dtype=np.float64).reshape(3)
+        rr = np.asarray(r, dtype=np.float64).reshape(3, 3)
+        n = self.state.size
+        cov = np.zeros((n, n))
+        if self.bias_model is not None:
+            pb = self.cov[3:, 3:]
+            self.state[:3] = zz - self.state[3:]
+            cov[:3, :3] = rr + pb
+            cov[:3, 3:] = -pb
+            cov[3:, :3] = -pb
+            cov[3:, 3:] = pb
+        else:
+            self.state[:3] = zz
+            cov[:3, :3] = rr
+        self.state[2] = float(wrap_angle(self.state[2]))
+        self.cov = 0.5 * (cov + cov.T)
+        self.rejected_in_a_row = 0
 
-def nees(error: ArrayLike, covariance: ArrayLike) -> float:
-    """Normalized estimation error squared eᵀ P⁻¹ e of one estimate (error = truth ⊖ estimate)."""
-    e = np.asarray(error, dtype=np.float64).reshape(3)
-    return float(e @ np.linalg.solve(np.asarray(covariance, dtype=np.float64).reshape(3, 3), e))
+
+def _kalman(
+    x: NDArray[np.float64],
+    p: NDArray[np.float64],
+    h: NDArray[np.float64],
+    nu: NDArray[np.float64],
+    r: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """One Kalman update (Joseph form) of (x, P) by innovation ν with measurement matrix H and noise R."""
+    s = h @ p @ h.T + r
+    k = np.linalg.solve(s.T, (p @ h.T).T).T  # P Hᵀ S⁻¹
+    x2 = x + k @ nu
+    x2[2] = float(wrap_angle(x2[2]))
+    ik = np.eye(x.size) - k @ h
+    p2 = ik @ p @ ik.T + k @ r @ k.T
+    return x2, 0.5 * (p2 + p2.T)
 
 
-def nees_bounds(num: int, dof: int = 3, p: float = 0.95) -> tuple[float, float]:
-    """Two-sided ``p`` interval of the mean NEES over ``num`` independent consistent estimates."""
-    if num < 1:
-        raise ValueError("nees_bounds needs num ≥ 1")
-    lo, hi = (1 - p) / 2, (1 + p) / 2
-    return chi2_quantile(lo, dof * num) / num, chi2_quantile(hi, dof * num) / num
+def _best_omega(p: NDArray[np.float64], r: NDArray[np.float64], h: NDArray[np.float64]) -> float:
+    """The covariance-intersection weight ω ∈ (0, 1) minimising det of the updated pose covariance
+    (golden-section search; the determinant is unimodal in ω)."""
+
+    def cost(w: float) -> float:
+        pw, rw = p / w, r / (1.0 - w)
+        s = h @ pw @ h.T + rw
+        k = np.linalg.solve(s.T, (pw @ h.T).T).T
+        post = (np.eye(p.shape[0]) - k @ h) @ pw
+        return float(np.linalg.slogdet(0.5 * (post[:3, :3] + post[:3, :3].T))[1])
+
+    lo, hi = 1e-3, 1.0 - 1e-3
+    g = (math.sqrt(5.0) - 1.0) / 2.0
+    a, b = hi - g * (hi - lo), lo + g * (hi - lo)
+    fa, fb = cost(a), cost(b)
+    for _ in range(40):
+        if fa < fb:
+            hi, b, fb = b, a, fa
+            a = hi - g * (hi - lo)
+            fa = cost(a)
+        else:
+            lo, a, fa = a, b, fb
+            b = lo + g * (hi - lo)
+            fb = cost(b)
+    return 0.5 * (lo + hi)
