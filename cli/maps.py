@@ -118,9 +118,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     b.add_argument(
         "--around",
-        metavar="SET_OR_CSV",
-        help="build only the blocks within --radius-m of these poses: a sample set folder, or a CSV with "
-        "lon,lat (or x,y in the store CRS) columns",
+        metavar="POSES",
+        help="build only the blocks within --radius-m of these poses: a sample set folder, a KITTI raw folder "
+        "(its OXTS packets), or a CSV with lon,lat (or x,y in the store CRS) columns",
     )
     b.add_argument(
         "--radius-m",
@@ -196,7 +196,7 @@ def cmd_build(args: argparse.Namespace) -> int:
     from uvilar.maps.sources import open_source, parse_options
 
     if (args.around is None) != (args.radius_m is None):
-        raise UsageError("--around and --radius-m go together: --around SET_OR_CSV --radius-m R")
+        raise UsageError("--around and --radius-m go together: --around POSES --radius-m R")
     if args.nuscenes:
         if args.source_name or args.source_option or args.around:
             raise UsageError(

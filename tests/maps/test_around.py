@@ -164,3 +164,16 @@ def test_corridor_is_part_of_the_build_key(tmp_path: Path, data_dir: Path) -> No
     )
     meta = json.loads((tmp_path / "s.zarr" / "zarr.json").read_text())["attributes"]["uvilar"]
     assert meta["options"]["around"]["radius_m"] == 600.0
+
+
+def test_a_kitti_drive_gives_its_oxts_positions(tmp_path: Path, load_generator, data_dir: Path) -> None:  # type: ignore[no-untyped-def]
+    from pyproj import Transformer
+
+    root = load_generator("kitti").generate(tmp_path / "kitti", data_dir, num_frames=6, corrupt_packets=[2])
+    crs = "EPSG:32632"
+    pts, record = around_poses(root, crs)
+    assert record["kind"] == "kitti_oxts" and record["poses"] == 5  # the NaN packet is left out
+    first = sorted(root.glob("**/oxts/data/*.txt"))[0].read_text().split()
+    x, y = Transformer.from_crs("EPSG:4326", crs, always_xy=True).transform(float(first[1]), float(first[0]))
+    assert np.allclose(pts[0], (x, y))
+    assert np.all(np.hypot(*(pts - pts[0]).T) < 100)  # a short drive: 10 m/s for half a second

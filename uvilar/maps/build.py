@@ -683,16 +683,20 @@ def around_poses(path: str | Path, crs: str) -> tuple[np.ndarray[Any, np.dtype[n
     """The (x, y) positions (float[N, 2], metres in ``crs``) of ``--around PATH``, and its record.
 
     ``PATH`` is a sample set folder (every sample's ground-truth pose and prior, moved from its store's
-    CRS into ``crs``) or a CSV file with a header row and the columns ``lon,lat`` (WGS84 degrees) or
+    CRS into ``crs``), a KITTI raw folder (a drive, a date or the root: every ``oxts/data/*.txt``
+    packet's lat, lon under it) or a CSV file with a header row and the columns ``lon,lat`` (WGS84 degrees) or
     ``x,y`` (metres in ``crs``, e.g. the ``--crs`` given); other columns are ignored. Anything else, or
     no position, is a one-line :class:`UvilarError`.
     """
     from uvilar.io import file_sha256, short
 
     p = Path(path)
-    if p.is_dir():
+    if p.is_dir() and not (p / "manifest.json").exists() and next(p.glob("**/oxts/data/*.txt"), None) is not None:
+        xy, where = _kitti_positions(p, crs)
+        record: dict[str, Any] = {"kind": "kitti_oxts", "path": str(p.resolve())}
+    elif p.is_dir():
         xy, where = _set_positions(p, crs)
-        record: dict[str, Any] = {"kind": "sample_set", "path": str(p.resolve())}
+        record = {"kind": "sample_set", "path": str(p.resolve())}
     else:
         xy, where = _csv_positions(p, crs)
         record = {"kind": "csv", "path": str(p.resolve()), "sha256": file_sha256(p)}
@@ -732,6 +736,25 @@ def _set_positions(p: Path, crs: str) -> tuple[np.ndarray[Any, np.dtype[np.float
             a = np.stack([x, y], axis=1)
         parts.append(a)
     return (np.concatenate(parts) if parts else np.zeros((0, 2))), "the set"
+
+
+def _kitti_positions(p: Path, crs: str) -> tuple[np.ndarray[Any, np.dtype[np.float64]], str]:
+    from uvilar.datasets.kitti import read_oxts
+    from uvilar.io import short
+    from uvilar.proj import transform_xy, transformer
+
+    lonlat = []
+    for n, packet in enumerate(sorted(p.glob("**/oxts/data/*.txt"))):
+        if n >= MAX_AROUND_POSES:
+            raise UvilarError(f"--around {short(p)} has more than {MAX_AROUND_POSES:,} OXTS packets; name one drive")
+        values = read_oxts(packet)
+        if values is not None and np.isfinite(values[:2]).all():  # malformed packets are skipped, as prepare does
+            lonlat.append((values[1], values[0]))
+    if not lonlat:
+        return np.zeros((0, 2)), "its OXTS packets"
+    a = np.asarray(lonlat, dtype=np.float64)
+    x, y = transform_xy(transformer("EPSG:4326", crs), a[:, 0], a[:, 1])
+    return np.stack([x, y], axis=1), "its OXTS packets"
 
 
 def _csv_positions(p: Path, crs: str) -> tuple[np.ndarray[Any, np.dtype[np.float64]], str]:
