@@ -17,6 +17,7 @@ from typing import Any
 import pytest
 
 from uvilar import outputs
+from uvilar.errors import UvilarError
 from uvilar.io import write_text_atomic
 from uvilar.outputs import LockedError, OutputLock, Owner, replace_dir, stale_reason
 
@@ -345,21 +346,16 @@ def test_a_sample_set_renamed_away_by_an_earlier_process_with_our_pid_is_put_bac
         assert (out / MANIFEST).is_file() and not old.exists()
 
 
-def test_a_killed_containers_lock_on_this_machine_is_taken_over_at_once(tmp_path: Path) -> None:
-    """Each `docker run` has its own host name and pid namespace, but one kernel: a record from this
-    very boot (its boot id) whose flock nobody holds belongs to a process that is gone, whatever host
-    name and pid it names; from another boot id, or without one, the other-host rule still decides."""
-    me = Owner.me()
-    if not me.boot_id:
-        pytest.skip("no boot id on this system")
-    lock = tmp_path / ".x.lock"
-    killed = Owner(1, "3f2a9c1d7e4b", "now", time.time() - 60, "uvilar", me.booted_unix, me.boot_id)
-    lock.write_text(json.dumps(killed.to_dict()))
-    lines: list[str] = []
-    with _lock(lock, warn=lines.append):
-        assert json.loads(lock.read_text())["boot_id"] == me.boot_id
-    assert len(lines) == 1 and "flock" in lines[0] and "this machine" in lines[0]
-    elsewhere = Owner(1, "3f2a9c1d7e4b", "now", time.time() - 60, "uvilar", me.booted_unix, "another-boot")
-    lock.write_text(json.dumps(elsewhere.to_dict()))
-    with pytest.raises(LockedError, match="pid 1 on 3f2a9c1d7e4b"):
-        _lock(lock).acquire()
+def test_a_run_folder_with_a_killed_writers_lock_leftover_is_still_a_run(tmp_path: Path) -> None:
+    """A writer killed while it wrote its lock record leaves ``.lock.HOST.PID.RANDOM.tmp`` in the run
+    folder: the next `uvilar train --out` into that run still accepts it."""
+    from uvilar.engine.outputs import check_run_dir
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.yaml").write_text("seed: 0\n")
+    (run / ".lock.vm.4242.0a1b2c3d.tmp").write_text("{}")
+    check_run_dir(run)
+    (run / "notes.txt").write_text("mine")
+    with pytest.raises(UvilarError, match="not a uvilar run"):
+        check_run_dir(run)

@@ -29,8 +29,6 @@ same ``flock`` without a record, its soft lock an ``O_EXCL`` file without a stal
 The one staleness rule (:func:`stale_reason`), applied only when nobody holds the flock: a record is
 stale, and the lock taken over with a warning line, when its owner cannot still be running:
 
-* on this machine (the record's boot id is this kernel's, as in a container with its own host name
-  and pids): nobody holds its flock, so its process is gone;
 * on this host (same name): its host has restarted since (another boot time), or its pid is not
   running, or that pid belongs to a process started after the lock (the pid was reused);
 * on another host: it is older than :data:`STALE_OTHER_HOST_HOURS` (its pid means nothing here);
@@ -108,16 +106,6 @@ def booted_unix() -> float:
     return float(round(time.time() - time.clock_gettime(clock)))
 
 
-def boot_id() -> str:
-    """This boot's id (Linux ``/proc/sys/kernel/random/boot_id``: one per kernel boot, shared by the
-    containers on it); "" where unknown."""
-    try:
-        with open("/proc/sys/kernel/random/boot_id", "rb") as f:
-            return f.read(64).decode("ascii", "replace").strip()
-    except OSError:
-        return ""
-
-
 def pid_alive(pid: int) -> bool:
     """Whether a process ``pid`` runs on this host (someone else's counts: it exists)."""
     if pid <= 0:
@@ -156,7 +144,6 @@ class Owner:
     started_unix: float
     command: str
     booted_unix: float = 0.0  # when its host booted: another boot means its process is gone
-    boot_id: str = ""  # its kernel's boot id: the same one means the same machine, whatever the host name
 
     @classmethod
     def me(cls) -> Owner:
@@ -169,7 +156,6 @@ class Owner:
             now,
             short(" ".join(["uvilar", *sys.argv[1:]]) if sys.argv else "uvilar"),
             booted_unix(),
-            boot_id(),
         )
 
     @classmethod
@@ -182,7 +168,6 @@ class Owner:
             float(d.get("started_unix", 0.0)),
             str(d.get("command", "")),
             float(d.get("booted_unix", 0.0)),
-            str(d.get("boot_id", ""))[:64],
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -202,14 +187,11 @@ class Owner:
         return started is None or not self.started_unix or started <= self.started_unix + _START_SLACK_S
 
 
-def stale_reason(
-    owner: Owner | None, now: float | None = None, record_mtime: float | None = None, flock_free: bool = False
-) -> str | None:
+def stale_reason(owner: Owner | None, now: float | None = None, record_mtime: float | None = None) -> str | None:
     """Why a lock whose flock nobody holds is stale (a phrase), or None if its owner may still run.
 
     ``owner``: the record, None when it cannot be read; then ``record_mtime`` (the lock file's
-    modification time) decides. ``flock_free``: the lock file's flock was just taken (it works here
-    and nobody holds it). The rule is the module docstring's.
+    modification time) decides. The rule is the module docstring's.
     """
     now = time.time() if now is None else now
     if owner is None:
@@ -217,14 +199,6 @@ def stale_reason(
             return None
         age_s = now - record_mtime
         return f"its record cannot be read and is {age_s:.0f} s old" if age_s > UNREADABLE_STALE_S else None
-    reason = _record_reason(owner, now)
-    if reason is None and flock_free and owner.boot_id and owner.boot_id == boot_id() and not owner.is_this_process():
-        return "it was taken on this machine since its last boot and nobody holds its flock: its process is gone"
-    return reason
-
-
-def _record_reason(owner: Owner, now: float) -> str | None:
-    """The record's own staleness: its host's boot and pid where it is this host, else its age."""
     if owner.host == socket.gethostname():
         if owner.is_this_process():
             return None
@@ -302,7 +276,7 @@ def _new_sibling(path: Path, kind: str) -> tuple[Path, int]:
     Created with ``O_EXCL`` under a name no other writer uses: on a shared file system two hosts'
     writers may have the same pid, and a name made of the pid alone would let one truncate, link or
     delete the other's record."""
-    host = "".join(c if c.isalnum() or c in "-_" else "_" for c in socket.gethostname()[:64]) or "host"
+    host = "".join(c if c.isalnum() or c in "-_" else "_" for c in socket.gethostname()[:24]) or "host"
     flags = os.O_RDWR | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0)
     while True:
         name = path.with_name(f".{path.name}.{host}.{os.getpid()}.{secrets.token_hex(4)}.{kind}")
@@ -458,7 +432,7 @@ class OutputLock:
             return LockedError(self.again or self._held_line(owner))
         if flock is False:
             return LockedError(self._held_line(owner))
-        reason = stale_reason(owner, record_mtime=st.st_mtime, flock_free=flock is True)
+        reason = stale_reason(owner, record_mtime=st.st_mtime)
         if reason is None:
             if owner is None:
                 return LockedError(

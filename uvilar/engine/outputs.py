@@ -131,7 +131,8 @@ def check_run_dir(out: str | Path) -> None:
         return
     if not p.is_dir():
         raise UvilarError(f"--out {out} is a file, not a run folder; choose a new folder for the run")
-    entries = {e.name for e in p.iterdir()}
+    # a lock's temporary record or moved-away file (``.lock.HOST.PID.RANDOM.tmp``) a killed writer left
+    entries = {e.name for e in p.iterdir() if not e.name.startswith(".lock.")}
     if not entries:
         return
     if "checkpoints" in entries or "log.jsonl" in entries:
