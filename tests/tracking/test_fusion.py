@@ -127,6 +127,9 @@ def test_inflation_and_echo_change_the_measurement_as_the_calibration_says() -> 
     z, s = measurement(TrackConfig(correlation="echo"), cal, pose, sigma)
     np.testing.assert_allclose(z, [1.6, -0.2, 0.02])  # a model that moves a quarter of the way: ×4
     np.testing.assert_allclose(s, [4.0, math.hypot(0.3, 0.1), 0.08])
+    blind = Calibration(echo_gain=(0.05, 1.0, 1.0), model_sha256="0" * 64)  # x: the crop's centre whatever the truth
+    z, s = measurement(TrackConfig(correlation="echo"), blind, pose, sigma)
+    assert z[0] == 0.0 and s[0] >= 100.0 and z[1] == pose[1] and s[1] == sigma[1]
 
 
 def test_consecutive_gated_measurements_make_the_filter_lost_and_reset_at_the_fix() -> None:

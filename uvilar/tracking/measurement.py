@@ -3,9 +3,11 @@
 :func:`measurement` applies, in the crop frame, a :class:`~uvilar.calibration.Calibration` (σ' =
 √((s·σ)² + f²)) and ``sigma_scale`` (mode ``sigma``; mode ``fixed`` uses its fixed σ), then the
 tracking config's ``correlation`` (see :mod:`uvilar.tracking.run`): ``inflate`` multiplies σ by
-√((1 + ρ)/(1 − ρ)); ``echo`` divides the pose and σ by the calibration's echo gain c (at least
-:data:`MIN_ECHO_GAIN`) and scales σ by its residual scale; ``independent`` and ``intersect``
-(handled in the update) leave them as they are.
+√((1 + ρ)/(1 − ρ)); ``echo`` divides the pose and σ by the calibration's echo gain c and scales σ by
+its residual scale — and a DoF whose gain is below :data:`MIN_ECHO_GAIN` carries nothing (the crop's
+centre with σ :data:`NO_INFORMATION`): dividing a nearly blind output by a small gain would turn its
+small, slowly varying offsets into large ones that consecutive frames repeat; ``independent`` and
+``intersect`` (handled in the update) leave pose and σ as they are.
 """
 
 from __future__ import annotations
@@ -20,7 +22,8 @@ from uvilar.calibration import Calibration
 if TYPE_CHECKING:
     from uvilar.tracking.run import TrackConfig
 
-MIN_ECHO_GAIN = 0.05  # below it a DoF of the model's output is taken as carrying (almost) nothing
+MIN_ECHO_GAIN = 0.25  # below it a DoF of the model's output is taken as carrying nothing
+NO_INFORMATION = np.array([1e3, 1e3, np.pi])  # σ (m, m, rad) of a DoF that carries nothing
 
 
 def measurement(
@@ -41,7 +44,9 @@ def measurement(
         used = used * np.sqrt((1 + rho) / (1 - rho))
     elif config.correlation == "echo":
         assert cal is not None  # checked by track_dataset
-        gain = np.maximum(np.asarray(cal.echo_gain), MIN_ECHO_GAIN)
-        z = z / gain
-        used = used * np.asarray(cal.echo_scale) / gain
+        gain = np.asarray(cal.echo_gain, dtype=np.float64)
+        blind = gain < MIN_ECHO_GAIN
+        seen = np.where(blind, 1.0, gain)
+        z = np.where(blind, 0.0, z / seen)
+        used = np.where(blind, NO_INFORMATION, used * np.asarray(cal.echo_scale) / seen)
     return z, used
