@@ -440,3 +440,29 @@ def test_a_lanelets_own_centerline_member_is_its_centreline(tmp_path: Path, sour
 
     assert centreline_at(FIXTURE) == 0  # the marking between two lanes: no centreline there
     assert centreline_at(edited) >= 128  # drawn along the member way (0.5 m wide)
+
+
+def test_elements_josm_marked_deleted_are_not_drawn(tmp_path: Path, source: Lanelet2Source) -> None:
+    """JOSM keeps an element deleted but not yet uploaded in the file with ``action='delete'``;
+    lanelet2's loader skips it, and so does the store."""
+    text = FIXTURE.read_text()
+    root = ET.fromstring(text)
+    stop = next(w for w in root.iter("way") if any(t.get("v") == "stop_line" for t in w.iter("tag")))
+    head = f'<way id="{stop.get("id")}" visible="true" version="1">'
+    assert text.count(head) == 1
+    edited = tmp_path / "deleted.osm"
+    edited.write_text(text.replace(head, f'<way id="{stop.get("id")}" action="delete" visible="true" version="1">'))
+    nodes = {n.get("id"): n for n in root.iter("node")}
+    a, b = (nodes[nd.get("ref")] for nd in list(stop.iter("nd"))[:2])
+    x, y = Transformer.from_crs("EPSG:4326", source.crs, always_xy=True).transform(
+        (float(a.get("lon")) + float(b.get("lon"))) / 2, (float(a.get("lat")) + float(b.get("lat"))) / 2
+    )
+
+    def stop_line_at(path: Path) -> int:
+        src = SOURCE.open(path, taxonomy=None, crs=None, bbox_lonlat=None, options={"origin": "49.0,8.4"})
+        st = open_store(build_store(src, tmp_path / f"{path.stem}.zarr", resolution_m=0.25, quiet=True).path)
+        u, v = st.grid.world_to_pixel(x, y)
+        return int(st.read(int(v), int(u), 1, 1)[st.class_index("stop_line"), 0, 0])
+
+    assert stop_line_at(FIXTURE) >= 128
+    assert stop_line_at(edited) == 0

@@ -31,7 +31,7 @@ from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from importlib import metadata, resources
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 import osmium
@@ -373,10 +373,15 @@ class Lanelet2Map:
         lanelets: list[_Relation] = []
         areas: list[_Relation] = []
         regulatory = 0
+        deleted = deleted_ids(path)
         try:
             # node locations are looked up here, not by libosmium's index: maps edited in JOSM have
             # negative ids, which that index does not hold
             for obj in osmium.FileProcessor(_osm_input(path)):
+                if not isinstance(obj, (osmium.osm.Node, osmium.osm.Way, osmium.osm.Relation)):
+                    continue
+                if obj.deleted or obj.id in deleted[_KIND_LETTER[type(obj)]]:
+                    continue  # deleted (visible="false", or JOSM's action="delete"): lanelet2 skips it too
                 if isinstance(obj, osmium.osm.Node):
                     loc = obj.location
                     if loc.valid():
@@ -419,6 +424,52 @@ class Lanelet2Map:
     def lonlat_bounds(self) -> tuple[float, float, float, float]:
         lo, hi = self.node_lonlat.min(axis=0), self.node_lonlat.max(axis=0)
         return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+
+
+_KIND_LETTER: dict[type, str] = {osmium.osm.Node: "n", osmium.osm.Way: "w", osmium.osm.Relation: "r"}
+_XML_ELEMENT = re.compile(rb"<(node|way|relation)\b([^>]*)>")
+_ACTION_DELETE = re.compile(rb"""\baction\s*=\s*(['"])delete\1""")
+_XML_ID = re.compile(rb"""\bid\s*=\s*(['"])(-?\d+)\1""")
+_SCAN_CHUNK_BYTES = 1 << 20
+
+
+def deleted_ids(path: Path) -> dict[str, set[int]]:
+    """The ids of the nodes (``n``), ways (``w``) and relations (``r``) that an OSM XML file marks
+    ``action="delete"`` — JOSM's mark of an element deleted but not yet uploaded, which lanelet2's
+    loader skips and libosmium does not report. Streams the file (plain, .gz, .bz2 or .xz) once."""
+    import bz2
+    import gzip
+    import lzma
+
+    out: dict[str, set[int]] = {"n": set(), "w": set(), "r": set()}
+    try:
+        with open_input(path, "jsonl", "Lanelet2 map") as raw:
+            f: IO[bytes] | gzip.GzipFile | bz2.BZ2File | lzma.LZMAFile = raw
+            if path.suffix == ".gz":
+                f = gzip.GzipFile(fileobj=raw)
+            elif path.suffix == ".bz2":
+                f = bz2.BZ2File(raw)
+            elif path.suffix == ".xz":
+                f = lzma.LZMAFile(raw)
+            tail = b""
+            while chunk := f.read(_SCAN_CHUNK_BYTES):
+                data = tail + chunk
+                cut = data.rfind(b"<")
+                body, tail = (data[:cut], data[cut:]) if cut > 0 else (data, b"")
+                if len(tail) > 1 << 16:  # no element's opening tag is that long: not a tag
+                    body, tail = data, b""
+                for m in _XML_ELEMENT.finditer(body):
+                    attrs = m.group(2)
+                    found = _XML_ID.search(attrs)
+                    if found is not None and _ACTION_DELETE.search(attrs):
+                        out[m.group(1)[:1].decode()].add(int(found.group(2)))
+            for m in _XML_ELEMENT.finditer(tail):
+                found = _XML_ID.search(m.group(2))
+                if found is not None and _ACTION_DELETE.search(m.group(2)):
+                    out[m.group(1)[:1].decode()].add(int(found.group(2)))
+    except (OSError, EOFError, lzma.LZMAError):
+        return out  # not readable as such: the OSM reader says what is wrong with it
+    return out
 
 
 def _osm_input(path: Path) -> str | osmium.io.File:
