@@ -257,3 +257,23 @@ def test_frames_head_where_the_car_drives_and_see_their_lane_on_the_map(tmp_path
         }
         assert np.abs(offset_m["lane_divider_dashed"] + 1.8).max() <= 0.3
         assert sorted({round(float(v) / 1.8) for v in offset_m["lane_divider_solid"]}) == [-3, 1]
+
+
+@needs_pyarrow
+@pytest.mark.parametrize(("column", "value"), [("fx_px", float("nan")), ("width_px", 0), ("cy_px", float("inf"))])
+def test_a_camera_with_a_broken_intrinsics_row_is_uncalibrated(tmp_path: Path, column: str, value: float) -> None:
+    """A non-finite or non-positive focal length, principal point or image size is no calibration: asking
+    for that camera is the one-line 'no valid calibration' error, never NaN intrinsics or a traceback."""
+    log = tmp_path / "av2" / "train" / TRAIN_LOG
+    shutil.copytree(ROOT / "train" / TRAIN_LOG, log)
+    path = log / "calibration" / "intrinsics.feather"
+    table = feather.read_table(path)
+    values = table.column(column).to_pylist()
+    values[table.column("sensor_name").to_pylist().index("ring_front_center")] = value
+    broken = table.set_column(
+        table.column_names.index(column), column, pa.array(values, table.schema.field(column).type)
+    )
+    feather.write_feather(broken, str(path))
+    with pytest.raises(UvilarError, match=r"no valid calibration for camera\(s\) \['ring_front_center'\]"):
+        av2_frames(tmp_path / "av2")
+    assert len(av2_frames(tmp_path / "av2", cameras="ring_front_left").frames) == 6  # the others still read

@@ -165,9 +165,15 @@ class Av2Calibration:
                 poses[str(name)] = t
         ks: dict[str, tuple[NDArray[np.float64], int, int]] = {}
         for i, name in enumerate(intr["sensor_name"]):
-            fx, fy, cx, cy = (float(intr[k][i]) for k in ("fx_px", "fy_px", "cx_px", "cy_px"))
+            fx, fy, cx, cy, w, h = (
+                float(intr[k][i]) for k in ("fx_px", "fy_px", "cx_px", "cy_px", "width_px", "height_px")
+            )
+            # a row with a non-finite or non-positive focal length or image size is no calibration:
+            # its camera counts as uncalibrated (a one-line error when it is asked for)
+            if not (min(fx, fy, w, h) > 0 and np.all(np.isfinite([fx, fy, cx, cy, w, h]))):
+                continue
             k = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-            ks[str(name)] = (k, int(intr["width_px"][i]), int(intr["height_px"][i]))
+            ks[str(name)] = (k, int(w), int(h))
         return cls(poses, ks)
 
 
