@@ -1,7 +1,7 @@
 """The lock of a map build folder (``OUT.partial/lock.json``): the compatibility surface of
 :class:`uvilar.outputs.OutputLock` for :mod:`uvilar.maps.build`.
 
-A build holds ``OUT.partial/lock.json`` — its owner record (pid, host, boot id, start time,
+A build holds ``OUT.partial/lock.json`` — its owner record (pid, host, boot time, start time,
 command) and a ``flock`` on it — from before it reads or clears anything in the folder until the
 finished store is moved into place; of two builds started at once exactly one gets it, the other
 fails at once with a line naming the owner. The record moves with the folder when the finished
