@@ -2,7 +2,8 @@
 # Create .venv and install uvilar into it (editable). Usage: scripts/setup.sh [--test]
 #   (no flag)  the core: what `bash scripts/demo.sh` needs (OSM maps, the simulator, train / evaluate / track)
 #   --test     also every optional feature the test suite exercises (extras `all`: nuscenes, dask, remote,
-#              tensorboard; and `onnx`: export / onnxruntime) and the test tools (extra `test`: pytest, ruff, mypy)
+#              tensorboard, av2; then `onnx`: export / onnxruntime, `vector`: GeoPackage / Shapefile maps,
+#              `lanelet2`: Lanelet2 validation) and the test tools (extra `test`: pytest, ruff, mypy)
 # Safe to rerun: an existing .venv is reused and only what is missing is installed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -19,8 +20,9 @@ extras=""
 if [ "${1:-}" = "--test" ]; then extras="[all,test]"; fi
 .venv/bin/pip install --quiet --disable-pip-version-check -e ".${extras}"
 if [ "${1:-}" = "--test" ]; then
-  # the deployment tests' extra (uvilar export, onnxruntime) and the documentation site's (mkdocs), on
+  # the deployment tests' extra (uvilar export, onnxruntime), the documentation site's (mkdocs) and the map
+  # formats' (pyogrio, lanelet2), on
   # the numpy the extras above resolved (nuscenes-devkit pins numpy<2, which a second resolution would not know of)
-  .venv/bin/pip install --quiet --disable-pip-version-check -e ".[onnx,docs]" \
+  .venv/bin/pip install --quiet --disable-pip-version-check -e ".[onnx,docs,vector,lanelet2]" \
     --constraint <(.venv/bin/pip freeze --disable-pip-version-check | grep -i '^numpy==')
 fi

@@ -36,9 +36,10 @@ def test_each_optional_feature_has_an_extra() -> None:
     assert names["dask"] == {"dask"} and Requirement(EXTRAS["dask"][0]).extras == {"distributed"}
     assert names["remote"] == {"fsspec", "s3fs"}
     assert names["tensorboard"] == {"tensorboard"}
+    assert names["av2"] == {"pyarrow"} and names["vector"] == {"pyogrio"} and names["lanelet2"] == {"lanelet2"}
     assert {"pytest", "ruff", "mypy"} <= names["test"]
     (everything,) = (Requirement(r) for r in EXTRAS["all"])
-    assert everything.name == "uvilar" and everything.extras == {"nuscenes", "dask", "remote", "tensorboard"}
+    assert everything.name == "uvilar" and everything.extras == {"nuscenes", "dask", "remote", "tensorboard", "av2"}
     # the test suite exercises every feature: setup.sh --test installs them all
     assert "[all,test]" in (REPO / "scripts" / "setup.sh").read_text()
 

@@ -98,6 +98,10 @@ def test_crops_outside_the_corridor_are_refused_and_marked_invalid(stores: tuple
     with pytest.raises(UvilarError, match=r"outside the corridor.*--radius-m"):
         part.crop(x, y, 0.0, 20.0)
     assert not part.crop_valid(x, y, 0.0, 20.0).any()
+    # the loader's short cut (four corners inside the grid = all valid) must not hold for a corridor store
+    from uvilar.datasets.loader import crop_valid
+
+    assert not crop_valid(part, x, y, 0.0, 20.0, RES).any() and crop_valid(full, x, y, 0.0, 20.0, RES).all()
     # a crop half in the corridor is refused too, and its mask says which half is valid
     inside = sorted(part.coverage)[0]
     edge_x = g.origin_x_m + inside[1] * SHARD_PX * RES  # the corridor's west edge of that block

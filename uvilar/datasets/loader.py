@@ -109,11 +109,13 @@ def photometric_jitter(img: NDArray[np.float32], rng: np.random.Generator, stren
 def crop_valid(
     store: TileStore, x_m: float, y_m: float, yaw_rad: float, size_m: float, resolution_m: float
 ) -> NDArray[np.bool_]:
-    """``store.crop_valid``, short-cut when all four corner pixels lie inside the store.
+    """``store.crop_valid``, short-cut when all four corner pixels lie inside a whole-grid store.
 
     The common case (a crop well inside the map) then costs four points instead of S²;
     validity is convex in the crop, so inside corners mean an all-True mask.
     """
+    if store.coverage is not None:  # a corridor store: inside the grid is not inside what was built
+        return store.crop_valid(x_m, y_m, yaw_rad, size_m, resolution_m=resolution_m)
     size_px = crop_size_px(size_m, resolution_m)
     m = crop_affine(store.grid, x_m, y_m, yaw_rad, size_px, resolution_m)
     last = size_px - 1
