@@ -181,3 +181,13 @@ def test_a_kitti_drive_gives_its_oxts_positions(tmp_path: Path, load_generator, 
     x, y = Transformer.from_crs("EPSG:4326", crs, always_xy=True).transform(float(first[1]), float(first[0]))
     assert np.allclose(pts[0], (x, y))
     assert np.all(np.hypot(*(pts - pts[0]).T) < 100)  # a short drive: 10 m/s for half a second
+
+
+def test_maps_info_says_a_store_is_a_corridor(stores: tuple[TileStore, TileStore, Path]) -> None:
+    from uvilar.maps.info import format_info, store_info
+
+    full, part, _ = stores
+    info = store_info(part)
+    assert info["corridor_blocks"] == len(part.coverage or ()) and store_info(full)["corridor_blocks"] is None
+    assert f"corridor     built only around the drives: {info['corridor_blocks']} of" in format_info(info)
+    assert "corridor" not in format_info(store_info(full))

@@ -68,6 +68,8 @@ def store_info(store: TileStore) -> dict[str, Any]:
         "shards_written": m.stats.get("shards_written"),
         "blocks_total": m.stats.get("blocks_total"),
         "features": m.stats.get("features"),
+        # a corridor build (maps build --around): the blocks built, of the grid's; None: the whole grid
+        "corridor_blocks": None if store.coverage is None else len(store.coverage),
         "disk_bytes": size,
         "files": files,
     }
@@ -98,6 +100,12 @@ def format_info(info: dict[str, Any]) -> str:
         f"{info['shards_written']} of {info['blocks_total']} shards written; {info['features']} features",
         "classes      name                 kind    area (m²)      share",
     ]
+    if info.get("corridor_blocks") is not None:
+        lines.insert(
+            -1,
+            f"corridor     built only around the drives: {info['corridor_blocks']} of {info['blocks_total']} blocks; "
+            "crops outside them are refused (a full build: maps build without --around)",
+        )
     for c in info["classes"]:
         a = c["area_m2"]
         lines.append(
