@@ -22,6 +22,17 @@ def test_import_uvilar_loads_no_heavy_library() -> None:
     assert out.strip() == "[]"
 
 
+def test_building_the_command_line_loads_no_zarr_or_torch() -> None:
+    # the parser is built from every installed plugin (models, map sources, dataset adapters): a plugin module
+    # that imports zarr or torch at load time would slow every `uvilar` command, `--help` included
+    code = (
+        "import sys; from uvilar.cli.main import build_parser; build_parser();"
+        " print([m for m in ('torch', 'zarr', 'cv2', 'shapely', 'onnxruntime') if m in sys.modules])"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip().splitlines()[-1] == "[]"
+
+
 def test_every_exported_name_resolves_and_unknown_ones_do_not() -> None:
     for name in uvilar.__all__:
         assert getattr(uvilar, name) is not None, name

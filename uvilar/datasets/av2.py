@@ -30,20 +30,20 @@ import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from uvilar.datasets.adapters import AdapterOption, AdapterRead, AdapterRequest
 from uvilar.datasets.checks import check_number
-from uvilar.datasets.crs import reproject_se3
 from uvilar.datasets.frames import AdapterFrames, Camera, Frame, Skipped, pose_problem
 from uvilar.datasets.nuscenes import transform
 from uvilar.errors import UvilarError, require
 from uvilar.io import open_input, short
-from uvilar.maps.av2 import city_crs, city_of_name
-from uvilar.maps.store import TileStore
+
+if TYPE_CHECKING:  # the CLI builds its parser from the adapters: importing this module stays light (no zarr)
+    from uvilar.maps.store import TileStore
 
 _log = logging.getLogger(__name__)
 
@@ -198,6 +198,8 @@ def find_logs(root: Path) -> dict[str, tuple[Path, str]]:
 
 def log_city(log: Path) -> str:
     """The city code of a log, from its map files' names (``…____PIT_city_31785.json``)."""
+    from uvilar.maps.av2 import city_of_name
+
     map_dir = log / "map"
     names = [p.name for p in map_dir.iterdir()] if map_dir.is_dir() else []
     for name in names:
@@ -322,6 +324,9 @@ def _log_frames(log: Path, log_id: str, cams: tuple[str, ...], step: int) -> tup
 def to_store(frame: Frame, store: TileStore) -> Frame:
     """A frame (city frame of ``frame.location``) in ``store``'s CRS: unchanged for an AV2 map store of
     the city, else moved through the city's WGS84 origin (pyproj: the position and the heading)."""
+    from uvilar.datasets.crs import reproject_se3
+    from uvilar.maps.av2 import city_crs
+
     src = city_crs(frame.location)
     pose = reproject_se3(frame.vehicle_to_world, src, store.crs)
     if np.array_equal(pose, frame.vehicle_to_world):

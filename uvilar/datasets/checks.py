@@ -16,7 +16,6 @@ from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import cv2
 import numpy as np
 from tqdm import tqdm
 
@@ -63,6 +62,8 @@ def image_problem(path: str | Path) -> str | None:
     """Why an image file cannot be used (``None`` when it can): not a regular file, larger than an
     image may be, empty, not decodable, or smaller than :data:`MIN_IMAGE_SIDE_PX` on a side. The
     bytes are read by uvilar and decoded from memory (any path works)."""
+    import cv2  # here, not at module level: the CLI's parser imports this module through the dataset adapters
+
     p = Path(path)
     try:
         img = read_image(p, cv2.IMREAD_REDUCED_GRAYSCALE_8)  # None for a few-pixel image, too
