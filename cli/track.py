@@ -153,9 +153,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     tr.add_argument(
         "--correlation",
         choices=("independent", "inflate", "intersect", "echo"),
-        default="independent",
-        help="how correlated errors of consecutive measurements are fused: independent (as if not), inflate "
-        "(variance × (1+ρ)/(1−ρ), ρ from the calibration or --rho), intersect (covariance intersection), "
+        default="intersect",
+        help="how correlated errors of consecutive measurements are fused: intersect (default: covariance "
+        "intersection, consistent whatever the correlation), independent (as if there were none), inflate "
+        "(variance × (1+ρ)/(1−ρ), ρ from the calibration or --rho), "
         "echo (the calibration's gain of the model's output on the true offset from its crop)",
     )
     tr.add_argument("--rho", metavar="X,Y,YAW", help="lag-1 autocorrelations for --correlation inflate")

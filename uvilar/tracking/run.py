@@ -33,7 +33,9 @@ frame by frame:
    covariance intersection (consistent for any correlation, conservative); ``echo`` takes the
    prediction z (crop frame) as z / c of the truth with σ·k / c, where c is the calibration's gain
    of the prediction on the true offset from the crop centre and k its residual scale (c → 0: the model
-   only echoes its crop, and the measurement carries nothing along that DoF).
+   only echoes its crop, and the measurement carries nothing along that DoF). The default is
+   ``intersect``: it needs nothing but the model's σ and is consistent for any model; ``echo``, which
+   needs the calibration's gain, is the sharper choice where that was fitted (benchmarks/results/tracking).
 7. **GNSS every frame** (``gnss="every-frame"``, modes ``sigma`` / ``fixed``): the frame's recorded
    GNSS prior is a second measurement, with the noise of the set's record (``fine``/``reloc``:
    uniform, σ = bound/√3 in the vehicle frame; ``gaussian``: its σ; ``drift``: its white noise,
@@ -95,7 +97,7 @@ class TrackConfig:
     gate_p: float | None = 0.999  # χ²(3) gate probability; None: every measurement is fused
     motion: MotionNoise = field(default_factory=MotionNoise)
     gnss: str = "every-frame"  # or "first-frame": the GNSS prior only starts the filter
-    correlation: str = "independent"
+    correlation: str = "intersect"  # consistent whatever the correlation; see the module docstring
     rho: tuple[float, float, float] | None = None  # correlation "inflate": ρ per DoF (None: the calibration's)
     lost_after: int = 3  # consecutive gated measurements that make the filter lost
     lost_sigma_m: float | None = None  # position σ that makes it lost (None: the set's search radius)
