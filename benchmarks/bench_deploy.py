@@ -385,7 +385,7 @@ def main() -> int:
                     if args.profile_before:
                         profiled.insert(0, (f"before: {args.profile_before}", Path(args.profile_before)))
                     for kind, path in profiled:
-                        prof = ort_profile(path, batch, args.threads, 5, work / f"profile-{kind}")
+                        prof = ort_profile(path, batch, args.threads, 5, work / f"profile-{len(results['profile'])}")
                         results["profile"][kind] = {k: v[:10] for k, v in prof.items()}
     results["machine"]["load_end"] = os.getloadavg()
     (out / "results.json").write_text(json.dumps(results, indent=1))
@@ -522,7 +522,7 @@ def markdown(res: dict[str, Any], args: argparse.Namespace) -> str:
         "# Deployment benchmark (benchmarks/bench_deploy.py)",
         "",
         f"CPU: {m['cpu']}, {m['cores']} cores (shared with other work), {m['threads']} intra-op threads for torch "
-        f"and onnxruntime; torch {m['torch']}, onnxruntime {m['onnxruntime']}. Batch 1; the three runtimes timed "
+        f"and onnxruntime; torch {m['torch']}, onnxruntime {m['onnxruntime']}. Batch 1; the runtimes timed "
         f"interleaved in one process ({args.repeat} rounds): compare the ratios, not the absolute times. "
         f"Load average (1, 5, 15 min) {fmt_load(m.get('load_start'))} at the start, {fmt_load(m.get('load_end'))} "
         "at the end. `-nospin`: onnxruntime's intra-op threads do not busy-wait between kernels "

@@ -45,6 +45,8 @@ def test_the_graph_matches_the_cells_its_cameras_see_and_records_them(
     assert cells["mode"] == "cameras" and cells["of"] == seen[0].numel()
     # the front camera sees part of the BEV: the graph keeps those cells (and a margin), not all
     assert int(seen.any(0).sum()) <= cells["kept"] < cells["of"]
+    # the baseline correlates every cell: its graph keeps them all and says so
+    assert OnnxModel(exported["template-matching"]).meta["bev_cells"] == {"mode": "all"}
 
 
 def test_a_frame_whose_cameras_see_other_cells_is_refused_and_an_all_cells_export_runs_it(

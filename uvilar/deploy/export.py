@@ -64,10 +64,10 @@ def camera_cells(
     model: LocalizationModel, batches: Sequence[Mapping[str, Any]], margin: int = CELL_MARGIN
 ) -> Tensor | None:
     """The visual BEV cells some camera of some frame of ``batches`` sees, dilated by ``margin``
-    cells → bool [Hv, Wv]; None for a model without a visual BEV to restrict
-    (:meth:`~uvilar.model.frontend.BEVModel.camera_cells`)."""
+    cells → bool [Hv, Wv] (:meth:`~uvilar.model.frontend.BEVModel.camera_cells`); None for a model
+    whose graph does not restrict its cells (the baseline correlates every cell)."""
     cells_of = getattr(model, "camera_cells", None)
-    if cells_of is None or not hasattr(model, "set_export_cells"):
+    if cells_of is None or not hasattr(model, "export_keep"):  # a matching that reads the cells (U-ViLAR)
         return None
     seen: Tensor | None = None
     with torch.no_grad():
