@@ -199,6 +199,17 @@ def main() -> int:
     ap.add_argument("--out", default="benchmarks/results/deploy")
     ap.add_argument("--no-accuracy", action="store_true")
     ap.add_argument(
+        "--repeats",
+        default="",
+        help="comma-separated results.json of repeat runs (--no-accuracy --json-only --out DIR) whose latency "
+        "rows results.md lists too",
+    )
+    ap.add_argument(
+        "--json-only",
+        action="store_true",
+        help="write results.json only (a repeat run: every .md under benchmarks/results is a docs page)",
+    )
+    ap.add_argument(
         "--profile-before",
         metavar="MODEL.onnx",
         help="also profile this U-ViLAR export (e.g. one made before a change) on the same frame",
@@ -389,7 +400,8 @@ def main() -> int:
                         results["profile"][kind] = {k: v[:10] for k, v in prof.items()}
     results["machine"]["load_end"] = os.getloadavg()
     (out / "results.json").write_text(json.dumps(results, indent=1))
-    (out / "results.md").write_text(markdown(results, args))
+    if not args.json_only:
+        (out / "results.md").write_text(markdown(results, args))
     print(f"written: {out / 'results.md'}")
     return 0
 
@@ -542,6 +554,22 @@ def markdown(res: dict[str, Any], args: argparse.Namespace) -> str:
         "Model MB: eager = the weights, onnx = the file.",
         "",
     ]
+    for rep_path in [p for p in getattr(args, "repeats", "").split(",") if p]:
+        rep = json.loads((REPO / rep_path).read_text())
+        rm = rep["machine"]
+        lines += [
+            f"Repeat ({rep_path}): {rm['threads']} intra-op thread(s), load average {fmt_load(rm.get('load_start'))} "
+            f"at the start, {fmt_load(rm.get('load_end'))} at the end.",
+            "",
+            "| model | cameras | runtime | median ms/frame | min ms | FPS | × eager FPS |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for r in rep["latency"]:
+            lines.append(
+                f"| {r['model']} | {r['cameras']} | {r['runtime']} | {r['median_ms']:.1f} | {r['min_ms']:.1f} | "
+                f"{r['fps']:.2f} | {r['speedup']:.2f} |"
+            )
+        lines.append("")
     for key, cells in res.get("bev_cells", {}).items():
         if cells.get("mode") == "cameras":
             lines.append(
