@@ -192,6 +192,7 @@ def _infer(args: argparse.Namespace, out: str, figures: int) -> Path:
         overrides=args.set,
         runtime=runtime,
         model_path=model,
+        calibration=args.calibration,
     )
 
 
@@ -228,7 +229,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             )
         pred = Path(args.pred)
     # the ground truth is the set's: PRED's recorded set, or --data where the set is now
-    summary = evaluate_predictions(pred, data=args.data if args.pred is not None else None)
+    # a PRED written by `uvilar infer` already carries its calibration (meta.json); FILE calibrates a raw one
+    given = None if args.pred is None or args.calibration in ("auto", "none") else args.calibration
+    summary = evaluate_predictions(pred, data=args.data if args.pred is not None else None, calibration=given)
     mode = json.loads((pred / "evaluation.json").read_text()).get("images", "real")
     if mode != "real":
         print(f"images: {mode} (image-blind control)")
@@ -332,6 +335,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     tr.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=cmd_train)
 
+    from .calibrate import calibration_arg  # here: cli.calibrate imports this module
+
     inf = sub.add_parser("infer", help="predict poses and uncertainties for every frame of a split")
     model_source_args(inf)
     inf.add_argument("--data", required=True, help="sample set directory, or synthetic:N[:CAMERAS]")
@@ -343,6 +348,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     _image_args(inf)
     data_location_args(inf)
     model_set_arg(inf)
+    calibration_arg(inf)
     inf.add_argument("--force", action="store_true", help="replace an existing PRED")
     inf.add_argument("-q", "--quiet", action="store_true")
     inf.set_defaults(func=cmd_infer)
@@ -358,6 +364,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     _image_args(ev)
     data_location_args(ev)
     model_set_arg(ev)
+    calibration_arg(ev)
     ev.add_argument("--force", action="store_true")
     ev.add_argument("-q", "--quiet", action="store_true")
     ev.set_defaults(func=cmd_evaluate)

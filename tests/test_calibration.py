@@ -133,11 +133,48 @@ def test_calibrate_infer_and_track_with_the_released_model(release_check_set: Pa
     with pytest.raises(UvilarError, match="fitted for another model") as err:
         run_infer("release:uvilar-demo", str(release_check_set), "test", pred, quiet=True, calibration=cal)
     assert "\n" not in str(err.value) and not pred.exists()
-    # infer applies it and records it; a calibrated PRED is not fitted again
-    run_infer("release:baseline-demo", str(release_check_set), "test", pred, quiet=True, calibration=str(cal))
+    # `uvilar infer --calibration` applies it and records it; a calibrated PRED is not fitted again
+    assert (
+        main(
+            [
+                "infer",
+                "--checkpoint",
+                "release:baseline-demo",
+                *args,
+                "--out",
+                str(pred),
+                "--calibration",
+                str(cal),
+                "-q",
+            ]
+        )
+        == 0
+    )
     meta = json.loads((pred / "meta.json").read_text())
     assert meta["calibration"]["scale"] == list(fitted.scale)
     row = json.loads((pred / "predictions.jsonl").read_text().splitlines()[0])
     np.testing.assert_allclose(row["sigma"], fitted.apply(row["sigma_uncalibrated"]))
     with pytest.raises(UvilarError, match="calibration already"):
         calibrate_predictions(pred, tmp_path / "again.json")
+
+    # `uvilar evaluate PRED` reports the calibrated σ's coverage; `--calibration none` on a checkpoint: the raw σ
+    assert main(["evaluate", str(pred), "-q"]) == 0
+    raw = tmp_path / "raw"
+    assert (
+        main(
+            [
+                "evaluate",
+                "--checkpoint",
+                "release:baseline-demo",
+                *args,
+                "--out",
+                str(raw),
+                "--calibration",
+                "none",
+                "-q",
+            ]
+        )
+        == 0
+    )
+    assert json.loads((pred / "evaluation.json").read_text())["summary"]["calibration"]["path"] == str(cal)
+    assert json.loads((raw / "evaluation.json").read_text())["summary"]["calibration"] is None
