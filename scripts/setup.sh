@@ -18,11 +18,13 @@ if ! .venv/bin/python -c "import torch" 2>/dev/null; then
 fi
 extras=""
 if [ "${1:-}" = "--test" ]; then extras="[all,test]"; fi
-.venv/bin/pip install --quiet --disable-pip-version-check -e ".${extras}"
+constraints=()
+if [ "${1:-}" = "--test" ]; then constraints=(--constraint scripts/test-constraints.txt); fi
+.venv/bin/pip install --quiet --disable-pip-version-check -e ".${extras}" ${constraints[@]+"${constraints[@]}"}
 if [ "${1:-}" = "--test" ]; then
   # the deployment tests' extra (uvilar export, onnxruntime), the documentation site's (mkdocs) and the map
-  # formats' (pyogrio, lanelet2), on
-  # the numpy the extras above resolved (nuscenes-devkit pins numpy<2, which a second resolution would not know of)
-  .venv/bin/pip install --quiet --disable-pip-version-check -e ".[onnx,docs,vector,lanelet2]" \
+  # formats' (pyogrio, lanelet2), on the numpy the extras above resolved (nuscenes-devkit pins numpy<2, which a
+  # second resolution would not know of)
+  .venv/bin/pip install --quiet --disable-pip-version-check -e ".[onnx,docs,vector,lanelet2]" ${constraints[@]+"${constraints[@]}"} \
     --constraint <(.venv/bin/pip freeze --disable-pip-version-check | grep -i '^numpy==')
 fi

@@ -511,7 +511,7 @@ def test_uvilar_track_follows_a_gnss_log_without_ground_truth(
     assert all(r["has_gt"] is False and r["gt_pose_world"] is None for r in rows)
     assert all(np.all(np.isfinite(r["pose_world"])) and np.all(np.isfinite(r["sigma"])) for r in rows)
     summary = json.loads((out / "tracking.json").read_text())
-    assert summary == {"num_frames": len(EAST), "num_without_gt": len(EAST), "scored": False}
+    assert summary == {"num_frames": len(EAST), "num_without_gt": len(EAST), "scored": False, "calibration": None}
     assert "nothing to score" in (out / "tracking.md").read_text()
 
 
