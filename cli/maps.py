@@ -120,7 +120,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "--around",
         metavar="POSES",
         help="build only the blocks within --radius-m of these poses: a sample set folder, a KITTI raw folder "
-        "(its OXTS packets), or a CSV with lon,lat (or x,y in the store CRS) columns",
+        "(its OXTS packets), an Argoverse 2 log or folder of logs (their pose tables), or a CSV with lon,lat "
+        "(or x,y in the store CRS) columns",
     )
     b.add_argument(
         "--radius-m",

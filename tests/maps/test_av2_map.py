@@ -266,3 +266,28 @@ def test_the_cli_builds_a_city_store_and_lists_the_source(tmp_path: Path, capsys
     capsys.readouterr()
     assert main(["maps", "sources"]) == 0
     assert "av2" in capsys.readouterr().out
+
+
+def test_around_av2_logs_takes_every_pose_from_the_city_frame(tmp_path: Path, city_source: Av2MapSource) -> None:
+    """`maps build --around LOGS`: the logs' ego positions (city frame) decide the corridor; in the city's own
+    CRS they are the pose tables' tx_m, ty_m, elsewhere the same points moved by pyproj."""
+    pytest.importorskip("pyarrow.feather")
+    from uvilar.datasets.av2 import PoseTable
+    from uvilar.maps.build import around_poses, corridor_around
+    from uvilar.proj import transform_xy, transformer
+
+    tables = sorted(ROOT.glob("*/*/city_SE3_egovehicle.feather"))
+    assert len(tables) == 2
+    expected = np.concatenate([PoseTable.read(t).translations_m[:, :2] for t in tables])
+    xy, record = around_poses(ROOT, city_crs("PIT"))
+    assert record["kind"] == "av2_logs" and record["poses"] == len(expected)
+    np.testing.assert_allclose(np.sort(xy, axis=0), np.sort(expected, axis=0))
+    utm, _ = around_poses(ROOT / "train", "EPSG:32617")  # one split folder: its log only
+    one = PoseTable.read(tables[0]).translations_m[:, :2]
+    x, y = transform_xy(transformer(city_crs("PIT"), "EPSG:32617"), one[:, 0], one[:, 1])
+    np.testing.assert_allclose(utm, np.stack([x, y], axis=1), atol=1e-6)
+    corridor = corridor_around(ROOT, 30.0, city_crs("PIT"), 0.25)
+    part = open_store(
+        build_store(city_source, tmp_path / "c.zarr", resolution_m=0.25, quiet=True, around=corridor).path
+    )
+    assert part.coverage is not None and all(part.covers(float(a), float(b)) for a, b in expected)

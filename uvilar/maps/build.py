@@ -684,9 +684,10 @@ def around_poses(path: str | Path, crs: str) -> tuple[np.ndarray[Any, np.dtype[n
 
     ``PATH`` is a sample set folder (every sample's ground-truth pose and prior, moved from its store's
     CRS into ``crs``), a KITTI raw folder (a drive, a date or the root: every ``oxts/data/*.txt``
-    packet's lat, lon under it) or a CSV file with a header row and the columns ``lon,lat`` (WGS84 degrees) or
-    ``x,y`` (metres in ``crs``, e.g. the ``--crs`` given); other columns are ignored. Anything else, or
-    no position, is a one-line :class:`UvilarError`.
+    packet's lat, lon under it), an Argoverse 2 log folder (or a split folder or the root holding logs:
+    every ``city_SE3_egovehicle.feather`` pose, from the log's city frame) or a CSV file with a header row
+    and the columns ``lon,lat`` (WGS84 degrees) or ``x,y`` (metres in ``crs``, e.g. the ``--crs`` given);
+    other columns are ignored. Anything else, or no position, is a one-line :class:`UvilarError`.
     """
     from uvilar.io import file_sha256, short
 
@@ -694,6 +695,9 @@ def around_poses(path: str | Path, crs: str) -> tuple[np.ndarray[Any, np.dtype[n
     if p.is_dir() and not (p / "manifest.json").exists() and next(p.glob("**/oxts/data/*.txt"), None) is not None:
         xy, where = _kitti_positions(p, crs)
         record: dict[str, Any] = {"kind": "kitti_oxts", "path": str(p.resolve())}
+    elif p.is_dir() and not (p / "manifest.json").exists() and _av2_pose_tables(p):
+        xy, where = _av2_positions(p, crs)
+        record = {"kind": "av2_logs", "path": str(p.resolve())}
     elif p.is_dir():
         xy, where = _set_positions(p, crs)
         record = {"kind": "sample_set", "path": str(p.resolve())}
@@ -736,6 +740,32 @@ def _set_positions(p: Path, crs: str) -> tuple[np.ndarray[Any, np.dtype[np.float
             a = np.stack([x, y], axis=1)
         parts.append(a)
     return (np.concatenate(parts) if parts else np.zeros((0, 2))), "the set"
+
+
+def _av2_pose_tables(p: Path) -> list[Path]:
+    """The ``city_SE3_egovehicle.feather`` of an Argoverse 2 log folder, a split folder or the dataset root."""
+    from uvilar.datasets.av2 import POSE_FILE
+
+    return sorted(p.glob(POSE_FILE)) or sorted(p.glob(f"*/{POSE_FILE}")) or sorted(p.glob(f"*/*/{POSE_FILE}"))
+
+
+def _av2_positions(p: Path, crs: str) -> tuple[np.ndarray[Any, np.dtype[np.float64]], str]:
+    """Every ego pose of the AV2 logs under ``p``, from each log's city frame into ``crs``."""
+    from uvilar.datasets.av2 import PoseTable, log_city
+    from uvilar.io import short
+    from uvilar.maps.av2 import city_crs
+    from uvilar.proj import transform_xy, transformer
+
+    parts, n = [], 0
+    for table in _av2_pose_tables(p):
+        xyz = PoseTable.read(table).translations_m
+        n += len(xyz)
+        if n > MAX_AROUND_POSES:
+            raise UvilarError(f"--around {short(p)} has more than {MAX_AROUND_POSES:,} AV2 poses; name fewer logs")
+        src = city_crs(log_city(table.parent))
+        x, y = (xyz[:, 0], xyz[:, 1]) if src == crs else transform_xy(transformer(src, crs), xyz[:, 0], xyz[:, 1])
+        parts.append(np.stack([np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)], axis=1))
+    return (np.concatenate(parts) if parts else np.zeros((0, 2))), "its AV2 pose tables"
 
 
 def _kitti_positions(p: Path, crs: str) -> tuple[np.ndarray[Any, np.dtype[np.float64]], str]:
