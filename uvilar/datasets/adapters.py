@@ -45,11 +45,12 @@ import logging
 import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from importlib.metadata import EntryPoint, distributions
+from importlib.metadata import EntryPoint
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, Protocol, runtime_checkable
 
 from uvilar.errors import UsageError, UvilarError
+from uvilar.plugins import LoadFailure, entry_points
 
 if TYPE_CHECKING:  # the CLI builds its parser from the registry: importing this module stays cheap
     from uvilar.datasets.frames import AdapterFrames, Frame, Skipped
@@ -168,27 +169,11 @@ class DatasetAdapter(Protocol):
         ...
 
 
-@dataclass(frozen=True)
-class LoadFailure:
-    """An installed adapter whose entry point did not load: ``uvilar datasets adapters`` shows it."""
-
-    name: str
-    target: str
-    error: str
-
-
 # --- the registry ------------------------------------------------------------------------------
 
 
 def _entry_points() -> dict[str, EntryPoint]:
-    """The group's entry points over every distribution on sys.path, the first of each name winning
-    (``importlib.metadata.entry_points`` would let a stale egg-info hide installed plugins)."""
-    found: dict[str, EntryPoint] = {}
-    for dist in distributions():
-        for ep in dist.entry_points:
-            if ep.group == GROUP and ep.name not in found:
-                found[ep.name] = ep
-    return found
+    return entry_points(GROUP)
 
 
 def _load(ep: EntryPoint) -> DatasetAdapter | LoadFailure:

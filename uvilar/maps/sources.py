@@ -22,14 +22,14 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
-from importlib.metadata import EntryPoint, distributions
+from importlib.metadata import EntryPoint
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 from uvilar.errors import MissingDependencyError, UsageError, UvilarError
 from uvilar.io import brief, short
 from uvilar.maps.features import FeatureSource
+from uvilar.plugins import LoadFailure, entry_points
 
 GROUP = "uvilar.map_sources"
 log = logging.getLogger(__name__)
@@ -57,24 +57,8 @@ class MapSourcePlugin(Protocol):
         ...
 
 
-@dataclass(frozen=True)
-class LoadFailure:
-    """An installed source whose entry point did not load, and why (shown by ``uvilar maps sources``)."""
-
-    name: str
-    target: str
-    error: str
-
-
 def _entry_points() -> dict[str, EntryPoint]:
-    """The group's entry points over every distribution on sys.path; the first of each name wins
-    (``importlib.metadata.entry_points`` would let a stale egg-info hide installed plugins)."""
-    found: dict[str, EntryPoint] = {}
-    for dist in distributions():
-        for ep in dist.entry_points:
-            if ep.group == GROUP and ep.name not in found:
-                found[ep.name] = ep
-    return found
+    return entry_points(GROUP)
 
 
 def plugin_problem(obj: object) -> str | None:

@@ -12,30 +12,20 @@ from __future__ import annotations
 
 import math
 import pickle
-from importlib.metadata import EntryPoint, distributions
+from importlib.metadata import EntryPoint
 from typing import Any
 
 import torch
 
 from uvilar.errors import UnknownModelError, UvilarError
 from uvilar.model.contract import LocalizationModel, ModelConfig
+from uvilar.plugins import entry_points
 
 GROUP = "uvilar.models"
 
 
 def _entry_points() -> dict[str, EntryPoint]:
-    """Entry points of the group over *every* distribution on sys.path.
-
-    ``importlib.metadata.entry_points`` keeps only the first distribution of each name, so a
-    stale ``uvilar.egg-info`` in the working directory would hide the installed plugins;
-    here the first definition of each plugin name wins instead.
-    """
-    found: dict[str, EntryPoint] = {}
-    for dist in distributions():
-        for ep in dist.entry_points:
-            if ep.group == GROUP and ep.name not in found:
-                found[ep.name] = ep
-    return found
+    return entry_points(GROUP)
 
 
 def available_models() -> dict[str, str]:
