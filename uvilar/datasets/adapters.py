@@ -50,7 +50,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, Protocol, runtime_checkable
 
 from uvilar.errors import UsageError, UvilarError
-from uvilar.plugins import LoadFailure, entry_points
+from uvilar.plugins import LoadFailure as LoadFailure  # re-exported: the listing commands test for it
+from uvilar.plugins import entry_points
 
 if TYPE_CHECKING:  # the CLI builds its parser from the registry: importing this module stays cheap
     from uvilar.datasets.frames import AdapterFrames, Frame, Skipped

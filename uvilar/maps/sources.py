@@ -29,7 +29,8 @@ from typing import Protocol, runtime_checkable
 from uvilar.errors import MissingDependencyError, UsageError, UvilarError
 from uvilar.io import brief, short
 from uvilar.maps.features import FeatureSource
-from uvilar.plugins import LoadFailure, entry_points
+from uvilar.plugins import LoadFailure as LoadFailure  # re-exported: the listing commands test for it
+from uvilar.plugins import entry_points
 
 GROUP = "uvilar.map_sources"
 log = logging.getLogger(__name__)
