@@ -52,7 +52,7 @@ from tqdm import tqdm
 
 from uvilar import __version__
 from uvilar.errors import UvilarError, require
-from uvilar.io import move_into_place, write_text_atomic
+from uvilar.io import move_into_place
 from uvilar.maps import lock
 from uvilar.maps.blocks import BlockTask, Corridor, die_with_parent, rasterize_block, spill_raw, warm_up
 from uvilar.maps.features import FeatureSource
@@ -234,7 +234,7 @@ def _spill(
     }
     if corridor is not None:
         summary["coverage"] = sorted(spanned & corridor.blocks)
-    write_text_atomic(spill_dir / "summary.json", json.dumps(summary))
+    (spill_dir / "summary.json").write_text(json.dumps(summary))
     return summary
 
 
@@ -393,7 +393,7 @@ def build_store(
             state = {}
         if not isinstance(state, dict) or state.get("build_key") != key or force:
             clear_build_folder(partial)
-        write_text_atomic(job.state_file, json.dumps({"build_key": key}))
+        job.state_file.write_text(json.dumps({"build_key": key}))
         with ExitStack() as stack:
             bound = len(around.blocks) if around is not None else _blocks_in(clip_box_m, resolution_m)
             pool = _Workers(stack, 1 if scheduler else workers, bound)
