@@ -27,6 +27,7 @@ one model: it consumes (pose, σ) from any plugin's :class:`~uvilar.model.contra
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -261,11 +262,9 @@ class SE2Filter:
                 self.rejected += 1
             return UpdateResult(False, d2)
         if intersect:
-            omega = _best_omega(self.cov, rr, h)
-            p, rr = self.cov / omega, rr / (1.0 - omega)
+            self.state, self.cov = _intersect(self.state, self.cov, nu, rr)
         else:
-            p = self.cov
-        self.state, self.cov = _kalman(self.state, p, h, nu, rr)
+            self.state, self.cov = _kalman(self.state, self.cov, h, nu, rr)
         return UpdateResult(True, d2)
 
     def reset_at(self, z: ArrayLike, r: ArrayLike) -> None:
@@ -308,17 +307,62 @@ def _kalman(
     return x2, 0.5 * (p2 + p2.T)
 
 
-def _best_omega(p: NDArray[np.float64], r: NDArray[np.float64], h: NDArray[np.float64]) -> float:
-    """The covariance-intersection weight ω ∈ (0, 1) minimising det of the updated pose covariance
-    (golden-section search; the determinant is unimodal in ω)."""
+def _observed(r: NDArray[np.float64], p_pose: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rows (unit vectors in pose-error space) of the directions a pose measurement with covariance r
+    informs: r's eigenvectors whose variance is below :data:`BLIND_RATIO` times the prior's along them
+    (a DoF the camera does not see, e.g. along a straight road under ``echo``, carries < 1 % of it)."""
+    w, v = np.linalg.eigh(0.5 * (r + r.T))
+    keep = [i for i in range(3) if w[i] < BLIND_RATIO * float(v[:, i] @ p_pose @ v[:, i])]
+    out: NDArray[np.float64] = v[:, keep].T
+    return out
+
+
+BLIND_RATIO = 100.0  # a measured direction whose variance exceeds the prior's 100-fold is not fused by CI
+
+
+def _intersect(
+    x: NDArray[np.float64], p: NDArray[np.float64], nu: NDArray[np.float64], r: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Fuse a pose measurement (innovation ν, covariance r) by covariance intersection **of the part of
+    the state it observes**: y = T e, T the directions r informs (:func:`_observed`). CI bounds the
+    unknown correlation of the measurement's error with y's (P_yy/ω, r_y/(1 − ω), ω minimising the
+    det of the updated pose covariance); the rest of the state moves through its regression on y,
+    e = K₀ y + e⊥ with K₀ = P Tᵀ P_yy⁻¹ and e⊥ uncorrelated with y — so what the measurement cannot see
+    (a GNSS bias learned across the road before a turn, the pose along a road the camera is blind
+    to) keeps its covariance P − K₀ P_yy K₀ᵀ and is not inflated by 1/ω. (Full-state CI inflated it
+    at every frame: with a blind DoF the filter forgot every turn's evidence, and could diverge.)
+    Consistent whenever the measurement's error is correlated with the state's only through y; with
+    every DoF observed and no bias state it is the plain CI of the pose."""
+    n = x.size
+    obs = _observed(r, p[:3, :3])
+    if obs.shape[0] == 0:
+        return x, p
+    t = np.zeros((obs.shape[0], n))
+    t[:, :3] = obs
+    pyy = t @ p @ t.T
+    ry = obs @ r @ obs.T
+    k0 = np.linalg.solve(pyy, (p @ t.T).T).T  # P Tᵀ P_yy⁻¹
+    nu_y = obs @ nu
+
+    def post(w: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        pw = pyy / w
+        gain = np.linalg.solve((pw + ry / (1.0 - w)).T, pw.T).T
+        return gain, (np.eye(len(pyy)) - gain) @ pw
 
     def cost(w: float) -> float:
-        pw, rw = p / w, r / (1.0 - w)
-        s = h @ pw @ h.T + rw
-        k = np.linalg.solve(s.T, (pw @ h.T).T).T
-        post = (np.eye(p.shape[0]) - k @ h) @ pw
-        return float(np.linalg.slogdet(0.5 * (post[:3, :3] + post[:3, :3].T))[1])
+        pose = p[:3, :3] - k0[:3] @ (pyy - post(w)[1]) @ k0[:3].T
+        return float(np.linalg.slogdet(0.5 * (pose + pose.T))[1])
 
+    gain, pyy_post = post(_golden(cost))
+    x2 = x + k0 @ (gain @ nu_y)
+    x2[2] = float(wrap_angle(x2[2]))
+    p2 = p - k0 @ (pyy - 0.5 * (pyy_post + pyy_post.T)) @ k0.T
+    return x2, 0.5 * (p2 + p2.T)
+
+
+def _golden(cost: Callable[[float], float]) -> float:
+    """The covariance-intersection weight ω ∈ (0, 1) minimising ``cost`` (golden-section search; the
+    determinant is unimodal in ω)."""
     lo, hi = 1e-3, 1.0 - 1e-3
     g = (math.sqrt(5.0) - 1.0) / 2.0
     a, b = hi - g * (hi - lo), lo + g * (hi - lo)
