@@ -27,8 +27,10 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import numpy as np
 import torch
 import torch.nn.functional as F
+from numpy.typing import NDArray
 from torch import Tensor, nn
 
 from uvilar.model.association import support_window
@@ -88,6 +90,76 @@ def vote_window_radius(points_m: Tensor, reach_m: float, reach_rad: float, resol
     """
     disp = math.sqrt(2) * reach_m + 2 * float(points_m.norm(dim=-1).max()) * math.sin(min(reach_rad, math.pi) / 2)
     return math.ceil(disp / resolution_m) + 3
+
+
+def separable_vote_weights(
+    points_m: Tensor,
+    cx: Tensor,
+    cy: Tensor,
+    cyaw: Tensor,
+    map_hw: int,
+    resolution_m: float,
+    radius: int | None,
+    debias: bool = True,
+) -> tuple[NDArray[np.int64], NDArray[np.float32], NDArray[np.float32]]:
+    """The constants of :meth:`PoseDecoder.votes_export` (an exported graph's cells and bins are fixed).
+
+    Cell i votes for pose bin (φ, x, y) with its log P at the map position R(φ)·p_i + (x, y): a
+    continuous map row that depends on (i, φ, x) only and a column that depends on (i, φ, y) only.
+    Bilinear sampling there is r·P·cᵀ with r, c the rows' and columns' tent weights, and the
+    curvature correction of :func:`~uvilar.model.warp.sample_curvature_stack` (the bilinear samples
+    of the second differences along rows and columns, times t(1 − t)/2) is r·P·(b_c·c·D)ᵀ and
+    (b_r·r·D)·P·cᵀ with D the second-difference matrix, so the debiased sample is
+    r·P·(c − b_c·c·D)ᵀ − (b_r·r·D)·P·cᵀ: two separable terms (S = 2; S = 1 without ``debias``).
+    Each cell reads a Wr × Wc window of map cells that holds every tap of its bins (as few as they
+    need); the field is 0 outside the map and, with ``radius``, outside the ±radius window of
+    :meth:`PoseDecoder.votes` around the cell's own map cell (there the weights are 0).
+
+    points_m [Nv, 2] (m, vehicle frame), bin centres cx [Nx], cy [Ny], cyaw [Nφ] → (index [Nv, Wr, Wc]:
+    the map cell (row·map_hw + column) each window entry reads, clamped into the map; rows
+    [Nφ, S·Nx, Nv·Wr]: term s's row weights of bin (φ, x) on cell i's window row; cols
+    [Nφ, Nv, Wc, S·Ny]: its column weights of window column → bin (φ, y)). The votes of cell i are
+    Σ_s rows_s · window_i · cols_s, computed in float64 and stored as float32."""
+    p = points_m.detach().double().cpu().numpy()
+    xs, ys = (t.detach().double().cpu().numpy() for t in (cx, cy))
+    yaw = cyaw.detach().double().cpu().numpy()
+    cos, sin = np.cos(yaw)[None], np.sin(yaw)[None]
+    rot_x = cos * p[:, :1] - sin * p[:, 1:]  # [Nv, Nφ]
+    rot_y = sin * p[:, :1] + cos * p[:, 1:]
+    # continuous map row / column (cell centres at integers) of every bin's position
+    pos_r = map_hw / 2 - (rot_x[:, :, None] + xs[None, None]) / resolution_m - 0.5  # [Nv, Nφ, Nx]
+    pos_c = map_hw / 2 - (rot_y[:, :, None] + ys[None, None]) / resolution_m - 0.5  # [Nv, Nφ, Ny]
+    i0, j0 = (t.cpu().numpy() for t in crop_cell_index(points_m[:, 0], points_m[:, 1], map_hw, resolution_m))
+    ext = 1 if debias else 0  # the second differences read one more cell each side
+
+    def tent(d: NDArray[np.float64]) -> NDArray[np.float64]:
+        out: NDArray[np.float64] = np.clip(1.0 - np.abs(d), 0.0, None)
+        return out
+
+    def axis(
+        pos: NDArray[np.float64], own: NDArray[np.int64]
+    ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
+        lo = np.floor(pos).min(axis=(1, 2)).astype(np.int64) - ext  # [Nv]: the window's first cell
+        width = int((np.floor(pos).max(axis=(1, 2)).astype(np.int64) + 1 + ext - lo).max()) + 1
+        cell = lo[:, None] + np.arange(width)  # [Nv, W]
+        valid = (cell >= 0) & (cell < map_hw)
+        if radius is not None:
+            valid &= np.abs(cell - own[:, None]) <= radius
+        d = cell[:, None, None, :] - pos[..., None]  # [Nv, Nφ, N, W]
+        frac = pos - np.floor(pos)
+        plain = tent(d) * valid[:, None, None, :]
+        curv = (0.5 * frac * (1 - frac))[..., None] * (tent(d - 1) - 2 * tent(d) + tent(d + 1))
+        return np.clip(cell, 0, map_hw - 1), plain, curv * valid[:, None, None, :]
+
+    cell_r, r_plain, r_curv = axis(pos_r, i0)
+    cell_c, c_plain, c_curv = axis(pos_c, j0)
+    _, nyaw, nx = pos_r.shape
+    index = cell_r[:, :, None] * map_hw + cell_c[:, None, :]
+    r_terms = [r_plain, r_curv] if debias else [r_plain]  # [Nv, Nφ, Nx, Wr] each
+    c_terms = [c_plain - c_curv, c_plain] if debias else [c_plain]  # [Nv, Nφ, Ny, Wc] each
+    rows = np.concatenate([r.transpose(1, 2, 0, 3).reshape(nyaw, nx, -1) for r in r_terms], axis=1)
+    cols = np.concatenate([c.transpose(1, 0, 3, 2) for c in c_terms], axis=-1)
+    return index, rows.astype(np.float32), np.ascontiguousarray(cols, dtype=np.float32)
 
 
 class PoseDecoder(nn.Module):
@@ -190,53 +262,34 @@ class PoseDecoder(nn.Module):
         debias: bool = True,
     ) -> Tensor:
         """:meth:`votes` in an exported graph, whose cells (``vis_points_m`` [Nv, 2], the rows of log_p
-        [B, Nv, Nm]) and cell size are fixed: each cell's window is one gather at constant indices,
-        the sampling positions of a cell at a pose bin are separable (row: cell, yaw, x; column: cell,
-        yaw, y), so the grid and the curvature correction are built from small constants, all yaw bins
-        are sampled by one grid_sample, and the weighted mean over cells is a matrix product. The
-        same votes as :meth:`votes` up to float rounding → [B, Nφ, Nx, Ny]."""
+        [B, Nv, Nm]), cell size and pose bins are fixed, so that every sampling position is a constant:
+        the debiased bilinear sampling of each cell's log P at its (yaw, x, y) bins is separable
+        (:func:`separable_vote_weights`), and the votes are one gather of each cell's rows × columns
+        window at constant indices and two matrix products with constant interpolation matrices (the
+        first over the window's columns, the second over the cells and the window's rows, which also
+        sums the cells) — no grid_sample. The same votes as :meth:`votes` up to float rounding →
+        [B, Nφ, Nx, Ny]."""
         b, nv, nm = log_p.shape
         nyaw, nx, ny = cyaw.numel(), cx.numel(), cy.numel()
         res = float(resolution_m)
         reach = float(max(cx.abs().max(), cy.abs().max()))
         radius = vote_window_radius(vis_points_m, reach, float(cyaw.abs().max()), res)
-        shift = math.log(map_hw * map_hw)
-        if 2 * radius + 1 < map_hw:
-            idx, inside = support_window(vis_points_m.unsqueeze(0), map_hw, res, radius)  # [1, Nv, K]
-            flat = idx[0] + (torch.arange(nv, device=idx.device) * nm).unsqueeze(-1)
-            lp = log_p.float().reshape(b, nv * nm)[:, flat.flatten()].view(b, nv, -1)
-            lp = (lp + shift).clamp(min=-10.0) * inside[0]
-            side = 2 * radius + 1
-            i0, j0 = crop_cell_index(vis_points_m[:, 0], vis_points_m[:, 1], map_hw, res)
-            x_max = (map_hw / 2 - i0 + radius) * res  # [Nv]: each window's extent in the crop frame
-            y_max = (map_hw / 2 - j0 + radius) * res
-        else:
-            lp = (log_p.float() + shift).clamp(min=-10.0)
-            side = map_hw
-            x_max = y_max = torch.full((nv,), res * map_hw / 2, device=log_p.device)
-        stack = curvature_stack(lp.view(b * nv, 1, side, side))  # [B·Nv, 3, side + 4, side + 4]
-        h = side + 4
-        c, s = torch.cos(cyaw), torch.sin(cyaw)
-        px, py = vis_points_m[:, :1], vis_points_m[:, 1:]
-        rot_x, rot_y = c * px - s * py, s * px + c * py  # [Nv, Nφ]
-        # continuous pixel rows / columns of the stack (edges at integers) of the pose bin's position
-        row = ((x_max + 2 * res).view(nv, 1, 1) - (rot_x.unsqueeze(-1) + cx.view(1, 1, nx))) / res  # [Nv, Nφ, Nx]
-        col = ((y_max + 2 * res).view(nv, 1, 1) - (rot_y.unsqueeze(-1) + cy.view(1, 1, ny))) / res  # [Nv, Nφ, Ny]
-        # broadcast over the batch first, so that the full grid is computed per run, not stored
-        row_b = (2.0 * row / h - 1.0).unsqueeze(0).expand(b, -1, -1, -1).unsqueeze(-1).expand(-1, -1, -1, -1, ny)
-        col_b = (2.0 * col / h - 1.0).unsqueeze(0).expand(b, -1, -1, -1).unsqueeze(-2).expand(-1, -1, -1, nx, -1)
-        grid = torch.stack([col_b, row_b], -1).reshape(b * nv, nyaw * nx, ny, 2)
-        if debias:
-            smp = F.grid_sample(stack, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-            smp = smp.view(b, nv, 3, nyaw, nx, ny)
-            tr, tc = row - 0.5 - (row - 0.5).floor(), col - 0.5 - (col - 0.5).floor()
-            bias_r = (0.5 * tr * (1 - tr)).view(1, nv, nyaw, nx, 1)
-            bias_c = (0.5 * tc * (1 - tc)).view(1, nv, nyaw, 1, ny)
-            v = smp[:, :, 0] - bias_r * smp[:, :, 1] - bias_c * smp[:, :, 2]
-        else:
-            v = F.grid_sample(stack[:, :1], grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-        wn = weights / weights.sum(-1, keepdim=True).clamp(min=1e-6)
-        return torch.matmul(wn.unsqueeze(1), v.reshape(b, nv, -1)).view(b, nyaw, nx, ny)
+        weights_sep = separable_vote_weights(
+            vis_points_m, cx, cy, cyaw, map_hw, res, radius if 2 * radius + 1 < map_hw else None, debias
+        )
+        dev = log_p.device
+        index, rows, cols = (torch.from_numpy(a).to(dev) for a in weights_sep)
+        _, wr, wc = index.shape
+        flat = (index + (torch.arange(nv, device=dev) * nm).view(nv, 1, 1)).flatten()
+        lp = log_p.float().reshape(b, nv * nm)[:, flat].view(b, nv, wr, wc)
+        wn = weights.float() / weights.float().sum(-1, keepdim=True).clamp(min=1e-6)
+        q = (lp + math.log(map_hw * map_hw)).clamp(min=-10.0) * wn.view(b, nv, 1, 1)
+        t = torch.matmul(q.unsqueeze(1), cols)  # [B, Nφ, Nv, Wr, S·Ny]: each cell's window rows at the y bins
+        s = rows.shape[1] // nx
+        m = torch.matmul(rows, t.reshape(b, nyaw, nv * wr, s * ny))  # [B, Nφ, S·Nx, S·Ny], summed over cells
+        if s == 1:
+            return m
+        return m[:, :, :nx, :ny] - m[:, :, nx:, ny:]
 
     def forward(
         self, votes: Tensor, cx: Tensor | None = None, cy: Tensor | None = None, cyaw: Tensor | None = None
