@@ -48,8 +48,15 @@ SETS = {  # name → (noise, drives, frames per drive, split, seed)
     "bayreuth-fine-val": ("fine", 8, 16, "val", 901),
     "bayreuth-fine": ("fine", 12, 24, "test", 900),
     "bayreuth-drift": ("drift", 12, 24, "test", 900),
+    # long drives (the simulator's first six routes of the same seed, 32 s each): five of the six turn
+    "bayreuth-drift-long": ("drift", 6, 64, "test", 900),
 }
-SETTINGS = {"fine": "bayreuth-fine", "drift": "bayreuth-drift", "reloc": "bayreuth-fine"}
+SETTINGS = {
+    "fine": "bayreuth-fine",
+    "drift": "bayreuth-drift",
+    "reloc": "bayreuth-fine",
+    "drift-long": "bayreuth-drift-long",
+}
 NEW = {"calibrated": True, "gnss": "every-frame", "relocalize": True}
 VARIANTS: dict[str, dict[str, Any]] = {
     "per-frame (open)": {"mode": "none", "loop": "open", "gnss": "first-frame", "calibrated": True},
@@ -58,6 +65,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "σ cal + GNSS, inflate": {**NEW, "correlation": "inflate"},
     "σ cal + GNSS, intersect": {**NEW, "correlation": "intersect"},
     "σ cal + GNSS, echo": {**NEW, "correlation": "echo"},
+    "σ cal + GNSS, echo-intersect": {**NEW, "correlation": "echo-intersect"},
 }
 PLAN = [  # (setting, variant) in the order they run: what a contended 2-core CPU allows first comes first
     ("fine", "per-frame (open)"),
@@ -73,11 +81,21 @@ PLAN = [  # (setting, variant) in the order they run: what a contended 2-core CP
     ("drift", "σ cal + GNSS, independent"),
     ("fine", "σ cal + GNSS, inflate"),
     ("drift", "σ cal + GNSS, inflate"),
+    ("drift", "σ cal + GNSS, echo-intersect"),
+    ("drift-long", "before: σ, GNSS first frame"),
+    ("drift-long", "σ cal + GNSS, intersect"),
+    ("drift-long", "σ cal + GNSS, echo-intersect"),
+    ("drift-long", "σ cal + GNSS, echo"),
 ]
 
 
 def uvilar(*args: str) -> None:
     subprocess.run([sys.executable, "-m", "uvilar.cli.main", *args], check=True, cwd=ROOT)
+
+
+def short(name: str) -> str:
+    """A filter's short name (``--variants``): per-frame, before, or what follows "σ cal + GNSS, "."""
+    return name.split(",")[-1].strip() if name.startswith("σ cal") else name.split(" ")[0].rstrip(":")
 
 
 def simulate(store: Path, out: Path, name: str) -> Path:
@@ -125,8 +143,8 @@ def track(model: str, data: Path, out: Path, variant: dict[str, Any], setting: s
         quiet=True,
         figures=2,
         calibration=str(cal) if calibrated else "none",
-        max_drives=args.drives,
-        max_frames=args.frames,
+        max_drives=args.long_drives if setting == "drift-long" else args.drives,
+        max_frames=args.long_frames if setting == "drift-long" else args.frames,
     )
     return out
 
@@ -164,6 +182,124 @@ def summary_of(run: Path) -> dict[str, Any]:
         d: {"lost_fraction": s["lost_fraction"], "recovery_s": s["recovery_s"]} for d, s in t["drives"].items()
     }
     return out
+
+
+TURN_DEG = 45.0  # a drive has turned once its heading is this far from its first frame's
+SETTLE_S = 5.0  # "after the turn": from this long after it
+
+
+def longitudinal_over_time(run: Path) -> dict[str, Any]:
+    """Per drive of a run: time, longitudinal / lateral error (m, in the true vehicle frame), the
+    filter's longitudinal σ, the true heading change since the start (deg), when it first turned
+    (|heading change| > TURN_DEG) and the longitudinal MAE over the drive and from SETTLE_S after that turn."""
+    import numpy as np
+
+    from uvilar.engine.infer import read_predictions
+    from uvilar.geometry import wrap_angle
+
+    rows = read_predictions(run)[1]
+    out: dict[str, Any] = {}
+    for drive in sorted({r["drive"] for r in rows}):
+        rs = sorted((r for r in rows if r["drive"] == drive and r.get("gt_pose_world")), key=lambda r: r["step"])
+        gt = np.array([r["gt_pose_world"] for r in rs])
+        est = np.array([r["pose_world"] for r in rs])
+        t = np.array([r["timestamp_s"] for r in rs]) - rs[0]["timestamp_s"]
+        c, sn = np.cos(gt[:, 2]), np.sin(gt[:, 2])
+        d = est[:, :2] - gt[:, :2]
+        lon, lat = c * d[:, 0] + sn * d[:, 1], -sn * d[:, 0] + c * d[:, 1]
+        sig = []
+        for r, y in zip(rs, gt[:, 2], strict=True):
+            p = np.array(r["filter_cov"])[:2, :2]
+            u = np.array([math.cos(y), math.sin(y)])
+            sig.append(math.sqrt(max(float(u @ p @ u), 0.0)))
+        heading = np.degrees(np.unwrap(gt[:, 2]) - gt[0, 2])
+        turned = np.flatnonzero(np.abs(heading) > TURN_DEG)
+        turn_s = float(t[turned[0]]) if turned.size else None
+        after = t >= (turn_s + SETTLE_S) if turn_s is not None else np.zeros(len(t), dtype=bool)
+        out[drive] = {
+            "t_s": np.round(t, 2).tolist(),
+            "lon_m": np.round(lon, 3).tolist(),
+            "lat_m": np.round(lat, 3).tolist(),
+            "lon_sigma_m": np.round(sig, 3).tolist(),
+            "heading_deg": np.round(heading, 1).tolist(),
+            "turn_s": turn_s,
+            "lon_mae": float(np.abs(lon).mean()),
+            "lon_mae_after_turn": float(np.abs(lon[after]).mean()) if after.any() else None,
+            "lon_mae_first_8s": float(np.abs(lon[t < 8.0]).mean()),
+            "yaw_mae_deg": float(np.degrees(np.abs(wrap_angle(est[:, 2] - gt[:, 2]))).mean()),
+        }
+    return out
+
+
+def over_time_table(results: dict[str, Any]) -> str:
+    """Per drive of the long set: longitudinal MAE over the drive, over its first 8 s (what a 16-frame
+    drive sees) and from SETTLE_S after its first turn, for each filter."""
+    ot = results.get("over_time", {})
+    if not ot:
+        return ""
+    lines = [
+        "\n## `drift-long`: longitudinal error per drive (m)\n",
+        "| model | filter | drive | first turn (s) | lon MAE | first 8 s | from 5 s after the turn |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for model, runs in ot.items():
+        for name, drives in runs.items():
+            for drive, d in drives.items():
+                turn = "—" if d["turn_s"] is None else f"{d['turn_s']:.1f}"
+                after = "—" if d["lon_mae_after_turn"] is None else f"{d['lon_mae_after_turn']:.2f}"
+                first8 = d["lon_mae_first_8s"]
+                lines.append(f"| {model} | {name} | {drive} | {turn} | {d['lon_mae']:.2f} | {first8:.2f} | {after} |")
+            turning = [d for d in drives.values() if d["lon_mae_after_turn"] is not None]
+            if turning:
+                n = len(turning)
+                whole = sum(d["lon_mae"] for d in turning) / n
+                first = sum(d["lon_mae_first_8s"] for d in turning) / n
+                after_mean = sum(d["lon_mae_after_turn"] for d in turning) / n
+                lines.append(
+                    f"| {model} | {name} | **mean of the {n} drives that turn** | | {whole:.2f} | {first:.2f} | "
+                    f"{after_mean:.2f} |"
+                )
+    return "\n".join(lines) + "\n"
+
+
+def plot_over_time(results: dict[str, Any], path: Path) -> None:
+    """|longitudinal error| against time per drive (rows: models; columns: drives), one line per filter,
+    the filter's longitudinal σ dotted, the first turn marked."""
+    from uvilar.figures import new_figure, save_figure
+
+    ot = results.get("over_time", {})
+    if not ot:
+        return
+    models = list(ot)
+    drives = sorted({d for runs in ot.values() for v in runs.values() for d in v})
+    fig = new_figure(figsize=(2.6 * len(drives), 2.4 * len(models) + 0.6))
+    for i, model in enumerate(models):
+        for j, drive in enumerate(drives):
+            ax = fig.add_subplot(len(models), len(drives), i * len(drives) + j + 1)
+            for k, (name, runs) in enumerate(ot[model].items()):
+                d = runs.get(drive)
+                if d is None:
+                    continue
+                label = name.replace("σ cal + GNSS, ", "").replace("before: σ, GNSS first frame", "before")
+                ax.plot(d["t_s"], [abs(v) for v in d["lon_m"]], color=f"C{k}", lw=1.2, label=label)
+                ax.plot(d["t_s"], d["lon_sigma_m"], color=f"C{k}", lw=0.7, ls=":")
+                if k == 0:
+                    ax2 = ax.twinx()
+                    ax2.plot(d["t_s"], d["heading_deg"], color="0.6", lw=0.8)
+                    ax2.tick_params(labelsize=6, colors="0.5")
+                    if d["turn_s"] is not None:
+                        ax.axvline(d["turn_s"], color="0.5", lw=0.8, ls="--")
+            ax.set_ylim(0, 4)
+            ax.tick_params(labelsize=6)
+            ax.set_title(f"{model.split('-')[0]} {drive}", fontsize=7)
+            if j == 0:
+                ax.set_ylabel("|lon error| m (dotted: σ)", fontsize=7)
+            if i == len(models) - 1:
+                ax.set_xlabel("t (s); grey: heading change (deg)", fontsize=6)
+            if i == 0 and j == 0:
+                ax.legend(fontsize=5, loc="upper right")
+    fig.tight_layout()
+    save_figure(fig, path, dpi=110)
 
 
 def table(results: dict[str, Any]) -> str:
@@ -258,6 +394,13 @@ def main() -> int:
     ap.add_argument("--settings", default=",".join(SETTINGS))
     ap.add_argument("--drives", type=int, default=4, help="first N drives of each test set")
     ap.add_argument("--frames", type=int, default=16, help="first N frames of each drive")
+    ap.add_argument(
+        "--variants",
+        help="only these filters, by short name: per-frame, before, independent, inflate, intersect, "
+        "echo, echo-intersect (default: all of the plan)",
+    )
+    ap.add_argument("--long-drives", type=int, default=6, help="first N drives of the long set (drift-long)")
+    ap.add_argument("--long-frames", type=int, default=64, help="first N frames of each long drive")
     ap.add_argument("--publish", action="store_true", help="copy results.md/json and nees.png to " + str(RESULTS))
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "2")
@@ -266,17 +409,28 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     if not (args.store / "zarr.json").is_file():
         raise SystemExit(f"no store {args.store}; build north Bayreuth with `uvilar maps build` first")
-    sets = {name: simulate(args.store, out / "sets", name) for name in SETS}
+    wanted = {SETTINGS[x] for x in args.settings.split(",")}
+    sets = {name: simulate(args.store, out / "sets", name) for name in SETS if name in wanted}
+    val = out / "sets" / "bayreuth-fine-val"
     res_path = out / f"results-{'-'.join(args.models.split(','))}.json"
     results: dict[str, Any] = json.loads(res_path.read_text()) if res_path.exists() else {}
     results["command"] = " ".join(sys.argv[1:])
     results["size"] = {"drives": args.drives, "frames": args.frames}
+    results["size_long"] = {"drives": args.long_drives, "frames": args.long_frames}
     timings = results.setdefault("seconds", {})
     for model in args.models.split(","):
-        cal = calibrate(model, sets["bayreuth-fine-val"], out)
+        cal = calibrate(
+            model,
+            val
+            if (out / "cal" / f"{model}.calibration.json").is_file()
+            else simulate(args.store, out / "sets", "bayreuth-fine-val"),
+            out,
+        )
         results.setdefault("calibration", {})[model] = json.loads(cal.read_text())
         for setting, name in PLAN:
-            if setting in args.settings.split(","):
+            if setting in args.settings.split(",") and (
+                args.variants is None or short(name) in args.variants.split(",")
+            ):
                 slug = f"{model}-{setting}-" + "".join(c if c.isalnum() else "_" for c in name)
                 print(f"[{time.time() - t0:6.0f} s] {slug}", flush=True)
                 t1 = time.time()
@@ -285,8 +439,10 @@ def main() -> int:
                 results.setdefault("runs", {}).setdefault(setting, {}).setdefault(model, {})[name] = summary_of(run)
                 if name == "per-frame (open)" and setting == "fine":
                     results["calibration"][model]["held_out"] = held_out_coverage(run, cal)
+                if setting == "drift-long":
+                    results.setdefault("over_time", {}).setdefault(model, {})[name] = longitudinal_over_time(run)
                 write_text_atomic(res_path, json.dumps(results, indent=1))
-    print(table(results))
+    print(table(results) + over_time_table(results))
     print(f"total {time.time() - t0:.0f} s")
     return 0
 
@@ -300,6 +456,8 @@ def merge(paths: list[Path], out: Path) -> dict[str, Any]:
         merged["size"] = r.get("size")
         merged["calibration"].update(r.get("calibration", {}))
         merged["seconds"].update(r.get("seconds", {}))
+        merged.setdefault("over_time", {}).update(r.get("over_time", {}))
+        merged["size_long"] = r.get("size_long")
         for setting, models in r.get("runs", {}).items():
             merged["runs"].setdefault(setting, {}).update(models)
     write_text_atomic(out / "results.json", json.dumps(merged, indent=1))
@@ -319,8 +477,9 @@ def merge(paths: list[Path], out: Path) -> dict[str, Any]:
         "interval*: the fraction with NEES in [0.216, 9.35] (95 % if consistent). lost = position error > 5 m. "
         "Figure: `nees.png`.\n"
     )
-    write_text_atomic(out / "results.md", head + table(merged))
+    write_text_atomic(out / "results.md", head + table(merged) + over_time_table(merged))
     plot(merged, out / "nees.png")
+    plot_over_time(merged, out / "lon-over-time.png")
     return merged
 
 
@@ -330,7 +489,7 @@ if __name__ == "__main__":
         merge(sorted(target.glob("results-*.json")), target)
         if "--publish" in sys.argv:
             RESULTS.mkdir(parents=True, exist_ok=True)
-            for name in ("results.json", "results.md", "nees.png"):
+            for name in ("results.json", "results.md", "nees.png", "lon-over-time.png"):
                 shutil.copy2(target / name, RESULTS / name)
         sys.exit(0)
     sys.exit(main())

@@ -130,6 +130,10 @@ def test_inflation_and_echo_change_the_measurement_as_the_calibration_says() -> 
     blind = Calibration(echo_gain=(0.05, 1.0, 1.0), model_sha256="0" * 64)  # x: the crop's centre whatever the truth
     z, s = measurement(TrackConfig(correlation="echo"), blind, pose, sigma)
     assert z[0] == 0.0 and s[0] >= 100.0 and z[1] == pose[1] and s[1] == sigma[1]
+    # echo-intersect: the same measurement (then fused by covariance intersection of what it sees)
+    z2, s2 = measurement(TrackConfig(correlation="echo-intersect"), blind, pose, sigma)
+    np.testing.assert_allclose(z2, z)
+    np.testing.assert_allclose(s2, s)
 
 
 def test_consecutive_gated_measurements_make_the_filter_lost_and_reset_at_the_fix() -> None:

@@ -89,3 +89,33 @@ def test_intersection_of_the_observed_part_stays_consistent_across_the_turn() ->
     lo, hi = nees_bounds(len(values))
     assert 0.6 * lo < np.mean(values) < hi  # frames of a drive are correlated: a looser lower bound
     assert max(float(np.abs(along).max()) for along, _ in runs) < 6.0
+
+
+def test_intersection_leaves_what_the_measurement_cannot_see_as_it_was() -> None:
+    """A measurement blind along the road (heading east: σ_x 1e3) fused by covariance intersection:
+    the bias block and the along-road variance keep their values (full-state CI multiplied them by 1/ω),
+    the across-road variance shrinks."""
+    f = SE2Filter([0.0, 0.0, 0.0], np.diag([1.0, 1.0, 1e-3]), MOTION, gate_p=None, bias=DRIFT)
+    f.update_gnss([0.5, 0.2, 0.0], np.diag(WHITE**2))  # pose and bias correlated, as on a drive
+    before = f.cov.copy()
+    f.update([0.0, 0.3, 0.0], measurement_covariance([1e3, 0.2, 0.01], 0.0), intersect=True)
+    assert f.cov[1, 1] < 0.5 * before[1, 1]
+    assert f.cov[0, 0] == pytest.approx(before[0, 0], rel=1e-3)
+    # the bias east learns only through its correlation with the pose across the road (≈ 0 here): at most
+    # that, and nothing is inflated
+    learnable = before[3, 1] ** 2 / before[1, 1] + before[3, 2] ** 2 / before[2, 2]
+    assert before[3, 3] - learnable - 1e-6 <= f.cov[3, 3]
+    assert f.cov[3, 3] <= before[3, 3] + 1e-12 and f.cov[4, 4] <= before[4, 4] + 1e-12
+
+
+def test_intersection_with_every_dof_seen_is_the_plain_covariance_intersection() -> None:
+    """Three-state filter, full measurement: the updated information is ω P⁻¹ + (1 − ω) R⁻¹ for one ω ∈ (0, 1)."""
+    p = np.array([[1.0, 0.3, 0.01], [0.3, 0.5, 0.0], [0.01, 0.0, 0.002]])
+    r = np.diag([0.4, 0.9, 0.001])
+    f = SE2Filter([0.0, 0.0, 0.0], p, MOTION, gate_p=None)
+    f.update([0.3, -0.2, 0.01], r, intersect=True)
+    info = np.linalg.inv(f.p)
+    pi, ri = np.linalg.inv(p), np.linalg.inv(r)
+    omega = float(np.linalg.lstsq((pi - ri).reshape(-1, 1), (info - ri).reshape(-1), rcond=None)[0][0])
+    assert 0.0 < omega < 1.0
+    np.testing.assert_allclose(info, omega * pi + (1 - omega) * ri, rtol=1e-6, atol=1e-6)

@@ -15,8 +15,10 @@ GNSS receiver's slowly varying bias (east m, north m, yaw rad) — 3 or 6 number
   or pose + bias (a GNSS fix, :meth:`SE2Filter.update_gnss`).
 * **Covariance intersection** (``update(..., intersect=True)``): a measurement whose error may be
   correlated with the prediction's by an unknown amount (a model whose map crop was cut around the
-  prediction) is fused as P/ω and R/(1 − ω), ω ∈ (0, 1) minimising the determinant of the updated pose
-  covariance — consistent whatever the correlation, at the price of a larger P.
+  prediction) is fused as P_yy/ω and R/(1 − ω) on the part y of the state it observes, ω ∈ (0, 1)
+  minimising the determinant of the updated pose covariance; the rest of the state (the GNSS bias, a
+  direction the camera is blind to) follows by its regression on y and is not inflated
+  (:func:`_intersect`) — consistent whatever the correlation with y, at the price of a larger P.
 
 A model's σ is per DoF in its crop frame (x forward, y left at the crop's heading),
 :func:`measurement_covariance` rotates it into the world. The filter is independent of any

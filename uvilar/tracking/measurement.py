@@ -3,8 +3,9 @@
 :func:`measurement` applies, in the crop frame, a :class:`~uvilar.calibration.Calibration` (σ' =
 √((s·σ)² + f²)) and ``sigma_scale`` (mode ``sigma``; mode ``fixed`` uses its fixed σ), then the
 tracking config's ``correlation`` (see :mod:`uvilar.tracking.run`): ``inflate`` multiplies σ by
-√((1 + ρ)/(1 − ρ)); ``echo`` divides the pose and σ by the calibration's echo gain c and scales σ by
-its residual scale — and a DoF whose gain is below :data:`MIN_ECHO_GAIN` carries nothing (the crop's
+√((1 + ρ)/(1 − ρ)); ``echo`` (and ``echo-intersect``, then fused by covariance intersection) divides the
+pose and σ by the calibration's echo gain c and scales σ by its residual scale — and a DoF whose gain
+is below :data:`MIN_ECHO_GAIN` carries nothing (the crop's
 centre with σ :data:`NO_INFORMATION`): dividing a nearly blind output by a small gain would turn its
 small, slowly varying offsets into large ones that consecutive frames repeat; ``independent`` and
 ``intersect`` (handled in the update) leave pose and σ as they are.
@@ -22,6 +23,7 @@ from uvilar.calibration import Calibration
 if TYPE_CHECKING:
     from uvilar.tracking.run import TrackConfig
 
+ECHO_MODES = ("echo", "echo-intersect")  # correlation modes that apply the calibration's echo gain
 MIN_ECHO_GAIN = 0.25  # below it a DoF of the model's output is taken as carrying nothing
 NO_INFORMATION = np.array([1e3, 1e3, np.pi])  # σ (m, m, rad) of a DoF that carries nothing
 
@@ -42,7 +44,7 @@ def measurement(
         rho = np.asarray(config.rho if config.rho is not None else (cal.autocorrelation if cal else (0, 0, 0)))
         rho = np.clip(rho, 0.0, 0.95)
         used = used * np.sqrt((1 + rho) / (1 - rho))
-    elif config.correlation == "echo":
+    elif config.correlation in ECHO_MODES:
         assert cal is not None  # checked by track_dataset
         gain = np.asarray(cal.echo_gain, dtype=np.float64)
         blind = gain < MIN_ECHO_GAIN

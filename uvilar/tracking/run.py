@@ -30,10 +30,13 @@ frame by frame:
    the crop's centre, so its error repeats the filter's. ``independent`` fuses them as if they were;
    ``inflate`` multiplies each DoF's variance by (1 + ρ)/(1 − ρ), ρ the lag-1 autocorrelation of the
    normalized errors on validation drives (the calibration's, or ``rho``); ``intersect`` fuses by
-   covariance intersection (consistent for any correlation, conservative); ``echo`` takes the
+   covariance intersection of the part of the state the measurement observes (consistent for any
+   correlation with it, conservative; a GNSS bias learned before a turn is kept, see
+   :func:`~uvilar.tracking.filter.SE2Filter.update`); ``echo`` takes the
    prediction z (crop frame) as z / c of the truth with σ·k / c, where c is the calibration's gain
    of the prediction on the true offset from the crop centre and k its residual scale (c → 0: the model
-   only echoes its crop, and the measurement carries nothing along that DoF). The default is
+   only echoes its crop, and the measurement carries nothing along that DoF); ``echo-intersect``
+   applies ``echo`` and fuses what is left by covariance intersection. The default is
    ``intersect``: it needs nothing but the model's σ and is consistent for any model; ``echo``, which
    needs the calibration's gain, is the sharper choice where that was fitted (benchmarks/results/tracking).
 7. **GNSS every frame** (``gnss="every-frame"``, modes ``sigma`` / ``fixed``): the frame's recorded
@@ -75,12 +78,12 @@ from uvilar.geometry import compose, relative
 from uvilar.model.contract import LocalizationModel
 from uvilar.tracking.filter import MotionNoise, SE2Filter, measurement_covariance
 from uvilar.tracking.gnss import GnssNoise, gnss_noise
-from uvilar.tracking.measurement import measurement
+from uvilar.tracking.measurement import ECHO_MODES, measurement
 
 MODES = ("sigma", "fixed", "none", "odometry")
 LOOPS = ("closed", "open")
 GNSS_MODES = ("every-frame", "first-frame")
-CORRELATIONS = ("independent", "inflate", "intersect", "echo")
+CORRELATIONS = ("independent", "inflate", "intersect", "echo", "echo-intersect")
 STARTS = ("gnss", "reloc")
 RELOC_START_M, RELOC_START_DEG = 30.0, 30.0  # the paper's reloc preset: ±30 m, ±30°
 
@@ -218,7 +221,7 @@ def _fuse_frame(
     elif config.mode == "odometry":
         res_ok, d2 = None, filt.mahalanobis2(z, r)
     else:
-        res = filt.update(z, r, intersect=config.correlation == "intersect")
+        res = filt.update(z, r, intersect=config.correlation in ("intersect", "echo-intersect"))
         res_ok, d2 = bool(res.accepted), res.mahalanobis2
         if config.gnss == "every-frame" and k > 0 and not drive.gnss_used:
             fix = np.asarray(sample.prior_pose, dtype=np.float64)
@@ -338,9 +341,9 @@ def track_dataset(
         raise UvilarError(
             "tracking needs a sample set (a directory from `uvilar datasets prepare|simulate`), not synthetic data"
         )
-    if config.correlation == "echo" and calibration is None:
+    if config.correlation in ECHO_MODES and calibration is None:
         raise UvilarError(
-            "--correlation echo needs the model's σ calibration (its echo gain): fit one with "
+            f"--correlation {config.correlation} needs the model's σ calibration (its echo gain): fit one with "
             "`uvilar calibrate` and pass --calibration FILE"
         )
     samples = dataset.samples
