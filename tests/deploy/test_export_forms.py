@@ -7,8 +7,10 @@ import math
 
 import pytest
 import torch
+import torch.nn.functional as F
 
-from uvilar.model.registration import PoseDecoder
+from uvilar.model.registration import PoseDecoder, Registration, warped_distances
+from uvilar.model.warp import se2_apply
 
 
 def vote_case(map_hw: int, cells: int, seed: int) -> dict[str, object]:
@@ -42,3 +44,39 @@ def test_separable_votes_equal_the_sampled_votes(map_hw: int, debias: bool) -> N
     # the curvature correction is in it: plain bilinear votes differ by far more than the rounding
     other = decoder.votes_export(**case, resolution_m=1.0, debias=not debias)  # type: ignore[arg-type]
     assert (other - ref).abs().max() > 100 * (got - ref).abs().max()
+
+
+def test_cell_major_distances_equal_the_sampled_costs() -> None:
+    """The refinement's export form (:func:`warped_distances`: inner products and gathers at each
+    cell's candidate positions) gives the eager costs and the nearest-cell validity of
+    :meth:`Registration.cell_costs`, for cells inside, across and outside the map crop."""
+    g = torch.Generator().manual_seed(3)
+    reg = Registration(
+        8,
+        bins_xy=17,
+        bins_yaw=9,
+        range_m=4.0,
+        range_rad=math.radians(4),
+        hist_sigma_bins=1.0,
+        cand_xy=7,
+        cand_yaw=5,
+        refine_m=0.5,
+        refine_rad=math.radians(0.5),
+        use_refinement=True,
+        use_prior=True,
+    )
+    b, dim, hm, nv = 2, 8, 40, 200
+    fv = F.normalize(torch.randn(b, dim, nv, generator=g), dim=1)
+    fv[:, :, :10] = 0  # cells without a feature
+    fm = F.normalize(torch.randn(b, dim, hm, hm, generator=g), dim=1)
+    fm[:, :, :3] = 0
+    map_valid = (torch.rand(b, 1, hm, hm, generator=g) > 0.1).float()
+    points = torch.stack([torch.rand(nv, generator=g) * 32, torch.rand(nv, generator=g) * 32 - 16], -1)
+    cand = reg.candidates(torch.tensor([[1.3, -0.7, 0.02], [-2.0, 3.1, -0.05]]))
+    ref_dist, ref_inside = reg.cell_costs(fv, fm, points, map_valid, torch.ones(b), cand)
+    _, ds, hs, ws, _ = cand.shape
+    pts = se2_apply(cand.reshape(b, 1, ds * hs * ws, 3), points.view(1, nv, 1, 2))
+    dist, inside = warped_distances(fv, fm, map_valid, pts, 1.0)
+    assert 0.2 < float(ref_inside.mean()) < 0.9  # the crop (±20 m) holds some of the cells, not all
+    assert torch.equal(inside.transpose(1, 2).reshape_as(ref_inside), ref_inside)
+    assert (dist.transpose(1, 2).reshape_as(ref_dist) - ref_dist).abs().max() < 1e-5

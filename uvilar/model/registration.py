@@ -320,18 +320,24 @@ def _extend(centers: Tensor) -> Tensor:
     return torch.cat([centers[:1] - step, centers, centers[-1:] + step])
 
 
-def warped_distances(fv: Tensor, fm: Tensor, points: Tensor, resolution_m: Tensor | float) -> Tensor:
+def warped_distances(
+    fv: Tensor, fm: Tensor, map_valid: Tensor, points: Tensor, resolution_m: Tensor | float
+) -> tuple[Tensor, Tensor]:
     """|normalize(bilinear fm at points) − fv| per point, computed from inner products instead of the
-    D sampled channels (the exported graph's form of :meth:`Registration.cell_costs`; equal to it up
-    to float rounding): fv [B, D, Nv] (unit or zero), fm [B, D, H, W] (unit or zero per cell),
-    points [B, C, Nv, 2] (metres in the crop frame of fm, cell ``resolution_m``) → [B, C, Nv].
+    D sampled channels, and map_valid at the nearest cell (the exported graph's form of
+    :meth:`Registration.cell_costs`; equal to it up to float rounding): fv [B, D, Nv] (unit or zero),
+    fm [B, D, H, W] (unit or zero per cell), map_valid [B, 1, H, W], points [B, Nv, C, 2] (each cell's
+    C candidate positions, metres in the crop frame of fm, cell ``resolution_m``) → (distances
+    [B, Nv, C], inside [B, Nv, C] float).
 
     With w = Σ_t α_t m_t (the bilinear taps t of a point, α_t = 0 outside the grid),
     ⟨w, f⟩ = Σ_t α_t ⟨m_t, f⟩ reads four entries of the similarities of f with every map cell, and
     |w|² = Σ_{t,t'} α_t α_t' ⟨m_t, m_t'⟩ ten entries of the Gram maps of neighbouring cells; then
-    |w/|w| − f|² = |w|²/n² − 2⟨w, f⟩/n + |f|² with n = max(|w|, 1e-12) (F.normalize's eps)."""
+    |w/|w| − f|² = |w|²/n² − 2⟨w, f⟩/n + |f|² with n = max(|w|, 1e-12) (F.normalize's eps). Every tap
+    is one gather at the point's index (cell-major, so no transposes), and inside is a gather at the
+    rounded position (grid_sample's nearest mode: half to even, 0 outside)."""
     b, _, h, w = fm.shape
-    _, c, nv, _ = points.shape
+    _, nv, c, _ = points.shape
     half = resolution_m * h / 2.0
     coords = points_to_grid_coords(points, h, w, half, half, resolution_m)  # grid_sample's, align_corners=False
     ix = ((coords[..., 0] + 1) * w - 1) / 2  # continuous column, pixel centres at integers
@@ -347,7 +353,8 @@ def warped_distances(fv: Tensor, fm: Tensor, points: Tensor, resolution_m: Tenso
     a00, a01, a10, a11 = wy0 * wx0, wy0 * wx1, wy1 * wx0, wy1 * wx1  # row offset, column offset
     # the taps' top-left cell on the grid padded by one zero cell a side (outside: weights 0, any index)
     hp, wp = h + 2, w + 2
-    base = ((y0 + 1).clamp(0, hp - 2) * wp + (x0 + 1).clamp(0, wp - 2)).long()  # [B, C, Nv]
+    base = ((y0 + 1).clamp(0, hp - 2) * wp + (x0 + 1).clamp(0, wp - 2)).long()  # [B, Nv, C]
+    flat = base.view(b, nv * c)
     mp = F.pad(fm, (1, 1, 1, 1))
 
     def gram(a: Tensor, bb: Tensor) -> Tensor:
@@ -362,35 +369,34 @@ def warped_distances(fv: Tensor, fm: Tensor, points: Tensor, resolution_m: Tenso
     def shifted(m: Tensor, dr: int, dc: int) -> Tensor:  # m'[r, c] = m[r + dr, c + dc] (0 past the edge)
         return F.pad(m[..., dr:, dc:], (0, dc, 0, dr))
 
-    maps = torch.stack(
-        [
-            g0,
-            shifted(g0, 0, 1),
-            shifted(g0, 1, 0),
-            shifted(g0, 1, 1),
-            hor,
-            shifted(hor, 1, 0),
-            ver,
-            shifted(ver, 0, 1),
-            dia,
-            anti,
-        ],
-        1,
-    ).flatten(2)  # [B, 10, hp·wp]
-    squares = [a00 * a00, a01 * a01, a10 * a10, a11 * a11]
-    pairs = [a00 * a01, a10 * a11, a00 * a10, a01 * a11, a00 * a11, a01 * a10]
-    coef = torch.stack([*squares, *(2 * p for p in pairs)], 1)  # [B, 10, C, Nv], in the order of maps
-    idx = base.view(b, 1, c * nv)
-    w2 = (torch.gather(maps, 2, idx.expand(-1, 10, -1)).view(b, 10, c, nv) * coef).sum(1)  # |w|² [B, C, Nv]
+    def at(m: Tensor) -> Tensor:  # a [B, hp, wp] map at every point's top-left tap → [B, Nv, C]
+        return torch.gather(m.flatten(1), 1, flat).view(b, nv, c)
+
+    w2 = (
+        a00 * a00 * at(g0)
+        + a01 * a01 * at(shifted(g0, 0, 1))
+        + a10 * a10 * at(shifted(g0, 1, 0))
+        + a11 * a11 * at(shifted(g0, 1, 1))
+        + 2 * a00 * a01 * at(hor)
+        + 2 * a10 * a11 * at(shifted(hor, 1, 0))
+        + 2 * a00 * a10 * at(ver)
+        + 2 * a01 * a11 * at(shifted(ver, 0, 1))
+        + 2 * a00 * a11 * at(dia)
+        + 2 * a01 * a10 * at(anti)
+    )  # |w|²
     sim = torch.matmul(fv.transpose(1, 2), mp.flatten(2))  # ⟨f_i, m_cell⟩ [B, Nv, hp·wp]
-    offs = torch.tensor([0, 1, wp, wp + 1], device=fv.device)
-    tidx = (base.transpose(1, 2).unsqueeze(-1) + offs).reshape(b, nv, c * 4)  # [B, Nv, C·4]
-    taps = torch.gather(sim, 2, tidx).view(b, nv, c, 4).permute(0, 2, 1, 3)  # [B, C, Nv, 4]
-    wf = (taps * torch.stack([a00, a01, a10, a11], -1)).sum(-1)  # ⟨w, f⟩
+    wf = (
+        a00 * torch.gather(sim, 2, base)
+        + a01 * torch.gather(sim, 2, base + 1)
+        + a10 * torch.gather(sim, 2, base + wp)
+        + a11 * torch.gather(sim, 2, base + (wp + 1))
+    )  # ⟨w, f⟩
     n = w2.clamp(min=0).sqrt().clamp(min=1e-12)
-    f2 = fv.pow(2).sum(1).unsqueeze(1)  # [B, 1, Nv]
+    f2 = fv.pow(2).sum(1).unsqueeze(-1)  # [B, Nv, 1]
     d2 = (w2 / (n * n) - 2 * wf / n + f2).clamp(min=0)
-    return d2.add(1e-8).sqrt()
+    near = ((iy.round() + 1).clamp(0, hp - 1) * wp + (ix.round() + 1).clamp(0, wp - 1)).long().view(b, nv * c)
+    inside = torch.gather(F.pad(map_valid.float(), (1, 1, 1, 1)).flatten(1), 1, near).view(b, nv, c)
+    return d2.add(1e-8).sqrt(), inside
 
 
 def visible_first(visible: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
@@ -709,10 +715,12 @@ class Registration(nn.Module):
         b, ds, hs, ws, _ = cand.shape
         if exporting():  # every candidate at once, without sampling the D channels (warped_distances)
             nv = vis_points_m.shape[-2]
-            pts = se2_apply(cand.reshape(b, ds * hs * ws, 1, 3), vis_points_m.view(-1, 1, nv, 2))
-            inside = sample_crop(map_valid, pts, map_resolution_m, mode="nearest")[:, 0]
-            dist = warped_distances(fv.float(), fm.float(), pts, map_resolution_m)
-            return dist.view(b, ds, hs * ws, nv), inside.view(b, ds, hs * ws, nv)
+            pts = se2_apply(cand.reshape(b, 1, ds * hs * ws, 3), vis_points_m.view(-1, nv, 1, 2))  # [B, Nv, C, 2]
+            dist, inside = warped_distances(fv.float(), fm.float(), map_valid, pts, map_resolution_m)
+            return (
+                dist.transpose(1, 2).reshape(b, ds, hs * ws, nv),
+                inside.transpose(1, 2).reshape(b, ds, hs * ws, nv),
+            )
         dists, insides = [], []
         for k in range(ds):  # chunk over yaw candidates
             c = cand[:, k].reshape(b, hs * ws, 1, 3)
