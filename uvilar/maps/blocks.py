@@ -26,7 +26,7 @@ import numpy as np
 import shapely
 from numpy.typing import ArrayLike, NDArray
 
-from uvilar.io import write_text_atomic
+from uvilar.io import temporary_name, write_text_atomic
 from uvilar.maps.features import Feature, RawFeatures
 from uvilar.maps.raster import DrawRecord, render_plane
 from uvilar.maps.shards import CHUNK_PX, OVERVIEW_FACTOR, BlockWriter
@@ -181,6 +181,9 @@ class BlockTask:
     col: int
     num_classes: int
     block_px: int
+    # fsync every file (uvilar.io's atomic writes); False: plain writes, the build syncs once at the end
+    # (maps.shards.write_chunk_file), and the marker is renamed into place after the block's files
+    durable: bool = True
 
 
 def rasterize_block(task: BlockTask) -> dict[str, Any]:
@@ -210,7 +213,7 @@ def rasterize_block(task: BlockTask) -> dict[str, Any]:
         pixels[k] = np.count_nonzero(plane[r0:r1, c0:c1])
         # area from the 8× box averages: exact up to their rounding, 64× less to add
         coverage[k] = float(levels[OVERVIEW_FACTOR].sum(dtype=np.uint64)) * OVERVIEW_FACTOR**2 / 255.0
-    written = writer.write(task.store_path, task.row, task.col)
+    written = writer.write(task.store_path, task.row, task.col, task.durable)
     seconds = {"raster": raster, **writer.seconds}
     if not written:
         pixels[:] = 0
@@ -223,7 +226,12 @@ def rasterize_block(task: BlockTask) -> dict[str, Any]:
         "coverage": coverage.tolist(),
         "seconds": seconds,
     }
-    write_text_atomic(task.done_file, json.dumps(stats))
+    if task.durable:
+        write_text_atomic(task.done_file, json.dumps(stats))
+    else:  # renamed into place (a killed worker leaves no torn marker), synced with the store at the end
+        tmp = temporary_name(task.done_file)
+        tmp.write_text(json.dumps(stats))
+        os.replace(tmp, task.done_file)
     return stats
 
 

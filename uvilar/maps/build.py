@@ -28,6 +28,7 @@ whole once the new one is complete. Limits are checked before any work: the grid
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import json
 import math
@@ -154,7 +155,9 @@ def _run_tasks(
             client.close()
     elif pool is not None:
         try:
-            for stats in pool.map(rasterize_block, tasks, chunksize=4):
+            # one block at a time, the largest spill first (the longest tasks start first and the small ones
+            # fill in at the end: no tail where one worker draws a big block while the others wait)
+            for stats in pool.map(rasterize_block, _largest_first(tasks)):
                 bar.update(1)
                 yield stats
         except BrokenProcessPool:
@@ -164,6 +167,11 @@ def _run_tasks(
             stats = rasterize_block(t)
             bar.update(1)
             yield stats
+
+
+def _largest_first(tasks: list[BlockTask]) -> list[BlockTask]:
+    """The tasks by the size of their spill file, largest first (a block's work grows with its records)."""
+    return sorted(tasks, key=lambda t: -os.path.getsize(t.spill_file))
 
 
 def _spill(
@@ -273,7 +281,8 @@ def _spill_raw(
 ) -> None:
     """Spill raw batches, projected and cut here or by ``pool`` (a few batches in flight)."""
     pending: deque[Future[tuple[SpilledBatch, float]]] = deque()
-    in_flight = 2 * getattr(pool, "_max_workers", 1) + 1
+    # batches read ahead of the geometry: enough that reading goes on while the workers still import
+    in_flight = 4 * getattr(pool, "_max_workers", 1) + 2
 
     def take(done: tuple[SpilledBatch, float], n: int) -> None:
         spiller.add_spilled(done[0])
@@ -386,14 +395,17 @@ def build_store(
             quiet,
             t_start,
             around,
+            None if scheduler else boot_id(),
         )
         try:
             state = json.loads(job.state_file.read_text())
         except (OSError, ValueError):
             state = {}
-        if not isinstance(state, dict) or state.get("build_key") != key or force:
+        # a build that syncs once at the end resumes only in the boot that wrote its files: after a power cut
+        # (a new boot) its unsynced blocks and spill may be torn, so it starts afresh
+        if not isinstance(state, dict) or state.get("build_key") != key or state.get("boot_id") != job.boot_id or force:
             clear_build_folder(partial)
-        job.state_file.write_text(json.dumps({"build_key": key}))
+        job.state_file.write_text(json.dumps({"build_key": key, "boot_id": job.boot_id}))
         with ExitStack() as stack:
             bound = len(around.blocks) if around is not None else _blocks_in(clip_box_m, resolution_m)
             pool = _Workers(stack, 1 if scheduler else workers, bound)
@@ -505,7 +517,16 @@ class _BuildJob:
     quiet: bool
     t_start: float  # time.perf_counter() when the build was asked for
     corridor: Corridor | None = None  # a corridor build's blocks (None: the whole map)
+    # this machine's boot (:func:`boot_id`): the blocks are written plainly and the file system synced once
+    # before the store takes its name; None (no boot id, or a Dask cluster's workers writing from other
+    # machines): every file is fsynced as it is written
+    boot_id: str | None = None
     seconds: dict[str, float] = field(default_factory=dict)  # CPU s per stage, summed over processes
+
+    @property
+    def durable(self) -> bool:
+        """Whether each block's files are fsynced as written (else synced once, :func:`sync_filesystem`)."""
+        return self.boot_id is None
 
     @property
     def state_file(self) -> Path:
@@ -614,6 +635,7 @@ def _rasterize(job: _BuildJob, summary: dict[str, Any], workers: _Workers) -> li
                 c,
                 len(job.source.classes),
                 SHARD_PX,
+                job.durable,
             )
         )
     with tqdm(
@@ -636,12 +658,42 @@ def _finish(job: _BuildJob, meta: StoreMetadata, stats: dict[str, Any]) -> Build
     shutil.rmtree(job.done_dir)
     job.state_file.unlink()
     write_metadata(zarr.open_group(str(job.partial), mode="r+"), final)
+    if not job.durable:  # every block's files and the metadata on the disk before the store takes its name
+        sync_filesystem(job.partial)
     # out of the locked folder in one rename (no other build can start in it), unlocked, swapped in
     staged = job.out.with_name(f"{job.out.name}.ready-{os.getpid()}")
     os.replace(job.partial, staged)
     lock.release(staged, job.owner)
     move_into_place(staged, job.out)
     return BuildResult(job.out, False, time.perf_counter() - job.t_start, final, dict(job.seconds))
+
+
+BOOT_ID_FILE = Path("/proc/sys/kernel/random/boot_id")
+
+
+def boot_id() -> str | None:
+    """This machine's boot (Linux's random boot id), None where there is none: files written without an
+    fsync survive a killed process, but only a sync makes them survive a power cut (a new boot)."""
+    try:
+        text = BOOT_ID_FILE.read_text().strip()
+    except OSError:
+        return None
+    return text or None
+
+
+def sync_filesystem(path: Path) -> None:
+    """Flush every file written to the file system that holds ``path`` to the disk: one ``syncfs`` (Linux),
+    else ``sync``: what a thousand fsyncs of a build's files would do, in one wait."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.syncfs(fd) == 0:
+            return
+    except (OSError, AttributeError):
+        pass
+    finally:
+        os.close(fd)
+    os.sync()
 
 
 def _aggregate(

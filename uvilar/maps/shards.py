@@ -234,15 +234,39 @@ def write_shard(
     return True
 
 
-def write_overview_chunk(store_path: str | Path, row: int, col: int, overview: NDArray[np.uint8]) -> None:
-    """Write chunk (row, col) of a local store's overview (uint8[C, 256, 256]) atomically.
+def write_overview_chunk(
+    store_path: str | Path, row: int, col: int, overview: NDArray[np.uint8], durable: bool = True
+) -> None:
+    """Write chunk (row, col) of a local store's overview (uint8[C, 256, 256]) (:func:`write_chunk_file`).
 
     A plain zarr v3 chunk of this array's codecs (``bytes`` + ``zstd(level=1, checksum)``).
     """
     n = SHARD_PX // OVERVIEW_FACTOR
     if overview.shape[1:] != (n, n):
         raise ValueError(f"an overview chunk is {n}×{n} px, got {overview.shape[1:]}")
-    write_bytes_atomic(chunk_path(store_path, OVERVIEW_NAME, row, col), _zstd().encode(np.ascontiguousarray(overview)))
+    data = _zstd().encode(np.ascontiguousarray(overview))
+    write_chunk_file(chunk_path(store_path, OVERVIEW_NAME, row, col), data, durable)
+
+
+def write_chunk_file(path: Path, data: bytes, durable: bool = True) -> None:
+    """Write one shard (or chunk) file of a store being built.
+
+    ``durable``: atomically and fsynced (:func:`uvilar.io.write_bytes_atomic`), for a store written
+    without a later sync. Otherwise one plain write: a build's blocks land in its ``OUT.partial/``
+    folder, a block counts as finished only once its marker follows its files (a killed writer's
+    block is written again, whole), and the build syncs the file system once before the store takes
+    its name (:mod:`uvilar.maps.build`): one fsync per file made the build wait on the disk ~1,000 times.
+    """
+    if durable:
+        write_bytes_atomic(path, data)
+        return
+    try:
+        f = open(path, "wb")  # closed below; the folder is made on the first miss only
+    except FileNotFoundError:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        f = open(path, "wb")
+    with f:
+        f.write(data)
 
 
 class BlockWriter:
@@ -251,7 +275,7 @@ class BlockWriter:
 
     ``add(k, plane, box, cells)``: class ``k``'s plane uint8[SHARD_PX, SHARD_PX], zero outside
     ``box`` and the inner chunks ``cells`` (:class:`uvilar.maps.raster.Drawn`); returns its levels.
-    ``write(store_path, row, col)`` → False (nothing written) if the block is empty.
+    ``write(store_path, row, col, durable)`` → False (nothing written) if the block is empty.
     """
 
     def __init__(self, num_classes: int) -> None:
@@ -273,15 +297,16 @@ class BlockWriter:
         self.seconds["encode"] += time.thread_time() - t1
         return levels
 
-    def write(self, store_path: str | Path, row: int, col: int) -> bool:
+    def write(self, store_path: str | Path, row: int, col: int, durable: bool = True) -> bool:
+        """Write the block's files (:func:`write_chunk_file`, ``durable`` or not); False if it is empty."""
         t = time.thread_time()
         shards = {f: e.finish() for f, e in self.encoders.items()}
         written = shards[1] is not None
         if written:
             for f, data in shards.items():
                 if data is not None:
-                    write_bytes_atomic(chunk_path(store_path, level_array_name(f), row, col), data)
-            write_overview_chunk(store_path, row, col, self.overview)
+                    write_chunk_file(chunk_path(store_path, level_array_name(f), row, col), data, durable)
+            write_overview_chunk(store_path, row, col, self.overview, durable)
         self.seconds["encode"] += time.thread_time() - t
         return written
 
