@@ -51,13 +51,15 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 OSM = REPO.parent / "shared" / "data" / "osm"
+# the build's imports are under the guard, as the `uvilar` script's are in uvilar.cli.main: a worker process
+# re-runs this file as its __main__ (multiprocessing's spawn), and should load no more than the CLI's workers do
 CHILD = r"""
 import json, resource, sys, time
-import uvilar
-from uvilar.maps.build import build_store
-from uvilar.maps.osm import OsmSource
-from uvilar.maps.info import disk_bytes
 if __name__ == "__main__":
+    import uvilar
+    from uvilar.maps.build import build_store
+    from uvilar.maps.osm import OsmSource
+    from uvilar.maps.info import disk_bytes
     src, out, workers, res, dask = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), int(sys.argv[5])
     scheduler, cluster = None, None
     if dask:
