@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from uvilar.maps import build as build_module
+from uvilar.maps.blocks import BlockTask, rasterize_block
 from uvilar.maps.build import build_store
 from uvilar.maps.osm import OsmSource
 from uvilar.maps.store import TileStore, open_store
@@ -64,10 +65,10 @@ def test_blocks_are_synced_once_not_fsynced_each(berlin: Path, tmp_path: Path, m
 
 
 def _interrupt_second_block(monkeypatch: pytest.MonkeyPatch) -> None:
-    real = build_module.rasterize_block
+    real = rasterize_block
     calls = {"n": 0}
 
-    def flaky(task: build_module.BlockTask) -> dict[str, Any]:
+    def flaky(task: BlockTask) -> dict[str, Any]:
         calls["n"] += 1
         if calls["n"] == 2:
             raise KeyboardInterrupt
