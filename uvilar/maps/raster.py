@@ -175,16 +175,21 @@ def render_plane(
     """Render one class's records (in their order) into a plane uint8 [size_px, size_px]; with
     the box holding all it drew ((0, 0, 0, 0) if nothing) and the ``cell_px`` cells it reached."""
     plane = np.zeros((size_px, size_px), dtype=np.uint8)
-    drawn = Drawn(cell_px or size_px)
-    per_side = -(-size_px // drawn.cell_px)
+    cell = cell_px or size_px
+    per_side = -(-size_px // cell)
+    cells = np.zeros((per_side, per_side), np.bool_)
+    # the union of the records' drawn boxes and the cells they reach (Drawn.add, inlined: once per record)
+    r0 = c0 = size_px
+    r1 = c1 = 0
     for rec in records:
-        box = drawn_box(rec, size_px)
-        if box[0] < box[1]:
+        b0, b1, d0, d1 = drawn_box(rec, size_px)
+        if b0 < b1:
             draw(plane, rec)
-            drawn.add(0, box, per_side)
-    if not drawn.boxes:
-        return plane, (0, 0, 0, 0), np.zeros((per_side, per_side), np.bool_)
-    return plane, drawn.boxes[0], drawn.cells[0]
+            cells[b0 // cell : (b1 - 1) // cell + 1, d0 // cell : (d1 - 1) // cell + 1] = True
+            r0, r1, c0, c1 = min(r0, b0), max(r1, b1), min(c0, d0), max(c1, d1)
+    if r0 >= r1:
+        return plane, (0, 0, 0, 0), cells
+    return plane, (r0, r1, c0, c1), cells
 
 
 def render_block(records: Iterable[DrawRecord], num_classes: int, size_px: int) -> NDArray[np.uint8]:
