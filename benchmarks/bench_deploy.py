@@ -122,38 +122,56 @@ def synthetic_batches(meta: dict[str, Any], in_channels: int, n: int, seed: int 
     ]
 
 
-def ort_profile(
-    path: Path, batch: dict[str, Any], threads: int, runs: int, prefix: Path
-) -> dict[str, list[tuple[str, float]]]:
-    """Shares of the kernel time over ``runs`` profiled runs, largest first: ``ops`` by operator type,
-    ``parts`` by the model part a node was traced in (its name's first component: backbone, view,
-    map_encoder, reg, …; the INT8 scope is the first three)."""
+def ort_profiles(
+    paths: dict[str, Path], batch: dict[str, Any], threads: int, runs: int, prefix: Path
+) -> dict[str, dict[str, list[tuple[str, float]]]]:
+    """Per model (``paths``: label → ONNX file), the shares of the kernel time over ``runs`` profiled
+    runs, largest first: ``ops`` by operator type, ``parts`` by the model part a node was traced in
+    (its name's first component: backbone, view, map_encoder, reg, …; the INT8 scope is the first
+    three), ``nodes``, and ``ms`` the kernel milliseconds per run. The models' runs are interleaved
+    (one of each per round, who goes first alternating), so that on a shared CPU their kernel times
+    compare."""
     from uvilar.deploy.runtime import OnnxModel
 
-    m = OnnxModel(path, threads=threads, profile_prefix=str(prefix))
-    for _ in range(runs + 1):
-        m.run(batch)
-    trace = Path(m.session.end_profiling())
-    events = json.loads(trace.read_text())
-    by_op: dict[str, float] = defaultdict(float)
-    by_part: dict[str, float] = defaultdict(float)
-    by_node: dict[str, float] = defaultdict(float)
-    for e in events:
-        if e.get("cat") == "Node" and e.get("name", "").endswith("_kernel_time"):
-            by_op[e.get("args", {}).get("op_name", "?")] += float(e.get("dur", 0))
-            node = e["name"][: -len("_kernel_time")]
-            by_part[node.split("/")[1] if node.startswith("/") else "(top level)"] += float(e.get("dur", 0))
-            by_node[f"{node.split('/')[-1]} ({node.split('/')[1] if node.startswith('/') else '-'})"] += float(
-                e.get("dur", 0)
-            )
-    trace.unlink(missing_ok=True)
+    models = {
+        k: OnnxModel(p, threads=threads, profile_prefix=f"{prefix}-{i}") for i, (k, p) in enumerate(paths.items())
+    }
+    order = list(models)
+    for r in range(runs + 1):  # the first round is the warm-up (left out below)
+        for kind in order if r % 2 == 0 else order[::-1]:
+            models[kind].run(batch)
+    out = {}
+    for kind, m in models.items():
+        trace = Path(m.session.end_profiling())
+        events = json.loads(trace.read_text())
+        trace.unlink(missing_ok=True)
+        by_op: dict[str, float] = defaultdict(float)
+        by_part: dict[str, float] = defaultdict(float)
+        by_node: dict[str, float] = defaultdict(float)
+        first = min((e for e in events if e.get("name") == "model_run"), key=lambda e: float(e["ts"]))
+        warm_end = float(first["ts"]) + float(first.get("dur", 0))
+        for e in events:
+            if float(e.get("ts", 0)) < warm_end:
+                continue
+            if e.get("cat") == "Node" and e.get("name", "").endswith("_kernel_time"):
+                by_op[e.get("args", {}).get("op_name", "?")] += float(e.get("dur", 0))
+                node = e["name"][: -len("_kernel_time")]
+                part = node.split("/")[1] if node.startswith("/") else "(top level)"
+                by_part[part] += float(e.get("dur", 0))
+                by_node[f"{node.split('/')[-1]} ({part if node.startswith('/') else '-'})"] += float(e.get("dur", 0))
 
-    def shares(d: dict[str, float]) -> list[tuple[str, float]]:
-        total = sum(d.values()) or 1.0
-        return sorted(((k, v / total) for k, v in d.items()), key=lambda kv: -kv[1])
+        def shares(d: dict[str, float]) -> list[tuple[str, float]]:
+            total = sum(d.values()) or 1.0
+            return sorted(((k, v / total) for k, v in d.items()), key=lambda kv: -kv[1])
 
-    per_run_ms = sum(by_op.values()) / 1000 / runs
-    return {"ops": shares(by_op), "parts": shares(by_part), "nodes": shares(by_node), "ms": [("kernel", per_run_ms)]}
+        per_run_ms = sum(by_op.values()) / 1000 / runs
+        out[kind] = {
+            "ops": shares(by_op),
+            "parts": shares(by_part),
+            "nodes": shares(by_node),
+            "ms": [("kernel", per_run_ms)],
+        }
+    return out
 
 
 def accuracy(model: Any, dataset: Any, collate: Any) -> tuple[dict[str, float], list[dict[str, Any]]]:
@@ -395,8 +413,8 @@ def main() -> int:
                     profiled = [("ort-fp32", fp32), ("ort-int8", int8)]
                     if args.profile_before:
                         profiled.insert(0, (f"before: {args.profile_before}", Path(args.profile_before)))
-                    for kind, path in profiled:
-                        prof = ort_profile(path, batch, args.threads, 5, work / f"profile-{len(results['profile'])}")
+                    profs = ort_profiles(dict(profiled), batch, args.threads, 8, work / "profile")
+                    for kind, prof in profs.items():
                         results["profile"][kind] = {k: v[:10] for k, v in prof.items()}
     results["machine"]["load_end"] = os.getloadavg()
     (out / "results.json").write_text(json.dumps(results, indent=1))
