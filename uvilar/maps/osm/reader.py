@@ -214,6 +214,10 @@ class OsmSource:
         tax = self.taxonomy
         match_point, match_line, match_area = (tax.matcher(g) for g in ("point", "line", "area"))
         keys = sorted(tax.keys_for("line") | tax.keys_for("area") | tax.keys_for("point"))
+        # the only tags the matchers read, looked up by key (libosmium) instead of every tag turned into a
+        # dict in Python (which was half the read stage's time): the same answers
+        point_keys, area_keys = tuple(sorted(match_point.keys)), tuple(sorted(match_area.keys))
+        line_keys = tuple(sorted(match_line.keys | {"area"}))
         processor = (
             osmium.FileProcessor(str(self.path))
             .with_locations()
@@ -227,14 +231,14 @@ class OsmSource:
         try:
             for obj in processor:
                 if isinstance(obj, osmium.osm.Node):
-                    matches = match_point(dict(obj.tags))
+                    matches = match_point(_tags(obj.tags, point_keys))
                     if not matches or not obj.location.valid():
                         continue
                     wkb = factory.create_point(obj.location)
                     sid = f"n{obj.id}"
                 elif isinstance(obj, osmium.osm.Way):
                     counts.ways += 1
-                    tags = dict(obj.tags)
+                    tags = _tags(obj.tags, line_keys)
                     if tags.get("area") == "yes":
                         continue  # an area, drawn from its assembled polygon
                     matches = match_line(tags)
@@ -246,7 +250,7 @@ class OsmSource:
                         continue  # nodes cut off by the extract's boundary, or fewer than two
                     sid = f"w{obj.id}"
                 elif isinstance(obj, osmium.osm.Area):
-                    matches = match_area(dict(obj.tags))
+                    matches = match_area(_tags(obj.tags, area_keys))
                     if not matches:
                         continue
                     try:
@@ -274,3 +278,8 @@ class OsmSource:
             ) from None
         if batch.class_index:
             yield batch
+
+
+def _tags(tags: osmium.osm.TagList, keys: tuple[str, ...]) -> dict[str, str]:
+    """The element's tags of ``keys`` (those it has)."""
+    return {k: v for k in keys if (v := tags.get(k)) is not None}
