@@ -195,13 +195,14 @@ def rasterize_block(task: BlockTask) -> dict[str, Any]:
     so that one class plane is held at a time. What is non-empty is known from drawing (each
     class's drawn box and chunks), never found by scanning: the pyramid, the encoder and the
     pixel counts touch only those."""
+    t = time.thread_time()  # "raster": the spill read back and the drawing
     by_class: dict[int, list[DrawRecord]] = {}
     for rec in read_block(Path(task.spill_file)):
         by_class.setdefault(rec.class_index, []).append(rec)
     pixels = np.zeros(task.num_classes, np.int64)
     coverage = np.zeros(task.num_classes, np.float64)
     writer = BlockWriter(task.num_classes)
-    raster = 0.0
+    raster, counts = time.thread_time() - t, 0.0
     for k in sorted(by_class):
         t = time.thread_time()
         plane, box, cells = render_plane(by_class.pop(k), task.block_px, CHUNK_PX)
@@ -209,12 +210,15 @@ def rasterize_block(task: BlockTask) -> dict[str, Any]:
         if box[0] >= box[1]:
             continue
         levels = writer.add(k, plane, box, cells)
+        t = time.thread_time()  # the pixel and area counts, with the pyramid's reductions
         r0, r1, c0, c1 = box
         pixels[k] = np.count_nonzero(plane[r0:r1, c0:c1])
         # area from the 8× box averages: exact up to their rounding, 64× less to add
         coverage[k] = float(levels[OVERVIEW_FACTOR].sum(dtype=np.uint64)) * OVERVIEW_FACTOR**2 / 255.0
+        counts += time.thread_time() - t
     written = writer.write(task.store_path, task.row, task.col, task.durable)
-    seconds = {"raster": raster, **writer.seconds}
+    seconds = {**writer.seconds, "raster": raster}
+    seconds["pyramid"] = seconds.get("pyramid", 0.0) + counts
     if not written:
         pixels[:] = 0
         coverage[:] = 0
