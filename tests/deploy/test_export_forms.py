@@ -9,18 +9,20 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from uvilar.model.registration import PoseDecoder, Registration, warped_distances
+from uvilar.model.registration import PoseDecoder, Registration, separable_vote_weights, warped_distances
 from uvilar.model.warp import se2_apply
 
 
-def vote_case(map_hw: int, cells: int, seed: int) -> dict[str, object]:
+def vote_case(map_hw: int, cells: int, seed: int, wide: bool = False) -> dict[str, object]:
     """Random association rows of ``cells`` cells of a front BEV over a ``map_hw``² map (1 m cells)
-    and weights with some cells unseen (0), for 2 frames; the demo's 17 × 17 × 9 pose bins."""
+    and weights with some cells unseen (0), for 2 frames; the demo's 17 × 17 × 9 pose bins over ±4 m
+    and ±4° (``wide``: the paper's relocalization search, 33 × 33 × 17 bins over ±32 m and ±32°)."""
     g = torch.Generator().manual_seed(seed)
     points = torch.stack([torch.rand(cells, generator=g) * 32, torch.rand(cells, generator=g) * 32 - 16], -1)
     log_p = torch.log_softmax(3 * torch.randn(2, cells, map_hw * map_hw, generator=g), -1)
     weights = torch.rand(2, cells, generator=g) * (torch.rand(2, cells, generator=g) > 0.2)
-    bins = torch.linspace(-4.0, 4.0, 17)
+    reach, n_xy, n_yaw = (32.0, 33, 17) if wide else (4.0, 17, 9)
+    bins = torch.linspace(-reach, reach, n_xy)
     return {
         "log_p": log_p,
         "map_hw": map_hw,
@@ -28,7 +30,7 @@ def vote_case(map_hw: int, cells: int, seed: int) -> dict[str, object]:
         "weights": weights,
         "cx": bins,
         "cy": bins.clone(),
-        "cyaw": torch.linspace(-math.radians(4), math.radians(4), 9),
+        "cyaw": torch.linspace(-math.radians(reach), math.radians(reach), n_yaw),
     }
 
 
@@ -44,6 +46,22 @@ def test_separable_votes_equal_the_sampled_votes(map_hw: int, debias: bool) -> N
     # the curvature correction is in it: plain bilinear votes differ by far more than the rounding
     other = decoder.votes_export(**case, resolution_m=1.0, debias=not debias)  # type: ignore[arg-type]
     assert (other - ref).abs().max() > 100 * (got - ref).abs().max()
+
+
+def test_a_wide_search_samples_its_votes() -> None:
+    """Where the interpolation matrices would outweigh sampling (their windows grow with the search
+    range), the graph samples the votes, and they are the eager votes all the same."""
+    narrow, wide = vote_case(80, 300, seed=5), vote_case(80, 300, seed=5, wide=True)
+    for case, separable in ((narrow, True), (wide, False)):
+        points, cx, cy, cyaw = (case[k] for k in ("vis_points_m", "cx", "cy", "cyaw"))
+        assert isinstance(points, torch.Tensor) and isinstance(cx, torch.Tensor)
+        assert isinstance(cy, torch.Tensor) and isinstance(cyaw, torch.Tensor)
+        assert (separable_vote_weights(points, cx, cy, cyaw, 80, 1.0, None) is not None) == separable
+    decoder = PoseDecoder(17)
+    ref = decoder.votes(**wide, map_resolution_m=torch.ones(2))  # type: ignore[arg-type]
+    got = decoder.votes_export(**wide, resolution_m=1.0)  # type: ignore[arg-type]
+    assert got.shape == ref.shape == (2, 17, 33, 33)
+    assert (got - ref).abs().max() < 1e-4 * ref.abs().max()
 
 
 def test_cell_major_distances_equal_the_sampled_costs() -> None:

@@ -92,6 +92,13 @@ def vote_window_radius(points_m: Tensor, reach_m: float, reach_rad: float, resol
     return math.ceil(disp / resolution_m) + 3
 
 
+# separable_vote_weights: the largest cost of the separable votes, in multiply-adds per bilinear tap of
+# the sampled form (a grid_sample tap costs onnxruntime ~20 multiply-adds of a MatMul; the demo models
+# need 7.5), and the largest number of entries of its interpolation matrices (~64 MB of float32)
+SEPARABLE_VOTE_COST = 16.0
+SEPARABLE_VOTE_FLOATS = 16_000_000
+
+
 def separable_vote_weights(
     points_m: Tensor,
     cx: Tensor,
@@ -101,7 +108,7 @@ def separable_vote_weights(
     resolution_m: float,
     radius: int | None,
     debias: bool = True,
-) -> tuple[NDArray[np.int64], NDArray[np.float32], NDArray[np.float32]]:
+) -> tuple[NDArray[np.int64], NDArray[np.float32], NDArray[np.float32]] | None:
     """The constants of :meth:`PoseDecoder.votes_export` (an exported graph's cells and bins are fixed).
 
     Cell i votes for pose bin (φ, x, y) with its log P at the map position R(φ)·p_i + (x, y): a
@@ -119,7 +126,10 @@ def separable_vote_weights(
     the map cell (row·map_hw + column) each window entry reads, clamped into the map; rows
     [Nφ, S·Nx, Nv·Wr]: term s's row weights of bin (φ, x) on cell i's window row; cols
     [Nφ, Nv, Wc, S·Ny]: its column weights of window column → bin (φ, y)). The votes of cell i are
-    Σ_s rows_s · window_i · cols_s, computed in float64 and stored as float32."""
+    Σ_s rows_s · window_i · cols_s, computed in float64 and stored as float32. None where the two
+    products would take more than :data:`SEPARABLE_VOTE_COST` multiply-adds per bilinear tap of the
+    sampled form, or the matrices more than :data:`SEPARABLE_VOTE_FLOATS` entries (a wide search: the
+    windows grow with the search range, the taps do not)."""
     p = points_m.detach().double().cpu().numpy()
     xs, ys = (t.detach().double().cpu().numpy() for t in (cx, cy))
     yaw = cyaw.detach().double().cpu().numpy()
@@ -139,8 +149,12 @@ def separable_vote_weights(
     def axis(
         pos: NDArray[np.float64], own: NDArray[np.int64]
     ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
-        lo = np.floor(pos).min(axis=(1, 2)).astype(np.int64) - ext  # [Nv]: the window's first cell
-        width = int((np.floor(pos).max(axis=(1, 2)).astype(np.int64) + 1 + ext - lo).max()) + 1
+        # [Nv]: the first and last cell a bin's taps read, inside the map (and the ±radius window)
+        lo = np.maximum(np.floor(pos).min(axis=(1, 2)).astype(np.int64) - ext, 0)
+        hi = np.minimum(np.floor(pos).max(axis=(1, 2)).astype(np.int64) + 1 + ext, map_hw - 1)
+        if radius is not None:
+            lo, hi = np.maximum(lo, own - radius), np.minimum(hi, own + radius)
+        width = max(int((hi - lo).max()) + 1, 1)
         cell = lo[:, None] + np.arange(width)  # [Nv, W]
         valid = (cell >= 0) & (cell < map_hw)
         if radius is not None:
@@ -151,9 +165,16 @@ def separable_vote_weights(
         curv = (0.5 * frac * (1 - frac))[..., None] * (tent(d - 1) - 2 * tent(d) + tent(d + 1))
         return np.clip(cell, 0, map_hw - 1), plain, curv * valid[:, None, None, :]
 
+    nv, nyaw, nx = pos_r.shape
+    ny, terms = pos_c.shape[-1], 2 if debias else 1
+    ext_r = int(np.ptp(np.floor(pos_r), axis=(1, 2)).max()) + 2 + 2 * ext  # the widths before clipping
+    ext_c = int(np.ptp(np.floor(pos_c), axis=(1, 2)).max()) + 2 + 2 * ext
+    macs = nyaw * nv * ext_r * ext_c * terms * ny + nyaw * terms * nx * terms * ny * nv * ext_r
+    floats = nyaw * terms * nv * (nx * ext_r + ext_c * ny)
+    if macs > SEPARABLE_VOTE_COST * nv * nyaw * nx * ny * 4 * (1 + 2 * ext) or floats > SEPARABLE_VOTE_FLOATS:
+        return None
     cell_r, r_plain, r_curv = axis(pos_r, i0)
     cell_c, c_plain, c_curv = axis(pos_c, j0)
-    _, nyaw, nx = pos_r.shape
     index = cell_r[:, :, None] * map_hw + cell_c[:, None, :]
     r_terms = [r_plain, r_curv] if debias else [r_plain]  # [Nv, Nφ, Nx, Wr] each
     c_terms = [c_plain - c_curv, c_plain] if debias else [c_plain]  # [Nv, Nφ, Ny, Wc] each
@@ -267,8 +288,9 @@ class PoseDecoder(nn.Module):
         (:func:`separable_vote_weights`), and the votes are one gather of each cell's rows × columns
         window at constant indices and two matrix products with constant interpolation matrices (the
         first over the window's columns, the second over the cells and the window's rows, which also
-        sums the cells) — no grid_sample. The same votes as :meth:`votes` up to float rounding →
-        [B, Nφ, Nx, Ny]."""
+        sums the cells) — no grid_sample. Where those matrices would cost more than sampling (wide
+        searches, :func:`separable_vote_weights` returns None), :meth:`votes_export_sampled`. The same
+        votes as :meth:`votes` up to float rounding → [B, Nφ, Nx, Ny]."""
         b, nv, nm = log_p.shape
         nyaw, nx, ny = cyaw.numel(), cx.numel(), cy.numel()
         res = float(resolution_m)
@@ -277,6 +299,8 @@ class PoseDecoder(nn.Module):
         weights_sep = separable_vote_weights(
             vis_points_m, cx, cy, cyaw, map_hw, res, radius if 2 * radius + 1 < map_hw else None, debias
         )
+        if weights_sep is None:  # a search so wide that the interpolation matrices would outweigh sampling
+            return self.votes_export_sampled(log_p, map_hw, resolution_m, vis_points_m, weights, cx, cy, cyaw, debias)
         dev = log_p.device
         index, rows, cols = (torch.from_numpy(a).to(dev) for a in weights_sep)
         _, wr, wc = index.shape
@@ -290,6 +314,66 @@ class PoseDecoder(nn.Module):
         if s == 1:
             return m
         return m[:, :, :nx, :ny] - m[:, :, nx:, ny:]
+
+    def votes_export_sampled(
+        self,
+        log_p: Tensor,
+        map_hw: int,
+        resolution_m: float,
+        vis_points_m: Tensor,
+        weights: Tensor,
+        cx: Tensor,
+        cy: Tensor,
+        cyaw: Tensor,
+        debias: bool = True,
+    ) -> Tensor:
+        """:meth:`votes_export`'s form where the separable one would be too large (wide searches): each
+        cell's window is one gather at constant indices, the sampling positions are separable (row:
+        cell, yaw, x; column: cell, yaw, y), so the grid and the curvature correction are built from
+        small constants, all yaw bins are sampled by one grid_sample, and the weighted mean over cells
+        is a matrix product → [B, Nφ, Nx, Ny]."""
+        b, nv, nm = log_p.shape
+        nyaw, nx, ny = cyaw.numel(), cx.numel(), cy.numel()
+        res = float(resolution_m)
+        reach = float(max(cx.abs().max(), cy.abs().max()))
+        radius = vote_window_radius(vis_points_m, reach, float(cyaw.abs().max()), res)
+        shift = math.log(map_hw * map_hw)
+        if 2 * radius + 1 < map_hw:
+            idx, inside = support_window(vis_points_m.unsqueeze(0), map_hw, res, radius)  # [1, Nv, K]
+            flat = idx[0] + (torch.arange(nv, device=idx.device) * nm).unsqueeze(-1)
+            lp = log_p.float().reshape(b, nv * nm)[:, flat.flatten()].view(b, nv, -1)
+            lp = (lp + shift).clamp(min=-10.0) * inside[0]
+            side = 2 * radius + 1
+            i0, j0 = crop_cell_index(vis_points_m[:, 0], vis_points_m[:, 1], map_hw, res)
+            x_max = (map_hw / 2 - i0 + radius) * res  # [Nv]: each window's extent in the crop frame
+            y_max = (map_hw / 2 - j0 + radius) * res
+        else:
+            lp = (log_p.float() + shift).clamp(min=-10.0)
+            side = map_hw
+            x_max = y_max = torch.full((nv,), res * map_hw / 2, device=log_p.device)
+        stack = curvature_stack(lp.view(b * nv, 1, side, side))  # [B·Nv, 3, side + 4, side + 4]
+        h = side + 4
+        c, s = torch.cos(cyaw), torch.sin(cyaw)
+        px, py = vis_points_m[:, :1], vis_points_m[:, 1:]
+        rot_x, rot_y = c * px - s * py, s * px + c * py  # [Nv, Nφ]
+        # continuous pixel rows / columns of the stack (edges at integers) of the pose bin's position
+        row = ((x_max + 2 * res).view(nv, 1, 1) - (rot_x.unsqueeze(-1) + cx.view(1, 1, nx))) / res  # [Nv, Nφ, Nx]
+        col = ((y_max + 2 * res).view(nv, 1, 1) - (rot_y.unsqueeze(-1) + cy.view(1, 1, ny))) / res  # [Nv, Nφ, Ny]
+        # broadcast over the batch first, so that the full grid is computed per run, not stored
+        row_b = (2.0 * row / h - 1.0).unsqueeze(0).expand(b, -1, -1, -1).unsqueeze(-1).expand(-1, -1, -1, -1, ny)
+        col_b = (2.0 * col / h - 1.0).unsqueeze(0).expand(b, -1, -1, -1).unsqueeze(-2).expand(-1, -1, -1, nx, -1)
+        grid = torch.stack([col_b, row_b], -1).reshape(b * nv, nyaw * nx, ny, 2)
+        if debias:
+            smp = F.grid_sample(stack, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+            smp = smp.view(b, nv, 3, nyaw, nx, ny)
+            tr, tc = row - 0.5 - (row - 0.5).floor(), col - 0.5 - (col - 0.5).floor()
+            bias_r = (0.5 * tr * (1 - tr)).view(1, nv, nyaw, nx, 1)
+            bias_c = (0.5 * tc * (1 - tc)).view(1, nv, nyaw, 1, ny)
+            v = smp[:, :, 0] - bias_r * smp[:, :, 1] - bias_c * smp[:, :, 2]
+        else:
+            v = F.grid_sample(stack[:, :1], grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        wn = weights / weights.sum(-1, keepdim=True).clamp(min=1e-6)
+        return torch.matmul(wn.unsqueeze(1), v.reshape(b, nv, -1)).view(b, nyaw, nx, ny)
 
     def forward(
         self, votes: Tensor, cx: Tensor | None = None, cy: Tensor | None = None, cyaw: Tensor | None = None
