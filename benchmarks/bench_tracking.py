@@ -66,6 +66,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "σ cal + GNSS, intersect": {**NEW, "correlation": "intersect"},
     "σ cal + GNSS, echo": {**NEW, "correlation": "echo"},
     "σ cal + GNSS, echo-intersect": {**NEW, "correlation": "echo-intersect"},
+    "σ cal + GNSS, intersect + odometry states": {**NEW, "correlation": "intersect", "odometry_errors": True},
 }
 PLAN = [  # (setting, variant) in the order they run: what a contended 2-core CPU allows first comes first
     ("fine", "per-frame (open)"),
@@ -86,6 +87,7 @@ PLAN = [  # (setting, variant) in the order they run: what a contended 2-core CP
     ("drift-long", "σ cal + GNSS, intersect"),
     ("drift-long", "σ cal + GNSS, echo-intersect"),
     ("drift-long", "σ cal + GNSS, echo"),
+    ("drift-long", "σ cal + GNSS, intersect + odometry states"),
 ]
 
 
@@ -397,7 +399,7 @@ def main() -> int:
     ap.add_argument(
         "--variants",
         help="only these filters, by short name: per-frame, before, independent, inflate, intersect, "
-        "echo, echo-intersect (default: all of the plan)",
+        "echo, echo-intersect, intersect + odometry states (default: all of the plan)",
     )
     ap.add_argument("--long-drives", type=int, default=6, help="first N drives of the long set (drift-long)")
     ap.add_argument("--long-frames", type=int, default=64, help="first N frames of each long drive")
@@ -447,13 +449,26 @@ def main() -> int:
     return 0
 
 
-def merge(paths: list[Path], out: Path) -> dict[str, Any]:
-    """Merge per-model result files (runs in parallel processes) into OUT/results.json, .md and nees.png."""
+def merge(
+    paths: list[Path], out: Path, base: Path | None = None, base_label: str = " (previous run)"
+) -> dict[str, Any]:
+    """Merge per-model result files (runs in parallel processes) into OUT/results.json, .md and nees.png.
+    ``base``: a merged results.json to start from (a published one); a run of it that a new file
+    replaces stays, renamed with ``base_label``, so an earlier figure is not lost."""
     merged: dict[str, Any] = {"runs": {}, "calibration": {}, "seconds": {}, "commands": []}
+    if base is not None:
+        merged = json.loads(base.read_text())
+        merged.setdefault("commands", [])
+        new = [json.loads(p.read_text()) for p in paths]
+        for setting, models in merged.get("runs", {}).items():
+            for model, runs in models.items():
+                for name in list(runs):
+                    if any(name in r.get("runs", {}).get(setting, {}).get(model, {}) for r in new):
+                        runs[name + base_label] = runs.pop(name)
     for p in paths:
         r = json.loads(p.read_text())
         merged["commands"].append(r.get("command"))
-        merged["size"] = r.get("size")
+        merged["size"] = merged.get("size") or r.get("size")
         merged["calibration"].update(r.get("calibration", {}))
         merged["seconds"].update(r.get("seconds", {}))
         merged.setdefault("over_time", {}).update(r.get("over_time", {}))
@@ -466,7 +481,9 @@ def merge(paths: list[Path], out: Path) -> dict[str, Any]:
         "# Tracking benchmark (CPU): a covariance you can trust\n\n"
         "Released models `release:uvilar-demo` and `release:baseline-demo` (trained on Monaco, Berlin, "
         "Liechtenstein), drives simulated in north Bayreuth (never seen in training), 2 fps, with odometry. "
-        f"Frames per run: {', '.join(map(str, frames))} (the first drives × 16 frames of each test set). "
+        f"Frames per run: {', '.join(map(str, frames))} (`fine`, `drift`, `reloc`: the first 4 drives × 16 "
+        "frames of each test set; `drift-long`: 6 drives × 64 frames, 32 s each, the simulator's first six "
+        "routes of seed 900 — five of them turn). "
         "Commands: "
         + "; ".join(f"`.venv/bin/python benchmarks/bench_tracking.py {c}`" for c in merged["commands"] if c)
         + ", then `.venv/bin/python benchmarks/bench_tracking.py merge OUT --publish`. "
@@ -475,7 +492,7 @@ def merge(paths: list[Path], out: Path) -> dict[str, Any]:
         "NEES: the filter's pose error against its covariance, 3 for a consistent filter; the interval is "
         "χ²(3N)/N's 95 % (frames of a drive are correlated, so it is a yardstick); *frames in per-frame "
         "interval*: the fraction with NEES in [0.216, 9.35] (95 % if consistent). lost = position error > 5 m. "
-        "Figure: `nees.png`.\n"
+        "Figures: `nees.png`, `lon-over-time.png` (`drift-long`: |longitudinal error| per drive against time).\n"
     )
     write_text_atomic(out / "results.md", head + table(merged) + over_time_table(merged))
     plot(merged, out / "nees.png")
@@ -486,7 +503,9 @@ def merge(paths: list[Path], out: Path) -> dict[str, Any]:
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "merge":
         target = Path(sys.argv[2])
-        merge(sorted(target.glob("results-*.json")), target)
+        base = Path(sys.argv[sys.argv.index("--base") + 1]) if "--base" in sys.argv else None
+        label = sys.argv[sys.argv.index("--base-label") + 1] if "--base-label" in sys.argv else " (previous run)"
+        merge(sorted(target.glob("results-*.json")), target, base, label)
         if "--publish" in sys.argv:
             RESULTS.mkdir(parents=True, exist_ok=True)
             for name in ("results.json", "results.md", "nees.png", "lon-over-time.png"):

@@ -71,6 +71,7 @@ def cmd_track(args: argparse.Namespace) -> int:
         lost_after=args.lost_after,
         relocalize=not args.no_relocalize,
         start=args.start,
+        odometry_errors=args.odometry_states,
     )
     checkpoint, model, runtime = model_source(args)
     out = run_tracking(
@@ -161,6 +162,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "does not see carries nothing), echo-intersect (echo, then covariance intersection of what is seen)",
     )
     tr.add_argument("--rho", metavar="X,Y,YAW", help="lag-1 autocorrelations for --correlation inflate")
+    tr.add_argument(
+        "--odometry-states",
+        action="store_true",
+        help="estimate the odometry's speed scale error and gyro bias per drive (two more filter states, priors "
+        "from the set's odometry record) instead of treating them as white noise",
+    )
     tr.add_argument(
         "--lost-after",
         type=whole_number(1),

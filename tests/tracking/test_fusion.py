@@ -148,3 +148,16 @@ def test_consecutive_gated_measurements_make_the_filter_lost_and_reset_at_the_fi
     np.testing.assert_allclose(f.x, fix)  # the bias estimate is 0: the pose is the fix
     assert f.p[0, 0] == pytest.approx(0.09 + 4.0)  # the fix's white noise plus the bias's
     assert f.update(far, np.diag([0.1, 0.1, 1e-4])).accepted  # and it takes the camera again
+
+
+def test_odometry_error_priors_come_from_the_sets_odometry_record() -> None:
+    from types import SimpleNamespace
+
+    from uvilar.tracking.run import _odometry_errors
+
+    record = {"odometry": {"name": "wheel_gyro", "params": {"speed_scale_sd": 0.02, "yaw_rate_bias_sd_rps": 0.003}}}
+    got = _odometry_errors(SimpleNamespace(manifest=record))
+    assert got.scale_sd == 0.02 and got.gyro_bias_sd_rps == 0.003
+    assert _odometry_errors(SimpleNamespace(manifest={})).scale_sd == 0.01  # odometry of unknown origin
+    f = SE2Filter([0.0, 0.0, 0.0], np.eye(3), MOTION, None, GnssBias(), got)
+    assert f.state.size == 8 and f.odometry_error is not None and f.cov[6, 6] == pytest.approx(0.02**2)

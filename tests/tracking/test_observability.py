@@ -12,7 +12,15 @@ import numpy as np
 import pytest
 
 from uvilar.geometry import compose, relative
-from uvilar.tracking.filter import GnssBias, MotionNoise, SE2Filter, measurement_covariance, nees, nees_bounds
+from uvilar.tracking.filter import (
+    GnssBias,
+    MotionNoise,
+    OdometryErrors,
+    SE2Filter,
+    measurement_covariance,
+    nees,
+    nees_bounds,
+)
 
 # the benchmark's filter: its default odometry noise (drawn from it here) and the `drift` record's bias
 # model (Gauss–Markov σ 2 m, τ 60 s); the receiver's bias itself stays constant in the world
@@ -119,3 +127,46 @@ def test_intersection_with_every_dof_seen_is_the_plain_covariance_intersection()
     omega = float(np.linalg.lstsq((pi - ri).reshape(-1, 1), (info - ri).reshape(-1), rcond=None)[0][0])
     assert 0.0 < omega < 1.0
     np.testing.assert_allclose(info, omega * pi + (1 - omega) * ri, rtol=1e-6, atol=1e-6)
+
+
+def _track_scaled(seed: int, states: bool, scale: float) -> tuple[np.ndarray, SE2Filter]:
+    """The L-shaped drive with wheel odometry that under-reads the distance by ``scale`` (a tyre worn
+    smaller: true = scale × odometry), the camera blind along the road, the receiver biased."""
+    rng = np.random.default_rng(seed)
+    poses, steps = _l_drive()
+    r_fix = np.diag(WHITE**2)
+    fix = poses[0] + BIAS + rng.normal(0.0, WHITE)
+    f = SE2Filter(fix, r_fix, MOTION, 0.999, DRIFT, OdometryErrors() if states else None)
+    f.reset_at(fix, r_fix)
+    along = []
+    for k, truth in enumerate(poses):
+        if k > 0:
+            u = steps[k - 1].copy()
+            u[:2] /= scale
+            f.predict(np.r_[u + rng.normal(0.0, [0.025, 0.01, 0.0025]), DT])
+        centre = f.x
+        seen = relative(centre, truth)
+        z_crop = np.array([0.0, seen[1] + rng.normal(0.0, CAM[0]), seen[2] + rng.normal(0.0, CAM[1])])
+        f.update(compose(centre, z_crop), measurement_covariance([1e3, *CAM], float(centre[2])), intersect=True)
+        if k > 0:
+            f.update_gnss(truth + BIAS + rng.normal(0.0, WHITE), r_fix)
+        along.append(float(relative(truth, f.x)[0]))
+    return np.array(along), f
+
+
+def test_odometry_error_states_estimate_a_speed_scale_error_after_the_turn() -> None:
+    """Odometry 2.5 % short: modelled as white noise the pose falls behind along the new road (2.4 m);
+    with the scale state the lateral measurements after the turn estimate it and the error halves; on
+    odometry without a scale error the states cost little."""
+    short, states, exact = [], [], []
+    for seed in range(6):
+        a, _ = _track_scaled(seed, False, 1.025)
+        b, f = _track_scaled(seed, True, 1.025)
+        c, _ = _track_scaled(seed, True, 1.0)
+        short.append(np.abs(a[TURN_AT + TURN_FRAMES + 10 :]).mean())
+        states.append(np.abs(b[TURN_AT + TURN_FRAMES + 10 :]).mean())
+        exact.append(np.abs(c[TURN_AT + TURN_FRAMES + 10 :]).mean())
+        err = f.odometry_error
+        assert err is not None and 0.005 < err[0] < 0.04, f"seed {seed}: scale error estimate {err[0]:.4f} (true 0.025)"
+    assert np.mean(states) < 0.5 * np.mean(short)
+    assert np.mean(exact) < 0.5

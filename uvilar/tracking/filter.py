@@ -42,6 +42,7 @@ from uvilar.metrics import chi2_cdf, chi2_quantile, nees, nees_bounds
 __all__ = [
     "GnssBias",
     "MotionNoise",
+    "OdometryErrors",
     "SE2Filter",
     "UpdateResult",
     "chi2_cdf",
@@ -126,6 +127,24 @@ class GnssBias:
         return a, np.diag((1.0 - a * a) * np.diag(self.stationary()))
 
 
+@dataclass(frozen=True)
+class OdometryErrors:
+    """Per-drive systematic odometry errors as two more filter states, random constants: the wheel
+    speed's relative scale error (a tyre radius; prior σ ``scale_sd``) and the gyro's bias (rad/s; prior
+    σ ``gyro_bias_sd_rps``) — what the simulator's ``wheel_gyro`` record draws once per drive. Modelled
+    as white, a 2 % scale error moves the pose 2 % of the distance driven along the road, which a
+    camera blind along the road and a biased receiver cannot see; as states, the lateral
+    measurements after a turn estimate it."""
+
+    scale_sd: float = 0.01
+    gyro_bias_sd_rps: float = 0.002
+
+    def __post_init__(self) -> None:
+        for k, v in asdict(self).items():
+            if not (math.isfinite(v) and v > 0):
+                raise UvilarError(f"odometry error {k} = {v!r} must be a finite number > 0")
+
+
 @dataclass
 class UpdateResult:
     accepted: bool
@@ -143,6 +162,7 @@ class SE2Filter:
         motion: MotionNoise | None = None,
         gate_p: float | None = 0.999,
         bias: GnssBias | None = None,
+        odometry_errors: OdometryErrors | None = None,
     ) -> None:
         x = np.asarray(pose, dtype=np.float64).reshape(3)
         p = np.asarray(covariance, dtype=np.float64).reshape(3, 3)
@@ -151,13 +171,19 @@ class SE2Filter:
         if np.any(np.linalg.eigvalsh(0.5 * (p + p.T)) <= 0):
             raise UvilarError("the filter's initial covariance must be symmetric positive definite")
         self.bias_model = bias
+        self.odometry_model = odometry_errors
         n = 3 if bias is None else 6
+        self._b = slice(3, n)  # the bias states (empty without)
+        self._o = slice(n, n + (0 if odometry_errors is None else 2))  # speed scale error, gyro bias
+        n = self._o.stop
         self.state = np.zeros(n)
         self.state[:3] = [x[0], x[1], float(wrap_angle(x[2]))]
         self.cov = np.zeros((n, n))
         self.cov[:3, :3] = 0.5 * (p + p.T)
         if bias is not None:
-            self.cov[3:, 3:] = bias.stationary()
+            self.cov[self._b, self._b] = bias.stationary()
+        if odometry_errors is not None:
+            self.cov[self._o, self._o] = np.diag([odometry_errors.scale_sd**2, odometry_errors.gyro_bias_sd_rps**2])
         self.motion = motion or MotionNoise()
         self.gate = None if gate_p is None else chi2_quantile(gate_p, 3)
         self.rejected = 0
@@ -181,7 +207,7 @@ class SE2Filter:
 
     @p.setter
     def p(self, cov: ArrayLike) -> None:
-        """Set the pose's covariance, uncorrelated with the bias."""
+        """Set the pose's covariance, uncorrelated with the bias and odometry states."""
         self.cov[:3, :3] = np.asarray(cov, dtype=np.float64).reshape(3, 3)
         self.cov[:3, 3:] = 0.0
         self.cov[3:, :3] = 0.0
@@ -189,18 +215,30 @@ class SE2Filter:
     @property
     def bias(self) -> NDArray[np.float64] | None:
         """The GNSS bias estimate (east m, north m, yaw rad), None without a bias state."""
-        return None if self.bias_model is None else self.state[3:].copy()
+        return None if self.bias_model is None else self.state[self._b].copy()
+
+    @property
+    def odometry_error(self) -> NDArray[np.float64] | None:
+        """The odometry error estimate (speed scale error, gyro bias rad/s), None without those states."""
+        return None if self.odometry_model is None else self.state[self._o].copy()
 
     def predict(self, odometry: ArrayLike) -> None:
         """Move by odometry (dx_m, dy_m, dyaw_rad, dt_s) in the vehicle frame."""
         o = np.asarray(odometry, dtype=np.float64).reshape(-1)
         if o.shape != (4,) or not np.all(np.isfinite(o)) or not o[3] > 0:
             raise UvilarError(f"odometry {o.tolist()} must be finite (dx_m, dy_m, dyaw_rad, dt_s) with dt_s > 0")
-        u, dt = o[:3], float(o[3])
+        u, dt = o[:3].copy(), float(o[3])
         n = self.state.size
         yaw = self.state[2]
         c, s = math.cos(yaw), math.sin(yaw)
         f = np.eye(n)
+        if self.odometry_model is not None:  # the true motion: the odometry's, scaled by (1 + k), less the gyro bias
+            k, gb = self.state[self._o]
+            raw = u.copy()
+            u = np.array([(1.0 + k) * raw[0], (1.0 + k) * raw[1], raw[2] - gb * dt])
+            i = self._o.start
+            f[0, i], f[1, i] = c * raw[0] - s * raw[1], s * raw[0] + c * raw[1]
+            f[2, i + 1] = -dt
         f[:3, :3] = [[1.0, 0.0, -s * u[0] - c * u[1]], [0.0, 1.0, c * u[0] - s * u[1]], [0.0, 0.0, 1.0]]
         g = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         q = np.zeros((n, n))
@@ -212,9 +250,9 @@ class SE2Filter:
         ]
         if self.bias_model is not None:
             a, qb = self.bias_model.transition(dt)
-            f[3:, 3:] = np.diag(a)
-            q[3:, 3:] = qb
-            self.state[3:] = a * self.state[3:]
+            f[self._b, self._b] = np.diag(a)
+            q[self._b, self._b] = qb
+            self.state[self._b] = a * self.state[self._b]
         self.cov = f @ self.cov @ f.T + q
         self.cov = 0.5 * (self.cov + self.cov.T)
 
@@ -222,7 +260,7 @@ class SE2Filter:
         h = np.zeros((3, self.state.size))
         h[:, :3] = np.eye(3)
         if with_bias and self.bias_model is not None:
-            h[:, 3:] = np.eye(3)
+            h[:, self._b] = np.eye(3)
         return h
 
     def innovation(self, z: ArrayLike, with_bias: bool = False) -> NDArray[np.float64]:
@@ -277,13 +315,15 @@ class SE2Filter:
         rr = np.asarray(r, dtype=np.float64).reshape(3, 3)
         n = self.state.size
         cov = np.zeros((n, n))
+        rest = slice(3, n)  # bias and odometry errors keep their covariance
+        cov[rest, rest] = self.cov[rest, rest]
         if self.bias_model is not None:
-            pb = self.cov[3:, 3:]
-            self.state[:3] = zz - self.state[3:]
+            b = self._b
+            pb = self.cov[b, b]
+            self.state[:3] = zz - self.state[b]
             cov[:3, :3] = rr + pb
-            cov[:3, 3:] = -pb
-            cov[3:, :3] = -pb
-            cov[3:, 3:] = pb
+            cov[:3, 3:] = -self.cov[b, 3:]
+            cov[3:, :3] = -self.cov[3:, b]
         else:
             self.state[:3] = zz
             cov[:3, :3] = rr

@@ -45,13 +45,19 @@ frame by frame:
    with the Gauss–Markov bias (σ, τ of the record) as three more states, so that the filter learns
    the bias from the model's measurements and removes it from the fixes), gated like the model's.
 
+8. **Odometry errors** (``odometry_errors``, off by default): the per-drive speed scale error and gyro
+   bias of the odometry (the set's odometry record's σ) as two more states: modelled as white noise, a
+   2 % scale error moves the pose 2 % of the distance along the road, where a camera blind along it and
+   a biased receiver cannot see it; as states, the lateral measurements after a turn estimate it.
+
 Rows follow the prediction format of :mod:`uvilar.engine.infer` (``pose_world`` is the
 *filtered* pose, ``sigma`` its σ in the crop frame), so ``uvilar evaluate`` scores them, plus
 ``drive``, ``gnss_prior`` (the recorded prior), ``measurement_world`` / ``measurement_sigma``
 (the model's own output; ``measurement_sigma_used``: the σ fused, after calibration and the
 correlation handling), ``filter_cov`` (3×3 pose covariance, world), ``accepted`` (None where
 nothing is fused: modes ``none`` / ``odometry``) and ``mahalanobis2``, ``gnss_accepted`` /
-``gnss_mahalanobis2`` (None where no fix is fused), ``gnss_bias`` (the bias estimate or None) and
+``gnss_mahalanobis2`` (None where no fix is fused), ``gnss_bias`` (the bias estimate or None),
+``odometry_error`` (scale error, gyro bias or None) and
 ``status``.
 """
 
@@ -76,7 +82,7 @@ from uvilar.config import config_to_dict
 from uvilar.errors import UvilarError
 from uvilar.geometry import compose, relative
 from uvilar.model.contract import LocalizationModel
-from uvilar.tracking.filter import MotionNoise, SE2Filter, measurement_covariance
+from uvilar.tracking.filter import MotionNoise, OdometryErrors, SE2Filter, measurement_covariance
 from uvilar.tracking.gnss import GnssNoise, gnss_noise
 from uvilar.tracking.measurement import ECHO_MODES, measurement
 
@@ -107,6 +113,7 @@ class TrackConfig:
     relocalize: bool = True
     start: str = "gnss"  # or "reloc": a reloc-sized start (benchmark setting)
     start_seed: int = 0
+    odometry_errors: bool = False  # the odometry's speed scale error and gyro bias as two more states
 
     def __post_init__(self) -> None:
         choices = (
@@ -251,6 +258,7 @@ def _fuse_frame(
         "gnss_accepted": gnss_ok,
         "gnss_mahalanobis2": gnss_d2,
         "gnss_bias": None if bias is None else bias.tolist(),
+        "odometry_error": None if filt.odometry_error is None else filt.odometry_error.tolist(),
         "status": drive.status,
         "has_gt": has_gt,
         "gt_pose_world": gt.tolist() if gt is not None else None,
@@ -258,24 +266,39 @@ def _fuse_frame(
     }
 
 
+def _odometry_errors(sset: Any) -> OdometryErrors:
+    """The odometry error states' priors from the set's odometry record (the simulator's ``wheel_gyro``
+    parameters), or the defaults (1 % scale, 0.002 rad/s) for odometry of unknown origin."""
+    params = dict((getattr(sset, "manifest", {}).get("odometry") or {}).get("params") or {})
+    d = OdometryErrors()
+    try:
+        return OdometryErrors(
+            max(float(params.get("speed_scale_sd", d.scale_sd)), 1e-4),
+            max(float(params.get("yaw_rate_bias_sd_rps", d.gyro_bias_sd_rps)), 1e-5),
+        )
+    except (TypeError, ValueError):
+        return d
+
+
 def _start(config: TrackConfig, sset: Any, first: Any, seq: str, gnss: GnssNoise) -> _Drive:
     """A drive's filter at its first frame (module docstring, step 1)."""
     filtering = config.mode in ("sigma", "fixed")
     every = filtering and config.gnss == "every-frame"
     bias = gnss.bias if every else None
+    odo = _odometry_errors(sset) if filtering and config.odometry_errors else None
     gate = config.gate_p if filtering else None
     fix = np.asarray(first.prior_pose, dtype=np.float64)
     if config.start == "reloc":
         cov = _initial_covariance(RELOC_START_M, RELOC_START_DEG)
-        return _Drive(SE2Filter(_reloc_start(first, config.start_seed, seq), cov, config.motion, gate, bias), gnss)
+        return _Drive(SE2Filter(_reloc_start(first, config.start_seed, seq), cov, config.motion, gate, bias, odo), gnss)
     if every:
-        filt = SE2Filter(fix, gnss.covariance(fix), config.motion, gate, bias)
+        filt = SE2Filter(fix, gnss.covariance(fix), config.motion, gate, bias, odo)
         filt.reset_at(fix, gnss.covariance(fix))  # the pose at the fix, anti-correlated with the bias
         drive = _Drive(filt, gnss)
         drive.gnss_used = True  # the first fix started the filter: it is not fused a second time
         return drive
     cov = _initial_covariance(sset.search_radius_m, sset.search_yaw_deg)
-    return _Drive(SE2Filter(fix, cov, config.motion, gate, bias), gnss)
+    return _Drive(SE2Filter(fix, cov, config.motion, gate, bias, odo), gnss)
 
 
 RelocModel = tuple[LocalizationModel, Any, Callable[[list[Any]], Batch]]  # (model, its dataset, collate)
