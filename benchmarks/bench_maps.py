@@ -1,7 +1,7 @@
 """Map benchmark: OSM tile-store builds (and against an earlier commit), scaling, crop throughput.
 
     .venv/bin/python benchmarks/bench_maps.py [--maps monaco-2016 ...] [--workers 2 [1 ...]] [--repeat 1]
-        [--resolution 0.25] [--compare-code REV] [--dask 1 2 4] [--codecs] [--no-crops] [--json out.json]
+        [--resolution 0.25] [--compare-code REV] [--dask 1 2 4] [--codecs] [--no-crops] [--fresh] [--json out.json]
         [--around RADIUS_M [--around-drives 4] [--around-frames 20]]
 
 For each extract of ../shared/data/osm: wall time (median of --repeat builds, each in a
@@ -10,7 +10,7 @@ its largest worker), CPU seconds of the process tree (steadier than wall time on
 machine), store size on disk and shards written, and the stage breakdown (CPU seconds of the working thread in
 each stage, summed over the processes: read = the OSM file and tag matching, geometry =
 projection, clipping and buffering into the spill, raster = spill read-back and drawing,
-pyramid = the 2×/4×/8× levels, encode = zstd, shard index and file writes).
+pyramid = the 2×/4×/8× levels and the pixel and area counts, encode = zstd, shard index and file writes).
 
 ``--workers 1 2``: each count in turn, with the speedup over the first. ``--compare-code REV``:
 every build also runs with the code of REV (a commit, checked out as a ``git worktree`` in a
@@ -161,8 +161,11 @@ def bench_build(
     resolution_m: float = 0.25,
     codes: dict[str, Path] | None = None,
     dask: int = 0,
+    fresh: bool = False,
 ) -> dict[str, dict]:
-    """{code label: summary} of ``repeat`` builds with each code, alternating (A B A B …)."""
+    """{code label: summary} of ``repeat`` builds with each code, alternating (A B A B …). ``fresh``:
+    the previous build's store is removed before each build, outside its timing (otherwise the build
+    replaces it with --force, and removing the old store's files is part of its time)."""
     codes = codes or {"this": REPO}
     runs: dict[str, list[dict]] = {label: [] for label in codes}
     neutral = out_dir / "neutral"
@@ -170,6 +173,9 @@ def bench_build(
     for _ in range(repeat):
         for label, code in codes.items():
             out = out_dir / f"{name}-{label}.zarr"
+            if fresh and out.exists():
+                shutil.rmtree(out)
+                os.sync()  # the removal's writes done before the timed build starts
             runs[label].append(_run_build(code, name, out, workers, resolution_m, dask, neutral))
     return {label: _summary(r) for label, r in runs.items()}
 
@@ -373,6 +379,12 @@ def main() -> int:
     )
     ap.add_argument("--no-crops", action="store_true", help="builds only")
     ap.add_argument(
+        "--fresh",
+        action="store_true",
+        help="remove the previous repeat's store before each build, outside the timing (by default each "
+        "build replaces it with --force and pays for removing its files)",
+    )
+    ap.add_argument(
         "--codecs",
         action="store_true",
         help="also re-encode the Monaco store's chunks with other zstd levels and blosc (size, time)",
@@ -522,7 +534,7 @@ def _builds(args: argparse.Namespace, out_dir: Path, codes: dict[str, Path], res
         entry: dict = {}
         first: dict | None = None
         for workers in args.workers:
-            by_code = bench_build(name, out_dir, workers, args.repeat, args.resolution, codes)
+            by_code = bench_build(name, out_dir, workers, args.repeat, args.resolution, codes, fresh=args.fresh)
             for label, r in by_code.items():
                 print_build(name, f"{label} w{workers}" if len(args.workers) > 1 else label, r)
             this = by_code["this"]
