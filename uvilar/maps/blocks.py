@@ -147,8 +147,7 @@ class Corridor:
         boxes = self._lonlat_boxes()
         if boxes is None or not len(raw) or raw.crs != self.crs:
             return raw
-        geoms = shapely.from_wkb(np.array(raw.wkb, dtype=object))
-        eb = shapely.bounds(geoms)  # NaN for an empty element: it draws nothing
+        eb = shapely.bounds(raw.geometries())  # NaN for an empty element: it draws nothing
         near = (
             (eb[:, None, 0] <= boxes[None, :, 2])
             & (eb[:, None, 2] >= boxes[None, :, 0])
