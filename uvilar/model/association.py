@@ -157,7 +157,12 @@ class GlobalAssociation(nn.Module):
             w = self.mix.weight.view(2)
             bias = self.mix.bias if self.mix.bias is not None else torch.zeros(1, device=s.device)
             s = F.relu(s * w[0] + (u.flatten(1) * w[1] + bias).unsqueeze(-1))
-        logits = s.masked_fill(~map_valid.unsqueeze(1), NEG)
+        if exporting():  # the same values (s > NEG always) as one Min against a [B, 1, Nm] row: onnxruntime's
+            # Where over the [B, Nv, Nm] product was twice as slow (8–10 % of the exported U-ViLAR's time)
+            cap = torch.where(map_valid, torch.full_like(map_valid, float("inf"), dtype=s.dtype), NEG)
+            logits = torch.minimum(s, cap.unsqueeze(1))
+        else:
+            logits = s.masked_fill(~map_valid.unsqueeze(1), NEG)
         return s, torch.log_softmax(logits.float(), dim=-1)
 
     @staticmethod
