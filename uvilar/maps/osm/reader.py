@@ -20,7 +20,7 @@ from uvilar.errors import UvilarError
 from uvilar.io import file_sha256
 from uvilar.maps.features import Feature, RawFeatures
 from uvilar.maps.projection import Projector
-from uvilar.maps.taxonomy import ClassInfo, Taxonomy, default_osm_taxonomy
+from uvilar.maps.taxonomy import MATCH_CACHE_SIZE, ClassInfo, TagMatcher, Taxonomy, default_osm_taxonomy
 
 _log = logging.getLogger(__name__)
 
@@ -214,10 +214,7 @@ class OsmSource:
         tax = self.taxonomy
         match_point, match_line, match_area = (tax.matcher(g) for g in ("point", "line", "area"))
         keys = sorted(tax.keys_for("line") | tax.keys_for("area") | tax.keys_for("point"))
-        # the only tags the matchers read, looked up by key (libosmium) instead of every tag turned into a
-        # dict in Python (which was half the read stage's time): the same answers
-        point_keys, area_keys = tuple(sorted(match_point.keys)), tuple(sorted(match_area.keys))
-        line_keys = tuple(sorted(match_line.keys | {"area"}))
+        classes_point, classes_line, classes_area = (_Classes(m) for m in (match_point, match_line, match_area))
         processor = (
             osmium.FileProcessor(str(self.path))
             .with_locations()
@@ -231,17 +228,16 @@ class OsmSource:
         try:
             for obj in processor:
                 if isinstance(obj, osmium.osm.Node):
-                    matches = match_point(_tags(obj.tags, point_keys))
+                    matches = classes_point(obj.tags)
                     if not matches or not obj.location.valid():
                         continue
                     wkb = factory.create_point(obj.location)
                     sid = f"n{obj.id}"
                 elif isinstance(obj, osmium.osm.Way):
                     counts.ways += 1
-                    tags = _tags(obj.tags, line_keys)
-                    if tags.get("area") == "yes":
+                    if obj.tags.get("area") == "yes":
                         continue  # an area, drawn from its assembled polygon
-                    matches = match_line(tags)
+                    matches = classes_line(obj.tags)
                     if not matches:
                         continue
                     try:
@@ -250,7 +246,7 @@ class OsmSource:
                         continue  # nodes cut off by the extract's boundary, or fewer than two
                     sid = f"w{obj.id}"
                 elif isinstance(obj, osmium.osm.Area):
-                    matches = match_area(_tags(obj.tags, area_keys))
+                    matches = classes_area(obj.tags)
                     if not matches:
                         continue
                     try:
@@ -280,6 +276,22 @@ class OsmSource:
             yield batch
 
 
-def _tags(tags: osmium.osm.TagList, keys: tuple[str, ...]) -> dict[str, str]:
-    """The element's tags of ``keys`` (those it has)."""
-    return {k: v for k in keys if (v := tags.get(k)) is not None}
+class _Classes:
+    """A matcher's answer for an element's tags, found from the values of the matcher's keys only, looked
+    up by key in libosmium (turning every tag into a dict in Python was half the read stage's time), and
+    remembered per combination of those values: the matcher's own answer, without its per-call dict and
+    sort."""
+
+    def __init__(self, match: TagMatcher) -> None:
+        self.match, self.keys = match, tuple(sorted(match.keys))
+        self._memo: dict[tuple[str | None, ...], tuple[tuple[int, float], ...]] = {}
+
+    def __call__(self, tags: osmium.osm.TagList) -> tuple[tuple[int, float], ...]:
+        values = tuple(map(tags.get, self.keys))
+        hit = self._memo.get(values)
+        if hit is None:
+            hit = self.match({k: v for k, v in zip(self.keys, values, strict=True) if v is not None})
+            if len(self._memo) >= MATCH_CACHE_SIZE:
+                self._memo.clear()
+            self._memo[values] = hit
+        return hit
