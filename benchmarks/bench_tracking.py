@@ -469,12 +469,14 @@ def merge(
         r = json.loads(p.read_text())
         merged["commands"].append(r.get("command"))
         merged["size"] = merged.get("size") or r.get("size")
-        merged["calibration"].update(r.get("calibration", {}))
+        for model, c in r.get("calibration", {}).items():  # a base's held-out coverage stays
+            merged["calibration"][model] = {**merged["calibration"].get(model, {}), **c}
         merged["seconds"].update(r.get("seconds", {}))
         merged.setdefault("over_time", {}).update(r.get("over_time", {}))
         merged["size_long"] = r.get("size_long")
         for setting, models in r.get("runs", {}).items():
-            merged["runs"].setdefault(setting, {}).update(models)
+            for model, runs in models.items():
+                merged["runs"].setdefault(setting, {}).setdefault(model, {}).update(runs)
     write_text_atomic(out / "results.json", json.dumps(merged, indent=1))
     frames = sorted({s["num_frames"] for m in merged["runs"].values() for runs in m.values() for s in runs.values()})
     head = (
