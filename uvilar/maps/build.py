@@ -470,6 +470,19 @@ def _blocks_in(clip_box_m: tuple[float, float, float, float] | None, resolution_
     return rows * cols
 
 
+def _end_workers(pool: ProcessPoolExecutor, exc_type: type[BaseException] | None) -> bool:
+    """On the way out of a failed build (a worker died, Ctrl-C, an error), kill the pool's workers before the
+    pool shuts down. CPython 3.11's executor, broken by a dead worker, SIGTERMs the workers it knows and then
+    waits for all of them: a worker it was spawning at that moment (a submit in this thread) never got the
+    signal and waits for work forever, and so would the build. A worker holds nothing that needs a clean exit
+    (the block it drew is redone by the rerun)."""
+    if exc_type is not None:
+        for proc in list((getattr(pool, "_processes", None) or {}).values()):
+            if proc.is_alive():
+                proc.kill()
+    return False
+
+
 class _Workers:
     """The rasterizing processes, no more than the blocks need. With a map box that bounds the
     block count they start at once and import while the parent reads the source; otherwise
@@ -479,17 +492,29 @@ class _Workers:
         self._stack, self._workers, self.max_blocks = stack, workers, max_blocks
         self._pool: ProcessPoolExecutor | None = None
         if max_blocks is not None and min(workers, max_blocks) > 1:
-            pool = self._start(min(workers, max_blocks))
-            for _ in range(min(workers, max_blocks)):
-                pool.submit(warm_up)
+            self._start(min(workers, max_blocks))
 
     def _start(self, n: int) -> ProcessPoolExecutor:
-        self._pool = self._stack.enter_context(
+        pool = self._stack.enter_context(
             ProcessPoolExecutor(
                 n, mp_context=get_context("spawn"), initializer=die_with_parent, initargs=(os.getpid(),)
             )
         )
-        return self._pool
+        self._stack.push(lambda exc_type, exc, tb: _end_workers(pool, exc_type))  # before the pool's own exit
+        self._pool = pool
+        # every worker at once, before the executor's manager thread exists, then a no-op task each (each starts
+        # importing this module): left to itself the executor spawns one worker per submit, and a spawn racing a
+        # worker's death breaks inside the executor (closed pipes, its worker table changing under its manager
+        # thread) instead of as a broken pool
+        try:
+            launch = getattr(pool, "_launch_processes", None)  # CPython ≥ 3.9; elsewhere the submits spawn them
+            if callable(launch):
+                launch()
+            for _ in range(n):
+                pool.submit(warm_up)
+        except (BrokenProcessPool, ValueError, OSError):
+            raise UvilarError(WORKER_DIED) from None
+        return pool
 
     def pool(self, num_tasks: int | None) -> ProcessPoolExecutor | None:
         """The pool for ``num_tasks`` tasks, None: as many as there are workers (None: work in
