@@ -127,14 +127,17 @@ class _FakePool:
     def __exit__(self, *exc: object) -> None:
         return None
 
+    def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
+        return None
+
     def map(self, func: Callable[[Any], Any], jobs: Iterable[Any]) -> Iterator[Any]:
         return map(func, jobs)
 
 
 def test_simulate_uses_every_usable_cpu(berlin_store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import concurrent.futures
+    import uvilar.workers
 
-    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", _FakePool)
+    monkeypatch.setattr(uvilar.workers, "ProcessPoolExecutor", _FakePool)
     _FakePool.sizes = []
     _affinity(monkeypatch, range(3))
     args = [

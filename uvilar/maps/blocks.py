@@ -3,19 +3,15 @@
 Module-level functions (picklable by name) that import no zarr (:mod:`uvilar.maps` loads its
 store reader lazily), so that a spawned worker starts in a fraction of the builder's import time:
 :func:`spill_raw` (the geometry stage of one batch), :func:`rasterize_block` (draw, pyramid and
-encode one block, class by class), :func:`die_with_parent` (every worker's initializer).
+encode one block, class by class); every worker's initializer is :func:`uvilar.workers.die_with_parent`.
 :class:`Corridor` is the set of blocks a corridor build (``maps build --around``) keeps: features that
 reach none of them are dropped before they are cut, and pieces of the other blocks after.
 """
 
 from __future__ import annotations
 
-import ctypes
 import json
 import os
-import signal
-import sys
-import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -249,32 +245,6 @@ def spill_raw(raw: Any, settings: SpillSettings, corridor: Corridor | None = Non
         return spill_batch(feats, settings), time.thread_time() - t
     spilled = corridor.only_kept(spill_batch(corridor.reaching(feats, settings.resolution_m), settings))
     return spilled, time.thread_time() - t
-
-
-PARENT_POLL_S = 0.5
-
-
-def die_with_parent(parent_pid: int) -> None:
-    """A worker's initializer: end this process when its parent ends, however it ends (SIGTERM,
-    SIGINT, SIGKILL), so that no worker (and no resource tracker kept alive by one) outlives a
-    build. Linux delivers SIGKILL at once (``PR_SET_PDEATHSIG``); everywhere a daemon thread also
-    watches the parent id (an orphan is re-parented)."""
-    if sys.platform.startswith("linux"):
-        try:
-            libc = ctypes.CDLL(None, use_errno=True)
-            libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG
-        except (OSError, AttributeError):
-            pass
-    if os.getppid() != parent_pid:  # the parent ended before the line above
-        os._exit(1)
-
-    def watch() -> None:
-        while True:
-            time.sleep(PARENT_POLL_S)
-            if os.getppid() != parent_pid:
-                os._exit(1)
-
-    threading.Thread(target=watch, name="uvilar-parent-watch", daemon=True).start()
 
 
 def warm_up() -> None:

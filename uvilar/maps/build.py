@@ -42,7 +42,6 @@ from concurrent.futures.process import BrokenProcessPool
 from contextlib import ExitStack
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
-from multiprocessing import get_context
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -55,7 +54,7 @@ from uvilar import __version__
 from uvilar.errors import UvilarError, require
 from uvilar.io import move_into_place
 from uvilar.maps import lock
-from uvilar.maps.blocks import BlockTask, Corridor, die_with_parent, rasterize_block, spill_raw, warm_up
+from uvilar.maps.blocks import BlockTask, Corridor, rasterize_block, spill_raw, warm_up
 from uvilar.maps.features import FeatureSource
 from uvilar.maps.grid import Grid
 from uvilar.maps.outputs import (
@@ -82,6 +81,7 @@ from uvilar.maps.store import (
     write_metadata,
 )
 from uvilar.system import usable_cpus
+from uvilar.workers import process_pool
 
 # the largest grid a build makes unless told otherwise (--max-pixels): 100 gigapixels, e.g.
 # 79 km × 79 km at 0.25 m/px; empty blocks cost nothing, but every block may get a spill file
@@ -470,19 +470,6 @@ def _blocks_in(clip_box_m: tuple[float, float, float, float] | None, resolution_
     return rows * cols
 
 
-def _end_workers(pool: ProcessPoolExecutor, exc_type: type[BaseException] | None) -> bool:
-    """On the way out of a failed build (a worker died, Ctrl-C, an error), kill the pool's workers before the
-    pool shuts down. CPython 3.11's executor, broken by a dead worker, SIGTERMs the workers it knows and then
-    waits for all of them: a worker it was spawning at that moment (a submit in this thread) never got the
-    signal and waits for work forever, and so would the build. A worker holds nothing that needs a clean exit
-    (the block it drew is redone by the rerun)."""
-    if exc_type is not None:
-        for proc in list((getattr(pool, "_processes", None) or {}).values()):
-            if proc.is_alive():
-                proc.kill()
-    return False
-
-
 class _Workers:
     """The rasterizing processes, no more than the blocks need. With a map box that bounds the
     block count they start at once and import while the parent reads the source; otherwise
@@ -495,24 +482,14 @@ class _Workers:
             self._start(min(workers, max_blocks))
 
     def _start(self, n: int) -> ProcessPoolExecutor:
-        pool = self._stack.enter_context(
-            ProcessPoolExecutor(
-                n, mp_context=get_context("spawn"), initializer=die_with_parent, initargs=(os.getpid(),)
-            )
-        )
-        self._stack.push(lambda exc_type, exc, tb: _end_workers(pool, exc_type))  # before the pool's own exit
+        # every worker at once, and killed on the way out of a failed build (uvilar.workers); then a no-op
+        # task each, so that each starts importing this module while the parent reads
+        pool = self._stack.enter_context(process_pool(n, WORKER_DIED))
         self._pool = pool
-        # every worker at once, before the executor's manager thread exists, then a no-op task each (each starts
-        # importing this module): left to itself the executor spawns one worker per submit, and a spawn racing a
-        # worker's death breaks inside the executor (closed pipes, its worker table changing under its manager
-        # thread) instead of as a broken pool
         try:
-            launch = getattr(pool, "_launch_processes", None)  # CPython ≥ 3.9; elsewhere the submits spawn them
-            if callable(launch):
-                launch()
             for _ in range(n):
                 pool.submit(warm_up)
-        except (BrokenProcessPool, ValueError, OSError):
+        except BrokenProcessPool:
             raise UvilarError(WORKER_DIED) from None
         return pool
 

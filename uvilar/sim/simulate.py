@@ -276,35 +276,6 @@ def plan_drive(
     return drive_along(route, rng, cfg.drive, cfg.frames_per_drive, road_half_width_probe(store))
 
 
-PARENT_POLL_S = 0.5  # how often a pool worker checks that the process that started it is alive
-
-
-def die_with_parent(parent_pid: int) -> None:
-    """Pool-worker initializer: end this worker when ``parent_pid`` ends, however it ends (SIGTERM,
-    SIGINT, SIGKILL, a crash), so no worker renders on for a parent that is gone. Linux also gets
-    ``PR_SET_PDEATHSIG`` (SIGKILL at once); everywhere a daemon thread polls ``os.getppid()``."""
-    import ctypes
-    import signal
-    import sys
-    import threading
-    import time
-
-    if sys.platform.startswith("linux"):
-        try:
-            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG = 1
-        except (OSError, AttributeError):
-            pass
-    if os.getppid() != parent_pid:  # the parent ended before this worker started
-        os._exit(1)
-
-    def watch() -> None:
-        while os.getppid() == parent_pid:
-            time.sleep(PARENT_POLL_S)
-        os._exit(1)
-
-    threading.Thread(target=watch, name="uvilar-watch-parent", daemon=True).start()
-
-
 def _simulate_drive(job: tuple[Any, ...]) -> list[Frame]:
     """Route, world, clutter and images of drive ``d`` → its frames (images under ``staging``)."""
     d, store_path, graph, weights, cfg, calib_root, staging, final = job
@@ -410,28 +381,24 @@ def simulate(
         bar = tqdm(total=cfg.drives * cfg.frames_per_drive, unit="frame", disable=quiet, desc="simulate")
         try:
             if workers > 1 and cfg.drives > 1:
-                import multiprocessing as mp
-                from concurrent.futures import ProcessPoolExecutor
                 from concurrent.futures.process import BrokenProcessPool
+
+                from uvilar.workers import process_pool
 
                 # drives are independent and seeded by index: the pool changes speed, never content;
                 # a worker that dies (killed, out of memory) breaks the pool instead of hanging it
+                died = (
+                    f"a simulate worker process died (killed, or out of memory) while rendering "
+                    f"{out}; nothing was written: rerun, with fewer --workers if memory is "
+                    "short"
+                )
                 try:
-                    with ProcessPoolExecutor(
-                        min(workers, cfg.drives),
-                        mp_context=mp.get_context("spawn"),
-                        initializer=die_with_parent,
-                        initargs=(os.getpid(),),
-                    ) as pool:
+                    with process_pool(min(workers, cfg.drives), died) as pool:
                         for drive_frames in pool.map(_simulate_drive, jobs):
                             frames.extend(drive_frames)
                             bar.update(len(drive_frames))
                 except BrokenProcessPool:
-                    raise UvilarError(
-                        f"a simulate worker process died (killed, or out of memory) while rendering "
-                        f"{out}; nothing was written: rerun, with fewer --workers if memory is "
-                        "short"
-                    ) from None
+                    raise UvilarError(died) from None
             else:
                 for job in jobs:
                     drive_frames = _simulate_drive(job)
