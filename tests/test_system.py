@@ -64,10 +64,11 @@ class _RecordingPool(ThreadPoolExecutor):
 def test_maps_build_uses_every_usable_cpu_but_no_more_than_the_blocks(
     opl_file: Callable[[str], Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    import uvilar.workers
     from uvilar.maps import build as build_module
     from uvilar.maps.store import open_store
 
-    monkeypatch.setattr(build_module, "ProcessPoolExecutor", _RecordingPool)
+    monkeypatch.setattr(uvilar.workers, "ProcessPoolExecutor", _RecordingPool)
     _RecordingPool.sizes = []
     src = str(opl_file(ROADS))
 
