@@ -268,16 +268,29 @@ def _fuse_frame(
 
 def _odometry_errors(sset: Any) -> OdometryErrors:
     """The odometry error states' priors from the set's odometry record (the simulator's ``wheel_gyro``
-    parameters), or the defaults (1 % scale, 0.002 rad/s) for odometry of unknown origin."""
-    params = dict((getattr(sset, "manifest", {}).get("odometry") or {}).get("params") or {})
+    parameters), or the defaults (1 % scale, 0.002 rad/s) for odometry of unknown origin. A record whose
+    values are not finite non-negative numbers is refused in one line (a shared set is not trusted)."""
+    record = getattr(sset, "manifest", {}).get("odometry") or {}
+    params = record.get("params") if isinstance(record, dict) else None
+    params = params if isinstance(params, dict) else {}
     d = OdometryErrors()
-    try:
-        return OdometryErrors(
-            max(float(params.get("speed_scale_sd", d.scale_sd)), 1e-4),
-            max(float(params.get("yaw_rate_bias_sd_rps", d.gyro_bias_sd_rps)), 1e-5),
-        )
-    except (TypeError, ValueError):
-        return d
+    values = []
+    for key, default, floor in (
+        ("speed_scale_sd", d.scale_sd, 1e-4),
+        ("yaw_rate_bias_sd_rps", d.gyro_bias_sd_rps, 1e-5),
+    ):
+        raw = params.get(key, default)
+        try:
+            value = float(raw)
+        except (TypeError, ValueError):
+            value = math.nan
+        if isinstance(raw, bool) or not math.isfinite(value) or value < 0:
+            raise UvilarError(
+                f"the set's odometry record has {key} = {raw!r}, not a finite non-negative number; "
+                "fix manifest.json's odometry.params or track without --odometry-states"
+            )
+        values.append(max(value, floor))
+    return OdometryErrors(values[0], values[1])
 
 
 def _start(config: TrackConfig, sset: Any, first: Any, seq: str, gnss: GnssNoise) -> _Drive:
