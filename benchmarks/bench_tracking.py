@@ -67,6 +67,12 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "σ cal + GNSS, echo": {**NEW, "correlation": "echo"},
     "σ cal + GNSS, echo-intersect": {**NEW, "correlation": "echo-intersect"},
     "σ cal + GNSS, intersect + odometry states": {**NEW, "correlation": "intersect", "odometry_errors": True},
+    "σ cal + GNSS, split-intersect": {**NEW, "correlation": "split-intersect"},
+    "σ cal + GNSS, split-intersect + odometry states": {
+        **NEW,
+        "correlation": "split-intersect",
+        "odometry_errors": True,
+    },
 }
 PLAN = [  # (setting, variant) in the order they run: what a contended 2-core CPU allows first comes first
     ("fine", "per-frame (open)"),
@@ -88,6 +94,14 @@ PLAN = [  # (setting, variant) in the order they run: what a contended 2-core CP
     ("drift-long", "σ cal + GNSS, echo-intersect"),
     ("drift-long", "σ cal + GNSS, echo"),
     ("drift-long", "σ cal + GNSS, intersect + odometry states"),
+    ("fine", "σ cal + GNSS, intersect + odometry states"),
+    ("drift", "σ cal + GNSS, intersect + odometry states"),
+    ("drift-long", "σ cal + GNSS, split-intersect"),
+    ("drift-long", "σ cal + GNSS, split-intersect + odometry states"),
+    ("fine", "σ cal + GNSS, split-intersect"),
+    ("drift", "σ cal + GNSS, split-intersect"),
+    ("fine", "σ cal + GNSS, split-intersect + odometry states"),
+    ("drift", "σ cal + GNSS, split-intersect + odometry states"),
 ]
 
 
@@ -399,7 +413,8 @@ def main() -> int:
     ap.add_argument(
         "--variants",
         help="only these filters, by short name: per-frame, before, independent, inflate, intersect, "
-        "echo, echo-intersect, intersect + odometry states (default: all of the plan)",
+        "echo, echo-intersect, split-intersect, intersect + odometry states, split-intersect + odometry "
+        "states (default: all of the plan)",
     )
     ap.add_argument("--long-drives", type=int, default=6, help="first N drives of the long set (drift-long)")
     ap.add_argument("--long-frames", type=int, default=64, help="first N frames of each long drive")

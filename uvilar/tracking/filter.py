@@ -19,6 +19,17 @@ GNSS receiver's slowly varying bias (east m, north m, yaw rad) — 3 or 6 number
   minimising the determinant of the updated pose covariance; the rest of the state (the GNSS bias, a
   direction the camera is blind to) follows by its regression on y and is not inflated
   (:func:`_intersect`) — consistent whatever the correlation with y, at the price of a larger P.
+* **Split covariance intersection** (``update(..., dependent=R_d)``; Julier & Uhlmann's split CI): the
+  measurement's covariance splits into a part R_d whose error may be correlated with the prediction's
+  and an independent part R_i = R − R_d; the filter tracks the prediction's split likewise, P = P_d + P_i
+  (:attr:`SE2Filter.cov_independent`: what came from independent contributions — the initial
+  covariance, the odometry's noise, GNSS fixes, the R_i of fused measurements; P_d = P − P_i is what
+  came from the R_d of fused measurements). On the observed part y of the state it fuses P_yy,d/ω +
+  P_yy,i with R_d/(1 − ω) + R_i (ω as for CI) and the rest of the state follows by regression as
+  above; the posterior's independent part is its error's component driven by the independent parts
+  (L P_i Lᵀ + M R_i Mᵀ for the update's maps L, M), kept inside P. R_d = R is CI when the prediction
+  is all dependent; R_d = 0 is the Kalman update; in between it is tighter than CI and consistent
+  when only the dependent parts are correlated.
 
 A model's σ is per DoF in its crop frame (x forward, y left at the crop's heading),
 :func:`measurement_covariance` rotates it into the world. The filter is independent of any
@@ -184,6 +195,9 @@ class SE2Filter:
             self.cov[self._b, self._b] = bias.stationary()
         if odometry_errors is not None:
             self.cov[self._o, self._o] = np.diag([odometry_errors.scale_sd**2, odometry_errors.gyro_bias_sd_rps**2])
+        # the part of cov that came from contributions independent of any measurement's dependent error
+        # (split CI); the initial covariance is
+        self.cov_independent = self.cov.copy()
         self.motion = motion or MotionNoise()
         self.gate = None if gate_p is None else chi2_quantile(gate_p, 3)
         self.rejected = 0
@@ -207,10 +221,12 @@ class SE2Filter:
 
     @p.setter
     def p(self, cov: ArrayLike) -> None:
-        """Set the pose's covariance, uncorrelated with the bias and odometry states."""
-        self.cov[:3, :3] = np.asarray(cov, dtype=np.float64).reshape(3, 3)
-        self.cov[:3, 3:] = 0.0
-        self.cov[3:, :3] = 0.0
+        """Set the pose's covariance, uncorrelated with the bias and odometry states (and independent
+        of any measurement: :attr:`cov_independent`)."""
+        for m in (self.cov, self.cov_independent):
+            m[:3, :3] = np.asarray(cov, dtype=np.float64).reshape(3, 3)
+            m[:3, 3:] = 0.0
+            m[3:, :3] = 0.0
 
     @property
     def bias(self) -> NDArray[np.float64] | None:
@@ -255,6 +271,15 @@ class SE2Filter:
             self.state[self._b] = a * self.state[self._b]
         self.cov = f @ self.cov @ f.T + q
         self.cov = 0.5 * (self.cov + self.cov.T)
+        ind = f @ self.cov_independent @ f.T + q  # the odometry's noise is independent of the measurements
+        self.cov_independent = 0.5 * (ind + ind.T)
+
+    @property
+    def cov_dependent(self) -> NDArray[np.float64]:
+        """P_d = P − P_i: the part of the state's covariance that came from the dependent parts of fused
+        measurements (split covariance intersection, module docstring)."""
+        out: NDArray[np.float64] = self.cov - self.cov_independent
+        return out
 
     def _h(self, with_bias: bool) -> NDArray[np.float64]:
         h = np.zeros((3, self.state.size))
@@ -277,11 +302,29 @@ class SE2Filter:
         nu = self.innovation(z, with_bias)
         return float(nu @ np.linalg.solve(h @ self.cov @ h.T + np.asarray(r, dtype=np.float64).reshape(3, 3), nu))
 
-    def update(self, z: ArrayLike, r: ArrayLike, intersect: bool = False) -> UpdateResult:
+    def update(
+        self, z: ArrayLike, r: ArrayLike, intersect: bool = False, dependent: ArrayLike | None = None
+    ) -> UpdateResult:
         """Fuse a measured pose z (world) with covariance r (3×3); gated by χ²(3). ``intersect``:
-        by covariance intersection (module docstring) instead of as independent of the prediction.
-        Consecutive rejections are counted (``rejected_in_a_row``: the tracker's 'lost' signal)."""
-        res = self._fuse(z, r, with_bias=False, intersect=intersect)
+        by covariance intersection (module docstring) instead of as independent of the prediction;
+        ``dependent``: by split covariance intersection, this 3×3 part of r (0 ≤ R_d ≤ r) possibly
+        correlated with the prediction's dependent part, the rest independent (``intersect`` is then
+        ignored). Consecutive rejections are counted (``rejected_in_a_row``: the tracker's 'lost' signal)."""
+        rd = None
+        if dependent is not None:
+            rd = np.asarray(dependent, dtype=np.float64).reshape(3, 3)
+            rr = np.asarray(r, dtype=np.float64).reshape(3, 3)
+            tol = 1e-9 * max(float(np.abs(rr).max()), 1e-12)
+            if (
+                not np.all(np.isfinite(rd))
+                or np.linalg.eigvalsh(0.5 * (rd + rd.T))[0] < -tol
+                or np.linalg.eigvalsh(0.5 * ((rr - rd) + (rr - rd).T))[0] < -tol
+            ):
+                raise UvilarError(
+                    "the dependent part of a measurement's covariance must be finite, positive semidefinite "
+                    "and no larger than the covariance; give 0 ≤ R_d ≤ R"
+                )
+        res = self._fuse(z, r, with_bias=False, intersect=intersect, dependent=rd)
         self.rejected_in_a_row = 0 if res.accepted else self.rejected_in_a_row + 1
         return res
 
@@ -289,7 +332,14 @@ class SE2Filter:
         """Fuse a GNSS fix z = pose + bias + white noise of covariance r (3×3, world); gated by χ²(3)."""
         return self._fuse(z, r, with_bias=True, intersect=False)
 
-    def _fuse(self, z: ArrayLike, r: ArrayLike, with_bias: bool, intersect: bool) -> UpdateResult:
+    def _fuse(
+        self,
+        z: ArrayLike,
+        r: ArrayLike,
+        with_bias: bool,
+        intersect: bool,
+        dependent: NDArray[np.float64] | None = None,
+    ) -> UpdateResult:
         zz = np.asarray(z, dtype=np.float64).reshape(3)
         rr = np.asarray(r, dtype=np.float64).reshape(3, 3)
         if not np.all(np.isfinite(zz)) or not np.all(np.isfinite(rr)):
@@ -301,10 +351,16 @@ class SE2Filter:
             if not with_bias:
                 self.rejected += 1
             return UpdateResult(False, d2)
-        if intersect:
-            self.state, self.cov = _intersect(self.state, self.cov, nu, rr)
-        else:
-            self.state, self.cov = _kalman(self.state, self.cov, h, nu, rr)
+        if dependent is not None and np.any(dependent):  # split CI: the prediction's tracked split, R = R_d + R_i
+            self.state, self.cov, self.cov_independent = _intersect(
+                self.state, self.cov, nu, rr, self.cov_independent, dependent, self.cov_independent
+            )
+        elif intersect and dependent is None:  # plain CI: all of the prediction and all of R may be correlated
+            self.state, self.cov, self.cov_independent = _intersect(
+                self.state, self.cov, nu, rr, np.zeros_like(self.cov), rr, self.cov_independent
+            )
+        else:  # independent (R_d = 0 included: nothing can be correlated)
+            self.state, self.cov, self.cov_independent = _kalman(self.state, self.cov, h, nu, rr, self.cov_independent)
         return UpdateResult(True, d2)
 
     def reset_at(self, z: ArrayLike, r: ArrayLike) -> None:
@@ -316,19 +372,23 @@ class SE2Filter:
         n = self.state.size
         cov = np.zeros((n, n))
         rest = slice(3, n)  # bias and odometry errors keep their covariance
+        ind = np.zeros((n, n))  # the fix's noise is independent; the bias's split is carried over
         cov[rest, rest] = self.cov[rest, rest]
+        ind[rest, rest] = self.cov_independent[rest, rest]
         if self.bias_model is not None:
             b = self._b
-            pb = self.cov[b, b]
             self.state[:3] = zz - self.state[b]
-            cov[:3, :3] = rr + pb
-            cov[:3, 3:] = -self.cov[b, 3:]
-            cov[3:, :3] = -self.cov[3:, b]
+            for new, old in ((cov, self.cov), (ind, self.cov_independent)):
+                new[:3, :3] = rr + old[b, b]
+                new[:3, 3:] = -old[b, 3:]
+                new[3:, :3] = -old[3:, b]
         else:
             self.state[:3] = zz
             cov[:3, :3] = rr
+            ind[:3, :3] = rr
         self.state[2] = float(wrap_angle(self.state[2]))
         self.cov = 0.5 * (cov + cov.T)
+        self.cov_independent = 0.5 * (ind + ind.T)
         self.rejected_in_a_row = 0
 
 
@@ -338,15 +398,31 @@ def _kalman(
     h: NDArray[np.float64],
     nu: NDArray[np.float64],
     r: NDArray[np.float64],
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """One Kalman update (Joseph form) of (x, P) by innovation ν with measurement matrix H and noise R."""
+    p_ind: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """One Kalman update (Joseph form) of (x, P) by innovation ν with measurement matrix H and noise R
+    (independent of everything) → (x, P, P's independent part: ``p_ind`` updated the same way)."""
     s = h @ p @ h.T + r
     k = np.linalg.solve(s.T, (p @ h.T).T).T  # P Hᵀ S⁻¹
     x2 = x + k @ nu
     x2[2] = float(wrap_angle(x2[2]))
     ik = np.eye(x.size) - k @ h
     p2 = ik @ p @ ik.T + k @ r @ k.T
-    return x2, 0.5 * (p2 + p2.T)
+    p2 = 0.5 * (p2 + p2.T)
+    return x2, p2, _inside(p2, ik @ p_ind @ ik.T + k @ r @ k.T)
+
+
+def _inside(p: NDArray[np.float64], p_ind: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The independent part ``p_ind`` (symmetrized) shrunk, where needed, until P − P_i is positive
+    semidefinite: the largest s ≤ 1 with s·P_i ≤ P (treating more of P as dependent is conservative)."""
+    p_ind = 0.5 * (p_ind + p_ind.T)
+    w, v = np.linalg.eigh(0.5 * (p + p.T))
+    if w[0] <= 0:
+        return np.zeros_like(p_ind)
+    root = v @ np.diag(w**-0.5) @ v.T  # P^(-1/2)
+    top = float(np.linalg.eigvalsh(root @ p_ind @ root)[-1])
+    out: NDArray[np.float64] = p_ind if top <= 1.0 else p_ind / top
+    return out
 
 
 def _observed(r: NDArray[np.float64], p_pose: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -363,10 +439,24 @@ BLIND_RATIO = 100.0  # a measured direction whose variance exceeds the prior's 1
 
 
 def _intersect(
-    x: NDArray[np.float64], p: NDArray[np.float64], nu: NDArray[np.float64], r: NDArray[np.float64]
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Fuse a pose measurement (innovation ν, covariance r) by covariance intersection **of the part of
-    the state it observes**: y = T e, T the directions r informs (:func:`_observed`). CI bounds the
+    x: NDArray[np.float64],
+    p: NDArray[np.float64],
+    nu: NDArray[np.float64],
+    r: NDArray[np.float64],
+    p_ind: NDArray[np.float64],
+    r_dep: NDArray[np.float64],
+    p_ind_track: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Fuse a pose measurement (innovation ν, covariance r) by (split) covariance intersection **of the
+    part of the state it observes** → (x, P, P's tracked independent part).
+
+    Split CI: ``p_ind`` is the independent part P_i of P used in the fusion (zeros: all of P may be
+    correlated, plain CI), ``r_dep`` the dependent part R_d of r (r: plain CI); on y the fusion is
+    of P_yy,d/ω + P_yy,i with R_d/(1 − ω) + R_i. ``p_ind_track``: the filter's tracked P_i, updated as
+    the covariance of the posterior error's component driven by P_i and R_i (L P_i Lᵀ + M R_i Mᵀ with
+    L = I − K₀GT, M = K₀G), shrunk inside P (:func:`_inside`).
+
+    The observed part: y = T e, T the directions r informs (:func:`_observed`). CI bounds the
     unknown correlation of the measurement's error with y's (P_yy/ω, r_y/(1 − ω), ω minimising the
     det of the updated pose covariance); the rest of the state moves through its regression on y,
     e = K₀ y + e⊥ with K₀ = P Tᵀ P_yy⁻¹ and e⊥ uncorrelated with y — so what the measurement cannot see
@@ -378,28 +468,42 @@ def _intersect(
     n = x.size
     obs = _observed(r, p[:3, :3])
     if obs.shape[0] == 0:
-        return x, p
+        return x, p, p_ind_track
     t = np.zeros((obs.shape[0], n))
     t[:, :3] = obs
     pyy = t @ p @ t.T
-    ry = obs @ r @ obs.T
+    pyy_i = t @ p_ind @ t.T
+    pyy_d = pyy - pyy_i
+    ry_d = obs @ r_dep @ obs.T
+    ry_i = obs @ (r - r_dep) @ obs.T
     k0 = np.linalg.solve(pyy, (p @ t.T).T).T  # P Tᵀ P_yy⁻¹
     nu_y = obs @ nu
 
     def post(w: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        pw = pyy / w
-        gain = np.linalg.solve((pw + ry / (1.0 - w)).T, pw.T).T
+        pw = pyy_d / w + pyy_i if w > 0.0 else pyy_i  # ω = 0 only where P_yy,d = 0, ω = 1 where R_d = 0
+        rw = ry_d / (1.0 - w) + ry_i if w < 1.0 else ry_i
+        gain = np.linalg.solve((pw + rw).T, pw.T).T
         return gain, (np.eye(len(pyy)) - gain) @ pw
 
     def cost(w: float) -> float:
         pose = p[:3, :3] - k0[:3] @ (pyy - post(w)[1]) @ k0[:3].T
         return float(np.linalg.slogdet(0.5 * (pose + pose.T))[1])
 
-    gain, pyy_post = post(_golden(cost))
+    # nothing dependent on one side: nothing can be correlated, the Kalman update (of the split) is exact
+    if not np.any(ry_d):
+        w = 1.0
+    elif np.all(np.abs(pyy_d) <= 1e-12 * np.abs(pyy).max()):
+        w = 0.0
+    else:
+        w = _golden(cost)
+    gain, pyy_post = post(w)
     x2 = x + k0 @ (gain @ nu_y)
     x2[2] = float(wrap_angle(x2[2]))
     p2 = p - k0 @ (pyy - 0.5 * (pyy_post + pyy_post.T)) @ k0.T
-    return x2, 0.5 * (p2 + p2.T)
+    p2 = 0.5 * (p2 + p2.T)
+    m = k0 @ gain
+    ell = np.eye(n) - m @ t
+    return x2, p2, _inside(p2, ell @ p_ind_track @ ell.T + m @ ry_i @ m.T)
 
 
 def _golden(cost: Callable[[float], float]) -> float:

@@ -8,7 +8,26 @@ pose and σ by the calibration's echo gain c and scales σ by its residual scale
 is below :data:`MIN_ECHO_GAIN` carries nothing (the crop's
 centre with σ :data:`NO_INFORMATION`): dividing a nearly blind output by a small gain would turn its
 small, slowly varying offsets into large ones that consecutive frames repeat; ``independent`` and
-``intersect`` (handled in the update) leave pose and σ as they are.
+``intersect`` / ``split-intersect`` (handled in the update) leave pose and σ as they are.
+
+:func:`dependent_fraction` is the share d of each DoF's variance (crop frame) that ``split-intersect``
+fuses as possibly correlated with the prediction (R_d = d R, R_i = (1 − d) R; :func:`split_covariance`):
+
+* the lag-1 autocorrelation ρ of the model's normalized errors on validation drives (the
+  calibration's, or the config's ``rho``) gives d ≥ |ρ|. Model the error as a part shared between
+  consecutive frames plus a white part: the lag-1 covariance of e is then exactly the shared part's
+  variance, ρ R, so the shared part is ρ R and the white part (1 − ρ) R — the split of a
+  slowly varying plus white error, and conservative for an AR(1) error (its innovation is
+  (1 − ρ²) R ≥ (1 − ρ) R). A negative ρ (alternating errors) is no shared part, but |ρ| keeps it
+  dependent rather than trust it;
+* the calibration's echo gain g gives d ≥ 1 − g: closed loop the crop is cut around the prediction,
+  and a model whose output follows the true offset from the crop centre with gain g returns a
+  share 1 − g of the prediction's error as its own (the regression coefficient of its error on the
+  prediction's) — correlated with the prediction whatever ρ was measured open loop. A model blind
+  along the road (g ≈ 0) is then fused by CI there, one that sees across it by ρ.
+
+Without a calibration d = 1: split CI is then covariance intersection (nothing is known to be
+independent).
 """
 
 from __future__ import annotations
@@ -19,6 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from uvilar.calibration import Calibration
+from uvilar.tracking.filter import measurement_covariance
 
 if TYPE_CHECKING:
     from uvilar.tracking.run import TrackConfig
@@ -52,3 +72,28 @@ def measurement(
         z = np.where(blind, 0.0, z / seen)
         used = np.where(blind, NO_INFORMATION, used * np.asarray(cal.echo_scale) / seen)
     return z, used
+
+
+def dependent_fraction(config: TrackConfig, cal: Calibration | None) -> NDArray[np.float64]:
+    """d per DoF (x, y, yaw, crop frame) in [0, 1]: max(|ρ|, 1 − g) from the calibration's lag-1
+    autocorrelation ρ (or the config's ``rho``) and echo gain g (module docstring); 1 without either."""
+    if config.rho is not None:
+        rho = np.abs(np.asarray(config.rho, dtype=np.float64))
+    elif cal is not None:
+        rho = np.abs(np.asarray(cal.autocorrelation, dtype=np.float64))
+    else:
+        return np.ones(3)
+    gain = np.asarray(cal.echo_gain if cal is not None else (1.0, 1.0, 1.0), dtype=np.float64)
+    out: NDArray[np.float64] = np.clip(np.maximum(rho, 1.0 - np.clip(gain, 0.0, 1.0)), 0.0, 1.0)
+    return out
+
+
+def split_covariance(
+    sigma: NDArray[np.float64], fraction: NDArray[np.float64], frame_yaw_rad: float, floor: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(R, R_d): the world covariance of σ (crop frame at ``frame_yaw_rad``, each σ at least ``floor``)
+    and its dependent part, ``fraction`` of each DoF's variance, rotated like R (so 0 ≤ R_d ≤ R)."""
+    r = measurement_covariance(sigma, frame_yaw_rad, floor)  # refuses a σ that is not finite and ≥ 0
+    s = np.maximum(np.asarray(sigma, dtype=np.float64).reshape(3), floor)
+    rd = measurement_covariance(s * np.sqrt(fraction), frame_yaw_rad, np.zeros(3))
+    return r, rd

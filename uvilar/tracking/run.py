@@ -36,7 +36,12 @@ frame by frame:
    prediction z (crop frame) as z / c of the truth with σ·k / c, where c is the calibration's gain
    of the prediction on the true offset from the crop centre and k its residual scale (c → 0: the model
    only echoes its crop, and the measurement carries nothing along that DoF); ``echo-intersect``
-   applies ``echo`` and fuses what is left by covariance intersection. The default is
+   applies ``echo`` and fuses what is left by covariance intersection; ``split-intersect`` fuses by
+   split covariance intersection (:meth:`~uvilar.tracking.filter.SE2Filter.update` with ``dependent``):
+   a share d of each DoF's variance, d = max(|ρ|, 1 − c) from the calibration's lag-1 autocorrelation
+   ρ and echo gain c (:func:`~uvilar.tracking.measurement.dependent_fraction`, which says why), is
+   fused as possibly correlated with the prediction, the rest as independent — tighter than
+   ``intersect`` where the model's errors are partly white (without a calibration it is ``intersect``). The default is
    ``intersect``: it needs nothing but the model's σ and is consistent for any model; ``echo``, which
    needs the calibration's gain, is the sharper choice where that was fitted (benchmarks/results/tracking).
 7. **GNSS every frame** (``gnss="every-frame"``, modes ``sigma`` / ``fixed``): the frame's recorded
@@ -84,12 +89,12 @@ from uvilar.geometry import compose, relative
 from uvilar.model.contract import LocalizationModel
 from uvilar.tracking.filter import MotionNoise, OdometryErrors, SE2Filter, measurement_covariance
 from uvilar.tracking.gnss import GnssNoise, gnss_noise
-from uvilar.tracking.measurement import ECHO_MODES, measurement
+from uvilar.tracking.measurement import ECHO_MODES, dependent_fraction, measurement, split_covariance
 
 MODES = ("sigma", "fixed", "none", "odometry")
 LOOPS = ("closed", "open")
 GNSS_MODES = ("every-frame", "first-frame")
-CORRELATIONS = ("independent", "inflate", "intersect", "echo", "echo-intersect")
+CORRELATIONS = ("independent", "inflate", "intersect", "echo", "echo-intersect", "split-intersect")
 STARTS = ("gnss", "reloc")
 RELOC_START_M, RELOC_START_DEG = 30.0, 30.0  # the paper's reloc preset: ±30 m, ±30°
 
@@ -218,7 +223,8 @@ def _fuse_frame(
     filt = drive.filt
     z_crop, sigma_used = measurement(config, cal, pose_crop, sigma)
     z = to_world(centre, z_crop)
-    r = measurement_covariance(sigma_used, float(centre[2]), config.sigma_floor)
+    floor = np.asarray(config.sigma_floor, dtype=np.float64)
+    r, r_dep = split_covariance(sigma_used, dependent_fraction(config, cal), float(centre[2]), floor)
     res_ok: bool | None
     gnss_ok: bool | None = None
     gnss_d2 = float("nan")
@@ -228,7 +234,12 @@ def _fuse_frame(
     elif config.mode == "odometry":
         res_ok, d2 = None, filt.mahalanobis2(z, r)
     else:
-        res = filt.update(z, r, intersect=config.correlation in ("intersect", "echo-intersect"))
+        res = filt.update(
+            z,
+            r,
+            intersect=config.correlation in ("intersect", "echo-intersect"),
+            dependent=r_dep if config.correlation == "split-intersect" else None,
+        )
         res_ok, d2 = bool(res.accepted), res.mahalanobis2
         if config.gnss == "every-frame" and k > 0 and not drive.gnss_used:
             fix = np.asarray(sample.prior_pose, dtype=np.float64)
