@@ -19,7 +19,7 @@ from uvilar.errors import UvilarError
 from uvilar.geometry import compose
 from uvilar.metrics import nees_bounds
 from uvilar.tracking.filter import GnssBias, MotionNoise, OdometryErrors, SE2Filter, measurement_covariance, nees
-from uvilar.tracking.measurement import dependent_fraction, split_covariance
+from uvilar.tracking.measurement import NO_INFORMATION, dependent_fraction, measurement, split_covariance
 from uvilar.tracking.run import TrackConfig
 
 DT = 0.5
@@ -185,3 +185,18 @@ def test_a_dependent_part_outside_zero_to_r_is_a_clear_error(dependent: NDArray[
     f = _filter()
     with pytest.raises(UvilarError, match="0 ≤ R_d ≤ R"):
         f.update([0.1, 0.0, 0.0], np.eye(3), dependent=dependent)
+
+
+def test_split_intersection_drops_what_the_model_does_not_see() -> None:
+    """Under ``split-intersect`` a DoF whose echo gain is below MIN_ECHO_GAIN (the model returns its crop's
+    centre: closed loop its error is the prediction's, and its open-loop σ bounds nothing) carries
+    nothing; the DoFs it sees keep the calibrated pose and σ. ``intersect`` is unchanged."""
+    cal = Calibration(scale=(1.5, 0.5, 1.0), autocorrelation=(0.1, 0.4, 0.2), echo_gain=(0.02, 0.9, 0.5))
+    pose, sigma = np.array([0.8, -0.3, 0.01]), np.array([1.0, 0.6, 0.02])
+    z, used = measurement(TrackConfig(correlation="split-intersect"), cal, pose, sigma)
+    assert z[0] == 0.0 and used[0] == NO_INFORMATION[0]
+    np.testing.assert_allclose(z[1:], pose[1:])
+    np.testing.assert_allclose(used[1:], cal.apply(sigma)[1:])
+    z, used = measurement(TrackConfig(correlation="intersect"), cal, pose, sigma)
+    np.testing.assert_allclose(z, pose)
+    np.testing.assert_allclose(used, cal.apply(sigma))

@@ -8,7 +8,11 @@ pose and σ by the calibration's echo gain c and scales σ by its residual scale
 is below :data:`MIN_ECHO_GAIN` carries nothing (the crop's
 centre with σ :data:`NO_INFORMATION`): dividing a nearly blind output by a small gain would turn its
 small, slowly varying offsets into large ones that consecutive frames repeat; ``independent`` and
-``intersect`` / ``split-intersect`` (handled in the update) leave pose and σ as they are.
+``intersect`` (handled in the update) leave pose and σ as they are; so does ``split-intersect``, except that a
+DoF whose echo gain is below :data:`MIN_ECHO_GAIN` carries nothing, as under ``echo``: there the model
+returns its crop's centre, so closed loop its error *is* the prediction's, and the σ fitted for it open loop
+(the spread of the validation set's prior offsets) bounds nothing — fused, even by covariance intersection,
+it would hold the filter's covariance at that σ while the true error is, e.g., a GNSS bias along the road.
 
 :func:`dependent_fraction` is the share d of each DoF's variance (crop frame) that ``split-intersect``
 fuses as possibly correlated with the prediction (R_d = d R, R_i = (1 − d) R; :func:`split_covariance`):
@@ -23,8 +27,9 @@ fuses as possibly correlated with the prediction (R_d = d R, R_i = (1 − d) R; 
 * the calibration's echo gain g gives d ≥ 1 − g: closed loop the crop is cut around the prediction,
   and a model whose output follows the true offset from the crop centre with gain g returns a
   share 1 − g of the prediction's error as its own (the regression coefficient of its error on the
-  prediction's) — correlated with the prediction whatever ρ was measured open loop. A model blind
-  along the road (g ≈ 0) is then fused by CI there, one that sees across it by ρ.
+  prediction's) — correlated with the prediction whatever ρ was measured open loop. A DoF the model
+  sees (the demo models: across the road, g ≈ 0.9) is then split by ρ; one it barely sees (g < 1/4)
+  carries nothing at all (:func:`measurement`).
 
 Without a calibration d = 1: split CI is then covariance intersection (nothing is known to be
 independent).
@@ -64,6 +69,10 @@ def measurement(
         rho = np.asarray(config.rho if config.rho is not None else (cal.autocorrelation if cal else (0, 0, 0)))
         rho = np.clip(rho, 0.0, 0.95)
         used = used * np.sqrt((1 + rho) / (1 - rho))
+    elif config.correlation == "split-intersect" and cal is not None:
+        blind = np.asarray(cal.echo_gain, dtype=np.float64) < MIN_ECHO_GAIN
+        z = np.where(blind, 0.0, z)
+        used = np.where(blind, NO_INFORMATION, used)
     elif config.correlation in ECHO_MODES:
         assert cal is not None  # checked by track_dataset
         gain = np.asarray(cal.echo_gain, dtype=np.float64)

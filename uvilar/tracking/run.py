@@ -41,7 +41,9 @@ frame by frame:
    a share d of each DoF's variance, d = max(|ρ|, 1 − c) from the calibration's lag-1 autocorrelation
    ρ and echo gain c (:func:`~uvilar.tracking.measurement.dependent_fraction`, which says why), is
    fused as possibly correlated with the prediction, the rest as independent — tighter than
-   ``intersect`` where the model's errors are partly white (without a calibration it is ``intersect``). The default is
+   ``intersect`` where the model's errors are partly white; a DoF with c < 1/4, which the model does
+   not see, carries nothing (its open-loop σ bounds nothing closed loop; without a calibration it is
+   ``intersect``). The default is
    ``intersect``: it needs nothing but the model's σ and is consistent for any model; ``echo``, which
    needs the calibration's gain, is the sharper choice where that was fitted (benchmarks/results/tracking).
 7. **GNSS every frame** (``gnss="every-frame"``, modes ``sigma`` / ``fixed``): the frame's recorded
