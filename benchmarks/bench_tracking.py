@@ -465,20 +465,25 @@ def main() -> int:
 
 
 def merge(
-    paths: list[Path], out: Path, base: Path | None = None, base_label: str = " (previous run)"
+    paths: list[Path],
+    out: Path,
+    base: Path | None = None,
+    base_label: str = " (previous run)",
+    new_label: str = "",
 ) -> dict[str, Any]:
     """Merge per-model result files (runs in parallel processes) into OUT/results.json, .md and nees.png.
     ``base``: a merged results.json to start from (a published one); a run of it that a new file
-    replaces stays, renamed with ``base_label``, so an earlier figure is not lost."""
+    replaces stays, renamed with ``base_label``, so an earlier figure is not lost; ``new_label``: appended
+    to the name of every run from the new files (to mark them in a table that keeps the base's)."""
     merged: dict[str, Any] = {"runs": {}, "calibration": {}, "seconds": {}, "commands": []}
-    if base is not None:
+    if base is not None:  # (a labelled new run never replaces one of the base)
         merged = json.loads(base.read_text())
         merged.setdefault("commands", [])
         new = [json.loads(p.read_text()) for p in paths]
         for setting, models in merged.get("runs", {}).items():
             for model, runs in models.items():
                 for name in list(runs):
-                    if any(name in r.get("runs", {}).get(setting, {}).get(model, {}) for r in new):
+                    if not new_label and any(name in r.get("runs", {}).get(setting, {}).get(model, {}) for r in new):
                         runs[name + base_label] = runs.pop(name)
     for p in paths:
         r = json.loads(p.read_text())
@@ -487,11 +492,16 @@ def merge(
         for model, c in r.get("calibration", {}).items():  # a base's held-out coverage stays
             merged["calibration"][model] = {**merged["calibration"].get(model, {}), **c}
         merged["seconds"].update(r.get("seconds", {}))
-        merged.setdefault("over_time", {}).update(r.get("over_time", {}))
-        merged["size_long"] = r.get("size_long")
+        for model, runs in r.get("over_time", {}).items():
+            merged.setdefault("over_time", {}).setdefault(model, {}).update(
+                {name + new_label: v for name, v in runs.items()}
+            )
+        merged["size_long"] = r.get("size_long") or merged.get("size_long")
         for setting, models in r.get("runs", {}).items():
             for model, runs in models.items():
-                merged["runs"].setdefault(setting, {}).setdefault(model, {}).update(runs)
+                merged["runs"].setdefault(setting, {}).setdefault(model, {}).update(
+                    {name + new_label: v for name, v in runs.items()}
+                )
     write_text_atomic(out / "results.json", json.dumps(merged, indent=1))
     frames = sorted({s["num_frames"] for m in merged["runs"].values() for runs in m.values() for s in runs.values()})
     head = (
@@ -522,7 +532,8 @@ if __name__ == "__main__":
         target = Path(sys.argv[2])
         base = Path(sys.argv[sys.argv.index("--base") + 1]) if "--base" in sys.argv else None
         label = sys.argv[sys.argv.index("--base-label") + 1] if "--base-label" in sys.argv else " (previous run)"
-        merge(sorted(target.glob("results-*.json")), target, base, label)
+        new_label = sys.argv[sys.argv.index("--new-label") + 1] if "--new-label" in sys.argv else ""
+        merge(sorted(target.glob("results-*.json")), target, base, label, new_label)
         if "--publish" in sys.argv:
             RESULTS.mkdir(parents=True, exist_ok=True)
             for name in ("results.json", "results.md", "nees.png", "lon-over-time.png"):
