@@ -17,9 +17,13 @@ the same first drives and frames of each test set are then tracked (closed loop)
   of the calibration table);
 * ``before: σ, GNSS first frame`` — the filter as it was: raw σ, GNSS only at the first frame, no
   relocalization;
-* ``σ cal + GNSS, independent`` / ``+ inflate`` / ``+ intersect`` / ``+ echo`` — calibrated σ, GNSS
-  every frame (``drift``: with a bias state), lost and found on, and each way of fusing correlated
-  measurements (:mod:`uvilar.tracking.run`).
+* ``σ cal + GNSS, independent`` / ``+ inflate`` / ``+ intersect`` / ``+ echo`` / ``+ echo-intersect`` /
+  ``+ split-intersect`` — calibrated σ, GNSS every frame (``drift``: with a bias state), lost and found on,
+  and each way of fusing correlated measurements (:mod:`uvilar.tracking.run`); ``… + odometry states``:
+  with the odometry's scale error and gyro bias as filter states.
+
+``merge OUT [--base FILE] [--base-label S] [--new-label S] [--publish]`` merges the per-model result
+files of OUT (onto a published results.json with ``--base``; ``--new-label`` marks the new runs).
 
 Results: OUT/results.json and OUT/results.md, written as they come (a rerun reuses finished runs),
 and the figure OUT/nees.png; ``--publish`` copies them to benchmarks/results/tracking/.

@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from uvilar.calibration import Calibration
 from uvilar.errors import UvilarError
-from uvilar.geometry import compose
+from uvilar.geometry import compose, relative
 from uvilar.metrics import nees_bounds
 from uvilar.tracking.filter import GnssBias, MotionNoise, OdometryErrors, SE2Filter, measurement_covariance, nees
 from uvilar.tracking.measurement import NO_INFORMATION, dependent_fraction, measurement, split_covariance
@@ -200,3 +200,38 @@ def test_split_intersection_drops_what_the_model_does_not_see() -> None:
     z, used = measurement(TrackConfig(correlation="intersect"), cal, pose, sigma)
     np.testing.assert_allclose(z, pose)
     np.testing.assert_allclose(used, cal.apply(sigma))
+
+
+def test_split_intersection_keeps_what_a_turn_teaches_about_the_gnss_bias() -> None:
+    """The L-shaped drive of test_observability (camera blind along the road, a constant receiver bias):
+    fused by split CI with 40 % of the across-road and yaw variance dependent, the along-road error from ten
+    frames after the turn is below half of that before it (median of eight drives), as with CI — the
+    bias learnt before the turn is not forgotten — and no drive drifts off."""
+    from .test_observability import BIAS, CAM, DRIFT, DT, MOTION, TURN_AT, TURN_FRAMES, WHITE, _l_drive
+
+    share = np.array([1.0, 0.4, 0.4])
+    ratios = []
+    for seed in range(8):
+        rng = np.random.default_rng(seed)
+        poses, steps = _l_drive()
+        r_fix = np.diag(WHITE**2)
+        fix = poses[0] + BIAS + rng.normal(0.0, WHITE)
+        f = SE2Filter(fix, r_fix, MOTION, gate_p=0.999, bias=DRIFT)
+        f.reset_at(fix, r_fix)
+        along = []
+        for k, truth in enumerate(poses):
+            if k > 0:
+                u = steps[k - 1] + rng.multivariate_normal(np.zeros(3), MOTION.covariance(steps[k - 1], DT))
+                f.predict(np.r_[u, DT])
+            centre = f.x
+            seen = relative(centre, truth)
+            z = np.array([0.0, seen[1] + rng.normal(0.0, CAM[0]), seen[2] + rng.normal(0.0, CAM[1])])
+            r, rd = split_covariance(np.array([1e3, *CAM]), share, float(centre[2]), np.zeros(3))
+            f.update(compose(centre, z), r, dependent=rd)
+            if k > 0:
+                f.update_gnss(truth + BIAS + rng.normal(0.0, WHITE), r_fix)
+            along.append(float(relative(truth, f.x)[0]))
+        a = np.abs(np.array(along))
+        ratios.append(a[TURN_AT + TURN_FRAMES + 10 :].mean() / a[TURN_AT - 5 : TURN_AT].mean())
+        assert a.max() < 6.0, f"seed {seed}: along-road error up to {a.max():.1f} m"
+    assert np.median(ratios) < 0.5, f"after / before the turn: {np.round(ratios, 2).tolist()}"
