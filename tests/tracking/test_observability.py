@@ -10,6 +10,7 @@ import math
 
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 
 from uvilar.geometry import compose, relative
 from uvilar.tracking.filter import (
@@ -33,7 +34,7 @@ CAM = np.array([0.2, math.radians(0.3)])  # the camera's σ across the road and 
 TURN_AT, TURN_FRAMES, FRAMES = 20, 4, 60
 
 
-def _l_drive() -> tuple[np.ndarray, np.ndarray]:
+def _l_drive() -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Poses [FRAMES + 1, 3] and odometry [FRAMES, 3]: 10 m/s east, a 90° left turn over 2 s, north."""
     steps = np.array([[5.0, 0.0, (math.pi / 2) / TURN_FRAMES if TURN_AT <= k < TURN_AT + TURN_FRAMES else 0.0]
                       for k in range(FRAMES)])  # fmt: skip
@@ -43,7 +44,7 @@ def _l_drive() -> tuple[np.ndarray, np.ndarray]:
     return np.array(poses), steps
 
 
-def _track(seed: int, intersect: bool, sigma_along: float) -> tuple[np.ndarray, list[float]]:
+def _track(seed: int, intersect: bool, sigma_along: float) -> tuple[NDArray[np.float64], list[float]]:
     """Along-road errors (m) per frame and the NEES of the pose. The camera measures the pose across
     the road and in yaw; along the road it returns the crop's centre (the prediction: what a model
     blind along the road does) with σ ``sigma_along`` (1e3: it says it does not know)."""
@@ -129,7 +130,7 @@ def test_intersection_with_every_dof_seen_is_the_plain_covariance_intersection()
     np.testing.assert_allclose(info, omega * pi + (1 - omega) * ri, rtol=1e-6, atol=1e-6)
 
 
-def _track_scaled(seed: int, states: bool, scale: float) -> tuple[np.ndarray, SE2Filter]:
+def _track_scaled(seed: int, states: bool, scale: float) -> tuple[NDArray[np.float64], SE2Filter]:
     """The L-shaped drive with wheel odometry that under-reads the distance by ``scale`` (a tyre worn
     smaller: true = scale × odometry), the camera blind along the road, the receiver biased."""
     rng = np.random.default_rng(seed)
@@ -167,6 +168,7 @@ def test_odometry_error_states_estimate_a_speed_scale_error_after_the_turn() -> 
         states.append(np.abs(b[TURN_AT + TURN_FRAMES + 10 :]).mean())
         exact.append(np.abs(c[TURN_AT + TURN_FRAMES + 10 :]).mean())
         err = f.odometry_error
-        assert err is not None and 0.005 < err[0] < 0.04, f"seed {seed}: scale error estimate {err[0]:.4f} (true 0.025)"
+        assert err is not None
+        assert 0.005 < err[0] < 0.04, f"seed {seed}: scale error estimate {err[0]:.4f} (true 0.025)"
     assert np.mean(states) < 0.5 * np.mean(short)
     assert np.mean(exact) < 0.5

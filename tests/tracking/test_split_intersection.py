@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import copy
 import math
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -235,3 +237,33 @@ def test_split_intersection_keeps_what_a_turn_teaches_about_the_gnss_bias() -> N
         ratios.append(a[TURN_AT + TURN_FRAMES + 10 :].mean() / a[TURN_AT - 5 : TURN_AT].mean())
         assert a.max() < 6.0, f"seed {seed}: along-road error up to {a.max():.1f} m"
     assert np.median(ratios) < 0.5, f"after / before the turn: {np.round(ratios, 2).tolist()}"
+
+
+@pytest.mark.slow
+def test_tracking_with_split_intersection_and_the_released_model(release_check_set: Path, tmp_path: Path) -> None:
+    """``uvilar track``'s tracker with ``correlation="split-intersect"``: without a calibration nothing is
+    known about the split and it is ``intersect``, row for row; with the model's calibration (a lag-1 ρ,
+    echo gains) the across-road σ it reports is smaller than intersect's and every drive is tracked."""
+    from uvilar.calibration import calibrate_predictions
+    from uvilar.engine.infer import read_predictions, run_infer
+    from uvilar.tracking.run import run_tracking
+
+    def rows(correlation: str, calibration: str) -> list[dict[str, Any]]:
+        out = tmp_path / f"{correlation}-{Path(calibration).name}"
+        cfg = TrackConfig(correlation=correlation)
+        run_tracking(
+            "release:baseline-demo", release_check_set, "test", out, cfg, quiet=True, figures=0, calibration=calibration
+        )
+        return read_predictions(out)[1]
+
+    plain, split = rows("intersect", "none"), rows("split-intersect", "none")
+    assert [r["pose_world"] for r in split] == [r["pose_world"] for r in plain]
+    assert [r["filter_cov"] for r in split] == [r["filter_cov"] for r in plain]
+    pred = tmp_path / "openloop"
+    run_infer("release:baseline-demo", str(release_check_set), "test", pred, force=True, quiet=True, calibration="none")
+    cal = tmp_path / "baseline.calibration.json"
+    calibrate_predictions(pred, cal)
+    plain, split = rows("intersect", str(cal)), rows("split-intersect", str(cal))
+    assert len(split) == len(plain) and all(r["accepted"] is not None for r in split)
+    lateral = [(s["sigma"][1], p["sigma"][1]) for s, p in zip(split, plain, strict=True) if s["step"] > 2]
+    assert np.mean([s for s, _ in lateral]) < np.mean([p for _, p in lateral])

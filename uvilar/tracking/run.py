@@ -236,11 +236,13 @@ def _fuse_frame(
     elif config.mode == "odometry":
         res_ok, d2 = None, filt.mahalanobis2(z, r)
     else:
+        # split-intersect with nothing known about the split (no calibration, no ρ) is plain CI
+        split = config.correlation == "split-intersect" and (cal is not None or config.rho is not None)
         res = filt.update(
             z,
             r,
-            intersect=config.correlation in ("intersect", "echo-intersect"),
-            dependent=r_dep if config.correlation == "split-intersect" else None,
+            intersect=config.correlation in ("intersect", "echo-intersect", "split-intersect"),
+            dependent=r_dep if split else None,
         )
         res_ok, d2 = bool(res.accepted), res.mahalanobis2
         if config.gnss == "every-frame" and k > 0 and not drive.gnss_used:
