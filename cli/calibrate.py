@@ -62,7 +62,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "scale and an additive floor of σ so that 68 %% / 95 %% of the errors lie within 1σ / 2σ, and write "
         "them as a small JSON beside the checkpoint (CKPT.calibration.json) or to --out; the checkpoint is "
         "not changed. Also fitted: the lag-1 autocorrelation and the echo gain of the errors, which "
-        "`uvilar track --correlation inflate|echo` uses.",
+        "`uvilar track --correlation inflate|echo|split-intersect` uses.",
     )
     model_source_args(ca)
     ca.add_argument("--data", help="sample set with ground truth (validation drives)")

@@ -153,15 +153,18 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     tr.add_argument(
         "--correlation",
-        choices=("independent", "inflate", "intersect", "echo", "echo-intersect"),
+        choices=("independent", "inflate", "intersect", "echo", "echo-intersect", "split-intersect"),
         default="intersect",
         help="how correlated errors of consecutive measurements are fused: intersect (default: covariance "
         "intersection, consistent whatever the correlation), independent (as if there were none), inflate "
         "(variance × (1+ρ)/(1−ρ), ρ from the calibration or --rho), "
         "echo (the calibration's gain of the model's output on the true offset from its crop; a DoF the model "
-        "does not see carries nothing), echo-intersect (echo, then covariance intersection of what is seen)",
+        "does not see carries nothing), echo-intersect (echo, then covariance intersection of what is seen), "
+        "split-intersect (split covariance intersection: a share max(|ρ|, 1 − echo gain) of each variance fused "
+        "as possibly correlated, the rest as independent, a DoF the model does not see dropped; needs the "
+        "calibration, else it is intersect)",
     )
-    tr.add_argument("--rho", metavar="X,Y,YAW", help="lag-1 autocorrelations for --correlation inflate")
+    tr.add_argument("--rho", metavar="X,Y,YAW", help="lag-1 autocorrelations for --correlation inflate|split-intersect")
     tr.add_argument(
         "--odometry-states",
         action="store_true",

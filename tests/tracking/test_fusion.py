@@ -3,17 +3,19 @@ echo), and the lost-and-found signal of the SE(2) filter, on synthetic drives wi
 
 from __future__ import annotations
 
+import argparse
 import math
 
 import numpy as np
 import pytest
+from uvilar.cli.main import build_parser
 
 from uvilar.calibration import Calibration
 from uvilar.geometry import compose, wrap_angle
 from uvilar.tracking.filter import GnssBias, MotionNoise, SE2Filter, nees, nees_bounds
 from uvilar.tracking.gnss import gnss_noise
 from uvilar.tracking.measurement import measurement
-from uvilar.tracking.run import TrackConfig
+from uvilar.tracking.run import CORRELATIONS, TrackConfig
 
 MOTION = MotionNoise()
 STEP = np.array([4.0, 0.0, 0.0])  # 8 m/s at 2 fps, straight east
@@ -161,3 +163,17 @@ def test_odometry_error_priors_come_from_the_sets_odometry_record() -> None:
     assert _odometry_errors(SimpleNamespace(manifest={})).scale_sd == 0.01  # odometry of unknown origin
     f = SE2Filter([0.0, 0.0, 0.0], np.eye(3), MOTION, None, GnssBias(), got)
     assert f.state.size == 8 and f.odometry_error is not None and f.cov[6, 6] == pytest.approx(0.02**2)
+
+
+def test_the_command_line_offers_every_correlation_model_the_tracker_has() -> None:
+    """`uvilar track --correlation` lists its choices without importing the tracker (a fast --help);
+    a model added to the tracker but not to the parser would be unreachable from the command line."""
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    track = sub.choices["track"]
+    action = next(a for a in track._actions if "--correlation" in a.option_strings)
+    assert action.choices is not None and set(action.choices) == set(CORRELATIONS)
+    args = parser.parse_args(
+        ["track", "--correlation", "split-intersect", "--checkpoint", "c.pt", "--data", "d", "--out", "o"]
+    )
+    assert args.correlation == "split-intersect"
