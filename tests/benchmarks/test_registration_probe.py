@@ -1,0 +1,82 @@
+"""benchmarks/registration_probe.py: its read-outs of a registration posterior must be the ones it names,
+or its statement "the refinement returns the window's centre" would say nothing."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from .conftest import load_benchmark
+
+DS, HS = 5, 7
+
+
+@pytest.fixture(scope="module")
+def probe():
+    return load_benchmark("registration_probe")
+
+
+def window(n: int, centre: np.ndarray) -> np.ndarray:
+    """Candidates [N, Ds, Hs, Ws, 3] around ``centre`` [N, 3]: ±1.5 m, ±3° (the demo's window)."""
+    yaw, x, y = np.meshgrid(
+        np.radians(np.linspace(-3, 3, DS)), np.linspace(-1.5, 1.5, HS), np.linspace(-1.5, 1.5, HS), indexing="ij"
+    )
+    off = np.stack([x, y, yaw], -1)
+    return centre.reshape(n, 1, 1, 1, 3) + off[None]
+
+
+def test_a_peaked_posterior_is_read_at_its_peak_and_a_flat_yaw_at_the_centre(probe) -> None:
+    n = 3
+    centre = np.array([[0.2, -0.1, 0.01], [0.0, 0.0, 0.0], [-0.3, 0.4, -0.02]])
+    cand = window(n, centre)
+    post = np.zeros((n, DS, HS, HS))
+    post[0, 4, 1, 5] = 1.0  # all mass on one off-centre candidate
+    post[1, :, HS // 2, HS // 2] = 1.0 / DS  # flat over yaw at the centre position
+    post[2, DS // 2, HS // 2, HS // 2] = 1.0  # the centre
+    fine = (post[..., None] * cand).reshape(n, -1, 3).sum(1)
+    hist = np.full((n, 9), 1.0 / 9)
+    poses, stats = probe.readouts(cand, post, fine, centre, hist, math.radians(4.0))
+    assert np.allclose(poses["argmax"][0], cand[0, 4, 1, 5])
+    assert np.allclose(poses["argmax"][2], centre[2])
+    assert poses["yaw median"][0, 2] == pytest.approx(cand[0, 4, 0, 0, 2], abs=math.radians(0.75) + 1e-9)
+    assert poses["yaw median"][1, 2] == pytest.approx(centre[1, 2], abs=1e-9)  # flat: the middle
+    assert np.allclose(poses["hist mean"][:, 2], 0.0)  # a uniform histogram over a symmetric range
+    assert stats["argmax at the centre %"] == pytest.approx(100 / 3)
+    assert stats["uniform entropy"] == pytest.approx(math.log(DS))
+    assert stats["yaw max prob (median)"] == pytest.approx(1.0)
+
+
+def test_the_correction_fit_is_one_for_the_truth_and_zero_for_the_prior(probe) -> None:
+    rng = np.random.default_rng(0)
+    truth = rng.uniform(-0.03, 0.03, 64)
+    assert probe.correction_fit(truth, truth) == pytest.approx((1.0, 1.0))
+    assert probe.correction_fit(np.zeros(64), truth) == pytest.approx((0.0, 0.0))
+    slope, corr = probe.correction_fit(0.5 * truth, truth)
+    assert slope == pytest.approx(0.5) and corr == pytest.approx(1.0)
+
+
+def test_the_report_names_every_read_out_and_the_prior(probe) -> None:
+    n = 4
+    rng = np.random.default_rng(1)
+    gt = rng.uniform(-1, 1, (n, 3)) * np.array([1.0, 1.0, math.radians(2)])
+    cand = window(n, np.zeros((n, 3)))
+    post = rng.random((n, DS, HS, HS))
+    post /= post.reshape(n, -1).sum(-1).reshape(n, 1, 1, 1)
+    arrays = {
+        "gt": gt,
+        "candidates": cand,
+        "posterior": post,
+        "pose_fine": (post[..., None] * cand).reshape(n, -1, 3).sum(1),
+        "pose_coarse": np.zeros((n, 3)),
+        "hist_yaw": np.full((n, 9), 1 / 9),
+        "cost": rng.random((n, DS, HS, HS)),
+        "yaw_range_rad": math.radians(4.0),
+    }
+    text = probe.report("toy", arrays)
+    for label in ("prior", "coarse", "fine", "argmax", "yaw median", "hist mean", "D_fused spread"):
+        assert label in text
+    prior_row = next(line for line in text.splitlines() if line.startswith("| prior"))
+    lat = float(prior_row.split("|")[2])
+    assert lat == pytest.approx(np.abs(gt[:, 1]).mean(), abs=1e-3)
