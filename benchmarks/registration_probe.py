@@ -14,10 +14,12 @@ truth − prior; 1 = the whole correction, 0 = the prior returned) of
 * ``yaw median``: the median of the posterior's yaw marginal (the MAE-optimal read-out of it);
 * ``hist mean``: the mean of the coarse yaw histogram (eq. 10);
 
-and how informative the posterior is: the share of frames whose argmax is the window's centre, the
+how informative the posterior is: the share of frames whose argmax is the window's centre, the
 median largest yaw-marginal probability and entropy (log Ds = uniform), and the median spread
 (max − min) of D_fused over the yaw candidates at the centre position. A refinement that works moves
-``fine`` away from ``coarse`` towards the truth; one that sees nothing returns the centre.
+``fine`` away from ``coarse`` towards the truth; one that sees nothing returns the centre. Last, the
+yaw evidence of the learned features themselves: eq. 12's cost at the *true* position over the true yaw
+± 3° (0.5° steps) — features that hold heading put its minimum at the truth.
 """
 
 from __future__ import annotations
@@ -84,6 +86,33 @@ def readouts(
     return out, stats
 
 
+SWEEP_DEG = np.linspace(-3.0, 3.0, 13)  # yaw offsets from the truth of the true-position sweep
+
+
+def true_position_sweep(model: Any, o: dict[str, Any], gt: Any, map_resolution_m: Any) -> Any:
+    """D of eq. 12 (the visibility-weighted mean over the visual cells) at the true position and the
+    true yaw + :data:`SWEEP_DEG` → [B, len(SWEEP_DEG)]: do the learned features prefer the true heading
+    when the position is known?"""
+    import torch
+    import torch.nn.functional as F
+
+    from uvilar.model.registration import visible_first
+
+    b = gt.shape[0]
+    offs = torch.from_numpy(np.radians(SWEEP_DEG)).float()
+    cand = gt.view(b, 1, 1, 1, 3).repeat(1, len(offs), 1, 1, 1)
+    cand[..., 2] = cand[..., 2] + offs.view(1, -1, 1, 1)
+    weights = o["visible"].flatten(1).float()
+    keep, pts = visible_first(weights > 0, model.vis_points)
+    fv = o["fv"]
+    fv_keep = torch.gather(F.normalize(fv.flatten(2), dim=1), 2, keep.unsqueeze(1).expand(-1, fv.shape[1], -1))
+    valid = o["map_valid_bev"].unsqueeze(1).float()
+    d = model.reg.cost(
+        fv_keep, F.normalize(o["fm"], dim=1), pts, torch.gather(weights, 1, keep), valid, map_resolution_m, cand
+    )
+    return d[:, :, 0, 0]
+
+
 def run(checkpoint: Path, set_dir: Path, batch_size: int) -> dict[str, Any]:
     """The model's registration outputs over the test split → arrays by name."""
     import torch
@@ -97,7 +126,7 @@ def run(checkpoint: Path, set_dir: Path, batch_size: int) -> dict[str, Any]:
     data = uvilar.open_dataset(set_dir, "test", loaded)
     model = loaded.model.eval()
     keys = ("candidates", "posterior", "pose_fine", "pose_coarse", "hist_yaw", "cost")
-    acc: dict[str, list[Any]] = {k: [] for k in (*keys, "gt")}
+    acc: dict[str, list[Any]] = {k: [] for k in (*keys, "gt", "sweep")}
     loader = DataLoader(data.dataset, batch_size=batch_size, shuffle=False, collate_fn=data.collate)
     with torch.no_grad():
         for batch in loader:
@@ -106,7 +135,9 @@ def run(checkpoint: Path, set_dir: Path, batch_size: int) -> dict[str, Any]:
                 raise SystemExit(f"{checkpoint}: the refinement is off (registration: false); nothing to probe")
             for k in keys:
                 acc[k].append(o[k].double().numpy())
-            acc["gt"].append(batch["gt_pose_in_crop"].double().numpy())
+            gt = batch["gt_pose_in_crop"].float()
+            acc["gt"].append(gt.double().numpy())
+            acc["sweep"].append(true_position_sweep(model, o, gt, batch["map_resolution_m"].float()).double().numpy())
     arrays = {k: np.concatenate(v) for k, v in acc.items()}
     arrays["yaw_range_rad"] = math.radians(float(model.config.pose_range_deg))
     return arrays
@@ -137,7 +168,20 @@ def report(name: str, a: dict[str, Any]) -> str:
     hs, ws = cost.shape[2:]
     spread = np.ptp(cost[:, :, hs // 2, ws // 2], axis=-1)
     stats["D_fused spread over yaw at the centre (median)"] = float(np.median(spread))
-    lines += ["", "; ".join(f"{k} {v:.3g}" for k, v in stats.items()), ""]
+    best = SWEEP_DEG[a["sweep"].argmin(-1)]
+    rel = (a["sweep"] - a["sweep"][:, len(SWEEP_DEG) // 2 : len(SWEEP_DEG) // 2 + 1]).mean(0)
+    lines += [
+        "",
+        "; ".join(f"{k} {v:.3g}" for k, v in stats.items()),
+        "",
+        f"At the true position, D over the true yaw {SWEEP_DEG[0]:+.1f}…{SWEEP_DEG[-1]:+.1f}° "
+        f"({SWEEP_DEG[1] - SWEEP_DEG[0]:.1f}° steps): argmin at the truth in {100 * np.mean(best == 0):.0f} % "
+        f"of frames, within ±0.5° in {100 * np.mean(np.abs(best) <= 0.5 + 1e-9):.0f} % "
+        f"(a featureless cost: {100 / len(SWEEP_DEG):.0f} % / {300 / len(SWEEP_DEG):.0f} %), "
+        f"mean |argmin| {np.abs(best).mean():.2f}° (featureless {np.abs(SWEEP_DEG).mean():.2f}°); "
+        "mean D − D(truth) per offset: " + " ".join(f"{v:+.4f}" for v in rel),
+        "",
+    ]
     return "\n".join(lines)
 
 

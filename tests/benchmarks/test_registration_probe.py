@@ -7,6 +7,12 @@ import math
 
 import numpy as np
 import pytest
+import torch
+import torch.nn.functional as F
+
+from uvilar.model.uvilar_config import UViLARConfig
+from uvilar.model.uvilar_model import UViLAR
+from uvilar.model.warp import sample_crop, se2_apply
 
 from .conftest import load_benchmark
 
@@ -73,10 +79,37 @@ def test_the_report_names_every_read_out_and_the_prior(probe) -> None:
         "hist_yaw": np.full((n, 9), 1 / 9),
         "cost": rng.random((n, DS, HS, HS)),
         "yaw_range_rad": math.radians(4.0),
+        "sweep": np.abs(np.arange(13) - 6.0)[None].repeat(n, 0),  # minimum at the truth, every frame
     }
     text = probe.report("toy", arrays)
     for label in ("prior", "coarse", "fine", "argmax", "yaw median", "hist mean", "D_fused spread"):
         assert label in text
+    assert "argmin at the truth in 100 %" in text
     prior_row = next(line for line in text.splitlines() if line.startswith("| prior"))
     lat = float(prior_row.split("|")[2])
     assert lat == pytest.approx(np.abs(gt[:, 1]).mean(), abs=1e-3)
+
+
+def test_the_true_position_sweep_finds_the_true_yaw_in_perfect_features(tiny_run_config) -> None:
+    """Visual features that are the map's at the true pose: eq. 12's cost over the true yaw ± 3° must be
+    lowest at the truth (a sweep that missed it would call informative features blind)."""
+    probe = load_benchmark("registration_probe")
+    torch.manual_seed(0)
+    config = {**tiny_run_config()["model"]["config"], "in_channels": 4, "map_resolution_m": 1.0}
+    model = UViLAR(UViLARConfig.from_dict(config)).eval()
+    b, d, hm = 3, 8, 40
+    fm = F.normalize(F.avg_pool2d(torch.randn(b, d, hm + 4, hm + 4), 5, 1), dim=1)  # smooth, 1 m cells
+    gt = torch.tensor([[0.6, -0.4, math.radians(1.2)], [-1.0, 0.3, math.radians(-2.0)], [0.0, 0.0, 0.0]])
+    res = torch.ones(b)
+    pts = se2_apply(gt.view(b, 1, 1, 3), model.vis_points.view(1, 1, -1, 2))
+    fv = sample_crop(fm, pts, res)[:, :, 0].reshape(b, d, model.hv, model.wv)
+    o = {
+        "fv": fv,
+        "fm": fm,
+        "visible": torch.ones(b, model.hv, model.wv, dtype=torch.bool),
+        "map_valid_bev": torch.ones(b, hm, hm),
+    }
+    with torch.no_grad():
+        sweep = probe.true_position_sweep(model, o, gt, res).numpy()
+    assert sweep.shape == (b, len(probe.SWEEP_DEG))
+    assert (sweep.argmin(-1) == len(probe.SWEEP_DEG) // 2).all()
