@@ -19,7 +19,8 @@ median largest yaw-marginal probability and entropy (log Ds = uniform), and the 
 (max − min) of D_fused over the yaw candidates at the centre position. A refinement that works moves
 ``fine`` away from ``coarse`` towards the truth; one that sees nothing returns the centre. Last, the
 yaw evidence of the learned features themselves: eq. 12's cost at the *true* position over the true yaw
-± 3° (0.5° steps) — features that hold heading put its minimum at the truth.
+± 3° (0.5° steps) — features that hold heading put its minimum at the truth. For a template-matching
+baseline checkpoint only that counterpart is printed: its score over its rotations at the true cell.
 """
 
 from __future__ import annotations
@@ -121,10 +122,12 @@ def run(checkpoint: Path, set_dir: Path, batch_size: int) -> dict[str, Any]:
     import uvilar
 
     loaded = uvilar.load_model(checkpoint)
-    if loaded.name != "uvilar":
-        raise SystemExit(f"{checkpoint}: a {loaded.name} checkpoint; this probe reads U-ViLAR's registration")
+    if loaded.name not in ("uvilar", "template-matching"):
+        raise SystemExit(f"{checkpoint}: a {loaded.name} checkpoint; this probe reads U-ViLAR or the baseline")
     data = uvilar.open_dataset(set_dir, "test", loaded)
     model = loaded.model.eval()
+    if loaded.name == "template-matching":
+        return baseline_true_cell(model, data, batch_size)
     keys = ("candidates", "posterior", "pose_fine", "pose_coarse", "hist_yaw", "cost")
     acc: dict[str, list[Any]] = {k: [] for k in (*keys, "gt", "sweep")}
     loader = DataLoader(data.dataset, batch_size=batch_size, shuffle=False, collate_fn=data.collate)
@@ -143,8 +146,40 @@ def run(checkpoint: Path, set_dir: Path, batch_size: int) -> dict[str, Any]:
     return arrays
 
 
+def baseline_true_cell(model: Any, data: Any, batch_size: int) -> dict[str, Any]:
+    """The template-matching baseline's counterpart of the sweep: its score over its rotations at the
+    true position's cell → the argmax rotation's yaw error [N] (radians)."""
+    import torch
+    from torch.utils.data import DataLoader
+
+    from uvilar.model.warp import crop_cell_index
+
+    errors = []
+    loader = DataLoader(data.dataset, batch_size=batch_size, shuffle=False, collate_fn=data.collate)
+    with torch.no_grad():
+        for batch in loader:
+            scores = model(batch)["log_scores"]  # [B, R, Hm, Wm]
+            b, _, hm, _ = scores.shape
+            gt = batch["gt_pose_in_crop"].float()
+            i, j = crop_cell_index(gt[:, 0], gt[:, 1], hm, model.config.bev_resolution_m)
+            best = scores[torch.arange(b), :, i.clamp(0, hm - 1), j.clamp(0, hm - 1)].argmax(-1)
+            errors.append((model.yaws[best] - gt[:, 2]).double().numpy())
+    yaws = model.yaws.double().numpy()
+    return {"baseline_error": np.concatenate(errors), "rotation_step_rad": float(yaws[1] - yaws[0])}
+
+
 def report(name: str, a: dict[str, Any]) -> str:
     """The table of one checkpoint."""
+    if "baseline_error" in a:
+        e = np.degrees(np.abs(a["baseline_error"]))
+        step = math.degrees(a["rotation_step_rad"])
+        near, within = 100 * np.mean(e <= step / 2 + 1e-9), 100 * np.mean(e <= step + 1e-9)
+        return (
+            f"## {name} (template-matching baseline, {len(e)} frames)\n\n"
+            f"At the true position's cell, the argmax over its rotations ({step:.1f}° apart): "
+            f"within ±{step / 2:.1f}° of the true yaw (the nearest rotation) in {near:.0f} % of frames, "
+            f"within ±{step:.1f}° in {within:.0f} %, mean |error| {e.mean():.2f}°\n"
+        )
     gt = a["gt"]
     poses, stats = readouts(
         a["candidates"], a["posterior"], a["pose_fine"], a["pose_coarse"], a["hist_yaw"], a["yaw_range_rad"]
@@ -187,7 +222,7 @@ def report(name: str, a: dict[str, Any]) -> str:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("checkpoints", nargs="+", type=Path, help="U-ViLAR checkpoints (.pt)")
+    p.add_argument("checkpoints", nargs="+", type=Path, help="U-ViLAR or template-matching checkpoints (.pt)")
     p.add_argument("--set", type=Path, required=True, help="a sample set with a test split")
     p.add_argument("--batch-size", type=int, default=4)
     args = p.parse_args()

@@ -113,3 +113,11 @@ def test_the_true_position_sweep_finds_the_true_yaw_in_perfect_features(tiny_run
         sweep = probe.true_position_sweep(model, o, gt, res).numpy()
     assert sweep.shape == (b, len(probe.SWEEP_DEG))
     assert (sweep.argmin(-1) == len(probe.SWEEP_DEG) // 2).all()
+
+
+def test_the_baseline_counterpart_counts_the_frames_at_the_nearest_rotation(probe) -> None:
+    err = np.radians(np.array([0.2, -0.5, 0.9, -1.0, 2.5]))
+    text = probe.report("bl", {"baseline_error": err, "rotation_step_rad": math.radians(1.0)})
+    assert "within ±0.5° of the true yaw (the nearest rotation) in 40 %" in text
+    assert "within ±1.0° in 80 %" in text
+    assert f"mean |error| {np.degrees(np.abs(err)).mean():.2f}°" in text
