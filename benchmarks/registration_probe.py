@@ -21,6 +21,8 @@ median largest yaw-marginal probability and entropy (log Ds = uniform), and the 
 yaw evidence of the learned features themselves: eq. 12's cost at the *true* position over the true yaw
 ± 3° (0.5° steps) — features that hold heading put its minimum at the truth. For a template-matching
 baseline checkpoint only that counterpart is printed: its score over its rotations at the true cell.
+U-ViLAR's line of statistics also counts the visible association rows whose eq. 5 ReLU passes nothing
+(every pre-activation ≤ 0: P exactly uniform, no gradient to S), the paper-literal variant's collapse.
 """
 
 from __future__ import annotations
@@ -114,6 +116,32 @@ def true_position_sweep(model: Any, o: dict[str, Any], gt: Any, map_resolution_m
     return d[:, :, 0, 0]
 
 
+def dead_association_rows(model: Any, o: dict[str, Any]) -> Any:
+    """Per visible association row, whether eq. 5's ReLU passes nothing: every pre-activation of the 1×1
+    conv on [S, tile(U_P)] is ≤ 0, so S_uncert is 0, P exactly uniform and no gradient reaches S → bool [n]
+    (empty without the uncertainty mix or on pooled association cells)."""
+    import torch
+
+    ga = model.ga
+    if ga.mix is None or "uncertainty_field" not in o or model.stride != 1:
+        return np.zeros(0, dtype=bool)
+    fv, fm = o["fv"].flatten(2).float(), o["fm"].flatten(2).float()
+    s = torch.einsum("bdi,bdj->bij", fv, fm)
+    if ga.scale is not None:
+        s = torch.einsum(
+            "bdi,bdj->bij", torch.nn.functional.normalize(fv, dim=1), torch.nn.functional.normalize(fm, dim=1)
+        )
+        s = s * ga.scale()
+    elif ga.scaled_dot:
+        s = s / math.sqrt(fv.shape[1])
+    w = ga.mix.weight.view(2)
+    bias = ga.mix.bias if ga.mix.bias is not None else torch.zeros(1)
+    valid = o["map_valid_bev"].flatten(1).bool().unsqueeze(1)
+    pre = (s * w[0] + (o["uncertainty_field"].flatten(1).float() * w[1] + bias).unsqueeze(-1)).masked_fill(~valid, -1.0)
+    dead = pre.amax(-1) <= 0
+    return dead[o["visible"].flatten(1)].numpy()
+
+
 def run(checkpoint: Path, set_dir: Path, batch_size: int) -> dict[str, Any]:
     """The model's registration outputs over the test split → arrays by name."""
     import torch
@@ -129,7 +157,7 @@ def run(checkpoint: Path, set_dir: Path, batch_size: int) -> dict[str, Any]:
     if loaded.name == "template-matching":
         return baseline_true_cell(model, data, batch_size)
     keys = ("candidates", "posterior", "pose_fine", "pose_coarse", "hist_yaw", "cost")
-    acc: dict[str, list[Any]] = {k: [] for k in (*keys, "gt", "sweep")}
+    acc: dict[str, list[Any]] = {k: [] for k in (*keys, "gt", "sweep", "dead_rows")}
     loader = DataLoader(data.dataset, batch_size=batch_size, shuffle=False, collate_fn=data.collate)
     with torch.no_grad():
         for batch in loader:
@@ -141,6 +169,7 @@ def run(checkpoint: Path, set_dir: Path, batch_size: int) -> dict[str, Any]:
             gt = batch["gt_pose_in_crop"].float()
             acc["gt"].append(gt.double().numpy())
             acc["sweep"].append(true_position_sweep(model, o, gt, batch["map_resolution_m"].float()).double().numpy())
+            acc["dead_rows"].append(dead_association_rows(model, o))
     arrays = {k: np.concatenate(v) for k, v in acc.items()}
     arrays["yaw_range_rad"] = math.radians(float(model.config.pose_range_deg))
     return arrays
@@ -205,6 +234,9 @@ def report(name: str, a: dict[str, Any]) -> str:
     stats["D_fused spread over yaw at the centre (median)"] = float(np.median(spread))
     best = SWEEP_DEG[a["sweep"].argmin(-1)]
     rel = (a["sweep"] - a["sweep"][:, len(SWEEP_DEG) // 2 : len(SWEEP_DEG) // 2 + 1]).mean(0)
+    dead = a.get("dead_rows", np.zeros(0, dtype=bool))
+    if dead.size:
+        stats["association rows with eq. 5's ReLU dead %"] = 100.0 * float(dead.mean())
     lines += [
         "",
         "; ".join(f"{k} {v:.3g}" for k, v in stats.items()),

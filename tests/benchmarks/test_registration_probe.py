@@ -121,3 +121,33 @@ def test_the_baseline_counterpart_counts_the_frames_at_the_nearest_rotation(prob
     assert "within ±0.5° of the true yaw (the nearest rotation) in 40 %" in text
     assert "within ±1.0° in 80 %" in text
     assert f"mean |error| {np.degrees(np.abs(err)).mean():.2f}°" in text
+
+
+@pytest.mark.parametrize("sign, dead", [(-1.0, 100.0), (1.0, 0.0)])
+def test_dead_association_rows_are_the_rows_whose_relu_passes_nothing(
+    tiny_run_config, sign: float, dead: float
+) -> None:
+    """Eq. 4 as written on large anti-aligned features: every pre-activation of eq. 5 is below 0 and P is
+    exactly uniform (the paper-literal variant's collapse); aligned features keep every row alive."""
+    probe = load_benchmark("registration_probe")
+    config = {**tiny_run_config()["model"]["config"], "in_channels": 4, "map_resolution_m": 1.0}
+    model = UViLAR(UViLARConfig.from_dict({**config, "ga_scaled_dot": False, "bev_resolution_m": 1.0})).eval()
+    assert model.stride == 1 and model.ga.mix is not None
+    b, d, hm = 2, 8, 12
+    base = F.normalize(torch.rand(b, d, 1, 1) + 0.5, dim=1) * 10.0  # one direction, |f| = 10
+    fm = base.expand(b, d, hm, hm) + 0.01 * torch.randn(b, d, hm, hm)
+    fv = sign * base.expand(b, d, model.hv, model.wv)
+    o = {
+        "fv": fv,
+        "fm": fm,
+        "visible": torch.ones(b, model.hv, model.wv, dtype=torch.bool),
+        "map_valid_bev": torch.ones(b, hm, hm),
+        "uncertainty_field": torch.zeros(b, 1, model.hv, model.wv),
+    }
+    with torch.no_grad():
+        rows = probe.dead_association_rows(model, o)
+        _, log_p = model.ga(fv, fm, o["uncertainty_field"], o["map_valid_bev"].flatten(1).bool())
+    assert rows.shape == (b * model.hv * model.wv,)
+    assert 100.0 * rows.mean() == pytest.approx(dead)
+    if dead:  # what "dead" means: the association is exactly uniform
+        assert torch.allclose(log_p, torch.full_like(log_p, -math.log(hm * hm)))
