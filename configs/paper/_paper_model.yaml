@@ -6,7 +6,11 @@ model:
   name: uvilar
   config:
     fusion: true                    # eqs. 1–2: alternating self- / cross-attention
-    ga_scaled_dot: false            # eq. 4 as written: S = ⟨fv, fm⟩ (no 1/√D)
+    # eq. 4 as written: S = ⟨fv, fm⟩ (no 1/√D). At the CPU benchmark's sizes this with the fusion lost the
+    # association in its first 15–21 steps on every seed (every similarity under eq. 5's ReLU: P uniform, no
+    # gradient back; docs/model.md "eq. 4"); `ga_scaled_dot: true` kept it alive. Watch eq. 7 (`ga` in the
+    # training log): pinned at log(map cells) means dead.
+    ga_scaled_dot: false
     la_temperature: 1.0             # eq. 8 as written (the paper has no τ)
     pu_vote_weights: false          # U_P acts through S_uncert (eq. 5) and the loss (eq. 3) only
     search_prior: false             # no learned GNSS prior on the joint pose logits (not in the paper)
