@@ -9,6 +9,7 @@ coarse pose is the output. :mod:`uvilar.model` maps each section and equation to
 
 from __future__ import annotations
 
+import logging
 import math
 from typing import Any
 
@@ -31,6 +32,8 @@ from uvilar.model.fusion import CrossModalFusion
 from uvilar.model.registration import FeatureEvidence, Registration, VoteEvidence, entropy
 from uvilar.model.uvilar_config import UViLARConfig
 from uvilar.model.warp import grid_cell_centers, sample_crop, se2_apply
+
+logger = logging.getLogger(__name__)
 
 __all__ = ["UViLAR", "UViLARConfig"]
 
@@ -110,6 +113,7 @@ class UViLAR(BEVModel):
         assoc = grid_cell_centers(self.hv // self.stride, self.wv // self.stride, x1, y1, r * self.stride)
         self.register_buffer("assoc_points", assoc.reshape(-1, 2), persistent=False)
         self.span = max(abs(x0), abs(x1), abs(y0), abs(y1))
+        self._warned_dead_association = False
 
     def forward(self, batch: Batch) -> dict[str, Tensor]:
         """Returns pose_coarse/pose_fine [B, 3], hist_x/y [B, Nx], hist_yaw [B, Nφ], joint_logits
@@ -181,6 +185,25 @@ class UViLAR(BEVModel):
         out.update(self.reg(votes, features, gt))  # §3.3, eqs. 10–14
         return out
 
+    def _warn_if_association_died(self, output: dict[str, Tensor], rows: int = 64) -> None:
+        """One warning per model when every seen association row (of the first ``rows``) is exactly uniform
+        over the valid map cells: every similarity is under eq. 5's ReLU, so P carries nothing and no gradient
+        reaches S again (eq. 4 as written lost it in 15–21 steps at the CPU benchmark's sizes)."""
+        with torch.no_grad():
+            lp = output["log_assoc"][:, :rows].float()
+            seen = output["visible_assoc"].flatten(1)[:, :rows]
+            valid = output["map_valid_assoc"].flatten(1).unsqueeze(1)
+            if not bool(seen.any()) or not bool(valid.any()):
+                return
+            spread = lp.masked_fill(~valid, -math.inf).amax(-1) - lp.masked_fill(~valid, math.inf).amin(-1)
+            if bool((spread[seen] < 1e-6).all()):
+                self._warned_dead_association = True
+                logger.warning(
+                    "U-ViLAR's global association is exactly uniform: every similarity is under eq. 5's ReLU, "
+                    "so the association carries nothing and cannot recover (eq. 7 stays at log(map cells)); "
+                    'restart with ga_scaled_dot: true (or ga_cosine_scale), see docs/model.md "eq. 4"'
+                )
+
     def export_keep(self) -> tuple[Tensor, Tensor]:
         """In an exported graph, the visual cells the matching keeps and the association cells they
         cover (more than half of a cell's BEV cells kept, the rule of ``visible_assoc``, so that a
@@ -221,6 +244,8 @@ class UViLAR(BEVModel):
             losses["pu"] = c.w_pu * PerceptualUncertainty.loss(
                 output["road_structure"], target, output["uncertainty_field"], valid.view(b, self.hv, self.wv)
             )
+        if c.association and c.global_association and not self._warned_dead_association:
+            self._warn_if_association_died(output)
         if c.association and c.global_association:  # on the association cells (stride BEV cells a side)
             res_a = c.bev_resolution_m * self.stride
             gt_a = se2_apply(gt.view(b, 1, 3), self.assoc_points.unsqueeze(0))
