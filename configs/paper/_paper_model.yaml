@@ -7,7 +7,7 @@ model:
   config:
     fusion: true                    # eqs. 1–2: alternating self- / cross-attention
     # eq. 4 as written: S = ⟨fv, fm⟩ (no 1/√D). At the CPU benchmark's sizes this with the fusion lost the
-    # association in its first 15–21 steps on every seed (every similarity under eq. 5's ReLU: P uniform, no
+    # association in its first 10–21 steps on every seed (every similarity under eq. 5's ReLU: P uniform, no
     # gradient back; docs/model.md "eq. 4"); `ga_scaled_dot: true` kept it alive. Watch eq. 7 (`ga` in the
     # training log): pinned at log(map cells) means dead.
     ga_scaled_dot: false

@@ -188,7 +188,7 @@ class UViLAR(BEVModel):
     def _warn_if_association_died(self, output: dict[str, Tensor], rows: int = 64) -> None:
         """One warning per model when every seen association row (of the first ``rows``) is exactly uniform
         over the valid map cells: every similarity is under eq. 5's ReLU, so P carries nothing and no gradient
-        reaches S again (eq. 4 as written lost it in 15–21 steps at the CPU benchmark's sizes)."""
+        reaches S again (eq. 4 as written lost it in 10–21 steps at the CPU benchmark's sizes)."""
         with torch.no_grad():
             lp = output["log_assoc"][:, :rows].float()
             seen = output["visible_assoc"].flatten(1)[:, :rows]
