@@ -92,6 +92,7 @@ nav:
           - Accuracy, earlier defaults: results/accuracy/results-earlier-defaults.md
           - Accuracy over seeds: results/accuracy/seeds/results.md
           - Accuracy over seeds, 400 steps: results/accuracy/seeds-400/results.md
+          - "Accuracy over seeds: the paper-literal variant": results/accuracy/seeds-400-paper/results.md
           - Heading experiments: results/accuracy/heading-experiments.md
           - Tracking: results/tracking/results.md
           - Paper-scale configs: results/scale/results.md
