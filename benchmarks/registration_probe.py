@@ -120,25 +120,12 @@ def dead_association_rows(model: Any, o: dict[str, Any]) -> Any:
     """Per visible association row, whether eq. 5's ReLU passes nothing: every pre-activation of the 1×1
     conv on [S, tile(U_P)] is ≤ 0, so S_uncert is 0, P exactly uniform and no gradient reaches S → bool [n]
     (empty without the uncertainty mix or on pooled association cells)."""
-    import torch
-
     ga = model.ga
     if ga.mix is None or "uncertainty_field" not in o or model.stride != 1:
         return np.zeros(0, dtype=bool)
-    fv, fm = o["fv"].flatten(2).float(), o["fm"].flatten(2).float()
-    s = torch.einsum("bdi,bdj->bij", fv, fm)
-    if ga.scale is not None:
-        s = torch.einsum(
-            "bdi,bdj->bij", torch.nn.functional.normalize(fv, dim=1), torch.nn.functional.normalize(fm, dim=1)
-        )
-        s = s * ga.scale()
-    elif ga.scaled_dot:
-        s = s / math.sqrt(fv.shape[1])
-    w = ga.mix.weight.view(2)
-    bias = ga.mix.bias if ga.mix.bias is not None else torch.zeros(1)
-    valid = o["map_valid_bev"].flatten(1).bool().unsqueeze(1)
-    pre = (s * w[0] + (o["uncertainty_field"].flatten(1).float() * w[1] + bias).unsqueeze(-1)).masked_fill(~valid, -1.0)
-    dead = pre.amax(-1) <= 0
+    valid = o["map_valid_bev"].flatten(1).bool()
+    s_uncert, _ = ga(o["fv"].float(), o["fm"].float(), o["uncertainty_field"].float(), valid)  # the model's own eq. 5
+    dead = s_uncert.masked_fill(~valid.unsqueeze(1), 0.0).amax(-1) <= 0
     return dead[o["visible"].flatten(1)].numpy()
 
 
