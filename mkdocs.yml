@@ -94,6 +94,7 @@ nav:
           - Accuracy over seeds, 400 steps: results/accuracy/seeds-400/results.md
           - "Accuracy over seeds: the paper-literal variant": results/accuracy/seeds-400-paper/results.md
           - "Accuracy over seeds: reloc": results/accuracy/seeds-400-reloc/results.md
+          - "Accuracy over seeds: reloc, the paper-literal variant": results/accuracy/seeds-400-reloc/paper-literal-seed0.md
           - Heading experiments: results/accuracy/heading-experiments.md
           - Tracking: results/tracking/results.md
           - Paper-scale configs: results/scale/results.md
